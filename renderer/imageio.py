@@ -1,0 +1,137 @@
+"""Image I/O through OpenImageIO: textures in, renders and heatmaps out.
+
+Conventions: buffers are (h, w, c) with row 0 at the top.  Integer-format
+files (8/16-bit PNG, JPEG, PPM, TIFF) are sRGB-encoded and are linearised on
+read unless the file says it is linear; float files (EXR, HDR, float TIFF) are
+linear.  PNG and PPM are written as 8-bit sRGB; EXR as linear float32.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import OpenImageIO as oiio
+
+
+class ImageError(ValueError):
+    """An image could not be read or written; the message names the file."""
+
+
+def srgb_to_linear(c: np.ndarray) -> np.ndarray:
+    """Return linear values for sRGB-encoded values in [0, 1]."""
+    c = np.asarray(c, dtype=np.float32)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(np.float32)
+
+
+def linear_to_srgb(c: np.ndarray) -> np.ndarray:
+    """Return sRGB-encoded values in [0, 1] for linear values (clamped to [0, 1] first)."""
+    c = np.clip(np.asarray(c, dtype=np.float32), 0.0, 1.0)
+    return np.where(c <= 0.0031308, c * 12.92, 1.055 * np.power(c, 1 / 2.4) - 0.055).astype(np.float32)
+
+
+def to_srgb8(rgb: np.ndarray) -> np.ndarray:
+    """Return a uint8 sRGB image (h, w, c) for a linear float image."""
+    return np.round(linear_to_srgb(rgb) * 255.0).astype(np.uint8)
+
+
+def read_image(path: str | os.PathLike) -> np.ndarray:
+    """Return the image at `path` as linear float32 (h, w, c), c in 1..4."""
+    path = str(path)
+    inp = oiio.ImageInput.open(path)
+    if inp is None:
+        raise ImageError(f"cannot read image {os.path.basename(path)}: {oiio.geterror() or 'unknown format'}")
+    try:
+        spec = inp.spec()
+        if spec.width * spec.height > 8192 * 8192:
+            raise ImageError(f"image {os.path.basename(path)} is larger than 8192x8192")
+        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.FLOAT)
+        if pixels is None:
+            raise ImageError(f"cannot decode image {os.path.basename(path)}: {inp.geterror()}")
+        is_float = spec.format.basetype in (oiio.FLOAT, oiio.HALF, oiio.DOUBLE)
+        space = spec.get_string_attribute("oiio:ColorSpace", "").lower()
+    finally:
+        inp.close()
+    img = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels)
+    if not is_float and "linear" not in space:
+        colour = min(img.shape[2], 3)
+        img[..., :colour] = srgb_to_linear(img[..., :colour])
+    return img
+
+
+def _write(path: str, pixels: np.ndarray, fmt, extra_channels: list[str] | None = None) -> None:
+    h, w, c = pixels.shape
+    spec = oiio.ImageSpec(w, h, c, fmt)
+    if extra_channels:
+        spec.channelnames = tuple(extra_channels)
+    out = oiio.ImageOutput.create(path)
+    if out is None:
+        raise ImageError(f"cannot write {os.path.basename(path)}: {oiio.geterror()}")
+    try:
+        if not out.open(path, spec):
+            raise ImageError(f"cannot write {os.path.basename(path)}: {out.geterror()}")
+        # uint8 buffers are written as-is (a float buffer to PPM would be stored upside down).
+        if not out.write_image(np.ascontiguousarray(pixels)):
+            raise ImageError(f"cannot write {os.path.basename(path)}: {out.geterror()}")
+    finally:
+        out.close()
+
+
+def write_png(path: str | os.PathLike, rgb: np.ndarray) -> None:
+    """Write a linear float (h, w, 3) image as 8-bit sRGB PNG (or PPM by the file's extension)."""
+    _write(str(path), to_srgb8(rgb), oiio.UINT8)
+
+
+def write_ppm(path: str | os.PathLike, rgb: np.ndarray) -> None:
+    """Write a linear float (h, w, 3) image as binary PPM (P6), 8-bit sRGB."""
+    _write(str(path), to_srgb8(rgb), oiio.UINT8)
+
+
+def write_gray8(path: str | os.PathLike, gray: np.ndarray) -> None:
+    """Write a uint8 (h, w) or (h, w, 3) image unchanged (PNG or PPM by extension)."""
+    g = np.asarray(gray, dtype=np.uint8)
+    if g.ndim == 2:
+        g = g[..., None]
+    _write(str(path), g, oiio.UINT8)
+
+
+def write_exr(path: str | os.PathLike, rgb: np.ndarray, samples: np.ndarray | None = None) -> None:
+    """Write linear float32 RGB as OpenEXR; `samples` (h, w) adds an exact per-pixel 'samples' channel."""
+    img = np.asarray(rgb, dtype=np.float32)
+    names = ["R", "G", "B"]
+    if samples is not None:
+        img = np.concatenate([img, np.asarray(samples, dtype=np.float32)[..., None]], axis=2)
+        names.append("samples")
+    _write(str(path), img, oiio.FLOAT, names)
+
+
+def read_exr_channels(path: str | os.PathLike) -> tuple[np.ndarray, list[str]]:
+    """Return (pixels (h, w, c) float32, channel names) of an EXR file, unmodified."""
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise ImageError(f"cannot read {os.path.basename(str(path))}: {oiio.geterror()}")
+    try:
+        spec = inp.spec()
+        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.FLOAT)
+        names = list(spec.channelnames)
+    finally:
+        inp.close()
+    return np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels), names
+
+
+def encode(kind: str, pixels: np.ndarray, samples: np.ndarray | None = None) -> bytes:
+    """Return the bytes of an encoded image: kind 'png'/'ppm' (linear float in) or 'exr'; 'gray.png' takes uint8."""
+    suffix = ".png" if kind in ("png", "gray.png") else f".{kind}"
+    with tempfile.TemporaryDirectory(prefix="tessera-img-") as tmp:
+        path = Path(tmp) / f"image{suffix}"
+        if kind == "exr":
+            write_exr(path, pixels, samples)
+        elif kind == "gray.png":
+            write_gray8(path, pixels)
+        elif kind in ("png", "ppm"):
+            write_png(path, pixels)
+        else:
+            raise ImageError(f"unknown image kind {kind!r}")
+        return path.read_bytes()

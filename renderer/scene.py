@@ -1,0 +1,629 @@
+"""The scene model: the JSON contract of Tessera.
+
+One set of pydantic models validates HTTP bodies, is what a job stores and a
+worker receives (as JSON), is exported as JSON Schema, and is what
+:mod:`renderer.compile` consumes.  Conventions: right-handed, y up, linear RGB
+floats, angles in degrees, sRGB only at 8-bit output.
+
+Every number is finite and bounded by the limits in :data:`LIMITS`; every
+reference (material, texture) is resolved at validation time, and every error
+names the JSON path of the offending value, e.g.
+``objects[2].material: unknown material 'gold' (defined: glass, white)``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+from typing import Annotated, Any, Literal, Union
+
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+# Documented limits.  They are part of the API: a scene beyond them is rejected
+# with a message that names the field and the limit.
+LIMITS = {
+    "max_image_side": 16384,
+    "max_pixels": 4096 * 4096,
+    "max_ray_depth": 16,
+    "max_adaptive_depth": 4,  # at most 4**(4+1) = 1024 camera rays per pixel
+    "max_spp": 1024,
+    "max_objects": 10_000,  # analytic objects + meshes + volumes
+    "max_triangles": 5_000_000,  # over all meshes
+    "max_vertices": 5_000_000,
+    "max_lights": 64,
+    "max_area_samples": 256,
+    "max_lobe_samples": 64,
+    "max_materials": 1024,
+    "max_textures": 256,
+    "max_coordinate": 1e9,
+    "max_color": 1e4,
+    "max_shininess": 1e7,
+}
+
+_NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,63}$")
+
+Coord = Annotated[
+    float,
+    Field(allow_inf_nan=False, ge=-LIMITS["max_coordinate"], le=LIMITS["max_coordinate"]),
+]
+Positive = Annotated[float, Field(allow_inf_nan=False, gt=0, le=LIMITS["max_coordinate"])]
+Unit = Annotated[float, Field(allow_inf_nan=False, ge=0, le=1)]
+Channel = Annotated[float, Field(allow_inf_nan=False, ge=0, le=LIMITS["max_color"])]
+Vec3 = tuple[Coord, Coord, Coord]
+Vec2 = tuple[Coord, Coord]
+Color = tuple[Channel, Channel, Channel]
+
+
+def _as_rgb(value: Any) -> Any:
+    # A bare number is a grey colour: 0.9 -> (0.9, 0.9, 0.9).
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return (value, value, value)
+    return value
+
+
+class Model(BaseModel):
+    """Base of every scene model: unknown keys are errors, models are frozen."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+# --------------------------------------------------------------------------- transforms
+
+
+class Transform(Model):
+    """Scale, then rotate (degrees about x, then y, then z), then translate."""
+
+    scale: Annotated[tuple[Positive, Positive, Positive], Field(description="per-axis scale")] = (1.0, 1.0, 1.0)
+    rotate: Annotated[Vec3, Field(description="Euler angles in degrees, applied x then y then z")] = (0.0, 0.0, 0.0)
+    translate: Vec3 = (0.0, 0.0, 0.0)
+
+    @field_validator("scale", mode="before")
+    @classmethod
+    def _uniform_scale(cls, v: Any) -> Any:
+        return _as_rgb(v)
+
+
+# --------------------------------------------------------------------------- textures
+
+
+class TextureBase(Model):
+    transform: Transform | None = Field(
+        default=None, description="places a solid texture in object space (procedural types)"
+    )
+
+
+class ImageTexture(TextureBase):
+    """An image looked up by (u, v).  8-bit images are sRGB and linearised; float images are linear."""
+
+    type: Literal["image"]
+    asset: str | None = Field(default=None, description="content id 'sha256:<hex>' from POST /v1/assets")
+    data: str | None = Field(default=None, description="a data: URI holding the encoded image")
+    file: str | None = Field(default=None, description="a path relative to the scene file (CLI only)")
+    filter: Literal["nearest", "bilinear", "trilinear"] = "trilinear"
+    wrap: Literal["repeat", "clamp", "mirror"] = "repeat"
+    scale: Vec2 = (1.0, 1.0)
+    offset: Vec2 = (0.0, 0.0)
+
+    @model_validator(mode="after")
+    def _one_source(self) -> "ImageTexture":
+        _check_one_source(self)
+        return self
+
+
+class CheckerTexture(TextureBase):
+    """Two colours alternating on a grid of `frequency` squares per unit (uv or object space)."""
+
+    type: Literal["checker"]
+    colors: tuple[Color, Color] = ((0.9, 0.9, 0.9), (0.1, 0.1, 0.1))
+    frequency: Positive = 8.0
+    space: Literal["uv", "object"] = "uv"
+
+
+class NoiseTexture(TextureBase):
+    """Gradient noise in object space, remapped from [-1, 1] to a ramp between two colours."""
+
+    type: Literal["noise"]
+    colors: tuple[Color, Color] = ((0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
+    frequency: Positive = 1.0
+    seed: Annotated[int, Field(ge=0, lt=2**31)] = 0
+
+
+class TurbulenceTexture(TextureBase):
+    """sum_i |noise(lambda^i p)| * omega^i over `octaves`, ramped between two colours."""
+
+    type: Literal["turbulence"]
+    colors: tuple[Color, Color] = ((0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
+    frequency: Positive = 1.0
+    octaves: Annotated[int, Field(ge=1, le=12)] = 6
+    lambda_: Annotated[float, Field(alias="lambda", ge=1.01, le=8.0, allow_inf_nan=False)] = 2.0
+    omega: Annotated[float, Field(ge=0.01, le=1.0, allow_inf_nan=False)] = 0.5
+    seed: Annotated[int, Field(ge=0, lt=2**31)] = 0
+
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+
+
+class WoodTexture(TextureBase):
+    """Rings: sin() of the distance to the grain axis (object y) perturbed by turbulence."""
+
+    type: Literal["wood"]
+    colors: tuple[Color, Color] = ((0.72, 0.48, 0.26), (0.36, 0.19, 0.08))
+    ring_frequency: Annotated[float, Field(gt=0, le=1e4, allow_inf_nan=False, description="rings per unit")] = 6.0
+    turbulence: Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)] = 0.8
+    frequency: Positive = 2.0
+    octaves: Annotated[int, Field(ge=1, le=12)] = 5
+    seed: Annotated[int, Field(ge=0, lt=2**31)] = 0
+
+
+class MarbleTexture(TextureBase):
+    """Veins: sin() of the x coordinate plus turbulence."""
+
+    type: Literal["marble"]
+    colors: tuple[Color, Color] = ((0.92, 0.92, 0.9), (0.25, 0.25, 0.3))
+    vein_frequency: Annotated[float, Field(gt=0, le=1e4, allow_inf_nan=False)] = 4.0
+    turbulence: Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)] = 4.0
+    frequency: Positive = 1.0
+    octaves: Annotated[int, Field(ge=1, le=12)] = 6
+    seed: Annotated[int, Field(ge=0, lt=2**31)] = 0
+
+
+Texture = Annotated[
+    Union[ImageTexture, CheckerTexture, NoiseTexture, TurbulenceTexture, WoodTexture, MarbleTexture],
+    Field(discriminator="type"),
+]
+
+TextureName = Annotated[str, Field(pattern=_NAME_RE.pattern, description="name of an entry in `textures`")]
+ColorOrTexture = Union[Color, TextureName]
+
+
+# --------------------------------------------------------------------------- materials
+
+
+class Lobe(Model):
+    """A Phong cos^n lobe around the ideal reflected / refracted direction."""
+
+    exponent: Annotated[float, Field(ge=0, le=1e7, allow_inf_nan=False)] = 128.0
+    samples: Annotated[int, Field(ge=1, le=LIMITS["max_lobe_samples"], description="lobe rays at the first hit")] = 4
+
+
+class Bump(Model):
+    """Bump map: the texture's intensity is the height; `scale` multiplies the slope."""
+
+    texture: TextureName
+    scale: Annotated[float, Field(ge=-1e3, le=1e3, allow_inf_nan=False)] = 1.0
+
+
+class Material(Model):
+    """The classic model: emissive + ambient*diffuse + lights*(diffuse N.L + specular (R.V)^n) + reflect*Lr + transmit*Lt."""
+
+    diffuse: ColorOrTexture = (0.8, 0.8, 0.8)
+    specular: ColorOrTexture = (0.0, 0.0, 0.0)
+    shininess: Annotated[float, Field(ge=0, le=LIMITS["max_shininess"], allow_inf_nan=False)] = 20.0
+    emissive: ColorOrTexture = (0.0, 0.0, 0.0)
+    reflect: ColorOrTexture = (0.0, 0.0, 0.0)
+    transmit: ColorOrTexture = (0.0, 0.0, 0.0)
+    ior: Annotated[float, Field(ge=0.1, le=10.0, allow_inf_nan=False)] = 1.5
+    glossy: Lobe | None = None
+    translucent: Lobe | None = None
+    bump: Bump | None = None
+
+    @field_validator("diffuse", "specular", "emissive", "reflect", "transmit", mode="before")
+    @classmethod
+    def _grey(cls, v: Any) -> Any:
+        return _as_rgb(v)
+
+    @field_validator("reflect", "transmit")
+    @classmethod
+    def _coefficient(cls, v: Any) -> Any:
+        if isinstance(v, tuple) and any(c > 1.0 for c in v):
+            raise ValueError("reflect/transmit coefficients must be at most 1")
+        return v
+
+
+# --------------------------------------------------------------------------- objects
+
+Mapping = Literal["uv", "spherical", "planar", "cylindrical"]
+MaterialName = Annotated[str, Field(pattern=_NAME_RE.pattern, description="name of an entry in `materials`")]
+
+
+class ObjectBase(Model):
+    material: MaterialName
+    mapping: Mapping | None = Field(
+        default=None, description="texture mapping; spheres default to spherical, meshes with uvs to uv"
+    )
+    name: str | None = Field(default=None, max_length=128)
+
+
+class Sphere(ObjectBase):
+    type: Literal["sphere"]
+    center: Vec3
+    radius: Positive
+
+
+class Plane(ObjectBase):
+    type: Literal["plane"]
+    point: Vec3
+    normal: Vec3
+
+    @field_validator("normal")
+    @classmethod
+    def _nonzero(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if sum(c * c for c in v) <= 1e-24:
+            raise ValueError("normal must not be the zero vector")
+        return v
+
+
+class Box(ObjectBase):
+    """An axis-aligned box."""
+
+    type: Literal["box"]
+    min: Vec3
+    max: Vec3
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "Box":
+        if any(lo >= hi for lo, hi in zip(self.min, self.max)):
+            raise ValueError("box min must be smaller than max on every axis")
+        return self
+
+
+class Mesh(ObjectBase):
+    """Triangles given inline, as an OBJ `file` (CLI), `asset` id or `data:` URI."""
+
+    type: Literal["mesh"]
+    vertices: list[Vec3] | None = Field(default=None, max_length=LIMITS["max_vertices"])
+    triangles: list[tuple[int, int, int]] | None = Field(default=None, max_length=LIMITS["max_triangles"])
+    normals: list[Vec3] | None = Field(default=None, max_length=LIMITS["max_vertices"])
+    uvs: list[Vec2] | None = Field(default=None, max_length=LIMITS["max_vertices"])
+    file: str | None = None
+    asset: str | None = None
+    data: str | None = None
+    transform: Transform | None = None
+    smooth: bool = Field(default=True, description="interpolate normals (computed when absent)")
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "Mesh":
+        inline = self.vertices is not None or self.triangles is not None
+        external = [s for s in (self.file, self.asset, self.data) if s is not None]
+        if inline and external:
+            raise ValueError("give either vertices/triangles or one of file/asset/data, not both")
+        if not inline:
+            _check_one_source(self)
+            return self
+        if self.vertices is None or self.triangles is None:
+            raise ValueError("an inline mesh needs both vertices and triangles")
+        n = len(self.vertices)
+        for i, tri in enumerate(self.triangles):
+            if any(k < 0 or k >= n for k in tri):
+                raise ValueError(f"triangles[{i}] indexes a vertex outside 0..{n - 1}")
+        for field in ("normals", "uvs"):
+            arr = getattr(self, field)
+            if arr is not None and len(arr) != n:
+                raise ValueError(f"{field} must have one entry per vertex ({n}), got {len(arr)}")
+        return self
+
+
+class ConstantDensity(Model):
+    type: Literal["constant"]
+    value: Annotated[float, Field(ge=0, le=1e4, allow_inf_nan=False)] = 1.0
+
+
+class NoiseDensity(Model):
+    type: Literal["noise"]
+    frequency: Positive = 1.0
+    seed: Annotated[int, Field(ge=0, lt=2**31)] = 0
+    transform: Transform | None = None
+
+
+class TurbulenceDensity(Model):
+    type: Literal["turbulence"]
+    frequency: Positive = 1.0
+    octaves: Annotated[int, Field(ge=1, le=12)] = 6
+    lambda_: Annotated[float, Field(alias="lambda", ge=1.01, le=8.0, allow_inf_nan=False)] = 2.0
+    omega: Annotated[float, Field(ge=0.01, le=1.0, allow_inf_nan=False)] = 0.5
+    seed: Annotated[int, Field(ge=0, lt=2**31)] = 0
+    transform: Transform | None = None
+
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+
+
+Density = Annotated[Union[ConstantDensity, NoiseDensity, TurbulenceDensity], Field(discriminator="type")]
+
+
+class SphereShape(Model):
+    type: Literal["sphere"]
+    center: Vec3
+    radius: Positive
+
+
+class BoxShape(Model):
+    type: Literal["box"]
+    min: Vec3
+    max: Vec3
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "BoxShape":
+        if any(lo >= hi for lo, hi in zip(self.min, self.max)):
+            raise ValueError("box min must be smaller than max on every axis")
+        return self
+
+
+class Volume(Model):
+    """A participating medium ray-marched inside its bounding shape and composited with OVER."""
+
+    type: Literal["volume"]
+    shape: Annotated[Union[SphereShape, BoxShape], Field(discriminator="type")]
+    density: Density | TextureName = ConstantDensity(type="constant", value=1.0)
+    density_scale: Annotated[float, Field(ge=0, le=1.0, allow_inf_nan=False)] = 0.06
+    step: Annotated[float, Field(ge=1e-4, le=1e3, allow_inf_nan=False)] = 0.01
+    emission: Color | None = Field(default=None, description="colour of the medium; default: the material's emissive")
+    absorption: Color | None = Field(default=None, description="optional per-channel scale of opacity")
+    material: MaterialName | None = Field(default=None, description="the seed took the volume colour from this emissive")
+    name: str | None = Field(default=None, max_length=128)
+
+
+Object = Annotated[Union[Sphere, Plane, Box, Mesh, Volume], Field(discriminator="type")]
+
+
+# --------------------------------------------------------------------------- lights
+
+
+class PointLight(Model):
+    type: Literal["point"]
+    position: Vec3
+    color: Color = (1.0, 1.0, 1.0)
+    falloff: Literal["none", "inverse_square"] = "none"
+
+
+class DirectionalLight(Model):
+    type: Literal["directional"]
+    direction: Annotated[Vec3, Field(description="the direction the light travels")]
+    color: Color = (1.0, 1.0, 1.0)
+
+    @field_validator("direction")
+    @classmethod
+    def _nonzero(cls, v: tuple[float, float, float]) -> tuple[float, float, float]:
+        if sum(c * c for c in v) <= 1e-24:
+            raise ValueError("direction must not be the zero vector")
+        return v
+
+
+class AreaLight(Model):
+    """A spherical light: soft shadows from `samples` stratified points on its visible cap."""
+
+    type: Literal["area"]
+    shape: SphereShape
+    color: Color = (1.0, 1.0, 1.0)
+    samples: Annotated[int, Field(ge=1, le=LIMITS["max_area_samples"])] = 16
+    falloff: Literal["none", "inverse_square"] = "none"
+
+
+Light = Annotated[Union[PointLight, DirectionalLight, AreaLight], Field(discriminator="type")]
+
+
+# --------------------------------------------------------------------------- camera, image, sampling
+
+
+class ImageSpec(Model):
+    width: Annotated[int, Field(ge=1, le=LIMITS["max_image_side"])] = 640
+    height: Annotated[int, Field(ge=1, le=LIMITS["max_image_side"])] = 480
+
+    @model_validator(mode="after")
+    def _pixels(self) -> "ImageSpec":
+        if self.width * self.height > LIMITS["max_pixels"]:
+            raise ValueError(
+                f"width*height = {self.width * self.height} exceeds the limit of {LIMITS['max_pixels']} pixels"
+            )
+        return self
+
+
+class Camera(Model):
+    position: Vec3 = (0.0, 0.0, 5.0)
+    look_at: Vec3 = (0.0, 0.0, 0.0)
+    up: Vec3 = (0.0, 1.0, 0.0)
+    fov: Annotated[float, Field(gt=0, lt=180, allow_inf_nan=False, description="vertical field of view, degrees")] = 40.0
+    aperture: Annotated[float, Field(ge=0, le=1e6, allow_inf_nan=False, description="lens radius; 0 = pinhole")] = 0.0
+    focus_distance: Annotated[float, Field(gt=0, le=LIMITS["max_coordinate"], allow_inf_nan=False)] | None = None
+
+    @model_validator(mode="after")
+    def _frame(self) -> "Camera":
+        d = [a - b for a, b in zip(self.look_at, self.position)]
+        dd = sum(c * c for c in d)
+        if dd <= 1e-24:
+            raise ValueError("look_at must differ from position")
+        uu = sum(c * c for c in self.up)
+        cross = (
+            d[1] * self.up[2] - d[2] * self.up[1],
+            d[2] * self.up[0] - d[0] * self.up[2],
+            d[0] * self.up[1] - d[1] * self.up[0],
+        )
+        if sum(c * c for c in cross) <= 1e-12 * dd * max(uu, 1e-300):
+            raise ValueError("up must not be parallel to the viewing direction")
+        return self
+
+
+Threshold = Annotated[float, Field(gt=0, le=1e3, allow_inf_nan=False)]
+
+
+class Sampling(Model):
+    """Pixel sampling.  `adaptive`: 4 stratified samples per pixel, quadrants split while contrast is high."""
+
+    mode: Literal["adaptive", "uniform"] = "adaptive"
+    spp: Annotated[int, Field(ge=1, le=LIMITS["max_spp"], description="uniform mode: samples per pixel")] = 4
+    max_depth: Annotated[
+        int, Field(ge=0, le=LIMITS["max_adaptive_depth"], description="adaptive mode: subdivision levels")
+    ] = 2
+    threshold: tuple[Threshold, Threshold, Threshold] = (0.4, 0.3, 0.6)
+    contrast: Literal["mitchell", "sum"] = Field(
+        default="mitchell", description="mitchell: per-channel (max-min)/(max+min); sum: POV-style sum of |differences|"
+    )
+    seed: Annotated[int, Field(ge=0, lt=2**63)] = 0
+    lobe_sampling: Literal["importance", "seed"] = "importance"
+    lobe_scale: Annotated[float, Field(ge=0.1, le=1e3, allow_inf_nan=False)] = 3.25
+
+    @field_validator("threshold", mode="before")
+    @classmethod
+    def _grey(cls, v: Any) -> Any:
+        return _as_rgb(v)
+
+
+class Scene(Model):
+    """A whole scene: what `POST /v1/jobs` takes and `tessera render` reads."""
+
+    image: ImageSpec = ImageSpec()
+    camera: Camera = Camera()
+    background: Color = (0.0, 0.0, 0.0)
+    ambient: Color = (0.0, 0.0, 0.0)
+    max_depth: Annotated[int, Field(ge=0, le=LIMITS["max_ray_depth"], description="ray tree depth")] = 6
+    min_weight: Annotated[
+        float, Field(ge=0, le=1, allow_inf_nan=False, description="prune rays whose throughput falls below this")
+    ] = 1e-3
+    sampling: Sampling = Sampling()
+    volume_shadows: bool = Field(default=True, description="shadow rays are attenuated by volumes")
+    textures: dict[str, Texture] = Field(default_factory=dict, max_length=LIMITS["max_textures"])
+    materials: dict[str, Material] = Field(default_factory=dict, max_length=LIMITS["max_materials"])
+    lights: list[Light] = Field(default_factory=list, max_length=LIMITS["max_lights"])
+    objects: list[Object] = Field(default_factory=list, max_length=LIMITS["max_objects"])
+
+    @model_validator(mode="after")
+    def _references(self) -> "Scene":
+        errors: list[str] = []
+        for kind, names in (("texture", self.textures), ("material", self.materials)):
+            for name in names:
+                if not _NAME_RE.match(name):
+                    errors.append(f"{kind}s.{name}: names are 1-64 characters of letters, digits, _ . -")
+        tex_names = sorted(self.textures)
+        mat_names = sorted(self.materials)
+
+        def need(kind: str, path: str, name: str | None, pool: list[str]) -> None:
+            if name is not None and name not in pool:
+                defined = ", ".join(pool) if pool else "none"
+                errors.append(f"{path}: unknown {kind} '{name}' (defined: {defined})")
+
+        for mname, mat in self.materials.items():
+            for field in ("diffuse", "specular", "emissive", "reflect", "transmit"):
+                value = getattr(mat, field)
+                if isinstance(value, str):
+                    need("texture", f"materials.{mname}.{field}", value, tex_names)
+            if mat.bump is not None:
+                need("texture", f"materials.{mname}.bump.texture", mat.bump.texture, tex_names)
+        triangles = 0
+        for i, obj in enumerate(self.objects):
+            need("material", f"objects[{i}].material", getattr(obj, "material", None), mat_names)
+            if isinstance(obj, Volume) and isinstance(obj.density, str):
+                need("texture", f"objects[{i}].density", obj.density, tex_names)
+            if isinstance(obj, Mesh) and obj.triangles is not None:
+                triangles += len(obj.triangles)
+        if triangles > LIMITS["max_triangles"]:
+            errors.append(f"objects: {triangles} triangles exceed the limit of {LIMITS['max_triangles']}")
+        if errors:
+            raise ValueError("; ".join(errors))
+        return self
+
+    def content_hash(self) -> str:
+        """Return a stable sha256 hex digest of the canonical JSON of this scene."""
+        return hashlib.sha256(canonical_json(self).encode()).hexdigest()
+
+
+def _check_one_source(model: Any) -> None:
+    sources = [s for s in ("file", "asset", "data") if getattr(model, s) is not None]
+    if len(sources) != 1:
+        raise ValueError("give exactly one of file, asset or data")
+    if model.asset is not None and not re.fullmatch(r"sha256:[0-9a-f]{64}", model.asset):
+        raise ValueError("asset must be a content id 'sha256:<64 hex digits>'")
+    if model.data is not None and not model.data.startswith("data:"):
+        raise ValueError("data must be a data: URI")
+    if model.file is not None:
+        f = model.file
+        if f.startswith(("/", "\\")) or re.match(r"^[A-Za-z]:", f) or ".." in re.split(r"[\\/]", f) or "\0" in f:
+            raise ValueError("file must be a relative path inside the scene's folder (no '..', no absolute path)")
+
+
+def canonical_json(scene: Scene) -> str:
+    """Return the scene as compact JSON with sorted keys (what the content hash covers)."""
+    return json.dumps(scene.model_dump(mode="json", by_alias=True), sort_keys=True, separators=(",", ":"))
+
+
+# --------------------------------------------------------------------------- errors
+
+
+class SceneError(ValueError):
+    """A scene failed validation; `problems` lists one 'path: message' string per error."""
+
+    def __init__(self, problems: list[str]):
+        self.problems = problems
+        super().__init__("; ".join(problems))
+
+
+def json_path(loc: tuple[Any, ...]) -> str:
+    """Return a JSON path like ``objects[2].radius`` for a pydantic error location."""
+    out = ""
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + str(part)
+    return out
+
+
+_UNION_TAGS = {"sphere", "plane", "box", "mesh", "volume", "point", "directional", "area", "image", "checker",
+               "noise", "turbulence", "wood", "marble", "constant"}
+
+
+def _strip_union_tags(loc: tuple[Any, ...]) -> tuple[Any, ...]:
+    # pydantic inserts the chosen branch of a discriminated union into the location
+    # (objects.0.sphere.radius); a JSON path has no such step.
+    out = []
+    for i, part in enumerate(loc):
+        if isinstance(part, str) and i > 0:
+            prev = loc[i - 1]
+            in_union = isinstance(prev, int) or prev in ("shape", "density") or (i >= 2 and loc[i - 2] == "textures")
+            if (in_union and part in _UNION_TAGS) or part.startswith(("function-", "tagged-union[", "constrained-")) or "[" in part:
+                continue
+        out.append(part)
+    return tuple(out)
+
+
+def format_problems(err: ValidationError) -> list[str]:
+    """Return 'json.path: message' strings for a pydantic ValidationError."""
+    problems = []
+    for e in err.errors(include_url=False):
+        # Drop discriminator tags and union-branch names pydantic inserts into the location.
+        loc = _strip_union_tags(tuple(e["loc"]))
+        msg = e["msg"].removeprefix("Value error, ")
+        ctx = e.get("ctx") or {}
+        if e["type"] == "extra_forbidden":
+            msg = "unknown key (not part of the scene format)"
+        elif e["type"] in ("finite_number",):
+            msg = "must be a finite number (no NaN or infinity)"
+        elif "le" in ctx and e["type"] == "less_than_equal":
+            msg = f"must be at most {ctx['le']} (the limit)"
+        path = json_path(loc)
+        if e["type"] == "value_error" and not loc and ": " in msg:
+            # root-level reference errors carry their own paths, one per '; '
+            problems.extend(msg.split("; "))
+            continue
+        problems.append(f"{path}: {msg}" if path else msg)
+    return problems
+
+
+def parse_scene(data: Any) -> Scene:
+    """Return a validated Scene from a dict or JSON text; raise SceneError naming each bad path."""
+    try:
+        if isinstance(data, (str, bytes, bytearray)):
+            return Scene.model_validate_json(data)
+        return Scene.model_validate(data)
+    except ValidationError as err:
+        raise SceneError(format_problems(err)) from None
+
+
+def scene_schema() -> dict[str, Any]:
+    """Return the JSON Schema of the scene format."""
+    return Scene.model_json_schema(by_alias=True)
