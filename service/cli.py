@@ -1,0 +1,47 @@
+"""The `tessera` command: renderer commands (render, demo), service commands (serve, worker, submit), bench."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the argument parser with every subcommand registered."""
+    from renderer import cli as renderer_cli
+
+    parser = argparse.ArgumentParser(prog="tessera", description="Tessera: a distribution ray tracer and render service")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    renderer_cli.register(sub)
+    try:
+        from service import commands as service_commands
+    except ImportError:  # the service layer is optional for a renderer-only install
+        service_commands = None
+    if service_commands is not None:
+        service_commands.register(sub)
+    bench = sub.add_parser("bench", help="run the benchmarks in bench/ (see bench/README)")
+    bench.add_argument("args", nargs=argparse.REMAINDER)
+    bench.set_defaults(func=_bench)
+    return parser
+
+
+def _bench(args: argparse.Namespace) -> int:
+    from bench.__main__ import main as bench_main
+
+    return bench_main(args.args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the `tessera` command line; return the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
