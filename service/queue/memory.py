@@ -1,0 +1,286 @@
+"""An in-process queue backend (dicts under one lock): for tests and single-process embedding.
+
+It implements exactly the semantics of :mod:`service.queue.base` (the conformance
+suite runs against it too) but nothing is durable and other processes cannot see it.
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import threading
+import uuid
+from typing import Any
+
+from .base import Completion, Event, JobRecord, Lease, QueueBackend, QueueFull, TileInfo, now
+
+
+class _Tile:
+    __slots__ = ("job_id", "idx", "x0", "y0", "x1", "y1", "state", "priority", "job_seq", "lease_id",
+                 "lease_owner", "lease_expires", "attempts", "error", "result")
+
+    def __init__(self, job_id, d, priority, job_seq):
+        self.job_id, self.idx = job_id, d["index"]
+        self.x0, self.y0, self.x1, self.y1 = d["x0"], d["y0"], d["x1"], d["y1"]
+        self.state, self.priority, self.job_seq = "queued", priority, job_seq
+        self.lease_id = self.lease_owner = self.lease_expires = None
+        self.attempts, self.error, self.result = 0, None, None
+
+    def clear_lease(self):
+        self.lease_id = self.lease_owner = self.lease_expires = None
+
+
+class MemoryQueue(QueueBackend):
+    def __init__(self, max_attempts: int = 3):
+        self.max_attempts = max_attempts
+        self._lock = threading.RLock()
+        self._jobs: dict[str, JobRecord] = {}
+        self._tiles: dict[str, list[_Tile]] = {}
+        self._leases: dict[str, _Tile] = {}
+        self._events: dict[str, list[Event]] = {}
+        self._batches: dict[str, dict] = {}
+        self._seq = itertools.count(1)
+        self._gid = 0
+
+    # ------------------------------------------------------------ helpers
+    def _event(self, job_id: str, kind: str, data: dict[str, Any], t: float) -> None:
+        self._gid += 1
+        log = self._events[job_id]
+        log.append(Event(job_id, len(log) + 1, kind, copy.deepcopy(data), t, self._gid))
+
+    def _finish(self, job_id: str, status: str, error: str | None, t: float) -> bool:
+        job = self._jobs.get(job_id)
+        if job is None or job.terminal:
+            return False
+        job.status, job.error, job.finished_at = status, error, t
+        for tile in self._tiles[job_id]:
+            if tile.state in ("queued", "leased"):
+                if tile.lease_id:
+                    self._leases.pop(tile.lease_id, None)
+                tile.state = "cancelled"
+                tile.clear_lease()
+        self._event(job_id, "final", {"status": status, "error": error, "tiles_done": job.tiles_done,
+                                      "tiles_total": job.tiles_total, "rays": job.rays, "samples": job.samples}, t)
+        return True
+
+    def _poison(self, tile: _Tile, why: str, t: float) -> None:
+        self._finish(tile.job_id, "failed", f"poison tile {tile.idx}: {why} ({tile.attempts} attempts)", t)
+
+    def _held(self, lease_id: str) -> _Tile | None:
+        tile = self._leases.get(lease_id)
+        if tile is None or tile.state != "leased" or tile.lease_id != lease_id:
+            return None
+        return tile
+
+    # ------------------------------------------------------------ jobs
+    def create_job(self, job_id, *, scene_json, name, priority, width, height, tile_size, tiles,
+                   batch_id=None, meta=None, limits=None) -> JobRecord:
+        t = now()
+        with self._lock:
+            if limits:
+                live = [j for j in self._jobs.values() if not j.terminal]
+                px = sum(j.width * j.height for j in live)
+                if "max_queued_jobs" in limits and len(live) + 1 > limits["max_queued_jobs"]:
+                    raise QueueFull("max_queued_jobs", f"the queue is full: {len(live)} jobs queued or running "
+                                    f"(limit max_queued_jobs={limits['max_queued_jobs']}); retry later")
+                if "max_queued_pixels" in limits and px + width * height > limits["max_queued_pixels"]:
+                    raise QueueFull("max_queued_pixels", f"the queue is full: {px} pixels queued or running, this job "
+                                    f"adds {width * height} (limit max_queued_pixels={limits['max_queued_pixels']}); retry later")
+            seq = next(self._seq)
+            job = JobRecord(job_id, name, "queued", priority, seq, t, None, None, width, height, tile_size,
+                            len(tiles), 0, 0, 0, None, batch_id, scene_json, dict(meta or {}))
+            self._jobs[job_id] = job
+            self._tiles[job_id] = [_Tile(job_id, d, priority, seq) for d in tiles]
+            self._events[job_id] = []
+            self._event(job_id, "state", {"status": "queued", "tiles_total": len(tiles)}, t)
+            if not tiles:
+                self._finish(job_id, "done", None, t)
+            return copy.deepcopy(job)
+
+    def get_job(self, job_id):
+        with self._lock:
+            job = self._jobs.get(job_id)
+            return copy.deepcopy(job) if job else None
+
+    def list_jobs(self, status=None, batch_id=None, limit=50, offset=0):
+        with self._lock:
+            jobs = [j for j in self._jobs.values()
+                    if (status is None or j.status == status) and (batch_id is None or j.batch_id == batch_id)]
+            jobs.sort(key=lambda j: -j.seq)
+            return [copy.deepcopy(j) for j in jobs[offset:offset + limit]], len(jobs)
+
+    def cancel_job(self, job_id):
+        with self._lock:
+            self._finish(job_id, "cancelled", None, now())
+            return self.get_job(job_id)
+
+    def fail_job(self, job_id, error):
+        with self._lock:
+            self._finish(job_id, "failed", error, now())
+
+    def delete_job(self, job_id):
+        with self._lock:
+            job = self._jobs.get(job_id)
+            if job is None or not job.terminal:
+                return False
+            del self._jobs[job_id], self._tiles[job_id], self._events[job_id]
+            return True
+
+    def set_job_meta(self, job_id, key, value):
+        with self._lock:
+            if job_id in self._jobs:
+                self._jobs[job_id].meta[key] = copy.deepcopy(value)
+
+    def status_counts(self):
+        with self._lock:
+            out: dict[str, int] = {}
+            for j in self._jobs.values():
+                out[j.status] = out.get(j.status, 0) + 1
+            return out
+
+    def queued_tiles(self):
+        t = now()
+        with self._lock:
+            return sum(1 for ts in self._tiles.values() for x in ts
+                       if x.state == "queued" or (x.state == "leased" and x.lease_expires < t))
+
+    # ------------------------------------------------------------ tiles
+    def lease(self, worker_id, lease_seconds):
+        t = now()
+        with self._lock:
+            for ts in list(self._tiles.values()):
+                for x in ts:
+                    if x.state == "leased" and x.lease_expires < t and x.attempts >= self.max_attempts:
+                        self._poison(x, f"lease expired, last error: {x.error or 'worker lost'}", t)
+            cands = [x for ts in self._tiles.values() for x in ts
+                     if x.state == "queued" or (x.state == "leased" and x.lease_expires < t)]
+            if not cands:
+                return None
+            x = min(cands, key=lambda c: (-c.priority, c.job_seq, c.idx))
+            if x.lease_id:
+                self._leases.pop(x.lease_id, None)
+            x.state, x.lease_id, x.lease_owner = "leased", uuid.uuid4().hex, worker_id
+            x.lease_expires, x.attempts = t + lease_seconds, x.attempts + 1
+            self._leases[x.lease_id] = x
+            job = self._jobs[x.job_id]
+            if job.status == "queued":
+                job.status, job.started_at = "running", t
+                self._event(job.id, "state", {"status": "running"}, t)
+            return Lease(x.lease_id, x.job_id, x.idx, x.x0, x.y0, x.x1, x.y1, x.attempts, x.lease_expires,
+                         job.scene_json, job.name)
+
+    def heartbeat(self, lease_id, lease_seconds):
+        with self._lock:
+            x = self._held(lease_id)
+            if x is None:
+                return False
+            x.lease_expires = now() + lease_seconds
+            return True
+
+    def complete(self, lease_id, result, *, rays, samples, data=None):
+        t = now()
+        with self._lock:
+            x = self._held(lease_id)
+            if x is None:
+                return Completion(False)
+            self._leases.pop(lease_id, None)
+            x.state, x.result, x.error = "done", bytes(result), None
+            x.clear_lease()
+            job = self._jobs[x.job_id]
+            job.tiles_done += 1
+            job.rays += rays
+            job.samples += samples
+            ev = {"index": x.idx, "x0": x.x0, "y0": x.y0, "x1": x.x1, "y1": x.y1, "attempts": x.attempts,
+                  "rays": rays, "samples": samples, "tiles_done": job.tiles_done, "tiles_total": job.tiles_total,
+                  "job_rays": job.rays, "job_samples": job.samples, "elapsed": round(t - (job.started_at or t), 4)}
+            ev.update(data or {})
+            self._event(job.id, "tile", ev, t)
+            finished = job.tiles_done >= job.tiles_total
+            if finished:
+                self._finish(job.id, "done", None, t)
+            return Completion(True, finished)
+
+    def fail(self, lease_id, error):
+        t = now()
+        with self._lock:
+            x = self._held(lease_id)
+            if x is None:
+                return
+            if x.attempts >= self.max_attempts:
+                x.error = error
+                self._poison(x, f"failed: {error}", t)
+            else:
+                self._leases.pop(lease_id, None)
+                x.state, x.error = "queued", error
+                x.clear_lease()
+
+    def release(self, lease_id):
+        with self._lock:
+            x = self._held(lease_id)
+            if x is None:
+                return
+            self._leases.pop(lease_id, None)
+            x.state, x.attempts = "queued", max(x.attempts - 1, 0)
+            x.clear_lease()
+
+    def release_worker(self, worker_id, reason="worker died"):
+        t = now()
+        with self._lock:
+            held = [x for x in self._leases.values() if x.lease_owner == worker_id and x.state == "leased"]
+            for x in held:
+                if x.attempts >= self.max_attempts:
+                    self._poison(x, reason, t)
+                else:
+                    self._leases.pop(x.lease_id, None)
+                    x.state, x.error = "queued", reason
+                    x.clear_lease()
+            return len(held)
+
+    def lease_owners(self):
+        with self._lock:
+            return sorted({x.lease_owner for x in self._leases.values() if x.state == "leased" and x.lease_owner})
+
+    def tiles(self, job_id):
+        with self._lock:
+            return [TileInfo(x.idx, x.state, x.attempts, x.x0, x.y0, x.x1, x.y1, x.error)
+                    for x in self._tiles.get(job_id, [])]
+
+    def tile_results(self, job_id):
+        with self._lock:
+            return [(x.idx, x.result) for x in self._tiles.get(job_id, []) if x.result is not None]
+
+    def tile_result(self, job_id, index):
+        with self._lock:
+            for x in self._tiles.get(job_id, []):
+                if x.idx == index:
+                    return x.result
+            return None
+
+    # ------------------------------------------------------------ events
+    def events(self, job_id, after_seq=0, limit=100):
+        with self._lock:
+            return list(self._events.get(job_id, [])[after_seq:after_seq + limit])
+
+    def last_gid(self):
+        with self._lock:
+            return self._gid
+
+    def changed_jobs(self, after_gid, limit=1000):
+        with self._lock:
+            hits = [(e.gid, e.job_id) for log in self._events.values() for e in log if e.gid > after_gid]
+            hits.sort()
+            hits = hits[:limit]
+            if not hits:
+                return [], after_gid
+            return sorted({j for _, j in hits}), hits[-1][0]
+
+    # ------------------------------------------------------------ batches
+    def create_batch(self, batch_id, job_ids, meta=None):
+        with self._lock:
+            self._batches[batch_id] = {"id": batch_id, "created_at": now(), "job_ids": list(job_ids),
+                                       "meta": dict(meta or {})}
+
+    def get_batch(self, batch_id):
+        with self._lock:
+            b = self._batches.get(batch_id)
+            return copy.deepcopy(b) if b else None

@@ -1,0 +1,416 @@
+"""The embedded, durable queue: one SQLite file in WAL mode, shared by the API and worker processes.
+
+Every state change is one ``BEGIN IMMEDIATE`` transaction (writers serialise on
+the database lock, the busy timeout makes them wait instead of failing), with
+``synchronous=FULL`` so that a committed job, tile result or event survives a
+power cut.  Tile results live in their own table so the tile-picking index stays
+small.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sqlite3
+import threading
+import uuid
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Iterator
+
+from .base import (
+    Completion,
+    Event,
+    JobRecord,
+    Lease,
+    QueueBackend,
+    QueueFull,
+    TileInfo,
+    now,
+)
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS jobs (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    id TEXT NOT NULL UNIQUE,
+    name TEXT,
+    status TEXT NOT NULL,
+    priority INTEGER NOT NULL,
+    created_at REAL NOT NULL,
+    started_at REAL,
+    finished_at REAL,
+    width INTEGER NOT NULL,
+    height INTEGER NOT NULL,
+    tile_size INTEGER NOT NULL,
+    tiles_total INTEGER NOT NULL,
+    tiles_done INTEGER NOT NULL DEFAULT 0,
+    rays INTEGER NOT NULL DEFAULT 0,
+    samples INTEGER NOT NULL DEFAULT 0,
+    error TEXT,
+    batch_id TEXT,
+    scene_json TEXT NOT NULL,
+    meta TEXT NOT NULL DEFAULT '{}',
+    next_event INTEGER NOT NULL DEFAULT 0
+);
+CREATE INDEX IF NOT EXISTS jobs_status ON jobs(status, seq);
+CREATE INDEX IF NOT EXISTS jobs_batch ON jobs(batch_id);
+CREATE TABLE IF NOT EXISTS tiles (
+    job_id TEXT NOT NULL,
+    idx INTEGER NOT NULL,
+    x0 INTEGER NOT NULL, y0 INTEGER NOT NULL, x1 INTEGER NOT NULL, y1 INTEGER NOT NULL,
+    state TEXT NOT NULL,
+    priority INTEGER NOT NULL,
+    job_seq INTEGER NOT NULL,
+    lease_id TEXT,
+    lease_owner TEXT,
+    lease_expires REAL,
+    attempts INTEGER NOT NULL DEFAULT 0,
+    error TEXT,
+    rays INTEGER NOT NULL DEFAULT 0,
+    samples INTEGER NOT NULL DEFAULT 0,
+    PRIMARY KEY (job_id, idx)
+);
+CREATE INDEX IF NOT EXISTS tiles_pick ON tiles(priority DESC, job_seq, idx) WHERE state IN ('queued', 'leased');
+CREATE UNIQUE INDEX IF NOT EXISTS tiles_lease ON tiles(lease_id) WHERE lease_id IS NOT NULL;
+CREATE TABLE IF NOT EXISTS results (
+    job_id TEXT NOT NULL,
+    idx INTEGER NOT NULL,
+    data BLOB NOT NULL,
+    PRIMARY KEY (job_id, idx)
+);
+CREATE TABLE IF NOT EXISTS events (
+    gid INTEGER PRIMARY KEY AUTOINCREMENT,
+    job_id TEXT NOT NULL,
+    seq INTEGER NOT NULL,
+    kind TEXT NOT NULL,
+    data TEXT NOT NULL,
+    created_at REAL NOT NULL
+);
+CREATE UNIQUE INDEX IF NOT EXISTS events_job ON events(job_id, seq);
+CREATE TABLE IF NOT EXISTS batches (
+    id TEXT PRIMARY KEY,
+    created_at REAL NOT NULL,
+    job_ids TEXT NOT NULL,
+    meta TEXT NOT NULL DEFAULT '{}'
+);
+"""
+
+_JOB_COLS = (
+    "id, name, status, priority, seq, created_at, started_at, finished_at, width, height, tile_size, "
+    "tiles_total, tiles_done, rays, samples, error, batch_id, scene_json, meta"
+)
+
+
+def _job(row: sqlite3.Row | tuple | None) -> JobRecord | None:
+    if row is None:
+        return None
+    r = list(row)
+    r[18] = json.loads(r[18] or "{}")
+    return JobRecord(*r)
+
+
+class SQLiteQueue(QueueBackend):
+    """The queue in one SQLite database file (safe across threads and processes)."""
+
+    def __init__(self, path: str | os.PathLike, max_attempts: int = 3, busy_timeout_ms: int = 30000):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.max_attempts = max_attempts
+        self.busy_timeout_ms = busy_timeout_ms
+        self._local = threading.local()
+        self._db().executescript(SCHEMA)
+
+    # ------------------------------------------------------------ connections
+    def _db(self) -> sqlite3.Connection:
+        db = getattr(self._local, "db", None)
+        if db is None or getattr(self._local, "pid", None) != os.getpid():
+            db = sqlite3.connect(self.path, timeout=self.busy_timeout_ms / 1000, isolation_level=None)
+            db.execute(f"PRAGMA busy_timeout = {int(self.busy_timeout_ms)}")
+            db.execute("PRAGMA journal_mode = WAL")
+            db.execute("PRAGMA synchronous = FULL")
+            db.execute("PRAGMA foreign_keys = OFF")
+            self._local.db = db
+            self._local.pid = os.getpid()
+        return db
+
+    @contextmanager
+    def _tx(self) -> Iterator[sqlite3.Connection]:
+        db = self._db()
+        db.execute("BEGIN IMMEDIATE")
+        try:
+            yield db
+        except BaseException:
+            db.execute("ROLLBACK")
+            raise
+        else:
+            db.execute("COMMIT")
+
+    def close(self) -> None:
+        db = getattr(self._local, "db", None)
+        if db is not None:
+            db.close()
+            self._local.db = None
+
+    # ------------------------------------------------------------ helpers (inside a transaction)
+    @staticmethod
+    def _event(db: sqlite3.Connection, job_id: str, kind: str, data: dict[str, Any], t: float) -> int:
+        (seq,) = db.execute(
+            "UPDATE jobs SET next_event = next_event + 1 WHERE id = ? RETURNING next_event", (job_id,)
+        ).fetchone()
+        db.execute(
+            "INSERT INTO events (job_id, seq, kind, data, created_at) VALUES (?, ?, ?, ?, ?)",
+            (job_id, seq, kind, json.dumps(data, separators=(",", ":")), t),
+        )
+        return seq
+
+    def _finish_job(self, db: sqlite3.Connection, job_id: str, status: str, error: str | None, t: float) -> bool:
+        row = db.execute(
+            "UPDATE jobs SET status = ?, error = ?, finished_at = ? WHERE id = ? AND status IN ('queued', 'running') "
+            "RETURNING tiles_done, tiles_total, rays, samples",
+            (status, error, t, job_id),
+        ).fetchone()
+        if row is None:
+            return False
+        db.execute(
+            "UPDATE tiles SET state = 'cancelled', lease_id = NULL, lease_owner = NULL, lease_expires = NULL "
+            "WHERE job_id = ? AND state IN ('queued', 'leased')",
+            (job_id,),
+        )
+        self._event(db, job_id, "final", {"status": status, "error": error, "tiles_done": row[0],
+                                          "tiles_total": row[1], "rays": row[2], "samples": row[3]}, t)
+        return True
+
+    def _poison(self, db: sqlite3.Connection, job_id: str, idx: int, attempts: int, why: str, t: float) -> None:
+        self._finish_job(db, job_id, "failed", f"poison tile {idx}: {why} ({attempts} attempts)", t)
+
+    # ------------------------------------------------------------ jobs
+    def create_job(self, job_id, *, scene_json, name, priority, width, height, tile_size, tiles,
+                   batch_id=None, meta=None, limits=None) -> JobRecord:
+        t = now()
+        with self._tx() as db:
+            if limits:
+                n, px = db.execute(
+                    "SELECT COUNT(*), COALESCE(SUM(width * height), 0) FROM jobs WHERE status IN ('queued', 'running')"
+                ).fetchone()
+                if "max_queued_jobs" in limits and n + 1 > limits["max_queued_jobs"]:
+                    raise QueueFull("max_queued_jobs", f"the queue is full: {n} jobs queued or running "
+                                    f"(limit max_queued_jobs={limits['max_queued_jobs']}); retry later")
+                if "max_queued_pixels" in limits and px + width * height > limits["max_queued_pixels"]:
+                    raise QueueFull("max_queued_pixels", f"the queue is full: {px} pixels queued or running, this job "
+                                    f"adds {width * height} (limit max_queued_pixels={limits['max_queued_pixels']}); retry later")
+            (seq,) = db.execute(
+                "INSERT INTO jobs (id, name, status, priority, created_at, width, height, tile_size, tiles_total, "
+                "batch_id, scene_json, meta) VALUES (?, ?, 'queued', ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING seq",
+                (job_id, name, priority, t, width, height, tile_size, len(tiles), batch_id, scene_json,
+                 json.dumps(meta or {})),
+            ).fetchone()
+            db.executemany(
+                "INSERT INTO tiles (job_id, idx, x0, y0, x1, y1, state, priority, job_seq) "
+                "VALUES (?, ?, ?, ?, ?, ?, 'queued', ?, ?)",
+                [(job_id, d["index"], d["x0"], d["y0"], d["x1"], d["y1"], priority, seq) for d in tiles],
+            )
+            self._event(db, job_id, "state", {"status": "queued", "tiles_total": len(tiles)}, t)
+            if not tiles:
+                self._finish_job(db, job_id, "done", None, t)
+        return self.get_job(job_id)
+
+    def get_job(self, job_id: str) -> JobRecord | None:
+        return _job(self._db().execute(f"SELECT {_JOB_COLS} FROM jobs WHERE id = ?", (job_id,)).fetchone())
+
+    def list_jobs(self, status=None, batch_id=None, limit=50, offset=0):
+        where, args = [], []
+        if status:
+            where.append("status = ?")
+            args.append(status)
+        if batch_id:
+            where.append("batch_id = ?")
+            args.append(batch_id)
+        w = ("WHERE " + " AND ".join(where)) if where else ""
+        db = self._db()
+        rows = db.execute(f"SELECT {_JOB_COLS} FROM jobs {w} ORDER BY seq DESC LIMIT ? OFFSET ?",
+                          (*args, limit, offset)).fetchall()
+        (total,) = db.execute(f"SELECT COUNT(*) FROM jobs {w}", args).fetchone()
+        return [_job(r) for r in rows], total
+
+    def cancel_job(self, job_id: str) -> JobRecord | None:
+        with self._tx() as db:
+            self._finish_job(db, job_id, "cancelled", None, now())
+        return self.get_job(job_id)
+
+    def fail_job(self, job_id: str, error: str) -> None:
+        with self._tx() as db:
+            self._finish_job(db, job_id, "failed", error, now())
+
+    def delete_job(self, job_id: str) -> bool:
+        with self._tx() as db:
+            row = db.execute("SELECT status FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            if row is None or row[0] not in ("done", "failed", "cancelled"):
+                return False
+            for table in ("tiles", "results", "events"):
+                db.execute(f"DELETE FROM {table} WHERE job_id = ?", (job_id,))
+            db.execute("DELETE FROM jobs WHERE id = ?", (job_id,))
+        return True
+
+    def set_job_meta(self, job_id: str, key: str, value: Any) -> None:
+        with self._tx() as db:
+            row = db.execute("SELECT meta FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            if row is None:
+                return
+            meta = json.loads(row[0] or "{}")
+            meta[key] = value
+            db.execute("UPDATE jobs SET meta = ? WHERE id = ?", (json.dumps(meta), job_id))
+
+    def status_counts(self) -> dict[str, int]:
+        rows = self._db().execute("SELECT status, COUNT(*) FROM jobs GROUP BY status").fetchall()
+        return {s: n for s, n in rows}
+
+    def queued_tiles(self) -> int:
+        (n,) = self._db().execute(
+            "SELECT COUNT(*) FROM tiles WHERE state IN ('queued', 'leased') AND (state = 'queued' OR lease_expires < ?)",
+            (now(),),
+        ).fetchone()
+        return n
+
+    # ------------------------------------------------------------ tiles
+    def lease(self, worker_id: str, lease_seconds: float) -> Lease | None:
+        t = now()
+        lease_id = uuid.uuid4().hex
+        with self._tx() as db:
+            for job_id, idx, attempts, error in db.execute(
+                "SELECT job_id, idx, attempts, error FROM tiles WHERE state = 'leased' AND lease_expires < ? "
+                "AND attempts >= ?",
+                (t, self.max_attempts),
+            ).fetchall():
+                self._poison(db, job_id, idx, attempts, f"lease expired, last error: {error or 'worker lost'}", t)
+            row = db.execute(
+                "UPDATE tiles SET state = 'leased', lease_id = ?, lease_owner = ?, lease_expires = ?, "
+                "attempts = attempts + 1 WHERE rowid = (SELECT rowid FROM tiles WHERE state IN ('queued', 'leased') "
+                "AND (state = 'queued' OR lease_expires < ?) ORDER BY priority DESC, job_seq, idx LIMIT 1) "
+                "RETURNING job_id, idx, x0, y0, x1, y1, attempts, lease_expires",
+                (lease_id, worker_id, t + lease_seconds, t),
+            ).fetchone()
+            if row is None:
+                return None
+            job_id = row[0]
+            job = db.execute("SELECT scene_json, name, status FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            if job[2] == "queued":
+                db.execute("UPDATE jobs SET status = 'running', started_at = ? WHERE id = ?", (t, job_id))
+                self._event(db, job_id, "state", {"status": "running"}, t)
+        return Lease(lease_id, job_id, row[1], row[2], row[3], row[4], row[5], row[6], row[7], job[0], job[1])
+
+    def heartbeat(self, lease_id: str, lease_seconds: float) -> bool:
+        with self._tx() as db:
+            cur = db.execute("UPDATE tiles SET lease_expires = ? WHERE lease_id = ? AND state = 'leased'",
+                             (now() + lease_seconds, lease_id))
+            return cur.rowcount == 1
+
+    def complete(self, lease_id: str, result: bytes, *, rays: int, samples: int, data: dict | None = None) -> Completion:
+        t = now()
+        with self._tx() as db:
+            row = db.execute(
+                "UPDATE tiles SET state = 'done', lease_id = NULL, lease_owner = NULL, lease_expires = NULL, "
+                "rays = ?, samples = ?, error = NULL WHERE lease_id = ? AND state = 'leased' "
+                "RETURNING job_id, idx, x0, y0, x1, y1, attempts",
+                (rays, samples, lease_id),
+            ).fetchone()
+            if row is None:
+                return Completion(False)
+            job_id, idx = row[0], row[1]
+            db.execute("INSERT OR REPLACE INTO results (job_id, idx, data) VALUES (?, ?, ?)", (job_id, idx, result))
+            done, total, jr, js, started = db.execute(
+                "UPDATE jobs SET tiles_done = tiles_done + 1, rays = rays + ?, samples = samples + ? WHERE id = ? "
+                "RETURNING tiles_done, tiles_total, rays, samples, started_at",
+                (rays, samples, job_id),
+            ).fetchone()
+            ev = {"index": idx, "x0": row[2], "y0": row[3], "x1": row[4], "y1": row[5], "attempts": row[6],
+                  "rays": rays, "samples": samples, "tiles_done": done, "tiles_total": total,
+                  "job_rays": jr, "job_samples": js, "elapsed": round(t - (started or t), 4)}
+            ev.update(data or {})
+            self._event(db, job_id, "tile", ev, t)
+            finished = done >= total
+            if finished:
+                self._finish_job(db, job_id, "done", None, t)
+        return Completion(True, finished)
+
+    def fail(self, lease_id: str, error: str) -> None:
+        t = now()
+        with self._tx() as db:
+            row = db.execute("SELECT job_id, idx, attempts FROM tiles WHERE lease_id = ? AND state = 'leased'",
+                             (lease_id,)).fetchone()
+            if row is None:
+                return
+            job_id, idx, attempts = row
+            if attempts >= self.max_attempts:
+                self._poison(db, job_id, idx, attempts, f"failed: {error}", t)
+            else:
+                db.execute("UPDATE tiles SET state = 'queued', lease_id = NULL, lease_owner = NULL, "
+                           "lease_expires = NULL, error = ? WHERE lease_id = ?", (error, lease_id))
+
+    def release(self, lease_id: str) -> None:
+        with self._tx() as db:
+            db.execute("UPDATE tiles SET state = 'queued', lease_id = NULL, lease_owner = NULL, lease_expires = NULL, "
+                       "attempts = MAX(attempts - 1, 0) WHERE lease_id = ? AND state = 'leased'", (lease_id,))
+
+    def release_worker(self, worker_id: str, reason: str = "worker died") -> int:
+        t = now()
+        with self._tx() as db:
+            rows = db.execute("SELECT job_id, idx, attempts, lease_id FROM tiles WHERE lease_owner = ? AND state = 'leased'",
+                              (worker_id,)).fetchall()
+            for job_id, idx, attempts, lease_id in rows:
+                if attempts >= self.max_attempts:
+                    self._poison(db, job_id, idx, attempts, reason, t)
+                else:
+                    db.execute("UPDATE tiles SET state = 'queued', lease_id = NULL, lease_owner = NULL, "
+                               "lease_expires = NULL, error = ? WHERE lease_id = ?", (reason, lease_id))
+        return len(rows)
+
+    def lease_owners(self) -> list[str]:
+        rows = self._db().execute("SELECT DISTINCT lease_owner FROM tiles WHERE state = 'leased'").fetchall()
+        return [r[0] for r in rows if r[0]]
+
+    def tiles(self, job_id: str) -> list[TileInfo]:
+        rows = self._db().execute(
+            "SELECT idx, state, attempts, x0, y0, x1, y1, error FROM tiles WHERE job_id = ? ORDER BY idx", (job_id,)
+        ).fetchall()
+        return [TileInfo(*r) for r in rows]
+
+    def tile_results(self, job_id: str) -> list[tuple[int, bytes]]:
+        rows = self._db().execute("SELECT idx, data FROM results WHERE job_id = ? ORDER BY idx", (job_id,)).fetchall()
+        return [(i, bytes(d)) for i, d in rows]
+
+    def tile_result(self, job_id: str, index: int) -> bytes | None:
+        row = self._db().execute("SELECT data FROM results WHERE job_id = ? AND idx = ?", (job_id, index)).fetchone()
+        return bytes(row[0]) if row else None
+
+    # ------------------------------------------------------------ events
+    def events(self, job_id: str, after_seq: int = 0, limit: int = 100) -> list[Event]:
+        rows = self._db().execute(
+            "SELECT job_id, seq, kind, data, created_at, gid FROM events WHERE job_id = ? AND seq > ? "
+            "ORDER BY seq LIMIT ?",
+            (job_id, after_seq, limit),
+        ).fetchall()
+        return [Event(j, s, k, json.loads(d), c, g) for j, s, k, d, c, g in rows]
+
+    def last_gid(self) -> int:
+        (g,) = self._db().execute("SELECT COALESCE(MAX(gid), 0) FROM events").fetchone()
+        return g
+
+    def changed_jobs(self, after_gid: int, limit: int = 1000) -> tuple[list[str], int]:
+        rows = self._db().execute(
+            "SELECT job_id, gid FROM events WHERE gid > ? ORDER BY gid LIMIT ?", (after_gid, limit)
+        ).fetchall()
+        if not rows:
+            return [], after_gid
+        return sorted({r[0] for r in rows}), rows[-1][1]
+
+    # ------------------------------------------------------------ batches
+    def create_batch(self, batch_id: str, job_ids: list[str], meta: dict | None = None) -> None:
+        with self._tx() as db:
+            db.execute("INSERT INTO batches (id, created_at, job_ids, meta) VALUES (?, ?, ?, ?)",
+                       (batch_id, now(), json.dumps(job_ids), json.dumps(meta or {})))
+
+    def get_batch(self, batch_id: str) -> dict | None:
+        row = self._db().execute("SELECT id, created_at, job_ids, meta FROM batches WHERE id = ?", (batch_id,)).fetchone()
+        if row is None:
+            return None
+        return {"id": row[0], "created_at": row[1], "job_ids": json.loads(row[2]), "meta": json.loads(row[3])}

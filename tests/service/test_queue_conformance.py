@@ -1,0 +1,258 @@
+"""Every queue backend must pass this suite (see service/queue/base.py for the semantics)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from service.queue import QueueFull
+from service.queue.memory import MemoryQueue
+from service.queue.sqlite import SQLiteQueue
+
+
+def _tiles(n):
+    return [{"index": i, "x0": i * 8, "y0": 0, "x1": i * 8 + 8, "y1": 8} for i in range(n)]
+
+
+@pytest.fixture(params=["memory", "sqlite"])
+def q(request, tmp_path):
+    if request.param == "memory":
+        backend = MemoryQueue(max_attempts=3)
+    else:
+        backend = SQLiteQueue(tmp_path / "q.db", max_attempts=3)
+    yield backend
+    backend.close()
+
+
+def make(q, job_id, n=2, priority=0, **kw):
+    return q.create_job(job_id, scene_json="{}", name=kw.pop("name", job_id), priority=priority, width=8 * n,
+                        height=8, tile_size=8, tiles=_tiles(n), **kw)
+
+
+def test_create_and_get(q):
+    job = make(q, "a", 3)
+    assert job.status == "queued" and job.tiles_total == 3 and job.tiles_done == 0
+    assert q.get_job("a").id == "a"
+    assert q.get_job("nope") is None
+    ev = q.events("a")
+    assert [e.kind for e in ev] == ["state"] and ev[0].seq == 1 and ev[0].data["status"] == "queued"
+
+
+def test_priority_then_fifo(q):
+    make(q, "low1", 1, priority=0)
+    make(q, "high", 1, priority=5)
+    make(q, "low2", 1, priority=0)
+    make(q, "mid", 1, priority=1)
+    order = [q.lease("w", 30).job_id for _ in range(4)]
+    assert order == ["high", "mid", "low1", "low2"]
+    assert q.lease("w", 30) is None
+
+
+def test_tiles_in_index_order_and_running_state(q):
+    make(q, "a", 3)
+    leases = [q.lease("w", 30) for _ in range(3)]
+    assert [l.index for l in leases] == [0, 1, 2]
+    assert q.get_job("a").status == "running"
+    assert [e.data.get("status") for e in q.events("a")] == ["queued", "running"]
+
+
+def test_complete_all_tiles_finishes_job(q):
+    make(q, "a", 2)
+    for _ in range(2):
+        l = q.lease("w", 30)
+        c = q.complete(l.lease_id, b"r%d" % l.index, rays=10, samples=4)
+        assert c.accepted
+    assert c.job_done
+    job = q.get_job("a")
+    assert job.status == "done" and job.tiles_done == 2 and job.rays == 20 and job.samples == 8
+    assert job.finished_at is not None
+    assert q.tile_results("a") == [(0, b"r0"), (1, b"r1")]
+    assert q.tile_result("a", 1) == b"r1"
+    kinds = [e.kind for e in q.events("a")]
+    assert kinds == ["state", "state", "tile", "tile", "final"]
+    assert [e.seq for e in q.events("a")] == [1, 2, 3, 4, 5]
+    assert q.events("a", after_seq=3)[0].seq == 4
+    assert q.events("a")[-1].data["status"] == "done"
+
+
+def test_complete_twice_is_rejected(q):
+    make(q, "a", 2)
+    l = q.lease("w", 30)
+    assert q.complete(l.lease_id, b"x", rays=1, samples=1).accepted
+    assert not q.complete(l.lease_id, b"y", rays=1, samples=1).accepted
+    assert q.get_job("a").tiles_done == 1
+
+
+def test_expired_lease_is_requeued_and_old_lease_lost(q):
+    make(q, "a", 1)
+    l1 = q.lease("w1", 0.05)
+    assert q.lease("w2", 30) is None
+    time.sleep(0.1)
+    l2 = q.lease("w2", 30)
+    assert l2 is not None and l2.index == l1.index and l2.attempts == 2
+    assert not q.heartbeat(l1.lease_id, 30)
+    assert not q.complete(l1.lease_id, b"late", rays=1, samples=1).accepted
+    assert q.complete(l2.lease_id, b"ok", rays=1, samples=1).accepted
+    assert q.tile_results("a") == [(0, b"ok")]
+
+
+def test_heartbeat_extends(q):
+    make(q, "a", 1)
+    l = q.lease("w1", 0.2)
+    for _ in range(4):
+        time.sleep(0.1)
+        assert q.heartbeat(l.lease_id, 0.2)
+    assert q.lease("w2", 30) is None
+    assert q.queued_tiles() == 0
+
+
+def test_expired_poison_tile_fails_job(q):
+    make(q, "a", 2)
+    for attempt in range(3):
+        l = q.lease("w", 0.01)
+        assert l.index == 0 and l.attempts == attempt + 1
+        time.sleep(0.03)
+    assert q.lease("w", 30) is None  # poisoned instead of leased a 4th time; tile 1 dropped with the job
+    job = q.get_job("a")
+    assert job.status == "failed" and "poison tile 0" in job.error and "3 attempts" in job.error
+    assert q.events("a")[-1].kind == "final"
+
+
+def test_fail_retries_then_poisons(q):
+    make(q, "a", 1)
+    for i in range(3):
+        l = q.lease("w", 30)
+        assert l is not None
+        q.fail(l.lease_id, f"boom {i}")
+    job = q.get_job("a")
+    assert job.status == "failed" and "boom 2" in job.error and "poison tile 0" in job.error
+    assert q.lease("w", 30) is None
+
+
+def test_release_does_not_count(q):
+    make(q, "a", 1)
+    for _ in range(5):
+        l = q.lease("w", 30)
+        q.release(l.lease_id)
+    l = q.lease("w", 30)
+    assert l.attempts == 1
+
+
+def test_release_worker_counts_and_poisons(q):
+    make(q, "a", 1)
+    make(q, "b", 1)
+    for _ in range(3):
+        l = q.lease("dead", 30)
+        assert l.job_id == "a"
+        assert "dead" in q.lease_owners()
+        assert q.release_worker("dead", "worker exited with -9") == 1
+    job = q.get_job("a")
+    assert job.status == "failed" and "worker exited with -9" in job.error
+    assert q.lease("w", 30).job_id == "b"
+
+
+def test_cancel(q):
+    make(q, "a", 3)
+    l = q.lease("w", 30)
+    job = q.cancel_job("a")
+    assert job.status == "cancelled"
+    assert not q.heartbeat(l.lease_id, 30)
+    assert not q.complete(l.lease_id, b"x", rays=1, samples=1).accepted
+    assert q.lease("w", 30) is None
+    assert q.events("a")[-1].kind == "final" and q.events("a")[-1].data["status"] == "cancelled"
+    n = len(q.events("a"))
+    q.cancel_job("a")  # idempotent
+    assert len(q.events("a")) == n
+
+
+def test_delete_only_terminal(q):
+    make(q, "a", 1)
+    assert not q.delete_job("a")
+    q.cancel_job("a")
+    assert q.delete_job("a")
+    assert q.get_job("a") is None and q.events("a") == []
+    assert not q.delete_job("a")
+
+
+def test_list_filter_paginate(q):
+    for i in range(5):
+        make(q, f"j{i}", 1)
+    q.cancel_job("j1")
+    jobs, total = q.list_jobs()
+    assert total == 5 and [j.id for j in jobs] == ["j4", "j3", "j2", "j1", "j0"]
+    jobs, total = q.list_jobs(limit=2, offset=1)
+    assert total == 5 and [j.id for j in jobs] == ["j3", "j2"]
+    jobs, total = q.list_jobs(status="cancelled")
+    assert total == 1 and jobs[0].id == "j1"
+    assert q.status_counts() == {"queued": 4, "cancelled": 1}
+
+
+def test_limits(q):
+    lim = {"max_queued_jobs": 2, "max_queued_pixels": 10_000}
+    make(q, "a", 1, limits=lim)
+    make(q, "b", 1, limits=lim)
+    with pytest.raises(QueueFull) as e:
+        make(q, "c", 1, limits=lim)
+    assert e.value.limit == "max_queued_jobs"
+    q.cancel_job("a")
+    make(q, "c", 1, limits=lim)
+    q.cancel_job("b")
+    with pytest.raises(QueueFull) as e:
+        q.create_job("big", scene_json="{}", name=None, priority=0, width=200, height=200, tile_size=8,
+                     tiles=_tiles(1), limits=lim)
+    assert e.value.limit == "max_queued_pixels" and "max_queued_pixels" in str(e.value)
+
+
+def test_events_follow_and_changed_jobs(q):
+    g0 = q.last_gid()
+    make(q, "a", 1)
+    make(q, "b", 1)
+    jobs, g1 = q.changed_jobs(g0)
+    assert jobs == ["a", "b"] and g1 > g0 and q.last_gid() == g1
+    assert q.changed_jobs(g1) == ([], g1)
+    l = q.lease("w", 30)
+    q.complete(l.lease_id, b"x", rays=1, samples=1, data={"max_samples": 4})
+    jobs, g2 = q.changed_jobs(g1)
+    assert jobs == ["a"]
+    tile_ev = [e for e in q.events("a") if e.kind == "tile"][0]
+    assert tile_ev.data["max_samples"] == 4 and tile_ev.data["index"] == 0
+
+
+def test_meta_and_batches(q):
+    make(q, "a", 1, batch_id="B", meta={"k": 1})
+    q.set_job_meta("a", "max_samples", 16)
+    assert q.get_job("a").meta == {"k": 1, "max_samples": 16}
+    q.create_batch("B", ["a"], {"sweep": {"camera.fov": [30]}})
+    b = q.get_batch("B")
+    assert b["job_ids"] == ["a"] and b["meta"]["sweep"] == {"camera.fov": [30]}
+    assert q.get_batch("nope") is None
+    assert q.list_jobs(batch_id="B")[1] == 1
+
+
+def test_concurrent_workers_each_tile_once(q):
+    make(q, "a", 40)
+    got, lock = [], threading.Lock()
+
+    def work(name):
+        while True:
+            l = q.lease(name, 30)
+            if l is None:
+                return
+            assert q.complete(l.lease_id, b"%d" % l.index, rays=1, samples=1).accepted
+            with lock:
+                got.append(l.index)
+
+    threads = [threading.Thread(target=work, args=(f"w{i}",)) for i in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sorted(got) == list(range(40))
+    assert q.get_job("a").status == "done"
+
+
+def test_zero_tile_job_is_done(q):
+    q.create_job("z", scene_json="{}", name=None, priority=0, width=0, height=0, tile_size=8, tiles=[])
+    assert q.get_job("z").status == "done"
