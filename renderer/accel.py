@@ -1,0 +1,376 @@
+"""Ray-scene intersection: Embree for triangles, analytic float64 spheres, planes and boxes.
+
+One closest-hit answer for a batch of rays (`Accelerator.intersect`) and one
+any-hit answer for shadow rays (`Accelerator.occluded`).  Analytic primitives
+are intersected by numba kernels in float64 (the stable sphere test of Ray
+Tracing Gems ch. 7); triangles go to Embree in float32 *relative to the centre
+of the triangles' bounding box*, so precision depends on the mesh's size and not
+on its distance from the origin.  Triangle hit points are recomputed in float64
+from Embree's barycentrics.
+
+Every hit carries an absolute error bound `err` for its hit point; the single
+ray-offset policy (`spawn_origin`) moves a new ray's origin by that bound along
+the geometric normal, to the side the new ray leaves on.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+# Primitive kinds in Hit.kind
+MISS, SPHERE, PLANE, BOX, TRIANGLE = -1, 0, 1, 2, 3
+
+# Relative hit-point error bounds of the float64 analytic intersectors (about 10^4 ulps).
+ANALYTIC_REL_ERR = 1e-12
+# Relative error bound of triangle hits (float32 geometry in Embree, ~16 ulps of float32).
+TRIANGLE_REL_ERR = 1e-6
+# Largest distance a ray can travel.
+T_INF = 1e300
+
+
+@dataclass
+class Hit:
+    """Closest hits of n rays.
+
+    t : (n,) float64 distance (T_INF where missed); kind : (n,) int8 primitive kind (MISS..TRIANGLE);
+    prim : (n,) int64 index within its kind; u, v : (n,) float64 triangle barycentrics;
+    face : (n,) int8 box face (axis*2 + (1 if max side))
+    """
+
+    t: np.ndarray
+    kind: np.ndarray
+    prim: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    face: np.ndarray
+
+
+# --------------------------------------------------------------------------- analytic kernels
+
+
+@njit(cache=True, inline="always")
+def _sphere_t(ox, oy, oz, dx, dy, dz, cx, cy, cz, r, tmax):
+    # Ray Tracing Gems ch. 7: b' from f.d, discriminant from the perpendicular
+    # offset, q = b' + sign(b') sqrt(disc), roots c/q and q.  d is unit length.
+    fx, fy, fz = ox - cx, oy - cy, oz - cz
+    b = -(fx * dx + fy * dy + fz * dz)
+    lx, ly, lz = fx + b * dx, fy + b * dy, fz + b * dz
+    disc = r * r - (lx * lx + ly * ly + lz * lz)
+    if disc < 0.0:
+        return -1.0
+    c = fx * fx + fy * fy + fz * fz - r * r
+    q = b + np.sqrt(disc) if b >= 0.0 else b - np.sqrt(disc)
+    if q == 0.0:
+        return -1.0
+    t0 = c / q
+    t1 = q
+    if t0 > t1:
+        t0, t1 = t1, t0
+    if t0 > 0.0 and t0 < tmax:
+        return t0
+    if t1 > 0.0 and t1 < tmax:
+        return t1
+    return -1.0
+
+
+@njit(cache=True, inline="always")
+def _box_t(ox, oy, oz, dx, dy, dz, bmin, bmax, k, tmax):
+    # Slab test; returns (t, face) for the first crossing with t > 0.
+    t_near = -np.inf
+    t_far = np.inf
+    f_near = -1
+    f_far = -1
+    o = (ox, oy, oz)
+    d = (dx, dy, dz)
+    for a in range(3):
+        lo = bmin[k, a]
+        hi = bmax[k, a]
+        if d[a] == 0.0:
+            if o[a] < lo or o[a] > hi:
+                return -1.0, -1
+            continue
+        inv = 1.0 / d[a]
+        t1 = (lo - o[a]) * inv
+        t2 = (hi - o[a]) * inv
+        f1 = 2 * a
+        f2 = 2 * a + 1
+        if t1 > t2:
+            t1, t2 = t2, t1
+            f1, f2 = f2, f1
+        if t1 > t_near:
+            t_near = t1
+            f_near = f1
+        if t2 < t_far:
+            t_far = t2
+            f_far = f2
+        if t_near > t_far:
+            return -1.0, -1
+    if t_near > 0.0 and t_near < tmax:
+        return t_near, f_near
+    if t_far > 0.0 and t_far < tmax:
+        return t_far, f_far
+    return -1.0, -1
+
+
+@njit(cache=True)
+def intersect_analytic(o, d, tmax, sph_c, sph_r, pl_p, pl_n, box_min, box_max, t_out, kind_out, prim_out, face_out):
+    """Closest analytic hit per ray, written into the *_out arrays (only where closer than tmax)."""
+    n = o.shape[0]
+    for i in range(n):
+        ox, oy, oz = o[i, 0], o[i, 1], o[i, 2]
+        dx, dy, dz = d[i, 0], d[i, 1], d[i, 2]
+        best = tmax[i]
+        kind = -1
+        prim = -1
+        face = -1
+        for s in range(sph_r.shape[0]):
+            t = _sphere_t(ox, oy, oz, dx, dy, dz, sph_c[s, 0], sph_c[s, 1], sph_c[s, 2], sph_r[s], best)
+            if t > 0.0:
+                best = t
+                kind = 0
+                prim = s
+        for p in range(pl_n.shape[0]):
+            den = dx * pl_n[p, 0] + dy * pl_n[p, 1] + dz * pl_n[p, 2]
+            if den != 0.0:
+                t = ((pl_p[p, 0] - ox) * pl_n[p, 0] + (pl_p[p, 1] - oy) * pl_n[p, 1] + (pl_p[p, 2] - oz) * pl_n[p, 2]) / den
+                if t > 0.0 and t < best:
+                    best = t
+                    kind = 1
+                    prim = p
+        for b in range(box_min.shape[0]):
+            t, f = _box_t(ox, oy, oz, dx, dy, dz, box_min, box_max, b, best)
+            if t > 0.0:
+                best = t
+                kind = 2
+                prim = b
+                face = f
+        if kind >= 0:
+            t_out[i] = best
+            kind_out[i] = kind
+            prim_out[i] = prim
+            face_out[i] = face
+
+
+@njit(cache=True)
+def occluded_analytic(o, d, tmax, sph_c, sph_r, pl_p, pl_n, box_min, box_max, out):
+    """out[i] |= any analytic hit with 0 < t < tmax[i]."""
+    n = o.shape[0]
+    for i in range(n):
+        if out[i]:
+            continue
+        ox, oy, oz = o[i, 0], o[i, 1], o[i, 2]
+        dx, dy, dz = d[i, 0], d[i, 1], d[i, 2]
+        tm = tmax[i]
+        hit = False
+        for s in range(sph_r.shape[0]):
+            if _sphere_t(ox, oy, oz, dx, dy, dz, sph_c[s, 0], sph_c[s, 1], sph_c[s, 2], sph_r[s], tm) > 0.0:
+                hit = True
+                break
+        if not hit:
+            for p in range(pl_n.shape[0]):
+                den = dx * pl_n[p, 0] + dy * pl_n[p, 1] + dz * pl_n[p, 2]
+                if den != 0.0:
+                    t = ((pl_p[p, 0] - ox) * pl_n[p, 0] + (pl_p[p, 1] - oy) * pl_n[p, 1] + (pl_p[p, 2] - oz) * pl_n[p, 2]) / den
+                    if t > 0.0 and t < tm:
+                        hit = True
+                        break
+        if not hit:
+            for b in range(box_min.shape[0]):
+                t, f = _box_t(ox, oy, oz, dx, dy, dz, box_min, box_max, b, tm)
+                if t > 0.0:
+                    hit = True
+                    break
+        out[i] = hit
+
+
+@njit(cache=True)
+def sphere_interval(o, d, c, r, t_lo, t_hi):
+    """Return (n, 2) [enter, exit] distances of rays through sphere (c, r), clipped to [0, t_hi]; enter >= exit means none."""
+    n = o.shape[0]
+    out = np.empty((n, 2))
+    for i in range(n):
+        fx, fy, fz = o[i, 0] - c[0], o[i, 1] - c[1], o[i, 2] - c[2]
+        dx, dy, dz = d[i, 0], d[i, 1], d[i, 2]
+        b = -(fx * dx + fy * dy + fz * dz)
+        lx, ly, lz = fx + b * dx, fy + b * dy, fz + b * dz
+        disc = r * r - (lx * lx + ly * ly + lz * lz)
+        if disc <= 0.0:
+            out[i, 0] = 1.0
+            out[i, 1] = 0.0
+            continue
+        cc = fx * fx + fy * fy + fz * fz - r * r
+        q = b + np.sqrt(disc) if b >= 0.0 else b - np.sqrt(disc)
+        t0 = cc / q if q != 0.0 else 0.0
+        t1 = q
+        if t0 > t1:
+            t0, t1 = t1, t0
+        out[i, 0] = max(t0, t_lo[i])
+        out[i, 1] = min(t1, t_hi[i])
+    return out
+
+
+@njit(cache=True)
+def box_interval(o, d, bmin, bmax, t_lo, t_hi):
+    """Return (n, 2) [enter, exit] distances of rays through an axis-aligned box, clipped to [t_lo, t_hi]."""
+    n = o.shape[0]
+    out = np.empty((n, 2))
+    for i in range(n):
+        tn = t_lo[i]
+        tf = t_hi[i]
+        for a in range(3):
+            if d[i, a] == 0.0:
+                if o[i, a] < bmin[a] or o[i, a] > bmax[a]:
+                    tn = 1.0
+                    tf = 0.0
+                continue
+            inv = 1.0 / d[i, a]
+            t1 = (bmin[a] - o[i, a]) * inv
+            t2 = (bmax[a] - o[i, a]) * inv
+            if t1 > t2:
+                t1, t2 = t2, t1
+            tn = max(tn, t1)
+            tf = min(tf, t2)
+        out[i, 0] = tn
+        out[i, 1] = tf
+    return out
+
+
+# --------------------------------------------------------------------------- the accelerator
+
+
+class Accelerator:
+    """Closest-hit and any-hit queries over a compiled scene's primitives.
+
+    Parameters
+    ----------
+    spheres_c : (ns, 3) float64, spheres_r : (ns,) float64
+    planes_p : (np, 3) float64, planes_n : (np, 3) float64 unit normals
+    boxes_min, boxes_max : (nb, 3) float64
+    tri_vertices : (nv, 3) float64, tri_indices : (nt, 3) int64
+    """
+
+    def __init__(self, spheres_c, spheres_r, planes_p, planes_n, boxes_min, boxes_max, tri_vertices, tri_indices):
+        self.sph_c = np.ascontiguousarray(spheres_c, np.float64).reshape(-1, 3)
+        self.sph_r = np.ascontiguousarray(spheres_r, np.float64).reshape(-1)
+        self.pl_p = np.ascontiguousarray(planes_p, np.float64).reshape(-1, 3)
+        self.pl_n = np.ascontiguousarray(planes_n, np.float64).reshape(-1, 3)
+        self.box_min = np.ascontiguousarray(boxes_min, np.float64).reshape(-1, 3)
+        self.box_max = np.ascontiguousarray(boxes_max, np.float64).reshape(-1, 3)
+        self.vertices = np.ascontiguousarray(tri_vertices, np.float64).reshape(-1, 3)
+        self.triangles = np.ascontiguousarray(tri_indices, np.int64).reshape(-1, 3)
+        self.has_analytic = bool(len(self.sph_r) or len(self.pl_n) or len(self.box_min))
+        self.has_triangles = len(self.triangles) > 0
+        self._embree = None
+        self.embree_builds = 0
+        if self.has_triangles:
+            lo, hi = self.vertices.min(axis=0), self.vertices.max(axis=0)
+            self.centre = (lo + hi) * 0.5
+            rel = np.abs(self.vertices - self.centre).max(axis=1)
+            self.tri_err = TRIANGLE_REL_ERR * rel[self.triangles].max(axis=1) + 1e-300
+        else:
+            self.centre = np.zeros(3)
+            self.tri_err = np.zeros(0)
+
+    # Embree scenes cannot be pickled: build lazily, once per process.
+    def embree(self):
+        """Return the Embree scene, building it on first use."""
+        if self._embree is None:
+            from embreex import rtcore_scene
+            from embreex.mesh_construction import TriangleMesh
+
+            scene = rtcore_scene.EmbreeScene()
+            v32 = np.ascontiguousarray(self.vertices - self.centre, dtype=np.float32)
+            TriangleMesh(scene, v32, np.ascontiguousarray(self.triangles, dtype=np.int32))
+            self._embree = scene
+            self.embree_builds += 1
+        return self._embree
+
+    def __getstate__(self):
+        state = dict(self.__dict__)
+        state["_embree"] = None
+        return state
+
+    def intersect(self, o: np.ndarray, d: np.ndarray, tmax: np.ndarray | None = None) -> Hit:
+        """Return the closest hits of rays (o (n,3), unit d (n,3)) with 0 < t < tmax."""
+        n = len(o)
+        t = np.full(n, T_INF) if tmax is None else np.array(tmax, np.float64, copy=True)
+        kind = np.full(n, MISS, np.int8)
+        prim = np.full(n, -1, np.int64)
+        face = np.full(n, -1, np.int8)
+        u = np.zeros(n)
+        v = np.zeros(n)
+        if n == 0:
+            return Hit(t, kind, prim, u, v, face)
+        if self.has_triangles:
+            o32 = np.ascontiguousarray(o - self.centre, dtype=np.float32)
+            d32 = np.ascontiguousarray(d, dtype=np.float32)
+            dists = np.minimum(t, 3e37).astype(np.float32)
+            res = self.embree().run(o32, d32, dists=dists, output=1)
+            hit = res["primID"] >= 0
+            if hit.any():
+                idx = np.nonzero(hit)[0]
+                tri = res["primID"][idx].astype(np.int64)
+                bu = res["u"][idx].astype(np.float64)
+                bv = res["v"][idx].astype(np.float64)
+                # Recompute the hit distance in float64 on the float64 triangle plane.
+                p = self.triangle_point(tri, bu, bv)
+                tt = np.einsum("ij,ij->i", p - o[idx], d[idx])
+                ok = (tt > 0.0) & (tt < t[idx])
+                idx, tri, bu, bv, tt = idx[ok], tri[ok], bu[ok], bv[ok], tt[ok]
+                t[idx] = tt
+                kind[idx] = TRIANGLE
+                prim[idx] = tri
+                u[idx] = bu
+                v[idx] = bv
+        if self.has_analytic:
+            intersect_analytic(
+                np.ascontiguousarray(o), np.ascontiguousarray(d), t, self.sph_c, self.sph_r,
+                self.pl_p, self.pl_n, self.box_min, self.box_max, t, kind, prim, face,
+            )
+        return Hit(t, kind, prim, u, v, face)
+
+    def occluded(self, o: np.ndarray, d: np.ndarray, tmax: np.ndarray) -> np.ndarray:
+        """Return (n,) bool: does anything lie on the ray with 0 < t < tmax?"""
+        n = len(o)
+        out = np.zeros(n, bool)
+        if n == 0:
+            return out
+        if self.has_triangles:
+            o32 = np.ascontiguousarray(o - self.centre, dtype=np.float32)
+            d32 = np.ascontiguousarray(d, dtype=np.float32)
+            dists = np.minimum(tmax, 3e37).astype(np.float32)
+            out |= self.embree().run(o32, d32, dists=dists, query="OCCLUDED") >= 0
+        if self.has_analytic:
+            occluded_analytic(
+                np.ascontiguousarray(o), np.ascontiguousarray(d), np.ascontiguousarray(tmax, np.float64),
+                self.sph_c, self.sph_r, self.pl_p, self.pl_n, self.box_min, self.box_max, out,
+            )
+        return out
+
+    def triangle_point(self, tri: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Return (n,3) float64 points at barycentrics (u, v) of triangles `tri`."""
+        idx = self.triangles[tri]
+        v0, v1, v2 = self.vertices[idx[:, 0]], self.vertices[idx[:, 1]], self.vertices[idx[:, 2]]
+        w = 1.0 - u - v
+        return v0 * w[:, None] + v1 * u[:, None] + v2 * v[:, None]
+
+
+def spawn_origin(p: np.ndarray, ng: np.ndarray, err: np.ndarray, d_new: np.ndarray) -> np.ndarray:
+    """Return ray origins moved off the surface: p + ng * err * sign(ng . d_new)  (the one offset policy)."""
+    side = np.where(np.einsum("ij,ij->i", ng, d_new) >= 0.0, 1.0, -1.0)
+    return p + ng * (err * side)[:, None]
+
+
+def warm_kernels() -> None:
+    """Compile (or load from cache) the numba kernels so a first tile pays no compile time."""
+    acc = Accelerator(np.zeros((1, 3)), np.ones(1), np.zeros((1, 3)), np.array([[0, 1.0, 0]]),
+                      np.zeros((1, 3)) - 3, np.zeros((1, 3)) - 2, np.zeros((0, 3)), np.zeros((0, 3)))
+    o = np.array([[0.0, 0.0, 5.0]])
+    d = np.array([[0.0, 0.0, -1.0]])
+    acc.intersect(o, d)
+    acc.occluded(o, d, np.array([10.0]))
+    sphere_interval(o, d, np.zeros(3), 1.0, np.zeros(1), np.ones(1) * 10)
+    box_interval(o, d, np.zeros(3) - 1, np.ones(3), np.zeros(1), np.ones(1) * 10)

@@ -1,0 +1,163 @@
+"""Pixel sampling: uniform stratified jitter, and adaptive supersampling that reuses rays.
+
+Adaptive (SEED items 6 and 7).  A pixel starts as one *group* of four cells
+(its quadrants, level 1), each with one jittered sample.  A group whose four
+samples differ by more than the contrast threshold has each of its cells split
+into four sub-cells: the sample already inside a cell is kept for the sub-cell
+it falls in and three new samples are traced for the other three (so every split
+adds exactly three camera rays); each split cell becomes a group one level down.
+Refinement stops at level ``1 + sampling.max_depth``; a group that still shows
+contrast there marks its pixel *capped*.  The pixel is the area-weighted mean
+of its leaf cells (a level-L cell covers 4**-L of the pixel).
+
+Every level is one wavefront over all the tile's groups that need it.  Samples
+are identified by their cell (level, ix, iy), so each random number, and the
+image, is independent of tiling.
+
+Contrast measures: ``mitchell`` (per channel (max - min) / (max + min) against
+the per-channel threshold, Mitchell 1987) and ``sum`` (the sum over channels of
+max - min against threshold[0], like POV-Ray's adaptive anti-aliasing).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+
+from .compile import CompiledScene
+from .integrator import camera_rays, radiance
+from .sampling import Dim, ray_keys, stratified_2d, uniform
+
+
+class TileAborted(Exception):
+    """Raised when `should_abort` asked a tile to stop (e.g. its job was cancelled)."""
+
+
+def cell_id(level: np.ndarray, ix: np.ndarray, iy: np.ndarray) -> np.ndarray:
+    """Return the sample id of cell (ix, iy) at `level`: unique over all levels of a pixel."""
+    level = np.asarray(level, np.int64)
+    base = (4 ** level - 1) // 3
+    return base + np.asarray(iy, np.int64) * (1 << level) + np.asarray(ix, np.int64)
+
+
+def contrast_exceeds(values: np.ndarray, threshold: np.ndarray, mode: str) -> np.ndarray:
+    """Return (m,) bool: do the four samples of each group (values (m,4,3)) differ beyond the threshold?"""
+    vmax = values.max(axis=1)
+    vmin = values.min(axis=1)
+    if mode == "sum":
+        return (vmax - vmin).sum(axis=1) > threshold[0]
+    denom = vmax + vmin
+    c = np.where(denom > 1e-12, (vmax - vmin) / np.where(denom > 1e-12, denom, 1.0), 0.0)
+    return (c > threshold[None, :]).any(axis=1)
+
+
+def _trace(cs: CompiledScene, pix_x: np.ndarray, pix_y: np.ndarray, pos: np.ndarray, sample: np.ndarray,
+           stats: Counter) -> np.ndarray:
+    """Return (n,3) radiance of samples at pixel-relative positions pos (n,2) of pixels (pix_x, pix_y)."""
+    pixel = pix_y.astype(np.int64) * cs.width + pix_x
+    key = ray_keys(cs.scene.sampling.seed, pixel, sample)
+    o, d = camera_rays(cs, pix_x + pos[:, 0], pix_y + pos[:, 1], key)
+    return radiance(cs, o, d, key, stats)
+
+
+def _jitter(cs: CompiledScene, pix_x, pix_y, sample) -> tuple[np.ndarray, np.ndarray]:
+    key = ray_keys(cs.scene.sampling.seed, pix_y.astype(np.int64) * cs.width + pix_x, sample)
+    return uniform(key, Dim.FILM_X), uniform(key, Dim.FILM_Y)
+
+
+def sample_uniform(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abort=None):
+    """Return (rgb (P,3), samples (P,), capped (P,), stats) for pixels (xs, ys) with `spp` jittered samples each."""
+    spp = cs.scene.sampling.spp
+    stats: Counter = Counter()
+    P = len(xs)
+    acc = np.zeros((P, 3))
+    # Batch samples so a wavefront stays around 2^16 rays.
+    per = max(1, min(spp, (1 << 16) // max(P, 1)))
+    for s0 in range(0, spp, per):
+        if should_abort is not None and should_abort():
+            raise TileAborted()
+        ids = np.arange(s0, min(spp, s0 + per))
+        px = np.repeat(xs, len(ids))
+        py = np.repeat(ys, len(ids))
+        sid = np.tile(ids, P)
+        jx, jy = _jitter(cs, px, py, sid)
+        fx, fy = stratified_2d(sid, spp, jx, jy)
+        L = _trace(cs, px, py, np.stack([fx, fy], axis=1), sid, stats)
+        acc += L.reshape(P, len(ids), 3).sum(axis=1)
+    return acc / spp, np.full(P, spp, np.int32), np.zeros(P, bool), stats
+
+
+def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abort=None):
+    """Return (rgb (P,3), samples (P,), capped (P,), stats) for pixels (xs, ys), adaptively supersampled."""
+    s = cs.scene.sampling
+    thr = np.array(s.threshold, np.float64)
+    max_level = 1 + s.max_depth
+    stats: Counter = Counter()
+    P = len(xs)
+    acc = np.zeros((P, 3))
+    count = np.full(P, 4, np.int64)
+    capped = np.zeros(P, bool)
+
+    # level 1: the four quadrants of every pixel
+    g_pix = np.arange(P)
+    a = np.array([0, 1, 0, 1])
+    b = np.array([0, 0, 1, 1])
+    pix4 = np.repeat(g_pix, 4)
+    ix = np.tile(a, P)
+    iy = np.tile(b, P)
+    sid = cell_id(1, ix, iy)
+    jx, jy = _jitter(cs, xs[pix4], ys[pix4], sid)
+    pos = np.stack([(ix + jx) / 2.0, (iy + jy) / 2.0], axis=1)
+    vals = _trace(cs, xs[pix4], ys[pix4], pos, sid, stats).reshape(P, 4, 3)
+    g_pos = pos.reshape(P, 4, 2)
+    g_ix0 = np.zeros(P, np.int64)
+    g_iy0 = np.zeros(P, np.int64)
+    level = 1
+    while len(g_pix):
+        if should_abort is not None and should_abort():
+            raise TileAborted()
+        hot = contrast_exceeds(vals, thr, s.contrast)
+        split = hot if level < max_level else np.zeros(len(g_pix), bool)
+        if level >= max_level:
+            capped[g_pix[hot]] = True
+        keep = ~split
+        if keep.any():
+            np.add.at(acc, g_pix[keep], vals[keep].sum(axis=1) * (0.25 ** level))
+        if not split.any():
+            break
+        # every cell of a split group becomes a group one level down
+        sp = np.nonzero(split)[0]
+        m = len(sp) * 4
+        c_pix = np.repeat(g_pix[sp], 4)
+        c_ix = (g_ix0[sp][:, None] + a[None, :]).reshape(-1)
+        c_iy = (g_iy0[sp][:, None] + b[None, :]).reshape(-1)
+        old_val = vals[sp].reshape(m, 3)
+        old_pos = g_pos[sp].reshape(m, 2)
+        nl = level + 1
+        res = 1 << nl
+        sub_x = np.clip(np.floor(old_pos[:, 0] * res).astype(np.int64) - 2 * c_ix, 0, 1)
+        sub_y = np.clip(np.floor(old_pos[:, 1] * res).astype(np.int64) - 2 * c_iy, 0, 1)
+        old_slot = sub_y * 2 + sub_x
+        new_vals = np.empty((m, 4, 3))
+        new_pos = np.empty((m, 4, 2))
+        new_vals[np.arange(m), old_slot] = old_val
+        new_pos[np.arange(m), old_slot] = old_pos
+        # the three other sub-cells of each new group get fresh samples
+        slots = np.arange(4)[None, :].repeat(m, axis=0)
+        need = slots != old_slot[:, None]
+        grp, slot = np.nonzero(need)
+        nix = 2 * c_ix[grp] + a[slot]
+        niy = 2 * c_iy[grp] + b[slot]
+        px, py = xs[c_pix[grp]], ys[c_pix[grp]]
+        nsid = cell_id(nl, nix, niy)
+        jx, jy = _jitter(cs, px, py, nsid)
+        npos = np.stack([(nix + jx) / res, (niy + jy) / res], axis=1)
+        new_vals[grp, slot] = _trace(cs, px, py, npos, nsid, stats)
+        new_pos[grp, slot] = npos
+        np.add.at(count, c_pix, 3)
+        g_pix, vals, g_pos = c_pix, new_vals, new_pos
+        g_ix0, g_iy0 = 2 * c_ix, 2 * c_iy
+        level = nl
+    stats["splits"] += int((count.sum() - 4 * P) // 3)
+    return acc, count.astype(np.int32), capped, stats

@@ -1,0 +1,375 @@
+"""Compiling a validated Scene into flat arrays, an accelerator and the set of features it uses.
+
+The compiled scene is what the integrator reads: struct-of-array tables for
+primitives, materials and lights, compiled textures and volumes, and
+`features`, the stages this scene needs (stages not listed are never entered).
+Compiling is done once per process per scene content hash (`get_compiled`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from . import meshes
+from .accel import Accelerator
+from .assets import AssetError, AssetResolver
+from .camera import Camera
+from .scene import LIMITS, Box, Mesh, Plane, Scene, Sphere, Volume
+
+MAPPING_CODES = {None: -1, "uv": 0, "spherical": 1, "planar": 2, "cylindrical": 3}
+COLOR_FIELDS = ("diffuse", "specular", "emissive", "reflect", "transmit")
+
+
+@dataclass
+class MaterialTable:
+    """Materials as arrays over m materials; a textured field has its constant zeroed and tex[:, k] >= 0.
+
+    diffuse, specular, emissive, reflect, transmit : (m,3) float64; tex : (m,5) int64 texture index per
+    COLOR_FIELDS entry (-1 = constant); shininess, ior : (m,); glossy_exp, translucent_exp : (m,) (-1 = none);
+    glossy_samples, translucent_samples : (m,) int64; bump_tex : (m,) int64 (-1 = none); bump_scale : (m,)
+    """
+
+    names: list[str]
+    diffuse: np.ndarray
+    specular: np.ndarray
+    emissive: np.ndarray
+    reflect: np.ndarray
+    transmit: np.ndarray
+    tex: np.ndarray
+    shininess: np.ndarray
+    ior: np.ndarray
+    glossy_exp: np.ndarray
+    glossy_samples: np.ndarray
+    translucent_exp: np.ndarray
+    translucent_samples: np.ndarray
+    bump_tex: np.ndarray
+    bump_scale: np.ndarray
+
+
+@dataclass
+class LightTable:
+    """Point lights (pos, color, inverse_square), directional (dir = direction light travels), spherical area lights."""
+
+    point_pos: np.ndarray
+    point_color: np.ndarray
+    point_inv_sq: np.ndarray
+    dir_dir: np.ndarray
+    dir_color: np.ndarray
+    area_center: np.ndarray
+    area_radius: np.ndarray
+    area_color: np.ndarray
+    area_samples: np.ndarray
+    area_inv_sq: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return len(self.point_pos) + len(self.dir_dir) + len(self.area_center)
+
+
+@dataclass
+class CompiledScene:
+    """Everything the integrator needs, as arrays.  Picklable (the Embree scene is rebuilt lazily)."""
+
+    scene: Scene
+    hash: str
+    width: int
+    height: int
+    camera: Camera
+    accel: Accelerator
+    materials: MaterialTable
+    lights: LightTable
+    # per-primitive attributes
+    sphere_mat: np.ndarray
+    sphere_obj: np.ndarray
+    plane_mat: np.ndarray
+    plane_obj: np.ndarray
+    plane_u: np.ndarray
+    plane_v: np.ndarray
+    box_mat: np.ndarray
+    box_obj: np.ndarray
+    tri_mat: np.ndarray
+    tri_obj: np.ndarray
+    vertex_normals: np.ndarray | None
+    vertex_uvs: np.ndarray | None
+    tri_has_uv: np.ndarray
+    tri_smooth: np.ndarray
+    # per-object: mapping code, world->object matrix (for solid textures)
+    obj_mapping: np.ndarray
+    obj_world_to_object: np.ndarray
+    textures: list[Any] = field(default_factory=list)
+    texture_names: list[str] = field(default_factory=list)
+    volumes: list[Any] = field(default_factory=list)
+    features: frozenset[str] = frozenset()
+    max_samples_per_pixel: int = 4
+    scene_scale: float = 1.0
+
+
+def _color_or_texture(value: Any, tex_index: dict[str, int]) -> tuple[tuple[float, float, float], int]:
+    if isinstance(value, str):
+        return (0.0, 0.0, 0.0), tex_index[value]
+    return tuple(value), -1
+
+
+def _materials(scene: Scene, tex_index: dict[str, int]) -> tuple[MaterialTable, dict[str, int]]:
+    names = sorted(scene.materials)
+    index = {n: i for i, n in enumerate(names)}
+    m = max(len(names), 1)
+    cols = {f: np.zeros((m, 3)) for f in COLOR_FIELDS}
+    tex = np.full((m, len(COLOR_FIELDS)), -1, np.int64)
+    shin = np.zeros(m)
+    ior = np.ones(m)
+    gexp = np.full(m, -1.0)
+    gs = np.ones(m, np.int64)
+    texp = np.full(m, -1.0)
+    ts = np.ones(m, np.int64)
+    btex = np.full(m, -1, np.int64)
+    bscale = np.zeros(m)
+    for i, name in enumerate(names):
+        mat = scene.materials[name]
+        for k, f in enumerate(COLOR_FIELDS):
+            cols[f][i], tex[i, k] = _color_or_texture(getattr(mat, f), tex_index)
+        shin[i] = mat.shininess
+        ior[i] = mat.ior
+        if mat.glossy is not None:
+            gexp[i], gs[i] = mat.glossy.exponent, mat.glossy.samples
+        if mat.translucent is not None:
+            texp[i], ts[i] = mat.translucent.exponent, mat.translucent.samples
+        if mat.bump is not None:
+            btex[i], bscale[i] = tex_index[mat.bump.texture], mat.bump.scale
+    table = MaterialTable(names, cols["diffuse"], cols["specular"], cols["emissive"], cols["reflect"],
+                          cols["transmit"], tex, shin, ior, gexp, gs, texp, ts, btex, bscale)
+    return table, index
+
+
+def _lights(scene: Scene) -> LightTable:
+    pts = [l for l in scene.lights if l.type == "point"]
+    dirs = [l for l in scene.lights if l.type == "directional"]
+    areas = [l for l in scene.lights if l.type == "area"]
+    ddir = np.array([l.direction for l in dirs], np.float64).reshape(-1, 3)
+    if len(ddir):
+        ddir /= np.linalg.norm(ddir, axis=1, keepdims=True)
+    return LightTable(
+        point_pos=np.array([l.position for l in pts], np.float64).reshape(-1, 3),
+        point_color=np.array([l.color for l in pts], np.float64).reshape(-1, 3),
+        point_inv_sq=np.array([l.falloff == "inverse_square" for l in pts], bool),
+        dir_dir=ddir,
+        dir_color=np.array([l.color for l in dirs], np.float64).reshape(-1, 3),
+        area_center=np.array([l.shape.center for l in areas], np.float64).reshape(-1, 3),
+        area_radius=np.array([l.shape.radius for l in areas], np.float64),
+        area_color=np.array([l.color for l in areas], np.float64).reshape(-1, 3),
+        area_samples=np.array([l.samples for l in areas], np.int64),
+        area_inv_sq=np.array([l.falloff == "inverse_square" for l in areas], bool),
+    )
+
+
+def _plane_axes(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    # u, v axes for planar mapping: u = normalise(helper x n), v = n x u (world y projects to +v on floors)
+    helper = np.where(np.abs(n[:, 1:2]) < 0.9, np.array([[0.0, 1.0, 0.0]]), np.array([[0.0, 0.0, -1.0]]))
+    u = np.cross(helper, n)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    v = np.cross(n, u)
+    return u, v
+
+
+def _load_mesh(obj: Mesh, path: str, resolver: AssetResolver) -> meshes.TriangleData:
+    if obj.vertices is not None:
+        data = meshes.TriangleData(
+            np.array(obj.vertices, np.float64).reshape(-1, 3),
+            np.array(obj.triangles, np.int64).reshape(-1, 3),
+            None if obj.normals is None else np.array(obj.normals, np.float64).reshape(-1, 3),
+            None if obj.uvs is None else np.array(obj.uvs, np.float64).reshape(-1, 2),
+        )
+    else:
+        file = resolver.resolve(obj, path, ".obj")
+        try:
+            text = Path(file).read_text(encoding="utf-8", errors="replace")
+            data = meshes.parse_obj(text, LIMITS["max_triangles"])
+        except meshes.MeshError as exc:
+            raise AssetError(f"{path}: {exc}") from None
+    return data
+
+
+def compile_scene(scene: Scene, resolver: AssetResolver | None = None) -> CompiledScene:
+    """Return the compiled form of a validated scene; raise AssetError naming the JSON path of bad data."""
+    resolver = resolver or AssetResolver()
+    features: set[str] = set()
+
+    tex_names = sorted(scene.textures)
+    tex_index = {n: i for i, n in enumerate(tex_names)}
+    textures: list[Any] = []
+    if tex_names:
+        from .textures import compile_texture
+
+        textures = [compile_texture(scene.textures[n], resolver, f"textures.{n}") for n in tex_names]
+    materials, mat_index = _materials(scene, tex_index)
+
+    sph_c, sph_r, sph_mat, sph_obj = [], [], [], []
+    pl_p, pl_n, pl_mat, pl_obj = [], [], [], []
+    bx_min, bx_max, bx_mat, bx_obj = [], [], [], []
+    verts, tris, tmat, tobj, vnorm, vuv, thas_uv, tsmooth = [], [], [], [], [], [], [], []
+    obj_mapping, obj_w2o = [], []
+    volumes: list[Any] = []
+    n_verts = 0
+    n_tris = 0
+    for i, obj in enumerate(scene.objects):
+        path = f"objects[{i}]"
+        w2o = np.eye(4)
+        mapping = getattr(obj, "mapping", None)
+        if isinstance(obj, Sphere):
+            sph_c.append(obj.center)
+            sph_r.append(obj.radius)
+            sph_mat.append(mat_index[obj.material])
+            sph_obj.append(i)
+            w2o[:3, 3] = -np.array(obj.center)
+            mapping = mapping or "spherical"
+        elif isinstance(obj, Plane):
+            pl_p.append(obj.point)
+            pl_n.append(np.array(obj.normal) / np.linalg.norm(obj.normal))
+            pl_mat.append(mat_index[obj.material])
+            pl_obj.append(i)
+            w2o[:3, 3] = -np.array(obj.point)
+            mapping = mapping or "planar"
+        elif isinstance(obj, Box):
+            bx_min.append(obj.min)
+            bx_max.append(obj.max)
+            bx_mat.append(mat_index[obj.material])
+            bx_obj.append(i)
+            w2o[:3, 3] = -(np.array(obj.min) + np.array(obj.max)) / 2
+            mapping = mapping or "planar"
+        elif isinstance(obj, Mesh):
+            data = _load_mesh(obj, path, resolver)
+            o2w = meshes.transform_matrix(obj.transform)
+            w2o = np.linalg.inv(o2w)
+            v = meshes.apply_points(o2w, data.vertices)
+            nv, nt = len(v), len(data.triangles)
+            if n_tris + nt > LIMITS["max_triangles"]:
+                raise AssetError(f"{path}: the scene's meshes exceed the limit of {LIMITS['max_triangles']} triangles")
+            if obj.smooth:
+                nrm = meshes.apply_normals(o2w, data.normals) if data.normals is not None else meshes.vertex_normals(v, data.triangles)
+            else:
+                nrm = np.zeros((nv, 3))
+            verts.append(v)
+            tris.append(data.triangles + n_verts)
+            tmat.append(np.full(nt, mat_index[obj.material], np.int64))
+            tobj.append(np.full(nt, i, np.int64))
+            vnorm.append(nrm)
+            vuv.append(data.uvs if data.uvs is not None else np.zeros((nv, 2)))
+            thas_uv.append(np.full(nt, data.uvs is not None))
+            tsmooth.append(np.full(nt, bool(obj.smooth)))
+            n_verts += nv
+            n_tris += nt
+            mapping = mapping or ("uv" if data.uvs is not None else "planar")
+        elif isinstance(obj, Volume):
+            from .volumes import compile_volume
+
+            volumes.append(compile_volume(obj, i, scene, textures, tex_index))
+            mapping = None
+        obj_mapping.append(MAPPING_CODES[mapping])
+        obj_w2o.append(w2o)
+
+    pl_n_arr = np.array(pl_n, np.float64).reshape(-1, 3)
+    plane_u, plane_v = _plane_axes(pl_n_arr) if len(pl_n_arr) else (np.zeros((0, 3)), np.zeros((0, 3)))
+    vertices = np.concatenate(verts) if verts else np.zeros((0, 3))
+    triangles = np.concatenate(tris) if tris else np.zeros((0, 3), np.int64)
+    accel = Accelerator(np.array(sph_c).reshape(-1, 3), np.array(sph_r, np.float64), np.array(pl_p).reshape(-1, 3),
+                        pl_n_arr, np.array(bx_min).reshape(-1, 3), np.array(bx_max).reshape(-1, 3), vertices, triangles)
+    lights = _lights(scene)
+
+    # ---- features: which stages this scene needs
+    used_mats = set(sph_mat) | set(pl_mat) | set(bx_mat) | {int(x) for t in tmat for x in np.unique(t)}
+    used = np.array(sorted(used_mats), np.int64)
+    if len(triangles):
+        features.add("triangles")
+    if accel.has_analytic:
+        features.add("analytic")
+    if len(used):
+        if (materials.reflect[used].max() > 0) or (materials.tex[used, 3] >= 0).any():
+            features.add("reflection")
+        if (materials.transmit[used].max() > 0) or (materials.tex[used, 4] >= 0).any():
+            features.add("refraction")
+        if (materials.glossy_exp[used] >= 0).any():
+            features.add("glossy")
+        if (materials.translucent_exp[used] >= 0).any():
+            features.add("translucent")
+        if (materials.tex[used] >= 0).any():
+            features.add("textures")
+        if (materials.bump_tex[used] >= 0).any():
+            features.add("bump")
+        if (materials.specular[used].max() > 0) or (materials.tex[used, 1] >= 0).any():
+            features.add("specular")
+    if volumes:
+        features.add("volumes")
+    if lights.count:
+        features.add("lights")
+    if len(lights.area_center):
+        features.add("area_lights")
+    if scene.camera.aperture > 0:
+        features.add("depth_of_field")
+    if len(triangles) and any(t.any() for t in tsmooth):
+        features.add("smooth_normals")
+
+    s = scene.sampling
+    spp_max = 4 ** (s.max_depth + 1) if s.mode == "adaptive" else s.spp
+    finite = [np.abs(np.array(a)).max() for a in (sph_c, pl_p, bx_min, bx_max) if len(a)]
+    finite += [float(np.max(sph_r))] if sph_r else []
+    finite += [np.abs(vertices).max()] if len(vertices) else []
+    scale = max(finite) if finite else 1.0
+
+    return CompiledScene(
+        scene=scene,
+        hash=scene.content_hash(),
+        width=scene.image.width,
+        height=scene.image.height,
+        camera=Camera(scene.camera, scene.image.width, scene.image.height),
+        accel=accel,
+        materials=materials,
+        lights=lights,
+        sphere_mat=np.array(sph_mat, np.int64),
+        sphere_obj=np.array(sph_obj, np.int64),
+        plane_mat=np.array(pl_mat, np.int64),
+        plane_obj=np.array(pl_obj, np.int64),
+        plane_u=plane_u,
+        plane_v=plane_v,
+        box_mat=np.array(bx_mat, np.int64),
+        box_obj=np.array(bx_obj, np.int64),
+        tri_mat=np.concatenate(tmat) if tmat else np.zeros(0, np.int64),
+        tri_obj=np.concatenate(tobj) if tobj else np.zeros(0, np.int64),
+        vertex_normals=np.concatenate(vnorm) if vnorm else None,
+        vertex_uvs=np.concatenate(vuv) if vuv else None,
+        tri_has_uv=np.concatenate(thas_uv) if thas_uv else np.zeros(0, bool),
+        tri_smooth=np.concatenate(tsmooth) if tsmooth else np.zeros(0, bool),
+        obj_mapping=np.array(obj_mapping, np.int64),
+        obj_world_to_object=np.array(obj_w2o, np.float64).reshape(-1, 4, 4),
+        textures=textures,
+        texture_names=tex_names,
+        volumes=volumes,
+        features=frozenset(features),
+        max_samples_per_pixel=int(spp_max),
+        scene_scale=float(scale),
+    )
+
+
+_CACHE: "OrderedDict[str, CompiledScene]" = OrderedDict()
+_CACHE_SIZE = 4
+
+
+def get_compiled(scene: Scene, resolver: AssetResolver | None = None) -> CompiledScene:
+    """Return the compiled scene, compiling at most once per process per scene content (LRU of 4)."""
+    key = scene.content_hash()
+    if resolver is not None and resolver.base_dir is not None:
+        key = hashlib.sha256(f"{key}:{resolver.base_dir}".encode()).hexdigest()
+    hit = _CACHE.get(key)
+    if hit is not None:
+        _CACHE.move_to_end(key)
+        return hit
+    compiled = compile_scene(scene, resolver)
+    _CACHE[key] = compiled
+    while len(_CACHE) > _CACHE_SIZE:
+        _CACHE.popitem(last=False)
+    return compiled

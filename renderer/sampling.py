@@ -1,0 +1,151 @@
+"""Counter-based random numbers, stratification and direction warps.
+
+Every random number in a render is a pure function of (scene seed, pixel,
+sample id, dimension): a ray carries a 64-bit key derived by hashing the seed,
+its pixel and its sample id, and every decision along its path hashes that key
+with a small integer naming the decision (`Dim`).  Children of a ray (a
+reflection, the j-th lobe ray) get keys hashed from the parent's, so the whole
+ray tree is reproducible whatever the tile order, tile size or process count.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_S30, _S27, _S31, _S11 = np.uint64(30), np.uint64(27), np.uint64(31), np.uint64(11)
+_INV53 = 1.0 / float(1 << 53)
+
+
+class Dim:
+    """Named dimensions (decision ids) hashed with a ray key."""
+
+    FILM_X, FILM_Y, LENS_U, LENS_V = 1, 2, 3, 4
+    LIGHT_U, LIGHT_V = 5, 6  # + 16 * light index
+    LOBE_U, LOBE_V = 7, 8
+    VOLUME = 9
+    CHILD_REFLECT, CHILD_REFRACT = 10, 11  # + 16 * lobe index
+    STRATUM = 12
+
+
+def mix64(x: np.ndarray) -> np.ndarray:
+    """Return splitmix64's finaliser of uint64 values (a bijective avalanche hash)."""
+    x = np.asarray(x, dtype=np.uint64)
+    with np.errstate(over="ignore"):
+        x = (x ^ (x >> _S30)) * _M1
+        x = (x ^ (x >> _S27)) * _M2
+    return x ^ (x >> _S31)
+
+
+def combine(key: np.ndarray, value) -> np.ndarray:
+    """Return hash(key, value) for uint64 keys and integer values (broadcast)."""
+    v = np.asarray(value).astype(np.uint64)
+    with np.errstate(over="ignore"):
+        return mix64(np.asarray(key, dtype=np.uint64) ^ mix64(v * _GOLDEN + _GOLDEN))
+
+
+def ray_keys(seed: int, pixel: np.ndarray, sample: np.ndarray) -> np.ndarray:
+    """Return the (n,) uint64 root keys for camera samples identified by (pixel, sample id)."""
+    base = mix64(np.uint64(seed & 0xFFFFFFFFFFFFFFFF) ^ np.uint64(0x5EED5EED5EED5EED))
+    return combine(combine(base, pixel), sample)
+
+
+def uniform(key: np.ndarray, dim) -> np.ndarray:
+    """Return (n,) float64 uniforms in [0, 1) for decision `dim` of rays with keys `key`."""
+    return (combine(key, dim) >> _S11).astype(np.float64) * _INV53
+
+
+# --------------------------------------------------------------------------- stratification
+
+
+def grid_shape(n: int) -> tuple[int, int]:
+    """Return (nx, ny) with nx * ny == n and nx the largest divisor of n not above sqrt(n)."""
+    nx = int(np.floor(np.sqrt(n)))
+    while n % nx:
+        nx -= 1
+    return n // nx, nx
+
+
+def stratified_2d(index: np.ndarray, count: int, u1: np.ndarray, u2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return jittered points in [0,1)^2: stratum `index` of a count-cell grid, jittered by (u1, u2)."""
+    nx, ny = grid_shape(count)
+    index = np.asarray(index)
+    sx, sy = index % nx, index // nx
+    return (sx + u1) / nx, (sy + u2) / ny
+
+
+# --------------------------------------------------------------------------- frames and warps
+
+
+def orthonormal_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (t, b), (n,3) unit vectors with (t, b, n) right-handed orthonormal (Duff et al. 2017)."""
+    sign = np.where(n[:, 2] >= 0.0, 1.0, -1.0)
+    a = -1.0 / (sign + n[:, 2])
+    b = n[:, 0] * n[:, 1] * a
+    t = np.stack([1.0 + sign * n[:, 0] * n[:, 0] * a, sign * b, -sign * n[:, 0]], axis=1)
+    bb = np.stack([b, sign + n[:, 1] * n[:, 1] * a, -n[:, 1]], axis=1)
+    return t, bb
+
+
+def phong_lobe_cos(exponent: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Return cos(theta) distributed with density proportional to cos^n (theta) on the hemisphere."""
+    return np.power(np.maximum(u, 1e-300), 1.0 / (np.asarray(exponent, np.float64) + 1.0))
+
+
+def sample_phong_lobe(axis: np.ndarray, exponent: np.ndarray, u1: np.ndarray, u2: np.ndarray) -> np.ndarray:
+    """Return (n,3) unit directions with pdf (n+1)/(2 pi) cos^n(theta) about unit `axis`."""
+    cos_t = phong_lobe_cos(exponent, u1)
+    sin_t = np.sqrt(np.maximum(0.0, 1.0 - cos_t * cos_t))
+    phi = 2.0 * np.pi * u2
+    t, b = orthonormal_basis(axis)
+    return (t * (sin_t * np.cos(phi))[:, None] + b * (sin_t * np.sin(phi))[:, None] + axis * cos_t[:, None])
+
+
+def phong_lobe_pdf(cos_theta: np.ndarray, exponent: np.ndarray) -> np.ndarray:
+    """Return the solid-angle density (n+1)/(2 pi) cos^n(theta) (0 below the lobe's equator)."""
+    c = np.clip(cos_theta, 0.0, 1.0)
+    return (exponent + 1.0) / (2.0 * np.pi) * np.power(c, exponent)
+
+
+def seed_lobe_jitter(
+    axis: np.ndarray, scale: float, exponent: np.ndarray, u1: np.ndarray, u2: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Return (directions (n,3), weights (n,)) of the seed's glossy scheme.
+
+    The ideal direction is jittered inside a square of half-size 1/scale perpendicular
+    to it and the ray is weighted by cos^n of its angle to the ideal direction; the
+    caller normalises the weights of a node's rays to sum to one.  A jittered ray
+    never leaves the cone of half-angle atan(sqrt(2)/scale) (the square's corner);
+    along the square's axes the bound is atan(1/scale).
+    """
+    t, b = orthonormal_basis(axis)
+    jx = (2.0 * u1 - 1.0) / scale
+    jy = (2.0 * u2 - 1.0) / scale
+    d = axis + t * jx[:, None] + b * jy[:, None]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    cos_t = np.clip(np.einsum("ij,ij->i", d, axis), 0.0, 1.0)
+    return d, np.power(cos_t, exponent)
+
+
+def uniform_cone(axis: np.ndarray, cos_max: np.ndarray, u1: np.ndarray, u2: np.ndarray) -> np.ndarray:
+    """Return (n,3) directions uniform over the cone about `axis` with cos(half-angle) = cos_max."""
+    cos_t = 1.0 - u1 * (1.0 - cos_max)
+    sin_t = np.sqrt(np.maximum(0.0, 1.0 - cos_t * cos_t))
+    phi = 2.0 * np.pi * u2
+    t, b = orthonormal_basis(axis)
+    return t * (sin_t * np.cos(phi))[:, None] + b * (sin_t * np.sin(phi))[:, None] + axis * cos_t[:, None]
+
+
+def concentric_disk(u1: np.ndarray, u2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return points (x, y) on the unit disk, area-uniform, by Shirley's concentric map."""
+    a = 2.0 * u1 - 1.0
+    b = 2.0 * u2 - 1.0
+    use_a = np.abs(a) > np.abs(b)
+    r = np.where(use_a, a, b)
+    safe_a = np.where(a == 0.0, 1.0, a)
+    safe_b = np.where(b == 0.0, 1.0, b)
+    theta = np.where(use_a, (np.pi / 4) * (b / safe_a), np.pi / 2 - (np.pi / 4) * (a / safe_b))
+    theta = np.where((a == 0.0) & (b == 0.0), 0.0, theta)
+    return r * np.cos(theta), r * np.sin(theta)

@@ -1,0 +1,362 @@
+"""Image textures: a MIP pyramid built once, batch lookups over all hits at once.
+
+Conventions
+-----------
+* **uv (0, 0) is the image's bottom-left corner, u to the right, v up**; (1, 1) is
+  the top-right.  (``read_image`` returns row 0 = top; the pyramid stores rows
+  flipped so row j covers v in [j/h, (j+1)/h).)
+* Texel (i, j) has its centre at ``((i + 0.5)/w, (j + 0.5)/h)``; a lookup there
+  returns that texel exactly for nearest, bilinear and trilinear-at-footprint-0.
+* ``uv' = uv * scale + offset`` is applied before wrapping; the footprint is
+  multiplied by ``max(|scale|)``.
+* Wrap modes: ``repeat`` (period 1), ``clamp`` (edge texels extend), ``mirror``
+  (period 2, reflected every other tile; continuous at the edges).
+* Filters: ``nearest`` (the texel containing uv'), ``bilinear`` (4 texels),
+  ``trilinear`` (MIP level ``log2(footprint * max(w, h))`` clamped to
+  [0, levels-1], linear blend of bilinear lookups on the two nearest levels; a
+  footprint of 0, negative, NaN or below one texel gives level 0, inf the
+  coarsest level).  ``nearest`` and ``bilinear`` always read level 0.
+* The pyramid: level k+1 is the 2x2 box average of level k in linear space.  Odd
+  sizes halve to ``max(1, size // 2)`` with an exact area-weighted box (each
+  output texel averages the input area it covers), so every level has exactly
+  the mean of the image; the last level is 1x1.
+* ``color``: RGB (grey images are replicated, an alpha channel is ignored).
+  ``value``: Rec.709 luminance of the RGB (grey images: the grey value).
+* ``height_derivatives``: central differences of the luminance one texel either
+  side (``(L(u'+du) - L(u'-du)) / (2 du)``, du = one texel of the MIP level the
+  footprint selects, never less than one level-0 texel), times ``scale`` so the
+  units are height per unit of the *input* u and v.
+* Non-finite texels in float images are replaced by 0 on load.
+
+Pyramids are built lazily and only for what is used: an image used only as a bump
+map never builds the RGB pyramid.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+from numba import njit
+
+from renderer.assets import AssetError, AssetResolver
+from renderer.imageio import ImageError, read_image
+
+from .base import LUMA, TextureContext
+
+FILTERS = {"nearest": 0, "bilinear": 1, "trilinear": 2}
+WRAPS = {"repeat": 0, "clamp": 1, "mirror": 2}
+
+
+# --------------------------------------------------------------------------- pyramid building
+
+
+def _box_halve_axis(a: np.ndarray, axis: int) -> np.ndarray:
+    """Area-average `a` along `axis` down to max(1, n // 2) samples (exact for odd n)."""
+    n = a.shape[axis]
+    m = max(1, n // 2)
+    if n == 2 * m:  # the common case: plain 2-to-1 average
+        a0 = np.take(a, np.arange(0, n, 2), axis=axis)
+        a1 = np.take(a, np.arange(1, n, 2), axis=axis)
+        return (0.5 * (a0.astype(np.float64) + a1)).astype(np.float32)
+    a64 = np.moveaxis(a.astype(np.float64), axis, 0)
+    c = np.concatenate([np.zeros((1,) + a64.shape[1:]), np.cumsum(a64, axis=0)], axis=0)  # (n+1, ...)
+    r = n / m
+    edges = np.arange(m + 1) * r  # input coordinate of each output texel's edges
+
+    def integral(x):
+        i = np.minimum(np.floor(x).astype(np.int64), n - 1)
+        frac = (x - i)[(...,) + (None,) * (a64.ndim - 1)]
+        return c[i] + frac * a64[i]
+
+    s = integral(edges)
+    out = (s[1:] - s[:-1]) / r
+    return np.moveaxis(out, 0, axis).astype(np.float32)
+
+
+def build_pyramid(img: np.ndarray) -> list[np.ndarray]:
+    """Return the MIP levels of an (h, w, c) float image: level 0 is `img`, the last is 1x1."""
+    level = np.ascontiguousarray(img, dtype=np.float32)
+    if level.ndim == 2:
+        level = level[..., None]
+    levels = [level]
+    while level.shape[0] > 1 or level.shape[1] > 1:
+        if level.shape[1] > 1:
+            level = _box_halve_axis(level, 1)
+        if level.shape[0] > 1:
+            level = _box_halve_axis(level, 0)
+        levels.append(np.ascontiguousarray(level))
+    return levels
+
+
+class MipPyramid:
+    """MIP levels packed into one flat (texels, c) float32 array for the numba kernels."""
+
+    def __init__(self, img: np.ndarray):
+        self.levels = build_pyramid(img)
+        self.channels = self.levels[0].shape[2]
+        self.widths = np.array([lv.shape[1] for lv in self.levels], dtype=np.int64)
+        self.heights = np.array([lv.shape[0] for lv in self.levels], dtype=np.int64)
+        sizes = self.widths * self.heights
+        self.offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        self.data = np.ascontiguousarray(np.concatenate([lv.reshape(-1, self.channels) for lv in self.levels]))
+
+    @property
+    def nlevels(self) -> int:
+        return len(self.levels)
+
+
+# --------------------------------------------------------------------------- numba kernels
+
+
+@njit(cache=True, inline="always")
+def _reduce(u, wrap):
+    # bring u into a small range (no int overflow later); NaN/inf -> 0
+    if not math.isfinite(u):
+        return 0.0
+    if wrap == 0:
+        return u - math.floor(u)
+    if wrap == 2:
+        return u - 2.0 * math.floor(0.5 * u)
+    return min(max(u, -1.0), 2.0)
+
+
+@njit(cache=True, inline="always")
+def _wrap(i, n, wrap):
+    if wrap == 0:
+        i = i % n
+        if i < 0:
+            i += n
+        return i
+    if wrap == 1:
+        return min(max(i, 0), n - 1)
+    m = i % (2 * n)
+    if m < 0:
+        m += 2 * n
+    if m >= n:
+        m = 2 * n - 1 - m
+    return m
+
+
+@njit(cache=True)
+def _sample_level(data, off, w, h, u, v, wrap, bilinear, out, k, weight):
+    """Accumulate weight * (nearest or bilinear lookup of one level at reduced (u, v)) into out[k, :]."""
+    nc = data.shape[1]
+    if not bilinear:
+        i = _wrap(int(math.floor(u * w)), w, wrap)
+        j = _wrap(int(math.floor(v * h)), h, wrap)
+        base = off + j * w + i
+        for c in range(nc):
+            out[k, c] += weight * data[base, c]
+        return
+    x = u * w - 0.5
+    y = v * h - 0.5
+    fx0 = math.floor(x)
+    fy0 = math.floor(y)
+    tx = x - fx0
+    ty = y - fy0
+    i0 = _wrap(int(fx0), w, wrap)
+    i1 = _wrap(int(fx0) + 1, w, wrap)
+    j0 = _wrap(int(fy0), h, wrap)
+    j1 = _wrap(int(fy0) + 1, h, wrap)
+    r0 = off + j0 * w
+    r1 = off + j1 * w
+    w00 = (1.0 - tx) * (1.0 - ty) * weight
+    w10 = tx * (1.0 - ty) * weight
+    w01 = (1.0 - tx) * ty * weight
+    w11 = tx * ty * weight
+    for c in range(nc):
+        out[k, c] += (w00 * data[r0 + i0, c] + w10 * data[r0 + i1, c]
+                      + w01 * data[r1 + i0, c] + w11 * data[r1 + i1, c])
+
+
+@njit(cache=True, inline="always")
+def _level_of(fp, maxdim, nlevels):
+    # continuous MIP level for a footprint (uv units); robust to 0, negative, NaN, inf
+    f = fp * maxdim
+    if not (f > 1.0):
+        return 0.0
+    if f == math.inf:
+        return float(nlevels - 1)
+    lv = math.log2(f)
+    return min(lv, float(nlevels - 1))
+
+
+@njit(cache=True)
+def _lookup_one(data, offs, ws, hs, u, v, fp, filt, wrap, out, k):
+    u = _reduce(u, wrap)
+    v = _reduce(v, wrap)
+    if filt != 2:
+        _sample_level(data, offs[0], ws[0], hs[0], u, v, wrap, filt == 1, out, k, 1.0)
+        return
+    nl = ws.shape[0]
+    lv = _level_of(fp, max(ws[0], hs[0]), nl)
+    l0 = int(math.floor(lv))
+    t = lv - l0
+    if l0 >= nl - 1 or t <= 0.0:
+        l0 = min(l0, nl - 1)
+        _sample_level(data, offs[l0], ws[l0], hs[l0], u, v, wrap, True, out, k, 1.0)
+        return
+    _sample_level(data, offs[l0], ws[l0], hs[l0], u, v, wrap, True, out, k, 1.0 - t)
+    _sample_level(data, offs[l0 + 1], ws[l0 + 1], hs[l0 + 1], u, v, wrap, True, out, k, t)
+
+
+@njit(cache=True)
+def lookup_kernel(data, offs, ws, hs, uv, fp, filt, wrap, su, sv, ou, ov, fscale, out):
+    """out[k, :] = filtered lookup at uv[k] * (su, sv) + (ou, ov) with footprint fp[k] * fscale."""
+    for k in range(uv.shape[0]):
+        for c in range(out.shape[1]):
+            out[k, c] = 0.0
+        _lookup_one(data, offs, ws, hs, uv[k, 0] * su + ou, uv[k, 1] * sv + ov, fp[k] * fscale, filt, wrap, out, k)
+
+
+@njit(cache=True)
+def height_grad_kernel(data, offs, ws, hs, uv, fp, filt, wrap, su, sv, ou, ov, fscale, hu, hv):
+    """Central differences of channel 0 one texel either side, in units per input u / v."""
+    nl = ws.shape[0]
+    tmp = np.zeros((4, data.shape[1]))
+    for k in range(uv.shape[0]):
+        u = uv[k, 0] * su + ou
+        v = uv[k, 1] * sv + ov
+        f = fp[k] * fscale
+        lv = 0.0
+        if filt == 2:
+            lv = _level_of(f, max(ws[0], hs[0]), nl)
+        step = 2.0 ** lv
+        du = step / ws[0]
+        dv = step / hs[0]
+        tmp[:, :] = 0.0
+        _lookup_one(data, offs, ws, hs, u + du, v, f, filt, wrap, tmp, 0)
+        _lookup_one(data, offs, ws, hs, u - du, v, f, filt, wrap, tmp, 1)
+        _lookup_one(data, offs, ws, hs, u, v + dv, f, filt, wrap, tmp, 2)
+        _lookup_one(data, offs, ws, hs, u, v - dv, f, filt, wrap, tmp, 3)
+        hu[k] = (tmp[0, 0] - tmp[1, 0]) / (2.0 * du) * su
+        hv[k] = (tmp[2, 0] - tmp[3, 0]) / (2.0 * dv) * sv
+
+
+# --------------------------------------------------------------------------- the texture
+
+
+def _as_uv(uv) -> np.ndarray:
+    a = np.ascontiguousarray(np.asarray(uv, dtype=np.float64))
+    if a.ndim != 2 or a.shape[1] != 2:
+        raise ValueError(f"uv must be (n, 2), got {a.shape}")
+    return a
+
+
+def _as_fp(fp, n: int) -> np.ndarray:
+    if fp is None:
+        return np.zeros(n)
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(fp, dtype=np.float64), (n,)))
+
+
+class ImageTextureData:
+    """A compiled image texture (implements CompiledTexture); built from a linear (h, w, c) float image."""
+
+    uses_uv = True
+
+    def __init__(self, img: np.ndarray, filter: str = "trilinear", wrap: str = "repeat",
+                 scale=(1.0, 1.0), offset=(0.0, 0.0), name: str = "image"):
+        img = np.asarray(img, dtype=np.float32)
+        if img.ndim == 2:
+            img = img[..., None]
+        if img.ndim != 3 or img.shape[0] < 1 or img.shape[1] < 1 or not 1 <= img.shape[2] <= 4:
+            raise ImageError(f"{name}: expected an (h, w, 1..4) image, got shape {img.shape}")
+        img = np.where(np.isfinite(img), img, 0.0).astype(np.float32)
+        self._base = np.ascontiguousarray(img[::-1])  # row 0 = bottom (v = 0)
+        self.name = name
+        self.height, self.width = img.shape[:2]
+        self.filter = filter
+        self.wrap = wrap
+        self._filt = FILTERS[filter]
+        self._wrap = WRAPS[wrap]
+        self.scale = (float(scale[0]), float(scale[1]))
+        self.offset = (float(offset[0]), float(offset[1]))
+        self._fscale = max(abs(self.scale[0]), abs(self.scale[1]))
+        self._rgb: MipPyramid | None = None
+        self._lum: MipPyramid | None = None
+
+    # pyramids, built on first use
+    @property
+    def rgb_pyramid(self) -> MipPyramid:
+        if self._rgb is None:
+            c = self._base.shape[2]
+            rgb = np.repeat(self._base[..., :1], 3, axis=2) if c < 3 else self._base[..., :3]
+            self._rgb = MipPyramid(rgb)
+        return self._rgb
+
+    @property
+    def lum_pyramid(self) -> MipPyramid:
+        if self._lum is None:
+            c = self._base.shape[2]
+            if c < 3:
+                lum = self._base[..., :1]
+            else:
+                lum = (self._base[..., :3].astype(np.float64) @ LUMA)[..., None].astype(np.float32)
+            self._lum = MipPyramid(lum)
+        return self._lum
+
+    def _run(self, pyr: MipPyramid, uv, fp) -> np.ndarray:
+        uv = _as_uv(uv)
+        out = np.empty((uv.shape[0], pyr.channels))
+        lookup_kernel(pyr.data, pyr.offsets, pyr.widths, pyr.heights, uv, _as_fp(fp, uv.shape[0]),
+                      self._filt, self._wrap, self.scale[0], self.scale[1], self.offset[0], self.offset[1],
+                      self._fscale, out)
+        return out
+
+    # raw uv lookups (used by tests and benchmarks)
+    def lookup(self, uv, footprint=None) -> np.ndarray:
+        """(n, 3) linear RGB at uv (n, 2)."""
+        return self._run(self.rgb_pyramid, uv, footprint)
+
+    def lookup_value(self, uv, footprint=None) -> np.ndarray:
+        """(n,) luminance at uv (n, 2)."""
+        return self._run(self.lum_pyramid, uv, footprint)[:, 0]
+
+    # CompiledTexture
+    def color(self, ctx: TextureContext) -> np.ndarray:
+        return self.lookup(ctx.uv, ctx.footprint)
+
+    def value(self, ctx: TextureContext) -> np.ndarray:
+        return self.lookup_value(ctx.uv, ctx.footprint)
+
+    def height_derivatives(self, ctx: TextureContext) -> tuple[np.ndarray, np.ndarray]:
+        uv = _as_uv(ctx.uv)
+        n = uv.shape[0]
+        pyr = self.lum_pyramid
+        hu = np.empty(n)
+        hv = np.empty(n)
+        height_grad_kernel(pyr.data, pyr.offsets, pyr.widths, pyr.heights, uv, _as_fp(ctx.footprint, n),
+                           self._filt, self._wrap, self.scale[0], self.scale[1], self.offset[0], self.offset[1],
+                           self._fscale, hu, hv)
+        return hu, hv
+
+
+def _suffix(model) -> str:
+    data = getattr(model, "data", None)
+    if data:
+        mime = data[5:].split(",", 1)[0].split(";", 1)[0].lower()
+        return {"image/png": ".png", "image/jpeg": ".jpg", "image/jpg": ".jpg", "image/x-exr": ".exr",
+                "image/exr": ".exr", "image/tiff": ".tif", "image/x-portable-pixmap": ".ppm",
+                "image/vnd.radiance": ".hdr", "image/bmp": ".bmp"}.get(mime, "")
+    f = getattr(model, "file", None)
+    return os.path.splitext(f)[1] if f else ""
+
+
+def compile_image(model, resolver: AssetResolver, path: str) -> ImageTextureData:
+    """Load the image an ImageTexture model names and return its compiled texture."""
+    local = resolver.resolve(model, path, _suffix(model))
+    try:
+        img = read_image(local)
+    except ImageError as exc:
+        raise ImageError(f"{path}: {exc}") from None
+    except (OSError, RuntimeError, ValueError) as exc:  # OIIO or numpy trouble on a hostile file
+        raise ImageError(f"{path}: cannot read image ({exc})") from None
+    if img.size == 0:
+        raise ImageError(f"{path}: the image is empty")
+    return ImageTextureData(img, filter=model.filter, wrap=model.wrap, scale=model.scale, offset=model.offset,
+                            name=path)
+
+
+__all__ = ["ImageTextureData", "MipPyramid", "build_pyramid", "compile_image", "AssetError"]

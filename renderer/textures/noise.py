@@ -1,0 +1,372 @@
+"""Seeded gradient noise, turbulence, wood and marble.
+
+The lattice is Perlin's *improved* noise (Perlin 2002): a permutation table of
+0..255 drawn with ``numpy.random.default_rng(seed)`` and repeated once (512
+entries, so ``perm[perm[x] + y]`` never needs a wrap), the quintic fade curve
+``6t^5 - 15t^4 + 10t^3`` and the 12 edge-midpoint gradients.  ``noise3`` is
+continuous with continuous first derivatives, zero at every integer lattice
+point and lies in about [-1, 1] (measured extremes are within +-1.04).
+
+Scalar kernels (``noise3``, ``turbulence3``) are numba ``@njit(cache=True)``
+functions of plain scalars plus the 1-D int32 ``perm`` array, so other njit
+kernels (the volume ray-marcher) can call them inside their own loops.  The
+vectorised wrappers (``noise``, ``turbulence``, ``wood``, ``marble``) take
+``(n, 3)`` float64 points and loop in numba, one thread.
+
+``noise_numpy`` is a pure-numpy twin of ``noise`` (same values to ~1e-12); the
+tests use it as an independent check and the benchmark to compare speed.
+
+Turbulence follows POV-Ray's lambda/omega convention::
+
+    turbulence(p) = sum_{i=0}^{octaves-1} |noise(lam^i p)| * omega^i
+
+Wood (grain axis = the object y axis)::
+
+    wood(p) = 0.5 + 0.5 sin(2 pi (ring_frequency * r + turbulence_amount * T(frequency p)))
+    r = sqrt(x^2 + z^2),  T = turbulence(octaves, lam=2, omega=0.5)
+
+so with ``turbulence_amount = 0`` there are exactly ``ring_frequency`` rings
+per unit of distance from the axis (peaks at r = (k + 1/4) / ring_frequency).
+
+Marble::
+
+    marble(p) = 0.5 + 0.5 sin(2 pi (vein_frequency * x + turbulence_amount * T(frequency p)))
+
+Anti-aliasing: the ``*_aa`` variants take a per-point filter width ``fw`` (in
+the same units as the points) and (a) fade out turbulence octaves whose
+frequency exceeds ~1/(2 fw) (the missing octaves are replaced by their mean
+``MEAN_ABS_NOISE * omega^i`` so the average brightness is kept), and (b) box-
+filter the ring / vein sine analytically (its amplitude is multiplied by
+``sinc(f * fw)``), so a far-away wood block converges to its mean colour
+instead of aliasing.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# E|noise3| over space, measured once with 2e6 random points per seed (seeds 0..2: 0.217-0.221).
+MEAN_ABS_NOISE = 0.219
+
+
+def make_lattice(seed: int) -> np.ndarray:
+    """Return the noise lattice for `seed`: a permutation of 0..255 repeated twice, (512,) int32."""
+    rng = np.random.default_rng(int(seed))
+    p = rng.permutation(256).astype(np.int32)
+    return np.ascontiguousarray(np.concatenate([p, p]).astype(np.int32))
+
+
+# --------------------------------------------------------------------------- scalar kernels
+
+
+@njit(cache=True, inline="always")
+def _fade(t):
+    return t * t * t * (t * (t * 6.0 - 15.0) + 10.0)
+
+
+@njit(cache=True, inline="always")
+def _grad(h, x, y, z):
+    h = h & 15
+    u = x if h < 8 else y
+    if h < 4:
+        v = y
+    elif h == 12 or h == 14:
+        v = x
+    else:
+        v = z
+    a = u if (h & 1) == 0 else -u
+    b = v if (h & 2) == 0 else -v
+    return a + b
+
+
+@njit(cache=True)
+def noise3(x, y, z, perm):
+    """Improved Perlin gradient noise at (x, y, z); about [-1, 1]; 0 at integer points; 0 for non-finite input."""
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        return 0.0
+    fx = math.floor(x)
+    fy = math.floor(y)
+    fz = math.floor(z)
+    # reduce the cell index modulo 256 in float first: no int64 overflow for huge coordinates
+    xi = int(fx - 256.0 * math.floor(fx / 256.0)) & 255
+    yi = int(fy - 256.0 * math.floor(fy / 256.0)) & 255
+    zi = int(fz - 256.0 * math.floor(fz / 256.0)) & 255
+    x -= fx
+    y -= fy
+    z -= fz
+    u = _fade(x)
+    v = _fade(y)
+    w = _fade(z)
+    a = perm[xi] + yi
+    aa = perm[a] + zi
+    ab = perm[a + 1] + zi
+    b = perm[xi + 1] + yi
+    ba = perm[b] + zi
+    bb = perm[b + 1] + zi
+    x1 = x - 1.0
+    y1 = y - 1.0
+    z1 = z - 1.0
+    g000 = _grad(perm[aa], x, y, z)
+    g100 = _grad(perm[ba], x1, y, z)
+    g010 = _grad(perm[ab], x, y1, z)
+    g110 = _grad(perm[bb], x1, y1, z)
+    g001 = _grad(perm[aa + 1], x, y, z1)
+    g101 = _grad(perm[ba + 1], x1, y, z1)
+    g011 = _grad(perm[ab + 1], x, y1, z1)
+    g111 = _grad(perm[bb + 1], x1, y1, z1)
+    l00 = g000 + u * (g100 - g000)
+    l10 = g010 + u * (g110 - g010)
+    l01 = g001 + u * (g101 - g001)
+    l11 = g011 + u * (g111 - g011)
+    l0 = l00 + v * (l10 - l00)
+    l1 = l01 + v * (l11 - l01)
+    return l0 + w * (l1 - l0)
+
+
+@njit(cache=True)
+def turbulence3(x, y, z, perm, octaves, lam, omega):
+    """sum_{i<octaves} |noise3(lam^i p)| * omega^i (POV-style lambda/omega)."""
+    total = 0.0
+    f = 1.0
+    a = 1.0
+    for _ in range(octaves):
+        total += abs(noise3(x * f, y * f, z * f, perm)) * a
+        f *= lam
+        a *= omega
+    return total
+
+
+@njit(cache=True)
+def turbulence3_aa(x, y, z, perm, octaves, lam, omega, fw):
+    """turbulence3 with octaves above the Nyquist rate of filter width `fw` faded to their mean."""
+    total = 0.0
+    f = 1.0
+    a = 1.0
+    for _ in range(octaves):
+        # fade: 1 while f*fw <= 0.25, 0 once f*fw >= 0.5
+        t = f * fw
+        k = 1.0
+        if t > 0.25:
+            k = 2.0 - 4.0 * t
+            if k < 0.0:
+                k = 0.0
+        if k > 0.0:
+            total += (k * abs(noise3(x * f, y * f, z * f, perm)) + (1.0 - k) * MEAN_ABS_NOISE) * a
+        else:
+            total += MEAN_ABS_NOISE * a
+        f *= lam
+        a *= omega
+    return total
+
+
+@njit(cache=True, inline="always")
+def _sinc_box(f, fw):
+    # mean of sin(2 pi f s) over a box of width fw centred at s = sin(2 pi f s) * sinc(f fw)
+    t = math.pi * f * fw
+    if t < 1e-6:
+        return 1.0
+    return math.sin(t) / t
+
+
+@njit(cache=True)
+def wood3(x, y, z, perm, ring_frequency, turbulence_amount, frequency, octaves, fw):
+    """Wood value in [0, 1] at object point (x, y, z); `fw` = filter width (0 = none)."""
+    r = math.sqrt(x * x + z * z)
+    phase = ring_frequency * r
+    if turbulence_amount != 0.0:
+        if fw > 0.0:
+            t = turbulence3_aa(x * frequency, y * frequency, z * frequency, perm, octaves, 2.0, 0.5, fw * frequency)
+        else:
+            t = turbulence3(x * frequency, y * frequency, z * frequency, perm, octaves, 2.0, 0.5)
+        phase += turbulence_amount * t
+    s = math.sin(2.0 * math.pi * phase)
+    if fw > 0.0:
+        s *= _sinc_box(ring_frequency, fw)
+    return 0.5 + 0.5 * s
+
+
+@njit(cache=True)
+def marble3(x, y, z, perm, vein_frequency, turbulence_amount, frequency, octaves, fw):
+    """Marble value in [0, 1] at object point (x, y, z); `fw` = filter width (0 = none)."""
+    phase = vein_frequency * x
+    if turbulence_amount != 0.0:
+        if fw > 0.0:
+            t = turbulence3_aa(x * frequency, y * frequency, z * frequency, perm, octaves, 2.0, 0.5, fw * frequency)
+        else:
+            t = turbulence3(x * frequency, y * frequency, z * frequency, perm, octaves, 2.0, 0.5)
+        phase += turbulence_amount * t
+    s = math.sin(2.0 * math.pi * phase)
+    if fw > 0.0:
+        s *= _sinc_box(vein_frequency, fw)
+    return 0.5 + 0.5 * s
+
+
+# --------------------------------------------------------------------------- vectorised loops
+
+
+@njit(cache=True)
+def _noise_loop(pts, perm, out):
+    for i in range(pts.shape[0]):
+        out[i] = noise3(pts[i, 0], pts[i, 1], pts[i, 2], perm)
+
+
+@njit(cache=True)
+def _noise_aa_loop(pts, perm, fw, out):
+    for i in range(pts.shape[0]):
+        # a single octave at frequency 1: fade towards the mean 0 past Nyquist
+        t = fw[i]
+        k = 1.0
+        if t > 0.25:
+            k = max(0.0, 2.0 - 4.0 * t)
+        out[i] = k * noise3(pts[i, 0], pts[i, 1], pts[i, 2], perm) if k > 0.0 else 0.0
+
+
+@njit(cache=True)
+def _turbulence_loop(pts, perm, octaves, lam, omega, out):
+    for i in range(pts.shape[0]):
+        out[i] = turbulence3(pts[i, 0], pts[i, 1], pts[i, 2], perm, octaves, lam, omega)
+
+
+@njit(cache=True)
+def _turbulence_aa_loop(pts, perm, octaves, lam, omega, fw, out):
+    for i in range(pts.shape[0]):
+        out[i] = turbulence3_aa(pts[i, 0], pts[i, 1], pts[i, 2], perm, octaves, lam, omega, fw[i])
+
+
+@njit(cache=True)
+def _wood_loop(pts, perm, ring_frequency, amount, frequency, octaves, fw, out):
+    for i in range(pts.shape[0]):
+        out[i] = wood3(pts[i, 0], pts[i, 1], pts[i, 2], perm, ring_frequency, amount, frequency, octaves, fw[i])
+
+
+@njit(cache=True)
+def _marble_loop(pts, perm, vein_frequency, amount, frequency, octaves, fw, out):
+    for i in range(pts.shape[0]):
+        out[i] = marble3(pts[i, 0], pts[i, 1], pts[i, 2], perm, vein_frequency, amount, frequency, octaves, fw[i])
+
+
+def _points(points) -> np.ndarray:
+    p = np.ascontiguousarray(np.asarray(points, dtype=np.float64))
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"points must be (n, 3), got {p.shape}")
+    return p
+
+
+def _perm(perm) -> np.ndarray:
+    p = np.ascontiguousarray(np.asarray(perm, dtype=np.int32))
+    if p.shape != (512,):
+        raise ValueError("perm must be the (512,) lattice from make_lattice()")
+    return p
+
+
+def _widths(fw, n: int) -> np.ndarray:
+    if fw is None:
+        return np.zeros(n)
+    w = np.broadcast_to(np.asarray(fw, dtype=np.float64), (n,))
+    return np.ascontiguousarray(np.where(np.isfinite(w), np.maximum(w, 0.0), 1e30))
+
+
+def noise(points, perm, fw=None) -> np.ndarray:
+    """Return noise3 at each of the (n, 3) points, (n,) float64; `fw` (n,) fades it to 0 past Nyquist."""
+    p = _points(points)
+    out = np.empty(p.shape[0])
+    if fw is None:
+        _noise_loop(p, _perm(perm), out)
+    else:
+        _noise_aa_loop(p, _perm(perm), _widths(fw, p.shape[0]), out)
+    return out
+
+
+def turbulence(points, perm, octaves: int = 6, lam: float = 2.0, omega: float = 0.5, fw=None) -> np.ndarray:
+    """Return turbulence3 at each of the (n, 3) points, (n,) float64 (>= 0)."""
+    p = _points(points)
+    out = np.empty(p.shape[0])
+    if fw is None:
+        _turbulence_loop(p, _perm(perm), int(octaves), float(lam), float(omega), out)
+    else:
+        _turbulence_aa_loop(p, _perm(perm), int(octaves), float(lam), float(omega), _widths(fw, p.shape[0]), out)
+    return out
+
+
+def wood(points, perm, ring_frequency: float = 6.0, turbulence_amount: float = 0.8, frequency: float = 2.0,
+         octaves: int = 5, fw=None) -> np.ndarray:
+    """Return the wood value in [0, 1] at each (n, 3) object-space point (grain axis = y)."""
+    p = _points(points)
+    out = np.empty(p.shape[0])
+    _wood_loop(p, _perm(perm), float(ring_frequency), float(turbulence_amount), float(frequency), int(octaves),
+               _widths(fw, p.shape[0]), out)
+    return out
+
+
+def marble(points, perm, vein_frequency: float = 4.0, turbulence_amount: float = 4.0, frequency: float = 1.0,
+           octaves: int = 6, fw=None) -> np.ndarray:
+    """Return the marble value in [0, 1] at each (n, 3) object-space point (veins across x)."""
+    p = _points(points)
+    out = np.empty(p.shape[0])
+    _marble_loop(p, _perm(perm), float(vein_frequency), float(turbulence_amount), float(frequency), int(octaves),
+                 _widths(fw, p.shape[0]), out)
+    return out
+
+
+# --------------------------------------------------------------------------- numpy twin
+
+
+def _fade_np(t):
+    return t * t * t * (t * (t * 6.0 - 15.0) + 10.0)
+
+
+def _grad_np(h, x, y, z):
+    h = h & 15
+    u = np.where(h < 8, x, y)
+    v = np.where(h < 4, y, np.where((h == 12) | (h == 14), x, z))
+    return np.where((h & 1) == 0, u, -u) + np.where((h & 2) == 0, v, -v)
+
+
+def noise_numpy(points, perm) -> np.ndarray:
+    """Pure-numpy twin of :func:`noise` (same values to ~1e-12)."""
+    p = _points(points)
+    perm = _perm(perm).astype(np.int64)
+    ok = np.all(np.isfinite(p), axis=1)
+    p = np.where(ok[:, None], p, 0.0)
+    f = np.floor(p)
+    cell = (f - 256.0 * np.floor(f / 256.0)).astype(np.int64) & 255
+    x, y, z = (p - f).T
+    xi, yi, zi = cell.T
+    u, v, w = _fade_np(x), _fade_np(y), _fade_np(z)
+    a = perm[xi] + yi
+    aa = perm[a] + zi
+    ab = perm[a + 1] + zi
+    b = perm[xi + 1] + yi
+    ba = perm[b] + zi
+    bb = perm[b + 1] + zi
+    x1, y1, z1 = x - 1.0, y - 1.0, z - 1.0
+    g000 = _grad_np(perm[aa], x, y, z)
+    g100 = _grad_np(perm[ba], x1, y, z)
+    g010 = _grad_np(perm[ab], x, y1, z)
+    g110 = _grad_np(perm[bb], x1, y1, z)
+    g001 = _grad_np(perm[aa + 1], x, y, z1)
+    g101 = _grad_np(perm[ba + 1], x1, y, z1)
+    g011 = _grad_np(perm[ab + 1], x, y1, z1)
+    g111 = _grad_np(perm[bb + 1], x1, y1, z1)
+    l00 = g000 + u * (g100 - g000)
+    l10 = g010 + u * (g110 - g010)
+    l01 = g001 + u * (g101 - g001)
+    l11 = g011 + u * (g111 - g011)
+    l0 = l00 + v * (l10 - l00)
+    l1 = l01 + v * (l11 - l01)
+    return np.where(ok, l0 + w * (l1 - l0), 0.0)
+
+
+def turbulence_numpy(points, perm, octaves: int = 6, lam: float = 2.0, omega: float = 0.5) -> np.ndarray:
+    """Pure-numpy twin of :func:`turbulence`."""
+    p = _points(points)
+    total = np.zeros(p.shape[0])
+    f, a = 1.0, 1.0
+    for _ in range(int(octaves)):
+        total += np.abs(noise_numpy(p * f, perm)) * a
+        f *= lam
+        a *= omega
+    return total
