@@ -116,9 +116,9 @@ def _reduce(u, wrap):
     if not math.isfinite(u):
         return 0.0
     if wrap == 0:
-        return u - math.floor(u)
+        return u - np.floor(u)
     if wrap == 2:
-        return u - 2.0 * math.floor(0.5 * u)
+        return u - 2.0 * np.floor(0.5 * u)
     return min(max(u, -1.0), 2.0)
 
 
@@ -144,16 +144,16 @@ def _sample_level(data, off, w, h, u, v, wrap, bilinear, out, k, weight):
     """Accumulate weight * (nearest or bilinear lookup of one level at reduced (u, v)) into out[k, :]."""
     nc = data.shape[1]
     if not bilinear:
-        i = _wrap(int(math.floor(u * w)), w, wrap)
-        j = _wrap(int(math.floor(v * h)), h, wrap)
+        i = _wrap(int(np.floor(u * w)), w, wrap)
+        j = _wrap(int(np.floor(v * h)), h, wrap)
         base = off + j * w + i
         for c in range(nc):
             out[k, c] += weight * data[base, c]
         return
     x = u * w - 0.5
     y = v * h - 0.5
-    fx0 = math.floor(x)
-    fy0 = math.floor(y)
+    fx0 = np.floor(x)
+    fy0 = np.floor(y)
     tx = x - fx0
     ty = y - fy0
     i0 = _wrap(int(fx0), w, wrap)
@@ -192,7 +192,7 @@ def _lookup_one(data, offs, ws, hs, u, v, fp, filt, wrap, out, k):
         return
     nl = ws.shape[0]
     lv = _level_of(fp, max(ws[0], hs[0]), nl)
-    l0 = int(math.floor(lv))
+    l0 = int(np.floor(lv))
     t = lv - l0
     if l0 >= nl - 1 or t <= 0.0:
         l0 = min(l0, nl - 1)

@@ -87,13 +87,13 @@ def noise3(x, y, z, perm):
     """Improved Perlin gradient noise at (x, y, z); about [-1, 1]; 0 at integer points; 0 for non-finite input."""
     if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
         return 0.0
-    fx = math.floor(x)
-    fy = math.floor(y)
-    fz = math.floor(z)
+    fx = np.floor(x)
+    fy = np.floor(y)
+    fz = np.floor(z)
     # reduce the cell index modulo 256 in float first: no int64 overflow for huge coordinates
-    xi = int(fx - 256.0 * math.floor(fx / 256.0)) & 255
-    yi = int(fy - 256.0 * math.floor(fy / 256.0)) & 255
-    zi = int(fz - 256.0 * math.floor(fz / 256.0)) & 255
+    xi = int(fx - 256.0 * np.floor(fx / 256.0)) & 255
+    yi = int(fy - 256.0 * np.floor(fy / 256.0)) & 255
+    zi = int(fz - 256.0 * np.floor(fz / 256.0)) & 255
     x -= fx
     y -= fy
     z -= fz

@@ -55,6 +55,7 @@ def test_continuous(perm):
 def test_numba_matches_numpy_twin(perm):
     pts = np.random.default_rng(4).uniform(-1e3, 1e3, (50_000, 3))
     pts[:10] = [[1e15, -1e12, 3.0]] * 10  # huge coordinates: no overflow, same answer
+    pts[10:20] = [[1e25, -3e30, 0.5]] * 10
     assert np.abs(nz.noise(pts, perm) - nz.noise_numpy(pts, perm)).max() < 1e-12
     t1 = nz.turbulence(pts[:5000], perm, 6, 2.0, 0.5)
     t2 = nz.turbulence_numpy(pts[:5000], perm, 6, 2.0, 0.5)
