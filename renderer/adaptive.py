@@ -62,6 +62,9 @@ def _trace(cs: CompiledScene, pix_x: np.ndarray, pix_y: np.ndarray, pos: np.ndar
 
 
 def _jitter(cs: CompiledScene, pix_x, pix_y, sample) -> tuple[np.ndarray, np.ndarray]:
+    if not cs.scene.sampling.jitter:
+        half = np.full(len(pix_x), 0.5)
+        return half, half
     key = ray_keys(cs.scene.sampling.seed, pix_y.astype(np.int64) * cs.width + pix_x, sample)
     return uniform(key, Dim.FILM_X), uniform(key, Dim.FILM_Y)
 

@@ -465,6 +465,7 @@ class Sampling(Model):
         default="mitchell", description="mitchell: per-channel (max-min)/(max+min); sum: POV-style sum of |differences|"
     )
     seed: Annotated[int, Field(ge=0, lt=2**63)] = 0
+    jitter: bool = Field(default=True, description="jitter samples inside their strata (false: stratum centres)")
     lobe_sampling: Literal["importance", "seed"] = "importance"
     lobe_scale: Annotated[float, Field(ge=0.1, le=1e3, allow_inf_nan=False)] = 3.25
 

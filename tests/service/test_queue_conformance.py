@@ -218,6 +218,7 @@ def test_events_follow_and_changed_jobs(q):
     assert jobs == ["a"]
     tile_ev = [e for e in q.events("a") if e.kind == "tile"][0]
     assert tile_ev.data["max_samples"] == 4 and tile_ev.data["index"] == 0
+    assert q.tiles_done_since(time.time() - 60) == 1 and q.tiles_done_since(time.time() + 1) == 0
 
 
 def test_meta_and_batches(q):

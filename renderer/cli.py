@@ -1,0 +1,250 @@
+"""`tessera render` and `tessera demo`: render scene files from the command line.
+
+Errors in a scene are one line naming the JSON path, exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from .assets import AssetError, AssetResolver
+from .imageio import ImageError
+
+SCENES_DIR = Path(__file__).resolve().parent.parent / "scenes"
+# The seed's demo set (SEED.md item 9): scene file, what it shows.
+DEMO_SCENES = {
+    "demo": "texture mapping and bump mapping (a purple bump-mapped square)",
+    "dist1": "wood textures, glossy reflection, spherical texture mapping",
+    "translucency": "glossy reflection and translucency",
+    "object": "volume rendering, bump mapping, texture mapping and glossy reflection together",
+    "volume": "volume ray tracing with fractal turbulence as the density",
+}
+
+
+class CliError(Exception):
+    """A user-facing error: printed as one line, exit status 2."""
+
+
+def load_scene_document(path: str) -> dict[str, Any]:
+    """Return the JSON document of a scene file, or raise CliError naming the file and position."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise CliError(f"{path}: {exc.strerror}") from None
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise CliError(f"{path}: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
+    if not isinstance(doc, dict):
+        raise CliError(f"{path}: a scene is a JSON object")
+    return doc
+
+
+def apply_overrides(doc: dict[str, Any], width: int | None, height: int | None, spp: int | None) -> dict[str, Any]:
+    """Return the document with --width/--height/--spp applied (spp switches to uniform sampling)."""
+    doc = json.loads(json.dumps(doc))
+    if width is not None or height is not None:
+        image = doc.setdefault("image", {})
+        if not isinstance(image, dict):
+            raise CliError("image: must be an object")
+        if width is not None:
+            image["width"] = width
+        if height is not None:
+            image["height"] = height
+    if spp is not None:
+        sampling = doc.setdefault("sampling", {})
+        if not isinstance(sampling, dict):
+            raise CliError("sampling: must be an object")
+        sampling["mode"] = "uniform"
+        sampling["spp"] = spp
+    return doc
+
+
+class Progress:
+    """A one-line progress bar on stderr: tiles done, rays/s, ETA (silent when not a TTY unless forced)."""
+
+    def __init__(self, total: int, enabled: bool | None = None, label: str = ""):
+        self.total = total
+        self.t0 = time.perf_counter()
+        self.rays = 0
+        self.label = label
+        self.enabled = sys.stderr.isatty() if enabled is None else enabled
+
+    def update(self, result, done: int, total: int) -> None:
+        stats = result.stats
+        self.rays += sum(stats.get(k, 0) for k in ("camera", "shadow", "reflection", "refraction", "glossy", "translucent"))
+        if not self.enabled:
+            return
+        el = time.perf_counter() - self.t0
+        rate = self.rays / el if el > 0 else 0.0
+        eta = el / done * (total - done) if done else 0.0
+        width = 28
+        fill = int(width * done / total)
+        bar = "#" * fill + "-" * (width - fill)
+        sys.stderr.write(f"\r{self.label}[{bar}] {done}/{total} tiles  {rate / 1e6:5.2f} Mrays/s  ETA {eta:5.1f}s ")
+        sys.stderr.flush()
+        if done == total:
+            sys.stderr.write("\n")
+
+
+def write_outputs(film, compiled_max: int, out: str | None, heatmap: str | None, exr: str | None,
+                  palette: str | None = None, heatmap_gain: float | None = None) -> list[str]:
+    """Write the requested files (format by extension) and return their paths."""
+    from . import imageio
+    from .film import heatmap_gray, heatmap_palette
+
+    written = []
+    if out:
+        ext = Path(out).suffix.lower()
+        if ext == ".exr":
+            imageio.write_exr(out, film.rgb, film.samples)
+        elif ext in (".png", ".ppm", ".pnm", ".tif", ".tiff", ".jpg", ".jpeg"):
+            imageio.write_png(out, film.rgb)
+        else:
+            raise CliError(f"-o {out}: unknown image format '{ext}' (use .png, .ppm or .exr)")
+        written.append(out)
+    if exr:
+        imageio.write_exr(exr, film.rgb, film.samples)
+        written.append(exr)
+    if heatmap:
+        gain = heatmap_gain if heatmap_gain is not None else 255.0 / max(compiled_max, 1)
+        if Path(heatmap).suffix.lower() == ".exr":
+            imageio.write_exr(heatmap, film.samples[..., None].repeat(3, axis=2), film.samples)
+        else:
+            imageio.write_gray8(heatmap, heatmap_gray(film.samples, gain))
+        written.append(heatmap)
+    if palette:
+        imageio.write_gray8(palette, heatmap_palette(film.samples, film.capped, compiled_max))
+        written.append(palette)
+    return written
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    from .compile import get_compiled
+    from .render import render, stats_summary
+    from .scene import SceneError, parse_scene
+
+    try:
+        doc = apply_overrides(load_scene_document(args.scene), args.width, args.height, args.spp)
+        scene = parse_scene(doc)
+        resolver = AssetResolver(base_dir=Path(args.scene).resolve().parent)
+        compiled = get_compiled(scene, resolver)
+        progress = Progress(0, enabled=None if not args.progress else True)
+        from .tiles import split_tiles
+
+        progress.total = len(split_tiles(compiled.width, compiled.height, args.tile_size))
+        t0 = time.perf_counter()
+        film = render(scene, resolver, tile_size=args.tile_size, workers=args.workers, progress=progress.update)
+        elapsed = time.perf_counter() - t0
+        written = write_outputs(film, compiled.max_samples_per_pixel, args.output, args.heatmap, args.exr,
+                                args.palette, args.heatmap_gain)
+    except SceneError as exc:
+        print(f"tessera: {args.scene}: {exc}", file=sys.stderr)
+        return 2
+    except (CliError, AssetError, ImageError) as exc:
+        print(f"tessera: {exc}", file=sys.stderr)
+        return 2
+    if not args.quiet:
+        spp = film.samples.mean()
+        print(f"{compiled.width}x{compiled.height} in {elapsed:.2f}s, {spp:.2f} samples/pixel "
+              f"(max {int(film.samples.max())}), rays: {stats_summary(film.stats)}")
+        for path in written:
+            print(f"wrote {path}")
+    return 0
+
+
+def quick_document(doc: dict[str, Any], width: int = 160) -> dict[str, Any]:
+    """Return a small, fast version of a scene document (for smoke tests)."""
+    doc = json.loads(json.dumps(doc))
+    image = doc.setdefault("image", {})
+    w, h = image.get("width", 640), image.get("height", 480)
+    image["width"], image["height"] = width, max(1, round(h * width / w))
+    sampling = doc.setdefault("sampling", {})
+    sampling["max_depth"] = min(sampling.get("max_depth", 2), 1)
+    return doc
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from .compile import get_compiled
+    from .render import render, stats_summary
+    from .scene import SceneError, parse_scene
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    names = [n for n in DEMO_SCENES if (SCENES_DIR / f"{n}.json").exists()]
+    if args.only:
+        names = [n for n in names if n in args.only]
+    if not names:
+        print(f"tessera: no demo scenes found in {SCENES_DIR}", file=sys.stderr)
+        return 2
+    for name in names:
+        path = SCENES_DIR / f"{name}.json"
+        try:
+            doc = load_scene_document(str(path))
+            if args.quick:
+                doc = quick_document(doc)
+            scene = parse_scene(doc)
+            resolver = AssetResolver(base_dir=SCENES_DIR)
+            compiled = get_compiled(scene, resolver)
+            from .tiles import split_tiles
+
+            progress = Progress(len(split_tiles(compiled.width, compiled.height, 64)), label=f"{name:13s}")
+            t0 = time.perf_counter()
+            film = render(scene, resolver, tile_size=64, workers=args.workers, progress=progress.update)
+            elapsed = time.perf_counter() - t0
+            files = write_outputs(film, compiled.max_samples_per_pixel, str(out / f"{name}.ppm"),
+                                  str(out / f"{name}ss.ppm"), None, str(out / f"{name}ss-palette.png"))
+            files += write_outputs(film, compiled.max_samples_per_pixel, str(out / f"{name}.png"),
+                                   str(out / f"{name}ss.png"), None)
+        except (SceneError, CliError, AssetError, ImageError) as exc:
+            print(f"tessera: {path.name}: {exc}", file=sys.stderr)
+            return 2
+        print(f"{name:13s} {compiled.width}x{compiled.height} {elapsed:6.2f}s  {film.samples.mean():5.2f} spp  "
+              f"{DEMO_SCENES[name]}  [{stats_summary(film.stats)}]")
+    print(f"wrote {len(names)} scenes (+ supersampling images *ss.*) to {out}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the `render` and `demo` subcommands to a `tessera` argument parser."""
+    p = sub.add_parser("render", help="render a scene file to an image")
+    p.add_argument("scene", help="scene JSON file")
+    p.add_argument("-o", "--output", default="out.png", help="output image (.png, .ppm or .exr)")
+    p.add_argument("--heatmap", help="supersampling image: grayscale PNG/PPM (clamped to 255) or exact .exr")
+    p.add_argument("--heatmap-gain", type=float, help="grey levels per sample (default: 255 / max samples)")
+    p.add_argument("--palette", help="false-colour heatmap PNG, capped pixels in red")
+    p.add_argument("--exr", help="also write linear EXR with a 'samples' channel")
+    p.add_argument("--width", type=int)
+    p.add_argument("--height", type=int)
+    p.add_argument("--spp", type=int, help="uniform sampling with this many samples per pixel")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: one per core)")
+    p.add_argument("--tile-size", type=int, default=64)
+    p.add_argument("--progress", action="store_true", help="show the progress bar even when not on a terminal")
+    p.add_argument("-q", "--quiet", action="store_true")
+    p.set_defaults(func=cmd_render)
+
+    d = sub.add_parser("demo", help="render the seed's demo scenes to PPM and PNG (+ supersampling images)")
+    d.add_argument("--out", default="demo-out")
+    d.add_argument("--quick", action="store_true", help="small images, shallow refinement (a smoke test)")
+    d.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    d.add_argument("--only", nargs="*", help="render only these scenes")
+    d.set_defaults(func=cmd_demo)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run `render`/`demo` without the service layer (python -m renderer.cli)."""
+    parser = argparse.ArgumentParser(prog="tessera")
+    sub = parser.add_subparsers(dest="command", required=True)
+    register(sub)
+    args = parser.parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

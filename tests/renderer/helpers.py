@@ -1,0 +1,34 @@
+"""Small scene builders shared by the renderer tests."""
+
+from __future__ import annotations
+
+import copy
+
+from renderer.compile import compile_scene
+from renderer.render import render
+from renderer.scene import parse_scene
+
+BASE = {
+    "image": {"width": 32, "height": 24},
+    "camera": {"position": [0, 0, 5], "look_at": [0, 0, 0], "fov": 40},
+    "background": [0.0, 0.0, 0.0],
+    "ambient": [0.0, 0.0, 0.0],
+    "materials": {"white": {"diffuse": [0.8, 0.8, 0.8]}},
+    "lights": [{"type": "point", "position": [4, 5, 6], "color": [1, 1, 1]}],
+    "objects": [{"type": "sphere", "center": [0, 0, 0], "radius": 1, "material": "white"}],
+}
+
+
+def scene_doc(**changes):
+    """Return a copy of BASE with top-level keys replaced."""
+    doc = copy.deepcopy(BASE)
+    doc.update(copy.deepcopy(changes))
+    return doc
+
+
+def compiled(doc):
+    return compile_scene(parse_scene(doc))
+
+
+def film(doc, **kw):
+    return render(parse_scene(doc), **kw)

@@ -1,0 +1,102 @@
+"""The scene model: validation errors name the JSON path and the limit; the schema is exported."""
+
+import json
+import math
+
+import pytest
+
+from renderer.scene import LIMITS, SceneError, parse_scene, scene_schema
+
+from .helpers import scene_doc
+
+
+def problems(doc):
+    with pytest.raises(SceneError) as info:
+        parse_scene(doc)
+    return info.value.problems
+
+
+def test_a_valid_scene_parses_and_hashes_stably():
+    a = parse_scene(scene_doc())
+    b = parse_scene(json.dumps(scene_doc()))
+    assert a.content_hash() == b.content_hash()
+    assert a.materials["white"].diffuse == (0.8, 0.8, 0.8)
+
+
+def test_unknown_key_is_an_error_with_its_path():
+    doc = scene_doc()
+    doc["objects"][0]["radiuss"] = 2
+    assert problems(doc) == ["objects[0].radiuss: unknown key (not part of the scene format)"]
+
+
+def test_unknown_material_names_the_path_and_the_defined_ones():
+    doc = scene_doc()
+    doc["objects"][0]["material"] = "gold"
+    (msg,) = problems(doc)
+    assert msg.startswith("objects[0].material: unknown material 'gold'") and "white" in msg
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, "NaN"])
+def test_non_finite_numbers_are_rejected(bad):
+    doc = scene_doc()
+    doc["objects"][0]["center"] = [0, bad, 0]
+    (msg,) = problems(doc)
+    assert msg.startswith("objects[0].center[1]:")
+
+
+def test_nan_in_json_text_is_rejected():
+    text = json.dumps(scene_doc()).replace('"radius": 1', '"radius": NaN')
+    assert any(p.startswith("objects[0].radius") for p in problems(text))
+
+
+def test_negative_radius():
+    doc = scene_doc()
+    doc["objects"][0]["radius"] = -1
+    assert problems(doc) == ["objects[0].radius: Input should be greater than 0"]
+
+
+def test_huge_image_names_the_limit():
+    msgs = problems(scene_doc(image={"width": 100000, "height": 100000}))
+    assert f"image.width: must be at most {LIMITS['max_image_side']} (the limit)" in msgs
+
+
+def test_too_many_pixels_names_the_limit():
+    msgs = problems(scene_doc(image={"width": 16000, "height": 16000}))
+    assert any("exceeds the limit" in m and str(LIMITS["max_pixels"]) in m for m in msgs)
+
+
+def test_mesh_indices_and_attribute_lengths_are_checked():
+    doc = scene_doc(objects=[{"type": "mesh", "vertices": [[0, 0, 0], [1, 0, 0], [0, 1, 0]],
+                              "triangles": [[0, 1, 3]], "material": "white"}])
+    (msg,) = problems(doc)
+    assert msg.startswith("objects[0]:") and "outside 0..2" in msg
+
+
+def test_file_paths_may_not_escape():
+    doc = scene_doc(objects=[{"type": "mesh", "file": "../../etc/passwd", "material": "white"}])
+    (msg,) = problems(doc)
+    assert "objects[0]" in msg and "relative path" in msg
+
+
+def test_camera_degenerate_frame():
+    msgs = problems(scene_doc(camera={"position": [0, 0, 5], "look_at": [0, 0, 5]}))
+    assert any(m.startswith("camera:") and "look_at" in m for m in msgs)
+
+
+def test_scalar_colours_expand_to_grey():
+    doc = scene_doc(materials={"white": {"diffuse": 0.5, "reflect": 0.25}})
+    mat = parse_scene(doc).materials["white"]
+    assert mat.diffuse == (0.5, 0.5, 0.5) and mat.reflect == (0.25, 0.25, 0.25)
+
+
+def test_reflect_above_one_is_rejected():
+    msgs = problems(scene_doc(materials={"white": {"reflect": 1.5}}))
+    assert msgs[0].startswith("materials.white.reflect")
+
+
+def test_schema_is_json_and_lists_the_object_types():
+    schema = scene_schema()
+    text = json.dumps(schema)
+    for tag in ("sphere", "plane", "box", "mesh", "volume", "point", "directional", "area"):
+        assert f'"{tag}"' in text
+    assert schema["additionalProperties"] is False
