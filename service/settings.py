@@ -11,6 +11,8 @@ import os
 from pathlib import Path
 
 from pydantic import Field
+
+ROOT = Path(__file__).resolve().parents[1]
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
@@ -24,6 +26,8 @@ class Settings(BaseSettings):
     data_dir: Path = Path("tessera-data")
     queue_backend: str = Field(default="sqlite", description="sqlite (memory is in-process, for tests)")
     api_token: str | None = Field(default=None, description="if set, mutating endpoints need 'Authorization: Bearer <token>'")
+    examples_dir: Path = Field(default=ROOT / "scenes", description="served by GET /v1/examples")
+    web_dir: Path = Field(default=ROOT / "web", description="static front end, mounted at / if it has index.html")
     renderer: str = Field(default="real", description="real, or 'fake' (a cheap deterministic test pattern, for tests)")
 
     # --- queue behaviour

@@ -171,6 +171,10 @@ class QueueBackend(ABC):
     def status_counts(self) -> dict[str, int]: ...
 
     @abstractmethod
+    def tiles_done_since(self, t: float) -> int:
+        """Tiles completed at or after time `t` (for the tiles/s metric)."""
+
+    @abstractmethod
     def queued_tiles(self) -> int:
         """Tiles waiting (queued, or leased with an expired lease) in live jobs."""
 

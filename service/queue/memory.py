@@ -138,6 +138,10 @@ class MemoryQueue(QueueBackend):
                 out[j.status] = out.get(j.status, 0) + 1
             return out
 
+    def tiles_done_since(self, t):
+        with self._lock:
+            return sum(1 for log in self._events.values() for e in log if e.kind == "tile" and e.created_at >= t)
+
     def queued_tiles(self):
         t = now()
         with self._lock:

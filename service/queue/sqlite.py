@@ -87,6 +87,7 @@ CREATE TABLE IF NOT EXISTS events (
     created_at REAL NOT NULL
 );
 CREATE UNIQUE INDEX IF NOT EXISTS events_job ON events(job_id, seq);
+CREATE INDEX IF NOT EXISTS events_time ON events(created_at) WHERE kind = 'tile';
 CREATE TABLE IF NOT EXISTS batches (
     id TEXT PRIMARY KEY,
     created_at REAL NOT NULL,
@@ -263,6 +264,10 @@ class SQLiteQueue(QueueBackend):
     def status_counts(self) -> dict[str, int]:
         rows = self._db().execute("SELECT status, COUNT(*) FROM jobs GROUP BY status").fetchall()
         return {s: n for s, n in rows}
+
+    def tiles_done_since(self, t: float) -> int:
+        (n,) = self._db().execute("SELECT COUNT(*) FROM events WHERE kind = 'tile' AND created_at >= ?", (t,)).fetchone()
+        return n
 
     def queued_tiles(self) -> int:
         (n,) = self._db().execute(

@@ -1,0 +1,205 @@
+"""/v1/batches: many jobs at once, or one scene swept over parameters (cross product)."""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import re
+import uuid
+from typing import Any
+
+from fastapi import APIRouter, Depends, HTTPException, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse
+from pydantic import ValidationError
+
+from renderer.scene import SceneError
+
+from ..deps import get_queue, get_settings, job_public, limit_response, problems_response, require_token
+from ..queue import QueueBackend, QueueFull
+from ..schemas import BatchCreate, BatchPublic, JobCreate
+from ..settings import Settings
+from .jobs import BodyError, prepare_job, pydantic_problems, read_json, total_limits
+
+router = APIRouter(prefix="/v1/batches", tags=["batches"])
+
+
+def _steps(path: str) -> list[str | int]:
+    out: list[str | int] = []
+    for part in re.findall(r"[^.\[\]]+|\[\d+\]", path):
+        out.append(int(part[1:-1]) if part.startswith("[") else (int(part) if part.isdigit() else part))
+    return out
+
+
+def set_path(doc: dict, path: str, value: Any) -> None:
+    """Set `value` at a dotted path (camera.fov, objects[0].radius or objects.0.radius), creating dicts."""
+    steps = _steps(path)
+    cur: Any = doc
+    for i, step in enumerate(steps):
+        last = i == len(steps) - 1
+        if isinstance(step, int):
+            if not isinstance(cur, list) or step >= len(cur):
+                raise ValueError(f"sweep.{path}: no list element [{step}] in the scene")
+            if last:
+                cur[step] = value
+            else:
+                cur = cur[step]
+        else:
+            if not isinstance(cur, dict):
+                raise ValueError(f"sweep.{path}: '{step}' is not inside an object")
+            if last:
+                cur[step] = value
+            else:
+                cur = cur.setdefault(step, {})
+
+
+def expand(body: BatchCreate, settings: Settings) -> list[tuple[JobCreate, dict]]:
+    if body.jobs is not None:
+        if body.scene is not None or body.sweep is not None:
+            raise BodyError(["body: give either `jobs` or `scene` (+ `sweep`), not both"])
+        return [(j, {}) for j in body.jobs]
+    if body.scene is None:
+        raise BodyError(["body: give `jobs` (a list of jobs) or `scene` with an optional `sweep`"])
+    sweep = body.sweep or {}
+    keys = list(sweep)
+    n = 1
+    for k in keys:
+        n *= len(sweep[k])
+    if n > settings.max_batch_jobs:
+        raise BodyError([f"sweep: the cross product has {n} jobs, more than the limit max_batch_jobs="
+                         f"{settings.max_batch_jobs}"])
+    out = []
+    for combo in itertools.product(*(sweep[k] for k in keys)):
+        scene = copy.deepcopy(body.scene)
+        params = dict(zip(keys, combo))
+        try:
+            for k, v in params.items():
+                set_path(scene, k, v)
+        except ValueError as exc:
+            raise BodyError([str(exc)]) from None
+        label = ",".join(f"{k}={v}" for k, v in params.items())
+        name = body.name or "sweep"
+        name = f"{name} {label}"[:128] if label else name
+        name = re.sub(r"[^A-Za-z0-9 _.,=+\-]", "_", name)
+        out.append((JobCreate(scene=scene, name=name, priority=body.priority, tile_size=body.tile_size), params))
+    return out
+
+
+def aggregate(jobs) -> tuple[str, dict[str, int], dict[str, Any]]:
+    counts: dict[str, int] = {}
+    for j in jobs:
+        counts[j.status] = counts.get(j.status, 0) + 1
+    if counts.get("running") or (counts.get("queued") and len(counts) > 1):
+        status = "running"
+    elif counts.get("queued"):
+        status = "queued"
+    elif counts.get("failed"):
+        status = "failed"
+    elif counts.get("cancelled"):
+        status = "cancelled"
+    else:
+        status = "done"
+    done = sum(j.tiles_done for j in jobs)
+    total = sum(j.tiles_total for j in jobs)
+    started = [j.started_at for j in jobs if j.started_at]
+    finished = [j.finished_at for j in jobs if j.finished_at]
+    import time
+
+    elapsed = None
+    if started:
+        end = max(finished) if status in ("done", "failed", "cancelled") and finished else time.time()
+        elapsed = end - min(started)
+    eta = None
+    if elapsed is not None and done and status == "running":
+        eta = elapsed / done * (total - done)
+    progress = {"tiles_done": done, "tiles_total": total, "fraction": done / total if total else 1.0,
+                "rays": sum(j.rays for j in jobs), "samples": sum(j.samples for j in jobs),
+                "elapsed": elapsed, "eta": eta if status == "running" else (0.0 if status == "done" else None)}
+    return status, counts, progress
+
+
+@router.post("", status_code=202, dependencies=[Depends(require_token)])
+async def create_batch(request: Request, settings: Settings = Depends(get_settings),
+                       queue: QueueBackend = Depends(get_queue)):
+    """Submit a list of jobs, or a base scene plus a sweep; returns 202 with the batch."""
+    try:
+        data = await read_json(request)
+        if not isinstance(data, dict):
+            raise BodyError(["body: must be a JSON object"])
+        try:
+            body = BatchCreate.model_validate(data)
+        except ValidationError as err:
+            raise BodyError(pydantic_problems(err)) from None
+        specs = expand(body, settings)
+        if not specs:
+            raise BodyError(["jobs: a batch needs at least one job"])
+        if len(specs) > settings.max_batch_jobs:
+            raise BodyError([f"jobs: {len(specs)} jobs, more than the limit max_batch_jobs={settings.max_batch_jobs}"])
+
+        def prepare_all():
+            prepared, problems = [], []
+            for i, (job, params) in enumerate(specs):
+                prefix = f"jobs[{i}].scene" if body.jobs is not None else "scene"
+                try:
+                    prepared.append((prepare_job(job, settings, prefix), params))
+                except SceneError as exc:
+                    label = "" if body.jobs is not None else f" (sweep {params})"
+                    problems.extend(p + label for p in exc.problems)
+            if problems:
+                raise SceneError(problems)
+            return prepared
+
+        prepared = await run_in_threadpool(prepare_all)
+    except BodyError as exc:
+        return problems_response(exc.problems, exc.status)
+    except SceneError as exc:
+        return problems_response(exc.problems, 422, "invalid scene")
+    batch_id = "b" + uuid.uuid4().hex[:15]
+
+    def submit():
+        live = sum(n for s, n in queue.status_counts().items() if s in ("queued", "running"))
+        if live + len(prepared) > settings.max_queued_jobs:
+            raise QueueFull("max_queued_jobs", f"the queue is full: {live} jobs queued or running, the batch adds "
+                            f"{len(prepared)} (limit max_queued_jobs={settings.max_queued_jobs}); retry later")
+        ids = []
+        try:
+            for kwargs, params in prepared:
+                jid = uuid.uuid4().hex[:16]
+                queue.create_job(jid, batch_id=batch_id, meta={"sweep": params} if params else None,
+                                 limits=total_limits(settings), **kwargs)
+                ids.append(jid)
+        except QueueFull:
+            for jid in ids:
+                queue.cancel_job(jid)
+                queue.delete_job(jid)
+            raise
+        queue.create_batch(batch_id, ids, {"sweep": body.sweep} if body.sweep else {})
+        return ids
+
+    try:
+        await run_in_threadpool(submit)
+    except QueueFull as exc:
+        return limit_response(429, exc.limit, str(exc))
+    out = await _batch(queue, batch_id)
+    return JSONResponse(out, status_code=202, headers={"Location": f"/v1/batches/{batch_id}"})
+
+
+async def _batch(queue: QueueBackend, batch_id: str) -> dict:
+    def load():
+        b = queue.get_batch(batch_id)
+        if b is None:
+            return None
+        return b, [j for j in (queue.get_job(i) for i in b["job_ids"]) if j is not None]
+
+    got = await run_in_threadpool(load)
+    if got is None:
+        raise HTTPException(404, f"no batch {batch_id!r}")
+    b, jobs = got
+    status, counts, progress = aggregate(jobs)
+    return {"id": batch_id, "status": status, "created_at": b["created_at"], "counts": counts, "progress": progress,
+            "meta": b["meta"], "jobs": [job_public(j) for j in jobs]}
+
+
+@router.get("/{batch_id}", response_model=BatchPublic)
+async def get_batch(batch_id: str, queue: QueueBackend = Depends(get_queue)):
+    return await _batch(queue, batch_id)

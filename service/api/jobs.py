@@ -1,0 +1,265 @@
+"""/v1/jobs: submit, list, inspect, cancel, delete, images and live streams."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+import uuid
+
+from fastapi import APIRouter, Depends, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
+from pydantic import ValidationError
+
+from renderer.scene import SceneError, canonical_json, json_path
+from renderer.tiles import split_tiles
+
+from .. import results
+from ..deps import get_queue, get_settings, job_public, limit_response, problems_response, require_token
+from ..events import EventHub, progress_of, sse_event, sse_plain, ws_event, ws_frame
+from ..queue import QueueBackend, QueueFull
+from ..queue.base import STATUSES
+from ..rendering import make_resolver, validate_scene
+from ..schemas import JobCreate, JobList, JobPublic
+from ..settings import Settings
+
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+
+
+def pydantic_problems(err: ValidationError, prefix: str = "") -> list[str]:
+    out = []
+    for e in err.errors(include_url=False):
+        path = json_path(tuple(e["loc"]))
+        if prefix:
+            path = f"{prefix}.{path}" if path else prefix
+        msg = e["msg"].removeprefix("Value error, ")
+        if e["type"] == "extra_forbidden":
+            msg = "unknown key"
+        out.append(f"{path or 'body'}: {msg}")
+    return out
+
+
+async def read_json(request: Request):
+    raw = await request.body()
+    try:
+        return json.loads(raw)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise BodyError([f"body: malformed JSON ({exc})"]) from None
+
+
+class BodyError(Exception):
+    def __init__(self, problems: list[str], status: int = 422):
+        self.problems, self.status = problems, status
+
+
+def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene") -> dict:
+    """Validate one job body; return create_job kwargs or raise SceneError with prefixed paths."""
+    scene = validate_scene(body.scene, settings, make_resolver(settings), prefix)
+    tile_size = body.tile_size or settings.default_tile_size
+    tiles = [t.to_dict() for t in split_tiles(scene.image.width, scene.image.height, tile_size)]
+    return dict(scene_json=canonical_json(scene), name=body.name, priority=body.priority,
+                width=scene.image.width, height=scene.image.height, tile_size=tile_size, tiles=tiles)
+
+
+def total_limits(settings: Settings) -> dict[str, int]:
+    return {"max_queued_jobs": settings.max_queued_jobs, "max_queued_pixels": settings.max_queued_pixels}
+
+
+@router.post("", status_code=202, response_model=JobPublic, dependencies=[Depends(require_token)],
+             responses={422: {"description": "invalid job; `problems` names each JSON path"},
+                        429: {"description": "queue full; `limit` names the limit"}})
+async def submit_job(request: Request, settings: Settings = Depends(get_settings),
+                     queue: QueueBackend = Depends(get_queue)):
+    """Submit a scene; returns 202 with the job (render it with the workers)."""
+    try:
+        data = await read_json(request)
+        if not isinstance(data, dict):
+            raise BodyError(["body: must be a JSON object {\"scene\": {...}, ...}"])
+        try:
+            body = JobCreate.model_validate(data)
+        except ValidationError as err:
+            raise BodyError(pydantic_problems(err)) from None
+        kwargs = await run_in_threadpool(prepare_job, body, settings)
+    except BodyError as exc:
+        return problems_response(exc.problems, exc.status)
+    except SceneError as exc:
+        return problems_response(exc.problems, 422, "invalid scene")
+    job_id = uuid.uuid4().hex[:16]
+    try:
+        job = await run_in_threadpool(lambda: queue.create_job(job_id, limits=total_limits(settings), **kwargs))
+    except QueueFull as exc:
+        return limit_response(429, exc.limit, str(exc))
+    return JSONResponse(job_public(job), status_code=202, headers={"Location": f"/v1/jobs/{job.id}"})
+
+
+@router.get("", response_model=JobList)
+async def list_jobs(status: str | None = Query(None, description="queued|running|done|failed|cancelled"),
+                    batch_id: str | None = None, limit: int = Query(50, ge=1, le=500), offset: int = Query(0, ge=0),
+                    queue: QueueBackend = Depends(get_queue)):
+    if status is not None and status not in STATUSES:
+        return problems_response([f"status: must be one of {', '.join(STATUSES)}"])
+    jobs, total = await run_in_threadpool(queue.list_jobs, status, batch_id, limit, offset)
+    return {"items": [job_public(j) for j in jobs], "total": total, "limit": limit, "offset": offset}
+
+
+async def _job(queue: QueueBackend, job_id: str):
+    job = await run_in_threadpool(queue.get_job, job_id)
+    if job is None:
+        raise HTTPException(404, f"no job {job_id!r}")
+    return job
+
+
+@router.get("/{job_id}", response_model=JobPublic)
+async def get_job(job_id: str, queue: QueueBackend = Depends(get_queue)):
+    return job_public(await _job(queue, job_id))
+
+
+@router.post("/{job_id}/cancel", response_model=JobPublic, dependencies=[Depends(require_token)])
+async def cancel_job(job_id: str, queue: QueueBackend = Depends(get_queue)):
+    await _job(queue, job_id)
+    return job_public(await run_in_threadpool(queue.cancel_job, job_id))
+
+
+@router.delete("/{job_id}", status_code=204, dependencies=[Depends(require_token)])
+async def delete_job(job_id: str, queue: QueueBackend = Depends(get_queue), settings: Settings = Depends(get_settings)):
+    job = await _job(queue, job_id)
+    if not job.terminal:
+        raise HTTPException(409, f"job {job_id} is {job.status}; cancel it before deleting")
+    await run_in_threadpool(queue.delete_job, job_id)
+    await run_in_threadpool(results.delete_files, settings.results_dir, job_id)
+    return Response(status_code=204)
+
+
+async def _image(job_id: str, kind: str, partial: bool, queue: QueueBackend, settings: Settings):
+    job = await _job(queue, job_id)
+    media = results.MEDIA[kind.rsplit(".", 1)[1]]
+    if job.status == "done":
+        folder = await run_in_threadpool(results.ensure_final, queue, job, settings.results_dir)
+        return FileResponse(folder / kind, media_type=media, headers={"Cache-Control": "max-age=31536000, immutable"})
+    if not partial:
+        raise HTTPException(409, f"job {job_id} is {job.status}; the final image exists once it is done "
+                                 "(use ?partial=1 for the current state)")
+
+    def build():
+        film, top = results.assemble(queue, job)
+        return results.render_kind(film, top, kind)
+
+    data = await run_in_threadpool(build)
+    return Response(data, media_type=media, headers={"Cache-Control": "no-store",
+                                                      "X-Tessera-Tiles-Done": str(job.tiles_done)})
+
+
+@router.get("/{job_id}/image.{fmt}", response_class=Response,
+            responses={200: {"content": {"image/png": {}, "image/x-exr": {}, "image/x-portable-pixmap": {}}}})
+async def image(job_id: str, fmt: str, partial: bool = False, queue: QueueBackend = Depends(get_queue),
+                settings: Settings = Depends(get_settings)):
+    """The render: png / ppm (8-bit sRGB), exr (linear float RGB + exact 'samples' channel)."""
+    if fmt not in ("png", "exr", "ppm"):
+        raise HTTPException(404, "image formats: png, exr, ppm")
+    return await _image(job_id, f"image.{fmt}", partial, queue, settings)
+
+
+@router.get("/{job_id}/heatmap.{fmt}", response_class=Response,
+            responses={200: {"content": {"image/png": {}, "image/x-exr": {}}}})
+async def heatmap(job_id: str, fmt: str, partial: bool = False, queue: QueueBackend = Depends(get_queue),
+                  settings: Settings = Depends(get_settings)):
+    """Camera rays per pixel: png (false colour, capped pixels red), exr (exact counts as float)."""
+    if fmt not in ("png", "exr"):
+        raise HTTPException(404, "heatmap formats: png, exr")
+    return await _image(job_id, f"heatmap.{fmt}", partial, queue, settings)
+
+
+# ------------------------------------------------------------------ streams
+
+
+async def follow(request_or_ws, queue: QueueBackend, hub: EventHub, settings: Settings, job_id: str, after: int,
+                 keepalive: float = 15.0):
+    """Yield ('event', Event, blob) / ('progress', dict) / ('keepalive', None) until the final event."""
+    while True:
+        watcher = hub.watch(job_id)
+        evs = await run_in_threadpool(queue.events, job_id, after, settings.stream_batch)
+        if evs:
+            for ev in evs:
+                blob = None
+                if ev.kind == "tile":
+                    blob = await run_in_threadpool(queue.tile_result, job_id, ev.data["index"])
+                yield "event", ev, blob
+                after = ev.seq
+                if ev.kind == "final":
+                    return
+            if len(evs) < settings.stream_batch:
+                job = await run_in_threadpool(queue.get_job, job_id)
+                if job is None:
+                    return
+                yield "progress", {"status": job.status, **progress_of(job)}, None
+            continue
+        try:
+            await asyncio.wait_for(watcher.wait(), keepalive)
+        except asyncio.TimeoutError:
+            job = await run_in_threadpool(queue.get_job, job_id)
+            if job is None:
+                return
+            yield "keepalive", None, None
+
+
+@router.get("/{job_id}/events", response_class=StreamingResponse,
+            responses={200: {"content": {"text/event-stream": {}}, "description": "see service/STREAMS.md"}})
+async def events(job_id: str, request: Request, after: int | None = Query(None, ge=0),
+                 queue: QueueBackend = Depends(get_queue), settings: Settings = Depends(get_settings)):
+    """Server-Sent Events: the job's event log from `Last-Event-ID` (or ?after=) on, live, until `final`."""
+    await _job(queue, job_id)
+    start = after or 0
+    last = request.headers.get("last-event-id")
+    if last is not None:
+        try:
+            start = max(int(last), 0)
+        except ValueError:
+            return problems_response(["Last-Event-ID: must be an integer sequence number"])
+    hub: EventHub = request.app.state.hub
+
+    async def gen():
+        hub.streams += 1
+        try:
+            yield "retry: 1000\n\n"
+            async for kind, a, b in follow(request, queue, hub, settings, job_id, start):
+                if kind == "event":
+                    yield await run_in_threadpool(sse_event, a, b)
+                elif kind == "progress":
+                    yield sse_plain("progress", a)
+                else:
+                    yield ": keepalive\n\n"
+        finally:
+            hub.streams -= 1
+
+    return StreamingResponse(gen(), media_type="text/event-stream",
+                             headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"})
+
+
+@router.websocket("/{job_id}/stream")
+async def stream(websocket: WebSocket, job_id: str, after: int = 0):
+    """WebSocket: binary frames (see service/STREAMS.md), resume with ?after=<seq>."""
+    app = websocket.app
+    queue: QueueBackend = app.state.queue
+    settings: Settings = app.state.settings
+    hub: EventHub = app.state.hub
+    job = await run_in_threadpool(queue.get_job, job_id)
+    if job is None:
+        await websocket.close(code=4404, reason=f"no job {job_id}")
+        return
+    await websocket.accept()
+    hub.streams += 1
+    try:
+        async for kind, a, b in follow(websocket, queue, hub, settings, job_id, max(after, 0)):
+            if kind == "event":
+                await websocket.send_bytes(await run_in_threadpool(ws_event, a, b))
+            elif kind == "progress":
+                await websocket.send_bytes(ws_frame({"kind": "progress", "seq": None, "job_id": job_id,
+                                                     "time": time.time(), "sections": [], **a}))
+            else:
+                await websocket.send_bytes(ws_frame({"kind": "keepalive", "seq": None, "sections": []}))
+        await websocket.close(code=1000)
+    except (WebSocketDisconnect, RuntimeError):
+        pass
+    finally:
+        hub.streams -= 1

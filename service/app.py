@@ -1,0 +1,136 @@
+"""The FastAPI application: ``create_app(settings)``."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import sqlite3
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse
+
+from renderer.scene import json_path
+
+from .api import assets, batches, health, jobs, meta
+from .deps import problems_response
+from .events import EventHub
+from .queue import QueueBackend, open_queue
+from .settings import Settings
+
+log = logging.getLogger("tessera.app")
+
+
+class BodyLimit:
+    """ASGI middleware: reject request bodies over the limit with 413 before anything parses them."""
+
+    def __init__(self, app, settings: Settings):
+        self.app = app
+        self.settings = settings
+
+    def limit_for(self, path: str) -> tuple[int, str]:
+        if path.rstrip("/") == "/v1/assets":
+            return self.settings.max_asset_bytes + 64 * 1024, "max_asset_bytes"
+        return self.settings.max_body_bytes, "max_body_bytes"
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or scope["method"] in ("GET", "HEAD", "OPTIONS"):
+            return await self.app(scope, receive, send)
+        limit, name = self.limit_for(scope["path"])
+        real = limit - 64 * 1024 if name == "max_asset_bytes" else limit
+        headers = dict(scope.get("headers") or [])
+        try:
+            declared = int(headers.get(b"content-length", b"-1"))
+        except ValueError:
+            declared = -1
+        if declared > limit:
+            return await self._reject(send, name, real, declared)
+        chunks, size = [], 0
+        while True:
+            msg = await receive()
+            if msg["type"] == "http.disconnect":
+                return
+            body = msg.get("body", b"")
+            size += len(body)
+            if size > limit:
+                return await self._reject(send, name, real, size)
+            chunks.append(body)
+            if not msg.get("more_body"):
+                break
+        data = b"".join(chunks)
+        sent = False
+
+        async def replay():
+            nonlocal sent
+            if not sent:
+                sent = True
+                return {"type": "http.request", "body": data, "more_body": False}
+            return await receive()
+
+        return await self.app(scope, replay, send)
+
+    @staticmethod
+    async def _reject(send, name: str, limit: int, size: int):
+        body = json.dumps({"detail": f"request body of {size}+ bytes exceeds the limit {name}={limit}",
+                           "limit": name}).encode()
+        await send({"type": "http.response.start", "status": 413,
+                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                                (b"connection", b"close")]})
+        await send({"type": "http.response.body", "body": body})
+
+
+def create_app(settings: Settings | None = None, queue: QueueBackend | None = None, supervisor=None) -> FastAPI:
+    settings = settings or Settings()
+    settings.ensure_dirs()
+    queue = queue if queue is not None else open_queue(settings)
+    hub = EventHub(queue)
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI):
+        task = asyncio.create_task(hub.run())
+        try:
+            yield
+        finally:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+
+    app = FastAPI(title="Tessera render service", version="1.0", lifespan=lifespan,
+                  description="Submit scenes, follow their tiles live, download images. See service/STREAMS.md.")
+    app.state.settings = settings
+    app.state.queue = queue
+    app.state.hub = hub
+    app.state.supervisor = supervisor
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError):
+        problems = []
+        for e in exc.errors():
+            loc = tuple(e.get("loc", ()))
+            path = json_path(loc[1:] if loc and loc[0] in ("body", "query", "path", "header") else loc)
+            problems.append(f"{path or 'body'}: {str(e.get('msg', '')).removeprefix('Value error, ')}")
+        return problems_response(problems)
+
+    @app.exception_handler(sqlite3.OperationalError)
+    async def _busy(request: Request, exc: sqlite3.OperationalError):
+        log.warning("store error: %s", exc)
+        return JSONResponse({"detail": f"the job store is busy or unavailable ({exc}); retry later",
+                             "limit": "store"}, status_code=503, headers={"Retry-After": "2"})
+
+    for r in (jobs.router, batches.router, assets.router, meta.router, health.router):
+        app.include_router(r)
+
+    index = settings.web_dir / "index.html"
+    if index.is_file():
+        from fastapi.staticfiles import StaticFiles
+
+        @app.get("/jobs/{job_id}", include_in_schema=False)
+        async def viewer(job_id: str):
+            return FileResponse(index)
+
+        app.mount("/", StaticFiles(directory=settings.web_dir, html=True), name="web")
+
+    app.add_middleware(BodyLimit, settings=settings)
+    return app

@@ -1,0 +1,146 @@
+"""Fan-out of the per-job event logs to streams, and the wire formats (see STREAMS.md).
+
+The queue's event log is the only buffer: a stream reads at most
+``stream_batch`` events at a time from the log at its own pace, so a slow client
+holds back only itself and never grows server memory; the hub merely wakes up
+streams whose job has new events (one poll of the log for the whole process).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import json
+import logging
+import struct
+import time
+from typing import Any
+
+import numpy as np
+
+from renderer.imageio import to_srgb8
+
+from . import tileblob
+from .queue import Event, JobRecord, QueueBackend
+
+log = logging.getLogger("tessera.events")
+
+FRAME_MAGIC = b"TSF1"
+
+
+class EventHub:
+    def __init__(self, queue: QueueBackend, interval: float = 0.05):
+        self.queue = queue
+        self.interval = interval
+        self._watch: dict[str, asyncio.Event] = {}
+        self.streams = 0
+
+    def watch(self, job_id: str) -> asyncio.Event:
+        """An asyncio.Event set at the next new event of `job_id` (get it before reading the log)."""
+        ev = self._watch.get(job_id)
+        if ev is None:
+            ev = self._watch[job_id] = asyncio.Event()
+        return ev
+
+    async def run(self) -> None:
+        gid = await asyncio.to_thread(self.queue.last_gid)
+        while True:
+            try:
+                if self._watch:
+                    jobs, gid = await asyncio.to_thread(self.queue.changed_jobs, gid)
+                    for j in jobs:
+                        ev = self._watch.pop(j, None)
+                        if ev is not None:
+                            ev.set()
+                else:
+                    gid = await asyncio.to_thread(self.queue.last_gid)
+            except asyncio.CancelledError:
+                raise
+            except Exception:
+                log.exception("event follower")
+            await asyncio.sleep(self.interval)
+
+
+def progress_of(job: JobRecord, t: float | None = None) -> dict[str, Any]:
+    t = t or time.time()
+    elapsed = None
+    if job.started_at is not None:
+        elapsed = (job.finished_at or t) - job.started_at
+    eta = None
+    if job.status in ("done",):
+        eta = 0.0
+    elif elapsed is not None and job.tiles_done > 0 and job.status == "running":
+        eta = elapsed / job.tiles_done * (job.tiles_total - job.tiles_done)
+    return {
+        "tiles_done": job.tiles_done,
+        "tiles_total": job.tiles_total,
+        "fraction": (job.tiles_done / job.tiles_total) if job.tiles_total else 1.0,
+        "rays": job.rays,
+        "samples": job.samples,
+        "elapsed": None if elapsed is None else round(elapsed, 4),
+        "eta": None if eta is None else round(eta, 4),
+    }
+
+
+def tile_arrays(blob: bytes) -> tuple[dict[str, Any], bytes, bytes, bytes]:
+    """(geometry, RGBA8 sRGB bytes, int32 LE samples bytes, uint8 capped bytes) of a stored tile."""
+    result, max_samples = tileblob.unpack(blob)
+    t = result.tile
+    rgb8 = to_srgb8(result.rgb)
+    rgba = np.concatenate([rgb8, np.full(rgb8.shape[:2] + (1,), 255, np.uint8)], axis=2)
+    geo = {"index": t.index, "x0": t.x0, "y0": t.y0, "x1": t.x1, "y1": t.y1, "width": t.width,
+           "height": t.height, "max_samples": max_samples}
+    return (geo, np.ascontiguousarray(rgba).tobytes(), result.samples.astype("<i4").tobytes(),
+            result.capped.astype(np.uint8).tobytes())
+
+
+def event_header(ev: Event) -> dict[str, Any]:
+    data = dict(ev.data)
+    data.update({"seq": ev.seq, "kind": ev.kind, "job_id": ev.job_id, "time": ev.created_at})
+    return data
+
+
+def sse_event(ev: Event, blob: bytes | None) -> str:
+    data = event_header(ev)
+    if ev.kind == "tile" and blob is not None:
+        geo, rgba, samples, capped = tile_arrays(blob)
+        data.update(geo)
+        data["rgba"] = base64.b64encode(rgba).decode()
+        data["samples_i32"] = base64.b64encode(samples).decode()
+        data["capped_u8"] = base64.b64encode(capped).decode()
+    return f"id: {ev.seq}\nevent: {ev.kind}\ndata: {json.dumps(data, separators=(',', ':'))}\n\n"
+
+
+def sse_plain(kind: str, data: dict[str, Any]) -> str:
+    return f"event: {kind}\ndata: {json.dumps(data, separators=(',', ':'))}\n\n"
+
+
+def ws_frame(header: dict[str, Any], *payload: bytes) -> bytes:
+    """A binary frame: magic, u32 header length, JSON header, then the payload sections back to back."""
+    h = json.dumps(header, separators=(",", ":")).encode()
+    return b"".join((FRAME_MAGIC, struct.pack("<I", len(h)), h, *payload))
+
+
+def ws_event(ev: Event, blob: bytes | None) -> bytes:
+    header = event_header(ev)
+    if ev.kind == "tile" and blob is not None:
+        geo, rgba, samples, capped = tile_arrays(blob)
+        header.update(geo)
+        header["sections"] = [["rgba8", len(rgba)], ["samples_i32", len(samples)], ["capped_u8", len(capped)]]
+        return ws_frame(header, rgba, samples, capped)
+    header["sections"] = []
+    return ws_frame(header)
+
+
+def parse_ws_frame(frame: bytes) -> tuple[dict[str, Any], dict[str, bytes]]:
+    """Decode a frame (for clients and tests): (header, {section name: bytes})."""
+    if frame[:4] != FRAME_MAGIC:
+        raise ValueError("not a Tessera stream frame")
+    (n,) = struct.unpack_from("<I", frame, 4)
+    header = json.loads(frame[8:8 + n])
+    off = 8 + n
+    sections = {}
+    for name, size in header.get("sections", []):
+        sections[name] = frame[off:off + size]
+        off += size
+    return header, sections

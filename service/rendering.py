@@ -1,0 +1,127 @@
+"""What the service needs from the renderer: submit-time checks and the per-tile render function.
+
+A *render function* has the signature ``render_fn(scene, tile, should_abort, resolver) ->
+(TileResult, max_samples_per_pixel)``.  The worker takes it as a parameter;
+:func:`get_render_fn` returns the real one (``renderer.compile`` + ``renderer.render``)
+or, for tests of the service plumbing only, ``fake`` (a cheap deterministic pattern).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from renderer.assets import AssetError, AssetResolver
+from renderer.scene import ImageTexture, Mesh, Scene, SceneError, parse_scene
+from renderer.tiles import Tile, TileResult
+
+RenderFn = Callable[[Scene, Tile, Callable[[], bool] | None, AssetResolver], tuple[TileResult, int]]
+
+
+class Aborted(Exception):
+    """The render was abandoned (lease lost, job cancelled or worker stopping)."""
+
+
+def asset_path(assets_dir: Path, asset_id: str) -> Path | None:
+    """Local file of an uploaded asset 'sha256:<hex>', or None."""
+    if not asset_id.startswith("sha256:"):
+        return None
+    hexd = asset_id[7:]
+    if len(hexd) != 64 or any(c not in "0123456789abcdef" for c in hexd):
+        return None
+    p = assets_dir / hexd
+    return p if p.is_file() else None
+
+
+def make_resolver(settings) -> AssetResolver:
+    """An AssetResolver for service scenes: no base directory (``file`` is refused), uploads by id."""
+    assets_dir = Path(settings.assets_dir)
+    return AssetResolver(base_dir=None, store=lambda aid: asset_path(assets_dir, aid),
+                         cache_dir=Path(settings.data_dir) / "cache")
+
+
+def resolve_assets(scene: Scene, resolver: AssetResolver, prefix: str = "scene") -> list[str]:
+    """Resolve every external reference of `scene`; return 'path: message' problems (empty if all fine)."""
+    problems = []
+    for name, tex in scene.textures.items():
+        if isinstance(tex, ImageTexture):
+            try:
+                resolver.resolve(tex, f"{prefix}.textures.{name}")
+            except AssetError as exc:
+                problems.append(str(exc))
+    for i, obj in enumerate(scene.objects):
+        if isinstance(obj, Mesh) and obj.vertices is None:
+            try:
+                resolver.resolve(obj, f"{prefix}.objects[{i}]", ".obj")
+            except AssetError as exc:
+                problems.append(str(exc))
+    return problems
+
+
+def max_samples_per_pixel(scene: Scene) -> int:
+    s = scene.sampling
+    return s.spp if s.mode == "uniform" else 4 ** (s.max_depth + 1)
+
+
+def check_limits(scene: Scene, settings, prefix: str = "scene") -> list[str]:
+    """Service limits beyond the scene model's own (which parse_scene enforces)."""
+    problems = []
+    px = scene.image.width * scene.image.height
+    if px > settings.max_job_pixels:
+        problems.append(f"{prefix}.image: {scene.image.width}x{scene.image.height} = {px} pixels exceeds the limit "
+                        f"max_job_pixels={settings.max_job_pixels}")
+    samples = px * max_samples_per_pixel(scene)
+    if samples > settings.max_job_samples:
+        problems.append(f"{prefix}.sampling: up to {samples} camera rays ({px} pixels x {max_samples_per_pixel(scene)} "
+                        f"per pixel) exceeds the limit max_job_samples={settings.max_job_samples}")
+    return problems
+
+
+def validate_scene(data: Any, settings, resolver: AssetResolver, prefix: str = "scene") -> Scene:
+    """parse_scene + service limits + asset resolution; raise SceneError with 'scene.path: message' problems."""
+    try:
+        scene = parse_scene(data)
+    except SceneError as exc:
+        raise SceneError([f"{prefix}.{p}" if ": " in p else f"{prefix}: {p}" for p in exc.problems]) from None
+    problems = check_limits(scene, settings, prefix) + resolve_assets(scene, resolver, prefix)
+    if problems:
+        raise SceneError(problems)
+    return scene
+
+
+# --------------------------------------------------------------------------- render functions
+
+
+def real_render(scene: Scene, tile: Tile, should_abort, resolver: AssetResolver) -> tuple[TileResult, int]:
+    from renderer.compile import get_compiled
+    from renderer.render import render_tile
+
+    compiled = get_compiled(scene, resolver)
+    result = render_tile(compiled, tile, should_abort)
+    if should_abort is not None and should_abort():
+        raise Aborted()
+    return result, int(getattr(compiled, "max_samples_per_pixel", max_samples_per_pixel(scene)))
+
+
+def fake_render(scene: Scene, tile: Tile, should_abort, resolver: AssetResolver) -> tuple[TileResult, int]:
+    """TEST ONLY: a deterministic pattern that depends on the scene hash and the pixel position."""
+    seed = int(hashlib.sha256(scene.content_hash().encode()).hexdigest()[:8], 16)
+    ys, xs = np.mgrid[tile.y0:tile.y1, tile.x0:tile.x1]
+    base = ((xs * 7 + ys * 13 + seed) % 97).astype(np.float32) / 96.0
+    rgb = np.stack([base, base[::-1] if base.ndim == 2 else base, 1.0 - base], axis=-1).astype(np.float32)
+    samples = (4 + ((xs + ys + seed) % 5) * 4).astype(np.int32)
+    capped = samples >= 20
+    h, w = tile.height, tile.width
+    stats = {"camera": int(samples.sum()), "shadow": int(h * w)}
+    return TileResult(tile, rgb, samples, capped, stats), 20
+
+
+def get_render_fn(name: str) -> RenderFn:
+    if name == "real":
+        return real_render
+    if name == "fake":
+        return fake_render
+    raise ValueError(f"unknown renderer {name!r} (real, fake)")

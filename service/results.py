@@ -1,0 +1,77 @@
+"""Images of a job: partial images assembled from stored tiles, final images assembled once and kept.
+
+Final files live in ``<data>/jobs/<job id>/``: image.png, image.exr (RGB + exact
+'samples' channel), image.ppm, heatmap.png (false colour), heatmap.exr (sample
+counts as float).  They are written atomically (temp file + rename) by whoever
+needs them first — the worker that finished the last tile, or the API — and,
+because tiles are deterministic, any two writers produce the same bytes.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+from renderer.film import Film, heatmap_palette
+from renderer.imageio import encode
+
+from . import tileblob
+from .queue import JobRecord, QueueBackend
+
+KINDS = {"image.png", "image.exr", "image.ppm", "heatmap.png", "heatmap.exr"}
+MEDIA = {"png": "image/png", "exr": "image/x-exr", "ppm": "image/x-portable-pixmap"}
+
+
+def assemble(queue: QueueBackend, job: JobRecord) -> tuple[Film, int]:
+    """Return (film of the finished tiles, heatmap scale)."""
+    film = Film(job.width, job.height)
+    top = 0
+    for _, blob in queue.tile_results(job.id):
+        result, max_samples = tileblob.unpack(blob)
+        film.add(result)
+        top = max(top, max_samples)
+    return film, top or int(film.samples.max(initial=1))
+
+
+def render_kind(film: Film, max_samples: int, kind: str) -> bytes:
+    if kind == "image.png":
+        return encode("png", film.rgb)
+    if kind == "image.ppm":
+        return encode("ppm", film.rgb)
+    if kind == "image.exr":
+        return encode("exr", film.rgb, film.samples)
+    if kind == "heatmap.png":
+        return encode("gray.png", heatmap_palette(film.samples, film.capped, max_samples))
+    if kind == "heatmap.exr":
+        s = film.samples.astype(np.float32)
+        return encode("exr", np.repeat(s[..., None], 3, axis=2))
+    raise ValueError(f"unknown image {kind!r}")
+
+
+def job_dir(results_dir: Path, job_id: str) -> Path:
+    return Path(results_dir) / job_id
+
+
+def ensure_final(queue: QueueBackend, job: JobRecord, results_dir: Path) -> Path:
+    """Write the final images of a done job if not there yet; return their folder."""
+    d = job_dir(results_dir, job.id)
+    if all((d / k).is_file() for k in KINDS):
+        return d
+    d.mkdir(parents=True, exist_ok=True)
+    film, top = assemble(queue, job)
+    for kind in sorted(KINDS):
+        target = d / kind
+        if target.is_file():
+            continue
+        tmp = d / f".{kind}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
+        tmp.write_bytes(render_kind(film, top, kind))
+        os.replace(tmp, target)
+    return d
+
+
+def delete_files(results_dir: Path, job_id: str) -> None:
+    shutil.rmtree(job_dir(results_dir, job_id), ignore_errors=True)

@@ -1,0 +1,114 @@
+"""Request and response models of the HTTP API (the scene itself is renderer.scene.Scene)."""
+
+from __future__ import annotations
+
+import re
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9 _.,=+\-]{0,127}$")
+
+
+def check_name(v: str | None) -> str | None:
+    if v is None:
+        return v
+    if ".." in v or "/" in v or "\\" in v or not NAME_RE.match(v):
+        raise ValueError("names are 1-128 characters of letters, digits, space and _ . , = + - "
+                         "(no '/', '\\' or '..')")
+    return v
+
+
+class JobCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    scene: dict[str, Any] = Field(description="a scene (see GET /v1/schema/scene)")
+    name: str | None = Field(default=None, description="a label; no path characters")
+    priority: int = Field(default=0, ge=-1000, le=1000, description="higher runs first; FIFO within a priority")
+    tile_size: int | None = Field(default=None, ge=8, le=1024, description="tile side in pixels (default: server's)")
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, v):
+        return check_name(v)
+
+
+class Progress(BaseModel):
+    tiles_done: int
+    tiles_total: int
+    fraction: float
+    rays: int
+    samples: int
+    elapsed: float | None = Field(description="seconds since the first tile was leased")
+    eta: float | None = Field(description="estimated seconds to completion")
+
+
+class JobPublic(BaseModel):
+    id: str
+    name: str | None
+    status: Literal["queued", "running", "done", "failed", "cancelled"]
+    priority: int
+    created_at: float
+    started_at: float | None
+    finished_at: float | None
+    width: int
+    height: int
+    tile_size: int
+    batch_id: str | None
+    error: str | None
+    progress: Progress
+    meta: dict[str, Any] = {}
+    links: dict[str, str]
+
+
+class JobList(BaseModel):
+    items: list[JobPublic]
+    total: int
+    limit: int
+    offset: int
+
+
+class BatchCreate(BaseModel):
+    """Either `jobs` (a list of job bodies) or `scene` plus an optional `sweep` over dotted paths."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    jobs: list[JobCreate] | None = None
+    scene: dict[str, Any] | None = None
+    sweep: dict[str, list[Any]] | None = Field(
+        default=None, description="dotted path -> values, e.g. {'camera.fov': [30, 40]}; expands to the cross product")
+    name: str | None = None
+    priority: int = Field(default=0, ge=-1000, le=1000)
+    tile_size: int | None = Field(default=None, ge=8, le=1024)
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, v):
+        return check_name(v)
+
+    @field_validator("sweep")
+    @classmethod
+    def _sweep(cls, v):
+        if v is None:
+            return v
+        for key, values in v.items():
+            if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z0-9_]+|\[\d+\])*", key):
+                raise ValueError(f"'{key}' is not a dotted path like camera.fov or objects[0].radius")
+            if not values:
+                raise ValueError(f"'{key}' needs at least one value")
+        return v
+
+
+class BatchPublic(BaseModel):
+    id: str
+    status: str
+    created_at: float
+    counts: dict[str, int]
+    progress: Progress
+    jobs: list[JobPublic]
+
+
+class AssetPublic(BaseModel):
+    id: str
+    size: int
+    kind: str
