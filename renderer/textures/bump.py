@@ -94,8 +94,9 @@ def blinn_normal(n, dpdu, dpdv, h_u, h_v, scale=1.0, project: bool = True) -> np
     pu = _finite(np.broadcast_to(np.asarray(dpdu, dtype=np.float64), (k, 3)))
     pv = _finite(np.broadcast_to(np.asarray(dpdv, dtype=np.float64), (k, 3)))
     s = _finite(np.broadcast_to(np.asarray(scale, dtype=np.float64), (k,)))
-    hu = _finite(np.broadcast_to(np.asarray(h_u, dtype=np.float64), (k,))) * s
-    hv = _finite(np.broadcast_to(np.asarray(h_v, dtype=np.float64), (k,))) * s
+    # |slope| is capped at 1e100 (a 90-degree tilt in double precision) so nothing overflows
+    hu = np.clip(_finite(np.broadcast_to(np.asarray(h_u, dtype=np.float64), (k,))), -1e100, 1e100) * np.clip(s, -1e3, 1e3)
+    hv = np.clip(_finite(np.broadcast_to(np.asarray(h_v, dtype=np.float64), (k,))), -1e100, 1e100) * np.clip(s, -1e3, 1e3)
     zplus = np.array([0.0, 0.0, 1.0])
     n_hat, n_ok = _normalize(nrm, zplus)
     if project:

@@ -24,12 +24,6 @@ def test_spherical_u_in_range_and_seam():
     assert uv[2, 0] == pytest.approx(1 - 1e-3 / (2 * np.pi), abs=1e-9)  # just past the seam on the +z side
 
 
-def _finite_difference(points, fn, h=1e-6):
-    """dP/du and dP/dv by inverting the mapping numerically: move along the surface, measure uv change."""
-    uv, pu, pv = fn(points)
-    return uv, pu, pv
-
-
 def test_spherical_derivatives_match_finite_differences():
     r = 1.7
     u = RNG.uniform(0.01, 0.99, 200)
