@@ -1,0 +1,69 @@
+"""The `tessera render` command: outputs, progress summary, one-line errors with exit status 2."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from renderer import imageio
+
+from .helpers import scene_doc
+
+
+def run(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "service.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+def test_render_writes_png_ppm_exr_and_heatmap(tmp_path):
+    scene = tmp_path / "s.json"
+    scene.write_text(json.dumps(scene_doc()))
+    r = run("render", str(scene), "-o", str(tmp_path / "a.ppm"), "--heatmap", str(tmp_path / "h.png"),
+            "--exr", str(tmp_path / "a.exr"), "--workers", "1")
+    assert r.returncode == 0, r.stderr
+    assert "samples/pixel" in r.stdout and "camera" in r.stdout
+    assert (tmp_path / "a.ppm").read_bytes().startswith(b"P6\n32 24\n255\n")
+    ppm = imageio.read_image(tmp_path / "a.ppm")
+    exr, names = imageio.read_exr_channels(tmp_path / "a.exr")
+    assert names[-1] == "samples" and (exr[..., 3] >= 4).all()
+    # the PPM is the EXR's linear image in sRGB, top row first
+    np.testing.assert_allclose(imageio.to_srgb8(exr[..., :3]), np.round(imageio.linear_to_srgb(ppm) * 255), atol=1)
+
+
+def test_overrides_change_the_size(tmp_path):
+    scene = tmp_path / "s.json"
+    scene.write_text(json.dumps(scene_doc()))
+    r = run("render", str(scene), "-o", str(tmp_path / "a.png"), "--width", "20", "--height", "10", "--spp", "2", "--workers", "1")
+    assert r.returncode == 0, r.stderr
+    assert imageio.read_image(tmp_path / "a.png").shape == (10, 20, 3)
+
+
+def test_bad_scene_is_one_line_naming_the_path(tmp_path):
+    doc = scene_doc()
+    doc["objects"][0]["radius"] = -2
+    scene = tmp_path / "bad.json"
+    scene.write_text(json.dumps(doc))
+    r = run("render", str(scene), "-o", str(tmp_path / "x.png"))
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "objects[0].radius" in lines[0] and "Traceback" not in r.stderr
+
+
+def test_invalid_json_and_missing_obj(tmp_path):
+    (tmp_path / "bad.json").write_text("{\"objects\": [")
+    r = run("render", str(tmp_path / "bad.json"))
+    assert r.returncode == 2 and "invalid JSON at line 1" in r.stderr
+    doc = scene_doc(objects=[{"type": "mesh", "file": "missing.obj", "material": "white"}])
+    (tmp_path / "m.json").write_text(json.dumps(doc))
+    r = run("render", str(tmp_path / "m.json"))
+    assert r.returncode == 2 and "objects[0].file" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_obj_file_next_to_the_scene(tmp_path):
+    (tmp_path / "tri.obj").write_text("v -1 -1 0\nv 1 -1 0\nv 0 1 0\nf 1 2 3\n")
+    doc = scene_doc(objects=[{"type": "mesh", "file": "tri.obj", "material": "white"}])
+    (tmp_path / "m.json").write_text(json.dumps(doc))
+    r = run("render", str(tmp_path / "m.json"), "-o", str(tmp_path / "m.png"), "--workers", "1")
+    assert r.returncode == 0, r.stderr
+    img = imageio.read_image(tmp_path / "m.png")
+    assert img[12, 16].max() > 0.05 and img[1, 1].max() == 0

@@ -1,0 +1,56 @@
+"""Stages a scene does not need are never entered; ray counts by kind prove it."""
+
+from collections import Counter
+
+import numpy as np
+
+from renderer.compile import compile_scene
+from renderer.render import render
+from renderer.scene import parse_scene
+
+from .helpers import scene_doc
+
+
+def test_sphere_only_scene_never_builds_embree():
+    scene = parse_scene(scene_doc())
+    f = render(scene)
+    cs = compile_scene(scene)
+    assert "triangles" not in cs.features
+    assert cs.accel._embree is None
+    assert f.stats["embree_builds"] == 0
+
+
+def test_mesh_scene_builds_embree_once_per_process():
+    doc = scene_doc(objects=[{"type": "mesh", "vertices": [[-1, -1, 0], [1, -1, 0], [0, 1, 0]],
+                              "triangles": [[0, 1, 2]], "material": "white"}])
+    f = render(parse_scene(doc), tile_size=8)
+    assert f.stats["embree_builds"] == 1
+
+
+def test_no_transmissive_material_casts_zero_refraction_rays():
+    doc = scene_doc(materials={"white": {"diffuse": 0.5, "reflect": 0.5}})
+    f = render(parse_scene(doc))
+    assert f.stats["refraction"] == 0 and f.stats["translucent"] == 0
+    assert f.stats["reflection"] > 0
+
+
+def test_diffuse_scene_casts_only_camera_and_shadow_rays():
+    f = render(parse_scene(scene_doc()))
+    kinds = {k for k, v in f.stats.items() if v and k in ("camera", "shadow", "reflection", "refraction", "glossy", "translucent", "volume_steps")}
+    assert kinds == {"camera", "shadow"}
+    cs = compile_scene(parse_scene(scene_doc()))
+    assert not {"textures", "bump", "volumes", "reflection", "refraction"} & cs.features
+
+
+def test_ray_weight_cutoff_prunes_the_tree():
+    mirrors = {"m": {"diffuse": 0, "reflect": 0.5}}
+    # two parallel mirrors: the ray bounces until its weight 0.5^k falls under min_weight
+    objs = [{"type": "plane", "point": [0, 0, -1], "normal": [0, 0, 1], "material": "m"},
+            {"type": "plane", "point": [0, 0, 6], "normal": [0, 0, -1], "material": "m"}]
+    base = scene_doc(materials=mirrors, objects=objs, max_depth=16, lights=[], image={"width": 4, "height": 4},
+                     sampling={"mode": "uniform", "spp": 1})
+    deep = render(parse_scene(dict(base, min_weight=0.0))).stats["reflection"]
+    pruned = render(parse_scene(dict(base, min_weight=0.01))).stats["reflection"]
+    assert deep == 16 * 16
+    # 0.5^k >= 0.01 -> k <= 6 bounces
+    assert pruned == 6 * 16
