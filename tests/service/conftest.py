@@ -8,3 +8,42 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+
+from pathlib import Path as _P
+
+import pytest
+
+from svc_helpers import ServerProc, tiny_scene  # noqa: E402,F401
+
+
+@pytest.fixture
+def server_factory(tmp_path):
+    servers: list[ServerProc] = []
+
+    def make(workers: int = 2, env: dict | None = None, data_dir: Path | None = None, start: bool = True):
+        s = ServerProc(data_dir or tmp_path / f"data{len(servers)}", workers, env)
+        servers.append(s)
+        return s.start() if start else s
+
+    yield make
+    for s in servers:
+        s.stop()
+
+
+@pytest.fixture(scope="module")
+def reference_cache():
+    """renderer.render of a scene, cached by canonical JSON (the bit-exact expectation)."""
+    from renderer.assets import AssetResolver
+    from renderer.render import render
+    from renderer.scene import canonical_json, parse_scene
+
+    cache: dict[str, object] = {}
+
+    def ref(scene: dict):
+        sc = parse_scene(scene)
+        key = canonical_json(sc)
+        if key not in cache:
+            cache[key] = render(sc, AssetResolver(), tile_size=64)
+        return cache[key]
+
+    return ref

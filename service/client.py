@@ -1,0 +1,177 @@
+"""A small typed client for the Tessera HTTP API (httpx).
+
+    from service.client import TesseraClient
+    with TesseraClient("http://127.0.0.1:8000") as c:
+        job = c.submit(scene_dict, name="demo")
+        job = c.wait(job["id"], progress=lambda j: print(j["progress"]["tiles_done"]))
+        c.download(job["id"], "image.png", "demo.png")
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import httpx
+
+TERMINAL = ("done", "failed", "cancelled")
+
+
+class TesseraError(Exception):
+    """An API call failed; `status` is the HTTP status and `body` the decoded error document."""
+
+    def __init__(self, status: int, body: Any):
+        self.status, self.body = status, body
+        msg = body
+        if isinstance(body, dict):
+            msg = "; ".join(body.get("problems") or []) or body.get("detail") or body
+        super().__init__(f"HTTP {status}: {msg}")
+
+
+class TesseraClient:
+    def __init__(self, base_url: str = "http://127.0.0.1:8000", token: str | None = None, timeout: float = 30.0):
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self.base_url = base_url.rstrip("/")
+        self.http = httpx.Client(base_url=self.base_url, headers=headers, timeout=timeout)
+
+    def __enter__(self) -> "TesseraClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self.http.close()
+
+    def _check(self, r: httpx.Response) -> httpx.Response:
+        if r.status_code >= 400:
+            try:
+                body = r.json()
+            except ValueError:
+                body = r.text
+            raise TesseraError(r.status_code, body)
+        return r
+
+    # ---------------------------------------------------------------- jobs
+    def submit(self, scene: dict, name: str | None = None, priority: int = 0, tile_size: int | None = None) -> dict:
+        body: dict[str, Any] = {"scene": scene, "priority": priority}
+        if name is not None:
+            body["name"] = name
+        if tile_size is not None:
+            body["tile_size"] = tile_size
+        return self._check(self.http.post("/v1/jobs", json=body)).json()
+
+    def job(self, job_id: str) -> dict:
+        return self._check(self.http.get(f"/v1/jobs/{job_id}")).json()
+
+    def jobs(self, status: str | None = None, limit: int = 50, offset: int = 0) -> dict:
+        params: dict[str, Any] = {"limit": limit, "offset": offset}
+        if status:
+            params["status"] = status
+        return self._check(self.http.get("/v1/jobs", params=params)).json()
+
+    def cancel(self, job_id: str) -> dict:
+        return self._check(self.http.post(f"/v1/jobs/{job_id}/cancel")).json()
+
+    def delete(self, job_id: str) -> None:
+        self._check(self.http.delete(f"/v1/jobs/{job_id}"))
+
+    def wait(self, job_id: str, progress: Callable[[dict], None] | None = None, poll: float = 0.2,
+             timeout: float | None = None) -> dict:
+        """Poll until the job is done/failed/cancelled; call `progress(job)` on every change."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        last = None
+        while True:
+            job = self.job(job_id)
+            key = (job["status"], job["progress"]["tiles_done"])
+            if progress is not None and key != last:
+                progress(job)
+            last = key
+            if job["status"] in TERMINAL:
+                return job
+            if deadline is not None and time.monotonic() > deadline:
+                raise TimeoutError(f"job {job_id} still {job['status']} after {timeout}s")
+            time.sleep(poll)
+
+    def image(self, job_id: str, kind: str = "image.png", partial: bool = False) -> bytes:
+        params = {"partial": "1"} if partial else None
+        return self._check(self.http.get(f"/v1/jobs/{job_id}/{kind}", params=params)).content
+
+    def download(self, job_id: str, kind: str, path: str | Path, partial: bool = False) -> Path:
+        path = Path(path)
+        path.write_bytes(self.image(job_id, kind, partial))
+        return path
+
+    def events(self, job_id: str, after: int = 0) -> Iterator[tuple[str, dict]]:
+        """Follow the SSE stream: yields (event kind, data) until the `final` event."""
+        headers = {"Last-Event-ID": str(after)} if after else {}
+        with self.http.stream("GET", f"/v1/jobs/{job_id}/events", headers=headers, timeout=None) as r:
+            self._check(r) if r.status_code >= 400 else None
+            kind, data = None, []
+            for line in r.iter_lines():
+                if line.startswith("event:"):
+                    kind = line[6:].strip()
+                elif line.startswith("data:"):
+                    data.append(line[5:].strip())
+                elif line == "" and data:
+                    doc = json.loads("\n".join(data))
+                    yield kind or "message", doc
+                    if kind == "final":
+                        return
+                    kind, data = None, []
+
+    # ---------------------------------------------------------------- batches
+    def batch(self, jobs: list[dict] | None = None, scene: dict | None = None, sweep: dict[str, list] | None = None,
+              name: str | None = None, priority: int = 0, tile_size: int | None = None) -> dict:
+        body: dict[str, Any] = {"priority": priority}
+        if jobs is not None:
+            body["jobs"] = jobs
+        if scene is not None:
+            body["scene"] = scene
+        if sweep:
+            body["sweep"] = sweep
+        if name:
+            body["name"] = name
+        if tile_size:
+            body["tile_size"] = tile_size
+        return self._check(self.http.post("/v1/batches", json=body)).json()
+
+    def batch_status(self, batch_id: str) -> dict:
+        return self._check(self.http.get(f"/v1/batches/{batch_id}")).json()
+
+    def wait_batch(self, batch_id: str, progress: Callable[[dict], None] | None = None, poll: float = 0.3) -> dict:
+        while True:
+            b = self.batch_status(batch_id)
+            if progress is not None:
+                progress(b)
+            if b["status"] in TERMINAL:
+                return b
+            time.sleep(poll)
+
+    # ---------------------------------------------------------------- assets
+    def upload_asset(self, data: bytes | str | Path) -> str:
+        """Upload bytes (or a file) and return its id 'sha256:...'."""
+        if not isinstance(data, bytes):
+            data = Path(data).read_bytes()
+        return self._check(self.http.post("/v1/assets", content=data,
+                                          headers={"Content-Type": "application/octet-stream"})).json()["id"]
+
+    def upload_scene_files(self, scene: dict, base_dir: str | Path) -> dict:
+        """Return a copy of `scene` whose `file` references (textures, meshes) are uploaded assets."""
+        scene = json.loads(json.dumps(scene))
+        base = Path(base_dir)
+        holders = [t for t in (scene.get("textures") or {}).values() if isinstance(t, dict)]
+        holders += [o for o in scene.get("objects") or [] if isinstance(o, dict)]
+        for h in holders:
+            if isinstance(h.get("file"), str):
+                h["asset"] = self.upload_asset(base / h.pop("file"))
+        return scene
+
+    # ---------------------------------------------------------------- meta
+    def health(self) -> dict:
+        return self._check(self.http.get("/healthz")).json()
+
+    def schema(self) -> dict:
+        return self._check(self.http.get("/v1/schema/scene")).json()

@@ -1,0 +1,231 @@
+"""The service subcommands of `tessera`: serve, worker, submit.
+
+``tessera serve [--host H] [--port P] [--workers N] [--data DIR]``
+    The API (uvicorn) plus N supervised worker processes on the SQLite store in DIR.
+``tessera worker [--data DIR] [--workers N]``
+    Extra workers on the same store (same machine).
+``tessera submit SCENE.json... [--server URL] [--wait] [--out DIR] [--sweep key=v1,v2]``
+    Submit scenes (a sweep makes a batch per scene), optionally wait and download.
+
+Every flag has an environment variable (TESSERA_HOST, TESSERA_PORT, TESSERA_WORKERS,
+TESSERA_DATA_DIR, TESSERA_SERVER, TESSERA_API_TOKEN); see service/settings.py for all settings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser("serve", help="run the render service: HTTP API + supervised worker processes")
+    p.add_argument("--host", default=None, help="bind address (TESSERA_HOST, default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help="port (TESSERA_PORT, default 8000)")
+    p.add_argument("--workers", type=int, default=None, help="worker processes (TESSERA_WORKERS, default: one per core)")
+    p.add_argument("--data", default=None, help="data directory (TESSERA_DATA_DIR, default ./tessera-data)")
+    p.add_argument("--log-level", default=os.environ.get("TESSERA_LOG_LEVEL", "warning"))
+    p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser("worker", help="run extra worker processes against a service's data directory")
+    p.add_argument("--data", default=None, help="data directory (TESSERA_DATA_DIR)")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1: this process)")
+    p.add_argument("--log-level", default=os.environ.get("TESSERA_LOG_LEVEL", "warning"))
+    p.set_defaults(func=cmd_worker)
+
+    p = sub.add_parser("submit", help="submit scenes to a running service")
+    p.add_argument("scenes", nargs="+", metavar="SCENE.json")
+    p.add_argument("--server", default=os.environ.get("TESSERA_SERVER", "http://127.0.0.1:8000"))
+    p.add_argument("--token", default=os.environ.get("TESSERA_API_TOKEN"))
+    p.add_argument("--wait", action="store_true", help="wait for the jobs, with a progress bar")
+    p.add_argument("--out", default=None, help="download image.png/.exr and heatmap.png here (implies --wait)")
+    p.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2",
+                   help="sweep a dotted path (camera.fov=30,40,50); repeat for a cross product")
+    p.add_argument("--name", default=None)
+    p.add_argument("--priority", type=int, default=0)
+    p.add_argument("--tile-size", type=int, default=None)
+    p.set_defaults(func=cmd_submit)
+
+
+def _settings(args, **extra):
+    from .settings import Settings
+
+    kw = {k: v for k, v in extra.items() if v is not None}
+    if getattr(args, "data", None):
+        kw["data_dir"] = Path(args.data)
+    return Settings(**kw)
+
+
+def _logging(level: str) -> None:
+    logging.basicConfig(level=level.upper(), format="%(asctime)s %(name)s[%(process)d] %(levelname)s %(message)s")
+
+
+def _server_class():
+    import contextlib
+    import signal
+
+    import uvicorn
+
+    class Server(uvicorn.Server):
+        """uvicorn re-raises the captured SIGTERM/SIGINT after shutdown, which would kill us before the
+        worker pool is stopped; handle the signals here and exit normally instead."""
+
+        @contextlib.contextmanager
+        def capture_signals(self):
+            previous = {s: signal.signal(s, self.handle_exit) for s in (signal.SIGINT, signal.SIGTERM)}
+            try:
+                yield
+            finally:
+                for s, h in previous.items():
+                    signal.signal(s, h)
+
+    return Server
+
+
+def cmd_serve(args) -> int:
+    import uvicorn
+
+    from .app import create_app
+    from .queue import open_queue
+    from .worker import Supervisor
+
+    _logging(args.log_level)
+    settings = _settings(args, host=args.host, port=args.port, workers=args.workers)
+    settings.ensure_dirs()
+    os.environ["TESSERA_DATA_DIR"] = str(settings.data_dir.resolve())
+    queue = open_queue(settings)
+    sup = Supervisor(settings, settings.workers, queue=queue)
+    reclaimed = sup.reclaim_dead_local()
+    sup.start()
+    app = create_app(settings, queue=queue, supervisor=sup)
+    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=args.log_level.lower(),
+                            timeout_graceful_shutdown=3, ws_max_size=1 << 20)
+    server = _server_class()(config)
+    print(f"tessera: serving http://{settings.host}:{settings.port} (docs at /docs) with {settings.workers} "
+          f"worker(s), data in {settings.data_dir}" + (f", {reclaimed} stale lease(s) re-queued" if reclaimed else ""),
+          file=sys.stderr, flush=True)
+    try:
+        server.run()
+    finally:
+        sup.stop()
+    print("tessera: stopped", file=sys.stderr, flush=True)
+    return 0
+
+
+def cmd_worker(args) -> int:
+    import signal
+    import threading
+
+    from .worker import Supervisor, run_worker
+
+    _logging(args.log_level)
+    settings = _settings(args)
+    settings.ensure_dirs()
+    os.environ["TESSERA_DATA_DIR"] = str(settings.data_dir.resolve())
+    if args.workers <= 1:
+        return run_worker(settings)
+    sup = Supervisor(settings, args.workers)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    signal.signal(signal.SIGINT, lambda *a: stop.set())
+    sup.start()
+    stop.wait()
+    sup.stop()
+    return 0
+
+
+def _parse_sweep(items: list[str]) -> dict[str, list]:
+    out = {}
+    for item in items:
+        key, sep, values = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"--sweep {item!r}: expected KEY=V1,V2,...")
+        vals = []
+        for v in values.split(","):
+            try:
+                vals.append(json.loads(v))
+            except ValueError:
+                vals.append(v)
+        out[key] = vals
+    return out
+
+
+def _bar(label: str, done: int, total: int, status: str, width: int = 30) -> None:
+    frac = done / total if total else 1.0
+    fill = int(frac * width)
+    sys.stderr.write(f"\r{label[:28]:28s} [{'#' * fill}{'.' * (width - fill)}] {done}/{total} {status:9s}")
+    sys.stderr.flush()
+
+
+def cmd_submit(args) -> int:
+    from .client import TesseraClient, TesseraError
+
+    sweep = _parse_sweep(args.sweep)
+    wait = args.wait or args.out is not None
+    failures: list[str] = []
+    submitted: list[tuple[str, str, str]] = []  # (kind, id, label)
+    with TesseraClient(args.server, token=args.token) as client:
+        for path in args.scenes:
+            p = Path(path)
+            try:
+                scene = json.loads(p.read_text())
+                scene = client.upload_scene_files(scene, p.parent)
+                if sweep:
+                    b = client.batch(scene=scene, sweep=sweep, name=args.name or p.stem, priority=args.priority,
+                                     tile_size=args.tile_size)
+                    submitted.append(("batch", b["id"], p.stem))
+                    print(f"{p}: batch {b['id']} ({len(b['jobs'])} jobs)")
+                else:
+                    j = client.submit(scene, name=args.name or p.stem, priority=args.priority, tile_size=args.tile_size)
+                    submitted.append(("job", j["id"], p.stem))
+                    print(f"{p}: job {j['id']}")
+            except (OSError, ValueError) as exc:
+                failures.append(f"{p}: {exc}")
+            except TesseraError as exc:
+                failures.append(f"{p}: {exc}")
+        if wait:
+            for kind, ident, label in submitted:
+                if kind == "job":
+                    job = client.wait(ident, progress=lambda j, l=label: _bar(l, j["progress"]["tiles_done"],
+                                                                              j["progress"]["tiles_total"], j["status"]))
+                    jobs = [job]
+                else:
+                    b = client.wait_batch(ident, progress=lambda b, l=label: _bar(
+                        l, b["progress"]["tiles_done"], b["progress"]["tiles_total"], b["status"]))
+                    jobs = b["jobs"]
+                sys.stderr.write("\n")
+                for job in jobs:
+                    if job["status"] != "done":
+                        failures.append(f"{label} job {job['id']} ({job['name']}): {job['status']}"
+                                        + (f": {job['error']}" if job.get("error") else ""))
+                    elif args.out:
+                        out = Path(args.out)
+                        out.mkdir(parents=True, exist_ok=True)
+                        stem = (job["name"] or job["id"]).replace(" ", "_").replace("/", "_")
+                        for k in ("image.png", "image.exr", "heatmap.png"):
+                            client.download(job["id"], k, out / f"{stem}.{k.replace('image.', '')}"
+                                            if k.startswith("image") else out / f"{stem}.heatmap.png")
+                        print(f"{job['id']}: wrote {out}/{stem}.png, .exr, .heatmap.png")
+    for f in failures:
+        print(f"error: {f}", file=sys.stderr)
+    return 1 if failures else 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m service.commands serve|worker|submit ...` (the same as `tessera ...`)."""
+    parser = argparse.ArgumentParser(prog="tessera")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    register(sub)
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,139 @@
+"""Helpers for the service tests (real server processes, tiny scenes)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+import os
+import signal
+import socket
+import subprocess
+import time
+
+import httpx
+
+ROOT = Path(__file__).resolve().parents[2]
+PY = sys.executable
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def tiny_scene(width: int = 48, height: int = 32, **over) -> dict:
+    """The classic example at a tiny size (fast, but every code path of the renderer)."""
+    scene = json.loads((ROOT / "scenes" / "classic.json").read_text())
+    scene["image"] = {"width": width, "height": height}
+    scene.update(over)
+    return scene
+
+
+class ServerProc:
+    """A real `tessera serve` process group (API + supervised workers) on a random port."""
+
+    def __init__(self, data_dir: Path, workers: int = 2, env: dict | None = None):
+        self.data_dir = Path(data_dir)
+        self.workers = workers
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.env = dict(os.environ)
+        self.env.update({"TESSERA_LEASE_SECONDS": "4", "TESSERA_HEARTBEAT_SECONDS": "0.5",
+                         "PYTHONPATH": str(ROOT), "NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"})
+        self.env.update(env or {})
+        self.proc: subprocess.Popen | None = None
+        self.log = self.data_dir / "server.log"
+
+    def start(self, timeout: float = 60) -> "ServerProc":
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        logf = open(self.log, "ab")
+        self.proc = subprocess.Popen(
+            [PY, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(self.port),
+             "--workers", str(self.workers), "--data", str(self.data_dir)],
+            env=self.env, cwd=str(ROOT), stdout=logf, stderr=subprocess.STDOUT, start_new_session=True)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"server exited: {self.log.read_text()[-3000:]}")
+            try:
+                if httpx.get(self.url + "/healthz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.1)
+        else:
+            raise RuntimeError("server did not come up")
+        if self.workers:
+            self.wait_workers(self.workers)
+        return self
+
+    def worker_pids(self) -> list[int]:
+        pids = []
+        for d in os.listdir("/proc"):
+            if d.isdigit():
+                try:
+                    stat = open(f"/proc/{d}/stat").read()
+                except OSError:
+                    continue
+                ppid = int(stat.rsplit(")", 1)[1].split()[1])
+                if ppid == self.proc.pid:
+                    pids.append(int(d))
+        return pids
+
+    def wait_workers(self, n: int, timeout: float = 30) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if len(self.worker_pids()) >= n:
+                return
+            time.sleep(0.05)
+        raise RuntimeError("workers did not start")
+
+    def kill_all(self) -> None:
+        """SIGKILL the whole process group (API and workers), like a power cut."""
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        self.proc.wait(10)
+
+    def stop(self) -> int | None:
+        if self.proc is None or self.proc.poll() is not None:
+            return self.proc.returncode if self.proc else None
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            return self.proc.wait(20)
+        except subprocess.TimeoutExpired:
+            self.kill_all()
+            return None
+        finally:
+            try:
+                os.killpg(self.proc.pid, signal.SIGKILL)  # stragglers, if any
+            except (ProcessLookupError, PermissionError):
+                pass
+
+    def client(self, **kw) -> httpx.Client:
+        return httpx.Client(base_url=self.url, timeout=30, **kw)
+
+    def wait_job(self, job_id: str, timeout: float = 90, until=("done", "failed", "cancelled")) -> dict:
+        deadline = time.monotonic() + timeout
+        with self.client() as c:
+            while time.monotonic() < deadline:
+                job = c.get(f"/v1/jobs/{job_id}").json()
+                if job["status"] in until:
+                    return job
+                time.sleep(0.05)
+        raise TimeoutError(f"job {job_id}: {job}\n{self.log.read_text()[-3000:]}")
+
+    def wait_tiles(self, job_id: str, n: int, timeout: float = 60) -> dict:
+        deadline = time.monotonic() + timeout
+        with self.client() as c:
+            while time.monotonic() < deadline:
+                job = c.get(f"/v1/jobs/{job_id}").json()
+                if job["progress"]["tiles_done"] >= n or job["status"] in ("done", "failed", "cancelled"):
+                    return job
+                time.sleep(0.02)
+        raise TimeoutError(f"job {job_id} did not reach {n} tiles")
+
+
