@@ -1,0 +1,128 @@
+"""In-process API tests (TestClient + the fake renderer) for the logic that needs no real processes."""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.settings import Settings
+from service.worker import Worker
+from svc_helpers import tiny_scene
+
+
+@pytest.fixture
+def app_and_worker(tmp_path):
+    def make(**kw):
+        s = Settings(data_dir=tmp_path / "d", renderer="fake", default_tile_size=16, **kw)
+        app = create_app(s)
+        return app, Worker(s, queue=app.state.queue)
+
+    return make
+
+
+def run_worker(w):
+    t = threading.Thread(target=w.run, daemon=True)
+    t.start()
+    return t
+
+
+def test_auth_on_mutating_endpoints(app_and_worker):
+    app, _ = app_and_worker(api_token="s3cret")
+    with TestClient(app) as c:
+        body = {"scene": tiny_scene(16, 16)}
+        assert c.post("/v1/jobs", json=body).status_code == 401
+        assert c.post("/v1/jobs", json=body, headers={"Authorization": "Bearer wrong"}).status_code == 401
+        r = c.post("/v1/jobs", json=body, headers={"Authorization": "Bearer s3cret"})
+        assert r.status_code == 202
+        jid = r.json()["id"]
+        assert c.get(f"/v1/jobs/{jid}").status_code == 200  # reads stay open
+        assert c.post(f"/v1/jobs/{jid}/cancel").status_code == 401
+        assert c.delete(f"/v1/jobs/{jid}").status_code == 401
+        assert c.post("/v1/assets", content=b"v 0 0 0\nf 1 1 1\n").status_code == 401
+        assert c.post("/v1/batches", json={"jobs": [body]}).status_code == 401
+
+
+def test_sweep_batch_cross_product(app_and_worker):
+    app, w = app_and_worker()
+    with TestClient(app) as c:
+        r = c.post("/v1/batches", json={"scene": tiny_scene(16, 16), "name": "fovs",
+                                        "sweep": {"camera.fov": [30, 40, 50], "sampling.threshold": [0.1, 0.2]}})
+        assert r.status_code == 202, r.text
+        b = r.json()
+        assert len(b["jobs"]) == 6 and b["status"] == "queued"
+        combos = {(j["meta"]["sweep"]["camera.fov"], j["meta"]["sweep"]["sampling.threshold"]) for j in b["jobs"]}
+        assert combos == {(f, t) for f in (30, 40, 50) for t in (0.1, 0.2)}
+        q = app.state.queue
+        import json
+
+        fovs = sorted(json.loads(q.get_job(j["id"]).scene_json)["camera"]["fov"] for j in b["jobs"])
+        assert fovs == [30, 30, 40, 40, 50, 50]
+        t = run_worker(w)
+        import time
+
+        deadline = time.time() + 30
+        while c.get(f"/v1/batches/{b['id']}").json()["status"] != "done" and time.time() < deadline:
+            time.sleep(0.05)
+        agg = c.get(f"/v1/batches/{b['id']}").json()
+        assert agg["status"] == "done" and agg["counts"] == {"done": 6} and agg["progress"]["fraction"] == 1.0
+        w.stop.set()
+        t.join(5)
+        # a bad sweep value names the sweep and the field
+        r = c.post("/v1/batches", json={"scene": tiny_scene(16, 16), "sweep": {"camera.fov": [30, 500]}})
+        assert r.status_code == 422 and "scene.camera.fov" in r.text and "500" in r.text
+        r = c.post("/v1/batches", json={"scene": tiny_scene(16, 16), "sweep": {"camera/fov": [1]}})
+        assert r.status_code == 422 and "sweep" in r.text
+        r = c.post("/v1/batches", json={"jobs": [{"scene": tiny_scene(16, 16)}, {"scene": {"bogus": 1}}]})
+        assert r.status_code == 422 and "jobs[1].scene.bogus" in r.text
+        assert c.get("/v1/batches/nope").status_code == 404
+
+
+def test_worker_survives_render_exceptions(tmp_path):
+    s = Settings(data_dir=tmp_path / "d", renderer="fake", default_tile_size=16)
+    app = create_app(s)
+    calls = []
+
+    def boom(scene, tile, should_abort, resolver):
+        calls.append(tile.index)
+        raise RuntimeError("kaboom")
+
+    w = Worker(s, queue=app.state.queue, render_fn=boom)
+    with TestClient(app) as c:
+        jid = c.post("/v1/jobs", json={"scene": tiny_scene(16, 16)}).json()["id"]
+        t = run_worker(w)
+        import time
+
+        deadline = time.time() + 20
+        while c.get(f"/v1/jobs/{jid}").json()["status"] != "failed" and time.time() < deadline:
+            time.sleep(0.02)
+        job = c.get(f"/v1/jobs/{jid}").json()
+        assert job["status"] == "failed" and "kaboom" in job["error"] and "poison tile 0" in job["error"]
+        assert calls == [0, 0, 0]
+        assert t.is_alive()  # the loop is still running
+        w.stop.set()
+        t.join(5)
+
+
+def test_partial_images_examples_schema_and_errors(app_and_worker):
+    app, w = app_and_worker()
+    with TestClient(app) as c:
+        jid = c.post("/v1/jobs", json={"scene": tiny_scene(32, 32)}).json()["id"]
+        assert c.get(f"/v1/jobs/{jid}/image.png").status_code == 409
+        r = c.get(f"/v1/jobs/{jid}/image.png?partial=1")
+        assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+        assert c.get(f"/v1/jobs/{jid}/heatmap.exr?partial=1").status_code == 200
+        assert c.get(f"/v1/jobs/{jid}/image.gif").status_code == 404
+        assert c.delete(f"/v1/jobs/{jid}").status_code == 409
+        assert c.get("/v1/jobs/nope").status_code == 404
+        assert c.get("/v1/jobs?status=weird").status_code == 422
+        schema = c.get("/v1/schema/scene").json()
+        assert "properties" in schema and "objects" in schema["properties"]
+        ex = c.get("/v1/examples").json()
+        assert any(e["name"] == "classic" for e in ex)
+        assert c.get("/v1/examples/classic").json()["image"]
+        assert c.get("/healthz").json()["status"] == "ok"
+        assert "tessera_queue_depth 4" in c.get("/metrics").text
+        assert c.get("/docs").status_code == 200 and c.get("/openapi.json").status_code == 200
