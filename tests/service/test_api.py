@@ -126,3 +126,14 @@ def test_partial_images_examples_schema_and_errors(app_and_worker):
         assert c.get("/healthz").json()["status"] == "ok"
         assert "tessera_queue_depth 4" in c.get("/metrics").text
         assert c.get("/docs").status_code == 200 and c.get("/openapi.json").status_code == 200
+
+
+def test_web_front_end_is_mounted(tmp_path):
+    web = tmp_path / "web"
+    web.mkdir()
+    (web / "index.html").write_text("<html>viewer</html>")
+    app = create_app(Settings(data_dir=tmp_path / "d", renderer="fake", web_dir=web))
+    with TestClient(app) as c:
+        assert "viewer" in c.get("/").text
+        assert "viewer" in c.get("/jobs/abc123").text
+        assert c.get("/healthz").status_code == 200 and c.get("/v1/examples").status_code == 200

@@ -163,3 +163,18 @@ def test_nothing_reached_a_worker(input_server):
         jobs = c.get("/v1/jobs", params={"limit": 500}).json()
     # only the one valid job of test_assets_limits_and_names exists (and it was cancelled, no pool workers)
     assert jobs["total"] <= 1 and all(j["status"] == "cancelled" for j in jobs["items"])
+
+
+def test_submit_cli_wait_out_sweep_and_failure(server_factory, tmp_path):
+    srv = server_factory(workers=1, env={"TESSERA_TEST_CRASH_ON_SCENE_NAME": "doomed"})
+    scene_file = tmp_path / "tiny.json"
+    scene_file.write_text(json.dumps(tiny_scene(16, 16)))
+    base = [sys.executable, "-m", "service.cli", "submit", "--server", srv.url]
+    out = tmp_path / "out"
+    r = subprocess.run(base + [str(scene_file), "--out", str(out), "--sweep", "camera.fov=30,40"],
+                       env=srv.env, cwd=str(ROOT), capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert len(list(out.glob("*.png"))) == 4  # 2 images + 2 heatmaps
+    r = subprocess.run(base + [str(scene_file), "--wait", "--name", "doomed"], env=srv.env, cwd=str(ROOT),
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "poison tile" in r.stderr
