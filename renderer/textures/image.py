@@ -124,54 +124,44 @@ def _reduce(u, wrap):
 
 @njit(cache=True, inline="always")
 def _wrap(i, n, wrap):
-    if wrap == 0:
-        i = i % n
-        if i < 0:
-            i += n
-        return i
+    # i comes from a reduced coordinate (see _reduce): repeat i in [-1, n], mirror i in [-1, 2n],
+    # clamp i in [-n-1, 2n]; compares instead of integer modulo (which costs ~30 cycles each)
     if wrap == 1:
         return min(max(i, 0), n - 1)
-    m = i % (2 * n)
+    if wrap == 0:
+        if i < 0:
+            i += n
+        elif i >= n:
+            i -= n
+        if i < 0 or i >= n:  # only reachable for n == 1 or rounding at the ends
+            i = i % n
+        return i
+    m = i
     if m < 0:
         m += 2 * n
+    elif m >= 2 * n:
+        m -= 2 * n
+    if m < 0 or m >= 2 * n:
+        m = m % (2 * n)
     if m >= n:
         m = 2 * n - 1 - m
     return m
 
 
 @njit(cache=True)
-def _sample_level(data, off, w, h, u, v, wrap, bilinear, out, k, weight):
-    """Accumulate weight * (nearest or bilinear lookup of one level at reduced (u, v)) into out[k, :]."""
-    nc = data.shape[1]
-    if not bilinear:
-        i = _wrap(int(np.floor(u * w)), w, wrap)
-        j = _wrap(int(np.floor(v * h)), h, wrap)
-        base = off + j * w + i
-        for c in range(nc):
-            out[k, c] += weight * data[base, c]
-        return
-    x = u * w - 0.5
-    y = v * h - 0.5
+def _nearest_index(u, n, wrap):
+    return _wrap(int(np.floor(u * n)), n, wrap)
+
+
+@njit(cache=True)
+def _linear_indices(u, n, wrap):
+    x = u * n - 0.5
     fx0 = np.floor(x)
-    fy0 = np.floor(y)
-    tx = x - fx0
-    ty = y - fy0
-    i0 = _wrap(int(fx0), w, wrap)
-    i1 = _wrap(int(fx0) + 1, w, wrap)
-    j0 = _wrap(int(fy0), h, wrap)
-    j1 = _wrap(int(fy0) + 1, h, wrap)
-    r0 = off + j0 * w
-    r1 = off + j1 * w
-    w00 = (1.0 - tx) * (1.0 - ty) * weight
-    w10 = tx * (1.0 - ty) * weight
-    w01 = (1.0 - tx) * ty * weight
-    w11 = tx * ty * weight
-    for c in range(nc):
-        out[k, c] += (w00 * data[r0 + i0, c] + w10 * data[r0 + i1, c]
-                      + w01 * data[r1 + i0, c] + w11 * data[r1 + i1, c])
+    i0 = int(fx0)
+    return _wrap(i0, n, wrap), _wrap(i0 + 1, n, wrap), x - fx0
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _level_of(fp, maxdim, nlevels):
     # continuous MIP level for a footprint (uv units); robust to 0, negative, NaN, inf
     f = fp * maxdim
@@ -184,55 +174,62 @@ def _level_of(fp, maxdim, nlevels):
 
 
 @njit(cache=True)
-def _lookup_one(data, offs, ws, hs, u, v, fp, filt, wrap, out, k):
-    u = _reduce(u, wrap)
-    v = _reduce(v, wrap)
-    if filt != 2:
-        _sample_level(data, offs[0], ws[0], hs[0], u, v, wrap, filt == 1, out, k, 1.0)
-        return
-    nl = ws.shape[0]
-    lv = _level_of(fp, max(ws[0], hs[0]), nl)
-    l0 = int(np.floor(lv))
-    t = lv - l0
-    if l0 >= nl - 1 or t <= 0.0:
-        l0 = min(l0, nl - 1)
-        _sample_level(data, offs[l0], ws[l0], hs[l0], u, v, wrap, True, out, k, 1.0)
-        return
-    _sample_level(data, offs[l0], ws[l0], hs[l0], u, v, wrap, True, out, k, 1.0 - t)
-    _sample_level(data, offs[l0 + 1], ws[l0 + 1], hs[l0 + 1], u, v, wrap, True, out, k, t)
-
-
-@njit(cache=True)
 def lookup_kernel(data, offs, ws, hs, uv, fp, filt, wrap, su, sv, ou, ov, fscale, out):
-    """out[k, :] = filtered lookup at uv[k] * (su, sv) + (ou, ov) with footprint fp[k] * fscale."""
-    for k in range(uv.shape[0]):
-        for c in range(out.shape[1]):
-            out[k, c] = 0.0
-        _lookup_one(data, offs, ws, hs, uv[k, 0] * su + ou, uv[k, 1] * sv + ov, fp[k] * fscale, filt, wrap, out, k)
+    """out[k, :] = filtered lookup at uv[k] * (su, sv) + (ou, ov) with footprint fp[k] * fscale.
 
-
-@njit(cache=True)
-def height_grad_kernel(data, offs, ws, hs, uv, fp, filt, wrap, su, sv, ou, ov, fscale, hu, hv):
-    """Central differences of channel 0 one texel either side, in units per input u / v."""
+    One loop, no calls that take arrays (numba reference-counts array arguments of
+    non-inlined calls, which costs more than the lookup itself).
+    """
+    nc = data.shape[1]
     nl = ws.shape[0]
-    tmp = np.zeros((4, data.shape[1]))
+    maxdim = max(ws[0], hs[0])
     for k in range(uv.shape[0]):
-        u = uv[k, 0] * su + ou
-        v = uv[k, 1] * sv + ov
-        f = fp[k] * fscale
-        lv = 0.0
+        u = _reduce(uv[k, 0] * su + ou, wrap)
+        v = _reduce(uv[k, 1] * sv + ov, wrap)
+        for c in range(nc):
+            out[k, c] = 0.0
+        l0 = 0
+        t = 0.0
+        nsteps = 1
         if filt == 2:
-            lv = _level_of(f, max(ws[0], hs[0]), nl)
-        step = 2.0 ** lv
-        du = step / ws[0]
-        dv = step / hs[0]
-        tmp[:, :] = 0.0
-        _lookup_one(data, offs, ws, hs, u + du, v, f, filt, wrap, tmp, 0)
-        _lookup_one(data, offs, ws, hs, u - du, v, f, filt, wrap, tmp, 1)
-        _lookup_one(data, offs, ws, hs, u, v + dv, f, filt, wrap, tmp, 2)
-        _lookup_one(data, offs, ws, hs, u, v - dv, f, filt, wrap, tmp, 3)
-        hu[k] = (tmp[0, 0] - tmp[1, 0]) / (2.0 * du) * su
-        hv[k] = (tmp[2, 0] - tmp[3, 0]) / (2.0 * dv) * sv
+            lv = _level_of(fp[k] * fscale, maxdim, nl)
+            l0 = int(np.floor(lv))
+            t = lv - l0
+            if l0 >= nl - 1:
+                l0 = nl - 1
+            elif t > 0.0:
+                nsteps = 2
+        for s in range(nsteps):
+            lev = l0 + s
+            wt = 1.0 if nsteps == 1 else (1.0 - t if s == 0 else t)
+            w = ws[lev]
+            h = hs[lev]
+            off = offs[lev]
+            if filt == 0:
+                base = off + _nearest_index(v, h, wrap) * w + _nearest_index(u, w, wrap)
+                for c in range(nc):
+                    out[k, c] += wt * data[base, c]
+            else:
+                i0, i1, tx = _linear_indices(u, w, wrap)
+                j0, j1, ty = _linear_indices(v, h, wrap)
+                r0 = off + j0 * w
+                r1 = off + j1 * w
+                w00 = (1.0 - tx) * (1.0 - ty) * wt
+                w10 = tx * (1.0 - ty) * wt
+                w01 = (1.0 - tx) * ty * wt
+                w11 = tx * ty * wt
+                for c in range(nc):
+                    out[k, c] += (w00 * data[r0 + i0, c] + w10 * data[r0 + i1, c]
+                                  + w01 * data[r1 + i0, c] + w11 * data[r1 + i1, c])
+
+
+def _levels_np(fp: np.ndarray, maxdim: int, nlevels: int) -> np.ndarray:
+    """numpy twin of _level_of."""
+    with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+        f = fp * maxdim
+        ok = f > 1.0
+        lv = np.where(ok, np.log2(np.where(ok, f, 1.0)), 0.0)
+    return np.minimum(np.where(np.isnan(lv), 0.0, lv), nlevels - 1)
 
 
 # --------------------------------------------------------------------------- the texture
@@ -325,11 +322,24 @@ class ImageTextureData:
         uv = _as_uv(ctx.uv)
         n = uv.shape[0]
         pyr = self.lum_pyramid
-        hu = np.empty(n)
-        hv = np.empty(n)
-        height_grad_kernel(pyr.data, pyr.offsets, pyr.widths, pyr.heights, uv, _as_fp(ctx.footprint, n),
-                           self._filt, self._wrap, self.scale[0], self.scale[1], self.offset[0], self.offset[1],
-                           self._fscale, hu, hv)
+        su, sv = self.scale
+        up = np.where(np.isfinite(uv[:, 0]), uv[:, 0] * su + self.offset[0], 0.0)
+        vp = np.where(np.isfinite(uv[:, 1]), uv[:, 1] * sv + self.offset[1], 0.0)
+        fp = _as_fp(ctx.footprint, n) * self._fscale
+        step = np.ones(n)
+        if self._filt == 2:
+            step = np.exp2(_levels_np(fp, max(self.width, self.height), pyr.nlevels))
+        du = step / self.width
+        dv = step / self.height
+        pts = np.empty((4 * n, 2))
+        pts[:n, 0], pts[n:2 * n, 0], pts[2 * n:, 0] = up + du, up - du, np.concatenate([up, up])
+        pts[:2 * n, 1], pts[2 * n:3 * n, 1], pts[3 * n:, 1] = np.concatenate([vp, vp]), vp + dv, vp - dv
+        val = np.empty((4 * n, 1))
+        lookup_kernel(pyr.data, pyr.offsets, pyr.widths, pyr.heights, pts, np.tile(fp, 4),
+                      self._filt, self._wrap, 1.0, 1.0, 0.0, 0.0, 1.0, val)
+        val = val[:, 0]
+        hu = (val[:n] - val[n:2 * n]) / (2.0 * du) * su
+        hv = (val[2 * n:3 * n] - val[3 * n:]) / (2.0 * dv) * sv
         return hu, hv
 
 
