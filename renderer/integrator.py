@@ -341,8 +341,7 @@ def _lobe(cs: CompiledScene, axis: np.ndarray, exponent: np.ndarray, key: np.nda
         dirs = sample_phong_lobe(axis, exponent, su, sv)
         weight = 1.0 / count
     else:
-        dirs, wraw = seed_lobe_jitter(axis, s.lobe_scale, exponent, su, sv)
-        weight = wraw  # normalised by the caller over the node's rays
+        dirs, weight = seed_lobe_jitter(axis, s.lobe_scale, exponent, su, sv)  # log weights, normalised by the caller
     # Directions that fall on the wrong side of the surface are mirrored about its tangent plane.
     side = _dot(dirs, n_side)
     wrong = side > 0 if transmit else side < 0
@@ -440,8 +439,13 @@ def _spawn(cs, rays, ridx, sf, go, ideal, weight, exponent, samples, child_dim, 
         rows = np.concatenate(rows_all)
         jj = np.concatenate(j_all)
         if cs.scene.sampling.lobe_sampling == "seed":
+            # lw holds log weights: normalise each node's rays to sum to one, relative to the node's best ray
+            best = np.full(len(lob), -np.inf)
+            np.maximum.at(best, rows, lw)
+            finite = np.isfinite(best[rows])
+            lw = np.where(finite, np.exp(lw - np.where(finite, best[rows], 0.0)), 1.0)
             total = np.bincount(rows, weights=lw, minlength=len(lob))
-            lw = np.where(total[rows] > 0, lw / np.where(total[rows] > 0, total[rows], 1.0), 1.0 / count[rows])
+            lw = lw / total[rows]
         src = lob[rows]
         o = A.spawn_origin(sf.p[go[src]], sf.ng[go[src]], sf.err[go[src]], dirs)
         ww = weight[src] * lw[:, None]

@@ -35,7 +35,7 @@ from .accel import T_INF, box_interval, sphere_interval
 from .sampling import Dim, uniform
 from .textures.noise import noise3, turbulence3
 
-ALPHA_STOP = 0.995
+ALPHA_STOP = 0.995  # early termination: stop marching once every channel's alpha passes this
 SEED_STEP = 0.01
 # Density kinds for the kernel
 _CONST, _NOISE, _TURB, _TEXTURE = 0, 1, 2, 3
@@ -127,7 +127,7 @@ def _density(kind, x, y, z, const, perm, A, b, freq, octaves, lam, omega):
 
 @njit(cache=True)
 def march_kernel(o, d, seg, jitter, origin, step, kind, const, perm, A, b, freq, octaves, lam, omega,
-                 dscale, absorb, alpha_out):
+                 dscale, absorb, alpha_stop, alpha_out):
     """March every ray through its segment seg[i] = (t0, t1); write accumulated alpha (n,3); return steps taken."""
     n = o.shape[0]
     expo = step / 0.01
@@ -156,7 +156,7 @@ def march_kernel(o, d, seg, jitter, origin, step, kind, const, perm, A, b, freq,
                     a0 += (1.0 - a0) * ai0  # OVER, front to back
                     a1 += (1.0 - a1) * ai1
                     a2 += (1.0 - a2) * ai2
-                    if a0 > 0.995 and a1 > 0.995 and a2 > 0.995:
+                    if a0 > alpha_stop and a1 > alpha_stop and a2 > alpha_stop:
                         break
                 t += step
         alpha_out[i, 0] = a0
@@ -183,7 +183,7 @@ def march(vol: CompiledVolume, o: np.ndarray, d: np.ndarray, seg: np.ndarray, ji
         stats["volume_steps"] += int(march_kernel(
             np.ascontiguousarray(o), np.ascontiguousarray(d), np.ascontiguousarray(seg), jitter, vol.origin,
             vol.step, vol.kind, vol.const, vol.perm, vol.A, vol.b, vol.frequency, vol.octaves, vol.lam, vol.omega,
-            vol.density_scale, vol.absorption, alpha))
+            vol.density_scale, vol.absorption, ALPHA_STOP, alpha))
         return alpha
     # A texture density: all rays advance in lock-step, the texture evaluated over the live ones.
     from .textures import TextureContext
