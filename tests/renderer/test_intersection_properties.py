@@ -76,6 +76,15 @@ def test_spawned_rays_never_rehit_their_own_surface(kind, scale, offset, dx, dy,
         o3 = A.spawn_origin(sf.p, sf.ng, sf.err, d[None])
         h3 = cs.accel.intersect(o3, d[None])
         assert h3.kind[0] != A.MISS, "a ray into a closed object must leave it"
+        if kind == "mesh" and h3.t[0] <= 4 * sf.err[0]:
+            # entering exactly on an edge: the offset along one face's normal crosses the neighbour's
+            # plane, so the neighbour is met at once; continuing from it must then reach the far side
+            assert h3.prim[0] != hit.prim[0]
+            q = _queue(o3 + d[None] * h3.t[0], d[None])
+            sf3 = interact(cs, q, h3, np.array([0]))
+            o4 = A.spawn_origin(sf3.p, sf3.ng, sf3.err, d[None])
+            h3 = cs.accel.intersect(o4, d[None])
+            assert h3.kind[0] != A.MISS
         assert h3.t[0] > 0.05 * scale  # the target lies >= 0.05 scale inside
 
 
