@@ -1,0 +1,68 @@
+"""Tessera benchmarks: `python -m bench [SUITE ...] [--quick] [--no-write]` (also `tessera bench ...`).
+
+Suites: core, textures, distribution, povray, scaling, profile, service, broker (default: all but
+service/broker, which start a real server; `all` runs every suite).  Each suite prints markdown
+tables, writes log-log plots into bench/out/ and replaces its own section of bench/RESULTS.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import shlex
+import sys
+import time
+
+SUITES = ["core", "textures", "distribution", "povray", "scaling", "profile", "service", "broker"]
+DEFAULT = ["core", "textures", "distribution", "povray", "scaling", "profile"]
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    ap = argparse.ArgumentParser(prog="python -m bench", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("suites", nargs="*", help=f"suites to run: {', '.join(SUITES)}, all (default: {' '.join(DEFAULT)})")
+    ap.add_argument("--quick", action="store_true", help="small images, short ladders (about 2 minutes in all)")
+    ap.add_argument("--no-write", action="store_true", help="do not update bench/RESULTS.md")
+    ap.add_argument("--write", action="store_true", help="update bench/RESULTS.md (the default)")
+    ap.add_argument("--workers", type=int, default=2, help="processes for references and peer comparisons")
+    args = ap.parse_args(argv)
+    suites = args.suites or DEFAULT
+    if "all" in suites:
+        suites = SUITES
+    bad = [s for s in suites if s not in SUITES]
+    if bad:
+        ap.error(f"unknown suite(s) {', '.join(bad)}; choose from {', '.join(SUITES)}")
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from bench import common
+
+    status = 0
+    t_all = time.perf_counter()
+    for name in suites:
+        cmd = "python -m bench " + name + (" --quick" if args.quick else "")
+        print(f"\n# suite: {name}\n", flush=True)
+        t0 = time.perf_counter()
+        mod = importlib.import_module(f"bench.suite_{name}")
+        try:
+            body = mod.run(args)
+        except Exception as exc:  # one suite failing must not lose the others' results
+            import traceback
+
+            traceback.print_exc()
+            print(f"suite {name} failed: {exc!r}")
+            status = 1
+            continue
+        dt = time.perf_counter() - t0
+        if body is None:
+            continue
+        body = body.rstrip() + f"\n\n_Suite wall time: {dt:.0f} s._"
+        print(body, flush=True)
+        if not args.no_write:
+            common.write_section(name, body, cmd)
+    print(f"\n(all suites: {time.perf_counter() - t_all:.0f} s)", file=sys.stderr)
+    return status
+
+
+if __name__ == "__main__":
+    sys.exit(main())
