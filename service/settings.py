@@ -10,7 +10,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 ROOT = Path(__file__).resolve().parents[1]
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -24,7 +24,12 @@ class Settings(BaseSettings):
     port: int = 8000
     workers: int = Field(default_factory=lambda: os.cpu_count() or 1, ge=0, description="worker processes (serve)")
     data_dir: Path = Path("tessera-data")
-    queue_backend: str = Field(default="sqlite", description="sqlite (memory is in-process, for tests)")
+    queue_backend: str = Field(default="sqlite", description="sqlite, redis (set by --broker), memory (in-process, tests)")
+    broker: str | None = Field(default=None, description="redis://HOST:6379/0: share one Redis queue between an API "
+                               "and workers on many machines (default: the embedded SQLite store in data_dir)")
+    broker_wait: float = Field(default=5.0, ge=0, description="seconds to keep trying to reach the broker at start-up")
+    redis_ttl: int = Field(default=86400, ge=0, description="seconds a finished job's tile records and results stay "
+                           "in Redis (0: forever); final images are kept in the API's data_dir")
     api_token: str | None = Field(default=None, description="if set, mutating endpoints need 'Authorization: Bearer <token>'")
     examples_dir: Path = Field(default=ROOT / "scenes", description="served by GET /v1/examples")
     web_dir: Path = Field(default=ROOT / "web", description="static front end, mounted at / if it has index.html")
@@ -52,6 +57,16 @@ class Settings(BaseSettings):
         default=None, description="TEST ONLY: a worker calls os._exit(99) when it renders a job with this name"
     )
     test_tile_delay: float = Field(default=0.0, ge=0, description="TEST ONLY: seconds a worker sleeps per tile")
+
+    @model_validator(mode="after")
+    def _broker_selects_backend(self):
+        if self.broker and self.broker.split(":", 1)[0] in ("redis", "rediss", "unix"):
+            self.queue_backend = "redis"
+        elif self.broker:
+            raise ValueError(f"broker {self.broker!r}: expected a redis://HOST:PORT/DB URL")
+        elif self.queue_backend == "redis":
+            raise ValueError("queue_backend redis needs a broker URL (--broker / TESSERA_BROKER)")
+        return self
 
     @property
     def db_path(self) -> Path:

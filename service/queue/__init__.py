@@ -9,14 +9,22 @@ __all__ = ["TERMINAL", "Completion", "Event", "JobRecord", "Lease", "QueueBacken
 
 
 def open_queue(settings) -> QueueBackend:
-    """Return the backend `settings.queue_backend` names, on `settings.data_dir`."""
+    """Return the backend `settings.queue_backend` names, on `settings.data_dir` (redis: on `settings.broker`).
+
+    A Redis broker that cannot be reached within `settings.broker_wait` seconds raises
+    ``service.queue.redis.BrokerUnavailable``."""
     if settings.queue_backend == "sqlite":
         from .sqlite import SQLiteQueue
 
         settings.ensure_dirs()
         return SQLiteQueue(settings.db_path, max_attempts=settings.max_attempts)
+    if settings.queue_backend == "redis":
+        from .redis import RedisQueue
+
+        return RedisQueue(settings.broker, max_attempts=settings.max_attempts, ttl=settings.redis_ttl,
+                          assets_dir=settings.assets_dir, connect_timeout=settings.broker_wait)
     if settings.queue_backend == "memory":
         from .memory import MemoryQueue
 
         return MemoryQueue(max_attempts=settings.max_attempts)
-    raise ValueError(f"unknown queue backend {settings.queue_backend!r} (sqlite, memory)")
+    raise ValueError(f"unknown queue backend {settings.queue_backend!r} (sqlite, redis, memory)")

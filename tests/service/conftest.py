@@ -30,6 +30,18 @@ def server_factory(tmp_path):
         s.stop()
 
 
+@pytest.fixture(scope="session")
+def redis_server(tmp_path_factory):
+    """One private redis-server for the session (free loopback port, temp dir, AOF on); skip if not installed."""
+    from redisproc import REDIS_SERVER, RedisProc
+
+    if REDIS_SERVER is None:
+        pytest.skip("redis-server binary not found (apt-get install redis-server) - Redis backend tests skipped")
+    srv = RedisProc(tmp_path_factory.mktemp("redis")).start()
+    yield srv
+    srv.stop()
+
+
 @pytest.fixture(scope="module")
 def reference_cache():
     """renderer.render of a scene, cached by canonical JSON (the bit-exact expectation)."""

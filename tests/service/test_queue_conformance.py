@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 import time
+import uuid
 
 import pytest
 
@@ -16,10 +17,15 @@ def _tiles(n):
     return [{"index": i, "x0": i * 8, "y0": 0, "x1": i * 8 + 8, "y1": 8} for i in range(n)]
 
 
-@pytest.fixture(params=["memory", "sqlite"])
+@pytest.fixture(params=["memory", "sqlite", "redis"])
 def q(request, tmp_path):
     if request.param == "memory":
         backend = MemoryQueue(max_attempts=3)
+    elif request.param == "redis":
+        from service.queue.redis import RedisQueue
+
+        server = request.getfixturevalue("redis_server")
+        backend = RedisQueue(server.url, max_attempts=3, prefix=f"t{uuid.uuid4().hex[:12]}")
     else:
         backend = SQLiteQueue(tmp_path / "q.db", max_attempts=3)
     yield backend

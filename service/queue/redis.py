@@ -1,0 +1,742 @@
+"""The shared queue: Redis Streams + consumer groups, so API and workers on many machines share one queue.
+
+Selected with ``--broker redis://HOST:6379/0`` (or ``TESSERA_BROKER``).  It
+implements exactly the semantics of :mod:`service.queue.base` (the conformance
+suite runs against a real ``redis-server``).
+
+Layout (every key starts with the prefix, ``tessera:`` by default; set another
+with ``?prefix=NAME`` on the broker URL to share one Redis between farms):
+
+``q:<priority>``        a Stream per priority level; one entry per tile (``j`` job id,
+                        ``i`` tile index), XADDed in submission order, consumed by
+                        the consumer group ``tessera`` (XREADGROUP, one consumer per
+                        worker).  A finished or cancelled tile is XACKed and XDELed.
+``prios``               sorted set of the priority levels that have a stream.
+``job:<id>``            hash: the job record (+ ``next_event``, ``queued`` tiles).
+``tiles:<id>``          hash index -> JSON tile record (state, attempts, lease, entry id).
+``res:<id>``            hash index -> packed tile result (``service.tileblob``).
+``ev:<id>``             the job's event log as a Stream whose entry ids are
+                        ``<seq>-0``, so a stream can replay and resume from any seq.
+``changes``             a global Stream ``<gid>-0 -> job id`` (capped) that the API's
+                        follower reads to wake up open browser streams.
+``lz``                  sorted set ``job|index`` -> lease expiry (0 = re-queued tile):
+                        the explicit lease records.  ``lid`` / ``lowner`` map lease id ->
+                        tile / worker.
+``jobs``, ``st:<status>``, ``batchjobs:<id>``, ``live``, ``livepx``, ``batch:<id>``,
+``donet`` (completion times for the tiles/s metric), ``finalize`` (done jobs whose
+final images the API has not written yet), ``asset:<sha256>`` (uploaded assets).
+
+Leases.  A tile is leased either as a new stream entry (XREADGROUP ``>``) or by
+claiming a pending entry whose lease expired or that was re-queued (XCLAIM to the
+new consumer, RETRYCOUNT = attempts).  Leases carry their own expiry (``lz``)
+because lease lengths are per call and heartbeats extend them; a heartbeat also
+resets the entry's idle time (XCLAIM JUSTID), so XPENDING/XAUTOCLAIM views of the
+group stay meaningful.  Inside a priority level every pending entry is older than
+every undelivered one, so "leasable pending entries first, then new ones" is
+exactly the SQLite order (priority desc, job submission order, tile index).
+
+Atomicity.  Each state change is one Lua script (Redis runs it atomically and
+writes it to the AOF as one transaction), with Redis' own clock (``TIME``) for
+lease expiry, so workers on machines with skewed clocks agree.
+
+Time to live.  Tile records and results of a finished job expire after
+``redis_ttl`` seconds (default one day): for a done job once the API has written
+its final images into its data directory (where it serves them from), for failed
+and cancelled jobs from when they end.  Job records, batches and event logs are
+kept (they are small) until the job is deleted.
+
+Assets.  ``create_job`` copies every uploaded asset the scene references from the
+API's assets folder into Redis (``asset:<sha256>``, refreshed TTL of 30 days), and
+a worker's ``lease`` writes missing ones into its own assets folder before it
+renders: workers need only the broker URL, never a shared file system.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+import time
+import urllib.parse
+import uuid
+from pathlib import Path
+from typing import Any
+
+import redis as redis_lib
+from redis.backoff import ExponentialBackoff
+from redis.retry import Retry
+
+from .base import STATUSES, Completion, Event, JobRecord, Lease, QueueBackend, QueueFull, TileInfo
+
+log = logging.getLogger("tessera.queue.redis")
+
+GROUP = "tessera"
+ASSET_RE = re.compile(rb"sha256:([0-9a-f]{64})")
+ASSET_TTL = 30 * 86400
+
+
+class BrokerUnavailable(RuntimeError):
+    """The Redis broker cannot be reached (at start-up)."""
+
+
+def redacted(url: str) -> str:
+    """The URL without a password."""
+    p = urllib.parse.urlsplit(url)
+    if p.password:
+        netloc = f"{p.username or ''}:***@{p.hostname}" + (f":{p.port}" if p.port else "")
+        p = p._replace(netloc=netloc)
+    return urllib.parse.urlunsplit(p)
+
+
+# --------------------------------------------------------------------------- Lua
+
+_LIB = r"""
+local P = ARGV[1]
+local TTL = tonumber(ARGV[2])
+local MAXA = tonumber(ARGV[3])
+local G = 'tessera'
+
+local function now()
+  local t = redis.call('TIME')
+  return tonumber(t[1]) + tonumber(t[2]) / 1000000
+end
+local function F(x) return string.format('%.6f', x) end
+local function I(x) return string.format('%d', x) end
+
+local function split(m)
+  local p = string.find(m, '|', 1, true)
+  return string.sub(m, 1, p - 1), string.sub(m, p + 1)
+end
+
+local function event(job_id, kind, data, t)
+  local seq = redis.call('HINCRBY', P .. 'job:' .. job_id, 'next_event', 1)
+  local gid = redis.call('INCR', P .. 'gid')
+  redis.call('XADD', P .. 'ev:' .. job_id, I(seq) .. '-0', 'k', kind, 'd', data, 't', F(t), 'g', I(gid))
+  redis.call('XADD', P .. 'changes', 'MAXLEN', '~', '100000', I(gid) .. '-0', 'j', job_id)
+  return seq
+end
+
+local function getx(job_id, idx)
+  local raw = redis.call('HGET', P .. 'tiles:' .. job_id, idx)
+  if not raw then return nil end
+  return cjson.decode(raw)
+end
+local function putx(job_id, idx, x)
+  redis.call('HSET', P .. 'tiles:' .. job_id, idx, cjson.encode(x))
+end
+
+local function drop_lease(job_id, idx, x)
+  if x.lid then
+    redis.call('HDEL', P .. 'lid', x.lid)
+    redis.call('HDEL', P .. 'lowner', x.lid)
+  end
+  x.lid = nil
+  x.own = nil
+  x.exp = nil
+  redis.call('ZREM', P .. 'lz', job_id .. '|' .. idx)
+end
+
+local function finish(job_id, status, err, t)
+  local jk = P .. 'job:' .. job_id
+  local st = redis.call('HGET', jk, 'status')
+  if st ~= 'queued' and st ~= 'running' then return false end
+  local h = redis.call('HMGET', jk, 'seq', 'tiles_done', 'tiles_total', 'rays', 'samples', 'priority', 'width', 'height')
+  redis.call('HSET', jk, 'status', status, 'finished_at', F(t))
+  if err then redis.call('HSET', jk, 'error', err) end
+  redis.call('ZREM', P .. 'st:' .. st, job_id)
+  redis.call('ZADD', P .. 'st:' .. status, h[1], job_id)
+  redis.call('SREM', P .. 'live', job_id)
+  redis.call('DECRBY', P .. 'livepx', tonumber(h[7]) * tonumber(h[8]))
+  if tonumber(h[2]) < tonumber(h[3]) then
+    local qk = P .. 'q:' .. h[6]
+    local tk = P .. 'tiles:' .. job_id
+    local all = redis.call('HGETALL', tk)
+    for i = 1, #all, 2 do
+      local x = cjson.decode(all[i + 1])
+      if x.s == 'queued' or x.s == 'leased' then
+        drop_lease(job_id, all[i], x)
+        redis.call('XACK', qk, G, x.eid)
+        redis.call('XDEL', qk, x.eid)
+        x.s = 'cancelled'
+        redis.call('HSET', tk, all[i], cjson.encode(x))
+      end
+    end
+    redis.call('HSET', jk, 'queued', 0)
+  end
+  local e = cjson.null
+  if err then e = err end
+  event(job_id, 'final', cjson.encode({status = status, error = e, tiles_done = tonumber(h[2]),
+        tiles_total = tonumber(h[3]), rays = tonumber(h[4]), samples = tonumber(h[5])}), t)
+  if status == 'done' then
+    redis.call('SADD', P .. 'finalize', job_id)
+  elseif TTL > 0 then
+    redis.call('EXPIRE', P .. 'tiles:' .. job_id, TTL)
+    redis.call('EXPIRE', P .. 'res:' .. job_id, TTL)
+  end
+  return true
+end
+
+local function poison(job_id, idx, attempts, why, t)
+  finish(job_id, 'failed', 'poison tile ' .. idx .. ': ' .. why .. ' (' .. I(attempts) .. ' attempts)', t)
+end
+
+-- the tile a lease id holds, if the lease is still held (may be expired but not yet taken)
+local function held(lid)
+  local m = redis.call('HGET', P .. 'lid', lid)
+  if not m then return nil end
+  local job_id, idx = split(m)
+  local x = getx(job_id, idx)
+  if not x or x.s ~= 'leased' or x.lid ~= lid then return nil end
+  return job_id, idx, x
+end
+
+local function requeue(job_id, idx, x, err)
+  drop_lease(job_id, idx, x)
+  x.s = 'queued'
+  if err then x.e = err end
+  putx(job_id, idx, x)
+  redis.call('ZADD', P .. 'lz', 0, job_id .. '|' .. idx)
+  redis.call('HINCRBY', P .. 'job:' .. job_id, 'queued', 1)
+end
+"""
+
+_CREATE = _LIB + r"""
+local job_id = ARGV[4]
+local jk = P .. 'job:' .. job_id
+if redis.call('EXISTS', jk) == 1 then return {'exists'} end
+local prio, w, h, ts = ARGV[7], tonumber(ARGV[8]), tonumber(ARGV[9]), ARGV[10]
+local max_jobs, max_px = tonumber(ARGV[13]), tonumber(ARGV[14])
+local n = redis.call('SCARD', P .. 'live')
+local px = tonumber(redis.call('GET', P .. 'livepx') or '0')
+if max_jobs > 0 and n + 1 > max_jobs then return {'max_queued_jobs', n} end
+if max_px > 0 and px + w * h > max_px then return {'max_queued_pixels', px} end
+local t = now()
+local seq = redis.call('INCR', P .. 'seq')
+local ntiles = (#ARGV - 14) / 5
+redis.call('HSET', jk, 'id', job_id, 'status', 'queued', 'priority', prio, 'seq', seq, 'created_at', F(t),
+  'width', w, 'height', h, 'tile_size', ts, 'tiles_total', ntiles, 'tiles_done', 0, 'rays', 0, 'samples', 0,
+  'scene_json', ARGV[5], 'meta', ARGV[12], 'next_event', 0, 'queued', ntiles)
+if ARGV[6] ~= '' then redis.call('HSET', jk, 'name', string.sub(ARGV[6], 2)) end
+if ARGV[11] ~= '' then
+  redis.call('HSET', jk, 'batch_id', ARGV[11])
+  redis.call('ZADD', P .. 'batchjobs:' .. ARGV[11], seq, job_id)
+end
+redis.call('ZADD', P .. 'jobs', seq, job_id)
+redis.call('ZADD', P .. 'st:queued', seq, job_id)
+redis.call('SADD', P .. 'live', job_id)
+redis.call('INCRBY', P .. 'livepx', w * h)
+local qk = P .. 'q:' .. prio
+if ntiles > 0 then
+  if not redis.call('ZSCORE', P .. 'prios', prio) then
+    redis.pcall('XGROUP', 'CREATE', qk, G, '0', 'MKSTREAM')
+    redis.call('ZADD', P .. 'prios', prio, prio)
+  end
+  local tk = P .. 'tiles:' .. job_id
+  for k = 0, ntiles - 1 do
+    local b = 15 + k * 5
+    local idx = ARGV[b]
+    local eid = redis.call('XADD', qk, '*', 'j', job_id, 'i', idx)
+    redis.call('HSET', tk, idx, cjson.encode({s = 'queued', a = 0, x0 = tonumber(ARGV[b + 1]),
+      y0 = tonumber(ARGV[b + 2]), x1 = tonumber(ARGV[b + 3]), y1 = tonumber(ARGV[b + 4]), eid = eid}))
+  end
+end
+event(job_id, 'state', cjson.encode({status = 'queued', tiles_total = ntiles}), t)
+if ntiles == 0 then finish(job_id, 'done', nil, t) end
+return {'ok'}
+"""
+
+_LEASE = _LIB + r"""
+local worker, lease_s, lid = ARGV[4], tonumber(ARGV[5]), ARGV[6]
+local t = now()
+local lz = P .. 'lz'
+-- expired leases that used every attempt: poison their jobs (the SQLite backend does the same)
+local exp = redis.call('ZRANGEBYSCORE', lz, '-inf', '(' .. F(t))
+for _, m in ipairs(exp) do
+  local job_id, idx = split(m)
+  local x = getx(job_id, idx)
+  if x and x.s == 'leased' and x.a >= MAXA then
+    poison(job_id, idx, x.a, 'lease expired, last error: ' .. (x.e or 'worker lost'), t)
+  end
+end
+-- the best leasable pending entry: highest priority, then oldest stream entry
+local best = nil
+exp = redis.call('ZRANGEBYSCORE', lz, '-inf', '(' .. F(t))
+for _, m in ipairs(exp) do
+  local job_id, idx = split(m)
+  local x = getx(job_id, idx)
+  if not x or (x.s ~= 'leased' and x.s ~= 'queued') then
+    redis.call('ZREM', lz, m)
+  else
+    local p = tonumber(redis.call('HGET', P .. 'job:' .. job_id, 'priority'))
+    local d = string.find(x.eid, '-', 1, true)
+    local ms, sq = tonumber(string.sub(x.eid, 1, d - 1)), tonumber(string.sub(x.eid, d + 1))
+    if not best or p > best.p or (p == best.p and (ms < best.ms or (ms == best.ms and sq < best.sq))) then
+      best = {p = p, ms = ms, sq = sq, job = job_id, idx = idx, x = x}
+    end
+  end
+end
+
+local function take(job_id, idx, x, p)
+  local jk = P .. 'job:' .. job_id
+  if x.s == 'queued' then redis.call('HINCRBY', jk, 'queued', -1) end
+  if x.lid then
+    redis.call('HDEL', P .. 'lid', x.lid)
+    redis.call('HDEL', P .. 'lowner', x.lid)
+  end
+  x.s = 'leased'
+  x.a = x.a + 1
+  x.lid = lid
+  x.own = worker
+  x.exp = t + lease_s
+  putx(job_id, idx, x)
+  redis.call('ZADD', P .. 'lz', F(x.exp), job_id .. '|' .. idx)
+  redis.call('HSET', P .. 'lid', lid, job_id .. '|' .. idx)
+  redis.call('HSET', P .. 'lowner', lid, worker)
+  local j = redis.call('HMGET', jk, 'status', 'scene_json', 'name')
+  if j[1] == 'queued' then
+    redis.call('HSET', jk, 'status', 'running', 'started_at', F(t))
+    local seq = redis.call('HGET', jk, 'seq')
+    redis.call('ZREM', P .. 'st:queued', job_id)
+    redis.call('ZADD', P .. 'st:running', seq, job_id)
+    event(job_id, 'state', '{"status":"running"}', t)
+  end
+  return {lid, job_id, idx, x.x0, x.y0, x.x1, x.y1, x.a, F(x.exp), j[2], j[3] or false}
+end
+
+local bands = redis.call('ZREVRANGE', P .. 'prios', 0, -1)
+for _, b in ipairs(bands) do
+  local p = tonumber(b)
+  if best and best.p >= p then
+    redis.call('XCLAIM', P .. 'q:' .. b, G, worker, 0, best.x.eid, 'RETRYCOUNT', best.x.a + 1, 'JUSTID')
+    return take(best.job, best.idx, best.x, p)
+  end
+  local qk = P .. 'q:' .. b
+  while true do
+    local r = redis.call('XREADGROUP', 'GROUP', G, worker, 'COUNT', 1, 'STREAMS', qk, '>')
+    if not r then break end
+    local e = r[1][2][1]
+    local eid, f = e[1], e[2]
+    local job_id, idx = f[2], f[4]
+    local x = getx(job_id, idx)
+    if x and x.s == 'queued' and x.eid == eid and redis.call('SISMEMBER', P .. 'live', job_id) == 1 then
+      return take(job_id, idx, x, p)
+    end
+    redis.call('XACK', qk, G, eid)
+    redis.call('XDEL', qk, eid)
+  end
+  if redis.call('XLEN', qk) == 0 then redis.call('ZREM', P .. 'prios', b) end
+end
+if best then
+  redis.call('XCLAIM', P .. 'q:' .. I(best.p), G, worker, 0, best.x.eid, 'RETRYCOUNT', best.x.a + 1, 'JUSTID')
+  return take(best.job, best.idx, best.x, best.p)
+end
+return false
+"""
+
+_HEARTBEAT = _LIB + r"""
+local job_id, idx, x = held(ARGV[4])
+if not job_id then return 0 end
+x.exp = now() + tonumber(ARGV[5])
+putx(job_id, idx, x)
+redis.call('ZADD', P .. 'lz', F(x.exp), job_id .. '|' .. idx)
+local p = redis.call('HGET', P .. 'job:' .. job_id, 'priority')
+redis.call('XCLAIM', P .. 'q:' .. p, G, x.own, 0, x.eid, 'JUSTID')
+return 1
+"""
+
+_COMPLETE = _LIB + r"""
+local job_id, idx, x = held(ARGV[4])
+if not job_id then return {0, 0} end
+local t = now()
+local rays, samples = tonumber(ARGV[6]), tonumber(ARGV[7])
+local jk = P .. 'job:' .. job_id
+redis.call('HSET', P .. 'res:' .. job_id, idx, ARGV[5])
+drop_lease(job_id, idx, x)
+x.s = 'done'
+x.e = nil
+putx(job_id, idx, x)
+local p = redis.call('HGET', jk, 'priority')
+redis.call('XACK', P .. 'q:' .. p, G, x.eid)
+redis.call('XDEL', P .. 'q:' .. p, x.eid)
+local done = redis.call('HINCRBY', jk, 'tiles_done', 1)
+local jr = redis.call('HINCRBY', jk, 'rays', rays)
+local js = redis.call('HINCRBY', jk, 'samples', samples)
+local h = redis.call('HMGET', jk, 'tiles_total', 'started_at')
+local total = tonumber(h[1])
+local started = tonumber(h[2] or F(t))
+redis.call('ZADD', P .. 'donet', F(t), job_id .. '|' .. idx)
+redis.call('ZREMRANGEBYSCORE', P .. 'donet', '-inf', F(t - 3600))
+local data = string.format('{"index":%d,"x0":%d,"y0":%d,"x1":%d,"y1":%d,"attempts":%d,"rays":%d,"samples":%d,'
+  .. '"tiles_done":%d,"tiles_total":%d,"job_rays":%d,"job_samples":%d,"elapsed":%.4f',
+  tonumber(idx), x.x0, x.y0, x.x1, x.y1, x.a, rays, samples, done, total, jr, js, t - started)
+if ARGV[8] ~= '' then data = data .. ',' .. ARGV[8] end
+event(job_id, 'tile', data .. '}', t)
+local finished = 0
+if done >= total then
+  finish(job_id, 'done', nil, t)
+  finished = 1
+end
+return {1, finished}
+"""
+
+_FAIL = _LIB + r"""
+local job_id, idx, x = held(ARGV[4])
+if not job_id then return 0 end
+if x.a >= MAXA then
+  x.e = ARGV[5]
+  putx(job_id, idx, x)
+  poison(job_id, idx, x.a, 'failed: ' .. ARGV[5], now())
+else
+  requeue(job_id, idx, x, ARGV[5])
+end
+return 1
+"""
+
+_RELEASE = _LIB + r"""
+local job_id, idx, x = held(ARGV[4])
+if not job_id then return 0 end
+x.a = math.max(x.a - 1, 0)
+requeue(job_id, idx, x, nil)
+return 1
+"""
+
+_RELEASE_WORKER = _LIB + r"""
+local worker, reason = ARGV[4], ARGV[5]
+local t = now()
+local owners = redis.call('HGETALL', P .. 'lowner')
+local mine = {}
+for i = 1, #owners, 2 do
+  if owners[i + 1] == worker then
+    local job_id, idx, x = held(owners[i])
+    if job_id then table.insert(mine, owners[i]) end
+  end
+end
+for _, lid in ipairs(mine) do
+  local job_id, idx, x = held(lid)
+  if job_id then
+    if x.a >= MAXA then
+      poison(job_id, idx, x.a, reason, t)
+    else
+      requeue(job_id, idx, x, reason)
+    end
+  end
+end
+return #mine
+"""
+
+_FINISH = _LIB + r"""
+local st, err = ARGV[5], nil
+if ARGV[6] ~= '' then err = string.sub(ARGV[6], 2) end
+if finish(ARGV[4], st, err, now()) then return 1 end
+return 0
+"""
+
+_DELETE = _LIB + r"""
+local job_id = ARGV[4]
+local jk = P .. 'job:' .. job_id
+local h = redis.call('HMGET', jk, 'status', 'batch_id', 'tiles_total')
+if not h[1] or (h[1] ~= 'done' and h[1] ~= 'failed' and h[1] ~= 'cancelled') then return 0 end
+for i = 0, tonumber(h[3]) - 1 do redis.call('ZREM', P .. 'donet', job_id .. '|' .. i) end
+redis.call('DEL', jk, P .. 'tiles:' .. job_id, P .. 'res:' .. job_id, P .. 'ev:' .. job_id)
+redis.call('ZREM', P .. 'jobs', job_id)
+redis.call('ZREM', P .. 'st:' .. h[1], job_id)
+redis.call('SREM', P .. 'finalize', job_id)
+if h[2] then redis.call('ZREM', P .. 'batchjobs:' .. h[2], job_id) end
+return 1
+"""
+
+_FINALIZED = _LIB + r"""
+local job_id = ARGV[4]
+redis.call('SREM', P .. 'finalize', job_id)
+if TTL > 0 then
+  redis.call('EXPIRE', P .. 'tiles:' .. job_id, TTL)
+  redis.call('EXPIRE', P .. 'res:' .. job_id, TTL)
+end
+return 1
+"""
+
+
+# --------------------------------------------------------------------------- the backend
+
+_JOB_FIELDS = ("id", "name", "status", "priority", "seq", "created_at", "started_at", "finished_at", "width",
+               "height", "tile_size", "tiles_total", "tiles_done", "rays", "samples", "error", "batch_id",
+               "scene_json", "meta")
+
+
+def _s(v: bytes | None) -> str | None:
+    return None if v is None else v.decode()
+
+
+def _f(v: bytes | None) -> float | None:
+    return None if v is None else float(v)
+
+
+def _job(vals: list) -> JobRecord | None:
+    if vals[0] is None:
+        return None
+    (jid, name, status, prio, seq, created, started, finished, w, h, ts, total, done, rays, samples, err,
+     batch, scene, meta) = vals
+    return JobRecord(jid.decode(), _s(name), status.decode(), int(prio), int(seq), float(created), _f(started),
+                     _f(finished), int(w), int(h), int(ts), int(total), int(done), int(rays), int(samples), _s(err),
+                     _s(batch), scene.decode(), json.loads(meta or b"{}"))
+
+
+class RedisQueue(QueueBackend):
+    """The queue in a Redis server (Streams + consumer groups); see the module docstring."""
+
+    shared = True  # workers may be on other machines: final images are written by the API, not by workers
+
+    def __init__(self, url: str, *, max_attempts: int = 3, ttl: int = 86400, assets_dir: str | os.PathLike | None = None,
+                 connect_timeout: float = 5.0, prefix: str | None = None):
+        self.url = url
+        parts = urllib.parse.urlsplit(url)
+        query = urllib.parse.parse_qsl(parts.query)
+        pfx = [v for k, v in query if k == "prefix"]
+        rest = urllib.parse.urlencode([(k, v) for k, v in query if k != "prefix"])
+        self.prefix = (prefix or (pfx[0] if pfx else "tessera")).rstrip(":") + ":"
+        self.max_attempts = max_attempts
+        self.ttl = int(ttl)
+        self.assets_dir = Path(assets_dir) if assets_dir else None
+        self._seen_assets: set[str] = set()
+        retry = Retry(ExponentialBackoff(cap=2.0, base=0.1), retries=6)
+        self._plain_url = urllib.parse.urlunsplit(parts._replace(query=rest))
+        self._wait(connect_timeout)
+        self.r = redis_lib.Redis.from_url(
+            self._plain_url, socket_connect_timeout=2.0, socket_timeout=15.0,
+            retry=retry, retry_on_error=[redis_lib.ConnectionError, redis_lib.TimeoutError],
+            health_check_interval=15)
+        reg = self.r.register_script
+        self._create, self._lease, self._hb = reg(_CREATE), reg(_LEASE), reg(_HEARTBEAT)
+        self._complete, self._fail, self._release = reg(_COMPLETE), reg(_FAIL), reg(_RELEASE)
+        self._release_worker, self._finish, self._delete = reg(_RELEASE_WORKER), reg(_FINISH), reg(_DELETE)
+        self._finalized = reg(_FINALIZED)
+
+    def _wait(self, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                probe = redis_lib.Redis.from_url(self._plain_url, socket_connect_timeout=1.0, socket_timeout=2.0,
+                                                 retry=Retry(ExponentialBackoff(), 0))
+                try:
+                    probe.ping()
+                finally:
+                    probe.close()
+                return
+            except (redis_lib.ConnectionError, redis_lib.TimeoutError, OSError) as exc:
+                if time.monotonic() >= deadline:
+                    raise BrokerUnavailable(f"cannot reach the Redis broker at {redacted(self.url)} "
+                                            f"(tried for {timeout:g}s): {exc}") from None
+                time.sleep(0.2)
+            except redis_lib.RedisError as exc:  # e.g. wrong password
+                raise BrokerUnavailable(f"the Redis broker at {redacted(self.url)} refused us: {exc}") from None
+
+    def _k(self, *parts: str) -> str:
+        return self.prefix + ":".join(parts)
+
+    def _args(self, *more) -> list:
+        return [self.prefix, self.ttl, self.max_attempts, *more]
+
+    def close(self) -> None:
+        self.r.close()
+
+    # ------------------------------------------------------------ assets
+    def _push_assets(self, scene_json: str) -> None:
+        if self.assets_dir is None:
+            return
+        for hexd in {m.decode() for m in ASSET_RE.findall(scene_json.encode())}:
+            p = self.assets_dir / hexd
+            key = self._k("asset", hexd)
+            if p.is_file():
+                if not self.r.expire(key, ASSET_TTL):
+                    self.r.set(key, p.read_bytes(), ex=ASSET_TTL, nx=True)
+            else:
+                self.r.expire(key, ASSET_TTL)
+
+    def _pull_assets(self, job_id: str, scene_json: str) -> None:
+        if self.assets_dir is None or job_id in self._seen_assets:
+            return
+        for hexd in {m.decode() for m in ASSET_RE.findall(scene_json.encode())}:
+            p = self.assets_dir / hexd
+            if p.is_file():
+                continue
+            data = self.r.get(self._k("asset", hexd))
+            if data is None:
+                log.warning("asset sha256:%s of job %s is not in the broker", hexd, job_id)
+                continue
+            self.assets_dir.mkdir(parents=True, exist_ok=True)
+            tmp = self.assets_dir / f".{hexd}.{uuid.uuid4().hex[:8]}.tmp"
+            tmp.write_bytes(data)
+            os.replace(tmp, p)
+        self._seen_assets.add(job_id)
+        if len(self._seen_assets) > 10000:
+            self._seen_assets.clear()
+
+    # ------------------------------------------------------------ jobs
+    def create_job(self, job_id, *, scene_json, name, priority, width, height, tile_size, tiles,
+                   batch_id=None, meta=None, limits=None) -> JobRecord:
+        self._push_assets(scene_json)
+        limits = limits or {}
+        flat: list = []
+        for d in tiles:
+            flat += [d["index"], d["x0"], d["y0"], d["x1"], d["y1"]]
+        res = self._create(args=self._args(
+            job_id, scene_json, "" if name is None else "=" + name, int(priority), width, height, tile_size,
+            batch_id or "", json.dumps(meta or {}), limits.get("max_queued_jobs", 0),
+            limits.get("max_queued_pixels", 0), *flat))
+        kind = res[0].decode()
+        if kind == "max_queued_jobs":
+            raise QueueFull("max_queued_jobs", f"the queue is full: {res[1]} jobs queued or running "
+                            f"(limit max_queued_jobs={limits['max_queued_jobs']}); retry later")
+        if kind == "max_queued_pixels":
+            raise QueueFull("max_queued_pixels", f"the queue is full: {res[1]} pixels queued or running, this job "
+                            f"adds {width * height} (limit max_queued_pixels={limits['max_queued_pixels']}); retry later")
+        return self.get_job(job_id)
+
+    def get_job(self, job_id: str) -> JobRecord | None:
+        return _job(self.r.hmget(self._k("job", job_id), _JOB_FIELDS))
+
+    def _jobs(self, ids: list) -> list[JobRecord]:
+        pipe = self.r.pipeline(transaction=False)
+        for i in ids:
+            pipe.hmget(self._k("job", i.decode() if isinstance(i, bytes) else i), _JOB_FIELDS)
+        return [j for j in (_job(v) for v in pipe.execute()) if j is not None]
+
+    def list_jobs(self, status=None, batch_id=None, limit=50, offset=0):
+        if status and batch_id:
+            jobs = [j for j in self._jobs(self.r.zrevrange(self._k("batchjobs", batch_id), 0, -1)) if j.status == status]
+            return jobs[offset:offset + limit], len(jobs)
+        key = (self._k("st", status) if status else self._k("batchjobs", batch_id) if batch_id else self._k("jobs"))
+        ids = self.r.zrevrange(key, offset, offset + limit - 1) if limit > 0 else []
+        return self._jobs(ids), int(self.r.zcard(key))
+
+    def cancel_job(self, job_id: str) -> JobRecord | None:
+        self._finish(args=self._args(job_id, "cancelled", ""))
+        return self.get_job(job_id)
+
+    def fail_job(self, job_id: str, error: str) -> None:
+        self._finish(args=self._args(job_id, "failed", "=" + error))
+
+    def delete_job(self, job_id: str) -> bool:
+        return bool(self._delete(args=self._args(job_id)))
+
+    def set_job_meta(self, job_id: str, key: str, value: Any) -> None:
+        jk = self._k("job", job_id)
+        with self.r.pipeline() as pipe:
+            while True:
+                try:
+                    pipe.watch(jk)
+                    raw = pipe.hget(jk, "meta")
+                    if raw is None:
+                        pipe.reset()
+                        return
+                    meta = json.loads(raw)
+                    meta[key] = value
+                    pipe.multi()
+                    pipe.hset(jk, "meta", json.dumps(meta))
+                    pipe.execute()
+                    return
+                except redis_lib.WatchError:
+                    continue
+
+    def status_counts(self) -> dict[str, int]:
+        pipe = self.r.pipeline(transaction=False)
+        for s in STATUSES:
+            pipe.zcard(self._k("st", s))
+        return {s: int(n) for s, n in zip(STATUSES, pipe.execute()) if n}
+
+    def tiles_done_since(self, t: float) -> int:
+        return int(self.r.zcount(self._k("donet"), t, "+inf"))
+
+    def queued_tiles(self) -> int:
+        live = list(self.r.smembers(self._k("live")))
+        pipe = self.r.pipeline(transaction=False)
+        for j in live:
+            pipe.hget(self._k("job", j.decode()), "queued")
+        queued = sum(int(v or 0) for v in pipe.execute()) if live else 0
+        sec, usec = self.r.time()
+        return queued + int(self.r.zcount(self._k("lz"), "(0", f"({sec + usec / 1e6:.6f}"))
+
+    # ------------------------------------------------------------ tiles
+    def lease(self, worker_id: str, lease_seconds: float) -> Lease | None:
+        r = self._lease(args=self._args(worker_id, float(lease_seconds), uuid.uuid4().hex))
+        if not r:
+            return None
+        lid, job_id, idx, x0, y0, x1, y1, attempts, exp, scene, name = r
+        job_id = job_id.decode()
+        scene = scene.decode()
+        self._pull_assets(job_id, scene)
+        return Lease(lid.decode(), job_id, int(idx), int(x0), int(y0), int(x1), int(y1), int(attempts), float(exp),
+                     scene, name.decode() if name else None)
+
+    def heartbeat(self, lease_id: str, lease_seconds: float) -> bool:
+        return bool(self._hb(args=self._args(lease_id, float(lease_seconds))))
+
+    def complete(self, lease_id: str, result: bytes, *, rays: int, samples: int, data: dict | None = None) -> Completion:
+        extra = json.dumps(data, separators=(",", ":"))[1:-1] if data else ""
+        ok, finished = self._complete(args=self._args(lease_id, bytes(result), int(rays), int(samples), extra))
+        return Completion(bool(ok), bool(finished))
+
+    def fail(self, lease_id: str, error: str) -> None:
+        self._fail(args=self._args(lease_id, error))
+
+    def release(self, lease_id: str) -> None:
+        self._release(args=self._args(lease_id))
+
+    def release_worker(self, worker_id: str, reason: str = "worker died") -> int:
+        return int(self._release_worker(args=self._args(worker_id, reason)))
+
+    def lease_owners(self) -> list[str]:
+        return sorted({v.decode() for v in self.r.hvals(self._k("lowner"))})
+
+    def tiles(self, job_id: str) -> list[TileInfo]:
+        out = []
+        for idx, raw in self.r.hgetall(self._k("tiles", job_id)).items():
+            x = json.loads(raw)
+            out.append(TileInfo(int(idx), x["s"], x["a"], x["x0"], x["y0"], x["x1"], x["y1"], x.get("e")))
+        return sorted(out, key=lambda t: t.index)
+
+    def tile_results(self, job_id: str) -> list[tuple[int, bytes]]:
+        return sorted((int(i), bytes(d)) for i, d in self.r.hgetall(self._k("res", job_id)).items())
+
+    def tile_result(self, job_id: str, index: int) -> bytes | None:
+        return self.r.hget(self._k("res", job_id), index)
+
+    # ------------------------------------------------------------ events
+    def events(self, job_id: str, after_seq: int = 0, limit: int = 100) -> list[Event]:
+        rows = self.r.xrange(self._k("ev", job_id), f"{int(after_seq) + 1}-0", "+", count=limit)
+        out = []
+        for eid, f in rows:
+            out.append(Event(job_id, int(eid.split(b"-")[0]), f[b"k"].decode(), json.loads(f[b"d"]), float(f[b"t"]),
+                             int(f[b"g"])))
+        return out
+
+    def last_gid(self) -> int:
+        return int(self.r.get(self._k("gid")) or 0)
+
+    def changed_jobs(self, after_gid: int, limit: int = 1000) -> tuple[list[str], int]:
+        rows = self.r.xrange(self._k("changes"), f"{int(after_gid) + 1}-0", "+", count=limit)
+        if not rows:
+            return [], after_gid
+        return sorted({f[b"j"].decode() for _, f in rows}), int(rows[-1][0].split(b"-")[0])
+
+    # ------------------------------------------------------------ batches
+    def create_batch(self, batch_id: str, job_ids: list[str], meta: dict | None = None) -> None:
+        self.r.hset(self._k("batch", batch_id), mapping={"created_at": repr(time.time()), "job_ids": json.dumps(job_ids),
+                                                          "meta": json.dumps(meta or {})})
+
+    def get_batch(self, batch_id: str) -> dict | None:
+        h = self.r.hgetall(self._k("batch", batch_id))
+        if not h:
+            return None
+        return {"id": batch_id, "created_at": float(h[b"created_at"]), "job_ids": json.loads(h[b"job_ids"]),
+                "meta": json.loads(h[b"meta"])}
+
+    # ------------------------------------------------------------ final images (API side)
+    def pending_finals(self) -> list[str]:
+        """Done jobs whose final images no API has written yet."""
+        return sorted(m.decode() for m in self.r.smembers(self._k("finalize")))
+
+    def finalized(self, job_id: str) -> None:
+        """The final images of `job_id` are written: its tile records and results may now expire."""
+        self._finalized(args=self._args(job_id))
