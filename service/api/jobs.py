@@ -115,6 +115,16 @@ async def get_job(job_id: str, queue: QueueBackend = Depends(get_queue)):
     return job_public(await _job(queue, job_id))
 
 
+@router.get("/{job_id}/tiles")
+async def job_tiles(job_id: str, state: str | None = Query(None, description="queued|leased|done|cancelled"),
+                    queue: QueueBackend = Depends(get_queue)):
+    """The job's tiles with their state (e.g. ?state=leased: the tiles being rendered right now)."""
+    await _job(queue, job_id)
+    tiles = await run_in_threadpool(queue.tiles, job_id)
+    return [{"index": t.index, "state": t.state, "attempts": t.attempts, "x0": t.x0, "y0": t.y0, "x1": t.x1,
+             "y1": t.y1} for t in tiles if state is None or t.state == state]
+
+
 @router.post("/{job_id}/cancel", response_model=JobPublic, dependencies=[Depends(require_token)])
 async def cancel_job(job_id: str, queue: QueueBackend = Depends(get_queue)):
     await _job(queue, job_id)
