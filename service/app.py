@@ -14,6 +14,7 @@ from fastapi.responses import FileResponse, JSONResponse
 
 from renderer.scene import json_path
 
+from . import results
 from .api import assets, batches, health, jobs, meta
 from .deps import problems_response
 from .events import EventHub
@@ -81,6 +82,23 @@ class BodyLimit:
         await send({"type": "http.response.body", "body": body})
 
 
+async def write_finals(queue, settings: Settings, interval: float = 0.5) -> None:
+    """Shared brokers (Redis): write the final images of newly done jobs into this API's data directory, then let
+    the broker expire their tile results (workers on other machines cannot write files the API serves)."""
+    while True:
+        try:
+            for job_id in await asyncio.to_thread(queue.pending_finals):
+                job = await asyncio.to_thread(queue.get_job, job_id)
+                if job is not None and job.status == "done":
+                    await asyncio.to_thread(results.ensure_final, queue, job, settings.results_dir)
+                await asyncio.to_thread(queue.finalized, job_id)
+        except asyncio.CancelledError:
+            raise
+        except Exception:
+            log.exception("writing final images")
+        await asyncio.sleep(interval)
+
+
 def create_app(settings: Settings | None = None, queue: QueueBackend | None = None, supervisor=None) -> FastAPI:
     settings = settings or Settings()
     settings.ensure_dirs()
@@ -89,13 +107,16 @@ def create_app(settings: Settings | None = None, queue: QueueBackend | None = No
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
-        task = asyncio.create_task(hub.run())
+        tasks = [asyncio.create_task(hub.run())]
+        if hasattr(queue, "pending_finals"):
+            tasks.append(asyncio.create_task(write_finals(queue, settings)))
         try:
             yield
         finally:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await task
+            for task in tasks:
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await task
 
     app = FastAPI(title="Tessera render service", version="1.0", lifespan=lifespan,
                   description="Submit scenes, follow their tiles live, download images. See service/STREAMS.md.")
@@ -118,6 +139,16 @@ def create_app(settings: Settings | None = None, queue: QueueBackend | None = No
         log.warning("store error: %s", exc)
         return JSONResponse({"detail": f"the job store is busy or unavailable ({exc}); retry later",
                              "limit": "store"}, status_code=503, headers={"Retry-After": "2"})
+
+    if settings.queue_backend == "redis":
+        import redis
+
+        @app.exception_handler(redis.ConnectionError)
+        @app.exception_handler(redis.TimeoutError)
+        async def _broker_down(request: Request, exc: Exception):
+            log.warning("broker error: %s", exc)
+            return JSONResponse({"detail": f"the Redis broker is unreachable ({exc}); retry later",
+                                 "limit": "store"}, status_code=503, headers={"Retry-After": "2"})
 
     for r in (jobs.router, batches.router, assets.router, meta.router, health.router):
         app.include_router(r)

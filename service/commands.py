@@ -2,13 +2,13 @@
 
 ``tessera serve [--host H] [--port P] [--workers N] [--data DIR]``
     The API (uvicorn) plus N supervised worker processes on the SQLite store in DIR.
-``tessera worker [--data DIR] [--workers N]``
-    Extra workers on the same store (same machine).
+``tessera worker [--data DIR] [--workers N] [--broker redis://HOST:6379/0]``
+    Extra workers on the same store (same machine), or on any machine with a Redis broker.
 ``tessera submit SCENE.json... [--server URL] [--wait] [--out DIR] [--sweep key=v1,v2]``
     Submit scenes (a sweep makes a batch per scene), optionally wait and download.
 
 Every flag has an environment variable (TESSERA_HOST, TESSERA_PORT, TESSERA_WORKERS,
-TESSERA_DATA_DIR, TESSERA_SERVER, TESSERA_API_TOKEN); see service/settings.py for all settings.
+TESSERA_DATA_DIR, TESSERA_BROKER, TESSERA_SERVER, TESSERA_API_TOKEN); see service/settings.py for all settings.
 """
 
 from __future__ import annotations
@@ -27,11 +27,15 @@ def register(sub) -> None:
     p.add_argument("--port", type=int, default=None, help="port (TESSERA_PORT, default 8000)")
     p.add_argument("--workers", type=int, default=None, help="worker processes (TESSERA_WORKERS, default: one per core)")
     p.add_argument("--data", default=None, help="data directory (TESSERA_DATA_DIR, default ./tessera-data)")
+    p.add_argument("--broker", default=None, help="redis://HOST:6379/0: a Redis queue shared with workers on other "
+                   "machines (TESSERA_BROKER; default: the embedded SQLite store in the data directory)")
     p.add_argument("--log-level", default=os.environ.get("TESSERA_LOG_LEVEL", "warning"))
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("worker", help="run extra worker processes against a service's data directory")
     p.add_argument("--data", default=None, help="data directory (TESSERA_DATA_DIR)")
+    p.add_argument("--broker", default=None, help="redis://HOST:6379/0: work for the service using this Redis "
+                   "broker, from any machine (TESSERA_BROKER); the data directory is then only a local cache")
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1: this process)")
     p.add_argument("--log-level", default=os.environ.get("TESSERA_LOG_LEVEL", "warning"))
     p.set_defaults(func=cmd_worker)
@@ -56,7 +60,22 @@ def _settings(args, **extra):
     kw = {k: v for k, v in extra.items() if v is not None}
     if getattr(args, "data", None):
         kw["data_dir"] = Path(args.data)
+    if getattr(args, "broker", None):
+        kw["broker"] = args.broker
     return Settings(**kw)
+
+
+def _open_queue_or_exit(settings):
+    """The queue, or None after printing why the broker is unreachable (the caller exits with status 2)."""
+    from .queue import open_queue
+
+    try:
+        return open_queue(settings)
+    except Exception as exc:
+        if type(exc).__name__ != "BrokerUnavailable":
+            raise
+        print(f"tessera: error: {exc}", file=sys.stderr, flush=True)
+        return None
 
 
 def _logging(level: str) -> None:
@@ -96,7 +115,9 @@ def cmd_serve(args) -> int:
     settings = _settings(args, host=args.host, port=args.port, workers=args.workers)
     settings.ensure_dirs()
     os.environ["TESSERA_DATA_DIR"] = str(settings.data_dir.resolve())
-    queue = open_queue(settings)
+    queue = _open_queue_or_exit(settings)
+    if queue is None:
+        return 2
     sup = Supervisor(settings, settings.workers, queue=queue)
     reclaimed = sup.reclaim_dead_local()
     sup.start()
@@ -105,7 +126,8 @@ def cmd_serve(args) -> int:
                             timeout_graceful_shutdown=3, ws_max_size=1 << 20)
     server = _server_class()(config)
     print(f"tessera: serving http://{settings.host}:{settings.port} (docs at /docs) with {settings.workers} "
-          f"worker(s), data in {settings.data_dir}" + (f", {reclaimed} stale lease(s) re-queued" if reclaimed else ""),
+          f"worker(s), data in {settings.data_dir}" + (f", broker {settings.broker.split('@')[-1]}"
+                                                        if settings.broker else "") + (f", {reclaimed} stale lease(s) re-queued" if reclaimed else ""),
           file=sys.stderr, flush=True)
     try:
         server.run()
@@ -125,9 +147,13 @@ def cmd_worker(args) -> int:
     settings = _settings(args)
     settings.ensure_dirs()
     os.environ["TESSERA_DATA_DIR"] = str(settings.data_dir.resolve())
+    queue = _open_queue_or_exit(settings)
+    if queue is None:
+        return 2
     if args.workers <= 1:
+        queue.close()
         return run_worker(settings)
-    sup = Supervisor(settings, args.workers)
+    sup = Supervisor(settings, args.workers, queue=queue)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
     signal.signal(signal.SIGINT, lambda *a: stop.set())

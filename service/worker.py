@@ -145,7 +145,7 @@ class Worker:
             self._current = None
             if done.accepted:
                 self.tiles_rendered += 1
-            if done.job_done:
+            if done.job_done and not getattr(self.queue, "shared", False):  # shared broker: the API writes finals
                 job = self.queue.get_job(lease.job_id)
                 if job is not None and job.status == "done":
                     results.ensure_final(self.queue, job, self.settings.results_dir)
@@ -201,6 +201,8 @@ class Supervisor:
         env = dict(os.environ)
         env["TESSERA_DATA_DIR"] = str(self.settings.data_dir)
         env["TESSERA_QUEUE_BACKEND"] = self.settings.queue_backend
+        if self.settings.broker:
+            env["TESSERA_BROKER"] = self.settings.broker
         root = str(Path(__file__).resolve().parents[1])
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         proc = subprocess.Popen(

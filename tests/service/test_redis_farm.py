@@ -1,0 +1,221 @@
+"""A render farm on a real redis-server: one API process and separate `tessera worker` processes that share
+nothing but the broker URL (different data directories, as if on different machines), and its faults."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from svc_helpers import PY, ROOT, ServerProc, free_port, tiny_scene
+from test_e2e import assert_bit_identical
+
+TEXTURE = ROOT / "scenes" / "assets" / "checker_fine.png"
+FAST = {"TESSERA_LEASE_SECONDS": "2", "TESSERA_HEARTBEAT_SECONDS": "0.3", "TESSERA_POLL_SECONDS": "0.02"}
+
+
+class Farm:
+    def __init__(self, tmp_path: Path, redis_server):
+        self.tmp = tmp_path
+        self.redis = redis_server
+        self.url = redis_server.url
+        self.api: ServerProc | None = None
+        self.workers: list[subprocess.Popen] = []
+        self.env = dict(os.environ)
+        for k in [k for k in self.env if k.startswith("TESSERA_")]:
+            del self.env[k]
+        self.env.update({"PYTHONPATH": str(ROOT), "NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", **FAST})
+
+    def start_api(self, env: dict | None = None) -> ServerProc:
+        """`tessera serve --workers 0` with the broker given by environment variable (TESSERA_BROKER)."""
+        if self.api is None:
+            self.api = ServerProc(self.tmp / "api", workers=0, env={**FAST, "TESSERA_BROKER": self.url, **(env or {})})
+        return self.api.start()
+
+    def start_worker(self, name: str, env: dict | None = None) -> subprocess.Popen:
+        """`tessera worker --broker URL --data <own dir>`: nothing in common with the API but the URL."""
+        d = self.tmp / name
+        d.mkdir(parents=True, exist_ok=True)
+        log = open(d / "worker.log", "ab")
+        p = subprocess.Popen([PY, "-m", "service.cli", "worker", "--broker", self.url, "--data", str(d)],
+                             env={**self.env, **(env or {})}, cwd=str(d), stdout=log, stderr=subprocess.STDOUT)
+        self.workers.append(p)
+        return p
+
+    def queue(self):
+        from service.queue.redis import RedisQueue
+
+        return RedisQueue(self.url)
+
+    def stop(self) -> None:
+        for p in self.workers:
+            if p.poll() is None:
+                p.terminate()
+        for p in self.workers:
+            try:
+                p.wait(15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        if self.api is not None:
+            self.api.stop()
+
+
+@pytest.fixture
+def farm(tmp_path, redis_server):
+    redis_server.flush()
+    f = Farm(tmp_path, redis_server)
+    yield f
+    f.stop()
+
+
+def textured_scene(client: httpx.Client) -> tuple[dict, str]:
+    aid = client.post("/v1/assets", content=TEXTURE.read_bytes()).json()["id"]
+    scene = tiny_scene()
+    scene["textures"] = {"checker": {"type": "image", "asset": aid}}
+    scene["materials"]["white"] = dict(scene["materials"]["white"], diffuse="checker")
+    return scene, aid
+
+
+def reference(scene: dict):
+    from renderer.assets import AssetResolver
+    from renderer.render import render
+    from renderer.scene import parse_scene
+
+    return render(parse_scene(scene), AssetResolver(store=lambda aid: TEXTURE), tile_size=64)
+
+
+def sse_read(url: str, last_id: int | None = None, stop_after_tiles: int | None = None, timeout: float = 90):
+    """(id, kind, data) of an SSE stream until `final` (or until `stop_after_tiles` tile events)."""
+    out, tiles = [], 0
+    headers = {"Last-Event-ID": str(last_id)} if last_id is not None else {}
+    with httpx.stream("GET", url, headers=headers, timeout=timeout) as r:
+        assert r.status_code == 200
+        ident, kind, data = None, None, []
+        for line in r.iter_lines():
+            if line.startswith("id:"):
+                ident = int(line[3:])
+            elif line.startswith("event:"):
+                kind = line[6:].strip()
+            elif line.startswith("data:"):
+                data.append(line[5:].strip())
+            elif line == "" and data:
+                out.append((ident, kind, json.loads("".join(data))))
+                tiles += kind == "tile"
+                if kind == "final" or (stop_after_tiles and tiles >= stop_after_tiles):
+                    return out
+                ident, kind, data = None, None, []
+    return out
+
+
+def submit(api: ServerProc, scene: dict, **kw) -> str:
+    with api.client() as c:
+        r = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16, **kw})
+        assert r.status_code == 202, r.text
+        return r.json()["id"]
+
+
+def test_two_workers_on_two_machines_bit_identical(farm):
+    api = farm.start_api()
+    with api.client() as c:
+        scene, aid = textured_scene(c)
+        health = c.get("/healthz").json()
+        assert health["backend"] == "redis"
+    jid = submit(api, scene)  # queued before any worker exists
+    farm.start_worker("machine-b", {"TESSERA_TEST_TILE_DELAY": "0.3"})
+    farm.start_worker("machine-c", {"TESSERA_TEST_TILE_DELAY": "0.3"})
+    job = api.wait_job(jid, timeout=90)
+    assert job["status"] == "done", job
+    assert_bit_identical(api, jid, reference(scene))
+    q = farm.queue()
+    consumers = q.r.xinfo_consumers(q._k("q", "0"), "tessera")
+    assert len(consumers) == 2, consumers  # both workers read tiles from the stream
+    hexd = aid.split(":", 1)[1]
+    for m in ("machine-b", "machine-c"):  # the texture reached each "machine" through the broker
+        assert (farm.tmp / m / "assets" / hexd).read_bytes() == TEXTURE.read_bytes()
+        assert not (farm.tmp / m / "jobs").exists() or not any((farm.tmp / m / "jobs").iterdir())
+    deadline = time.monotonic() + 10
+    while q.pending_finals() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert (api.data_dir / "jobs" / jid / "image.exr").is_file()  # the API keeps the final images
+    assert 0 < q.r.ttl(q._k("res", jid)) <= 86400  # intermediate tile data expires
+    assert q.r.ttl(q._k("job", jid)) == -1
+    q.close()
+
+
+def test_sigkill_worker_mid_tile_is_reclaimed(farm):
+    api = farm.start_api()
+    scene = tiny_scene()
+    jid = submit(api, scene)
+    slow = {"TESSERA_TEST_TILE_DELAY": "0.6"}
+    victim = farm.start_worker("machine-b", slow)
+    farm.start_worker("machine-c", slow)
+    q = farm.queue()
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:  # kill the victim while it holds a lease, after a first tile is done
+        owners = q.lease_owners()
+        if api.wait_tiles(jid, 1)["progress"]["tiles_done"] >= 1 and any(f":{victim.pid}:" in o for o in owners):
+            break
+        time.sleep(0.05)
+    os.kill(victim.pid, signal.SIGKILL)
+    victim.wait(5)
+    job = api.wait_job(jid, timeout=90)
+    assert job["status"] == "done", job
+    assert_bit_identical(api, jid, reference(scene))
+    attempts = [t.attempts for t in q.tiles(jid)]
+    assert max(attempts) == 2 and sorted(attempts)[-2] == 1, attempts  # exactly the victim's tile ran twice
+    assert len([e for e in q.events(jid, 0, 100) if e.kind == "tile"]) == 6
+    q.close()
+
+
+def test_restart_api_mid_job_streams_resume(farm):
+    api = farm.start_api()
+    scene = tiny_scene()
+    jid = submit(api, scene)
+    farm.start_worker("machine-b", {"TESSERA_TEST_TILE_DELAY": "0.4"})
+    first = sse_read(api.url + f"/v1/jobs/{jid}/events", stop_after_tiles=2)
+    api.kill_all()  # the API only: workers are separate processes on "other machines"
+    api.start()
+    last = [i for i, _, _ in first if i is not None][-1]
+    rest = sse_read(api.url + f"/v1/jobs/{jid}/events", last_id=last)
+    ids = [i for i, _, _ in first + rest if i is not None]
+    assert ids == list(range(1, len(ids) + 1)), ids  # every event once, in order, across the restart
+    tiles = sorted(d["index"] for _, k, d in first + rest if k == "tile")
+    assert tiles == list(range(6)) and rest[-1][1] == "final" and rest[-1][2]["status"] == "done"
+    assert_bit_identical(api, jid, reference(scene))
+
+
+def test_restart_redis_mid_job(farm):
+    api = farm.start_api()
+    scene = tiny_scene()
+    jid = submit(api, scene)
+    farm.start_worker("machine-b", {"TESSERA_TEST_TILE_DELAY": "0.3"})
+    api.wait_tiles(jid, 2)
+    farm.redis.restart()  # SIGKILL + start on the same port: the AOF (fsync always) brings everything back
+    job = api.wait_job(jid, timeout=90)
+    assert job["status"] == "done", job
+    assert_bit_identical(api, jid, reference(scene))
+    q = farm.queue()
+    assert len([e for e in q.events(jid, 0, 100) if e.kind == "tile"]) == 6
+    q.close()
+
+
+@pytest.mark.parametrize("command", ["serve", "worker"])
+def test_unreachable_broker_is_a_clear_error(tmp_path, command):
+    url = f"redis://127.0.0.1:{free_port()}/0"  # nothing listens there
+    env = {k: v for k, v in os.environ.items() if not k.startswith("TESSERA_")}
+    env.update({"PYTHONPATH": str(ROOT), "TESSERA_BROKER_WAIT": "1"})
+    t0 = time.monotonic()
+    p = subprocess.run([sys.executable, "-m", "service.cli", command, "--broker", url, "--data", str(tmp_path),
+                        "--workers", "0" if command == "serve" else "1"], env=env, cwd=str(ROOT),
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2, (p.returncode, p.stderr[-2000:])
+    assert "cannot reach the Redis broker at " + url in p.stderr, p.stderr[-2000:]
+    assert "Traceback" not in p.stderr
+    assert time.monotonic() - t0 < 30
