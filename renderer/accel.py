@@ -270,9 +270,15 @@ class Accelerator:
             self.centre = (lo + hi) * 0.5
             rel = np.abs(self.vertices - self.centre).max(axis=1)
             self.tri_err = TRIANGLE_REL_ERR * rel[self.triangles].max(axis=1) + 1e-300
+            # Barycentric margin worth tri_err in world space (tri_err / smallest altitude), at most 1/3.
+            V = self.vertices[self.triangles]
+            area2 = np.linalg.norm(np.cross(V[:, 1] - V[:, 0], V[:, 2] - V[:, 0]), axis=1)
+            longest = np.linalg.norm(V - np.roll(V, 1, axis=1), axis=2).max(axis=1)
+            self.tri_margin = np.minimum(self.tri_err * longest / np.maximum(area2, 1e-300), 1.0 / 3.0)
         else:
             self.centre = np.zeros(3)
             self.tri_err = np.zeros(0)
+            self.tri_margin = np.zeros(0)
 
     # Embree scenes cannot be pickled: build lazily, once per process.
     def embree(self):
@@ -315,6 +321,12 @@ class Accelerator:
                 tri = res["primID"][idx].astype(np.int64)
                 bu = res["u"][idx].astype(np.float64)
                 bv = res["v"][idx].astype(np.float64)
+                # Embree's float32 barycentrics can stray outside the triangle (u + v = 1 + 1e-7): a hit on a
+                # shared edge then lies outside the neighbouring face of a closed mesh and a ray spawned there
+                # escapes.  Pull them inside by tri_margin so the point is on the closed side of both faces.
+                b = np.maximum(np.stack([1.0 - bu - bv, bu, bv], axis=1), self.tri_margin[tri][:, None])
+                b /= b.sum(axis=1, keepdims=True)
+                bu, bv = b[:, 1], b[:, 2]
                 # Recompute the hit distance in float64 on the float64 triangle plane.
                 p = self.triangle_point(tri, bu, bv)
                 tt = np.einsum("ij,ij->i", p - o[idx], d[idx])
