@@ -140,6 +140,12 @@ def interact(cs: CompiledScene, rays: RayQueue, hit: A.Hit, idx: np.ndarray) -> 
         g[np.arange(len(s)), axis] = np.where(hi == 1, 1.0, -1.0)
         ng[s] = g
         err[s] = rel * (np.abs(p[s]).max(axis=1) + np.abs(ac.box_max[k] - ac.box_min[k]).max(axis=1))
+        # Keep the point inside the face by err on its other axes: a hit exactly on an edge then lies on the
+        # closed side of the neighbouring face too, so a ray spawned there cannot leave through that face.
+        mid = (ac.box_min[k] + ac.box_max[k]) * 0.5
+        q = np.clip(p[s], np.minimum(ac.box_min[k] + err[s][:, None], mid), np.maximum(ac.box_max[k] - err[s][:, None], mid))
+        q[np.arange(len(s)), axis] = bound
+        p[s] = q
         mat[s], obj[s] = cs.box_mat[k], cs.box_obj[k]
     s = np.nonzero(kind == A.TRIANGLE)[0]
     bu, bv = hit.u[idx], hit.v[idx]
