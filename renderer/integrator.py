@@ -28,8 +28,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import accel as A
+from . import lights as L
 from .compile import CompiledScene
-from .sampling import Dim, combine, sample_phong_lobe, seed_lobe_jitter, stratified_2d, uniform, uniform_cone
+from .sampling import Dim, combine, sample_phong_lobe, seed_lobe_jitter, stratified_2d, uniform
 
 
 @dataclass
@@ -216,113 +217,49 @@ def evaluate_materials(cs: CompiledScene, sf: Surface, rays: RayQueue, idx: np.n
 # --------------------------------------------------------------------------- stage: direct lighting
 
 
-def _light_slots(cs: CompiledScene, sf: Surface, key: np.ndarray, depth: np.ndarray):
-    """Yield (rows, to_light (k,3) unit, distance (k,), radiance (k,3)) per light sample slot."""
-    lt = cs.lights
-    m = len(sf.p)
-    all_rows = np.arange(m)
-    for j in range(len(lt.point_pos)):
-        to = lt.point_pos[j] - sf.p
-        dist = np.linalg.norm(to, axis=1)
-        ok = dist > 1e-300
-        rows = all_rows[ok]
-        l = to[ok] / dist[ok, None]
-        col = np.broadcast_to(lt.point_color[j], (len(rows), 3))
-        if lt.point_inv_sq[j]:
-            col = col / (dist[ok] ** 2)[:, None]
-        yield rows, l, dist[ok], col
-    for j in range(len(lt.dir_dir)):
-        l = np.broadcast_to(-lt.dir_dir[j], (m, 3))
-        yield all_rows, l, np.full(m, A.T_INF), np.broadcast_to(lt.dir_color[j], (m, 3))
-    for j in range(len(lt.area_center)):
-        c, r, samples = lt.area_center[j], lt.area_radius[j], int(lt.area_samples[j])
-        to_c = c - sf.p
-        dc = np.linalg.norm(to_c, axis=1)
-        outside = dc > r * (1 + 1e-9)
-        rows_all = all_rows[outside]
-        axis = to_c[outside] / dc[outside, None]
-        cos_max = np.sqrt(np.maximum(0.0, 1.0 - (r / dc[outside]) ** 2))
-        # Fewer samples below the first bounce: the pixel's many camera samples stratify it already.
-        n_here = np.where(depth[outside] == 0, samples, max(1, samples // 4))
-        for sidx in range(samples):
-            sel = n_here > sidx
-            rows = rows_all[sel]
-            if not len(rows):
-                continue
-            kk = key[rows]
-            dim = Dim.LIGHT_U + 16 * (j + 1)
-            su, sv = stratified_2d(sidx, int(samples), uniform(kk, dim), uniform(kk, dim + 1))
-            # Stratum positions are only a stratification when all samples are taken.
-            full = n_here[sel] == samples
-            su = np.where(full, su, uniform(kk, dim + 2 + sidx * 16))
-            sv = np.where(full, sv, uniform(kk, dim + 3 + sidx * 16))
-            l = uniform_cone(axis[sel], cos_max[sel], su, sv)
-            # distance to the light's surface along l
-            f = sf.p[rows] - c
-            b = -_dot(f, l)
-            disc = np.maximum(0.0, r * r - np.sum((f + b[:, None] * l) ** 2, axis=1))
-            dist = np.maximum(b - np.sqrt(disc), 0.0)
-            col = np.broadcast_to(lt.area_color[j] / n_here[sel][:, None], (len(rows), 3))
-            if lt.area_inv_sq[j]:
-                col = col / np.maximum(dist, 1e-300)[:, None] ** 2
-            yield rows, l, dist, col
-        inside = ~outside
-        if inside.any():  # a point inside the light's sphere sees it as a point at its centre
-            rows = all_rows[inside]
-            l = _normalize(np.where(dc[inside, None] > 0, to_c[inside], np.array([[0.0, 1.0, 0.0]])))
-            col = np.broadcast_to(lt.area_color[j], (len(rows), 3))
-            yield rows, l, dc[inside], col
-
-
 def direct_lighting(cs: CompiledScene, sf: Surface, sh: Shading, d: np.ndarray, key: np.ndarray,
-                    depth: np.ndarray, stats: Counter) -> np.ndarray:
-    """Return (m,3) light reflected directly from the scene's lights, shadows from one batched query."""
+                    depth: np.ndarray, w: np.ndarray, stats: Counter) -> np.ndarray:
+    """Return (m,3) light reflected directly from the scene's lights, shadows from one batched query.
+
+    Hits whose throughput `w` times (diffuse + specular) is under the scene's `min_weight`
+    cast no shadow rays: their direct light could not change the pixel by more than the
+    pruning threshold that already stops their ray trees.
+    """
     m = len(sf.p)
     out = np.zeros((m, 3))
     if "lights" not in cs.features:
         return out
-    diffuse_any = sh.kd.max(axis=1) > 0
-    spec_any = sh.ks.max(axis=1) > 0
-    lit = diffuse_any | spec_any
-    view = -d
-    slots = []
-    for rows, l, dist, col in _light_slots(cs, sf, key, depth):
-        cos_s = _dot(sf.ns[rows], l)
-        ok = (cos_s > 0.0) & (_dot(sf.ng[rows], l) > 0.0) & lit[rows]
-        if not ok.any():
-            continue
-        slots.append((rows[ok], l[ok], dist[ok], np.asarray(col)[ok], cos_s[ok]))
-    if not slots:
+    lit = (w * (sh.kd + sh.ks)).max(axis=1) >= max(cs.scene.min_weight, 1e-300)
+    if not lit.any():
         return out
-    rows = np.concatenate([s[0] for s in slots])
-    l = np.concatenate([s[1] for s in slots])
-    dist = np.concatenate([s[2] for s in slots])
-    col = np.concatenate([s[3] for s in slots])
-    cos_s = np.concatenate([s[4] for s in slots])
-    origin = A.spawn_origin(sf.p[rows], sf.ng[rows], sf.err[rows], l)
-    tmax = np.where(dist >= A.T_INF, A.T_INF, dist * (1.0 - 1e-9) - 2.0 * sf.err[rows])
-    stats["shadow"] += len(rows)
-    blocked = cs.accel.occluded(origin, l, np.maximum(tmax, 0.0))
-    vis = (~blocked).astype(np.float64)
-    col = col * vis[:, None]
+    lt = cs.lights
+    cap = L.capacity(lt, int(lit.sum()))
+    rows = np.empty(cap, np.int64)
+    origin = np.empty((cap, 3))
+    ldir = np.empty((cap, 3))
+    tmax = np.empty(cap)
+    contrib = np.empty((cap, 3))
+    gx, gy = L.area_grids(lt)
+    k = L.light_samples(
+        sf.p, sf.ns, sf.ng, sf.err, np.ascontiguousarray(-d), sh.kd, sh.ks, cs.materials.shininess[sf.mat],
+        key, depth, lit, "specular" in cs.features,
+        lt.point_pos, lt.point_color, lt.point_inv_sq, lt.dir_dir, lt.dir_color,
+        lt.area_center, lt.area_radius, lt.area_color, lt.area_samples, gx, gy, lt.area_inv_sq, L.LIGHT_DIM,
+        rows, origin, ldir, tmax, contrib)
+    if k == 0:
+        return out
+    rows, origin, ldir, tmax, contrib = rows[:k], origin[:k], ldir[:k], tmax[:k], contrib[:k]
+    stats["shadow"] += k
+    visible = ~cs.accel.occluded(origin, ldir, tmax)
+    contrib *= visible[:, None]
     if "volumes" in cs.features and cs.scene.volume_shadows:
         from .volumes import transmittance
 
-        live = vis > 0
-        if live.any():
-            col[live] *= transmittance(cs, origin[live], l[live], tmax[live], stats)
-    term = sh.kd[rows] * cos_s[:, None]
-    if "specular" in cs.features:
-        ns = sf.ns[rows]
-        refl = 2.0 * cos_s[:, None] * ns - l  # mirror of L about N
-        rv = np.maximum(_dot(refl, view[rows]), 0.0)
-        shin = cs.materials.shininess[sf.mat[rows]]
-        with np.errstate(under="ignore"):
-            spec = np.where(rv > 0, np.power(rv, shin), 0.0)
-        term = term + sh.ks[rows] * spec[:, None]
-    contrib = col * term
+        live = np.nonzero(visible)[0]
+        if len(live):
+            contrib[live] *= transmittance(cs, origin[live], ldir[live], tmax[live], stats)
     for c in range(3):
-        out[:, c] += np.bincount(rows, weights=contrib[:, c], minlength=m)
+        out[:, c] = np.bincount(rows, weights=contrib[:, c], minlength=m)
     return out
 
 
@@ -491,7 +428,7 @@ def radiance(cs: CompiledScene, o: np.ndarray, d: np.ndarray, key: np.ndarray, s
         sf = interact(cs, rays, hit, hits)
         sh = evaluate_materials(cs, sf, rays, hits, stats)
         local = sh.ke + ambient * sh.kd
-        local = local + direct_lighting(cs, sf, sh, rays.d[hits], rays.key[hits], rays.depth[hits], stats)
+        local = local + direct_lighting(cs, sf, sh, rays.d[hits], rays.key[hits], rays.depth[hits], w[hits], stats)
         np.add.at(L, rays.out[hits], w[hits] * local)
         children = spawn_secondary(cs, rays, hits, sf, sh, hit.t[hits], stats)
         rays = RayQueue.concat(children)

@@ -1,0 +1,205 @@
+"""Light sampling: shadow-ray candidates and their unshadowed contributions, in one numba kernel.
+
+For every hit and every light sample the kernel computes the direction to the
+light, the classic shading term ``color * (diffuse * N.L + specular * (R.V)^n)``
+(with the light's falloff), and the shadow ray that decides its visibility.  The
+integrator then answers all shadow rays of a wavefront with one occlusion query
+and adds the visible contributions.  Fusing sampling and shading into one
+compiled loop avoids the dozen full-size temporary arrays per light sample that
+the numpy formulation needs (it was the largest cost in profiles of scenes with
+area lights).
+
+Lights:
+
+* point: position, colour, falloff none or inverse_square.
+* directional: the direction the light travels; no falloff.
+* area (a sphere): ``samples`` stratified points on the cone of directions the
+  sphere subtends (uniform in solid angle), each carrying ``colour / samples``;
+  below the first bounce one sample per hit.  A point inside the sphere sees it
+  as a point light at its centre.
+
+Random numbers follow :mod:`renderer.sampling` exactly (the same splitmix-based
+hash of the ray key and a dimension), so results do not depend on batching.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from .sampling import Dim, grid_shape
+
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_INV53 = 1.0 / float(1 << 53)
+T_INF = 1e300
+
+
+@njit(cache=True, inline="always")
+def _mix64(x):
+    x = (x ^ (x >> np.uint64(30))) * _M1
+    x = (x ^ (x >> np.uint64(27))) * _M2
+    return x ^ (x >> np.uint64(31))
+
+
+@njit(cache=True, inline="always")
+def _uniform(key, dim):
+    # == sampling.uniform(key, dim)
+    v = np.uint64(dim) * _GOLDEN + _GOLDEN
+    h = _mix64(key ^ _mix64(v))
+    return float(h >> np.uint64(11)) * _INV53
+
+
+@njit(cache=True, inline="always")
+def _basis(nx, ny, nz):
+    # Duff et al. 2017, == sampling.orthonormal_basis
+    sign = 1.0 if nz >= 0.0 else -1.0
+    a = -1.0 / (sign + nz)
+    b = nx * ny * a
+    return (1.0 + sign * nx * nx * a, sign * b, -sign * nx, b, sign + ny * ny * a, -ny)
+
+
+@njit(cache=True)
+def light_samples(p, ns, ng, err, view, kd, ks, shin, key, depth, lit, use_spec,
+                  pt_pos, pt_col, pt_inv, dl_dir, dl_col,
+                  ar_c, ar_r, ar_col, ar_n, ar_gx, ar_gy, ar_inv, light_dim,
+                  rows, org, ldir, tmax, contrib):
+    """Fill shadow-ray candidates (rows, origins, directions, tmax, unshadowed contribution); return their count."""
+    m = p.shape[0]
+    k = 0
+    for i in range(m):
+        if not lit[i]:
+            continue
+        px, py, pz = p[i, 0], p[i, 1], p[i, 2]
+        nsx, nsy, nsz = ns[i, 0], ns[i, 1], ns[i, 2]
+        ngx, ngy, ngz = ng[i, 0], ng[i, 1], ng[i, 2]
+        nlights = pt_pos.shape[0] + dl_dir.shape[0] + ar_c.shape[0]
+        for j in range(nlights):
+            n_here = 1
+            inside = False
+            if j < pt_pos.shape[0]:
+                kind = 0
+            elif j < pt_pos.shape[0] + dl_dir.shape[0]:
+                kind = 1
+            else:
+                kind = 2
+                a = j - pt_pos.shape[0] - dl_dir.shape[0]
+                cx, cy, cz = ar_c[a, 0] - px, ar_c[a, 1] - py, ar_c[a, 2] - pz
+                dc = math.sqrt(cx * cx + cy * cy + cz * cz)
+                r = ar_r[a]
+                inside = dc <= r * (1.0 + 1e-9)
+                if not inside:
+                    n_here = ar_n[a] if depth[i] == 0 else 1
+            for s in range(n_here):
+                if kind == 0:
+                    lx, ly, lz = pt_pos[j, 0] - px, pt_pos[j, 1] - py, pt_pos[j, 2] - pz
+                    dist = math.sqrt(lx * lx + ly * ly + lz * lz)
+                    if dist <= 1e-300:
+                        continue
+                    lx /= dist
+                    ly /= dist
+                    lz /= dist
+                    c0, c1, c2 = pt_col[j, 0], pt_col[j, 1], pt_col[j, 2]
+                    if pt_inv[j]:
+                        f = 1.0 / (dist * dist)
+                        c0 *= f
+                        c1 *= f
+                        c2 *= f
+                elif kind == 1:
+                    jj = j - pt_pos.shape[0]
+                    lx, ly, lz = -dl_dir[jj, 0], -dl_dir[jj, 1], -dl_dir[jj, 2]
+                    dist = T_INF
+                    c0, c1, c2 = dl_col[jj, 0], dl_col[jj, 1], dl_col[jj, 2]
+                else:
+                    if inside:
+                        if dc > 0.0:
+                            lx, ly, lz = cx / dc, cy / dc, cz / dc
+                        else:
+                            lx, ly, lz = 0.0, 1.0, 0.0
+                        dist = dc
+                        c0, c1, c2 = ar_col[a, 0], ar_col[a, 1], ar_col[a, 2]
+                    else:
+                        ax, ay, az = cx / dc, cy / dc, cz / dc
+                        cos_max = math.sqrt(max(0.0, 1.0 - (r / dc) ** 2))
+                        dim = light_dim + 16 * (a + 1)
+                        u1 = _uniform(key[i], dim)
+                        u2 = _uniform(key[i], dim + 1)
+                        if n_here == ar_n[a]:  # stratify the hit's samples over a grid
+                            gx = ar_gx[a]
+                            su = ((s % gx) + u1) / gx
+                            sv = ((s // gx) + u2) / ar_gy[a]
+                        else:
+                            su = _uniform(key[i], dim + 2 + s * 16)
+                            sv = _uniform(key[i], dim + 3 + s * 16)
+                        cos_t = 1.0 - su * (1.0 - cos_max)
+                        sin_t = math.sqrt(max(0.0, 1.0 - cos_t * cos_t))
+                        phi = 2.0 * math.pi * sv
+                        tx, ty, tz, bx, by, bz = _basis(ax, ay, az)
+                        cp, sp = math.cos(phi) * sin_t, math.sin(phi) * sin_t
+                        lx = tx * cp + bx * sp + ax * cos_t
+                        ly = ty * cp + by * sp + ay * cos_t
+                        lz = tz * cp + bz * sp + az * cos_t
+                        # distance to the light's surface along l
+                        fx, fy, fz = -cx, -cy, -cz
+                        bb = -(fx * lx + fy * ly + fz * lz)
+                        qx, qy, qz = fx + bb * lx, fy + bb * ly, fz + bb * lz
+                        disc = max(0.0, r * r - (qx * qx + qy * qy + qz * qz))
+                        dist = max(bb - math.sqrt(disc), 0.0)
+                        inv_n = 1.0 / n_here
+                        c0, c1, c2 = ar_col[a, 0] * inv_n, ar_col[a, 1] * inv_n, ar_col[a, 2] * inv_n
+                    if ar_inv[a]:
+                        f = 1.0 / max(dist, 1e-300) ** 2
+                        c0 *= f
+                        c1 *= f
+                        c2 *= f
+                cos_s = nsx * lx + nsy * ly + nsz * lz
+                if cos_s <= 0.0 or ngx * lx + ngy * ly + ngz * lz <= 0.0:
+                    continue
+                t0 = kd[i, 0] * cos_s
+                t1 = kd[i, 1] * cos_s
+                t2 = kd[i, 2] * cos_s
+                if use_spec:
+                    rx = 2.0 * cos_s * nsx - lx
+                    ry = 2.0 * cos_s * nsy - ly
+                    rz = 2.0 * cos_s * nsz - lz
+                    rv = rx * view[i, 0] + ry * view[i, 1] + rz * view[i, 2]
+                    if rv > 0.0:
+                        sp = rv ** shin[i]
+                        t0 += ks[i, 0] * sp
+                        t1 += ks[i, 1] * sp
+                        t2 += ks[i, 2] * sp
+                w0, w1, w2 = c0 * t0, c1 * t1, c2 * t2
+                if w0 == 0.0 and w1 == 0.0 and w2 == 0.0:
+                    continue
+                e = err[i]
+                rows[k] = i
+                org[k, 0] = px + ngx * e
+                org[k, 1] = py + ngy * e
+                org[k, 2] = pz + ngz * e
+                ldir[k, 0] = lx
+                ldir[k, 1] = ly
+                ldir[k, 2] = lz
+                tmax[k] = T_INF if dist >= T_INF else max(dist * (1.0 - 1e-9) - 2.0 * e, 0.0)
+                contrib[k, 0] = w0
+                contrib[k, 1] = w1
+                contrib[k, 2] = w2
+                k += 1
+    return k
+
+
+def capacity(lights, m: int) -> int:
+    """Return the most shadow-ray candidates m hits can produce."""
+    per = len(lights.point_pos) + len(lights.dir_dir) + int(lights.area_samples.sum())
+    return m * max(per, 1)
+
+
+def area_grids(lights) -> tuple[np.ndarray, np.ndarray]:
+    """Return per-area-light stratification grid sizes (gx, gy) with gx * gy == samples."""
+    g = [grid_shape(int(n)) for n in lights.area_samples]
+    return (np.array([a for a, _ in g], np.int64).reshape(-1), np.array([b for _, b in g], np.int64).reshape(-1))
+
+
+LIGHT_DIM = Dim.LIGHT_U
