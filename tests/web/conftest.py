@@ -21,6 +21,8 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 # Slow tiles down so mid-job states (tiles in flight, a reload half-way) can be observed.
 TILE_DELAY = "0.35"
+# A job with this name makes its worker exit (the supervisor restarts it): a failed job for the UI.
+CRASH_NAME = "crash-me"
 
 
 def small_scene(width: int = 64, height: int = 48) -> dict:
@@ -39,7 +41,8 @@ def server(tmp_path_factory):
     if not CHROMIUM.exists():
         pytest.skip("browser tests need Debian's chromium at /usr/bin/chromium (apt-get install -y chromium)")
     s = ServerProc(tmp_path_factory.mktemp("webdata"), workers=2,
-                   env={"TESSERA_TEST_TILE_DELAY": TILE_DELAY, "TESSERA_DEFAULT_TILE_SIZE": "16"})
+                   env={"TESSERA_TEST_TILE_DELAY": TILE_DELAY, "TESSERA_DEFAULT_TILE_SIZE": "16",
+                        "TESSERA_TEST_CRASH_ON_SCENE_NAME": CRASH_NAME})
     s.start()
     yield s
     s.stop()
