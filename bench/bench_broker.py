@@ -1,4 +1,4 @@
-"""Broker benchmark: `python -m bench.bench_broker [--tiles 2000] [--jobs 6] [--redis URL]`.
+"""Broker benchmark: `python -m bench.bench_broker [--tiles 2000] [--jobs 6] [--size 160x120] [--fsync always|everysec] [--redis URL]`.
 
 Compares the embedded SQLite store with the Redis broker (a private `redis-server` on a
 free loopback port is started unless --redis is given):
@@ -7,7 +7,7 @@ free loopback port is started unless --redis is given):
    of a job with a realistic 32x32 result blob (about 17 KB); also heartbeats. Median
    microseconds per call.
 2. Throughput with 1 and 2 worker processes on the same job set (`--jobs` jobs of the
-   classic scene at 96x64, 16x16 tiles): SQLite = `tessera serve --workers N`; Redis =
+   classic scene at 160x120, 16x16 tiles): SQLite = `tessera serve --workers N`; Redis =
    `tessera serve --workers 0 --broker URL` plus N separate `tessera worker --broker URL`
    processes, each with its own data directory. Wall time from the first POST to the
    last job done (kernels warmed first), tiles/s, and the Redis/SQLite ratio.
@@ -126,10 +126,10 @@ class Farm:
             except subprocess.TimeoutExpired:
                 p.kill()
 
-    def run(self, jobs: int, w: int = 96, h: int = 64) -> tuple[float, int]:
+    def run(self, jobs: int, w: int, h: int) -> tuple[float, int]:
         with httpx.Client(base_url=self.url, timeout=60) as c:
-            # warm every worker's kernels: one tile per worker
-            warm = [c.post("/v1/jobs", json={"scene": _scene(16, 16 * self.n), "tile_size": 16}).json()["id"]]
+            # warm every worker (kernels, compiled scene): one job of the same scene first
+            warm = [c.post("/v1/jobs", json={"scene": _scene(w, h), "tile_size": 16}).json()["id"]]
             self._wait(c, warm)
             t0 = time.perf_counter()
             ids = [c.post("/v1/jobs", json={"scene": _scene(w, h), "tile_size": 16, "name": f"b{i}"}).json()["id"]
@@ -156,6 +156,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--tiles", type=int, default=2000, help="tiles for the overhead measurement")
     ap.add_argument("--jobs", type=int, default=6, help="jobs in the throughput job set")
+    ap.add_argument("--size", default="160x120", help="image size of the job set's scene")
+    ap.add_argument("--fsync", default="always", choices=["always", "everysec"],
+                    help="appendfsync of the private redis-server (always ~ SQLite synchronous=FULL)")
     ap.add_argument("--redis", default=None, help="use this Redis (default: start a private redis-server)")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
@@ -167,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     if url is None:
         from redisproc import RedisProc
 
-        server = RedisProc(Path(tempfile.mkdtemp(prefix="tessera-bench-redis-"))).start()
+        server = RedisProc(Path(tempfile.mkdtemp(prefix="tessera-bench-redis-")), appendfsync=args.fsync).start()
         url = server.url
     try:
         rows = []
@@ -179,12 +182,14 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(("redis", overhead(rq, args.tiles)))
         rq.close()
         print(f"\nBroker overhead per tile ({args.tiles} tiles, 32x32 result blob of {len(_blob())} bytes, "
-              "one client, median us):\n")
+              f"one client, median us; redis appendfsync {args.fsync if server else 'as configured'}, "
+              "sqlite synchronous=FULL):\n")
         print("| backend | lease | heartbeat | complete | lease+complete |")
         print("|---|---:|---:|---:|---:|")
         for name, r in rows:
             print(f"| {name} | {r['lease']:.0f} | {r['heartbeat']:.0f} | {r['complete']:.0f} | {r['per_tile']:.0f} |")
 
+        w, h = (int(v) for v in args.size.split("x"))
         results = {}
         for n in (1, 2):
             for backend in ("sqlite", "redis"):
@@ -192,10 +197,10 @@ def main(argv: list[str] | None = None) -> int:
                     server.flush()
                 farm = Farm(backend, n, url).start()
                 try:
-                    results[(backend, n)] = farm.run(args.jobs)
+                    results[(backend, n)] = farm.run(args.jobs, w, h)
                 finally:
                     farm.stop()
-        print(f"\nThroughput, {args.jobs} jobs x 96x64 classic scene, 16x16 tiles (real renderer, "
+        print(f"\nThroughput, {args.jobs} jobs x {w}x{h} classic scene, 16x16 tiles (real renderer, "
               f"{os.cpu_count()} cores):\n")
         print("| workers | backend | wall s | tiles/s | redis / sqlite time |")
         print("|---:|---|---:|---:|---:|")

@@ -499,6 +499,7 @@ class RedisQueue(QueueBackend):
         self.ttl = int(ttl)
         self.assets_dir = Path(assets_dir) if assets_dir else None
         self._seen_assets: set[str] = set()
+        self._next_prune = time.monotonic() + 60
         retry = Retry(ExponentialBackoff(cap=2.0, base=0.1), retries=6)
         self._plain_url = urllib.parse.urlunsplit(parts._replace(query=rest))
         self._wait(connect_timeout)
@@ -658,7 +659,27 @@ class RedisQueue(QueueBackend):
         return queued + int(self.r.zcount(self._k("lz"), "(0", f"({sec + usec / 1e6:.6f}"))
 
     # ------------------------------------------------------------ tiles
+    def prune_consumers(self, idle_seconds: float = 3600) -> int:
+        """Forget consumers (worker ids) of the tile streams that hold no pending entry and were idle this long."""
+        n = 0
+        for band in self.r.zrange(self._k("prios"), 0, -1):
+            key = self._k("q", band.decode())
+            try:
+                consumers = self.r.xinfo_consumers(key, GROUP)
+            except redis_lib.ResponseError:
+                continue
+            for c in consumers:
+                if int(c["pending"]) == 0 and int(c["idle"]) > idle_seconds * 1000:
+                    n += int(self.r.xgroup_delconsumer(key, GROUP, c["name"]) == 0)
+        return n
+
     def lease(self, worker_id: str, lease_seconds: float) -> Lease | None:
+        if time.monotonic() > self._next_prune:
+            self._next_prune = time.monotonic() + 600
+            try:
+                self.prune_consumers()
+            except redis_lib.RedisError:
+                log.exception("pruning stream consumers")
         r = self._lease(args=self._args(worker_id, float(lease_seconds), uuid.uuid4().hex))
         if not r:
             return None

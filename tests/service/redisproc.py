@@ -20,20 +20,21 @@ def _free_port() -> int:
 
 
 class RedisProc:
-    """`redis-server` on 127.0.0.1:<free port> with its data (AOF, fsync always) in `directory`."""
+    """`redis-server` on 127.0.0.1:<free port> with its data (AOF, fsync always by default) in `directory`."""
 
-    def __init__(self, directory: Path, port: int | None = None):
+    def __init__(self, directory: Path, port: int | None = None, appendfsync: str = "always"):
         if REDIS_SERVER is None:
             raise RuntimeError("redis-server is not installed (apt-get install redis-server)")
         self.dir = Path(directory)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.port = port or _free_port()
         self.url = f"redis://127.0.0.1:{self.port}/0"
+        self.appendfsync = appendfsync
         self.proc: subprocess.Popen | None = None
 
     def start(self, timeout: float = 10) -> "RedisProc":
         args = [REDIS_SERVER, "--bind", "127.0.0.1", "--port", str(self.port), "--dir", str(self.dir),
-                "--appendonly", "yes", "--appendfsync", "always", "--save", "", "--daemonize", "no",
+                "--appendonly", "yes", "--appendfsync", self.appendfsync, "--save", "", "--daemonize", "no",
                 "--protected-mode", "yes", "--logfile", str(self.dir / "redis.log"), "--databases", "4"]
         self.proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
         deadline = time.monotonic() + timeout
