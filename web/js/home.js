@@ -148,7 +148,7 @@ export async function mountHome(root) {
   }
 
   let vTimer = null;
-  editor.addEventListener("input", () => { clearTimeout(vTimer); vTimer = setTimeout(runValidation, 150); });
+  editor.addEventListener("input", () => { submitNote.textContent = ""; clearTimeout(vTimer); vTimer = setTimeout(runValidation, 150); });
   const updateCaret = () => {
     const { line, column } = lineCol(editor.value, editor.selectionStart);
     caret.textContent = `Ln ${line}, Col ${column}`;

@@ -103,7 +103,7 @@ export async function mountJob(root, jobId) {
       el("figure", { class: "panel view" },
         el("figcaption", {}, el("h2", { text: "Render" }), el("span", { class: "muted", text: `${W} × ${H}` })),
         wrapR,
-        el("p", { class: "hint", id: "render-hint", text: "Tiles appear as workers finish them; outlined tiles are being rendered now." })),
+        el("p", { class: "hint", id: "render-hint", text: "Tiles appear as workers finish them. Blue outline: being rendered now; dashed: waiting for a worker." })),
       el("figure", { class: "panel view" },
         el("figcaption", {}, el("h2", { text: "Supersampling heatmap" }), seg),
         wrapH, legend, heatStats, pixelInfo)),
