@@ -362,6 +362,10 @@ class Volume(Model):
     shape: Annotated[Union[SphereShape, BoxShape], Field(discriminator="type")]
     density: Density | TextureName = ConstantDensity(type="constant", value=1.0)
     density_scale: Annotated[float, Field(ge=0, le=1.0, allow_inf_nan=False)] = 0.06
+    density_offset: Annotated[float, Field(ge=0, le=1e4, allow_inf_nan=False,
+                                           description="subtracted from f(X) (clamped at 0): wisps instead of fog")] = 0.0
+    falloff: Literal["none", "smooth"] = Field(
+        default="none", description="smooth: density fades to 0 at the bounding shape (1 - (r/R)^2)")
     step: Annotated[float, Field(ge=1e-4, le=1e3, allow_inf_nan=False)] = 0.01
     emission: Color | None = Field(default=None, description="colour of the medium; default: the material's emissive")
     absorption: Color | None = Field(default=None, description="optional per-channel scale of opacity")

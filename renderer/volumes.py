@@ -5,7 +5,9 @@ it is marched from where it enters to where it leaves (or to the first surface
 it hits, or from the camera when it starts inside), in steps of `step` world
 units starting at a per-ray jittered offset (no banding).  At each step
 
-    alpha_i = 1 - (1 - clamp(density_scale * f(X) * absorption))^(step / 0.01)
+    alpha_i = 1 - (1 - clamp(density_scale * f'(X) * absorption))^(step / 0.01)
+
+with f'(X) = max(f(X) - density_offset, 0), times 1 - (r/R)^2 with ``falloff: smooth``,
 
 which is the seed's alpha (density * 0.06) at the seed's step 0.01 and composes
 consistently at other step sizes.  Samples are composited front to back with the
@@ -55,6 +57,9 @@ class CompiledVolume:
     emission: np.ndarray
     absorption: np.ndarray
     density_scale: float
+    density_offset: float
+    falloff: int
+    half: np.ndarray
     step: float
     kind: int
     const: float
@@ -105,7 +110,9 @@ def compile_volume(obj, index: int, scene, textures: list, tex_index: dict) -> C
             if kind == _TURB:
                 octaves, lam, omega = dens.octaves, dens.lam, dens.omega
     return CompiledVolume(index, shp.type, center, radius, lo, hi, center, emission, absorption,
-                          float(obj.density_scale), float(obj.step), kind, const,
+                          float(obj.density_scale), float(obj.density_offset), int(obj.falloff == "smooth"),
+                          np.ascontiguousarray((hi - lo) / 2 if shp.type == "box" else np.full(3, radius)),
+                          float(obj.step), kind, const,
                           np.ascontiguousarray(perm, np.int32), np.ascontiguousarray(A, np.float64),
                           np.ascontiguousarray(b, np.float64), float(freq), int(octaves), float(lam), float(omega),
                           texture)
@@ -125,9 +132,19 @@ def _density(kind, x, y, z, const, perm, A, b, freq, octaves, lam, omega):
     return min(max(v, 0.0), 1.0)
 
 
+@njit(cache=True, inline="always")
+def _falloff(x, y, z, sphere, half):
+    # 1 at the centre, 0 at the bounding shape: 1 - (r/R)^2 (box: the largest normalised axis)
+    if sphere:
+        r2 = (x * x + y * y + z * z) / (half[0] * half[0])
+    else:
+        r2 = max(abs(x) / half[0], abs(y) / half[1], abs(z) / half[2]) ** 2
+    return max(0.0, 1.0 - r2)
+
+
 @njit(cache=True)
 def march_kernel(o, d, seg, jitter, origin, step, kind, const, perm, A, b, freq, octaves, lam, omega,
-                 dscale, absorb, alpha_stop, alpha_out):
+                 dscale, offset, falloff, sphere, half, absorb, alpha_stop, alpha_out):
     """March every ray through its segment seg[i] = (t0, t1); write accumulated alpha (n,3); return steps taken."""
     n = o.shape[0]
     expo = step / 0.01
@@ -144,7 +161,10 @@ def march_kernel(o, d, seg, jitter, origin, step, kind, const, perm, A, b, freq,
                 x = o[i, 0] + t * d[i, 0] - origin[0]
                 y = o[i, 1] + t * d[i, 1] - origin[1]
                 z = o[i, 2] + t * d[i, 2] - origin[2]
-                f = _density(kind, x, y, z, const, perm, A, b, freq, octaves, lam, omega) * dscale
+                f = _density(kind, x, y, z, const, perm, A, b, freq, octaves, lam, omega) - offset
+                if falloff:
+                    f *= _falloff(x, y, z, sphere, half)
+                f *= dscale
                 steps += 1
                 if f > 0.0:
                     s0 = 1.0 - min(f * absorb[0], 1.0)
@@ -183,7 +203,8 @@ def march(vol: CompiledVolume, o: np.ndarray, d: np.ndarray, seg: np.ndarray, ji
         stats["volume_steps"] += int(march_kernel(
             np.ascontiguousarray(o), np.ascontiguousarray(d), np.ascontiguousarray(seg), jitter, vol.origin,
             vol.step, vol.kind, vol.const, vol.perm, vol.A, vol.b, vol.frequency, vol.octaves, vol.lam, vol.omega,
-            vol.density_scale, vol.absorption, ALPHA_STOP, alpha))
+            vol.density_scale, vol.density_offset, vol.falloff, vol.shape == "sphere", vol.half, vol.absorption,
+            ALPHA_STOP, alpha))
         return alpha
     # A texture density: all rays advance in lock-step, the texture evaluated over the live ones.
     from .textures import TextureContext
@@ -193,7 +214,14 @@ def march(vol: CompiledVolume, o: np.ndarray, d: np.ndarray, seg: np.ndarray, ji
     live = np.nonzero(t < seg[:, 1])[0]
     while len(live):
         x = o[live] + d[live] * t[live, None] - vol.origin
-        f = vol.texture.value(TextureContext.from_points(x)) * vol.density_scale
+        f = np.maximum(vol.texture.value(TextureContext.from_points(x)) - vol.density_offset, 0.0)
+        if vol.falloff:
+            if vol.shape == "sphere":
+                r2 = (x * x).sum(axis=1) / vol.radius ** 2
+            else:
+                r2 = (np.abs(x) / vol.half).max(axis=1) ** 2
+            f *= np.maximum(0.0, 1.0 - r2)
+        f = f * vol.density_scale
         stats["volume_steps"] += len(live)
         a_i = 1.0 - np.power(1.0 - np.clip(f[:, None] * vol.absorption, 0.0, 1.0), expo)
         alpha[live] += (1.0 - alpha[live]) * a_i
