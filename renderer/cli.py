@@ -159,12 +159,18 @@ def cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
-def quick_document(doc: dict[str, Any], width: int = 160) -> dict[str, Any]:
-    """Return a small, fast version of a scene document (for smoke tests)."""
+def resize_document(doc: dict[str, Any], width: int) -> dict[str, Any]:
+    """Return the scene document rendered at `width` pixels wide, keeping its aspect ratio."""
     doc = json.loads(json.dumps(doc))
     image = doc.setdefault("image", {})
     w, h = image.get("width", 640), image.get("height", 480)
     image["width"], image["height"] = width, max(1, round(h * width / w))
+    return doc
+
+
+def quick_document(doc: dict[str, Any], width: int = 160) -> dict[str, Any]:
+    """Return a small, fast version of a scene document (for smoke tests)."""
+    doc = resize_document(doc, width)
     sampling = doc.setdefault("sampling", {})
     sampling["max_depth"] = min(sampling.get("max_depth", 2), 1)
     return doc
@@ -188,7 +194,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
         try:
             doc = load_scene_document(str(path))
             if args.quick:
-                doc = quick_document(doc)
+                doc = quick_document(doc, args.width or 160)
+            elif args.width:
+                doc = resize_document(doc, args.width)
             scene = parse_scene(doc)
             resolver = AssetResolver(base_dir=SCENES_DIR)
             compiled = get_compiled(scene, resolver)
@@ -207,7 +215,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
             return 2
         print(f"{name:13s} {compiled.width}x{compiled.height} {elapsed:6.2f}s  {film.samples.mean():5.2f} spp  "
               f"{DEMO_SCENES[name]}  [{stats_summary(film.stats)}]")
-    print(f"wrote {len(names)} scenes (+ supersampling images *ss.*) to {out}")
+    extra = " (objectss.* is the seed's DEMOobjectss)" if "object" in names else ""
+    print(f"wrote {len(names)} scenes and their supersampling images *ss.*{extra} to {out}")
     return 0
 
 
@@ -233,6 +242,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--out", default="demo-out")
     d.add_argument("--quick", action="store_true", help="small images, shallow refinement (a smoke test)")
     d.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    d.add_argument("--width", type=int, help="render at this width (aspect kept)")
     d.add_argument("--only", nargs="*", help="render only these scenes")
     d.set_defaults(func=cmd_demo)
 
