@@ -216,6 +216,12 @@ def test_submit_example_watch_tiles_heatmap_and_download(page, server, web_out, 
             else:
                 assert r.content.startswith(b"P6") and Image.open(io.BytesIO(r.content)).size == (w, h)
     pg.screenshot(path=str(web_out / "job_done.png"), full_page=True)
+
+    # a finished job opened afresh shows the final images at once
+    pg.reload()
+    pg.wait_for_function("() => window.tessera && window.tessera.view.status === 'done' && window.tessera.view.received.size === 12")
+    assert np.abs(canvas(pg, "render", w, h)[..., :3] - final_png).max() <= 1
+    assert pg.get_attribute("#progress", "aria-valuenow") == "100"
     clean(page)
 
 
