@@ -13,6 +13,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from .assets import AssetError, AssetResolver
 from .imageio import ImageError
 
@@ -117,7 +119,10 @@ def write_outputs(film, compiled_max: int, out: str | None, heatmap: str | None,
         if Path(heatmap).suffix.lower() == ".exr":
             imageio.write_exr(heatmap, film.samples[..., None].repeat(3, axis=2), film.samples)
         else:
-            imageio.write_gray8(heatmap, heatmap_gray(film.samples, gain))
+            gray = heatmap_gray(film.samples, gain)
+            if Path(heatmap).suffix.lower() == ".ppm":  # P6 like the seed's images, not a P5 graymap
+                gray = np.repeat(gray[..., None], 3, axis=2)
+            imageio.write_gray8(heatmap, gray)
         written.append(heatmap)
     if palette:
         imageio.write_gray8(palette, heatmap_palette(film.samples, film.capped, compiled_max))

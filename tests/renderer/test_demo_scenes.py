@@ -1,0 +1,49 @@
+"""The seed's demo set renders through `tessera demo`, and every example scene validates."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from renderer import imageio
+from renderer.cli import DEMO_SCENES, SCENES_DIR
+from renderer.compile import compile_scene
+from renderer.assets import AssetResolver
+from renderer.scene import parse_scene
+
+EXAMPLES = sorted(p for p in SCENES_DIR.glob("*.json"))
+
+
+@pytest.mark.parametrize("path", EXAMPLES, ids=[p.stem for p in EXAMPLES])
+def test_every_example_scene_validates_and_compiles(path):
+    scene = parse_scene(path.read_text())
+    cs = compile_scene(scene, AssetResolver(base_dir=SCENES_DIR))
+    assert cs.width * cs.height > 0
+
+
+def test_demo_scenes_use_the_features_the_seed_names():
+    feats = {name: compile_scene(parse_scene((SCENES_DIR / f"{name}.json").read_text()),
+                                 AssetResolver(base_dir=SCENES_DIR)).features for name in DEMO_SCENES}
+    assert {"textures", "bump"} <= feats["demo"]
+    assert {"textures", "glossy"} <= feats["dist1"]
+    assert {"glossy", "translucent"} <= feats["translucency"]
+    assert {"volumes", "bump", "textures", "glossy"} <= feats["object"]
+    assert "volumes" in feats["volume"]
+
+
+def test_tessera_demo_quick_renders_all_six(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "service.cli", "demo", "--quick", "--width", "64", "--out", str(tmp_path),
+                        "--workers", "1"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    for name in list(DEMO_SCENES) + []:
+        img = imageio.read_image(tmp_path / f"{name}.ppm")
+        assert img.shape[1] == 64 and np.isfinite(img).all() and img.max() > 0.05
+        heat = imageio.read_image(tmp_path / f"{name}ss.png")
+        assert heat.shape[:2] == img.shape[:2]
+        assert (tmp_path / f"{name}.png").exists() and (tmp_path / f"{name}ss-palette.png").exists()
+    # DEMOobjectss: the supersampling image of DEMOobject, brighter where more rays were spent
+    assert (tmp_path / "objectss.ppm").read_bytes().startswith(b"P6")
+    assert "objectss" in r.stdout
