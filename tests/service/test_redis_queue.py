@@ -1,0 +1,121 @@
+"""Redis backend specifics beyond the conformance suite: stream bookkeeping, ordering of re-queued tiles, TTLs,
+assets through the broker, and survival of a Redis restart (AOF)."""
+
+from __future__ import annotations
+
+import time
+import uuid
+
+import pytest
+
+from service.queue.redis import BrokerUnavailable, RedisQueue
+from service.settings import Settings
+
+
+def _tiles(n):
+    return [{"index": i, "x0": i * 8, "y0": 0, "x1": i * 8 + 8, "y1": 8} for i in range(n)]
+
+
+@pytest.fixture
+def q(redis_server, tmp_path):
+    backend = RedisQueue(redis_server.url, max_attempts=3, prefix=f"t{uuid.uuid4().hex[:12]}", ttl=100,
+                         assets_dir=tmp_path / "assets")
+    yield backend
+    backend.close()
+
+
+def make(q, job_id, n=2, priority=0, scene_json="{}"):
+    return q.create_job(job_id, scene_json=scene_json, name=job_id, priority=priority, width=8 * n, height=8,
+                        tile_size=8, tiles=_tiles(n))
+
+
+def test_requeued_tiles_keep_their_place(q):
+    make(q, "a", 2)
+    make(q, "b", 2)
+    la0 = q.lease("w", 30)
+    la1 = q.lease("w", 30)
+    q.release(la1.lease_id)      # a/1 goes back: it must come before b/0 and b/1 (job order, then index)
+    q.fail(la0.lease_id, "boom")  # a/0 too, and before a/1
+    order = [(l.job_id, l.index, l.attempts) for l in (q.lease("w", 30) for _ in range(4))]
+    assert order == [("a", 0, 2), ("a", 1, 1), ("b", 0, 1), ("b", 1, 1)]
+    make(q, "hi", 1, priority=3)
+    assert q.lease("w", 30).job_id == "hi"
+
+
+def test_expired_higher_priority_tile_beats_new_lower_tiles(q):
+    make(q, "hi", 1, priority=2)
+    make(q, "lo", 3, priority=0)
+    q.lease("w1", 0.05)
+    time.sleep(0.1)
+    l = q.lease("w2", 30)
+    assert (l.job_id, l.index, l.attempts) == ("hi", 0, 2)
+
+
+def test_stream_bookkeeping(q):
+    make(q, "a", 3)
+    l = q.lease("w1", 30)
+    key = q._k("q", "0")
+    pend = q.r.xpending_range(key, "tessera", "-", "+", 10)
+    assert [(p["consumer"], p["times_delivered"]) for p in pend] == [(b"w1", 1)]
+    q.complete(l.lease_id, b"x", rays=1, samples=1)
+    assert q.r.xlen(key) == 2 and q.r.xpending(key, "tessera")["pending"] == 0  # acked and deleted
+    l = q.lease("w1", 0.01)
+    time.sleep(0.03)
+    l2 = q.lease("w2", 30)  # the expired entry is claimed by w2, delivery count = attempts
+    pend = q.r.xpending_range(key, "tessera", "-", "+", 10)
+    assert l2.index == l.index and [(p["consumer"], p["times_delivered"]) for p in pend] == [(b"w2", 2)]
+    q.cancel_job("a")
+    assert q.r.xlen(key) == 0 and q.r.xpending(key, "tessera")["pending"] == 0
+    assert q.lease("w", 30) is None and q.r.zcard(q._k("prios")) == 0  # the empty priority level is dropped
+    assert 0 < q.r.ttl(q._k("tiles", "a")) <= 100  # a cancelled job's intermediate data expires
+    assert q.queued_tiles() == 0 and q.lease_owners() == []
+
+
+def test_event_log_is_a_stream_with_seq_ids(q):
+    make(q, "a", 1)
+    l = q.lease("w", 30)
+    q.complete(l.lease_id, b"x", rays=3, samples=2, data={"max_samples": 4})
+    ids = [eid for eid, _ in q.r.xrange(q._k("ev", "a"))]
+    assert ids == [b"1-0", b"2-0", b"3-0", b"4-0"]
+    assert [e.kind for e in q.events("a", 2)] == ["tile", "final"]
+    assert q.pending_finals() == ["a"]
+    q.finalized("a")
+    assert q.pending_finals() == [] and 0 < q.r.ttl(q._k("res", "a")) <= 100 and q.r.ttl(q._k("ev", "a")) == -1
+
+
+def test_assets_travel_through_the_broker(q, tmp_path, redis_server):
+    data = b"\x89PNG\r\n\x1a\n fake texture bytes"
+    import hashlib
+
+    hexd = hashlib.sha256(data).hexdigest()
+    (tmp_path / "assets").mkdir()
+    (tmp_path / "assets" / hexd).write_bytes(data)
+    make(q, "a", 1, scene_json='{"textures":{"t":{"type":"image","asset":"sha256:%s"}}}' % hexd)
+    other = RedisQueue(redis_server.url, prefix=q.prefix, assets_dir=tmp_path / "elsewhere")
+    l = other.lease("w", 30)
+    assert l.job_id == "a" and (tmp_path / "elsewhere" / hexd).read_bytes() == data
+    other.close()
+
+
+def test_survives_a_redis_restart(q, redis_server):
+    make(q, "a", 3)
+    l = q.lease("w", 30)
+    redis_server.restart()  # SIGKILL + restart: AOF with fsync always keeps everything
+    assert q.complete(l.lease_id, b"x", rays=1, samples=1).accepted  # the client reconnects by itself
+    assert q.get_job("a").tiles_done == 1 and q.lease("w", 30).index == 1
+
+
+def test_broker_url_selects_backend_and_unreachable_is_clear(tmp_path):
+    s = Settings(broker="redis://127.0.0.1:1/0", data_dir=tmp_path)
+    assert s.queue_backend == "redis"
+    assert Settings(data_dir=tmp_path).queue_backend == "sqlite"
+    with pytest.raises(ValueError):
+        Settings(broker="amqp://x")
+    t0 = time.monotonic()
+    with pytest.raises(BrokerUnavailable, match="cannot reach the Redis broker at redis://127.0.0.1:1/0"):
+        RedisQueue("redis://127.0.0.1:1/0?prefix=x", connect_timeout=0.5)
+    assert time.monotonic() - t0 < 5
+    try:
+        RedisQueue("redis://:secret@127.0.0.1:1/0", connect_timeout=0)
+    except BrokerUnavailable as exc:
+        assert "secret" not in str(exc)
