@@ -270,11 +270,16 @@ class Accelerator:
             self.centre = (lo + hi) * 0.5
             rel = np.abs(self.vertices - self.centre).max(axis=1)
             self.tri_err = TRIANGLE_REL_ERR * rel[self.triangles].max(axis=1) + 1e-300
-            # Barycentric margin worth tri_err in world space (tri_err / smallest altitude), at most 1/3.
+            # Barycentric margin worth tri_err in world space (tri_err / smallest altitude).  For slivers thinner
+            # than 1/16 of their longest edge it is capped at 16 tri_err / longest, so clamping moves a hit by at
+            # most ~50 tri_err along its triangle (never off its plane); zero-area triangles get 1/3.
             V = self.vertices[self.triangles]
             area2 = np.linalg.norm(np.cross(V[:, 1] - V[:, 0], V[:, 2] - V[:, 0]), axis=1)
             longest = np.linalg.norm(V - np.roll(V, 1, axis=1), axis=2).max(axis=1)
-            self.tri_margin = np.minimum(self.tri_err * longest / np.maximum(area2, 1e-300), 1.0 / 3.0)
+            with np.errstate(over="ignore"):
+                margin = np.minimum(self.tri_err * longest / np.maximum(area2, 1e-300),
+                                    16.0 * self.tri_err / np.maximum(longest, 1e-300))
+            self.tri_margin = np.minimum(margin, 1.0 / 3.0)
         else:
             self.centre = np.zeros(3)
             self.tri_err = np.zeros(0)
