@@ -253,8 +253,9 @@ def test_closed_cube_mesh_seen_from_inside_never_shows_the_background(look, s, t
 @pytest.mark.parametrize("s,t", SCALES, ids=SCALE_IDS)
 def test_closed_geosphere_seen_from_inside_never_shows_the_background(eye, s, t):
     v, tr = geosphere(2)
-    for mirror in (False, True):
+    for mirror, smooth in ((False, False), (True, False), (True, True)):
         doc = _inside_doc(v, tr, [v[0][0] + 0.0, v[0][1], v[0][2]], s, t, eye=eye, mirror=mirror, fov=100)
+        doc["objects"][0]["smooth"] = smooth  # smooth: reflections about interpolated normals
         f = render_checked(doc)
         leaks = f.rgb[..., 0] > 0
         assert leaks.sum() == 0, f"{int(leaks.sum())} pixels see the background through the closed mesh"
@@ -370,3 +371,45 @@ def test_analytic_box_and_sphere_seen_from_inside_never_show_the_background(look
             f = render_checked(doc)
             leaks = f.rgb[..., 0] > 0
             assert leaks.sum() == 0, f"{int(leaks.sum())} pixels see the background through the {shell['type']}"
+
+
+@pytest.mark.parametrize("look", list(LOOKS), ids=list(LOOKS))
+@pytest.mark.parametrize("s,t", SCALES, ids=SCALE_IDS)
+def test_ior_one_closed_shapes_are_invisible_even_through_edges_and_vertices(look, s, t):
+    # glass of ior 1 bends nothing: rays entering exactly at an edge or a vertex must come out the far side
+    # and see the sky, whatever face the entry and exit points were assigned to
+    tgt = np.array(LOOKS[look], float)
+    eye = tgt / np.linalg.norm(tgt) * 4.0 + [0.0, 0.0, 0.0]
+    shapes = [{"type": "mesh", "vertices": moved(CUBE_V, s, t), "triangles": CUBE_T, "smooth": False},
+              {"type": "box", "min": moved([-1, -1, -1], s, t), "max": moved([1, 1, 1], s, t)}]
+    for shape in shapes:
+        doc = doc_of(image=ODD, background=[1, 1, 1], max_depth=4, min_weight=0.0,
+                     materials={"g": {"diffuse": 0, "transmit": 1.0, "ior": 1.0}},
+                     camera={"position": moved(eye, s, t), "look_at": moved(tgt, s, t), "fov": 20},
+                     objects=[dict(shape, material="g")])
+        f = render_checked(doc, max_radiance=1.0)
+        assert f.stats["refraction"] > 100
+        dark = f.rgb.min(axis=2) < 1.0 - 1e-6
+        assert dark.sum() == 0, f"{int(dark.sum())} rays got lost in an ior-1 {shape['type']} looking at its {look}"
+
+
+@pytest.mark.parametrize("width", [1e-3, 1e-7, 1e-9])
+def test_hits_on_sliver_triangles_stay_where_the_ray_meets_them(width):
+    # a 10-unit long, `width` wide sliver (thinner than the triangle error bound for the last two): a ray
+    # that hits it must get a hit point within the error bound of where it crosses the sliver's plane
+    L = 10.0
+    v = [[-L / 2, 0, 0], [L / 2, 0, 0], [0.3, width, 0]]
+    doc = doc_of(objects=[{"type": "mesh", "vertices": v, "triangles": [[0, 1, 2]], "material": "white", "smooth": False}])
+    cs = compile_scene(parse_scene(doc))
+    xs = np.linspace(-4.5, 4.5, 101)
+    o = np.stack([xs, np.full_like(xs, 0.3 * width * 0.5), np.full_like(xs, 3.0)], axis=1)
+    o[:, 1] = np.minimum(o[:, 1], width * (1 - np.abs(xs - 0.3) / (L / 2 + 0.3)) * 0.5)
+    d = np.tile([0.0, 0.0, -1.0], (len(xs), 1))
+    hit = cs.accel.intersect(o, d)
+    got = hit.kind == A.TRIANGLE
+    if width >= 1e-3:
+        assert got.all()
+    p = cs.accel.triangle_point(hit.prim[got], hit.u[got], hit.v[got])
+    expected = o[got] + d[got] * 3.0
+    assert (np.linalg.norm(p - expected, axis=1) <= 64 * cs.accel.tri_err[0]).all()
+    assert np.abs(p[:, 2]).max() <= 1e-12  # never off the triangle's plane

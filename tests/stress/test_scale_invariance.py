@@ -174,10 +174,19 @@ def test_jittered_samples_with_a_fixed_seed_are_scale_invariant(s, t):
 
 
 def test_the_acne_check_catches_a_missing_ray_offset(monkeypatch):
-    # the suite's own detector: without the spawn offset, shadow rays re-hit their surface
+    # the suite's own detector: with every hit's error bound zeroed there is no ray offset, and shadow rays
+    # re-hit their own surface
+    import renderer.integrator as I
+
     ref, mask = _ref()
-    orig = A.spawn_origin
-    monkeypatch.setattr(A, "spawn_origin", lambda p, ng, err, d: orig(p, ng, err * 0.0, d))
+    orig = I.interact
+
+    def no_offset(*args, **kw):
+        sf = orig(*args, **kw)
+        sf.err[:] = 0.0
+        return sf
+
+    monkeypatch.setattr(I, "interact", no_offset)
     img = render_checked(reference(1.0, (1e5, 1e5, 1e5))).rgb.astype(np.float64)
     acne = (np.abs(img - ref) > 1 / 255).any(axis=2) & mask
     assert acne.sum() > 20
