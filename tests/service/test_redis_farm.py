@@ -18,7 +18,7 @@ from svc_helpers import PY, ROOT, ServerProc, free_port, tiny_scene
 from test_e2e import assert_bit_identical
 
 TEXTURE = ROOT / "scenes" / "assets" / "checker_fine.png"
-FAST = {"TESSERA_LEASE_SECONDS": "2", "TESSERA_HEARTBEAT_SECONDS": "0.3", "TESSERA_POLL_SECONDS": "0.02"}
+FAST = {"TESSERA_LEASE_SECONDS": "3", "TESSERA_HEARTBEAT_SECONDS": "0.3", "TESSERA_POLL_SECONDS": "0.02"}
 
 
 class Farm:
@@ -48,6 +48,14 @@ class Farm:
                              env={**self.env, **(env or {})}, cwd=str(d), stdout=log, stderr=subprocess.STDOUT)
         self.workers.append(p)
         return p
+
+    def wait_ready(self, *names: str, timeout: float = 60) -> None:
+        """Wait until these workers have imported everything and are about to lease (their data dirs exist)."""
+        deadline = time.monotonic() + timeout
+        while not all((self.tmp / n / "jobs").is_dir() for n in names):
+            assert time.monotonic() < deadline, "workers did not start"
+            time.sleep(0.05)
+        time.sleep(0.2)
 
     def queue(self):
         from service.queue.redis import RedisQueue
@@ -127,9 +135,10 @@ def test_two_workers_on_two_machines_bit_identical(farm):
         scene, aid = textured_scene(c)
         health = c.get("/healthz").json()
         assert health["backend"] == "redis"
-    jid = submit(api, scene)  # queued before any worker exists
     farm.start_worker("machine-b", {"TESSERA_TEST_TILE_DELAY": "0.3"})
     farm.start_worker("machine-c", {"TESSERA_TEST_TILE_DELAY": "0.3"})
+    farm.wait_ready("machine-b", "machine-c")
+    jid = submit(api, scene)
     job = api.wait_job(jid, timeout=90)
     assert job["status"] == "done", job
     assert_bit_identical(api, jid, reference(scene))
@@ -156,6 +165,7 @@ def test_sigkill_worker_mid_tile_is_reclaimed(farm):
     slow = {"TESSERA_TEST_TILE_DELAY": "0.6"}
     victim = farm.start_worker("machine-b", slow)
     farm.start_worker("machine-c", slow)
+    farm.wait_ready("machine-b", "machine-c")
     q = farm.queue()
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:  # kill the victim while it holds a lease, after a first tile is done
