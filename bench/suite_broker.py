@@ -15,14 +15,9 @@ def run(args) -> str:
         msg = "bench/bench_broker.py does not exist yet: suite `broker` skipped."
         print(msg)
         return msg
-    argv = ["--quick"] if args.quick else []
+    argv = ["--tiles", "300", "--jobs", "2"] if args.quick else []
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        try:
-            rc = mod.main(argv) if inspect.signature(mod.main).parameters else mod.main()
-        except SystemExit as exc:  # argparse-based mains may not know --quick
-            rc = exc.code
-            if rc:
-                rc = mod.main([])
+        rc = mod.main(argv) if inspect.signature(mod.main).parameters else mod.main()
     out = buf.getvalue().strip()
     return f"`python -m bench.bench_broker {' '.join(argv)}`\n\n{out}" + (f"\n\n(exit status {rc})" if rc else "")

@@ -98,6 +98,11 @@ def run(args) -> str:
         parts.append(md)
         figs.append(plot)
     vol = C.demo_scene("volume")
+    try:
+        vol is not None and vol.parsed()
+    except Exception as exc:
+        parts.append(f"Scene `volume` does not validate with the current renderer ({exc}); using bench/scenes/volume_bench.json.")
+        vol = None
     vol = vol.scaled(w) if vol is not None else C.SceneDoc.load(C.BENCH_SCENES / "volume_bench.json").scaled(w)
     steps = [0.04, 0.01] if quick else [0.04, 0.02, 0.01, 0.005]
     md, plot = volume_study(vol, steps, 2 if quick else 4, 0.0025, 8 if quick else 32, args.workers)

@@ -129,6 +129,11 @@ def run(args) -> str | None:
 
     detail, ratios, plots = [], [], {}
     for name in names:
+        try:
+            C.SceneDoc.load(C.SCENES / f"{name}.json").parsed()
+        except Exception as exc:  # a demo scene ahead of (or behind) the renderer's schema
+            detail.append(f"`{name}` skipped: it does not validate with the current renderer ({exc}).")
+            continue
         base = C.SceneDoc.load(C.SCENES / f"{name}.json").scaled(width)
         sd = C.SceneDoc(pov.strip_lobes(base.doc), base.base_dir, name + "_nolobes")
         w, h = sd.doc["image"]["width"], sd.doc["image"]["height"]
