@@ -81,7 +81,8 @@ class Model(BaseModel):
 class Transform(Model):
     """Scale, then rotate (degrees about x, then y, then z), then translate."""
 
-    scale: Annotated[tuple[Positive, Positive, Positive], Field(description="per-axis scale")] = (1.0, 1.0, 1.0)
+    scale: Annotated[Union[tuple[Positive, Positive, Positive], Positive],
+                     Field(description="per-axis scale, or one number for all axes")] = (1.0, 1.0, 1.0)
     rotate: Annotated[Vec3, Field(description="Euler angles in degrees, applied x then y then z")] = (0.0, 0.0, 0.0)
     translate: Vec3 = (0.0, 0.0, 0.0)
 
@@ -180,7 +181,10 @@ Texture = Annotated[
 ]
 
 TextureName = Annotated[str, Field(pattern=_NAME_RE.pattern, description="name of an entry in `textures`")]
-ColorOrTexture = Union[Color, TextureName]
+# A material colour is a triple, a bare number (a grey: 0.9 -> (0.9, 0.9, 0.9)) or a texture
+# name.  The `before` validators expand numbers, so models always hold triples; the union
+# documents the number in the JSON Schema.
+ColorOrTexture = Union[Color, Channel, TextureName]
 
 
 # --------------------------------------------------------------------------- materials
@@ -464,7 +468,8 @@ class Sampling(Model):
     max_depth: Annotated[
         int, Field(ge=0, le=LIMITS["max_adaptive_depth"], description="adaptive mode: subdivision levels")
     ] = 2
-    threshold: tuple[Threshold, Threshold, Threshold] = (0.4, 0.3, 0.6)
+    threshold: Union[tuple[Threshold, Threshold, Threshold], Threshold] = Field(
+        default=(0.4, 0.3, 0.6), description="contrast threshold per channel (or one for all)")
     contrast: Literal["mitchell", "sum"] = Field(
         default="mitchell", description="mitchell: per-channel (max-min)/(max+min); sum: POV-style sum of |differences|"
     )
@@ -590,7 +595,8 @@ def _strip_union_tags(loc: tuple[Any, ...]) -> tuple[Any, ...]:
         if isinstance(part, str) and i > 0:
             prev = loc[i - 1]
             in_union = isinstance(prev, int) or prev in ("shape", "density") or (i >= 2 and loc[i - 2] == "textures")
-            if (in_union and part in _UNION_TAGS) or part.startswith(("function-", "tagged-union[", "constrained-")) or "[" in part:
+            branch = part in ("float", "int", "str") or part.startswith(("function-", "tagged-union[", "constrained-"))
+            if (in_union and part in _UNION_TAGS) or branch or "[" in part:
                 continue
         out.append(part)
     return tuple(out)
@@ -599,7 +605,13 @@ def _strip_union_tags(loc: tuple[Any, ...]) -> tuple[Any, ...]:
 def format_problems(err: ValidationError) -> list[str]:
     """Return 'json.path: message' strings for a pydantic ValidationError."""
     problems = []
-    for e in err.errors(include_url=False):
+    errors = err.errors(include_url=False)
+    # In a union (colour | number | texture name), the branch that got furthest says what is wrong:
+    # drop "should be a valid number/string" from the other branches when a deeper error exists.
+    deep = {_strip_union_tags(tuple(e["loc"]))[:-1] for e in errors if len(e["loc"]) > 1}
+    shallow = {"float_type", "float_parsing", "string_type", "string_pattern_mismatch", "tuple_type"}
+    errors = [e for e in errors if not (e["type"] in shallow and _strip_union_tags(tuple(e["loc"])) in deep)]
+    for e in errors:
         # Drop discriminator tags and union-branch names pydantic inserts into the location.
         loc = _strip_union_tags(tuple(e["loc"]))
         msg = e["msg"].removeprefix("Value error, ")
