@@ -6,16 +6,19 @@ must hold, whatever it is about:
 * no exception; every pixel of ``film.rgb`` finite and >= 0 (radiance is a sum of
   non-negative terms), ``film.samples`` > 0 everywhere;
 * ``stats["nonfinite"] == 0`` (no sample was sanitised from NaN/Inf);
-* statistics consistent -- see :func:`check_stats` for the exact relations.
+* statistics consistent -- see :func:`check_stats` for the relations between counters, and
+  :func:`check_ray_tally` for the exact count of rays given to the accelerator.
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 
 import numpy as np
 
+from renderer.accel import MISS, Accelerator
 from renderer.compile import compile_scene
 from renderer.render import render
 from renderer.scene import parse_scene
@@ -140,10 +143,60 @@ def check_image(film) -> None:
     assert (film.samples > 0).all()
 
 
+@contextlib.contextmanager
+def counting_queries():
+    """Count the rays given to Accelerator.intersect / occluded and the hits intersect returns."""
+    tally = {"traced": 0, "hits": 0, "occluded": 0}
+    orig_i, orig_o = Accelerator.intersect, Accelerator.occluded
+
+    def intersect(self, o, d, tmax=None):
+        hit = orig_i(self, o, d, tmax)
+        tally["traced"] += len(o)
+        tally["hits"] += int((hit.kind != MISS).sum())
+        assert np.isfinite(hit.t).all() and (hit.t > 0).all()
+        return hit
+
+    def occluded(self, o, d, tmax):
+        assert np.isfinite(o).all() and np.isfinite(d).all() and (np.asarray(tmax) >= 0).all()
+        tally["occluded"] += len(o)
+        return orig_o(self, o, d, tmax)
+
+    Accelerator.intersect, Accelerator.occluded = intersect, occluded
+    try:
+        yield tally
+    finally:
+        Accelerator.intersect, Accelerator.occluded = orig_i, orig_o
+
+
+def check_ray_tally(film, scene, tally) -> None:
+    """Exact bookkeeping: every counted ray was traced once, every shadow ray queried once, children come from hits.
+
+    traced == camera + secondary; occluded == shadow; secondary <= hits * (G + T) (a hit spawns at most G
+    reflection-side and T refraction-side rays); shadow <= hits * light slots.
+    """
+    st = film.stats
+    S = sum(int(st.get(k, 0)) for k in SECONDARY)
+    assert tally["traced"] == int(st.get("camera", 0)) + S, (tally, dict(st))
+    assert tally["occluded"] == int(st.get("shadow", 0)), (tally, dict(st))
+    cs = compile_scene(scene)
+    mt = cs.materials
+    G = int(mt.glossy_samples[mt.glossy_exp >= 0].max(initial=1))
+    T = int(mt.translucent_samples[mt.translucent_exp >= 0].max(initial=1))
+    assert S <= tally["hits"] * (G + T)
+    lt = cs.lights
+    slots = len(lt.point_pos) + len(lt.dir_dir) + int(lt.area_samples.sum())
+    assert int(st.get("shadow", 0)) <= tally["hits"] * slots
+
+
 def render_checked(doc: dict, max_radiance: float | None = None, **kw):
     """Render `doc`; assert finite non-negative pixels and consistent statistics; return the Film."""
     scene = parse_scene(doc)
-    film = render(scene, **kw)
+    if kw.get("workers", 1) <= 1:
+        with counting_queries() as tally:
+            film = render(scene, **kw)
+        check_ray_tally(film, scene, tally)
+    else:
+        film = render(scene, **kw)
     check_image(film)
     check_stats(film, scene)
     if max_radiance is not None:

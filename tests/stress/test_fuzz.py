@@ -25,7 +25,7 @@ from renderer.compile import compile_scene
 from renderer.render import render
 from renderer.scene import SceneError, parse_scene
 
-from .common import check_image, check_stats
+from .common import check_image, check_ray_tally, check_stats, counting_queries
 
 TIME_LIMIT = 20.0  # seconds per example: a hang or a runaway ray tree fails here
 
@@ -206,14 +206,19 @@ def _render_ok(doc):
         return None
     t0 = time.perf_counter()
     cs = compile_scene(scene)
-    film = render(scene)
+    with counting_queries() as tally:
+        film = render(scene)
     check_image(film)
     check_stats(film, scene, cs)
+    check_ray_tally(film, scene, tally)
     assert time.perf_counter() - t0 < TIME_LIMIT
     return film
 
 
-FUZZ = settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+# The default (CI) set is derandomized: the same examples every run, so its run time is stable; the slow
+# variants explore fresh random examples.
+FUZZ = settings(max_examples=40, deadline=None, derandomize=True,
+                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 
 @FUZZ
@@ -243,7 +248,7 @@ JUNK = st.sampled_from([
     math.nan, math.inf, -math.inf, 1e308, -1e308, 1e10, -1.0, 0, 0.0, -0.0, 2**70, -(2**70), True, None, "", "x",
     "NaN", "sha256:zz", "data:", "../../etc/passwd", [], {}, [1, 2], [1, 2, 3, 4], [[0, 0, 0]], {"type": "bogus"},
     [math.nan, 0, 0], [0, 0, 0], [1e300, 0, 0], "\x00", "é" * 70,
-])
+]).map(copy.deepcopy)  # fresh containers: a later mutation must not alter the strategy's constants
 
 
 def _paths(node, prefix=()):
@@ -304,7 +309,7 @@ def _validate_only(data):
     return scene
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=list(HealthCheck))
+@settings(max_examples=150, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
 @given(doc=mutated())
 def test_random_invalid_documents_raise_scene_errors_only(doc):
     scene = _validate_only(doc)
@@ -323,9 +328,11 @@ def test_random_invalid_documents_raise_scene_errors_only(doc):
         return
     if scene.image.width * scene.image.height <= 200 and cs.max_samples_per_pixel <= 16:
         t0 = time.perf_counter()
-        film = render(scene)
+        with counting_queries() as tally:
+            film = render(scene)
         check_image(film)
         check_stats(film, scene, cs)
+        check_ray_tally(film, scene, tally)
         assert time.perf_counter() - t0 < TIME_LIMIT
 
 
@@ -340,7 +347,7 @@ def _leaves(node):
         yield node
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=150, deadline=None, derandomize=True)
 @given(text=st.one_of(
     st.text(max_size=200),
     st.binary(max_size=200),
@@ -359,3 +366,10 @@ def test_deeply_nested_and_huge_documents_are_rejected_quickly():
     _validate_only({"objects": [{"type": "sphere"}] * 20_000})
     _validate_only({"image": {"width": 16384, "height": 16384}})
     _validate_only({"lights": [{"type": "point", "position": [0, 0, 0]}] * 65})
+
+
+@pytest.mark.slow
+@settings(max_examples=600, deadline=None, suppress_health_check=list(HealthCheck))
+@given(doc=mutated())
+def test_many_random_invalid_documents_raise_scene_errors_only(doc):
+    test_random_invalid_documents_raise_scene_errors_only.hypothesis.inner_test(doc)
