@@ -1,11 +1,20 @@
 #!/usr/bin/env bash
-# Creates .venv with Tessera and its test/bench dependencies (idempotent).
+# Creates .venv with Tessera and its test/bench dependencies; reinstalls only when pyproject.toml changed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
 if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
-.venv/bin/python -m pip install -q --upgrade pip 2>&1 | grep -v "is ignored" || true
-.venv/bin/python -m pip install -q -e '.[test,bench]' 2>&1 | grep -v -e "is ignored" -e "^ *$" || true
-.venv/bin/python -c "import renderer, service, numba, embreex, OpenImageIO" 
+stamp=.venv/.tessera-installed
+want=$(sha256sum pyproject.toml | cut -d' ' -f1)
+if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
+  echo "installing Tessera and its dependencies into .venv (log: .venv/pip.log)"
+  if ! { .venv/bin/python -m pip install -q --upgrade pip && .venv/bin/python -m pip install -q -e '.[test,bench]'; } > .venv/pip.log 2>&1; then
+    tail -n 40 .venv/pip.log
+    echo "setup: pip install failed (full log in .venv/pip.log)" >&2
+    exit 1
+  fi
+  echo "$want" > "$stamp"
+fi
+.venv/bin/python -c "import renderer, service, numba, embreex, OpenImageIO"
