@@ -77,6 +77,16 @@ def _sphere_t(ox, oy, oz, dx, dy, dz, cx, cy, cz, r, tmax):
 
 
 @njit(cache=True, inline="always")
+def _plane_t(ox, oy, oz, dx, dy, dz, pl_p, pl_n, p, tmax):
+    # distance to plane p along the ray, or -1 if parallel, behind, or beyond tmax
+    den = dx * pl_n[p, 0] + dy * pl_n[p, 1] + dz * pl_n[p, 2]
+    if den == 0.0:
+        return -1.0
+    t = ((pl_p[p, 0] - ox) * pl_n[p, 0] + (pl_p[p, 1] - oy) * pl_n[p, 1] + (pl_p[p, 2] - oz) * pl_n[p, 2]) / den
+    return t if 0.0 < t < tmax else -1.0
+
+
+@njit(cache=True, inline="always")
 def _box_t(ox, oy, oz, dx, dy, dz, bmin, bmax, k, tmax):
     # Slab test; returns (t, face) for the first crossing with t > 0.
     t_near = -np.inf
@@ -133,13 +143,11 @@ def intersect_analytic(o, d, tmax, sph_c, sph_r, pl_p, pl_n, box_min, box_max, t
                 kind = 0
                 prim = s
         for p in range(pl_n.shape[0]):
-            den = dx * pl_n[p, 0] + dy * pl_n[p, 1] + dz * pl_n[p, 2]
-            if den != 0.0:
-                t = ((pl_p[p, 0] - ox) * pl_n[p, 0] + (pl_p[p, 1] - oy) * pl_n[p, 1] + (pl_p[p, 2] - oz) * pl_n[p, 2]) / den
-                if t > 0.0 and t < best:
-                    best = t
-                    kind = 1
-                    prim = p
+            t = _plane_t(ox, oy, oz, dx, dy, dz, pl_p, pl_n, p, best)
+            if t > 0.0:
+                best = t
+                kind = 1
+                prim = p
         for b in range(box_min.shape[0]):
             t, f = _box_t(ox, oy, oz, dx, dy, dz, box_min, box_max, b, best)
             if t > 0.0:
@@ -171,12 +179,9 @@ def occluded_analytic(o, d, tmax, sph_c, sph_r, pl_p, pl_n, box_min, box_max, ou
                 break
         if not hit:
             for p in range(pl_n.shape[0]):
-                den = dx * pl_n[p, 0] + dy * pl_n[p, 1] + dz * pl_n[p, 2]
-                if den != 0.0:
-                    t = ((pl_p[p, 0] - ox) * pl_n[p, 0] + (pl_p[p, 1] - oy) * pl_n[p, 1] + (pl_p[p, 2] - oz) * pl_n[p, 2]) / den
-                    if t > 0.0 and t < tm:
-                        hit = True
-                        break
+                if _plane_t(ox, oy, oz, dx, dy, dz, pl_p, pl_n, p, tm) > 0.0:
+                    hit = True
+                    break
         if not hit:
             for b in range(box_min.shape[0]):
                 t, f = _box_t(ox, oy, oz, dx, dy, dz, box_min, box_max, b, tm)

@@ -273,8 +273,7 @@ class Box(ObjectBase):
 
     @model_validator(mode="after")
     def _ordered(self) -> "Box":
-        if any(lo >= hi for lo, hi in zip(self.min, self.max)):
-            raise ValueError("box min must be smaller than max on every axis")
+        _check_box(self.min, self.max)
         return self
 
 
@@ -354,8 +353,7 @@ class BoxShape(Model):
 
     @model_validator(mode="after")
     def _ordered(self) -> "BoxShape":
-        if any(lo >= hi for lo, hi in zip(self.min, self.max)):
-            raise ValueError("box min must be smaller than max on every axis")
+        _check_box(self.min, self.max)
         return self
 
 
@@ -540,6 +538,11 @@ class Scene(Model):
     def content_hash(self) -> str:
         """Return a stable sha256 hex digest of the canonical JSON of this scene."""
         return hashlib.sha256(canonical_json(self).encode()).hexdigest()
+
+
+def _check_box(lo: tuple[float, ...], hi: tuple[float, ...]) -> None:
+    if any(a >= b for a, b in zip(lo, hi)):
+        raise ValueError("box min must be smaller than max on every axis")
 
 
 def _check_one_source(model: Any) -> None:
