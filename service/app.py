@@ -90,7 +90,10 @@ async def write_finals(queue, settings: Settings, interval: float = 0.5) -> None
             for job_id in await asyncio.to_thread(queue.pending_finals):
                 job = await asyncio.to_thread(queue.get_job, job_id)
                 if job is not None and job.status == "done":
-                    await asyncio.to_thread(results.ensure_final, queue, job, settings.results_dir)
+                    try:
+                        await asyncio.to_thread(results.ensure_final, queue, job, settings.results_dir)
+                    except results.ResultsGone as exc:  # expired before this API wrote them: nothing to retry
+                        log.warning("%s", exc)
                 await asyncio.to_thread(queue.finalized, job_id)
         except asyncio.CancelledError:
             raise

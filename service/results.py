@@ -1,8 +1,8 @@
 """Images of a job: partial images assembled from stored tiles, final images assembled once and kept.
 
 Final files live in ``<data>/jobs/<job id>/``: image.png, image.exr (RGB + exact
-'samples' channel), image.ppm, heatmap.png (false colour), heatmap.exr (sample
-counts as float).  They are written atomically (temp file + rename) by whoever
+'samples' channel), image.ppm, heatmap.png (false colour), heatmap-gray.png (the
+seed's grayscale supersampling image), heatmap.exr (sample counts as float).  They are written atomically (temp file + rename) by whoever
 needs them first — the worker that finished the last tile, or the API — and,
 because tiles are deterministic, any two writers produce the same bytes.
 """
@@ -16,13 +16,17 @@ from pathlib import Path
 
 import numpy as np
 
-from renderer.film import Film, heatmap_palette
+from renderer.film import Film, heatmap_gray, heatmap_palette
 from renderer.imageio import encode
 
 from . import tileblob
 from .queue import JobRecord, QueueBackend
 
-KINDS = {"image.png", "image.exr", "image.ppm", "heatmap.png", "heatmap.exr"}
+KINDS = {"image.png", "image.exr", "image.ppm", "heatmap.png", "heatmap-gray.png", "heatmap.exr"}
+
+
+class ResultsGone(LookupError):
+    """A done job's tile results are no longer stored (expired from the broker), so its images cannot be built."""
 MEDIA = {"png": "image/png", "exr": "image/x-exr", "ppm": "image/x-portable-pixmap"}
 
 
@@ -46,6 +50,8 @@ def render_kind(film: Film, max_samples: int, kind: str) -> bytes:
         return encode("exr", film.rgb, film.samples)
     if kind == "heatmap.png":
         return encode("gray.png", heatmap_palette(film.samples, film.capped, max_samples))
+    if kind == "heatmap-gray.png":  # the seed's supersampling image: rays * 255 / max rays, clamped
+        return encode("gray.png", heatmap_gray(film.samples, 255.0 / max(max_samples, 1)))
     if kind == "heatmap.exr":
         s = film.samples.astype(np.float32)
         return encode("exr", np.repeat(s[..., None], 3, axis=2))
@@ -61,8 +67,10 @@ def ensure_final(queue: QueueBackend, job: JobRecord, results_dir: Path) -> Path
     d = job_dir(results_dir, job.id)
     if all((d / k).is_file() for k in KINDS):
         return d
-    d.mkdir(parents=True, exist_ok=True)
     film, top = assemble(queue, job)
+    if not film.done.all():
+        raise ResultsGone(f"the tile results of job {job.id} are no longer stored; its images cannot be rebuilt")
+    d.mkdir(parents=True, exist_ok=True)
     for kind in sorted(KINDS):
         target = d / kind
         if target.is_file():

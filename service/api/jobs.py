@@ -6,6 +6,7 @@ import asyncio
 import json
 import time
 import uuid
+from typing import Literal
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
@@ -145,7 +146,10 @@ async def _image(job_id: str, kind: str, partial: bool, queue: QueueBackend, set
     job = await _job(queue, job_id)
     media = results.MEDIA[kind.rsplit(".", 1)[1]]
     if job.status == "done":
-        folder = await run_in_threadpool(results.ensure_final, queue, job, settings.results_dir)
+        try:
+            folder = await run_in_threadpool(results.ensure_final, queue, job, settings.results_dir)
+        except results.ResultsGone as exc:
+            raise HTTPException(410, str(exc)) from None
         return FileResponse(folder / kind, media_type=media, headers={"Cache-Control": "max-age=31536000, immutable"})
     if not partial:
         raise HTTPException(409, f"job {job_id} is {job.status}; the final image exists once it is done "
@@ -172,12 +176,14 @@ async def image(job_id: str, fmt: str, partial: bool = False, queue: QueueBacken
 
 @router.get("/{job_id}/heatmap.{fmt}", response_class=Response,
             responses={200: {"content": {"image/png": {}, "image/x-exr": {}}}})
-async def heatmap(job_id: str, fmt: str, partial: bool = False, queue: QueueBackend = Depends(get_queue),
-                  settings: Settings = Depends(get_settings)):
-    """Camera rays per pixel: png (false colour, capped pixels red), exr (exact counts as float)."""
+async def heatmap(job_id: str, fmt: str, partial: bool = False, style: Literal["palette", "gray"] = "palette",
+                  queue: QueueBackend = Depends(get_queue), settings: Settings = Depends(get_settings)):
+    """Camera rays per pixel: png (false colour, capped pixels red; ?style=gray: the seed's grayscale,
+    rays * 255 / max rays), exr (exact counts as float)."""
     if fmt not in ("png", "exr"):
         raise HTTPException(404, "heatmap formats: png, exr")
-    return await _image(job_id, f"heatmap.{fmt}", partial, queue, settings)
+    kind = "heatmap-gray.png" if fmt == "png" and style == "gray" else f"heatmap.{fmt}"
+    return await _image(job_id, kind, partial, queue, settings)
 
 
 # ------------------------------------------------------------------ streams

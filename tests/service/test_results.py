@@ -1,0 +1,27 @@
+"""Final images: built once from stored tiles, and a clear error when those tiles are gone."""
+
+from __future__ import annotations
+
+import pytest
+
+from service import results
+from service.queue.base import JobRecord
+
+
+class _NoTiles:
+    """A queue whose tile results have expired (as a Redis TTL can do)."""
+
+    def tile_results(self, job_id):
+        return []
+
+
+def _job(tmp_path):
+    return JobRecord(id="j1", name=None, status="done", priority=0, seq=1, created_at=0.0, started_at=0.0,
+                     finished_at=1.0, width=8, height=8, tile_size=8, tiles_total=1, tiles_done=1, rays=0,
+                     samples=0, error=None, batch_id=None, scene_json="{}")
+
+
+def test_done_job_without_stored_tiles_is_an_error_not_a_black_image(tmp_path):
+    with pytest.raises(results.ResultsGone, match="j1"):
+        results.ensure_final(_NoTiles(), _job(tmp_path), tmp_path)
+    assert not (tmp_path / "j1").exists()
