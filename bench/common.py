@@ -392,6 +392,9 @@ def write_section(suite: str, body: str, command: str) -> None:
     """Replace (or append) the <!-- suite:NAME --> section of bench/RESULTS.md."""
     head = (f"<!-- suite:{suite} -->\n## {suite}\n\n"
             f"`{command}` — {_dt.datetime.now().strftime('%Y-%m-%d %H:%M')}, {machine()}\n\n")
+    # link the committed copy of a plot when there is one (bench/out/ is not committed)
+    body = re.sub(r"\]\(out/([^)]+\.png)\)",
+                  lambda m: f"](figures/{m.group(1)})" if (FIGURES / m.group(1)).exists() else m.group(0), body)
     block = head + body.strip() + f"\n\n<!-- /suite:{suite} -->"
     text = RESULTS.read_text() if RESULTS.exists() else (
         "# Tessera benchmark results\n\nWritten by `python -m bench` (see bench/README.md); each section is "

@@ -82,7 +82,9 @@ def ratio_rows(name: str, tess: list[tuple[float, float]], povr: list[tuple[floa
         a, b = C.time_at_error(tt, tf, tg), C.time_at_error(pt, pf, tg)
         a2 = C.time_at_error([max(t - t_start, 1e-3) for t in tt], tf, tg)
         b2 = C.time_at_error([max(t - p_start, 1e-3) for t in pt], pf, tg)
-        rows.append([name, tg, a, b, a / b, a2, b2, a2 / b2])
+        # a difference dominated by the start-up itself is noise, not a measurement
+        trusted = np.isfinite(a) and np.isfinite(b) and a - t_start > 0.5 * t_start and b - p_start > 0.5 * p_start
+        rows.append([name, tg, a, b, a / b, a2, b2, a2 / b2 if trusted else float("nan")])
     if not rows:
         rows.append([name, "curves do not overlap", f"Tessera FLIP {min(tf):.3g}..{max(tf):.3g}",
                      f"POV {min(pf):.3g}..{max(pf):.3g}", float("nan"), float("nan"), float("nan"), float("nan")])
@@ -187,6 +189,8 @@ def run(args) -> str | None:
           f"**POV-Ray {p_start:.2f} s** (1x1).",
           "", "Ratio **Tessera time / POV-Ray time at equal FLIP** (log-log interpolation on each "
           "renderer's Pareto front; target ≤ 0.5):", "",
+          "The start-up-subtracted ratio is left blank where either renderer's time at that FLIP is less than "
+          "1.5x its own start-up (the difference is then within the timing noise).", "",
           C.table(["scene", "FLIP", "Tessera wall (s)", "POV wall (s)", "ratio (wall)", "Tessera − start-up (s)",
                    "POV − start-up (s)", "ratio (− start-up)"], ratios)]
     finite = [r[7] for r in ratios if isinstance(r[7], float) and np.isfinite(r[7])]

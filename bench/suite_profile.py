@@ -73,9 +73,15 @@ def run(args) -> str:
     C.warm()
     quick = args.quick
     parts = []
-    names = ["demo", "dist1"] if not quick else ["demo"]
+    from bench.scenes import make_meshes
+
+    make_meshes.ensure()
+    names = ["demo", "dist1", "diffuse_mesh"] if not quick else ["demo"]
     for name in names:
-        sd = C.demo_scene(name) or C.SceneDoc.load(C.SCENES / "classic.json")
+        if name == "diffuse_mesh":  # the limit-row scene of `core`: where the non-traversal time goes
+            sd = C.SceneDoc.load(C.BENCH_SCENES / "diffuse_mesh.json").uniform(4)
+        else:
+            sd = C.demo_scene(name) or C.SceneDoc.load(C.SCENES / "classic.json")
         sd = sd.scaled(128 if quick else 240)
         film, t, cats, funcs, prof = profile_scene(sd)
         total = sum(cats.values())
