@@ -26,7 +26,7 @@ from collections import Counter
 import numpy as np
 
 from .compile import CompiledScene
-from .integrator import camera_rays, radiance
+from .integrator import accumulate, camera_rays, radiance
 from .sampling import Dim, ray_keys, stratified_2d, uniform
 
 
@@ -126,7 +126,7 @@ def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_ab
             capped[g_pix[hot]] = True
         keep = ~split
         if keep.any():
-            np.add.at(acc, g_pix[keep], vals[keep].sum(axis=1) * (0.25 ** level))
+            accumulate(acc, g_pix[keep], vals[keep].sum(axis=1) * (0.25 ** level))
         if not split.any():
             break
         # every cell of a split group becomes a group one level down
@@ -158,7 +158,7 @@ def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_ab
         npos = np.stack([(nix + jx) / res, (niy + jy) / res], axis=1)
         new_vals[grp, slot] = _trace(cs, px, py, npos, nsid, stats)
         new_pos[grp, slot] = npos
-        np.add.at(count, c_pix, 3)
+        count += 3 * np.bincount(c_pix, minlength=P)
         g_pix, vals, g_pos = c_pix, new_vals, new_pos
         g_ix0, g_iy0 = 2 * c_ix, 2 * c_iy
         level = nl

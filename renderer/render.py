@@ -50,6 +50,7 @@ def render_tile(compiled: CompiledScene, tile: Tile, should_abort: Callable[[], 
 # --------------------------------------------------------------------------- process pool
 
 _WORKER: dict = {}
+IN_PROCESS_PIXELS = 96 * 1024  # below this many pixels `render` never starts a process pool
 
 
 def _init_worker(scene_json: str, base_dir: str | None) -> None:
@@ -79,7 +80,8 @@ def render(
     tiles = split_tiles(compiled.width, compiled.height, tile_size)
     film = Film(compiled.width, compiled.height)
     t0 = time.perf_counter()
-    if workers <= 1 or len(tiles) == 1:
+    # Starting a pool costs about a second (process spawn + kernel loading): small images render here.
+    if workers <= 1 or len(tiles) == 1 or compiled.width * compiled.height < IN_PROCESS_PIXELS:
         for i, tile in enumerate(tiles):
             result = render_tile(compiled, tile)
             film.add(result)

@@ -265,7 +265,9 @@ def volume_stage(cs, rays, t_hit: np.ndarray, L: np.ndarray, stats: Counter) -> 
     C, T = _composite(cs, rays.o, rays.d, t_hit, rays.key, stats, True)
     lit = np.nonzero(C.max(axis=1) > 0)[0]
     if len(lit):
-        np.add.at(L, rays.out[lit], rays.w[lit] * C[lit])
+        from .integrator import accumulate
+
+        accumulate(L, rays.out[lit], rays.w[lit] * C[lit])
     return rays.w * T
 
 

@@ -52,7 +52,10 @@ def test_tile_order_does_not_change_a_bit(reference):
     assert np.array_equal(img, reference.rgb)
 
 
-def test_two_processes_match_one(reference):
+def test_two_processes_match_one(reference, monkeypatch):
+    import renderer.render as R
+
+    monkeypatch.setattr(R, "IN_PROCESS_PIXELS", 0)  # use the pool even for this small image
     f = render(parse_scene(DOC), tile_size=16, workers=2)
     assert np.array_equal(f.rgb, reference.rgb)
     assert np.array_equal(f.samples, reference.samples)

@@ -15,7 +15,7 @@ class _NoTiles:
         return []
 
 
-def _job(tmp_path):
+def _job():
     return JobRecord(id="j1", name=None, status="done", priority=0, seq=1, created_at=0.0, started_at=0.0,
                      finished_at=1.0, width=8, height=8, tile_size=8, tiles_total=1, tiles_done=1, rays=0,
                      samples=0, error=None, batch_id=None, scene_json="{}")
@@ -23,5 +23,5 @@ def _job(tmp_path):
 
 def test_done_job_without_stored_tiles_is_an_error_not_a_black_image(tmp_path):
     with pytest.raises(results.ResultsGone, match="j1"):
-        results.ensure_final(_NoTiles(), _job(tmp_path), tmp_path)
+        results.ensure_final(_NoTiles(), _job(), tmp_path)
     assert not (tmp_path / "j1").exists()
