@@ -137,3 +137,24 @@ class ServerProc:
         raise TimeoutError(f"job {job_id} did not reach {n} tiles")
 
 
+def sse_read(url: str, last_id: int | None = None, stop_after_tiles: int | None = None, timeout: float = 90):
+    """(id, kind, data) of an SSE stream until `final` (or until `stop_after_tiles` tile events)."""
+    out, tiles = [], 0
+    headers = {"Last-Event-ID": str(last_id)} if last_id is not None else {}
+    with httpx.stream("GET", url, headers=headers, timeout=timeout) as r:
+        assert r.status_code == 200
+        ident, kind, data = None, None, []
+        for line in r.iter_lines():
+            if line.startswith("id:"):
+                ident = int(line[3:])
+            elif line.startswith("event:"):
+                kind = line[6:].strip()
+            elif line.startswith("data:"):
+                data.append(line[5:].strip())
+            elif line == "" and data:
+                out.append((ident, kind, json.loads("".join(data))))
+                tiles += kind == "tile"
+                if kind == "final" or (stop_after_tiles and tiles >= stop_after_tiles):
+                    return out
+                ident, kind, data = None, None, []
+    return out

@@ -18,7 +18,7 @@ from renderer.film import heatmap_palette
 from renderer.imageio import to_srgb8
 from service.events import parse_ws_frame
 
-from svc_helpers import tiny_scene
+from svc_helpers import sse_read, tiny_scene
 from imgutil import decode8, decode_exr
 
 
@@ -48,27 +48,6 @@ def assert_bit_identical(srv, job_id, ref):
         assert np.array_equal(hpx[..., 0].astype(np.int32), ref.samples)
 
 
-def sse(url, headers=None, timeout=60):
-    """Collect (id, kind, data) of an SSE stream until the final event."""
-    out = []
-    with httpx.stream("GET", url, headers=headers or {}, timeout=timeout) as r:
-        assert r.status_code == 200 and r.headers["content-type"].startswith("text/event-stream")
-        ident, kind, data = None, None, []
-        for line in r.iter_lines():
-            if line.startswith("id:"):
-                ident = int(line[3:])
-            elif line.startswith("event:"):
-                kind = line[6:].strip()
-            elif line.startswith("data:"):
-                data.append(line[5:].strip())
-            elif line == "" and data:
-                out.append((ident, kind, json.loads("".join(data))))
-                if kind == "final":
-                    return out
-                ident, kind, data = None, None, []
-    return out
-
-
 def test_round_trip_streams_bit_identical(server_factory, reference_cache):
     srv = server_factory(workers=2, env={"TESSERA_TEST_TILE_DELAY": "0.05"})
     scene = tiny_scene()
@@ -92,7 +71,7 @@ def test_round_trip_streams_bit_identical(server_factory, reference_cache):
 
     t = threading.Thread(target=follow_ws)
     t.start()
-    events = sse(srv.url + f"/v1/jobs/{jid}/events")
+    events = sse_read(srv.url + f"/v1/jobs/{jid}/events")
     t.join(60)
     tiles = [e for e in events if e[1] == "tile"]
     assert sorted(d["index"] for _, _, d in tiles) == list(range(6))
@@ -120,7 +99,7 @@ def test_round_trip_streams_bit_identical(server_factory, reference_cache):
     assert ws_frames[-1][0]["kind"] == "final"
     # resume: Last-Event-ID (SSE) and ?after= (WebSocket) continue right after that event
     k = tiles[2][0]
-    resumed = sse(srv.url + f"/v1/jobs/{jid}/events", headers={"Last-Event-ID": str(k)})
+    resumed = sse_read(srv.url + f"/v1/jobs/{jid}/events", last_id=k)
     assert [i for i, _, _ in resumed if i is not None] == [i for i in ids if i > k]
     with ws_connect(srv.url.replace("http", "ws") + f"/v1/jobs/{jid}/stream?after={k}", max_size=None) as ws:
         seqs = []

@@ -14,7 +14,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from svc_helpers import PY, ROOT, ServerProc, free_port, tiny_scene
+from svc_helpers import PY, ROOT, ServerProc, free_port, sse_read, tiny_scene
 from test_e2e import assert_bit_identical
 
 TEXTURE = ROOT / "scenes" / "assets" / "checker_fine.png"
@@ -97,29 +97,6 @@ def reference(scene: dict):
     from renderer.scene import parse_scene
 
     return render(parse_scene(scene), AssetResolver(store=lambda aid: TEXTURE), tile_size=64)
-
-
-def sse_read(url: str, last_id: int | None = None, stop_after_tiles: int | None = None, timeout: float = 90):
-    """(id, kind, data) of an SSE stream until `final` (or until `stop_after_tiles` tile events)."""
-    out, tiles = [], 0
-    headers = {"Last-Event-ID": str(last_id)} if last_id is not None else {}
-    with httpx.stream("GET", url, headers=headers, timeout=timeout) as r:
-        assert r.status_code == 200
-        ident, kind, data = None, None, []
-        for line in r.iter_lines():
-            if line.startswith("id:"):
-                ident = int(line[3:])
-            elif line.startswith("event:"):
-                kind = line[6:].strip()
-            elif line.startswith("data:"):
-                data.append(line[5:].strip())
-            elif line == "" and data:
-                out.append((ident, kind, json.loads("".join(data))))
-                tiles += kind == "tile"
-                if kind == "final" or (stop_after_tiles and tiles >= stop_after_tiles):
-                    return out
-                ident, kind, data = None, None, []
-    return out
 
 
 def submit(api: ServerProc, scene: dict, **kw) -> str:
