@@ -12,9 +12,8 @@ import platform
 import re
 import sys
 import time
-from collections import Counter
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any, Iterable
 
 import numpy as np
 

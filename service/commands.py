@@ -108,7 +108,6 @@ def cmd_serve(args) -> int:
     import uvicorn
 
     from .app import create_app
-    from .queue import open_queue
     from .worker import Supervisor
 
     _logging(args.log_level)

@@ -5,7 +5,6 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from renderer import accel as A
 from renderer.integrator import RayQueue, evaluate_materials, interact, spawn_secondary
 
 from .helpers import compiled, film, scene_doc

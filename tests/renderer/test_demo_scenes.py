@@ -1,9 +1,7 @@
 """The seed's demo set renders through `tessera demo`, and every example scene validates."""
 
-import json
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest

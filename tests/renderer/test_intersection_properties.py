@@ -1,6 +1,5 @@
 """Property tests: intersections are where they should be and spawned rays never re-hit their surface."""
 
-from collections import Counter
 
 import numpy as np
 from hypothesis import given, settings

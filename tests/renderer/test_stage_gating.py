@@ -1,8 +1,6 @@
 """Stages a scene does not need are never entered; ray counts by kind prove it."""
 
-from collections import Counter
 
-import numpy as np
 
 from renderer.compile import compile_scene
 from renderer.render import render

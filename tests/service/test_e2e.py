@@ -8,12 +8,9 @@ import sqlite3
 import threading
 import time
 
-import httpx
 import numpy as np
-import pytest
 from websockets.sync.client import connect as ws_connect
 
-from renderer.film import heatmap_palette
 from renderer.imageio import to_srgb8
 from service.events import parse_ws_frame
 

@@ -11,7 +11,6 @@ import subprocess
 import sys
 import time
 
-import pytest
 import yaml
 
 from svc_helpers import ROOT, free_port, tiny_scene

@@ -3,7 +3,6 @@ nothing but the broker URL (different data directories, as if on different machi
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess

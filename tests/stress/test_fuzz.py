@@ -226,7 +226,7 @@ FUZZ = settings(max_examples=40, deadline=None, derandomize=True,
 def test_random_valid_scenes_render_finite_images(doc):
     try:
         parse_scene(doc)
-    except SceneError as e:  # the generator aims at valid scenes; the rare camera/up collinearity is rejected
+    except SceneError:  # the generator aims at valid scenes; the rare camera/up collinearity is rejected
         assume(False)
     _render_ok(doc)
 

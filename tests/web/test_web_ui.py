@@ -12,7 +12,6 @@ import time
 
 import httpx
 import numpy as np
-import pytest
 from PIL import Image
 
 from .conftest import CRASH_NAME, small_scene

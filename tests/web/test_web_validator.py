@@ -9,7 +9,6 @@ from __future__ import annotations
 import copy
 import json
 
-import pytest
 
 from renderer.scene import SceneError, parse_scene
 
