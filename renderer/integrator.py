@@ -53,10 +53,6 @@ class RayQueue:
     def __len__(self) -> int:
         return len(self.out)
 
-    def take(self, idx: np.ndarray) -> "RayQueue":
-        """Return the rays at positions `idx`."""
-        return RayQueue(self.o[idx], self.d[idx], self.w[idx], self.out[idx], self.key[idx], self.depth[idx], self.dist[idx])
-
     @staticmethod
     def concat(parts: list["RayQueue"]) -> "RayQueue":
         """Return one queue holding all rays of `parts`."""
@@ -311,7 +307,6 @@ def spawn_secondary(cs: CompiledScene, rays: RayQueue, idx: np.ndarray, sf: Surf
         return out
     d = rays.d[idx]
     w = rays.w[idx]
-    key = rays.key[idx]
     mt = cs.materials
     kr = sh.kr.copy()
     cos_i = -_dot(d, sf.ns)
