@@ -95,6 +95,21 @@ class Progress:
             sys.stderr.write("\n")
 
 
+IMAGE_EXTS = (".png", ".ppm", ".pnm", ".tif", ".tiff", ".jpg", ".jpeg", ".exr")
+
+
+def check_output_paths(*paths: str | None) -> None:
+    """Raise CliError for an output path whose format is unknown or whose folder does not exist (before rendering)."""
+    for path in paths:
+        if not path:
+            continue
+        ext = Path(path).suffix.lower()
+        if ext not in IMAGE_EXTS:
+            raise CliError(f"{path}: unknown image format '{ext}' (use .png, .ppm or .exr)")
+        if not Path(path).resolve().parent.is_dir():
+            raise CliError(f"{path}: the folder {Path(path).parent} does not exist")
+
+
 def write_outputs(film, compiled_max: int, out: str | None, heatmap: str | None, exr: str | None,
                   palette: str | None = None, heatmap_gain: float | None = None) -> list[str]:
     """Write the requested files (format by extension) and return their paths."""
@@ -106,10 +121,8 @@ def write_outputs(film, compiled_max: int, out: str | None, heatmap: str | None,
         ext = Path(out).suffix.lower()
         if ext == ".exr":
             imageio.write_exr(out, film.rgb, film.samples)
-        elif ext in (".png", ".ppm", ".pnm", ".tif", ".tiff", ".jpg", ".jpeg"):
-            imageio.write_png(out, film.rgb)
         else:
-            raise CliError(f"-o {out}: unknown image format '{ext}' (use .png, .ppm or .exr)")
+            imageio.write_png(out, film.rgb)
         written.append(out)
     if exr:
         imageio.write_exr(exr, film.rgb, film.samples)
@@ -136,6 +149,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     from .scene import SceneError, parse_scene
 
     try:
+        check_output_paths(args.output, args.heatmap, args.exr, args.palette)
         doc = apply_overrides(load_scene_document(args.scene), args.width, args.height, args.spp)
         scene = parse_scene(doc)
         resolver = AssetResolver(base_dir=Path(args.scene).resolve().parent)

@@ -67,3 +67,12 @@ def test_obj_file_next_to_the_scene(tmp_path):
     assert r.returncode == 0, r.stderr
     img = imageio.read_image(tmp_path / "m.png")
     assert img[12, 16].max() > 0.05 and img[1, 1].max() == 0
+
+
+def test_bad_output_path_fails_before_rendering(tmp_path):
+    scene = tmp_path / "s.json"
+    scene.write_text(json.dumps(scene_doc(image={"width": 4000, "height": 4000})))  # would take minutes
+    for out, needle in ((tmp_path / "x.jpg2", "unknown image format"), (tmp_path / "no" / "x.png", "does not exist")):
+        r = run("render", str(scene), "-o", str(out))
+        assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr
+
