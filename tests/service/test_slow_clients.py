@@ -30,10 +30,20 @@ STALLED = 20
 
 
 def test_stalled_clients_do_not_block_workers_or_other_streams(server_factory):
-    srv = server_factory(workers=2)
+    # a stream holds one read batch of the log while its client is stalled: keep it small so the
+    # bounded footprint (clients x batch) stands well apart from buffering the whole log per client
+    srv = server_factory(workers=2, env={"TESSERA_STREAM_BATCH": "4"})
     with srv.client() as c:
-        # 768 tiles: an event log of ~2.5 MB that every stalled stream would hold if the server buffered
-        r = c.post("/v1/jobs", json={"scene": tiny_scene(512, 384, sampling={"mode": "uniform", "spp": 1}),
+        # warm every code path the measured part uses (streams, events, images), so RSS growth is the backlog only
+        warm = c.post("/v1/jobs", json={"scene": tiny_scene(64, 48), "tile_size": 16, "name": "warm-up"}).json()["id"]
+        srv.wait_job(warm)
+        with httpx.stream("GET", f"{srv.url}/v1/jobs/{warm}/events", timeout=60) as s:
+            for line in s.iter_lines():
+                if line.startswith("event:") and line.split(":", 1)[1].strip() == "final":
+                    break
+        # 3072 tiles: an event log of ~10 MB, more than a socket's kernel buffers (4 MB) can absorb, so the
+        # server itself must hold back; buffering it per stalled client would take ~200 MB
+        r = c.post("/v1/jobs", json={"scene": tiny_scene(1024, 768, sampling={"mode": "uniform", "spp": 1}),
                                      "tile_size": 16, "name": "many tiles"})
         assert r.status_code == 202, r.text
         jid = r.json()["id"]
@@ -42,7 +52,11 @@ def test_stalled_clients_do_not_block_workers_or_other_streams(server_factory):
         try:
             t0 = time.monotonic()
             job = srv.wait_job(jid, timeout=120)
-            assert job["status"] == "done" and job["progress"]["tiles_total"] == 768
+            assert job["status"] == "done" and job["progress"]["tiles_total"] == 3072
+            grown_mib = (_rss_kib(srv.proc.pid) - rss0) / 1024
+            print(f"API RSS grew {grown_mib:.1f} MiB with {STALLED} stalled streams")
+            # measured: ~0.5 MiB per stalled client (one read batch and socket state), whatever the log's length
+            assert grown_mib < 40, f"API process grew by {grown_mib:.0f} MiB"
             # a healthy client still gets the whole replay while the stalled ones sit on full buffers
             tiles = 0
             with httpx.stream("GET", f"{srv.url}/v1/jobs/{jid}/events", timeout=60) as s:
@@ -51,11 +65,7 @@ def test_stalled_clients_do_not_block_workers_or_other_streams(server_factory):
                         tiles += 1
                     if line.startswith("event:") and line.split(":", 1)[1].strip() == "final":
                         break
-            assert tiles == 768
-            grown_mib = (_rss_kib(srv.proc.pid) - rss0) / 1024
-            print(f"API RSS grew {grown_mib:.1f} MiB with {STALLED} stalled streams")
-            # buffering every stalled stream's log would take ~50 MB; a read batch per client is ~0.1 MB
-            assert grown_mib < 25, f"API process grew by {grown_mib:.0f} MiB"
+            assert tiles == 3072
             assert c.get("/healthz").status_code == 200
             assert time.monotonic() - t0 < 120
         finally:
