@@ -275,14 +275,10 @@ def _lobe(cs: CompiledScene, axis: np.ndarray, exponent: np.ndarray, key: np.nda
     s = cs.scene.sampling
     u1 = uniform(key, Dim.LOBE_U + 16 * j)
     u2 = uniform(key, Dim.LOBE_V + 16 * j)
-    su, sv = stratified_2d(j, 1, u1, u2)
-    many = count > 1
-    if many.any():  # stratify the node's lobe rays over a grid
-        gx = np.ceil(np.sqrt(count)).astype(np.int64)
-        gy = np.ceil(count / gx).astype(np.int64)
-        su = np.where(many, ((j % gx) + u1) / gx, su)
-        sv = np.where(many, ((j // gx) + u2) / gy, sv)
-        sv = np.minimum(sv, 1.0 - 1e-16)
+    su, sv = u1.copy(), u2.copy()
+    for c in np.unique(count[count > 1]):  # stratify a node's lobe rays: ray j takes stratum j of c
+        m = count == c
+        su[m], sv[m] = stratified_2d(j, int(c), u1[m], u2[m])
     if s.lobe_sampling == "importance":
         dirs = sample_phong_lobe(axis, exponent, su, sv)
         weight = 1.0 / count

@@ -121,3 +121,15 @@ def test_translucency_blurs_what_is_seen_through_glass():
     f = frosted.rgb[8:16, :, 0].astype(np.float64)
     assert f.max() < c.max()
     assert (f > 0.05).sum() > (c > 0.05).sum()
+
+
+@pytest.mark.parametrize("samples", [2, 5, 6])
+def test_stratified_lobe_rays_do_not_bias_the_mean(samples):
+    # strata must partition the lobe's sample square for any count, primes included
+    def mean(n):
+        doc = _glossy_floor("importance", exponent=8.0, spp=8)
+        doc["materials"]["floor"]["glossy"]["samples"] = n
+        return film(doc).rgb.astype(np.float64).mean()
+
+    one, many = mean(1), mean(samples)
+    assert abs(many - one) < 0.02 * one
