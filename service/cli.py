@@ -20,20 +20,18 @@ def build_parser() -> argparse.ArgumentParser:
         service_commands = None
     if service_commands is not None:
         service_commands.register(sub)
-    bench = sub.add_parser("bench", help="run the benchmarks in bench/ (see bench/README)")
-    bench.add_argument("args", nargs=argparse.REMAINDER)
-    bench.set_defaults(func=_bench)
+    # `tessera bench ...` is dispatched in main() before parsing; listed here for --help
+    sub.add_parser("bench", help="run the benchmarks in bench/: tessera bench [SUITE ...] [--quick] (see bench/README.md)")
     return parser
-
-
-def _bench(args: argparse.Namespace) -> int:
-    from bench.__main__ import main as bench_main
-
-    return bench_main(args.args)
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run the `tessera` command line; return the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["bench"]:  # everything after `bench` belongs to the bench runner (argparse would eat --quick)
+        from bench.__main__ import main as bench_main
+
+        return int(bench_main(argv[1:]) or 0)
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
