@@ -18,7 +18,6 @@ Prints a markdown table (paste it into bench/RESULTS.md).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import subprocess
@@ -33,19 +32,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests" / "service"))
 
-
-def _port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _scene(w: int, h: int) -> dict:
-    s = json.loads((ROOT / "scenes" / "classic.json").read_text())
-    s["image"] = {"width": w, "height": h}
-    return s
+from bench.bench_service import _port, _scene  # noqa: E402  (one free-port and scene helper for both benches)
 
 
 def _blob() -> bytes:
