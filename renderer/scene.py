@@ -245,10 +245,29 @@ class ObjectBase(Model):
     name: str | None = Field(default=None, max_length=128)
 
 
-class Sphere(ObjectBase):
+class SphereShape(Model):
+    """A sphere: the geometry of sphere objects, spherical volume bounds and spherical area lights."""
+
     type: Literal["sphere"]
     center: Vec3
     radius: Positive
+
+
+class BoxShape(Model):
+    """An axis-aligned box: the geometry of box objects and box volume bounds."""
+
+    type: Literal["box"]
+    min: Vec3
+    max: Vec3
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "BoxShape":
+        _check_box(self.min, self.max)
+        return self
+
+
+class Sphere(ObjectBase, SphereShape):
+    """A sphere with a material."""
 
 
 class Plane(ObjectBase):
@@ -264,17 +283,8 @@ class Plane(ObjectBase):
         return v
 
 
-class Box(ObjectBase):
-    """An axis-aligned box."""
-
-    type: Literal["box"]
-    min: Vec3
-    max: Vec3
-
-    @model_validator(mode="after")
-    def _ordered(self) -> "Box":
-        _check_box(self.min, self.max)
-        return self
+class Box(ObjectBase, BoxShape):
+    """An axis-aligned box with a material."""
 
 
 class Mesh(ObjectBase):
@@ -338,23 +348,6 @@ class TurbulenceDensity(Model):
 
 
 Density = Annotated[Union[ConstantDensity, NoiseDensity, TurbulenceDensity], Field(discriminator="type")]
-
-
-class SphereShape(Model):
-    type: Literal["sphere"]
-    center: Vec3
-    radius: Positive
-
-
-class BoxShape(Model):
-    type: Literal["box"]
-    min: Vec3
-    max: Vec3
-
-    @model_validator(mode="after")
-    def _ordered(self) -> "BoxShape":
-        _check_box(self.min, self.max)
-        return self
 
 
 class Volume(Model):
