@@ -19,6 +19,10 @@ transmittance ``1 - A`` (the seed's ktrans).  Several volumes along a ray are
 composited in the order the ray enters them.  Shadow rays are attenuated by the
 same transmittance when the scene's `volume_shadows` is on.
 
+A ray never takes more than MAX_STEPS steps through one volume: a chord longer
+than MAX_STEPS * step is marched at chord / MAX_STEPS (same alpha law), so a
+tiny step through a huge volume costs bounded time.
+
 Built-in densities (constant, noise, turbulence) are marched by one numba
 kernel per wavefront; a density that names a texture is marched in lock-step
 over all rays with the texture's vectorised `value`.
@@ -38,6 +42,7 @@ from .sampling import Dim, uniform
 from .textures.noise import noise3, turbulence3
 
 ALPHA_STOP = 0.995  # early termination: stop marching once every channel's alpha passes this
+MAX_STEPS = 100_000  # per ray and volume: a longer chord is marched in chord / MAX_STEPS steps (no hung worker)
 SEED_STEP = 0.01
 # Density kinds for the kernel
 _CONST, _NOISE, _TURB, _TEXTURE = 0, 1, 2, 3
@@ -143,11 +148,10 @@ def _falloff(x, y, z, sphere, half):
 
 
 @njit(cache=True)
-def march_kernel(o, d, seg, jitter, origin, step, kind, const, perm, A, b, freq, octaves, lam, omega,
-                 dscale, offset, falloff, sphere, half, absorb, alpha_stop, alpha_out):
+def march_kernel(o, d, seg, jitter, origin, step0, kind, const, perm, A, b, freq, octaves, lam, omega,
+                 dscale, offset, falloff, sphere, half, absorb, alpha_stop, max_steps, alpha_out):
     """March every ray through its segment seg[i] = (t0, t1); write accumulated alpha (n,3); return steps taken."""
     n = o.shape[0]
-    expo = step / 0.01
     steps = 0
     for i in range(n):
         t0 = seg[i, 0]
@@ -156,6 +160,8 @@ def march_kernel(o, d, seg, jitter, origin, step, kind, const, perm, A, b, freq,
         a1 = 0.0
         a2 = 0.0
         if t1 > t0:
+            step = max(step0, (t1 - t0) / max_steps)  # bounded work per ray, same alpha law at the longer step
+            expo = step / 0.01
             t = t0 + jitter[i] * step
             while t < t1:
                 x = o[i, 0] + t * d[i, 0] - origin[0]
@@ -204,13 +210,14 @@ def march(vol: CompiledVolume, o: np.ndarray, d: np.ndarray, seg: np.ndarray, ji
             np.ascontiguousarray(o), np.ascontiguousarray(d), np.ascontiguousarray(seg), jitter, vol.origin,
             vol.step, vol.kind, vol.const, vol.perm, vol.A, vol.b, vol.frequency, vol.octaves, vol.lam, vol.omega,
             vol.density_scale, vol.density_offset, vol.falloff, vol.shape == "sphere", vol.half, vol.absorption,
-            ALPHA_STOP, alpha))
+            ALPHA_STOP, float(MAX_STEPS), alpha))
         return alpha
     # A texture density: all rays advance in lock-step, the texture evaluated over the live ones.
     from .textures import TextureContext
 
-    expo = vol.step / SEED_STEP
-    t = seg[:, 0] + jitter * vol.step
+    step = np.maximum(vol.step, (seg[:, 1] - seg[:, 0]) / MAX_STEPS)  # bounded work per ray
+    expo = (step / SEED_STEP)[:, None]
+    t = seg[:, 0] + jitter * step
     live = np.nonzero(t < seg[:, 1])[0]
     while len(live):
         x = o[live] + d[live] * t[live, None] - vol.origin
@@ -223,9 +230,9 @@ def march(vol: CompiledVolume, o: np.ndarray, d: np.ndarray, seg: np.ndarray, ji
             f *= np.maximum(0.0, 1.0 - r2)
         f = f * vol.density_scale
         stats["volume_steps"] += len(live)
-        a_i = 1.0 - np.power(1.0 - np.clip(f[:, None] * vol.absorption, 0.0, 1.0), expo)
+        a_i = 1.0 - np.power(1.0 - np.clip(f[:, None] * vol.absorption, 0.0, 1.0), expo[live])
         alpha[live] += (1.0 - alpha[live]) * a_i
-        t[live] += vol.step
+        t[live] += step[live]
         keep = (t[live] < seg[live, 1]) & ~(alpha[live] > ALPHA_STOP).all(axis=1)
         live = live[keep]
     return alpha

@@ -94,3 +94,13 @@ def test_volume_shadows_attenuate_light():
     # camera rays also cross the black medium: both images carry that factor, so the ratio is the shadow's
     ratio = shaded[6, 6, 0] / lit[6, 6, 0]
     assert ratio == pytest.approx(T, rel=0.02)
+
+
+def test_tiny_step_through_a_huge_volume_takes_bounded_work():
+    # 2e6 units of medium at step 1e-4 would be 2e10 steps per ray; the march caps it at MAX_STEPS
+    doc = _volume_doc({"type": "constant", "value": 0.001}, step=1e-4, radius=1e6, width=2, height=2,
+                      camera={"position": [0, 0, 0], "look_at": [0, 0, -1], "fov": 30})
+    f = film(doc)
+    assert f.stats["volume_steps"] <= f.stats["camera"] * V.MAX_STEPS
+    # the alpha law is the same at the coarser step: the radius-1e6 chord from the centre is opaque
+    assert np.isfinite(f.rgb).all() and f.rgb.min() > 0.99
