@@ -429,12 +429,38 @@ def radiance(cs: CompiledScene, o: np.ndarray, d: np.ndarray, key: np.ndarray, s
         local = local + direct_lighting(cs, sf, sh, rays.d[hits], rays.key[hits], rays.depth[hits], w[hits], stats)
         accumulate(L, rays.out[hits], w[hits] * local)
         children = spawn_secondary(cs, rays, hits, sf, sh, hit.t[hits], stats)
-        rays = RayQueue.concat(children)
+        rays = _within_budget(RayQueue.concat(children), n, stats)
     bad = ~np.isfinite(L).all(axis=1)
     if bad.any():  # never let a NaN/Inf reach the film; counted so tests can insist on zero
         stats["nonfinite"] += int(bad.sum())
         L[bad] = 0.0
     return L
+
+
+# Live rays one camera sample may have in a wavefront.  Trees of ordinary scenes stay far below it
+# (a glass tree at depth 6 has 64 leaves; lobe rays fan out once); materials with reflect + transmit
+# near 2 and min_weight 0 would otherwise grow as 2^depth.
+TREE_BUDGET = 256
+
+
+def _within_budget(rays: RayQueue, n: int, stats: Counter) -> RayQueue:
+    """Return `rays` with each sample's live rays cut to TREE_BUDGET, keeping its heaviest (ties by key).
+
+    The choice depends only on the sample's own rays, so images stay independent of tiling.
+    """
+    if len(rays) <= TREE_BUDGET:
+        return rays
+    counts = np.bincount(rays.out, minlength=n)
+    if counts.max() <= TREE_BUDGET:
+        return rays
+    order = np.lexsort((rays.key, -rays.w.max(axis=1), rays.out))
+    out_sorted = rays.out[order]
+    first = np.searchsorted(out_sorted, out_sorted, side="left")
+    rank = np.arange(len(order)) - first
+    keep = np.sort(order[rank < TREE_BUDGET])
+    stats["pruned_by_budget"] += len(rays) - len(keep)
+    return RayQueue(rays.o[keep], rays.d[keep], rays.w[keep], rays.out[keep], rays.key[keep],
+                    rays.depth[keep], rays.dist[keep])
 
 
 def camera_rays(cs: CompiledScene, px: np.ndarray, py: np.ndarray, key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,6 +1,6 @@
 """Stages a scene does not need are never entered; ray counts by kind prove it."""
 
-
+import numpy as np
 
 from renderer.compile import compile_scene
 from renderer.render import render
@@ -52,3 +52,23 @@ def test_ray_weight_cutoff_prunes_the_tree():
     assert deep == 16 * 16
     # 0.5^k >= 0.01 -> k <= 6 bounces
     assert pruned == 6 * 16
+
+
+def test_exploding_ray_trees_are_bounded_per_sample():
+    # reflect 1 + transmit 1 at every interface, no pruning: 2^16 rays per camera ray without the budget
+    from renderer.integrator import TREE_BUDGET
+
+    # stacks of parallel panes on both sides of the camera: every hit reflects and transmits into more panes
+    panes = [{"type": "plane", "point": [0, 0, z], "normal": [0, 0, 1], "material": "white"}
+             for z in (-1, -1.5, -2, -2.5, 6, 6.5, 7, 7.5)]
+    doc = scene_doc(image={"width": 4, "height": 4}, max_depth=16, min_weight=0.0, lights=[],
+                    background=[1, 1, 1], sampling={"mode": "uniform", "spp": 1}, objects=panes,
+                    materials={"white": {"diffuse": 0, "reflect": 1.0, "transmit": 1.0, "ior": 1.0}})
+    f = render(parse_scene(doc))
+    secondary = f.stats["reflection"] + f.stats["refraction"]
+    assert f.stats["pruned_by_budget"] > 0
+    assert secondary <= f.stats["camera"] * 16 * 2 * TREE_BUDGET
+    assert np.isfinite(f.rgb).all()
+    # and the same image whatever the tiling
+    g = render(parse_scene(doc), tile_size=1)
+    assert np.array_equal(f.rgb, g.rgb)
