@@ -348,42 +348,6 @@ def spawn_secondary(cs: CompiledScene, rays: RayQueue, idx: np.ndarray, sf: Surf
     return out
 
 
-def seed_mean_weight(exponent: np.ndarray, scale: float) -> np.ndarray:
-    """Return E[cos^n theta] over the seed's jitter disk (offset radius^2 uniform in [0, 1/scale^2]).
-
-    With cos theta = (1 + r^2)^(-1/2): E = s^2 / (1 - n/2) ((1 + 1/s^2)^(1 - n/2) - 1), and s^2 log(1 + 1/s^2)
-    at n = 2.  Dividing a lone ray's cos^n by it gives, in expectation, the seed's normalised average.
-    """
-    n = np.asarray(exponent, np.float64)
-    s2 = scale * scale
-    k = 1.0 - n / 2.0
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        general = s2 / k * np.expm1(k * np.log1p(1.0 / s2))
-    return np.where(np.abs(k) < 1e-9, s2 * np.log1p(1.0 / s2), general)
-
-
-def _seed_weights(logw: np.ndarray, rows: np.ndarray, count: np.ndarray, exponent: np.ndarray,
-                  scale: float) -> np.ndarray:
-    """Return the seed scheme's weights of lobe rays (log weights `logw`, node of each ray `rows`).
-
-    A node with several rays normalises their cos^n weights to sum to one, as the seed did (in log
-    space, relative to the node's best ray, so a huge exponent keeps the nearest ray instead of
-    underflowing).  A node with one ray (below the first hit) divides cos^n by its mean over the
-    jitter disk, so that it estimates the same normalised average instead of a plain disk average.
-    """
-    best = np.full(len(count), -np.inf)
-    np.maximum.at(best, rows, logw)
-    finite = np.isfinite(best[rows])
-    rel = np.where(finite, np.exp(logw - np.where(finite, best[rows], 0.0)), 1.0)
-    total = np.bincount(rows, weights=rel, minlength=len(count))
-    lw = rel / total[rows]
-    lone = count[rows] == 1
-    if lone.any():
-        with np.errstate(under="ignore"):
-            lw[lone] = np.exp(logw[lone]) / seed_mean_weight(exponent[rows[lone]], scale)
-    return lw
-
-
 def _spawn(cs, rays, ridx, sf, go, ideal, weight, exponent, samples, child_dim, kind, lobe_kind, transmit, t, stats):
     """Return child rays: one ideal ray where there is no lobe, else lobe rays (several at the first hit)."""
     parts = []
@@ -416,7 +380,13 @@ def _spawn(cs, rays, ridx, sf, go, ideal, weight, exponent, samples, child_dim, 
         rows = np.concatenate(rows_all)
         jj = np.concatenate(j_all)
         if cs.scene.sampling.lobe_sampling == "seed":
-            lw = _seed_weights(lw, rows, count, exponent[lob], cs.scene.sampling.lobe_scale)
+            # lw holds log weights: normalise each node's rays to sum to one, relative to the node's best ray
+            best = np.full(len(lob), -np.inf)
+            np.maximum.at(best, rows, lw)
+            finite = np.isfinite(best[rows])
+            lw = np.where(finite, np.exp(lw - np.where(finite, best[rows], 0.0)), 1.0)
+            total = np.bincount(rows, weights=lw, minlength=len(lob))
+            lw = lw / total[rows]
         src = lob[rows]
         o = A.spawn_origin(sf.p[go[src]], sf.ng[go[src]], sf.err[go[src]], dirs)
         ww = weight[src] * lw[:, None]

@@ -133,32 +133,3 @@ def test_stratified_lobe_rays_do_not_bias_the_mean(samples):
 
     one, many = mean(1), mean(samples)
     assert abs(many - one) < 0.02 * one
-
-
-@pytest.mark.parametrize("exponent,scale", [(2.0, 3.25), (8.0, 3.25), (128.0, 3.25), (40.0, 10.0)])
-def test_seed_mean_weight_matches_the_jitter_disk(exponent, scale):
-    from renderer.integrator import seed_mean_weight
-
-    rng = np.random.default_rng(3)
-    n = 400_000
-    _, logw = seed_lobe_jitter(np.tile([0.0, 0.0, 1.0], (n, 1)), scale, np.full(n, exponent), rng.random(n),
-                               rng.random(n))
-    mc = np.exp(logw).mean()
-    assert seed_mean_weight(np.array([exponent]), scale)[0] == pytest.approx(mc, rel=0.01)
-
-
-def test_seed_weights_normalise_nodes_and_unbias_lone_rays():
-    from renderer.integrator import _seed_weights
-
-    rng = np.random.default_rng(5)
-    n = 200_000
-    _, logw = seed_lobe_jitter(np.tile([0.0, 0.0, 1.0], (n, 1)), 3.25, np.full(n, 128.0), rng.random(n),
-                               rng.random(n))
-    # nodes of 4 rays: weights sum to one per node
-    rows = np.repeat(np.arange(n // 4), 4)
-    w = _seed_weights(logw, rows, np.full(n // 4, 4), np.full(n // 4, 128.0), 3.25)
-    np.testing.assert_allclose(np.bincount(rows, weights=w), 1.0)
-    # lone rays: proportional to cos^n and one on average over the jitter disk (an unbiased ratio)
-    lone = _seed_weights(logw, np.arange(n), np.ones(n, np.int64), np.full(n, 128.0), 3.25)
-    np.testing.assert_allclose(lone / np.exp(logw), lone[0] / np.exp(logw[0]))
-    assert lone.mean() == pytest.approx(1.0, rel=0.02)
