@@ -198,32 +198,33 @@ class TurbulenceTextureData(_Solid):
         return nz.turbulence(q * f, self.perm, self.octaves, self.lam, self.omega, None if fw is None else fw * f)
 
 
-class WoodTextureData(_Solid):
+class _Banded(_Solid):
+    """sin() bands perturbed by turbulence: wood rings and marble veins differ in their band field."""
+
+    band_field = ""  # the model field holding the bands' frequency
+
     def __init__(self, model):
         self.perm = nz.make_lattice(model.seed)
+        self.bands = float(getattr(model, self.band_field))
         super().__init__(model)
 
     def _feature(self) -> float:
         m = self.model
-        return min(1.0 / m.ring_frequency, 1.0 / (m.frequency * 2.0 ** (m.octaves - 1)))
+        return min(1.0 / self.bands, 1.0 / (m.frequency * 2.0 ** (m.octaves - 1)))
 
     def _eval(self, q, fw):
         m = self.model
-        return nz.wood(q, self.perm, m.ring_frequency, m.turbulence, m.frequency, m.octaves, fw)
+        return self._kernel(q, self.perm, self.bands, m.turbulence, m.frequency, m.octaves, fw)
 
 
-class MarbleTextureData(_Solid):
-    def __init__(self, model):
-        self.perm = nz.make_lattice(model.seed)
-        super().__init__(model)
+class WoodTextureData(_Banded):
+    band_field = "ring_frequency"
+    _kernel = staticmethod(nz.wood)
 
-    def _feature(self) -> float:
-        m = self.model
-        return min(1.0 / m.vein_frequency, 1.0 / (m.frequency * 2.0 ** (m.octaves - 1)))
 
-    def _eval(self, q, fw):
-        m = self.model
-        return nz.marble(q, self.perm, m.vein_frequency, m.turbulence, m.frequency, m.octaves, fw)
+class MarbleTextureData(_Banded):
+    band_field = "vein_frequency"
+    _kernel = staticmethod(nz.marble)
 
 
 class ObjectCheckerData(_Solid):
