@@ -11,7 +11,6 @@ from typing import Any
 from fastapi import APIRouter, Depends, HTTPException, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
-from pydantic import ValidationError
 
 from renderer.scene import SceneError
 
@@ -19,7 +18,7 @@ from ..deps import get_queue, get_settings, job_public, limit_response, problems
 from ..queue import QueueBackend, QueueFull
 from ..schemas import BatchCreate, BatchPublic, JobCreate
 from ..settings import Settings
-from .jobs import BodyError, prepare_job, pydantic_problems, read_json, total_limits
+from .jobs import BodyError, prepare_job, read_body, total_limits
 
 router = APIRouter(prefix="/v1/batches", tags=["batches"])
 
@@ -123,13 +122,7 @@ async def create_batch(request: Request, settings: Settings = Depends(get_settin
                        queue: QueueBackend = Depends(get_queue)):
     """Submit a list of jobs, or a base scene plus a sweep; returns 202 with the batch."""
     try:
-        data = await read_json(request)
-        if not isinstance(data, dict):
-            raise BodyError(["body: must be a JSON object"])
-        try:
-            body = BatchCreate.model_validate(data)
-        except ValidationError as err:
-            raise BodyError(pydantic_problems(err)) from None
+        body = await read_body(request, BatchCreate, "")
         specs = expand(body, settings)
         if not specs:
             raise BodyError(["jobs: a batch needs at least one job"])

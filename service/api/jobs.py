@@ -54,6 +54,18 @@ class BodyError(Exception):
         self.problems, self.status = problems, status
 
 
+async def read_body(request: Request, model, shape: str):
+    """Return the request body validated as `model`; raise BodyError naming each problem (`shape` says what a
+    body must look like when it is not a JSON object)."""
+    data = await read_json(request)
+    if not isinstance(data, dict):
+        raise BodyError([f"body: must be a JSON object {shape}".rstrip()])
+    try:
+        return model.model_validate(data)
+    except ValidationError as err:
+        raise BodyError(pydantic_problems(err)) from None
+
+
 def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene") -> dict:
     """Validate one job body; return create_job kwargs or raise SceneError with prefixed paths."""
     scene = validate_scene(body.scene, settings, make_resolver(settings), prefix)
@@ -74,13 +86,7 @@ async def submit_job(request: Request, settings: Settings = Depends(get_settings
                      queue: QueueBackend = Depends(get_queue)):
     """Submit a scene; returns 202 with the job (render it with the workers)."""
     try:
-        data = await read_json(request)
-        if not isinstance(data, dict):
-            raise BodyError(["body: must be a JSON object {\"scene\": {...}, ...}"])
-        try:
-            body = JobCreate.model_validate(data)
-        except ValidationError as err:
-            raise BodyError(pydantic_problems(err)) from None
+        body = await read_body(request, JobCreate, '{"scene": {...}, ...}')
         kwargs = await run_in_threadpool(prepare_job, body, settings)
     except BodyError as exc:
         return problems_response(exc.problems, exc.status)
