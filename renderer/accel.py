@@ -15,13 +15,10 @@ the geometric normal, to the side the new ray leaves on.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from numba import njit
 
-# Primitive kinds in Hit.kind
-MISS, SPHERE, PLANE, BOX, TRIANGLE = -1, 0, 1, 2, 3
+from .wavefront import BOX, MISS, PLANE, SPHERE, TRIANGLE, Hit  # noqa: F401  (kinds re-exported)
 
 # Relative hit-point error bounds of the float64 analytic intersectors (about 10^4 ulps).
 ANALYTIC_REL_ERR = 1e-12
@@ -30,22 +27,6 @@ TRIANGLE_REL_ERR = 1e-6
 # Largest distance a ray can travel.
 T_INF = 1e300
 
-
-@dataclass
-class Hit:
-    """Closest hits of n rays.
-
-    t : (n,) float64 distance (T_INF where missed); kind : (n,) int8 primitive kind (MISS..TRIANGLE);
-    prim : (n,) int64 index within its kind; u, v : (n,) float64 triangle barycentrics;
-    face : (n,) int8 box face (axis*2 + (1 if max side))
-    """
-
-    t: np.ndarray
-    kind: np.ndarray
-    prim: np.ndarray
-    u: np.ndarray
-    v: np.ndarray
-    face: np.ndarray
 
 
 # --------------------------------------------------------------------------- analytic kernels

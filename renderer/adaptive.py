@@ -26,12 +26,9 @@ from collections import Counter
 import numpy as np
 
 from .compile import CompiledScene
+from .errors import RenderAborted
 from .integrator import accumulate, camera_rays, radiance
 from .sampling import Dim, ray_keys, stratified_2d, uniform
-
-
-class TileAborted(Exception):
-    """Raised when `should_abort` asked a tile to stop (e.g. its job was cancelled)."""
 
 
 def cell_id(level: np.ndarray, ix: np.ndarray, iy: np.ndarray) -> np.ndarray:
@@ -79,7 +76,7 @@ def sample_uniform(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abo
     per = max(1, min(spp, (1 << 16) // max(P, 1)))
     for s0 in range(0, spp, per):
         if should_abort is not None and should_abort():
-            raise TileAborted()
+            raise RenderAborted()
         ids = np.arange(s0, min(spp, s0 + per))
         px = np.repeat(xs, len(ids))
         py = np.repeat(ys, len(ids))
@@ -119,7 +116,7 @@ def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_ab
     level = 1
     while len(g_pix):
         if should_abort is not None and should_abort():
-            raise TileAborted()
+            raise RenderAborted()
         hot = contrast_exceeds(vals, thr, s.contrast)
         split = hot if level < max_level else np.zeros(len(g_pix), bool)
         if level >= max_level:

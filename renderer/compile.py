@@ -20,7 +20,9 @@ from . import meshes
 from .accel import Accelerator
 from .assets import AssetError, AssetResolver
 from .camera import Camera
+from .features import Features
 from .scene import LIMITS, Box, Mesh, Plane, Scene, Sphere, Volume
+from .stats import max_samples_per_pixel
 
 MAPPING_CODES = {None: -1, "uv": 0, "spherical": 1, "planar": 2, "cylindrical": 3}
 COLOR_FIELDS = ("diffuse", "specular", "emissive", "reflect", "transmit")
@@ -105,7 +107,7 @@ class CompiledScene:
     textures: list[Any] = field(default_factory=list)
     texture_names: list[str] = field(default_factory=list)
     volumes: list[Any] = field(default_factory=list)
-    features: frozenset[str] = frozenset()
+    features: Features = Features()
     max_samples_per_pixel: int = 4
     scene_scale: float = 1.0
 
@@ -314,8 +316,6 @@ def compile_scene(scene: Scene, resolver: AssetResolver | None = None) -> Compil
     if len(triangles) and any(t.any() for t in tsmooth):
         features.add("smooth_normals")
 
-    s = scene.sampling
-    spp_max = 4 ** (s.max_depth + 1) if s.mode == "adaptive" else s.spp
     finite = [np.abs(np.array(a)).max() for a in (sph_c, pl_p, bx_min, bx_max) if len(a)]
     finite += [float(np.max(sph_r))] if sph_r else []
     finite += [np.abs(vertices).max()] if len(vertices) else []
@@ -349,8 +349,8 @@ def compile_scene(scene: Scene, resolver: AssetResolver | None = None) -> Compil
         textures=textures,
         texture_names=tex_names,
         volumes=volumes,
-        features=frozenset(features),
-        max_samples_per_pixel=int(spp_max),
+        features=Features.of(features),
+        max_samples_per_pixel=max_samples_per_pixel(scene.sampling),
         scene_scale=float(scale),
     )
 

@@ -23,64 +23,15 @@ throughput falls below `min_weight` (max over channels).
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import dataclass
 
 import numpy as np
 
 from . import accel as A
 from . import lights as L
 from .compile import CompiledScene
+from .wavefront import RayQueue, Shading, Surface
 from .sampling import Dim, combine, sample_phong_lobe, seed_lobe_jitter, stratified_2d, uniform
 
-
-@dataclass
-class RayQueue:
-    """n rays in flight.
-
-    o, d : (n,3) float64 origins and unit directions; w : (n,3) float64 throughput;
-    out : (n,) int64 index of the sample the radiance adds to; key : (n,) uint64 RNG key;
-    depth : (n,) int64 bounces so far; dist : (n,) float64 path length (texture footprints).
-    """
-
-    o: np.ndarray
-    d: np.ndarray
-    w: np.ndarray
-    out: np.ndarray
-    key: np.ndarray
-    depth: np.ndarray
-    dist: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.out)
-
-    @staticmethod
-    def concat(parts: list["RayQueue"]) -> "RayQueue":
-        """Return one queue holding all rays of `parts`."""
-        if not parts:
-            return RayQueue(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64),
-                            np.zeros(0, np.uint64), np.zeros(0, np.int64), np.zeros(0))
-        if len(parts) == 1:
-            return parts[0]
-        return RayQueue(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("o", "d", "w", "out", "key", "depth", "dist")))
-
-
-@dataclass
-class Surface:
-    """Hits of m rays.  p (m,3) float64 point; ng (m,3) unit geometric normal facing the incoming ray;
-    ns (m,3) unit shading normal on the same side; front (m,) bool ray arrived on the outside;
-    err (m,) float64 absolute hit-point error bound; mat, obj (m,) int64; kind, prim (m,)."""
-
-    p: np.ndarray
-    ng: np.ndarray
-    ns: np.ndarray
-    front: np.ndarray
-    err: np.ndarray
-    mat: np.ndarray
-    obj: np.ndarray
-    kind: np.ndarray
-    prim: np.ndarray
-    u: np.ndarray
-    v: np.ndarray
 
 
 def accumulate(L: np.ndarray, idx: np.ndarray, values: np.ndarray) -> None:
@@ -195,15 +146,6 @@ def interact(cs: CompiledScene, rays: RayQueue, hit: A.Hit, idx: np.ndarray) -> 
 # --------------------------------------------------------------------------- stage: materials
 
 
-@dataclass
-class Shading:
-    """Material values at m hits, (m,3) float64 each."""
-
-    kd: np.ndarray
-    ks: np.ndarray
-    ke: np.ndarray
-    kr: np.ndarray
-    kt: np.ndarray
 
 
 def evaluate_materials(cs: CompiledScene, sf: Surface, rays: RayQueue, idx: np.ndarray, stats: Counter) -> Shading:

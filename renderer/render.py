@@ -16,14 +16,15 @@ from typing import Callable
 
 import numpy as np
 
-from .adaptive import TileAborted, sample_adaptive, sample_uniform
+from .adaptive import sample_adaptive, sample_uniform
 from .assets import AssetResolver
 from .compile import CompiledScene, get_compiled
+from .errors import RenderAborted
 from .film import Film
 from .scene import Scene, canonical_json, parse_scene
 from .tiles import Tile, TileResult, split_tiles
 
-__all__ = ["render_tile", "render", "TileAborted"]
+__all__ = ["render_tile", "render", "RenderAborted"]
 
 
 def render_tile(compiled: CompiledScene, tile: Tile, should_abort: Callable[[], bool] | None = None) -> TileResult:

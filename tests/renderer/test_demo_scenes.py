@@ -24,7 +24,7 @@ def test_every_example_scene_validates_and_compiles(path):
 
 def test_demo_scenes_use_the_features_the_seed_names():
     feats = {name: compile_scene(parse_scene((SCENES_DIR / f"{name}.json").read_text()),
-                                 AssetResolver(base_dir=SCENES_DIR)).features for name in DEMO_SCENES}
+                                 AssetResolver(base_dir=SCENES_DIR)).features.names() for name in DEMO_SCENES}
     assert {"textures", "bump"} <= feats["demo"]
     assert {"textures", "glossy"} <= feats["dist1"]
     assert {"glossy", "translucent"} <= feats["translucency"]

@@ -1,6 +1,7 @@
 """Stages a scene does not need are never entered; ray counts by kind prove it."""
 
 import numpy as np
+import pytest
 
 from renderer.compile import compile_scene
 from renderer.render import render
@@ -37,7 +38,7 @@ def test_diffuse_scene_casts_only_camera_and_shadow_rays():
     kinds = {k for k, v in f.stats.items() if v and k in ("camera", "shadow", "reflection", "refraction", "glossy", "translucent", "volume_steps")}
     assert kinds == {"camera", "shadow"}
     cs = compile_scene(parse_scene(scene_doc()))
-    assert not {"textures", "bump", "volumes", "reflection", "refraction"} & cs.features
+    assert not {"textures", "bump", "volumes", "reflection", "refraction"} & cs.features.names()
 
 
 def test_ray_weight_cutoff_prunes_the_tree():
@@ -72,3 +73,14 @@ def test_exploding_ray_trees_are_bounded_per_sample():
     # and the same image whatever the tiling
     g = render(parse_scene(doc), tile_size=1)
     assert np.array_equal(f.rgb, g.rgb)
+
+
+def test_a_misspelt_feature_raises_instead_of_switching_a_stage_off():
+    from renderer.features import Features
+
+    f = Features.of({"lights", "textures"})
+    assert "lights" in f and "volumes" not in f
+    with pytest.raises(KeyError):
+        _ = "texture" in f
+    with pytest.raises(ValueError):
+        Features.of({"textures", "volume"})

@@ -83,7 +83,7 @@ def check_stats(film, scene, cs=None) -> None:
     """
     st = film.stats
     cs = cs or compile_scene(scene)
-    feats = cs.features
+    feats = cs.features.names()
     h, w = film.samples.shape
     assert (w, h) == (scene.image.width, scene.image.height)
     C = int(st.get("camera", 0))

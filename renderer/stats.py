@@ -1,0 +1,27 @@
+"""Render statistics: what counts as a ray, and the most samples a pixel can take.
+
+Stats are a ``Counter`` of integers per tile or render: ray counts by kind
+(``RAY_KINDS``), work that is not rays (``volume_steps``, ``texture_lookups``,
+``bump_lookups``, ``splits``, ``pixels``, ``wavefronts``) and stage entries
+(``stage_*``).  ``volume_shadow_rays`` counts the shadow rays that also went
+through the volume stage, a subset of ``shadow``.  The service, the CLI and the
+bench all count rays with :func:`ray_count`.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping
+
+RAY_KINDS = ("camera", "shadow", "reflection", "refraction", "glossy", "translucent")
+
+
+def ray_count(stats: Mapping[str, int]) -> int:
+    """Return the rays traced (every kind in RAY_KINDS; volume steps and lookups are not rays)."""
+    return int(sum(int(stats.get(k, 0)) for k in RAY_KINDS))
+
+
+def max_samples_per_pixel(sampling) -> int:
+    """Return the most camera samples one pixel can take under a scene's `sampling` settings."""
+    if sampling.mode == "uniform":
+        return int(sampling.spp)
+    return int(4 ** (sampling.max_depth + 1))

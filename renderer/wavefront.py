@@ -1,0 +1,115 @@
+"""The wavefront's struct-of-array records: rays in flight, their hits, surface and shading records.
+
+A leaf module (numpy only): every stage (``accel``, ``integrator``, ``surface``,
+``volumes``) reads and returns these types, none imports another stage for them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# Primitive kinds of a hit record.
+MISS, SPHERE, PLANE, BOX, TRIANGLE = -1, 0, 1, 2, 3
+
+
+@dataclass
+class RayQueue:
+    """n rays in flight.
+
+    o, d : (n, 3) float64 origins and unit directions
+    w : (n, 3) float64 throughput
+    out : (n,) int64 index of the camera sample the radiance adds to
+    key : (n,) uint64 RNG key
+    depth : (n,) int64 bounces so far
+    dist : (n,) float64 path length so far (texture footprints)
+    """
+
+    o: np.ndarray
+    d: np.ndarray
+    w: np.ndarray
+    out: np.ndarray
+    key: np.ndarray
+    depth: np.ndarray
+    dist: np.ndarray
+
+    FIELDS = ("o", "d", "w", "out", "key", "depth", "dist")
+
+    def __len__(self) -> int:
+        return len(self.out)
+
+    @staticmethod
+    def empty(n: int = 0) -> "RayQueue":
+        """Return a queue with room for n rays (contents uninitialised)."""
+        return RayQueue(np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty(n, np.int64),
+                        np.empty(n, np.uint64), np.empty(n, np.int64), np.empty(n))
+
+    def take(self, idx) -> "RayQueue":
+        """Return the rays at `idx` (an index array, a boolean mask or a slice)."""
+        return RayQueue(*(getattr(self, f)[idx] for f in self.FIELDS))
+
+    @staticmethod
+    def concat(parts: list["RayQueue"]) -> "RayQueue":
+        """Return one queue holding all rays of `parts`."""
+        if not parts:
+            return RayQueue.empty(0)
+        if len(parts) == 1:
+            return parts[0]
+        return RayQueue(*(np.concatenate([getattr(p, f) for p in parts]) for f in RayQueue.FIELDS))
+
+
+@dataclass
+class Hit:
+    """Closest hits of n rays.
+
+    t : (n,) float64 distance (T_INF where missed)
+    kind : (n,) int8 primitive kind (MISS, SPHERE, PLANE, BOX, TRIANGLE)
+    prim : (n,) int64 index within its kind
+    u, v : (n,) float64 triangle barycentrics
+    face : (n,) int8 box face (axis * 2 + 1 on the max side)
+    """
+
+    t: np.ndarray
+    kind: np.ndarray
+    prim: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    face: np.ndarray
+
+
+@dataclass
+class Surface:
+    """Hits of m rays.
+
+    p : (m, 3) float64 point on the surface
+    ng : (m, 3) unit geometric normal facing the incoming ray
+    ns : (m, 3) unit shading normal on the same side
+    front : (m,) bool, the ray arrived on the outside
+    err : (m,) float64 absolute hit-point error bound (the offset policy's input)
+    mat, obj : (m,) int64 material and object index
+    kind, prim : (m,) primitive kind and index; u, v : (m,) float64 triangle barycentrics
+    """
+
+    p: np.ndarray
+    ng: np.ndarray
+    ns: np.ndarray
+    front: np.ndarray
+    err: np.ndarray
+    mat: np.ndarray
+    obj: np.ndarray
+    kind: np.ndarray
+    prim: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+
+
+@dataclass
+class Shading:
+    """Material values at m hits, (m, 3) float64 each: diffuse, specular, emissive, reflect, transmit."""
+
+    kd: np.ndarray
+    ks: np.ndarray
+    ke: np.ndarray
+    kr: np.ndarray
+    kt: np.ndarray
