@@ -1,7 +1,8 @@
 """Tessera benchmarks: `python -m bench [SUITE ...] [--quick] [--no-write]` (also `tessera bench ...`).
 
-Suites: core, textures, distribution, povray, scaling, profile, service, broker (default: all but
-service/broker, which start a real server; `all` runs every suite).  Each suite prints markdown
+Suites: core, textures, distribution, povray, scaling, profile, speed, service, broker (default: all but
+speed, which compares against a baseline git revision, and service/broker, which start a real
+server; `all` runs every suite).  Each suite prints markdown
 tables, writes log-log plots into bench/out/ and replaces its own section of bench/RESULTS.md.
 """
 
@@ -13,7 +14,7 @@ import os
 import sys
 import time
 
-SUITES = ["core", "textures", "distribution", "povray", "scaling", "profile", "service", "broker"]
+SUITES = ["core", "textures", "distribution", "povray", "scaling", "profile", "speed", "service", "broker"]
 DEFAULT = ["core", "textures", "distribution", "povray", "scaling", "profile"]
 
 
@@ -26,6 +27,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-write", action="store_true", help="do not update bench/RESULTS.md")
     ap.add_argument("--write", action="store_true", help="update bench/RESULTS.md (the default)")
     ap.add_argument("--workers", type=int, default=2, help="processes for references and peer comparisons")
+    ap.add_argument("--baseline", metavar="REV", default=None,
+                    help="git revision the `speed` suite compares the checkout against (default: a510b84)")
     args = ap.parse_args(argv)
     suites = args.suites or DEFAULT
     if "all" in suites:
@@ -40,6 +43,8 @@ def main(argv: list[str] | None = None) -> int:
     t_all = time.perf_counter()
     for name in suites:
         cmd = "python -m bench " + name + (" --quick" if args.quick else "")
+        if name == "speed" and args.baseline:
+            cmd += f" --baseline {args.baseline}"
         print(f"\n# suite: {name}\n", flush=True)
         t0 = time.perf_counter()
         mod = importlib.import_module(f"bench.suite_{name}")
