@@ -12,7 +12,7 @@ import hashlib
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -21,6 +21,7 @@ from .accel import Accelerator
 from .assets import AssetError, AssetResolver
 from .camera import Camera
 from .features import Features
+from .sampling import grid_shape
 from .scene import LIMITS, Box, Mesh, Plane, Scene, Sphere, Volume
 from .stats import max_samples_per_pixel
 
@@ -52,6 +53,58 @@ class MaterialTable:
     translucent_samples: np.ndarray
     bump_tex: np.ndarray
     bump_scale: np.ndarray
+
+
+class GeometryTable(NamedTuple):
+    """Per-primitive arrays the per-hit kernels read (numba takes the tuple as one argument).
+
+    sph_c : (ns, 3), sph_r : (ns,); pl_p, pl_n : (np, 3); box_min, box_max : (nb, 3); vertices : (nv, 3) float64;
+    triangles : (nt, 3) int64; tri_err : (nt,) float64; vertex_normals : (nv, 3) float64 (zeros where unused);
+    tri_smooth : (nt,) bool; *_mat, *_obj : int64 material / object index per primitive of each kind.
+    """
+
+    sph_c: np.ndarray
+    sph_r: np.ndarray
+    pl_p: np.ndarray
+    pl_n: np.ndarray
+    box_min: np.ndarray
+    box_max: np.ndarray
+    vertices: np.ndarray
+    triangles: np.ndarray
+    tri_err: np.ndarray
+    vertex_normals: np.ndarray
+    tri_smooth: np.ndarray
+    sphere_mat: np.ndarray
+    sphere_obj: np.ndarray
+    plane_mat: np.ndarray
+    plane_obj: np.ndarray
+    box_mat: np.ndarray
+    box_obj: np.ndarray
+    tri_mat: np.ndarray
+    tri_obj: np.ndarray
+
+
+class MaterialKernelTable(NamedTuple):
+    """Material arrays over m materials, as the kernels read them (see compile.MaterialTable).
+
+    diffuse, specular, emissive, reflect, transmit : (m, 3) float64; shininess, ior, glossy_exp,
+    translucent_exp : (m,) float64; glossy_samples, translucent_samples : (m,) int64; glossy_gx,
+    translucent_gx : (m,) int64 columns of the lobe rays' stratification grid (rows = samples / gx).
+    """
+
+    diffuse: np.ndarray
+    specular: np.ndarray
+    emissive: np.ndarray
+    reflect: np.ndarray
+    transmit: np.ndarray
+    shininess: np.ndarray
+    ior: np.ndarray
+    glossy_exp: np.ndarray
+    translucent_exp: np.ndarray
+    glossy_samples: np.ndarray
+    translucent_samples: np.ndarray
+    glossy_gx: np.ndarray
+    translucent_gx: np.ndarray
 
 
 @dataclass
@@ -110,6 +163,10 @@ class CompiledScene:
     features: Features = Features()
     max_samples_per_pixel: int = 4
     scene_scale: float = 1.0
+    # the per-hit kernels' views of the tables above (renderer/interaction.py)
+    geometry_table: Any = None
+    material_kernel_table: Any = None
+    light_grids: tuple = ()
 
 
 def _color_or_texture(value: Any, tex_index: dict[str, int]) -> tuple[tuple[float, float, float], int]:
@@ -321,7 +378,7 @@ def compile_scene(scene: Scene, resolver: AssetResolver | None = None) -> Compil
     finite += [np.abs(vertices).max()] if len(vertices) else []
     scale = max(finite) if finite else 1.0
 
-    return CompiledScene(
+    cs = CompiledScene(
         scene=scene,
         hash=scene.content_hash(),
         width=scene.image.width,
@@ -353,6 +410,33 @@ def compile_scene(scene: Scene, resolver: AssetResolver | None = None) -> Compil
         max_samples_per_pixel=max_samples_per_pixel(scene.sampling),
         scene_scale=float(scale),
     )
+    cs.geometry_table = _geometry_table(cs)
+    cs.material_kernel_table = _material_kernel_table(materials)
+    grids = [grid_shape(int(n)) for n in lights.area_samples]
+    cs.light_grids = (np.array([g[0] for g in grids], np.int64), np.array([g[1] for g in grids], np.int64))
+    return cs
+
+
+def _geometry_table(cs: CompiledScene) -> GeometryTable:
+    """Return the per-primitive arrays of `cs` as the per-hit kernels read them."""
+    ac = cs.accel
+    vn = cs.vertex_normals if cs.vertex_normals is not None else np.zeros((0, 3))
+    c = np.ascontiguousarray
+    return GeometryTable(c(ac.sph_c), c(ac.sph_r), c(ac.pl_p), c(ac.pl_n), c(ac.box_min), c(ac.box_max),
+                         c(ac.vertices), c(ac.triangles, np.int64), c(ac.tri_err, np.float64), c(vn, np.float64),
+                         c(cs.tri_smooth, np.bool_), c(cs.sphere_mat), c(cs.sphere_obj), c(cs.plane_mat),
+                         c(cs.plane_obj), c(cs.box_mat), c(cs.box_obj), c(cs.tri_mat), c(cs.tri_obj))
+
+
+def _material_kernel_table(mt: MaterialTable) -> MaterialKernelTable:
+    """Return the material arrays as the per-hit kernels read them (lobe stratification grids included)."""
+    c = np.ascontiguousarray
+    return MaterialKernelTable(c(mt.diffuse), c(mt.specular), c(mt.emissive), c(mt.reflect), c(mt.transmit),
+                               c(mt.shininess, np.float64), c(mt.ior, np.float64), c(mt.glossy_exp, np.float64),
+                               c(mt.translucent_exp, np.float64), c(mt.glossy_samples, np.int64),
+                               c(mt.translucent_samples, np.int64),
+                               np.array([grid_shape(int(n))[0] for n in mt.glossy_samples], np.int64),
+                               np.array([grid_shape(int(n))[0] for n in mt.translucent_samples], np.int64))
 
 
 _CACHE: "OrderedDict[str, CompiledScene]" = OrderedDict()

@@ -29,50 +29,34 @@ import math
 import numpy as np
 from numba import njit
 
-from .sampling import Dim, grid_shape
+from .sampling import Dim
+from .sampling_kernels import basis as _basis
+from .sampling_kernels import uniform as _uniform
 
-_M1 = np.uint64(0xBF58476D1CE4E5B9)
-_M2 = np.uint64(0x94D049BB133111EB)
-_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
-_INV53 = 1.0 / float(1 << 53)
 T_INF = 1e300
 
 
-@njit(cache=True, inline="always")
-def _mix64(x):
-    x = (x ^ (x >> np.uint64(30))) * _M1
-    x = (x ^ (x >> np.uint64(27))) * _M2
-    return x ^ (x >> np.uint64(31))
-
-
-@njit(cache=True, inline="always")
-def _uniform(key, dim):
-    # == sampling.uniform(key, dim)
-    v = np.uint64(dim) * _GOLDEN + _GOLDEN
-    h = _mix64(key ^ _mix64(v))
-    return float(h >> np.uint64(11)) * _INV53
-
-
-@njit(cache=True, inline="always")
-def _basis(nx, ny, nz):
-    # Duff et al. 2017, == sampling.orthonormal_basis
-    sign = 1.0 if nz >= 0.0 else -1.0
-    a = -1.0 / (sign + nz)
-    b = nx * ny * a
-    return (1.0 + sign * nx * nx * a, sign * b, -sign * nx, b, sign + ny * ny * a, -ny)
-
-
-@njit(cache=True)
-def light_samples(p, ns, ng, err, view, kd, ks, shin, key, depth, lit, use_spec,
+@njit(cache=True, nogil=True)
+def light_samples(p, ns, ng, err, d, w, idx, kd, ks, mat, shininess, key, depth, min_weight, use_spec,
                   pt_pos, pt_col, pt_inv, dl_dir, dl_col,
                   ar_c, ar_r, ar_col, ar_n, ar_gx, ar_gy, ar_inv, light_dim,
                   rows, org, ldir, tmax, contrib):
-    """Fill shadow-ray candidates (rows, origins, directions, tmax, unshadowed contribution); return their count."""
+    """Fill shadow-ray candidates (rows, origins, directions, tmax, contribution); return their count.
+
+    Hit i is ray idx[i] (d, w, key, depth are per ray); its contribution is weighted by the ray's
+    throughput w, and a hit whose max(w * (kd + ks)) is under `min_weight` casts no shadow rays.
+    """
     m = p.shape[0]
     k = 0
     for i in range(m):
-        if not lit[i]:
+        ri = idx[i]
+        w0_, w1_, w2_ = w[ri, 0], w[ri, 1], w[ri, 2]
+        if max(w0_ * (kd[i, 0] + ks[i, 0]), w1_ * (kd[i, 1] + ks[i, 1]), w2_ * (kd[i, 2] + ks[i, 2])) < min_weight:
             continue
+        view0, view1, view2 = -d[ri, 0], -d[ri, 1], -d[ri, 2]
+        shin = shininess[mat[i]]
+        dep = depth[ri]
+        kk = key[ri]
         px, py, pz = p[i, 0], p[i, 1], p[i, 2]
         nsx, nsy, nsz = ns[i, 0], ns[i, 1], ns[i, 2]
         ngx, ngy, ngz = ng[i, 0], ng[i, 1], ng[i, 2]
@@ -92,7 +76,7 @@ def light_samples(p, ns, ng, err, view, kd, ks, shin, key, depth, lit, use_spec,
                 r = ar_r[a]
                 inside = dc <= r * (1.0 + 1e-9)
                 if not inside:
-                    n_here = ar_n[a] if depth[i] == 0 else 1
+                    n_here = ar_n[a] if dep == 0 else 1
             for s in range(n_here):
                 if kind == 0:
                     lx, ly, lz = pt_pos[j, 0] - px, pt_pos[j, 1] - py, pt_pos[j, 2] - pz
@@ -125,15 +109,15 @@ def light_samples(p, ns, ng, err, view, kd, ks, shin, key, depth, lit, use_spec,
                         ax, ay, az = cx / dc, cy / dc, cz / dc
                         cos_max = math.sqrt(max(0.0, 1.0 - (r / dc) ** 2))
                         dim = light_dim + 16 * (a + 1)
-                        u1 = _uniform(key[i], dim)
-                        u2 = _uniform(key[i], dim + 1)
+                        u1 = _uniform(kk, dim)
+                        u2 = _uniform(kk, dim + 1)
                         if n_here == ar_n[a]:  # stratify the hit's samples over a grid
                             gx = ar_gx[a]
                             su = ((s % gx) + u1) / gx
                             sv = ((s // gx) + u2) / ar_gy[a]
                         else:
-                            su = _uniform(key[i], dim + 2 + s * 16)
-                            sv = _uniform(key[i], dim + 3 + s * 16)
+                            su = _uniform(kk, dim + 2 + s * 16)
+                            sv = _uniform(kk, dim + 3 + s * 16)
                         cos_t = 1.0 - su * (1.0 - cos_max)
                         sin_t = math.sqrt(max(0.0, 1.0 - cos_t * cos_t))
                         phi = 2.0 * math.pi * sv
@@ -165,13 +149,13 @@ def light_samples(p, ns, ng, err, view, kd, ks, shin, key, depth, lit, use_spec,
                     rx = 2.0 * cos_s * nsx - lx
                     ry = 2.0 * cos_s * nsy - ly
                     rz = 2.0 * cos_s * nsz - lz
-                    rv = rx * view[i, 0] + ry * view[i, 1] + rz * view[i, 2]
+                    rv = rx * view0 + ry * view1 + rz * view2
                     if rv > 0.0:
-                        sp = rv ** shin[i]
+                        sp = rv ** shin
                         t0 += ks[i, 0] * sp
                         t1 += ks[i, 1] * sp
                         t2 += ks[i, 2] * sp
-                w0, w1, w2 = c0 * t0, c1 * t1, c2 * t2
+                w0, w1, w2 = c0 * t0 * w0_, c1 * t1 * w1_, c2 * t2 * w2_
                 if w0 == 0.0 and w1 == 0.0 and w2 == 0.0:
                     continue
                 e = err[i]
@@ -194,12 +178,6 @@ def capacity(lights, m: int) -> int:
     """Return the most shadow-ray candidates m hits can produce."""
     per = len(lights.point_pos) + len(lights.dir_dir) + int(lights.area_samples.sum())
     return m * max(per, 1)
-
-
-def area_grids(lights) -> tuple[np.ndarray, np.ndarray]:
-    """Return per-area-light stratification grid sizes (gx, gy) with gx * gy == samples."""
-    g = [grid_shape(int(n)) for n in lights.area_samples]
-    return (np.array([a for a, _ in g], np.int64).reshape(-1), np.array([b for _, b in g], np.int64).reshape(-1))
 
 
 LIGHT_DIM = Dim.LIGHT_U

@@ -266,16 +266,12 @@ def _composite(cs, o, d, t_hi, key, stats, want_color: bool):
     return C, T
 
 
-def volume_stage(cs, rays, t_hit: np.ndarray, L: np.ndarray, stats: Counter) -> np.ndarray:
-    """Add the media in front of each ray's hit to L and return the attenuated throughput (n,3)."""
+def volume_stage(cs, rays, t_hit: np.ndarray, stats: Counter) -> tuple[np.ndarray, np.ndarray]:
+    """Return (emitted (n,3), throughput (n,3)): the media's light in front of each ray's hit, already times the
+    ray's throughput, and the throughput attenuated by the media's transmittance."""
     stats["stage_volume"] += 1
     C, T = _composite(cs, rays.o, rays.d, t_hit, rays.key, stats, True)
-    lit = np.nonzero(C.max(axis=1) > 0)[0]
-    if len(lit):
-        from .integrator import accumulate
-
-        accumulate(L, rays.out[lit], rays.w[lit] * C[lit])
-    return rays.w * T
+    return rays.w * C, rays.w * T
 
 
 def transmittance(cs, o: np.ndarray, d: np.ndarray, tmax: np.ndarray, stats: Counter) -> np.ndarray:

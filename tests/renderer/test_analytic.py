@@ -5,7 +5,9 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from renderer.integrator import RayQueue, evaluate_materials, interact, spawn_secondary
+from renderer.interaction import interact
+from renderer.spawn import spawn_secondary
+from renderer.wavefront import RayQueue
 
 from .helpers import compiled, film, scene_doc
 
@@ -53,10 +55,9 @@ def _bounce(cs, o, d):
                     np.zeros(1, np.int64), np.zeros(1, np.uint64), np.zeros(1, np.int64), np.zeros(1))
     hit = cs.accel.intersect(rays.o, rays.d)
     idx = np.array([0])
-    sf = interact(cs, rays, hit, idx)
-    sh = evaluate_materials(cs, sf, rays, idx, Counter())
+    sf, sh = interact(cs, rays, hit, idx)
     stats = Counter()
-    kids = spawn_secondary(cs, rays, idx, sf, sh, hit.t[idx], stats)
+    kids = spawn_secondary(cs, rays, idx, sf, sh, hit.t, stats)
     return sf, kids, stats
 
 
@@ -65,7 +66,7 @@ def test_ray_through_glass_sphere_exits_where_snell_predicts():
     h = 0.6  # impact parameter: ray parallel to -z at height y = h
     sf, kids, stats = _bounce(cs, [0, h, 5], [0, 0, -1])
     assert stats["refraction"] == 1 and stats["reflection"] == 0
-    inside = kids[0]
+    inside = kids
     theta_i = np.arcsin(h)
     theta_t = np.arcsin(h / 1.5)
     # inside the sphere the ray is bent towards the normal by theta_i - theta_t
@@ -78,7 +79,7 @@ def test_ray_through_glass_sphere_exits_where_snell_predicts():
     cosang = entry @ sf2.p[0]
     assert np.arccos(np.clip(cosang, -1, 1)) == pytest.approx(exit_expected_angle, abs=1e-9)
     # total deviation of a ray through a sphere: 2 (theta_i - theta_t)
-    out_dir = kids2[0].d[0]
+    out_dir = kids2.d[0]
     assert np.arccos(out_dir @ np.array([0, 0, -1.0])) == pytest.approx(2 * (theta_i - theta_t), abs=1e-9)
 
 
@@ -94,6 +95,6 @@ def test_total_internal_reflection_past_the_critical_angle():
         assert not sf.front[0]
         if expect_tir:
             assert stats["refraction"] == 0 and stats["reflection"] == 1
-            np.testing.assert_allclose(kids[0].w[0], [1, 1, 1])  # all of transmit goes to reflection
+            np.testing.assert_allclose(kids.w[0], [1, 1, 1])  # all of transmit goes to reflection
         else:
             assert stats["refraction"] == 1

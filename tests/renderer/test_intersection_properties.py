@@ -7,7 +7,8 @@ from hypothesis import strategies as st
 
 from renderer import accel as A
 from renderer.compile import compile_scene
-from renderer.integrator import RayQueue, interact
+from renderer.interaction import interact
+from renderer.wavefront import RayQueue
 from renderer.scene import parse_scene
 
 scales = st.sampled_from([1e-3, 1e-1, 1.0, 10.0, 1e3, 1e5])
@@ -55,7 +56,7 @@ def test_spawned_rays_never_rehit_their_own_surface(kind, scale, offset, dx, dy,
     hit = cs.accel.intersect(rays.o, rays.d)
     if hit.kind[0] == A.MISS:
         return
-    sf = interact(cs, rays, hit, np.array([0]))
+    sf, _ = interact(cs, rays, hit, np.array([0]))
     assert np.isfinite(sf.p).all() and np.isfinite(sf.ng).all()
     # leave on the front side in a random direction: reflection-like; must not hit the same surface at ~0
     out = _unit([dx, dy, dz])
@@ -80,7 +81,7 @@ def test_spawned_rays_never_rehit_their_own_surface(kind, scale, offset, dx, dy,
             # plane, so the neighbour is met at once; continuing from it must then reach the far side
             assert h3.prim[0] != hit.prim[0]
             q = _queue(o3 + d[None] * h3.t[0], d[None])
-            sf3 = interact(cs, q, h3, np.array([0]))
+            sf3, _ = interact(cs, q, h3, np.array([0]))
             o4 = A.spawn_origin(sf3.p, sf3.ng, sf3.err, d[None])
             h3 = cs.accel.intersect(o4, d[None])
             assert h3.kind[0] != A.MISS
@@ -97,7 +98,7 @@ def test_sphere_hit_lies_on_the_sphere(scale, offset, ox, oy, oz):
     hit = cs.accel.intersect(rays.o, rays.d)
     assert hit.kind[0] == A.SPHERE
     assert abs(hit.t[0] - 2 * scale) <= 1e-9 * (scale + abs(offset))
-    sf = interact(cs, rays, hit, np.array([0]))
+    sf, _ = interact(cs, rays, hit, np.array([0]))
     assert abs(np.linalg.norm(sf.p[0] - c) - scale) <= 1e-12 * (scale + abs(offset))
 
 
@@ -115,7 +116,7 @@ def test_triangle_hit_point_matches_barycentrics(u, v, scale, offset):
     rays = _queue(start[None], (-n)[None])
     hit = cs.accel.intersect(rays.o, rays.d)
     assert hit.kind[0] == A.TRIANGLE
-    sf = interact(cs, rays, hit, np.array([0]))
+    sf, _ = interact(cs, rays, hit, np.array([0]))
     assert np.linalg.norm(sf.p[0] - target) <= 1e-5 * scale
 
 

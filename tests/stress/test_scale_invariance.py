@@ -182,9 +182,9 @@ def test_the_acne_check_catches_a_missing_ray_offset(monkeypatch):
     orig = I.interact
 
     def no_offset(*args, **kw):
-        sf = orig(*args, **kw)
+        sf, sh = orig(*args, **kw)
         sf.err[:] = 0.0
-        return sf
+        return sf, sh
 
     monkeypatch.setattr(I, "interact", no_offset)
     img = render_checked(reference(1.0, (1e5, 1e5, 1e5))).rgb.astype(np.float64)

@@ -1,0 +1,93 @@
+"""Scalar numba twins of :mod:`renderer.sampling`, for use inside per-hit kernels.
+
+Each function computes exactly what its numpy namesake computes for one element
+(the same splitmix64 hash, the same warps), so a kernel's random decisions match
+the vectorised code and stay keyed by (seed, pixel, sample, dimension).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_INV53 = 1.0 / float(1 << 53)
+
+
+@njit(cache=True, inline="always")
+def mix64(x):
+    # == sampling.mix64 (splitmix64's finaliser)
+    x = (x ^ (x >> np.uint64(30))) * _M1
+    x = (x ^ (x >> np.uint64(27))) * _M2
+    return x ^ (x >> np.uint64(31))
+
+
+@njit(cache=True, inline="always")
+def combine(key, value):
+    # == sampling.combine(key, value): the key of a child decision
+    return mix64(key ^ mix64(np.uint64(value) * _GOLDEN + _GOLDEN))
+
+
+@njit(cache=True, inline="always")
+def uniform(key, dim):
+    # == sampling.uniform(key, dim): a float64 in [0, 1)
+    return float(combine(key, dim) >> np.uint64(11)) * _INV53
+
+
+@njit(cache=True, inline="always")
+def basis(nx, ny, nz):
+    # == sampling.orthonormal_basis (Duff et al. 2017): returns (tx, ty, tz, bx, by, bz)
+    sign = 1.0 if nz >= 0.0 else -1.0
+    a = -1.0 / (sign + nz)
+    b = nx * ny * a
+    return (1.0 + sign * nx * nx * a, sign * b, -sign * nx, b, sign + ny * ny * a, -ny)
+
+
+@njit(cache=True, inline="always")
+def concentric_disk(u1, u2):
+    # == sampling.concentric_disk: returns (x, y) on the unit disk
+    a = 2.0 * u1 - 1.0
+    b = 2.0 * u2 - 1.0
+    if a == 0.0 and b == 0.0:
+        return 0.0, 0.0
+    if abs(a) > abs(b):
+        r = a
+        theta = (math.pi / 4) * (b / a)
+    else:
+        r = b
+        theta = math.pi / 2 - (math.pi / 4) * (a / b)
+    return r * math.cos(theta), r * math.sin(theta)
+
+
+@njit(cache=True, inline="always")
+def phong_lobe(ax, ay, az, exponent, u1, u2):
+    # == sampling.sample_phong_lobe: returns a unit direction with pdf (n+1)/(2 pi) cos^n about the axis
+    cos_t = max(u1, 1e-300) ** (1.0 / (exponent + 1.0))
+    sin_t = math.sqrt(max(0.0, 1.0 - cos_t * cos_t))
+    phi = 2.0 * math.pi * u2
+    tx, ty, tz, bx, by, bz = basis(ax, ay, az)
+    cp, sp = sin_t * math.cos(phi), sin_t * math.sin(phi)
+    return tx * cp + bx * sp + ax * cos_t, ty * cp + by * sp + ay * cos_t, tz * cp + bz * sp + az * cos_t
+
+
+@njit(cache=True, inline="always")
+def seed_lobe(ax, ay, az, scale, exponent, u1, u2):
+    # == sampling.seed_lobe_jitter: returns (dx, dy, dz, log weight) of the disk-jittered lobe ray
+    tx, ty, tz, bx, by, bz = basis(ax, ay, az)
+    jx, jy = concentric_disk(u1, u2)
+    jx /= scale
+    jy /= scale
+    dx = ax + tx * jx + bx * jy
+    dy = ay + ty * jx + by * jy
+    dz = az + tz * jx + bz * jy
+    ln = math.sqrt(dx * dx + dy * dy + dz * dz)
+    dx /= ln
+    dy /= ln
+    dz /= ln
+    cos_t = min(max(dx * ax + dy * ay + dz * az, 0.0), 1.0)
+    logw = exponent * math.log(cos_t) if cos_t > 0.0 else -np.inf
+    return dx, dy, dz, logw
