@@ -16,13 +16,16 @@ from __future__ import annotations
 import time
 
 _enabled = False
+_now = time.perf_counter_ns
 _times: dict[str, list[int]] = {}
 
 
-def enable(on: bool = True) -> None:
-    """Turn stage accounting on (and clear it) or off."""
-    global _enabled
+def enable(on: bool = True, cpu: bool = False) -> None:
+    """Turn stage accounting on (and clear it) or off; `cpu` charges this thread's CPU time instead of wall time
+    (steadier on a loaded machine)."""
+    global _enabled, _now
     _enabled = on
+    _now = time.thread_time_ns if cpu else time.perf_counter_ns
     _times.clear()
 
 
@@ -33,7 +36,7 @@ def enabled() -> bool:
 
 def clock() -> int:
     """Return a start time for `add` (0 when accounting is off)."""
-    return time.perf_counter_ns() if _enabled else 0
+    return _now() if _enabled else 0
 
 
 def add(stage: str, start: int, items: int = 0) -> None:
@@ -43,7 +46,7 @@ def add(stage: str, start: int, items: int = 0) -> None:
     rec = _times.get(stage)
     if rec is None:
         rec = _times[stage] = [0, 0, 0]
-    rec[0] += time.perf_counter_ns() - start
+    rec[0] += _now() - start
     rec[1] += 1
     rec[2] += int(items)
 
