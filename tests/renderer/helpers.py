@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import math
 
 from renderer.compile import compile_scene
 from renderer.render import render
@@ -32,3 +33,9 @@ def compiled(doc):
 
 def film(doc, **kw):
     return render(parse_scene(doc), **kw)
+
+
+def chi2_pvalue(stat: float, dof: int) -> float:
+    """Upper tail of the chi-square distribution (Wilson-Hilferty normal approximation)."""
+    z = ((stat / dof) ** (1 / 3) - (1 - 2 / (9 * dof))) / math.sqrt(2 / (9 * dof))
+    return 0.5 * math.erfc(z / math.sqrt(2))

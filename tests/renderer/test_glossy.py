@@ -1,19 +1,13 @@
 """Glossy reflection and translucency: lobe samplers (chi-square), the seed's cone, convergence."""
 
-import math
+import math  # noqa: F401
 
 import numpy as np
 import pytest
 
 from renderer.sampling import sample_phong_lobe, seed_lobe_jitter
 
-from .helpers import film, scene_doc
-
-
-def chi2_pvalue(stat: float, dof: int) -> float:
-    """Upper tail of the chi-square distribution (Wilson-Hilferty normal approximation)."""
-    z = ((stat / dof) ** (1 / 3) - (1 - 2 / (9 * dof))) / math.sqrt(2 / (9 * dof))
-    return 0.5 * math.erfc(z / math.sqrt(2))
+from .helpers import chi2_pvalue, film, scene_doc
 
 
 @pytest.mark.parametrize("exponent", [1, 10, 128, 10000])
