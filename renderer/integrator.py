@@ -43,6 +43,7 @@ from . import profiling as prof
 from .compile import CompiledScene
 from .interaction import interact
 from .sampling import Dim, uniform
+from .sobol import DimPair, sample_2d_np
 from .spawn import spawn_secondary
 from .wavefront import MISS, RayQueue, Shading, Surface
 
@@ -88,6 +89,10 @@ def add_local(acc, out, w, idx, ke, kd, ambient):
             acc[r, c] += w[i, c] * (ke[j, c] + ambient[c] * kd[j, c])
 
 
+_NO_KEYS = np.zeros(0, np.uint64)
+_NO_INDEX = np.zeros(0, np.int64)
+
+
 def accumulate(acc: np.ndarray, idx: np.ndarray, values: np.ndarray) -> None:
     """acc[idx] += values for (n, 3) acc with repeated indices, in order."""
     scatter_add(acc, np.ascontiguousarray(idx, np.int64), np.ascontiguousarray(values, np.float64))
@@ -97,14 +102,15 @@ def accumulate(acc: np.ndarray, idx: np.ndarray, values: np.ndarray) -> None:
 
 
 def direct_lighting(cs: CompiledScene, sf: Surface, sh: Shading, rays: RayQueue, idx: np.ndarray,
-                    acc: np.ndarray, stats: Counter) -> None:
+                    acc: np.ndarray, lds: tuple, stats: Counter) -> None:
     """Add the light reflected directly from the scene's lights at hits `idx` of `rays` to `acc`.
 
     One kernel samples every light at every hit and computes its unshadowed contribution
     (already times the ray's throughput); one any-hit query answers all shadow rays.
     Hits whose throughput times (diffuse + specular) is under the scene's `min_weight`
     cast no shadow rays: their direct light could not change the pixel by more than the
-    pruning threshold that already stops their ray trees.
+    pruning threshold that already stops their ray trees.  `lds` is (pkey, sidx, on): the camera
+    samples' pixel keys and sample indices for low-discrepancy first-hit samples (see `radiance`).
     """
     t0 = prof.clock()
     lt = cs.lights
@@ -118,7 +124,7 @@ def direct_lighting(cs: CompiledScene, sf: Surface, sh: Shading, rays: RayQueue,
     gx, gy = cs.light_grids
     k = L.light_samples(
         sf.p, sf.ns, sf.ng, sf.err, rays.d, rays.w, idx, sh.kd, sh.ks, sf.mat, cs.materials.shininess,
-        rays.key, rays.depth, max(cs.scene.min_weight, 1e-300), cs.features.specular,
+        rays.key, rays.depth, rays.out, *lds, max(cs.scene.min_weight, 1e-300), cs.features.specular,
         lt.point_pos, lt.point_color, lt.point_inv_sq, lt.dir_dir, lt.dir_color,
         lt.area_center, lt.area_radius, lt.area_color, lt.area_samples, gx, gy, lt.area_inv_sq, L.LIGHT_DIM,
         rows, origin, ldir, tmax, contrib)
@@ -141,9 +147,20 @@ def direct_lighting(cs: CompiledScene, sf: Surface, sh: Shading, rays: RayQueue,
 # --------------------------------------------------------------------------- the loop
 
 
-def radiance(cs: CompiledScene, o: np.ndarray, d: np.ndarray, key: np.ndarray, stats: Counter) -> np.ndarray:
-    """Return (n, 3) float64 radiance along camera rays (o (n, 3), unit d (n, 3)) with RNG keys `key` (n,)."""
+def radiance(cs: CompiledScene, o: np.ndarray, d: np.ndarray, key: np.ndarray, stats: Counter,
+             pkey: np.ndarray | None = None, sidx: np.ndarray | None = None) -> np.ndarray:
+    """Return (n, 3) float64 radiance along camera rays (o (n, 3), unit d (n, 3)) with RNG keys `key` (n,).
+
+    Given each sample's pixel key `pkey` (n,) uint64 and index within its pixel `sidx` (n,) int64, and
+    ``sampling.sequence == "sobol"``, the first hit's area-light and lobe samples are drawn from the
+    pixel's scrambled Sobol sequences (stratified over all samples of the pixel); deeper decisions, and
+    all of them without pixel keys, use the ray keys' hash.
+    """
     n = len(o)
+    if pkey is not None and cs.scene.sampling.sequence == "sobol":
+        lds = (np.ascontiguousarray(pkey, np.uint64), np.ascontiguousarray(sidx, np.int64), True)
+    else:
+        lds = (_NO_KEYS, _NO_INDEX, False)
     acc = np.zeros((n, 3))
     stats["camera"] += n
     f = cs.features
@@ -183,9 +200,9 @@ def radiance(cs: CompiledScene, o: np.ndarray, d: np.ndarray, key: np.ndarray, s
         add_local(acc, rays.out, rays.w, hits, sh.ke, sh.kd, ambient)
         prof.add("film", t0, len(hits))
         if f.lights:
-            direct_lighting(cs, sf, sh, rays, hits, acc, stats)
+            direct_lighting(cs, sf, sh, rays, hits, acc, lds, stats)
         t0 = prof.clock()
-        children = spawn_secondary(cs, rays, hits, sf, sh, hit.t, stats)
+        children = spawn_secondary(cs, rays, hits, sf, sh, hit.t, stats, lds)
         rays = _within_budget(children, n, stats)
         prof.add("spawn", t0, len(hits))
     bad = ~np.isfinite(acc).all(axis=1)
@@ -220,11 +237,20 @@ def _within_budget(rays: RayQueue, n: int, stats: Counter) -> RayQueue:
     return rays.take(keep)
 
 
-def camera_rays(cs: CompiledScene, px: np.ndarray, py: np.ndarray, key: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Return camera rays (origins (n, 3), directions (n, 3)) through film positions in pixels, lens samples from the keys."""
+def camera_rays(cs: CompiledScene, px: np.ndarray, py: np.ndarray, key: np.ndarray,
+                pkey: np.ndarray | None = None, sidx: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Return camera rays (origins (n, 3), directions (n, 3)) through film positions in pixels.
+
+    Lens samples come from the pixels' Sobol sequences given `pkey` and `sidx` (and sequence "sobol"),
+    else from the ray keys.
+    """
     t0 = prof.clock()
     if cs.features.depth_of_field:
-        o, d = cs.camera.generate(px, py, uniform(key, Dim.LENS_U), uniform(key, Dim.LENS_V))
+        if pkey is not None and cs.scene.sampling.sequence == "sobol":
+            lu, lv = sample_2d_np(pkey, sidx, DimPair.LENS)
+        else:
+            lu, lv = uniform(key, Dim.LENS_U), uniform(key, Dim.LENS_V)
+        o, d = cs.camera.generate(px, py, lu, lv)
     else:
         o, d = cs.camera.generate(px, py)
     prof.add("camera", t0, len(px))

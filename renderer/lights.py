@@ -32,19 +32,26 @@ from numba import njit
 from .sampling import Dim
 from .sampling_kernels import basis as _basis
 from .sampling_kernels import uniform as _uniform
+from .sobol import DimPair
+from .sobol import sample_2d as sobol_2d
 
 T_INF = 1e300
+_LIGHT_PAIR = DimPair.LIGHT
 
 
 @njit(cache=True, nogil=True)
-def light_samples(p, ns, ng, err, d, w, idx, kd, ks, mat, shininess, key, depth, min_weight, use_spec,
+def light_samples(p, ns, ng, err, d, w, idx, kd, ks, mat, shininess, key, depth, out, pkey, sidx, lds,
+                  min_weight, use_spec,
                   pt_pos, pt_col, pt_inv, dl_dir, dl_col,
                   ar_c, ar_r, ar_col, ar_n, ar_gx, ar_gy, ar_inv, light_dim,
                   rows, org, ldir, tmax, contrib):
     """Fill shadow-ray candidates (rows, origins, directions, tmax, contribution); return their count.
 
-    Hit i is ray idx[i] (d, w, key, depth are per ray); its contribution is weighted by the ray's
+    Hit i is ray idx[i] (d, w, key, depth, out are per ray); its contribution is weighted by the ray's
     throughput w, and a hit whose max(w * (kd + ks)) is under `min_weight` casts no shadow rays.
+    With `lds`, the area-light samples of first hits are points of the pixel's scrambled Sobol sequence
+    (renderer/sobol.py): pixel key pkey[out], index sidx[out] * samples + s, so all samples of a pixel are
+    stratified together; otherwise, and below the first hit, they come from the ray key's hash.
     """
     m = p.shape[0]
     k = 0
@@ -57,6 +64,10 @@ def light_samples(p, ns, ng, err, d, w, idx, kd, ks, mat, shininess, key, depth,
         shin = shininess[mat[i]]
         dep = depth[ri]
         kk = key[ri]
+        first_lds = lds and dep == 0
+        if first_lds:
+            pk = pkey[out[ri]]
+            si = sidx[out[ri]]
         px, py, pz = p[i, 0], p[i, 1], p[i, 2]
         nsx, nsy, nsz = ns[i, 0], ns[i, 1], ns[i, 2]
         ngx, ngy, ngz = ng[i, 0], ng[i, 1], ng[i, 2]
@@ -111,7 +122,9 @@ def light_samples(p, ns, ng, err, d, w, idx, kd, ks, mat, shininess, key, depth,
                         dim = light_dim + 16 * (a + 1)
                         u1 = _uniform(kk, dim)
                         u2 = _uniform(kk, dim + 1)
-                        if n_here == ar_n[a]:  # stratify the hit's samples over a grid
+                        if first_lds:
+                            su, sv = sobol_2d(pk, si * n_here + s, _LIGHT_PAIR + a)
+                        elif n_here == ar_n[a]:  # stratify the hit's samples over a grid
                             gx = ar_gx[a]
                             su = ((s % gx) + u1) / gx
                             sv = ((s // gx) + u2) / ar_gy[a]

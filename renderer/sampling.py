@@ -46,10 +46,15 @@ def combine(key: np.ndarray, value) -> np.ndarray:
         return mix64(np.asarray(key, dtype=np.uint64) ^ mix64(v * _GOLDEN + _GOLDEN))
 
 
+def pixel_keys(seed: int, pixel: np.ndarray) -> np.ndarray:
+    """Return the (n,) uint64 keys of pixels (row-major indices): the seeds of their Sobol scrambles."""
+    base = mix64(np.uint64(seed & 0xFFFFFFFFFFFFFFFF) ^ np.uint64(0x5EED5EED5EED5EED))
+    return combine(base, pixel)
+
+
 def ray_keys(seed: int, pixel: np.ndarray, sample: np.ndarray) -> np.ndarray:
     """Return the (n,) uint64 root keys for camera samples identified by (pixel, sample id)."""
-    base = mix64(np.uint64(seed & 0xFFFFFFFFFFFFFFFF) ^ np.uint64(0x5EED5EED5EED5EED))
-    return combine(combine(base, pixel), sample)
+    return combine(pixel_keys(seed, pixel), sample)
 
 
 def uniform(key: np.ndarray, dim) -> np.ndarray:

@@ -452,10 +452,22 @@ Threshold = Annotated[float, Field(gt=0, le=1e3, allow_inf_nan=False)]
 
 
 class Sampling(Model):
-    """Pixel sampling.  `adaptive`: 4 stratified samples per pixel, quadrants split while contrast is high."""
+    """Pixel sampling.
 
-    mode: Literal["adaptive", "uniform"] = "adaptive"
+    ``uniform``: `spp` samples per pixel.  ``adaptive``: 4 stratified samples per pixel (its quadrants),
+    quadrants split while their contrast is high.  ``progressive``: one sample per pixel; pixels that
+    differ from their neighbours by more than `threshold` get four (one per quadrant); then every pixel
+    whose estimated error exceeds `target_error` doubles its samples, up to `max_spp`
+    (renderer/progressive.py).
+    """
+
+    mode: Literal["adaptive", "uniform", "progressive"] = "adaptive"
     spp: Annotated[int, Field(ge=1, le=LIMITS["max_spp"], description="uniform mode: samples per pixel")] = 4
+    target_error: Annotated[float, Field(
+        gt=0, le=1, allow_inf_nan=False,
+        description="progressive mode: stop refining a pixel once the standard error of its displayed (sRGB) "
+        "luminance is below this (0..1 display range; 0.004 is about one 8-bit level)")] = 0.01
+    max_spp: Annotated[int, Field(ge=1, le=LIMITS["max_spp"], description="progressive mode: most samples per pixel")] = 64
     max_depth: Annotated[
         int, Field(ge=0, le=LIMITS["max_adaptive_depth"], description="adaptive mode: subdivision levels")
     ] = 2
@@ -468,6 +480,9 @@ class Sampling(Model):
     jitter: bool = Field(default=True, description="jitter samples inside their strata (false: stratum centres)")
     lobe_sampling: Literal["importance", "seed"] = "importance"
     lobe_scale: Annotated[float, Field(ge=0.1, le=1e3, allow_inf_nan=False)] = 3.25
+    sequence: Literal["sobol", "random"] = Field(
+        default="sobol", description="sobol: film, lens, area-light and first-hit lobe samples from each pixel's "
+        "Owen-scrambled Sobol sequences (stratified over all its samples); random: independent hashes")
 
     @field_validator("threshold", mode="before")
     @classmethod

@@ -33,12 +33,15 @@ from numba import njit
 
 from .sampling import Dim
 from .sampling_kernels import combine, phong_lobe, seed_lobe, uniform
+from .sobol import DimPair
+from .sobol import sample_2d as sobol_2d
 from .wavefront import RayQueue
 
 # Counters returned by the kernel, in this order.
 SPAWN_KINDS = ("reflection", "refraction", "glossy", "translucent")
 # Decision ids (renderer.sampling.Dim) as module constants, which numba freezes into the kernel.
 _LOBE_U, _LOBE_V, _CHILD_REFLECT, _CHILD_REFRACT = Dim.LOBE_U, Dim.LOBE_V, Dim.CHILD_REFLECT, Dim.CHILD_REFRACT
+_PAIR_REFLECT, _PAIR_REFRACT = DimPair.LOBE_REFLECT, DimPair.LOBE_REFRACT
 
 
 @njit(cache=True, inline="always")
@@ -93,8 +96,12 @@ def _emit(k, px, py, pz, ngx, ngy, ngz, err, dx, dy, dz, w0, w1, w2, out_i, key,
 
 @njit(cache=True, nogil=True)
 def spawn_kernel(d, w, out, key, depth, dist, t, idx, p, ng, ns, front, err, mat, kr, kt, mt,
-                 max_depth, min_weight, refraction_on, reflection_on, importance, lobe_scale):
-    """Return the child rays (o, d, w, out, key, depth, dist) of hits `idx` and their counts by SPAWN_KINDS."""
+                 max_depth, min_weight, refraction_on, reflection_on, importance, lobe_scale, pkey, sidx, lds):
+    """Return the child rays (o, d, w, out, key, depth, dist) of hits `idx` and their counts by SPAWN_KINDS.
+
+    With `lds`, the lobe rays of first hits take points of the pixel's scrambled Sobol sequence
+    (pixel key pkey[out], index sidx[out] * count + j); otherwise stratified hashes of the ray key.
+    """
     m = idx.shape[0]
     n_t = np.zeros(m, np.int64)
     n_r = np.zeros(m, np.int64)
@@ -161,6 +168,7 @@ def spawn_kernel(d, w, out, key, depth, dist, t, idx, p, ng, ns, front, err, mat
                 child_dim = _CHILD_REFRACT
                 transmit = True
                 sharp_kind, lobe_kind = 1, 3
+                pair = _PAIR_REFRACT
             else:
                 c = n_r[j]
                 if c == 0:
@@ -176,6 +184,7 @@ def spawn_kernel(d, w, out, key, depth, dist, t, idx, p, ng, ns, front, err, mat
                 child_dim = _CHILD_REFLECT
                 transmit = False
                 sharp_kind, lobe_kind = 0, 2
+                pair = _PAIR_REFLECT
             if expo < 0.0:  # no lobe: the ideal ray
                 _emit(k, px, py, pz, ngx, ngy, ngz, e, ax, ay, az, w0, w1, w2, out[i], combine(key[i], child_dim),
                       cdepth, cdist, o_o, o_d, o_w, o_out, o_key, o_depth, o_dist)
@@ -186,10 +195,14 @@ def spawn_kernel(d, w, out, key, depth, dist, t, idx, p, ng, ns, front, err, mat
                 logw = np.empty(c)
             gy = c // gx if c > 1 else 1
             best = -np.inf
+            use_lds = lds and cdepth == 1
             for jj in range(c):
-                u1 = uniform(key[i], _LOBE_U + 16 * jj)
-                u2 = uniform(key[i], _LOBE_V + 16 * jj)
-                if c > 1:  # ray jj takes stratum jj of an exact gx x gy grid
+                if use_lds:
+                    u1, u2 = sobol_2d(pkey[out[i]], sidx[out[i]] * c + jj, pair)
+                else:
+                    u1 = uniform(key[i], _LOBE_U + 16 * jj)
+                    u2 = uniform(key[i], _LOBE_V + 16 * jj)
+                if c > 1 and not use_lds:  # ray jj takes stratum jj of an exact gx x gy grid
                     u1 = ((jj % gx) + u1) / gx
                     u2 = ((jj // gx) + u2) / gy
                 if importance:
@@ -225,13 +238,17 @@ def spawn_kernel(d, w, out, key, depth, dist, t, idx, p, ng, ns, front, err, mat
     return o_o, o_d, o_w, o_out, o_key, o_depth, o_dist, counts
 
 
-def spawn_secondary(cs, rays: RayQueue, idx: np.ndarray, sf, sh, t: np.ndarray, stats) -> RayQueue:
+_NO_LDS = (np.zeros(0, np.uint64), np.zeros(0, np.int64), False)
+
+
+def spawn_secondary(cs, rays: RayQueue, idx: np.ndarray, sf, sh, t: np.ndarray, stats, lds: tuple | None = None) -> RayQueue:
     """Return the reflection / refraction (and glossy / translucent lobe) rays of the hits `idx` of `rays`.
 
     Parameters
     ----------
     cs : CompiledScene; rays : RayQueue (n rays); idx : (m,) int64 rows of `rays` that hit
     sf : Surface, sh : Shading of the m hits (after the texture stage); t : (n,) float64 hit distances
+    lds : (pkey, sidx, on) low-discrepancy first-hit lobe samples (see integrator.radiance), or None
     """
     f = cs.features
     if not (f.reflection or f.refraction) or not len(idx):
@@ -241,7 +258,7 @@ def spawn_secondary(cs, rays: RayQueue, idx: np.ndarray, sf, sh, t: np.ndarray, 
     *arrays, counts = spawn_kernel(
         rays.d, rays.w, rays.out, rays.key, rays.depth, rays.dist, t, idx, sf.p, sf.ng, sf.ns, sf.front, sf.err,
         sf.mat, sh.kr, sh.kt, cs.material_kernel_table, scene.max_depth, scene.min_weight, f.refraction,
-        f.reflection, s.lobe_sampling == "importance", float(s.lobe_scale))
+        f.reflection, s.lobe_sampling == "importance", float(s.lobe_scale), *(lds or _NO_LDS))
     for name, c in zip(SPAWN_KINDS, counts):
         if c:
             stats[name] += int(c)

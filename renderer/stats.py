@@ -24,4 +24,6 @@ def max_samples_per_pixel(sampling) -> int:
     """Return the most camera samples one pixel can take under a scene's `sampling` settings."""
     if sampling.mode == "uniform":
         return int(sampling.spp)
+    if sampling.mode == "progressive":
+        return int(sampling.max_spp)
     return int(4 ** (sampling.max_depth + 1))

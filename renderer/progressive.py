@@ -1,0 +1,146 @@
+"""Progressive pixel sampling: a cheap first pass, neighbour contrast, then error-driven refinement.
+
+``sampling.mode = "progressive"`` spends rays where they reduce the error of what is displayed:
+
+1. **First pass**: one sample per pixel (index 0 of the pixel's sequence).
+2. **Neighbour contrast**: a pixel whose first sample differs from any of its eight
+   neighbours' by more than ``threshold`` (``contrast``: mitchell or sum, as in the
+   quadrant mode) gets three more samples at once.  With Sobol film samples the first
+   four points of a pixel are a (0, 2, 2)-net, one per quadrant: the quadrant already
+   holding the first sample is reused and three new rays fill the other three.
+3. **Error-driven refinement**: rounds in which every pixel whose estimated error is
+   above ``target_error`` doubles its samples (points n .. 2n-1 of its sequence, so every
+   power-of-two prefix stays stratified), until the estimate is met or ``max_spp``.
+
+The error estimate is the standard error of the mean of the pixel's *displayed*
+luminance ``y = sRGB(clip(luma(L), 0, 1))`` -- error in what a viewer (or FLIP) sees,
+so a dark pixel is not refined for noise that rounds away, nor a bright one ignored.
+The variance is the sample variance regularised by a prior: the variance of the
+first-pass values of the pixel's 3 x 3 neighbourhood, weighted as ``PRIOR_WEIGHT``
+samples.  A pixel whose first samples agree by chance in a noisy neighbourhood
+therefore keeps refining; a pixel in a flat neighbourhood stops at one sample.
+
+Tiling independence: a pixel's decisions depend only on its own samples and on the
+first-pass samples of its neighbours, which every batch traces for the neighbours
+outside it (a one-pixel apron); so the image is bit-identical for any tile size,
+batch or worker count.  The pixel is the plain mean of its samples.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+
+from .compile import CompiledScene
+from .errors import RenderAborted
+from .sampling import Dim, combine, pixel_keys, uniform
+from .sobol import DimPair, sample_2d_np
+
+PRIOR_WEIGHT = 2.0  # pseudo-samples of the neighbourhood's variance in each pixel's variance estimate
+WAVEFRONT = 1 << 18  # most camera samples traced in one call of the integrator
+LUMA = np.array([0.2126, 0.7152, 0.0722])
+_NEIGHBOURS = np.array([(-1, -1), (0, -1), (1, -1), (-1, 0), (1, 0), (-1, 1), (0, 1), (1, 1)])
+
+
+def display_luminance(rgb: np.ndarray) -> np.ndarray:
+    """Return (n,) float64 sRGB-encoded luminance in [0, 1] of linear colours (n, 3)."""
+    y = np.clip(rgb @ LUMA, 0.0, 1.0)
+    return np.where(y <= 0.0031308, 12.92 * y, 1.055 * np.power(y, 1.0 / 2.4) - 0.055)
+
+
+def _trace(cs: CompiledScene, ids: np.ndarray, index: np.ndarray, stats: Counter, should_abort) -> np.ndarray:
+    """Return (k, 3) radiance of sample `index` (k,) of pixels `ids` (k,) (row-major pixel indices)."""
+    from .integrator import camera_rays, radiance
+
+    s = cs.scene.sampling
+    out = np.empty((len(ids), 3))
+    for a in range(0, len(ids), WAVEFRONT):
+        if should_abort is not None and should_abort():
+            raise RenderAborted()
+        pid, idx = ids[a:a + WAVEFRONT], index[a:a + WAVEFRONT]
+        pk = pixel_keys(s.seed, pid)
+        key = combine(pk, idx)
+        if s.sequence == "sobol":
+            u, v = sample_2d_np(pk, idx, DimPair.FILM)
+        else:
+            u, v = uniform(key, Dim.FILM_X), uniform(key, Dim.FILM_Y)
+        o, d = camera_rays(cs, (pid % cs.width) + u, (pid // cs.width) + v, key, pk, idx)
+        out[a:a + WAVEFRONT] = radiance(cs, o, d, key, stats, pk, idx)
+    return out
+
+
+def _neighbours(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """Return (P, 8) pixel indices of each pixel's neighbours (clamped at the image border)."""
+    nx = np.clip(xs[:, None] + _NEIGHBOURS[None, :, 0], 0, cs.width - 1)
+    ny = np.clip(ys[:, None] + _NEIGHBOURS[None, :, 1], 0, cs.height - 1)
+    return ny.astype(np.int64) * cs.width + nx
+
+
+def sample_progressive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abort=None):
+    """Return (rgb (P, 3), samples (P,) int32, capped (P,) bool, stats, error (P,) float32) for pixels (xs, ys).
+
+    `error` is each pixel's final error estimate (standard error of its displayed luminance);
+    `capped` marks pixels that reached ``max_spp`` with the estimate still above ``target_error``.
+    """
+    from .adaptive import contrast_exceeds
+
+    s = cs.scene.sampling
+    stats: Counter = Counter()
+    xs = np.asarray(xs, np.int64)
+    ys = np.asarray(ys, np.int64)
+    P = len(xs)
+    pix = ys * cs.width + xs
+    nb = _neighbours(cs, xs, ys)
+
+    # 1. first pass over the pixels and their apron
+    ids = np.unique(np.concatenate([pix, nb.ravel()]))
+    first = _trace(cs, ids, np.zeros(len(ids), np.int64), stats, should_abort)
+    v0 = first[np.searchsorted(ids, pix)]
+    vn = first[np.searchsorted(ids, nb)]  # (P, 8, 3)
+    y9 = display_luminance(np.concatenate([v0[:, None], vn], axis=1).reshape(-1, 3)).reshape(P, 9)
+    prior = y9.var(axis=1, ddof=1)
+    total = v0.copy()
+    y0 = y9[:, 0]
+    sum_y, sum_y2 = y0.copy(), y0 * y0
+    n = np.ones(P, np.int64)
+
+    def add_samples(rows: np.ndarray, upto: np.ndarray) -> None:
+        # trace samples n[rows] .. upto-1 of pixels `rows` and add them to the running sums
+        count = upto - n[rows]
+        r = np.repeat(rows, count)
+        start = np.repeat(np.cumsum(count) - count, count)
+        idx = np.repeat(n[rows], count) + (np.arange(len(r)) - start)
+        L = _trace(cs, pix[r], idx, stats, should_abort)
+        for c in range(3):
+            total[:, c] += np.bincount(r, weights=L[:, c], minlength=P)
+        y = display_luminance(L)
+        sum_y[:] += np.bincount(r, weights=y, minlength=P)
+        sum_y2[:] += np.bincount(r, weights=y * y, minlength=P)
+        n[rows] = upto
+
+    # 2. neighbour contrast: one sample per quadrant where the first pass shows an edge or noise
+    hot = contrast_exceeds(np.concatenate([v0[:, None], vn], axis=1), np.array(s.threshold, np.float64), s.contrast)
+    cap = int(s.max_spp)
+    if cap >= 4 and hot.any():
+        rows = np.flatnonzero(hot)
+        add_samples(rows, np.full(len(rows), 4, np.int64))
+
+    # 3. error-driven doubling
+    def estimate() -> np.ndarray:
+        mean = sum_y / n
+        dev2 = np.maximum(sum_y2 - n * mean * mean, 0.0)
+        var = (dev2 + PRIOR_WEIGHT * prior) / (n - 1 + PRIOR_WEIGHT)
+        return np.sqrt(var / n)
+
+    err = estimate()
+    while True:
+        need = (err > s.target_error) & (n < cap)
+        if not need.any():
+            break
+        rows = np.flatnonzero(need)
+        add_samples(rows, np.minimum(2 * n[rows], cap))
+        stats["progressive_rounds"] += 1
+        err = estimate()
+    capped = (err > s.target_error) & (n >= cap)
+    return total / n[:, None], n.astype(np.int32), capped, stats, err.astype(np.float32)

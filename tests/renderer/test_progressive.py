@@ -1,0 +1,99 @@
+"""Progressive sampling: first pass, neighbour contrast, error-driven doubling; tiling-independent and unbiased."""
+
+import numpy as np
+import pytest
+
+from renderer.adaptive import sample_uniform
+from renderer.progressive import display_luminance, sample_progressive
+from renderer.scene import SceneError, parse_scene
+
+from .helpers import compiled, scene_doc
+
+SOFT = {  # a soft shadow (area light) and a glossy sphere on a diffuse floor: noise that needs samples
+    "image": {"width": 40, "height": 30},
+    "camera": {"position": [0, 1.5, 5], "look_at": [0, 0.5, 0], "fov": 45},
+    "ambient": [0.05, 0.05, 0.05],
+    "materials": {"floor": {"diffuse": [0.7, 0.7, 0.7]},
+                  "gloss": {"diffuse": 0.2, "reflect": 0.6, "glossy": {"exponent": 30, "samples": 2}}},
+    "lights": [{"type": "area", "shape": {"type": "sphere", "center": [1, 3, 1], "radius": 0.8},
+                "color": [1, 1, 1], "samples": 1}],
+    "objects": [{"type": "plane", "point": [0, 0, 0], "normal": [0, 1, 0], "material": "floor"},
+                {"type": "sphere", "center": [0, 0.6, 0], "radius": 0.6, "material": "gloss"}],
+}
+
+
+def _cs(**sampling):
+    return compiled(scene_doc(**{**SOFT, "sampling": {"mode": "progressive", "seed": 3, **sampling}}))
+
+
+def _pixels(cs):
+    ys, xs = np.mgrid[0:cs.height, 0:cs.width]
+    return xs.ravel(), ys.ravel()
+
+
+def test_flat_regions_stay_at_one_sample_and_noisy_ones_refine():
+    cs = _cs(target_error=0.01, max_spp=32)
+    xs, ys = _pixels(cs)
+    rgb, n, capped, stats, err = sample_progressive(cs, xs, ys)
+    n = n.reshape(cs.height, cs.width)
+    assert n.min() == 1 and n.max() >= 16  # the sky (black) stays at one sample
+    assert (n[:3] == 1).all()  # top rows: background only
+    assert stats["progressive_rounds"] >= 3
+    # every pixel ends with its estimate met or at the cap
+    assert ((err <= 0.01) | (n.ravel() == 32)).all()
+    assert np.array_equal(capped, (err > 0.01) & (n.ravel() == 32))
+    assert int(stats["camera"]) == n.sum()  # the whole image: the neighbours' first pass is the pixels' own
+    # a tile traces the first pass of its one-pixel apron too
+    tile = (xs >= 10) & (xs < 20) & (ys >= 10) & (ys < 20)
+    t = sample_progressive(cs, xs[tile], ys[tile])
+    assert int(t[3]["camera"]) == t[1].sum() + 4 * 10 + 4
+    assert set(np.unique(n)) <= {1, 2, 4, 8, 16, 32}
+
+
+def test_images_are_bit_identical_for_any_tiling_of_the_pixels():
+    cs = _cs(target_error=0.01, max_spp=16)
+    xs, ys = _pixels(cs)
+    whole = sample_progressive(cs, xs, ys)
+    parts = [np.zeros_like(whole[0]), np.zeros_like(whole[1]), np.zeros_like(whole[4])]
+    order = np.random.default_rng(0).permutation(len(xs))
+    for chunk in np.array_split(order, 7):  # scattered, uneven batches (tiles are a special case)
+        rgb, n, _, _, err = sample_progressive(cs, xs[chunk], ys[chunk])
+        parts[0][chunk], parts[1][chunk], parts[2][chunk] = rgb, n, err
+    assert np.array_equal(parts[0], whole[0])
+    assert np.array_equal(parts[1], whole[1])
+    assert np.array_equal(parts[2], whole[4])
+
+
+def test_converges_to_the_uniform_reference():
+    ref_cs = compiled(scene_doc(**{**SOFT, "sampling": {"mode": "uniform", "spp": 256, "seed": 9}}))
+    xs, ys = _pixels(ref_cs)
+    ref = sample_uniform(ref_cs, xs, ys)[0]
+    cs = _cs(target_error=0.002, max_spp=256)
+    rgb, n, _, _, _ = sample_progressive(cs, xs, ys)
+    # the mean over the image (no bias from stopping early) and the per-pixel error
+    assert abs(rgb.mean() - ref.mean()) < 0.01 * ref.mean()
+    lit = ref.mean(axis=1) > 0.02
+    rel = np.abs(display_luminance(rgb) - display_luminance(ref))[lit]
+    assert np.median(rel) < 0.01 and np.percentile(rel, 95) < 0.04
+    assert n.mean() < 256 * 0.7  # and it did not simply take every sample
+
+
+def test_sobol_lowers_error_at_equal_samples():
+    ref_cs = compiled(scene_doc(**{**SOFT, "sampling": {"mode": "uniform", "spp": 512, "seed": 1}}))
+    xs, ys = _pixels(ref_cs)
+    ref = display_luminance(sample_uniform(ref_cs, xs, ys)[0])
+    imgs, full = {}, np.ones(len(xs), bool)
+    for seq in ("sobol", "random"):
+        cs = _cs(target_error=1e-6, max_spp=16, sequence=seq)  # every pixel with any variation takes 16
+        rgb, n, *_ = sample_progressive(cs, xs, ys)
+        imgs[seq], full = display_luminance(rgb), full & (n == 16)
+    assert full.mean() > 0.5
+    errs = {seq: np.sqrt(np.mean((img[full] - ref[full]) ** 2)) for seq, img in imgs.items()}
+    assert errs["sobol"] < 0.8 * errs["random"], errs
+
+
+@pytest.mark.parametrize("field,value", [("target_error", 0), ("target_error", -0.1), ("max_spp", 0)])
+def test_bad_options_name_the_field(field, value):
+    with pytest.raises(SceneError) as e:
+        parse_scene(scene_doc(**{**SOFT, "sampling": {"mode": "progressive", field: value}}))
+    assert f"sampling.{field}" in str(e.value)
