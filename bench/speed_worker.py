@@ -32,20 +32,23 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 RAY_KINDS = ["camera", "shadow", "reflection", "refraction", "glossy", "translucent"]
 
-# Stage functions of the pre-profiling integrator (module, attribute path) -> stage name.  Nested
-# stage calls (textures inside materials, shadow queries and volume transmittance inside lighting)
-# are subtracted from their caller, so stage times are exclusive and add up.
+# Stage functions of the pre-profiling integrator (stage, module, attribute path, only-when-called-from),
+# named like the stages renderer/profiling.py records: volume transmittance of shadow rays counts as
+# `shadow`, radiance accumulation inside `radiance` as `film`.  Nested stage calls (textures inside
+# materials, shadow queries inside lighting) are subtracted from their caller, so stage times are
+# exclusive and add up.
 OLD_STAGES = [
-    ("camera", "renderer.integrator", "camera_rays"),
-    ("intersect", "renderer.accel", "Accelerator.intersect"),
-    ("shadow", "renderer.accel", "Accelerator.occluded"),
-    ("volumes", "renderer.volumes", "volume_stage"),
-    ("volumes", "renderer.volumes", "transmittance"),
-    ("interact", "renderer.integrator", "interact"),
-    ("materials", "renderer.integrator", "evaluate_materials"),
-    ("textures", "renderer.surface", "apply_textures"),
-    ("lighting", "renderer.integrator", "direct_lighting"),
-    ("spawn", "renderer.integrator", "spawn_secondary"),
+    ("camera", "renderer.integrator", "camera_rays", None),
+    ("intersect", "renderer.accel", "Accelerator.intersect", None),
+    ("shadow", "renderer.accel", "Accelerator.occluded", None),
+    ("shadow", "renderer.volumes", "transmittance", None),
+    ("volumes", "renderer.volumes", "volume_stage", None),
+    ("interact", "renderer.integrator", "interact", None),
+    ("materials", "renderer.integrator", "evaluate_materials", None),
+    ("textures", "renderer.surface", "apply_textures", None),
+    ("lighting", "renderer.integrator", "direct_lighting", None),
+    ("spawn", "renderer.integrator", "spawn_secondary", None),
+    ("film", "renderer.integrator", "accumulate", "renderer.integrator.radiance"),
 ]
 
 
@@ -108,15 +111,25 @@ def instrument_compiled(cs) -> tuple[dict, callable]:
     acc = {"numba": 0.0, "numba_calls": 0, "embree": 0.0, "embree_calls": 0}
     undo = []
 
-    def wrap(disp):
-        def timed(*a, **k):
+    class Timed:
+        """Calls the kernel and charges its time; anything else (py_func, signatures) goes to the kernel."""
+
+        def __init__(self, disp):
+            self._disp = disp
+
+        def __call__(self, *a, **k):
             t0 = time.perf_counter()
             try:
-                return disp(*a, **k)
+                return self._disp(*a, **k)
             finally:
                 acc["numba"] += time.perf_counter() - t0
                 acc["numba_calls"] += 1
-        return timed
+
+        def __getattr__(self, name):
+            return getattr(self._disp, name)
+
+    def wrap(disp):
+        return Timed(disp)
 
     wrapped = {}
     for modname, mod in list(sys.modules.items()):
@@ -129,9 +142,8 @@ def instrument_compiled(cs) -> tuple[dict, callable]:
             elif isinstance(v, type) and v.__module__ == modname:  # class attributes: `_kernel = staticmethod(k)`
                 for k2, v2 in list(vars(v).items()):
                     f = v2.__func__ if isinstance(v2, staticmethod) else v2
-                    if isinstance(f, Dispatcher):
-                        w = wrapped.setdefault(id(f), wrap(f))
-                        setattr(v, k2, staticmethod(w) if isinstance(v2, staticmethod) else w)
+                    if isinstance(f, Dispatcher) and isinstance(v2, staticmethod):
+                        setattr(v, k2, staticmethod(wrapped.setdefault(id(f), wrap(f))))
                         undo.append((v, k2, v2))
     real = getattr(cs.accel, "_embree", None)
     if real is not None:
@@ -155,20 +167,33 @@ def _resolve(modname: str, attr: str):
     return obj
 
 
+def _code_key(fn) -> tuple | None:
+    code = getattr(fn, "__code__", None)
+    return None if code is None else (code.co_filename, code.co_firstlineno, code.co_name)
+
+
 def cprofile_stages(stats: dict) -> dict:
-    """Exclusive seconds per stage from pstats data: cumulative time of each old stage function minus
-    the cumulative time of stage functions it called directly.  Returns {stage: [seconds, calls, None]}."""
-    keys = {}
-    for stage, modname, attr in OLD_STAGES:
-        fn = _resolve(modname, attr)
-        code = getattr(fn, "__code__", None)
-        if code is not None:
-            keys[(code.co_filename, code.co_firstlineno, code.co_name)] = stage
+    """Exclusive seconds per stage from pstats data: cumulative time of each old stage function (only
+    its calls from the named caller, where one is given) minus the cumulative time of stage functions
+    it called directly.  Returns {stage: [seconds, calls, None]}."""
+    keys, only = {}, {}
+    for stage, modname, attr, caller in OLD_STAGES:
+        key = _code_key(_resolve(modname, attr))
+        if key is not None:
+            keys[key] = stage
+            if caller:
+                mod, _, name = caller.rpartition(".")
+                only[key] = _code_key(_resolve(mod, name))
     out: dict[str, list] = {}
     for key, stage in keys.items():
         if key not in stats:
             continue
         cc, nc, tt, ct, callers = stats[key]
+        if key in only:  # e.g. accumulate: its calls from radiance only (not the adaptive sampler's)
+            edge = callers.get(only[key])
+            if edge is None:
+                continue
+            nc, ct = edge[1], edge[3]
         rec = out.setdefault(stage, [0.0, 0, None])
         rec[0] += ct
         rec[1] += nc
@@ -176,7 +201,8 @@ def cprofile_stages(stats: dict) -> dict:
         if key not in stats:
             continue
         for caller, edge in stats[key][4].items():
-            if caller in keys:
+            counted = key not in only or only[key] == caller
+            if caller in keys and caller != key and counted and keys[caller] in out:
                 out[keys[caller]][0] -= edge[3]
     return out
 
@@ -202,15 +228,31 @@ def task_profile(C, t: dict) -> dict:
         prof = None
     if getattr(cs.accel, "has_triangles", False):
         cs.accel.embree()  # built now, so the timers below wrap the scene this render queries
-    if prof is not None:  # stages and compiled-code timers in one pass (both cost ~1 µs per call)
+
+    def timed_render(stage_accounting: bool) -> tuple:
+        """Render with the compiled-code timers (and renderer/profiling.py stages); falls back to a
+        render without the timers if a kernel refuses a wrapped argument."""
         acc, restore = instrument_compiled(cs)
         try:
-            prof.enable()
+            if stage_accounting:
+                prof.enable()
             film, wall = C.render_film(sd)
-            stages = {k: list(v) for k, v in prof.snapshot().items()}
-        finally:
-            prof.enable(False)
+            stages = {k: list(v) for k, v in prof.snapshot().items()} if stage_accounting else {}
+            return film, wall, stages, acc, None
+        except Exception as exc:  # noqa: BLE001 - reported in the table, the stage profile still counts
             restore()
+            if stage_accounting:
+                prof.enable()
+            film, wall = C.render_film(sd)
+            stages = {k: list(v) for k, v in prof.snapshot().items()} if stage_accounting else {}
+            return film, wall, stages, {}, f"{type(exc).__name__}: {exc}"
+        finally:
+            if stage_accounting:
+                prof.enable(False)
+            restore()
+
+    if prof is not None:  # stages and compiled-code timers in one pass (both cost ~1 µs per call)
+        film, wall, stages, acc, cerr = timed_render(True)
         source, compiled_wall = "renderer/profiling.py", wall
     else:  # cProfile of the old stage functions, then a separate pass for the compiled-code timers
         import cProfile
@@ -222,14 +264,10 @@ def task_profile(C, t: dict) -> dict:
         pr.disable()
         stages = cprofile_stages(pstats.Stats(pr).stats)
         source = "cProfile (old stage functions)"
-        acc, restore = instrument_compiled(cs)
-        try:
-            _, compiled_wall = C.render_film(sd)
-        finally:
-            restore()
+        _, compiled_wall, _, acc, cerr = timed_render(False)
     cam, rays = ray_counts(film.stats)
-    return {"wall": wall, "stages": stages, "source": source, "camera": cam, "rays": rays,
-            "compiled": acc, "compiled_wall": compiled_wall, "size": [film.width, film.height]}
+    return {"wall": wall, "stages": stages, "source": source, "camera": cam, "rays": rays, "compiled": acc,
+            "compiled_wall": compiled_wall, "compiled_error": cerr, "size": [film.width, film.height]}
 
 
 def task_limit(C, t: dict) -> dict:

@@ -317,11 +317,17 @@ def stage_table(name: str, base: dict, cur: dict, tb: dict, tc: dict, revs: list
                  part(pc, "numba", "embree"), "", "", ""])
     rows.append(["… numba kernels (%)", part(pb, "numba"), part(pc, "numba"), "", "", ""])
     rows.append(["… Embree queries (%)", part(pb, "embree"), part(pc, "embree"), "", "", ""])
+    notes = [f"{r.label}: compiled-code timers failed ({p['compiled_error']})"
+             for r, p in zip(revs, (pb, pc)) if p.get("compiled_error")]
+    for r, p, t in zip(revs, (pb, pc), (wb, wc)):  # how much the profiler itself slowed the render
+        if np.isfinite(t) and t > 0:
+            notes.append(f"{r.label}: the profiled render took {p['wall'] / t:.2f}x the unprofiled best")
     w, h = pc["size"]
     head = (f"`{name}` {w}x{h}, 1 spp uniform, {pc['rays']:,} rays traced "
             f"(baseline {pb['rays']:,}); stages from {revs[0].label}: {pb['source']}, {revs[1].label}: {pc['source']}")
     return head + "\n\n" + C.table(["stage", f"{revs[0].label} ns/ray", f"{revs[1].label} ns/ray", "baseline / current",
-                                    "current ns/item", "current items"], rows)
+                                    "current ns/item", "current items"], rows) + \
+        ("\n\n" + "; ".join(notes) if notes else "")
 
 
 def plot(path: Path, plan: Plan, revs: list[Rev], scenes: dict, cli: dict) -> Path:
@@ -451,9 +457,10 @@ def report(raw: dict) -> str:
     md += ["", f"### Per-stage cost (ns per traced ray, {plan.width} px wide, 1 spp uniform, one profiled render)", "",
            "Stage seconds divided by all rays the render traced (camera + shadow + secondary). "
            "`renderer/profiling.py` stages where the tree's integrator records them; otherwise cProfile "
-           "cumulative time of the old stage functions (camera_rays, Accelerator.intersect / occluded, "
-           "volume_stage + transmittance, interact, evaluate_materials, apply_textures, direct_lighting, "
-           "spawn_secondary) with each one's nested stage calls subtracted, so rows add up; "
+           "cumulative time of the old stage functions (camera_rays; Accelerator.intersect; volume_stage; "
+           "interact; evaluate_materials; apply_textures; direct_lighting; Accelerator.occluded + volume "
+           "transmittance as shadow; spawn_secondary; accumulate called from radiance as film) with each "
+           "one's nested stage calls subtracted, so rows add up; "
            "other = profiled wall − sum of stages.  The compiled share is the time inside numba kernels "
            "(every Python → kernel call timed: module globals and class attributes of `renderer`) and "
            "Embree queries over the wall time of a render with only those timers on (the profiled render "
