@@ -7,8 +7,8 @@ measuring code is bench/speed_worker.py of this checkout.  Revisions alternate (
 for even items, current first for odd ones) so slow drifts of a shared machine hit both.
 
 1. per-stage cost (ns per traced ray) at 512 px, 1 spp: renderer/profiling.py stages where the
-   tree records them, else cProfile exclusive times of the old stage functions; compiled share
-   (numba kernels + Embree queries) of the unprofiled wall time;
+   tree records them, else cProfile exclusive times of the old stage functions; the share of wall
+   time inside compiled code (numba kernels + Embree queries);
 2. fixed cost: 1-spp render time vs rays at three widths, least-squares fixed + per-ray cost;
    start-up of `python -m renderer.cli render` on an empty 512x512 scene;
 3. seconds per traced camera sample at 1 and 4 spp, warm in one process and as a fresh CLI process;
@@ -51,6 +51,9 @@ def baseline_tree(rev: str) -> tuple[Path, str]:
     """Return (tree, short sha) of `rev` checked out under bench/out/baseline-SHA (created or reused)."""
     try:
         sha = git("rev-parse", "--verify", f"{rev}^{{commit}}")
+    except FileNotFoundError:
+        raise SystemExit("suite speed: needs git and a git checkout (it checks the baseline out as a worktree)") \
+            from None
     except subprocess.CalledProcessError:
         raise SystemExit(f"--baseline: {rev!r} is not a commit of this repository") from None
     short = sha[:7]
@@ -62,9 +65,14 @@ def baseline_tree(rev: str) -> tuple[Path, str]:
             return path, short
         except subprocess.CalledProcessError:
             pass
-    git("worktree", "prune")
     C.log(f"  speed: git worktree add --detach {path.relative_to(C.ROOT)} {short}")
-    git("worktree", "add", "--detach", str(path), sha)
+    try:
+        git("worktree", "add", "--detach", str(path), sha)
+    except subprocess.CalledProcessError:
+        try:  # the folder was deleted by hand but is still registered as a worktree
+            git("worktree", "add", "--force", "--detach", str(path), sha)
+        except subprocess.CalledProcessError as exc:
+            raise SystemExit(f"suite speed: git worktree add {path} failed: {exc.stderr.strip()}") from None
     return path, short
 
 
