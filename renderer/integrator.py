@@ -89,6 +89,8 @@ def add_local(acc, out, w, idx, ke, kd, ambient):
             acc[r, c] += w[i, c] * (ke[j, c] + ambient[c] * kd[j, c])
 
 
+# First-hit AOVs `radiance` can record, with the EXR channel names they are written under.
+AOV_CHANNELS = {"albedo": ("albedo.R", "albedo.G", "albedo.B"), "N": ("N.X", "N.Y", "N.Z"), "Z": ("Z",), "id": ("id",)}
 _NO_KEYS = np.zeros(0, np.uint64)
 _NO_INDEX = np.zeros(0, np.int64)
 
@@ -148,15 +150,23 @@ def direct_lighting(cs: CompiledScene, sf: Surface, sh: Shading, rays: RayQueue,
 
 
 def radiance(cs: CompiledScene, o: np.ndarray, d: np.ndarray, key: np.ndarray, stats: Counter,
-             pkey: np.ndarray | None = None, sidx: np.ndarray | None = None) -> np.ndarray:
+             pkey: np.ndarray | None = None, sidx: np.ndarray | None = None, aov: dict | None = None) -> np.ndarray:
     """Return (n, 3) float64 radiance along camera rays (o (n, 3), unit d (n, 3)) with RNG keys `key` (n,).
 
     Given each sample's pixel key `pkey` (n,) uint64 and index within its pixel `sidx` (n,) int64, and
     ``sampling.sequence == "sobol"``, the first hit's area-light and lobe samples are drawn from the
     pixel's scrambled Sobol sequences (stratified over all samples of the pixel); deeper decisions, and
     all of them without pixel keys, use the ray keys' hash.
+
+    Given a dict `aov`, it is filled with the first-hit AOVs of every sample (see `AOV_CHANNELS`):
+    ``albedo`` (n, 3) clip(diffuse + reflect + transmit, 0, 1) after textures (the background colour
+    where the ray missed), ``N`` (n, 3) shading normal (0 on a miss), ``Z`` (n,) distance along the ray
+    (inf on a miss), ``id`` (n,) object index (-1 on a miss).
     """
     n = len(o)
+    if aov is not None:
+        aov.update(albedo=np.tile(np.clip(cs.scene.background, 0.0, 1.0), (n, 1)), N=np.zeros((n, 3)),
+                   Z=np.full(n, np.inf), id=np.full(n, -1, np.int64))
     if pkey is not None and cs.scene.sampling.sequence == "sobol":
         lds = (np.ascontiguousarray(pkey, np.uint64), np.ascontiguousarray(sidx, np.int64), True)
     else:
@@ -168,6 +178,7 @@ def radiance(cs: CompiledScene, o: np.ndarray, d: np.ndarray, key: np.ndarray, s
                     np.arange(n, dtype=np.int64), key, np.zeros(n, np.int64), np.zeros(n))
     background = np.array(cs.scene.background, np.float64)
     ambient = np.array(cs.scene.ambient, np.float64)
+    first_wavefront = stats["wavefronts"] + 1
     while len(rays):
         stats["wavefronts"] += 1
         t0 = prof.clock()
@@ -196,6 +207,11 @@ def radiance(cs: CompiledScene, o: np.ndarray, d: np.ndarray, key: np.ndarray, s
             t0 = prof.clock()
             apply_textures(cs, sf, rays, hits, [sh.kd, sh.ks, sh.ke, sh.kr, sh.kt], stats)
             prof.add("textures", t0, len(hits))
+        if aov is not None and stats["wavefronts"] == first_wavefront:  # camera rays: out == row
+            aov["albedo"][hits] = np.clip(sh.kd + sh.kr + sh.kt, 0.0, 1.0)
+            aov["N"][hits] = sf.ns
+            aov["Z"][hits] = hit.t[hits]
+            aov["id"][hits] = sf.obj
         t0 = prof.clock()
         add_local(acc, rays.out, rays.w, hits, sh.ke, sh.kd, ambient)
         prof.add("film", t0, len(hits))

@@ -49,8 +49,12 @@ def display_luminance(rgb: np.ndarray) -> np.ndarray:
     return np.where(y <= 0.0031308, 12.92 * y, 1.055 * np.power(y, 1.0 / 2.4) - 0.055)
 
 
-def _trace(cs: CompiledScene, ids: np.ndarray, index: np.ndarray, stats: Counter, should_abort) -> np.ndarray:
-    """Return (k, 3) radiance of sample `index` (k,) of pixels `ids` (k,) (row-major pixel indices)."""
+def _trace(cs: CompiledScene, ids: np.ndarray, index: np.ndarray, stats: Counter, should_abort,
+           aov: dict | None = None) -> np.ndarray:
+    """Return (k, 3) radiance of sample `index` (k,) of pixels `ids` (k,) (row-major pixel indices).
+
+    With a dict `aov`, fill it with the samples' first-hit AOVs (renderer.integrator.AOV_CHANNELS).
+    """
     from .integrator import camera_rays, radiance
 
     s = cs.scene.sampling
@@ -66,7 +70,11 @@ def _trace(cs: CompiledScene, ids: np.ndarray, index: np.ndarray, stats: Counter
         else:
             u, v = uniform(key, Dim.FILM_X), uniform(key, Dim.FILM_Y)
         o, d = camera_rays(cs, (pid % cs.width) + u, (pid // cs.width) + v, key, pk, idx)
-        out[a:a + WAVEFRONT] = radiance(cs, o, d, key, stats, pk, idx)
+        part = None if aov is None else {}
+        out[a:a + WAVEFRONT] = radiance(cs, o, d, key, stats, pk, idx, part)
+        if aov is not None:
+            for name, arr in part.items():
+                aov.setdefault(name, np.empty((len(ids),) + arr.shape[1:], arr.dtype))[a:a + WAVEFRONT] = arr
     return out
 
 
@@ -77,11 +85,13 @@ def _neighbours(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray) -> np.ndarray
     return ny.astype(np.int64) * cs.width + nx
 
 
-def sample_progressive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abort=None):
-    """Return (rgb (P, 3), samples (P,) int32, capped (P,) bool, stats, error (P,) float32) for pixels (xs, ys).
+def sample_progressive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abort=None, aovs: bool = False):
+    """Return (rgb (P, 3), samples (P,) int32, capped (P,) bool, stats, error (P,) float32, aov) for pixels (xs, ys).
 
     `error` is each pixel's final error estimate (standard error of its displayed luminance);
     `capped` marks pixels that reached ``max_spp`` with the estimate still above ``target_error``.
+    `aov` is None, or with `aovs` a dict of per-pixel AOVs: ``albedo`` and ``N`` (P, 3) averaged over the
+    pixel's samples, ``Z`` and ``id`` (P,) of its first sample.
     """
     from .adaptive import contrast_exceeds
 
@@ -95,8 +105,12 @@ def sample_progressive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should
 
     # 1. first pass over the pixels and their apron
     ids = np.unique(np.concatenate([pix, nb.ravel()]))
-    first = _trace(cs, ids, np.zeros(len(ids), np.int64), stats, should_abort)
-    v0 = first[np.searchsorted(ids, pix)]
+    first_aov = {} if aovs else None
+    first = _trace(cs, ids, np.zeros(len(ids), np.int64), stats, should_abort, first_aov)
+    own = np.searchsorted(ids, pix)
+    v0 = first[own]
+    aov = None if not aovs else {"albedo": first_aov["albedo"][own], "N": first_aov["N"][own],
+                                 "Z": first_aov["Z"][own], "id": first_aov["id"][own]}
     vn = first[np.searchsorted(ids, nb)]  # (P, 8, 3)
     y9 = display_luminance(np.concatenate([v0[:, None], vn], axis=1).reshape(-1, 3)).reshape(P, 9)
     prior = y9.var(axis=1, ddof=1)
@@ -111,9 +125,13 @@ def sample_progressive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should
         r = np.repeat(rows, count)
         start = np.repeat(np.cumsum(count) - count, count)
         idx = np.repeat(n[rows], count) + (np.arange(len(r)) - start)
-        L = _trace(cs, pix[r], idx, stats, should_abort)
+        part = {} if aovs else None
+        L = _trace(cs, pix[r], idx, stats, should_abort, part)
         for c in range(3):
             total[:, c] += np.bincount(r, weights=L[:, c], minlength=P)
+            if aovs:
+                aov["albedo"][:, c] += np.bincount(r, weights=part["albedo"][:, c], minlength=P)
+                aov["N"][:, c] += np.bincount(r, weights=part["N"][:, c], minlength=P)
         y = display_luminance(L)
         sum_y[:] += np.bincount(r, weights=y, minlength=P)
         sum_y2[:] += np.bincount(r, weights=y * y, minlength=P)
@@ -143,4 +161,7 @@ def sample_progressive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should
         stats["progressive_rounds"] += 1
         err = estimate()
     capped = (err > s.target_error) & (n >= cap)
-    return total / n[:, None], n.astype(np.int32), capped, stats, err.astype(np.float32)
+    if aovs:
+        aov["albedo"] /= n[:, None]
+        aov["N"] /= n[:, None]
+    return total / n[:, None], n.astype(np.int32), capped, stats, err.astype(np.float32), aov

@@ -34,7 +34,7 @@ def _pixels(cs):
 def test_flat_regions_stay_at_one_sample_and_noisy_ones_refine():
     cs = _cs(target_error=0.01, max_spp=32)
     xs, ys = _pixels(cs)
-    rgb, n, capped, stats, err = sample_progressive(cs, xs, ys)
+    rgb, n, capped, stats, err, _ = sample_progressive(cs, xs, ys)
     n = n.reshape(cs.height, cs.width)
     assert n.min() == 1 and n.max() >= 16  # the sky (black) stays at one sample
     assert (n[:3] == 1).all()  # top rows: background only
@@ -57,7 +57,7 @@ def test_images_are_bit_identical_for_any_tiling_of_the_pixels():
     parts = [np.zeros_like(whole[0]), np.zeros_like(whole[1]), np.zeros_like(whole[4])]
     order = np.random.default_rng(0).permutation(len(xs))
     for chunk in np.array_split(order, 7):  # scattered, uneven batches (tiles are a special case)
-        rgb, n, _, _, err = sample_progressive(cs, xs[chunk], ys[chunk])
+        rgb, n, _, _, err, _ = sample_progressive(cs, xs[chunk], ys[chunk])
         parts[0][chunk], parts[1][chunk], parts[2][chunk] = rgb, n, err
     assert np.array_equal(parts[0], whole[0])
     assert np.array_equal(parts[1], whole[1])
@@ -69,7 +69,7 @@ def test_converges_to_the_uniform_reference():
     xs, ys = _pixels(ref_cs)
     ref = sample_uniform(ref_cs, xs, ys)[0]
     cs = _cs(target_error=0.002, max_spp=256)
-    rgb, n, _, _, _ = sample_progressive(cs, xs, ys)
+    rgb, n, _, _, _, _ = sample_progressive(cs, xs, ys)
     # the mean over the image (no bias from stopping early) and the per-pixel error
     assert abs(rgb.mean() - ref.mean()) < 0.01 * ref.mean()
     lit = ref.mean(axis=1) > 0.02
