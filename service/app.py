@@ -121,7 +121,7 @@ def create_app(settings: Settings | None = None, queue: QueueBackend | None = No
                 with contextlib.suppress(asyncio.CancelledError, Exception):
                     await task
 
-    app = FastAPI(title="Tessera render service", version="1.0", lifespan=lifespan,
+    app = FastAPI(title="Tessera render service", version="1.0", lifespan=lifespan, docs_url=None, redoc_url=None,
                   description="Submit scenes, follow their tiles live, download images. See service/STREAMS.md.")
     app.state.settings = settings
     app.state.queue = queue

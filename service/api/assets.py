@@ -43,6 +43,18 @@ def sniff(data: bytes) -> str | None:
     return None
 
 
+def store_bytes(settings: Settings, data: bytes) -> str:
+    """Store `data` in the content-addressed asset store (atomically, once); return its id 'sha256:<hex>'."""
+    digest = hashlib.sha256(data).hexdigest()
+    settings.assets_dir.mkdir(parents=True, exist_ok=True)
+    target = settings.assets_dir / digest
+    if not target.is_file():
+        tmp = settings.assets_dir / f".{digest}.{uuid.uuid4().hex[:8]}.tmp"
+        tmp.write_bytes(data)
+        os.replace(tmp, target)
+    return f"sha256:{digest}"
+
+
 @router.post("", status_code=201, response_model=AssetPublic, dependencies=[Depends(require_token)],
              responses={413: {"description": "larger than max_asset_bytes"}, 415: {"description": "unsupported type"}})
 async def upload(request: Request, settings: Settings = Depends(get_settings)):
@@ -70,18 +82,8 @@ async def upload(request: Request, settings: Settings = Depends(get_settings)):
     if kind is None:
         return JSONResponse({"detail": "unsupported asset type: upload an image (PNG, JPEG, EXR, HDR, TIFF, PPM) "
                                        "or an OBJ mesh"}, status_code=415)
-    digest = hashlib.sha256(data).hexdigest()
-
-    def store():
-        settings.assets_dir.mkdir(parents=True, exist_ok=True)
-        target = settings.assets_dir / digest
-        if not target.is_file():
-            tmp = settings.assets_dir / f".{digest}.{uuid.uuid4().hex[:8]}.tmp"
-            tmp.write_bytes(data)
-            os.replace(tmp, target)
-
-    await run_in_threadpool(store)
-    return JSONResponse({"id": f"sha256:{digest}", "size": len(data), "kind": kind}, status_code=201)
+    asset_id = await run_in_threadpool(store_bytes, settings, data)
+    return JSONResponse({"id": asset_id, "size": len(data), "kind": kind}, status_code=201)
 
 
 @router.get("/{asset_id}", response_model=AssetPublic)
