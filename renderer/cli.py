@@ -111,8 +111,13 @@ def check_output_paths(*paths: str | None) -> None:
 
 
 def write_outputs(film, compiled_max: int, out: str | None, heatmap: str | None, exr: str | None,
-                  palette: str | None = None, heatmap_gain: float | None = None) -> list[str]:
-    """Write the requested files (format by extension) and return their paths."""
+                  palette: str | None = None, heatmap_gain: float | None = None,
+                  heatmap_style: str = "palette") -> list[str]:
+    """Write the requested files (format by extension) and return their paths.
+
+    `heatmap` is written in `heatmap_style`: "palette" (the default everywhere: the service's heatmap.png
+    and the web UI; log scale, capped pixels red) or "gray" (rays * gain, clamped to 255).
+    """
     from . import imageio
     from .film import heatmap_gray, heatmap_palette
 
@@ -131,6 +136,8 @@ def write_outputs(film, compiled_max: int, out: str | None, heatmap: str | None,
         gain = heatmap_gain if heatmap_gain is not None else 255.0 / max(compiled_max, 1)
         if Path(heatmap).suffix.lower() == ".exr":
             imageio.write_exr(heatmap, film.samples[..., None].repeat(3, axis=2), film.samples)
+        elif heatmap_style == "palette":
+            imageio.write_gray8(heatmap, heatmap_palette(film.samples, film.capped, compiled_max))
         else:
             gray = heatmap_gray(film.samples, gain)
             if Path(heatmap).suffix.lower() == ".ppm":  # P6 like the seed's images, not a P5 graymap
@@ -162,7 +169,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         film = render(scene, resolver, tile_size=args.tile_size, workers=args.workers, progress=progress.update)
         elapsed = time.perf_counter() - t0
         written = write_outputs(film, compiled.max_samples_per_pixel, args.output, args.heatmap, args.exr,
-                                args.palette, args.heatmap_gain)
+                                args.palette, args.heatmap_gain, args.heatmap_style)
     except SceneError as exc:
         print(f"tessera: {args.scene}: {exc}", file=sys.stderr)
         return 2
@@ -226,9 +233,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
             film = render(scene, resolver, tile_size=64, workers=args.workers, progress=progress.update)
             elapsed = time.perf_counter() - t0
             files = write_outputs(film, compiled.max_samples_per_pixel, str(out / f"{name}.ppm"),
-                                  str(out / f"{name}ss.ppm"), None, str(out / f"{name}ss-palette.png"))
+                                  str(out / f"{name}ss.ppm"), None, str(out / f"{name}ss-palette.png"),
+                                  heatmap_style="gray")
             files += write_outputs(film, compiled.max_samples_per_pixel, str(out / f"{name}.png"),
-                                   str(out / f"{name}ss.png"), None)
+                                   str(out / f"{name}ss.png"), None, heatmap_style="gray")
         except (SceneError, CliError, AssetError, ImageError) as exc:
             print(f"tessera: {path.name}: {exc}", file=sys.stderr)
             return 2
@@ -244,9 +252,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("render", help="render a scene file to an image")
     p.add_argument("scene", help="scene JSON file")
     p.add_argument("-o", "--output", default="out.png", help="output image (.png, .ppm or .exr)")
-    p.add_argument("--heatmap", help="supersampling image: grayscale PNG/PPM (clamped to 255) or exact .exr")
-    p.add_argument("--heatmap-gain", type=float, help="grey levels per sample (default: 255 / max samples)")
-    p.add_argument("--palette", help="false-colour heatmap PNG, capped pixels in red")
+    p.add_argument("--heatmap", help="supersampling image PNG/PPM (the palette, like the service's heatmap.png; "
+                   "--heatmap-style gray for grayscale) or exact .exr")
+    p.add_argument("--heatmap-style", choices=("palette", "gray"), default="palette",
+                   help="palette (default): log scale blue->yellow, capped pixels red; gray: rays * gain, clamped to 255")
+    p.add_argument("--heatmap-gain", type=float, help="gray style: grey levels per sample (default: 255 / max samples)")
+    p.add_argument("--palette", help="also write the palette heatmap PNG here")
     p.add_argument("--exr", help="also write linear EXR with a 'samples' channel")
     p.add_argument("--width", type=int)
     p.add_argument("--height", type=int)

@@ -13,7 +13,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
 from pydantic import ValidationError
 
-from renderer.scene import SceneError, canonical_json, json_path
+from renderer.scene import SceneError, canonical_json, json_path, parse_scene
 from renderer.tiles import split_tiles
 
 from .. import results
@@ -24,6 +24,7 @@ from ..queue.base import STATUSES
 from ..rendering import make_resolver, validate_scene
 from ..schemas import JobCreate, JobList, JobPublic
 from ..settings import Settings
+from ..tileorder import stratified
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
@@ -70,7 +71,7 @@ def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene") -> d
     """Validate one job body; return create_job kwargs or raise SceneError with prefixed paths."""
     scene = validate_scene(body.scene, settings, make_resolver(settings), prefix)
     tile_size = body.tile_size or settings.default_tile_size
-    tiles = [t.to_dict() for t in split_tiles(scene.image.width, scene.image.height, tile_size)]
+    tiles = [t.to_dict() for t in stratified(split_tiles(scene.image.width, scene.image.height, tile_size))]
     return dict(scene_json=canonical_json(scene), name=body.name, priority=body.priority,
                 width=scene.image.width, height=scene.image.height, tile_size=tile_size, tiles=tiles)
 
@@ -130,6 +131,13 @@ async def job_tiles(job_id: str, state: str | None = Query(None, description="qu
     tiles = await run_in_threadpool(queue.tiles, job_id)
     return [{"index": t.index, "state": t.state, "attempts": t.attempts, "x0": t.x0, "y0": t.y0, "x1": t.x1,
              "y1": t.y1} for t in tiles if state is None or t.state == state]
+
+
+@router.get("/{job_id}/scene")
+async def job_scene(job_id: str, queue: QueueBackend = Depends(get_queue)):
+    """The job's scene as validated (defaults left out, assets by id): submit it again to re-run or clone the job."""
+    job = await _job(queue, job_id)
+    return parse_scene(job.scene_json).model_dump(mode="json", by_alias=True, exclude_defaults=True)
 
 
 @router.post("/{job_id}/cancel", response_model=JobPublic, dependencies=[Depends(require_token)])

@@ -180,9 +180,17 @@ def test_submit_example_watch_tiles_heatmap_and_download(page, server, web_out, 
     assert (got[..., 3] == 255).all()
     assert np.abs(got[..., :3] - final_png).max() <= 1
 
-    # grayscale heatmap (default): not blank, and grey = count * 255 / max_samples at sampled pixels
+    # palette heatmap (the default, as everywhere): exactly the server's heatmap.png
     max_samples = pg.evaluate("window.tessera.view.maxSamples")
     assert max_samples == 64  # adaptive, depth 2: 4^(2+1) camera rays at most
+    assert pg.get_attribute("#heatmap-palette", "aria-pressed") == "true"
+    pal = canvas(pg, "heatmap", w, h)
+    assert np.abs(pal[..., :3] - heat_png).max() <= 1
+    assert "capped" in pg.inner_text("#legend")
+    pg.screenshot(path=str(web_out / "job_done_palette.png"), full_page=True)
+    # grayscale: not blank, and grey = count * 255 / max_samples at sampled pixels
+    pg.click("#heatmap-gray")
+    assert pg.get_attribute("#heatmap-gray", "aria-pressed") == "true"
     gray = canvas(pg, "heatmap", w, h)
     assert gray[..., 0].std() > 1 and (gray[..., 0] == gray[..., 2]).all()
     rng = np.random.default_rng(0)
@@ -190,15 +198,8 @@ def test_submit_example_watch_tiles_heatmap_and_download(page, server, web_out, 
     expect = np.clip(np.round(counts[ys, xs] * 255 / max_samples), 0, 255)
     assert np.abs(gray[ys, xs, 0] - expect).max() <= 1
     assert counts.max() > counts.min(), "adaptive sampling spent more rays somewhere"
-    # palette: exactly the server's heatmap.png (capped pixels apart from converged ones)
-    pg.click("#heatmap-palette")
-    assert pg.get_attribute("#heatmap-palette", "aria-pressed") == "true"
-    pal = canvas(pg, "heatmap", w, h)
-    assert np.abs(pal[..., :3] - heat_png).max() <= 1
-    assert "capped" in pg.inner_text("#legend")
-    pg.screenshot(path=str(web_out / "job_done_palette.png"), full_page=True)
-    pg.click("#heatmap-gray")
     assert "0" in pg.inner_text("#legend") and str(max_samples) in pg.inner_text("#legend")
+    pg.click("#heatmap-palette")
 
     # download links return valid images
     hrefs = {a: pg.get_attribute(f"#{a}", "href") for a in ("dl-png", "dl-exr", "dl-ppm", "dl-heatmap-png", "dl-heatmap-exr")}

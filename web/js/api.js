@@ -15,15 +15,17 @@ export class ApiError extends Error {
 export function getToken() { try { return localStorage.getItem(TOKEN_KEY) || ""; } catch { return ""; } }
 export function setToken(t) { try { t ? localStorage.setItem(TOKEN_KEY, t) : localStorage.removeItem(TOKEN_KEY); } catch { /* private mode */ } }
 
+/** Call the API; `body` is JSON-encoded unless it is a string or a Blob/File (sent as raw bytes). */
 export async function api(path, { method = "GET", body, signal } = {}) {
   const headers = { Accept: "application/json" };
-  if (body !== undefined) headers["Content-Type"] = "application/json";
+  const raw = typeof Blob !== "undefined" && body instanceof Blob;
+  if (body !== undefined) headers["Content-Type"] = raw ? "application/octet-stream" : "application/json";
   const token = getToken();
   if (token && method !== "GET") headers.Authorization = `Bearer ${token}`;
   let res;
   try {
     res = await fetch(path, { method, headers, signal, cache: "no-store",
-      body: body === undefined ? undefined : typeof body === "string" ? body : JSON.stringify(body) });
+      body: body === undefined ? undefined : raw || typeof body === "string" ? body : JSON.stringify(body) });
   } catch (e) {
     if (e.name === "AbortError") throw e;
     throw new ApiError(`Cannot reach the Tessera server at ${location.host} — is \`tessera serve\` running?`);
@@ -39,6 +41,7 @@ export async function api(path, { method = "GET", body, signal } = {}) {
     else if (Array.isArray(detail)) message = detail.map((d) => d.msg || JSON.stringify(d)).join("; ");
     else if (text && !data) message = `${message}: ${text.slice(0, 200)}`;
     if (res.status === 401) message = "This server requires an API token for this action. Enter it under “API token” and try again.";
+    if (res.status === 413 && typeof detail === "string") message = detail;
     if (res.status >= 500 && !detail) message = `The server failed (${res.status}); see its log.`;
     throw new ApiError(message, { status: res.status, problems: data?.problems || [], data });
   }

@@ -45,3 +45,37 @@ export const TERMINAL = new Set(["done", "failed", "cancelled"]);
 export function jobTitle(job) {
   return job.name || `Job ${job.id.slice(0, 8)}`;
 }
+
+/**
+ * JSON text for a person to edit: objects one key per line, but arrays of numbers (vectors,
+ * colours) and small flat objects on one line when they fit in `width` columns.
+ * Returns the text; JSON.parse(formatJson(v)) deep-equals v.
+ */
+export function formatJson(value, { indent = 2, width = 96 } = {}) {
+  const step = " ".repeat(indent);
+  const flat = (v) => v === null || typeof v !== "object"
+    || (Array.isArray(v) ? v.every((x) => x === null || typeof x !== "object" || (Array.isArray(x) && x.every((y) => y === null || typeof y !== "object")))
+      : Object.values(v).every((x) => x === null || typeof x !== "object" || (Array.isArray(x) && x.every((y) => y === null || typeof y !== "object"))));
+  const inline = (v) => {
+    if (v === null || typeof v !== "object") return JSON.stringify(v);
+    if (Array.isArray(v)) return `[${v.map(inline).join(", ")}]`;
+    return `{${Object.entries(v).map(([k, x]) => `${JSON.stringify(k)}: ${inline(x)}`).join(", ")}}`;
+  };
+  const fmt = (v, pad, lead) => {
+    if (v === null || typeof v !== "object") return JSON.stringify(v);
+    const entries = Array.isArray(v) ? v.map((x) => [null, x]) : Object.entries(v);
+    if (!entries.length) return Array.isArray(v) ? "[]" : "{}";
+    if (flat(v)) {
+      const one = inline(v);
+      if (pad.length + lead + one.length <= width) return one;
+    }
+    const inner = pad + step;
+    const lines = entries.map(([k, x]) => {
+      const key = k === null ? "" : `${JSON.stringify(k)}: `;
+      return inner + key + fmt(x, inner, key.length);
+    });
+    const [open, close] = Array.isArray(v) ? ["[", "]"] : ["{", "}"];
+    return `${open}\n${lines.join(",\n")}\n${pad}${close}`;
+  };
+  return fmt(value, "", 0);
+}

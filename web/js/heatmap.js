@@ -2,13 +2,14 @@
 
 export const CAPPED_RGB = [230, 30, 40];
 
-/** Grayscale like `tessera render --heatmap`: min(255, samples * 255 / max_samples). */
+/** Grayscale like heatmap.png?style=gray and `tessera render --heatmap-style gray`: min(255, samples * 255 / max_samples). */
 export function grayOf(s, maxSamples) {
   const g = Math.round((s * 255) / Math.max(maxSamples, 1));
   return g < 0 ? 0 : g > 255 ? 255 : g;
 }
 
-/** The palette of heatmap.png: log2 scale blue -> yellow, capped red, no samples black. */
+/** The palette (the default everywhere: heatmap.png, `tessera render --heatmap`, the job page):
+ * log2 scale blue -> yellow, capped red, no samples black. */
 export function paletteOf(s, capped, maxSamples, out, o) {
   if (s === 0) { out[o] = 0; out[o + 1] = 0; out[o + 2] = 0; return; }
   if (capped) { out[o] = CAPPED_RGB[0]; out[o + 1] = CAPPED_RGB[1]; out[o + 2] = CAPPED_RGB[2]; return; }

@@ -1,7 +1,8 @@
 // Home page: the scene editor (examples, inline schema validation, submit) and the live job list.
 
 import { api, ApiError, getToken, setToken } from "./api.js";
-import { ago, duration, el, jobTitle, TERMINAL } from "./format.js";
+import { ago, duration, el, formatJson, jobTitle, TERMINAL } from "./format.js";
+import { progressBar } from "./progress.js";
 import { JsonSyntaxError, lineCol, offsetOf, parseWithPositions, validate } from "./schema.js";
 import { markReachable, markUnreachable } from "./ui.js";
 
@@ -30,6 +31,15 @@ export async function mountHome(root) {
   const tokenBox = el("details", { class: "token-box", id: "token-box" }, el("summary", { text: "API token" }),
     el("label", { class: "field" }, el("span", { text: "Bearer token" }), tokenIn),
     el("p", { class: "hint", text: "Kept in this browser only. Needed when the server runs with TESSERA_API_TOKEN." }));
+  // assets: choose or drop an image / OBJ -> POST /v1/assets -> referenced by id in the scene
+  const assetInput = el("input", { type: "file", id: "asset-file", class: "visually-hidden", multiple: true,
+    accept: "image/*,.png,.jpg,.jpeg,.exr,.hdr,.tif,.tiff,.ppm,.obj" });
+  const assetBtn = el("button", { type: "button", id: "asset-add", class: "ghost" }, "Add image or OBJ…");
+  const assetList = el("ul", { id: "asset-list", class: "asset-list", "aria-live": "polite" });
+  const assetBox = el("div", { class: "assets", id: "assets" },
+    el("div", { class: "assets-head" }, assetBtn, assetInput,
+      el("span", { class: "hint", text: "or drop a file on the editor: it is uploaded and added to the scene by its id" })),
+    assetList);
   const submit = el("button", { type: "submit", id: "submit", class: "primary" }, "Render");
   const submitNote = el("span", { id: "submit-note", class: "submit-note", "aria-live": "polite" });
 
@@ -39,6 +49,7 @@ export async function mountHome(root) {
       el("div", { class: "toolbar" }, el("label", { class: "inline" }, el("span", { text: "Example" }), picker), formatBtn)),
     el("div", { class: "editor-wrap" }, editor, caret),
     validation,
+    assetBox,
     el("div", { class: "options" },
       el("label", { class: "field grow" }, el("span", { text: "Name" }), nameIn),
       el("label", { class: "field" }, el("span", { text: "Priority" }), prioIn),
@@ -156,12 +167,12 @@ export async function mountHome(root) {
   editor.addEventListener("keyup", updateCaret);
   editor.addEventListener("click", updateCaret);
   formatBtn.addEventListener("click", () => {
-    try { editor.value = JSON.stringify(JSON.parse(editor.value), null, 2); } catch { /* shown by validation */ }
+    try { editor.value = formatJson(JSON.parse(editor.value)); } catch { /* shown by validation */ }
     runValidation();
   });
   picker.addEventListener("change", () => {
     const ex = state.examples.find((e) => e.name === picker.value);
-    if (ex) { editor.value = JSON.stringify(ex.scene, null, 2); editor.scrollTop = 0; runValidation(); }
+    if (ex) { editor.value = formatJson(ex.scene); editor.scrollTop = 0; runValidation(); }
   });
 
   form.addEventListener("submit", async (ev) => {
@@ -193,18 +204,118 @@ export async function mountHome(root) {
     }
   });
 
+  // ---------------------------------------------------------------- assets
+  const IMAGE_KINDS = new Set(["png", "jpeg", "exr", "hdr", "tiff", "ppm"]);
+
+  function uniqueName(base, taken) {
+    let stem = base.replace(/\.[^.]*$/, "").replace(/[^A-Za-z0-9_.-]+/g, "_").replace(/^[.-]+/, "").slice(0, 56) || "asset";
+    let name = stem, k = 2;
+    while (taken.has(name)) name = `${stem}_${k++}`;
+    return name;
+  }
+
+  /** Add a reference to the uploaded asset to the scene in the editor; return what was added, or null. */
+  function insertAsset(asset, filename) {
+    let scene;
+    try { scene = JSON.parse(editor.value); } catch { return null; }
+    if (!scene || typeof scene !== "object" || Array.isArray(scene)) return null;
+    if (IMAGE_KINDS.has(asset.kind)) {
+      scene.textures = scene.textures && typeof scene.textures === "object" ? scene.textures : {};
+      const name = uniqueName(filename, new Set(Object.keys(scene.textures)));
+      scene.textures[name] = { type: "image", asset: asset.id };
+      editor.value = formatJson(scene);
+      return { what: `texture “${name}”`, path: `textures.${name}` };
+    }
+    if (asset.kind === "obj") {
+      scene.materials = scene.materials && typeof scene.materials === "object" ? scene.materials : {};
+      let material = Object.keys(scene.materials)[0];
+      if (!material) { material = "default"; scene.materials[material] = {}; }
+      scene.objects = Array.isArray(scene.objects) ? scene.objects : [];
+      scene.objects.push({ type: "mesh", asset: asset.id, material, name: filename.slice(0, 128) });
+      editor.value = formatJson(scene);
+      return { what: `mesh object ${scene.objects.length - 1}`, path: `objects[${scene.objects.length - 1}]` };
+    }
+    return null;
+  }
+
+  async function uploadFiles(files) {
+    for (const file of files) {
+      const li = el("li", { class: "asset uploading" }, el("code", { text: file.name }), el("span", { class: "muted", text: " uploading…" }));
+      assetList.prepend(li);
+      setToken(tokenIn.value.trim());
+      try {
+        const asset = await api("/v1/assets", { method: "POST", body: file });
+        const added = insertAsset(asset, file.name);
+        li.className = "asset";
+        li.dataset.id = asset.id;
+        li.dataset.kind = asset.kind;
+        li.replaceChildren(el("code", { text: file.name }),
+          el("span", { class: "muted", text: ` ${asset.kind}, ${(asset.size / 1024).toFixed(1)} KB · ` }),
+          el("code", { class: "asset-id", text: asset.id, title: "the asset id; reference it as \"asset\": \"…\"" }),
+          el("span", { text: added ? ` · added as ${added.what}` : " · fix the scene JSON, then reference this id" }));
+        if (added) {
+          runValidation();
+          const at = state.parsed ? offsetOf(state.parsed.positions, added.path) : null;
+          if (at !== null && at !== undefined) jumpTo(at);
+        }
+      } catch (e) {
+        if (!(e instanceof ApiError)) throw e;
+        if (e.status === 401) { tokenBox.open = true; tokenIn.focus(); }
+        if (e.unreachable) markUnreachable(e);
+        li.className = "asset error";
+        li.replaceChildren(el("code", { text: file.name }), el("span", { class: "error-text", text: ` not uploaded: ${e.message}` }));
+      }
+    }
+  }
+
+  assetBtn.addEventListener("click", () => assetInput.click());
+  assetInput.addEventListener("change", () => { const files = [...assetInput.files]; assetInput.value = ""; uploadFiles(files); });
+  editor.addEventListener("dragover", (ev) => {
+    if (![...(ev.dataTransfer?.types || [])].includes("Files")) return;
+    ev.preventDefault();
+    editor.classList.add("drop-target");
+  });
+  editor.addEventListener("dragleave", () => editor.classList.remove("drop-target"));
+  editor.addEventListener("drop", (ev) => {
+    editor.classList.remove("drop-target");
+    const files = [...(ev.dataTransfer?.files || [])];
+    if (!files.length) return;
+    ev.preventDefault();
+    uploadFiles(files);
+  });
+
+  // ---------------------------------------------------------------- clone a job (/?from=<job id>)
+  async function loadClone() {
+    const from = new URLSearchParams(location.search).get("from");
+    if (!from) return;
+    try {
+      const [job, scene] = await Promise.all([api(`/v1/jobs/${encodeURIComponent(from)}`),
+        api(`/v1/jobs/${encodeURIComponent(from)}/scene`)]);
+      editor.value = formatJson(scene);
+      nameIn.value = job.name ? `${job.name} (copy)`.slice(0, 128) : "";
+      prioIn.value = String(job.priority);
+      tileIn.value = String(job.tile_size);
+      picker.value = "";
+      submitNote.textContent = `Editing a copy of ${jobTitle(job)}.`;
+    } catch (e) {
+      if (!(e instanceof ApiError)) throw e;
+      submitNote.textContent = `Could not load job ${from} to copy: ${e.message}`;
+    }
+  }
+
   // ---------------------------------------------------------------- load examples + schema
   const [examples, schema] = await Promise.allSettled([api("/v1/examples"), api("/v1/schema/scene")]);
   if (schema.status === "fulfilled") state.schema = schema.value;
   if (examples.status === "fulfilled" && examples.value.length) {
     state.examples = examples.value;
     picker.replaceChildren(...state.examples.map((e) => el("option", { value: e.name, text: e.name })));
-    editor.value = JSON.stringify(state.examples[0].scene, null, 2);
+    editor.value = formatJson(state.examples[0].scene);
   } else {
     picker.replaceChildren(el("option", { value: "", text: "No examples" }));
     picker.disabled = true;
-    editor.value = JSON.stringify({ image: { width: 160, height: 120 }, objects: [], lights: [] }, null, 2);
+    editor.value = formatJson({ image: { width: 160, height: 120 }, objects: [], lights: [] });
   }
+  await loadClone();
   runValidation();
   const failed = [examples, schema].find((r) => r.status === "rejected");
   if (failed) {
@@ -231,15 +342,14 @@ export async function mountHome(root) {
       img, thumbAt: 0, thumbSrc: null,
       name: el("span", { class: "job-name" }),
       sub: el("span", { class: "job-sub" }),
-      bar: el("span", { class: "mini-fill" }),
+      bar: progressBar({ mini: true }),
       badge: el("span", { class: "badge" }),
       pct: el("span", { class: "job-pct" }),
       elapsed: el("span", { class: "job-elapsed" }),
     };
-    r.barWrap = el("span", { class: "mini-progress", role: "progressbar", "aria-valuemin": "0", "aria-valuemax": "100" }, r.bar);
     r.li.append(el("a", { class: "job-link", href: `/jobs/${encodeURIComponent(job.id)}` },
       el("span", { class: "thumb" }, img),
-      el("span", { class: "job-main" }, r.name, r.sub, r.barWrap),
+      el("span", { class: "job-main" }, r.name, r.sub, r.bar.el),
       el("span", { class: "job-side" }, r.badge, r.pct, r.elapsed)));
     return r;
   }
@@ -252,9 +362,7 @@ export async function mountHome(root) {
     r.name.title = job.id;
     r.sub.textContent = `${job.width} × ${job.height} · ${p.tiles_done}/${p.tiles_total} tiles · ${ago(job.created_at)}` +
       (job.status === "failed" && job.error ? ` · ${job.error}` : "");
-    r.bar.style.width = `${pct}%`;
-    r.barWrap.setAttribute("aria-valuenow", String(pct));
-    r.barWrap.setAttribute("aria-label", `${jobTitle(job)}: ${pct}%`);
+    r.bar.set(p.tiles_done, p.tiles_total, job.status, `${jobTitle(job)}: ${pct}%`);
     r.badge.className = `badge status-${job.status}`;
     r.badge.textContent = job.status;
     r.pct.textContent = `${pct}%`;

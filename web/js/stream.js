@@ -1,5 +1,7 @@
 // Follows a job's event log over the WebSocket stream (service/STREAMS.md), resuming after a
 // dropped connection from the last sequence number seen, so no event is missed or repeated.
+// Where WebSockets never open (a proxy or firewall that blocks them), it falls back to the
+// Server-Sent Events stream of the same log, which is plain HTTP.
 
 const MAGIC = "TSF1";
 
@@ -18,6 +20,29 @@ export function parseFrame(buf) {
   return { head, sections };
 }
 
+function b64(s) {
+  const bin = atob(s);
+  const out = new Uint8Array(bin.length);
+  for (let i = 0; i < bin.length; i++) out[i] = bin.charCodeAt(i);
+  return out.buffer;
+}
+
+/** The (head, sections) of an SSE event's JSON data, shaped like a WebSocket frame's. */
+export function parseSse(kind, text) {
+  const head = JSON.parse(text);
+  head.kind = head.kind || kind;
+  if (head.seq === undefined) head.seq = null;
+  const sections = {};
+  for (const [key, name] of [["rgba", "rgba8"], ["samples_i32", "samples_i32"], ["capped_u8", "capped_u8"]]) {
+    if (typeof head[key] === "string") { sections[name] = b64(head[key]); delete head[key]; }
+  }
+  return { head, sections };
+}
+
+// WebSocket attempts that never opened, in a row, before the stream switches to SSE.
+const WS_FAILURES_BEFORE_SSE = 2;
+const SSE_KINDS = ["state", "tile", "progress", "final"];
+
 export class JobStream {
   /**
    * handlers: onEvent(head, sections), onConnection(state: "connecting"|"live"|"reconnecting"|"closed", info),
@@ -33,6 +58,9 @@ export class JobStream {
     this.ws = null;
     this.timer = null;
     this.reconnects = 0;
+    this.transport = "websocket"; // or "sse" once WebSockets proved blocked
+    this.wsFailures = 0; // consecutive WebSocket attempts that never opened
+    this.es = null;
   }
 
   url() {
@@ -46,35 +74,89 @@ export class JobStream {
     return this;
   }
 
+  /** Hand one decoded event to the page, once: events already seen (by seq) are dropped. */
+  deliver(head, sections) {
+    if (head.seq !== null && head.seq !== undefined) {
+      if (head.seq <= this.lastSeq) return; // already seen (at-least-once across reconnects)
+      this.lastSeq = head.seq;
+    }
+    if (head.kind === "final") this.finished = true;
+    this.h.onEvent(head, sections);
+  }
+
   connect() {
     clearTimeout(this.timer);
     if (this.stopped || this.finished) return;
-    this.h.onConnection?.(this.attempt ? "reconnecting" : "connecting", { attempt: this.attempt });
+    if (this.transport === "sse") { this.connectSse(); return; }
+    this.h.onConnection?.(this.attempt ? "reconnecting" : "connecting", { attempt: this.attempt, transport: this.transport });
     let ws;
-    try { ws = new WebSocket(this.url()); } catch (e) { this.retry(); return; }
+    try { ws = new WebSocket(this.url()); } catch (e) { this.wsFailed(); return; }
     ws.binaryType = "arraybuffer";
     this.ws = ws;
-    ws.onopen = () => { this.attempt = 0; this.h.onConnection?.("live", {}); };
+    let opened = false;
+    ws.onopen = () => { opened = true; this.attempt = 0; this.wsFailures = 0; this.h.onConnection?.("live", { transport: "websocket" }); };
     ws.onmessage = (m) => {
       if (ws !== this.ws || !(m.data instanceof ArrayBuffer)) return;
       let frame;
       try { frame = parseFrame(m.data); } catch (e) { console.warn(e); return; }
-      const { head } = frame;
-      if (head.seq !== null && head.seq !== undefined) {
-        if (head.seq <= this.lastSeq) return; // already seen (at-least-once across reconnects)
-        this.lastSeq = head.seq;
-      }
-      if (head.kind === "final") this.finished = true;
-      this.h.onEvent(head, frame.sections);
+      this.deliver(frame.head, frame.sections);
     };
     ws.onclose = (ev) => {
       if (ws !== this.ws) return;
       this.ws = null;
       if (ev.code === 4404) { this.finished = true; this.h.onGone?.(ev.reason || "no such job"); return; }
       if (this.finished || this.stopped) { this.h.onConnection?.("closed", {}); return; }
+      if (!opened) { this.wsFailed(); return; }
       this.retry();
     };
     ws.onerror = () => { /* onclose follows and reconnects */ };
+  }
+
+  wsFailed() {
+    this.wsFailures++;
+    if (this.wsFailures >= WS_FAILURES_BEFORE_SSE && typeof EventSource !== "undefined") {
+      this.transport = "sse";
+      console.info(`Tessera: WebSocket blocked after ${this.wsFailures} attempts; following the job over Server-Sent Events`);
+      this.reconnects++;
+      this.connect();
+      return;
+    }
+    this.retry();
+  }
+
+  sseUrl() {
+    return `/v1/jobs/${encodeURIComponent(this.jobId)}/events?after=${this.lastSeq}`;
+  }
+
+  connectSse() {
+    this.h.onConnection?.(this.attempt ? "reconnecting" : "connecting", { attempt: this.attempt, transport: "sse" });
+    const es = new EventSource(this.sseUrl());
+    this.es = es;
+    es.onopen = () => { this.attempt = 0; this.h.onConnection?.("live", { transport: "sse" }); };
+    for (const kind of SSE_KINDS) {
+      es.addEventListener(kind, (m) => {
+        if (es !== this.es) return;
+        let ev;
+        try { ev = parseSse(kind, m.data); } catch (e) { console.warn(e); return; }
+        this.deliver(ev.head, ev.sections);
+        if (this.finished) { this.closeSse(); this.h.onConnection?.("closed", {}); }
+      });
+    }
+    es.onerror = () => {
+      if (es !== this.es) return;
+      // EventSource reconnects by itself with Last-Event-ID; reopen ourselves only once it gave up,
+      // or when the job is unknown (a 404 closes it: ask the page whether the job still exists).
+      if (es.readyState === EventSource.CLOSED) {
+        this.closeSse();
+        if (this.finished || this.stopped) return;
+        this.h.onSseClosed?.();
+        this.retry();
+      } else this.h.onConnection?.("reconnecting", { attempt: this.attempt + 1, transport: "sse" });
+    };
+  }
+
+  closeSse() {
+    if (this.es) { const es = this.es; this.es = null; es.close(); }
   }
 
   retry() {
@@ -85,14 +167,16 @@ export class JobStream {
     this.timer = setTimeout(() => this.connect(), delay);
   }
 
-  /** Drop the socket as a network failure would (the stream reconnects and resumes). */
+  /** Drop the connection as a network failure would (the stream reconnects and resumes). */
   drop() {
     if (this.ws) this.ws.close(4000, "dropped");
+    if (this.es) { this.closeSse(); this.retry(); }
   }
 
   stop() {
     this.stopped = true;
     clearTimeout(this.timer);
     if (this.ws) { const ws = this.ws; this.ws = null; ws.close(1000); }
+    this.closeSse();
   }
 }

@@ -1,0 +1,196 @@
+// Job page, the two pictures: the render and the supersampling heatmap canvases, filled tile by
+// tile, the in-flight/waiting tile outlines over both, the heatmap colour mode and its legend.
+
+import { el, TERMINAL } from "./format.js";
+import { CAPPED_RGB, colourize, paletteOf } from "./heatmap.js";
+
+const MODE_KEY = "tessera.heatmap";
+// One default everywhere (README "Heatmaps"): the palette, like heatmap.png and `tessera render --heatmap`.
+export const DEFAULT_MODE = "palette";
+
+function storedMode() {
+  try { return localStorage.getItem(MODE_KEY) === "gray" ? "gray" : DEFAULT_MODE; } catch { return DEFAULT_MODE; }
+}
+
+/**
+ * The render and heatmap figures for `view` (the job page's state, see job.js).
+ * Returns { renderFigure, heatFigure, drawTile(head, sections), drawOverlays(), setMode(mode), mode() }.
+ */
+export function canvasViews(view) {
+  const { W, H } = view;
+  const render = el("canvas", { id: "render", width: String(W), height: String(H), "aria-label": `Render, ${W} by ${H} pixels` });
+  const heat = el("canvas", { id: "heatmap", width: String(W), height: String(H), "aria-label": "Supersampling heatmap: camera rays per pixel" });
+  const renderOv = el("canvas", { class: "overlay", "aria-hidden": "true" });
+  const heatOv = el("canvas", { class: "overlay", "aria-hidden": "true" });
+  const wrapR = el("div", { class: "canvas-wrap" }, render, renderOv);
+  const wrapH = el("div", { class: "canvas-wrap" }, heat, heatOv);
+  for (const w of [wrapR, wrapH]) w.style.aspectRatio = `${W} / ${H}`;
+  if (W < 480) for (const c of [render, heat]) c.classList.add("pixelated");
+
+  let mode = storedMode();
+  const palBtn = el("button", { type: "button", id: "heatmap-palette", "aria-pressed": "false" }, "Palette");
+  const grayBtn = el("button", { type: "button", id: "heatmap-gray", "aria-pressed": "false" }, "Grayscale");
+  const seg = el("div", { class: "segmented", role: "group", "aria-label": "Heatmap colours" }, palBtn, grayBtn);
+  const legendBar = el("canvas", { class: "legend-bar", width: "256", height: "1", "aria-hidden": "true" });
+  const legendTicks = el("div", { class: "legend-ticks" });
+  const legendKeys = el("div", { class: "legend-keys" });
+  const legendTitle = el("div", { class: "legend-title" });
+  const legend = el("div", { id: "legend", class: "legend" }, legendTitle, legendBar, legendTicks, legendKeys);
+  const heatStats = el("p", { id: "heat-stats", class: "hint" });
+  const pixelInfo = el("p", { id: "pixel-info", class: "pixel-info", "aria-live": "off" }, " ");
+
+  const renderFigure = el("figure", { class: "panel view" },
+    el("figcaption", {}, el("h2", { text: "Render" }), el("span", { class: "muted", text: `${W} × ${H}` })),
+    wrapR,
+    el("p", { class: "hint", id: "render-hint", text: "Tiles appear as workers finish them, spread over the image. Blue outline: being rendered now; dashed: waiting for a worker." }));
+  const heatFigure = el("figure", { class: "panel view" },
+    el("figcaption", {}, el("h2", { text: "Supersampling heatmap" }), seg),
+    wrapH, legend, heatStats, pixelInfo);
+
+  const rctx = render.getContext("2d");
+  const hctx = heat.getContext("2d");
+
+  function drawHeatTile(x0, y0, w, h) {
+    const img = hctx.createImageData(w, h);
+    const s = new Int32Array(w * h), c = new Uint8Array(w * h);
+    for (let y = 0; y < h; y++) {
+      const row = (y0 + y) * W + x0;
+      s.set(view.samples.subarray(row, row + w), y * w);
+      c.set(view.capped.subarray(row, row + w), y * w);
+    }
+    colourize(s, c, view.maxSamples || 1, mode, img.data);
+    hctx.putImageData(img, x0, y0);
+  }
+
+  function redrawHeat() {
+    hctx.clearRect(0, 0, W, H);
+    for (const t of view.tiles) if (t && view.received.has(t.index)) drawHeatTile(t.x0, t.y0, t.x1 - t.x0, t.y1 - t.y0);
+  }
+
+  function sizeOverlay(canvas, wrap) {
+    const r = wrap.getBoundingClientRect();
+    const dpr = window.devicePixelRatio || 1;
+    const w = Math.max(1, Math.round(r.width * dpr)), h = Math.max(1, Math.round(r.height * dpr));
+    if (canvas.width !== w || canvas.height !== h) { canvas.width = w; canvas.height = h; }
+  }
+
+  let ovQueued = false;
+  function drawOverlays() {
+    if (ovQueued) return;
+    ovQueued = true;
+    requestAnimationFrame(() => {
+      ovQueued = false;
+      for (const [c, wrap] of [[renderOv, wrapR], [heatOv, wrapH]]) {
+        sizeOverlay(c, wrap);
+        const ctx = c.getContext("2d");
+        ctx.clearRect(0, 0, c.width, c.height);
+        if (TERMINAL.has(view.status)) continue;
+        const sx = c.width / W, sy = c.height / H;
+        const dpr = window.devicePixelRatio || 1;
+        if (view.tiles.length <= 4096) {
+          ctx.setLineDash([3 * dpr, 3 * dpr]);
+          ctx.lineWidth = dpr;
+          ctx.strokeStyle = "rgba(170, 180, 200, 0.22)";
+          for (const t of view.tiles) {
+            if (!t || view.received.has(t.index) || view.leased.has(t.index)) continue;
+            ctx.strokeRect(t.x0 * sx + 0.5 * dpr, t.y0 * sy + 0.5 * dpr, (t.x1 - t.x0) * sx - dpr, (t.y1 - t.y0) * sy - dpr);
+          }
+        }
+        ctx.setLineDash([]);
+        ctx.lineWidth = 2 * dpr;
+        for (const t of view.tiles) {
+          if (!t || !view.leased.has(t.index) || view.received.has(t.index)) continue;
+          const x = t.x0 * sx + dpr, y = t.y0 * sy + dpr, w = (t.x1 - t.x0) * sx - 2 * dpr, h = (t.y1 - t.y0) * sy - 2 * dpr;
+          ctx.fillStyle = "rgba(91, 157, 255, 0.16)";
+          ctx.fillRect(x, y, w, h);
+          ctx.strokeStyle = "rgba(120, 175, 255, 0.95)";
+          ctx.strokeRect(x, y, w, h);
+        }
+      }
+    });
+  }
+  new ResizeObserver(drawOverlays).observe(wrapR);
+
+  function drawLegend() {
+    const ms = view.maxSamples;
+    const ctx = legendBar.getContext("2d");
+    const img = ctx.createImageData(256, 1);
+    for (let i = 0; i < 256; i++) {
+      if (mode === "palette") {
+        const s = ms ? Math.pow(2, (i / 255) * Math.log2(Math.max(ms, 2))) : 1;
+        paletteOf(Math.max(1, s), 0, ms || 2, img.data, i * 4);
+      } else { img.data[i * 4] = img.data[i * 4 + 1] = img.data[i * 4 + 2] = i; }
+      img.data[i * 4 + 3] = 255;
+    }
+    ctx.putImageData(img, 0, 0);
+    legendTicks.replaceChildren();
+    legendKeys.replaceChildren();
+    if (!ms) { legendTitle.textContent = "Camera rays per pixel (scale known after the first tile)"; return; }
+    let ticks;
+    if (mode === "palette") {
+      legendTitle.textContent = "Camera rays per pixel (log scale, like heatmap.png)";
+      const k = Math.log2(ms);
+      const step = Math.max(1, Math.ceil(k / 4));
+      ticks = [];
+      for (let e = 0; e <= k; e += step) ticks.push([2 ** e, e / k]);
+      if (ticks[ticks.length - 1][0] !== ms) ticks.push([ms, 1]);
+      legendKeys.append(
+        el("span", { class: "key" }, el("i", { style: `background: rgb(${CAPPED_RGB.join(",")})` }), "capped: hit the refinement depth limit"),
+        el("span", { class: "key" }, el("i", { style: "background: #000; outline: 1px solid #3a404c" }), "no samples"));
+    } else {
+      legendTitle.textContent = `Camera rays per pixel (grey = rays × 255 / ${ms}, like heatmap.png?style=gray)`;
+      ticks = [[0, 0], [Math.round(ms / 4), 0.25], [Math.round(ms / 2), 0.5], [Math.round((3 * ms) / 4), 0.75], [ms, 1]];
+    }
+    for (const [v, f] of ticks) legendTicks.append(el("span", { style: `left: ${(f * 100).toFixed(2)}%`, text: String(v) }));
+  }
+
+  function setMode(m) {
+    mode = m;
+    try { localStorage.setItem(MODE_KEY, m); } catch { /* ignore */ }
+    grayBtn.setAttribute("aria-pressed", String(m === "gray"));
+    palBtn.setAttribute("aria-pressed", String(m === "palette"));
+    heat.dataset.mode = m;
+    drawLegend();
+    redrawHeat();
+  }
+  grayBtn.addEventListener("click", () => setMode("gray"));
+  palBtn.addEventListener("click", () => setMode("palette"));
+
+  function showPixel(ev, canvas) {
+    const r = canvas.getBoundingClientRect();
+    const x = Math.floor(((ev.clientX - r.left) / r.width) * W), y = Math.floor(((ev.clientY - r.top) / r.height) * H);
+    if (x < 0 || y < 0 || x >= W || y >= H) return;
+    const i = y * W + x;
+    const s = view.samples[i];
+    pixelInfo.textContent = s === 0 ? `pixel (${x}, ${y}): not rendered yet`
+      : `pixel (${x}, ${y}): ${s} camera ray${s === 1 ? "" : "s"}${view.capped[i] ? ", capped at the depth limit" : ", converged"}`;
+  }
+  for (const c of [heatOv, renderOv]) c.addEventListener("mousemove", (ev) => showPixel(ev, c));
+
+  function updateHeatStats() {
+    if (!view.pixelsSeen) { heatStats.textContent = ""; return; }
+    const mean = view.sumSamples / view.pixelsSeen;
+    heatStats.textContent = `${mean.toFixed(1)} rays/px on average · ${((view.cappedCount / view.pixelsSeen) * 100).toFixed(1)}% of pixels capped`;
+  }
+
+  /** Draw one tile event's pixels (rgba8, samples_i32, capped_u8 sections) into both canvases. */
+  function drawTile(head, sec) {
+    const { x0, y0, width: w, height: h } = head;
+    rctx.putImageData(new ImageData(new Uint8ClampedArray(sec.rgba8), w, h), x0, y0);
+    const s = new Int32Array(sec.samples_i32), c = new Uint8Array(sec.capped_u8);
+    for (let y = 0; y < h; y++) {
+      view.samples.set(s.subarray(y * w, (y + 1) * w), (y0 + y) * W + x0);
+      view.capped.set(c.subarray(y * w, (y + 1) * w), (y0 + y) * W + x0);
+    }
+    for (let i = 0; i < s.length; i++) { view.sumSamples += s[i]; view.cappedCount += c[i]; }
+    view.pixelsSeen += s.length;
+    const first = view.maxSamples === null;
+    if (head.max_samples) view.maxSamples = head.max_samples;
+    if (first) drawLegend();
+    drawHeatTile(x0, y0, w, h);
+    updateHeatStats();
+  }
+
+  setMode(mode);
+  return { renderFigure, heatFigure, drawTile, drawOverlays, setMode, mode: () => mode };
+}

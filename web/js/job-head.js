@@ -1,0 +1,100 @@
+// Job page, the head: title, status badge, connection state, actions (cancel, delete, re-run,
+// edit a copy), the progress bar, the statistics line (rays/s, elapsed, ETA, in flight) and the
+// failure/cancellation message.
+
+import { count, duration, el, jobTitle, TERMINAL } from "./format.js";
+import { etaText } from "./eta.js";
+import { progressBar } from "./progress.js";
+
+/**
+ * The head panel for `view` (job.js). Returns { el, update(), message(kind, text), connection(state, info),
+ * buttons: { cancel, del, rerun, clone } }.
+ */
+export function headView(job, view) {
+  const badge = el("span", { id: "state", class: "badge", role: "status" });
+  const cancel = el("button", { type: "button", id: "cancel", class: "danger" }, "Cancel");
+  const del = el("button", { type: "button", id: "delete", class: "ghost", hidden: true }, "Delete");
+  const rerun = el("button", { type: "button", id: "rerun", class: "ghost", title: "Submit the same scene again as a new job" }, "Re-run");
+  const clone = el("a", { id: "clone", class: "button ghost", href: `/?from=${encodeURIComponent(job.id)}`,
+    title: "Open this job's scene in the editor" }, "Edit a copy");
+  const bar = progressBar({ id: "progress" });
+  const pctText = el("span", { id: "percent", class: "stat strong" });
+  const tilesText = el("span", { id: "tiles", class: "stat" });
+  const raysText = el("span", { id: "rays", class: "stat" });
+  const elapsedText = el("span", { id: "elapsed", class: "stat" });
+  const etaEl = el("span", { id: "eta", class: "stat eta-range" });
+  const flightText = el("span", { id: "in-flight", class: "stat muted" });
+  const connText = el("span", { id: "connection", class: "conn" });
+  const messageEl = el("div", { id: "job-message", class: "job-message", role: "alert", hidden: true });
+
+  const root = el("section", { class: "panel job-head" },
+    el("div", { class: "title-row" },
+      el("h1", { id: "job-title", text: jobTitle(job) }), badge,
+      el("span", { class: "spacer" }), connText, cancel, del, rerun, clone),
+    el("div", { class: "progress-row" }, bar.el),
+    el("div", { class: "stats" }, pctText, tilesText, raysText, elapsedText, etaEl, flightText),
+    messageEl);
+
+  function message(kind, text) {
+    messageEl.hidden = !text;
+    messageEl.className = `job-message ${kind}`;
+    messageEl.textContent = text || "";
+  }
+
+  function currentElapsed() {
+    if (view.elapsed === null || view.elapsed === undefined) return null;
+    if (view.status === "running") return view.elapsed + (performance.now() - view.elapsedAt) / 1000;
+    return view.elapsed;
+  }
+
+  /** The remaining-time estimate now: the last one made at a tile, counted down since. */
+  function eta() {
+    const e = view.eta;
+    if (!e) return null;
+    const since = (performance.now() - e.at) / 1000;
+    const f = (v) => Math.max(0, v - since);
+    return { mid: f(e.est.mid), lo: f(e.est.lo), hi: f(e.est.hi) };
+  }
+
+  function update() {
+    const st = view.status;
+    badge.className = `badge status-${st}`;
+    badge.textContent = st;
+    badge.dataset.status = st;
+    document.body.dataset.jobStatus = st;
+    const total = view.tilesTotal || 0, done = view.tilesDone || 0;
+    const pct = total ? Math.floor((done / total) * 100) : 0;
+    bar.set(done, total, st);
+    pctText.textContent = `${pct}%`;
+    tilesText.textContent = `${done} / ${total} tiles`;
+    const el_ = currentElapsed();
+    raysText.textContent = view.rays && el_ ? `${count(view.rays / el_)} rays/s` : "— rays/s";
+    raysText.title = `${view.rays.toLocaleString()} rays so far`;
+    elapsedText.textContent = st === "done" ? "" : el_ !== null ? `elapsed ${duration(el_)}` : st === "queued" ? "waiting for a worker" : "";
+    const est = TERMINAL.has(st) ? null : eta();
+    etaEl.dataset.mid = est ? est.mid.toFixed(3) : "";
+    etaEl.dataset.lo = est ? est.lo.toFixed(3) : "";
+    etaEl.dataset.hi = est ? est.hi.toFixed(3) : "";
+    if (st === "done") etaEl.textContent = `finished in ${duration(view.elapsed)}`;
+    else if (TERMINAL.has(st)) etaEl.textContent = "";
+    else etaEl.textContent = etaText(est, duration);
+    etaEl.title = est ? "estimated from the rays per pixel of the finished tiles" : "shown once a few tiles are done";
+    const inflight = [...view.leased].filter((i) => !view.received.has(i)).length;
+    flightText.textContent = !TERMINAL.has(st) && inflight ? `${inflight} in flight` : "";
+    cancel.hidden = TERMINAL.has(st);
+    del.hidden = !TERMINAL.has(st);
+    if (st === "failed") message("error", `This job failed: ${view.error || "no reason recorded"}`);
+    else if (st === "cancelled") message("warn", `This job was cancelled after ${done} of ${total} tiles.`);
+  }
+
+  function connection(s, info = {}) {
+    connText.dataset.state = s;
+    connText.dataset.transport = info.transport || connText.dataset.transport || "";
+    const via = info.transport === "sse" ? " (SSE)" : "";
+    connText.textContent = { connecting: "connecting…", live: `live${via}`, reconnecting: "reconnecting…", closed: "" }[s] ?? s;
+    connText.title = s === "reconnecting" ? `connection lost; retry ${info.attempt}` : info.transport === "sse"
+      ? "WebSockets are blocked on the way to the server: following the job over Server-Sent Events" : "";
+  }
+
+  return { el: root, update, message, connection, buttons: { cancel, del, rerun, clone } };
+}
