@@ -5,6 +5,9 @@ worker receives (as JSON), is exported as JSON Schema, and is what
 :mod:`renderer.compile` consumes.  Conventions: right-handed, y up, linear RGB
 floats, angles in degrees, sRGB only at 8-bit output.
 
+Numbers are strict: a JSON number where a number belongs (an integer where an integer
+belongs), never a string or a boolean (``"fov": "40"`` is rejected as ``camera.fov: must be a
+number, not the string '40'``); booleans are ``true``/``false`` only.
 Every number is finite and bounded by the limits in :data:`LIMITS`; every
 reference (material, texture) is resolved at validation time, and every error
 names the JSON path of the offending value, e.g.
@@ -22,6 +25,8 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    StrictBool,
+    Strict,
     ValidationError,
     field_validator,
     model_validator,
@@ -48,15 +53,19 @@ LIMITS = {
     "max_shininess": 1e7,
 }
 
+# A vertex index of a mesh triangle.
+Index = Annotated[int, Strict()]
+
 _NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]{0,63}$")
 
 Coord = Annotated[
     float,
+    Strict(),
     Field(allow_inf_nan=False, ge=-LIMITS["max_coordinate"], le=LIMITS["max_coordinate"]),
 ]
-Positive = Annotated[float, Field(allow_inf_nan=False, gt=0, le=LIMITS["max_coordinate"])]
-Unit = Annotated[float, Field(allow_inf_nan=False, ge=0, le=1)]
-Channel = Annotated[float, Field(allow_inf_nan=False, ge=0, le=LIMITS["max_color"])]
+Positive = Annotated[float, Strict(), Field(allow_inf_nan=False, gt=0, le=LIMITS["max_coordinate"])]
+Unit = Annotated[float, Strict(), Field(allow_inf_nan=False, ge=0, le=1)]
+Channel = Annotated[float, Strict(), Field(allow_inf_nan=False, ge=0, le=LIMITS["max_color"])]
 Vec3 = tuple[Coord, Coord, Coord]
 Vec2 = tuple[Coord, Coord]
 Color = tuple[Channel, Channel, Channel]
@@ -134,7 +143,7 @@ class NoiseTexture(TextureBase):
     type: Literal["noise"]
     colors: tuple[Color, Color] = ((0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
     frequency: Positive = 1.0
-    seed: Annotated[int, Field(ge=0, lt=2**31)] = 0
+    seed: Annotated[int, Strict(), Field(ge=0, lt=2**31)] = 0
 
 
 class TurbulenceTexture(TextureBase):
@@ -143,10 +152,10 @@ class TurbulenceTexture(TextureBase):
     type: Literal["turbulence"]
     colors: tuple[Color, Color] = ((0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
     frequency: Positive = 1.0
-    octaves: Annotated[int, Field(ge=1, le=12)] = 6
-    lambda_: Annotated[float, Field(alias="lambda", ge=1.01, le=8.0, allow_inf_nan=False)] = 2.0
-    omega: Annotated[float, Field(ge=0.01, le=1.0, allow_inf_nan=False)] = 0.5
-    seed: Annotated[int, Field(ge=0, lt=2**31)] = 0
+    octaves: Annotated[int, Strict(), Field(ge=1, le=12)] = 6
+    lambda_: Annotated[float, Strict(), Field(alias="lambda", ge=1.01, le=8.0, allow_inf_nan=False)] = 2.0
+    omega: Annotated[float, Strict(), Field(ge=0.01, le=1.0, allow_inf_nan=False)] = 0.5
+    seed: Annotated[int, Strict(), Field(ge=0, lt=2**31)] = 0
 
     model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
 
@@ -156,11 +165,11 @@ class WoodTexture(TextureBase):
 
     type: Literal["wood"]
     colors: tuple[Color, Color] = ((0.72, 0.48, 0.26), (0.36, 0.19, 0.08))
-    ring_frequency: Annotated[float, Field(gt=0, le=1e4, allow_inf_nan=False, description="rings per unit")] = 6.0
-    turbulence: Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)] = 0.8
+    ring_frequency: Annotated[float, Strict(), Field(gt=0, le=1e4, allow_inf_nan=False, description="rings per unit")] = 6.0
+    turbulence: Annotated[float, Strict(), Field(ge=0, le=100, allow_inf_nan=False)] = 0.8
     frequency: Positive = 2.0
-    octaves: Annotated[int, Field(ge=1, le=12)] = 5
-    seed: Annotated[int, Field(ge=0, lt=2**31)] = 0
+    octaves: Annotated[int, Strict(), Field(ge=1, le=12)] = 5
+    seed: Annotated[int, Strict(), Field(ge=0, lt=2**31)] = 0
 
 
 class MarbleTexture(TextureBase):
@@ -168,11 +177,11 @@ class MarbleTexture(TextureBase):
 
     type: Literal["marble"]
     colors: tuple[Color, Color] = ((0.92, 0.92, 0.9), (0.25, 0.25, 0.3))
-    vein_frequency: Annotated[float, Field(gt=0, le=1e4, allow_inf_nan=False)] = 4.0
-    turbulence: Annotated[float, Field(ge=0, le=100, allow_inf_nan=False)] = 4.0
+    vein_frequency: Annotated[float, Strict(), Field(gt=0, le=1e4, allow_inf_nan=False)] = 4.0
+    turbulence: Annotated[float, Strict(), Field(ge=0, le=100, allow_inf_nan=False)] = 4.0
     frequency: Positive = 1.0
-    octaves: Annotated[int, Field(ge=1, le=12)] = 6
-    seed: Annotated[int, Field(ge=0, lt=2**31)] = 0
+    octaves: Annotated[int, Strict(), Field(ge=1, le=12)] = 6
+    seed: Annotated[int, Strict(), Field(ge=0, lt=2**31)] = 0
 
 
 Texture = Annotated[
@@ -193,15 +202,15 @@ ColorOrTexture = Union[Color, Channel, TextureName]
 class Lobe(Model):
     """A Phong cos^n lobe around the ideal reflected / refracted direction."""
 
-    exponent: Annotated[float, Field(ge=0, le=1e7, allow_inf_nan=False)] = 128.0
-    samples: Annotated[int, Field(ge=1, le=LIMITS["max_lobe_samples"], description="lobe rays at the first hit")] = 4
+    exponent: Annotated[float, Strict(), Field(ge=0, le=1e7, allow_inf_nan=False)] = 128.0
+    samples: Annotated[int, Strict(), Field(ge=1, le=LIMITS["max_lobe_samples"], description="lobe rays at the first hit")] = 4
 
 
 class Bump(Model):
     """Bump map: the texture's intensity is the height; `scale` multiplies the slope."""
 
     texture: TextureName
-    scale: Annotated[float, Field(ge=-1e3, le=1e3, allow_inf_nan=False)] = 1.0
+    scale: Annotated[float, Strict(), Field(ge=-1e3, le=1e3, allow_inf_nan=False)] = 1.0
 
 
 class Material(Model):
@@ -209,11 +218,11 @@ class Material(Model):
 
     diffuse: ColorOrTexture = (0.8, 0.8, 0.8)
     specular: ColorOrTexture = (0.0, 0.0, 0.0)
-    shininess: Annotated[float, Field(ge=0, le=LIMITS["max_shininess"], allow_inf_nan=False)] = 20.0
+    shininess: Annotated[float, Strict(), Field(ge=0, le=LIMITS["max_shininess"], allow_inf_nan=False)] = 20.0
     emissive: ColorOrTexture = (0.0, 0.0, 0.0)
     reflect: ColorOrTexture = (0.0, 0.0, 0.0)
     transmit: ColorOrTexture = (0.0, 0.0, 0.0)
-    ior: Annotated[float, Field(ge=0.1, le=10.0, allow_inf_nan=False)] = 1.5
+    ior: Annotated[float, Strict(), Field(ge=0.1, le=10.0, allow_inf_nan=False)] = 1.5
     glossy: Lobe | None = None
     translucent: Lobe | None = None
     bump: Bump | None = None
@@ -292,14 +301,14 @@ class Mesh(ObjectBase):
 
     type: Literal["mesh"]
     vertices: list[Vec3] | None = Field(default=None, max_length=LIMITS["max_vertices"])
-    triangles: list[tuple[int, int, int]] | None = Field(default=None, max_length=LIMITS["max_triangles"])
+    triangles: list[tuple[Index, Index, Index]] | None = Field(default=None, max_length=LIMITS["max_triangles"])
     normals: list[Vec3] | None = Field(default=None, max_length=LIMITS["max_vertices"])
     uvs: list[Vec2] | None = Field(default=None, max_length=LIMITS["max_vertices"])
     file: str | None = None
     asset: str | None = None
     data: str | None = None
     transform: Transform | None = None
-    smooth: bool = Field(default=True, description="interpolate normals (computed when absent)")
+    smooth: StrictBool = Field(default=True, description="interpolate normals (computed when absent)")
 
     @model_validator(mode="after")
     def _consistent(self) -> "Mesh":
@@ -325,23 +334,23 @@ class Mesh(ObjectBase):
 
 class ConstantDensity(Model):
     type: Literal["constant"]
-    value: Annotated[float, Field(ge=0, le=1e4, allow_inf_nan=False)] = 1.0
+    value: Annotated[float, Strict(), Field(ge=0, le=1e4, allow_inf_nan=False)] = 1.0
 
 
 class NoiseDensity(Model):
     type: Literal["noise"]
     frequency: Positive = 1.0
-    seed: Annotated[int, Field(ge=0, lt=2**31)] = 0
+    seed: Annotated[int, Strict(), Field(ge=0, lt=2**31)] = 0
     transform: Transform | None = None
 
 
 class TurbulenceDensity(Model):
     type: Literal["turbulence"]
     frequency: Positive = 1.0
-    octaves: Annotated[int, Field(ge=1, le=12)] = 6
-    lambda_: Annotated[float, Field(alias="lambda", ge=1.01, le=8.0, allow_inf_nan=False)] = 2.0
-    omega: Annotated[float, Field(ge=0.01, le=1.0, allow_inf_nan=False)] = 0.5
-    seed: Annotated[int, Field(ge=0, lt=2**31)] = 0
+    octaves: Annotated[int, Strict(), Field(ge=1, le=12)] = 6
+    lambda_: Annotated[float, Strict(), Field(alias="lambda", ge=1.01, le=8.0, allow_inf_nan=False)] = 2.0
+    omega: Annotated[float, Strict(), Field(ge=0.01, le=1.0, allow_inf_nan=False)] = 0.5
+    seed: Annotated[int, Strict(), Field(ge=0, lt=2**31)] = 0
     transform: Transform | None = None
 
     model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
@@ -356,12 +365,12 @@ class Volume(Model):
     type: Literal["volume"]
     shape: Annotated[Union[SphereShape, BoxShape], Field(discriminator="type")]
     density: Density | TextureName = ConstantDensity(type="constant", value=1.0)
-    density_scale: Annotated[float, Field(ge=0, le=1.0, allow_inf_nan=False)] = 0.06
-    density_offset: Annotated[float, Field(ge=0, le=1e4, allow_inf_nan=False,
+    density_scale: Annotated[float, Strict(), Field(ge=0, le=1.0, allow_inf_nan=False)] = 0.06
+    density_offset: Annotated[float, Strict(), Field(ge=0, le=1e4, allow_inf_nan=False,
                                            description="subtracted from f(X) (clamped at 0): wisps instead of fog")] = 0.0
     falloff: Literal["none", "smooth"] = Field(
         default="none", description="smooth: density fades to 0 at the bounding shape (1 - (r/R)^2)")
-    step: Annotated[float, Field(ge=1e-4, le=1e3, allow_inf_nan=False)] = 0.01
+    step: Annotated[float, Strict(), Field(ge=1e-4, le=1e3, allow_inf_nan=False)] = 0.01
     emission: Color | None = Field(default=None, description="colour of the medium; default: the material's emissive")
     absorption: Color | None = Field(default=None, description="optional per-channel scale of opacity")
     material: MaterialName | None = Field(default=None, description="the seed took the volume colour from this emissive")
@@ -400,7 +409,7 @@ class AreaLight(Model):
     type: Literal["area"]
     shape: SphereShape
     color: Color = (1.0, 1.0, 1.0)
-    samples: Annotated[int, Field(ge=1, le=LIMITS["max_area_samples"])] = 16
+    samples: Annotated[int, Strict(), Field(ge=1, le=LIMITS["max_area_samples"])] = 16
     falloff: Literal["none", "inverse_square"] = "none"
 
 
@@ -411,8 +420,8 @@ Light = Annotated[Union[PointLight, DirectionalLight, AreaLight], Field(discrimi
 
 
 class ImageSpec(Model):
-    width: Annotated[int, Field(ge=1, le=LIMITS["max_image_side"])] = 640
-    height: Annotated[int, Field(ge=1, le=LIMITS["max_image_side"])] = 480
+    width: Annotated[int, Strict(), Field(ge=1, le=LIMITS["max_image_side"])] = 640
+    height: Annotated[int, Strict(), Field(ge=1, le=LIMITS["max_image_side"])] = 480
 
     @model_validator(mode="after")
     def _pixels(self) -> "ImageSpec":
@@ -427,9 +436,9 @@ class Camera(Model):
     position: Vec3 = (0.0, 0.0, 5.0)
     look_at: Vec3 = (0.0, 0.0, 0.0)
     up: Vec3 = (0.0, 1.0, 0.0)
-    fov: Annotated[float, Field(gt=0, lt=180, allow_inf_nan=False, description="vertical field of view, degrees")] = 40.0
-    aperture: Annotated[float, Field(ge=0, le=1e6, allow_inf_nan=False, description="lens radius; 0 = pinhole")] = 0.0
-    focus_distance: Annotated[float, Field(gt=0, le=LIMITS["max_coordinate"], allow_inf_nan=False)] | None = None
+    fov: Annotated[float, Strict(), Field(gt=0, lt=180, allow_inf_nan=False, description="vertical field of view, degrees")] = 40.0
+    aperture: Annotated[float, Strict(), Field(ge=0, le=1e6, allow_inf_nan=False, description="lens radius; 0 = pinhole")] = 0.0
+    focus_distance: Annotated[float, Strict(), Field(gt=0, le=LIMITS["max_coordinate"], allow_inf_nan=False)] | None = None
 
     @model_validator(mode="after")
     def _frame(self) -> "Camera":
@@ -448,7 +457,7 @@ class Camera(Model):
         return self
 
 
-Threshold = Annotated[float, Field(gt=0, le=1e3, allow_inf_nan=False)]
+Threshold = Annotated[float, Strict(), Field(gt=0, le=1e3, allow_inf_nan=False)]
 
 
 class Sampling(Model):
@@ -462,24 +471,24 @@ class Sampling(Model):
     """
 
     mode: Literal["adaptive", "uniform", "progressive"] = "adaptive"
-    spp: Annotated[int, Field(ge=1, le=LIMITS["max_spp"], description="uniform mode: samples per pixel")] = 4
-    target_error: Annotated[float, Field(
+    spp: Annotated[int, Strict(), Field(ge=1, le=LIMITS["max_spp"], description="uniform mode: samples per pixel")] = 4
+    target_error: Annotated[float, Strict(), Field(
         gt=0, le=1, allow_inf_nan=False,
         description="progressive mode: stop refining a pixel once the standard error of its displayed (sRGB) "
         "luminance is below this (0..1 display range; 0.004 is about one 8-bit level)")] = 0.01
-    max_spp: Annotated[int, Field(ge=1, le=LIMITS["max_spp"], description="progressive mode: most samples per pixel")] = 64
+    max_spp: Annotated[int, Strict(), Field(ge=1, le=LIMITS["max_spp"], description="progressive mode: most samples per pixel")] = 64
     max_depth: Annotated[
-        int, Field(ge=0, le=LIMITS["max_adaptive_depth"], description="adaptive mode: subdivision levels")
+        int, Strict(), Field(ge=0, le=LIMITS["max_adaptive_depth"], description="adaptive mode: subdivision levels")
     ] = 2
     threshold: Union[tuple[Threshold, Threshold, Threshold], Threshold] = Field(
         default=(0.4, 0.3, 0.6), description="contrast threshold per channel (or one for all)")
     contrast: Literal["mitchell", "sum"] = Field(
         default="mitchell", description="mitchell: per-channel (max-min)/(max+min); sum: POV-style sum of |differences|"
     )
-    seed: Annotated[int, Field(ge=0, lt=2**63)] = 0
-    jitter: bool = Field(default=True, description="jitter samples inside their strata (false: stratum centres)")
+    seed: Annotated[int, Strict(), Field(ge=0, lt=2**63)] = 0
+    jitter: StrictBool = Field(default=True, description="jitter samples inside their strata (false: stratum centres)")
     lobe_sampling: Literal["importance", "seed"] = "importance"
-    lobe_scale: Annotated[float, Field(ge=0.1, le=1e3, allow_inf_nan=False)] = 3.25
+    lobe_scale: Annotated[float, Strict(), Field(ge=0.1, le=1e3, allow_inf_nan=False)] = 3.25
     sequence: Literal["sobol", "random"] = Field(
         default="sobol", description="sobol: film, lens, area-light and first-hit lobe samples from each pixel's "
         "Owen-scrambled Sobol sequences (stratified over all its samples); random: independent hashes")
@@ -497,12 +506,12 @@ class Scene(Model):
     camera: Camera = Camera()
     background: Color = (0.0, 0.0, 0.0)
     ambient: Color = (0.0, 0.0, 0.0)
-    max_depth: Annotated[int, Field(ge=0, le=LIMITS["max_ray_depth"], description="ray tree depth")] = 6
+    max_depth: Annotated[int, Strict(), Field(ge=0, le=LIMITS["max_ray_depth"], description="ray tree depth")] = 6
     min_weight: Annotated[
-        float, Field(ge=0, le=1, allow_inf_nan=False, description="prune rays whose throughput falls below this")
+        float, Strict(), Field(ge=0, le=1, allow_inf_nan=False, description="prune rays whose throughput falls below this")
     ] = 1e-3
     sampling: Sampling = Sampling()
-    volume_shadows: bool = Field(default=True, description="shadow rays are attenuated by volumes")
+    volume_shadows: StrictBool = Field(default=True, description="shadow rays are attenuated by volumes")
     textures: dict[str, Texture] = Field(default_factory=dict, max_length=LIMITS["max_textures"])
     materials: dict[str, Material] = Field(default_factory=dict, max_length=LIMITS["max_materials"])
     lights: list[Light] = Field(default_factory=list, max_length=LIMITS["max_lights"])
@@ -613,6 +622,22 @@ def _strip_union_tags(loc: tuple[Any, ...]) -> tuple[Any, ...]:
     return tuple(out)
 
 
+_WRONG_TYPE = {"float_type": "must be a number", "int_type": "must be an integer", "bool_type": "must be true or false"}
+
+
+def _what(value: Any) -> str:
+    # ", not the string '40'" for a value of the wrong JSON type (empty when there is nothing to say)
+    if isinstance(value, str):
+        return f", not the string {value[:40]!r}"
+    if isinstance(value, bool):
+        return f", not {str(value).lower()}"
+    if isinstance(value, float):
+        return f", not {value!r}"
+    if value is None:
+        return ", not null"
+    return ""
+
+
 def format_problems(err: ValidationError) -> list[str]:
     """Return 'json.path: message' strings for a pydantic ValidationError."""
     problems = []
@@ -622,6 +647,9 @@ def format_problems(err: ValidationError) -> list[str]:
     deep = {_strip_union_tags(tuple(e["loc"]))[:-1] for e in errors if len(e["loc"]) > 1}
     shallow = {"float_type", "float_parsing", "string_type", "string_pattern_mismatch", "tuple_type"}
     errors = [e for e in errors if not (e["type"] in shallow and _strip_union_tags(tuple(e["loc"])) in deep)]
+    # A number where a triple or a number belongs: say what is wrong with the number, not "not a tuple".
+    typed = {_strip_union_tags(tuple(e["loc"])) for e in errors if e["type"] in _WRONG_TYPE}
+    errors = [e for e in errors if not (e["type"] == "tuple_type" and _strip_union_tags(tuple(e["loc"])) in typed)]
     for e in errors:
         # Drop discriminator tags and union-branch names pydantic inserts into the location.
         loc = _strip_union_tags(tuple(e["loc"]))
@@ -633,6 +661,8 @@ def format_problems(err: ValidationError) -> list[str]:
             msg = "must be a finite number (no NaN or infinity)"
         elif "le" in ctx and e["type"] == "less_than_equal":
             msg = f"must be at most {ctx['le']} (the limit)"
+        elif e["type"] in _WRONG_TYPE:
+            msg = _WRONG_TYPE[e["type"]] + _what(e.get("input"))
         path = json_path(loc)
         if e["type"] == "value_error" and not loc and ": " in msg:
             # root-level reference errors carry their own paths, one per '; '

@@ -29,12 +29,45 @@ class TesseraError(Exception):
             msg = "; ".join(body.get("problems") or []) or body.get("detail") or body
         super().__init__(f"HTTP {status}: {msg}")
 
+    @property
+    def bad_input(self) -> bool:
+        """True when the server refused the request itself (4xx other than auth/limits): fix the input."""
+        return self.status in (400, 404, 409, 413, 415, 422)
+
+
+class TesseraUnreachable(TesseraError):
+    """The server could not be reached (not running, wrong address, network down, timed out); `status` is 0."""
+
+    def __init__(self, url: str, cause: Exception):
+        self.status, self.body, self.url = 0, None, url
+        reason = str(cause) or type(cause).__name__
+        Exception.__init__(self, f"cannot reach the Tessera server at {url}: {reason}")
+
+
+class _Transport(httpx.BaseTransport):
+    # Turns every connection-level failure into one TesseraUnreachable naming the server.
+    def __init__(self, base_url: str, inner: httpx.BaseTransport):
+        self.base_url, self.inner = base_url, inner
+
+    def handle_request(self, request: httpx.Request) -> httpx.Response:
+        try:
+            return self.inner.handle_request(request)
+        except httpx.TransportError as exc:
+            raise TesseraUnreachable(self.base_url, exc) from None
+
+    def close(self) -> None:
+        self.inner.close()
+
 
 class TesseraClient:
-    def __init__(self, base_url: str = "http://127.0.0.1:8000", token: str | None = None, timeout: float = 30.0):
+    def __init__(self, base_url: str = "http://127.0.0.1:8000", token: str | None = None, timeout: float = 30.0,
+                 transport: httpx.BaseTransport | None = None):
         headers = {"Authorization": f"Bearer {token}"} if token else {}
         self.base_url = base_url.rstrip("/")
-        self.http = httpx.Client(base_url=self.base_url, headers=headers, timeout=timeout)
+        if not self.base_url.startswith(("http://", "https://")):
+            raise ValueError(f"--server {base_url!r}: expected a URL like http://127.0.0.1:8000")
+        self.http = httpx.Client(base_url=self.base_url, headers=headers, timeout=timeout,
+                                 transport=_Transport(self.base_url, transport or httpx.HTTPTransport()))
 
     def __enter__(self) -> "TesseraClient":
         return self
@@ -159,14 +192,26 @@ class TesseraClient:
                                           headers={"Content-Type": "application/octet-stream"})).json()["id"]
 
     def upload_scene_files(self, scene: dict, base_dir: str | Path) -> dict:
-        """Return a copy of `scene` whose `file` references (textures, meshes) are uploaded assets."""
+        """Return a copy of `scene` whose `file` references (textures, meshes) are uploaded assets.
+
+        A missing or escaping file raises renderer.assets.AssetError with the same JSON path and words as
+        `tessera render` (e.g. ``textures.bricks.file: no file 'x.png' next to the scene``), before any upload.
+        """
+        from types import SimpleNamespace
+
+        from renderer.assets import AssetResolver
+
         scene = json.loads(json.dumps(scene))
-        base = Path(base_dir)
-        holders = [t for t in (scene.get("textures") or {}).values() if isinstance(t, dict)]
-        holders += [o for o in scene.get("objects") or [] if isinstance(o, dict)]
-        for h in holders:
+        resolver = AssetResolver(base_dir=base_dir)
+        holders = [(f"textures.{k}", t) for k, t in (scene.get("textures") or {}).items() if isinstance(t, dict)]
+        holders += [(f"objects[{i}]", o) for i, o in enumerate(scene.get("objects") or []) if isinstance(o, dict)]
+        found = []
+        for path, h in holders:
             if isinstance(h.get("file"), str):
-                h["asset"] = self.upload_asset(base / h.pop("file"))
+                found.append((h, resolver.resolve(SimpleNamespace(file=h["file"]), path)))
+        for h, target in found:
+            del h["file"]
+            h["asset"] = self.upload_asset(target)
         return scene
 
     # ---------------------------------------------------------------- meta

@@ -186,57 +186,85 @@ def _bar(label: str, done: int, total: int, status: str, width: int = 30) -> Non
 
 
 def cmd_submit(args) -> int:
-    from .client import TesseraClient, TesseraError
+    """Submit the scenes (and wait); return 0, 1 (server unreachable or a job failed) or 2 (bad input).
 
-    sweep = _parse_sweep(args.sweep)
+    Errors are one line each, worded like `tessera render`'s for the same scene."""
+    from renderer.assets import AssetError
+    from renderer.cli import CliError, load_scene_document
+
+    from .client import TesseraClient, TesseraError, TesseraUnreachable
+
+    try:
+        sweep = _parse_sweep(args.sweep)
+        client = TesseraClient(args.server, token=args.token)
+    except (SystemExit, ValueError) as exc:
+        print(f"tessera: {exc}", file=sys.stderr)
+        return 2
     wait = args.wait or args.out is not None
     failures: list[str] = []
+    status = 0
     submitted: list[tuple[str, str, str]] = []  # (kind, id, label)
-    with TesseraClient(args.server, token=args.token) as client:
-        for path in args.scenes:
-            p = Path(path)
-            try:
-                scene = json.loads(p.read_text())
-                scene = client.upload_scene_files(scene, p.parent)
-                if sweep:
-                    b = client.batch(scene=scene, sweep=sweep, name=args.name or p.stem, priority=args.priority,
-                                     tile_size=args.tile_size)
-                    submitted.append(("batch", b["id"], p.stem))
-                    print(f"{p}: batch {b['id']} ({len(b['jobs'])} jobs)")
-                else:
-                    j = client.submit(scene, name=args.name or p.stem, priority=args.priority, tile_size=args.tile_size)
-                    submitted.append(("job", j["id"], p.stem))
-                    print(f"{p}: job {j['id']}")
-            except (OSError, ValueError) as exc:
-                failures.append(f"{p}: {exc}")
-            except TesseraError as exc:
-                failures.append(f"{p}: {exc}")
-        if wait:
-            for kind, ident, label in submitted:
-                if kind == "job":
-                    job = client.wait(ident, progress=lambda j, l=label: _bar(l, j["progress"]["tiles_done"],
-                                                                              j["progress"]["tiles_total"], j["status"]))
-                    jobs = [job]
-                else:
-                    b = client.wait_batch(ident, progress=lambda b, l=label: _bar(
-                        l, b["progress"]["tiles_done"], b["progress"]["tiles_total"], b["status"]))
-                    jobs = b["jobs"]
-                sys.stderr.write("\n")
-                for job in jobs:
-                    if job["status"] != "done":
-                        failures.append(f"{label} job {job['id']} ({job['name']}): {job['status']}"
-                                        + (f": {job['error']}" if job.get("error") else ""))
-                    elif args.out:
-                        out = Path(args.out)
-                        out.mkdir(parents=True, exist_ok=True)
-                        stem = (job["name"] or job["id"]).replace(" ", "_").replace("/", "_")
-                        for k in ("image.png", "image.exr", "heatmap.png"):
-                            client.download(job["id"], k, out / f"{stem}.{k.replace('image.', '')}"
-                                            if k.startswith("image") else out / f"{stem}.heatmap.png")
-                        print(f"{job['id']}: wrote {out}/{stem}.png, .exr, .heatmap.png")
+    try:
+        with client:
+            for path in args.scenes:
+                p = Path(path)
+                try:
+                    scene = load_scene_document(path)
+                    scene = client.upload_scene_files(scene, p.parent)
+                    if sweep:
+                        b = client.batch(scene=scene, sweep=sweep, name=args.name or p.stem, priority=args.priority,
+                                         tile_size=args.tile_size)
+                        submitted.append(("batch", b["id"], p.stem))
+                        print(f"{p}: batch {b['id']} ({len(b['jobs'])} jobs)")
+                    else:
+                        j = client.submit(scene, name=args.name or p.stem, priority=args.priority,
+                                          tile_size=args.tile_size)
+                        submitted.append(("job", j["id"], p.stem))
+                        print(f"{p}: job {j['id']}")
+                except CliError as exc:  # already names the file
+                    failures.append(str(exc))
+                    status = 2
+                except AssetError as exc:
+                    failures.append(f"{p}: {exc}")
+                    status = 2
+                except TesseraUnreachable:
+                    raise
+                except TesseraError as exc:
+                    failures.append(f"{p}: {exc}")
+                    status = max(status, 2 if exc.bad_input else 1)
+            if wait:
+                for kind, ident, label in submitted:
+                    if kind == "job":
+                        job = client.wait(ident, progress=lambda j, l=label: _bar(l, j["progress"]["tiles_done"],
+                                                                                  j["progress"]["tiles_total"], j["status"]))
+                        jobs = [job]
+                    else:
+                        b = client.wait_batch(ident, progress=lambda b, l=label: _bar(
+                            l, b["progress"]["tiles_done"], b["progress"]["tiles_total"], b["status"]))
+                        jobs = b["jobs"]
+                    sys.stderr.write("\n")
+                    for job in jobs:
+                        if job["status"] != "done":
+                            failures.append(f"{label} job {job['id']} ({job['name']}): {job['status']}"
+                                            + (f": {job['error']}" if job.get("error") else ""))
+                            status = max(status, 1)
+                        elif args.out:
+                            out = Path(args.out)
+                            out.mkdir(parents=True, exist_ok=True)
+                            stem = (job["name"] or job["id"]).replace(" ", "_").replace("/", "_")
+                            for k in ("image.png", "image.exr", "heatmap.png"):
+                                client.download(job["id"], k, out / f"{stem}.{k.replace('image.', '')}"
+                                                if k.startswith("image") else out / f"{stem}.heatmap.png")
+                            print(f"{job['id']}: wrote {out}/{stem}.png, .exr, .heatmap.png")
+    except TesseraUnreachable as exc:
+        print(f"tessera: {exc}", file=sys.stderr)
+        return 1
+    except (TesseraError, OSError) as exc:  # while waiting or downloading
+        print(f"tessera: {exc}", file=sys.stderr)
+        return 1
     for f in failures:
-        print(f"error: {f}", file=sys.stderr)
-    return 1 if failures else 0
+        print(f"tessera: {f}", file=sys.stderr)
+    return status
 
 
 def main(argv: list[str] | None = None) -> int:

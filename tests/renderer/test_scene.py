@@ -100,3 +100,74 @@ def test_schema_is_json_and_lists_the_object_types():
     for tag in ("sphere", "plane", "box", "mesh", "volume", "point", "directional", "area"):
         assert f'"{tag}"' in text
     assert schema["additionalProperties"] is False
+
+
+# --------------------------------------------------------------------------- strict numbers (issue 13 item 6)
+
+ROOT_DIR = __import__("pathlib").Path(__file__).resolve().parents[2]
+SCENE_FILES = sorted((ROOT_DIR / "scenes").glob("*.json")) + sorted((ROOT_DIR / "bench" / "scenes").glob("*.json"))
+
+
+def _leaves(doc, path=()):
+    # (path, value) of every number and boolean in a JSON document
+    if isinstance(doc, dict):
+        for k, v in doc.items():
+            yield from _leaves(v, path + (k,))
+    elif isinstance(doc, list):
+        for i, v in enumerate(doc):
+            yield from _leaves(v, path + (i,))
+    elif isinstance(doc, (bool, int, float)):
+        yield path, doc
+
+
+def _set(doc, path, value):
+    doc = json.loads(json.dumps(doc))
+    node = doc
+    for k in path[:-1]:
+        node = node[k]
+    node[path[-1]] = value
+    return doc
+
+
+def test_numeric_string_is_rejected_naming_the_field():
+    doc = scene_doc()
+    doc["camera"]["fov"] = "40"
+    assert problems(doc) == ["camera.fov: must be a number, not the string '40'"]
+    assert problems(json.dumps(doc)) == ["camera.fov: must be a number, not the string '40'"]
+    doc = scene_doc()
+    doc["image"]["width"] = True
+    assert problems(doc) == ["image.width: must be an integer, not true"]
+    doc = scene_doc()
+    doc["image"]["width"] = 32.5
+    assert problems(doc) == ["image.width: must be an integer, not 32.5"]
+
+
+@pytest.mark.parametrize("path", SCENE_FILES, ids=lambda p: p.stem)
+def test_every_shipped_scene_validates_and_no_number_in_it_takes_a_string(path):
+    """Each number (and boolean) of each shipped scene, given as a string instead, is an error at its path."""
+    from renderer.scene import json_path
+
+    doc = json.loads(path.read_text())
+    parse_scene(doc)
+    parse_scene(path.read_text())
+    leaves = list(_leaves(doc))
+    if len(leaves) > 400:  # big meshes: a spread-out sample, the same every run
+        leaves = leaves[:: len(leaves) // 400 + 1]
+    for leaf, value in leaves:
+        text = json.dumps(value)
+        where = json_path(leaf)
+        with pytest.raises(SceneError) as info:
+            parse_scene(_set(doc, leaf, text))
+        # at that path, or at the value it belongs to (a colour channel: the colour), never elsewhere
+        assert any(p.split(": ", 1)[0] in (where, json_path(leaf[:-1])) for p in info.value.problems), \
+            (where, info.value.problems)
+
+
+def test_integers_still_fill_number_fields_and_the_schema_says_number():
+    doc = scene_doc()
+    doc["camera"]["fov"] = 40
+    doc["objects"][0]["radius"] = 1
+    s = parse_scene(doc)
+    assert s.camera.fov == 40.0 and isinstance(s.camera.fov, float)
+    camera = scene_schema()["$defs"]["Camera"]["properties"]
+    assert camera["fov"]["type"] == "number"

@@ -44,6 +44,9 @@ def broken_scenes() -> list[tuple[str, dict]]:
     mutate("missing sphere radius", lambda s: s["objects"][0].pop("radius"))
     mutate("vector of 2", lambda s: s["camera"].update(position=[0, 1]))
     mutate("string for a number", lambda s: s["camera"].update(fov="wide"))
+    mutate("numeric string for a number", lambda s: s["camera"].update(fov="40"))
+    mutate("numeric string in a vector", lambda s: s["objects"][0].update(center=[0, "1", 0]))
+    mutate("string for a boolean", lambda s: s["sampling"].update(jitter="false"))
     mutate("unknown object type", lambda s: s["objects"].append({"type": "torus", "material": "red"}))
     mutate("missing light type", lambda s: s["lights"][0].pop("type"))
     mutate("bad enum", lambda s: s["sampling"].update(contrast="max"))
@@ -54,7 +57,7 @@ def broken_scenes() -> list[tuple[str, dict]]:
 
 
 def test_validator_accepts_valid_scenes_and_flags_what_the_server_flags(page, server):
-    valid = {"classic": json.loads((ROOT / "scenes" / "classic.json").read_text())}
+    valid = {p.stem: json.loads(p.read_text()) for p in sorted((ROOT / "scenes").glob("*.json"))}
     for p in sorted((ROOT / "bench" / "scenes").glob("*.json")):
         valid[p.stem] = json.loads(p.read_text())
     for name, scene in valid.items():
