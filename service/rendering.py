@@ -15,14 +15,17 @@ from typing import Any, Callable
 import numpy as np
 
 from renderer.assets import AssetError, AssetResolver
+from renderer.errors import RenderAborted
 from renderer.scene import ImageTexture, Mesh, Scene, SceneError, parse_scene
 from renderer.tiles import Tile, TileResult
 
 RenderFn = Callable[[Scene, Tile, Callable[[], bool] | None, AssetResolver], tuple[TileResult, int]]
 
 
-class Aborted(Exception):
-    """The render was abandoned (lease lost, job cancelled or worker stopping)."""
+# The render was abandoned (lease lost, job cancelled or worker stopping). One exception for the
+# renderer's own check inside a tile and the service's checks around it, so the worker catches
+# both as "not a failure" (a cancelled tile used to be logged as "tile ... failed: " and failed).
+Aborted = RenderAborted
 
 
 def asset_path(assets_dir: Path, asset_id: str) -> Path | None:
