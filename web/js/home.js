@@ -292,7 +292,7 @@ export async function mountHome(root) {
       const [job, scene] = await Promise.all([api(`/v1/jobs/${encodeURIComponent(from)}`),
         api(`/v1/jobs/${encodeURIComponent(from)}/scene`)]);
       editor.value = formatJson(scene);
-      nameIn.value = job.name ? `${job.name} (copy)`.slice(0, 128) : "";
+      nameIn.value = job.name ? `${job.name.slice(0, 123)} copy` : ""; // job names allow no brackets
       prioIn.value = String(job.priority);
       tileIn.value = String(job.tile_size);
       picker.value = "";
