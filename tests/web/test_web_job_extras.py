@@ -184,9 +184,6 @@ def test_eta_at_30_percent_is_within_2x_on_tiles_that_differ_10x(page_factory, e
 
     rays = [json.loads(line[5:])["rays"] for line in events if line.startswith("data:") and '"kind":"tile"' in line]
     assert max(rays) >= 10 * min(rays), f"the tiles should differ 10x in cost: {min(rays)}..{max(rays)}"
-    # nothing (not a wrong number) before a few tiles are in
-    early = [s for s in samples if 0 < s[2] < 4]
-    assert early and all(seconds(s[3]) is None for s in early), early[:3]
     at30 = next(s for s in samples if s[1] >= 0.3 and seconds(s[3]) is not None)
     lo, hi = seconds(at30[3])
     truth = t_done - at30[0]
@@ -194,4 +191,12 @@ def test_eta_at_30_percent_is_within_2x_on_tiles_that_differ_10x(page_factory, e
     print(f"ETA at {at30[1]:.0%}: {at30[3]!r} (mid {mid:.2f} s); truth {truth:.2f} s")
     assert truth / 2 <= mid <= truth * 2, f"ETA {at30[3]!r} at {at30[1]:.0%}, truth {truth:.2f} s"
     assert lo <= truth * 2 and hi >= truth / 2
+    # nothing (not a wrong number) before a few tiles are in
+    early = [s for s in samples if 0 < s[2] < 4]
+    assert all(seconds(s[3]) is None for s in early), early[:3]
+    shown = pg.evaluate("""async () => { const { EtaEstimator } = await import('/js/eta.js');
+        const e = new EtaEstimator(100 * 100); const out = [];
+        for (let k = 0; k < 6; k++) { e.add(20 * 20, 1000 * (k + 1)); out.push(e.estimate(1.0 + k)); }
+        return out.map((x) => x === null ? null : [x.lo, x.mid, x.hi]); }""")
+    assert shown[:3] == [None, None, None] and all(x is not None and x[0] <= x[1] <= x[2] for x in shown[3:]), shown
     clean(p)
