@@ -41,7 +41,6 @@ export async function api(path, { method = "GET", body, signal } = {}) {
     else if (Array.isArray(detail)) message = detail.map((d) => d.msg || JSON.stringify(d)).join("; ");
     else if (text && !data) message = `${message}: ${text.slice(0, 200)}`;
     if (res.status === 401) message = "This server requires an API token for this action. Enter it under “API token” and try again.";
-    if (res.status === 413 && typeof detail === "string") message = detail;
     if (res.status >= 500 && !detail) message = `The server failed (${res.status}); see its log.`;
     throw new ApiError(message, { status: res.status, problems: data?.problems || [], data });
   }

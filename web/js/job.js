@@ -52,6 +52,40 @@ function initialView(job) {
   };
 }
 
+/** Cancel, delete and re-run (the head's buttons); "edit a copy" is a plain link to /?from=<id>. */
+function wireActions(job, view, head, refresh) {
+  const { cancel, del, rerun } = head.buttons;
+  cancel.addEventListener("click", async () => {
+    cancel.disabled = true;
+    try {
+      const j = await api(job.links.cancel, { method: "POST" });
+      if (TERMINAL.has(j.status)) { view.status = j.status; refresh(); }
+    } catch (e) {
+      markUnreachable(e);
+      head.message("error", `Could not cancel: ${e.message}`);
+    } finally { cancel.disabled = false; }
+  });
+  del.addEventListener("click", async () => {
+    if (!confirm(`Delete ${jobTitle(job)} and its images? This cannot be undone.`)) return;
+    try { await api(job.links.self, { method: "DELETE" }); location.assign("/"); }
+    catch (e) { head.message("error", `Could not delete: ${e.message}`); }
+  });
+  rerun.addEventListener("click", async () => {
+    rerun.disabled = true;
+    try {
+      const scene = await api(`/v1/jobs/${encodeURIComponent(job.id)}/scene`);
+      const body = { scene, priority: job.priority, tile_size: job.tile_size };
+      if (job.name) body.name = job.name;
+      const j = await api("/v1/jobs", { method: "POST", body });
+      location.assign(j.links?.viewer || `/jobs/${j.id}`);
+    } catch (e) {
+      markUnreachable(e);
+      head.message("error", `Could not re-run: ${e.message}`);
+      rerun.disabled = false;
+    }
+  });
+}
+
 export async function mountJob(root, jobId) {
   const job = await loadJob(root, jobId);
   if (!job) return;
@@ -159,36 +193,7 @@ export async function mountJob(root, jobId) {
   if (!TERMINAL.has(view.status)) pollLeases();
   const tick = setInterval(() => { if (view.status === "running") head.update(); }, 250);
 
-  const { cancel, del, rerun } = head.buttons;
-  cancel.addEventListener("click", async () => {
-    cancel.disabled = true;
-    try {
-      const j = await api(job.links.cancel, { method: "POST" });
-      if (TERMINAL.has(j.status)) { view.status = j.status; refresh(); }
-    } catch (e) {
-      markUnreachable(e);
-      head.message("error", `Could not cancel: ${e.message}`);
-    } finally { cancel.disabled = false; }
-  });
-  del.addEventListener("click", async () => {
-    if (!confirm(`Delete ${jobTitle(job)} and its images? This cannot be undone.`)) return;
-    try { await api(job.links.self, { method: "DELETE" }); location.assign("/"); }
-    catch (e) { head.message("error", `Could not delete: ${e.message}`); }
-  });
-  rerun.addEventListener("click", async () => {
-    rerun.disabled = true;
-    try {
-      const scene = await api(`/v1/jobs/${encodeURIComponent(job.id)}/scene`);
-      const body = { scene, priority: job.priority, tile_size: job.tile_size };
-      if (job.name) body.name = job.name;
-      const j = await api("/v1/jobs", { method: "POST", body });
-      location.assign(j.links?.viewer || `/jobs/${j.id}`);
-    } catch (e) {
-      markUnreachable(e);
-      head.message("error", `Could not re-run: ${e.message}`);
-      rerun.disabled = false;
-    }
-  });
+  wireActions(job, view, head, refresh);
   window.addEventListener("pagehide", () => { stream.stop(); clearInterval(tick); clearTimeout(leaseTimer); });
   window.tessera = { stream, view, job, setMode: pictures.setMode };
 }
