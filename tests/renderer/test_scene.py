@@ -140,6 +140,10 @@ def test_numeric_string_is_rejected_naming_the_field():
     doc = scene_doc()
     doc["image"]["width"] = 32.5
     assert problems(doc) == ["image.width: must be an integer, not 32.5"]
+    doc = scene_doc()
+    doc["sampling"] = {"mode": "progressive", "target_error": "0.01", "max_spp": "64"}
+    assert problems(doc) == ["sampling.target_error: must be a number, not the string '0.01'",
+                             "sampling.max_spp: must be an integer, not the string '64'"]
 
 
 @pytest.mark.parametrize("path", SCENE_FILES, ids=lambda p: p.stem)
