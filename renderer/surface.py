@@ -19,6 +19,13 @@ pixel: the adaptive sampler starts at quadrants) grows linearly with the path
 length, ``w = pixel_spread / 2 * distance``, is stretched by ``1 / |cos theta|``
 at grazing incidence (so a receding checkerboard blurs to its mean instead of
 aliasing) and converted to uv units by the geometric mean of |dP/du| and |dP/dv|.
+
+Implementation: :func:`apply_textures` runs the whole stage in one numba loop
+(:func:`renderer.textures.kernels.texture_stage_kernel`) over a table of the
+scene's textures packed on first use (:func:`texture_table`, cached on the
+CompiledScene).  :func:`texture_context` and :func:`apply_textures_numpy` are the
+vectorised numpy implementation it replaced, kept as the tests' oracle (and as
+the fallback for a texture class the table does not know).
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ from collections import Counter
 import numpy as np
 
 from . import accel as A
+from . import profiling
 from .compile import MAPPING_CODES, CompiledScene
 
 _UV, _SPHERICAL, _PLANAR, _CYLINDRICAL = (MAPPING_CODES[k] for k in ("uv", "spherical", "planar", "cylindrical"))
@@ -117,8 +125,9 @@ def texture_context(cs: CompiledScene, sf, rays, idx: np.ndarray, rows: np.ndarr
     return TextureContext(p=p_obj, uv=uv, dpdu=dpdu, dpdv=dpdv, footprint=footprint, p_footprint=width)
 
 
-def apply_textures(cs: CompiledScene, sf, rays, idx: np.ndarray, vals: list[np.ndarray], stats: Counter) -> None:
-    """Replace textured material values in `vals` (in place) and bump the shading normals of `sf`."""
+def apply_textures_numpy(cs: CompiledScene, sf, rays, idx: np.ndarray, vals: list[np.ndarray],
+                         stats: Counter) -> None:
+    """Replace textured material values in `vals` (in place) and bump `sf.ns`: the numpy oracle of apply_textures."""
     mt = cs.materials
     tex = mt.tex[sf.mat]  # (m, 5)
     btex = mt.bump_tex[sf.mat]
@@ -157,3 +166,81 @@ def apply_textures(cs: CompiledScene, sf, rays, idx: np.ndarray, vals: list[np.n
             scale = mt.bump_scale[sf.mat[r]]
             ns = blinn_normal(sf.ns[r], c.dpdu, c.dpdv, hu, hv, scale)
             sf.ns[r] = bound_shading_normal(ns, sf.ng[r], -rays.d[idx[r]])
+
+
+# --------------------------------------------------------------------------- the compiled stage
+
+_TABLE_ATTR = "_texture_stage_table"
+
+
+def texture_table(cs: CompiledScene):
+    """Return (TextureTable or None, geometry tuple, materials tuple) of `cs`, built on first use and cached on it.
+
+    The table is None when a texture is of a class the kernel does not know (then the
+    numpy path runs).  Only image textures used as a colour build their RGB pyramid,
+    only those used as a bump map their luminance pyramid.
+    """
+    cached = cs.__dict__.get(_TABLE_ATTR)
+    if cached is not None:
+        return cached
+    from .textures.kernels import build_table
+
+    mt = cs.materials
+    tex = np.ascontiguousarray(mt.tex, np.int64)
+    btex = np.ascontiguousarray(mt.bump_tex, np.int64)
+    table = build_table(cs.textures, {int(t) for t in tex[tex >= 0]}, {int(t) for t in btex[btex >= 0]})
+    ac = cs.accel
+    uvs = cs.vertex_uvs if cs.vertex_uvs is not None else np.zeros((0, 2))
+    c = np.ascontiguousarray
+    geo = (c(cs.obj_mapping, np.int64), c(cs.obj_world_to_object, np.float64).reshape(-1, 4, 4),
+           c(cs.plane_u, np.float64).reshape(-1, 3), c(cs.plane_v, np.float64).reshape(-1, 3),
+           c(ac.box_min, np.float64), c(ac.box_max, np.float64), c(ac.triangles, np.int64),
+           c(ac.vertices, np.float64), c(uvs, np.float64).reshape(-1, 2), c(cs.tri_has_uv, np.bool_))
+    mats = (tex, btex, c(mt.bump_scale, np.float64))
+    cached = (table, geo, mats)
+    cs.__dict__[_TABLE_ATTR] = cached
+    return cached
+
+
+def _c3(a: np.ndarray) -> np.ndarray:
+    """Return `a` if it is a C-contiguous (m, 3) float64 array, else a contiguous copy."""
+    return a if (a.dtype == np.float64 and a.flags.c_contiguous) else np.ascontiguousarray(a, np.float64)
+
+
+def apply_textures(cs: CompiledScene, sf, rays, idx: np.ndarray, vals: list[np.ndarray], stats: Counter) -> None:
+    """Replace textured material values in `vals` (in place) and bump the shading normals of `sf`.
+
+    sf : Surface of m hits; rays : the RayQueue; idx : (m,) int index of each hit's ray in `rays`;
+    vals : [kd, ks, ke, kr, kt], each (m, 3) float64, edited in place; `sf.ns` (m, 3) is bumped in place;
+    stats : Counter, increments ``stage_texture`` (once, if any hit is textured), ``texture_lookups``
+    (hits x distinct textures looked up as colours) and ``bump_lookups``.
+    """
+    m = len(sf.mat)
+    if not m:
+        return
+    t0 = profiling.clock()
+    table, geo, mats = texture_table(cs)
+    if table is None:
+        apply_textures_numpy(cs, sf, rays, idx, vals, stats)
+        profiling.add("textures", t0, m)
+        return
+    from .textures.kernels import texture_stage_kernel
+
+    outs = tuple(_c3(v) for v in vals)
+    ns = _c3(sf.ns)
+    counts = np.zeros(3, np.int64)
+    texture_stage_kernel(_c3(sf.p), _c3(sf.ng), ns, sf.mat, sf.obj, sf.kind, sf.prim, sf.u, sf.v,
+                         rays.o, rays.d, rays.dist, np.asarray(idx, np.int64), geo, mats, table.arrays(),
+                         float(cs.camera.pixel_spread), outs, counts)
+    for v, o in zip(vals, outs):
+        if o is not v:
+            v[...] = o
+    if ns is not sf.ns:
+        sf.ns[...] = ns
+    if counts[0]:
+        stats["stage_texture"] += 1
+        if counts[1]:
+            stats["texture_lookups"] += int(counts[1])
+        if counts[2]:
+            stats["bump_lookups"] += int(counts[2])
+    profiling.add("textures", t0, m)
