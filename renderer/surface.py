@@ -224,14 +224,14 @@ def apply_textures(cs: CompiledScene, sf, rays, idx: np.ndarray, vals: list[np.n
         apply_textures_numpy(cs, sf, rays, idx, vals, stats)
         profiling.add("textures", t0, m)
         return
-    from .textures.kernels import texture_stage_kernel
+    from .textures.kernels import CTX_COMPUTE, N_CTX, texture_stage_kernel
 
-    outs = tuple(_c3(v) for v in vals)
+    outs = [_c3(v) for v in vals]
     ns = _c3(sf.ns)
     counts = np.zeros(3, np.int64)
     texture_stage_kernel(_c3(sf.p), _c3(sf.ng), ns, sf.mat, sf.obj, sf.kind, sf.prim, sf.u, sf.v,
                          rays.o, rays.d, rays.dist, np.asarray(idx, np.int64), geo, mats, table.arrays(),
-                         float(cs.camera.pixel_spread), outs, counts)
+                         float(cs.camera.pixel_spread), *outs, counts, np.zeros((0, N_CTX)), CTX_COMPUTE)
     for v, o in zip(vals, outs):
         if o is not v:
             v[...] = o

@@ -2,13 +2,14 @@
 mapping, the footprint, every textured colour field and the bumped shading normal.
 
 :func:`build_table` packs compiled textures (the classes of :mod:`.image` and
-:mod:`.procedural`) into flat arrays (:class:`TextureTable`): a kind code per
-texture, an int and a float parameter row, the noise lattices and the MIP
-pyramids of all image textures concatenated (levels addressed by global level
-index, as :func:`renderer.textures.image.lookup_kernel` addresses one pyramid).
-:func:`texture_stage_kernel` then makes one pass over the hits; it computes the
-same quantities as the numpy implementations it replaces, which stay as the
-tests' oracles:
+:mod:`.procedural`) into flat arrays (:class:`TextureTable`): a kind code, an
+int and a float parameter row per texture, the noise lattices, and the MIP
+pyramids of all image textures concatenated into one texel array (levels
+addressed by a global level index, as :func:`renderer.textures.image.lookup_kernel`
+addresses one pyramid; luminance pyramids for bump maps store the luminance in
+channel 0).  :func:`texture_stage_kernel` then makes one pass over the hits.  It
+computes the same quantities as the numpy implementation it replaces, which
+stays as the tests' oracle:
 
 * the texture context (``renderer.surface.texture_context``): object-space
   point, uv per mapping (:mod:`.mapping`, Mogenet triangle derivatives of
@@ -20,11 +21,14 @@ tests' oracles:
 * bump: ``CompiledTexture.height_derivatives``, :func:`.bump.blinn_normal`
   (``project=True``) and :func:`.bump.bound_shading_normal` (``cos_min=0.01``).
 
-The results agree with the numpy path to rounding (the transcendental functions
-of numpy and of LLVM may differ in the last bit); nothing is NaN for finite hits.
+The results agree with the numpy path to rounding (numpy's and LLVM's
+transcendental functions may differ in the last bit).
 
-The small ``*_kernel`` loops at the end run single pieces over arrays, for the
-tests that compare them with the numpy oracles.
+Performance note: the stage loop is written flat, with helpers that take only
+scalars.  Numba reference-counts every array that is passed to a function or
+bound to a new name inside a loop (even an ``inline="always"`` one), and those
+atomic increments cost more than the texture work itself (a version with the
+context in an inlined helper ran 6x slower).
 """
 
 from __future__ import annotations
@@ -38,7 +42,7 @@ from numba import njit
 from renderer.wavefront import BOX, PLANE, SPHERE, TRIANGLE
 
 from .image import ImageTextureData, _level_of, _linear_indices, _nearest_index, _reduce
-from .noise import noise3, turbulence3, turbulence3_aa, wood3, marble3
+from .noise import marble3, noise3, turbulence3_aa, wood3
 from .procedural import (
     MarbleTextureData,
     NoiseTextureData,
@@ -62,6 +66,11 @@ F_C0, F_C1, F_A, F_B = 0, 3, 6, 15
  F_SU, F_SV, F_OU, F_OV, F_FSCALE) = range(18, 30)
 N_FLOAT = 30
 
+# columns of the per-hit context array (ctx_mode 1 writes it, 2 reads it)
+C_P, C_UV, C_DPDU, C_DPDV, C_FP, C_PFW = 0, 3, 5, 8, 11, 12
+N_CTX = 13
+CTX_COMPUTE, CTX_RECORD, CTX_GIVEN = 0, 1, 2
+
 TWO_PI = 2.0 * math.pi
 
 
@@ -72,33 +81,27 @@ class TextureTable:
     ints : (t, N_INT) int64 kind code and integer parameters (columns ``I_*``)
     floats : (t, N_FLOAT) float64 colours, transform and scalar parameters (columns ``F_*``)
     perms : (t, 512) int32 noise lattices (zeros for textures without one)
-    rgb : (texels, 3) float32 all RGB MIP levels; rgb_off, rgb_w, rgb_h : (levels,) int64 per level
-    lum : (texels, 1) float32 all luminance MIP levels; lum_off, lum_w, lum_h : (levels,) int64
+    texels : (n, 3) float32 every MIP level of every pyramid (RGB, or luminance in channel 0)
+    lev_off, lev_w, lev_h : (levels,) int64 first texel, width and height of each level
     """
 
     ints: np.ndarray
     floats: np.ndarray
     perms: np.ndarray
-    rgb: np.ndarray
-    rgb_off: np.ndarray
-    rgb_w: np.ndarray
-    rgb_h: np.ndarray
-    lum: np.ndarray
-    lum_off: np.ndarray
-    lum_w: np.ndarray
-    lum_h: np.ndarray
+    texels: np.ndarray
+    lev_off: np.ndarray
+    lev_w: np.ndarray
+    lev_h: np.ndarray
 
     def arrays(self) -> tuple:
-        """Return the table as the tuple the kernels take."""
-        return (self.ints, self.floats, self.perms, self.rgb, self.rgb_off, self.rgb_w, self.rgb_h,
-                self.lum, self.lum_off, self.lum_w, self.lum_h)
+        """Return the table as the tuple the kernel takes."""
+        return self.ints, self.floats, self.perms, self.texels, self.lev_off, self.lev_w, self.lev_h
 
 
 class _Pyramids:
-    """Concatenates MIP pyramids; returns each one's first global level index."""
+    """Concatenates MIP pyramids into one (texels, 3) array; `add` returns (first level, level count)."""
 
-    def __init__(self, channels: int):
-        self.channels = channels
+    def __init__(self):
         self.data: list[np.ndarray] = []
         self.off: list[np.ndarray] = []
         self.w: list[np.ndarray] = []
@@ -108,18 +111,20 @@ class _Pyramids:
 
     def add(self, pyr) -> tuple[int, int]:
         first = self.levels
-        self.data.append(pyr.data)
+        d = pyr.data
+        if d.shape[1] == 1:  # luminance: channel 0
+            d = np.concatenate([d, np.zeros((d.shape[0], 2), np.float32)], axis=1)
+        self.data.append(d)
         self.off.append(pyr.offsets + self.texels)
         self.w.append(pyr.widths)
         self.h.append(pyr.heights)
-        self.texels += pyr.data.shape[0]
+        self.texels += d.shape[0]
         self.levels += pyr.nlevels
         return first, pyr.nlevels
 
     def arrays(self):
         if not self.data:
-            return (np.zeros((1, self.channels), np.float32), np.zeros(1, np.int64), np.ones(1, np.int64),
-                    np.ones(1, np.int64))
+            return np.zeros((1, 3), np.float32), np.zeros(1, np.int64), np.ones(1, np.int64), np.ones(1, np.int64)
         return (np.ascontiguousarray(np.concatenate(self.data), dtype=np.float32),
                 np.concatenate(self.off).astype(np.int64), np.concatenate(self.w).astype(np.int64),
                 np.concatenate(self.h).astype(np.int64))
@@ -136,13 +141,13 @@ def build_table(textures, color_used, bump_used) -> TextureTable | None:
     """Return the TextureTable of `textures` (a CompiledScene's list), or None if one is of an unknown class.
 
     `color_used` / `bump_used` : sets of texture indices looked up as a colour / as a bump map;
-    only those image textures build their RGB / luminance pyramids.
+    only those image textures build (and pack) their RGB / luminance pyramids.
     """
-    t = len(textures)
-    ints = np.zeros((max(t, 1), N_INT), np.int64)
-    floats = np.zeros((max(t, 1), N_FLOAT), np.float64)
-    perms = np.zeros((max(t, 1), 512), np.int32)
-    rgb, lum = _Pyramids(3), _Pyramids(1)
+    t = max(len(textures), 1)
+    ints = np.zeros((t, N_INT), np.int64)
+    floats = np.zeros((t, N_FLOAT), np.float64)
+    perms = np.zeros((t, 512), np.int32)
+    pyr = _Pyramids()
     for i, tex in enumerate(textures):
         ir, fr = ints[i], floats[i]
         if hasattr(tex, "colors"):
@@ -153,9 +158,9 @@ def build_table(textures, color_used, bump_used) -> TextureTable | None:
             ir[I_FILTER], ir[I_WRAP] = tex._filt, tex._wrap
             ir[I_WIDTH], ir[I_HEIGHT] = tex.width, tex.height
             if i in color_used:
-                ir[I_RGB0], ir[I_RGBN] = rgb.add(tex.rgb_pyramid)
+                ir[I_RGB0], ir[I_RGBN] = pyr.add(tex.rgb_pyramid)
             if i in bump_used:
-                ir[I_LUM0], ir[I_LUMN] = lum.add(tex.lum_pyramid)
+                ir[I_LUM0], ir[I_LUMN] = pyr.add(tex.lum_pyramid)
             fr[F_SU], fr[F_SV] = tex.scale
             fr[F_OU], fr[F_OV] = tex.offset
             fr[F_FSCALE] = tex._fscale
@@ -187,8 +192,7 @@ def build_table(textures, color_used, bump_used) -> TextureTable | None:
             _solid_floats(fr, tex)
         else:
             return None
-    ra, la = rgb.arrays(), lum.arrays()
-    return TextureTable(ints, floats, perms, *ra, *la)
+    return TextureTable(ints, floats, perms, *pyr.arrays())
 
 
 # --------------------------------------------------------------------------- scalar pieces
@@ -272,142 +276,6 @@ def triangle_derivatives1(p0x, p0y, p0z, p1x, p1y, p1z, p2x, p2y, p2z, u0, v0, u
 
 
 @njit(cache=True, inline="always")
-def _context(r, p, ng, obj, kind, prim, bu, bv, ro, rd, rdist, j, geo, pixel_spread):
-    # the TextureContext of hit r (ray j): p_obj xyz, u, v, dpdu xyz, dpdv xyz, footprint, p_footprint
-    obj_map, w2o, plane_u, plane_v, box_min, box_max, tris, verts, vuvs, has_uv = geo
-    o = obj[r]
-    k = kind[r]
-    q = prim[r]
-    wx, wy, wz = p[r, 0], p[r, 1], p[r, 2]
-    px = w2o[o, 0, 0] * wx + w2o[o, 0, 1] * wy + w2o[o, 0, 2] * wz + w2o[o, 0, 3]
-    py = w2o[o, 1, 0] * wx + w2o[o, 1, 1] * wy + w2o[o, 1, 2] * wz + w2o[o, 1, 3]
-    pz = w2o[o, 2, 0] * wx + w2o[o, 2, 1] * wy + w2o[o, 2, 2] * wz + w2o[o, 2, 3]
-    mp = obj_map[o]
-    u = v = 0.0
-    ux = uy = uz = vx = vy = vz = 0.0
-    planar_xy = False
-    if mp == M_UV:
-        if k == TRIANGLE:
-            if has_uv[q]:
-                i0, i1, i2 = tris[q, 0], tris[q, 1], tris[q, 2]
-                b1, b2 = bu[r], bv[r]
-                b0 = 1.0 - b1 - b2
-                u = vuvs[i0, 0] * b0 + vuvs[i1, 0] * b1 + vuvs[i2, 0] * b2
-                v = vuvs[i0, 1] * b0 + vuvs[i1, 1] * b1 + vuvs[i2, 1] * b2
-                ux, uy, uz, vx, vy, vz = triangle_derivatives1(
-                    verts[i0, 0], verts[i0, 1], verts[i0, 2], verts[i1, 0], verts[i1, 1], verts[i1, 2],
-                    verts[i2, 0], verts[i2, 1], verts[i2, 2], vuvs[i0, 0], vuvs[i0, 1], vuvs[i1, 0], vuvs[i1, 1],
-                    vuvs[i2, 0], vuvs[i2, 1])
-            else:  # a uv mapping on a mesh without uvs falls back to planar object (x, y)
-                planar_xy = True
-    elif mp == M_SPHERICAL:
-        u, v, ux, uy, uz, vx, vy, vz = spherical1(px, py, pz)
-    elif mp == M_CYLINDRICAL:
-        u, v, ux, uy, uz, vx, vy, vz = cylindrical1(px, py, pz)
-    elif mp == M_PLANAR:
-        if k == PLANE:
-            ux, uy, uz = plane_u[q, 0], plane_u[q, 1], plane_u[q, 2]
-            vx, vy, vz = plane_v[q, 0], plane_v[q, 1], plane_v[q, 2]
-            u = px * ux + py * uy + pz * uz
-            v = px * vx + py * vy + pz * vz
-        elif k == BOX:
-            a0, a1, a2 = abs(ng[r, 0]), abs(ng[r, 1]), abs(ng[r, 2])
-            axis = 0
-            if a1 > a0:
-                axis = 1
-                if a2 > a1:
-                    axis = 2
-            elif a2 > a0:
-                axis = 2
-            au = (axis + 1) % 3
-            av = (axis + 2) % 3
-            su = box_max[q, au] - box_min[q, au]
-            sv = box_max[q, av] - box_min[q, av]
-            u = (p[r, au] - box_min[q, au]) / su
-            v = (p[r, av] - box_min[q, av]) / sv
-            if au == 0:
-                ux = su
-            elif au == 1:
-                uy = su
-            else:
-                uz = su
-            if av == 0:
-                vx = sv
-            elif av == 1:
-                vy = sv
-            else:
-                vz = sv
-        elif k == TRIANGLE or k == SPHERE:
-            planar_xy = True
-    if planar_xy:
-        u, v = _fin(px), _fin(py)
-        ux, vy = 1.0, 1.0
-    # footprint
-    dx, dy, dz = rd[j, 0], rd[j, 1], rd[j, 2]
-    ex, ey, ez = wx - ro[j, 0], wy - ro[j, 1], wz - ro[j, 2]
-    dist = rdist[j] + math.sqrt(ex * ex + ey * ey + ez * ez)
-    width = 0.5 * pixel_spread * dist
-    cos = abs(dx * ng[r, 0] + dy * ng[r, 1] + dz * ng[r, 2])
-    width_obj = width / max(cos, 1e-3)
-    lu = math.sqrt(ux * ux + uy * uy + uz * uz)
-    lv = math.sqrt(vx * vx + vy * vy + vz * vz)
-    scale_uv = math.sqrt(max(lu * lv, 1e-300))
-    fp = width_obj / scale_uv if scale_uv > 1e-300 else 0.0
-    return px, py, pz, u, v, ux, uy, uz, vx, vy, vz, fp, width
-
-
-@njit(cache=True, inline="always")
-def _image_at(data, offs, ws, hs, lev0, nl, u, v, fp, filt, wrap):
-    # filtered lookup (channels 0..2; channel 0 only for 1-channel data) at uv' = (u, v), footprint fp
-    # in uv' units, of the pyramid whose levels are lev0 .. lev0 + nl - 1; as image.lookup_kernel
-    nc = data.shape[1]
-    u = _reduce(u, wrap)
-    v = _reduce(v, wrap)
-    a0 = 0.0
-    a1 = 0.0
-    a2 = 0.0
-    l0 = 0
-    t = 0.0
-    nsteps = 1
-    if filt == 2:
-        lv = _level_of(fp, max(ws[lev0], hs[lev0]), nl)
-        l0 = int(np.floor(lv))
-        t = lv - l0
-        if l0 >= nl - 1:
-            l0 = nl - 1
-        elif t > 0.0:
-            nsteps = 2
-    for s in range(nsteps):
-        lev = lev0 + l0 + s
-        wt = 1.0 if nsteps == 1 else (1.0 - t if s == 0 else t)
-        w = ws[lev]
-        h = hs[lev]
-        off = offs[lev]
-        if filt == 0:
-            base = off + _nearest_index(v, h, wrap) * w + _nearest_index(u, w, wrap)
-            a0 += wt * data[base, 0]
-            if nc > 1:
-                a1 += wt * data[base, 1]
-                a2 += wt * data[base, 2]
-        else:
-            i0, i1, tx = _linear_indices(u, w, wrap)
-            j0, j1, ty = _linear_indices(v, h, wrap)
-            r0 = off + j0 * w
-            r1 = off + j1 * w
-            w00 = (1.0 - tx) * (1.0 - ty) * wt
-            w10 = tx * (1.0 - ty) * wt
-            w01 = (1.0 - tx) * ty * wt
-            w11 = tx * ty * wt
-            a0 += (w00 * data[r0 + i0, 0] + w10 * data[r0 + i1, 0] + w01 * data[r1 + i0, 0] + w11 * data[r1 + i1, 0])
-            if nc > 1:
-                a1 += (w00 * data[r0 + i0, 1] + w10 * data[r0 + i1, 1]
-                       + w01 * data[r1 + i0, 1] + w11 * data[r1 + i1, 1])
-                a2 += (w00 * data[r0 + i0, 2] + w10 * data[r0 + i1, 2]
-                       + w01 * data[r1 + i0, 2] + w11 * data[r1 + i1, 2])
-    return a0, a1, a2
-
-
-@njit(cache=True, inline="always")
 def _square_integral(x):
     h = np.floor(x / 2.0)
     return h + max(x - 2.0 * h - 1.0, 0.0)
@@ -448,103 +316,35 @@ def checker3(x, y, z, w):
     return a + d - 2.0 * a * d
 
 
-@njit(cache=True, inline="always")
-def _solid_value(code, ir, fr, perm, px, py, pz, p_fw):
-    # value in [0, 1] of a solid texture at object point p with object-space footprint p_fw (_Solid.value_at)
-    qx = px * fr[F_A + 0] + py * fr[F_A + 1] + pz * fr[F_A + 2] + fr[F_B + 0]
-    qy = px * fr[F_A + 3] + py * fr[F_A + 4] + pz * fr[F_A + 5] + fr[F_B + 1]
-    qz = px * fr[F_A + 6] + py * fr[F_A + 7] + pz * fr[F_A + 8] + fr[F_B + 2]
-    fw = p_fw * fr[F_FWSCALE]
+@njit(cache=True)
+def solid_value1(floats, perms, ti, code, octaves, px, py, pz, p_fw):
+    """Value in [0, 1] of solid texture ti (kind `code`) at object point p, object-space footprint p_fw.
+
+    As ``_Solid.value_at`` of :mod:`.procedural`: q = A p + b, the footprint scaled into texture space.
+    """
+    qx = px * floats[ti, F_A + 0] + py * floats[ti, F_A + 1] + pz * floats[ti, F_A + 2] + floats[ti, F_B + 0]
+    qy = px * floats[ti, F_A + 3] + py * floats[ti, F_A + 4] + pz * floats[ti, F_A + 5] + floats[ti, F_B + 1]
+    qz = px * floats[ti, F_A + 6] + py * floats[ti, F_A + 7] + pz * floats[ti, F_A + 8] + floats[ti, F_B + 2]
+    fw = p_fw * floats[ti, F_FWSCALE]
+    f = floats[ti, F_FREQ]
     if code == K_NOISE:
-        f = fr[F_FREQ]
         t = _width(fw * f)
         k = 1.0
         if t > 0.25:
             k = max(0.0, 2.0 - 4.0 * t)
-        val = 0.5 * ((k * noise3(qx * f, qy * f, qz * f, perm) if k > 0.0 else 0.0) + 1.0)
+        val = 0.5 * ((k * noise3(qx * f, qy * f, qz * f, perms[ti]) if k > 0.0 else 0.0) + 1.0)
     elif code == K_TURBULENCE:
-        f = fr[F_FREQ]
-        val = turbulence3_aa(qx * f, qy * f, qz * f, perm, ir[I_OCTAVES], fr[F_LAM], fr[F_OMEGA], _width(fw * f))
+        val = turbulence3_aa(qx * f, qy * f, qz * f, perms[ti], octaves, floats[ti, F_LAM], floats[ti, F_OMEGA],
+                             _width(fw * f))
     elif code == K_WOOD:
-        val = wood3(qx, qy, qz, perm, fr[F_BANDS], fr[F_AMOUNT], fr[F_FREQ], ir[I_OCTAVES], _width(fw))
+        val = wood3(qx, qy, qz, perms[ti], floats[ti, F_BANDS], floats[ti, F_AMOUNT], f, octaves, _width(fw))
     elif code == K_MARBLE:
-        val = marble3(qx, qy, qz, perm, fr[F_BANDS], fr[F_AMOUNT], fr[F_FREQ], ir[I_OCTAVES], _width(fw))
+        val = marble3(qx, qy, qz, perms[ti], floats[ti, F_BANDS], floats[ti, F_AMOUNT], f, octaves, _width(fw))
     else:  # K_OBJECT_CHECKER
-        f = fr[F_FREQ]
         val = checker3(qx * f, qy * f, qz * f, fw * f)
     return min(max(val, 0.0), 1.0)
 
 
-@njit(cache=True, inline="always")
-def _color(tab, ti, px, py, pz, u, v, fp, p_fw):
-    # CompiledTexture.color of texture ti at one hit: (r, g, b)
-    ints, floats, perms, rgb, rgb_off, rgb_w, rgb_h, lum, lum_off, lum_w, lum_h = tab
-    ir = ints[ti]
-    fr = floats[ti]
-    code = ir[I_KIND]
-    if code == K_IMAGE:
-        return _image_at(rgb, rgb_off, rgb_w, rgb_h, ir[I_RGB0], ir[I_RGBN], u * fr[F_SU] + fr[F_OU],
-                         v * fr[F_SV] + fr[F_OV], fp * fr[F_FSCALE], ir[I_FILTER], ir[I_WRAP])
-    if code == K_UV_CHECKER:
-        f = fr[F_FREQ]
-        t = min(max(checker2(u * f, v * f, fp * f), 0.0), 1.0)
-    else:
-        t = _solid_value(code, ir, fr, perms[ti], px, py, pz, p_fw)
-    return (fr[F_C0] + t * (fr[F_C1] - fr[F_C0]), fr[F_C0 + 1] + t * (fr[F_C1 + 1] - fr[F_C0 + 1]),
-            fr[F_C0 + 2] + t * (fr[F_C1 + 2] - fr[F_C0 + 2]))
-
-
-@njit(cache=True, inline="always")
-def _height(tab, ti, px, py, pz, u, v, ux, uy, uz, vx, vy, vz, fp, p_fw):
-    # CompiledTexture.height_derivatives of texture ti at one hit: (h_u, h_v)
-    ints, floats, perms, rgb, rgb_off, rgb_w, rgb_h, lum, lum_off, lum_w, lum_h = tab
-    ir = ints[ti]
-    fr = floats[ti]
-    code = ir[I_KIND]
-    if code == K_IMAGE:
-        su, sv = fr[F_SU], fr[F_SV]
-        up = u * su + fr[F_OU] if math.isfinite(u) else 0.0
-        vp = v * sv + fr[F_OV] if math.isfinite(v) else 0.0
-        f = fp * fr[F_FSCALE]
-        lev0, nl, filt, wrap = ir[I_LUM0], ir[I_LUMN], ir[I_FILTER], ir[I_WRAP]
-        w, h = ir[I_WIDTH], ir[I_HEIGHT]
-        step = 1.0
-        if filt == 2:
-            step = 2.0 ** _level_of(f, max(w, h), nl)
-        du = step / w
-        dv = step / h
-        a = _image_at(lum, lum_off, lum_w, lum_h, lev0, nl, up + du, vp, f, filt, wrap)[0]
-        b = _image_at(lum, lum_off, lum_w, lum_h, lev0, nl, up - du, vp, f, filt, wrap)[0]
-        c = _image_at(lum, lum_off, lum_w, lum_h, lev0, nl, up, vp + dv, f, filt, wrap)[0]
-        d = _image_at(lum, lum_off, lum_w, lum_h, lev0, nl, up, vp - dv, f, filt, wrap)[0]
-        return (a - b) / (2.0 * du) * su, (c - d) / (2.0 * dv) * sv
-    if code == K_UV_CHECKER:
-        f = fr[F_FREQ]
-        w = max(fp if math.isfinite(fp) else 0.0, 0.04 / f)
-        d = 0.5 * w
-        a = checker2((u + d) * f, v * f, w * f)
-        b = checker2((u - d) * f, v * f, w * f)
-        c = checker2(u * f, (v + d) * f, w * f)
-        e = checker2(u * f, (v - d) * f, w * f)
-        return (a - b) / (2 * d), (c - e) / (2 * d)
-    perm = perms[ti]
-    step = fr[F_STEP]
-    ux, uy, uz, vx, vy, vz = _fin(ux), _fin(uy), _fin(uz), _fin(vx), _fin(vy), _fin(vz)
-    lu = math.sqrt(ux * ux + uy * uy + uz * uz)
-    lv = math.sqrt(vx * vx + vy * vy + vz * vz)
-    hu = 0.0
-    hv = 0.0
-    du = step / lu if lu > 0 else 0.0
-    dv = step / lv if lv > 0 else 0.0
-    if du > 0:
-        a = _solid_value(code, ir, fr, perm, px + du * ux, py + du * uy, pz + du * uz, p_fw)
-        b = _solid_value(code, ir, fr, perm, px - du * ux, py - du * uy, pz - du * uz, p_fw)
-        hu = (a - b) / (2.0 * du)
-    if dv > 0:
-        a = _solid_value(code, ir, fr, perm, px + dv * vx, py + dv * vy, pz + dv * vz, p_fw)
-        b = _solid_value(code, ir, fr, perm, px - dv * vx, py - dv * vy, pz - dv * vz, p_fw)
-        hv = (a - b) / (2.0 * dv)
-    return hu, hv
 
 
 @njit(cache=True)
@@ -617,8 +417,8 @@ def bound1(sx, sy, sz, gx, gy, gz, wx, wy, wz, cos_min):
 
 @njit(cache=True)
 def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist, idx, geo, mats, tab,
-                         pixel_spread, vals, counts):
-    """Texture and bump every hit whose material needs it, in one pass; edits `vals` and `ns` in place.
+                         pixel_spread, kd, ks, ke, kr, kt, counts, ctx, ctx_mode):
+    """Texture and bump every hit whose material needs it, in one pass; edits kd..kt and `ns` in place.
 
     Parameters
     ----------
@@ -630,10 +430,15 @@ def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist,
     mats : (tex (materials, 5) int64, bump_tex (materials,) int64, bump_scale (materials,) float64)
     tab : :meth:`TextureTable.arrays`
     pixel_spread : float, the camera's pixel width per unit distance
-    vals : 5-tuple of (m, 3) float64 kd, ks, ke, kr, kt; textured fields are overwritten
+    kd, ks, ke, kr, kt : (m, 3) float64 material colours; textured fields are overwritten
     counts : (3,) int64, incremented by [textured hits, texture lookups, bump lookups]
+    ctx : (m, N_CTX) float64 texture contexts (columns ``C_*``), or (0, N_CTX) with CTX_COMPUTE
+    ctx_mode : CTX_COMPUTE (compute the contexts), CTX_RECORD (compute and write them to `ctx`) or
+        CTX_GIVEN (read them from `ctx`, for tests that feed arbitrary contexts)
     """
+    obj_map, w2o, plane_u, plane_v, box_min, box_max, tris, verts, vuvs, has_uv = geo
     mtex, mbump, mbscale = mats
+    ints, floats, perms, texels, lev_off, lev_w, lev_h = tab
     nf = mtex.shape[1]
     for r in range(p.shape[0]):
         mi = mat[r]
@@ -646,62 +451,297 @@ def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist,
             continue
         counts[0] += 1
         j = idx[r]
-        px, py, pz, u, v, ux, uy, uz, vx, vy, vz, fp, pfw = _context(r, p, ng, obj, kind, prim, bu, bv, ro, rd,
-                                                                     rdist, j, geo, pixel_spread)
-        for k in range(nf):
-            ti = mtex[mi, k]
-            if ti < 0:
+
+        # ---- the texture context: object-space point, uv, dP/du, dP/dv, footprints
+        if ctx_mode == CTX_GIVEN:
+            px, py, pz = ctx[r, 0], ctx[r, 1], ctx[r, 2]
+            u, v = ctx[r, 3], ctx[r, 4]
+            ux, uy, uz = ctx[r, 5], ctx[r, 6], ctx[r, 7]
+            vx, vy, vz = ctx[r, 8], ctx[r, 9], ctx[r, 10]
+            fp, pfw = ctx[r, 11], ctx[r, 12]
+        else:
+            o = obj[r]
+            kr_ = kind[r]
+            q = prim[r]
+            wx, wy, wz = p[r, 0], p[r, 1], p[r, 2]
+            px = w2o[o, 0, 0] * wx + w2o[o, 0, 1] * wy + w2o[o, 0, 2] * wz + w2o[o, 0, 3]
+            py = w2o[o, 1, 0] * wx + w2o[o, 1, 1] * wy + w2o[o, 1, 2] * wz + w2o[o, 1, 3]
+            pz = w2o[o, 2, 0] * wx + w2o[o, 2, 1] * wy + w2o[o, 2, 2] * wz + w2o[o, 2, 3]
+            mp = obj_map[o]
+            u = 0.0
+            v = 0.0
+            ux = uy = uz = vx = vy = vz = 0.0
+            planar_xy = False
+            if mp == M_UV:
+                if kr_ == TRIANGLE:
+                    if has_uv[q]:
+                        i0, i1, i2 = tris[q, 0], tris[q, 1], tris[q, 2]
+                        b1, b2 = bu[r], bv[r]
+                        b0 = 1.0 - b1 - b2
+                        u = vuvs[i0, 0] * b0 + vuvs[i1, 0] * b1 + vuvs[i2, 0] * b2
+                        v = vuvs[i0, 1] * b0 + vuvs[i1, 1] * b1 + vuvs[i2, 1] * b2
+                        ux, uy, uz, vx, vy, vz = triangle_derivatives1(
+                            verts[i0, 0], verts[i0, 1], verts[i0, 2], verts[i1, 0], verts[i1, 1], verts[i1, 2],
+                            verts[i2, 0], verts[i2, 1], verts[i2, 2], vuvs[i0, 0], vuvs[i0, 1], vuvs[i1, 0],
+                            vuvs[i1, 1], vuvs[i2, 0], vuvs[i2, 1])
+                    else:  # a uv mapping on a mesh without uvs falls back to planar object (x, y)
+                        planar_xy = True
+            elif mp == M_SPHERICAL:
+                u, v, ux, uy, uz, vx, vy, vz = spherical1(px, py, pz)
+            elif mp == M_CYLINDRICAL:
+                u, v, ux, uy, uz, vx, vy, vz = cylindrical1(px, py, pz)
+            elif mp == M_PLANAR:
+                if kr_ == PLANE:
+                    ux, uy, uz = plane_u[q, 0], plane_u[q, 1], plane_u[q, 2]
+                    vx, vy, vz = plane_v[q, 0], plane_v[q, 1], plane_v[q, 2]
+                    u = px * ux + py * uy + pz * uz
+                    v = px * vx + py * vy + pz * vz
+                elif kr_ == BOX:  # each face is the unit square across its extent
+                    a0, a1, a2 = abs(ng[r, 0]), abs(ng[r, 1]), abs(ng[r, 2])
+                    axis = 0  # the first largest |ng| component (numpy.argmax)
+                    if a1 > a0:
+                        axis = 2 if a2 > a1 else 1
+                    elif a2 > a0:
+                        axis = 2
+                    au = (axis + 1) % 3
+                    av = (axis + 2) % 3
+                    size_u = box_max[q, au] - box_min[q, au]
+                    size_v = box_max[q, av] - box_min[q, av]
+                    u = (p[r, au] - box_min[q, au]) / size_u
+                    v = (p[r, av] - box_min[q, av]) / size_v
+                    if au == 0:
+                        ux = size_u
+                    elif au == 1:
+                        uy = size_u
+                    else:
+                        uz = size_u
+                    if av == 0:
+                        vx = size_v
+                    elif av == 1:
+                        vy = size_v
+                    else:
+                        vz = size_v
+                elif kr_ == TRIANGLE or kr_ == SPHERE:
+                    planar_xy = True
+            if planar_xy:
+                u, v = _fin(px), _fin(py)
+                ux, vy = 1.0, 1.0
+            # footprint: half a pixel's cone at the path length, stretched at grazing incidence
+            ex, ey, ez = wx - ro[j, 0], wy - ro[j, 1], wz - ro[j, 2]
+            dist = rdist[j] + math.sqrt(ex * ex + ey * ey + ez * ez)
+            pfw = 0.5 * pixel_spread * dist
+            cos = abs(rd[j, 0] * ng[r, 0] + rd[j, 1] * ng[r, 1] + rd[j, 2] * ng[r, 2])
+            width_obj = pfw / max(cos, 1e-3)
+            lu = math.sqrt(ux * ux + uy * uy + uz * uz)
+            lv = math.sqrt(vx * vx + vy * vy + vz * vz)
+            scale_uv = math.sqrt(max(lu * lv, 1e-300))
+            fp = width_obj / scale_uv if scale_uv > 1e-300 else 0.0
+            if ctx_mode == CTX_RECORD:
+                ctx[r, 0], ctx[r, 1], ctx[r, 2] = px, py, pz
+                ctx[r, 3], ctx[r, 4] = u, v
+                ctx[r, 5], ctx[r, 6], ctx[r, 7] = ux, uy, uz
+                ctx[r, 8], ctx[r, 9], ctx[r, 10] = vx, vy, vz
+                ctx[r, 11], ctx[r, 12] = fp, pfw
+
+        # ---- bump set-up: where the four height samples go (see each texture's height_derivatives)
+        bcode = -1
+        b_u0 = b_v0 = b_f = b_du = b_dv = 0.0
+        bux = buy = buz = bvx = bvy = bvz = 0.0
+        if tb >= 0:
+            bcode = ints[tb, I_KIND]
+            if bcode == K_IMAGE:  # central differences one texel of the selected level either side
+                b_u0 = u * floats[tb, F_SU] + floats[tb, F_OU] if math.isfinite(u) else 0.0
+                b_v0 = v * floats[tb, F_SV] + floats[tb, F_OV] if math.isfinite(v) else 0.0
+                b_f = fp * floats[tb, F_FSCALE]
+                step = 1.0
+                if ints[tb, I_FILTER] == 2:
+                    step = 2.0 ** _level_of(b_f, max(ints[tb, I_WIDTH], ints[tb, I_HEIGHT]), ints[tb, I_LUMN])
+                b_du = step / ints[tb, I_WIDTH]
+                b_dv = step / ints[tb, I_HEIGHT]
+            elif bcode == K_UV_CHECKER:  # the checker box-filtered over max(footprint, 4% of a square)
+                b_f = max(fp if math.isfinite(fp) else 0.0, 0.04 / floats[tb, F_FREQ])
+                b_du = 0.5 * b_f
+                b_dv = b_du
+            else:  # solid: 1% of the finest feature along dP/du and dP/dv
+                bux, buy, buz, bvx, bvy, bvz = _fin(ux), _fin(uy), _fin(uz), _fin(vx), _fin(vy), _fin(vz)
+                lu = math.sqrt(bux * bux + buy * buy + buz * buz)
+                lv = math.sqrt(bvx * bvx + bvy * bvy + bvz * bvz)
+                step = floats[tb, F_STEP]
+                b_du = step / lu if lu > 0 else 0.0
+                b_dv = step / lv if lv > 0 else 0.0
+
+        # ---- lookups: the colour fields, then the four height samples of the bump map
+        h0 = h1 = h2 = h3 = 0.0
+        ne = nf + 4 if tb >= 0 else nf
+        for e in range(ne):
+            bump = e >= nf
+            s = e - nf
+            if bump:
+                ti = tb
+            else:
+                ti = mtex[mi, e]
+                if ti < 0:
+                    continue
+                dup = -1
+                for k2 in range(e):
+                    if mtex[mi, k2] == ti:
+                        dup = k2
+                        break
+                if dup >= 0:  # the same texture as an earlier field: copy its colour
+                    if dup == 0:
+                        c0, c1, c2 = kd[r, 0], kd[r, 1], kd[r, 2]
+                    elif dup == 1:
+                        c0, c1, c2 = ks[r, 0], ks[r, 1], ks[r, 2]
+                    elif dup == 2:
+                        c0, c1, c2 = ke[r, 0], ke[r, 1], ke[r, 2]
+                    else:
+                        c0, c1, c2 = kr[r, 0], kr[r, 1], kr[r, 2]
+                    if e == 1:
+                        ks[r, 0], ks[r, 1], ks[r, 2] = c0, c1, c2
+                    elif e == 2:
+                        ke[r, 0], ke[r, 1], ke[r, 2] = c0, c1, c2
+                    elif e == 3:
+                        kr[r, 0], kr[r, 1], kr[r, 2] = c0, c1, c2
+                    else:
+                        kt[r, 0], kt[r, 1], kt[r, 2] = c0, c1, c2
+                    continue
+                counts[1] += 1
+            code = ints[ti, I_KIND]
+            c0 = c1 = c2 = 0.0
+            if code == K_IMAGE:  # as image.lookup_kernel
+                filt = ints[ti, I_FILTER]
+                wrap = ints[ti, I_WRAP]
+                if bump:
+                    lev0, nl, f = ints[ti, I_LUM0], ints[ti, I_LUMN], b_f
+                    uu, vv = b_u0, b_v0
+                    if s == 0:
+                        uu = b_u0 + b_du
+                    elif s == 1:
+                        uu = b_u0 - b_du
+                    elif s == 2:
+                        vv = b_v0 + b_dv
+                    else:
+                        vv = b_v0 - b_dv
+                else:
+                    lev0, nl, f = ints[ti, I_RGB0], ints[ti, I_RGBN], fp * floats[ti, F_FSCALE]
+                    uu = u * floats[ti, F_SU] + floats[ti, F_OU]
+                    vv = v * floats[ti, F_SV] + floats[ti, F_OV]
+                uu = _reduce(uu, wrap)
+                vv = _reduce(vv, wrap)
+                l0 = 0
+                t = 0.0
+                nsteps = 1
+                if filt == 2:
+                    lvl = _level_of(f, max(ints[ti, I_WIDTH], ints[ti, I_HEIGHT]), nl)
+                    l0 = int(np.floor(lvl))
+                    t = lvl - l0
+                    if l0 >= nl - 1:
+                        l0 = nl - 1
+                    elif t > 0.0:
+                        nsteps = 2
+                for st in range(nsteps):
+                    lev = lev0 + l0 + st
+                    wt = 1.0 if nsteps == 1 else (1.0 - t if st == 0 else t)
+                    w = lev_w[lev]
+                    h = lev_h[lev]
+                    off = lev_off[lev]
+                    if filt == 0:
+                        base = off + _nearest_index(vv, h, wrap) * w + _nearest_index(uu, w, wrap)
+                        c0 += wt * texels[base, 0]
+                        c1 += wt * texels[base, 1]
+                        c2 += wt * texels[base, 2]
+                    else:
+                        i0, i1, tx = _linear_indices(uu, w, wrap)
+                        j0, j1, ty = _linear_indices(vv, h, wrap)
+                        r0 = off + j0 * w
+                        r1 = off + j1 * w
+                        w00 = (1.0 - tx) * (1.0 - ty) * wt
+                        w10 = tx * (1.0 - ty) * wt
+                        w01 = (1.0 - tx) * ty * wt
+                        w11 = tx * ty * wt
+                        c0 += (w00 * texels[r0 + i0, 0] + w10 * texels[r0 + i1, 0]
+                               + w01 * texels[r1 + i0, 0] + w11 * texels[r1 + i1, 0])
+                        c1 += (w00 * texels[r0 + i0, 1] + w10 * texels[r0 + i1, 1]
+                               + w01 * texels[r1 + i0, 1] + w11 * texels[r1 + i1, 1])
+                        c2 += (w00 * texels[r0 + i0, 2] + w10 * texels[r0 + i1, 2]
+                               + w01 * texels[r1 + i0, 2] + w11 * texels[r1 + i1, 2])
+                val = c0
+            elif code == K_UV_CHECKER:
+                fq = floats[ti, F_FREQ]
+                if bump:
+                    uu, vv = u, v
+                    if s == 0:
+                        uu = u + b_du
+                    elif s == 1:
+                        uu = u - b_du
+                    elif s == 2:
+                        vv = v + b_dv
+                    else:
+                        vv = v - b_dv
+                    val = checker2(uu * fq, vv * fq, b_f * fq)
+                else:
+                    val = min(max(checker2(u * fq, v * fq, fp * fq), 0.0), 1.0)
+            else:
+                octaves = ints[ti, I_OCTAVES]
+                if bump:
+                    val = 0.0
+                    if s == 0 and b_du > 0:
+                        val = solid_value1(floats, perms, ti, code, octaves, px + b_du * bux, py + b_du * buy,
+                                           pz + b_du * buz, pfw)
+                    elif s == 1 and b_du > 0:
+                        val = solid_value1(floats, perms, ti, code, octaves, px - b_du * bux, py - b_du * buy,
+                                           pz - b_du * buz, pfw)
+                    elif s == 2 and b_dv > 0:
+                        val = solid_value1(floats, perms, ti, code, octaves, px + b_dv * bvx, py + b_dv * bvy,
+                                           pz + b_dv * bvz, pfw)
+                    elif s == 3 and b_dv > 0:
+                        val = solid_value1(floats, perms, ti, code, octaves, px - b_dv * bvx, py - b_dv * bvy,
+                                           pz - b_dv * bvz, pfw)
+                else:
+                    val = solid_value1(floats, perms, ti, code, octaves, px, py, pz, pfw)
+            if bump:
+                if s == 0:
+                    h0 = val
+                elif s == 1:
+                    h1 = val
+                elif s == 2:
+                    h2 = val
+                else:
+                    h3 = val
                 continue
-            dup = -1
-            for k2 in range(k):
-                if mtex[mi, k2] == ti:
-                    dup = k2
-                    break
-            out = vals[k]
-            if dup >= 0:
-                src = vals[dup]
-                out[r, 0], out[r, 1], out[r, 2] = src[r, 0], src[r, 1], src[r, 2]
-                continue
-            counts[1] += 1
-            out[r, 0], out[r, 1], out[r, 2] = _color(tab, ti, px, py, pz, u, v, fp, pfw)
+            if code != K_IMAGE:  # the ramp colors[0] + value (colors[1] - colors[0])
+                c0 = floats[ti, F_C0] + val * (floats[ti, F_C1] - floats[ti, F_C0])
+                c1 = floats[ti, F_C0 + 1] + val * (floats[ti, F_C1 + 1] - floats[ti, F_C0 + 1])
+                c2 = floats[ti, F_C0 + 2] + val * (floats[ti, F_C1 + 2] - floats[ti, F_C0 + 2])
+            if e == 0:
+                kd[r, 0], kd[r, 1], kd[r, 2] = c0, c1, c2
+            elif e == 1:
+                ks[r, 0], ks[r, 1], ks[r, 2] = c0, c1, c2
+            elif e == 2:
+                ke[r, 0], ke[r, 1], ke[r, 2] = c0, c1, c2
+            elif e == 3:
+                kr[r, 0], kr[r, 1], kr[r, 2] = c0, c1, c2
+            else:
+                kt[r, 0], kt[r, 1], kt[r, 2] = c0, c1, c2
+
+        # ---- Blinn's bumped normal, bounded so the mirror direction stays above the surface
         if tb >= 0:
             counts[2] += 1
-            hu, hv = _height(tab, tb, px, py, pz, u, v, ux, uy, uz, vx, vy, vz, fp, pfw)
+            if bcode == K_IMAGE:
+                hu = (h0 - h1) / (2.0 * b_du) * floats[tb, F_SU]
+                hv = (h2 - h3) / (2.0 * b_dv) * floats[tb, F_SV]
+            elif bcode == K_UV_CHECKER:
+                hu = (h0 - h1) / (2 * b_du)
+                hv = (h2 - h3) / (2 * b_dv)
+            else:
+                hu = (h0 - h1) / (2.0 * b_du) if b_du > 0 else 0.0
+                hv = (h2 - h3) / (2.0 * b_dv) if b_dv > 0 else 0.0
             bx, by, bz = blinn1(ns[r, 0], ns[r, 1], ns[r, 2], ux, uy, uz, vx, vy, vz, hu, hv, mbscale[mi])
             ns[r, 0], ns[r, 1], ns[r, 2] = bound1(bx, by, bz, ng[r, 0], ng[r, 1], ng[r, 2],
                                                   -rd[j, 0], -rd[j, 1], -rd[j, 2], 0.01)
 
 
 # --------------------------------------------------------------------------- array loops (tests)
-
-
-@njit(cache=True)
-def context_kernel(p, ng, obj, kind, prim, bu, bv, ro, rd, rdist, idx, geo, pixel_spread,
-                   p_obj, uv, dpdu, dpdv, footprint, p_footprint):
-    """Fill the TextureContext arrays ((m, 3) p_obj, dpdu, dpdv; (m, 2) uv; (m,) footprints) of m hits."""
-    for r in range(p.shape[0]):
-        c = _context(r, p, ng, obj, kind, prim, bu, bv, ro, rd, rdist, idx[r], geo, pixel_spread)
-        p_obj[r, 0], p_obj[r, 1], p_obj[r, 2] = c[0], c[1], c[2]
-        uv[r, 0], uv[r, 1] = c[3], c[4]
-        dpdu[r, 0], dpdu[r, 1], dpdu[r, 2] = c[5], c[6], c[7]
-        dpdv[r, 0], dpdv[r, 1], dpdv[r, 2] = c[8], c[9], c[10]
-        footprint[r], p_footprint[r] = c[11], c[12]
-
-
-@njit(cache=True)
-def color_kernel(tab, ti, p, uv, footprint, p_footprint, out):
-    """out[k] = colour (3,) of texture ti at a context (p (n, 3), uv (n, 2), footprints (n,))."""
-    for r in range(p.shape[0]):
-        out[r, 0], out[r, 1], out[r, 2] = _color(tab, ti, p[r, 0], p[r, 1], p[r, 2], uv[r, 0], uv[r, 1],
-                                                 footprint[r], p_footprint[r])
-
-
-@njit(cache=True)
-def height_kernel(tab, ti, p, uv, dpdu, dpdv, footprint, p_footprint, hu, hv):
-    """hu[k], hv[k] = height derivatives of texture ti at a context (as color_kernel, plus dpdu, dpdv (n, 3))."""
-    for r in range(p.shape[0]):
-        hu[r], hv[r] = _height(tab, ti, p[r, 0], p[r, 1], p[r, 2], uv[r, 0], uv[r, 1], dpdu[r, 0], dpdu[r, 1],
-                               dpdu[r, 2], dpdv[r, 0], dpdv[r, 1], dpdv[r, 2], footprint[r], p_footprint[r])
 
 
 @njit(cache=True)
