@@ -545,7 +545,7 @@ def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist,
 
         # ---- bump set-up: where the four height samples go (see each texture's height_derivatives)
         bcode = -1
-        b_u0 = b_v0 = b_f = b_du = b_dv = 0.0
+        b_u0 = b_v0 = b_f = b_du = b_dv = b_lvl = 0.0
         bux = buy = buz = bvx = bvy = bvz = 0.0
         if tb >= 0:
             bcode = ints[tb, I_KIND]
@@ -554,8 +554,9 @@ def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist,
                 b_v0 = v * floats[tb, F_SV] + floats[tb, F_OV] if math.isfinite(v) else 0.0
                 b_f = fp * floats[tb, F_FSCALE]
                 step = 1.0
-                if ints[tb, I_FILTER] == 2:
-                    step = 2.0 ** _level_of(b_f, max(ints[tb, I_WIDTH], ints[tb, I_HEIGHT]), ints[tb, I_LUMN])
+                if ints[tb, I_FILTER] == 2:  # the four samples share this MIP level
+                    b_lvl = _level_of(b_f, max(ints[tb, I_WIDTH], ints[tb, I_HEIGHT]), ints[tb, I_LUMN])
+                    step = 2.0 ** b_lvl
                 b_du = step / ints[tb, I_WIDTH]
                 b_dv = step / ints[tb, I_HEIGHT]
             elif bcode == K_UV_CHECKER:  # the checker box-filtered over max(footprint, 4% of a square)
@@ -632,7 +633,7 @@ def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist,
                 t = 0.0
                 nsteps = 1
                 if filt == 2:
-                    lvl = _level_of(f, max(ints[ti, I_WIDTH], ints[ti, I_HEIGHT]), nl)
+                    lvl = b_lvl if bump else _level_of(f, max(ints[ti, I_WIDTH], ints[ti, I_HEIGHT]), nl)
                     l0 = int(np.floor(lvl))
                     t = lvl - l0
                     if l0 >= nl - 1:
