@@ -46,7 +46,11 @@ def _norm(v: np.ndarray) -> np.ndarray:
 
 
 def texture_context(cs: CompiledScene, sf, rays, idx: np.ndarray, rows: np.ndarray):
-    """Return the TextureContext of hits `rows` (indices into the Surface `sf`)."""
+    """Return the TextureContext of hits `rows` (indices into the Surface `sf`): the numpy oracle.
+
+    sf : Surface of m hits; rays : RayQueue; idx : (m,) int ray of each hit; rows : (k,) int hits to map.
+    The context's p, dpdu, dpdv are (k, 3), uv (k, 2), footprint and p_footprint (k,) float64.
+    """
     from .textures import TextureContext
     from .textures import bump as B
     from .textures import mapping as M

@@ -14,7 +14,8 @@ Submodules: :mod:`.noise` (lattice noise / turbulence / wood / marble kernels,
 callable from numba), :mod:`.image` (MIP pyramid and filtered lookups; uv (0, 0)
 is the image's bottom-left, v up), :mod:`.procedural`, :mod:`.mapping` (spherical,
 cylindrical, planar uv), :mod:`.bump` (triangle dP/du, dP/dv and Blinn's perturbed
-normal).
+normal), :mod:`.kernels` (the whole texture stage of ``renderer.surface`` as one numba
+loop over a packed table of a scene's textures; the modules above are its oracle).
 """
 
 from __future__ import annotations

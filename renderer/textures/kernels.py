@@ -99,7 +99,11 @@ class TextureTable:
 
 
 class _Pyramids:
-    """Concatenates MIP pyramids into one (texels, 3) array; `add` returns (first level, level count)."""
+    """Concatenates MIP pyramids into one (texels, 3) array; `add` returns (first level, level count).
+
+    The RGB pyramids' own ``data`` are then rebound to views of the packed array (same values), so the
+    texels are held once.
+    """
 
     def __init__(self):
         self.data: list[np.ndarray] = []
@@ -108,12 +112,15 @@ class _Pyramids:
         self.h: list[np.ndarray] = []
         self.texels = 0
         self.levels = 0
+        self.shared: list = []  # (RGB pyramid, first texel): rebound to views of the packed array
 
     def add(self, pyr) -> tuple[int, int]:
         first = self.levels
         d = pyr.data
         if d.shape[1] == 1:  # luminance: channel 0
             d = np.concatenate([d, np.zeros((d.shape[0], 2), np.float32)], axis=1)
+        else:
+            self.shared.append((pyr, self.texels))
         self.data.append(d)
         self.off.append(pyr.offsets + self.texels)
         self.w.append(pyr.widths)
@@ -125,8 +132,10 @@ class _Pyramids:
     def arrays(self):
         if not self.data:
             return np.zeros((1, 3), np.float32), np.zeros(1, np.int64), np.ones(1, np.int64), np.ones(1, np.int64)
-        return (np.ascontiguousarray(np.concatenate(self.data), dtype=np.float32),
-                np.concatenate(self.off).astype(np.int64), np.concatenate(self.w).astype(np.int64),
+        texels = np.ascontiguousarray(np.concatenate(self.data), dtype=np.float32)
+        for pyr, start in self.shared:  # one copy of the texels, not two
+            pyr.data = texels[start:start + pyr.data.shape[0]]
+        return (texels, np.concatenate(self.off).astype(np.int64), np.concatenate(self.w).astype(np.int64),
                 np.concatenate(self.h).astype(np.int64))
 
 

@@ -13,11 +13,12 @@ import pytest
 from renderer import imageio
 from renderer import surface as S
 from renderer.assets import AssetResolver
-from renderer.compile import compile_scene
+from renderer.compile import MAPPING_CODES, compile_scene
 from renderer.scene import parse_scene
 from renderer.textures import TextureContext
 from renderer.textures import kernels as K
 from renderer.textures.bump import blinn_normal, bound_shading_normal, triangle_derivatives
+from renderer.textures.image import ImageTextureData
 from renderer.textures.mapping import cylindrical, spherical
 from renderer.wavefront import BOX, PLANE, SPHERE, TRIANGLE, RayQueue, Surface
 
@@ -270,6 +271,11 @@ def test_every_texture_kind_matches_its_compiled_texture(cs, name):
     assert np.isfinite(bumped).all() and np.abs(bumped - ref).max() < TOL
 
 
+def test_the_kernel_uses_the_compilers_mapping_codes():
+    assert (K.M_UV, K.M_SPHERICAL, K.M_PLANAR, K.M_CYLINDRICAL) == tuple(
+        MAPPING_CODES[k] for k in ("uv", "spherical", "planar", "cylindrical"))
+
+
 def test_mapping_kernels_match_numpy_including_poles_and_the_centre():
     rng = np.random.default_rng(11)
     p = rng.normal(size=(500, 3))
@@ -370,6 +376,9 @@ def test_only_the_pyramids_a_scene_uses_are_built(tmp_path):
     assert a._rgb is not None and a._lum is None  # colour only
     assert b._rgb is None and b._lum is not None  # bump only
     assert table.texels.shape[0] == a.rgb_pyramid.data.shape[0] + b.lum_pyramid.data.shape[0]
+    assert np.shares_memory(a.rgb_pyramid.data, table.texels)  # held once
+    uv = np.random.default_rng(0).random((50, 2))
+    assert np.array_equal(a.lookup(uv, 0.01), ImageTextureData(imageio.read_image(tmp_path / "rgb.exr")).lookup(uv, 0.01))
 
 
 def test_an_unknown_texture_class_falls_back_to_the_numpy_stage(cs):
