@@ -248,3 +248,16 @@ def apply_textures(cs: CompiledScene, sf, rays, idx: np.ndarray, vals: list[np.n
         if counts[2]:
             stats["bump_lookups"] += int(counts[2])
     profiling.add("textures", t0, m)
+
+
+def warm_kernels() -> None:
+    """Compile (or load from the numba cache) the texture stage kernel, with the argument types of a render."""
+    from .textures.kernels import CTX_COMPUTE, N_CTX, build_table, texture_stage_kernel
+
+    table = build_table([], set(), set())
+    f, i = np.zeros((1, 3)), np.zeros(1, np.int64)
+    geo = (i, np.zeros((1, 4, 4)), f, f, f, f, np.zeros((1, 3), np.int64), f, np.zeros((1, 2)), np.zeros(1, np.bool_))
+    mats = (np.full((1, 5), -1, np.int64), np.full(1, -1, np.int64), np.zeros(1))
+    texture_stage_kernel(f, f, f.copy(), i, i, np.zeros(1, np.int8), i, np.zeros(1), np.zeros(1), f, f, np.zeros(1),
+                         i, geo, mats, table.arrays(), 1.0, *(f.copy() for _ in range(5)), np.zeros(3, np.int64),
+                         np.zeros((0, N_CTX)), CTX_COMPUTE)

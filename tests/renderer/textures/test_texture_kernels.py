@@ -406,3 +406,11 @@ def test_an_unknown_texture_class_falls_back_to_the_numpy_stage(cs):
     vals, _, stats = _run(S.apply_textures, odd, sf, rays, idx)
     assert S.texture_table(odd)[0] is None
     assert np.all(vals[0] == 0.25) and stats["texture_lookups"] > 0
+
+
+def test_warm_kernels_compiles_the_specialisation_a_render_uses(cs):
+    S.warm_kernels()
+    before = len(K.texture_stage_kernel.signatures)
+    sf, rays, idx = random_hits(cs, 50, 8)
+    _run(S.apply_textures, cs, sf, rays, idx)
+    assert len(K.texture_stage_kernel.signatures) == before
