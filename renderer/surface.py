@@ -185,8 +185,9 @@ def texture_table(cs: CompiledScene):
     only those used as a bump map their luminance pyramid.
     """
     cached = cs.__dict__.get(_TABLE_ATTR)
-    if cached is not None:
-        return cached
+    key = (cs.textures, cs.materials, cs.accel, cs.obj_world_to_object)
+    if cached is not None and all(a is b for a, b in zip(cached[0], key)):
+        return cached[1]
     from .textures.kernels import build_table
 
     mt = cs.materials
@@ -202,7 +203,7 @@ def texture_table(cs: CompiledScene):
            c(ac.vertices, np.float64), c(uvs, np.float64).reshape(-1, 2), c(cs.tri_has_uv, np.bool_))
     mats = (tex, btex, c(mt.bump_scale, np.float64))
     cached = (table, geo, mats)
-    cs.__dict__[_TABLE_ATTR] = cached
+    cs.__dict__[_TABLE_ATTR] = (key, cached)  # rebuilt if a (shallow) copy swaps what it was built from
     return cached
 
 

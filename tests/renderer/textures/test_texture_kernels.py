@@ -378,7 +378,8 @@ def test_only_the_pyramids_a_scene_uses_are_built(tmp_path):
     assert table.texels.shape[0] == a.rgb_pyramid.data.shape[0] + b.lum_pyramid.data.shape[0]
     assert np.shares_memory(a.rgb_pyramid.data, table.texels)  # held once
     uv = np.random.default_rng(0).random((50, 2))
-    assert np.array_equal(a.lookup(uv, 0.01), ImageTextureData(imageio.read_image(tmp_path / "rgb.exr")).lookup(uv, 0.01))
+    fresh = ImageTextureData(imageio.read_image(tmp_path / "rgb.exr"))
+    assert np.array_equal(a.lookup(uv, 0.01), fresh.lookup(uv, 0.01))  # the shared view holds the same texels
 
 
 def test_an_unknown_texture_class_falls_back_to_the_numpy_stage(cs):
@@ -396,8 +397,8 @@ def test_an_unknown_texture_class_falls_back_to_the_numpy_stage(cs):
 
     import copy
 
-    odd = copy.copy(cs)
-    odd.__dict__.pop(S._TABLE_ATTR, None)
+    S.texture_table(cs)
+    odd = copy.copy(cs)  # carries the cached table along: it must be rebuilt for the new textures
     odd.textures = list(cs.textures) + [Flat()]
     odd.materials = copy.copy(cs.materials)
     odd.materials.tex = cs.materials.tex.copy()
