@@ -10,9 +10,16 @@ Refinement stops at level ``1 + sampling.max_depth``; a group that still shows
 contrast there marks its pixel *capped*.  The pixel is the area-weighted mean
 of its leaf cells (a level-L cell covers 4**-L of the pixel).
 
-Every level is one wavefront over all the tile's groups that need it.  Samples
-are identified by their cell (level, ix, iy), so each random number, and the
-image, is independent of tiling.
+Every level is one wavefront over all the groups that need it, of every pixel
+passed in (the pixels of one tile, or of a batch of tiles: see
+``renderer.render.render_tiles``).  Samples are identified by their cell
+(level, ix, iy), so each random number, and the image, is independent of tiling
+and batching; a pixel's samples are summed in a fixed order (sample index, or
+level then group) whatever the batch.
+
+The integrator (and with it numba) is imported on the first wavefront that has
+something to intersect: a scene without objects or volumes sees only its
+background, and never enters a stage.
 
 Contrast measures: ``mitchell`` (per channel (max - min) / (max + min) against
 the per-channel threshold, Mitchell 1987) and ``sum`` (the sum over channels of
@@ -27,8 +34,28 @@ import numpy as np
 
 from .compile import CompiledScene
 from .errors import RenderAborted
-from .integrator import accumulate, camera_rays, radiance
 from .sampling import Dim, ray_keys, stratified_2d, uniform
+
+
+def accumulate(L: np.ndarray, idx: np.ndarray, values: np.ndarray) -> None:
+    """L[idx] += values for (n,3) L with repeated indices (one bincount per channel, in index order)."""
+    n = len(L)
+    for c in range(L.shape[1]):
+        L[:, c] += np.bincount(idx, weights=values[:, c], minlength=n)
+
+
+def needs_tracing(cs: CompiledScene) -> bool:
+    """Return whether a camera ray can meet anything but the background (objects or volumes)."""
+    f = cs.features
+    return f.triangles or f.analytic or f.volumes
+
+
+def _background(cs: CompiledScene, n: int, stats: Counter) -> np.ndarray:
+    # Return (n,3) radiance of n camera rays that all miss: what the integrator's miss stage adds
+    # (0 + 1 * background, bit for bit), counted as one wavefront of n camera rays.
+    stats["camera"] += n
+    stats["wavefronts"] += 1
+    return np.zeros((n, 3)) + np.array(cs.scene.background, np.float64)
 
 
 def cell_id(level: np.ndarray, ix: np.ndarray, iy: np.ndarray) -> np.ndarray:
@@ -52,6 +79,10 @@ def contrast_exceeds(values: np.ndarray, threshold: np.ndarray, mode: str) -> np
 def _trace(cs: CompiledScene, pix_x: np.ndarray, pix_y: np.ndarray, pos: np.ndarray, sample: np.ndarray,
            stats: Counter) -> np.ndarray:
     """Return (n,3) radiance of samples at pixel-relative positions pos (n,2) of pixels (pix_x, pix_y)."""
+    if not needs_tracing(cs):
+        return _background(cs, len(pix_x), stats)
+    from .integrator import camera_rays, radiance
+
     pixel = pix_y.astype(np.int64) * cs.width + pix_x
     key = ray_keys(cs.scene.sampling.seed, pixel, sample)
     o, d = camera_rays(cs, pix_x + pos[:, 0], pix_y + pos[:, 1], key)
@@ -66,14 +97,18 @@ def _jitter(cs: CompiledScene, pix_x, pix_y, sample) -> tuple[np.ndarray, np.nda
     return uniform(key, Dim.FILM_X), uniform(key, Dim.FILM_Y)
 
 
+# Most camera samples `sample_uniform` traces in one wavefront (it splits a pixel's spp into chunks).
+SAMPLE_WAVEFRONT = 1 << 16
+
+
 def sample_uniform(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abort=None):
     """Return (rgb (P,3), samples (P,), capped (P,), stats) for pixels (xs, ys) with `spp` jittered samples each."""
     spp = cs.scene.sampling.spp
     stats: Counter = Counter()
     P = len(xs)
     acc = np.zeros((P, 3))
-    # Batch samples so a wavefront stays around 2^16 rays.
-    per = max(1, min(spp, (1 << 16) // max(P, 1)))
+    # Chunk the samples so a wavefront stays around SAMPLE_WAVEFRONT rays.
+    per = max(1, min(spp, SAMPLE_WAVEFRONT // max(P, 1)))
     for s0 in range(0, spp, per):
         if should_abort is not None and should_abort():
             raise RenderAborted()
@@ -81,10 +116,15 @@ def sample_uniform(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abo
         px = np.repeat(xs, len(ids))
         py = np.repeat(ys, len(ids))
         sid = np.tile(ids, P)
-        jx, jy = _jitter(cs, px, py, sid)
-        fx, fy = stratified_2d(sid, spp, jx, jy)
-        L = _trace(cs, px, py, np.stack([fx, fy], axis=1), sid, stats)
-        acc += L.reshape(P, len(ids), 3).sum(axis=1)
+        if needs_tracing(cs):
+            jx, jy = _jitter(cs, px, py, sid)
+            fx, fy = stratified_2d(sid, spp, jx, jy)
+            L = _trace(cs, px, py, np.stack([fx, fy], axis=1), sid, stats)
+        else:  # no film positions needed: every ray sees the background
+            L = _background(cs, len(px), stats)
+        L = L.reshape(P, len(ids), 3)
+        for j in range(len(ids)):  # one sample at a time: the same sum whatever the batching of samples
+            acc += L[:, j]
     return acc / spp, np.full(P, spp, np.int32), np.zeros(P, bool), stats
 
 
@@ -107,10 +147,18 @@ def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_ab
     ix = np.tile(a, P)
     iy = np.tile(b, P)
     sid = cell_id(1, ix, iy)
-    jx, jy = _jitter(cs, xs[pix4], ys[pix4], sid)
-    pos = np.stack([(ix + jx) / 2.0, (iy + jy) / 2.0], axis=1)
-    vals = _trace(cs, xs[pix4], ys[pix4], pos, sid, stats).reshape(P, 4, 3)
-    g_pos = pos.reshape(P, 4, 2)
+
+    def level1_pos() -> np.ndarray:
+        # Return (P, 4, 2) pixel-relative positions of the level-1 samples.
+        jx, jy = _jitter(cs, xs[pix4], ys[pix4], sid)
+        return np.stack([(ix + jx) / 2.0, (iy + jy) / 2.0], axis=1).reshape(P, 4, 2)
+
+    if needs_tracing(cs):
+        g_pos = level1_pos()
+        vals = _trace(cs, xs[pix4], ys[pix4], g_pos.reshape(-1, 2), sid, stats).reshape(P, 4, 3)
+    else:  # every ray sees the background: positions are only needed if a group splits
+        g_pos = None
+        vals = _background(cs, 4 * P, stats).reshape(P, 4, 3)
     g_ix0 = np.zeros(P, np.int64)
     g_iy0 = np.zeros(P, np.int64)
     level = 1
@@ -128,6 +176,8 @@ def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_ab
             break
         # every cell of a split group becomes a group one level down
         sp = np.nonzero(split)[0]
+        if g_pos is None:
+            g_pos = level1_pos()
         m = len(sp) * 4
         c_pix = np.repeat(g_pix[sp], 4)
         c_ix = (g_ix0[sp][:, None] + a[None, :]).reshape(-1)

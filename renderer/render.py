@@ -1,22 +1,34 @@
 """Rendering tiles and whole images.
 
-`render_tile` is what a worker calls; `render` splits an image into tiles and
-renders them in this process or in a pool of processes (one per core by default;
-each process compiles the scene once).  Results are bit-identical whatever the
-tile size, tile order or number of processes.
+`render_tile` renders one tile (what a service worker calls); `render_tiles`
+traces the pixels of several tiles as one wavefront and splits the result back
+into tiles; `render` renders a whole image as a few large wavefronts (batches of
+tiles of about `WAVEFRONT_SAMPLES` camera samples each), in this process or in a
+pool of worker processes.
+
+The pool's workers are forked from this process after it has compiled the scene
+and loaded the numba kernels the scene's stages use, so a worker starts in a few
+milliseconds with nothing to import, compile or load.  Embree scenes are never
+built before forking: each worker builds its own on its first triangle query
+(Embree's TBB thread pool does not survive a fork).  A process that has already
+started Embree forks its workers from a fresh fork server instead, and they
+compile the scene themselves.
+
+Images are bit-identical whatever the tile size, batch size, tile order or
+number of workers: every random number is keyed by (seed, pixel, sample), and
+each pixel's samples are summed in a fixed order.
 """
 
 from __future__ import annotations
 
-import multiprocessing as mp
-import os
 import time
 from collections import Counter
-from typing import Callable
+from dataclasses import replace
+from typing import Callable, Sequence
 
 import numpy as np
 
-from .adaptive import sample_adaptive, sample_uniform
+from .adaptive import needs_tracing, sample_adaptive, sample_uniform
 from .assets import AssetResolver
 from .compile import CompiledScene, get_compiled
 from .errors import RenderAborted
@@ -24,45 +36,165 @@ from .film import Film
 from .scene import Scene, canonical_json, parse_scene
 from .tiles import Tile, TileResult, split_tiles
 
-__all__ = ["render_tile", "render", "RenderAborted"]
+__all__ = ["render_tile", "render_tiles", "render", "plan_batches", "apportion", "RenderAborted",
+           "WAVEFRONT_SAMPLES"]
+
+# Camera samples `render` puts in one wavefront (one batch of tiles): large enough that numpy's and
+# numba's per-call costs vanish, small enough that a wavefront's records stay around 100 MB.
+WAVEFRONT_SAMPLES = 1 << 16
 
 
-def render_tile(compiled: CompiledScene, tile: Tile, should_abort: Callable[[], bool] | None = None) -> TileResult:
-    """Return the rendered pixels, sample counts and statistics of one tile."""
-    h, w = tile.height, tile.width
-    ys, xs = np.mgrid[tile.y0:tile.y1, tile.x0:tile.x1]
-    xs, ys = xs.reshape(-1), ys.reshape(-1)
+def apportion(total: int, weights: Sequence[int]) -> list[int]:
+    """Return integer shares of `total` proportional to `weights` that sum exactly to `total`.
+
+    Largest remainder: each share is floor(total * w / W), and the units left over go to the
+    largest remainders (ties to the first).  All-zero weights share equally.
+    """
+    w = [int(x) for x in weights]
+    if not any(w):
+        w = [1] * len(w)
+    W = sum(w)
+    shares = [total * x // W for x in w]
+    left = total - sum(shares)
+    if left:
+        order = sorted(range(len(w)), key=lambda i: (-((total * w[i]) % W), i))
+        for i in order[:left]:
+            shares[i] += 1
+    return shares
+
+
+def render_tiles(compiled: CompiledScene, tiles: Sequence[Tile],
+                 should_abort: Callable[[], bool] | None = None) -> list[TileResult]:
+    """Return the TileResults of `tiles`, their pixels traced together as one wavefront.
+
+    The pixels are bit-identical to rendering each tile alone.  The batch's statistics are
+    apportioned over the tiles by their camera samples (``pixels`` is exact per tile), so their
+    sums over the tiles equal the batch's counts exactly.
+    """
+    if not tiles:
+        return []
+    xs_parts, ys_parts = [], []
+    for tile in tiles:
+        ys, xs = np.mgrid[tile.y0:tile.y1, tile.x0:tile.x1]
+        xs_parts.append(xs.reshape(-1))
+        ys_parts.append(ys.reshape(-1))
+    xs = np.concatenate(xs_parts)
+    ys = np.concatenate(ys_parts)
     builds_before = compiled.accel.embree_builds
     if compiled.scene.sampling.mode == "uniform":
         rgb, samples, capped, stats = sample_uniform(compiled, xs, ys, should_abort)
     else:
         rgb, samples, capped, stats = sample_adaptive(compiled, xs, ys, should_abort)
     stats["embree_builds"] += compiled.accel.embree_builds - builds_before
-    stats["pixels"] += len(xs)
-    return TileResult(
-        tile=tile,
-        rgb=rgb.reshape(h, w, 3).astype(np.float32),
-        samples=samples.reshape(h, w),
-        capped=capped.reshape(h, w),
-        stats={k: int(v) for k, v in stats.items()},
-    )
+    stats.pop("pixels", None)
+    rgb = rgb.astype(np.float32)
+    bounds = np.cumsum([0] + [len(p) for p in xs_parts])
+    cams = [int(samples[a:b].sum()) for a, b in zip(bounds[:-1], bounds[1:])]
+    shares = {k: apportion(int(v), cams) for k, v in stats.items()}
+    results = []
+    for i, tile in enumerate(tiles):
+        a, b = bounds[i], bounds[i + 1]
+        h, w = tile.height, tile.width
+        tile_stats = {k: s[i] for k, s in shares.items()}
+        tile_stats["pixels"] = int(b - a)
+        results.append(TileResult(
+            tile=tile,
+            rgb=rgb[a:b].reshape(h, w, 3),
+            samples=samples[a:b].reshape(h, w),
+            capped=capped[a:b].reshape(h, w),
+            stats=tile_stats,
+        ))
+    return results
 
 
-# --------------------------------------------------------------------------- process pool
+def render_tile(compiled: CompiledScene, tile: Tile, should_abort: Callable[[], bool] | None = None) -> TileResult:
+    """Return the rendered pixels, sample counts and statistics of one tile."""
+    return render_tiles(compiled, [tile], should_abort)[0]
+
+
+def plan_batches(compiled: CompiledScene, tiles: Sequence[Tile], workers: int = 1,
+                 batch_samples: int = WAVEFRONT_SAMPLES) -> list[list[Tile]]:
+    """Return the tiles grouped into batches of about `batch_samples` first-pass camera samples.
+
+    A pixel's first pass is `spp` samples (uniform) or its four quadrant samples (adaptive).  With
+    several workers there are at least `workers` batches (when there are that many tiles).  Batch
+    b holds every n-th tile from tile b, so each batch samples the whole image and the batches
+    cost about the same.
+    """
+    if not tiles:
+        return []
+    s = compiled.scene.sampling
+    per_pixel = s.spp if s.mode == "uniform" else 4
+    total = sum(t.width * t.height for t in tiles) * per_pixel
+    n = max(1, round(total / max(int(batch_samples), 1)))
+    if workers > 1:
+        n = max(n, workers)
+    n = min(n, len(tiles))
+    return [list(tiles[b::n]) for b in range(n)]
+
+
+# --------------------------------------------------------------------------- worker processes
 
 _WORKER: dict = {}
-IN_PROCESS_PIXELS = 96 * 1024  # below this many pixels `render` never starts a process pool
+
+
+def _init_forked() -> None:
+    # In a forked worker: the compiled scene is inherited; its Embree scene (never built before
+    # forking) is built here on first use.
+    compiled = _WORKER["compiled"]
+    compiled.accel.forget_embree()
 
 
 def _init_worker(scene_json: str, base_dir: str | None) -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    # In a worker of the fork server: compile the scene (the only cost not inherited).
     scene = parse_scene(scene_json)
-    resolver = AssetResolver(base_dir=base_dir)
-    _WORKER["compiled"] = get_compiled(scene, resolver)
+    _WORKER["compiled"] = get_compiled(scene, AssetResolver(base_dir=base_dir))
 
 
-def _worker_tile(tile: Tile) -> TileResult:
-    return render_tile(_WORKER["compiled"], tile)
+def _worker_batch(batch: list[Tile]) -> list[TileResult]:
+    return render_tiles(_WORKER["compiled"], batch)
+
+
+def warm_stages(compiled: CompiledScene) -> None:
+    """Load the numba kernels of the stages `compiled` uses (from the on-disk cache), without Embree.
+
+    Traces a few probe pixels through the scene with triangles switched off, so the analytic,
+    lighting, texture and volume kernels that those rays reach are loaded (a forked worker then
+    inherits them); the probe's results are discarded.
+    """
+    if not needs_tracing(compiled):
+        return
+    if compiled.accel.has_analytic:
+        from .accel import warm_kernels
+
+        warm_kernels()
+    probe = replace(compiled, accel=compiled.accel.without_triangles())
+    gx = np.linspace(0, compiled.width - 1, 4).astype(np.int64)
+    gy = np.linspace(0, compiled.height - 1, 4).astype(np.int64)
+    xs, ys = np.repeat(gx, 4), np.tile(gy, 4)
+    if compiled.scene.sampling.mode == "uniform":
+        sample_uniform(probe, xs, ys)
+    else:
+        sample_adaptive(probe, xs, ys)
+
+
+def _pool(compiled: CompiledScene, scene: Scene, resolver: AssetResolver, workers: int):
+    # Return a process pool whose workers hold the compiled scene: forked from here when this process
+    # has not started Embree, else from a fork server (the workers then compile the scene).
+    import multiprocessing as mp
+
+    from .accel import embree_started
+
+    if not embree_started() and "fork" in mp.get_all_start_methods():
+        warm_stages(compiled)
+        _WORKER["compiled"] = compiled
+        return mp.get_context("fork").Pool(workers, initializer=_init_forked)
+    method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+    ctx = mp.get_context(method)
+    if method == "forkserver":
+        ctx.set_forkserver_preload(["renderer.render"])
+    base = str(resolver.base_dir) if resolver.base_dir is not None else None
+    return ctx.Pool(workers, initializer=_init_worker, initargs=(canonical_json(scene), base))
 
 
 def render(
@@ -71,42 +203,52 @@ def render(
     tile_size: int = 64,
     workers: int = 1,
     progress: Callable[[TileResult, int, int], None] | None = None,
+    batch_samples: int = WAVEFRONT_SAMPLES,
 ) -> Film:
-    """Return the Film of the whole scene, rendered tile by tile with `workers` processes.
+    """Return the Film of the whole scene, rendered in batches of tiles by `workers` processes.
 
-    `progress(result, tiles_done, tiles_total)` is called after every tile.
+    `progress(result, tiles_done, tiles_total)` is called after every tile (in bursts: a batch's
+    tiles finish together).  `batch_samples` is the size of one wavefront in camera samples.
     """
     resolver = resolver or AssetResolver()
     compiled = get_compiled(scene, resolver)  # validates assets here, before any process starts
     tiles = split_tiles(compiled.width, compiled.height, tile_size)
+    batches = plan_batches(compiled, tiles, workers, batch_samples)
     film = Film(compiled.width, compiled.height)
     t0 = time.perf_counter()
-    # Starting a pool costs about a second (process spawn + kernel loading): small images render here.
-    if workers <= 1 or len(tiles) == 1 or compiled.width * compiled.height < IN_PROCESS_PIXELS:
-        for i, tile in enumerate(tiles):
-            result = render_tile(compiled, tile)
+    done = 0
+
+    def add(results: list[TileResult]) -> None:
+        nonlocal done
+        for result in results:
             film.add(result)
+            done += 1
             if progress:
-                progress(result, i + 1, len(tiles))
+                progress(result, done, len(tiles))
+
+    if workers <= 1 or len(batches) == 1:
+        for batch in batches:
+            add(render_tiles(compiled, batch))
     else:
-        base = str(resolver.base_dir) if resolver.base_dir is not None else None
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(workers, initializer=_init_worker, initargs=(canonical_json(scene), base)) as pool:
-            for i, result in enumerate(pool.imap_unordered(_worker_tile, tiles)):
-                film.add(result)
-                if progress:
-                    progress(result, i + 1, len(tiles))
+        try:
+            with _pool(compiled, scene, resolver, min(workers, len(batches))) as pool:
+                for results in pool.imap_unordered(_worker_batch, batches):
+                    add(results)
+        finally:
+            _WORKER.pop("compiled", None)
     film.stats["wall_ms"] = int((time.perf_counter() - t0) * 1000)
     return film
 
 
 def warm(compiled: CompiledScene | None = None) -> None:
-    """Compile the numba kernels (from cache when present) and, given a scene, its Embree scene."""
+    """Load the numba kernels (from cache when present) and, given a scene, its Embree scene."""
     from .accel import warm_kernels
 
     warm_kernels()
-    if compiled is not None and compiled.accel.has_triangles:
-        compiled.accel.embree()
+    if compiled is not None:
+        warm_stages(compiled)
+        if compiled.accel.has_triangles:
+            compiled.accel.embree()
 
 
 def stats_summary(stats: Counter | dict) -> str:

@@ -1,0 +1,207 @@
+"""The numba kernels of the analytic intersectors (float64 spheres, planes, boxes).
+
+Imported by :mod:`renderer.accel` on the first query that has an analytic primitive to test
+(and by the volume stage for `sphere_interval` / `box_interval`), so a scene with nothing
+analytic to intersect never imports numba.  Compiled kernels are cached on disk
+(``NUMBA_CACHE_DIR``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+# --------------------------------------------------------------------------- analytic kernels
+
+
+@njit(cache=True, inline="always")
+def _sphere_t(ox, oy, oz, dx, dy, dz, cx, cy, cz, r, tmax):
+    # Ray Tracing Gems ch. 7: b' from f.d, discriminant from the perpendicular
+    # offset, q = b' + sign(b') sqrt(disc), roots c/q and q.  d is unit length.
+    fx, fy, fz = ox - cx, oy - cy, oz - cz
+    b = -(fx * dx + fy * dy + fz * dz)
+    lx, ly, lz = fx + b * dx, fy + b * dy, fz + b * dz
+    disc = r * r - (lx * lx + ly * ly + lz * lz)
+    if disc < 0.0:
+        return -1.0
+    c = fx * fx + fy * fy + fz * fz - r * r
+    q = b + np.sqrt(disc) if b >= 0.0 else b - np.sqrt(disc)
+    if q == 0.0:
+        return -1.0
+    t0 = c / q
+    t1 = q
+    if t0 > t1:
+        t0, t1 = t1, t0
+    if t0 > 0.0 and t0 < tmax:
+        return t0
+    if t1 > 0.0 and t1 < tmax:
+        return t1
+    return -1.0
+
+
+@njit(cache=True, inline="always")
+def _plane_t(ox, oy, oz, dx, dy, dz, pl_p, pl_n, p, tmax):
+    # distance to plane p along the ray, or -1 if parallel, behind, or beyond tmax
+    den = dx * pl_n[p, 0] + dy * pl_n[p, 1] + dz * pl_n[p, 2]
+    if den == 0.0:
+        return -1.0
+    t = ((pl_p[p, 0] - ox) * pl_n[p, 0] + (pl_p[p, 1] - oy) * pl_n[p, 1] + (pl_p[p, 2] - oz) * pl_n[p, 2]) / den
+    return t if 0.0 < t < tmax else -1.0
+
+
+@njit(cache=True, inline="always")
+def _box_t(ox, oy, oz, dx, dy, dz, bmin, bmax, k, tmax):
+    # Slab test; returns (t, face) for the first crossing with t > 0.
+    t_near = -np.inf
+    t_far = np.inf
+    f_near = -1
+    f_far = -1
+    o = (ox, oy, oz)
+    d = (dx, dy, dz)
+    for a in range(3):
+        lo = bmin[k, a]
+        hi = bmax[k, a]
+        if d[a] == 0.0:
+            if o[a] < lo or o[a] > hi:
+                return -1.0, -1
+            continue
+        inv = 1.0 / d[a]
+        t1 = (lo - o[a]) * inv
+        t2 = (hi - o[a]) * inv
+        f1 = 2 * a
+        f2 = 2 * a + 1
+        if t1 > t2:
+            t1, t2 = t2, t1
+            f1, f2 = f2, f1
+        if t1 > t_near:
+            t_near = t1
+            f_near = f1
+        if t2 < t_far:
+            t_far = t2
+            f_far = f2
+        if t_near > t_far:
+            return -1.0, -1
+    if t_near > 0.0 and t_near < tmax:
+        return t_near, f_near
+    if t_far > 0.0 and t_far < tmax:
+        return t_far, f_far
+    return -1.0, -1
+
+
+@njit(cache=True)
+def intersect_analytic(o, d, tmax, sph_c, sph_r, pl_p, pl_n, box_min, box_max, t_out, kind_out, prim_out, face_out):
+    """Closest analytic hit per ray, written into the *_out arrays (only where closer than tmax)."""
+    n = o.shape[0]
+    for i in range(n):
+        ox, oy, oz = o[i, 0], o[i, 1], o[i, 2]
+        dx, dy, dz = d[i, 0], d[i, 1], d[i, 2]
+        best = tmax[i]
+        kind = -1
+        prim = -1
+        face = -1
+        for s in range(sph_r.shape[0]):
+            t = _sphere_t(ox, oy, oz, dx, dy, dz, sph_c[s, 0], sph_c[s, 1], sph_c[s, 2], sph_r[s], best)
+            if t > 0.0:
+                best = t
+                kind = 0
+                prim = s
+        for p in range(pl_n.shape[0]):
+            t = _plane_t(ox, oy, oz, dx, dy, dz, pl_p, pl_n, p, best)
+            if t > 0.0:
+                best = t
+                kind = 1
+                prim = p
+        for b in range(box_min.shape[0]):
+            t, f = _box_t(ox, oy, oz, dx, dy, dz, box_min, box_max, b, best)
+            if t > 0.0:
+                best = t
+                kind = 2
+                prim = b
+                face = f
+        if kind >= 0:
+            t_out[i] = best
+            kind_out[i] = kind
+            prim_out[i] = prim
+            face_out[i] = face
+
+
+@njit(cache=True)
+def occluded_analytic(o, d, tmax, sph_c, sph_r, pl_p, pl_n, box_min, box_max, out):
+    """out[i] |= any analytic hit with 0 < t < tmax[i]."""
+    n = o.shape[0]
+    for i in range(n):
+        if out[i]:
+            continue
+        ox, oy, oz = o[i, 0], o[i, 1], o[i, 2]
+        dx, dy, dz = d[i, 0], d[i, 1], d[i, 2]
+        tm = tmax[i]
+        hit = False
+        for s in range(sph_r.shape[0]):
+            if _sphere_t(ox, oy, oz, dx, dy, dz, sph_c[s, 0], sph_c[s, 1], sph_c[s, 2], sph_r[s], tm) > 0.0:
+                hit = True
+                break
+        if not hit:
+            for p in range(pl_n.shape[0]):
+                if _plane_t(ox, oy, oz, dx, dy, dz, pl_p, pl_n, p, tm) > 0.0:
+                    hit = True
+                    break
+        if not hit:
+            for b in range(box_min.shape[0]):
+                t, f = _box_t(ox, oy, oz, dx, dy, dz, box_min, box_max, b, tm)
+                if t > 0.0:
+                    hit = True
+                    break
+        out[i] = hit
+
+
+@njit(cache=True)
+def sphere_interval(o, d, c, r, t_lo, t_hi):
+    """Return (n, 2) [enter, exit] distances of rays through sphere (c, r), clipped to [0, t_hi]; enter >= exit means none."""
+    n = o.shape[0]
+    out = np.empty((n, 2))
+    for i in range(n):
+        fx, fy, fz = o[i, 0] - c[0], o[i, 1] - c[1], o[i, 2] - c[2]
+        dx, dy, dz = d[i, 0], d[i, 1], d[i, 2]
+        b = -(fx * dx + fy * dy + fz * dz)
+        lx, ly, lz = fx + b * dx, fy + b * dy, fz + b * dz
+        disc = r * r - (lx * lx + ly * ly + lz * lz)
+        if disc <= 0.0:
+            out[i, 0] = 1.0
+            out[i, 1] = 0.0
+            continue
+        cc = fx * fx + fy * fy + fz * fz - r * r
+        q = b + np.sqrt(disc) if b >= 0.0 else b - np.sqrt(disc)
+        t0 = cc / q if q != 0.0 else 0.0
+        t1 = q
+        if t0 > t1:
+            t0, t1 = t1, t0
+        out[i, 0] = max(t0, t_lo[i])
+        out[i, 1] = min(t1, t_hi[i])
+    return out
+
+
+@njit(cache=True)
+def box_interval(o, d, bmin, bmax, t_lo, t_hi):
+    """Return (n, 2) [enter, exit] distances of rays through an axis-aligned box, clipped to [t_lo, t_hi]."""
+    n = o.shape[0]
+    out = np.empty((n, 2))
+    for i in range(n):
+        tn = t_lo[i]
+        tf = t_hi[i]
+        for a in range(3):
+            if d[i, a] == 0.0:
+                if o[i, a] < bmin[a] or o[i, a] > bmax[a]:
+                    tn = 1.0
+                    tf = 0.0
+                continue
+            inv = 1.0 / d[i, a]
+            t1 = (bmin[a] - o[i, a]) * inv
+            t2 = (bmax[a] - o[i, a]) * inv
+            if t1 > t2:
+                t1, t2 = t2, t1
+            tn = max(tn, t1)
+            tf = min(tf, t2)
+        out[i, 0] = tn
+        out[i, 1] = tf
+    return out
