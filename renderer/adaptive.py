@@ -67,13 +67,20 @@ def cell_id(level: np.ndarray, ix: np.ndarray, iy: np.ndarray) -> np.ndarray:
 
 def contrast_exceeds(values: np.ndarray, threshold: np.ndarray, mode: str) -> np.ndarray:
     """Return (m,) bool: do the four samples of each group (values (m,4,3)) differ beyond the threshold?"""
-    vmax = values.max(axis=1)
-    vmin = values.min(axis=1)
+    # pairwise maxima of the four slices: the same values as max(axis=1), twice as fast as a strided reduce
+    v0, v1, v2, v3 = values[:, 0], values[:, 1], values[:, 2], values[:, 3]
+    vmax = np.maximum(np.maximum(v0, v1), np.maximum(v2, v3))
+    vmin = np.minimum(np.minimum(v0, v1), np.minimum(v2, v3))
     if mode == "sum":
         return (vmax - vmin).sum(axis=1) > threshold[0]
     denom = vmax + vmin
     c = np.where(denom > 1e-12, (vmax - vmin) / np.where(denom > 1e-12, denom, 1.0), 0.0)
     return (c > threshold[None, :]).any(axis=1)
+
+
+def _group_sum(values: np.ndarray) -> np.ndarray:
+    # Return (m,3) sums of each group's four samples (values (m,4,3)), added in slot order.
+    return ((values[:, 0] + values[:, 1]) + values[:, 2]) + values[:, 3]
 
 
 def _trace(cs: CompiledScene, pix_x: np.ndarray, pix_y: np.ndarray, pos: np.ndarray, sample: np.ndarray,
@@ -169,11 +176,12 @@ def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_ab
         split = hot if level < max_level else np.zeros(len(g_pix), bool)
         if level >= max_level:
             capped[g_pix[hot]] = True
+        if not split.any():  # every group is a leaf
+            accumulate(acc, g_pix, _group_sum(vals) * (0.25 ** level))
+            break
         keep = ~split
         if keep.any():
-            accumulate(acc, g_pix[keep], vals[keep].sum(axis=1) * (0.25 ** level))
-        if not split.any():
-            break
+            accumulate(acc, g_pix[keep], _group_sum(vals[keep]) * (0.25 ** level))
         # every cell of a split group becomes a group one level down
         sp = np.nonzero(split)[0]
         if g_pos is None:

@@ -4,6 +4,7 @@ Conventions: buffers are (h, w, c) with row 0 at the top.  Integer-format
 files (8/16-bit PNG, JPEG, PPM, TIFF) are sRGB-encoded and are linearised on
 read unless the file says it is linear; float files (EXR, HDR, float TIFF) are
 linear.  PNG and PPM are written as 8-bit sRGB; EXR as linear float32.
+OpenImageIO is imported on the first read or write, not with this module.
 """
 
 from __future__ import annotations
@@ -13,7 +14,13 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-import OpenImageIO as oiio
+
+
+def _oiio():
+    # Return the OpenImageIO module, imported on first use (about 30 ms) rather than with this module.
+    import OpenImageIO
+
+    return OpenImageIO
 
 
 class ImageError(ValueError):
@@ -39,6 +46,7 @@ def to_srgb8(rgb: np.ndarray) -> np.ndarray:
 
 def read_image(path: str | os.PathLike) -> np.ndarray:
     """Return the image at `path` as linear float32 (h, w, c), c in 1..4."""
+    oiio = _oiio()
     path = str(path)
     inp = oiio.ImageInput.open(path)
     if inp is None:
@@ -62,6 +70,7 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
 
 
 def _write(path: str, pixels: np.ndarray, fmt, extra_channels: list[str] | None = None) -> None:
+    oiio = _oiio()
     h, w, c = pixels.shape
     spec = oiio.ImageSpec(w, h, c, fmt)
     if extra_channels:
@@ -81,16 +90,19 @@ def _write(path: str, pixels: np.ndarray, fmt, extra_channels: list[str] | None 
 
 def write_png(path: str | os.PathLike, rgb: np.ndarray) -> None:
     """Write a linear float (h, w, 3) image as 8-bit sRGB PNG (or PPM by the file's extension)."""
+    oiio = _oiio()
     _write(str(path), to_srgb8(rgb), oiio.UINT8)
 
 
 def write_ppm(path: str | os.PathLike, rgb: np.ndarray) -> None:
     """Write a linear float (h, w, 3) image as binary PPM (P6), 8-bit sRGB."""
+    oiio = _oiio()
     _write(str(path), to_srgb8(rgb), oiio.UINT8)
 
 
 def write_gray8(path: str | os.PathLike, gray: np.ndarray) -> None:
     """Write a uint8 (h, w) or (h, w, 3) image unchanged (PNG or PPM by extension)."""
+    oiio = _oiio()
     g = np.asarray(gray, dtype=np.uint8)
     if g.ndim == 2:
         g = g[..., None]
@@ -99,6 +111,7 @@ def write_gray8(path: str | os.PathLike, gray: np.ndarray) -> None:
 
 def write_exr(path: str | os.PathLike, rgb: np.ndarray, samples: np.ndarray | None = None) -> None:
     """Write linear float32 RGB as OpenEXR; `samples` (h, w) adds an exact per-pixel 'samples' channel."""
+    oiio = _oiio()
     img = np.asarray(rgb, dtype=np.float32)
     names = ["R", "G", "B"]
     if samples is not None:
@@ -109,6 +122,7 @@ def write_exr(path: str | os.PathLike, rgb: np.ndarray, samples: np.ndarray | No
 
 def read_exr_channels(path: str | os.PathLike) -> tuple[np.ndarray, list[str]]:
     """Return (pixels (h, w, c) float32, channel names) of an EXR file, unmodified."""
+    oiio = _oiio()
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
         raise ImageError(f"cannot read {os.path.basename(str(path))}: {oiio.geterror()}")

@@ -164,11 +164,11 @@ def warm_stages(compiled: CompiledScene) -> None:
     """
     if not needs_tracing(compiled):
         return
-    if compiled.accel.has_analytic:
-        from .accel import warm_kernels
-
-        warm_kernels()
-    probe = replace(compiled, accel=compiled.accel.without_triangles())
+    accel = compiled.accel.without_triangles()
+    o, d = np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]])
+    accel.intersect(o, d)  # the analytic kernels, if the scene has analytic primitives
+    accel.occluded(o, d, np.ones(1))
+    probe = replace(compiled, accel=accel)
     gx = np.linspace(0, compiled.width - 1, 4).astype(np.int64)
     gy = np.linspace(0, compiled.height - 1, 4).astype(np.int64)
     xs, ys = np.repeat(gx, 4), np.tile(gy, 4)
@@ -226,7 +226,8 @@ def render(
             if progress:
                 progress(result, done, len(tiles))
 
-    if workers <= 1 or len(batches) == 1:
+    # A scene with nothing to trace is its background: no work worth a process.
+    if workers <= 1 or len(batches) == 1 or not needs_tracing(compiled):
         for batch in batches:
             add(render_tiles(compiled, batch))
     else:
