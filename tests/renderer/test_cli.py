@@ -76,3 +76,22 @@ def test_bad_output_path_fails_before_rendering(tmp_path):
         r = run("render", str(scene), "-o", str(out))
         assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr
 
+
+
+def test_an_empty_scene_renders_its_background_without_loading_kernels(tmp_path):
+    # `tessera render` of a scene with no objects never imports numba (or Embree): its start-up is imports only.
+    doc = scene_doc(image={"width": 64, "height": 40}, objects=[], background=[0.5, 0.25, 0.0])
+    (tmp_path / "e.json").write_text(json.dumps(doc))
+    code = (
+        "import sys\n"
+        "from service.cli import main\n"
+        f"rc = main(['render', {str(tmp_path / 'e.json')!r}, '-o', {str(tmp_path / 'e.png')!r}, '--workers', '2'])\n"
+        "print(rc, 'numba' in sys.modules, 'embreex' in sys.modules)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split()[-3:] == ["0", "False", "False"]
+    assert "4.00 samples/pixel" in r.stdout
+    img = imageio.read_image(tmp_path / "e.png")
+    assert img.shape == (40, 64, 3)
+    np.testing.assert_allclose(img.reshape(-1, 3), np.broadcast_to([0.5, 0.25, 0.0], (64 * 40, 3)), atol=0.01)

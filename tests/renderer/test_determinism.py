@@ -126,7 +126,7 @@ def test_forked_workers_match_one(reference, tmp_path):
         "from renderer.scene import parse_scene\n"
         "from renderer.render import render\n"
         "from renderer.accel import embree_started\n"
-        f"f = render(parse_scene(json.loads({json.dumps(json.dumps(DOC))})), tile_size=16, workers=2)\n"
+        f"f = render(parse_scene(json.loads({json.dumps(json.dumps(DOC))})), tile_size=8, workers=2, batch_samples=500)\n"
         "assert not embree_started(), 'the parent built an Embree scene'\n"
         f"np.save({str(tmp_path / 'rgb.npy')!r}, f.rgb)\n"
         f"np.save({str(tmp_path / 'samples.npy')!r}, f.samples)\n"
