@@ -135,6 +135,21 @@ def sample_uniform(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abo
     return acc / spp, np.full(P, spp, np.int32), np.zeros(P, bool), stats
 
 
+def sample_background(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abort=None):
+    """Return (rgb (P,3), samples (P,), capped (P,), stats) for pixels (xs, ys) of a scene with nothing to trace.
+
+    Every camera ray sees the same background, so every pixel's samples, and sums, are those of the
+    first pixel: it is sampled (uniformly or adaptively, as the scene says) and copied.
+    """
+    sampler = sample_uniform if cs.scene.sampling.mode == "uniform" else sample_adaptive
+    rgb, samples, capped, stats = sampler(cs, xs[:1], ys[:1], should_abort)
+    P = len(xs)
+    for k in ("camera", "splits"):
+        if k in stats:
+            stats[k] *= P
+    return np.repeat(rgb, P, axis=0), np.repeat(samples, P), np.repeat(capped, P), stats
+
+
 def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abort=None):
     """Return (rgb (P,3), samples (P,), capped (P,), stats) for pixels (xs, ys), adaptively supersampled."""
     s = cs.scene.sampling

@@ -28,7 +28,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .adaptive import needs_tracing, sample_adaptive, sample_uniform
+from .adaptive import needs_tracing, sample_adaptive, sample_background, sample_uniform
 from .assets import AssetResolver
 from .compile import CompiledScene, get_compiled
 from .errors import RenderAborted
@@ -81,7 +81,9 @@ def render_tiles(compiled: CompiledScene, tiles: Sequence[Tile],
     xs = np.concatenate(xs_parts)
     ys = np.concatenate(ys_parts)
     builds_before = compiled.accel.embree_builds
-    if compiled.scene.sampling.mode == "uniform":
+    if not needs_tracing(compiled):
+        rgb, samples, capped, stats = sample_background(compiled, xs, ys, should_abort)
+    elif compiled.scene.sampling.mode == "uniform":
         rgb, samples, capped, stats = sample_uniform(compiled, xs, ys, should_abort)
     else:
         rgb, samples, capped, stats = sample_adaptive(compiled, xs, ys, should_abort)
