@@ -16,11 +16,8 @@ A scene refers to data in one of three ways:
 
 from __future__ import annotations
 
-import base64
 import hashlib
 import os
-import tempfile
-import urllib.parse
 from pathlib import Path
 from typing import Any, Callable
 
@@ -35,6 +32,9 @@ def decode_data_uri(uri: str) -> bytes:
     """Return the bytes a ``data:[<mime>][;base64],<payload>`` URI holds."""
     if not uri.startswith("data:") or "," not in uri:
         raise AssetError("not a data: URI")
+    import base64  # here, not at import: most scenes have no data: URI
+    import urllib.parse
+
     header, payload = uri[5:].split(",", 1)
     if header.endswith(";base64"):
         try:
@@ -70,6 +70,8 @@ class AssetResolver:
 
     def cache_dir(self) -> Path:
         if self._cache_dir is None:
+            import tempfile
+
             self._cache_dir = Path(tempfile.gettempdir()) / f"tessera-assets-{os.getuid()}"
         self._cache_dir.mkdir(parents=True, exist_ok=True)
         return self._cache_dir

@@ -10,7 +10,6 @@ OpenImageIO is imported on the first read or write, not with this module.
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -137,6 +136,8 @@ def read_exr_channels(path: str | os.PathLike) -> tuple[np.ndarray, list[str]]:
 
 def encode(kind: str, pixels: np.ndarray, samples: np.ndarray | None = None) -> bytes:
     """Return the bytes of an encoded image: kind 'png'/'ppm' (linear float in) or 'exr'; 'gray.png' takes uint8."""
+    import tempfile
+
     suffix = ".png" if kind in ("png", "gray.png") else f".{kind}"
     with tempfile.TemporaryDirectory(prefix="tessera-img-") as tmp:
         path = Path(tmp) / f"image{suffix}"

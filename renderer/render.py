@@ -193,8 +193,8 @@ def _pool(compiled: CompiledScene, scene: Scene, resolver: AssetResolver, worker
         return mp.get_context("fork").Pool(workers, initializer=_init_forked)
     method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
     ctx = mp.get_context(method)
-    if method == "forkserver":
-        ctx.set_forkserver_preload(["renderer.render"])
+    if method == "forkserver":  # the server imports the renderer (and numba) once for all its workers
+        ctx.set_forkserver_preload(["renderer.render", "renderer.integrator"])
     base = str(resolver.base_dir) if resolver.base_dir is not None else None
     return ctx.Pool(workers, initializer=_init_worker, initargs=(canonical_json(scene), base))
 
