@@ -19,6 +19,14 @@ from .assets import AssetError, AssetResolver
 from .imageio import ImageError
 
 SCENES_DIR = Path(__file__).resolve().parent.parent / "scenes"
+
+
+def default_workers() -> int:
+    """Return the number of cores this process may run on (the default worker count)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # no affinity on this platform
+        return os.cpu_count() or 1
 # The seed's demo set (SEED.md item 9): scene file, what it shows.
 DEMO_SCENES = {
     "demo": "texture mapping and bump mapping (a purple bump-mapped square)",
@@ -143,12 +151,21 @@ def write_outputs(film, compiled_max: int, out: str | None, heatmap: str | None,
     return written
 
 
+def check_counts(workers: int, tile_size: int | None = None) -> None:
+    """Raise CliError for a worker count or tile size below 1."""
+    if workers < 1:
+        raise CliError(f"--workers: must be at least 1 (got {workers})")
+    if tile_size is not None and tile_size < 1:
+        raise CliError(f"--tile-size: must be at least 1 (got {tile_size})")
+
+
 def cmd_render(args: argparse.Namespace) -> int:
     from .compile import get_compiled
     from .render import render, stats_summary
     from .scene import SceneError, parse_scene
 
     try:
+        check_counts(args.workers, args.tile_size)
         check_output_paths(args.output, args.heatmap, args.exr, args.palette)
         doc = apply_overrides(load_scene_document(args.scene), args.width, args.height, args.spp)
         scene = parse_scene(doc)
@@ -200,6 +217,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from .render import render, stats_summary
     from .scene import SceneError, parse_scene
 
+    try:
+        check_counts(args.workers)
+    except CliError as exc:
+        print(f"tessera: {exc}", file=sys.stderr)
+        return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     names = [n for n in DEMO_SCENES if (SCENES_DIR / f"{n}.json").exists()]
@@ -251,7 +273,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--width", type=int)
     p.add_argument("--height", type=int)
     p.add_argument("--spp", type=int, help="uniform sampling with this many samples per pixel")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: one per core)")
+    p.add_argument("--workers", type=int, default=default_workers(), help="processes (default: one per core)")
     p.add_argument("--tile-size", type=int, default=64)
     p.add_argument("--progress", action="store_true", help="show the progress bar even when not on a terminal")
     p.add_argument("-q", "--quiet", action="store_true")
@@ -260,7 +282,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     d = sub.add_parser("demo", help="render the seed's demo scenes to PPM and PNG (+ supersampling images)")
     d.add_argument("--out", default="demo-out")
     d.add_argument("--quick", action="store_true", help="small images, shallow refinement (a smoke test)")
-    d.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    d.add_argument("--workers", type=int, default=default_workers(), help="processes (default: one per core)")
     d.add_argument("--width", type=int, help="render at this width (aspect kept)")
     d.add_argument("--only", nargs="*", help="render only these scenes")
     d.set_defaults(func=cmd_demo)

@@ -42,6 +42,9 @@ __all__ = ["render_tile", "render_tiles", "render", "plan_batches", "apportion",
 # Camera samples `render` puts in one wavefront (one batch of tiles): large enough that numpy's and
 # numba's per-call costs vanish, small enough that a wavefront's records stay around 100 MB.
 WAVEFRONT_SAMPLES = 1 << 16
+# There is no size below which `render` avoids its pool (forked workers start in milliseconds); the name
+# stays, at 0, for bench/suite_povray.py, which prints it.
+IN_PROCESS_PIXELS = 0
 
 
 def apportion(total: int, weights: Sequence[int]) -> list[int]:

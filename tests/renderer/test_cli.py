@@ -95,3 +95,13 @@ def test_an_empty_scene_renders_its_background_without_loading_kernels(tmp_path)
     img = imageio.read_image(tmp_path / "e.png")
     assert img.shape == (40, 64, 3)
     np.testing.assert_allclose(img.reshape(-1, 3), np.broadcast_to([0.5, 0.25, 0.0], (64 * 40, 3)), atol=0.01)
+
+
+def test_bad_worker_count_or_tile_size_is_one_line(tmp_path):
+    scene = tmp_path / "s.json"
+    scene.write_text(json.dumps(scene_doc()))
+    for flag, value in (("--workers", "0"), ("--tile-size", "-4")):
+        r = run("render", str(scene), "-o", str(tmp_path / "x.png"), flag, value)
+        assert r.returncode == 2, r.stderr
+        assert flag in r.stderr and "at least 1" in r.stderr and "Traceback" not in r.stderr
+        assert not (tmp_path / "x.png").exists()
