@@ -7,6 +7,7 @@ one module per concept:
 ``assets``     resolving ``file`` / ``asset`` / ``data:`` references to local files
 ``compile``    scene -> flat arrays, the accelerator, compiled textures/volumes and the feature set
 ``accel``      closest-hit / any-hit over Embree triangles and float64 analytic primitives; the offset policy
+               (its numba kernels are in ``accel_kernels``, imported on the first analytic query)
 ``camera``     pinhole and thin-lens rays
 ``sampling``   counter-based RNG keyed by (seed, pixel, sample, dimension); stratification; lobe warps
 ``integrator`` the wavefront loop and its stages (interaction, materials, direct light, spawning)
@@ -15,7 +16,8 @@ one module per concept:
 ``textures/``  image textures (MIP), procedural noise/turbulence/wood/marble, mappings, bump formulas
 ``volumes``    ray marching with OVER compositing
 ``adaptive``   uniform and adaptive pixel sampling (the supersampling-count image)
-``render``     ``render_tile(compiled, tile)`` for workers, ``render(scene)`` for whole images
+``render``     ``render_tile(compiled, tile)`` for workers, ``render_tiles(compiled, tiles)`` for several tiles
+               as one wavefront, ``render(scene)`` for whole images (batches of tiles, forked workers)
 ``film``, ``tiles``, ``imageio`` (OpenImageIO), ``meshes`` (OBJ), ``cli`` (``tessera render`` / ``demo``)
 
 Typical use::
@@ -24,4 +26,8 @@ Typical use::
     from renderer.render import render
     film = render(parse_scene(open("scenes/classic.json").read()))
     film.rgb, film.samples, film.stats   # linear RGB, rays per pixel, ray counts by kind
+
+Importing the package costs numpy and pydantic only: numba is imported on the
+first wavefront that has something to intersect, OpenImageIO on the first image
+read or write, Embree on the first triangle query.
 """
