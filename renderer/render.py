@@ -70,9 +70,16 @@ def render_tiles(compiled: CompiledScene, tiles: Sequence[Tile],
                  should_abort: Callable[[], bool] | None = None) -> list[TileResult]:
     """Return the TileResults of `tiles`, their pixels traced together as one wavefront.
 
-    The pixels are bit-identical to rendering each tile alone.  The batch's statistics are
-    apportioned over the tiles by their camera samples (``pixels`` is exact per tile), so their
-    sums over the tiles equal the batch's counts exactly.
+    Parameters
+    ----------
+    compiled : the compiled scene
+    tiles : the tiles, in any order (the results come back in the same order)
+    should_abort : polled between wavefronts; returning True raises RenderAborted
+
+    Each result's ``rgb`` (h, w, 3) float32, ``samples`` (h, w) int32 and ``capped`` (h, w) bool
+    are bit-identical to rendering its tile alone.  The batch's statistics are apportioned over
+    the tiles by their camera samples (``camera`` and ``pixels`` are then exact per tile), so
+    their sums over the tiles equal the batch's counts exactly.
     """
     if not tiles:
         return []
@@ -143,11 +150,11 @@ def plan_batches(compiled: CompiledScene, tiles: Sequence[Tile], workers: int = 
 _WORKER: dict = {}
 
 
-def _init_forked() -> None:
-    # In a forked worker: the compiled scene is inherited; its Embree scene (never built before
-    # forking) is built here on first use.
-    compiled = _WORKER["compiled"]
+def _init_forked(compiled: CompiledScene) -> None:
+    # In a forked worker: keep the inherited compiled scene (a fork passes it without pickling); its
+    # Embree scene, never built before forking, is built here on first use.
     compiled.accel.forget_embree()
+    _WORKER["compiled"] = compiled
 
 
 def _init_worker(scene_json: str, base_dir: str | None) -> None:
@@ -157,6 +164,7 @@ def _init_worker(scene_json: str, base_dir: str | None) -> None:
 
 
 def _worker_batch(batch: list[Tile]) -> list[TileResult]:
+    # In a worker: return the TileResults of one batch.
     return render_tiles(_WORKER["compiled"], batch)
 
 
@@ -192,8 +200,7 @@ def _pool(compiled: CompiledScene, scene: Scene, resolver: AssetResolver, worker
 
     if not embree_started() and "fork" in mp.get_all_start_methods():
         warm_stages(compiled)
-        _WORKER["compiled"] = compiled
-        return mp.get_context("fork").Pool(workers, initializer=_init_forked)
+        return mp.get_context("fork").Pool(workers, initializer=_init_forked, initargs=(compiled,))
     method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
     ctx = mp.get_context(method)
     if method == "forkserver":  # the server imports the renderer (and numba) once for all its workers
@@ -236,12 +243,9 @@ def render(
         for batch in batches:
             add(render_tiles(compiled, batch))
     else:
-        try:
-            with _pool(compiled, scene, resolver, min(workers, len(batches))) as pool:
-                for results in pool.imap_unordered(_worker_batch, batches):
-                    add(results)
-        finally:
-            _WORKER.pop("compiled", None)
+        with _pool(compiled, scene, resolver, min(workers, len(batches))) as pool:
+            for results in pool.imap_unordered(_worker_batch, batches):
+                add(results)
     film.stats["wall_ms"] = int((time.perf_counter() - t0) * 1000)
     return film
 
