@@ -104,8 +104,9 @@ def _jitter(cs: CompiledScene, pix_x, pix_y, sample) -> tuple[np.ndarray, np.nda
     return uniform(key, Dim.FILM_X), uniform(key, Dim.FILM_Y)
 
 
-# Most camera samples `sample_uniform` traces in one wavefront (it splits a pixel's spp into chunks).
-SAMPLE_WAVEFRONT = 1 << 16
+# Most camera samples `sample_uniform` traces in one wavefront (it splits a pixel's spp into chunks);
+# the size renderer.render.WAVEFRONT_SAMPLES gives its batches.
+SAMPLE_WAVEFRONT = 1 << 14
 
 
 def sample_uniform(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abort=None):

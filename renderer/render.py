@@ -39,9 +39,11 @@ from .tiles import Tile, TileResult, split_tiles
 __all__ = ["render_tile", "render_tiles", "render", "plan_batches", "apportion", "RenderAborted",
            "WAVEFRONT_SAMPLES"]
 
-# Camera samples `render` puts in one wavefront (one batch of tiles): large enough that numpy's and
-# numba's per-call costs vanish, small enough that a wavefront's records stay around 100 MB.
-WAVEFRONT_SAMPLES = 1 << 16
+# First-pass camera samples `render` puts in one wavefront (one batch of tiles).  Measured on
+# scenes/classic.json at 512x512 (CPU time, 1 spp / adaptive): 4k 0.75 / 3.60 s, 8k 0.71 / 3.40 s,
+# 16k 0.77 / 3.39 s, 32k 0.82 / 3.53 s, 64k 0.82 / 3.68 s; against 1.27 s for 1-spp tiles of 256 rays.
+# Past ~16k, cache misses on the wavefront's arrays cost more than the per-call overheads saved.
+WAVEFRONT_SAMPLES = 1 << 14
 # There is no size below which `render` avoids its pool (forked workers start in milliseconds); the name
 # stays, at 0, for bench/suite_povray.py, which prints it.
 IN_PROCESS_PIXELS = 0

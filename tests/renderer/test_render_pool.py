@@ -64,8 +64,8 @@ def test_batches_cover_every_tile_once_at_about_the_target_size(spp, tile, worke
 def test_default_batches_are_large_wavefronts():
     cs = compile_scene(parse_scene(scene_doc(image={"width": 512, "height": 512}, sampling={"mode": "uniform", "spp": 1})))
     batches = plan_batches(cs, split_tiles(512, 512, 16), 2)
-    assert len(batches) == 4  # 262,144 camera rays in wavefronts of 65,536, not 1,024 tiles of 256
-    assert all(sum(t.width * t.height for t in b) == 65536 for b in batches)
+    assert len(batches) == 16  # 262,144 camera rays in wavefronts of 16,384, not 1,024 tiles of 256
+    assert all(sum(t.width * t.height for t in b) == 16384 for b in batches)
 
 
 def test_render_tiles_aborts_and_accepts_no_tiles():
