@@ -3,7 +3,8 @@
 A volume is a density field f(X) inside a bounding sphere or box.  A ray crossing
 it is marched from where it enters to where it leaves (or to the first surface
 it hits, or from the camera when it starts inside), in steps of `step` world
-units starting at a per-ray jittered offset (no banding).  At each step
+units on the lattice t_k = t0 + (jitter + k) * step (a per-ray jittered offset:
+no banding).  At each step
 
     alpha_i = 1 - (1 - clamp(density_scale * f'(X) * absorption))^(step / 0.01)
 
@@ -23,9 +24,33 @@ A ray never takes more than MAX_STEPS steps through one volume: a chord longer
 than MAX_STEPS * step is marched at chord / MAX_STEPS (same alpha law), so a
 tiny step through a huge volume costs bounded time.
 
+Empty-space skipping.  compile_volume builds a majorant grid (at most
+GRID_CELLS cells per axis over the bounding box): each cell holds an upper bound
+of density_scale * f' over the cell, from an interval bound of the gradient
+noise on every lattice cell the (padded) cell covers in each octave's noise
+space (``noise_box_bound``; octaves too fine for that use the global bound
+``NOISE_BOUND``), and the largest falloff in the cell.  A cell whose bound is
+0 provably contributes nothing, so the march jumps from a sample in such a
+cell to the first lattice sample past the cell's exit without evaluating the
+density: the image is bit-identical to the full march (same lattice, same
+samples composited).  Texture-named densities are never skipped (no bound).
+
+Shadow rays.  The transmittance toward a light is marched at SHADOW_STEP times
+the volume's step, the chord divided evenly into ceil(chord / (SHADOW_STEP *
+step)) steps with a per-ray jitter hashed from the ray (deterministic for any
+tiling): the optical depth is then an unbiased estimate for any density and
+exact for a constant one; bench/suite_volumes.py measures the error this adds
+against the sampling noise (see bench/RESULTS.md, section volumes).
+
+Counters: ``volume_steps`` counts the lattice samples along the marched chords
+(skipped ones included, so it is the work of the full march), and
+``volume_density_evals`` the samples at which the density was evaluated;
+``volume_shadow_steps`` / ``volume_shadow_evals`` are the shadow rays' share.
+
 Built-in densities (constant, noise, turbulence) are marched by one numba
 kernel per wavefront; a density that names a texture is marched in lock-step
-over all rays with the texture's vectorised `value`.
+over all rays with the texture's vectorised `value` (``march_numpy``, which
+with the numpy noise twin is also the kernels' test oracle).
 """
 
 from __future__ import annotations
@@ -39,18 +64,28 @@ from numba import njit
 
 from .accel import T_INF, box_interval, sphere_interval
 from .sampling import Dim, uniform
-from .textures.noise import noise3, turbulence3
+import math
+
+from .textures.noise import _GX, _GY, _GZ, noise3, turbulence3
 
 ALPHA_STOP = 0.995  # early termination: stop marching once every channel's alpha passes this
 MAX_STEPS = 100_000  # per ray and volume: a longer chord is marched in chord / MAX_STEPS steps (no hung worker)
 SEED_STEP = 0.01
+GRID_CELLS = 32  # most majorant-grid cells per axis (cells are at least GRID_MIN_STEPS steps wide)
+GRID_MIN_STEPS = 4.0
+SKIP_EMPTY = True  # jump over majorant-grid cells of zero density (False: the full march, for tests and the bench)
+SHADOW_STEP = 4.0  # shadow rays march at SHADOW_STEP * step (chosen by bench/suite_volumes.py)
 # Density kinds for the kernel
 _CONST, _NOISE, _TURB, _TEXTURE = 0, 1, 2, 3
 
 
 @dataclass
 class CompiledVolume:
-    """A volume ready to march.  shape: 'sphere' (center, radius) or 'box' (lo, hi)."""
+    """A volume ready to march.  shape: 'sphere' (center, radius) or 'box' (lo, hi).
+
+    ``grid`` (nx, ny, nz) float64 holds an upper bound of density_scale * f' over each cell of
+    the box [grid_lo, -grid_lo] (coordinates relative to ``origin``), cells of size ``cell`` (3,).
+    """
 
     index: int
     shape: str
@@ -76,10 +111,18 @@ class CompiledVolume:
     lam: float
     omega: float
     texture: Any = None
+    grid: np.ndarray | None = None
+    grid_lo: np.ndarray | None = None
+    cell: np.ndarray | None = None
+
+    @property
+    def empty_fraction(self) -> float:
+        """Return the fraction of majorant-grid cells proven empty (0 for texture densities)."""
+        return float((self.grid <= 0.0).mean()) if self.grid is not None else 0.0
 
 
 def compile_volume(obj, index: int, scene, textures: list, tex_index: dict) -> CompiledVolume:
-    """Return the CompiledVolume of a scene Volume model (object `index`)."""
+    """Return the CompiledVolume of a scene Volume model (object `index`), with its majorant grid."""
     from .textures import compile_density
 
     shp = obj.shape
@@ -114,13 +157,199 @@ def compile_volume(obj, index: int, scene, textures: list, tex_index: dict) -> C
             perm, A, b, freq = dens.perm, dens.A, dens.b, dens.frequency
             if kind == _TURB:
                 octaves, lam, omega = dens.octaves, dens.lam, dens.omega
-    return CompiledVolume(index, shp.type, center, radius, lo, hi, center, emission, absorption,
-                          float(obj.density_scale), float(obj.density_offset), int(obj.falloff == "smooth"),
-                          np.ascontiguousarray((hi - lo) / 2 if shp.type == "box" else np.full(3, radius)),
-                          float(obj.step), kind, const,
-                          np.ascontiguousarray(perm, np.int32), np.ascontiguousarray(A, np.float64),
-                          np.ascontiguousarray(b, np.float64), float(freq), int(octaves), float(lam), float(omega),
-                          texture)
+    vol = CompiledVolume(index, shp.type, center, radius, lo, hi, center, emission, absorption,
+                         float(obj.density_scale), float(obj.density_offset), int(obj.falloff == "smooth"),
+                         np.ascontiguousarray((hi - lo) / 2 if shp.type == "box" else np.full(3, radius)),
+                         float(obj.step), kind, const,
+                         np.ascontiguousarray(perm, np.int32), np.ascontiguousarray(A, np.float64),
+                         np.ascontiguousarray(b, np.float64), float(freq), int(octaves), float(lam), float(omega),
+                         texture)
+    if kind != _TEXTURE:
+        build_grid(vol)
+    return vol
+
+
+# --------------------------------------------------------------------------- conservative density bounds
+
+
+@njit(cache=True, inline="always")
+def _fade(t):
+    return t * t * t * (t * (t * 6.0 - 15.0) + 10.0)
+
+
+@njit(cache=True, inline="always")
+def _term_bounds(h, lx0, lx1, ly0, ly1, lz0, lz1, ci, cj, ck):
+    # (lo, hi) of w * g.(p - corner) over the local box, for the corner (ci, cj, ck) with gradient h
+    fx0, fx1 = _fade(lx0), _fade(lx1)
+    fy0, fy1 = _fade(ly0), _fade(ly1)
+    fz0, fz1 = _fade(lz0), _fade(lz1)
+    wx0, wx1 = (fx0, fx1) if ci else (1.0 - fx1, 1.0 - fx0)  # fade is increasing on [0, 1]
+    wy0, wy1 = (fy0, fy1) if cj else (1.0 - fy1, 1.0 - fy0)
+    wz0, wz1 = (fz0, fz1) if ck else (1.0 - fz1, 1.0 - fz0)
+    wlo = max(wx0, 0.0) * max(wy0, 0.0) * max(wz0, 0.0)
+    whi = wx1 * wy1 * wz1
+    h = h & 15
+    gx, gy, gz = _GX[h], _GY[h], _GZ[h]
+    # g.(p - corner) is linear: its range over the box is the sum of each axis' range
+    dlo = min(gx * (lx0 - ci), gx * (lx1 - ci)) + min(gy * (ly0 - cj), gy * (ly1 - cj)) \
+        + min(gz * (lz0 - ck), gz * (lz1 - ck))
+    dhi = max(gx * (lx0 - ci), gx * (lx1 - ci)) + max(gy * (ly0 - cj), gy * (ly1 - cj)) \
+        + max(gz * (lz0 - ck), gz * (lz1 - ck))
+    thi = whi * dhi if dhi > 0.0 else wlo * dhi
+    tlo = wlo * dlo if dlo > 0.0 else whi * dlo
+    return tlo, thi
+
+
+@njit(cache=True)
+def noise_global_bound(sub):
+    """Return a proven upper bound of |noise3| for any permutation table (the test of NOISE_BOUND).
+
+    At a point the worst gradients give sum_i w_i max_g g.(p - corner_i); this bounds that over
+    the half cell [0, 1/2]^3 (the rest follows by the gradient set's mirror symmetry) cut into
+    sub^3 boxes, with every corner's worst gradient per box.
+    """
+    best = 0.0
+    inv = 0.5 / sub
+    for ix in range(sub):
+        for iy in range(sub):
+            for iz in range(sub):
+                total = 0.0
+                for c in range(8):
+                    ci, cj, ck = c & 1, (c >> 1) & 1, (c >> 2) & 1
+                    worst = -1e300
+                    for h in range(16):
+                        _, thi = _term_bounds(h, ix * inv, (ix + 1) * inv, iy * inv, (iy + 1) * inv,
+                                              iz * inv, (iz + 1) * inv, ci, cj, ck)
+                        worst = max(worst, thi)
+                    total += worst
+                best = max(best, total)
+    return best
+
+
+# >= noise_global_bound(NOISE_BOUND_SUB) (tests/renderer/test_volumes.py checks it); measured extremes are 1.04
+NOISE_BOUND_SUB = 48
+NOISE_BOUND = 1.11
+
+
+@njit(cache=True)
+def noise_box_bound(x0, x1, y0, y1, z0, z1, perm, nmax):
+    """Return (lo, hi) bounds of noise3 over the box [x0,x1]x[y0,y1]x[z0,z1] (noise space), clipped to +-nmax.
+
+    Boxes spanning more than two lattice cells along an axis (or non-finite) get (-nmax, nmax).
+    """
+    if not (math.isfinite(x0) and math.isfinite(x1) and math.isfinite(y0) and math.isfinite(y1)
+            and math.isfinite(z0) and math.isfinite(z1)):
+        return -nmax, nmax
+    cx0, cx1 = np.floor(x0), np.floor(x1)
+    cy0, cy1 = np.floor(y0), np.floor(y1)
+    cz0, cz1 = np.floor(z0), np.floor(z1)
+    if cx1 - cx0 > 1.0 or cy1 - cy0 > 1.0 or cz1 - cz0 > 1.0:
+        return -nmax, nmax
+    lo = 1e300
+    hi = -1e300
+    for sx in range(int(cx1 - cx0) + 1):
+        fx = cx0 + sx
+        xi = int(fx - 256.0 * np.floor(fx / 256.0)) & 255
+        lx0, lx1 = max(x0 - fx, 0.0), min(x1 - fx, 1.0)
+        for sy in range(int(cy1 - cy0) + 1):
+            fy = cy0 + sy
+            yi = int(fy - 256.0 * np.floor(fy / 256.0)) & 255
+            ly0, ly1 = max(y0 - fy, 0.0), min(y1 - fy, 1.0)
+            for sz in range(int(cz1 - cz0) + 1):
+                fz = cz0 + sz
+                zi = int(fz - 256.0 * np.floor(fz / 256.0)) & 255
+                lz0, lz1 = max(z0 - fz, 0.0), min(z1 - fz, 1.0)
+                a = perm[xi] + yi
+                aa = perm[a] + zi
+                ab = perm[a + 1] + zi
+                b = perm[xi + 1] + yi
+                ba = perm[b] + zi
+                bb = perm[b + 1] + zi
+                s_lo = 0.0
+                s_hi = 0.0
+                for c in range(8):
+                    ci, cj, ck = c & 1, (c >> 1) & 1, (c >> 2) & 1
+                    if ci == 0:
+                        base = aa if cj == 0 else ab
+                    else:
+                        base = ba if cj == 0 else bb
+                    tlo, thi = _term_bounds(perm[base + ck], lx0, lx1, ly0, ly1, lz0, lz1, ci, cj, ck)
+                    s_lo += tlo
+                    s_hi += thi
+                lo = min(lo, s_lo)
+                hi = max(hi, s_hi)
+    return max(lo, -nmax) - 1e-12, min(hi, nmax) + 1e-12
+
+
+@njit(cache=True)
+def _grid_kernel(kind, const, perm, A, b, freq, octaves, lam, omega, dscale, offset, falloff, sphere, half,
+                 glo, cell, nmax, out):
+    # fills out (nx, ny, nz) with upper bounds of dscale * f' over each (padded) cell
+    nx, ny, nz = out.shape
+    pad = 1e-7 * max(cell[0], cell[1], cell[2]) + 1e-12 * (abs(half[0]) + abs(half[1]) + abs(half[2]))
+    for ix in range(nx):
+        for iy in range(ny):
+            for iz in range(nz):
+                x0 = glo[0] + ix * cell[0] - pad
+                x1 = glo[0] + (ix + 1) * cell[0] + pad
+                y0 = glo[1] + iy * cell[1] - pad
+                y1 = glo[1] + (iy + 1) * cell[1] + pad
+                z0 = glo[2] + iz * cell[2] - pad
+                z1 = glo[2] + (iz + 1) * cell[2] + pad
+                fall = 1.0
+                if falloff:
+                    # the falloff is largest at the cell's point nearest the centre
+                    nxp = 0.0 if x0 <= 0.0 <= x1 else min(abs(x0), abs(x1))
+                    nyp = 0.0 if y0 <= 0.0 <= y1 else min(abs(y0), abs(y1))
+                    nzp = 0.0 if z0 <= 0.0 <= z1 else min(abs(z0), abs(z1))
+                    if sphere:
+                        r2 = (nxp * nxp + nyp * nyp + nzp * nzp) / (half[0] * half[0])
+                    else:
+                        r2 = max(nxp / half[0], nyp / half[1], nzp / half[2]) ** 2
+                    fall = max(0.0, 1.0 - r2)
+                if kind == 0:
+                    v = const
+                else:
+                    cx, cy, cz = 0.5 * (x0 + x1), 0.5 * (y0 + y1), 0.5 * (z0 + z1)
+                    hx, hy, hz = 0.5 * (x1 - x0), 0.5 * (y1 - y0), 0.5 * (z1 - z0)
+                    q = np.empty(3)
+                    qh = np.empty(3)
+                    for r in range(3):
+                        q[r] = (A[r, 0] * cx + A[r, 1] * cy + A[r, 2] * cz + b[r]) * freq
+                        qh[r] = (abs(A[r, 0]) * hx + abs(A[r, 1]) * hy + abs(A[r, 2]) * hz) * freq
+                        qh[r] += 1e-9 * (abs(q[r]) + qh[r] + 1.0)
+                    if kind == 1:
+                        _, nhi = noise_box_bound(q[0] - qh[0], q[0] + qh[0], q[1] - qh[1], q[1] + qh[1],
+                                                 q[2] - qh[2], q[2] + qh[2], perm, nmax)
+                        v = 0.5 * (nhi + 1.0)
+                    else:
+                        v = 0.0
+                        f = 1.0
+                        amp = 1.0
+                        for _ in range(octaves):
+                            nlo, nhi = noise_box_bound((q[0] - qh[0]) * f, (q[0] + qh[0]) * f,
+                                                       (q[1] - qh[1]) * f, (q[1] + qh[1]) * f,
+                                                       (q[2] - qh[2]) * f, (q[2] + qh[2]) * f, perm, nmax)
+                            v += max(abs(nlo), abs(nhi)) * amp * (1.0 + 1e-12)
+                            f *= lam
+                            amp *= omega
+                    v = min(max(v, 0.0), 1.0)
+                out[ix, iy, iz] = max(v - offset, 0.0) * fall * dscale
+
+
+def build_grid(vol: CompiledVolume) -> None:
+    """Set vol.grid (majorants of density_scale * f' per cell), vol.grid_lo and vol.cell."""
+    ext = 2.0 * vol.half
+    if vol.kind == _CONST:
+        dims = (1, 1, 1)
+    else:
+        dims = tuple(int(min(GRID_CELLS, max(1, ext[a] // (GRID_MIN_STEPS * vol.step)))) for a in range(3))
+    vol.grid_lo = np.ascontiguousarray(-vol.half, np.float64)
+    vol.cell = np.ascontiguousarray(ext / np.array(dims), np.float64)
+    vol.grid = np.zeros(dims, np.float64)
+    _grid_kernel(vol.kind, vol.const, vol.perm, vol.A, vol.b, vol.frequency, vol.octaves, vol.lam, vol.omega,
+                 vol.density_scale, vol.density_offset, vol.falloff, vol.shape == "sphere", vol.half,
+                 vol.grid_lo, vol.cell, NOISE_BOUND, vol.grid)
 
 
 @njit(cache=True, inline="always")
@@ -148,30 +377,75 @@ def _falloff(x, y, z, sphere, half):
 
 
 @njit(cache=True)
-def march_kernel(o, d, seg, jitter, origin, step0, kind, const, perm, A, b, freq, octaves, lam, omega,
-                 dscale, offset, falloff, sphere, half, absorb, alpha_stop, max_steps, alpha_out):
-    """March every ray through its segment seg[i] = (t0, t1); write accumulated alpha (n,3); return steps taken."""
+def march_kernel(o, d, seg, jitter, origin, step0, even, kind, const, perm, A, b, freq, octaves, lam, omega,
+                 dscale, offset, falloff, sphere, half, absorb, alpha_stop, max_steps, grid, glo, cell, skip,
+                 alpha_out, counts):
+    """March every ray through its segment seg[i] = (t0, t1); write accumulated alpha (n,3).
+
+    The samples are t0 + (jitter[i] + k) * step for k = 0, 1, ... while below t1 (``even``: the chord in
+    ceil(chord / step0) equal steps, k < that count).  With ``skip``, samples in majorant-grid cells of
+    bound 0 are jumped over without evaluating the density.  Adds (lattice samples, density
+    evaluations) to counts (2,) int64; returns nothing.
+    """
     n = o.shape[0]
+    nx, ny, nz = grid.shape
     steps = 0
+    evals = 0
     for i in range(n):
         t0 = seg[i, 0]
         t1 = seg[i, 1]
         a0 = 0.0
         a1 = 0.0
         a2 = 0.0
-        if t1 > t0:
-            step = max(step0, (t1 - t0) / max_steps)  # bounded work per ray, same alpha law at the longer step
+        chord = t1 - t0
+        if chord > 0.0 and math.isfinite(chord):
+            if even:
+                m = min(max(np.ceil(chord / step0), 1.0), max_steps)
+                step = chord / m
+            else:
+                step = max(step0, chord / max_steps)  # bounded work per ray, same alpha law at the longer step
+                m = np.ceil(chord / step) + 1.0  # a bound: the loop ends at t >= t1
             expo = step / 0.01
-            t = t0 + jitter[i] * step
-            while t < t1:
+            base = t0 + jitter[i] * step
+            k = 0.0
+            while k < m:
+                t = base + k * step
+                if not even and t >= t1:
+                    break
                 x = o[i, 0] + t * d[i, 0] - origin[0]
                 y = o[i, 1] + t * d[i, 1] - origin[1]
                 z = o[i, 2] + t * d[i, 2] - origin[2]
+                if skip:
+                    gx = (x - glo[0]) / cell[0]
+                    gy = (y - glo[1]) / cell[1]
+                    gz = (z - glo[2]) / cell[2]
+                    if math.isfinite(gx) and math.isfinite(gy) and math.isfinite(gz):
+                        ix = int(min(max(np.floor(gx), 0.0), nx - 1.0))
+                        iy = int(min(max(np.floor(gy), 0.0), ny - 1.0))
+                        iz = int(min(max(np.floor(gz), 0.0), nz - 1.0))
+                        if grid[ix, iy, iz] <= 0.0:
+                            # jump to the first sample at or past where the ray leaves this empty cell
+                            texit = math.inf
+                            if d[i, 0] != 0.0:
+                                bx = glo[0] + (ix + (1 if d[i, 0] > 0.0 else 0)) * cell[0]
+                                texit = min(texit, t + (bx - x) / d[i, 0])
+                            if d[i, 1] != 0.0:
+                                by = glo[1] + (iy + (1 if d[i, 1] > 0.0 else 0)) * cell[1]
+                                texit = min(texit, t + (by - y) / d[i, 1])
+                            if d[i, 2] != 0.0:
+                                bz = glo[2] + (iz + (1 if d[i, 2] > 0.0 else 0)) * cell[2]
+                                texit = min(texit, t + (bz - z) / d[i, 2])
+                            knext = np.ceil((texit - base) / step - 1e-6)  # -1e-6: never past a sample of the next cell
+                            if not knext > k:  # also NaN; the ray stays in this cell forever: nothing left to add
+                                knext = k + 1.0 if math.isfinite(texit) else m
+                            k = knext
+                            continue
                 f = _density(kind, x, y, z, const, perm, A, b, freq, octaves, lam, omega) - offset
                 if falloff:
                     f *= _falloff(x, y, z, sphere, half)
                 f *= dscale
-                steps += 1
+                evals += 1
+                k += 1.0
                 if f > 0.0:
                     s0 = 1.0 - min(f * absorb[0], 1.0)
                     s1 = 1.0 - min(f * absorb[1], 1.0)
@@ -184,11 +458,16 @@ def march_kernel(o, d, seg, jitter, origin, step0, kind, const, perm, A, b, freq
                     a2 += (1.0 - a2) * ai2
                     if a0 > alpha_stop and a1 > alpha_stop and a2 > alpha_stop:
                         break
-                t += step
+            # lattice samples covered (a jump may overshoot the chord's end)
+            if even:
+                steps += int(min(k, m))
+            else:
+                steps += int(min(k, max(np.ceil((t1 - base) / step), 0.0)))
         alpha_out[i, 0] = a0
         alpha_out[i, 1] = a1
         alpha_out[i, 2] = a2
-    return steps
+    counts[0] += steps
+    counts[1] += evals
 
 
 def segments(vol: CompiledVolume, o: np.ndarray, d: np.ndarray, t_hi: np.ndarray) -> np.ndarray:
@@ -200,86 +479,175 @@ def segments(vol: CompiledVolume, o: np.ndarray, d: np.ndarray, t_hi: np.ndarray
     return box_interval(np.ascontiguousarray(o), np.ascontiguousarray(d), vol.lo, vol.hi, lo, hi)
 
 
-def march(vol: CompiledVolume, o: np.ndarray, d: np.ndarray, seg: np.ndarray, jitter: np.ndarray,
-          stats: Counter) -> np.ndarray:
-    """Return (n,3) accumulated alpha of rays marched through `vol` along their segments."""
+def density_numpy(vol: CompiledVolume, x: np.ndarray) -> np.ndarray:
+    """Return (n,) density_scale * f' at (n, 3) points relative to the volume's origin, in numpy.
+
+    The numpy twin of the kernel's density (noise from renderer.textures.noise.noise_numpy); a
+    texture density is its texture's vectorised value.  Values <= 0 contribute nothing.
+    """
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _density_numpy(vol, x)
+
+
+def _density_numpy(vol: CompiledVolume, x: np.ndarray) -> np.ndarray:
+    # density_numpy without the floating-point warnings of degenerate points
+    from .textures.noise import noise_numpy, turbulence_numpy
+
+    if vol.kind == _TEXTURE:
+        from .textures import TextureContext
+
+        v = np.asarray(vol.texture.value(TextureContext.from_points(x)), np.float64)
+    elif vol.kind == _CONST:
+        v = np.full(len(x), vol.const)
+    else:
+        q = (x @ vol.A.T + vol.b) * vol.frequency
+        if vol.kind == _NOISE:
+            v = 0.5 * (noise_numpy(q, vol.perm) + 1.0)
+        else:
+            v = turbulence_numpy(q, vol.perm, vol.octaves, vol.lam, vol.omega)
+        v = np.clip(v, 0.0, 1.0)
+    f = v - vol.density_offset
+    if vol.falloff:
+        if vol.shape == "sphere":
+            r2 = (x * x).sum(axis=1) / vol.radius ** 2
+        else:
+            r2 = (np.abs(x) / vol.half).max(axis=1) ** 2
+        f = f * np.maximum(0.0, 1.0 - r2)
+    return f * vol.density_scale
+
+
+def march_numpy(vol: CompiledVolume, o: np.ndarray, d: np.ndarray, seg: np.ndarray, jitter: np.ndarray,
+                step0: float, even: bool = False) -> tuple[np.ndarray, int]:
+    """Return ((n,3) alpha, samples) of the full march (no skipping), all rays in lock-step in numpy.
+
+    The same lattice and compositing as march_kernel; it marches texture densities and is the
+    kernel's test oracle.
+    """
     n = len(o)
     alpha = np.zeros((n, 3))
-    if vol.kind != _TEXTURE:
-        stats["volume_steps"] += int(march_kernel(
-            np.ascontiguousarray(o), np.ascontiguousarray(d), np.ascontiguousarray(seg), jitter, vol.origin,
-            vol.step, vol.kind, vol.const, vol.perm, vol.A, vol.b, vol.frequency, vol.octaves, vol.lam, vol.omega,
-            vol.density_scale, vol.density_offset, vol.falloff, vol.shape == "sphere", vol.half, vol.absorption,
-            ALPHA_STOP, float(MAX_STEPS), alpha))
-        return alpha
-    # A texture density: all rays advance in lock-step, the texture evaluated over the live ones.
-    from .textures import TextureContext
-
-    step = np.maximum(vol.step, (seg[:, 1] - seg[:, 0]) / MAX_STEPS)  # bounded work per ray
+    t0, t1 = seg[:, 0], seg[:, 1]
+    chord = t1 - t0
+    ok = (chord > 0) & np.isfinite(chord)
+    chord = np.where(ok, chord, 1.0)
+    if even:
+        m = np.clip(np.ceil(chord / step0), 1.0, float(MAX_STEPS))
+        step = chord / m
+    else:
+        step = np.maximum(step0, chord / MAX_STEPS)
+        m = np.full(n, np.inf)
     expo = (step / SEED_STEP)[:, None]
-    t = seg[:, 0] + jitter * step
-    live = np.nonzero(t < seg[:, 1])[0]
+    base = t0 + jitter * step
+    k = np.zeros(n)
+    live = np.nonzero(ok)[0]
+    samples = 0
     while len(live):
-        x = o[live] + d[live] * t[live, None] - vol.origin
-        f = np.maximum(vol.texture.value(TextureContext.from_points(x)) - vol.density_offset, 0.0)
-        if vol.falloff:
-            if vol.shape == "sphere":
-                r2 = (x * x).sum(axis=1) / vol.radius ** 2
-            else:
-                r2 = (np.abs(x) / vol.half).max(axis=1) ** 2
-            f *= np.maximum(0.0, 1.0 - r2)
-        f = f * vol.density_scale
-        stats["volume_steps"] += len(live)
-        a_i = 1.0 - np.power(1.0 - np.clip(f[:, None] * vol.absorption, 0.0, 1.0), expo[live])
+        t = base[live] + k[live] * step[live]
+        inside = k[live] < m[live]
+        if not even:
+            inside &= t < t1[live]
+        live, t = live[inside], t[inside]
+        if not len(live):
+            break
+        x = o[live] + t[:, None] * d[live] - vol.origin
+        f = density_numpy(vol, x)
+        samples += len(live)
+        k[live] += 1.0
+        pos = f > 0.0
+        a_i = np.where(pos[:, None], 1.0 - np.power(1.0 - np.minimum(np.maximum(f, 0.0)[:, None] * vol.absorption,
+                                                                       1.0), expo[live]), 0.0)
         alpha[live] += (1.0 - alpha[live]) * a_i
-        t[live] += step[live]
-        keep = (t[live] < seg[live, 1]) & ~(alpha[live] > ALPHA_STOP).all(axis=1)
-        live = live[keep]
+        live = live[~(alpha[live] > ALPHA_STOP).all(axis=1)]
+    return alpha, samples
+
+
+def march(vol: CompiledVolume, o: np.ndarray, d: np.ndarray, seg: np.ndarray, jitter: np.ndarray,
+          stats: Counter, shadow: bool = False) -> np.ndarray:
+    """Return (n,3) accumulated alpha of rays marched through `vol` along their segments.
+
+    Camera and secondary rays march at the volume's step; shadow rays (``shadow``) at SHADOW_STEP
+    times it, the chord divided evenly.
+    """
+    n = len(o)
+    step0 = vol.step * (SHADOW_STEP if shadow else 1.0)
+    if vol.kind == _TEXTURE:
+        alpha, samples = march_numpy(vol, o, d, seg, jitter, step0, even=shadow)
+        counts = np.array([samples, samples], np.int64)
+    else:
+        alpha = np.zeros((n, 3))
+        counts = np.zeros(2, np.int64)
+        march_kernel(
+            np.ascontiguousarray(o), np.ascontiguousarray(d), np.ascontiguousarray(seg),
+            np.ascontiguousarray(jitter, np.float64), vol.origin, step0, shadow, vol.kind, vol.const, vol.perm,
+            vol.A, vol.b, vol.frequency, vol.octaves, vol.lam, vol.omega, vol.density_scale, vol.density_offset,
+            vol.falloff, vol.shape == "sphere", vol.half, vol.absorption, ALPHA_STOP, float(MAX_STEPS),
+            vol.grid, vol.grid_lo, vol.cell, SKIP_EMPTY, alpha, counts)
+    stats["volume_steps"] += int(counts[0])
+    stats["volume_density_evals"] += int(counts[1])
+    if shadow:
+        stats["volume_shadow_steps"] += int(counts[0])
+        stats["volume_shadow_evals"] += int(counts[1])
     return alpha
 
 
+def ray_jitter(o: np.ndarray, d: np.ndarray, k: int) -> np.ndarray:
+    """Return (n,) uniform [0, 1) numbers hashed from the bits of rays (o, d) (n, 3) and volume `k`."""
+    bits = np.ascontiguousarray(np.concatenate([o, d], axis=1), np.float64).view(np.uint64)
+    with np.errstate(over="ignore"):
+        h = np.full(len(o), np.uint64(0x9E3779B97F4A7C15) * np.uint64(k + 1), np.uint64)
+        for c in range(6):
+            h = (h ^ bits[:, c]) * np.uint64(0xBF58476D1CE4E5B9)  # splitmix64-style mixing
+            h ^= h >> np.uint64(31)
+        h = (h ^ (h >> np.uint64(30))) * np.uint64(0x94D049BB133111EB)
+        h ^= h >> np.uint64(27)
+    return (h >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
+
+
 def _composite(cs, o, d, t_hi, key, stats, want_color: bool):
-    """Return (colour (n,3) or None, transmittance (n,3)) of all volumes along the rays, in entry order."""
+    """Return (colour (n,3) or None, transmittance (n,3)) of all volumes along the rays, in entry order.
+
+    key None: shadow rays (coarser step, hashed jitter).
+    """
     n = len(o)
     vols = cs.volumes
     nv = len(vols)
     alphas = np.zeros((nv, n, 3))
     enter = np.full((n, nv), np.inf)
+    shadow = key is None
     for k, vol in enumerate(vols):
         seg = segments(vol, o, d, t_hi)
         has = np.nonzero(seg[:, 1] > seg[:, 0])[0]
         if not len(has):
             continue
-        jitter = uniform(key[has], Dim.VOLUME + 16 * k) if key is not None else np.full(len(has), 0.5)
-        alphas[k, has] = march(vol, o[has], d[has], seg[has], jitter, stats)
+        if shadow:
+            jitter = ray_jitter(o[has], d[has], k)
+        else:
+            jitter = uniform(key[has], Dim.VOLUME + 16 * k)
+        alphas[k, has] = march(vol, o[has], d[has], seg[has], jitter, stats, shadow)
         enter[has, k] = seg[has, 0]
     T = np.ones((n, 3))
     C = np.zeros((n, 3)) if want_color else None
     order = np.argsort(enter, axis=1) if nv > 1 else np.zeros((n, 1), np.int64)
     rows = np.arange(n)
+    emission = np.stack([v.emission for v in vols])
     for j in range(nv):
         k = order[:, j]
         a = alphas[k, rows]
         if want_color:
-            C += T * a * np.stack([v.emission for v in vols])[k]
+            C += T * a * emission[k]
         T *= 1.0 - a
     return C, T
 
 
-def volume_stage(cs, rays, t_hit: np.ndarray, L: np.ndarray, stats: Counter) -> np.ndarray:
-    """Add the media in front of each ray's hit to L and return the attenuated throughput (n,3)."""
+def volume_stage(cs, rays, t_hit: np.ndarray, stats: Counter) -> tuple[np.ndarray, np.ndarray]:
+    """Return (emitted, w): (n,3) radiance of the media in front of each ray's hit, already times the
+    rays' throughput, and (n,3) the throughput attenuated by them."""
     stats["stage_volume"] += 1
     C, T = _composite(cs, rays.o, rays.d, t_hit, rays.key, stats, True)
-    lit = np.nonzero(C.max(axis=1) > 0)[0]
-    if len(lit):
-        from .integrator import accumulate
-
-        accumulate(L, rays.out[lit], rays.w[lit] * C[lit])
-    return rays.w * T
+    return rays.w * C, rays.w * T
 
 
 def transmittance(cs, o: np.ndarray, d: np.ndarray, tmax: np.ndarray, stats: Counter) -> np.ndarray:
-    """Return (n,3) transmittance of the volumes along shadow rays (o, d) up to tmax (no jitter)."""
+    """Return (n,3) transmittance of the volumes along shadow rays (o, d) (n, 3) up to tmax (n,)."""
     stats["volume_shadow_rays"] += len(o)
     _, T = _composite(cs, o, d, tmax, None, stats, False)
     return T

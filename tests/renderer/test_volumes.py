@@ -1,4 +1,7 @@
-"""Volume ray marching: analytic alpha, step-size consistency, early termination, gating, shadows."""
+"""Volume ray marching: analytic alpha, step-size consistency, early termination, gating, shadows,
+empty-space skipping (majorant grid), the numba kernels against the numpy oracle, shadow-ray steps."""
+
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -104,3 +107,208 @@ def test_tiny_step_through_a_huge_volume_takes_bounded_work():
     assert f.stats["volume_steps"] <= f.stats["camera"] * V.MAX_STEPS
     # the alpha law is the same at the coarser step: the radius-1e6 chord from the centre is opaque
     assert np.isfinite(f.rgb).all() and f.rgb.min() > 0.99
+
+
+# ----------------------------------------------------------------------------- empty-space skipping, kernels
+
+
+from renderer.wavefront import RayQueue  # noqa: E402
+
+from .helpers import compiled  # noqa: E402
+
+
+def _vol(density, shape=None, **extra):
+    """Return the CompiledVolume of a one-volume scene."""
+    doc = _volume_doc(density, **extra)
+    if shape is not None:
+        doc["objects"][0]["shape"] = shape
+    return compiled(doc).volumes[0]
+
+
+BOX = {"type": "box", "min": [-0.7, -0.4, -0.9], "max": [0.8, 0.5, 0.6]}
+ROT = {"rotate": [20, 35, -10], "scale": [1.3, 0.8, 1.1], "translate": [0.3, -0.2, 0.5]}
+VOLUMES = [
+    ({"type": "noise", "frequency": 2.0, "seed": 4}, None, {"density_offset": 0.6}),
+    ({"type": "noise", "frequency": 3.0, "seed": 1, "transform": ROT}, BOX, {"density_offset": 0.55, "falloff": "smooth"}),
+    ({"type": "turbulence", "frequency": 1.6, "octaves": 6, "seed": 3}, None, {"density_offset": 0.2, "falloff": "smooth"}),
+    ({"type": "turbulence", "frequency": 1.2, "octaves": 2, "omega": 0.3, "seed": 7, "transform": ROT}, BOX,
+     {"density_offset": 0.25}),
+    ({"type": "constant", "value": 0.5}, None, {"density_offset": 0.5}),
+]
+
+
+def _random_rays(rng, vol, n):
+    """Return (o, d, seg, jitter): rays from a shell around the volume through random points of it."""
+    target = vol.origin + rng.uniform(-1, 1, (n, 3)) * vol.half
+    dirs = rng.normal(size=(n, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    o = target - dirs * (3.0 * vol.half.max())
+    seg = V.segments(vol, o, dirs, rng.uniform(2.0, 6.0, n) * vol.half.max())
+    return o, dirs, seg, rng.uniform(0, 1, n)
+
+
+def _kernel(vol, o, d, seg, jitter, step0, even, skip):
+    alpha = np.zeros((len(o), 3))
+    counts = np.zeros(2, np.int64)
+    V.march_kernel(np.ascontiguousarray(o), np.ascontiguousarray(d), np.ascontiguousarray(seg), jitter,
+                   vol.origin, step0, even, vol.kind, vol.const, vol.perm, vol.A, vol.b, vol.frequency,
+                   vol.octaves, vol.lam, vol.omega, vol.density_scale, vol.density_offset, vol.falloff,
+                   vol.shape == "sphere", vol.half, vol.absorption, V.ALPHA_STOP, float(V.MAX_STEPS),
+                   vol.grid, vol.grid_lo, vol.cell, skip, alpha, counts)
+    return alpha, counts
+
+
+def test_the_noise_bound_is_proven_and_above_every_sampled_value():
+    from renderer.textures.noise import make_lattice, noise_numpy
+
+    assert V.noise_global_bound(V.NOISE_BOUND_SUB) <= V.NOISE_BOUND  # the constant is the proven bound
+    rng = np.random.default_rng(0)
+    for seed in range(3):
+        vals = noise_numpy(rng.uniform(-50, 50, (200_000, 3)), make_lattice(seed))
+        assert np.abs(vals).max() <= V.NOISE_BOUND
+        assert np.abs(vals).max() > 0.8  # the bound is not vacuous: noise comes near it
+
+
+def test_noise_box_bounds_contain_the_noise_inside_random_boxes():
+    from renderer.textures.noise import make_lattice, noise_numpy
+
+    rng = np.random.default_rng(1)
+    perm = make_lattice(5)
+    tight = 0
+    for _ in range(300):
+        lo = rng.uniform(-20, 20, 3)
+        hi = lo + rng.uniform(0.0, 1.5 if _ % 2 else 0.1, 3)
+        blo, bhi = V.noise_box_bound(lo[0], hi[0], lo[1], hi[1], lo[2], hi[2], perm, V.NOISE_BOUND)
+        pts = lo + rng.uniform(0, 1, (400, 3)) * (hi - lo)
+        vals = noise_numpy(np.vstack([pts, lo, hi]), perm)
+        assert blo <= vals.min() and vals.max() <= bhi
+        tight += bhi - blo < 0.75
+    assert tight > 120  # the small boxes (half of them) get a useful bound, not just +-NOISE_BOUND
+    assert V.noise_box_bound(np.nan, 1.0, 0.0, 1.0, 0.0, 1.0, perm, 2.0) == (-2.0, 2.0)
+
+
+@pytest.mark.parametrize("density,shape,extra", VOLUMES)
+def test_the_majorant_grid_bounds_the_density_in_every_cell(density, shape, extra):
+    vol = _vol(density, shape, **extra)
+    rng = np.random.default_rng(2)
+    x = rng.uniform(-1, 1, (200_000, 3)) * vol.half
+    f = V.density_numpy(vol, x)
+    idx = np.clip(np.floor((x - vol.grid_lo) / vol.cell).astype(int), 0, np.array(vol.grid.shape) - 1)
+    bound = vol.grid[idx[:, 0], idx[:, 1], idx[:, 2]]
+    assert (f <= bound + 1e-12).all()
+    # the cells proven empty really are: no sampled point in them has density
+    assert (f[bound <= 0] <= 0).all()
+
+
+def test_high_offsets_leave_most_of_a_noise_volume_provably_empty():
+    vol = _vol(*VOLUMES[0][:2], **VOLUMES[0][2])
+    assert vol.grid.shape == (32, 32, 32)
+    assert vol.empty_fraction > 0.3
+    # a constant density at or below its offset is empty everywhere
+    assert _vol(*VOLUMES[4][:2], **VOLUMES[4][2]).empty_fraction == 1.0
+
+
+@pytest.mark.parametrize("density,shape,extra", VOLUMES)
+@pytest.mark.parametrize("even", [False, True])
+def test_the_kernel_matches_the_numpy_oracle_on_random_rays(density, shape, extra, even):
+    vol = _vol(density, shape, **extra)
+    rng = np.random.default_rng(3)
+    o, d, seg, jitter = _random_rays(rng, vol, 400)
+    step0 = 0.037
+    want, samples = V.march_numpy(vol, o, d, seg, jitter, step0, even)
+    full, (steps, evals) = _kernel(vol, o, d, seg, jitter, step0, even, False)
+    np.testing.assert_allclose(full, want, rtol=0, atol=1e-9)
+    assert steps == evals == samples
+    skipped, (steps2, evals2) = _kernel(vol, o, d, seg, jitter, step0, even, True)
+    np.testing.assert_array_equal(skipped, full)  # skipping drops only samples of zero density
+    assert evals2 <= evals and abs(steps2 - steps) <= len(o)
+    assert full.max() > 0.05 or vol.kind == 0
+
+
+def test_skipping_saves_density_evaluations_when_the_grid_is_empty_in_places():
+    vol = _vol(*VOLUMES[0][:2], **VOLUMES[0][2])
+    o, d, seg, jitter = _random_rays(np.random.default_rng(4), vol, 500)
+    _, (steps, evals) = _kernel(vol, o, d, seg, jitter, 0.01, False, False)
+    _, (steps2, evals2) = _kernel(vol, o, d, seg, jitter, 0.01, False, True)
+    assert evals2 < 0.8 * evals  # 39% of the cells are proven empty
+
+
+def test_degenerate_rays_give_finite_alpha_in_range():
+    vol = _vol(*VOLUMES[2][:2], **VOLUMES[2][2])
+    n = 8
+    o = np.zeros((n, 3))
+    d = np.array([[0, 0, 0], [0, 0, 1], [1, 0, 0], [0, 1, 0], [0, 0, -1], [np.nan, 0, 0], [1e-300, 0, 0],
+                  [0, 0, 1]], np.float64)
+    seg = np.array([[0, 1], [0.5, 0.5], [1, 0], [np.nan, 1], [0, np.inf], [0, 1], [0, 1], [-1e300, 1e300]])
+    jitter = np.array([0, 1 - 1e-16, 0.5, 0.5, 0.5, 0.5, 0, 0.3])
+    for even in (False, True):
+        for skip in (False, True):
+            alpha, counts = _kernel(vol, o, d, seg, jitter, 0.01, even, skip)
+            assert np.isfinite(alpha).all() and (alpha >= 0).all() and (alpha <= 1).all()
+            assert counts.min() >= 0
+        want, _ = V.march_numpy(vol, o[:7], d[:7], seg[:7], jitter[:7], 0.01, even)  # not the 1e5-step ray
+        assert np.isfinite(want).all()
+
+
+def test_skipping_renders_the_bit_identical_image(monkeypatch):
+    for density, shape, extra in VOLUMES[:4]:
+        doc = _volume_doc(density, width=20, height=20, jitter=True, **extra)
+        if shape is not None:
+            doc["objects"][0]["shape"] = shape
+        doc["lights"] = [{"type": "point", "position": [2, 4, 3], "color": [1, 1, 1]}]
+        doc["objects"].append({"type": "plane", "point": [0, -1.2, 0], "normal": [0, 1, 0], "material": "white"})
+        monkeypatch.setattr(V, "SKIP_EMPTY", True)
+        skip = film(doc)
+        monkeypatch.setattr(V, "SKIP_EMPTY", False)
+        full = film(doc)
+        np.testing.assert_array_equal(skip.rgb, full.rgb)
+        assert skip.stats["volume_density_evals"] <= full.stats["volume_density_evals"]
+        assert full.stats["volume_density_evals"] == full.stats["volume_steps"]
+        assert skip.rgb.max() > 0.05
+
+
+@pytest.mark.parametrize("factor", [1.0, 4.0, 8.0])
+def test_shadow_transmittance_is_exact_for_constant_density_at_any_shadow_step(monkeypatch, factor):
+    monkeypatch.setattr(V, "SHADOW_STEP", factor)
+    cs = compiled(_volume_doc({"type": "constant", "value": 0.1}))  # T > 0.3: no early stop
+    rng = np.random.default_rng(5)
+    n = 200
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o = rng.uniform(-0.5, 0.5, (n, 3)) - 3 * d
+    tmax = np.full(n, 1e9)
+    stats = Counter()
+    T = V.transmittance(cs, o, d, tmax, stats)
+    seg = V.segments(cs.volumes[0], o, d, tmax)
+    chord = np.maximum(seg[:, 1] - seg[:, 0], 0)
+    np.testing.assert_allclose(T[:, 0], (1 - 0.1 * 0.06) ** (chord / 0.01), rtol=1e-9)
+    assert stats["volume_shadow_steps"] <= (np.ceil(chord / (0.01 * factor)) + 1).sum()
+
+
+def test_shadow_jitter_is_deterministic_and_uniform():
+    rng = np.random.default_rng(6)
+    o, d = rng.normal(size=(20_000, 3)), rng.normal(size=(20_000, 3))
+    u = V.ray_jitter(o, d, 0)
+    np.testing.assert_array_equal(u, V.ray_jitter(o.copy(), d.copy(), 0))
+    assert (u >= 0).all() and (u < 1).all()
+    hist = np.histogram(u, bins=10, range=(0, 1))[0]
+    assert hist.min() > 1800 and hist.max() < 2200
+    assert not np.array_equal(u, V.ray_jitter(o, d, 1))  # another volume, other numbers
+
+
+def test_volume_stage_returns_emission_times_throughput_and_the_attenuated_throughput():
+    cs = compiled(_volume_doc({"type": "constant", "value": 1.0}))
+    n = 3
+    o = np.array([[0, 0, 5.0], [0, 0, 5.0], [0, 5.0, 5.0]])
+    d = np.array([[0, 0, -1.0], [0, 0, -1.0], [0, 0, -1.0]])  # two through the centre, one misses
+    w = np.array([[1.0, 1.0, 1.0], [0.5, 0.25, 2.0], [1.0, 1.0, 1.0]])
+    rays = RayQueue(o, d, w, np.arange(n), np.arange(n, dtype=np.uint64) + 7, np.zeros(n, np.int64), np.zeros(n))
+    stats = Counter()
+    emitted, w2 = V.volume_stage(cs, rays, np.full(n, np.inf), stats)
+    a = 1 - w2[0, 0]
+    assert abs(a - V.analytic_alpha(1.0, 0.06, 2.0, 0.01)) < 0.06  # within a step of the chord
+    np.testing.assert_allclose(emitted[:2], w[:2] * a)  # emission [1, 1, 1] times alpha times throughput
+    np.testing.assert_allclose(w2[1], w[1] * (1 - a))
+    np.testing.assert_array_equal(emitted[2], 0)
+    np.testing.assert_array_equal(w2[2], w[2])
+    assert stats["stage_volume"] == 1 and stats["volume_density_evals"] > 0
