@@ -359,7 +359,8 @@ def radiance(cs: CompiledScene, o: np.ndarray, d: np.ndarray, key: np.ndarray, s
             from .volumes import volume_stage
 
             # Adds the media in front of each hit (or along each miss) and attenuates throughput.
-            w = volume_stage(cs, rays, hit.t, L, stats)
+            emitted, w = volume_stage(cs, rays, hit.t, stats)
+            accumulate(L, rays.out, emitted)
         if len(missed) and background.any():
             accumulate(L, rays.out[missed], w[missed] * background)
         if not len(hits):
