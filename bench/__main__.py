@@ -1,6 +1,6 @@
 """Tessera benchmarks: `python -m bench [SUITE ...] [--quick] [--no-write]` (also `tessera bench ...`).
 
-Suites: core, textures, distribution, povray, scaling, profile, service, broker (default: all but
+Suites: core, textures, distribution, povray, scaling, profile, volumes, service, broker (default: all but
 service/broker, which start a real server; `all` runs every suite).  Each suite prints markdown
 tables, writes log-log plots into bench/out/ and replaces its own section of bench/RESULTS.md.
 """
@@ -13,8 +13,8 @@ import os
 import sys
 import time
 
-SUITES = ["core", "textures", "distribution", "povray", "scaling", "profile", "service", "broker"]
-DEFAULT = ["core", "textures", "distribution", "povray", "scaling", "profile"]
+SUITES = ["core", "textures", "distribution", "povray", "scaling", "profile", "volumes", "service", "broker"]
+DEFAULT = ["core", "textures", "distribution", "povray", "scaling", "profile", "volumes"]
 
 
 def main(argv: list[str] | None = None) -> int:

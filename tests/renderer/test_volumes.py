@@ -312,3 +312,14 @@ def test_volume_stage_returns_emission_times_throughput_and_the_attenuated_throu
     np.testing.assert_array_equal(emitted[2], 0)
     np.testing.assert_array_equal(w2[2], w[2])
     assert stats["stage_volume"] == 1 and stats["volume_density_evals"] > 0
+
+
+def test_volume_images_with_shadows_do_not_depend_on_the_tile_size():
+    density, shape, extra = VOLUMES[2]
+    doc = _volume_doc(density, width=24, height=20, jitter=True, **extra)
+    doc["lights"] = [{"type": "point", "position": [2, 4, 3], "color": [1, 1, 1]}]
+    doc["objects"].append({"type": "plane", "point": [0, -1.2, 0], "normal": [0, 1, 0], "material": "white"})
+    a = film(doc, tile_size=8)
+    b = film(doc, tile_size=64)
+    np.testing.assert_array_equal(a.rgb, b.rgb)
+    assert a.stats["volume_shadow_evals"] > 0
