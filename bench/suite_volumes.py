@@ -16,23 +16,36 @@ divided by sqrt 2: the noise of one image), which is how SHADOW_STEP was chosen.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 from bench import common as C
 
 FACTORS = (1.0, 2.0, 4.0, 8.0, 16.0)
+_WARM: set[str] = set()
+
+
+def _cpu_render(sd: C.SceneDoc):
+    """Return (film, CPU seconds of this process) of one in-process render (compile cached after the first)."""
+    t0 = time.process_time()
+    film, _ = C.render_film(sd)
+    return film, time.process_time() - t0
 
 
 def _render(sd: C.SceneDoc, skip: bool, shadow_step: float, repeats: int = 2):
-    """Return (film, best seconds) with the volume switches set for this render."""
+    """Return (film, best CPU seconds) with the volume switches set for this render."""
     import renderer.volumes as V
 
     old = V.SKIP_EMPTY, V.SHADOW_STEP
     V.SKIP_EMPTY, V.SHADOW_STEP = skip, shadow_step
     try:
-        film, best = C.render_film(sd)
+        if sd.content_hash() not in _WARM:  # compile and warm outside the timing, once per scene
+            _cpu_render(sd)
+            _WARM.add(sd.content_hash())
+        film, best = _cpu_render(sd)
         for _ in range(repeats - 1):
-            _, t = C.render_film(sd)
+            _, t = _cpu_render(sd)
             best = min(best, t)
     finally:
         V.SKIP_EMPTY, V.SHADOW_STEP = old
@@ -71,7 +84,8 @@ def run(args) -> str:
     factors = FACTORS[:3] if args.quick else FACTORS
     parts = [f"Shipped SHADOW_STEP = {V.SHADOW_STEP:g}, majorant grid at most {V.GRID_CELLS}^3 cells. "
              "Steps = lattice samples along the marched chords; evals = density evaluations. "
-             "Times are the best of 2 renders in one process (warm, compile excluded)."]
+             "Times are CPU seconds of the rendering process (one process, one numba thread; the machine is shared, "
+             "so wall time is not comparable), best of 2 renders after a warm-up render."]
     for sd, ladder in ((C.SceneDoc.load(C.SCENES / "volume.json").scaled(width), True),
                        (C.SceneDoc.load(C.SCENES / "object.json").scaled(width), True),
                        (wisps(width), False)):
@@ -91,7 +105,7 @@ def run(args) -> str:
                              f.stats.get("volume_density_evals", 0) / max(base_evals, 1),
                              _rmse(f.rgb, full.rgb)])
         C.log(f"  {sd.name}: skip image identical to the full march: {identical}")
-        table = C.table(["sampling", "setting", "time (s)", "speed-up", "camera steps", "camera evals",
+        table = C.table(["sampling", "setting", "CPU time (s)", "speed-up", "camera steps", "camera evals",
                          "shadow steps", "shadow evals", "all evals", "evals / full", "RMSE vs full"], rows)
         head = [f"### `{sd.name}` {sd.doc['image']['width']}x{sd.doc['image']['height']}",
                 f"Majorant-grid cells proven empty per volume: {empty}. Skip image bit-identical to the full "
@@ -110,7 +124,7 @@ def run(args) -> str:
             f, t = _render(sd, True, k, repeats=1)
             added = _rmse(f.rgb, ref.rgb)
             frows.append([k, t, f.stats.get("volume_shadow_evals", 0), added, noise, added / noise])
-        ftable = C.table(["shadow step factor", "time (s)", "shadow evals", "RMSE added (vs factor 1)",
+        ftable = C.table(["shadow step factor", "CPU time (s)", "shadow evals", "RMSE added (vs factor 1)",
                           "sampling noise RMSE", "added / noise"], frows)
         parts.append("\n".join(head + ["", "Shadow step factor (scene sampling; noise = RMSE between seeds / sqrt 2):",
                                         "", ftable]))

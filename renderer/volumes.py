@@ -55,6 +55,7 @@ with the numpy noise twin is also the kernels' test oracle).
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from dataclasses import dataclass
 from typing import Any
@@ -64,8 +65,6 @@ from numba import njit
 
 from .accel import T_INF, box_interval, sphere_interval
 from .sampling import Dim, uniform
-import math
-
 from .textures.noise import _GX, _GY, _GZ, noise3, turbulence3
 
 ALPHA_STOP = 0.995  # early termination: stop marching once every channel's alpha passes this
