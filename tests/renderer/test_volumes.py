@@ -323,3 +323,19 @@ def test_volume_images_with_shadows_do_not_depend_on_the_tile_size():
     b = film(doc, tile_size=64)
     np.testing.assert_array_equal(a.rgb, b.rgb)
     assert a.stats["volume_shadow_evals"] > 0
+
+
+def test_a_texture_density_marches_like_the_same_builtin_density():
+    # the texture path (march_numpy, lock-step) and the kernel give the same image, shadows included
+    docs = []
+    for density in ({"type": "turbulence", "frequency": 2.0, "octaves": 3, "seed": 2}, "tt"):
+        d = _volume_doc(density, width=12, height=12, jitter=True, density_offset=0.1)
+        d["textures"] = {"tt": {"type": "turbulence", "frequency": 2.0, "octaves": 3, "seed": 2}}
+        d["lights"] = [{"type": "point", "position": [2, 4, 3], "color": [1, 1, 1]}]
+        d["objects"].append({"type": "plane", "point": [0, -1.2, 0], "normal": [0, 1, 0], "material": "white"})
+        docs.append(d)
+    builtin, texture = film(docs[0]), film(docs[1])
+    np.testing.assert_allclose(texture.rgb, builtin.rgb, atol=1e-6)
+    assert builtin.rgb.max() > 0.5
+    for k in ("volume_steps", "volume_density_evals", "volume_shadow_steps"):
+        assert texture.stats[k] == builtin.stats[k] > 0
