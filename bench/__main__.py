@@ -1,7 +1,7 @@
 """Tessera benchmarks: `python -m bench [SUITE ...] [--quick] [--no-write]` (also `tessera bench ...`).
 
-Suites: core, textures, distribution, povray, scaling, profile, speed, service, broker (default: all but
-speed, which compares against a baseline git revision, and service/broker, which start a real
+Suites: core, textures, distribution, povray, scaling, profile, volumes, speed, service, broker (default: all
+but speed, which compares against a baseline git revision, and service/broker, which start a real
 server; `all` runs every suite).  Each suite prints markdown
 tables, writes log-log plots into bench/out/ and replaces its own section of bench/RESULTS.md.
 """
@@ -14,8 +14,8 @@ import os
 import sys
 import time
 
-SUITES = ["core", "textures", "distribution", "povray", "scaling", "profile", "speed", "service", "broker"]
-DEFAULT = ["core", "textures", "distribution", "povray", "scaling", "profile"]
+SUITES = ["core", "textures", "distribution", "povray", "scaling", "profile", "volumes", "speed", "service", "broker"]
+DEFAULT = ["core", "textures", "distribution", "povray", "scaling", "profile", "volumes"]
 
 
 def main(argv: list[str] | None = None) -> int:
