@@ -27,13 +27,13 @@ def main() -> None:
     warm()
     # warm the lazy paths (numba cache loads, first-call imports) on a tiny copy, untimed
     tiny = dict(spec["scene"], image={"width": 8, "height": 8})
-    render(parse_scene(tiny), AssetResolver(base_dir=spec.get("base_dir")), workers=1)
+    render(parse_scene(tiny), AssetResolver(base_dir=spec.get("base_dir")), workers=spec.get("workers", 1))
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t0 = time.perf_counter()
     scene = parse_scene(spec["scene"])
     res = AssetResolver(base_dir=spec.get("base_dir"))
     cs = get_compiled(scene, res)
-    if cs.accel.has_triangles:
+    if cs.accel.has_triangles and spec.get("workers", 1) <= 1:  # Embree in a forking parent: fork-server path
         cs.accel.embree()
     setup = time.perf_counter() - t0
     t0 = time.perf_counter()

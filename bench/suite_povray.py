@@ -22,7 +22,6 @@ from pathlib import Path
 import numpy as np
 
 from bench import common as C
-from renderer.render import IN_PROCESS_PIXELS
 from bench import pov
 
 DEMOS = ["demo", "dist1", "translucency", "object", "volume"]
@@ -187,7 +186,7 @@ def run(args) -> str | None:
         summary = summary_plot(plots)
     md = [f"Fixed start-up (empty scene, best of 3): **Tessera CLI {t_start:.2f} s** "
           f"(`tessera render --workers {workers}` of an empty {width}x{width * 3 // 4} scene: Python, imports, "
-          f"compiling; images under {IN_PROCESS_PIXELS:,} pixels render in-process, larger ones start a pool), "
+          f"compiling, a forked worker pool), "
           f"**POV-Ray {p_start:.2f} s** (1x1).",
           "", "Ratio **Tessera time / POV-Ray time at equal FLIP** (log-log interpolation on each "
           "renderer's Pareto front; target ≤ 0.5):", "",

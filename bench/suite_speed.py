@@ -158,7 +158,7 @@ class Plan:
         self.cli_repeats = 1
         self.cli_scenes = self.scenes[:1] if quick else self.scenes
         self.empty = 128 if quick else 512
-        self.workers_side = 320 if quick else 512  # >= renderer.render.IN_PROCESS_PIXELS, or no pool starts
+        self.workers_side = 320 if quick else 512
         self.workers_spp = 1 if quick else 4
         self.limit_width = 128 if quick else 512
         self.limit_spp = 1 if quick else 4

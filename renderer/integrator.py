@@ -95,11 +95,6 @@ _NO_KEYS = np.zeros(0, np.uint64)
 _NO_INDEX = np.zeros(0, np.int64)
 
 
-def accumulate(acc: np.ndarray, idx: np.ndarray, values: np.ndarray) -> None:
-    """acc[idx] += values for (n, 3) acc with repeated indices, in order."""
-    scatter_add(acc, np.ascontiguousarray(idx, np.int64), np.ascontiguousarray(values, np.float64))
-
-
 # --------------------------------------------------------------------------- stage: direct lighting
 
 
@@ -189,7 +184,7 @@ def radiance(cs: CompiledScene, o: np.ndarray, d: np.ndarray, key: np.ndarray, s
 
             t0 = prof.clock()
             emitted, rays.w = volume_stage(cs, rays, hit.t, stats)
-            accumulate(acc, rays.out, emitted)
+            scatter_add(acc, rays.out, emitted)
             prof.add("volumes", t0, len(rays))
         t0 = prof.clock()
         if background.any():

@@ -46,7 +46,6 @@ __all__ = ["render_tile", "render_tiles", "render", "plan_batches", "apportion",
 WAVEFRONT_SAMPLES = 1 << 14
 # There is no size below which `render` avoids its pool (forked workers start in milliseconds); the name
 # stays, at 0, for bench/suite_povray.py, which prints it.
-IN_PROCESS_PIXELS = 0
 
 
 def apportion(total: int, weights: Sequence[int]) -> list[int]:

@@ -19,6 +19,7 @@ import math
 import numpy as np
 
 from renderer.accel import MISS, Accelerator
+from renderer.adaptive import needs_tracing
 from renderer.compile import compile_scene
 from renderer.render import render
 from renderer.scene import parse_scene
@@ -176,7 +177,9 @@ def check_ray_tally(film, scene, tally) -> None:
     """
     st = film.stats
     S = sum(int(st.get(k, 0)) for k in SECONDARY)
-    assert tally["traced"] == int(st.get("camera", 0)) + S, (tally, dict(st))
+    # a scene with nothing to intersect samples one pixel and copies it: no ray reaches the accelerator
+    traced = int(st.get("camera", 0)) + S if needs_tracing(compile_scene(scene)) else 0
+    assert tally["traced"] == traced, (tally, dict(st))
     assert tally["occluded"] == int(st.get("shadow", 0)), (tally, dict(st))
     cs = compile_scene(scene)
     mt = cs.materials
