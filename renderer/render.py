@@ -44,8 +44,6 @@ __all__ = ["render_tile", "render_tiles", "render", "plan_batches", "apportion",
 # 16k 0.77 / 3.39 s, 32k 0.82 / 3.53 s, 64k 0.82 / 3.68 s; against 1.27 s for 1-spp tiles of 256 rays.
 # Past ~16k, cache misses on the wavefront's arrays cost more than the per-call overheads saved.
 WAVEFRONT_SAMPLES = 1 << 14
-# There is no size below which `render` avoids its pool (forked workers start in milliseconds); the name
-# stays, at 0, for bench/suite_povray.py, which prints it.
 
 
 def apportion(total: int, weights: Sequence[int]) -> list[int]:
