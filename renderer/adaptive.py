@@ -34,7 +34,7 @@ import numpy as np
 
 from .compile import CompiledScene
 from .errors import RenderAborted
-from .sampling import Dim, ray_keys, stratified_2d, uniform
+from .sampling import Dim, combine, pixel_keys, ray_keys, stratified_2d, uniform
 
 
 def accumulate(L: np.ndarray, idx: np.ndarray, values: np.ndarray) -> None:
@@ -84,16 +84,21 @@ def _group_sum(values: np.ndarray) -> np.ndarray:
 
 
 def _trace(cs: CompiledScene, pix_x: np.ndarray, pix_y: np.ndarray, pos: np.ndarray, sample: np.ndarray,
-           stats: Counter) -> np.ndarray:
-    """Return (n,3) radiance of samples at pixel-relative positions pos (n,2) of pixels (pix_x, pix_y)."""
+           stats: Counter, aov: dict | None = None) -> np.ndarray:
+    """Return (n,3) radiance of samples at pixel-relative positions pos (n,2) of pixels (pix_x, pix_y).
+
+    A dict `aov` is filled with the samples' first-hit AOVs (renderer.integrator.radiance).
+    """
     if not needs_tracing(cs):
         return _background(cs, len(pix_x), stats)
     from .integrator import camera_rays, radiance
 
     pixel = pix_y.astype(np.int64) * cs.width + pix_x
-    key = ray_keys(cs.scene.sampling.seed, pixel, sample)
-    o, d = camera_rays(cs, pix_x + pos[:, 0], pix_y + pos[:, 1], key)
-    return radiance(cs, o, d, key, stats)
+    pkey = pixel_keys(cs.scene.sampling.seed, pixel)
+    sample = np.asarray(sample, np.int64)
+    key = combine(pkey, sample)
+    o, d = camera_rays(cs, pix_x + pos[:, 0], pix_y + pos[:, 1], key, pkey, sample)
+    return radiance(cs, o, d, key, stats, pkey, sample, aov)
 
 
 def _jitter(cs: CompiledScene, pix_x, pix_y, sample) -> tuple[np.ndarray, np.ndarray]:
@@ -104,17 +109,36 @@ def _jitter(cs: CompiledScene, pix_x, pix_y, sample) -> tuple[np.ndarray, np.nda
     return uniform(key, Dim.FILM_X), uniform(key, Dim.FILM_Y)
 
 
+def _film_uniform(cs: CompiledScene, pix_x, pix_y, sample, spp: int) -> tuple[np.ndarray, np.ndarray]:
+    # Film positions in the pixel of uniform mode's samples: the pixel's Sobol points (already stratified over
+    # all its samples) with sequence "sobol", else a jittered stratum of an spp-cell grid.
+    s = cs.scene.sampling
+    if s.sequence == "sobol" and s.jitter:
+        from .sobol import DimPair, sample_2d_np
+
+        return sample_2d_np(pixel_keys(s.seed, pix_y.astype(np.int64) * cs.width + pix_x), sample, DimPair.FILM)
+    jx, jy = _jitter(cs, pix_x, pix_y, sample)
+    return stratified_2d(sample, spp, jx, jy)
+
+
 # Most camera samples `sample_uniform` traces in one wavefront (it splits a pixel's spp into chunks);
 # the size renderer.render.WAVEFRONT_SAMPLES gives its batches.
 SAMPLE_WAVEFRONT = 1 << 14
 
 
-def sample_uniform(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abort=None):
-    """Return (rgb (P,3), samples (P,), capped (P,), stats) for pixels (xs, ys) with `spp` jittered samples each."""
+def sample_uniform(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abort=None, aovs: bool = False):
+    """Return (rgb (P,3), samples (P,), capped (P,), stats, aov) for pixels (xs, ys) with `spp` samples each.
+
+    `aov` is None, or with `aovs` a dict of per-pixel first-hit AOVs: ``albedo`` and ``N`` (P, 3) averaged
+    over the pixel's samples, ``Z`` and ``id`` (P,) of its first sample.
+    """
     spp = cs.scene.sampling.spp
     stats: Counter = Counter()
     P = len(xs)
     acc = np.zeros((P, 3))
+    aov = None
+    if aovs:
+        aov = {"albedo": np.zeros((P, 3)), "N": np.zeros((P, 3)), "Z": np.full(P, np.inf), "id": np.full(P, -1, np.int64)}
     # Chunk the samples so a wavefront stays around SAMPLE_WAVEFRONT rays.
     per = max(1, min(spp, SAMPLE_WAVEFRONT // max(P, 1)))
     for s0 in range(0, spp, per):
@@ -124,16 +148,28 @@ def sample_uniform(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abo
         px = np.repeat(xs, len(ids))
         py = np.repeat(ys, len(ids))
         sid = np.tile(ids, P)
+        part = {} if aovs else None
         if needs_tracing(cs):
-            jx, jy = _jitter(cs, px, py, sid)
-            fx, fy = stratified_2d(sid, spp, jx, jy)
-            L = _trace(cs, px, py, np.stack([fx, fy], axis=1), sid, stats)
+            fx, fy = _film_uniform(cs, px, py, sid, spp)
+            L = _trace(cs, px, py, np.stack([fx, fy], axis=1), sid, stats, part)
         else:  # no film positions needed: every ray sees the background
             L = _background(cs, len(px), stats)
+            if aovs:
+                part.update(albedo=np.tile(np.clip(cs.scene.background, 0, 1), (len(px), 1)), N=np.zeros((len(px), 3)),
+                            Z=np.full(len(px), np.inf), id=np.full(len(px), -1, np.int64))
         L = L.reshape(P, len(ids), 3)
         for j in range(len(ids)):  # one sample at a time: the same sum whatever the batching of samples
             acc += L[:, j]
-    return acc / spp, np.full(P, spp, np.int32), np.zeros(P, bool), stats
+            if aovs:
+                aov["albedo"] += part["albedo"].reshape(P, len(ids), 3)[:, j]
+                aov["N"] += part["N"].reshape(P, len(ids), 3)[:, j]
+        if aovs and s0 == 0:
+            aov["Z"] = part["Z"].reshape(P, len(ids))[:, 0].copy()
+            aov["id"] = part["id"].reshape(P, len(ids))[:, 0].copy()
+    if aovs:
+        aov["albedo"] /= spp
+        aov["N"] /= spp
+    return acc / spp, np.full(P, spp, np.int32), np.zeros(P, bool), stats, aov
 
 
 def sample_background(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abort=None):
@@ -142,8 +178,14 @@ def sample_background(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_
     Every camera ray sees the same background, so every pixel's samples, and sums, are those of the
     first pixel: it is sampled (uniformly or adaptively, as the scene says) and copied.
     """
-    sampler = sample_uniform if cs.scene.sampling.mode == "uniform" else sample_adaptive
-    rgb, samples, capped, stats = sampler(cs, xs[:1], ys[:1], should_abort)
+    mode = cs.scene.sampling.mode
+    if mode == "uniform":
+        rgb, samples, capped, stats, _ = sample_uniform(cs, xs[:1], ys[:1], should_abort)
+    elif mode == "progressive":  # one sample: no neighbour differs, and its error estimate is zero
+        stats = Counter()
+        rgb, samples, capped = _background(cs, 1, stats), np.ones(1, np.int32), np.zeros(1, bool)
+    else:
+        rgb, samples, capped, stats = sample_adaptive(cs, xs[:1], ys[:1], should_abort)
     P = len(xs)
     for k in ("camera", "splits"):
         if k in stats:

@@ -120,25 +120,37 @@ def check_output_paths(*paths: str | None) -> None:
 
 def write_outputs(film, compiled_max: int, out: str | None, heatmap: str | None, exr: str | None,
                   palette: str | None = None, heatmap_gain: float | None = None,
-                  heatmap_style: str = "palette") -> list[str]:
+                  heatmap_style: str = "palette", denoised: np.ndarray | None = None) -> list[str]:
     """Write the requested files (format by extension) and return their paths.
 
     `heatmap` is written in `heatmap_style`: "palette" (the default everywhere: the service's heatmap.png
     and the web UI; log scale, capped pixels red) or "gray" (rays * gain, clamped to 255).
+    EXR files carry the film's extra channels (samples, the progressive error estimate, AOVs).  With a
+    `denoised` image, `out` gets it and the raw render goes beside it as ``<name>.raw<ext>``; an EXR gets
+    it as its RGB and the raw render as ``raw.R/G/B``.
     """
     from . import imageio
     from .film import heatmap_gray, heatmap_palette
 
     written = []
+    channels = film.exr_channels()
+    beauty = film.rgb
+    if denoised is not None:
+        beauty = denoised
+        channels.update({"raw.R": film.rgb[..., 0], "raw.G": film.rgb[..., 1], "raw.B": film.rgb[..., 2]})
     if out:
         ext = Path(out).suffix.lower()
         if ext == ".exr":
-            imageio.write_exr(out, film.rgb, film.samples)
+            imageio.write_exr(out, beauty, channels=channels)
         else:
-            imageio.write_png(out, film.rgb)
+            imageio.write_png(out, beauty)
+            if denoised is not None:
+                raw = str(Path(out).with_suffix(".raw" + Path(out).suffix))
+                imageio.write_png(raw, film.rgb)
+                written.append(raw)
         written.append(out)
     if exr:
-        imageio.write_exr(exr, film.rgb, film.samples)
+        imageio.write_exr(exr, beauty, channels=channels)
         written.append(exr)
     if heatmap:
         gain = heatmap_gain if heatmap_gain is not None else 255.0 / max(compiled_max, 1)
@@ -183,10 +195,24 @@ def cmd_render(args: argparse.Namespace) -> int:
 
         progress.total = len(split_tiles(compiled.width, compiled.height, args.tile_size))
         t0 = time.perf_counter()
-        film = render(scene, resolver, tile_size=args.tile_size, workers=args.workers, progress=progress.update)
+        if (args.aovs or args.denoise) and scene.sampling.mode == "adaptive":
+            raise CliError("--aovs/--denoise: first-hit AOVs need sampling.mode uniform or progressive "
+                           "(or --spp N), not adaptive")
+        if args.denoise:
+            from .denoise import available
+
+            if not available():
+                raise CliError("--denoise: Open Image Denoise is not installed (pip install pyoidn)")
+        film = render(scene, resolver, tile_size=args.tile_size, workers=args.workers, progress=progress.update,
+                      aovs=bool(args.aovs or args.denoise))
+        denoised = None
+        if args.denoise:
+            from .denoise import denoise
+
+            denoised = denoise(film.rgb, film.aovs["albedo"], film.aovs["N"]) if film.aovs else denoise(film.rgb)
         elapsed = time.perf_counter() - t0
         written = write_outputs(film, compiled.max_samples_per_pixel, args.output, args.heatmap, args.exr,
-                                args.palette, args.heatmap_gain, args.heatmap_style)
+                                args.palette, args.heatmap_gain, args.heatmap_style, denoised)
     except SceneError as exc:
         print(f"tessera: {args.scene}: {exc}", file=sys.stderr)
         return 2
@@ -280,7 +306,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="palette (default): log scale blue->yellow, capped pixels red; gray: rays * gain, clamped to 255")
     p.add_argument("--heatmap-gain", type=float, help="gray style: grey levels per sample (default: 255 / max samples)")
     p.add_argument("--palette", help="also write the palette heatmap PNG here")
-    p.add_argument("--exr", help="also write linear EXR with a 'samples' channel")
+    p.add_argument("--exr", help="also write linear EXR with a 'samples' channel (and 'error' in progressive mode)")
+    p.add_argument("--aovs", action="store_true",
+                   help="add first-hit AOVs to EXR outputs: albedo.R/G/B, N.X/Y/Z, Z, id (uniform/progressive sampling)")
+    p.add_argument("--denoise", action="store_true",
+                   help="denoise the finished image with Open Image Denoise, guided by albedo and normals; "
+                   "the raw image is kept beside it (<name>.raw.png, or raw.R/G/B in an EXR)")
     p.add_argument("--width", type=int)
     p.add_argument("--height", type=int)
     p.add_argument("--spp", type=int, help="uniform sampling with this many samples per pixel")

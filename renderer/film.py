@@ -7,6 +7,7 @@ from collections import Counter
 import numpy as np
 
 from .tiles import TileResult
+from .wavefront import AOV_CHANNELS
 
 
 class Film:
@@ -19,6 +20,8 @@ class Film:
     capped : (h, w) bool pixels whose refinement hit the depth cap
     done : (h, w) bool pixels covered by a finished tile
     stats : Counter of ray counts by kind, summed over tiles
+    error : (h, w) float32 per-pixel error estimate (progressive sampling), or None
+    aovs : dict of first-hit AOVs (albedo, N (h, w, 3); Z, id (h, w)) when the tiles carry them, or None
     """
 
     def __init__(self, width: int, height: int):
@@ -28,6 +31,8 @@ class Film:
         self.capped = np.zeros((height, width), bool)
         self.done = np.zeros((height, width), bool)
         self.stats: Counter = Counter()
+        self.error: np.ndarray | None = None
+        self.aovs: dict | None = None
 
     def add(self, result: TileResult) -> None:
         """Place one tile's pixels and add its statistics."""
@@ -37,6 +42,29 @@ class Film:
         self.capped[t.y0:t.y1, t.x0:t.x1] = result.capped
         self.done[t.y0:t.y1, t.x0:t.x1] = True
         self.stats.update(result.stats)
+        if result.error is not None:
+            if self.error is None:
+                self.error = np.zeros((self.height, self.width), np.float32)
+            self.error[t.y0:t.y1, t.x0:t.x1] = result.error
+        if result.aovs:
+            if self.aovs is None:
+                self.aovs = {k: np.zeros((self.height, self.width) + v.shape[2:], v.dtype) for k, v in result.aovs.items()}
+            for k, v in result.aovs.items():
+                self.aovs[k][t.y0:t.y1, t.x0:t.x1] = v
+
+    def exr_channels(self) -> dict[str, np.ndarray]:
+        """Return the extra EXR channels of this film by name: samples, error, and the AOVs if present."""
+        out = {"samples": self.samples.astype(np.float32)}
+        if self.error is not None:
+            out["error"] = self.error
+        for name, chans in AOV_CHANNELS.items():
+            if self.aovs and name in self.aovs:
+                a = self.aovs[name].astype(np.float32)
+                if a.ndim == 2:
+                    a = a[..., None]
+                for c, cname in enumerate(chans):
+                    out[cname] = a[..., c]
+        return out
 
 
 def heatmap_gray(samples: np.ndarray, gain: float = 1.0) -> np.ndarray:

@@ -108,14 +108,20 @@ def write_gray8(path: str | os.PathLike, gray: np.ndarray) -> None:
     _write(str(path), g, oiio.UINT8)
 
 
-def write_exr(path: str | os.PathLike, rgb: np.ndarray, samples: np.ndarray | None = None) -> None:
-    """Write linear float32 RGB as OpenEXR; `samples` (h, w) adds an exact per-pixel 'samples' channel."""
+def write_exr(path: str | os.PathLike, rgb: np.ndarray, samples: np.ndarray | None = None,
+              channels: dict | None = None) -> None:
+    """Write linear float32 RGB as OpenEXR; `samples` (h, w) adds an exact per-pixel 'samples' channel and
+    `channels` more (h, w) channels by name (e.g. ``error``, ``albedo.R``, ``N.X``, ``Z``, ``id``)."""
     oiio = _oiio()
-    img = np.asarray(rgb, dtype=np.float32)
+    planes = [np.asarray(rgb, dtype=np.float32)]
     names = ["R", "G", "B"]
+    extra = dict(channels or {})
     if samples is not None:
-        img = np.concatenate([img, np.asarray(samples, dtype=np.float32)[..., None]], axis=2)
-        names.append("samples")
+        extra = {"samples": samples, **{k: v for k, v in extra.items() if k != "samples"}}
+    for name, plane in extra.items():
+        planes.append(np.asarray(plane, dtype=np.float32)[..., None])
+        names.append(name)
+    img = np.concatenate(planes, axis=2) if len(planes) > 1 else planes[0]
     _write(str(path), img, oiio.FLOAT, names)
 
 

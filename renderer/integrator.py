@@ -45,7 +45,7 @@ from .interaction import interact
 from .sampling import Dim, uniform
 from .sobol import DimPair, sample_2d_np
 from .spawn import spawn_secondary
-from .wavefront import MISS, RayQueue, Shading, Surface
+from .wavefront import AOV_CHANNELS, MISS, RayQueue, Shading, Surface  # noqa: F401 (AOV_CHANNELS re-exported)
 
 
 @njit(cache=True, nogil=True)
@@ -89,8 +89,6 @@ def add_local(acc, out, w, idx, ke, kd, ambient):
             acc[r, c] += w[i, c] * (ke[j, c] + ambient[c] * kd[j, c])
 
 
-# First-hit AOVs `radiance` can record, with the EXR channel names they are written under.
-AOV_CHANNELS = {"albedo": ("albedo.R", "albedo.G", "albedo.B"), "N": ("N.X", "N.Y", "N.Z"), "Z": ("Z",), "id": ("id",)}
 _NO_KEYS = np.zeros(0, np.uint64)
 _NO_INDEX = np.zeros(0, np.int64)
 

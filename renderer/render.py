@@ -66,7 +66,7 @@ def apportion(total: int, weights: Sequence[int]) -> list[int]:
 
 
 def render_tiles(compiled: CompiledScene, tiles: Sequence[Tile],
-                 should_abort: Callable[[], bool] | None = None) -> list[TileResult]:
+                 should_abort: Callable[[], bool] | None = None, aovs: bool = False) -> list[TileResult]:
     """Return the TileResults of `tiles`, their pixels traced together as one wavefront.
 
     Parameters
@@ -74,6 +74,7 @@ def render_tiles(compiled: CompiledScene, tiles: Sequence[Tile],
     compiled : the compiled scene
     tiles : the tiles, in any order (the results come back in the same order)
     should_abort : polled between wavefronts; returning True raises RenderAborted
+    aovs : also return first-hit AOVs per pixel (progressive mode; see renderer.integrator.AOV_CHANNELS)
 
     Each result's ``rgb`` (h, w, 3) float32, ``samples`` (h, w) int32 and ``capped`` (h, w) bool
     are bit-identical to rendering its tile alone.  The batch's statistics are apportioned over
@@ -90,11 +91,19 @@ def render_tiles(compiled: CompiledScene, tiles: Sequence[Tile],
     xs = np.concatenate(xs_parts)
     ys = np.concatenate(ys_parts)
     builds_before = compiled.accel.embree_builds
+    error = aov = None
+    mode = compiled.scene.sampling.mode
     if not needs_tracing(compiled):
         rgb, samples, capped, stats = sample_background(compiled, xs, ys, should_abort)
-    elif compiled.scene.sampling.mode == "uniform":
-        rgb, samples, capped, stats = sample_uniform(compiled, xs, ys, should_abort)
+    elif mode == "progressive":
+        from .progressive import sample_progressive
+
+        rgb, samples, capped, stats, error, aov = sample_progressive(compiled, xs, ys, should_abort, aovs)
+    elif mode == "uniform":
+        rgb, samples, capped, stats, aov = sample_uniform(compiled, xs, ys, should_abort, aovs=aovs)
     else:
+        if aovs:
+            raise ValueError("aovs: first-hit AOVs need sampling.mode uniform or progressive (not adaptive)")
         rgb, samples, capped, stats = sample_adaptive(compiled, xs, ys, should_abort)
     stats["embree_builds"] += compiled.accel.embree_builds - builds_before
     stats.pop("pixels", None)
@@ -114,6 +123,8 @@ def render_tiles(compiled: CompiledScene, tiles: Sequence[Tile],
             samples=samples[a:b].reshape(h, w),
             capped=capped[a:b].reshape(h, w),
             stats=tile_stats,
+            error=None if error is None else error[a:b].reshape(h, w),
+            aovs=None if aov is None else {k: v[a:b].reshape((h, w) + v.shape[1:]) for k, v in aov.items()},
         ))
     return results
 
@@ -135,7 +146,7 @@ def plan_batches(compiled: CompiledScene, tiles: Sequence[Tile], workers: int = 
     if not tiles:
         return []
     s = compiled.scene.sampling
-    per_pixel = s.spp if s.mode == "uniform" else 4
+    per_pixel = {"uniform": s.spp, "progressive": 1}.get(s.mode, 4)
     total = sum(t.width * t.height for t in tiles) * per_pixel
     n = max(1, round(total / max(int(batch_samples), 1)))
     if workers > 1:
@@ -162,9 +173,10 @@ def _init_worker(scene_json: str, base_dir: str | None) -> None:
     _WORKER["compiled"] = get_compiled(scene, AssetResolver(base_dir=base_dir))
 
 
-def _worker_batch(batch: list[Tile]) -> list[TileResult]:
-    # In a worker: return the TileResults of one batch.
-    return render_tiles(_WORKER["compiled"], batch)
+def _worker_batch(job: tuple[list[Tile], bool]) -> list[TileResult]:
+    # In a worker: return the TileResults of one batch (tiles, with AOVs?).
+    batch, aovs = job
+    return render_tiles(_WORKER["compiled"], batch, aovs=aovs)
 
 
 def warm_stages(compiled: CompiledScene) -> None:
@@ -184,7 +196,12 @@ def warm_stages(compiled: CompiledScene) -> None:
     gx = np.linspace(0, compiled.width - 1, 4).astype(np.int64)
     gy = np.linspace(0, compiled.height - 1, 4).astype(np.int64)
     xs, ys = np.repeat(gx, 4), np.tile(gy, 4)
-    if compiled.scene.sampling.mode == "uniform":
+    mode = compiled.scene.sampling.mode
+    if mode == "progressive":
+        from .progressive import sample_progressive
+
+        sample_progressive(probe, xs, ys)
+    elif mode == "uniform":
         sample_uniform(probe, xs, ys)
     else:
         sample_adaptive(probe, xs, ys)
@@ -215,11 +232,13 @@ def render(
     workers: int = 1,
     progress: Callable[[TileResult, int, int], None] | None = None,
     batch_samples: int = WAVEFRONT_SAMPLES,
+    aovs: bool = False,
 ) -> Film:
     """Return the Film of the whole scene, rendered in batches of tiles by `workers` processes.
 
     `progress(result, tiles_done, tiles_total)` is called after every tile (in bursts: a batch's
     tiles finish together).  `batch_samples` is the size of one wavefront in camera samples.
+    `aovs` also fills ``film.aovs`` with first-hit AOVs (uniform and progressive sampling).
     """
     resolver = resolver or AssetResolver()
     compiled = get_compiled(scene, resolver)  # validates assets here, before any process starts
@@ -240,10 +259,10 @@ def render(
     # A scene with nothing to trace is its background: no work worth a process.
     if workers <= 1 or len(batches) == 1 or not needs_tracing(compiled):
         for batch in batches:
-            add(render_tiles(compiled, batch))
+            add(render_tiles(compiled, batch, aovs=aovs))
     else:
         with _pool(compiled, scene, resolver, min(workers, len(batches))) as pool:
-            for results in pool.imap_unordered(_worker_batch, batches):
+            for results in pool.imap_unordered(_worker_batch, [(b, aovs) for b in batches]):
                 add(results)
     film.stats["wall_ms"] = int((time.perf_counter() - t0) * 1000)
     return film

@@ -61,6 +61,10 @@ class TileResult:
     stats : dict[str, int]
         Ray counts by kind (camera, shadow, reflection, refraction, glossy, translucent,
         volume_steps, ...) and stage entries (e.g. ``stage_texture``).
+    error : (h, w) float32 or None
+        Progressive sampling's per-pixel error estimate (standard error of the displayed luminance).
+    aovs : dict[str, ndarray] or None
+        First-hit AOVs when asked for: ``albedo``, ``N`` (h, w, 3); ``Z``, ``id`` (h, w).
     """
 
     tile: Tile
@@ -68,3 +72,5 @@ class TileResult:
     samples: np.ndarray
     capped: np.ndarray
     stats: dict[str, int] = field(default_factory=dict)
+    error: np.ndarray | None = None
+    aovs: dict | None = None

@@ -12,6 +12,8 @@ import numpy as np
 
 # Primitive kinds of a hit record.
 MISS, SPHERE, PLANE, BOX, TRIANGLE = -1, 0, 1, 2, 3
+# First-hit AOVs the integrator can record, with the EXR channel names they are written under.
+AOV_CHANNELS = {"albedo": ("albedo.R", "albedo.G", "albedo.B"), "N": ("N.X", "N.Y", "N.Z"), "Z": ("Z",), "id": ("id",)}
 
 
 @dataclass

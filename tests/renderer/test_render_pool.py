@@ -133,7 +133,7 @@ def test_a_background_only_image_is_what_sampling_every_pixel_gives(sampling, mo
     sc = parse_scene(scene_doc(image={"width": 37, "height": 21}, objects=[], background=[0.1, 0.7, 0.3],
                                sampling=sampling))
     copied = render(sc, tile_size=8)
-    sampler = adaptive.sample_uniform if sampling["mode"] == "uniform" else adaptive.sample_adaptive
+    sampler = (lambda *a, **k: adaptive.sample_uniform(*a, **k)[:4]) if sampling["mode"] == "uniform" else adaptive.sample_adaptive
     monkeypatch.setattr(R, "sample_background", sampler)  # sample every pixel instead of copying one
     sampled = render(sc, tile_size=8)
     assert np.array_equal(copied.rgb, sampled.rgb) and np.array_equal(copied.samples, sampled.samples)

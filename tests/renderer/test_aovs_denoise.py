@@ -1,0 +1,89 @@
+"""First-hit AOVs in the EXR, and denoising with Open Image Denoise guided by them."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from renderer import imageio
+from renderer.denoise import available, denoise
+from renderer.render import render
+from renderer.scene import parse_scene
+
+from .helpers import scene_doc
+
+SOFT = {  # a soft shadow and a red sphere on a grey floor: noisy at a few samples, smooth when converged
+    "image": {"width": 64, "height": 48},
+    "camera": {"position": [0, 1.5, 5], "look_at": [0, 0.5, 0], "fov": 45},
+    "ambient": [0.05, 0.05, 0.05],
+    "materials": {"floor": {"diffuse": [0.7, 0.7, 0.7]}, "red": {"diffuse": [0.8, 0.1, 0.1]}},
+    "lights": [{"type": "area", "shape": {"type": "sphere", "center": [1, 3, 1], "radius": 1.0},
+                "color": [1, 1, 1], "samples": 1}],
+    "objects": [{"type": "plane", "point": [0, 0, 0], "normal": [0, 1, 0], "material": "floor"},
+                {"type": "sphere", "center": [0, 0.6, 0], "radius": 0.6, "material": "red"}],
+}
+
+
+def _film(spp, seed=1, **kw):
+    return render(parse_scene(scene_doc(**{**SOFT, "sampling": {"mode": "uniform", "spp": spp, "seed": seed}})), **kw)
+
+
+def test_aovs_hold_the_first_hit_albedo_normal_depth_and_object():
+    film = _film(4, aovs=True)
+    a = film.aovs
+    assert a["albedo"].shape == (48, 64, 3) and a["Z"].shape == (48, 64)
+    centre = (24, 32)  # the red sphere
+    np.testing.assert_allclose(a["albedo"][centre], [0.8, 0.1, 0.1], atol=1e-6)
+    assert a["id"][centre] == 1 and a["id"][47, 0] == 0 and a["id"][0, 0] == -1  # sphere, floor, sky
+    assert np.isinf(a["Z"][0, 0]) and 3.5 < a["Z"][centre] < 5.0
+    n = a["N"][47, 0]
+    assert n[1] > 0.99  # the floor's normal is +y
+    assert np.allclose(a["N"][0, 0], 0)  # nothing hit
+    # AOVs never change the beauty image
+    assert np.array_equal(film.rgb, _film(4).rgb)
+
+
+def test_cli_writes_aov_channels_named_as_exr_users_expect(tmp_path):
+    path = tmp_path / "s.json"
+    import json
+
+    path.write_text(json.dumps(scene_doc(**{**SOFT, "sampling": {"mode": "progressive", "max_spp": 8}})))
+    out = tmp_path / "o.exr"
+    r = subprocess.run([sys.executable, "-m", "renderer.cli", "render", str(path), "-o", str(out), "--aovs", "-q",
+                        "--workers", "1"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    px, names = imageio.read_exr_channels(out)
+    for ch in ("R", "G", "B", "samples", "error", "albedo.R", "albedo.G", "albedo.B", "N.X", "N.Y", "N.Z", "Z", "id"):
+        assert ch in names, names
+    assert px[..., names.index("samples")].max() > 1
+    bad = subprocess.run([sys.executable, "-m", "renderer.cli", "render", "scenes/classic.json", "-o",
+                          str(tmp_path / "c.png"), "--aovs"], capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "adaptive" in bad.stderr and "Traceback" not in bad.stderr
+
+
+@pytest.mark.skipif(not available(), reason="pyoidn is not installed")
+def test_denoising_a_noisy_render_lowers_its_error_against_the_converged_image():
+    ref = _film(256, seed=7).rgb
+    noisy = _film(2, aovs=True)
+    raw_err = np.sqrt(np.mean((noisy.rgb - ref) ** 2))
+    dn = denoise(noisy.rgb, noisy.aovs["albedo"], noisy.aovs["N"])
+    assert dn.shape == ref.shape and dn.dtype == np.float32 and np.isfinite(dn).all()
+    assert np.sqrt(np.mean((dn - ref) ** 2)) < 0.6 * raw_err
+    assert np.array_equal(noisy.rgb, _film(2).rgb)  # the raw image is untouched
+
+
+@pytest.mark.skipif(not available(), reason="pyoidn is not installed")
+def test_cli_denoise_keeps_the_raw_image_beside_the_denoised_one(tmp_path):
+    import json
+
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(scene_doc(**{**SOFT, "sampling": {"mode": "uniform", "spp": 2}})))
+    r = subprocess.run([sys.executable, "-m", "renderer.cli", "render", str(path), "-o", str(tmp_path / "d.png"),
+                        "--denoise", "--exr", str(tmp_path / "d.exr"), "-q", "--workers", "1"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    raw, den = imageio.read_image(tmp_path / "d.raw.png"), imageio.read_image(tmp_path / "d.png")
+    assert raw.shape == den.shape and np.abs(raw - den).max() > 0.02
+    px, names = imageio.read_exr_channels(tmp_path / "d.exr")
+    assert {"raw.R", "raw.G", "raw.B", "albedo.R", "N.Z"} <= set(names)
