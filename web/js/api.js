@@ -15,15 +15,17 @@ export class ApiError extends Error {
 export function getToken() { try { return localStorage.getItem(TOKEN_KEY) || ""; } catch { return ""; } }
 export function setToken(t) { try { t ? localStorage.setItem(TOKEN_KEY, t) : localStorage.removeItem(TOKEN_KEY); } catch { /* private mode */ } }
 
+/** Call the API; `body` is JSON-encoded unless it is a string or a Blob/File (sent as raw bytes). */
 export async function api(path, { method = "GET", body, signal } = {}) {
   const headers = { Accept: "application/json" };
-  if (body !== undefined) headers["Content-Type"] = "application/json";
+  const raw = typeof Blob !== "undefined" && body instanceof Blob;
+  if (body !== undefined) headers["Content-Type"] = raw ? "application/octet-stream" : "application/json";
   const token = getToken();
   if (token && method !== "GET") headers.Authorization = `Bearer ${token}`;
   let res;
   try {
     res = await fetch(path, { method, headers, signal, cache: "no-store",
-      body: body === undefined ? undefined : typeof body === "string" ? body : JSON.stringify(body) });
+      body: body === undefined ? undefined : raw || typeof body === "string" ? body : JSON.stringify(body) });
   } catch (e) {
     if (e.name === "AbortError") throw e;
     throw new ApiError(`Cannot reach the Tessera server at ${location.host} — is \`tessera serve\` running?`);
