@@ -1,8 +1,9 @@
 """Render statistics: what counts as a ray, and the most samples a pixel can take.
 
 Stats are a ``Counter`` of integers per tile or render: ray counts by kind
-(``RAY_KINDS``), work that is not rays (``volume_steps``, ``texture_lookups``,
-``bump_lookups``, ``splits``, ``pixels``, ``wavefronts``) and stage entries
+(``RAY_KINDS``), work that is not rays (``volume_steps``, ``volume_density_evals``,
+``volume_shadow_steps``, ``volume_shadow_evals``, ``texture_lookups``, ``bump_lookups``, ``splits``,
+``progressive_rounds``, ``pixels``, ``wavefronts``) and stage entries
 (``stage_*``).  ``volume_shadow_rays`` counts the shadow rays that also went
 through the volume stage, a subset of ``shadow``.  The service, the CLI and the
 bench all count rays with :func:`ray_count`.
