@@ -107,6 +107,24 @@ class MaterialKernelTable(NamedTuple):
     translucent_gx: np.ndarray
 
 
+class LightKernelTable(NamedTuple):
+    """The lights as the lighting kernel reads them (see LightTable); area_gx, area_gy : (na,) int64 columns and
+    rows of each area light's stratification grid (gx * gy == samples)."""
+
+    point_pos: np.ndarray
+    point_color: np.ndarray
+    point_inv_sq: np.ndarray
+    dir_dir: np.ndarray
+    dir_color: np.ndarray
+    area_center: np.ndarray
+    area_radius: np.ndarray
+    area_color: np.ndarray
+    area_samples: np.ndarray
+    area_gx: np.ndarray
+    area_gy: np.ndarray
+    area_inv_sq: np.ndarray
+
+
 @dataclass
 class LightTable:
     """Point lights (pos, color, inverse_square), directional (dir = direction light travels), spherical area lights."""
@@ -166,7 +184,7 @@ class CompiledScene:
     # the per-hit kernels' views of the tables above (renderer/interaction.py)
     geometry_table: Any = None
     material_kernel_table: Any = None
-    light_grids: tuple = ()
+    light_kernel_table: Any = None
 
 
 def _color_or_texture(value: Any, tex_index: dict[str, int]) -> tuple[tuple[float, float, float], int]:
@@ -413,7 +431,12 @@ def compile_scene(scene: Scene, resolver: AssetResolver | None = None) -> Compil
     cs.geometry_table = _geometry_table(cs)
     cs.material_kernel_table = _material_kernel_table(materials)
     grids = [grid_shape(int(n)) for n in lights.area_samples]
-    cs.light_grids = (np.array([g[0] for g in grids], np.int64), np.array([g[1] for g in grids], np.int64))
+    c = np.ascontiguousarray
+    cs.light_kernel_table = LightKernelTable(
+        c(lights.point_pos), c(lights.point_color), c(lights.point_inv_sq), c(lights.dir_dir), c(lights.dir_color),
+        c(lights.area_center), c(lights.area_radius, np.float64), c(lights.area_color), c(lights.area_samples),
+        np.array([g[0] for g in grids], np.int64).reshape(-1), np.array([g[1] for g in grids], np.int64).reshape(-1),
+        c(lights.area_inv_sq))
     return cs
 
 

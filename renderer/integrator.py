@@ -116,13 +116,10 @@ def direct_lighting(cs: CompiledScene, sf: Surface, sh: Shading, rays: RayQueue,
     ldir = np.empty((cap, 3))
     tmax = np.empty(cap)
     contrib = np.empty((cap, 3))
-    gx, gy = cs.light_grids
     k = L.light_samples(
         sf.p, sf.ns, sf.ng, sf.err, rays.d, rays.w, idx, sh.kd, sh.ks, sf.mat, cs.materials.shininess,
         rays.key, rays.depth, rays.out, *lds, max(cs.scene.min_weight, 1e-300), cs.features.specular,
-        lt.point_pos, lt.point_color, lt.point_inv_sq, lt.dir_dir, lt.dir_color,
-        lt.area_center, lt.area_radius, lt.area_color, lt.area_samples, gx, gy, lt.area_inv_sq, L.LIGHT_DIM,
-        rows, origin, ldir, tmax, contrib)
+        cs.light_kernel_table, rows, origin, ldir, tmax, contrib)
     prof.add("lighting", t0, m)
     if k == 0:
         return

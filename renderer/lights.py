@@ -37,14 +37,12 @@ from .sobol import sample_2d as sobol_2d
 
 T_INF = 1e300
 _LIGHT_PAIR = DimPair.LIGHT
+_LIGHT_DIM = Dim.LIGHT_U
 
 
 @njit(cache=True, nogil=True)
 def light_samples(p, ns, ng, err, d, w, idx, kd, ks, mat, shininess, key, depth, out, pkey, sidx, lds,
-                  min_weight, use_spec,
-                  pt_pos, pt_col, pt_inv, dl_dir, dl_col,
-                  ar_c, ar_r, ar_col, ar_n, ar_gx, ar_gy, ar_inv, light_dim,
-                  rows, org, ldir, tmax, contrib):
+                  min_weight, use_spec, lt, rows, org, ldir, tmax, contrib):
     """Fill shadow-ray candidates (rows, origins, directions, tmax, contribution); return their count.
 
     Hit i is ray idx[i] (d, w, key, depth, out are per ray); its contribution is weighted by the ray's
@@ -52,7 +50,11 @@ def light_samples(p, ns, ng, err, d, w, idx, kd, ks, mat, shininess, key, depth,
     With `lds`, the area-light samples of first hits are points of the pixel's scrambled Sobol sequence
     (renderer/sobol.py): pixel key pkey[out], index sidx[out] * samples + s, so all samples of a pixel are
     stratified together; otherwise, and below the first hit, they come from the ray key's hash.
+    `lt` is the scene's compile.LightKernelTable.
     """
+    pt_pos, pt_col, pt_inv, dl_dir, dl_col = lt.point_pos, lt.point_color, lt.point_inv_sq, lt.dir_dir, lt.dir_color
+    ar_c, ar_r, ar_col, ar_n, ar_inv = lt.area_center, lt.area_radius, lt.area_color, lt.area_samples, lt.area_inv_sq
+    ar_gx, ar_gy = lt.area_gx, lt.area_gy
     m = p.shape[0]
     k = 0
     for i in range(m):
@@ -119,7 +121,7 @@ def light_samples(p, ns, ng, err, d, w, idx, kd, ks, mat, shininess, key, depth,
                     else:
                         ax, ay, az = cx / dc, cy / dc, cz / dc
                         cos_max = math.sqrt(max(0.0, 1.0 - (r / dc) ** 2))
-                        dim = light_dim + 16 * (a + 1)
+                        dim = _LIGHT_DIM + 16 * (a + 1)
                         u1 = _uniform(kk, dim)
                         u2 = _uniform(kk, dim + 1)
                         if first_lds:
@@ -193,4 +195,3 @@ def capacity(lights, m: int) -> int:
     return m * max(per, 1)
 
 
-LIGHT_DIM = Dim.LIGHT_U
