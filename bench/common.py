@@ -84,6 +84,10 @@ class SceneDoc:
         return self.variant(sampling={"mode": "adaptive", "threshold": [float(t) for t in threshold],
                                       "max_depth": int(depth)})
 
+    def progressive(self, target_error: float, max_spp: int = 64) -> "SceneDoc":
+        return self.variant(sampling={"mode": "progressive", "target_error": float(target_error),
+                                      "max_spp": int(max_spp)})
+
     def parsed(self):
         from renderer.scene import parse_scene
 

@@ -98,7 +98,7 @@ def run(args) -> str | None:
         return msg
     quick = args.quick
     workers = args.workers
-    width = 160 if quick else 320
+    width = 160 if quick else 512
     ref_spp = 32 if quick else 128
     work = C.OUT / "povray"
     work.mkdir(parents=True, exist_ok=True)
@@ -122,9 +122,12 @@ def run(args) -> str | None:
 
     tess_ladder = [("uniform 1 spp", 1, None), ("uniform 4 spp", 4, None), ("uniform 16 spp", 16, None),
                    ("adaptive t=0.4 d=1", None, (0.4, 1)), ("adaptive t=0.4 d=2", None, (0.4, 2)),
-                   ("adaptive t=0.1 d=3", None, (0.1, 3))]
+                   ("adaptive t=0.1 d=3", None, (0.1, 3)),
+                   ("progressive e=0.04", None, ("progressive", 0.04)),
+                   ("progressive e=0.02", None, ("progressive", 0.02)),
+                   ("progressive e=0.01", None, ("progressive", 0.01))]
     if quick:
-        tess_ladder = [tess_ladder[0], tess_ladder[1], tess_ladder[3]]
+        tess_ladder = [tess_ladder[0], tess_ladder[1], tess_ladder[3], tess_ladder[7]]
         pov_ladder = [POV_LADDER[0], POV_LADDER[1], POV_LADDER[3]]
     else:
         pov_ladder = POV_LADDER
@@ -144,7 +147,12 @@ def run(args) -> str | None:
         ref_s = C.to_srgb(ref)
         tess_pts, rows = [], []
         for label, spp, ad in tess_ladder:
-            v = sd.uniform(spp) if spp else sd.adaptive([round(ad[0] * b, 4) for b in C.ADAPTIVE_BASE], ad[1])
+            if spp:
+                v = sd.uniform(spp)
+            elif ad[0] == "progressive":
+                v = sd.progressive(ad[1])
+            else:
+                v = sd.adaptive([round(ad[0] * b, 4) for b in C.ADAPTIVE_BASE], ad[1])
             jf = work / f"{name}_{label.replace(' ', '_').replace('=', '')}.json"
             jf.write_text(json.dumps(v.doc))
             png = jf.with_suffix(".png")
