@@ -33,7 +33,7 @@ from .sampling import Dim
 from .sampling_kernels import basis as _basis
 from .sampling_kernels import uniform as _uniform
 from .sobol import DimPair
-from .sobol import sample_2d as sobol_2d
+from .sobol import sample_2d_seeded, seeds
 
 T_INF = 1e300
 _LIGHT_PAIR = DimPair.LIGHT
@@ -66,6 +66,8 @@ def light_samples(p, ns, ng, err, d, w, idx, kd, ks, mat, shininess, key, depth,
         shin = shininess[mat[i]]
         dep = depth[ri]
         kk = key[ri]
+        spec_here = use_spec and (ks[i, 0] != 0.0 or ks[i, 1] != 0.0 or ks[i, 2] != 0.0)
+        q_i = q_x = q_y = np.uint64(0)
         first_lds = lds and dep == 0
         if first_lds:
             pk = pkey[out[ri]]
@@ -125,7 +127,9 @@ def light_samples(p, ns, ng, err, d, w, idx, kd, ks, mat, shininess, key, depth,
                         u1 = _uniform(kk, dim)
                         u2 = _uniform(kk, dim + 1)
                         if first_lds:
-                            su, sv = sobol_2d(pk, si * n_here + s, _LIGHT_PAIR + a)
+                            if s == 0:  # this light's scramble seeds, once per hit
+                                q_i, q_x, q_y = seeds(pk, _LIGHT_PAIR + a)
+                            su, sv = sample_2d_seeded(si * n_here + s, q_i, q_x, q_y)
                         elif n_here == ar_n[a]:  # stratify the hit's samples over a grid
                             gx = ar_gx[a]
                             su = ((s % gx) + u1) / gx
@@ -160,7 +164,7 @@ def light_samples(p, ns, ng, err, d, w, idx, kd, ks, mat, shininess, key, depth,
                 t0 = kd[i, 0] * cos_s
                 t1 = kd[i, 1] * cos_s
                 t2 = kd[i, 2] * cos_s
-                if use_spec:
+                if spec_here:
                     rx = 2.0 * cos_s * nsx - lx
                     ry = 2.0 * cos_s * nsy - ly
                     rz = 2.0 * cos_s * nsz - lz

@@ -98,12 +98,24 @@ def _seeds(pkey, pair):
 
 
 @njit(cache=True, inline="always")
-def sample_2d(pkey, index, pair):
-    # returns (u, v) in [0, 1)^2: point `index` of the pixel's scrambled Sobol sequence for `pair`
-    s_idx, s_x, s_y = _seeds(pkey, pair)
+def seeds(pkey, pair):
+    # returns the scramble seeds (index, x, y) of a pixel's sequence for `pair` (hoist out of sample loops)
+    return _seeds(pkey, pair)
+
+
+@njit(cache=True, inline="always")
+def sample_2d_seeded(index, s_idx, s_x, s_y):
+    # returns (u, v) in [0, 1)^2: point `index` of the sequence with scramble seeds (s_idx, s_x, s_y)
     j = owen_scramble(np.uint64(index) & _MASK32, s_idx)
     x, y = sobol_pair(j)
     return float(owen_scramble(x, s_x)) * _INV32, float(owen_scramble(y, s_y)) * _INV32
+
+
+@njit(cache=True, inline="always")
+def sample_2d(pkey, index, pair):
+    # returns (u, v) in [0, 1)^2: point `index` of the pixel's scrambled Sobol sequence for `pair`
+    s_idx, s_x, s_y = _seeds(pkey, pair)
+    return sample_2d_seeded(index, s_idx, s_x, s_y)
 
 
 @njit(cache=True)

@@ -34,7 +34,7 @@ from numba import njit
 from .sampling import Dim
 from .sampling_kernels import combine, phong_lobe, seed_lobe, uniform
 from .sobol import DimPair
-from .sobol import sample_2d as sobol_2d
+from .sobol import sample_2d_seeded, seeds
 from .wavefront import RayQueue
 
 # Counters returned by the kernel, in this order.
@@ -196,9 +196,12 @@ def spawn_kernel(d, w, out, key, depth, dist, t, idx, p, ng, ns, front, err, mat
             gy = c // gx if c > 1 else 1
             best = -np.inf
             use_lds = lds and cdepth == 1
+            q_i = q_x = q_y = np.uint64(0)
+            if use_lds:
+                q_i, q_x, q_y = seeds(pkey[out[i]], pair)
             for jj in range(c):
                 if use_lds:
-                    u1, u2 = sobol_2d(pkey[out[i]], sidx[out[i]] * c + jj, pair)
+                    u1, u2 = sample_2d_seeded(sidx[out[i]] * c + jj, q_i, q_x, q_y)
                 else:
                     u1 = uniform(key[i], _LOBE_U + 16 * jj)
                     u2 = uniform(key[i], _LOBE_V + 16 * jj)
