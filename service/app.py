@@ -6,19 +6,17 @@ import asyncio
 import contextlib
 import json
 import logging
-import sqlite3
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 
-from renderer.scene import json_path
-
 from . import results
 from .api import assets, batches, health, jobs, meta
-from .deps import problems_response
+from .deps import problems_from_errors, problems_response
 from .events import EventHub
-from .queue import QueueBackend, open_queue
+from .queue import QueueBackend, QueueUnavailable, open_queue
+from .security import HostAndOrigin
 from .settings import Settings
 
 log = logging.getLogger("tessera.app")
@@ -111,7 +109,7 @@ def create_app(settings: Settings | None = None, queue: QueueBackend | None = No
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
         tasks = [asyncio.create_task(hub.run())]
-        if hasattr(queue, "pending_finals"):
+        if queue.shared:
             tasks.append(asyncio.create_task(write_finals(queue, settings)))
         try:
             yield
@@ -130,28 +128,14 @@ def create_app(settings: Settings | None = None, queue: QueueBackend | None = No
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError):
-        problems = []
-        for e in exc.errors():
-            loc = tuple(e.get("loc", ()))
-            path = json_path(loc[1:] if loc and loc[0] in ("body", "query", "path", "header") else loc)
-            problems.append(f"{path or 'body'}: {str(e.get('msg', '')).removeprefix('Value error, ')}")
-        return problems_response(problems)
+        return problems_response(problems_from_errors(exc.errors(), strip_source=True))
 
-    @app.exception_handler(sqlite3.OperationalError)
-    async def _busy(request: Request, exc: sqlite3.OperationalError):
+    @app.exception_handler(QueueUnavailable)
+    async def _store_down(request: Request, exc: QueueUnavailable):
         log.warning("store error: %s", exc)
-        return JSONResponse({"detail": f"the job store is busy or unavailable ({exc}); retry later",
-                             "limit": "store"}, status_code=503, headers={"Retry-After": "2"})
-
-    if settings.queue_backend == "redis":
-        import redis
-
-        @app.exception_handler(redis.ConnectionError)
-        @app.exception_handler(redis.TimeoutError)
-        async def _broker_down(request: Request, exc: Exception):
-            log.warning("broker error: %s", exc)
-            return JSONResponse({"detail": f"the Redis broker is unreachable ({exc}); retry later",
-                                 "limit": "store"}, status_code=503, headers={"Retry-After": "2"})
+        status = 507 if exc.full else 503
+        return JSONResponse({"detail": f"{exc}; retry later", "limit": "store"}, status_code=status,
+                            headers={"Retry-After": "10" if exc.full else "2"})
 
     for r in (jobs.router, batches.router, assets.router, meta.router, health.router):
         app.include_router(r)
@@ -167,4 +151,5 @@ def create_app(settings: Settings | None = None, queue: QueueBackend | None = No
         app.mount("/", StaticFiles(directory=settings.web_dir, html=True), name="web")
 
     app.add_middleware(BodyLimit, settings=settings)
+    app.add_middleware(HostAndOrigin, settings=settings)  # added last: runs first
     return app

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
+import functools
 import os
 import sys
 from pathlib import Path
@@ -29,7 +29,7 @@ def register(sub) -> None:
     p.add_argument("--data", default=None, help="data directory (TESSERA_DATA_DIR, default ./tessera-data)")
     p.add_argument("--broker", default=None, help="redis://HOST:6379/0: a Redis queue shared with workers on other "
                    "machines (TESSERA_BROKER; default: the embedded SQLite store in the data directory)")
-    p.add_argument("--log-level", default=os.environ.get("TESSERA_LOG_LEVEL", "warning"))
+    p.add_argument("--log-level", default=None, help="debug, info, warning, error (TESSERA_LOG_LEVEL, default warning)")
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("worker", help="run extra worker processes against a service's data directory")
@@ -37,7 +37,7 @@ def register(sub) -> None:
     p.add_argument("--broker", default=None, help="redis://HOST:6379/0: work for the service using this Redis "
                    "broker, from any machine (TESSERA_BROKER); the data directory is then only a local cache")
     p.add_argument("--workers", type=int, default=1, help="worker processes (default 1: this process)")
-    p.add_argument("--log-level", default=os.environ.get("TESSERA_LOG_LEVEL", "warning"))
+    p.add_argument("--log-level", default=None, help="debug, info, warning, error (TESSERA_LOG_LEVEL, default warning)")
     p.set_defaults(func=cmd_worker)
 
     p = sub.add_parser("submit", help="submit scenes to a running service")
@@ -54,7 +54,14 @@ def register(sub) -> None:
     p.set_defaults(func=cmd_submit)
 
 
+class SettingsInvalid(Exception):
+    """Settings that cannot work; the message names each setting, its environment variable and the rule."""
+
+
 def _settings(args, **extra):
+    """Return the validated Settings from flags + environment; raise SettingsInvalid naming every bad one."""
+    from pydantic import ValidationError
+
     from .settings import Settings
 
     kw = {k: v for k, v in extra.items() if v is not None}
@@ -62,24 +69,47 @@ def _settings(args, **extra):
         kw["data_dir"] = Path(args.data)
     if getattr(args, "broker", None):
         kw["broker"] = args.broker
-    return Settings(**kw)
+    if getattr(args, "log_level", None):
+        kw["log_level"] = args.log_level
+    try:
+        return Settings(**kw)
+    except ValidationError as err:
+        lines = []
+        for e in err.errors(include_url=False):
+            name = ".".join(str(p) for p in e["loc"])
+            msg = e["msg"].removeprefix("Value error, ")
+            lines.append(f"{name} (TESSERA_{name.upper()}): {msg}" if name else msg)
+        raise SettingsInvalid("invalid settings: " + "; ".join(lines)) from None
+
+
+def _exits_cleanly(cmd):
+    """Wrap a command so invalid settings print one line and exit 2 (no traceback)."""
+    @functools.wraps(cmd)
+    def run(args) -> int:
+        try:
+            return cmd(args)
+        except SettingsInvalid as exc:
+            print(f"tessera: error: {exc}", file=sys.stderr, flush=True)
+            return 2
+
+    return run
 
 
 def _open_queue_or_exit(settings):
-    """The queue, or None after printing why the broker is unreachable (the caller exits with status 2)."""
-    from .queue import open_queue
+    """The queue, or None after printing why it cannot be opened (the caller exits with status 2)."""
+    from .queue import QueueUnavailable, open_queue
+    from .queue.sqlite import StoreDamaged
 
     try:
         return open_queue(settings)
+    except (StoreDamaged, QueueUnavailable) as exc:
+        print(f"tessera: error: {exc}", file=sys.stderr, flush=True)
+        return None
     except Exception as exc:
         if type(exc).__name__ != "BrokerUnavailable":
             raise
         print(f"tessera: error: {exc}", file=sys.stderr, flush=True)
         return None
-
-
-def _logging(level: str) -> None:
-    logging.basicConfig(level=level.upper(), format="%(asctime)s %(name)s[%(process)d] %(levelname)s %(message)s")
 
 
 def _server_class():
@@ -104,24 +134,32 @@ def _server_class():
     return Server
 
 
+@_exits_cleanly
 def cmd_serve(args) -> int:
     import uvicorn
 
     from .app import create_app
     from .worker import Supervisor
 
-    _logging(args.log_level)
+    from .queue import QueueUnavailable
+
     settings = _settings(args, host=args.host, port=args.port, workers=args.workers)
+    settings.configure_logging()
     settings.ensure_dirs()
     os.environ["TESSERA_DATA_DIR"] = str(settings.data_dir.resolve())
+    os.environ["TESSERA_LOG_LEVEL"] = settings.log_level  # the workers read the validated value
     queue = _open_queue_or_exit(settings)
     if queue is None:
         return 2
     sup = Supervisor(settings, settings.workers, queue=queue)
-    reclaimed = sup.reclaim_dead_local()
+    try:
+        reclaimed = sup.reclaim_dead_local()
+    except QueueUnavailable as exc:  # e.g. the disk is full: serve what is stored, refuse new work
+        reclaimed = 0
+        print(f"tessera: warning: starting degraded (read-only): {exc}", file=sys.stderr, flush=True)
     sup.start()
     app = create_app(settings, queue=queue, supervisor=sup)
-    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=args.log_level.lower(),
+    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=settings.log_level.lower(),
                             timeout_graceful_shutdown=3, ws_max_size=1 << 20)
     server = _server_class()(config)
     print(f"tessera: serving http://{settings.host}:{settings.port} (docs at /docs) with {settings.workers} "
@@ -136,14 +174,15 @@ def cmd_serve(args) -> int:
     return 0
 
 
+@_exits_cleanly
 def cmd_worker(args) -> int:
     import signal
     import threading
 
     from .worker import Supervisor, run_worker
 
-    _logging(args.log_level)
     settings = _settings(args)
+    settings.configure_logging()
     settings.ensure_dirs()
     os.environ["TESSERA_DATA_DIR"] = str(settings.data_dir.resolve())
     queue = _open_queue_or_exit(settings)

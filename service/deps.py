@@ -1,15 +1,23 @@
-"""Shared FastAPI dependencies: settings, queue, auth, error helpers."""
+"""Shared FastAPI dependencies: settings, queue, auth, request bodies and error helpers."""
 
 from __future__ import annotations
 
 import hmac
-from typing import Any
+import json
+from typing import Any, Iterable
 
 from fastapi import HTTPException, Request
 from fastapi.responses import JSONResponse
+from pydantic import ValidationError
+
+from renderer.scene import json_path
 
 from .queue import JobRecord, QueueBackend
 from .settings import Settings
+
+# The largest integer a query parameter or header may carry (offsets, sequence numbers): 2^53 - 1, exact in
+# JSON, JavaScript and both stores (SQLite and Redis integers are 64-bit; a larger value overflows them).
+MAX_INT = 2**53 - 1
 
 
 def get_settings(request: Request) -> Settings:
@@ -20,16 +28,64 @@ def get_queue(request: Request) -> QueueBackend:
     return request.app.state.queue
 
 
+# ------------------------------------------------------------------ auth
+
+
+def token_ok(settings: Settings, authorization: str | None, query_token: str | None = None) -> bool:
+    """Return True if no token is configured or the request carries it (bearer header, or ?token= for streams)."""
+    token = settings.api_token
+    if not token:
+        return True
+    if authorization:
+        scheme, _, value = authorization.partition(" ")
+        if scheme.lower() == "bearer" and hmac.compare_digest(value.strip().encode(), token.encode()):
+            return True
+    return query_token is not None and hmac.compare_digest(query_token.encode(), token.encode())
+
+
+def _unauthorized() -> HTTPException:
+    return HTTPException(401, "missing or wrong bearer token (this server requires Authorization: Bearer <token>)",
+                         headers={"WWW-Authenticate": "Bearer"})
+
+
 def require_token(request: Request) -> None:
     """If TESSERA_API_TOKEN is set, mutating endpoints need 'Authorization: Bearer <token>'."""
-    token = request.app.state.settings.api_token
-    if not token:
+    if not token_ok(request.app.state.settings, request.headers.get("authorization")):
+        raise _unauthorized()
+
+
+def require_read_token(request: Request) -> None:
+    """Reads need the token too when one is set, unless TESSERA_PUBLIC_READS is on (see Settings.reads_public).
+
+    Streams and images may pass it as ``?token=`` (browsers cannot set headers on EventSource, WebSocket or
+    <img>); prefer the header elsewhere, since URLs end up in logs."""
+    settings: Settings = request.app.state.settings
+    if settings.reads_public:
         return
-    got = request.headers.get("authorization", "")
-    scheme, _, value = got.partition(" ")
-    if scheme.lower() != "bearer" or not hmac.compare_digest(value.strip().encode(), token.encode()):
-        raise HTTPException(401, "missing or wrong bearer token (this server requires Authorization: Bearer <token>)",
-                            headers={"WWW-Authenticate": "Bearer"})
+    if not token_ok(settings, request.headers.get("authorization"), request.query_params.get("token")):
+        raise _unauthorized()
+
+
+# ------------------------------------------------------------------ errors
+
+
+def problems_from_errors(errors: Iterable[dict], prefix: str = "", strip_source: bool = False) -> list[str]:
+    """Return 'json.path: message' strings for pydantic error dicts (the one formatter of the API's 422s).
+
+    `strip_source` drops FastAPI's leading 'body' / 'query' / 'path' / 'header' location step."""
+    out = []
+    for e in errors:
+        loc = tuple(e.get("loc", ()))
+        if strip_source and loc and loc[0] in ("body", "query", "path", "header"):
+            loc = loc[1:]
+        path = json_path(loc)
+        if prefix:
+            path = f"{prefix}.{path}" if path else prefix
+        msg = str(e.get("msg", "")).removeprefix("Value error, ")
+        if e.get("type") == "extra_forbidden":
+            msg = "unknown key"
+        out.append(f"{path or 'body'}: {msg}")
+    return out
 
 
 def problems_response(problems: list[str], status: int = 422, detail: str = "invalid request") -> JSONResponse:
@@ -41,32 +97,67 @@ def problems_response(problems: list[str], status: int = 422, detail: str = "inv
 
 
 def limit_response(status: int, limit: str, message: str, **extra: Any) -> JSONResponse:
-    headers = {"Retry-After": "5"} if status in (429, 503) else None
+    headers = {"Retry-After": "5"} if status in (429, 503, 507) else None
     return JSONResponse({"detail": message, "limit": limit, **extra}, status_code=status, headers=headers)
 
 
-def job_links(job: JobRecord) -> dict[str, str]:
-    base = f"/v1/jobs/{job.id}"
-    return {
-        "self": base,
-        "cancel": f"{base}/cancel",
-        "events": f"{base}/events",
-        "stream": f"{base}/stream",
-        "image_png": f"{base}/image.png",
-        "image_exr": f"{base}/image.exr",
-        "image_ppm": f"{base}/image.ppm",
-        "heatmap_png": f"{base}/heatmap.png",
-        "heatmap_exr": f"{base}/heatmap.exr",
-        "viewer": f"/jobs/{job.id}",
-    }
+# ------------------------------------------------------------------ request bodies
+
+
+class BodyError(Exception):
+    """A request body that cannot be used; `problems` are 'path: message' strings, `status` the HTTP status."""
+
+    def __init__(self, problems: list[str], status: int = 422):
+        self.problems, self.status = problems, status
+
+
+def _is_json(content_type: str) -> bool:
+    media = content_type.split(";", 1)[0].strip().lower()
+    return media == "application/json" or (media.startswith("application/") and media.endswith("+json"))
+
+
+def _parse_int(text: str) -> int | float:
+    # Python refuses to convert integers over 4300 digits (a ValueError for the whole body): parse an absurdly
+    # long integer as a float instead (infinity), so the field it sits in reports "must be a finite number".
+    return int(text) if len(text) <= 64 else float(text)
+
+
+async def read_json(request: Request):
+    """Return the parsed JSON body; raise BodyError (415 unless the Content-Type is JSON, 422 if malformed).
+
+    Requiring application/json keeps other web pages out: a browser sends a cross-site POST without asking
+    (no CORS preflight) only for text/plain, form and multipart bodies."""
+    ctype = request.headers.get("content-type", "")
+    if not _is_json(ctype):
+        raise BodyError([f"Content-Type: must be application/json (got {ctype[:60] or 'none'!r})"], 415)
+    raw = await request.body()
+    try:
+        return json.loads(raw, parse_int=_parse_int)
+    except RecursionError:
+        raise BodyError(["body: JSON nested too deeply"]) from None
+    except (ValueError, UnicodeDecodeError) as exc:  # JSONDecodeError, and integers over 4300 digits
+        raise BodyError([f"body: malformed JSON ({str(exc)[:200]})"]) from None
+
+
+async def read_body(request: Request, model, shape: str):
+    """Return the request body validated as `model`; raise BodyError naming each problem (`shape` says what a
+    body must look like when it is not a JSON object)."""
+    data = await read_json(request)
+    if not isinstance(data, dict):
+        raise BodyError([f"body: must be a JSON object {shape}".rstrip()])
+    try:
+        return model.model_validate(data)
+    except RecursionError:
+        raise BodyError(["body: JSON nested too deeply"]) from None
+    except ValidationError as err:
+        raise BodyError(problems_from_errors(err.errors(include_url=False))) from None
+
+
+# ------------------------------------------------------------------ jobs
 
 
 def job_public(job: JobRecord) -> dict[str, Any]:
-    from .events import progress_of
+    """Return the public JSON form of a job (schemas.JobPublic read from the record's attributes)."""
+    from .schemas import JobPublic
 
-    return {
-        "id": job.id, "name": job.name, "status": job.status, "priority": job.priority,
-        "created_at": job.created_at, "started_at": job.started_at, "finished_at": job.finished_at,
-        "width": job.width, "height": job.height, "tile_size": job.tile_size, "batch_id": job.batch_id,
-        "error": job.error, "progress": progress_of(job), "meta": job.meta, "links": job_links(job),
-    }
+    return JobPublic.model_validate(job, from_attributes=True).model_dump(mode="json")

@@ -15,14 +15,17 @@ from typing import Any, Callable
 import numpy as np
 
 from renderer.assets import AssetError, AssetResolver
+from renderer.errors import RenderAborted
 from renderer.scene import ImageTexture, Mesh, Scene, SceneError, parse_scene
+from renderer.stats import max_samples_per_pixel
 from renderer.tiles import Tile, TileResult
 
 RenderFn = Callable[[Scene, Tile, Callable[[], bool] | None, AssetResolver], tuple[TileResult, int]]
 
 
-class Aborted(Exception):
-    """The render was abandoned (lease lost, job cancelled or worker stopping)."""
+# The one abort exception: the renderer raises it when `should_abort` says so, the worker raises it itself
+# (test delay, a lease lost after rendering); the worker re-queues the tile without counting an attempt.
+Aborted = RenderAborted
 
 
 def asset_path(assets_dir: Path, asset_id: str) -> Path | None:
@@ -61,11 +64,6 @@ def resolve_assets(scene: Scene, resolver: AssetResolver, prefix: str = "scene")
     return problems
 
 
-def max_samples_per_pixel(scene: Scene) -> int:
-    s = scene.sampling
-    return s.spp if s.mode == "uniform" else 4 ** (s.max_depth + 1)
-
-
 def check_limits(scene: Scene, settings, prefix: str = "scene") -> list[str]:
     """Service limits beyond the scene model's own (which parse_scene enforces)."""
     problems = []
@@ -73,9 +71,10 @@ def check_limits(scene: Scene, settings, prefix: str = "scene") -> list[str]:
     if px > settings.max_job_pixels:
         problems.append(f"{prefix}.image: {scene.image.width}x{scene.image.height} = {px} pixels exceeds the limit "
                         f"max_job_pixels={settings.max_job_pixels}")
-    samples = px * max_samples_per_pixel(scene)
+    spp = max_samples_per_pixel(scene.sampling)
+    samples = px * spp
     if samples > settings.max_job_samples:
-        problems.append(f"{prefix}.sampling: up to {samples} camera rays ({px} pixels x {max_samples_per_pixel(scene)} "
+        problems.append(f"{prefix}.sampling: up to {samples} camera rays ({px} pixels x {spp} "
                         f"per pixel) exceeds the limit max_job_samples={settings.max_job_samples}")
     return problems
 
@@ -103,7 +102,7 @@ def real_render(scene: Scene, tile: Tile, should_abort, resolver: AssetResolver)
     result = render_tile(compiled, tile, should_abort)
     if should_abort is not None and should_abort():
         raise Aborted()
-    return result, int(getattr(compiled, "max_samples_per_pixel", max_samples_per_pixel(scene)))
+    return result, int(compiled.max_samples_per_pixel)
 
 
 def fake_render(scene: Scene, tile: Tile, should_abort, resolver: AssetResolver) -> tuple[TileResult, int]:

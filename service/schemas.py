@@ -5,7 +5,7 @@ from __future__ import annotations
 import re
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, computed_field, field_validator
 
 NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9 _.,=+\-]{0,127}$")
 
@@ -44,6 +44,10 @@ class Progress(BaseModel):
 
 
 class JobPublic(BaseModel):
+    """A job as the API shows it, read from a queue JobRecord (``model_validate(record, from_attributes=True)``)."""
+
+    model_config = ConfigDict(from_attributes=True)
+
     id: str
     name: str | None
     status: Literal["queued", "running", "done", "failed", "cancelled"]
@@ -58,7 +62,24 @@ class JobPublic(BaseModel):
     error: str | None
     progress: Progress
     meta: dict[str, Any] = {}
-    links: dict[str, str]
+    notice: str | None = Field(default=None, description="why a live job is not progressing (e.g. the disk is full)")
+
+    @computed_field
+    @property
+    def links(self) -> dict[str, str]:
+        base = f"/v1/jobs/{self.id}"
+        return {
+            "self": base,
+            "cancel": f"{base}/cancel",
+            "events": f"{base}/events",
+            "stream": f"{base}/stream",
+            "image_png": f"{base}/image.png",
+            "image_exr": f"{base}/image.exr",
+            "image_ppm": f"{base}/image.ppm",
+            "heatmap_png": f"{base}/heatmap.png",
+            "heatmap_exr": f"{base}/heatmap.exr",
+            "viewer": f"/jobs/{self.id}",
+        }
 
 
 class JobList(BaseModel):

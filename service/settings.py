@@ -7,13 +7,16 @@ Every field below can be set as ``TESSERA_<FIELD NAME IN CAPITALS>``, e.g.
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
 
 ROOT = Path(__file__).resolve().parents[1]
-from pydantic_settings import BaseSettings, SettingsConfigDict
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+LOOPBACK_NAMES = "localhost,127.0.0.1,::1"
 
 
 class Settings(BaseSettings):
@@ -30,7 +33,15 @@ class Settings(BaseSettings):
     broker_wait: float = Field(default=5.0, ge=0, description="seconds to keep trying to reach the broker at start-up")
     redis_ttl: int = Field(default=86400, ge=0, description="seconds a finished job's tile records and results stay "
                            "in Redis (0: forever); final images are kept in the API's data_dir")
-    api_token: str | None = Field(default=None, description="if set, mutating endpoints need 'Authorization: Bearer <token>'")
+    log_level: str = Field(default="WARNING", description="debug, info, warning, error or critical (any case)")
+    api_token: str | None = Field(default=None, description="if set, mutating endpoints need 'Authorization: Bearer "
+                                  "<token>', and so do reads unless public_reads is on")
+    public_reads: bool | None = Field(default=None, description="let anyone read jobs, images and streams without the "
+                                      "token (default: on without a token, off with one); /healthz, the web page, "
+                                      "/docs, the scene schema and the examples are always public")
+    allowed_hosts: str = Field(default=LOOPBACK_NAMES, description="comma-separated host names this server answers "
+                               "to (the Host header; '*' for any); the --host address is added unless it is a "
+                               "wildcard. Serving on a LAN: TESSERA_ALLOWED_HOSTS=localhost,render-box.lan")
     examples_dir: Path = Field(default=ROOT / "scenes", description="served by GET /v1/examples")
     web_dir: Path = Field(default=ROOT / "web", description="static front end, mounted at / if it has index.html")
     renderer: str = Field(default="real", description="real, or 'fake' (a cheap deterministic test pattern, for tests)")
@@ -58,6 +69,23 @@ class Settings(BaseSettings):
     )
     test_tile_delay: float = Field(default=0.0, ge=0, description="TEST ONLY: seconds a worker sleeps per tile")
 
+    @field_validator("log_level", mode="before")
+    @classmethod
+    def _log_level(cls, v):
+        name = str(v).strip().upper()
+        if name not in LOG_LEVELS:
+            raise ValueError(f"log_level {v!r}: must be one of {', '.join(n.lower() for n in LOG_LEVELS)}")
+        return name
+
+    @model_validator(mode="after")
+    def _lease_outlives_heartbeats(self):
+        # a worker must get at least two heartbeats into every lease, or a tile is taken from it while it renders
+        if self.heartbeat_seconds * 2 > self.lease_seconds:
+            raise ValueError(f"heartbeat_seconds={self.heartbeat_seconds} must be at most half of lease_seconds="
+                             f"{self.lease_seconds} (a lease would expire between two heartbeats, and every tile "
+                             "that takes longer than the lease would be rendered again and again)")
+        return self
+
     @model_validator(mode="after")
     def _broker_selects_backend(self):
         if self.broker and self.broker.split(":", 1)[0] in ("redis", "rediss", "unix"):
@@ -67,6 +95,29 @@ class Settings(BaseSettings):
         elif self.queue_backend == "redis":
             raise ValueError("queue_backend redis needs a broker URL (--broker / TESSERA_BROKER)")
         return self
+
+    @property
+    def reads_public(self) -> bool:
+        """Whether reads (jobs, images, streams) need no token."""
+        return not self.api_token if self.public_reads is None else self.public_reads
+
+    @property
+    def allowed_host_names(self) -> set[str]:
+        """Host names the Host header may carry (lower case, no port); '*' allows any."""
+        names = {h.strip().lower().strip("[]") for h in self.allowed_hosts.split(",") if h.strip()}
+        if self.host not in ("0.0.0.0", "::", ""):
+            names.add(self.host.lower().strip("[]"))
+        return names
+
+    @property
+    def store_busy_seconds(self) -> float:
+        """How long a store call waits for a lock: a third of the lease, so a heartbeat retries before it expires."""
+        return min(30.0, self.lease_seconds / 3)
+
+    def configure_logging(self) -> None:
+        """Set up the root logger at `log_level` (the one place the service reads the log level)."""
+        logging.basicConfig(level=self.log_level,
+                            format="%(asctime)s %(name)s[%(process)d] %(levelname)s %(message)s")
 
     @property
     def db_path(self) -> Path:

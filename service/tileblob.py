@@ -52,8 +52,3 @@ def unpack(blob: bytes) -> tuple[TileResult, int]:
     off += h * w * 4
     capped = np.frombuffer(blob, np.uint8, h * w, off).reshape(h, w).astype(bool)
     return TileResult(tile, rgb, samples, capped, stats), max_samples
-
-
-def ray_count(stats: dict) -> int:
-    """Rays traced, from a tile's stats (stage counters and volume steps are not rays)."""
-    return int(sum(v for k, v in stats.items() if not k.startswith("stage") and k != "volume_steps"))

@@ -32,10 +32,11 @@ from collections import OrderedDict
 from pathlib import Path
 
 from renderer.scene import Scene, parse_scene
+from renderer.stats import ray_count
 from renderer.tiles import Tile
 
 from . import results, tileblob
-from .queue import Lease, QueueBackend, open_queue
+from .queue import Lease, QueueBackend, QueueUnavailable, open_queue
 from .rendering import Aborted, RenderFn, get_render_fn, make_resolver
 from .settings import Settings
 
@@ -98,9 +99,21 @@ class Worker:
         self._hb_thread.start()
         idle = self.settings.poll_seconds
         log.info("worker %s started", self.worker_id)
+        outage: str | None = None
         while not self.stop.is_set():
             try:
                 lease = self.queue.lease(self.worker_id, self.settings.lease_seconds)
+                if outage is not None:
+                    log.warning("the job store is usable again; leasing tiles")
+                    outage = None
+            except QueueUnavailable as exc:
+                # disk full, broker down: say so once, then wait (up to 5 s between tries) without spinning
+                if str(exc) != outage:
+                    log.error("cannot lease tiles: %s", exc)
+                    outage = str(exc)
+                self.stop.wait(min(max(idle, 0.5) * 2, 5.0))
+                idle = min(max(idle, 0.5) * 2, 5.0)
+                continue
             except Exception:
                 log.exception("lease failed")
                 lease = None
@@ -140,12 +153,12 @@ class Worker:
             if self.should_abort():
                 raise Aborted()
             blob = tileblob.pack(result, max_samples)
-            done = self.queue.complete(lease.lease_id, blob, rays=tileblob.ray_count(result.stats),
+            done = self.queue.complete(lease.lease_id, blob, rays=ray_count(result.stats),
                                        samples=int(result.samples.sum()), data={"max_samples": int(max_samples)})
             self._current = None
             if done.accepted:
                 self.tiles_rendered += 1
-            if done.job_done and not getattr(self.queue, "shared", False):  # shared broker: the API writes finals
+            if done.job_done and not self.queue.shared:  # shared broker: the API writes the final images
                 job = self.queue.get_job(lease.job_id)
                 if job is not None and job.status == "done":
                     results.ensure_final(self.queue, job, self.settings.results_dir)
@@ -153,6 +166,10 @@ class Worker:
             self._current = None
             if self.stop.is_set() and not self._lost.is_set():
                 self._safe(self.queue.release, lease.lease_id)
+        except QueueUnavailable as exc:  # the store failed, not the tile: give it back uncounted if we can
+            self._current = None
+            log.error("tile %s/%d could not be stored: %s", lease.job_id, lease.index, exc)
+            self._safe(self.queue.release, lease.lease_id)
         except Exception as exc:
             self._current = None
             log.warning("tile %s/%d failed: %s", lease.job_id, lease.index, exc)
@@ -187,11 +204,21 @@ class Supervisor:
         self.failures: list[int] = [0] * n
         self.next_start: list[float] = [0.0] * n
         self.restarts = 0
+        self.exits: list[tuple[float, int | None]] = []  # (monotonic time, exit code) of recent worker exits
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._monitor, name="supervisor", daemon=True)
 
     def alive(self) -> int:
         return sum(1 for p in self.procs if p is not None and p.poll() is None)
+
+    def crash_loop(self, window: float = 60.0, threshold: int = 3) -> str | None:
+        """Return why the workers look broken (`threshold` or more exits within `window` seconds), or None."""
+        t = time.monotonic()
+        recent = [(when, rc) for when, rc in self.exits if t - when <= window]
+        if len(recent) < threshold:
+            return None
+        return (f"{len(recent)} worker processes exited in the last {window:g} s (last exit code {recent[-1][1]}); "
+                "they are being restarted, see the server log for why they die")
 
     def pids(self) -> list[int]:
         return [p.pid for p in self.procs if p is not None and p.poll() is None]
@@ -244,6 +271,7 @@ class Supervisor:
                         continue
                     wid = self.ids[slot]
                     log.warning("worker %s exited with code %s; restarting", wid, rc)
+                    self.exits = self.exits[-50:] + [(time.monotonic(), rc)]
                     self.queue.release_worker(wid, f"worker process exited with code {rc}")
                     ran = time.monotonic() - self.started[slot]
                     self.failures[slot] = 0 if ran > 30 else self.failures[slot] + 1
@@ -318,10 +346,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--nonce", default=None)
     parser.add_argument("--supervised", type=int, default=None, help="pid of the supervising process")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=os.environ.get("TESSERA_LOG_LEVEL", "WARNING"),
-                        format="%(asctime)s %(name)s[%(process)d] %(levelname)s %(message)s")
     kw = {"data_dir": Path(args.data)} if args.data else {}
     settings = Settings(**kw)
+    settings.configure_logging()
     return run_worker(settings, args.nonce, args.supervised)
 
 

@@ -10,7 +10,7 @@ from fastapi import APIRouter, Depends, HTTPException, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
-from ..deps import get_settings, limit_response, problems_response, require_token
+from ..deps import get_settings, limit_response, problems_response, require_read_token, require_token
 from ..rendering import asset_path
 from ..schemas import AssetPublic, check_name
 from ..settings import Settings
@@ -84,7 +84,7 @@ async def upload(request: Request, settings: Settings = Depends(get_settings)):
     return JSONResponse({"id": f"sha256:{digest}", "size": len(data), "kind": kind}, status_code=201)
 
 
-@router.get("/{asset_id}", response_model=AssetPublic)
+@router.get("/{asset_id}", response_model=AssetPublic, dependencies=[Depends(require_read_token)])
 async def info(asset_id: str, settings: Settings = Depends(get_settings)):
     p = asset_path(settings.assets_dir, asset_id)
     if p is None:

@@ -14,11 +14,12 @@ from fastapi.responses import JSONResponse
 
 from renderer.scene import SceneError
 
-from ..deps import get_queue, get_settings, job_public, limit_response, problems_response, require_token
+from ..deps import (BodyError, get_queue, get_settings, job_public, limit_response, problems_response, read_body,
+                    require_read_token, require_token)
 from ..queue import QueueBackend, QueueFull
 from ..schemas import BatchCreate, BatchPublic, JobCreate
 from ..settings import Settings
-from .jobs import BodyError, prepare_job, read_body, total_limits
+from .jobs import prepare_job, total_limits
 
 router = APIRouter(prefix="/v1/batches", tags=["batches"])
 
@@ -193,6 +194,6 @@ async def _batch(queue: QueueBackend, batch_id: str) -> dict:
             "meta": b["meta"], "jobs": [job_public(j) for j in jobs]}
 
 
-@router.get("/{batch_id}", response_model=BatchPublic)
+@router.get("/{batch_id}", response_model=BatchPublic, dependencies=[Depends(require_read_token)])
 async def get_batch(batch_id: str, queue: QueueBackend = Depends(get_queue)):
     return await _batch(queue, batch_id)

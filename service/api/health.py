@@ -8,7 +8,7 @@ from fastapi import APIRouter, Depends, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, PlainTextResponse
 
-from ..deps import get_queue
+from ..deps import get_queue, require_read_token
 from ..queue import QueueBackend
 from ..queue.base import STATUSES
 
@@ -22,17 +22,35 @@ def _workers(request: Request, queue: QueueBackend) -> int:
     return len(queue.lease_owners())
 
 
-@router.get("/healthz")
+def problems(request: Request, queue: QueueBackend) -> list[str]:
+    """Return what keeps the service from working normally ('component: why'); empty when healthy."""
+    out = []
+    reason = queue.writable()
+    if reason:
+        out.append(f"store: {reason}; new jobs are refused and running jobs are paused until space is freed")
+    sup = getattr(request.app.state, "supervisor", None)
+    if sup is not None:
+        looping = sup.crash_loop()
+        if looping:
+            out.append(f"workers: {looping}")
+    return out
+
+
+@router.get("/healthz", responses={503: {"description": "degraded: `problems` says what is wrong"}})
 async def healthz(request: Request, queue: QueueBackend = Depends(get_queue)):
+    """Always public. 200 when healthy; 503 with `problems` when the store or the workers are not working."""
     try:
         counts = await run_in_threadpool(queue.status_counts)
     except Exception as exc:  # the store is unusable
-        return JSONResponse({"status": "error", "detail": f"queue store unavailable: {exc}"}, status_code=503)
-    return {"status": "ok", "backend": request.app.state.settings.queue_backend,
-            "workers": _workers(request, queue), "jobs": counts}
+        return JSONResponse({"status": "error", "detail": f"queue store unavailable: {exc}",
+                             "problems": [f"store: {exc}"]}, status_code=503)
+    found = await run_in_threadpool(problems, request, queue)
+    body = {"status": "degraded" if found else "ok", "backend": request.app.state.settings.queue_backend,
+            "workers": _workers(request, queue), "jobs": counts, "problems": found}
+    return JSONResponse(body, status_code=503 if found else 200)
 
 
-@router.get("/metrics", response_class=PlainTextResponse)
+@router.get("/metrics", response_class=PlainTextResponse, dependencies=[Depends(require_read_token)])
 async def metrics(request: Request, queue: QueueBackend = Depends(get_queue)):
     def collect():
         t = time.time()

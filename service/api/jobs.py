@@ -11,13 +11,13 @@ from typing import Literal
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
-from pydantic import ValidationError
 
-from renderer.scene import SceneError, canonical_json, json_path
+from renderer.scene import SceneError, canonical_json
 from renderer.tiles import split_tiles
 
 from .. import results
-from ..deps import get_queue, get_settings, job_public, limit_response, problems_response, require_token
+from ..deps import (MAX_INT, BodyError, get_queue, get_settings, job_public, limit_response, problems_response,
+                    read_body, require_read_token, require_token, token_ok)
 from ..events import EventHub, progress_of, sse_event, sse_plain, ws_event, ws_frame
 from ..queue import QueueBackend, QueueFull
 from ..queue.base import STATUSES
@@ -26,44 +26,6 @@ from ..schemas import JobCreate, JobList, JobPublic
 from ..settings import Settings
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
-
-
-def pydantic_problems(err: ValidationError, prefix: str = "") -> list[str]:
-    out = []
-    for e in err.errors(include_url=False):
-        path = json_path(tuple(e["loc"]))
-        if prefix:
-            path = f"{prefix}.{path}" if path else prefix
-        msg = e["msg"].removeprefix("Value error, ")
-        if e["type"] == "extra_forbidden":
-            msg = "unknown key"
-        out.append(f"{path or 'body'}: {msg}")
-    return out
-
-
-async def read_json(request: Request):
-    raw = await request.body()
-    try:
-        return json.loads(raw)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise BodyError([f"body: malformed JSON ({exc})"]) from None
-
-
-class BodyError(Exception):
-    def __init__(self, problems: list[str], status: int = 422):
-        self.problems, self.status = problems, status
-
-
-async def read_body(request: Request, model, shape: str):
-    """Return the request body validated as `model`; raise BodyError naming each problem (`shape` says what a
-    body must look like when it is not a JSON object)."""
-    data = await read_json(request)
-    if not isinstance(data, dict):
-        raise BodyError([f"body: must be a JSON object {shape}".rstrip()])
-    try:
-        return model.model_validate(data)
-    except ValidationError as err:
-        raise BodyError(pydantic_problems(err)) from None
 
 
 def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene") -> dict:
@@ -100,14 +62,23 @@ async def submit_job(request: Request, settings: Settings = Depends(get_settings
     return JSONResponse(job_public(job), status_code=202, headers={"Location": f"/v1/jobs/{job.id}"})
 
 
-@router.get("", response_model=JobList)
+@router.get("", response_model=JobList, dependencies=[Depends(require_read_token)])
 async def list_jobs(status: str | None = Query(None, description="queued|running|done|failed|cancelled"),
-                    batch_id: str | None = None, limit: int = Query(50, ge=1, le=500), offset: int = Query(0, ge=0),
+                    batch_id: str | None = None, limit: int = Query(50, ge=1, le=500), offset: int = Query(0, ge=0, le=MAX_INT),
                     queue: QueueBackend = Depends(get_queue)):
     if status is not None and status not in STATUSES:
         return problems_response([f"status: must be one of {', '.join(STATUSES)}"])
     jobs, total = await run_in_threadpool(queue.list_jobs, status, batch_id, limit, offset)
-    return {"items": [job_public(j) for j in jobs], "total": total, "limit": limit, "offset": offset}
+    paused = await run_in_threadpool(queue.writable)
+    return {"items": [_shown(j, paused) for j in jobs], "total": total, "limit": limit, "offset": offset}
+
+
+def _shown(job, paused: str | None) -> dict:
+    # a live job cannot progress while the store refuses writes: say so on the job itself
+    out = job_public(job)
+    if paused and not job.terminal:
+        out["notice"] = f"paused: {paused}; rendering resumes when space is freed"
+    return out
 
 
 async def _job(queue: QueueBackend, job_id: str):
@@ -117,12 +88,13 @@ async def _job(queue: QueueBackend, job_id: str):
     return job
 
 
-@router.get("/{job_id}", response_model=JobPublic)
+@router.get("/{job_id}", response_model=JobPublic, dependencies=[Depends(require_read_token)])
 async def get_job(job_id: str, queue: QueueBackend = Depends(get_queue)):
-    return job_public(await _job(queue, job_id))
+    job = await _job(queue, job_id)
+    return _shown(job, await run_in_threadpool(queue.writable))
 
 
-@router.get("/{job_id}/tiles")
+@router.get("/{job_id}/tiles", dependencies=[Depends(require_read_token)])
 async def job_tiles(job_id: str, state: str | None = Query(None, description="queued|leased|done|cancelled"),
                     queue: QueueBackend = Depends(get_queue)):
     """The job's tiles with their state (e.g. ?state=leased: the tiles being rendered right now)."""
@@ -170,7 +142,7 @@ async def _image(job_id: str, kind: str, partial: bool, queue: QueueBackend, set
                                                       "X-Tessera-Tiles-Done": str(job.tiles_done)})
 
 
-@router.get("/{job_id}/image.{fmt}", response_class=Response,
+@router.get("/{job_id}/image.{fmt}", response_class=Response, dependencies=[Depends(require_read_token)],
             responses={200: {"content": {"image/png": {}, "image/x-exr": {}, "image/x-portable-pixmap": {}}}})
 async def image(job_id: str, fmt: str, partial: bool = False, queue: QueueBackend = Depends(get_queue),
                 settings: Settings = Depends(get_settings)):
@@ -180,7 +152,7 @@ async def image(job_id: str, fmt: str, partial: bool = False, queue: QueueBacken
     return await _image(job_id, f"image.{fmt}", partial, queue, settings)
 
 
-@router.get("/{job_id}/heatmap.{fmt}", response_class=Response,
+@router.get("/{job_id}/heatmap.{fmt}", response_class=Response, dependencies=[Depends(require_read_token)],
             responses={200: {"content": {"image/png": {}, "image/x-exr": {}}}})
 async def heatmap(job_id: str, fmt: str, partial: bool = False, style: Literal["palette", "gray"] = "palette",
                   queue: QueueBackend = Depends(get_queue), settings: Settings = Depends(get_settings)):
@@ -225,19 +197,18 @@ async def follow(request_or_ws, queue: QueueBackend, hub: EventHub, settings: Se
             yield "keepalive", None, None
 
 
-@router.get("/{job_id}/events", response_class=StreamingResponse,
+@router.get("/{job_id}/events", response_class=StreamingResponse, dependencies=[Depends(require_read_token)],
             responses={200: {"content": {"text/event-stream": {}}, "description": "see service/STREAMS.md"}})
-async def events(job_id: str, request: Request, after: int | None = Query(None, ge=0),
+async def events(job_id: str, request: Request, after: int | None = Query(None, ge=0, le=MAX_INT),
                  queue: QueueBackend = Depends(get_queue), settings: Settings = Depends(get_settings)):
     """Server-Sent Events: the job's event log from `Last-Event-ID` (or ?after=) on, live, until `final`."""
     await _job(queue, job_id)
     start = after or 0
     last = request.headers.get("last-event-id")
     if last is not None:
-        try:
-            start = max(int(last), 0)
-        except ValueError:
-            return problems_response(["Last-Event-ID: must be an integer sequence number"])
+        start = parse_seq(last)
+        if start is None:
+            return problems_response([f"Last-Event-ID: must be an integer sequence number from 0 to {MAX_INT}"])
     hub: EventHub = request.app.state.hub
 
     async def gen():
@@ -258,13 +229,45 @@ async def events(job_id: str, request: Request, after: int | None = Query(None, 
                              headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"})
 
 
+def parse_seq(value: str | None) -> int | None:
+    """Return an event sequence number from a query parameter or header (0 if absent), None if invalid."""
+    if value is None or value == "":
+        return 0
+    value = value.strip()
+    if not value.isdigit() or len(value) > 16 or int(value) > MAX_INT:
+        return None
+    return int(value)
+
+
+async def _deny(websocket: WebSocket, status: int, problems: list[str], detail: str) -> None:
+    """Refuse a WebSocket handshake with an HTTP `status` and a JSON body (close code 1008 if the server cannot)."""
+    try:
+        await websocket.send_denial_response(problems_response(problems, status, detail))
+    except RuntimeError:
+        await websocket.close(code=1008, reason=problems[0][:120])
+
+
 @router.websocket("/{job_id}/stream")
-async def stream(websocket: WebSocket, job_id: str, after: int = 0):
+async def stream(websocket: WebSocket, job_id: str):
     """WebSocket: binary frames (see service/STREAMS.md), resume with ?after=<seq>."""
+    from ..security import origin_allowed
+
     app = websocket.app
     queue: QueueBackend = app.state.queue
     settings: Settings = app.state.settings
     hub: EventHub = app.state.hub
+    origin = websocket.headers.get("origin")
+    if not origin_allowed(settings, origin, websocket.headers.get("host")):
+        return await _deny(websocket, 403, [f"Origin: {origin[:80]!r} is not this server; a WebSocket from another "
+                                            "site is refused (see allowed_hosts)"], "cross-site request refused")
+    if not settings.reads_public and not token_ok(settings, websocket.headers.get("authorization"),
+                                                  websocket.query_params.get("token")):
+        return await _deny(websocket, 401, ["token: missing or wrong (pass Authorization: Bearer <token> or "
+                                            "?token=<token>)"], "unauthorized")
+    after = parse_seq(websocket.query_params.get("after"))
+    if after is None:
+        return await _deny(websocket, 422, [f"after: must be an integer sequence number from 0 to {MAX_INT}"],
+                           "invalid request")
     job = await run_in_threadpool(queue.get_job, job_id)
     if job is None:
         await websocket.close(code=4404, reason=f"no job {job_id}")
@@ -272,7 +275,7 @@ async def stream(websocket: WebSocket, job_id: str, after: int = 0):
     await websocket.accept()
     hub.streams += 1
     try:
-        async for kind, a, b in follow(websocket, queue, hub, settings, job_id, max(after, 0)):
+        async for kind, a, b in follow(websocket, queue, hub, settings, job_id, after):
             if kind == "event":
                 await websocket.send_bytes(await run_in_threadpool(ws_event, a, b))
             elif kind == "progress":

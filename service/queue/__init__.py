@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-from .base import TERMINAL, Completion, Event, JobRecord, Lease, QueueBackend, QueueFull, TileInfo
+from .base import TERMINAL, Completion, Event, JobRecord, Lease, QueueBackend, QueueFull, QueueUnavailable, TileInfo
 
-__all__ = ["TERMINAL", "Completion", "Event", "JobRecord", "Lease", "QueueBackend", "QueueFull", "TileInfo",
+__all__ = ["TERMINAL", "Completion", "Event", "JobRecord", "Lease", "QueueBackend", "QueueFull", "QueueUnavailable",
+           "TileInfo",
            "open_queue"]
 
 
@@ -17,7 +18,8 @@ def open_queue(settings) -> QueueBackend:
         from .sqlite import SQLiteQueue
 
         settings.ensure_dirs()
-        return SQLiteQueue(settings.db_path, max_attempts=settings.max_attempts)
+        return SQLiteQueue(settings.db_path, max_attempts=settings.max_attempts,
+                           busy_timeout_ms=int(settings.store_busy_seconds * 1000))
     if settings.queue_backend == "redis":
         from .redis import RedisQueue
 

@@ -29,10 +29,11 @@ Semantics (all backends):
 
 from __future__ import annotations
 
+import functools
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 TERMINAL = ("done", "failed", "cancelled")
 STATUSES = ("queued", "running", "done", "failed", "cancelled")
@@ -43,6 +44,18 @@ class QueueFull(Exception):
 
     def __init__(self, limit: str, message: str):
         self.limit = limit
+        super().__init__(message)
+
+
+class QueueUnavailable(Exception):
+    """The store cannot serve the call now (database busy or corrupt, disk full, broker unreachable).
+
+    Every backend raises this, and only this, for failures of its storage (its own exception is the
+    ``__cause__``); the API answers 503 (507 when `full`), workers retry later.  `full` is True when the store
+    has no space left."""
+
+    def __init__(self, message: str, *, full: bool = False):
+        self.full = full
         super().__init__(message)
 
 
@@ -71,6 +84,13 @@ class JobRecord:
     @property
     def terminal(self) -> bool:
         return self.status in TERMINAL
+
+    @property
+    def progress(self) -> dict[str, Any]:
+        """The job's progress (tiles, rays, samples, elapsed, eta) as the API shows it (service.events.progress_of)."""
+        from ..events import progress_of
+
+        return progress_of(self)
 
 
 @dataclass
@@ -116,14 +136,65 @@ class Completion:
     job_done: bool = False
 
 
+def _wrap_store_errors(fn):
+    @functools.wraps(fn)
+    def call(self, *args, **kw):
+        try:
+            return fn(self, *args, **kw)
+        except QueueUnavailable:
+            raise
+        except self.backend_errors as exc:
+            err = self.storage_error(exc)
+            if err is None:
+                raise
+            raise err from exc
+
+    call._wraps_store_errors = True
+    return call
+
+
 def now() -> float:
     return time.time()
 
 
 class QueueBackend(ABC):
-    """Storage for jobs, tiles, leases, results and events (see module docstring)."""
+    """Storage for jobs, tiles, leases, results and events (see module docstring).
+
+    A subclass lists its storage's exception types in `backend_errors`; every public method then re-raises
+    them as :class:`QueueUnavailable` (with `storage_error` deciding the message and whether the store is full),
+    so callers never import a backend's driver to catch its errors."""
 
     max_attempts: int = 3
+    #: True when workers may run on other machines than the API (then the API writes the final images).
+    shared: ClassVar[bool] = False
+    #: exception types of the storage driver that mean "the store cannot be used now"
+    backend_errors: ClassVar[tuple[type[BaseException], ...]] = ()
+
+    def __init_subclass__(cls, **kw):
+        super().__init_subclass__(**kw)
+        if not cls.backend_errors:
+            return
+        for name, fn in list(vars(cls).items()):
+            if name.startswith("_") or not callable(fn) or getattr(fn, "_wraps_store_errors", False):
+                continue
+            setattr(cls, name, _wrap_store_errors(fn))
+
+    def storage_error(self, exc: BaseException) -> QueueUnavailable | None:
+        """Return the QueueUnavailable for a storage failure `exc` (backends refine the message); None re-raises
+        `exc` unchanged (it is not an outage)."""
+        return QueueUnavailable(f"the job store is unavailable ({exc})")
+
+    # ---------------------------------------------------------------- optional behaviour (defaults)
+    def pending_finals(self) -> list[str]:
+        """Done jobs whose final images the API must still write (shared backends only; else none)."""
+        return []
+
+    def finalized(self, job_id: str) -> None:
+        """The API wrote the final images of `job_id` (shared backends may now expire its tile results)."""
+
+    def writable(self) -> str | None:
+        """None if the store accepts writes, else why not (e.g. the disk is full); cheap, may be cached."""
+        return None
 
     # ---------------------------------------------------------------- jobs
     @abstractmethod

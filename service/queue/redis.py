@@ -67,7 +67,7 @@ import redis as redis_lib
 from redis.backoff import ExponentialBackoff
 from redis.retry import Retry
 
-from .base import STATUSES, Completion, Event, JobRecord, Lease, QueueBackend, QueueFull, TileInfo
+from .base import STATUSES, Completion, Event, JobRecord, Lease, QueueBackend, QueueFull, QueueUnavailable, TileInfo
 
 log = logging.getLogger("tessera.queue.redis")
 
@@ -486,6 +486,14 @@ class RedisQueue(QueueBackend):
     """The queue in a Redis server (Streams + consumer groups); see the module docstring."""
 
     shared = True  # workers may be on other machines: final images are written by the API, not by workers
+    backend_errors = (redis_lib.ConnectionError, redis_lib.TimeoutError, redis_lib.ResponseError)
+
+    def storage_error(self, exc: BaseException):
+        if isinstance(exc, redis_lib.ResponseError):
+            if "OOM" in str(exc) or "MISCONF" in str(exc):  # maxmemory reached / cannot persist (disk full)
+                return QueueUnavailable(f"the Redis broker cannot store more ({exc})", full=True)
+            return None  # a script or command error: a bug, not an outage
+        return QueueUnavailable(f"the Redis broker at {redacted(self.url)} is unreachable ({exc})")
 
     def __init__(self, url: str, *, max_attempts: int = 3, ttl: int = 86400, assets_dir: str | os.PathLike | None = None,
                  connect_timeout: float = 5.0, prefix: str | None = None):

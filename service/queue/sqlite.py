@@ -13,6 +13,7 @@ import json
 import os
 import sqlite3
 import threading
+import time
 import uuid
 from contextlib import contextmanager
 from pathlib import Path
@@ -25,9 +26,14 @@ from .base import (
     Lease,
     QueueBackend,
     QueueFull,
+    QueueUnavailable,
     TileInfo,
     now,
 )
+
+
+class StoreDamaged(RuntimeError):
+    """The database file exists but is not a usable job store (empty or corrupt); the message says what to do."""
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
@@ -96,6 +102,10 @@ CREATE TABLE IF NOT EXISTS batches (
 );
 """
 
+# Below this much free space on the data directory's disk the store counts as full: new jobs are refused
+# before a write fails half-way (a finished tile needs a few hundred KiB at most).
+MIN_FREE_BYTES = 1024 * 1024
+
 _JOB_COLS = (
     "id, name, status, priority, seq, created_at, started_at, finished_at, width, height, tile_size, "
     "tiles_total, tiles_done, rays, samples, error, batch_id, scene_json, meta"
@@ -113,13 +123,68 @@ def _job(row: sqlite3.Row | tuple | None) -> JobRecord | None:
 class SQLiteQueue(QueueBackend):
     """The queue in one SQLite database file (safe across threads and processes)."""
 
-    def __init__(self, path: str | os.PathLike, max_attempts: int = 3, busy_timeout_ms: int = 30000):
+    backend_errors = (sqlite3.DatabaseError,)
+
+    def __init__(self, path: str | os.PathLike, max_attempts: int = 3, busy_timeout_ms: int = 5000):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.max_attempts = max_attempts
         self.busy_timeout_ms = busy_timeout_ms
         self._local = threading.local()
-        self._db().executescript(SCHEMA)
+        self._full_until = 0.0
+        self._check_file()
+        try:
+            db = self._db()
+            exists = db.execute("SELECT COUNT(*) FROM sqlite_master WHERE name = 'jobs'").fetchone()[0] > 0
+            try:
+                db.executescript(SCHEMA)
+            except sqlite3.OperationalError:
+                if not exists:
+                    raise
+                # an existing store on a full disk: start read-only (the schema is already there)
+        except sqlite3.DatabaseError as exc:
+            if "full" in str(exc) or "locked" in str(exc) or "busy" in str(exc):
+                raise self.storage_error(exc) from exc
+            self.close()
+            raise StoreDamaged(f"{self.path} is not a usable Tessera job store ({exc}). Nothing was changed. "
+                               f"Restore it from a backup, or move it aside (mv {self.path} {self.path}.bad) to "
+                               "start with an empty store.") from None
+
+    def _check_file(self) -> None:
+        # An empty file would silently become a new, empty store (sqlite treats 0 bytes as a new database):
+        # refuse, since it almost always means the real store was truncated (a full disk, a bad copy).
+        try:
+            size = self.path.stat().st_size
+        except FileNotFoundError:
+            return
+        if size == 0:
+            raise StoreDamaged(f"{self.path} is empty (0 bytes): the job store was truncated or not copied, and "
+                               "starting would silently lose all job history. Restore it from a backup, or delete it "
+                               f"(rm {self.path}) to start with an empty store.")
+
+    def storage_error(self, exc: BaseException):
+        msg = str(exc)
+        if isinstance(exc, (sqlite3.IntegrityError, sqlite3.ProgrammingError, sqlite3.InterfaceError)):
+            return None  # a bug or a constraint, not the store being unavailable: re-raise as it is
+        if "full" in msg:
+            self._full_until = time.monotonic() + 2.0
+            return QueueUnavailable(f"the job store's disk is full ({self.path.parent}): new jobs are refused and "
+                                    "running jobs pause until space is freed; finished jobs stay readable", full=True)
+        if "locked" in msg or "busy" in msg:
+            return QueueUnavailable(f"the job store is busy ({msg}); retry later")
+        return QueueUnavailable(f"the job store {self.path} failed ({msg})")
+
+    def writable(self) -> str | None:
+        if time.monotonic() < self._full_until:
+            return "the job store's disk is full"
+        try:
+            st = os.statvfs(self.path.parent)
+        except OSError as exc:
+            return f"the job store's directory is not accessible ({exc})"
+        if st.f_bavail * st.f_frsize < MIN_FREE_BYTES:
+            return (f"the job store's disk is full ({st.f_bavail * st.f_frsize // 1024} KiB free in "
+                    f"{self.path.parent}, need {MIN_FREE_BYTES // 1024} KiB)")
+        return None
 
     # ------------------------------------------------------------ connections
     def _db(self) -> sqlite3.Connection:
@@ -141,10 +206,16 @@ class SQLiteQueue(QueueBackend):
         try:
             yield db
         except BaseException:
-            db.execute("ROLLBACK")
+            if db.in_transaction:  # SQLite may already have rolled back (disk full, I/O error)
+                db.execute("ROLLBACK")
             raise
         else:
-            db.execute("COMMIT")
+            try:
+                db.execute("COMMIT")
+            except sqlite3.DatabaseError:
+                if db.in_transaction:
+                    db.execute("ROLLBACK")
+                raise
 
     def close(self) -> None:
         db = getattr(self._local, "db", None)

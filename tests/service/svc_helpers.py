@@ -58,7 +58,8 @@ class ServerProc:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"server exited: {self.log.read_text()[-3000:]}")
             try:
-                if httpx.get(self.url + "/healthz", timeout=1).status_code == 200:
+                r = httpx.get(self.url + "/healthz", timeout=1)
+                if r.status_code == 200 or (r.status_code == 503 and r.json().get("status") == "degraded"):
                     break
             except httpx.HTTPError:
                 pass

@@ -16,7 +16,7 @@ from svc_helpers import tiny_scene
 @pytest.fixture
 def app_and_worker(tmp_path):
     def make(**kw):
-        s = Settings(data_dir=tmp_path / "d", renderer="fake", default_tile_size=16, **kw)
+        s = Settings(data_dir=tmp_path / "d", renderer="fake", default_tile_size=16, allowed_hosts="testserver", **kw)
         app = create_app(s)
         return app, Worker(s, queue=app.state.queue)
 
@@ -38,7 +38,8 @@ def test_auth_on_mutating_endpoints(app_and_worker):
         r = c.post("/v1/jobs", json=body, headers={"Authorization": "Bearer s3cret"})
         assert r.status_code == 202
         jid = r.json()["id"]
-        assert c.get(f"/v1/jobs/{jid}").status_code == 200  # reads stay open
+        assert c.get(f"/v1/jobs/{jid}").status_code == 401  # reads need the token too (public_reads is off)
+        assert c.get(f"/v1/jobs/{jid}", headers={"Authorization": "Bearer s3cret"}).status_code == 200
         assert c.post(f"/v1/jobs/{jid}/cancel").status_code == 401
         assert c.delete(f"/v1/jobs/{jid}").status_code == 401
         assert c.post("/v1/assets", content=b"v 0 0 0\nf 1 1 1\n").status_code == 401
@@ -81,7 +82,7 @@ def test_sweep_batch_cross_product(app_and_worker):
 
 
 def test_worker_survives_render_exceptions(tmp_path):
-    s = Settings(data_dir=tmp_path / "d", renderer="fake", default_tile_size=16)
+    s = Settings(data_dir=tmp_path / "d", renderer="fake", default_tile_size=16, allowed_hosts="testserver")
     app = create_app(s)
     calls = []
 
@@ -132,7 +133,7 @@ def test_web_front_end_is_mounted(tmp_path):
     web = tmp_path / "web"
     web.mkdir()
     (web / "index.html").write_text("<html>viewer</html>")
-    app = create_app(Settings(data_dir=tmp_path / "d", renderer="fake", web_dir=web))
+    app = create_app(Settings(data_dir=tmp_path / "d", renderer="fake", web_dir=web, allowed_hosts="testserver"))
     with TestClient(app) as c:
         assert "viewer" in c.get("/").text
         assert "viewer" in c.get("/jobs/abc123").text

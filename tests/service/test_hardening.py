@@ -1,0 +1,266 @@
+"""Real `tessera serve` processes against what an attacker or a bad deployment throws at them (issue 13, items
+15 and 17-22): every answer is a 4xx/5xx that names the parameter or the setting, never a 500 or a cut stream."""
+
+from __future__ import annotations
+
+import os
+import sqlite3
+import subprocess
+import time
+
+import httpx
+import pytest
+from websockets.exceptions import InvalidStatus
+from websockets.sync.client import connect as ws_connect
+
+from svc_helpers import PY, ROOT, ServerProc, free_port, tiny_scene
+
+HUGE = "99999999999999999999"  # > 2^64: overflowed SQLite before
+
+
+def _problems(r: httpx.Response) -> str:
+    body = r.json()
+    return " ".join(body.get("problems") or [body.get("detail", "")])
+
+
+# ------------------------------------------------------------------ item 15: no 500s, no cut streams
+
+
+def test_out_of_range_numbers_and_deep_bodies_are_4xx(server_factory):
+    srv = server_factory(workers=0, env={"TESSERA_RENDERER": "fake"})
+    with srv.client() as c:
+        r = c.get("/v1/jobs", params={"offset": HUGE})
+        assert r.status_code == 422 and "offset" in _problems(r), r.text
+        r = c.post("/v1/jobs", content=b"[" * 100_000, headers={"Content-Type": "application/json"})
+        assert r.status_code == 422 and "nested too deeply" in _problems(r), r.text
+        body = '{"scene": {}, "priority": ' + "7" * 5000 + "}"
+        r = c.post("/v1/jobs", content=body, headers={"Content-Type": "application/json"})
+        assert r.status_code == 422 and "priority" in _problems(r), r.text
+        jid = c.post("/v1/jobs", json={"scene": tiny_scene(8, 8)}).json()["id"]
+        r = c.get(f"/v1/jobs/{jid}/events", params={"after": HUGE})
+        assert r.status_code == 422 and "after" in _problems(r), r.text
+        r = c.get(f"/v1/jobs/{jid}/events", headers={"Last-Event-ID": HUGE})
+        assert r.status_code == 422 and "Last-Event-ID" in _problems(r), r.text
+        assert c.get("/healthz").status_code == 200  # the server is still fine
+    with pytest.raises(InvalidStatus) as info:
+        with ws_connect(srv.url.replace("http", "ws") + f"/v1/jobs/{jid}/stream?after={HUGE}"):
+            pass
+    assert info.value.response.status_code == 422
+    assert b"after" in info.value.response.body
+
+
+# ------------------------------------------------------------------ item 21: cross-site requests
+
+
+def test_cross_site_requests_are_refused(server_factory):
+    srv = server_factory(workers=0, env={"TESSERA_RENDERER": "fake"})
+    own = f"http://127.0.0.1:{srv.port}"
+    body = httpx.Request("POST", "/", json={"scene": tiny_scene(8, 8)}).content
+    with srv.client() as c:
+        # a <form> or fetch(no-cors) from any page can send text/plain without a preflight
+        r = c.post("/v1/jobs", content=body, headers={"Content-Type": "text/plain"})
+        assert r.status_code == 415 and "Content-Type" in _problems(r), r.text
+        r = c.post("/v1/jobs", content=body, headers={"Content-Type": "application/json",
+                                                      "Origin": "http://evil.example"})
+        assert r.status_code == 403 and "Origin" in r.json()["detail"], r.text
+        r = c.post("/v1/assets", content=b"v 0 0 0\nf 1 1 1\n", headers={"Origin": "http://evil.example"})
+        assert r.status_code == 403
+        # DNS rebinding: evil.example resolving to 127.0.0.1 sends its own name as Host
+        r = c.get("/v1/jobs", headers={"Host": "evil.example"})
+        assert r.status_code == 400 and "TESSERA_ALLOWED_HOSTS" in r.json()["detail"], r.text
+        assert c.get("/v1/jobs").status_code == 200
+        assert c.get("/v1/jobs", headers={"Host": f"localhost:{srv.port}"}).status_code == 200
+        r = c.post("/v1/jobs", content=body, headers={"Content-Type": "application/json", "Origin": own})
+        assert r.status_code == 202, r.text  # the service's own page
+        jid = r.json()["id"]
+        assert c.get("/v1/jobs").json()["total"] == 1
+    ws = srv.url.replace("http", "ws") + f"/v1/jobs/{jid}/stream"
+    with pytest.raises(InvalidStatus) as info:
+        with ws_connect(ws, origin="http://evil.example"):
+            pass
+    assert info.value.response.status_code == 403
+    with ws_connect(ws, origin=own) as conn:  # same origin: served
+        assert conn.recv(timeout=10)[:4] == b"TSF1"
+
+
+def test_allowed_hosts_setting_serves_other_names(server_factory):
+    srv = server_factory(workers=0, env={"TESSERA_RENDERER": "fake", "TESSERA_ALLOWED_HOSTS": "render-box.lan"})
+    with srv.client() as c:
+        assert c.get("/v1/jobs", headers={"Host": "render-box.lan:8000"}).status_code == 200
+        assert c.get("/v1/jobs", headers={"Host": "localhost"}).status_code == 400  # the list replaces the default
+        assert c.get("/v1/jobs").status_code == 200  # 127.0.0.1 is the --host address, always allowed
+
+
+# ------------------------------------------------------------------ item 22: reads need the token when one is set
+
+PUBLIC = {"/healthz", "/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc", "/v1/schema/scene",
+          "/v1/examples", "/v1/examples/{name}", "/jobs/{job_id}"}
+
+
+def test_reads_need_the_token_when_one_is_set(server_factory):
+    srv = server_factory(workers=0, env={"TESSERA_RENDERER": "fake", "TESSERA_API_TOKEN": "s3cret"})
+    auth = {"Authorization": "Bearer s3cret"}
+    with srv.client() as c:
+        r = c.post("/v1/jobs", json={"scene": tiny_scene(8, 8)}, headers=auth)
+        jid = r.json()["id"]
+        bid = c.post("/v1/batches", json={"jobs": [{"scene": tiny_scene(8, 8)}]}, headers=auth).json()["id"]
+        aid = c.post("/v1/assets", content=b"v 0 0 0\nf 1 1 1\n", headers=auth).json()["id"]
+        values = {"job_id": jid, "batch_id": bid, "asset_id": aid, "fmt": "png", "name": "classic"}
+        gets = [p for p, ops in c.get("/openapi.json").json()["paths"].items() if "get" in ops]
+        gets += ["/jobs/{job_id}", "/", "/docs"]
+        open_without_token = []
+        for path in gets:
+            url = path.format(**values)
+            r = c.get(url, params={"partial": 1} if "image" in url or "heatmap" in url else None)
+            if r.status_code != 401:
+                open_without_token.append(path)
+                continue
+            if path.endswith("/events"):
+                continue  # a live stream (checked with ?token= below)
+            ok = c.get(url, headers=auth, params={"partial": 1} if "image" in url or "heatmap" in url else None)
+            assert ok.status_code != 401, (path, ok.text)
+        assert set(open_without_token) <= PUBLIC | {"/"}, open_without_token
+        assert {"/healthz", "/v1/schema/scene"} <= set(open_without_token)
+        assert "/metrics" not in open_without_token
+        # streams take ?token= (EventSource and WebSocket cannot send headers)
+        assert c.get(f"/v1/jobs/{jid}/events").status_code == 401
+        with httpx.stream("GET", srv.url + f"/v1/jobs/{jid}/events?token=s3cret", timeout=10) as s:
+            assert s.status_code == 200
+    ws = srv.url.replace("http", "ws") + f"/v1/jobs/{jid}/stream"
+    with pytest.raises(InvalidStatus) as info:
+        with ws_connect(ws):
+            pass
+    assert info.value.response.status_code == 401
+    with ws_connect(ws + "?token=s3cret") as conn:
+        assert conn.recv(timeout=10)[:4] == b"TSF1"
+
+
+def test_public_reads_setting(server_factory):
+    srv = server_factory(workers=0, env={"TESSERA_RENDERER": "fake", "TESSERA_API_TOKEN": "s3cret",
+                                         "TESSERA_PUBLIC_READS": "1"})
+    with srv.client() as c:
+        r = c.post("/v1/jobs", json={"scene": tiny_scene(8, 8)}, headers={"Authorization": "Bearer s3cret"})
+        assert c.get(f"/v1/jobs/{r.json()['id']}").status_code == 200
+        assert c.post("/v1/jobs", json={"scene": tiny_scene(8, 8)}).status_code == 401  # writes still need it
+
+
+# ------------------------------------------------------------------ items 18-20: settings and the store at start-up
+
+
+def _serve(data_dir, env: dict, timeout: float = 60) -> subprocess.CompletedProcess:
+    e = dict(os.environ, PYTHONPATH=str(ROOT), **env)
+    return subprocess.run([PY, "-m", "service.cli", "serve", "--port", str(free_port()), "--workers", "0",
+                           "--data", str(data_dir)], env=e, cwd=str(ROOT), capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_lowercase_log_level_works_and_bad_settings_stop_start_up(server_factory, tmp_path):
+    srv = server_factory(workers=1, env={"TESSERA_RENDERER": "fake", "TESSERA_LOG_LEVEL": "info"})
+    with srv.client() as c:
+        jid = c.post("/v1/jobs", json={"scene": tiny_scene(16, 16)}).json()["id"]
+    assert srv.wait_job(jid, timeout=60)["status"] == "done"  # workers crash-looped on "Unknown level: 'info'"
+    assert "Unknown level" not in srv.log.read_text()
+    for env, name in (({"TESSERA_LOG_LEVEL": "loud"}, "TESSERA_LOG_LEVEL"),
+                      ({"TESSERA_HEARTBEAT_SECONDS": "15"}, "heartbeat_seconds"),
+                      ({"TESSERA_LEASE_SECONDS": "4", "TESSERA_HEARTBEAT_SECONDS": "3"}, "lease_seconds")):
+        out = _serve(tmp_path / "bad", env)
+        assert out.returncode == 2, out
+        assert name in out.stderr and "Traceback" not in out.stderr, out.stderr
+
+
+def test_store_busy_timeout_is_shorter_than_the_lease(tmp_path):
+    from service.queue import open_queue
+    from service.settings import Settings
+
+    for lease in (4.0, 15.0, 300.0):
+        q = open_queue(Settings(data_dir=tmp_path, lease_seconds=lease, heartbeat_seconds=1))
+        (ms,) = q._db().execute("PRAGMA busy_timeout").fetchone()
+        assert 0 < ms / 1000 < lease / 2, (lease, ms)
+        q.close()
+
+
+def test_healthz_reports_workers_that_keep_dying(server_factory):
+    srv = server_factory(workers=1, env={"TESSERA_RENDERER": "fake", "TESSERA_TEST_CRASH_ON_SCENE_NAME": "boom",
+                                         "TESSERA_MAX_ATTEMPTS": "1000"})
+    with srv.client() as c:
+        assert c.get("/healthz").json()["status"] == "ok"
+        c.post("/v1/jobs", json={"scene": tiny_scene(8, 8), "name": "boom"})
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            r = c.get("/healthz")
+            if r.status_code == 503:
+                break
+            time.sleep(0.2)
+        assert r.status_code == 503, r.text
+        body = r.json()
+        assert body["status"] == "degraded" and any(p.startswith("workers:") for p in body["problems"]), body
+
+
+def test_empty_or_corrupt_store_refuses_to_start(tmp_path):
+    for content, words in ((b"", "empty (0 bytes)"), (b"this is not a database" * 100, "not a usable")):
+        d = tmp_path / f"d{len(content)}"
+        d.mkdir()
+        (d / "tessera.db").write_bytes(content)
+        out = _serve(d, {})
+        assert out.returncode == 2, out
+        assert words in out.stderr and "Traceback" not in out.stderr, out.stderr
+        assert "backup" in out.stderr
+        assert (d / "tessera.db").read_bytes() == content  # nothing was changed
+
+
+# ------------------------------------------------------------------ item 17: disk full
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 24 MiB tmpfs (needs root and mount); skip where it cannot be mounted."""
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=24m", "tmpfs", str(mnt)], capture_output=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a small tmpfs here ({r.stderr.decode().strip()})")
+    yield mnt
+    subprocess.run(["umount", "-l", str(mnt)], capture_output=True)
+
+
+def _fill(path):
+    with open(path, "wb") as f:
+        try:
+            while True:
+                f.write(b"\0" * (1 << 20))
+                f.flush()
+        except OSError:
+            pass
+    os.sync()
+
+
+def test_disk_full_refuses_work_keeps_results_and_recovers(small_disk, server_factory):
+    data = small_disk / "data"
+    env = {"TESSERA_RENDERER": "fake", "TESSERA_TEST_TILE_DELAY": "0.3"}
+    srv = server_factory(workers=1, env=env, data_dir=data)
+    with srv.client() as c:
+        done = c.post("/v1/jobs", json={"scene": tiny_scene(16, 16), "tile_size": 16}).json()["id"]
+        assert srv.wait_job(done)["status"] == "done"
+        running = c.post("/v1/jobs", json={"scene": tiny_scene(64, 64), "tile_size": 8}).json()["id"]
+        srv.wait_tiles(running, 2)
+        filler = small_disk / "filler"
+        _fill(filler)
+        r = c.post("/v1/jobs", json={"scene": tiny_scene(8, 8)})
+        assert r.status_code == 507 and "disk is full" in r.json()["detail"], r.text
+        assert c.get(f"/v1/jobs/{done}/image.png").status_code == 200  # finished jobs stay readable
+        job = c.get(f"/v1/jobs/{running}").json()
+        assert job["status"] == "running" and "disk is full" in (job["notice"] or ""), job
+        h = c.get("/healthz")
+        assert h.status_code == 503 and "disk is full" in " ".join(h.json()["problems"])
+    srv.stop()
+    # restart on the full disk: serves reads (degraded), does not crash
+    srv2 = server_factory(workers=1, env=env, data_dir=data)
+    with srv2.client() as c:
+        assert c.get("/healthz").json()["status"] == "degraded"
+        assert c.get(f"/v1/jobs/{done}/image.png").status_code == 200
+        assert c.post("/v1/jobs", json={"scene": tiny_scene(8, 8)}).status_code == 507
+        filler.unlink()
+        assert srv2.wait_job(running, timeout=120)["status"] == "done"  # resumes once space is freed
+        assert c.get("/healthz").status_code == 200
+    log = srv2.log.read_text()
+    assert log.count("cannot lease tiles") <= 3, log[-3000:]  # said once, not twice a second
