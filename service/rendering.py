@@ -46,21 +46,54 @@ def make_resolver(settings) -> AssetResolver:
                          cache_dir=Path(settings.data_dir) / "cache")
 
 
-def resolve_assets(scene: Scene, resolver: AssetResolver, prefix: str = "scene") -> list[str]:
-    """Resolve every external reference of `scene`; return 'path: message' problems (empty if all fine)."""
-    problems = []
+def resolve_assets(scene: Scene, resolver: AssetResolver, prefix: str = "scene") -> tuple[list[str], list[tuple]]:
+    """Resolve every external reference of `scene`.
+
+    Returns (problems as 'path: message' strings, [(kind 'image' | 'obj', JSON path, local file)])."""
+    problems, found = [], []
     for name, tex in scene.textures.items():
         if isinstance(tex, ImageTexture):
             try:
-                resolver.resolve(tex, f"{prefix}.textures.{name}")
+                found.append(("image", f"{prefix}.textures.{name}", resolver.resolve(tex, f"{prefix}.textures.{name}")))
             except AssetError as exc:
                 problems.append(str(exc))
     for i, obj in enumerate(scene.objects):
         if isinstance(obj, Mesh) and obj.vertices is None:
             try:
-                resolver.resolve(obj, f"{prefix}.objects[{i}]", ".obj")
+                found.append(("obj", f"{prefix}.objects[{i}]", resolver.resolve(obj, f"{prefix}.objects[{i}]", ".obj")))
             except AssetError as exc:
                 problems.append(str(exc))
+    return problems, found
+
+
+def check_asset_costs(scene: Scene, assets: list[tuple], settings, prefix: str = "scene") -> list[str]:
+    """Bound what decoding the scene's assets will cost, from file headers only (service/assetlimits.py).
+
+    Every texture name counts (the renderer decodes an image once per texture that names it)."""
+    from .assetlimits import image_size, obj_triangles
+
+    problems = []
+    texels, sizes = 0, []
+    triangles = sum(len(o.triangles or ()) for o in scene.objects if isinstance(o, Mesh) and o.vertices is not None)
+    for kind, path, file in assets:
+        if kind == "image":
+            try:
+                w, h, _ = image_size(file)
+            except ValueError as exc:
+                problems.append(f"{path}: {exc}")
+                continue
+            texels += w * h
+            sizes.append(f"{path.rsplit('.', 1)[-1]} {w}x{h}")
+        else:
+            left = settings.max_scene_triangles - triangles
+            triangles += obj_triangles(file, stop_after=left)
+            if triangles > settings.max_scene_triangles:
+                problems.append(f"{path}: the scene's meshes have more than {settings.max_scene_triangles} triangles "
+                                f"(the limit max_scene_triangles={settings.max_scene_triangles})")
+                break
+    if texels > settings.max_scene_texels:
+        problems.append(f"{prefix}.textures: {texels} texels ({', '.join(sizes)}) exceed the limit max_scene_texels="
+                        f"{settings.max_scene_texels}")
     return problems
 
 
@@ -85,7 +118,10 @@ def validate_scene(data: Any, settings, resolver: AssetResolver, prefix: str = "
         scene = parse_scene(data)
     except SceneError as exc:
         raise SceneError([f"{prefix}.{p}" if ": " in p else f"{prefix}: {p}" for p in exc.problems]) from None
-    problems = check_limits(scene, settings, prefix) + resolve_assets(scene, resolver, prefix)
+    problems, assets = resolve_assets(scene, resolver, prefix)
+    problems = check_limits(scene, settings, prefix) + problems
+    if not problems:
+        problems = check_asset_costs(scene, assets, settings, prefix)
     if problems:
         raise SceneError(problems)
     return scene

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import os
 import shutil
+import threading
 import uuid
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
@@ -83,3 +85,66 @@ def ensure_final(queue: QueueBackend, job: JobRecord, results_dir: Path) -> Path
 
 def delete_files(results_dir: Path, job_id: str) -> None:
     shutil.rmtree(job_dir(results_dir, job_id), ignore_errors=True)
+
+
+class PartialImages:
+    """Partial images of live jobs, built incrementally and cached (an API process keeps one of these).
+
+    A request adds only the tiles finished since the previous one to the job's cached film, and an encoded
+    image is reused until another tile finishes; so polling ``?partial=1`` costs one encode per finished tile
+    at most, not an assembly and an encode per request.  Films are kept for the most recently used jobs up to
+    `max_pixels` in total (18 bytes a pixel).
+    """
+
+    def __init__(self, max_pixels: int):
+        self.max_pixels = max_pixels
+        self._lock = threading.Lock()
+        self._jobs: OrderedDict[str, _PartialEntry] = OrderedDict()
+
+    def _entry(self, job: JobRecord) -> _PartialEntry:
+        with self._lock:
+            entry = self._jobs.get(job.id)
+            if entry is None:
+                entry = self._jobs[job.id] = _PartialEntry(job.width, job.height)
+            self._jobs.move_to_end(job.id)
+            total = sum(e.pixels for e in self._jobs.values())
+            while total > self.max_pixels and len(self._jobs) > 1:
+                _, old = self._jobs.popitem(last=False)
+                total -= old.pixels
+            return entry
+
+    def get(self, queue: QueueBackend, job: JobRecord, kind: str) -> tuple[bytes, int, bool]:
+        """Return (encoded image `kind` of the finished tiles, tiles in it, True if served from the cache)."""
+        entry = self._entry(job)
+        with entry.lock:
+            done = [t.index for t in queue.tiles(job.id) if t.state == "done" and t.index not in entry.added]
+            for index in done:
+                blob = queue.tile_result(job.id, index)
+                if blob is None:
+                    continue
+                result, max_samples = tileblob.unpack(blob)
+                entry.film.add(result)
+                entry.top = max(entry.top, max_samples)
+                entry.added.add(index)
+            n = len(entry.added)
+            cached = entry.encoded.get(kind)
+            if cached is not None and cached[0] == n:
+                return cached[1], n, True
+            top = entry.top or int(entry.film.samples.max(initial=1))
+            data = render_kind(entry.film, top, kind)
+            entry.encoded[kind] = (n, data)
+            return data, n, False
+
+    def forget(self, job_id: str) -> None:
+        with self._lock:
+            self._jobs.pop(job_id, None)
+
+
+class _PartialEntry:
+    def __init__(self, width: int, height: int):
+        self.film = Film(width, height)
+        self.pixels = width * height
+        self.top = 0
+        self.added: set[int] = set()
+        self.encoded: dict[str, tuple[int, bytes]] = {}
+        self.lock = threading.Lock()

@@ -6,7 +6,7 @@ import copy
 import itertools
 import re
 import uuid
-from typing import Any
+from typing import Any, Iterator
 
 from fastapi import APIRouter, Depends, HTTPException, Request
 from fastapi.concurrency import run_in_threadpool
@@ -53,11 +53,15 @@ def set_path(doc: dict, path: str, value: Any) -> None:
                 cur = cur.setdefault(step, {})
 
 
-def expand(body: BatchCreate, settings: Settings) -> list[tuple[JobCreate, dict]]:
+def expand(body: BatchCreate, settings: Settings) -> tuple[int, Iterator[tuple[JobCreate, dict]]]:
+    """Return (number of jobs, an iterator of (job body, sweep parameters)) without building them all at once.
+
+    A sweep's jobs are made one at a time (a deep copy of the base scene each), so the API holds one expanded
+    scene, not hundreds (a 256-job sweep of a 575 KB scene took the API from 103 MB to 998 MB)."""
     if body.jobs is not None:
         if body.scene is not None or body.sweep is not None:
             raise BodyError(["body: give either `jobs` or `scene` (+ `sweep`), not both"])
-        return [(j, {}) for j in body.jobs]
+        return len(body.jobs), ((j, {}) for j in body.jobs)
     if body.scene is None:
         raise BodyError(["body: give `jobs` (a list of jobs) or `scene` with an optional `sweep`"])
     sweep = body.sweep or {}
@@ -68,21 +72,23 @@ def expand(body: BatchCreate, settings: Settings) -> list[tuple[JobCreate, dict]
     if n > settings.max_batch_jobs:
         raise BodyError([f"sweep: the cross product has {n} jobs, more than the limit max_batch_jobs="
                          f"{settings.max_batch_jobs}"])
-    out = []
-    for combo in itertools.product(*(sweep[k] for k in keys)):
-        scene = copy.deepcopy(body.scene)
-        params = dict(zip(keys, combo))
-        try:
-            for k, v in params.items():
-                set_path(scene, k, v)
-        except ValueError as exc:
-            raise BodyError([str(exc)]) from None
-        label = ",".join(f"{k}={v}" for k, v in params.items())
-        name = body.name or "sweep"
-        name = f"{name} {label}"[:128] if label else name
-        name = re.sub(r"[^A-Za-z0-9 _.,=+\-]", "_", name)
-        out.append((JobCreate(scene=scene, name=name, priority=body.priority, tile_size=body.tile_size), params))
-    return out
+
+    def jobs():
+        for combo in itertools.product(*(sweep[k] for k in keys)):
+            scene = copy.deepcopy(body.scene)
+            params = dict(zip(keys, combo))
+            try:
+                for k, v in params.items():
+                    set_path(scene, k, v)
+            except ValueError as exc:
+                raise BodyError([str(exc)]) from None
+            label = ",".join(f"{k}={v}" for k, v in params.items())
+            name = body.name or "sweep"
+            name = f"{name} {label}"[:128] if label else name
+            name = re.sub(r"[^A-Za-z0-9 _.,=+\-]", "_", name)
+            yield JobCreate(scene=scene, name=name, priority=body.priority, tile_size=body.tile_size), params
+
+    return n, jobs()
 
 
 def aggregate(jobs) -> tuple[str, dict[str, int], dict[str, Any]]:
@@ -124,21 +130,26 @@ async def create_batch(request: Request, settings: Settings = Depends(get_settin
     """Submit a list of jobs, or a base scene plus a sweep; returns 202 with the batch."""
     try:
         body = await read_body(request, BatchCreate, "")
-        specs = expand(body, settings)
-        if not specs:
+        count, specs = expand(body, settings)
+        if not count:
             raise BodyError(["jobs: a batch needs at least one job"])
-        if len(specs) > settings.max_batch_jobs:
-            raise BodyError([f"jobs: {len(specs)} jobs, more than the limit max_batch_jobs={settings.max_batch_jobs}"])
+        if count > settings.max_batch_jobs:
+            raise BodyError([f"jobs: {count} jobs, more than the limit max_batch_jobs={settings.max_batch_jobs}"])
 
         def prepare_all():
+            # one job at a time: expand, validate, keep only the canonical scene text
             prepared, problems = [], []
             for i, (job, params) in enumerate(specs):
                 prefix = f"jobs[{i}].scene" if body.jobs is not None else "scene"
                 try:
-                    prepared.append((prepare_job(job, settings, prefix), params))
+                    kwargs = prepare_job(job, settings, prefix)
                 except SceneError as exc:
                     label = "" if body.jobs is not None else f" (sweep {params})"
                     problems.extend(p + label for p in exc.problems)
+                    continue
+                if params:
+                    kwargs["meta"] = {"sweep": params}
+                prepared.append((uuid.uuid4().hex[:16], kwargs))
             if problems:
                 raise SceneError(problems)
             return prepared
@@ -149,31 +160,12 @@ async def create_batch(request: Request, settings: Settings = Depends(get_settin
     except SceneError as exc:
         return problems_response(exc.problems, 422, "invalid scene")
     batch_id = "b" + uuid.uuid4().hex[:15]
-
-    def submit():
-        live = sum(n for s, n in queue.status_counts().items() if s in ("queued", "running"))
-        if live + len(prepared) > settings.max_queued_jobs:
-            raise QueueFull("max_queued_jobs", f"the queue is full: {live} jobs queued or running, the batch adds "
-                            f"{len(prepared)} (limit max_queued_jobs={settings.max_queued_jobs}); retry later")
-        ids = []
-        try:
-            for kwargs, params in prepared:
-                jid = uuid.uuid4().hex[:16]
-                queue.create_job(jid, batch_id=batch_id, meta={"sweep": params} if params else None,
-                                 limits=total_limits(settings), **kwargs)
-                ids.append(jid)
-        except QueueFull:
-            for jid in ids:
-                queue.cancel_job(jid)
-                queue.delete_job(jid)
-            raise
-        queue.create_batch(batch_id, ids, {"sweep": body.sweep} if body.sweep else {})
-        return ids
-
     try:
-        await run_in_threadpool(submit)
+        await run_in_threadpool(queue.create_batch_jobs, batch_id, prepared,
+                                {"sweep": body.sweep} if body.sweep else {}, total_limits(settings))
     except QueueFull as exc:
         return limit_response(429, exc.limit, str(exc))
+    del prepared
     out = await _batch(queue, batch_id)
     return JSONResponse(out, status_code=202, headers={"Location": f"/v1/batches/{batch_id}"})
 

@@ -28,11 +28,26 @@ from ..settings import Settings
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
 
+class TileGrid:
+    """The tiles of an image as create_job takes them (dicts), made when iterated instead of held in memory.
+
+    A 4096x4096 job at 32-pixel tiles has 16,384 tiles; a 256-job sweep would hold four million dicts."""
+
+    def __init__(self, width: int, height: int, tile_size: int):
+        self.width, self.height, self.tile_size = width, height, tile_size
+
+    def __len__(self) -> int:
+        return -(-self.width // self.tile_size) * -(-self.height // self.tile_size)
+
+    def __iter__(self):
+        return (t.to_dict() for t in split_tiles(self.width, self.height, self.tile_size))
+
+
 def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene") -> dict:
     """Validate one job body; return create_job kwargs or raise SceneError with prefixed paths."""
     scene = validate_scene(body.scene, settings, make_resolver(settings), prefix)
     tile_size = body.tile_size or settings.default_tile_size
-    tiles = [t.to_dict() for t in split_tiles(scene.image.width, scene.image.height, tile_size)]
+    tiles = TileGrid(scene.image.width, scene.image.height, tile_size)
     return dict(scene_json=canonical_json(scene), name=body.name, priority=body.priority,
                 width=scene.image.width, height=scene.image.height, tile_size=tile_size, tiles=tiles)
 
@@ -111,19 +126,23 @@ async def cancel_job(job_id: str, queue: QueueBackend = Depends(get_queue)):
 
 
 @router.delete("/{job_id}", status_code=204, dependencies=[Depends(require_token)])
-async def delete_job(job_id: str, queue: QueueBackend = Depends(get_queue), settings: Settings = Depends(get_settings)):
+async def delete_job(job_id: str, request: Request, queue: QueueBackend = Depends(get_queue),
+                     settings: Settings = Depends(get_settings)):
     job = await _job(queue, job_id)
     if not job.terminal:
         raise HTTPException(409, f"job {job_id} is {job.status}; cancel it before deleting")
     await run_in_threadpool(queue.delete_job, job_id)
     await run_in_threadpool(results.delete_files, settings.results_dir, job_id)
+    request.app.state.partials.forget(job_id)
     return Response(status_code=204)
 
 
-async def _image(job_id: str, kind: str, partial: bool, queue: QueueBackend, settings: Settings):
+async def _image(job_id: str, kind: str, partial: bool, queue: QueueBackend, settings: Settings,
+                 partials: results.PartialImages):
     job = await _job(queue, job_id)
     media = results.MEDIA[kind.rsplit(".", 1)[1]]
     if job.status == "done":
+        partials.forget(job_id)
         try:
             folder = await run_in_threadpool(results.ensure_final, queue, job, settings.results_dir)
         except results.ResultsGone as exc:
@@ -133,35 +152,31 @@ async def _image(job_id: str, kind: str, partial: bool, queue: QueueBackend, set
         raise HTTPException(409, f"job {job_id} is {job.status}; the final image exists once it is done "
                                  "(use ?partial=1 for the current state)")
 
-    def build():
-        film, top = results.assemble(queue, job)
-        return results.render_kind(film, top, kind)
-
-    data = await run_in_threadpool(build)
-    return Response(data, media_type=media, headers={"Cache-Control": "no-store",
-                                                      "X-Tessera-Tiles-Done": str(job.tiles_done)})
+    data, tiles, hit = await run_in_threadpool(partials.get, queue, job, kind)
+    return Response(data, media_type=media, headers={"Cache-Control": "no-store", "X-Tessera-Tiles-Done": str(tiles),
+                                                      "X-Tessera-Cache": "hit" if hit else "miss"})
 
 
 @router.get("/{job_id}/image.{fmt}", response_class=Response, dependencies=[Depends(require_read_token)],
             responses={200: {"content": {"image/png": {}, "image/x-exr": {}, "image/x-portable-pixmap": {}}}})
-async def image(job_id: str, fmt: str, partial: bool = False, queue: QueueBackend = Depends(get_queue),
+async def image(job_id: str, fmt: str, request: Request, partial: bool = False, queue: QueueBackend = Depends(get_queue),
                 settings: Settings = Depends(get_settings)):
     """The render: png / ppm (8-bit sRGB), exr (linear float RGB + exact 'samples' channel)."""
     if fmt not in ("png", "exr", "ppm"):
         raise HTTPException(404, "image formats: png, exr, ppm")
-    return await _image(job_id, f"image.{fmt}", partial, queue, settings)
+    return await _image(job_id, f"image.{fmt}", partial, queue, settings, request.app.state.partials)
 
 
 @router.get("/{job_id}/heatmap.{fmt}", response_class=Response, dependencies=[Depends(require_read_token)],
             responses={200: {"content": {"image/png": {}, "image/x-exr": {}}}})
-async def heatmap(job_id: str, fmt: str, partial: bool = False, style: Literal["palette", "gray"] = "palette",
+async def heatmap(job_id: str, fmt: str, request: Request, partial: bool = False, style: Literal["palette", "gray"] = "palette",
                   queue: QueueBackend = Depends(get_queue), settings: Settings = Depends(get_settings)):
     """Camera rays per pixel: png (false colour, capped pixels red; ?style=gray: the seed's grayscale,
     rays * 255 / max rays), exr (exact counts as float)."""
     if fmt not in ("png", "exr"):
         raise HTTPException(404, "heatmap formats: png, exr")
     kind = "heatmap-gray.png" if fmt == "png" and style == "gray" else f"heatmap.{fmt}"
-    return await _image(job_id, kind, partial, queue, settings)
+    return await _image(job_id, kind, partial, queue, settings, request.app.state.partials)
 
 
 # ------------------------------------------------------------------ streams

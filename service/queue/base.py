@@ -299,6 +299,31 @@ class QueueBackend(ABC):
     @abstractmethod
     def create_batch(self, batch_id: str, job_ids: list[str], meta: dict | None = None) -> None: ...
 
+    def create_batch_jobs(self, batch_id: str, jobs: list[tuple[str, dict]], meta: dict | None = None,
+                          limits: dict[str, int] | None = None) -> list[str]:
+        """Store every job of a batch (`jobs`: (job id, create_job kwargs without batch_id/limits)) and the batch,
+        all or nothing; raise QueueFull (storing none) if the batch as a whole exceeds `limits`.  Returns the ids.
+
+        This default creates the jobs one by one and removes them again on QueueFull (a reader may briefly see
+        part of the batch); backends with transactions override it to store the batch in one."""
+        limits = limits or {}
+        live = sum(n for s, n in self.status_counts().items() if s in ("queued", "running"))
+        if "max_queued_jobs" in limits and live + len(jobs) > limits["max_queued_jobs"]:
+            raise QueueFull("max_queued_jobs", f"the queue is full: {live} jobs queued or running, the batch adds "
+                            f"{len(jobs)} (limit max_queued_jobs={limits['max_queued_jobs']}); retry later")
+        ids: list[str] = []
+        try:
+            for job_id, kwargs in jobs:
+                self.create_job(job_id, batch_id=batch_id, limits=limits, **kwargs)
+                ids.append(job_id)
+        except BaseException:
+            for jid in ids:
+                self.cancel_job(jid)
+                self.delete_job(jid)
+            raise
+        self.create_batch(batch_id, ids, meta)
+        return ids
+
     @abstractmethod
     def get_batch(self, batch_id: str) -> dict | None:
         """{'id', 'created_at', 'job_ids', 'meta'} or None."""

@@ -279,6 +279,10 @@ class MemoryQueue(QueueBackend):
             return sorted({j for _, j in hits}), hits[-1][0]
 
     # ------------------------------------------------------------ batches
+    def create_batch_jobs(self, batch_id, jobs, meta=None, limits=None):
+        with self._lock:  # every method takes this lock: no one sees part of the batch
+            return super().create_batch_jobs(batch_id, jobs, meta, limits)
+
     def create_batch(self, batch_id, job_ids, meta=None):
         with self._lock:
             self._batches[batch_id] = {"id": batch_id, "created_at": now(), "job_ids": list(job_ids),

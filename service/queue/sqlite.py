@@ -256,35 +256,57 @@ class SQLiteQueue(QueueBackend):
         self._finish_job(db, job_id, "failed", f"poison tile {idx}: {why} ({attempts} attempts)", t)
 
     # ------------------------------------------------------------ jobs
+    @staticmethod
+    def _check_limits(db: sqlite3.Connection, limits: dict | None, jobs: int, pixels: int, what: str) -> None:
+        if not limits:
+            return
+        n, px = db.execute(
+            "SELECT COUNT(*), COALESCE(SUM(width * height), 0) FROM jobs WHERE status IN ('queued', 'running')"
+        ).fetchone()
+        if "max_queued_jobs" in limits and n + jobs > limits["max_queued_jobs"]:
+            more = f", the batch adds {jobs}" if what == "batch" else ""
+            raise QueueFull("max_queued_jobs", f"the queue is full: {n} jobs queued or running{more} "
+                            f"(limit max_queued_jobs={limits['max_queued_jobs']}); retry later")
+        if "max_queued_pixels" in limits and px + pixels > limits["max_queued_pixels"]:
+            raise QueueFull("max_queued_pixels", f"the queue is full: {px} pixels queued or running, this {what} "
+                            f"adds {pixels} (limit max_queued_pixels={limits['max_queued_pixels']}); retry later")
+
+    def _insert_job(self, db: sqlite3.Connection, t: float, job_id, *, scene_json, name, priority, width, height,
+                    tile_size, tiles, batch_id=None, meta=None) -> None:
+        (seq,) = db.execute(
+            "INSERT INTO jobs (id, name, status, priority, created_at, width, height, tile_size, tiles_total, "
+            "batch_id, scene_json, meta) VALUES (?, ?, 'queued', ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING seq",
+            (job_id, name, priority, t, width, height, tile_size, len(tiles), batch_id, scene_json,
+             json.dumps(meta or {})),
+        ).fetchone()
+        db.executemany(
+            "INSERT INTO tiles (job_id, idx, x0, y0, x1, y1, state, priority, job_seq) "
+            "VALUES (?, ?, ?, ?, ?, ?, 'queued', ?, ?)",
+            ((job_id, d["index"], d["x0"], d["y0"], d["x1"], d["y1"], priority, seq) for d in tiles),
+        )
+        self._event(db, job_id, "state", {"status": "queued", "tiles_total": len(tiles)}, t)
+        if not len(tiles):
+            self._finish_job(db, job_id, "done", None, t)
+
     def create_job(self, job_id, *, scene_json, name, priority, width, height, tile_size, tiles,
                    batch_id=None, meta=None, limits=None) -> JobRecord:
         t = now()
         with self._tx() as db:
-            if limits:
-                n, px = db.execute(
-                    "SELECT COUNT(*), COALESCE(SUM(width * height), 0) FROM jobs WHERE status IN ('queued', 'running')"
-                ).fetchone()
-                if "max_queued_jobs" in limits and n + 1 > limits["max_queued_jobs"]:
-                    raise QueueFull("max_queued_jobs", f"the queue is full: {n} jobs queued or running "
-                                    f"(limit max_queued_jobs={limits['max_queued_jobs']}); retry later")
-                if "max_queued_pixels" in limits and px + width * height > limits["max_queued_pixels"]:
-                    raise QueueFull("max_queued_pixels", f"the queue is full: {px} pixels queued or running, this job "
-                                    f"adds {width * height} (limit max_queued_pixels={limits['max_queued_pixels']}); retry later")
-            (seq,) = db.execute(
-                "INSERT INTO jobs (id, name, status, priority, created_at, width, height, tile_size, tiles_total, "
-                "batch_id, scene_json, meta) VALUES (?, ?, 'queued', ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING seq",
-                (job_id, name, priority, t, width, height, tile_size, len(tiles), batch_id, scene_json,
-                 json.dumps(meta or {})),
-            ).fetchone()
-            db.executemany(
-                "INSERT INTO tiles (job_id, idx, x0, y0, x1, y1, state, priority, job_seq) "
-                "VALUES (?, ?, ?, ?, ?, ?, 'queued', ?, ?)",
-                [(job_id, d["index"], d["x0"], d["y0"], d["x1"], d["y1"], priority, seq) for d in tiles],
-            )
-            self._event(db, job_id, "state", {"status": "queued", "tiles_total": len(tiles)}, t)
-            if not tiles:
-                self._finish_job(db, job_id, "done", None, t)
+            self._check_limits(db, limits, 1, width * height, "job")
+            self._insert_job(db, t, job_id, scene_json=scene_json, name=name, priority=priority, width=width,
+                             height=height, tile_size=tile_size, tiles=tiles, batch_id=batch_id, meta=meta)
         return self.get_job(job_id)
+
+    def create_batch_jobs(self, batch_id, jobs, meta=None, limits=None) -> list[str]:
+        t = now()
+        with self._tx() as db:  # one transaction: every job and the batch, or nothing
+            self._check_limits(db, limits, len(jobs), sum(k["width"] * k["height"] for _, k in jobs), "batch")
+            for job_id, kwargs in jobs:
+                self._insert_job(db, t, job_id, batch_id=batch_id, **kwargs)
+            ids = [job_id for job_id, _ in jobs]
+            db.execute("INSERT INTO batches (id, created_at, job_ids, meta) VALUES (?, ?, ?, ?)",
+                       (batch_id, t, json.dumps(ids), json.dumps(meta or {})))
+        return ids
 
     def get_job(self, job_id: str) -> JobRecord | None:
         return _job(self._db().execute(f"SELECT {_JOB_COLS} FROM jobs WHERE id = ?", (job_id,)).fetchone())

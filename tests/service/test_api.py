@@ -138,3 +138,24 @@ def test_web_front_end_is_mounted(tmp_path):
         assert "viewer" in c.get("/").text
         assert "viewer" in c.get("/jobs/abc123").text
         assert c.get("/healthz").status_code == 200 and c.get("/v1/examples").status_code == 200
+
+
+def test_partial_images_add_only_new_tiles_and_match_a_full_assembly(app_and_worker):
+    from service import results
+
+    app, w = app_and_worker()
+    with TestClient(app) as c:
+        jid = c.post("/v1/jobs", json={"scene": tiny_scene(48, 48)}).json()["id"]  # 9 tiles
+        q = app.state.queue
+        seen = []
+        for _ in range(3):  # render two tiles at a time, comparing with a from-scratch assembly each time
+            for _ in range(2):
+                w.process(q.lease("t", 30))
+            r = c.get(f"/v1/jobs/{jid}/image.png?partial=1")
+            job = q.get_job(jid)
+            film, top = results.assemble(q, job)
+            assert r.content == results.render_kind(film, top, "image.png")
+            assert r.headers["x-tessera-tiles-done"] == str(job.tiles_done)
+            seen.append(r.headers["x-tessera-cache"])
+            assert c.get(f"/v1/jobs/{jid}/image.png?partial=1").headers["x-tessera-cache"] == "hit"
+        assert seen == ["miss"] * 3

@@ -208,3 +208,30 @@ def test_sigterm_releases_leases(server_factory):
     states = db.execute("SELECT state, attempts, lease_id FROM tiles WHERE job_id = ?", (jid,)).fetchall()
     db.close()
     assert all(s == "queued" and a == 0 and lease is None for s, a, lease in states), states
+
+
+def test_sigterm_mid_real_tile_is_no_failed_attempt(server_factory, reference_cache, tmp_path):
+    # The real renderer, not the test delay: SIGTERM while a tile renders makes the renderer raise
+    # RenderAborted; the worker must give the tile back uncounted (three rolling restarts poisoned it before).
+    data = tmp_path / "sigterm"
+    scene = tiny_scene(32, 32, sampling={"mode": "uniform", "spp": 1024, "seed": 7})
+    srv = server_factory(workers=1, data_dir=data)
+    with srv.client() as c:
+        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16}).json()["id"]
+    srv.wait_tiles(jid, 1, timeout=120)
+    time.sleep(0.8)  # the second tile is half rendered (about 2 s per tile)
+    assert srv.stop() == 0
+    db = sqlite3.connect(data / "tessera.db")
+    rows = db.execute("SELECT idx, state, attempts, error FROM tiles WHERE job_id = ?", (jid,)).fetchall()
+    db.close()
+    assert any(state == "queued" for _, state, _, _ in rows)
+    for idx, state, attempts, error in rows:
+        assert error is None, f"tile {idx}: a graceful stop was recorded as an error: {error}"
+        assert attempts == (1 if state == "done" else 0), rows
+    srv2 = server_factory(workers=1, data_dir=data)
+    assert srv2.wait_job(jid, timeout=180)["status"] == "done"
+    db = sqlite3.connect(data / "tessera.db")
+    attempts = [a for (a,) in db.execute("SELECT attempts FROM tiles WHERE job_id = ?", (jid,))]
+    db.close()
+    assert attempts == [1, 1, 1, 1]
+    assert_bit_identical(srv2, jid, reference_cache(scene))

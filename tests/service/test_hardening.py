@@ -264,3 +264,132 @@ def test_disk_full_refuses_work_keeps_results_and_recovers(small_disk, server_fa
         assert c.get("/healthz").status_code == 200
     log = srv2.log.read_text()
     assert log.count("cannot lease tiles") <= 3, log[-3000:]  # said once, not twice a second
+
+
+# ------------------------------------------------------------------ item 24: partial images are cached
+
+
+def test_partial_image_is_cached_between_tiles(server_factory):
+    srv = server_factory(workers=0, env={"TESSERA_RENDERER": "fake"})
+    with srv.client() as c:
+        jid = c.post("/v1/jobs", json={"scene": tiny_scene(4096, 4096, sampling={"mode": "uniform", "spp": 1}),
+                                       "tile_size": 1024}).json()["id"]
+        t0 = time.perf_counter()
+        first = c.get(f"/v1/jobs/{jid}/image.png?partial=1")
+        t1 = time.perf_counter()
+        second = c.get(f"/v1/jobs/{jid}/image.png?partial=1")
+        t2 = time.perf_counter()
+    assert first.status_code == second.status_code == 200
+    assert first.headers["x-tessera-cache"] == "miss" and second.headers["x-tessera-cache"] == "hit"
+    assert first.content == second.content
+    assert (t2 - t1) < 0.5 * (t1 - t0), (t1 - t0, t2 - t1)  # was a full assembly + encode per request
+
+
+# ------------------------------------------------------------------ item 23: the EXR is byte-reproducible
+
+
+def _exr_has_fixed_timestamp() -> bool:
+    import numpy as np
+
+    from renderer.imageio import encode
+
+    a = encode("exr", np.zeros((2, 2, 3), np.float32))
+    time.sleep(1.1)
+    return a == encode("exr", np.zeros((2, 2, 3), np.float32))
+
+
+@pytest.mark.xfail(not _exr_has_fixed_timestamp(), strict=True,
+                   reason="needs renderer/imageio.py _write to set spec.attribute('DateTime', '') (OpenImageIO "
+                          "stamps the current time into every EXR); owned by the renderer")
+def test_image_exr_is_byte_reproducible(server_factory):
+    import hashlib
+
+    srv = server_factory(workers=1, env={"TESSERA_RENDERER": "fake"})
+    digests = []
+    with srv.client() as c:
+        for _ in range(2):
+            jid = c.post("/v1/jobs", json={"scene": tiny_scene(16, 16)}).json()["id"]
+            assert srv.wait_job(jid)["status"] == "done"
+            digests.append(hashlib.sha256(c.get(f"/v1/jobs/{jid}/image.exr").content).hexdigest())
+            time.sleep(1.1)  # OpenImageIO's DateTime has one-second resolution
+    assert digests[0] == digests[1]
+
+
+# ------------------------------------------------------------------ item 16: memory amplification (service side)
+
+
+def _grey_png(side: int) -> bytes:
+    import tempfile
+
+    import numpy as np
+    import OpenImageIO as oiio
+
+    with tempfile.TemporaryDirectory() as d:
+        p = os.path.join(d, "g.png")
+        out = oiio.ImageOutput.create(p)
+        out.open(p, oiio.ImageSpec(side, side, 1, oiio.UINT8))
+        out.write_image(np.full((side, side, 1), 128, np.uint8))
+        out.close()
+        return open(p, "rb").read()
+
+
+def _rss_kib(pid: int, field: str = "VmHWM") -> int:
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith(field):
+            return int(line.split()[1])
+    raise KeyError(field)
+
+
+def test_asset_costs_are_bounded_from_headers_at_submit(server_factory):
+    srv = server_factory(workers=0, env={"TESSERA_RENDERER": "fake"})
+    with srv.client() as c:
+        big = _grey_png(8192)
+        assert len(big) < 1_000_000  # a small upload that declares 67 million texels
+        aid = c.post("/v1/assets", content=big, headers={"Content-Type": "image/png"}).json()["id"]
+        small = c.post("/v1/assets", content=_grey_png(1024), headers={"Content-Type": "image/png"}).json()["id"]
+        before = _rss_kib(srv.proc.pid)
+        scene = tiny_scene(16, 16, textures={"t": {"type": "image", "asset": aid}})
+        scene["materials"]["white"]["diffuse"] = "t"
+        t0 = time.perf_counter()
+        r = c.post("/v1/jobs", json={"scene": scene})
+        assert r.status_code == 422 and "max_scene_texels" in _problems(r) and "8192x8192" in _problems(r), r.text
+        assert time.perf_counter() - t0 < 5
+        assert _rss_kib(srv.proc.pid) - before < 64 * 1024  # the pixels were never decoded (they take 3 GB)
+        # every texture name counts: 17 names of one 1024x1024 image pass 16 M texels
+        scene = tiny_scene(16, 16, textures={f"t{i}": {"type": "image", "asset": small} for i in range(17)})
+        r = c.post("/v1/jobs", json={"scene": scene})
+        assert r.status_code == 422 and "max_scene_texels" in _problems(r), r.text
+        scene["textures"] = {f"t{i}": {"type": "image", "asset": small} for i in range(4)}
+        assert c.post("/v1/jobs", json={"scene": scene}).status_code == 202
+        # a one-line OBJ fan of 1.5 million triangles (10 MB), with a 1 million triangle limit
+    srv.stop()
+    srv = server_factory(workers=0, env={"TESSERA_RENDERER": "fake", "TESSERA_MAX_SCENE_TRIANGLES": "1000000"})
+    with srv.client() as c:
+        fan = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf " + b" ".join(b"%d" % (i % 3 + 1) for i in range(1_500_000)) + b"\n"
+        mesh = c.post("/v1/assets", content=fan, headers={"Content-Type": "text/plain"}).json()["id"]
+        before = _rss_kib(srv.proc.pid)
+        scene = tiny_scene(16, 16)
+        scene["objects"].append({"type": "mesh", "asset": mesh, "material": "red"})
+        r = c.post("/v1/jobs", json={"scene": scene})
+        assert r.status_code == 422 and "max_scene_triangles=1000000" in _problems(r), r.text
+        assert _rss_kib(srv.proc.pid) - before < 64 * 1024
+
+
+def test_sweep_is_expanded_one_job_at_a_time(server_factory):
+    import json
+
+    srv = server_factory(workers=0, env={"TESSERA_RENDERER": "fake"})
+    scene = tiny_scene(64, 64)
+    scene["objects"].append({"type": "mesh", "material": "red",
+                             "vertices": [[(i % 100) * 0.01, (i // 100) * 0.01, -3.0] for i in range(12000)],
+                             "triangles": [[i, i + 1, i + 2] for i in range(0, 11997, 3)]})
+    size = len(json.dumps(scene))  # ~356 KB
+    n = 48
+    with srv.client() as c:
+        before = _rss_kib(srv.proc.pid)
+        r = c.post("/v1/batches", json={"scene": scene, "sweep": {"camera.fov": list(range(20, 20 + n))}},
+                   timeout=300)
+        assert r.status_code == 202 and len(r.json()["jobs"]) == n, r.text[:500]
+        grew = (_rss_kib(srv.proc.pid) - before) * 1024
+    # the stored scene texts (n x size) are the floor; holding every expanded scene cost ~7x that
+    assert grew < 3 * n * size + 16 * 2**20, (grew / 2**20, n * size / 2**20)

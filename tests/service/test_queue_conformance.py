@@ -263,3 +263,24 @@ def test_concurrent_workers_each_tile_once(q):
 def test_zero_tile_job_is_done(q):
     q.create_job("z", scene_json="{}", name=None, priority=0, width=0, height=0, tile_size=8, tiles=[])
     assert q.get_job("z").status == "done"
+
+
+def _kw(n=2):
+    return dict(scene_json="{}", name=None, priority=0, width=8 * n, height=8, tile_size=8, tiles=_tiles(n))
+
+
+def test_batch_is_created_whole_or_not_at_all(q):
+    make(q, "before", 1)
+    ids = q.create_batch_jobs("b1", [("j1", _kw()), ("j2", dict(_kw(3), meta={"sweep": {"x": 1}}))], {"k": 1},
+                              limits={"max_queued_jobs": 3})
+    assert ids == ["j1", "j2"]
+    b = q.get_batch("b1")
+    assert b["job_ids"] == ["j1", "j2"] and b["meta"] == {"k": 1}
+    assert q.get_job("j2").batch_id == "b1" and q.get_job("j2").meta == {"sweep": {"x": 1}}
+    assert q.get_job("j2").tiles_total == 3 and len(q.tiles("j2")) == 3
+    # one more job would pass the limit, two do not: nothing of the batch is stored
+    with pytest.raises(QueueFull) as info:
+        q.create_batch_jobs("b2", [("j3", _kw()), ("j4", _kw())], limits={"max_queued_jobs": 4})
+    assert info.value.limit == "max_queued_jobs"
+    assert q.get_batch("b2") is None and q.get_job("j3") is None and q.get_job("j4") is None
+    assert q.list_jobs()[1] == 3
