@@ -124,6 +124,7 @@ def create_app(settings: Settings | None = None, queue: QueueBackend | None = No
     app.state.settings = settings
     app.state.queue = queue
     app.state.hub = hub
+    app.state.assets = queue.asset_store(settings.assets_dir)
     app.state.partials = results.PartialImages(max_pixels=2 * settings.max_job_pixels)
     app.state.supervisor = supervisor
 

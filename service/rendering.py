@@ -20,6 +20,8 @@ from renderer.scene import ImageTexture, Mesh, Scene, SceneError, parse_scene
 from renderer.stats import max_samples_per_pixel
 from renderer.tiles import Tile, TileResult
 
+from .assetstore import AssetStore
+
 RenderFn = Callable[[Scene, Tile, Callable[[], bool] | None, AssetResolver], tuple[TileResult, int]]
 
 
@@ -28,22 +30,19 @@ RenderFn = Callable[[Scene, Tile, Callable[[], bool] | None, AssetResolver], tup
 Aborted = RenderAborted
 
 
-def asset_path(assets_dir: Path, asset_id: str) -> Path | None:
-    """Local file of an uploaded asset 'sha256:<hex>', or None."""
-    if not asset_id.startswith("sha256:"):
-        return None
-    hexd = asset_id[7:]
-    if len(hexd) != 64 or any(c not in "0123456789abcdef" for c in hexd):
-        return None
-    p = assets_dir / hexd
-    return p if p.is_file() else None
+def asset_ids(scene: Scene) -> list[str]:
+    """Return the uploaded-asset ids a scene references (image textures and OBJ meshes), in scene order.
+
+    (Belongs next to the scene model in the renderer; see the report of issue 13, item 11.)"""
+    refs = [t.asset for t in scene.textures.values() if isinstance(t, ImageTexture) and t.asset]
+    refs += [o.asset for o in scene.objects if isinstance(o, Mesh) and getattr(o, "asset", None)]
+    return list(dict.fromkeys(refs))
 
 
-def make_resolver(settings) -> AssetResolver:
+def make_resolver(settings, store: AssetStore | None = None) -> AssetResolver:
     """An AssetResolver for service scenes: no base directory (``file`` is refused), uploads by id."""
-    assets_dir = Path(settings.assets_dir)
-    return AssetResolver(base_dir=None, store=lambda aid: asset_path(assets_dir, aid),
-                         cache_dir=Path(settings.data_dir) / "cache")
+    store = store or AssetStore(settings.assets_dir)
+    return AssetResolver(base_dir=None, store=store.path, cache_dir=Path(settings.data_dir) / "cache")
 
 
 def resolve_assets(scene: Scene, resolver: AssetResolver, prefix: str = "scene") -> tuple[list[str], list[tuple]]:

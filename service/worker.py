@@ -37,7 +37,7 @@ from renderer.tiles import Tile
 
 from . import results, tileblob
 from .queue import Lease, QueueBackend, QueueUnavailable, open_queue
-from .rendering import Aborted, RenderFn, get_render_fn, make_resolver
+from .rendering import Aborted, RenderFn, asset_ids, get_render_fn, make_resolver
 from .settings import Settings
 
 log = logging.getLogger("tessera.worker")
@@ -67,7 +67,8 @@ class Worker:
         self.queue = queue if queue is not None else open_queue(settings)
         self.render_fn = render_fn if render_fn is not None else get_render_fn(settings.renderer)
         self.worker_id = worker_id or worker_id_for(os.getpid(), uuid.uuid4().hex[:8])
-        self.resolver = make_resolver(settings)
+        self.assets = self.queue.asset_store(settings.assets_dir)
+        self.resolver = make_resolver(settings, self.assets)
         self.stop = threading.Event()
         self.tiles_rendered = 0
         self._scenes: OrderedDict[str, Scene] = OrderedDict()
@@ -129,6 +130,7 @@ class Worker:
         scene = self._scenes.get(lease.job_id)
         if scene is None:
             scene = parse_scene(lease.scene_json)
+            self.assets.fetch(asset_ids(scene))  # from the broker, when the API is on another machine
             self._scenes[lease.job_id] = scene
             while len(self._scenes) > 32:
                 self._scenes.popitem(last=False)

@@ -2,16 +2,11 @@
 
 from __future__ import annotations
 
-import hashlib
-import os
-import uuid
-
 from fastapi import APIRouter, Depends, HTTPException, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
 from ..deps import get_settings, limit_response, problems_response, require_read_token, require_token
-from ..rendering import asset_path
 from ..schemas import AssetPublic, check_name
 from ..settings import Settings
 
@@ -70,23 +65,13 @@ async def upload(request: Request, settings: Settings = Depends(get_settings)):
     if kind is None:
         return JSONResponse({"detail": "unsupported asset type: upload an image (PNG, JPEG, EXR, HDR, TIFF, PPM) "
                                        "or an OBJ mesh"}, status_code=415)
-    digest = hashlib.sha256(data).hexdigest()
-
-    def store():
-        settings.assets_dir.mkdir(parents=True, exist_ok=True)
-        target = settings.assets_dir / digest
-        if not target.is_file():
-            tmp = settings.assets_dir / f".{digest}.{uuid.uuid4().hex[:8]}.tmp"
-            tmp.write_bytes(data)
-            os.replace(tmp, target)
-
-    await run_in_threadpool(store)
-    return JSONResponse({"id": f"sha256:{digest}", "size": len(data), "kind": kind}, status_code=201)
+    asset_id = await run_in_threadpool(request.app.state.assets.put, data)
+    return JSONResponse({"id": asset_id, "size": len(data), "kind": kind}, status_code=201)
 
 
 @router.get("/{asset_id}", response_model=AssetPublic, dependencies=[Depends(require_read_token)])
-async def info(asset_id: str, settings: Settings = Depends(get_settings)):
-    p = asset_path(settings.assets_dir, asset_id)
+async def info(asset_id: str, request: Request):
+    p = request.app.state.assets.path(asset_id)
     if p is None:
         raise HTTPException(404, f"no asset {asset_id!r}")
     head = p.read_bytes()[:65536]

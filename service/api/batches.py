@@ -142,7 +142,7 @@ async def create_batch(request: Request, settings: Settings = Depends(get_settin
             for i, (job, params) in enumerate(specs):
                 prefix = f"jobs[{i}].scene" if body.jobs is not None else "scene"
                 try:
-                    kwargs = prepare_job(job, settings, prefix)
+                    kwargs = prepare_job(job, settings, prefix, request.app.state.assets)
                 except SceneError as exc:
                     label = "" if body.jobs is not None else f" (sweep {params})"
                     problems.extend(p + label for p in exc.problems)

@@ -21,7 +21,8 @@ from ..deps import (MAX_INT, BodyError, get_queue, get_settings, job_public, lim
 from ..events import EventHub, progress_of, sse_event, sse_plain, ws_event, ws_frame
 from ..queue import QueueBackend, QueueFull
 from ..queue.base import STATUSES
-from ..rendering import make_resolver, validate_scene
+from ..assetstore import AssetStore
+from ..rendering import asset_ids, make_resolver, validate_scene
 from ..schemas import JobCreate, JobList, JobPublic
 from ..settings import Settings
 
@@ -43,9 +44,12 @@ class TileGrid:
         return (t.to_dict() for t in split_tiles(self.width, self.height, self.tile_size))
 
 
-def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene") -> dict:
-    """Validate one job body; return create_job kwargs or raise SceneError with prefixed paths."""
-    scene = validate_scene(body.scene, settings, make_resolver(settings), prefix)
+def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene", assets: AssetStore | None = None) -> dict:
+    """Validate one job body and publish its assets to the workers (`assets`); return create_job kwargs or raise
+    SceneError with prefixed paths."""
+    scene = validate_scene(body.scene, settings, make_resolver(settings, assets), prefix)
+    if assets is not None:
+        assets.publish(asset_ids(scene))
     tile_size = body.tile_size or settings.default_tile_size
     tiles = TileGrid(scene.image.width, scene.image.height, tile_size)
     return dict(scene_json=canonical_json(scene), name=body.name, priority=body.priority,
@@ -64,7 +68,7 @@ async def submit_job(request: Request, settings: Settings = Depends(get_settings
     """Submit a scene; returns 202 with the job (render it with the workers)."""
     try:
         body = await read_body(request, JobCreate, '{"scene": {...}, ...}')
-        kwargs = await run_in_threadpool(prepare_job, body, settings)
+        kwargs = await run_in_threadpool(prepare_job, body, settings, "scene", request.app.state.assets)
     except BodyError as exc:
         return problems_response(exc.problems, exc.status)
     except SceneError as exc:

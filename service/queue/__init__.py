@@ -24,7 +24,7 @@ def open_queue(settings) -> QueueBackend:
         from .redis import RedisQueue
 
         return RedisQueue(settings.broker, max_attempts=settings.max_attempts, ttl=settings.redis_ttl,
-                          assets_dir=settings.assets_dir, connect_timeout=settings.broker_wait)
+                          connect_timeout=settings.broker_wait)
     if settings.queue_backend == "memory":
         from .memory import MemoryQueue
 

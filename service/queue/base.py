@@ -192,6 +192,12 @@ class QueueBackend(ABC):
     def finalized(self, job_id: str) -> None:
         """The API wrote the final images of `job_id` (shared backends may now expire its tile results)."""
 
+    def asset_store(self, assets_dir):
+        """Return the AssetStore that carries uploaded assets to this queue's workers (service/assetstore.py)."""
+        from ..assetstore import AssetStore
+
+        return AssetStore(assets_dir)
+
     def writable(self) -> str | None:
         """None if the store accepts writes, else why not (e.g. the disk is full); cheap, may be cached."""
         return None

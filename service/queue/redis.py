@@ -55,24 +55,21 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import re
 import time
 import urllib.parse
 import uuid
-from pathlib import Path
 from typing import Any
 
 import redis as redis_lib
 from redis.backoff import ExponentialBackoff
 from redis.retry import Retry
 
+from ..assetstore import AssetStore, asset_hex
 from .base import STATUSES, Completion, Event, JobRecord, Lease, QueueBackend, QueueFull, QueueUnavailable, TileInfo
 
 log = logging.getLogger("tessera.queue.redis")
 
 GROUP = "tessera"
-ASSET_RE = re.compile(rb"sha256:([0-9a-f]{64})")
 ASSET_TTL = 30 * 86400
 
 
@@ -482,6 +479,40 @@ def _job(vals: list) -> JobRecord | None:
                      _s(batch), scene.decode(), json.loads(meta or b"{}"))
 
 
+class BrokerAssetStore(AssetStore):
+    """Assets carried through the broker: the API publishes a job's assets into Redis (kept ASSET_TTL seconds
+    after last use), a worker on another machine fetches them into its own data directory."""
+
+    def __init__(self, assets_dir, queue: "RedisQueue"):
+        super().__init__(assets_dir)
+        self.queue = queue
+
+    def publish(self, asset_ids) -> None:
+        r, k = self.queue.r, self.queue._k
+        for aid in set(asset_ids):
+            hexd, p = asset_hex(aid), self.path(aid)
+            if hexd is None:
+                continue
+            if p is not None and not r.expire(k("asset", hexd), ASSET_TTL):
+                r.set(k("asset", hexd), p.read_bytes(), ex=ASSET_TTL, nx=True)
+            elif p is None:
+                r.expire(k("asset", hexd), ASSET_TTL)
+
+    def fetch(self, asset_ids) -> list[str]:
+        missing = []
+        for aid in set(asset_ids):
+            hexd = asset_hex(aid)
+            if hexd is None or self.path(aid) is not None:
+                continue
+            data = self.queue.r.get(self.queue._k("asset", hexd))
+            if data is None:
+                log.warning("asset %s is not in the broker", aid)
+                missing.append(aid)
+                continue
+            self._write(hexd, data)
+        return missing
+
+
 class RedisQueue(QueueBackend):
     """The queue in a Redis server (Streams + consumer groups); see the module docstring."""
 
@@ -495,8 +526,8 @@ class RedisQueue(QueueBackend):
             return None  # a script or command error: a bug, not an outage
         return QueueUnavailable(f"the Redis broker at {redacted(self.url)} is unreachable ({exc})")
 
-    def __init__(self, url: str, *, max_attempts: int = 3, ttl: int = 86400, assets_dir: str | os.PathLike | None = None,
-                 connect_timeout: float = 5.0, prefix: str | None = None):
+    def __init__(self, url: str, *, max_attempts: int = 3, ttl: int = 86400, connect_timeout: float = 5.0,
+                 prefix: str | None = None):
         self.url = url
         parts = urllib.parse.urlsplit(url)
         query = urllib.parse.parse_qsl(parts.query)
@@ -505,8 +536,6 @@ class RedisQueue(QueueBackend):
         self.prefix = (prefix or (pfx[0] if pfx else "tessera")).rstrip(":") + ":"
         self.max_attempts = max_attempts
         self.ttl = int(ttl)
-        self.assets_dir = Path(assets_dir) if assets_dir else None
-        self._seen_assets: set[str] = set()
         self._next_prune = time.monotonic() + 60
         retry = Retry(ExponentialBackoff(cap=2.0, base=0.1), retries=6)
         self._plain_url = urllib.parse.urlunsplit(parts._replace(query=rest))
@@ -550,41 +579,12 @@ class RedisQueue(QueueBackend):
         self.r.close()
 
     # ------------------------------------------------------------ assets
-    def _push_assets(self, scene_json: str) -> None:
-        if self.assets_dir is None:
-            return
-        for hexd in {m.decode() for m in ASSET_RE.findall(scene_json.encode())}:
-            p = self.assets_dir / hexd
-            key = self._k("asset", hexd)
-            if p.is_file():
-                if not self.r.expire(key, ASSET_TTL):
-                    self.r.set(key, p.read_bytes(), ex=ASSET_TTL, nx=True)
-            else:
-                self.r.expire(key, ASSET_TTL)
-
-    def _pull_assets(self, job_id: str, scene_json: str) -> None:
-        if self.assets_dir is None or job_id in self._seen_assets:
-            return
-        for hexd in {m.decode() for m in ASSET_RE.findall(scene_json.encode())}:
-            p = self.assets_dir / hexd
-            if p.is_file():
-                continue
-            data = self.r.get(self._k("asset", hexd))
-            if data is None:
-                log.warning("asset sha256:%s of job %s is not in the broker", hexd, job_id)
-                continue
-            self.assets_dir.mkdir(parents=True, exist_ok=True)
-            tmp = self.assets_dir / f".{hexd}.{uuid.uuid4().hex[:8]}.tmp"
-            tmp.write_bytes(data)
-            os.replace(tmp, p)
-        self._seen_assets.add(job_id)
-        if len(self._seen_assets) > 10000:
-            self._seen_assets.clear()
+    def asset_store(self, assets_dir):
+        return BrokerAssetStore(assets_dir, self)
 
     # ------------------------------------------------------------ jobs
     def create_job(self, job_id, *, scene_json, name, priority, width, height, tile_size, tiles,
                    batch_id=None, meta=None, limits=None) -> JobRecord:
-        self._push_assets(scene_json)
         limits = limits or {}
         flat: list = []
         for d in tiles:
@@ -694,7 +694,6 @@ class RedisQueue(QueueBackend):
         lid, job_id, idx, x0, y0, x1, y1, attempts, exp, scene, name = r
         job_id = job_id.decode()
         scene = scene.decode()
-        self._pull_assets(job_id, scene)
         return Lease(lid.decode(), job_id, int(idx), int(x0), int(y0), int(x1), int(y1), int(attempts), float(exp),
                      scene, name.decode() if name else None)
 

@@ -235,3 +235,21 @@ def test_sigterm_mid_real_tile_is_no_failed_attempt(server_factory, reference_ca
     db.close()
     assert attempts == [1, 1, 1, 1]
     assert_bit_identical(srv2, jid, reference_cache(scene))
+
+
+def test_job_rays_are_the_renderers_ray_count(server_factory):
+    # progress.rays counted pixels, wavefronts, texture lookups and splits, and volume shadow rays twice
+    from renderer.stats import RAY_KINDS, ray_count
+    from service import tileblob
+
+    srv = server_factory(workers=1)
+    with srv.client() as c:
+        jid = c.post("/v1/jobs", json={"scene": tiny_scene(32, 16), "tile_size": 16}).json()["id"]
+    job = srv.wait_job(jid, timeout=120)
+    assert job["status"] == "done"
+    db = sqlite3.connect(srv.data_dir / "tessera.db")
+    blobs = [bytes(b) for (b,) in db.execute("SELECT data FROM results WHERE job_id = ?", (jid,))]
+    db.close()
+    stats = [tileblob.unpack(b)[0].stats for b in blobs]
+    assert any(set(s) - set(RAY_KINDS) for s in stats)  # the tiles do carry counters that are not rays
+    assert job["progress"]["rays"] == sum(ray_count(s) for s in stats) > 0

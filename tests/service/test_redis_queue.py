@@ -18,8 +18,7 @@ def _tiles(n):
 
 @pytest.fixture
 def q(redis_server, tmp_path):
-    backend = RedisQueue(redis_server.url, max_attempts=3, prefix=f"t{uuid.uuid4().hex[:12]}", ttl=100,
-                         assets_dir=tmp_path / "assets")
+    backend = RedisQueue(redis_server.url, max_attempts=3, prefix=f"t{uuid.uuid4().hex[:12]}", ttl=100)
     yield backend
     backend.close()
 
@@ -85,15 +84,14 @@ def test_event_log_is_a_stream_with_seq_ids(q):
 
 def test_assets_travel_through_the_broker(q, tmp_path, redis_server):
     data = b"\x89PNG\r\n\x1a\n fake texture bytes"
-    import hashlib
-
-    hexd = hashlib.sha256(data).hexdigest()
-    (tmp_path / "assets").mkdir()
-    (tmp_path / "assets" / hexd).write_bytes(data)
-    make(q, "a", 1, scene_json='{"textures":{"t":{"type":"image","asset":"sha256:%s"}}}' % hexd)
-    other = RedisQueue(redis_server.url, prefix=q.prefix, assets_dir=tmp_path / "elsewhere")
-    l = other.lease("w", 30)
-    assert l.job_id == "a" and (tmp_path / "elsewhere" / hexd).read_bytes() == data
+    api_side = q.asset_store(tmp_path / "assets")
+    aid = api_side.put(data)
+    api_side.publish([aid])  # what the API does when it queues a job using the asset
+    other = RedisQueue(redis_server.url, prefix=q.prefix)
+    worker_side = other.asset_store(tmp_path / "elsewhere")
+    assert worker_side.path(aid) is None
+    assert worker_side.fetch([aid, "sha256:" + "0" * 64]) == ["sha256:" + "0" * 64]
+    assert worker_side.path(aid).read_bytes() == data
     other.close()
 
 
