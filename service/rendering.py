@@ -35,7 +35,7 @@ def asset_ids(scene: Scene) -> list[str]:
 
     (Belongs next to the scene model in the renderer; see the report of issue 13, item 11.)"""
     refs = [t.asset for t in scene.textures.values() if isinstance(t, ImageTexture) and t.asset]
-    refs += [o.asset for o in scene.objects if isinstance(o, Mesh) and getattr(o, "asset", None)]
+    refs += [o.asset for o in scene.objects if isinstance(o, Mesh) and o.asset]
     return list(dict.fromkeys(refs))
 
 

@@ -16,7 +16,7 @@ router = APIRouter(tags=["health"])
 
 
 def _workers(request: Request, queue: QueueBackend) -> int:
-    sup = getattr(request.app.state, "supervisor", None)
+    sup = request.app.state.supervisor
     if sup is not None:
         return sup.alive()
     return len(queue.lease_owners())
@@ -28,7 +28,7 @@ def problems(request: Request, queue: QueueBackend) -> list[str]:
     reason = queue.writable()
     if reason:
         out.append(f"store: {reason}; new jobs are refused and running jobs are paused until space is freed")
-    sup = getattr(request.app.state, "supervisor", None)
+    sup = request.app.state.supervisor
     if sup is not None:
         looping = sup.crash_loop()
         if looping:
@@ -58,7 +58,7 @@ async def metrics(request: Request, queue: QueueBackend = Depends(get_queue)):
 
     counts, depth, recent = await run_in_threadpool(collect)
     hub = request.app.state.hub
-    sup = getattr(request.app.state, "supervisor", None)
+    sup = request.app.state.supervisor
     lines = [
         "# HELP tessera_jobs Jobs by status.",
         "# TYPE tessera_jobs gauge",

@@ -159,3 +159,30 @@ def test_partial_images_add_only_new_tiles_and_match_a_full_assembly(app_and_wor
             seen.append(r.headers["x-tessera-cache"])
             assert c.get(f"/v1/jobs/{jid}/image.png?partial=1").headers["x-tessera-cache"] == "hit"
         assert seen == ["miss"] * 3
+
+
+def test_store_failures_are_the_queues_own_exception(tmp_path):
+    # callers never catch sqlite3 / redis errors: a locked database is QueueUnavailable, and the API says 503
+    import sqlite3
+
+    from service.queue import QueueUnavailable
+    from service.queue.sqlite import SQLiteQueue
+
+    q = SQLiteQueue(tmp_path / "q.db", busy_timeout_ms=100)
+    other = sqlite3.connect(tmp_path / "q.db", isolation_level=None)
+    other.execute("BEGIN EXCLUSIVE")
+    try:
+        with pytest.raises(QueueUnavailable) as info:
+            q.create_job("a", scene_json="{}", name=None, priority=0, width=8, height=8, tile_size=8,
+                         tiles=[{"index": 0, "x0": 0, "y0": 0, "x1": 8, "y1": 8}])
+        assert "busy" in str(info.value) and isinstance(info.value.__cause__, sqlite3.OperationalError)
+        s = Settings(data_dir=tmp_path / "d", renderer="fake", allowed_hosts="testserver")
+        app = create_app(s, queue=q)
+        with TestClient(app) as c:
+            r = c.post("/v1/jobs", json={"scene": tiny_scene(8, 8)})
+            assert r.status_code == 503 and r.headers["retry-after"] and "busy" in r.json()["detail"]
+    finally:
+        other.execute("ROLLBACK")
+        other.close()
+    assert q.create_job("a", scene_json="{}", name=None, priority=0, width=8, height=8, tile_size=8,
+                        tiles=[]).status == "done"

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import os
-import sqlite3
 import subprocess
 import time
 
@@ -13,7 +12,7 @@ import pytest
 from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect as ws_connect
 
-from svc_helpers import PY, ROOT, ServerProc, free_port, tiny_scene
+from svc_helpers import PY, ROOT, free_port, tiny_scene
 
 HUGE = "99999999999999999999"  # > 2^64: overflowed SQLite before
 
