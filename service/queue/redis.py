@@ -586,13 +586,8 @@ class RedisQueue(QueueBackend):
     def create_job(self, job_id, *, scene_json, name, priority, width, height, tile_size, tiles,
                    batch_id=None, meta=None, limits=None) -> JobRecord:
         limits = limits or {}
-        flat: list = []
-        for d in tiles:
-            flat += [d["index"], d["x0"], d["y0"], d["x1"], d["y1"]]
-        res = self._create(args=self._args(
-            job_id, scene_json, "" if name is None else "=" + name, int(priority), width, height, tile_size,
-            batch_id or "", json.dumps(meta or {}), limits.get("max_queued_jobs", 0),
-            limits.get("max_queued_pixels", 0), *flat))
+        res = self._create(args=self._create_args(job_id, scene_json, name, priority, width, height, tile_size, tiles,
+                                                  batch_id, meta, limits))
         kind = res[0].decode()
         if kind == "max_queued_jobs":
             raise QueueFull("max_queued_jobs", f"the queue is full: {res[1]} jobs queued or running "
@@ -601,6 +596,48 @@ class RedisQueue(QueueBackend):
             raise QueueFull("max_queued_pixels", f"the queue is full: {res[1]} pixels queued or running, this job "
                             f"adds {width * height} (limit max_queued_pixels={limits['max_queued_pixels']}); retry later")
         return self.get_job(job_id)
+
+    def _create_args(self, job_id, scene_json, name, priority, width, height, tile_size, tiles, batch_id, meta,
+                     limits) -> list:
+        flat: list = []
+        for d in tiles:
+            flat += [d["index"], d["x0"], d["y0"], d["x1"], d["y1"]]
+        return self._args(job_id, scene_json, "" if name is None else "=" + name, int(priority), width, height,
+                          tile_size, batch_id or "", json.dumps(meta or {}), limits.get("max_queued_jobs", 0),
+                          limits.get("max_queued_pixels", 0), *flat)
+
+    def create_batch_jobs(self, batch_id, jobs, meta=None, limits=None) -> list[str]:
+        """All jobs and the batch in one MULTI/EXEC, after checking the limits under WATCH (retried if another
+        client changed the live jobs meanwhile): all or nothing, and no one sees part of the batch."""
+        limits = limits or {}
+        ids = [job_id for job_id, _ in jobs]
+        pixels = sum(k["width"] * k["height"] for _, k in jobs)
+        live_key, px_key = self._k("live"), self._k("livepx")
+        with self.r.pipeline(transaction=True) as pipe:
+            for _ in range(50):
+                try:
+                    pipe.watch(live_key, px_key)
+                    n, px = int(pipe.scard(live_key)), int(pipe.get(px_key) or 0)
+                    if "max_queued_jobs" in limits and n + len(jobs) > limits["max_queued_jobs"]:
+                        raise QueueFull("max_queued_jobs", f"the queue is full: {n} jobs queued or running, the batch "
+                                        f"adds {len(jobs)} (limit max_queued_jobs={limits['max_queued_jobs']}); "
+                                        "retry later")
+                    if "max_queued_pixels" in limits and px + pixels > limits["max_queued_pixels"]:
+                        raise QueueFull("max_queued_pixels", f"the queue is full: {px} pixels queued or running, this "
+                                        f"batch adds {pixels} (limit max_queued_pixels={limits['max_queued_pixels']});"
+                                        " retry later")
+                    pipe.multi()
+                    for job_id, k in jobs:
+                        self._create(args=self._create_args(job_id, k["scene_json"], k["name"], k["priority"],
+                                                            k["width"], k["height"], k["tile_size"], k["tiles"],
+                                                            batch_id, k.get("meta"), {}), client=pipe)
+                    pipe.hset(self._k("batch", batch_id), mapping={
+                        "created_at": repr(time.time()), "job_ids": json.dumps(ids), "meta": json.dumps(meta or {})})
+                    pipe.execute()
+                    return ids
+                except redis_lib.WatchError:
+                    continue
+        raise QueueUnavailable("the queue changed too often while adding the batch; retry later")
 
     def get_job(self, job_id: str) -> JobRecord | None:
         return _job(self.r.hmget(self._k("job", job_id), _JOB_FIELDS))
