@@ -126,6 +126,7 @@ class BatchPublic(BaseModel):
     created_at: float
     counts: dict[str, int]
     progress: Progress
+    meta: dict[str, Any] = {}
     jobs: list[JobPublic]
 
 
@@ -133,3 +134,31 @@ class AssetPublic(BaseModel):
     id: str
     size: int
     kind: str
+
+
+def _inline_defs(node, defs):
+    # replace {"$ref": "#/$defs/X"} by X itself (an inline OpenAPI request body has no $defs of its own)
+    if isinstance(node, dict):
+        ref = node.get("$ref", "")
+        if ref.startswith("#/$defs/"):
+            return _inline_defs(defs[ref[8:]], defs)
+        return {k: _inline_defs(v, defs) for k, v in node.items()}
+    if isinstance(node, list):
+        return [_inline_defs(v, defs) for v in node]
+    return node
+
+
+def json_body(model: type[BaseModel]) -> dict[str, Any]:
+    """Return `openapi_extra` declaring a JSON request body of `model` (for routes that read the body
+    themselves, to report every problem by its JSON path)."""
+    schema = model.model_json_schema()
+    defs = schema.pop("$defs", {})
+    return {"requestBody": {"required": True, "content": {"application/json": {"schema": _inline_defs(schema, defs)}}}}
+
+
+def links_to_job(id_pointer: str = "$response.body#/id") -> dict[str, Any]:
+    """Return OpenAPI response links from a created job to the operations that take its id."""
+    ops = {"GetJob": "get_job_v1_jobs__job_id__get", "JobTiles": "job_tiles_v1_jobs__job_id__tiles_get",
+           "CancelJob": "cancel_job_v1_jobs__job_id__cancel_post", "DeleteJob": "delete_job_v1_jobs__job_id__delete",
+           "JobImage": "image_v1_jobs__job_id__image__fmt__get", "JobHeatmap": "heatmap_v1_jobs__job_id__heatmap__fmt__get"}
+    return {name: {"operationId": op, "parameters": {"job_id": id_pointer}} for name, op in ops.items()}

@@ -58,6 +58,8 @@ class Settings(BaseSettings):
     max_queued_pixels: int = Field(default=256 * 1024 * 1024, ge=1, description="pixels of queued+running jobs; beyond: 429")
     max_job_pixels: int = Field(default=4096 * 4096, ge=1)
     max_job_samples: int = Field(default=4096 * 4096 * 64, ge=1, description="pixels x max camera rays per pixel")
+    max_job_tiles: int = Field(default=65536, ge=1, description="tiles of one job (4096x4096 at tile_size 16); each "
+                               "tile is a row in the store and an event")
     max_scene_texels: int = Field(default=4096 * 4096, ge=1, description="texels of a scene's image textures, "
                                   "read from their headers at submit time (decoding costs ~40 bytes a texel)")
     max_scene_triangles: int = Field(default=5_000_000, ge=1, description="triangles of a scene's meshes, inline "

@@ -39,7 +39,13 @@ def sniff(data: bytes) -> str | None:
 
 
 @router.post("", status_code=201, response_model=AssetPublic, dependencies=[Depends(require_token)],
-             responses={413: {"description": "larger than max_asset_bytes"}, 415: {"description": "unsupported type"}})
+             openapi_extra={"requestBody": {"required": True, "content": {
+                 "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+                 "multipart/form-data": {"schema": {"type": "object", "required": ["file"], "properties": {
+                     "file": {"type": "string", "format": "binary"}}}}}}},
+             responses={201: {"description": "stored", "links": {"GetAsset": {
+                 "operationId": "info_v1_assets__asset_id__get", "parameters": {"asset_id": "$response.body#/id"}}}},
+                        413: {"description": "larger than max_asset_bytes"}, 415: {"description": "unsupported type"}})
 async def upload(request: Request, settings: Settings = Depends(get_settings)):
     """Upload raw bytes (any content type) or multipart/form-data with a `file` field."""
     ctype = request.headers.get("content-type", "")

@@ -17,7 +17,7 @@ from renderer.scene import SceneError
 from ..deps import (BodyError, get_queue, get_settings, job_public, limit_response, problems_response, read_body,
                     require_read_token, require_token)
 from ..queue import QueueBackend, QueueFull
-from ..schemas import BatchCreate, BatchPublic, JobCreate
+from ..schemas import BatchCreate, BatchPublic, JobCreate, json_body, links_to_job
 from ..settings import Settings
 from .jobs import prepare_job, total_limits
 
@@ -124,7 +124,14 @@ def aggregate(jobs) -> tuple[str, dict[str, int], dict[str, Any]]:
     return status, counts, progress
 
 
-@router.post("", status_code=202, dependencies=[Depends(require_token)])
+@router.post("", status_code=202, response_model=BatchPublic, dependencies=[Depends(require_token)],
+             openapi_extra=json_body(BatchCreate),
+             responses={202: {"description": "the batch, queued", "links": {"GetBatch": {
+                 "operationId": "get_batch_v1_batches__batch_id__get", "parameters": {"batch_id": "$response.body#/id"}},
+                 **links_to_job("$response.body#/jobs/0/id")}},
+                 415: {"description": "the body is not application/json"},
+                 422: {"description": "invalid jobs; `problems` names each JSON path"},
+                 429: {"description": "queue full; `limit` names the limit"}})
 async def create_batch(request: Request, settings: Settings = Depends(get_settings),
                        queue: QueueBackend = Depends(get_queue)):
     """Submit a list of jobs, or a base scene plus a sweep; returns 202 with the batch."""

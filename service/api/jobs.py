@@ -22,7 +22,7 @@ from ..queue import QueueBackend, QueueFull
 from ..queue.base import STATUSES
 from ..assetstore import AssetStore
 from ..rendering import asset_ids, make_resolver, validate_scene
-from ..schemas import JobCreate, JobList, JobPublic
+from ..schemas import JobCreate, JobList, JobPublic, json_body, links_to_job
 from ..settings import Settings
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
@@ -51,6 +51,14 @@ def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene", asse
         assets.publish(asset_ids(scene))
     tile_size = body.tile_size or settings.default_tile_size
     tiles = TileGrid(scene.image.width, scene.image.height, tile_size)
+    if len(tiles) > settings.max_job_tiles:
+        side = tile_size
+        while len(TileGrid(scene.image.width, scene.image.height, side)) > settings.max_job_tiles:
+            side *= 2
+        where = prefix[:-len(".scene")] + ".tile_size" if prefix.endswith("].scene") else "tile_size"
+        raise SceneError([f"{where}: {tile_size} makes {len(tiles)} tiles of a {scene.image.width}x"
+                          f"{scene.image.height} image, more than the limit max_job_tiles={settings.max_job_tiles} "
+                          f"(use tile_size {side} or more)"])
     return dict(scene_json=canonical_json(scene), name=body.name, priority=body.priority,
                 width=scene.image.width, height=scene.image.height, tile_size=tile_size, tiles=tiles)
 
@@ -60,8 +68,12 @@ def total_limits(settings: Settings) -> dict[str, int]:
 
 
 @router.post("", status_code=202, response_model=JobPublic, dependencies=[Depends(require_token)],
-             responses={422: {"description": "invalid job; `problems` names each JSON path"},
-                        429: {"description": "queue full; `limit` names the limit"}})
+             openapi_extra=json_body(JobCreate),
+             responses={202: {"description": "the job, queued", "links": links_to_job()},
+                        415: {"description": "the body is not application/json"},
+                        422: {"description": "invalid job; `problems` names each JSON path"},
+                        429: {"description": "queue full; `limit` names the limit"},
+                        507: {"description": "the store's disk is full"}})
 async def submit_job(request: Request, settings: Settings = Depends(get_settings),
                      queue: QueueBackend = Depends(get_queue)):
     """Submit a scene; returns 202 with the job (render it with the workers)."""

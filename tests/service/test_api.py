@@ -186,3 +186,12 @@ def test_store_failures_are_the_queues_own_exception(tmp_path):
         other.close()
     assert q.create_job("a", scene_json="{}", name=None, priority=0, width=8, height=8, tile_size=8,
                         tiles=[]).status == "done"
+
+
+def test_tiles_per_job_are_limited(app_and_worker):
+    app, _ = app_and_worker(max_job_tiles=100)
+    with TestClient(app) as c:
+        r = c.post("/v1/jobs", json={"scene": tiny_scene(256, 256), "tile_size": 8})  # 1024 tiles
+        assert r.status_code == 422
+        assert "max_job_tiles=100" in r.text and "tile_size 32 or more" in r.text, r.text
+        assert c.post("/v1/jobs", json={"scene": tiny_scene(256, 256), "tile_size": 32}).status_code == 202
