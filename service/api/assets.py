@@ -80,5 +80,8 @@ async def info(asset_id: str, request: Request):
     p = request.app.state.assets.path(asset_id)
     if p is None:
         raise HTTPException(404, f"no asset {asset_id!r}")
-    head = p.read_bytes()[:65536]
-    return {"id": asset_id, "size": p.stat().st_size, "kind": sniff(head) or "unknown"}
+    def head() -> bytes:
+        with open(p, "rb") as f:  # the first 64 KiB say the kind; an asset may be 32 MB
+            return f.read(65536)
+
+    return {"id": asset_id, "size": p.stat().st_size, "kind": sniff(await run_in_threadpool(head)) or "unknown"}
