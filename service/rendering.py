@@ -26,7 +26,8 @@ RenderFn = Callable[[Scene, Tile, Callable[[], bool] | None, AssetResolver], tup
 
 
 # The one abort exception: the renderer raises it when `should_abort` says so, the worker raises it itself
-# (test delay, a lease lost after rendering); the worker re-queues the tile without counting an attempt.
+# (test delay, a lease lost after rendering); the worker re-queues the tile without counting an attempt
+# or logging a failure (a graceful stop or a cancel used to be recorded as "tile ... failed: ").
 Aborted = RenderAborted
 
 

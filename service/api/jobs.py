@@ -11,7 +11,7 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Request, WebSocket
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
 
-from renderer.scene import SceneError, canonical_json
+from renderer.scene import SceneError, canonical_json, parse_scene
 from renderer.tiles import split_tiles
 
 from .. import results
@@ -19,11 +19,12 @@ from ..deps import (MAX_INT, BodyError, get_queue, get_settings, job_public, lim
                     read_body, require_read_token, require_token, token_ok)
 from ..events import EventHub, progress_of, sse_event, sse_plain, ws_event, ws_frame
 from ..queue import QueueBackend, QueueFull
-from ..queue.base import STATUSES
 from ..assetstore import AssetStore
+from ..queue.base import STATUSES
 from ..rendering import asset_ids, make_resolver, validate_scene
 from ..schemas import JobCreate, JobList, JobPublic, json_body, links_to_job
 from ..settings import Settings
+from ..tileorder import stratified
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
@@ -39,8 +40,8 @@ class TileGrid:
     def __len__(self) -> int:
         return -(-self.width // self.tile_size) * -(-self.height // self.tile_size)
 
-    def __iter__(self):
-        return (t.to_dict() for t in split_tiles(self.width, self.height, self.tile_size))
+    def __iter__(self):  # in render order (service/tileorder.py)
+        return (t.to_dict() for t in stratified(split_tiles(self.width, self.height, self.tile_size)))
 
 
 def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene", assets: AssetStore | None = None) -> dict:
@@ -132,6 +133,13 @@ async def job_tiles(job_id: str, state: str | None = Query(None, description="qu
     tiles = await run_in_threadpool(queue.tiles, job_id)
     return [{"index": t.index, "state": t.state, "attempts": t.attempts, "x0": t.x0, "y0": t.y0, "x1": t.x1,
              "y1": t.y1} for t in tiles if state is None or t.state == state]
+
+
+@router.get("/{job_id}/scene", dependencies=[Depends(require_read_token)])
+async def job_scene(job_id: str, queue: QueueBackend = Depends(get_queue)):
+    """The job's scene as validated (defaults left out, assets by id): submit it again to re-run or clone the job."""
+    job = await _job(queue, job_id)
+    return parse_scene(job.scene_json).model_dump(mode="json", by_alias=True, exclude_defaults=True)
 
 
 @router.post("/{job_id}/cancel", response_model=JobPublic, dependencies=[Depends(require_token)])

@@ -1,0 +1,787 @@
+"""The texture stage as one compiled loop: a scene's textures packed into a table, then per hit the
+mapping, the footprint, every textured colour field and the bumped shading normal.
+
+:func:`build_table` packs compiled textures (the classes of :mod:`.image` and
+:mod:`.procedural`) into flat arrays (:class:`TextureTable`): a kind code, an
+int and a float parameter row per texture, the noise lattices, and the MIP
+pyramids of all image textures concatenated into one texel array (levels
+addressed by a global level index, as :func:`renderer.textures.image.lookup_kernel`
+addresses one pyramid; luminance pyramids for bump maps store the luminance in
+channel 0).  :func:`texture_stage_kernel` then makes one pass over the hits.  It
+computes the same quantities as the numpy implementation it replaces, which
+stays as the tests' oracle:
+
+* the texture context (``renderer.surface.texture_context``): object-space
+  point, uv per mapping (:mod:`.mapping`, Mogenet triangle derivatives of
+  :func:`.bump.triangle_derivatives`, plane axes, box faces), dP/du, dP/dv, the
+  uv footprint and the object-space footprint width;
+* colours: ``CompiledTexture.color`` of every kind (image nearest / bilinear /
+  trilinear with repeat / clamp / mirror wrapping, box-filtered checkers, noise,
+  turbulence, wood, marble);
+* bump: ``CompiledTexture.height_derivatives``, :func:`.bump.blinn_normal`
+  (``project=True``) and :func:`.bump.bound_shading_normal` (``cos_min=0.01``).
+
+The results agree with the numpy path to rounding (numpy's and LLVM's
+transcendental functions may differ in the last bit).
+
+Performance note: the stage loop is written flat, with helpers that take only
+scalars.  Numba reference-counts every array that is passed to a function or
+bound to a new name inside a loop (even an ``inline="always"`` one), and those
+atomic increments cost more than the texture work itself (a version with the
+context in an inlined helper ran 6x slower).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from renderer.wavefront import BOX, PLANE, SPHERE, TRIANGLE
+
+from .image import ImageTextureData, _level_of, _linear_indices, _nearest_index, _reduce
+from .noise import marble3, noise3, turbulence3_aa, wood3
+from .procedural import (
+    MarbleTextureData,
+    NoiseTextureData,
+    ObjectCheckerData,
+    TurbulenceTextureData,
+    UVCheckerData,
+    WoodTextureData,
+)
+
+# texture kind codes
+K_IMAGE, K_UV_CHECKER, K_OBJECT_CHECKER, K_NOISE, K_TURBULENCE, K_WOOD, K_MARBLE = range(7)
+# mapping codes (renderer.compile.MAPPING_CODES)
+M_UV, M_SPHERICAL, M_PLANAR, M_CYLINDRICAL = 0, 1, 2, 3
+
+# int parameter columns
+I_KIND, I_OCTAVES, I_FILTER, I_WRAP, I_RGB0, I_RGBN, I_LUM0, I_LUMN, I_WIDTH, I_HEIGHT = range(10)
+N_INT = 10
+# float parameter columns: colours, texture-space transform q = A p + b, then scalars
+F_C0, F_C1, F_A, F_B = 0, 3, 6, 15
+(F_FWSCALE, F_STEP, F_FREQ, F_LAM, F_OMEGA, F_BANDS, F_AMOUNT,
+ F_SU, F_SV, F_OU, F_OV, F_FSCALE) = range(18, 30)
+N_FLOAT = 30
+
+# columns of the per-hit context array (ctx_mode 1 writes it, 2 reads it)
+C_P, C_UV, C_DPDU, C_DPDV, C_FP, C_PFW = 0, 3, 5, 8, 11, 12
+N_CTX = 13
+CTX_COMPUTE, CTX_RECORD, CTX_GIVEN = 0, 1, 2
+
+TWO_PI = 2.0 * math.pi
+
+
+@dataclass
+class TextureTable:
+    """A scene's textures as flat arrays for :func:`texture_stage_kernel`, t textures.
+
+    ints : (t, N_INT) int64 kind code and integer parameters (columns ``I_*``)
+    floats : (t, N_FLOAT) float64 colours, transform and scalar parameters (columns ``F_*``)
+    perms : (t, 512) int32 noise lattices (zeros for textures without one)
+    texels : (n, 3) float32 every MIP level of every pyramid (RGB, or luminance in channel 0)
+    lev_off, lev_w, lev_h : (levels,) int64 first texel, width and height of each level
+    """
+
+    ints: np.ndarray
+    floats: np.ndarray
+    perms: np.ndarray
+    texels: np.ndarray
+    lev_off: np.ndarray
+    lev_w: np.ndarray
+    lev_h: np.ndarray
+
+    def arrays(self) -> tuple:
+        """Return the table as the tuple the kernel takes."""
+        return self.ints, self.floats, self.perms, self.texels, self.lev_off, self.lev_w, self.lev_h
+
+
+class _Pyramids:
+    """Concatenates MIP pyramids into one (texels, 3) array; `add` returns (first level, level count).
+
+    The RGB pyramids' own ``data`` are then rebound to views of the packed array (same values), so the
+    texels are held once.
+    """
+
+    def __init__(self):
+        self.data: list[np.ndarray] = []
+        self.off: list[np.ndarray] = []
+        self.w: list[np.ndarray] = []
+        self.h: list[np.ndarray] = []
+        self.texels = 0
+        self.levels = 0
+        self.shared: list = []  # (RGB pyramid, first texel): rebound to views of the packed array
+
+    def add(self, pyr) -> tuple[int, int]:
+        first = self.levels
+        d = pyr.data
+        if d.shape[1] == 1:  # luminance: channel 0
+            d = np.concatenate([d, np.zeros((d.shape[0], 2), np.float32)], axis=1)
+        else:
+            self.shared.append((pyr, self.texels))
+        self.data.append(d)
+        self.off.append(pyr.offsets + self.texels)
+        self.w.append(pyr.widths)
+        self.h.append(pyr.heights)
+        self.texels += d.shape[0]
+        self.levels += pyr.nlevels
+        return first, pyr.nlevels
+
+    def arrays(self):
+        if not self.data:
+            return np.zeros((1, 3), np.float32), np.zeros(1, np.int64), np.ones(1, np.int64), np.ones(1, np.int64)
+        texels = np.ascontiguousarray(np.concatenate(self.data), dtype=np.float32)
+        for pyr, start in self.shared:  # one copy of the texels, not two
+            pyr.data = texels[start:start + pyr.data.shape[0]]
+        return (texels, np.concatenate(self.off).astype(np.int64), np.concatenate(self.w).astype(np.int64),
+                np.concatenate(self.h).astype(np.int64))
+
+
+def _solid_floats(row: np.ndarray, tex) -> None:
+    row[F_A:F_A + 9] = np.asarray(tex.A, np.float64).reshape(9)
+    row[F_B:F_B + 3] = tex.b
+    row[F_FWSCALE] = tex._fw_scale
+    row[F_STEP] = tex._step
+
+
+def build_table(textures, color_used, bump_used) -> TextureTable | None:
+    """Return the TextureTable of `textures` (a CompiledScene's list), or None if one is of an unknown class.
+
+    `color_used` / `bump_used` : sets of texture indices looked up as a colour / as a bump map;
+    only those image textures build (and pack) their RGB / luminance pyramids.
+    """
+    t = max(len(textures), 1)
+    ints = np.zeros((t, N_INT), np.int64)
+    floats = np.zeros((t, N_FLOAT), np.float64)
+    perms = np.zeros((t, 512), np.int32)
+    pyr = _Pyramids()
+    for i, tex in enumerate(textures):
+        ir, fr = ints[i], floats[i]
+        if hasattr(tex, "colors"):
+            fr[F_C0:F_C0 + 3] = tex.colors[0]
+            fr[F_C1:F_C1 + 3] = tex.colors[1]
+        if isinstance(tex, ImageTextureData):
+            ir[I_KIND] = K_IMAGE
+            ir[I_FILTER], ir[I_WRAP] = tex._filt, tex._wrap
+            ir[I_WIDTH], ir[I_HEIGHT] = tex.width, tex.height
+            if i in color_used:
+                ir[I_RGB0], ir[I_RGBN] = pyr.add(tex.rgb_pyramid)
+            if i in bump_used:
+                ir[I_LUM0], ir[I_LUMN] = pyr.add(tex.lum_pyramid)
+            fr[F_SU], fr[F_SV] = tex.scale
+            fr[F_OU], fr[F_OV] = tex.offset
+            fr[F_FSCALE] = tex._fscale
+        elif isinstance(tex, UVCheckerData):
+            ir[I_KIND] = K_UV_CHECKER
+            fr[F_FREQ] = tex.frequency
+        elif isinstance(tex, ObjectCheckerData):
+            ir[I_KIND] = K_OBJECT_CHECKER
+            fr[F_FREQ] = tex.frequency
+            _solid_floats(fr, tex)
+        elif isinstance(tex, NoiseTextureData):
+            ir[I_KIND] = K_NOISE
+            fr[F_FREQ] = tex.frequency
+            perms[i] = tex.perm
+            _solid_floats(fr, tex)
+        elif isinstance(tex, TurbulenceTextureData):
+            ir[I_KIND] = K_TURBULENCE
+            ir[I_OCTAVES] = tex.octaves
+            fr[F_FREQ], fr[F_LAM], fr[F_OMEGA] = tex.frequency, tex.lam, tex.omega
+            perms[i] = tex.perm
+            _solid_floats(fr, tex)
+        elif isinstance(tex, (WoodTextureData, MarbleTextureData)):
+            ir[I_KIND] = K_WOOD if isinstance(tex, WoodTextureData) else K_MARBLE
+            ir[I_OCTAVES] = int(tex.model.octaves)
+            fr[F_BANDS] = tex.bands
+            fr[F_AMOUNT] = float(tex.model.turbulence)
+            fr[F_FREQ] = float(tex.model.frequency)
+            perms[i] = tex.perm
+            _solid_floats(fr, tex)
+        else:
+            return None
+    return TextureTable(ints, floats, perms, *pyr.arrays())
+
+
+# --------------------------------------------------------------------------- scalar pieces
+
+
+@njit(cache=True, inline="always")
+def _fin(x):
+    return x if math.isfinite(x) else 0.0
+
+
+@njit(cache=True, inline="always")
+def _normalize(x, y, z, fx, fy, fz):
+    # (unit vector or the fallback, ok) as bump._normalize
+    ln = math.sqrt(x * x + y * y + z * z)
+    if ln > 1e-300 and math.isfinite(ln):
+        return x / ln, y / ln, z / ln, True
+    return fx, fy, fz, False
+
+
+@njit(cache=True, inline="always")
+def _azimuth_u(x, z):
+    phi = math.atan2(-z, x)
+    u = (phi + TWO_PI if phi < 0.0 else phi) / TWO_PI
+    return 0.0 if u >= 1.0 else u
+
+
+@njit(cache=True)
+def spherical1(x, y, z):
+    """Spherical (u, v, dpdu xyz, dpdv xyz) of one point; see :func:`renderer.textures.mapping.spherical`."""
+    x, y, z = _fin(x), _fin(y), _fin(z)
+    r = math.sqrt(x * x + y * y + z * z)
+    rho = math.sqrt(x * x + z * z)
+    rs = r if r > 0.0 else 1.0
+    cos_t = min(max(y / rs, -1.0), 1.0)
+    theta = math.acos(cos_t)
+    u = _azimuth_u(x, z)
+    v = 1.0 - theta / math.pi if r > 0.0 else 0.5
+    if rho <= 1e-300:
+        dx, dy, dz = -r * cos_t, 0.0, 0.0
+    else:
+        dx, dy, dz = -x * y / rho, rho, -z * y / rho
+    return (u, v, TWO_PI * z, TWO_PI * 0.0, TWO_PI * -x,
+            math.pi * dx, math.pi * dy, math.pi * dz)
+
+
+@njit(cache=True)
+def cylindrical1(x, y, z):
+    """Cylindrical (u, v, dpdu xyz, dpdv xyz) of one point; see :func:`renderer.textures.mapping.cylindrical`."""
+    x, y, z = _fin(x), _fin(y), _fin(z)
+    return _azimuth_u(x, z), y, TWO_PI * z, TWO_PI * 0.0, TWO_PI * -x, 0.0, 1.0, 0.0
+
+
+@njit(cache=True)
+def triangle_derivatives1(p0x, p0y, p0z, p1x, p1y, p1z, p2x, p2y, p2z, u0, v0, u1, v1, u2, v2):
+    """Mogenet's (dpdu xyz, dpdv xyz) of one triangle; see :func:`renderer.textures.bump.triangle_derivatives`."""
+    p0x, p0y, p0z, p1x, p1y, p1z = _fin(p0x), _fin(p0y), _fin(p0z), _fin(p1x), _fin(p1y), _fin(p1z)
+    p2x, p2y, p2z = _fin(p2x), _fin(p2y), _fin(p2z)
+    u0, v0, u1, v1, u2, v2 = _fin(u0), _fin(v0), _fin(u1), _fin(v1), _fin(u2), _fin(v2)
+    e1x, e1y, e1z = p1x - p0x, p1y - p0y, p1z - p0z
+    e2x, e2y, e2z = p2x - p0x, p2y - p0y, p2z - p0z
+    du1, dv1 = u1 - u0, v1 - v0
+    du2, dv2 = u2 - u0, v2 - v0
+    det = du1 * dv2 - dv1 * du2
+    scale = (du1 * du1 + dv1 * dv1) + (du2 * du2 + dv2 * dv2)
+    ok = math.isfinite(det) and abs(det) > 1e-10 * scale and scale > 0
+    inv = 1.0 / det if ok else 0.0
+    ux = (dv2 * e1x - dv1 * e2x) * inv
+    uy = (dv2 * e1y - dv1 * e2y) * inv
+    uz = (dv2 * e1z - dv1 * e2z) * inv
+    vx = (-du2 * e1x + du1 * e2x) * inv
+    vy = (-du2 * e1y + du1 * e2y) * inv
+    vz = (-du2 * e1z + du1 * e2z) * inv
+    if ok and math.isfinite(ux) and math.isfinite(uy) and math.isfinite(uz) and math.isfinite(vx) \
+            and math.isfinite(vy) and math.isfinite(vz):
+        return ux, uy, uz, vx, vy, vz
+    nx, ny, nz, _ = _normalize(e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x, 0.0, 0.0, 1.0)
+    sign = 1.0 if nz >= 0.0 else -1.0
+    a = -1.0 / (sign + nz)
+    b = nx * ny * a
+    return 1.0 + sign * nx * nx * a, sign * b, -sign * nx, b, sign + ny * ny * a, -ny
+
+
+@njit(cache=True, inline="always")
+def _square_integral(x):
+    h = np.floor(x / 2.0)
+    return h + max(x - 2.0 * h - 1.0, 0.0)
+
+
+@njit(cache=True, inline="always")
+def _square_mean(x, w):
+    # mean of floor(t) mod 2 over [x - w/2, x + w/2]; as procedural._square_mean
+    if w > 1e-8:
+        m = (_square_integral(x + 0.5 * w) - _square_integral(x - 0.5 * w)) / w
+    else:
+        m = np.floor(x) - 2.0 * np.floor(x / 2.0)
+    return min(max(m, 0.0), 1.0)
+
+
+@njit(cache=True, inline="always")
+def _width(w):
+    return max(w, 0.0) if math.isfinite(w) else 1e30
+
+
+@njit(cache=True)
+def checker2(x, y, w):
+    """Box-filtered checker parity of (x, y) over width w; as procedural.checker_value for 2 coords."""
+    w = _width(w)
+    a = _square_mean(_fin(x), w)
+    d = _square_mean(_fin(y), w)
+    return a + d - 2.0 * a * d
+
+
+@njit(cache=True)
+def checker3(x, y, z, w):
+    """Box-filtered checker parity of (x, y, z) over width w; as procedural.checker_value for 3 coords."""
+    w = _width(w)
+    a = _square_mean(_fin(x), w)
+    d = _square_mean(_fin(y), w)
+    a = a + d - 2.0 * a * d
+    d = _square_mean(_fin(z), w)
+    return a + d - 2.0 * a * d
+
+
+@njit(cache=True)
+def solid_value1(floats, perms, ti, code, octaves, px, py, pz, p_fw):
+    """Value in [0, 1] of solid texture ti (kind `code`) at object point p, object-space footprint p_fw.
+
+    As ``_Solid.value_at`` of :mod:`.procedural`: q = A p + b, the footprint scaled into texture space.
+    """
+    qx = px * floats[ti, F_A + 0] + py * floats[ti, F_A + 1] + pz * floats[ti, F_A + 2] + floats[ti, F_B + 0]
+    qy = px * floats[ti, F_A + 3] + py * floats[ti, F_A + 4] + pz * floats[ti, F_A + 5] + floats[ti, F_B + 1]
+    qz = px * floats[ti, F_A + 6] + py * floats[ti, F_A + 7] + pz * floats[ti, F_A + 8] + floats[ti, F_B + 2]
+    fw = p_fw * floats[ti, F_FWSCALE]
+    f = floats[ti, F_FREQ]
+    if code == K_NOISE:
+        t = _width(fw * f)
+        k = 1.0
+        if t > 0.25:
+            k = max(0.0, 2.0 - 4.0 * t)
+        val = 0.5 * ((k * noise3(qx * f, qy * f, qz * f, perms[ti]) if k > 0.0 else 0.0) + 1.0)
+    elif code == K_TURBULENCE:
+        val = turbulence3_aa(qx * f, qy * f, qz * f, perms[ti], octaves, floats[ti, F_LAM], floats[ti, F_OMEGA],
+                             _width(fw * f))
+    elif code == K_WOOD:
+        val = wood3(qx, qy, qz, perms[ti], floats[ti, F_BANDS], floats[ti, F_AMOUNT], f, octaves, _width(fw))
+    elif code == K_MARBLE:
+        val = marble3(qx, qy, qz, perms[ti], floats[ti, F_BANDS], floats[ti, F_AMOUNT], f, octaves, _width(fw))
+    else:  # K_OBJECT_CHECKER
+        val = checker3(qx * f, qy * f, qz * f, fw * f)
+    return min(max(val, 0.0), 1.0)
+
+
+
+
+@njit(cache=True)
+def blinn1(nx, ny, nz, ux, uy, uz, vx, vy, vz, h_u, h_v, scale):
+    """Blinn's bumped unit normal of one hit, ``project=True``; see :func:`renderer.textures.bump.blinn_normal`."""
+    nx, ny, nz = _fin(nx), _fin(ny), _fin(nz)
+    ux, uy, uz, vx, vy, vz = _fin(ux), _fin(uy), _fin(uz), _fin(vx), _fin(vy), _fin(vz)
+    s = min(max(_fin(scale), -1e3), 1e3)
+    hu = min(max(_fin(h_u), -1e100), 1e100) * s
+    hv = min(max(_fin(h_v), -1e100), 1e100) * s
+    tx, ty, tz, n_ok = _normalize(nx, ny, nz, 0.0, 0.0, 1.0)
+    if n_ok:
+        d = ux * tx + uy * ty + uz * tz
+        ux, uy, uz = ux - d * tx, uy - d * ty, uz - d * tz
+        d = vx * tx + vy * ty + vz * tz
+        vx, vy, vz = vx - d * tx, vy - d * ty, vz - d * tz
+    bx, by, bz = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+    ln = math.sqrt(bx * bx + by * by + bz * bz)
+    n_good = ln > 1e-300 and math.isfinite(ln)
+    side = -1.0 if (n_ok and bx * tx + by * ty + bz * tz < 0.0) else 1.0
+    lns = ln if n_good else 1.0
+    # N x Pv and N x Pu
+    cvx, cvy, cvz = by * vz - bz * vy, bz * vx - bx * vz, bx * vy - by * vx
+    cux, cuy, cuz = by * uz - bz * uy, bz * ux - bx * uz, bx * uy - by * ux
+    dx = (hu * cvx - hv * cux) / lns
+    dy = (hu * cvy - hv * cuy) / lns
+    dz = (hu * cvz - hv * cuz) / lns
+    ox, oy, oz, ok = _normalize(bx / lns + side * dx / lns, by / lns + side * dy / lns, bz / lns + side * dz / lns,
+                                0.0, 0.0, 1.0)
+    if n_ok and ox * tx + oy * ty + oz * tz < 0.0:
+        ox, oy, oz = -ox, -oy, -oz
+    if n_good and ok:
+        return ox, oy, oz
+    if n_ok:
+        fx, fy, fz, _ = _normalize(tx, ty, tz, 0.0, 0.0, 1.0)
+    else:
+        fx, fy, fz, _ = _normalize(bx, by, bz, 0.0, 0.0, 1.0)
+    return fx, fy, fz
+
+
+@njit(cache=True)
+def bound1(sx, sy, sz, gx, gy, gz, wx, wy, wz, cos_min):
+    """The bounded shading normal of one hit; see :func:`renderer.textures.bump.bound_shading_normal`."""
+    sx, sy, sz = _fin(sx), _fin(sy), _fin(sz)
+    gx, gy, gz, _ = _normalize(_fin(gx), _fin(gy), _fin(gz), 0.0, 0.0, 1.0)
+    wx, wy, wz, _ = _normalize(_fin(wx), _fin(wy), _fin(wz), gx, gy, gz)
+    if gx * wx + gy * wy + gz * wz < 0.0:
+        gx, gy, gz = -gx, -gy, -gz
+    sx, sy, sz, _ = _normalize(sx, sy, sz, gx, gy, gz)
+    if sx * gx + sy * gy + sz * gz < 0.0:
+        sx, sy, sz = -sx, -sy, -sz
+    d = 2.0 * (wx * sx + wy * sy + wz * sz)
+    rx, ry, rz = d * sx - wx, d * sy - wy, d * sz - wz
+    rg = rx * gx + ry * gy + rz * gz
+    if not (rg < cos_min):
+        return sx, sy, sz
+    wg = wx * gx + wy * gy + wz * gz
+    tx, ty, tz, t_ok = _normalize(rx - rg * gx, ry - rg * gy, rz - rg * gz, 0.0, 0.0, 0.0)
+    if not t_ok:
+        tx, ty, tz, _ = _normalize(-(wx - wg * gx), -(wy - wg * gy), -(wz - wg * gz), 0.0, 0.0, 0.0)
+    c = min(max(cos_min, 0.0), 1.0)
+    sq = math.sqrt(1.0 - c * c)
+    hx, hy, hz, _ = _normalize(wx + (tx * sq + c * gx), wy + (ty * sq + c * gy), wz + (tz * sq + c * gz),
+                               gx, gy, gz)
+    return hx, hy, hz
+
+
+# --------------------------------------------------------------------------- the stage
+
+
+@njit(cache=True)
+def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist, idx, geo, mats, tab,
+                         pixel_spread, kd, ks, ke, kr, kt, counts, ctx, ctx_mode):
+    """Texture and bump every hit whose material needs it, in one pass; edits kd..kt and `ns` in place.
+
+    Parameters
+    ----------
+    p, ng, ns : (m, 3) float64 hit points, geometric and shading normals (``ns`` is bumped in place)
+    mat, obj, kind, prim : (m,) material, object, primitive kind and index; bu, bv : (m,) float64 barycentrics
+    ro, rd : (n, 3) float64 ray origins and directions; rdist : (n,) path lengths; idx : (m,) ray of each hit
+    geo : (obj_mapping (o,), world_to_object (o, 4, 4), plane_u, plane_v (planes, 3), box_min, box_max
+        (boxes, 3), triangles (t, 3) int64, vertices (v, 3), vertex_uvs (v, 2), tri_has_uv (t,) bool)
+    mats : (tex (materials, 5) int64, bump_tex (materials,) int64, bump_scale (materials,) float64)
+    tab : :meth:`TextureTable.arrays`
+    pixel_spread : float, the camera's pixel width per unit distance
+    kd, ks, ke, kr, kt : (m, 3) float64 material colours; textured fields are overwritten
+    counts : (3,) int64, incremented by [textured hits, texture lookups, bump lookups]
+    ctx : (m, N_CTX) float64 texture contexts (columns ``C_*``), or (0, N_CTX) with CTX_COMPUTE
+    ctx_mode : CTX_COMPUTE (compute the contexts), CTX_RECORD (compute and write them to `ctx`) or
+        CTX_GIVEN (read them from `ctx`, for tests that feed arbitrary contexts)
+    """
+    obj_map, w2o, plane_u, plane_v, box_min, box_max, tris, verts, vuvs, has_uv = geo
+    mtex, mbump, mbscale = mats
+    ints, floats, perms, texels, lev_off, lev_w, lev_h = tab
+    nf = mtex.shape[1]
+    for r in range(p.shape[0]):
+        mi = mat[r]
+        tb = mbump[mi]
+        need = tb >= 0
+        for k in range(nf):
+            if mtex[mi, k] >= 0:
+                need = True
+        if not need:
+            continue
+        counts[0] += 1
+        j = idx[r]
+
+        # ---- the texture context: object-space point, uv, dP/du, dP/dv, footprints
+        if ctx_mode == CTX_GIVEN:
+            px, py, pz = ctx[r, 0], ctx[r, 1], ctx[r, 2]
+            u, v = ctx[r, 3], ctx[r, 4]
+            ux, uy, uz = ctx[r, 5], ctx[r, 6], ctx[r, 7]
+            vx, vy, vz = ctx[r, 8], ctx[r, 9], ctx[r, 10]
+            fp, pfw = ctx[r, 11], ctx[r, 12]
+        else:
+            o = obj[r]
+            kr_ = kind[r]
+            q = prim[r]
+            wx, wy, wz = p[r, 0], p[r, 1], p[r, 2]
+            px = w2o[o, 0, 0] * wx + w2o[o, 0, 1] * wy + w2o[o, 0, 2] * wz + w2o[o, 0, 3]
+            py = w2o[o, 1, 0] * wx + w2o[o, 1, 1] * wy + w2o[o, 1, 2] * wz + w2o[o, 1, 3]
+            pz = w2o[o, 2, 0] * wx + w2o[o, 2, 1] * wy + w2o[o, 2, 2] * wz + w2o[o, 2, 3]
+            mp = obj_map[o]
+            u = 0.0
+            v = 0.0
+            ux = uy = uz = vx = vy = vz = 0.0
+            planar_xy = False
+            if mp == M_UV:
+                if kr_ == TRIANGLE:
+                    if has_uv[q]:
+                        i0, i1, i2 = tris[q, 0], tris[q, 1], tris[q, 2]
+                        b1, b2 = bu[r], bv[r]
+                        b0 = 1.0 - b1 - b2
+                        u = vuvs[i0, 0] * b0 + vuvs[i1, 0] * b1 + vuvs[i2, 0] * b2
+                        v = vuvs[i0, 1] * b0 + vuvs[i1, 1] * b1 + vuvs[i2, 1] * b2
+                        ux, uy, uz, vx, vy, vz = triangle_derivatives1(
+                            verts[i0, 0], verts[i0, 1], verts[i0, 2], verts[i1, 0], verts[i1, 1], verts[i1, 2],
+                            verts[i2, 0], verts[i2, 1], verts[i2, 2], vuvs[i0, 0], vuvs[i0, 1], vuvs[i1, 0],
+                            vuvs[i1, 1], vuvs[i2, 0], vuvs[i2, 1])
+                    else:  # a uv mapping on a mesh without uvs falls back to planar object (x, y)
+                        planar_xy = True
+            elif mp == M_SPHERICAL:
+                u, v, ux, uy, uz, vx, vy, vz = spherical1(px, py, pz)
+            elif mp == M_CYLINDRICAL:
+                u, v, ux, uy, uz, vx, vy, vz = cylindrical1(px, py, pz)
+            elif mp == M_PLANAR:
+                if kr_ == PLANE:
+                    ux, uy, uz = plane_u[q, 0], plane_u[q, 1], plane_u[q, 2]
+                    vx, vy, vz = plane_v[q, 0], plane_v[q, 1], plane_v[q, 2]
+                    u = px * ux + py * uy + pz * uz
+                    v = px * vx + py * vy + pz * vz
+                elif kr_ == BOX:  # each face is the unit square across its extent
+                    a0, a1, a2 = abs(ng[r, 0]), abs(ng[r, 1]), abs(ng[r, 2])
+                    axis = 0  # the first largest |ng| component (numpy.argmax)
+                    if a1 > a0:
+                        axis = 2 if a2 > a1 else 1
+                    elif a2 > a0:
+                        axis = 2
+                    au = (axis + 1) % 3
+                    av = (axis + 2) % 3
+                    size_u = box_max[q, au] - box_min[q, au]
+                    size_v = box_max[q, av] - box_min[q, av]
+                    u = (p[r, au] - box_min[q, au]) / size_u
+                    v = (p[r, av] - box_min[q, av]) / size_v
+                    if au == 0:
+                        ux = size_u
+                    elif au == 1:
+                        uy = size_u
+                    else:
+                        uz = size_u
+                    if av == 0:
+                        vx = size_v
+                    elif av == 1:
+                        vy = size_v
+                    else:
+                        vz = size_v
+                elif kr_ == TRIANGLE or kr_ == SPHERE:
+                    planar_xy = True
+            if planar_xy:
+                u, v = _fin(px), _fin(py)
+                ux, vy = 1.0, 1.0
+            # footprint: half a pixel's cone at the path length, stretched at grazing incidence
+            ex, ey, ez = wx - ro[j, 0], wy - ro[j, 1], wz - ro[j, 2]
+            dist = rdist[j] + math.sqrt(ex * ex + ey * ey + ez * ez)
+            pfw = 0.5 * pixel_spread * dist
+            cos = abs(rd[j, 0] * ng[r, 0] + rd[j, 1] * ng[r, 1] + rd[j, 2] * ng[r, 2])
+            width_obj = pfw / max(cos, 1e-3)
+            lu = math.sqrt(ux * ux + uy * uy + uz * uz)
+            lv = math.sqrt(vx * vx + vy * vy + vz * vz)
+            scale_uv = math.sqrt(max(lu * lv, 1e-300))
+            fp = width_obj / scale_uv if scale_uv > 1e-300 else 0.0
+            if ctx_mode == CTX_RECORD:
+                ctx[r, 0], ctx[r, 1], ctx[r, 2] = px, py, pz
+                ctx[r, 3], ctx[r, 4] = u, v
+                ctx[r, 5], ctx[r, 6], ctx[r, 7] = ux, uy, uz
+                ctx[r, 8], ctx[r, 9], ctx[r, 10] = vx, vy, vz
+                ctx[r, 11], ctx[r, 12] = fp, pfw
+
+        # ---- bump set-up: where the four height samples go (see each texture's height_derivatives)
+        bcode = -1
+        b_u0 = b_v0 = b_f = b_du = b_dv = b_lvl = 0.0
+        bux = buy = buz = bvx = bvy = bvz = 0.0
+        if tb >= 0:
+            bcode = ints[tb, I_KIND]
+            if bcode == K_IMAGE:  # central differences one texel of the selected level either side
+                b_u0 = u * floats[tb, F_SU] + floats[tb, F_OU] if math.isfinite(u) else 0.0
+                b_v0 = v * floats[tb, F_SV] + floats[tb, F_OV] if math.isfinite(v) else 0.0
+                b_f = fp * floats[tb, F_FSCALE]
+                step = 1.0
+                if ints[tb, I_FILTER] == 2:  # the four samples share this MIP level
+                    b_lvl = _level_of(b_f, max(ints[tb, I_WIDTH], ints[tb, I_HEIGHT]), ints[tb, I_LUMN])
+                    step = 2.0 ** b_lvl
+                b_du = step / ints[tb, I_WIDTH]
+                b_dv = step / ints[tb, I_HEIGHT]
+            elif bcode == K_UV_CHECKER:  # the checker box-filtered over max(footprint, 4% of a square)
+                b_f = max(fp if math.isfinite(fp) else 0.0, 0.04 / floats[tb, F_FREQ])
+                b_du = 0.5 * b_f
+                b_dv = b_du
+            else:  # solid: 1% of the finest feature along dP/du and dP/dv
+                bux, buy, buz, bvx, bvy, bvz = _fin(ux), _fin(uy), _fin(uz), _fin(vx), _fin(vy), _fin(vz)
+                lu = math.sqrt(bux * bux + buy * buy + buz * buz)
+                lv = math.sqrt(bvx * bvx + bvy * bvy + bvz * bvz)
+                step = floats[tb, F_STEP]
+                b_du = step / lu if lu > 0 else 0.0
+                b_dv = step / lv if lv > 0 else 0.0
+
+        # ---- lookups: the colour fields, then the four height samples of the bump map
+        h0 = h1 = h2 = h3 = 0.0
+        ne = nf + 4 if tb >= 0 else nf
+        for e in range(ne):
+            bump = e >= nf
+            s = e - nf
+            if bump:
+                ti = tb
+            else:
+                ti = mtex[mi, e]
+                if ti < 0:
+                    continue
+                dup = -1
+                for k2 in range(e):
+                    if mtex[mi, k2] == ti:
+                        dup = k2
+                        break
+                if dup >= 0:  # the same texture as an earlier field: copy its colour
+                    if dup == 0:
+                        c0, c1, c2 = kd[r, 0], kd[r, 1], kd[r, 2]
+                    elif dup == 1:
+                        c0, c1, c2 = ks[r, 0], ks[r, 1], ks[r, 2]
+                    elif dup == 2:
+                        c0, c1, c2 = ke[r, 0], ke[r, 1], ke[r, 2]
+                    else:
+                        c0, c1, c2 = kr[r, 0], kr[r, 1], kr[r, 2]
+                    if e == 1:
+                        ks[r, 0], ks[r, 1], ks[r, 2] = c0, c1, c2
+                    elif e == 2:
+                        ke[r, 0], ke[r, 1], ke[r, 2] = c0, c1, c2
+                    elif e == 3:
+                        kr[r, 0], kr[r, 1], kr[r, 2] = c0, c1, c2
+                    else:
+                        kt[r, 0], kt[r, 1], kt[r, 2] = c0, c1, c2
+                    continue
+                counts[1] += 1
+            code = ints[ti, I_KIND]
+            c0 = c1 = c2 = 0.0
+            if code == K_IMAGE:  # as image.lookup_kernel
+                filt = ints[ti, I_FILTER]
+                wrap = ints[ti, I_WRAP]
+                if bump:
+                    lev0, nl, f = ints[ti, I_LUM0], ints[ti, I_LUMN], b_f
+                    uu, vv = b_u0, b_v0
+                    if s == 0:
+                        uu = b_u0 + b_du
+                    elif s == 1:
+                        uu = b_u0 - b_du
+                    elif s == 2:
+                        vv = b_v0 + b_dv
+                    else:
+                        vv = b_v0 - b_dv
+                else:
+                    lev0, nl, f = ints[ti, I_RGB0], ints[ti, I_RGBN], fp * floats[ti, F_FSCALE]
+                    uu = u * floats[ti, F_SU] + floats[ti, F_OU]
+                    vv = v * floats[ti, F_SV] + floats[ti, F_OV]
+                uu = _reduce(uu, wrap)
+                vv = _reduce(vv, wrap)
+                l0 = 0
+                t = 0.0
+                nsteps = 1
+                if filt == 2:
+                    lvl = b_lvl if bump else _level_of(f, max(ints[ti, I_WIDTH], ints[ti, I_HEIGHT]), nl)
+                    l0 = int(np.floor(lvl))
+                    t = lvl - l0
+                    if l0 >= nl - 1:
+                        l0 = nl - 1
+                    elif t > 0.0:
+                        nsteps = 2
+                for st in range(nsteps):
+                    lev = lev0 + l0 + st
+                    wt = 1.0 if nsteps == 1 else (1.0 - t if st == 0 else t)
+                    w = lev_w[lev]
+                    h = lev_h[lev]
+                    off = lev_off[lev]
+                    if filt == 0:
+                        base = off + _nearest_index(vv, h, wrap) * w + _nearest_index(uu, w, wrap)
+                        c0 += wt * texels[base, 0]
+                        c1 += wt * texels[base, 1]
+                        c2 += wt * texels[base, 2]
+                    else:
+                        i0, i1, tx = _linear_indices(uu, w, wrap)
+                        j0, j1, ty = _linear_indices(vv, h, wrap)
+                        r0 = off + j0 * w
+                        r1 = off + j1 * w
+                        w00 = (1.0 - tx) * (1.0 - ty) * wt
+                        w10 = tx * (1.0 - ty) * wt
+                        w01 = (1.0 - tx) * ty * wt
+                        w11 = tx * ty * wt
+                        c0 += (w00 * texels[r0 + i0, 0] + w10 * texels[r0 + i1, 0]
+                               + w01 * texels[r1 + i0, 0] + w11 * texels[r1 + i1, 0])
+                        c1 += (w00 * texels[r0 + i0, 1] + w10 * texels[r0 + i1, 1]
+                               + w01 * texels[r1 + i0, 1] + w11 * texels[r1 + i1, 1])
+                        c2 += (w00 * texels[r0 + i0, 2] + w10 * texels[r0 + i1, 2]
+                               + w01 * texels[r1 + i0, 2] + w11 * texels[r1 + i1, 2])
+                val = c0
+            elif code == K_UV_CHECKER:
+                fq = floats[ti, F_FREQ]
+                if bump:
+                    uu, vv = u, v
+                    if s == 0:
+                        uu = u + b_du
+                    elif s == 1:
+                        uu = u - b_du
+                    elif s == 2:
+                        vv = v + b_dv
+                    else:
+                        vv = v - b_dv
+                    val = checker2(uu * fq, vv * fq, b_f * fq)
+                else:
+                    val = min(max(checker2(u * fq, v * fq, fp * fq), 0.0), 1.0)
+            else:
+                octaves = ints[ti, I_OCTAVES]
+                if bump:
+                    val = 0.0
+                    if s == 0 and b_du > 0:
+                        val = solid_value1(floats, perms, ti, code, octaves, px + b_du * bux, py + b_du * buy,
+                                           pz + b_du * buz, pfw)
+                    elif s == 1 and b_du > 0:
+                        val = solid_value1(floats, perms, ti, code, octaves, px - b_du * bux, py - b_du * buy,
+                                           pz - b_du * buz, pfw)
+                    elif s == 2 and b_dv > 0:
+                        val = solid_value1(floats, perms, ti, code, octaves, px + b_dv * bvx, py + b_dv * bvy,
+                                           pz + b_dv * bvz, pfw)
+                    elif s == 3 and b_dv > 0:
+                        val = solid_value1(floats, perms, ti, code, octaves, px - b_dv * bvx, py - b_dv * bvy,
+                                           pz - b_dv * bvz, pfw)
+                else:
+                    val = solid_value1(floats, perms, ti, code, octaves, px, py, pz, pfw)
+            if bump:
+                if s == 0:
+                    h0 = val
+                elif s == 1:
+                    h1 = val
+                elif s == 2:
+                    h2 = val
+                else:
+                    h3 = val
+                continue
+            if code != K_IMAGE:  # the ramp colors[0] + value (colors[1] - colors[0])
+                c0 = floats[ti, F_C0] + val * (floats[ti, F_C1] - floats[ti, F_C0])
+                c1 = floats[ti, F_C0 + 1] + val * (floats[ti, F_C1 + 1] - floats[ti, F_C0 + 1])
+                c2 = floats[ti, F_C0 + 2] + val * (floats[ti, F_C1 + 2] - floats[ti, F_C0 + 2])
+            if e == 0:
+                kd[r, 0], kd[r, 1], kd[r, 2] = c0, c1, c2
+            elif e == 1:
+                ks[r, 0], ks[r, 1], ks[r, 2] = c0, c1, c2
+            elif e == 2:
+                ke[r, 0], ke[r, 1], ke[r, 2] = c0, c1, c2
+            elif e == 3:
+                kr[r, 0], kr[r, 1], kr[r, 2] = c0, c1, c2
+            else:
+                kt[r, 0], kt[r, 1], kt[r, 2] = c0, c1, c2
+
+        # ---- Blinn's bumped normal, bounded so the mirror direction stays above the surface
+        if tb >= 0:
+            counts[2] += 1
+            if bcode == K_IMAGE:
+                hu = (h0 - h1) / (2.0 * b_du) * floats[tb, F_SU]
+                hv = (h2 - h3) / (2.0 * b_dv) * floats[tb, F_SV]
+            elif bcode == K_UV_CHECKER:
+                hu = (h0 - h1) / (2 * b_du)
+                hv = (h2 - h3) / (2 * b_dv)
+            else:
+                hu = (h0 - h1) / (2.0 * b_du) if b_du > 0 else 0.0
+                hv = (h2 - h3) / (2.0 * b_dv) if b_dv > 0 else 0.0
+            bx, by, bz = blinn1(ns[r, 0], ns[r, 1], ns[r, 2], ux, uy, uz, vx, vy, vz, hu, hv, mbscale[mi])
+            ns[r, 0], ns[r, 1], ns[r, 2] = bound1(bx, by, bz, ng[r, 0], ng[r, 1], ng[r, 2],
+                                                  -rd[j, 0], -rd[j, 1], -rd[j, 2], 0.01)
+
+
+# --------------------------------------------------------------------------- array loops (tests)
+
+
+@njit(cache=True)
+def mapping_kernel(code, p, uv, dpdu, dpdv):
+    """Spherical (code 1) or cylindrical (3) mapping of points p (n, 3) into uv (n, 2), dpdu, dpdv (n, 3)."""
+    for r in range(p.shape[0]):
+        if code == M_SPHERICAL:
+            c = spherical1(p[r, 0], p[r, 1], p[r, 2])
+        else:
+            c = cylindrical1(p[r, 0], p[r, 1], p[r, 2])
+        uv[r, 0], uv[r, 1] = c[0], c[1]
+        dpdu[r, 0], dpdu[r, 1], dpdu[r, 2] = c[2], c[3], c[4]
+        dpdv[r, 0], dpdv[r, 1], dpdv[r, 2] = c[5], c[6], c[7]
+
+
+@njit(cache=True)
+def triangle_derivatives_kernel(p0, p1, p2, uv0, uv1, uv2, dpdu, dpdv):
+    """Mogenet derivatives of n triangles (p (n, 3), uv (n, 2)) into dpdu, dpdv (n, 3)."""
+    for r in range(p0.shape[0]):
+        c = triangle_derivatives1(p0[r, 0], p0[r, 1], p0[r, 2], p1[r, 0], p1[r, 1], p1[r, 2], p2[r, 0], p2[r, 1],
+                                  p2[r, 2], uv0[r, 0], uv0[r, 1], uv1[r, 0], uv1[r, 1], uv2[r, 0], uv2[r, 1])
+        dpdu[r, 0], dpdu[r, 1], dpdu[r, 2] = c[0], c[1], c[2]
+        dpdv[r, 0], dpdv[r, 1], dpdv[r, 2] = c[3], c[4], c[5]
+
+
+@njit(cache=True)
+def bump_kernel(n, dpdu, dpdv, hu, hv, scale, ng, wo, out):
+    """out = bound_shading_normal(blinn_normal(n, dpdu, dpdv, hu, hv, scale), ng, wo), all (k, 3) / (k,)."""
+    for r in range(n.shape[0]):
+        b = blinn1(n[r, 0], n[r, 1], n[r, 2], dpdu[r, 0], dpdu[r, 1], dpdu[r, 2], dpdv[r, 0], dpdv[r, 1],
+                   dpdv[r, 2], hu[r], hv[r], scale[r])
+        out[r, 0], out[r, 1], out[r, 2] = bound1(b[0], b[1], b[2], ng[r, 0], ng[r, 1], ng[r, 2], wo[r, 0],
+                                                 wo[r, 1], wo[r, 2], 0.01)
