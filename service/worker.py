@@ -89,7 +89,9 @@ class Worker:
                 if not self.queue.heartbeat(lease.lease_id, self.settings.lease_seconds):
                     if self._current is lease:
                         self._lost.set()
-            except Exception:  # a busy database: try again next beat, the lease has slack
+            except QueueUnavailable as exc:  # busy or full: try again next beat, the lease has slack
+                log.warning("heartbeat failed: %s", exc)
+            except Exception:
                 log.exception("heartbeat failed")
 
     def should_abort(self) -> bool:
@@ -186,6 +188,8 @@ class Worker:
     def _safe(fn, *args) -> None:
         try:
             fn(*args)
+        except QueueUnavailable as exc:
+            log.warning("queue call failed: %s", exc)
         except Exception:
             log.exception("queue call failed")
 
@@ -304,6 +308,8 @@ class Supervisor:
                 p.wait()
             try:
                 self.queue.release_worker(self.ids[slot], "worker stopped")
+            except QueueUnavailable as exc:
+                log.warning("release on stop: %s", exc)
             except Exception:
                 log.exception("release on stop")
 

@@ -105,6 +105,9 @@ CREATE TABLE IF NOT EXISTS batches (
 # Below this much free space on the data directory's disk the store counts as full: new jobs are refused
 # before a write fails half-way (a finished tile needs a few hundred KiB at most).
 MIN_FREE_BYTES = 1024 * 1024
+# Ballast kept next to the store (tessera.db.reserve), deleted to make room when a full disk keeps the store
+# from opening at start-up.
+RESERVE_BYTES = 1024 * 1024
 
 _JOB_COLS = (
     "id, name, status, priority, seq, created_at, started_at, finished_at, width, height, tile_size, "
@@ -133,22 +136,54 @@ class SQLiteQueue(QueueBackend):
         self._local = threading.local()
         self._full_until = 0.0
         self._check_file()
+        self.reserve = self.path.with_name(self.path.name + ".reserve")
         try:
-            db = self._db()
-            exists = db.execute("SELECT COUNT(*) FROM sqlite_master WHERE name = 'jobs'").fetchone()[0] > 0
-            try:
-                db.executescript(SCHEMA)
-            except sqlite3.OperationalError:
-                if not exists:
-                    raise
-                # an existing store on a full disk: start read-only (the schema is already there)
+            self._open()
         except sqlite3.DatabaseError as exc:
-            if "full" in str(exc) or "locked" in str(exc) or "busy" in str(exc):
-                raise self.storage_error(exc) from exc
+            if self.writable() is None or not self.reserve.exists():
+                self._damaged(exc)
+            # The disk is full and SQLite needs a little space to open the store (its -wal and -shm files):
+            # give back the space reserved for this moment, then serve read-only until space is freed.
             self.close()
-            raise StoreDamaged(f"{self.path} is not a usable Tessera job store ({exc}). Nothing was changed. "
-                               f"Restore it from a backup, or move it aside (mv {self.path} {self.path}.bad) to "
-                               "start with an empty store.") from None
+            self.reserve.unlink()
+            try:
+                self._open()
+            except sqlite3.DatabaseError as again:
+                self._damaged(again)
+        self._keep_reserve()
+
+    def _open(self) -> None:
+        db = self._db()
+        exists = db.execute("SELECT COUNT(*) FROM sqlite_master WHERE name = 'jobs'").fetchone()[0] > 0
+        try:
+            db.executescript(SCHEMA)
+        except sqlite3.OperationalError:
+            if not exists:
+                raise
+            # an existing store on a full disk: start read-only (the schema is already there)
+
+    def _damaged(self, exc: sqlite3.DatabaseError):
+        self.close()
+        full = self.writable()
+        if full is not None or "full" in str(exc) or "locked" in str(exc) or "busy" in str(exc):
+            raise QueueUnavailable(f"cannot open the job store {self.path}: {full or exc}; free space on its disk "
+                                   "and start again", full=full is not None or "full" in str(exc)) from None
+        raise StoreDamaged(f"{self.path} is not a usable Tessera job store ({exc}). Nothing was changed. "
+                           f"Restore it from a backup, or move it aside (mv {self.path} {self.path}.bad) to "
+                           "start with an empty store.") from None
+
+    def _keep_reserve(self) -> None:
+        # RESERVE_BYTES of ballast next to the store, released when a full disk would stop it from opening
+        if self.reserve.exists():
+            return
+        try:
+            st = os.statvfs(self.path.parent)
+            if st.f_bavail * st.f_frsize > MIN_FREE_BYTES + 2 * RESERVE_BYTES:
+                tmp = self.reserve.with_name(self.reserve.name + f".{os.getpid()}.tmp")
+                tmp.write_bytes(b"\0" * RESERVE_BYTES)
+                os.replace(tmp, self.reserve)
+        except OSError:
+            pass
 
     def _check_file(self) -> None:
         # An empty file would silently become a new, empty store (sqlite treats 0 bytes as a new database):
@@ -200,7 +235,14 @@ class SQLiteQueue(QueueBackend):
         return db
 
     @contextmanager
-    def _tx(self) -> Iterator[sqlite3.Connection]:
+    def _tx(self, when_full: bool = False) -> Iterator[sqlite3.Connection]:
+        # Below MIN_FREE_BYTES only `when_full` transactions run (cancel, delete: what frees space); the rest
+        # fail before they start, so a nearly full disk never ends a write half-way.
+        if not when_full:
+            full = self.writable()
+            if full:
+                raise QueueUnavailable(f"{full}: new jobs are refused and running jobs pause until space is "
+                                       "freed; finished jobs stay readable", full=True)
         db = self._db()
         db.execute("BEGIN IMMEDIATE")
         try:
@@ -327,7 +369,7 @@ class SQLiteQueue(QueueBackend):
         return [_job(r) for r in rows], total
 
     def cancel_job(self, job_id: str) -> JobRecord | None:
-        with self._tx() as db:
+        with self._tx(when_full=True) as db:
             self._finish_job(db, job_id, "cancelled", None, now())
         return self.get_job(job_id)
 
@@ -336,7 +378,7 @@ class SQLiteQueue(QueueBackend):
             self._finish_job(db, job_id, "failed", error, now())
 
     def delete_job(self, job_id: str) -> bool:
-        with self._tx() as db:
+        with self._tx(when_full=True) as db:
             row = db.execute("SELECT status FROM jobs WHERE id = ?", (job_id,)).fetchone()
             if row is None or row[0] not in ("done", "failed", "cancelled"):
                 return False

@@ -223,14 +223,17 @@ def small_disk(tmp_path):
 
 
 def _fill(path):
-    with open(path, "wb") as f:
-        try:
-            while True:
-                f.write(b"\0" * (1 << 20))
-                f.flush()
-        except OSError:
-            pass
-    os.sync()
+    """Fill the disk holding `path` to the last byte (a file of everything that is free)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
+    try:
+        for size in (1 << 20, 1 << 12, 1):
+            try:
+                while True:
+                    os.write(fd, b"\0" * size)
+            except OSError:
+                pass
+    finally:
+        os.close(fd)
 
 
 def test_disk_full_refuses_work_keeps_results_and_recovers(small_disk, server_factory):
@@ -392,3 +395,27 @@ def test_sweep_is_expanded_one_job_at_a_time(server_factory):
         grew = (_rss_kib(srv.proc.pid) - before) * 1024
     # the stored scene texts (n x size) are the floor; holding every expanded scene cost ~7x that
     assert grew < 3 * n * size + 16 * 2**20, (grew / 2**20, n * size / 2**20)
+
+
+def test_store_opens_read_only_on_a_full_disk(small_disk):
+    # a cleanly closed store has no -wal/-shm files; SQLite must create them to open it, which a full disk
+    # refused ("disk I/O error", reported as a damaged store): the reserve next to the store makes room
+    from service.queue import QueueUnavailable
+    from service.queue.sqlite import SQLiteQueue
+
+    path = small_disk / "data" / "tessera.db"
+    q = SQLiteQueue(path)
+    q.create_job("a", scene_json="{}", name=None, priority=0, width=8, height=8, tile_size=8, tiles=[])
+    q.close()
+    assert sorted(p.name for p in path.parent.iterdir()) == ["tessera.db", "tessera.db.reserve"]
+    _fill(small_disk / "filler")
+    q = SQLiteQueue(path)
+    assert q.get_job("a").status == "done" and "disk is full" in q.writable()
+    with pytest.raises(QueueUnavailable) as info:
+        q.create_job("b", scene_json="{}", name=None, priority=0, width=8, height=8, tile_size=8, tiles=[])
+    assert info.value.full
+    q.close()
+    (small_disk / "filler").unlink()
+    q = SQLiteQueue(path)
+    assert q.writable() is None and q.reserve.exists()  # the reserve is back once there is room
+    q.close()
