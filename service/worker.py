@@ -217,14 +217,19 @@ class Supervisor:
     def alive(self) -> int:
         return sum(1 for p in self.procs if p is not None and p.poll() is None)
 
-    def crash_loop(self, window: float = 60.0, threshold: int = 3) -> str | None:
-        """Return why the workers look broken (`threshold` or more exits within `window` seconds), or None."""
+    def crash_loop(self, threshold: int = 3, settle: float = 10.0) -> str | None:
+        """Return why the workers look broken, or None: some slot's worker died `threshold` times in a row,
+        each soon after it started, and no worker has run in it for `settle` seconds since (a poison tile
+        that killed workers and failed its job recovers; a worker that cannot start does not)."""
         t = time.monotonic()
-        recent = [(when, rc) for when, rc in self.exits if t - when <= window]
-        if len(recent) < threshold:
-            return None
-        return (f"{len(recent)} worker processes exited in the last {window:g} s (last exit code {recent[-1][1]}); "
-                "they are being restarted, see the server log for why they die")
+        for slot in range(self.n):
+            proc = self.procs[slot]
+            settled = proc is not None and proc.poll() is None and t - self.started[slot] > settle
+            if self.failures[slot] >= threshold and not settled:
+                rc = self.exits[-1][1] if self.exits else None
+                return (f"worker processes keep exiting right after they start ({self.failures[slot]} times in a "
+                        f"row, last exit code {rc}); they are being restarted, see the server log for why they die")
+        return None
 
     def pids(self) -> list[int]:
         return [p.pid for p in self.procs if p is not None and p.poll() is None]

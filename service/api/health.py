@@ -36,18 +36,20 @@ def problems(request: Request, queue: QueueBackend) -> list[str]:
     return out
 
 
-@router.get("/healthz", responses={503: {"description": "degraded: `problems` says what is wrong"}})
+@router.get("/healthz", responses={503: {"description": "the store cannot be read at all"}})
 async def healthz(request: Request, queue: QueueBackend = Depends(get_queue)):
-    """Always public. 200 when healthy; 503 with `problems` when the store or the workers are not working."""
+    """Always public. `status` is ok, or degraded with `problems` (disk full, workers that keep dying: the
+    service still serves what it has, so the answer stays 200); 503 when the store cannot be read."""
     try:
         counts = await run_in_threadpool(queue.status_counts)
     except Exception as exc:  # the store is unusable
         return JSONResponse({"status": "error", "detail": f"queue store unavailable: {exc}",
                              "problems": [f"store: {exc}"]}, status_code=503)
     found = await run_in_threadpool(problems, request, queue)
-    body = {"status": "degraded" if found else "ok", "backend": request.app.state.settings.queue_backend,
+    # degraded is still 200: the service serves what it has (finished jobs, reads), so a load balancer must not
+    # take it out; monitoring reads `status` and `problems`
+    return {"status": "degraded" if found else "ok", "backend": request.app.state.settings.queue_backend,
             "workers": _workers(request, queue), "jobs": counts, "problems": found}
-    return JSONResponse(body, status_code=503 if found else 200)
 
 
 @router.get("/metrics", response_class=PlainTextResponse, dependencies=[Depends(require_read_token)])

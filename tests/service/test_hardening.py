@@ -187,12 +187,12 @@ def test_healthz_reports_workers_that_keep_dying(server_factory):
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:
             r = c.get("/healthz")
-            if r.status_code == 503:
+            if r.json()["status"] != "ok":
                 break
             time.sleep(0.2)
-        assert r.status_code == 503, r.text
         body = r.json()
         assert body["status"] == "degraded" and any(p.startswith("workers:") for p in body["problems"]), body
+        assert r.status_code == 200  # still serving: reads work
 
 
 def test_empty_or_corrupt_store_refuses_to_start(tmp_path):
@@ -252,8 +252,8 @@ def test_disk_full_refuses_work_keeps_results_and_recovers(small_disk, server_fa
         assert c.get(f"/v1/jobs/{done}/image.png").status_code == 200  # finished jobs stay readable
         job = c.get(f"/v1/jobs/{running}").json()
         assert job["status"] == "running" and "disk is full" in (job["notice"] or ""), job
-        h = c.get("/healthz")
-        assert h.status_code == 503 and "disk is full" in " ".join(h.json()["problems"])
+        h = c.get("/healthz").json()
+        assert h["status"] == "degraded" and "disk is full" in " ".join(h["problems"])
     srv.stop()
     # restart on the full disk: serves reads (degraded), does not crash
     srv2 = server_factory(workers=1, env=env, data_dir=data)
@@ -263,7 +263,7 @@ def test_disk_full_refuses_work_keeps_results_and_recovers(small_disk, server_fa
         assert c.post("/v1/jobs", json={"scene": tiny_scene(8, 8)}).status_code == 507
         filler.unlink()
         assert srv2.wait_job(running, timeout=120)["status"] == "done"  # resumes once space is freed
-        assert c.get("/healthz").status_code == 200
+        assert c.get("/healthz").json()["status"] == "ok"
     log = srv2.log.read_text()
     assert log.count("cannot lease tiles") <= 3, log[-3000:]  # said once, not twice a second
 
