@@ -153,12 +153,15 @@ class Worker:
                 if self.should_abort():
                     raise Aborted()
                 time.sleep(0.01)
+            t0 = time.perf_counter()
             result, max_samples = self.render_fn(scene, tile, self.should_abort, self.resolver)
+            seconds = time.perf_counter() - t0
             if self.should_abort():
                 raise Aborted()
             blob = tileblob.pack(result, max_samples)
             done = self.queue.complete(lease.lease_id, blob, rays=ray_count(result.stats),
-                                       samples=int(result.samples.sum()), data={"max_samples": int(max_samples)})
+                                       samples=int(result.samples.sum()), data={"max_samples": int(max_samples),
+                                                                        "render_seconds": round(seconds, 4)})
             self._current = None
             if done.accepted:
                 self.tiles_rendered += 1
