@@ -17,56 +17,84 @@ import numpy as np
 from renderer.assets import AssetError, AssetResolver
 from renderer.errors import RenderAborted
 from renderer.scene import ImageTexture, Mesh, Scene, SceneError, parse_scene
+from renderer.stats import max_samples_per_pixel
 from renderer.tiles import Tile, TileResult
+
+from .assetstore import AssetStore
 
 RenderFn = Callable[[Scene, Tile, Callable[[], bool] | None, AssetResolver], tuple[TileResult, int]]
 
 
-# The render was abandoned (lease lost, job cancelled or worker stopping). One exception for the
-# renderer's own check inside a tile and the service's checks around it, so the worker catches
-# both as "not a failure" (a cancelled tile used to be logged as "tile ... failed: " and failed).
+# The one abort exception: the renderer raises it when `should_abort` says so, the worker raises it itself
+# (test delay, a lease lost after rendering); the worker re-queues the tile without counting an attempt
+# or logging a failure (a graceful stop or a cancel used to be recorded as "tile ... failed: ").
 Aborted = RenderAborted
 
 
-def asset_path(assets_dir: Path, asset_id: str) -> Path | None:
-    """Local file of an uploaded asset 'sha256:<hex>', or None."""
-    if not asset_id.startswith("sha256:"):
-        return None
-    hexd = asset_id[7:]
-    if len(hexd) != 64 or any(c not in "0123456789abcdef" for c in hexd):
-        return None
-    p = assets_dir / hexd
-    return p if p.is_file() else None
+def asset_ids(scene: Scene) -> list[str]:
+    """Return the uploaded-asset ids a scene references (image textures and OBJ meshes), in scene order.
+
+    (Belongs next to the scene model in the renderer; see the report of issue 13, item 11.)"""
+    refs = [t.asset for t in scene.textures.values() if isinstance(t, ImageTexture) and t.asset]
+    refs += [o.asset for o in scene.objects if isinstance(o, Mesh) and o.asset]
+    return list(dict.fromkeys(refs))
 
 
-def make_resolver(settings) -> AssetResolver:
+def make_resolver(settings, store: AssetStore | None = None) -> AssetResolver:
     """An AssetResolver for service scenes: no base directory (``file`` is refused), uploads by id."""
-    assets_dir = Path(settings.assets_dir)
-    return AssetResolver(base_dir=None, store=lambda aid: asset_path(assets_dir, aid),
-                         cache_dir=Path(settings.data_dir) / "cache")
+    store = store or AssetStore(settings.assets_dir)
+    return AssetResolver(base_dir=None, store=store.path, cache_dir=Path(settings.data_dir) / "cache")
 
 
-def resolve_assets(scene: Scene, resolver: AssetResolver, prefix: str = "scene") -> list[str]:
-    """Resolve every external reference of `scene`; return 'path: message' problems (empty if all fine)."""
-    problems = []
+def resolve_assets(scene: Scene, resolver: AssetResolver, prefix: str = "scene") -> tuple[list[str], list[tuple]]:
+    """Resolve every external reference of `scene`.
+
+    Returns (problems as 'path: message' strings, [(kind 'image' | 'obj', JSON path, local file)])."""
+    problems, found = [], []
     for name, tex in scene.textures.items():
         if isinstance(tex, ImageTexture):
             try:
-                resolver.resolve(tex, f"{prefix}.textures.{name}")
+                found.append(("image", f"{prefix}.textures.{name}", resolver.resolve(tex, f"{prefix}.textures.{name}")))
             except AssetError as exc:
                 problems.append(str(exc))
     for i, obj in enumerate(scene.objects):
         if isinstance(obj, Mesh) and obj.vertices is None:
             try:
-                resolver.resolve(obj, f"{prefix}.objects[{i}]", ".obj")
+                found.append(("obj", f"{prefix}.objects[{i}]", resolver.resolve(obj, f"{prefix}.objects[{i}]", ".obj")))
             except AssetError as exc:
                 problems.append(str(exc))
+    return problems, found
+
+
+def check_asset_costs(scene: Scene, assets: list[tuple], settings, prefix: str = "scene") -> list[str]:
+    """Bound what decoding the scene's assets will cost, from file headers only (service/assetlimits.py).
+
+    Every texture name counts (the renderer decodes an image once per texture that names it)."""
+    from .assetlimits import image_size, obj_triangles
+
+    problems = []
+    texels, sizes = 0, []
+    triangles = sum(len(o.triangles or ()) for o in scene.objects if isinstance(o, Mesh) and o.vertices is not None)
+    for kind, path, file in assets:
+        if kind == "image":
+            try:
+                w, h, _ = image_size(file)
+            except ValueError as exc:
+                problems.append(f"{path}: {exc}")
+                continue
+            texels += w * h
+            sizes.append(f"{path.rsplit('.', 1)[-1]} {w}x{h}")
+        else:
+            left = settings.max_scene_triangles - triangles
+            triangles += obj_triangles(file, stop_after=left)
+            if triangles > settings.max_scene_triangles:
+                problems.append(f"{path}: the scene's meshes have more than {settings.max_scene_triangles} triangles "
+                                f"(the limit max_scene_triangles={settings.max_scene_triangles})")
+                break
+    if texels > settings.max_scene_texels:
+        problems.append(f"{prefix}.textures: {texels} texels ({', '.join(sizes)}) exceed the limit max_scene_texels="
+                        f"{settings.max_scene_texels}")
     return problems
-
-
-def max_samples_per_pixel(scene: Scene) -> int:
-    s = scene.sampling
-    return s.spp if s.mode == "uniform" else 4 ** (s.max_depth + 1)
 
 
 def check_limits(scene: Scene, settings, prefix: str = "scene") -> list[str]:
@@ -76,9 +104,10 @@ def check_limits(scene: Scene, settings, prefix: str = "scene") -> list[str]:
     if px > settings.max_job_pixels:
         problems.append(f"{prefix}.image: {scene.image.width}x{scene.image.height} = {px} pixels exceeds the limit "
                         f"max_job_pixels={settings.max_job_pixels}")
-    samples = px * max_samples_per_pixel(scene)
+    spp = max_samples_per_pixel(scene.sampling)
+    samples = px * spp
     if samples > settings.max_job_samples:
-        problems.append(f"{prefix}.sampling: up to {samples} camera rays ({px} pixels x {max_samples_per_pixel(scene)} "
+        problems.append(f"{prefix}.sampling: up to {samples} camera rays ({px} pixels x {spp} "
                         f"per pixel) exceeds the limit max_job_samples={settings.max_job_samples}")
     return problems
 
@@ -89,7 +118,10 @@ def validate_scene(data: Any, settings, resolver: AssetResolver, prefix: str = "
         scene = parse_scene(data)
     except SceneError as exc:
         raise SceneError([f"{prefix}.{p}" if ": " in p else f"{prefix}: {p}" for p in exc.problems]) from None
-    problems = check_limits(scene, settings, prefix) + resolve_assets(scene, resolver, prefix)
+    problems, assets = resolve_assets(scene, resolver, prefix)
+    problems = check_limits(scene, settings, prefix) + problems
+    if not problems:
+        problems = check_asset_costs(scene, assets, settings, prefix)
     if problems:
         raise SceneError(problems)
     return scene
@@ -106,7 +138,7 @@ def real_render(scene: Scene, tile: Tile, should_abort, resolver: AssetResolver)
     result = render_tile(compiled, tile, should_abort)
     if should_abort is not None and should_abort():
         raise Aborted()
-    return result, int(getattr(compiled, "max_samples_per_pixel", max_samples_per_pixel(scene)))
+    return result, int(compiled.max_samples_per_pixel)
 
 
 def fake_render(scene: Scene, tile: Tile, should_abort, resolver: AssetResolver) -> tuple[TileResult, int]:

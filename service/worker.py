@@ -32,11 +32,12 @@ from collections import OrderedDict
 from pathlib import Path
 
 from renderer.scene import Scene, parse_scene
+from renderer.stats import ray_count
 from renderer.tiles import Tile
 
 from . import results, tileblob
-from .queue import Lease, QueueBackend, open_queue
-from .rendering import Aborted, RenderFn, get_render_fn, make_resolver
+from .queue import Lease, QueueBackend, QueueUnavailable, open_queue
+from .rendering import Aborted, RenderFn, asset_ids, get_render_fn, make_resolver
 from .settings import Settings
 
 log = logging.getLogger("tessera.worker")
@@ -66,7 +67,8 @@ class Worker:
         self.queue = queue if queue is not None else open_queue(settings)
         self.render_fn = render_fn if render_fn is not None else get_render_fn(settings.renderer)
         self.worker_id = worker_id or worker_id_for(os.getpid(), uuid.uuid4().hex[:8])
-        self.resolver = make_resolver(settings)
+        self.assets = self.queue.asset_store(settings.assets_dir)
+        self.resolver = make_resolver(settings, self.assets)
         self.stop = threading.Event()
         self.tiles_rendered = 0
         self._scenes: OrderedDict[str, Scene] = OrderedDict()
@@ -87,7 +89,9 @@ class Worker:
                 if not self.queue.heartbeat(lease.lease_id, self.settings.lease_seconds):
                     if self._current is lease:
                         self._lost.set()
-            except Exception:  # a busy database: try again next beat, the lease has slack
+            except QueueUnavailable as exc:  # busy or full: try again next beat, the lease has slack
+                log.warning("heartbeat failed: %s", exc)
+            except Exception:
                 log.exception("heartbeat failed")
 
     def should_abort(self) -> bool:
@@ -98,9 +102,21 @@ class Worker:
         self._hb_thread.start()
         idle = self.settings.poll_seconds
         log.info("worker %s started", self.worker_id)
+        outage: str | None = None
         while not self.stop.is_set():
             try:
                 lease = self.queue.lease(self.worker_id, self.settings.lease_seconds)
+                if outage is not None:
+                    log.warning("the job store is usable again; leasing tiles")
+                    outage = None
+            except QueueUnavailable as exc:
+                # disk full, broker down: say so once, then wait (up to 5 s between tries) without spinning
+                if str(exc) != outage:
+                    log.error("cannot lease tiles: %s", exc)
+                    outage = str(exc)
+                self.stop.wait(min(max(idle, 0.5) * 2, 5.0))
+                idle = min(max(idle, 0.5) * 2, 5.0)
+                continue
             except Exception:
                 log.exception("lease failed")
                 lease = None
@@ -116,6 +132,7 @@ class Worker:
         scene = self._scenes.get(lease.job_id)
         if scene is None:
             scene = parse_scene(lease.scene_json)
+            self.assets.fetch(asset_ids(scene))  # from the broker, when the API is on another machine
             self._scenes[lease.job_id] = scene
             while len(self._scenes) > 32:
                 self._scenes.popitem(last=False)
@@ -136,16 +153,19 @@ class Worker:
                 if self.should_abort():
                     raise Aborted()
                 time.sleep(0.01)
+            t0 = time.perf_counter()
             result, max_samples = self.render_fn(scene, tile, self.should_abort, self.resolver)
+            seconds = time.perf_counter() - t0
             if self.should_abort():
                 raise Aborted()
             blob = tileblob.pack(result, max_samples)
-            done = self.queue.complete(lease.lease_id, blob, rays=tileblob.ray_count(result.stats),
-                                       samples=int(result.samples.sum()), data={"max_samples": int(max_samples)})
+            done = self.queue.complete(lease.lease_id, blob, rays=ray_count(result.stats),
+                                       samples=int(result.samples.sum()), data={"max_samples": int(max_samples),
+                                                                        "render_seconds": round(seconds, 4)})
             self._current = None
             if done.accepted:
                 self.tiles_rendered += 1
-            if done.job_done and not getattr(self.queue, "shared", False):  # shared broker: the API writes finals
+            if done.job_done and not self.queue.shared:  # shared broker: the API writes the final images
                 job = self.queue.get_job(lease.job_id)
                 if job is not None and job.status == "done":
                     results.ensure_final(self.queue, job, self.settings.results_dir)
@@ -153,6 +173,10 @@ class Worker:
             self._current = None
             if self.stop.is_set() and not self._lost.is_set():
                 self._safe(self.queue.release, lease.lease_id)
+        except QueueUnavailable as exc:  # the store failed, not the tile: give it back uncounted if we can
+            self._current = None
+            log.error("tile %s/%d could not be stored: %s", lease.job_id, lease.index, exc)
+            self._safe(self.queue.release, lease.lease_id)
         except Exception as exc:
             self._current = None
             log.warning("tile %s/%d failed: %s", lease.job_id, lease.index, exc)
@@ -167,6 +191,8 @@ class Worker:
     def _safe(fn, *args) -> None:
         try:
             fn(*args)
+        except QueueUnavailable as exc:
+            log.warning("queue call failed: %s", exc)
         except Exception:
             log.exception("queue call failed")
 
@@ -187,11 +213,26 @@ class Supervisor:
         self.failures: list[int] = [0] * n
         self.next_start: list[float] = [0.0] * n
         self.restarts = 0
+        self.exits: list[tuple[float, int | None]] = []  # (monotonic time, exit code) of recent worker exits
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._monitor, name="supervisor", daemon=True)
 
     def alive(self) -> int:
         return sum(1 for p in self.procs if p is not None and p.poll() is None)
+
+    def crash_loop(self, threshold: int = 3, settle: float = 10.0) -> str | None:
+        """Return why the workers look broken, or None: some slot's worker died `threshold` times in a row,
+        each soon after it started, and no worker has run in it for `settle` seconds since (a poison tile
+        that killed workers and failed its job recovers; a worker that cannot start does not)."""
+        t = time.monotonic()
+        for slot in range(self.n):
+            proc = self.procs[slot]
+            settled = proc is not None and proc.poll() is None and t - self.started[slot] > settle
+            if self.failures[slot] >= threshold and not settled:
+                rc = self.exits[-1][1] if self.exits else None
+                return (f"worker processes keep exiting right after they start ({self.failures[slot]} times in a "
+                        f"row, last exit code {rc}); they are being restarted, see the server log for why they die")
+        return None
 
     def pids(self) -> list[int]:
         return [p.pid for p in self.procs if p is not None and p.poll() is None]
@@ -244,6 +285,7 @@ class Supervisor:
                         continue
                     wid = self.ids[slot]
                     log.warning("worker %s exited with code %s; restarting", wid, rc)
+                    self.exits = self.exits[-50:] + [(time.monotonic(), rc)]
                     self.queue.release_worker(wid, f"worker process exited with code {rc}")
                     ran = time.monotonic() - self.started[slot]
                     self.failures[slot] = 0 if ran > 30 else self.failures[slot] + 1
@@ -274,6 +316,8 @@ class Supervisor:
                 p.wait()
             try:
                 self.queue.release_worker(self.ids[slot], "worker stopped")
+            except QueueUnavailable as exc:
+                log.warning("release on stop: %s", exc)
             except Exception:
                 log.exception("release on stop")
 
@@ -318,10 +362,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--nonce", default=None)
     parser.add_argument("--supervised", type=int, default=None, help="pid of the supervising process")
     args = parser.parse_args(argv)
-    logging.basicConfig(level=os.environ.get("TESSERA_LOG_LEVEL", "WARNING"),
-                        format="%(asctime)s %(name)s[%(process)d] %(levelname)s %(message)s")
     kw = {"data_dir": Path(args.data)} if args.data else {}
     settings = Settings(**kw)
+    settings.configure_logging()
     return run_worker(settings, args.nonce, args.supervised)
 
 

@@ -2,16 +2,12 @@
 
 from __future__ import annotations
 
-import hashlib
-import os
-import uuid
-
 from fastapi import APIRouter, Depends, HTTPException, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
-from ..deps import get_settings, limit_response, problems_response, require_token
-from ..rendering import asset_path
+from ..assetstore import AssetStore
+from ..deps import get_settings, limit_response, problems_response, require_read_token, require_token
 from ..schemas import AssetPublic, check_name
 from ..settings import Settings
 
@@ -45,18 +41,17 @@ def sniff(data: bytes) -> str | None:
 
 def store_bytes(settings: Settings, data: bytes) -> str:
     """Store `data` in the content-addressed asset store (atomically, once); return its id 'sha256:<hex>'."""
-    digest = hashlib.sha256(data).hexdigest()
-    settings.assets_dir.mkdir(parents=True, exist_ok=True)
-    target = settings.assets_dir / digest
-    if not target.is_file():
-        tmp = settings.assets_dir / f".{digest}.{uuid.uuid4().hex[:8]}.tmp"
-        tmp.write_bytes(data)
-        os.replace(tmp, target)
-    return f"sha256:{digest}"
+    return AssetStore(settings.assets_dir).put(data)
 
 
 @router.post("", status_code=201, response_model=AssetPublic, dependencies=[Depends(require_token)],
-             responses={413: {"description": "larger than max_asset_bytes"}, 415: {"description": "unsupported type"}})
+             openapi_extra={"requestBody": {"required": True, "content": {
+                 "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+                 "multipart/form-data": {"schema": {"type": "object", "required": ["file"], "properties": {
+                     "file": {"type": "string", "format": "binary"}}}}}}},
+             responses={201: {"description": "stored", "links": {"GetAsset": {
+                 "operationId": "info_v1_assets__asset_id__get", "parameters": {"asset_id": "$response.body#/id"}}}},
+                        413: {"description": "larger than max_asset_bytes"}, 415: {"description": "unsupported type"}})
 async def upload(request: Request, settings: Settings = Depends(get_settings)):
     """Upload raw bytes (any content type) or multipart/form-data with a `file` field."""
     ctype = request.headers.get("content-type", "")
@@ -82,14 +77,17 @@ async def upload(request: Request, settings: Settings = Depends(get_settings)):
     if kind is None:
         return JSONResponse({"detail": "unsupported asset type: upload an image (PNG, JPEG, EXR, HDR, TIFF, PPM) "
                                        "or an OBJ mesh"}, status_code=415)
-    asset_id = await run_in_threadpool(store_bytes, settings, data)
+    asset_id = await run_in_threadpool(request.app.state.assets.put, data)
     return JSONResponse({"id": asset_id, "size": len(data), "kind": kind}, status_code=201)
 
 
-@router.get("/{asset_id}", response_model=AssetPublic)
-async def info(asset_id: str, settings: Settings = Depends(get_settings)):
-    p = asset_path(settings.assets_dir, asset_id)
+@router.get("/{asset_id}", response_model=AssetPublic, dependencies=[Depends(require_read_token)])
+async def info(asset_id: str, request: Request):
+    p = request.app.state.assets.path(asset_id)
     if p is None:
         raise HTTPException(404, f"no asset {asset_id!r}")
-    head = p.read_bytes()[:65536]
-    return {"id": asset_id, "size": p.stat().st_size, "kind": sniff(head) or "unknown"}
+    def head() -> bytes:
+        with open(p, "rb") as f:  # the first 64 KiB say the kind; an asset may be 32 MB
+            return f.read(65536)
+
+    return {"id": asset_id, "size": p.stat().st_size, "kind": sniff(await run_in_threadpool(head)) or "unknown"}

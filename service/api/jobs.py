@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import json
 import time
 import uuid
 from typing import Literal
@@ -11,67 +10,56 @@ from typing import Literal
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
-from pydantic import ValidationError
 
-from renderer.scene import SceneError, canonical_json, json_path, parse_scene
+from renderer.scene import SceneError, canonical_json, parse_scene
 from renderer.tiles import split_tiles
 
 from .. import results
-from ..deps import get_queue, get_settings, job_public, limit_response, problems_response, require_token
+from ..deps import (MAX_INT, BodyError, get_queue, get_settings, job_public, limit_response, problems_response,
+                    read_body, require_read_token, require_token, token_ok)
 from ..events import EventHub, progress_of, sse_event, sse_plain, ws_event, ws_frame
 from ..queue import QueueBackend, QueueFull
+from ..assetstore import AssetStore
 from ..queue.base import STATUSES
-from ..rendering import make_resolver, validate_scene
-from ..schemas import JobCreate, JobList, JobPublic
+from ..rendering import asset_ids, make_resolver, validate_scene
+from ..schemas import JobCreate, JobList, JobPublic, json_body, links_to_job
 from ..settings import Settings
 from ..tileorder import stratified
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
 
-def pydantic_problems(err: ValidationError, prefix: str = "") -> list[str]:
-    out = []
-    for e in err.errors(include_url=False):
-        path = json_path(tuple(e["loc"]))
-        if prefix:
-            path = f"{prefix}.{path}" if path else prefix
-        msg = e["msg"].removeprefix("Value error, ")
-        if e["type"] == "extra_forbidden":
-            msg = "unknown key"
-        out.append(f"{path or 'body'}: {msg}")
-    return out
+class TileGrid:
+    """The tiles of an image as create_job takes them (dicts), made when iterated instead of held in memory.
+
+    A 4096x4096 job at 32-pixel tiles has 16,384 tiles; a 256-job sweep would hold four million dicts."""
+
+    def __init__(self, width: int, height: int, tile_size: int):
+        self.width, self.height, self.tile_size = width, height, tile_size
+
+    def __len__(self) -> int:
+        return -(-self.width // self.tile_size) * -(-self.height // self.tile_size)
+
+    def __iter__(self):  # in render order (service/tileorder.py)
+        return (t.to_dict() for t in stratified(split_tiles(self.width, self.height, self.tile_size)))
 
 
-async def read_json(request: Request):
-    raw = await request.body()
-    try:
-        return json.loads(raw)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise BodyError([f"body: malformed JSON ({exc})"]) from None
-
-
-class BodyError(Exception):
-    def __init__(self, problems: list[str], status: int = 422):
-        self.problems, self.status = problems, status
-
-
-async def read_body(request: Request, model, shape: str):
-    """Return the request body validated as `model`; raise BodyError naming each problem (`shape` says what a
-    body must look like when it is not a JSON object)."""
-    data = await read_json(request)
-    if not isinstance(data, dict):
-        raise BodyError([f"body: must be a JSON object {shape}".rstrip()])
-    try:
-        return model.model_validate(data)
-    except ValidationError as err:
-        raise BodyError(pydantic_problems(err)) from None
-
-
-def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene") -> dict:
-    """Validate one job body; return create_job kwargs or raise SceneError with prefixed paths."""
-    scene = validate_scene(body.scene, settings, make_resolver(settings), prefix)
+def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene", assets: AssetStore | None = None) -> dict:
+    """Validate one job body and publish its assets to the workers (`assets`); return create_job kwargs or raise
+    SceneError with prefixed paths."""
+    scene = validate_scene(body.scene, settings, make_resolver(settings, assets), prefix)
+    if assets is not None:
+        assets.publish(asset_ids(scene))
     tile_size = body.tile_size or settings.default_tile_size
-    tiles = [t.to_dict() for t in stratified(split_tiles(scene.image.width, scene.image.height, tile_size))]
+    tiles = TileGrid(scene.image.width, scene.image.height, tile_size)
+    if len(tiles) > settings.max_job_tiles:
+        side = tile_size
+        while len(TileGrid(scene.image.width, scene.image.height, side)) > settings.max_job_tiles:
+            side *= 2
+        where = prefix[:-len(".scene")] + ".tile_size" if prefix.endswith("].scene") else "tile_size"
+        raise SceneError([f"{where}: {tile_size} makes {len(tiles)} tiles of a {scene.image.width}x"
+                          f"{scene.image.height} image, more than the limit max_job_tiles={settings.max_job_tiles} "
+                          f"(use tile_size {side} or more)"])
     return dict(scene_json=canonical_json(scene), name=body.name, priority=body.priority,
                 width=scene.image.width, height=scene.image.height, tile_size=tile_size, tiles=tiles)
 
@@ -81,14 +69,18 @@ def total_limits(settings: Settings) -> dict[str, int]:
 
 
 @router.post("", status_code=202, response_model=JobPublic, dependencies=[Depends(require_token)],
-             responses={422: {"description": "invalid job; `problems` names each JSON path"},
-                        429: {"description": "queue full; `limit` names the limit"}})
+             openapi_extra=json_body(JobCreate),
+             responses={202: {"description": "the job, queued", "links": links_to_job()},
+                        415: {"description": "the body is not application/json"},
+                        422: {"description": "invalid job; `problems` names each JSON path"},
+                        429: {"description": "queue full; `limit` names the limit"},
+                        507: {"description": "the store's disk is full"}})
 async def submit_job(request: Request, settings: Settings = Depends(get_settings),
                      queue: QueueBackend = Depends(get_queue)):
     """Submit a scene; returns 202 with the job (render it with the workers)."""
     try:
         body = await read_body(request, JobCreate, '{"scene": {...}, ...}')
-        kwargs = await run_in_threadpool(prepare_job, body, settings)
+        kwargs = await run_in_threadpool(prepare_job, body, settings, "scene", request.app.state.assets)
     except BodyError as exc:
         return problems_response(exc.problems, exc.status)
     except SceneError as exc:
@@ -101,14 +93,23 @@ async def submit_job(request: Request, settings: Settings = Depends(get_settings
     return JSONResponse(job_public(job), status_code=202, headers={"Location": f"/v1/jobs/{job.id}"})
 
 
-@router.get("", response_model=JobList)
+@router.get("", response_model=JobList, dependencies=[Depends(require_read_token)])
 async def list_jobs(status: str | None = Query(None, description="queued|running|done|failed|cancelled"),
-                    batch_id: str | None = None, limit: int = Query(50, ge=1, le=500), offset: int = Query(0, ge=0),
+                    batch_id: str | None = None, limit: int = Query(50, ge=1, le=500), offset: int = Query(0, ge=0, le=MAX_INT),
                     queue: QueueBackend = Depends(get_queue)):
     if status is not None and status not in STATUSES:
         return problems_response([f"status: must be one of {', '.join(STATUSES)}"])
     jobs, total = await run_in_threadpool(queue.list_jobs, status, batch_id, limit, offset)
-    return {"items": [job_public(j) for j in jobs], "total": total, "limit": limit, "offset": offset}
+    paused = await run_in_threadpool(queue.writable)
+    return {"items": [_shown(j, paused) for j in jobs], "total": total, "limit": limit, "offset": offset}
+
+
+def _shown(job, paused: str | None) -> dict:
+    # a live job cannot progress while the store refuses writes: say so on the job itself
+    out = job_public(job)
+    if paused and not job.terminal:
+        out["notice"] = f"paused: {paused}; rendering resumes when space is freed"
+    return out
 
 
 async def _job(queue: QueueBackend, job_id: str):
@@ -118,12 +119,13 @@ async def _job(queue: QueueBackend, job_id: str):
     return job
 
 
-@router.get("/{job_id}", response_model=JobPublic)
+@router.get("/{job_id}", response_model=JobPublic, dependencies=[Depends(require_read_token)])
 async def get_job(job_id: str, queue: QueueBackend = Depends(get_queue)):
-    return job_public(await _job(queue, job_id))
+    job = await _job(queue, job_id)
+    return _shown(job, await run_in_threadpool(queue.writable))
 
 
-@router.get("/{job_id}/tiles")
+@router.get("/{job_id}/tiles", dependencies=[Depends(require_read_token)])
 async def job_tiles(job_id: str, state: str | None = Query(None, description="queued|leased|done|cancelled"),
                     queue: QueueBackend = Depends(get_queue)):
     """The job's tiles with their state (e.g. ?state=leased: the tiles being rendered right now)."""
@@ -133,7 +135,7 @@ async def job_tiles(job_id: str, state: str | None = Query(None, description="qu
              "y1": t.y1} for t in tiles if state is None or t.state == state]
 
 
-@router.get("/{job_id}/scene")
+@router.get("/{job_id}/scene", dependencies=[Depends(require_read_token)])
 async def job_scene(job_id: str, queue: QueueBackend = Depends(get_queue)):
     """The job's scene as validated (defaults left out, assets by id): submit it again to re-run or clone the job."""
     job = await _job(queue, job_id)
@@ -147,19 +149,23 @@ async def cancel_job(job_id: str, queue: QueueBackend = Depends(get_queue)):
 
 
 @router.delete("/{job_id}", status_code=204, dependencies=[Depends(require_token)])
-async def delete_job(job_id: str, queue: QueueBackend = Depends(get_queue), settings: Settings = Depends(get_settings)):
+async def delete_job(job_id: str, request: Request, queue: QueueBackend = Depends(get_queue),
+                     settings: Settings = Depends(get_settings)):
     job = await _job(queue, job_id)
     if not job.terminal:
         raise HTTPException(409, f"job {job_id} is {job.status}; cancel it before deleting")
     await run_in_threadpool(queue.delete_job, job_id)
     await run_in_threadpool(results.delete_files, settings.results_dir, job_id)
+    request.app.state.partials.forget(job_id)
     return Response(status_code=204)
 
 
-async def _image(job_id: str, kind: str, partial: bool, queue: QueueBackend, settings: Settings):
+async def _image(job_id: str, kind: str, partial: bool, queue: QueueBackend, settings: Settings,
+                 partials: results.PartialImages):
     job = await _job(queue, job_id)
     media = results.MEDIA[kind.rsplit(".", 1)[1]]
     if job.status == "done":
+        partials.forget(job_id)
         try:
             folder = await run_in_threadpool(results.ensure_final, queue, job, settings.results_dir)
         except results.ResultsGone as exc:
@@ -169,35 +175,31 @@ async def _image(job_id: str, kind: str, partial: bool, queue: QueueBackend, set
         raise HTTPException(409, f"job {job_id} is {job.status}; the final image exists once it is done "
                                  "(use ?partial=1 for the current state)")
 
-    def build():
-        film, top = results.assemble(queue, job)
-        return results.render_kind(film, top, kind)
-
-    data = await run_in_threadpool(build)
-    return Response(data, media_type=media, headers={"Cache-Control": "no-store",
-                                                      "X-Tessera-Tiles-Done": str(job.tiles_done)})
+    data, tiles, hit = await run_in_threadpool(partials.get, queue, job, kind)
+    return Response(data, media_type=media, headers={"Cache-Control": "no-store", "X-Tessera-Tiles-Done": str(tiles),
+                                                      "X-Tessera-Cache": "hit" if hit else "miss"})
 
 
-@router.get("/{job_id}/image.{fmt}", response_class=Response,
+@router.get("/{job_id}/image.{fmt}", response_class=Response, dependencies=[Depends(require_read_token)],
             responses={200: {"content": {"image/png": {}, "image/x-exr": {}, "image/x-portable-pixmap": {}}}})
-async def image(job_id: str, fmt: str, partial: bool = False, queue: QueueBackend = Depends(get_queue),
+async def image(job_id: str, fmt: str, request: Request, partial: bool = False, queue: QueueBackend = Depends(get_queue),
                 settings: Settings = Depends(get_settings)):
     """The render: png / ppm (8-bit sRGB), exr (linear float RGB + exact 'samples' channel)."""
     if fmt not in ("png", "exr", "ppm"):
         raise HTTPException(404, "image formats: png, exr, ppm")
-    return await _image(job_id, f"image.{fmt}", partial, queue, settings)
+    return await _image(job_id, f"image.{fmt}", partial, queue, settings, request.app.state.partials)
 
 
-@router.get("/{job_id}/heatmap.{fmt}", response_class=Response,
+@router.get("/{job_id}/heatmap.{fmt}", response_class=Response, dependencies=[Depends(require_read_token)],
             responses={200: {"content": {"image/png": {}, "image/x-exr": {}}}})
-async def heatmap(job_id: str, fmt: str, partial: bool = False, style: Literal["palette", "gray"] = "palette",
+async def heatmap(job_id: str, fmt: str, request: Request, partial: bool = False, style: Literal["palette", "gray"] = "palette",
                   queue: QueueBackend = Depends(get_queue), settings: Settings = Depends(get_settings)):
     """Camera rays per pixel: png (false colour, capped pixels red; ?style=gray: the seed's grayscale,
     rays * 255 / max rays), exr (exact counts as float)."""
     if fmt not in ("png", "exr"):
         raise HTTPException(404, "heatmap formats: png, exr")
     kind = "heatmap-gray.png" if fmt == "png" and style == "gray" else f"heatmap.{fmt}"
-    return await _image(job_id, kind, partial, queue, settings)
+    return await _image(job_id, kind, partial, queue, settings, request.app.state.partials)
 
 
 # ------------------------------------------------------------------ streams
@@ -233,19 +235,18 @@ async def follow(request_or_ws, queue: QueueBackend, hub: EventHub, settings: Se
             yield "keepalive", None, None
 
 
-@router.get("/{job_id}/events", response_class=StreamingResponse,
+@router.get("/{job_id}/events", response_class=StreamingResponse, dependencies=[Depends(require_read_token)],
             responses={200: {"content": {"text/event-stream": {}}, "description": "see service/STREAMS.md"}})
-async def events(job_id: str, request: Request, after: int | None = Query(None, ge=0),
+async def events(job_id: str, request: Request, after: int | None = Query(None, ge=0, le=MAX_INT),
                  queue: QueueBackend = Depends(get_queue), settings: Settings = Depends(get_settings)):
     """Server-Sent Events: the job's event log from `Last-Event-ID` (or ?after=) on, live, until `final`."""
     await _job(queue, job_id)
     start = after or 0
     last = request.headers.get("last-event-id")
     if last is not None:
-        try:
-            start = max(int(last), 0)
-        except ValueError:
-            return problems_response(["Last-Event-ID: must be an integer sequence number"])
+        start = parse_seq(last)
+        if start is None:
+            return problems_response([f"Last-Event-ID: must be an integer sequence number from 0 to {MAX_INT}"])
     hub: EventHub = request.app.state.hub
 
     async def gen():
@@ -266,13 +267,45 @@ async def events(job_id: str, request: Request, after: int | None = Query(None, 
                              headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"})
 
 
+def parse_seq(value: str | None) -> int | None:
+    """Return an event sequence number from a query parameter or header (0 if absent), None if invalid."""
+    if value is None or value == "":
+        return 0
+    value = value.strip()
+    if not value.isdigit() or len(value) > 16 or int(value) > MAX_INT:
+        return None
+    return int(value)
+
+
+async def _deny(websocket: WebSocket, status: int, problems: list[str], detail: str) -> None:
+    """Refuse a WebSocket handshake with an HTTP `status` and a JSON body (close code 1008 if the server cannot)."""
+    try:
+        await websocket.send_denial_response(problems_response(problems, status, detail))
+    except RuntimeError:
+        await websocket.close(code=1008, reason=problems[0][:120])
+
+
 @router.websocket("/{job_id}/stream")
-async def stream(websocket: WebSocket, job_id: str, after: int = 0):
+async def stream(websocket: WebSocket, job_id: str):
     """WebSocket: binary frames (see service/STREAMS.md), resume with ?after=<seq>."""
+    from ..security import origin_allowed
+
     app = websocket.app
     queue: QueueBackend = app.state.queue
     settings: Settings = app.state.settings
     hub: EventHub = app.state.hub
+    origin = websocket.headers.get("origin")
+    if not origin_allowed(settings, origin, websocket.headers.get("host")):
+        return await _deny(websocket, 403, [f"Origin: {origin[:80]!r} is not this server; a WebSocket from another "
+                                            "site is refused (see allowed_hosts)"], "cross-site request refused")
+    if not settings.reads_public and not token_ok(settings, websocket.headers.get("authorization"),
+                                                  websocket.query_params.get("token")):
+        return await _deny(websocket, 401, ["token: missing or wrong (pass Authorization: Bearer <token> or "
+                                            "?token=<token>)"], "unauthorized")
+    after = parse_seq(websocket.query_params.get("after"))
+    if after is None:
+        return await _deny(websocket, 422, [f"after: must be an integer sequence number from 0 to {MAX_INT}"],
+                           "invalid request")
     job = await run_in_threadpool(queue.get_job, job_id)
     if job is None:
         await websocket.close(code=4404, reason=f"no job {job_id}")
@@ -280,7 +313,7 @@ async def stream(websocket: WebSocket, job_id: str, after: int = 0):
     await websocket.accept()
     hub.streams += 1
     try:
-        async for kind, a, b in follow(websocket, queue, hub, settings, job_id, max(after, 0)):
+        async for kind, a, b in follow(websocket, queue, hub, settings, job_id, after):
             if kind == "event":
                 await websocket.send_bytes(await run_in_threadpool(ws_event, a, b))
             elif kind == "progress":

@@ -55,24 +55,21 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import re
 import time
 import urllib.parse
 import uuid
-from pathlib import Path
 from typing import Any
 
 import redis as redis_lib
 from redis.backoff import ExponentialBackoff
 from redis.retry import Retry
 
-from .base import STATUSES, Completion, Event, JobRecord, Lease, QueueBackend, QueueFull, TileInfo
+from ..assetstore import AssetStore, asset_hex
+from .base import STATUSES, Completion, Event, JobRecord, Lease, QueueBackend, QueueFull, QueueUnavailable, TileInfo
 
 log = logging.getLogger("tessera.queue.redis")
 
 GROUP = "tessera"
-ASSET_RE = re.compile(rb"sha256:([0-9a-f]{64})")
 ASSET_TTL = 30 * 86400
 
 
@@ -482,13 +479,55 @@ def _job(vals: list) -> JobRecord | None:
                      _s(batch), scene.decode(), json.loads(meta or b"{}"))
 
 
+class BrokerAssetStore(AssetStore):
+    """Assets carried through the broker: the API publishes a job's assets into Redis (kept ASSET_TTL seconds
+    after last use), a worker on another machine fetches them into its own data directory."""
+
+    def __init__(self, assets_dir, queue: "RedisQueue"):
+        super().__init__(assets_dir)
+        self.queue = queue
+
+    def publish(self, asset_ids) -> None:
+        r, k = self.queue.r, self.queue._k
+        for aid in set(asset_ids):
+            hexd, p = asset_hex(aid), self.path(aid)
+            if hexd is None:
+                continue
+            if p is not None and not r.expire(k("asset", hexd), ASSET_TTL):
+                r.set(k("asset", hexd), p.read_bytes(), ex=ASSET_TTL, nx=True)
+            elif p is None:
+                r.expire(k("asset", hexd), ASSET_TTL)
+
+    def fetch(self, asset_ids) -> list[str]:
+        missing = []
+        for aid in set(asset_ids):
+            hexd = asset_hex(aid)
+            if hexd is None or self.path(aid) is not None:
+                continue
+            data = self.queue.r.get(self.queue._k("asset", hexd))
+            if data is None:
+                log.warning("asset %s is not in the broker", aid)
+                missing.append(aid)
+                continue
+            self._write(hexd, data)
+        return missing
+
+
 class RedisQueue(QueueBackend):
     """The queue in a Redis server (Streams + consumer groups); see the module docstring."""
 
     shared = True  # workers may be on other machines: final images are written by the API, not by workers
+    backend_errors = (redis_lib.ConnectionError, redis_lib.TimeoutError, redis_lib.ResponseError)
 
-    def __init__(self, url: str, *, max_attempts: int = 3, ttl: int = 86400, assets_dir: str | os.PathLike | None = None,
-                 connect_timeout: float = 5.0, prefix: str | None = None):
+    def storage_error(self, exc: BaseException):
+        if isinstance(exc, redis_lib.ResponseError):
+            if "OOM" in str(exc) or "MISCONF" in str(exc):  # maxmemory reached / cannot persist (disk full)
+                return QueueUnavailable(f"the Redis broker cannot store more ({exc})", full=True)
+            return None  # a script or command error: a bug, not an outage
+        return QueueUnavailable(f"the Redis broker at {redacted(self.url)} is unreachable ({exc})")
+
+    def __init__(self, url: str, *, max_attempts: int = 3, ttl: int = 86400, connect_timeout: float = 5.0,
+                 prefix: str | None = None):
         self.url = url
         parts = urllib.parse.urlsplit(url)
         query = urllib.parse.parse_qsl(parts.query)
@@ -497,8 +536,6 @@ class RedisQueue(QueueBackend):
         self.prefix = (prefix or (pfx[0] if pfx else "tessera")).rstrip(":") + ":"
         self.max_attempts = max_attempts
         self.ttl = int(ttl)
-        self.assets_dir = Path(assets_dir) if assets_dir else None
-        self._seen_assets: set[str] = set()
         self._next_prune = time.monotonic() + 60
         retry = Retry(ExponentialBackoff(cap=2.0, base=0.1), retries=6)
         self._plain_url = urllib.parse.urlunsplit(parts._replace(query=rest))
@@ -542,49 +579,15 @@ class RedisQueue(QueueBackend):
         self.r.close()
 
     # ------------------------------------------------------------ assets
-    def _push_assets(self, scene_json: str) -> None:
-        if self.assets_dir is None:
-            return
-        for hexd in {m.decode() for m in ASSET_RE.findall(scene_json.encode())}:
-            p = self.assets_dir / hexd
-            key = self._k("asset", hexd)
-            if p.is_file():
-                if not self.r.expire(key, ASSET_TTL):
-                    self.r.set(key, p.read_bytes(), ex=ASSET_TTL, nx=True)
-            else:
-                self.r.expire(key, ASSET_TTL)
-
-    def _pull_assets(self, job_id: str, scene_json: str) -> None:
-        if self.assets_dir is None or job_id in self._seen_assets:
-            return
-        for hexd in {m.decode() for m in ASSET_RE.findall(scene_json.encode())}:
-            p = self.assets_dir / hexd
-            if p.is_file():
-                continue
-            data = self.r.get(self._k("asset", hexd))
-            if data is None:
-                log.warning("asset sha256:%s of job %s is not in the broker", hexd, job_id)
-                continue
-            self.assets_dir.mkdir(parents=True, exist_ok=True)
-            tmp = self.assets_dir / f".{hexd}.{uuid.uuid4().hex[:8]}.tmp"
-            tmp.write_bytes(data)
-            os.replace(tmp, p)
-        self._seen_assets.add(job_id)
-        if len(self._seen_assets) > 10000:
-            self._seen_assets.clear()
+    def asset_store(self, assets_dir):
+        return BrokerAssetStore(assets_dir, self)
 
     # ------------------------------------------------------------ jobs
     def create_job(self, job_id, *, scene_json, name, priority, width, height, tile_size, tiles,
                    batch_id=None, meta=None, limits=None) -> JobRecord:
-        self._push_assets(scene_json)
         limits = limits or {}
-        flat: list = []
-        for d in tiles:
-            flat += [d["index"], d["x0"], d["y0"], d["x1"], d["y1"]]
-        res = self._create(args=self._args(
-            job_id, scene_json, "" if name is None else "=" + name, int(priority), width, height, tile_size,
-            batch_id or "", json.dumps(meta or {}), limits.get("max_queued_jobs", 0),
-            limits.get("max_queued_pixels", 0), *flat))
+        res = self._create(args=self._create_args(job_id, scene_json, name, priority, width, height, tile_size, tiles,
+                                                  batch_id, meta, limits))
         kind = res[0].decode()
         if kind == "max_queued_jobs":
             raise QueueFull("max_queued_jobs", f"the queue is full: {res[1]} jobs queued or running "
@@ -593,6 +596,48 @@ class RedisQueue(QueueBackend):
             raise QueueFull("max_queued_pixels", f"the queue is full: {res[1]} pixels queued or running, this job "
                             f"adds {width * height} (limit max_queued_pixels={limits['max_queued_pixels']}); retry later")
         return self.get_job(job_id)
+
+    def _create_args(self, job_id, scene_json, name, priority, width, height, tile_size, tiles, batch_id, meta,
+                     limits) -> list:
+        flat: list = []
+        for d in tiles:
+            flat += [d["index"], d["x0"], d["y0"], d["x1"], d["y1"]]
+        return self._args(job_id, scene_json, "" if name is None else "=" + name, int(priority), width, height,
+                          tile_size, batch_id or "", json.dumps(meta or {}), limits.get("max_queued_jobs", 0),
+                          limits.get("max_queued_pixels", 0), *flat)
+
+    def create_batch_jobs(self, batch_id, jobs, meta=None, limits=None) -> list[str]:
+        """All jobs and the batch in one MULTI/EXEC, after checking the limits under WATCH (retried if another
+        client changed the live jobs meanwhile): all or nothing, and no one sees part of the batch."""
+        limits = limits or {}
+        ids = [job_id for job_id, _ in jobs]
+        pixels = sum(k["width"] * k["height"] for _, k in jobs)
+        live_key, px_key = self._k("live"), self._k("livepx")
+        with self.r.pipeline(transaction=True) as pipe:
+            for _ in range(50):
+                try:
+                    pipe.watch(live_key, px_key)
+                    n, px = int(pipe.scard(live_key)), int(pipe.get(px_key) or 0)
+                    if "max_queued_jobs" in limits and n + len(jobs) > limits["max_queued_jobs"]:
+                        raise QueueFull("max_queued_jobs", f"the queue is full: {n} jobs queued or running, the batch "
+                                        f"adds {len(jobs)} (limit max_queued_jobs={limits['max_queued_jobs']}); "
+                                        "retry later")
+                    if "max_queued_pixels" in limits and px + pixels > limits["max_queued_pixels"]:
+                        raise QueueFull("max_queued_pixels", f"the queue is full: {px} pixels queued or running, this "
+                                        f"batch adds {pixels} (limit max_queued_pixels={limits['max_queued_pixels']});"
+                                        " retry later")
+                    pipe.multi()
+                    for job_id, k in jobs:
+                        self._create(args=self._create_args(job_id, k["scene_json"], k["name"], k["priority"],
+                                                            k["width"], k["height"], k["tile_size"], k["tiles"],
+                                                            batch_id, k.get("meta"), {}), client=pipe)
+                    pipe.hset(self._k("batch", batch_id), mapping={
+                        "created_at": repr(time.time()), "job_ids": json.dumps(ids), "meta": json.dumps(meta or {})})
+                    pipe.execute()
+                    return ids
+                except redis_lib.WatchError:
+                    continue
+        raise QueueUnavailable("the queue changed too often while adding the batch; retry later")
 
     def get_job(self, job_id: str) -> JobRecord | None:
         return _job(self.r.hmget(self._k("job", job_id), _JOB_FIELDS))
@@ -686,7 +731,6 @@ class RedisQueue(QueueBackend):
         lid, job_id, idx, x0, y0, x1, y1, attempts, exp, scene, name = r
         job_id = job_id.decode()
         scene = scene.decode()
-        self._pull_assets(job_id, scene)
         return Lease(lid.decode(), job_id, int(idx), int(x0), int(y0), int(x1), int(y1), int(attempts), float(exp),
                      scene, name.decode() if name else None)
 

@@ -13,6 +13,7 @@ import json
 import os
 import sqlite3
 import threading
+import time
 import uuid
 from contextlib import contextmanager
 from pathlib import Path
@@ -25,9 +26,14 @@ from .base import (
     Lease,
     QueueBackend,
     QueueFull,
+    QueueUnavailable,
     TileInfo,
     now,
 )
+
+
+class StoreDamaged(RuntimeError):
+    """The database file exists but is not a usable job store (empty or corrupt); the message says what to do."""
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
@@ -96,6 +102,13 @@ CREATE TABLE IF NOT EXISTS batches (
 );
 """
 
+# Below this much free space on the data directory's disk the store counts as full: new jobs are refused
+# before a write fails half-way (a finished tile needs a few hundred KiB at most).
+MIN_FREE_BYTES = 1024 * 1024
+# Ballast kept next to the store (tessera.db.reserve), deleted to make room when a full disk keeps the store
+# from opening at start-up.
+RESERVE_BYTES = 1024 * 1024
+
 _JOB_COLS = (
     "id, name, status, priority, seq, created_at, started_at, finished_at, width, height, tile_size, "
     "tiles_total, tiles_done, rays, samples, error, batch_id, scene_json, meta"
@@ -113,13 +126,100 @@ def _job(row: sqlite3.Row | tuple | None) -> JobRecord | None:
 class SQLiteQueue(QueueBackend):
     """The queue in one SQLite database file (safe across threads and processes)."""
 
-    def __init__(self, path: str | os.PathLike, max_attempts: int = 3, busy_timeout_ms: int = 30000):
+    backend_errors = (sqlite3.DatabaseError,)
+
+    def __init__(self, path: str | os.PathLike, max_attempts: int = 3, busy_timeout_ms: int = 5000):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.max_attempts = max_attempts
         self.busy_timeout_ms = busy_timeout_ms
         self._local = threading.local()
-        self._db().executescript(SCHEMA)
+        self._full_until = 0.0
+        self._check_file()
+        self.reserve = self.path.with_name(self.path.name + ".reserve")
+        try:
+            self._open()
+        except sqlite3.DatabaseError as exc:
+            if self.writable() is None or not self.reserve.exists():
+                self._damaged(exc)
+            # The disk is full and SQLite needs a little space to open the store (its -wal and -shm files):
+            # give back the space reserved for this moment, then serve read-only until space is freed.
+            self.close()
+            self.reserve.unlink()
+            try:
+                self._open()
+            except sqlite3.DatabaseError as again:
+                self._damaged(again)
+        self._keep_reserve()
+
+    def _open(self) -> None:
+        db = self._db()
+        exists = db.execute("SELECT COUNT(*) FROM sqlite_master WHERE name = 'jobs'").fetchone()[0] > 0
+        try:
+            db.executescript(SCHEMA)
+        except sqlite3.OperationalError:
+            if not exists:
+                raise
+            # an existing store on a full disk: start read-only (the schema is already there)
+
+    def _damaged(self, exc: sqlite3.DatabaseError):
+        self.close()
+        full = self.writable()
+        if full is not None or "full" in str(exc) or "locked" in str(exc) or "busy" in str(exc):
+            raise QueueUnavailable(f"cannot open the job store {self.path}: {full or exc}; free space on its disk "
+                                   "and start again", full=full is not None or "full" in str(exc)) from None
+        raise StoreDamaged(f"{self.path} is not a usable Tessera job store ({exc}). Nothing was changed. "
+                           f"Restore it from a backup, or move it aside (mv {self.path} {self.path}.bad) to "
+                           "start with an empty store.") from None
+
+    def _keep_reserve(self) -> None:
+        # RESERVE_BYTES of ballast next to the store, released when a full disk would stop it from opening
+        if self.reserve.exists():
+            return
+        try:
+            st = os.statvfs(self.path.parent)
+            if st.f_bavail * st.f_frsize > MIN_FREE_BYTES + 2 * RESERVE_BYTES:
+                tmp = self.reserve.with_name(self.reserve.name + f".{os.getpid()}.tmp")
+                tmp.write_bytes(b"\0" * RESERVE_BYTES)
+                os.replace(tmp, self.reserve)
+        except OSError:
+            pass
+
+    def _check_file(self) -> None:
+        # An empty file would silently become a new, empty store (sqlite treats 0 bytes as a new database):
+        # refuse, since it almost always means the real store was truncated (a full disk, a bad copy).
+        try:
+            size = self.path.stat().st_size
+        except FileNotFoundError:
+            return
+        if size == 0:
+            raise StoreDamaged(f"{self.path} is empty (0 bytes): the job store was truncated or not copied, and "
+                               "starting would silently lose all job history. Restore it from a backup, or delete it "
+                               f"(rm {self.path}) to start with an empty store.")
+
+    def storage_error(self, exc: BaseException):
+        msg = str(exc)
+        if isinstance(exc, (sqlite3.IntegrityError, sqlite3.ProgrammingError, sqlite3.InterfaceError)):
+            return None  # a bug or a constraint, not the store being unavailable: re-raise as it is
+        if "full" in msg:
+            self._full_until = time.monotonic() + 2.0
+            return QueueUnavailable(f"the job store's disk is full ({self.path.parent}): new jobs are refused and "
+                                    "running jobs pause until space is freed; finished jobs stay readable", full=True)
+        if "locked" in msg or "busy" in msg:
+            return QueueUnavailable(f"the job store is busy ({msg}); retry later")
+        return QueueUnavailable(f"the job store {self.path} failed ({msg})")
+
+    def writable(self) -> str | None:
+        if time.monotonic() < self._full_until:
+            return "the job store's disk is full"
+        try:
+            st = os.statvfs(self.path.parent)
+        except OSError as exc:
+            return f"the job store's directory is not accessible ({exc})"
+        if st.f_bavail * st.f_frsize < MIN_FREE_BYTES:
+            return (f"the job store's disk is full ({st.f_bavail * st.f_frsize // 1024} KiB free in "
+                    f"{self.path.parent}, need {MIN_FREE_BYTES // 1024} KiB)")
+        return None
 
     # ------------------------------------------------------------ connections
     def _db(self) -> sqlite3.Connection:
@@ -135,16 +235,29 @@ class SQLiteQueue(QueueBackend):
         return db
 
     @contextmanager
-    def _tx(self) -> Iterator[sqlite3.Connection]:
+    def _tx(self, when_full: bool = False) -> Iterator[sqlite3.Connection]:
+        # Below MIN_FREE_BYTES only `when_full` transactions run (cancel, delete: what frees space); the rest
+        # fail before they start, so a nearly full disk never ends a write half-way.
+        if not when_full:
+            full = self.writable()
+            if full:
+                raise QueueUnavailable(f"{full}: new jobs are refused and running jobs pause until space is "
+                                       "freed; finished jobs stay readable", full=True)
         db = self._db()
         db.execute("BEGIN IMMEDIATE")
         try:
             yield db
         except BaseException:
-            db.execute("ROLLBACK")
+            if db.in_transaction:  # SQLite may already have rolled back (disk full, I/O error)
+                db.execute("ROLLBACK")
             raise
         else:
-            db.execute("COMMIT")
+            try:
+                db.execute("COMMIT")
+            except sqlite3.DatabaseError:
+                if db.in_transaction:
+                    db.execute("ROLLBACK")
+                raise
 
     def close(self) -> None:
         db = getattr(self._local, "db", None)
@@ -185,35 +298,57 @@ class SQLiteQueue(QueueBackend):
         self._finish_job(db, job_id, "failed", f"poison tile {idx}: {why} ({attempts} attempts)", t)
 
     # ------------------------------------------------------------ jobs
+    @staticmethod
+    def _check_limits(db: sqlite3.Connection, limits: dict | None, jobs: int, pixels: int, what: str) -> None:
+        if not limits:
+            return
+        n, px = db.execute(
+            "SELECT COUNT(*), COALESCE(SUM(width * height), 0) FROM jobs WHERE status IN ('queued', 'running')"
+        ).fetchone()
+        if "max_queued_jobs" in limits and n + jobs > limits["max_queued_jobs"]:
+            more = f", the batch adds {jobs}" if what == "batch" else ""
+            raise QueueFull("max_queued_jobs", f"the queue is full: {n} jobs queued or running{more} "
+                            f"(limit max_queued_jobs={limits['max_queued_jobs']}); retry later")
+        if "max_queued_pixels" in limits and px + pixels > limits["max_queued_pixels"]:
+            raise QueueFull("max_queued_pixels", f"the queue is full: {px} pixels queued or running, this {what} "
+                            f"adds {pixels} (limit max_queued_pixels={limits['max_queued_pixels']}); retry later")
+
+    def _insert_job(self, db: sqlite3.Connection, t: float, job_id, *, scene_json, name, priority, width, height,
+                    tile_size, tiles, batch_id=None, meta=None) -> None:
+        (seq,) = db.execute(
+            "INSERT INTO jobs (id, name, status, priority, created_at, width, height, tile_size, tiles_total, "
+            "batch_id, scene_json, meta) VALUES (?, ?, 'queued', ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING seq",
+            (job_id, name, priority, t, width, height, tile_size, len(tiles), batch_id, scene_json,
+             json.dumps(meta or {})),
+        ).fetchone()
+        db.executemany(
+            "INSERT INTO tiles (job_id, idx, x0, y0, x1, y1, state, priority, job_seq) "
+            "VALUES (?, ?, ?, ?, ?, ?, 'queued', ?, ?)",
+            ((job_id, d["index"], d["x0"], d["y0"], d["x1"], d["y1"], priority, seq) for d in tiles),
+        )
+        self._event(db, job_id, "state", {"status": "queued", "tiles_total": len(tiles)}, t)
+        if not len(tiles):
+            self._finish_job(db, job_id, "done", None, t)
+
     def create_job(self, job_id, *, scene_json, name, priority, width, height, tile_size, tiles,
                    batch_id=None, meta=None, limits=None) -> JobRecord:
         t = now()
         with self._tx() as db:
-            if limits:
-                n, px = db.execute(
-                    "SELECT COUNT(*), COALESCE(SUM(width * height), 0) FROM jobs WHERE status IN ('queued', 'running')"
-                ).fetchone()
-                if "max_queued_jobs" in limits and n + 1 > limits["max_queued_jobs"]:
-                    raise QueueFull("max_queued_jobs", f"the queue is full: {n} jobs queued or running "
-                                    f"(limit max_queued_jobs={limits['max_queued_jobs']}); retry later")
-                if "max_queued_pixels" in limits and px + width * height > limits["max_queued_pixels"]:
-                    raise QueueFull("max_queued_pixels", f"the queue is full: {px} pixels queued or running, this job "
-                                    f"adds {width * height} (limit max_queued_pixels={limits['max_queued_pixels']}); retry later")
-            (seq,) = db.execute(
-                "INSERT INTO jobs (id, name, status, priority, created_at, width, height, tile_size, tiles_total, "
-                "batch_id, scene_json, meta) VALUES (?, ?, 'queued', ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING seq",
-                (job_id, name, priority, t, width, height, tile_size, len(tiles), batch_id, scene_json,
-                 json.dumps(meta or {})),
-            ).fetchone()
-            db.executemany(
-                "INSERT INTO tiles (job_id, idx, x0, y0, x1, y1, state, priority, job_seq) "
-                "VALUES (?, ?, ?, ?, ?, ?, 'queued', ?, ?)",
-                [(job_id, d["index"], d["x0"], d["y0"], d["x1"], d["y1"], priority, seq) for d in tiles],
-            )
-            self._event(db, job_id, "state", {"status": "queued", "tiles_total": len(tiles)}, t)
-            if not tiles:
-                self._finish_job(db, job_id, "done", None, t)
+            self._check_limits(db, limits, 1, width * height, "job")
+            self._insert_job(db, t, job_id, scene_json=scene_json, name=name, priority=priority, width=width,
+                             height=height, tile_size=tile_size, tiles=tiles, batch_id=batch_id, meta=meta)
         return self.get_job(job_id)
+
+    def create_batch_jobs(self, batch_id, jobs, meta=None, limits=None) -> list[str]:
+        t = now()
+        with self._tx() as db:  # one transaction: every job and the batch, or nothing
+            self._check_limits(db, limits, len(jobs), sum(k["width"] * k["height"] for _, k in jobs), "batch")
+            for job_id, kwargs in jobs:
+                self._insert_job(db, t, job_id, batch_id=batch_id, **kwargs)
+            ids = [job_id for job_id, _ in jobs]
+            db.execute("INSERT INTO batches (id, created_at, job_ids, meta) VALUES (?, ?, ?, ?)",
+                       (batch_id, t, json.dumps(ids), json.dumps(meta or {})))
+        return ids
 
     def get_job(self, job_id: str) -> JobRecord | None:
         return _job(self._db().execute(f"SELECT {_JOB_COLS} FROM jobs WHERE id = ?", (job_id,)).fetchone())
@@ -234,7 +369,7 @@ class SQLiteQueue(QueueBackend):
         return [_job(r) for r in rows], total
 
     def cancel_job(self, job_id: str) -> JobRecord | None:
-        with self._tx() as db:
+        with self._tx(when_full=True) as db:
             self._finish_job(db, job_id, "cancelled", None, now())
         return self.get_job(job_id)
 
@@ -243,7 +378,7 @@ class SQLiteQueue(QueueBackend):
             self._finish_job(db, job_id, "failed", error, now())
 
     def delete_job(self, job_id: str) -> bool:
-        with self._tx() as db:
+        with self._tx(when_full=True) as db:
             row = db.execute("SELECT status FROM jobs WHERE id = ?", (job_id,)).fetchone()
             if row is None or row[0] not in ("done", "failed", "cancelled"):
                 return False

@@ -16,7 +16,7 @@ from svc_helpers import tiny_scene
 @pytest.fixture
 def app_and_worker(tmp_path):
     def make(**kw):
-        s = Settings(data_dir=tmp_path / "d", renderer="fake", default_tile_size=16, **kw)
+        s = Settings(data_dir=tmp_path / "d", renderer="fake", default_tile_size=16, allowed_hosts="testserver", **kw)
         app = create_app(s)
         return app, Worker(s, queue=app.state.queue)
 
@@ -38,7 +38,8 @@ def test_auth_on_mutating_endpoints(app_and_worker):
         r = c.post("/v1/jobs", json=body, headers={"Authorization": "Bearer s3cret"})
         assert r.status_code == 202
         jid = r.json()["id"]
-        assert c.get(f"/v1/jobs/{jid}").status_code == 200  # reads stay open
+        assert c.get(f"/v1/jobs/{jid}").status_code == 401  # reads need the token too (public_reads is off)
+        assert c.get(f"/v1/jobs/{jid}", headers={"Authorization": "Bearer s3cret"}).status_code == 200
         assert c.post(f"/v1/jobs/{jid}/cancel").status_code == 401
         assert c.delete(f"/v1/jobs/{jid}").status_code == 401
         assert c.post("/v1/assets", content=b"v 0 0 0\nf 1 1 1\n").status_code == 401
@@ -81,7 +82,7 @@ def test_sweep_batch_cross_product(app_and_worker):
 
 
 def test_worker_survives_render_exceptions(tmp_path):
-    s = Settings(data_dir=tmp_path / "d", renderer="fake", default_tile_size=16)
+    s = Settings(data_dir=tmp_path / "d", renderer="fake", default_tile_size=16, allowed_hosts="testserver")
     app = create_app(s)
     calls = []
 
@@ -132,8 +133,65 @@ def test_web_front_end_is_mounted(tmp_path):
     web = tmp_path / "web"
     web.mkdir()
     (web / "index.html").write_text("<html>viewer</html>")
-    app = create_app(Settings(data_dir=tmp_path / "d", renderer="fake", web_dir=web))
+    app = create_app(Settings(data_dir=tmp_path / "d", renderer="fake", web_dir=web, allowed_hosts="testserver"))
     with TestClient(app) as c:
         assert "viewer" in c.get("/").text
         assert "viewer" in c.get("/jobs/abc123").text
         assert c.get("/healthz").status_code == 200 and c.get("/v1/examples").status_code == 200
+
+
+def test_partial_images_add_only_new_tiles_and_match_a_full_assembly(app_and_worker):
+    from service import results
+
+    app, w = app_and_worker()
+    with TestClient(app) as c:
+        jid = c.post("/v1/jobs", json={"scene": tiny_scene(48, 48)}).json()["id"]  # 9 tiles
+        q = app.state.queue
+        seen = []
+        for _ in range(3):  # render two tiles at a time, comparing with a from-scratch assembly each time
+            for _ in range(2):
+                w.process(q.lease("t", 30))
+            r = c.get(f"/v1/jobs/{jid}/image.png?partial=1")
+            job = q.get_job(jid)
+            film, top = results.assemble(q, job)
+            assert r.content == results.render_kind(film, top, "image.png")
+            assert r.headers["x-tessera-tiles-done"] == str(job.tiles_done)
+            seen.append(r.headers["x-tessera-cache"])
+            assert c.get(f"/v1/jobs/{jid}/image.png?partial=1").headers["x-tessera-cache"] == "hit"
+        assert seen == ["miss"] * 3
+
+
+def test_store_failures_are_the_queues_own_exception(tmp_path):
+    # callers never catch sqlite3 / redis errors: a locked database is QueueUnavailable, and the API says 503
+    import sqlite3
+
+    from service.queue import QueueUnavailable
+    from service.queue.sqlite import SQLiteQueue
+
+    q = SQLiteQueue(tmp_path / "q.db", busy_timeout_ms=100)
+    other = sqlite3.connect(tmp_path / "q.db", isolation_level=None)
+    other.execute("BEGIN EXCLUSIVE")
+    try:
+        with pytest.raises(QueueUnavailable) as info:
+            q.create_job("a", scene_json="{}", name=None, priority=0, width=8, height=8, tile_size=8,
+                         tiles=[{"index": 0, "x0": 0, "y0": 0, "x1": 8, "y1": 8}])
+        assert "busy" in str(info.value) and isinstance(info.value.__cause__, sqlite3.OperationalError)
+        s = Settings(data_dir=tmp_path / "d", renderer="fake", allowed_hosts="testserver")
+        app = create_app(s, queue=q)
+        with TestClient(app) as c:
+            r = c.post("/v1/jobs", json={"scene": tiny_scene(8, 8)})
+            assert r.status_code == 503 and r.headers["retry-after"] and "busy" in r.json()["detail"]
+    finally:
+        other.execute("ROLLBACK")
+        other.close()
+    assert q.create_job("a", scene_json="{}", name=None, priority=0, width=8, height=8, tile_size=8,
+                        tiles=[]).status == "done"
+
+
+def test_tiles_per_job_are_limited(app_and_worker):
+    app, _ = app_and_worker(max_job_tiles=100)
+    with TestClient(app) as c:
+        r = c.post("/v1/jobs", json={"scene": tiny_scene(256, 256), "tile_size": 8})  # 1024 tiles
+        assert r.status_code == 422
+        assert "max_job_tiles=100" in r.text and "tile_size 32 or more" in r.text, r.text
+        assert c.post("/v1/jobs", json={"scene": tiny_scene(256, 256), "tile_size": 32}).status_code == 202
