@@ -26,6 +26,7 @@ SCENES = ROOT / "scenes"
 BENCH_SCENES = BENCH / "scenes"
 RESULTS = BENCH / "RESULTS.md"
 
+# Columns of the per-kind ray tables: renderer.stats.RAY_KINDS plus volume steps (work, not rays)
 RAY_KINDS = ["camera", "shadow", "reflection", "refraction", "glossy", "translucent", "volume_steps"]
 
 for _d in (OUT, CACHE):
@@ -160,7 +161,9 @@ class Run:
         return float(self.film.samples.mean()) if self.film is not None else float("nan")
 
     def rays(self) -> int:
-        return int(sum(self.stats.get(k, 0) for k in RAY_KINDS if k != "volume_steps"))
+        from renderer.stats import ray_count
+
+        return ray_count(self.stats)
 
 
 def render_film(sd: SceneDoc, workers: int = 1, tile_size: int = 64):

@@ -30,6 +30,7 @@ import traceback
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+# renderer.stats.RAY_KINDS, spelled out: this worker also runs against revisions that predate renderer.stats
 RAY_KINDS = ["camera", "shadow", "reflection", "refraction", "glossy", "translucent"]
 
 # Stage functions of the pre-profiling integrator (stage, module, attribute path, only-when-called-from),

@@ -72,6 +72,7 @@ def _write(path: str, pixels: np.ndarray, fmt, extra_channels: list[str] | None 
     oiio = _oiio()
     h, w, c = pixels.shape
     spec = oiio.ImageSpec(w, h, c, fmt)
+    spec.attribute("DateTime", "")  # no timestamp: the same image gives the same bytes
     if extra_channels:
         spec.channelnames = tuple(extra_channels)
     out = oiio.ImageOutput.create(path)

@@ -105,3 +105,16 @@ def test_bad_worker_count_or_tile_size_is_one_line(tmp_path):
         assert r.returncode == 2, r.stderr
         assert flag in r.stderr and "at least 1" in r.stderr and "Traceback" not in r.stderr
         assert not (tmp_path / "x.png").exists()
+
+
+def test_exr_files_are_byte_reproducible(tmp_path):
+    # no timestamp in the header: the same render gives the same bytes a second later
+    import time
+
+    from renderer import imageio
+
+    img = np.zeros((4, 4, 3), np.float32)
+    imageio.write_exr(tmp_path / "a.exr", img, np.ones((4, 4)))
+    time.sleep(1.1)  # OpenImageIO's DateTime has one-second resolution
+    imageio.write_exr(tmp_path / "b.exr", img, np.ones((4, 4)))
+    assert (tmp_path / "a.exr").read_bytes() == (tmp_path / "b.exr").read_bytes()

@@ -290,19 +290,6 @@ def test_partial_image_is_cached_between_tiles(server_factory):
 # ------------------------------------------------------------------ item 23: the EXR is byte-reproducible
 
 
-def _exr_has_fixed_timestamp() -> bool:
-    import numpy as np
-
-    from renderer.imageio import encode
-
-    a = encode("exr", np.zeros((2, 2, 3), np.float32))
-    time.sleep(1.1)
-    return a == encode("exr", np.zeros((2, 2, 3), np.float32))
-
-
-@pytest.mark.xfail(not _exr_has_fixed_timestamp(), strict=True,
-                   reason="needs renderer/imageio.py _write to set spec.attribute('DateTime', '') (OpenImageIO "
-                          "stamps the current time into every EXR); owned by the renderer")
 def test_image_exr_is_byte_reproducible(server_factory):
     import hashlib
 

@@ -1,9 +1,10 @@
-// Remaining-time estimate of a job from the cost of its finished tiles (rays per pixel), as a
-// range that narrows as tiles finish, or nothing while too little is known.
+// Remaining-time estimate of a job from the cost of its finished tiles (the worker seconds each took,
+// per pixel), as a range that narrows as tiles finish, or nothing while too little is known.
 //
 // The service renders tiles in a stratified order (service/tileorder.py), so the finished tiles
 // are a spread-out sample of the image and their mean cost per pixel is a fair estimate for the
-// pixels still to render. Remaining time = elapsed * (estimated remaining rays / rays done). The
+// pixels still to render. Remaining time = elapsed * (estimated remaining cost / cost done); the cost
+// is in any unit that is proportional to work (worker seconds; rays for an older server). The
 // range is the ratio estimator's +-2 standard errors (with the finite-population correction: it
 // shrinks to nothing as the last tiles finish); the time the tiles in flight have already run is a
 // lower bound.
@@ -21,7 +22,7 @@ export class EtaEstimator {
     this.rays = 0;
   }
 
-  /** Record a finished tile: its pixel count and the rays it cost. */
+  /** Record a finished tile: its pixel count and what it cost (worker seconds). */
   add(pixels, rays) {
     if (!(pixels > 0) || !(rays >= 0)) return;
     this.tiles.push([pixels, rays]);

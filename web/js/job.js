@@ -110,7 +110,8 @@ export async function mountJob(root, jobId) {
     view.tilesDone = Math.max(view.tilesDone, h.tiles_done ?? view.received.size);
     view.tilesTotal = h.tiles_total ?? view.tilesTotal;
     if (h.job_rays !== undefined) view.rays = h.job_rays;
-    view.estimator.add(h.width * h.height, h.rays ?? 0);
+    // cost of a tile: the worker's seconds on it (rays where an older server sent no time)
+    view.estimator.add(h.width * h.height, h.render_seconds ?? h.rays ?? 0);
     if (h.elapsed !== undefined && h.elapsed !== null) {
       const est = view.estimator.estimate(h.elapsed);
       view.eta = est ? { est, at: performance.now() } : null;
