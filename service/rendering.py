@@ -141,6 +141,25 @@ def real_render(scene: Scene, tile: Tile, should_abort, resolver: AssetResolver)
     return result, int(compiled.max_samples_per_pixel)
 
 
+def real_render_batch(scene: Scene, tiles: list[Tile], should_abort, resolver: AssetResolver) -> list[tuple[TileResult, int]]:
+    """Render several tiles of one scene as one wavefront (renderer.render.render_tiles); same bits as one by one."""
+    from renderer.compile import get_compiled
+    from renderer.render import render_tiles
+
+    compiled = get_compiled(scene, resolver)
+    results = render_tiles(compiled, tiles, should_abort)
+    if should_abort is not None and should_abort():
+        raise Aborted()
+    return [(r, int(compiled.max_samples_per_pixel)) for r in results]
+
+
+def batch_of(render_fn: RenderFn):
+    """Return the batch form of a render function: the renderer's own for the real one, else one tile at a time."""
+    if render_fn is real_render:
+        return real_render_batch
+    return lambda scene, tiles, should_abort, resolver: [render_fn(scene, t, should_abort, resolver) for t in tiles]
+
+
 def fake_render(scene: Scene, tile: Tile, should_abort, resolver: AssetResolver) -> tuple[TileResult, int]:
     """TEST ONLY: a deterministic pattern that depends on the scene hash and the pixel position."""
     seed = int(hashlib.sha256(scene.content_hash().encode()).hexdigest()[:8], 16)

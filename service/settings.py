@@ -51,6 +51,9 @@ class Settings(BaseSettings):
     heartbeat_seconds: float = Field(default=2.0, gt=0)
     max_attempts: int = Field(default=3, ge=1, description="a tile that fails or kills its worker this often fails the job")
     poll_seconds: float = Field(default=0.05, gt=0, description="idle worker poll interval (max; backs off to 10x)")
+    batch_tiles: int = Field(default=1, ge=1, le=64, description="tiles of one job a worker leases at once and "
+                             "traces as one wavefront (images are the same for any value; more than 1 amortises "
+                             "per-call costs on small tiles, and a killed worker then re-queues its whole batch)")
     default_tile_size: int = Field(default=32, ge=8, le=1024)
 
     # --- limits (part of the API: exceeding one is a 4xx that names it)

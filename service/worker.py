@@ -37,7 +37,7 @@ from renderer.tiles import Tile
 
 from . import results, tileblob
 from .queue import Lease, QueueBackend, QueueUnavailable, open_queue
-from .rendering import Aborted, RenderFn, asset_ids, get_render_fn, make_resolver
+from .rendering import Aborted, RenderFn, asset_ids, batch_of, get_render_fn, make_resolver
 from .settings import Settings
 
 log = logging.getLogger("tessera.worker")
@@ -73,6 +73,8 @@ class Worker:
         self.tiles_rendered = 0
         self._scenes: OrderedDict[str, Scene] = OrderedDict()
         self._current: Lease | None = None
+        self._held: list[Lease] = []  # leases of the batch being rendered
+        self._render_batch = batch_of(self.render_fn)
         self._lost = threading.Event()
         self._hb_wake = threading.Event()
         self._hb_thread = threading.Thread(target=self._heartbeat_loop, name="heartbeat", daemon=True)
@@ -82,17 +84,18 @@ class Worker:
         while not self.stop.is_set():
             self._hb_wake.wait(self.settings.heartbeat_seconds)
             self._hb_wake.clear()
-            lease = self._current
-            if lease is None:
-                continue
-            try:
-                if not self.queue.heartbeat(lease.lease_id, self.settings.lease_seconds):
-                    if self._current is lease:
-                        self._lost.set()
-            except QueueUnavailable as exc:  # busy or full: try again next beat, the lease has slack
-                log.warning("heartbeat failed: %s", exc)
-            except Exception:
-                log.exception("heartbeat failed")
+            held = list(self._held)
+            if self._current is not None and self._current not in held:
+                held.append(self._current)
+            for lease in held:
+                try:
+                    if not self.queue.heartbeat(lease.lease_id, self.settings.lease_seconds):
+                        if lease is self._current or lease in self._held:
+                            self._lost.set()
+                except QueueUnavailable as exc:  # busy or full: try again next beat, the lease has slack
+                    log.warning("heartbeat failed: %s", exc)
+                except Exception:
+                    log.exception("heartbeat failed")
 
     def should_abort(self) -> bool:
         return self.stop.is_set() or self._lost.is_set()
@@ -125,8 +128,96 @@ class Worker:
                 idle = min(idle * 1.5, self.settings.poll_seconds * 10)
                 continue
             idle = self.settings.poll_seconds
-            self.process(lease)
+            batch = self._fill_batch(lease)
+            if len(batch) == 1:
+                self.process(lease)
+            else:
+                self.process_batch(batch)
         log.info("worker %s stopped after %d tiles", self.worker_id, self.tiles_rendered)
+
+    def _fill_batch(self, first: Lease) -> list[Lease]:
+        """Return `first` plus up to batch_tiles - 1 more tiles of its job leased now (a wavefront's worth).
+
+        A tile of another job is given back at once (uncounted): a worker never holds tiles of two jobs, so a
+        scene that kills its worker costs attempts only to its own job's tiles.
+        """
+        batch = [first]
+        self._held = [first]
+        while len(batch) < self.settings.batch_tiles:
+            try:
+                more = self.queue.lease(self.worker_id, self.settings.lease_seconds)
+            except Exception:
+                break
+            if more is None:
+                break
+            if more.job_id != first.job_id:
+                self._safe(self.queue.release, more.lease_id)
+                break
+            batch.append(more)
+            self._held = list(batch)
+        return batch
+
+    def process_batch(self, leases: list[Lease]) -> None:
+        """Render several leased tiles of one job as one wavefront; never raises.
+
+        The image is bit-identical to rendering them one by one.  If the batch fails, each tile is rendered on
+        its own, so an error is recorded on the tile that causes it and no other.
+        """
+        self._lost.clear()
+        self._held = list(leases)
+        try:
+            crash = self.settings.test_crash_on_scene_name
+            if crash and leases[0].job_name == crash:
+                os._exit(99)
+            scene = self._scene(leases[0])
+            tiles = [Tile(x.index, x.x0, x.y0, x.x1, x.y1) for x in leases]
+            delay_end = time.monotonic() + self.settings.test_tile_delay
+            while time.monotonic() < delay_end:
+                if self.should_abort():
+                    raise Aborted()
+                time.sleep(0.01)
+            t0 = time.perf_counter()
+            rendered = self._render_batch(scene, tiles, self.should_abort, self.resolver)
+            seconds = (time.perf_counter() - t0) / len(leases)
+            if self.should_abort():
+                raise Aborted()
+        except Aborted:
+            self._held = []
+            if self.stop.is_set() and not self._lost.is_set():
+                for x in leases:
+                    self._safe(self.queue.release, x.lease_id)
+            return
+        except Exception as exc:  # find the tile that fails: one at a time
+            log.info("batch of %d tiles failed (%s); rendering them one by one", len(leases), exc)
+            for x in leases:
+                self._held = [y for y in leases if y is not x]
+                self.process(x)
+            self._held = []
+            return
+        for x, (result, max_samples) in zip(leases, rendered):
+            self._complete(x, result, max_samples, seconds)
+            self._held = [y for y in self._held if y is not x]
+        self._held = []
+
+    def _complete(self, lease: Lease, result, max_samples: int, seconds: float) -> None:
+        # store one tile's result (a store failure gives the tile back uncounted)
+        try:
+            blob = tileblob.pack(result, max_samples)
+            done = self.queue.complete(lease.lease_id, blob, rays=ray_count(result.stats),
+                                       samples=int(result.samples.sum()), data={"max_samples": int(max_samples),
+                                                                        "render_seconds": round(seconds, 4)})
+            if done.accepted:
+                self.tiles_rendered += 1
+            if done.job_done and not self.queue.shared:  # shared broker: the API writes the final images
+                job = self.queue.get_job(lease.job_id)
+                if job is not None and job.status == "done":
+                    results.ensure_final(self.queue, job, self.settings.results_dir)
+        except QueueUnavailable as exc:
+            log.error("tile %s/%d could not be stored: %s", lease.job_id, lease.index, exc)
+            self._safe(self.queue.release, lease.lease_id)
+        except Exception as exc:
+            log.warning("tile %s/%d could not be stored: %s", lease.job_id, lease.index, exc)
+            self._safe(self.queue.fail, lease.lease_id, f"{type(exc).__name__}: {exc}"[:2000])
 
     def _scene(self, lease: Lease) -> Scene:
         scene = self._scenes.get(lease.job_id)

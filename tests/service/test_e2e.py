@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import sqlite3
@@ -215,7 +216,8 @@ def test_sigterm_mid_real_tile_is_no_failed_attempt(server_factory, reference_ca
     # RenderAborted; the worker must give the tile back uncounted (three rolling restarts poisoned it before).
     data = tmp_path / "sigterm"
     scene = tiny_scene(32, 32, sampling={"mode": "uniform", "spp": 1024, "seed": 7})
-    srv = server_factory(workers=1, data_dir=data)
+    one = {"TESSERA_BATCH_TILES": "1"}  # one tile at a time, so the stop lands between tiles of the job
+    srv = server_factory(workers=1, data_dir=data, env=one)
     with srv.client() as c:
         jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16}).json()["id"]
     srv.wait_tiles(jid, 1, timeout=120)
@@ -228,13 +230,31 @@ def test_sigterm_mid_real_tile_is_no_failed_attempt(server_factory, reference_ca
     for idx, state, attempts, error in rows:
         assert error is None, f"tile {idx}: a graceful stop was recorded as an error: {error}"
         assert attempts == (1 if state == "done" else 0), rows
-    srv2 = server_factory(workers=1, data_dir=data)
+    srv2 = server_factory(workers=1, data_dir=data, env=one)
     assert srv2.wait_job(jid, timeout=180)["status"] == "done"
     db = sqlite3.connect(data / "tessera.db")
     attempts = [a for (a,) in db.execute("SELECT attempts FROM tiles WHERE job_id = ?", (jid,))]
     db.close()
     assert attempts == [1, 1, 1, 1]
     assert_bit_identical(srv2, jid, reference_cache(scene))
+
+
+def test_a_worker_traces_several_tiles_of_a_job_as_one_wavefront(server_factory, reference_cache):
+    # batches of tiles give the same bits as tiles one by one, and every tile is stored once
+    scene = tiny_scene(64, 48, sampling={"mode": "uniform", "spp": 2, "seed": 3})
+    srv = server_factory(workers=1, env={"TESSERA_BATCH_TILES": "6"})
+    with srv.client() as c:
+        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16}).json()["id"]
+    assert srv.wait_job(jid, timeout=120)["status"] == "done"
+    assert_bit_identical(srv, jid, reference_cache(scene))
+    db = sqlite3.connect(srv.data_dir / "tessera.db")
+    attempts = [a for (a,) in db.execute("SELECT attempts FROM tiles WHERE job_id = ?", (jid,))]
+    payloads = [json.loads(p) for (p,) in db.execute(
+        "SELECT data FROM events WHERE job_id = ? AND kind = 'tile' ORDER BY seq", (jid,))]
+    db.close()
+    assert attempts == [1] * 12 and len(payloads) == 12
+    # tiles rendered together share their batch's time per tile: at most 12 / 6 batches, plus stragglers
+    assert len({p["render_seconds"] for p in payloads}) <= 4, payloads
 
 
 def test_job_rays_are_the_renderers_ray_count(server_factory):

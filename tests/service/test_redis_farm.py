@@ -138,7 +138,7 @@ def test_sigkill_worker_mid_tile_is_reclaimed(farm):
     api = farm.start_api()
     scene = tiny_scene()
     jid = submit(api, scene)
-    slow = {"TESSERA_TEST_TILE_DELAY": "0.6"}
+    slow = {"TESSERA_TEST_TILE_DELAY": "0.6", "TESSERA_BATCH_TILES": "1"}  # one lease per worker at a time
     victim = farm.start_worker("machine-b", slow)
     farm.start_worker("machine-c", slow)
     farm.wait_ready("machine-b", "machine-c")
