@@ -199,19 +199,23 @@ class Worker:
             self._held = [y for y in self._held if y is not x]
         self._held = []
 
+    def _store(self, lease: Lease, result, max_samples: int, seconds: float) -> None:
+        # store one tile's result and, when it was the job's last, the final images (raises on store failure)
+        blob = tileblob.pack(result, max_samples)
+        done = self.queue.complete(lease.lease_id, blob, rays=ray_count(result.stats),
+                                   samples=int(result.samples.sum()), data={"max_samples": int(max_samples),
+                                                                    "render_seconds": round(seconds, 4)})
+        if done.accepted:
+            self.tiles_rendered += 1
+        if done.job_done and not self.queue.shared:  # shared broker: the API writes the final images
+            job = self.queue.get_job(lease.job_id)
+            if job is not None and job.status == "done":
+                results.ensure_final(self.queue, job, self.settings.results_dir)
+
     def _complete(self, lease: Lease, result, max_samples: int, seconds: float) -> None:
-        # store one tile's result (a store failure gives the tile back uncounted)
+        # store one tile of a batch (a store failure gives the tile back uncounted)
         try:
-            blob = tileblob.pack(result, max_samples)
-            done = self.queue.complete(lease.lease_id, blob, rays=ray_count(result.stats),
-                                       samples=int(result.samples.sum()), data={"max_samples": int(max_samples),
-                                                                        "render_seconds": round(seconds, 4)})
-            if done.accepted:
-                self.tiles_rendered += 1
-            if done.job_done and not self.queue.shared:  # shared broker: the API writes the final images
-                job = self.queue.get_job(lease.job_id)
-                if job is not None and job.status == "done":
-                    results.ensure_final(self.queue, job, self.settings.results_dir)
+            self._store(lease, result, max_samples, seconds)
         except QueueUnavailable as exc:
             log.error("tile %s/%d could not be stored: %s", lease.job_id, lease.index, exc)
             self._safe(self.queue.release, lease.lease_id)
@@ -249,17 +253,8 @@ class Worker:
             seconds = time.perf_counter() - t0
             if self.should_abort():
                 raise Aborted()
-            blob = tileblob.pack(result, max_samples)
-            done = self.queue.complete(lease.lease_id, blob, rays=ray_count(result.stats),
-                                       samples=int(result.samples.sum()), data={"max_samples": int(max_samples),
-                                                                        "render_seconds": round(seconds, 4)})
+            self._store(lease, result, max_samples, seconds)
             self._current = None
-            if done.accepted:
-                self.tiles_rendered += 1
-            if done.job_done and not self.queue.shared:  # shared broker: the API writes the final images
-                job = self.queue.get_job(lease.job_id)
-                if job is not None and job.status == "done":
-                    results.ensure_final(self.queue, job, self.settings.results_dir)
         except Aborted:
             self._current = None
             if self.stop.is_set() and not self._lost.is_set():
