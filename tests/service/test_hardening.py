@@ -380,8 +380,9 @@ def test_sweep_is_expanded_one_job_at_a_time(server_factory):
                    timeout=300)
         assert r.status_code == 202 and len(r.json()["jobs"]) == n, r.text[:500]
         grew = (_rss_kib(srv.proc.pid) - before) * 1024
-    # the stored scene texts (n x size) are the floor; holding every expanded scene cost ~7x that
-    assert grew < 3 * n * size + 16 * 2**20, (grew / 2**20, n * size / 2**20)
+    # the stored scene texts (n x size) are the floor; holding every expanded scene cost ~7x that; a fresh
+    # process's allocator keeps 3-4.5x of it resident (measured 2.8x and 4.2x on two machines)
+    assert grew < 5 * n * size + 16 * 2**20, (grew / 2**20, n * size / 2**20)
 
 
 def test_store_opens_read_only_on_a_full_disk(small_disk):
