@@ -1,6 +1,6 @@
-"""Suite `distribution` (issue 4): glossy / translucent lobe sampling (importance vs the seed's
-jitter-and-weight) at equal time, volume step size vs error vs time, and adaptive vs uniform at
-equal time on the `object` demo scene."""
+"""Suite `distribution` (issue 4): glossy / translucent lobe sampling (importance vs cone_jitter,
+the classic jitter-and-weight scheme of docs/origins.md) at equal time, volume step size vs error
+vs time, and adaptive vs uniform at equal time on the `object` demo scene."""
 
 from __future__ import annotations
 
@@ -11,46 +11,46 @@ from bench import common as C
 
 def lobe_study(sd: C.SceneDoc, spps, ref_spp: int, workers: int) -> tuple[str, C.Path | None]:
     imp = sd.variant(sampling={"lobe_sampling": "importance"})
-    seed = sd.variant(name=sd.name + "_seed", sampling={"lobe_sampling": "seed"})
+    cone = sd.variant(name=sd.name + "_cone_jitter", sampling={"lobe_sampling": "cone_jitter"})
     ref, meta = C.reference(imp, ref_spp, workers)
-    ref_seed, meta_s = C.reference(seed, max(16, ref_spp // 2), workers)
-    bias = C.metrics(ref, ref_seed)
+    ref_cone, meta_s = C.reference(cone, max(16, ref_spp // 2), workers)
+    bias = C.metrics(ref, ref_cone)
     runs = []
-    for mode, v in (("importance", imp), ("seed", seed)):
+    for mode, v in (("importance", imp), ("cone_jitter", cone)):
         for spp in spps:
             C.log(f"  {sd.name}: lobe {mode} {spp} spp")
             r = C.timed_run(v.uniform(spp), f"{mode} {spp} spp", mode, spp)
             runs.append(r)
     C.score(runs, ref)
     fam = C.families(runs)
-    # the seed mode against its own converged image too (convergence speed, bias excluded)
+    # the cone_jitter mode against its own converged image too (convergence speed, bias excluded)
     own = []
     for r in runs:
-        if r.family == "seed":
-            m = C.metrics(ref_seed, r.rgb)
+        if r.family == "cone_jitter":
+            m = C.metrics(ref_cone, r.rgb)
             own.append((r.seconds, m["flip"], m["relmse"]))
     plot = C.plot_curves(C.OUT / f"distribution_lobes_{sd.name}.png",
                          f"lobe sampling: {sd.name} {ref.shape[1]}x{ref.shape[0]} (vs importance {ref_spp} spp)",
-                         {**fam, "seed vs seed reference": own})
+                         {**fam, "cone_jitter vs cone_jitter reference": own})
     md = [f"### Lobe sampling: `{sd.name}` {ref.shape[1]}x{ref.shape[0]}",
-          f"Reference: importance mode, uniform {ref_spp} spp ({meta['seconds']} s). The seed mode's own converged "
+          f"Reference: importance mode, uniform {ref_spp} spp ({meta['seconds']} s). The cone_jitter mode's own converged "
           f"image ({max(16, ref_spp // 2)} spp) differs from it by FLIP {bias['flip']:.4f}, relMSE {bias['relmse']:.2e} "
           "(the bias of normalising each node's weights).", "", C.run_table(runs), "",
-          "Seed mode vs importance at equal time / equal FLIP (both against the importance reference):", "",
-          C.equal_tables(runs, "importance", "seed"), "",
-          C.reach_table(fam, extra={"seed vs seed reference": own}), "", f"![lobes](out/{plot.name})"]
+          "cone_jitter mode vs importance at equal time / equal FLIP (both against the importance reference):", "",
+          C.equal_tables(runs, "importance", "cone_jitter"), "",
+          C.reach_table(fam, extra={"cone_jitter vs cone_jitter reference": own}), "", f"![lobes](out/{plot.name})"]
     # relMSE ratio at equal time, the usual variance figure
     it = [r.seconds for r in runs if r.family == "importance"]
     ir = [r.metrics["relmse"] for r in runs if r.family == "importance"]
     ratios = []
     for r in runs:
-        if r.family == "seed":
+        if r.family == "cone_jitter":
             e = C.error_at_time(it, ir, r.seconds)
             if np.isfinite(e):
                 ratios.append(r.metrics["relmse"] / e)
     if ratios:
-        md += ["", f"relMSE seed / importance at equal time: median **{np.median(ratios):.2f}x** "
-                   f"(over {len(ratios)} seed points inside the importance curve's time range)."]
+        md += ["", f"relMSE cone_jitter / importance at equal time: median **{np.median(ratios):.2f}x** "
+                   f"(over {len(ratios)} cone_jitter points inside the importance curve's time range)."]
     return "\n".join(md), plot
 
 

@@ -373,7 +373,7 @@ class Volume(Model):
     step: Annotated[float, Strict(), Field(ge=1e-4, le=1e3, allow_inf_nan=False)] = 0.01
     emission: Color | None = Field(default=None, description="colour of the medium; default: the material's emissive")
     absorption: Color | None = Field(default=None, description="optional per-channel scale of opacity")
-    material: MaterialName | None = Field(default=None, description="the seed took the volume colour from this emissive")
+    material: MaterialName | None = Field(default=None, description="colour of the medium when emission is not set: this material's emissive colour")
     name: str | None = Field(default=None, max_length=128)
 
 
@@ -487,8 +487,16 @@ class Sampling(Model):
     )
     seed: Annotated[int, Strict(), Field(ge=0, lt=2**63)] = 0
     jitter: StrictBool = Field(default=True, description="jitter samples inside their strata (false: stratum centres)")
-    lobe_sampling: Literal["importance", "seed"] = "importance"
-    lobe_scale: Annotated[float, Strict(), Field(ge=0.1, le=1e3, allow_inf_nan=False)] = 3.25
+    lobe_sampling: Literal["importance", "cone_jitter", "seed"] = Field(
+        default="importance",
+        description="glossy / translucent lobe rays. importance: directions drawn with density cos^n about the "
+        "ideal direction, each weighted 1/count. cone_jitter: the classic scheme, rays jittered over a disk of "
+        "radius 1/lobe_scale about the ideal direction (a cone of half-angle atan(1/lobe_scale)), each weighted "
+        "by cos^n and the weights normalised to sum to one (docs/origins.md). seed: deprecated alias of "
+        "cone_jitter, read as cone_jitter")
+    lobe_scale: Annotated[float, Strict(), Field(
+        ge=0.1, le=1e3, allow_inf_nan=False,
+        description="cone_jitter lobes: the jitter disk has radius 1/lobe_scale (3.25: about 17 degrees)")] = 3.25
     sequence: Literal["sobol", "random"] = Field(
         default="sobol", description="sobol: film, lens, area-light and first-hit lobe samples from each pixel's "
         "Owen-scrambled Sobol sequences (stratified over all its samples); random: independent hashes")
@@ -497,6 +505,12 @@ class Sampling(Model):
     @classmethod
     def _grey(cls, v: Any) -> Any:
         return _as_rgb(v)
+
+    @field_validator("lobe_sampling")
+    @classmethod
+    def _canonical_lobe_mode(cls, v: str) -> str:
+        # returns the canonical mode name: the deprecated alias "seed" is "cone_jitter" (same rays, same weights)
+        return "cone_jitter" if v == "seed" else v
 
 
 class Scene(Model):

@@ -12,9 +12,10 @@ Per hit (shading normal ``ns`` and geometric normal ``ng`` facing the incoming r
 * A material with a lobe (``glossy`` for reflection, ``translucent`` for transmission)
   replaces the ideal ray by lobe rays about it: ``samples`` of them at the first hit,
   stratified over an exact grid, one below it.  ``importance`` lobes sample cos^n
-  exactly (weight 1 / count); ``seed`` lobes jitter over the disk of radius 1 / scale
-  and weigh each ray by cos^n normalised over the node's rays (in log space, so huge n
-  keeps the ray nearest the ideal direction).  Lobe rays that fall on the wrong side
+  exactly (weight 1 / count); ``cone_jitter`` lobes (the classic scheme, see
+  docs/origins.md; ``seed`` is its deprecated alias) jitter over the disk of radius
+  1 / scale and weigh each ray by cos^n normalised over the node's rays (in log space,
+  so huge n keeps the ray nearest the ideal direction).  Lobe rays that fall on the wrong side
   of the surface are mirrored about its tangent plane.
 
 Origins follow the one offset policy (:func:`renderer.accel.spawn_origin`): the hit

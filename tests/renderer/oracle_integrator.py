@@ -246,7 +246,7 @@ def _spawn(cs, rays, ridx, sf, go, ideal, weight, exponent, samples, child_dim, 
         lw = np.concatenate(w_all)
         rows = np.concatenate(rows_all)
         jj = np.concatenate(j_all)
-        if cs.scene.sampling.lobe_sampling == "seed":
+        if cs.scene.sampling.lobe_sampling == "cone_jitter":
             # lw holds log weights: normalise each node's rays to sum to one, relative to the node's best ray
             best = np.full(len(lob), -np.inf)
             np.maximum.at(best, rows, lw)

@@ -102,6 +102,18 @@ def test_schema_is_json_and_lists_the_object_types():
     assert schema["additionalProperties"] is False
 
 
+def test_cone_jitter_lobe_mode_and_its_deprecated_alias_seed_parse_to_one_name():
+    new = parse_scene(scene_doc(sampling={"lobe_sampling": "cone_jitter"}))
+    old = parse_scene(scene_doc(sampling={"lobe_sampling": "seed"}))
+    assert new.sampling.lobe_sampling == old.sampling.lobe_sampling == "cone_jitter"
+    assert new.content_hash() == old.content_hash()  # same scene: same cache entry, same image
+    assert parse_scene(scene_doc()).sampling.lobe_sampling == "importance"
+    (msg,) = problems(scene_doc(sampling={"lobe_sampling": "jitter"}))
+    assert msg.startswith("sampling.lobe_sampling:") and "cone_jitter" in msg
+    enum = json.dumps(scene_schema()["$defs"]["Sampling"]["properties"]["lobe_sampling"])
+    assert "cone_jitter" in enum and "seed" in enum  # the browser's validator accepts the alias too
+
+
 # --------------------------------------------------------------------------- strict numbers (issue 13 item 6)
 
 ROOT_DIR = __import__("pathlib").Path(__file__).resolve().parents[2]
