@@ -111,7 +111,7 @@ class SceneDoc:
 
 
 def demo_scene(name: str) -> SceneDoc | None:
-    """Return scenes/<name>.json if it exists (the seed demo scenes land there)."""
+    """Return scenes/<name>.json if it exists (the demo scenes of docs/origins.md live there)."""
     p = SCENES / f"{name}.json"
     return SceneDoc.load(p) if p.exists() else None
 

@@ -32,6 +32,7 @@ from bench import common as C
 from bench.scenes import make_meshes
 
 DEFAULT_BASELINE = "a510b84"  # main before the speed work
+# the example scenes: the demo set of docs/origins.md, plus classic
 SEED_SCENES = ["demo", "dist1", "translucency", "object", "volume", "classic"]
 STAGES = ["camera", "intersect", "volumes", "interact", "materials", "textures", "lighting", "shadow", "spawn",
           "film"]

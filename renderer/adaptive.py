@@ -1,6 +1,6 @@
 """Pixel sampling: uniform stratified jitter, and adaptive supersampling that reuses rays.
 
-Adaptive (SEED items 6 and 7).  A pixel starts as one *group* of four cells
+Adaptive: the classic scheme (docs/origins.md), quadrants reusing the ray in each.  A pixel starts as one *group* of four cells
 (its quadrants, level 1), each with one jittered sample.  A group whose four
 samples differ by more than the contrast threshold has each of its cells split
 into four sub-cells: the sample already inside a cell is kept for the sub-cell

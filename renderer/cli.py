@@ -27,7 +27,7 @@ def default_workers() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except (AttributeError, OSError):  # no affinity on this platform
         return os.cpu_count() or 1
-# The seed's demo set (SEED.md item 9): scene file, what it shows.
+# The demo set of the classic tracer Tessera descends from (docs/origins.md): scene file, what it shows.
 DEMO_SCENES = {
     "demo": "texture mapping and bump mapping (a purple bump-mapped square)",
     "dist1": "wood textures, glossy reflection, spherical texture mapping",
@@ -160,7 +160,7 @@ def write_outputs(film, compiled_max: int, out: str | None, heatmap: str | None,
             imageio.write_gray8(heatmap, heatmap_palette(film.samples, film.capped, compiled_max))
         else:
             gray = heatmap_gray(film.samples, gain)
-            if Path(heatmap).suffix.lower() == ".ppm":  # P6 like the seed's images, not a P5 graymap
+            if Path(heatmap).suffix.lower() == ".ppm":  # P6 like the other demo images, not a P5 graymap
                 gray = np.repeat(gray[..., None], 3, axis=2)
             imageio.write_gray8(heatmap, gray)
         written.append(heatmap)
@@ -290,7 +290,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
             return 2
         print(f"{name:13s} {compiled.width}x{compiled.height} {elapsed:6.2f}s  {film.samples.mean():5.2f} spp  "
               f"{DEMO_SCENES[name]}  [{stats_summary(film.stats)}]")
-    extra = " (objectss.* is the seed's DEMOobjectss)" if "object" in names else ""
+    extra = " (objectss.* is the classic objectss image: rays per pixel of object)" if "object" in names else ""
     print(f"wrote {len(names)} scenes and their supersampling images *ss.*{extra} to {out}")
     return 0
 
@@ -321,7 +321,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-q", "--quiet", action="store_true")
     p.set_defaults(func=cmd_render)
 
-    d = sub.add_parser("demo", help="render the seed's demo scenes to PPM and PNG (+ supersampling images)")
+    demo_help = ("render the six classic demo images (docs/origins.md) to PPM and PNG: demo, dist1, translucency, "
+                 "object, volume, and objectss (rays per pixel of object); every scene's supersampling image is *ss.*")
+    d = sub.add_parser("demo", help=demo_help, description=demo_help)
     d.add_argument("--out", default="demo-out")
     d.add_argument("--quick", action="store_true", help="small images, shallow refinement (a smoke test)")
     d.add_argument("--workers", type=int, default=default_workers(), help="processes (default: one per core)")

@@ -68,7 +68,7 @@ class Film:
 
 
 def heatmap_gray(samples: np.ndarray, gain: float = 1.0) -> np.ndarray:
-    """Return the seed's supersampling image: uint8 (h, w) = min(255, samples * gain)."""
+    """Return the grey supersampling image (docs/origins.md): uint8 (h, w) = min(255, samples * gain)."""
     return np.clip(np.round(np.asarray(samples, np.float64) * gain), 0, 255).astype(np.uint8)
 
 

@@ -117,17 +117,17 @@ def phong_lobe_pdf(cos_theta: np.ndarray, exponent: np.ndarray) -> np.ndarray:
 def seed_lobe_jitter(
     axis: np.ndarray, scale: float, exponent: np.ndarray, u1: np.ndarray, u2: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Return (directions (n,3), log weights (n,)) of the seed's glossy scheme.
+    """Return (directions (n,3), log weights (n,)) of the ``cone_jitter`` lobe scheme (docs/origins.md).
 
-    The seed jittered the ideal direction by a random offset perpendicular to it,
-    scaled by 1/scale, and weighted each ray by cos^n of its angle to the ideal
+    The classic scheme jitters the ideal direction by a random offset perpendicular to it,
+    scaled by 1/scale, and weights each ray by cos^n of its angle to the ideal
     direction; the caller normalises the weights of a node's rays to sum to one
     (in log space, so a huge n keeps the ray nearest the ideal direction instead of
     underflowing every weight to zero).
     The jitter square [-1, 1]^2 is mapped onto the unit disk by Shirley's
     concentric map (area-preserving, so stratification survives), so the offset
     never exceeds 1/scale and a jittered ray never leaves the cone of half-angle
-    atan(1/scale) the seed states (about 17 degrees for scale 3.25).
+    atan(1/scale) (about 17 degrees for scale 3.25).
     """
     t, b = orthonormal_basis(axis)
     jx, jy = concentric_disk(u1, u2)
@@ -138,7 +138,7 @@ def seed_lobe_jitter(
 
 
 def seed_log_weight(cos_t: np.ndarray, exponent: np.ndarray) -> np.ndarray:
-    """Return log(cos^n theta), the seed's lobe weight in log space (exact for huge n, -inf at cos 0)."""
+    """Return log(cos^n theta), the ``cone_jitter`` lobe weight in log space (exact for huge n, -inf at cos 0)."""
     with np.errstate(divide="ignore"):
         return np.asarray(exponent, np.float64) * np.log(np.maximum(cos_t, 0.0))
 

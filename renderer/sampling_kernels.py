@@ -76,7 +76,7 @@ def phong_lobe(ax, ay, az, exponent, u1, u2):
 
 @njit(cache=True, inline="always")
 def seed_lobe(ax, ay, az, scale, exponent, u1, u2):
-    # == sampling.seed_lobe_jitter: returns (dx, dy, dz, log weight) of the disk-jittered lobe ray
+    # == sampling.seed_lobe_jitter: returns (dx, dy, dz, log weight) of the disk-jittered (cone_jitter) lobe ray
     tx, ty, tz, bx, by, bz = basis(ax, ay, az)
     jx, jy = concentric_disk(u1, u2)
     jx /= scale

@@ -1,4 +1,4 @@
-"""Volume rendering by ray marching with OVER compositing (SEED item 4, after Levoy).
+"""Volume rendering by ray marching with OVER compositing (after Levoy; docs/origins.md).
 
 A volume is a density field f(X) inside a bounding sphere or box.  A ray crossing
 it is marched from where it enters to where it leaves (or to the first surface
@@ -10,13 +10,13 @@ no banding).  At each step
 
 with f'(X) = max(f(X) - density_offset, 0), times 1 - (r/R)^2 with ``falloff: smooth``,
 
-which is the seed's alpha (density * 0.06) at the seed's step 0.01 and composes
+which is the classic alpha (density * 0.06, density_scale's default) at step 0.01 and composes
 consistently at other step sizes.  Samples are composited front to back with the
 OVER operator; since the medium's colour (its `emission`, or its material's
-emissive colour like the seed's bounding sphere) is constant, the accumulated
+emissive colour, the classic tracer's choice) is constant, the accumulated
 colour is ``emission * A`` with A the accumulated alpha.  Marching stops early
 once A exceeds 0.995 in every channel.  What lies behind is seen with
-transmittance ``1 - A`` (the seed's ktrans).  Several volumes along a ray are
+transmittance ``1 - A`` (the classic ktrans).  Several volumes along a ray are
 composited in the order the ray enters them.  Shadow rays are attenuated by the
 same transmittance when the scene's `volume_shadows` is on.
 
@@ -69,7 +69,7 @@ from .textures.noise import _GX, _GY, _GZ, noise3, turbulence3
 
 ALPHA_STOP = 0.995  # early termination: stop marching once every channel's alpha passes this
 MAX_STEPS = 100_000  # per ray and volume: a longer chord is marched in chord / MAX_STEPS steps (no hung worker)
-SEED_STEP = 0.01
+SEED_STEP = 0.01  # the classic march step: alpha = density * 0.06 per step of this length
 GRID_CELLS = 32  # most majorant-grid cells per axis (cells are at least GRID_MIN_STEPS steps wide)
 GRID_MIN_STEPS = 4.0
 SKIP_EMPTY = True  # jump over majorant-grid cells of zero density (False: the full march, for tests and the bench)

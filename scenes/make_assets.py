@@ -11,7 +11,7 @@ world_map.png     512x256  equirectangular 'planet' for spherical mapping: conti
 bricks.png        256x256  running-bond bricks (4 courses x 2 bricks per tile, mortar lines),
                            per-brick colour variation; tiles seamlessly with wrap=repeat.
 bump_tiles.png    256x256  grey height map: 4x4 rounded square tiles with a dimple in each
-                           (like the seed's purple bump-mapped square).  Encoded so that the
+                           (like the classic demo's purple bump-mapped square).  Encoded so that the
                            *linearised* intensity that read_image returns is the height in [0, 1].
 checker_fine.png  256x256  black/white checkerboard of 4-texel squares (64x64 cells) for the
                            MIP / trilinear demo; its mean is 0.5 in linear space.

@@ -2,7 +2,7 @@
 
 Final files live in ``<data>/jobs/<job id>/``: image.png, image.exr (RGB + exact
 'samples' channel), image.ppm, heatmap.png (false colour), heatmap-gray.png (the
-seed's grayscale supersampling image), heatmap.exr (sample counts as float).  They are written atomically (temp file + rename) by whoever
+classic grayscale supersampling image, docs/origins.md), heatmap.exr (sample counts as float).  They are written atomically (temp file + rename) by whoever
 needs them first — the worker that finished the last tile, or the API — and,
 because tiles are deterministic, any two writers produce the same bytes.
 """
@@ -52,7 +52,7 @@ def render_kind(film: Film, max_samples: int, kind: str) -> bytes:
         return encode("exr", film.rgb, film.samples)
     if kind == "heatmap.png":
         return encode("gray.png", heatmap_palette(film.samples, film.capped, max_samples))
-    if kind == "heatmap-gray.png":  # the seed's supersampling image: rays * 255 / max rays, clamped
+    if kind == "heatmap-gray.png":  # the classic supersampling image: rays * 255 / max rays, clamped
         return encode("gray.png", heatmap_gray(film.samples, 255.0 / max(max_samples, 1)))
     if kind == "heatmap.exr":
         s = film.samples.astype(np.float32)

@@ -16,7 +16,7 @@ or non-finite) an orthonormal tangent frame (t, b) around the geometric normal
 with ``t x b = normalize(e1 x e2)`` is returned instead (Duff et al. 2017; for a
 zero-area triangle the normal is +z).
 
-Blinn's normal (exactly SEED item 2): with N = Pu x Pv::
+Blinn's normal (exactly the classic formulation, docs/origins.md): with N = Pu x Pv::
 
     N' = N + (h_u (N x Pv) - h_v (N x Pu)) / |N|,  normalised, oriented to the side of n
 

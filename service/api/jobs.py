@@ -194,7 +194,7 @@ async def image(job_id: str, fmt: str, request: Request, partial: bool = False, 
             responses={200: {"content": {"image/png": {}, "image/x-exr": {}}}})
 async def heatmap(job_id: str, fmt: str, request: Request, partial: bool = False, style: Literal["palette", "gray"] = "palette",
                   queue: QueueBackend = Depends(get_queue), settings: Settings = Depends(get_settings)):
-    """Camera rays per pixel: png (false colour, capped pixels red; ?style=gray: the seed's grayscale,
+    """Camera rays per pixel: png (false colour, capped pixels red; ?style=gray: the classic grayscale image,
     rays * 255 / max rays), exr (exact counts as float)."""
     if fmt not in ("png", "exr"):
         raise HTTPException(404, "heatmap formats: png, exr")
