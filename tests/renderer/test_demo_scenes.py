@@ -1,4 +1,4 @@
-"""The seed's demo set renders through `tessera demo`, and every example scene validates."""
+"""The classic demo set (docs/origins.md) renders through `tessera demo`, and every example scene validates."""
 
 import subprocess
 import sys
@@ -42,6 +42,6 @@ def test_tessera_demo_quick_renders_all_six(tmp_path):
         heat = imageio.read_image(tmp_path / f"{name}ss.png")
         assert heat.shape[:2] == img.shape[:2]
         assert (tmp_path / f"{name}.png").exists() and (tmp_path / f"{name}ss-palette.png").exists()
-    # DEMOobjectss: the supersampling image of DEMOobject, brighter where more rays were spent
+    # objectss: the supersampling image of object, brighter where more rays were spent
     assert (tmp_path / "objectss.ppm").read_bytes().startswith(b"P6")
     assert "objectss" in r.stdout

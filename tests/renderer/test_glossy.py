@@ -1,4 +1,4 @@
-"""Glossy reflection and translucency: lobe samplers (chi-square), the seed's cone, convergence."""
+"""Glossy reflection and translucency: lobe samplers (chi-square), the cone_jitter cone, convergence."""
 
 import math  # noqa: F401
 
@@ -86,7 +86,7 @@ def test_very_large_exponent_converges_to_the_mirror_image():
 
 
 def test_seed_mode_with_huge_exponent_and_scale_converges_to_the_mirror_image():
-    # the seed's cone is fixed by its scale: a narrow cone plus a huge exponent is a mirror, without underflow
+    # the cone_jitter cone is fixed by its scale: a narrow cone plus a huge exponent is a mirror, without underflow
     doc = _glossy_floor("seed", exponent=1e7, spp=4)
     doc["sampling"]["lobe_scale"] = 1e3
     sharp = film(doc).rgb.astype(np.float64)

@@ -35,7 +35,7 @@ def assert_bit_identical(srv, job_id, ref):
         assert np.array_equal(decode8(ppm.content, ".ppm"), to_srgb8(ref.rgb))
         heat = c.get(f"/v1/jobs/{job_id}/heatmap.png")
         assert heat.status_code == 200
-        # ?style=gray is the seed's image: rays * 255 / (the most rays a pixel may take: 4^k or spp)
+        # ?style=gray is the classic grey supersampling image: rays * 255 / (the most rays a pixel may take: 4^k or spp)
         g = decode8(c.get(f"/v1/jobs/{job_id}/heatmap.png?style=gray").content, ".png")[..., 0]
         caps = [m for m in (1, 2, 4, 8, 16, 32, 64, 256, 1024) if m >= ref.samples.max()]
         assert any(np.array_equal(g, np.clip(np.round(ref.samples * (255.0 / m)), 0, 255).astype(np.uint8))
