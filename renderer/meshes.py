@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,30 +30,38 @@ def parse_obj(text: str, max_triangles: int = 5_000_000) -> TriangleData:
 
     Vertices with different texture coordinates or normals are split so each output
     vertex has one position, uv and normal, as the renderer interpolates per vertex.
+    The triangle count is checked before each face is split into corners (a face of k
+    corners is k - 2 triangles), so a face that takes the mesh beyond `max_triangles`
+    raises MeshError without its corners ever being built.
     """
     pos: list[list[float]] = []
     tex: list[list[float]] = []
     nor: list[list[float]] = []
     corners: list[tuple[int, int, int]] = []
+    ntris = 0
     for lineno, raw in enumerate(text.splitlines(), 1):
         line = raw.split("#", 1)[0].strip()
         if not line:
             continue
-        parts = line.split()
-        tag = parts[0]
+        head = line.split(None, 1)  # the tag and the rest, unsplit (a line may be megabytes long)
+        tag = head[0]
+        rest = head[1] if len(head) > 1 else ""
         try:
             if tag == "v":
-                pos.append([float(x) for x in parts[1:4]])
+                pos.append([float(x) for x in rest.split(None, 3)[:3]])
                 if len(pos[-1]) != 3:
                     raise ValueError("a vertex needs x y z")
             elif tag == "vt":
-                uv = [float(x) for x in parts[1:3]]
+                uv = [float(x) for x in rest.split(None, 2)[:2]]
                 tex.append(uv + [0.0] * (2 - len(uv)))
             elif tag == "vn":
-                nor.append([float(x) for x in parts[1:4]])
+                nor.append([float(x) for x in rest.split(None, 3)[:3]])
             elif tag == "f":
+                left = max_triangles - ntris  # a face of k corners is k - 2 triangles; k <= (len + 1) // 2
+                if (len(rest) + 1) // 2 - 2 > left and _count_fields(rest, left + 2) > left + 2:
+                    raise MeshError(f"more than {max_triangles} triangles (the limit max_triangles={max_triangles})")
                 face = []
-                for ref in parts[1:]:
+                for ref in rest.split():
                     fields = ref.split("/")
                     vi = _index(fields[0], len(pos))
                     ti = _index(fields[1], len(tex)) if len(fields) > 1 and fields[1] else -1
@@ -62,8 +71,7 @@ def parse_obj(text: str, max_triangles: int = 5_000_000) -> TriangleData:
                     raise ValueError("a face needs at least 3 vertices")
                 for k in range(1, len(face) - 1):
                     corners.extend((face[0], face[k], face[k + 1]))
-                if len(corners) > 3 * max_triangles:
-                    raise MeshError(f"more than {max_triangles} triangles (the limit)")
+                ntris += len(face) - 2
         except (ValueError, IndexError) as exc:
             raise MeshError(f"OBJ line {lineno}: {exc}") from None
     if not corners:
@@ -81,6 +89,19 @@ def parse_obj(text: str, max_triangles: int = 5_000_000) -> TriangleData:
     if nor and (uniq[:, 2] >= 0).all():
         normals = np.array(nor, np.float64)[uniq[:, 2]]
     return TriangleData(positions, inverse.reshape(-1, 3), normals, uvs)
+
+
+_TOKEN = re.compile(r"\S+")  # one whitespace-separated field, as str.split() finds them
+
+
+def _count_fields(rest: str, stop: int) -> int:
+    """Return the number of whitespace-separated fields in `rest`, or stop + 1 once it exceeds `stop`."""
+    n = 0
+    for _ in _TOKEN.finditer(rest):
+        n += 1
+        if n > stop:
+            break
+    return n
 
 
 def _index(token: str, count: int) -> int:
