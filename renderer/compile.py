@@ -281,9 +281,11 @@ def compile_scene(scene: Scene, resolver: AssetResolver | None = None) -> Compil
     tex_index = {n: i for i, n in enumerate(tex_names)}
     textures: list[Any] = []
     if tex_names:
-        from .textures import compile_texture
+        from .textures import ImageDecodes, compile_texture
 
-        textures = [compile_texture(scene.textures[n], resolver, f"textures.{n}") for n in tex_names]
+        decodes = ImageDecodes()  # this compile only: each image file decoded once, texels budgeted
+        textures = [compile_texture(scene.textures[n], resolver, f"textures.{n}", decodes) for n in tex_names]
+        del decodes
     materials, mat_index = _materials(scene, tex_index)
 
     sph_c, sph_r, sph_mat, sph_obj = [], [], [], []

@@ -42,6 +42,9 @@ LIMITS = {
     "max_spp": 1024,
     "max_objects": 10_000,  # analytic objects + meshes + volumes
     "max_triangles": 5_000_000,  # over all meshes
+    # texels over a scene's distinct decoded images (one 8192x8192 image, the largest read_image takes);
+    # checked from each file's header before its pixels are decoded
+    "max_scene_texels": 8192 * 8192,
     "max_vertices": 5_000_000,
     "max_lights": 64,
     "max_area_samples": 256,

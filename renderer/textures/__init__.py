@@ -24,7 +24,7 @@ from renderer.assets import AssetError, AssetResolver
 from renderer.imageio import ImageError
 
 from .base import LUMA, CompiledTexture, TextureContext, ramp
-from .image import ImageTextureData, compile_image
+from .image import ImageDecodes, ImageTextureData, compile_image
 from .procedural import (
     MarbleTextureData,
     NoiseTextureData,
@@ -36,18 +36,21 @@ from .procedural import (
 )
 
 
-def compile_texture(model, resolver: AssetResolver | None, path: str) -> CompiledTexture:
+def compile_texture(model, resolver: AssetResolver | None, path: str,
+                    decodes: ImageDecodes | None = None) -> CompiledTexture:
     """Return the compiled texture for a scene texture model.
 
     `path` is the model's JSON path (e.g. ``"textures.brick"``) used in error
-    messages; bad image references raise :class:`AssetError`, unreadable images
-    :class:`ImageError`, both naming `path`.  `resolver` is only used by image textures.
+    messages; bad image references and images beyond ``LIMITS["max_scene_texels"]`` raise
+    :class:`AssetError`, unreadable images :class:`ImageError`, both naming `path`.
+    `resolver` and `decodes` (one :class:`ImageDecodes` per scene compile, so each file
+    is decoded once and the scene's texels are budgeted) are only used by image textures.
     """
     kind = getattr(model, "type", None)
     if kind == "image":
         if resolver is None:
             raise AssetError(f"{path}: an image texture needs an asset resolver")
-        return compile_image(model, resolver, path)
+        return compile_image(model, resolver, path, decodes)
     if kind == "checker":
         return UVCheckerData(model) if model.space == "uv" else ObjectCheckerData(model)
     if kind == "noise":
@@ -64,6 +67,7 @@ def compile_texture(model, resolver: AssetResolver | None, path: str) -> Compile
 __all__ = [
     "AssetError",
     "CompiledTexture",
+    "ImageDecodes",
     "ImageError",
     "ImageTextureData",
     "LUMA",

@@ -29,7 +29,11 @@ Conventions
 * Non-finite texels in float images are replaced by 0 on load.
 
 Pyramids are built lazily and only for what is used: an image used only as a bump
-map never builds the RGB pyramid.
+map never builds the RGB pyramid.  Within one scene compile each distinct file is
+decoded once (:class:`ImageDecodes`) and textures naming it share one
+:class:`ImagePixels` (pixels and pyramids); the distinct images' texels are bounded by
+``LIMITS["max_scene_texels"]`` (renderer/scene.py), checked from each file's header
+before its pixels are read.
 """
 
 from __future__ import annotations
@@ -41,7 +45,7 @@ import numpy as np
 from numba import njit
 
 from renderer.assets import AssetError, AssetResolver
-from renderer.imageio import ImageError, read_image
+from renderer.imageio import ImageError, image_size, read_image
 
 from .base import LUMA, TextureContext
 
@@ -248,22 +252,63 @@ def _as_fp(fp, n: int) -> np.ndarray:
     return np.ascontiguousarray(np.broadcast_to(np.asarray(fp, dtype=np.float64), (n,)))
 
 
-class ImageTextureData:
-    """A compiled image texture (implements CompiledTexture); built from a linear (h, w, c) float image."""
+class ImagePixels:
+    """One decoded image and its MIP pyramids, shared by every texture that names the same file.
 
-    uses_uv = True
+    ``base`` : (h, w, c) float32, row 0 = bottom (v = 0), non-finite texels replaced by 0.
+    The RGB and luminance pyramids are built on first use and then held here, so textures
+    that differ only in filter, wrap, scale or offset hold the texels once.
+    """
 
-    def __init__(self, img: np.ndarray, filter: str = "trilinear", wrap: str = "repeat",
-                 scale=(1.0, 1.0), offset=(0.0, 0.0), name: str = "image"):
+    def __init__(self, img: np.ndarray, name: str = "image"):
         img = np.asarray(img, dtype=np.float32)
         if img.ndim == 2:
             img = img[..., None]
         if img.ndim != 3 or img.shape[0] < 1 or img.shape[1] < 1 or not 1 <= img.shape[2] <= 4:
             raise ImageError(f"{name}: expected an (h, w, 1..4) image, got shape {img.shape}")
         img = np.where(np.isfinite(img), img, 0.0).astype(np.float32)
-        self._base = np.ascontiguousarray(img[::-1])  # row 0 = bottom (v = 0)
-        self.name = name
+        self.base = np.ascontiguousarray(img[::-1])  # row 0 = bottom (v = 0)
         self.height, self.width = img.shape[:2]
+        self._rgb: MipPyramid | None = None
+        self._lum: MipPyramid | None = None
+
+    @property
+    def rgb_pyramid(self) -> MipPyramid:
+        # the (h, w, 3) RGB pyramid (grey replicated, alpha dropped), built on first use
+        if self._rgb is None:
+            c = self.base.shape[2]
+            rgb = np.repeat(self.base[..., :1], 3, axis=2) if c < 3 else self.base[..., :3]
+            self._rgb = MipPyramid(rgb)
+        return self._rgb
+
+    @property
+    def lum_pyramid(self) -> MipPyramid:
+        # the (h, w, 1) luminance pyramid, built on first use
+        if self._lum is None:
+            c = self.base.shape[2]
+            if c < 3:
+                lum = self.base[..., :1]
+            else:
+                lum = (self.base[..., :3].astype(np.float64) @ LUMA)[..., None].astype(np.float32)
+            self._lum = MipPyramid(lum)
+        return self._lum
+
+
+class ImageTextureData:
+    """A compiled image texture (implements CompiledTexture).
+
+    `img` is a linear (h, w, c) float image, or an :class:`ImagePixels` shared with other
+    textures (then its pixels and pyramids are not copied).
+    """
+
+    uses_uv = True
+
+    def __init__(self, img, filter: str = "trilinear", wrap: str = "repeat",
+                 scale=(1.0, 1.0), offset=(0.0, 0.0), name: str = "image"):
+        self.pixels = img if isinstance(img, ImagePixels) else ImagePixels(img, name)
+        self._base = self.pixels.base
+        self.name = name
+        self.height, self.width = self.pixels.height, self.pixels.width
         self.filter = filter
         self.wrap = wrap
         self._filt = FILTERS[filter]
@@ -271,28 +316,23 @@ class ImageTextureData:
         self.scale = (float(scale[0]), float(scale[1]))
         self.offset = (float(offset[0]), float(offset[1]))
         self._fscale = max(abs(self.scale[0]), abs(self.scale[1]))
-        self._rgb: MipPyramid | None = None
-        self._lum: MipPyramid | None = None
 
-    # pyramids, built on first use
+    # pyramids, built on first use and shared through self.pixels
     @property
     def rgb_pyramid(self) -> MipPyramid:
-        if self._rgb is None:
-            c = self._base.shape[2]
-            rgb = np.repeat(self._base[..., :1], 3, axis=2) if c < 3 else self._base[..., :3]
-            self._rgb = MipPyramid(rgb)
-        return self._rgb
+        return self.pixels.rgb_pyramid
+
+    @property
+    def _rgb(self) -> MipPyramid | None:  # the RGB pyramid if built yet, else None
+        return self.pixels._rgb
+
+    @property
+    def _lum(self) -> MipPyramid | None:  # the luminance pyramid if built yet, else None
+        return self.pixels._lum
 
     @property
     def lum_pyramid(self) -> MipPyramid:
-        if self._lum is None:
-            c = self._base.shape[2]
-            if c < 3:
-                lum = self._base[..., :1]
-            else:
-                lum = (self._base[..., :3].astype(np.float64) @ LUMA)[..., None].astype(np.float32)
-            self._lum = MipPyramid(lum)
-        return self._lum
+        return self.pixels.lum_pyramid
 
     def _run(self, pyr: MipPyramid, uv, fp) -> np.ndarray:
         uv = _as_uv(uv)
@@ -354,19 +394,67 @@ def _suffix(model) -> str:
     return os.path.splitext(f)[1] if f else ""
 
 
-def compile_image(model, resolver: AssetResolver, path: str) -> ImageTextureData:
-    """Load the image an ImageTexture model names and return its compiled texture."""
+class ImageDecodes:
+    """The images decoded for one scene compile: each distinct file is decoded once, and the texels of
+    all distinct images are bounded by ``LIMITS["max_scene_texels"]`` before any pixels are read.
+
+    Make one per :func:`renderer.compile.compile_scene` call and drop it with the call (it holds the
+    decoded pixels; it is not a process-wide cache).  Keyed by the resolved file path: nothing else
+    changes what ``read_image`` returns (filter, wrap, scale and offset are applied at lookup).
+    """
+
+    def __init__(self, max_texels: int | None = None):
+        self.max_texels = max_texels  # None: LIMITS["max_scene_texels"] at the time of each check
+        self.images: dict[str, ImagePixels] = {}
+        self.texels = 0  # width * height summed over self.images
+        self.reads = 0  # files decoded
+
+    def get(self, local, path: str) -> ImagePixels:
+        """Return the decoded pixels of the file `local` for the texture at JSON path `path`."""
+        key = os.path.realpath(local)
+        found = self.images.get(key)
+        if found is not None:
+            return found
+        from renderer.scene import LIMITS
+
+        limit = LIMITS["max_scene_texels"] if self.max_texels is None else self.max_texels
+        try:
+            w, h, _ = image_size(local)  # the header only: nothing is decoded yet
+        except ImageError as exc:
+            raise ImageError(f"{path}: {exc}") from None
+        except (OSError, RuntimeError, ValueError) as exc:
+            raise ImageError(f"{path}: cannot read image ({exc})") from None
+        if self.texels + w * h > limit:
+            others = f" and the scene's other images hold {self.texels}" if self.texels else ""
+            raise AssetError(f"{path}: the image is {w}x{h} = {w * h} texels{others}; this exceeds the limit "
+                             f"max_scene_texels={limit}")
+        try:
+            img = read_image(local)
+        except ImageError as exc:
+            raise ImageError(f"{path}: {exc}") from None
+        except (OSError, RuntimeError, ValueError) as exc:  # OIIO or numpy trouble on a hostile file
+            raise ImageError(f"{path}: cannot read image ({exc})") from None
+        if img.size == 0:
+            raise ImageError(f"{path}: the image is empty")
+        self.reads += 1
+        pixels = ImagePixels(img, path)
+        del img
+        self.images[key] = pixels
+        self.texels += pixels.width * pixels.height
+        return pixels
+
+
+def compile_image(model, resolver: AssetResolver, path: str, decodes: ImageDecodes | None = None) -> ImageTextureData:
+    """Load the image an ImageTexture model names and return its compiled texture.
+
+    `decodes` : the compile's :class:`ImageDecodes` (shared decoded pixels and the scene texel budget);
+    None decodes this image alone, still within ``LIMITS["max_scene_texels"]``.
+    """
     local = resolver.resolve(model, path, _suffix(model))
-    try:
-        img = read_image(local)
-    except ImageError as exc:
-        raise ImageError(f"{path}: {exc}") from None
-    except (OSError, RuntimeError, ValueError) as exc:  # OIIO or numpy trouble on a hostile file
-        raise ImageError(f"{path}: cannot read image ({exc})") from None
-    if img.size == 0:
-        raise ImageError(f"{path}: the image is empty")
-    return ImageTextureData(img, filter=model.filter, wrap=model.wrap, scale=model.scale, offset=model.offset,
+    pixels = (decodes if decodes is not None else ImageDecodes()).get(local, path)
+    return ImageTextureData(pixels, filter=model.filter, wrap=model.wrap, scale=model.scale, offset=model.offset,
                             name=path)
 
 
-__all__ = ["ImageTextureData", "MipPyramid", "build_pyramid", "compile_image", "AssetError"]
+__all__ = ["ImageDecodes", "ImagePixels", "ImageTextureData", "MipPyramid", "build_pyramid", "compile_image",
+           "AssetError"]

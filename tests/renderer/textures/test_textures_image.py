@@ -228,3 +228,100 @@ def test_errors_name_the_json_path(tmp_path):
         compile_texture(ImageTexture(type="image", file="missing.png"), res, "textures.gone")
     with pytest.raises(AssetError, match=r"textures\.svc"):
         compile_texture(ImageTexture(type="image", file="junk.png"), AssetResolver(), "textures.svc")
+
+
+# --------------------------------------------------------------------------- decode once, texel budget
+
+
+def _four_names_doc(filters=("nearest", "bilinear", "trilinear", "nearest")):
+    textures = {f"t{k}": {"type": "image", "file": "grey.png", "filter": f, "scale": [k + 1, 1]}
+                for k, f in enumerate(filters)}
+    materials = {f"m{k}": {"diffuse": f"t{k}"} for k in range(len(filters))}
+    objects = [{"type": "sphere", "center": [2.0 * k, 0, 0], "radius": 0.5, "material": f"m{k}"}
+               for k in range(len(filters))]
+    return {"image": {"width": 8, "height": 8}, "camera": {"position": [0, 0, 5], "look_at": [0, 0, 0], "fov": 40},
+            "lights": [], "textures": textures, "materials": materials, "objects": objects}
+
+
+def _counting_reader(monkeypatch):
+    import renderer.textures.image as image_mod
+
+    calls = []
+    real = image_mod.read_image
+
+    def counted(path):
+        calls.append(str(path))
+        return real(path)
+
+    monkeypatch.setattr(image_mod, "read_image", counted)
+    return calls
+
+
+def test_four_texture_names_on_one_file_decode_it_once_and_share_the_pixels(tmp_path, monkeypatch):
+    from renderer.compile import compile_scene
+    from renderer.scene import parse_scene
+
+    write_png(tmp_path / "grey.png", RNG.random((16, 12, 1)).astype(np.float32))
+    calls = _counting_reader(monkeypatch)
+    cs = compile_scene(parse_scene(_four_names_doc()), AssetResolver(base_dir=tmp_path))
+    assert len(calls) == 1
+    texs = [cs.textures[cs.texture_names.index(f"t{k}")] for k in range(4)]
+    assert all(t.pixels is texs[0].pixels for t in texs)
+    assert all(t.rgb_pyramid is texs[0].rgb_pyramid for t in texs)  # pyramid built once, too
+    # each keeps its own lookup options
+    assert [t.filter for t in texs] == ["nearest", "bilinear", "trilinear", "nearest"]
+    assert [t.scale for t in texs] == [(1.0, 1.0), (2.0, 1.0), (3.0, 1.0), (4.0, 1.0)]
+    # and looks up the same texels as a texture decoded on its own
+    alone = compile_texture(ImageTexture(type="image", file="grey.png", filter="nearest", scale=(4, 1)),
+                            AssetResolver(base_dir=tmp_path), "textures.alone")
+    uv = RNG.random((50, 2))
+    assert np.array_equal(texs[3].lookup(uv), alone.lookup(uv))
+    # a second compile decodes again (nothing is held between compiles)
+    compile_scene(parse_scene(_four_names_doc()), AssetResolver(base_dir=tmp_path))
+    assert len(calls) == 3
+
+
+def test_different_files_are_decoded_separately(tmp_path, monkeypatch):
+    from renderer.textures.image import ImageDecodes
+
+    write_png(tmp_path / "a.png", np.full((4, 4, 3), 0.2, np.float32))
+    write_png(tmp_path / "b.png", np.full((4, 4, 3), 0.7, np.float32))
+    calls = _counting_reader(monkeypatch)
+    res, dec = AssetResolver(base_dir=tmp_path), ImageDecodes()
+    a = compile_texture(ImageTexture(type="image", file="a.png"), res, "textures.a", dec)
+    b = compile_texture(ImageTexture(type="image", file="b.png"), res, "textures.b", dec)
+    a2 = compile_texture(ImageTexture(type="image", file="./a.png", wrap="clamp"), res, "textures.a2", dec)
+    assert len(calls) == 2 and dec.texels == 32
+    assert a2.pixels is a.pixels and b.pixels is not a.pixels
+    assert not np.allclose(a.lookup([[0.5, 0.5]]), b.lookup([[0.5, 0.5]]))
+
+
+def test_scene_texel_budget_is_checked_from_the_header_before_decoding(tmp_path, monkeypatch):
+    from renderer.compile import compile_scene
+    from renderer.scene import LIMITS, parse_scene
+
+    write_png(tmp_path / "grey.png", np.full((16, 12, 1), 0.5, np.float32))  # 192 texels
+    write_png(tmp_path / "big.png", np.full((10, 10, 1), 0.5, np.float32))  # 100 texels
+    calls = _counting_reader(monkeypatch)
+    doc = _four_names_doc()
+    # four names on one 192-texel file count once: fits in 200
+    monkeypatch.setitem(LIMITS, "max_scene_texels", 200)
+    compile_scene(parse_scene(doc), AssetResolver(base_dir=tmp_path))
+    assert len(calls) == 1
+    # a second, distinct file takes the scene over 200: rejected by its header, its pixels never read
+    doc["textures"]["t3"]["file"] = "big.png"
+    calls.clear()
+    with pytest.raises(AssetError, match=r"^textures\.t3: the image is 10x10 = 100 texels.*192.*"
+                                         r"exceeds the limit max_scene_texels=200"):
+        compile_scene(parse_scene(doc), AssetResolver(base_dir=tmp_path))
+    assert all(not c.endswith("big.png") for c in calls)
+    # one image alone beyond the limit: nothing is decoded at all
+    monkeypatch.setitem(LIMITS, "max_scene_texels", 191)
+    calls.clear()
+    with pytest.raises(AssetError, match=r"textures\.t0: the image is 12x16 = 192 texels; this exceeds the limit "
+                                         r"max_scene_texels=191"):
+        compile_scene(parse_scene(_four_names_doc()), AssetResolver(base_dir=tmp_path))
+    assert calls == []
+    with pytest.raises(AssetError, match=r"textures\.solo: .*max_scene_texels=191"):
+        compile_texture(ImageTexture(type="image", file="grey.png"), AssetResolver(base_dir=tmp_path), "textures.solo")
+
