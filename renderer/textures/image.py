@@ -98,17 +98,24 @@ class MipPyramid:
     """MIP levels packed into one flat (texels, c) float32 array for the numba kernels."""
 
     def __init__(self, img: np.ndarray):
-        self.levels = build_pyramid(img)
-        self.channels = self.levels[0].shape[2]
-        self.widths = np.array([lv.shape[1] for lv in self.levels], dtype=np.int64)
-        self.heights = np.array([lv.shape[0] for lv in self.levels], dtype=np.int64)
+        levels = build_pyramid(img)
+        self.channels = levels[0].shape[2]
+        self.widths = np.array([lv.shape[1] for lv in levels], dtype=np.int64)
+        self.heights = np.array([lv.shape[0] for lv in levels], dtype=np.int64)
         sizes = self.widths * self.heights
         self.offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-        self.data = np.ascontiguousarray(np.concatenate([lv.reshape(-1, self.channels) for lv in self.levels]))
+        # the texels are held once, here (the levels are views of it)
+        self.data = np.ascontiguousarray(np.concatenate([lv.reshape(-1, self.channels) for lv in levels]))
+
+    @property
+    def levels(self) -> list[np.ndarray]:
+        # the (h_k, w_k, c) levels as views of self.data
+        return [self.data[o:o + w * h].reshape(h, w, self.channels)
+                for o, w, h in zip(self.offsets.tolist(), self.widths.tolist(), self.heights.tolist())]
 
     @property
     def nlevels(self) -> int:
-        return len(self.levels)
+        return len(self.widths)
 
 
 # --------------------------------------------------------------------------- numba kernels
@@ -266,8 +273,8 @@ class ImagePixels:
             img = img[..., None]
         if img.ndim != 3 or img.shape[0] < 1 or img.shape[1] < 1 or not 1 <= img.shape[2] <= 4:
             raise ImageError(f"{name}: expected an (h, w, 1..4) image, got shape {img.shape}")
-        img = np.where(np.isfinite(img), img, 0.0).astype(np.float32)
-        self.base = np.ascontiguousarray(img[::-1])  # row 0 = bottom (v = 0)
+        self.base = np.array(img[::-1], dtype=np.float32, order="C")  # a copy, row 0 = bottom (v = 0)
+        self.base[~np.isfinite(self.base)] = 0.0
         self.height, self.width = img.shape[:2]
         self._rgb: MipPyramid | None = None
         self._lum: MipPyramid | None = None

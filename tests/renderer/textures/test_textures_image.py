@@ -325,3 +325,15 @@ def test_scene_texel_budget_is_checked_from_the_header_before_decoding(tmp_path,
     with pytest.raises(AssetError, match=r"textures\.solo: .*max_scene_texels=191"):
         compile_texture(ImageTexture(type="image", file="grey.png"), AssetResolver(base_dir=tmp_path), "textures.solo")
 
+
+
+def test_pyramid_holds_its_texels_once():
+    from renderer.textures.image import MipPyramid
+
+    img = RNG.random((7, 5, 3)).astype(np.float32)
+    pyr = MipPyramid(img)
+    want = build_pyramid(img)
+    assert pyr.nlevels == len(want)
+    for lv, w in zip(pyr.levels, want):
+        assert np.shares_memory(lv, pyr.data) and np.array_equal(lv, w)
+    assert pyr.data.shape[0] == sum(w.shape[0] * w.shape[1] for w in want)
