@@ -113,8 +113,12 @@ class _Pyramids:
         self.texels = 0
         self.levels = 0
         self.shared: list = []  # (RGB pyramid, first texel): rebound to views of the packed array
+        self.seen: dict[int, tuple[int, int]] = {}  # id(pyramid) -> its (first level, count): packed once
 
     def add(self, pyr) -> tuple[int, int]:
+        got = self.seen.get(id(pyr))  # several texture names on one image share its pyramid (alive while packing)
+        if got is not None:
+            return got
         first = self.levels
         d = pyr.data
         if d.shape[1] == 1:  # luminance: channel 0
@@ -127,6 +131,7 @@ class _Pyramids:
         self.h.append(pyr.heights)
         self.texels += d.shape[0]
         self.levels += pyr.nlevels
+        self.seen[id(pyr)] = (first, pyr.nlevels)
         return first, pyr.nlevels
 
     def arrays(self):

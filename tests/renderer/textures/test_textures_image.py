@@ -281,6 +281,18 @@ def test_four_texture_names_on_one_file_decode_it_once_and_share_the_pixels(tmp_
     assert len(calls) == 3
 
 
+def test_the_texture_kernel_table_packs_a_shared_image_once(tmp_path):
+    from renderer.compile import compile_scene
+    from renderer.scene import parse_scene
+    from renderer.textures.kernels import build_table
+
+    write_png(tmp_path / "grey.png", RNG.random((16, 12, 1)).astype(np.float32))
+    cs = compile_scene(parse_scene(_four_names_doc()), AssetResolver(base_dir=tmp_path))
+    one = cs.textures[0].rgb_pyramid.data.shape[0]
+    table = build_table(cs.textures, set(range(len(cs.textures))), set())
+    assert table.texels.shape[0] == one  # four names, one packed pyramid
+
+
 def test_different_files_are_decoded_separately(tmp_path, monkeypatch):
     from renderer.textures.image import ImageDecodes
 
