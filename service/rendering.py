@@ -69,8 +69,8 @@ def resolve_assets(scene: Scene, resolver: AssetResolver, prefix: str = "scene")
 def check_asset_costs(scene: Scene, assets: list[tuple], settings, prefix: str = "scene") -> list[str]:
     """Bound what decoding the scene's assets will cost, from file headers only (service/assetlimits.py).
 
-    Every texture name counts, the cautious bound: the renderer decodes each distinct image once per job
-    (renderer/textures/image.py ImageDecodes) but its filtered pyramids still cost per name-and-use."""
+    Every texture name counts: a cautious bound, since the renderer decodes, pyramids and packs each distinct
+    image once per job (renderer/textures/image.py ImageDecodes, renderer/textures/kernels.py)."""
     from .assetlimits import image_size, obj_triangles
 
     problems = []
