@@ -10,19 +10,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import OpenImageIO as oiio
-
 
 def image_size(path: Path) -> tuple[int, int, int]:
     """Return (width, height, channels) from an image file's header, without reading its pixels."""
-    inp = oiio.ImageInput.open(str(path))
-    if inp is None:
-        raise ValueError(f"not a readable image ({oiio.geterror().strip() or 'unknown format'})")
+    from renderer.imageio import ImageError
+    from renderer.imageio import image_size as header_size
+
     try:
-        spec = inp.spec()
-        return int(spec.width), int(spec.height), int(spec.nchannels)
-    finally:
-        inp.close()
+        return header_size(path)
+    except ImageError as exc:
+        raise ValueError(f"not a readable image ({exc})") from None
 
 
 def obj_triangles(path: Path, stop_after: int | None = None) -> int:

@@ -171,11 +171,7 @@ class Worker:
                 os._exit(99)
             scene = self._scene(leases[0])
             tiles = [Tile(x.index, x.x0, x.y0, x.x1, x.y1) for x in leases]
-            delay_end = time.monotonic() + self.settings.test_tile_delay
-            while time.monotonic() < delay_end:
-                if self.should_abort():
-                    raise Aborted()
-                time.sleep(0.01)
+            self._test_delay()
             t0 = time.perf_counter()
             rendered = self._render_batch(scene, tiles, self.should_abort, self.resolver)
             seconds = (time.perf_counter() - t0) / len(leases)
@@ -223,6 +219,14 @@ class Worker:
             log.warning("tile %s/%d could not be stored: %s", lease.job_id, lease.index, exc)
             self._safe(self.queue.fail, lease.lease_id, f"{type(exc).__name__}: {exc}"[:2000])
 
+    def _test_delay(self) -> None:
+        # TEST ONLY: hold the leased work for settings.test_tile_delay seconds (abortable)
+        delay_end = time.monotonic() + self.settings.test_tile_delay
+        while time.monotonic() < delay_end:
+            if self.should_abort():
+                raise Aborted()
+            time.sleep(0.01)
+
     def _scene(self, lease: Lease) -> Scene:
         scene = self._scenes.get(lease.job_id)
         if scene is None:
@@ -243,11 +247,7 @@ class Worker:
                 os._exit(99)
             scene = self._scene(lease)
             tile = Tile(lease.index, lease.x0, lease.y0, lease.x1, lease.y1)
-            delay_end = time.monotonic() + self.settings.test_tile_delay
-            while time.monotonic() < delay_end:
-                if self.should_abort():
-                    raise Aborted()
-                time.sleep(0.01)
+            self._test_delay()
             t0 = time.perf_counter()
             result, max_samples = self.render_fn(scene, tile, self.should_abort, self.resolver)
             seconds = time.perf_counter() - t0
