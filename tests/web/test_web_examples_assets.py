@@ -5,7 +5,6 @@ arrays on one line."""
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 
 import httpx
