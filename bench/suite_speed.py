@@ -457,7 +457,7 @@ def report(raw: dict) -> str:
             r_cli[spp].append(ratio(fb, fc))
             rows.append([f"`{name}`", spp, wb, wc, ratio(wb, wc), fb, fc, ratio(fb, fc)])
     for spp in (1, 4):
-        rows.append([f"**geometric mean**", spp, "", "", gmean(r_warm[spp]), "", "", gmean(r_cli[spp])])
+        rows.append(["**geometric mean**", spp, "", "", gmean(r_warm[spp]), "", "", gmean(r_cli[spp])])
     md += ["", f"### Seconds per traced camera sample ({plan.width} px wide, uniform; target ≥ 3x fewer)", "",
            C.table(["scene", "spp", f"{B.label} warm (µs/sample)", f"{K.label} warm (µs/sample)", "warm ratio",
                     f"{B.label} fresh CLI (µs/sample)", f"{K.label} fresh CLI (µs/sample)", "CLI ratio"], rows)]
