@@ -162,7 +162,8 @@ def test_eta_at_30_percent_is_within_2x_on_tiles_that_differ_10x(page_factory, e
         warm = c.post("/v1/jobs", json={"scene": eta_scene(32, 24)}).json()
     assert eta_server.wait_job(warm["id"], timeout=300)["status"] == "done"
     with eta_server.client() as c:
-        job = c.post("/v1/jobs", json={"scene": eta_scene(160, 120), "name": "eta"}).json()
+        # big enough that the render, not event latency, sets the time (about 4 s on 2 cores)
+        job = c.post("/v1/jobs", json={"scene": eta_scene(320, 240), "name": "eta"}).json()
     p = page_factory()
     p.base = eta_server.url
     pg = p.goto(f"/jobs/{job['id']}")
