@@ -84,21 +84,27 @@ def _group_sum(values: np.ndarray) -> np.ndarray:
 
 
 def _trace(cs: CompiledScene, pix_x: np.ndarray, pix_y: np.ndarray, pos: np.ndarray, sample: np.ndarray,
-           stats: Counter, aov: dict | None = None) -> np.ndarray:
+           stats: Counter, aov: dict | None = None, pkey: np.ndarray | None = None) -> np.ndarray:
     """Return (n,3) radiance of samples at pixel-relative positions pos (n,2) of pixels (pix_x, pix_y).
 
-    A dict `aov` is filled with the samples' first-hit AOVs (renderer.integrator.radiance).
+    A dict `aov` is filled with the samples' first-hit AOVs (renderer.integrator.radiance); `pkey` is
+    the pixels' keys (`_pixel_keys`) when the caller has them already.
     """
     if not needs_tracing(cs):
         return _background(cs, len(pix_x), stats)
     from .integrator import camera_rays, radiance
 
-    pixel = pix_y.astype(np.int64) * cs.width + pix_x
-    pkey = pixel_keys(cs.scene.sampling.seed, pixel)
+    if pkey is None:
+        pkey = _pixel_keys(cs, pix_x, pix_y)
     sample = np.asarray(sample, np.int64)
     key = combine(pkey, sample)
     o, d = camera_rays(cs, pix_x + pos[:, 0], pix_y + pos[:, 1], key, pkey, sample)
     return radiance(cs, o, d, key, stats, pkey, sample, aov)
+
+
+def _pixel_keys(cs: CompiledScene, pix_x: np.ndarray, pix_y: np.ndarray) -> np.ndarray:
+    # the (n,) uint64 keys of pixels (pix_x, pix_y)
+    return pixel_keys(cs.scene.sampling.seed, pix_y.astype(np.int64) * cs.width + pix_x)
 
 
 def _jitter(cs: CompiledScene, pix_x, pix_y, sample) -> tuple[np.ndarray, np.ndarray]:
@@ -109,14 +115,14 @@ def _jitter(cs: CompiledScene, pix_x, pix_y, sample) -> tuple[np.ndarray, np.nda
     return uniform(key, Dim.FILM_X), uniform(key, Dim.FILM_Y)
 
 
-def _film_uniform(cs: CompiledScene, pix_x, pix_y, sample, spp: int) -> tuple[np.ndarray, np.ndarray]:
+def _film_uniform(cs: CompiledScene, pix_x, pix_y, sample, spp: int, pkey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     # Film positions in the pixel of uniform mode's samples: the pixel's Sobol points (already stratified over
     # all its samples) with sequence "sobol", else a jittered stratum of an spp-cell grid.
     s = cs.scene.sampling
     if s.sequence == "sobol" and s.jitter:
         from .sobol import DimPair, sample_2d_np
 
-        return sample_2d_np(pixel_keys(s.seed, pix_y.astype(np.int64) * cs.width + pix_x), sample, DimPair.FILM)
+        return sample_2d_np(pkey, sample, DimPair.FILM)
     jx, jy = _jitter(cs, pix_x, pix_y, sample)
     return stratified_2d(sample, spp, jx, jy)
 
@@ -150,8 +156,9 @@ def sample_uniform(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abo
         sid = np.tile(ids, P)
         part = {} if aovs else None
         if needs_tracing(cs):
-            fx, fy = _film_uniform(cs, px, py, sid, spp)
-            L = _trace(cs, px, py, np.stack([fx, fy], axis=1), sid, stats, part)
+            pkey = _pixel_keys(cs, px, py)
+            fx, fy = _film_uniform(cs, px, py, sid, spp, pkey)
+            L = _trace(cs, px, py, np.stack([fx, fy], axis=1), sid, stats, part, pkey)
         else:  # no film positions needed: every ray sees the background
             L = _background(cs, len(px), stats)
             if aovs:
