@@ -43,13 +43,18 @@ def to_srgb8(rgb: np.ndarray) -> np.ndarray:
     return np.round(linear_to_srgb(rgb) * 255.0).astype(np.uint8)
 
 
-def image_size(path: str | os.PathLike) -> tuple[int, int, int]:
-    """Return (width, height, channels) of the image at `path` from its header, without decoding pixels."""
+def _open_image(path: str):
+    # Return an open OpenImageIO ImageInput for `path` (the caller closes it); raise ImageError if unreadable.
     oiio = _oiio()
-    path = str(path)
     inp = oiio.ImageInput.open(path)
     if inp is None:
         raise ImageError(f"cannot read image {os.path.basename(path)}: {oiio.geterror() or 'unknown format'}")
+    return inp
+
+
+def image_size(path: str | os.PathLike) -> tuple[int, int, int]:
+    """Return (width, height, channels) of the image at `path` from its header, without decoding pixels."""
+    inp = _open_image(str(path))
     try:
         spec = inp.spec()
         return int(spec.width), int(spec.height), int(spec.nchannels)
@@ -61,9 +66,7 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     """Return the image at `path` as linear float32 (h, w, c), c in 1..4."""
     oiio = _oiio()
     path = str(path)
-    inp = oiio.ImageInput.open(path)
-    if inp is None:
-        raise ImageError(f"cannot read image {os.path.basename(path)}: {oiio.geterror() or 'unknown format'}")
+    inp = _open_image(path)
     try:
         spec = inp.spec()
         if spec.width * spec.height > 8192 * 8192:
