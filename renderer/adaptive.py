@@ -35,6 +35,7 @@ import numpy as np
 from .compile import CompiledScene
 from .errors import RenderAborted
 from .sampling import Dim, combine, pixel_keys, ray_keys, stratified_2d, uniform
+from .wavefront import miss_aovs
 
 
 def accumulate(L: np.ndarray, idx: np.ndarray, values: np.ndarray) -> None:
@@ -162,8 +163,7 @@ def sample_uniform(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abo
         else:  # no film positions needed: every ray sees the background
             L = _background(cs, len(px), stats)
             if aovs:
-                part.update(albedo=np.tile(np.clip(cs.scene.background, 0, 1), (len(px), 1)), N=np.zeros((len(px), 3)),
-                            Z=np.full(len(px), np.inf), id=np.full(len(px), -1, np.int64))
+                part.update(miss_aovs(cs.scene.background, len(px)))
         L = L.reshape(P, len(ids), 3)
         for j in range(len(ids)):  # one sample at a time: the same sum whatever the batching of samples
             acc += L[:, j]
@@ -200,8 +200,13 @@ def sample_background(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_
     return np.repeat(rgb, P, axis=0), np.repeat(samples, P), np.repeat(capped, P), stats
 
 
-def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abort=None):
-    """Return (rgb (P,3), samples (P,), capped (P,), stats) for pixels (xs, ys), adaptively supersampled."""
+def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abort=None, aov: dict | None = None):
+    """Return (rgb (P,3), samples (P,), capped (P,), stats) for pixels (xs, ys), adaptively supersampled.
+
+    A dict `aov` is filled with per-pixel first-hit AOVs from the four level-1 samples (the quadrants every
+    pixel traces): ``albedo`` and ``N`` (P, 3) their mean, ``Z`` and ``id`` (P,) those of the first quadrant.
+    Refinement samples do not enter them: the AOVs guide a denoiser, and the quadrants already cover the pixel.
+    """
     s = cs.scene.sampling
     thr = np.array(s.threshold, np.float64)
     max_level = 1 + s.max_depth
@@ -225,12 +230,21 @@ def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_ab
         jx, jy = _jitter(cs, xs[pix4], ys[pix4], sid)
         return np.stack([(ix + jx) / 2.0, (iy + jy) / 2.0], axis=1).reshape(P, 4, 2)
 
+    part = {} if aov is not None else None
     if needs_tracing(cs):
         g_pos = level1_pos()
-        vals = _trace(cs, xs[pix4], ys[pix4], g_pos.reshape(-1, 2), sid, stats).reshape(P, 4, 3)
+        vals = _trace(cs, xs[pix4], ys[pix4], g_pos.reshape(-1, 2), sid, stats, part).reshape(P, 4, 3)
     else:  # every ray sees the background: positions are only needed if a group splits
         g_pos = None
         vals = _background(cs, 4 * P, stats).reshape(P, 4, 3)
+        if part is not None:
+            part.update(miss_aovs(cs.scene.background, 4 * P))
+    if aov is not None:
+        for k in ("albedo", "N"):
+            q = part[k].reshape(P, 4, 3)
+            aov[k] = ((q[:, 0] + q[:, 1]) + (q[:, 2] + q[:, 3])) * 0.25
+        for k in ("Z", "id"):
+            aov[k] = part[k].reshape(P, 4)[:, 0].copy()
     g_ix0 = np.zeros(P, np.int64)
     g_iy0 = np.zeros(P, np.int64)
     level = 1

@@ -195,9 +195,6 @@ def cmd_render(args: argparse.Namespace) -> int:
 
         progress.total = len(split_tiles(compiled.width, compiled.height, args.tile_size))
         t0 = time.perf_counter()
-        if (args.aovs or args.denoise) and scene.sampling.mode == "adaptive":
-            raise CliError("--aovs/--denoise: first-hit AOVs need sampling.mode uniform or progressive "
-                           "(or --spp N), not adaptive")
         if args.denoise:
             from .denoise import available
 
@@ -209,7 +206,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         if args.denoise:
             from .denoise import denoise
 
-            denoised = denoise(film.rgb, film.aovs["albedo"], film.aovs["N"]) if film.aovs else denoise(film.rgb)
+            denoised = denoise(film.rgb, film.aovs["albedo"], film.aovs["N"])
         elapsed = time.perf_counter() - t0
         written = write_outputs(film, compiled.max_samples_per_pixel, args.output, args.heatmap, args.exr,
                                 args.palette, args.heatmap_gain, args.heatmap_style, denoised)

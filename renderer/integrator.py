@@ -45,7 +45,7 @@ from .interaction import interact
 from .sampling import Dim, uniform
 from .sobol import DimPair, sample_2d_np
 from .spawn import spawn_secondary
-from .wavefront import AOV_CHANNELS, MISS, RayQueue, Shading, Surface  # noqa: F401 (AOV_CHANNELS re-exported)
+from .wavefront import AOV_CHANNELS, MISS, RayQueue, Shading, Surface, miss_aovs  # noqa: F401 (AOV_CHANNELS re-exported)
 
 
 @njit(cache=True, nogil=True)
@@ -155,8 +155,7 @@ def radiance(cs: CompiledScene, o: np.ndarray, d: np.ndarray, key: np.ndarray, s
     """
     n = len(o)
     if aov is not None:
-        aov.update(albedo=np.tile(np.clip(cs.scene.background, 0.0, 1.0), (n, 1)), N=np.zeros((n, 3)),
-                   Z=np.full(n, np.inf), id=np.full(n, -1, np.int64))
+        aov.update(miss_aovs(cs.scene.background, n))
     if pkey is not None and cs.scene.sampling.sequence == "sobol":
         lds = (np.ascontiguousarray(pkey, np.uint64), np.ascontiguousarray(sidx, np.int64), True)
     else:

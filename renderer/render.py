@@ -35,6 +35,7 @@ from .errors import RenderAborted
 from .film import Film
 from .scene import Scene, canonical_json, parse_scene
 from .tiles import Tile, TileResult, split_tiles
+from .wavefront import miss_aovs
 
 __all__ = ["render_tile", "render_tiles", "render", "plan_batches", "apportion", "RenderAborted",
            "WAVEFRONT_SAMPLES"]
@@ -74,7 +75,7 @@ def render_tiles(compiled: CompiledScene, tiles: Sequence[Tile],
     compiled : the compiled scene
     tiles : the tiles, in any order (the results come back in the same order)
     should_abort : polled between wavefronts; returning True raises RenderAborted
-    aovs : also return first-hit AOVs per pixel (progressive mode; see renderer.integrator.AOV_CHANNELS)
+    aovs : also return first-hit AOVs per pixel (every sampling mode; see renderer.wavefront.AOV_CHANNELS)
 
     Each result's ``rgb`` (h, w, 3) float32, ``samples`` (h, w) int32 and ``capped`` (h, w) bool
     are bit-identical to rendering its tile alone.  The batch's statistics are apportioned over
@@ -95,6 +96,8 @@ def render_tiles(compiled: CompiledScene, tiles: Sequence[Tile],
     mode = compiled.scene.sampling.mode
     if not needs_tracing(compiled):
         rgb, samples, capped, stats = sample_background(compiled, xs, ys, should_abort)
+        if aovs:
+            aov = miss_aovs(compiled.scene.background, len(xs))
     elif mode == "progressive":
         from .progressive import sample_progressive
 
@@ -102,9 +105,8 @@ def render_tiles(compiled: CompiledScene, tiles: Sequence[Tile],
     elif mode == "uniform":
         rgb, samples, capped, stats, aov = sample_uniform(compiled, xs, ys, should_abort, aovs=aovs)
     else:
-        if aovs:
-            raise ValueError("aovs: first-hit AOVs need sampling.mode uniform or progressive (not adaptive)")
-        rgb, samples, capped, stats = sample_adaptive(compiled, xs, ys, should_abort)
+        aov = {} if aovs else None
+        rgb, samples, capped, stats = sample_adaptive(compiled, xs, ys, should_abort, aov)
     stats["embree_builds"] += compiled.accel.embree_builds - builds_before
     stats.pop("pixels", None)
     rgb = rgb.astype(np.float32)
@@ -238,7 +240,7 @@ def render(
 
     `progress(result, tiles_done, tiles_total)` is called after every tile (in bursts: a batch's
     tiles finish together).  `batch_samples` is the size of one wavefront in camera samples.
-    `aovs` also fills ``film.aovs`` with first-hit AOVs (uniform and progressive sampling).
+    `aovs` also fills ``film.aovs`` with first-hit AOVs (any sampling mode).
     """
     resolver = resolver or AssetResolver()
     compiled = get_compiled(scene, resolver)  # validates assets here, before any process starts

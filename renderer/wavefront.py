@@ -16,6 +16,13 @@ MISS, SPHERE, PLANE, BOX, TRIANGLE = -1, 0, 1, 2, 3
 AOV_CHANNELS = {"albedo": ("albedo.R", "albedo.G", "albedo.B"), "N": ("N.X", "N.Y", "N.Z"), "Z": ("Z",), "id": ("id",)}
 
 
+def miss_aovs(background, n: int) -> dict:
+    """Return the first-hit AOVs of n camera rays that miss everything: the background colour (clipped to
+    [0, 1]) as albedo, zero normals, infinite depth and object id -1."""
+    return {"albedo": np.tile(np.clip(np.asarray(background, np.float64), 0.0, 1.0), (n, 1)),
+            "N": np.zeros((n, 3)), "Z": np.full(n, np.inf), "id": np.full(n, -1, np.int64)}
+
+
 @dataclass
 class RayQueue:
     """n rays in flight.

@@ -57,9 +57,24 @@ def test_cli_writes_aov_channels_named_as_exr_users_expect(tmp_path):
     for ch in ("R", "G", "B", "samples", "error", "albedo.R", "albedo.G", "albedo.B", "N.X", "N.Y", "N.Z", "Z", "id"):
         assert ch in names, names
     assert px[..., names.index("samples")].max() > 1
-    bad = subprocess.run([sys.executable, "-m", "renderer.cli", "render", "scenes/classic.json", "-o",
-                          str(tmp_path / "c.png"), "--aovs"], capture_output=True, text=True, timeout=300)
-    assert bad.returncode == 2 and "adaptive" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_adaptive_and_empty_scenes_have_aovs_too():
+    adaptive = {"mode": "adaptive", "max_depth": 2, "threshold": [0.05, 0.05, 0.05]}
+    doc = scene_doc(**{**SOFT, "sampling": adaptive})
+    film = render(parse_scene(doc), aovs=True)
+    a = film.aovs
+    assert film.samples.max() > 4  # refined somewhere
+    np.testing.assert_allclose(a["albedo"][24, 32], [0.8, 0.1, 0.1], atol=1e-6)
+    assert a["id"][24, 32] == 1 and a["id"][0, 0] == -1 and a["N"][47, 0][1] > 0.99
+    # a pixel on the sphere's silhouette mixes the sphere's and the floor's/sky's albedo over its quadrants
+    edge = a["albedo"][(a["id"] == 1) & (a["albedo"][..., 1] > 0.15)]
+    assert len(edge) > 0
+    assert np.array_equal(film.rgb, render(parse_scene(doc)).rgb)  # AOVs never change the beauty image
+    empty = render(parse_scene(scene_doc(image={"width": 8, "height": 4}, background=[2.0, 0.5, 0.25], objects=[],
+                                         sampling=adaptive)), aovs=True)
+    np.testing.assert_array_equal(empty.aovs["albedo"][2, 3], [1.0, 0.5, 0.25])
+    assert (empty.aovs["id"] == -1).all() and np.isinf(empty.aovs["Z"]).all()
 
 
 @pytest.mark.skipif(not available(), reason="pyoidn is not installed")
