@@ -305,7 +305,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--palette", help="also write the palette heatmap PNG here")
     p.add_argument("--exr", help="also write linear EXR with a 'samples' channel (and 'error' in progressive mode)")
     p.add_argument("--aovs", action="store_true",
-                   help="add first-hit AOVs to EXR outputs: albedo.R/G/B, N.X/Y/Z, Z, id (uniform/progressive sampling)")
+                   help="add first-hit AOVs to EXR outputs: albedo.R/G/B, N.X/Y/Z, Z, id (any sampling mode)")
     p.add_argument("--denoise", action="store_true",
                    help="denoise the finished image with Open Image Denoise, guided by albedo and normals; "
                    "the raw image is kept beside it (<name>.raw.png, or raw.R/G/B in an EXR)")
