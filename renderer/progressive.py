@@ -2,7 +2,8 @@
 
 ``sampling.mode = "progressive"`` spends rays where they reduce the error of what is displayed:
 
-1. **First pass**: one sample per pixel (index 0 of the pixel's sequence).
+1. **First pass**: one sample per pixel (index 0 of the pixel's sequence); with ``min_spp`` > 1
+   every pixel then takes samples up to ``min_spp`` as well.
 2. **Neighbour contrast**: a pixel whose first sample differs from any of its eight
    neighbours' by more than ``threshold`` (``contrast``: mitchell or sum, as in the
    quadrant mode) gets three more samples at once.  With Sobol film samples the first
@@ -13,12 +14,14 @@
    power-of-two prefix stays stratified), until the estimate is met or ``max_spp``.
 
 The error estimate is the standard error of the mean of the pixel's *displayed*
-luminance ``y = sRGB(clip(luma(L), 0, 1))`` -- error in what a viewer (or FLIP) sees,
-so a dark pixel is not refined for noise that rounds away, nor a bright one ignored.
-The variance is the sample variance regularised by a prior: the variance of the
-first-pass values of the pixel's 3 x 3 neighbourhood, weighted as ``PRIOR_WEIGHT``
-samples.  A pixel whose first samples agree by chance in a noisy neighbourhood
-therefore keeps refining; a pixel in a flat neighbourhood stops at one sample.
+colour ``y_c = sRGB(clip(L_c, 0, 1))``, in its worst channel -- error in what a viewer
+(or FLIP) sees, so a dark pixel is not refined for noise that rounds away, nor a bright
+one ignored, and an edge between two colours of equal luminance (a grey floor against a
+blue sky) counts as the edge it is.  Each channel's variance is the sample variance
+regularised by a prior: the variance of that channel's first-pass values over the
+pixel's 3 x 3 neighbourhood, weighted as ``PRIOR_WEIGHT`` samples.  A pixel whose first
+samples agree by chance in a noisy neighbourhood therefore keeps refining; a pixel in a
+flat neighbourhood stops at one sample.
 
 Tiling independence: a pixel's decisions depend only on its own samples and on the
 first-pass samples of its neighbours, which every batch traces for the neighbours
@@ -43,10 +46,15 @@ LUMA = np.array([0.2126, 0.7152, 0.0722])
 _NEIGHBOURS = np.array([(-1, -1), (0, -1), (1, -1), (-1, 0), (1, 0), (-1, 1), (0, 1), (1, 1)])
 
 
+def display_srgb(x: np.ndarray) -> np.ndarray:
+    """Return the sRGB encoding in [0, 1] (float64, same shape) of linear values `x` clipped to [0, 1]."""
+    y = np.clip(x, 0.0, 1.0)
+    return np.where(y <= 0.0031308, 12.92 * y, 1.055 * np.power(y, 1.0 / 2.4) - 0.055)
+
+
 def display_luminance(rgb: np.ndarray) -> np.ndarray:
     """Return (n,) float64 sRGB-encoded luminance in [0, 1] of linear colours (n, 3)."""
-    y = np.clip(rgb @ LUMA, 0.0, 1.0)
-    return np.where(y <= 0.0031308, 12.92 * y, 1.055 * np.power(y, 1.0 / 2.4) - 0.055)
+    return display_srgb(rgb @ LUMA)
 
 
 def _trace(cs: CompiledScene, ids: np.ndarray, index: np.ndarray, stats: Counter, should_abort,
@@ -88,7 +96,7 @@ def _neighbours(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray) -> np.ndarray
 def sample_progressive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abort=None, aovs: bool = False):
     """Return (rgb (P, 3), samples (P,) int32, capped (P,) bool, stats, error (P,) float32, aov) for pixels (xs, ys).
 
-    `error` is each pixel's final error estimate (standard error of its displayed luminance);
+    `error` is each pixel's final error estimate (standard error of its displayed colour, worst channel);
     `capped` marks pixels that reached ``max_spp`` with the estimate still above ``target_error``.
     `aov` is None, or with `aovs` a dict of per-pixel AOVs: ``albedo`` and ``N`` (P, 3) averaged over the
     pixel's samples, ``Z`` and ``id`` (P,) of its first sample.
@@ -112,11 +120,11 @@ def sample_progressive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should
     aov = None if not aovs else {"albedo": first_aov["albedo"][own], "N": first_aov["N"][own],
                                  "Z": first_aov["Z"][own], "id": first_aov["id"][own]}
     vn = first[np.searchsorted(ids, nb)]  # (P, 8, 3)
-    y9 = display_luminance(np.concatenate([v0[:, None], vn], axis=1).reshape(-1, 3)).reshape(P, 9)
-    prior = y9.var(axis=1, ddof=1)
+    y9 = display_srgb(np.concatenate([v0[:, None], vn], axis=1))  # (P, 9, 3)
+    prior = y9.var(axis=1, ddof=1)  # (P, 3)
     total = v0.copy()
     y0 = y9[:, 0]
-    sum_y, sum_y2 = y0.copy(), y0 * y0
+    sum_y, sum_y2 = y0.copy(), y0 * y0  # (P, 3) running sums of the displayed channels
     n = np.ones(P, np.int64)
 
     def add_samples(rows: np.ndarray, upto: np.ndarray) -> None:
@@ -132,24 +140,28 @@ def sample_progressive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should
             if aovs:
                 aov["albedo"][:, c] += np.bincount(r, weights=part["albedo"][:, c], minlength=P)
                 aov["N"][:, c] += np.bincount(r, weights=part["N"][:, c], minlength=P)
-        y = display_luminance(L)
-        sum_y[:] += np.bincount(r, weights=y, minlength=P)
-        sum_y2[:] += np.bincount(r, weights=y * y, minlength=P)
+            y = display_srgb(L[:, c])
+            sum_y[:, c] += np.bincount(r, weights=y, minlength=P)
+            sum_y2[:, c] += np.bincount(r, weights=y * y, minlength=P)
         n[rows] = upto
 
-    # 2. neighbour contrast: one sample per quadrant where the first pass shows an edge or noise
+    # 2. neighbour contrast: one sample per quadrant where the first pass shows an edge or noise, and
+    # min_spp everywhere
     hot = contrast_exceeds(np.concatenate([v0[:, None], vn], axis=1), np.array(s.threshold, np.float64), s.contrast)
     cap = int(s.max_spp)
-    if cap >= 4 and hot.any():
-        rows = np.flatnonzero(hot)
-        add_samples(rows, np.full(len(rows), 4, np.int64))
+    upto = np.where(hot, min(max(4, s.min_spp), cap), s.min_spp)
+    if (upto > 1).any():
+        rows = np.flatnonzero(upto > 1)
+        add_samples(rows, upto[rows].astype(np.int64))
 
     # 3. error-driven doubling
     def estimate() -> np.ndarray:
-        mean = sum_y / n
-        dev2 = np.maximum(sum_y2 - n * mean * mean, 0.0)
-        var = (dev2 + PRIOR_WEIGHT * prior) / (n - 1 + PRIOR_WEIGHT)
-        return np.sqrt(var / n)
+        # (P,) standard error of the displayed colour, worst channel
+        nn = n[:, None]
+        mean = sum_y / nn
+        dev2 = np.maximum(sum_y2 - nn * mean * mean, 0.0)
+        var = (dev2 + PRIOR_WEIGHT * prior) / (nn - 1 + PRIOR_WEIGHT)
+        return np.sqrt(var.max(axis=1) / n)
 
     err = estimate()
     while True:

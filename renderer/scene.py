@@ -467,9 +467,9 @@ class Sampling(Model):
     """Pixel sampling.
 
     ``uniform``: `spp` samples per pixel.  ``adaptive``: 4 stratified samples per pixel (its quadrants),
-    quadrants split while their contrast is high.  ``progressive``: one sample per pixel; pixels that
-    differ from their neighbours by more than `threshold` get four (one per quadrant); then every pixel
-    whose estimated error exceeds `target_error` doubles its samples, up to `max_spp`
+    quadrants split while their contrast is high.  ``progressive``: `min_spp` samples per pixel (default one);
+    pixels that differ from their neighbours by more than `threshold` get at least four (one per quadrant);
+    then every pixel whose estimated error exceeds `target_error` doubles its samples, up to `max_spp`
     (renderer/progressive.py).
     """
 
@@ -478,8 +478,13 @@ class Sampling(Model):
     target_error: Annotated[float, Strict(), Field(
         gt=0, le=1, allow_inf_nan=False,
         description="progressive mode: stop refining a pixel once the standard error of its displayed (sRGB) "
-        "luminance is below this (0..1 display range; 0.004 is about one 8-bit level)")] = 0.01
+        "colour (worst channel) is below this (0..1 display range; 0.004 is about one 8-bit level)")] = 0.01
     max_spp: Annotated[int, Strict(), Field(ge=1, le=LIMITS["max_spp"], description="progressive mode: most samples per pixel")] = 64
+    min_spp: Annotated[int, Strict(), Field(
+        ge=1, le=LIMITS["max_spp"],
+        description="progressive mode: fewest samples per pixel (1: the cheap one-sample first pass; 4: every pixel "
+        "starts with one sample per quadrant, which FLIP rewards where the noise is below an 8-bit level but "
+        "spread over the whole image); at most max_spp")] = 1
     max_depth: Annotated[
         int, Strict(), Field(ge=0, le=LIMITS["max_adaptive_depth"], description="adaptive mode: subdivision levels")
     ] = 2
@@ -508,6 +513,12 @@ class Sampling(Model):
     @classmethod
     def _grey(cls, v: Any) -> Any:
         return _as_rgb(v)
+
+    @model_validator(mode="after")
+    def _spp_range(self) -> "Sampling":
+        if self.min_spp > self.max_spp:
+            raise ValueError(f"min_spp ({self.min_spp}) must be at most max_spp ({self.max_spp})")
+        return self
 
     @field_validator("lobe_sampling")
     @classmethod

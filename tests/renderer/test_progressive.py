@@ -97,3 +97,40 @@ def test_bad_options_name_the_field(field, value):
     with pytest.raises(SceneError) as e:
         parse_scene(scene_doc(**{**SOFT, "sampling": {"mode": "progressive", field: value}}))
     assert f"sampling.{field}" in str(e.value)
+
+
+def test_min_spp_gives_every_pixel_that_many_samples_and_reuses_the_first_pass():
+    cs = _cs(target_error=0.01, max_spp=32, min_spp=4)
+    xs, ys = _pixels(cs)
+    rgb, n, _, stats, err, _ = sample_progressive(cs, xs, ys)
+    assert n.min() == 4 and n.max() >= 16 and int(stats["camera"]) == n.sum()
+    # the first four samples of every pixel are those uniform 4 spp traces: a flat (sky) pixel equals it exactly
+    u = sample_uniform(compiled(scene_doc(**{**SOFT, "sampling": {"mode": "uniform", "spp": 4, "seed": 3}})), xs, ys)[0]
+    four = n == 4
+    np.testing.assert_allclose(rgb[four], u[four], rtol=1e-12, atol=1e-12)
+    with pytest.raises(SceneError, match="min_spp"):
+        _cs(min_spp=8, max_spp=4)
+
+
+def test_an_edge_between_colours_of_equal_luminance_is_refined():
+    # a green half-plane and a red background of the same displayed luminance: a chroma edge only
+    lum = np.array([0.2126, 0.7152, 0.0722])
+    green = [0.0, 0.3, 0.0]
+    red = [float(np.dot(green, lum) / lum[0]), 0.0, 0.0]
+    doc = scene_doc(image={"width": 24, "height": 16}, background=red, ambient=[1, 1, 1], lights=[],
+                    camera={"position": [0, 0, 5], "look_at": [0, 0, 0], "fov": 40},
+                    materials={"g": {"diffuse": green}},
+                    objects=[{"type": "box", "min": [-0.013, -5, -1], "max": [5, 5, 0], "material": "g"}],
+                    sampling={"mode": "progressive", "target_error": 0.01, "max_spp": 16, "seed": 1,
+                              "threshold": 1000.0})
+    cs = compiled(doc)
+    xs, ys = _pixels(cs)
+    rgb, n, *_ = sample_progressive(cs, xs, ys)
+    y = display_luminance(rgb)
+    assert np.ptp(y) < 0.02  # the two sides look equally bright
+    n = n.reshape(cs.height, cs.width)
+    mixed = np.flatnonzero(((rgb[:, 0] > 0.01) & (rgb[:, 1] > 0.01)).reshape(cs.height, cs.width).any(axis=0))
+    refined = np.flatnonzero((n > 1).any(axis=0))
+    assert len(mixed) == 1  # the edge crosses one column of pixels
+    assert len(refined) and set(refined) <= set(range(mixed[0] - 1, mixed[0] + 2))  # it, and its neighbours
+    assert (n[:, mixed[0]] > 1).all()
