@@ -57,16 +57,25 @@ def load_scene_document(path: str) -> dict[str, Any]:
 
 
 def apply_overrides(doc: dict[str, Any], width: int | None, height: int | None, spp: int | None) -> dict[str, Any]:
-    """Return the document with --width/--height/--spp applied (spp switches to uniform sampling)."""
+    """Return the document with --width/--height/--spp applied (spp switches to uniform sampling).
+
+    Given only one of width and height, the other follows the scene's aspect ratio (so the framing stays).
+    """
     doc = json.loads(json.dumps(doc))
     if width is not None or height is not None:
         image = doc.setdefault("image", {})
         if not isinstance(image, dict):
             raise CliError("image: must be an object")
+        w0, h0 = image.get("width", 640), image.get("height", 480)
+        aspect = w0 / h0 if isinstance(w0, int) and isinstance(h0, int) and w0 > 0 and h0 > 0 else None
         if width is not None:
             image["width"] = width
+            if height is None and aspect is not None:
+                image["height"] = max(1, round(width / aspect))
         if height is not None:
             image["height"] = height
+            if width is None and aspect is not None:
+                image["width"] = max(1, round(height * aspect))
     if spp is not None:
         sampling = doc.setdefault("sampling", {})
         if not isinstance(sampling, dict):

@@ -38,6 +38,17 @@ def test_overrides_change_the_size(tmp_path):
     assert imageio.read_image(tmp_path / "a.png").shape == (10, 20, 3)
 
 
+def test_one_side_given_keeps_the_scene_aspect_ratio():
+    from renderer.cli import apply_overrides
+
+    doc = {"image": {"width": 160, "height": 120}}
+    assert apply_overrides(doc, 512, None, None)["image"] == {"width": 512, "height": 384}
+    assert apply_overrides(doc, None, 60, None)["image"] == {"width": 80, "height": 60}
+    assert apply_overrides({}, 320, None, None)["image"] == {"width": 320, "height": 240}  # the 640x480 default
+    assert apply_overrides(doc, 50, 50, None)["image"] == {"width": 50, "height": 50}
+    assert doc == {"image": {"width": 160, "height": 120}}  # the caller's document is not changed
+
+
 def test_bad_scene_is_one_line_naming_the_path(tmp_path):
     doc = scene_doc()
     doc["objects"][0]["radius"] = -2
