@@ -174,7 +174,7 @@ def render_film(sd: SceneDoc, workers: int = 1, tile_size: int = 64):
     scene = sd.parsed()
     res = sd.resolver()
     cs = get_compiled(scene, res)  # compile outside the timing (once per scene per process)
-    if cs.accel.has_triangles and workers <= 1:  # a parent that built Embree forks through the slower fork server
+    if cs.accel.has_triangles and not cs.accel.small_mesh and workers <= 1:  # a parent that built Embree forks through the slower fork server
         cs.accel.embree()
     t0 = time.perf_counter()
     film = render(scene, res, tile_size=tile_size, workers=workers)
@@ -453,7 +453,8 @@ class RayRecorder:
 
 def replay(acc, batches, repeats: int = 2) -> dict[str, float]:
     """Time the recorded batches through pure traversal: embreex `run` on float32 copies prepared
-    beforehand (triangles) and the numba analytic kernels with preallocated outputs.  Best of `repeats`."""
+    beforehand (triangles; the brute-force kernels for a small mesh, as the renderer uses) and the numba
+    analytic kernels with preallocated outputs.  Best of `repeats`."""
     from renderer import accel as A
 
     prepared = []
@@ -463,17 +464,31 @@ def replay(acc, batches, repeats: int = 2) -> dict[str, float]:
             continue
         t = np.full(n, A.T_INF) if tmax is None else np.asarray(tmax, np.float64)
         item = {"kind": kind, "o": np.ascontiguousarray(o), "d": np.ascontiguousarray(d), "t": t, "n": n}
-        if acc.has_triangles:
+        if acc.has_triangles and not getattr(acc, "small_mesh", False):
             item["o32"] = np.ascontiguousarray(o - acc.centre, dtype=np.float32)
             item["d32"] = np.ascontiguousarray(d, dtype=np.float32)
             item["dist"] = np.minimum(t, 3e37).astype(np.float32)
         prepared.append(item)
-    scene = acc.embree() if acc.has_triangles else None
+    small = acc.has_triangles and getattr(acc, "small_mesh", False)  # brute-force triangles, as the renderer does
+    scene = acc.embree() if acc.has_triangles and not small else None
     best = {"embree": float("inf"), "analytic": float("inf")}
     for _ in range(repeats):
         te = ta = 0.0
         for it in prepared:
             n = it["n"]
+            if small:
+                tt = it["t"].copy()
+                if it["kind"] == "intersect":
+                    kind = np.full(n, -1, np.int8)
+                    prim = np.full(n, -1, np.int64)
+                    uu, vv = np.zeros(n), np.zeros(n)
+                    t0 = time.perf_counter()
+                    A.intersect_triangles(it["o"], it["d"], acc.tri_corners, acc.tri_margin, tt, kind, prim, uu, vv)
+                else:
+                    out = np.zeros(n, bool)
+                    t0 = time.perf_counter()
+                    A.occluded_triangles(it["o"], it["d"], tt, acc.tri_corners, acc.tri_margin, out)
+                te += time.perf_counter() - t0
             if scene is not None:
                 dist = it["dist"].copy()  # embree overwrites dists
                 t0 = time.perf_counter()

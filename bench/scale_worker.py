@@ -33,7 +33,7 @@ def main() -> None:
     scene = parse_scene(spec["scene"])
     res = AssetResolver(base_dir=spec.get("base_dir"))
     cs = get_compiled(scene, res)
-    if cs.accel.has_triangles and spec.get("workers", 1) <= 1:  # Embree in a forking parent: fork-server path
+    if cs.accel.has_triangles and not getattr(cs.accel, "small_mesh", False) and spec.get("workers", 1) <= 1:  # Embree in a forking parent: fork-server path
         cs.accel.embree()
     setup = time.perf_counter() - t0
     t0 = time.perf_counter()

@@ -227,7 +227,7 @@ def task_profile(C, t: dict) -> dict:
             prof = None
     except ImportError:
         prof = None
-    if getattr(cs.accel, "has_triangles", False):
+    if getattr(cs.accel, "has_triangles", False) and not getattr(cs.accel, "small_mesh", False):
         cs.accel.embree()  # built now, so the timers below wrap the scene this render queries
 
     def timed_render(stage_accounting: bool) -> tuple:

@@ -8,6 +8,14 @@ of the triangles' bounding box*, so precision depends on the mesh's size and not
 on its distance from the origin.  Triangle hit points are recomputed in float64
 from Embree's barycentrics.
 
+A scene with at most ``SMALL_MESH`` triangles (a quad, a ground triangle, a cube)
+skips Embree: a numba kernel tests every triangle in float64 (Moller-Trumbore,
+:func:`renderer.accel_kernels.intersect_triangles`), with the same barycentric
+margin and float64 distance as the Embree path.  Each embreex call costs a fixed
+~60-90 ns per ray (float32 copies of the rays, its own ray loop, five result
+arrays), more than brute force over a dozen triangles; ``bench/RESULTS.md``
+(`speed` suite) has the measurement.
+
 Every hit carries an absolute error bound `err` for its hit point; the single
 ray-offset policy (`spawn_origin`) moves a new ray's origin by that bound along
 the geometric normal, to the side the new ray leaves on.
@@ -31,6 +39,8 @@ ANALYTIC_REL_ERR = 1e-12
 TRIANGLE_REL_ERR = 1e-6
 # Largest distance a ray can travel.
 T_INF = 1e300
+# Most triangles intersected by brute force in numba instead of Embree (see the module docstring).
+SMALL_MESH = 16
 
 _EMBREE_STARTED = False  # has this process built an Embree scene (started Embree's TBB threads)?
 
@@ -40,7 +50,8 @@ def embree_started() -> bool:
     return _EMBREE_STARTED
 
 
-_KERNELS = ("intersect_analytic", "occluded_analytic", "sphere_interval", "box_interval")
+_KERNELS = ("intersect_analytic", "occluded_analytic", "intersect_triangles", "occluded_triangles",
+            "sphere_interval", "box_interval")
 
 
 def __getattr__(name: str):
@@ -95,10 +106,15 @@ class Accelerator:
                 margin = np.minimum(self.tri_err * longest / np.maximum(area2, 1e-300),
                                     16.0 * self.tri_err / np.maximum(longest, 1e-300))
             self.tri_margin = np.minimum(margin, 1.0 / 3.0)
+            # (nt, 9): corner 0, edge 0->1, edge 0->2 of each triangle, the small-mesh kernels' input
+            self.tri_corners = np.ascontiguousarray(np.concatenate([V[:, 0], V[:, 1] - V[:, 0], V[:, 2] - V[:, 0]], 1))
         else:
             self.centre = np.zeros(3)
             self.tri_err = np.zeros(0)
             self.tri_margin = np.zeros(0)
+            self.tri_corners = np.zeros((0, 9))
+        # brute force in numba instead of Embree (a setting per accelerator, so tests can compare both paths)
+        self.small_mesh = 0 < len(self.triangles) <= SMALL_MESH
 
     # Embree scenes cannot be pickled: build lazily, once per process.
     def embree(self):
@@ -143,7 +159,12 @@ class Accelerator:
         v = np.zeros(n)
         if n == 0:
             return Hit(t, kind, prim, u, v, face)
-        if self.has_triangles:
+        if self.has_triangles and self.small_mesh:
+            from .accel_kernels import intersect_triangles
+
+            intersect_triangles(np.ascontiguousarray(o, np.float64), np.ascontiguousarray(d, np.float64),
+                                self.tri_corners, self.tri_margin, t, kind, prim, u, v)
+        elif self.has_triangles:
             o32 = np.ascontiguousarray(o - self.centre, dtype=np.float32)
             d32 = np.ascontiguousarray(d, dtype=np.float32)
             dists = np.minimum(t, 3e37).astype(np.float32)
@@ -185,7 +206,12 @@ class Accelerator:
         out = np.zeros(n, bool)
         if n == 0:
             return out
-        if self.has_triangles:
+        if self.has_triangles and self.small_mesh:
+            from .accel_kernels import occluded_triangles
+
+            occluded_triangles(np.ascontiguousarray(o, np.float64), np.ascontiguousarray(d, np.float64),
+                               np.ascontiguousarray(tmax, np.float64), self.tri_corners, self.tri_margin, out)
+        elif self.has_triangles:
             o32 = np.ascontiguousarray(o - self.centre, dtype=np.float32)
             d32 = np.ascontiguousarray(d, dtype=np.float32)
             dists = np.minimum(tmax, 3e37).astype(np.float32)
@@ -223,5 +249,9 @@ def warm_kernels() -> None:
     d = np.array([[0.0, 0.0, -1.0]])
     acc.intersect(o, d)
     acc.occluded(o, d, np.array([10.0]))
+    tri = Accelerator(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3)),
+                      np.zeros((0, 3)), np.array([[-1.0, -1, 0], [1, -1, 0], [0, 1, 0]]), np.array([[0, 1, 2]]))
+    tri.intersect(o, d)
+    tri.occluded(o, d, np.array([10.0]))
     sphere_interval(o, d, np.zeros(3), 1.0, np.zeros(1), np.ones(1) * 10)
     box_interval(o, d, np.zeros(3) - 1, np.ones(3), np.zeros(1), np.ones(1) * 10)

@@ -1,4 +1,4 @@
-"""The numba kernels of the analytic intersectors (float64 spheres, planes, boxes).
+"""The numba kernels of the analytic intersectors (float64 spheres, planes, boxes), and of small meshes.
 
 Imported by :mod:`renderer.accel` on the first query that has an analytic primitive to test
 (and by the volume stage for `sphere_interval` / `box_interval`), so a scene with nothing
@@ -153,6 +153,95 @@ def occluded_analytic(o, d, tmax, sph_c, sph_r, pl_p, pl_n, box_min, box_max, ou
                     hit = True
                     break
         out[i] = hit
+
+
+# --------------------------------------------------------------------------- small meshes
+
+
+@njit(cache=True, inline="always")
+def _triangle_t(ox, oy, oz, dx, dy, dz, tv, k, mg, tmax):
+    # Return (t, u, v) of the ray's hit with triangle k of tv (m, 9): corner 0, edge 1, edge 2) in float64
+    # (Moller-Trumbore), the barycentrics accepted up to `mg` outside the triangle (so two faces sharing an
+    # edge leave no gap); t = -1 when there is no hit with 0 < t < tmax (NaN input included).  The tests
+    # run on the numerators scaled by |det|, so a miss costs no division.
+    ax, ay, az = tv[k, 0], tv[k, 1], tv[k, 2]
+    e1x, e1y, e1z = tv[k, 3], tv[k, 4], tv[k, 5]
+    e2x, e2y, e2z = tv[k, 6], tv[k, 7], tv[k, 8]
+    px, py, pz = dy * e2z - dz * e2y, dz * e2x - dx * e2z, dx * e2y - dy * e2x
+    det = e1x * px + e1y * py + e1z * pz
+    adet = abs(det)
+    if not adet > 1e-300:
+        return -1.0, 0.0, 0.0
+    sg = 1.0 if det > 0.0 else -1.0
+    sx, sy, sz = ox - ax, oy - ay, oz - az
+    u = (sx * px + sy * py + sz * pz) * sg
+    lo, hi = -mg * adet, (1.0 + mg) * adet
+    if not (u >= lo and u <= hi):
+        return -1.0, 0.0, 0.0
+    qx, qy, qz = sy * e1z - sz * e1y, sz * e1x - sx * e1z, sx * e1y - sy * e1x
+    v = (dx * qx + dy * qy + dz * qz) * sg
+    if not (v >= lo and u + v <= hi):
+        return -1.0, 0.0, 0.0
+    t = (e2x * qx + e2y * qy + e2z * qz) * sg
+    if not (t > 0.0 and t < tmax * adet):
+        return -1.0, 0.0, 0.0
+    inv = 1.0 / adet
+    return t * inv, u * inv, v * inv
+
+
+@njit(cache=True)
+def intersect_triangles(o, d, tv, margin, t_out, kind_out, prim_out, u_out, v_out):
+    """Closest hit per ray with the triangles tv (m, 9) (corner 0, edges 1 and 2), written where closer than t_out.
+
+    As the Embree path of ``Accelerator.intersect``: the barycentrics are pulled inside the triangle by
+    its `margin` (m,), and the distance is that of the barycentric point, in float64, along the ray.
+    """
+    n = o.shape[0]
+    for i in range(n):
+        ox, oy, oz = o[i, 0], o[i, 1], o[i, 2]
+        dx, dy, dz = d[i, 0], d[i, 1], d[i, 2]
+        best = t_out[i]
+        hit = -1
+        bu = bv = 0.0
+        for k in range(tv.shape[0]):
+            t, u, v = _triangle_t(ox, oy, oz, dx, dy, dz, tv, k, margin[k], best)
+            if t > 0.0:
+                best, hit, bu, bv = t, k, u, v
+        if hit < 0:
+            continue
+        mg = margin[hit]
+        b0 = max(1.0 - bu - bv, mg)
+        b1 = max(bu, mg)
+        b2 = max(bv, mg)
+        sb = b0 + b1 + b2
+        b0, b1, b2 = b0 / sb, b1 / sb, b2 / sb
+        # the point at those barycentrics, and its distance along the ray
+        tt = 0.0
+        for c in range(3):
+            pc = tv[hit, c] + tv[hit, 3 + c] * b1 + tv[hit, 6 + c] * b2
+            tt += (pc - o[i, c]) * d[i, c]
+        if tt > 0.0 and tt < t_out[i]:
+            t_out[i] = tt
+            kind_out[i] = 3
+            prim_out[i] = hit
+            u_out[i] = b1
+            v_out[i] = b2
+
+
+@njit(cache=True)
+def occluded_triangles(o, d, tmax, tv, margin, out):
+    """out[i] |= the ray meets one of the triangles tv (m, 9) (corner 0, edges 1 and 2) with 0 < t < tmax[i]."""
+    for i in range(o.shape[0]):
+        if out[i]:
+            continue
+        ox, oy, oz = o[i, 0], o[i, 1], o[i, 2]
+        dx, dy, dz = d[i, 0], d[i, 1], d[i, 2]
+        tm = tmax[i]
+        for k in range(tv.shape[0]):
+            t, _, _ = _triangle_t(ox, oy, oz, dx, dy, dz, tv, k, margin[k], tm)
+            if t > 0.0:
+                out[i] = True
+                break
 
 
 @njit(cache=True)

@@ -277,7 +277,7 @@ def warm(compiled: CompiledScene | None = None) -> None:
     warm_kernels()
     if compiled is not None:
         warm_stages(compiled)
-        if compiled.accel.has_triangles:
+        if compiled.accel.has_triangles and not compiled.accel.small_mesh:
             compiled.accel.embree()
 
 

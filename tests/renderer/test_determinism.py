@@ -15,9 +15,11 @@ from renderer.scene import parse_scene
 from renderer.stats import RAY_KINDS
 from renderer.tiles import split_tiles
 
-from .helpers import scene_doc
+from .helpers import scene_doc, subdivided_triangle
 
 ROOT = Path(__file__).resolve().parents[2]
+
+
 
 DOC = scene_doc(
     image={"width": 48, "height": 32},
@@ -33,7 +35,7 @@ DOC = scene_doc(
         {"type": "sphere", "center": [-0.8, 0.6, 0], "radius": 0.6, "material": "gloss"},
         {"type": "sphere", "center": [0.8, 0.6, 0.3], "radius": 0.6, "material": "glass"},
         {"type": "plane", "point": [0, 0, 0], "normal": [0, 1, 0], "material": "white"},
-        {"type": "mesh", "vertices": [[-2, 0, -1], [2, 0, -1], [0, 2, -1.5]], "triangles": [[0, 1, 2]], "material": "white"},
+        {"type": "mesh", **subdivided_triangle([-2, 0, -1], [2, 0, -1], [0, 2, -1.5], 5), "material": "white"},
     ],
 )
 # Uniform sampling with more samples than one wavefront holds for a large batch (sums over sample chunks).

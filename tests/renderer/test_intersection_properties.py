@@ -43,11 +43,14 @@ def _queue(o, d):
     return RayQueue(o, d, np.ones((n, 3)), np.arange(n), np.zeros(n, np.uint64), np.zeros(n, np.int64), np.zeros(n))
 
 
-@settings(max_examples=60, deadline=None)
-@given(kind=st.sampled_from(["sphere", "box", "plane", "mesh"]), scale=scales, offset=offsets,
+@settings(max_examples=80, deadline=None)
+@given(kind=st.sampled_from(["sphere", "box", "plane", "mesh", "mesh_embree"]), scale=scales, offset=offsets,
        dx=unit, dy=unit, dz=unit, ox=unit, oy=unit, oz=unit, rx=unit, ry=unit, rz=unit)
 def test_spawned_rays_never_rehit_their_own_surface(kind, scale, offset, dx, dy, dz, ox, oy, oz, rx, ry, rz):
-    cs, c = _scene(kind, scale, offset)
+    # "mesh": the small-mesh kernels (renderer.accel.SMALL_MESH); "mesh_embree": the same mesh through Embree
+    cs, c = _scene("mesh" if kind == "mesh_embree" else kind, scale, offset)
+    if kind == "mesh_embree":
+        cs.accel.small_mesh, kind = False, "mesh"
     # shoot from outside at the object's centre region
     start = c + _unit([ox, oy, oz]) * 5 * scale
     target = c + np.array([rx, ry, rz]) * 0.3 * scale
@@ -103,11 +106,12 @@ def test_sphere_hit_lies_on_the_sphere(scale, offset, ox, oy, oz):
 
 
 @settings(max_examples=60, deadline=None)
-@given(u=st.floats(0.01, 0.98), v=st.floats(0.01, 0.98), scale=scales, offset=offsets)
-def test_triangle_hit_point_matches_barycentrics(u, v, scale, offset):
+@given(u=st.floats(0.01, 0.98), v=st.floats(0.01, 0.98), scale=scales, offset=offsets, small=st.booleans())
+def test_triangle_hit_point_matches_barycentrics(u, v, scale, offset, small):
     if u + v >= 0.99:
         return
     cs, c = _scene("mesh", scale, offset)
+    cs.accel.small_mesh = small
     tri = cs.accel.triangles[0]
     P = cs.accel.vertices[tri]
     target = P[0] * (1 - u - v) + P[1] * u + P[2] * v
@@ -134,3 +138,42 @@ def test_closed_box_seen_from_inside_never_shows_the_background():
            "objects": [{"type": "mesh", "vertices": verts, "triangles": faces, "material": "m"}]}
     f = render(parse_scene(doc))
     assert f.rgb[..., 0].max() == 0.0
+
+
+def _cube_accel():
+    verts = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    faces = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                      [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    z = np.zeros((0, 3))
+    return A.Accelerator(z, np.zeros(0), z, z, z, z, verts, faces)
+
+
+def test_small_mesh_kernels_agree_with_embree():
+    small, embree = _cube_accel(), _cube_accel()
+    assert small.small_mesh and len(small.triangles) <= A.SMALL_MESH
+    embree.small_mesh = False
+    rng = np.random.default_rng(5)
+    n = 20000
+    o = rng.normal(size=(n, 3)) * 3
+    d = rng.uniform(-1.5, 1.5, (n, 3)) - o  # aimed near the cube: most rays hit it, many graze it
+    d /= np.linalg.norm(d, axis=1)[:, None]
+    hs, he = small.intersect(o, d), embree.intersect(o, d)
+    assert 0.2 < (hs.kind == A.TRIANGLE).mean() < 0.8
+    assert np.array_equal(hs.kind, he.kind)
+    both = hs.kind == A.TRIANGLE
+    # the same face (a ray exactly through an edge may pick either neighbour), the same distance
+    assert (hs.prim[both] == he.prim[both]).mean() > 0.999
+    assert np.abs(hs.t[both] - he.t[both]).max() < 1e-5
+    tmax = rng.uniform(0, 6, n)
+    assert np.array_equal(small.occluded(o, d, tmax), embree.occluded(o, d, tmax))
+    # from inside, through every edge and corner direction: never a gap between faces
+    inner = rng.uniform(-0.5, 0.5, (n, 3))
+    aim = np.round(rng.uniform(-1, 1, (n, 3)))
+    di = aim - inner
+    di /= np.linalg.norm(di, axis=1)[:, None]
+    assert (small.intersect(inner, di).kind == A.TRIANGLE).all()
+    assert small.occluded(inner, di, np.full(n, 10.0)).all()
+    # rays with NaN or a zero direction hit nothing
+    bad = small.intersect(np.array([[np.nan, 0, 0], [0, 0, 5]]), np.array([[0, 0, -1.0], [0, 0, 0]]))
+    assert (bad.kind == A.MISS).all()
+    assert not small.occluded(np.array([[np.nan, 0, 0]]), np.array([[0, 0, -1.0]]), np.array([10.0])).any()

@@ -14,13 +14,12 @@ from renderer.render import apportion, plan_batches, render, render_tiles
 from renderer.scene import parse_scene
 from renderer.tiles import split_tiles
 
-from .helpers import scene_doc
+from .helpers import scene_doc, subdivided_triangle
 
 ROOT = Path(__file__).resolve().parents[2]
 MESH = scene_doc(
     image={"width": 40, "height": 30},
-    objects=[{"type": "mesh", "vertices": [[-2, -1, 0], [2, -1, 0], [0, 2, 0]], "triangles": [[0, 1, 2]],
-              "material": "white"}],
+    objects=[{"type": "mesh", **subdivided_triangle([-2, -1, 0], [2, -1, 0], [0, 2, 0], 5), "material": "white"}],
 )
 
 

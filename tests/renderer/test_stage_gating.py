@@ -7,7 +7,7 @@ from renderer.compile import compile_scene
 from renderer.render import render
 from renderer.scene import parse_scene
 
-from .helpers import scene_doc
+from .helpers import scene_doc, subdivided_triangle
 
 
 def test_sphere_only_scene_never_builds_embree():
@@ -20,10 +20,19 @@ def test_sphere_only_scene_never_builds_embree():
 
 
 def test_mesh_scene_builds_embree_once_per_process():
+    doc = scene_doc(objects=[{"type": "mesh", **subdivided_triangle([-1, -1, 0], [1, -1, 0], [0, 1, 0], 5),
+                              "material": "white"}])
+    f = render(parse_scene(doc), tile_size=8)
+    assert f.stats["embree_builds"] == 1
+
+
+def test_a_small_mesh_never_builds_embree():
+    # a triangle (up to renderer.accel.SMALL_MESH of them) is cheaper to test in numba than to send to Embree
     doc = scene_doc(objects=[{"type": "mesh", "vertices": [[-1, -1, 0], [1, -1, 0], [0, 1, 0]],
                               "triangles": [[0, 1, 2]], "material": "white"}])
     f = render(parse_scene(doc), tile_size=8)
-    assert f.stats["embree_builds"] == 1
+    assert f.stats["embree_builds"] == 0 and f.stats["shadow"] > 0
+    assert f.rgb[12, 16].max() > 0.1  # the triangle is there, lit
 
 
 def test_no_transmissive_material_casts_zero_refraction_rays():
