@@ -1,13 +1,16 @@
 """What the service needs from the renderer: submit-time checks and the per-tile render function.
 
-A *render function* has the signature ``render_fn(scene, tile, should_abort, resolver) ->
-(TileResult, max_samples_per_pixel)``.  The worker takes it as a parameter;
+A *render function* has the signature ``render_fn(scene, tile, should_abort, resolver, **options) ->
+(TileResult, max_samples_per_pixel)``, where the options (:func:`render_options`, from the job's
+``meta``) are passed only when the job asks for them: ``aovs=True`` also returns the tile's
+first-hit AOVs.  The worker takes it as a parameter;
 :func:`get_render_fn` returns the real one (``renderer.compile`` + ``renderer.render``)
 or, for tests of the service plumbing only, ``fake`` (a cheap deterministic pattern).
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 from pathlib import Path
 from typing import Any, Callable
@@ -131,24 +134,64 @@ def validate_scene(data: Any, settings, resolver: AssetResolver, prefix: str = "
 # --------------------------------------------------------------------------- render functions
 
 
-def real_render(scene: Scene, tile: Tile, should_abort, resolver: AssetResolver) -> tuple[TileResult, int]:
+def job_options(meta: dict | None) -> dict[str, bool]:
+    """Return a job's output options from its ``meta``: {"aovs": bool, "denoise": bool} (denoise implies aovs)."""
+    meta = meta or {}
+    denoise = bool(meta.get("denoise"))
+    return {"aovs": bool(meta.get("aovs")) or denoise, "denoise": denoise}
+
+
+def render_options(meta: dict | None) -> dict[str, bool]:
+    """Return the keyword options a job's tiles are rendered with: {"aovs": True} for AOV or denoise jobs, else {}."""
+    return {"aovs": True} if job_options(meta)["aovs"] else {}
+
+
+@functools.lru_cache(maxsize=1)
+def denoise_available() -> bool:
+    """Return whether this process can denoise (Open Image Denoise, the `pyoidn` package, imports)."""
+    from renderer.denoise import available
+
+    return available()
+
+
+def check_options(scene: Scene, aovs: bool, denoise: bool, prefix: str = "scene") -> list[str]:
+    """Return the problems of a job's `aovs` / `denoise` options for `scene` ('path: message' strings).
+
+    `prefix` is the scene's JSON path (``scene`` or ``jobs[i].scene``); the options sit beside it."""
+    where = prefix[:-len("scene")]
+    problems = []
+    if denoise and not denoise_available():
+        problems.append(f"{where}denoise: Open Image Denoise is not installed on this server (pip install pyoidn); "
+                        "submit without denoise")
+    # --- until renderer/adaptive.py records AOVs: delete this block when it does (the rest is mode-agnostic)
+    if (aovs or denoise) and scene.sampling.mode == "adaptive":
+        opt = "denoise" if denoise else "aovs"
+        problems.append(f"{prefix}.sampling.mode: {opt} needs first-hit AOVs, which sampling.mode adaptive does not "
+                        "record yet; use uniform or progressive")
+    # --- end of the adaptive block
+    return problems
+
+
+def real_render(scene: Scene, tile: Tile, should_abort, resolver: AssetResolver,
+                aovs: bool = False) -> tuple[TileResult, int]:
     from renderer.compile import get_compiled
-    from renderer.render import render_tile
+    from renderer.render import render_tiles
 
     compiled = get_compiled(scene, resolver)
-    result = render_tile(compiled, tile, should_abort)
+    result = render_tiles(compiled, [tile], should_abort, aovs=aovs)[0]
     if should_abort is not None and should_abort():
         raise Aborted()
     return result, int(compiled.max_samples_per_pixel)
 
 
-def real_render_batch(scene: Scene, tiles: list[Tile], should_abort, resolver: AssetResolver) -> list[tuple[TileResult, int]]:
+def real_render_batch(scene: Scene, tiles: list[Tile], should_abort, resolver: AssetResolver,
+                      aovs: bool = False) -> list[tuple[TileResult, int]]:
     """Render several tiles of one scene as one wavefront (renderer.render.render_tiles); same bits as one by one."""
     from renderer.compile import get_compiled
     from renderer.render import render_tiles
 
     compiled = get_compiled(scene, resolver)
-    results = render_tiles(compiled, tiles, should_abort)
+    results = render_tiles(compiled, tiles, should_abort, aovs=aovs)
     if should_abort is not None and should_abort():
         raise Aborted()
     return [(r, int(compiled.max_samples_per_pixel)) for r in results]
@@ -158,11 +201,14 @@ def batch_of(render_fn: RenderFn):
     """Return the batch form of a render function: the renderer's own for the real one, else one tile at a time."""
     if render_fn is real_render:
         return real_render_batch
-    return lambda scene, tiles, should_abort, resolver: [render_fn(scene, t, should_abort, resolver) for t in tiles]
+    return lambda scene, tiles, should_abort, resolver, **options: [render_fn(scene, t, should_abort, resolver, **options)
+                                                                     for t in tiles]
 
 
-def fake_render(scene: Scene, tile: Tile, should_abort, resolver: AssetResolver) -> tuple[TileResult, int]:
-    """TEST ONLY: a deterministic pattern that depends on the scene hash and the pixel position."""
+def fake_render(scene: Scene, tile: Tile, should_abort, resolver: AssetResolver,
+                aovs: bool = False) -> tuple[TileResult, int]:
+    """TEST ONLY: a deterministic pattern that depends on the scene hash and the pixel position (and, with
+    `aovs`, made-up AOVs of the right shapes and ranges)."""
     seed = int(hashlib.sha256(scene.content_hash().encode()).hexdigest()[:8], 16)
     ys, xs = np.mgrid[tile.y0:tile.y1, tile.x0:tile.x1]
     base = ((xs * 7 + ys * 13 + seed) % 97).astype(np.float32) / 96.0
@@ -171,7 +217,13 @@ def fake_render(scene: Scene, tile: Tile, should_abort, resolver: AssetResolver)
     capped = samples >= 20
     h, w = tile.height, tile.width
     stats = {"camera": int(samples.sum()), "shadow": int(h * w)}
-    return TileResult(tile, rgb, samples, capped, stats), 20
+    aov = None
+    if aovs:
+        n = np.zeros((h, w, 3), np.float32)
+        n[..., 1] = 1.0
+        aov = {"albedo": np.clip(rgb, 0, 1), "N": n, "Z": (1.0 + base).astype(np.float32),
+               "id": np.zeros((h, w), np.int32)}
+    return TileResult(tile, rgb, samples, capped, stats, aovs=aov), 20
 
 
 def get_render_fn(name: str) -> RenderFn:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import re
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, computed_field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, computed_field, field_validator
 
 NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9 _.,=+\-]{0,127}$")
 
@@ -26,6 +26,12 @@ class JobCreate(BaseModel):
     name: str | None = Field(default=None, description="a label; no path characters")
     priority: int = Field(default=0, ge=-1000, le=1000, description="higher runs first; FIFO within a priority")
     tile_size: int | None = Field(default=None, ge=8, le=1024, description="tile side in pixels (default: server's)")
+    aovs: StrictBool = Field(default=False, description="also render each pixel's first-hit AOVs (albedo, normal N, "
+                             "depth Z, object id): GET image.exr?aovs=1 has them as extra channels "
+                             "(sampling.mode uniform or progressive)")
+    denoise: StrictBool = Field(default=False, description="denoise the finished image once with Open Image Denoise, "
+                                "guided by albedo and normals (implies aovs): image.png/.exr/.ppm serve the denoised "
+                                "image, ?raw=1 the raw render")
 
     @field_validator("name")
     @classmethod
@@ -64,10 +70,26 @@ class JobPublic(BaseModel):
     meta: dict[str, Any] = {}
     notice: str | None = Field(default=None, description="why a live job is not progressing (e.g. the disk is full)")
 
+    @computed_field(description="the job renders first-hit AOVs (image.exr?aovs=1)")
+    @property
+    def aovs(self) -> bool:
+        return bool(self.meta.get("aovs") or self.meta.get("denoise"))
+
+    @computed_field(description="the finished image is denoised (image.*?raw=1: the raw render)")
+    @property
+    def denoise(self) -> bool:
+        return bool(self.meta.get("denoise"))
+
     @computed_field
     @property
     def links(self) -> dict[str, str]:
         base = f"/v1/jobs/{self.id}"
+        extra = {}
+        if self.aovs:
+            extra["image_exr_aovs"] = f"{base}/image.exr?aovs=1"
+        if self.denoise:
+            extra.update({"raw_png": f"{base}/image.png?raw=1", "raw_exr": f"{base}/image.exr?raw=1",
+                          "raw_ppm": f"{base}/image.ppm?raw=1"})
         return {
             "self": base,
             "cancel": f"{base}/cancel",
@@ -79,6 +101,7 @@ class JobPublic(BaseModel):
             "heatmap_png": f"{base}/heatmap.png",
             "heatmap_exr": f"{base}/heatmap.exr",
             "viewer": f"/jobs/{self.id}",
+            **extra,
         }
 
 

@@ -37,7 +37,7 @@ from renderer.tiles import Tile
 
 from . import results, tileblob
 from .queue import Lease, QueueBackend, QueueUnavailable, open_queue
-from .rendering import Aborted, RenderFn, asset_ids, batch_of, get_render_fn, make_resolver
+from .rendering import Aborted, RenderFn, asset_ids, batch_of, get_render_fn, make_resolver, render_options
 from .settings import Settings
 
 log = logging.getLogger("tessera.worker")
@@ -72,6 +72,7 @@ class Worker:
         self.stop = threading.Event()
         self.tiles_rendered = 0
         self._scenes: OrderedDict[str, Scene] = OrderedDict()
+        self._options: dict[str, dict] = {}  # job id -> render options (service.rendering.render_options)
         self._current: Lease | None = None
         self._held: list[Lease] = []  # leases of the batch being rendered
         self._render_batch = batch_of(self.render_fn)
@@ -173,7 +174,8 @@ class Worker:
             tiles = [Tile(x.index, x.x0, x.y0, x.x1, x.y1) for x in leases]
             self._test_delay()
             t0 = time.perf_counter()
-            rendered = self._render_batch(scene, tiles, self.should_abort, self.resolver)
+            rendered = self._render_batch(scene, tiles, self.should_abort, self.resolver,
+                                          **self._options.get(leases[0].job_id, {}))
             seconds = (time.perf_counter() - t0) / len(leases)
             if self.should_abort():
                 raise Aborted()
@@ -232,9 +234,11 @@ class Worker:
         if scene is None:
             scene = parse_scene(lease.scene_json)
             self.assets.fetch(asset_ids(scene))  # from the broker, when the API is on another machine
+            job = self.queue.get_job(lease.job_id)
+            self._options[lease.job_id] = render_options(job.meta if job else None)
             self._scenes[lease.job_id] = scene
             while len(self._scenes) > 32:
-                self._scenes.popitem(last=False)
+                self._options.pop(self._scenes.popitem(last=False)[0], None)
         return scene
 
     def process(self, lease: Lease) -> None:
@@ -249,7 +253,8 @@ class Worker:
             tile = Tile(lease.index, lease.x0, lease.y0, lease.x1, lease.y1)
             self._test_delay()
             t0 = time.perf_counter()
-            result, max_samples = self.render_fn(scene, tile, self.should_abort, self.resolver)
+            result, max_samples = self.render_fn(scene, tile, self.should_abort, self.resolver,
+                                                 **self._options.get(lease.job_id, {}))
             seconds = time.perf_counter() - t0
             if self.should_abort():
                 raise Aborted()

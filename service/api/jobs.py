@@ -21,7 +21,7 @@ from ..events import EventHub, progress_of, sse_event, sse_plain, ws_event, ws_f
 from ..queue import QueueBackend, QueueFull
 from ..assetstore import AssetStore
 from ..queue.base import STATUSES
-from ..rendering import asset_ids, make_resolver, validate_scene
+from ..rendering import asset_ids, check_options, job_options, make_resolver, validate_scene
 from ..schemas import JobCreate, JobList, JobPublic, json_body, links_to_job
 from ..settings import Settings
 from ..tileorder import stratified
@@ -48,6 +48,9 @@ def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene", asse
     """Validate one job body and publish its assets to the workers (`assets`); return create_job kwargs or raise
     SceneError with prefixed paths."""
     scene = validate_scene(body.scene, settings, make_resolver(settings, assets), prefix)
+    problems = check_options(scene, body.aovs, body.denoise, prefix)
+    if problems:
+        raise SceneError(problems)
     if assets is not None:
         assets.publish(asset_ids(scene))
     tile_size = body.tile_size or settings.default_tile_size
@@ -60,8 +63,11 @@ def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene", asse
         raise SceneError([f"{where}: {tile_size} makes {len(tiles)} tiles of a {scene.image.width}x"
                           f"{scene.image.height} image, more than the limit max_job_tiles={settings.max_job_tiles} "
                           f"(use tile_size {side} or more)"])
-    return dict(scene_json=canonical_json(scene), name=body.name, priority=body.priority,
-                width=scene.image.width, height=scene.image.height, tile_size=tile_size, tiles=tiles)
+    job = dict(scene_json=canonical_json(scene), name=body.name, priority=body.priority,
+               width=scene.image.width, height=scene.image.height, tile_size=tile_size, tiles=tiles)
+    if body.aovs or body.denoise:  # job options live in meta (service.rendering.job_options reads them)
+        job["meta"] = {"aovs": True, **({"denoise": True} if body.denoise else {})}
+    return job
 
 
 def total_limits(settings: Settings) -> dict[str, int]:
@@ -161,8 +167,8 @@ async def delete_job(job_id: str, request: Request, queue: QueueBackend = Depend
 
 
 async def _image(job_id: str, kind: str, partial: bool, queue: QueueBackend, settings: Settings,
-                 partials: results.PartialImages):
-    job = await _job(queue, job_id)
+                 partials: results.PartialImages, job=None):
+    job = job or await _job(queue, job_id)
     media = results.MEDIA[kind.rsplit(".", 1)[1]]
     if job.status == "done":
         partials.forget(job_id)
@@ -174,20 +180,45 @@ async def _image(job_id: str, kind: str, partial: bool, queue: QueueBackend, set
     if not partial:
         raise HTTPException(409, f"job {job_id} is {job.status}; the final image exists once it is done "
                                  "(use ?partial=1 for the current state)")
-
+    if kind.startswith("raw."):  # a live job's partial image is always the raw render
+        kind = "image." + kind.split(".", 1)[1]
     data, tiles, hit = await run_in_threadpool(partials.get, queue, job, kind)
     return Response(data, media_type=media, headers={"Cache-Control": "no-store", "X-Tessera-Tiles-Done": str(tiles),
                                                       "X-Tessera-Cache": "hit" if hit else "miss"})
 
 
 @router.get("/{job_id}/image.{fmt}", response_class=Response, dependencies=[Depends(require_read_token)],
-            responses={200: {"content": {"image/png": {}, "image/x-exr": {}, "image/x-portable-pixmap": {}}}})
-async def image(job_id: str, fmt: str, request: Request, partial: bool = False, queue: QueueBackend = Depends(get_queue),
-                settings: Settings = Depends(get_settings)):
-    """The render: png / ppm (8-bit sRGB), exr (linear float RGB + exact 'samples' channel)."""
+            responses={200: {"content": {"image/png": {}, "image/x-exr": {}, "image/x-portable-pixmap": {}}},
+                       409: {"description": "not done (without ?partial=1), or ?aovs=1 on a job without AOVs"},
+                       422: {"description": "?aovs=1 on png/ppm, or with ?raw=1"}})
+async def image(job_id: str, fmt: str, request: Request, partial: bool = False,
+                aovs: bool = Query(False, description="exr only: add the first-hit AOV channels albedo.R/G/B, "
+                                   "N.X/Y/Z, Z, id (and raw.R/G/B on a denoised job); the job needs \"aovs\": true"),
+                raw: bool = Query(False, description="a denoised job's raw render (the image as traced); on other "
+                                  "jobs the image itself"),
+                queue: QueueBackend = Depends(get_queue), settings: Settings = Depends(get_settings)):
+    """The render: png / ppm (8-bit sRGB), exr (linear float RGB + exact 'samples' channel, 'error' for progressive
+    sampling). A job submitted with "denoise": true serves its denoised image; ?raw=1 the raw one."""
     if fmt not in ("png", "exr", "ppm"):
         raise HTTPException(404, "image formats: png, exr, ppm")
-    return await _image(job_id, f"image.{fmt}", partial, queue, settings, request.app.state.partials)
+    job = None
+    kind = f"image.{fmt}"
+    if aovs:
+        if fmt != "exr":
+            return problems_response([f"aovs: only image.exr carries AOV channels, not image.{fmt}"])
+        if raw:
+            return problems_response(["aovs: use image.exr?aovs=1 without raw=1: on a denoised job it carries the "
+                                      "raw render as the channels raw.R, raw.G, raw.B"])
+        job = await _job(queue, job_id)
+        if not job_options(job.meta)["aovs"]:
+            return problems_response([f"aovs: job {job_id} was rendered without AOVs (submit it with \"aovs\": true "
+                                      "to get albedo, N, Z and id channels)"], 409, "no AOVs")
+        kind = "image-aovs.exr"
+    elif raw:
+        job = await _job(queue, job_id)
+        if job_options(job.meta)["denoise"]:
+            kind = f"raw.{fmt}"
+    return await _image(job_id, kind, partial, queue, settings, request.app.state.partials, job)
 
 
 @router.get("/{job_id}/heatmap.{fmt}", response_class=Response, dependencies=[Depends(require_read_token)],
