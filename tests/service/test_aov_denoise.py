@@ -1,0 +1,257 @@
+"""AOVs and denoising through the API (issue 12 items 5 and 6): the job options `aovs` and `denoise`, the AOV
+channels of image.exr?aovs=1, the denoised image with the raw one at ?raw=1, and a restart between the last tile
+and the denoise.  In-process (TestClient + a Worker thread on the real renderer), on 48x32 images."""
+
+from __future__ import annotations
+
+import io
+import threading
+import time
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from PIL import Image
+
+from renderer import imageio
+from renderer.assets import AssetResolver
+from renderer.denoise import available
+from renderer.render import render
+from renderer.scene import parse_scene
+from renderer.tiles import Tile, TileResult
+from service import results, tileblob
+from service.app import create_app
+from service.settings import Settings
+from service.worker import Worker
+
+W, H = 48, 32
+SOFT = {  # a soft shadow and a red sphere on a grey floor: noisy at 2 samples, smooth when converged
+    "image": {"width": W, "height": H},
+    "camera": {"position": [0, 1.5, 5], "look_at": [0, 0.5, 0], "fov": 45},
+    "ambient": [0.05, 0.05, 0.05],
+    "sampling": {"mode": "uniform", "spp": 2, "seed": 1},
+    "materials": {"floor": {"diffuse": [0.7, 0.7, 0.7]}, "red": {"diffuse": [0.8, 0.1, 0.1]}},
+    "lights": [{"type": "area", "shape": {"type": "sphere", "center": [1, 3, 1], "radius": 1.0},
+                "color": [1, 1, 1], "samples": 1}],
+    "objects": [{"type": "plane", "point": [0, 0, 0], "normal": [0, 1, 0], "material": "floor"},
+                {"type": "sphere", "center": [0, 0.6, 0], "radius": 0.6, "material": "red"}],
+}
+AOV_NAMES = ["albedo.R", "albedo.G", "albedo.B", "N.X", "N.Y", "N.Z", "Z", "id"]
+needs_oidn = pytest.mark.skipif(not available(), reason="pyoidn (Open Image Denoise) is not installed")
+
+
+def soft(**sampling) -> dict:
+    return {**SOFT, "sampling": {**SOFT["sampling"], **sampling}} if sampling else dict(SOFT)
+
+
+@pytest.fixture
+def service(tmp_path):
+    """make() -> (app, worker) on one data folder: calling it again is a restart of the API (same tessera.db)."""
+    settings = Settings(data_dir=tmp_path / "d", renderer="real", default_tile_size=16, allowed_hosts="testserver")
+
+    def make():
+        app = create_app(settings)
+        return app, Worker(settings, queue=app.state.queue)
+
+    return make
+
+
+def run_jobs(client: TestClient, worker: Worker, bodies: list[dict]) -> list[str]:
+    """Submit `bodies`, render them with `worker` in a thread until all are done; return the job ids."""
+    ids = []
+    for body in bodies:
+        r = client.post("/v1/jobs", json=body)
+        assert r.status_code == 202, r.text
+        ids.append(r.json()["id"])
+    t = threading.Thread(target=worker.run, daemon=True)
+    t.start()
+    deadline = time.time() + 240
+    try:
+        while time.time() < deadline:
+            states = [client.get(f"/v1/jobs/{j}").json()["status"] for j in ids]
+            if all(s == "done" for s in states):
+                break
+            assert "failed" not in states, [client.get(f"/v1/jobs/{j}").json()["error"] for j in ids]
+            time.sleep(0.05)
+        else:
+            raise TimeoutError(states)
+    finally:
+        worker.stop.set()
+        t.join(30)
+    return ids
+
+
+def exr(data: bytes, tmp_path) -> tuple[np.ndarray, list[str]]:
+    path = tmp_path / f"x{time.monotonic_ns()}.exr"
+    path.write_bytes(data)
+    return imageio.read_exr_channels(path)
+
+
+def png(data: bytes) -> np.ndarray:
+    return np.asarray(Image.open(io.BytesIO(data)).convert("RGB"), np.int32)
+
+
+def reference(doc: dict, **kw):
+    return render(parse_scene(doc), AssetResolver(), tile_size=16, **kw)
+
+
+def test_aovs_are_extra_exr_channels_named_as_openexr_users_expect(service, tmp_path):
+    app, worker = service()
+    with TestClient(app) as c:
+        ids = run_jobs(c, worker, [{"scene": soft(), "aovs": True},
+                                   {"scene": soft(mode="progressive", max_spp=8), "aovs": True},
+                                   {"scene": soft()}])
+        uni, prog, plain = ids
+        job = c.get(f"/v1/jobs/{uni}").json()
+        assert job["aovs"] is True and job["denoise"] is False and job["links"]["image_exr_aovs"].endswith("?aovs=1")
+        for jid, mode in ((uni, "uniform"), (prog, "progressive")):
+            r = c.get(f"/v1/jobs/{jid}/image.exr?aovs=1")
+            assert r.status_code == 200 and r.headers["content-type"] == "image/x-exr"
+            px, names = exr(r.content, tmp_path)
+            assert px.shape == (H, W, len(names)) and names[:3] == ["R", "G", "B"], names
+            # (OpenEXR stores channels by name, so they come back in its order, not the order written)
+            assert set(names) == {"R", "G", "B", "samples", *AOV_NAMES, *(["error"] if mode == "progressive" else [])}
+            ch = {n: px[..., i] for i, n in enumerate(names)}
+            albedo = np.stack([ch["albedo.R"], ch["albedo.G"], ch["albedo.B"]], -1)
+            normal = np.stack([ch["N.X"], ch["N.Y"], ch["N.Z"]], -1)
+            ids_ = ch["id"]
+            hit = ids_ >= 0
+            assert set(np.unique(ids_)) == {-1.0, 0.0, 1.0}  # sky, floor, sphere
+            assert albedo.min() >= 0 and albedo.max() <= 1
+            np.testing.assert_allclose(albedo[H // 2, W // 2], [0.8, 0.1, 0.1], atol=1e-5)  # the red sphere
+            norm = np.linalg.norm(normal, axis=-1)
+            # N is averaged over the pixel's samples (shorter on silhouettes); id is the first sample's object
+            assert np.median(norm[hit]) > 0.999 and norm.max() < 1 + 1e-4 and np.all(ids_[norm < 1e-6] == -1)
+            assert ch["N.Y"][-1, 0] > 0.99  # the floor faces up
+            assert np.all(ch["Z"][hit] > 0) and np.all(np.isfinite(ch["Z"][hit])) and np.all(np.isinf(ch["Z"][~hit]))
+            # the AOVs are the renderer's own, and asking for them leaves the image as it is
+            film = reference(soft() if mode == "uniform" else soft(mode="progressive", max_spp=8), aovs=True)
+            np.testing.assert_array_equal(ch["id"], film.aovs["id"])
+            np.testing.assert_allclose(albedo, film.aovs["albedo"], atol=1e-6)
+            np.testing.assert_array_equal(px[..., :3], film.rgb)
+            plain_px, plain_names = exr(c.get(f"/v1/jobs/{jid}/image.exr").content, tmp_path)
+            assert not set(AOV_NAMES) & set(plain_names) and np.array_equal(plain_px[..., :3], px[..., :3])
+        # a job rendered without AOVs, or AOVs in a format that has no channels: a 4xx naming aovs
+        r = c.get(f"/v1/jobs/{plain}/image.exr?aovs=1")
+        assert r.status_code == 409 and r.json()["errors"][0]["path"] == "aovs" and '"aovs": true' in r.json()["problems"][0]
+        r = c.get(f"/v1/jobs/{uni}/image.png?aovs=1")
+        assert r.status_code == 422 and r.json()["errors"][0]["path"] == "aovs"
+        assert "image_exr_aovs" not in c.get(f"/v1/jobs/{plain}").json()["links"]
+
+
+@needs_oidn
+def test_denoised_job_serves_the_denoised_image_and_keeps_the_raw_one(service, tmp_path):
+    app, worker = service()
+    with TestClient(app) as c:
+        (jid,) = run_jobs(c, worker, [{"scene": soft(), "denoise": True, "name": "dn"}])
+        job = c.get(f"/v1/jobs/{jid}").json()
+        assert job["denoise"] is True and job["aovs"] is True and job["links"]["raw_png"].endswith("image.png?raw=1")
+        den_px, names = exr(c.get(f"/v1/jobs/{jid}/image.exr").content, tmp_path)
+        raw_px, raw_names = exr(c.get(f"/v1/jobs/{jid}/image.exr?raw=1").content, tmp_path)
+        assert set(names) == set(raw_names) == {"R", "G", "B", "samples"}
+        film = reference(soft())
+        np.testing.assert_array_equal(raw_px[..., :3], film.rgb)  # the raw render is the renderer's, untouched
+        den, raw = den_px[..., :3], raw_px[..., :3]
+        truth = reference(soft(spp=256, seed=7)).rgb
+        rmse = lambda a: float(np.sqrt(np.mean((a - truth) ** 2)))  # noqa: E731
+        assert np.abs(den - raw).max() > 0.02
+        assert rmse(den) < 0.8 * rmse(raw), (rmse(den), rmse(raw))
+        # PNG / PPM follow: denoised by default, raw with ?raw=1
+        assert np.abs(png(c.get(f"/v1/jobs/{jid}/image.png").content) - imageio.to_srgb8(den)).max() == 0
+        assert np.abs(png(c.get(f"/v1/jobs/{jid}/image.png?raw=1").content) - imageio.to_srgb8(raw)).max() == 0
+        assert c.get(f"/v1/jobs/{jid}/image.ppm?raw=1").status_code == 200
+        # the AOV EXR: denoised RGB, the raw render as raw.R/G/B (as `tessera render --denoise` writes it)
+        px, names = exr(c.get(f"/v1/jobs/{jid}/image.exr?aovs=1").content, tmp_path)
+        assert {"raw.R", "raw.G", "raw.B", *AOV_NAMES} <= set(names)
+        np.testing.assert_array_equal(px[..., :3], den)
+        np.testing.assert_array_equal(px[..., names.index("raw.R")], raw[..., 0])
+        r = c.get(f"/v1/jobs/{jid}/image.exr?aovs=1&raw=1")
+        assert r.status_code == 422 and "raw.R" in r.text
+        # the heatmap is the same as without denoising
+        assert c.get(f"/v1/jobs/{jid}/heatmap.png").status_code == 200
+
+
+def test_bad_options_are_refused_naming_the_field(service, monkeypatch):
+    app, _ = service()
+    with TestClient(app) as c:
+        for opt in ("aovs", "denoise"):
+            r = c.post("/v1/jobs", json={"scene": soft(mode="adaptive"), opt: True})
+            assert r.status_code == 422 and r.json()["errors"][0]["path"] == "scene.sampling.mode", r.text
+            assert opt in r.text and "adaptive" in r.text
+            r = c.post("/v1/jobs", json={"scene": soft(), opt: "true"})  # strict: a boolean, not a string
+            assert r.status_code == 422 and r.json()["errors"][0]["path"] == opt
+        r = c.post("/v1/batches", json={"jobs": [{"scene": soft()}, {"scene": soft(mode="adaptive"), "aovs": True}]})
+        assert r.status_code == 422 and "jobs[1].scene.sampling.mode" in r.text
+        monkeypatch.setattr("service.rendering.denoise_available", lambda: False)
+        r = c.post("/v1/jobs", json={"scene": soft(), "denoise": True})
+        assert r.status_code == 422 and r.json()["errors"][0]["path"] == "denoise" and "pyoidn" in r.text
+        r = c.post("/v1/batches", json={"jobs": [{"scene": soft(), "denoise": True}]})
+        assert r.status_code == 422 and "jobs[0].denoise" in r.text
+        assert c.post("/v1/jobs", json={"scene": soft(), "aovs": True}).status_code == 202  # AOVs need no OIDN
+        assert c.get("/v1/jobs").json()["total"] == 1
+
+
+@needs_oidn
+def test_a_restart_between_the_last_tile_and_the_denoise_still_gives_the_denoised_image(service, monkeypatch, tmp_path):
+    app, worker = service()
+    with TestClient(app) as c, monkeypatch.context() as m:
+        m.setattr(results, "ensure_final", lambda *a, **k: None)  # the worker dies before writing the finals
+        (jid,) = run_jobs(c, worker, [{"scene": soft(), "denoise": True}])
+    folder = results.job_dir(app.state.settings.results_dir, jid)
+    assert not (folder / "image.png").exists()
+
+    calls = []
+    denoise_film = results.denoise_film
+    monkeypatch.setattr(results, "denoise_film", lambda film: calls.append(1) or denoise_film(film))
+    app2, _ = service()  # the restarted API
+    with TestClient(app2) as c:
+        got = {}
+
+        def fetch(u):
+            got[u] = c.get(f"/v1/jobs/{jid}/{u}")
+
+        urls = ["image.png", "image.exr", "image.png?raw=1", "image.exr?aovs=1"]
+        threads = [threading.Thread(target=fetch, args=(u,)) for u in urls]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(120)
+        assert all(got[u].status_code == 200 for u in urls), {u: got[u].text[:200] for u in urls}
+        assert calls == [1], "the image is denoised once, however many requests race for it"
+        den = exr(got["image.exr"].content, tmp_path)[0][..., :3]
+        raw = reference(soft()).rgb
+        assert np.abs(den - raw).max() > 0.02
+        assert np.array_equal(png(got["image.png"].content), imageio.to_srgb8(den).astype(np.int32))
+        assert np.array_equal(png(got["image.png?raw=1"].content), imageio.to_srgb8(raw).astype(np.int32))
+        # files lost after the denoise (a crash half-way through writing them) come back from the stored
+        # denoised image, without denoising again
+        for k in ("image.png", "raw.png", "image-aovs.exr"):
+            (folder / k).unlink()
+        assert c.get(f"/v1/jobs/{jid}/image.png").content == got["image.png"].content
+        assert c.get(f"/v1/jobs/{jid}/image.exr?aovs=1").content == got["image.exr?aovs=1"].content
+        assert calls == [1]
+
+
+def test_tile_blobs_carry_error_and_aovs_and_plain_ones_keep_the_first_format():
+    tile = Tile(3, 16, 0, 24, 4)
+    rng = np.random.default_rng(1)
+    rgb = rng.random((4, 8, 3), dtype=np.float32)
+    samples = np.full((4, 8), 5, np.int32)
+    capped = rng.random((4, 8)) < 0.5
+    plain = TileResult(tile, rgb, samples, capped, {"camera": 160})
+    blob = tileblob.pack(plain, 9)
+    assert blob[:4] == b"TTR1" and len(blob) == 32 + len(b'{"camera":160}') + 4 * 8 * 17  # the layout of old blobs
+    back, top = tileblob.unpack(blob)
+    assert top == 9 and back.error is None and back.aovs is None and np.array_equal(back.rgb, rgb)
+    aovs = {"albedo": rng.random((4, 8, 3)), "N": rng.random((4, 8, 3)), "Z": rng.random((4, 8)) + 1,
+            "id": rng.integers(-1, 3, (4, 8))}
+    error = rng.random((4, 8), dtype=np.float32)
+    full = TileResult(tile, rgb, samples, capped, {"camera": 160}, error=error, aovs=aovs)
+    back, top = tileblob.unpack(tileblob.pack(full, 9))
+    assert tileblob.pack(full, 9)[:4] == b"TTR2" and top == 9
+    assert np.array_equal(back.rgb, rgb) and np.array_equal(back.capped, capped) and np.array_equal(back.error, error)
+    assert back.aovs["id"].dtype == np.int32 and np.array_equal(back.aovs["id"], aovs["id"])
+    np.testing.assert_allclose(back.aovs["N"], aovs["N"], rtol=1e-7)
+    assert back.aovs["albedo"].shape == (4, 8, 3) and back.aovs["Z"].shape == (4, 8)
+    with pytest.raises(ValueError, match="AOV N"):
+        tileblob.pack(TileResult(tile, rgb, samples, capped, {}, aovs={**aovs, "N": aovs["N"][:2]}))
