@@ -46,3 +46,21 @@ export async function api(path, { method = "GET", body, signal } = {}) {
   }
   return data;
 }
+
+/** GET `path` as a Blob (an image), with the API token if one is kept; failures become ApiError like api(). */
+export async function apiBlob(path, { signal } = {}) {
+  const token = getToken();
+  let res;
+  try {
+    res = await fetch(path, { signal, cache: "no-store", headers: token ? { Authorization: `Bearer ${token}` } : {} });
+  } catch (e) {
+    if (e.name === "AbortError") throw e;
+    throw new ApiError(`Cannot reach the Tessera server at ${location.host} — is \`tessera serve\` running?`);
+  }
+  if (!res.ok) {
+    const data = await res.json().catch(() => null);
+    throw new ApiError(typeof data?.detail === "string" ? data.detail : `${res.status} ${res.statusText}`,
+      { status: res.status, problems: data?.problems || [], data });
+  }
+  return res.blob();
+}

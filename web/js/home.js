@@ -25,6 +25,9 @@ export async function mountHome(root) {
   const nameIn = el("input", { id: "job-name", type: "text", placeholder: "optional", maxlength: "128", autocomplete: "off" });
   const prioIn = el("input", { id: "job-priority", type: "number", value: "0", min: "-1000", max: "1000", step: "1" });
   const tileIn = el("input", { id: "job-tile-size", type: "number", min: "8", max: "1024", step: "1", placeholder: "default" });
+  const aovsIn = el("input", { id: "job-aovs", type: "checkbox" });
+  const denoiseIn = el("input", { id: "job-denoise", type: "checkbox" });
+  denoiseIn.addEventListener("change", () => { if (denoiseIn.checked) aovsIn.checked = true; aovsIn.disabled = denoiseIn.checked; });
   const tokenIn = el("input", { id: "api-token", type: "password", autocomplete: "off", placeholder: "only if the server has one",
     value: getToken() });
   tokenIn.addEventListener("change", () => setToken(tokenIn.value.trim()));
@@ -53,7 +56,11 @@ export async function mountHome(root) {
     el("div", { class: "options" },
       el("label", { class: "field grow" }, el("span", { text: "Name" }), nameIn),
       el("label", { class: "field" }, el("span", { text: "Priority" }), prioIn),
-      el("label", { class: "field" }, el("span", { text: "Tile size" }), tileIn)),
+      el("label", { class: "field" }, el("span", { text: "Tile size" }), tileIn),
+      el("label", { class: "check", title: "Also render first-hit albedo, normal, depth and object id: the EXR + AOVs download (sampling uniform or progressive)" },
+        aovsIn, el("span", { text: "AOVs" })),
+      el("label", { class: "check", title: "Denoise the finished image with Open Image Denoise, guided by albedo and normals; the raw render stays available" },
+        denoiseIn, el("span", { text: "Denoise" }))),
     tokenBox,
     el("div", { class: "actions" }, submit, submitNote));
 
@@ -187,6 +194,8 @@ export async function mountHome(root) {
     const body = { scene: state.parsed.value, priority: Number(prioIn.value || 0) };
     if (nameIn.value.trim()) body.name = nameIn.value.trim();
     if (tileIn.value.trim()) body.tile_size = Number(tileIn.value);
+    if (denoiseIn.checked) body.denoise = true;
+    else if (aovsIn.checked) body.aovs = true;
     setToken(tokenIn.value.trim());
     submit.disabled = true;
     submitNote.textContent = "Submitting…";
@@ -295,6 +304,7 @@ export async function mountHome(root) {
       nameIn.value = job.name ? `${job.name.slice(0, 123)} copy` : ""; // job names allow no brackets
       prioIn.value = String(job.priority);
       tileIn.value = String(job.tile_size);
+      aovsIn.checked = Boolean(job.aovs); denoiseIn.checked = Boolean(job.denoise); aovsIn.disabled = denoiseIn.checked;
       picker.value = "";
       submitNote.textContent = `Editing a copy of ${jobTitle(job)}.`;
     } catch (e) {

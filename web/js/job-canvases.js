@@ -1,6 +1,8 @@
 // Job page, the two pictures: the render and the supersampling heatmap canvases, filled tile by
-// tile, the in-flight/waiting tile outlines over both, the heatmap colour mode and its legend.
+// tile, the in-flight/waiting tile outlines over both, the heatmap colour mode and its legend, and
+// for a denoised job the denoised/raw toggle of the render once the job is done.
 
+import { apiBlob } from "./api.js";
 import { el, TERMINAL } from "./format.js";
 import { CAPPED_RGB, colourize, paletteOf } from "./heatmap.js";
 
@@ -12,11 +14,23 @@ function storedMode() {
   try { return localStorage.getItem(MODE_KEY) === "gray" ? "gray" : DEFAULT_MODE; } catch { return DEFAULT_MODE; }
 }
 
+/** Decode an image Blob to ImageData, its bytes unchanged (no colour management). */
+async function decodeImage(blob, W, H) {
+  const bitmap = await createImageBitmap(blob, { colorSpaceConversion: "none", premultiplyAlpha: "none" });
+  const c = document.createElement("canvas");
+  c.width = W; c.height = H;
+  const ctx = c.getContext("2d");
+  ctx.drawImage(bitmap, 0, 0);
+  bitmap.close?.();
+  return ctx.getImageData(0, 0, W, H);
+}
+
 /**
- * The render and heatmap figures for `view` (the job page's state, see job.js).
- * Returns { renderFigure, heatFigure, drawTile(head, sections), drawOverlays(), setMode(mode), mode() }.
+ * The render and heatmap figures for `view` (the job page's state, see job.js) of `job`.
+ * Returns { renderFigure, heatFigure, drawTile(head, sections), drawOverlays(), setMode(mode), mode(),
+ * showDenoised() (a done denoised job: fetch image.png and show it), setRender("denoised" | "raw") }.
  */
-export function canvasViews(view) {
+export function canvasViews(view, job = {}) {
   const { W, H } = view;
   const render = el("canvas", { id: "render", width: String(W), height: String(H), "aria-label": `Render, ${W} by ${H} pixels` });
   const heat = el("canvas", { id: "heatmap", width: String(W), height: String(H), "aria-label": "Supersampling heatmap: camera rays per pixel" });
@@ -39,10 +53,19 @@ export function canvasViews(view) {
   const heatStats = el("p", { id: "heat-stats", class: "hint" });
   const pixelInfo = el("p", { id: "pixel-info", class: "pixel-info", "aria-live": "off" }, " ");
 
+  // a denoised job: the raw tiles stream in as always; once done, the denoised image replaces them (toggle back)
+  const denBtn = el("button", { type: "button", id: "render-denoised", "aria-pressed": "false", disabled: true,
+    title: "The finished image denoised by Open Image Denoise (image.png)" }, "Denoised");
+  const rawBtn = el("button", { type: "button", id: "render-raw", "aria-pressed": "true",
+    title: "The render as traced (image.png?raw=1)" }, "Raw");
+  const renderSeg = el("div", { class: "segmented", id: "render-toggle", role: "group", "aria-label": "Render: denoised or raw" },
+    denBtn, rawBtn);
+  renderSeg.hidden = !job.denoise;
+  const renderHint = el("p", { class: "hint", id: "render-hint", text: "Tiles appear as workers finish them, spread over the image. Blue outline: being rendered now; dashed: waiting for a worker." });
   const renderFigure = el("figure", { class: "panel view" },
-    el("figcaption", {}, el("h2", { text: "Render" }), el("span", { class: "muted", text: `${W} × ${H}` })),
-    wrapR,
-    el("p", { class: "hint", id: "render-hint", text: "Tiles appear as workers finish them, spread over the image. Blue outline: being rendered now; dashed: waiting for a worker." }));
+    el("figcaption", {}, el("h2", { text: "Render" }), renderSeg, el("span", { class: "muted", text: `${W} × ${H}` })),
+    wrapR, renderHint);
+  render.dataset.shown = "raw";
   const heatFigure = el("figure", { class: "panel view" },
     el("figcaption", {}, el("h2", { text: "Supersampling heatmap" }), seg),
     wrapH, legend, heatStats, pixelInfo);
@@ -191,6 +214,40 @@ export function canvasViews(view) {
     updateHeatStats();
   }
 
+  let rawImage = null, denoisedImage = null, denoising = null;
+  /** Show the denoised image or the raw render on the render canvas (the denoised one once it is loaded). */
+  function setRender(which) {
+    if (which === "denoised" && !denoisedImage) return;
+    if (which === "denoised") {
+      if (render.dataset.shown === "raw") rawImage = rctx.getImageData(0, 0, W, H);
+      rctx.putImageData(denoisedImage, 0, 0);
+    } else if (rawImage && render.dataset.shown !== "raw") rctx.putImageData(rawImage, 0, 0);
+    render.dataset.shown = which;
+    denBtn.setAttribute("aria-pressed", String(which === "denoised"));
+    rawBtn.setAttribute("aria-pressed", String(which === "raw"));
+    render.setAttribute("aria-label", `Render${which === "denoised" ? ", denoised" : ""}, ${W} by ${H} pixels`);
+  }
+  denBtn.addEventListener("click", () => setRender("denoised"));
+  rawBtn.addEventListener("click", () => setRender("raw"));
+
+  /** A done denoised job: load its denoised image (the server denoises on the first request) and show it. */
+  function showDenoised() {
+    if (!job.denoise || denoising) return denoising;
+    renderHint.textContent = "Denoising the finished image…";
+    denoising = (async () => {
+      try {
+        denoisedImage = await decodeImage(await apiBlob(job.links.image_png), W, H);
+        denBtn.disabled = false;
+        setRender("denoised");
+        renderHint.textContent = "Denoised with Open Image Denoise, guided by the first-hit albedo and normals. Raw: the render as traced.";
+      } catch (e) {
+        denoising = null;
+        renderHint.textContent = `Could not load the denoised image: ${e.message}`;
+      }
+    })();
+    return denoising;
+  }
+
   setMode(mode);
-  return { renderFigure, heatFigure, drawTile, drawOverlays, setMode, mode: () => mode };
+  return { renderFigure, heatFigure, drawTile, drawOverlays, setMode, mode: () => mode, showDenoised, setRender };
 }

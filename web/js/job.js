@@ -76,6 +76,8 @@ function wireActions(job, view, head, refresh) {
       const scene = await api(`/v1/jobs/${encodeURIComponent(job.id)}/scene`);
       const body = { scene, priority: job.priority, tile_size: job.tile_size };
       if (job.name) body.name = job.name;
+      if (job.aovs) body.aovs = true;
+      if (job.denoise) body.denoise = true;
       const j = await api("/v1/jobs", { method: "POST", body });
       location.assign(j.links?.viewer || `/jobs/${j.id}`);
     } catch (e) {
@@ -92,7 +94,7 @@ export async function mountJob(root, jobId) {
   document.title = `${jobTitle(job)} · Tessera`;
   const view = initialView(job);
   const head = headView(job, view);
-  const pictures = canvasViews(view);
+  const pictures = canvasViews(view, job);
   const details = detailsView(job, view);
   root.replaceChildren(el("div", { class: "job-page" },
     el("nav", { class: "crumbs", "aria-label": "Breadcrumb" }, el("a", { href: "/" }, "← All jobs")),
@@ -141,6 +143,7 @@ export async function mountJob(root, jobId) {
         view.tilesDone = h.tiles_done; view.tilesTotal = h.tiles_total; view.rays = h.rays;
         refreshTimes();
         stopLeasePoll();
+        if (h.status === "done") pictures.showDenoised();
         break;
       default:
         return;
@@ -196,5 +199,5 @@ export async function mountJob(root, jobId) {
 
   wireActions(job, view, head, refresh);
   window.addEventListener("pagehide", () => { stream.stop(); clearInterval(tick); clearTimeout(leaseTimer); });
-  window.tessera = { stream, view, job, setMode: pictures.setMode };
+  window.tessera = { stream, view, job, setMode: pictures.setMode, setRender: pictures.setRender };
 }

@@ -1,0 +1,92 @@
+"""A denoised job in real Chromium (issue 12 item 6): the raw tiles stream in as always, and once the job is done
+the render canvas shows the denoised image (= image.png) with a Denoised / Raw toggle (raw = image.png?raw=1);
+the editor's Denoise box submits `"denoise": true`."""
+
+from __future__ import annotations
+
+import json
+
+import httpx
+import numpy as np
+import pytest
+
+from renderer.denoise import available
+
+from .test_web_ui import canvas, clean, png, set_editor, submit_api, wait_status
+
+pytestmark = pytest.mark.skipif(not available(), reason="pyoidn (Open Image Denoise) is not installed")
+
+W, H = 48, 32
+NOISY = {  # a soft shadow at 2 samples per pixel: visibly noisy, so denoising changes it
+    "image": {"width": W, "height": H},
+    "camera": {"position": [0, 1.5, 5], "look_at": [0, 0.5, 0], "fov": 45},
+    "ambient": [0.05, 0.05, 0.05],
+    "sampling": {"mode": "uniform", "spp": 2, "seed": 1},
+    "materials": {"floor": {"diffuse": [0.7, 0.7, 0.7]}, "red": {"diffuse": [0.8, 0.1, 0.1]}},
+    "lights": [{"type": "area", "shape": {"type": "sphere", "center": [1, 3, 1], "radius": 1.0},
+                "color": [1, 1, 1], "samples": 1}],
+    "objects": [{"type": "plane", "point": [0, 0, 0], "normal": [0, 1, 0], "material": "floor"},
+                {"type": "sphere", "center": [0, 0.6, 0], "radius": 0.6, "material": "red"}],
+}
+
+
+def test_done_denoised_job_shows_the_denoised_image_with_a_raw_toggle(page, server, web_out):
+    job = submit_api(server, NOISY, name="denoised", denoise=True, tile_size=16)
+    plain = submit_api(server, NOISY, name="not denoised", tile_size=16)
+    pg = page.goto(f"/jobs/{job['id']}")
+    pg.wait_for_selector("#render-toggle")
+    assert pg.is_disabled("#render-denoised")  # until the job is done and denoised
+    wait_status(pg, "done")
+    pg.wait_for_selector("#render[data-shown=denoised]", timeout=60_000)
+    with server.client() as c:
+        denoised = png(c.get(f"/v1/jobs/{job['id']}/image.png").content)
+        raw = png(c.get(f"/v1/jobs/{job['id']}/image.png?raw=1").content)
+    assert np.abs(denoised - raw).max() > 8  # denoising visibly changed the picture
+    assert np.abs(canvas(pg, "render", W, H)[..., :3] - denoised).max() <= 1
+    assert pg.get_attribute("#render-denoised", "aria-pressed") == "true"
+    assert "Denoised" in pg.inner_text("#render-hint")
+    pg.screenshot(path=str(web_out / "job_denoised.png"))
+    pg.click("#render-raw")
+    assert pg.get_attribute("#render", "data-shown") == "raw"
+    assert np.abs(canvas(pg, "render", W, H)[..., :3] - raw).max() <= 1  # the streamed tiles, as traced
+    pg.click("#render-denoised")
+    assert np.abs(canvas(pg, "render", W, H)[..., :3] - denoised).max() <= 1
+    # the downloads offer the raw render and the EXR with AOV channels
+    assert pg.get_attribute("#dl-raw-png", "href").endswith("/image.png?raw=1")
+    assert pg.get_attribute("#dl-exr-aovs", "href").endswith("/image.exr?aovs=1")
+    assert pg.get_attribute("#dl-exr-aovs", "download").endswith("-image-aovs.exr")
+    clean(page)
+
+    # a job without denoising has no toggle, and its canvas is its image
+    pg = page.goto(f"/jobs/{plain['id']}")
+    wait_status(pg, "done")
+    assert pg.query_selector("#render-toggle").is_hidden() and pg.query_selector("#dl-raw-png") is None
+    pg.wait_for_function("() => tessera.view.received.size === tessera.view.tilesTotal")
+    assert np.abs(canvas(pg, "render", W, H)[..., :3] - raw).max() <= 1
+    clean(page)
+
+
+def test_editor_denoise_box_submits_a_denoised_job(page, server):
+    pg = page.goto("/")
+    pg.wait_for_selector("#validation[data-state=ok]")
+    set_editor(pg, NOISY)
+    pg.wait_for_selector("#validation[data-state=ok]")
+    pg.check("#job-denoise")
+    assert pg.is_checked("#job-aovs") and pg.is_disabled("#job-aovs")  # denoising needs the AOVs
+    pg.click("#submit")
+    pg.wait_for_function("() => location.pathname.startsWith('/jobs/')")
+    job_id = pg.url.rstrip("/").rsplit("/", 1)[1]
+    job = httpx.get(f"{server.url}/v1/jobs/{job_id}").json()
+    assert job["denoise"] is True and job["aovs"] is True
+    wait_status(pg, "done")
+    pg.wait_for_selector("#render[data-shown=denoised]", timeout=60_000)
+    # adaptive sampling records no AOVs yet: the server's 422 names the field in the editor's panel
+    pg = page.goto("/")
+    pg.wait_for_selector("#validation[data-state=ok]")
+    set_editor(pg, json.loads(json.dumps({**NOISY, "sampling": {"mode": "adaptive"}})))
+    pg.wait_for_selector("#validation[data-state=ok]")
+    pg.check("#job-aovs")
+    pg.click("#submit")
+    pg.wait_for_selector("#validation[data-state=server]")
+    assert "sampling.mode" in pg.inner_text("#validation")
+    clean(page, "the server responded with a status of 422")
