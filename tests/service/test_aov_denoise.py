@@ -187,8 +187,14 @@ def test_bad_options_are_refused_naming_the_field(service, monkeypatch):
         assert r.status_code == 422 and r.json()["errors"][0]["path"] == "denoise" and "pyoidn" in r.text
         r = c.post("/v1/batches", json={"jobs": [{"scene": soft(), "denoise": True}]})
         assert r.status_code == 422 and "jobs[0].denoise" in r.text
-        assert c.post("/v1/jobs", json={"scene": soft(), "aovs": True}).status_code == 202  # AOVs need no OIDN
-        assert c.get("/v1/jobs").json()["total"] == 1
+        r = c.post("/v1/jobs", json={"scene": soft(), "aovs": True})  # AOVs need no OIDN
+        assert r.status_code == 202 and c.get("/v1/jobs").json()["total"] == 1
+        # a live job: ?partial=1 works with aovs=1 (the AOVs of the tiles so far) and raw=1 (partials are raw)
+        jid = r.json()["id"]
+        assert c.get(f"/v1/jobs/{jid}/image.exr?aovs=1").status_code == 409
+        r = c.get(f"/v1/jobs/{jid}/image.exr?aovs=1&partial=1")
+        assert r.status_code == 200 and r.headers["x-tessera-tiles-done"] == "0"
+        assert c.get(f"/v1/jobs/{jid}/image.png?raw=1&partial=1").status_code == 200
 
 
 @needs_oidn
@@ -255,3 +261,35 @@ def test_tile_blobs_carry_error_and_aovs_and_plain_ones_keep_the_first_format():
     assert back.aovs["albedo"].shape == (4, 8, 3) and back.aovs["Z"].shape == (4, 8)
     with pytest.raises(ValueError, match="AOV N"):
         tileblob.pack(TileResult(tile, rgb, samples, capped, {}, aovs={**aovs, "N": aovs["N"][:2]}))
+
+
+def test_worker_renders_aovs_only_for_jobs_that_ask_and_partials_carry_them(tmp_path):
+    settings = Settings(data_dir=tmp_path / "d", renderer="fake", default_tile_size=16, allowed_hosts="testserver")
+    app = create_app(settings)
+    calls = []
+
+    def render_fn(scene, tile, should_abort, resolver, **options):
+        calls.append(options)
+        from service.rendering import fake_render
+
+        return fake_render(scene, tile, should_abort, resolver, **options)
+
+    worker = Worker(settings, queue=app.state.queue, render_fn=render_fn)
+    with TestClient(app) as c:
+        with_aovs = c.post("/v1/jobs", json={"scene": soft(), "aovs": True, "priority": 1}).json()["id"]
+        plain = c.post("/v1/jobs", json={"scene": soft()}).json()["id"]
+        for _ in range(2):  # the AOV job's first two tiles (it has the higher priority)
+            worker.process(app.state.queue.lease(worker.worker_id, 30))
+        assert calls == [{"aovs": True}, {"aovs": True}]
+        r = c.get(f"/v1/jobs/{with_aovs}/image.exr?aovs=1&partial=1")
+        assert r.status_code == 200 and r.headers["x-tessera-tiles-done"] == "2"
+        px, names = exr(r.content, tmp_path)
+        ny = px[..., names.index("N.Y")]
+        done = px[..., names.index("samples")] > 0
+        assert done.sum() == 2 * 16 * 16 and np.all(ny[done] == 1) and np.all(ny[~done] == 0)
+        for _ in range(10):  # 6 tiles a job
+            worker.process(app.state.queue.lease(worker.worker_id, 30))
+        assert calls[2:] == [{"aovs": True}] * 4 + [{}] * 6  # the plain job's tiles: no AOVs asked for
+        assert c.get(f"/v1/jobs/{plain}").json()["status"] == "done"
+        blob = app.state.queue.tile_results(plain)[0][1]
+        assert blob[:4] == b"TTR1"  # tiles without AOVs keep the first blob format
