@@ -138,14 +138,14 @@ def ensure_final(queue: QueueBackend, job: JobRecord, results_dir: Path) -> Path
     kinds = final_kinds(job)
     if all((d / k).is_file() for k in kinds):
         return d
+    film, top = assemble(queue, job)
+    if not film.done.all():
+        raise ResultsGone(f"the tile results of job {job.id} are no longer stored; its images cannot be rebuilt")
     d.mkdir(parents=True, exist_ok=True)
     with _locked(d):
         missing = sorted(k for k in kinds if not (d / k).is_file())
         if not missing:  # another writer finished them while we waited
             return d
-        film, top = assemble(queue, job)
-        if not film.done.all():
-            raise ResultsGone(f"the tile results of job {job.id} are no longer stored; its images cannot be rebuilt")
         denoised = None
         if job_options(job.meta)["denoise"]:
             if (d / "image.exr").is_file():  # denoised before (the float image is image.exr's RGB)
