@@ -154,8 +154,9 @@ def denoise_available() -> bool:
     return available()
 
 
-def check_options(scene: Scene, aovs: bool, denoise: bool, prefix: str = "scene") -> list[str]:
-    """Return the problems of a job's `aovs` / `denoise` options for `scene` ('path: message' strings).
+def check_options(denoise: bool, prefix: str = "scene") -> list[str]:
+    """Return the problems of a job's output options ('path: message' strings): `denoise` needs Open Image Denoise
+    in this process.  (`aovs` needs nothing: every sampling mode records AOVs, renderer.render.render_tiles.)
 
     `prefix` is the scene's JSON path (``scene`` or ``jobs[i].scene``); the options sit beside it."""
     where = prefix[:-len("scene")]
@@ -163,12 +164,6 @@ def check_options(scene: Scene, aovs: bool, denoise: bool, prefix: str = "scene"
     if denoise and not denoise_available():
         problems.append(f"{where}denoise: Open Image Denoise is not installed on this server (pip install pyoidn); "
                         "submit without denoise")
-    # --- until renderer/adaptive.py records AOVs: delete this block when it does (the rest is mode-agnostic)
-    if (aovs or denoise) and scene.sampling.mode == "adaptive":
-        opt = "denoise" if denoise else "aovs"
-        problems.append(f"{prefix}.sampling.mode: {opt} needs first-hit AOVs, which sampling.mode adaptive does not "
-                        "record yet; use uniform or progressive")
-    # --- end of the adaptive block
     return problems
 
 

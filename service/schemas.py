@@ -27,8 +27,7 @@ class JobCreate(BaseModel):
     priority: int = Field(default=0, ge=-1000, le=1000, description="higher runs first; FIFO within a priority")
     tile_size: int | None = Field(default=None, ge=8, le=1024, description="tile side in pixels (default: server's)")
     aovs: StrictBool = Field(default=False, description="also render each pixel's first-hit AOVs (albedo, normal N, "
-                             "depth Z, object id): GET image.exr?aovs=1 has them as extra channels "
-                             "(sampling.mode uniform or progressive)")
+                             "depth Z, object id): GET image.exr?aovs=1 has them as extra channels")
     denoise: StrictBool = Field(default=False, description="denoise the finished image once with Open Image Denoise, "
                                 "guided by albedo and normals (implies aovs): image.png/.exr/.ppm serve the denoised "
                                 "image, ?raw=1 the raw render")

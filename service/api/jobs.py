@@ -48,7 +48,7 @@ def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene", asse
     """Validate one job body and publish its assets to the workers (`assets`); return create_job kwargs or raise
     SceneError with prefixed paths."""
     scene = validate_scene(body.scene, settings, make_resolver(settings, assets), prefix)
-    problems = check_options(scene, body.aovs, body.denoise, prefix)
+    problems = check_options(body.denoise, prefix)
     if problems:
         raise SceneError(problems)
     if assets is not None:

@@ -98,13 +98,13 @@ def reference(doc: dict, **kw):
 def test_aovs_are_extra_exr_channels_named_as_openexr_users_expect(service, tmp_path):
     app, worker = service()
     with TestClient(app) as c:
-        ids = run_jobs(c, worker, [{"scene": soft(), "aovs": True},
-                                   {"scene": soft(mode="progressive", max_spp=8), "aovs": True},
-                                   {"scene": soft()}])
-        uni, prog, plain = ids
+        modes = {"uniform": soft(), "progressive": soft(mode="progressive", max_spp=8),
+                 "adaptive": {**SOFT, "sampling": {"mode": "adaptive", "max_depth": 1, "seed": 1}}}
+        ids = run_jobs(c, worker, [{"scene": scene, "aovs": True} for scene in modes.values()] + [{"scene": soft()}])
+        uni, plain = ids[0], ids[-1]
         job = c.get(f"/v1/jobs/{uni}").json()
         assert job["aovs"] is True and job["denoise"] is False and job["links"]["image_exr_aovs"].endswith("?aovs=1")
-        for jid, mode in ((uni, "uniform"), (prog, "progressive")):
+        for jid, (mode, scene) in zip(ids, modes.items()):  # the service asks the renderer the same in every mode
             r = c.get(f"/v1/jobs/{jid}/image.exr?aovs=1")
             assert r.status_code == 200 and r.headers["content-type"] == "image/x-exr"
             px, names = exr(r.content, tmp_path)
@@ -125,7 +125,7 @@ def test_aovs_are_extra_exr_channels_named_as_openexr_users_expect(service, tmp_
             assert ch["N.Y"][-1, 0] > 0.99  # the floor faces up
             assert np.all(ch["Z"][hit] > 0) and np.all(np.isfinite(ch["Z"][hit])) and np.all(np.isinf(ch["Z"][~hit]))
             # the AOVs are the renderer's own, and asking for them leaves the image as it is
-            film = reference(soft() if mode == "uniform" else soft(mode="progressive", max_spp=8), aovs=True)
+            film = reference(scene, aovs=True)
             np.testing.assert_array_equal(ch["id"], film.aovs["id"])
             np.testing.assert_allclose(albedo, film.aovs["albedo"], atol=1e-6)
             np.testing.assert_array_equal(px[..., :3], film.rgb)
@@ -175,13 +175,10 @@ def test_bad_options_are_refused_naming_the_field(service, monkeypatch):
     app, _ = service()
     with TestClient(app) as c:
         for opt in ("aovs", "denoise"):
-            r = c.post("/v1/jobs", json={"scene": soft(mode="adaptive"), opt: True})
-            assert r.status_code == 422 and r.json()["errors"][0]["path"] == "scene.sampling.mode", r.text
-            assert opt in r.text and "adaptive" in r.text
             r = c.post("/v1/jobs", json={"scene": soft(), opt: "true"})  # strict: a boolean, not a string
             assert r.status_code == 422 and r.json()["errors"][0]["path"] == opt
-        r = c.post("/v1/batches", json={"jobs": [{"scene": soft()}, {"scene": soft(mode="adaptive"), "aovs": True}]})
-        assert r.status_code == 422 and "jobs[1].scene.sampling.mode" in r.text
+        r = c.post("/v1/batches", json={"jobs": [{"scene": soft()}, {"scene": soft(), "aovs": 1}]})
+        assert r.status_code == 422 and "jobs[1].aovs" in r.text
         monkeypatch.setattr("service.rendering.denoise_available", lambda: False)
         r = c.post("/v1/jobs", json={"scene": soft(), "denoise": True})
         assert r.status_code == 422 and r.json()["errors"][0]["path"] == "denoise" and "pyoidn" in r.text

@@ -4,8 +4,6 @@ the editor's Denoise box submits `"denoise": true`."""
 
 from __future__ import annotations
 
-import json
-
 import httpx
 import numpy as np
 import pytest
@@ -80,13 +78,17 @@ def test_editor_denoise_box_submits_a_denoised_job(page, server):
     assert job["denoise"] is True and job["aovs"] is True
     wait_status(pg, "done")
     pg.wait_for_selector("#render[data-shown=denoised]", timeout=60_000)
-    # adaptive sampling records no AOVs yet: the server's 422 names the field in the editor's panel
+    # the AOVs box alone: a job with AOVs (any sampling mode), not denoised
     pg = page.goto("/")
     pg.wait_for_selector("#validation[data-state=ok]")
-    set_editor(pg, json.loads(json.dumps({**NOISY, "sampling": {"mode": "adaptive"}})))
+    set_editor(pg, {**NOISY, "sampling": {"mode": "adaptive", "max_depth": 1}})
     pg.wait_for_selector("#validation[data-state=ok]")
     pg.check("#job-aovs")
     pg.click("#submit")
-    pg.wait_for_selector("#validation[data-state=server]")
-    assert "sampling.mode" in pg.inner_text("#validation")
-    clean(page, "the server responded with a status of 422")
+    pg.wait_for_function("(old) => location.pathname.startsWith('/jobs/') && !location.pathname.endsWith(old)", arg=job_id)
+    job = httpx.get(f"{server.url}/v1/jobs/{pg.url.rstrip('/').rsplit('/', 1)[1]}").json()
+    assert job["aovs"] is True and job["denoise"] is False
+    wait_status(pg, "done")
+    assert pg.get_attribute("#dl-exr-aovs", "href").endswith("/image.exr?aovs=1")
+    assert pg.query_selector("#render-toggle").is_hidden()
+    clean(page)

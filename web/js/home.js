@@ -57,7 +57,7 @@ export async function mountHome(root) {
       el("label", { class: "field grow" }, el("span", { text: "Name" }), nameIn),
       el("label", { class: "field" }, el("span", { text: "Priority" }), prioIn),
       el("label", { class: "field" }, el("span", { text: "Tile size" }), tileIn),
-      el("label", { class: "check", title: "Also render first-hit albedo, normal, depth and object id: the EXR + AOVs download (sampling uniform or progressive)" },
+      el("label", { class: "check", title: "Also render first-hit albedo, normal, depth and object id: the EXR + AOVs download" },
         aovsIn, el("span", { text: "AOVs" })),
       el("label", { class: "check", title: "Denoise the finished image with Open Image Denoise, guided by albedo and normals; the raw render stays available" },
         denoiseIn, el("span", { text: "Denoise" }))),
