@@ -88,12 +88,17 @@ class TesseraClient:
         return r
 
     # ---------------------------------------------------------------- jobs
-    def submit(self, scene: dict, name: str | None = None, priority: int = 0, tile_size: int | None = None) -> dict:
+    def submit(self, scene: dict, name: str | None = None, priority: int = 0, tile_size: int | None = None,
+               aovs: bool = False, denoise: bool = False) -> dict:
         body: dict[str, Any] = {"scene": scene, "priority": priority}
         if name is not None:
             body["name"] = name
         if tile_size is not None:
             body["tile_size"] = tile_size
+        if aovs:
+            body["aovs"] = True
+        if denoise:
+            body["denoise"] = True
         return self._check(self.http.post("/v1/jobs", json=body)).json()
 
     def job(self, job_id: str) -> dict:
@@ -128,13 +133,19 @@ class TesseraClient:
                 raise TimeoutError(f"job {job_id} still {job['status']} after {timeout}s")
             time.sleep(poll)
 
-    def image(self, job_id: str, kind: str = "image.png", partial: bool = False) -> bytes:
-        params = {"partial": "1"} if partial else None
+    def image(self, job_id: str, kind: str = "image.png", partial: bool = False, aovs: bool = False,
+              raw: bool = False) -> bytes:
+        """Return the bytes of a job's image (`kind`: image.png/.exr/.ppm, heatmap.png/.exr); `aovs`: the EXR
+        with the AOV channels; `raw`: a denoised job's render as traced."""
+        flags = {"partial": partial, "aovs": aovs, "raw": raw}
+        params = {k: "1" for k, on in flags.items() if on} or None
         return self._check(self.http.get(f"/v1/jobs/{job_id}/{kind}", params=params)).content
 
-    def download(self, job_id: str, kind: str, path: str | Path, partial: bool = False) -> Path:
+    def download(self, job_id: str, kind: str, path: str | Path, partial: bool = False, aovs: bool = False,
+                 raw: bool = False) -> Path:
+        """Write a job's image (as `image`) to `path` and return the path."""
         path = Path(path)
-        path.write_bytes(self.image(job_id, kind, partial))
+        path.write_bytes(self.image(job_id, kind, partial, aovs, raw))
         return path
 
     def events(self, job_id: str, after: int = 0) -> Iterator[tuple[str, dict]]:
@@ -157,8 +168,13 @@ class TesseraClient:
 
     # ---------------------------------------------------------------- batches
     def batch(self, jobs: list[dict] | None = None, scene: dict | None = None, sweep: dict[str, list] | None = None,
-              name: str | None = None, priority: int = 0, tile_size: int | None = None) -> dict:
+              name: str | None = None, priority: int = 0, tile_size: int | None = None,
+              aovs: bool = False, denoise: bool = False) -> dict:
         body: dict[str, Any] = {"priority": priority}
+        if aovs:
+            body["aovs"] = True
+        if denoise:
+            body["denoise"] = True
         if jobs is not None:
             body["jobs"] = jobs
         if scene is not None:

@@ -51,6 +51,10 @@ def register(sub) -> None:
     p.add_argument("--name", default=None)
     p.add_argument("--priority", type=int, default=0)
     p.add_argument("--tile-size", type=int, default=None)
+    p.add_argument("--aovs", action="store_true", help="render first-hit AOVs (the downloaded .exr gets albedo.R/G/B, "
+                   "N.X/Y/Z, Z, id)")
+    p.add_argument("--denoise", action="store_true", help="denoise each finished image with Open Image Denoise "
+                   "(the downloaded .png/.exr are denoised; the raw render is kept as NAME.raw.png)")
     p.set_defaults(func=cmd_submit)
 
 
@@ -252,12 +256,12 @@ def cmd_submit(args) -> int:
                     scene = client.upload_scene_files(scene, p.parent)
                     if sweep:
                         b = client.batch(scene=scene, sweep=sweep, name=args.name or p.stem, priority=args.priority,
-                                         tile_size=args.tile_size)
+                                         tile_size=args.tile_size, aovs=args.aovs, denoise=args.denoise)
                         submitted.append(("batch", b["id"], p.stem))
                         print(f"{p}: batch {b['id']} ({len(b['jobs'])} jobs)")
                     else:
                         j = client.submit(scene, name=args.name or p.stem, priority=args.priority,
-                                          tile_size=args.tile_size)
+                                          tile_size=args.tile_size, aovs=args.aovs, denoise=args.denoise)
                         submitted.append(("job", j["id"], p.stem))
                         print(f"{p}: job {j['id']}")
                 except CliError as exc:  # already names the file
@@ -294,7 +298,13 @@ def cmd_submit(args) -> int:
                             for k in ("image.png", "image.exr", "heatmap.png"):
                                 client.download(job["id"], k, out / f"{stem}.{k.replace('image.', '')}"
                                                 if k.startswith("image") else out / f"{stem}.heatmap.png")
-                            print(f"{job['id']}: wrote {out}/{stem}.png, .exr, .heatmap.png")
+                            extra = ""
+                            if job.get("aovs") or job.get("denoise"):  # the EXR with the AOV channels (and raw RGB)
+                                client.download(job["id"], "image.exr", out / f"{stem}.exr", aovs=True)
+                            if job.get("denoise"):
+                                client.download(job["id"], "image.png", out / f"{stem}.raw.png", raw=True)
+                                extra = ", .raw.png"
+                            print(f"{job['id']}: wrote {out}/{stem}.png, .exr, .heatmap.png{extra}")
     except TesseraUnreachable as exc:
         print(f"tessera: {exc}", file=sys.stderr)
         return 1

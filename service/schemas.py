@@ -123,6 +123,10 @@ class BatchCreate(BaseModel):
     name: str | None = None
     priority: int = Field(default=0, ge=-1000, le=1000)
     tile_size: int | None = Field(default=None, ge=8, le=1024)
+    aovs: StrictBool = Field(default=False, description="with `scene` + `sweep`: every job renders first-hit AOVs "
+                             "(as a job's `aovs`)")
+    denoise: StrictBool = Field(default=False, description="with `scene` + `sweep`: every job is denoised when done "
+                                "(as a job's `denoise`)")
 
     @field_validator("name")
     @classmethod

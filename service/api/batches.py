@@ -61,6 +61,9 @@ def expand(body: BatchCreate, settings: Settings) -> tuple[int, Iterator[tuple[J
     if body.jobs is not None:
         if body.scene is not None or body.sweep is not None:
             raise BodyError(["body: give either `jobs` or `scene` (+ `sweep`), not both"])
+        if body.aovs or body.denoise:
+            raise BodyError([f"{'aovs' if body.aovs else 'denoise'}: with `jobs`, set it on each job "
+                             "(jobs[i].aovs / jobs[i].denoise)"])
         return len(body.jobs), ((j, {}) for j in body.jobs)
     if body.scene is None:
         raise BodyError(["body: give `jobs` (a list of jobs) or `scene` with an optional `sweep`"])
@@ -86,7 +89,8 @@ def expand(body: BatchCreate, settings: Settings) -> tuple[int, Iterator[tuple[J
             name = body.name or "sweep"
             name = f"{name} {label}"[:128] if label else name
             name = re.sub(r"[^A-Za-z0-9 _.,=+\-]", "_", name)
-            yield JobCreate(scene=scene, name=name, priority=body.priority, tile_size=body.tile_size), params
+            yield JobCreate(scene=scene, name=name, priority=body.priority, tile_size=body.tile_size,
+                            aovs=body.aovs, denoise=body.denoise), params
 
     return n, jobs()
 
@@ -154,8 +158,8 @@ async def create_batch(request: Request, settings: Settings = Depends(get_settin
                     label = "" if body.jobs is not None else f" (sweep {params})"
                     problems.extend(p + label for p in exc.problems)
                     continue
-                if params:
-                    kwargs["meta"] = {"sweep": params}
+                if params:  # beside the job's options (aovs, denoise), which also live in meta
+                    kwargs["meta"] = {**kwargs.get("meta", {}), "sweep": params}
                 prepared.append((uuid.uuid4().hex[:16], kwargs))
             if problems:
                 raise SceneError(problems)

@@ -290,3 +290,30 @@ def test_worker_renders_aovs_only_for_jobs_that_ask_and_partials_carry_them(tmp_
         assert c.get(f"/v1/jobs/{plain}").json()["status"] == "done"
         blob = app.state.queue.tile_results(plain)[0][1]
         assert blob[:4] == b"TTR1"  # tiles without AOVs keep the first blob format
+
+
+def test_a_sweep_batch_passes_its_options_to_every_job(service, tmp_path):
+    app, worker = service()
+    with TestClient(app) as c:
+        r = c.post("/v1/batches", json={"jobs": [{"scene": soft()}], "aovs": True})
+        assert r.status_code == 422 and "jobs[i].aovs" in r.text  # with `jobs`, options go on each job
+        r = c.post("/v1/batches", json={"scene": soft(), "sweep": {"camera.fov": [40, 50]}, "aovs": True})
+        assert r.status_code == 202, r.text
+        ids = [j["id"] for j in r.json()["jobs"]]
+        t = threading.Thread(target=worker.run, daemon=True)
+        t.start()
+        try:
+            deadline = time.time() + 240
+            while not all(c.get(f"/v1/jobs/{j}").json()["status"] == "done" for j in ids):
+                assert time.time() < deadline
+                time.sleep(0.05)
+        finally:
+            worker.stop.set()
+            t.join(30)
+        for jid, fov in zip(ids, (40, 50)):
+            job = c.get(f"/v1/jobs/{jid}").json()
+            assert job["aovs"] is True and job["meta"]["sweep"] == {"camera.fov": fov}
+            px, names = exr(c.get(f"/v1/jobs/{jid}/image.exr?aovs=1").content, tmp_path)
+            assert set(AOV_NAMES) <= set(names)
+            film = reference(dict(soft(), camera={**SOFT["camera"], "fov": fov}), aovs=True)
+            np.testing.assert_array_equal(px[..., names.index("albedo.R")], film.aovs["albedo"][..., 0].astype(np.float32))

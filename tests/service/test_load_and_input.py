@@ -10,8 +10,9 @@ from concurrent.futures import ThreadPoolExecutor
 
 import httpx
 import pytest
-
 from svc_helpers import ROOT, tiny_scene
+
+from renderer import imageio
 
 
 def test_100_jobs_priorities_and_extra_worker(server_factory):
@@ -175,6 +176,16 @@ def test_submit_cli_wait_out_sweep_and_failure(server_factory, tmp_path):
                        env=srv.env, cwd=str(ROOT), capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert len(list(out.glob("*.png"))) == 4  # 2 images + 2 heatmaps
+    from renderer.denoise import available
+
+    if available():  # --denoise: the denoised image, the raw one beside it, and the AOVs in the EXR
+        dn = tmp_path / "dn"
+        r = subprocess.run(base + [str(scene_file), "--out", str(dn), "--denoise", "--name", "dn"], env=srv.env,
+                           cwd=str(ROOT), capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        assert sorted(p.name for p in dn.iterdir()) == ["dn.exr", "dn.heatmap.png", "dn.png", "dn.raw.png"]
+        _, names = imageio.read_exr_channels(dn / "dn.exr")
+        assert {"raw.R", "albedo.R", "N.X", "Z", "id"} <= set(names)
     r = subprocess.run(base + [str(scene_file), "--wait", "--name", "doomed"], env=srv.env, cwd=str(ROOT),
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 1 and "poison tile" in r.stderr
