@@ -390,6 +390,7 @@ def march_kernel(o, d, seg, jitter, origin, step0, even, kind, const, perm, A, b
     nx, ny, nz = grid.shape
     steps = 0
     evals = 0
+    grey = absorb[0] == absorb[1] and absorb[1] == absorb[2]  # one power per sample, not three
     for i in range(n):
         t0 = seg[i, 0]
         t1 = seg[i, 1]
@@ -405,6 +406,7 @@ def march_kernel(o, d, seg, jitter, origin, step0, even, kind, const, perm, A, b
                 step = max(step0, chord / max_steps)  # bounded work per ray, same alpha law at the longer step
                 m = np.ceil(chord / step) + 1.0  # a bound: the loop ends at t >= t1
             expo = step / 0.01
+            unit_expo = expo == 1.0
             base = t0 + jitter[i] * step
             k = 0.0
             while k < m:
@@ -447,11 +449,12 @@ def march_kernel(o, d, seg, jitter, origin, step0, even, kind, const, perm, A, b
                 k += 1.0
                 if f > 0.0:
                     s0 = 1.0 - min(f * absorb[0], 1.0)
-                    s1 = 1.0 - min(f * absorb[1], 1.0)
-                    s2 = 1.0 - min(f * absorb[2], 1.0)
-                    ai0 = 1.0 - s0 ** expo
-                    ai1 = 1.0 - s1 ** expo
-                    ai2 = 1.0 - s2 ** expo
+                    ai0 = 1.0 - (s0 if unit_expo else s0 ** expo)  # pow(s, 1) is s exactly
+                    if grey:
+                        ai1 = ai2 = ai0
+                    else:
+                        ai1 = 1.0 - (1.0 - min(f * absorb[1], 1.0)) ** expo
+                        ai2 = 1.0 - (1.0 - min(f * absorb[2], 1.0)) ** expo
                     a0 += (1.0 - a0) * ai0  # OVER, front to back
                     a1 += (1.0 - a1) * ai1
                     a2 += (1.0 - a2) * ai2

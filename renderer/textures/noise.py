@@ -88,10 +88,14 @@ def noise3(x, y, z, perm):
     fx = np.floor(x)
     fy = np.floor(y)
     fz = np.floor(z)
-    # reduce the cell index modulo 256 in float first: no int64 overflow for huge coordinates
-    xi = int(fx - 256.0 * np.floor(fx / 256.0)) & 255
-    yi = int(fy - 256.0 * np.floor(fy / 256.0)) & 255
-    zi = int(fz - 256.0 * np.floor(fz / 256.0)) & 255
+    if abs(fx) < 1e15 and abs(fy) < 1e15 and abs(fz) < 1e15:  # the cell index fits an int64 (& 255 wraps negatives)
+        xi = int(fx) & 255
+        yi = int(fy) & 255
+        zi = int(fz) & 255
+    else:  # reduce the cell index modulo 256 in float first: no int64 overflow for huge coordinates
+        xi = int(fx - 256.0 * np.floor(fx / 256.0)) & 255
+        yi = int(fy - 256.0 * np.floor(fy / 256.0)) & 255
+        zi = int(fz - 256.0 * np.floor(fz / 256.0)) & 255
     x -= fx
     y -= fy
     z -= fz

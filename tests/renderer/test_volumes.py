@@ -134,6 +134,9 @@ VOLUMES = [
     ({"type": "turbulence", "frequency": 1.2, "octaves": 2, "omega": 0.3, "seed": 7, "transform": ROT}, BOX,
      {"density_offset": 0.25}),
     ({"type": "constant", "value": 0.5}, None, {"density_offset": 0.5}),
+    # coloured absorption: the kernel's three-power path (grey media take one power per sample)
+    ({"type": "turbulence", "frequency": 1.6, "octaves": 3, "seed": 2}, None,
+     {"density_offset": 0.1, "absorption": [1.0, 0.5, 0.2]}),
 ]
 
 
@@ -210,11 +213,11 @@ def test_high_offsets_leave_most_of_a_noise_volume_provably_empty():
 
 @pytest.mark.parametrize("density,shape,extra", VOLUMES)
 @pytest.mark.parametrize("even", [False, True])
-def test_the_kernel_matches_the_numpy_oracle_on_random_rays(density, shape, extra, even):
+@pytest.mark.parametrize("step0", [0.037, 0.01])  # 0.01: the seed's step, where alpha_i = s f exactly
+def test_the_kernel_matches_the_numpy_oracle_on_random_rays(density, shape, extra, even, step0):
     vol = _vol(density, shape, **extra)
     rng = np.random.default_rng(3)
     o, d, seg, jitter = _random_rays(rng, vol, 400)
-    step0 = 0.037
     want, samples = V.march_numpy(vol, o, d, seg, jitter, step0, even)
     full, (steps, evals) = _kernel(vol, o, d, seg, jitter, step0, even, False)
     np.testing.assert_allclose(full, want, rtol=0, atol=1e-9)
