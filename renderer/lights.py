@@ -92,6 +92,15 @@ def light_samples(p, ns, ng, err, d, w, idx, kd, ks, mat, shininess, key, depth,
                 inside = dc <= r * (1.0 + 1e-9)
                 if not inside:
                     n_here = ar_n[a] if dep == 0 else 1
+                    # what the hit's samples of this light share: the cone's axis, frame and width, the
+                    # colour per sample, the random dimensions and the Sobol scramble
+                    ax, ay, az = cx / dc, cy / dc, cz / dc
+                    cos_max = math.sqrt(max(0.0, 1.0 - (r / dc) ** 2))
+                    tx, ty, tz, bx, by, bz = _basis(ax, ay, az)
+                    dim = _LIGHT_DIM + 16 * (a + 1)
+                    inv_n = 1.0 / n_here
+                    if first_lds:
+                        q_i, q_x, q_y = seeds(pk, _LIGHT_PAIR + a)
             for s in range(n_here):
                 if kind == 0:
                     lx, ly, lz = pt_pos[j, 0] - px, pt_pos[j, 1] - py, pt_pos[j, 2] - pz
@@ -121,26 +130,18 @@ def light_samples(p, ns, ng, err, d, w, idx, kd, ks, mat, shininess, key, depth,
                         dist = dc
                         c0, c1, c2 = ar_col[a, 0], ar_col[a, 1], ar_col[a, 2]
                     else:
-                        ax, ay, az = cx / dc, cy / dc, cz / dc
-                        cos_max = math.sqrt(max(0.0, 1.0 - (r / dc) ** 2))
-                        dim = _LIGHT_DIM + 16 * (a + 1)
-                        u1 = _uniform(kk, dim)
-                        u2 = _uniform(kk, dim + 1)
                         if first_lds:
-                            if s == 0:  # this light's scramble seeds, once per hit
-                                q_i, q_x, q_y = seeds(pk, _LIGHT_PAIR + a)
                             su, sv = sample_2d_seeded(si * n_here + s, q_i, q_x, q_y)
                         elif n_here == ar_n[a]:  # stratify the hit's samples over a grid
                             gx = ar_gx[a]
-                            su = ((s % gx) + u1) / gx
-                            sv = ((s // gx) + u2) / ar_gy[a]
+                            su = ((s % gx) + _uniform(kk, dim)) / gx
+                            sv = ((s // gx) + _uniform(kk, dim + 1)) / ar_gy[a]
                         else:
                             su = _uniform(kk, dim + 2 + s * 16)
                             sv = _uniform(kk, dim + 3 + s * 16)
                         cos_t = 1.0 - su * (1.0 - cos_max)
                         sin_t = math.sqrt(max(0.0, 1.0 - cos_t * cos_t))
                         phi = 2.0 * math.pi * sv
-                        tx, ty, tz, bx, by, bz = _basis(ax, ay, az)
                         cp, sp = math.cos(phi) * sin_t, math.sin(phi) * sin_t
                         lx = tx * cp + bx * sp + ax * cos_t
                         ly = ty * cp + by * sp + ay * cos_t
@@ -151,7 +152,6 @@ def light_samples(p, ns, ng, err, d, w, idx, kd, ks, mat, shininess, key, depth,
                         qx, qy, qz = fx + bb * lx, fy + bb * ly, fz + bb * lz
                         disc = max(0.0, r * r - (qx * qx + qy * qy + qz * qz))
                         dist = max(bb - math.sqrt(disc), 0.0)
-                        inv_n = 1.0 / n_here
                         c0, c1, c2 = ar_col[a, 0] * inv_n, ar_col[a, 1] * inv_n, ar_col[a, 2] * inv_n
                     if ar_inv[a]:
                         f = 1.0 / max(dist, 1e-300) ** 2
