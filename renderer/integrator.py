@@ -146,7 +146,8 @@ def radiance(cs: CompiledScene, o: np.ndarray, d: np.ndarray, key: np.ndarray, s
     Given each sample's pixel key `pkey` (n,) uint64 and index within its pixel `sidx` (n,) int64, and
     ``sampling.sequence == "sobol"``, the first hit's area-light and lobe samples are drawn from the
     pixel's scrambled Sobol sequences (stratified over all samples of the pixel); deeper decisions, and
-    all of them without pixel keys, use the ray keys' hash.
+    all of them without pixel keys, use the ray keys' hash.  Texture footprints shrink with the
+    sample density `sidx` implies (``renderer.surface.sample_spread``; one sample per pixel without it).
 
     Given a dict `aov`, it is filled with the first-hit AOVs of every sample (see `AOV_CHANNELS`):
     ``albedo`` (n, 3) clip(diffuse + reflect + transmit, 0, 1) after textures (the background colour
@@ -169,6 +170,7 @@ def radiance(cs: CompiledScene, o: np.ndarray, d: np.ndarray, key: np.ndarray, s
     background = np.array(cs.scene.background, np.float64)
     ambient = np.array(cs.scene.ambient, np.float64)
     first_wavefront = stats["wavefronts"] + 1
+    spread = None
     while len(rays):
         stats["wavefronts"] += 1
         t0 = prof.clock()
@@ -195,7 +197,11 @@ def radiance(cs: CompiledScene, o: np.ndarray, d: np.ndarray, key: np.ndarray, s
             from .surface import apply_textures
 
             t0 = prof.clock()
-            apply_textures(cs, sf, rays, hits, [sh.kd, sh.ks, sh.ke, sh.kr, sh.kt], stats)
+            if spread is None:  # each camera sample's ray-cone width per unit distance (texture footprints)
+                from .surface import sample_spread
+
+                spread = sample_spread(cs, sidx, n)
+            apply_textures(cs, sf, rays, hits, [sh.kd, sh.ks, sh.ke, sh.kr, sh.kt], stats, spread)
             prof.add("textures", t0, len(hits))
         if aov is not None and stats["wavefronts"] == first_wavefront:  # camera rays: out == row
             aov["albedo"][hits] = np.clip(sh.kd + sh.kr + sh.kt, 0.0, 1.0)

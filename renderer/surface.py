@@ -37,6 +37,7 @@ import numpy as np
 from . import accel as A
 from . import profiling
 from .compile import MAPPING_CODES, CompiledScene
+from .textures.kernels import COS_MIN
 
 _UV, _SPHERICAL, _PLANAR, _CYLINDRICAL = (MAPPING_CODES[k] for k in ("uv", "spherical", "planar", "cylindrical"))
 
@@ -45,15 +46,55 @@ def _norm(v: np.ndarray) -> np.ndarray:
     return np.linalg.norm(v, axis=1)
 
 
-def texture_context(cs: CompiledScene, sf, rays, idx: np.ndarray, rows: np.ndarray):
+def samples_per_pixel(sampling, sidx: np.ndarray) -> np.ndarray:
+    """Return (n,) float64: how many samples of its pixel each camera sample stands among.
+
+    sampling : the scene's Sampling; sidx : (n,) int64 index of each sample within its pixel.
+    uniform: ``spp``; adaptive: ``4**level`` of the cell (``renderer.adaptive.cell_id`` numbers a
+    pixel's cells level by level, level 1 holding ids 1..4, level 2 ids 5..20, ...); progressive: the
+    first power of two above the index (the prefix of the pixel's sequence it completes, a
+    stratified net), at most ``max_spp``.  A pure function of the sample, so images do not depend on
+    tiling, batching or workers.
+    """
+    i = np.asarray(sidx, np.int64)
+    if sampling.mode == "uniform":
+        return np.full(i.shape, float(sampling.spp))
+    if sampling.mode == "adaptive":
+        level = np.ones(i.shape, np.int64)
+        for k in range(2, 2 + sampling.max_depth):
+            level += i >= (4 ** k - 1) // 3
+        return 4.0 ** level
+    n = np.ones(i.shape, np.int64)
+    while (n <= i).any():  # the smallest power of two n > i
+        n = np.where(n <= i, 2 * n, n)
+    return np.minimum(n, sampling.max_spp).astype(np.float64)
+
+
+def sample_spread(cs: CompiledScene, sidx: np.ndarray | None, n: int) -> np.ndarray:
+    """Return (n,) float64 ray-cone width per unit distance of n camera samples with in-pixel indices `sidx`.
+
+    ``pixel_spread / sqrt(samples_per_pixel)``: the side of the pixel's share each sample stands for
+    (pbrt scales its ray differentials the same way); `sidx` None means one sample per pixel.
+    """
+    spread = float(cs.camera.pixel_spread)
+    if sidx is None:
+        return np.full(n, spread)
+    return spread / np.sqrt(samples_per_pixel(cs.scene.sampling, sidx))
+
+
+def texture_context(cs: CompiledScene, sf, rays, idx: np.ndarray, rows: np.ndarray, spread=None):
     """Return the TextureContext of hits `rows` (indices into the Surface `sf`): the numpy oracle.
 
-    sf : Surface of m hits; rays : RayQueue; idx : (m,) int ray of each hit; rows : (k,) int hits to map.
-    The context's p, dpdu, dpdv are (k, 3), uv (k, 2), footprint and p_footprint (k,) float64.
+    sf : Surface of m hits; rays : RayQueue; idx : (m,) int ray of each hit; rows : (k,) int hits to map;
+    spread : (samples,) float64 cone width per unit distance of each camera sample (indexed by
+    ``rays.out``), None for ``cs.camera.pixel_spread`` everywhere.
+    The context's p, dpdu, dpdv are (k, 3), uv (k, 2), footprint and p_footprint (k,) float64,
+    duv (k, 2, 2) and dp (k, 2, 3) the footprint's axes in uv and object space.
     """
     from .textures import TextureContext
     from .textures import bump as B
     from .textures import mapping as M
+    from .textures.image import aniso_widths
 
     m = len(rows)
     p = sf.p[rows]
@@ -119,18 +160,69 @@ def texture_context(cs: CompiledScene, sf, rays, idx: np.ndarray, rows: np.ndarr
         if len(s):
             put(s, M.planar(p_obj[s]))
 
+    # the footprint: the ray cone's width at the path length, two axes on the tangent plane
     d = rays.d[idx[rows]]
+    ng = sf.ng[rows]
     dist = rays.dist[idx[rows]] + np.linalg.norm(p - rays.o[idx[rows]], axis=1)
-    width = 0.5 * cs.camera.pixel_spread * dist
-    cos = np.abs(np.einsum("ij,ij->i", d, sf.ng[rows]))
-    width_obj = width / np.maximum(cos, 1e-3)
-    scale_uv = np.sqrt(np.maximum(_norm(dpdu) * _norm(dpdv), 1e-300))
-    footprint = np.where(scale_uv > 1e-300, width_obj / scale_uv, 0.0)
-    return TextureContext(p=p_obj, uv=uv, dpdu=dpdu, dpdv=dpdv, footprint=footprint, p_footprint=width)
+    sp = np.full(m, float(cs.camera.pixel_spread)) if spread is None else np.asarray(spread, np.float64)[rays.out[idx[rows]]]
+    width = sp * dist
+    dn = np.einsum("ij,ij->i", d, ng)
+    t = d - dn[:, None] * ng
+    lt = _norm(t)
+    frame, _ = B.orthonormal_frame(ng)
+    t1 = np.where((lt > 1e-6)[:, None], t / np.where(lt > 1e-6, lt, 1.0)[:, None], frame)
+    g1 = (width / np.maximum(np.abs(dn), COS_MIN))[:, None] * t1
+    g2 = width[:, None] * np.cross(ng, t1)
+    x1 = np.einsum("nij,nj->ni", w2o[:, :3, :3], g1)
+    x2 = np.einsum("nij,nj->ni", w2o[:, :3, :3], g2)
+    world = (kind == A.TRIANGLE) & (mapping == _UV) & cs.tri_has_uv[np.where(kind == A.TRIANGLE, prim, 0)] \
+        if len(cs.tri_has_uv) else np.zeros(m, bool)
+    y1 = np.where(world[:, None], g1, x1)
+    y2 = np.where(world[:, None], g2, x2)
+    duv = np.stack([_to_uv(y1, dpdu, dpdv), _to_uv(y2, dpdu, dpdv)], axis=1)
+    # the isotropic uv width (informative; lookups use the axes): the MIP-selecting minor width
+    iso = _fallback_scale(dpdu, dpdv)
+    deg = ~_regular(dpdu, dpdv)
+    duv[deg, 0, 0], duv[deg, 0, 1] = _norm(y1[deg]) / iso[deg], 0.0
+    duv[deg, 1, 0], duv[deg, 1, 1] = 0.0, _norm(y2[deg]) / iso[deg]
+    footprint = np.empty(m)
+    aniso_widths(np.ascontiguousarray(duv), 1.0, 1.0, footprint)
+    return TextureContext(p=p_obj, uv=uv, dpdu=dpdu, dpdv=dpdv, footprint=footprint, p_footprint=width,
+                          duv=duv, dp=np.stack([x1, x2], axis=1))
+
+
+def _gram(dpdu: np.ndarray, dpdv: np.ndarray):
+    # (guu, guv, gvv, det) of the derivative pairs, each (k,)
+    guu = np.einsum("ij,ij->i", dpdu, dpdu)
+    gvv = np.einsum("ij,ij->i", dpdv, dpdv)
+    guv = np.einsum("ij,ij->i", dpdu, dpdv)
+    return guu, guv, gvv, guu * gvv - guv * guv
+
+
+def _regular(dpdu: np.ndarray, dpdv: np.ndarray) -> np.ndarray:
+    # (k,) bool: dP/du and dP/dv span the tangent plane well enough to solve for uv
+    guu, _, gvv, det = _gram(dpdu, dpdv)
+    with np.errstate(invalid="ignore", over="ignore"):
+        return (det > 1e-12 * (guu * gvv)) & np.isfinite(det)
+
+
+def _fallback_scale(dpdu: np.ndarray, dpdv: np.ndarray) -> np.ndarray:
+    # (k,) the isotropic fallback's world units per uv unit: the geometric mean of |dP/du| and |dP/dv|
+    return np.sqrt(np.maximum(_norm(dpdu) * _norm(dpdv), 1e-300))
+
+
+def _to_uv(y: np.ndarray, dpdu: np.ndarray, dpdv: np.ndarray) -> np.ndarray:
+    """Return (k, 2) (du, dv) of tangent vectors y (k, 3): y = du dP/du + dv dP/dv in the least-squares sense."""
+    guu, guv, gvv, det = _gram(dpdu, dpdv)
+    ru = np.einsum("ij,ij->i", y, dpdu)
+    rv = np.einsum("ij,ij->i", y, dpdv)
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        inv = np.where(_regular(dpdu, dpdv), 1.0 / np.where(det != 0, det, 1.0), 0.0)
+        return np.stack([(gvv * ru - guv * rv) * inv, (guu * rv - guv * ru) * inv], axis=1)
 
 
 def apply_textures_numpy(cs: CompiledScene, sf, rays, idx: np.ndarray, vals: list[np.ndarray],
-                         stats: Counter) -> None:
+                         stats: Counter, spread=None) -> None:
     """Replace textured material values in `vals` (in place) and bump `sf.ns`: the numpy oracle of apply_textures."""
     mt = cs.materials
     tex = mt.tex[sf.mat]  # (m, 5)
@@ -140,12 +232,12 @@ def apply_textures_numpy(cs: CompiledScene, sf, rays, idx: np.ndarray, vals: lis
     if not len(rows):
         return
     stats["stage_texture"] += 1
-    ctx = texture_context(cs, sf, rays, idx, rows)
+    ctx = texture_context(cs, sf, rays, idx, rows, spread)
     from .textures import TextureContext
 
     def sub(sel: np.ndarray) -> "TextureContext":
         return TextureContext(ctx.p[sel], ctx.uv[sel], ctx.dpdu[sel], ctx.dpdv[sel], ctx.footprint[sel],
-                              None if ctx.p_footprint is None else ctx.p_footprint[sel])
+                              ctx.p_footprint[sel], ctx.duv[sel], ctx.dp[sel])
 
     t_rows = tex[rows]
     for ti in np.unique(t_rows[t_rows >= 0]):
@@ -212,10 +304,14 @@ def _c3(a: np.ndarray) -> np.ndarray:
     return a if (a.dtype == np.float64 and a.flags.c_contiguous) else np.ascontiguousarray(a, np.float64)
 
 
-def apply_textures(cs: CompiledScene, sf, rays, idx: np.ndarray, vals: list[np.ndarray], stats: Counter) -> None:
+def apply_textures(cs: CompiledScene, sf, rays, idx: np.ndarray, vals: list[np.ndarray], stats: Counter,
+                   spread: np.ndarray | None = None) -> None:
     """Replace textured material values in `vals` (in place) and bump the shading normals of `sf`.
 
     sf : Surface of m hits; rays : the RayQueue; idx : (m,) int index of each hit's ray in `rays`;
+    spread : (samples,) float64 ray-cone width per unit distance of each camera sample, indexed by
+    ``rays.out`` (:func:`sample_spread`); None gives every ray ``cs.camera.pixel_spread`` (one sample
+    per pixel);
     vals : [kd, ks, ke, kr, kt], each (m, 3) float64, edited in place; `sf.ns` (m, 3) is bumped in place;
     stats : Counter, increments ``stage_texture`` (once, if any hit is textured), ``texture_lookups``
     (hits x distinct textures looked up as colours) and ``bump_lookups``.
@@ -226,7 +322,7 @@ def apply_textures(cs: CompiledScene, sf, rays, idx: np.ndarray, vals: list[np.n
     t0 = profiling.clock()
     table, geo, mats = texture_table(cs)
     if table is None:
-        apply_textures_numpy(cs, sf, rays, idx, vals, stats)
+        apply_textures_numpy(cs, sf, rays, idx, vals, stats, spread)
         profiling.add("textures", t0, m)
         return
     from .textures.kernels import CTX_COMPUTE, N_CTX, texture_stage_kernel
@@ -234,9 +330,14 @@ def apply_textures(cs: CompiledScene, sf, rays, idx: np.ndarray, vals: list[np.n
     outs = [_c3(v) for v in vals]
     ns = _c3(sf.ns)
     counts = np.zeros(3, np.int64)
+    idx = np.asarray(idx, np.int64)
+    if spread is None:
+        hit_spread = np.full(m, float(cs.camera.pixel_spread))
+    else:
+        hit_spread = np.ascontiguousarray(np.asarray(spread, np.float64)[rays.out[idx]])
     texture_stage_kernel(_c3(sf.p), _c3(sf.ng), ns, sf.mat, sf.obj, sf.kind, sf.prim, sf.u, sf.v,
-                         rays.o, rays.d, rays.dist, np.asarray(idx, np.int64), geo, mats, table.arrays(),
-                         float(cs.camera.pixel_spread), *outs, counts, np.zeros((0, N_CTX)), CTX_COMPUTE)
+                         rays.o, rays.d, rays.dist, idx, geo, mats, table.arrays(),
+                         hit_spread, *outs, counts, np.zeros((0, N_CTX)), CTX_COMPUTE)
     for v, o in zip(vals, outs):
         if o is not v:
             v[...] = o
@@ -260,5 +361,5 @@ def warm_kernels() -> None:
     geo = (i, np.zeros((1, 4, 4)), f, f, f, f, np.zeros((1, 3), np.int64), f, np.zeros((1, 2)), np.zeros(1, np.bool_))
     mats = (np.full((1, 5), -1, np.int64), np.full(1, -1, np.int64), np.zeros(1))
     texture_stage_kernel(f, f, f.copy(), i, i, np.zeros(1, np.int8), i, np.zeros(1), np.zeros(1), f, f, np.zeros(1),
-                         i, geo, mats, table.arrays(), 1.0, *(f.copy() for _ in range(5)), np.zeros(3, np.int64),
+                         i, geo, mats, table.arrays(), np.ones(1), *(f.copy() for _ in range(5)), np.zeros(3, np.int64),
                          np.zeros((0, N_CTX)), CTX_COMPUTE)

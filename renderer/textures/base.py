@@ -25,6 +25,9 @@ class TextureContext:
     dpdv: np.ndarray  # (n,3) float64
     footprint: np.ndarray  # (n,) float64 width of the pixel footprint in uv units (0 = finest MIP level)
     p_footprint: np.ndarray | None = None  # (n,) float64 footprint width in object-space units, or None
+    # The anisotropic footprint (renderer/surface.py), used instead of the widths above when given:
+    duv: np.ndarray | None = None  # (n, 2, 2) float64 its two full-width axes in uv: duv[:, i] = (du, dv)
+    dp: np.ndarray | None = None  # (n, 2, 3) float64 the same two axes in object space (tangent to the surface)
 
     @property
     def n(self) -> int:

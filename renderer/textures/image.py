@@ -7,8 +7,8 @@ Conventions
   flipped so row j covers v in [j/h, (j+1)/h).)
 * Texel (i, j) has its centre at ``((i + 0.5)/w, (j + 0.5)/h)``; a lookup there
   returns that texel exactly for nearest, bilinear and trilinear-at-footprint-0.
-* ``uv' = uv * scale + offset`` is applied before wrapping; the footprint is
-  multiplied by ``max(|scale|)``.
+* ``uv' = uv * scale + offset`` is applied before wrapping; an isotropic footprint
+  is multiplied by ``max(|scale|)``, the axes of an anisotropic one by ``scale`` per component.
 * Wrap modes: ``repeat`` (period 1), ``clamp`` (edge texels extend), ``mirror``
   (period 2, reflected every other tile; continuous at the edges).
 * Filters: ``nearest`` (the texel containing uv'), ``bilinear`` (4 texels),
@@ -16,6 +16,10 @@ Conventions
   [0, levels-1], linear blend of bilinear lookups on the two nearest levels; a
   footprint of 0, negative, NaN or below one texel gives level 0, inf the
   coarsest level).  ``nearest`` and ``bilinear`` always read level 0.
+* Anisotropic footprints (``ctx.duv``: two axes in uv, see ``renderer/surface.py``), trilinear
+  only: the level comes from the footprint's minor width, raised to major / ``MAX_PROBES`` (8), and
+  ``ceil(major / minor)`` trilinear probes spread evenly along the major axis are averaged
+  (:func:`aniso_setup`).  An isotropic footprint (one probe) gives the plain trilinear lookup.
 * The pyramid: level k+1 is the 2x2 box average of level k in linear space.  Odd
   sizes halve to ``max(1, size // 2)`` with an exact area-weighted box (each
   output texel averages the input area it covers), so every level has exactly
@@ -234,6 +238,114 @@ def lookup_kernel(data, offs, ws, hs, uv, fp, filt, wrap, su, sv, ou, ov, fscale
                                   + w01 * data[r1 + i0, c] + w11 * data[r1 + i1, c])
 
 
+MAX_PROBES = 8  # most probes an anisotropic lookup takes along its footprint's major axis
+
+
+@njit(cache=True)
+def aniso_setup(a1u, a1v, a2u, a2v):
+    """Return (width, probes, du, dv) of an anisotropic trilinear lookup of footprint axes a1, a2 (uv units).
+
+    The footprint is the parallelogram spanned by the full-width axes a1 = (a1u, a1v), a2 = (a2u, a2v);
+    its covariance ``S = a1 a1^T + a2 a2^T`` has principal widths ``major >= minor`` (a box of width W
+    has the variance W^2 / 12 that a width-W axis contributes).  The MIP level is chosen from the minor
+    width (``width``, for :func:`_level_of`), raised to ``major / MAX_PROBES`` so that no more than
+    MAX_PROBES probes are needed; the probes, ``ceil(major / minor)`` of them, are spread evenly over
+    the major axis (du, dv), whose full length is `major`.  NaN axes give width 0 (level 0), infinite
+    ones an infinite width (the coarsest level), one probe each.
+    """
+    suu = a1u * a1u + a2u * a2u
+    svv = a1v * a1v + a2v * a2v
+    tr = suu + svv
+    if tr != tr or not (tr > 0.0):  # NaN or zero: the finest level, one probe
+        return 0.0, 1, 0.0, 0.0
+    if tr == math.inf:
+        return math.inf, 1, 0.0, 0.0
+    suv = a1u * a1v + a2u * a2v
+    half = 0.5 * tr
+    dif = 0.5 * (suu - svv)
+    disc = math.sqrt(dif * dif + suv * suv)
+    lmax = half + disc
+    major = math.sqrt(lmax)
+    minor = max(math.sqrt(max(half - disc, 0.0)), major / MAX_PROBES)
+    n = min(max(int(math.ceil(major / minor - 1e-9)), 1), MAX_PROBES)
+    if n == 1:
+        return minor, 1, 0.0, 0.0
+    if suu >= svv:
+        ex, ey = lmax - svv, suv
+    else:
+        ex, ey = suv, lmax - suu
+    le = math.sqrt(ex * ex + ey * ey)
+    if le > 0.0 and math.isfinite(le):
+        ex, ey = ex / le, ey / le
+    else:
+        ex, ey = 1.0, 0.0
+    return minor, n, major * ex, major * ey
+
+
+@njit(cache=True)
+def lookup_aniso_kernel(data, offs, ws, hs, uv, duv, filt, wrap, su, sv, ou, ov, out):
+    """out[k, :] = anisotropic lookup at uv[k] * (su, sv) + (ou, ov) over footprint axes duv[k] (2, 2).
+
+    duv[k, i] = (du, dv) of full-width footprint axis i in input uv units (scaled by (su, sv) here).
+    Trilinear: :func:`aniso_setup`'s probes along the major axis, each a trilinear lookup at the level
+    of the minor axis, averaged; nearest and bilinear read level 0 at uv, as :func:`lookup_kernel`.
+    """
+    nc = data.shape[1]
+    nl = ws.shape[0]
+    maxdim = max(ws[0], hs[0])
+    for k in range(uv.shape[0]):
+        uc = uv[k, 0] * su + ou
+        vc = uv[k, 1] * sv + ov
+        for c in range(nc):
+            out[k, c] = 0.0
+        lvl = 0.0
+        n = 1
+        mu = mv = 0.0
+        if filt == 2:
+            fw, n, mu, mv = aniso_setup(duv[k, 0, 0] * su, duv[k, 0, 1] * sv, duv[k, 1, 0] * su, duv[k, 1, 1] * sv)
+            lvl = _level_of(fw, maxdim, nl)
+        l0 = int(np.floor(lvl))
+        t = lvl - l0
+        nsteps = 1
+        if l0 >= nl - 1:
+            l0 = nl - 1
+        elif t > 0.0:
+            nsteps = 2
+        for pr in range(n):
+            o = (pr + 0.5) / n - 0.5
+            u = _reduce(uc + o * mu, wrap)
+            v = _reduce(vc + o * mv, wrap)
+            for s in range(nsteps):
+                lev = l0 + s
+                wt = (1.0 if nsteps == 1 else (1.0 - t if s == 0 else t)) / n
+                w = ws[lev]
+                h = hs[lev]
+                off = offs[lev]
+                if filt == 0:
+                    base = off + _nearest_index(v, h, wrap) * w + _nearest_index(u, w, wrap)
+                    for c in range(nc):
+                        out[k, c] += wt * data[base, c]
+                else:
+                    i0, i1, tx = _linear_indices(u, w, wrap)
+                    j0, j1, ty = _linear_indices(v, h, wrap)
+                    r0 = off + j0 * w
+                    r1 = off + j1 * w
+                    w00 = (1.0 - tx) * (1.0 - ty) * wt
+                    w10 = tx * (1.0 - ty) * wt
+                    w01 = (1.0 - tx) * ty * wt
+                    w11 = tx * ty * wt
+                    for c in range(nc):
+                        out[k, c] += (w00 * data[r0 + i0, c] + w10 * data[r0 + i1, c]
+                                      + w01 * data[r1 + i0, c] + w11 * data[r1 + i1, c])
+
+
+@njit(cache=True)
+def aniso_widths(duv, su, sv, out):
+    """out[k] = the MIP-selecting width (:func:`aniso_setup`) of footprint axes duv[k] (2, 2) scaled by (su, sv)."""
+    for k in range(duv.shape[0]):
+        out[k] = aniso_setup(duv[k, 0, 0] * su, duv[k, 0, 1] * sv, duv[k, 1, 0] * su, duv[k, 1, 1] * sv)[0]
+
+
 def _levels_np(fp: np.ndarray, maxdim: int, nlevels: int) -> np.ndarray:
     """numpy twin of _level_of."""
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
@@ -358,11 +470,27 @@ class ImageTextureData:
         """(n,) luminance at uv (n, 2)."""
         return self._run(self.lum_pyramid, uv, footprint)[:, 0]
 
-    # CompiledTexture
+    def _run_aniso(self, pyr: MipPyramid, uv, duv) -> np.ndarray:
+        uv = _as_uv(uv)
+        d = np.ascontiguousarray(np.broadcast_to(np.asarray(duv, dtype=np.float64), (uv.shape[0], 2, 2)))
+        out = np.empty((uv.shape[0], pyr.channels))
+        lookup_aniso_kernel(pyr.data, pyr.offsets, pyr.widths, pyr.heights, uv, d, self._filt, self._wrap,
+                            self.scale[0], self.scale[1], self.offset[0], self.offset[1], out)
+        return out
+
+    def lookup_aniso(self, uv, duv) -> np.ndarray:
+        """(n, 3) linear RGB at uv (n, 2) filtered over the footprint axes duv (n, 2, 2) (input uv units)."""
+        return self._run_aniso(self.rgb_pyramid, uv, duv)
+
+    # CompiledTexture: the anisotropic footprint ctx.duv when the context has one, else ctx.footprint
     def color(self, ctx: TextureContext) -> np.ndarray:
+        if ctx.duv is not None:
+            return self._run_aniso(self.rgb_pyramid, ctx.uv, ctx.duv)
         return self.lookup(ctx.uv, ctx.footprint)
 
     def value(self, ctx: TextureContext) -> np.ndarray:
+        if ctx.duv is not None:
+            return self._run_aniso(self.lum_pyramid, ctx.uv, ctx.duv)[:, 0]
         return self.lookup_value(ctx.uv, ctx.footprint)
 
     def height_derivatives(self, ctx: TextureContext) -> tuple[np.ndarray, np.ndarray]:
@@ -372,7 +500,12 @@ class ImageTextureData:
         su, sv = self.scale
         up = np.where(np.isfinite(uv[:, 0]), uv[:, 0] * su + self.offset[0], 0.0)
         vp = np.where(np.isfinite(uv[:, 1]), uv[:, 1] * sv + self.offset[1], 0.0)
-        fp = _as_fp(ctx.footprint, n) * self._fscale
+        if ctx.duv is not None:  # the minor axis's width selects the level (as color does)
+            fp = np.empty(n)
+            aniso_widths(np.ascontiguousarray(np.broadcast_to(np.asarray(ctx.duv, np.float64), (n, 2, 2))),
+                         su, sv, fp)
+        else:
+            fp = _as_fp(ctx.footprint, n) * self._fscale
         step = np.ones(n)
         if self._filt == 2:
             step = np.exp2(_levels_np(fp, max(self.width, self.height), pyr.nlevels))

@@ -41,7 +41,7 @@ from numba import njit
 
 from renderer.wavefront import BOX, PLANE, SPHERE, TRIANGLE
 
-from .image import ImageTextureData, _level_of, _linear_indices, _nearest_index, _reduce
+from .image import ImageTextureData, _level_of, _linear_indices, _nearest_index, _reduce, aniso_setup
 from .noise import marble3, noise3, turbulence3_aa, wood3
 from .procedural import (
     MarbleTextureData,
@@ -66,9 +66,11 @@ F_C0, F_C1, F_A, F_B = 0, 3, 6, 15
  F_SU, F_SV, F_OU, F_OV, F_FSCALE) = range(18, 30)
 N_FLOAT = 30
 
-# columns of the per-hit context array (ctx_mode 1 writes it, 2 reads it)
-C_P, C_UV, C_DPDU, C_DPDV, C_FP, C_PFW = 0, 3, 5, 8, 11, 12
-N_CTX = 13
+# columns of the per-hit context array (ctx_mode 1 writes it, 2 reads it): p, uv, dP/du, dP/dv, the
+# isotropic widths (uv, object space), the footprint's two axes in uv (du1, dv1, du2, dv2) and in object space
+C_P, C_UV, C_DPDU, C_DPDV, C_FP, C_PFW, C_DUV, C_DP = 0, 3, 5, 8, 11, 12, 13, 17
+N_CTX = 23
+COS_MIN = 1e-3  # the footprint's stretch 1 / |cos theta| is at most 1 / COS_MIN
 CTX_COMPUTE, CTX_RECORD, CTX_GIVEN = 0, 1, 2
 
 TWO_PI = 2.0 * math.pi
@@ -311,36 +313,91 @@ def _width(w):
 
 
 @njit(cache=True)
-def checker2(x, y, w):
-    """Box-filtered checker parity of (x, y) over width w; as procedural.checker_value for 2 coords."""
-    w = _width(w)
-    a = _square_mean(_fin(x), w)
-    d = _square_mean(_fin(y), w)
+def checker2(x, y, wx, wy):
+    """Box-filtered checker parity of (x, y) over widths (wx, wy); as procedural.checker_value for 2 coords."""
+    a = _square_mean(_fin(x), _width(wx))
+    d = _square_mean(_fin(y), _width(wy))
     return a + d - 2.0 * a * d
 
 
 @njit(cache=True)
-def checker3(x, y, z, w):
-    """Box-filtered checker parity of (x, y, z) over width w; as procedural.checker_value for 3 coords."""
-    w = _width(w)
-    a = _square_mean(_fin(x), w)
-    d = _square_mean(_fin(y), w)
+def checker3(x, y, z, wx, wy, wz):
+    """Box-filtered checker parity of (x, y, z) over widths (wx, wy, wz); as procedural.checker_value."""
+    a = _square_mean(_fin(x), _width(wx))
+    d = _square_mean(_fin(y), _width(wy))
     a = a + d - 2.0 * a * d
-    d = _square_mean(_fin(z), w)
+    d = _square_mean(_fin(z), _width(wz))
     return a + d - 2.0 * a * d
 
 
 @njit(cache=True)
-def solid_value1(floats, perms, ti, code, octaves, px, py, pz, p_fw):
-    """Value in [0, 1] of solid texture ti (kind `code`) at object point p, object-space footprint p_fw.
+def footprint_axes1(dx, dy, dz, nx, ny, nz, w):
+    """Return the world-space full-width axes (a1 xyz, a2 xyz) of a footprint of width w on a surface.
 
-    As ``_Solid.value_at`` of :mod:`.procedural`: q = A p + b, the footprint scaled into texture space.
+    d : unit ray direction; n : unit normal; w : the ray cone's width at the hit.  a1 lies along the
+    ray's direction projected on the tangent plane with length w / max(|cos theta|, COS_MIN); a2 is
+    n x a1 with length w.  A ray along the normal takes the tangent t of Duff et al.'s frame of n.
     """
-    qx = px * floats[ti, F_A + 0] + py * floats[ti, F_A + 1] + pz * floats[ti, F_A + 2] + floats[ti, F_B + 0]
-    qy = px * floats[ti, F_A + 3] + py * floats[ti, F_A + 4] + pz * floats[ti, F_A + 5] + floats[ti, F_B + 1]
-    qz = px * floats[ti, F_A + 6] + py * floats[ti, F_A + 7] + pz * floats[ti, F_A + 8] + floats[ti, F_B + 2]
-    fw = p_fw * floats[ti, F_FWSCALE]
+    dn = dx * nx + dy * ny + dz * nz
+    c = max(abs(dn), COS_MIN)
+    tx, ty, tz = dx - dn * nx, dy - dn * ny, dz - dn * nz
+    lt = math.sqrt(tx * tx + ty * ty + tz * tz)
+    if lt > 1e-6:
+        tx, ty, tz = tx / lt, ty / lt, tz / lt
+    else:
+        sign = 1.0 if nz >= 0.0 else -1.0
+        a = -1.0 / (sign + nz)
+        tx, ty, tz = 1.0 + sign * nx * nx * a, sign * nx * ny * a, -sign * nx
+    m = w / c
+    return (m * tx, m * ty, m * tz,
+            w * (ny * tz - nz * ty), w * (nz * tx - nx * tz), w * (nx * ty - ny * tx))
+
+
+@njit(cache=True)
+def uv_axes1(a1x, a1y, a1z, a2x, a2y, a2z, ux, uy, uz, vx, vy, vz):
+    """Return (du1, dv1, du2, dv2): the tangent vectors a1, a2 in uv (a = du dP/du + dv dP/dv, least squares).
+
+    Where dP/du and dP/dv are (nearly) parallel or zero, the isotropic fallback of width |a_i| over the
+    geometric mean of |dP/du| and |dP/dv| along u for a1 and along v for a2.
+    """
+    guu = ux * ux + uy * uy + uz * uz
+    gvv = vx * vx + vy * vy + vz * vz
+    guv = ux * vx + uy * vy + uz * vz
+    det = guu * gvv - guv * guv
+    if det > 1e-12 * (guu * gvv) and math.isfinite(det):
+        r1u = a1x * ux + a1y * uy + a1z * uz
+        r1v = a1x * vx + a1y * vy + a1z * vz
+        r2u = a2x * ux + a2y * uy + a2z * uz
+        r2v = a2x * vx + a2y * vy + a2z * vz
+        inv = 1.0 / det
+        return ((gvv * r1u - guv * r1v) * inv, (guu * r1v - guv * r1u) * inv,
+                (gvv * r2u - guv * r2v) * inv, (guu * r2v - guv * r2u) * inv)
+    s = math.sqrt(max(math.sqrt(guu) * math.sqrt(gvv), 1e-300))
+    return (math.sqrt(a1x * a1x + a1y * a1y + a1z * a1z) / s, 0.0,
+            0.0, math.sqrt(a2x * a2x + a2y * a2y + a2z * a2z) / s)
+
+
+@njit(cache=True)
+def solid_value1(floats, perms, ti, code, octaves, px, py, pz, x1x, x1y, x1z, x2x, x2y, x2z):
+    """Value in [0, 1] of solid texture ti (kind `code`) at object point p, footprint axes x1, x2 (object space).
+
+    As ``_Solid.value_axes`` of :mod:`.procedural`: q = A p + b and the axes t_i = A x_i in texture space;
+    the checker is box-filtered per texture axis, the others over the width sqrt(|t1| |t2|).
+    """
+    a0, a1, a2 = floats[ti, F_A + 0], floats[ti, F_A + 1], floats[ti, F_A + 2]
+    a3, a4, a5 = floats[ti, F_A + 3], floats[ti, F_A + 4], floats[ti, F_A + 5]
+    a6, a7, a8 = floats[ti, F_A + 6], floats[ti, F_A + 7], floats[ti, F_A + 8]
+    qx = px * a0 + py * a1 + pz * a2 + floats[ti, F_B + 0]
+    qy = px * a3 + py * a4 + pz * a5 + floats[ti, F_B + 1]
+    qz = px * a6 + py * a7 + pz * a8 + floats[ti, F_B + 2]
+    t1x, t1y, t1z = x1x * a0 + x1y * a1 + x1z * a2, x1x * a3 + x1y * a4 + x1z * a5, x1x * a6 + x1y * a7 + x1z * a8
+    t2x, t2y, t2z = x2x * a0 + x2y * a1 + x2z * a2, x2x * a3 + x2y * a4 + x2z * a5, x2x * a6 + x2y * a7 + x2z * a8
     f = floats[ti, F_FREQ]
+    if code == K_OBJECT_CHECKER:
+        val = checker3(qx * f, qy * f, qz * f, math.sqrt(t1x * t1x + t2x * t2x) * f,
+                       math.sqrt(t1y * t1y + t2y * t2y) * f, math.sqrt(t1z * t1z + t2z * t2z) * f)
+        return min(max(val, 0.0), 1.0)
+    fw = math.sqrt(math.sqrt(t1x * t1x + t1y * t1y + t1z * t1z) * math.sqrt(t2x * t2x + t2y * t2y + t2z * t2z))
     if code == K_NOISE:
         t = _width(fw * f)
         k = 1.0
@@ -352,10 +409,8 @@ def solid_value1(floats, perms, ti, code, octaves, px, py, pz, p_fw):
                              _width(fw * f))
     elif code == K_WOOD:
         val = wood3(qx, qy, qz, perms[ti], floats[ti, F_BANDS], floats[ti, F_AMOUNT], f, octaves, _width(fw))
-    elif code == K_MARBLE:
+    else:  # K_MARBLE
         val = marble3(qx, qy, qz, perms[ti], floats[ti, F_BANDS], floats[ti, F_AMOUNT], f, octaves, _width(fw))
-    else:  # K_OBJECT_CHECKER
-        val = checker3(qx * f, qy * f, qz * f, fw * f)
     return min(max(val, 0.0), 1.0)
 
 
@@ -431,7 +486,7 @@ def bound1(sx, sy, sz, gx, gy, gz, wx, wy, wz, cos_min):
 
 @njit(cache=True)
 def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist, idx, geo, mats, tab,
-                         pixel_spread, kd, ks, ke, kr, kt, counts, ctx, ctx_mode):
+                         spread, kd, ks, ke, kr, kt, counts, ctx, ctx_mode):
     """Texture and bump every hit whose material needs it, in one pass; edits kd..kt and `ns` in place.
 
     Parameters
@@ -443,7 +498,7 @@ def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist,
         (boxes, 3), triangles (t, 3) int64, vertices (v, 3), vertex_uvs (v, 2), tri_has_uv (t,) bool)
     mats : (tex (materials, 5) int64, bump_tex (materials,) int64, bump_scale (materials,) float64)
     tab : :meth:`TextureTable.arrays`
-    pixel_spread : float, the camera's pixel width per unit distance
+    spread : (m,) float64 width per unit distance of each hit's ray cone (renderer.surface.sample_spread)
     kd, ks, ke, kr, kt : (m, 3) float64 material colours; textured fields are overwritten
     counts : (3,) int64, incremented by [textured hits, texture lookups, bump lookups]
     ctx : (m, N_CTX) float64 texture contexts (columns ``C_*``), or (0, N_CTX) with CTX_COMPUTE
@@ -472,7 +527,10 @@ def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist,
             u, v = ctx[r, 3], ctx[r, 4]
             ux, uy, uz = ctx[r, 5], ctx[r, 6], ctx[r, 7]
             vx, vy, vz = ctx[r, 8], ctx[r, 9], ctx[r, 10]
-            fp, pfw = ctx[r, 11], ctx[r, 12]
+            fp, pfw = ctx[r, C_FP], ctx[r, C_PFW]
+            du1, dv1, du2, dv2 = ctx[r, C_DUV], ctx[r, C_DUV + 1], ctx[r, C_DUV + 2], ctx[r, C_DUV + 3]
+            x1x, x1y, x1z = ctx[r, C_DP], ctx[r, C_DP + 1], ctx[r, C_DP + 2]
+            x2x, x2y, x2z = ctx[r, C_DP + 3], ctx[r, C_DP + 4], ctx[r, C_DP + 5]
         else:
             o = obj[r]
             kr_ = kind[r]
@@ -486,9 +544,11 @@ def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist,
             v = 0.0
             ux = uy = uz = vx = vy = vz = 0.0
             planar_xy = False
+            world_derivs = False  # dP/du, dP/dv in world space (mesh uvs), else in object space
             if mp == M_UV:
                 if kr_ == TRIANGLE:
                     if has_uv[q]:
+                        world_derivs = True
                         i0, i1, i2 = tris[q, 0], tris[q, 1], tris[q, 2]
                         b1, b2 = bu[r], bv[r]
                         b0 = 1.0 - b1 - b2
@@ -540,43 +600,55 @@ def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist,
             if planar_xy:
                 u, v = _fin(px), _fin(py)
                 ux, vy = 1.0, 1.0
-            # footprint: half a pixel's cone at the path length, stretched at grazing incidence
+            # footprint: the ray cone's width at the path length, as two axes on the tangent plane
             ex, ey, ez = wx - ro[j, 0], wy - ro[j, 1], wz - ro[j, 2]
             dist = rdist[j] + math.sqrt(ex * ex + ey * ey + ez * ez)
-            pfw = 0.5 * pixel_spread * dist
-            cos = abs(rd[j, 0] * ng[r, 0] + rd[j, 1] * ng[r, 1] + rd[j, 2] * ng[r, 2])
-            width_obj = pfw / max(cos, 1e-3)
-            lu = math.sqrt(ux * ux + uy * uy + uz * uz)
-            lv = math.sqrt(vx * vx + vy * vy + vz * vz)
-            scale_uv = math.sqrt(max(lu * lv, 1e-300))
-            fp = width_obj / scale_uv if scale_uv > 1e-300 else 0.0
+            pfw = spread[r] * dist
+            g1x, g1y, g1z, g2x, g2y, g2z = footprint_axes1(rd[j, 0], rd[j, 1], rd[j, 2], ng[r, 0], ng[r, 1], ng[r, 2],
+                                                           pfw)
+            x1x = w2o[o, 0, 0] * g1x + w2o[o, 0, 1] * g1y + w2o[o, 0, 2] * g1z
+            x1y = w2o[o, 1, 0] * g1x + w2o[o, 1, 1] * g1y + w2o[o, 1, 2] * g1z
+            x1z = w2o[o, 2, 0] * g1x + w2o[o, 2, 1] * g1y + w2o[o, 2, 2] * g1z
+            x2x = w2o[o, 0, 0] * g2x + w2o[o, 0, 1] * g2y + w2o[o, 0, 2] * g2z
+            x2y = w2o[o, 1, 0] * g2x + w2o[o, 1, 1] * g2y + w2o[o, 1, 2] * g2z
+            x2z = w2o[o, 2, 0] * g2x + w2o[o, 2, 1] * g2y + w2o[o, 2, 2] * g2z
+            if world_derivs:
+                du1, dv1, du2, dv2 = uv_axes1(g1x, g1y, g1z, g2x, g2y, g2z, ux, uy, uz, vx, vy, vz)
+            else:
+                du1, dv1, du2, dv2 = uv_axes1(x1x, x1y, x1z, x2x, x2y, x2z, ux, uy, uz, vx, vy, vz)
+            fp = aniso_setup(du1, dv1, du2, dv2)[0]
             if ctx_mode == CTX_RECORD:
                 ctx[r, 0], ctx[r, 1], ctx[r, 2] = px, py, pz
                 ctx[r, 3], ctx[r, 4] = u, v
                 ctx[r, 5], ctx[r, 6], ctx[r, 7] = ux, uy, uz
                 ctx[r, 8], ctx[r, 9], ctx[r, 10] = vx, vy, vz
-                ctx[r, 11], ctx[r, 12] = fp, pfw
+                ctx[r, C_FP], ctx[r, C_PFW] = fp, pfw
+                ctx[r, C_DUV], ctx[r, C_DUV + 1], ctx[r, C_DUV + 2], ctx[r, C_DUV + 3] = du1, dv1, du2, dv2
+                ctx[r, C_DP], ctx[r, C_DP + 1], ctx[r, C_DP + 2] = x1x, x1y, x1z
+                ctx[r, C_DP + 3], ctx[r, C_DP + 4], ctx[r, C_DP + 5] = x2x, x2y, x2z
 
         # ---- bump set-up: where the four height samples go (see each texture's height_derivatives)
         bcode = -1
-        b_u0 = b_v0 = b_f = b_du = b_dv = b_lvl = 0.0
+        b_u0 = b_v0 = b_f = b_fv = b_du = b_dv = b_lvl = 0.0
         bux = buy = buz = bvx = bvy = bvz = 0.0
         if tb >= 0:
             bcode = ints[tb, I_KIND]
             if bcode == K_IMAGE:  # central differences one texel of the selected level either side
                 b_u0 = u * floats[tb, F_SU] + floats[tb, F_OU] if math.isfinite(u) else 0.0
                 b_v0 = v * floats[tb, F_SV] + floats[tb, F_OV] if math.isfinite(v) else 0.0
-                b_f = fp * floats[tb, F_FSCALE]
+                b_f = aniso_setup(du1 * floats[tb, F_SU], dv1 * floats[tb, F_SV], du2 * floats[tb, F_SU],
+                                  dv2 * floats[tb, F_SV])[0]
                 step = 1.0
                 if ints[tb, I_FILTER] == 2:  # the four samples share this MIP level
                     b_lvl = _level_of(b_f, max(ints[tb, I_WIDTH], ints[tb, I_HEIGHT]), ints[tb, I_LUMN])
                     step = 2.0 ** b_lvl
                 b_du = step / ints[tb, I_WIDTH]
                 b_dv = step / ints[tb, I_HEIGHT]
-            elif bcode == K_UV_CHECKER:  # the checker box-filtered over max(footprint, 4% of a square)
-                b_f = max(fp if math.isfinite(fp) else 0.0, 0.04 / floats[tb, F_FREQ])
+            elif bcode == K_UV_CHECKER:  # the checker box-filtered over max(footprint, 4% of a square) per axis
+                b_f = max(_fin(math.sqrt(du1 * du1 + du2 * du2)), 0.04 / floats[tb, F_FREQ])
+                b_fv = max(_fin(math.sqrt(dv1 * dv1 + dv2 * dv2)), 0.04 / floats[tb, F_FREQ])
                 b_du = 0.5 * b_f
-                b_dv = b_du
+                b_dv = 0.5 * b_fv
             else:  # solid: 1% of the finest feature along dP/du and dP/dv
                 bux, buy, buz, bvx, bvy, bvz = _fin(ux), _fin(uy), _fin(uz), _fin(vx), _fin(vy), _fin(vz)
                 lu = math.sqrt(bux * bux + buy * buy + buz * buz)
@@ -623,63 +695,72 @@ def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist,
                 counts[1] += 1
             code = ints[ti, I_KIND]
             c0 = c1 = c2 = 0.0
-            if code == K_IMAGE:  # as image.lookup_kernel
+            if code == K_IMAGE:  # as image.lookup_aniso_kernel (colours) and image.lookup_kernel (bump)
                 filt = ints[ti, I_FILTER]
                 wrap = ints[ti, I_WRAP]
+                nl_probe = 1
+                mu = mv = 0.0
                 if bump:
-                    lev0, nl, f = ints[ti, I_LUM0], ints[ti, I_LUMN], b_f
-                    uu, vv = b_u0, b_v0
+                    lev0, nl = ints[ti, I_LUM0], ints[ti, I_LUMN]
+                    uc, vc = b_u0, b_v0
                     if s == 0:
-                        uu = b_u0 + b_du
+                        uc = b_u0 + b_du
                     elif s == 1:
-                        uu = b_u0 - b_du
+                        uc = b_u0 - b_du
                     elif s == 2:
-                        vv = b_v0 + b_dv
+                        vc = b_v0 + b_dv
                     else:
-                        vv = b_v0 - b_dv
+                        vc = b_v0 - b_dv
+                    lvl = b_lvl
                 else:
-                    lev0, nl, f = ints[ti, I_RGB0], ints[ti, I_RGBN], fp * floats[ti, F_FSCALE]
-                    uu = u * floats[ti, F_SU] + floats[ti, F_OU]
-                    vv = v * floats[ti, F_SV] + floats[ti, F_OV]
-                uu = _reduce(uu, wrap)
-                vv = _reduce(vv, wrap)
+                    lev0, nl = ints[ti, I_RGB0], ints[ti, I_RGBN]
+                    su_, sv_ = floats[ti, F_SU], floats[ti, F_SV]
+                    uc = u * su_ + floats[ti, F_OU]
+                    vc = v * sv_ + floats[ti, F_OV]
+                    lvl = 0.0
+                    if filt == 2:
+                        f, nl_probe, mu, mv = aniso_setup(du1 * su_, dv1 * sv_, du2 * su_, dv2 * sv_)
+                        lvl = _level_of(f, max(ints[ti, I_WIDTH], ints[ti, I_HEIGHT]), nl)
                 l0 = 0
                 t = 0.0
                 nsteps = 1
                 if filt == 2:
-                    lvl = b_lvl if bump else _level_of(f, max(ints[ti, I_WIDTH], ints[ti, I_HEIGHT]), nl)
                     l0 = int(np.floor(lvl))
                     t = lvl - l0
                     if l0 >= nl - 1:
                         l0 = nl - 1
                     elif t > 0.0:
                         nsteps = 2
-                for st in range(nsteps):
-                    lev = lev0 + l0 + st
-                    wt = 1.0 if nsteps == 1 else (1.0 - t if st == 0 else t)
-                    w = lev_w[lev]
-                    h = lev_h[lev]
-                    off = lev_off[lev]
-                    if filt == 0:
-                        base = off + _nearest_index(vv, h, wrap) * w + _nearest_index(uu, w, wrap)
-                        c0 += wt * texels[base, 0]
-                        c1 += wt * texels[base, 1]
-                        c2 += wt * texels[base, 2]
-                    else:
-                        i0, i1, tx = _linear_indices(uu, w, wrap)
-                        j0, j1, ty = _linear_indices(vv, h, wrap)
-                        r0 = off + j0 * w
-                        r1 = off + j1 * w
-                        w00 = (1.0 - tx) * (1.0 - ty) * wt
-                        w10 = tx * (1.0 - ty) * wt
-                        w01 = (1.0 - tx) * ty * wt
-                        w11 = tx * ty * wt
-                        c0 += (w00 * texels[r0 + i0, 0] + w10 * texels[r0 + i1, 0]
-                               + w01 * texels[r1 + i0, 0] + w11 * texels[r1 + i1, 0])
-                        c1 += (w00 * texels[r0 + i0, 1] + w10 * texels[r0 + i1, 1]
-                               + w01 * texels[r1 + i0, 1] + w11 * texels[r1 + i1, 1])
-                        c2 += (w00 * texels[r0 + i0, 2] + w10 * texels[r0 + i1, 2]
-                               + w01 * texels[r1 + i0, 2] + w11 * texels[r1 + i1, 2])
+                for pr in range(nl_probe):
+                    po = (pr + 0.5) / nl_probe - 0.5
+                    uu = _reduce(uc + po * mu, wrap)
+                    vv = _reduce(vc + po * mv, wrap)
+                    for st in range(nsteps):
+                        lev = lev0 + l0 + st
+                        wt = (1.0 if nsteps == 1 else (1.0 - t if st == 0 else t)) / nl_probe
+                        w = lev_w[lev]
+                        h = lev_h[lev]
+                        off = lev_off[lev]
+                        if filt == 0:
+                            base = off + _nearest_index(vv, h, wrap) * w + _nearest_index(uu, w, wrap)
+                            c0 += wt * texels[base, 0]
+                            c1 += wt * texels[base, 1]
+                            c2 += wt * texels[base, 2]
+                        else:
+                            i0, i1, tx = _linear_indices(uu, w, wrap)
+                            j0, j1, ty = _linear_indices(vv, h, wrap)
+                            r0 = off + j0 * w
+                            r1 = off + j1 * w
+                            w00 = (1.0 - tx) * (1.0 - ty) * wt
+                            w10 = tx * (1.0 - ty) * wt
+                            w01 = (1.0 - tx) * ty * wt
+                            w11 = tx * ty * wt
+                            c0 += (w00 * texels[r0 + i0, 0] + w10 * texels[r0 + i1, 0]
+                                   + w01 * texels[r1 + i0, 0] + w11 * texels[r1 + i1, 0])
+                            c1 += (w00 * texels[r0 + i0, 1] + w10 * texels[r0 + i1, 1]
+                                   + w01 * texels[r1 + i0, 1] + w11 * texels[r1 + i1, 1])
+                            c2 += (w00 * texels[r0 + i0, 2] + w10 * texels[r0 + i1, 2]
+                                   + w01 * texels[r1 + i0, 2] + w11 * texels[r1 + i1, 2])
                 val = c0
             elif code == K_UV_CHECKER:
                 fq = floats[ti, F_FREQ]
@@ -693,27 +774,28 @@ def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist,
                         vv = v + b_dv
                     else:
                         vv = v - b_dv
-                    val = checker2(uu * fq, vv * fq, b_f * fq)
+                    val = checker2(uu * fq, vv * fq, b_f * fq, b_fv * fq)
                 else:
-                    val = min(max(checker2(u * fq, v * fq, fp * fq), 0.0), 1.0)
+                    val = min(max(checker2(u * fq, v * fq, math.sqrt(du1 * du1 + du2 * du2) * fq,
+                                           math.sqrt(dv1 * dv1 + dv2 * dv2) * fq), 0.0), 1.0)
             else:
                 octaves = ints[ti, I_OCTAVES]
                 if bump:
                     val = 0.0
                     if s == 0 and b_du > 0:
                         val = solid_value1(floats, perms, ti, code, octaves, px + b_du * bux, py + b_du * buy,
-                                           pz + b_du * buz, pfw)
+                                           pz + b_du * buz, x1x, x1y, x1z, x2x, x2y, x2z)
                     elif s == 1 and b_du > 0:
                         val = solid_value1(floats, perms, ti, code, octaves, px - b_du * bux, py - b_du * buy,
-                                           pz - b_du * buz, pfw)
+                                           pz - b_du * buz, x1x, x1y, x1z, x2x, x2y, x2z)
                     elif s == 2 and b_dv > 0:
                         val = solid_value1(floats, perms, ti, code, octaves, px + b_dv * bvx, py + b_dv * bvy,
-                                           pz + b_dv * bvz, pfw)
+                                           pz + b_dv * bvz, x1x, x1y, x1z, x2x, x2y, x2z)
                     elif s == 3 and b_dv > 0:
                         val = solid_value1(floats, perms, ti, code, octaves, px - b_dv * bvx, py - b_dv * bvy,
-                                           pz - b_dv * bvz, pfw)
+                                           pz - b_dv * bvz, x1x, x1y, x1z, x2x, x2y, x2z)
                 else:
-                    val = solid_value1(floats, perms, ti, code, octaves, px, py, pz, pfw)
+                    val = solid_value1(floats, perms, ti, code, octaves, px, py, pz, x1x, x1y, x1z, x2x, x2y, x2z)
             if bump:
                 if s == 0:
                     h0 = val

@@ -17,11 +17,24 @@ checker        value = parity(floor(frequency u) + floor(frequency v))   (space 
 
 ``color = colors[0] + value * (colors[1] - colors[0])`` (a linear ramp).
 
-Anti-aliasing: the checker is box-filtered in closed form over the footprint
-(``ctx.footprint`` in uv, ``ctx.p_footprint`` in object space); noise and
-turbulence fade octaves past Nyquist to their mean; the wood / marble sine is
-box-filtered analytically.  With a zero / absent footprint everything is point
-sampled.
+Anti-aliasing: the checker is box-filtered in closed form over the footprint;
+noise and turbulence fade octaves past Nyquist to their mean; the wood / marble
+sine is box-filtered analytically.  With a zero / absent footprint everything is
+point sampled.  The footprint is anisotropic when the context carries its axes
+(``ctx.duv`` in uv, ``ctx.dp`` in object space; see ``renderer/surface.py``):
+
+* uv checker: a box per axis, ``W_u = sqrt(du1^2 + du2^2)`` and ``W_v`` likewise
+  (:func:`axis_widths`);
+* solid textures map the two object-space axes into texture space (``T_i = A dp_i``);
+  the object checker box-filters each texture axis over ``sqrt(T1_x^2 + T2_x^2)``
+  (etc.) -- a surface that does not move along an axis (a plane y = 0) gets width 0
+  there; noise, turbulence, wood and marble use one isotropic width, the
+  geometric mean ``sqrt(|T1| |T2|)`` (for perpendicular axes, the square root of the
+  footprint's area).
+
+Without axes (``TextureContext.from_uv`` / ``from_points``), the isotropic widths
+``ctx.footprint`` (uv) and ``ctx.p_footprint`` (object space, times the transform's
+largest inverse stretch) are used.
 
 ``height_derivatives`` of solid textures: central differences of ``value`` along
 ``dpdu`` and ``dpdv`` (``(V(p + d Pu) - V(p - d Pu)) / 2d``) -- the chain rule
@@ -97,15 +110,32 @@ def _square_mean(x: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 
 def checker_value(coords: np.ndarray, width: np.ndarray | None = None) -> np.ndarray:
-    """Box-filtered parity of sum(floor(coords)) for (n, k) coords, filter width (n,) in the same units."""
+    """Box-filtered parity of sum(floor(coords)) for (n, k) coords in the same units as the filter width:
+    (n,) one width for every axis, or (n, k) a width per axis (a box aligned with the axes)."""
     c = np.asarray(coords, dtype=np.float64)
     c = np.where(np.isfinite(c), c, 0.0)
-    w = np.zeros(c.shape[0]) if width is None else np.where(np.isfinite(width), np.maximum(width, 0.0), 1e30)
-    out = _square_mean(c[:, 0], w)
+    if width is None:
+        w = np.zeros((c.shape[0], 1))
+    else:
+        w = np.asarray(width, dtype=np.float64)
+        w = np.where(np.isfinite(w), np.maximum(w, 0.0), 1e30)
+        w = w[:, None] if w.ndim == 1 else w
+    col = (lambda k: w[:, 0]) if w.shape[1] == 1 else (lambda k: w[:, k])
+    out = _square_mean(c[:, 0], col(0))
     for k in range(1, c.shape[1]):
-        d = _square_mean(c[:, k], w)
+        d = _square_mean(c[:, k], col(k))
         out = out + d - 2.0 * out * d  # E[a xor b] for independent a, b
     return out
+
+
+def axis_widths(axes: np.ndarray) -> np.ndarray:
+    """Return (n, k) per-coordinate widths of footprints with two full-width axes `axes` (n, 2, k).
+
+    The width along coordinate i is ``sqrt(a1_i^2 + a2_i^2)``: the box with the footprint's variance
+    along that coordinate (exact for an axis-aligned footprint; 0 where the footprint does not extend).
+    """
+    a = np.asarray(axes, dtype=np.float64)
+    return np.sqrt(a[:, 0] * a[:, 0] + a[:, 1] * a[:, 1])
 
 
 # --------------------------------------------------------------------------- textures
@@ -143,7 +173,23 @@ class _Solid:
             fw = np.broadcast_to(np.asarray(p_footprint, dtype=np.float64), (q.shape[0],)) * self._fw_scale
         return np.clip(self._eval(q, fw), 0.0, 1.0)
 
+    def value_axes(self, p, dp) -> np.ndarray:
+        """(n,) value at object-space points p (n, 3) filtered over footprints with object-space axes dp (n, 2, 3)."""
+        q = self.texture_points(p)
+        with np.errstate(invalid="ignore", over="ignore"):  # non-finite axes give non-finite widths: see _widths
+            t = np.asarray(dp, dtype=np.float64).reshape(-1, 2, 3) @ self.A.T  # the axes in texture space
+            widths = axis_widths(t)
+            iso = np.sqrt(np.sqrt(np.einsum("ij,ij->i", t[:, 0], t[:, 0]))
+                          * np.sqrt(np.einsum("ij,ij->i", t[:, 1], t[:, 1])))
+        return np.clip(self._eval_axes(q, widths, iso), 0.0, 1.0)
+
+    def _eval_axes(self, q: np.ndarray, widths: np.ndarray, iso: np.ndarray) -> np.ndarray:
+        # value at texture points q (n, 3) over per-axis widths (n, 3), or the isotropic width iso (n,)
+        return self._eval(q, iso)
+
     def value(self, ctx: TextureContext) -> np.ndarray:
+        if ctx.dp is not None:
+            return self.value_axes(ctx.p, ctx.dp)
         return self.value_at(ctx.p, ctx.p_footprint)
 
     def color(self, ctx: TextureContext) -> np.ndarray:
@@ -159,8 +205,11 @@ class _Solid:
         du = np.where(lu > 0, self._step / np.where(lu > 0, lu, 1.0), 0.0)
         dv = np.where(lv > 0, self._step / np.where(lv > 0, lv, 1.0), 0.0)
         pts = np.concatenate([p + du[:, None] * pu, p - du[:, None] * pu, p + dv[:, None] * pv, p - dv[:, None] * pv])
-        fw = None if ctx.p_footprint is None else np.tile(np.asarray(ctx.p_footprint, np.float64).reshape(-1), 4)
-        val = self.value_at(pts, fw)
+        if ctx.dp is not None:
+            val = self.value_axes(pts, np.tile(np.asarray(ctx.dp, np.float64).reshape(-1, 2, 3), (4, 1, 1)))
+        else:
+            fw = None if ctx.p_footprint is None else np.tile(np.asarray(ctx.p_footprint, np.float64).reshape(-1), 4)
+            val = self.value_at(pts, fw)
         hu = np.where(du > 0, (val[:n] - val[n:2 * n]) / (2.0 * np.where(du > 0, du, 1.0)), 0.0)
         hv = np.where(dv > 0, (val[2 * n:3 * n] - val[3 * n:]) / (2.0 * np.where(dv > 0, dv, 1.0)), 0.0)
         return hu, hv
@@ -241,6 +290,10 @@ class ObjectCheckerData(_Solid):
         f = self.frequency
         return checker_value(q * f, None if fw is None else fw * f)
 
+    def _eval_axes(self, q, widths, iso):
+        f = self.frequency
+        return checker_value(q * f, widths * f)
+
 
 class UVCheckerData:
     """A checker of `frequency` squares per unit of u and v; value 0 -> colors[0] at (0, 0)."""
@@ -258,24 +311,34 @@ class UVCheckerData:
         w = None if footprint is None else np.broadcast_to(np.asarray(footprint, np.float64), (uv.shape[0],)) * f
         return checker_value(uv * f, w)
 
+    def _widths(self, ctx: TextureContext, n: int) -> np.ndarray:
+        # (n, 2) filter widths along u and v: per axis from ctx.duv, else ctx.footprint for both
+        if ctx.duv is not None:
+            return axis_widths(np.broadcast_to(np.asarray(ctx.duv, np.float64), (n, 2, 2)))
+        fp = np.zeros(n) if ctx.footprint is None else np.broadcast_to(np.asarray(ctx.footprint, np.float64), (n,))
+        return np.stack([fp, fp], axis=1)
+
     def value(self, ctx: TextureContext) -> np.ndarray:
-        return self.value_at_uv(ctx.uv, ctx.footprint)
+        if ctx.duv is None:
+            return self.value_at_uv(ctx.uv, ctx.footprint)
+        uv = np.asarray(ctx.uv, dtype=np.float64).reshape(-1, 2)
+        return checker_value(uv * self.frequency, self._widths(ctx, uv.shape[0]) * self.frequency)
 
     def color(self, ctx: TextureContext) -> np.ndarray:
         return ramp(self.colors, self.value(ctx))
 
     def height_derivatives(self, ctx: TextureContext) -> tuple[np.ndarray, np.ndarray]:
-        # derivative of the checker box-filtered over max(footprint, 4% of a square): bevelled edges
+        # derivative of the checker box-filtered over max(footprint, 4% of a square) per axis: bevelled edges
         uv = np.asarray(ctx.uv, dtype=np.float64).reshape(-1, 2)
         n = uv.shape[0]
-        fp = np.zeros(n) if ctx.footprint is None else np.broadcast_to(np.asarray(ctx.footprint, np.float64), (n,))
-        fp = np.where(np.isfinite(fp), fp, 0.0)
-        w = np.maximum(fp, 0.04 / self.frequency)
-        d = 0.5 * w
-        ex = np.stack([d, np.zeros(n)], axis=1)
-        ey = np.stack([np.zeros(n), d], axis=1)
-        val = self.value_at_uv(np.concatenate([uv + ex, uv - ex, uv + ey, uv - ey]), np.tile(w, 4))
-        return (val[:n] - val[n:2 * n]) / (2 * d), (val[2 * n:3 * n] - val[3 * n:]) / (2 * d)
+        fw = self._widths(ctx, n)
+        w = np.maximum(np.where(np.isfinite(fw), fw, 0.0), 0.04 / self.frequency)  # (n, 2)
+        du, dv = 0.5 * w[:, 0], 0.5 * w[:, 1]
+        ex = np.stack([du, np.zeros(n)], axis=1)
+        ey = np.stack([np.zeros(n), dv], axis=1)
+        val = checker_value(np.concatenate([uv + ex, uv - ex, uv + ey, uv - ey]) * self.frequency,
+                            np.tile(w, (4, 1)) * self.frequency)
+        return (val[:n] - val[n:2 * n]) / (2 * du), (val[2 * n:3 * n] - val[3 * n:]) / (2 * dv)
 
 
 # --------------------------------------------------------------------------- volume densities

@@ -199,19 +199,33 @@ def test_recorded_contexts_match_texture_context(cs):
     ctx = np.zeros((m, K.N_CTX))
     mt = cs.materials
     vals = [np.ascontiguousarray(a[sf.mat]) for a in (mt.diffuse, mt.specular, mt.emissive, mt.reflect, mt.transmit)]
+    spread = np.random.default_rng(3).uniform(0.2, 1.0, len(rays)) * cs.camera.pixel_spread  # per camera sample
     K.texture_stage_kernel(sf.p, sf.ng, sf.ns.copy(), sf.mat, sf.obj, sf.kind, sf.prim, sf.u, sf.v, rays.o, rays.d,
-                           rays.dist, idx, geo, mats, table.arrays(), float(cs.camera.pixel_spread), *vals,
+                           rays.dist, idx, geo, mats, table.arrays(), spread[rays.out[idx]], *vals,
                            np.zeros(3, np.int64), ctx, K.CTX_RECORD)
     need = (mt.tex[sf.mat] >= 0).any(axis=1) | (mt.bump_tex[sf.mat] >= 0)
     rows = np.nonzero(need)[0]
-    ref = S.texture_context(cs, sf, rays, idx, rows)
+    ref = S.texture_context(cs, sf, rays, idx, rows, spread)
     c = ctx[rows]
-    assert np.isfinite(c).all()
+    # finite, but for the MIP width of zero derivatives (a sphere's centre: the coarsest level)
+    assert np.isfinite(np.delete(c, K.C_FP, axis=1)).all() and not np.isnan(c[:, K.C_FP]).any()
     for got, want in ((c[:, 0:3], ref.p), (c[:, 3:5], ref.uv), (c[:, 5:8], ref.dpdu), (c[:, 8:11], ref.dpdv)):
         assert np.abs(got - want).max() < TOL
-    assert np.allclose(c[:, 11], ref.footprint, rtol=1e-12, atol=0)
-    assert np.allclose(c[:, 12], ref.p_footprint, rtol=1e-12, atol=0)
-    assert (ref.footprint == 0).any() or (c[:, 12] == 0).any()  # zero path lengths were exercised
+    assert np.allclose(c[:, K.C_FP], ref.footprint, rtol=1e-9, atol=0, equal_nan=False)
+    assert np.allclose(c[:, K.C_PFW], ref.p_footprint, rtol=1e-12, atol=0)
+    # the footprint's axes, in uv and object space
+    scale = np.abs(ref.duv).max(axis=(1, 2))[:, None]
+    assert np.abs(c[:, K.C_DUV:K.C_DUV + 4] - ref.duv.reshape(-1, 4)).max(axis=1).max() < TOL * max(1, scale.max())
+    assert np.allclose(c[:, K.C_DUV:K.C_DUV + 4], ref.duv.reshape(-1, 4), rtol=1e-8, atol=1e-12)
+    assert np.allclose(c[:, K.C_DP:K.C_DP + 6], ref.dp.reshape(-1, 6), rtol=1e-12, atol=1e-15)
+    assert (ref.footprint == 0).any() or (c[:, K.C_PFW] == 0).any()  # zero path lengths were exercised
+    # the major axis is the minor one stretched by 1 / |cos| (at most 1 / COS_MIN), both in the tangent plane
+    d, ng = rays.d[idx[rows]], sf.ng[rows]
+    cos = np.maximum(np.abs(np.einsum("ij,ij->i", d, ng)), K.COS_MIN)
+    world = np.einsum("nij,nkj->nki", np.linalg.inv(cs.obj_world_to_object[sf.obj[rows]][:, :3, :3]), ref.dp)
+    l1, l2 = np.linalg.norm(world[:, 0], axis=1), np.linalg.norm(world[:, 1], axis=1)
+    assert np.allclose(l2, ref.p_footprint) and np.allclose(l1, ref.p_footprint / cos)
+    assert np.abs(np.einsum("nkj,nj->nk", world, ng)).max() < 1e-9 * max(1.0, l1.max())
 
 
 def _given(cs, ti, ctx: TextureContext, ns, ng, wo, scale):
@@ -221,18 +235,20 @@ def _given(cs, ti, ctx: TextureContext, ns, ng, wo, scale):
     table = K.build_table(cs.textures, every, every)
     n = ctx.n
     mats = (np.array([[ti, -1, -1, -1, -1]], np.int64), np.array([ti], np.int64), np.array([scale], np.float64))
-    c = np.concatenate([ctx.p, ctx.uv, ctx.dpdu, ctx.dpdv, ctx.footprint[:, None], ctx.p_footprint[:, None]], axis=1)
+    c = np.concatenate([ctx.p, ctx.uv, ctx.dpdu, ctx.dpdv, ctx.footprint[:, None], ctx.p_footprint[:, None],
+                        ctx.duv.reshape(n, 4), ctx.dp.reshape(n, 6)], axis=1)
     vals = [np.zeros((n, 3)) for _ in range(5)]
     out_ns = ns.copy()
     z = np.zeros(n, np.int64)
     K.texture_stage_kernel(np.zeros((n, 3)), ng, out_ns, z, z, z.astype(np.int8), z, np.zeros(n), np.zeros(n),
-                           np.zeros((n, 3)), -wo, np.zeros(n), np.arange(n), geo, mats, table.arrays(), 1.0,
+                           np.zeros((n, 3)), -wo, np.zeros(n), np.arange(n), geo, mats, table.arrays(), np.ones(n),
                            *vals, np.zeros(3, np.int64), np.ascontiguousarray(c), K.CTX_GIVEN)
     return vals[0], out_ns
 
 
 def random_contexts(n, seed):
-    """TextureContexts of n hits with wild uvs, zero / negative / NaN / inf footprints, zero derivatives."""
+    """TextureContexts of n hits with wild uvs, zero / negative / NaN / inf footprints, zero derivatives, and
+    anisotropic footprint axes (isotropic, slanted, up to 100:1, zero, NaN, inf)."""
     rng = np.random.default_rng(seed)
     p = rng.normal(size=(n, 3)) * 2
     uv = rng.normal(size=(n, 2)) * 3
@@ -250,7 +266,22 @@ def random_contexts(n, seed):
     pfw = rng.random(n) * 0.1
     pfw[::9] = 0.0
     pfw[5::29] = np.inf
-    return TextureContext(p=p, uv=uv, dpdu=dpdu, dpdv=dpdv, footprint=fp, p_footprint=pfw)
+    # axes: a random direction, a perpendicular one shorter by up to 100x
+    ang = rng.random(n) * 2 * np.pi
+    major = rng.random(n) * 0.3
+    ratio = np.exp(rng.uniform(0, np.log(100), n))
+    e = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    duv = np.stack([major[:, None] * e, (major / ratio)[:, None] * np.stack([-e[:, 1], e[:, 0]], axis=1)], axis=1)
+    duv[::8, 1] = duv[::8, 0][:, ::-1] * [1, -1]  # isotropic
+    duv[1::10] = rng.normal(size=(len(duv[1::10]), 2, 2)) * 0.1  # not perpendicular
+    duv[2::12] = 0.0
+    duv[3::31, 0, 0] = np.nan
+    duv[4::37, 1, 1] = np.inf
+    dp = rng.normal(size=(n, 2, 3)) * 0.1
+    dp[::9] = 0.0
+    dp[1::21, 0] = 0.0  # a line footprint
+    dp[5::29, 1, 2] = np.inf
+    return TextureContext(p=p, uv=uv, dpdu=dpdu, dpdv=dpdv, footprint=fp, p_footprint=pfw, duv=duv, dp=dp)
 
 
 @pytest.mark.parametrize("name", sorted(TEXTURES))
