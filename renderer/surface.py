@@ -14,11 +14,33 @@ Texture coordinates per object (``mapping``):
   ``point``; boxes: each face is the unit square [0, 1]^2 across its extent;
   meshes without uvs: object-space (x, y).
 
-Footprint (for MIP level selection): the width of a camera-sample cell (half a
-pixel: the adaptive sampler starts at quadrants) grows linearly with the path
-length, ``w = pixel_spread / 2 * distance``, is stretched by ``1 / |cos theta|``
-at grazing incidence (so a receding checkerboard blurs to its mean instead of
-aliasing) and converted to uv units by the geometric mean of |dP/du| and |dP/dv|.
+Footprint (texture filtering).  Each camera sample stands for a share of its
+pixel, so its footprint is a cone of width ``w = spread * distance`` (path
+length) with ``spread = pixel_spread / sqrt(N)`` (:func:`sample_spread`), N the
+samples per pixel the sample stands among (:func:`samples_per_pixel`: uniform
+``spp``; adaptive ``4**level`` of its cell; progressive the power-of-two prefix of
+the pixel's sequence it completes) -- the way pbrt scales ray differentials by
+1/sqrt(spp).  It is a pure function of the sample's in-pixel index, computed once
+per ``radiance()`` call and looked up by each ray's camera sample (``rays.out``),
+so secondary rays inherit it and images stay bit-identical for any tiling,
+batching or worker count.  As N grows every footprint shrinks and the pixel
+converges to the texture's area average over the pixel, not to a blurred one.
+
+On the surface the footprint is two full-width axes in the tangent plane (a
+square cross-section's covariance is isotropic, so any pair of perpendicular
+axes describes it, whatever the square's rotation):
+``a1`` along the ray direction projected on the plane, of length
+``w / max(|cos theta|, COS_MIN)`` (theta between ray and geometric normal,
+COS_MIN = 1e-3), and ``a2 = n x a1`` of length w.  They are carried into object
+space by the object's world-to-object matrix (``ctx.dp``) and into uv by a
+least-squares solve ``a = du dP/du + dv dP/dv`` in the derivatives' own space
+(``ctx.duv``; where dP/du and dP/dv are parallel or zero, width |a| over the
+geometric mean of |dP/du|, |dP/dv|).  The textures use them as
+:mod:`renderer.textures.image` (MIP level from the minor width, up to 8 probes
+along the major axis) and :mod:`renderer.textures.procedural` (a box per uv or
+texture-space axis for checkers; an isotropic width for noise) document.
+``ctx.footprint`` (the minor width in uv) and ``ctx.p_footprint`` (w) remain
+as the isotropic summaries that contexts without axes use.
 
 Implementation: :func:`apply_textures` runs the whole stage in one numba loop
 (:func:`renderer.textures.kernels.texture_stage_kernel`) over a table of the
@@ -180,13 +202,13 @@ def texture_context(cs: CompiledScene, sf, rays, idx: np.ndarray, rows: np.ndarr
     y1 = np.where(world[:, None], g1, x1)
     y2 = np.where(world[:, None], g2, x2)
     duv = np.stack([_to_uv(y1, dpdu, dpdv), _to_uv(y2, dpdu, dpdv)], axis=1)
-    # the isotropic uv width (informative; lookups use the axes): the MIP-selecting minor width
+    # the isotropic uv width (a summary; lookups use the axes): the minor width
     iso = _fallback_scale(dpdu, dpdv)
     deg = ~_regular(dpdu, dpdv)
     duv[deg, 0, 0], duv[deg, 0, 1] = _norm(y1[deg]) / iso[deg], 0.0
     duv[deg, 1, 0], duv[deg, 1, 1] = 0.0, _norm(y2[deg]) / iso[deg]
     footprint = np.empty(m)
-    aniso_widths(np.ascontiguousarray(duv), 1.0, 1.0, footprint)
+    aniso_widths(np.ascontiguousarray(duv), 1.0, 1.0, 0.0, footprint)
     return TextureContext(p=p_obj, uv=uv, dpdu=dpdu, dpdv=dpdv, footprint=footprint, p_footprint=width,
                           duv=duv, dp=np.stack([x1, x2], axis=1))
 

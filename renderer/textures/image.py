@@ -17,9 +17,10 @@ Conventions
   footprint of 0, negative, NaN or below one texel gives level 0, inf the
   coarsest level).  ``nearest`` and ``bilinear`` always read level 0.
 * Anisotropic footprints (``ctx.duv``: two axes in uv, see ``renderer/surface.py``), trilinear
-  only: the level comes from the footprint's minor width, raised to major / ``MAX_PROBES`` (8), and
-  ``ceil(major / minor)`` trilinear probes spread evenly along the major axis are averaged
-  (:func:`aniso_setup`).  An isotropic footprint (one probe) gives the plain trilinear lookup.
+  only: ``n = round(major / minor)`` (at most ``MAX_PROBES`` = 8) trilinear probes spread evenly
+  along the major axis are averaged, each at the level of ``max(minor, major / n)`` (the share of
+  the footprint it covers); a footprint within one level-0 texel takes one probe
+  (:func:`aniso_setup`).  An isotropic footprint gives the plain trilinear lookup.
 * The pyramid: level k+1 is the 2x2 box average of level k in linear space.  Odd
   sizes halve to ``max(1, size // 2)`` with an exact area-weighted box (each
   output texel averages the input area it covers), so every level has exactly
@@ -242,16 +243,17 @@ MAX_PROBES = 8  # most probes an anisotropic lookup takes along its footprint's 
 
 
 @njit(cache=True)
-def aniso_setup(a1u, a1v, a2u, a2v):
+def aniso_setup(a1u, a1v, a2u, a2v, maxdim):
     """Return (width, probes, du, dv) of an anisotropic trilinear lookup of footprint axes a1, a2 (uv units).
 
     The footprint is the parallelogram spanned by the full-width axes a1 = (a1u, a1v), a2 = (a2u, a2v);
     its covariance ``S = a1 a1^T + a2 a2^T`` has principal widths ``major >= minor`` (a box of width W
-    has the variance W^2 / 12 that a width-W axis contributes).  The MIP level is chosen from the minor
-    width (``width``, for :func:`_level_of`), raised to ``major / MAX_PROBES`` so that no more than
-    MAX_PROBES probes are needed; the probes, ``ceil(major / minor)`` of them, are spread evenly over
-    the major axis (du, dv), whose full length is `major`.  NaN axes give width 0 (level 0), infinite
-    ones an infinite width (the coarsest level), one probe each.
+    has the variance W^2 / 12 that a width-W axis contributes).  ``n = round(major / minor)`` probes,
+    at most MAX_PROBES, one if the whole footprint is within a texel of level 0 (``maxdim`` texels per
+    unit), are spread evenly over the major axis (du, dv), whose full length is `major`; each is a
+    trilinear lookup at the level of ``width = max(minor, major / n)``, the share of the footprint
+    it covers (for :func:`_level_of`).  NaN axes give width 0 (level 0), infinite ones an infinite
+    width (the coarsest level), one probe each.
     """
     suu = a1u * a1u + a2u * a2u
     svv = a1v * a1v + a2v * a2v
@@ -266,10 +268,15 @@ def aniso_setup(a1u, a1v, a2u, a2v):
     disc = math.sqrt(dif * dif + suv * suv)
     lmax = half + disc
     major = math.sqrt(lmax)
-    minor = max(math.sqrt(max(half - disc, 0.0)), major / MAX_PROBES)
-    n = min(max(int(math.ceil(major / minor - 1e-9)), 1), MAX_PROBES)
-    if n == 1:
+    minor = min(abs(a1u * a2v - a1v * a2u) / major, major)  # det S = area^2 = major^2 minor^2: no cancellation
+    if major * maxdim <= 1.0:  # magnified: bilinear on level 0 reconstructs the whole footprint
         return minor, 1, 0.0, 0.0
+    n = MAX_PROBES
+    if minor * MAX_PROBES > major:
+        n = min(max(int(major / minor + 0.5), 1), MAX_PROBES)
+    width = max(minor, major / n)
+    if n == 1:
+        return width, 1, 0.0, 0.0
     if suu >= svv:
         ex, ey = lmax - svv, suv
     else:
@@ -279,7 +286,7 @@ def aniso_setup(a1u, a1v, a2u, a2v):
         ex, ey = ex / le, ey / le
     else:
         ex, ey = 1.0, 0.0
-    return minor, n, major * ex, major * ey
+    return width, n, major * ex, major * ey
 
 
 @njit(cache=True)
@@ -302,7 +309,8 @@ def lookup_aniso_kernel(data, offs, ws, hs, uv, duv, filt, wrap, su, sv, ou, ov,
         n = 1
         mu = mv = 0.0
         if filt == 2:
-            fw, n, mu, mv = aniso_setup(duv[k, 0, 0] * su, duv[k, 0, 1] * sv, duv[k, 1, 0] * su, duv[k, 1, 1] * sv)
+            fw, n, mu, mv = aniso_setup(duv[k, 0, 0] * su, duv[k, 0, 1] * sv, duv[k, 1, 0] * su, duv[k, 1, 1] * sv,
+                                        maxdim)
             lvl = _level_of(fw, maxdim, nl)
         l0 = int(np.floor(lvl))
         t = lvl - l0
@@ -340,10 +348,10 @@ def lookup_aniso_kernel(data, offs, ws, hs, uv, duv, filt, wrap, su, sv, ou, ov,
 
 
 @njit(cache=True)
-def aniso_widths(duv, su, sv, out):
+def aniso_widths(duv, su, sv, maxdim, out):
     """out[k] = the MIP-selecting width (:func:`aniso_setup`) of footprint axes duv[k] (2, 2) scaled by (su, sv)."""
     for k in range(duv.shape[0]):
-        out[k] = aniso_setup(duv[k, 0, 0] * su, duv[k, 0, 1] * sv, duv[k, 1, 0] * su, duv[k, 1, 1] * sv)[0]
+        out[k] = aniso_setup(duv[k, 0, 0] * su, duv[k, 0, 1] * sv, duv[k, 1, 0] * su, duv[k, 1, 1] * sv, maxdim)[0]
 
 
 def _levels_np(fp: np.ndarray, maxdim: int, nlevels: int) -> np.ndarray:
@@ -503,7 +511,7 @@ class ImageTextureData:
         if ctx.duv is not None:  # the minor axis's width selects the level (as color does)
             fp = np.empty(n)
             aniso_widths(np.ascontiguousarray(np.broadcast_to(np.asarray(ctx.duv, np.float64), (n, 2, 2))),
-                         su, sv, fp)
+                         su, sv, max(self.width, self.height), fp)
         else:
             fp = _as_fp(ctx.footprint, n) * self._fscale
         step = np.ones(n)

@@ -13,11 +13,12 @@ stays as the tests' oracle:
 
 * the texture context (``renderer.surface.texture_context``): object-space
   point, uv per mapping (:mod:`.mapping`, Mogenet triangle derivatives of
-  :func:`.bump.triangle_derivatives`, plane axes, box faces), dP/du, dP/dv, the
-  uv footprint and the object-space footprint width;
+  :func:`.bump.triangle_derivatives`, plane axes, box faces), dP/du, dP/dv and the
+  footprint's two tangent-plane axes in uv and object space (:func:`footprint_axes1`,
+  :func:`uv_axes1`);
 * colours: ``CompiledTexture.color`` of every kind (image nearest / bilinear /
-  trilinear with repeat / clamp / mirror wrapping, box-filtered checkers, noise,
-  turbulence, wood, marble);
+  anisotropic trilinear with repeat / clamp / mirror wrapping, checkers box-filtered
+  per axis, noise, turbulence, wood, marble);
 * bump: ``CompiledTexture.height_derivatives``, :func:`.bump.blinn_normal`
   (``project=True``) and :func:`.bump.bound_shading_normal` (``cos_min=0.01``).
 
@@ -616,8 +617,8 @@ def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist,
                 du1, dv1, du2, dv2 = uv_axes1(g1x, g1y, g1z, g2x, g2y, g2z, ux, uy, uz, vx, vy, vz)
             else:
                 du1, dv1, du2, dv2 = uv_axes1(x1x, x1y, x1z, x2x, x2y, x2z, ux, uy, uz, vx, vy, vz)
-            fp = aniso_setup(du1, dv1, du2, dv2)[0]
             if ctx_mode == CTX_RECORD:
+                fp = aniso_setup(du1, dv1, du2, dv2, 0.0)[0]  # the isotropic summary, for the tests
                 ctx[r, 0], ctx[r, 1], ctx[r, 2] = px, py, pz
                 ctx[r, 3], ctx[r, 4] = u, v
                 ctx[r, 5], ctx[r, 6], ctx[r, 7] = ux, uy, uz
@@ -637,7 +638,7 @@ def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist,
                 b_u0 = u * floats[tb, F_SU] + floats[tb, F_OU] if math.isfinite(u) else 0.0
                 b_v0 = v * floats[tb, F_SV] + floats[tb, F_OV] if math.isfinite(v) else 0.0
                 b_f = aniso_setup(du1 * floats[tb, F_SU], dv1 * floats[tb, F_SV], du2 * floats[tb, F_SU],
-                                  dv2 * floats[tb, F_SV])[0]
+                                  dv2 * floats[tb, F_SV], max(ints[tb, I_WIDTH], ints[tb, I_HEIGHT]))[0]
                 step = 1.0
                 if ints[tb, I_FILTER] == 2:  # the four samples share this MIP level
                     b_lvl = _level_of(b_f, max(ints[tb, I_WIDTH], ints[tb, I_HEIGHT]), ints[tb, I_LUMN])
@@ -719,8 +720,9 @@ def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist,
                     vc = v * sv_ + floats[ti, F_OV]
                     lvl = 0.0
                     if filt == 2:
-                        f, nl_probe, mu, mv = aniso_setup(du1 * su_, dv1 * sv_, du2 * su_, dv2 * sv_)
-                        lvl = _level_of(f, max(ints[ti, I_WIDTH], ints[ti, I_HEIGHT]), nl)
+                        md = max(ints[ti, I_WIDTH], ints[ti, I_HEIGHT])
+                        f, nl_probe, mu, mv = aniso_setup(du1 * su_, dv1 * sv_, du2 * su_, dv2 * sv_, md)
+                        lvl = _level_of(f, md, nl)
                 l0 = 0
                 t = 0.0
                 nsteps = 1

@@ -211,7 +211,11 @@ def test_recorded_contexts_match_texture_context(cs):
     assert np.isfinite(np.delete(c, K.C_FP, axis=1)).all() and not np.isnan(c[:, K.C_FP]).any()
     for got, want in ((c[:, 0:3], ref.p), (c[:, 3:5], ref.uv), (c[:, 5:8], ref.dpdu), (c[:, 8:11], ref.dpdv)):
         assert np.abs(got - want).max() < TOL
-    assert np.allclose(c[:, K.C_FP], ref.footprint, rtol=1e-9, atol=0, equal_nan=False)
+    # the minor width of a thin footprint is a difference of large products: compare it relative to the major
+    major = np.linalg.norm(ref.duv, axis=2).max(axis=1)
+    with np.errstate(invalid="ignore"):
+        err = np.abs(c[:, K.C_FP] - ref.footprint)
+    assert ((c[:, K.C_FP] == ref.footprint) | (err <= 1e-9 * (ref.footprint + major))).all()
     assert np.allclose(c[:, K.C_PFW], ref.p_footprint, rtol=1e-12, atol=0)
     # the footprint's axes, in uv and object space
     scale = np.abs(ref.duv).max(axis=(1, 2))[:, None]
