@@ -283,10 +283,9 @@ def aniso_setup(a1u, a1v, a2u, a2v, maxdim):
         ex, ey = suv, lmax - suu
     le = math.sqrt(ex * ex + ey * ey)
     if le > 0.0 and math.isfinite(le):
-        ex, ey = ex / le, ey / le
-    else:
-        ex, ey = 1.0, 0.0
-    return width, n, major * ex, major * ey
+        s = major / le
+        return width, n, ex * s, ey * s
+    return width, n, major, 0.0
 
 
 @njit(cache=True)
@@ -319,13 +318,14 @@ def lookup_aniso_kernel(data, offs, ws, hs, uv, duv, filt, wrap, su, sv, ou, ov,
             l0 = nl - 1
         elif t > 0.0:
             nsteps = 2
+        inv_n = 1.0 / n
         for pr in range(n):
-            o = (pr + 0.5) / n - 0.5
+            o = (pr + 0.5) * inv_n - 0.5
             u = _reduce(uc + o * mu, wrap)
             v = _reduce(vc + o * mv, wrap)
             for s in range(nsteps):
                 lev = l0 + s
-                wt = (1.0 if nsteps == 1 else (1.0 - t if s == 0 else t)) / n
+                wt = (1.0 if nsteps == 1 else (1.0 - t if s == 0 else t)) * inv_n
                 w = ws[lev]
                 h = hs[lev]
                 off = offs[lev]

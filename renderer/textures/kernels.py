@@ -344,7 +344,8 @@ def footprint_axes1(dx, dy, dz, nx, ny, nz, w):
     tx, ty, tz = dx - dn * nx, dy - dn * ny, dz - dn * nz
     lt = math.sqrt(tx * tx + ty * ty + tz * tz)
     if lt > 1e-6:
-        tx, ty, tz = tx / lt, ty / lt, tz / lt
+        il = 1.0 / lt
+        tx, ty, tz = tx * il, ty * il, tz * il
     else:
         sign = 1.0 if nz >= 0.0 else -1.0
         a = -1.0 / (sign + nz)
@@ -733,13 +734,14 @@ def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist,
                         l0 = nl - 1
                     elif t > 0.0:
                         nsteps = 2
+                inv_n = 1.0 / nl_probe
                 for pr in range(nl_probe):
-                    po = (pr + 0.5) / nl_probe - 0.5
+                    po = (pr + 0.5) * inv_n - 0.5
                     uu = _reduce(uc + po * mu, wrap)
                     vv = _reduce(vc + po * mv, wrap)
                     for st in range(nsteps):
                         lev = lev0 + l0 + st
-                        wt = (1.0 if nsteps == 1 else (1.0 - t if st == 0 else t)) / nl_probe
+                        wt = (1.0 if nsteps == 1 else (1.0 - t if st == 0 else t)) * inv_n
                         w = lev_w[lev]
                         h = lev_h[lev]
                         off = lev_off[lev]
