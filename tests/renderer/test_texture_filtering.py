@@ -175,3 +175,17 @@ def test_anisotropic_lookup_matches_the_supersampled_footprint_better_than_an_is
     w = rng.random(k) * 0.05
     iso_duv = np.stack([np.stack([w, 0 * w], 1), np.stack([0 * w, w], 1)], axis=1)
     assert np.allclose(tex.lookup_aniso(uv, iso_duv), tex.lookup(uv, w), atol=1e-12)
+
+
+@pytest.mark.parametrize("mode", ["progressive", "adaptive", "uniform"])
+def test_footprints_do_not_depend_on_tiling_or_batching(mode):
+    # each sample's footprint comes from its own index in its pixel, not from what shares its wavefront
+    doc = floor_doc(spp=3, mode=mode)
+    doc["sampling"].update({"threshold": [0.05, 0.05, 0.05]} if mode != "uniform" else {})
+    if mode == "progressive":
+        doc["sampling"].update({"max_spp": 16, "target_error": 0.01})
+    scene = parse_scene(doc)
+    a = render(scene, tile_size=64)
+    b = render(scene, tile_size=8, batch_samples=100)
+    assert np.array_equal(a.rgb, b.rgb) and np.array_equal(a.samples, b.samples)
+    assert a.samples.max() > a.samples.min() or mode == "uniform"
