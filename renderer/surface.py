@@ -19,7 +19,7 @@ pixel, so its footprint is a cone of width ``w = spread * distance`` (path
 length) with ``spread = pixel_spread / sqrt(N)`` (:func:`sample_spread`), N the
 samples per pixel the sample stands among (:func:`samples_per_pixel`: uniform
 ``spp``; adaptive ``4**level`` of its cell; progressive the power-of-two prefix of
-the pixel's sequence it completes) -- the way pbrt scales ray differentials by
+the pixel's sequence it completes, at least ``min_spp``) -- the way pbrt scales ray differentials by
 1/sqrt(spp).  It is a pure function of the sample's in-pixel index, computed once
 per ``radiance()`` call and looked up by each ray's camera sample (``rays.out``),
 so secondary rays inherit it and images stay bit-identical for any tiling,
@@ -75,8 +75,8 @@ def samples_per_pixel(sampling, sidx: np.ndarray) -> np.ndarray:
     uniform: ``spp``; adaptive: ``4**level`` of the cell (``renderer.adaptive.cell_id`` numbers a
     pixel's cells level by level, level 1 holding ids 1..4, level 2 ids 5..20, ...); progressive: the
     first power of two above the index (the prefix of the pixel's sequence it completes, a
-    stratified net), at most ``max_spp``.  A pure function of the sample, so images do not depend on
-    tiling, batching or workers.
+    stratified net), at least ``min_spp`` (every pixel takes that many) and at most ``max_spp``.
+    A pure function of the sample, so images do not depend on tiling, batching or workers.
     """
     i = np.asarray(sidx, np.int64)
     if sampling.mode == "uniform":
@@ -89,7 +89,7 @@ def samples_per_pixel(sampling, sidx: np.ndarray) -> np.ndarray:
     n = np.ones(i.shape, np.int64)
     while (n <= i).any():  # the smallest power of two n > i
         n = np.where(n <= i, 2 * n, n)
-    return np.minimum(n, sampling.max_spp).astype(np.float64)
+    return np.minimum(np.maximum(n, sampling.min_spp), sampling.max_spp).astype(np.float64)
 
 
 def sample_spread(cs: CompiledScene, sidx: np.ndarray | None, n: int) -> np.ndarray:

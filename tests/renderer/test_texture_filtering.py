@@ -123,6 +123,8 @@ def test_progressive_samples_filter_with_their_prefix_density():
     idx = np.arange(40)
     n = samples_per_pixel(Sampling(mode="progressive", max_spp=32), idx)
     assert n[0] == 1 and n[1] == 2 and (n[2:4] == 4).all() and (n[4:8] == 8).all() and (n[32:] == 32).all()
+    n = samples_per_pixel(Sampling(mode="progressive", min_spp=4, max_spp=32), idx)  # every pixel takes 4
+    assert (n[:4] == 4).all() and (n[4:8] == 8).all() and (n[32:] == 32).all()
     from renderer.adaptive import cell_id
 
     s = Sampling(mode="adaptive", max_depth=2)
