@@ -8,6 +8,11 @@ Starts a real `tessera serve` (random port, temporary data dir) and measures
 * service vs CLI on the same scene (scenes/classic.json at its full size): wall time of
   POST -> done versus `tessera render` in a subprocess with the same number of workers.
 
+`--batching` measures instead what batching tiles into one wavefront buys (`measure_batching`): a
+512x512 1-spp job of scenes/classic.json and scenes/demo.json on one worker, with TESSERA_BATCH_TILES=1
+(one tile per render call) against the default (tiles batched up to TESSERA_BATCH_SAMPLES first-pass
+samples): wall time, ns per camera sample, per-tile overhead and time to first tile.
+
 Prints a markdown table (paste it into bench/RESULTS.md).
 """
 
@@ -51,11 +56,134 @@ def _wait(c: httpx.Client, jid: str, poll: float = 0.002) -> dict:
         time.sleep(poll)
 
 
+def _serve(data: Path, workers: int, env: dict) -> tuple[subprocess.Popen, str]:
+    # start `tessera serve` on a free port; return (process, base URL) once its workers are up
+    port = _port()
+    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--workers",
+                             str(workers), "--data", str(data)], env=env, cwd=str(ROOT),
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    url = f"http://127.0.0.1:{port}"
+    for _ in range(600):
+        try:
+            if httpx.get(url + "/healthz", timeout=2).json()["workers"] >= workers:
+                break
+        except (httpx.HTTPError, ValueError):
+            pass
+        time.sleep(0.1)
+    return proc, url
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    os.killpg(proc.pid, signal.SIGTERM)
+    try:
+        proc.wait(20)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+
+
+def _one_spp(name: str, size: int, seed: int) -> tuple[dict, Path]:
+    # return (scenes/<name>.json at size x size, 1 uniform sample per pixel, this seed; its directory)
+    path = ROOT / "scenes" / f"{name}.json"
+    s = json.loads(path.read_text())
+    s["image"] = {"width": size, "height": size}
+    s["sampling"] = {"mode": "uniform", "spp": 1, "max_depth": s["sampling"].get("max_depth", 2), "seed": seed}
+    return s, path.parent
+
+
+def _timed_job(c: httpx.Client, scene: dict, tile: int) -> tuple[float, float, dict]:
+    # submit; return (seconds to the first tile event on the SSE stream, seconds to done, the done job)
+    t0 = time.perf_counter()
+    jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": tile}).json()["id"]
+    first = None
+    with c.stream("GET", f"/v1/jobs/{jid}/events") as r:
+        for line in r.iter_lines():
+            if first is None and line.startswith("event: tile"):
+                first = time.perf_counter() - t0
+            if line.startswith("event: final"):
+                break
+    job = _wait(c, jid)
+    return first or float("nan"), time.perf_counter() - t0, job
+
+
+def measure_batching(scenes=("classic", "demo"), size: int = 512, tile: int = 32,
+                     batches=("1", None), repeat: int = 1) -> list[tuple[str, str, str]]:
+    """Return table rows: a size x size 1-spp job of each scene on one worker, per TESSERA_BATCH_TILES value.
+
+    Parameters
+    ----------
+    scenes : scene names under scenes/ (their `file` textures are uploaded as assets)
+    size : image width and height (pixels)
+    tile : the job's tile_size
+    batches : TESSERA_BATCH_TILES values; None is the default (batches sized by TESSERA_BATCH_SAMPLES)
+    repeat : jobs per scene and setting (a new seed each; the fastest counts)
+
+    Per setting: wall time POST -> done, ns per camera sample (wall / the job's camera samples), the time
+    to the first tile on the SSE stream, and the per-tile overhead: (wall - the sum of the tiles'
+    render_seconds) / tiles, i.e. what the service spends per tile outside the render call.
+    """
+    from service.client import TesseraClient
+    from service.queue.sqlite import SQLiteQueue
+
+    rows = []
+    walls: dict[tuple[str, str], float] = {}
+    for batch in batches:
+        label = f"BATCH_TILES={batch}" if batch else "default batching"
+        env = {k: v for k, v in os.environ.items() if not k.startswith("TESSERA_")}
+        env.update(PYTHONPATH=str(ROOT), TESSERA_POLL_SECONDS="0.005", NUMBA_NUM_THREADS="1")
+        if batch:
+            env["TESSERA_BATCH_TILES"] = batch
+        data = Path(tempfile.mkdtemp(prefix="tessera-bench-batch-"))
+        proc, url = _serve(data, 1, env)
+        try:
+            with TesseraClient(url, timeout=300) as tc, httpx.Client(base_url=url, timeout=300) as c:
+                for name in scenes:
+                    warm, base = _one_spp(name, 64, 1)
+                    warm = tc.upload_scene_files(warm, base)
+                    _timed_job(c, warm, tile)  # kernels, textures and Embree warmed in the worker
+                    best = None
+                    for i in range(repeat):
+                        sc, _ = _one_spp(name, size, 11 + i)
+                        sc = tc.upload_scene_files(sc, base)
+                        ttft, wall, job = _timed_job(c, sc, tile)
+                        if best is None or wall < best[1]:
+                            best = (ttft, wall, job)
+                    ttft, wall, job = best
+                    q = SQLiteQueue(data / "tessera.db")
+                    evs = [e.data for e in q.events(job["id"], 0, 100000) if e.kind == "tile"]
+                    q.close()
+                    render = sum(e.get("render_seconds", 0.0) for e in evs)
+                    n, cam = len(evs), job["progress"]["samples"]
+                    walls[(name, label)] = wall
+                    rows.append((f"{name} {size}x{size} 1 spp, tiles {tile}px ({n}), 1 worker, {label}",
+                                 f"{wall:.2f} s, {wall / cam * 1e9:.0f} ns/sample",
+                                 f"first tile {ttft * 1000:.0f} ms; per-tile overhead "
+                                 f"{(wall - render) / n * 1000:.2f} ms (render {render:.2f} s)"))
+        finally:
+            _stop(proc)
+    labels = [f"BATCH_TILES={b}" if b else "default batching" for b in batches]
+    if len(labels) == 2:
+        for name in scenes:
+            a, b = walls.get((name, labels[0])), walls.get((name, labels[1]))
+            if a and b:
+                rows.append((f"{name}: {labels[0]} / {labels[1]}", f"ratio {a / b:.2f}",
+                             f"saved {(a - b) / (size * size / tile ** 2) * 1000:.2f} ms per tile"))
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--repeat", type=int, default=10)
+    ap.add_argument("--batching", action="store_true", help="only the batching measurement (measure_batching)")
     args = ap.parse_args(argv)
+    if args.batching:
+        rows = measure_batching(repeat=max(1, min(args.repeat, 3)))
+        print(f"\n### Service batching (1 worker, {os.cpu_count()} cores)\n")
+        print("| measure | result | notes |")
+        print("|---|---|---|")
+        for r in rows:
+            print(f"| {r[0]} | {r[1]} | {r[2]} |")
+        return 0
     data = Path(tempfile.mkdtemp(prefix="tessera-bench-"))
     port = _port()
     url = f"http://127.0.0.1:{port}"

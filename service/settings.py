@@ -51,9 +51,14 @@ class Settings(BaseSettings):
     heartbeat_seconds: float = Field(default=2.0, gt=0)
     max_attempts: int = Field(default=3, ge=1, description="a tile that fails or kills its worker this often fails the job")
     poll_seconds: float = Field(default=0.05, gt=0, description="idle worker poll interval (max; backs off to 10x)")
-    batch_tiles: int = Field(default=1, ge=1, le=64, description="tiles of one job a worker leases at once and "
-                             "traces as one wavefront (images are the same for any value; more than 1 amortises "
-                             "per-call costs on small tiles, and a killed worker then re-queues its whole batch)")
+    batch_samples: int = Field(default=16384, ge=1, le=1 << 20, description="first-pass camera samples (pixels x "
+                               "spp; x4 for adaptive) a worker gathers into one batch: it leases tiles of one job "
+                               "until their work reaches this, and traces them as one wavefront (16384, "
+                               "renderer/render.py WAVEFRONT_SAMPLES, was measured best); a worker's first batch "
+                               "of a job is a quarter of it, so the first tiles stream sooner")
+    batch_tiles: int = Field(default=64, ge=1, le=256, description="most tiles in one batch (1: every tile is its "
+                             "own render call); images are the same for any value, and a killed worker re-queues "
+                             "its whole batch")
     default_tile_size: int = Field(default=32, ge=8, le=1024)
 
     # --- limits (part of the API: exceeding one is a 4xx that names it)
@@ -76,7 +81,8 @@ class Settings(BaseSettings):
     test_crash_on_scene_name: str | None = Field(
         default=None, description="TEST ONLY: a worker calls os._exit(99) when it renders a job with this name"
     )
-    test_tile_delay: float = Field(default=0.0, ge=0, description="TEST ONLY: seconds a worker sleeps per tile")
+    test_tile_delay: float = Field(default=0.0, ge=0, description="TEST ONLY: seconds a worker sleeps "
+                                   "per tile before it renders (a batch of n tiles: n times as long)")
 
     @field_validator("log_level", mode="before")
     @classmethod

@@ -1,4 +1,4 @@
-"""Worker processes: lease a tile, render it with a heartbeat, store the result; and their supervisor.
+"""Worker processes: lease a batch of tiles, render it with heartbeats, store the results; and their supervisor.
 
 A worker never dies of a bad scene: every exception while parsing, compiling
 or rendering is recorded on the tile (``queue.fail``), which re-queues it or,
@@ -58,8 +58,25 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+def first_pass_samples(scene: Scene) -> int:
+    """Return the camera samples one pixel takes in its first pass: spp (uniform), 1 (progressive), 4 (adaptive).
+
+    A batch's work is its pixels times this, as renderer/render.py plan_batches counts it."""
+    s = scene.sampling
+    return {"uniform": s.spp, "progressive": 1}.get(s.mode, 4)
+
+
 class Worker:
-    """The lease/render/complete loop; `render_fn` is the renderer (see service.rendering)."""
+    """The lease/render/complete loop; `render_fn` is the renderer (see service.rendering).
+
+    A worker leases a *batch*: tiles of one job until their first-pass samples reach
+    ``settings.batch_samples`` (a quarter of it for its first batch of a job, so the browser sees tiles
+    sooner), at most ``settings.batch_tiles`` of them, and traces them as one wavefront (the image is
+    the same as tile by tile).  Every lease of the batch is heartbeated while it renders; the tiles are
+    stored one by one when the batch is done.  A lease lost meanwhile (its job cancelled, or expired and
+    taken by another worker) only drops that tile's result; the render stops when every lease of the
+    batch is lost, or on a stop (SIGTERM), which gives the batch's tiles back uncounted.
+    """
 
     def __init__(self, settings: Settings, queue: QueueBackend | None = None, render_fn: RenderFn | None = None,
                  worker_id: str | None = None):
@@ -71,11 +88,11 @@ class Worker:
         self.resolver = make_resolver(settings, self.assets)
         self.stop = threading.Event()
         self.tiles_rendered = 0
+        self.batches_rendered = 0
         self._scenes: OrderedDict[str, Scene] = OrderedDict()
-        self._current: Lease | None = None
-        self._held: list[Lease] = []  # leases of the batch being rendered
+        self._held: dict[str, Lease] = {}  # lease id -> lease: every tile this worker holds (heartbeated)
+        self._lost: set[str] = set()  # lease ids the queue no longer lets this worker hold
         self._render_batch = batch_of(self.render_fn)
-        self._lost = threading.Event()
         self._hb_wake = threading.Event()
         self._hb_thread = threading.Thread(target=self._heartbeat_loop, name="heartbeat", daemon=True)
 
@@ -84,21 +101,33 @@ class Worker:
         while not self.stop.is_set():
             self._hb_wake.wait(self.settings.heartbeat_seconds)
             self._hb_wake.clear()
-            held = list(self._held)
-            if self._current is not None and self._current not in held:
-                held.append(self._current)
-            for lease in held:
-                try:
-                    if not self.queue.heartbeat(lease.lease_id, self.settings.lease_seconds):
-                        if lease is self._current or lease in self._held:
-                            self._lost.set()
-                except QueueUnavailable as exc:  # busy or full: try again next beat, the lease has slack
-                    log.warning("heartbeat failed: %s", exc)
-                except Exception:
-                    log.exception("heartbeat failed")
+            self.heartbeat_once()
+
+    def heartbeat_once(self) -> None:
+        """Extend every held lease (one queue call for the batch); mark the ones the queue refuses as lost."""
+        ids = [i for i in list(self._held) if i not in self._lost]
+        if not ids:
+            return
+        try:
+            alive = self.queue.heartbeat_many(ids, self.settings.lease_seconds)
+        except QueueUnavailable as exc:  # busy or full: try again next beat, the lease has slack
+            log.warning("heartbeat failed: %s", exc)
+            return
+        except Exception:
+            log.exception("heartbeat failed")
+            return
+        for lease_id, ok in zip(ids, alive):
+            if not ok and lease_id in self._held:
+                self._lost.add(lease_id)
+
+    def _aborter(self, leases: list[Lease]):
+        # return should_abort for a render of `leases`: on a stop, or once every one of them is lost
+        ids = [x.lease_id for x in leases]
+        return lambda: self.stop.is_set() or all(i in self._lost for i in ids)
 
     def should_abort(self) -> bool:
-        return self.stop.is_set() or self._lost.is_set()
+        """Whether the render in progress should stop: a stop, or every held lease lost."""
+        return self.stop.is_set() or (bool(self._held) and all(i in self._lost for i in list(self._held)))
 
     # -------------------------------------------------------------- loop
     def run(self) -> None:
@@ -128,22 +157,36 @@ class Worker:
                 idle = min(idle * 1.5, self.settings.poll_seconds * 10)
                 continue
             idle = self.settings.poll_seconds
-            batch = self._fill_batch(lease)
-            if len(batch) == 1:
-                self.process(lease)
-            else:
-                self.process_batch(batch)
+            self.process_batch(self._fill_batch(lease))
         log.info("worker %s stopped after %d tiles", self.worker_id, self.tiles_rendered)
 
+    def batch_target(self, lease: Lease) -> int:
+        """Return the first-pass samples to gather into a batch that starts with `lease`.
+
+        ``settings.batch_samples``, or a quarter of it for this worker's first batch of the job (the
+        first tiles of a job then reach the browser sooner)."""
+        full = self.settings.batch_samples
+        return full if lease.job_id in self._scenes else max(1, full // 4)
+
     def _fill_batch(self, first: Lease) -> list[Lease]:
-        """Return `first` plus up to batch_tiles - 1 more tiles of its job leased now (a wavefront's worth).
+        """Return `first` plus more tiles of its job, leased now, until the batch's first-pass samples reach
+        batch_target (at most batch_tiles tiles; every lease is held, i.e. heartbeated, from here on).
 
         A tile of another job is given back at once (uncounted): a worker never holds tiles of two jobs, so a
         scene that kills its worker costs attempts only to its own job's tiles.
         """
+        self._lost = set()
+        self._held = {first.lease_id: first}
         batch = [first]
-        self._held = [first]
-        while len(batch) < self.settings.batch_tiles:
+        if self.settings.batch_tiles <= 1:
+            return batch
+        target = self.batch_target(first)
+        try:
+            per_pixel = first_pass_samples(self._scene(first))
+        except Exception:  # a bad scene: process_batch records the error on this tile
+            return batch
+        work = (first.x1 - first.x0) * (first.y1 - first.y0) * per_pixel
+        while len(batch) < self.settings.batch_tiles and work < target:
             try:
                 more = self.queue.lease(self.worker_id, self.settings.lease_seconds)
             except Exception:
@@ -154,46 +197,86 @@ class Worker:
                 self._safe(self.queue.release, more.lease_id)
                 break
             batch.append(more)
-            self._held = list(batch)
+            self._held[more.lease_id] = more
+            work += (more.x1 - more.x0) * (more.y1 - more.y0) * per_pixel
         return batch
 
-    def process_batch(self, leases: list[Lease]) -> None:
-        """Render several leased tiles of one job as one wavefront; never raises.
+    def _drop(self, lease: Lease) -> None:
+        # stop holding (heartbeating) one lease
+        self._held.pop(lease.lease_id, None)
 
-        The image is bit-identical to rendering them one by one.  If the batch fails, each tile is rendered on
-        its own, so an error is recorded on the tile that causes it and no other.
+    def _give_back(self, leases: list[Lease]) -> None:
+        # release the leases still ours (uncounted: a stop), and stop holding all of them
+        for x in leases:
+            if x.lease_id not in self._lost:
+                self._safe(self.queue.release, x.lease_id)
+            self._drop(x)
+
+    def process(self, lease: Lease) -> None:
+        """Render one leased tile; never raises (except for a deliberate test crash)."""
+        self._lost = set()
+        self._held = {lease.lease_id: lease}
+        self.process_batch([lease])
+
+    def process_batch(self, leases: list[Lease]) -> None:
+        """Render leased tiles of one job (already held, see _fill_batch) as one wavefront; never raises.
+
+        The image is bit-identical to rendering them one by one.  If a batch of several fails, each tile is
+        rendered on its own, so an error is recorded on the tile that causes it and no other.
         """
-        self._lost.clear()
-        self._held = list(leases)
+        for x in leases:
+            self._held.setdefault(x.lease_id, x)
+        should_abort = self._aborter(leases)
         try:
             crash = self.settings.test_crash_on_scene_name
             if crash and leases[0].job_name == crash:
                 os._exit(99)
             scene = self._scene(leases[0])
             tiles = [Tile(x.index, x.x0, x.y0, x.x1, x.y1) for x in leases]
-            self._test_delay()
+            self._test_delay(len(leases), should_abort)
             t0 = time.perf_counter()
-            rendered = self._render_batch(scene, tiles, self.should_abort, self.resolver)
+            if len(leases) == 1:
+                rendered = [self.render_fn(scene, tiles[0], should_abort, self.resolver)]
+            else:
+                rendered = self._render_batch(scene, tiles, should_abort, self.resolver)
             seconds = (time.perf_counter() - t0) / len(leases)
-            if self.should_abort():
+            if should_abort():
                 raise Aborted()
         except Aborted:
-            self._held = []
-            if self.stop.is_set() and not self._lost.is_set():
-                for x in leases:
-                    self._safe(self.queue.release, x.lease_id)
-            return
-        except Exception as exc:  # find the tile that fails: one at a time
-            log.info("batch of %d tiles failed (%s); rendering them one by one", len(leases), exc)
+            if self.stop.is_set():
+                self._give_back(leases)
             for x in leases:
-                self._held = [y for y in leases if y is not x]
-                self.process(x)
-            self._held = []
+                self._drop(x)
             return
+        except QueueUnavailable as exc:  # the store (e.g. an asset from the broker), not the tiles: uncounted
+            log.error("tiles of job %s could not be rendered: %s", leases[0].job_id, exc)
+            self._give_back(leases)
+            return
+        except Exception as exc:
+            if len(leases) > 1:  # find the tile that fails: one at a time, the others still held meanwhile
+                log.info("batch of %d tiles failed (%s); rendering them one by one", len(leases), exc)
+                for i, x in enumerate(leases):
+                    if self.stop.is_set():
+                        self._give_back(leases[i:])
+                        return
+                    self.process_batch([x])
+                return
+            self._failed(leases[0], exc)
+            return
+        self.batches_rendered += 1
         for x, (result, max_samples) in zip(leases, rendered):
-            self._complete(x, result, max_samples, seconds)
-            self._held = [y for y in self._held if y is not x]
-        self._held = []
+            if x.lease_id not in self._lost:  # a lost lease's result would be refused anyway
+                self._complete(x, result, max_samples, seconds)
+            self._drop(x)
+
+    def _failed(self, lease: Lease, exc: Exception) -> None:
+        # record a render error on its tile (re-queued, or the job fails after max_attempts)
+        log.warning("tile %s/%d failed: %s", lease.job_id, lease.index, exc)
+        msg = f"{type(exc).__name__}: {exc}"
+        if not isinstance(exc, ValueError):
+            msg += " | " + traceback.format_exc(limit=3).strip().splitlines()[-2].strip()
+        self._safe(self.queue.fail, lease.lease_id, msg[:2000])
+        self._drop(lease)
 
     def _store(self, lease: Lease, result, max_samples: int, seconds: float) -> None:
         # store one tile's result and, when it was the job's last, the final images (raises on store failure)
@@ -209,7 +292,7 @@ class Worker:
                 results.ensure_final(self.queue, job, self.settings.results_dir)
 
     def _complete(self, lease: Lease, result, max_samples: int, seconds: float) -> None:
-        # store one tile of a batch (a store failure gives the tile back uncounted)
+        # store one tile (a store failure gives the tile back uncounted; a bad result is the tile's error)
         try:
             self._store(lease, result, max_samples, seconds)
         except QueueUnavailable as exc:
@@ -219,11 +302,11 @@ class Worker:
             log.warning("tile %s/%d could not be stored: %s", lease.job_id, lease.index, exc)
             self._safe(self.queue.fail, lease.lease_id, f"{type(exc).__name__}: {exc}"[:2000])
 
-    def _test_delay(self) -> None:
-        # TEST ONLY: hold the leased work for settings.test_tile_delay seconds (abortable)
-        delay_end = time.monotonic() + self.settings.test_tile_delay
+    def _test_delay(self, tiles: int, should_abort) -> None:
+        # TEST ONLY: hold the leased work for settings.test_tile_delay seconds per tile (abortable)
+        delay_end = time.monotonic() + self.settings.test_tile_delay * tiles
         while time.monotonic() < delay_end:
-            if self.should_abort():
+            if should_abort():
                 raise Aborted()
             time.sleep(0.01)
 
@@ -236,42 +319,6 @@ class Worker:
             while len(self._scenes) > 32:
                 self._scenes.popitem(last=False)
         return scene
-
-    def process(self, lease: Lease) -> None:
-        """Render one leased tile; never raises (except for a deliberate test crash)."""
-        self._lost.clear()
-        self._current = lease
-        try:
-            crash = self.settings.test_crash_on_scene_name
-            if crash and lease.job_name == crash:
-                os._exit(99)
-            scene = self._scene(lease)
-            tile = Tile(lease.index, lease.x0, lease.y0, lease.x1, lease.y1)
-            self._test_delay()
-            t0 = time.perf_counter()
-            result, max_samples = self.render_fn(scene, tile, self.should_abort, self.resolver)
-            seconds = time.perf_counter() - t0
-            if self.should_abort():
-                raise Aborted()
-            self._store(lease, result, max_samples, seconds)
-            self._current = None
-        except Aborted:
-            self._current = None
-            if self.stop.is_set() and not self._lost.is_set():
-                self._safe(self.queue.release, lease.lease_id)
-        except QueueUnavailable as exc:  # the store failed, not the tile: give it back uncounted if we can
-            self._current = None
-            log.error("tile %s/%d could not be stored: %s", lease.job_id, lease.index, exc)
-            self._safe(self.queue.release, lease.lease_id)
-        except Exception as exc:
-            self._current = None
-            log.warning("tile %s/%d failed: %s", lease.job_id, lease.index, exc)
-            msg = f"{type(exc).__name__}: {exc}"
-            if not isinstance(exc, ValueError):
-                msg += " | " + traceback.format_exc(limit=3).strip().splitlines()[-2].strip()
-            self._safe(self.queue.fail, lease.lease_id, msg[:2000])
-        finally:
-            self._current = None
 
     @staticmethod
     def _safe(fn, *args) -> None:

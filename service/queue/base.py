@@ -15,7 +15,8 @@ Semantics (all backends):
   moves it to ``running`` (event ``state``).
 * ``heartbeat`` extends a lease; it returns False when the lease is no longer
   held (expired and taken by someone else, job cancelled/failed/deleted) — the
-  worker must then abandon the tile.
+  worker must then abandon the tile.  ``heartbeat_many`` does it for several
+  leases at once (a worker's batch of tiles).
 * ``complete`` stores the result if the lease is still held, appends a ``tile``
   event, and when it was the last tile marks the job ``done`` and appends the
   ``final`` event, all atomically.  A result for a lost lease is discarded.
@@ -261,6 +262,12 @@ class QueueBackend(ABC):
 
     @abstractmethod
     def heartbeat(self, lease_id: str, lease_seconds: float) -> bool: ...
+
+    def heartbeat_many(self, lease_ids: list[str], lease_seconds: float) -> list[bool]:
+        """Extend several leases (a worker's batch); return, per lease id in order, what `heartbeat` would.
+
+        This default calls `heartbeat` per lease; backends override it to do it in one round trip."""
+        return [self.heartbeat(i, lease_seconds) for i in lease_ids]
 
     @abstractmethod
     def complete(self, lease_id: str, result: bytes, *, rays: int, samples: int, data: dict | None = None) -> Completion: ...

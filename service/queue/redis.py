@@ -737,6 +737,12 @@ class RedisQueue(QueueBackend):
     def heartbeat(self, lease_id: str, lease_seconds: float) -> bool:
         return bool(self._hb(args=self._args(lease_id, float(lease_seconds))))
 
+    def heartbeat_many(self, lease_ids: list[str], lease_seconds: float) -> list[bool]:
+        pipe = self.r.pipeline(transaction=False)
+        for i in lease_ids:
+            self._hb(args=self._args(i, float(lease_seconds)), client=pipe)
+        return [bool(x) for x in pipe.execute()]
+
     def complete(self, lease_id: str, result: bytes, *, rays: int, samples: int, data: dict | None = None) -> Completion:
         extra = json.dumps(data, separators=(",", ":"))[1:-1] if data else ""
         ok, finished = self._complete(args=self._args(lease_id, bytes(result), int(rays), int(samples), extra))

@@ -444,6 +444,12 @@ class SQLiteQueue(QueueBackend):
                              (now() + lease_seconds, lease_id))
             return cur.rowcount == 1
 
+    def heartbeat_many(self, lease_ids: list[str], lease_seconds: float) -> list[bool]:
+        t = now() + lease_seconds
+        with self._tx() as db:
+            return [db.execute("UPDATE tiles SET lease_expires = ? WHERE lease_id = ? AND state = 'leased'",
+                               (t, i)).rowcount == 1 for i in lease_ids]
+
     def complete(self, lease_id: str, result: bytes, *, rays: int, samples: int, data: dict | None = None) -> Completion:
         t = now()
         with self._tx() as db:

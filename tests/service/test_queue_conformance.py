@@ -114,6 +114,22 @@ def test_heartbeat_extends(q):
     assert q.queued_tiles() == 0
 
 
+def test_heartbeat_many_extends_a_batch_and_reports_each_lease(q):
+    # a worker's batch: one call keeps every lease alive, and names the ones it no longer holds
+    make(q, "a", 3)
+    make(q, "b", 1)
+    la = [q.lease("w1", 0.3) for _ in range(3)]
+    lb = q.lease("w1", 0.3)
+    assert q.complete(la[1].lease_id, b"x", rays=1, samples=1).accepted
+    q.cancel_job("b")
+    for _ in range(4):
+        time.sleep(0.1)
+        assert q.heartbeat_many([x.lease_id for x in la] + [lb.lease_id], 0.3) == [True, False, True, False]
+    assert q.lease("w2", 30) is None  # the live leases did not expire
+    assert q.heartbeat_many([], 30) == []
+    assert q.heartbeat_many(["no-such-lease"], 30) == [False]
+
+
 def test_expired_poison_tile_fails_job(q):
     make(q, "a", 2)
     for attempt in range(3):
