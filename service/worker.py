@@ -185,20 +185,18 @@ class Worker:
             per_pixel = first_pass_samples(self._scene(first))
         except Exception:  # a bad scene: process_batch records the error on this tile
             return batch
-        work = (first.x1 - first.x0) * (first.y1 - first.y0) * per_pixel
-        while len(batch) < self.settings.batch_tiles and work < target:
-            try:
-                more = self.queue.lease(self.worker_id, self.settings.lease_seconds)
-            except Exception:
-                break
-            if more is None:
-                break
-            if more.job_id != first.job_id:
-                self._safe(self.queue.release, more.lease_id)
-                break
-            batch.append(more)
-            self._held[more.lease_id] = more
-            work += (more.x1 - more.x0) * (more.y1 - more.y0) * per_pixel
+        per_tile = (first.x1 - first.x0) * (first.y1 - first.y0) * per_pixel  # the job's tiles: one size (or less)
+        want = min(self.settings.batch_tiles - 1, -(-(target - per_tile) // max(per_tile, 1)))
+        if want <= 0:
+            return batch
+        try:
+            more = self.queue.lease_more(self.worker_id, self.settings.lease_seconds, first.job_id, want)
+        except Exception as exc:  # render what is leased; the next batch tries again
+            log.warning("could not lease more tiles of job %s: %s", first.job_id, exc)
+            more = []
+        for x in more:
+            batch.append(x)
+            self._held[x.lease_id] = x
         return batch
 
     def _drop(self, lease: Lease) -> None:
@@ -239,9 +237,7 @@ class Worker:
                 rendered = [self.render_fn(scene, tiles[0], should_abort, self.resolver)]
             else:
                 rendered = self._render_batch(scene, tiles, should_abort, self.resolver)
-            seconds = (time.perf_counter() - t0) / len(leases)
-            if should_abort():
-                raise Aborted()
+            seconds = (time.perf_counter() - t0) / len(leases)  # a stop from here on still stores the batch
         except Aborted:
             if self.stop.is_set():
                 self._give_back(leases)
@@ -264,9 +260,8 @@ class Worker:
             self._failed(leases[0], exc)
             return
         self.batches_rendered += 1
-        for x, (result, max_samples) in zip(leases, rendered):
-            if x.lease_id not in self._lost:  # a lost lease's result would be refused anyway
-                self._complete(x, result, max_samples, seconds)
+        self._store(leases, rendered, seconds)
+        for x in leases:
             self._drop(x)
 
     def _failed(self, lease: Lease, exc: Exception) -> None:
@@ -278,29 +273,43 @@ class Worker:
         self._safe(self.queue.fail, lease.lease_id, msg[:2000])
         self._drop(lease)
 
-    def _store(self, lease: Lease, result, max_samples: int, seconds: float) -> None:
-        # store one tile's result and, when it was the job's last, the final images (raises on store failure)
-        blob = tileblob.pack(result, max_samples)
-        done = self.queue.complete(lease.lease_id, blob, rays=ray_count(result.stats),
-                                   samples=int(result.samples.sum()), data={"max_samples": int(max_samples),
-                                                                    "render_seconds": round(seconds, 4)})
-        if done.accepted:
-            self.tiles_rendered += 1
-        if done.job_done and not self.queue.shared:  # shared broker: the API writes the final images
-            job = self.queue.get_job(lease.job_id)
-            if job is not None and job.status == "done":
-                results.ensure_final(self.queue, job, self.settings.results_dir)
-
-    def _complete(self, lease: Lease, result, max_samples: int, seconds: float) -> None:
-        # store one tile (a store failure gives the tile back uncounted; a bad result is the tile's error)
+    def _store(self, leases: list[Lease], rendered: list, seconds: float) -> None:
+        """Store the results of a rendered batch in one queue call (each tile a `tile` event) and, when the job
+        is done, its final images.  Lost leases are skipped; a store failure gives the tiles back uncounted."""
+        items, kept = [], []
+        for x, (result, max_samples) in zip(leases, rendered):
+            if x.lease_id in self._lost:  # its result would be refused anyway
+                continue
+            try:
+                blob = tileblob.pack(result, max_samples)
+            except Exception as exc:
+                self._failed(x, exc)
+                continue
+            items.append((x.lease_id, blob, ray_count(result.stats), int(result.samples.sum()),
+                          {"max_samples": int(max_samples), "render_seconds": round(seconds, 4)}))
+            kept.append(x)
+        if not items:
+            return
         try:
-            self._store(lease, result, max_samples, seconds)
+            done = self.queue.complete_many(items)
         except QueueUnavailable as exc:
-            log.error("tile %s/%d could not be stored: %s", lease.job_id, lease.index, exc)
-            self._safe(self.queue.release, lease.lease_id)
+            log.error("%d tiles of job %s could not be stored: %s", len(kept), kept[0].job_id, exc)
+            for x in kept:
+                self._safe(self.queue.release, x.lease_id)
+            return
         except Exception as exc:
-            log.warning("tile %s/%d could not be stored: %s", lease.job_id, lease.index, exc)
-            self._safe(self.queue.fail, lease.lease_id, f"{type(exc).__name__}: {exc}"[:2000])
+            log.warning("%d tiles of job %s could not be stored: %s", len(kept), kept[0].job_id, exc)
+            for x in kept:
+                self._safe(self.queue.fail, x.lease_id, f"{type(exc).__name__}: {exc}"[:2000])
+            return
+        self.tiles_rendered += sum(1 for c in done if c.accepted)
+        if any(c.job_done for c in done) and not self.queue.shared:  # shared broker: the API writes them
+            try:
+                job = self.queue.get_job(kept[0].job_id)
+                if job is not None and job.status == "done":
+                    results.ensure_final(self.queue, job, self.settings.results_dir)
+            except Exception:
+                log.exception("final images of job %s", kept[0].job_id)
 
     def _test_delay(self, tiles: int, should_abort) -> None:
         # TEST ONLY: hold the leased work for settings.test_tile_delay seconds per tile (abortable)

@@ -16,7 +16,9 @@ Semantics (all backends):
 * ``heartbeat`` extends a lease; it returns False when the lease is no longer
   held (expired and taken by someone else, job cancelled/failed/deleted) — the
   worker must then abandon the tile.  ``heartbeat_many`` does it for several
-  leases at once (a worker's batch of tiles).
+  leases at once (a worker's batch of tiles); ``lease_more`` leases more tiles of
+  one job and ``complete_many`` stores several results, each as the one-tile
+  call would.
 * ``complete`` stores the result if the lease is still held, appends a ``tile``
   event, and when it was the last tile marks the job ``done`` and appends the
   ``final`` event, all atomically.  A result for a lost lease is discarded.
@@ -262,6 +264,30 @@ class QueueBackend(ABC):
 
     @abstractmethod
     def heartbeat(self, lease_id: str, lease_seconds: float) -> bool: ...
+
+    def lease_more(self, worker_id: str, lease_seconds: float, job_id: str, n: int) -> list[Lease]:
+        """Lease up to `n` more leasable tiles of job `job_id` (a worker filling a batch); return them in order.
+
+        Each is leased as by `lease` (attempts counted).  This default calls `lease` until it returns
+        None or a tile of another job, which it gives back uncounted (`release`); backends override it to
+        take the job's next tiles in one transaction."""
+        out: list[Lease] = []
+        while len(out) < n:
+            more = self.lease(worker_id, lease_seconds)
+            if more is None:
+                break
+            if more.job_id != job_id:
+                self.release(more.lease_id)
+                break
+            out.append(more)
+        return out
+
+    def complete_many(self, items: list[tuple[str, bytes, int, int, dict | None]]) -> list[Completion]:
+        """Complete several leases at once (a worker's batch): `items` are (lease_id, result, rays, samples,
+        data); return one Completion per item, as `complete` would in that order.
+
+        This default calls `complete` per item; backends override it to store the batch in one transaction."""
+        return [self.complete(lid, res, rays=rays, samples=smp, data=data) for lid, res, rays, smp, data in items]
 
     def heartbeat_many(self, lease_ids: list[str], lease_seconds: float) -> list[bool]:
         """Extend several leases (a worker's batch); return, per lease id in order, what `heartbeat` would.

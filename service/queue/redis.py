@@ -748,6 +748,13 @@ class RedisQueue(QueueBackend):
         ok, finished = self._complete(args=self._args(lease_id, bytes(result), int(rays), int(samples), extra))
         return Completion(bool(ok), bool(finished))
 
+    def complete_many(self, items: list[tuple[str, bytes, int, int, dict | None]]) -> list[Completion]:
+        pipe = self.r.pipeline(transaction=False)  # one round trip (and one AOF fsync) for the batch
+        for lid, res, rays, smp, data in items:
+            extra = json.dumps(data, separators=(",", ":"))[1:-1] if data else ""
+            self._complete(args=self._args(lid, bytes(res), int(rays), int(smp), extra), client=pipe)
+        return [Completion(bool(ok), bool(finished)) for ok, finished in pipe.execute()]
+
     def fail(self, lease_id: str, error: str) -> None:
         self._fail(args=self._args(lease_id, error))
 

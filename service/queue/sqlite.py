@@ -438,6 +438,33 @@ class SQLiteQueue(QueueBackend):
                 self._event(db, job_id, "state", {"status": "running"}, t)
         return Lease(lease_id, job_id, row[1], row[2], row[3], row[4], row[5], row[6], row[7], job[0], job[1])
 
+    def lease_more(self, worker_id: str, lease_seconds: float, job_id: str, n: int) -> list[Lease]:
+        t = now()
+        out: list[Lease] = []
+        if n <= 0:
+            return out
+        with self._tx() as db:
+            job = db.execute("SELECT scene_json, name, status FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            if job is None or job[2] not in ("queued", "running"):
+                return out
+            # leasable as in `lease`; an expired tile out of attempts is left for `lease` to poison
+            idxs = db.execute(
+                "SELECT idx FROM tiles WHERE job_id = ? AND (state = 'queued' OR (state = 'leased' AND "
+                "lease_expires < ? AND attempts < ?)) ORDER BY idx LIMIT ?",
+                (job_id, t, self.max_attempts, int(n))).fetchall()
+            for (idx,) in idxs:
+                lease_id = uuid.uuid4().hex
+                r = db.execute(
+                    "UPDATE tiles SET state = 'leased', lease_id = ?, lease_owner = ?, lease_expires = ?, "
+                    "attempts = attempts + 1 WHERE job_id = ? AND idx = ? "
+                    "RETURNING x0, y0, x1, y1, attempts, lease_expires",
+                    (lease_id, worker_id, t + lease_seconds, job_id, idx)).fetchone()
+                out.append(Lease(lease_id, job_id, idx, r[0], r[1], r[2], r[3], r[4], r[5], job[0], job[1]))
+            if out and job[2] == "queued":
+                db.execute("UPDATE jobs SET status = 'running', started_at = ? WHERE id = ?", (t, job_id))
+                self._event(db, job_id, "state", {"status": "running"}, t)
+        return out
+
     def heartbeat(self, lease_id: str, lease_seconds: float) -> bool:
         with self._tx() as db:
             cur = db.execute("UPDATE tiles SET lease_expires = ? WHERE lease_id = ? AND state = 'leased'",
@@ -451,31 +478,40 @@ class SQLiteQueue(QueueBackend):
                                (t, i)).rowcount == 1 for i in lease_ids]
 
     def complete(self, lease_id: str, result: bytes, *, rays: int, samples: int, data: dict | None = None) -> Completion:
+        with self._tx() as db:
+            return self._complete_in(db, lease_id, result, rays, samples, data, now())
+
+    def complete_many(self, items: list[tuple[str, bytes, int, int, dict | None]]) -> list[Completion]:
         t = now()
         with self._tx() as db:
-            row = db.execute(
-                "UPDATE tiles SET state = 'done', lease_id = NULL, lease_owner = NULL, lease_expires = NULL, "
-                "rays = ?, samples = ?, error = NULL WHERE lease_id = ? AND state = 'leased' "
-                "RETURNING job_id, idx, x0, y0, x1, y1, attempts",
-                (rays, samples, lease_id),
-            ).fetchone()
-            if row is None:
-                return Completion(False)
-            job_id, idx = row[0], row[1]
-            db.execute("INSERT OR REPLACE INTO results (job_id, idx, data) VALUES (?, ?, ?)", (job_id, idx, result))
-            done, total, jr, js, started = db.execute(
-                "UPDATE jobs SET tiles_done = tiles_done + 1, rays = rays + ?, samples = samples + ? WHERE id = ? "
-                "RETURNING tiles_done, tiles_total, rays, samples, started_at",
-                (rays, samples, job_id),
-            ).fetchone()
-            ev = {"index": idx, "x0": row[2], "y0": row[3], "x1": row[4], "y1": row[5], "attempts": row[6],
-                  "rays": rays, "samples": samples, "tiles_done": done, "tiles_total": total,
-                  "job_rays": jr, "job_samples": js, "elapsed": round(t - (started or t), 4)}
-            ev.update(data or {})
-            self._event(db, job_id, "tile", ev, t)
-            finished = done >= total
-            if finished:
-                self._finish_job(db, job_id, "done", None, t)
+            return [self._complete_in(db, lid, res, rays, smp, data, t) for lid, res, rays, smp, data in items]
+
+    def _complete_in(self, db: sqlite3.Connection, lease_id: str, result: bytes, rays: int, samples: int,
+                     data: dict | None, t: float) -> Completion:
+        # complete one lease inside the transaction `db`; return its Completion
+        row = db.execute(
+            "UPDATE tiles SET state = 'done', lease_id = NULL, lease_owner = NULL, lease_expires = NULL, "
+            "rays = ?, samples = ?, error = NULL WHERE lease_id = ? AND state = 'leased' "
+            "RETURNING job_id, idx, x0, y0, x1, y1, attempts",
+            (rays, samples, lease_id),
+        ).fetchone()
+        if row is None:
+            return Completion(False)
+        job_id, idx = row[0], row[1]
+        db.execute("INSERT OR REPLACE INTO results (job_id, idx, data) VALUES (?, ?, ?)", (job_id, idx, result))
+        done, total, jr, js, started = db.execute(
+            "UPDATE jobs SET tiles_done = tiles_done + 1, rays = rays + ?, samples = samples + ? WHERE id = ? "
+            "RETURNING tiles_done, tiles_total, rays, samples, started_at",
+            (rays, samples, job_id),
+        ).fetchone()
+        ev = {"index": idx, "x0": row[2], "y0": row[3], "x1": row[4], "y1": row[5], "attempts": row[6],
+              "rays": rays, "samples": samples, "tiles_done": done, "tiles_total": total,
+              "job_rays": jr, "job_samples": js, "elapsed": round(t - (started or t), 4)}
+        ev.update(data or {})
+        self._event(db, job_id, "tile", ev, t)
+        finished = done >= total
+        if finished:
+            self._finish_job(db, job_id, "done", None, t)
         return Completion(True, finished)
 
     def fail(self, lease_id: str, error: str) -> None:

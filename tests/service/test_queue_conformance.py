@@ -130,6 +130,55 @@ def test_heartbeat_many_extends_a_batch_and_reports_each_lease(q):
     assert q.heartbeat_many(["no-such-lease"], 30) == [False]
 
 
+def test_lease_more_takes_only_that_jobs_next_tiles(q):
+    make(q, "a", 4)
+    make(q, "b", 2)
+    first = q.lease("w", 30)
+    more = q.lease_more("w", 30, "a", 5)
+    assert (first.job_id, first.index) == ("a", 0)
+    assert [(x.job_id, x.index, x.attempts) for x in more] == [("a", 1, 1), ("a", 2, 1), ("a", 3, 1)]
+    assert more[0].scene_json == "{}" and more[0].job_name == "a" and (more[0].x0, more[0].x1) == (8, 16)
+    assert len({x.lease_id for x in [first] + more}) == 4
+    assert q.lease_more("w", 30, "a", 5) == []  # nothing left of a; b's tiles are not taken
+    assert [x.job_id for x in q.lease_more("w", 30, "b", 1)] == ["b"]
+    assert q.lease("w2", 30).job_id == "b" and q.lease("w2", 30) is None
+    assert q.lease_more("w", 30, "no-such-job", 3) == []
+    assert sorted(q.lease_owners()) == ["w", "w2"]
+    q.cancel_job("a")
+    for x in [first] + more:
+        assert not q.heartbeat(x.lease_id, 30)
+
+
+def test_lease_more_retakes_expired_tiles(q):
+    make(q, "a", 3)
+    old = [q.lease("w1", 0.05)] + q.lease_more("w1", 0.05, "a", 2)
+    time.sleep(0.1)
+    again = q.lease_more("w2", 30, "a", 3)
+    assert [(x.index, x.attempts) for x in again] == [(0, 2), (1, 2), (2, 2)]
+    assert q.heartbeat_many([x.lease_id for x in old], 30) == [False] * 3
+    assert all(q.complete(x.lease_id, b"r", rays=1, samples=1).accepted for x in again)
+    assert q.get_job("a").status == "done"
+
+
+def test_complete_many_stores_a_batch_like_complete(q):
+    make(q, "a", 3)
+    ls = [q.lease("w", 30)] + q.lease_more("w", 30, "a", 2)
+    gone = q.lease("w", 0.01)
+    assert gone is None
+    done = q.complete_many([(ls[0].lease_id, b"r0", 5, 2, {"render_seconds": 0.5}),
+                            ("no-such-lease", b"x", 1, 1, None),
+                            (ls[2].lease_id, b"r2", 7, 3, None)])
+    assert [(c.accepted, c.job_done) for c in done] == [(True, False), (False, False), (True, False)]
+    assert q.complete_many([(ls[1].lease_id, b"r1", 1, 1, None)])[0].job_done
+    job = q.get_job("a")
+    assert job.status == "done" and job.rays == 13 and job.samples == 6
+    assert q.tile_results("a") == [(0, b"r0"), (1, b"r1"), (2, b"r2")]
+    tiles = [e.data for e in q.events("a") if e.kind == "tile"]
+    assert [t["index"] for t in tiles] == [0, 2, 1] and tiles[0]["render_seconds"] == 0.5
+    assert [t["tiles_done"] for t in tiles] == [1, 2, 3]
+    assert q.events("a")[-1].kind == "final" and q.complete_many([]) == []
+
+
 def test_expired_poison_tile_fails_job(q):
     make(q, "a", 2)
     for attempt in range(3):
