@@ -407,3 +407,137 @@ def test_store_opens_read_only_on_a_full_disk(small_disk):
     q = SQLiteQueue(path)
     assert q.writable() is None and q.reserve.exists()  # the reserve is back once there is room
     q.close()
+
+
+# ------------------------------------------------------------------ batches: workers killed, stopped or cancelled mid-batch
+
+def _db_rows(data_dir, sql, args=()):
+    import sqlite3
+
+    db = sqlite3.connect(data_dir / "tessera.db")
+    try:
+        return db.execute(sql, args).fetchall()
+    finally:
+        db.close()
+
+
+def _batch_holder(srv, jid, at_least: int = 2, timeout: float = 60):
+    """Wait until some worker holds `at_least` leases of job `jid` (a batch) after a first tile was stored;
+    return (its worker id, the tile indices it holds)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        rows = _db_rows(srv.data_dir, "SELECT lease_owner, idx FROM tiles WHERE job_id = ? AND state = 'leased'",
+                        (jid,))
+        held: dict[str, list[int]] = {}
+        for owner, idx in rows:
+            held.setdefault(owner, []).append(idx)
+        done = _db_rows(srv.data_dir, "SELECT tiles_done FROM jobs WHERE id = ?", (jid,))[0][0]
+        big = [(o, sorted(ix)) for o, ix in held.items() if len(ix) >= at_least]
+        if done >= 1 and big:
+            return big[0]
+        time.sleep(0.03)
+    raise AssertionError("no worker held a batch")
+
+
+def _assert_each_tile_once(srv, jid, n):
+    # every tile stored exactly once: one result, one tile event, tiles_done == n
+    events = _db_rows(srv.data_dir, "SELECT data FROM events WHERE job_id = ? AND kind = 'tile'", (jid,))
+    import json
+
+    assert sorted(json.loads(d)["index"] for (d,) in events) == list(range(n))
+    assert [i for (i,) in _db_rows(srv.data_dir, "SELECT idx FROM results WHERE job_id = ? ORDER BY idx",
+                                   (jid,))] == list(range(n))
+
+
+def test_batching_is_on_by_default_and_sized_by_work(server_factory, reference_cache):
+    # 1 spp: a worker's first batch of the job is a quarter of BATCH_SAMPLES, later ones all of it
+    from test_e2e import assert_bit_identical
+
+    scene = tiny_scene(64, 64, sampling={"mode": "uniform", "spp": 1, "seed": 5})
+    srv = server_factory(workers=1, env={"TESSERA_BATCH_SAMPLES": "1024"})
+    with srv.client() as c:
+        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 8}).json()["id"]
+    assert srv.wait_job(jid, timeout=120)["status"] == "done"
+    assert_bit_identical(srv, jid, reference_cache(scene))
+    _assert_each_tile_once(srv, jid, 64)
+    stamps = [t for (t,) in _db_rows(srv.data_dir, "SELECT created_at FROM events WHERE job_id = ? AND "
+                                     "kind = 'tile' ORDER BY seq", (jid,))]
+    runs = [1]  # a batch's tiles are stored in one transaction: a run of events with one time stamp
+    for a, b in zip(stamps, stamps[1:]):
+        runs[-1:] = [runs[-1] + 1] if a == b else [runs[-1], 1]
+    assert runs == [4] + [16] * 3 + [12], runs  # 64 px per tile: 256 then 1024 samples, 64 tiles in all
+
+
+def test_sigkill_worker_mid_batch_every_tile_once(server_factory, reference_cache):
+    # a worker killed while it holds a batch: the batch's tiles are re-queued (attempts counted) and rendered
+    # again by the other worker; every other tile ran once, and the image is the renderer's
+    from test_e2e import assert_bit_identical
+
+    scene = tiny_scene(64, 48)  # adaptive: 4 first-pass samples a pixel, 1024 per 16x16 tile
+    env = {"TESSERA_TEST_TILE_DELAY": "0.4", "TESSERA_BATCH_SAMPLES": "4096"}  # batches of 1, then 4 tiles
+    srv = server_factory(workers=2, env=env)
+    with srv.client() as c:
+        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16}).json()["id"]
+    owner, held = _batch_holder(srv, jid)
+    victim = int(owner.split(":")[1])
+    os.kill(victim, 9)
+    job = srv.wait_job(jid, timeout=120)
+    assert job["status"] == "done", job
+    assert_bit_identical(srv, jid, reference_cache(scene))
+    _assert_each_tile_once(srv, jid, 12)
+    attempts = dict(_db_rows(srv.data_dir, "SELECT idx, attempts FROM tiles WHERE job_id = ?", (jid,)))
+    assert {i for i, a in attempts.items() if a == 2} == set(held), (held, attempts)  # the batch, and only it
+    assert all(a in (1, 2) for a in attempts.values()), attempts
+    with srv.client() as c:
+        assert "tessera_worker_restarts_total 1" in c.get("/metrics").text
+    assert victim not in srv.worker_pids()
+
+
+def test_sigterm_mid_batch_gives_the_batch_back_uncounted(server_factory, reference_cache, tmp_path):
+    # a graceful stop while a batch renders (the real renderer): its tiles go back to the queue with no attempt
+    # counted and no error; a restarted server renders each of them once, to the same bits
+    from test_e2e import assert_bit_identical
+
+    data = tmp_path / "sigterm-batch"
+    scene = tiny_scene(32, 16, sampling={"mode": "uniform", "spp": 1024, "seed": 9})
+    env = {"TESSERA_BATCH_SAMPLES": "262144"}  # 64 px x 1024 per 8x8 tile: batches of 1, then 4 tiles
+    srv = server_factory(workers=1, data_dir=data, env=env)
+    with srv.client() as c:
+        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 8}).json()["id"]
+    srv.wait_tiles(jid, 1, timeout=120)
+    time.sleep(0.3)  # the second batch (4 tiles, about 4x the first) is under way
+    t0 = time.monotonic()
+    assert srv.stop() == 0
+    assert time.monotonic() - t0 < 10
+    rows = _db_rows(data, "SELECT idx, state, attempts, error FROM tiles WHERE job_id = ?", (jid,))
+    assert sum(state == "queued" for _, state, _, _ in rows) >= 4, rows  # the batch was given back
+    for idx, state, attempts, error in rows:
+        assert error is None, f"tile {idx}: a graceful stop was recorded as an error: {error}"
+        assert (state, attempts) in (("done", 1), ("queued", 0)), rows
+    srv2 = server_factory(workers=1, data_dir=data, env=env)
+    assert srv2.wait_job(jid, timeout=180)["status"] == "done"
+    assert [a for (a,) in _db_rows(data, "SELECT attempts FROM tiles WHERE job_id = ?", (jid,))] == [1] * 8
+    _assert_each_tile_once(srv2, jid, 8)
+    assert_bit_identical(srv2, jid, reference_cache(scene))
+
+
+def test_cancel_stops_a_batch_promptly(server_factory):
+    # a cancelled job's batch stops at the next heartbeat, not when the batch would have finished
+    scene = tiny_scene(32, 16, sampling={"mode": "uniform", "spp": 1024, "seed": 4})
+    srv = server_factory(workers=1, env={"TESSERA_BATCH_SAMPLES": "262144"})  # batches of 1, then 4 tiles
+    with srv.client() as c:
+        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 8}).json()["id"]
+        srv.wait_tiles(jid, 1, timeout=120)
+        first = _db_rows(srv.data_dir, "SELECT data FROM events WHERE job_id = ? AND kind = 'tile'", (jid,))
+        import json
+
+        tile_seconds = json.loads(first[0][0])["render_seconds"]  # the next batch takes about 4x this
+        time.sleep(0.2)
+        t0 = time.time()
+        assert c.post(f"/v1/jobs/{jid}/cancel").json()["status"] == "cancelled"
+        nxt = c.post("/v1/jobs", json={"scene": tiny_scene(8, 8), "tile_size": 8}).json()["id"]
+        assert srv.wait_job(nxt, timeout=60)["status"] == "done"
+    started = _db_rows(srv.data_dir, "SELECT started_at FROM jobs WHERE id = ?", (nxt,))[0][0]
+    waited = started - t0
+    assert waited < 1.0 + tile_seconds, (waited, tile_seconds)  # a heartbeat (0.5 s), not the 4-tile batch
+    assert _db_rows(srv.data_dir, "SELECT tiles_done FROM jobs WHERE id = ?", (jid,))[0][0] == 1
