@@ -160,6 +160,16 @@ class Worker:
             self.process_batch(self._fill_batch(lease))
         log.info("worker %s stopped after %d tiles", self.worker_id, self.tiles_rendered)
 
+    def step(self) -> int:
+        """Lease one batch and render it (no heartbeat thread: for tests and tools); return its tile count (0:
+        nothing to lease)."""
+        lease = self.queue.lease(self.worker_id, self.settings.lease_seconds)
+        if lease is None:
+            return 0
+        batch = self._fill_batch(lease)
+        self.process_batch(batch)
+        return len(batch)
+
     def batch_target(self, lease: Lease) -> int:
         """Return the first-pass samples to gather into a batch that starts with `lease`.
 

@@ -134,29 +134,50 @@ def test_two_workers_on_two_machines_bit_identical(farm):
     q.close()
 
 
-def test_sigkill_worker_mid_tile_is_reclaimed(farm):
+def _held_by(q, jid: str) -> dict[str, list[int]]:
+    # worker id -> the tile indices of job `jid` it holds leases on (the broker's lease records)
+    tiles = {k.decode(): v.decode() for k, v in q.r.hgetall(q._k("lid")).items()}
+    out: dict[str, list[int]] = {}
+    for lid, owner in q.r.hgetall(q._k("lowner")).items():
+        job, _, idx = tiles.get(lid.decode(), "|").rpartition("|")
+        if job == jid:
+            out.setdefault(owner.decode(), []).append(int(idx))
+    return {o: sorted(ix) for o, ix in out.items()}
+
+
+@pytest.mark.parametrize("batch", [{"TESSERA_BATCH_SAMPLES": "2048"},  # batches of 1, then 2 tiles (1024 each)
+                                   {"TESSERA_BATCH_TILES": "1"}], ids=["batch", "one-tile"])
+def test_sigkill_worker_mid_batch_is_reclaimed(farm, batch):
+    # a worker on another machine killed while it holds its leases: they expire, the other worker re-renders
+    # exactly those tiles (attempts 2), every tile is stored once, and the image is the renderer's
     api = farm.start_api()
     scene = tiny_scene()
     jid = submit(api, scene)
-    slow = {"TESSERA_TEST_TILE_DELAY": "0.6", "TESSERA_BATCH_TILES": "1"}  # one lease per worker at a time
+    slow = {"TESSERA_TEST_TILE_DELAY": "0.6", **batch}
     victim = farm.start_worker("machine-b", slow)
     farm.start_worker("machine-c", slow)
     farm.wait_ready("machine-b", "machine-c")
     q = farm.queue()
+    at_least = 1 if batch.get("TESSERA_BATCH_TILES") == "1" else 2
     deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:  # kill the victim while it holds a lease, after a first tile is done
-        owners = q.lease_owners()
-        if api.wait_tiles(jid, 1)["progress"]["tiles_done"] >= 1 and any(f":{victim.pid}:" in o for o in owners):
+    held: list[int] = []
+    while time.monotonic() < deadline:  # kill the victim while it holds a batch, after a first tile is done
+        mine = [ix for o, ix in _held_by(q, jid).items() if f":{victim.pid}:" in o]
+        if mine and len(mine[0]) >= at_least and api.wait_tiles(jid, 1)["progress"]["tiles_done"] >= 1:
+            held = mine[0]
             break
         time.sleep(0.05)
+    assert held, "the victim never held a batch"
     os.kill(victim.pid, signal.SIGKILL)
     victim.wait(5)
     job = api.wait_job(jid, timeout=90)
     assert job["status"] == "done", job
     assert_bit_identical(api, jid, reference(scene))
-    attempts = [t.attempts for t in q.tiles(jid)]
-    assert max(attempts) == 2 and sorted(attempts)[-2] == 1, attempts  # exactly the victim's tile ran twice
-    assert len([e for e in q.events(jid, 0, 100) if e.kind == "tile"]) == 6
+    attempts = {t.index: t.attempts for t in q.tiles(jid)}
+    assert {i for i, a in attempts.items() if a == 2} == set(held), (held, attempts)  # the victim's, only
+    assert set(attempts.values()) <= {1, 2}, attempts
+    assert sorted(e.data["index"] for e in q.events(jid, 0, 100) if e.kind == "tile") == list(range(6))
+    assert [i for i, _ in q.tile_results(jid)] == list(range(6))
     q.close()
 
 

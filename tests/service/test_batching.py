@@ -1,0 +1,64 @@
+"""Batches of tiles (service/worker.py): the same bits as one tile per render call, on every local backend."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from service import results
+from service.app import create_app
+from service.settings import Settings
+from service.worker import Worker, first_pass_samples
+from svc_helpers import tiny_scene
+
+
+def _render_job(tmp_path, backend: str, scene: dict, tile_size: int, **settings):
+    # submit `scene` through the API, render it with an in-process worker; return (film, top, worker)
+    s = Settings(data_dir=tmp_path, queue_backend=backend, allowed_hosts="testserver", **settings)
+    app = create_app(s)
+    with TestClient(app) as c:
+        r = c.post("/v1/jobs", json={"scene": scene, "tile_size": tile_size})
+        assert r.status_code == 202, r.text
+        jid = r.json()["id"]
+        q = app.state.queue
+        w = Worker(s, queue=q)
+        while w.step():
+            pass
+        job = q.get_job(jid)
+        assert job.status == "done" and job.tiles_done == job.tiles_total
+        assert sorted(i for i, _ in q.tile_results(jid)) == list(range(job.tiles_total))
+        film, top = results.assemble(q, job)
+        events = [e for e in q.events(jid, 0, 10000) if e.kind == "tile"]
+        assert sorted(e.data["index"] for e in events) == list(range(job.tiles_total))  # each tile once
+    return film, top, w
+
+
+@pytest.mark.parametrize("backend", ["memory", "sqlite"])
+@pytest.mark.parametrize("sampling", [{"mode": "uniform", "spp": 1, "seed": 3},
+                                      {"mode": "adaptive", "max_depth": 2, "seed": 7}])
+def test_default_batching_is_bit_identical_to_one_tile_at_a_time(tmp_path, backend, sampling):
+    scene = tiny_scene(44, 28, sampling=sampling)  # 6 x 4 tiles: the last column and row 4 px wide
+    one, top1, w1 = _render_job(tmp_path / "one", backend, scene, 8, batch_tiles=1)
+    # the default batch, made small enough here that this little job needs several batches
+    per_pixel = 1 if sampling["mode"] == "uniform" else 4
+    many, top2, w2 = _render_job(tmp_path / "many", backend, scene, 8, batch_samples=64 * per_pixel * 6)
+    assert w1.batches_rendered == 24 and w2.batches_rendered < 24 / 3 and w2.tiles_rendered == 24
+    assert np.array_equal(one.rgb, many.rgb) and np.array_equal(one.samples, many.samples)
+    assert np.array_equal(one.capped, many.capped) and top1 == top2
+
+
+def test_first_pass_samples_is_the_work_of_a_pixel():
+    from renderer.scene import parse_scene
+
+    def fp(sampling):
+        return first_pass_samples(parse_scene(tiny_scene(8, 8, sampling=sampling)))
+
+    assert fp({"mode": "uniform", "spp": 9}) == 9 and fp({"mode": "adaptive"}) == 4
+    assert fp({"mode": "progressive", "spp": 16}) == 1
+
+
+def test_batch_samples_default_is_the_renderers_wavefront():
+    from renderer.render import WAVEFRONT_SAMPLES
+
+    assert Settings().batch_samples == WAVEFRONT_SAMPLES and Settings().batch_tiles > 1
