@@ -161,10 +161,15 @@ def test_lowercase_log_level_works_and_bad_settings_stop_start_up(server_factory
     assert "Unknown level" not in srv.log.read_text()
     for env, name in (({"TESSERA_LOG_LEVEL": "loud"}, "TESSERA_LOG_LEVEL"),
                       ({"TESSERA_HEARTBEAT_SECONDS": "15"}, "heartbeat_seconds"),
-                      ({"TESSERA_LEASE_SECONDS": "4", "TESSERA_HEARTBEAT_SECONDS": "3"}, "lease_seconds")):
+                      ({"TESSERA_LEASE_SECONDS": "4", "TESSERA_HEARTBEAT_SECONDS": "3"}, "lease_seconds"),
+                      ({"TESSERA_BATCH_TILES": "0"}, "TESSERA_BATCH_TILES"),
+                      ({"TESSERA_BATCH_TILES": "1000"}, "TESSERA_BATCH_TILES"),
+                      ({"TESSERA_BATCH_SAMPLES": "0"}, "TESSERA_BATCH_SAMPLES")):
         out = _serve(tmp_path / "bad", env)
         assert out.returncode == 2, out
         assert name in out.stderr and "Traceback" not in out.stderr, out.stderr
+    out = _serve(tmp_path / "bad", {"TESSERA_BATCH_TILES": "1000"})
+    assert "less than or equal to 256" in out.stderr, out.stderr  # the limit, named
 
 
 def test_store_busy_timeout_is_shorter_than_the_lease(tmp_path):
