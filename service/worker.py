@@ -214,10 +214,19 @@ class Worker:
         self._held.pop(lease.lease_id, None)
 
     def _give_back(self, leases: list[Lease]) -> None:
-        # release the leases still ours (uncounted: a stop), and stop holding all of them
+        # release the leases still ours (uncounted: a stop), and stop holding all of them; a store that cannot
+        # take the first is not asked for the rest (one log line, not one a tile, on a full disk: they expire)
+        mine = [x for x in leases if x.lease_id not in self._lost]
+        for i, x in enumerate(mine):
+            try:
+                self.queue.release(x.lease_id)
+            except QueueUnavailable as exc:
+                log.warning("could not give back %d tiles of job %s (their leases expire instead): %s",
+                            len(mine) - i, x.job_id, exc)
+                break
+            except Exception:
+                log.exception("release failed")
         for x in leases:
-            if x.lease_id not in self._lost:
-                self._safe(self.queue.release, x.lease_id)
             self._drop(x)
 
     def process(self, lease: Lease) -> None:
@@ -304,8 +313,7 @@ class Worker:
             done = self.queue.complete_many(items)
         except QueueUnavailable as exc:
             log.error("%d tiles of job %s could not be stored: %s", len(kept), kept[0].job_id, exc)
-            for x in kept:
-                self._safe(self.queue.release, x.lease_id)
+            self._give_back(kept)
             return
         except Exception as exc:
             log.warning("%d tiles of job %s could not be stored: %s", len(kept), kept[0].job_id, exc)
