@@ -55,7 +55,8 @@ class Settings(BaseSettings):
                                "spp; x4 for adaptive) a worker gathers into one batch: it leases tiles of one job "
                                "until their work reaches this, and traces them as one wavefront (16384, "
                                "renderer/render.py WAVEFRONT_SAMPLES, was measured best); a worker's first batch "
-                               "of a job is a quarter of it, so the first tiles stream sooner")
+                               "of a job is a quarter of it, and a batch is at most an eighth of its job's tiles, "
+                               "so tiles stream soon and in at least 8 steps")
     batch_tiles: int = Field(default=64, ge=1, le=256, description="most tiles in one batch (1: every tile is its "
                              "own render call); images are the same for any value, and a killed worker re-queues "
                              "its whole batch")

@@ -58,6 +58,11 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+# A batch holds at most this fraction of its job's tiles (at least one tile), so every job reaches the browser
+# in at least this many steps: a small job streams tile by tile as before, a large one in batches of work.
+MIN_BATCHES_PER_JOB = 8
+
+
 def first_pass_samples(scene: Scene) -> int:
     """Return the camera samples one pixel takes in its first pass: spp (uniform), 1 (progressive), 4 (adaptive).
 
@@ -71,8 +76,8 @@ class Worker:
 
     A worker leases a *batch*: tiles of one job until their first-pass samples reach
     ``settings.batch_samples`` (a quarter of it for its first batch of a job, so the browser sees tiles
-    sooner), at most ``settings.batch_tiles`` of them, and traces them as one wavefront (the image is
-    the same as tile by tile).  Every lease of the batch is heartbeated while it renders; the tiles are
+    sooner), at most ``settings.batch_tiles`` of them and at most 1/MIN_BATCHES_PER_JOB of the job's
+    tiles, and traces them as one wavefront (the image is the same as tile by tile).  Every lease of the batch is heartbeated while it renders; the tiles are
     stored one by one when the batch is done.  A lease lost meanwhile (its job cancelled, or expired and
     taken by another worker) only drops that tile's result; the render stops when every lease of the
     batch is lost, or on a stop (SIGTERM), which gives the batch's tiles back uncounted.
@@ -90,6 +95,7 @@ class Worker:
         self.tiles_rendered = 0
         self.batches_rendered = 0
         self._scenes: OrderedDict[str, Scene] = OrderedDict()
+        self._job_tiles: dict[str, int] = {}  # job id -> its tile count (for the jobs in _scenes)
         self._held: dict[str, Lease] = {}  # lease id -> lease: every tile this worker holds (heartbeated)
         self._lost: set[str] = set()  # lease ids the queue no longer lets this worker hold
         self._render_batch = batch_of(self.render_fn)
@@ -180,7 +186,8 @@ class Worker:
 
     def _fill_batch(self, first: Lease) -> list[Lease]:
         """Return `first` plus more tiles of its job, leased now, until the batch's first-pass samples reach
-        batch_target (at most batch_tiles tiles; every lease is held, i.e. heartbeated, from here on).
+        batch_target (at most batch_tiles tiles and 1/MIN_BATCHES_PER_JOB of the job's; every lease is held,
+        i.e. heartbeated, from here on).
 
         A tile of another job is given back at once (uncounted): a worker never holds tiles of two jobs, so a
         scene that kills its worker costs attempts only to its own job's tiles.
@@ -196,7 +203,8 @@ class Worker:
         except Exception:  # a bad scene: process_batch records the error on this tile
             return batch
         per_tile = (first.x1 - first.x0) * (first.y1 - first.y0) * per_pixel  # the job's tiles: one size (or less)
-        want = min(self.settings.batch_tiles - 1, -(-(target - per_tile) // max(per_tile, 1)))
+        cap = min(self.settings.batch_tiles, max(1, self._tiles_of(first.job_id) // MIN_BATCHES_PER_JOB))
+        want = min(cap - 1, -(-(target - per_tile) // max(per_tile, 1)))
         if want <= 0:
             return batch
         try:
@@ -336,6 +344,20 @@ class Worker:
             if should_abort():
                 raise Aborted()
             time.sleep(0.01)
+
+    def _tiles_of(self, job_id: str) -> int:
+        # the job's tile count (asked once per job; if the store cannot say, the batch is not capped by it)
+        n = self._job_tiles.get(job_id)
+        if n is None:
+            try:
+                job = self.queue.get_job(job_id)
+            except Exception:
+                return 1 << 30
+            n = job.tiles_total if job is not None else 1
+            self._job_tiles[job_id] = n
+            for old in [j for j in self._job_tiles if j not in self._scenes and j != job_id]:
+                del self._job_tiles[old]
+        return n
 
     def _scene(self, lease: Lease) -> Scene:
         scene = self._scenes.get(lease.job_id)

@@ -38,12 +38,12 @@ def _render_job(tmp_path, backend: str, scene: dict, tile_size: int, **settings)
 @pytest.mark.parametrize("sampling", [{"mode": "uniform", "spp": 1, "seed": 3},
                                       {"mode": "adaptive", "max_depth": 2, "seed": 7}])
 def test_default_batching_is_bit_identical_to_one_tile_at_a_time(tmp_path, backend, sampling):
-    scene = tiny_scene(44, 28, sampling=sampling)  # 6 x 4 tiles: the last column and row 4 px wide
+    scene = tiny_scene(92, 60, sampling=sampling)  # 12 x 8 tiles: the last column and row 4 px wide
     one, top1, w1 = _render_job(tmp_path / "one", backend, scene, 8, batch_tiles=1)
     # the default batch, made small enough here that this little job needs several batches
     per_pixel = 1 if sampling["mode"] == "uniform" else 4
     many, top2, w2 = _render_job(tmp_path / "many", backend, scene, 8, batch_samples=64 * per_pixel * 6)
-    assert w1.batches_rendered == 24 and w2.batches_rendered < 24 / 3 and w2.tiles_rendered == 24
+    assert w1.batches_rendered == 96 and w2.batches_rendered < 96 / 4 and w2.tiles_rendered == 96
     assert np.array_equal(one.rgb, many.rgb) and np.array_equal(one.samples, many.samples)
     assert np.array_equal(one.capped, many.capped) and top1 == top2
 

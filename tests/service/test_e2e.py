@@ -241,7 +241,7 @@ def test_sigterm_mid_real_tile_is_no_failed_attempt(server_factory, reference_ca
 
 def test_a_worker_traces_several_tiles_of_a_job_as_one_wavefront(server_factory, reference_cache):
     # batches of tiles give the same bits as tiles one by one, and every tile is stored once
-    scene = tiny_scene(64, 48, sampling={"mode": "uniform", "spp": 2, "seed": 3})
+    scene = tiny_scene(128, 96, sampling={"mode": "uniform", "spp": 2, "seed": 3})  # 48 tiles: batches of 6
     srv = server_factory(workers=1, env={"TESSERA_BATCH_TILES": "6"})
     with srv.client() as c:
         jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16}).json()["id"]
@@ -252,9 +252,9 @@ def test_a_worker_traces_several_tiles_of_a_job_as_one_wavefront(server_factory,
     payloads = [json.loads(p) for (p,) in db.execute(
         "SELECT data FROM events WHERE job_id = ? AND kind = 'tile' ORDER BY seq", (jid,))]
     db.close()
-    assert attempts == [1] * 12 and len(payloads) == 12
-    # tiles rendered together share their batch's time per tile: at most 12 / 6 batches, plus stragglers
-    assert len({p["render_seconds"] for p in payloads}) <= 4, payloads
+    assert attempts == [1] * 48 and len(payloads) == 48
+    # tiles rendered together share their batch's time per tile: at most 48 / 6 batches, plus stragglers
+    assert len({p["render_seconds"] for p in payloads}) <= 10, payloads
 
 
 def test_job_rays_are_the_renderers_ray_count(server_factory):

@@ -431,12 +431,12 @@ def _batch_holder(srv, jid, at_least: int = 2, timeout: float = 60):
     return (its worker id, the tile indices it holds)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
+        done = _db_rows(srv.data_dir, "SELECT tiles_done FROM jobs WHERE id = ?", (jid,))[0][0]  # then leases:
         rows = _db_rows(srv.data_dir, "SELECT lease_owner, idx FROM tiles WHERE job_id = ? AND state = 'leased'",
-                        (jid,))
+                        (jid,))  # (the other order could see a batch that was stored meanwhile)
         held: dict[str, list[int]] = {}
         for owner, idx in rows:
             held.setdefault(owner, []).append(idx)
-        done = _db_rows(srv.data_dir, "SELECT tiles_done FROM jobs WHERE id = ?", (jid,))[0][0]
         big = [(o, sorted(ix)) for o, ix in held.items() if len(ix) >= at_least]
         if done >= 1 and big:
             return big[0]
@@ -454,23 +454,34 @@ def _assert_each_tile_once(srv, jid, n):
                                    (jid,))] == list(range(n))
 
 
-def test_batching_is_on_by_default_and_sized_by_work(server_factory, reference_cache):
-    # 1 spp: a worker's first batch of the job is a quarter of BATCH_SAMPLES, later ones all of it
-    from test_e2e import assert_bit_identical
-
-    scene = tiny_scene(64, 64, sampling={"mode": "uniform", "spp": 1, "seed": 5})
-    srv = server_factory(workers=1, env={"TESSERA_BATCH_SAMPLES": "1024"})
-    with srv.client() as c:
-        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 8}).json()["id"]
-    assert srv.wait_job(jid, timeout=120)["status"] == "done"
-    assert_bit_identical(srv, jid, reference_cache(scene))
-    _assert_each_tile_once(srv, jid, 64)
+def _batch_runs(srv, jid) -> list[int]:
+    # the sizes of the batches job `jid` was stored in, in order: a batch's tiles are stored in one
+    # transaction, so they are a run of tile events with one time stamp
     stamps = [t for (t,) in _db_rows(srv.data_dir, "SELECT created_at FROM events WHERE job_id = ? AND "
                                      "kind = 'tile' ORDER BY seq", (jid,))]
-    runs = [1]  # a batch's tiles are stored in one transaction: a run of events with one time stamp
+    runs = [1]
     for a, b in zip(stamps, stamps[1:]):
         runs[-1:] = [runs[-1] + 1] if a == b else [runs[-1], 1]
-    assert runs == [4] + [16] * 3 + [12], runs  # 64 px per tile: 256 then 1024 samples, 64 tiles in all
+    return runs
+
+
+def test_batching_is_on_by_default_and_sized_by_work(server_factory, reference_cache):
+    # 1 spp, 64 samples a tile: a worker's first batch of the job is a quarter of BATCH_SAMPLES, later ones all
+    # of it, but never more than an eighth of the job's tiles (a small job still streams tile by tile)
+    from test_e2e import assert_bit_identical
+
+    srv = server_factory(workers=1, env={"TESSERA_BATCH_SAMPLES": "1024"})
+    expect = {(128, 64): [4] + [16] * 7 + [12],  # 128 tiles: batches of 256 then 1024 samples
+              (64, 64): [4] + [8] * 7 + [4],  # 64 tiles: 16 tiles of work, but at most 64 / 8
+              (32, 24): [1] * 12}  # 12 tiles: one at a time
+    for (w, h), runs in expect.items():
+        scene = tiny_scene(w, h, sampling={"mode": "uniform", "spp": 1, "seed": 5})
+        with srv.client() as c:
+            jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 8}).json()["id"]
+        assert srv.wait_job(jid, timeout=120)["status"] == "done"
+        assert_bit_identical(srv, jid, reference_cache(scene))
+        _assert_each_tile_once(srv, jid, w * h // 64)
+        assert _batch_runs(srv, jid) == runs, (w, h)
 
 
 def test_sigkill_worker_mid_batch_every_tile_once(server_factory, reference_cache):
@@ -478,18 +489,18 @@ def test_sigkill_worker_mid_batch_every_tile_once(server_factory, reference_cach
     # again by the other worker; every other tile ran once, and the image is the renderer's
     from test_e2e import assert_bit_identical
 
-    scene = tiny_scene(64, 48)  # adaptive: 4 first-pass samples a pixel, 1024 per 16x16 tile
-    env = {"TESSERA_TEST_TILE_DELAY": "0.4", "TESSERA_BATCH_SAMPLES": "4096"}  # batches of 1, then 4 tiles
+    scene = tiny_scene(64, 64)  # adaptive: 4 first-pass samples a pixel, 256 per 8x8 tile, 64 tiles
+    env = {"TESSERA_TEST_TILE_DELAY": "0.1", "TESSERA_BATCH_SAMPLES": "2048"}  # batches of 2, then 8 tiles
     srv = server_factory(workers=2, env=env)
     with srv.client() as c:
-        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16}).json()["id"]
+        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 8}).json()["id"]
     owner, held = _batch_holder(srv, jid)
     victim = int(owner.split(":")[1])
     os.kill(victim, 9)
     job = srv.wait_job(jid, timeout=120)
     assert job["status"] == "done", job
     assert_bit_identical(srv, jid, reference_cache(scene))
-    _assert_each_tile_once(srv, jid, 12)
+    _assert_each_tile_once(srv, jid, 64)
     attempts = dict(_db_rows(srv.data_dir, "SELECT idx, attempts FROM tiles WHERE job_id = ?", (jid,)))
     assert {i for i, a in attempts.items() if a == 2} == set(held), (held, attempts)  # the batch, and only it
     assert all(a in (1, 2) for a in attempts.values()), attempts
@@ -504,13 +515,13 @@ def test_sigterm_mid_batch_gives_the_batch_back_uncounted(server_factory, refere
     from test_e2e import assert_bit_identical
 
     data = tmp_path / "sigterm-batch"
-    scene = tiny_scene(32, 16, sampling={"mode": "uniform", "spp": 1024, "seed": 9})
-    env = {"TESSERA_BATCH_SAMPLES": "262144"}  # 64 px x 1024 per 8x8 tile: batches of 1, then 4 tiles
+    scene = tiny_scene(64, 32, sampling={"mode": "uniform", "spp": 256, "seed": 9})
+    env = {"TESSERA_BATCH_SAMPLES": "65536"}  # 64 px x 256 per 8x8 tile, 32 tiles: batches of 1, then 4 tiles
     srv = server_factory(workers=1, data_dir=data, env=env)
     with srv.client() as c:
         jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 8}).json()["id"]
     srv.wait_tiles(jid, 1, timeout=120)
-    time.sleep(0.3)  # the second batch (4 tiles, about 4x the first) is under way
+    time.sleep(0.15)  # the second batch (4 tiles, about 4x the first) is under way
     t0 = time.monotonic()
     assert srv.stop() == 0
     assert time.monotonic() - t0 < 10
@@ -521,14 +532,14 @@ def test_sigterm_mid_batch_gives_the_batch_back_uncounted(server_factory, refere
         assert (state, attempts) in (("done", 1), ("queued", 0)), rows
     srv2 = server_factory(workers=1, data_dir=data, env=env)
     assert srv2.wait_job(jid, timeout=180)["status"] == "done"
-    assert [a for (a,) in _db_rows(data, "SELECT attempts FROM tiles WHERE job_id = ?", (jid,))] == [1] * 8
-    _assert_each_tile_once(srv2, jid, 8)
+    assert [a for (a,) in _db_rows(data, "SELECT attempts FROM tiles WHERE job_id = ?", (jid,))] == [1] * 32
+    _assert_each_tile_once(srv2, jid, 32)
     assert_bit_identical(srv2, jid, reference_cache(scene))
 
 
 def test_cancel_stops_a_batch_promptly(server_factory):
     # a cancelled job's batch stops at the next heartbeat, not when the batch would have finished
-    scene = tiny_scene(32, 16, sampling={"mode": "uniform", "spp": 1024, "seed": 4})
+    scene = tiny_scene(64, 32, sampling={"mode": "uniform", "spp": 1024, "seed": 4})  # 32 tiles of 8x8
     srv = server_factory(workers=1, env={"TESSERA_BATCH_SAMPLES": "262144"})  # batches of 1, then 4 tiles
     with srv.client() as c:
         jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 8}).json()["id"]

@@ -145,39 +145,44 @@ def _held_by(q, jid: str) -> dict[str, list[int]]:
     return {o: sorted(ix) for o, ix in out.items()}
 
 
-@pytest.mark.parametrize("batch", [{"TESSERA_BATCH_SAMPLES": "2048"},  # batches of 1, then 2 tiles (1024 each)
-                                   {"TESSERA_BATCH_TILES": "1"}], ids=["batch", "one-tile"])
+@pytest.mark.parametrize("batch", [
+    # adaptive, 256 first-pass samples per 8x8 tile, 32 tiles: batches of 1, then 4 tiles (an eighth of the job)
+    ({"TESSERA_BATCH_SAMPLES": "1024", "TESSERA_TEST_TILE_DELAY": "0.2"}, (64, 32), 8),
+    ({"TESSERA_BATCH_TILES": "1", "TESSERA_TEST_TILE_DELAY": "0.6"}, (48, 32), 16)], ids=["batch", "one-tile"])
 def test_sigkill_worker_mid_batch_is_reclaimed(farm, batch):
     # a worker on another machine killed while it holds its leases: they expire, the other worker re-renders
     # exactly those tiles (attempts 2), every tile is stored once, and the image is the renderer's
+    slow, (w, h), tile = batch
     api = farm.start_api()
-    scene = tiny_scene()
-    jid = submit(api, scene)
-    slow = {"TESSERA_TEST_TILE_DELAY": "0.6", **batch}
+    scene = tiny_scene(w, h)
+    jid = submit(api, scene, tile_size=tile)
+    n = (w // tile) * (h // tile)
     victim = farm.start_worker("machine-b", slow)
     farm.start_worker("machine-c", slow)
     farm.wait_ready("machine-b", "machine-c")
     q = farm.queue()
-    at_least = 1 if batch.get("TESSERA_BATCH_TILES") == "1" else 2
+    at_least = 1 if slow.get("TESSERA_BATCH_TILES") == "1" else 2
     deadline = time.monotonic() + 60
-    held: list[int] = []
+    api.wait_tiles(jid, 1)
     while time.monotonic() < deadline:  # kill the victim while it holds a batch, after a first tile is done
         mine = [ix for o, ix in _held_by(q, jid).items() if f":{victim.pid}:" in o]
-        if mine and len(mine[0]) >= at_least and api.wait_tiles(jid, 1)["progress"]["tiles_done"] >= 1:
-            held = mine[0]
+        if mine and len(mine[0]) >= at_least:
             break
-        time.sleep(0.05)
-    assert held, "the victim never held a batch"
+        time.sleep(0.02)
     os.kill(victim.pid, signal.SIGKILL)
     victim.wait(5)
+    # its leases stay on record until they expire (no supervisor on "machine-b"): exactly what it held
+    held = [ix for o, ix in _held_by(q, jid).items() if f":{victim.pid}:" in o]
+    assert held and held[0], "the victim held no tile when it was killed"
+    held = held[0]
     job = api.wait_job(jid, timeout=90)
     assert job["status"] == "done", job
     assert_bit_identical(api, jid, reference(scene))
     attempts = {t.index: t.attempts for t in q.tiles(jid)}
     assert {i for i, a in attempts.items() if a == 2} == set(held), (held, attempts)  # the victim's, only
     assert set(attempts.values()) <= {1, 2}, attempts
-    assert sorted(e.data["index"] for e in q.events(jid, 0, 100) if e.kind == "tile") == list(range(6))
-    assert [i for i, _ in q.tile_results(jid)] == list(range(6))
+    assert sorted(e.data["index"] for e in q.events(jid, 0, 1000) if e.kind == "tile") == list(range(n))
+    assert [i for i, _ in q.tile_results(jid)] == list(range(n))
     q.close()
 
 
