@@ -8,10 +8,12 @@ Starts a real `tessera serve` (random port, temporary data dir) and measures
 * service vs CLI on the same scene (scenes/classic.json at its full size): wall time of
   POST -> done versus `tessera render` in a subprocess with the same number of workers.
 
-`--batching` measures instead what batching tiles into one wavefront buys (`measure_batching`): a
-512x512 1-spp job of scenes/classic.json and scenes/demo.json on one worker, with TESSERA_BATCH_TILES=1
-(one tile per render call) against the default (tiles batched up to TESSERA_BATCH_SAMPLES first-pass
-samples): wall time, ns per camera sample, per-tile overhead and time to first tile.
+`--batching` measures instead what batching tiles into one wavefront buys: a 512x512 1-spp job of
+scenes/classic.json and scenes/demo.json with TESSERA_BATCH_TILES=1 (one tile per render call) against
+the default (tiles batched up to TESSERA_BATCH_SAMPLES first-pass samples), rendered by an in-process
+worker in CPU time (`measure_batching_inprocess`: steady on a busy machine) and by a real one-worker
+`tessera serve` in wall time (`measure_batching`): ns per camera sample, per-tile overhead, time to
+the first tile.
 
 Prints a markdown table (paste it into bench/RESULTS.md).
 """
@@ -170,6 +172,74 @@ def measure_batching(scenes=("classic", "demo"), size: int = 512, tile: int = 32
     return rows
 
 
+def measure_batching_inprocess(scenes=("classic", "demo"), size: int = 512, tile: int = 32,
+                               batches=(1, None)) -> list[tuple[str, str, str]]:
+    """Return table rows: the same jobs as `measure_batching`, rendered by an in-process Worker on a SQLite
+    store (no server, no HTTP), timed in CPU time of this process (steadier than wall time on a busy machine).
+
+    Per TESSERA_BATCH_TILES value (None: the default batching): CPU ns per camera sample, the CPU the
+    service spends per tile outside the render call (leases, heartbeats, blobs, stores), and the CPU
+    time until the job's first tile is stored (the scene compiled and warmed beforehand).
+    """
+    from renderer.assets import AssetResolver
+    from renderer.compile import get_compiled
+    from renderer.scene import parse_scene
+    from service.queue.sqlite import SQLiteQueue
+    from service.rendering import make_resolver
+    from service.settings import Settings
+    from service.worker import Worker
+
+    rows = []
+    for name in scenes:
+        for batch in batches:
+            data = Path(tempfile.mkdtemp(prefix="tessera-bench-batch-"))
+            kw = {"batch_tiles": batch} if batch else {}
+            st = Settings(data_dir=data, **kw)
+            sc, base = _one_spp(name, size, 11)
+            scene = parse_scene(sc)
+            q = SQLiteQueue(data / "tessera.db")
+            w = Worker(st, queue=q)
+            w.resolver = AssetResolver(base_dir=base)  # scene files from scenes/, as the CLI reads them
+            from renderer.render import render_tile
+            from renderer.tiles import Tile
+
+            render_tile(get_compiled(scene, w.resolver), Tile(0, 0, 0, 8, 8))  # compile and load kernels first
+            spent = [0.0]
+
+            def timed(fn):
+                def call(*a):
+                    c0 = time.process_time()
+                    try:
+                        return fn(*a)
+                    finally:
+                        spent[0] += time.process_time() - c0
+                return call
+
+            w.render_fn, w._render_batch = timed(w.render_fn), timed(w._render_batch)
+            tiles = [{"index": i, "x0": x, "y0": y, "x1": min(x + tile, size), "y1": min(y + tile, size)}
+                     for i, (y, x) in enumerate((y, x) for y in range(0, size, tile) for x in range(0, size, tile))]
+            q.create_job("j", scene_json=json.dumps(sc), name=name, priority=0, width=size, height=size,
+                         tile_size=tile, tiles=tiles)
+            t0 = time.process_time()
+            w.step()
+            first = time.process_time() - t0
+            while w.step():
+                pass
+            cpu = time.process_time() - t0
+            evs = [e.data for e in q.events("j", 0, 100000) if e.kind == "tile"]
+            render = spent[0]  # CPU time in the render calls
+            job = q.get_job("j")
+            q.close()
+            label = f"BATCH_TILES={batch}" if batch else "default batching"
+            rows.append((f"{name} {size}x{size} 1 spp, {len(evs)} tiles, in-process worker, {label}",
+                         f"{cpu / job.samples * 1e9:.0f} CPU ns/sample",
+                         f"first tile after {first * 1000:.0f} ms CPU; outside the render call (with the final images, "
+                         f"written once) "
+                         f"{(cpu - render) / len(evs) * 1000:.2f} ms CPU per tile; render calls: "
+                         f"{w.batches_rendered}, {render / job.samples * 1e9:.0f} CPU ns/sample"))
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--workers", type=int, default=2)
@@ -177,7 +247,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--batching", action="store_true", help="only the batching measurement (measure_batching)")
     args = ap.parse_args(argv)
     if args.batching:
-        rows = measure_batching(repeat=max(1, min(args.repeat, 3)))
+        rows = measure_batching_inprocess() + measure_batching(repeat=max(1, min(args.repeat, 3)))
         print(f"\n### Service batching (1 worker, {os.cpu_count()} cores)\n")
         print("| measure | result | notes |")
         print("|---|---|---|")
