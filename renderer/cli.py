@@ -57,16 +57,25 @@ def load_scene_document(path: str) -> dict[str, Any]:
 
 
 def apply_overrides(doc: dict[str, Any], width: int | None, height: int | None, spp: int | None) -> dict[str, Any]:
-    """Return the document with --width/--height/--spp applied (spp switches to uniform sampling)."""
+    """Return the document with --width/--height/--spp applied (spp switches to uniform sampling).
+
+    Given only one of width and height, the other follows the scene's aspect ratio (so the framing stays).
+    """
     doc = json.loads(json.dumps(doc))
     if width is not None or height is not None:
         image = doc.setdefault("image", {})
         if not isinstance(image, dict):
             raise CliError("image: must be an object")
+        w0, h0 = image.get("width", 640), image.get("height", 480)
+        aspect = w0 / h0 if isinstance(w0, int) and isinstance(h0, int) and w0 > 0 and h0 > 0 else None
         if width is not None:
             image["width"] = width
+            if height is None and aspect is not None:
+                image["height"] = max(1, round(width / aspect))
         if height is not None:
             image["height"] = height
+            if width is None and aspect is not None:
+                image["width"] = max(1, round(height * aspect))
     if spp is not None:
         sampling = doc.setdefault("sampling", {})
         if not isinstance(sampling, dict):
@@ -195,9 +204,6 @@ def cmd_render(args: argparse.Namespace) -> int:
 
         progress.total = len(split_tiles(compiled.width, compiled.height, args.tile_size))
         t0 = time.perf_counter()
-        if (args.aovs or args.denoise) and scene.sampling.mode == "adaptive":
-            raise CliError("--aovs/--denoise: first-hit AOVs need sampling.mode uniform or progressive "
-                           "(or --spp N), not adaptive")
         if args.denoise:
             from .denoise import available
 
@@ -209,7 +215,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         if args.denoise:
             from .denoise import denoise
 
-            denoised = denoise(film.rgb, film.aovs["albedo"], film.aovs["N"]) if film.aovs else denoise(film.rgb)
+            denoised = denoise(film.rgb, film.aovs["albedo"], film.aovs["N"])
         elapsed = time.perf_counter() - t0
         written = write_outputs(film, compiled.max_samples_per_pixel, args.output, args.heatmap, args.exr,
                                 args.palette, args.heatmap_gain, args.heatmap_style, denoised)
@@ -308,7 +314,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--palette", help="also write the palette heatmap PNG here")
     p.add_argument("--exr", help="also write linear EXR with a 'samples' channel (and 'error' in progressive mode)")
     p.add_argument("--aovs", action="store_true",
-                   help="add first-hit AOVs to EXR outputs: albedo.R/G/B, N.X/Y/Z, Z, id (uniform/progressive sampling)")
+                   help="add first-hit AOVs to EXR outputs: albedo.R/G/B, N.X/Y/Z, Z, id (any sampling mode)")
     p.add_argument("--denoise", action="store_true",
                    help="denoise the finished image with Open Image Denoise, guided by albedo and normals; "
                    "the raw image is kept beside it (<name>.raw.png, or raw.R/G/B in an EXR)")

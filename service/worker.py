@@ -37,7 +37,7 @@ from renderer.tiles import Tile
 
 from . import results, tileblob
 from .queue import Lease, QueueBackend, QueueUnavailable, open_queue
-from .rendering import Aborted, RenderFn, asset_ids, batch_of, get_render_fn, make_resolver
+from .rendering import Aborted, RenderFn, asset_ids, batch_of, get_render_fn, make_resolver, render_options
 from .settings import Settings
 
 log = logging.getLogger("tessera.worker")
@@ -95,6 +95,7 @@ class Worker:
         self.tiles_rendered = 0
         self.batches_rendered = 0
         self._scenes: OrderedDict[str, Scene] = OrderedDict()
+        self._options: dict[str, dict] = {}  # job id -> render options (service.rendering.render_options)
         self._job_tiles: dict[str, int] = {}  # job id -> its tile count (for the jobs in _scenes)
         self._held: dict[str, Lease] = {}  # lease id -> lease: every tile this worker holds (heartbeated)
         self._lost: set[str] = set()  # lease ids the queue no longer lets this worker hold
@@ -260,10 +261,11 @@ class Worker:
             tiles = [Tile(x.index, x.x0, x.y0, x.x1, x.y1) for x in leases]
             self._test_delay(len(leases), should_abort)
             t0 = time.perf_counter()
+            options = self._options.get(leases[0].job_id, {})
             if len(leases) == 1:
-                rendered = [self.render_fn(scene, tiles[0], should_abort, self.resolver)]
+                rendered = [self.render_fn(scene, tiles[0], should_abort, self.resolver, **options)]
             else:
-                rendered = self._render_batch(scene, tiles, should_abort, self.resolver)
+                rendered = self._render_batch(scene, tiles, should_abort, self.resolver, **options)
             seconds = (time.perf_counter() - t0) / len(leases)  # a stop from here on still stores the batch
         except Aborted:
             if self.stop.is_set():
@@ -346,27 +348,22 @@ class Worker:
             time.sleep(0.01)
 
     def _tiles_of(self, job_id: str) -> int:
-        # the job's tile count (asked once per job; if the store cannot say, the batch is not capped by it)
-        n = self._job_tiles.get(job_id)
-        if n is None:
-            try:
-                job = self.queue.get_job(job_id)
-            except Exception:
-                return 1 << 30
-            n = job.tiles_total if job is not None else 1
-            self._job_tiles[job_id] = n
-            for old in [j for j in self._job_tiles if j not in self._scenes and j != job_id]:
-                del self._job_tiles[old]
-        return n
+        # the job's tile count, read with its scene (if the store could not say, the batch is not capped by it)
+        return self._job_tiles.get(job_id, 1 << 30)
 
     def _scene(self, lease: Lease) -> Scene:
         scene = self._scenes.get(lease.job_id)
         if scene is None:
             scene = parse_scene(lease.scene_json)
             self.assets.fetch(asset_ids(scene))  # from the broker, when the API is on another machine
+            job = self.queue.get_job(lease.job_id)
+            self._options[lease.job_id] = render_options(job.meta if job else None)
+            self._job_tiles[lease.job_id] = job.tiles_total if job else 1
             self._scenes[lease.job_id] = scene
             while len(self._scenes) > 32:
-                self._scenes.popitem(last=False)
+                old = self._scenes.popitem(last=False)[0]
+                self._options.pop(old, None)
+                self._job_tiles.pop(old, None)
         return scene
 
     @staticmethod

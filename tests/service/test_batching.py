@@ -13,12 +13,15 @@ from service.worker import Worker, first_pass_samples
 from svc_helpers import tiny_scene
 
 
-def _render_job(tmp_path, backend: str, scene: dict, tile_size: int, **settings):
-    # submit `scene` through the API, render it with an in-process worker; return (film, top, worker)
+def _render_job(tmp_path, backend: str, scene: dict, tile_size: int, job: dict | None = None, **settings):
+    # submit `scene` (with the `job` options) through the API, render it with an in-process worker;
+    # return (film, top, worker, {tile index: TileResult})
+    from service import tileblob
+
     s = Settings(data_dir=tmp_path, queue_backend=backend, allowed_hosts="testserver", **settings)
     app = create_app(s)
     with TestClient(app) as c:
-        r = c.post("/v1/jobs", json={"scene": scene, "tile_size": tile_size})
+        r = c.post("/v1/jobs", json={"scene": scene, "tile_size": tile_size, **(job or {})})
         assert r.status_code == 202, r.text
         jid = r.json()["id"]
         q = app.state.queue
@@ -31,7 +34,8 @@ def _render_job(tmp_path, backend: str, scene: dict, tile_size: int, **settings)
         film, top = results.assemble(q, job)
         events = [e for e in q.events(jid, 0, 10000) if e.kind == "tile"]
         assert sorted(e.data["index"] for e in events) == list(range(job.tiles_total))  # each tile once
-    return film, top, w
+        tiles = {i: tileblob.unpack(b)[0] for i, b in q.tile_results(jid)}
+    return film, top, w, tiles
 
 
 @pytest.mark.parametrize("backend", ["memory", "sqlite"])
@@ -39,13 +43,28 @@ def _render_job(tmp_path, backend: str, scene: dict, tile_size: int, **settings)
                                       {"mode": "adaptive", "max_depth": 2, "seed": 7}])
 def test_default_batching_is_bit_identical_to_one_tile_at_a_time(tmp_path, backend, sampling):
     scene = tiny_scene(92, 60, sampling=sampling)  # 12 x 8 tiles: the last column and row 4 px wide
-    one, top1, w1 = _render_job(tmp_path / "one", backend, scene, 8, batch_tiles=1)
+    one, top1, w1, _ = _render_job(tmp_path / "one", backend, scene, 8, batch_tiles=1)
     # the default batch, made small enough here that this little job needs several batches
     per_pixel = 1 if sampling["mode"] == "uniform" else 4
-    many, top2, w2 = _render_job(tmp_path / "many", backend, scene, 8, batch_samples=64 * per_pixel * 6)
+    many, top2, w2, _ = _render_job(tmp_path / "many", backend, scene, 8, batch_samples=64 * per_pixel * 6)
     assert w1.batches_rendered == 96 and w2.batches_rendered < 96 / 4 and w2.tiles_rendered == 96
     assert np.array_equal(one.rgb, many.rgb) and np.array_equal(one.samples, many.samples)
     assert np.array_equal(one.capped, many.capped) and top1 == top2
+
+
+def test_batched_aov_jobs_carry_the_same_aovs(tmp_path):
+    # a job that asks for AOVs: batched tiles carry exactly the AOVs of tiles rendered one at a time
+    scene = tiny_scene(64, 32, sampling={"mode": "uniform", "spp": 2, "seed": 1})
+    _, _, w1, one = _render_job(tmp_path / "one", "memory", scene, 8, {"aovs": True}, batch_tiles=1)
+    _, _, w2, many = _render_job(tmp_path / "many", "memory", scene, 8, {"aovs": True})
+    assert w1.batches_rendered == 32 and w2.batches_rendered < 32
+    assert sorted(one) == sorted(many) == list(range(32))
+    for i, a in one.items():
+        b = many[i]
+        assert a.aovs and sorted(a.aovs) == sorted(b.aovs), i
+        for k in a.aovs:
+            assert np.array_equal(a.aovs[k], b.aovs[k]), (i, k)
+        assert np.array_equal(a.rgb, b.rgb) and np.array_equal(a.samples, b.samples)
 
 
 def test_first_pass_samples_is_the_work_of_a_pixel():
