@@ -162,8 +162,9 @@ def test_eta_at_30_percent_is_within_2x_on_tiles_that_differ_10x(page_factory, e
         warm = c.post("/v1/jobs", json={"scene": eta_scene(32, 24)}).json()
     assert eta_server.wait_job(warm["id"], timeout=300)["status"] == "done"
     with eta_server.client() as c:
-        # big enough that the render, not event latency, sets the time (about 4 s on 2 cores)
-        job = c.post("/v1/jobs", json={"scene": eta_scene(320, 240), "name": "eta"}).json()
+        # big enough that the render, not event latency and start-up, sets the time (about 4 s on 2 cores with
+        # tiles batched into wavefronts; at 320x240 the job took 1.5 s and the fixed start-up made the ETA 2.7x)
+        job = c.post("/v1/jobs", json={"scene": eta_scene(640, 480), "name": "eta"}).json()
     p = page_factory()
     p.base = eta_server.url
     pg = p.goto(f"/jobs/{job['id']}")
