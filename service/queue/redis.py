@@ -737,10 +737,23 @@ class RedisQueue(QueueBackend):
     def heartbeat(self, lease_id: str, lease_seconds: float) -> bool:
         return bool(self._hb(args=self._args(lease_id, float(lease_seconds))))
 
+    def heartbeat_many(self, lease_ids: list[str], lease_seconds: float) -> list[bool]:
+        pipe = self.r.pipeline(transaction=False)
+        for i in lease_ids:
+            self._hb(args=self._args(i, float(lease_seconds)), client=pipe)
+        return [bool(x) for x in pipe.execute()]
+
     def complete(self, lease_id: str, result: bytes, *, rays: int, samples: int, data: dict | None = None) -> Completion:
         extra = json.dumps(data, separators=(",", ":"))[1:-1] if data else ""
         ok, finished = self._complete(args=self._args(lease_id, bytes(result), int(rays), int(samples), extra))
         return Completion(bool(ok), bool(finished))
+
+    def complete_many(self, items: list[tuple[str, bytes, int, int, dict | None]]) -> list[Completion]:
+        pipe = self.r.pipeline(transaction=False)  # one round trip (and one AOF fsync) for the batch
+        for lid, res, rays, smp, data in items:
+            extra = json.dumps(data, separators=(",", ":"))[1:-1] if data else ""
+            self._complete(args=self._args(lid, bytes(res), int(rays), int(smp), extra), client=pipe)
+        return [Completion(bool(ok), bool(finished)) for ok, finished in pipe.execute()]
 
     def fail(self, lease_id: str, error: str) -> None:
         self._fail(args=self._args(lease_id, error))
