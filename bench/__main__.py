@@ -1,8 +1,8 @@
 """Tessera benchmarks: `python -m bench [SUITE ...] [--quick] [--no-write]` (also `tessera bench ...`).
 
-Suites: core, textures, distribution, povray, scaling, profile, volumes, speed, service, broker (default: all
-but speed, which compares against a baseline git revision, and service/broker, which start a real
-server; `all` runs every suite).  Each suite prints markdown
+Suites: core, textures, distribution, povray, scaling, profile, volumes, sampling, speed, service, broker
+(default: all but sampling (about 12 minutes of its own), speed, which compares against a baseline git
+revision, and service/broker, which start a real server; `all` runs every suite).  Each suite prints markdown
 tables, writes log-log plots into bench/out/ and replaces its own section of bench/RESULTS.md.
 """
 
@@ -14,7 +14,8 @@ import os
 import sys
 import time
 
-SUITES = ["core", "textures", "distribution", "povray", "scaling", "profile", "volumes", "speed", "service", "broker"]
+SUITES = ["core", "textures", "distribution", "povray", "scaling", "profile", "volumes", "sampling", "speed", "service",
+          "broker"]
 DEFAULT = ["core", "textures", "distribution", "povray", "scaling", "profile", "volumes"]
 
 

@@ -166,8 +166,10 @@ class Run:
         return ray_count(self.stats)
 
 
-def render_film(sd: SceneDoc, workers: int = 1, tile_size: int = 64):
-    """Render in this process (workers=1) or a fresh pool; return (film, seconds) excluding compile."""
+def render_film(sd: SceneDoc, workers: int = 1, tile_size: int = 64, aovs: bool = False):
+    """Render in this process (workers=1) or a fresh pool; return (film, seconds) excluding compile.
+
+    `aovs` also fills ``film.aovs`` (first-hit albedo, N, Z, id; see renderer.render.render)."""
     from renderer.compile import get_compiled
     from renderer.render import render
 
@@ -177,7 +179,8 @@ def render_film(sd: SceneDoc, workers: int = 1, tile_size: int = 64):
     if cs.accel.has_triangles and workers <= 1:  # a parent that built Embree forks through the slower fork server
         cs.accel.embree()
     t0 = time.perf_counter()
-    film = render(scene, res, tile_size=tile_size, workers=workers)
+    film = render(scene, res, tile_size=tile_size, workers=workers, aovs=aovs) if aovs else \
+        render(scene, res, tile_size=tile_size, workers=workers)
     return film, time.perf_counter() - t0
 
 
