@@ -61,7 +61,7 @@ class Point:
 
 @dataclass
 class Plan:
-    """The ladders of one run: each family's settings as (label, SceneDoc transform)."""
+    """The ladders of one run, each in increasing cost: spp, (threshold, depth) or target_error values."""
 
     uniform: list[int]
     uniform_random: list[int]
@@ -69,18 +69,19 @@ class Plan:
     first_pass: list[float]
     progressive: list[float]
     denoise_uniform: list[int]
+    denoise_random: list[int]
     denoise_adaptive: list[tuple[float, int]]
     denoise_first_pass: list[float]
     denoise_progressive: list[float]
     max_spp: int = 64
 
 
-FULL = Plan(uniform=[1, 2, 4, 16], uniform_random=[1, 2, 4, 8], adaptive=[(0.4, 1), (0.2, 2), (0.1, 3)],
-            first_pass=[0.4, 0.2, 0.1], progressive=[0.04, 0.02, 0.01, 0.005],
-            denoise_uniform=[1, 2, 4], denoise_adaptive=[(0.4, 1), (0.2, 2)], denoise_first_pass=[0.4, 0.1],
-            denoise_progressive=[0.04, 0.02, 0.01])
+FULL = Plan(uniform=[1, 2, 4, 16], uniform_random=[1, 2, 4, 8], adaptive=[(0.4, 1), (0.1, 3)],
+            first_pass=[0.4, 0.1], progressive=[0.04, 0.015, 0.006],
+            denoise_uniform=[1, 2, 4], denoise_random=[1, 4], denoise_adaptive=[(0.4, 1), (0.1, 3)],
+            denoise_first_pass=[0.4], denoise_progressive=[0.04, 0.015])
 QUICK = Plan(uniform=[1, 4, 16], uniform_random=[1, 4], adaptive=[(0.4, 1), (0.1, 2)], first_pass=[0.4],
-             progressive=[0.04, 0.01], denoise_uniform=[1, 4], denoise_adaptive=[(0.4, 1)],
+             progressive=[0.04, 0.01], denoise_uniform=[1, 4], denoise_random=[1], denoise_adaptive=[(0.4, 1)],
              denoise_first_pass=[0.4], denoise_progressive=[0.04])
 
 
@@ -117,7 +118,7 @@ def families(plan: Plan) -> list[tuple[str, bool, list[tuple[str, Callable[[C.Sc
     den = [
         ("uniform (sobol) + denoise", True, [(f"{n} spp", lambda s, n=n: s.uniform(n)) for n in plan.denoise_uniform]),
         ("uniform (random) + denoise", True, [(f"{n} spp", lambda s, n=n: with_sequence(s, "random").uniform(n))
-                                              for n in plan.denoise_uniform]),
+                                              for n in plan.denoise_random]),
         ("adaptive + denoise", True, [(f"t={t} d={d}", lambda s, t=t, d=d: adaptive(s, t, d))
                                       for t, d in plan.denoise_adaptive]),
         ("progressive first pass + denoise", True, [(f"t={t}", lambda s, t=t: first_pass(s, t))
@@ -330,12 +331,9 @@ def summary_plot(per_scene: dict[str, list[Point]], path: Path) -> Path:
     cols = min(3, n)
     rows = (n + cols - 1) // cols
     fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.0 * rows), dpi=80, squeeze=False)
-    names = []
-    for f, _, _ in families(FULL):
-        names.append(f)
-    colours = {}
-    for i, f in enumerate(n.replace(" + denoise", "") for n in names):
-        colours.setdefault(f, f"C{len(colours)}")
+    colours: dict[str, str] = {}  # a denoised family is drawn in its raw family's colour, dashed
+    for fam, _, _ in families(FULL):
+        colours.setdefault(fam.replace(" + denoise", ""), f"C{len(colours)}")
     for ax, (scene, pts) in zip(axes.ravel(), per_scene.items()):
         for fam, fp in by_family(pts).items():
             fp = sorted(fp, key=lambda p: p.seconds)
@@ -447,13 +445,12 @@ def povray_part(quick: bool, width: int, ref_spp: int, workers: int) -> tuple[st
     tess = [("uniform 1 spp", lambda s: s.uniform(1), False), ("uniform 4 spp", lambda s: s.uniform(4), False),
             ("progressive e=0.04", lambda s: s.progressive(0.04), False),
             ("progressive e=0.015", lambda s: s.progressive(0.015), False),
-            ("progressive e=0.006", lambda s: s.progressive(0.006), False),
             ("uniform 1 spp + denoise", lambda s: s.uniform(1), True),
             ("progressive first pass + denoise", lambda s: first_pass(s, 0.4), True),
             ("progressive e=0.04 + denoise", lambda s: s.progressive(0.04), True)]
     pov_ladder = SP.POV_LADDER[:4]
     if quick:
-        tess = [tess[0], tess[2], tess[5]]
+        tess = [tess[0], tess[2], tess[4]]
         pov_ladder = SP.POV_LADDER[:2]
     all_ratios, raw_ratios, rows_all, detail = [], [], [], []
     for name in names:

@@ -8,7 +8,7 @@ import pytest
 from bench import common as C
 from bench import suite_sampling as S
 
-TINY = S.Plan(uniform=[1, 4], uniform_random=[1, 2], adaptive=[(0.4, 1)], first_pass=[0.4, 0.1],
+TINY = S.Plan(uniform=[1, 4], uniform_random=[1, 2], adaptive=[(0.4, 1)], first_pass=[0.4, 0.1], denoise_random=[1],
               progressive=[0.05, 0.02], denoise_uniform=[1], denoise_adaptive=[(0.4, 1)],
               denoise_first_pass=[0.4], denoise_progressive=[0.05])
 
