@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import subprocess
 import time
@@ -419,8 +420,12 @@ def pov_reference(pf: Path, w: int, h: int, workers: int) -> tuple[np.ndarray, f
     return img, t, False
 
 
-def povray_part(quick: bool, width: int, ref_spp: int, workers: int) -> tuple[str, list[float], list[float]]:
+def povray_part(quick: bool, width: int, ref_spp: int, pov_ref_spp: int,
+                workers: int) -> tuple[str, list[float], list[float]]:
     """Tessera (fresh CLI processes: uniform, progressive, denoised) vs POV-Ray at equal FLIP.
+
+    Tessera's references: uniform `ref_spp` for a scene without lobes (the seed scene's own), else
+    `pov_ref_spp` of its lobes-dropped version (the comparison reads FLIPs of about 0.02 and above).
 
     Returns (markdown, ratios over all Tessera strategies, ratios without denoising).
     """
@@ -455,9 +460,13 @@ def povray_part(quick: bool, width: int, ref_spp: int, workers: int) -> tuple[st
     all_ratios, raw_ratios, rows_all, detail = [], [], [], []
     for name in names:
         base = C.SceneDoc.load(C.SCENES / f"{name}.json").scaled(width)
-        sd = C.SceneDoc(pov.strip_lobes(base.doc), base.base_dir, name + "_nolobes")
+        stripped = pov.strip_lobes(base.doc)
+        if stripped == base.doc:  # no lobes: the seed scene's own (cached) reference serves
+            sd, spp = base, ref_spp
+        else:
+            sd, spp = C.SceneDoc(stripped, base.base_dir, name + "_nolobes"), pov_ref_spp
         w, h = sd.doc["image"]["width"], sd.doc["image"]["height"]
-        ref, meta = C.reference(reference_doc(sd), ref_spp, workers)
+        ref, meta = C.reference(reference_doc(sd), spp, workers)
         ref_s = C.to_srgb(ref)
         tpts, rows = [], []
         for label, tf, den in tess:
@@ -490,7 +499,7 @@ def povray_part(quick: bool, width: int, ref_spp: int, workers: int) -> tuple[st
             if isinstance(r[4], float) and np.isfinite(r[4]):
                 raw_ratios.append(r[4])
         rows_all += [["all strategies"] + r for r in ra] + [["without denoise"] + r for r in rr]
-        detail.append(f"`{name}` {w}x{h}: Tessera reference uniform {ref_spp} spp ({meta['seconds']} s"
+        detail.append(f"`{name}` {w}x{h}: Tessera reference uniform {spp} spp ({meta['seconds']} s"
                       f"{', cached' if meta['cached'] else ''}), POV-Ray reference `{' '.join(SP.POV_REF)}` "
                       f"({t_ref:.2f} s{', cached' if cached else ''}).\n\n"
                       + C.table(["renderer", "setting", "wall (s)", "FLIP"], rows, "llrr"))
@@ -578,7 +587,17 @@ def run(args) -> str:
         overview.append(row)
 
     t_pov = time.perf_counter()
-    pov_md, pov_all, pov_raw = povray_part(quick, width, ref_spp, workers)
+    # the CLI processes run in bench/out/: put this checkout first on their path (an installed package
+    # may point at another tree), for this part only
+    old_path = os.environ.get("PYTHONPATH")
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(C.ROOT)] + ([old_path] if old_path else []))
+    try:
+        pov_md, pov_all, pov_raw = povray_part(quick, width, ref_spp, ref_spp // 2, workers)
+    finally:
+        if old_path is None:
+            os.environ.pop("PYTHONPATH", None)
+        else:
+            os.environ["PYTHONPATH"] = old_path
     t_pov = time.perf_counter() - t_pov
 
     figs = []
