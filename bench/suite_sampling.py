@@ -420,6 +420,14 @@ def pov_reference(pf: Path, w: int, h: int, workers: int) -> tuple[np.ndarray, f
     return img, t, False
 
 
+def wall_best(cmd: list[str], cwd: Path, again_below: float = 3.0) -> float:
+    """Return the wall seconds of running `cmd`: the best of two runs when the first is under `again_below`."""
+    from bench import suite_povray as SP
+
+    t = SP.wall(cmd, cwd)
+    return min(t, SP.wall(cmd, cwd)) if t < again_below else t
+
+
 def povray_part(quick: bool, width: int, ref_spp: int, pov_ref_spp: int,
                 workers: int) -> tuple[str, list[float], list[float]]:
     """Tessera (fresh CLI processes: uniform, progressive, denoised) vs POV-Ray at equal FLIP.
@@ -475,7 +483,7 @@ def povray_part(quick: bool, width: int, ref_spp: int, pov_ref_spp: int,
             png = jf.with_suffix(".png")
             cmd = SP.tessera_cmd(jf, png, workers) + (["--denoise"] if den else [])
             C.log(f"  tessera {name}: {label}")
-            t = SP.wall(cmd, work)
+            t = wall_best(cmd, work)
             f = C.flip_ldr(ref_s, SP.read_png(png))
             tpts.append((t, f, den))
             rows.append(["Tessera", label, t, f])
@@ -486,7 +494,7 @@ def povray_part(quick: bool, width: int, ref_spp: int, pov_ref_spp: int,
         for label, opts in pov_ladder:
             png = work / f"{name}_pov_{len(ppts)}.png"
             C.log(f"  povray {name}: {label}")
-            t = SP.wall(SP.pov_cmd(pf, png, w, h, opts, workers), work)
+            t = wall_best(SP.pov_cmd(pf, png, w, h, opts, workers), work)
             f = C.flip_ldr(pref, SP.read_png(png))
             ppts.append((t, f))
             rows.append(["POV-Ray", label, t, f])
@@ -593,6 +601,11 @@ def run(args) -> str:
     os.environ["PYTHONPATH"] = os.pathsep.join([str(C.ROOT)] + ([old_path] if old_path else []))
     try:
         pov_md, pov_all, pov_raw = povray_part(quick, width, ref_spp, ref_spp // 2, workers)
+    except Exception as exc:  # the Tessera-only results above must not be lost with it
+        import traceback
+
+        traceback.print_exc()
+        pov_md, pov_all, pov_raw = f"The POV-Ray comparison failed: {exc!r}.", [], []
     finally:
         if old_path is None:
             os.environ.pop("PYTHONPATH", None)
