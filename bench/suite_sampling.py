@@ -512,7 +512,8 @@ def povray_part(quick: bool, width: int, ref_spp: int, pov_ref_spp: int,
                       f"({t_ref:.2f} s{', cached' if cached else ''}).\n\n"
                       + C.table(["renderer", "setting", "wall (s)", "FLIP"], rows, "llrr"))
     md = [f"Fresh CLI processes, {workers} workers / threads, {width}-pixel-wide images, lobes dropped from both "
-          f"(bench/pov.py), each run once (best of two when under 3 s). Start-up (empty scene, best of 3): Tessera {t_start:.2f} s, POV-Ray {p_start:.2f} s. "
+          "(bench/pov.py), each run once (best of two when under 3 s). Start-up (empty scene, best of 3): "
+          f"Tessera {t_start:.2f} s, POV-Ray {p_start:.2f} s. "
           "Tessera's Pareto front over its strategies (with and without the denoised ones) against POV-Ray's over "
           "its anti-aliasing settings, each against its own reference:", "",
           C.table(["Tessera strategies", "scene", "FLIP", "Tessera wall (s)", "POV wall (s)", "ratio (wall)",
