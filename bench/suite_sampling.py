@@ -77,9 +77,9 @@ class Plan:
     max_spp: int = 64
 
 
-FULL = Plan(uniform=[1, 2, 4, 16], uniform_random=[1, 2, 4, 8], adaptive=[(0.4, 1), (0.1, 3)],
-            first_pass=[0.4, 0.1], progressive=[0.04, 0.015, 0.006],
-            denoise_uniform=[1, 2, 4], denoise_random=[1, 4], denoise_adaptive=[(0.4, 1), (0.1, 3)],
+FULL = Plan(uniform=[1, 2, 4, 16], uniform_random=[1, 2, 4, 8], adaptive=[(0.4, 1), (0.2, 2)],
+            first_pass=[0.4, 0.1], progressive=[0.04, 0.015, 0.006, 0.003],
+            denoise_uniform=[1, 2, 4], denoise_random=[1, 4], denoise_adaptive=[(0.4, 1), (0.2, 2)],
             denoise_first_pass=[0.4], denoise_progressive=[0.04, 0.015])
 QUICK = Plan(uniform=[1, 4, 16], uniform_random=[1, 4], adaptive=[(0.4, 1), (0.1, 2)], first_pass=[0.4],
              progressive=[0.04, 0.01], denoise_uniform=[1, 4], denoise_random=[1], denoise_adaptive=[(0.4, 1)],
@@ -194,16 +194,18 @@ def measure(v: C.SceneDoc, denoised: bool) -> tuple[float, Any, np.ndarray, floa
 
 
 def run_ladder(sd: C.SceneDoc, ref_s: np.ndarray, family: str, denoised: bool,
-               settings: list[tuple[str, Callable]], stop_flip: float | None) -> list[Point]:
+               settings: list[tuple[str, Callable]], stop_flip: float | None,
+               max_seconds: float = float("inf")) -> list[Point]:
     """Render a family's settings in order, scoring each against the sRGB reference `ref_s` (h, w, 3);
-    stop after the first one whose FLIP is <= `stop_flip` (None: render them all).  Returns the Points."""
+    stop after the first one whose FLIP is <= `stop_flip` (None: render them all) or that took longer
+    than `max_seconds` (the rest would cost more still).  Returns the Points."""
     pts = []
     for label, tf in settings:
         C.log(f"  {sd.name}: {family} {label}")
         seconds, film, rgb, dn = measure(tf(sd), denoised)
         f = C.flip_ldr(ref_s, C.to_srgb(rgb))
         pts.append(Point(family, label, seconds, float(film.samples.mean()), f, rgb, dn))
-        if stop_flip is not None and f <= stop_flip:
+        if (stop_flip is not None and f <= stop_flip) or seconds > max_seconds:
             break
     return pts
 
@@ -222,12 +224,13 @@ def scene_points(sd: C.SceneDoc, ref_s: np.ndarray, plan: Plan, with_adaptive_ao
 
     Returns (points, notes).  The uniform Sobol ladder is rendered in full (its 16-spp FLIP is
     the target of the adaptive / progressive ladders); the other ladders stop once they reach
-    FLIP <= min(TARGETS) (and, for adaptive / progressive, the uniform ladder's best FLIP).
+    FLIP <= min(TARGETS) (and, for adaptive / progressive, the uniform ladder's best FLIP), or after
+    a setting that took over 1.5x the uniform ladder's last one.
     """
     warm_scene(sd)
     pts: list[Point] = []
     notes: list[str] = []
-    u_best = None
+    u_best, u_last_s = None, float("inf")
     for fam, den, settings in families(plan):
         if den and not denoise_ok:
             continue
@@ -239,9 +242,10 @@ def scene_points(sd: C.SceneDoc, ref_s: np.ndarray, plan: Plan, with_adaptive_ao
             stop = min(min(TARGETS), u_best if u_best is not None else 1.0)
         else:
             stop = min(TARGETS)
-        got = run_ladder(sd, ref_s, fam, den, settings, stop)
+        # a setting slower than 1.5x the uniform ladder's last one ends its ladder (budget)
+        got = run_ladder(sd, ref_s, fam, den, settings, stop, 1.5 * u_last_s)
         if fam == "uniform (sobol)":
-            u_best = got[-1].flip
+            u_best, u_last_s = got[-1].flip, got[-1].seconds
         pts += got
     return pts, notes
 
@@ -327,6 +331,7 @@ def summary_plot(per_scene: dict[str, list[Point]], path: Path) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker  # noqa: F401  (matplotlib.ticker.NullFormatter below)
 
     n = len(per_scene)
     cols = min(3, n)
@@ -345,6 +350,7 @@ def summary_plot(per_scene: dict[str, list[Point]], path: Path) -> Path:
             ax.axhline(h, color="0.6", lw=0.7, ls=":")
         ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         ax.set_title(scene, fontsize=9)
         ax.grid(True, which="both", alpha=0.25)
         ax.tick_params(labelsize=7)
@@ -638,7 +644,8 @@ def run(args) -> str:
         "albedo + normal guides from the render's AOVs). Times to a FLIP are log-log interpolations on each "
         "family's Pareto front; `≤x` means the family's cheapest setting already reached it (x is an upper bound), "
         "`–` not reached. Ladders other than uniform Sobol stop at the first setting at or below FLIP "
-        f"{min(TARGETS)} (adaptive / progressive: or uniform-16's FLIP, whichever is lower). References use a "
+        f"{min(TARGETS)} (adaptive / progressive: or uniform-16's FLIP, whichever is lower), or after a setting "
+        "slower than 1.5x uniform-16. References use a "
         "different sampling seed from the ladders, so no measured image shares samples with its reference. "
         "The machine is shared with other agents: absolute times are noisy.", "",
         *notes, "",
