@@ -8,7 +8,8 @@ Strategies (each a ladder of settings, rendered in increasing cost):
 * the seed's adaptive quadrant subdivision (``mode = "adaptive"``, threshold x depth);
 * progressive, first pass only (``mode = "progressive"``, ``target_error = 1``: nothing is refined
   after the contrast-driven 1-or-4-sample pass; the ladder varies its contrast threshold);
-* progressive, error-driven (``target_error`` ladder, ``max_spp`` 64);
+* progressive, error-driven (``target_error`` ladder, ``max_spp`` 64), and the same with every pixel
+  starting at four samples (``min_spp = 4``);
 * each of them denoised (renderer/denoise.py, guided by the render's albedo and normal AOVs),
   the denoise call timed in.  Adaptive sampling has no AOVs yet in some trees: that family is
   then skipped with a note.
@@ -75,15 +76,16 @@ class Plan:
     denoise_first_pass: list[float]
     denoise_progressive: list[float]
     max_spp: int = 64
+    progressive_min4: list[float] = field(default_factory=list)  # target_error ladder with sampling.min_spp 4
 
 
 FULL = Plan(uniform=[1, 2, 4, 16], uniform_random=[1, 2, 4, 8], adaptive=[(0.4, 1), (0.2, 2)],
             first_pass=[0.4, 0.1], progressive=[0.04, 0.015, 0.006, 0.003],
             denoise_uniform=[1, 2, 4], denoise_random=[1, 4], denoise_adaptive=[(0.4, 1), (0.2, 2)],
-            denoise_first_pass=[0.4], denoise_progressive=[0.04, 0.015])
+            denoise_first_pass=[0.4], denoise_progressive=[0.04, 0.015], progressive_min4=[0.02, 0.008, 0.004])
 QUICK = Plan(uniform=[1, 4, 16], uniform_random=[1, 4], adaptive=[(0.4, 1), (0.1, 2)], first_pass=[0.4],
              progressive=[0.04, 0.01], denoise_uniform=[1, 4], denoise_random=[1], denoise_adaptive=[(0.4, 1)],
-             denoise_first_pass=[0.4], denoise_progressive=[0.04])
+             denoise_first_pass=[0.4], denoise_progressive=[0.04], progressive_min4=[0.01])
 
 
 # --------------------------------------------------------------------------- settings
@@ -101,6 +103,11 @@ def first_pass(sd: C.SceneDoc, threshold: float) -> C.SceneDoc:
                                 "threshold": thr})
 
 
+def min4(sd: C.SceneDoc) -> C.SceneDoc:
+    # returns the progressive scene with every pixel starting at four samples (sampling.min_spp)
+    return sd.variant(sampling={"min_spp": 4})
+
+
 def adaptive(sd: C.SceneDoc, t: float, depth: int) -> C.SceneDoc:
     # returns the adaptive scene at threshold t (shaped like the default triple) and `depth` levels
     return sd.adaptive([round(t * b, 4) for b in C.ADAPTIVE_BASE], depth)
@@ -115,6 +122,8 @@ def families(plan: Plan) -> list[tuple[str, bool, list[tuple[str, Callable[[C.Sc
         ("adaptive", False, [(f"t={t} d={d}", lambda s, t=t, d=d: adaptive(s, t, d)) for t, d in plan.adaptive]),
         ("progressive first pass", False, [(f"t={t}", lambda s, t=t: first_pass(s, t)) for t in plan.first_pass]),
         ("progressive", False, [(f"e={e}", lambda s, e=e: s.progressive(e, plan.max_spp)) for e in plan.progressive]),
+        ("progressive (min 4 spp)", False, [(f"e={e}", lambda s, e=e: min4(s.progressive(e, plan.max_spp)))
+                                            for e in plan.progressive_min4]),
     ]
     den = [
         ("uniform (sobol) + denoise", True, [(f"{n} spp", lambda s, n=n: s.uniform(n)) for n in plan.denoise_uniform]),
@@ -296,7 +305,7 @@ def target_a(pts: list[Point]) -> dict[str, Any]:
         return {}
     u16 = u16[0]
     best = (float("nan"), "", False)
-    for name in ("adaptive", "progressive first pass", "progressive"):
+    for name in ("adaptive", "progressive first pass", "progressive", "progressive (min 4 spp)"):
         if name not in fam:
             continue
         t, b = reach(fam[name], u16.flip)
