@@ -176,7 +176,7 @@ def render_film(sd: SceneDoc, workers: int = 1, tile_size: int = 64, aovs: bool 
     scene = sd.parsed()
     res = sd.resolver()
     cs = get_compiled(scene, res)  # compile outside the timing (once per scene per process)
-    if cs.accel.has_triangles and not cs.accel.small_mesh and workers <= 1:  # a parent that built Embree forks through the slower fork server
+    if cs.accel.has_triangles and not getattr(cs.accel, "small_mesh", False) and workers <= 1:  # a parent that built Embree forks through the slower fork server
         cs.accel.embree()
     t0 = time.perf_counter()
     film = render(scene, res, tile_size=tile_size, workers=workers, aovs=aovs) if aovs else \
