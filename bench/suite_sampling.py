@@ -170,8 +170,8 @@ def adaptive_has_aovs() -> bool:
     from renderer.scene import parse_scene
 
     doc = {"image": {"width": 8, "height": 8}, "sampling": {"mode": "adaptive", "max_depth": 1},
-           "lights": [{"type": "point", "position": [0, 5, 5]}],
-           "objects": [{"type": "sphere", "center": [0, 0, -3], "radius": 1}]}
+           "materials": {"m": {"diffuse": 0.5}}, "lights": [{"type": "point", "position": [0, 5, 5]}],
+           "objects": [{"type": "sphere", "center": [0, 0, -3], "radius": 1, "material": "m"}]}
     try:
         film = render(parse_scene(doc), aovs=True)
     except ValueError:

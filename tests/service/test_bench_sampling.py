@@ -69,3 +69,8 @@ def test_distribution_effects_are_read_from_the_scene():
     assert "glossy" in S.effects(C.demo_scene("dist1").doc)
     assert "area light" in S.effects(C.demo_scene("translucency").doc)
     assert S.effects(C.demo_scene("volume").doc) == []
+
+
+def test_the_suite_sees_that_adaptive_sampling_has_aovs():
+    # the check renders a valid scene: an invalid one once made every run skip `adaptive + denoise`
+    assert S.adaptive_has_aovs()
