@@ -31,6 +31,22 @@ def tiny_scene(width: int = 48, height: int = 32, **over) -> dict:
     return scene
 
 
+def soft_shadow_scene(width: int = 48, height: int = 32) -> dict:
+    """A red sphere on a grey floor under an area light, 2 samples per pixel: visibly noisy (so denoising
+    changes it) and smooth when converged; the AOV and denoise tests' scene."""
+    return {
+        "image": {"width": width, "height": height},
+        "camera": {"position": [0, 1.5, 5], "look_at": [0, 0.5, 0], "fov": 45},
+        "ambient": [0.05, 0.05, 0.05],
+        "sampling": {"mode": "uniform", "spp": 2, "seed": 1},
+        "materials": {"floor": {"diffuse": [0.7, 0.7, 0.7]}, "red": {"diffuse": [0.8, 0.1, 0.1]}},
+        "lights": [{"type": "area", "shape": {"type": "sphere", "center": [1, 3, 1], "radius": 1.0},
+                    "color": [1, 1, 1], "samples": 1}],
+        "objects": [{"type": "plane", "point": [0, 0, 0], "normal": [0, 1, 0], "material": "floor"},
+                    {"type": "sphere", "center": [0, 0.6, 0], "radius": 0.6, "material": "red"}],
+    }
+
+
 class ServerProc:
     """A real `tessera serve` process group (API + supervised workers) on a random port."""
 

@@ -23,19 +23,10 @@ from service import results, tileblob
 from service.app import create_app
 from service.settings import Settings
 from service.worker import Worker
+from svc_helpers import soft_shadow_scene
 
 W, H = 48, 32
-SOFT = {  # a soft shadow and a red sphere on a grey floor: noisy at 2 samples, smooth when converged
-    "image": {"width": W, "height": H},
-    "camera": {"position": [0, 1.5, 5], "look_at": [0, 0.5, 0], "fov": 45},
-    "ambient": [0.05, 0.05, 0.05],
-    "sampling": {"mode": "uniform", "spp": 2, "seed": 1},
-    "materials": {"floor": {"diffuse": [0.7, 0.7, 0.7]}, "red": {"diffuse": [0.8, 0.1, 0.1]}},
-    "lights": [{"type": "area", "shape": {"type": "sphere", "center": [1, 3, 1], "radius": 1.0},
-                "color": [1, 1, 1], "samples": 1}],
-    "objects": [{"type": "plane", "point": [0, 0, 0], "normal": [0, 1, 0], "material": "floor"},
-                {"type": "sphere", "center": [0, 0.6, 0], "radius": 0.6, "material": "red"}],
-}
+SOFT = soft_shadow_scene(W, H)
 AOV_NAMES = ["albedo.R", "albedo.G", "albedo.B", "N.X", "N.Y", "N.Z", "Z", "id"]
 needs_oidn = pytest.mark.skipif(not available(), reason="pyoidn (Open Image Denoise) is not installed")
 

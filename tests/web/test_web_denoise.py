@@ -9,23 +9,14 @@ import numpy as np
 import pytest
 
 from renderer.denoise import available
+from svc_helpers import soft_shadow_scene
 
 from .test_web_ui import canvas, clean, png, set_editor, submit_api, wait_status
 
 pytestmark = pytest.mark.skipif(not available(), reason="pyoidn (Open Image Denoise) is not installed")
 
 W, H = 48, 32
-NOISY = {  # a soft shadow at 2 samples per pixel: visibly noisy, so denoising changes it
-    "image": {"width": W, "height": H},
-    "camera": {"position": [0, 1.5, 5], "look_at": [0, 0.5, 0], "fov": 45},
-    "ambient": [0.05, 0.05, 0.05],
-    "sampling": {"mode": "uniform", "spp": 2, "seed": 1},
-    "materials": {"floor": {"diffuse": [0.7, 0.7, 0.7]}, "red": {"diffuse": [0.8, 0.1, 0.1]}},
-    "lights": [{"type": "area", "shape": {"type": "sphere", "center": [1, 3, 1], "radius": 1.0},
-                "color": [1, 1, 1], "samples": 1}],
-    "objects": [{"type": "plane", "point": [0, 0, 0], "normal": [0, 1, 0], "material": "floor"},
-                {"type": "sphere", "center": [0, 0.6, 0], "radius": 0.6, "material": "red"}],
-}
+NOISY = soft_shadow_scene(W, H)
 
 
 def test_done_denoised_job_shows_the_denoised_image_with_a_raw_toggle(page, server, web_out):
