@@ -56,6 +56,14 @@ def load_scene_document(path: str) -> dict[str, Any]:
     return doc
 
 
+def document_size(image: dict[str, Any]) -> tuple[Any, Any]:
+    """Return (width, height) of a scene document's `image` object, with the scene model's defaults."""
+    from .scene import ImageSpec
+
+    fields = ImageSpec.model_fields
+    return image.get("width", fields["width"].default), image.get("height", fields["height"].default)
+
+
 def apply_overrides(doc: dict[str, Any], width: int | None, height: int | None, spp: int | None) -> dict[str, Any]:
     """Return the document with --width/--height/--spp applied (spp switches to uniform sampling).
 
@@ -66,7 +74,7 @@ def apply_overrides(doc: dict[str, Any], width: int | None, height: int | None, 
         image = doc.setdefault("image", {})
         if not isinstance(image, dict):
             raise CliError("image: must be an object")
-        w0, h0 = image.get("width", 640), image.get("height", 480)
+        w0, h0 = document_size(image)
         aspect = w0 / h0 if isinstance(w0, int) and isinstance(h0, int) and w0 > 0 and h0 > 0 else None
         if width is not None:
             image["width"] = width
@@ -238,7 +246,7 @@ def resize_document(doc: dict[str, Any], width: int) -> dict[str, Any]:
     """Return the scene document rendered at `width` pixels wide, keeping its aspect ratio."""
     doc = json.loads(json.dumps(doc))
     image = doc.setdefault("image", {})
-    w, h = image.get("width", 640), image.get("height", 480)
+    w, h = document_size(image)
     image["width"], image["height"] = width, max(1, round(h * width / w))
     return doc
 
