@@ -161,7 +161,7 @@ class Accelerator:
         v = np.zeros(n)
         if n == 0:
             return Hit(t, kind, prim, u, v, face)
-        if self.has_triangles and self.small_mesh:
+        if self.small_mesh:  # (implies triangles)
             from .accel_kernels import intersect_triangles
 
             intersect_triangles(np.ascontiguousarray(o, np.float64), np.ascontiguousarray(d, np.float64),
@@ -208,7 +208,7 @@ class Accelerator:
         out = np.zeros(n, bool)
         if n == 0:
             return out
-        if self.has_triangles and self.small_mesh:
+        if self.small_mesh:  # (implies triangles)
             from .accel_kernels import occluded_triangles
 
             occluded_triangles(np.ascontiguousarray(o, np.float64), np.ascontiguousarray(d, np.float64),
