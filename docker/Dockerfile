@@ -9,9 +9,13 @@ COPY pyproject.toml README* ./
 COPY renderer ./renderer
 COPY service ./service
 COPY bench ./bench
-RUN python -m venv /opt/tessera \
+# gcc: numba.pycc compiles the renderer's kernels ahead of time into the installed package
+# (renderer/aot.py; for the generic CPU of the architecture, so the image runs on any host)
+RUN apt-get update -qq && apt-get install -y -qq --no-install-recommends gcc libc6-dev >/dev/null \
+ && python -m venv /opt/tessera \
  && /opt/tessera/bin/pip install --no-cache-dir --upgrade pip \
- && /opt/tessera/bin/pip install --no-cache-dir .
+ && /opt/tessera/bin/pip install --no-cache-dir . \
+ && /opt/tessera/bin/python -m renderer.aot build
 
 FROM python:3.11-slim
 # runtime only: the virtualenv with Tessera and its runtime dependencies, plus the example scenes and web UI

@@ -36,7 +36,7 @@ from __future__ import annotations
 from collections import Counter
 
 import numpy as np
-from numba import njit
+from .jit import njit
 
 from . import lights as L
 from . import profiling as prof

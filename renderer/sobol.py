@@ -24,7 +24,7 @@ the same names and a ``_np`` suffix serve vectorised code and the tests.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from .jit import njit
 
 _MASK32 = np.uint64(0xFFFFFFFF)
 _INV32 = 1.0 / 4294967296.0

@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from .jit import njit
 
 from .sampling import Dim
 from .sampling_kernels import combine, phong_lobe, seed_lobe, uniform
@@ -166,10 +166,10 @@ def spawn_kernel(d, w, out, key, depth, dist, t, idx, p, ng, ns, front, err, mat
                 w0, w1, w2 = w[i, 0] * kt[j, 0], w[i, 1] * kt[j, 1], w[i, 2] * kt[j, 2]
                 expo = mt.translucent_exp[mj]
                 gx = mt.translucent_gx[mj]
-                child_dim = _CHILD_REFRACT
+                child_dim = np.int64(_CHILD_REFRACT)
                 transmit = True
                 sharp_kind, lobe_kind = 1, 3
-                pair = _PAIR_REFRACT
+                pair = np.int64(_PAIR_REFRACT)
             else:
                 c = n_r[j]
                 if c == 0:
@@ -182,10 +182,10 @@ def spawn_kernel(d, w, out, key, depth, dist, t, idx, p, ng, ns, front, err, mat
                     w0, w1, w2 = w[i, 0] * kr[j, 0], w[i, 1] * kr[j, 1], w[i, 2] * kr[j, 2]
                 expo = mt.glossy_exp[mj]
                 gx = mt.glossy_gx[mj]
-                child_dim = _CHILD_REFLECT
+                child_dim = np.int64(_CHILD_REFLECT)
                 transmit = False
                 sharp_kind, lobe_kind = 0, 2
-                pair = _PAIR_REFLECT
+                pair = np.int64(_PAIR_REFLECT)
             if expo < 0.0:  # no lobe: the ideal ray
                 _emit(k, px, py, pz, ngx, ngy, ngz, e, ax, ay, az, w0, w1, w2, out[i], combine(key[i], child_dim),
                       cdepth, cdist, o_o, o_d, o_w, o_out, o_key, o_depth, o_dist)

@@ -61,7 +61,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numba import njit
+from .jit import njit
 
 from .accel import T_INF, box_interval, sphere_interval
 from .sampling import Dim, uniform

@@ -18,3 +18,6 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "$want" > "$stamp"
 fi
 .venv/bin/python -c "import renderer, service, numba, embreex, OpenImageIO"
+# The renderer's kernels compiled ahead of time (renderer/aot.py, about 30 s when the sources changed,
+# nothing otherwise): a fresh render then skips numba's start-up.  Without them renders use numba's JIT.
+NUMBA_CACHE_DIR="${NUMBA_CACHE_DIR:-$PWD/.cache/numba}" .venv/bin/python -m renderer.aot build || true

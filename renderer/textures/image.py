@@ -47,7 +47,7 @@ import math
 import os
 
 import numpy as np
-from numba import njit
+from ..jit import njit
 
 from renderer.assets import AssetError, AssetResolver
 from renderer.imageio import ImageError, image_size, read_image

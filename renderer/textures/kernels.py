@@ -38,7 +38,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from ..jit import njit
 
 from renderer.wavefront import BOX, PLANE, SPHERE, TRIANGLE
 

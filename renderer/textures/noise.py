@@ -46,7 +46,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from ..jit import njit
 
 # E|noise3| over space, measured once with 2e6 random points per seed (seeds 0..2: 0.217-0.221).
 MEAN_ABS_NOISE = 0.219

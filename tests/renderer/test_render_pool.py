@@ -119,9 +119,13 @@ def test_analytic_scenes_do_not_import_embree():
         "from renderer.scene import parse_scene\n"
         "from renderer.render import render\n"
         f"render(parse_scene(json.loads({json.dumps(json.dumps(scene_doc()))})), workers=1)\n"
-        "print('numba' in sys.modules, 'embreex' in sys.modules)\n"
+        "from renderer.jit import mode\n"
+        "print(mode(), 'numba' in sys.modules, 'embreex' in sys.modules)\n"
     )
-    assert out.split() == ["True", "False"]
+    kernels, numba_imported, embree_imported = out.split()
+    assert embree_imported == "False"
+    # numba is imported only when the kernels run on its JIT (no compiled module, see renderer/jit.py)
+    assert numba_imported == str(kernels == "jit")
 
 
 @pytest.mark.parametrize("sampling", [{"mode": "adaptive", "max_depth": 3}, {"mode": "uniform", "spp": 5}])

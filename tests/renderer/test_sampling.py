@@ -1,7 +1,7 @@
 """The counter-based RNG: uniform, deterministic, and identical in numpy and in the numba light kernel."""
 
 import numpy as np
-from numba import njit
+from renderer.jit import njit
 
 from renderer.lights import _uniform
 from renderer.sampling import combine, grid_shape, ray_keys, stratified_2d, uniform

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from numba import njit
+from renderer.jit import njit
 
 from renderer.textures import noise as nz
 

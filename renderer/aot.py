@@ -1,0 +1,231 @@
+"""Ahead-of-time compiled kernels: ``python -m renderer.aot {build,record,status}``.
+
+``build`` compiles every kernel signature in ``renderer/kernel_signatures.json`` with
+numba.pycc into one extension module under ``renderer/_aot/`` (about 30 s; nothing to
+do when the module for the current sources exists).  ``record`` rewrites the
+signatures file from the kernels' calls while it renders every seed scene in every
+sampling mode (with and without AOVs) under numba's JIT; run it after changing a
+kernel's arguments, then ``build``.  ``status`` says which path a render would take.
+See renderer/jit.py for how the two paths are chosen and kept identical.
+
+The module is compiled for the generic CPU of the architecture (no host-specific
+instructions), so a copy of the tree runs on any machine of the same architecture;
+measured on the seed scenes it is as fast as numba's host-tuned JIT.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+from typing import Any, Iterable
+
+from .jit import AOT_DIR, MODULE_PREFIX, SIGNATURES_FILE, Kernel, aot_path, build_key, export_name
+
+__all__ = ["encode", "decode", "write_recorded", "build", "record"]
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def encode(t) -> Any:
+    """Return the signatures file's JSON encoding of the numba type `t`."""
+    from numba.core import types
+    from numba.np import numpy_support
+
+    if isinstance(t, types.Array):
+        return ["array", numpy_support.as_dtype(t.dtype).str, t.ndim, t.layout, not t.mutable]
+    if isinstance(t, (types.NamedTuple, types.NamedUniTuple)):
+        return ["namedtuple", f"{t.instance_class.__module__}:{t.instance_class.__qualname__}",
+                [encode(x) for x in t.types]]
+    if isinstance(t, types.BaseTuple):
+        return ["tuple", [encode(x) for x in t.types]]
+    if isinstance(t, types.Boolean):
+        return "bool"
+    if isinstance(t, (types.Integer, types.Float)):
+        return str(t)
+    if t == types.none:
+        return "none"
+    raise TypeError(f"a kernel signature holds a type the compiled module cannot take: {t}")
+
+
+def decode(spec: Any):
+    """Return the numba type of a signatures-file encoding (the inverse of `encode`)."""
+    from numba.core import types
+    from numba.np import numpy_support
+    import numpy as np
+
+    if isinstance(spec, str):
+        return types.none if spec == "none" else (types.boolean if spec == "bool" else getattr(types, spec))
+    kind = spec[0]
+    if kind == "array":
+        _, dtype, ndim, layout, readonly = spec
+        return types.Array(numpy_support.from_dtype(np.dtype(dtype)), ndim, layout, readonly=readonly)
+    if kind == "namedtuple":
+        module, qualname = spec[1].split(":")
+        cls: Any = importlib.import_module(module)
+        for part in qualname.split("."):
+            cls = getattr(cls, part)
+        return types.BaseTuple.from_types([decode(x) for x in spec[2]], cls)
+    if kind == "tuple":
+        return types.BaseTuple.from_types([decode(x) for x in spec[1]])
+    raise ValueError(f"unknown type in the signatures file: {spec!r}")
+
+
+def write_recorded(path: Path, kernels: Iterable[Kernel]) -> None:
+    """Merge the signatures of every kernel called from Python in this process into `path`."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        data = {"kernels": {}}
+    table: dict[str, list] = data.setdefault("kernels", {})
+    for kernel in kernels:
+        if not kernel.called or kernel._dispatcher is None:
+            continue
+        entries = table.setdefault(kernel.key, [])
+        for args, overload in kernel._dispatcher.overloads.items():
+            entry = {"args": [encode(a) for a in args], "ret": encode(overload.signature.return_type)}
+            if entry not in entries:
+                entries.append(entry)
+    note = "kernel signatures compiled ahead of time (renderer/aot.py); python -m renderer.aot record rewrites it"
+    lines = [f'{{"note": {json.dumps(note)},', ' "kernels": {']
+    items = sorted(table.items())
+    for i, (name, entries) in enumerate(items):
+        body = ",\n".join(f"   {json.dumps(e, separators=(',', ':'))}" for e in entries)
+        lines.append(f"  {json.dumps(name)}: [\n{body}\n  ]{',' if i < len(items) - 1 else ''}")
+    lines.append(" }\n}\n")
+    path.write_text("\n".join(lines))
+
+
+def build(force: bool = False, quiet: bool = False) -> Path:
+    """Compile the recorded kernel signatures into the extension module for the current sources.
+
+    Returns its path; does nothing when it already exists (unless `force`).  Modules built for
+    other sources are removed.  Raises on a failed build (no C compiler, numba.pycc missing).
+    """
+    key = build_key()
+    out = aot_path(key)
+    if out.exists() and not force:
+        return out
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # numba.pycc's pending-deprecation notice
+        from numba.pycc import CC
+
+    table = json.loads(SIGNATURES_FILE.read_text())["kernels"]
+    AOT_DIR.mkdir(exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=AOT_DIR) as tmp:
+        cc = CC(MODULE_PREFIX + key)
+        cc.output_dir = tmp
+        cc.verbose = False
+        count = 0
+        for name, entries in table.items():
+            module, fn = name.split(":")
+            kernel = getattr(importlib.import_module(module), fn)
+            for i, entry in enumerate(entries):
+                sig = decode(entry["ret"])(*[decode(a) for a in entry["args"]])
+                cc.export(export_name(module, fn, i), sig)(kernel.dispatcher.py_func)
+                count += 1
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            cc.compile()
+        built = Path(tmp) / out.name
+        os.replace(built, out)
+    for old in AOT_DIR.glob(f"{MODULE_PREFIX}*"):
+        if old != out:
+            old.unlink(missing_ok=True)
+    if not quiet:
+        print(f"compiled {count} kernel signatures into {out.relative_to(ROOT)} in {time.perf_counter() - t0:.0f} s")
+    return out
+
+
+# Scenes and settings `record` renders: every seed scene in every sampling mode, with AOVs.
+RECORD_MODES: list[dict[str, Any]] = [
+    {"mode": "uniform", "spp": 1, "aovs": False},
+    {"mode": "uniform", "spp": 2, "aovs": True},
+    {"mode": "adaptive", "aovs": False},
+    {"mode": "adaptive", "aovs": True},
+    {"mode": "progressive", "aovs": False},
+    {"mode": "progressive", "aovs": True},
+]
+
+
+def probe_films(width: int = 48):
+    """Yield (label, Film) for every seed scene (and each bench scene whose assets exist), rendered
+    small in every sampling mode of RECORD_MODES: the calls `record` takes the signatures from."""
+    from .assets import AssetError, AssetResolver
+    from .cli import load_scene_document, resize_document
+    from .render import render
+    from .scene import parse_scene
+
+    paths = sorted((ROOT / "scenes").glob("*.json")) + sorted((ROOT / "bench" / "scenes").glob("*.json"))
+    for path in paths:
+        base = resize_document(load_scene_document(str(path)), width)
+        for m in RECORD_MODES:
+            doc = json.loads(json.dumps(base))
+            sampling = doc.setdefault("sampling", {})
+            sampling["mode"] = m["mode"]
+            if "spp" in m:
+                sampling["spp"] = m["spp"]
+            if m["mode"] == "adaptive":
+                sampling["max_depth"] = min(int(sampling.get("max_depth", 1)), 1)
+            if m["mode"] == "progressive":
+                sampling["max_spp"] = 4
+            try:
+                film = render(parse_scene(doc), AssetResolver(base_dir=path.parent), tile_size=16, aovs=m["aovs"])
+            except AssetError:  # a bench scene whose generated meshes are not there
+                break
+            yield f"{path.stem} {m['mode']}{' aovs' if m['aovs'] else ''}", film
+
+
+def render_probes() -> None:
+    """Render the probes of `probe_films`, discarding the images."""
+    for _ in probe_films():
+        pass
+
+
+def record() -> None:
+    """Rewrite the signatures file from the kernels' calls while rendering the probes (a subprocess)."""
+    SIGNATURES_FILE.unlink(missing_ok=True)
+    env = dict(os.environ, TESSERA_KERNEL_RECORD=str(SIGNATURES_FILE))
+    subprocess.run([sys.executable, "-c", "from renderer.aot import render_probes; render_probes()"],
+                   cwd=ROOT, env=env, check=True)
+    table = json.loads(SIGNATURES_FILE.read_text())["kernels"]
+    print(f"recorded {sum(len(v) for v in table.values())} signatures of {len(table)} kernels "
+          f"into {SIGNATURES_FILE.relative_to(ROOT)}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m renderer.aot", description=__doc__.split("\n\n")[0])
+    parser.add_argument("command", choices=("build", "record", "status", "clean"))
+    parser.add_argument("--force", action="store_true", help="build: rebuild even when up to date")
+    args = parser.parse_args(argv)
+    if args.command == "build":
+        try:
+            build(force=args.force)
+        except Exception as exc:  # the JIT renders without the module: say why, in one line
+            print(f"renderer.aot: compiled kernels not built ({type(exc).__name__}: {exc}); "
+                  "renders use numba's JIT", file=sys.stderr)
+            return 1
+    elif args.command == "record":
+        record()
+    elif args.command == "clean":
+        shutil.rmtree(AOT_DIR, ignore_errors=True)
+    else:
+        from .jit import _AOT_STATE, aot_module
+
+        module = aot_module()
+        print(f"compiled kernels: {aot_path().name}" if module is not None
+              else f"numba JIT: {_AOT_STATE.get('why')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,320 @@
+"""The renderer's numba kernels, compiled ahead of time when they can be.
+
+Every kernel in the renderer is declared with this module's `njit` (same options as
+numba's).  It returns a `Kernel`, which on its first call picks how to run:
+
+* **ahead of time** (the default): the kernels called from Python were compiled by
+  `python -m renderer.aot build` (``scripts/setup.sh`` runs it) into one extension
+  module under ``renderer/_aot/``, named by a key over every renderer source file and
+  the recorded signatures (`build_key`).  Loading it takes about a millisecond and
+  imports neither numba nor llvmlite, where numba's import, target initialisation and
+  cache loads cost a fresh process about 0.5 s before its first ray.
+* **just in time**: numba's dispatcher, as before (on-disk cache in ``NUMBA_CACHE_DIR``),
+  when there is no module for the current key (a source file changed since the build,
+  numba.pycc or a C compiler missing), when ``TESSERA_JIT=1``, or for a call whose
+  arguments do not match a compiled signature.
+
+The compiled module's functions do not check their arguments' types (a wrong dtype
+reads garbage), so each call goes through a guard generated from the recorded
+signature (dtype, dimensions, C order and writeability of every array, the type of
+every scalar, the class and fields of every named tuple); a call the guard refuses
+runs on the JIT dispatcher and is counted in `fallbacks`.  Both paths compile the
+same Python source with the same numba typing, and give bit-identical images
+(``tests/renderer/test_aot.py``).
+
+JIT dispatchers are made from copies of the kernels' functions whose globals hold
+dispatchers where the module holds Kernels, so numba types (and inlines) calls
+between kernels as it always did, while Python callers keep calling the Kernel.
+
+``renderer/kernel_signatures.json`` lists the signatures to compile: ``python -m
+renderer.aot record`` writes it from the kernels' calls while it renders the seed
+scenes (and anything else run under ``TESSERA_KERNEL_RECORD``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.machinery
+import importlib.util
+import json
+import logging
+import os
+import sys
+from pathlib import Path
+from typing import Any, Callable
+
+__all__ = ["njit", "Kernel", "build_key", "aot_module", "mode", "fallbacks", "SIGNATURES_FILE", "AOT_DIR"]
+
+log = logging.getLogger(__name__)
+
+PACKAGE_DIR = Path(__file__).resolve().parent
+SIGNATURES_FILE = PACKAGE_DIR / "kernel_signatures.json"
+AOT_DIR = PACKAGE_DIR / "_aot"
+MODULE_PREFIX = "tessera_kernels_"
+
+_KERNELS: list["Kernel"] = []
+_SHADOW_GLOBALS: dict[str, dict[str, Any]] = {}
+_AOT_STATE: dict[str, Any] = {}
+fallbacks: dict[str, int] = {}  # kernel name -> calls the compiled module's guards refused
+
+
+def export_name(module: str, name: str, index: int) -> str:
+    """Return the name of one compiled signature of a kernel in the extension module."""
+    return f"{module.replace('.', '_')}__{name}__{index}"
+
+
+def build_key() -> str:
+    """Return the key of the compiled module the current sources need (16 hex digits).
+
+    A SHA-256 over every ``.py`` file of the renderer package (path and bytes), the signatures
+    file, and the Python and numpy versions: any edit to a renderer source picks a new module.
+    """
+    import numpy
+
+    h = hashlib.sha256()
+    h.update(f"{sys.version_info[:2]} numpy {numpy.__version__}\n".encode())
+    files = sorted(p for p in PACKAGE_DIR.rglob("*.py") if "_aot" not in p.parts)
+    files.append(SIGNATURES_FILE)
+    for path in files:
+        h.update(str(path.relative_to(PACKAGE_DIR)).encode() + b"\0")
+        try:
+            h.update(path.read_bytes())
+        except OSError:
+            h.update(b"missing")
+    return h.hexdigest()[:16]
+
+
+def aot_path(key: str | None = None) -> Path:
+    """Return where the compiled module for `key` (default: the current sources) lives."""
+    suffix = importlib.machinery.EXTENSION_SUFFIXES[0]
+    return AOT_DIR / f"{MODULE_PREFIX}{key or build_key()}{suffix}"
+
+
+def mode() -> str:
+    """Return "aot" when this process runs the compiled module, else "jit"."""
+    return "aot" if aot_module() is not None else "jit"
+
+
+def aot_module():
+    """Return the compiled extension module for the current sources, or None (use the JIT)."""
+    if "module" in _AOT_STATE:
+        return _AOT_STATE["module"]
+    module = None
+    record = os.environ.get("TESSERA_KERNEL_RECORD")
+    if record:  # write the signatures of every kernel called from Python when the process exits
+        import atexit
+
+        from .aot import write_recorded
+
+        atexit.register(write_recorded, Path(record), _KERNELS)
+    if os.environ.get("TESSERA_JIT", "") not in ("", "0") or record:
+        _AOT_STATE["why"] = "TESSERA_JIT / TESSERA_KERNEL_RECORD is set"
+    else:
+        key = build_key()
+        path = aot_path(key)
+        if not path.exists():
+            _AOT_STATE["why"] = f"no compiled kernels for these sources ({path.name}; run python -m renderer.aot build)"
+        else:
+            try:
+                spec = importlib.util.spec_from_file_location(MODULE_PREFIX + key, path)
+                module = importlib.util.module_from_spec(spec)
+                spec.loader.exec_module(module)
+            except Exception as exc:  # a broken build: the JIT still renders correctly
+                _AOT_STATE["why"] = f"compiled kernels failed to load: {exc}"
+                module = None
+    if module is None:
+        log.info("renderer kernels: numba JIT (%s)", _AOT_STATE.get("why"))
+    _AOT_STATE["module"] = module
+    return module
+
+
+def _signatures() -> dict[str, list[dict]]:
+    # Return {"module:name": [{"args": [...], "ret": ...}, ...]} from the signatures file.
+    if "signatures" not in _AOT_STATE:
+        try:
+            _AOT_STATE["signatures"] = json.loads(SIGNATURES_FILE.read_text())["kernels"]
+        except (OSError, ValueError, KeyError):
+            _AOT_STATE["signatures"] = {}
+    return _AOT_STATE["signatures"]
+
+
+# --- argument guards -------------------------------------------------------------------------
+
+def _guard_expr(spec: Any, var: str, env: dict[str, Any], counter: list[int]) -> str:
+    # Return a Python expression true when `var` has the type `spec` (the signatures file's encoding).
+    if isinstance(spec, str):
+        if spec == "bool":
+            return f"(type({var}) is bool or type({var}) is _np.bool_)"
+        if spec == "int64":
+            return f"(type({var}) is int or type({var}) is _np.int64)"
+        if spec == "float64":
+            return f"(type({var}) is float or type({var}) is _np.float64)"
+        return f"type({var}) is _np.{spec}"
+    kind = spec[0]
+    if kind == "array":
+        _, dtype, ndim, layout, readonly = spec
+        parts = [f"type({var}) is _np.ndarray", f"{var}.dtype.str == {dtype!r}", f"{var}.ndim == {ndim}",
+                 f"{var}.flags.aligned"]
+        if layout == "C":
+            parts.append(f"{var}.flags.c_contiguous")
+        elif layout == "F":
+            parts.append(f"{var}.flags.f_contiguous")
+        if not readonly:
+            parts.append(f"{var}.flags.writeable")
+        return "(" + " and ".join(parts) + ")"
+    if kind in ("tuple", "namedtuple"):
+        fields = spec[1] if kind == "tuple" else spec[2]
+        counter[0] += 1
+        t = f"_t{counter[0]}"
+        if kind == "namedtuple":
+            module, qualname = spec[1].split(":")
+            cls: Any = importlib.import_module(module)
+            for part in qualname.split("."):
+                cls = getattr(cls, part)
+            env[f"_c{counter[0]}"] = cls
+            head = f"type({var}) is _c{counter[0]}"
+        else:
+            head = f"type({var}) is tuple and len({var}) == {len(fields)}"
+        inner = [_guard_expr(f, f"{t}[{i}]", env, counter) for i, f in enumerate(fields)]
+        return f"({head} and (lambda {t}: {' and '.join(inner) or 'True'})({var}))"
+    raise ValueError(f"unknown type in the signatures file: {spec!r}")
+
+
+def make_guard(args: list[Any]) -> Callable[[tuple], bool]:
+    """Return a function of a call's argument tuple: True when the arguments match `args` exactly."""
+    import numpy as np
+
+    env: dict[str, Any] = {"_np": np}
+    counter = [0]
+    checks = [_guard_expr(spec, f"a[{i}]", env, counter) for i, spec in enumerate(args)]
+    src = f"lambda a: len(a) == {len(args)} and " + (" and ".join(checks) or "True")
+    return eval(src, env)  # noqa: S307 - source generated here from the signatures file
+
+
+# --- kernels -----------------------------------------------------------------------------------
+
+class Kernel:
+    """A numba kernel that runs from the compiled module when its arguments match, else JIT.
+
+    Attributes
+    ----------
+    py_func : the Python function (the numpy-free reference the kernel compiles)
+    options : numba.njit's keyword options (``cache``, ``inline``, ``nogil``)
+    """
+
+    def __init__(self, py_func: Callable, options: dict[str, Any]):
+        self.py_func = py_func
+        self.options = options
+        self.__name__ = py_func.__name__
+        self.__qualname__ = py_func.__qualname__
+        self.__module__ = py_func.__module__
+        self.__doc__ = py_func.__doc__
+        self.__wrapped__ = py_func
+        self._dispatcher = None
+        self._compiled: list[tuple[Callable, Callable]] | None = None  # (guard, compiled function)
+        self.called = False
+
+    @property
+    def key(self) -> str:
+        """Return "module:name", the kernel's name in the signatures file."""
+        return f"{self.__module__}:{self.__name__}"
+
+    def __repr__(self) -> str:
+        return f"<Kernel {self.key}>"
+
+    def _resolve(self) -> list[tuple[Callable, Callable]]:
+        # Return the (guard, function) pairs of this kernel's compiled signatures (empty under JIT).
+        pairs = []
+        module = aot_module()
+        if module is not None:
+            for i, sig in enumerate(_signatures().get(self.key, [])):
+                fn = getattr(module, export_name(self.__module__, self.__name__, i), None)
+                if fn is not None:
+                    pairs.append((make_guard(sig["args"]), fn))
+        self._compiled = pairs
+        return pairs
+
+    def __call__(self, *args):
+        compiled = self._compiled
+        if compiled is None:
+            compiled = self._resolve()
+        for guard, fn in compiled:
+            if guard(args):
+                return fn(*args)
+        if compiled:
+            fallbacks[self.key] = fallbacks.get(self.key, 0) + 1
+            if fallbacks[self.key] == 1:
+                log.warning("renderer kernel %s: arguments match no compiled signature; using the JIT", self.key)
+        self.called = True
+        return self.dispatcher(*args)
+
+    @property
+    def dispatcher(self):
+        """Return the numba JIT dispatcher of this kernel (created, not compiled, on first use)."""
+        if self._dispatcher is None:
+            self._dispatcher = _make_dispatcher(self)
+        return self._dispatcher
+
+    @property
+    def signatures(self) -> list:
+        """Return the signatures the JIT dispatcher has compiled (or loaded from numba's cache)."""
+        return self.dispatcher.signatures
+
+
+def njit(*args, **options):
+    """Declare a renderer kernel: ``@njit``, ``@njit(cache=True, inline="always", nogil=True)``."""
+    def wrap(func: Callable) -> Kernel:
+        kernel = Kernel(func, options)
+        _KERNELS.append(kernel)
+        return kernel
+
+    if args and callable(args[0]):
+        return wrap(args[0])
+    return wrap
+
+
+def _shadow_globals(module_name: str, func_globals: dict[str, Any]) -> dict[str, Any]:
+    # Return the globals JIT copies of `module_name`'s kernels run with: its globals, Kernels swapped
+    # for their dispatchers (made once per module, when its first kernel is JIT-compiled).
+    shadow = _SHADOW_GLOBALS.get(module_name)
+    if shadow is None:
+        shadow = dict(func_globals)
+        _SHADOW_GLOBALS[module_name] = shadow
+        for name, value in func_globals.items():
+            if isinstance(value, Kernel):
+                shadow[name] = value.dispatcher
+    return shadow
+
+
+def _make_dispatcher(kernel: Kernel):
+    # Return numba's dispatcher for `kernel`, over a copy of its function with shadow globals.
+    import types as pytypes
+
+    import numba
+
+    _register_typeof()
+    f = kernel.py_func
+    cells = None
+    if f.__closure__:  # a kernel defined inside a function: its cells may hold Kernels
+        cells = tuple(pytypes.CellType(c.cell_contents.dispatcher if isinstance(c.cell_contents, Kernel)
+                                       else c.cell_contents) for c in f.__closure__)
+    copy = pytypes.FunctionType(f.__code__, _shadow_globals(f.__module__, f.__globals__), f.__name__,
+                                f.__defaults__, cells)
+    copy.__qualname__, copy.__module__, copy.__doc__ = f.__qualname__, f.__module__, f.__doc__
+    copy.__kwdefaults__ = f.__kwdefaults__
+    return numba.njit(**kernel.options)(copy)
+
+
+def _register_typeof() -> None:
+    # Let numba type a Kernel met as a global of code it compiles (e.g. a user's own @numba.njit
+    # function calling a renderer kernel) as that kernel's dispatcher.
+    if _AOT_STATE.get("typeof_registered"):
+        return
+    from numba.core import types
+    from numba.extending import typeof_impl
+
+    @typeof_impl.register(Kernel)
+    def _typeof_kernel(val, c):
+        return types.Dispatcher(val.dispatcher)
+
+    _AOT_STATE["typeof_registered"] = True

@@ -1,0 +1,157 @@
+"""Kernels compiled ahead of time (renderer/aot.py, renderer/jit.py): the same images as numba's JIT,
+no JIT in a render of any seed scene, argument guards that refuse what the compiled code cannot take,
+and a build key that follows every source file."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from collections import namedtuple
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from renderer import jit
+
+ROOT = Path(__file__).resolve().parents[2]
+
+# Renders every probe of renderer.aot.probe_films; prints one JSON line of image hashes and kernel state.
+PROBE_SCRIPT = """
+import hashlib, json, sys
+from renderer import jit
+from renderer.aot import probe_films
+digests = {}
+for label, film in probe_films(32):
+    h = hashlib.sha256(film.rgb.tobytes() + film.samples.tobytes())
+    for name in sorted(film.aovs or {}):
+        h.update(name.encode() + film.aovs[name].tobytes())
+    digests[label] = h.hexdigest()
+print(json.dumps({"mode": jit.mode(), "fallbacks": jit.fallbacks, "numba": "numba" in sys.modules,
+                  "digests": digests}))
+"""
+
+
+def run_probes(**env) -> dict:
+    out = subprocess.run([sys.executable, "-c", PROBE_SCRIPT], cwd=ROOT, capture_output=True, text=True,
+                         env={**os.environ, **env}, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def require_compiled_module():
+    if jit.aot_module() is None:
+        if os.environ.get("TESSERA_REQUIRE_AOT") == "1":
+            pytest.fail(f"no compiled kernels: {jit._AOT_STATE.get('why')}")
+        pytest.skip(f"no compiled kernels ({jit._AOT_STATE.get('why')})")
+
+
+def test_compiled_kernels_render_every_probe_as_the_jit_does_without_numba():
+    require_compiled_module()
+    aot = run_probes()
+    assert aot["mode"] == "aot"
+    assert aot["fallbacks"] == {}, "a kernel was called with an unrecorded signature: python -m renderer.aot record"
+    assert aot["numba"] is False
+    jitted = run_probes(TESSERA_JIT="1")
+    assert jitted["mode"] == "jit" and jitted["numba"] is True
+    assert len(aot["digests"]) >= 6 * 6  # every seed scene in every mode of RECORD_MODES
+    assert aot["digests"] == jitted["digests"]
+
+
+def test_a_call_no_signature_matches_runs_on_the_jit():
+    require_compiled_module()
+    from renderer.integrator import scatter_add
+
+    before = jit.fallbacks.get(scatter_add.key, 0)
+    out = np.zeros((4, 3))
+    # int32 indices: the compiled code takes int64 and would read them as garbage
+    scatter_add(out, np.array([0, 1, 1, 3], np.int32), np.ones((4, 3)))
+    assert out[:, 0].tolist() == [1.0, 2.0, 0.0, 1.0]
+    assert jit.fallbacks[scatter_add.key] == before + 1
+    scatter_add(out, np.array([2], np.int64), np.ones((1, 3)))  # a matching call stays compiled
+    assert jit.fallbacks[scatter_add.key] == before + 1
+    assert out[2].tolist() == [1.0, 1.0, 1.0]
+
+
+Pair = namedtuple("Pair", "a b")
+
+
+@pytest.fixture(scope="module")
+def guard():
+    a2 = ["array", "<f8", 2, "C", False]
+    return jit.make_guard([a2, ["array", "<i8", 1, "C", True], "int64", "float64", "bool",
+                           ["namedtuple", f"{__name__}:Pair", [a2, "uint64"]],
+                           ["tuple", [["array", "|b1", 1, "C", False], "int32"]]])
+
+
+def good_args():
+    return [np.zeros((2, 3)), np.arange(3), 5, 0.5, True, Pair(np.ones((1, 1)), np.uint64(3)),
+            (np.zeros(2, bool), np.int32(1))]
+
+
+def test_guard_accepts_exact_arguments(guard):
+    assert guard(tuple(good_args()))
+    args = good_args()
+    args[1] = np.arange(3)
+    args[1].flags.writeable = False  # a read-only array where the signature is read-only
+    args[2], args[3], args[4] = np.int64(5), np.float64(0.5), np.bool_(False)
+    assert guard(tuple(args))
+
+
+@pytest.mark.parametrize("index, bad", [
+    (0, np.zeros((2, 3), np.float32)),          # dtype
+    (0, np.zeros(6)),                            # dimensions
+    (0, np.zeros((3, 4))[:, ::2]),               # not C-contiguous
+    (0, np.zeros((2, 3)).T.copy(order="F")),     # Fortran order
+    (1, np.arange(3, dtype=np.int32)),
+    (2, 5.0), (2, True), (2, np.int32(5)),       # int64 scalar
+    (3, 1), (3, np.float32(0.5)),                # float64 scalar
+    (4, 1),                                      # bool
+    (5, (np.ones((1, 1)), np.uint64(3))),        # a plain tuple where a named tuple is expected
+    (5, Pair(np.ones((1, 1)), 3)),               # a field of the wrong type
+    (6, (np.zeros(2, bool),)),                   # tuple length
+    (6, [np.zeros(2, bool), np.int32(1)]),       # a list is not a tuple
+])
+def test_guard_refuses_what_the_compiled_code_cannot_take(guard, index, bad):
+    args = good_args()
+    args[index] = bad
+    assert not guard(tuple(args))
+
+
+def test_guard_refuses_a_read_only_array_where_the_kernel_writes(guard):
+    args = good_args()
+    args[0].flags.writeable = False
+    assert not guard(tuple(args))
+    assert not guard(tuple(good_args()[:-1]))  # argument count
+
+
+def test_the_signatures_file_covers_the_kernels_and_round_trips_through_numba_types():
+    from renderer import aot
+
+    table = json.loads(jit.SIGNATURES_FILE.read_text())["kernels"]
+    assert "renderer.spawn:spawn_kernel" in table and "renderer.lights:light_samples" in table
+    for name, entries in table.items():
+        module, fn = name.split(":")
+        kernel = getattr(__import__(module, fromlist=[fn]), fn)
+        assert isinstance(kernel, jit.Kernel)
+        for entry in entries:
+            assert [aot.encode(aot.decode(a)) for a in entry["args"]] == entry["args"]
+            assert aot.encode(aot.decode(entry["ret"])) == entry["ret"]
+
+
+def test_build_key_follows_every_renderer_source(tmp_path, monkeypatch):
+    pkg = tmp_path / "renderer"
+    shutil.copytree(ROOT / "renderer", pkg, ignore=shutil.ignore_patterns("_aot", "__pycache__"))
+    monkeypatch.setattr(jit, "PACKAGE_DIR", pkg)
+    monkeypatch.setattr(jit, "SIGNATURES_FILE", pkg / "kernel_signatures.json")
+    key = jit.build_key()
+    assert key == jit.build_key()
+    for rel in ("sampling.py", "textures/noise.py", "kernel_signatures.json"):
+        path = pkg / rel
+        original = path.read_bytes()
+        path.write_bytes(original + b"\n")
+        assert jit.build_key() != key, rel
+        path.write_bytes(original)
+    assert jit.build_key() == key
+    assert len(key) == 16 and int(key, 16) >= 0  # 16 hex digits name the module file
