@@ -394,7 +394,10 @@ def publish_figure(src: Path, name: str) -> Path:
 
 
 def machine() -> str:
-    return f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
+    from renderer.jit import mode
+
+    kernels = "kernels compiled ahead of time" if mode() == "aot" else "kernels on numba's JIT"
+    return f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}, {kernels}"
 
 
 def write_section(suite: str, body: str, command: str) -> None:

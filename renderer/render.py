@@ -7,8 +7,9 @@ tiles of about `WAVEFRONT_SAMPLES` camera samples each), in this process or in a
 pool of worker processes.
 
 The pool's workers are forked from this process after it has compiled the scene
-and loaded the numba kernels the scene's stages use, so a worker starts in a few
-milliseconds with nothing to import, compile or load.  Embree scenes are never
+(and, when the kernels run on numba's JIT rather than the compiled module of
+renderer/jit.py, loaded the kernels the scene's stages use), so a worker starts in
+a few milliseconds with nothing to import, compile or load.  Embree scenes are never
 built before forking: each worker builds its own on its first triangle query
 (Embree's TBB thread pool does not survive a fork).  A process that has already
 started Embree forks its workers from a fresh fork server instead, and they
@@ -215,9 +216,11 @@ def _pool(compiled: CompiledScene, scene: Scene, resolver: AssetResolver, worker
     import multiprocessing as mp
 
     from .accel import embree_started
+    from .jit import mode
 
     if not embree_started() and "fork" in mp.get_all_start_methods():
-        warm_stages(compiled)
+        if mode() == "jit":  # compiled kernels need no loading; JIT ones are loaded once, here
+            warm_stages(compiled)
         return mp.get_context("fork").Pool(workers, initializer=_init_forked, initargs=(compiled,))
     method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
     ctx = mp.get_context(method)

@@ -18,6 +18,8 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   echo "$want" > "$stamp"
 fi
 .venv/bin/python -c "import renderer, service, numba, embreex, OpenImageIO"
+# Bytecode for our own sources even where PYTHONDONTWRITEBYTECODE is set (about 40 ms per fresh process).
+.venv/bin/python -m compileall -q renderer service bench >/dev/null || true
 # The renderer's kernels compiled ahead of time (renderer/aot.py, about 30 s when the sources changed,
 # nothing otherwise): a fresh render then skips numba's start-up.  Without them renders use numba's JIT.
 NUMBA_CACHE_DIR="${NUMBA_CACHE_DIR:-$PWD/.cache/numba}" .venv/bin/python -m renderer.aot build || true
