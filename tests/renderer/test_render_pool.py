@@ -89,10 +89,14 @@ def test_forking_parent_never_builds_embree_and_workers_do():
         "from renderer.render import render\n"
         "from renderer.accel import embree_started\n"
         f"f = render(parse_scene(json.loads({json.dumps(json.dumps(MESH))})), tile_size=8, workers=2, batch_samples=200)\n"
-        "print(embree_started(), f.stats['embree_builds'], 'renderer.lights' in sys.modules)\n"
+        "from renderer.jit import mode\n"
+        "print(embree_started(), f.stats['embree_builds'], mode(), 'renderer.lights' in sys.modules)\n"
     )
-    # the parent loaded the lighting stage before forking but left Embree to the two workers
-    assert out.split() == ["False", "2", "True"]
+    started, builds, kernels, lights_loaded = out.split()
+    # the parent left Embree to the two workers; it loaded the lighting stage before forking only when
+    # its kernels run on numba's JIT (compiled ones cost a worker nothing to load)
+    assert (started, builds) == ("False", "2")
+    assert lights_loaded == str(kernels == "jit")
 
 
 def test_a_background_only_scene_imports_no_kernel():
