@@ -106,8 +106,23 @@ class _EmbreeTimer:
 
 
 def instrument_compiled(cs) -> tuple[dict, callable]:
-    """Time every Python -> numba kernel call and every Embree query; returns (totals, undo)."""
-    from numba.core.dispatcher import Dispatcher
+    """Time every Python -> numba kernel call and every Embree query; returns (totals, undo).
+
+    A kernel is a numba dispatcher (older trees) or a renderer.jit.Kernel (compiled ahead of time or
+    JIT); numba itself is imported only when something already did.
+    """
+    kinds: list[type] = []
+    try:
+        from renderer.jit import Kernel
+
+        kinds.append(Kernel)
+    except ImportError:
+        pass
+    if "numba" in sys.modules or not kinds:
+        from numba.core.dispatcher import Dispatcher
+
+        kinds.append(Dispatcher)
+    kernel_types = tuple(kinds)
 
     acc = {"numba": 0.0, "numba_calls": 0, "embree": 0.0, "embree_calls": 0}
     undo = []
@@ -137,13 +152,13 @@ def instrument_compiled(cs) -> tuple[dict, callable]:
         if mod is None or not (modname == "renderer" or modname.startswith("renderer.")):
             continue
         for k, v in list(vars(mod).items()):
-            if isinstance(v, Dispatcher):  # module globals: `kernel(...)` from Python
+            if isinstance(v, kernel_types):  # module globals: `kernel(...)` from Python
                 setattr(mod, k, wrapped.setdefault(id(v), wrap(v)))
                 undo.append((mod, k, v))
             elif isinstance(v, type) and v.__module__ == modname:  # class attributes: `_kernel = staticmethod(k)`
                 for k2, v2 in list(vars(v).items()):
                     f = v2.__func__ if isinstance(v2, staticmethod) else v2
-                    if isinstance(f, Dispatcher) and isinstance(v2, staticmethod):
+                    if isinstance(f, kernel_types) and isinstance(v2, staticmethod):
                         setattr(v, k2, staticmethod(wrapped.setdefault(id(f), wrap(f))))
                         undo.append((v, k2, v2))
     real = getattr(cs.accel, "_embree", None)

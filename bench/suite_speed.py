@@ -496,7 +496,7 @@ def report(raw: dict) -> str:
            "", "Fit: time = fixed + per-ray × rays, least squares on relative residuals over the widths "
            "(the small renders fix the intercept).", "",
            f"Start-up: `python -m renderer.cli render` of an empty {plan.empty}x{plan.empty} scene, fresh process "
-           f"(Python, imports, numba cache loading, parse, compile, film, PNG; with 2 workers also the pool):", "",
+           f"(Python, imports, kernel loading (numba cache loads, or the compiled module), parse, compile, film, PNG; with 2 workers also the pool):", "",
            C.table(["revision", "--workers 1 (s)", "--workers 2 (s)"],
                    [[rev.label, cli.get(("empty", 1, rev.key)), cli.get(("empty", 2, rev.key))] for rev in revs])]
 
