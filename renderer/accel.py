@@ -167,32 +167,14 @@ class Accelerator:
             intersect_triangles(np.ascontiguousarray(o, np.float64), np.ascontiguousarray(d, np.float64),
                                 self.tri_corners, self.tri_margin, t, kind, prim, u, v)
         elif self.has_triangles:
-            o32 = np.ascontiguousarray(o - self.centre, dtype=np.float32)
-            d32 = np.ascontiguousarray(d, dtype=np.float32)
-            dists = np.minimum(t, 3e37).astype(np.float32)
-            res = self.embree().run(o32, d32, dists=dists, output=1)
-            hit = res["primID"] >= 0
-            if hit.any():
-                idx = np.nonzero(hit)[0]
-                tri = res["primID"][idx].astype(np.int64)
-                bu = res["u"][idx].astype(np.float64)
-                bv = res["v"][idx].astype(np.float64)
-                # Embree's float32 barycentrics can stray outside the triangle (u + v = 1 + 1e-7): a hit on a
-                # shared edge then lies outside the neighbouring face of a closed mesh and a ray spawned there
-                # escapes.  Pull them inside by tri_margin so the point is on the closed side of both faces.
-                b = np.maximum(np.stack([1.0 - bu - bv, bu, bv], axis=1), self.tri_margin[tri][:, None])
-                b /= b.sum(axis=1, keepdims=True)
-                bu, bv = b[:, 1], b[:, 2]
-                # Recompute the hit distance in float64 on the float64 triangle plane.
-                p = self.triangle_point(tri, bu, bv)
-                tt = np.einsum("ij,ij->i", p - o[idx], d[idx])
-                ok = (tt > 0.0) & (tt < t[idx])
-                idx, tri, bu, bv, tt = idx[ok], tri[ok], bu[ok], bv[ok], tt[ok]
-                t[idx] = tt
-                kind[idx] = TRIANGLE
-                prim[idx] = tri
-                u[idx] = bu
-                v[idx] = bv
+            from .accel_kernels import embree_hits
+
+            o = np.ascontiguousarray(o, np.float64)
+            d = np.ascontiguousarray(d, np.float64)
+            res = self.embree().run(*self._embree_rays(o, d, t), output=1)
+            embree_hits(np.ascontiguousarray(res["primID"], np.int32), np.ascontiguousarray(res["u"], np.float32),
+                        np.ascontiguousarray(res["v"], np.float32), o, d, self.triangles, self.vertices,
+                        self.tri_margin, t, kind, prim, u, v)
         if self.has_analytic:
             from .accel_kernels import intersect_analytic
 
@@ -214,9 +196,7 @@ class Accelerator:
             occluded_triangles(np.ascontiguousarray(o, np.float64), np.ascontiguousarray(d, np.float64),
                                np.ascontiguousarray(tmax, np.float64), self.tri_corners, self.tri_margin, out)
         elif self.has_triangles:
-            o32 = np.ascontiguousarray(o - self.centre, dtype=np.float32)
-            d32 = np.ascontiguousarray(d, dtype=np.float32)
-            dists = np.minimum(tmax, 3e37).astype(np.float32)
+            o32, d32, dists = self._embree_rays(o, d, tmax)
             out |= self.embree().run(o32, d32, dists=dists, query="OCCLUDED") >= 0
         if self.has_analytic:
             from .accel_kernels import occluded_analytic
@@ -226,6 +206,16 @@ class Accelerator:
                 self.sph_c, self.sph_r, self.pl_p, self.pl_n, self.box_min, self.box_max, out,
             )
         return out
+
+    def _embree_rays(self, o: np.ndarray, d: np.ndarray, tmax: np.ndarray):
+        # Return Embree's float32 rays (origins relative to the meshes' centre, directions, distances <= 3e37).
+        from .accel_kernels import embree_rays
+
+        n = len(o)
+        o32, d32, t32 = np.empty((n, 3), np.float32), np.empty((n, 3), np.float32), np.empty(n, np.float32)
+        embree_rays(np.ascontiguousarray(o, np.float64), np.ascontiguousarray(d, np.float64),
+                    np.ascontiguousarray(tmax, np.float64), self.centre, o32, d32, t32)
+        return o32, d32, t32
 
     def triangle_point(self, tri: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Return (n,3) float64 points at barycentrics (u, v) of triangles `tri`."""

@@ -189,6 +189,17 @@ def _triangle_t(ox, oy, oz, dx, dy, dz, tv, k, mg, tmax):
     return t * inv, u * inv, v * inv
 
 
+@njit(cache=True, inline="always")
+def _pulled_inside(bu, bv, mg):
+    # Return barycentrics (u, v) moved at least `mg` inside the triangle (all three weights >= mg, renormalised):
+    # a hit on a shared edge then lies on the closed side of both faces, so a ray spawned there cannot escape.
+    b0 = max(1.0 - bu - bv, mg)
+    b1 = max(bu, mg)
+    b2 = max(bv, mg)
+    sb = b0 + b1 + b2
+    return b1 / sb, b2 / sb
+
+
 @njit(cache=True)
 def intersect_triangles(o, d, tv, margin, t_out, kind_out, prim_out, u_out, v_out):
     """Closest hit per ray with the triangles tv (m, 9) (corner 0, edges 1 and 2), written where closer than t_out.
@@ -209,12 +220,7 @@ def intersect_triangles(o, d, tv, margin, t_out, kind_out, prim_out, u_out, v_ou
                 best, hit, bu, bv = t, k, u, v
         if hit < 0:
             continue
-        mg = margin[hit]
-        b0 = max(1.0 - bu - bv, mg)
-        b1 = max(bu, mg)
-        b2 = max(bv, mg)
-        sb = b0 + b1 + b2
-        b0, b1, b2 = b0 / sb, b1 / sb, b2 / sb
+        b1, b2 = _pulled_inside(bu, bv, margin[hit])
         # the point at those barycentrics, and its distance along the ray
         tt = 0.0
         for c in range(3):
@@ -294,3 +300,40 @@ def box_interval(o, d, bmin, bmax, t_lo, t_hi):
         out[i, 0] = tn
         out[i, 1] = tf
     return out
+
+
+@njit(cache=True)
+def embree_rays(o, d, tmax, centre, o32, d32, t32):
+    """Fill Embree's float32 rays: origins o (n, 3) relative to `centre`, directions d, distances tmax (n,) capped at 3e37."""
+    for i in range(o.shape[0]):
+        for c in range(3):
+            o32[i, c] = o[i, c] - centre[c]
+            d32[i, c] = d[i, c]
+        t = tmax[i]
+        t32[i] = 3e37 if t > 3e37 else t
+
+
+@njit(cache=True)
+def embree_hits(prim_id, hit_u, hit_v, o, d, triangles, vertices, margin, t_out, kind_out, prim_out, u_out, v_out):
+    """Write Embree's closest hits (prim_id (n,) int32, -1 for a miss; float32 barycentrics) where closer than t_out.
+
+    As `intersect_triangles`: barycentrics pulled inside the triangle by its `margin`, and the hit distance
+    recomputed in float64 from the float64 triangle (vertices (V, 3), triangles (m, 3)) along the ray.
+    """
+    for i in range(prim_id.shape[0]):
+        k = prim_id[i]
+        if k < 0:
+            continue
+        bu, bv = _pulled_inside(np.float64(hit_u[i]), np.float64(hit_v[i]), margin[k])
+        w = 1.0 - bu - bv
+        a, b, c = triangles[k, 0], triangles[k, 1], triangles[k, 2]
+        tt = 0.0
+        for j in range(3):
+            pj = vertices[a, j] * w + vertices[b, j] * bu + vertices[c, j] * bv
+            tt += (pj - o[i, j]) * d[i, j]
+        if tt > 0.0 and tt < t_out[i]:
+            t_out[i] = tt
+            kind_out[i] = 3
+            prim_out[i] = k
+            u_out[i] = bu
+            v_out[i] = bv

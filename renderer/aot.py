@@ -166,8 +166,14 @@ def probe_films(width: int = 48):
     from .scene import parse_scene
 
     paths = sorted((ROOT / "scenes").glob("*.json")) + sorted((ROOT / "bench" / "scenes").glob("*.json"))
-    for path in paths:
-        base = resize_document(load_scene_document(str(path)), width)
+    docs = [(path.stem, path, resize_document(load_scene_document(str(path)), width)) for path in paths]
+    # the seed scenes' meshes are small enough for the brute-force kernels: one probe goes through Embree
+    classic = json.loads(json.dumps(docs[[p.stem for p in paths].index("classic")][2]))
+    for obj in classic["objects"]:
+        if obj["type"] == "mesh":
+            obj["vertices"], obj["triangles"] = _grid_mesh(obj["vertices"], 6)  # 36 > SMALL_MESH
+    docs.append(("classic-embree", ROOT / "scenes" / "classic.json", classic))
+    for stem, path, base in docs:
         for m in RECORD_MODES:
             doc = json.loads(json.dumps(base))
             sampling = doc.setdefault("sampling", {})
@@ -182,7 +188,25 @@ def probe_films(width: int = 48):
                 film = render(parse_scene(doc), AssetResolver(base_dir=path.parent), tile_size=16, aovs=m["aovs"])
             except AssetError:  # a bench scene whose generated meshes are not there
                 break
-            yield f"{path.stem} {m['mode']}{' aovs' if m['aovs'] else ''}", film
+            yield f"{stem} {m['mode']}{' aovs' if m['aovs'] else ''}", film
+
+
+def _grid_mesh(corners: list, n: int) -> tuple[list, list]:
+    # Return (vertices, triangles) of triangle `corners` (3 points) split into n * n smaller triangles.
+    a, b, c = (list(map(float, x)) for x in corners)
+    index: dict[tuple[int, int], int] = {}
+    vertices: list = []
+    for i in range(n + 1):
+        for j in range(n + 1 - i):
+            index[i, j] = len(vertices)
+            vertices.append([a[k] + (b[k] - a[k]) * i / n + (c[k] - a[k]) * j / n for k in range(3)])
+    triangles = []
+    for i in range(n):
+        for j in range(n - i):
+            triangles.append([index[i, j], index[i + 1, j], index[i, j + 1]])
+            if i + j < n - 1:
+                triangles.append([index[i + 1, j], index[i + 1, j + 1], index[i, j + 1]])
+    return vertices, triangles
 
 
 def render_probes() -> None:
