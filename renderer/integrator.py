@@ -59,10 +59,12 @@ def scatter_add(acc, out, values):
 
 
 @njit(cache=True, nogil=True)
-def scatter_add_rows(acc, out, rows, values):
-    """acc[out[rows[k]]] += values[k] for every k, in order."""
+def add_unoccluded(acc, out, idx, rows, values, occluded):
+    """acc[out[idx[rows[k]]]] += values[k] for every k whose shadow ray is not occluded, in order."""
     for k in range(values.shape[0]):
-        r = out[rows[k]]
+        if occluded[k]:
+            continue
+        r = out[idx[rows[k]]]
         acc[r, 0] += values[k, 0]
         acc[r, 1] += values[k, 1]
         acc[r, 2] += values[k, 2]
@@ -126,13 +128,14 @@ def direct_lighting(cs: CompiledScene, sf: Surface, sh: Shading, rays: RayQueue,
     t0 = prof.clock()
     rows, origin, ldir, tmax, contrib = rows[:k], origin[:k], ldir[:k], tmax[:k], contrib[:k]
     stats["shadow"] += k
-    visible = ~cs.accel.occluded(origin, ldir, tmax)
-    live = np.nonzero(visible)[0]
-    if cs.features.volumes and cs.scene.volume_shadows and len(live):
-        from .volumes import transmittance
+    occluded = cs.accel.occluded(origin, ldir, tmax)
+    if cs.features.volumes and cs.scene.volume_shadows:
+        live = np.flatnonzero(~occluded)
+        if len(live):
+            from .volumes import transmittance
 
-        contrib[live] *= transmittance(cs, origin[live], ldir[live], tmax[live], stats)
-    scatter_add_rows(acc, rays.out, idx[rows[live]], contrib[live])
+            contrib[live] *= transmittance(cs, origin[live], ldir[live], tmax[live], stats)
+    add_unoccluded(acc, rays.out, idx, rows, contrib, occluded)
     prof.add("shadow", t0, k)
 
 
