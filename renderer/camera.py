@@ -6,8 +6,27 @@ import math
 
 import numpy as np
 
+from .jit import njit
 from .sampling import concentric_disk
 from .scene import Camera as CameraModel
+
+
+@njit(cache=True, nogil=True)
+def pinhole_rays(px, py, width, height, tan_half, aspect, forward, right, up, position, o, d):
+    """Fill origins o (n, 3) and unit directions d (n, 3) of pinhole rays through film positions (px, py) (n,).
+
+    The film plane is one unit along `forward`; the arithmetic, operation for operation, is that of the
+    numpy formulation in `Camera.generate`'s lens branch, so both give the same bits.
+    """
+    for i in range(px.shape[0]):
+        sx = (2.0 * px[i] / width - 1.0) * tan_half * aspect
+        sy = (1.0 - 2.0 * py[i] / height) * tan_half
+        dx = forward[0] + sx * right[0] + sy * up[0]
+        dy = forward[1] + sx * right[1] + sy * up[1]
+        dz = forward[2] + sx * right[2] + sy * up[2]
+        n = np.sqrt(dx * dx + dy * dy + dz * dz)
+        d[i, 0], d[i, 1], d[i, 2] = dx / n, dy / n, dz / n
+        o[i, 0], o[i, 1], o[i, 2] = position[0], position[1], position[2]
 
 
 class Camera:
@@ -36,15 +55,21 @@ class Camera:
     def generate(self, px: np.ndarray, py: np.ndarray, lens_u: np.ndarray | None = None,
                  lens_v: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Return (origins (n,3), unit directions (n,3)) for film positions (px, py) in pixels."""
+        if not (self.aperture > 0.0 and lens_u is not None):
+            n = len(px)
+            o, d = np.empty((n, 3)), np.empty((n, 3))
+            pinhole_rays(np.ascontiguousarray(px, np.float64), np.ascontiguousarray(py, np.float64),
+                         float(self.width), float(self.height), self.tan_half, self.aspect,
+                         self.forward, self.right, self.up, self.position, o, d)
+            return o, d
         sx = (2.0 * px / self.width - 1.0) * self.tan_half * self.aspect
         sy = (1.0 - 2.0 * py / self.height) * self.tan_half
         d = self.forward + sx[:, None] * self.right + sy[:, None] * self.up
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         o = np.broadcast_to(self.position, d.shape).copy()
-        if self.aperture > 0.0 and lens_u is not None:
-            focus = o + d * (self.focus_distance / (d @ self.forward))[:, None]
-            lx, ly = concentric_disk(lens_u, lens_v)
-            o = o + self.aperture * (lx[:, None] * self.right + ly[:, None] * self.up)
-            d = focus - o
-            d /= np.linalg.norm(d, axis=1, keepdims=True)
+        focus = o + d * (self.focus_distance / (d @ self.forward))[:, None]
+        lx, ly = concentric_disk(lens_u, lens_v)
+        o = o + self.aperture * (lx[:, None] * self.right + ly[:, None] * self.up)
+        d = focus - o
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
         return o, d
