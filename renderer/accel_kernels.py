@@ -200,6 +200,17 @@ def _pulled_inside(bu, bv, mg):
     return b1 / sb, b2 / sb
 
 
+@njit(cache=True, inline="always")
+def _record_triangle_hit(i, tt, k, bu, bv, t_out, kind_out, prim_out, u_out, v_out):
+    # Write ray i's hit of triangle k at distance tt (barycentrics bu, bv) when it is ahead and closer.
+    if tt > 0.0 and tt < t_out[i]:
+        t_out[i] = tt
+        kind_out[i] = 3
+        prim_out[i] = k
+        u_out[i] = bu
+        v_out[i] = bv
+
+
 @njit(cache=True)
 def intersect_triangles(o, d, tv, margin, t_out, kind_out, prim_out, u_out, v_out):
     """Closest hit per ray with the triangles tv (m, 9) (corner 0, edges 1 and 2), written where closer than t_out.
@@ -226,12 +237,7 @@ def intersect_triangles(o, d, tv, margin, t_out, kind_out, prim_out, u_out, v_ou
         for c in range(3):
             pc = tv[hit, c] + tv[hit, 3 + c] * b1 + tv[hit, 6 + c] * b2
             tt += (pc - o[i, c]) * d[i, c]
-        if tt > 0.0 and tt < t_out[i]:
-            t_out[i] = tt
-            kind_out[i] = 3
-            prim_out[i] = hit
-            u_out[i] = b1
-            v_out[i] = b2
+        _record_triangle_hit(i, tt, hit, b1, b2, t_out, kind_out, prim_out, u_out, v_out)
 
 
 @njit(cache=True)
@@ -331,9 +337,4 @@ def embree_hits(prim_id, hit_u, hit_v, o, d, triangles, vertices, margin, t_out,
         for j in range(3):
             pj = vertices[a, j] * w + vertices[b, j] * bu + vertices[c, j] * bv
             tt += (pj - o[i, j]) * d[i, j]
-        if tt > 0.0 and tt < t_out[i]:
-            t_out[i] = tt
-            kind_out[i] = 3
-            prim_out[i] = k
-            u_out[i] = bu
-            v_out[i] = bv
+        _record_triangle_hit(i, tt, k, bu, bv, t_out, kind_out, prim_out, u_out, v_out)
