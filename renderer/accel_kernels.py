@@ -9,6 +9,7 @@ analytic to intersect never imports numba.  Compiled kernels are cached on disk
 from __future__ import annotations
 
 import numpy as np
+
 from .jit import njit
 
 

@@ -36,12 +36,12 @@ from __future__ import annotations
 from collections import Counter
 
 import numpy as np
-from .jit import njit
 
 from . import lights as L
 from . import profiling as prof
 from .compile import CompiledScene
 from .interaction import interact
+from .jit import njit
 from .sampling import Dim, uniform
 from .sobol import DimPair, sample_2d_np
 from .spawn import spawn_secondary

@@ -21,8 +21,8 @@ from __future__ import annotations
 
 import math
 import numpy as np
-from .jit import njit
 
+from .jit import njit
 from .wavefront import Shading, Surface
 
 # (the tables the kernel reads, GeometryTable and MaterialKernelTable, are built in renderer/compile.py)

@@ -27,8 +27,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from .jit import njit
 
+from .jit import njit
 from .sampling import Dim
 from .sampling_kernels import basis as _basis
 from .sampling_kernels import uniform as _uniform

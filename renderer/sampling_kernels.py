@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
 from .jit import njit
 
 _M1 = np.uint64(0xBF58476D1CE4E5B9)

@@ -24,6 +24,7 @@ the same names and a ``_np`` suffix serve vectorised code and the tests.
 from __future__ import annotations
 
 import numpy as np
+
 from .jit import njit
 
 _MASK32 = np.uint64(0xFFFFFFFF)

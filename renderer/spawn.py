@@ -30,8 +30,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from .jit import njit
 
+from .jit import njit
 from .sampling import Dim
 from .sampling_kernels import combine, phong_lobe, seed_lobe, uniform
 from .sobol import DimPair

@@ -61,9 +61,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from .jit import njit
 
 from .accel import T_INF, box_interval, sphere_interval
+from .jit import njit
 from .sampling import Dim, uniform
 from .textures.noise import _GX, _GY, _GZ, noise3, turbulence3
 

@@ -47,11 +47,11 @@ import math
 import os
 
 import numpy as np
-from ..jit import njit
 
 from renderer.assets import AssetError, AssetResolver
 from renderer.imageio import ImageError, image_size, read_image
 
+from ..jit import njit
 from .base import LUMA, TextureContext
 
 FILTERS = {"nearest": 0, "bilinear": 1, "trilinear": 2}

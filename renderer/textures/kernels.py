@@ -38,10 +38,10 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from ..jit import njit
 
 from renderer.wavefront import BOX, PLANE, SPHERE, TRIANGLE
 
+from ..jit import njit
 from .image import ImageTextureData, _level_of, _linear_indices, _nearest_index, _reduce, aniso_setup
 from .noise import marble3, noise3, turbulence3_aa, wood3
 from .procedural import (
@@ -414,7 +414,6 @@ def solid_value1(floats, perms, ti, code, octaves, px, py, pz, x1x, x1y, x1z, x2
     else:  # K_MARBLE
         val = marble3(qx, qy, qz, perms[ti], floats[ti, F_BANDS], floats[ti, F_AMOUNT], f, octaves, _width(fw))
     return min(max(val, 0.0), 1.0)
-
 
 
 

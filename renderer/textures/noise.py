@@ -46,6 +46,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
 from ..jit import njit
 
 # E|noise3| over space, measured once with 2e6 random points per seed (seeds 0..2: 0.217-0.221).
