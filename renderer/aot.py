@@ -28,7 +28,7 @@ import warnings
 from pathlib import Path
 from typing import Any, Iterable
 
-from .jit import AOT_DIR, MODULE_PREFIX, SIGNATURES_FILE, Kernel, aot_path, build_key, export_name
+from .jit import AOT_DIR, MODULE_PREFIX, SIGNATURES_FILE, Kernel, aot_path, build_key, export_name, named_class
 
 __all__ = ["encode", "decode", "write_recorded", "build", "record"]
 
@@ -69,11 +69,7 @@ def decode(spec: Any):
         _, dtype, ndim, layout, readonly = spec
         return types.Array(numpy_support.from_dtype(np.dtype(dtype)), ndim, layout, readonly=readonly)
     if kind == "namedtuple":
-        module, qualname = spec[1].split(":")
-        cls: Any = importlib.import_module(module)
-        for part in qualname.split("."):
-            cls = getattr(cls, part)
-        return types.BaseTuple.from_types([decode(x) for x in spec[2]], cls)
+        return types.BaseTuple.from_types([decode(x) for x in spec[2]], named_class(spec[1]))
     if kind == "tuple":
         return types.BaseTuple.from_types([decode(x) for x in spec[1]])
     raise ValueError(f"unknown type in the signatures file: {spec!r}")
@@ -168,7 +164,7 @@ def probe_films(width: int = 48):
     paths = sorted((ROOT / "scenes").glob("*.json")) + sorted((ROOT / "bench" / "scenes").glob("*.json"))
     docs = [(path.stem, path, resize_document(load_scene_document(str(path)), width)) for path in paths]
     # the seed scenes' meshes are small enough for the brute-force kernels: one probe goes through Embree
-    classic = json.loads(json.dumps(docs[[p.stem for p in paths].index("classic")][2]))
+    classic = json.loads(json.dumps(next(doc for stem, _, doc in docs if stem == "classic")))
     for obj in classic["objects"]:
         if obj["type"] == "mesh":
             obj["vertices"], obj["triangles"] = _grid_mesh(obj["vertices"], 6)  # 36 > SMALL_MESH

@@ -15,8 +15,7 @@ from .scene import Camera as CameraModel
 def pinhole_rays(px, py, width, height, tan_half, aspect, forward, right, up, position, o, d):
     """Fill origins o (n, 3) and unit directions d (n, 3) of pinhole rays through film positions (px, py) (n,).
 
-    The film plane is one unit along `forward`; the arithmetic, operation for operation, is that of the
-    numpy formulation in `Camera.generate`'s lens branch, so both give the same bits.
+    The film plane is one unit along `forward`.  The thin lens of `Camera.generate` starts from these rays.
     """
     for i in range(px.shape[0]):
         sx = (2.0 * px[i] / width - 1.0) * tan_half * aspect
@@ -55,18 +54,14 @@ class Camera:
     def generate(self, px: np.ndarray, py: np.ndarray, lens_u: np.ndarray | None = None,
                  lens_v: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Return (origins (n,3), unit directions (n,3)) for film positions (px, py) in pixels."""
+        n = len(px)
+        o, d = np.empty((n, 3)), np.empty((n, 3))
+        pinhole_rays(np.ascontiguousarray(px, np.float64), np.ascontiguousarray(py, np.float64),
+                     float(self.width), float(self.height), self.tan_half, self.aspect,
+                     self.forward, self.right, self.up, self.position, o, d)
         if not (self.aperture > 0.0 and lens_u is not None):
-            n = len(px)
-            o, d = np.empty((n, 3)), np.empty((n, 3))
-            pinhole_rays(np.ascontiguousarray(px, np.float64), np.ascontiguousarray(py, np.float64),
-                         float(self.width), float(self.height), self.tan_half, self.aspect,
-                         self.forward, self.right, self.up, self.position, o, d)
             return o, d
-        sx = (2.0 * px / self.width - 1.0) * self.tan_half * self.aspect
-        sy = (1.0 - 2.0 * py / self.height) * self.tan_half
-        d = self.forward + sx[:, None] * self.right + sy[:, None] * self.up
-        d /= np.linalg.norm(d, axis=1, keepdims=True)
-        o = np.broadcast_to(self.position, d.shape).copy()
+        # thin lens: the pinhole ray fixes the point in focus; the origin moves over the lens disk
         focus = o + d * (self.focus_distance / (d @ self.forward))[:, None]
         lx, ly = concentric_disk(lens_u, lens_v)
         o = o + self.aperture * (lx[:, None] * self.right + ly[:, None] * self.up)

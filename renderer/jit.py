@@ -140,6 +140,15 @@ def _signatures() -> dict[str, list[dict]]:
 
 # --- argument guards -------------------------------------------------------------------------
 
+def named_class(name: str) -> type:
+    """Return the class named "module:qualname" in the signatures file (a kernel table's NamedTuple)."""
+    module, qualname = name.split(":")
+    cls: Any = importlib.import_module(module)
+    for part in qualname.split("."):
+        cls = getattr(cls, part)
+    return cls
+
+
 def _guard_expr(spec: Any, var: str, env: dict[str, Any], counter: list[int]) -> str:
     # Return a Python expression true when `var` has the type `spec` (the signatures file's encoding).
     if isinstance(spec, str):
@@ -167,11 +176,7 @@ def _guard_expr(spec: Any, var: str, env: dict[str, Any], counter: list[int]) ->
         counter[0] += 1
         t = f"_t{counter[0]}"
         if kind == "namedtuple":
-            module, qualname = spec[1].split(":")
-            cls: Any = importlib.import_module(module)
-            for part in qualname.split("."):
-                cls = getattr(cls, part)
-            env[f"_c{counter[0]}"] = cls
+            env[f"_c{counter[0]}"] = named_class(spec[1])
             head = f"type({var}) is _c{counter[0]}"
         else:
             head = f"type({var}) is tuple and len({var}) == {len(fields)}"
