@@ -31,6 +31,26 @@ _MASK32 = np.uint64(0xFFFFFFFF)
 _INV32 = 1.0 / 4294967296.0
 
 
+def _byte_tables() -> tuple[np.ndarray, np.ndarray]:
+    # returns (_REV8 (256,) uint64: each byte bit-reversed, _Y_REV (4, 256) uint64: for byte position p
+    # and byte value b, the bit-reversed XOR of the second Sobol dimension's direction numbers
+    # v_{8p + k} over the bits k set in b)
+    bits = (np.arange(256)[:, None] >> np.arange(8)) & 1  # (256, 8): bit k of each byte
+    rev8 = (bits * (1 << np.arange(7, -1, -1))).sum(axis=1).astype(np.uint64)
+    v = [0x80000000]
+    for _ in range(31):
+        v.append(v[-1] ^ (v[-1] >> 1))
+    # reversing a direction number is linear over XOR: reverse once, then combine
+    v_rev = np.array([int(f"{x:032b}"[::-1], 2) for x in v], np.uint64).reshape(4, 8)
+    y_rev = np.zeros((4, 256), np.uint64)
+    for k in range(8):
+        y_rev ^= np.where(bits[:, k].astype(bool)[None, :], v_rev[:, k:k + 1], np.uint64(0))
+    return rev8, np.ascontiguousarray(y_rev)
+
+
+_REV8, _Y_REV = _byte_tables()
+
+
 class DimPair:
     """Decision pairs with their own 2-D sequence (a light or lobe adds its index to its base)."""
 
@@ -105,11 +125,28 @@ def seeds(pkey, pair):
 
 
 @njit(cache=True, inline="always")
+def _reverse32_table(x):
+    # reverse the low 32 bits of a uint64 with four byte lookups (the same value as _reverse32)
+    return ((_REV8[x & np.uint64(255)] << np.uint64(24))
+            | (_REV8[(x >> np.uint64(8)) & np.uint64(255)] << np.uint64(16))
+            | (_REV8[(x >> np.uint64(16)) & np.uint64(255)] << np.uint64(8))
+            | _REV8[(x >> np.uint64(24)) & np.uint64(255)])
+
+
+@njit(cache=True, inline="always")
 def sample_2d_seeded(index, s_idx, s_x, s_y):
     # returns (u, v) in [0, 1)^2: point `index` of the sequence with scramble seeds (s_idx, s_x, s_y)
-    j = owen_scramble(np.uint64(index) & _MASK32, s_idx)
-    x, y = sobol_pair(j)
-    return float(owen_scramble(x, s_x)) * _INV32, float(owen_scramble(y, s_y)) * _INV32
+    # The composition owen_scramble(sobol_pair(owen_scramble(index))) with the reversals that cancel
+    # left out (reverse32 is an involution) and the second dimension's bit loop, whose branches
+    # mispredict on a scrambled index, replaced by byte tables: about 2.4x faster, the same bits
+    # (tests/renderer/test_sobol.py compares the two).
+    h = _lower_bit_hash(_reverse32_table(np.uint64(index) & _MASK32), s_idx)  # the first dimension, x0
+    j = _reverse32_table(h)  # the scrambled index
+    y_rev = (_Y_REV[0, j & np.uint64(255)] ^ _Y_REV[1, (j >> np.uint64(8)) & np.uint64(255)]
+             ^ _Y_REV[2, (j >> np.uint64(16)) & np.uint64(255)] ^ _Y_REV[3, (j >> np.uint64(24)) & np.uint64(255)])
+    u = _reverse32_table(_lower_bit_hash(j, s_x))
+    v = _reverse32_table(_lower_bit_hash(y_rev, s_y))
+    return float(u) * _INV32, float(v) * _INV32
 
 
 @njit(cache=True, inline="always")

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from renderer.sampling import mix64
-from renderer.sobol import DimPair, owen_scramble, sample_2d_np, sobol_pair
+from renderer.sobol import DimPair, owen_scramble, sample_2d_np, seeds, sobol_pair
 
 from .helpers import chi2_pvalue
 
@@ -48,6 +48,22 @@ def test_the_plain_sequence_is_sobol():
     x1 = [int(sobol_pair(np.uint64(i))[1]) / 2 ** 32 for i in range(8)]
     assert x0 == [0, 0.5, 0.25, 0.75, 0.125, 0.625, 0.375, 0.875]
     assert x1 == [0, 0.5, 0.75, 0.25, 0.625, 0.125, 0.375, 0.875]
+
+
+def test_the_table_driven_sampler_gives_the_bits_of_the_reference_composition():
+    # sample_2d_seeded skips the reversals that cancel and reads the second dimension from byte tables;
+    # its points must be exactly owen_scramble(sobol_pair(owen_scramble(index))) with the loop definition
+    rng = np.random.default_rng(7)
+    keys = rng.integers(0, 2 ** 63, 300, dtype=np.uint64)
+    index = np.concatenate([rng.integers(0, 64, 150), rng.integers(0, 2 ** 34, 150)])
+    for pair in (DimPair.FILM, DimPair.LIGHT + 1, DimPair.LOBE_REFRACT):
+        u, v = sample_2d_np(keys, index, pair)
+        for k in range(len(keys)):
+            s_idx, s_x, s_y = seeds(keys[k], pair)
+            j = owen_scramble(np.uint64(int(index[k]) & 0xFFFFFFFF), s_idx)
+            x0, x1 = sobol_pair(j)
+            assert u[k] == int(owen_scramble(x0, s_x)) / 2 ** 32
+            assert v[k] == int(owen_scramble(x1, s_y)) / 2 ** 32
 
 
 def test_owen_scramble_is_a_nested_bijection_on_the_high_bits():
