@@ -10,7 +10,8 @@ COPY renderer ./renderer
 COPY service ./service
 COPY bench ./bench
 # gcc: numba.pycc compiles the renderer's kernels ahead of time into the installed package
-# (renderer/aot.py; for the generic CPU of the architecture, so the image runs on any host)
+# (renderer/aot.py; for x86-64-v2 on x86-64, see renderer.jit.TARGET_CPUS, so the image runs on any
+# x86-64 host since about 2009; an older CPU is detected at start and renders on numba's JIT)
 RUN apt-get update -qq && apt-get install -y -qq --no-install-recommends gcc libc6-dev >/dev/null \
  && python -m venv /opt/tessera \
  && /opt/tessera/bin/pip install --no-cache-dir --upgrade pip \

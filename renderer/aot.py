@@ -8,9 +8,9 @@ sampling mode (with and without AOVs) under numba's JIT; run it after changing a
 kernel's arguments, then ``build``.  ``status`` says which path a render would take.
 See renderer/jit.py for how the two paths are chosen and kept identical.
 
-The module is compiled for the generic CPU of the architecture (no host-specific
-instructions), so a copy of the tree runs on any machine of the same architecture;
-measured on the seed scenes it is as fast as numba's host-tuned JIT.
+The module is compiled for ``renderer.jit.TARGET_CPUS`` (x86-64-v2 on x86-64, the
+generic CPU elsewhere), so a copy of the tree runs on any machine of the architecture
+from 2009 on; a CPU without those features is detected at load time and uses the JIT.
 """
 
 from __future__ import annotations
@@ -28,7 +28,8 @@ import warnings
 from pathlib import Path
 from typing import Any, Iterable
 
-from .jit import AOT_DIR, MODULE_PREFIX, SIGNATURES_FILE, Kernel, aot_path, build_key, export_name, named_class
+from .jit import (AOT_DIR, MODULE_PREFIX, SIGNATURES_FILE, Kernel, aot_path, build_key, export_name, named_class,
+                  target_cpu)
 
 __all__ = ["encode", "decode", "write_recorded", "build", "record"]
 
@@ -121,6 +122,7 @@ def build(force: bool = False, quiet: bool = False) -> Path:
         cc = CC(MODULE_PREFIX + key)
         cc.output_dir = tmp
         cc.verbose = False
+        cc.target_cpu = target_cpu()[0]
         count = 0
         for name, entries in table.items():
             module, fn = name.split(":")
@@ -242,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
         from .jit import _AOT_STATE, aot_module
 
         module = aot_module()
-        print(f"compiled kernels: {aot_path().name}" if module is not None
+        print(f"compiled kernels: {aot_path().name} (CPU: {target_cpu()[0] or 'generic'})" if module is not None
               else f"numba JIT: {_AOT_STATE.get('why')}")
     return 0
 

@@ -51,6 +51,11 @@ PACKAGE_DIR = Path(__file__).resolve().parent
 SIGNATURES_FILE = PACKAGE_DIR / "kernel_signatures.json"
 AOT_DIR = PACKAGE_DIR / "_aot"
 MODULE_PREFIX = "tessera_kernels_"
+# The CPU the module is compiled for, by architecture, and the /proc/cpuinfo flags it needs.  On
+# x86-64 the v2 level (SSE4.2, 2009 and later): np.floor / np.ceil become one instruction instead
+# of a libm call, 7-9% off the volume scenes against the generic CPU; v3 (AVX2) and the host CPU
+# measured no better (bench/RESULTS.md, section "kernels").  Elsewhere the generic CPU.
+TARGET_CPUS = {"x86_64": ("x86-64-v2", ("cx16", "lahf_lm", "popcnt", "sse4_1", "sse4_2", "ssse3"))}
 
 _KERNELS: list["Kernel"] = []
 _SHADOW_GLOBALS: dict[str, dict[str, Any]] = {}
@@ -90,6 +95,35 @@ def aot_path(key: str | None = None) -> Path:
     return AOT_DIR / f"{MODULE_PREFIX}{key or build_key()}{suffix}"
 
 
+def target_cpu() -> tuple[str, tuple[str, ...]]:
+    """Return (LLVM CPU name, required /proc/cpuinfo flags) of the compiled module ("" : generic)."""
+    import platform
+
+    return TARGET_CPUS.get(platform.machine(), ("", ()))
+
+
+def missing_cpu_features(cpuinfo: str | None = None) -> list[str]:
+    """Return the flags the compiled module needs that this CPU's /proc/cpuinfo (or `cpuinfo`) lacks.
+
+    Empty when nothing is needed or the flags cannot be read (not Linux): a module built on the
+    machine that runs it needs nothing it lacks.
+    """
+    need = target_cpu()[1]
+    if not need:
+        return []
+    if cpuinfo is None:
+        try:
+            with open("/proc/cpuinfo") as f:
+                cpuinfo = f.read(65536)
+        except OSError:
+            return []
+    for line in cpuinfo.splitlines():
+        if line.startswith("flags"):
+            have = set(line.partition(":")[2].split())
+            return [flag for flag in need if flag not in have]
+    return []
+
+
 def mode() -> str:
     """Return "aot" when this process runs the compiled module, else "jit"."""
     return "aot" if aot_module() is not None else "jit"
@@ -112,8 +146,11 @@ def aot_module():
     else:
         key = build_key()
         path = aot_path(key)
+        missing = missing_cpu_features()
         if not path.exists():
             _AOT_STATE["why"] = f"no compiled kernels for these sources ({path.name}; run python -m renderer.aot build)"
+        elif missing:
+            _AOT_STATE["why"] = f"this CPU lacks {', '.join(missing)}, which the compiled kernels use"
         else:
             try:
                 spec = importlib.util.spec_from_file_location(MODULE_PREFIX + key, path)

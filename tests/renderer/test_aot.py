@@ -155,3 +155,35 @@ def test_build_key_follows_every_renderer_source(tmp_path, monkeypatch):
         path.write_bytes(original)
     assert jit.build_key() == key
     assert len(key) == 16 and int(key, 16) >= 0  # 16 hex digits name the module file
+
+
+def test_a_cpu_without_the_modules_features_renders_on_the_jit(monkeypatch):
+    # the module is compiled for renderer.jit.TARGET_CPUS (x86-64-v2 on x86-64): on an older CPU
+    # it would die of an illegal instruction, so it is not loaded there, and the reason is given
+    monkeypatch.setattr(jit, "target_cpu", lambda: ("x86-64-v2", ("popcnt", "sse4_1", "sse4_2")))
+    old = "processor\t: 0\nflags\t\t: fpu sse sse2 ssse3 popcnt\nbogomips\t: 4000\n"
+    assert jit.missing_cpu_features(old) == ["sse4_1", "sse4_2"]
+    assert jit.missing_cpu_features(old.replace("popcnt", "popcnt sse4_1 sse4_2")) == []
+    assert jit.missing_cpu_features("no flags line here") == []
+    out = subprocess.run(
+        [sys.executable, "-c",
+         "from renderer import jit\n"
+         "jit.missing_cpu_features = lambda: ['sse4_2']\n"
+         "print(jit.mode(), '|', jit._AOT_STATE['why'])"],
+        cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    mode, why = out.stdout.strip().split(" | ")
+    assert mode == "jit"
+    if (ROOT / "renderer" / "_aot").exists() and jit.aot_path().exists():
+        assert why == "this CPU lacks sse4_2, which the compiled kernels use"
+
+
+def test_the_compiled_module_is_built_for_this_machines_cpu_level():
+    name, flags = jit.target_cpu()
+    import platform
+
+    if platform.machine() == "x86_64":
+        assert name == "x86-64-v2" and "sse4_1" in flags
+        assert jit.missing_cpu_features() == []  # the CI machines have it; otherwise nothing compiled runs
+    else:
+        assert name == "" and flags == ()
