@@ -97,9 +97,7 @@ def aot_path(key: str | None = None) -> Path:
 
 def target_cpu() -> tuple[str, tuple[str, ...]]:
     """Return (LLVM CPU name, required /proc/cpuinfo flags) of the compiled module ("" : generic)."""
-    import platform
-
-    return TARGET_CPUS.get(platform.machine(), ("", ()))
+    return TARGET_CPUS.get(os.uname().machine if hasattr(os, "uname") else "", ("", ()))
 
 
 def missing_cpu_features(cpuinfo: str | None = None) -> list[str]:

@@ -179,9 +179,9 @@ def test_a_cpu_without_the_modules_features_renders_on_the_jit(monkeypatch):
 
 
 def test_the_compiled_module_is_built_for_this_machines_cpu_level():
-    name, flags = jit.target_cpu()
     import platform
 
+    name, flags = jit.target_cpu()
     if platform.machine() == "x86_64":
         assert name == "x86-64-v2" and "sse4_1" in flags
         assert jit.missing_cpu_features() == []  # the CI machines have it; otherwise nothing compiled runs
