@@ -208,9 +208,11 @@ def _grid_mesh(corners: list, n: int) -> tuple[list, list]:
 
 
 def render_probes() -> None:
-    """Render the probes of `probe_films`, discarding the images."""
-    for _ in probe_films():
-        pass
+    """Render the probes of `probe_films` and encode each image as the CLI and the service do."""
+    from .imageio import to_srgb8
+
+    for _, film in probe_films():
+        to_srgb8(film.rgb)
 
 
 def record() -> None:

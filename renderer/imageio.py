@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .jit import njit
+
 
 def _oiio():
     # Return the OpenImageIO module, imported on first use (about 30 ms) rather than with this module.
@@ -38,9 +40,79 @@ def linear_to_srgb(c: np.ndarray) -> np.ndarray:
     return np.where(c <= 0.0031308, c * 12.92, 1.055 * np.power(c, 1 / 2.4) - 0.055).astype(np.float32)
 
 
+def srgb8_reference(rgb: np.ndarray) -> np.ndarray:
+    """Return round(255 * linear_to_srgb(rgb)) as uint8: the definition :func:`to_srgb8` computes faster."""
+    c = np.fmin(np.fmax(np.asarray(rgb, dtype=np.float32), np.float32(0.0)), np.float32(1.0))  # NaN -> 0
+    return np.round(linear_to_srgb(c) * 255.0).astype(np.uint8)
+
+
+# to_srgb8 by table: the code is a non-decreasing function of the float32 value, so it is fixed by the
+# 255 smallest float32 values at which it reaches 1..255 (found by bisection on the bit patterns of
+# srgb8_reference); a table over the top 16 bits of the float (sign, exponent and 7 mantissa bits; 16256
+# buckets up to 1.0, built in about 2 ms) gives the code at each bucket's start, and a comparison with
+# the next threshold finishes it (no bucket holds two thresholds; per_bucket says how many to check).
+_BUCKET_SHIFT = 16
+_SRGB8_TABLES: list[np.ndarray] = []
+
+
+def _srgb8_tables() -> tuple[np.ndarray, np.ndarray, int]:
+    # returns (code at each bucket's first value (uint8), thresholds (257,) float32 with +inf after 255,
+    # most thresholds inside one bucket)
+    if not _SRGB8_TABLES:
+        target = np.arange(1, 256)
+        lo = np.zeros(255, np.int64)
+        hi = np.full(255, np.float32(1.0).view(np.uint32), np.int64)
+        while np.any(lo < hi):  # smallest bit pattern whose code reaches the target (bits order floats >= 0)
+            mid = (lo + hi) // 2
+            reach = srgb8_reference(mid.astype(np.uint32).view(np.float32)) >= target
+            hi = np.where(reach, mid, hi)
+            lo = np.where(reach, lo, mid + 1)
+        first = np.concatenate([[0], lo]).astype(np.uint32)  # first[k]: smallest bits with code >= k
+        starts = np.arange((int(first[-1]) >> _BUCKET_SHIFT) + 2, dtype=np.uint32) << _BUCKET_SHIFT
+        bucket = (np.searchsorted(first, starts, side="right") - 1).astype(np.uint8)
+        per_bucket = np.bincount(first[1:] >> _BUCKET_SHIFT).max()
+        thresholds = np.concatenate([first.view(np.float32), [np.inf]]).astype(np.float32)
+        _SRGB8_TABLES.extend([bucket, thresholds, np.array(per_bucket)])
+    bucket, thresholds, per_bucket = _SRGB8_TABLES
+    return bucket, thresholds, int(per_bucket)
+
+
+@njit(cache=True, nogil=True)
+def srgb8_kernel(x, bits, bucket, thresholds, per_bucket, out):
+    """Write the sRGB code of every value of x (n,) float32 to out (n,) uint8; `bits` is x viewed as uint32.
+
+    NaN and values <= 0 give 0, values >= 1 give 255 (as :func:`srgb8_reference` clamps them).
+    """
+    top = np.int64(bucket.shape[0] - 1)
+    for i in range(x.shape[0]):
+        v = x[i]
+        if v > 0.0:
+            if v < 1.0:
+                b = np.int64(bits[i] >> np.uint32(_BUCKET_SHIFT))
+                if b > top:
+                    b = top
+                code = np.int64(bucket[b])
+                for _ in range(per_bucket):
+                    if v >= thresholds[code + 1]:
+                        code += 1
+                out[i] = code
+            else:
+                out[i] = 255
+        else:
+            out[i] = 0
+
+
 def to_srgb8(rgb: np.ndarray) -> np.ndarray:
-    """Return a uint8 sRGB image (h, w, c) for a linear float image."""
-    return np.round(linear_to_srgb(rgb) * 255.0).astype(np.uint8)
+    """Return a uint8 sRGB image (h, w, c) for a linear float image (NaN and values below 0 give 0).
+
+    The same bytes as :func:`srgb8_reference` in one compiled pass, about 7x faster (no power per value).
+    """
+    bucket, thresholds, per_bucket = _srgb8_tables()
+    x = np.ascontiguousarray(rgb, dtype=np.float32)
+    flat = x.reshape(-1)
+    out = np.empty(flat.shape[0], np.uint8)
+    srgb8_kernel(flat, flat.view(np.uint32), bucket, thresholds, per_bucket, out)
+    return out.reshape(x.shape)
 
 
 def _open_image(path: str):
@@ -90,6 +162,9 @@ def _write(path: str, pixels: np.ndarray, fmt, extra_channels: list[str] | None 
     h, w, c = pixels.shape
     spec = oiio.ImageSpec(w, h, c, fmt)
     spec.attribute("DateTime", "")  # no timestamp: the same image gives the same bytes
+    if path.lower().endswith(".png"):
+        # zlib level 1: a 512x384 render encodes in 22 ms instead of 55 ms at the default 6, 10% larger
+        spec.attribute("png:compressionLevel", 1)
     if extra_channels:
         spec.channelnames = tuple(extra_channels)
     out = oiio.ImageOutput.create(path)

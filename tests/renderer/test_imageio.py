@@ -1,0 +1,30 @@
+"""8-bit sRGB encoding (renderer/imageio.py): the table-driven encoder gives the bytes of the formula."""
+
+import numpy as np
+
+from renderer.imageio import linear_to_srgb, srgb8_reference, to_srgb8
+
+
+def test_the_encoder_matches_the_formula_on_a_sweep_of_every_float32_bit_pattern_in_0_1():
+    # every 61st float32 in [0, 1] (17 million values, every exponent and bucket), plus the neighbours
+    # of each of the 255 thresholds where the code steps, where a wrong table entry would show first
+    bits = np.arange(0, np.float32(1.0).view(np.uint32) + 1, 61, dtype=np.uint32)
+    values = bits.view(np.float32)
+    assert np.array_equal(to_srgb8(values), srgb8_reference(values))
+    codes = srgb8_reference(values)
+    steps = values[1:][np.diff(codes.astype(int)) > 0]
+    near = np.concatenate([np.nextafter(steps, np.float32(-1)), steps, np.nextafter(steps, np.float32(2))])
+    near = np.concatenate([near, np.nextafter(near, np.float32(-1)), np.nextafter(near, np.float32(2))])
+    assert np.array_equal(to_srgb8(near), srgb8_reference(near))
+    assert len(np.unique(to_srgb8(values))) == 256  # every code is reached
+
+
+def test_the_encoder_clamps_like_the_formula_and_keeps_shape():
+    special = np.array([np.nan, np.inf, -np.inf, -0.0, 0.0, 1e-45, -1.0, 2.0, 1.0, 0.0031308, 0.5], np.float32)
+    assert to_srgb8(special).tolist() == [0, 255, 0, 0, 0, 0, 0, 255, 255, 10, 188]
+    assert np.array_equal(to_srgb8(special), srgb8_reference(special))
+    rgb = np.random.default_rng(3).uniform(-0.2, 1.3, (37, 53, 3))  # float64, out of range on both sides
+    view = rgb[:, ::2]  # not contiguous
+    out = to_srgb8(view)
+    assert out.dtype == np.uint8 and out.shape == view.shape
+    assert np.array_equal(out, np.round(linear_to_srgb(view) * 255).astype(np.uint8))
