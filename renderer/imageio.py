@@ -52,13 +52,14 @@ def srgb8_reference(rgb: np.ndarray) -> np.ndarray:
 # buckets up to 1.0, built in about 2 ms) gives the code at each bucket's start, and a comparison with
 # the next threshold finishes it (no bucket holds two thresholds; per_bucket says how many to check).
 _BUCKET_SHIFT = 16
-_SRGB8_TABLES: list[np.ndarray] = []
+_SRGB8_TABLES: tuple[np.ndarray, np.ndarray, int] | None = None  # built on first use (threads may race: same result)
 
 
 def _srgb8_tables() -> tuple[np.ndarray, np.ndarray, int]:
     # returns (code at each bucket's first value (uint8), thresholds (257,) float32 with +inf after 255,
     # most thresholds inside one bucket)
-    if not _SRGB8_TABLES:
+    global _SRGB8_TABLES
+    if _SRGB8_TABLES is None:
         target = np.arange(1, 256)
         lo = np.zeros(255, np.int64)
         hi = np.full(255, np.float32(1.0).view(np.uint32), np.int64)
@@ -70,11 +71,10 @@ def _srgb8_tables() -> tuple[np.ndarray, np.ndarray, int]:
         first = np.concatenate([[0], lo]).astype(np.uint32)  # first[k]: smallest bits with code >= k
         starts = np.arange((int(first[-1]) >> _BUCKET_SHIFT) + 2, dtype=np.uint32) << _BUCKET_SHIFT
         bucket = (np.searchsorted(first, starts, side="right") - 1).astype(np.uint8)
-        per_bucket = np.bincount(first[1:] >> _BUCKET_SHIFT).max()
+        per_bucket = int(np.bincount(first[1:] >> _BUCKET_SHIFT).max())
         thresholds = np.concatenate([first.view(np.float32), [np.inf]]).astype(np.float32)
-        _SRGB8_TABLES.extend([bucket, thresholds, np.array(per_bucket)])
-    bucket, thresholds, per_bucket = _SRGB8_TABLES
-    return bucket, thresholds, int(per_bucket)
+        _SRGB8_TABLES = (bucket, thresholds, per_bucket)
+    return _SRGB8_TABLES
 
 
 @njit(cache=True, nogil=True)
@@ -110,6 +110,8 @@ def to_srgb8(rgb: np.ndarray) -> np.ndarray:
     bucket, thresholds, per_bucket = _srgb8_tables()
     x = np.ascontiguousarray(rgb, dtype=np.float32)
     flat = x.reshape(-1)
+    if not flat.flags.writeable:  # e.g. a tile decoded from a blob: the compiled signature takes writable arrays
+        flat = flat.copy()
     out = np.empty(flat.shape[0], np.uint8)
     srgb8_kernel(flat, flat.view(np.uint32), bucket, thresholds, per_bucket, out)
     return out.reshape(x.shape)

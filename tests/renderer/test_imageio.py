@@ -28,3 +28,21 @@ def test_the_encoder_clamps_like_the_formula_and_keeps_shape():
     out = to_srgb8(view)
     assert out.dtype == np.uint8 and out.shape == view.shape
     assert np.array_equal(out, np.round(linear_to_srgb(view) * 255).astype(np.uint8))
+
+
+def test_the_encoder_takes_read_only_input_from_many_threads_at_once():
+    # the service encodes tiles decoded from blobs (read-only) in a thread pool: the first calls race
+    # to build the tables, and none may fail or fall back to the JIT
+    from concurrent.futures import ThreadPoolExecutor
+
+    from renderer import imageio, jit
+
+    imageio._SRGB8_TABLES = None
+    rgb = np.random.default_rng(5).random((16, 16, 3)).astype(np.float32)
+    frozen = np.frombuffer(rgb.tobytes(), np.float32).reshape(rgb.shape)
+    assert not frozen.flags.writeable
+    before = dict(jit.fallbacks)
+    with ThreadPoolExecutor(8) as pool:
+        outs = list(pool.map(lambda _: to_srgb8(frozen), range(32)))
+    assert all(np.array_equal(o, srgb8_reference(rgb)) for o in outs)
+    assert jit.fallbacks.get("renderer.imageio:srgb8_kernel", 0) == before.get("renderer.imageio:srgb8_kernel", 0)
