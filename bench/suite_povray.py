@@ -55,6 +55,19 @@ def best_wall(cmd, cwd, repeats: int = 2) -> float:
     return min(wall(cmd, cwd) for _ in range(repeats))
 
 
+SECOND_RUN_UNDER = 3.0  # a rung's render is repeated (best of 2) when its first run took less than this (s)
+
+
+def rung_wall(cmd, cwd) -> float:
+    """Return the best wall time of a ladder rung: best of 2 below SECOND_RUN_UNDER, else the one run.
+
+    Both renderers' rungs are timed by this one rule, so the short renders that decide the ratios at
+    FLIP 0.02-0.03 get the same second chance against the machine's noise on either side.
+    """
+    t = wall(cmd, cwd)
+    return min(t, wall(cmd, cwd)) if t < SECOND_RUN_UNDER else t
+
+
 def tessera_cmd(scene: Path, out: Path, workers: int, spp: int | None = None) -> list[str]:
     cmd = [sys.executable, "-m", "service.cli", "render", str(scene), "-o", str(out), "--workers", str(workers), "-q"]
     if spp is not None:
@@ -120,14 +133,15 @@ def run(args) -> str | None:
     empty_pov.write_text(pov.EMPTY_SCENE)
     p_start = best_wall(pov_cmd(empty_pov, work / "empty_p.png", 1, 1, ["-A"], workers), work, 3)
 
-    tess_ladder = [("uniform 1 spp", 1, None), ("uniform 4 spp", 4, None), ("uniform 16 spp", 16, None),
+    tess_ladder = [("uniform 1 spp", 1, None), ("uniform 2 spp", 2, None), ("uniform 4 spp", 4, None),
+                   ("uniform 16 spp", 16, None),
                    ("adaptive t=0.4 d=1", None, (0.4, 1)), ("adaptive t=0.4 d=2", None, (0.4, 2)),
                    ("adaptive t=0.1 d=3", None, (0.1, 3)),
                    ("progressive e=0.04", None, ("progressive", 0.04)),
                    ("progressive e=0.02", None, ("progressive", 0.02)),
                    ("progressive e=0.01", None, ("progressive", 0.01))]
     if quick:
-        tess_ladder = [tess_ladder[0], tess_ladder[1], tess_ladder[3], tess_ladder[7]]
+        tess_ladder = [tess_ladder[0], tess_ladder[2], tess_ladder[4], tess_ladder[8]]
         pov_ladder = [POV_LADDER[0], POV_LADDER[1], POV_LADDER[3]]
     else:
         pov_ladder = POV_LADDER
@@ -157,7 +171,7 @@ def run(args) -> str | None:
             jf.write_text(json.dumps(v.doc))
             png = jf.with_suffix(".png")
             C.log(f"  tessera {name}: {label}")
-            t = best_wall(tessera_cmd(jf, png, workers), work, 1)
+            t = rung_wall(tessera_cmd(jf, png, workers), work)
             f = C.flip_ldr(ref_s, read_png(png))
             tess_pts.append((t, f))
             rows.append(["Tessera", label, t, max(t - t_start, 0), f])
@@ -171,7 +185,7 @@ def run(args) -> str | None:
         for label, opts in pov_ladder:
             png = work / f"{name}_pov_{len(pov_pts)}.png"
             C.log(f"  povray {name}: {label}")
-            t = best_wall(pov_cmd(pf, png, w, h, opts, workers), work, 2)
+            t = rung_wall(pov_cmd(pf, png, w, h, opts, workers), work)
             f = C.flip_ldr(pref_img, read_png(png))
             pov_pts.append((t, f))
             rows.append(["POV-Ray", label, t, max(t - p_start, 0), f])
@@ -195,7 +209,8 @@ def run(args) -> str | None:
     md = [f"Fixed start-up (empty scene, best of 3): **Tessera CLI {t_start:.2f} s** "
           f"(`tessera render --workers {workers}` of an empty {width}x{width * 3 // 4} scene: Python, imports, "
           f"compiling, a forked worker pool), "
-          f"**POV-Ray {p_start:.2f} s** (1x1).",
+          f"**POV-Ray {p_start:.2f} s** (1x1). Every rung of either ladder is timed the same way: best of 2 "
+          f"when its first run took under {SECOND_RUN_UNDER:.0f} s, else the one run.",
           "", "Ratio **Tessera time / POV-Ray time at equal FLIP** (log-log interpolation on each "
           "renderer's Pareto front; target ≤ 0.5):", "",
           "The start-up-subtracted ratio is left blank where either renderer's time at that FLIP is less than "
