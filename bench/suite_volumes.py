@@ -3,15 +3,16 @@
 For scenes/volume.json and scenes/object.json (512x384, the scene's sampling and uniform 1 spp) it
 renders three settings side by side in one process:
 
-* full march: renderer.volumes.SKIP_EMPTY off and SHADOW_STEP 1 (the model as marched before),
+* full march: renderer.volumes.SKIP_EMPTY off, SHADOW_STEP and SECONDARY_STEP 1 (the model as marched before),
 * skip: the majorant grid on, shadow step 1 (must give the bit-identical image),
-* shipped: the grid on and the default SHADOW_STEP,
+* shipped: the grid on, the default SHADOW_STEP and SECONDARY_STEP,
 
 and reports time, lattice steps, density evaluations (camera and shadow) and the grid's empty
 fraction.  A third scene, `volume_wisps`, is scenes/volume.json with noise densities above high
 offsets (wisps in mostly empty space), where the grid has something to skip.  Then, at the scene's sampling, the error a shadow step factor adds (RMSE against the
 factor-1 image of the same seed) next to the sampling noise (RMSE between two seeds at factor 1,
-divided by sqrt 2: the noise of one image), which is how SHADOW_STEP was chosen.
+divided by sqrt 2: the noise of one image), which is how SHADOW_STEP was chosen; the same for the
+factor of rays below the first hit (SECONDARY_STEP).
 """
 
 from __future__ import annotations
@@ -33,12 +34,12 @@ def _cpu_render(sd: C.SceneDoc):
     return film, time.process_time() - t0
 
 
-def _render(sd: C.SceneDoc, skip: bool, shadow_step: float, repeats: int = 2):
+def _render(sd: C.SceneDoc, skip: bool, shadow_step: float, repeats: int = 2, secondary_step: float = 1.0):
     """Return (film, best CPU seconds) with the volume switches set for this render."""
     import renderer.volumes as V
 
-    old = V.SKIP_EMPTY, V.SHADOW_STEP
-    V.SKIP_EMPTY, V.SHADOW_STEP = skip, shadow_step
+    old = V.SKIP_EMPTY, V.SHADOW_STEP, V.SECONDARY_STEP
+    V.SKIP_EMPTY, V.SHADOW_STEP, V.SECONDARY_STEP = skip, shadow_step, secondary_step
     try:
         if sd.content_hash() not in _WARM:  # compile and warm outside the timing, once per scene
             _cpu_render(sd)
@@ -48,7 +49,7 @@ def _render(sd: C.SceneDoc, skip: bool, shadow_step: float, repeats: int = 2):
             _, t = _cpu_render(sd)
             best = min(best, t)
     finally:
-        V.SKIP_EMPTY, V.SHADOW_STEP = old
+        V.SKIP_EMPTY, V.SHADOW_STEP, V.SECONDARY_STEP = old
     return film, best
 
 
@@ -82,7 +83,7 @@ def run(args) -> str:
     C.warm()
     width = 256 if args.quick else 512
     factors = FACTORS[:3] if args.quick else FACTORS
-    parts = [f"Shipped SHADOW_STEP = {V.SHADOW_STEP:g}, majorant grid at most {V.GRID_CELLS}^3 cells. "
+    parts = [f"Shipped SHADOW_STEP = {V.SHADOW_STEP:g}, SECONDARY_STEP = {V.SECONDARY_STEP:g}, majorant grid at most {V.GRID_CELLS}^3 cells. "
              "Steps = lattice samples along the marched chords; evals = density evaluations. "
              "Times are CPU seconds of the rendering process (one process, one numba thread; the machine is shared, "
              "so wall time is not comparable), best of 2 renders after a warm-up render."]
@@ -96,11 +97,12 @@ def run(args) -> str:
         for label, s in (("scene sampling", sd), ("uniform 1 spp", sd.uniform(1))):
             full, t_full = _render(s, False, 1.0)
             skip, t_skip = _render(s, True, 1.0)
-            ship, t_ship = _render(s, True, V.SHADOW_STEP)
+            ship, t_ship = _render(s, True, V.SHADOW_STEP, secondary_step=V.SECONDARY_STEP)
             identical.append(bool(np.array_equal(full.rgb, skip.rgb)))
             base_evals = full.stats.get("volume_density_evals", 0)
             for name, f, t in (("full march", full, t_full), ("skip, shadow step 1", skip, t_skip),
-                               (f"skip, shadow step {V.SHADOW_STEP:g} (shipped)", ship, t_ship)):
+                               (f"skip, shadow step {V.SHADOW_STEP:g}, secondary step {V.SECONDARY_STEP:g} (shipped)",
+                                ship, t_ship)):
                 rows.append([label, name, t, t_full / t, *_counts(f.stats),
                              f.stats.get("volume_density_evals", 0) / max(base_evals, 1),
                              _rmse(f.rgb, full.rgb)])
@@ -126,6 +128,14 @@ def run(args) -> str:
             frows.append([k, t, f.stats.get("volume_shadow_evals", 0), added, noise, added / noise])
         ftable = C.table(["shadow step factor", "CPU time (s)", "shadow evals", "RMSE added (vs factor 1)",
                           "sampling noise RMSE", "added / noise"], frows)
+        srows = []
+        for k in factors:
+            f, t = _render(sd, True, 1.0, repeats=1, secondary_step=k)
+            added = _rmse(f.rgb, ref.rgb)
+            srows.append([k, t, _counts(f.stats)[1], added, noise, added / noise])
+        stable = C.table(["secondary step factor", "CPU time (s)", "camera + secondary evals",
+                          "RMSE added (vs factor 1)", "sampling noise RMSE", "added / noise"], srows)
         parts.append("\n".join(head + ["", "Shadow step factor (scene sampling; noise = RMSE between seeds / sqrt 2):",
-                                        "", ftable]))
+                                        "", ftable, "", "Secondary step factor (rays below the first hit; shadow "
+                                        "step 1; same noise):", "", stable]))
     return "\n\n".join(parts)

@@ -42,6 +42,12 @@ tiling): the optical depth is then an unbiased estimate for any density and
 exact for a constant one; bench/suite_volumes.py measures the error this adds
 against the sampling noise (see bench/RESULTS.md, section volumes).
 
+Secondary rays.  Rays below the first hit (reflections, refractions, lobe rays) march on their
+jittered lattice at SECONDARY_STEP times the volume's step; camera rays keep the volume's step
+exactly.  What a secondary ray sees of a medium is blurred by the lobe it was drawn from and
+weighted by the surface's reflectance; on ``object.json`` these rays were 46% of all lattice
+samples, and the factor 4 adds 0.4% of the sampling noise (bench/suite_volumes.py).
+
 Counters: ``volume_steps`` counts the lattice samples along the marched chords
 (skipped ones included, so it is the work of the full march), and
 ``volume_density_evals`` the samples at which the density was evaluated;
@@ -74,6 +80,7 @@ GRID_CELLS = 32  # most majorant-grid cells per axis (cells are at least GRID_MI
 GRID_MIN_STEPS = 4.0
 SKIP_EMPTY = True  # jump over majorant-grid cells of zero density (False: the full march, for tests and the bench)
 SHADOW_STEP = 4.0  # shadow rays march at SHADOW_STEP * step (chosen by bench/suite_volumes.py)
+SECONDARY_STEP = 4.0  # rays below the first hit march at SECONDARY_STEP * step (chosen by bench/suite_volumes.py)
 # Density kinds for the kernel
 _CONST, _NOISE, _TURB, _TEXTURE = 0, 1, 2, 3
 
@@ -563,14 +570,14 @@ def march_numpy(vol: CompiledVolume, o: np.ndarray, d: np.ndarray, seg: np.ndarr
 
 
 def march(vol: CompiledVolume, o: np.ndarray, d: np.ndarray, seg: np.ndarray, jitter: np.ndarray,
-          stats: Counter, shadow: bool = False) -> np.ndarray:
+          stats: Counter, shadow: bool = False, factor: float = 1.0) -> np.ndarray:
     """Return (n,3) accumulated alpha of rays marched through `vol` along their segments.
 
-    Camera and secondary rays march at the volume's step; shadow rays (``shadow``) at SHADOW_STEP
-    times it, the chord divided evenly.
+    Camera rays march at the volume's step, secondary rays at `factor` times it (on the same jittered
+    lattice); shadow rays (``shadow``) at SHADOW_STEP times it, the chord divided evenly.
     """
     n = len(o)
-    step0 = vol.step * (SHADOW_STEP if shadow else 1.0)
+    step0 = vol.step * (SHADOW_STEP if shadow else factor)
     if vol.kind == _TEXTURE:
         alpha, samples = march_numpy(vol, o, d, seg, jitter, step0, even=shadow)
         counts = np.array([samples, samples], np.int64)
@@ -604,10 +611,11 @@ def ray_jitter(o: np.ndarray, d: np.ndarray, k: int) -> np.ndarray:
     return (h >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
 
 
-def _composite(cs, o, d, t_hi, key, stats, want_color: bool):
+def _composite(cs, o, d, t_hi, key, stats, want_color: bool, depth: np.ndarray | None = None):
     """Return (colour (n,3) or None, transmittance (n,3)) of all volumes along the rays, in entry order.
 
-    key None: shadow rays (coarser step, hashed jitter).
+    key None: shadow rays (coarser step, hashed jitter); `depth` (n,): rays below the first hit
+    march at SECONDARY_STEP times the volume's step.
     """
     n = len(o)
     vols = cs.volumes
@@ -624,7 +632,14 @@ def _composite(cs, o, d, t_hi, key, stats, want_color: bool):
             jitter = ray_jitter(o[has], d[has], k)
         else:
             jitter = uniform(key[has], Dim.VOLUME + 16 * k)
-        alphas[k, has] = march(vol, o[has], d[has], seg[has], jitter, stats, shadow)
+        if shadow or depth is None or SECONDARY_STEP == 1.0:
+            alphas[k, has] = march(vol, o[has], d[has], seg[has], jitter, stats, shadow)
+        else:
+            for part, factor in ((depth[has] == 0, 1.0), (depth[has] > 0, SECONDARY_STEP)):
+                rows_k = has[part]
+                if len(rows_k):
+                    alphas[k, rows_k] = march(vol, o[rows_k], d[rows_k], seg[rows_k], jitter[part], stats,
+                                              False, factor)
         enter[has, k] = seg[has, 0]
     T = np.ones((n, 3))
     C = np.zeros((n, 3)) if want_color else None
@@ -644,7 +659,7 @@ def volume_stage(cs, rays, t_hit: np.ndarray, stats: Counter) -> tuple[np.ndarra
     """Return (emitted, w): (n,3) radiance of the media in front of each ray's hit, already times the
     rays' throughput, and (n,3) the throughput attenuated by them."""
     stats["stage_volume"] += 1
-    C, T = _composite(cs, rays.o, rays.d, t_hit, rays.key, stats, True)
+    C, T = _composite(cs, rays.o, rays.d, t_hit, rays.key, stats, True, rays.depth)
     return rays.w * C, rays.w * T
 
 

@@ -288,6 +288,35 @@ def test_shadow_transmittance_is_exact_for_constant_density_at_any_shadow_step(m
     assert stats["volume_shadow_steps"] <= (np.ceil(chord / (0.01 * factor)) + 1).sum()
 
 
+def test_secondary_rays_march_at_the_secondary_step_and_camera_rays_at_the_volumes_step(monkeypatch):
+    # the same rays as depth 0 and as depth 1: camera rays keep the seed's step exactly (the image of
+    # SECONDARY_STEP 1), rays below the first hit take about 1/SECONDARY_STEP of the steps, and both
+    # give an unbiased transmittance of a constant density (the alpha law is step-consistent)
+    cs = compiled(_volume_doc({"type": "constant", "value": 0.1}))
+    rng = np.random.default_rng(8)
+    n = 300
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o = rng.uniform(-0.5, 0.5, (n, 3)) - 3 * d
+    seg = V.segments(cs.volumes[0], o, d, np.full(n, np.inf))
+    chord = np.maximum(seg[:, 1] - seg[:, 0], 0)
+    out = {}
+    for factor in (1.0, 4.0):
+        monkeypatch.setattr(V, "SECONDARY_STEP", factor)
+        for depth in (0, 1):
+            rays = RayQueue(o, d, np.ones((n, 3)), np.arange(n), np.arange(n, dtype=np.uint64) + 3,
+                            np.full(n, depth, np.int64), np.zeros(n))
+            stats = Counter()
+            _, w = V.volume_stage(cs, rays, np.full(n, np.inf), stats)
+            out[factor, depth] = (w, stats["volume_steps"])
+            # the jittered lattice holds chord / step samples in expectation: the optical depth is unbiased
+            depth_ratio = np.log(w[:, 0]) / (np.log(1 - 0.1 * 0.06) * chord / 0.01)
+            assert abs(depth_ratio.mean() - 1.0) < 0.02, (factor, depth, depth_ratio.mean())
+    np.testing.assert_array_equal(out[4.0, 0][0], out[1.0, 0][0])  # camera rays: unchanged
+    assert out[4.0, 0][1] == out[1.0, 0][1] == out[1.0, 1][1]
+    assert out[4.0, 1][1] < 0.3 * out[1.0, 1][1]
+
+
 def test_shadow_jitter_is_deterministic_and_uniform():
     rng = np.random.default_rng(6)
     o, d = rng.normal(size=(20_000, 3)), rng.normal(size=(20_000, 3))
