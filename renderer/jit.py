@@ -103,8 +103,8 @@ def target_cpu() -> tuple[str, tuple[str, ...]]:
 def missing_cpu_features(cpuinfo: str | None = None) -> list[str]:
     """Return the flags the compiled module needs that this CPU's /proc/cpuinfo (or `cpuinfo`) lacks.
 
-    Empty when nothing is needed or the flags cannot be read (not Linux): a module built on the
-    machine that runs it needs nothing it lacks.
+    Empty when nothing is needed, or when the flags cannot be read (not Linux); the module is then
+    loaded as it is.
     """
     need = target_cpu()[1]
     if not need:

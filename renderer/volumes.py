@@ -45,8 +45,9 @@ against the sampling noise (see bench/RESULTS.md, section volumes).
 Secondary rays.  Rays below the first hit (reflections, refractions, lobe rays) march on their
 jittered lattice at SECONDARY_STEP times the volume's step; camera rays keep the volume's step
 exactly.  What a secondary ray sees of a medium is blurred by the lobe it was drawn from and
-weighted by the surface's reflectance; on ``object.json`` these rays were 46% of all lattice
-samples, and the factor 4 adds 0.4% of the sampling noise (bench/suite_volumes.py).
+weighted by the surface's reflectance; on ``object.json`` the factor 4 halves the density
+evaluations of camera and secondary rays and adds about 1% of the sampling noise (RMSE;
+bench/suite_volumes.py, bench/RESULTS.md section volumes).
 
 Counters: ``volume_steps`` counts the lattice samples along the marched chords
 (skipped ones included, so it is the work of the full march), and
