@@ -83,7 +83,8 @@ def run(args) -> str:
     C.warm()
     width = 256 if args.quick else 512
     factors = FACTORS[:3] if args.quick else FACTORS
-    parts = [f"Shipped SHADOW_STEP = {V.SHADOW_STEP:g}, SECONDARY_STEP = {V.SECONDARY_STEP:g}, majorant grid at most {V.GRID_CELLS}^3 cells. "
+    parts = [f"Shipped SHADOW_STEP = {V.SHADOW_STEP:g}, SECONDARY_STEP = {V.SECONDARY_STEP:g}, "
+             f"majorant grid at most {V.GRID_CELLS}^3 cells. "
              "Steps = lattice samples along the marched chords; evals = density evaluations. "
              "Times are CPU seconds of the rendering process (one process, one numba thread; the machine is shared, "
              "so wall time is not comparable), best of 2 renders after a warm-up render."]
