@@ -220,8 +220,9 @@ def run(args) -> str | None:
     finite = [r[7] for r in ratios if isinstance(r[7], float) and np.isfinite(r[7])]
     finite_raw = [r[4] for r in ratios if isinstance(r[4], float) and np.isfinite(r[4])]
     if finite:
-        md += ["", f"Geometric mean ratio: **{np.exp(np.mean(np.log(finite_raw))):.2f}x** (wall), "
-                   f"**{np.exp(np.mean(np.log(finite))):.2f}x** (start-up subtracted) over {len(finite)} points."]
+        md += ["", f"Geometric mean ratio: **{np.exp(np.mean(np.log(finite_raw))):.2f}x** (wall, over "
+                   f"{len(finite_raw)} points), **{np.exp(np.mean(np.log(finite))):.2f}x** (start-up subtracted, "
+                   f"over the {len(finite)} points where it is given)."]
     if missing:
         md += ["", f"Demo scenes not present yet (skipped): {', '.join(missing)}."]
     if summary:
