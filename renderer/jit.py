@@ -144,10 +144,9 @@ def aot_module():
     else:
         key = build_key()
         path = aot_path(key)
-        missing = missing_cpu_features()
         if not path.exists():
             _AOT_STATE["why"] = f"no compiled kernels for these sources ({path.name}; run python -m renderer.aot build)"
-        elif missing:
+        elif missing := missing_cpu_features():  # /proc/cpuinfo is read only when there is a module to load
             _AOT_STATE["why"] = f"this CPU lacks {', '.join(missing)}, which the compiled kernels use"
         else:
             try:

@@ -63,6 +63,8 @@ class DimPair:
 
 # --------------------------------------------------------------------------- scalar (numba) versions
 
+# _reverse32, owen_scramble and sobol_pair are the definitions; sample_2d_seeded computes their
+# composition from byte tables (tests/renderer/test_sobol.py holds the two to the same bits).
 
 @njit(cache=True, inline="always")
 def _reverse32(x):
