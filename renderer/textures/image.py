@@ -12,10 +12,12 @@ Conventions
 * Wrap modes: ``repeat`` (period 1), ``clamp`` (edge texels extend), ``mirror``
   (period 2, reflected every other tile; continuous at the edges).
 * Filters: ``nearest`` (the texel containing uv'), ``bilinear`` (4 texels),
-  ``trilinear`` (MIP level ``log2(footprint * max(w, h))`` clamped to
-  [0, levels-1], linear blend of bilinear lookups on the two nearest levels; a
-  footprint of 0, negative, NaN or below one texel gives level 0, inf the
-  coarsest level).  ``nearest`` and ``bilinear`` always read level 0.
+  ``trilinear`` (MIP level ``log2(footprint * max(w, h) / sqrt(3))`` clamped to
+  [0, levels-1], linear blend of bilinear lookups on the two nearest levels, so the
+  lookup blurs as much as a box of the footprint's width: see
+  ``TRILINEAR_TEXELS_PER_WIDTH``; a footprint of 0, negative, NaN or below sqrt(3)
+  texels gives level 0, inf the coarsest level).  ``nearest`` and ``bilinear``
+  always read level 0.
 * Anisotropic footprints (``ctx.duv``: two axes in uv, see ``renderer/surface.py``), trilinear
   only: ``n = round(major / minor)`` (at most ``MAX_PROBES`` = 8) trilinear probes spread evenly
   along the major axis are averaged, each at the level of ``max(minor, major / n)`` (the share of
@@ -177,10 +179,23 @@ def _linear_indices(u, n, wrap):
     return _wrap(i0, n, wrap), _wrap(i0 + 1, n, wrap), x - fx0
 
 
+# The MIP level whose blur matches a box of the footprint's width.  A trilinear lookup at the level
+# whose texels are t level-0 texels wide blurs with the variance t^2 / 4 per axis: t^2 / 12 from the
+# pyramid's box averaging plus t^2 / 6 from the bilinear tent.  A footprint of full width w stands for
+# a w-wide box, variance w^2 / 12.  A pixel averages its samples' lookups over their jittered
+# positions, so what it sees is the convolution of the jitter with the lookup's blur, and the
+# convolution's width is set by the variances.  Equal variances give t = w / sqrt(3): the level is
+# log2(w / sqrt(3)) in texels.  log2(w) would blur 1.7x wider (three times the variance).
+# Measured as mean FLIP against 64-spp references of another sampling seed (512 px wide, uniform):
+# 15-19% lower on scenes/demo.json at 1-2 spp, 10-17% on object.json at 1-4 spp, 1-3% on dist1.json.
+TRILINEAR_TEXELS_PER_WIDTH = 1.0 / math.sqrt(3.0)
+
+
 @njit(cache=True)
 def _level_of(fp, maxdim, nlevels):
-    # continuous MIP level for a footprint (uv units); robust to 0, negative, NaN, inf
-    f = fp * maxdim
+    # continuous MIP level whose trilinear blur matches a box of width fp (uv units); robust to 0,
+    # negative, NaN, inf
+    f = fp * maxdim * TRILINEAR_TEXELS_PER_WIDTH
     if not (f > 1.0):
         return 0.0
     if f == math.inf:
@@ -357,7 +372,7 @@ def aniso_widths(duv, su, sv, maxdim, out):
 def _levels_np(fp: np.ndarray, maxdim: int, nlevels: int) -> np.ndarray:
     """numpy twin of _level_of."""
     with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
-        f = fp * maxdim
+        f = fp * maxdim * TRILINEAR_TEXELS_PER_WIDTH
         ok = f > 1.0
         lv = np.where(ok, np.log2(np.where(ok, f, 1.0)), 0.0)
     return np.minimum(np.where(np.isnan(lv), 0.0, lv), nlevels - 1)

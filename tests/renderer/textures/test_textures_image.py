@@ -146,6 +146,26 @@ def test_trilinear_large_footprint_converges_to_the_mean():
     assert np.abs(mid.mean() - 0.5) < 0.01 and mid.std() < 0.02
 
 
+@pytest.mark.parametrize("width_texels", [2.0, 2.83, 4.0, 5.66, 8.0, 16.0, 32.0])
+def test_trilinear_blurs_like_a_box_of_the_footprint_width(width_texels):
+    # A pixel averages its samples' lookups over their jittered positions, so what a lookup adds to the
+    # pixel's blur is the variance of the texel weights it reads.  Lookups are linear in the image and
+    # reproduce linear images exactly (box-averaged levels, bilinear blends), so the lookup of the image
+    # (x - c)^2 at x0, minus (x0 - c)^2, is that variance.  Averaged over lookup positions it must be the
+    # variance of a box as wide as the footprint, w^2 / 12, not the 3x of the level log2(w).
+    n, c = 256, 128.0
+    x = np.arange(n) + 0.5
+    img = np.repeat(np.tile(((x - c) ** 2)[None, :], (4, 1))[..., None], 3, axis=2).astype(np.float32)
+    tex = ImageTextureData(img, filter="trilinear", wrap="clamp")
+    x0 = c - 32 + 64 * (np.arange(512) + 0.5) / 512  # spans whole texels of every level used
+    uv = np.stack([x0 / n, np.full(x0.shape, 0.5)], axis=1)
+    variance = tex.lookup(uv, np.full(len(x0), width_texels / n))[:, 0] - (x0 - c) ** 2
+    assert variance.min() > -1e-3
+    ratio = variance.mean() / (width_texels ** 2 / 12)
+    # integer levels match; between two levels their linear blend adds up to 25%
+    assert 0.9 < ratio < 1.3, ratio
+
+
 def test_trilinear_level_selection_is_robust():
     tex = ImageTextureData(checkerboard(64, 8), filter="trilinear")
     uv = RNG.random((8, 2))
