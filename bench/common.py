@@ -196,6 +196,16 @@ def timed_run(sd: SceneDoc, label: str, family: str, setting: Any = None, worker
     return Run(label, family, best, film, setting)
 
 
+REF_SEED_OFFSET = 1_000_003  # a reference's sampling seed is the scene's plus this (reference_doc)
+
+
+def reference_doc(sd: SceneDoc) -> SceneDoc:
+    """Return the scene with a reference's sampling seed: an image rendered with the scene's own seed
+    shares its first samples with a same-seed reference, which would understate its error."""
+    seed = int(sd.doc.get("sampling", {}).get("seed", 0))
+    return sd.variant(name=sd.name, sampling={"seed": seed + REF_SEED_OFFSET, "sequence": "sobol"})
+
+
 def reference(sd: SceneDoc, spp: int, workers: int = 2, tag: str = "") -> tuple[np.ndarray, dict]:
     """Return (rgb, meta) of a converged uniform `spp` reference, cached content-hashed in bench/cache/."""
     ref = sd.uniform(spp)

@@ -2,7 +2,8 @@
 
 Each renderer is run the same way: a fresh command-line process per setting (`python -m
 service.cli render ... --workers 2` / `povray +WT2 ...`), wall time measured around it, PNG
-output.  Each is scored against its own converged reference (Tessera: uniform N spp, cached;
+output.  Each is scored against its own converged reference (Tessera: uniform N spp with another
+sampling seed, so no rung shares samples with it, cached;
 POV-Ray: +AM1 +A0.0 +R8 jittered, 16-bit PNG) with LDR-FLIP.  The ratio Tessera / POV-Ray is
 read off the two log-log time-vs-FLIP curves at equal FLIP, from raw wall times and with each
 renderer's fixed start-up (an empty scene) subtracted.  Glossy / translucent lobes are dropped
@@ -157,7 +158,7 @@ def run(args) -> str | None:
         sd = C.SceneDoc(pov.strip_lobes(base.doc), base.base_dir, name + "_nolobes")
         w, h = sd.doc["image"]["width"], sd.doc["image"]["height"]
         # Tessera
-        ref, meta = C.reference(sd, ref_spp, workers)
+        ref, meta = C.reference(C.reference_doc(sd), ref_spp, workers)  # another seed: no shared samples
         ref_s = C.to_srgb(ref)
         tess_pts, rows = [], []
         for label, spp, ad in tess_ladder:
@@ -197,7 +198,8 @@ def run(args) -> str | None:
                "POV-Ray (wall − start-up)": [(max(t - p_start, 1e-3), f, f) for t, f in pov_pts]}
         plots[name] = fam
         C.plot_curves(C.OUT / f"povray_{name}.png", f"{name} {w}x{h}: each vs its own reference", fam, ("FLIP",))
-        detail.append(f"#### `{name}` {w}x{h} (lobes dropped)\n\nTessera reference: uniform {ref_spp} spp "
+        detail.append(f"#### `{name}` {w}x{h} (lobes dropped)\n\nTessera reference: uniform {ref_spp} spp, sampling "
+                      f"seed + {C.REF_SEED_OFFSET} "
                       f"({meta['seconds']} s, {'cached' if meta['cached'] else 'rendered now'}); POV-Ray reference: "
                       f"`{' '.join(POV_REF)}` ({t_ref:.2f} s).\n\n"
                       + C.table(["renderer", "setting", "wall (s)", "wall − start-up (s)", "FLIP"], rows, "llrrr")

@@ -41,7 +41,6 @@ from bench import common as C
 SEEDS = ["classic", "demo", "dist1", "translucency", "object", "volume"]
 POV_SCENES = ["demo", "dist1", "translucency", "object", "volume"]  # suite_povray.DEMOS
 TARGETS = (0.05, 0.03, 0.02)
-REF_SEED_OFFSET = 1_000_003  # the references' sampling seed is the scene's plus this
 FIRST_PASS_ERROR = 1.0  # progressive target_error at which nothing is refined after the first pass
 # Scenes whose light transport is a distribution effect (area lights, glossy / translucent lobes,
 # depth of field): target (b) is measured on these.  Decided from the scene documents in `effects`.
@@ -156,12 +155,6 @@ def effects(doc: dict) -> list[str]:
 
 
 # --------------------------------------------------------------------------- measuring
-
-
-def reference_doc(sd: C.SceneDoc) -> C.SceneDoc:
-    # returns the scene with the reference's sampling seed (independent of every ladder's samples)
-    seed = int(sd.doc.get("sampling", {}).get("seed", 0))
-    return sd.variant(name=sd.name, sampling={"seed": seed + REF_SEED_OFFSET, "sequence": "sobol"})
 
 
 def adaptive_has_aovs() -> bool:
@@ -489,7 +482,7 @@ def povray_part(quick: bool, width: int, ref_spp: int, pov_ref_spp: int,
         else:
             sd, spp = C.SceneDoc(stripped, base.base_dir, name + "_nolobes"), pov_ref_spp
         w, h = sd.doc["image"]["width"], sd.doc["image"]["height"]
-        ref, meta = C.reference(reference_doc(sd), spp, workers)
+        ref, meta = C.reference(C.reference_doc(sd), spp, workers)
         ref_s = C.to_srgb(ref)
         tpts, rows = [], []
         for label, tf, den in tess:
@@ -573,7 +566,7 @@ def run(args) -> str:
             continue
         sd = base.scaled(width)
         w, h = sd.doc["image"]["width"], sd.doc["image"]["height"]
-        ref, meta = C.reference(reference_doc(sd), ref_spp, workers)
+        ref, meta = C.reference(C.reference_doc(sd), ref_spp, workers)
         refs[name] = ref
         pts, _ = scene_points(sd, C.to_srgb(ref), plan, with_ad_aovs, denoise_ok)
         per_scene[name] = pts
@@ -582,7 +575,7 @@ def run(args) -> str:
         eff = effects(base.doc)
         parts.append("\n".join([
             f"#### `{name}` {w}x{h}" + (f" (distribution effects: {', '.join(eff)})" if eff else ""),
-            f"Reference: uniform {ref_spp} spp, sampling seed + {REF_SEED_OFFSET} ({meta['seconds']} s with "
+            f"Reference: uniform {ref_spp} spp, sampling seed + {C.REF_SEED_OFFSET} ({meta['seconds']} s with "
             f"{workers} workers when rendered{'; cached' if meta['cached'] else ''}, key `{meta['key']}`).", "",
             C.table(["family", "setting", "time (s)", "spp (mean)", "FLIP", "of which denoise (s)"], rows, "llrrrr"),
             "", C.table(["family"] + [f"time to FLIP ≤ {t} (s)" for t in TARGETS] + ["best FLIP"], reach_rows(pts)),
