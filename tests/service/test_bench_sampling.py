@@ -16,7 +16,7 @@ TINY = S.Plan(uniform=[1, 4], uniform_random=[1, 2], adaptive=[(0.4, 1)], first_
 @pytest.fixture(scope="module")
 def tiny():
     sd = C.demo_scene("classic").scaled(32)
-    ref = C.render_film(S.reference_doc(sd).uniform(16))[0].rgb
+    ref = C.render_film(C.reference_doc(sd).uniform(16))[0].rgb
     return sd, ref
 
 
@@ -55,7 +55,7 @@ def test_first_pass_setting_refines_nothing_after_the_contrast_pass(tiny):
 
 def test_reference_uses_another_seed_and_reach_reads_the_front():
     sd = C.demo_scene("classic")
-    assert S.reference_doc(sd).parsed().sampling.seed != sd.parsed().sampling.seed
+    assert C.reference_doc(sd).parsed().sampling.seed != sd.parsed().sampling.seed
     pts = [S.Point("f", "a", 1.0, 1, 0.06), S.Point("f", "b", 2.0, 2, 0.03), S.Point("f", "c", 4.0, 4, 0.015)]
     t05, b05 = S.reach(pts, 0.05)
     t02, b02 = S.reach(pts, 0.02)
