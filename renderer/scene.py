@@ -14,8 +14,8 @@ names the JSON path of the offending value, e.g.
 ``objects[2].material: unknown material 'gold' (defined: glass, white)``.
 """
 
-from __future__ import annotations
-
+# No `from __future__ import annotations` here: pydantic would compile every annotation string back into a
+# type when it builds the models (about 9 ms of each process's start-up).
 import hashlib
 import json
 import re
