@@ -361,7 +361,7 @@ def compile_scene(scene: Scene, resolver: AssetResolver | None = None) -> Compil
     lights = _lights(scene)
 
     # ---- features: which stages this scene needs
-    used_mats = set(sph_mat) | set(pl_mat) | set(bx_mat) | {int(x) for t in tmat for x in np.unique(t)}
+    used_mats = set(sph_mat) | set(pl_mat) | set(bx_mat) | {int(t[0]) for t in tmat if len(t)}  # one material per mesh
     used = np.array(sorted(used_mats), np.int64)
     if len(triangles):
         features.add("triangles")

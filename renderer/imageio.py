@@ -34,6 +34,13 @@ def srgb_to_linear(c: np.ndarray) -> np.ndarray:
     return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(np.float32)
 
 
+# 8-bit codes as floats, as OpenImageIO converts them (code times float32(1 / 255)), and through
+# srgb_to_linear: read_image's tables for 8-bit images, the same floats as converting and then taking
+# the power per texel, several times faster
+_BYTE_TO_UNIT = np.arange(256, dtype=np.float32) * np.float32(1.0 / 255.0)
+_SRGB_BYTE_TO_LINEAR = srgb_to_linear(_BYTE_TO_UNIT)
+
+
 def linear_to_srgb(c: np.ndarray) -> np.ndarray:
     """Return sRGB-encoded values in [0, 1] for linear values (clamped to [0, 1] first)."""
     c = np.clip(np.asarray(c, dtype=np.float32), 0.0, 1.0)
@@ -145,14 +152,22 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
         spec = inp.spec()
         if spec.width * spec.height > 8192 * 8192:
             raise ImageError(f"image {os.path.basename(path)} is larger than 8192x8192")
-        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.FLOAT)
-        if pixels is None:
-            raise ImageError(f"cannot decode image {os.path.basename(path)}: {inp.geterror()}")
         is_float = spec.format.basetype in (oiio.FLOAT, oiio.HALF, oiio.DOUBLE)
         space = spec.get_string_attribute("oiio:ColorSpace", "").lower()
+        bytes8 = spec.format.basetype == oiio.UINT8 and "linear" not in space
+        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.UINT8 if bytes8 else oiio.FLOAT)
+        if pixels is None:
+            raise ImageError(f"cannot decode image {os.path.basename(path)}: {inp.geterror()}")
     finally:
         inp.close()
-    img = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels)
+    shape = (spec.height, spec.width, spec.nchannels)
+    if bytes8:  # 8-bit sRGB: a table lookup per byte, the values srgb_to_linear gives (alpha stays linear)
+        codes = np.asarray(pixels, dtype=np.uint8).reshape(shape)
+        colour = min(shape[2], 3)
+        img = _BYTE_TO_UNIT[codes]
+        img[..., :colour] = _SRGB_BYTE_TO_LINEAR[codes[..., :colour]]
+        return img
+    img = np.asarray(pixels, dtype=np.float32).reshape(shape)
     if not is_float and "linear" not in space:
         colour = min(img.shape[2], 3)
         img[..., :colour] = srgb_to_linear(img[..., :colour])

@@ -1,8 +1,12 @@
-"""8-bit sRGB encoding (renderer/imageio.py): the table-driven encoder gives the bytes of the formula."""
+"""8-bit sRGB (renderer/imageio.py): the table-driven encoder gives the bytes of the formula, and 8-bit images
+are decoded by table to the floats of converting each texel and taking the power."""
 
 import numpy as np
 
-from renderer.imageio import linear_to_srgb, srgb8_reference, to_srgb8
+import OpenImageIO as oiio
+import pytest
+
+from renderer.imageio import linear_to_srgb, read_image, srgb8_reference, srgb_to_linear, to_srgb8
 
 
 def test_the_encoder_matches_the_formula_on_a_sweep_of_every_float32_bit_pattern_in_0_1():
@@ -46,3 +50,27 @@ def test_the_encoder_takes_read_only_input_from_many_threads_at_once():
         outs = list(pool.map(lambda _: to_srgb8(frozen), range(32)))
     assert all(np.array_equal(o, srgb8_reference(rgb)) for o in outs)
     assert jit.fallbacks.get("renderer.imageio:srgb8_kernel", 0) == before.get("renderer.imageio:srgb8_kernel", 0)
+
+
+@pytest.mark.parametrize("channels", [1, 3, 4])
+def test_8_bit_images_decode_to_the_floats_of_the_formula(tmp_path, channels):
+    # every byte value in every channel: colour through srgb_to_linear of OpenImageIO's own float
+    # conversion (the definition), alpha linear
+    codes = np.stack([np.roll(np.arange(256, dtype=np.uint8), 37 * c) for c in range(channels)], axis=-1)
+    codes = np.ascontiguousarray(np.tile(codes.reshape(16, 16, channels), (2, 3, 1)))
+    path = str(tmp_path / "codes.png")
+    out = oiio.ImageOutput.create(path)
+    out.open(path, oiio.ImageSpec(codes.shape[1], codes.shape[0], channels, oiio.UINT8))
+    out.write_image(codes)
+    out.close()
+    inp = oiio.ImageInput.open(path)
+    as_float = np.asarray(inp.read_image(0, 0, 0, channels, oiio.FLOAT), np.float32).reshape(codes.shape)
+    inp.close()
+    expect = as_float.copy()
+    colour = min(channels, 3)
+    expect[..., :colour] = srgb_to_linear(as_float[..., :colour])
+    got = read_image(path)
+    assert got.dtype == np.float32 and got.shape == codes.shape
+    assert np.array_equal(got, expect)
+    if channels == 4:
+        assert np.array_equal(got[..., 3], as_float[..., 3])  # alpha is not sRGB-decoded
