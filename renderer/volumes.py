@@ -294,6 +294,8 @@ def _grid_kernel(kind, const, perm, A, b, freq, octaves, lam, omega, dscale, off
     # fills out (nx, ny, nz) with upper bounds of dscale * f' over each (padded) cell
     nx, ny, nz = out.shape
     pad = 1e-7 * max(cell[0], cell[1], cell[2]) + 1e-12 * (abs(half[0]) + abs(half[1]) + abs(half[2]))
+    q = np.empty(3)  # a cell's centre and half-extent in noise space
+    qh = np.empty(3)
     for ix in range(nx):
         for iy in range(ny):
             for iz in range(nz):
@@ -314,13 +316,14 @@ def _grid_kernel(kind, const, perm, A, b, freq, octaves, lam, omega, dscale, off
                     else:
                         r2 = max(nxp / half[0], nyp / half[1], nzp / half[2]) ** 2
                     fall = max(0.0, 1.0 - r2)
+                if fall == 0.0:  # the whole cell is outside the falloff: its bound is 0 whatever the noise
+                    out[ix, iy, iz] = 0.0
+                    continue
                 if kind == 0:
                     v = const
                 else:
                     cx, cy, cz = 0.5 * (x0 + x1), 0.5 * (y0 + y1), 0.5 * (z0 + z1)
                     hx, hy, hz = 0.5 * (x1 - x0), 0.5 * (y1 - y0), 0.5 * (z1 - z0)
-                    q = np.empty(3)
-                    qh = np.empty(3)
                     for r in range(3):
                         q[r] = (A[r, 0] * cx + A[r, 1] * cy + A[r, 2] * cz + b[r]) * freq
                         qh[r] = (abs(A[r, 0]) * hx + abs(A[r, 1]) * hy + abs(A[r, 2]) * hz) * freq
@@ -338,6 +341,8 @@ def _grid_kernel(kind, const, perm, A, b, freq, octaves, lam, omega, dscale, off
                                                        (q[1] - qh[1]) * f, (q[1] + qh[1]) * f,
                                                        (q[2] - qh[2]) * f, (q[2] + qh[2]) * f, perm, nmax)
                             v += max(abs(nlo), abs(nhi)) * amp * (1.0 + 1e-12)
+                            if v >= 1.0:  # the density is clamped to 1: more octaves cannot change the bound
+                                break
                             f *= lam
                             amp *= omega
                     v = min(max(v, 0.0), 1.0)
