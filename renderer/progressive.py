@@ -31,12 +31,14 @@ batch or worker count.  The pixel is the plain mean of its samples.
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 
 import numpy as np
 
 from .compile import CompiledScene
 from .errors import RenderAborted
+from .jit import njit
 from .sampling import Dim, combine, pixel_keys, uniform
 from .sobol import DimPair, sample_2d_np
 
@@ -55,6 +57,97 @@ def display_srgb(x: np.ndarray) -> np.ndarray:
 def display_luminance(rgb: np.ndarray) -> np.ndarray:
     """Return (n,) float64 sRGB-encoded luminance in [0, 1] of linear colours (n, 3)."""
     return display_srgb(rgb @ LUMA)
+
+
+# --------------------------------------------------------------------------- bookkeeping kernels
+# The per-sample bookkeeping in compiled loops: in numpy it took about half of a progressive render
+# (display_srgb's clip / where / power passes, a bincount per channel and sum, the 3 x 3 variances).
+# display_srgb, np.bincount and np.var above are their definitions (tests/renderer/test_progressive.py).
+
+@njit(cache=True, inline="always")
+def _display(x):
+    # display_srgb of one value: the sRGB encoding of x clipped to [0, 1] (NaN as 0)
+    y = x if x < 1.0 else 1.0
+    if not (y > 0.0):
+        y = 0.0
+    if y <= 0.0031308:
+        return 12.92 * y
+    return 1.055 * y ** (1.0 / 2.4) - 0.055
+
+
+@njit(cache=True, nogil=True)
+def first_pass_stats(first, slots, prior, sum_y, sum_y2):
+    """From the first-pass values of each pixel and its 8 neighbours, fill its prior and first sums.
+
+    first : (m, 3) float64 linear first samples of the distinct pixels traced; slots : (P, 9) int64 rows
+    of `first` holding each pixel's own sample ([:, 0]) and its neighbours'; prior : (P, 3) out, the
+    variance (ddof 1) of the 9 displayed values per channel; sum_y, sum_y2 : (P, 3) out, the pixel's
+    own displayed value and its square.
+    """
+    y = np.empty((first.shape[0], 3))  # each first sample displayed once, though up to 9 pixels read it
+    for i in range(first.shape[0]):
+        for c in range(3):
+            y[i, c] = _display(first[i, c])
+    for p in range(slots.shape[0]):
+        for c in range(3):
+            m = 0.0
+            for j in range(9):
+                m += y[slots[p, j], c]
+            m /= 9.0
+            ss = 0.0
+            for j in range(9):
+                dv = y[slots[p, j], c] - m
+                ss += dv * dv
+            prior[p, c] = ss / 8.0
+            y0 = y[slots[p, 0], c]
+            sum_y[p, c] = y0
+            sum_y2[p, c] = y0 * y0
+
+
+@njit(cache=True, nogil=True)
+def accumulate(r, L, total, sum_y, sum_y2, scratch):
+    """Add samples L (k, 3) of pixels r (k,) to the running sums of those pixels.
+
+    total : (P, 3) linear sums; sum_y, sum_y2 : (P, 3) sums of the displayed values and their squares;
+    scratch : (P, 9) float64 zeros, left zero.  Each pixel's new samples are summed in their order
+    and then added to its sums, as ``total[:, c] += np.bincount(r, L[:, c], minlength=P)`` does.
+    """
+    for k in range(r.shape[0]):
+        p = r[k]
+        for c in range(3):
+            v = L[k, c]
+            y = _display(v)
+            scratch[p, c] += v
+            scratch[p, 3 + c] += y
+            scratch[p, 6 + c] += y * y
+    for k in range(r.shape[0]):  # a pixel's later occurrences add the zeros its first one left
+        p = r[k]
+        for c in range(3):
+            total[p, c] += scratch[p, c]
+            sum_y[p, c] += scratch[p, 3 + c]
+            sum_y2[p, c] += scratch[p, 6 + c]
+            scratch[p, c] = 0.0
+            scratch[p, 3 + c] = 0.0
+            scratch[p, 6 + c] = 0.0
+
+
+@njit(cache=True, nogil=True)
+def estimate_rows(rows, n, sum_y, sum_y2, prior, prior_weight, err):
+    """err[p] = the standard error of pixel p's displayed colour (worst channel) for p in `rows`.
+
+    n : (P,) samples so far; the variance per channel is the sample variance regularised by `prior`
+    weighted as `prior_weight` samples (see the module docstring).
+    """
+    for i in range(rows.shape[0]):
+        p = rows[i]
+        nn = float(n[p])
+        worst = 0.0
+        for c in range(3):
+            mean = sum_y[p, c] / nn
+            dev2 = max(sum_y2[p, c] - nn * mean * mean, 0.0)
+            var = (dev2 + prior_weight * prior[p, c]) / (nn - 1.0 + prior_weight)
+            worst = max(worst, var)
+        err[p] = math.sqrt(worst / nn)
 
 
 def _trace(cs: CompiledScene, ids: np.ndarray, index: np.ndarray, stats: Counter, should_abort,
@@ -111,21 +204,28 @@ def sample_progressive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should
     pix = ys * cs.width + xs
     nb = _neighbours(cs, xs, ys)
 
-    # 1. first pass over the pixels and their apron
-    ids = np.unique(np.concatenate([pix, nb.ravel()]))
+    # 1. first pass over the pixels and their apron: the distinct pixels in index order, from a mask of
+    # the image (cheaper than np.unique), and where each pixel and neighbour sits among them
+    mask = np.zeros(cs.width * cs.height, bool)
+    mask[pix] = True
+    mask[nb.ravel()] = True
+    ids = np.flatnonzero(mask)
+    slot = np.empty(len(mask), np.int64)
+    slot[ids] = np.arange(len(ids))
     first_aov = {} if aovs else None
     first = _trace(cs, ids, np.zeros(len(ids), np.int64), stats, should_abort, first_aov)
-    own = np.searchsorted(ids, pix)
+    own = slot[pix]
     v0 = first[own]
     aov = None if not aovs else {"albedo": first_aov["albedo"][own], "N": first_aov["N"][own],
                                  "Z": first_aov["Z"][own], "id": first_aov["id"][own]}
-    vn = first[np.searchsorted(ids, nb)]  # (P, 8, 3)
-    y9 = display_srgb(np.concatenate([v0[:, None], vn], axis=1))  # (P, 9, 3)
-    prior = y9.var(axis=1, ddof=1)  # (P, 3)
+    slots9 = np.ascontiguousarray(np.concatenate([own[:, None], slot[nb]], axis=1))  # (P, 9): self, neighbours
+    prior = np.empty((P, 3))
+    sum_y = np.empty((P, 3))  # running sums of the displayed channels and their squares
+    sum_y2 = np.empty((P, 3))
+    first_pass_stats(np.ascontiguousarray(first, np.float64), slots9, prior, sum_y, sum_y2)
     total = v0.copy()
-    y0 = y9[:, 0]
-    sum_y, sum_y2 = y0.copy(), y0 * y0  # (P, 3) running sums of the displayed channels
     n = np.ones(P, np.int64)
+    scratch = np.zeros((P, 9))
 
     def add_samples(rows: np.ndarray, upto: np.ndarray) -> None:
         # trace samples n[rows] .. upto-1 of pixels `rows` and add them to the running sums
@@ -135,43 +235,32 @@ def sample_progressive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should
         idx = np.repeat(n[rows], count) + (np.arange(len(r)) - start)
         part = {} if aovs else None
         L = _trace(cs, pix[r], idx, stats, should_abort, part)
-        for c in range(3):
-            total[:, c] += np.bincount(r, weights=L[:, c], minlength=P)
-            if aovs:
+        accumulate(r, np.ascontiguousarray(L, np.float64), total, sum_y, sum_y2, scratch)
+        if aovs:
+            for c in range(3):
                 aov["albedo"][:, c] += np.bincount(r, weights=part["albedo"][:, c], minlength=P)
                 aov["N"][:, c] += np.bincount(r, weights=part["N"][:, c], minlength=P)
-            y = display_srgb(L[:, c])
-            sum_y[:, c] += np.bincount(r, weights=y, minlength=P)
-            sum_y2[:, c] += np.bincount(r, weights=y * y, minlength=P)
         n[rows] = upto
 
     # 2. neighbour contrast: one sample per quadrant where the first pass shows an edge or noise, and
     # min_spp everywhere
-    hot = contrast_exceeds(np.concatenate([v0[:, None], vn], axis=1), np.array(s.threshold, np.float64), s.contrast)
+    hot = contrast_exceeds(first[slots9], np.array(s.threshold, np.float64), s.contrast)
     cap = int(s.max_spp)
     upto = np.where(hot, min(max(4, s.min_spp), cap), s.min_spp)
     if (upto > 1).any():
         rows = np.flatnonzero(upto > 1)
         add_samples(rows, upto[rows].astype(np.int64))
 
-    # 3. error-driven doubling
-    def estimate() -> np.ndarray:
-        # (P,) standard error of the displayed colour, worst channel
-        nn = n[:, None]
-        mean = sum_y / nn
-        dev2 = np.maximum(sum_y2 - nn * mean * mean, 0.0)
-        var = (dev2 + PRIOR_WEIGHT * prior) / (nn - 1 + PRIOR_WEIGHT)
-        return np.sqrt(var.max(axis=1) / n)
-
-    err = estimate()
+    # 3. error-driven doubling (only the pixels that took samples get a new estimate)
+    err = np.empty(P)
+    estimate_rows(np.arange(P), n, sum_y, sum_y2, prior, PRIOR_WEIGHT, err)
     while True:
-        need = (err > s.target_error) & (n < cap)
-        if not need.any():
+        rows = np.flatnonzero((err > s.target_error) & (n < cap))
+        if not len(rows):
             break
-        rows = np.flatnonzero(need)
         add_samples(rows, np.minimum(2 * n[rows], cap))
         stats["progressive_rounds"] += 1
-        err = estimate()
+        estimate_rows(rows, n, sum_y, sum_y2, prior, PRIOR_WEIGHT, err)
     capped = (err > s.target_error) & (n >= cap)
     if aovs:
         aov["albedo"] /= n[:, None]

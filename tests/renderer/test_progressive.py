@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from renderer.adaptive import sample_uniform
-from renderer.progressive import display_luminance, sample_progressive
+from renderer.progressive import (PRIOR_WEIGHT, accumulate, display_luminance, display_srgb, estimate_rows,
+                                  first_pass_stats, sample_progressive)
 from renderer.scene import SceneError, parse_scene
 
 from .helpers import compiled, scene_doc
@@ -134,3 +135,62 @@ def test_an_edge_between_colours_of_equal_luminance_is_refined():
     assert len(mixed) == 1  # the edge crosses one column of pixels
     assert len(refined) and set(refined) <= set(range(mixed[0] - 1, mixed[0] + 2))  # it, and its neighbours
     assert (n[:, mixed[0]] > 1).all()
+
+
+# --------------------------------------------------------------------------- the bookkeeping kernels
+
+def _radiance(rng, shape):
+    # linear values below 0, in [0, 1], above 1 and exactly 0, where the display clip and power branch
+    v = rng.uniform(-0.2, 1.5, shape)
+    v[rng.random(shape) < 0.1] = 0.0
+    v[rng.random(shape) < 0.05] = 1e-4  # under the sRGB curve's linear toe
+    return v
+
+
+def test_the_first_pass_kernel_gives_the_numpy_prior_and_sums():
+    rng = np.random.default_rng(11)
+    first = _radiance(rng, (500, 3))
+    slots = rng.integers(0, 500, (300, 9))
+    prior, sum_y, sum_y2 = np.empty((300, 3)), np.empty((300, 3)), np.empty((300, 3))
+    first_pass_stats(first, slots, prior, sum_y, sum_y2)
+    y9 = display_srgb(first[slots])  # (300, 9, 3): the definitions
+    np.testing.assert_allclose(prior, y9.var(axis=1, ddof=1), rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(sum_y, y9[:, 0])
+    np.testing.assert_array_equal(sum_y2, y9[:, 0] ** 2)
+
+
+def test_the_accumulation_kernel_sums_like_bincount():
+    rng = np.random.default_rng(12)
+    P = 200
+    total, sum_y, sum_y2 = rng.random((P, 3)), rng.random((P, 3)), rng.random((P, 3))
+    want = [total.copy(), sum_y.copy(), sum_y2.copy()]
+    r = np.sort(rng.integers(0, P, 1500))  # pixels repeat, as a round's samples do
+    L = _radiance(rng, (1500, 3))
+    y = display_srgb(L)
+    for c in range(3):  # what the kernel replaced, to the bit
+        want[0][:, c] += np.bincount(r, weights=L[:, c], minlength=P)
+        want[1][:, c] += np.bincount(r, weights=y[:, c], minlength=P)
+        want[2][:, c] += np.bincount(r, weights=y[:, c] * y[:, c], minlength=P)
+    scratch = np.zeros((P, 9))
+    accumulate(r, L, total, sum_y, sum_y2, scratch)
+    for got, exp in zip((total, sum_y, sum_y2), want):
+        np.testing.assert_array_equal(got, exp)
+    assert not scratch.any()  # left zero for the next round
+
+
+def test_the_estimate_kernel_updates_only_its_rows():
+    rng = np.random.default_rng(13)
+    P = 100
+    n = rng.integers(1, 64, P)
+    y = rng.random((P, 3))
+    sum_y = y * n[:, None]
+    sum_y2 = sum_y * y + rng.random((P, 3)) * n[:, None] * 0.01
+    prior = rng.random((P, 3)) * 0.01
+    err = np.full(P, -1.0)
+    rows = np.flatnonzero(rng.random(P) < 0.5)
+    estimate_rows(rows, n, sum_y, sum_y2, prior, PRIOR_WEIGHT, err)
+    nn = n[:, None]
+    mean = sum_y / nn
+    var = (np.maximum(sum_y2 - nn * mean * mean, 0.0) + PRIOR_WEIGHT * prior) / (nn - 1 + PRIOR_WEIGHT)
+    np.testing.assert_allclose(err[rows], np.sqrt(var.max(axis=1) / n)[rows], rtol=1e-13)
+    assert (np.delete(err, rows) == -1.0).all()
