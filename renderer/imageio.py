@@ -163,9 +163,9 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     shape = (spec.height, spec.width, spec.nchannels)
     if bytes8:  # 8-bit sRGB: a table lookup per byte, the values srgb_to_linear gives (alpha stays linear)
         codes = np.asarray(pixels, dtype=np.uint8).reshape(shape)
-        colour = min(shape[2], 3)
-        img = _BYTE_TO_UNIT[codes]
-        img[..., :colour] = _SRGB_BYTE_TO_LINEAR[codes[..., :colour]]
+        img = _SRGB_BYTE_TO_LINEAR[codes]
+        if shape[2] > 3:
+            img[..., 3:] = _BYTE_TO_UNIT[codes[..., 3:]]
         return img
     img = np.asarray(pixels, dtype=np.float32).reshape(shape)
     if not is_float and "linear" not in space:
