@@ -148,7 +148,7 @@ def compile_volume(obj, index: int, scene, textures: list, tex_index: dict) -> C
     else:
         emission = np.ones(3)
     absorption = np.array(obj.absorption if obj.absorption is not None else (1.0, 1.0, 1.0), np.float64)
-    perm = np.zeros(512, np.int32)
+    perm = np.zeros(512, np.uint8)
     A, b = np.eye(3), np.zeros(3)
     freq, octaves, lam, omega, const = 1.0, 1, 2.0, 0.5, 0.0
     texture = None
@@ -168,7 +168,7 @@ def compile_volume(obj, index: int, scene, textures: list, tex_index: dict) -> C
                          float(obj.density_scale), float(obj.density_offset), int(obj.falloff == "smooth"),
                          np.ascontiguousarray((hi - lo) / 2 if shp.type == "box" else np.full(3, radius)),
                          float(obj.step), kind, const,
-                         np.ascontiguousarray(perm, np.int32), np.ascontiguousarray(A, np.float64),
+                         np.ascontiguousarray(perm, np.uint8), np.ascontiguousarray(A, np.float64),
                          np.ascontiguousarray(b, np.float64), float(freq), int(octaves), float(lam), float(omega),
                          texture)
     if kind != _TEXTURE:

@@ -83,7 +83,7 @@ class TextureTable:
 
     ints : (t, N_INT) int64 kind code and integer parameters (columns ``I_*``)
     floats : (t, N_FLOAT) float64 colours, transform and scalar parameters (columns ``F_*``)
-    perms : (t, 512) int32 noise lattices (zeros for textures without one)
+    perms : (t, 512) uint8 noise lattices (zeros for textures without one)
     texels : (n, 3) float32 every MIP level of every pyramid (RGB, or luminance in channel 0)
     lev_off, lev_w, lev_h : (levels,) int64 first texel, width and height of each level
     """
@@ -163,7 +163,7 @@ def build_table(textures, color_used, bump_used) -> TextureTable | None:
     t = max(len(textures), 1)
     ints = np.zeros((t, N_INT), np.int64)
     floats = np.zeros((t, N_FLOAT), np.float64)
-    perms = np.zeros((t, 512), np.int32)
+    perms = np.zeros((t, 512), np.uint8)
     pyr = _Pyramids()
     for i, tex in enumerate(textures):
         ir, fr = ints[i], floats[i]

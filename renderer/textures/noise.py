@@ -8,7 +8,7 @@ continuous with continuous first derivatives, zero at every integer lattice
 point and lies in about [-1, 1] (measured extremes are within +-1.04).
 
 Scalar kernels (``noise3``, ``turbulence3``) are numba ``@njit(cache=True)``
-functions of plain scalars plus the 1-D int32 ``perm`` array, so other njit
+functions of plain scalars plus the 1-D uint8 ``perm`` array, so other njit
 kernels (the volume ray-marcher) can call them inside their own loops.  The
 vectorised wrappers (``noise``, ``turbulence``, ``wood``, ``marble``) take
 ``(n, 3)`` float64 points and loop in numba, one thread.
@@ -54,10 +54,15 @@ MEAN_ABS_NOISE = 0.219
 
 
 def make_lattice(seed: int) -> np.ndarray:
-    """Return the noise lattice for `seed`: a permutation of 0..255 repeated twice, (512,) int32."""
+    """Return the noise lattice for `seed`: a permutation of 0..255 repeated twice, (512,) uint8.
+
+    uint8, not int32: the compiler then knows every lattice index is non-negative and drops
+    numba's negative-index wrap from the twelve lookups of a noise value; a 6-octave turbulence
+    costs 25% less (bench/RESULTS.md, section "kernels").
+    """
     rng = np.random.default_rng(int(seed))
-    p = rng.permutation(256).astype(np.int32)
-    return np.ascontiguousarray(np.concatenate([p, p]).astype(np.int32))
+    p = rng.permutation(256).astype(np.uint8)
+    return np.ascontiguousarray(np.concatenate([p, p]))
 
 
 # --------------------------------------------------------------------------- scalar kernels
@@ -81,25 +86,9 @@ def _grad(h, x, y, z):
     return _GX[h] * x + _GY[h] * y + _GZ[h] * z
 
 
-@njit(cache=True)
-def noise3(x, y, z, perm):
-    """Improved Perlin gradient noise at (x, y, z); about [-1, 1]; 0 at integer points; 0 for non-finite input."""
-    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
-        return 0.0
-    fx = np.floor(x)
-    fy = np.floor(y)
-    fz = np.floor(z)
-    if abs(fx) < 1e15 and abs(fy) < 1e15 and abs(fz) < 1e15:  # the cell index fits an int64 (& 255 wraps negatives)
-        xi = int(fx) & 255
-        yi = int(fy) & 255
-        zi = int(fz) & 255
-    else:  # reduce the cell index modulo 256 in float first: no int64 overflow for huge coordinates
-        xi = int(fx - 256.0 * np.floor(fx / 256.0)) & 255
-        yi = int(fy - 256.0 * np.floor(fy / 256.0)) & 255
-        zi = int(fz - 256.0 * np.floor(fz / 256.0)) & 255
-    x -= fx
-    y -= fy
-    z -= fz
+@njit(cache=True, inline="always")
+def _lattice_noise(x, y, z, xi, yi, zi, perm):
+    # noise at offset (x, y, z) in [0, 1)^3 inside lattice cell (xi, yi, zi) in [0, 255]^3
     u = _fade(x)
     v = _fade(y)
     w = _fade(z)
@@ -129,14 +118,61 @@ def noise3(x, y, z, perm):
     return l0 + w * (l1 - l0)
 
 
+@njit(cache=True, inline="always")
+def _noise_near(x, y, z, perm):
+    # noise3 of a finite point whose coordinates are below NEAR_LIMIT in magnitude (no checks)
+    fx = np.floor(x)
+    fy = np.floor(y)
+    fz = np.floor(z)
+    return _lattice_noise(x - fx, y - fy, z - fz, int(fx) & 255, int(fy) & 255, int(fz) & 255, perm)
+
+
+# Below this magnitude a coordinate's cell index fits an int64 (& 255 wraps negatives); beyond it
+# the index is reduced modulo 256 in float first.  Both give the same cell wherever both apply.
+NEAR_LIMIT = 1e15
+
+
+@njit(cache=True)
+def noise3(x, y, z, perm):
+    """Improved Perlin gradient noise at (x, y, z); about [-1, 1]; 0 at integer points; 0 for non-finite input."""
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        return 0.0
+    if abs(x) < NEAR_LIMIT and abs(y) < NEAR_LIMIT and abs(z) < NEAR_LIMIT:
+        return _noise_near(x, y, z, perm)
+    fx = np.floor(x)
+    fy = np.floor(y)
+    fz = np.floor(z)
+    xi = int(fx - 256.0 * np.floor(fx / 256.0)) & 255
+    yi = int(fy - 256.0 * np.floor(fy / 256.0)) & 255
+    zi = int(fz - 256.0 * np.floor(fz / 256.0)) & 255
+    return _lattice_noise(x - fx, y - fy, z - fz, xi, yi, zi, perm)
+
+
+@njit(cache=True, inline="always")
+def _octaves_near(x, y, z, octaves, lam):
+    # True when every octave's point (x, y, z) * lam^i, i < octaves, is finite and below NEAR_LIMIT
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        return False
+    m = max(abs(x), abs(y), abs(z))
+    f = 1.0
+    for _ in range(octaves):
+        if not m * f < NEAR_LIMIT:
+            return False
+        f *= lam
+    return True
+
+
 @njit(cache=True)
 def turbulence3(x, y, z, perm, octaves, lam, omega):
     """sum_{i<octaves} |noise3(lam^i p)| * omega^i (POV-style lambda/omega)."""
+    # The range checks once per point, not per octave (the same values: 5% of a 6-octave call).
+    near = _octaves_near(x, y, z, octaves, lam)
     total = 0.0
     f = 1.0
     a = 1.0
     for _ in range(octaves):
-        total += abs(noise3(x * f, y * f, z * f, perm)) * a
+        n = _noise_near(x * f, y * f, z * f, perm) if near else noise3(x * f, y * f, z * f, perm)
+        total += abs(n) * a
         f *= lam
         a *= omega
     return total
@@ -145,6 +181,7 @@ def turbulence3(x, y, z, perm, octaves, lam, omega):
 @njit(cache=True)
 def turbulence3_aa(x, y, z, perm, octaves, lam, omega, fw):
     """turbulence3 with octaves above the Nyquist rate of filter width `fw` faded to their mean."""
+    near = _octaves_near(x, y, z, octaves, lam)
     total = 0.0
     f = 1.0
     a = 1.0
@@ -157,7 +194,8 @@ def turbulence3_aa(x, y, z, perm, octaves, lam, omega, fw):
             if k < 0.0:
                 k = 0.0
         if k > 0.0:
-            total += (k * abs(noise3(x * f, y * f, z * f, perm)) + (1.0 - k) * MEAN_ABS_NOISE) * a
+            n = _noise_near(x * f, y * f, z * f, perm) if near else noise3(x * f, y * f, z * f, perm)
+            total += (k * abs(n) + (1.0 - k) * MEAN_ABS_NOISE) * a
         else:
             total += MEAN_ABS_NOISE * a
         f *= lam
@@ -259,7 +297,7 @@ def _points(points) -> np.ndarray:
 
 
 def _perm(perm) -> np.ndarray:
-    p = np.ascontiguousarray(np.asarray(perm, dtype=np.int32))
+    p = np.ascontiguousarray(np.asarray(perm, dtype=np.uint8))
     if p.shape != (512,):
         raise ValueError("perm must be the (512,) lattice from make_lattice()")
     return p

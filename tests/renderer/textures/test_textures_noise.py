@@ -14,7 +14,7 @@ def perm():
 
 def test_lattice_is_a_repeated_permutation():
     p = nz.make_lattice(3)
-    assert p.shape == (512,) and p.dtype == np.int32
+    assert p.shape == (512,) and p.dtype == np.uint8
     assert sorted(p[:256].tolist()) == list(range(256))
     assert np.array_equal(p[:256], p[256:])
 
@@ -79,6 +79,21 @@ def test_scalar_kernels_callable_from_other_njit_code(perm):
     pts = np.stack([0.01 * np.arange(100), np.full(100, 0.3), np.full(100, 0.7)], axis=1)
     assert march(perm) == pytest.approx(nz.turbulence(pts, perm, 4, 2.0, 0.5).sum(), rel=1e-12)
     assert nz.noise3(0.25, 0.5, 0.75, perm) == pytest.approx(nz.noise(np.array([[0.25, 0.5, 0.75]]), perm)[0])
+
+
+def test_turbulence_checks_the_range_once_and_keeps_every_octaves_value(perm):
+    # turbulence3 decides once per point whether every octave's point is finite and in int64
+    # range; near the limit some octaves are and some are not, and each must still give noise3's value
+    pts = np.random.default_rng(8).uniform(-1e3, 1e3, (2000, 3))
+    edge = [1e13, 3e13, 4.9e14, 5e14, 9.99e14, 1e15, -1e15, 2e15, 1e300, 1.5e308, np.nan, np.inf, -np.inf]
+    pts[:len(edge), 0] = edge
+    pts[len(edge):2 * len(edge), 2] = edge
+    for octaves in (1, 6, 8):
+        with np.errstate(over="ignore"):  # 1.5e308 * 2 is inf: that octave's noise is 0
+            expect = sum(np.abs(nz.noise(pts * 2.0 ** i, perm)) * 0.5 ** i for i in range(octaves))
+        assert np.array_equal(nz.turbulence(pts, perm, octaves, 2.0, 0.5), expect)
+        # a filter too narrow to fade any octave: the anti-aliased variant gives the same values
+        assert np.array_equal(nz.turbulence(pts, perm, octaves, 2.0, 0.5, fw=1e-30), expect)
 
 
 def test_turbulence_definition(perm):
