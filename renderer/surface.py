@@ -57,7 +57,6 @@ from collections import Counter
 import numpy as np
 
 from . import accel as A
-from . import profiling
 from .compile import MAPPING_CODES, CompiledScene
 from .textures.kernels import COS_MIN
 
@@ -341,11 +340,9 @@ def apply_textures(cs: CompiledScene, sf, rays, idx: np.ndarray, vals: list[np.n
     m = len(sf.mat)
     if not m:
         return
-    t0 = profiling.clock()
     table, geo, mats = texture_table(cs)
     if table is None:
         apply_textures_numpy(cs, sf, rays, idx, vals, stats, spread)
-        profiling.add("textures", t0, m)
         return
     from .textures.kernels import CTX_COMPUTE, N_CTX, texture_stage_kernel
 
@@ -371,7 +368,6 @@ def apply_textures(cs: CompiledScene, sf, rays, idx: np.ndarray, vals: list[np.n
             stats["texture_lookups"] += int(counts[1])
         if counts[2]:
             stats["bump_lookups"] += int(counts[2])
-    profiling.add("textures", t0, m)
 
 
 def warm_kernels() -> None:
