@@ -34,7 +34,7 @@ import numpy as np
 
 from .compile import CompiledScene
 from .errors import RenderAborted
-from .sampling import Dim, combine, pixel_keys, ray_keys, stratified_2d, uniform
+from .sampling import Dim, camera_keys, stratified_2d, uniform_pair
 from .wavefront import miss_aovs
 
 
@@ -85,46 +85,44 @@ def _group_sum(values: np.ndarray) -> np.ndarray:
 
 
 def _trace(cs: CompiledScene, pix_x: np.ndarray, pix_y: np.ndarray, pos: np.ndarray, sample: np.ndarray,
-           stats: Counter, aov: dict | None = None, pkey: np.ndarray | None = None) -> np.ndarray:
+           stats: Counter, aov: dict | None = None, keys: tuple | None = None) -> np.ndarray:
     """Return (n,3) radiance of samples at pixel-relative positions pos (n,2) of pixels (pix_x, pix_y).
 
-    A dict `aov` is filled with the samples' first-hit AOVs (renderer.integrator.radiance); `pkey` is
-    the pixels' keys (`_pixel_keys`) when the caller has them already.
+    A dict `aov` is filled with the samples' first-hit AOVs (renderer.integrator.radiance); `keys` is
+    the samples' (pixel keys, sample keys) (`_keys`) when the caller has them already.
     """
     if not needs_tracing(cs):
         return _background(cs, len(pix_x), stats)
     from .integrator import camera_rays, radiance
 
-    if pkey is None:
-        pkey = _pixel_keys(cs, pix_x, pix_y)
     sample = np.asarray(sample, np.int64)
-    key = combine(pkey, sample)
+    pkey, key = keys if keys is not None else _keys(cs, pix_x, pix_y, sample)
     o, d = camera_rays(cs, pix_x + pos[:, 0], pix_y + pos[:, 1], key, pkey, sample)
     return radiance(cs, o, d, key, stats, pkey, sample, aov)
 
 
-def _pixel_keys(cs: CompiledScene, pix_x: np.ndarray, pix_y: np.ndarray) -> np.ndarray:
-    # the (n,) uint64 keys of pixels (pix_x, pix_y)
-    return pixel_keys(cs.scene.sampling.seed, pix_y.astype(np.int64) * cs.width + pix_x)
+def _keys(cs: CompiledScene, pix_x: np.ndarray, pix_y: np.ndarray, sample: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    # the (pixel keys, sample keys), (n,) uint64 each, of samples `sample` of pixels (pix_x, pix_y)
+    return camera_keys(cs.scene.sampling.seed, pix_y.astype(np.int64) * cs.width + pix_x, sample)
 
 
-def _jitter(cs: CompiledScene, pix_x, pix_y, sample) -> tuple[np.ndarray, np.ndarray]:
+def _jitter(cs: CompiledScene, keys: tuple) -> tuple[np.ndarray, np.ndarray]:
+    # the film jitter (jx, jy), (n,) float64 each, of samples with `keys` (`_keys`); 0.5 without jitter
     if not cs.scene.sampling.jitter:
-        half = np.full(len(pix_x), 0.5)
+        half = np.full(len(keys[1]), 0.5)
         return half, half
-    key = ray_keys(cs.scene.sampling.seed, pix_y.astype(np.int64) * cs.width + pix_x, sample)
-    return uniform(key, Dim.FILM_X), uniform(key, Dim.FILM_Y)
+    return uniform_pair(keys[1], Dim.FILM_X, Dim.FILM_Y)
 
 
-def _film_uniform(cs: CompiledScene, pix_x, pix_y, sample, spp: int, pkey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _film_uniform(cs: CompiledScene, sample, spp: int, keys: tuple) -> tuple[np.ndarray, np.ndarray]:
     # Film positions in the pixel of uniform mode's samples: the pixel's Sobol points (already stratified over
     # all its samples) with sequence "sobol", else a jittered stratum of an spp-cell grid.
     s = cs.scene.sampling
     if s.sequence == "sobol" and s.jitter:
         from .sobol import DimPair, sample_2d_np
 
-        return sample_2d_np(pkey, sample, DimPair.FILM)
-    jx, jy = _jitter(cs, pix_x, pix_y, sample)
+        return sample_2d_np(keys[0], sample, DimPair.FILM)
+    jx, jy = _jitter(cs, keys)
     return stratified_2d(sample, spp, jx, jy)
 
 
@@ -157,9 +155,9 @@ def sample_uniform(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abo
         sid = np.tile(ids, P)
         part = {} if aovs else None
         if needs_tracing(cs):
-            pkey = _pixel_keys(cs, px, py)
-            fx, fy = _film_uniform(cs, px, py, sid, spp, pkey)
-            L = _trace(cs, px, py, np.stack([fx, fy], axis=1), sid, stats, part, pkey)
+            keys = _keys(cs, px, py, sid)
+            fx, fy = _film_uniform(cs, sid, spp, keys)
+            L = _trace(cs, px, py, np.stack([fx, fy], axis=1), sid, stats, part, keys)
         else:  # no film positions needed: every ray sees the background
             L = _background(cs, len(px), stats)
             if aovs:
@@ -225,15 +223,16 @@ def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_ab
     iy = np.tile(b, P)
     sid = cell_id(1, ix, iy)
 
-    def level1_pos() -> np.ndarray:
-        # Return (P, 4, 2) pixel-relative positions of the level-1 samples.
-        jx, jy = _jitter(cs, xs[pix4], ys[pix4], sid)
+    def level1_pos(keys: tuple) -> np.ndarray:
+        # Return (P, 4, 2) pixel-relative positions of the level-1 samples, whose keys are `keys`.
+        jx, jy = _jitter(cs, keys)
         return np.stack([(ix + jx) / 2.0, (iy + jy) / 2.0], axis=1).reshape(P, 4, 2)
 
     part = {} if aov is not None else None
     if needs_tracing(cs):
-        g_pos = level1_pos()
-        vals = _trace(cs, xs[pix4], ys[pix4], g_pos.reshape(-1, 2), sid, stats, part).reshape(P, 4, 3)
+        keys1 = _keys(cs, xs[pix4], ys[pix4], sid)
+        g_pos = level1_pos(keys1)
+        vals = _trace(cs, xs[pix4], ys[pix4], g_pos.reshape(-1, 2), sid, stats, part, keys1).reshape(P, 4, 3)
     else:  # every ray sees the background: positions are only needed if a group splits
         g_pos = None
         vals = _background(cs, 4 * P, stats).reshape(P, 4, 3)
@@ -264,7 +263,7 @@ def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_ab
         # every cell of a split group becomes a group one level down
         sp = np.nonzero(split)[0]
         if g_pos is None:
-            g_pos = level1_pos()
+            g_pos = level1_pos(_keys(cs, xs[pix4], ys[pix4], sid))
         m = len(sp) * 4
         c_pix = np.repeat(g_pix[sp], 4)
         c_ix = (g_ix0[sp][:, None] + a[None, :]).reshape(-1)
@@ -288,9 +287,10 @@ def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_ab
         niy = 2 * c_iy[grp] + b[slot]
         px, py = xs[c_pix[grp]], ys[c_pix[grp]]
         nsid = cell_id(nl, nix, niy)
-        jx, jy = _jitter(cs, px, py, nsid)
+        keys = _keys(cs, px, py, nsid)
+        jx, jy = _jitter(cs, keys)
         npos = np.stack([(nix + jx) / res, (niy + jy) / res], axis=1)
-        new_vals[grp, slot] = _trace(cs, px, py, npos, nsid, stats)
+        new_vals[grp, slot] = _trace(cs, px, py, npos, nsid, stats, keys=keys)
         new_pos[grp, slot] = npos
         count += 3 * np.bincount(c_pix, minlength=P)
         g_pix, vals, g_pos = c_pix, new_vals, new_pos

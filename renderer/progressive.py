@@ -39,7 +39,7 @@ import numpy as np
 from .compile import CompiledScene
 from .errors import RenderAborted
 from .jit import njit
-from .sampling import Dim, combine, pixel_keys, uniform
+from .sampling import Dim, camera_keys, uniform_pair
 from .sobol import DimPair, sample_2d_np
 
 PRIOR_WEIGHT = 2.0  # pseudo-samples of the neighbourhood's variance in each pixel's variance estimate
@@ -164,12 +164,11 @@ def _trace(cs: CompiledScene, ids: np.ndarray, index: np.ndarray, stats: Counter
         if should_abort is not None and should_abort():
             raise RenderAborted()
         pid, idx = ids[a:a + WAVEFRONT], index[a:a + WAVEFRONT]
-        pk = pixel_keys(s.seed, pid)
-        key = combine(pk, idx)
+        pk, key = camera_keys(s.seed, pid, idx)
         if s.sequence == "sobol":
             u, v = sample_2d_np(pk, idx, DimPair.FILM)
         else:
-            u, v = uniform(key, Dim.FILM_X), uniform(key, Dim.FILM_Y)
+            u, v = uniform_pair(key, Dim.FILM_X, Dim.FILM_Y)
         o, d = camera_rays(cs, (pid % cs.width) + u, (pid // cs.width) + v, key, pk, idx)
         part = None if aov is None else {}
         out[a:a + WAVEFRONT] = radiance(cs, o, d, key, stats, pk, idx, part)

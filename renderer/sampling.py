@@ -46,10 +46,14 @@ def combine(key: np.ndarray, value) -> np.ndarray:
         return mix64(np.asarray(key, dtype=np.uint64) ^ mix64(v * _GOLDEN + _GOLDEN))
 
 
+def seed_key(seed: int) -> np.uint64:
+    """Return the uint64 key a scene seed's pixel keys are hashed from."""
+    return mix64(np.uint64(seed & 0xFFFFFFFFFFFFFFFF) ^ np.uint64(0x5EED5EED5EED5EED))
+
+
 def pixel_keys(seed: int, pixel: np.ndarray) -> np.ndarray:
     """Return the (n,) uint64 keys of pixels (row-major indices): the seeds of their Sobol scrambles."""
-    base = mix64(np.uint64(seed & 0xFFFFFFFFFFFFFFFF) ^ np.uint64(0x5EED5EED5EED5EED))
-    return combine(base, pixel)
+    return combine(seed_key(seed), pixel)
 
 
 def ray_keys(seed: int, pixel: np.ndarray, sample: np.ndarray) -> np.ndarray:
@@ -60,6 +64,33 @@ def ray_keys(seed: int, pixel: np.ndarray, sample: np.ndarray) -> np.ndarray:
 def uniform(key: np.ndarray, dim) -> np.ndarray:
     """Return (n,) float64 uniforms in [0, 1) for decision `dim` of rays with keys `key`."""
     return (combine(key, dim) >> _S11).astype(np.float64) * _INV53
+
+
+# Compiled forms of the definitions above for the camera samples of every wavefront, where numpy's
+# passes over the arrays cost 40-50 ns per sample (renderer/sampling_kernels.py; the same bits).
+
+
+def camera_keys(seed: int, pixel: np.ndarray, sample: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (pixel_keys(seed, pixel), ray_keys(seed, pixel, sample)), (n,) uint64 each, in one compiled pass."""
+    from .sampling_kernels import camera_keys_loop
+
+    pixel = np.ascontiguousarray(pixel, np.int64)
+    sample = np.ascontiguousarray(np.broadcast_to(np.asarray(sample, np.int64), pixel.shape))
+    pkey = np.empty(pixel.shape[0], np.uint64)
+    key = np.empty(pixel.shape[0], np.uint64)
+    camera_keys_loop(seed_key(seed), pixel, sample, pkey, key)
+    return pkey, key
+
+
+def uniform_pair(key: np.ndarray, dim_u: int, dim_v: int) -> tuple[np.ndarray, np.ndarray]:
+    """Return (uniform(key, dim_u), uniform(key, dim_v)), (n,) float64 each, in one compiled pass."""
+    from .sampling_kernels import uniform_pair_loop
+
+    key = np.ascontiguousarray(key, np.uint64)
+    u = np.empty(key.shape[0])
+    v = np.empty(key.shape[0])
+    uniform_pair_loop(key, int(dim_u), int(dim_v), u, v)
+    return u, v
 
 
 # --------------------------------------------------------------------------- stratification

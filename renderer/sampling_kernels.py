@@ -39,6 +39,27 @@ def uniform(key, dim):
     return float(combine(key, dim) >> np.uint64(11)) * _INV53
 
 
+@njit(cache=True)
+def camera_keys_loop(base, pixel, sample, pkey, key):
+    """Fill pkey (n,) uint64 with combine(base, pixel) and key (n,) with combine(pkey, sample); returns nothing.
+
+    base : uint64 key of the scene seed (sampling.seed_key); pixel, sample : (n,) int64 row-major pixel
+    indices and sample ids.  pkey == sampling.pixel_keys(seed, pixel), key == sampling.ray_keys(...).
+    """
+    for i in range(pixel.shape[0]):
+        pk = combine(base, pixel[i])
+        pkey[i] = pk
+        key[i] = combine(pk, sample[i])
+
+
+@njit(cache=True)
+def uniform_pair_loop(key, dim_u, dim_v, u, v):
+    """Fill u, v (n,) float64 with uniform(key, dim_u) and uniform(key, dim_v) of keys (n,) uint64; returns nothing."""
+    for i in range(key.shape[0]):
+        u[i] = uniform(key[i], dim_u)
+        v[i] = uniform(key[i], dim_v)
+
+
 @njit(cache=True, inline="always")
 def basis(nx, ny, nz):
     # == sampling.orthonormal_basis (Duff et al. 2017): returns (tx, ty, tz, bx, by, bz)

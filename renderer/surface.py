@@ -84,7 +84,7 @@ def samples_per_pixel(sampling, sidx: np.ndarray) -> np.ndarray:
         level = np.ones(i.shape, np.int64)
         for k in range(2, 2 + sampling.max_depth):
             level += i >= (4 ** k - 1) // 3
-        return 4.0 ** level
+        return np.ldexp(1.0, 2 * level)  # 4.0 ** level exactly, without a pow per sample
     n = np.ones(i.shape, np.int64)
     while (n <= i).any():  # the smallest power of two n > i
         n = np.where(n <= i, 2 * n, n)

@@ -4,7 +4,8 @@ import numpy as np
 from renderer.jit import njit
 
 from renderer.lights import _uniform
-from renderer.sampling import combine, grid_shape, ray_keys, stratified_2d, uniform
+from renderer.sampling import (camera_keys, combine, grid_shape, pixel_keys, ray_keys, stratified_2d, uniform,
+                               uniform_pair)
 
 
 @njit(cache=True)
@@ -19,6 +20,23 @@ def test_numba_and_numpy_hashes_agree_bit_for_bit():
     keys = ray_keys(7, np.arange(10_000), np.arange(10_000) % 17)
     for dim in (1, 5, 37, 1000):
         assert np.array_equal(_many(keys, dim), uniform(keys, dim))
+
+
+def test_compiled_camera_keys_and_jitter_are_the_numpy_definitions_to_the_bit():
+    # the compiled passes every wavefront's camera samples go through, against sampling's numpy forms
+    rng = np.random.default_rng(11)
+    pixel = np.concatenate([np.arange(5000), rng.integers(0, 2**40, 5000)])
+    sample = np.concatenate([rng.integers(0, 64, 5000), rng.integers(0, 2**31, 5000)])
+    for seed in (0, 7, 2**63 + 5, -3):
+        pkey, key = camera_keys(seed, pixel, sample)
+        assert pkey.dtype == key.dtype == np.uint64
+        assert np.array_equal(pkey, pixel_keys(seed, pixel))
+        assert np.array_equal(key, ray_keys(seed, pixel, sample))
+    u, v = uniform_pair(key, 1, 2)
+    assert np.array_equal(u, uniform(key, 1)) and np.array_equal(v, uniform(key, 2))
+    # one sample id for every pixel broadcasts, as ray_keys does
+    assert np.array_equal(camera_keys(3, pixel, 9)[1], ray_keys(3, pixel, np.full(len(pixel), 9)))
+    assert camera_keys(3, pixel[:0], sample[:0])[0].shape == (0,)
 
 
 def test_uniforms_are_uniform_and_independent_across_dimensions():
