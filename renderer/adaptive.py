@@ -34,6 +34,7 @@ import numpy as np
 
 from .compile import CompiledScene
 from .errors import RenderAborted
+from .jit import njit
 from .sampling import Dim, camera_keys, stratified_2d, uniform_pair
 from .wavefront import miss_aovs
 
@@ -67,11 +68,13 @@ def cell_id(level: np.ndarray, ix: np.ndarray, iy: np.ndarray) -> np.ndarray:
 
 
 def contrast_exceeds(values: np.ndarray, threshold: np.ndarray, mode: str) -> np.ndarray:
-    """Return (m,) bool: do the four samples of each group (values (m,4,3)) differ beyond the threshold?"""
-    # pairwise maxima of the four slices: the same values as max(axis=1), twice as fast as a strided reduce
-    v0, v1, v2, v3 = values[:, 0], values[:, 1], values[:, 2], values[:, 3]
-    vmax = np.maximum(np.maximum(v0, v1), np.maximum(v2, v3))
-    vmin = np.minimum(np.minimum(v0, v1), np.minimum(v2, v3))
+    """Return (m,) bool: do the k samples of each group (values (m,k,3)) differ beyond the threshold?
+
+    The numpy definition (and the path of scenes with nothing to trace); `contrast_kernel` is the
+    compiled one the samplers use.
+    """
+    vmax = values.max(axis=1)
+    vmin = values.min(axis=1)
     if mode == "sum":
         return (vmax - vmin).sum(axis=1) > threshold[0]
     denom = vmax + vmin
@@ -82,6 +85,92 @@ def contrast_exceeds(values: np.ndarray, threshold: np.ndarray, mode: str) -> np
 def _group_sum(values: np.ndarray) -> np.ndarray:
     # Return (m,3) sums of each group's four samples (values (m,4,3)), added in slot order.
     return ((values[:, 0] + values[:, 1]) + values[:, 2]) + values[:, 3]
+
+
+# --------------------------------------------------------------------------- compiled bookkeeping
+# The refinement's per-level bookkeeping, one pass each; the same bits as the numpy forms above and
+# in sample_adaptive's docstring (tests/renderer/test_adaptive.py holds them to it).
+
+_SLOT_X = np.array([0, 1, 0, 1], np.int64)  # a group's four cells, in slot order: (0,0) (1,0) (0,1) (1,1)
+_SLOT_Y = np.array([0, 0, 1, 1], np.int64)
+
+
+@njit(cache=True, nogil=True)
+def contrast_kernel(values, threshold, use_sum, hot):
+    """Fill hot (m,) bool: contrast_exceeds(values (m, k, 3), threshold (3,), "sum" if use_sum else "mitchell")."""
+    m, k = values.shape[0], values.shape[1]
+    for g in range(m):
+        total = 0.0
+        h = False
+        for c in range(3):
+            vmax = values[g, 0, c]
+            vmin = vmax
+            for j in range(1, k):
+                v = values[g, j, c]
+                vmax = max(vmax, v)
+                vmin = min(vmin, v)
+            if use_sum:
+                total += vmax - vmin  # numpy's sum over the 3 channels: left to right from 0
+            else:
+                denom = vmax + vmin
+                cc = (vmax - vmin) / denom if denom > 1e-12 else 0.0
+                if cc > threshold[c]:
+                    h = True
+        hot[g] = total > threshold[0] if use_sum else h
+
+
+@njit(cache=True, nogil=True)
+def accumulate_groups(acc, pix, values, take, weight, scratch):
+    """acc[pix[g]] += (((v0 + v1) + v2) + v3) * weight for the groups g with take[g]; returns nothing.
+
+    values (m, 4, 3) float64; pix (m,) int64 rows of acc (P, 3); scratch (P, 3) float64.  Summed as
+    `accumulate` does with bincount: per row in group order from 0, then added to every row of acc.
+    """
+    scratch[:] = 0.0
+    for g in range(values.shape[0]):
+        if take[g]:
+            r = pix[g]
+            for c in range(3):
+                scratch[r, c] += (((values[g, 0, c] + values[g, 1, c]) + values[g, 2, c]) + values[g, 3, c]) * weight
+    for r in range(acc.shape[0]):
+        for c in range(3):
+            acc[r, c] += scratch[r, c]
+
+
+@njit(cache=True, nogil=True)
+def split_groups(split, g_pix, g_ix0, g_iy0, values, pos, res, c_pix, c_ix, c_iy, new_vals, new_pos, grp, slot):
+    """Make each cell of every split group a group one level down; returns nothing.
+
+    split (m,) bool; g_pix, g_ix0, g_iy0 (m,) int64 the groups' pixels and level cell origins; values
+    (m, 4, 3), pos (m, 4, 2) their samples and pixel-relative positions; res = 2**(new level).  Fills,
+    for the 4s child groups of the s split groups in order: c_pix, c_ix, c_iy (4s,) their pixel and
+    cell, and new_vals (4s, 4, 3), new_pos (4s, 4, 2) with the parent cell's sample in the sub-cell it
+    falls in; and grp, slot (3 * 4s,) the (child group, sub-cell) of every sample still to trace.
+    """
+    r = 0
+    k = 0
+    for g in range(split.shape[0]):
+        if not split[g]:
+            continue
+        for q in range(4):
+            cx = g_ix0[g] + _SLOT_X[q]
+            cy = g_iy0[g] + _SLOT_Y[q]
+            c_pix[r] = g_pix[g]
+            c_ix[r] = cx
+            c_iy[r] = cy
+            sub_x = min(max(np.int64(np.floor(pos[g, q, 0] * res)) - 2 * cx, 0), 1)
+            sub_y = min(max(np.int64(np.floor(pos[g, q, 1] * res)) - 2 * cy, 0), 1)
+            old = sub_y * 2 + sub_x
+            for c in range(3):
+                new_vals[r, old, c] = values[g, q, c]
+            new_pos[r, old, 0] = pos[g, q, 0]
+            new_pos[r, old, 1] = pos[g, q, 1]
+            for t in range(4):
+                if t != old:
+                    grp[k] = r
+                    slot[k] = t
+                    k += 1
+            r += 1
 
 
 def _trace(cs: CompiledScene, pix_x: np.ndarray, pix_y: np.ndarray, pos: np.ndarray, sample: np.ndarray,
@@ -216,11 +305,9 @@ def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_ab
 
     # level 1: the four quadrants of every pixel
     g_pix = np.arange(P)
-    a = np.array([0, 1, 0, 1])
-    b = np.array([0, 0, 1, 1])
     pix4 = np.repeat(g_pix, 4)
-    ix = np.tile(a, P)
-    iy = np.tile(b, P)
+    ix = np.tile(_SLOT_X, P)
+    iy = np.tile(_SLOT_Y, P)
     sid = cell_id(1, ix, iy)
 
     def level1_pos(keys: tuple) -> np.ndarray:
@@ -247,44 +334,50 @@ def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_ab
     g_ix0 = np.zeros(P, np.int64)
     g_iy0 = np.zeros(P, np.int64)
     level = 1
+    # the bookkeeping is compiled where there is something to trace (numpy's forms otherwise: a scene
+    # that is only background never loads a kernel)
+    compiled = needs_tracing(cs)
+    use_sum = s.contrast == "sum"
+    scratch = np.empty((P, 3)) if compiled else None
     while len(g_pix):
         if should_abort is not None and should_abort():
             raise RenderAborted()
-        hot = contrast_exceeds(vals, thr, s.contrast)
+        if compiled:
+            hot = np.empty(len(g_pix), bool)
+            contrast_kernel(vals, thr, use_sum, hot)
+        else:
+            hot = contrast_exceeds(vals, thr, s.contrast)
         split = hot if level < max_level else np.zeros(len(g_pix), bool)
         if level >= max_level:
             capped[g_pix[hot]] = True
-        if not split.any():  # every group is a leaf
-            accumulate(acc, g_pix, _group_sum(vals) * (0.25 ** level))
-            break
         keep = ~split
-        if keep.any():
+        if compiled:
+            accumulate_groups(acc, g_pix, vals, keep, 0.25 ** level, scratch)
+        elif keep.all():
+            accumulate(acc, g_pix, _group_sum(vals) * (0.25 ** level))
+        elif keep.any():
             accumulate(acc, g_pix[keep], _group_sum(vals[keep]) * (0.25 ** level))
+        if not split.any():  # every group is a leaf
+            break
         # every cell of a split group becomes a group one level down
-        sp = np.nonzero(split)[0]
         if g_pos is None:
             g_pos = level1_pos(_keys(cs, xs[pix4], ys[pix4], sid))
-        m = len(sp) * 4
-        c_pix = np.repeat(g_pix[sp], 4)
-        c_ix = (g_ix0[sp][:, None] + a[None, :]).reshape(-1)
-        c_iy = (g_iy0[sp][:, None] + b[None, :]).reshape(-1)
-        old_val = vals[sp].reshape(m, 3)
-        old_pos = g_pos[sp].reshape(m, 2)
+        m = int(np.count_nonzero(split)) * 4
         nl = level + 1
         res = 1 << nl
-        sub_x = np.clip(np.floor(old_pos[:, 0] * res).astype(np.int64) - 2 * c_ix, 0, 1)
-        sub_y = np.clip(np.floor(old_pos[:, 1] * res).astype(np.int64) - 2 * c_iy, 0, 1)
-        old_slot = sub_y * 2 + sub_x
+        c_pix = np.empty(m, np.int64)
+        c_ix = np.empty(m, np.int64)
+        c_iy = np.empty(m, np.int64)
         new_vals = np.empty((m, 4, 3))
         new_pos = np.empty((m, 4, 2))
-        new_vals[np.arange(m), old_slot] = old_val
-        new_pos[np.arange(m), old_slot] = old_pos
+        grp = np.empty(3 * m, np.int64)
+        slot = np.empty(3 * m, np.int64)
+        split_groups(split, g_pix, g_ix0, g_iy0, np.ascontiguousarray(vals, np.float64),
+                     np.ascontiguousarray(g_pos, np.float64), float(res), c_pix, c_ix, c_iy, new_vals, new_pos,
+                     grp, slot)
         # the three other sub-cells of each new group get fresh samples
-        slots = np.arange(4)[None, :].repeat(m, axis=0)
-        need = slots != old_slot[:, None]
-        grp, slot = np.nonzero(need)
-        nix = 2 * c_ix[grp] + a[slot]
-        niy = 2 * c_iy[grp] + b[slot]
+        nix = 2 * c_ix[grp] + _SLOT_X[slot]
+        niy = 2 * c_iy[grp] + _SLOT_Y[slot]
         px, py = xs[c_pix[grp]], ys[c_pix[grp]]
         nsid = cell_id(nl, nix, niy)
         keys = _keys(cs, px, py, nsid)

@@ -193,7 +193,7 @@ def sample_progressive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should
     `aov` is None, or with `aovs` a dict of per-pixel AOVs: ``albedo`` and ``N`` (P, 3) averaged over the
     pixel's samples, ``Z`` and ``id`` (P,) of its first sample.
     """
-    from .adaptive import contrast_exceeds
+    from .adaptive import contrast_kernel
 
     s = cs.scene.sampling
     stats: Counter = Counter()
@@ -243,7 +243,9 @@ def sample_progressive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should
 
     # 2. neighbour contrast: one sample per quadrant where the first pass shows an edge or noise, and
     # min_spp everywhere
-    hot = contrast_exceeds(first[slots9], np.array(s.threshold, np.float64), s.contrast)
+    hot = np.empty(P, bool)  # against the whole 3x3 neighbourhood
+    contrast_kernel(np.ascontiguousarray(first[slots9], np.float64), np.array(s.threshold, np.float64),
+                    s.contrast == "sum", hot)
     cap = int(s.max_spp)
     upto = np.where(hot, min(max(4, s.min_spp), cap), s.min_spp)
     if (upto > 1).any():

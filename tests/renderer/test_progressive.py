@@ -137,6 +137,25 @@ def test_an_edge_between_colours_of_equal_luminance_is_refined():
     assert (n[:, mixed[0]] > 1).all()
 
 
+def test_a_horizontal_edge_refines_the_rows_on_both_sides():
+    # the neighbour contrast compares a pixel with all eight neighbours: the row above a horizontal edge
+    # sees it in the row below as surely as the row below sees it above (contrast only: target_error 1)
+    doc = scene_doc(image={"width": 16, "height": 24}, background=[0.6, 0.0, 0.0], ambient=[1, 1, 1], lights=[],
+                    camera={"position": [0, 0, 5], "look_at": [0, 0, 0], "fov": 40},
+                    materials={"g": {"diffuse": [0.0, 0.5, 0.0]}},
+                    objects=[{"type": "box", "min": [-5, -5, -1], "max": [5, -0.013, 0], "material": "g"}],
+                    sampling={"mode": "progressive", "target_error": 1.0, "max_spp": 4, "seed": 1})
+    cs = compiled(doc)
+    xs, ys = _pixels(cs)
+    rgb, n, *_ = sample_progressive(cs, xs, ys)
+    n = n.reshape(cs.height, cs.width)
+    mixed = np.flatnonzero(((rgb[:, 0] > 0.01) & (rgb[:, 1] > 0.01)).reshape(cs.height, cs.width).any(axis=1))
+    assert len(mixed) == 1  # the edge crosses one row of pixels
+    refined = np.flatnonzero((n > 1).any(axis=1))
+    assert set(refined) <= {mixed[0] - 1, mixed[0], mixed[0] + 1}
+    assert {mixed[0] - 1, mixed[0] + 1} <= set(refined)
+
+
 # --------------------------------------------------------------------------- the bookkeeping kernels
 
 def _radiance(rng, shape):
