@@ -88,8 +88,9 @@ def _group_sum(values: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- compiled bookkeeping
-# The refinement's per-level bookkeeping, one pass each; the same bits as the numpy forms above and
-# in sample_adaptive's docstring (tests/renderer/test_adaptive.py holds them to it).
+# The refinement's per-level bookkeeping, one pass each: the same bits as contrast_exceeds, accumulate
+# with _group_sum, and the numpy indexing that built the sub-groups (tests/renderer/test_adaptive.py
+# holds them to it).
 
 _SLOT_X = np.array([0, 1, 0, 1], np.int64)  # a group's four cells, in slot order: (0,0) (1,0) (0,1) (1,1)
 _SLOT_Y = np.array([0, 0, 1, 1], np.int64)
@@ -343,6 +344,7 @@ def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_ab
         if should_abort is not None and should_abort():
             raise RenderAborted()
         if compiled:
+            vals = np.ascontiguousarray(vals, np.float64)  # a no-op: the kernels' compiled signature
             hot = np.empty(len(g_pix), bool)
             contrast_kernel(vals, thr, use_sum, hot)
         else:
@@ -372,9 +374,8 @@ def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_ab
         new_pos = np.empty((m, 4, 2))
         grp = np.empty(3 * m, np.int64)
         slot = np.empty(3 * m, np.int64)
-        split_groups(split, g_pix, g_ix0, g_iy0, np.ascontiguousarray(vals, np.float64),
-                     np.ascontiguousarray(g_pos, np.float64), float(res), c_pix, c_ix, c_iy, new_vals, new_pos,
-                     grp, slot)
+        split_groups(split, g_pix, g_ix0, g_iy0, vals, np.ascontiguousarray(g_pos, np.float64), float(res),
+                     c_pix, c_ix, c_iy, new_vals, new_pos, grp, slot)
         # the three other sub-cells of each new group get fresh samples
         nix = 2 * c_ix[grp] + _SLOT_X[slot]
         niy = 2 * c_iy[grp] + _SLOT_Y[slot]
