@@ -317,7 +317,10 @@ def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_ab
         return np.stack([(ix + jx) / 2.0, (iy + jy) / 2.0], axis=1).reshape(P, 4, 2)
 
     part = {} if aov is not None else None
-    if needs_tracing(cs):
+    # the bookkeeping is compiled where there is something to trace (numpy's forms otherwise: a scene
+    # that is only background never loads a kernel)
+    compiled = needs_tracing(cs)
+    if compiled:
         keys1 = _keys(cs, xs[pix4], ys[pix4], sid)
         g_pos = level1_pos(keys1)
         vals = _trace(cs, xs[pix4], ys[pix4], g_pos.reshape(-1, 2), sid, stats, part, keys1).reshape(P, 4, 3)
@@ -335,9 +338,6 @@ def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_ab
     g_ix0 = np.zeros(P, np.int64)
     g_iy0 = np.zeros(P, np.int64)
     level = 1
-    # the bookkeeping is compiled where there is something to trace (numpy's forms otherwise: a scene
-    # that is only background never loads a kernel)
-    compiled = needs_tracing(cs)
     use_sum = s.contrast == "sum"
     scratch = np.empty((P, 3)) if compiled else None
     while len(g_pix):

@@ -42,7 +42,7 @@ from . import profiling as prof
 from .compile import CompiledScene
 from .interaction import interact
 from .jit import njit
-from .sampling import Dim, uniform
+from .sampling import Dim, uniform_pair
 from .sobol import DimPair, sample_2d_np
 from .spawn import spawn_secondary
 from .wavefront import AOV_CHANNELS, MISS, RayQueue, Shading, Surface, miss_aovs  # noqa: F401 (AOV_CHANNELS re-exported)
@@ -263,7 +263,7 @@ def camera_rays(cs: CompiledScene, px: np.ndarray, py: np.ndarray, key: np.ndarr
         if pkey is not None and cs.scene.sampling.sequence == "sobol":
             lu, lv = sample_2d_np(pkey, sidx, DimPair.LENS)
         else:
-            lu, lv = uniform(key, Dim.LENS_U), uniform(key, Dim.LENS_V)
+            lu, lv = uniform_pair(key, Dim.LENS_U, Dim.LENS_V)
         o, d = cs.camera.generate(px, py, lu, lv)
     else:
         o, d = cs.camera.generate(px, py)
