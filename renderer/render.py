@@ -34,6 +34,7 @@ from .assets import AssetResolver
 from .compile import CompiledScene, get_compiled
 from .errors import RenderAborted
 from .film import Film
+from .memory import keep_freed_memory
 from .scene import Scene, canonical_json, parse_scene
 from .tiles import Tile, TileResult, split_tiles
 from .wavefront import miss_aovs
@@ -85,6 +86,7 @@ def render_tiles(compiled: CompiledScene, tiles: Sequence[Tile],
     """
     if not tiles:
         return []
+    keep_freed_memory()  # the next wavefront reuses this one's pages (renderer/memory.py)
     xs_parts, ys_parts = [], []
     for tile in tiles:
         ys, xs = np.mgrid[tile.y0:tile.y1, tile.x0:tile.x1]

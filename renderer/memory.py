@@ -1,0 +1,46 @@
+"""The C heap's settings for the wavefront loop: freed arrays stay in the process for the next wavefront.
+
+Every stage of a wavefront allocates its outputs afresh (numpy arrays of a few hundred KB to
+~10 MB: the surface records, the shadow-ray candidates, the spawned rays) and frees them a
+stage later.  glibc's malloc serves blocks above its mmap threshold (128 KB at start, raised
+dynamically up to 32 MB) with a fresh ``mmap`` and unmaps them on free, and returns freed
+memory at the top of the heap to the kernel once it exceeds the trim threshold (twice the mmap
+threshold).  Either way the next wavefront's arrays land on pages the kernel must fault in and
+zero again: on ``scenes/classic.json`` at 512 px, 4 spp, one page fault per 4 KB written was a
+fifth of the render (0.82 -> 0.64 s with the settings below; bench/RESULTS.md, ``kernels``).
+
+`keep_freed_memory` raises both thresholds to `HEAP_KEEP_BYTES`, so blocks up to that size come
+from the heap and up to that much freed memory stays mapped between wavefronts.  A worker's
+peak resident memory grows by the few tens of MB its largest wavefront frees (measured 90 ->
+105 MB on classic), and blocks larger than `HEAP_KEEP_BYTES` are still mapped and unmapped as
+before.  On a C library without ``mallopt`` (macOS, Windows) it does nothing.
+"""
+
+from __future__ import annotations
+
+import ctypes
+
+__all__ = ["keep_freed_memory", "HEAP_KEEP_BYTES"]
+
+HEAP_KEEP_BYTES = 256 << 20
+# mallopt parameters (glibc's malloc.h)
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_THRESHOLD = -3
+
+_done: bool | None = None
+
+
+def keep_freed_memory() -> bool:
+    """Set the C heap's trim and mmap thresholds to HEAP_KEEP_BYTES once per process; return whether they are set."""
+    global _done
+    if _done is None:
+        try:
+            mallopt = ctypes.CDLL(None).mallopt
+        except (OSError, AttributeError):
+            _done = False
+        else:
+            mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
+            mallopt.restype = ctypes.c_int
+            _done = bool(mallopt(_M_MMAP_THRESHOLD, HEAP_KEEP_BYTES)) and bool(mallopt(_M_TRIM_THRESHOLD,
+                                                                                         HEAP_KEEP_BYTES))
+    return _done
