@@ -1,6 +1,6 @@
 """Texture kernel throughput: image lookups per filter, noise numba vs numpy, turbulence.
 
-    /work/venv/bin/python -m bench.bench_textures [--n 1000000] [--repeats 5]
+    .venv/bin/python -m bench.bench_textures [--n 1000000] [--repeats 5]
 
 Prints a markdown table.  Every kernel is warmed first (numba compile / cache load
 excluded), then timed `repeats` times side by side in one run; the best time is

@@ -1,6 +1,6 @@
 """Generate the demo texture assets in scenes/assets/ (deterministic; run from the repo root).
 
-    /work/venv/bin/python scenes/make_assets.py
+    .venv/bin/python scenes/make_assets.py
 
 Files (8-bit sRGB PNG, every one well under 200 KB):
 
