@@ -257,7 +257,7 @@ def occluded_triangles(o, d, tmax, tv, margin, out):
                 break
 
 
-@njit(cache=True)
+@njit(cache=True, nrt=True)
 def sphere_interval(o, d, c, r, t_lo, t_hi):
     """Return (n, 2) [enter, exit] distances of rays through sphere (c, r), clipped to [0, t_hi]; enter >= exit means none."""
     n = o.shape[0]
@@ -283,7 +283,7 @@ def sphere_interval(o, d, c, r, t_lo, t_hi):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nrt=True)
 def box_interval(o, d, bmin, bmax, t_lo, t_hi):
     """Return (n, 2) [enter, exit] distances of rays through an axis-aligned box, clipped to [t_lo, t_hi]."""
     n = o.shape[0]

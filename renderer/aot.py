@@ -16,6 +16,7 @@ from 2009 on; a CPU without those features is detected at load time and uses the
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
 import os
@@ -101,6 +102,27 @@ def write_recorded(path: Path, kernels: Iterable[Kernel]) -> None:
     path.write_text("\n".join(lines))
 
 
+@contextlib.contextmanager
+def _per_kernel_nrt(no_nrt: set):
+    # numba.pycc compiles every export with the module's flags, NRT on; the functions in `no_nrt` (kernels
+    # declared without nrt, renderer/jit.py "Reference counting") are compiled with it off, as the JIT does.
+    import numba.pycc.compiler as pycc_compiler
+
+    compile_extra = pycc_compiler.compile_extra
+
+    def compile_one(typingctx, targetctx, func, args, return_type, flags, *rest, **kw):
+        if func in no_nrt:
+            flags = flags.copy()
+            flags.nrt = False
+        return compile_extra(typingctx, targetctx, func, args, return_type, flags, *rest, **kw)
+
+    pycc_compiler.compile_extra = compile_one
+    try:
+        yield
+    finally:
+        pycc_compiler.compile_extra = compile_extra
+
+
 def build(force: bool = False, quiet: bool = False) -> Path:
     """Compile the recorded kernel signatures into the extension module for the current sources.
 
@@ -124,6 +146,7 @@ def build(force: bool = False, quiet: bool = False) -> Path:
         cc.verbose = False
         cc.target_cpu = target_cpu()[0]
         count = 0
+        no_nrt: set = set()
         for name, entries in table.items():
             module, fn = name.split(":")
             kernel = getattr(importlib.import_module(module), fn)
@@ -131,7 +154,9 @@ def build(force: bool = False, quiet: bool = False) -> Path:
                 sig = decode(entry["ret"])(*[decode(a) for a in entry["args"]])
                 cc.export(export_name(module, fn, i), sig)(kernel.dispatcher.py_func)
                 count += 1
-        with warnings.catch_warnings():
+            if not kernel.options.get("_nrt", True):
+                no_nrt.add(kernel.dispatcher.py_func)
+        with warnings.catch_warnings(), _per_kernel_nrt(no_nrt):
             warnings.simplefilter("ignore")
             cc.compile()
         built = Path(tmp) / out.name

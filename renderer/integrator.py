@@ -33,6 +33,8 @@ A ray tree stops at `max_depth` and wherever a ray's throughput falls below
 
 from __future__ import annotations
 
+import math
+
 from collections import Counter
 
 import numpy as np
@@ -89,6 +91,17 @@ def add_local(acc, out, w, idx, ke, kd, ambient):
         r = out[i]
         for c in range(3):
             acc[r, c] += w[i, c] * (ke[j, c] + ambient[c] * kd[j, c])
+
+
+@njit(cache=True, nogil=True)
+def zero_nonfinite(acc):
+    """Set every row of acc (n, 3) holding a NaN or an infinity to 0; return how many rows were."""
+    bad = 0
+    for r in range(acc.shape[0]):
+        if not (math.isfinite(acc[r, 0]) and math.isfinite(acc[r, 1]) and math.isfinite(acc[r, 2])):
+            acc[r, 0] = acc[r, 1] = acc[r, 2] = 0.0
+            bad += 1
+    return bad
 
 
 _NO_KEYS = np.zeros(0, np.uint64)
@@ -219,10 +232,9 @@ def radiance(cs: CompiledScene, o: np.ndarray, d: np.ndarray, key: np.ndarray, s
         children = spawn_secondary(cs, rays, hits, sf, sh, hit.t, stats, lds)
         rays = _within_budget(children, n, stats)
         prof.add("spawn", t0, len(hits))
-    bad = ~np.isfinite(acc).all(axis=1)
-    if bad.any():  # never let a NaN/Inf reach the film; counted so tests can insist on zero
-        stats["nonfinite"] += int(bad.sum())
-        acc[bad] = 0.0
+    bad = zero_nonfinite(acc)  # never let a NaN/Inf reach the film; counted so tests can insist on zero
+    if bad:
+        stats["nonfinite"] += bad
     return acc
 
 

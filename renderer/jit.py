@@ -26,6 +26,15 @@ JIT dispatchers are made from copies of the kernels' functions whose globals hol
 dispatchers where the module holds Kernels, so numba types (and inlines) calls
 between kernels as it always did, while Python callers keep calling the Kernel.
 
+Reference counting: kernels are compiled without numba's reference-counted runtime (NRT)
+unless they allocate (``njit(nrt=True)``).  Every renderer kernel writes into arrays its
+caller allocated, and with NRT on, each call of a helper that takes arrays (inlined or
+not) pays an atomic incref and decref per array argument, which numba's pruning pass
+does not remove once the helper has branches: `accel_kernels.embree_hits` spent 45 ns
+of its 48 ns per hit on them (bench/RESULTS.md, ``kernels``).  numba's on-disk cache is
+keyed by source, not by this flag: clear ``NUMBA_CACHE_DIR`` if it holds entries compiled
+before the flag changed (they still give the same images, only slower).
+
 ``renderer/kernel_signatures.json`` lists the signatures to compile: ``python -m
 renderer.aot record`` writes it from the kernels' calls while it renders the seed
 scenes (and anything else run under ``TESSERA_KERNEL_RECORD``).
@@ -300,8 +309,14 @@ class Kernel:
         return self.dispatcher.signatures
 
 
-def njit(*args, **options):
-    """Declare a renderer kernel: ``@njit``, ``@njit(cache=True, inline="always", nogil=True)``."""
+def njit(*args, nrt: bool = False, **options):
+    """Declare a renderer kernel: ``@njit``, ``@njit(cache=True, inline="always", nogil=True)``.
+
+    `nrt`: compile with numba's reference-counted runtime, which a kernel needs only to allocate arrays
+    (``np.empty`` and the like; numba refuses to compile one without it).  See "Reference counting" above.
+    """
+    options["_nrt"] = bool(nrt)
+
     def wrap(func: Callable) -> Kernel:
         kernel = Kernel(func, options)
         _KERNELS.append(kernel)

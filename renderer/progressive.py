@@ -75,7 +75,7 @@ def _display(x):
     return 1.055 * y ** (1.0 / 2.4) - 0.055
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, nrt=True)
 def first_pass_stats(first, slots, prior, sum_y, sum_y2):
     """From the first-pass values of each pixel and its 8 neighbours, fill its prior and first sums.
 

@@ -95,7 +95,7 @@ def _emit(k, px, py, pz, ngx, ngy, ngz, err, dx, dy, dz, w0, w1, w2, out_i, key,
     o_dist[k] = dist
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, nrt=True)
 def spawn_kernel(d, w, out, key, depth, dist, t, idx, p, ng, ns, front, err, mat, kr, kt, mt,
                  max_depth, min_weight, refraction_on, reflection_on, importance, lobe_scale, pkey, sidx, lds):
     """Return the child rays (o, d, w, out, key, depth, dist) of hits `idx` and their counts by SPAWN_KINDS.

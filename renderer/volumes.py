@@ -288,7 +288,7 @@ def noise_box_bound(x0, x1, y0, y1, z0, z1, perm, nmax):
     return max(lo, -nmax) - 1e-12, min(hi, nmax) + 1e-12
 
 
-@njit(cache=True)
+@njit(cache=True, nrt=True)
 def _grid_kernel(kind, const, perm, A, b, freq, octaves, lam, omega, dscale, offset, falloff, sphere, half,
                  glo, cell, nmax, out):
     # fills out (nx, ny, nz) with upper bounds of dscale * f' over each (padded) cell

@@ -123,3 +123,19 @@ def test_kernels_give_finite_records_on_degenerate_input():
         assert np.isfinite(a).all()
     kids = spawn_secondary(cs, rays, idx, sf, sh, hit.t, Counter())
     assert np.isfinite(kids.o).all() and np.isfinite(kids.d).all() and np.isfinite(kids.w).all()
+
+
+def test_zero_nonfinite_clears_exactly_the_rows_holding_nan_or_inf():
+    from renderer.integrator import zero_nonfinite
+
+    rng = np.random.default_rng(5)
+    acc = rng.random((1000, 3))
+    bad_rows = rng.choice(1000, 37, replace=False)
+    acc[bad_rows, rng.integers(0, 3, 37)] = rng.choice([np.nan, np.inf, -np.inf], 37)
+    good = np.setdiff1d(np.arange(1000), bad_rows)[0]
+    acc[good] = [1e308, -1e308, 5e-324]  # large and subnormal values are finite
+    expect = acc.copy()
+    expect[~np.isfinite(expect).all(axis=1)] = 0.0
+    assert zero_nonfinite(acc) == 37
+    np.testing.assert_array_equal(acc, expect)
+    assert zero_nonfinite(acc) == 0

@@ -174,8 +174,10 @@ def test_the_first_pass_kernel_gives_the_numpy_prior_and_sums():
     first_pass_stats(first, slots, prior, sum_y, sum_y2)
     y9 = display_srgb(first[slots])  # (300, 9, 3): the definitions
     np.testing.assert_allclose(prior, y9.var(axis=1, ddof=1), rtol=1e-12, atol=1e-15)
-    np.testing.assert_array_equal(sum_y, y9[:, 0])
-    np.testing.assert_array_equal(sum_y2, y9[:, 0] ** 2)
+    # numpy's power may run a SIMD loop (AVX-512) that rounds differently from libm's pow, which the kernel
+    # calls: the same values to within an ulp or two, not always to the bit
+    np.testing.assert_array_max_ulp(sum_y, y9[:, 0], maxulp=2)
+    np.testing.assert_array_max_ulp(sum_y2, y9[:, 0] ** 2, maxulp=4)
 
 
 def test_the_accumulation_kernel_sums_like_bincount():
@@ -192,8 +194,9 @@ def test_the_accumulation_kernel_sums_like_bincount():
         want[2][:, c] += np.bincount(r, weights=y[:, c] * y[:, c], minlength=P)
     scratch = np.zeros((P, 9))
     accumulate(r, L, total, sum_y, sum_y2, scratch)
-    for got, exp in zip((total, sum_y, sum_y2), want):
-        np.testing.assert_array_equal(got, exp)
+    np.testing.assert_array_equal(total, want[0])  # the radiance sums: the same order of additions, to the bit
+    for got, exp in zip((sum_y, sum_y2), want[1:]):  # through pow, which numpy may round differently (see above)
+        np.testing.assert_allclose(got, exp, rtol=1e-14, atol=0)
     assert not scratch.any()  # left zero for the next round
 
 

@@ -8,7 +8,7 @@ from renderer.sampling import (camera_keys, combine, grid_shape, pixel_keys, ray
                                uniform_pair)
 
 
-@njit(cache=True)
+@njit(cache=True, nrt=True)  # it allocates its output
 def _many(keys, dim):
     out = np.empty(keys.shape[0])
     for i in range(keys.shape[0]):
