@@ -187,3 +187,22 @@ def test_the_compiled_module_is_built_for_this_machines_cpu_level():
         assert jit.missing_cpu_features() == []  # the CI machines have it; otherwise nothing compiled runs
     else:
         assert name == "" and flags == ()
+
+
+def test_kernels_run_without_reference_counting_unless_they_allocate():
+    # renderer/jit.py "Reference counting": a kernel that only writes into its caller's arrays compiles with no
+    # NRT incref / decref calls (they cost more than its loop did); one that allocates opts in, and compiles.
+    from renderer import accel_kernels as AK
+    from renderer import spawn
+
+    assert AK.embree_hits.options["_nrt"] is False and spawn.spawn_kernel.options["_nrt"] is True
+    n = 4
+    args = (np.array([0, -1, 0, -1], np.int32), np.full(n, 0.2, np.float32), np.full(n, 0.3, np.float32),
+            np.zeros((n, 3)), np.tile([0.0, 0.0, 1.0], (n, 1)), np.array([[0, 1, 2]]),
+            np.array([[0.0, 0, 2], [1, 0, 2], [0, 1, 2]]), np.zeros(1), np.full(n, 1e300), np.zeros(n, np.int8),
+            np.zeros(n, np.int64), np.zeros(n), np.zeros(n))
+    dispatcher = AK.embree_hits.dispatcher
+    dispatcher(*args)
+    assert list(args[9]) == [3, 0, 3, 0] and np.allclose(args[8][[0, 2]], 2.0)
+    llvm = "".join(dispatcher.inspect_llvm().values())
+    assert "NRT_incref" not in llvm and "NRT_decref" not in llvm
