@@ -213,7 +213,8 @@ def test_high_offsets_leave_most_of_a_noise_volume_provably_empty():
 
 @pytest.mark.parametrize("density,shape,extra", VOLUMES)
 @pytest.mark.parametrize("even", [False, True])
-@pytest.mark.parametrize("step0", [0.037, 0.01])  # 0.01: the seed's step, where alpha_i = s f exactly
+# 0.01: the seed's step, where alpha_i = s f exactly; 0.04: the 4x coarser shadow step, a whole exponent
+@pytest.mark.parametrize("step0", [0.037, 0.01, 0.04])
 def test_the_kernel_matches_the_numpy_oracle_on_random_rays(density, shape, extra, even, step0):
     vol = _vol(density, shape, **extra)
     rng = np.random.default_rng(3)
