@@ -29,6 +29,7 @@ import math
 import numpy as np
 
 from .jit import njit
+from .powers import pow_whole, whole_exponent
 from .sampling import Dim
 from .sampling_kernels import basis as _basis
 from .sampling_kernels import uniform as _uniform
@@ -64,6 +65,7 @@ def light_samples(p, ns, ng, err, d, w, idx, kd, ks, mat, shininess, key, depth,
             continue
         view0, view1, view2 = -d[ri, 0], -d[ri, 1], -d[ri, 2]
         shin = shininess[mat[i]]
+        n_shin = whole_exponent(shin)  # a whole shininess multiplies out (renderer/powers.py)
         dep = depth[ri]
         kk = key[ri]
         spec_here = use_spec and (ks[i, 0] != 0.0 or ks[i, 1] != 0.0 or ks[i, 2] != 0.0)
@@ -170,7 +172,7 @@ def light_samples(p, ns, ng, err, d, w, idx, kd, ks, mat, shininess, key, depth,
                     rz = 2.0 * cos_s * nsz - lz
                     rv = rx * view0 + ry * view1 + rz * view2
                     if rv > 0.0:
-                        sp = rv ** shin
+                        sp = pow_whole(rv, n_shin) if n_shin else rv ** shin
                         t0 += ks[i, 0] * sp
                         t1 += ks[i, 1] * sp
                         t2 += ks[i, 2] * sp

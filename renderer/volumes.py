@@ -71,6 +71,7 @@ import numpy as np
 
 from .accel import T_INF, box_interval, sphere_interval
 from .jit import njit
+from .powers import pow_whole, whole_exponent
 from .sampling import Dim, uniform
 from .textures.noise import _GX, _GY, _GZ, noise3, turbulence3
 
@@ -388,18 +389,6 @@ def _falloff(x, y, z, sphere, half):
     return max(0.0, 1.0 - r2)
 
 
-@njit(cache=True, inline="always")
-def _pow_n(s, n):
-    # s ** n for an integer n >= 1, by squaring (2 multiplications for the 4x shadow step instead of a pow call)
-    r = 1.0
-    while n:
-        if n & 1:
-            r *= s
-        s *= s
-        n >>= 1
-    return r
-
-
 @njit(cache=True)
 def march_kernel(o, d, seg, jitter, origin, step0, even, kind, const, perm, A, b, freq, octaves, lam, omega,
                  dscale, offset, falloff, sphere, half, absorb, alpha_stop, max_steps, grid, glo, cell, skip,
@@ -432,8 +421,7 @@ def march_kernel(o, d, seg, jitter, origin, step0, even, kind, const, perm, A, b
                 m = np.ceil(chord / step) + 1.0  # a bound: the loop ends at t >= t1
             expo = step / 0.01
             unit_expo = expo == 1.0
-            # a whole exponent up to 16 (coarser steps that are multiples of the seed's) multiplies out
-            n_expo = int(expo) if 2.0 <= expo <= 16.0 and expo == np.floor(expo) else 0
+            n_expo = whole_exponent(expo)  # a step that is a multiple of the seed's: no pow (renderer/powers.py)
             base = t0 + jitter[i] * step
             k = 0.0
             while k < m:
@@ -479,7 +467,7 @@ def march_kernel(o, d, seg, jitter, origin, step0, even, kind, const, perm, A, b
                     if unit_expo:  # pow(s, 1) is s exactly
                         ai0 = 1.0 - s0
                     elif n_expo:
-                        ai0 = 1.0 - _pow_n(s0, n_expo)
+                        ai0 = 1.0 - pow_whole(s0, n_expo)
                     else:
                         ai0 = 1.0 - s0 ** expo
                     if grey:
@@ -490,7 +478,7 @@ def march_kernel(o, d, seg, jitter, origin, step0, even, kind, const, perm, A, b
                         if unit_expo:
                             ai1, ai2 = 1.0 - s1, 1.0 - s2
                         elif n_expo:
-                            ai1, ai2 = 1.0 - _pow_n(s1, n_expo), 1.0 - _pow_n(s2, n_expo)
+                            ai1, ai2 = 1.0 - pow_whole(s1, n_expo), 1.0 - pow_whole(s2, n_expo)
                         else:
                             ai1, ai2 = 1.0 - s1 ** expo, 1.0 - s2 ** expo
                     a0 += (1.0 - a0) * ai0  # OVER, front to back

@@ -221,7 +221,17 @@ def test_sigterm_mid_real_tile_is_no_failed_attempt(server_factory, reference_ca
     with srv.client() as c:
         jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16}).json()["id"]
     srv.wait_tiles(jid, 1, timeout=120)
-    time.sleep(0.8)  # the second tile is half rendered (about 2 s per tile)
+    # stop as soon as the next tile is leased: it is then being rendered (each tile is 16 wavefronts, a few
+    # hundred ms at least), whatever this machine's speed
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        db = sqlite3.connect(data / "tessera.db")
+        leased = db.execute("SELECT count(*) FROM tiles WHERE job_id = ? AND state = 'leased'", (jid,)).fetchone()[0]
+        db.close()
+        if leased:
+            break
+        time.sleep(0.005)
+    assert leased, "no second tile was leased"
     assert srv.stop() == 0
     db = sqlite3.connect(data / "tessera.db")
     rows = db.execute("SELECT idx, state, attempts, error FROM tiles WHERE job_id = ?", (jid,)).fetchall()
