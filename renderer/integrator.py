@@ -34,7 +34,6 @@ A ray tree stops at `max_depth` and wherever a ray's throughput falls below
 from __future__ import annotations
 
 import math
-
 from collections import Counter
 
 import numpy as np

@@ -36,7 +36,7 @@ def keep_freed_memory() -> bool:
     if _done is None:
         try:
             mallopt = ctypes.CDLL(None).mallopt
-        except (OSError, AttributeError):
+        except (OSError, AttributeError, TypeError):  # no C library to open (Windows) or no mallopt in it
             _done = False
         else:
             mallopt.argtypes = (ctypes.c_int, ctypes.c_int)

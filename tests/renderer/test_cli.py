@@ -91,6 +91,10 @@ def test_bad_output_path_fails_before_rendering(tmp_path):
 
 def test_an_empty_scene_renders_its_background_without_loading_kernels(tmp_path):
     # `tessera render` of a scene with no objects never imports numba (or Embree): its start-up is imports only.
+    # (The PNG's sRGB encoding is a kernel: without the compiled module it needs numba's JIT.)
+    from .test_aot import require_compiled_module
+
+    require_compiled_module()
     doc = scene_doc(image={"width": 64, "height": 40}, objects=[], background=[0.5, 0.25, 0.0])
     (tmp_path / "e.json").write_text(json.dumps(doc))
     code = (
