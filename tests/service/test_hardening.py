@@ -490,7 +490,9 @@ def test_sigkill_worker_mid_batch_every_tile_once(server_factory, reference_cach
     from test_e2e import assert_bit_identical
 
     scene = tiny_scene(64, 64)  # adaptive: 4 first-pass samples a pixel, 256 per 8x8 tile, 64 tiles
-    env = {"TESSERA_TEST_TILE_DELAY": "0.1", "TESSERA_BATCH_SAMPLES": "2048"}  # batches of 2, then 8 tiles
+    # batches of 2, then 8 tiles; a 2-tile batch is held 0.5 s, so the kill (a few ms after the lease is seen)
+    # lands while it is held, even on a loaded machine
+    env = {"TESSERA_TEST_TILE_DELAY": "0.25", "TESSERA_BATCH_SAMPLES": "2048"}
     srv = server_factory(workers=2, env=env)
     with srv.client() as c:
         jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 8}).json()["id"]
