@@ -355,8 +355,6 @@ def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_ab
         keep = ~split
         if compiled:
             accumulate_groups(acc, g_pix, vals, keep, 0.25 ** level, scratch)
-        elif keep.all():
-            accumulate(acc, g_pix, _group_sum(vals) * (0.25 ** level))
         elif keep.any():
             accumulate(acc, g_pix[keep], _group_sum(vals[keep]) * (0.25 ** level))
         if not split.any():  # every group is a leaf

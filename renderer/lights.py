@@ -29,7 +29,7 @@ import math
 import numpy as np
 
 from .jit import njit
-from .powers import pow_whole, whole_exponent
+from .powers import power, whole_exponent
 from .sampling import Dim
 from .sampling_kernels import basis as _basis
 from .sampling_kernels import uniform as _uniform
@@ -172,7 +172,7 @@ def light_samples(p, ns, ng, err, d, w, idx, kd, ks, mat, shininess, key, depth,
                     rz = 2.0 * cos_s * nsz - lz
                     rv = rx * view0 + ry * view1 + rz * view2
                     if rv > 0.0:
-                        sp = pow_whole(rv, n_shin) if n_shin else rv ** shin
+                        sp = power(rv, shin, n_shin)
                         t0 += ks[i, 0] * sp
                         t1 += ks[i, 1] * sp
                         t2 += ks[i, 2] * sp

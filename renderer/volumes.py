@@ -71,7 +71,7 @@ import numpy as np
 
 from .accel import T_INF, box_interval, sphere_interval
 from .jit import njit
-from .powers import pow_whole, whole_exponent
+from .powers import power, whole_exponent
 from .sampling import Dim, uniform
 from .textures.noise import _GX, _GY, _GZ, noise3, turbulence3
 
@@ -420,7 +420,6 @@ def march_kernel(o, d, seg, jitter, origin, step0, even, kind, const, perm, A, b
                 step = max(step0, chord / max_steps)  # bounded work per ray, same alpha law at the longer step
                 m = np.ceil(chord / step) + 1.0  # a bound: the loop ends at t >= t1
             expo = step / 0.01
-            unit_expo = expo == 1.0
             n_expo = whole_exponent(expo)  # a step that is a multiple of the seed's: no pow (renderer/powers.py)
             base = t0 + jitter[i] * step
             k = 0.0
@@ -463,24 +462,12 @@ def march_kernel(o, d, seg, jitter, origin, step0, even, kind, const, perm, A, b
                 evals += 1
                 k += 1.0
                 if f > 0.0:
-                    s0 = 1.0 - min(f * absorb[0], 1.0)
-                    if unit_expo:  # pow(s, 1) is s exactly
-                        ai0 = 1.0 - s0
-                    elif n_expo:
-                        ai0 = 1.0 - pow_whole(s0, n_expo)
-                    else:
-                        ai0 = 1.0 - s0 ** expo
+                    ai0 = 1.0 - power(1.0 - min(f * absorb[0], 1.0), expo, n_expo)
                     if grey:
                         ai1 = ai2 = ai0
                     else:
-                        s1 = 1.0 - min(f * absorb[1], 1.0)
-                        s2 = 1.0 - min(f * absorb[2], 1.0)
-                        if unit_expo:
-                            ai1, ai2 = 1.0 - s1, 1.0 - s2
-                        elif n_expo:
-                            ai1, ai2 = 1.0 - pow_whole(s1, n_expo), 1.0 - pow_whole(s2, n_expo)
-                        else:
-                            ai1, ai2 = 1.0 - s1 ** expo, 1.0 - s2 ** expo
+                        ai1 = 1.0 - power(1.0 - min(f * absorb[1], 1.0), expo, n_expo)
+                        ai2 = 1.0 - power(1.0 - min(f * absorb[2], 1.0), expo, n_expo)
                     a0 += (1.0 - a0) * ai0  # OVER, front to back
                     a1 += (1.0 - a1) * ai1
                     a2 += (1.0 - a2) * ai2

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from renderer.jit import njit
-from renderer.powers import MAX_WHOLE_EXPONENT, pow_whole, whole_exponent
+from renderer.powers import MAX_WHOLE_EXPONENT, pow_whole, power, whole_exponent
 
 
 @njit(cache=True, nrt=True)  # it allocates its output
@@ -35,3 +35,16 @@ def test_squaring_agrees_with_pow_to_n_ulps():
                                  (1025.0, 0), (-4.0, 0), (math.nan, 0), (math.inf, 0), (4.000000000000001, 0)])
 def test_only_whole_exponents_in_range_multiply_out(e, n):
     assert whole_exponent(e) == n
+
+
+@njit(cache=True)
+def _power(s, e):
+    return power(s, e, whole_exponent(e))
+
+
+def test_power_squares_whole_exponents_and_calls_pow_otherwise():
+    for s in (0.3, 0.97, 1e-3):
+        assert _power(s, 1.0) == s  # exactly: the seed's step and a shininess of 1
+        assert _power(s, 20.0) == _powers(np.array([s]), np.array([20]))[0]
+        assert _power(s, 2.5) == s ** 2.5
+        assert _power(s, 2000.0) == s ** 2000.0
