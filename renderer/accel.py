@@ -118,6 +118,11 @@ class Accelerator:
         # brute force in numba instead of Embree (a setting per accelerator, so tests can compare both paths)
         self.small_mesh = 0 < len(self.triangles) <= SMALL_MESH
 
+    @property
+    def uses_embree(self) -> bool:
+        """Whether triangle queries go to Embree (a mesh too big for the brute-force kernels)."""
+        return self.has_triangles and not self.small_mesh
+
     # Embree scenes cannot be pickled: build lazily, once per process.
     def embree(self):
         """Return the Embree scene, building it on first use."""

@@ -3,17 +3,12 @@
 `render_tile` renders one tile (what a service worker calls); `render_tiles`
 traces the pixels of several tiles as one wavefront and splits the result back
 into tiles; `render` renders a whole image as a few large wavefronts (batches of
-tiles of about `WAVEFRONT_SAMPLES` camera samples each), in this process or in a
-pool of worker processes.
+tiles of about `WAVEFRONT_SAMPLES` camera samples each), in this process or in
+several processes.
 
-The pool's workers are forked from this process after it has compiled the scene
-(and, when the kernels run on numba's JIT rather than the compiled module of
-renderer/jit.py, loaded the kernels the scene's stages use), so a worker starts in
-a few milliseconds with nothing to import, compile or load.  Embree scenes are never
-built before forking: each worker builds its own on its first triangle query
-(Embree's TBB thread pool does not survive a fork).  A process that has already
-started Embree forks its workers from a fresh fork server instead, and they
-compile the scene themselves.
+With several workers, renderer/workers.py shares the batches out between this
+process and worker processes forked from it after it has compiled the scene (or,
+once this process has started Embree, started from a fork server).
 
 Images are bit-identical whatever the tile size, batch size, tile order or
 number of workers: every random number is keyed by (seed, pixel, sample), and
@@ -35,7 +30,7 @@ from .compile import CompiledScene, get_compiled
 from .errors import RenderAborted
 from .film import Film
 from .memory import keep_freed_memory
-from .scene import Scene, canonical_json, parse_scene
+from .scene import Scene
 from .tiles import Tile, TileResult, split_tiles
 from .wavefront import miss_aovs
 
@@ -160,30 +155,6 @@ def plan_batches(compiled: CompiledScene, tiles: Sequence[Tile], workers: int = 
     return [list(tiles[b::n]) for b in range(n)]
 
 
-# --------------------------------------------------------------------------- worker processes
-
-_WORKER: dict = {}
-
-
-def _init_forked(compiled: CompiledScene) -> None:
-    # In a forked worker: keep the inherited compiled scene (a fork passes it without pickling); its
-    # Embree scene, never built before forking, is built here on first use.
-    compiled.accel.forget_embree()
-    _WORKER["compiled"] = compiled
-
-
-def _init_worker(scene_json: str, base_dir: str | None) -> None:
-    # In a worker of the fork server: compile the scene (the only cost not inherited).
-    scene = parse_scene(scene_json)
-    _WORKER["compiled"] = get_compiled(scene, AssetResolver(base_dir=base_dir))
-
-
-def _worker_batch(job: tuple[list[Tile], bool]) -> list[TileResult]:
-    # In a worker: return the TileResults of one batch (tiles, with AOVs?).
-    batch, aovs = job
-    return render_tiles(_WORKER["compiled"], batch, aovs=aovs)
-
-
 def warm_stages(compiled: CompiledScene) -> None:
     """Load the numba kernels of the stages `compiled` uses (from the on-disk cache), without Embree.
 
@@ -210,26 +181,6 @@ def warm_stages(compiled: CompiledScene) -> None:
         sample_uniform(probe, xs, ys)
     else:
         sample_adaptive(probe, xs, ys)
-
-
-def _pool(compiled: CompiledScene, scene: Scene, resolver: AssetResolver, workers: int):
-    # Return a process pool whose workers hold the compiled scene: forked from here when this process
-    # has not started Embree, else from a fork server (the workers then compile the scene).
-    import multiprocessing as mp
-
-    from .accel import embree_started
-    from .jit import mode
-
-    if not embree_started() and "fork" in mp.get_all_start_methods():
-        if mode() == "jit":  # compiled kernels need no loading; JIT ones are loaded once, here
-            warm_stages(compiled)
-        return mp.get_context("fork").Pool(workers, initializer=_init_forked, initargs=(compiled,))
-    method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
-    ctx = mp.get_context(method)
-    if method == "forkserver":  # the server imports the renderer (and numba) once for all its workers
-        ctx.set_forkserver_preload(["renderer.render", "renderer.integrator"])
-    base = str(resolver.base_dir) if resolver.base_dir is not None else None
-    return ctx.Pool(workers, initializer=_init_worker, initargs=(canonical_json(scene), base))
 
 
 def render(
@@ -268,9 +219,9 @@ def render(
         for batch in batches:
             add(render_tiles(compiled, batch, aovs=aovs))
     else:
-        with _pool(compiled, scene, resolver, min(workers, len(batches))) as pool:
-            for results in pool.imap_unordered(_worker_batch, [(b, aovs) for b in batches]):
-                add(results)
+        from .workers import run_batches
+
+        run_batches(compiled, scene, resolver, batches, min(workers, len(batches)), aovs, add)
     film.stats["wall_ms"] = int((time.perf_counter() - t0) * 1000)
     return film
 

@@ -1,0 +1,78 @@
+"""renderer/workers.py: batches shared between the calling process and its worker processes."""
+
+import os
+
+import numpy as np
+import pytest
+
+import renderer.accel as accel
+import renderer.render as R
+from renderer.render import render
+from renderer.scene import parse_scene
+
+from .helpers import scene_doc
+
+DOC = scene_doc(image={"width": 48, "height": 36}, sampling={"mode": "uniform", "spp": 2, "seed": 3})
+
+
+@pytest.fixture
+def forking(monkeypatch):
+    # Fork the children from this process whatever it has done before (the scene here has no mesh,
+    # so no child touches an inherited Embree).
+    monkeypatch.setattr(accel, "embree_started", lambda: False)
+    return monkeypatch
+
+
+@pytest.fixture(scope="module")
+def alone():
+    return render(parse_scene(DOC), tile_size=8)
+
+
+def patch_render_tiles(monkeypatch, before):
+    # Replace renderer.render.render_tiles (which the children inherit): `before(pid, parent_pid)`
+    # runs first in every call.
+    parent = os.getpid()
+    real = R.render_tiles
+
+    def wrapped(compiled, tiles, *args, **kwargs):
+        before(os.getpid(), parent)
+        return real(compiled, tiles, *args, **kwargs)
+
+    monkeypatch.setattr(R, "render_tiles", wrapped)
+
+
+def test_the_parent_renders_beside_its_child(forking, alone, tmp_path):
+    log = tmp_path / "pids"
+
+    def note(pid, parent):
+        with open(log, "a") as f:
+            f.write(f"{pid}\n")
+
+    patch_render_tiles(forking, note)
+    f = render(parse_scene(DOC), tile_size=8, workers=2, batch_samples=200)
+    assert np.array_equal(f.rgb, alone.rgb) and np.array_equal(f.samples, alone.samples)
+    assert f.done.all() and f.stats["camera"] == alone.stats["camera"]
+    pids = [int(p) for p in log.read_text().split()]
+    counts = {pid: pids.count(pid) for pid in pids}
+    assert len(counts) == 2 and os.getpid() in counts  # two workers in all: this process and one child
+    cs = R.get_compiled(parse_scene(DOC), R.AssetResolver())
+    assert len(pids) == len(R.plan_batches(cs, R.split_tiles(48, 36, 8), 2, 200))  # every batch once
+
+
+def test_children_that_die_lose_no_batch(forking, alone):
+    patch_render_tiles(forking, lambda pid, parent: pid != parent and os._exit(3))  # children die on their first claim
+    done = []
+    f = render(parse_scene(DOC), tile_size=8, workers=3, batch_samples=200,
+               progress=lambda result, n, total: done.append(result.tile.index))
+    assert np.array_equal(f.rgb, alone.rgb) and np.array_equal(f.samples, alone.samples)
+    assert sorted(done) == list(range(len(done))) and f.done.all()  # every tile exactly once
+
+
+def test_a_child_exception_reaches_the_caller(forking):
+    def fail(pid, parent):
+        if pid != parent:
+            raise ValueError(f"batch failed in {pid}")
+
+    patch_render_tiles(forking, fail)
+    with pytest.raises(ValueError, match="batch failed in"):
+        render(parse_scene(DOC), tile_size=8, workers=2, batch_samples=200)
