@@ -73,7 +73,8 @@ from .accel import T_INF, box_interval, sphere_interval
 from .jit import njit
 from .powers import power, whole_exponent
 from .sampling import Dim, uniform
-from .textures.noise import _GX, _GY, _GZ, noise3, turbulence3
+from .textures.noise import (_GX, _GY, _GZ, LINE_COLUMNS, NEAR_LIMIT, line_octave_noise, line_octave_start, noise3,
+                             turbulence3)
 
 ALPHA_STOP = 0.995  # early termination: stop marching once every channel's alpha passes this
 MAX_STEPS = 100_000  # per ray and volume: a longer chord is marched in chord / MAX_STEPS steps (no hung worker)
@@ -392,12 +393,14 @@ def _falloff(x, y, z, sphere, half):
 @njit(cache=True)
 def march_kernel(o, d, seg, jitter, origin, step0, even, kind, const, perm, A, b, freq, octaves, lam, omega,
                  dscale, offset, falloff, sphere, half, absorb, alpha_stop, max_steps, grid, glo, cell, skip,
-                 alpha_out, counts):
+                 lines, alpha_out, counts):
     """March every ray through its segment seg[i] = (t0, t1); write accumulated alpha (n,3).
 
     The samples are t0 + (jitter[i] + k) * step for k = 0, 1, ... while below t1 (``even``: the chord in
     ceil(chord / step0) equal steps, k < that count).  With ``skip``, samples in majorant-grid cells of
-    bound 0 are jumped over without evaluating the density.  Adds (lattice samples, density
+    bound 0 are jumped over without evaluating the density.  Noise densities are evaluated along the
+    ray's line, one row of ``lines`` (max(octaves, 1), LINE_COLUMNS) float64 scratch per octave
+    (renderer/textures/noise.py, "noise along a line").  Adds (lattice samples, density
     evaluations) to counts (2,) int64; returns nothing.
     """
     n = o.shape[0]
@@ -422,6 +425,31 @@ def march_kernel(o, d, seg, jitter, origin, step0, even, kind, const, perm, A, b
             expo = step / 0.01
             n_expo = whole_exponent(expo)  # a step that is a multiple of the seed's: no pow (renderer/powers.py)
             base = t0 + jitter[i] * step
+            # the noise's octave-0 point at sample k: p0 + k * dp (a line through noise space)
+            line = False
+            if kind == 1 or kind == 2:
+                x0 = o[i, 0] + base * d[i, 0] - origin[0]
+                y0 = o[i, 1] + base * d[i, 1] - origin[1]
+                z0 = o[i, 2] + base * d[i, 2] - origin[2]
+                p0x = (A[0, 0] * x0 + A[0, 1] * y0 + A[0, 2] * z0 + b[0]) * freq
+                p0y = (A[1, 0] * x0 + A[1, 1] * y0 + A[1, 2] * z0 + b[1]) * freq
+                p0z = (A[2, 0] * x0 + A[2, 1] * y0 + A[2, 2] * z0 + b[2]) * freq
+                dpx = (A[0, 0] * d[i, 0] + A[0, 1] * d[i, 1] + A[0, 2] * d[i, 2]) * freq * step
+                dpy = (A[1, 0] * d[i, 0] + A[1, 1] * d[i, 1] + A[1, 2] * d[i, 2]) * freq * step
+                dpz = (A[2, 0] * d[i, 0] + A[2, 1] * d[i, 1] + A[2, 2] * d[i, 2]) * freq * step
+                n_oct = octaves if kind == 2 else 1
+                fmax = 1.0
+                for _ in range(n_oct - 1):
+                    fmax *= lam
+                reach = max(abs(p0x), abs(p0y), abs(p0z), abs(p0x + m * dpx), abs(p0y + m * dpy),
+                            abs(p0z + m * dpz)) * fmax
+                line = reach < NEAR_LIMIT  # also False for NaN: such rays take the pointwise path
+                if line:
+                    f_oct = 1.0
+                    for j in range(n_oct):
+                        line_octave_start(lines, j, p0x * f_oct, p0y * f_oct, p0z * f_oct, dpx * f_oct,
+                                          dpy * f_oct, dpz * f_oct)
+                        f_oct *= lam
             k = 0.0
             while k < m:
                 t = base + k * step
@@ -455,7 +483,18 @@ def march_kernel(o, d, seg, jitter, origin, step0, even, kind, const, perm, A, b
                                 knext = k + 1.0 if math.isfinite(texit) else m
                             k = knext
                             continue
-                f = _density(kind, x, y, z, const, perm, A, b, freq, octaves, lam, omega) - offset
+                if line:
+                    if kind == 1:
+                        v = 0.5 * (line_octave_noise(lines, 0, k, perm) + 1.0)
+                    else:
+                        v = 0.0
+                        a_oct = 1.0
+                        for j in range(octaves):
+                            v += abs(line_octave_noise(lines, j, k, perm)) * a_oct
+                            a_oct *= omega
+                    f = min(max(v, 0.0), 1.0) - offset
+                else:
+                    f = _density(kind, x, y, z, const, perm, A, b, freq, octaves, lam, omega) - offset
                 if falloff:
                     f *= _falloff(x, y, z, sphere, half)
                 f *= dscale
@@ -575,6 +614,11 @@ def march_numpy(vol: CompiledVolume, o: np.ndarray, d: np.ndarray, seg: np.ndarr
     return alpha, samples
 
 
+def line_table(vol: CompiledVolume) -> np.ndarray:
+    """Return march_kernel's scratch table for `vol`'s noise octaves, (max(octaves, 1), LINE_COLUMNS) float64."""
+    return np.empty((max(int(vol.octaves), 1), LINE_COLUMNS))
+
+
 def march(vol: CompiledVolume, o: np.ndarray, d: np.ndarray, seg: np.ndarray, jitter: np.ndarray,
           stats: Counter, shadow: bool = False, factor: float = 1.0) -> np.ndarray:
     """Return (n,3) accumulated alpha of rays marched through `vol` along their segments.
@@ -595,7 +639,7 @@ def march(vol: CompiledVolume, o: np.ndarray, d: np.ndarray, seg: np.ndarray, ji
             np.ascontiguousarray(jitter, np.float64), vol.origin, step0, shadow, vol.kind, vol.const, vol.perm,
             vol.A, vol.b, vol.frequency, vol.octaves, vol.lam, vol.omega, vol.density_scale, vol.density_offset,
             vol.falloff, vol.shape == "sphere", vol.half, vol.absorption, ALPHA_STOP, float(MAX_STEPS),
-            vol.grid, vol.grid_lo, vol.cell, SKIP_EMPTY, alpha, counts)
+            vol.grid, vol.grid_lo, vol.cell, SKIP_EMPTY, line_table(vol), alpha, counts)
     stats["volume_steps"] += int(counts[0])
     stats["volume_density_evals"] += int(counts[1])
     if shadow:

@@ -203,6 +203,105 @@ def turbulence3_aa(x, y, z, perm, octaves, lam, omega, fw):
     return total
 
 
+# --------------------------------------------------------------------------- noise along a line
+#
+# A ray marcher samples the noise of one octave at q(k) = q0 + k * dq, k = 0, 1, 2, ... (evenly
+# spaced points of a line), and at the coarse octaves many consecutive samples fall in the same
+# lattice cell.  Inside a cell, each corner's gradient term g . (q(k) - corner) is linear in k:
+# g . (q0 - corner) + k (g . dq).  `line_octave_start` sets up one octave's row of a scratch table
+# (n_octaves, LINE_COLUMNS) float64; `line_octave_noise` then returns noise3(q(k)) for any k,
+# re-reading the permutation and gradient tables only when the sample enters another cell and
+# otherwise paying one multiply-add per corner (plus the fade curves and the blend).
+#
+# Every value depends only on (q0, dq, k): the same whichever samples were evaluated before, so a
+# marcher that skips samples gets the same numbers.  They differ from noise3(q(k)) by rounding
+# (about 1e-13 relative; the corner terms are formed at q0 rather than at q(k)).  The table is
+# worth it only while a sample rarely leaves its cell: `line_octave_start` marks a row direct
+# (plain noise3 per sample) when the step crosses more than LINE_MAX_CROSSINGS cell faces per
+# sample on average.  bench/RESULTS.md (``kernels``) has the measurements.
+
+LINE_COLUMNS = 26  # q0 (3), dq (3), cached cell (3), corner intercepts (8), corner slopes (8), use-table flag
+LINE_MAX_CROSSINGS = 0.25
+
+
+@njit(cache=True, inline="always")
+def line_octave_start(table, j, q0x, q0y, q0z, dqx, dqy, dqz):
+    """Set up row j of `table` (n, LINE_COLUMNS) for the line q0 + k dq; returns nothing."""
+    table[j, 0] = q0x
+    table[j, 1] = q0y
+    table[j, 2] = q0z
+    table[j, 3] = dqx
+    table[j, 4] = dqy
+    table[j, 5] = dqz
+    table[j, 6] = math.nan  # no cell cached yet
+    table[j, 25] = 1.0 if abs(dqx) + abs(dqy) + abs(dqz) <= LINE_MAX_CROSSINGS else 0.0
+
+
+@njit(cache=True, inline="always")
+def _corner_terms(table, j, col, gi, cx, cy, cz):
+    # store corner gradient gi's intercept g . (q0 - c) at `col` and slope g . dq at `col + 8`
+    gx = _GX[gi & 15]
+    gy = _GY[gi & 15]
+    gz = _GZ[gi & 15]
+    table[j, col] = gx * (table[j, 0] - cx) + gy * (table[j, 1] - cy) + gz * (table[j, 2] - cz)
+    table[j, col + 8] = gx * table[j, 3] + gy * table[j, 4] + gz * table[j, 5]
+
+
+@njit(cache=True, inline="always")
+def line_octave_noise(table, j, k, perm):
+    """Return the noise of row j's line at sample k (a finite point below NEAR_LIMIT: no checks)."""
+    x = table[j, 0] + k * table[j, 3]
+    y = table[j, 1] + k * table[j, 4]
+    z = table[j, 2] + k * table[j, 5]
+    fx = np.floor(x)
+    fy = np.floor(y)
+    fz = np.floor(z)
+    if table[j, 25] == 0.0:
+        return _lattice_noise(x - fx, y - fy, z - fz, int(fx) & 255, int(fy) & 255, int(fz) & 255, perm)
+    if not (fx == table[j, 6] and fy == table[j, 7] and fz == table[j, 8]):
+        table[j, 6] = fx
+        table[j, 7] = fy
+        table[j, 8] = fz
+        xi = int(fx) & 255
+        yi = int(fy) & 255
+        zi = int(fz) & 255
+        a = perm[xi] + yi
+        aa = perm[a] + zi
+        ab = perm[a + 1] + zi
+        b = perm[xi + 1] + yi
+        ba = perm[b] + zi
+        bb = perm[b + 1] + zi
+        x1 = fx + 1.0
+        y1 = fy + 1.0
+        z1 = fz + 1.0
+        _corner_terms(table, j, 9, perm[aa], fx, fy, fz)
+        _corner_terms(table, j, 10, perm[ba], x1, fy, fz)
+        _corner_terms(table, j, 11, perm[ab], fx, y1, fz)
+        _corner_terms(table, j, 12, perm[bb], x1, y1, fz)
+        _corner_terms(table, j, 13, perm[aa + 1], fx, fy, z1)
+        _corner_terms(table, j, 14, perm[ba + 1], x1, fy, z1)
+        _corner_terms(table, j, 15, perm[ab + 1], fx, y1, z1)
+        _corner_terms(table, j, 16, perm[bb + 1], x1, y1, z1)
+    u = _fade(x - fx)
+    v = _fade(y - fy)
+    w = _fade(z - fz)
+    g000 = table[j, 9] + k * table[j, 17]
+    g100 = table[j, 10] + k * table[j, 18]
+    g010 = table[j, 11] + k * table[j, 19]
+    g110 = table[j, 12] + k * table[j, 20]
+    g001 = table[j, 13] + k * table[j, 21]
+    g101 = table[j, 14] + k * table[j, 22]
+    g011 = table[j, 15] + k * table[j, 23]
+    g111 = table[j, 16] + k * table[j, 24]
+    l00 = g000 + u * (g100 - g000)
+    l10 = g010 + u * (g110 - g010)
+    l01 = g001 + u * (g101 - g001)
+    l11 = g011 + u * (g111 - g011)
+    l0 = l00 + v * (l10 - l00)
+    l1 = l01 + v * (l11 - l01)
+    return l0 + w * (l1 - l0)
+
+
 @njit(cache=True, inline="always")
 def _sinc_box(f, fw):
     # mean of sin(2 pi f s) over a box of width fw centred at s = sin(2 pi f s) * sinc(f fw)

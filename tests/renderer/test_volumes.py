@@ -157,7 +157,7 @@ def _kernel(vol, o, d, seg, jitter, step0, even, skip):
                    vol.origin, step0, even, vol.kind, vol.const, vol.perm, vol.A, vol.b, vol.frequency,
                    vol.octaves, vol.lam, vol.omega, vol.density_scale, vol.density_offset, vol.falloff,
                    vol.shape == "sphere", vol.half, vol.absorption, V.ALPHA_STOP, float(V.MAX_STEPS),
-                   vol.grid, vol.grid_lo, vol.cell, skip, alpha, counts)
+                   vol.grid, vol.grid_lo, vol.cell, skip, V.line_table(vol), alpha, counts)
     return alpha, counts
 
 
