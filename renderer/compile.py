@@ -468,6 +468,12 @@ _CACHE: "OrderedDict[str, CompiledScene]" = OrderedDict()
 _CACHE_SIZE = 4
 
 
+def forget_inherited_embree() -> None:
+    """In a forked process: drop the Embree scenes the cached compiled scenes inherited (each is rebuilt on use)."""
+    for compiled in _CACHE.values():
+        compiled.accel.forget_embree()
+
+
 def get_compiled(scene: Scene, resolver: AssetResolver | None = None) -> CompiledScene:
     """Return the compiled scene, compiling at most once per process per scene content (LRU of 4)."""
     key = scene.content_hash()

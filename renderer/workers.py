@@ -1,48 +1,60 @@
 """Worker processes for `renderer.render.render`: batches of tiles shared out between processes.
 
 `run_batches` renders a list of batches (lists of tiles) with `workers` processes in all, and the
-calling process is one of them whenever it can be: its heap, kernels and caches are already warm
-from compiling the scene, whereas a forked child writes to fresh (copy-on-write or zeroed) pages
-for its first wavefronts.  On scenes/classic.json at 512x512, 4 spp, two forked children spent
-9% more CPU on the same batches than the parent alone, and the parent sat idle while they worked
-(bench/RESULTS.md, ``kernels``).
+calling process is one of them whenever it can be: its heap, kernels and caches are warm, whereas
+a new process writes to fresh pages for its first wavefronts.
 
-Every process claims the next batch from one shared counter, so the batches are shared out as
-they finish, and sends its results to the parent through a queue; the parent renders its own
-claims in between.  The images do not depend on which process renders a batch (see
-renderer/render.py).
+The worker processes outlive a render.  A process forked for one render and ended after it makes
+both sides pay page faults: the fork write-protects every page the two share, so each first
+write after it (the parent's wavefront arrays, every Python object whose reference count
+changes) takes a fault.  On scenes/classic.json at 512x512, 4 spp, the two processes of a
+two-worker render took 20,000 such faults and spent 10% more CPU than one process alone; two
+long-lived processes rendering side by side spend 1-2% more (bench/RESULTS.md, ``kernels``).
+So the first render that needs workers starts them, later renders reuse them (a script rendering
+many scenes, `tessera demo`), and they end with this process, after IDLE_SECONDS without work, or
+at `shutdown`.
 
-Where the children come from:
+Every render, each process claims the next batch from one shared counter, so the batches are
+shared out as they finish; the workers send their results to the caller through a queue and
+the caller renders its own claims in between.  Images do not depend on which process renders
+a batch (see renderer/render.py).
 
-- **fork** (the default on Linux), when this process has not started Embree: the children
-  inherit the compiled scene and the loaded kernels and start in milliseconds.  Embree's TBB
-  thread pool does not survive a fork, so a child builds its own Embree scene on its first
-  triangle query, and the parent does not render batches of a scene Embree traverses: building
-  Embree here would send every later render of this process through the fork server.
-- **forkserver** (or spawn), once this process has started Embree: the children compile the
-  scene from its canonical JSON; the parent, whose Embree scene is built, renders too.
+Where the workers come from:
 
-A child that raises sends the exception to the parent, which raises it.  A child that dies
-without a word (killed, or out of memory) loses only the batch it held: once no child is left,
-the parent renders every batch that never came back.
+- **fork** (the default on Linux), when this process has not started Embree: they inherit the
+  imported renderer, the loaded kernels and the compiled scenes (renderer.compile's cache), so
+  the first render starts in milliseconds.  Embree's TBB thread pool does not survive a fork: a
+  worker forgets inherited Embree scenes and builds its own on its first triangle query, and
+  the caller does not render batches of a scene Embree traverses (that would start Embree here
+  and send every later pool through the fork server).
+- **forkserver** (or spawn), once this process has started Embree.
+
+A worker is sent each render's scene as canonical JSON and compiles it unless its compile cache
+already holds it.  A worker that raises sends the exception, which `run_batches` raises after
+ending the pool.  A worker that dies without a word (killed, out of memory) loses only the batch
+it held: once every other worker is done, the caller renders whatever never came back.
 """
 
 from __future__ import annotations
 
+import atexit
+import itertools
+import os
 import pickle
 import queue
 import signal
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 from .assets import AssetResolver
-from .compile import CompiledScene, get_compiled
+from .compile import CompiledScene, forget_inherited_embree, get_compiled
 from .scene import Scene, canonical_json, parse_scene
 from .tiles import Tile, TileResult
 
-__all__ = ["run_batches"]
+__all__ = ["run_batches", "shutdown", "IDLE_SECONDS"]
 
-# How often (s) a parent with nothing left to render checks that its children are alive.
-_POLL_S = 0.05
+IDLE_SECONDS = 120.0  # a worker without a render for this long exits (the next render starts another)
+_POLL_S = 0.05  # how often a caller waiting on its workers checks that they are alive
+_DONE = -2  # a result index: this worker has claimed all it will of this render
 
 
 def _claim(counter) -> int:
@@ -62,22 +74,120 @@ def _picklable(exc: BaseException) -> BaseException:
         return RuntimeError(f"{type(exc).__name__}: {exc}")
 
 
-def _child(source: tuple, batches: Sequence[Sequence[Tile]], aovs: bool, counter, results) -> None:
-    # In a worker process: render claimed batches until none is left, putting (index, results,
-    # exception) on `results`.  `source` is ("inherited", compiled) or ("json", scene_json, base_dir).
+def _worker(forked: bool, tasks, counter, results) -> None:
+    # A worker process: for each task (render id, scene JSON, base dir, batches, aovs) from the `tasks`
+    # pipe, render claimed batches, putting (render id, index, results, exception) on `results`, then
+    # (render id, _DONE, its pid, None).  Returns on None, end of file, or IDLE_SECONDS without a task.
     from .render import render_tiles
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops us
-    try:
-        if source[0] == "inherited":
-            compiled = source[1]
-            compiled.accel.forget_embree()  # the parent's handle (if any) is not this process's
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the caller's to handle: it ends us
+    if forked:
+        forget_inherited_embree()
+    while True:
+        try:
+            if not tasks.poll(IDLE_SECONDS):
+                return
+            task = tasks.recv()
+        except (EOFError, OSError):
+            return
+        if task is None:
+            return
+        rid, scene_json, base_dir, batches, aovs = task
+        try:
+            compiled = get_compiled(parse_scene(scene_json), AssetResolver(base_dir=base_dir))
+            while (i := _claim(counter)) < len(batches):
+                results.put((rid, i, render_tiles(compiled, batches[i], aovs=aovs), None))
+        except BaseException as exc:  # noqa: BLE001 - every failure is reported to the caller
+            results.put((rid, -1, None, _picklable(exc)))
+        results.put((rid, _DONE, os.getpid(), None))
+
+
+class _Pool:
+    """Worker processes of one start method, with the counter and result queue they share."""
+
+    def __init__(self, ctx: Any, forked: bool):
+        self.ctx = ctx
+        self.forked = forked
+        self.counter = ctx.Value("q", 0)
+        self.results = ctx.Queue()
+        self.workers: list[tuple[Any, Any]] = []  # (process, the caller's end of its task pipe)
+
+    def alive(self) -> list[tuple[Any, Any]]:
+        # Return the live workers, dropping the dead ones.
+        self.workers = [(p, c) for p, c in self.workers if p.is_alive()]
+        return self.workers
+
+    def grow(self, n: int) -> None:
+        # Start workers until there are n.
+        while len(self.alive()) < n:
+            mine, theirs = self.ctx.Pipe()
+            p = self.ctx.Process(target=_worker, args=(self.forked, theirs, self.counter, self.results), daemon=True)
+            p.start()
+            theirs.close()
+            self.workers.append((p, mine))
+
+    def close(self) -> None:
+        # End every worker and release the queue.
+        for p, c in self.workers:
+            try:
+                c.send(None)
+            except OSError:
+                pass
+        for p, c in self.workers:
+            p.join(0.5)
+            if p.is_alive():
+                p.terminate()
+                p.join()
+            c.close()
+        self.workers = []
+        self.results.close()
+        self.results.join_thread()
+
+
+_POOL: _Pool | None = None
+_RENDER_IDS = itertools.count(1)
+
+
+def shutdown() -> None:
+    """End the worker processes (they also end with this process, or after IDLE_SECONDS idle)."""
+    global _POOL
+    if _POOL is not None:
+        pool, _POOL = _POOL, None
+        pool.close()
+
+
+atexit.register(shutdown)
+
+
+def _pool_for(compiled: CompiledScene, n: int) -> _Pool:
+    # Return the pool with at least n live workers, starting it (or a replacement) as needed.
+    global _POOL
+    import multiprocessing as mp
+
+    from .accel import embree_started
+    from .jit import mode
+
+    can_fork = not embree_started() and "fork" in mp.get_all_start_methods()
+    pool = _POOL
+    if pool is not None and len(pool.alive()) < n and pool.forked and not can_fork:
+        shutdown()  # it needs more workers, and this process can no longer fork them
+        pool = None
+    if pool is None:
+        if can_fork:
+            if mode() == "jit":
+                from .render import warm_stages
+
+                warm_stages(compiled)  # compiled kernels need no loading; JIT ones are loaded once, here
+            pool = _Pool(mp.get_context("fork"), forked=True)
         else:
-            compiled = get_compiled(parse_scene(source[1]), AssetResolver(base_dir=source[2]))
-        while (i := _claim(counter)) < len(batches):
-            results.put((i, render_tiles(compiled, batches[i], aovs=aovs), None))
-    except BaseException as exc:  # noqa: BLE001 - every failure is reported to the parent
-        results.put((-1, None, _picklable(exc)))
+            method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+            ctx = mp.get_context(method)
+            if method == "forkserver":  # the server imports the renderer (and numba) once for all its workers
+                ctx.set_forkserver_preload(["renderer.render", "renderer.integrator"])
+            pool = _Pool(ctx, forked=False)
+        _POOL = pool
+    pool.grow(n)
+    return pool
 
 
 def run_batches(compiled: CompiledScene, scene: Scene, resolver: AssetResolver,
@@ -87,74 +197,61 @@ def run_batches(compiled: CompiledScene, scene: Scene, resolver: AssetResolver,
 
     Batches finish in any order.  Raises the first exception a worker raised.
     """
-    import multiprocessing as mp
-
     from .accel import embree_started
-    from .jit import mode
-    from .render import render_tiles, warm_stages
+    from .render import render_tiles
 
-    started = embree_started()
-    fork = not started and "fork" in mp.get_all_start_methods()
-    # The parent renders unless that would start Embree here (see the module docstring).
-    parent_renders = started or not compiled.accel.uses_embree
-    if fork:
-        ctx = mp.get_context("fork")
-        if mode() == "jit":
-            warm_stages(compiled)  # compiled kernels need no loading; JIT ones are loaded once, here
-        source: tuple = ("inherited", compiled)
-    else:
-        method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
-        ctx = mp.get_context(method)
-        if method == "forkserver":  # the server imports the renderer (and numba) once for all its children
-            ctx.set_forkserver_preload(["renderer.render", "renderer.integrator"])
-        base = str(resolver.base_dir) if resolver.base_dir is not None else None
-        source = ("json", canonical_json(scene), base)
-
+    # The caller renders unless that would start Embree here (see the module docstring).
+    caller_renders = embree_started() or not compiled.accel.uses_embree
+    n_workers = max(1, workers - 1) if caller_renders else workers
+    pool = _pool_for(compiled, n_workers)
     n = len(batches)
-    counter = ctx.Value("q", 0)
-    results = ctx.Queue()
-    children = [ctx.Process(target=_child, args=(source, batches, aovs, counter, results), daemon=True)
-                for _ in range(max(1, workers - 1) if parent_renders else workers)]
+    rid = next(_RENDER_IDS)
+    base = str(resolver.base_dir) if resolver.base_dir is not None else None
+    pool.counter.value = 0  # every worker is idle between renders: none can claim from it yet
+    task = (rid, canonical_json(scene), base, [list(b) for b in batches], aovs)
+    busy = []
+    for p, conn in pool.workers[:n_workers]:
+        try:
+            conn.send(task)
+            busy.append(p)
+        except OSError:  # it has just exited (idle, or killed)
+            pass
     pending = set(range(n))
+    finished: set[int] = set()  # pids of the workers that have sent everything they will for this render
 
-    def receive(item: tuple) -> None:
-        i, res, exc = item
+    def drain(timeout: float | None) -> bool:
+        # Receive one message (waiting up to `timeout`; None: not at all); return whether there was one.
+        try:
+            r, i, res, exc = pool.results.get(timeout=timeout) if timeout else pool.results.get_nowait()
+        except queue.Empty:
+            return False
+        if r != rid:  # cannot happen: a render that raises ends the pool
+            return True
         if exc is not None:
             raise exc
-        pending.discard(i)
-        add(res)
+        if i == _DONE:
+            finished.add(res)
+        else:
+            pending.discard(i)
+            add(res)
+        return True
 
     try:
-        for child in children:
-            child.start()
-        while parent_renders and (i := _claim(counter)) < n:
+        while caller_renders and (i := _claim(pool.counter)) < n:
             res = render_tiles(compiled, batches[i], aovs=aovs)
             pending.discard(i)
             add(res)
-            while True:  # what the children have finished meanwhile
-                try:
-                    receive(results.get_nowait())
-                except queue.Empty:
-                    break
-        while pending:
-            try:
-                receive(results.get(timeout=_POLL_S))
-            except queue.Empty:
-                if any(child.is_alive() for child in children):
-                    continue
-                try:  # a child's last results may still be in the pipe
-                    receive(results.get(timeout=_POLL_S))
-                    continue
-                except queue.Empty:
+            while drain(None):  # what the workers have finished meanwhile
+                pass
+        while not all(p.pid in finished for p in busy):
+            if drain(_POLL_S):
+                continue
+            if all(p.pid in finished or not p.is_alive() for p in busy):
+                while drain(_POLL_S):  # a dead worker's last results may still be in the pipe
                     pass
-                for i in sorted(pending):  # claimed by a child that died: render them here
-                    add(render_tiles(compiled, batches[i], aovs=aovs))
-                pending.clear()
-    finally:
-        for child in children:
-            if child.is_alive():
-                child.terminate()
-        for child in children:
-            child.join()
-        results.close()
-        results.join_thread()
+                break
+        for i in sorted(pending):  # claimed by a worker that died (or by none): render them here
+            add(render_tiles(compiled, batches[i], aovs=aovs))
+    except BaseException:
+        shutdown()  # its workers may still be busy with this render: the next one starts afresh
+        raise

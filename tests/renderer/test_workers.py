@@ -7,6 +7,7 @@ import pytest
 
 import renderer.accel as accel
 import renderer.render as R
+import renderer.workers as W
 from renderer.render import render
 from renderer.scene import parse_scene
 
@@ -17,10 +18,12 @@ DOC = scene_doc(image={"width": 48, "height": 36}, sampling={"mode": "uniform", 
 
 @pytest.fixture
 def forking(monkeypatch):
-    # Fork the children from this process whatever it has done before (the scene here has no mesh,
-    # so no child touches an inherited Embree).
+    # Fresh workers forked from this process whatever it has done before (the scene here has no
+    # mesh, so no worker touches an inherited Embree); they inherit the test's patches.
+    W.shutdown()
     monkeypatch.setattr(accel, "embree_started", lambda: False)
-    return monkeypatch
+    yield monkeypatch
+    W.shutdown()
 
 
 @pytest.fixture(scope="module")
@@ -76,3 +79,26 @@ def test_a_child_exception_reaches_the_caller(forking):
     patch_render_tiles(forking, fail)
     with pytest.raises(ValueError, match="batch failed in"):
         render(parse_scene(DOC), tile_size=8, workers=2, batch_samples=200)
+
+
+def test_workers_outlive_a_render_and_end_when_idle(forking, alone, tmp_path):
+    log = tmp_path / "pids"
+
+    def note(pid, parent):
+        if pid != parent:
+            with open(log, "a") as f:
+                f.write(f"{pid}\n")
+
+    patch_render_tiles(forking, note)
+    forking.setattr(W, "IDLE_SECONDS", 1.0)
+    first = render(parse_scene(DOC), tile_size=8, workers=2, batch_samples=200)
+    second = render(parse_scene(DOC), tile_size=8, workers=2, batch_samples=200)
+    assert np.array_equal(first.rgb, second.rgb) and np.array_equal(second.rgb, alone.rgb)
+    assert len(set(log.read_text().split())) == 1  # the same worker rendered for both
+    (worker, _), = W._POOL.workers
+    worker.join(10)
+    assert not worker.is_alive()  # it ended, idle
+    log.unlink()
+    third = render(parse_scene(DOC), tile_size=8, workers=2, batch_samples=200)
+    assert np.array_equal(third.rgb, alone.rgb)
+    assert int(log.read_text().split()[0]) != worker.pid  # a new one took its place
