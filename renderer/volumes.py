@@ -451,6 +451,7 @@ def march_kernel(o, d, seg, jitter, origin, step0, even, kind, const, perm, A, b
                                           dpy * f_oct, dpz * f_oct)
                         f_oct *= lam
             k = 0.0
+            t_check = -math.inf  # the march looks at the majorant grid again at or past this t
             while k < m:
                 t = base + k * step
                 if not even and t >= t1:
@@ -458,7 +459,7 @@ def march_kernel(o, d, seg, jitter, origin, step0, even, kind, const, perm, A, b
                 x = o[i, 0] + t * d[i, 0] - origin[0]
                 y = o[i, 1] + t * d[i, 1] - origin[1]
                 z = o[i, 2] + t * d[i, 2] - origin[2]
-                if skip:
+                if skip and not t < t_check:
                     gx = (x - glo[0]) / cell[0]
                     gy = (y - glo[1]) / cell[1]
                     gz = (z - glo[2]) / cell[2]
@@ -466,18 +467,24 @@ def march_kernel(o, d, seg, jitter, origin, step0, even, kind, const, perm, A, b
                         ix = int(min(max(np.floor(gx), 0.0), nx - 1.0))
                         iy = int(min(max(np.floor(gy), 0.0), ny - 1.0))
                         iz = int(min(max(np.floor(gz), 0.0), nz - 1.0))
-                        if grid[ix, iy, iz] <= 0.0:
+                        # where the ray leaves this cell
+                        texit = math.inf
+                        if d[i, 0] != 0.0:
+                            bx = glo[0] + (ix + (1 if d[i, 0] > 0.0 else 0)) * cell[0]
+                            texit = min(texit, t + (bx - x) / d[i, 0])
+                        if d[i, 1] != 0.0:
+                            by = glo[1] + (iy + (1 if d[i, 1] > 0.0 else 0)) * cell[1]
+                            texit = min(texit, t + (by - y) / d[i, 1])
+                        if d[i, 2] != 0.0:
+                            bz = glo[2] + (iz + (1 if d[i, 2] > 0.0 else 0)) * cell[2]
+                            texit = min(texit, t + (bz - z) / d[i, 2])
+                        if grid[ix, iy, iz] > 0.0:
+                            # the cell may hold density: look at the grid again once past its exit (a
+                            # sample that rounding puts in the next cell before then is evaluated, and if
+                            # that cell is empty its density is <= 0: the same alpha either way)
+                            t_check = texit
+                        else:
                             # jump to the first sample at or past where the ray leaves this empty cell
-                            texit = math.inf
-                            if d[i, 0] != 0.0:
-                                bx = glo[0] + (ix + (1 if d[i, 0] > 0.0 else 0)) * cell[0]
-                                texit = min(texit, t + (bx - x) / d[i, 0])
-                            if d[i, 1] != 0.0:
-                                by = glo[1] + (iy + (1 if d[i, 1] > 0.0 else 0)) * cell[1]
-                                texit = min(texit, t + (by - y) / d[i, 1])
-                            if d[i, 2] != 0.0:
-                                bz = glo[2] + (iz + (1 if d[i, 2] > 0.0 else 0)) * cell[2]
-                                texit = min(texit, t + (bz - z) / d[i, 2])
                             knext = np.ceil((texit - base) / step - 1e-6)  # -1e-6: never past a sample of the next cell
                             if not knext > k:  # also NaN; the ray stays in this cell forever: nothing left to add
                                 knext = k + 1.0 if math.isfinite(texit) else m
