@@ -474,11 +474,22 @@ def forget_inherited_embree() -> None:
         compiled.accel.forget_embree()
 
 
-def get_compiled(scene: Scene, resolver: AssetResolver | None = None) -> CompiledScene:
-    """Return the compiled scene, compiling at most once per process per scene content (LRU of 4)."""
+def cache_key(scene: Scene, resolver: AssetResolver | None = None) -> str:
+    """Return the key `get_compiled` caches `scene` under: its content and the folder its assets resolve from."""
     key = scene.content_hash()
     if resolver is not None and resolver.base_dir is not None:
         key = hashlib.sha256(f"{key}:{resolver.base_dir}".encode()).hexdigest()
+    return key
+
+
+def cached(key: str) -> CompiledScene | None:
+    """Return the compiled scene cached under `key` (see `cache_key`), or None."""
+    return _CACHE.get(key)
+
+
+def get_compiled(scene: Scene, resolver: AssetResolver | None = None) -> CompiledScene:
+    """Return the compiled scene, compiling at most once per process per scene content (LRU of 4)."""
+    key = cache_key(scene, resolver)
     hit = _CACHE.get(key)
     if hit is not None:
         _CACHE.move_to_end(key)

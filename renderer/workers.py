@@ -30,7 +30,7 @@ Where the workers come from:
 - **forkserver** (or spawn), once this process has started Embree.
 
 A worker is sent each render's scene as canonical JSON and compiles it unless its compile cache
-already holds it.  A worker that raises sends the exception, which `run_batches` raises after
+already holds it (looked up by key first, so an inherited scene is not even parsed).  A worker that raises sends the exception, which `run_batches` raises after
 ending the pool.  A worker that dies without a word (killed, out of memory) loses only the batch
 it held: once every other worker is done, the caller renders whatever never came back.
 """
@@ -43,10 +43,11 @@ import os
 import pickle
 import queue
 import signal
+import threading
 from typing import Any, Callable, Sequence
 
 from .assets import AssetResolver
-from .compile import CompiledScene, forget_inherited_embree, get_compiled
+from .compile import CompiledScene, cache_key, cached, forget_inherited_embree, get_compiled
 from .scene import Scene, canonical_json, parse_scene
 from .tiles import Tile, TileResult
 
@@ -75,7 +76,7 @@ def _picklable(exc: BaseException) -> BaseException:
 
 
 def _worker(forked: bool, tasks, counter, results) -> None:
-    # A worker process: for each task (render id, scene JSON, base dir, batches, aovs) from the `tasks`
+    # A worker process: for each task (render id, compile-cache key, scene JSON, base dir, batches, aovs) from `tasks`
     # pipe, render claimed batches, putting (render id, index, results, exception) on `results`, then
     # (render id, _DONE, its pid, None).  Returns on None, end of file, or IDLE_SECONDS without a task.
     from .render import render_tiles
@@ -92,9 +93,9 @@ def _worker(forked: bool, tasks, counter, results) -> None:
             return
         if task is None:
             return
-        rid, scene_json, base_dir, batches, aovs = task
+        rid, key, scene_json, base_dir, batches, aovs = task
         try:
-            compiled = get_compiled(parse_scene(scene_json), AssetResolver(base_dir=base_dir))
+            compiled = cached(key) or get_compiled(parse_scene(scene_json), AssetResolver(base_dir=base_dir))
             while (i := _claim(counter)) < len(batches):
                 results.put((rid, i, render_tiles(compiled, batches[i], aovs=aovs), None))
         except BaseException as exc:  # noqa: BLE001 - every failure is reported to the caller
@@ -144,50 +145,62 @@ class _Pool:
         self.results.join_thread()
 
 
-_POOL: _Pool | None = None
+_POOL: _Pool | None = None  # the shared pool, kept between renders
+_POOL_LOCK = threading.Lock()  # held by the render that is using the shared pool
 _RENDER_IDS = itertools.count(1)
 
 
 def shutdown() -> None:
-    """End the worker processes (they also end with this process, or after IDLE_SECONDS idle)."""
+    """End the shared worker processes (they also end with this process, or after IDLE_SECONDS idle).
+
+    Safe while a render runs: that render renders what its workers did not return itself."""
     global _POOL
-    if _POOL is not None:
-        pool, _POOL = _POOL, None
+    pool, _POOL = _POOL, None
+    if pool is not None:
         pool.close()
 
 
 atexit.register(shutdown)
 
 
-def _pool_for(compiled: CompiledScene, n: int) -> _Pool:
-    # Return the pool with at least n live workers, starting it (or a replacement) as needed.
-    global _POOL
+def _can_fork() -> bool:
+    # Whether workers can be forked from this process (it has not started Embree's threads).
     import multiprocessing as mp
 
     from .accel import embree_started
+
+    return not embree_started() and "fork" in mp.get_all_start_methods()
+
+
+def _new_pool(compiled: CompiledScene, fork: bool) -> _Pool:
+    # Return an empty pool whose workers will be forked from here (`fork`) or started by a fork server.
+    import multiprocessing as mp
+
     from .jit import mode
 
-    can_fork = not embree_started() and "fork" in mp.get_all_start_methods()
-    pool = _POOL
-    if pool is not None and len(pool.alive()) < n and pool.forked and not can_fork:
-        shutdown()  # it needs more workers, and this process can no longer fork them
-        pool = None
-    if pool is None:
-        if can_fork:
-            if mode() == "jit":
-                from .render import warm_stages
+    if fork:
+        if mode() == "jit":
+            from .render import warm_stages
 
-                warm_stages(compiled)  # compiled kernels need no loading; JIT ones are loaded once, here
-            pool = _Pool(mp.get_context("fork"), forked=True)
-        else:
-            method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
-            ctx = mp.get_context(method)
-            if method == "forkserver":  # the server imports the renderer (and numba) once for all its workers
-                ctx.set_forkserver_preload(["renderer.render", "renderer.integrator"])
-            pool = _Pool(ctx, forked=False)
-        _POOL = pool
-    pool.grow(n)
-    return pool
+            warm_stages(compiled)  # compiled kernels need no loading; JIT ones are loaded once, here
+        return _Pool(mp.get_context("fork"), forked=True)
+    method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
+    ctx = mp.get_context(method)
+    if method == "forkserver":  # the server imports the renderer (and numba) once for all its workers
+        ctx.set_forkserver_preload(["renderer.render", "renderer.integrator"])
+    return _Pool(ctx, forked=False)
+
+
+def _shared_pool(compiled: CompiledScene, n: int) -> _Pool:
+    # Return the shared pool with at least n live workers, starting it (or a replacement) as needed.
+    global _POOL
+    fork = _can_fork()
+    if _POOL is not None and len(_POOL.alive()) < n and _POOL.forked and not fork:
+        shutdown()  # it needs more workers, and this process can no longer fork them
+    if _POOL is None:
+        _POOL = _new_pool(compiled, fork)
+    _POOL.grow(n)
+    return _POOL
 
 
 def run_batches(compiled: CompiledScene, scene: Scene, resolver: AssetResolver,
@@ -195,20 +208,47 @@ def run_batches(compiled: CompiledScene, scene: Scene, resolver: AssetResolver,
                 add: Callable[[list[TileResult]], None]) -> None:
     """Render `batches` with `workers` processes in all, calling `add(results)` in this process per batch.
 
-    Batches finish in any order.  Raises the first exception a worker raised.
+    Batches finish in any order.  Raises the first exception a worker raised.  Renders running at
+    the same time in several threads each get workers: the shared pool goes to one of them, the
+    others start workers of their own and end them afterwards.
     """
     from .accel import embree_started
-    from .render import render_tiles
 
     # The caller renders unless that would start Embree here (see the module docstring).
     caller_renders = embree_started() or not compiled.accel.uses_embree
     n_workers = max(1, workers - 1) if caller_renders else workers
-    pool = _pool_for(compiled, n_workers)
+    job = (compiled, scene, resolver, batches, n_workers, caller_renders, aovs, add)
+    if _POOL_LOCK.acquire(blocking=False):
+        try:
+            pool = _shared_pool(compiled, n_workers)
+            try:
+                _render(pool, *job)
+            except BaseException:
+                if pool is _POOL:
+                    shutdown()  # its workers may still be busy with this render: the next one starts afresh
+                raise
+        finally:
+            _POOL_LOCK.release()
+    else:
+        pool = _new_pool(compiled, _can_fork())
+        try:
+            pool.grow(n_workers)
+            _render(pool, *job)
+        finally:
+            pool.close()
+
+
+def _render(pool: _Pool, compiled: CompiledScene, scene: Scene, resolver: AssetResolver,
+            batches: Sequence[Sequence[Tile]], n_workers: int, caller_renders: bool, aovs: bool,
+            add: Callable[[list[TileResult]], None]) -> None:
+    # run_batches with `pool`'s first n_workers workers (and this process when `caller_renders`).
+    from .render import render_tiles
+
     n = len(batches)
     rid = next(_RENDER_IDS)
     base = str(resolver.base_dir) if resolver.base_dir is not None else None
     pool.counter.value = 0  # every worker is idle between renders: none can claim from it yet
-    task = (rid, canonical_json(scene), base, [list(b) for b in batches], aovs)
+    task = (rid, cache_key(scene, resolver), canonical_json(scene), base, [list(b) for b in batches], aovs)
     busy = []
     for p, conn in pool.workers[:n_workers]:
         try:
@@ -225,7 +265,7 @@ def run_batches(compiled: CompiledScene, scene: Scene, resolver: AssetResolver,
             r, i, res, exc = pool.results.get(timeout=timeout) if timeout else pool.results.get_nowait()
         except queue.Empty:
             return False
-        if r != rid:  # cannot happen: a render that raises ends the pool
+        if r != rid:  # cannot happen: a render that raises ends its pool
             return True
         if exc is not None:
             raise exc
@@ -236,22 +276,18 @@ def run_batches(compiled: CompiledScene, scene: Scene, resolver: AssetResolver,
             add(res)
         return True
 
-    try:
-        while caller_renders and (i := _claim(pool.counter)) < n:
-            res = render_tiles(compiled, batches[i], aovs=aovs)
-            pending.discard(i)
-            add(res)
-            while drain(None):  # what the workers have finished meanwhile
+    while caller_renders and (i := _claim(pool.counter)) < n:
+        res = render_tiles(compiled, batches[i], aovs=aovs)
+        pending.discard(i)
+        add(res)
+        while drain(None):  # what the workers have finished meanwhile
+            pass
+    while not all(p.pid in finished for p in busy):
+        if drain(_POLL_S):
+            continue
+        if all(p.pid in finished or not p.is_alive() for p in busy):
+            while drain(_POLL_S):  # a dead worker's last results may still be in the pipe
                 pass
-        while not all(p.pid in finished for p in busy):
-            if drain(_POLL_S):
-                continue
-            if all(p.pid in finished or not p.is_alive() for p in busy):
-                while drain(_POLL_S):  # a dead worker's last results may still be in the pipe
-                    pass
-                break
-        for i in sorted(pending):  # claimed by a worker that died (or by none): render them here
-            add(render_tiles(compiled, batches[i], aovs=aovs))
-    except BaseException:
-        shutdown()  # its workers may still be busy with this render: the next one starts afresh
-        raise
+            break
+    for i in sorted(pending):  # claimed by a worker that died (or by none): render them here
+        add(render_tiles(compiled, batches[i], aovs=aovs))

@@ -102,3 +102,35 @@ def test_workers_outlive_a_render_and_end_when_idle(forking, alone, tmp_path):
     third = render(parse_scene(DOC), tile_size=8, workers=2, batch_samples=200)
     assert np.array_equal(third.rgb, alone.rgb)
     assert int(log.read_text().split()[0]) != worker.pid  # a new one took its place
+
+
+def test_renders_in_two_threads_at_once_each_get_workers(forking, alone, tmp_path):
+    import threading
+    import time
+
+    log = tmp_path / "pids"
+
+    def slow(pid, parent):  # every batch takes a while, so the two renders overlap
+        time.sleep(0.02)
+        if pid != parent:
+            with open(log, "a") as f:
+                f.write(f"{pid}\n")
+
+    patch_render_tiles(forking, slow)
+    films, errors = [None, None], []
+
+    def run(slot):
+        try:
+            films[slot] = render(parse_scene(DOC), tile_size=8, workers=2, batch_samples=200)
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=run, args=(slot,)) for slot in (0, 1)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    assert not errors and all(f is not None for f in films)
+    for f in films:
+        assert np.array_equal(f.rgb, alone.rgb) and np.array_equal(f.samples, alone.samples)
+    assert len(set(log.read_text().split())) == 2  # the shared pool's worker and the other render's own
