@@ -196,7 +196,10 @@ def render(
 
     `progress(result, tiles_done, tiles_total)` is called after every tile (in bursts: a batch's
     tiles finish together).  `batch_samples` is the size of one wavefront in camera samples.
-    `aovs` also fills ``film.aovs`` with first-hit AOVs (any sampling mode).
+    `aovs` also fills ``film.aovs`` with first-hit AOVs (any sampling mode).  With several workers,
+    this process renders too, and the worker processes it starts are kept for later renders
+    (renderer/workers.py: they end with the process, after two idle minutes, or at
+    ``renderer.workers.shutdown()``).
     """
     resolver = resolver or AssetResolver()
     compiled = get_compiled(scene, resolver)  # validates assets here, before any process starts

@@ -29,10 +29,11 @@ Where the workers come from:
   and send every later pool through the fork server).
 - **forkserver** (or spawn), once this process has started Embree.
 
-A worker is sent each render's scene as canonical JSON and compiles it unless its compile cache
-already holds it (looked up by key first, so an inherited scene is not even parsed).  A worker that raises sends the exception, which `run_batches` raises after
-ending the pool.  A worker that dies without a word (killed, out of memory) loses only the batch
-it held: once every other worker is done, the caller renders whatever never came back.
+A worker is sent each render's scene as canonical JSON and its compile-cache key, and compiles
+the scene unless its cache already holds the key (so an inherited scene is not even parsed).  A
+worker that raises sends the exception, which `run_batches` raises after ending the pool.  A
+worker that dies without a word (killed, out of memory) loses only the batch it held: once every
+other worker is done, the caller renders whatever never came back.
 """
 
 from __future__ import annotations
@@ -76,9 +77,10 @@ def _picklable(exc: BaseException) -> BaseException:
 
 
 def _worker(forked: bool, tasks, counter, results) -> None:
-    # A worker process: for each task (render id, compile-cache key, scene JSON, base dir, batches, aovs) from `tasks`
-    # pipe, render claimed batches, putting (render id, index, results, exception) on `results`, then
-    # (render id, _DONE, its pid, None).  Returns on None, end of file, or IDLE_SECONDS without a task.
+    # A worker process: for each task (render id, compile-cache key, scene JSON, base dir, batches,
+    # aovs) from the `tasks` pipe, render claimed batches, putting (render id, index, results,
+    # exception) on `results`, then (render id, _DONE, its pid, None).  Returns on None, end of
+    # file, or IDLE_SECONDS without a task.
     from .render import render_tiles
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the caller's to handle: it ends us
@@ -114,9 +116,16 @@ class _Pool:
         self.workers: list[tuple[Any, Any]] = []  # (process, the caller's end of its task pipe)
 
     def alive(self) -> list[tuple[Any, Any]]:
-        # Return the live workers, dropping the dead ones.
-        self.workers = [(p, c) for p, c in self.workers if p.is_alive()]
-        return self.workers
+        # Return the live workers, dropping (and closing the pipes of) the dead ones.
+        live = []
+        for p, c in self.workers:
+            if p.is_alive():
+                live.append((p, c))
+            else:
+                c.close()
+                p.join()
+        self.workers = live
+        return live
 
     def grow(self, n: int) -> None:
         # Start workers until there are n.
