@@ -73,8 +73,8 @@ from .accel import T_INF, box_interval, sphere_interval
 from .jit import njit
 from .powers import power, whole_exponent
 from .sampling import Dim, uniform
-from .textures.noise import (_GX, _GY, _GZ, LINE_COLUMNS, NEAR_LIMIT, line_octave_noise, line_octave_start, noise3,
-                             turbulence3)
+from .textures.noise import (_GX, _GY, _GZ, LINE_COLUMNS, NEAR_LIMIT, cell_hashes, line_octave_noise, line_octave_start,
+                             noise3, turbulence3)
 
 ALPHA_STOP = 0.995  # early termination: stop marching once every channel's alpha passes this
 MAX_STEPS = 100_000  # per ray and volume: a longer chord is marched in chord / MAX_STEPS steps (no hung worker)
@@ -268,21 +268,12 @@ def noise_box_bound(x0, x1, y0, y1, z0, z1, perm, nmax):
                 fz = cz0 + sz
                 zi = int(fz - 256.0 * np.floor(fz / 256.0)) & 255
                 lz0, lz1 = max(z0 - fz, 0.0), min(z1 - fz, 1.0)
-                a = perm[xi] + yi
-                aa = perm[a] + zi
-                ab = perm[a + 1] + zi
-                b = perm[xi + 1] + yi
-                ba = perm[b] + zi
-                bb = perm[b + 1] + zi
+                hashes = cell_hashes(xi, yi, zi, perm)
                 s_lo = 0.0
                 s_hi = 0.0
                 for c in range(8):
                     ci, cj, ck = c & 1, (c >> 1) & 1, (c >> 2) & 1
-                    if ci == 0:
-                        base = aa if cj == 0 else ab
-                    else:
-                        base = ba if cj == 0 else bb
-                    tlo, thi = _term_bounds(perm[base + ck], lx0, lx1, ly0, ly1, lz0, lz1, ci, cj, ck)
+                    tlo, thi = _term_bounds(hashes[c], lx0, lx1, ly0, ly1, lz0, lz1, ci, cj, ck)
                     s_lo += tlo
                     s_hi += thi
                 lo = min(lo, s_lo)

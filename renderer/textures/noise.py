@@ -87,28 +87,20 @@ def _grad(h, x, y, z):
 
 
 @njit(cache=True, inline="always")
-def _lattice_noise(x, y, z, xi, yi, zi, perm):
-    # noise at offset (x, y, z) in [0, 1)^3 inside lattice cell (xi, yi, zi) in [0, 255]^3
-    u = _fade(x)
-    v = _fade(y)
-    w = _fade(z)
+def cell_hashes(xi, yi, zi, perm):
+    """Return the lattice hashes of cell (xi, yi, zi)'s corners, corner c = i + 2 j + 4 k in order (h000, h100, ...)."""
     a = perm[xi] + yi
     aa = perm[a] + zi
     ab = perm[a + 1] + zi
     b = perm[xi + 1] + yi
     ba = perm[b] + zi
     bb = perm[b + 1] + zi
-    x1 = x - 1.0
-    y1 = y - 1.0
-    z1 = z - 1.0
-    g000 = _grad(perm[aa], x, y, z)
-    g100 = _grad(perm[ba], x1, y, z)
-    g010 = _grad(perm[ab], x, y1, z)
-    g110 = _grad(perm[bb], x1, y1, z)
-    g001 = _grad(perm[aa + 1], x, y, z1)
-    g101 = _grad(perm[ba + 1], x1, y, z1)
-    g011 = _grad(perm[ab + 1], x, y1, z1)
-    g111 = _grad(perm[bb + 1], x1, y1, z1)
+    return perm[aa], perm[ba], perm[ab], perm[bb], perm[aa + 1], perm[ba + 1], perm[ab + 1], perm[bb + 1]
+
+
+@njit(cache=True, inline="always")
+def _blend(u, v, w, g000, g100, g010, g110, g001, g101, g011, g111):
+    # the corner terms blended with the fade weights (u, v, w): x first, then y, then z
     l00 = g000 + u * (g100 - g000)
     l10 = g010 + u * (g110 - g010)
     l01 = g001 + u * (g101 - g001)
@@ -116,6 +108,18 @@ def _lattice_noise(x, y, z, xi, yi, zi, perm):
     l0 = l00 + v * (l10 - l00)
     l1 = l01 + v * (l11 - l01)
     return l0 + w * (l1 - l0)
+
+
+@njit(cache=True, inline="always")
+def _lattice_noise(x, y, z, xi, yi, zi, perm):
+    # noise at offset (x, y, z) in [0, 1)^3 inside lattice cell (xi, yi, zi) in [0, 255]^3
+    h000, h100, h010, h110, h001, h101, h011, h111 = cell_hashes(xi, yi, zi, perm)
+    x1 = x - 1.0
+    y1 = y - 1.0
+    z1 = z - 1.0
+    return _blend(_fade(x), _fade(y), _fade(z),
+                  _grad(h000, x, y, z), _grad(h100, x1, y, z), _grad(h010, x, y1, z), _grad(h110, x1, y1, z),
+                  _grad(h001, x, y, z1), _grad(h101, x1, y, z1), _grad(h011, x, y1, z1), _grad(h111, x1, y1, z1))
 
 
 @njit(cache=True, inline="always")
@@ -262,44 +266,23 @@ def line_octave_noise(table, j, k, perm):
         table[j, 6] = fx
         table[j, 7] = fy
         table[j, 8] = fz
-        xi = int(fx) & 255
-        yi = int(fy) & 255
-        zi = int(fz) & 255
-        a = perm[xi] + yi
-        aa = perm[a] + zi
-        ab = perm[a + 1] + zi
-        b = perm[xi + 1] + yi
-        ba = perm[b] + zi
-        bb = perm[b + 1] + zi
+        h000, h100, h010, h110, h001, h101, h011, h111 = cell_hashes(int(fx) & 255, int(fy) & 255, int(fz) & 255, perm)
         x1 = fx + 1.0
         y1 = fy + 1.0
         z1 = fz + 1.0
-        _corner_terms(table, j, 9, perm[aa], fx, fy, fz)
-        _corner_terms(table, j, 10, perm[ba], x1, fy, fz)
-        _corner_terms(table, j, 11, perm[ab], fx, y1, fz)
-        _corner_terms(table, j, 12, perm[bb], x1, y1, fz)
-        _corner_terms(table, j, 13, perm[aa + 1], fx, fy, z1)
-        _corner_terms(table, j, 14, perm[ba + 1], x1, fy, z1)
-        _corner_terms(table, j, 15, perm[ab + 1], fx, y1, z1)
-        _corner_terms(table, j, 16, perm[bb + 1], x1, y1, z1)
-    u = _fade(x - fx)
-    v = _fade(y - fy)
-    w = _fade(z - fz)
-    g000 = table[j, 9] + k * table[j, 17]
-    g100 = table[j, 10] + k * table[j, 18]
-    g010 = table[j, 11] + k * table[j, 19]
-    g110 = table[j, 12] + k * table[j, 20]
-    g001 = table[j, 13] + k * table[j, 21]
-    g101 = table[j, 14] + k * table[j, 22]
-    g011 = table[j, 15] + k * table[j, 23]
-    g111 = table[j, 16] + k * table[j, 24]
-    l00 = g000 + u * (g100 - g000)
-    l10 = g010 + u * (g110 - g010)
-    l01 = g001 + u * (g101 - g001)
-    l11 = g011 + u * (g111 - g011)
-    l0 = l00 + v * (l10 - l00)
-    l1 = l01 + v * (l11 - l01)
-    return l0 + w * (l1 - l0)
+        _corner_terms(table, j, 9, h000, fx, fy, fz)
+        _corner_terms(table, j, 10, h100, x1, fy, fz)
+        _corner_terms(table, j, 11, h010, fx, y1, fz)
+        _corner_terms(table, j, 12, h110, x1, y1, fz)
+        _corner_terms(table, j, 13, h001, fx, fy, z1)
+        _corner_terms(table, j, 14, h101, x1, fy, z1)
+        _corner_terms(table, j, 15, h011, fx, y1, z1)
+        _corner_terms(table, j, 16, h111, x1, y1, z1)
+    return _blend(_fade(x - fx), _fade(y - fy), _fade(z - fz),
+                  table[j, 9] + k * table[j, 17], table[j, 10] + k * table[j, 18],
+                  table[j, 11] + k * table[j, 19], table[j, 12] + k * table[j, 20],
+                  table[j, 13] + k * table[j, 21], table[j, 14] + k * table[j, 22],
+                  table[j, 15] + k * table[j, 23], table[j, 16] + k * table[j, 24])
 
 
 @njit(cache=True, inline="always")
