@@ -1,6 +1,7 @@
 """renderer/workers.py: batches shared between the calling process and its worker processes."""
 
 import os
+import time
 
 import numpy as np
 import pytest
@@ -48,6 +49,7 @@ def test_the_parent_renders_beside_its_child(forking, alone, tmp_path):
     log = tmp_path / "pids"
 
     def note(pid, parent):
+        time.sleep(0.01)  # batches long enough that the child, however late it starts, gets some
         with open(log, "a") as f:
             f.write(f"{pid}\n")
 
@@ -85,6 +87,7 @@ def test_workers_outlive_a_render_and_end_when_idle(forking, alone, tmp_path):
     log = tmp_path / "pids"
 
     def note(pid, parent):
+        time.sleep(0.01)  # batches long enough that the worker, however late it starts, gets some
         if pid != parent:
             with open(log, "a") as f:
                 f.write(f"{pid}\n")
@@ -106,7 +109,6 @@ def test_workers_outlive_a_render_and_end_when_idle(forking, alone, tmp_path):
 
 def test_renders_in_two_threads_at_once_each_get_workers(forking, alone, tmp_path):
     import threading
-    import time
 
     log = tmp_path / "pids"
 
