@@ -12,7 +12,8 @@ two-worker render took 20,000 such faults and spent 10% more CPU than one proces
 long-lived processes rendering side by side spend 1-2% more (bench/RESULTS.md, ``kernels``).
 So the first render that needs workers starts them, later renders reuse them (a script rendering
 many scenes, `tessera demo`), and they end with this process, after IDLE_SECONDS without work, or
-at `shutdown`.
+at `shutdown`.  A process forked from this one (by this module or by anyone else) forgets them:
+they are not its children, and a render there starts its own.
 
 Every render, each process claims the next batch from one shared counter, so the batches are
 shared out as they finish; the workers send their results to the caller through a queue and
@@ -170,6 +171,18 @@ def shutdown() -> None:
 
 
 atexit.register(shutdown)
+
+
+def _forget_pool_in_child() -> None:
+    # In a process forked from this one (by anyone): the pool's workers are not its children, and
+    # not its to end; a render there starts workers of its own.
+    global _POOL, _POOL_LOCK
+    _POOL = None
+    _POOL_LOCK = threading.Lock()  # a render in another thread may have held it at the fork
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pool_in_child)
 
 
 def _can_fork() -> bool:

@@ -136,3 +136,23 @@ def test_renders_in_two_threads_at_once_each_get_workers(forking, alone, tmp_pat
     for f in films:
         assert np.array_equal(f.rgb, alone.rgb) and np.array_equal(f.samples, alone.samples)
     assert len(set(log.read_text().split())) == 2  # the shared pool's worker and the other render's own
+
+
+def test_a_forked_process_neither_uses_nor_ends_its_parents_workers(forking, alone):
+    render(parse_scene(DOC), tile_size=8, workers=2, batch_samples=200)
+    (worker, _), = W._POOL.workers
+    pid = os.fork()
+    if pid == 0:  # the child: render with workers of its own, end them, exit without pytest's cleanup
+        code = 3
+        try:
+            f = render(parse_scene(DOC), tile_size=8, workers=2, batch_samples=200)
+            own = [p.pid for p, _ in W._POOL.workers]
+            W.shutdown()
+            code = 0 if (np.array_equal(f.rgb, alone.rgb) and own and worker.pid not in own) else 4
+        finally:
+            os._exit(code)
+    _, status = os.waitpid(pid, 0)
+    assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0
+    assert worker.is_alive()  # the child's shutdown ended only its own workers
+    f = render(parse_scene(DOC), tile_size=8, workers=2, batch_samples=200)
+    assert np.array_equal(f.rgb, alone.rgb) and W._POOL.workers[0][0].pid == worker.pid
