@@ -358,16 +358,37 @@ def build_grid(vol: CompiledVolume) -> None:
 
 
 @njit(cache=True, inline="always")
+def _noise_point(A, b, freq, x, y, z):
+    # returns the density's octave-0 noise-space point (A x + b) * freq of object point (x, y, z)
+    return ((A[0, 0] * x + A[0, 1] * y + A[0, 2] * z + b[0]) * freq,
+            (A[1, 0] * x + A[1, 1] * y + A[1, 2] * z + b[1]) * freq,
+            (A[2, 0] * x + A[2, 1] * y + A[2, 2] * z + b[2]) * freq)
+
+
+@njit(cache=True, inline="always")
 def _density(kind, x, y, z, const, perm, A, b, freq, octaves, lam, omega):
+    # returns the density f(X) in [0, 1] at object point (x, y, z), evaluated point by point
     if kind == 0:
         return const
-    qx = (A[0, 0] * x + A[0, 1] * y + A[0, 2] * z + b[0]) * freq
-    qy = (A[1, 0] * x + A[1, 1] * y + A[1, 2] * z + b[1]) * freq
-    qz = (A[2, 0] * x + A[2, 1] * y + A[2, 2] * z + b[2]) * freq
+    qx, qy, qz = _noise_point(A, b, freq, x, y, z)
     if kind == 1:
         v = 0.5 * (noise3(qx, qy, qz, perm) + 1.0)
     else:
         v = turbulence3(qx, qy, qz, perm, octaves, lam, omega)
+    return min(max(v, 0.0), 1.0)
+
+
+@njit(cache=True, inline="always")
+def _line_density(kind, lines, k, perm, octaves, omega):
+    # returns the noise density (kind 1 or 2) in [0, 1] at sample k of the ray set up in `lines`
+    if kind == 1:
+        v = 0.5 * (line_octave_noise(lines, 0, k, perm) + 1.0)
+    else:
+        v = 0.0
+        a = 1.0
+        for j in range(octaves):
+            v += abs(line_octave_noise(lines, j, k, perm)) * a
+            a *= omega
     return min(max(v, 0.0), 1.0)
 
 
@@ -419,12 +440,8 @@ def march_kernel(o, d, seg, jitter, origin, step0, even, kind, const, perm, A, b
             # the noise's octave-0 point at sample k: p0 + k * dp (a line through noise space)
             line = False
             if kind == 1 or kind == 2:
-                x0 = o[i, 0] + base * d[i, 0] - origin[0]
-                y0 = o[i, 1] + base * d[i, 1] - origin[1]
-                z0 = o[i, 2] + base * d[i, 2] - origin[2]
-                p0x = (A[0, 0] * x0 + A[0, 1] * y0 + A[0, 2] * z0 + b[0]) * freq
-                p0y = (A[1, 0] * x0 + A[1, 1] * y0 + A[1, 2] * z0 + b[1]) * freq
-                p0z = (A[2, 0] * x0 + A[2, 1] * y0 + A[2, 2] * z0 + b[2]) * freq
+                p0x, p0y, p0z = _noise_point(A, b, freq, o[i, 0] + base * d[i, 0] - origin[0],
+                                             o[i, 1] + base * d[i, 1] - origin[1], o[i, 2] + base * d[i, 2] - origin[2])
                 dpx = (A[0, 0] * d[i, 0] + A[0, 1] * d[i, 1] + A[0, 2] * d[i, 2]) * freq * step
                 dpy = (A[1, 0] * d[i, 0] + A[1, 1] * d[i, 1] + A[1, 2] * d[i, 2]) * freq * step
                 dpz = (A[2, 0] * d[i, 0] + A[2, 1] * d[i, 1] + A[2, 2] * d[i, 2]) * freq * step
@@ -482,15 +499,7 @@ def march_kernel(o, d, seg, jitter, origin, step0, even, kind, const, perm, A, b
                             k = knext
                             continue
                 if line:
-                    if kind == 1:
-                        v = 0.5 * (line_octave_noise(lines, 0, k, perm) + 1.0)
-                    else:
-                        v = 0.0
-                        a_oct = 1.0
-                        for j in range(octaves):
-                            v += abs(line_octave_noise(lines, j, k, perm)) * a_oct
-                            a_oct *= omega
-                    f = min(max(v, 0.0), 1.0) - offset
+                    f = _line_density(kind, lines, k, perm, octaves, omega) - offset
                 else:
                     f = _density(kind, x, y, z, const, perm, A, b, freq, octaves, lam, omega) - offset
                 if falloff:
