@@ -483,16 +483,18 @@ def cache_key(scene: Scene, resolver: AssetResolver | None = None) -> str:
 
 
 def cached(key: str) -> CompiledScene | None:
-    """Return the compiled scene cached under `key` (see `cache_key`), or None."""
-    return _CACHE.get(key)
+    """Return the compiled scene cached under `key` (see `cache_key`), marking it most recently used, or None."""
+    hit = _CACHE.get(key)
+    if hit is not None:
+        _CACHE.move_to_end(key)
+    return hit
 
 
 def get_compiled(scene: Scene, resolver: AssetResolver | None = None) -> CompiledScene:
     """Return the compiled scene, compiling at most once per process per scene content (LRU of 4)."""
     key = cache_key(scene, resolver)
-    hit = _CACHE.get(key)
+    hit = cached(key)
     if hit is not None:
-        _CACHE.move_to_end(key)
         return hit
     compiled = compile_scene(scene, resolver)
     _CACHE[key] = compiled

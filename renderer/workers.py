@@ -40,7 +40,6 @@ other worker is done, the caller renders whatever never came back.
 from __future__ import annotations
 
 import atexit
-import itertools
 import os
 import pickle
 import queue
@@ -77,16 +76,16 @@ def _picklable(exc: BaseException) -> BaseException:
         return RuntimeError(f"{type(exc).__name__}: {exc}")
 
 
-def _worker(forked: bool, tasks, counter, results) -> None:
-    # A worker process: for each task (render id, compile-cache key, scene JSON, base dir, batches,
-    # aovs) from the `tasks` pipe, render claimed batches, putting (render id, index, results,
-    # exception) on `results`, then (render id, _DONE, its pid, None).  Returns on None, end of
-    # file, or IDLE_SECONDS without a task.
+def _worker(tasks, counter, results) -> None:
+    # A worker process: for each task (compile-cache key, scene JSON, base dir, batches, aovs) from
+    # the `tasks` pipe, render claimed batches, putting (index, results, exception) on `results`,
+    # then (_DONE, its pid, None).  Returns on None, end of file, or IDLE_SECONDS without a task.
+    # A render's messages cannot mix with another's: a render waits for every worker it sent a
+    # task to, and one that raises ends the pool.
     from .render import render_tiles
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the caller's to handle: it ends us
-    if forked:
-        forget_inherited_embree()
+    forget_inherited_embree()  # (nothing to forget when started by a fork server)
     while True:
         try:
             if not tasks.poll(IDLE_SECONDS):
@@ -96,14 +95,14 @@ def _worker(forked: bool, tasks, counter, results) -> None:
             return
         if task is None:
             return
-        rid, key, scene_json, base_dir, batches, aovs = task
+        key, scene_json, base_dir, batches, aovs = task
         try:
             compiled = cached(key) or get_compiled(parse_scene(scene_json), AssetResolver(base_dir=base_dir))
             while (i := _claim(counter)) < len(batches):
-                results.put((rid, i, render_tiles(compiled, batches[i], aovs=aovs), None))
+                results.put((i, render_tiles(compiled, batches[i], aovs=aovs), None))
         except BaseException as exc:  # noqa: BLE001 - every failure is reported to the caller
-            results.put((rid, -1, None, _picklable(exc)))
-        results.put((rid, _DONE, os.getpid(), None))
+            results.put((-1, None, _picklable(exc)))
+        results.put((_DONE, os.getpid(), None))
 
 
 class _Pool:
@@ -132,7 +131,7 @@ class _Pool:
         # Start workers until there are n.
         while len(self.alive()) < n:
             mine, theirs = self.ctx.Pipe()
-            p = self.ctx.Process(target=_worker, args=(self.forked, theirs, self.counter, self.results), daemon=True)
+            p = self.ctx.Process(target=_worker, args=(theirs, self.counter, self.results), daemon=True)
             p.start()
             theirs.close()
             self.workers.append((p, mine))
@@ -157,7 +156,6 @@ class _Pool:
 
 _POOL: _Pool | None = None  # the shared pool, kept between renders
 _POOL_LOCK = threading.Lock()  # held by the render that is using the shared pool
-_RENDER_IDS = itertools.count(1)
 
 
 def shutdown() -> None:
@@ -267,10 +265,9 @@ def _render(pool: _Pool, compiled: CompiledScene, scene: Scene, resolver: AssetR
     from .render import render_tiles
 
     n = len(batches)
-    rid = next(_RENDER_IDS)
     base = str(resolver.base_dir) if resolver.base_dir is not None else None
     pool.counter.value = 0  # every worker is idle between renders: none can claim from it yet
-    task = (rid, cache_key(scene, resolver), canonical_json(scene), base, [list(b) for b in batches], aovs)
+    task = (cache_key(scene, resolver), canonical_json(scene), base, [list(b) for b in batches], aovs)
     busy = []
     for p, conn in pool.workers[:n_workers]:
         try:
@@ -284,11 +281,9 @@ def _render(pool: _Pool, compiled: CompiledScene, scene: Scene, resolver: AssetR
     def drain(timeout: float | None) -> bool:
         # Receive one message (waiting up to `timeout`; None: not at all); return whether there was one.
         try:
-            r, i, res, exc = pool.results.get(timeout=timeout) if timeout else pool.results.get_nowait()
+            i, res, exc = pool.results.get(timeout=timeout) if timeout else pool.results.get_nowait()
         except queue.Empty:
             return False
-        if r != rid:  # cannot happen: a render that raises ends its pool
-            return True
         if exc is not None:
             raise exc
         if i == _DONE:
