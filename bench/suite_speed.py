@@ -400,6 +400,21 @@ def plot(path: Path, plan: Plan, revs: list[Rev], scenes: dict, cli: dict) -> Pa
     return path
 
 
+def build_kernels(rev: Rev) -> None:
+    """Compile `rev`'s kernel module ahead of time when its tree has one (renderer/aot.py) and lacks it.
+
+    Without it a revision's fresh processes run on numba's JIT and load its cache first: the
+    in-process timings are the same once warm, but the fresh-CLI ones are not the revision's.
+    """
+    if not (rev.tree / "renderer" / "aot.py").exists():
+        return
+    C.log(f"  speed: python -m renderer.aot build in {rev.label}")
+    r = subprocess.run([sys.executable, "-m", "renderer.aot", "build"], cwd=str(rev.tree), env=rev.env(),
+                       capture_output=True, text=True, timeout=TIMEOUT)
+    if r.returncode != 0:
+        raise SystemExit(f"suite speed: building {rev.label}'s kernels failed:\n{r.stderr[-2000:]}")
+
+
 def run(args) -> str:
     quick = args.quick
     plan = Plan(quick)
@@ -407,6 +422,8 @@ def run(args) -> str:
     btree, bsha = baseline_tree(getattr(args, "baseline", None) or DEFAULT_BASELINE)
     revs = [Rev("base", btree, f"baseline {bsha}"), Rev("cur", C.ROOT, f"current {current_label()}")]
     t0 = time.perf_counter()
+    for rev in revs:
+        build_kernels(rev)
     # A discarded process per revision compiles each tree's numba cache (a fresh baseline worktree has
     # none) and pulls its files into the page cache.  Each worker still warms itself before timing.
     if not quick:
