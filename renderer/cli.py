@@ -13,7 +13,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+if __name__ == "__main__":  # before numpy: `python -m renderer.cli` is a process of its own
+    from renderer.threads import one_blas_thread
+
+    one_blas_thread()
+
+import numpy as np  # noqa: E402
 
 from .assets import AssetError, AssetResolver
 from .imageio import ImageError

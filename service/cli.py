@@ -27,6 +27,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the `tessera` command line; return the exit status."""
+    from renderer.threads import one_blas_thread
+
+    one_blas_thread()  # before anything imports numpy
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["bench"]:  # everything after `bench` belongs to the bench runner (argparse would eat --quick)
         from bench.__main__ import main as bench_main
