@@ -1,8 +1,9 @@
 """Tessera benchmarks: `python -m bench [SUITE ...] [--quick] [--no-write]` (also `tessera bench ...`).
 
-Suites: core, textures, distribution, povray, scaling, profile, volumes, sampling, speed, service, broker
-(default: all but sampling (about 12 minutes of its own), speed, which compares against a baseline git
-revision, and service/broker, which start a real server; `all` runs every suite).  Each suite prints markdown
+Suites: core, textures, distribution, povray, scaling, profile, volumes, sampling, allocation, speed, service,
+broker (default: all but sampling (about 12 minutes of its own), allocation (an oracle bound on what sampling
+can save), speed, which compares against a baseline git revision, and service/broker, which start a real
+server; `all` runs every suite).  Each suite prints markdown
 tables, writes log-log plots into bench/out/ and replaces its own section of bench/RESULTS.md.
 """
 
@@ -14,8 +15,8 @@ import os
 import sys
 import time
 
-SUITES = ["core", "textures", "distribution", "povray", "scaling", "profile", "volumes", "sampling", "speed", "service",
-          "broker"]
+SUITES = ["core", "textures", "distribution", "povray", "scaling", "profile", "volumes", "sampling", "allocation",
+          "speed", "service", "broker"]
 DEFAULT = ["core", "textures", "distribution", "povray", "scaling", "profile", "volumes"]
 
 
