@@ -14,9 +14,9 @@ from pathlib import Path
 from typing import Any
 
 if __name__ == "__main__":  # before numpy: `python -m renderer.cli` is a process of its own
-    from renderer.threads import one_blas_thread
+    from renderer.runtime import command_process
 
-    one_blas_thread()
+    command_process()
 
 import numpy as np  # noqa: E402
 
@@ -361,4 +361,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from renderer.runtime import exit_now
+
+    exit_now(main())  # the render is written: leave without the interpreter's teardown (renderer/runtime.py)

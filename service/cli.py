@@ -27,9 +27,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the `tessera` command line; return the exit status."""
-    from renderer.threads import one_blas_thread
+    from renderer.runtime import command_process
 
-    one_blas_thread()  # before anything imports numpy
+    command_process()  # before anything imports numpy (renderer/runtime.py)
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["bench"]:  # everything after `bench` belongs to the bench runner (argparse would eat --quick)
         from bench.__main__ import main as bench_main
@@ -44,5 +44,19 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+# commands after which the `tessera` process leaves without the interpreter's teardown (renderer/runtime.py)
+RENDER_COMMANDS = ("render", "demo")
+
+
+def entry() -> None:
+    """The `tessera` console script: run `main`; after a render command, exit without the interpreter's teardown."""
+    status = main()
+    if sys.argv[1:2] and sys.argv[1] in RENDER_COMMANDS:
+        from renderer.runtime import exit_now
+
+        exit_now(status)
+    sys.exit(status)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
