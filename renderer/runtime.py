@@ -16,7 +16,8 @@ taking turns (bench/RESULTS.md, ``kernels``):
   about 0.1 s of a 0.6-0.9 s command.  `exit_now` runs the exit handlers (the worker pool's shutdown,
   multiprocessing's and logging's among them), flushes the standard streams and leaves with
   ``os._exit``.  The render commands close their outputs before; the entry points use it only
-  after them (``render``, ``demo``), whose threads and files are known.  Freezing the collector
+  after them (``render``, ``demo``), whose threads and files are known, and not under a profiler or a
+  tracer, whose report would be lost.  Freezing the collector
   instead (``gc.freeze`` in an exit handler) saved as much, but OpenImageIO's bindings then report
   their still-live objects as leaks on stderr at every exit.
 """
@@ -55,7 +56,11 @@ def exit_now(status: object = 0) -> NoReturn:
     """Run the exit handlers, flush the standard streams and end the process with `status`, skipping teardown.
 
     `status` is what ``sys.exit`` takes: a non-integer other than None is printed to stderr (exit 1).
+    Under a profiler or a tracer (cProfile, pyinstrument, coverage, a debugger) it exits as ``sys.exit``
+    does, so the tool that wraps the command still reports when it ends.
     """
+    if sys.getprofile() is not None or sys.gettrace() is not None:
+        sys.exit(status)
     if status is not None and not isinstance(status, int):
         print(status, file=sys.stderr)
     atexit._run_exitfuncs()

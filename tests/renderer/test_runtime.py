@@ -63,6 +63,17 @@ def test_exit_now_runs_exit_handlers_flushes_and_keeps_the_status(status, code):
     assert r.stderr == ("a message\n" if isinstance(status, str) else "")
 
 
+@pytest.mark.parametrize("hook", ["", "sys.setprofile(lambda *a: None)", "sys.settrace(lambda *a: None)"])
+def test_exit_now_under_a_profiler_or_tracer_exits_normally(hook):
+    # a profiler wrapping the command (python -m cProfile, pyinstrument) reports after the code returns: the
+    # quick exit would lose that report, so under one exit_now raises SystemExit and teardown runs
+    code = ("import sys\nfrom renderer.runtime import exit_now\n" + hook + "\n"
+            "try:\n    exit_now(4)\nfinally:\n    print('finally ran', flush=True)\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 4
+    assert ("finally ran" in r.stdout) == bool(hook)
+
+
 @pytest.mark.parametrize("entry", [["-m", "service.cli"], ["-m", "renderer.cli"]])
 def test_render_commands_exit_quickly_and_cleanly(entry, tmp_path):
     # a render with workers: the image is written, the workers end, stderr carries no teardown noise
