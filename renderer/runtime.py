@@ -2,8 +2,8 @@
 
 `command_process` is called first thing by the command-line entry points (``tessera``,
 ``python -m renderer.cli``), and `exit_now` ends them after a render.  A library user who imports
-the renderer keeps whatever their process has.  Both were measured on ``tessera render`` of an empty 512x384 scene, fresh processes
-taking turns (bench/RESULTS.md, ``kernels``):
+the renderer keeps whatever their process has.  Both were measured on ``tessera render`` of an empty
+512x512 scene, fresh processes taking turns (bench/RESULTS.md, ``kernels``):
 
 * **One BLAS thread.**  numpy's wheels link OpenBLAS, which starts one thread per core when numpy is
   imported and lets them spin for a while before they sleep.  The renderer has no use for them: its
@@ -13,13 +13,13 @@ taking turns (bench/RESULTS.md, ``kernels``):
   This must happen before numpy is first imported.
 * **A quick exit after a render.**  At exit the interpreter runs the cyclic garbage collector over
   every object still alive (numpy's, pydantic's schemas, the scene models) and tears the modules down:
-  about 0.1 s of a 0.6-0.9 s command.  `exit_now` runs the exit handlers (the worker pool's shutdown,
+  0.13-0.14 s of a 0.7-1.0 s command.  `exit_now` runs the exit handlers (the worker pool's shutdown,
   multiprocessing's and logging's among them), flushes the standard streams and leaves with
   ``os._exit``.  The render commands close their outputs before; the entry points use it only
   after them (``render``, ``demo``), whose threads and files are known, and not under a profiler or a
-  tracer, whose report would be lost.  Freezing the collector
-  instead (``gc.freeze`` in an exit handler) saved as much, but OpenImageIO's bindings then report
-  their still-live objects as leaks on stderr at every exit.
+  tracer, whose report would be lost.  Freezing the collector instead (``gc.freeze`` in an exit
+  handler) saved most of it, but OpenImageIO's bindings then report their still-live objects as
+  leaks on stderr at every exit.
 """
 
 from __future__ import annotations
@@ -67,7 +67,7 @@ def exit_now(status: object = 0) -> NoReturn:
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
-        except (OSError, ValueError):  # a closed pipe or stream: nothing more can be written anyway
+        except (AttributeError, OSError, ValueError):  # no stream, or a closed one: nothing more can be written
             pass
     os._exit(exit_code(status))
 
