@@ -162,8 +162,10 @@ def test_eta_at_30_percent_is_within_2x_on_tiles_that_differ_10x(page_factory, e
         warm = c.post("/v1/jobs", json={"scene": eta_scene(32, 24)}).json()
     assert eta_server.wait_job(warm["id"], timeout=300)["status"] == "done"
     with eta_server.client() as c:
-        # big enough that the render, not event latency and start-up, sets the time (about 4 s on 2 cores with
-        # tiles batched into wavefronts; at 320x240 the job took 1.5 s and the fixed start-up made the ETA 2.7x)
+        # big enough that the render, not event latency and start-up, sets the time: about 93 M rays (adaptive
+        # refinement to 256 rays per pixel under the glass), 32 s through `tessera render` with one worker on the
+        # 2-core Intel VM of 2026-12-18 and the slowest test of the suite; at 320x240 the job took 1.5 s on an
+        # earlier machine and the fixed start-up made the ETA 2.7x
         job = c.post("/v1/jobs", json={"scene": eta_scene(640, 480), "name": "eta"}).json()
     p = page_factory()
     p.base = eta_server.url
