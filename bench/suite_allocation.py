@@ -120,6 +120,7 @@ def run(args) -> str:
         if sd is None:
             continue
         sd = sd.scaled(width)
+        height = sd.doc["image"]["height"]
         C.log(f"  allocation: {name} noise map, {N_SIGMA} spp")
         sigma = noise_map(sd, args.workers).ravel()
         mse, mse_a = oracle(sigma, 2.0)
@@ -130,13 +131,12 @@ def run(args) -> str:
         for k, v in zip(bars, (mse, mse_eq, soft, soft_eq)):
             bars[k].append(v)
         rows.append([name, quiet, float(np.median(sigma)), mse, mse_a, mse_eq, soft, soft_a, soft_eq])
-    h = rows and C.demo_scene(rows[0][0]).scaled(width).doc["image"]["height"]
     path = C.OUT / "allocation.png"
     C.OUT.mkdir(parents=True, exist_ok=True)
     plot(path, names, bars)
     C.publish_figure(path, "allocation.png")
     reach = [r[0] for r in rows if r[3] <= 1 / 3]
-    md = [f"### Oracle allocation bound ({width}x{h}, σ from {N_SIGMA} spp, uniform {UNIFORM_SPP} spp's error)", "",
+    md = [f"### Oracle allocation bound ({width}x{height}, σ from {N_SIGMA} spp, uniform {UNIFORM_SPP} spp's error)", "",
           "Mean samples per pixel the best allocation `n ∝ σ^a` needs to match uniform "
           f"{UNIFORM_SPP} spp's expected error, divided by {UNIFORM_SPP}: an oracle that knows each pixel's noise "
           "σ and pays nothing to learn it (bench/suite_allocation.py explains the bound and why it is optimistic). "

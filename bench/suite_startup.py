@@ -6,7 +6,7 @@ OpenImageIO one after another and then runs `tessera render` of an empty 512x384
 timing each step from inside; and POV-Ray rendering the same empty scene.  A layer's cost is the
 median of its step over the rounds; the probe's whole wall time, seen from outside, is compared with
 the interpreter's and POV-Ray's best.  Every process inherits the bench's ``OMP_NUM_THREADS=1``
-(bench/__main__.py); the probe also makes the entry point's call (renderer/runtime.py).
+(bench/__main__.py); the probe also makes the entry points' call (renderer/runtime.py).
 
 What the breakdown shows (bench/RESULTS.md, section ``startup``): numpy and pydantic cost most of
 the start-up before any Tessera code runs, which puts the 0.3 s start-up target of issue 11 below

@@ -14,9 +14,9 @@ from pathlib import Path
 from typing import Any
 
 if __name__ == "__main__":  # before numpy: `python -m renderer.cli` is a process of its own
-    from renderer.runtime import command_process
+    from renderer.runtime import one_blas_thread
 
-    command_process()
+    one_blas_thread()
 
 import numpy as np  # noqa: E402
 

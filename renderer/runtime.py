@@ -1,6 +1,6 @@
 """Settings for a command-line process that renders: one BLAS thread, and a quick exit.
 
-`command_process` is called first thing by the command-line entry points (``tessera``,
+`one_blas_thread` is called first thing by the command-line entry points (``tessera``,
 ``python -m renderer.cli``), and `exit_now` ends them after a render.  A library user who imports
 the renderer keeps whatever their process has.  Both were measured on ``tessera render`` of an empty
 512x512 scene, fresh processes taking turns (bench/RESULTS.md, ``kernels``):
@@ -29,14 +29,17 @@ import os
 import sys
 from typing import NoReturn
 
-__all__ = ["command_process", "one_blas_thread", "exit_now", "exit_code", "BLAS_THREAD_VARIABLES"]
+__all__ = ["one_blas_thread", "exit_now", "exit_code", "BLAS_THREAD_VARIABLES"]
 
 # OpenBLAS reads the first of these that is set (OMP_NUM_THREADS last)
 BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")
 
 
 def one_blas_thread() -> bool:
-    """Set OPENBLAS_NUM_THREADS=1 unless a BLAS thread count is chosen or numpy is loaded; return whether it was set."""
+    """Set OPENBLAS_NUM_THREADS=1 unless a BLAS thread count is chosen or numpy is loaded; return whether it was set.
+
+    Call it first thing in an entry point, before numpy is imported.
+    """
     if "numpy" in sys.modules or any(os.environ.get(v) for v in BLAS_THREAD_VARIABLES):
         return False
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
@@ -70,8 +73,3 @@ def exit_now(status: object = 0) -> NoReturn:
         except (AttributeError, OSError, ValueError):  # no stream, or a closed one: nothing more can be written
             pass
     os._exit(exit_code(status))
-
-
-def command_process() -> None:
-    """Prepare a command-line process that renders; call first thing in an entry point, before numpy is imported."""
-    one_blas_thread()

@@ -27,9 +27,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the `tessera` command line; return the exit status."""
-    from renderer.runtime import command_process
-
-    command_process()  # before anything imports numpy (renderer/runtime.py)
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["bench"]:  # everything after `bench` belongs to the bench runner (argparse would eat --quick)
         from bench.__main__ import main as bench_main
@@ -50,10 +47,11 @@ RENDER_COMMANDS = ("render", "demo")
 
 def entry() -> None:
     """The `tessera` console script: run `main`; after a render command, exit without the interpreter's teardown."""
+    from renderer.runtime import exit_now, one_blas_thread
+
+    one_blas_thread()  # before anything imports numpy (renderer/runtime.py)
     status = main()
     if sys.argv[1:2] and sys.argv[1] in RENDER_COMMANDS:
-        from renderer.runtime import exit_now
-
         exit_now(status)
     sys.exit(status)
 

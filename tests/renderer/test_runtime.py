@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from renderer.runtime import BLAS_THREAD_VARIABLES
+
 ROOT = Path(__file__).resolve().parents[2]
 # count this process's threads once numpy is loaded, after the entry point's own start-up code ran
 PROBE = ("import os, sys, runpy; sys.argv = ['tessera', '--help'];\n"
@@ -18,7 +20,7 @@ PROBE = ("import os, sys, runpy; sys.argv = ['tessera', '--help'];\n"
 
 
 def threads_after(module: str, **env: str) -> tuple[int, str]:
-    base = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")}
+    base = {k: v for k, v in os.environ.items() if k not in BLAS_THREAD_VARIABLES}
     out = subprocess.run([sys.executable, "-c", PROBE.format(module=module)], cwd=ROOT, env={**base, **env},
                          capture_output=True, text=True, timeout=120, check=True).stdout.split()
     return int(out[-2]), out[-1]
