@@ -134,7 +134,8 @@ def run(args) -> str:
     path = C.OUT / "allocation.png"
     C.OUT.mkdir(parents=True, exist_ok=True)
     plot(path, names, bars)
-    C.publish_figure(path, "allocation.png")
+    if not args.quick:  # the committed figure is the full run's
+        C.publish_figure(path, "allocation.png")
     reach = [r[0] for r in rows if r[3] <= 1 / 3]
     md = [f"### Oracle allocation bound ({width}x{height}, σ from {N_SIGMA} spp, uniform {UNIFORM_SPP} spp's error)", "",
           "Mean samples per pixel the best allocation `n ∝ σ^a` needs to match uniform "
