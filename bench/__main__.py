@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("suites", nargs="*", help=f"suites to run: {', '.join(SUITES)}, all (default: {' '.join(DEFAULT)})")
     ap.add_argument("--quick", action="store_true", help="small images, short ladders (about 2 minutes in all)")
-    ap.add_argument("--no-write", action="store_true", help="do not update bench/RESULTS.md")
+    ap.add_argument("--no-write", action="store_true", help="do not update bench/RESULTS.md or bench/figures/")
     ap.add_argument("--write", action="store_true", help="update bench/RESULTS.md (the default)")
     ap.add_argument("--workers", type=int, default=2, help="processes for references and peer comparisons")
     ap.add_argument("--baseline", metavar="REV", default=None,
@@ -41,6 +41,8 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"unknown suite(s) {', '.join(bad)}; choose from {', '.join(SUITES)}")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     from bench import common
+
+    common.PUBLISH = not args.no_write  # a --no-write run touches no committed file, figures included
 
     status = 0
     t_all = time.perf_counter()

@@ -393,8 +393,14 @@ def plot_curves(path: Path, title: str, families: dict[str, list[tuple[float, fl
     return path
 
 
+PUBLISH = True  # whether full runs copy their plots into bench/figures/ (`python -m bench --no-write` clears it)
+
+
 def publish_figure(src: Path, name: str) -> Path:
-    """Copy a plot into bench/figures/ (committed, kept small) and return its path."""
+    """Copy a plot into bench/figures/ (committed, kept small) and return its path; with PUBLISH off, return `src`
+    and leave bench/figures/ alone (a --no-write run changes no committed file)."""
+    if not PUBLISH:
+        return src
     FIGURES.mkdir(parents=True, exist_ok=True)
     dst = FIGURES / name
     dst.write_bytes(src.read_bytes())
