@@ -1,11 +1,11 @@
 """Tessera benchmarks: `python -m bench [SUITE ...] [--quick] [--no-write]` (also `tessera bench ...`).
 
-Suites: core, textures, distribution, povray, scaling, profile, volumes, sampling, allocation, denoise, startup,
-speed, service, broker (default: all but sampling (about 12 minutes of its own), allocation (an oracle bound on
-what sampling can save), denoise (what denoising does to FLIP), startup (the start-up by import layer), speed,
-which compares against a baseline git revision, and service/broker, which start a real server; `all` runs every
-suite).  Each suite prints markdown tables, writes log-log plots into bench/out/ and replaces its own section of
-bench/RESULTS.md.
+Suites: core, textures, distribution, povray, scaling, profile, volumes, sampling, allocation, denoise, bluenoise,
+startup, speed, service, broker (default: all but sampling (about 12 minutes of its own), allocation (an oracle
+bound on what sampling can save), denoise (what denoising does to FLIP), bluenoise (blue-noise film samples
+against independent ones), startup (the start-up by import layer), speed, which compares against a baseline git
+revision, and service/broker, which start a real server; `all` runs every suite).  Each suite prints markdown
+tables, writes log-log plots into bench/out/ and replaces its own section of bench/RESULTS.md.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import sys
 import time
 
 SUITES = ["core", "textures", "distribution", "povray", "scaling", "profile", "volumes", "sampling", "allocation",
-          "denoise", "startup", "speed", "service", "broker"]
+          "denoise", "bluenoise", "startup", "speed", "service", "broker"]
 DEFAULT = ["core", "textures", "distribution", "povray", "scaling", "profile", "volumes"]
 
 

@@ -204,13 +204,17 @@ def _jitter(cs: CompiledScene, keys: tuple) -> tuple[np.ndarray, np.ndarray]:
     return uniform_pair(keys[1], Dim.FILM_X, Dim.FILM_Y)
 
 
-def _film_uniform(cs: CompiledScene, sample, spp: int, keys: tuple) -> tuple[np.ndarray, np.ndarray]:
-    # Film positions in the pixel of uniform mode's samples: the pixel's Sobol points (already stratified over
-    # all its samples) with sequence "sobol", else a jittered stratum of an spp-cell grid.
+def _film_uniform(cs: CompiledScene, px, py, sample, spp: int, keys: tuple) -> tuple[np.ndarray, np.ndarray]:
+    # Film positions in the pixel of uniform mode's samples `sample` of pixels (px, py): the pixel's Sobol points
+    # (already stratified over all its samples; blue-noise shifted with film_noise "blue") with sequence
+    # "sobol", else a jittered stratum of an spp-cell grid.
     s = cs.scene.sampling
     if s.sequence == "sobol" and s.jitter:
-        from .sobol import DimPair, sample_2d_np
+        from .bluenoise import BLUE_FILM_MAX_SPP
+        from .sobol import DimPair, film_2d_np, sample_2d_np
 
+        if s.film_noise == "blue" or (s.film_noise == "auto" and spp <= BLUE_FILM_MAX_SPP):
+            return film_2d_np(keys[0], sample, px, py, s.seed)
         return sample_2d_np(keys[0], sample, DimPair.FILM)
     jx, jy = _jitter(cs, keys)
     return stratified_2d(sample, spp, jx, jy)
@@ -246,7 +250,7 @@ def sample_uniform(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abo
         part = {} if aovs else None
         if needs_tracing(cs):
             keys = _keys(cs, px, py, sid)
-            fx, fy = _film_uniform(cs, sid, spp, keys)
+            fx, fy = _film_uniform(cs, px, py, sid, spp, keys)
             L = _trace(cs, px, py, np.stack([fx, fy], axis=1), sid, stats, part, keys)
         else:  # no film positions needed: every ray sees the background
             L = _background(cs, len(px), stats)

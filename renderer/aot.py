@@ -173,6 +173,7 @@ def build(force: bool = False, quiet: bool = False) -> Path:
 RECORD_MODES: list[dict[str, Any]] = [
     {"mode": "uniform", "spp": 1, "aovs": False},
     {"mode": "uniform", "spp": 2, "aovs": True},
+    {"mode": "uniform", "spp": 4, "aovs": False},  # past BLUE_FILM_MAX_SPP: the plain film sequence
     {"mode": "adaptive", "aovs": False},
     {"mode": "adaptive", "aovs": True},
     {"mode": "progressive", "aovs": False},

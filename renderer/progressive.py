@@ -36,11 +36,12 @@ from collections import Counter
 
 import numpy as np
 
+from .bluenoise import BLUE_FILM_MAX_SPP
 from .compile import CompiledScene
 from .errors import RenderAborted
 from .jit import njit
 from .sampling import Dim, camera_keys, uniform_pair
-from .sobol import DimPair, sample_2d_np
+from .sobol import DimPair, film_2d_np, sample_2d_np
 
 PRIOR_WEIGHT = 2.0  # pseudo-samples of the neighbourhood's variance in each pixel's variance estimate
 WAVEFRONT = 1 << 18  # most camera samples traced in one call of the integrator
@@ -165,7 +166,10 @@ def _trace(cs: CompiledScene, ids: np.ndarray, index: np.ndarray, stats: Counter
             raise RenderAborted()
         pid, idx = ids[a:a + WAVEFRONT], index[a:a + WAVEFRONT]
         pk, key = camera_keys(s.seed, pid, idx)
-        if s.sequence == "sobol":
+        if s.sequence == "sobol" and (s.film_noise == "blue" or (s.film_noise == "auto"
+                                                                and s.min_spp <= BLUE_FILM_MAX_SPP)):
+            u, v = film_2d_np(pk, idx, pid % cs.width, pid // cs.width, s.seed)
+        elif s.sequence == "sobol":
             u, v = sample_2d_np(pk, idx, DimPair.FILM)
         else:
             u, v = uniform_pair(key, Dim.FILM_X, Dim.FILM_Y)

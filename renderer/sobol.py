@@ -136,8 +136,8 @@ def _reverse32_table(x):
 
 
 @njit(cache=True, inline="always")
-def sample_2d_seeded(index, s_idx, s_x, s_y):
-    # returns (u, v) in [0, 1)^2: point `index` of the sequence with scramble seeds (s_idx, s_x, s_y)
+def sample_2d_bits(index, s_idx, s_x, s_y):
+    # returns (u, v) as 0.32 fixed-point uint64: point `index` of the sequence with scramble seeds (s_idx, s_x, s_y)
     # The composition owen_scramble(sobol_pair(owen_scramble(index))) with the reversals that cancel
     # left out (reverse32 is an involution) and the second dimension's bit loop, whose branches
     # mispredict on a scrambled index, replaced by byte tables: about 2.4x faster, the same bits
@@ -148,6 +148,13 @@ def sample_2d_seeded(index, s_idx, s_x, s_y):
              ^ _Y_REV[2, (j >> np.uint64(16)) & np.uint64(255)] ^ _Y_REV[3, (j >> np.uint64(24)) & np.uint64(255)])
     u = _reverse32_table(_lower_bit_hash(j, s_x))
     v = _reverse32_table(_lower_bit_hash(y_rev, s_y))
+    return u, v
+
+
+@njit(cache=True, inline="always")
+def sample_2d_seeded(index, s_idx, s_x, s_y):
+    # returns (u, v) in [0, 1)^2: point `index` of the sequence with scramble seeds (s_idx, s_x, s_y)
+    u, v = sample_2d_bits(index, s_idx, s_x, s_y)
     return float(u) * _INV32, float(v) * _INV32
 
 
@@ -165,6 +172,42 @@ def _sample_2d_loop(pkey, index, pair, out):
 
 
 # --------------------------------------------------------------------------- vectorised
+
+
+@njit(cache=True)
+def _film_2d_loop(pkey, index, px, py, mask, ox, oy, pair, out):
+    # film points: each pixel's sequence for `pair`, digitally shifted so that its point 0 is mask[py, px]
+    n = mask.shape[0]
+    for k in range(pkey.shape[0]):
+        s_idx, s_x, s_y = _seeds(pkey[k], pair)
+        u, v = sample_2d_bits(index[k], s_idx, s_x, s_y)
+        u0, v0 = sample_2d_bits(0, s_idx, s_x, s_y)
+        my = (py[k] + oy) % n
+        mx = (px[k] + ox) % n
+        out[k, 0] = float(u ^ u0 ^ np.uint64(mask[my, mx, 0])) * _INV32
+        out[k, 1] = float(v ^ v0 ^ np.uint64(mask[my, mx, 1])) * _INV32
+
+
+def film_2d_np(pkey: np.ndarray, index: np.ndarray, px: np.ndarray, py: np.ndarray,
+               seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Return (u, v), (n,) float64 each: film positions of samples `index` (n,) of pixels (px, py) with keys `pkey`.
+
+    Each pixel's Owen-scrambled Sobol sequence for ``DimPair.FILM``, XORed with one digital shift per
+    axis that puts its point 0 on the pixel's value of the blue-noise mask (renderer/bluenoise.py,
+    offset by the sampling `seed`).  A digital shift keeps every 2^k prefix a (0, k, 2)-net, so a
+    pixel's samples are as stratified as :func:`sample_2d_np`'s, while one sample per pixel gives an
+    error with blue-noise (high-frequency) structure across the image.
+    """
+    from .bluenoise import mask_bits, seed_offset
+
+    pkey = np.ascontiguousarray(pkey, np.uint64)
+    index = np.ascontiguousarray(np.broadcast_to(index, pkey.shape), np.int64)
+    px = np.ascontiguousarray(np.broadcast_to(px, pkey.shape), np.int64)
+    py = np.ascontiguousarray(np.broadcast_to(py, pkey.shape), np.int64)
+    ox, oy = seed_offset(seed)
+    out = np.empty((len(pkey), 2))
+    _film_2d_loop(pkey, index, px, py, mask_bits(), ox, oy, int(DimPair.FILM), out)
+    return out[:, 0], out[:, 1]
 
 
 def sample_2d_np(pkey: np.ndarray, index: np.ndarray, pair: int) -> tuple[np.ndarray, np.ndarray]:

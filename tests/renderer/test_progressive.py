@@ -139,11 +139,13 @@ def test_an_edge_between_colours_of_equal_luminance_is_refined():
 
 def test_a_horizontal_edge_refines_the_rows_on_both_sides():
     # the neighbour contrast compares a pixel with all eight neighbours: the row above a horizontal edge
-    # sees it in the row below as surely as the row below sees it above (contrast only: target_error 1)
+    # sees it in the row below as surely as the row below sees it above (contrast only: target_error 1).  The
+    # edge runs through the middle of pixel row 12 (rows are 0.152 high at z = 0), so first-pass samples fall on
+    # both sides of it whatever their arrangement (blue-noise or independent film samples)
     doc = scene_doc(image={"width": 16, "height": 24}, background=[0.6, 0.0, 0.0], ambient=[1, 1, 1], lights=[],
                     camera={"position": [0, 0, 5], "look_at": [0, 0, 0], "fov": 40},
                     materials={"g": {"diffuse": [0.0, 0.5, 0.0]}},
-                    objects=[{"type": "box", "min": [-5, -5, -1], "max": [5, -0.013, 0], "material": "g"}],
+                    objects=[{"type": "box", "min": [-5, -5, -1], "max": [5, -0.076, 0], "material": "g"}],
                     sampling={"mode": "progressive", "target_error": 1.0, "max_spp": 4, "seed": 1})
     cs = compiled(doc)
     xs, ys = _pixels(cs)
