@@ -225,6 +225,18 @@ def reference(sd: SceneDoc, spp: int, workers: int = 2, tag: str = "") -> tuple[
     return film.rgb, meta
 
 
+def scenes_with_references(names: Iterable[str], quick: bool, workers: int):
+    """Yield (name, scene, reference rgb) for the seed scenes `names` that exist: each scene scaled to 160
+    (quick) or 512 pixels wide, its reference uniform 32 or 128 spp with the reference seed (`reference_doc`)."""
+    for name in names:
+        sd = demo_scene(name)
+        if sd is None:
+            continue
+        sd = sd.scaled(160 if quick else 512)
+        ref, _ = reference(reference_doc(sd), 32 if quick else 128, workers=workers)
+        yield name, sd, ref
+
+
 # --------------------------------------------------------------------------- metrics
 
 

@@ -50,13 +50,8 @@ def run(args) -> str:
     seeds = SEEDS[:2] if args.quick else SEEDS
     rows = []
     height = None
-    for name in SCENES[:3] if args.quick else SCENES:
-        sd = C.demo_scene(name)
-        if sd is None:
-            continue
-        sd = sd.scaled(width)
+    for name, sd, ref in C.scenes_with_references(SCENES[:3] if args.quick else SCENES, args.quick, args.workers):
         height = sd.doc["image"]["height"]
-        ref, _ = C.reference(C.reference_doc(sd), 32 if args.quick else 128, workers=args.workers)
         for label, make in settings(args.quick):
             C.log(f"  bluenoise: {name} {label}")
             r = measure(sd, make, ref, seeds)

@@ -87,13 +87,8 @@ def run(args) -> str:
     spps = [2, 4] if args.quick else SPPS
     rows = []
     height = None
-    for name in SCENES[:2] if args.quick else SCENES:
-        sd = C.demo_scene(name)
-        if sd is None:
-            continue
-        sd = sd.scaled(width)
+    for name, sd, ref in C.scenes_with_references(SCENES[:2] if args.quick else SCENES, args.quick, args.workers):
         height = sd.doc["image"]["height"]
-        ref, _ = C.reference(C.reference_doc(sd), 32 if args.quick else 128, workers=args.workers)
         for spp in spps:
             C.log(f"  denoise: {name} {spp} spp")
             rows.append([name, spp] + measure(sd, spp, ref, args.workers))
