@@ -225,14 +225,17 @@ def reference(sd: SceneDoc, spp: int, workers: int = 2, tag: str = "") -> tuple[
     return film.rgb, meta
 
 
-def scenes_with_references(names: Iterable[str], quick: bool, workers: int):
+def scenes_with_references(names: Iterable[str], quick: bool, workers: int, dof_aperture: float = 0.0):
     """Yield (name, scene, reference rgb) for the seed scenes `names` that exist: each scene scaled to 160
-    (quick) or 512 pixels wide, its reference uniform 32 or 128 spp with the reference seed (`reference_doc`)."""
+    (quick) or 512 pixels wide (with `dof_aperture`, its camera given that lens radius), its reference uniform
+    32 or 128 spp with the reference seed (`reference_doc`)."""
     for name in names:
         sd = demo_scene(name)
         if sd is None:
             continue
         sd = sd.scaled(160 if quick else 512)
+        if dof_aperture:
+            sd = sd.variant(name=f"{name}_dof", camera={**sd.doc["camera"], "aperture": dof_aperture})
         ref, _ = reference(reference_doc(sd), 32 if quick else 128, workers=workers)
         yield name, sd, ref
 

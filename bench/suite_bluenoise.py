@@ -6,7 +6,8 @@ contrast-sensitivity filter attenuates the highest spatial frequencies, scores t
 This suite renders every seed scene with ``film_noise`` "white" and "blue" side by side, at uniform
 1, 2 and 4 spp and in progressive mode (the one-sample first pass alone, ``target_error`` 1, and
 ``target_error`` 0.04), each with several sampling seeds, and reports the mean FLIP and RMSE of each
-against the scene's converged reference.  The ratios are what ``film_noise: "auto"`` was chosen from.
+against the scene's converged reference.  Two scenes are also rendered with a thin lens, whose lens
+samples take the mask too (uniform 1 and 2 spp).  The ratios are what ``film_noise: "auto"`` was chosen from.
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ import numpy as np
 from bench import common as C
 
 SCENES = ["classic", "demo", "dist1", "translucency", "object", "volume"]
+DOF_SCENES = ["classic", "demo"]  # also rendered with a thin lens (DOF_APERTURE): the lens samples take the mask too
+DOF_APERTURE = 0.12
 SEEDS = [11, 12, 13]
 
 
@@ -57,14 +60,22 @@ def run(args) -> str:
             r = measure(sd, make, ref, seeds)
             (fw, ew, nw), (fb, eb, nb) = r["white"], r["blue"]
             rows.append([name, label, nw, nb, fw, fb, fb / fw, ew, eb, eb / ew])
+    dof_names = DOF_SCENES[:1] if args.quick else DOF_SCENES
+    for name, sd, ref in C.scenes_with_references(dof_names, args.quick, args.workers, dof_aperture=DOF_APERTURE):
+        for label, make in settings(args.quick)[:2]:
+            C.log(f"  bluenoise: {name} with depth of field, {label}")
+            r = measure(sd, make, ref, seeds)
+            (fw, ew, nw), (fb, eb, nb) = r["white"], r["blue"]
+            rows.append([f"{name} + depth of field", "dof " + label, nw, nb, fw, fb, fb / fw, ew, eb, eb / ew])
     by_setting: dict[str, list[float]] = {}
     for r in rows:
         by_setting.setdefault(r[1], []).append(r[6])
     summary = [[k, float(np.exp(np.mean(np.log(v)))), min(v), max(v)] for k, v in by_setting.items()]
     md = [f"### `film_noise` white vs blue ({width}x{height}, mean of {len(seeds)} seeds, references uniform "
           f"{32 if args.quick else 128} spp)", "",
-          "bench/suite_bluenoise.py: every row renders the scene with each pixel's film samples independent "
-          "(`white`) and shifted to a blue-noise mask (`blue`, renderer/bluenoise.py), the same seeds for both.", "",
+          "bench/suite_bluenoise.py: every row renders the scene with each pixel's film (and lens) samples "
+          "independent (`white`) and shifted to a blue-noise mask (`blue`, renderer/bluenoise.py), the same seeds for "
+          f"both; the `+ depth of field` rows give the scene's camera an aperture of {DOF_APERTURE}.", "",
           C.table(["scene", "setting", "spp white", "spp blue", "FLIP white", "FLIP blue", "blue / white", "RMSE white",
                    "RMSE blue", "blue / white"], rows), "",
           "Geometric mean of FLIP blue / white per setting, with the range over the scenes:", "",

@@ -210,10 +210,10 @@ def _film_uniform(cs: CompiledScene, px, py, sample, spp: int, keys: tuple) -> t
     # "sobol", else a jittered stratum of an spp-cell grid.
     s = cs.scene.sampling
     if s.sequence == "sobol" and s.jitter:
-        from .bluenoise import BLUE_FILM_MAX_SPP
+        from .bluenoise import uses_mask
         from .sobol import DimPair, film_2d_np, sample_2d_np
 
-        if s.film_noise == "blue" or (s.film_noise == "auto" and spp <= BLUE_FILM_MAX_SPP):
+        if uses_mask(s):
             return film_2d_np(keys[0], sample, px, py, s.seed)
         return sample_2d_np(keys[0], sample, DimPair.FILM)
     jx, jy = _jitter(cs, keys)

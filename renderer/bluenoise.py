@@ -102,9 +102,22 @@ def mask_bits() -> np.ndarray:
     return np.ascontiguousarray(ranks.astype(np.uint64) * scale + scale // 2, np.uint32)
 
 
-def seed_offset(seed: int) -> tuple[int, int]:
-    """Return the (x, y) offset into the mask of renders with sampling seed `seed` (a hash: seeds differ)."""
-    h = (int(seed) * 0x9E3779B97F4A7C15 + 0x632BE59BD9B4E019) & (2 ** 64 - 1)
+def uses_mask(sampling) -> bool:
+    """Return whether a render with these `sampling` settings (a ``renderer.scene.Sampling``) shifts its film and
+    lens samples to the mask: film_noise "blue", or "auto" where pixels may keep at most BLUE_FILM_MAX_SPP samples
+    (uniform spp, progressive min_spp).  Never in adaptive mode (its quadrant jitter is hashed) or without Sobol."""
+    if sampling.sequence != "sobol" or sampling.mode == "adaptive" or sampling.film_noise == "white":
+        return False
+    if sampling.film_noise == "blue":
+        return True
+    fewest = sampling.spp if sampling.mode == "uniform" else sampling.min_spp
+    return fewest <= BLUE_FILM_MAX_SPP
+
+
+def seed_offset(seed: int, pair: int = 0) -> tuple[int, int]:
+    """Return the (x, y) offset into the mask of decision pair `pair` (renderer.sobol.DimPair) in renders with
+    sampling seed `seed` (a hash of both: seeds and pairs read different parts of the mask)."""
+    h = (int(seed) * 0x9E3779B97F4A7C15 + (int(pair) + 1) * 0x632BE59BD9B4E019) & (2 ** 64 - 1)
     h ^= h >> 31
     h = (h * 0xBF58476D1CE4E5B9) & (2 ** 64 - 1)
     h ^= h >> 29

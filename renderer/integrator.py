@@ -40,11 +40,12 @@ import numpy as np
 
 from . import lights as L
 from . import profiling as prof
+from .bluenoise import uses_mask
 from .compile import CompiledScene
 from .interaction import interact
 from .jit import njit
 from .sampling import Dim, uniform_pair
-from .sobol import DimPair, sample_2d_np
+from .sobol import DimPair, film_2d_np, sample_2d_np
 from .spawn import spawn_secondary
 from .wavefront import AOV_CHANNELS, MISS, RayQueue, Shading, Surface, miss_aovs  # noqa: F401 (AOV_CHANNELS re-exported)
 
@@ -271,7 +272,11 @@ def camera_rays(cs: CompiledScene, px: np.ndarray, py: np.ndarray, key: np.ndarr
     """
     t0 = prof.clock()
     if cs.features.depth_of_field:
-        if pkey is not None and cs.scene.sampling.sequence == "sobol":
+        s = cs.scene.sampling
+        if pkey is not None and uses_mask(s):  # blue-noise lens samples (renderer/bluenoise.py)
+            lu, lv = film_2d_np(pkey, sidx, np.floor(px).astype(np.int64), np.floor(py).astype(np.int64), s.seed,
+                                DimPair.LENS)
+        elif pkey is not None and s.sequence == "sobol":
             lu, lv = sample_2d_np(pkey, sidx, DimPair.LENS)
         else:
             lu, lv = uniform_pair(key, Dim.LENS_U, Dim.LENS_V)

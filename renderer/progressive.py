@@ -36,7 +36,7 @@ from collections import Counter
 
 import numpy as np
 
-from .bluenoise import BLUE_FILM_MAX_SPP
+from .bluenoise import uses_mask
 from .compile import CompiledScene
 from .errors import RenderAborted
 from .jit import njit
@@ -166,8 +166,7 @@ def _trace(cs: CompiledScene, ids: np.ndarray, index: np.ndarray, stats: Counter
             raise RenderAborted()
         pid, idx = ids[a:a + WAVEFRONT], index[a:a + WAVEFRONT]
         pk, key = camera_keys(s.seed, pid, idx)
-        if s.sequence == "sobol" and (s.film_noise == "blue" or (s.film_noise == "auto"
-                                                                and s.min_spp <= BLUE_FILM_MAX_SPP)):
+        if uses_mask(s):
             u, v = film_2d_np(pk, idx, pid % cs.width, pid // cs.width, s.seed)
         elif s.sequence == "sobol":
             u, v = sample_2d_np(pk, idx, DimPair.FILM)

@@ -509,10 +509,11 @@ class Sampling(Model):
         default="sobol", description="sobol: film, lens, area-light and first-hit lobe samples from each pixel's "
         "Owen-scrambled Sobol sequences (stratified over all its samples); random: independent hashes")
     film_noise: Literal["auto", "blue", "white"] = Field(
-        default="auto", description="with sequence sobol: blue: each pixel's film sequence is shifted so its first "
-        "sample follows a blue-noise mask (renderer/bluenoise.py), so one sample per pixel leaves a high-frequency "
-        "error that looks finer: 10-14% lower FLIP at 1 spp, 1-3% at 2, 5-8% in progressive mode, but 1-3% higher "
-        "at 4 spp and more; white: each pixel's first sample independent of its neighbours'; auto: blue where "
+        default="auto", description="with sequence sobol, uniform and progressive modes: blue: each pixel's film and "
+        "lens sequences are shifted so their first sample follows a blue-noise mask (renderer/bluenoise.py), so one "
+        "sample per pixel leaves a high-frequency error that looks finer: about 10% lower FLIP at 1 spp (25% with "
+        "depth of field), 2% at 2, 5-6% in progressive mode, but 1-4% higher at 4 spp and more; white: each "
+        "pixel's first sample independent of its neighbours'; auto: blue where "
         "pixels may keep one or two samples (uniform spp, or progressive min_spp, at most 2), white otherwise")
 
     @field_validator("threshold", mode="before")

@@ -189,14 +189,15 @@ def _film_2d_loop(pkey, index, px, py, mask, ox, oy, pair, out):
 
 
 def film_2d_np(pkey: np.ndarray, index: np.ndarray, px: np.ndarray, py: np.ndarray,
-               seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Return (u, v), (n,) float64 each: film positions of samples `index` (n,) of pixels (px, py) with keys `pkey`.
+               seed: int, pair: int = DimPair.FILM) -> tuple[np.ndarray, np.ndarray]:
+    """Return (u, v), (n,) float64 each: points `index` (n,) of the `pair` sequences of pixels (px, py), keys `pkey`.
 
-    Each pixel's Owen-scrambled Sobol sequence for ``DimPair.FILM``, XORed with one digital shift per
-    axis that puts its point 0 on the pixel's value of the blue-noise mask (renderer/bluenoise.py,
-    offset by the sampling `seed`).  A digital shift keeps every 2^k prefix a (0, k, 2)-net, so a
-    pixel's samples are as stratified as :func:`sample_2d_np`'s, while one sample per pixel gives an
-    error with blue-noise (high-frequency) structure across the image.
+    Each pixel's Owen-scrambled Sobol sequence for `pair` (the film, or the lens), XORed with one
+    digital shift per axis that puts its point 0 on the pixel's value of the blue-noise mask
+    (renderer/bluenoise.py, read at an offset hashed from the sampling `seed` and the pair).  A digital
+    shift keeps every 2^k prefix a (0, k, 2)-net, so a pixel's samples are as stratified as
+    :func:`sample_2d_np`'s, while one sample per pixel gives an error with blue-noise (high-frequency)
+    structure across the image.
     """
     from .bluenoise import mask_bits, seed_offset
 
@@ -204,9 +205,9 @@ def film_2d_np(pkey: np.ndarray, index: np.ndarray, px: np.ndarray, py: np.ndarr
     index = np.ascontiguousarray(np.broadcast_to(index, pkey.shape), np.int64)
     px = np.ascontiguousarray(np.broadcast_to(px, pkey.shape), np.int64)
     py = np.ascontiguousarray(np.broadcast_to(py, pkey.shape), np.int64)
-    ox, oy = seed_offset(seed)
+    ox, oy = seed_offset(seed, pair)
     out = np.empty((len(pkey), 2))
-    _film_2d_loop(pkey, index, px, py, mask_bits(), ox, oy, int(DimPair.FILM), out)
+    _film_2d_loop(pkey, index, px, py, mask_bits(), ox, oy, int(pair), out)
     return out[:, 0], out[:, 1]
 
 

@@ -130,3 +130,32 @@ def test_a_bad_film_noise_names_the_field():
     with pytest.raises(SceneError) as err:
         parse_scene(scene_doc(**{**EDGE, "sampling": {"film_noise": "pink"}}))
     assert "sampling.film_noise" in str(err.value)
+
+
+def test_depth_of_field_lens_samples_follow_the_mask_too_and_stay_unbiased():
+    # the lens pair gets its own shifted sequences (another part of the mask): a defocused edge at one sample
+    # per pixel differs from the white one, converges to the same image over seeds, and ignores the tiling
+    assert B.seed_offset(3, DimPair.FILM) != B.seed_offset(3, DimPair.LENS)
+    dof = {**EDGE, "camera": {**EDGE["camera"], "aperture": 0.15, "focus_distance": 2.0}}
+
+    def film(spp, film_noise, seed=3, **kw):
+        sampling = {"mode": "uniform", "spp": spp, "seed": seed, "film_noise": film_noise}
+        return render(parse_scene(scene_doc(**{**dof, "sampling": sampling})), **kw)
+
+    ref = film(256, "white").rgb.astype(np.float64)
+    blue = [film(1, "blue", seed=s).rgb.astype(np.float64) for s in range(8)]
+    assert abs(np.mean(blue) - ref.mean()) < 2e-3
+    assert np.abs(np.mean(blue, axis=0) - ref).mean() < 0.02
+    one = film(1, "blue")
+    assert np.array_equal(one.rgb, film(1, "blue", tile_size=8, workers=2).rgb)
+    # the lens samples are shifted as well as the film ones: against blue film samples with white lens samples
+    # (the same film positions), the image changes
+    from renderer import integrator
+
+    original = integrator.uses_mask
+    try:
+        integrator.uses_mask = lambda sampling: False
+        film_only = film(1, "blue")
+    finally:
+        integrator.uses_mask = original
+    assert not np.array_equal(one.rgb, film_only.rgb)
