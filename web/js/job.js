@@ -133,7 +133,9 @@ export async function mountJob(root, jobId) {
         break;
       case "progress":
         view.replaying = false;
-        if (!TERMINAL.has(view.status) || TERMINAL.has(h.status)) view.status = h.status;
+        // a terminal status comes with the final event, after the last tile: a progress snapshot taken while
+        // the replay is still catching up must not say "done" with tiles still to come
+        if (!TERMINAL.has(view.status) && !TERMINAL.has(h.status)) view.status = h.status;
         view.tilesDone = h.tiles_done; view.tilesTotal = h.tiles_total; view.rays = h.rays;
         view.elapsed = h.elapsed; view.elapsedAt = performance.now();
         break;
