@@ -27,6 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .sampling import combine, seed_key
+
 SIZE = 128  # the mask's side in pixels; it repeats across the image
 SIGMA = 1.9  # the void-and-cluster filter's standard deviation, in pixels (Ulichney's 1.5-2)
 MASK_FILE = Path(__file__).with_name("data") / "bluenoise128.npy"
@@ -117,11 +119,8 @@ def uses_mask(sampling) -> bool:
 def seed_offset(seed: int, pair: int = 0) -> tuple[int, int]:
     """Return the (x, y) offset into the mask of decision pair `pair` (renderer.sobol.DimPair) in renders with
     sampling seed `seed` (a hash of both: seeds and pairs read different parts of the mask)."""
-    h = (int(seed) * 0x9E3779B97F4A7C15 + (int(pair) + 1) * 0x632BE59BD9B4E019) & (2 ** 64 - 1)
-    h ^= h >> 31
-    h = (h * 0xBF58476D1CE4E5B9) & (2 ** 64 - 1)
-    h ^= h >> 29
-    return int(h % SIZE), int((h >> 32) % SIZE)
+    h = int(combine(seed_key(seed), pair))
+    return h % SIZE, (h >> 32) % SIZE
 
 
 def main() -> None:
