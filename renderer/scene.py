@@ -512,7 +512,7 @@ class Sampling(Model):
         default="auto", description="with sequence sobol, uniform and progressive modes: blue: each pixel's film and "
         "lens sequences are shifted so their first sample follows a blue-noise mask (renderer/bluenoise.py), so one "
         "sample per pixel leaves a high-frequency error that looks finer: about 10% lower FLIP at 1 spp (25% with "
-        "depth of field), 2% at 2, 5-6% in progressive mode, but 1-4% higher at 4 spp and more; white: each "
+        "depth of field), 2% at 2, 5-6% in progressive mode, but about 2% higher (up to 5%) at 4 spp and more; white: each "
         "pixel's first sample independent of its neighbours'; auto: blue where "
         "pixels may keep one or two samples (uniform spp, or progressive min_spp, at most 2), white otherwise")
 
