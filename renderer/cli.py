@@ -200,51 +200,125 @@ def check_counts(workers: int, tile_size: int | None = None) -> None:
         raise CliError(f"--tile-size: must be at least 1 (got {tile_size})")
 
 
+# The output options of `tessera render`: (argparse dest, the flag a message names).
+OUTPUT_OPTIONS = (("output", "-o"), ("heatmap", "--heatmap"), ("exr", "--exr"), ("palette", "--palette"))
+SINGLE_OUTPUT = "out.png"  # -o of a one-scene render
+BATCH_OUTPUT = "{stem}.png"  # -o of a render of several scenes
+
+
+def expand_output(path: str | None, scene: str, n: int) -> str | None:
+    """Return an output path with ``{stem}`` (the scene file's name without its extension) and ``{n}`` (its position,
+    from 1) filled in."""
+    if path is None:
+        return None
+    return path.replace("{stem}", Path(scene).stem).replace("{n}", str(n))
+
+
+def plan_outputs(args: argparse.Namespace) -> list[dict[str, str | None]]:
+    """Return each scene's output paths ({dest: path}); raise CliError before anything renders.
+
+    With several scenes every output option must name a file per scene (``{stem}`` or ``{n}`` in it), and no
+    two scenes, nor two options, may write one file.  Formats and folders are checked for every path.
+    """
+    scenes = args.scenes
+    if args.output is None:
+        args.output = SINGLE_OUTPUT if len(scenes) == 1 else BATCH_OUTPUT
+    if len(scenes) > 1:
+        for dest, flag in OUTPUT_OPTIONS:
+            value = getattr(args, dest)
+            if value is not None and "{stem}" not in value and "{n}" not in value:
+                raise CliError(f"{flag} {value}: with {len(scenes)} scenes the path must contain {{stem}} (the scene "
+                               f"file's name) or {{n}} (its position), e.g. renders/{{stem}}.png")
+    plans, writers = [], {}
+    for n, scene in enumerate(scenes, 1):
+        plan = {dest: expand_output(getattr(args, dest), scene, n) for dest, _ in OUTPUT_OPTIONS}
+        check_output_paths(*plan.values())
+        for (dest, flag), path in zip(OUTPUT_OPTIONS, plan.values()):
+            if path is None:
+                continue
+            key = str(Path(path).resolve())
+            if key in writers:
+                other_scene, other_flag = writers[key]
+                if other_scene == scene:
+                    raise CliError(f"{flag}: {other_flag} already writes {path}")
+                raise CliError(f"{flag}: {other_scene} and {scene} would both write {path} (use {{n}} to tell them apart)")
+            writers[key] = (scene, flag)
+        plans.append(plan)
+    return plans
+
+
 def cmd_render(args: argparse.Namespace) -> int:
-    from .compile import get_compiled
-    from .render import render, stats_summary
-    from .scene import SceneError, parse_scene
+    """Render every scene of `args.scenes` in turn, in this process (a failed scene does not stop the others)."""
+    from .scene import SceneError
 
     try:
         check_counts(args.workers, args.tile_size)
-        check_output_paths(args.output, args.heatmap, args.exr, args.palette)
-        doc = apply_overrides(load_scene_document(args.scene), args.width, args.height, args.spp)
-        scene = parse_scene(doc)
-        resolver = AssetResolver(base_dir=Path(args.scene).resolve().parent)
-        compiled = get_compiled(scene, resolver)
-        progress = Progress(0, enabled=None if not args.progress else True)
-        from .tiles import split_tiles
-
-        progress.total = len(split_tiles(compiled.width, compiled.height, args.tile_size))
-        t0 = time.perf_counter()
+        plans = plan_outputs(args)
         if args.denoise:
             from .denoise import available
 
             if not available():
                 raise CliError("--denoise: Open Image Denoise is not installed (pip install pyoidn)")
-        film = render(scene, resolver, tile_size=args.tile_size, workers=args.workers, progress=progress.update,
-                      aovs=bool(args.aovs or args.denoise))
-        denoised = None
-        if args.denoise:
-            from .denoise import denoise
-
-            denoised = denoise(film.rgb, film.aovs["albedo"], film.aovs["N"])
-        elapsed = time.perf_counter() - t0
-        written = write_outputs(film, compiled.max_samples_per_pixel, args.output, args.heatmap, args.exr,
-                                args.palette, args.heatmap_gain, args.heatmap_style, denoised)
-    except SceneError as exc:
-        print(f"tessera: {args.scene}: {exc}", file=sys.stderr)
-        return 2
-    except (CliError, AssetError, ImageError) as exc:
+    except CliError as exc:
         print(f"tessera: {exc}", file=sys.stderr)
         return 2
+    batch = len(args.scenes) > 1
+    failed: list[str] = []
+    t0 = time.perf_counter()
+    for scene_path, plan in zip(args.scenes, plans):
+        try:
+            render_scene_file(args, scene_path, plan, batch)
+        except SceneError as exc:
+            print(f"tessera: {scene_path}: {exc}", file=sys.stderr)
+            failed.append(scene_path)
+        except (CliError, AssetError, ImageError) as exc:
+            msg = str(exc)
+            if batch and not msg.startswith(scene_path):
+                msg = f"{scene_path}: {msg}"
+            print(f"tessera: {msg}", file=sys.stderr)
+            failed.append(scene_path)
+    if batch and failed:
+        names = ", ".join(failed[:5]) + (f" and {len(failed) - 5} more" if len(failed) > 5 else "")
+        print(f"tessera: {len(failed)} of {len(args.scenes)} scenes failed: {names}", file=sys.stderr)
+    elif batch and not args.quiet:
+        print(f"rendered {len(args.scenes)} scenes in {time.perf_counter() - t0:.2f}s")
+    return 2 if failed else 0
+
+
+def render_scene_file(args: argparse.Namespace, scene_path: str, plan: dict[str, str | None], batch: bool) -> None:
+    """Render one scene file with the options in `args` to the paths in `plan`; print what was written.
+
+    Raises SceneError, CliError, AssetError or ImageError for a scene that cannot be rendered.
+    """
+    from .compile import get_compiled
+    from .render import render, stats_summary
+    from .scene import parse_scene
+    from .tiles import split_tiles
+
+    doc = apply_overrides(load_scene_document(scene_path), args.width, args.height, args.spp)
+    scene = parse_scene(doc)
+    resolver = AssetResolver(base_dir=Path(scene_path).resolve().parent)
+    compiled = get_compiled(scene, resolver)
+    label = f"{Path(scene_path).stem:13s} " if batch else ""
+    progress = Progress(len(split_tiles(compiled.width, compiled.height, args.tile_size)),
+                        enabled=None if not args.progress else True, label=label)
+    t0 = time.perf_counter()
+    film = render(scene, resolver, tile_size=args.tile_size, workers=args.workers, progress=progress.update,
+                  aovs=bool(args.aovs or args.denoise))
+    denoised = None
+    if args.denoise:
+        from .denoise import denoise
+
+        denoised = denoise(film.rgb, film.aovs["albedo"], film.aovs["N"])
+    elapsed = time.perf_counter() - t0
+    written = write_outputs(film, compiled.max_samples_per_pixel, plan["output"], plan["heatmap"], plan["exr"],
+                            plan["palette"], args.heatmap_gain, args.heatmap_style, denoised)
     if not args.quiet:
         spp = film.samples.mean()
-        print(f"{compiled.width}x{compiled.height} in {elapsed:.2f}s, {spp:.2f} samples/pixel "
-              f"(max {int(film.samples.max())}), rays: {stats_summary(film.stats)}")
+        print(f"{scene_path + ': ' if batch else ''}{compiled.width}x{compiled.height} in {elapsed:.2f}s, "
+              f"{spp:.2f} samples/pixel (max {int(film.samples.max())}), rays: {stats_summary(film.stats)}")
         for path in written:
             print(f"wrote {path}")
-    return 0
 
 
 def resize_document(doc: dict[str, Any], width: int) -> dict[str, Any]:
@@ -316,9 +390,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the `render` and `demo` subcommands to a `tessera` argument parser."""
-    p = sub.add_parser("render", help="render a scene file to an image")
-    p.add_argument("scene", help="scene JSON file")
-    p.add_argument("-o", "--output", default="out.png", help="output image (.png, .ppm or .exr)")
+    p = sub.add_parser("render", help="render scene files to images",
+                       description="Render one or more scene files.  Several scenes are rendered one after another in "
+                       "this process, so start-up and the worker pool are paid once; their output paths must contain "
+                       "{stem} (the scene file's name without .json) or {n} (its position, from 1).  A scene that "
+                       "fails is reported on one line and the others still render (exit status 2).")
+    p.add_argument("scenes", nargs="+", metavar="SCENE", help="scene JSON file(s)")
+    p.add_argument("-o", "--output", help=f"output image (.png, .ppm or .exr; default {SINGLE_OUTPUT}, with several "
+                   f"scenes {BATCH_OUTPUT})")
     p.add_argument("--heatmap", help="supersampling image PNG/PPM (the palette, like the service's heatmap.png; "
                    "--heatmap-style gray for grayscale) or exact .exr")
     p.add_argument("--heatmap-style", choices=("palette", "gray"), default="palette",

@@ -89,6 +89,54 @@ def test_bad_output_path_fails_before_rendering(tmp_path):
 
 
 
+def test_several_scenes_render_in_one_call_and_a_bad_one_does_not_stop_the_rest(tmp_path):
+    # a script's batch of variants: one process, each image the same as rendering its scene alone
+    for name, background in (("red", [0.6, 0.1, 0.1]), ("blue", [0.1, 0.1, 0.6])):
+        (tmp_path / f"{name}.json").write_text(json.dumps(scene_doc(background=background)))
+    bad = scene_doc()
+    bad["objects"][0]["radius"] = -2
+    (tmp_path / "bad.json").write_text(json.dumps(bad))
+    scenes = [str(tmp_path / f"{n}.json") for n in ("red", "bad", "blue")]
+    r = run("render", *scenes, "-o", str(tmp_path / "out-{stem}.png"), "--heatmap", str(tmp_path / "ss-{n}.png"),
+            "--workers", "2")
+    assert r.returncode == 2
+    errors = r.stderr.strip().splitlines()
+    assert len(errors) == 2 and "Traceback" not in r.stderr
+    assert "bad.json" in errors[0] and "objects[0].radius" in errors[0]
+    assert "1 of 3 scenes failed" in errors[1] and "bad.json" in errors[1]
+    assert sorted(p.name for p in tmp_path.glob("*.png")) == ["out-blue.png", "out-red.png", "ss-1.png", "ss-3.png"]
+    red, blue = (imageio.read_image(tmp_path / f"out-{n}.png") for n in ("red", "blue"))
+    assert red[0, 0, 0] > red[0, 0, 2] and blue[0, 0, 2] > blue[0, 0, 0]  # each scene went to its own file
+    alone = run("render", scenes[2], "-o", str(tmp_path / "alone.png"), "--workers", "1")
+    assert alone.returncode == 0, alone.stderr
+    assert (tmp_path / "alone.png").read_bytes() == (tmp_path / "out-blue.png").read_bytes()
+    ok = run("render", scenes[0], scenes[2], "-o", str(tmp_path / "{n}.png"), "--workers", "1")
+    assert ok.returncode == 0, ok.stderr
+    assert "rendered 2 scenes" in ok.stdout and (tmp_path / "2.png").read_bytes() == (tmp_path / "alone.png").read_bytes()
+
+
+def test_several_scenes_need_an_output_path_each_before_anything_renders(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    for folder in ("a", "b"):
+        (tmp_path / folder / "s.json").write_text(json.dumps(scene_doc()))
+    scenes = [str(tmp_path / "a" / "s.json"), str(tmp_path / "b" / "s.json")]
+    cases = ((["-o", str(tmp_path / "x.png")], "-o", "{stem}"),  # one file for two scenes
+             (["-o", str(tmp_path / "{n}.png"), "--exr", str(tmp_path / "x.exr")], "--exr", "{stem}"),
+             (["-o", str(tmp_path / "{stem}.png")], "would both write", "{n}"),  # both named s
+             (["-o", str(tmp_path / "{n}.png"), "--palette", str(tmp_path / "{n}.png")], "--palette", "-o already"),
+             (["-o", str(tmp_path / "none" / "{n}.png")], "does not exist", "none"))
+    for options, needle, hint in cases:
+        r = run("render", *scenes, *options)
+        assert r.returncode == 2, (options, r.stderr)
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and needle in lines[0] and hint in lines[0] and "Traceback" not in r.stderr, lines
+        assert not list(tmp_path.rglob("*.png")) and not list(tmp_path.rglob("*.exr"))
+    r = run("render", *scenes, "-o", str(tmp_path / "{n}-{stem}.png"), "--workers", "1", "-q")
+    assert r.returncode == 0, r.stderr
+    assert sorted(p.name for p in tmp_path.glob("*.png")) == ["1-s.png", "2-s.png"]
+
+
 def test_an_empty_scene_renders_its_background_without_loading_kernels(tmp_path):
     # `tessera render` of a scene with no objects never imports numba (or Embree): its start-up is imports only.
     # (The PNG's sRGB encoding is a kernel: without the compiled module it needs numba's JIT.)
