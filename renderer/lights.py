@@ -32,6 +32,7 @@ from .jit import njit
 from .powers import power, whole_exponent
 from .sampling import Dim
 from .sampling_kernels import basis as _basis
+from .sampling_kernels import cos_sin_2pi as _cos_sin_2pi
 from .sampling_kernels import uniform as _uniform
 from .sobol import DimPair
 from .sobol import sample_2d_seeded, seeds
@@ -143,8 +144,8 @@ def light_samples(p, ns, ng, err, d, w, idx, kd, ks, mat, shininess, key, depth,
                             sv = _uniform(kk, dim + 3 + s * 16)
                         cos_t = 1.0 - su * (1.0 - cos_max)
                         sin_t = math.sqrt(max(0.0, 1.0 - cos_t * cos_t))
-                        phi = 2.0 * math.pi * sv
-                        cp, sp = math.cos(phi) * sin_t, math.sin(phi) * sin_t
+                        c_phi, s_phi = _cos_sin_2pi(sv)
+                        cp, sp = c_phi * sin_t, s_phi * sin_t
                         lx = tx * cp + bx * sp + ax * cos_t
                         ly = ty * cp + by * sp + ay * cos_t
                         lz = tz * cp + bz * sp + az * cos_t

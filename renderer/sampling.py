@@ -125,6 +125,43 @@ def orthonormal_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return t, bb
 
 
+# Taylor coefficients of sin x / x and cos x in x^2, as in sampling_kernels.py (the twins give the same bits)
+_SIN1, _SIN3, _SIN5, _SIN7 = 1.0, -1.0 / 6.0, 1.0 / 120.0, -1.0 / 5040.0
+_SIN9, _SIN11, _SIN13, _SIN15 = 1.0 / 362880.0, -1.0 / 39916800.0, 1.0 / 6227020800.0, -1.0 / 1307674368000.0
+_COS2, _COS4, _COS6, _COS8 = -0.5, 1.0 / 24.0, -1.0 / 720.0, 1.0 / 40320.0
+_COS10, _COS12, _COS14, _COS16 = -1.0 / 3628800.0, 1.0 / 479001600.0, -1.0 / 87178291200.0, 1.0 / 20922789888000.0
+
+
+def cos_sin_small(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (cos x, sin x) for |x| <= pi/4, to about 1 ulp: Taylor polynomials in Estrin's order.
+
+    The kernels' scalar twin (sampling_kernels.py) runs the same operations in the same order, so both
+    give the same bits; it is what makes the warps below cheaper than libm's cos and sin in the kernels.
+    """
+    x = np.asarray(x, np.float64)
+    x2 = x * x
+    x4 = x2 * x2
+    x8 = x4 * x4
+    s = x * ((_SIN1 + x2 * _SIN3) + x4 * (_SIN5 + x2 * _SIN7)
+             + x8 * ((_SIN9 + x2 * _SIN11) + x4 * (_SIN13 + x2 * _SIN15)))
+    c = ((1.0 + x2 * _COS2) + x4 * (_COS4 + x2 * _COS6)
+         + x8 * ((_COS8 + x2 * _COS10) + x4 * (_COS12 + x2 * _COS14)) + x8 * x8 * _COS16)
+    return c, s
+
+
+def cos_sin_2pi(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (cos 2 pi u, sin 2 pi u) for u in [0, 1]: u's octant (8u is exact) picks a symmetry of
+    `cos_sin_small` on the rest."""
+    t = 8.0 * np.asarray(u, np.float64)
+    k = t.astype(np.int64)
+    odd = (k & 1).astype(np.float64)
+    c, s = cos_sin_small((np.pi / 4) * (odd + (1.0 - 2.0 * odd) * (t - k)))
+    swap = (((k + 1) >> 1) & 1).astype(np.float64)
+    cos_sign = 1.0 - 2.0 * (((k + 2) >> 2) & 1).astype(np.float64)
+    sin_sign = 1.0 - 2.0 * ((k >> 2) & 1).astype(np.float64)
+    return cos_sign * ((1.0 - swap) * c + swap * s), sin_sign * ((1.0 - swap) * s + swap * c)
+
+
 def phong_lobe_cos(exponent: np.ndarray, u: np.ndarray) -> np.ndarray:
     """Return cos(theta) distributed with density proportional to cos^n (theta) on the hemisphere."""
     return np.power(np.maximum(u, 1e-300), 1.0 / (np.asarray(exponent, np.float64) + 1.0))
@@ -134,9 +171,9 @@ def sample_phong_lobe(axis: np.ndarray, exponent: np.ndarray, u1: np.ndarray, u2
     """Return (n,3) unit directions with pdf (n+1)/(2 pi) cos^n(theta) about unit `axis`."""
     cos_t = phong_lobe_cos(exponent, u1)
     sin_t = np.sqrt(np.maximum(0.0, 1.0 - cos_t * cos_t))
-    phi = 2.0 * np.pi * u2
+    c, s = cos_sin_2pi(u2)
     t, b = orthonormal_basis(axis)
-    return (t * (sin_t * np.cos(phi))[:, None] + b * (sin_t * np.sin(phi))[:, None] + axis * cos_t[:, None])
+    return (t * (sin_t * c)[:, None] + b * (sin_t * s)[:, None] + axis * cos_t[:, None])
 
 
 def phong_lobe_pdf(cos_theta: np.ndarray, exponent: np.ndarray) -> np.ndarray:
@@ -178,9 +215,9 @@ def uniform_cone(axis: np.ndarray, cos_max: np.ndarray, u1: np.ndarray, u2: np.n
     """Return (n,3) directions uniform over the cone about `axis` with cos(half-angle) = cos_max."""
     cos_t = 1.0 - u1 * (1.0 - cos_max)
     sin_t = np.sqrt(np.maximum(0.0, 1.0 - cos_t * cos_t))
-    phi = 2.0 * np.pi * u2
+    c, s = cos_sin_2pi(u2)
     t, b = orthonormal_basis(axis)
-    return t * (sin_t * np.cos(phi))[:, None] + b * (sin_t * np.sin(phi))[:, None] + axis * cos_t[:, None]
+    return t * (sin_t * c)[:, None] + b * (sin_t * s)[:, None] + axis * cos_t[:, None]
 
 
 def concentric_disk(u1: np.ndarray, u2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -188,9 +225,8 @@ def concentric_disk(u1: np.ndarray, u2: np.ndarray) -> tuple[np.ndarray, np.ndar
     a = 2.0 * u1 - 1.0
     b = 2.0 * u2 - 1.0
     use_a = np.abs(a) > np.abs(b)
-    r = np.where(use_a, a, b)
     safe_a = np.where(a == 0.0, 1.0, a)
     safe_b = np.where(b == 0.0, 1.0, b)
-    theta = np.where(use_a, (np.pi / 4) * (b / safe_a), np.pi / 2 - (np.pi / 4) * (a / safe_b))
-    theta = np.where((a == 0.0) & (b == 0.0), 0.0, theta)
-    return r * np.cos(theta), r * np.sin(theta)
+    # the angle (pi/4) b/a from the x axis, or pi/2 - (pi/4) a/b, whose cos and sin trade places
+    c, s = cos_sin_small(np.where(use_a, (np.pi / 4) * (b / safe_a), (np.pi / 4) * (a / safe_b)))
+    return np.where(use_a, a * c, b * s), np.where(use_a, a * s, b * c)

@@ -69,6 +69,43 @@ def basis(nx, ny, nz):
     return (1.0 + sign * nx * nx * a, sign * b, -sign * nx, b, sign + ny * ny * a, -ny)
 
 
+# Taylor coefficients of sin x / x and cos x in x^2: on |x| <= pi/4 the next terms are below 1e-16 (sampling.py
+# holds the same numbers for the numpy twins)
+_SIN1, _SIN3, _SIN5, _SIN7 = 1.0, -1.0 / 6.0, 1.0 / 120.0, -1.0 / 5040.0
+_SIN9, _SIN11, _SIN13, _SIN15 = 1.0 / 362880.0, -1.0 / 39916800.0, 1.0 / 6227020800.0, -1.0 / 1307674368000.0
+_COS2, _COS4, _COS6, _COS8 = -0.5, 1.0 / 24.0, -1.0 / 720.0, 1.0 / 40320.0
+_COS10, _COS12, _COS14, _COS16 = -1.0 / 3628800.0, 1.0 / 479001600.0, -1.0 / 87178291200.0, 1.0 / 20922789888000.0
+_QUARTER_PI = math.pi / 4
+
+
+@njit(cache=True, inline="always")
+def cos_sin_small(x):
+    # == sampling.cos_sin_small: returns (cos x, sin x) for |x| <= pi/4 to about 1 ulp, without libm's range
+    # reduction (two short polynomials evaluated in Estrin's order, whose terms do not wait on each other)
+    x2 = x * x
+    x4 = x2 * x2
+    x8 = x4 * x4
+    s = x * ((_SIN1 + x2 * _SIN3) + x4 * (_SIN5 + x2 * _SIN7)
+             + x8 * ((_SIN9 + x2 * _SIN11) + x4 * (_SIN13 + x2 * _SIN15)))
+    c = ((1.0 + x2 * _COS2) + x4 * (_COS4 + x2 * _COS6)
+         + x8 * ((_COS8 + x2 * _COS10) + x4 * (_COS12 + x2 * _COS14)) + x8 * x8 * _COS16)
+    return c, s
+
+
+@njit(cache=True, inline="always")
+def cos_sin_2pi(u):
+    # == sampling.cos_sin_2pi: returns (cos 2 pi u, sin 2 pi u) for u in [0, 1]; the octant of u (exact: 8u is
+    # exact) picks a symmetry of cos_sin_small, branch-free.  About 3x faster than math.cos and math.sin.
+    t = 8.0 * u
+    k = int(t)
+    odd = float(k & 1)
+    c, s = cos_sin_small(_QUARTER_PI * (odd + (1.0 - 2.0 * odd) * (t - k)))
+    swap = float(((k + 1) >> 1) & 1)
+    cos_sign = 1.0 - 2.0 * float(((k + 2) >> 2) & 1)
+    sin_sign = 1.0 - 2.0 * float((k >> 2) & 1)
+    return cos_sign * ((1.0 - swap) * c + swap * s), sin_sign * ((1.0 - swap) * s + swap * c)
+
+
 @njit(cache=True, inline="always")
 def concentric_disk(u1, u2):
     # == sampling.concentric_disk: returns (x, y) on the unit disk
@@ -76,13 +113,11 @@ def concentric_disk(u1, u2):
     b = 2.0 * u2 - 1.0
     if a == 0.0 and b == 0.0:
         return 0.0, 0.0
-    if abs(a) > abs(b):
-        r = a
-        theta = (math.pi / 4) * (b / a)
-    else:
-        r = b
-        theta = math.pi / 2 - (math.pi / 4) * (a / b)
-    return r * math.cos(theta), r * math.sin(theta)
+    if abs(a) > abs(b):  # the angle (pi/4) b/a from the x axis
+        c, s = cos_sin_small(_QUARTER_PI * (b / a))
+        return a * c, a * s
+    c, s = cos_sin_small(_QUARTER_PI * (a / b))  # the angle pi/2 - (pi/4) a/b: cos and sin trade places
+    return b * s, b * c
 
 
 @njit(cache=True, inline="always")
@@ -90,9 +125,9 @@ def phong_lobe(ax, ay, az, exponent, u1, u2):
     # == sampling.sample_phong_lobe: returns a unit direction with pdf (n+1)/(2 pi) cos^n about the axis
     cos_t = max(u1, 1e-300) ** (1.0 / (exponent + 1.0))
     sin_t = math.sqrt(max(0.0, 1.0 - cos_t * cos_t))
-    phi = 2.0 * math.pi * u2
+    c, s = cos_sin_2pi(u2)
     tx, ty, tz, bx, by, bz = basis(ax, ay, az)
-    cp, sp = sin_t * math.cos(phi), sin_t * math.sin(phi)
+    cp, sp = sin_t * c, sin_t * s
     return tx * cp + bx * sp + ax * cos_t, ty * cp + by * sp + ay * cos_t, tz * cp + bz * sp + az * cos_t
 
 

@@ -3,9 +3,10 @@
 import numpy as np
 from renderer.jit import njit
 
+from renderer import sampling_kernels
 from renderer.lights import _uniform
-from renderer.sampling import (camera_keys, combine, grid_shape, pixel_keys, ray_keys, stratified_2d, uniform,
-                               uniform_pair)
+from renderer.sampling import (camera_keys, combine, concentric_disk, cos_sin_2pi, cos_sin_small, grid_shape,
+                               pixel_keys, ray_keys, stratified_2d, uniform, uniform_pair)
 
 
 @njit(cache=True, nrt=True)  # it allocates its output
@@ -14,6 +15,40 @@ def _many(keys, dim):
     for i in range(keys.shape[0]):
         out[i] = _uniform(keys[i], dim)
     return out
+
+
+@njit(cache=True)
+def _warps(u, v, out):
+    for i in range(u.shape[0]):
+        out[i, 0], out[i, 1] = sampling_kernels.cos_sin_2pi(u[i])
+        out[i, 2], out[i, 3] = sampling_kernels.concentric_disk(u[i], v[i])
+
+
+def test_the_warps_cos_and_sin_are_libms_to_an_ulp_and_the_same_bits_in_the_kernels():
+    # the light cone, the Phong lobe and the concentric disk take cos and sin from two polynomials
+    rng = np.random.default_rng(21)
+    octants = np.arange(9) / 8
+    ulp = np.spacing(octants[1:])
+    u = np.concatenate([rng.random(200_000), octants, octants[1:] - ulp, octants[1:-1] + ulp[:-1], [2.0 ** -60]])
+    c, s = cos_sin_2pi(u)
+    assert np.abs(c - np.cos(2 * np.pi * u)).max() < 1e-15 and np.abs(s - np.sin(2 * np.pi * u)).max() < 1e-15
+    assert np.abs(c * c + s * s - 1.0).max() < 1e-15
+    # the octants meet without a step: the value just below each boundary is the value at it
+    below, at = cos_sin_2pi(octants[1:] - ulp), cos_sin_2pi(octants[1:])
+    assert np.abs(below[0] - at[0]).max() < 1e-14 and np.abs(below[1] - at[1]).max() < 1e-14
+    x = (rng.random(100_000) * 2 - 1) * np.pi / 4
+    cx, sx = cos_sin_small(x)
+    assert np.abs(cx - np.cos(x)).max() <= 2.3e-16 and np.abs(sx - np.sin(x)).max() <= 2.3e-16
+    v = rng.random(len(u))
+    out = np.empty((len(u), 4))
+    _warps(np.minimum(u, 1.0 - 2 ** -53), v, out)
+    cu, su = cos_sin_2pi(np.minimum(u, 1.0 - 2 ** -53))
+    dx, dy = concentric_disk(np.minimum(u, 1.0 - 2 ** -53), v)
+    assert np.array_equal(out[:, 0], cu) and np.array_equal(out[:, 1], su)
+    assert np.array_equal(out[:, 2], dx) and np.array_equal(out[:, 3], dy)
+    assert np.hypot(dx, dy).max() <= 1.0 + 1e-15
+    x0, y0 = concentric_disk(np.array([0.5, 0.5]), np.array([0.5, 0.75]))  # the centre, and a point on the y axis
+    assert x0[0] == y0[0] == 0.0 and abs(x0[1]) < 1e-16 and y0[1] == 0.5
 
 
 def test_numba_and_numpy_hashes_agree_bit_for_bit():
