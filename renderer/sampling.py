@@ -125,28 +125,15 @@ def orthonormal_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return t, bb
 
 
-# Taylor coefficients of sin x / x and cos x in x^2, as in sampling_kernels.py (the twins give the same bits)
-_SIN1, _SIN3, _SIN5, _SIN7 = 1.0, -1.0 / 6.0, 1.0 / 120.0, -1.0 / 5040.0
-_SIN9, _SIN11, _SIN13, _SIN15 = 1.0 / 362880.0, -1.0 / 39916800.0, 1.0 / 6227020800.0, -1.0 / 1307674368000.0
-_COS2, _COS4, _COS6, _COS8 = -0.5, 1.0 / 24.0, -1.0 / 720.0, 1.0 / 40320.0
-_COS10, _COS12, _COS14, _COS16 = -1.0 / 3628800.0, 1.0 / 479001600.0, -1.0 / 87178291200.0, 1.0 / 20922789888000.0
-
-
 def cos_sin_small(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Return (cos x, sin x) for |x| <= pi/4, to about 1 ulp: Taylor polynomials in Estrin's order.
 
-    The kernels' scalar twin (sampling_kernels.py) runs the same operations in the same order, so both
-    give the same bits; it is what makes the warps below cheaper than libm's cos and sin in the kernels.
+    It is the kernels' function (sampling_kernels.cos_sin_poly) run on arrays, so both give the same
+    bits; it is what makes the warps below cheaper than libm's cos and sin in the kernels.
     """
-    x = np.asarray(x, np.float64)
-    x2 = x * x
-    x4 = x2 * x2
-    x8 = x4 * x4
-    s = x * ((_SIN1 + x2 * _SIN3) + x4 * (_SIN5 + x2 * _SIN7)
-             + x8 * ((_SIN9 + x2 * _SIN11) + x4 * (_SIN13 + x2 * _SIN15)))
-    c = ((1.0 + x2 * _COS2) + x4 * (_COS4 + x2 * _COS6)
-         + x8 * ((_COS8 + x2 * _COS10) + x4 * (_COS12 + x2 * _COS14)) + x8 * x8 * _COS16)
-    return c, s
+    from .sampling_kernels import cos_sin_poly
+
+    return cos_sin_poly(np.asarray(x, np.float64))
 
 
 def cos_sin_2pi(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -69,8 +69,7 @@ def basis(nx, ny, nz):
     return (1.0 + sign * nx * nx * a, sign * b, -sign * nx, b, sign + ny * ny * a, -ny)
 
 
-# Taylor coefficients of sin x / x and cos x in x^2: on |x| <= pi/4 the next terms are below 1e-16 (sampling.py
-# holds the same numbers for the numpy twins)
+# Taylor coefficients of sin x / x and cos x in x^2: on |x| <= pi/4 the next terms are below 1e-16
 _SIN1, _SIN3, _SIN5, _SIN7 = 1.0, -1.0 / 6.0, 1.0 / 120.0, -1.0 / 5040.0
 _SIN9, _SIN11, _SIN13, _SIN15 = 1.0 / 362880.0, -1.0 / 39916800.0, 1.0 / 6227020800.0, -1.0 / 1307674368000.0
 _COS2, _COS4, _COS6, _COS8 = -0.5, 1.0 / 24.0, -1.0 / 720.0, 1.0 / 40320.0
@@ -78,10 +77,10 @@ _COS10, _COS12, _COS14, _COS16 = -1.0 / 3628800.0, 1.0 / 479001600.0, -1.0 / 871
 _QUARTER_PI = math.pi / 4
 
 
-@njit(cache=True, inline="always")
-def cos_sin_small(x):
-    # == sampling.cos_sin_small: returns (cos x, sin x) for |x| <= pi/4 to about 1 ulp, without libm's range
-    # reduction (two short polynomials evaluated in Estrin's order, whose terms do not wait on each other)
+def cos_sin_poly(x):
+    # returns (cos x, sin x) for |x| <= pi/4 to about 1 ulp, without libm's range reduction: two short
+    # polynomials in Estrin's order, whose terms do not wait on each other.  Plain arithmetic, so the same
+    # function serves numpy arrays (sampling.cos_sin_small) and, compiled as cos_sin_small, the kernels.
     x2 = x * x
     x4 = x2 * x2
     x8 = x4 * x4
@@ -90,6 +89,9 @@ def cos_sin_small(x):
     c = ((1.0 + x2 * _COS2) + x4 * (_COS4 + x2 * _COS6)
          + x8 * ((_COS8 + x2 * _COS10) + x4 * (_COS12 + x2 * _COS14)) + x8 * x8 * _COS16)
     return c, s
+
+
+cos_sin_small = njit(cache=True, inline="always")(cos_sin_poly)  # == sampling.cos_sin_small, for the kernels
 
 
 @njit(cache=True, inline="always")
