@@ -19,6 +19,7 @@ names the JSON path of the offending value, e.g.
 import hashlib
 import json
 import re
+import weakref
 from typing import Annotated, Any, Literal, Union
 
 from pydantic import (
@@ -588,8 +589,23 @@ class Scene(Model):
         return self
 
     def content_hash(self) -> str:
-        """Return a stable sha256 hex digest of the canonical JSON of this scene."""
-        return hashlib.sha256(canonical_json(self).encode()).hexdigest()
+        """Return a stable sha256 hex digest of the canonical JSON of this scene.
+
+        Computed once per Scene object (models are frozen, and nothing edits a scene's lists in place):
+        it keys the compiled-scene cache at every render call and every service batch, and for a scene
+        with large inline meshes the canonical JSON takes about 5 us per triangle.
+        """
+        key = id(self)
+        digest = _CONTENT_HASHES.get(key)
+        if digest is None:
+            digest = hashlib.sha256(canonical_json(self).encode()).hexdigest()
+            _CONTENT_HASHES[key] = digest
+            weakref.finalize(self, _CONTENT_HASHES.pop, key, None)  # before the id can be reused
+        return digest
+
+
+# Scene.content_hash of every live Scene object, by id
+_CONTENT_HASHES: dict[int, str] = {}
 
 
 def _check_box(lo: tuple[float, ...], hi: tuple[float, ...]) -> None:

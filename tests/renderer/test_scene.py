@@ -16,6 +16,28 @@ def problems(doc):
     return info.value.problems
 
 
+def test_the_content_hash_is_computed_once_per_scene_and_forgotten_with_it(monkeypatch):
+    # every render call and service batch keys the compiled-scene cache by it; a big inline mesh makes the
+    # canonical JSON slow, so a scene object pays for it once
+    import gc
+
+    from renderer import scene as scene_module
+
+    calls = []
+    real = scene_module.canonical_json
+    monkeypatch.setattr(scene_module, "canonical_json", lambda s: calls.append(1) or real(s))
+    a = parse_scene(scene_doc())
+    assert a.content_hash() == a.content_hash() == a.content_hash() and len(calls) == 1
+    b = parse_scene(scene_doc())  # an equal scene: the same hash, its own computation
+    assert b.content_hash() == a.content_hash() and len(calls) == 2
+    c = parse_scene(scene_doc(background=[0.5, 0.5, 0.5]))
+    assert c.content_hash() != a.content_hash() and len(calls) == 3
+    live = len(scene_module._CONTENT_HASHES)
+    del a, b, c
+    gc.collect()
+    assert len(scene_module._CONTENT_HASHES) == live - 3  # no entry outlives its scene
+
+
 def test_a_valid_scene_parses_and_hashes_stably():
     a = parse_scene(scene_doc())
     b = parse_scene(json.dumps(scene_doc()))
