@@ -46,10 +46,13 @@ def _blob() -> bytes:
     return tileblob.pack(res, 4)
 
 
-def overhead(queue, n: int) -> dict[str, float]:
+def overhead(queue, n: int, scene_mb: float = 0.0) -> dict[str, float]:
+    # median seconds of lease, heartbeat and complete over n one-tile leases of a job whose scene JSON is
+    # `scene_mb` MB (0: "{}"; a scene with large inline meshes is megabytes)
     tiles = [{"index": i, "x0": 0, "y0": 0, "x1": 32, "y1": 32} for i in range(n)]
-    queue.create_job("bench-overhead", scene_json="{}", name=None, priority=0, width=32, height=32 * n,
-                     tile_size=32, tiles=tiles)
+    scene = '{"pad": "' + "x" * int(scene_mb * 1e6) + '"}' if scene_mb else "{}"
+    queue.create_job(f"bench-overhead-{scene_mb:g}", scene_json=scene, name=None, priority=0, width=32,
+                     height=32 * n, tile_size=32, tiles=tiles)
     blob = _blob()
     lease_t, hb_t, done_t = [], [], []
     while True:
@@ -147,6 +150,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fsync", default="always", choices=["always", "everysec"],
                     help="appendfsync of the private redis-server (always ~ SQLite synchronous=FULL)")
     ap.add_argument("--redis", default=None, help="use this Redis (default: start a private redis-server)")
+    ap.add_argument("--big-scene-mb", type=float, default=16.0, help="scene JSON size of the big-scene rows")
+    ap.add_argument("--big-scene-tiles", type=int, default=100, help="tiles for the big-scene rows")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
     from service.queue.redis import RedisQueue
@@ -164,13 +169,15 @@ def main(argv: list[str] | None = None) -> int:
         with tempfile.TemporaryDirectory() as d:
             sq = SQLiteQueue(Path(d) / "q.db")
             rows.append(("sqlite", overhead(sq, args.tiles)))
+            rows.append((f"sqlite, {args.big_scene_mb:g} MB scene", overhead(sq, args.big_scene_tiles, args.big_scene_mb)))
             sq.close()
         rq = RedisQueue(url, prefix=f"bench{os.getpid()}")
         rows.append(("redis", overhead(rq, args.tiles)))
+        rows.append((f"redis, {args.big_scene_mb:g} MB scene", overhead(rq, args.big_scene_tiles, args.big_scene_mb)))
         rq.close()
-        print(f"\nBroker overhead per tile ({args.tiles} tiles, 32x32 result blob of {len(_blob())} bytes, "
-              f"one client, median us; redis appendfsync {args.fsync if server else 'as configured'}, "
-              "sqlite synchronous=FULL):\n")
+        print(f"\nBroker overhead per tile ({args.tiles} tiles, {args.big_scene_tiles} in the big-scene rows, 32x32 "
+              f"result blob of {len(_blob())} bytes, one client, median us; redis appendfsync "
+              f"{args.fsync if server else 'as configured'}, sqlite synchronous=FULL):\n")
         print("| backend | lease | heartbeat | complete | lease+complete |")
         print("|---|---:|---:|---:|---:|")
         for name, r in rows:

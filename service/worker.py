@@ -354,7 +354,10 @@ class Worker:
     def _scene(self, lease: Lease) -> Scene:
         scene = self._scenes.get(lease.job_id)
         if scene is None:
-            scene = parse_scene(lease.scene_json)
+            scene_json = lease.scene_json  # read from the store only here, once per job
+            if scene_json is None:  # the job was deleted since the lease: nothing to render for it
+                raise Aborted()
+            scene = parse_scene(scene_json)
             self.assets.fetch(asset_ids(scene))  # from the broker, when the API is on another machine
             job = self.queue.get_job(lease.job_id)
             self._options[lease.job_id] = render_options(job.meta if job else None)

@@ -144,8 +144,10 @@ async def job_tiles(job_id: str, state: str | None = Query(None, description="qu
 @router.get("/{job_id}/scene", dependencies=[Depends(require_read_token)])
 async def job_scene(job_id: str, queue: QueueBackend = Depends(get_queue)):
     """The job's scene as validated (defaults left out, assets by id): submit it again to re-run or clone the job."""
-    job = await _job(queue, job_id)
-    return parse_scene(job.scene_json).model_dump(mode="json", by_alias=True, exclude_defaults=True)
+    scene_json = await run_in_threadpool(queue.get_scene_json, job_id)
+    if scene_json is None:
+        raise HTTPException(404, f"no job {job_id!r}")
+    return parse_scene(scene_json).model_dump(mode="json", by_alias=True, exclude_defaults=True)
 
 
 @router.post("/{job_id}/cancel", response_model=JobPublic, dependencies=[Depends(require_token)])

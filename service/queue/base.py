@@ -36,7 +36,7 @@ import functools
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, Callable, ClassVar
 
 TERMINAL = ("done", "failed", "cancelled")
 STATUSES = ("queued", "running", "done", "failed", "cancelled")
@@ -81,8 +81,9 @@ class JobRecord:
     samples: int
     error: str | None
     batch_id: str | None
-    scene_json: str
     meta: dict[str, Any] = field(default_factory=dict)
+    # The scene is not part of the record: every status poll and job list reads records, and a scene with
+    # large inline meshes is megabytes of JSON.  QueueBackend.get_scene_json reads it; leases carry it.
 
     @property
     def terminal(self) -> bool:
@@ -107,8 +108,17 @@ class Lease:
     y1: int
     attempts: int
     expires_at: float
-    scene_json: str
     job_name: str | None
+    read_scene: Callable[[str], str | None] | None = field(default=None, repr=False, compare=False)
+    _scene_json: str | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def scene_json(self) -> str | None:
+        """The job's scene JSON (None if the job is gone), read from the store when first asked for: a worker that
+        has parsed the job's scene already never reads it again (megabytes for a scene with large inline meshes)."""
+        if self._scene_json is None and self.read_scene is not None:
+            self._scene_json = self.read_scene(self.job_id)
+        return self._scene_json
 
 
 @dataclass
@@ -226,6 +236,10 @@ class QueueBackend(ABC):
 
     @abstractmethod
     def get_job(self, job_id: str) -> JobRecord | None: ...
+
+    @abstractmethod
+    def get_scene_json(self, job_id: str) -> str | None:
+        """Return the scene JSON a job was created with (None for an unknown job)."""
 
     @abstractmethod
     def list_jobs(

@@ -35,6 +35,7 @@ class MemoryQueue(QueueBackend):
         self.max_attempts = max_attempts
         self._lock = threading.RLock()
         self._jobs: dict[str, JobRecord] = {}
+        self._scenes: dict[str, str] = {}  # each job's scene JSON (not part of its record)
         self._tiles: dict[str, list[_Tile]] = {}
         self._leases: dict[str, _Tile] = {}
         self._events: dict[str, list[Event]] = {}
@@ -88,8 +89,9 @@ class MemoryQueue(QueueBackend):
                                     f"adds {width * height} (limit max_queued_pixels={limits['max_queued_pixels']}); retry later")
             seq = next(self._seq)
             job = JobRecord(job_id, name, "queued", priority, seq, t, None, None, width, height, tile_size,
-                            len(tiles), 0, 0, 0, None, batch_id, scene_json, dict(meta or {}))
+                            len(tiles), 0, 0, 0, None, batch_id, dict(meta or {}))
             self._jobs[job_id] = job
+            self._scenes[job_id] = scene_json
             self._tiles[job_id] = [_Tile(job_id, d, priority, seq) for d in tiles]
             self._events[job_id] = []
             self._event(job_id, "state", {"status": "queued", "tiles_total": len(tiles)}, t)
@@ -101,6 +103,10 @@ class MemoryQueue(QueueBackend):
         with self._lock:
             job = self._jobs.get(job_id)
             return copy.deepcopy(job) if job else None
+
+    def get_scene_json(self, job_id):
+        with self._lock:
+            return self._scenes.get(job_id)
 
     def list_jobs(self, status=None, batch_id=None, limit=50, offset=0):
         with self._lock:
@@ -123,7 +129,7 @@ class MemoryQueue(QueueBackend):
             job = self._jobs.get(job_id)
             if job is None or not job.terminal:
                 return False
-            del self._jobs[job_id], self._tiles[job_id], self._events[job_id]
+            del self._jobs[job_id], self._tiles[job_id], self._events[job_id], self._scenes[job_id]
             return True
 
     def set_job_meta(self, job_id, key, value):
@@ -171,7 +177,7 @@ class MemoryQueue(QueueBackend):
                 job.status, job.started_at = "running", t
                 self._event(job.id, "state", {"status": "running"}, t)
             return Lease(x.lease_id, x.job_id, x.idx, x.x0, x.y0, x.x1, x.y1, x.attempts, x.lease_expires,
-                         job.scene_json, job.name)
+                         job.name, self.get_scene_json)
 
     def heartbeat(self, lease_id, lease_seconds):
         with self._lock:

@@ -290,7 +290,7 @@ local function take(job_id, idx, x, p)
   redis.call('ZADD', P .. 'lz', F(x.exp), job_id .. '|' .. idx)
   redis.call('HSET', P .. 'lid', lid, job_id .. '|' .. idx)
   redis.call('HSET', P .. 'lowner', lid, worker)
-  local j = redis.call('HMGET', jk, 'status', 'scene_json', 'name')
+  local j = redis.call('HMGET', jk, 'status', 'name')
   if j[1] == 'queued' then
     redis.call('HSET', jk, 'status', 'running', 'started_at', F(t))
     local seq = redis.call('HGET', jk, 'seq')
@@ -298,7 +298,7 @@ local function take(job_id, idx, x, p)
     redis.call('ZADD', P .. 'st:running', seq, job_id)
     event(job_id, 'state', '{"status":"running"}', t)
   end
-  return {lid, job_id, idx, x.x0, x.y0, x.x1, x.y1, x.a, F(x.exp), j[2], j[3] or false}
+  return {lid, job_id, idx, x.x0, x.y0, x.x1, x.y1, x.a, F(x.exp), j[2] or false}
 end
 
 local bands = redis.call('ZREVRANGE', P .. 'prios', 0, -1)
@@ -458,7 +458,7 @@ return 1
 
 _JOB_FIELDS = ("id", "name", "status", "priority", "seq", "created_at", "started_at", "finished_at", "width",
                "height", "tile_size", "tiles_total", "tiles_done", "rays", "samples", "error", "batch_id",
-               "scene_json", "meta")
+               "meta")
 
 
 def _s(v: bytes | None) -> str | None:
@@ -473,10 +473,10 @@ def _job(vals: list) -> JobRecord | None:
     if vals[0] is None:
         return None
     (jid, name, status, prio, seq, created, started, finished, w, h, ts, total, done, rays, samples, err,
-     batch, scene, meta) = vals
+     batch, meta) = vals
     return JobRecord(jid.decode(), _s(name), status.decode(), int(prio), int(seq), float(created), _f(started),
                      _f(finished), int(w), int(h), int(ts), int(total), int(done), int(rays), int(samples), _s(err),
-                     _s(batch), scene.decode(), json.loads(meta or b"{}"))
+                     _s(batch), json.loads(meta or b"{}"))
 
 
 class BrokerAssetStore(AssetStore):
@@ -642,6 +642,9 @@ class RedisQueue(QueueBackend):
     def get_job(self, job_id: str) -> JobRecord | None:
         return _job(self.r.hmget(self._k("job", job_id), _JOB_FIELDS))
 
+    def get_scene_json(self, job_id: str) -> str | None:
+        return _s(self.r.hget(self._k("job", job_id), "scene_json"))
+
     def _jobs(self, ids: list) -> list[JobRecord]:
         pipe = self.r.pipeline(transaction=False)
         for i in ids:
@@ -728,11 +731,9 @@ class RedisQueue(QueueBackend):
         r = self._lease(args=self._args(worker_id, float(lease_seconds), uuid.uuid4().hex))
         if not r:
             return None
-        lid, job_id, idx, x0, y0, x1, y1, attempts, exp, scene, name = r
-        job_id = job_id.decode()
-        scene = scene.decode()
-        return Lease(lid.decode(), job_id, int(idx), int(x0), int(y0), int(x1), int(y1), int(attempts), float(exp),
-                     scene, name.decode() if name else None)
+        lid, job_id, idx, x0, y0, x1, y1, attempts, exp, name = r
+        return Lease(lid.decode(), job_id.decode(), int(idx), int(x0), int(y0), int(x1), int(y1), int(attempts),
+                     float(exp), name.decode() if name else None, self.get_scene_json)
 
     def heartbeat(self, lease_id: str, lease_seconds: float) -> bool:
         return bool(self._hb(args=self._args(lease_id, float(lease_seconds))))

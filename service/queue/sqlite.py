@@ -78,6 +78,13 @@ CREATE TABLE IF NOT EXISTS tiles (
 );
 CREATE INDEX IF NOT EXISTS tiles_pick ON tiles(priority DESC, job_seq, idx) WHERE state IN ('queued', 'leased');
 CREATE UNIQUE INDEX IF NOT EXISTS tiles_lease ON tiles(lease_id) WHERE lease_id IS NOT NULL;
+-- A job's scene, apart from its row: every tile completion updates the job row, and SQLite rewrites the
+-- whole row (a 16 MB inline-mesh scene made each completion take 120 ms).  jobs.scene_json holds '' for
+-- the jobs stored here, and the scene itself for jobs a store made before this table existed.
+CREATE TABLE IF NOT EXISTS scenes (
+    job_id TEXT PRIMARY KEY,
+    scene_json TEXT NOT NULL
+);
 CREATE TABLE IF NOT EXISTS results (
     job_id TEXT NOT NULL,
     idx INTEGER NOT NULL,
@@ -111,15 +118,20 @@ RESERVE_BYTES = 1024 * 1024
 
 _JOB_COLS = (
     "id, name, status, priority, seq, created_at, started_at, finished_at, width, height, tile_size, "
-    "tiles_total, tiles_done, rays, samples, error, batch_id, scene_json, meta"
+    "tiles_total, tiles_done, rays, samples, error, batch_id, meta"
 )
+
+
+# A job's scene JSON: from the scenes table, or from the row of a job stored before that table existed
+_SCENE_OF_JOB = ("SELECT COALESCE(s.scene_json, j.scene_json) FROM jobs j LEFT JOIN scenes s ON s.job_id = j.id "
+                 "WHERE j.id = ?")
 
 
 def _job(row: sqlite3.Row | tuple | None) -> JobRecord | None:
     if row is None:
         return None
     r = list(row)
-    r[18] = json.loads(r[18] or "{}")
+    r[17] = json.loads(r[17] or "{}")
     return JobRecord(*r)
 
 
@@ -317,10 +329,10 @@ class SQLiteQueue(QueueBackend):
                     tile_size, tiles, batch_id=None, meta=None) -> None:
         (seq,) = db.execute(
             "INSERT INTO jobs (id, name, status, priority, created_at, width, height, tile_size, tiles_total, "
-            "batch_id, scene_json, meta) VALUES (?, ?, 'queued', ?, ?, ?, ?, ?, ?, ?, ?, ?) RETURNING seq",
-            (job_id, name, priority, t, width, height, tile_size, len(tiles), batch_id, scene_json,
-             json.dumps(meta or {})),
+            "batch_id, scene_json, meta) VALUES (?, ?, 'queued', ?, ?, ?, ?, ?, ?, ?, '', ?) RETURNING seq",
+            (job_id, name, priority, t, width, height, tile_size, len(tiles), batch_id, json.dumps(meta or {})),
         ).fetchone()
+        db.execute("INSERT INTO scenes (job_id, scene_json) VALUES (?, ?)", (job_id, scene_json))
         db.executemany(
             "INSERT INTO tiles (job_id, idx, x0, y0, x1, y1, state, priority, job_seq) "
             "VALUES (?, ?, ?, ?, ?, ?, 'queued', ?, ?)",
@@ -353,6 +365,10 @@ class SQLiteQueue(QueueBackend):
     def get_job(self, job_id: str) -> JobRecord | None:
         return _job(self._db().execute(f"SELECT {_JOB_COLS} FROM jobs WHERE id = ?", (job_id,)).fetchone())
 
+    def get_scene_json(self, job_id: str) -> str | None:
+        row = self._db().execute(_SCENE_OF_JOB, (job_id,)).fetchone()
+        return None if row is None else row[0]
+
     def list_jobs(self, status=None, batch_id=None, limit=50, offset=0):
         where, args = [], []
         if status:
@@ -382,7 +398,7 @@ class SQLiteQueue(QueueBackend):
             row = db.execute("SELECT status FROM jobs WHERE id = ?", (job_id,)).fetchone()
             if row is None or row[0] not in ("done", "failed", "cancelled"):
                 return False
-            for table in ("tiles", "results", "events"):
+            for table in ("tiles", "results", "events", "scenes"):
                 db.execute(f"DELETE FROM {table} WHERE job_id = ?", (job_id,))
             db.execute("DELETE FROM jobs WHERE id = ?", (job_id,))
         return True
@@ -432,11 +448,12 @@ class SQLiteQueue(QueueBackend):
             if row is None:
                 return None
             job_id = row[0]
-            job = db.execute("SELECT scene_json, name, status FROM jobs WHERE id = ?", (job_id,)).fetchone()
-            if job[2] == "queued":
+            job = db.execute("SELECT name, status FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            if job[1] == "queued":
                 db.execute("UPDATE jobs SET status = 'running', started_at = ? WHERE id = ?", (t, job_id))
                 self._event(db, job_id, "state", {"status": "running"}, t)
-        return Lease(lease_id, job_id, row[1], row[2], row[3], row[4], row[5], row[6], row[7], job[0], job[1])
+        return Lease(lease_id, job_id, row[1], row[2], row[3], row[4], row[5], row[6], row[7], job[0],
+                     self.get_scene_json)
 
     def lease_more(self, worker_id: str, lease_seconds: float, job_id: str, n: int) -> list[Lease]:
         t = now()
@@ -444,8 +461,8 @@ class SQLiteQueue(QueueBackend):
         if n <= 0:
             return out
         with self._tx() as db:
-            job = db.execute("SELECT scene_json, name, status FROM jobs WHERE id = ?", (job_id,)).fetchone()
-            if job is None or job[2] not in ("queued", "running"):
+            job = db.execute("SELECT name, status FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            if job is None or job[1] not in ("queued", "running"):
                 return out
             # leasable as in `lease`; an expired tile out of attempts is left for `lease` to poison
             idxs = db.execute(
@@ -459,8 +476,9 @@ class SQLiteQueue(QueueBackend):
                     "attempts = attempts + 1 WHERE job_id = ? AND idx = ? "
                     "RETURNING x0, y0, x1, y1, attempts, lease_expires",
                     (lease_id, worker_id, t + lease_seconds, job_id, idx)).fetchone()
-                out.append(Lease(lease_id, job_id, idx, r[0], r[1], r[2], r[3], r[4], r[5], job[0], job[1]))
-            if out and job[2] == "queued":
+                out.append(Lease(lease_id, job_id, idx, r[0], r[1], r[2], r[3], r[4], r[5], job[0],
+                                 self.get_scene_json))
+            if out and job[1] == "queued":
                 db.execute("UPDATE jobs SET status = 'running', started_at = ? WHERE id = ?", (t, job_id))
                 self._event(db, job_id, "state", {"status": "running"}, t)
         return out

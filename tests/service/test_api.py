@@ -59,7 +59,7 @@ def test_sweep_batch_cross_product(app_and_worker):
         q = app.state.queue
         import json
 
-        fovs = sorted(json.loads(q.get_job(j["id"]).scene_json)["camera"]["fov"] for j in b["jobs"])
+        fovs = sorted(json.loads(q.get_scene_json(j["id"]))["camera"]["fov"] for j in b["jobs"])
         assert fovs == [30, 30, 40, 40, 50, 50]
         t = run_worker(w)
         import time

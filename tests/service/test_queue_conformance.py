@@ -130,6 +130,47 @@ def test_heartbeat_many_extends_a_batch_and_reports_each_lease(q):
     assert q.heartbeat_many(["no-such-lease"], 30) == [False]
 
 
+def test_the_scene_is_read_apart_from_the_job_record(q):
+    # status polls and job lists read records; the scene (megabytes with inline meshes) only when asked for
+    big = '{"objects": [' + ", ".join(['{"type": "sphere"}'] * 2000) + "]}"
+    q.create_job("s", scene_json=big, name="s", priority=0, width=8, height=8, tile_size=8,
+                 tiles=[{"index": 0, "x0": 0, "y0": 0, "x1": 8, "y1": 8}])
+    assert not hasattr(q.get_job("s"), "scene_json")
+    assert q.get_scene_json("s") == big and q.get_scene_json("no-such-job") is None
+    reads = []
+    real = q.get_scene_json
+    q.get_scene_json = lambda job_id: reads.append(job_id) or real(job_id)
+    lease = q.lease("w", 30)
+    assert reads == []  # leasing does not read the scene: a worker that has the job's scene never asks
+    assert lease.scene_json == big and lease.scene_json == big and reads == ["s"]
+    assert [j.id for j in q.list_jobs()[0]] == ["s"]
+
+
+def test_sqlite_keeps_scenes_off_the_job_row_and_reads_a_store_made_before(tmp_path):
+    # each tile completion updates the job's row, which SQLite rewrites whole: the scene lives in its own table
+    import sqlite3
+
+    q = SQLiteQueue(tmp_path / "q.db")
+    big = '{"pad": "' + "x" * 4_000_000 + '"}'
+    for job_id in ("new", "old"):
+        q.create_job(job_id, scene_json=big, name=job_id, priority=0, width=16, height=8, tile_size=8,
+                     tiles=_tiles(2))
+    db = sqlite3.connect(tmp_path / "q.db")
+    assert db.execute("SELECT length(scene_json) FROM jobs WHERE id = 'new'").fetchone() == (0,)
+    # a job as a store made before the scenes table holds it: the scene in its row
+    db.execute("UPDATE jobs SET scene_json = (SELECT scene_json FROM scenes WHERE job_id = 'old') WHERE id = 'old'")
+    db.execute("DELETE FROM scenes WHERE job_id = 'old'")
+    db.commit()
+    assert q.get_scene_json("new") == q.get_scene_json("old") == big
+    leases = [q.lease("w", 30) for _ in range(4)]
+    assert [x.job_id for x in leases] == ["new", "new", "old", "old"] and all(x.scene_json == big for x in leases)
+    for x in leases:
+        assert q.complete(x.lease_id, b"tile", rays=1, samples=1).accepted
+    assert q.delete_job("new") and q.delete_job("old")
+    assert db.execute("SELECT count(*) FROM scenes").fetchone() == (0,) and q.get_scene_json("new") is None
+    db.close()
+
+
 def test_lease_more_takes_only_that_jobs_next_tiles(q):
     make(q, "a", 4)
     make(q, "b", 2)

@@ -18,7 +18,7 @@ class _NoTiles:
 def _job():
     return JobRecord(id="j1", name=None, status="done", priority=0, seq=1, created_at=0.0, started_at=0.0,
                      finished_at=1.0, width=8, height=8, tile_size=8, tiles_total=1, tiles_done=1, rays=0,
-                     samples=0, error=None, batch_id=None, scene_json="{}")
+                     samples=0, error=None, batch_id=None)
 
 
 def test_done_job_without_stored_tiles_is_an_error_not_a_black_image(tmp_path):
