@@ -6,14 +6,22 @@ cd "$(dirname "$0")/.."
 need_apt=()
 command -v chromium >/dev/null 2>&1 || need_apt+=(chromium)
 command -v redis-server >/dev/null 2>&1 || need_apt+=(redis-server)
+apt_pid=""
 if [ ${#need_apt[@]} -gt 0 ]; then
   SUDO=""
   [ "$(id -u)" -eq 0 ] || SUDO="sudo"
-  echo "installing ${need_apt[*]} (Debian packages) for the browser and Redis tests"
+  echo "installing ${need_apt[*]} (Debian packages) for the browser and Redis tests, while .venv is set up"
   export DEBIAN_FRONTEND=noninteractive
-  $SUDO apt-get update -qq && $SUDO apt-get install -y -qq "${need_apt[@]}" >/dev/null
+  # in the background: apt and pip mostly wait on the network and the disk, so on a fresh machine the two
+  # overlap instead of adding up
+  ( $SUDO apt-get update -qq && $SUDO apt-get install -y -qq "${need_apt[@]}" >/dev/null ) &
+  apt_pid=$!
 fi
 ./scripts/setup.sh
+if [ -n "$apt_pid" ] && ! wait "$apt_pid"; then
+  echo "test: apt-get install ${need_apt[*]} failed" >&2
+  exit 1
+fi
 export NUMBA_CACHE_DIR="${NUMBA_CACHE_DIR:-$PWD/.cache/numba}"
 mkdir -p test-output
 exec .venv/bin/python -m pytest -q -m "not slow" "$@"
