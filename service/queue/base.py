@@ -83,7 +83,7 @@ class JobRecord:
     batch_id: str | None
     meta: dict[str, Any] = field(default_factory=dict)
     # The scene is not part of the record: every status poll and job list reads records, and a scene with
-    # large inline meshes is megabytes of JSON.  QueueBackend.get_scene_json reads it; leases carry it.
+    # large inline meshes is megabytes of JSON.  QueueBackend.get_scene_json reads it, as Lease.scene_json does.
 
     @property
     def terminal(self) -> bool:
