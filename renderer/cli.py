@@ -221,17 +221,18 @@ def plan_outputs(args: argparse.Namespace) -> list[dict[str, str | None]]:
     two scenes, nor two options, may write one file.  Formats and folders are checked for every path.
     """
     scenes = args.scenes
-    if args.output is None:
-        args.output = SINGLE_OUTPUT if len(scenes) == 1 else BATCH_OUTPUT
+    given = {dest: getattr(args, dest) for dest, _ in OUTPUT_OPTIONS}
+    if given["output"] is None:
+        given["output"] = SINGLE_OUTPUT if len(scenes) == 1 else BATCH_OUTPUT
     if len(scenes) > 1:
         for dest, flag in OUTPUT_OPTIONS:
-            value = getattr(args, dest)
+            value = given[dest]
             if value is not None and "{stem}" not in value and "{n}" not in value:
                 raise CliError(f"{flag} {value}: with {len(scenes)} scenes the path must contain {{stem}} (the scene "
                                f"file's name) or {{n}} (its position), e.g. renders/{{stem}}.png")
     plans, writers = [], {}
     for n, scene in enumerate(scenes, 1):
-        plan = {dest: expand_output(getattr(args, dest), scene, n) for dest, _ in OUTPUT_OPTIONS}
+        plan = {dest: expand_output(path, scene, n) for dest, path in given.items()}
         check_output_paths(*plan.values())
         for (dest, flag), path in zip(OUTPUT_OPTIONS, plan.values()):
             if path is None:
