@@ -127,6 +127,8 @@ def create_app(settings: Settings | None = None, queue: QueueBackend | None = No
     app.state.assets = queue.asset_store(settings.assets_dir)
     app.state.partials = results.PartialImages(max_pixels=2 * settings.max_job_pixels)
     app.state.supervisor = supervisor
+    # read the whole store once: damage inside the file is reported by /healthz, not found job by job
+    app.state.store_damage = queue.check()
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError):

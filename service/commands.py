@@ -163,6 +163,8 @@ def cmd_serve(args) -> int:
         print(f"tessera: warning: starting degraded (read-only): {exc}", file=sys.stderr, flush=True)
     sup.start()
     app = create_app(settings, queue=queue, supervisor=sup)
+    if app.state.store_damage:
+        print(f"tessera: warning: starting degraded: {app.state.store_damage}", file=sys.stderr, flush=True)
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=settings.log_level.lower(),
                             timeout_graceful_shutdown=3, ws_max_size=1 << 20)
     server = _server_class()(config)

@@ -25,6 +25,9 @@ def _workers(request: Request, queue: QueueBackend) -> int:
 def problems(request: Request, queue: QueueBackend) -> list[str]:
     """Return what keeps the service from working normally ('component: why'); empty when healthy."""
     out = []
+    damage = request.app.state.store_damage
+    if damage:
+        out.append(f"store: {damage}")
     reason = queue.writable()
     if reason:
         out.append(f"store: {reason}; new jobs are refused and running jobs are paused until space is freed")

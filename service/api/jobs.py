@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import logging
 import time
 import uuid
 from typing import Literal
@@ -18,7 +20,7 @@ from .. import results
 from ..deps import (MAX_INT, BodyError, get_queue, get_settings, job_public, limit_response, problems_response,
                     read_body, require_read_token, require_token, token_ok)
 from ..events import EventHub, progress_of, sse_event, sse_plain, ws_event, ws_frame
-from ..queue import QueueBackend, QueueFull
+from ..queue import QueueBackend, QueueFull, QueueUnavailable
 from ..assetstore import AssetStore
 from ..queue.base import STATUSES
 from ..rendering import asset_ids, check_options, job_options, make_resolver, validate_scene
@@ -27,6 +29,7 @@ from ..settings import Settings
 from ..tileorder import stratified
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+log = logging.getLogger("tessera.api")
 
 
 class TileGrid:
@@ -293,11 +296,24 @@ async def events(job_id: str, request: Request, after: int | None = Query(None, 
                     yield sse_plain("progress", a)
                 else:
                     yield ": keepalive\n\n"
+        except Exception as exc:  # the response has started: say why the stream ends instead of cutting it
+            yield sse_plain("error", stream_error(job_id, exc))
         finally:
             hub.streams -= 1
 
     return StreamingResponse(gen(), media_type="text/event-stream",
                              headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"})
+
+
+def stream_error(job_id: str, exc: Exception) -> dict:
+    """The `error` event that ends a stream which cannot go on (the store failed while it was read)."""
+    if isinstance(exc, QueueUnavailable):
+        log.warning("stream of job %s ended: %s", job_id, exc)
+        detail = f"{exc}; the stream cannot go on"
+    else:
+        log.exception("stream of job %s ended", job_id)
+        detail = f"internal error while reading the job's events ({type(exc).__name__})"
+    return {"kind": "error", "seq": None, "job_id": job_id, "time": time.time(), "detail": detail}
 
 
 def parse_seq(value: str | None) -> int | None:
@@ -357,5 +373,9 @@ async def stream(websocket: WebSocket, job_id: str):
         await websocket.close(code=1000)
     except (WebSocketDisconnect, RuntimeError):
         pass
+    except Exception as exc:  # the store failed mid-stream: an error frame, then close as a server error
+        with contextlib.suppress(WebSocketDisconnect, RuntimeError):
+            await websocket.send_bytes(ws_frame({**stream_error(job_id, exc), "sections": []}))
+            await websocket.close(code=1011)
     finally:
         hub.streams -= 1

@@ -211,6 +211,11 @@ class QueueBackend(ABC):
 
         return AssetStore(assets_dir)
 
+    def check(self) -> str | None:
+        """None if the stored data reads back intact, else what is damaged (run once at start-up: it may read the
+        whole store)."""
+        return None
+
     def writable(self) -> str | None:
         """None if the store accepts writes, else why not (e.g. the disk is full); cheap, may be cached."""
         return None

@@ -221,6 +221,18 @@ class SQLiteQueue(QueueBackend):
             return QueueUnavailable(f"the job store is busy ({msg}); retry later")
         return QueueUnavailable(f"the job store {self.path} failed ({msg})")
 
+    def check(self) -> str | None:
+        # quick_check reads every page (not the index-to-table cross checks of integrity_check): damage inside
+        # the file that the header check at open cannot see, which would otherwise show up job by job as 503s
+        try:
+            rows = [r[0] for r in self._db().execute("PRAGMA quick_check(5)").fetchall()]
+        except sqlite3.DatabaseError as exc:
+            rows = [str(exc)]
+        if rows == ["ok"]:
+            return None
+        return (f"{self.path} is damaged ({'; '.join(rows)[:300]}): jobs stored in the damaged pages cannot be "
+                "read; restore the store from a backup, or move it aside to start with an empty one")
+
     def writable(self) -> str | None:
         if time.monotonic() < self._full_until:
             return "the job store's disk is full"

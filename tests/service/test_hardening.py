@@ -559,3 +559,48 @@ def test_cancel_stops_a_batch_promptly(server_factory):
     waited = started - t0
     assert waited < 1.0 + tile_seconds, (waited, tile_seconds)  # a heartbeat (0.5 s), not the 4-tile batch
     assert _db_rows(srv.data_dir, "SELECT tiles_done FROM jobs WHERE id = ?", (jid,))[0][0] == 1
+
+
+# ------------------------------------------------------------------ a store damaged in the middle of the file
+
+
+def _sse_ending(url: str) -> str:
+    """The kind of a stream's last event ('final', 'error'), or 'cut' when the connection broke mid-stream."""
+    last = None
+    try:
+        with httpx.stream("GET", url, timeout=30) as s:
+            assert s.status_code == 200, s.read()
+            for line in s.iter_lines():
+                if line.startswith("event:"):
+                    last = line.split(":", 1)[1].strip()
+    except httpx.RemoteProtocolError:
+        return "cut"
+    return last
+
+
+def test_store_damaged_mid_file_is_reported_and_streams_end_with_an_error(server_factory, tmp_path):
+    import random
+
+    data = tmp_path / "damaged"
+    srv = server_factory(workers=1, env={"TESSERA_RENDERER": "fake"}, data_dir=data)
+    with srv.client() as c:
+        ids = [c.post("/v1/jobs", json={"scene": tiny_scene(64, 64), "tile_size": 8}).json()["id"]
+               for _ in range(12)]
+    for jid in ids:
+        assert srv.wait_job(jid)["status"] == "done"
+    srv.stop()
+    db = data / "tessera.db"
+    size = db.stat().st_size
+    assert size > 4 * 65536
+    with open(db, "r+b") as f:  # 64 KiB of noise in the middle of the file (a bad sector, a torn copy)
+        f.seek(size // 2)
+        f.write(random.Random(4).randbytes(65536))
+    srv = server_factory(workers=0, env={"TESSERA_RENDERER": "fake"}, data_dir=data)
+    with srv.client() as c:
+        health = c.get("/healthz").json()
+        assert health["status"] == "degraded", health
+        assert any(p.startswith("store:") and "damaged" in p for p in health["problems"]), health
+    assert "damaged" in srv.log.read_text()  # said at start-up too
+    endings = {jid: _sse_ending(f"{srv.url}/v1/jobs/{jid}/events") for jid in ids}
+    assert "cut" not in endings.values(), endings
+    assert "error" in endings.values(), endings  # some jobs' rows sit in the damaged pages
