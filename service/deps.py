@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hmac
 import json
+import re
 from typing import Any, Iterable
 
 from fastapi import HTTPException, Request
@@ -131,12 +132,56 @@ async def read_json(request: Request):
     if not _is_json(ctype):
         raise BodyError([f"Content-Type: must be application/json (got {ctype[:60] or 'none'!r})"], 415)
     raw = await request.body()
+    try:  # JSON is UTF-8 (RFC 8259); json.loads would also take UTF-16 and UTF-32 bytes, and UTF-8 surrogates
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise BodyError([f"body: not UTF-8 text ({exc.reason} at byte {exc.start}); send JSON as UTF-8"]) from None
     try:
-        return json.loads(raw, parse_int=_parse_int)
+        data = json.loads(text, parse_int=_parse_int)
     except RecursionError:
         raise BodyError(["body: JSON nested too deeply"]) from None
-    except (ValueError, UnicodeDecodeError) as exc:  # JSONDecodeError, and integers over 4300 digits
+    except ValueError as exc:  # JSONDecodeError, and integers over 4300 digits
         raise BodyError([f"body: malformed JSON ({str(exc)[:200]})"]) from None
+    if _SURROGATE.search(text):
+        problem = lone_surrogate(data)
+        if problem:
+            raise BodyError([problem])
+    return data
+
+
+# A JSON escape of a UTF-16 surrogate (\ud800-\udfff): json.loads keeps it as a lone surrogate when it is not half
+# of a pair, a str that nothing can encode (every later .encode() failed with a 500).  The pattern only says
+# whether to look; lone_surrogate decides.
+_SURROGATE = re.compile(r"\\u[dD][89a-fA-F]")
+
+
+def _has_lone_surrogate(text: str) -> bool:
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return True
+    return False
+
+
+def lone_surrogate(data: Any) -> str | None:
+    """Return 'json.path: message' for the first string (key or value) of `data` that holds a lone UTF-16
+    surrogate, else None.  Walks without recursion (the body may nest as deep as the parser allowed)."""
+    stack: list[tuple[tuple, Any]] = [((), data)]
+    while stack:
+        loc, node = stack.pop()
+        if isinstance(node, dict):
+            for key, value in node.items():
+                if _has_lone_surrogate(key):
+                    where = json_path(loc) or "body"
+                    return (f"{where}: the key {ascii(key)[1:-1]!r} holds a lone UTF-16 surrogate (half of a "
+                            "\\ud800-\\udfff pair), which is not a Unicode character")
+                stack.append((loc + (key,), value))
+        elif isinstance(node, list):
+            stack.extend((loc + (i,), v) for i, v in enumerate(node))
+        elif isinstance(node, str) and _has_lone_surrogate(node):
+            return (f"{json_path(loc) or 'body'}: holds a lone UTF-16 surrogate (half of a \\ud800-\\udfff pair), "
+                    "which is not a Unicode character")
+    return None
 
 
 async def read_body(request: Request, model, shape: str):

@@ -247,6 +247,8 @@ async def follow(request_or_ws, queue: QueueBackend, hub: EventHub, settings: Se
     while True:
         watcher = hub.watch(job_id)
         evs = await run_in_threadpool(queue.events, job_id, after, settings.stream_batch)
+        if not evs and await seen_final(queue, job_id, after):  # resumed at (or past) `final`
+            return
         if evs:
             for ev in evs:
                 blob = None
@@ -271,6 +273,17 @@ async def follow(request_or_ws, queue: QueueBackend, hub: EventHub, settings: Se
             yield "keepalive", None, None
 
 
+async def seen_final(queue: QueueBackend, job_id: str, after: int) -> bool:
+    """Whether a client that has seen the events up to `after` has seen the job's `final` event (or the job is
+    gone): the job is over and nothing is logged after `after`."""
+    job = await run_in_threadpool(queue.get_job, job_id)
+    if job is None:
+        return True
+    # the status is read before the log: `final` is logged with the terminal status, so a job that was over
+    # before this read has nothing left to send once the log is empty past `after`
+    return job.terminal and not await run_in_threadpool(queue.events, job_id, after, 1)
+
+
 @router.get("/{job_id}/events", response_class=StreamingResponse, dependencies=[Depends(require_read_token)],
             responses={200: {"content": {"text/event-stream": {}}, "description": "see service/STREAMS.md"}})
 async def events(job_id: str, request: Request, after: int | None = Query(None, ge=0, le=MAX_INT),
@@ -284,6 +297,9 @@ async def events(job_id: str, request: Request, after: int | None = Query(None, 
         if start is None:
             return problems_response([f"Last-Event-ID: must be an integer sequence number from 0 to {MAX_INT}"])
     hub: EventHub = request.app.state.hub
+    if await seen_final(queue, job_id, start):
+        # 204 is what tells an EventSource to stop reconnecting (it reconnects after any stream that ends)
+        return Response(status_code=204, headers={"Cache-Control": "no-store"})
 
     async def gen():
         hub.streams += 1
@@ -321,7 +337,8 @@ def parse_seq(value: str | None) -> int | None:
     if value is None or value == "":
         return 0
     value = value.strip()
-    if not value.isdigit() or len(value) > 16 or int(value) > MAX_INT:
+    # isdigit() alone also takes superscripts and other scripts' digits ('²', '٣'), which int() refuses
+    if not (value.isascii() and value.isdigit()) or len(value) > 16 or int(value) > MAX_INT:
         return None
     return int(value)
 

@@ -604,3 +604,93 @@ def test_store_damaged_mid_file_is_reported_and_streams_end_with_an_error(server
     endings = {jid: _sse_ending(f"{srv.url}/v1/jobs/{jid}/events") for jid in ids}
     assert "cut" not in endings.values(), endings
     assert "error" in endings.values(), endings  # some jobs' rows sit in the damaged pages
+
+
+# ------------------------------------------------------------------ text that is not Unicode, digits that are not ASCII
+
+
+def _scene_text(**extra) -> str:
+    import json
+
+    return json.dumps(tiny_scene(8, 8))[:-1] + "".join(f', "{k}": {v}' for k, v in extra.items()) + "}"
+
+
+LONE = r"\ud800"  # a JSON escape of half a surrogate pair: valid JSON, but no Unicode character
+SURROGATE_BODIES = [
+    ("/v1/jobs", '{"scene": {"materials": {"%s": {"diffuse": [1, 1, 1]}}}}' % LONE, "scene.materials"),
+    ("/v1/jobs", '{"scene": %s}' % _scene_text(textures='{"%s": {"type": "checker"}}' % LONE), "scene.textures"),
+    ("/v1/jobs", '{"scene": %s}' % _scene_text(textures='{"t": {"type": "image", "data": "data:,%s"}}' % LONE),
+     "scene.textures.t.data"),
+    ("/v1/jobs", '{"scene": %s, "name": "a%s"}' % (_scene_text(), LONE), "name"),
+    ("/v1/batches", '{"scene": %s, "sweep": {"%s": [1, 2]}}' % (_scene_text(), LONE), "sweep"),
+    ("/v1/batches", '{"jobs": [{"scene": {"materials": {"%s": {"diffuse": [1, 1, 1]}}}}]}' % LONE,
+     "jobs[0].scene.materials"),
+]
+
+
+def test_lone_surrogates_are_422_naming_the_field(server_factory):
+    srv = server_factory(workers=0, env={"TESSERA_RENDERER": "fake"})
+    with srv.client() as c:
+        for path, body, field in SURROGATE_BODIES:
+            r = c.post(path, content=body.encode(), headers={"Content-Type": "application/json"})
+            assert r.status_code == 422, (path, body[:80], r.status_code, r.text[:300])
+            problems = r.json()["problems"]
+            assert any(p.startswith(field) and "surrogate" in p for p in problems), (field, problems)
+        # the connection was kept (a 500 reset it), and a surrogate *pair* is a character like any other
+        ok = c.post("/v1/jobs", content='{"scene": %s, "name": "ok"}' % _scene_text(
+            materials='{"\\ud83d\\ude00": {"diffuse": [1, 1, 1]}, "white": {"diffuse": [1, 1, 1]}, '
+                      '"red": {"diffuse": [1, 0, 0]}}'), headers={"Content-Type": "application/json"})
+        assert ok.status_code in (202, 422) and "surrogate" not in ok.text, ok.text
+
+
+def test_non_ascii_digits_in_stream_positions_are_422(server_factory):
+    import socket
+
+    srv = server_factory(workers=0, env={"TESSERA_RENDERER": "fake"})
+    with srv.client() as c:
+        jid = c.post("/v1/jobs", json={"scene": tiny_scene(8, 8)}).json()["id"]
+    for raw in (b"\xb2", b"\xb9", b"1\xb2", "\u0663".encode()):  # superscripts (latin-1) and an Arabic-Indic 3
+        with socket.create_connection(("127.0.0.1", srv.port), timeout=30) as s:
+            s.sendall(b"GET /v1/jobs/%s/events HTTP/1.1\r\nHost: 127.0.0.1\r\nLast-Event-ID: %s\r\n"
+                      b"Connection: close\r\n\r\n" % (jid.encode(), raw))
+            reply = b""
+            while chunk := s.recv(65536):
+                reply += chunk
+        assert reply.startswith(b"HTTP/1.1 422"), (raw, reply[:300])
+        assert b"Last-Event-ID" in reply
+    for after in ("%C2%B2", "%C2%B9", "1%C2%B2", "%D9%A3"):
+        with srv.client() as c:
+            r = c.get(f"/v1/jobs/{jid}/events?after={after}")
+            assert r.status_code == 422 and "after" in _problems(r), (after, r.text)
+        with pytest.raises(InvalidStatus) as info:
+            with ws_connect(srv.url.replace("http", "ws") + f"/v1/jobs/{jid}/stream?after={after}"):
+                pass
+        assert info.value.response.status_code == 422 and b"after" in info.value.response.body, after
+
+
+def test_a_stream_resumed_at_its_final_event_ends(server_factory):
+    srv = server_factory(workers=1, env={"TESSERA_RENDERER": "fake"})
+    with srv.client() as c:
+        jid = c.post("/v1/jobs", json={"scene": tiny_scene(16, 16), "tile_size": 8}).json()["id"]
+    srv.wait_job(jid)
+    from svc_helpers import sse_read
+
+    events = sse_read(f"{srv.url}/v1/jobs/{jid}/events")
+    final = events[-1]
+    assert final[1] == "final"
+    # an EventSource reconnects after `final` with Last-Event-ID = its id: the stream must end, not idle forever
+    # (the read timeout is below the 15 s keep-alive, so a stream that idles fails here)
+    for headers, params in (({"Last-Event-ID": str(final[0])}, None), ({}, {"after": final[0]}),
+                            ({}, {"after": final[0] + 5})):
+        with httpx.stream("GET", f"{srv.url}/v1/jobs/{jid}/events", headers=headers, params=params,
+                          timeout=10) as s:
+            body = s.read().decode()
+        assert s.status_code == 204 and body == "", (s.status_code, body[:300])  # 204: EventSource stops
+    with ws_connect(srv.url.replace("http", "ws") + f"/v1/jobs/{jid}/stream?after={final[0]}",
+                    open_timeout=10, close_timeout=10) as conn:
+        frames = []
+        try:
+            while True:
+                frames.append(conn.recv(timeout=10))
+        except Exception as exc:  # ConnectionClosedOK when the server closes; TimeoutError if it idles
+            assert type(exc).__name__ == "ConnectionClosedOK", (type(exc), frames)

@@ -120,6 +120,7 @@ BAD = [
     ("priority", {"scene": tiny_scene(), "priority": 10**9}, False, 422, "priority"),
     ("tile size", {"scene": tiny_scene(), "tile_size": -1}, False, 422, "tile_size"),
     ("not an object", b"[1, 2]", True, 422, "body"),
+    ("UTF-16 body", json.dumps({"scene": tiny_scene(8, 8)}).encode("utf-16"), True, 422, "body: not UTF-8"),
     ("no scene", {}, False, 422, "scene: Field required"),
 ]
 
