@@ -1,8 +1,15 @@
 #!/usr/bin/env bash
 # Sets up everything the tests need on a fresh machine (.venv, Chromium and redis-server from
-# Debian when missing) and runs the whole test suite, as CI does. Extra arguments go to pytest.
+# Debian when missing) and runs the test suite, as CI does: every test but the `slow` ones (hypothesis runs
+# with fresh random examples, wide parameter sweeps), or with `--all` first, those too.  Extra arguments
+# go to pytest.  The 25 slowest tests are listed at the end.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+select=(-m "not slow")
+if [ "${1:-}" = "--all" ]; then
+  select=()
+  shift
+fi
 need_apt=()
 command -v chromium >/dev/null 2>&1 || need_apt+=(chromium)
 command -v redis-server >/dev/null 2>&1 || need_apt+=(redis-server)
@@ -24,4 +31,4 @@ if [ -n "$apt_pid" ] && ! wait "$apt_pid"; then
 fi
 export NUMBA_CACHE_DIR="${NUMBA_CACHE_DIR:-$PWD/.cache/numba}"
 mkdir -p test-output
-exec .venv/bin/python -m pytest -q -m "not slow" "$@"
+exec .venv/bin/python -m pytest -q --durations=25 ${select[@]+"${select[@]}"} "$@"

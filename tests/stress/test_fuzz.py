@@ -277,7 +277,8 @@ def mutated(draw):
         paths = list(_paths(doc))
         op = draw(st.sampled_from(["replace", "delete", "add", "retag", "root"]))
         if op == "root" or not paths:
-            return draw(st.one_of(JUNK, st.just(doc["objects"]), st.just({"objects": {"a": 1}})))
+            # an earlier round may have deleted (or replaced) "objects": the bare list is then whatever is there
+            return draw(st.one_of(JUNK, st.just(doc.get("objects", [])), st.just({"objects": {"a": 1}})))
         path = draw(st.sampled_from(paths))
         parent = _get_parent(doc, path)
         key = path[-1]
