@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 import uuid
@@ -17,11 +18,50 @@ def _tiles(n):
     return [{"index": i, "x0": i * 8, "y0": 0, "x1": i * 8 + 8, "y1": 8} for i in range(n)]
 
 
+class FrozenClock:
+    """The memory and SQLite backends' time (they read service.queue.base.now): it moves only when a test
+    advances it, so a lease expires exactly when the test says and never because the machine was slow."""
+
+    lease = 1.0  # a lease that must stay held until the test advances past it
+
+    def __init__(self, backend: str, monkeypatch):
+        from service.queue import base
+
+        self.backend = backend
+        self.t = time.time()
+        real = base.now
+        for name, module in list(sys.modules.items()):  # base and the backends that imported its now
+            if name.startswith("service.queue") and getattr(module, "now", None) is real:
+                monkeypatch.setattr(module, "now", lambda: self.t)
+
+    def advance(self, seconds: float) -> None:
+        self.t += seconds
+
+
+class RedisClock:
+    """Redis' time is its server's TIME: `advance` waits for real (never shorter than asked: a lease
+    given a shorter time has then expired), and a lease that must stay held is long enough that no stall
+    of this machine between two calls outlasts it."""
+
+    lease = 2.5
+
+    def __init__(self):
+        self.backend = "redis"
+
+    def advance(self, seconds: float) -> None:
+        time.sleep(seconds)
+
+
 @pytest.fixture(params=["memory", "sqlite", "redis"])
-def q(request, tmp_path):
-    if request.param == "memory":
+def clock(request, monkeypatch):
+    return RedisClock() if request.param == "redis" else FrozenClock(request.param, monkeypatch)
+
+
+@pytest.fixture
+def q(clock, request, tmp_path):
+    if clock.backend == "memory":
         backend = MemoryQueue(max_attempts=3)
-    elif request.param == "redis":
+    elif clock.backend == "redis":
         from service.queue.redis import RedisQueue
 
         server = request.getfixturevalue("redis_server")
@@ -91,11 +131,11 @@ def test_complete_twice_is_rejected(q):
     assert q.get_job("a").tiles_done == 1
 
 
-def test_expired_lease_is_requeued_and_old_lease_lost(q):
+def test_expired_lease_is_requeued_and_old_lease_lost(q, clock):
     make(q, "a", 1)
-    l1 = q.lease("w1", 0.05)
+    l1 = q.lease("w1", clock.lease)
     assert q.lease("w2", 30) is None
-    time.sleep(0.1)
+    clock.advance(clock.lease * 1.5)
     l2 = q.lease("w2", 30)
     assert l2 is not None and l2.index == l1.index and l2.attempts == 2
     assert not q.heartbeat(l1.lease_id, 30)
@@ -104,27 +144,27 @@ def test_expired_lease_is_requeued_and_old_lease_lost(q):
     assert q.tile_results("a") == [(0, b"ok")]
 
 
-def test_heartbeat_extends(q):
+def test_heartbeat_extends(q, clock):
     make(q, "a", 1)
-    l = q.lease("w1", 0.2)
-    for _ in range(4):
-        time.sleep(0.1)
-        assert q.heartbeat(l.lease_id, 0.2)
+    l = q.lease("w1", clock.lease)
+    for _ in range(4):  # twice the lease in all
+        clock.advance(clock.lease / 2)
+        assert q.heartbeat(l.lease_id, clock.lease)
     assert q.lease("w2", 30) is None
     assert q.queued_tiles() == 0
 
 
-def test_heartbeat_many_extends_a_batch_and_reports_each_lease(q):
+def test_heartbeat_many_extends_a_batch_and_reports_each_lease(q, clock):
     # a worker's batch: one call keeps every lease alive, and names the ones it no longer holds
     make(q, "a", 3)
     make(q, "b", 1)
-    la = [q.lease("w1", 0.3) for _ in range(3)]
-    lb = q.lease("w1", 0.3)
+    la = [q.lease("w1", clock.lease) for _ in range(3)]
+    lb = q.lease("w1", clock.lease)
     assert q.complete(la[1].lease_id, b"x", rays=1, samples=1).accepted
     q.cancel_job("b")
-    for _ in range(4):
-        time.sleep(0.1)
-        assert q.heartbeat_many([x.lease_id for x in la] + [lb.lease_id], 0.3) == [True, False, True, False]
+    for _ in range(4):  # twice the lease in all
+        clock.advance(clock.lease / 2)
+        assert q.heartbeat_many([x.lease_id for x in la] + [lb.lease_id], clock.lease) == [True, False, True, False]
     assert q.lease("w2", 30) is None  # the live leases did not expire
     assert q.heartbeat_many([], 30) == []
     assert q.heartbeat_many(["no-such-lease"], 30) == [False]
@@ -190,10 +230,10 @@ def test_lease_more_takes_only_that_jobs_next_tiles(q):
         assert not q.heartbeat(x.lease_id, 30)
 
 
-def test_lease_more_retakes_expired_tiles(q):
+def test_lease_more_retakes_expired_tiles(q, clock):
     make(q, "a", 3)
-    old = [q.lease("w1", 0.05)] + q.lease_more("w1", 0.05, "a", 2)
-    time.sleep(0.1)
+    old = [q.lease("w1", clock.lease)] + q.lease_more("w1", clock.lease, "a", 2)
+    clock.advance(clock.lease * 1.5)
     again = q.lease_more("w2", 30, "a", 3)
     assert [(x.index, x.attempts) for x in again] == [(0, 2), (1, 2), (2, 2)]
     assert q.heartbeat_many([x.lease_id for x in old], 30) == [False] * 3
@@ -220,12 +260,12 @@ def test_complete_many_stores_a_batch_like_complete(q):
     assert q.events("a")[-1].kind == "final" and q.complete_many([]) == []
 
 
-def test_expired_poison_tile_fails_job(q):
+def test_expired_poison_tile_fails_job(q, clock):
     make(q, "a", 2)
     for attempt in range(3):
-        l = q.lease("w", 0.01)
+        l = q.lease("w", 0.01)  # nothing here needs it held: it may expire as soon as it likes
         assert l.index == 0 and l.attempts == attempt + 1
-        time.sleep(0.03)
+        clock.advance(0.03)
     assert q.lease("w", 30) is None  # poisoned instead of leased a 4th time; tile 1 dropped with the job
     job = q.get_job("a")
     assert job.status == "failed" and "poison tile 0" in job.error and "3 attempts" in job.error
