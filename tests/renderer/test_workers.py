@@ -45,15 +45,43 @@ def patch_render_tiles(monkeypatch, before):
     monkeypatch.setattr(R, "render_tiles", wrapped)
 
 
+class Claims:
+    """Who renders the batches: every process appends its pid to a file before each batch (the parent
+    only when `parent_too`), and the parent holds its batches until `workers` different worker pids have
+    written since `expect` was last called, however late the workers start: so each render's workers are
+    seen to take some of its batches, with no sleep racing their start-up."""
+
+    def __init__(self, path, parent_too: bool = False):
+        self.path = path
+        self.parent_too = parent_too
+        self.seen = 0  # worker lines in the file when `expect` was called
+        self.want = 1
+        self.worker_idle_seconds = None  # set: workers forked from now on take it as their IDLE_SECONDS
+
+    def worker_pids(self, parent: int | None = None) -> list[int]:
+        text = self.path.read_text() if self.path.exists() else ""
+        pids = [int(line) for line in text.splitlines(keepends=True) if line.endswith("\n")]  # whole lines
+        return [p for p in pids if p != (parent or os.getpid())]
+
+    def expect(self, workers: int = 1) -> None:
+        # (in the parent) the next render must see `workers` distinct worker pids write
+        self.seen, self.want = len(self.worker_pids()), workers
+
+    def __call__(self, pid: int, parent: int) -> None:
+        if pid != parent and self.worker_idle_seconds is not None:
+            W.IDLE_SECONDS = self.worker_idle_seconds  # in the worker: from its next wait for a render on
+        if pid != parent or self.parent_too:
+            with open(self.path, "a") as f:
+                f.write(f"{pid}\n")
+        if pid == parent:
+            deadline = time.monotonic() + 120
+            while len(set(self.worker_pids(parent)[self.seen:])) < self.want and time.monotonic() < deadline:
+                time.sleep(0.005)
+
+
 def test_the_parent_renders_beside_its_child(forking, alone, tmp_path):
     log = tmp_path / "pids"
-
-    def note(pid, parent):
-        time.sleep(0.01)  # batches long enough that the child, however late it starts, gets some
-        with open(log, "a") as f:
-            f.write(f"{pid}\n")
-
-    patch_render_tiles(forking, note)
+    patch_render_tiles(forking, Claims(log, parent_too=True))
     f = render(parse_scene(DOC), tile_size=8, workers=2, batch_samples=200)
     assert np.array_equal(f.rgb, alone.rgb) and np.array_equal(f.samples, alone.samples)
     assert f.done.all() and f.stats["camera"] == alone.stats["camera"]
@@ -84,41 +112,38 @@ def test_a_child_exception_reaches_the_caller(forking):
 
 
 def test_workers_outlive_a_render_and_end_when_idle(forking, alone, tmp_path):
-    log = tmp_path / "pids"
-
-    def note(pid, parent):
-        time.sleep(0.01)  # batches long enough that the worker, however late it starts, gets some
-        if pid != parent:
-            with open(log, "a") as f:
-                f.write(f"{pid}\n")
-
-    patch_render_tiles(forking, note)
-    forking.setattr(W, "IDLE_SECONDS", 1.0)
+    claims = Claims(tmp_path / "pids")
+    patch_render_tiles(forking, claims)
+    # (the default IDLE_SECONDS: however slow this machine is between the two renders, the worker waits)
     first = render(parse_scene(DOC), tile_size=8, workers=2, batch_samples=200)
+    claims.expect()
     second = render(parse_scene(DOC), tile_size=8, workers=2, batch_samples=200)
     assert np.array_equal(first.rgb, second.rgb) and np.array_equal(second.rgb, alone.rgb)
-    assert len(set(log.read_text().split())) == 1  # the same worker rendered for both
-    (worker, _), = W._POOL.workers
-    worker.join(10)
-    assert not worker.is_alive()  # it ended, idle
-    log.unlink()
+    assert len(set(claims.worker_pids())) == 1  # the same worker rendered for both
+    W.shutdown()
+    # a worker given a short idle time once it has rendered (so it cannot end before its first render
+    # reaches it) ends by itself after a render, when no other comes
+    claims.worker_idle_seconds = 1.0
+    claims.expect()
     third = render(parse_scene(DOC), tile_size=8, workers=2, batch_samples=200)
-    assert np.array_equal(third.rgb, alone.rgb)
-    assert int(log.read_text().split()[0]) != worker.pid  # a new one took its place
+    (worker, _), = W._POOL.workers
+    assert worker.pid == claims.worker_pids()[-1]
+    worker.join(60)
+    assert not worker.is_alive()  # it ended, idle
+    claims.expect()
+    fourth = render(parse_scene(DOC), tile_size=8, workers=2, batch_samples=200)
+    assert np.array_equal(third.rgb, alone.rgb) and np.array_equal(fourth.rgb, alone.rgb)
+    assert claims.worker_pids()[-1] not in (worker.pid, claims.worker_pids()[0])  # a new one took its place
 
 
 def test_renders_in_two_threads_at_once_each_get_workers(forking, alone, tmp_path):
     import threading
 
-    log = tmp_path / "pids"
-
-    def slow(pid, parent):  # every batch takes a while, so the two renders overlap
-        time.sleep(0.02)
-        if pid != parent:
-            with open(log, "a") as f:
-                f.write(f"{pid}\n")
-
-    patch_render_tiles(forking, slow)
+    # each render's caller holds its batches until two workers have rendered some: the two renders overlap,
+    # so the second finds the shared pool busy and starts a worker of its own
+    claims = Claims(tmp_path / "pids")
+    claims.expect(workers=2)
+    patch_render_tiles(forking, claims)
     films, errors = [None, None], []
 
     def run(slot):
@@ -135,7 +160,7 @@ def test_renders_in_two_threads_at_once_each_get_workers(forking, alone, tmp_pat
     assert not errors and all(f is not None for f in films)
     for f in films:
         assert np.array_equal(f.rgb, alone.rgb) and np.array_equal(f.samples, alone.samples)
-    assert len(set(log.read_text().split())) == 2  # the shared pool's worker and the other render's own
+    assert len(set(claims.worker_pids())) == 2  # the shared pool's worker and the other render's own
 
 
 def test_a_forked_process_neither_uses_nor_ends_its_parents_workers(forking, alone):
