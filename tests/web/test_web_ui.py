@@ -6,9 +6,12 @@ none: no CDNs). Screenshots for people to look at land in test-output/web/.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
-import time
+import math
+import os
+import signal
 
 import httpx
 import numpy as np
@@ -125,12 +128,77 @@ def test_home_editor_validation_and_live_list(page, server, web_out):
 # --------------------------------------------------------------------------- the main flow
 
 
+# Installed before the page's own scripts: at every update of the job page's head (each tile, each in-flight
+# poll, each clock tick; #tiles[data-done] is rewritten every time) it records what the page shows, so the test
+# sees every intermediate state however slowly it runs itself.
+RECORD_FRAMES = """
+window.__frames = [];
+new MutationObserver(() => {
+  const v = window.tessera && window.tessera.view, c = document.getElementById('render');
+  const o = document.querySelector('.canvas-wrap .overlay');
+  if (!v || !c || !o) return;
+  const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+  let n = 0; for (let i = 3; i < d.length; i += 4) n += d[i] === 255;
+  const od = o.getContext('2d').getImageData(0, 0, o.width, o.height).data;
+  let on = 0; for (let i = 3; i < od.length; i += 64) on += od[i] > 0;
+  window.__frames.push({drawn: n, status: v.status, overlay: on, done: v.tilesDone, total: v.tilesTotal,
+                        leased: [...v.leased].filter(i => !v.received.has(i)).length});
+}).observe(document, {subtree: true, attributes: true, attributeFilter: ['data-done']});
+"""
+
+# The page shows `done` tiles drawn and some in flight, the job running.
+SHOWS_IN_FLIGHT = """(done) => { const t = document.getElementById('tiles'), f = document.getElementById('in-flight');
+  return document.getElementById('state')?.dataset.status === 'running' && t && +t.dataset.done === done
+    && f && +f.dataset.count > 0; }"""
+
+
+@contextlib.contextmanager
+def workers_paused(server):
+    """SIGSTOP the server's worker processes (the API goes on serving): nothing changes until SIGCONT."""
+    pids = server.worker_pids()
+    for pid in pids:
+        os.kill(pid, signal.SIGSTOP)
+    try:
+        yield
+    finally:
+        for pid in pids:
+            os.kill(pid, signal.SIGCONT)
+
+
+def screenshot_mid_render(pg, server, job_id: str, path) -> None:
+    """Take the screenshot with a third to three quarters of the tiles drawn and some in flight: once the
+    server has stored a third, its workers are paused (their tiles stay leased) until the page shows exactly
+    what was stored, with the in-flight outlines; if neither worker held a tile when paused, go on a tile."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    with server.client() as c:
+        def tiles_done():
+            return c.get(f"/v1/jobs/{job_id}").json()["progress"]["tiles_done"]
+
+        total = c.get(f"/v1/jobs/{job_id}").json()["progress"]["tiles_total"]
+        done = server.wait_tiles(job_id, math.ceil(0.3 * total), timeout=120)["progress"]["tiles_done"]
+        while done <= 0.75 * total:
+            with workers_paused(server):
+                done = tiles_done()  # final while they are stopped
+                try:
+                    pg.wait_for_function(SHOWS_IN_FLIGHT, arg=done, timeout=10_000)
+                except PlaywrightTimeout:
+                    pass  # no tile in flight (or the page lagging): try again a tile later
+                else:
+                    pg.screenshot(path=str(path))
+                    return
+            done = server.wait_tiles(job_id, done + 1, timeout=60)["progress"]["tiles_done"]
+    raise AssertionError("no mid-render screenshot: the page never showed tiles in flight between 30% and 75%")
+
+
 def test_submit_example_watch_tiles_heatmap_and_download(page, server, web_out, tmp_path):
+    page.page.add_init_script(RECORD_FRAMES)
     pg = page.goto("/")
     pg.wait_for_selector("#validation[data-state=ok]")
     pg.select_option("#example", "classic")
     scene = json.loads(pg.input_value("#scene-editor"))
-    scene["image"] = {"width": 64, "height": 48}
+    w, h = 128, 96  # 48 tiles of 16 (tiles are held 0.35 s): mid-render lasts seconds
+    scene["image"] = {"width": w, "height": h}
     set_editor(pg, scene)
     pg.fill("#job-name", "browser test")
     pg.wait_for_selector("#validation[data-state=ok]")
@@ -138,37 +206,22 @@ def test_submit_example_watch_tiles_heatmap_and_download(page, server, web_out, 
     pg.wait_for_url("**/jobs/*")
     job_id = pg.url.rstrip("/").rsplit("/", 1)[1]
     pg.wait_for_selector("#render")
-    w, h = 64, 48
 
-    # tiles appear over time: count drawn pixels (alpha 255) until the job is done
-    seen, leased_seen, overlay_drawn, shot = [], False, False, False
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        info = pg.evaluate("""() => { const v = window.tessera.view; const c = document.getElementById('render');
-            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; let n = 0;
-            for (let i = 3; i < d.length; i += 4) n += d[i] === 255;
-            const o = document.querySelector('.canvas-wrap .overlay'); const od = o.getContext('2d').getImageData(0, 0, o.width, o.height).data;
-            let on = 0; for (let i = 3; i < od.length; i += 64) on += od[i] > 0;
-            return {drawn: n, status: v.status, leased: [...v.leased].filter(i => !v.received.has(i)).length, overlay: on,
-                    done: v.tilesDone, total: v.tilesTotal}; }""")
-        seen.append(info["drawn"])
-        leased_seen |= info["leased"] > 0
-        overlay_drawn |= info["overlay"] > 0 and info["status"] == "running"
-        if not shot and info["total"] and 0.3 <= info["done"] / info["total"] <= 0.75 and info["leased"] > 0:
-            pg.screenshot(path=str(web_out / "job_mid_render.png"))
-            shot = True
-        if info["status"] == "done":
-            break
-        time.sleep(0.1)
+    screenshot_mid_render(pg, server, job_id, web_out / "job_mid_render.png")
+    wait_status(pg, "done", timeout=120_000)
+
+    # tiles appeared over time: the pixels drawn at each update of the page until the job was done
+    frames = pg.evaluate("window.__frames")
+    seen = [f["drawn"] for f in frames]
     partial = sorted({n for n in seen if 0 < n < w * h})
     assert len(partial) >= 3, f"tiles did not arrive progressively: {seen}"
     assert seen == sorted(seen), "drawn pixels never decrease"
-    assert leased_seen and overlay_drawn, "tiles in flight were outlined"
-    assert shot, "a mid-render screenshot was taken"
+    assert any(f["leased"] > 0 for f in frames) and any(f["overlay"] > 0 and f["status"] == "running" for f in frames), \
+        "tiles in flight were outlined"
 
     wait_status(pg, "done")
     assert pg.get_attribute("#progress", "aria-valuenow") == "100"
-    assert pg.inner_text("#tiles") == "12 / 12 tiles"
+    assert pg.inner_text("#tiles") == "48 / 48 tiles"
     assert "rays/s" in pg.inner_text("#rays") and "—" not in pg.inner_text("#rays")
 
     with server.client() as c:
@@ -219,7 +272,7 @@ def test_submit_example_watch_tiles_heatmap_and_download(page, server, web_out, 
 
     # a finished job opened afresh shows the final images at once
     pg.reload()
-    pg.wait_for_function("() => window.tessera && window.tessera.view.status === 'done' && window.tessera.view.received.size === 12")
+    pg.wait_for_function("() => window.tessera && window.tessera.view.status === 'done' && window.tessera.view.received.size === 48")
     assert np.abs(canvas(pg, "render", w, h)[..., :3] - final_png).max() <= 1
     assert pg.get_attribute("#progress", "aria-valuenow") == "100"
     clean(page)
@@ -236,7 +289,7 @@ def test_reload_mid_job_replays_then_completes(page, server, tmp_path):
     pg.reload()
     # replay: right after the reload, everything done so far is on the canvas at once
     done_now = httpx.get(f"{server.url}/v1/jobs/{job['id']}").json()["progress"]["tiles_done"]
-    pg.wait_for_function("(k) => window.tessera && window.tessera.view.received.size >= k", arg=min(done_now, n), timeout=5000)
+    pg.wait_for_function("(k) => window.tessera && window.tessera.view.received.size >= k", arg=min(done_now, n), timeout=30_000)
     assert pg.evaluate("window.tessera.view.status") in ("running", "done")
     wait_status(pg, "done")
     v = pg.evaluate("({n: window.tessera.view.received.size, dups: window.tessera.view.duplicates})")
@@ -247,18 +300,22 @@ def test_reload_mid_job_replays_then_completes(page, server, tmp_path):
 
 
 def test_dropped_connection_resumes_without_gaps(page, server):
-    job = submit_api(server, small_scene(96, 64), name="flaky network")
+    # 48 tiles held 0.35 s each by 2 workers: the job outlasts both drops and the reconnect delays between
+    job = submit_api(server, small_scene(128, 96), name="flaky network")
     n = job["progress"]["tiles_total"]
     pg = page.goto(f"/jobs/{job['id']}")
-    for k in (3, 9):
-        pg.wait_for_function("(k) => window.tessera && window.tessera.view.received.size >= k", arg=k, timeout=60_000)
+    for i, k in enumerate((3, 9)):
+        # (after the first drop: once the stream is open again, as drop() closes an open connection)
+        pg.wait_for_function("([k, i]) => { const t = window.tessera; return t && t.view.received.size >= k "
+                             "&& t.stream.reconnects >= i && t.stream.ws && t.stream.ws.readyState === 1; }",
+                             arg=[k, i], timeout=60_000)
         pg.evaluate("window.tessera.stream.drop()")
     wait_status(pg, "done")
     v = pg.evaluate("""() => { const t = window.tessera; return {n: t.view.received.size, dups: t.view.duplicates,
         reconnects: t.stream.reconnects, last: t.stream.lastSeq}; }""")
     assert v["n"] == n and v["dups"] == 0 and v["reconnects"] >= 2, v
     final = png(httpx.get(f"{server.url}/v1/jobs/{job['id']}/image.png").content)
-    assert np.abs(canvas(pg, "render", 96, 64)[..., :3] - final).max() <= 1
+    assert np.abs(canvas(pg, "render", 128, 96)[..., :3] - final).max() <= 1
     clean(page)
 
 

@@ -67,6 +67,9 @@ export function headView(job, view) {
     bar.set(done, total, st);
     pctText.textContent = `${pct}%`;
     tilesText.textContent = `${done} / ${total} tiles`;
+    // the same counts as numbers, for scripts that wait on a state of the page (the browser tests)
+    tilesText.dataset.done = String(done);
+    tilesText.dataset.total = String(total);
     const el_ = currentElapsed();
     raysText.textContent = view.rays && el_ ? `${count(view.rays / el_)} rays/s` : "— rays/s";
     raysText.title = `${view.rays.toLocaleString()} rays so far`;
@@ -81,6 +84,7 @@ export function headView(job, view) {
     etaEl.title = est ? "estimated from the rays per pixel of the finished tiles" : "shown once a few tiles are done";
     const inflight = [...view.leased].filter((i) => !view.received.has(i)).length;
     flightText.textContent = !TERMINAL.has(st) && inflight ? `${inflight} in flight` : "";
+    flightText.dataset.count = String(TERMINAL.has(st) ? 0 : inflight);
     cancel.hidden = TERMINAL.has(st);
     del.hidden = !TERMINAL.has(st);
     if (st === "failed") message("error", `This job failed: ${view.error || "no reason recorded"}`);
