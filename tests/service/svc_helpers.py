@@ -154,6 +154,23 @@ class ServerProc:
         raise TimeoutError(f"job {job_id} did not reach {n} tiles")
 
 
+def cpu_seconds(pid: int) -> float:
+    """CPU time (user + system) process `pid` has used so far."""
+    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def wait_busy(pid: int, seconds: float, timeout: float = 120) -> None:
+    """Wait until process `pid` has used `seconds` more CPU time than now: it is working, however loaded
+    this machine is (a wall-clock sleep could end before the work began, or after it ended)."""
+    start = cpu_seconds(pid)
+    deadline = time.monotonic() + timeout
+    while cpu_seconds(pid) - start < seconds:
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"process {pid} used {cpu_seconds(pid) - start:.2f} s of CPU in {timeout} s")
+        time.sleep(0.02)
+
+
 def sse_read(url: str, last_id: int | None = None, stop_after_tiles: int | None = None, timeout: float = 90):
     """(id, kind, data) of an SSE stream until `final` (or until `stop_after_tiles` tile events)."""
     out, tiles = [], 0

@@ -5,27 +5,28 @@ from __future__ import annotations
 
 import time
 
-from svc_helpers import tiny_scene
+from svc_helpers import tiny_scene, wait_busy
 
 
 def test_cancel_mid_tile_logs_no_failure(server_factory):
     srv = server_factory(workers=1)
-    scene = tiny_scene(192, 144)
+    scene = tiny_scene(256, 192)  # one tile of about 3.5 s of CPU: the cancel lands well inside it
     scene["sampling"] = {"mode": "adaptive", "max_depth": 3, "threshold": 0.01, "seed": 1}
     with srv.client() as c:
-        job = c.post("/v1/jobs", json={"scene": scene, "tile_size": 192, "name": "cancel mid tile"}).json()
+        job = c.post("/v1/jobs", json={"scene": scene, "tile_size": 256, "name": "cancel mid tile"}).json()
         assert job["progress"]["tiles_total"] == 1
         deadline = time.monotonic() + 60
         while not c.get(f"/v1/jobs/{job['id']}/tiles", params={"state": "leased"}).json():
             assert time.monotonic() < deadline, "the tile was never leased"
             time.sleep(0.02)
-        time.sleep(1.0)  # inside the render (the one tile takes several seconds)
+        (worker,) = srv.worker_pids()
+        wait_busy(worker, 0.5)  # inside the render (the one tile takes several seconds of CPU)
         assert c.get(f"/v1/jobs/{job['id']}").json()["status"] == "running"
         assert c.post(f"/v1/jobs/{job['id']}/cancel").json()["status"] == "cancelled"
-        time.sleep(3.0)  # heartbeat 0.5 s: the worker notices the lost lease and stops the tile
         tiles = c.get(f"/v1/jobs/{job['id']}/tiles").json()
         after = c.get(f"/v1/jobs/{job['id']}").json()
-        # the worker is free again: a new job renders
+        # the worker is free again once it has noticed the lost lease (a heartbeat) and stopped the tile: a new
+        # job renders, after which the log holds whatever the stop wrote
         small = c.post("/v1/jobs", json={"scene": tiny_scene(16, 16)}).json()
     assert srv.wait_job(small["id"])["status"] == "done"
     log = srv.log.read_text()

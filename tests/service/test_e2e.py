@@ -178,16 +178,28 @@ def test_crashing_scene_is_a_poison_tile(server_factory):
 
 
 def test_cancel_running_job_stops_tiles(server_factory):
+    # 48 tiles held 0.3 s each by 2 workers (batches of up to 6): the job cannot end before the cancel lands
     srv = server_factory(workers=2, env={"TESSERA_TEST_TILE_DELAY": "0.3"})
     with srv.client() as c:
-        jid = c.post("/v1/jobs", json={"scene": tiny_scene(64, 48), "tile_size": 16}).json()["id"]
+        jid = c.post("/v1/jobs", json={"scene": tiny_scene(64, 48), "tile_size": 8}).json()["id"]
         srv.wait_tiles(jid, 1)
         r = c.post(f"/v1/jobs/{jid}/cancel")
         assert r.status_code == 200 and r.json()["status"] == "cancelled"
         n = r.json()["progress"]["tiles_done"]
-        time.sleep(1.0)
+        # both workers are done with the cancelled job (whatever they were rendering of it has been stored or
+        # refused) once each has leased a tile of a job queued after the cancel
+        after = c.post("/v1/jobs", json={"scene": tiny_scene(64, 16), "tile_size": 8}).json()["id"]
+        owners: set[str] = set()
+        deadline = time.monotonic() + 60
+        while len(owners) < 2:  # each lease is held 0.3 s at least: polled every 20 ms, none is missed
+            assert time.monotonic() < deadline, f"workers that leased tiles of the next job: {owners}"
+            db = sqlite3.connect(srv.data_dir / "tessera.db")
+            owners |= {o for (o,) in db.execute("SELECT lease_owner FROM tiles WHERE job_id = ? AND state = 'leased'",
+                                                 (after,))}
+            db.close()
+            time.sleep(0.02)
         job = c.get(f"/v1/jobs/{jid}").json()
-        assert job["status"] == "cancelled" and job["progress"]["tiles_done"] == n < 12
+        assert job["status"] == "cancelled" and job["progress"]["tiles_done"] == n < 48
         assert c.get(f"/v1/jobs/{jid}/image.png").status_code == 409
         assert c.get(f"/v1/jobs/{jid}/image.png?partial=1").status_code == 200
     db = sqlite3.connect(srv.data_dir / "tessera.db")
@@ -197,18 +209,28 @@ def test_cancel_running_job_stops_tiles(server_factory):
 
 
 def test_sigterm_releases_leases(server_factory):
-    srv = server_factory(workers=2, env={"TESSERA_TEST_TILE_DELAY": "2"})
+    # tiles held 600 s: stop() (which gives the server 20 s before it kills) returns 0 only if the workers
+    # gave their tiles up at once
+    srv = server_factory(workers=2, env={"TESSERA_TEST_TILE_DELAY": "600"})
     with srv.client() as c:
         jid = c.post("/v1/jobs", json={"scene": tiny_scene(32, 16), "tile_size": 16}).json()["id"]
-    srv.wait_job(jid, until=("running",))
-    time.sleep(0.3)
-    t0 = time.monotonic()
+    deadline = time.monotonic() + 60
+    while len(_leased(srv.data_dir, jid)) < 2:  # both tiles, one per worker
+        assert time.monotonic() < deadline, "the workers did not lease both tiles"
+        time.sleep(0.02)
     assert srv.stop() == 0
-    assert time.monotonic() - t0 < 10
     db = sqlite3.connect(srv.data_dir / "tessera.db")
     states = db.execute("SELECT state, attempts, lease_id FROM tiles WHERE job_id = ?", (jid,)).fetchall()
     db.close()
     assert all(s == "queued" and a == 0 and lease is None for s, a, lease in states), states
+
+
+def _leased(data_dir, job_id: str) -> list[int]:
+    db = sqlite3.connect(data_dir / "tessera.db")
+    try:
+        return [i for (i,) in db.execute("SELECT idx FROM tiles WHERE job_id = ? AND state = 'leased'", (job_id,))]
+    finally:
+        db.close()
 
 
 def test_sigterm_mid_real_tile_is_no_failed_attempt(server_factory, reference_cache, tmp_path):
