@@ -64,10 +64,6 @@ class SettingsInvalid(Exception):
 
 def _settings(args, **extra):
     """Return the validated Settings from flags + environment; raise SettingsInvalid naming every bad one."""
-    from pydantic import ValidationError
-
-    from .settings import Settings
-
     kw = {k: v for k, v in extra.items() if v is not None}
     if getattr(args, "data", None):
         kw["data_dir"] = Path(args.data)
@@ -75,6 +71,15 @@ def _settings(args, **extra):
         kw["broker"] = args.broker
     if getattr(args, "log_level", None):
         kw["log_level"] = args.log_level
+    return _validated(kw)
+
+
+def _validated(kw: dict):
+    """Return Settings(**kw) (the rest from the environment); raise SettingsInvalid naming every bad setting."""
+    from pydantic import ValidationError
+
+    from .settings import Settings
+
     try:
         return Settings(**kw)
     except ValidationError as err:
@@ -84,6 +89,56 @@ def _settings(args, **extra):
             msg = e["msg"].removeprefix("Value error, ")
             lines.append(f"{name} (TESSERA_{name.upper()}): {msg}" if name else msg)
         raise SettingsInvalid("invalid settings: " + "; ".join(lines)) from None
+
+
+def _usable(settings, command: str) -> None:
+    """Refuse settings that validate but cannot work for `command`; create the data directory."""
+    if settings.queue_backend == "memory":
+        raise SettingsInvalid("queue_backend memory (TESSERA_QUEUE_BACKEND): an in-process queue for tests, which "
+                              f"the worker processes of `tessera {command}` cannot see (jobs would stay queued "
+                              "forever); use sqlite (the default) or a Redis broker (--broker redis://HOST:6379/0)")
+    where = settings.data_dir
+    try:
+        settings.ensure_dirs()
+    except OSError as exc:
+        why = "it is a file, not a directory" if where.exists() and not where.is_dir() else exc.strerror or str(exc)
+        raise SettingsInvalid(f"data_dir (TESSERA_DATA_DIR, --data): cannot use {where} as the data directory "
+                              f"({why})") from None
+
+
+def _environment_for_workers(settings) -> None:
+    """Put the settings the flags gave into the environment the worker processes read their Settings from, then
+    validate that environment once, as a worker will: a bad TESSERA_* value that a flag hid here would otherwise
+    kill every worker as it starts, while the API looked healthy."""
+    os.environ.update({"TESSERA_HOST": settings.host, "TESSERA_PORT": str(settings.port),
+                       "TESSERA_WORKERS": str(settings.workers), "TESSERA_DATA_DIR": str(settings.data_dir.resolve()),
+                       "TESSERA_LOG_LEVEL": settings.log_level, "TESSERA_QUEUE_BACKEND": settings.queue_backend})
+    if settings.broker:
+        os.environ["TESSERA_BROKER"] = settings.broker
+    _validated({})
+
+
+def _listen(host: str, port: int):
+    """Return a socket bound to (host, port) for uvicorn, or raise SettingsInvalid saying why it cannot be had
+    (bound before anything starts, so a busy port is one line, not a 'serving' line and then uvicorn's error)."""
+    import errno
+    import socket
+
+    try:
+        family, kind, proto, _, addr = socket.getaddrinfo(host or None, port, type=socket.SOCK_STREAM,
+                                                          flags=socket.AI_PASSIVE)[0]
+    except socket.gaierror as exc:
+        raise SettingsInvalid(f"host (TESSERA_HOST, --host): cannot listen on {host!r} ({exc.strerror})") from None
+    sock = socket.socket(family, kind, proto)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind(addr)
+    except OSError as exc:
+        sock.close()
+        why = ("the port is in use (another server listens there; choose another with --port or TESSERA_PORT)"
+               if exc.errno == errno.EADDRINUSE else exc.strerror or str(exc))
+        raise SettingsInvalid(f"cannot listen on {host}:{port}: {why}") from None
+    return sock
 
 
 def _exits_cleanly(cmd):
@@ -148,12 +203,13 @@ def cmd_serve(args) -> int:
     from .queue import QueueUnavailable
 
     settings = _settings(args, host=args.host, port=args.port, workers=args.workers)
+    _usable(settings, "serve")
+    _environment_for_workers(settings)
     settings.configure_logging()
-    settings.ensure_dirs()
-    os.environ["TESSERA_DATA_DIR"] = str(settings.data_dir.resolve())
-    os.environ["TESSERA_LOG_LEVEL"] = settings.log_level  # the workers read the validated value
+    sock = _listen(settings.host, settings.port)
     queue = _open_queue_or_exit(settings)
     if queue is None:
+        sock.close()
         return 2
     sup = Supervisor(settings, settings.workers, queue=queue)
     try:
@@ -173,7 +229,7 @@ def cmd_serve(args) -> int:
                                                         if settings.broker else "") + (f", {reclaimed} stale lease(s) re-queued" if reclaimed else ""),
           file=sys.stderr, flush=True)
     try:
-        server.run()
+        server.run(sockets=[sock])
     finally:
         sup.stop()
     print("tessera: stopped", file=sys.stderr, flush=True)
@@ -188,9 +244,9 @@ def cmd_worker(args) -> int:
     from .worker import Supervisor, run_worker
 
     settings = _settings(args)
+    _usable(settings, "worker")
+    _environment_for_workers(settings)
     settings.configure_logging()
-    settings.ensure_dirs()
-    os.environ["TESSERA_DATA_DIR"] = str(settings.data_dir.resolve())
     queue = _open_queue_or_exit(settings)
     if queue is None:
         return 2

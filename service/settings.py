@@ -17,6 +17,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 ROOT = Path(__file__).resolve().parents[1]
 LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
 LOOPBACK_NAMES = "localhost,127.0.0.1,::1"
+QUEUE_BACKENDS = ("sqlite", "redis", "memory")
 
 
 class Settings(BaseSettings):
@@ -24,7 +25,7 @@ class Settings(BaseSettings):
 
     # --- process layout
     host: str = "127.0.0.1"
-    port: int = 8000
+    port: int = Field(default=8000, ge=1, le=65535)
     workers: int = Field(default_factory=lambda: os.cpu_count() or 1, ge=0, description="worker processes (serve)")
     data_dir: Path = Path("tessera-data")
     queue_backend: str = Field(default="sqlite", description="sqlite, redis (set by --broker), memory (in-process, tests)")
@@ -84,6 +85,13 @@ class Settings(BaseSettings):
     )
     test_tile_delay: float = Field(default=0.0, ge=0, description="TEST ONLY: seconds a worker sleeps "
                                    "per tile before it renders (a batch of n tiles: n times as long)")
+
+    @field_validator("queue_backend")
+    @classmethod
+    def _queue_backend(cls, v):
+        if v not in QUEUE_BACKENDS:
+            raise ValueError(f"queue_backend {v!r}: must be one of {', '.join(QUEUE_BACKENDS)}")
+        return v
 
     @field_validator("log_level", mode="before")
     @classmethod

@@ -694,3 +694,54 @@ def test_a_stream_resumed_at_its_final_event_ends(server_factory):
                 frames.append(conn.recv(timeout=10))
         except Exception as exc:  # ConnectionClosedOK when the server closes; TimeoutError if it idles
             assert type(exc).__name__ == "ConnectionClosedOK", (type(exc), frames)
+
+
+# ------------------------------------------------------------------ start-up: one line and exit 2, or a service that works
+
+
+def _serve_args(args: list[str], env: dict | None = None, timeout: float = 60) -> subprocess.CompletedProcess:
+    e = dict(os.environ, PYTHONPATH=str(ROOT), **(env or {}))
+    return subprocess.run([PY, "-m", "service.cli", "serve", *args], env=e, cwd=str(ROOT), capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def _refused(out: subprocess.CompletedProcess, *words: str) -> None:
+    lines = out.stderr.strip().splitlines()
+    assert out.returncode == 2, (out.returncode, out.stderr[-2000:])
+    assert len(lines) == 1 and lines[0].startswith("tessera: error: "), out.stderr[-2000:]
+    assert "serving" not in out.stderr and "Traceback" not in out.stderr
+    for w in words:
+        assert w in lines[0], (w, lines[0])
+
+
+def test_bad_start_up_settings_are_one_line_and_exit_2(tmp_path):
+    import socket
+
+    data = ["--data", str(tmp_path / "d"), "--workers", "0"]
+    _refused(_serve_args(["--port", "99999", *data]), "port", "65535")
+    _refused(_serve_args(data, {"TESSERA_PORT": "70000"}), "TESSERA_PORT")
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        _refused(_serve_args(["--port", str(port), *data]), f"127.0.0.1:{port}", "in use")
+    _refused(_serve_args(["--port", str(free_port()), *data], {"TESSERA_QUEUE_BACKEND": "bogus"}),
+             "TESSERA_QUEUE_BACKEND", "sqlite")
+    _refused(_serve_args(["--port", str(free_port()), *data], {"TESSERA_QUEUE_BACKEND": "memory"}),
+             "memory", "sqlite")
+    (tmp_path / "a-file").write_text("not a folder")
+    _refused(_serve_args(["--port", str(free_port()), "--workers", "0", "--data", str(tmp_path / "a-file")]),
+             "data", str(tmp_path / "a-file"))
+    _refused(_serve_args(["--port", str(free_port()), "--workers", "0", "--data", "/proc/tessera-data"]),
+             "data", "/proc/tessera-data")
+
+
+def test_settings_hidden_by_flags_do_not_kill_the_workers(server_factory):
+    # the flags (--port, --workers) win over the environment; the workers must not read the hidden values
+    srv = server_factory(workers=1, env={"TESSERA_RENDERER": "fake", "TESSERA_WORKERS": "-1",
+                                         "TESSERA_PORT": "abc"})
+    with srv.client() as c:
+        jid = c.post("/v1/jobs", json={"scene": tiny_scene(16, 16)}).json()["id"]
+        assert srv.wait_job(jid, timeout=60)["status"] == "done"
+        assert c.get("/metrics").text.count("tessera_worker_restarts_total 0") == 1
+    assert "validation error" not in srv.log.read_text()
