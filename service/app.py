@@ -11,7 +11,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 
-from . import results
+from . import datacache, results
 from .api import assets, batches, health, jobs, meta
 from .deps import problems_from_errors, problems_response
 from .events import EventHub
@@ -100,6 +100,13 @@ async def write_finals(queue, settings: Settings, interval: float = 0.5) -> None
         await asyncio.sleep(interval)
 
 
+async def collect_data_files(queue, settings: Settings) -> None:
+    """At start-up and every datacache.COLLECT_SECONDS: remove decoded data: URI files no live job needs."""
+    while True:
+        await asyncio.to_thread(datacache.collect_quietly, queue, settings.data_dir)
+        await asyncio.sleep(datacache.COLLECT_SECONDS)
+
+
 def create_app(settings: Settings | None = None, queue: QueueBackend | None = None, supervisor=None) -> FastAPI:
     settings = settings or Settings()
     settings.ensure_dirs()
@@ -108,7 +115,7 @@ def create_app(settings: Settings | None = None, queue: QueueBackend | None = No
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
-        tasks = [asyncio.create_task(hub.run())]
+        tasks = [asyncio.create_task(hub.run()), asyncio.create_task(collect_data_files(queue, settings))]
         if queue.shared:
             tasks.append(asyncio.create_task(write_finals(queue, settings)))
         try:

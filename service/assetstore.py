@@ -50,10 +50,19 @@ class AssetStore:
         target = self.dir / hexd
         if target.is_file():
             return
-        self.dir.mkdir(parents=True, exist_ok=True)
         tmp = self.dir / f".{hexd}.{uuid.uuid4().hex[:8]}.tmp"
-        tmp.write_bytes(data)
-        os.replace(tmp, target)
+        try:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            tmp.write_bytes(data)
+            os.replace(tmp, target)
+        except OSError as exc:
+            from .datacache import disk_error
+
+            tmp.unlink(missing_ok=True)
+            err = disk_error(exc, self.dir)  # a full disk is a 507, as for jobs
+            if err is exc:
+                raise
+            raise err from exc
 
     def publish(self, asset_ids: Iterable[str]) -> None:
         """Make these assets reachable by every worker of the queue (a job about to be queued uses them)."""

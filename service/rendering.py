@@ -23,6 +23,7 @@ from renderer.scene import ImageTexture, Mesh, Scene, SceneError, parse_scene
 from renderer.stats import max_samples_per_pixel
 from renderer.tiles import Tile, TileResult
 
+from . import datacache
 from .assetstore import AssetStore
 
 RenderFn = Callable[[Scene, Tile, Callable[[], bool] | None, AssetResolver], tuple[TileResult, int]]
@@ -43,10 +44,11 @@ def asset_ids(scene: Scene) -> list[str]:
     return list(dict.fromkeys(refs))
 
 
-def make_resolver(settings, store: AssetStore | None = None) -> AssetResolver:
-    """An AssetResolver for service scenes: no base directory (``file`` is refused), uploads by id."""
+def make_resolver(settings, store: AssetStore | None = None, cache_dir: Path | None = None) -> AssetResolver:
+    """An AssetResolver for service scenes: no base directory (``file`` is refused), uploads by id, ``data:``
+    URIs decoded into `cache_dir` (default: the workers' cache, service/datacache.py)."""
     store = store or AssetStore(settings.assets_dir)
-    return AssetResolver(base_dir=None, store=store.path, cache_dir=Path(settings.data_dir) / "cache")
+    return AssetResolver(base_dir=None, store=store.path, cache_dir=cache_dir or datacache.cache_dir(settings.data_dir))
 
 
 def resolve_assets(scene: Scene, resolver: AssetResolver, prefix: str = "scene") -> tuple[list[str], list[tuple]]:
@@ -116,19 +118,24 @@ def check_limits(scene: Scene, settings, prefix: str = "scene") -> list[str]:
     return problems
 
 
-def validate_scene(data: Any, settings, resolver: AssetResolver, prefix: str = "scene") -> Scene:
-    """parse_scene + service limits + asset resolution; raise SceneError with 'scene.path: message' problems."""
+def validate_scene(data: Any, settings, resolver: AssetResolver, prefix: str = "scene") -> tuple[Scene, list[tuple]]:
+    """parse_scene + service limits + asset resolution; return (the scene, its resolved assets as
+    :func:`resolve_assets` lists them) or raise SceneError with 'scene.path: message' problems.
+
+    The scene's own limits come first: a scene refused by them never has its ``data:`` URIs decoded."""
     try:
         scene = parse_scene(data)
     except SceneError as exc:
         raise SceneError([f"{prefix}.{p}" if ": " in p else f"{prefix}: {p}" for p in exc.problems]) from None
+    problems = check_limits(scene, settings, prefix)
+    if problems:
+        raise SceneError(problems)
     problems, assets = resolve_assets(scene, resolver, prefix)
-    problems = check_limits(scene, settings, prefix) + problems
     if not problems:
         problems = check_asset_costs(scene, assets, settings, prefix)
     if problems:
         raise SceneError(problems)
-    return scene
+    return scene, assets
 
 
 # --------------------------------------------------------------------------- render functions

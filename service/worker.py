@@ -454,6 +454,7 @@ class Supervisor:
 
     def _monitor(self) -> None:
         last_reclaim = 0.0
+        outage: str | None = None
         while not self._stop.wait(0.1):
             try:
                 for slot, proc in enumerate(self.procs):
@@ -476,6 +477,11 @@ class Supervisor:
                 if time.monotonic() - last_reclaim > 1.0:
                     last_reclaim = time.monotonic()
                     self.reclaim_dead_local()
+                outage = None
+            except QueueUnavailable as exc:  # e.g. a full disk: say so once, retry quietly until it passes
+                if outage is None:
+                    log.warning("supervisor: %s (retrying)", exc)
+                outage = str(exc)
             except Exception:
                 log.exception("supervisor loop")
 

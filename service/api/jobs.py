@@ -16,7 +16,7 @@ from fastapi.responses import FileResponse, JSONResponse, Response, StreamingRes
 from renderer.scene import SceneError, canonical_json, parse_scene
 from renderer.tiles import split_tiles
 
-from .. import results
+from .. import datacache, results
 from ..deps import (MAX_INT, BodyError, get_queue, get_settings, job_public, limit_response, problems_response,
                     read_body, require_read_token, require_token, token_ok)
 from ..events import EventHub, progress_of, sse_event, sse_plain, ws_event, ws_frame
@@ -50,7 +50,8 @@ class TileGrid:
 def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene", assets: AssetStore | None = None) -> dict:
     """Validate one job body and publish its assets to the workers (`assets`); return create_job kwargs or raise
     SceneError with prefixed paths."""
-    scene = validate_scene(body.scene, settings, make_resolver(settings, assets), prefix)
+    with datacache.checking_dir(settings.data_dir) as checking:  # removed once checked: workers decode their own
+        scene, found = validate_scene(body.scene, settings, make_resolver(settings, assets, checking), prefix)
     problems = check_options(body.denoise, prefix)
     if problems:
         raise SceneError(problems)
@@ -68,8 +69,14 @@ def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene", asse
                           f"(use tile_size {side} or more)"])
     job = dict(scene_json=canonical_json(scene), name=body.name, priority=body.priority,
                width=scene.image.width, height=scene.image.height, tile_size=tile_size, tiles=tiles)
+    meta = {}
     if body.aovs or body.denoise:  # job options live in meta (service.rendering.job_options reads them)
-        job["meta"] = {"aovs": True, **({"denoise": True} if body.denoise else {})}
+        meta = {"aovs": True, **({"denoise": True} if body.denoise else {})}
+    files = datacache.data_files(found, checking)
+    if files:  # what the workers' decoded data: URIs are named, kept while the job lives (service/datacache.py)
+        meta["data_files"] = files
+    if meta:
+        job["meta"] = meta
     return job
 
 

@@ -745,3 +745,96 @@ def test_settings_hidden_by_flags_do_not_kill_the_workers(server_factory):
         assert srv.wait_job(jid, timeout=60)["status"] == "done"
         assert c.get("/metrics").text.count("tessera_worker_restarts_total 0") == 1
     assert "validation error" not in srv.log.read_text()
+
+
+# ------------------------------------------------------------------ data: URIs leave nothing behind; a full disk is a 507
+
+
+def _data_uri_png(side: int, seed: int = 0) -> str:
+    import base64
+
+    import numpy as np
+    import OpenImageIO as oiio
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        p = os.path.join(d, "n.png")
+        out = oiio.ImageOutput.create(p)
+        out.open(p, oiio.ImageSpec(side, side, 3, oiio.UINT8))
+        out.write_image(np.random.default_rng(seed).integers(0, 256, (side, side, 3), dtype=np.uint8))
+        out.close()
+        return "data:image/png;base64," + base64.b64encode(open(p, "rb").read()).decode()
+
+
+def _textured(uri: str, **image) -> dict:
+    scene = tiny_scene(16, 16, textures={"t": {"type": "image", "data": uri}})
+    scene["materials"]["white"]["diffuse"] = "t"
+    scene["image"].update(image)
+    return scene
+
+
+def _cache_files(data) -> list[str]:
+    cache = data / "cache"
+    return sorted(p.name for p in cache.rglob("*") if p.is_file()) if cache.is_dir() else []
+
+
+def test_data_uris_are_checked_first_and_collected(server_factory, tmp_path):
+    data = tmp_path / "d"
+    srv = server_factory(workers=0, env={"TESSERA_RENDERER": "fake", "TESSERA_MAX_BODY_BYTES": "4000000",
+                                         "TESSERA_MAX_SCENE_TEXELS": "250000"}, data_dir=data)
+    big = _data_uri_png(600, seed=1)  # ~1 MB of noise, 360,000 texels: over the texel limit
+    assert len(big) > 1_000_000
+    with srv.client() as c:
+        for i in range(5):  # refused by the scene's own limits, and by the texture's header
+            r = c.post("/v1/jobs", json={"scene": _textured(big, width=100000)})
+            assert r.status_code == 422, r.text[:300]
+            r = c.post("/v1/jobs", json={"scene": _textured(big)})
+            assert r.status_code == 422 and "max_scene_texels" in r.text, r.text[:300]
+        assert _cache_files(data) == []  # refused jobs left nothing (10 x 1 MB before)
+        small = _data_uri_png(8, seed=2)
+        live = c.post("/v1/jobs", json={"scene": _textured(small)})
+        assert live.status_code == 202, live.text
+    assert _cache_files(data) == []  # the API does not keep its copy: a worker decodes the URI itself
+    srv.stop()
+    # a worker's decoded files: those of live jobs stay, the others are collected when the service starts
+    import hashlib
+    from renderer.assets import decode_data_uri
+
+    cache = data / "cache"
+    cache.mkdir(exist_ok=True)
+    kept = hashlib.sha256(decode_data_uri(small)).hexdigest()
+    gone = hashlib.sha256(decode_data_uri(big)).hexdigest()
+    old = time.time() - 3600  # decoded an hour ago (a file a worker wrote moments ago is left alone)
+    for name in (kept, gone, gone + ".obj"):
+        (cache / name).write_bytes(b"decoded")
+        os.utime(cache / name, (old, old))
+    srv = server_factory(workers=0, env={"TESSERA_RENDERER": "fake"}, data_dir=data)
+    with srv.client() as c:
+        assert c.get("/healthz").status_code == 200
+    deadline = time.monotonic() + 30
+    while _cache_files(data) != [kept] and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert _cache_files(data) == [kept]
+
+
+def test_disk_full_is_507_for_assets_and_data_uris(small_disk, server_factory):
+    data = small_disk / "data"
+    env = {"TESSERA_RENDERER": "fake", "TESSERA_TEST_TILE_DELAY": "0.5"}
+    srv = server_factory(workers=1, env=env, data_dir=data)
+    uri = _data_uri_png(64, seed=3)
+    with srv.client() as c:
+        running = c.post("/v1/jobs", json={"scene": tiny_scene(64, 64), "tile_size": 8}).json()["id"]
+        srv.wait_tiles(running, 1)
+        _fill(small_disk / "filler")
+        r = c.post("/v1/assets", content=b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n" * 20000)
+        assert r.status_code == 507 and "full" in r.json()["detail"] and r.headers["retry-after"], r.text
+        r = c.post("/v1/jobs", json={"scene": _textured(uri)})
+        assert r.status_code == 507 and "full" in r.json()["detail"], r.text
+        assert c.get("/healthz").json()["status"] == "degraded"
+    srv.kill_all()  # a power cut: the dead worker's leases stay in the store, to be reclaimed on restart
+    srv = server_factory(workers=1, env=env, data_dir=data)  # restart on the full disk
+    with srv.client() as c:
+        assert c.get("/healthz").json()["status"] == "degraded"
+        time.sleep(3)  # the supervisor's loop runs ten times a second: it must not log a traceback each time
+    log = srv.log.read_text()
+    assert "Traceback" not in log, log[-3000:]
