@@ -47,8 +47,12 @@ class BodyLimit:
         if declared > limit:
             return await self._reject(send, name, real, declared)
         chunks, size = [], 0
+        deadline = asyncio.get_running_loop().time() + self.settings.body_timeout
         while True:
-            msg = await receive()
+            try:
+                msg = await asyncio.wait_for(receive(), deadline - asyncio.get_running_loop().time())
+            except asyncio.TimeoutError:  # a body that stalls holds a connection: no longer than body_timeout
+                return await self._timed_out(send, size, declared)
             if msg["type"] == "http.disconnect":
                 return
             body = msg.get("body", b"")
@@ -69,6 +73,15 @@ class BodyLimit:
             return await receive()
 
         return await self.app(scope, replay, send)
+
+    async def _timed_out(self, send, size: int, declared: int):
+        body = json.dumps({"detail": f"request body not complete within {self.settings.body_timeout:g} s ({size} of "
+                                     f"{declared if declared >= 0 else 'an unknown number of'} bytes arrived; the "
+                                     "limit body_timeout)", "limit": "body_timeout"}).encode()
+        await send({"type": "http.response.start", "status": 408,
+                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                                (b"connection", b"close")]})
+        await send({"type": "http.response.body", "body": body})
 
     @staticmethod
     async def _reject(send, name: str, limit: int, size: int):

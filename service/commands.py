@@ -221,8 +221,11 @@ def cmd_serve(args) -> int:
     app = create_app(settings, queue=queue, supervisor=sup)
     if app.state.store_damage:
         print(f"tessera: warning: starting degraded: {app.state.store_damage}", file=sys.stderr, flush=True)
+    from .slowclients import protocol_with_head_timeout
+
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level=settings.log_level.lower(),
-                            timeout_graceful_shutdown=3, ws_max_size=1 << 20)
+                            timeout_graceful_shutdown=3, ws_max_size=1 << 20,
+                            http=protocol_with_head_timeout(settings.header_timeout))
     server = _server_class()(config)
     print(f"tessera: serving http://{settings.host}:{settings.port} (docs at /docs) with {settings.workers} "
           f"worker(s), data in {settings.data_dir}" + (f", broker {settings.broker.split('@')[-1]}"

@@ -77,6 +77,12 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(default=8 * 1024 * 1024, ge=1024, description="JSON request bodies (413 beyond)")
     max_asset_bytes: int = Field(default=32 * 1024 * 1024, ge=1, description="one uploaded asset (413 beyond)")
     max_batch_jobs: int = Field(default=256, ge=1)
+    header_timeout: float = Field(default=10.0, gt=0, le=3600, description="seconds a client has to send a "
+                                  "request's line and headers (from connecting, or from the previous response); "
+                                  "beyond: 408 and the connection is closed")
+    body_timeout: float = Field(default=120.0, gt=0, le=86400, description="seconds a client has to send a "
+                                "request's body once its headers are in (an upload of max_asset_bytes needs about "
+                                "2.2 Mbit/s at the default); beyond: 408")
     stream_batch: int = Field(default=32, ge=1, description="events a stream reads from the log at a time (per client)")
 
     # --- test hooks (documented, never set them in production)

@@ -71,3 +71,42 @@ def test_stalled_clients_do_not_block_workers_or_other_streams(server_factory):
         finally:
             for s in stalled:
                 s.close()
+
+
+def _reply(s: socket.socket, timeout: float = 30) -> bytes:
+    """What the server sends until it closes the connection (raises socket.timeout if it never does)."""
+    s.settimeout(timeout)
+    out = b""
+    while chunk := s.recv(65536):
+        out += chunk
+    return out
+
+
+def test_headers_and_bodies_that_never_finish_are_timed_out(server_factory):
+    srv = server_factory(workers=0, env={"TESSERA_RENDERER": "fake", "TESSERA_HEADER_TIMEOUT": "1",
+                                         "TESSERA_BODY_TIMEOUT": "1"})
+    heads = []
+    for _ in range(50):  # slowloris: connections that never finish their headers
+        s = socket.create_connection(("127.0.0.1", srv.port))
+        s.sendall(b"GET /v1/jobs HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: ")
+        heads.append(s)
+    body = socket.create_connection(("127.0.0.1", srv.port))  # a body that stalls after 10 of 1000 bytes
+    body.sendall(b"POST /v1/jobs HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
+                 b"Content-Length: 1000\r\n\r\n{\"scene\": ")
+    idle = socket.create_connection(("127.0.0.1", srv.port))  # a kept-alive connection that starts a second head
+    idle.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+    first = idle.recv(65536)
+    assert first.startswith(b"HTTP/1.1 200"), first
+    idle.sendall(b"GET /healthz HTTP/1.1\r\nHo")
+    try:
+        for s in heads:
+            assert _reply(s).startswith(b"HTTP/1.1 408"), "a connection without complete headers stayed open"
+        reply = _reply(body)
+        assert reply.startswith(b"HTTP/1.1 408") and b"body_timeout" in reply, reply
+        assert _reply(idle).startswith(b"HTTP/1.1 408")
+    finally:
+        for s in heads + [body, idle]:
+            s.close()
+    with srv.client() as c:  # ordinary clients are not affected
+        assert c.get("/healthz").status_code == 200
+        assert c.post("/v1/jobs", json={"scene": tiny_scene(8, 8)}).status_code == 202
