@@ -11,7 +11,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 
-from . import datacache, results
+from . import datacache, idempotency, results
 from .api import assets, batches, health, jobs, meta
 from .deps import problems_from_errors, problems_response
 from .events import EventHub
@@ -114,9 +114,11 @@ async def write_finals(queue, settings: Settings, interval: float = 0.5) -> None
 
 
 async def collect_data_files(queue, settings: Settings) -> None:
-    """At start-up and every datacache.COLLECT_SECONDS: remove decoded data: URI files no live job needs."""
+    """At start-up and every datacache.COLLECT_SECONDS: remove decoded data: URI files no live job needs, and
+    forget expired Idempotency-Keys."""
     while True:
         await asyncio.to_thread(datacache.collect_quietly, queue, settings.data_dir)
+        await asyncio.to_thread(idempotency.collect, settings.data_dir)
         await asyncio.sleep(datacache.COLLECT_SECONDS)
 
 

@@ -56,10 +56,16 @@ def require_token(request: Request) -> None:
 
 
 def require_read_token(request: Request) -> None:
-    """Reads need the token too when one is set, unless TESSERA_PUBLIC_READS is on (see Settings.reads_public).
+    """Reads need the token too when one is set, unless TESSERA_PUBLIC_READS is on (see Settings.reads_public),
+    in the Authorization header (URLs end up in logs and browser history)."""
+    settings: Settings = request.app.state.settings
+    if not settings.reads_public and not token_ok(settings, request.headers.get("authorization")):
+        raise _unauthorized()
 
-    Streams and images may pass it as ``?token=`` (browsers cannot set headers on EventSource, WebSocket or
-    <img>); prefer the header elsewhere, since URLs end up in logs."""
+
+def require_media_token(request: Request) -> None:
+    """As require_read_token, but the token may also come as ``?token=``: for streams and images, which browsers
+    fetch with EventSource, WebSocket or <img> and cannot add a header to."""
     settings: Settings = request.app.state.settings
     if settings.reads_public:
         return

@@ -5,7 +5,7 @@ from __future__ import annotations
 import re
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, computed_field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, computed_field, field_validator
 
 NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9 _.,=+\-]{0,127}$")
 
@@ -24,8 +24,9 @@ class JobCreate(BaseModel):
 
     scene: dict[str, Any] = Field(description="a scene (see GET /v1/schema/scene)")
     name: str | None = Field(default=None, description="a label; no path characters")
-    priority: int = Field(default=0, ge=-1000, le=1000, description="higher runs first; FIFO within a priority")
-    tile_size: int | None = Field(default=None, ge=8, le=1024, description="tile side in pixels (default: server's)")
+    priority: StrictInt = Field(default=0, ge=-1000, le=1000, description="higher runs first; FIFO within a priority")
+    tile_size: StrictInt | None = Field(default=None, ge=8, le=1024, description="tile side in pixels (default: "
+                                        "server's)")
     aovs: StrictBool = Field(default=False, description="also render each pixel's first-hit AOVs (albedo, normal N, "
                              "depth Z, object id): GET image.exr?aovs=1 has them as extra channels")
     denoise: StrictBool = Field(default=False, description="denoise the finished image once with Open Image Denoise, "
@@ -121,8 +122,8 @@ class BatchCreate(BaseModel):
     sweep: dict[str, list[Any]] | None = Field(
         default=None, description="dotted path -> values, e.g. {'camera.fov': [30, 40]}; expands to the cross product")
     name: str | None = None
-    priority: int = Field(default=0, ge=-1000, le=1000)
-    tile_size: int | None = Field(default=None, ge=8, le=1024)
+    priority: StrictInt = Field(default=0, ge=-1000, le=1000)
+    tile_size: StrictInt | None = Field(default=None, ge=8, le=1024)
     aovs: StrictBool = Field(default=False, description="with `scene` + `sweep`: every job renders first-hit AOVs "
                              "(as a job's `aovs`)")
     denoise: StrictBool = Field(default=False, description="with `scene` + `sweep`: every job is denoised when done "

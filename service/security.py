@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import json
+import re
 from urllib.parse import urlsplit
 
 from .settings import Settings
@@ -29,10 +30,17 @@ def host_name(host: str | None) -> str:
     return host
 
 
+# host[:port] as RFC 9110 allows it in a Host header: a name or IPv4 address, or an [IPv6] literal, and digits
+# for the port; anything else ('127.0.0.1:1@evil.example', two ports) is not a Host to compare with a name
+HOST_SYNTAX = re.compile(r"(\[[0-9a-f:.]+\]|[a-z0-9_.-]+)(:[0-9]{1,5})?")
+
+
 def host_allowed(settings: Settings, host: str | None) -> bool:
     """Return True if the Host header names this server (see Settings.allowed_hosts)."""
     allowed = settings.allowed_host_names
-    return "*" in allowed or host_name(host) in allowed
+    if "*" in allowed:
+        return True
+    return HOST_SYNTAX.fullmatch((host or "").strip().lower()) is not None and host_name(host) in allowed
 
 
 def origin_allowed(settings: Settings, origin: str | None, host: str | None) -> bool:
@@ -58,8 +66,11 @@ class HostAndOrigin:
     async def __call__(self, scope, receive, send):
         if scope["type"] not in ("http", "websocket"):
             return await self.app(scope, receive, send)
-        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope.get("headers") or []}
+        raw = scope.get("headers") or []
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in raw}
         host = headers.get("host")
+        if sum(k.lower() == b"host" for k, _ in raw) > 1:  # which one would the app, a proxy, a log believe?
+            return await self._reject(scope, receive, send, 400, "Host: more than one Host header", "allowed_hosts")
         if not host_allowed(self.settings, host):
             return await self._reject(scope, receive, send, 400, f"Host: {host_name(host)[:80]!r} is not one of this "
                                       "server's names; add it to TESSERA_ALLOWED_HOSTS (comma-separated) to serve it",

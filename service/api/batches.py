@@ -16,6 +16,7 @@ from renderer.scene import SceneError
 
 from ..deps import (BodyError, get_queue, get_settings, job_public, limit_response, problems_response, read_body,
                     require_read_token, require_token)
+from ..idempotency import idempotent
 from ..queue import QueueBackend, QueueFull
 from ..schemas import BatchCreate, BatchPublic, JobCreate, json_body, links_to_job
 from ..settings import Settings
@@ -138,7 +139,18 @@ def aggregate(jobs) -> tuple[str, dict[str, int], dict[str, Any]]:
                  429: {"description": "queue full; `limit` names the limit"}})
 async def create_batch(request: Request, settings: Settings = Depends(get_settings),
                        queue: QueueBackend = Depends(get_queue)):
-    """Submit a list of jobs, or a base scene plus a sweep; returns 202 with the batch."""
+    """Submit a list of jobs, or a base scene plus a sweep; returns 202 with the batch. A retry with the same
+    `Idempotency-Key` header (and body) returns the batch the first request made."""
+    return await idempotent(request, "batch", lambda: _create_batch(request, settings, queue),
+                            lambda batch_id: _created(queue, batch_id))
+
+
+async def _created(queue: QueueBackend, batch_id: str) -> JSONResponse:
+    out = await _batch(queue, batch_id)
+    return JSONResponse(out, status_code=202, headers={"Location": f"/v1/batches/{batch_id}"})
+
+
+async def _create_batch(request: Request, settings: Settings, queue: QueueBackend) -> JSONResponse:
     try:
         body = await read_body(request, BatchCreate, "")
         count, specs = expand(body, settings)
@@ -177,8 +189,7 @@ async def create_batch(request: Request, settings: Settings = Depends(get_settin
     except QueueFull as exc:
         return limit_response(429, exc.limit, str(exc))
     del prepared
-    out = await _batch(queue, batch_id)
-    return JSONResponse(out, status_code=202, headers={"Location": f"/v1/batches/{batch_id}"})
+    return await _created(queue, batch_id)
 
 
 async def _batch(queue: QueueBackend, batch_id: str) -> dict:

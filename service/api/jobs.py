@@ -18,7 +18,8 @@ from renderer.tiles import split_tiles
 
 from .. import datacache, results
 from ..deps import (MAX_INT, BodyError, get_queue, get_settings, job_public, limit_response, problems_response,
-                    read_body, require_read_token, require_token, token_ok)
+                    read_body, require_media_token, require_read_token, require_token, token_ok)
+from ..idempotency import idempotent
 from ..events import EventHub, progress_of, sse_event, sse_plain, ws_event, ws_frame
 from ..queue import QueueBackend, QueueFull, QueueUnavailable
 from ..assetstore import AssetStore
@@ -93,7 +94,18 @@ def total_limits(settings: Settings) -> dict[str, int]:
                         507: {"description": "the store's disk is full"}})
 async def submit_job(request: Request, settings: Settings = Depends(get_settings),
                      queue: QueueBackend = Depends(get_queue)):
-    """Submit a scene; returns 202 with the job (render it with the workers)."""
+    """Submit a scene; returns 202 with the job (render it with the workers). A retry with the same
+    `Idempotency-Key` header (and body) returns the job the first request made."""
+    return await idempotent(request, "job", lambda: _submit_job(request, settings, queue),
+                            lambda job_id: _submitted(queue, job_id))
+
+
+async def _submitted(queue: QueueBackend, job_id: str) -> JSONResponse:
+    job = await _job(queue, job_id)
+    return JSONResponse(job_public(job), status_code=202, headers={"Location": f"/v1/jobs/{job.id}"})
+
+
+async def _submit_job(request: Request, settings: Settings, queue: QueueBackend) -> JSONResponse:
     try:
         body = await read_body(request, JobCreate, '{"scene": {...}, ...}')
         kwargs = await run_in_threadpool(prepare_job, body, settings, "scene", request.app.state.assets)
@@ -199,7 +211,7 @@ async def _image(job_id: str, kind: str, partial: bool, queue: QueueBackend, set
                                                       "X-Tessera-Cache": "hit" if hit else "miss"})
 
 
-@router.get("/{job_id}/image.{fmt}", response_class=Response, dependencies=[Depends(require_read_token)],
+@router.get("/{job_id}/image.{fmt}", response_class=Response, dependencies=[Depends(require_media_token)],
             responses={200: {"content": {"image/png": {}, "image/x-exr": {}, "image/x-portable-pixmap": {}}},
                        409: {"description": "not done (without ?partial=1), or ?aovs=1 on a job without AOVs"},
                        422: {"description": "?aovs=1 on png/ppm, or with ?raw=1"}})
@@ -233,7 +245,7 @@ async def image(job_id: str, fmt: str, request: Request, partial: bool = False,
     return await _image(job_id, kind, partial, queue, settings, request.app.state.partials, job)
 
 
-@router.get("/{job_id}/heatmap.{fmt}", response_class=Response, dependencies=[Depends(require_read_token)],
+@router.get("/{job_id}/heatmap.{fmt}", response_class=Response, dependencies=[Depends(require_media_token)],
             responses={200: {"content": {"image/png": {}, "image/x-exr": {}}}})
 async def heatmap(job_id: str, fmt: str, request: Request, partial: bool = False, style: Literal["palette", "gray"] = "palette",
                   queue: QueueBackend = Depends(get_queue), settings: Settings = Depends(get_settings)):
@@ -291,7 +303,7 @@ async def seen_final(queue: QueueBackend, job_id: str, after: int) -> bool:
     return job.terminal and not await run_in_threadpool(queue.events, job_id, after, 1)
 
 
-@router.get("/{job_id}/events", response_class=StreamingResponse, dependencies=[Depends(require_read_token)],
+@router.get("/{job_id}/events", response_class=StreamingResponse, dependencies=[Depends(require_media_token)],
             responses={200: {"content": {"text/event-stream": {}}, "description": "see service/STREAMS.md"}})
 async def events(job_id: str, request: Request, after: int | None = Query(None, ge=0, le=MAX_INT),
                  queue: QueueBackend = Depends(get_queue), settings: Settings = Depends(get_settings)):

@@ -838,3 +838,90 @@ def test_disk_full_is_507_for_assets_and_data_uris(small_disk, server_factory):
         time.sleep(3)  # the supervisor's loop runs ten times a second: it must not log a traceback each time
     log = srv.log.read_text()
     assert "Traceback" not in log, log[-3000:]
+
+
+# ------------------------------------------------------------------ tokens in URLs, odd Host headers, strict numbers, retries
+
+
+def test_query_token_only_for_streams_and_images(server_factory):
+    srv = server_factory(workers=0, env={"TESSERA_RENDERER": "fake", "TESSERA_API_TOKEN": "s3cret"})
+    with srv.client() as c:
+        jid = c.post("/v1/jobs", json={"scene": tiny_scene(8, 8)}, headers={"Authorization": "Bearer s3cret"}).json()["id"]
+        for url in ("/v1/jobs", f"/v1/jobs/{jid}", f"/v1/jobs/{jid}/scene", f"/v1/jobs/{jid}/tiles", "/metrics"):
+            assert c.get(url, params={"token": "s3cret"}).status_code == 401, url  # URLs end up in logs
+        for url in (f"/v1/jobs/{jid}/image.png", f"/v1/jobs/{jid}/heatmap.png"):  # <img> cannot send headers
+            assert c.get(url, params={"token": "s3cret", "partial": 1}).status_code == 200, url
+
+
+def test_malformed_or_repeated_host_headers_are_refused(server_factory):
+    import socket
+
+    srv = server_factory(workers=0, env={"TESSERA_RENDERER": "fake"})
+    with srv.client() as c:
+        for host in ("127.0.0.1:1@evil.example", "127.0.0.1:80:80", "127.0.0.1:abc", "evil.example#127.0.0.1"):
+            r = c.get("/v1/jobs", headers={"Host": host})
+            assert r.status_code == 400 and "Host" in r.json()["detail"], (host, r.text)
+        assert c.get("/v1/jobs", headers={"Host": "[::1]:8000"}).status_code == 200
+    with socket.create_connection(("127.0.0.1", srv.port), timeout=30) as s:
+        s.sendall(b"GET /v1/jobs HTTP/1.1\r\nHost: 127.0.0.1\r\nHost: evil.example\r\nConnection: close\r\n\r\n")
+        reply = b""
+        while chunk := s.recv(65536):
+            reply += chunk
+    assert reply.startswith(b"HTTP/1.1 400"), reply[:300]  # h11 refuses it; the middleware too, behind httptools
+
+
+def test_job_options_are_strict_integers(server_factory):
+    srv = server_factory(workers=0, env={"TESSERA_RENDERER": "fake"})
+    with srv.client() as c:
+        for body, field in (({"priority": 1.0}, "priority"), ({"priority": "1"}, "priority"),
+                            ({"tile_size": 16.0}, "tile_size"), ({"priority": True}, "priority")):
+            r = c.post("/v1/jobs", json={"scene": tiny_scene(8, 8), **body})
+            assert r.status_code == 422 and field in _problems(r), (body, r.text)
+            r = c.post("/v1/batches", json={"scene": tiny_scene(8, 8), **body})
+            assert r.status_code == 422 and field in _problems(r), (body, r.text)
+
+
+def test_idempotency_key_makes_a_retried_post_create_one_batch(server_factory):
+    srv = server_factory(workers=0, env={"TESSERA_RENDERER": "fake"})
+    body = {"scene": tiny_scene(8, 8), "sweep": {"camera.fov": [30, 40]}}
+    with srv.client() as c:
+        first = c.post("/v1/batches", json=body, headers={"Idempotency-Key": "retry-1"})
+        again = c.post("/v1/batches", json=body, headers={"Idempotency-Key": "retry-1"})
+        assert first.status_code == 202 and again.status_code == 202, (first.text, again.text)
+        assert again.json()["id"] == first.json()["id"] and again.headers["location"] == first.headers["location"]
+        other = c.post("/v1/batches", json=dict(body, name="other"), headers={"Idempotency-Key": "retry-1"})
+        assert other.status_code == 422 and "Idempotency-Key" in _problems(other), other.text
+        fresh = c.post("/v1/batches", json=body, headers={"Idempotency-Key": "retry-2"})
+        assert fresh.json()["id"] != first.json()["id"]
+        job = c.post("/v1/jobs", json={"scene": tiny_scene(8, 8)}, headers={"Idempotency-Key": "job-1"})
+        assert c.post("/v1/jobs", json={"scene": tiny_scene(8, 8)},
+                      headers={"Idempotency-Key": "job-1"}).json()["id"] == job.json()["id"]
+        assert c.get("/v1/jobs").json()["total"] == 5  # 2 + 2 sweep jobs and 1 job: no duplicates
+    srv.stop()
+    srv = server_factory(workers=0, env={"TESSERA_RENDERER": "fake"}, data_dir=srv.data_dir)  # kept over a restart
+    with srv.client() as c:
+        assert c.post("/v1/batches", json=body, headers={"Idempotency-Key": "retry-1"}).json()["id"] == first.json()["id"]
+
+
+def test_repeated_host_headers_are_refused_by_the_middleware_too(tmp_path):
+    # h11 refuses two Host headers itself; other HTTP servers (httptools) pass them on to the application
+    import asyncio
+
+    from service.security import HostAndOrigin
+    from service.settings import Settings
+
+    sent = []
+
+    async def app(scope, receive, send):
+        sent.append("served")
+
+    async def send(message):
+        sent.append(message)
+
+    async def receive():
+        return {"type": "http.request"}
+
+    guard = HostAndOrigin(app, Settings(data_dir=tmp_path))
+    asyncio.run(guard({"type": "http", "method": "GET", "headers": [(b"host", b"evil"), (b"host", b"127.0.0.1")]},
+                      receive, send))
+    assert sent[0]["status"] == 400 and b"more than one Host" in sent[1]["body"], sent
