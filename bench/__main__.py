@@ -21,9 +21,9 @@ SUITES = ["core", "textures", "distribution", "povray", "scaling", "profile", "v
 DEFAULT = ["core", "textures", "distribution", "povray", "scaling", "profile", "volumes"]
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, prog: str = "python -m bench") -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    ap = argparse.ArgumentParser(prog="python -m bench", description=__doc__,
+    ap = argparse.ArgumentParser(prog=prog, description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("suites", nargs="*", help=f"suites to run: {', '.join(SUITES)}, all (default: {' '.join(DEFAULT)})")
     ap.add_argument("--quick", action="store_true", help="small images, short ladders (about 2 minutes in all)")

@@ -46,6 +46,10 @@ class CliError(Exception):
     """A user-facing error: printed as one line, exit status 2."""
 
 
+class FlagError(CliError):
+    """A command-line flag's value that the scene format refuses (named by the flag, not the scene file)."""
+
+
 def load_scene_document(path: str) -> dict[str, Any]:
     """Return the JSON document of a scene file, or raise CliError naming the file and position."""
     try:
@@ -79,6 +83,7 @@ def apply_overrides(doc: dict[str, Any], width: int | None, height: int | None, 
         image = doc.setdefault("image", {})
         if not isinstance(image, dict):
             raise CliError("image: must be an object")
+        _keep_integer(image, "image", "width", "height")  # a bad value is the scene's, even where a flag replaces it
         w0, h0 = document_size(image)
         aspect = w0 / h0 if isinstance(w0, int) and isinstance(h0, int) and w0 > 0 and h0 > 0 else None
         if width is not None:
@@ -93,9 +98,56 @@ def apply_overrides(doc: dict[str, Any], width: int | None, height: int | None, 
         sampling = doc.setdefault("sampling", {})
         if not isinstance(sampling, dict):
             raise CliError("sampling: must be an object")
+        _keep_integer(sampling, "sampling", "spp")
         sampling["mode"] = "uniform"
         sampling["spp"] = spp
     return doc
+
+
+def _keep_integer(obj: dict[str, Any], where: str, *keys: str) -> None:
+    # raise CliError for a key of the scene document that holds something other than an integer
+    from .scene import _WRONG_TYPE, _what
+
+    for key in keys:
+        value = obj.get(key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
+            raise CliError(f"{where}.{key}: {_WRONG_TYPE['int_type']}{_what(value)}")
+
+
+# The scene paths the size and sampling flags write (apply_overrides), and the flag a problem there is blamed on.
+FLAG_PATHS = {"image.width": "--width", "image.height": "--height", "sampling.spp": "--spp"}
+
+
+def check_flags(args: argparse.Namespace) -> None:
+    """Raise CliError for a size or sampling flag whose value no scene can take (before anything renders)."""
+    for flag in ("width", "height", "spp"):
+        value = getattr(args, flag, None)
+        if value is not None and value < 1:
+            raise CliError(f"--{flag}: must be at least 1 (got {value})")
+    if getattr(args, "exr", None) and Path(args.exr).suffix.lower() != ".exr":
+        raise CliError(f"--exr {args.exr}: the EXR output must end in .exr (-o picks its format by extension)")
+    if getattr(args, "aovs", False) and not args.denoise:
+        outputs = [args.output, args.exr]
+        if not any(p and Path(p).suffix.lower() == ".exr" for p in outputs):
+            raise CliError("--aovs: the AOV channels are written into EXR files only; add --exr FILE.exr (or -o "
+                           "FILE.exr)")
+
+
+def blame_flags(problems: list[str], given: dict[str, Any]) -> list[str]:
+    """Return the problems of a scene parsed with flag overrides that are the flags' doing, worded
+    '--flag VALUE: why' (the derived side of --width or --height is blamed on the flag given)."""
+    out = []
+    for problem in problems:
+        path, _, why = problem.partition(": ")
+        flag = FLAG_PATHS.get(path)
+        if flag is None:
+            continue
+        if given.get(flag) is None:  # the other side, derived from one flag and the scene's aspect ratio
+            flag = "--width" if flag == "--height" else "--height"
+            if given.get(flag) is None:
+                continue
+        out.append(f"{flag} {given[flag]}: {why}" + ("" if flag == FLAG_PATHS[path] else f" (the {path} it makes)"))
+    return out
 
 
 class Progress:
@@ -135,7 +187,7 @@ def check_output_paths(*paths: str | None) -> None:
             continue
         ext = Path(path).suffix.lower()
         if ext not in IMAGE_EXTS:
-            raise CliError(f"{path}: unknown image format '{ext}' (use .png, .ppm or .exr)")
+            raise CliError(f"{path}: unknown image format '{ext}' (use .png, .ppm, .exr, .jpg or .tif)")
         if not Path(path).resolve().parent.is_dir():
             raise CliError(f"{path}: the folder {Path(path).parent} does not exist")
 
@@ -254,6 +306,11 @@ def cmd_render(args: argparse.Namespace) -> int:
 
     try:
         check_counts(args.workers, args.tile_size)
+        check_flags(args)
+        missing = [p for p in args.scenes if not Path(p).is_file()]
+        if missing:  # before the outputs: a mistyped scene path (an unmatched glob) is the first thing to fix
+            raise CliError(f"no scene file {', '.join(missing[:5])}" + (f" and {len(missing) - 5} more"
+                                                                         if len(missing) > 5 else ""))
         plans = plan_outputs(args)
         if args.denoise:
             from .denoise import available
@@ -269,12 +326,15 @@ def cmd_render(args: argparse.Namespace) -> int:
     for scene_path, plan in zip(args.scenes, plans):
         try:
             render_scene_file(args, scene_path, plan, batch)
+        except FlagError as exc:  # the flags' values, whatever the scene
+            print(f"tessera: {exc}", file=sys.stderr)
+            return 2
         except SceneError as exc:
             print(f"tessera: {scene_path}: {exc}", file=sys.stderr)
             failed.append(scene_path)
         except (CliError, AssetError, ImageError) as exc:
             msg = str(exc)
-            if batch and not msg.startswith(scene_path):
+            if not msg.startswith(scene_path):  # every scene error names the scene file
                 msg = f"{scene_path}: {msg}"
             print(f"tessera: {msg}", file=sys.stderr)
             failed.append(scene_path)
@@ -293,11 +353,17 @@ def render_scene_file(args: argparse.Namespace, scene_path: str, plan: dict[str,
     """
     from .compile import get_compiled
     from .render import render, stats_summary
-    from .scene import parse_scene
+    from .scene import SceneError, parse_scene
     from .tiles import split_tiles
 
     doc = apply_overrides(load_scene_document(scene_path), args.width, args.height, args.spp)
-    scene = parse_scene(doc)
+    try:
+        scene = parse_scene(doc)
+    except SceneError as exc:
+        flagged = blame_flags(exc.problems, {"--width": args.width, "--height": args.height, "--spp": args.spp})
+        if flagged:
+            raise FlagError("; ".join(flagged)) from None
+        raise
     resolver = AssetResolver(base_dir=Path(scene_path).resolve().parent)
     compiled = get_compiled(scene, resolver)
     label = f"{Path(scene_path).stem:13s} " if batch else ""
@@ -397,22 +463,25 @@ def register(sub: argparse._SubParsersAction) -> None:
                        "{stem} (the scene file's name without .json) or {n} (its position, from 1).  A scene that "
                        "fails is reported on one line and the others still render (exit status 2).")
     p.add_argument("scenes", nargs="+", metavar="SCENE", help="scene JSON file(s)")
-    p.add_argument("-o", "--output", help=f"output image (.png, .ppm or .exr; default {SINGLE_OUTPUT}, with several "
-                   f"scenes {BATCH_OUTPUT})")
+    p.add_argument("-o", "--output", help=f"output image, its format by extension: .png, .ppm, .exr (linear float, "
+                   f"with the EXR channels), also .jpg and .tif (8-bit sRGB); default {SINGLE_OUTPUT}, with several "
+                   f"scenes {BATCH_OUTPUT}")
     p.add_argument("--heatmap", help="supersampling image PNG/PPM (the palette, like the service's heatmap.png; "
                    "--heatmap-style gray for grayscale) or exact .exr")
     p.add_argument("--heatmap-style", choices=("palette", "gray"), default="palette",
                    help="palette (default): log scale blue->yellow, capped pixels red; gray: rays * gain, clamped to 255")
     p.add_argument("--heatmap-gain", type=float, help="gray style: grey levels per sample (default: 255 / max samples)")
     p.add_argument("--palette", help="also write the palette heatmap PNG here")
-    p.add_argument("--exr", help="also write linear EXR with a 'samples' channel (and 'error' in progressive mode)")
+    p.add_argument("--exr", help="also write linear EXR (a .exr path) with a 'samples' channel (and 'error' in "
+                   "progressive mode)")
     p.add_argument("--aovs", action="store_true",
-                   help="add first-hit AOVs to EXR outputs: albedo.R/G/B, N.X/Y/Z, Z, id (any sampling mode)")
+                   help="add first-hit AOVs to the EXR output (--exr or -o .exr, which it needs): albedo.R/G/B, "
+                   "N.X/Y/Z, Z, id (any sampling mode)")
     p.add_argument("--denoise", action="store_true",
                    help="denoise the finished image with Open Image Denoise, guided by albedo and normals; "
                    "the raw image is kept beside it (<name>.raw.png, or raw.R/G/B in an EXR)")
-    p.add_argument("--width", type=int)
-    p.add_argument("--height", type=int)
+    p.add_argument("--width", type=int, help="render at this width (alone: the height follows the scene's aspect)")
+    p.add_argument("--height", type=int, help="render at this height (alone: the width follows the scene's aspect)")
     p.add_argument("--spp", type=int, help="uniform sampling with this many samples per pixel")
     p.add_argument("--workers", type=int, default=default_workers(), help="processes (default: one per core)")
     p.add_argument("--tile-size", type=int, default=64)

@@ -16,6 +16,7 @@ names the JSON path of the offending value, e.g.
 
 # No `from __future__ import annotations` here: pydantic would compile every annotation string back into a
 # type when it builds the models (about 9 ms of each process's start-up).
+import functools
 import hashlib
 import json
 import re
@@ -689,6 +690,65 @@ def _what(value: Any) -> str:
     return ""
 
 
+def _schema_node(schema: dict[str, Any], node: Any) -> Any:
+    # follow $ref and the Optional[...] wrapper (anyOf with null) to the object a key would belong to
+    defs = schema.get("$defs", {})
+    for _ in range(16):
+        if not isinstance(node, dict):
+            return node
+        ref = node.get("$ref", "")
+        if ref.startswith("#/$defs/"):
+            node = defs.get(ref[8:])
+            continue
+        branches = [b for b in node.get("anyOf", ()) if b != {"type": "null"}]
+        if "properties" not in node and len(branches) == 1:
+            node = branches[0]
+            continue
+        return node
+    return node
+
+
+def known_keys(schema: dict[str, Any], loc: tuple[Any, ...]) -> list[str]:
+    """Return the keys the object at pydantic error location `loc` may have, from a JSON Schema (empty if unknown).
+
+    `loc` is the raw location (before :func:`_strip_union_tags`): pydantic names the branch of a discriminated
+    union it chose (objects.0.sphere.radius), which picks the branch's schema here."""
+    node = _schema_node(schema, schema)
+    for step in loc:
+        node = _schema_node(schema, node)
+        if not isinstance(node, dict):
+            return []
+        mapping = (node.get("discriminator") or {}).get("mapping") or {}
+        if isinstance(step, str) and step in mapping:
+            node = {"$ref": mapping[step]}
+        elif isinstance(step, int) and "items" in node:
+            node = node["items"]
+        elif isinstance(step, str) and step in node.get("properties", {}):
+            node = node["properties"][step]
+        elif isinstance(step, str) and isinstance(node.get("additionalProperties"), dict):
+            node = node["additionalProperties"]
+        elif isinstance(step, str) and (step.startswith(("function-", "tagged-union[", "constrained-"))
+                                        or step in ("float", "int", "str")):
+            continue  # pydantic's name for a validator or union branch, not a key
+        else:
+            return []
+    node = _schema_node(schema, node)
+    return list(node.get("properties", {})) if isinstance(node, dict) else []
+
+
+def did_you_mean(key: Any, candidates: list[str]) -> str:
+    """Return " (did you mean 'x'?)" for the candidate closest to an unknown `key`, or "" if none is close."""
+    import difflib
+
+    close = difflib.get_close_matches(str(key), candidates, n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+@functools.lru_cache(maxsize=1)
+def _schema_for_hints() -> dict[str, Any]:
+    return Scene.model_json_schema(by_alias=True)
+
+
 def format_problems(err: ValidationError) -> list[str]:
     """Return 'json.path: message' strings for a pydantic ValidationError."""
     problems = []
@@ -707,7 +767,9 @@ def format_problems(err: ValidationError) -> list[str]:
         msg = e["msg"].removeprefix("Value error, ")
         ctx = e.get("ctx") or {}
         if e["type"] == "extra_forbidden":
-            msg = "unknown key (not part of the scene format)"
+            raw = tuple(e["loc"])
+            msg = "unknown key (not part of the scene format)" + did_you_mean(
+                raw[-1], known_keys(_schema_for_hints(), raw[:-1]))
         elif e["type"] in ("finite_number",):
             msg = "must be a finite number (no NaN or infinity)"
         elif "le" in ctx and e["type"] == "less_than_equal":

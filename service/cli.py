@@ -31,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["bench"]:  # everything after `bench` belongs to the bench runner (argparse would eat --quick)
         from bench.__main__ import main as bench_main
 
-        return int(bench_main(argv[1:]) or 0)
+        return int(bench_main(argv[1:], prog="tessera bench") or 0)
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

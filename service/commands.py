@@ -42,8 +42,10 @@ def register(sub) -> None:
 
     p = sub.add_parser("submit", help="submit scenes to a running service")
     p.add_argument("scenes", nargs="+", metavar="SCENE.json")
-    p.add_argument("--server", default=os.environ.get("TESSERA_SERVER", "http://127.0.0.1:8000"))
-    p.add_argument("--token", default=os.environ.get("TESSERA_API_TOKEN"))
+    p.add_argument("--server", default=os.environ.get("TESSERA_SERVER", "http://127.0.0.1:8000"),
+                   help="the service's URL (TESSERA_SERVER, default http://127.0.0.1:8000)")
+    p.add_argument("--token", default=os.environ.get("TESSERA_API_TOKEN"),
+                   help="the service's API token, if it has one (TESSERA_API_TOKEN)")
     p.add_argument("--wait", action="store_true", help="wait for the jobs, with a progress bar")
     p.add_argument("--out", default=None, help="download image.png/.exr and heatmap.png here (implies --wait)")
     p.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import hmac
 import json
 import re
@@ -11,7 +12,7 @@ from fastapi import HTTPException, Request
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 
-from renderer.scene import json_path
+from renderer.scene import did_you_mean, json_path, known_keys
 
 from .queue import JobRecord, QueueBackend
 from .settings import Settings
@@ -76,10 +77,12 @@ def require_media_token(request: Request) -> None:
 # ------------------------------------------------------------------ errors
 
 
-def problems_from_errors(errors: Iterable[dict], prefix: str = "", strip_source: bool = False) -> list[str]:
+def problems_from_errors(errors: Iterable[dict], prefix: str = "", strip_source: bool = False,
+                         schema: dict | None = None) -> list[str]:
     """Return 'json.path: message' strings for pydantic error dicts (the one formatter of the API's 422s).
 
-    `strip_source` drops FastAPI's leading 'body' / 'query' / 'path' / 'header' location step."""
+    `strip_source` drops FastAPI's leading 'body' / 'query' / 'path' / 'header' location step; with the JSON
+    `schema` of the validated model, an unknown key gets the closest known one ("did you mean ...")."""
     out = []
     for e in errors:
         loc = tuple(e.get("loc", ()))
@@ -90,7 +93,7 @@ def problems_from_errors(errors: Iterable[dict], prefix: str = "", strip_source:
             path = f"{prefix}.{path}" if path else prefix
         msg = str(e.get("msg", "")).removeprefix("Value error, ")
         if e.get("type") == "extra_forbidden":
-            msg = "unknown key"
+            msg = "unknown key" + (did_you_mean(loc[-1], known_keys(schema, loc[:-1])) if schema and loc else "")
         out.append(f"{path or 'body'}: {msg}")
     return out
 
@@ -179,7 +182,7 @@ def lone_surrogate(data: Any) -> str | None:
             for key, value in node.items():
                 if _has_lone_surrogate(key):
                     where = json_path(loc) or "body"
-                    return (f"{where}: the key {ascii(key)[1:-1]!r} holds a lone UTF-16 surrogate (half of a "
+                    return (f"{where}: the key '{ascii(key)[1:-1]}' holds a lone UTF-16 surrogate (half of a "
                             "\\ud800-\\udfff pair), which is not a Unicode character")
                 stack.append((loc + (key,), value))
         elif isinstance(node, list):
@@ -196,12 +199,28 @@ async def read_body(request: Request, model, shape: str):
     data = await read_json(request)
     if not isinstance(data, dict):
         raise BodyError([f"body: must be a JSON object {shape}".rstrip()])
+    if "scene" in model.model_fields and "scene" not in data and set(data) & set(_scene_keys()):
+        # a scene sent as it is (e.g. GET /v1/jobs/{id}/scene re-posted): one hint, not a problem per key
+        raise BodyError([f"body: this is a scene, not a request: wrap it as {{\"scene\": <the scene>}}, with the "
+                         f"options ({', '.join(k for k in model.model_fields if k != 'scene')}) beside \"scene\""])
     try:
         return model.model_validate(data)
     except RecursionError:
         raise BodyError(["body: JSON nested too deeply"]) from None
     except ValidationError as err:
-        raise BodyError(problems_from_errors(err.errors(include_url=False))) from None
+        raise BodyError(problems_from_errors(err.errors(include_url=False), schema=_schema(model))) from None
+
+
+@functools.lru_cache(maxsize=None)
+def _schema(model) -> dict:
+    return model.model_json_schema()
+
+
+@functools.lru_cache(maxsize=1)
+def _scene_keys() -> tuple[str, ...]:
+    from renderer.scene import Scene
+
+    return tuple(f.alias or name for name, f in Scene.model_fields.items())
 
 
 # ------------------------------------------------------------------ jobs

@@ -181,3 +181,60 @@ def test_exr_files_are_byte_reproducible(tmp_path):
     time.sleep(1.1)  # OpenImageIO's DateTime has one-second resolution
     imageio.write_exr(tmp_path / "b.exr", img, np.ones((4, 4)))
     assert (tmp_path / "a.exr").read_bytes() == (tmp_path / "b.exr").read_bytes()
+
+
+def _one_line(r) -> str:
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, (r.returncode, r.stderr)
+    return lines[0]
+
+
+def test_output_options_say_what_they_write(tmp_path):
+    scene = tmp_path / "s.json"
+    scene.write_text(json.dumps(scene_doc(image={"width": 4000, "height": 4000})))  # refused before rendering
+    line = _one_line(run("render", str(scene), "-o", str(tmp_path / "x.png"), "--exr", str(tmp_path / "h.png")))
+    assert line.startswith("tessera: --exr") and ".exr" in line, line
+    line = _one_line(run("render", str(scene), "-o", str(tmp_path / "x.png"), "--aovs"))
+    assert "--aovs" in line and ".exr" in line, line  # AOVs live in EXR files only: nothing would carry them
+    assert not list(tmp_path.glob("*.png"))
+    helptext = run("render", "--help").stdout
+    assert ".jpg" in helptext and ".tif" in helptext  # what -o writes, by extension
+
+
+def test_scene_errors_name_the_scene_file_and_flag_errors_the_flag(tmp_path):
+    scene = tmp_path / "s.json"
+    scene.write_text(json.dumps(scene_doc(textures={"t": {"type": "image", "file": "nope.png"}})))
+    line = _one_line(run("render", str(scene), "-o", str(tmp_path / "x.png")))
+    assert line.startswith(f"tessera: {scene}: textures.t.file"), line  # like every other scene error
+    scene.write_text(json.dumps(scene_doc()))
+    for flag, value in (("--spp", "0"), ("--spp", "1000000"), ("--width", "0"), ("--height", "-3"),
+                        ("--width", "100000")):
+        line = _one_line(run("render", str(scene), "-o", str(tmp_path / "x.png"), flag, value))
+        assert line.startswith(f"tessera: {flag}"), (flag, value, line)  # the flag's value, not the scene file
+    doc = scene_doc(image={"width": "640", "height": 480})
+    scene.write_text(json.dumps(doc))
+    line = _one_line(run("render", str(scene), "-o", str(tmp_path / "x.png"), "--width", "16"))
+    assert "image.width" in line and "'640'" in line, line  # the flag does not hide the scene's bad value
+
+
+def test_a_missing_scene_is_reported_before_the_output_folder(tmp_path):
+    line = _one_line(run("render", str(tmp_path / "variants" / "*.json"), "-o", str(tmp_path / "renders" / "{stem}.png")))
+    assert "variants" in line and "renders" not in line, line
+
+
+def test_unknown_keys_get_a_suggestion(tmp_path):
+    doc = scene_doc()
+    doc["objects"][0]["raduis"] = doc["objects"][0].pop("radius")
+    doc["camrea"] = doc.pop("camera")
+    scene = tmp_path / "s.json"
+    scene.write_text(json.dumps(doc))
+    r = run("render", str(scene), "-o", str(tmp_path / "x.png"))
+    assert "objects[0].raduis: unknown key" in r.stderr and "did you mean 'radius'" in r.stderr, r.stderr
+    assert "did you mean 'camera'" in r.stderr, r.stderr
+
+
+def test_bench_and_submit_help_name_the_command_and_the_server_variable():
+    r = run("bench", "--help")
+    assert r.returncode == 0 and r.stdout.startswith("usage: tessera bench"), r.stdout[:200]
+    r = run("submit", "--help")
+    assert "TESSERA_SERVER" in r.stdout and "TESSERA_API_TOKEN" in r.stdout, r.stdout

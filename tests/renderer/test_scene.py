@@ -48,7 +48,7 @@ def test_a_valid_scene_parses_and_hashes_stably():
 def test_unknown_key_is_an_error_with_its_path():
     doc = scene_doc()
     doc["objects"][0]["radiuss"] = 2
-    assert problems(doc) == ["objects[0].radiuss: unknown key (not part of the scene format)"]
+    assert problems(doc) == ["objects[0].radiuss: unknown key (not part of the scene format) (did you mean 'radius'?)"]
 
 
 def test_unknown_material_names_the_path_and_the_defined_ones():

@@ -925,3 +925,22 @@ def test_repeated_host_headers_are_refused_by_the_middleware_too(tmp_path):
     asyncio.run(guard({"type": "http", "method": "GET", "headers": [(b"host", b"evil"), (b"host", b"127.0.0.1")]},
                       receive, send))
     assert sent[0]["status"] == 400 and b"more than one Host" in sent[1]["body"], sent
+
+
+def test_unknown_keys_get_a_suggestion_and_a_bare_scene_a_hint(server_factory):
+    srv = server_factory(workers=0, env={"TESSERA_RENDERER": "fake"})
+    with srv.client() as c:
+        r = c.post("/v1/jobs", json={"scene": tiny_scene(8, 8), "priorty": 1})
+        assert r.status_code == 422 and "priorty: unknown key (did you mean 'priority'?)" in _problems(r), r.text
+        r = c.post("/v1/batches", json={"jobs": [{"scene": tiny_scene(8, 8), "tile_szie": 16}]})
+        assert "jobs[0].tile_szie: unknown key (did you mean 'tile_size'?)" in _problems(r), r.text
+        scene = tiny_scene(8, 8)
+        scene["camrea"] = scene.pop("camera")
+        r = c.post("/v1/jobs", json={"scene": scene})
+        assert "scene.camrea: unknown key" in _problems(r) and "did you mean 'camera'" in _problems(r), r.text
+        jid = c.post("/v1/jobs", json={"scene": tiny_scene(8, 8)}).json()["id"]
+        again = c.get(f"/v1/jobs/{jid}/scene").json()
+        r = c.post("/v1/jobs", json=again)  # the scene itself re-posted as the body
+        assert r.status_code == 422 and len(r.json()["problems"]) == 1, r.text
+        assert '{"scene": ' in _problems(r), r.text
+        assert c.post("/v1/jobs", json={"scene": again}).status_code == 202
