@@ -2,6 +2,7 @@
 no JIT in a render of any seed scene, argument guards that refuse what the compiled code cannot take,
 and a build key that follows every source file."""
 
+import hashlib
 import json
 import os
 import shutil
@@ -35,9 +36,50 @@ print(json.dumps({"mode": jit.mode(), "fallbacks": jit.fallbacks, "numba": "numb
 
 def run_probes(**env) -> dict:
     out = subprocess.run([sys.executable, "-c", PROBE_SCRIPT], cwd=ROOT, capture_output=True, text=True,
-                         env={**os.environ, **env}, timeout=600)
+                         env={**os.environ, **env}, timeout=900)
     assert out.returncode == 0, out.stderr[-3000:]
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def jit_cache_key() -> str:
+    """A key over everything the JIT side's images depend on: the renderer's sources and signatures (with the
+    Python and numpy versions: jit.build_key), numba's and llvmlite's versions, this CPU and the probe script."""
+    from importlib.metadata import version
+
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = [line for line in f.read(65536).splitlines() if line.startswith(("model name", "flags"))][:2]
+    except OSError:
+        cpu = [os.uname().machine]
+    parts = [jit.build_key(), version("numba"), version("llvmlite"), *cpu, PROBE_SCRIPT]
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:16]
+
+
+def jit_probes() -> dict:
+    """`run_probes` under numba's JIT, remembered under `jit_cache_key` in TESSERA_TEST_CACHE (default
+    ~/.cache/tessera-tests; "0": never).  The JIT run is a minute of numba compiling every kernel afresh
+    in a new checkout (four on a loaded machine) and gives the same images until one of the key's inputs
+    changes, while the compiled module, the side under test, is rendered every run."""
+    where = os.environ.get("TESSERA_TEST_CACHE", str(Path.home() / ".cache" / "tessera-tests"))
+    path = Path(where) / f"jit-probes-{jit_cache_key()}.json" if where != "0" else None
+    if path is not None and path.exists():
+        try:
+            return json.loads(path.read_text())
+        except ValueError:
+            pass  # a torn write: run it again
+    jitted = run_probes(TESSERA_JIT="1")
+    assert jitted["mode"] == "jit" and jitted["numba"] is True
+    if path is not None:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(f".{os.getpid()}.tmp")
+            tmp.write_text(json.dumps(jitted))
+            os.replace(tmp, path)
+            for old in sorted(path.parent.glob("jit-probes-*.json"), key=lambda p: p.stat().st_mtime)[:-20]:
+                old.unlink(missing_ok=True)  # other trees' keys: the 20 newest are kept
+        except OSError:
+            pass  # a read-only home: no cache
+    return jitted
 
 
 def require_compiled_module():
@@ -53,7 +95,7 @@ def test_compiled_kernels_render_every_probe_as_the_jit_does_without_numba():
     assert aot["mode"] == "aot"
     assert aot["fallbacks"] == {}, "a kernel was called with an unrecorded signature: python -m renderer.aot record"
     assert aot["numba"] is False
-    jitted = run_probes(TESSERA_JIT="1")
+    jitted = jit_probes()
     assert jitted["mode"] == "jit" and jitted["numba"] is True
     assert len(aot["digests"]) >= 6 * 6  # every seed scene in every mode of RECORD_MODES
     assert aot["digests"] == jitted["digests"]
