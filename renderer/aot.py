@@ -1,8 +1,9 @@
 """Ahead-of-time compiled kernels: ``python -m renderer.aot {build,record,status}``.
 
 ``build`` compiles every kernel signature in ``renderer/kernel_signatures.json`` with
-numba.pycc into one extension module under ``renderer/_aot/`` (about 30 s; nothing to
-do when the module for the current sources exists).  ``record`` rewrites the
+numba.pycc into extension modules under ``renderer/_aot/``, the signatures shared out
+between one process per core (each writes a module; nothing to do when the modules for
+the current sources exist), and says how far it is at least every 10 s.  ``record`` rewrites the
 signatures file from the kernels' calls while it renders every seed scene in every
 sampling mode (with and without AOVs) under numba's JIT; run it after changing a
 kernel's arguments, then ``build``.  ``status`` says which path a render would take.
@@ -27,10 +28,10 @@ import tempfile
 import time
 import warnings
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 from .jit import (AOT_DIR, MODULE_PREFIX, SIGNATURES_FILE, Kernel, aot_path, build_key, export_name, named_class,
-                  target_cpu)
+                  part_name, part_path, target_cpu)
 
 __all__ = ["encode", "decode", "write_recorded", "build", "record"]
 
@@ -103,9 +104,10 @@ def write_recorded(path: Path, kernels: Iterable[Kernel]) -> None:
 
 
 @contextlib.contextmanager
-def _per_kernel_nrt(no_nrt: set):
+def _compile_hooks(no_nrt: set, compiled: Callable[[Any], None]):
     # numba.pycc compiles every export with the module's flags, NRT on; the functions in `no_nrt` (kernels
     # declared without nrt, renderer/jit.py "Reference counting") are compiled with it off, as the JIT does.
+    # `compiled(func)` is called as each export's compilation ends (the progress report).
     import numba.pycc.compiler as pycc_compiler
 
     compile_extra = pycc_compiler.compile_extra
@@ -114,7 +116,9 @@ def _per_kernel_nrt(no_nrt: set):
         if func in no_nrt:
             flags = flags.copy()
             flags.nrt = False
-        return compile_extra(typingctx, targetctx, func, args, return_type, flags, *rest, **kw)
+        result = compile_extra(typingctx, targetctx, func, args, return_type, flags, *rest, **kw)
+        compiled(func)
+        return result
 
     pycc_compiler.compile_extra = compile_one
     try:
@@ -123,50 +127,120 @@ def _per_kernel_nrt(no_nrt: set):
         pycc_compiler.compile_extra = compile_extra
 
 
-def build(force: bool = False, quiet: bool = False) -> Path:
-    """Compile the recorded kernel signatures into the extension module for the current sources.
+def _exports() -> list[tuple[str, int, dict]]:
+    # Return (kernel name, signature index, signature) for every signature in the signatures file.
+    table = json.loads(SIGNATURES_FILE.read_text())["kernels"]
+    return [(name, i, entry) for name, entries in table.items() for i, entry in enumerate(entries)]
 
-    Returns its path; does nothing when it already exists (unless `force`).  Modules built for
-    other sources are removed.  Raises on a failed build (no C compiler, numba.pycc missing).
+
+def usable_cores() -> int:
+    """Return how many CPUs this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def _compile_part(key: str, part: int, parts: int, out_dir: Path) -> None:
+    # Compile every `parts`-th export from the `part`-th on into the extension module part_name(key, part)
+    # in `out_dir`, printing "compiled <function>" as each one is done (build() reads it).
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # numba.pycc's pending-deprecation notice
+        from numba.pycc import CC
+
+    cc = CC(part_name(key, part))
+    cc.output_dir = str(out_dir)
+    cc.verbose = False
+    cc.target_cpu = target_cpu()[0]
+    no_nrt: set = set()
+    for name, i, entry in _exports()[part::parts]:
+        module, fn = name.split(":")
+        kernel = getattr(importlib.import_module(module), fn)
+        sig = decode(entry["ret"])(*[decode(a) for a in entry["args"]])
+        cc.export(export_name(module, fn, i), sig)(kernel.dispatcher.py_func)
+        if not kernel.options.get("_nrt", True):
+            no_nrt.add(kernel.dispatcher.py_func)
+    with warnings.catch_warnings(), _compile_hooks(no_nrt, lambda f: print(f"compiled {f.__qualname__}", flush=True)):
+        warnings.simplefilter("ignore")
+        cc.compile()
+
+
+def build(force: bool = False, quiet: bool = False, jobs: int | None = None) -> Path:
+    """Compile the recorded kernel signatures into the extension modules for the current sources.
+
+    The signatures are shared out between `jobs` processes (default: one per usable core), each compiling
+    its share into a module of its own (renderer/jit.py loads them together); unless `quiet`, progress is
+    printed at least every 10 s.  Returns the path of the first module; does nothing when it already exists
+    (unless `force`).  Modules built for other sources are removed.  Raises on a failed build (no C
+    compiler, numba.pycc missing).
     """
     key = build_key()
     out = aot_path(key)
     if out.exists() and not force:
         return out
     t0 = time.perf_counter()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # numba.pycc's pending-deprecation notice
-        from numba.pycc import CC
-
-    table = json.loads(SIGNATURES_FILE.read_text())["kernels"]
+    exports = _exports()
+    parts = max(1, min(jobs or usable_cores(), len(exports)))
+    say = (lambda text: None) if quiet else (lambda text: print(f"renderer.aot: {text}", flush=True))
+    say(f"compiling {len(exports)} kernel signatures ahead of time in {parts} "
+        f"process{'es' if parts > 1 else ''} (numba.pycc, then the C compiler)")
     AOT_DIR.mkdir(exist_ok=True)
     with tempfile.TemporaryDirectory(dir=AOT_DIR) as tmp:
-        cc = CC(MODULE_PREFIX + key)
-        cc.output_dir = tmp
-        cc.verbose = False
-        cc.target_cpu = target_cpu()[0]
-        count = 0
-        no_nrt: set = set()
-        for name, entries in table.items():
-            module, fn = name.split(":")
-            kernel = getattr(importlib.import_module(module), fn)
-            for i, entry in enumerate(entries):
-                sig = decode(entry["ret"])(*[decode(a) for a in entry["args"]])
-                cc.export(export_name(module, fn, i), sig)(kernel.dispatcher.py_func)
-                count += 1
-            if not kernel.options.get("_nrt", True):
-                no_nrt.add(kernel.dispatcher.py_func)
-        with warnings.catch_warnings(), _per_kernel_nrt(no_nrt):
-            warnings.simplefilter("ignore")
-            cc.compile()
-        built = Path(tmp) / out.name
-        os.replace(built, out)
+        _run_parts(key, parts, Path(tmp), len(exports), say, t0)
+        built = [Path(tmp) / part_path(key, i).name for i in range(parts)]
+        for path in built[1:] + built[:1]:  # the first module last: once it exists, all of them do
+            os.replace(path, AOT_DIR / path.name)
+    keep = {path.name for path in built}
     for old in AOT_DIR.glob(f"{MODULE_PREFIX}*"):
-        if old != out:
+        if old.name not in keep:
             old.unlink(missing_ok=True)
-    if not quiet:
-        print(f"compiled {count} kernel signatures into {out.relative_to(ROOT)} in {time.perf_counter() - t0:.0f} s")
+    say(f"compiled {len(exports)} kernel signatures into {out.relative_to(ROOT)}"
+        f"{f' and {parts - 1} more module' + ('s' if parts > 2 else '') if parts > 1 else ''} "
+        f"in {time.perf_counter() - t0:.0f} s")
     return out
+
+
+def _run_parts(key: str, parts: int, out_dir: Path, total: int, say: Callable[[str], None], t0: float) -> None:
+    # Run _compile_part for every part in its own process; report how far they are at least every 10 s.
+    import queue
+    import threading
+
+    lines: queue.Queue = queue.Queue()
+    procs = []
+    for part in range(parts):
+        proc = subprocess.Popen([sys.executable, "-m", "renderer.aot", "_part", key, str(part), str(parts), str(out_dir)],
+                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        procs.append(proc)
+        threading.Thread(target=lambda p=proc, i=part: [lines.put((i, line)) for line in p.stdout] + [lines.put((i, None))],
+                         daemon=True).start()
+    done, running, output = 0, parts, {i: [] for i in range(parts)}
+    last = time.monotonic()
+    try:
+        while running:
+            try:
+                part, line = lines.get(timeout=1.0)
+            except queue.Empty:
+                part, line = None, ""
+            if part is not None and line is None:
+                running -= 1
+                if procs[part].wait() != 0:
+                    raise RuntimeError(f"process {part + 1} of {parts} failed: " + "".join(output[part][-20:]).strip())
+                continue
+            if line.startswith("compiled "):
+                done += 1
+            elif part is not None:
+                output[part].append(line)
+            now = time.monotonic()
+            if (line.startswith("compiled ") and now - last >= 3) or now - last >= 9:
+                step = ("signatures compiled" if done < total else
+                        "signatures compiled; LLVM is optimising and writing the modules")
+                say(f"{done} of {total} {step} ({time.perf_counter() - t0:.0f} s)")
+                last = now
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
 
 
 # Scenes and settings `record` renders: every seed scene in every sampling mode, with AOVs.
@@ -253,13 +327,20 @@ def record() -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["_part"]:  # one process of `build`: _part KEY PART PARTS OUT_DIR
+        _, key, part, parts, out_dir = argv
+        _compile_part(key, int(part), int(parts), Path(out_dir))
+        return 0
     parser = argparse.ArgumentParser(prog="python -m renderer.aot", description=__doc__.split("\n\n")[0])
     parser.add_argument("command", choices=("build", "record", "status", "clean"))
     parser.add_argument("--force", action="store_true", help="build: rebuild even when up to date")
+    parser.add_argument("--jobs", type=int, default=None, metavar="N",
+                        help="build: compile in N processes (default: one per usable core)")
     args = parser.parse_args(argv)
     if args.command == "build":
         try:
-            build(force=args.force)
+            build(force=args.force, jobs=args.jobs)
         except Exception as exc:  # the JIT renders without the module: say why, in one line
             print(f"renderer.aot: compiled kernels not built ({type(exc).__name__}: {exc}); "
                   "renders use numba's JIT", file=sys.stderr)

@@ -4,9 +4,9 @@ Every kernel in the renderer is declared with this module's `njit` (same options
 numba's).  It returns a `Kernel`, which on its first call picks how to run:
 
 * **ahead of time** (the default): the kernels called from Python were compiled by
-  `python -m renderer.aot build` (``scripts/setup.sh`` runs it) into one extension
-  module under ``renderer/_aot/``, named by a key over every renderer source file and
-  the recorded signatures (`build_key`).  Loading it takes about a millisecond and
+  `python -m renderer.aot build` (``scripts/setup.sh`` runs it) into extension modules
+  under ``renderer/_aot/`` (one per process that built them), named by a key over every
+  renderer source file and the recorded signatures (`build_key`).  Loading it takes about a millisecond and
   imports neither numba nor llvmlite, where numba's import, target initialisation and
   cache loads cost a fresh process about 0.5 s before its first ray.
 * **just in time**: numba's dispatcher, as before (on-disk cache in ``NUMBA_CACHE_DIR``),
@@ -98,10 +98,20 @@ def build_key() -> str:
     return h.hexdigest()[:16]
 
 
+def part_name(key: str, part: int) -> str:
+    """Return the name of the `part`-th compiled module for `key` (the build compiles one per core)."""
+    return f"{MODULE_PREFIX}{key}" + (f"_{part}" if part else "")
+
+
+def part_path(key: str, part: int) -> Path:
+    """Return where the `part`-th compiled module for `key` lives."""
+    return AOT_DIR / (part_name(key, part) + importlib.machinery.EXTENSION_SUFFIXES[0])
+
+
 def aot_path(key: str | None = None) -> Path:
-    """Return where the compiled module for `key` (default: the current sources) lives."""
-    suffix = importlib.machinery.EXTENSION_SUFFIXES[0]
-    return AOT_DIR / f"{MODULE_PREFIX}{key or build_key()}{suffix}"
+    """Return where the first compiled module for `key` (default: the current sources) lives; the build
+    writes it after the others, so when it exists, they do."""
+    return part_path(key or build_key(), 0)
 
 
 def target_cpu() -> tuple[str, tuple[str, ...]]:
@@ -159,9 +169,7 @@ def aot_module():
             _AOT_STATE["why"] = f"this CPU lacks {', '.join(missing)}, which the compiled kernels use"
         else:
             try:
-                spec = importlib.util.spec_from_file_location(MODULE_PREFIX + key, path)
-                module = importlib.util.module_from_spec(spec)
-                spec.loader.exec_module(module)
+                module = _load_parts(key)
             except Exception as exc:  # a broken build: the JIT still renders correctly
                 _AOT_STATE["why"] = f"compiled kernels failed to load: {exc}"
                 module = None
@@ -169,6 +177,26 @@ def aot_module():
         log.info("renderer kernels: numba JIT (%s)", _AOT_STATE.get("why"))
     _AOT_STATE["module"] = module
     return module
+
+
+def _load_parts(key: str):
+    # Return the compiled modules for `key` as one namespace of their functions (the module itself when the
+    # build made only one).
+    import types as pytypes
+
+    modules = []
+    for part in range(1 << 10):
+        path = part_path(key, part)
+        if not path.exists():
+            break
+        spec = importlib.util.spec_from_file_location(part_name(key, part), path)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        modules.append(module)
+    if len(modules) == 1:
+        return modules[0]
+    return pytypes.SimpleNamespace(**{name: value for m in modules for name, value in vars(m).items()
+                                      if not name.startswith("__")})
 
 
 def _signatures() -> dict[str, list[dict]]:
