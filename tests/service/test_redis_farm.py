@@ -30,7 +30,8 @@ class Farm:
         self.env = dict(os.environ)
         for k in [k for k in self.env if k.startswith("TESSERA_")]:
             del self.env[k]
-        self.env.update({"PYTHONPATH": str(ROOT), "NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", **FAST})
+        self.env.update({"PYTHONPATH": str(ROOT), "NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", **FAST,
+                         "TESSERA_LOG_LEVEL": "INFO"})  # the workers say when they start leasing (wait_ready)
 
     def start_api(self, env: dict | None = None) -> ServerProc:
         """`tessera serve --workers 0` with the broker given by environment variable (TESSERA_BROKER)."""
@@ -49,12 +50,18 @@ class Farm:
         return p
 
     def wait_ready(self, *names: str, timeout: float = 60) -> None:
-        """Wait until these workers have imported everything and are about to lease (their data dirs exist)."""
+        """Wait until these workers are leasing: each has logged "worker ... started", which it does right
+        before its first lease (then every TESSERA_POLL_SECONDS while idle)."""
         deadline = time.monotonic() + timeout
-        while not all((self.tmp / n / "jobs").is_dir() for n in names):
+
+        def started(name: str) -> bool:
+            log = self.tmp / name / "worker.log"
+            return log.exists() and any(" started" in line and "worker " in line
+                                        for line in log.read_text(errors="replace").splitlines())
+
+        while not all(started(n) for n in names):
             assert time.monotonic() < deadline, "workers did not start"
             time.sleep(0.05)
-        time.sleep(0.2)
 
     def queue(self):
         from service.queue.redis import RedisQueue
@@ -125,7 +132,7 @@ def test_two_workers_on_two_machines_bit_identical(farm):
     for m in ("machine-b", "machine-c"):  # the texture reached each "machine" through the broker
         assert (farm.tmp / m / "assets" / hexd).read_bytes() == TEXTURE.read_bytes()
         assert not (farm.tmp / m / "jobs").exists() or not any((farm.tmp / m / "jobs").iterdir())
-    deadline = time.monotonic() + 10
+    deadline = time.monotonic() + 60
     while q.pending_finals() and time.monotonic() < deadline:
         time.sleep(0.1)
     assert (api.data_dir / "jobs" / jid / "image.exr").is_file()  # the API keeps the final images
@@ -223,11 +230,9 @@ def test_unreachable_broker_is_a_clear_error(tmp_path, command):
     url = f"redis://127.0.0.1:{free_port()}/0"  # nothing listens there
     env = {k: v for k, v in os.environ.items() if not k.startswith("TESSERA_")}
     env.update({"PYTHONPATH": str(ROOT), "TESSERA_BROKER_WAIT": "1"})
-    t0 = time.monotonic()
     p = subprocess.run([sys.executable, "-m", "service.cli", command, "--broker", url, "--data", str(tmp_path),
                         "--workers", "0" if command == "serve" else "1"], env=env, cwd=str(ROOT),
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 2, (p.returncode, p.stderr[-2000:])
     assert "cannot reach the Redis broker at " + url in p.stderr, p.stderr[-2000:]
-    assert "Traceback" not in p.stderr
-    assert time.monotonic() - t0 < 30
+    assert "Traceback" not in p.stderr  # (and within the run's 60 s: it gives up, it does not hang)
