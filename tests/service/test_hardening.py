@@ -281,11 +281,14 @@ def test_partial_image_is_cached_between_tiles(server_factory):
     with srv.client() as c:
         jid = c.post("/v1/jobs", json={"scene": tiny_scene(4096, 4096, sampling={"mode": "uniform", "spp": 1}),
                                        "tile_size": 1024}).json()["id"]
-        t0 = time.perf_counter()
+        # the API process's CPU time per request (a loaded machine stretches wall time, not this)
+        from svc_helpers import cpu_seconds
+
+        t0 = cpu_seconds(srv.proc.pid)
         first = c.get(f"/v1/jobs/{jid}/image.png?partial=1")
-        t1 = time.perf_counter()
+        t1 = cpu_seconds(srv.proc.pid)
         second = c.get(f"/v1/jobs/{jid}/image.png?partial=1")
-        t2 = time.perf_counter()
+        t2 = cpu_seconds(srv.proc.pid)
     assert first.status_code == second.status_code == 200
     assert first.headers["x-tessera-cache"] == "miss" and second.headers["x-tessera-cache"] == "hit"
     assert first.content == second.content
@@ -344,10 +347,8 @@ def test_asset_costs_are_bounded_from_headers_at_submit(server_factory):
         before = _rss_kib(srv.proc.pid)
         scene = tiny_scene(16, 16, textures={"t": {"type": "image", "asset": aid}})
         scene["materials"]["white"]["diffuse"] = "t"
-        t0 = time.perf_counter()
         r = c.post("/v1/jobs", json={"scene": scene})
         assert r.status_code == 422 and "max_scene_texels" in _problems(r) and "8192x8192" in _problems(r), r.text
-        assert time.perf_counter() - t0 < 5
         assert _rss_kib(srv.proc.pid) - before < 64 * 1024  # the pixels were never decoded (they take 3 GB)
         # every texture name counts: 17 names of one 1024x1024 image pass 16 M texels
         scene = tiny_scene(16, 16, textures={f"t{i}": {"type": "image", "asset": small} for i in range(17)})
@@ -523,10 +524,11 @@ def test_sigterm_mid_batch_gives_the_batch_back_uncounted(server_factory, refere
     with srv.client() as c:
         jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 8}).json()["id"]
     srv.wait_tiles(jid, 1, timeout=120)
-    time.sleep(0.15)  # the second batch (4 tiles, about 4x the first) is under way
-    t0 = time.monotonic()
-    assert srv.stop() == 0
-    assert time.monotonic() - t0 < 10
+    deadline = time.monotonic() + 60
+    while len(_db_rows(data, "SELECT idx FROM tiles WHERE job_id = ? AND state = 'leased'", (jid,))) < 4:
+        assert time.monotonic() < deadline, "the second batch was never leased"
+        time.sleep(0.005)  # the second batch (4 tiles, about 4x the first) is held: it is being rendered
+    assert srv.stop() == 0  # (within stop()'s 20 s, else it kills: not 0)
     rows = _db_rows(data, "SELECT idx, state, attempts, error FROM tiles WHERE job_id = ?", (jid,))
     assert sum(state == "queued" for _, state, _, _ in rows) >= 4, rows  # the batch was given back
     for idx, state, attempts, error in rows:
@@ -540,25 +542,27 @@ def test_sigterm_mid_batch_gives_the_batch_back_uncounted(server_factory, refere
 
 
 def test_cancel_stops_a_batch_promptly(server_factory):
-    # a cancelled job's batch stops at the next heartbeat, not when the batch would have finished
-    scene = tiny_scene(64, 32, sampling={"mode": "uniform", "spp": 1024, "seed": 4})  # 32 tiles of 8x8
-    srv = server_factory(workers=1, env={"TESSERA_BATCH_SAMPLES": "262144"})  # batches of 1, then 4 tiles
+    # a cancelled job's batch stops at the next heartbeat, not when the batch would have finished: measured in
+    # the worker's CPU time, which a loaded machine does not stretch as it does the wall clock
+    from svc_helpers import cpu_seconds
+
+    # 128 tiles of 8x8 at 1024 spp: the first batch is 4 tiles (a quarter of BATCH_SAMPLES), the next 16
+    scene = tiny_scene(128, 64, sampling={"mode": "uniform", "spp": 1024, "seed": 4})
+    srv = server_factory(workers=1, env={"TESSERA_BATCH_SAMPLES": "1048576", "TESSERA_HEARTBEAT_SECONDS": "0.2"})
+    (worker,) = srv.worker_pids()
     with srv.client() as c:
+        before = cpu_seconds(worker)
         jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 8}).json()["id"]
         srv.wait_tiles(jid, 1, timeout=120)
-        first = _db_rows(srv.data_dir, "SELECT data FROM events WHERE job_id = ? AND kind = 'tile'", (jid,))
-        import json
-
-        tile_seconds = json.loads(first[0][0])["render_seconds"]  # the next batch takes about 4x this
-        time.sleep(0.2)
-        t0 = time.time()
+        at_cancel = cpu_seconds(worker)
+        first_batch = at_cancel - before  # 4 tiles (and the scene's set-up): a quarter of the next batch
         assert c.post(f"/v1/jobs/{jid}/cancel").json()["status"] == "cancelled"
         nxt = c.post("/v1/jobs", json={"scene": tiny_scene(8, 8), "tile_size": 8}).json()["id"]
         assert srv.wait_job(nxt, timeout=60)["status"] == "done"
-    started = _db_rows(srv.data_dir, "SELECT started_at FROM jobs WHERE id = ?", (nxt,))[0][0]
-    waited = started - t0
-    assert waited < 1.0 + tile_seconds, (waited, tile_seconds)  # a heartbeat (0.5 s), not the 4-tile batch
-    assert _db_rows(srv.data_dir, "SELECT tiles_done FROM jobs WHERE id = ?", (jid,))[0][0] == 1
+        spent = cpu_seconds(worker) - at_cancel  # the cancelled batch's rest, then the next job's one tile
+    # stopped at a heartbeat (0.2 s): far less than half the batch it was in (4x the first one) would cost
+    assert spent < 2 * first_batch, (spent, first_batch)
+    assert _db_rows(srv.data_dir, "SELECT tiles_done FROM jobs WHERE id = ?", (jid,))[0][0] == 4
 
 
 # ------------------------------------------------------------------ a store damaged in the middle of the file

@@ -27,7 +27,9 @@ from renderer.scene import SceneError, parse_scene
 
 from .common import check_image, check_ray_tally, check_stats, counting_queries
 
-TIME_LIMIT = 20.0  # seconds per example: a hang or a runaway ray tree fails here
+# CPU seconds of this process per example: a hang or a runaway ray tree fails here.  CPU time, not the wall
+# clock, which a loaded machine stretches (everything here runs in this process: render's default is one worker).
+TIME_LIMIT = 20.0
 
 unit = st.floats(0.0, 1.0, allow_nan=False)
 signed = st.floats(-1.0, 1.0, allow_nan=False)
@@ -204,14 +206,14 @@ def _render_ok(doc):
         scene = parse_scene(doc)
     except SceneError:
         return None
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     cs = compile_scene(scene)
     with counting_queries() as tally:
         film = render(scene)
     check_image(film)
     check_stats(film, scene, cs)
     check_ray_tally(film, scene, tally)
-    assert time.perf_counter() - t0 < TIME_LIMIT
+    assert time.process_time() - t0 < TIME_LIMIT
     return film
 
 
@@ -300,13 +302,13 @@ def mutated(draw):
 
 def _validate_only(data):
     """parse_scene(data) must return a Scene or raise SceneError with named problems -- nothing else."""
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     try:
         scene = parse_scene(data)
     except SceneError as e:
         assert e.problems and all(isinstance(p, str) and p for p in e.problems)
         scene = None
-    assert time.perf_counter() - t0 < 5.0
+    assert time.process_time() - t0 < 5.0
     return scene
 
 
@@ -328,13 +330,13 @@ def test_random_invalid_documents_raise_scene_errors_only(doc):
     except AssetError:
         return
     if scene.image.width * scene.image.height <= 200 and cs.max_samples_per_pixel <= 16:
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         with counting_queries() as tally:
             film = render(scene)
         check_image(film)
         check_stats(film, scene, cs)
         check_ray_tally(film, scene, tally)
-        assert time.perf_counter() - t0 < TIME_LIMIT
+        assert time.process_time() - t0 < TIME_LIMIT
 
 
 def _leaves(node):
