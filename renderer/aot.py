@@ -2,11 +2,11 @@
 
 ``build`` compiles every kernel signature in ``renderer/kernel_signatures.json`` with
 numba.pycc into extension modules under ``renderer/_aot/``, the signatures shared out
-between one process per core (each writes a module; nothing to do when the modules for
-the current sources exist), and says how far it is at least every 10 s.  ``record`` rewrites the
-signatures file from the kernels' calls while it renders every seed scene in every
-sampling mode (with and without AOVs) under numba's JIT; run it after changing a
-kernel's arguments, then ``build``.  ``status`` says which path a render would take.
+between one process per core, each writing a module (nothing to do when the modules for
+the current sources exist); it says how far it is at least every 10 s.  ``record``
+rewrites the signatures file from the kernels' calls while it renders every seed scene
+in every sampling mode (with and without AOVs) under numba's JIT; run it after changing
+a kernel's arguments, then ``build``.  ``status`` says which path a render would take.
 See renderer/jit.py for how the two paths are chosen and kept identical.
 
 The module is compiled for ``renderer.jit.TARGET_CPUS`` (x86-64-v2 on x86-64, the
@@ -205,14 +205,19 @@ def _run_parts(key: str, parts: int, out_dir: Path, total: int, say: Callable[[s
     import queue
     import threading
 
-    lines: queue.Queue = queue.Queue()
+    lines: queue.Queue = queue.Queue()  # (part, a line it printed; None once its output ends)
+
+    def pump(part: int, stream) -> None:
+        for line in stream:
+            lines.put((part, line))
+        lines.put((part, None))
+
     procs = []
     for part in range(parts):
         proc = subprocess.Popen([sys.executable, "-m", "renderer.aot", "_part", key, str(part), str(parts), str(out_dir)],
                                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         procs.append(proc)
-        threading.Thread(target=lambda p=proc, i=part: [lines.put((i, line)) for line in p.stdout] + [lines.put((i, None))],
-                         daemon=True).start()
+        threading.Thread(target=pump, args=(part, proc.stdout), daemon=True).start()
     done, running, output = 0, parts, {i: [] for i in range(parts)}
     last = time.monotonic()
     try:

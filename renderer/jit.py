@@ -6,9 +6,10 @@ numba's).  It returns a `Kernel`, which on its first call picks how to run:
 * **ahead of time** (the default): the kernels called from Python were compiled by
   `python -m renderer.aot build` (``scripts/setup.sh`` runs it) into extension modules
   under ``renderer/_aot/`` (one per process that built them), named by a key over every
-  renderer source file and the recorded signatures (`build_key`).  Loading it takes about a millisecond and
-  imports neither numba nor llvmlite, where numba's import, target initialisation and
-  cache loads cost a fresh process about 0.5 s before its first ray.
+  renderer source file and the recorded signatures (`build_key`).  Loading them takes
+  about a millisecond and imports neither numba nor llvmlite, where numba's import,
+  target initialisation and cache loads cost a fresh process about 0.5 s before its
+  first ray.
 * **just in time**: numba's dispatcher, as before (on-disk cache in ``NUMBA_CACHE_DIR``),
   when there is no module for the current key (a source file changed since the build,
   numba.pycc or a C compiler missing), when ``TESSERA_JIT=1``, or for a call whose
