@@ -165,14 +165,23 @@ def radiance(cs: CompiledScene, o: np.ndarray, d: np.ndarray, key: np.ndarray, s
     all of them without pixel keys, use the ray keys' hash.  Texture footprints shrink with the
     sample density `sidx` implies (``renderer.surface.sample_spread``; one sample per pixel without it).
 
-    Given a dict `aov`, it is filled with the first-hit AOVs of every sample (see `AOV_CHANNELS`):
-    ``albedo`` (n, 3) clip(diffuse + reflect + transmit, 0, 1) after textures (the background colour
-    where the ray missed), ``N`` (n, 3) shading normal (0 on a miss), ``Z`` (n,) distance along the ray
-    (inf on a miss), ``id`` (n,) object index (-1 on a miss).
+    Given a dict `aov`, it is filled with the denoiser's features of every sample (see `AOV_CHANNELS`),
+    which follow ideal mirror and glass bounces to the first surface that is not one (as Open Image
+    Denoise recommends): ``albedo`` (n, 3) is, in [0, 1], the sum over the hits of that tree of their
+    throughput (the reflect / transmit weights of the ideal bounces before them) times their own albedo
+    ``diffuse + reflect (glossy lobes) + transmit (translucent lobes)`` after textures, plus the
+    background where a branch misses; a mirror's is so the albedo of what it shows, a glass ball's the
+    transmit-weighted albedo behind it and the reflect-weighted one it reflects.  ``N`` (n, 3) is the
+    shading normals of those hits, each weighted by its share of the tree's albedo (one hit that is not a
+    mirror or glass: its normal; 0 on a miss).  ``Z`` (n,) and ``id`` (n,) are the first hit's distance
+    along the ray and object index (inf and -1 on a miss); ``detail`` (n,) the relative spread of the
+    first hit's diffuse texture over its footprint (renderer.surface.apply_textures; 0 where untextured).
     """
     n = len(o)
-    if aov is not None:
-        aov.update(miss_aovs(cs.scene.background, n))
+    feats = aov is not None
+    if feats:
+        aov.update({"albedo": np.zeros((n, 3)), "N": np.zeros((n, 3)), "Z": np.full(n, np.inf),
+                    "id": np.full(n, -1, np.int64), "detail": np.zeros(n)})
     if pkey is not None and cs.scene.sampling.sequence == "sobol":
         lds = (np.ascontiguousarray(pkey, np.uint64), np.ascontiguousarray(sidx, np.int64), True)
     else:
@@ -181,7 +190,8 @@ def radiance(cs: CompiledScene, o: np.ndarray, d: np.ndarray, key: np.ndarray, s
     stats["camera"] += n
     f = cs.features
     rays = RayQueue(np.ascontiguousarray(o, np.float64), np.ascontiguousarray(d, np.float64), np.ones((n, 3)),
-                    np.arange(n, dtype=np.int64), key, np.zeros(n, np.int64), np.zeros(n))
+                    np.arange(n, dtype=np.int64), key, np.zeros(n, np.int64), np.zeros(n),
+                    np.ones((n, 3)) if feats else None, np.ones(n) if feats else None)
     background = np.array(cs.scene.background, np.float64)
     ambient = np.array(cs.scene.ambient, np.float64)
     first_wavefront = stats["wavefronts"] + 1
@@ -201,6 +211,8 @@ def radiance(cs: CompiledScene, o: np.ndarray, d: np.ndarray, key: np.ndarray, s
         t0 = prof.clock()
         if background.any():
             add_misses(acc, rays.out, rays.w, hit.kind, background)
+        if feats:  # a feature branch that misses adds the background as its albedo
+            add_misses(aov["albedo"], rays.out, rays.fa, hit.kind, np.clip(background, 0.0, 1.0))
         hits = np.flatnonzero(hit.kind != MISS)
         prof.add("film", t0, len(rays))
         if not len(hits):
@@ -216,26 +228,72 @@ def radiance(cs: CompiledScene, o: np.ndarray, d: np.ndarray, key: np.ndarray, s
                 from .surface import sample_spread
 
                 spread = sample_spread(cs, sidx, n)
-            apply_textures(cs, sf, rays, hits, [sh.kd, sh.ks, sh.ke, sh.kr, sh.kt], stats, spread)
+            detail = np.zeros(len(hits)) if feats and stats["wavefronts"] == first_wavefront else None
+            apply_textures(cs, sf, rays, hits, [sh.kd, sh.ks, sh.ke, sh.kr, sh.kt], stats, spread, detail)
+            if detail is not None:
+                aov["detail"][hits] = detail
             prof.add("textures", t0, len(hits))
-        if aov is not None and stats["wavefronts"] == first_wavefront:  # camera rays: out == row
-            aov["albedo"][hits] = np.clip(sh.kd + sh.kr + sh.kt, 0.0, 1.0)
-            aov["N"][hits] = sf.ns
-            aov["Z"][hits] = hit.t[hits]
-            aov["id"][hits] = sf.obj
+        if feats:
+            if stats["wavefronts"] == first_wavefront:  # camera rays: out == row
+                aov["Z"][hits] = hit.t[hits]
+                aov["id"][hits] = sf.obj
+            share = _add_features(cs, aov, rays, hits, sf, sh)
         t0 = prof.clock()
         add_local(acc, rays.out, rays.w, hits, sh.ke, sh.kd, ambient)
         prof.add("film", t0, len(hits))
         if f.lights:
             direct_lighting(cs, sf, sh, rays, hits, acc, lds, stats)
         t0 = prof.clock()
-        children = spawn_secondary(cs, rays, hits, sf, sh, hit.t, stats, lds)
+        if feats:
+            children, src, kind = spawn_secondary(cs, rays, hits, sf, sh, hit.t, stats, lds, sources=True)
+            _child_features(rays, hits, children, src, kind, share)
+        else:
+            children = spawn_secondary(cs, rays, hits, sf, sh, hit.t, stats, lds)
         rays = _within_budget(children, n, stats)
         prof.add("spawn", t0, len(hits))
     bad = zero_nonfinite(acc)  # never let a NaN/Inf reach the film; counted so tests can insist on zero
     if bad:
         stats["nonfinite"] += bad
+    if feats:
+        np.clip(aov["albedo"], 0.0, 1.0, out=aov["albedo"])
     return acc
+
+
+def _add_features(cs: CompiledScene, aov: dict, rays: RayQueue, hits: np.ndarray, sf: Surface, sh: Shading) -> np.ndarray:
+    """Add the albedo and normal features of the hits `hits` of `rays` to their camera samples' (see `radiance`).
+
+    Returns (m,) float64: each hit's feature share per unit of its ideal reflect / transmit weight (what an ideal
+    child passes on of its parent's normal share, `_child_features`).
+    """
+    mt = cs.materials
+    glossy = (mt.glossy_exp[sf.mat] >= 0.0)[:, None]
+    translucent = (mt.translucent_exp[sf.mat] >= 0.0)[:, None]
+    local = sh.kd + sh.kr * glossy + sh.kt * translucent  # a lobe's weight stays with the hit's own albedo
+    ideal = sh.kr * ~glossy + sh.kt * ~translucent  # ideal mirror / glass weights pass on to the children
+    lm = local.mean(axis=1)
+    total = lm + ideal.mean(axis=1)
+    safe = np.where(total > 0.0, total, 1.0)
+    own = np.where(total > 0.0, lm / safe, 1.0)  # a hit with nothing to pass on keeps the whole normal share
+    out = rays.out[hits]
+    scatter_add(aov["albedo"], out, np.ascontiguousarray(rays.fa[hits] * local))
+    scatter_add(aov["N"], out, np.ascontiguousarray((rays.fn[hits] * own)[:, None] * sf.ns))
+    return np.where(total > 0.0, 1.0 / safe, 0.0)
+
+
+def _child_features(rays: RayQueue, hits: np.ndarray, children: RayQueue, src: np.ndarray, kind: np.ndarray,
+                    share: np.ndarray) -> None:
+    """Give the children of hits `hits` of `rays` their feature shares (in place): an ideal reflection or
+    refraction carries its parent's times its weight (child throughput / parent's: reflect or transmit, both
+    after a total internal reflection); a lobe ray carries none."""
+    if not len(children):
+        children.fa, children.fn = np.zeros((0, 3)), np.zeros(0)
+        return
+    par = hits[src]
+    pw = rays.w[par]
+    coef = np.where(pw > 0.0, children.w / np.where(pw > 0.0, pw, 1.0), 0.0)
+    ideal = kind <= 1
+    children.fa = np.where(ideal[:, None], rays.fa[par] * coef, 0.0)
+    children.fn = np.where(ideal, rays.fn[par] * coef.mean(axis=1) * share[src], 0.0)
 
 
 # Live rays one camera sample may have in a wavefront.  Trees of ordinary scenes stay far below it

@@ -98,7 +98,9 @@ def _emit(k, px, py, pz, ngx, ngy, ngz, err, dx, dy, dz, w0, w1, w2, out_i, key,
 @njit(cache=True, nogil=True, nrt=True)
 def spawn_kernel(d, w, out, key, depth, dist, t, idx, p, ng, ns, front, err, mat, kr, kt, mt,
                  max_depth, min_weight, refraction_on, reflection_on, importance, lobe_scale, pkey, sidx, lds):
-    """Return the child rays (o, d, w, out, key, depth, dist) of hits `idx` and their counts by SPAWN_KINDS.
+    """Return the child rays (o, d, w, out, key, depth, dist), each child's hit row and kind (src (c,) int64 into
+    `idx`, kind (c,) int8: the SPAWN_KINDS index, 0/1 an ideal reflection / refraction, 2/3 a lobe ray) and the
+    children's counts by SPAWN_KINDS.
 
     With `lds`, the lobe rays of first hits take points of the pixel's scrambled Sobol sequence
     (pixel key pkey[out], index sidx[out] * count + j); otherwise stratified hashes of the ray key.
@@ -138,6 +140,8 @@ def spawn_kernel(d, w, out, key, depth, dist, t, idx, p, ng, ns, front, err, mat
     o_key = np.empty(total, np.uint64)
     o_depth = np.empty(total, np.int64)
     o_dist = np.empty(total)
+    o_src = np.empty(total, np.int64)
+    o_kind = np.empty(total, np.int8)
     counts = np.zeros(4, np.int64)
     logw = np.empty(64)
     # pass 2: the children, hit by hit, refraction first
@@ -189,6 +193,8 @@ def spawn_kernel(d, w, out, key, depth, dist, t, idx, p, ng, ns, front, err, mat
             if expo < 0.0:  # no lobe: the ideal ray
                 _emit(k, px, py, pz, ngx, ngy, ngz, e, ax, ay, az, w0, w1, w2, out[i], combine(key[i], child_dim),
                       cdepth, cdist, o_o, o_d, o_w, o_out, o_key, o_depth, o_dist)
+                o_src[k] = j
+                o_kind[k] = sharp_kind
                 k += 1
                 counts[sharp_kind] += 1
                 continue
@@ -224,6 +230,8 @@ def spawn_kernel(d, w, out, key, depth, dist, t, idx, p, ng, ns, front, err, mat
                 _emit(k + jj, px, py, pz, ngx, ngy, ngz, e, lx, ly, lz, w0, w1, w2, out[i],
                       combine(key[i], child_dim + 16 * (jj + 1)), cdepth, cdist,
                       o_o, o_d, o_w, o_out, o_key, o_depth, o_dist)
+                o_src[k + jj] = j
+                o_kind[k + jj] = lobe_kind
             if importance:
                 for jj in range(c):
                     for ch in range(3):
@@ -239,14 +247,18 @@ def spawn_kernel(d, w, out, key, depth, dist, t, idx, p, ng, ns, front, err, mat
                         o_w[k + jj, ch] *= s
             k += c
             counts[lobe_kind] += c
-    return o_o, o_d, o_w, o_out, o_key, o_depth, o_dist, counts
+    return o_o, o_d, o_w, o_out, o_key, o_depth, o_dist, o_src, o_kind, counts
 
 
 _NO_LDS = (np.zeros(0, np.uint64), np.zeros(0, np.int64), False)
 
 
-def spawn_secondary(cs, rays: RayQueue, idx: np.ndarray, sf, sh, t: np.ndarray, stats, lds: tuple | None = None) -> RayQueue:
+def spawn_secondary(cs, rays: RayQueue, idx: np.ndarray, sf, sh, t: np.ndarray, stats, lds: tuple | None = None,
+                    sources: bool = False):
     """Return the reflection / refraction (and glossy / translucent lobe) rays of the hits `idx` of `rays`.
+
+    With `sources`, return (rays, src, kind): also each child's row in `idx` and its SPAWN_KINDS index
+    (0 / 1 an ideal reflection / refraction, 2 / 3 a lobe ray).
 
     Parameters
     ----------
@@ -256,14 +268,15 @@ def spawn_secondary(cs, rays: RayQueue, idx: np.ndarray, sf, sh, t: np.ndarray, 
     """
     f = cs.features
     if not (f.reflection or f.refraction) or not len(idx):
-        return RayQueue.empty(0)
+        empty = RayQueue.empty(0)
+        return (empty, np.zeros(0, np.int64), np.zeros(0, np.int8)) if sources else empty
     scene = cs.scene
     s = scene.sampling
-    *arrays, counts = spawn_kernel(
+    *arrays, src, kind, counts = spawn_kernel(
         rays.d, rays.w, rays.out, rays.key, rays.depth, rays.dist, t, idx, sf.p, sf.ng, sf.ns, sf.front, sf.err,
         sf.mat, sh.kr, sh.kt, cs.material_kernel_table, scene.max_depth, scene.min_weight, f.refraction,
         f.reflection, s.lobe_sampling == "importance", float(s.lobe_scale), *(lds or _NO_LDS))
     for name, c in zip(SPAWN_KINDS, counts):
         if c:
             stats[name] += int(c)
-    return RayQueue(*arrays)
+    return (RayQueue(*arrays), src, kind) if sources else RayQueue(*arrays)

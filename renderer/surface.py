@@ -326,7 +326,7 @@ def _c3(a: np.ndarray) -> np.ndarray:
 
 
 def apply_textures(cs: CompiledScene, sf, rays, idx: np.ndarray, vals: list[np.ndarray], stats: Counter,
-                   spread: np.ndarray | None = None) -> None:
+                   spread: np.ndarray | None = None, detail: np.ndarray | None = None) -> None:
     """Replace textured material values in `vals` (in place) and bump the shading normals of `sf`.
 
     sf : Surface of m hits; rays : the RayQueue; idx : (m,) int index of each hit's ray in `rays`;
@@ -335,7 +335,9 @@ def apply_textures(cs: CompiledScene, sf, rays, idx: np.ndarray, vals: list[np.n
     per pixel);
     vals : [kd, ks, ke, kr, kt], each (m, 3) float64, edited in place; `sf.ns` (m, 3) is bumped in place;
     stats : Counter, increments ``stage_texture`` (once, if any hit is textured), ``texture_lookups``
-    (hits x distinct textures looked up as colours) and ``bump_lookups``.
+    (hits x distinct textures looked up as colours) and ``bump_lookups``;
+    detail : (m,) float64 zeros, or None: filled with the relative spread of each hit's diffuse texture over its
+    footprint (``textures.kernels.checker_spread``; checkers only, 0 elsewhere and on the numpy path)
     """
     m = len(sf.mat)
     if not m:
@@ -356,7 +358,8 @@ def apply_textures(cs: CompiledScene, sf, rays, idx: np.ndarray, vals: list[np.n
         hit_spread = np.ascontiguousarray(np.asarray(spread, np.float64)[rays.out[idx]])
     texture_stage_kernel(_c3(sf.p), _c3(sf.ng), ns, sf.mat, sf.obj, sf.kind, sf.prim, sf.u, sf.v,
                          rays.o, rays.d, rays.dist, idx, geo, mats, table.arrays(),
-                         hit_spread, *outs, counts, np.zeros((0, N_CTX)), CTX_COMPUTE)
+                         hit_spread, *outs, counts, np.zeros((0, N_CTX)), CTX_COMPUTE,
+                         np.zeros(0) if detail is None else detail)
     for v, o in zip(vals, outs):
         if o is not v:
             v[...] = o
@@ -380,4 +383,4 @@ def warm_kernels() -> None:
     mats = (np.full((1, 5), -1, np.int64), np.full(1, -1, np.int64), np.zeros(1))
     texture_stage_kernel(f, f, f.copy(), i, i, np.zeros(1, np.int8), i, np.zeros(1), np.zeros(1), f, f, np.zeros(1),
                          i, geo, mats, table.arrays(), np.ones(1), *(f.copy() for _ in range(5)), np.zeros(3, np.int64),
-                         np.zeros((0, N_CTX)), CTX_COMPUTE)
+                         np.zeros((0, N_CTX)), CTX_COMPUTE, np.zeros(0))

@@ -33,6 +33,9 @@ class RayQueue:
     key : (n,) uint64 RNG key
     depth : (n,) int64 bounces so far
     dist : (n,) float64 path length so far (texture footprints)
+    fa, fn : None, or while AOVs are recorded (n, 3) and (n,) float64: the share of its camera sample's albedo
+        and normal features the ray still carries (the reflect / transmit weights of the ideal mirror and glass
+        bounces that led to it; 0 off such paths), see renderer.integrator.radiance
     """
 
     o: np.ndarray
@@ -42,8 +45,11 @@ class RayQueue:
     key: np.ndarray
     depth: np.ndarray
     dist: np.ndarray
+    fa: np.ndarray | None = None
+    fn: np.ndarray | None = None
 
     FIELDS = ("o", "d", "w", "out", "key", "depth", "dist")
+    OPTIONAL = ("fa", "fn")
 
     def __len__(self) -> int:
         return len(self.out)
@@ -56,7 +62,8 @@ class RayQueue:
 
     def take(self, idx) -> "RayQueue":
         """Return the rays at `idx` (an index array, a boolean mask or a slice)."""
-        return RayQueue(*(getattr(self, f)[idx] for f in self.FIELDS))
+        return RayQueue(*(getattr(self, f)[idx] for f in self.FIELDS),
+                        *(None if getattr(self, f) is None else getattr(self, f)[idx] for f in self.OPTIONAL))
 
     @staticmethod
     def concat(parts: list["RayQueue"]) -> "RayQueue":
@@ -65,7 +72,9 @@ class RayQueue:
             return RayQueue.empty(0)
         if len(parts) == 1:
             return parts[0]
-        return RayQueue(*(np.concatenate([getattr(p, f) for p in parts]) for f in RayQueue.FIELDS))
+        extra = [None if any(getattr(p, f) is None for p in parts) else np.concatenate([getattr(p, f) for p in parts])
+                 for f in RayQueue.OPTIONAL]
+        return RayQueue(*(np.concatenate([getattr(p, f) for p in parts]) for f in RayQueue.FIELDS), *extra)
 
 
 @dataclass

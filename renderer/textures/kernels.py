@@ -331,6 +331,18 @@ def checker3(x, y, z, wx, wy, wz):
     return a + d - 2.0 * a * d
 
 
+@njit(cache=True, inline="always")
+def checker_spread(val, a0, a1, a2, b0, b1, b2):
+    """Return sqrt(E[Y^2] - E[Y]^2) / E[Y] of a checker's luminance Y over a footprint that covers the share
+    `val` of squares of colour b (and 1 - val of colour a): the footprint holds two values only, so
+    E[Y^2] - E[Y]^2 = val (1 - val) (Y_b - Y_a)^2."""
+    ya = 0.2126 * a0 + 0.7152 * a1 + 0.0722 * a2
+    yb = 0.2126 * b0 + 0.7152 * b1 + 0.0722 * b2
+    t = min(max(val, 0.0), 1.0)
+    mean = ya + t * (yb - ya)
+    return math.sqrt(t * (1.0 - t)) * abs(yb - ya) / max(mean, 1e-3)
+
+
 @njit(cache=True)
 def footprint_axes1(dx, dy, dz, nx, ny, nz, w):
     """Return the world-space full-width axes (a1 xyz, a2 xyz) of a footprint of width w on a surface.
@@ -487,7 +499,7 @@ def bound1(sx, sy, sz, gx, gy, gz, wx, wy, wz, cos_min):
 
 @njit(cache=True)
 def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist, idx, geo, mats, tab,
-                         spread, kd, ks, ke, kr, kt, counts, ctx, ctx_mode):
+                         spread, kd, ks, ke, kr, kt, counts, ctx, ctx_mode, spread_out):
     """Texture and bump every hit whose material needs it, in one pass; edits kd..kt and `ns` in place.
 
     Parameters
@@ -505,6 +517,9 @@ def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist,
     ctx : (m, N_CTX) float64 texture contexts (columns ``C_*``), or (0, N_CTX) with CTX_COMPUTE
     ctx_mode : CTX_COMPUTE (compute the contexts), CTX_RECORD (compute and write them to `ctx`) or
         CTX_GIVEN (read them from `ctx`, for tests that feed arbitrary contexts)
+    spread_out : (m,) float64 or (0,): where given, the relative spread of the diffuse texture's luminance over
+        each hit's footprint, sqrt(E[Y^2] - E[Y]^2) / E[Y] (:func:`checker_spread`; 0 where the diffuse
+        colour is not a checker): what one filtered lookup hides of the detail under it
     """
     obj_map, w2o, plane_u, plane_v, box_min, box_max, tris, verts, vuvs, has_uv = geo
     mtex, mbump, mbscale = mats
@@ -813,6 +828,9 @@ def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist,
                 c0 = floats[ti, F_C0] + val * (floats[ti, F_C1] - floats[ti, F_C0])
                 c1 = floats[ti, F_C0 + 1] + val * (floats[ti, F_C1 + 1] - floats[ti, F_C0 + 1])
                 c2 = floats[ti, F_C0 + 2] + val * (floats[ti, F_C1 + 2] - floats[ti, F_C0 + 2])
+            if e == 0 and spread_out.shape[0] > 0 and (code == K_UV_CHECKER or code == K_OBJECT_CHECKER):
+                spread_out[r] = checker_spread(val, floats[ti, F_C0], floats[ti, F_C0 + 1], floats[ti, F_C0 + 2],
+                                               floats[ti, F_C1], floats[ti, F_C1 + 1], floats[ti, F_C1 + 2])
             if e == 0:
                 kd[r, 0], kd[r, 1], kd[r, 2] = c0, c1, c2
             elif e == 1:

@@ -102,3 +102,48 @@ def test_cli_denoise_keeps_the_raw_image_beside_the_denoised_one(tmp_path):
     assert raw.shape == den.shape and np.abs(raw - den).max() > 0.02
     px, names = imageio.read_exr_channels(tmp_path / "d.exr")
     assert {"raw.R", "raw.G", "raw.B", "albedo.R", "N.Z"} <= set(names)
+
+
+def _mirror_film(mirror: dict, **kw):
+    # the camera looks at a plane that is all it sees; behind the camera a red wall, which the plane shows
+    doc = scene_doc(image={"width": 16, "height": 12}, camera={"position": [0, 0, 5], "look_at": [0, 0, 0], "fov": 30},
+                    materials={"mirror": mirror, "red": {"diffuse": [0.8, 0.1, 0.1]}},
+                    lights=[{"type": "point", "position": [0, 0, 8]}],
+                    objects=[{"type": "plane", "point": [0, 0, 0], "normal": [0, 0, 1], "material": "mirror"},
+                             {"type": "plane", "point": [0, 0, 10], "normal": [0, 0, -1], "material": "red"}],
+                    sampling={"mode": "uniform", "spp": 2, "seed": 1}, **kw)
+    return render(parse_scene(doc), aovs=True)
+
+
+def test_the_albedo_feature_of_a_mirror_is_the_albedo_of_what_it_shows():
+    a = _mirror_film({"diffuse": 0, "reflect": 1}).aovs
+    np.testing.assert_allclose(a["albedo"], np.broadcast_to([0.8, 0.1, 0.1], a["albedo"].shape), atol=1e-12)
+    # its normal is the wall's (facing the reflected ray), its depth and id the mirror's own
+    np.testing.assert_allclose(a["N"], np.broadcast_to([0, 0, -1], a["N"].shape), atol=1e-12)
+    assert (a["id"] == 0).all() and np.allclose(a["Z"][6, 8], 5.0, atol=0.1)
+    # weighted by the coefficients: a grey diffuse part of its own plus half of what it reflects
+    a = _mirror_film({"diffuse": 0.2, "reflect": 0.5}).aovs
+    np.testing.assert_allclose(a["albedo"], np.broadcast_to([0.6, 0.25, 0.25], a["albedo"].shape), atol=1e-12)
+    # a glossy lobe is the surface's own albedo (its rays are not followed)
+    a = _mirror_film({"diffuse": 0.2, "reflect": 0.5, "glossy": {"exponent": 50, "samples": 2}}).aovs
+    np.testing.assert_allclose(a["albedo"], 0.7, atol=1e-12)
+    np.testing.assert_allclose(a["N"], np.broadcast_to([0, 0, 1], a["N"].shape), atol=1e-12)
+
+
+def test_the_albedo_feature_of_glass_blends_what_it_transmits_and_reflects():
+    # a glass sphere in front of a green wall, the red wall behind the camera: its centre pixel transmits the green
+    # wall (through two surfaces) and reflects the red one
+    doc = scene_doc(image={"width": 15, "height": 15}, camera={"position": [0, 0, 5], "look_at": [0, 0, 0], "fov": 20},
+                    materials={"glass": {"diffuse": 0, "transmit": 0.8, "reflect": 0.2, "ior": 1.5},
+                               "green": {"diffuse": [0.1, 0.7, 0.1]}, "red": {"diffuse": [0.8, 0.1, 0.1]}},
+                    lights=[{"type": "point", "position": [0, 3, 8]}],
+                    objects=[{"type": "sphere", "center": [0, 0, 0], "radius": 1, "material": "glass"},
+                             {"type": "plane", "point": [0, 0, -5], "normal": [0, 0, 1], "material": "green"},
+                             {"type": "plane", "point": [0, 0, 10], "normal": [0, 0, -1], "material": "red"}],
+                    sampling={"mode": "uniform", "spp": 1, "seed": 1, "jitter": False}, max_depth=8)
+    a = render(parse_scene(doc), aovs=True).aovs
+    green, red = np.array([0.1, 0.7, 0.1]), np.array([0.8, 0.1, 0.1])
+    # in: 0.8 transmitted (then out again 0.8 of it, the inner reflection's 0.2 bouncing on), 0.2 reflected
+    want_lo = 0.8 * 0.8 * green + 0.2 * red
+    got = a["albedo"][7, 7]
+    assert np.all(got >= want_lo - 1e-9) and np.all(got <= want_lo + 0.2 * 0.8 * 1.0 + 1e-9), got

@@ -202,7 +202,7 @@ def test_recorded_contexts_match_texture_context(cs):
     spread = np.random.default_rng(3).uniform(0.2, 1.0, len(rays)) * cs.camera.pixel_spread  # per camera sample
     K.texture_stage_kernel(sf.p, sf.ng, sf.ns.copy(), sf.mat, sf.obj, sf.kind, sf.prim, sf.u, sf.v, rays.o, rays.d,
                            rays.dist, idx, geo, mats, table.arrays(), spread[rays.out[idx]], *vals,
-                           np.zeros(3, np.int64), ctx, K.CTX_RECORD)
+                           np.zeros(3, np.int64), ctx, K.CTX_RECORD, np.zeros(0))
     need = (mt.tex[sf.mat] >= 0).any(axis=1) | (mt.bump_tex[sf.mat] >= 0)
     rows = np.nonzero(need)[0]
     ref = S.texture_context(cs, sf, rays, idx, rows, spread)
@@ -246,7 +246,7 @@ def _given(cs, ti, ctx: TextureContext, ns, ng, wo, scale):
     z = np.zeros(n, np.int64)
     K.texture_stage_kernel(np.zeros((n, 3)), ng, out_ns, z, z, z.astype(np.int8), z, np.zeros(n), np.zeros(n),
                            np.zeros((n, 3)), -wo, np.zeros(n), np.arange(n), geo, mats, table.arrays(), np.ones(n),
-                           *vals, np.zeros(3, np.int64), np.ascontiguousarray(c), K.CTX_GIVEN)
+                           *vals, np.zeros(3, np.int64), np.ascontiguousarray(c), K.CTX_GIVEN, np.zeros(0))
     return vals[0], out_ns
 
 
