@@ -1,7 +1,8 @@
 """Tessera benchmarks: `python -m bench [SUITE ...] [--quick] [--no-write]` (also `tessera bench ...`).
 
-Suites: core, textures, distribution, povray, scaling, profile, volumes, sampling, allocation, denoise, bluenoise,
-startup, speed, service, broker (default: all but sampling (about 12 minutes of its own), allocation (an oracle
+Suites: core, textures, distribution, povray, scaling, profile, volumes, sampling, calibration, allocation, denoise,
+bluenoise, startup, speed, service, broker (default: all but sampling (about 12 minutes of its own), calibration
+(progressive sampling's error estimate against the actual error, and the baseline's), allocation (an oracle
 bound on what sampling can save), denoise (what denoising does to FLIP), bluenoise (blue-noise film samples
 against independent ones), startup (the start-up by import layer), speed, which compares against a baseline git
 revision, and service/broker, which start a real server; `all` runs every suite).  Each suite prints markdown
@@ -16,8 +17,8 @@ import os
 import sys
 import time
 
-SUITES = ["core", "textures", "distribution", "povray", "scaling", "profile", "volumes", "sampling", "allocation",
-          "denoise", "bluenoise", "startup", "speed", "service", "broker"]
+SUITES = ["core", "textures", "distribution", "povray", "scaling", "profile", "volumes", "sampling", "calibration",
+          "allocation", "denoise", "bluenoise", "startup", "speed", "service", "broker"]
 DEFAULT = ["core", "textures", "distribution", "povray", "scaling", "profile", "volumes"]
 
 
@@ -31,7 +32,8 @@ def main(argv: list[str] | None = None, prog: str = "python -m bench") -> int:
     ap.add_argument("--write", action="store_true", help="update bench/RESULTS.md (the default)")
     ap.add_argument("--workers", type=int, default=2, help="processes for references and peer comparisons")
     ap.add_argument("--baseline", metavar="REV", default=None,
-                    help="git revision the `speed` suite compares the checkout against (default: a510b84)")
+                    help="git revision the `speed`, `sampling` and `calibration` suites compare the checkout against "
+                    "(defaults: a510b84 for speed, 7dbde75 for the other two)")
     args = ap.parse_args(argv)
     suites = args.suites or DEFAULT
     if "all" in suites:
@@ -48,7 +50,7 @@ def main(argv: list[str] | None = None, prog: str = "python -m bench") -> int:
     t_all = time.perf_counter()
     for name in suites:
         cmd = "python -m bench " + name + (" --quick" if args.quick else "")
-        if name == "speed" and args.baseline:
+        if name in ("speed", "sampling", "calibration") and args.baseline:
             cmd += f" --baseline {args.baseline}"
         print(f"\n# suite: {name}\n", flush=True)
         t0 = time.perf_counter()

@@ -8,10 +8,11 @@ replay) comes from the checkout this file belongs to.  It only uses renderer API
 revisions have (parse_scene, AssetResolver, get_compiled, render, warm, accel.Accelerator).
 
 SPEC: {"tasks": [{"kind": "time" | "profile" | "limit", "name": str, "doc": {...},
-"base_dir": str, "workers": 1, "repeats": 3, "min_time": 2.0, "spp": 4}, ...]}.
+"base_dir": str, "workers": 1, "repeats": 3, "min_time": 2.0, "spp": 4, "save": path}, ...]}.
 
 * time: untimed warm render (compile, Embree build, kernel loading), then timed renders,
-  repeated while the best is under `min_time` (at most `repeats`) -> times, ray counts.
+  repeated while the best is under `min_time` (at most `repeats`) -> times, ray counts; with
+  `save`, the last film's rgb, samples and error (when it has one) go to that .npz file.
 * profile: one render with stage accounting (renderer/profiling.py when the tree has it and
   its integrator records stages, else cProfile of the old stage functions, exclusive times),
   plus the time spent in numba kernels and Embree queries (compiled code).
@@ -82,6 +83,11 @@ def task_time(C, t: dict) -> dict:
         if min(times) >= float(t.get("min_time", 0.0)):
             break
     cam, rays = ray_counts(film.stats)
+    if t.get("save"):
+        import numpy as np
+
+        np.savez_compressed(t["save"], rgb=film.rgb, samples=film.samples,
+                            **({} if film.error is None else {"error": film.error}))
     return {"times": times, "best": min(times), "camera": cam, "rays": rays, "pixels": film.width * film.height,
             "size": [film.width, film.height], "spp_mean": float(film.samples.mean())}
 

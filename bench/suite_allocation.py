@@ -2,8 +2,8 @@
 
 Adaptive and progressive sampling only move samples between pixels: they cannot make one sample
 less noisy.  This suite measures, for every seed scene, each pixel's noise σ (the standard
-deviation of one sample's displayed value, worst channel: the estimate ``mode = "progressive"``
-refines on, renderer/progressive.py) from ``N_SIGMA`` samples per pixel, and asks an oracle that
+deviation of one sample's displayed value, worst channel) from ``N_SIGMA`` independent samples
+per pixel, and asks an oracle that
 knows every σ exactly and pays nothing to learn it: what is the fewest samples, spread as
 ``n_i = max(1, c σ_i^a)`` over the pixels, whose expected error equals uniform 16 spp's?
 
@@ -38,13 +38,17 @@ EXPONENTS = np.round(np.linspace(0.0, 2.0, 41), 2)  # the allocation exponents a
 
 
 def noise_map(sd: C.SceneDoc, workers: int, spp: int = N_SIGMA) -> np.ndarray:
-    """Return (h, w) float64 σ per pixel: one sample's standard deviation of the displayed colour, worst channel."""
-    v = sd.variant(sampling={"mode": "progressive", "min_spp": spp, "max_spp": spp, "target_error": 1e-9,
-                             "sequence": "sobol"})
-    film, _ = C.render_film(v, workers=workers)
-    if film.error is None:  # nothing to trace (renderer.render.needs_tracing): every pixel is its background
-        return np.zeros((film.height, film.width))
-    return film.error.astype(np.float64) * np.sqrt(spp)
+    """Return (h, w) float64 σ per pixel: one sample's standard deviation of the displayed colour, worst channel.
+
+    From `spp` one-sample renders with independent samples (``sequence`` random, a sampling seed each): a
+    pixel's own samples form one stratified sequence, whose spread is not one sample's."""
+    seed = int(sd.doc.get("sampling", {}).get("seed", 0))
+    ys = []
+    for k in range(spp):
+        v = sd.variant(sampling={"mode": "uniform", "spp": 1, "sequence": "random", "seed": seed + 7919 * (k + 1)})
+        film, _ = C.render_film(v, workers=workers)
+        ys.append(C.to_srgb(film.rgb))
+    return np.stack(ys).std(axis=0, ddof=1).max(axis=-1)
 
 
 def ratio_for(sigma: np.ndarray, a: float, q: float, spp: int = UNIFORM_SPP) -> float:

@@ -2,37 +2,55 @@
 
 ``sampling.mode = "progressive"`` spends rays where they reduce the error of what is displayed:
 
-1. **First pass**: one sample per pixel (index 0 of the pixel's sequence); with ``min_spp`` > 1
-   every pixel then takes samples up to ``min_spp`` as well.
+1. **First pass** (:func:`first_pass`): one sample per pixel (index 0 of the pixel's sequence);
+   with ``min_spp`` > 1 every pixel then takes samples up to ``min_spp`` as well.
 2. **Neighbour contrast**: a pixel whose first sample differs from any of its eight
    neighbours' by more than ``threshold`` (``contrast``: mitchell or sum, as in the
    quadrant mode) gets three more samples at once.  With Sobol film samples the first
    four points of a pixel are a (0, 2, 2)-net, one per quadrant: the quadrant already
    holding the first sample is reused and three new rays fill the other three.
-3. **Error-driven refinement**: rounds in which every pixel whose estimated error is
-   above ``target_error`` doubles its samples (points n .. 2n-1 of its sequence, so every
-   power-of-two prefix stays stratified), until the estimate is met or ``max_spp``.
+3. **Error-driven refinement** (:func:`refine_round`, repeated): in each round every pixel
+   whose estimated error is above ``target_error``, *or that has such a neighbour* (the
+   unconverged mask dilated by one pixel, as Cycles does: an estimate that came out low by
+   chance next to noisy pixels does not stop its pixel), doubles its samples (points n .. 2n-1
+   of its sequence, so every power-of-two prefix stays stratified), until the estimate is met
+   or ``max_spp``.
 
-The error estimate is the standard error of the mean of the pixel's *displayed*
-colour ``y_c = sRGB(clip(L_c, 0, 1))``, in its worst channel -- error in what a viewer
-(or FLIP) sees, so a dark pixel is not refined for noise that rounds away, nor a bright
-one ignored, and an edge between two colours of equal luminance (a grey floor against a
-blue sky) counts as the edge it is.  Each channel's variance is the sample variance
-regularised by a prior: the variance of that channel's first-pass values over the
-pixel's 3 x 3 neighbourhood, weighted as ``PRIOR_WEIGHT`` samples.  A pixel whose first
-samples agree by chance in a noisy neighbourhood therefore keeps refining; a pixel in a
-flat neighbourhood stops at one sample.
+The error estimate is of the pixel's *displayed* colour ``sRGB(clip(mean, 0, 1))``, in its worst
+channel: the expected absolute difference between what is shown and what the pixel converges to.
+Error in what a viewer (or FLIP) sees, so a dark pixel is not refined for noise that rounds away, nor
+a bright one ignored, and an edge between two colours of equal luminance counts as the edge it is.
 
-Tiling independence: a pixel's decisions depend only on its own samples and on the
-first-pass samples of its neighbours, which every batch traces for the neighbours
-outside it (a one-pixel apron); so the image is bit-identical for any tile size,
-batch or worker count.  The pixel is the plain mean of its samples.
+* With n >= 2 samples it is the **half-buffer** estimate (Dammertz et al. 2010, as Cycles' adaptive
+  sampling uses it): the difference between the displayed mean of all n samples and of the first
+  ``n_half`` (the samples before the last doubling, a prefix of the pixel's Sobol sequence and so
+  itself a stratified net), scaled by ``sqrt(n_half / (n - n_half))`` and by ``HALF_SCALE``.  A
+  stratified estimator's error falls faster than ``1 / sqrt(n)``, and the difference of two nested
+  nets follows it; a sample variance, which treats the samples as independent, does not (it
+  overstated the error 6-12 times on the seed scenes).  ``HALF_SCALE`` is measured: the median ratio
+  of actual to estimated error over the seed scenes (``python -m bench calibration``).
+* With one sample it is the spread of the pixel's first sample about the midpoints of its four pairs
+  of opposite neighbours (a second difference: a linear gradient across the neighbourhood is not
+  error), scaled by ``ONE_SCALE``.
+
+Tiling independence: a pixel's first pass depends on its own samples and on the first-pass samples of
+its neighbours (which every batch traces for the neighbours outside it, a one-pixel apron); each round
+depends on the pixel's state and on whether its neighbours were unconverged after the round before.
+:func:`sample_progressive` therefore runs pass 0 on the pixels within R pixels of the batch (R the
+most rounds the settings allow) and round r on those within R - r, so the batch's pixels come out
+bit-identical for any tile size, batch or worker count.  The pixel is the plain mean of its samples.
+
+The sampler is explicit per-pixel state (:class:`PixelState`, numpy arrays only) and two functions of
+it and the settings, :func:`first_pass` and :func:`refine_round`, that :func:`sample_progressive`
+loops over; a caller that stores the state between passes and hands each round the neighbours'
+flags (:func:`refining`) gets the same bits as the one-shot render.
 """
 
 from __future__ import annotations
 
 import math
 from collections import Counter
+from typing import NamedTuple
 
 import numpy as np
 
@@ -43,9 +61,15 @@ from .jit import njit
 from .sampling import Dim, camera_keys, uniform_pair
 from .sobol import DimPair, film_2d_np, sample_2d_np
 
-PRIOR_WEIGHT = 2.0  # pseudo-samples of the neighbourhood's variance in each pixel's variance estimate
+# Calibration of the estimates (bench/suite_calibration.py measures the median ratio of actual to
+# estimated display error on the seed scenes; bench/RESULTS.md, section calibration).
+HALF_SCALE = 0.7  # half-buffer difference -> expected display error
+ONE_SCALE = 0.62  # one-sample neighbourhood spread -> expected display error
+TEX_SCALE = 0.5  # one-sample texture spread -> expected display error
 WAVEFRONT = 1 << 18  # most camera samples traced in one call of the integrator
 LUMA = np.array([0.2126, 0.7152, 0.0722])
+# a pixel's eight neighbours, in the order of the (P, 9) slot tables after the pixel itself; opposite
+# neighbours are slots (1, 8), (2, 7), (3, 6), (4, 5)
 _NEIGHBOURS = np.array([(-1, -1), (0, -1), (1, -1), (-1, 0), (1, 0), (-1, 1), (0, 1), (1, 1)])
 
 
@@ -60,10 +84,45 @@ def display_luminance(rgb: np.ndarray) -> np.ndarray:
     return display_srgb(rgb @ LUMA)
 
 
+class PixelState(NamedTuple):
+    """What progressive sampling knows about a set of pixels between passes (numpy arrays only).
+
+    Attributes
+    ----------
+    pix : (P,) int64 row-major pixel indices, ascending
+    total : (P, 3) float64 sum of the pixel's samples (linear radiance)
+    half : (P, 3) float64 sum of its first ``n_half`` samples (the half-buffer)
+    n : (P,) int64 samples taken: points 0 .. n-1 of the pixel's sequences
+    n_half : (P,) int64 samples in `half` (0 while n is 1)
+    one : (P,) float64 the one-sample error estimate from the first pass (the estimate while n is 1)
+    err : (P,) float64 the current error estimate of the displayed pixel (module docstring)
+    albedo, normal : (P, 3) float64 sums of the samples' first-hit albedo and normal, or None (no AOVs)
+    depth : (P,) float64 and obj : (P,) int64, the first sample's depth and object, or None
+    """
+
+    pix: np.ndarray
+    total: np.ndarray
+    half: np.ndarray
+    n: np.ndarray
+    n_half: np.ndarray
+    one: np.ndarray
+    err: np.ndarray
+    albedo: np.ndarray | None = None
+    normal: np.ndarray | None = None
+    depth: np.ndarray | None = None
+    obj: np.ndarray | None = None
+
+    def copy(self) -> "PixelState":
+        """Return a deep copy (every array copied)."""
+        return PixelState(*(None if a is None else a.copy() for a in self))
+
+    def take(self, rows: np.ndarray) -> "PixelState":
+        """Return the state of rows `rows` (ascending, so `pix` stays sorted)."""
+        return PixelState(*(None if a is None else a[rows] for a in self))
+
+
 # --------------------------------------------------------------------------- bookkeeping kernels
-# The per-sample bookkeeping in compiled loops: in numpy it took about half of a progressive render
-# (display_srgb's clip / where / power passes, a bincount per channel and sum, the 3 x 3 variances).
-# display_srgb, np.bincount and np.var above are their definitions (tests/renderer/test_progressive.py).
+# display_srgb above is the definition of _display (tests/renderer/test_progressive.py).
 
 @njit(cache=True, inline="always")
 def _display(x):
@@ -77,78 +136,95 @@ def _display(x):
 
 
 @njit(cache=True, nogil=True, nrt=True)
-def first_pass_stats(first, slots, prior, sum_y, sum_y2):
-    """From the first-pass values of each pixel and its 8 neighbours, fill its prior and first sums.
+def one_sample_errors(first, albedo, detail, slots, scale, tex_scale, out):
+    """Fill out (P,) with each pixel's one-sample error estimate from its neighbourhood's first samples.
 
-    first : (m, 3) float64 linear first samples of the distinct pixels traced; slots : (P, 9) int64 rows
-    of `first` holding each pixel's own sample ([:, 0]) and its neighbours'; prior : (P, 3) out, the
-    variance (ddof 1) of the 9 displayed values per channel; sum_y, sum_y2 : (P, 3) out, the pixel's
-    own displayed value and its square.
+    first, albedo : (m, 3) float64 linear first samples of the distinct pixels traced and their albedo feature;
+    detail : (m,) the relative spread of their diffuse texture over the footprint; slots : (P, 9) int64 rows of
+    `first` holding each pixel's own sample ([:, 0]) and its neighbours' (in ``_NEIGHBOURS`` order).
+
+    out[p] = max(scale * sqrt(max over channels of min(s, s_a)), tex_scale * t) where, over the four pairs
+    (a, b) of opposite neighbours and with y the displayed values, s = sum (y_p - (y_a + y_b) / 2)^2 / 6 (for
+    independent noise of variance v each term has expectation 1.5 v, and a linear gradient cancels), s_a the
+    same with the midpoint predicted from the neighbours' demodulated radiance, display(albedo_p (L_a / albedo_a
+    + L_b / albedo_b) / 2) (texture detail that the albedo explains is not error), and t = display(L_p (1 +
+    detail_p)) - display(L_p) in the worst channel (detail that one filtered lookup hides).
     """
-    y = np.empty((first.shape[0], 3))  # each first sample displayed once, though up to 9 pixels read it
-    for i in range(first.shape[0]):
+    m = first.shape[0]
+    y = np.empty((m, 3))  # each first sample displayed once, though up to 9 pixels read it
+    lit = np.empty((m, 3))  # and demodulated once
+    for i in range(m):
         for c in range(3):
             y[i, c] = _display(first[i, c])
+            lit[i, c] = first[i, c] / max(albedo[i, c], 0.02)
     for p in range(slots.shape[0]):
+        q = slots[p, 0]
+        worst = 0.0
+        tex = 0.0
         for c in range(3):
-            m = 0.0
-            for j in range(9):
-                m += y[slots[p, j], c]
-            m /= 9.0
+            y0 = y[q, c]
             ss = 0.0
-            for j in range(9):
-                dv = y[slots[p, j], c] - m
-                ss += dv * dv
-            prior[p, c] = ss / 8.0
-            y0 = y[slots[p, 0], c]
-            sum_y[p, c] = y0
-            sum_y2[p, c] = y0 * y0
+            sa = 0.0
+            for k in range(1, 5):
+                a = slots[p, k]
+                b = slots[p, 9 - k]
+                d = y0 - 0.5 * (y[a, c] + y[b, c])
+                ss += d * d
+                d = y0 - _display(albedo[q, c] * 0.5 * (lit[a, c] + lit[b, c]))
+                sa += d * d
+            worst = max(worst, min(ss, sa) / 6.0)
+            tex = max(tex, _display(first[q, c] * (1.0 + detail[q])) - y0)
+        out[p] = max(scale * math.sqrt(worst), tex_scale * tex)
 
 
 @njit(cache=True, nogil=True)
-def accumulate(r, L, total, sum_y, sum_y2, scratch):
-    """Add samples L (k, 3) of pixels r (k,) to the running sums of those pixels.
+def accumulate(r, idx, L, h, total, half, scratch):
+    """Add samples L (k, 3) with in-pixel indices idx (k,) of rows r (k,) to `total`, and to `half` too
+    where idx < h[row].
 
-    total : (P, 3) linear sums; sum_y, sum_y2 : (P, 3) sums of the displayed values and their squares;
-    scratch : (P, 9) float64 zeros, left zero.  Each pixel's new samples are summed in their order
-    and then added to its sums, as ``total[:, c] += np.bincount(r, L[:, c], minlength=P)`` does.
+    total, half : (P, 3) sums; h : (P,) int64; scratch : (P, 6) float64 zeros, left zero.  Each pixel's
+    new samples are summed in their order and then added to its sums, as
+    ``total[:, c] += np.bincount(r, L[:, c], minlength=P)`` does.
     """
     for k in range(r.shape[0]):
         p = r[k]
+        low = idx[k] < h[p]
         for c in range(3):
             v = L[k, c]
-            y = _display(v)
             scratch[p, c] += v
-            scratch[p, 3 + c] += y
-            scratch[p, 6 + c] += y * y
+            if low:
+                scratch[p, 3 + c] += v
     for k in range(r.shape[0]):  # a pixel's later occurrences add the zeros its first one left
         p = r[k]
         for c in range(3):
             total[p, c] += scratch[p, c]
-            sum_y[p, c] += scratch[p, 3 + c]
-            sum_y2[p, c] += scratch[p, 6 + c]
+            half[p, c] += scratch[p, 3 + c]
             scratch[p, c] = 0.0
             scratch[p, 3 + c] = 0.0
-            scratch[p, 6 + c] = 0.0
 
 
 @njit(cache=True, nogil=True)
-def estimate_rows(rows, n, sum_y, sum_y2, prior, prior_weight, err):
-    """err[p] = the standard error of pixel p's displayed colour (worst channel) for p in `rows`.
+def estimate_rows(rows, n, n_half, total, half, one, scale, err):
+    """err[p] = the display error estimate of pixel p for p in `rows` (see the module docstring).
 
-    n : (P,) samples so far; the variance per channel is the sample variance regularised by `prior`
-    weighted as `prior_weight` samples (see the module docstring).
+    n, n_half : (P,) int64; total, half : (P, 3) float64 sums of all and of the first n_half samples;
+    one : (P,) the one-sample estimates (used while n < 2); scale : HALF_SCALE.
     """
     for i in range(rows.shape[0]):
         p = rows[i]
-        nn = float(n[p])
+        a = n_half[p]
+        b = n[p]
+        if b < 2 or a < 1 or a >= b:
+            err[p] = one[p]
+            continue
         worst = 0.0
         for c in range(3):
-            mean = sum_y[p, c] / nn
-            dev2 = max(sum_y2[p, c] - nn * mean * mean, 0.0)
-            var = (dev2 + prior_weight * prior[p, c]) / (nn - 1.0 + prior_weight)
-            worst = max(worst, var)
-        err[p] = math.sqrt(worst / nn)
+            d = abs(_display(total[p, c] / b) - _display(half[p, c] / a))
+            worst = max(worst, d)
+        err[p] = scale * worst * math.sqrt(a / (b - a))
+
+
+# --------------------------------------------------------------------------- tracing
 
 
 def _trace(cs: CompiledScene, ids: np.ndarray, index: np.ndarray, stats: Counter, should_abort,
@@ -181,92 +257,221 @@ def _trace(cs: CompiledScene, ids: np.ndarray, index: np.ndarray, stats: Counter
     return out
 
 
-def _neighbours(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
-    """Return (P, 8) pixel indices of each pixel's neighbours (clamped at the image border)."""
+def _neighbours(cs: CompiledScene, pix: np.ndarray) -> np.ndarray:
+    """Return (P, 8) pixel indices of each pixel's neighbours, in ``_NEIGHBOURS`` order (clamped at the image
+    border, where a pixel stands in for its missing neighbours)."""
+    xs, ys = pix % cs.width, pix // cs.width
     nx = np.clip(xs[:, None] + _NEIGHBOURS[None, :, 0], 0, cs.width - 1)
     ny = np.clip(ys[:, None] + _NEIGHBOURS[None, :, 1], 0, cs.height - 1)
     return ny.astype(np.int64) * cs.width + nx
 
 
-def sample_progressive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abort=None, aovs: bool = False):
-    """Return (rgb (P, 3), samples (P,) int32, capped (P,) bool, stats, error (P,) float32, aov) for pixels (xs, ys).
+def _add_samples(cs: CompiledScene, st: PixelState, rows: np.ndarray, upto: np.ndarray, stats: Counter,
+                 should_abort) -> None:
+    """Trace samples n[rows] .. upto-1 of pixels `rows` and add them to the state's sums, in place.
 
-    `error` is each pixel's final error estimate (standard error of its displayed colour, worst channel);
-    `capped` marks pixels that reached ``max_spp`` with the estimate still above ``target_error``.
-    `aov` is None, or with `aovs` a dict of per-pixel AOVs: ``albedo`` and ``N`` (P, 3) averaged over the
-    pixel's samples, ``Z`` and ``id`` (P,) of its first sample.
+    The half-buffer becomes the first ``max(upto // 2, n)`` samples: the samples the pixel had (a
+    doubling's first half), plus, when it jumps further (1 -> 4 after the contrast test), the new ones
+    below upto // 2.
+    """
+    n_old = st.n[rows]
+    count = upto - n_old
+    r = np.repeat(rows, count)
+    start = np.repeat(np.cumsum(count) - count, count)
+    idx = np.repeat(n_old, count) + (np.arange(len(r)) - start)
+    aovs = st.albedo is not None
+    part = {} if aovs else None
+    L = _trace(cs, st.pix[r], idx, stats, should_abort, part)
+    P = len(st.pix)
+    h = np.zeros(P, np.int64)
+    h[rows] = np.maximum(upto // 2, n_old)
+    st.half[rows] = st.total[rows]
+    accumulate(r, idx, np.ascontiguousarray(L, np.float64), h, st.total, st.half, np.zeros((P, 6)))
+    st.n[rows] = upto
+    st.n_half[rows] = h[rows]
+    if aovs:
+        for c in range(3):
+            st.albedo[:, c] += np.bincount(r, weights=part["albedo"][:, c], minlength=P)
+            st.normal[:, c] += np.bincount(r, weights=part["N"][:, c], minlength=P)
+
+
+# --------------------------------------------------------------------------- the passes
+
+
+def first_pass(cs: CompiledScene, pix: np.ndarray, should_abort=None, aovs: bool = False) -> tuple[PixelState, Counter]:
+    """Return (state, stats) after pass 0 of pixels `pix` ((P,) int64 row-major indices, ascending, distinct).
+
+    Traces sample 0 of the pixels and of their neighbours (a one-pixel apron: nothing is read from
+    outside), estimates each pixel's one-sample error from them, gives the pixels whose neighbours'
+    first samples differ beyond the contrast threshold four samples, every pixel ``min_spp``, and
+    estimates the error of each.  With `aovs` the state also sums the samples' albedo and normal.
     """
     from .adaptive import contrast_kernel
 
     s = cs.scene.sampling
     stats: Counter = Counter()
-    xs = np.asarray(xs, np.int64)
-    ys = np.asarray(ys, np.int64)
-    P = len(xs)
-    pix = ys * cs.width + xs
-    nb = _neighbours(cs, xs, ys)
-
-    # 1. first pass over the pixels and their apron: the distinct pixels in index order, from a mask of
-    # the image (cheaper than np.unique), and where each pixel and neighbour sits among them
+    pix = np.asarray(pix, np.int64)
+    P = len(pix)
+    nb = _neighbours(cs, pix)
+    # the distinct pixels traced, in index order, from a mask of the image (cheaper than np.unique), and
+    # where each pixel and neighbour sits among them
     mask = np.zeros(cs.width * cs.height, bool)
     mask[pix] = True
     mask[nb.ravel()] = True
     ids = np.flatnonzero(mask)
     slot = np.empty(len(mask), np.int64)
     slot[ids] = np.arange(len(ids))
-    first_aov = {} if aovs else None
-    first = _trace(cs, ids, np.zeros(len(ids), np.int64), stats, should_abort, first_aov)
+    first_aov: dict = {}  # the albedo and texture detail enter the one-sample estimate
+    first = np.ascontiguousarray(_trace(cs, ids, np.zeros(len(ids), np.int64), stats, should_abort, first_aov),
+                                 np.float64)
     own = slot[pix]
-    v0 = first[own]
-    aov = None if not aovs else {"albedo": first_aov["albedo"][own], "N": first_aov["N"][own],
-                                 "Z": first_aov["Z"][own], "id": first_aov["id"][own]}
     slots9 = np.ascontiguousarray(np.concatenate([own[:, None], slot[nb]], axis=1))  # (P, 9): self, neighbours
-    prior = np.empty((P, 3))
-    sum_y = np.empty((P, 3))  # running sums of the displayed channels and their squares
-    sum_y2 = np.empty((P, 3))
-    first_pass_stats(np.ascontiguousarray(first, np.float64), slots9, prior, sum_y, sum_y2)
-    total = v0.copy()
-    n = np.ones(P, np.int64)
-    scratch = np.zeros((P, 9))
+    one = np.empty(P)
+    one_sample_errors(first, np.ascontiguousarray(first_aov["albedo"], np.float64),
+                      np.ascontiguousarray(first_aov["detail"], np.float64), slots9, ONE_SCALE, TEX_SCALE, one)
+    st = PixelState(pix=pix, total=first[own].copy(), half=np.zeros((P, 3)), n=np.ones(P, np.int64),
+                    n_half=np.zeros(P, np.int64), one=one, err=one.copy())
+    if aovs:
+        st = st._replace(albedo=first_aov["albedo"][own].astype(np.float64), normal=first_aov["N"][own].astype(np.float64),
+                         depth=first_aov["Z"][own].astype(np.float64), obj=first_aov["id"][own].astype(np.int64))
 
-    def add_samples(rows: np.ndarray, upto: np.ndarray) -> None:
-        # trace samples n[rows] .. upto-1 of pixels `rows` and add them to the running sums
-        count = upto - n[rows]
-        r = np.repeat(rows, count)
-        start = np.repeat(np.cumsum(count) - count, count)
-        idx = np.repeat(n[rows], count) + (np.arange(len(r)) - start)
-        part = {} if aovs else None
-        L = _trace(cs, pix[r], idx, stats, should_abort, part)
-        accumulate(r, np.ascontiguousarray(L, np.float64), total, sum_y, sum_y2, scratch)
-        if aovs:
-            for c in range(3):
-                aov["albedo"][:, c] += np.bincount(r, weights=part["albedo"][:, c], minlength=P)
-                aov["N"][:, c] += np.bincount(r, weights=part["N"][:, c], minlength=P)
-        n[rows] = upto
-
-    # 2. neighbour contrast: one sample per quadrant where the first pass shows an edge or noise, and
+    # neighbour contrast: one sample per quadrant where the first pass shows an edge or noise, and
     # min_spp everywhere
     hot = np.empty(P, bool)  # against the whole 3x3 neighbourhood
     contrast_kernel(np.ascontiguousarray(first[slots9], np.float64), np.array(s.threshold, np.float64),
                     s.contrast == "sum", hot)
     cap = int(s.max_spp)
-    upto = np.where(hot, min(max(4, s.min_spp), cap), s.min_spp)
-    if (upto > 1).any():
-        rows = np.flatnonzero(upto > 1)
-        add_samples(rows, upto[rows].astype(np.int64))
+    upto = np.where(hot, min(max(4, s.min_spp), cap), s.min_spp).astype(np.int64)
+    rows = np.flatnonzero(upto > 1)
+    if len(rows):
+        _add_samples(cs, st, rows, upto[rows], stats, should_abort)
+        estimate_rows(rows, st.n, st.n_half, st.total, st.half, st.one, HALF_SCALE, st.err)
+    return st, stats
 
-    # 3. error-driven doubling (only the pixels that took samples get a new estimate)
-    err = np.empty(P)
-    estimate_rows(np.arange(P), n, sum_y, sum_y2, prior, PRIOR_WEIGHT, err)
-    while True:
-        rows = np.flatnonzero((err > s.target_error) & (n < cap))
-        if not len(rows):
+
+def refining(st: PixelState, target: float, max_spp: int) -> np.ndarray:
+    """Return (P,) bool: the pixels whose estimate is above `target` and that may still take samples."""
+    return (st.err > target) & (st.n < max_spp)
+
+
+def neighbour_rows(cs: CompiledScene, pix: np.ndarray, among: np.ndarray) -> np.ndarray:
+    """Return (P, 8) int64: the row of each neighbour of pixels `pix` in the ascending pixel indices `among`,
+    -1 where `among` does not hold it (in ``_NEIGHBOURS`` order, clamped at the image border)."""
+    nb = _neighbours(cs, np.asarray(pix, np.int64))
+    pos = np.minimum(np.searchsorted(among, nb), max(len(among) - 1, 0))
+    found = (among[pos] == nb) if len(among) else np.zeros(nb.shape, bool)
+    return np.where(found, pos, -1)
+
+
+def refine_round(cs: CompiledScene, st: PixelState, target: float, max_spp: int, update: np.ndarray | None = None,
+                 halo: tuple[np.ndarray, np.ndarray] | None = None, neighbours: np.ndarray | None = None,
+                 should_abort=None) -> tuple[PixelState, Counter]:
+    """Return (state, stats) after one refinement round of the pixels of `st` (which is not modified).
+
+    Every pixel that is refining (:func:`refining`) or has a refining neighbour doubles its samples (up to
+    `max_spp`).  Its neighbours' flags come from `st` itself, or for pixels `st` does not hold from `halo`
+    = (pixel indices (H,) ascending, their refining flags (H,) bool after the previous round).
+
+    Parameters
+    ----------
+    update : (P,) bool, the pixels this round may refine (default all); every neighbour of each must be in
+        `st` or `halo` (ValueError otherwise)
+    neighbours : (P, 8) int64 rows of the neighbours in `st` (:func:`neighbour_rows`, a caller's cache), or None
+    """
+    P = len(st.pix)
+    flags = refining(st, target, max_spp)
+    upd = np.arange(P) if update is None else np.flatnonzero(update)
+    if neighbours is None:
+        nrow = neighbour_rows(cs, st.pix[upd], st.pix)
+    else:
+        nrow = neighbours[upd]
+    nflag = np.zeros(nrow.shape, bool)
+    inside = nrow >= 0
+    nflag[inside] = flags[nrow[inside]]
+    if not inside.all():
+        miss = ~inside
+        hp = np.zeros(0, np.int64) if halo is None else np.asarray(halo[0], np.int64)
+        hrow = neighbour_rows(cs, st.pix[upd], hp)
+        if (hrow[miss] < 0).any():
+            p = st.pix[upd][np.flatnonzero((hrow < 0) & miss)[0] // 8]
+            raise ValueError(f"refine_round: a neighbour of pixel ({p % cs.width}, {p // cs.width}) is neither in the "
+                             "state nor in the halo")
+        nflag[miss] = np.asarray(halo[1], bool)[hrow[miss]]
+    grow = (flags[upd] | nflag.any(axis=1)) & (st.n[upd] < max_spp)
+    rows = upd[grow]
+    stats: Counter = Counter()
+    if not len(rows):
+        return st, stats
+    st = st.copy()
+    _add_samples(cs, st, rows, np.minimum(2 * st.n[rows], max_spp), stats, should_abort)
+    estimate_rows(rows, st.n, st.n_half, st.total, st.half, st.one, HALF_SCALE, st.err)
+    stats["progressive_rounds"] += 1
+    return st, stats
+
+
+def max_rounds(min_spp: int, max_spp: int) -> int:
+    """Return the most refinement rounds a pixel can take: doublings from min_spp (at most max_spp) to max_spp."""
+    n, r = max(1, min(min_spp, max_spp)), 0
+    while n < max_spp:
+        n, r = min(2 * n, max_spp), r + 1
+    return r
+
+
+def _distances(cs: CompiledScene, pix: np.ndarray, reach: int) -> tuple[np.ndarray, np.ndarray]:
+    """Return (region (Q,) ascending pixel indices, their Chebyshev distance to `pix` (Q,)): every pixel
+    within `reach` pixels of one of `pix` (inside the image)."""
+    xs, ys = pix % cs.width, pix // cs.width
+    x0, y0 = max(int(xs.min()) - reach, 0), max(int(ys.min()) - reach, 0)
+    x1, y1 = min(int(xs.max()) + reach + 1, cs.width), min(int(ys.max()) + reach + 1, cs.height)
+    cur = np.zeros((y1 - y0, x1 - x0), bool)
+    cur[ys - y0, xs - x0] = True
+    dist = np.where(cur, 0, reach + 1).astype(np.int16)
+    for k in range(1, reach + 1):
+        grown = cur.copy()
+        grown[1:] |= cur[:-1]
+        grown[:-1] |= cur[1:]
+        wide = grown.copy()
+        wide[:, 1:] |= grown[:, :-1]
+        wide[:, :-1] |= grown[:, 1:]
+        dist[wide & ~cur] = k
+        cur = wide
+    ry, rx = np.nonzero(dist <= reach)
+    return (ry + y0).astype(np.int64) * cs.width + (rx + x0), dist[ry, rx].astype(np.int64)
+
+
+def sample_progressive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abort=None, aovs: bool = False):
+    """Return (rgb (P, 3), samples (P,) int32, capped (P,) bool, stats, error (P,) float32, aov) for pixels (xs, ys).
+
+    `error` is each pixel's final error estimate (of its displayed colour, worst channel); `capped` marks
+    pixels that reached ``max_spp`` with the estimate still above ``target_error``.  `aov` is None, or
+    with `aovs` a dict of per-pixel AOVs: ``albedo`` and ``N`` (P, 3) averaged over the pixel's samples,
+    ``Z`` and ``id`` (P,) of its first sample.
+
+    Runs :func:`first_pass` on every pixel within R pixels of (xs, ys) and round r of :func:`refine_round`
+    on those within R - r (R = :func:`max_rounds`): what a pixel's rounds read of its neighbours is then
+    exactly what the whole image's render gives them.
+    """
+    s = cs.scene.sampling
+    cap = int(s.max_spp)
+    xs = np.asarray(xs, np.int64)
+    ys = np.asarray(ys, np.int64)
+    pix = ys * cs.width + xs
+    R = max_rounds(s.min_spp, cap)
+    region, dist = _distances(cs, pix, R)
+    st, stats = first_pass(cs, region, should_abort, aovs)
+    nrows = neighbour_rows(cs, region, region)
+    for r in range(1, R + 1):
+        st, more = refine_round(cs, st, s.target_error, cap, update=dist <= R - r, neighbours=nrows,
+                                should_abort=should_abort)
+        if not more:  # nothing refined: the pixels nearer the batch, a subset, have nothing to do either
             break
-        add_samples(rows, np.minimum(2 * n[rows], cap))
-        stats["progressive_rounds"] += 1
-        estimate_rows(rows, n, sum_y, sum_y2, prior, PRIOR_WEIGHT, err)
+        stats.update(more)
+    rows = np.searchsorted(region, pix)
+    n = st.n[rows]
+    err = st.err[rows]
     capped = (err > s.target_error) & (n >= cap)
+    aov = None
     if aovs:
-        aov["albedo"] /= n[:, None]
-        aov["N"] /= n[:, None]
-    return total / n[:, None], n.astype(np.int32), capped, stats, err.astype(np.float32), aov
+        aov = {"albedo": st.albedo[rows] / n[:, None], "N": st.normal[rows] / n[:, None], "Z": st.depth[rows],
+               "id": st.obj[rows]}
+    return st.total[rows] / n[:, None], n.astype(np.int32), capped, stats, err.astype(np.float32), aov

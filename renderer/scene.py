@@ -471,16 +471,18 @@ class Sampling(Model):
     ``uniform``: `spp` samples per pixel.  ``adaptive``: 4 stratified samples per pixel (its quadrants),
     quadrants split while their contrast is high.  ``progressive``: `min_spp` samples per pixel (default one);
     pixels that differ from their neighbours by more than `threshold` get at least four (one per quadrant);
-    then every pixel whose estimated error exceeds `target_error` doubles its samples, up to `max_spp`
-    (renderer/progressive.py).
+    then every pixel whose estimated error exceeds `target_error`, and every neighbour of such a pixel,
+    doubles its samples, up to `max_spp` (renderer/progressive.py).
     """
 
     mode: Literal["adaptive", "uniform", "progressive"] = "adaptive"
     spp: Annotated[int, Strict(), Field(ge=1, le=LIMITS["max_spp"], description="uniform mode: samples per pixel")] = 4
     target_error: Annotated[float, Strict(), Field(
         gt=0, le=1, allow_inf_nan=False,
-        description="progressive mode: stop refining a pixel once the standard error of its displayed (sRGB) "
-        "colour (worst channel) is below this (0..1 display range; 0.004 is about one 8-bit level)")] = 0.01
+        description="progressive mode: stop refining a pixel once the expected error of its displayed (sRGB) "
+        "colour, worst channel, is below this and its neighbours' too (0..1 display range; 0.004 is about one "
+        "8-bit level). The estimate compares the pixel's mean with the mean of its first half of samples, which "
+        "respects their stratification")] = 0.01
     max_spp: Annotated[int, Strict(), Field(ge=1, le=LIMITS["max_spp"], description="progressive mode: most samples per pixel")] = 64
     min_spp: Annotated[int, Strict(), Field(
         ge=1, le=LIMITS["max_spp"],

@@ -62,7 +62,8 @@ class TileResult:
         Ray counts by kind (camera, shadow, reflection, refraction, glossy, translucent,
         volume_steps, ...) and stage entries (e.g. ``stage_texture``).
     error : (h, w) float32 or None
-        Progressive sampling's per-pixel error estimate (standard error of the displayed luminance).
+        Progressive sampling's per-pixel error estimate: the expected error of the displayed colour, worst
+        channel (renderer/progressive.py).
     aovs : dict[str, ndarray] or None
         First-hit AOVs when asked for: ``albedo``, ``N`` (h, w, 3); ``Z``, ``id`` (h, w).
     """

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from renderer.adaptive import sample_uniform
-from renderer.progressive import (PRIOR_WEIGHT, accumulate, display_luminance, display_srgb, estimate_rows,
-                                  first_pass_stats, sample_progressive)
+from renderer.progressive import (HALF_SCALE, ONE_SCALE, TEX_SCALE, PixelState, accumulate, display_luminance, display_srgb,
+                                  estimate_rows, first_pass, max_rounds, neighbour_rows, one_sample_errors, refine_round,
+                                  refining, sample_progressive)
 from renderer.scene import SceneError, parse_scene
 
 from .helpers import compiled, scene_doc
@@ -44,10 +45,11 @@ def test_flat_regions_stay_at_one_sample_and_noisy_ones_refine():
     assert ((err <= 0.01) | (n.ravel() == 32)).all()
     assert np.array_equal(capped, (err > 0.01) & (n.ravel() == 32))
     assert int(stats["camera"]) == n.sum()  # the whole image: the neighbours' first pass is the pixels' own
-    # a tile traces the first pass of its one-pixel apron too
+    # a tile also samples the pixels around it whose rounds its pixels' rounds read (the apron)
     tile = (xs >= 10) & (xs < 20) & (ys >= 10) & (ys < 20)
     t = sample_progressive(cs, xs[tile], ys[tile])
-    assert int(t[3]["camera"]) == t[1].sum() + 4 * 10 + 4
+    assert int(t[3]["camera"]) > t[1].sum()
+    assert np.array_equal(t[1], n.ravel()[tile])
     assert set(np.unique(n)) <= {1, 2, 4, 8, 16, 32}
 
 
@@ -133,7 +135,8 @@ def test_an_edge_between_colours_of_equal_luminance_is_refined():
     mixed = np.flatnonzero(((rgb[:, 0] > 0.01) & (rgb[:, 1] > 0.01)).reshape(cs.height, cs.width).any(axis=0))
     refined = np.flatnonzero((n > 1).any(axis=0))
     assert len(mixed) == 1  # the edge crosses one column of pixels
-    assert len(refined) and set(refined) <= set(range(mixed[0] - 1, mixed[0] + 2))  # it, and its neighbours
+    # it, its neighbours (their first samples differ from its), and theirs (refinement dilates by a pixel)
+    assert len(refined) and set(refined) <= set(range(mixed[0] - 2, mixed[0] + 3))
     assert (n[:, mixed[0]] > 1).all()
 
 
@@ -154,67 +157,201 @@ def test_a_horizontal_edge_refines_the_rows_on_both_sides():
     mixed = np.flatnonzero(((rgb[:, 0] > 0.01) & (rgb[:, 1] > 0.01)).reshape(cs.height, cs.width).any(axis=1))
     assert len(mixed) == 1  # the edge crosses one row of pixels
     refined = np.flatnonzero((n > 1).any(axis=1))
-    assert set(refined) <= {mixed[0] - 1, mixed[0], mixed[0] + 1}
+    assert set(refined) <= set(range(mixed[0] - 2, mixed[0] + 3))  # contrast, then one pixel of dilation
     assert {mixed[0] - 1, mixed[0] + 1} <= set(refined)
 
 
-# --------------------------------------------------------------------------- the bookkeeping kernels
-
-def _radiance(rng, shape):
-    # linear values below 0, in [0, 1], above 1 and exactly 0, where the display clip and power branch
-    v = rng.uniform(-0.2, 1.5, shape)
-    v[rng.random(shape) < 0.1] = 0.0
-    v[rng.random(shape) < 0.05] = 1e-4  # under the sRGB curve's linear toe
-    return v
+# --------------------------------------------------------------------------- the error estimate
 
 
-def test_the_first_pass_kernel_gives_the_numpy_prior_and_sums():
-    rng = np.random.default_rng(11)
-    first = _radiance(rng, (500, 3))
-    slots = rng.integers(0, 500, (300, 9))
-    prior, sum_y, sum_y2 = np.empty((300, 3)), np.empty((300, 3)), np.empty((300, 3))
-    first_pass_stats(first, slots, prior, sum_y, sum_y2)
-    y9 = display_srgb(first[slots])  # (300, 9, 3): the definitions
-    np.testing.assert_allclose(prior, y9.var(axis=1, ddof=1), rtol=1e-12, atol=1e-15)
-    # numpy's power may run a SIMD loop (AVX-512) that rounds differently from libm's pow, which the kernel
-    # calls: the same values to within an ulp or two, not always to the bit
-    np.testing.assert_array_max_ulp(sum_y, y9[:, 0], maxulp=2)
-    np.testing.assert_array_max_ulp(sum_y2, y9[:, 0] ** 2, maxulp=4)
+def _disc_estimates(n, pixels=4096, seed=5):
+    # (actual, estimated) display error of `pixels` n-sample Owen-scrambled Sobol estimates, one per pixel, of a
+    # known integral: a lit disc (random centre and radius, inside the pixel) with a linear shading gradient on
+    # a dark ground -- an edge, whose net error falls as n^-0.75, and a smooth part, the mix a pixel on a
+    # silhouette sees.  The estimates are the half-buffer's, from each pixel's first n / 2 samples.
+    from renderer.sobol import DimPair, sample_2d_np
+
+    rng = np.random.default_rng(seed)
+    r = rng.uniform(0.15, 0.4, pixels)
+    cx, cy = rng.uniform(r, 1 - r), rng.uniform(r, 1 - r)
+    a, b, c = rng.uniform(0.1, 0.6, pixels), rng.uniform(-0.3, 0.3, pixels), rng.uniform(-0.3, 0.3, pixels)
+    keys = np.repeat(np.arange(pixels, dtype=np.uint64) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(seed), n)
+    u, v = (x.reshape(pixels, n) for x in sample_2d_np(keys, np.tile(np.arange(n), pixels), DimPair.FILM))
+    inside = (u - cx[:, None]) ** 2 + (v - cy[:, None]) ** 2 < (r * r)[:, None]
+    f = 0.05 + inside * (a[:, None] + b[:, None] * (u - 0.5) + c[:, None] * (v - 0.5))
+    true_value = 0.05 + np.pi * r * r * (a + b * (cx - 0.5) + c * (cy - 0.5))  # a linear function: its centre value
+    vals = np.repeat(f[..., None], 3, axis=2)  # a grey integrand
+    total, half = vals.sum(axis=1), vals[:, :n // 2].sum(axis=1)
+    err = np.empty(pixels)
+    estimate_rows(np.arange(pixels), np.full(pixels, n), np.full(pixels, n // 2), total, half, np.zeros(pixels),
+                  HALF_SCALE, err)
+    stderr = np.sqrt(display_srgb(f).var(axis=1, ddof=1) / n)  # what a variance-based estimate would say
+    return np.abs(display_srgb(total[:, 0] / n) - display_srgb(true_value)), err, stderr
 
 
-def test_the_accumulation_kernel_sums_like_bincount():
-    rng = np.random.default_rng(12)
-    P = 200
-    total, sum_y, sum_y2 = rng.random((P, 3)), rng.random((P, 3)), rng.random((P, 3))
-    want = [total.copy(), sum_y.copy(), sum_y2.copy()]
-    r = np.sort(rng.integers(0, P, 1500))  # pixels repeat, as a round's samples do
-    L = _radiance(rng, (1500, 3))
-    y = display_srgb(L)
-    for c in range(3):  # what the kernel replaced, to the bit
-        want[0][:, c] += np.bincount(r, weights=L[:, c], minlength=P)
-        want[1][:, c] += np.bincount(r, weights=y[:, c], minlength=P)
-        want[2][:, c] += np.bincount(r, weights=y[:, c] * y[:, c], minlength=P)
-    scratch = np.zeros((P, 9))
-    accumulate(r, L, total, sum_y, sum_y2, scratch)
-    np.testing.assert_array_equal(total, want[0])  # the radiance sums: the same order of additions, to the bit
-    for got, exp in zip((sum_y, sum_y2), want[1:]):  # through pow, which numpy may round differently (see above)
-        np.testing.assert_allclose(got, exp, rtol=1e-14, atol=0)
-    assert not scratch.any()  # left zero for the next round
+@pytest.mark.parametrize("n", [8, 16, 64])
+def test_the_half_buffer_estimate_is_calibrated_on_a_stratified_estimator_of_a_known_integral(n):
+    actual, est, stderr = _disc_estimates(n)
+    assert (est > 0).all()
+    ratio = np.median(actual / est)
+    assert 0.67 <= ratio <= 1.5, ratio
+    # the standard error of the samples, which takes them as independent, overstates a net's error more and more
+    # as n grows (the test tells the two apart)
+    if n == 64:
+        assert np.median(actual / stderr) < 0.5
 
 
-def test_the_estimate_kernel_updates_only_its_rows():
+def test_the_estimate_kernel_updates_only_its_rows_and_uses_the_one_sample_estimate_below_two():
     rng = np.random.default_rng(13)
     P = 100
     n = rng.integers(1, 64, P)
-    y = rng.random((P, 3))
-    sum_y = y * n[:, None]
-    sum_y2 = sum_y * y + rng.random((P, 3)) * n[:, None] * 0.01
-    prior = rng.random((P, 3)) * 0.01
+    n_half = n // 2
+    total = rng.random((P, 3)) * n[:, None]
+    half = rng.random((P, 3)) * n_half[:, None]
+    one = rng.random(P)
     err = np.full(P, -1.0)
     rows = np.flatnonzero(rng.random(P) < 0.5)
-    estimate_rows(rows, n, sum_y, sum_y2, prior, PRIOR_WEIGHT, err)
-    nn = n[:, None]
-    mean = sum_y / nn
-    var = (np.maximum(sum_y2 - nn * mean * mean, 0.0) + PRIOR_WEIGHT * prior) / (nn - 1 + PRIOR_WEIGHT)
-    np.testing.assert_allclose(err[rows], np.sqrt(var.max(axis=1) / n)[rows], rtol=1e-13)
+    estimate_rows(rows, n, n_half, total, half, one, HALF_SCALE, err)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d = np.abs(display_srgb(total / n[:, None]) - display_srgb(half / n_half[:, None])).max(axis=1)
+        want = np.where(n >= 2, HALF_SCALE * d * np.sqrt(n_half / (n - n_half)), one)
+    np.testing.assert_allclose(err[rows], want[rows], rtol=1e-12)
     assert (np.delete(err, rows) == -1.0).all()
+
+
+def test_the_one_sample_estimate_ignores_a_gradient_and_sees_noise():
+    # pixel 0 in the middle of a linear ramp (no error in one sample), pixel 1 an outlier among its neighbours
+    order = [4, 0, 1, 2, 3, 5, 6, 7, 8]  # self, then the neighbours in (-1,-1), (0,-1), ... order of a 3x3 ramp
+    grid = np.array([[0.10, 0.15, 0.20], [0.15, 0.20, 0.25], [0.20, 0.25, 0.30]])
+    first = np.concatenate([display_inv(grid.ravel()[order]), display_inv(np.array([0.8, 0.2, 0.3, 0.25, 0.35,
+                                                                                   0.3, 0.2, 0.4, 0.3]))])
+    first = np.repeat(first[:, None], 3, axis=1)
+    slots = np.array([np.arange(9), 9 + np.arange(9)])
+    out = np.empty(2)
+    one_sample_errors(first, np.full((18, 3), 0.5), np.zeros(18), slots, ONE_SCALE, TEX_SCALE, out)
+    assert out[0] < 1e-9 and out[1] > 0.1
+    # a texture that the albedo explains is not error: the same outlier with an albedo that follows it
+    one_sample_errors(first, first.copy(), np.zeros(18), slots, ONE_SCALE, TEX_SCALE, out)
+    assert out[1] < 1e-9
+    # and detail hidden under the footprint of a filtered texture lookup is
+    detail = np.zeros(18)
+    detail[0] = 0.5
+    one_sample_errors(first, np.full((18, 3), 0.5), detail, slots, ONE_SCALE, TEX_SCALE, out)
+    want = TEX_SCALE * (display_srgb(first[0, 0] * 1.5) - display_srgb(first[0, 0]))
+    assert want > 0.01 and abs(out[0] - want) < 1e-12
+
+
+def display_inv(y):
+    # linear values whose displayed value is y (the inverse of display_srgb in (0, 1))
+    y = np.asarray(y, np.float64)
+    return np.where(y <= 0.04045, y / 12.92, ((y + 0.055) / 1.055) ** 2.4)
+
+
+def test_the_accumulation_kernel_sums_like_bincount_and_fills_the_half_buffer_below_h():
+    rng = np.random.default_rng(12)
+    P = 200
+    total, half = rng.random((P, 3)), rng.random((P, 3))
+    want_t, want_h = total.copy(), half.copy()
+    r = np.sort(rng.integers(0, P, 1500))  # pixels repeat, as a round's samples do
+    idx = rng.integers(0, 16, 1500)
+    h = rng.integers(0, 16, P)
+    L = rng.uniform(-0.2, 1.5, (1500, 3))
+    low = idx < h[r]
+    for c in range(3):  # what the kernel replaced, to the bit
+        want_t[:, c] += np.bincount(r, weights=L[:, c], minlength=P)
+        want_h[:, c] += np.bincount(r[low], weights=L[low, c], minlength=P)
+    scratch = np.zeros((P, 6))
+    accumulate(r, idx, L, h, total, half, scratch)
+    np.testing.assert_array_equal(total, want_t)
+    np.testing.assert_array_equal(half, want_h)
+    assert not scratch.any()  # left zero for the next round
+
+
+def test_the_half_buffer_is_the_prefix_before_the_last_doubling():
+    cs = _cs(target_error=1e-6, max_spp=16)
+    xs, ys = _pixels(cs)
+    pix = ys * cs.width + xs
+    st, _ = first_pass(cs, pix)
+    for _ in range(max_rounds(1, 16)):
+        before = st
+        st, more = refine_round(cs, st, 1e-6, 16)
+        grew = st.n > before.n
+        # a pixel that doubled keeps its old sum as its half-buffer (a stratified prefix of its sequence)
+        np.testing.assert_array_equal(st.half[grew], before.total[grew])
+        assert (st.n_half[grew] == before.n[grew]).all()
+    assert (st.n == 16).all() or (st.n[st.err > 1e-6] == 16).all()
+    # the first pass's jump to four samples takes the first two as its half
+    st0, _ = first_pass(cs, pix)
+    four = st0.n == 4
+    assert four.any() and (st0.n_half[four] == 2).all()
+
+
+# --------------------------------------------------------------------------- the passes
+
+
+def test_refinement_dilates_to_the_neighbours_of_unconverged_pixels():
+    # a state where one pixel is far from converged and everything else is converged: a round refines
+    # that pixel and its eight neighbours, nothing else
+    cs = _cs(target_error=0.01, max_spp=16)
+    xs, ys = _pixels(cs)
+    pix = ys * cs.width + xs
+    st, _ = first_pass(cs, pix)
+    st = st._replace(err=np.zeros(len(pix)), one=np.zeros(len(pix)), n=np.full(len(pix), 2),
+                     n_half=np.ones(len(pix), np.int64), half=st.total / 1, total=st.total * 2)
+    centre = 12 * cs.width + 20
+    st.err[np.searchsorted(st.pix, centre)] = 1.0
+    out, stats = refine_round(cs, st, 0.01, 16)
+    grew = out.pix[out.n > st.n]
+    want = {(12 + dy) * cs.width + 20 + dx for dy in (-1, 0, 1) for dx in (-1, 0, 1)}
+    assert set(grew.tolist()) == want and stats["progressive_rounds"] == 1
+    assert (st.n == 2).all()  # the input state is not modified
+
+
+def test_passes_over_tiles_with_a_halo_give_the_one_shot_image():
+    # what a scheduler that stores each tile's state between passes does: pass 0 per tile, then each round
+    # per tile with its neighbours' refining flags (the one-pixel border of the adjacent tiles) as the halo
+    cs = _cs(target_error=0.01, max_spp=16)
+    xs, ys = _pixels(cs)
+    whole = sample_progressive(cs, xs, ys)
+    tiles = [(x0, y0) for y0 in range(0, cs.height, 8) for x0 in range(0, cs.width, 16)]
+
+    def tile_pix(x0, y0):
+        ty, tx = np.mgrid[y0:min(y0 + 8, cs.height), x0:min(x0 + 16, cs.width)]
+        return np.sort((ty * cs.width + tx).ravel())
+
+    states = {t: first_pass(cs, tile_pix(*t))[0] for t in tiles}
+    for _ in range(max_rounds(1, 16)):
+        flags = np.zeros(cs.width * cs.height, bool)  # after the previous pass, every tile's
+        for st in states.values():
+            flags[st.pix] = refining(st, 0.01, 16)
+        new = {}
+        for t, st in states.items():
+            nb = np.unique(neighbour_rows(cs, st.pix, np.arange(cs.width * cs.height)))
+            halo = np.setdiff1d(nb, st.pix)
+            new[t] = refine_round(cs, st, 0.01, 16, halo=(halo, flags[halo]))[0]
+        states = new
+    rgb = np.zeros((cs.width * cs.height, 3))
+    n = np.zeros(cs.width * cs.height, np.int64)
+    err = np.zeros(cs.width * cs.height)
+    for st in states.values():
+        rgb[st.pix], n[st.pix], err[st.pix] = st.total / st.n[:, None], st.n, st.err
+    order = ys * cs.width + xs
+    assert np.array_equal(rgb[order], whole[0]) and np.array_equal(n[order], whole[1])
+    assert np.array_equal(err[order].astype(np.float32), whole[4])
+    with pytest.raises(ValueError, match="neither in the state nor in the halo"):
+        refine_round(cs, states[tiles[0]], 1e-9, 16)
+
+
+def test_the_state_is_plain_numpy_arrays():
+    cs = _cs(target_error=0.01, max_spp=8)
+    st, _ = first_pass(cs, np.arange(40), aovs=True)
+    assert isinstance(st, PixelState)
+    assert all(isinstance(a, np.ndarray) for a in st)
+    saved = {k: np.array(v) for k, v in st._asdict().items()}  # as np.savez would store it
+    again = PixelState(**saved)
+    out1, _ = refine_round(cs, st, 0.01, 8, update=np.isin(st.pix, np.arange(40)[1:-1] + 0) & (st.pix % cs.width > 0)
+                           & (st.pix % cs.width < 39) & (st.pix // cs.width == 0), halo=(np.arange(40, 80), np.ones(40, bool)))
+    out2, _ = refine_round(cs, again, 0.01, 8, update=np.isin(st.pix, np.arange(40)[1:-1] + 0) & (st.pix % cs.width > 0)
+                           & (st.pix % cs.width < 39) & (st.pix // cs.width == 0), halo=(np.arange(40, 80), np.ones(40, bool)))
+    for a, b in zip(out1, out2):
+        assert np.array_equal(a, b)
