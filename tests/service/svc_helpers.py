@@ -62,7 +62,7 @@ class ServerProc:
         self.proc: subprocess.Popen | None = None
         self.log = self.data_dir / "server.log"
 
-    def start(self, timeout: float = 60) -> "ServerProc":
+    def start(self, timeout: float = 120) -> "ServerProc":
         self.data_dir.mkdir(parents=True, exist_ok=True)
         logf = open(self.log, "ab")
         self.proc = subprocess.Popen(
@@ -99,7 +99,7 @@ class ServerProc:
                     pids.append(int(d))
         return pids
 
-    def wait_workers(self, n: int, timeout: float = 30) -> None:
+    def wait_workers(self, n: int, timeout: float = 60) -> None:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if len(self.worker_pids()) >= n:

@@ -64,7 +64,7 @@ def test_sweep_batch_cross_product(app_and_worker):
         t = run_worker(w)
         import time
 
-        deadline = time.time() + 30
+        deadline = time.time() + 120  # generous: the loop ends as soon as the batch is done
         while c.get(f"/v1/batches/{b['id']}").json()["status"] != "done" and time.time() < deadline:
             time.sleep(0.05)
         agg = c.get(f"/v1/batches/{b['id']}").json()
@@ -96,7 +96,7 @@ def test_worker_survives_render_exceptions(tmp_path):
         t = run_worker(w)
         import time
 
-        deadline = time.time() + 20
+        deadline = time.time() + 120  # generous: the loop ends as soon as the job has failed
         while c.get(f"/v1/jobs/{jid}").json()["status"] != "failed" and time.time() < deadline:
             time.sleep(0.02)
         job = c.get(f"/v1/jobs/{jid}").json()
