@@ -31,6 +31,7 @@ from .errors import RenderAborted
 from .film import Film
 from .memory import keep_freed_memory
 from .scene import Scene
+from .stats import first_pass_samples
 from .tiles import Tile, TileResult, split_tiles
 from .wavefront import miss_aovs
 
@@ -138,16 +139,14 @@ def plan_batches(compiled: CompiledScene, tiles: Sequence[Tile], workers: int = 
                  batch_samples: int = WAVEFRONT_SAMPLES) -> list[list[Tile]]:
     """Return the tiles grouped into batches of about `batch_samples` first-pass camera samples.
 
-    A pixel's first pass is `spp` samples (uniform) or its four quadrant samples (adaptive).  With
+    A pixel's first pass is `renderer.stats.first_pass_samples` (e.g. its four quadrant samples).  With
     several workers there are at least `workers` batches (when there are that many tiles).  Batch
     b holds every n-th tile from tile b, so each batch samples the whole image and the batches
     cost about the same.
     """
     if not tiles:
         return []
-    s = compiled.scene.sampling
-    per_pixel = {"uniform": s.spp, "progressive": 1}.get(s.mode, 4)
-    total = sum(t.width * t.height for t in tiles) * per_pixel
+    total = sum(t.width * t.height for t in tiles) * first_pass_samples(compiled.scene.sampling)
     n = max(1, round(total / max(int(batch_samples), 1)))
     if workers > 1:
         n = max(n, workers)

@@ -28,3 +28,13 @@ def max_samples_per_pixel(sampling) -> int:
     if sampling.mode == "progressive":
         return int(sampling.max_spp)
     return int(4 ** (sampling.max_depth + 1))
+
+
+def first_pass_samples(sampling) -> int:
+    """Return the camera samples one pixel takes in its first pass: spp (uniform), min_spp (progressive), 4
+    (adaptive: one per quadrant); a batch's work is its pixels times this, wherever batches are planned."""
+    if sampling.mode == "uniform":
+        return int(sampling.spp)
+    if sampling.mode == "progressive":
+        return int(sampling.min_spp)
+    return 4

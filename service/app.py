@@ -11,7 +11,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 
-from . import datacache, idempotency, results
+from . import datacache, idempotency, results, stagelog
 from .api import assets, batches, health, jobs, meta
 from .deps import problems_from_errors, problems_response
 from .events import EventHub
@@ -93,6 +93,18 @@ class BodyLimit:
         await send({"type": "http.response.body", "body": body})
 
 
+async def housekeeping(queue, interval: float = 0.5) -> None:
+    """Run the store's background maintenance (QueueBackend.housekeeping) every `interval` seconds."""
+    while True:
+        try:
+            await asyncio.to_thread(queue.housekeeping)
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:  # an unavailable store: the next round tries again
+            log.debug("housekeeping: %s", exc)
+        await asyncio.sleep(interval)
+
+
 async def write_finals(queue, settings: Settings, interval: float = 0.5) -> None:
     """Shared brokers (Redis): write the final images of newly done jobs into this API's data directory, then let
     the broker expire their tile results (workers on other machines cannot write files the API serves)."""
@@ -125,12 +137,15 @@ async def collect_data_files(queue, settings: Settings) -> None:
 def create_app(settings: Settings | None = None, queue: QueueBackend | None = None, supervisor=None) -> FastAPI:
     settings = settings or Settings()
     settings.ensure_dirs()
+    if settings.stage_log and not stagelog.enabled():
+        stagelog.configure(settings.stage_log)
     queue = queue if queue is not None else open_queue(settings)
     hub = EventHub(queue)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
-        tasks = [asyncio.create_task(hub.run()), asyncio.create_task(collect_data_files(queue, settings))]
+        tasks = [asyncio.create_task(hub.run()), asyncio.create_task(collect_data_files(queue, settings)),
+                 asyncio.create_task(housekeeping(queue))]
         if queue.shared:
             tasks.append(asyncio.create_task(write_finals(queue, settings)))
         try:
@@ -140,14 +155,16 @@ def create_app(settings: Settings | None = None, queue: QueueBackend | None = No
                 task.cancel()
                 with contextlib.suppress(asyncio.CancelledError, Exception):
                     await task
+            hub.close()
 
     app = FastAPI(title="Tessera render service", version="1.0", lifespan=lifespan, docs_url=None, redoc_url=None,
                   description="Submit scenes, follow their tiles live, download images. See service/STREAMS.md.")
     app.state.settings = settings
     app.state.queue = queue
     app.state.hub = hub
+    app.state.bell = queue.doorbell()  # rings the workers when there is new work
     app.state.assets = queue.asset_store(settings.assets_dir)
-    app.state.partials = results.PartialImages(max_pixels=2 * settings.max_job_pixels)
+    app.state.films = results.Films(max_pixels=2 * settings.max_job_pixels)
     app.state.supervisor = supervisor
     # read the whole store once: damage inside the file is reported by /healthz, not found job by job
     app.state.store_damage = queue.check()

@@ -101,8 +101,10 @@ class TesseraClient:
             body["denoise"] = True
         return self._check(self.http.post("/v1/jobs", json=body)).json()
 
-    def job(self, job_id: str) -> dict:
-        return self._check(self.http.get(f"/v1/jobs/{job_id}")).json()
+    def job(self, job_id: str, wait: float = 0.0) -> dict:
+        """Return the job; with `wait` > 0, once it changes (or `wait` seconds pass; a finished job at once)."""
+        params = {"wait": wait} if wait > 0 else None
+        return self._check(self.http.get(f"/v1/jobs/{job_id}", params=params)).json()
 
     def jobs(self, status: str | None = None, limit: int = 50, offset: int = 0) -> dict:
         params: dict[str, Any] = {"limit": limit, "offset": offset}
@@ -116,13 +118,19 @@ class TesseraClient:
     def delete(self, job_id: str) -> None:
         self._check(self.http.delete(f"/v1/jobs/{job_id}"))
 
-    def wait(self, job_id: str, progress: Callable[[dict], None] | None = None, poll: float = 0.2,
+    def wait(self, job_id: str, progress: Callable[[dict], None] | None = None, poll: float = 10.0,
              timeout: float | None = None) -> dict:
-        """Poll until the job is done/failed/cancelled; call `progress(job)` on every change."""
+        """Return the job once it is done/failed/cancelled; call `progress(job)` on every change.
+
+        Long-polls (``GET /v1/jobs/{id}?wait=``, at most `poll` seconds a request), so the answer comes when the
+        job finishes, not at the next of a client's polls."""
         deadline = None if timeout is None else time.monotonic() + timeout
         last = None
+        wait = 0.0
         while True:
-            job = self.job(job_id)
+            if deadline is not None:
+                wait = min(wait, max(deadline - time.monotonic(), 0.0))
+            job = self.job(job_id, wait=wait)
             key = (job["status"], job["progress"]["tiles_done"])
             if progress is not None and key != last:
                 progress(job)
@@ -131,7 +139,8 @@ class TesseraClient:
                 return job
             if deadline is not None and time.monotonic() > deadline:
                 raise TimeoutError(f"job {job_id} still {job['status']} after {timeout}s")
-            time.sleep(poll)
+            read = self.http.timeout.read  # a long poll must end well within the client's own read timeout
+            wait = poll if read is None else max(0.0, min(poll, read / 2))
 
     def image(self, job_id: str, kind: str = "image.png", partial: bool = False, aovs: bool = False,
               raw: bool = False) -> bytes:

@@ -13,14 +13,16 @@ import base64
 import json
 import logging
 import struct
+import threading
 import time
+from collections import OrderedDict
 from typing import Any
 
 import numpy as np
 
 from renderer.imageio import to_srgb8
 
-from . import tileblob
+from . import stagelog, tileblob
 from .queue import Event, JobRecord, QueueBackend
 
 log = logging.getLogger("tessera.events")
@@ -28,12 +30,72 @@ log = logging.getLogger("tessera.events")
 FRAME_MAGIC = b"TSF1"
 
 
+class FrameCache:
+    """Encoded stream frames of recent events by (job id, seq, wire format), up to `max_bytes` in all.
+
+    Every client that streams a job gets the same bytes for an event, so a tile's frame is encoded (and its
+    result read from the store) once, not once per connected client."""
+
+    def __init__(self, max_bytes: int = 64 * 1024 * 1024):
+        self.max_bytes = max_bytes
+        self._frames: OrderedDict[tuple[str, int, str], bytes | str] = OrderedDict()
+        self._bytes = 0
+        self._lock = threading.Lock()
+        self.hits = self.misses = 0
+
+    def get(self, key: tuple[str, int, str]) -> bytes | str | None:
+        with self._lock:
+            frame = self._frames.get(key)
+            if frame is None:
+                self.misses += 1
+                return None
+            self._frames.move_to_end(key)
+            self.hits += 1
+            return frame
+
+    def put(self, key: tuple[str, int, str], frame: bytes | str) -> None:
+        with self._lock:
+            if key in self._frames:
+                return
+            self._frames[key] = frame
+            self._bytes += len(frame)
+            while self._bytes > self.max_bytes and len(self._frames) > 1:
+                _, old = self._frames.popitem(last=False)
+                self._bytes -= len(old)
+
+
 class EventHub:
-    def __init__(self, queue: QueueBackend, interval: float = 0.05):
+    """Wakes the streams of jobs that have new events: it follows the queue's change log, polling it at once
+    when a worker rings the API's doorbell (service/doorbell.py) and at least every `interval` seconds."""
+
+    def __init__(self, queue: QueueBackend, interval: float | None = None):
         self.queue = queue
-        self.interval = interval
+        self.bell = None  # the API's doorbell, opened by `run`
+        self._interval = interval
         self._watch: dict[str, asyncio.Event] = {}
         self.streams = 0
+        self.frames = FrameCache()
+
+    def frame(self, ev: Event, fmt: str) -> bytes | str:
+        """Return event `ev` encoded for the wire format `fmt` ("sse" or "ws"), from the cache when another
+        client had it encoded already (blocking: the store is read for a tile event; call it in a thread)."""
+        key = (ev.job_id, ev.seq, fmt)
+        frame = self.frames.get(key)
+        if frame is None:
+            blob = self.queue.tile_result(ev.job_id, ev.data["index"]) if ev.kind == "tile" else None
+            with stagelog.stage(ev.job_id, "stream.encode"):
+                frame = sse_event(ev, blob) if fmt == "sse" else ws_event(ev, blob)
+            self.frames.put(key, frame)
+        return frame
+
+    @property
+    def interval(self) -> float:
+        """Seconds between polls of the change log when no ring comes."""
+        if self._interval is not None:
+            return self._interval
+        # Without a doorbell that rings, the change log is all there is: poll it often.  With one, the poll is
+        # only the fallback for a ring that cannot reach us (workers in another network namespace).
+        return 0.25 if self.bell is not None and self.bell.rings else 0.05
 
     def watch(self, job_id: str) -> asyncio.Event:
         """An asyncio.Event set at the next new event of `job_id` (get it before reading the log)."""
@@ -43,6 +105,8 @@ class EventHub:
         return ev
 
     async def run(self) -> None:
+        if self.bell is None:
+            self.bell = self.queue.doorbell("api")
         gid = await asyncio.to_thread(self.queue.last_gid)
         while True:
             try:
@@ -58,7 +122,12 @@ class EventHub:
                 raise
             except Exception:
                 log.exception("event follower")
-            await asyncio.sleep(self.interval)
+            await asyncio.to_thread(self.bell.wait, self.interval)
+
+    def close(self) -> None:
+        if self.bell is not None:
+            self.bell.interrupt()
+            self.bell.close()
 
 
 def progress_of(job: JobRecord, t: float | None = None) -> dict[str, Any]:

@@ -23,7 +23,7 @@ from renderer.scene import ImageTexture, Mesh, Scene, SceneError, parse_scene
 from renderer.stats import max_samples_per_pixel
 from renderer.tiles import Tile, TileResult
 
-from . import datacache
+from . import datacache, stagelog
 from .assetstore import AssetStore
 
 RenderFn = Callable[[Scene, Tile, Callable[[], bool] | None, AssetResolver], tuple[TileResult, int]]
@@ -179,8 +179,11 @@ def real_render(scene: Scene, tile: Tile, should_abort, resolver: AssetResolver,
     from renderer.compile import get_compiled
     from renderer.render import render_tiles
 
-    compiled = get_compiled(scene, resolver)
-    result = render_tiles(compiled, [tile], should_abort, aovs=aovs)[0]
+    job = stagelog.current_job()
+    with stagelog.stage(job, "compile"):
+        compiled = get_compiled(scene, resolver)
+    with stagelog.stage(job, "trace", 1):
+        result = render_tiles(compiled, [tile], should_abort, aovs=aovs)[0]
     if should_abort is not None and should_abort():
         raise Aborted()
     return result, int(compiled.max_samples_per_pixel)
@@ -192,8 +195,11 @@ def real_render_batch(scene: Scene, tiles: list[Tile], should_abort, resolver: A
     from renderer.compile import get_compiled
     from renderer.render import render_tiles
 
-    compiled = get_compiled(scene, resolver)
-    results = render_tiles(compiled, tiles, should_abort, aovs=aovs)
+    job = stagelog.current_job()
+    with stagelog.stage(job, "compile"):
+        compiled = get_compiled(scene, resolver)
+    with stagelog.stage(job, "trace", len(tiles)):
+        results = render_tiles(compiled, tiles, should_abort, aovs=aovs)
     if should_abort is not None and should_abort():
         raise Aborted()
     return [(r, int(compiled.max_samples_per_pixel)) for r in results]

@@ -8,11 +8,13 @@ N.X/Y/Z, Z and id, named as renderer.wavefront.AOV_CHANNELS); a denoised job's i
 denoised image and raw.png, raw.exr, raw.ppm the render as traced (its image-aovs.exr also carries
 the raw render as raw.R/G/B, as ``tessera render --denoise`` writes it).
 
-They are written atomically (temp file + rename) by whoever needs them first — the worker that
-finished the last tile, or the API on the first request (so a restart between the last tile and the
-denoise still gives the denoised image) — under an exclusive lock on the job's folder, so the
-denoiser runs once: the denoised float image is image.exr's RGB, written first and read back by any
-later writer.  Without denoising, tiles are deterministic and any two writers produce the same bytes.
+Each file is written when it is first asked for (the API encodes only the image a request wants, from
+the job's film, which it keeps as tiles land: see `Films`), atomically (temp file + rename), under an
+exclusive lock on the job's folder.  The one costly step, denoising, runs once, eagerly, in the worker
+that finished the last tile (or on the first request, so a restart between the last tile and the
+denoise still gives the denoised image): the denoised float image is image.exr's RGB, written first
+and read back by any later writer.  Without denoising, tiles are deterministic and any two writers
+produce the same bytes.
 """
 
 from __future__ import annotations
@@ -118,8 +120,12 @@ def _locked(d: Path):
 
 def _write(d: Path, kind: str, data: bytes) -> None:
     tmp = d / f".{kind}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp"
-    tmp.write_bytes(data)
-    os.replace(tmp, d / kind)
+    try:
+        tmp.write_bytes(data)
+        os.replace(tmp, d / kind)
+    except BaseException:  # e.g. a full disk: leave no partial file behind
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def denoise_film(film: Film) -> np.ndarray:
@@ -131,45 +137,78 @@ def denoise_film(film: Film) -> np.ndarray:
     return denoise(film.rgb)
 
 
-def ensure_final(queue: QueueBackend, job: JobRecord, results_dir: Path) -> Path:
-    """Write the final images of a done job if not there yet (denoising a denoise job's image once); return
-    their folder.  Raises ResultsGone when the tiles needed are no longer stored."""
+def ensure_final(queue: QueueBackend, job: JobRecord, results_dir: Path, kinds=None,
+                 films: "Films | None" = None) -> Path:
+    """Write those of the final images `kinds` (default: every one, `final_kinds`) of a done job that are not
+    there yet, denoising a denoise job's image once; return their folder.
+
+    The film comes from `films` (the API's, already holding the tiles that have landed) or is assembled from
+    the store.  Raises ResultsGone when the tiles needed are no longer stored."""
     d = job_dir(results_dir, job.id)
-    kinds = final_kinds(job)
+    kinds = final_kinds(job) if kinds is None else set(kinds)
     if all((d / k).is_file() for k in kinds):
         return d
-    film, top = assemble(queue, job)
-    if not film.done.all():
-        raise ResultsGone(f"the tile results of job {job.id} are no longer stored; its images cannot be rebuilt")
+    film, top = _final_film(queue, job, films)
     d.mkdir(parents=True, exist_ok=True)
     with _locked(d):
         missing = sorted(k for k in kinds if not (d / k).is_file())
         if not missing:  # another writer finished them while we waited
             return d
         denoised = None
-        if job_options(job.meta)["denoise"]:
-            if (d / "image.exr").is_file():  # denoised before (the float image is image.exr's RGB)
-                denoised = np.ascontiguousarray(read_exr_channels(d / "image.exr")[0][..., :3])
-            else:
+        if job_options(job.meta)["denoise"] and any(k.startswith("image") for k in missing):
+            denoised = _denoised(d, film)
+            if denoised is None:
                 denoised = denoise_film(film)
                 _write(d, "image.exr", render_kind(film, top, "image.exr", denoised))
-                missing.remove("image.exr")
+                if "image.exr" in missing:
+                    missing.remove("image.exr")
         for kind in missing:
             _write(d, kind, render_kind(film, top, kind, denoised))
     return d
+
+
+def final_bytes(queue: QueueBackend, job: JobRecord, results_dir: Path, kind: str, films: "Films | None" = None) -> bytes:
+    """Return the final image `kind` of a done job without writing it (what is served when the disk has no room
+    for the file): read from its file when it was written before, else encoded now."""
+    d = job_dir(results_dir, job.id)
+    if (d / kind).is_file():
+        return (d / kind).read_bytes()
+    film, top = _final_film(queue, job, films)
+    denoised = None
+    if job_options(job.meta)["denoise"] and kind.startswith("image"):
+        denoised = _denoised(d, film)
+        if denoised is None:
+            denoised = denoise_film(film)
+    return render_kind(film, top, kind, denoised)
+
+
+def _final_film(queue: QueueBackend, job: JobRecord, films: "Films | None") -> tuple[Film, int]:
+    # the complete film of a done job, or ResultsGone
+    film, top = films.film(queue, job) if films is not None else assemble(queue, job)
+    if not film.done.all():
+        raise ResultsGone(f"the tile results of job {job.id} are no longer stored; its images cannot be rebuilt")
+    return film, top
+
+
+def _denoised(d: Path, film: Film) -> np.ndarray | None:
+    # the job's denoised image if it was denoised before (the float image is image.exr's RGB), else None
+    if (d / "image.exr").is_file():
+        return np.ascontiguousarray(read_exr_channels(d / "image.exr")[0][..., :3])
+    return None
 
 
 def delete_files(results_dir: Path, job_id: str) -> None:
     shutil.rmtree(job_dir(results_dir, job_id), ignore_errors=True)
 
 
-class PartialImages:
-    """Partial images of live jobs, built incrementally and cached (an API process keeps one of these).
+class Films:
+    """The films of recent jobs, built incrementally from their stored tiles (an API process keeps one of these).
 
-    A request adds only the tiles finished since the previous one to the job's cached film, and an encoded
-    image is reused until another tile finishes; so polling ``?partial=1`` costs one encode per finished tile
-    at most, not an assembly and an encode per request.  Films are kept for the most recently used jobs up to
-    `max_pixels` in total (18 bytes a pixel).
+    A partial image (``?partial=1``) or a final one adds only the tiles finished since the film was last read,
+    and an encoded partial image is reused until another tile finishes; so polling costs one encode per
+    finished tile at most, and a done job's final images are encoded from the film the partial reads built,
+    without reading its tiles again.  Films are kept for the most recently used jobs up to `max_pixels` in
+    total (18 bytes a pixel).
     """
 
     def __init__(self, max_pixels: int):
@@ -189,19 +228,33 @@ class PartialImages:
                 total -= old.pixels
             return entry
 
+    @staticmethod
+    def _update(queue: QueueBackend, job: JobRecord, entry: "_PartialEntry") -> None:
+        # add the job's tiles finished since the last update to its film (the caller holds entry.lock)
+        if len(entry.added) >= job.tiles_total:
+            return
+        if job.status == "done" and not entry.added:  # every tile at once: one read instead of one per tile
+            for index, blob in queue.tile_results(job.id):
+                entry.add(index, blob)
+            return
+        for index in [t.index for t in queue.tiles(job.id) if t.state == "done" and t.index not in entry.added]:
+            blob = queue.tile_result(job.id, index)
+            if blob is not None:
+                entry.add(index, blob)
+
+    def film(self, queue: QueueBackend, job: JobRecord) -> tuple[Film, int]:
+        """Return (the film of `job`'s finished tiles, heatmap scale), as `assemble` does; the film is this
+        cache's own: read it, never change it."""
+        entry = self._entry(job)
+        with entry.lock:
+            self._update(queue, job, entry)
+            return entry.film, entry.top or int(entry.film.samples.max(initial=1))
+
     def get(self, queue: QueueBackend, job: JobRecord, kind: str) -> tuple[bytes, int, bool]:
         """Return (encoded image `kind` of the finished tiles, tiles in it, True if served from the cache)."""
         entry = self._entry(job)
         with entry.lock:
-            done = [t.index for t in queue.tiles(job.id) if t.state == "done" and t.index not in entry.added]
-            for index in done:
-                blob = queue.tile_result(job.id, index)
-                if blob is None:
-                    continue
-                result, max_samples = tileblob.unpack(blob)
-                entry.film.add(result)
-                entry.top = max(entry.top, max_samples)
-                entry.added.add(index)
+            self._update(queue, job, entry)
             n = len(entry.added)
             cached = entry.encoded.get(kind)
             if cached is not None and cached[0] == n:
@@ -224,3 +277,12 @@ class _PartialEntry:
         self.added: set[int] = set()
         self.encoded: dict[str, tuple[int, bytes]] = {}
         self.lock = threading.Lock()
+
+    def add(self, index: int, blob: bytes) -> None:
+        # put one stored tile on the film (once)
+        if index in self.added:
+            return
+        result, max_samples = tileblob.unpack(blob)
+        self.film.add(result)
+        self.top = max(self.top, max_samples)
+        self.added.add(index)

@@ -85,6 +85,10 @@ class Settings(BaseSettings):
                                 "2.2 Mbit/s at the default); beyond: 408")
     stream_batch: int = Field(default=32, ge=1, description="events a stream reads from the log at a time (per client)")
 
+    stage_log: Path | None = Field(default=None, description="append one JSON line per stage of every job's path "
+                                   "(admission, lease, compile, trace, store, final images) to this file, from the "
+                                   "API and every worker: what bench/bench_service.py reads (service/stagelog.py)")
+
     # --- test hooks (documented, never set them in production)
     test_crash_on_scene_name: str | None = Field(
         default=None, description="TEST ONLY: a worker calls os._exit(99) when it renders a job with this name"

@@ -32,16 +32,29 @@ from collections import OrderedDict
 from pathlib import Path
 
 from renderer.scene import Scene, parse_scene
-from renderer.stats import ray_count
+from renderer.stats import first_pass_samples, ray_count
 from renderer.tiles import Tile
 
-from . import results, tileblob
+from . import results, stagelog, tileblob
 from .queue import Lease, QueueBackend, QueueUnavailable, open_queue
-from .rendering import Aborted, RenderFn, asset_ids, batch_of, get_render_fn, make_resolver, render_options
+from .rendering import (Aborted, RenderFn, asset_ids, batch_of, get_render_fn, job_options, make_resolver,
+                        render_options)
 from .settings import Settings
 
 log = logging.getLogger("tessera.worker")
 HOST = socket.gethostname()
+
+
+class _StopEvent(threading.Event):
+    """The worker's stop flag: setting it also ends the worker's wait for work at once (`on_set`)."""
+
+    def __init__(self, on_set):
+        super().__init__()
+        self._on_set = on_set
+
+    def set(self) -> None:
+        super().set()
+        self._on_set()
 
 
 def worker_id_for(pid: int, nonce: str) -> str:
@@ -58,27 +71,22 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
-# A batch holds at most this fraction of its job's tiles (at least one tile), so every job reaches the browser
-# in at least this many steps: a small job streams tile by tile as before, a large one in batches of work.
-MIN_BATCHES_PER_JOB = 8
-
-
-def first_pass_samples(scene: Scene) -> int:
-    """Return the camera samples one pixel takes in its first pass: spp (uniform), 1 (progressive), 4 (adaptive).
-
-    A batch's work is its pixels times this, as renderer/render.py plan_batches counts it."""
-    s = scene.sampling
-    return {"uniform": s.spp, "progressive": 1}.get(s.mode, 4)
+# A batch holds at most this fraction of its job's tiles, so that every job is shared by at least two workers
+# (a small job finishes in half the time when two workers are idle) and reaches the browser in steps.
+SHARE_OF_JOB = 2
+# A worker's first batch of a large job (more first-pass work than one batch) is this fraction of a batch:
+# its first tiles reach the browser in a fraction of a batch's time, before the job's full-size batches.
+FIRST_BATCH_FRACTION = 16
 
 
 class Worker:
     """The lease/render/complete loop; `render_fn` is the renderer (see service.rendering).
 
     A worker leases a *batch*: tiles of one job until their first-pass samples reach
-    ``settings.batch_samples`` (a quarter of it for its first batch of a job, so the browser sees tiles
-    sooner), at most ``settings.batch_tiles`` of them and at most 1/MIN_BATCHES_PER_JOB of the job's
-    tiles, and traces them as one wavefront (the image is the same as tile by tile).  Every lease of the batch is heartbeated while it renders; the tiles are
-    stored one by one when the batch is done.  A lease lost meanwhile (its job cancelled, or expired and
+    ``settings.batch_samples`` (its first batch of a large job: 1/FIRST_BATCH_FRACTION of it, so the browser
+    sees tiles sooner), at most ``settings.batch_tiles`` of them and at most 1/SHARE_OF_JOB of the job's
+    tiles, and traces them as one wavefront (the image is the same as tile by tile).  Every lease of the
+    batch is heartbeated while it renders; the batch's tiles are stored in one queue call when it is done.  A lease lost meanwhile (its job cancelled, or expired and
     taken by another worker) only drops that tile's result; the render stops when every lease of the
     batch is lost, or on a stop (SIGTERM), which gives the batch's tiles back uncounted.
     """
@@ -91,17 +99,22 @@ class Worker:
         self.worker_id = worker_id or worker_id_for(os.getpid(), uuid.uuid4().hex[:8])
         self.assets = self.queue.asset_store(settings.assets_dir)
         self.resolver = make_resolver(settings, self.assets)
-        self.stop = threading.Event()
+        self.bell = self.queue.doorbell("workers")  # rung by the API when there is new work (service/doorbell.py)
+        self.stop = _StopEvent(self.bell.interrupt)
         self.tiles_rendered = 0
         self.batches_rendered = 0
         self._scenes: OrderedDict[str, Scene] = OrderedDict()
         self._options: dict[str, dict] = {}  # job id -> render options (service.rendering.render_options)
+        self._denoised: set[str] = set()  # the jobs among them that are denoised
         self._job_tiles: dict[str, int] = {}  # job id -> its tile count (for the jobs in _scenes)
+        self._started: set[str] = set()  # the jobs in _scenes this worker has leased a batch of
         self._held: dict[str, Lease] = {}  # lease id -> lease: every tile this worker holds (heartbeated)
         self._lost: set[str] = set()  # lease ids the queue no longer lets this worker hold
         self._render_batch = batch_of(self.render_fn)
         self._hb_wake = threading.Event()
         self._hb_thread = threading.Thread(target=self._heartbeat_loop, name="heartbeat", daemon=True)
+        if settings.stage_log and not stagelog.enabled():
+            stagelog.configure(settings.stage_log)
 
     # -------------------------------------------------------------- heartbeat
     def _heartbeat_loop(self) -> None:
@@ -143,6 +156,7 @@ class Worker:
         log.info("worker %s started", self.worker_id)
         outage: str | None = None
         while not self.stop.is_set():
+            t_lease = time.monotonic()
             try:
                 lease = self.queue.lease(self.worker_id, self.settings.lease_seconds)
                 if outage is not None:
@@ -160,11 +174,14 @@ class Worker:
                 log.exception("lease failed")
                 lease = None
             if lease is None:
-                self.stop.wait(idle)
-                idle = min(idle * 1.5, self.settings.poll_seconds * 10)
+                if not self.bell.wait(idle):  # nothing rang: poll less often (expired leases, another API)
+                    idle = min(idle * 1.5, self.settings.poll_seconds * 10)
                 continue
             idle = self.settings.poll_seconds
-            self.process_batch(self._fill_batch(lease))
+            batch = self._fill_batch(lease)
+            stagelog.record(lease.job_id, "lease", t_lease, time.monotonic(), len(batch))
+            self.process_batch(batch)
+        self.bell.close()
         log.info("worker %s stopped after %d tiles", self.worker_id, self.tiles_rendered)
 
     def step(self) -> int:
@@ -177,18 +194,21 @@ class Worker:
         self.process_batch(batch)
         return len(batch)
 
-    def batch_target(self, lease: Lease) -> int:
-        """Return the first-pass samples to gather into a batch that starts with `lease`.
+    def batch_target(self, lease: Lease, job_work: int) -> int:
+        """Return the first-pass samples to gather into a batch that starts with `lease`, of a job whose first
+        pass takes `job_work` samples in all.
 
-        ``settings.batch_samples``, or a quarter of it for this worker's first batch of the job (the
-        first tiles of a job then reach the browser sooner)."""
+        ``settings.batch_samples``; for this worker's first batch of a job with more work than that, a
+        1/FIRST_BATCH_FRACTION of it (the job's first tiles then reach the browser sooner)."""
         full = self.settings.batch_samples
-        return full if lease.job_id in self._scenes else max(1, full // 4)
+        if lease.job_id in self._started or job_work <= full:
+            return full
+        return max(1, full // FIRST_BATCH_FRACTION)
 
     def _fill_batch(self, first: Lease) -> list[Lease]:
         """Return `first` plus more tiles of its job, leased now, until the batch's first-pass samples reach
-        batch_target (at most batch_tiles tiles and 1/MIN_BATCHES_PER_JOB of the job's; every lease is held,
-        i.e. heartbeated, from here on).
+        batch_target (at most batch_tiles tiles and 1/SHARE_OF_JOB of the job's; every lease is held, i.e.
+        heartbeated, from here on).
 
         A tile of another job is given back at once (uncounted): a worker never holds tiles of two jobs, so a
         scene that kills its worker costs attempts only to its own job's tiles.
@@ -198,13 +218,15 @@ class Worker:
         batch = [first]
         if self.settings.batch_tiles <= 1:
             return batch
-        target = self.batch_target(first)
         try:
-            per_pixel = first_pass_samples(self._scene(first))
+            scene = self._scene(first)
         except Exception:  # a bad scene: process_batch records the error on this tile
             return batch
+        per_pixel = first_pass_samples(scene.sampling)
+        target = self.batch_target(first, scene.image.width * scene.image.height * per_pixel)
+        self._started.add(first.job_id)
         per_tile = (first.x1 - first.x0) * (first.y1 - first.y0) * per_pixel  # the job's tiles: one size (or less)
-        cap = min(self.settings.batch_tiles, max(1, self._tiles_of(first.job_id) // MIN_BATCHES_PER_JOB))
+        cap = min(self.settings.batch_tiles, max(1, -(-self._tiles_of(first.job_id) // SHARE_OF_JOB)))
         want = min(cap - 1, -(-(target - per_tile) // max(per_tile, 1)))
         if want <= 0:
             return batch
@@ -237,6 +259,8 @@ class Worker:
                 log.exception("release failed")
         for x in leases:
             self._drop(x)
+        if mine:
+            self.bell.ring("workers")  # another worker may take them now
 
     def process(self, lease: Lease) -> None:
         """Render one leased tile; never raises (except for a deliberate test crash)."""
@@ -262,10 +286,11 @@ class Worker:
             self._test_delay(len(leases), should_abort)
             t0 = time.perf_counter()
             options = self._options.get(leases[0].job_id, {})
-            if len(leases) == 1:
-                rendered = [self.render_fn(scene, tiles[0], should_abort, self.resolver, **options)]
-            else:
-                rendered = self._render_batch(scene, tiles, should_abort, self.resolver, **options)
+            with stagelog.working_on(leases[0].job_id):
+                if len(leases) == 1:
+                    rendered = [self.render_fn(scene, tiles[0], should_abort, self.resolver, **options)]
+                else:
+                    rendered = self._render_batch(scene, tiles, should_abort, self.resolver, **options)
             seconds = (time.perf_counter() - t0) / len(leases)  # a stop from here on still stores the batch
         except Aborted:
             if self.stop.is_set():
@@ -306,6 +331,8 @@ class Worker:
         """Store the results of a rendered batch in one queue call (each tile a `tile` event) and, when the job
         is done, its final images.  Lost leases are skipped; a store failure gives the tiles back uncounted."""
         items, kept = [], []
+        job_id = leases[0].job_id
+        t_pack = time.monotonic()
         for x, (result, max_samples) in zip(leases, rendered):
             if x.lease_id in self._lost:  # its result would be refused anyway
                 continue
@@ -317,10 +344,12 @@ class Worker:
             items.append((x.lease_id, blob, ray_count(result.stats), int(result.samples.sum()),
                           {"max_samples": int(max_samples), "render_seconds": round(seconds, 4)}))
             kept.append(x)
+        stagelog.record(job_id, "pack", t_pack, time.monotonic(), len(items))
         if not items:
             return
         try:
-            done = self.queue.complete_many(items)
+            with stagelog.stage(job_id, "store", len(items)):
+                done = self.queue.complete_many(items)
         except QueueUnavailable as exc:
             log.error("%d tiles of job %s could not be stored: %s", len(kept), kept[0].job_id, exc)
             self._give_back(kept)
@@ -330,14 +359,23 @@ class Worker:
             for x in kept:
                 self._safe(self.queue.fail, x.lease_id, f"{type(exc).__name__}: {exc}"[:2000])
             return
+        self.bell.ring("api")  # streams show the tiles now, not at the API's next poll
         self.tiles_rendered += sum(1 for c in done if c.accepted)
         if any(c.job_done for c in done) and not self.queue.shared:  # shared broker: the API writes them
-            try:
-                job = self.queue.get_job(kept[0].job_id)
-                if job is not None and job.status == "done":
-                    results.ensure_final(self.queue, job, self.settings.results_dir)
-            except Exception:
-                log.exception("final images of job %s", kept[0].job_id)
+            self._denoise(job_id)
+
+    def _denoise(self, job_id: str) -> None:
+        # A done denoise job: denoise it now, the one costly final image, so that its first request does not
+        # wait for it.  Every other final image is encoded by the API when it is first asked for.
+        if job_id not in self._denoised:
+            return
+        try:
+            job = self.queue.get_job(job_id)
+            if job is not None and job.status == "done":
+                with stagelog.stage(job.id, "final"):
+                    results.ensure_final(self.queue, job, self.settings.results_dir, {"image.exr"})
+        except Exception:
+            log.exception("final images of job %s", job_id)
 
     def _test_delay(self, tiles: int, should_abort) -> None:
         # TEST ONLY: hold the leased work for settings.test_tile_delay seconds per tile (abortable)
@@ -357,15 +395,20 @@ class Worker:
             scene_json = lease.scene_json  # read from the store only here, once per job
             if scene_json is None:  # the job was deleted since the lease: nothing to render for it
                 raise Aborted()
-            scene = parse_scene(scene_json)
-            self.assets.fetch(asset_ids(scene))  # from the broker, when the API is on another machine
+            with stagelog.stage(lease.job_id, "scene", len(scene_json)):
+                scene = parse_scene(scene_json)
+                self.assets.fetch(asset_ids(scene))  # from the broker, when the API is on another machine
             job = self.queue.get_job(lease.job_id)
             self._options[lease.job_id] = render_options(job.meta if job else None)
+            if job_options(job.meta if job else None)["denoise"]:
+                self._denoised.add(lease.job_id)
             self._job_tiles[lease.job_id] = job.tiles_total if job else 1
             self._scenes[lease.job_id] = scene
             while len(self._scenes) > 32:
                 old = self._scenes.popitem(last=False)[0]
+                self._started.discard(old)
                 self._options.pop(old, None)
+                self._denoised.discard(old)
                 self._job_tiles.pop(old, None)
         return scene
 
@@ -398,6 +441,7 @@ class Supervisor:
         self.exits: list[tuple[float, int | None]] = []  # (monotonic time, exit code) of recent worker exits
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._monitor, name="supervisor", daemon=True)
+        self.bell = self.queue.doorbell()  # rings the other workers when a dead one's tiles are re-queued
 
     def alive(self) -> int:
         return sum(1 for p in self.procs if p is not None and p.poll() is None)
@@ -450,6 +494,8 @@ class Supervisor:
             if len(parts) == 3 and parts[0] == HOST and owner not in mine and parts[1].isdigit():
                 if not _pid_alive(int(parts[1])):
                     n += self.queue.release_worker(owner, "worker process vanished")
+        if n:
+            self.bell.ring("workers")
         return n
 
     def _monitor(self) -> None:
@@ -469,7 +515,8 @@ class Supervisor:
                     wid = self.ids[slot]
                     log.warning("worker %s exited with code %s; restarting", wid, rc)
                     self.exits = self.exits[-50:] + [(time.monotonic(), rc)]
-                    self.queue.release_worker(wid, f"worker process exited with code {rc}")
+                    if self.queue.release_worker(wid, f"worker process exited with code {rc}"):
+                        self.bell.ring("workers")
                     ran = time.monotonic() - self.started[slot]
                     self.failures[slot] = 0 if ran > 30 else self.failures[slot] + 1
                     self.next_start[slot] = time.monotonic() + min(0.1 * 2 ** self.failures[slot], 5.0)

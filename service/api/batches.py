@@ -188,6 +188,7 @@ async def _create_batch(request: Request, settings: Settings, queue: QueueBacken
                                 {"sweep": body.sweep} if body.sweep else {}, total_limits(settings))
     except QueueFull as exc:
         return limit_response(429, exc.limit, str(exc))
+    request.app.state.bell.ring("workers")
     del prepared
     return await _created(queue, batch_id)
 

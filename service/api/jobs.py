@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
 import logging
 import time
 import uuid
@@ -16,11 +17,11 @@ from fastapi.responses import FileResponse, JSONResponse, Response, StreamingRes
 from renderer.scene import SceneError, canonical_json, parse_scene
 from renderer.tiles import split_tiles
 
-from .. import datacache, results
+from .. import datacache, results, stagelog
 from ..deps import (MAX_INT, BodyError, get_queue, get_settings, job_public, limit_response, problems_response,
                     read_body, require_media_token, require_read_token, require_token, token_ok)
 from ..idempotency import idempotent
-from ..events import EventHub, progress_of, sse_event, sse_plain, ws_event, ws_frame
+from ..events import EventHub, progress_of, sse_plain, ws_frame
 from ..queue import QueueBackend, QueueFull, QueueUnavailable
 from ..assetstore import AssetStore
 from ..queue.base import STATUSES
@@ -106,18 +107,25 @@ async def _submitted(queue: QueueBackend, job_id: str) -> JSONResponse:
 
 
 async def _submit_job(request: Request, settings: Settings, queue: QueueBackend) -> JSONResponse:
+    job_id = uuid.uuid4().hex[:16]
+    t0 = time.monotonic()
     try:
         body = await read_body(request, JobCreate, '{"scene": {...}, ...}')
+        t1 = time.monotonic()
         kwargs = await run_in_threadpool(prepare_job, body, settings, "scene", request.app.state.assets)
     except BodyError as exc:
         return problems_response(exc.problems, exc.status)
     except SceneError as exc:
         return problems_response(exc.problems, 422, "invalid scene")
-    job_id = uuid.uuid4().hex[:16]
+    t2 = time.monotonic()
     try:
         job = await run_in_threadpool(lambda: queue.create_job(job_id, limits=total_limits(settings), **kwargs))
     except QueueFull as exc:
         return limit_response(429, exc.limit, str(exc))
+    request.app.state.bell.ring("workers")
+    stagelog.record(job_id, "admit.body", t0, t1)
+    stagelog.record(job_id, "admit.validate", t1, t2)
+    stagelog.record(job_id, "admit.store", t2, time.monotonic(), len(kwargs["tiles"]))
     return JSONResponse(job_public(job), status_code=202, headers={"Location": f"/v1/jobs/{job.id}"})
 
 
@@ -148,8 +156,19 @@ async def _job(queue: QueueBackend, job_id: str):
 
 
 @router.get("/{job_id}", response_model=JobPublic, dependencies=[Depends(require_read_token)])
-async def get_job(job_id: str, queue: QueueBackend = Depends(get_queue)):
+async def get_job(job_id: str, request: Request, queue: QueueBackend = Depends(get_queue),
+                  wait: float = Query(0, ge=0, le=60, description="long poll: hold the answer up to this many seconds "
+                                      "until the job changes (a tile done, a new state); a finished job answers at "
+                                      "once. Poll with ?wait=10 to learn of every change when it happens")):
+    """The job and its progress."""
     job = await _job(queue, job_id)
+    if wait > 0 and not job.terminal:
+        changed = request.app.state.hub.watch(job_id)  # watch first, then read: no change falls in between
+        job = await _job(queue, job_id)
+        if not job.terminal:
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(changed.wait(), wait)
+            job = await _job(queue, job_id)
     return _shown(job, await run_in_threadpool(queue.writable))
 
 
@@ -186,27 +205,33 @@ async def delete_job(job_id: str, request: Request, queue: QueueBackend = Depend
         raise HTTPException(409, f"job {job_id} is {job.status}; cancel it before deleting")
     await run_in_threadpool(queue.delete_job, job_id)
     await run_in_threadpool(results.delete_files, settings.results_dir, job_id)
-    request.app.state.partials.forget(job_id)
+    request.app.state.films.forget(job_id)
     return Response(status_code=204)
 
 
 async def _image(job_id: str, kind: str, partial: bool, queue: QueueBackend, settings: Settings,
-                 partials: results.PartialImages, job=None):
+                 films: results.Films, job=None):
     job = job or await _job(queue, job_id)
     media = results.MEDIA[kind.rsplit(".", 1)[1]]
     if job.status == "done":
-        partials.forget(job_id)
-        try:
-            folder = await run_in_threadpool(results.ensure_final, queue, job, settings.results_dir)
+        cache = {"Cache-Control": "max-age=31536000, immutable"}
+        try:  # only the file asked for: the others are written when they are asked for
+            folder = await run_in_threadpool(results.ensure_final, queue, job, settings.results_dir, {kind}, films)
         except results.ResultsGone as exc:
             raise HTTPException(410, str(exc)) from None
-        return FileResponse(folder / kind, media_type=media, headers={"Cache-Control": "max-age=31536000, immutable"})
+        except OSError as exc:
+            if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+                raise
+            # no room for the file: a done job stays readable, encoded for this request alone
+            data = await run_in_threadpool(results.final_bytes, queue, job, settings.results_dir, kind, films)
+            return Response(data, media_type=media, headers=cache)
+        return FileResponse(folder / kind, media_type=media, headers=cache)
     if not partial:
         raise HTTPException(409, f"job {job_id} is {job.status}; the final image exists once it is done "
                                  "(use ?partial=1 for the current state)")
     if kind.startswith("raw."):  # a live job's partial image is always the raw render
         kind = "image." + kind.split(".", 1)[1]
-    data, tiles, hit = await run_in_threadpool(partials.get, queue, job, kind)
+    data, tiles, hit = await run_in_threadpool(films.get, queue, job, kind)
     return Response(data, media_type=media, headers={"Cache-Control": "no-store", "X-Tessera-Tiles-Done": str(tiles),
                                                       "X-Tessera-Cache": "hit" if hit else "miss"})
 
@@ -242,7 +267,7 @@ async def image(job_id: str, fmt: str, request: Request, partial: bool = False,
         job = await _job(queue, job_id)
         if job_options(job.meta)["denoise"]:
             kind = f"raw.{fmt}"
-    return await _image(job_id, kind, partial, queue, settings, request.app.state.partials, job)
+    return await _image(job_id, kind, partial, queue, settings, request.app.state.films, job)
 
 
 @router.get("/{job_id}/heatmap.{fmt}", response_class=Response, dependencies=[Depends(require_media_token)],
@@ -254,15 +279,16 @@ async def heatmap(job_id: str, fmt: str, request: Request, partial: bool = False
     if fmt not in ("png", "exr"):
         raise HTTPException(404, "heatmap formats: png, exr")
     kind = "heatmap-gray.png" if fmt == "png" and style == "gray" else f"heatmap.{fmt}"
-    return await _image(job_id, kind, partial, queue, settings, request.app.state.partials)
+    return await _image(job_id, kind, partial, queue, settings, request.app.state.films)
 
 
 # ------------------------------------------------------------------ streams
 
 
 async def follow(request_or_ws, queue: QueueBackend, hub: EventHub, settings: Settings, job_id: str, after: int,
-                 keepalive: float = 15.0):
-    """Yield ('event', Event, blob) / ('progress', dict) / ('keepalive', None) until the final event."""
+                 fmt: str, keepalive: float = 15.0):
+    """Yield ('event', Event, its frame in wire format `fmt`) / ('progress', dict, None) / ('keepalive', None,
+    None) until the final event."""
     while True:
         watcher = hub.watch(job_id)
         evs = await run_in_threadpool(queue.events, job_id, after, settings.stream_batch)
@@ -270,10 +296,7 @@ async def follow(request_or_ws, queue: QueueBackend, hub: EventHub, settings: Se
             return
         if evs:
             for ev in evs:
-                blob = None
-                if ev.kind == "tile":
-                    blob = await run_in_threadpool(queue.tile_result, job_id, ev.data["index"])
-                yield "event", ev, blob
+                yield "event", ev, await run_in_threadpool(hub.frame, ev, fmt)
                 after = ev.seq
                 if ev.kind == "final":
                     return
@@ -324,9 +347,9 @@ async def events(job_id: str, request: Request, after: int | None = Query(None, 
         hub.streams += 1
         try:
             yield "retry: 1000\n\n"
-            async for kind, a, b in follow(request, queue, hub, settings, job_id, start):
+            async for kind, a, b in follow(request, queue, hub, settings, job_id, start, "sse"):
                 if kind == "event":
-                    yield await run_in_threadpool(sse_event, a, b)
+                    yield b
                 elif kind == "progress":
                     yield sse_plain("progress", a)
                 else:
@@ -398,9 +421,9 @@ async def stream(websocket: WebSocket, job_id: str):
     await websocket.accept()
     hub.streams += 1
     try:
-        async for kind, a, b in follow(websocket, queue, hub, settings, job_id, after):
+        async for kind, a, b in follow(websocket, queue, hub, settings, job_id, after, "ws"):
             if kind == "event":
-                await websocket.send_bytes(await run_in_threadpool(ws_event, a, b))
+                await websocket.send_bytes(b)
             elif kind == "progress":
                 await websocket.send_bytes(ws_frame({"kind": "progress", "seq": None, "job_id": job_id,
                                                      "time": time.time(), "sections": [], **a}))

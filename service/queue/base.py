@@ -216,6 +216,17 @@ class QueueBackend(ABC):
         whole store)."""
         return None
 
+    def housekeeping(self) -> None:
+        """Store maintenance the API runs in the background about twice a second, off the workers' path (SQLite:
+        checkpoint its write-ahead log); a no-op by default."""
+
+    def doorbell(self, role: str | None = None):
+        """Return a Doorbell (service/doorbell.py) on this queue: `role` "workers" or "api" to wait as that
+        audience, None to ring only.  This default never rings (waiters poll); backends override it."""
+        from ..doorbell import Doorbell
+
+        return Doorbell(role)
+
     def writable(self) -> str | None:
         """None if the store accepts writes, else why not (e.g. the disk is full); cheap, may be cached."""
         return None

@@ -42,6 +42,13 @@ class MemoryQueue(QueueBackend):
         self._batches: dict[str, dict] = {}
         self._seq = itertools.count(1)
         self._gid = 0
+        self._bells: dict[str, set] = {}  # role -> ThreadDoorbells waiting (service/doorbell.py)
+        self._bell_lock = threading.Lock()
+
+    def doorbell(self, role: str | None = None):
+        from ..doorbell import ThreadDoorbell
+
+        return ThreadDoorbell(self._bells, self._bell_lock, role)
 
     # ------------------------------------------------------------ helpers
     def _event(self, job_id: str, kind: str, data: dict[str, Any], t: float) -> None:

@@ -578,6 +578,11 @@ class RedisQueue(QueueBackend):
     def close(self) -> None:
         self.r.close()
 
+    def doorbell(self, role: str | None = None):
+        from ..doorbell import RedisDoorbell
+
+        return RedisDoorbell(self.r, self.prefix, role)
+
     # ------------------------------------------------------------ assets
     def asset_store(self, assets_dir):
         return BrokerAssetStore(assets_dir, self)

@@ -1,10 +1,12 @@
 """The embedded, durable queue: one SQLite file in WAL mode, shared by the API and worker processes.
 
 Every state change is one ``BEGIN IMMEDIATE`` transaction (writers serialise on
-the database lock, the busy timeout makes them wait instead of failing), with
-``synchronous=FULL`` so that a committed job, tile result or event survives a
-power cut.  Tile results live in their own table so the tile-picking index stays
-small.
+the database lock, the busy timeout makes them wait instead of failing).  What a
+user did (a job stored, cancelled or deleted) commits with ``synchronous=FULL`` and
+survives a power cut; the tile path (leases, heartbeats, results) commits with
+``synchronous=NORMAL``, which survives any process crash, and after a power cut at
+worst loses its last commits: tiles that render again to the same bits (``_tx``).
+Tile results live in their own table so the tile-picking index stays small.
 """
 
 from __future__ import annotations
@@ -112,6 +114,9 @@ CREATE TABLE IF NOT EXISTS batches (
 # Below this much free space on the data directory's disk the store counts as full: new jobs are refused
 # before a write fails half-way (a finished tile needs a few hundred KiB at most).
 MIN_FREE_BYTES = 1024 * 1024
+# Write-ahead-log pages (4 KiB each) after which a committing connection checkpoints the log itself; normally
+# the API's housekeeping checkpoints it long before.
+WAL_PAGES = 16384
 # Ballast kept next to the store (tessera.db.reserve), deleted to make room when a full disk keeps the store
 # from opening at start-up.
 RESERVE_BYTES = 1024 * 1024
@@ -233,6 +238,16 @@ class SQLiteQueue(QueueBackend):
         return (f"{self.path} is damaged ({'; '.join(rows)[:300]}): jobs stored in the damaged pages cannot be "
                 "read; restore the store from a backup, or move it aside to start with an empty one")
 
+    def housekeeping(self) -> None:
+        # copy committed pages from the log into the database without blocking readers or writers (PASSIVE);
+        # a no-op when there is nothing new
+        self._db().execute("PRAGMA wal_checkpoint(PASSIVE)").fetchone()
+
+    def doorbell(self, role: str | None = None):
+        from ..doorbell import LocalDoorbell
+
+        return LocalDoorbell(self.path, role)
+
     def writable(self) -> str | None:
         if time.monotonic() < self._full_until:
             return "the job store's disk is full"
@@ -254,20 +269,35 @@ class SQLiteQueue(QueueBackend):
             db.execute("PRAGMA journal_mode = WAL")
             db.execute("PRAGMA synchronous = FULL")
             db.execute("PRAGMA foreign_keys = OFF")
+            # The API checkpoints the log in the background (`housekeeping`); a worker's commit checkpoints only
+            # past WAL_PAGES (no API running), instead of every 1,000 pages (4 MiB, a few dozen tiles), which
+            # stalled the commit that crossed it by a checkpoint's copy and fsync.
+            db.execute(f"PRAGMA wal_autocheckpoint = {WAL_PAGES}")
             self._local.db = db
+            self._local.sync = "FULL"
             self._local.pid = os.getpid()
         return db
 
     @contextmanager
-    def _tx(self, when_full: bool = False) -> Iterator[sqlite3.Connection]:
+    def _tx(self, when_full: bool = False, durable: bool = True) -> Iterator[sqlite3.Connection]:
         # Below MIN_FREE_BYTES only `when_full` transactions run (cancel, delete: what frees space); the rest
         # fail before they start, so a nearly full disk never ends a write half-way.
+        #
+        # `durable` transactions (what a user did: a job stored, cancelled, deleted) are fsynced before they
+        # return (synchronous=FULL).  The tile path (leases, heartbeats, results, failures) is not
+        # (synchronous=NORMAL): a power cut may roll back its last commits, never a job, and what it rolls back
+        # is a tile whose lease then expires and which renders again to the same bits.  An fsync per batch was
+        # most of a batch's store time; the next durable commit, of any process, syncs them with it.
         if not when_full:
             full = self.writable()
             if full:
                 raise QueueUnavailable(f"{full}: new jobs are refused and running jobs pause until space is "
                                        "freed; finished jobs stay readable", full=True)
         db = self._db()
+        sync = "FULL" if durable else "NORMAL"
+        if self._local.sync != sync:
+            db.execute(f"PRAGMA synchronous = {sync}")
+            self._local.sync = sync
         db.execute("BEGIN IMMEDIATE")
         try:
             yield db
@@ -443,7 +473,7 @@ class SQLiteQueue(QueueBackend):
     def lease(self, worker_id: str, lease_seconds: float) -> Lease | None:
         t = now()
         lease_id = uuid.uuid4().hex
-        with self._tx() as db:
+        with self._tx(durable=False) as db:
             for job_id, idx, attempts, error in db.execute(
                 "SELECT job_id, idx, attempts, error FROM tiles WHERE state = 'leased' AND lease_expires < ? "
                 "AND attempts >= ?",
@@ -472,7 +502,7 @@ class SQLiteQueue(QueueBackend):
         out: list[Lease] = []
         if n <= 0:
             return out
-        with self._tx() as db:
+        with self._tx(durable=False) as db:
             job = db.execute("SELECT name, status FROM jobs WHERE id = ?", (job_id,)).fetchone()
             if job is None or job[1] not in ("queued", "running"):
                 return out
@@ -496,24 +526,24 @@ class SQLiteQueue(QueueBackend):
         return out
 
     def heartbeat(self, lease_id: str, lease_seconds: float) -> bool:
-        with self._tx() as db:
+        with self._tx(durable=False) as db:
             cur = db.execute("UPDATE tiles SET lease_expires = ? WHERE lease_id = ? AND state = 'leased'",
                              (now() + lease_seconds, lease_id))
             return cur.rowcount == 1
 
     def heartbeat_many(self, lease_ids: list[str], lease_seconds: float) -> list[bool]:
         t = now() + lease_seconds
-        with self._tx() as db:
+        with self._tx(durable=False) as db:
             return [db.execute("UPDATE tiles SET lease_expires = ? WHERE lease_id = ? AND state = 'leased'",
                                (t, i)).rowcount == 1 for i in lease_ids]
 
     def complete(self, lease_id: str, result: bytes, *, rays: int, samples: int, data: dict | None = None) -> Completion:
-        with self._tx() as db:
+        with self._tx(durable=False) as db:
             return self._complete_in(db, lease_id, result, rays, samples, data, now())
 
     def complete_many(self, items: list[tuple[str, bytes, int, int, dict | None]]) -> list[Completion]:
         t = now()
-        with self._tx() as db:
+        with self._tx(durable=False) as db:
             return [self._complete_in(db, lid, res, rays, smp, data, t) for lid, res, rays, smp, data in items]
 
     def _complete_in(self, db: sqlite3.Connection, lease_id: str, result: bytes, rays: int, samples: int,
@@ -546,7 +576,7 @@ class SQLiteQueue(QueueBackend):
 
     def fail(self, lease_id: str, error: str) -> None:
         t = now()
-        with self._tx() as db:
+        with self._tx(durable=False) as db:
             row = db.execute("SELECT job_id, idx, attempts FROM tiles WHERE lease_id = ? AND state = 'leased'",
                              (lease_id,)).fetchone()
             if row is None:
@@ -559,13 +589,13 @@ class SQLiteQueue(QueueBackend):
                            "lease_expires = NULL, error = ? WHERE lease_id = ?", (error, lease_id))
 
     def release(self, lease_id: str) -> None:
-        with self._tx() as db:
+        with self._tx(durable=False) as db:
             db.execute("UPDATE tiles SET state = 'queued', lease_id = NULL, lease_owner = NULL, lease_expires = NULL, "
                        "attempts = MAX(attempts - 1, 0) WHERE lease_id = ? AND state = 'leased'", (lease_id,))
 
     def release_worker(self, worker_id: str, reason: str = "worker died") -> int:
         t = now()
-        with self._tx() as db:
+        with self._tx(durable=False) as db:
             rows = db.execute("SELECT job_id, idx, attempts, lease_id FROM tiles WHERE lease_owner = ? AND state = 'leased'",
                               (worker_id,)).fetchall()
             for job_id, idx, attempts, lease_id in rows:

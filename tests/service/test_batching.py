@@ -9,7 +9,8 @@ from fastapi.testclient import TestClient
 from service import results
 from service.app import create_app
 from service.settings import Settings
-from service.worker import Worker, first_pass_samples
+from renderer.stats import first_pass_samples
+from service.worker import Worker
 from svc_helpers import tiny_scene
 
 
@@ -71,13 +72,41 @@ def test_first_pass_samples_is_the_work_of_a_pixel():
     from renderer.scene import parse_scene
 
     def fp(sampling):
-        return first_pass_samples(parse_scene(tiny_scene(8, 8, sampling=sampling)))
+        return first_pass_samples(parse_scene(tiny_scene(8, 8, sampling=sampling)).sampling)
 
     assert fp({"mode": "uniform", "spp": 9}) == 9 and fp({"mode": "adaptive"}) == 4
-    assert fp({"mode": "progressive", "spp": 16}) == 1
+    assert fp({"mode": "progressive", "spp": 16}) == 1 and fp({"mode": "progressive", "min_spp": 4}) == 4
 
 
 def test_batch_samples_default_is_the_renderers_wavefront():
     from renderer.render import WAVEFRONT_SAMPLES
 
     assert Settings().batch_samples == WAVEFRONT_SAMPLES and Settings().batch_tiles > 1
+
+
+def _batch_sizes(tmp_path, width: int, height: int, tile_size: int, **settings) -> list[int]:
+    # submit a uniform 1-spp job, render it with one in-process worker (fake renderer); return its batches' sizes
+    from service.rendering import fake_render
+
+    s = Settings(data_dir=tmp_path, queue_backend="memory", allowed_hosts="testserver", **settings)
+    app = create_app(s)
+    with TestClient(app) as c:
+        r = c.post("/v1/jobs", json={"scene": tiny_scene(width, height, sampling={"mode": "uniform", "spp": 1}),
+                                     "tile_size": tile_size})
+        assert r.status_code == 202, r.text
+        w = Worker(s, queue=app.state.queue, render_fn=fake_render)
+        sizes = []
+        while n := w.step():
+            sizes.append(n)
+        assert app.state.queue.get_job(r.json()["id"]).status == "done"
+    return sizes
+
+
+def test_a_small_job_is_shared_by_two_workers_and_a_large_one_starts_with_a_small_batch(tmp_path):
+    # a job with less first-pass work than one batch: two batches of half the job each, so that two idle
+    # workers render it side by side (one worker here takes both halves in turn)
+    assert _batch_sizes(tmp_path / "small", 64, 32, 8, batch_samples=4096) == [16, 16]
+    # a larger job: this worker's first batch is 1/16 of a batch's work (a first tile soon), the rest full
+    # batches of 4096 samples = 64 tiles of 8x8 pixels, and never more than half the job's tiles
+    sizes = _batch_sizes(tmp_path / "large", 128, 128, 8, batch_samples=4096)
+    assert sizes[0] == 4 and sizes[1:] == [64, 64, 64, 60], sizes

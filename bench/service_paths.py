@@ -1,0 +1,319 @@
+"""A job through the service against the renderer's own time: `python -m bench.service_paths [--quick]`.
+
+For the seed scenes at 512x512 (progressive sampling, `target_error` 0.02, `max_spp` 64), side by side
+in one run, each repetition with a new sampling seed so that every path compiles the same new scene:
+
+* **in-process**: ``renderer.render.render(scene, workers=2)`` in this warm process (its worker pool kept),
+* **CLI**: a fresh ``tessera render scene.json --workers 2`` (start-up included),
+* **service**: POST ``/v1/jobs`` to a warm ``tessera serve --workers 2`` and long-poll the job
+  (``?wait=``) until it is done, on the embedded SQLite store and on Redis; then GET its image.png.
+  The server logs every stage of the job's path (``TESSERA_STAGE_LOG``, service/stagelog.py): the
+  first tile's store time, and the breakdown table (what the API and the workers spent per stage).
+
+Then the same service with one worker against two (POST -> done), and a sweep of 100 small jobs
+(160x120, uniform 1 spp) through ``POST /v1/batches`` (every image fetched) against one
+``tessera render`` of the same 100 scene files.
+
+Prints markdown tables (the suite `service` puts them in bench/RESULTS.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import shutil
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import httpx
+
+ROOT = Path(__file__).resolve().parents[1]
+SEEDS = ("classic", "demo", "dist1", "translucency", "object", "volume")
+SAMPLING = {"mode": "progressive", "target_error": 0.02, "max_spp": 64}
+WORKER_STAGES = ("lease", "scene", "compile", "trace", "pack", "store")
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def scene_doc(name: str, size: int, seed: int) -> dict:
+    """Return scenes/<name>.json at size x size pixels with the bench's progressive sampling and `seed`."""
+    doc = json.loads((ROOT / "scenes" / f"{name}.json").read_text())
+    doc["image"] = {"width": size, "height": size}
+    doc["sampling"] = dict(SAMPLING, seed=seed)
+    return doc
+
+
+class Service:
+    """A real ``tessera serve`` on a free port with its own data directory and stage log (SQLite or a broker)."""
+
+    def __init__(self, workers: int, broker: str | None = None):
+        self.workers = workers
+        self.data = Path(tempfile.mkdtemp(prefix="tessera-bench-svc-"))
+        self.stage_log = self.data / "stages.jsonl"
+        port = _port()
+        self.url = f"http://127.0.0.1:{port}"
+        env = {k: v for k, v in os.environ.items() if not k.startswith("TESSERA_")}
+        env.update(PYTHONPATH=str(ROOT), TESSERA_STAGE_LOG=str(self.stage_log))
+        cmd = [sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--workers", str(workers),
+               "--data", str(self.data)] + (["--broker", broker] if broker else [])
+        self.proc = subprocess.Popen(cmd, env=env, cwd=str(ROOT), stderr=subprocess.DEVNULL, start_new_session=True)
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                if httpx.get(self.url + "/healthz", timeout=2).json()["workers"] >= workers:
+                    break
+            except (httpx.HTTPError, ValueError, KeyError):
+                pass
+            if time.monotonic() > deadline or self.proc.poll() is not None:
+                self.stop()
+                raise RuntimeError(f"tessera serve did not start ({' '.join(cmd)})")
+            time.sleep(0.1)
+        from service.client import TesseraClient
+
+        self.client = TesseraClient(self.url, timeout=600)
+        self.http = httpx.Client(base_url=self.url, timeout=600)
+
+    def upload(self, doc: dict) -> dict:
+        """Return `doc` with its `file` textures uploaded as assets (once per file and server)."""
+        return self.client.upload_scene_files(copy.deepcopy(doc), ROOT / "scenes")
+
+    def run(self, doc: dict) -> dict:
+        """Submit `doc` (assets uploaded); return timings: post (POST -> 202), done (POST -> done seen by a long
+        poll), image (POST -> image.png read), first (POST's 202 -> first tile stored), and the job id."""
+        t0 = time.monotonic()
+        r = self.http.post("/v1/jobs", json={"scene": doc})
+        t_ret = time.monotonic()
+        r.raise_for_status()
+        jid = r.json()["id"]
+        while True:
+            job = self.http.get(f"/v1/jobs/{jid}", params={"wait": 30}).json()
+            if job["status"] in ("done", "failed", "cancelled"):
+                break
+        t_done = time.monotonic()
+        if job["status"] != "done":
+            raise RuntimeError(f"job {jid} {job['status']}: {job.get('error')}")
+        self.http.get(f"/v1/jobs/{jid}/image.png").raise_for_status()
+        t_img = time.monotonic()
+        stores = [r["t1"] for r in self.stages(jid) if r["stage"] == "store"]
+        return {"id": jid, "post": t_ret - t0, "done": t_done - t0, "image": t_img - t0,
+                "first": (min(stores) - t_ret) if stores else float("nan")}
+
+    def stages(self, job_id: str) -> list[dict]:
+        from service import stagelog
+
+        return [r for r in stagelog.read(self.stage_log) if r["job"] == job_id] if self.stage_log.exists() else []
+
+    def stop(self) -> None:
+        try:
+            os.killpg(self.proc.pid, signal.SIGTERM)
+            self.proc.wait(20)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        shutil.rmtree(self.data, ignore_errors=True)
+
+
+def _cli(scene_files: list[Path], out: str, workers: int, cwd: Path) -> float:
+    # wall seconds of one fresh `tessera render` of the scene files
+    t0 = time.monotonic()
+    subprocess.run([sys.executable, "-m", "service.cli", "render", *map(str, scene_files), "-o", out, "--workers",
+                    str(workers), "-q"], cwd=str(ROOT), check=True, stdout=subprocess.DEVNULL,
+                   stderr=subprocess.DEVNULL, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    return time.monotonic() - t0
+
+
+def _med(xs) -> float:
+    xs = [x for x in xs if x == x]
+    return statistics.median(xs) if xs else float("nan")
+
+
+def breakdown(rows: list[dict], t_post: float) -> dict[str, float]:
+    """Return a job's stage totals in ms from its stage-log rows: admission, each worker stage summed over the
+    job's batches, and the critical path's marks (first lease, last store)."""
+    total: dict[str, float] = defaultdict(float)
+    for r in rows:
+        total[r["stage"]] += (r["t1"] - r["t0"]) * 1000
+    leases = [r["t0"] for r in rows if r["stage"] == "lease"]
+    stores = [r["t1"] for r in rows if r["stage"] == "store"]
+    total["batches"] = sum(1 for r in rows if r["stage"] == "trace")
+    total["first lease"] = (min(leases) - t_post) * 1000 if leases else float("nan")
+    total["last store"] = (max(stores) - t_post) * 1000 if stores else float("nan")
+    return total
+
+
+def measure_paths(scenes=SEEDS, size: int = 512, workers: int = 2, repeat: int = 3,
+                  redis_url: str | None = None) -> tuple[list[list], list[list]]:
+    """Return (the paths table's rows, the breakdown table's rows) for `scenes` (see the module docstring)."""
+    from renderer.assets import AssetResolver
+    from renderer.render import render
+    from renderer.scene import parse_scene
+
+    work = Path(tempfile.mkdtemp(prefix="tessera-bench-paths-"))
+    shutil.copytree(ROOT / "scenes" / "assets", work / "assets")
+    resolver = AssetResolver(base_dir=work)
+    services = {"sqlite": Service(workers)}
+    if redis_url:
+        services["redis"] = Service(workers, broker=redis_url)
+    paths_rows, stage_rows = [], []
+    try:
+        for name in scenes:
+            res: dict[str, list] = defaultdict(list)
+            breakdowns = []
+            warm = scene_doc(name, 64, 1)
+            render(parse_scene(warm), resolver, workers=workers)
+            for svc in services.values():
+                svc.run(svc.upload(warm))
+            for rep in range(repeat):
+                doc = scene_doc(name, size, 100 + rep)
+                t0 = time.monotonic()
+                render(parse_scene(doc), resolver, workers=workers)
+                res["inproc"].append(time.monotonic() - t0)
+                f = work / f"{name}.json"
+                f.write_text(json.dumps(doc))
+                res["cli"].append(_cli([f], str(work / f"{name}.png"), workers, work))
+                for key, svc in services.items():
+                    t_post = time.monotonic()
+                    got = svc.run(svc.upload(doc))
+                    for k in ("done", "image", "first"):
+                        res[f"{key}.{k}"].append(got[k])
+                    if key == "sqlite":
+                        breakdowns.append(breakdown(svc.stages(got["id"]), t_post))
+            inproc = _med(res["inproc"])
+            row = [name, inproc, _med(res["cli"])]
+            for key in services:
+                done = _med(res[f"{key}.done"])
+                row += [done, done / inproc, _med(res[f"{key}.first"]) * 1000, _med(res[f"{key}.image"])]
+            paths_rows.append(row)
+            med = {k: _med([b.get(k, 0.0) for b in breakdowns]) for k in breakdowns[0]} if breakdowns else {}
+            stage_rows.append([name] + [med.get(k, float("nan")) for k in
+                                        ("admit.body", "admit.validate", "admit.store", "first lease", *WORKER_STAGES,
+                                         "batches", "last store")])
+    finally:
+        for svc in services.values():
+            svc.stop()
+        shutil.rmtree(work, ignore_errors=True)
+    return paths_rows, stage_rows
+
+
+def measure_workers(scenes=("classic", "demo"), size: int = 512, repeat: int = 3) -> list[list]:
+    """Return rows: POST -> done through a SQLite service with one worker and with two, per scene."""
+    out = {}
+    for n in (1, 2):
+        svc = Service(n)
+        try:
+            for name in scenes:
+                svc.run(svc.upload(scene_doc(name, 64, 1)))
+                out[(name, n)] = _med([svc.run(svc.upload(scene_doc(name, size, 200 + r)))["done"]
+                                       for r in range(repeat)])
+        finally:
+            svc.stop()
+    return [[name, out[(name, 1)], out[(name, 2)], out[(name, 1)] / out[(name, 2)]] for name in scenes]
+
+
+def measure_sweep(count: int = 100, workers: int = 2) -> list[list]:
+    """Return rows: `count` small variants of classic (160x120, uniform 1 spp) through POST /v1/batches (every
+    image fetched) and through one `tessera render` of all of them; seconds per scene and the ratio."""
+    base = json.loads((ROOT / "scenes" / "classic.json").read_text())
+    docs = []
+    for i in range(count):
+        d = copy.deepcopy(base)
+        d["image"] = {"width": 160, "height": 120}
+        d["sampling"] = {"mode": "uniform", "spp": 1, "seed": 1000 + i}
+        d["camera"]["fov"] = 30 + (i % 20)
+        docs.append(d)
+    work = Path(tempfile.mkdtemp(prefix="tessera-bench-sweep-"))
+    files = []
+    for i, d in enumerate(docs):
+        files.append(work / f"v{i:03d}.json")
+        files[-1].write_text(json.dumps(d))
+    cli = _cli(files, str(work / "{stem}.png"), workers, work)
+    svc = Service(workers)
+    try:
+        svc.run(docs[0])  # warm
+        t0 = time.monotonic()
+        r = svc.http.post("/v1/batches", json={"jobs": [{"scene": d} for d in docs]})
+        r.raise_for_status()
+        ids = [j["id"] for j in r.json()["jobs"]]
+        for jid in ids:
+            while svc.http.get(f"/v1/jobs/{jid}", params={"wait": 30}).json()["status"] not in (
+                    "done", "failed", "cancelled"):
+                pass
+            svc.http.get(f"/v1/jobs/{jid}/image.png").raise_for_status()
+        service = time.monotonic() - t0
+    finally:
+        svc.stop()
+        shutil.rmtree(work, ignore_errors=True)
+    return [[f"{count} jobs of 160x120, 1 spp", cli / count, service / count, (service / count) / (cli / count)]]
+
+
+def _table(headers: list[str], rows: list[list]) -> str:
+    def cell(x):
+        if isinstance(x, float):
+            return "–" if x != x else (f"{x:.3f}" if abs(x) < 10 else f"{x:.0f}")
+        return str(x)
+
+    out = ["| " + " | ".join(headers) + " |", "|" + "---|" * len(headers)]
+    out += ["| " + " | ".join(cell(x) for x in r) + " |" for r in rows]
+    return "\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.service_paths")
+    ap.add_argument("--quick", action="store_true", help="two scenes at 256x256, one repetition, a 20-job sweep")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--no-redis", action="store_true", help="skip the Redis service")
+    args = ap.parse_args(argv)
+    scenes, size, repeat, sweep = (SEEDS, 512, args.repeat, 100) if not args.quick else (("classic", "demo"), 256, 1, 20)
+    server = None
+    redis_url = None
+    if not args.no_redis and shutil.which("redis-server"):
+        sys.path.insert(0, str(ROOT / "tests" / "service"))
+        from redisproc import RedisProc
+
+        server = RedisProc(Path(tempfile.mkdtemp(prefix="tessera-bench-redis-")), appendfsync="everysec").start()
+        redis_url = server.url
+    try:
+        paths, stages = measure_paths(scenes, size, args.workers, repeat, redis_url)
+    finally:
+        if server is not None:
+            server.stop()
+    workers = measure_workers(scenes[:2], size, repeat)
+    sweep_rows = measure_sweep(sweep, args.workers)
+    backends = ["sqlite"] + (["redis"] if redis_url else [])
+    head = ["scene", "in-process s", "CLI s"]
+    for b in backends:
+        head += [f"{b}: POST->done s", f"{b} / in-process", f"{b}: first tile ms", f"{b}: POST->image s"]
+    print(f"\n### A job through the service ({size}x{size}, progressive e={SAMPLING['target_error']}, "
+          f"{args.workers} workers, medians of {repeat}, {os.cpu_count()} cores)\n")
+    print(_table(head, paths))
+    print("\nfirst tile: from the POST's answer to the first tile stored (stage log); POST->image: until "
+          "image.png is read")
+    print(f"\n### Where the job's time goes (SQLite service, ms, summed over the job's batches and workers)\n")
+    print(_table(["scene", "admit body", "admit validate", "admit store", "first lease", *WORKER_STAGES, "batches",
+                  "last store"], stages))
+    print("\nfirst lease / last store: from the POST to the first lease / the last tile stored (the critical path)")
+    print(f"\n### One worker against two (SQLite service, POST -> done s)\n")
+    print(_table(["scene", "1 worker", "2 workers", "speed-up"], workers))
+    print(f"\n### A sweep of small jobs: seconds per scene\n")
+    print(_table(["sweep", "one `tessera render` of all", "service (POST /v1/batches, images fetched)",
+                  "service / CLI"], sweep_rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
