@@ -161,14 +161,17 @@ async def get_job(job_id: str, request: Request, queue: QueueBackend = Depends(g
                                       "until the job changes (a tile done, a new state); a finished job answers at "
                                       "once. Poll with ?wait=10 to learn of every change when it happens")):
     """The job and its progress."""
-    job = await _job(queue, job_id)
-    if wait > 0 and not job.terminal:
+    job = first = await _job(queue, job_id)
+    deadline = time.monotonic() + wait
+    while not job.terminal and job == first and time.monotonic() < deadline:
         changed = request.app.state.hub.watch(job_id)  # watch first, then read: no change falls in between
         job = await _job(queue, job_id)
-        if not job.terminal:
-            with contextlib.suppress(asyncio.TimeoutError):
-                await asyncio.wait_for(changed.wait(), wait)
-            job = await _job(queue, job_id)
+        if job.terminal or job != first:
+            break
+        # the hub may wake us for an event older than our first read: then the record is unchanged, wait on
+        with contextlib.suppress(asyncio.TimeoutError):
+            await asyncio.wait_for(changed.wait(), max(deadline - time.monotonic(), 0.0))
+        job = await _job(queue, job_id)
     return _shown(job, await run_in_threadpool(queue.writable))
 
 

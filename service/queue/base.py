@@ -295,22 +295,13 @@ class QueueBackend(ABC):
     @abstractmethod
     def heartbeat(self, lease_id: str, lease_seconds: float) -> bool: ...
 
+    @abstractmethod
     def lease_more(self, worker_id: str, lease_seconds: float, job_id: str, n: int) -> list[Lease]:
-        """Lease up to `n` more leasable tiles of job `job_id` (a worker filling a batch); return them in order.
+        """Lease up to `n` more leasable tiles of job `job_id` (a worker filling a batch) in one transaction;
+        return them in order.
 
-        Each is leased as by `lease` (attempts counted).  This default calls `lease` until it returns
-        None or a tile of another job, which it gives back uncounted (`release`); backends override it to
-        take the job's next tiles in one transaction."""
-        out: list[Lease] = []
-        while len(out) < n:
-            more = self.lease(worker_id, lease_seconds)
-            if more is None:
-                break
-            if more.job_id != job_id:
-                self.release(more.lease_id)
-                break
-            out.append(more)
-        return out
+        Each is leased as by `lease` (attempts counted; an expired tile out of attempts is left for `lease` to
+        poison).  No other job is touched: not leased, not started."""
 
     def complete_many(self, items: list[tuple[str, bytes, int, int, dict | None]]) -> list[Completion]:
         """Complete several leases at once (a worker's batch): `items` are (lease_id, result, rays, samples,

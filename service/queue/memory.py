@@ -186,6 +186,30 @@ class MemoryQueue(QueueBackend):
             return Lease(x.lease_id, x.job_id, x.idx, x.x0, x.y0, x.x1, x.y1, x.attempts, x.lease_expires,
                          job.name, self.get_scene_json)
 
+    def lease_more(self, worker_id, lease_seconds, job_id, n):
+        # this job's leasable tiles in index order (an expired one out of attempts is left for `lease` to
+        # poison), as the SQLite backend takes them: other jobs are never touched
+        t = now()
+        with self._lock:
+            job = self._jobs.get(job_id)
+            if job is None or job.terminal or n <= 0:
+                return []
+            cands = [x for x in self._tiles[job_id] if x.state == "queued" or (
+                x.state == "leased" and x.lease_expires < t and x.attempts < self.max_attempts)]
+            out = []
+            for x in sorted(cands, key=lambda c: c.idx)[:n]:
+                if x.lease_id:
+                    self._leases.pop(x.lease_id, None)
+                x.state, x.lease_id, x.lease_owner = "leased", uuid.uuid4().hex, worker_id
+                x.lease_expires, x.attempts = t + lease_seconds, x.attempts + 1
+                self._leases[x.lease_id] = x
+                out.append(Lease(x.lease_id, x.job_id, x.idx, x.x0, x.y0, x.x1, x.y1, x.attempts, x.lease_expires,
+                                 job.name, self.get_scene_json))
+            if out and job.status == "queued":
+                job.status, job.started_at = "running", t
+                self._event(job.id, "state", {"status": "running"}, t)
+            return out
+
     def heartbeat(self, lease_id, lease_seconds):
         with self._lock:
             x = self._held(lease_id)

@@ -188,6 +188,34 @@ local function held(lid)
   return job_id, idx, x
 end
 
+-- lease tile idx of job_id (its record x) to `worker` as lease `lid` until t + lease_s; return the lease
+local function take(job_id, idx, x, lid, worker, lease_s, t)
+  local jk = P .. 'job:' .. job_id
+  if x.s == 'queued' then redis.call('HINCRBY', jk, 'queued', -1) end
+  if x.lid then
+    redis.call('HDEL', P .. 'lid', x.lid)
+    redis.call('HDEL', P .. 'lowner', x.lid)
+  end
+  x.s = 'leased'
+  x.a = x.a + 1
+  x.lid = lid
+  x.own = worker
+  x.exp = t + lease_s
+  putx(job_id, idx, x)
+  redis.call('ZADD', P .. 'lz', F(x.exp), job_id .. '|' .. idx)
+  redis.call('HSET', P .. 'lid', lid, job_id .. '|' .. idx)
+  redis.call('HSET', P .. 'lowner', lid, worker)
+  local j = redis.call('HMGET', jk, 'status', 'name')
+  if j[1] == 'queued' then
+    redis.call('HSET', jk, 'status', 'running', 'started_at', F(t))
+    local seq = redis.call('HGET', jk, 'seq')
+    redis.call('ZREM', P .. 'st:queued', job_id)
+    redis.call('ZADD', P .. 'st:running', seq, job_id)
+    event(job_id, 'state', '{"status":"running"}', t)
+  end
+  return {lid, job_id, idx, x.x0, x.y0, x.x1, x.y1, x.a, F(x.exp), j[2] or false}
+end
+
 local function requeue(job_id, idx, x, err)
   drop_lease(job_id, idx, x)
   x.s = 'queued'
@@ -243,6 +271,65 @@ if ntiles == 0 then finish(job_id, 'done', nil, t) end
 return {'ok'}
 """
 
+# Lease up to n more tiles of one job (a worker filling its batch) in one round trip: first the job's
+# re-queued or expired tiles that have attempts left (oldest entry first), then new stream entries for as
+# long as the next undelivered entry of its priority band belongs to the job (it is peeked at, never taken,
+# when it does not: no other job is touched).  ARGV: job id, worker, lease seconds, then n lease ids.
+_LEASE_MORE = _LIB + r"""
+local job_id, worker, lease_s = ARGV[4], ARGV[5], tonumber(ARGV[6])
+local n = #ARGV - 6
+local t = now()
+local jk = P .. 'job:' .. job_id
+local j = redis.call('HMGET', jk, 'status', 'priority')
+if j[1] ~= 'queued' and j[1] ~= 'running' then return {} end
+local qk = P .. 'q:' .. j[2]
+local out = {}
+local function lid() return ARGV[6 + #out + 1] end
+local mine = {}
+for _, m in ipairs(redis.call('ZRANGEBYSCORE', P .. 'lz', '-inf', '(' .. F(t))) do
+  local jid, idx = split(m)
+  if jid == job_id then
+    local x = getx(jid, idx)
+    if x and (x.s == 'queued' or x.s == 'leased') and x.a < MAXA then
+      local d = string.find(x.eid, '-', 1, true)
+      table.insert(mine, {ms = tonumber(string.sub(x.eid, 1, d - 1)), sq = tonumber(string.sub(x.eid, d + 1)),
+                          idx = idx, x = x})
+    end
+  end
+end
+table.sort(mine, function(a, b) return a.ms < b.ms or (a.ms == b.ms and a.sq < b.sq) end)
+for _, e in ipairs(mine) do
+  if #out >= n then break end
+  redis.call('XCLAIM', qk, G, worker, 0, e.x.eid, 'RETRYCOUNT', e.x.a + 1, 'JUSTID')
+  table.insert(out, take(job_id, e.idx, e.x, lid(), worker, lease_s, t))
+end
+while #out < n do
+  local last = nil
+  for _, g in ipairs(redis.call('XINFO', 'GROUPS', qk)) do
+    for k = 1, #g, 2 do
+      if g[k] == 'name' and g[k + 1] == G then
+        for k2 = 1, #g, 2 do if g[k2] == 'last-delivered-id' then last = g[k2 + 1] end end
+      end
+    end
+  end
+  if not last then break end
+  local peek = redis.call('XRANGE', qk, '(' .. last, '+', 'COUNT', 1)
+  if #peek == 0 or peek[1][2][2] ~= job_id then break end
+  local r = redis.call('XREADGROUP', 'GROUP', G, worker, 'COUNT', 1, 'STREAMS', qk, '>')
+  if not r then break end
+  local e = r[1][2][1]
+  local eid, idx = e[1], e[2][4]
+  local x = getx(job_id, idx)
+  if x and x.s == 'queued' and x.eid == eid then
+    table.insert(out, take(job_id, idx, x, lid(), worker, lease_s, t))
+  else
+    redis.call('XACK', qk, G, eid)
+    redis.call('XDEL', qk, eid)
+  end
+end
+return out
+"""
+
 _LEASE = _LIB + r"""
 local worker, lease_s, lid = ARGV[4], tonumber(ARGV[5]), ARGV[6]
 local t = now()
@@ -274,39 +361,12 @@ for _, m in ipairs(exp) do
   end
 end
 
-local function take(job_id, idx, x, p)
-  local jk = P .. 'job:' .. job_id
-  if x.s == 'queued' then redis.call('HINCRBY', jk, 'queued', -1) end
-  if x.lid then
-    redis.call('HDEL', P .. 'lid', x.lid)
-    redis.call('HDEL', P .. 'lowner', x.lid)
-  end
-  x.s = 'leased'
-  x.a = x.a + 1
-  x.lid = lid
-  x.own = worker
-  x.exp = t + lease_s
-  putx(job_id, idx, x)
-  redis.call('ZADD', P .. 'lz', F(x.exp), job_id .. '|' .. idx)
-  redis.call('HSET', P .. 'lid', lid, job_id .. '|' .. idx)
-  redis.call('HSET', P .. 'lowner', lid, worker)
-  local j = redis.call('HMGET', jk, 'status', 'name')
-  if j[1] == 'queued' then
-    redis.call('HSET', jk, 'status', 'running', 'started_at', F(t))
-    local seq = redis.call('HGET', jk, 'seq')
-    redis.call('ZREM', P .. 'st:queued', job_id)
-    redis.call('ZADD', P .. 'st:running', seq, job_id)
-    event(job_id, 'state', '{"status":"running"}', t)
-  end
-  return {lid, job_id, idx, x.x0, x.y0, x.x1, x.y1, x.a, F(x.exp), j[2] or false}
-end
-
 local bands = redis.call('ZREVRANGE', P .. 'prios', 0, -1)
 for _, b in ipairs(bands) do
   local p = tonumber(b)
   if best and best.p >= p then
     redis.call('XCLAIM', P .. 'q:' .. b, G, worker, 0, best.x.eid, 'RETRYCOUNT', best.x.a + 1, 'JUSTID')
-    return take(best.job, best.idx, best.x, p)
+    return take(best.job, best.idx, best.x, lid, worker, lease_s, t)
   end
   local qk = P .. 'q:' .. b
   while true do
@@ -317,7 +377,7 @@ for _, b in ipairs(bands) do
     local job_id, idx = f[2], f[4]
     local x = getx(job_id, idx)
     if x and x.s == 'queued' and x.eid == eid and redis.call('SISMEMBER', P .. 'live', job_id) == 1 then
-      return take(job_id, idx, x, p)
+      return take(job_id, idx, x, lid, worker, lease_s, t)
     end
     redis.call('XACK', qk, G, eid)
     redis.call('XDEL', qk, eid)
@@ -546,6 +606,7 @@ class RedisQueue(QueueBackend):
             health_check_interval=15)
         reg = self.r.register_script
         self._create, self._lease, self._hb = reg(_CREATE), reg(_LEASE), reg(_HEARTBEAT)
+        self._lease_more = reg(_LEASE_MORE)
         self._complete, self._fail, self._release = reg(_COMPLETE), reg(_FAIL), reg(_RELEASE)
         self._release_worker, self._finish, self._delete = reg(_RELEASE_WORKER), reg(_FINISH), reg(_DELETE)
         self._finalized = reg(_FINALIZED)
@@ -734,8 +795,16 @@ class RedisQueue(QueueBackend):
             except redis_lib.RedisError:
                 log.exception("pruning stream consumers")
         r = self._lease(args=self._args(worker_id, float(lease_seconds), uuid.uuid4().hex))
-        if not r:
-            return None
+        return self._as_lease(r) if r else None
+
+    def lease_more(self, worker_id: str, lease_seconds: float, job_id: str, n: int) -> list[Lease]:
+        if n <= 0:
+            return []
+        rows = self._lease_more(args=self._args(job_id, worker_id, float(lease_seconds),
+                                                *(uuid.uuid4().hex for _ in range(int(n)))))
+        return [self._as_lease(r) for r in rows]
+
+    def _as_lease(self, r) -> Lease:
         lid, job_id, idx, x0, y0, x1, y1, attempts, exp, name = r
         return Lease(lid.decode(), job_id.decode(), int(idx), int(x0), int(y0), int(x1), int(y1), int(attempts),
                      float(exp), name.decode() if name else None, self.get_scene_json)

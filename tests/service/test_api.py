@@ -195,3 +195,41 @@ def test_tiles_per_job_are_limited(app_and_worker):
         assert r.status_code == 422
         assert "max_job_tiles=100" in r.text and "tile_size 32 or more" in r.text, r.text
         assert c.post("/v1/jobs", json={"scene": tiny_scene(256, 256), "tile_size": 32}).status_code == 202
+
+
+def test_a_done_jobs_images_are_written_when_asked_for_and_equal_a_full_assembly(app_and_worker):
+    from service import results
+
+    app, w = app_and_worker()
+    with TestClient(app) as c:
+        jid = c.post("/v1/jobs", json={"scene": tiny_scene(48, 48)}).json()["id"]
+        while w.step():
+            pass
+        q = app.state.queue
+        job = q.get_job(jid)
+        assert job.status == "done"
+        folder = app.state.settings.results_dir / jid
+        assert not folder.exists() or not any(folder.glob("*.png"))  # the worker encoded nothing
+        png = c.get(f"/v1/jobs/{jid}/image.png")
+        assert png.status_code == 200
+        assert sorted(p.name for p in folder.iterdir() if not p.name.startswith(".")) == ["image.png"]
+        film, top = results.assemble(q, job)
+        assert png.content == results.render_kind(film, top, "image.png")
+        heat = c.get(f"/v1/jobs/{jid}/heatmap.png")
+        assert heat.content == results.render_kind(film, top, "heatmap.png")
+        assert {"image.png", "heatmap.png"} <= {p.name for p in folder.iterdir()}
+
+
+def test_a_tiles_stream_frame_is_encoded_once_for_every_client(app_and_worker):
+    app, w = app_and_worker()
+    with TestClient(app) as c:
+        jid = c.post("/v1/jobs", json={"scene": tiny_scene(32, 32)}).json()["id"]  # 4 tiles
+        while w.step():
+            pass
+        hub = app.state.hub
+        first = c.get(f"/v1/jobs/{jid}/events").text
+        misses = hub.frames.misses
+        logged = sum(line.startswith("id: ") for line in first.splitlines())  # state, tile and final events
+        assert logged >= 6 and misses == logged  # every event of the log encoded once
+        second = c.get(f"/v1/jobs/{jid}/events").text
+        assert second == first and hub.frames.misses == misses and hub.frames.hits >= misses

@@ -467,14 +467,15 @@ def _batch_runs(srv, jid) -> list[int]:
 
 
 def test_batching_is_on_by_default_and_sized_by_work(server_factory, reference_cache):
-    # 1 spp, 64 samples a tile: a worker's first batch of the job is a quarter of BATCH_SAMPLES, later ones all
-    # of it, but never more than an eighth of the job's tiles (a small job still streams tile by tile)
+    # 1 spp, 64 samples a tile: a worker's first batch of a job with more work than a batch is 1/16 of
+    # BATCH_SAMPLES (its first tile soon), later ones all of it, but never more than half the job's tiles (two
+    # workers share a small job)
     from test_e2e import assert_bit_identical
 
     srv = server_factory(workers=1, env={"TESSERA_BATCH_SAMPLES": "1024"})
-    expect = {(128, 64): [4] + [16] * 7 + [12],  # 128 tiles: batches of 256 then 1024 samples
-              (64, 64): [4] + [8] * 7 + [4],  # 64 tiles: 16 tiles of work, but at most 64 / 8
-              (32, 24): [1] * 12}  # 12 tiles: one at a time
+    expect = {(128, 64): [1] + [16] * 7 + [15],  # 128 tiles: a first tile, then batches of 1024 samples
+              (64, 64): [1] + [16] * 3 + [15],  # 64 tiles: the same
+              (32, 24): [6, 6]}  # 12 tiles, less work than one batch: two halves
     for (w, h), runs in expect.items():
         scene = tiny_scene(w, h, sampling={"mode": "uniform", "spp": 1, "seed": 5})
         with srv.client() as c:

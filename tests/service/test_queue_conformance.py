@@ -221,6 +221,7 @@ def test_lease_more_takes_only_that_jobs_next_tiles(q):
     assert more[0].scene_json == "{}" and more[0].job_name == "a" and (more[0].x0, more[0].x1) == (8, 16)
     assert len({x.lease_id for x in [first] + more}) == 4
     assert q.lease_more("w", 30, "a", 5) == []  # nothing left of a; b's tiles are not taken
+    assert q.get_job("b").status == "queued" and [e.kind for e in q.events("b")] == ["state"]  # nor b touched
     assert [x.job_id for x in q.lease_more("w", 30, "b", 1)] == ["b"]
     assert q.lease("w2", 30).job_id == "b" and q.lease("w2", 30) is None
     assert q.lease_more("w", 30, "no-such-job", 3) == []

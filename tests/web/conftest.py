@@ -21,6 +21,9 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 # Slow tiles down so mid-job states (tiles in flight, a reload half-way) can be observed.
 TILE_DELAY = "0.35"
+# ... and make each tile's work a whole batch, as it is for a tile that really takes that long: workers then
+# stream such a job tile by tile (a job with less work than one batch is rendered in two halves).
+BATCH_SAMPLES = "64"
 # A job with this name makes its worker exit (the supervisor restarts it): a failed job for the UI.
 CRASH_NAME = "crash-me"
 
@@ -42,6 +45,7 @@ def server(tmp_path_factory):
         pytest.skip("browser tests need Debian's chromium at /usr/bin/chromium (apt-get install -y chromium)")
     s = ServerProc(tmp_path_factory.mktemp("webdata"), workers=2,
                    env={"TESSERA_TEST_TILE_DELAY": TILE_DELAY, "TESSERA_DEFAULT_TILE_SIZE": "16",
+                        "TESSERA_BATCH_SAMPLES": BATCH_SAMPLES,
                         "TESSERA_TEST_CRASH_ON_SCENE_NAME": CRASH_NAME})
     s.start()
     yield s

@@ -1,0 +1,134 @@
+"""Doorbells (service/doorbell.py): idle workers and the API's stream follower are woken at once, not at a poll."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import threading
+
+import pytest
+
+from service.doorbell import Doorbell, LocalDoorbell, RedisDoorbell
+from service.queue.memory import MemoryQueue
+from svc_helpers import tiny_scene
+
+
+def _wait_then_report(store: str, ready, out) -> None:
+    # in another process: wait as a worker for up to 60 s and report whether the ring came
+    bell = LocalDoorbell(store, "workers")
+    ready.set()
+    out.put(bell.wait(60))
+    bell.close()
+
+
+def test_a_ring_reaches_a_waiter_in_another_process_and_leaves_no_marker(tmp_path):
+    store = tmp_path / "tessera.db"
+    ctx = mp.get_context("spawn")
+    ready, out = ctx.Event(), ctx.Queue()
+    p = ctx.Process(target=_wait_then_report, args=(str(store), ready, out))
+    p.start()
+    try:
+        assert ready.wait(60)
+        LocalDoorbell(store).ring("workers")
+        assert out.get(timeout=60) is True  # woken by the ring, long before its 60 s timeout
+    finally:
+        p.join(30)
+    assert list((tmp_path / "tessera.db.doorbells").iterdir()) == []  # the waiter removed its marker
+
+
+def test_rings_go_to_their_audience_only_and_a_dead_waiters_marker_is_removed(tmp_path):
+    store = tmp_path / "tessera.db"
+    worker, api = LocalDoorbell(store, "workers"), LocalDoorbell(store, "api")
+    try:
+        LocalDoorbell(store).ring("api")
+        assert api.wait(10) is True
+        assert worker.wait(0) is False  # not its audience
+        # a marker whose process is gone (no socket bound under its name): the next ring removes it
+        stale = store.with_name("tessera.db.doorbells") / f"workers-{worker._host}-999999999-0"
+        stale.touch()
+        LocalDoorbell(store).ring("workers")
+        assert worker.wait(10) is True and not stale.exists()
+    finally:
+        worker.close()
+        api.close()
+
+
+def test_interrupt_ends_a_wait_and_a_plain_doorbell_only_sleeps(tmp_path):
+    bell = LocalDoorbell(tmp_path / "tessera.db", "workers")
+    threading.Timer(0.2, bell.interrupt).start()
+    assert bell.wait(60) is True  # ended by the interrupt, not the timeout
+    bell.close()
+    plain = Doorbell("workers")
+    assert plain.rings is False and plain.wait(0.01) is False
+    plain.ring("workers")  # rings nobody
+    assert plain.wait(0.01) is False
+
+
+def test_the_memory_queue_rings_threads():
+    q = MemoryQueue()
+    waiter = q.doorbell("workers")
+    threading.Timer(0.2, lambda: q.doorbell().ring("workers")).start()
+    assert waiter.wait(60) is True
+    waiter.close()
+
+
+def test_redis_rings_reach_subscribers(redis_server):
+    from service.queue.redis import RedisQueue
+
+    q = RedisQueue(redis_server.url + "?prefix=bell-test")
+    bell = q.doorbell("workers")
+    try:
+        threading.Timer(0.2, lambda: q.doorbell().ring("workers")).start()
+        assert bell.wait(60) is True
+        assert isinstance(bell, RedisDoorbell) and bell.wait(0.05) is False
+    finally:
+        bell.close()
+        q.close()
+
+
+def test_an_idle_worker_takes_a_new_job_at_once_not_at_its_next_poll(server_factory):
+    # workers that poll only every 30 s: without the API's ring a job would wait for the next poll
+    srv = server_factory(workers=1, env={"TESSERA_POLL_SECONDS": "30", "TESSERA_RENDERER": "fake"})
+    with srv.client() as c:
+        first = c.post("/v1/jobs", json={"scene": tiny_scene(8, 8)}).json()["id"]
+        assert srv.wait_job(first, timeout=25)["status"] == "done"  # the worker now sleeps in its long poll
+        again = c.post("/v1/jobs", json={"scene": tiny_scene(16, 8)}).json()["id"]
+        job = c.get(f"/v1/jobs/{again}", params={"wait": 20}).json()  # answers at the job's first change
+        while job["status"] != "done":
+            job = c.get(f"/v1/jobs/{again}", params={"wait": 20}).json()
+            assert job["status"] in ("queued", "running", "done"), job
+        assert job["status"] == "done"
+
+
+def test_long_poll_answers_when_the_job_changes(server_factory):
+    srv = server_factory(workers=1, env={"TESSERA_RENDERER": "fake", "TESSERA_TEST_TILE_DELAY": "0.3"})
+    with srv.client() as c:
+        jid = c.post("/v1/jobs", json={"scene": tiny_scene(16, 16), "tile_size": 8}).json()["id"]
+        seen = [c.get(f"/v1/jobs/{jid}").json()]
+        while seen[-1]["status"] != "done":
+            job = c.get(f"/v1/jobs/{jid}", params={"wait": 20}).json()
+            # every answer before the end carries news: a new state or more tiles than the one before
+            if job["status"] != "done":
+                assert (job["status"], job["progress"]["tiles_done"]) != (
+                    seen[-1]["status"], seen[-1]["progress"]["tiles_done"]), (seen[-1], job)
+            seen.append(job)
+        assert len(seen) > 2  # it reported progress on the way
+        # a done job answers at once (the client's 30 s timeout would fail a 60 s hold)
+        assert c.get(f"/v1/jobs/{jid}", params={"wait": 60}).json()["status"] == "done"
+        r = c.get(f"/v1/jobs/{jid}", params={"wait": 61})
+        assert r.status_code == 422 and "wait" in r.text
+
+
+@pytest.mark.parametrize("sync, mode", [(True, 2), (False, 1)])
+def test_jobs_commit_durably_and_the_tile_path_without_fsync(tmp_path, sync, mode):
+    # synchronous=FULL (2) for what a user did, NORMAL (1) for leases and results (service/queue/sqlite.py _tx)
+    from service.queue.sqlite import SQLiteQueue
+
+    q = SQLiteQueue(tmp_path / "tessera.db")
+    q.create_job("j", scene_json="{}", name=None, priority=0, width=8, height=8, tile_size=8,
+                 tiles=[{"index": 0, "x0": 0, "y0": 0, "x1": 8, "y1": 8}])
+    if not sync:
+        assert q.lease("w", 30) is not None
+    assert q._db().execute("PRAGMA synchronous").fetchone()[0] == mode
+    q.housekeeping()  # the API's background checkpoint: every committed page copied into the database
+    busy, log, done = q._db().execute("PRAGMA wal_checkpoint(PASSIVE)").fetchone()
+    assert busy == 0 and log == done
