@@ -51,13 +51,15 @@ class Settings(BaseSettings):
     lease_seconds: float = Field(default=15.0, gt=0, description="a tile lease expires this long after the last heartbeat")
     heartbeat_seconds: float = Field(default=2.0, gt=0)
     max_attempts: int = Field(default=3, ge=1, description="a tile that fails or kills its worker this often fails the job")
-    poll_seconds: float = Field(default=0.05, gt=0, description="idle worker poll interval (max; backs off to 10x)")
+    poll_seconds: float = Field(default=0.05, gt=0, description="idle worker poll interval, backing off to 10x while "
+                                "nothing comes; the API's doorbell wakes an idle worker at once when it stores work "
+                                "(service/doorbell.py), so the poll only finds expired leases and missed rings")
     batch_samples: int = Field(default=16384, ge=1, le=1 << 20, description="first-pass camera samples (pixels x "
                                "spp; x4 for adaptive) a worker gathers into one batch: it leases tiles of one job "
-                               "until their work reaches this, and traces them as one wavefront (16384, "
-                               "renderer/render.py WAVEFRONT_SAMPLES, was measured best); a worker's first batch "
-                               "of a job is a quarter of it, and a batch is at most an eighth of its job's tiles, "
-                               "so tiles stream soon and in at least 8 steps")
+                               "until their work reaches this, and traces them as one wavefront (the renderer's "
+                               "own wavefront size, renderer/render.py WAVEFRONT_SAMPLES); a worker's first batch "
+                               "of a larger job is 1/16 of it, so its first tile shows soon, and a batch is at most "
+                               "half of its job's tiles, so two workers share even a small job (service/worker.py)")
     batch_tiles: int = Field(default=64, ge=1, le=256, description="most tiles in one batch (1: every tile is its "
                              "own render call); images are the same for any value, and a killed worker re-queues "
                              "its whole batch")

@@ -547,8 +547,8 @@ def test_cancel_stops_a_batch_promptly(server_factory):
     # the worker's CPU time, which a loaded machine does not stretch as it does the wall clock
     from svc_helpers import cpu_seconds
 
-    # 128 tiles of 8x8 at 1024 spp: the first batch is 4 tiles (a quarter of BATCH_SAMPLES), the next 16
-    scene = tiny_scene(128, 64, sampling={"mode": "uniform", "spp": 1024, "seed": 4})
+    # 128 tiles of 8x8 at 256 spp: the first batch is 4 tiles (1/16 of BATCH_SAMPLES), the next 64 (half the job)
+    scene = tiny_scene(128, 64, sampling={"mode": "uniform", "spp": 256, "seed": 4})
     srv = server_factory(workers=1, env={"TESSERA_BATCH_SAMPLES": "1048576", "TESSERA_HEARTBEAT_SECONDS": "0.2"})
     (worker,) = srv.worker_pids()
     with srv.client() as c:
@@ -556,12 +556,12 @@ def test_cancel_stops_a_batch_promptly(server_factory):
         jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 8}).json()["id"]
         srv.wait_tiles(jid, 1, timeout=120)
         at_cancel = cpu_seconds(worker)
-        first_batch = at_cancel - before  # 4 tiles (and the scene's set-up): a quarter of the next batch
+        first_batch = at_cancel - before  # 4 tiles (and the scene's set-up): 1/16 of the next batch
         assert c.post(f"/v1/jobs/{jid}/cancel").json()["status"] == "cancelled"
         nxt = c.post("/v1/jobs", json={"scene": tiny_scene(8, 8), "tile_size": 8}).json()["id"]
         assert srv.wait_job(nxt, timeout=60)["status"] == "done"
         spent = cpu_seconds(worker) - at_cancel  # the cancelled batch's rest, then the next job's one tile
-    # stopped at a heartbeat (0.2 s): far less than half the batch it was in (4x the first one) would cost
+    # stopped at a heartbeat (0.2 s): far less than half the batch it was in (8x the first one) would cost
     assert spent < 2 * first_batch, (spent, first_batch)
     assert _db_rows(srv.data_dir, "SELECT tiles_done FROM jobs WHERE id = ?", (jid,))[0][0] == 4
 
