@@ -20,8 +20,8 @@ from renderer.tiles import split_tiles
 from .. import datacache, results, stagelog
 from ..deps import (MAX_INT, BodyError, get_queue, get_settings, job_public, limit_response, problems_response,
                     read_body, require_media_token, require_read_token, require_token, token_ok)
-from ..idempotency import idempotent
 from ..events import EventHub, progress_of, sse_plain, ws_frame
+from ..idempotency import idempotent
 from ..queue import QueueBackend, QueueFull, QueueUnavailable
 from ..assetstore import AssetStore
 from ..queue.base import STATUSES
