@@ -26,8 +26,9 @@ TESSERA_RENDERER=fake TESSERA_MAX_QUEUED_JOBS=200 NUMBA_CACHE_DIR="$PWD/.cache/n
 server=$!
 trap 'kill "$server" 2>/dev/null; wait "$server" 2>/dev/null || true' EXIT
 for _ in $(seq 100); do curl -sf "http://127.0.0.1:$port/healthz" > /dev/null && break; sleep 0.2; done
-SCHEMATHESIS_HOOKS=tests.stress.schemathesis_hooks PYTHONPATH="$PWD" "$ST" run "http://127.0.0.1:$port/openapi.json" \
+# from the temporary folder: Schemathesis keeps its crash cache (.schemathesis/) in the working directory
+(cd "$data" && SCHEMATHESIS_HOOKS=tests.stress.schemathesis_hooks PYTHONPATH="$OLDPWD" "$ST" run "http://127.0.0.1:$port/openapi.json" \
   --checks all --max-time "$max_time" --max-examples "$examples" --seed 1 --workers 1 --report ndjson --report-dir "$data/report" \
-  --suppress-health-check all --request-timeout 30 || true
+  --suppress-health-check all --request-timeout 30) || true
 echo "requests: $(grep -c '" [0-9][0-9][0-9]' "$data/server.log" || true), 5xx answers: $(grep -c '" 5[0-9][0-9]' \
   "$data/server.log" || true), tracebacks: $(grep -c Traceback "$data/server.log" || true) (log: $data/server.log)"
