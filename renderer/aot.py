@@ -236,7 +236,7 @@ def _run_parts(key: str, parts: int, out_dir: Path, total: int, say: Callable[[s
             elif part is not None:
                 output[part].append(line)
             now = time.monotonic()
-            if (line.startswith("compiled ") and now - last >= 3) or now - last >= 9:
+            if (line.startswith("compiled ") and now - last >= 3) or now - last >= 7:  # (7 + the 1 s wait < 10)
                 step = ("signatures compiled" if done < total else
                         "signatures compiled; LLVM is optimising and writing the modules")
                 say(f"{done} of {total} {step} ({time.perf_counter() - t0:.0f} s)")
