@@ -82,6 +82,24 @@ def _reply(s: socket.socket, timeout: float = 30) -> bytes:
     return out
 
 
+def _one_response(s: socket.socket, timeout: float = 30) -> bytes:
+    """One whole response (head and Content-Length body) off a kept-alive connection: a recv may hold only
+    part of it, and the rest would be read as the start of the next."""
+    s.settimeout(timeout)
+    out = b""
+    while b"\r\n\r\n" not in out:
+        chunk = s.recv(65536)
+        assert chunk, f"the connection closed mid-response: {out!r}"
+        out += chunk
+    head, _, body = out.partition(b"\r\n\r\n")
+    length = next(int(line.split(b":", 1)[1]) for line in head.split(b"\r\n") if line.lower().startswith(b"content-length:"))
+    while len(body) < length:
+        chunk = s.recv(65536)
+        assert chunk, f"the connection closed mid-response: {out!r}"
+        body += chunk
+    return head + b"\r\n\r\n" + body
+
+
 def test_headers_and_bodies_that_never_finish_are_timed_out(server_factory):
     srv = server_factory(workers=0, env={"TESSERA_RENDERER": "fake", "TESSERA_HEADER_TIMEOUT": "1",
                                          "TESSERA_BODY_TIMEOUT": "1"})
@@ -95,7 +113,7 @@ def test_headers_and_bodies_that_never_finish_are_timed_out(server_factory):
                  b"Content-Length: 1000\r\n\r\n{\"scene\": ")
     idle = socket.create_connection(("127.0.0.1", srv.port))  # a kept-alive connection that starts a second head
     idle.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
-    first = idle.recv(65536)
+    first = _one_response(idle)
     assert first.startswith(b"HTTP/1.1 200"), first
     idle.sendall(b"GET /healthz HTTP/1.1\r\nHo")
     try:
