@@ -351,10 +351,19 @@ def build_grid(vol: CompiledVolume) -> None:
         dims = tuple(int(min(GRID_CELLS, max(1, ext[a] // (GRID_MIN_STEPS * vol.step)))) for a in range(3))
     vol.grid_lo = np.ascontiguousarray(-vol.half, np.float64)
     vol.cell = np.ascontiguousarray(ext / np.array(dims), np.float64)
-    vol.grid = np.zeros(dims, np.float64)
-    _grid_kernel(vol.kind, vol.const, vol.perm, vol.A, vol.b, vol.frequency, vol.octaves, vol.lam, vol.omega,
-                 vol.density_scale, vol.density_offset, vol.falloff, vol.shape == "sphere", vol.half,
-                 vol.grid_lo, vol.cell, NOISE_BOUND, vol.grid)
+    args = (vol.kind, vol.const, vol.perm, vol.A, vol.b, vol.frequency, vol.octaves, vol.lam, vol.omega,
+            vol.density_scale, vol.density_offset, vol.falloff, vol.shape == "sphere", vol.half, vol.grid_lo,
+            vol.cell, NOISE_BOUND)
+
+    def build() -> dict[str, np.ndarray]:
+        grid = np.zeros(dims, np.float64)
+        _grid_kernel(*args, grid)
+        return {"grid": grid}
+
+    # the grid depends only on the volume's density and shape: kept between compiles (renderer/compilecache.py)
+    from . import compilecache
+
+    vol.grid = compilecache.get(compilecache.key("majorants", dims, *args), build)["grid"]
 
 
 @njit(cache=True, inline="always")

@@ -6,10 +6,13 @@ import asyncio
 import contextlib
 import json
 import logging
+import time
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
+
+from renderer import compilecache
 
 from . import datacache, idempotency, results, stagelog
 from .api import assets, batches, health, jobs, meta
@@ -93,11 +96,16 @@ class BodyLimit:
         await send({"type": "http.response.body", "body": body})
 
 
-async def housekeeping(queue, interval: float = 0.5) -> None:
-    """Run the store's background maintenance (QueueBackend.housekeeping) every `interval` seconds."""
+async def housekeeping(queue, settings: Settings, interval: float = 0.5, collect_every: float = 600.0) -> None:
+    """Run the store's background maintenance (QueueBackend.housekeeping) every `interval` seconds, and keep the
+    workers' compiled pieces (renderer/compilecache.py) within their budget every `collect_every` seconds."""
+    next_collect = 0.0
     while True:
         try:
             await asyncio.to_thread(queue.housekeeping)
+            if time.monotonic() >= next_collect:
+                next_collect = time.monotonic() + collect_every
+                await asyncio.to_thread(compilecache.collect, settings.compiled_dir, settings.compiled_cache_bytes)
         except asyncio.CancelledError:
             raise
         except Exception as exc:  # an unavailable store: the next round tries again
@@ -145,7 +153,7 @@ def create_app(settings: Settings | None = None, queue: QueueBackend | None = No
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
         tasks = [asyncio.create_task(hub.run()), asyncio.create_task(collect_data_files(queue, settings)),
-                 asyncio.create_task(housekeeping(queue))]
+                 asyncio.create_task(housekeeping(queue, settings))]
         if queue.shared:
             tasks.append(asyncio.create_task(write_finals(queue, settings)))
         try:

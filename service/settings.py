@@ -87,6 +87,10 @@ class Settings(BaseSettings):
                                 "2.2 Mbit/s at the default); beyond: 408")
     stream_batch: int = Field(default=32, ge=1, description="events a stream reads from the log at a time (per client)")
 
+    compiled_cache_bytes: int = Field(default=2 << 30, ge=0, description="bytes of compiled scene pieces (texture "
+                                      "pyramids and tables, volume bounds) the workers keep in <data>/compiled, "
+                                      "shared between them and across jobs (renderer/compilecache.py); the API "
+                                      "removes the least recently used beyond this")
     stage_log: Path | None = Field(default=None, description="append one JSON line per stage of every job's path "
                                    "(admission, lease, compile, trace, store, final images) to this file, from the "
                                    "API and every worker: what bench/bench_service.py reads (service/stagelog.py)")
@@ -162,6 +166,10 @@ class Settings(BaseSettings):
     @property
     def assets_dir(self) -> Path:
         return self.data_dir / "assets"
+
+    @property
+    def compiled_dir(self) -> Path:
+        return self.data_dir / "compiled"
 
     @property
     def results_dir(self) -> Path:

@@ -31,6 +31,7 @@ import uuid
 from collections import OrderedDict
 from pathlib import Path
 
+from renderer import compilecache
 from renderer.scene import Scene, parse_scene
 from renderer.stats import first_pass_samples, ray_count
 from renderer.tiles import Tile
@@ -115,6 +116,9 @@ class Worker:
         self._hb_thread = threading.Thread(target=self._heartbeat_loop, name="heartbeat", daemon=True)
         if settings.stage_log and not stagelog.enabled():
             stagelog.configure(settings.stage_log)
+        # compiled pieces (texture pyramids, volume bounds) shared with this host's other workers and kept for
+        # the next job that uses them
+        compilecache.configure(settings.compiled_dir)
 
     # -------------------------------------------------------------- heartbeat
     def _heartbeat_loop(self) -> None:

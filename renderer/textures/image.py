@@ -45,8 +45,10 @@ before its pixels are read.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
+from typing import Callable
 
 import numpy as np
 
@@ -102,17 +104,30 @@ def build_pyramid(img: np.ndarray) -> list[np.ndarray]:
 
 
 class MipPyramid:
-    """MIP levels packed into one flat (texels, c) float32 array for the numba kernels."""
+    """MIP levels packed into one flat (texels, c) float32 array for the numba kernels.
 
-    def __init__(self, img: np.ndarray):
+    `key` is the renderer.compilecache key it was built or loaded under (None: built from an array)."""
+
+    def __init__(self, img: np.ndarray | None, arrays: dict[str, np.ndarray] | None = None, key: str | None = None):
+        if arrays is None:
+            arrays = self.arrays_of(img)
+        self.data, self.offsets = arrays["data"], arrays["offsets"]
+        self.widths, self.heights = arrays["widths"], arrays["heights"]
+        self.channels = self.data.shape[1]
+        self.key = key
+
+    @staticmethod
+    def arrays_of(img: np.ndarray) -> dict[str, np.ndarray]:
+        """Return the pyramid of an (h, w, c) image as arrays: data (texels, c) float32 every level, row-major,
+        one after the other (the texels are held once: the levels are views of it); offsets, widths,
+        heights (levels,) int64."""
         levels = build_pyramid(img)
-        self.channels = levels[0].shape[2]
-        self.widths = np.array([lv.shape[1] for lv in levels], dtype=np.int64)
-        self.heights = np.array([lv.shape[0] for lv in levels], dtype=np.int64)
-        sizes = self.widths * self.heights
-        self.offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-        # the texels are held once, here (the levels are views of it)
-        self.data = np.ascontiguousarray(np.concatenate([lv.reshape(-1, self.channels) for lv in levels]))
+        channels = levels[0].shape[2]
+        widths = np.array([lv.shape[1] for lv in levels], dtype=np.int64)
+        heights = np.array([lv.shape[0] for lv in levels], dtype=np.int64)
+        offsets = np.concatenate([[0], np.cumsum(widths * heights)[:-1]]).astype(np.int64)
+        data = np.ascontiguousarray(np.concatenate([lv.reshape(-1, channels) for lv in levels]))
+        return {"data": data, "offsets": offsets, "widths": widths, "heights": heights}
 
     @property
     def levels(self) -> list[np.ndarray]:
@@ -394,45 +409,84 @@ def _as_fp(fp, n: int) -> np.ndarray:
     return np.ascontiguousarray(np.broadcast_to(np.asarray(fp, dtype=np.float64), (n,)))
 
 
+def _flipped(img: np.ndarray, name: str) -> np.ndarray:
+    # an (h, w, c) float32 copy of a decoded image with row 0 = bottom (v = 0), non-finite texels 0
+    img = np.asarray(img, dtype=np.float32)
+    if img.ndim == 2:
+        img = img[..., None]
+    if img.ndim != 3 or img.shape[0] < 1 or img.shape[1] < 1 or not 1 <= img.shape[2] <= 4:
+        raise ImageError(f"{name}: expected an (h, w, 1..4) image, got shape {img.shape}")
+    base = np.array(img[::-1], dtype=np.float32, order="C")
+    base[~np.isfinite(base)] = 0.0
+    return base
+
+
+def _rgb_of(base: np.ndarray) -> np.ndarray:
+    # the (h, w, 3) RGB of a base image (grey replicated, alpha dropped)
+    return np.repeat(base[..., :1], 3, axis=2) if base.shape[2] < 3 else base[..., :3]
+
+
+def _lum_of(base: np.ndarray) -> np.ndarray:
+    # the (h, w, 1) Rec.709 luminance of a base image (a grey image's grey)
+    if base.shape[2] < 3:
+        return base[..., :1]
+    return (base[..., :3].astype(np.float64) @ LUMA)[..., None].astype(np.float32)
+
+
 class ImagePixels:
     """One decoded image and its MIP pyramids, shared by every texture that names the same file.
 
     ``base`` : (h, w, c) float32, row 0 = bottom (v = 0), non-finite texels replaced by 0.
     The RGB and luminance pyramids are built on first use and then held here, so textures
     that differ only in filter, wrap, scale or offset hold the texels once.
+
+    Made from a file (`decode` reads it, `content` is its sha256), the pyramids come from
+    renderer.compilecache when another compile (or another process, with a cache folder) built
+    them before, and then the file is never decoded: ``base`` is read only to build one.
     """
 
-    def __init__(self, img: np.ndarray, name: str = "image"):
-        img = np.asarray(img, dtype=np.float32)
-        if img.ndim == 2:
-            img = img[..., None]
-        if img.ndim != 3 or img.shape[0] < 1 or img.shape[1] < 1 or not 1 <= img.shape[2] <= 4:
-            raise ImageError(f"{name}: expected an (h, w, 1..4) image, got shape {img.shape}")
-        self.base = np.array(img[::-1], dtype=np.float32, order="C")  # a copy, row 0 = bottom (v = 0)
-        self.base[~np.isfinite(self.base)] = 0.0
-        self.height, self.width = img.shape[:2]
+    def __init__(self, img: np.ndarray | None, name: str = "image", *, size: tuple[int, int] | None = None,
+                 decode: Callable[[], np.ndarray] | None = None, content: str | None = None):
+        self.name = name
+        self._decode = decode
+        self._content = content
+        self._base = None if img is None else _flipped(img, name)
+        if self._base is not None:
+            self.height, self.width = self._base.shape[:2]
+        else:
+            self.width, self.height = size
         self._rgb: MipPyramid | None = None
         self._lum: MipPyramid | None = None
+
+    @property
+    def base(self) -> np.ndarray:
+        # the decoded pixels (read from the file on first use when made from one)
+        if self._base is None:
+            self._base = _flipped(self._decode(), self.name)
+        return self._base
+
+    def _pyramid(self, kind: str, of: Callable[[np.ndarray], np.ndarray]) -> MipPyramid:
+        if self._content is None:
+            return MipPyramid(of(self.base))
+        from .. import compilecache
+
+        k = compilecache.key("mip", kind, self._content)
+        pyr = MipPyramid(None, compilecache.get(k, lambda: MipPyramid.arrays_of(of(self.base))), key=k)
+        self._base = None  # the pixels can be decoded again should the other pyramid be needed: rarely held twice
+        return pyr
 
     @property
     def rgb_pyramid(self) -> MipPyramid:
         # the (h, w, 3) RGB pyramid (grey replicated, alpha dropped), built on first use
         if self._rgb is None:
-            c = self.base.shape[2]
-            rgb = np.repeat(self.base[..., :1], 3, axis=2) if c < 3 else self.base[..., :3]
-            self._rgb = MipPyramid(rgb)
+            self._rgb = self._pyramid("rgb", _rgb_of)
         return self._rgb
 
     @property
     def lum_pyramid(self) -> MipPyramid:
         # the (h, w, 1) luminance pyramid, built on first use
         if self._lum is None:
-            c = self.base.shape[2]
-            if c < 3:
-                lum = self.base[..., :1]
-            else:
-                lum = (self.base[..., :3].astype(np.float64) @ LUMA)[..., None].astype(np.float32)
-            self._lum = MipPyramid(lum)
+            self._lum = self._pyramid("lum", _lum_of)
         return self._lum
 
 
@@ -448,7 +502,6 @@ class ImageTextureData:
     def __init__(self, img, filter: str = "trilinear", wrap: str = "repeat",
                  scale=(1.0, 1.0), offset=(0.0, 0.0), name: str = "image"):
         self.pixels = img if isinstance(img, ImagePixels) else ImagePixels(img, name)
-        self._base = self.pixels.base
         self.name = name
         self.height, self.width = self.pixels.height, self.pixels.width
         self.filter = filter
@@ -591,20 +644,43 @@ class ImageDecodes:
             others = f" and the scene's other images hold {self.texels}" if self.texels else ""
             raise AssetError(f"{path}: the image is {w}x{h} = {w * h} texels{others}; this exceeds the limit "
                              f"max_scene_texels={limit}")
-        try:
-            img = read_image(local)
-        except ImageError as exc:
-            raise ImageError(f"{path}: {exc}") from None
-        except (OSError, RuntimeError, ValueError) as exc:  # OIIO or numpy trouble on a hostile file
-            raise ImageError(f"{path}: cannot read image ({exc})") from None
-        if img.size == 0:
-            raise ImageError(f"{path}: the image is empty")
-        self.reads += 1
-        pixels = ImagePixels(img, path)
-        del img
+
+        def decode() -> np.ndarray:
+            try:
+                img = read_image(local)
+            except ImageError as exc:
+                raise ImageError(f"{path}: {exc}") from None
+            except (OSError, RuntimeError, ValueError) as exc:  # OIIO or numpy trouble on a hostile file
+                raise ImageError(f"{path}: cannot read image ({exc})") from None
+            if img.size == 0:
+                raise ImageError(f"{path}: the image is empty")
+            self.reads += 1
+            return img
+
+        # decoded when a pyramid must be built: pyramids built before (renderer.compilecache) need no pixels
+        pixels = ImagePixels(None, path, size=(w, h), decode=decode, content=_content_hash(local))
         self.images[key] = pixels
         self.texels += pixels.width * pixels.height
         return pixels
+
+
+_hashes: dict[tuple, str] = {}  # (real path, size, mtime) -> sha256 of the file's bytes
+
+
+def _content_hash(local) -> str:
+    """Return the sha256 of a file's bytes (remembered per path, size and modification time)."""
+    st = os.stat(local)
+    ident = (os.path.realpath(local), st.st_size, st.st_mtime_ns)
+    found = _hashes.get(ident)
+    if found is None:
+        h = hashlib.sha256()
+        with open(local, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        found = _hashes[ident] = h.hexdigest()
+        if len(_hashes) > 4096:
+            _hashes.clear()
+    return found
 
 
 def compile_image(model, resolver: AssetResolver, path: str, decodes: ImageDecodes | None = None) -> ImageTextureData:

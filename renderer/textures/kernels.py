@@ -105,11 +105,13 @@ class _Pyramids:
     """Concatenates MIP pyramids into one (texels, 3) array; `add` returns (first level, level count).
 
     The RGB pyramids' own ``data`` are then rebound to views of the packed array (same values), so the
-    texels are held once.
+    texels are held once.  When every pyramid came from renderer.compilecache (it has a `key`), so does
+    the packed array: a recompile of the scene, or another process of the host, maps it instead of
+    building it.
     """
 
     def __init__(self):
-        self.data: list[np.ndarray] = []
+        self.pyramids: list = []  # in packing order
         self.off: list[np.ndarray] = []
         self.w: list[np.ndarray] = []
         self.h: list[np.ndarray] = []
@@ -123,24 +125,34 @@ class _Pyramids:
         if got is not None:
             return got
         first = self.levels
-        d = pyr.data
-        if d.shape[1] == 1:  # luminance: channel 0
-            d = np.concatenate([d, np.zeros((d.shape[0], 2), np.float32)], axis=1)
-        else:
+        if pyr.data.shape[1] != 1:
             self.shared.append((pyr, self.texels))
-        self.data.append(d)
+        self.pyramids.append(pyr)
         self.off.append(pyr.offsets + self.texels)
         self.w.append(pyr.widths)
         self.h.append(pyr.heights)
-        self.texels += d.shape[0]
+        self.texels += pyr.data.shape[0]
         self.levels += pyr.nlevels
         self.seen[id(pyr)] = (first, pyr.nlevels)
         return first, pyr.nlevels
 
+    def _pack(self) -> dict[str, np.ndarray]:
+        # every pyramid's texels one after the other; a luminance pyramid's in channel 0
+        parts = [p.data if p.data.shape[1] != 1 else np.concatenate([p.data, np.zeros((p.data.shape[0], 2),
+                                                                                      np.float32)], axis=1)
+                 for p in self.pyramids]
+        return {"texels": np.ascontiguousarray(np.concatenate(parts), dtype=np.float32)}
+
     def arrays(self):
-        if not self.data:
+        if not self.pyramids:
             return np.zeros((1, 3), np.float32), np.zeros(1, np.int64), np.ones(1, np.int64), np.ones(1, np.int64)
-        texels = np.ascontiguousarray(np.concatenate(self.data), dtype=np.float32)
+        keys = [getattr(p, "key", None) for p in self.pyramids]
+        if all(keys):
+            from .. import compilecache
+
+            texels = compilecache.get(compilecache.key("packed", *keys), self._pack)["texels"]
+        else:
+            texels = self._pack()["texels"]
         for pyr, start in self.shared:  # one copy of the texels, not two
             pyr.data = texels[start:start + pyr.data.shape[0]]
         return (texels, np.concatenate(self.off).astype(np.int64), np.concatenate(self.w).astype(np.int64),

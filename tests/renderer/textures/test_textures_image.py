@@ -284,10 +284,10 @@ def test_four_texture_names_on_one_file_decode_it_once_and_share_the_pixels(tmp_
     write_png(tmp_path / "grey.png", RNG.random((16, 12, 1)).astype(np.float32))
     calls = _counting_reader(monkeypatch)
     cs = compile_scene(parse_scene(_four_names_doc()), AssetResolver(base_dir=tmp_path))
-    assert len(calls) == 1
     texs = [cs.textures[cs.texture_names.index(f"t{k}")] for k in range(4)]
     assert all(t.pixels is texs[0].pixels for t in texs)
     assert all(t.rgb_pyramid is texs[0].rgb_pyramid for t in texs)  # pyramid built once, too
+    assert len(calls) == 1  # the file decoded once, when its pyramid was first needed
     # each keeps its own lookup options
     assert [t.filter for t in texs] == ["nearest", "bilinear", "trilinear", "nearest"]
     assert [t.scale for t in texs] == [(1.0, 1.0), (2.0, 1.0), (3.0, 1.0), (4.0, 1.0)]
@@ -296,9 +296,11 @@ def test_four_texture_names_on_one_file_decode_it_once_and_share_the_pixels(tmp_
                             AssetResolver(base_dir=tmp_path), "textures.alone")
     uv = RNG.random((50, 2))
     assert np.array_equal(texs[3].lookup(uv), alone.lookup(uv))
-    # a second compile decodes again (nothing is held between compiles)
-    compile_scene(parse_scene(_four_names_doc()), AssetResolver(base_dir=tmp_path))
-    assert len(calls) == 3
+    # a texture of the same file elsewhere, and a second compile, take the pyramid built for the first:
+    # nothing is decoded again (renderer/compilecache.py keeps pyramids by the file's content)
+    again = compile_scene(parse_scene(_four_names_doc()), AssetResolver(base_dir=tmp_path))
+    assert np.array_equal(again.textures[3].lookup(uv), texs[3].lookup(uv))
+    assert len(calls) == 1
 
 
 def test_the_texture_kernel_table_packs_a_shared_image_once(tmp_path):
@@ -323,9 +325,11 @@ def test_different_files_are_decoded_separately(tmp_path, monkeypatch):
     a = compile_texture(ImageTexture(type="image", file="a.png"), res, "textures.a", dec)
     b = compile_texture(ImageTexture(type="image", file="b.png"), res, "textures.b", dec)
     a2 = compile_texture(ImageTexture(type="image", file="./a.png", wrap="clamp"), res, "textures.a2", dec)
-    assert len(calls) == 2 and dec.texels == 32
+    assert dec.texels == 32  # from the files' headers
     assert a2.pixels is a.pixels and b.pixels is not a.pixels
     assert not np.allclose(a.lookup([[0.5, 0.5]]), b.lookup([[0.5, 0.5]]))
+    a2.lookup([[0.5, 0.5]])
+    assert len(calls) == 2  # each file decoded once, when its pyramid was first needed
 
 
 def test_scene_texel_budget_is_checked_from_the_header_before_decoding(tmp_path, monkeypatch):
@@ -338,7 +342,9 @@ def test_scene_texel_budget_is_checked_from_the_header_before_decoding(tmp_path,
     doc = _four_names_doc()
     # four names on one 192-texel file count once: fits in 200
     monkeypatch.setitem(LIMITS, "max_scene_texels", 200)
-    compile_scene(parse_scene(doc), AssetResolver(base_dir=tmp_path))
+    cs = compile_scene(parse_scene(doc), AssetResolver(base_dir=tmp_path))
+    assert calls == []  # nothing decoded until a pyramid is needed
+    cs.textures[0].rgb_pyramid
     assert len(calls) == 1
     # a second, distinct file takes the scene over 200: rejected by its header, its pixels never read
     doc["textures"]["t3"]["file"] = "big.png"
