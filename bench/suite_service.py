@@ -1,28 +1,31 @@
-"""Suite `service`: bench/bench_service.py (a real `tessera serve`: latency, time to first tile,
-jobs/min, service vs CLI; then, without --quick, what batching tiles buys: `--batching`)."""
+"""Suite `service`: a job through the service against the renderer's own time (bench/service_paths.py: the seed
+scenes at 512x512 in process, as a fresh CLI, POST -> done on SQLite and Redis, the first tile, where the job's
+time goes by stage, one worker against two, a sweep of small jobs), then bench/bench_service.py (latency of a
+trivial job, time to first tile, jobs/min) and, without --quick, what batching tiles buys (`--batching`)."""
 
 from __future__ import annotations
 
 import contextlib
 import io
 
-from bench import bench_service
+from bench import bench_service, service_paths
+
+
+def _run(mod, argv: list[str], name: str) -> str:
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = mod.main(argv)
+    out = buf.getvalue().strip()
+    if rc:
+        out += f"\n\n({name} exited with status {rc})"
+    return f"`python -m bench.{name} {' '.join(argv)}`\n\n{out}"
 
 
 def run(args) -> str:
-    buf = io.StringIO()
-    argv = ["--workers", str(args.workers), "--repeat", "3" if args.quick else "10"]
-    with contextlib.redirect_stdout(buf):
-        rc = bench_service.main(argv)
-    out = buf.getvalue().strip()
-    if rc:
-        out += f"\n\n(bench_service exited with status {rc})"
-    text = f"`python -m bench.bench_service {' '.join(argv)}`\n\n{out}"
+    paths = ["--workers", str(args.workers)] + (["--quick"] if args.quick else [])
+    text = _run(service_paths, paths, "service_paths")
+    text += "\n\n" + _run(bench_service, ["--workers", str(args.workers), "--repeat", "3" if args.quick else "10"],
+                          "bench_service")
     if not args.quick:
-        buf = io.StringIO()
-        with contextlib.redirect_stdout(buf):
-            rc = bench_service.main(["--batching", "--repeat", "2"])
-        text += f"\n\n`python -m bench.bench_service --batching --repeat 2`\n\n{buf.getvalue().strip()}"
-        if rc:
-            text += f"\n\n(bench_service --batching exited with status {rc})"
+        text += "\n\n" + _run(bench_service, ["--batching", "--repeat", "2"], "bench_service")
     return text
