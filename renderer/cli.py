@@ -312,6 +312,7 @@ def cmd_render(args: argparse.Namespace) -> int:
             raise CliError(f"no scene file {', '.join(missing[:5])}" + (f" and {len(missing) - 5} more"
                                                                          if len(missing) > 5 else ""))
         plans = plan_outputs(args)
+        tev_address = check_tev(args.tev)
         if args.denoise:
             from .denoise import available
 
@@ -323,21 +324,31 @@ def cmd_render(args: argparse.Namespace) -> int:
     batch = len(args.scenes) > 1
     failed: list[str] = []
     t0 = time.perf_counter()
-    for scene_path, plan in zip(args.scenes, plans):
-        try:
-            render_scene_file(args, scene_path, plan, batch)
-        except FlagError as exc:  # the flags' values, whatever the scene
-            print(f"tessera: {exc}", file=sys.stderr)
-            return 2
-        except SceneError as exc:
-            print(f"tessera: {scene_path}: {exc}", file=sys.stderr)
-            failed.append(scene_path)
-        except (CliError, AssetError, ImageError) as exc:
-            msg = str(exc)
-            if not msg.startswith(scene_path):  # every scene error names the scene file
-                msg = f"{scene_path}: {msg}"
-            print(f"tessera: {msg}", file=sys.stderr)
-            failed.append(scene_path)
+    viewer = None
+    if tev_address is not None:
+        from .tev import TevClient
+
+        viewer = TevClient(*tev_address, warn=lambda line: print(f"tessera: warning: {line}", file=sys.stderr,
+                                                                  flush=True))
+    try:
+        for scene_path, plan in zip(args.scenes, plans):
+            try:
+                render_scene_file(args, scene_path, plan, batch, viewer)
+            except FlagError as exc:  # the flags' values, whatever the scene
+                print(f"tessera: {exc}", file=sys.stderr)
+                return 2
+            except SceneError as exc:
+                print(f"tessera: {scene_path}: {exc}", file=sys.stderr)
+                failed.append(scene_path)
+            except (CliError, AssetError, ImageError) as exc:
+                msg = str(exc)
+                if not msg.startswith(scene_path):  # every scene error names the scene file
+                    msg = f"{scene_path}: {msg}"
+                print(f"tessera: {msg}", file=sys.stderr)
+                failed.append(scene_path)
+    finally:
+        if viewer is not None:  # the files are written: what is still queued for the viewer goes now
+            viewer.close()
     if batch and failed:
         names = ", ".join(failed[:5]) + (f" and {len(failed) - 5} more" if len(failed) > 5 else "")
         print(f"tessera: {len(failed)} of {len(args.scenes)} scenes failed: {names}", file=sys.stderr)
@@ -346,10 +357,34 @@ def cmd_render(args: argparse.Namespace) -> int:
     return 2 if failed else 0
 
 
-def render_scene_file(args: argparse.Namespace, scene_path: str, plan: dict[str, str | None], batch: bool) -> None:
+def check_tev(value: str | None) -> tuple[str, int] | None:
+    """Return the (host, port) of a ``--tev`` value (None: no viewer); raise CliError for a bad address."""
+    if value is None:
+        return None
+    from .tev import TevClient
+
+    try:
+        return TevClient.parse_address(value)
+    except ValueError as exc:
+        hint = ("; a bare --tev goes after the scene files" if value.lower().endswith(".json") or Path(value).is_file()
+                else "")
+        raise CliError(f"--tev {value}: {exc}{hint}") from None
+
+
+def tev_planes(result) -> dict[str, np.ndarray]:
+    """Return a TileResult's channels as the viewer gets them: R, G, B, samples and (progressive) error, (h, w) each."""
+    planes = {"R": result.rgb[..., 0], "G": result.rgb[..., 1], "B": result.rgb[..., 2], "samples": result.samples}
+    if result.error is not None:
+        planes["error"] = result.error
+    return planes
+
+
+def render_scene_file(args: argparse.Namespace, scene_path: str, plan: dict[str, str | None], batch: bool,
+                      viewer=None) -> None:
     """Render one scene file with the options in `args` to the paths in `plan`; print what was written.
 
-    Raises SceneError, CliError, AssetError or ImageError for a scene that cannot be rendered.
+    With a `viewer` (a renderer.tev.TevClient) the image, named by the scene file's stem, is streamed to it tile
+    by tile.  Raises SceneError, CliError, AssetError or ImageError for a scene that cannot be rendered.
     """
     from .compile import get_compiled
     from .render import render, stats_summary
@@ -369,14 +404,25 @@ def render_scene_file(args: argparse.Namespace, scene_path: str, plan: dict[str,
     label = f"{Path(scene_path).stem:13s} " if batch else ""
     progress = Progress(len(split_tiles(compiled.width, compiled.height, args.tile_size)),
                         enabled=None if not args.progress else True, label=label)
+    name = Path(scene_path).stem
+    if viewer is not None:
+        channels = ["R", "G", "B", "samples"] + (["error"] if scene.sampling.mode == "progressive" else [])
+        viewer.create_image(name, compiled.width, compiled.height, channels)
+
+    def on_tile(result, done: int, total: int) -> None:
+        progress.update(result, done, total)
+        if viewer is not None:  # only queues the tile: the viewer's thread sends it
+            viewer.update_image(name, result.tile.x0, result.tile.y0, tev_planes(result))
     t0 = time.perf_counter()
-    film = render(scene, resolver, tile_size=args.tile_size, workers=args.workers, progress=progress.update,
+    film = render(scene, resolver, tile_size=args.tile_size, workers=args.workers, progress=on_tile,
                   aovs=bool(args.aovs or args.denoise))
     denoised = None
     if args.denoise:
         from .denoise import denoise
 
         denoised = denoise(film.rgb, film.aovs["albedo"], film.aovs["N"])
+        if viewer is not None:  # the viewer shows what -o gets
+            viewer.update_image(name, 0, 0, {c: denoised[..., i] for i, c in enumerate("RGB")})
     elapsed = time.perf_counter() - t0
     written = write_outputs(film, compiled.max_samples_per_pixel, plan["output"], plan["heatmap"], plan["exr"],
                             plan["palette"], args.heatmap_gain, args.heatmap_style, denoised)
@@ -485,6 +531,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--spp", type=int, help="uniform sampling with this many samples per pixel")
     p.add_argument("--workers", type=int, default=default_workers(), help="processes (default: one per core)")
     p.add_argument("--tile-size", type=int, default=64)
+    p.add_argument("--tev", nargs="?", const="", metavar="HOST:PORT",
+                   help="stream the image to a running tev viewer tile by tile as it renders (linear RGB, 'samples', "
+                   "'error' in progressive mode; one image per scene, named by the file's stem): HOST:PORT, PORT, or "
+                   "a bare --tev after the scene files for tev's 127.0.0.1:14158.  A viewer that cannot be reached is "
+                   "a warning: the render goes on")
     p.add_argument("--progress", action="store_true", help="show the progress bar even when not on a terminal")
     p.add_argument("-q", "--quiet", action="store_true")
     p.set_defaults(func=cmd_render)
