@@ -28,8 +28,8 @@ __all__ = ["TevClient"]
 class TevClient:
     """A connection to a tev viewer that sends images from a background thread.
 
-    The calls that send (`create_image`, `update_image`) only queue the packet and return at once, so a
-    renderer calling them from its progress callback is not held up by the network or the viewer.  Updates
+    The calls that send (`create_image`, `update_image`) only pack the packet and queue it, so a renderer
+    calling them from its progress callback is not held up by the network or the viewer.  Updates
     of the same rectangle that are still queued when a newer one arrives are replaced by it: a viewer that
     cannot keep up gets fewer, coalesced updates, and the queue never holds more than one update per
     rectangle.  A viewer that cannot be reached, or goes away, is reported once through `warn`; everything
@@ -91,7 +91,7 @@ class TevClient:
         text = (text or "").strip()
         if not text:
             return cls.DEFAULT_HOST, cls.DEFAULT_PORT
-        if text.isdigit():
+        if text.isascii() and text.isdigit():
             host, port = cls.DEFAULT_HOST, text
         else:
             host, sep, port = text.rpartition(":")
@@ -106,7 +106,7 @@ class TevClient:
                 raise ValueError("no host before the port (HOST:PORT)")
         if not port:
             raise ValueError("no port after the colon (HOST:PORT)")
-        if not port.isdigit() or not 1 <= int(port) <= 65535:
+        if not (port.isascii() and port.isdigit()) or not 1 <= int(port) <= 65535:
             raise ValueError(f"the port must be a number from 1 to 65535 (got '{port}')")
         return host, int(port)
 

@@ -21,7 +21,6 @@ from renderer.denoise import available
 from renderer.tev import TevClient
 
 from .helpers import scene_doc
-from .test_progressive import SOFT
 
 WAIT = 120  # seconds: generous, for a loaded machine
 
@@ -155,7 +154,8 @@ def same_bits(a, b):
 def test_tiles_stream_to_tev_and_add_up_to_the_written_images(tmp_path):
     # Two scenes in one call, 2 workers: an adaptive one and a progressive one (which has an error channel).
     (tmp_path / "ball.json").write_text(json.dumps(scene_doc(image={"width": 72, "height": 40})))
-    (tmp_path / "soft.json").write_text(json.dumps({**SOFT, "sampling": {"mode": "progressive", "seed": 3}}))
+    (tmp_path / "soft.json").write_text(json.dumps(scene_doc(image={"width": 40, "height": 30},
+                                                             sampling={"mode": "progressive", "seed": 3})))
     tev = FakeTev()
     r = tessera("render", str(tmp_path / "ball.json"), str(tmp_path / "soft.json"), "-o", str(tmp_path / "{stem}.exr"),
                 "--heatmap", str(tmp_path / "{stem}-ss.exr"), "--tile-size", "16", "--workers", "2",
