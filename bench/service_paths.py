@@ -38,7 +38,7 @@ import httpx
 
 ROOT = Path(__file__).resolve().parents[1]
 SEEDS = ("classic", "demo", "dist1", "translucency", "object", "volume")
-SAMPLING = {"mode": "progressive", "target_error": 0.02, "max_spp": 64}
+SAMPLING = {"mode": "progressive", "target_error": 0.02, "max_spp": 16}
 WORKER_STAGES = ("lease", "scene", "compile", "trace", "pack", "store")
 
 
@@ -102,6 +102,7 @@ class Service:
             job = self.http.get(f"/v1/jobs/{jid}", params={"wait": 30}).json()
             if job["status"] in ("done", "failed", "cancelled"):
                 break
+            time.sleep(0.002)  # (a server without long polls answers at once: poll it every 2 ms)
         t_done = time.monotonic()
         if job["status"] != "done":
             raise RuntimeError(f"job {jid} {job['status']}: {job.get('error')}")
@@ -251,7 +252,7 @@ def measure_sweep(count: int = 100, workers: int = 2) -> list[list]:
         for jid in ids:
             while svc.http.get(f"/v1/jobs/{jid}", params={"wait": 30}).json()["status"] not in (
                     "done", "failed", "cancelled"):
-                pass
+                time.sleep(0.002)
             svc.http.get(f"/v1/jobs/{jid}/image.png").raise_for_status()
         service = time.monotonic() - t0
     finally:
