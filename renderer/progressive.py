@@ -9,12 +9,13 @@
    quadrant mode) gets three more samples at once.  With Sobol film samples the first
    four points of a pixel are a (0, 2, 2)-net, one per quadrant: the quadrant already
    holding the first sample is reused and three new rays fill the other three.
-3. **Error-driven refinement** (:func:`refine_round`, repeated): in each round every pixel
-   whose estimated error is above ``target_error``, *or that has such a neighbour* (the
-   unconverged mask dilated by one pixel, as Cycles does: an estimate that came out low by
-   chance next to noisy pixels does not stop its pixel), doubles its samples (points n .. 2n-1
-   of its sequence, so every power-of-two prefix stays stratified), until the estimate is met
-   or ``max_spp``.
+3. **Dilation**: a pixel next to one that the first pass finds unconverged (its contrast is high, or
+   its one-sample estimate is above ``target_error``) takes two samples at least, as Cycles dilates
+   its unconverged mask: an estimate that came out low by chance beside noisy pixels does not stop its
+   pixel at one sample.
+4. **Error-driven refinement** (:func:`refine_round`, repeated): in each round every pixel whose
+   estimated error is above ``target_error`` doubles its samples (points n .. 2n-1 of its sequence, so
+   every power-of-two prefix stays stratified), until the estimate is met or ``max_spp``.
 
 The error estimate is of the pixel's *displayed* colour ``sRGB(clip(mean, 0, 1))``, in its worst
 channel: the expected absolute difference between what is shown and what the pixel converges to.
@@ -34,16 +35,20 @@ a bright one ignored, and an edge between two colours of equal luminance counts 
   error), scaled by ``ONE_SCALE``.
 
 Tiling independence: a pixel's first pass depends on its own samples and on the first-pass samples of
-its neighbours (which every batch traces for the neighbours outside it, a one-pixel apron); each round
-depends on the pixel's state and on whether its neighbours were unconverged after the round before.
-:func:`sample_progressive` therefore runs pass 0 on the pixels within R pixels of the batch (R the
-most rounds the settings allow) and round r on those within R - r, so the batch's pixels come out
-bit-identical for any tile size, batch or worker count.  The pixel is the plain mean of its samples.
+the pixels within two of it (its neighbours' contrast and one-sample estimates decide the dilation),
+which every batch traces for the pixels outside it (a two-pixel apron of one sample each); after the
+first pass, a pixel's rounds depend on its own samples and nothing else.  So the image is
+bit-identical for any tile size, batch or worker count, and for any order of the rounds: a scheduler
+that stores each tile's state and runs its rounds whenever it likes (the service's passes), or a job
+continued to a tighter target or a larger ``max_spp`` from its stored state, ends with exactly the
+samples a one-shot render at those settings takes, because each pixel doubles while its own estimate
+is above the target and a tighter target only adds doublings after the looser one's.  The pixel is the
+plain mean of its samples.
 
 The sampler is explicit per-pixel state (:class:`PixelState`, numpy arrays only) and two functions of
 it and the settings, :func:`first_pass` and :func:`refine_round`, that :func:`sample_progressive`
-loops over; a caller that stores the state between passes and hands each round the neighbours'
-flags (:func:`refining`) gets the same bits as the one-shot render.
+loops over; :func:`tile_pass` runs one pass of several tiles for a scheduler that stores their states
+between passes (:func:`pack_state`, :func:`unpack_state`).
 """
 
 from __future__ import annotations
@@ -96,6 +101,9 @@ class PixelState(NamedTuple):
     n_half : (P,) int64 samples in `half` (0 while n is 1)
     one : (P,) float64 the one-sample error estimate from the first pass (the estimate while n is 1)
     err : (P,) float64 the current error estimate of the displayed pixel (module docstring)
+    near : (P,) float64 the largest one-sample estimate among the pixel's eight neighbours, +inf where one of
+        them failed the contrast test: while it is above the target the pixel takes two samples at least
+        (the dilation; kept so that a job continued to a tighter target dilates as a render at it does)
     albedo, normal : (P, 3) float64 sums of the samples' first-hit albedo and normal, or None (no AOVs)
     depth : (P,) float64 and obj : (P,) int64, the first sample's depth and object, or None
     """
@@ -107,6 +115,7 @@ class PixelState(NamedTuple):
     n_half: np.ndarray
     one: np.ndarray
     err: np.ndarray
+    near: np.ndarray
     albedo: np.ndarray | None = None
     normal: np.ndarray | None = None
     depth: np.ndarray | None = None
@@ -298,12 +307,25 @@ def _add_samples(cs: CompiledScene, st: PixelState, rows: np.ndarray, upto: np.n
 # --------------------------------------------------------------------------- the passes
 
 
+def _ring(cs: CompiledScene, mask: np.ndarray) -> np.ndarray:
+    """Return the (width * height,) bool image mask grown by one pixel in all eight directions."""
+    m = mask.reshape(cs.height, cs.width)
+    g = m.copy()
+    g[1:] |= m[:-1]
+    g[:-1] |= m[1:]
+    w = g.copy()
+    w[:, 1:] |= g[:, :-1]
+    w[:, :-1] |= g[:, 1:]
+    return w.reshape(-1)
+
+
 def first_pass(cs: CompiledScene, pix: np.ndarray, should_abort=None, aovs: bool = False) -> tuple[PixelState, Counter]:
     """Return (state, stats) after pass 0 of pixels `pix` ((P,) int64 row-major indices, ascending, distinct).
 
-    Traces sample 0 of the pixels and of their neighbours (a one-pixel apron: nothing is read from
-    outside), estimates each pixel's one-sample error from them, gives the pixels whose neighbours'
-    first samples differ beyond the contrast threshold four samples, every pixel ``min_spp``, and
+    Traces sample 0 of the pixels and of every pixel within two of them (a two-pixel apron: nothing is
+    read from outside), estimates the one-sample error and the contrast of the pixels and their
+    neighbours, gives the pixels whose neighbourhood's first samples differ beyond the contrast
+    threshold four samples, the neighbours of unconverged pixels two, every pixel ``min_spp``, and
     estimates the error of each.  With `aovs` the state also sums the samples' albedo and normal.
     """
     from .adaptive import contrast_kernel
@@ -312,36 +334,46 @@ def first_pass(cs: CompiledScene, pix: np.ndarray, should_abort=None, aovs: bool
     stats: Counter = Counter()
     pix = np.asarray(pix, np.int64)
     P = len(pix)
-    nb = _neighbours(cs, pix)
-    # the distinct pixels traced, in index order, from a mask of the image (cheaper than np.unique), and
-    # where each pixel and neighbour sits among them
-    mask = np.zeros(cs.width * cs.height, bool)
-    mask[pix] = True
-    mask[nb.ravel()] = True
-    ids = np.flatnonzero(mask)
-    slot = np.empty(len(mask), np.int64)
+    # the pixels, the ring of neighbours whose contrast and estimate decide the dilation, and the ring
+    # beyond whose first samples those need: the distinct pixels in index order, from masks of the image
+    # (cheaper than np.unique), and where each sits among them
+    inner = np.zeros(cs.width * cs.height, bool)
+    inner[pix] = True
+    near = _ring(cs, inner)
+    traced = _ring(cs, near)
+    ids = np.flatnonzero(traced)
+    slot = np.empty(len(traced), np.int64)
     slot[ids] = np.arange(len(ids))
     first_aov: dict = {}  # the albedo and texture detail enter the one-sample estimate
     first = np.ascontiguousarray(_trace(cs, ids, np.zeros(len(ids), np.int64), stats, should_abort, first_aov),
                                  np.float64)
-    own = slot[pix]
-    slots9 = np.ascontiguousarray(np.concatenate([own[:, None], slot[nb]], axis=1))  # (P, 9): self, neighbours
-    one = np.empty(P)
+    ring = np.flatnonzero(near)  # the pixels and their neighbours, ascending
+    slots9 = np.ascontiguousarray(np.concatenate([slot[ring][:, None], slot[_neighbours(cs, ring)]], axis=1))
+    one_r = np.empty(len(ring))
     one_sample_errors(first, np.ascontiguousarray(first_aov["albedo"], np.float64),
-                      np.ascontiguousarray(first_aov["detail"], np.float64), slots9, ONE_SCALE, TEX_SCALE, one)
+                      np.ascontiguousarray(first_aov["detail"], np.float64), slots9, ONE_SCALE, TEX_SCALE, one_r)
+    hot_r = np.empty(len(ring), bool)  # contrast against the whole 3x3 neighbourhood
+    contrast_kernel(np.ascontiguousarray(first[slots9], np.float64), np.array(s.threshold, np.float64),
+                    s.contrast == "sum", hot_r)
+    at = np.searchsorted(ring, pix)
+    own = slot[pix]
+    one = one_r[at]
+    hot = hot_r[at]
+    # dilation: a neighbour the first pass finds unconverged gives the pixel a second sample
+    signal = np.zeros(cs.width * cs.height)
+    signal[ring] = np.where(hot_r, np.inf, one_r)
+    near = signal[_neighbours(cs, pix)].max(axis=1)
     st = PixelState(pix=pix, total=first[own].copy(), half=np.zeros((P, 3)), n=np.ones(P, np.int64),
-                    n_half=np.zeros(P, np.int64), one=one, err=one.copy())
+                    n_half=np.zeros(P, np.int64), one=one, err=one.copy(), near=near)
     if aovs:
         st = st._replace(albedo=first_aov["albedo"][own].astype(np.float64), normal=first_aov["N"][own].astype(np.float64),
                          depth=first_aov["Z"][own].astype(np.float64), obj=first_aov["id"][own].astype(np.int64))
-
-    # neighbour contrast: one sample per quadrant where the first pass shows an edge or noise, and
-    # min_spp everywhere
-    hot = np.empty(P, bool)  # against the whole 3x3 neighbourhood
-    contrast_kernel(np.ascontiguousarray(first[slots9], np.float64), np.array(s.threshold, np.float64),
-                    s.contrast == "sum", hot)
     cap = int(s.max_spp)
-    upto = np.where(hot, min(max(4, s.min_spp), cap), s.min_spp).astype(np.int64)
+    upto = np.full(P, int(s.min_spp), np.int64)
+    dilated = near > s.target_error
+    upto[dilated] = np.maximum(upto[dilated], 2)
+    upto[hot] = np.maximum(upto[hot], 4)  # one sample per quadrant where the first pass shows an edge or noise
+    upto = np.minimum(upto, cap)
     rows = np.flatnonzero(upto > 1)
     if len(rows):
         _add_samples(cs, st, rows, upto[rows], stats, should_abort)
@@ -350,55 +382,18 @@ def first_pass(cs: CompiledScene, pix: np.ndarray, should_abort=None, aovs: bool
 
 
 def refining(st: PixelState, target: float, max_spp: int) -> np.ndarray:
-    """Return (P,) bool: the pixels whose estimate is above `target` and that may still take samples."""
-    return (st.err > target) & (st.n < max_spp)
+    """Return (P,) bool: the pixels that may still take samples and whose estimate is above `target`, or that
+    hold one sample beside a neighbour whose first pass was unconverged at `target` (the dilation)."""
+    return ((st.err > target) | ((st.n < 2) & (st.near > target))) & (st.n < max_spp)
 
 
-def neighbour_rows(cs: CompiledScene, pix: np.ndarray, among: np.ndarray) -> np.ndarray:
-    """Return (P, 8) int64: the row of each neighbour of pixels `pix` in the ascending pixel indices `among`,
-    -1 where `among` does not hold it (in ``_NEIGHBOURS`` order, clamped at the image border)."""
-    nb = _neighbours(cs, np.asarray(pix, np.int64))
-    pos = np.minimum(np.searchsorted(among, nb), max(len(among) - 1, 0))
-    found = (among[pos] == nb) if len(among) else np.zeros(nb.shape, bool)
-    return np.where(found, pos, -1)
-
-
-def refine_round(cs: CompiledScene, st: PixelState, target: float, max_spp: int, update: np.ndarray | None = None,
-                 halo: tuple[np.ndarray, np.ndarray] | None = None, neighbours: np.ndarray | None = None,
+def refine_round(cs: CompiledScene, st: PixelState, target: float, max_spp: int,
                  should_abort=None) -> tuple[PixelState, Counter]:
-    """Return (state, stats) after one refinement round of the pixels of `st` (which is not modified).
-
-    Every pixel that is refining (:func:`refining`) or has a refining neighbour doubles its samples (up to
-    `max_spp`).  Its neighbours' flags come from `st` itself, or for pixels `st` does not hold from `halo`
-    = (pixel indices (H,) ascending, their refining flags (H,) bool after the previous round).
-
-    Parameters
-    ----------
-    update : (P,) bool, the pixels this round may refine (default all); every neighbour of each must be in
-        `st` or `halo` (ValueError otherwise)
-    neighbours : (P, 8) int64 rows of the neighbours in `st` (:func:`neighbour_rows`, a caller's cache), or None
-    """
-    P = len(st.pix)
-    flags = refining(st, target, max_spp)
-    upd = np.arange(P) if update is None else np.flatnonzero(update)
-    if neighbours is None:
-        nrow = neighbour_rows(cs, st.pix[upd], st.pix)
-    else:
-        nrow = neighbours[upd]
-    nflag = np.zeros(nrow.shape, bool)
-    inside = nrow >= 0
-    nflag[inside] = flags[nrow[inside]]
-    if not inside.all():
-        miss = ~inside
-        hp = np.zeros(0, np.int64) if halo is None else np.asarray(halo[0], np.int64)
-        hrow = neighbour_rows(cs, st.pix[upd], hp)
-        if (hrow[miss] < 0).any():
-            p = st.pix[upd][np.flatnonzero((hrow < 0) & miss)[0] // 8]
-            raise ValueError(f"refine_round: a neighbour of pixel ({p % cs.width}, {p // cs.width}) is neither in the "
-                             "state nor in the halo")
-        nflag[miss] = np.asarray(halo[1], bool)[hrow[miss]]
-    grow = (flags[upd] | nflag.any(axis=1)) & (st.n[upd] < max_spp)
-    rows = upd[grow]
+    """Return (state, stats) after one refinement round of the pixels of `st` (which is not modified):
+    every pixel that is refining (:func:`refining`) doubles its samples, up to `max_spp`.  Each pixel's
+    round depends on its own state alone (the module docstring says why): after a first pass at the same
+    target it is the doubling the first pass's dilation already made."""
+    rows = np.flatnonzero(refining(st, target, max_spp))
     stats: Counter = Counter()
     if not len(rows):
         return st, stats
@@ -417,61 +412,142 @@ def max_rounds(min_spp: int, max_spp: int) -> int:
     return r
 
 
-def _distances(cs: CompiledScene, pix: np.ndarray, reach: int) -> tuple[np.ndarray, np.ndarray]:
-    """Return (region (Q,) ascending pixel indices, their Chebyshev distance to `pix` (Q,)): every pixel
-    within `reach` pixels of one of `pix` (inside the image)."""
-    xs, ys = pix % cs.width, pix // cs.width
-    x0, y0 = max(int(xs.min()) - reach, 0), max(int(ys.min()) - reach, 0)
-    x1, y1 = min(int(xs.max()) + reach + 1, cs.width), min(int(ys.max()) + reach + 1, cs.height)
-    cur = np.zeros((y1 - y0, x1 - x0), bool)
-    cur[ys - y0, xs - x0] = True
-    dist = np.where(cur, 0, reach + 1).astype(np.int16)
-    for k in range(1, reach + 1):
-        grown = cur.copy()
-        grown[1:] |= cur[:-1]
-        grown[:-1] |= cur[1:]
-        wide = grown.copy()
-        wide[:, 1:] |= grown[:, :-1]
-        wide[:, :-1] |= grown[:, 1:]
-        dist[wide & ~cur] = k
-        cur = wide
-    ry, rx = np.nonzero(dist <= reach)
-    return (ry + y0).astype(np.int64) * cs.width + (rx + x0), dist[ry, rx].astype(np.int64)
-
-
 def sample_progressive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abort=None, aovs: bool = False):
     """Return (rgb (P, 3), samples (P,) int32, capped (P,) bool, stats, error (P,) float32, aov) for pixels (xs, ys).
 
     `error` is each pixel's final error estimate (of its displayed colour, worst channel); `capped` marks
     pixels that reached ``max_spp`` with the estimate still above ``target_error``.  `aov` is None, or
     with `aovs` a dict of per-pixel AOVs: ``albedo`` and ``N`` (P, 3) averaged over the pixel's samples,
-    ``Z`` and ``id`` (P,) of its first sample.
-
-    Runs :func:`first_pass` on every pixel within R pixels of (xs, ys) and round r of :func:`refine_round`
-    on those within R - r (R = :func:`max_rounds`): what a pixel's rounds read of its neighbours is then
-    exactly what the whole image's render gives them.
+    ``Z`` and ``id`` (P,) of its first sample.  :func:`first_pass`, then :func:`refine_round` until no
+    pixel refines.
     """
     s = cs.scene.sampling
-    cap = int(s.max_spp)
     xs = np.asarray(xs, np.int64)
     ys = np.asarray(ys, np.int64)
     pix = ys * cs.width + xs
-    R = max_rounds(s.min_spp, cap)
-    region, dist = _distances(cs, pix, R)
-    st, stats = first_pass(cs, region, should_abort, aovs)
-    nrows = neighbour_rows(cs, region, region)
-    for r in range(1, R + 1):
-        st, more = refine_round(cs, st, s.target_error, cap, update=dist <= R - r, neighbours=nrows,
-                                should_abort=should_abort)
-        if not more:  # nothing refined: the pixels nearer the batch, a subset, have nothing to do either
+    order = np.argsort(pix, kind="stable")
+    st, stats = first_pass(cs, pix[order], should_abort, aovs)
+    while True:
+        st, more = refine_round(cs, st, s.target_error, int(s.max_spp), should_abort)
+        if not more:
             break
         stats.update(more)
-    rows = np.searchsorted(region, pix)
+    rows = np.empty(len(pix), np.int64)
+    rows[order] = np.arange(len(pix))
+    rgb, n, capped, err, aov = shown(st, rows, s.target_error, int(s.max_spp))
+    return rgb, n, capped, stats, err, aov
+
+
+def shown(st: PixelState, rows: np.ndarray, target: float, max_spp: int):
+    """Return what pixels `rows` of `st` show: (rgb (R, 3) float64 means, samples (R,) int32, capped (R,) bool, error
+    (R,) float32, aov dict or None), as :func:`sample_progressive` returns them."""
     n = st.n[rows]
     err = st.err[rows]
-    capped = (err > s.target_error) & (n >= cap)
+    capped = (err > target) & (n >= max_spp)
     aov = None
-    if aovs:
+    if st.albedo is not None:
         aov = {"albedo": st.albedo[rows] / n[:, None], "N": st.normal[rows] / n[:, None], "Z": st.depth[rows],
                "id": st.obj[rows]}
-    return st.total[rows] / n[:, None], n.astype(np.int32), capped, stats, err.astype(np.float32), aov
+    return st.total[rows] / n[:, None], n.astype(np.int32), capped, err.astype(np.float32), aov
+
+
+# --------------------------------------------------------------------------- passes over tiles
+
+
+def _concat(states: list[PixelState]) -> PixelState:
+    # one state of every pixel of `states`, in their order (a round's pixels need not be sorted)
+    fields = []
+    for values in zip(*states):
+        fields.append(None if values[0] is None else np.concatenate(values))
+    return PixelState(*fields)
+
+
+def tile_pixels(cs: CompiledScene, tile) -> np.ndarray:
+    """Return (h * w,) int64: the row-major pixel indices of `tile`, ascending."""
+    ys, xs = np.mgrid[tile.y0:tile.y1, tile.x0:tile.x1]
+    return (ys * cs.width + xs).reshape(-1).astype(np.int64)
+
+
+def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_abort=None,
+              aovs: bool = False) -> tuple[list[PixelState], Counter]:
+    """Return (the tiles' states after one more pass each, the batch's stats): pass 0 (:func:`first_pass`)
+    for the tiles whose state is None, one :func:`refine_round` for the others, each group traced as one
+    wavefront.  Whatever the batch, a tile's state after its k-th pass is the same."""
+    s = cs.scene.sampling
+    out: list[PixelState | None] = [None] * len(tiles)
+    stats: Counter = Counter()
+    fresh = [i for i, st in enumerate(states) if st is None]
+    if fresh:
+        pix = [tile_pixels(cs, tiles[i]) for i in fresh]
+        union = np.sort(np.concatenate(pix))
+        st, more = first_pass(cs, union, should_abort, aovs)
+        stats.update(more)
+        for i, p in zip(fresh, pix):
+            out[i] = st.take(np.searchsorted(union, p))
+    later = [i for i, st in enumerate(states) if st is not None]
+    if later:
+        st, more = refine_round(cs, _concat([states[i] for i in later]), s.target_error, int(s.max_spp), should_abort)
+        stats.update(more)
+        start = 0
+        for i in later:
+            k = len(states[i].pix)
+            out[i] = st.take(np.arange(start, start + k))
+            start += k
+    return out, stats
+
+
+def tile_view(st: PixelState, tile, target: float, max_spp: int) -> dict:
+    """Return what a tile's state shows, shaped as the tile (the fields of a renderer.tiles.TileResult but its
+    stats): rgb (h, w, 3) float32, samples (h, w) int32, capped (h, w) bool, error (h, w) float32, aovs."""
+    h, w = tile.height, tile.width
+    rgb, n, capped, err, aov = shown(st, np.arange(len(st.pix)), target, max_spp)
+    if aov is not None:
+        aov = {k: v.reshape((h, w) + v.shape[1:]).astype(np.int32 if k == "id" else np.float32) for k, v in aov.items()}
+    return {"rgb": rgb.astype(np.float32).reshape(h, w, 3), "samples": n.reshape(h, w), "capped": capped.reshape(h, w),
+            "error": err.reshape(h, w), "aovs": aov}
+
+
+_STATE_MAGIC = b"TPS1"
+# the stored form of each field: sums and estimates stay float64 (a continued pass adds to them exactly as
+# the one-shot render does), sample counts fit 16 bits (LIMITS["max_spp"])
+_STATE_TYPES = {"total": "<f8", "half": "<f8", "n": "<u2", "n_half": "<u2", "one": "<f8", "err": "<f8",
+                "near": "<f8", "albedo": "<f8", "normal": "<f8", "depth": "<f8", "obj": "<i8"}
+
+
+def pack_state(st: PixelState) -> bytes:
+    """Return the stored bytes of a state (every field but `pix`, which the tile it belongs to gives)."""
+    import json
+    import struct
+
+    fields, parts = [], []
+    for name, dtype in _STATE_TYPES.items():
+        a = getattr(st, name)
+        if a is None:
+            continue
+        a = np.ascontiguousarray(a, dtype=dtype)
+        fields.append([name, list(a.shape)])
+        parts.append(a.tobytes())
+    head = json.dumps(fields, separators=(",", ":")).encode()
+    return b"".join([_STATE_MAGIC, struct.pack("<I", len(head)), head, *parts])
+
+
+def unpack_state(blob: bytes, pix: np.ndarray) -> PixelState:
+    """Return the state `pack_state` stored, for pixels `pix` (its tile's, :func:`tile_pixels`)."""
+    import json
+    import struct
+
+    if bytes(blob[:4]) != _STATE_MAGIC:
+        raise ValueError("not a stored progressive state")
+    (n,) = struct.unpack_from("<I", blob, 4)
+    fields = json.loads(bytes(blob[8:8 + n]))
+    off = 8 + n
+    got = {}
+    for name, shape in fields:
+        dtype = np.dtype(_STATE_TYPES[name])
+        count = int(np.prod(shape))
+        a = np.frombuffer(blob, dtype, count, off).reshape(shape)
+        off += count * dtype.itemsize
+        got[name] = a.astype(np.int64 if dtype.kind in "ui" else np.float64)
+    if len(pix) != len(got["n"]):
+        raise ValueError(f"a stored state of {len(got['n'])} pixels for {len(pix)}")
+    return PixelState(pix=np.asarray(pix, np.int64), **got)

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from .base import TERMINAL, Completion, Event, JobRecord, Lease, QueueBackend, QueueFull, QueueUnavailable, TileInfo
+from .base import (TERMINAL, Completion, Event, JobRecord, Lease, QueueBackend, QueueFull, QueueUnavailable, TileDone,
+                   TileInfo)
 
 __all__ = ["TERMINAL", "Completion", "Event", "JobRecord", "Lease", "QueueBackend", "QueueFull", "QueueUnavailable",
-           "TileInfo",
-           "open_queue"]
+           "TileDone", "TileInfo", "open_queue"]
 
 
 def open_queue(settings) -> QueueBackend:

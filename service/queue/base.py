@@ -22,6 +22,17 @@ Semantics (all backends):
 * ``complete`` stores the result if the lease is still held, appends a ``tile``
   event, and when it was the last tile marks the job ``done`` and appends the
   ``final`` event, all atomically.  A result for a lost lease is discarded.
+* **Passes.**  A tile is leased for a *pass* (``Lease.pass_no``, 0 first).  A
+  completion that says ``more`` (a progressive tile whose pixels still refine)
+  stores the tile's state (``Lease.state``, read by the next pass's worker) and
+  re-queues the tile for the next pass, attempts reset; without ``more`` the tile is
+  done.  Within a job, lower passes are leased first: the whole frame gets pass 0,
+  then pass 1, and so on.  A job whose ``meta["time_limit"]`` (seconds) has run out
+  since it started (or was continued) stops at the end of the pass in progress: the
+  lowest pass any of its tiles still needs becomes ``stop_pass``; tiles queued beyond
+  it are done with what they have, and a completion at or beyond it ends its tile.
+  ``continue_job`` re-queues every tile of a done job for its next pass (a new scene
+  revision, e.g. a tighter target).
 * ``fail`` records an error; the tile is re-queued, or after ``max_attempts``
   attempts the job fails with the reason.
 * ``release`` gives a lease back without counting the attempt (clean shutdown);
@@ -82,6 +93,10 @@ class JobRecord:
     error: str | None
     batch_id: str | None
     meta: dict[str, Any] = field(default_factory=dict)
+    revision: int = 0  # the scene's revision: 0 as submitted, +1 at each continue_job
+    passes: int = 0  # passes started over the frame: 1 + the highest pass any tile has completed
+    stop_pass: int | None = None  # the pass the job ends at, once its time limit has run out
+    limit_from: float | None = None  # when the time limit started counting (the start, or the last continue)
     # The scene is not part of the record: every status poll and job list reads records, and a scene with
     # large inline meshes is megabytes of JSON.  QueueBackend.get_scene_json reads it, as Lease.scene_json does.
 
@@ -111,6 +126,9 @@ class Lease:
     job_name: str | None
     read_scene: Callable[[str], str | None] | None = field(default=None, repr=False, compare=False)
     _scene_json: str | None = field(default=None, repr=False, compare=False)
+    pass_no: int = 0  # the pass this lease is for (0: the tile's first)
+    revision: int = 0  # the job's scene revision when leased (JobRecord.revision)
+    read_state: Callable[[str, int], bytes | None] | None = field(default=None, repr=False, compare=False)
 
     @property
     def scene_json(self) -> str | None:
@@ -119,6 +137,13 @@ class Lease:
         if self._scene_json is None and self.read_scene is not None:
             self._scene_json = self.read_scene(self.job_id)
         return self._scene_json
+
+    @property
+    def state(self) -> bytes | None:
+        """The tile's state stored by its previous pass (None at pass 0), read from the store when asked for."""
+        if self.pass_no == 0 or self.read_state is None:
+            return None
+        return self.read_state(self.job_id, self.index)
 
 
 @dataclass
@@ -141,6 +166,38 @@ class TileInfo:
     x1: int
     y1: int
     error: str | None = None
+    passes: int = 0  # passes the tile has completed (its result is that of the last)
+
+
+@dataclass
+class TileDone:
+    """A finished (tile, pass) for ``complete_many``: its result blob, rays and camera samples traced in this pass,
+    extra fields for its ``tile`` event, and for passes its state and whether it wants another pass."""
+
+    lease_id: str
+    result: bytes
+    rays: int
+    samples: int
+    data: dict | None = None
+    state: bytes | None = None
+    more: bool = False
+
+
+def as_done(item) -> TileDone:
+    """Return `item` as a TileDone (it may be one, or a tuple of its fields)."""
+    return item if isinstance(item, TileDone) else TileDone(*item)
+
+
+def tile_event(index: int, x0: int, y0: int, x1: int, y1: int, attempts: int, rays: int, samples: int, done: int,
+               total: int, job_rays: int, job_samples: int, elapsed: float, pass_no: int, more: bool,
+               data: dict | None) -> dict[str, Any]:
+    """Return the data of a ``tile`` event: the one definition every backend writes (Redis' Lua mirrors it, and
+    the conformance suite compares the keys)."""
+    ev = {"index": index, "x0": x0, "y0": y0, "x1": x1, "y1": y1, "attempts": attempts, "rays": rays,
+          "samples": samples, "tiles_done": done, "tiles_total": total, "job_rays": job_rays,
+          "job_samples": job_samples, "elapsed": round(elapsed, 4), "pass": pass_no, "more": bool(more)}
+    ev.update(data or {})
+    return ev
 
 
 @dataclass
@@ -303,12 +360,16 @@ class QueueBackend(ABC):
         Each is leased as by `lease` (attempts counted; an expired tile out of attempts is left for `lease` to
         poison).  No other job is touched: not leased, not started."""
 
-    def complete_many(self, items: list[tuple[str, bytes, int, int, dict | None]]) -> list[Completion]:
-        """Complete several leases at once (a worker's batch): `items` are (lease_id, result, rays, samples,
-        data); return one Completion per item, as `complete` would in that order.
+    def complete_many(self, items: list) -> list[Completion]:
+        """Complete several leases at once (a worker's batch): `items` are TileDone (or tuples of its fields);
+        return one Completion per item, as `complete` would in that order.
 
         This default calls `complete` per item; backends override it to store the batch in one transaction."""
-        return [self.complete(lid, res, rays=rays, samples=smp, data=data) for lid, res, rays, smp, data in items]
+        out = []
+        for it in map(as_done, items):
+            out.append(self.complete(it.lease_id, it.result, rays=it.rays, samples=it.samples, data=it.data,
+                                     state=it.state, more=it.more))
+        return out
 
     def heartbeat_many(self, lease_ids: list[str], lease_seconds: float) -> list[bool]:
         """Extend several leases (a worker's batch); return, per lease id in order, what `heartbeat` would.
@@ -317,7 +378,18 @@ class QueueBackend(ABC):
         return [self.heartbeat(i, lease_seconds) for i in lease_ids]
 
     @abstractmethod
-    def complete(self, lease_id: str, result: bytes, *, rays: int, samples: int, data: dict | None = None) -> Completion: ...
+    def complete(self, lease_id: str, result: bytes, *, rays: int, samples: int, data: dict | None = None,
+                 state: bytes | None = None, more: bool = False) -> Completion: ...
+
+    @abstractmethod
+    def continue_job(self, job_id: str, scene_json: str, meta: dict, limits: dict[str, int] | None = None) -> JobRecord | None:
+        """Refine a done job further: store its new scene (revision + 1) and `meta`, and re-queue every tile for its
+        next pass from its stored state; return the record, or None when the job is not a done job of passes.
+        Raises QueueFull as create_job does."""
+
+    @abstractmethod
+    def tile_state(self, job_id: str, index: int) -> bytes | None:
+        """Return the state a tile's last pass stored (None if none)."""
 
     @abstractmethod
     def fail(self, lease_id: str, error: str) -> None: ...

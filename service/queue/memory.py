@@ -12,12 +12,12 @@ import threading
 import uuid
 from typing import Any
 
-from .base import Completion, Event, JobRecord, Lease, QueueBackend, QueueFull, TileInfo, now
+from .base import Completion, Event, JobRecord, Lease, QueueBackend, QueueFull, TileInfo, now, tile_event
 
 
 class _Tile:
     __slots__ = ("job_id", "idx", "x0", "y0", "x1", "y1", "state", "priority", "job_seq", "lease_id",
-                 "lease_owner", "lease_expires", "attempts", "error", "result")
+                 "lease_owner", "lease_expires", "attempts", "error", "result", "pass_no", "tile_state")
 
     def __init__(self, job_id, d, priority, job_seq):
         self.job_id, self.idx = job_id, d["index"]
@@ -25,6 +25,7 @@ class _Tile:
         self.state, self.priority, self.job_seq = "queued", priority, job_seq
         self.lease_id = self.lease_owner = self.lease_expires = None
         self.attempts, self.error, self.result = 0, None, None
+        self.pass_no, self.tile_state = 0, None  # the pass it is queued (leased) for; the state its last stored
 
     def clear_lease(self):
         self.lease_id = self.lease_owner = self.lease_expires = None
@@ -173,18 +174,24 @@ class MemoryQueue(QueueBackend):
                      if x.state == "queued" or (x.state == "leased" and x.lease_expires < t)]
             if not cands:
                 return None
-            x = min(cands, key=lambda c: (-c.priority, c.job_seq, c.idx))
-            if x.lease_id:
-                self._leases.pop(x.lease_id, None)
-            x.state, x.lease_id, x.lease_owner = "leased", uuid.uuid4().hex, worker_id
-            x.lease_expires, x.attempts = t + lease_seconds, x.attempts + 1
-            self._leases[x.lease_id] = x
+            x = min(cands, key=lambda c: (-c.priority, c.job_seq, c.pass_no, c.idx))
             job = self._jobs[x.job_id]
+            lease = self._take(x, job, worker_id, lease_seconds, t)
             if job.status == "queued":
                 job.status, job.started_at = "running", t
+                job.limit_from = job.limit_from or t
                 self._event(job.id, "state", {"status": "running"}, t)
-            return Lease(x.lease_id, x.job_id, x.idx, x.x0, x.y0, x.x1, x.y1, x.attempts, x.lease_expires,
-                         job.name, self.get_scene_json)
+            return lease
+
+    def _take(self, x: _Tile, job: JobRecord, worker_id: str, lease_seconds: float, t: float) -> Lease:
+        # lease tile x to worker_id until t + lease_seconds; return the Lease
+        if x.lease_id:
+            self._leases.pop(x.lease_id, None)
+        x.state, x.lease_id, x.lease_owner = "leased", uuid.uuid4().hex, worker_id
+        x.lease_expires, x.attempts = t + lease_seconds, x.attempts + 1
+        self._leases[x.lease_id] = x
+        return Lease(x.lease_id, x.job_id, x.idx, x.x0, x.y0, x.x1, x.y1, x.attempts, x.lease_expires, job.name,
+                     self.get_scene_json, pass_no=x.pass_no, revision=job.revision, read_state=self.tile_state)
 
     def lease_more(self, worker_id, lease_seconds, job_id, n):
         # this job's leasable tiles in index order (an expired one out of attempts is left for `lease` to
@@ -196,17 +203,11 @@ class MemoryQueue(QueueBackend):
                 return []
             cands = [x for x in self._tiles[job_id] if x.state == "queued" or (
                 x.state == "leased" and x.lease_expires < t and x.attempts < self.max_attempts)]
-            out = []
-            for x in sorted(cands, key=lambda c: c.idx)[:n]:
-                if x.lease_id:
-                    self._leases.pop(x.lease_id, None)
-                x.state, x.lease_id, x.lease_owner = "leased", uuid.uuid4().hex, worker_id
-                x.lease_expires, x.attempts = t + lease_seconds, x.attempts + 1
-                self._leases[x.lease_id] = x
-                out.append(Lease(x.lease_id, x.job_id, x.idx, x.x0, x.y0, x.x1, x.y1, x.attempts, x.lease_expires,
-                                 job.name, self.get_scene_json))
+            out = [self._take(x, job, worker_id, lease_seconds, t)
+                   for x in sorted(cands, key=lambda c: (c.pass_no, c.idx))[:n]]
             if out and job.status == "queued":
                 job.status, job.started_at = "running", t
+                job.limit_from = job.limit_from or t
                 self._event(job.id, "state", {"status": "running"}, t)
             return out
 
@@ -218,28 +219,73 @@ class MemoryQueue(QueueBackend):
             x.lease_expires = now() + lease_seconds
             return True
 
-    def complete(self, lease_id, result, *, rays, samples, data=None):
+    def complete(self, lease_id, result, *, rays, samples, data=None, state=None, more=False):
         t = now()
         with self._lock:
             x = self._held(lease_id)
             if x is None:
                 return Completion(False)
             self._leases.pop(lease_id, None)
-            x.state, x.result, x.error = "done", bytes(result), None
-            x.clear_lease()
             job = self._jobs[x.job_id]
-            job.tiles_done += 1
+            done_pass, attempts = x.pass_no, x.attempts
+            x.result, x.error = bytes(result), None
+            if state is not None:
+                x.tile_state = bytes(state)
+            x.clear_lease()
             job.rays += rays
             job.samples += samples
-            ev = {"index": x.idx, "x0": x.x0, "y0": x.y0, "x1": x.x1, "y1": x.y1, "attempts": x.attempts,
-                  "rays": rays, "samples": samples, "tiles_done": job.tiles_done, "tiles_total": job.tiles_total,
-                  "job_rays": job.rays, "job_samples": job.samples, "elapsed": round(t - (job.started_at or t), 4)}
-            ev.update(data or {})
-            self._event(job.id, "tile", ev, t)
+            job.passes = max(job.passes, done_pass + 1)
+            limit = (job.meta or {}).get("time_limit")
+            if limit and job.stop_pass is None and t - (job.limit_from or job.started_at or t) >= limit:
+                # the time is up: the job ends with the pass in progress, the lowest any of its tiles still needs;
+                # tiles waiting for a pass beyond it keep what they have
+                job.stop_pass = min([done_pass] + [y.pass_no for y in self._tiles[job.id] if y.state in ("queued", "leased")])
+                for y in self._tiles[job.id]:
+                    if y.state == "queued" and y.pass_no > job.stop_pass:
+                        y.state, y.pass_no = "done", y.pass_no - 1
+                        job.tiles_done += 1
+            again = more and (job.stop_pass is None or done_pass < job.stop_pass)
+            if again:  # its next pass: a new tile lease from the queue, with fresh attempts
+                x.state, x.pass_no, x.attempts = "queued", done_pass + 1, 0
+            else:
+                x.state = "done"
+                job.tiles_done += 1
+            self._event(job.id, "tile", tile_event(x.idx, x.x0, x.y0, x.x1, x.y1, attempts, rays, samples,
+                                                   job.tiles_done, job.tiles_total, job.rays, job.samples,
+                                                   t - (job.started_at or t), done_pass, again, data), t)
             finished = job.tiles_done >= job.tiles_total
             if finished:
                 self._finish(job.id, "done", None, t)
             return Completion(True, finished)
+
+    def continue_job(self, job_id, scene_json, meta, limits=None):
+        t = now()
+        with self._lock:
+            job = self._jobs.get(job_id)
+            if job is None or job.status != "done" or not (job.meta or {}).get("passes"):
+                return None
+            if limits:
+                live = [j for j in self._jobs.values() if not j.terminal]
+                if "max_queued_jobs" in limits and len(live) + 1 > limits["max_queued_jobs"]:
+                    raise QueueFull("max_queued_jobs", f"the queue is full: {len(live)} jobs queued or running "
+                                    f"(limit max_queued_jobs={limits['max_queued_jobs']}); retry later")
+            self._scenes[job_id] = scene_json
+            job.meta = dict(meta)
+            job.revision += 1
+            job.status, job.finished_at, job.error = "running", None, None
+            job.tiles_done, job.stop_pass, job.limit_from = 0, None, t
+            for x in self._tiles[job_id]:
+                x.state, x.pass_no, x.attempts = "queued", x.pass_no + 1, 0
+                x.clear_lease()
+            self._event(job_id, "state", {"status": "running", "revision": job.revision}, t)
+            return copy.deepcopy(job)
+
+    def tile_state(self, job_id, index):
+        with self._lock:
+            for x in self._tiles.get(job_id, []):
+                if x.idx == index:
+                    return x.tile_state
+            return None
 
     def fail(self, lease_id, error):
         t = now()
@@ -283,7 +329,8 @@ class MemoryQueue(QueueBackend):
 
     def tiles(self, job_id):
         with self._lock:
-            return [TileInfo(x.idx, x.state, x.attempts, x.x0, x.y0, x.x1, x.y1, x.error)
+            return [TileInfo(x.idx, x.state, x.attempts, x.x0, x.y0, x.x1, x.y1, x.error,
+                             x.pass_no + (x.state == "done") if x.result is not None else 0)
                     for x in self._tiles.get(job_id, [])]
 
     def tile_results(self, job_id):

@@ -65,7 +65,8 @@ from redis.backoff import ExponentialBackoff
 from redis.retry import Retry
 
 from ..assetstore import AssetStore, asset_hex
-from .base import STATUSES, Completion, Event, JobRecord, Lease, QueueBackend, QueueFull, QueueUnavailable, TileInfo
+from .base import (STATUSES, Completion, Event, JobRecord, Lease, QueueBackend, QueueFull, QueueUnavailable, TileDone,
+                   TileInfo, as_done)
 
 log = logging.getLogger("tessera.queue.redis")
 
@@ -153,8 +154,11 @@ local function finish(job_id, status, err, t)
       local x = cjson.decode(all[i + 1])
       if x.s == 'queued' or x.s == 'leased' then
         drop_lease(job_id, all[i], x)
-        redis.call('XACK', qk, G, x.eid)
-        redis.call('XDEL', qk, x.eid)
+        if x.eid then
+          redis.call('XACK', qk, G, x.eid)
+          redis.call('XDEL', qk, x.eid)
+        end
+        redis.call('ZREM', P .. 'ready:' .. h[6], job_id .. '|' .. all[i])
         x.s = 'cancelled'
         redis.call('HSET', tk, all[i], cjson.encode(x))
       end
@@ -170,6 +174,7 @@ local function finish(job_id, status, err, t)
   elseif TTL > 0 then
     redis.call('EXPIRE', P .. 'tiles:' .. job_id, TTL)
     redis.call('EXPIRE', P .. 'res:' .. job_id, TTL)
+    redis.call('EXPIRE', P .. 'st:' .. job_id, TTL)
   end
   return true
 end
@@ -205,15 +210,60 @@ local function take(job_id, idx, x, lid, worker, lease_s, t)
   redis.call('ZADD', P .. 'lz', F(x.exp), job_id .. '|' .. idx)
   redis.call('HSET', P .. 'lid', lid, job_id .. '|' .. idx)
   redis.call('HSET', P .. 'lowner', lid, worker)
-  local j = redis.call('HMGET', jk, 'status', 'name')
+  local j = redis.call('HMGET', jk, 'status', 'name', 'revision')
   if j[1] == 'queued' then
     redis.call('HSET', jk, 'status', 'running', 'started_at', F(t))
+    if redis.call('HEXISTS', jk, 'limit_from') == 0 then redis.call('HSET', jk, 'limit_from', F(t)) end
     local seq = redis.call('HGET', jk, 'seq')
     redis.call('ZREM', P .. 'st:queued', job_id)
     redis.call('ZADD', P .. 'st:running', seq, job_id)
     event(job_id, 'state', '{"status":"running"}', t)
   end
-  return {lid, job_id, idx, x.x0, x.y0, x.x1, x.y1, x.a, F(x.exp), j[2] or false}
+  return {lid, job_id, idx, x.x0, x.y0, x.x1, x.y1, x.a, F(x.exp), j[2] or false, x.p or 0, tonumber(j[3] or '0')}
+end
+
+-- the next undelivered stream entry of band b that belongs to a live job (entries of finished jobs ahead of it
+-- are consumed and deleted): (job id, tile index, its record) or nil
+local function frontier(qk)
+  while true do
+    local last = nil
+    local ok, groups = pcall(redis.call, 'XINFO', 'GROUPS', qk)
+    if not ok then return nil end
+    for _, g in ipairs(groups) do
+      local name, ld = nil, nil
+      for k = 1, #g, 2 do
+        if g[k] == 'name' then name = g[k + 1] end
+        if g[k] == 'last-delivered-id' then ld = g[k + 1] end
+      end
+      if name == G then last = ld end
+    end
+    if not last then return nil end
+    local peek = redis.call('XRANGE', qk, '(' .. last, '+', 'COUNT', 1)
+    if #peek == 0 then return nil end
+    local eid, f = peek[1][1], peek[1][2]
+    local job_id, idx = f[2], f[4]
+    local x = getx(job_id, idx)
+    if x and x.s == 'queued' and x.eid == eid and redis.call('SISMEMBER', P .. 'live', job_id) == 1 then
+      return job_id, idx, x
+    end
+    redis.call('XREADGROUP', 'GROUP', G, 'tessera-sweeper', 'COUNT', 1, 'STREAMS', qk, '>')
+    redis.call('XACK', qk, G, eid)
+    redis.call('XDEL', qk, eid)
+  end
+end
+
+-- a tile's place in the lease order within its priority: job submission order, then pass, then tile index
+-- (seq * 2^24 + pass * 2^16 + index is exact in a double for seq < 2^29, pass < 256, index < 2^16)
+local function order(job_id, idx, x)
+  local seq = tonumber(redis.call('HGET', P .. 'job:' .. job_id, 'seq'))
+  return seq * 16777216 + (x.p or 0) * 65536 + tonumber(idx)
+end
+
+-- put a tile that waits for a later pass (it has no stream entry any more) on its priority's ready set
+local function ready(job_id, idx, x)
+  local prio = redis.call('HGET', P .. 'job:' .. job_id, 'priority')
+  redis.call('ZADD', P .. 'ready:' .. prio, order(job_id, idx, x), job_id .. '|' .. idx)
+  redis.call('ZADD', P .. 'prios', prio, prio)
 end
 
 local function requeue(job_id, idx, x, err)
@@ -221,7 +271,11 @@ local function requeue(job_id, idx, x, err)
   x.s = 'queued'
   if err then x.e = err end
   putx(job_id, idx, x)
-  redis.call('ZADD', P .. 'lz', 0, job_id .. '|' .. idx)
+  if x.eid then
+    redis.call('ZADD', P .. 'lz', 0, job_id .. '|' .. idx)
+  else
+    ready(job_id, idx, x)
+  end
   redis.call('HINCRBY', P .. 'job:' .. job_id, 'queued', 1)
 end
 """
@@ -271,60 +325,59 @@ if ntiles == 0 then finish(job_id, 'done', nil, t) end
 return {'ok'}
 """
 
-# Lease up to n more tiles of one job (a worker filling its batch) in one round trip: first the job's
-# re-queued or expired tiles that have attempts left (oldest entry first), then new stream entries for as
-# long as the next undelivered entry of its priority band belongs to the job (it is peeked at, never taken,
-# when it does not: no other job is touched).  ARGV: job id, worker, lease seconds, then n lease ids.
+# Lease up to n more tiles of one job (a worker filling its batch) in one round trip, in the lease order: the
+# job's expired leases and re-queued tiles that have attempts left, its tiles waiting for a later pass, and new
+# stream entries for as long as the next undelivered entry of its priority band belongs to the job (it is
+# peeked at, never taken, when it does not: no other job is touched).  ARGV: job id, worker, lease seconds,
+# then n lease ids.
 _LEASE_MORE = _LIB + r"""
 local job_id, worker, lease_s = ARGV[4], ARGV[5], tonumber(ARGV[6])
 local n = #ARGV - 6
 local t = now()
 local jk = P .. 'job:' .. job_id
-local j = redis.call('HMGET', jk, 'status', 'priority')
+local j = redis.call('HMGET', jk, 'status', 'priority', 'seq')
 if j[1] ~= 'queued' and j[1] ~= 'running' then return {} end
-local qk = P .. 'q:' .. j[2]
+local qk, rk = P .. 'q:' .. j[2], P .. 'ready:' .. j[2]
+local base = tonumber(j[3]) * 16777216
 local out = {}
 local function lid() return ARGV[6 + #out + 1] end
+-- the job's expired leases and re-queued first-pass tiles with attempts left, in the lease order
 local mine = {}
 for _, m in ipairs(redis.call('ZRANGEBYSCORE', P .. 'lz', '-inf', '(' .. F(t))) do
   local jid, idx = split(m)
   if jid == job_id then
     local x = getx(jid, idx)
     if x and (x.s == 'queued' or x.s == 'leased') and x.a < MAXA then
-      local d = string.find(x.eid, '-', 1, true)
-      table.insert(mine, {ms = tonumber(string.sub(x.eid, 1, d - 1)), sq = tonumber(string.sub(x.eid, d + 1)),
-                          idx = idx, x = x})
+      table.insert(mine, {k = order(jid, idx, x), idx = idx, x = x})
     end
   end
 end
-table.sort(mine, function(a, b) return a.ms < b.ms or (a.ms == b.ms and a.sq < b.sq) end)
-for _, e in ipairs(mine) do
-  if #out >= n then break end
-  redis.call('XCLAIM', qk, G, worker, 0, e.x.eid, 'RETRYCOUNT', e.x.a + 1, 'JUSTID')
-  table.insert(out, take(job_id, e.idx, e.x, lid(), worker, lease_s, t))
-end
+table.sort(mine, function(a, b) return a.k < b.k end)
+-- its tiles waiting for a later pass
+local waiting = redis.call('ZRANGEBYSCORE', rk, base, base + 16777215, 'WITHSCORES', 'LIMIT', 0, n)
+local a, w = 1, 1
 while #out < n do
-  local last = nil
-  for _, g in ipairs(redis.call('XINFO', 'GROUPS', qk)) do
-    for k = 1, #g, 2 do
-      if g[k] == 'name' and g[k + 1] == G then
-        for k2 = 1, #g, 2 do if g[k2] == 'last-delivered-id' then last = g[k2 + 1] end end
-      end
-    end
-  end
-  if not last then break end
-  local peek = redis.call('XRANGE', qk, '(' .. last, '+', 'COUNT', 1)
-  if #peek == 0 or peek[1][2][2] ~= job_id then break end
-  local r = redis.call('XREADGROUP', 'GROUP', G, worker, 'COUNT', 1, 'STREAMS', qk, '>')
-  if not r then break end
-  local e = r[1][2][1]
-  local eid, idx = e[1], e[2][4]
-  local x = getx(job_id, idx)
-  if x and x.s == 'queued' and x.eid == eid then
-    table.insert(out, take(job_id, idx, x, lid(), worker, lease_s, t))
+  local kind, k = nil, nil
+  if mine[a] then kind, k = 'lz', mine[a].k end
+  if waiting[w] and (not k or tonumber(waiting[w + 1]) < k) then kind, k = 'ready', tonumber(waiting[w + 1]) end
+  local fj, fi, fx = frontier(qk)
+  if fj == job_id and (not k or order(fj, fi, fx) < k) then kind = 'new' end
+  if kind == 'lz' then
+    local e = mine[a]
+    a = a + 1
+    if e.x.eid then redis.call('XCLAIM', qk, G, worker, 0, e.x.eid, 'RETRYCOUNT', e.x.a + 1, 'JUSTID') end
+    table.insert(out, take(job_id, e.idx, e.x, lid(), worker, lease_s, t))
+  elseif kind == 'ready' then
+    local m = waiting[w]
+    w = w + 2
+    redis.call('ZREM', rk, m)
+    local _, idx = split(m)
+    table.insert(out, take(job_id, idx, getx(job_id, idx), lid(), worker, lease_s, t))
+  elseif kind == 'new' then
+    redis.call('XREADGROUP', 'GROUP', G, worker, 'COUNT', 1, 'STREAMS', qk, '>')
+    table.insert(out, take(fj, fi, fx, lid(), worker, lease_s, t))
   else
-    redis.call('XACK', qk, G, eid)
-    redis.call('XDEL', qk, eid)
+    break
   end
 end
 return out
@@ -343,7 +396,7 @@ for _, m in ipairs(exp) do
     poison(job_id, idx, x.a, 'lease expired, last error: ' .. (x.e or 'worker lost'), t)
   end
 end
--- the best leasable pending entry: highest priority, then oldest stream entry
+-- the best expired lease or re-queued first-pass tile (lz): highest priority, then the lease order
 local best = nil
 exp = redis.call('ZRANGEBYSCORE', lz, '-inf', '(' .. F(t))
 for _, m in ipairs(exp) do
@@ -353,41 +406,46 @@ for _, m in ipairs(exp) do
     redis.call('ZREM', lz, m)
   else
     local p = tonumber(redis.call('HGET', P .. 'job:' .. job_id, 'priority'))
-    local d = string.find(x.eid, '-', 1, true)
-    local ms, sq = tonumber(string.sub(x.eid, 1, d - 1)), tonumber(string.sub(x.eid, d + 1))
-    if not best or p > best.p or (p == best.p and (ms < best.ms or (ms == best.ms and sq < best.sq))) then
-      best = {p = p, ms = ms, sq = sq, job = job_id, idx = idx, x = x}
+    local k = order(job_id, idx, x)
+    if not best or p > best.p or (p == best.p and k < best.k) then
+      best = {p = p, k = k, job = job_id, idx = idx, x = x}
     end
   end
 end
 
+local function take_best(b)
+  if best.x.eid then
+    redis.call('XCLAIM', P .. 'q:' .. b, G, worker, 0, best.x.eid, 'RETRYCOUNT', best.x.a + 1, 'JUSTID')
+  end
+  return take(best.job, best.idx, best.x, lid, worker, lease_s, t)
+end
+
+-- in each priority band, highest first, the first in the lease order of: the best above, the head of the band's
+-- ready set (tiles waiting for a later pass), and the band's next new stream entry (tiles' first passes)
 local bands = redis.call('ZREVRANGE', P .. 'prios', 0, -1)
 for _, b in ipairs(bands) do
   local p = tonumber(b)
-  if best and best.p >= p then
-    redis.call('XCLAIM', P .. 'q:' .. b, G, worker, 0, best.x.eid, 'RETRYCOUNT', best.x.a + 1, 'JUSTID')
-    return take(best.job, best.idx, best.x, lid, worker, lease_s, t)
+  if best and best.p > p then return take_best(I(best.p)) end
+  local qk, rk = P .. 'q:' .. b, P .. 'ready:' .. b
+  local kind, k = nil, nil
+  if best and best.p == p then kind, k = 'lz', best.k end
+  local r = redis.call('ZRANGE', rk, 0, 0, 'WITHSCORES')
+  if #r > 0 and (not k or tonumber(r[2]) < k) then kind, k = 'ready', tonumber(r[2]) end
+  local fj, fi, fx = frontier(qk)
+  if fj and (not k or order(fj, fi, fx) < k) then kind = 'new' end
+  if kind == 'lz' then return take_best(b) end
+  if kind == 'ready' then
+    redis.call('ZREM', rk, r[1])
+    local job_id, idx = split(r[1])
+    return take(job_id, idx, getx(job_id, idx), lid, worker, lease_s, t)
   end
-  local qk = P .. 'q:' .. b
-  while true do
-    local r = redis.call('XREADGROUP', 'GROUP', G, worker, 'COUNT', 1, 'STREAMS', qk, '>')
-    if not r then break end
-    local e = r[1][2][1]
-    local eid, f = e[1], e[2]
-    local job_id, idx = f[2], f[4]
-    local x = getx(job_id, idx)
-    if x and x.s == 'queued' and x.eid == eid and redis.call('SISMEMBER', P .. 'live', job_id) == 1 then
-      return take(job_id, idx, x, lid, worker, lease_s, t)
-    end
-    redis.call('XACK', qk, G, eid)
-    redis.call('XDEL', qk, eid)
+  if kind == 'new' then
+    redis.call('XREADGROUP', 'GROUP', G, worker, 'COUNT', 1, 'STREAMS', qk, '>')
+    return take(fj, fi, fx, lid, worker, lease_s, t)
   end
-  if redis.call('XLEN', qk) == 0 then redis.call('ZREM', P .. 'prios', b) end
+  if redis.call('XLEN', qk) == 0 and redis.call('ZCARD', rk) == 0 then redis.call('ZREM', P .. 'prios', b) end
 end
-if best then
-  redis.call('XCLAIM', P .. 'q:' .. I(best.p), G, worker, 0, best.x.eid, 'RETRYCOUNT', best.x.a + 1, 'JUSTID')
-  return take(best.job, best.idx, best.x, best.p)
-end
+if best then return take_best(I(best.p)) end
 return false
 """
 
@@ -397,8 +455,10 @@ if not job_id then return 0 end
 x.exp = now() + tonumber(ARGV[5])
 putx(job_id, idx, x)
 redis.call('ZADD', P .. 'lz', F(x.exp), job_id .. '|' .. idx)
-local p = redis.call('HGET', P .. 'job:' .. job_id, 'priority')
-redis.call('XCLAIM', P .. 'q:' .. p, G, x.own, 0, x.eid, 'JUSTID')
+if x.eid then  -- a first pass: its stream entry's idle time restarts too
+  local p = redis.call('HGET', P .. 'job:' .. job_id, 'priority')
+  redis.call('XCLAIM', P .. 'q:' .. p, G, x.own, 0, x.eid, 'JUSTID')
+end
 return 1
 """
 
@@ -407,26 +467,72 @@ local job_id, idx, x = held(ARGV[4])
 if not job_id then return {0, 0} end
 local t = now()
 local rays, samples = tonumber(ARGV[6]), tonumber(ARGV[7])
+local more, state = ARGV[9] == '1', ARGV[10]
 local jk = P .. 'job:' .. job_id
 redis.call('HSET', P .. 'res:' .. job_id, idx, ARGV[5])
+if state ~= '' then redis.call('HSET', P .. 'st:' .. job_id, idx, state) end
 drop_lease(job_id, idx, x)
-x.s = 'done'
 x.e = nil
-putx(job_id, idx, x)
+x.r = 1
+local done_pass, attempts = x.p or 0, x.a
 local p = redis.call('HGET', jk, 'priority')
-redis.call('XACK', P .. 'q:' .. p, G, x.eid)
-redis.call('XDEL', P .. 'q:' .. p, x.eid)
-local done = redis.call('HINCRBY', jk, 'tiles_done', 1)
+if x.eid then  -- the first pass: its stream entry is done with
+  redis.call('XACK', P .. 'q:' .. p, G, x.eid)
+  redis.call('XDEL', P .. 'q:' .. p, x.eid)
+  x.eid = nil
+end
 local jr = redis.call('HINCRBY', jk, 'rays', rays)
 local js = redis.call('HINCRBY', jk, 'samples', samples)
-local h = redis.call('HMGET', jk, 'tiles_total', 'started_at')
+local h = redis.call('HMGET', jk, 'tiles_total', 'started_at', 'meta', 'stop_pass', 'limit_from', 'passes')
+if tonumber(h[6] or '0') < done_pass + 1 then redis.call('HSET', jk, 'passes', done_pass + 1) end
 local total = tonumber(h[1])
 local started = tonumber(h[2] or F(t))
+local stop = h[4] and tonumber(h[4]) or nil
+local limit = cjson.decode(h[3] or '{}')['time_limit']
+local dropped = 0
+putx(job_id, idx, x)
+if limit and limit ~= cjson.null and not stop and t - tonumber(h[5] or h[2] or F(t)) >= tonumber(limit) then
+  -- the time is up: the job ends with the pass in progress, the lowest any of its tiles still needs; tiles
+  -- waiting for a pass beyond it keep what they have
+  stop = done_pass
+  local all = redis.call('HGETALL', P .. 'tiles:' .. job_id)
+  for i = 1, #all, 2 do
+    local y = cjson.decode(all[i + 1])
+    if (y.s == 'queued' or y.s == 'leased') and (y.p or 0) < stop then stop = y.p or 0 end
+  end
+  redis.call('HSET', jk, 'stop_pass', stop)
+  for i = 1, #all, 2 do
+    local y = cjson.decode(all[i + 1])
+    if y.s == 'queued' and (y.p or 0) > stop then
+      redis.call('ZREM', P .. 'ready:' .. p, job_id .. '|' .. all[i])
+      redis.call('HINCRBY', jk, 'queued', -1)
+      y.s = 'done'
+      y.p = y.p - 1
+      redis.call('HSET', P .. 'tiles:' .. job_id, all[i], cjson.encode(y))
+      dropped = dropped + 1
+    end
+  end
+end
+local again = more and (not stop or done_pass < stop)
+if again then  -- its next pass, with fresh attempts
+  x.s = 'queued'
+  x.p = done_pass + 1
+  x.a = 0
+  putx(job_id, idx, x)
+  ready(job_id, idx, x)
+  redis.call('HINCRBY', jk, 'queued', 1)
+else
+  x.s = 'done'
+  putx(job_id, idx, x)
+  dropped = dropped + 1
+end
+local done = redis.call('HINCRBY', jk, 'tiles_done', dropped)
 redis.call('ZADD', P .. 'donet', F(t), job_id .. '|' .. idx)
 redis.call('ZREMRANGEBYSCORE', P .. 'donet', '-inf', F(t - 3600))
 local data = string.format('{"index":%d,"x0":%d,"y0":%d,"x1":%d,"y1":%d,"attempts":%d,"rays":%d,"samples":%d,'
-  .. '"tiles_done":%d,"tiles_total":%d,"job_rays":%d,"job_samples":%d,"elapsed":%.4f',
-  tonumber(idx), x.x0, x.y0, x.x1, x.y1, x.a, rays, samples, done, total, jr, js, t - started)
+  .. '"tiles_done":%d,"tiles_total":%d,"job_rays":%d,"job_samples":%d,"elapsed":%.4f,"pass":%d,"more":%s',
+  tonumber(idx), x.x0, x.y0, x.x1, x.y1, attempts, rays, samples, done, total, jr, js, t - started, done_pass,
+  again and 'true' or 'false')
 if ARGV[8] ~= '' then data = data .. ',' .. ARGV[8] end
 event(job_id, 'tile', data .. '}', t)
 local finished = 0
@@ -489,13 +595,55 @@ if finish(ARGV[4], st, err, now()) then return 1 end
 return 0
 """
 
+# Re-queue every tile of a done job of passes for its next pass: ARGV job id, scene JSON, meta JSON, max live jobs.
+_CONTINUE = _LIB + r"""
+local job_id = ARGV[4]
+local jk = P .. 'job:' .. job_id
+local h = redis.call('HMGET', jk, 'status', 'meta', 'seq', 'width', 'height', 'tiles_total')
+if h[1] ~= 'done' or not cjson.decode(h[2] or '{}')['passes'] then return {'not'} end
+local tk = P .. 'tiles:' .. job_id
+if redis.call('HLEN', tk) < tonumber(h[6]) or redis.call('HLEN', P .. 'st:' .. job_id) < tonumber(h[6]) then
+  return {'gone'}
+end
+local max_jobs = tonumber(ARGV[7])
+local n = redis.call('SCARD', P .. 'live')
+if max_jobs > 0 and n + 1 > max_jobs then return {'max_queued_jobs', n} end
+local t = now()
+redis.call('PERSIST', tk)
+redis.call('PERSIST', P .. 'res:' .. job_id)
+redis.call('PERSIST', P .. 'st:' .. job_id)
+redis.call('SREM', P .. 'finalize', job_id)
+local rev = redis.call('HINCRBY', jk, 'revision', 1)
+redis.call('HSET', jk, 'status', 'running', 'scene_json', ARGV[5], 'meta', ARGV[6], 'tiles_done', 0,
+  'limit_from', F(t), 'queued', tonumber(h[6]))
+redis.call('HDEL', jk, 'finished_at', 'stop_pass', 'error')
+redis.call('ZREM', P .. 'st:done', job_id)
+redis.call('ZADD', P .. 'st:running', h[3], job_id)
+redis.call('SADD', P .. 'live', job_id)
+redis.call('INCRBY', P .. 'livepx', tonumber(h[4]) * tonumber(h[5]))
+local all = redis.call('HGETALL', tk)
+for i = 1, #all, 2 do
+  local x = cjson.decode(all[i + 1])
+  x.s = 'queued'
+  x.p = (x.p or 0) + 1
+  x.a = 0
+  redis.call('HSET', tk, all[i], cjson.encode(x))
+  ready(job_id, all[i], x)
+end
+event(job_id, 'state', string.format('{"status":"running","revision":%d}', rev), t)
+return {'ok'}
+"""
+
 _DELETE = _LIB + r"""
 local job_id = ARGV[4]
 local jk = P .. 'job:' .. job_id
 local h = redis.call('HMGET', jk, 'status', 'batch_id', 'tiles_total')
 if not h[1] or (h[1] ~= 'done' and h[1] ~= 'failed' and h[1] ~= 'cancelled') then return 0 end
 for i = 0, tonumber(h[3]) - 1 do redis.call('ZREM', P .. 'donet', job_id .. '|' .. i) end
-redis.call('DEL', jk, P .. 'tiles:' .. job_id, P .. 'res:' .. job_id, P .. 'ev:' .. job_id)
+local jh = redis.call('HMGET', jk, 'priority', 'seq')
+local base = tonumber(jh[2]) * 16777216
+redis.call('ZREMRANGEBYSCORE', P .. 'ready:' .. jh[1], base, base + 16777215)
+redis.call('DEL', jk, P .. 'tiles:' .. job_id, P .. 'res:' .. job_id, P .. 'st:' .. job_id, P .. 'ev:' .. job_id)
 redis.call('ZREM', P .. 'jobs', job_id)
 redis.call('ZREM', P .. 'st:' .. h[1], job_id)
 redis.call('SREM', P .. 'finalize', job_id)
@@ -518,7 +666,7 @@ return 1
 
 _JOB_FIELDS = ("id", "name", "status", "priority", "seq", "created_at", "started_at", "finished_at", "width",
                "height", "tile_size", "tiles_total", "tiles_done", "rays", "samples", "error", "batch_id",
-               "meta")
+               "meta", "revision", "passes", "stop_pass", "limit_from")
 
 
 def _s(v: bytes | None) -> str | None:
@@ -533,10 +681,11 @@ def _job(vals: list) -> JobRecord | None:
     if vals[0] is None:
         return None
     (jid, name, status, prio, seq, created, started, finished, w, h, ts, total, done, rays, samples, err,
-     batch, meta) = vals
+     batch, meta, revision, passes, stop_pass, limit_from) = vals
     return JobRecord(jid.decode(), _s(name), status.decode(), int(prio), int(seq), float(created), _f(started),
                      _f(finished), int(w), int(h), int(ts), int(total), int(done), int(rays), int(samples), _s(err),
-                     _s(batch), json.loads(meta or b"{}"))
+                     _s(batch), json.loads(meta or b"{}"), int(revision or 0), int(passes or 0),
+                     None if stop_pass is None else int(stop_pass), _f(limit_from))
 
 
 class BrokerAssetStore(AssetStore):
@@ -609,6 +758,7 @@ class RedisQueue(QueueBackend):
         self._lease_more = reg(_LEASE_MORE)
         self._complete, self._fail, self._release = reg(_COMPLETE), reg(_FAIL), reg(_RELEASE)
         self._release_worker, self._finish, self._delete = reg(_RELEASE_WORKER), reg(_FINISH), reg(_DELETE)
+        self._continue = reg(_CONTINUE)
         self._finalized = reg(_FINALIZED)
 
     def _wait(self, timeout: float) -> None:
@@ -805,9 +955,10 @@ class RedisQueue(QueueBackend):
         return [self._as_lease(r) for r in rows]
 
     def _as_lease(self, r) -> Lease:
-        lid, job_id, idx, x0, y0, x1, y1, attempts, exp, name = r
+        lid, job_id, idx, x0, y0, x1, y1, attempts, exp, name, pass_no, revision = r
         return Lease(lid.decode(), job_id.decode(), int(idx), int(x0), int(y0), int(x1), int(y1), int(attempts),
-                     float(exp), name.decode() if name else None, self.get_scene_json)
+                     float(exp), name.decode() if name else None, self.get_scene_json, pass_no=int(pass_no),
+                     revision=int(revision), read_state=self.tile_state)
 
     def heartbeat(self, lease_id: str, lease_seconds: float) -> bool:
         return bool(self._hb(args=self._args(lease_id, float(lease_seconds))))
@@ -818,17 +969,36 @@ class RedisQueue(QueueBackend):
             self._hb(args=self._args(i, float(lease_seconds)), client=pipe)
         return [bool(x) for x in pipe.execute()]
 
-    def complete(self, lease_id: str, result: bytes, *, rays: int, samples: int, data: dict | None = None) -> Completion:
-        extra = json.dumps(data, separators=(",", ":"))[1:-1] if data else ""
-        ok, finished = self._complete(args=self._args(lease_id, bytes(result), int(rays), int(samples), extra))
+    def _complete_args(self, it: TileDone) -> list:
+        extra = json.dumps(it.data, separators=(",", ":"))[1:-1] if it.data else ""
+        return self._args(it.lease_id, bytes(it.result), int(it.rays), int(it.samples), extra, "1" if it.more else "0",
+                          b"" if it.state is None else bytes(it.state))
+
+    def complete(self, lease_id: str, result: bytes, *, rays: int, samples: int, data: dict | None = None,
+                 state: bytes | None = None, more: bool = False) -> Completion:
+        ok, finished = self._complete(args=self._complete_args(TileDone(lease_id, result, rays, samples, data, state,
+                                                                        more)))
         return Completion(bool(ok), bool(finished))
 
-    def complete_many(self, items: list[tuple[str, bytes, int, int, dict | None]]) -> list[Completion]:
+    def complete_many(self, items: list) -> list[Completion]:
         pipe = self.r.pipeline(transaction=False)  # one round trip (and one AOF fsync) for the batch
-        for lid, res, rays, smp, data in items:
-            extra = json.dumps(data, separators=(",", ":"))[1:-1] if data else ""
-            self._complete(args=self._args(lid, bytes(res), int(rays), int(smp), extra), client=pipe)
+        for it in map(as_done, items):
+            self._complete(args=self._complete_args(it), client=pipe)
         return [Completion(bool(ok), bool(finished)) for ok, finished in pipe.execute()]
+
+    def continue_job(self, job_id, scene_json, meta, limits=None):
+        limits = limits or {}
+        res = self._continue(args=self._args(job_id, scene_json, json.dumps(meta), int(limits.get("max_queued_jobs", 0))))
+        kind = res[0].decode()
+        if kind == "max_queued_jobs":
+            raise QueueFull("max_queued_jobs", f"the queue is full: {res[1]} jobs queued or running "
+                            f"(limit max_queued_jobs={limits['max_queued_jobs']}); retry later")
+        if kind != "ok":  # not a done job of passes, or its tiles' states expired with the broker's TTL
+            return None
+        return self.get_job(job_id)
+
+    def tile_state(self, job_id: str, index: int) -> bytes | None:
+        return self.r.hget(self._k("st", job_id), index)
 
     def fail(self, lease_id: str, error: str) -> None:
         self._fail(args=self._args(lease_id, error))
@@ -846,7 +1016,8 @@ class RedisQueue(QueueBackend):
         out = []
         for idx, raw in self.r.hgetall(self._k("tiles", job_id)).items():
             x = json.loads(raw)
-            out.append(TileInfo(int(idx), x["s"], x["a"], x["x0"], x["y0"], x["x1"], x["y1"], x.get("e")))
+            passes = (x.get("p", 0) + (x["s"] == "done")) if x.get("r") else 0
+            out.append(TileInfo(int(idx), x["s"], x["a"], x["x0"], x["y0"], x["x1"], x["y1"], x.get("e"), passes))
         return sorted(out, key=lambda t: t.index)
 
     def tile_results(self, job_id: str) -> list[tuple[int, bytes]]:

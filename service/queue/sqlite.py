@@ -29,8 +29,11 @@ from .base import (
     QueueBackend,
     QueueFull,
     QueueUnavailable,
+    TileDone,
     TileInfo,
+    as_done,
     now,
+    tile_event,
 )
 
 
@@ -58,7 +61,11 @@ CREATE TABLE IF NOT EXISTS jobs (
     batch_id TEXT,
     scene_json TEXT NOT NULL,
     meta TEXT NOT NULL DEFAULT '{}',
-    next_event INTEGER NOT NULL DEFAULT 0
+    next_event INTEGER NOT NULL DEFAULT 0,
+    revision INTEGER NOT NULL DEFAULT 0,
+    passes INTEGER NOT NULL DEFAULT 0,
+    stop_pass INTEGER,
+    limit_from REAL
 );
 CREATE INDEX IF NOT EXISTS jobs_status ON jobs(status, seq);
 CREATE INDEX IF NOT EXISTS jobs_batch ON jobs(batch_id);
@@ -76,10 +83,9 @@ CREATE TABLE IF NOT EXISTS tiles (
     error TEXT,
     rays INTEGER NOT NULL DEFAULT 0,
     samples INTEGER NOT NULL DEFAULT 0,
+    pass INTEGER NOT NULL DEFAULT 0,
     PRIMARY KEY (job_id, idx)
 );
-CREATE INDEX IF NOT EXISTS tiles_pick ON tiles(priority DESC, job_seq, idx) WHERE state IN ('queued', 'leased');
-CREATE UNIQUE INDEX IF NOT EXISTS tiles_lease ON tiles(lease_id) WHERE lease_id IS NOT NULL;
 -- A job's scene, apart from its row: every tile completion updates the job row, and SQLite rewrites the
 -- whole row (a 16 MB inline-mesh scene made each completion take 120 ms).  jobs.scene_json holds '' for
 -- the jobs stored here, and the scene itself for jobs a store made before this table existed.
@@ -88,6 +94,13 @@ CREATE TABLE IF NOT EXISTS scenes (
     scene_json TEXT NOT NULL
 );
 CREATE TABLE IF NOT EXISTS results (
+    job_id TEXT NOT NULL,
+    idx INTEGER NOT NULL,
+    data BLOB NOT NULL,
+    PRIMARY KEY (job_id, idx)
+);
+-- the state a tile's last pass left for its next (progressive jobs: sums, counts, estimates)
+CREATE TABLE IF NOT EXISTS states (
     job_id TEXT NOT NULL,
     idx INTEGER NOT NULL,
     data BLOB NOT NULL,
@@ -102,6 +115,7 @@ CREATE TABLE IF NOT EXISTS events (
     created_at REAL NOT NULL
 );
 CREATE UNIQUE INDEX IF NOT EXISTS events_job ON events(job_id, seq);
+-- (the indexes on the tiles' later columns are made after MIGRATIONS have added them to an older store)
 CREATE INDEX IF NOT EXISTS events_time ON events(created_at) WHERE kind = 'tile';
 CREATE TABLE IF NOT EXISTS batches (
     id TEXT PRIMARY KEY,
@@ -109,6 +123,16 @@ CREATE TABLE IF NOT EXISTS batches (
     job_ids TEXT NOT NULL,
     meta TEXT NOT NULL DEFAULT '{}'
 );
+"""
+
+# Columns added since the first stores: an older store gets them (with their defaults) when it is opened.
+MIGRATIONS = (("jobs", "revision", "INTEGER NOT NULL DEFAULT 0"), ("jobs", "passes", "INTEGER NOT NULL DEFAULT 0"),
+              ("jobs", "stop_pass", "INTEGER"), ("jobs", "limit_from", "REAL"),
+              ("tiles", "pass", "INTEGER NOT NULL DEFAULT 0"))
+INDEXES = """
+DROP INDEX IF EXISTS tiles_pick;
+CREATE INDEX IF NOT EXISTS tiles_next ON tiles(priority DESC, job_seq, pass, idx) WHERE state IN ('queued', 'leased');
+CREATE UNIQUE INDEX IF NOT EXISTS tiles_lease ON tiles(lease_id) WHERE lease_id IS NOT NULL;
 """
 
 # Below this much free space on the data directory's disk the store counts as full: new jobs are refused
@@ -123,7 +147,7 @@ RESERVE_BYTES = 1024 * 1024
 
 _JOB_COLS = (
     "id, name, status, priority, seq, created_at, started_at, finished_at, width, height, tile_size, "
-    "tiles_total, tiles_done, rays, samples, error, batch_id, meta"
+    "tiles_total, tiles_done, rays, samples, error, batch_id, meta, revision, passes, stop_pass, limit_from"
 )
 
 
@@ -174,6 +198,10 @@ class SQLiteQueue(QueueBackend):
         exists = db.execute("SELECT COUNT(*) FROM sqlite_master WHERE name = 'jobs'").fetchone()[0] > 0
         try:
             db.executescript(SCHEMA)
+            for table, column, decl in MIGRATIONS:
+                if column not in {r[1] for r in db.execute(f"PRAGMA table_info({table})")}:
+                    db.execute(f"ALTER TABLE {table} ADD COLUMN {column} {decl}")
+            db.executescript(INDEXES)
         except sqlite3.OperationalError:
             if not exists:
                 raise
@@ -440,7 +468,7 @@ class SQLiteQueue(QueueBackend):
             row = db.execute("SELECT status FROM jobs WHERE id = ?", (job_id,)).fetchone()
             if row is None or row[0] not in ("done", "failed", "cancelled"):
                 return False
-            for table in ("tiles", "results", "events", "scenes"):
+            for table in ("tiles", "results", "states", "events", "scenes"):
                 db.execute(f"DELETE FROM {table} WHERE job_id = ?", (job_id,))
             db.execute("DELETE FROM jobs WHERE id = ?", (job_id,))
         return True
@@ -483,19 +511,29 @@ class SQLiteQueue(QueueBackend):
             row = db.execute(
                 "UPDATE tiles SET state = 'leased', lease_id = ?, lease_owner = ?, lease_expires = ?, "
                 "attempts = attempts + 1 WHERE rowid = (SELECT rowid FROM tiles WHERE state IN ('queued', 'leased') "
-                "AND (state = 'queued' OR lease_expires < ?) ORDER BY priority DESC, job_seq, idx LIMIT 1) "
-                "RETURNING job_id, idx, x0, y0, x1, y1, attempts, lease_expires",
+                "AND (state = 'queued' OR lease_expires < ?) ORDER BY priority DESC, job_seq, pass, idx LIMIT 1) "
+                "RETURNING job_id, idx, x0, y0, x1, y1, attempts, lease_expires, pass",
                 (lease_id, worker_id, t + lease_seconds, t),
             ).fetchone()
             if row is None:
                 return None
             job_id = row[0]
-            job = db.execute("SELECT name, status FROM jobs WHERE id = ?", (job_id,)).fetchone()
-            if job[1] == "queued":
-                db.execute("UPDATE jobs SET status = 'running', started_at = ? WHERE id = ?", (t, job_id))
-                self._event(db, job_id, "state", {"status": "running"}, t)
-        return Lease(lease_id, job_id, row[1], row[2], row[3], row[4], row[5], row[6], row[7], job[0],
-                     self.get_scene_json)
+            job = self._started(db, job_id, t)
+        return self._lease_of(lease_id, job_id, row[1:], job)
+
+    def _started(self, db: sqlite3.Connection, job_id: str, t: float) -> tuple:
+        # the (name, status, revision) of a job one of whose tiles was just leased: a queued job starts running
+        job = db.execute("SELECT name, status, revision FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        if job[1] == "queued":
+            db.execute("UPDATE jobs SET status = 'running', started_at = ?, limit_from = COALESCE(limit_from, ?) "
+                       "WHERE id = ?", (t, t, job_id))
+            self._event(db, job_id, "state", {"status": "running"}, t)
+        return job
+
+    def _lease_of(self, lease_id: str, job_id: str, r, job) -> Lease:
+        # the Lease of tile row r = (idx, x0, y0, x1, y1, attempts, lease_expires, pass) of a job (name, _, revision)
+        return Lease(lease_id, job_id, r[0], r[1], r[2], r[3], r[4], r[5], r[6], job[0], self.get_scene_json,
+                     pass_no=r[7], revision=job[2], read_state=self.tile_state)
 
     def lease_more(self, worker_id: str, lease_seconds: float, job_id: str, n: int) -> list[Lease]:
         t = now()
@@ -503,26 +541,25 @@ class SQLiteQueue(QueueBackend):
         if n <= 0:
             return out
         with self._tx(durable=False) as db:
-            job = db.execute("SELECT name, status FROM jobs WHERE id = ?", (job_id,)).fetchone()
-            if job is None or job[1] not in ("queued", "running"):
+            status = db.execute("SELECT status FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            if status is None or status[0] not in ("queued", "running"):
                 return out
             # leasable as in `lease`; an expired tile out of attempts is left for `lease` to poison
             idxs = db.execute(
                 "SELECT idx FROM tiles WHERE job_id = ? AND (state = 'queued' OR (state = 'leased' AND "
-                "lease_expires < ? AND attempts < ?)) ORDER BY idx LIMIT ?",
+                "lease_expires < ? AND attempts < ?)) ORDER BY pass, idx LIMIT ?",
                 (job_id, t, self.max_attempts, int(n))).fetchall()
+            rows = []
             for (idx,) in idxs:
                 lease_id = uuid.uuid4().hex
-                r = db.execute(
+                rows.append((lease_id, db.execute(
                     "UPDATE tiles SET state = 'leased', lease_id = ?, lease_owner = ?, lease_expires = ?, "
                     "attempts = attempts + 1 WHERE job_id = ? AND idx = ? "
-                    "RETURNING x0, y0, x1, y1, attempts, lease_expires",
-                    (lease_id, worker_id, t + lease_seconds, job_id, idx)).fetchone()
-                out.append(Lease(lease_id, job_id, idx, r[0], r[1], r[2], r[3], r[4], r[5], job[0],
-                                 self.get_scene_json))
-            if out and job[1] == "queued":
-                db.execute("UPDATE jobs SET status = 'running', started_at = ? WHERE id = ?", (t, job_id))
-                self._event(db, job_id, "state", {"status": "running"}, t)
+                    "RETURNING idx, x0, y0, x1, y1, attempts, lease_expires, pass",
+                    (lease_id, worker_id, t + lease_seconds, job_id, idx)).fetchone()))
+            if rows:
+                job = self._started(db, job_id, t)
+                out = [self._lease_of(lid, job_id, r, job) for lid, r in rows]
         return out
 
     def heartbeat(self, lease_id: str, lease_seconds: float) -> bool:
@@ -537,42 +574,83 @@ class SQLiteQueue(QueueBackend):
             return [db.execute("UPDATE tiles SET lease_expires = ? WHERE lease_id = ? AND state = 'leased'",
                                (t, i)).rowcount == 1 for i in lease_ids]
 
-    def complete(self, lease_id: str, result: bytes, *, rays: int, samples: int, data: dict | None = None) -> Completion:
+    def complete(self, lease_id: str, result: bytes, *, rays: int, samples: int, data: dict | None = None,
+                 state: bytes | None = None, more: bool = False) -> Completion:
         with self._tx(durable=False) as db:
-            return self._complete_in(db, lease_id, result, rays, samples, data, now())
+            return self._complete_in(db, TileDone(lease_id, result, rays, samples, data, state, more), now())
 
-    def complete_many(self, items: list[tuple[str, bytes, int, int, dict | None]]) -> list[Completion]:
+    def complete_many(self, items: list) -> list[Completion]:
         t = now()
         with self._tx(durable=False) as db:
-            return [self._complete_in(db, lid, res, rays, smp, data, t) for lid, res, rays, smp, data in items]
+            return [self._complete_in(db, it, t) for it in map(as_done, items)]
 
-    def _complete_in(self, db: sqlite3.Connection, lease_id: str, result: bytes, rays: int, samples: int,
-                     data: dict | None, t: float) -> Completion:
-        # complete one lease inside the transaction `db`; return its Completion
+    def _complete_in(self, db: sqlite3.Connection, it: TileDone, t: float) -> Completion:
+        # complete one (tile, pass) inside the transaction `db`; return its Completion
         row = db.execute(
-            "UPDATE tiles SET state = 'done', lease_id = NULL, lease_owner = NULL, lease_expires = NULL, "
-            "rays = ?, samples = ?, error = NULL WHERE lease_id = ? AND state = 'leased' "
-            "RETURNING job_id, idx, x0, y0, x1, y1, attempts",
-            (rays, samples, lease_id),
+            "UPDATE tiles SET lease_id = NULL, lease_owner = NULL, lease_expires = NULL, rays = rays + ?, "
+            "samples = samples + ?, error = NULL WHERE lease_id = ? AND state = 'leased' "
+            "RETURNING job_id, idx, x0, y0, x1, y1, attempts, pass",
+            (it.rays, it.samples, it.lease_id),
         ).fetchone()
         if row is None:
             return Completion(False)
-        job_id, idx = row[0], row[1]
-        db.execute("INSERT OR REPLACE INTO results (job_id, idx, data) VALUES (?, ?, ?)", (job_id, idx, result))
-        done, total, jr, js, started = db.execute(
-            "UPDATE jobs SET tiles_done = tiles_done + 1, rays = rays + ?, samples = samples + ? WHERE id = ? "
-            "RETURNING tiles_done, tiles_total, rays, samples, started_at",
-            (rays, samples, job_id),
+        job_id, idx, done_pass = row[0], row[1], row[7]
+        db.execute("INSERT OR REPLACE INTO results (job_id, idx, data) VALUES (?, ?, ?)", (job_id, idx, it.result))
+        if it.state is not None:
+            db.execute("INSERT OR REPLACE INTO states (job_id, idx, data) VALUES (?, ?, ?)", (job_id, idx, it.state))
+        jr, js, started, meta, stop, limit_from = db.execute(
+            "UPDATE jobs SET rays = rays + ?, samples = samples + ?, passes = MAX(passes, ?) WHERE id = ? "
+            "RETURNING rays, samples, started_at, meta, stop_pass, limit_from",
+            (it.rays, it.samples, done_pass + 1, job_id),
         ).fetchone()
-        ev = {"index": idx, "x0": row[2], "y0": row[3], "x1": row[4], "y1": row[5], "attempts": row[6],
-              "rays": rays, "samples": samples, "tiles_done": done, "tiles_total": total,
-              "job_rays": jr, "job_samples": js, "elapsed": round(t - (started or t), 4)}
-        ev.update(data or {})
-        self._event(db, job_id, "tile", ev, t)
+        limit = json.loads(meta or "{}").get("time_limit")
+        dropped = 0
+        if limit and stop is None and t - (limit_from or started or t) >= limit:
+            # the time is up: the job ends with the pass in progress, the lowest any of its tiles still needs;
+            # tiles waiting for a pass beyond it keep what they have
+            (low,) = db.execute("SELECT MIN(pass) FROM tiles WHERE job_id = ? AND state IN ('queued', 'leased')",
+                                (job_id,)).fetchone()
+            stop = min(done_pass, low if low is not None else done_pass)
+            db.execute("UPDATE jobs SET stop_pass = ? WHERE id = ?", (stop, job_id))
+            dropped = db.execute("UPDATE tiles SET state = 'done', pass = pass - 1 WHERE job_id = ? AND "
+                                 "state = 'queued' AND pass > ?", (job_id, stop)).rowcount
+        again = bool(it.more) and (stop is None or done_pass < stop)
+        if again:  # its next pass: a new lease from the queue, with fresh attempts
+            db.execute("UPDATE tiles SET state = 'queued', pass = pass + 1, attempts = 0 WHERE job_id = ? AND idx = ?",
+                       (job_id, idx))
+        else:
+            db.execute("UPDATE tiles SET state = 'done' WHERE job_id = ? AND idx = ?", (job_id, idx))
+        done, total = db.execute(
+            "UPDATE jobs SET tiles_done = tiles_done + ? WHERE id = ? RETURNING tiles_done, tiles_total",
+            (dropped + (not again), job_id)).fetchone()
+        self._event(db, job_id, "tile", tile_event(idx, row[2], row[3], row[4], row[5], row[6], it.rays, it.samples,
+                                                   done, total, jr, js, t - (started or t), done_pass, again,
+                                                   it.data), t)
         finished = done >= total
         if finished:
             self._finish_job(db, job_id, "done", None, t)
         return Completion(True, finished)
+
+    def continue_job(self, job_id, scene_json, meta, limits=None):
+        t = now()
+        with self._tx() as db:
+            row = db.execute("SELECT status, meta, width, height FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            if row is None or row[0] != "done" or not json.loads(row[1] or "{}").get("passes"):
+                return None
+            self._check_limits(db, limits, 1, row[2] * row[3], "job")
+            db.execute("INSERT OR REPLACE INTO scenes (job_id, scene_json) VALUES (?, ?)", (job_id, scene_json))
+            (rev,) = db.execute(
+                "UPDATE jobs SET status = 'running', finished_at = NULL, error = NULL, meta = ?, revision = revision + 1, "
+                "tiles_done = 0, stop_pass = NULL, limit_from = ?, scene_json = '' WHERE id = ? RETURNING revision",
+                (json.dumps(meta), t, job_id)).fetchone()
+            db.execute("UPDATE tiles SET state = 'queued', pass = pass + 1, attempts = 0, lease_id = NULL, "
+                       "lease_owner = NULL, lease_expires = NULL WHERE job_id = ?", (job_id,))
+            self._event(db, job_id, "state", {"status": "running", "revision": rev}, t)
+        return self.get_job(job_id)
+
+    def tile_state(self, job_id: str, index: int) -> bytes | None:
+        row = self._db().execute("SELECT data FROM states WHERE job_id = ? AND idx = ?", (job_id, index)).fetchone()
+        return bytes(row[0]) if row else None
 
     def fail(self, lease_id: str, error: str) -> None:
         t = now()
@@ -612,8 +690,10 @@ class SQLiteQueue(QueueBackend):
 
     def tiles(self, job_id: str) -> list[TileInfo]:
         rows = self._db().execute(
-            "SELECT idx, state, attempts, x0, y0, x1, y1, error FROM tiles WHERE job_id = ? ORDER BY idx", (job_id,)
-        ).fetchall()
+            "SELECT t.idx, t.state, t.attempts, t.x0, t.y0, t.x1, t.y1, t.error, "
+            "CASE WHEN r.idx IS NULL THEN 0 ELSE t.pass + (t.state = 'done') END "
+            "FROM tiles t LEFT JOIN results r ON r.job_id = t.job_id AND r.idx = t.idx WHERE t.job_id = ? ORDER BY t.idx",
+            (job_id,)).fetchall()
         return [TileInfo(*r) for r in rows]
 
     def tile_results(self, job_id: str) -> list[tuple[int, bytes]]:

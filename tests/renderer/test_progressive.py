@@ -5,8 +5,9 @@ import pytest
 
 from renderer.adaptive import sample_uniform
 from renderer.progressive import (HALF_SCALE, ONE_SCALE, TEX_SCALE, PixelState, accumulate, display_luminance, display_srgb,
-                                  estimate_rows, first_pass, max_rounds, neighbour_rows, one_sample_errors, refine_round,
-                                  refining, sample_progressive)
+                                  estimate_rows, first_pass, max_rounds, one_sample_errors, pack_state, refine_round,
+                                  refining, sample_progressive, tile_pass, tile_pixels, tile_view, unpack_state)
+from renderer.tiles import Tile
 from renderer.scene import SceneError, parse_scene
 
 from .helpers import compiled, scene_doc
@@ -45,10 +46,10 @@ def test_flat_regions_stay_at_one_sample_and_noisy_ones_refine():
     assert ((err <= 0.01) | (n.ravel() == 32)).all()
     assert np.array_equal(capped, (err > 0.01) & (n.ravel() == 32))
     assert int(stats["camera"]) == n.sum()  # the whole image: the neighbours' first pass is the pixels' own
-    # a tile also samples the pixels around it whose rounds its pixels' rounds read (the apron)
+    # a tile also takes one sample of each pixel within two of it (the apron its first pass reads), no more
     tile = (xs >= 10) & (xs < 20) & (ys >= 10) & (ys < 20)
     t = sample_progressive(cs, xs[tile], ys[tile])
-    assert int(t[3]["camera"]) > t[1].sum()
+    assert int(t[3]["camera"]) == t[1].sum() + 14 * 14 - 10 * 10
     assert np.array_equal(t[1], n.ravel()[tile])
     assert set(np.unique(n)) <= {1, 2, 4, 8, 16, 32}
 
@@ -289,69 +290,108 @@ def test_the_half_buffer_is_the_prefix_before_the_last_doubling():
 # --------------------------------------------------------------------------- the passes
 
 
-def test_refinement_dilates_to_the_neighbours_of_unconverged_pixels():
-    # a state where one pixel is far from converged and everything else is converged: a round refines
-    # that pixel and its eight neighbours, nothing else
+def test_the_first_pass_dilates_to_the_neighbours_of_unconverged_pixels():
+    # a pixel next to one that the first pass finds unconverged (high contrast, or its one-sample estimate above
+    # the target) takes two samples at least, even where its own estimate is met; rounds then go pixel by pixel
+    cs = _cs(target_error=0.05, max_spp=16)
+    xs, ys = _pixels(cs)
+    pix = ys * cs.width + xs
+    st, _ = first_pass(cs, pix)
+    base = first_pass(cs.__class__(**{**cs.__dict__, "scene": cs.scene.model_copy(update={"sampling": cs.scene.sampling.model_copy(
+        update={"target_error": 1.0, "threshold": (10.0, 10.0, 10.0)})})}), pix)[0]
+    assert (base.n == 1).all()  # nothing unconverged, nothing dilated
+    grid = st.n.reshape(cs.height, cs.width)
+    # unconverged: the one-sample estimate above the target, or the contrast test's four samples
+    unconverged = (st.one > 0.05).reshape(cs.height, cs.width) | (grid == 4)
+    near = np.zeros_like(unconverged)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            near |= np.roll(np.roll(unconverged, dy, 0), dx, 1)
+    inside = np.zeros_like(near)
+    inside[1:-1, 1:-1] = True  # (np.roll wraps at the border; the image clamps there)
+    assert (grid[near & inside] >= 2).all() and (grid[~near & inside] == 1).all() and (~near & inside).any()
+
+
+def test_a_round_refines_each_pixel_on_its_own_estimate():
+    # one pixel far from converged, every other converged: a round doubles that pixel alone
     cs = _cs(target_error=0.01, max_spp=16)
     xs, ys = _pixels(cs)
     pix = ys * cs.width + xs
     st, _ = first_pass(cs, pix)
     st = st._replace(err=np.zeros(len(pix)), one=np.zeros(len(pix)), n=np.full(len(pix), 2),
-                     n_half=np.ones(len(pix), np.int64), half=st.total / 1, total=st.total * 2)
+                     n_half=np.ones(len(pix), np.int64), half=st.total / 1, total=st.total * 2,
+                     near=np.full(len(pix), np.inf))
     centre = 12 * cs.width + 20
     st.err[np.searchsorted(st.pix, centre)] = 1.0
     out, stats = refine_round(cs, st, 0.01, 16)
-    grew = out.pix[out.n > st.n]
-    want = {(12 + dy) * cs.width + 20 + dx for dy in (-1, 0, 1) for dx in (-1, 0, 1)}
-    assert set(grew.tolist()) == want and stats["progressive_rounds"] == 1
+    assert out.pix[out.n > st.n].tolist() == [centre] and stats["progressive_rounds"] == 1
     assert (st.n == 2).all()  # the input state is not modified
 
 
-def test_passes_over_tiles_with_a_halo_give_the_one_shot_image():
-    # what a scheduler that stores each tile's state between passes does: pass 0 per tile, then each round
-    # per tile with its neighbours' refining flags (the one-pixel border of the adjacent tiles) as the halo
+def _tiles(cs, w=16, h=8):
+    return [Tile(i, x0, y0, min(x0 + w, cs.width), min(y0 + h, cs.height))
+            for i, (y0, x0) in enumerate((y0, x0) for y0 in range(0, cs.height, h) for x0 in range(0, cs.width, w))]
+
+
+def _assemble(cs, tiles, states, target, max_spp):
+    rgb = np.zeros((cs.height, cs.width, 3), np.float32)
+    n = np.zeros((cs.height, cs.width), np.int32)
+    err = np.zeros((cs.height, cs.width), np.float32)
+    for t, st in zip(tiles, states):
+        v = tile_view(st, t, target, max_spp)
+        rgb[t.y0:t.y1, t.x0:t.x1], n[t.y0:t.y1, t.x0:t.x1], err[t.y0:t.y1, t.x0:t.x1] = v["rgb"], v["samples"], v["error"]
+    return rgb, n, err
+
+
+def test_passes_over_tiles_in_any_order_give_the_one_shot_image():
+    # what the service does: pass 0 of every tile, then rounds of whichever tiles are leased, in batches of
+    # any composition, each tile's state stored (as bytes) between its passes
     cs = _cs(target_error=0.01, max_spp=16)
     xs, ys = _pixels(cs)
     whole = sample_progressive(cs, xs, ys)
-    tiles = [(x0, y0) for y0 in range(0, cs.height, 8) for x0 in range(0, cs.width, 16)]
-
-    def tile_pix(x0, y0):
-        ty, tx = np.mgrid[y0:min(y0 + 8, cs.height), x0:min(x0 + 16, cs.width)]
-        return np.sort((ty * cs.width + tx).ravel())
-
-    states = {t: first_pass(cs, tile_pix(*t))[0] for t in tiles}
-    for _ in range(max_rounds(1, 16)):
-        flags = np.zeros(cs.width * cs.height, bool)  # after the previous pass, every tile's
-        for st in states.values():
-            flags[st.pix] = refining(st, 0.01, 16)
-        new = {}
-        for t, st in states.items():
-            nb = np.unique(neighbour_rows(cs, st.pix, np.arange(cs.width * cs.height)))
-            halo = np.setdiff1d(nb, st.pix)
-            new[t] = refine_round(cs, st, 0.01, 16, halo=(halo, flags[halo]))[0]
-        states = new
-    rgb = np.zeros((cs.width * cs.height, 3))
-    n = np.zeros(cs.width * cs.height, np.int64)
-    err = np.zeros(cs.width * cs.height)
-    for st in states.values():
-        rgb[st.pix], n[st.pix], err[st.pix] = st.total / st.n[:, None], st.n, st.err
-    order = ys * cs.width + xs
-    assert np.array_equal(rgb[order], whole[0]) and np.array_equal(n[order], whole[1])
-    assert np.array_equal(err[order].astype(np.float32), whole[4])
-    with pytest.raises(ValueError, match="neither in the state nor in the halo"):
-        refine_round(cs, states[tiles[0]], 1e-9, 16)
+    tiles = _tiles(cs)
+    rng = np.random.default_rng(5)
+    stored = [None] * len(tiles)
+    todo = set(range(len(tiles)))
+    while todo:
+        batch = sorted(rng.choice(sorted(todo), size=min(len(todo), int(rng.integers(1, 4))), replace=False))
+        states = [None if stored[i] is None else unpack_state(stored[i], tile_pixels(cs, tiles[i])) for i in batch]
+        new, _ = tile_pass(cs, [tiles[i] for i in batch], states)
+        for i, st in zip(batch, new):
+            stored[i] = pack_state(st)
+            if states[batch.index(i)] is not None and not refining(st, 0.01, 16).any():
+                todo.discard(i)
+    final = [unpack_state(b, tile_pixels(cs, t)) for b, t in zip(stored, tiles)]
+    rgb, n, err = _assemble(cs, tiles, final, 0.01, 16)
+    assert np.array_equal(rgb.reshape(-1, 3), whole[0].astype(np.float32)) and np.array_equal(n.ravel(), whole[1])
+    assert np.array_equal(err.ravel(), whole[4])
 
 
-def test_the_state_is_plain_numpy_arrays():
+def test_continuing_to_a_tighter_target_equals_the_one_shot_render_at_it():
+    cs_loose, cs_tight = _cs(target_error=0.03, max_spp=8), _cs(target_error=0.01, max_spp=32)
+    xs, ys = _pixels(cs_loose)
+    tiles = _tiles(cs_loose)
+    states, _ = tile_pass(cs_loose, tiles, [None] * len(tiles))
+    while any(refining(st, 0.03, 8).any() for st in states):
+        states, _ = tile_pass(cs_loose, tiles, states)
+    loose = _assemble(cs_loose, tiles, states, 0.03, 8)
+    assert np.array_equal(loose[1].ravel(), sample_progressive(cs_loose, xs, ys)[1])
+    while any(refining(st, 0.01, 32).any() for st in states):  # continued: only the new samples are traced
+        states, _ = tile_pass(cs_tight, tiles, states)
+    tight = _assemble(cs_tight, tiles, states, 0.01, 32)
+    whole = sample_progressive(cs_tight, xs, ys)
+    assert np.array_equal(tight[0].reshape(-1, 3), whole[0].astype(np.float32))
+    assert np.array_equal(tight[1].ravel(), whole[1]) and np.array_equal(tight[2].ravel(), whole[4])
+    assert (tight[1] >= loose[1]).all() and (tight[1] > loose[1]).any()
+
+
+def test_the_state_round_trips_through_its_stored_bytes():
     cs = _cs(target_error=0.01, max_spp=8)
-    st, _ = first_pass(cs, np.arange(40), aovs=True)
-    assert isinstance(st, PixelState)
-    assert all(isinstance(a, np.ndarray) for a in st)
-    saved = {k: np.array(v) for k, v in st._asdict().items()}  # as np.savez would store it
-    again = PixelState(**saved)
-    out1, _ = refine_round(cs, st, 0.01, 8, update=np.isin(st.pix, np.arange(40)[1:-1] + 0) & (st.pix % cs.width > 0)
-                           & (st.pix % cs.width < 39) & (st.pix // cs.width == 0), halo=(np.arange(40, 80), np.ones(40, bool)))
-    out2, _ = refine_round(cs, again, 0.01, 8, update=np.isin(st.pix, np.arange(40)[1:-1] + 0) & (st.pix % cs.width > 0)
-                           & (st.pix % cs.width < 39) & (st.pix // cs.width == 0), halo=(np.arange(40, 80), np.ones(40, bool)))
-    for a, b in zip(out1, out2):
-        assert np.array_equal(a, b)
+    tile = Tile(0, 3, 2, 19, 10)
+    (st,), _ = tile_pass(cs, [tile], [None], aovs=True)
+    assert isinstance(st, PixelState) and all(isinstance(a, np.ndarray) for a in st)
+    again = unpack_state(pack_state(st), tile_pixels(cs, tile))
+    for name, a, b in zip(PixelState._fields, st, again):
+        assert np.array_equal(a, b) and a.dtype == b.dtype, name
+    with pytest.raises(ValueError, match="not a stored progressive state"):
+        unpack_state(b"junk", tile_pixels(cs, tile))

@@ -431,3 +431,145 @@ def test_batch_is_created_whole_or_not_at_all(q):
     assert info.value.limit == "max_queued_jobs"
     assert q.get_batch("b2") is None and q.get_job("j3") is None and q.get_job("j4") is None
     assert q.list_jobs()[1] == 3
+
+
+# ------------------------------------------------------------------ passes (progressive jobs)
+
+
+def _pass(q, lease, more: bool, state: bytes | None = None):
+    # complete one (tile, pass) with a result naming it, the given state (default: one naming it) and `more`
+    tag = f"{lease.job_id}:{lease.index}:{lease.pass_no}".encode()
+    return q.complete(lease.lease_id, b"r" + tag, rays=1, samples=1, state=b"s" + tag if state is None else state,
+                      more=more)
+
+
+def test_passes_cover_the_whole_frame_in_order_and_carry_each_tiles_state(q):
+    make(q, "a", 3, meta={"passes": True})
+    first = [q.lease("w", 30) for _ in range(3)]
+    assert [(l.index, l.pass_no, l.state) for l in first] == [(0, 0, None), (1, 0, None), (2, 0, None)]
+    assert _pass(q, first[0], more=True).accepted and _pass(q, first[1], more=False).accepted
+    again = q.lease("w", 30)  # tile 0's second pass: its first pass's state comes with it
+    assert (again.index, again.pass_no, again.state, again.attempts) == (0, 1, b"sa:0:0", 1)
+    assert q.lease("w", 30) is None  # tile 2 is still leased for its first pass, tile 1 is done
+    assert not _pass(q, again, more=True).job_done
+    assert _pass(q, first[2], more=True).accepted
+    leases = [q.lease("w", 30), q.lease("w", 30)]
+    assert [(l.index, l.pass_no) for l in leases] == [(2, 1), (0, 2)]  # the lower pass first
+    assert _pass(q, leases[1], more=False).accepted and _pass(q, leases[0], more=False).job_done
+    job = q.get_job("a")
+    assert job.status == "done" and job.tiles_done == 3 and job.passes == 3 and job.rays == 6
+    assert {i: r for i, r in q.tile_results("a")} == {0: b"ra:0:2", 1: b"ra:1:0", 2: b"ra:2:1"}
+    assert q.tile_state("a", 0) == b"sa:0:2" and q.tile_state("a", 5) is None
+    assert [t.passes for t in q.tiles("a")] == [3, 1, 2]
+    tiles = [e.data for e in q.events("a", 0, 100) if e.kind == "tile"]
+    assert [(d["index"], d["pass"], d["more"]) for d in tiles] == [
+        (0, 0, True), (1, 0, False), (0, 1, True), (2, 0, True), (0, 2, False), (2, 1, False)]
+    from service.queue.base import tile_event
+
+    keys = set(tile_event(0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1, 1, 0.0, 0, False, None))
+    assert all(set(d) == keys for d in tiles)  # every backend writes the one tile event
+
+
+def test_a_jobs_later_passes_come_before_a_later_jobs_first(q):
+    make(q, "a", 2, meta={"passes": True})
+    make(q, "b", 2, meta={"passes": True})
+    a = [q.lease("w", 30), q.lease("w", 30)]
+    for x in a:
+        _pass(q, x, more=True)
+    order = [(x.job_id, x.index, x.pass_no) for x in (q.lease("w", 30) for _ in range(4))]
+    assert order == [("a", 0, 1), ("a", 1, 1), ("b", 0, 0), ("b", 1, 0)]
+
+
+def test_lease_more_takes_a_jobs_tiles_in_pass_order(q):
+    make(q, "a", 4, meta={"passes": True})
+    make(q, "b", 1, meta={"passes": True})
+    first = [q.lease("w", 30)] + q.lease_more("w", 30, "a", 1)
+    for x in first:
+        _pass(q, x, more=True)
+    more = q.lease_more("w", 30, "a", 10)
+    assert [(x.index, x.pass_no) for x in more] == [(2, 0), (3, 0), (0, 1), (1, 1)]
+    assert q.get_job("b").status == "queued"
+
+
+def test_a_failed_later_pass_is_retried_at_that_pass(q):
+    make(q, "a", 1, meta={"passes": True})
+    _pass(q, q.lease("w", 30), more=True)
+    x = q.lease("w", 30)
+    q.fail(x.lease_id, "boom")
+    y = q.lease("w", 30)
+    assert (y.index, y.pass_no, y.attempts, y.state) == (0, 1, 2, b"sa:0:0")
+    q.release(y.lease_id)
+    z = q.lease("w", 30)
+    assert (z.pass_no, z.attempts) == (1, 2)
+    assert _pass(q, z, more=False).job_done
+
+
+def test_a_time_limit_ends_the_job_at_the_end_of_the_pass_in_progress(q, clock):
+    make(q, "a", 3, meta={"passes": True})
+    leases = [q.lease("w", 30) for _ in range(3)]
+    _pass(q, leases[0], more=True)  # tile 0 waits for its second pass
+    q.set_job_meta("a", "time_limit", 0.001)
+    clock.advance(0.01)  # the time is up
+    assert _pass(q, leases[1], more=True).accepted  # the pass in progress is the first: tile 1 stops with it
+    job = q.get_job("a")
+    assert job.stop_pass == 0 and job.status == "running" and job.tiles_done == 2  # tile 0 keeps its first pass
+    assert q.lease("w", 30) is None
+    assert _pass(q, leases[2], more=True).job_done  # the last tile of the pass ends the job
+    job = q.get_job("a")
+    assert job.status == "done" and job.tiles_done == 3
+    assert [t.passes for t in q.tiles("a")] == [1, 1, 1]
+    final = q.events("a", 0, 100)[-1]
+    assert final.kind == "final" and final.data["status"] == "done"
+
+
+def test_continuing_a_done_job_queues_every_tile_for_its_next_pass(q):
+    make(q, "a", 2, meta={"passes": True})
+    make(q, "plain", 1)
+    for x in [q.lease("w", 30), q.lease("w", 30)]:
+        _pass(q, x, more=False)
+    _pass(q, q.lease("w", 30), more=False)
+    assert q.continue_job("plain", "{}", {}) is None  # not a job of passes
+    job = q.continue_job("a", '{"tighter": 1}', {"passes": True, "time_limit": 5})
+    assert job.status == "running" and job.revision == 1 and job.tiles_done == 0 and job.meta["time_limit"] == 5
+    assert q.get_scene_json("a") == '{"tighter": 1}'
+    assert q.continue_job("a", "{}", {"passes": True}) is None  # running: nothing to continue yet
+    leases = [q.lease("w", 30), q.lease("w", 30)]
+    assert [(x.index, x.pass_no, x.revision, x.state) for x in leases] == [(0, 1, 1, b"sa:0:0"), (1, 1, 1, b"sa:1:0")]
+    assert not _pass(q, leases[0], more=False).job_done and _pass(q, leases[1], more=False).job_done
+    kinds = [(e.kind, e.data.get("status")) for e in q.events("a", 0, 100) if e.kind != "tile"]
+    assert kinds == [("state", "queued"), ("state", "running"), ("final", "done"), ("state", "running"),
+                     ("final", "done")]
+
+
+def test_cancelling_a_job_of_passes_drops_its_waiting_passes(q):
+    make(q, "a", 2, meta={"passes": True})
+    for x in [q.lease("w", 30), q.lease("w", 30)]:
+        _pass(q, x, more=True)
+    q.cancel_job("a")
+    assert q.lease("w", 30) is None and q.get_job("a").status == "cancelled"
+    assert q.delete_job("a") and q.tile_state("a", 0) is None
+
+
+def test_a_store_made_before_passes_opens_with_them(tmp_path):
+    # the columns passes added, taken away again as a store from before them lacks them: opening it adds them
+    import sqlite3
+
+    path = tmp_path / "old.db"
+    q = SQLiteQueue(path)
+    make(q, "a", 2)
+    q.close()
+    db = sqlite3.connect(path)
+    db.execute("DROP INDEX tiles_next")
+    db.execute("CREATE INDEX tiles_pick ON tiles(priority DESC, job_seq, idx) WHERE state IN ('queued', 'leased')")
+    for table, column in (("jobs", "revision"), ("jobs", "passes"), ("jobs", "stop_pass"), ("jobs", "limit_from"),
+                          ("tiles", "pass")):
+        db.execute(f"ALTER TABLE {table} DROP COLUMN {column}")
+    db.commit()
+    db.close()
+    q = SQLiteQueue(path)
+    job = q.get_job("a")
+    assert (job.revision, job.passes, job.stop_pass) == (0, 0, None)
+    x = q.lease("w", 30)
+    assert (x.index, x.pass_no) == (0, 0) and q.complete(x.lease_id, b"r", rays=1, samples=1).accepted
+    names = {r[1] for r in q._db().execute("PRAGMA index_list(tiles)")}
+    assert "tiles_next" in names and "tiles_pick" not in names
