@@ -462,10 +462,10 @@ def _concat(states: list[PixelState]) -> PixelState:
     return PixelState(*fields)
 
 
-def tile_pixels(cs: CompiledScene, tile) -> np.ndarray:
-    """Return (h * w,) int64: the row-major pixel indices of `tile`, ascending."""
+def tile_pixels(width: int, tile) -> np.ndarray:
+    """Return (h * w,) int64: the row-major pixel indices of `tile` in an image `width` pixels wide, ascending."""
     ys, xs = np.mgrid[tile.y0:tile.y1, tile.x0:tile.x1]
-    return (ys * cs.width + xs).reshape(-1).astype(np.int64)
+    return (ys * width + xs).reshape(-1).astype(np.int64)
 
 
 def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_abort=None,
@@ -478,7 +478,7 @@ def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_
     stats: Counter = Counter()
     fresh = [i for i, st in enumerate(states) if st is None]
     if fresh:
-        pix = [tile_pixels(cs, tiles[i]) for i in fresh]
+        pix = [tile_pixels(cs.width, tiles[i]) for i in fresh]
         union = np.sort(np.concatenate(pix))
         st, more = first_pass(cs, union, should_abort, aovs)
         stats.update(more)

@@ -20,7 +20,7 @@ from __future__ import annotations
 import time
 from collections import Counter
 from dataclasses import replace
-from typing import Callable, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 
@@ -35,7 +35,7 @@ from .stats import first_pass_samples
 from .tiles import Tile, TileResult, split_tiles
 from .wavefront import miss_aovs
 
-__all__ = ["render_tile", "render_tiles", "render", "plan_batches", "apportion", "RenderAborted",
+__all__ = ["render_tile", "render_tiles", "render_pass", "PassResult", "render", "plan_batches", "apportion", "RenderAborted",
            "WAVEFRONT_SAMPLES"]
 
 # First-pass camera samples `render` puts in one wavefront (one batch of tiles).  Measured on
@@ -128,6 +128,48 @@ def render_tiles(compiled: CompiledScene, tiles: Sequence[Tile],
             aovs=None if aov is None else {k: v[a:b].reshape((h, w) + v.shape[1:]) for k, v in aov.items()},
         ))
     return results
+
+
+class PassResult(NamedTuple):
+    """One tile after one more pass of progressive sampling (`render_pass`)."""
+
+    result: TileResult  # what the tile shows now (stats: this pass's)
+    state: object  # its renderer.progressive.PixelState, for its next pass
+    more: bool  # whether some pixel still refines: the tile wants another pass
+    new_samples: int  # camera samples this pass added to the tile's pixels
+
+
+def render_pass(compiled: CompiledScene, tiles: Sequence[Tile], states: Sequence, should_abort=None,
+                aovs: bool = False) -> list[PassResult]:
+    """Return each tile's PassResult after one more pass: progressive sampling by passes
+    (renderer/progressive.py ``tile_pass``), for a scheduler that stores each tile's state between its passes.
+    `states` holds each tile's state from its previous pass, None for its first.
+
+    A tile's result after its last pass is bit-identical to the tile's one-shot render (`render_tiles`); each
+    result's stats are that pass's, apportioned over the batch's tiles by their new camera samples.
+    """
+    from .progressive import refining, tile_pass, tile_view
+
+    if not tiles:
+        return []
+    keep_freed_memory()
+    s = compiled.scene.sampling
+    before = [0 if st is None else int(st.n.sum()) for st in states]
+    builds_before = compiled.accel.embree_builds
+    new, stats = tile_pass(compiled, tiles, states, should_abort, aovs)
+    stats["embree_builds"] += compiled.accel.embree_builds - builds_before
+    stats.pop("pixels", None)
+    added = [int(st.n.sum()) - b for st, b in zip(new, before)]
+    shares = {k: apportion(int(v), added) for k, v in stats.items()}
+    out = []
+    for i, (tile, st) in enumerate(zip(tiles, new)):
+        view = tile_view(st, tile, s.target_error, int(s.max_spp))
+        tile_stats = {k: v[i] for k, v in shares.items()}
+        tile_stats["pixels"] = tile.width * tile.height
+        result = TileResult(tile=tile, rgb=view["rgb"], samples=view["samples"], capped=view["capped"],
+                            stats=tile_stats, error=view["error"], aovs=view["aovs"] if aovs else None)
+        out.append(PassResult(result, st, bool(refining(st, s.target_error, int(s.max_spp)).any()), added[i]))
+    return out
 
 
 def render_tile(compiled: CompiledScene, tile: Tile, should_abort: Callable[[], bool] | None = None) -> TileResult:

@@ -480,9 +480,9 @@ class Sampling(Model):
     target_error: Annotated[float, Strict(), Field(
         gt=0, le=1, allow_inf_nan=False,
         description="progressive mode: stop refining a pixel once the expected error of its displayed (sRGB) "
-        "colour, worst channel, is below this and its neighbours' too (0..1 display range; 0.004 is about one "
-        "8-bit level). The estimate compares the pixel's mean with the mean of its first half of samples, which "
-        "respects their stratification")] = 0.01
+        "colour, worst channel, is below this (0..1 display range; 0.004 is about one 8-bit level); a pixel next "
+        "to one whose first sample is above it takes two samples at least. The estimate compares the pixel's "
+        "mean with the mean of its first half of samples, which respects their stratification")] = 0.01
     max_spp: Annotated[int, Strict(), Field(ge=1, le=LIMITS["max_spp"], description="progressive mode: most samples per pixel")] = 64
     min_spp: Annotated[int, Strict(), Field(
         ge=1, le=LIMITS["max_spp"],

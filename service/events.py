@@ -148,6 +148,7 @@ def progress_of(job: JobRecord, t: float | None = None) -> dict[str, Any]:
         "samples": job.samples,
         "elapsed": None if elapsed is None else round(elapsed, 4),
         "eta": None if eta is None else round(eta, 4),
+        "passes": job.passes if job.meta.get("passes") else None,
     }
 
 

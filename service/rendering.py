@@ -205,6 +205,46 @@ def real_render_batch(scene: Scene, tiles: list[Tile], should_abort, resolver: A
     return [(r, int(compiled.max_samples_per_pixel)) for r in results]
 
 
+def real_render_passes(scene: Scene, tiles: list[Tile], states: list, should_abort, resolver: AssetResolver,
+                       aovs: bool = False) -> list:
+    """Render one more pass of each tile of a progressive job (renderer.render.render_pass) as one wavefront;
+    `states` are the tiles' renderer.progressive.PixelState from their previous pass (None for the first)."""
+    from renderer.compile import get_compiled
+    from renderer.render import render_pass
+
+    job = stagelog.current_job()
+    with stagelog.stage(job, "compile"):
+        compiled = get_compiled(scene, resolver)
+    with stagelog.stage(job, "trace", len(tiles)):
+        out = render_pass(compiled, tiles, states, should_abort, aovs=aovs)
+    if should_abort is not None and should_abort():
+        raise Aborted()
+    return out
+
+
+def fake_render_passes(scene: Scene, tiles: list[Tile], states: list, should_abort, resolver: AssetResolver,
+                       aovs: bool = False) -> list:
+    """TEST ONLY: passes of the fake pattern (fake_render), each tile converging after three: its state counts them."""
+    from renderer.progressive import PixelState
+    from renderer.render import PassResult
+
+    out = []
+    for tile, st in zip(tiles, states):
+        result, _ = fake_render(scene, tile, should_abort, resolver, aovs=aovs)
+        k = 0 if st is None else int(st.n[0])
+        n = np.full(tile.width * tile.height, k + 1, np.int64)
+        state = PixelState(pix=np.arange(len(n)), total=np.zeros((len(n), 3)), half=np.zeros((len(n), 3)), n=n,
+                           n_half=n // 2, one=np.zeros(len(n)), err=np.zeros(len(n)), near=np.zeros(len(n)))
+        result.error = np.full((tile.height, tile.width), 1.0 / (k + 1), np.float32)
+        out.append(PassResult(result, state, k + 1 < 3, int(result.samples.sum())))
+    return out
+
+
+def passes_of(render_fn: RenderFn):
+    """Return the pass form of a render function (progressive jobs): the real one's, or the fake pattern's."""
+    return real_render_passes if render_fn is real_render else fake_render_passes
+
+
 def batch_of(render_fn: RenderFn):
     """Return the batch form of a render function: the renderer's own for the real one, else one tile at a time."""
     if render_fn is real_render:

@@ -230,17 +230,21 @@ class Films:
 
     @staticmethod
     def _update(queue: QueueBackend, job: JobRecord, entry: "_PartialEntry") -> None:
-        # add the job's tiles finished since the last update to its film (the caller holds entry.lock)
-        if len(entry.added) >= job.tiles_total:
+        # put on the film the job's tiles finished, or refined by a pass, since the last update (the caller holds
+        # entry.lock)
+        if entry.complete:
             return
         if job.status == "done" and not entry.added:  # every tile at once: one read instead of one per tile
             for index, blob in queue.tile_results(job.id):
-                entry.add(index, blob)
+                entry.add(index, blob, 1 << 30)
+            entry.complete = True
             return
-        for index in [t.index for t in queue.tiles(job.id) if t.state == "done" and t.index not in entry.added]:
-            blob = queue.tile_result(job.id, index)
-            if blob is not None:
-                entry.add(index, blob)
+        for t in queue.tiles(job.id):
+            if t.passes > entry.added.get(t.index, 0):
+                blob = queue.tile_result(job.id, t.index)
+                if blob is not None:
+                    entry.add(t.index, blob, t.passes)
+        entry.complete = job.status == "done" and len(entry.added) >= job.tiles_total
 
     def film(self, queue: QueueBackend, job: JobRecord) -> tuple[Film, int]:
         """Return (the film of `job`'s finished tiles, heatmap scale), as `assemble` does; the film is this
@@ -250,6 +254,25 @@ class Films:
             self._update(queue, job, entry)
             return entry.film, entry.top or int(entry.film.samples.max(initial=1))
 
+    def error_stats(self, queue: QueueBackend, job: JobRecord) -> dict[str, float] | None:
+        """Return a progressive job's per-pixel error estimate over its rendered pixels: {mean, p95, at_target (the
+        fraction at or below meta target_error)}, or None before its first tile (cached until a tile changes)."""
+        entry = self._entry(job)
+        with entry.lock:
+            self._update(queue, job, entry)
+            film = entry.film
+            if film.error is None or not film.done.any():
+                return None
+            cached = entry.encoded.get("error-stats")
+            if cached is not None and cached[0] == entry.version:
+                return cached[1]
+            err = film.error[film.done]
+            target = float(job.meta.get("target_error", 0.0))
+            stats = {"mean": round(float(err.mean()), 6), "p95": round(float(np.percentile(err, 95)), 6),
+                     "at_target": round(float((err <= target).mean()), 4)}
+            entry.encoded["error-stats"] = (entry.version, stats)
+            return stats
+
     def get(self, queue: QueueBackend, job: JobRecord, kind: str) -> tuple[bytes, int, bool]:
         """Return (encoded image `kind` of the finished tiles, tiles in it, True if served from the cache)."""
         entry = self._entry(job)
@@ -257,11 +280,11 @@ class Films:
             self._update(queue, job, entry)
             n = len(entry.added)
             cached = entry.encoded.get(kind)
-            if cached is not None and cached[0] == n:
+            if cached is not None and cached[0] == entry.version:
                 return cached[1], n, True
             top = entry.top or int(entry.film.samples.max(initial=1))
             data = render_kind(entry.film, top, kind)
-            entry.encoded[kind] = (n, data)
+            entry.encoded[kind] = (entry.version, data)
             return data, n, False
 
     def forget(self, job_id: str) -> None:
@@ -274,15 +297,16 @@ class _PartialEntry:
         self.film = Film(width, height)
         self.pixels = width * height
         self.top = 0
-        self.added: set[int] = set()
+        self.added: dict[int, int] = {}  # tile index -> the passes it had when put on the film
+        self.version = 0  # how often the film changed (what the encodings are cached by)
+        self.complete = False  # a done job's every tile is on the film: nothing more to read
         self.encoded: dict[str, tuple[int, bytes]] = {}
         self.lock = threading.Lock()
 
-    def add(self, index: int, blob: bytes) -> None:
-        # put one stored tile on the film (once)
-        if index in self.added:
-            return
+    def add(self, index: int, blob: bytes, passes: int) -> None:
+        # put one stored tile (after `passes` passes) on the film, over what it showed before
         result, max_samples = tileblob.unpack(blob)
         self.film.add(result)
         self.top = max(self.top, max_samples)
-        self.added.add(index)
+        self.added[index] = passes
+        self.version += 1

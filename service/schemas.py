@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import re
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, computed_field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, Strict, StrictBool, StrictInt, computed_field, field_validator
+
+from renderer.scene import LIMITS
 
 NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9 _.,=+\-]{0,127}$")
 
@@ -17,6 +19,10 @@ def check_name(v: str | None) -> str | None:
         raise ValueError("names are 1-128 characters of letters, digits, space and _ . , = + - "
                          "(no '/', '\\' or '..')")
     return v
+
+
+# seconds a job may refine for: positive, at most a week
+TimeLimit = Annotated[float, Strict(), Field(gt=0, le=7 * 86400, allow_inf_nan=False)]
 
 
 class JobCreate(BaseModel):
@@ -32,11 +38,33 @@ class JobCreate(BaseModel):
     denoise: StrictBool = Field(default=False, description="denoise the finished image once with Open Image Denoise, "
                                 "guided by albedo and normals (implies aovs): image.png/.exr/.ppm serve the denoised "
                                 "image, ?raw=1 the raw render")
+    time_limit: TimeLimit | None = Field(default=None, description="progressive sampling: seconds after which the job "
+                                         "ends at the end of the pass in progress, done with a full image (what it "
+                                         "reached is in progress.error)")
 
     @field_validator("name")
     @classmethod
     def _name(cls, v):
         return check_name(v)
+
+
+class JobContinue(BaseModel):
+    """Refine a done progressive job further from its stored state: a tighter target, more samples, more time."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    target_error: Annotated[float, Strict(), Field(gt=0, le=1, allow_inf_nan=False)] | None = Field(
+        default=None, description="the new sampling.target_error: at most the job's (continuing refines)")
+    max_spp: Annotated[int, Strict(), Field(ge=1, le=LIMITS["max_spp"])] | None = Field(
+        default=None, description="the new sampling.max_spp: at least the job's")
+    time_limit: TimeLimit | None = Field(default=None, description="seconds from now after which the job ends at "
+                                         "the end of the pass in progress (default: none)")
+
+
+class ErrorProgress(BaseModel):
+    mean: float = Field(description="mean of the per-pixel estimate of the displayed error")
+    p95: float = Field(description="95th percentile of it")
+    at_target: float = Field(description="fraction of pixels whose estimate is at or below sampling.target_error")
 
 
 class Progress(BaseModel):
@@ -47,6 +75,10 @@ class Progress(BaseModel):
     samples: int
     elapsed: float | None = Field(description="seconds since the first tile was leased")
     eta: float | None = Field(description="estimated seconds to completion")
+    passes: int | None = Field(default=None, description="progressive jobs: the passes begun over the frame (pass 0 "
+                               "covers every tile cheaply, each later one refines the pixels above target)")
+    error: ErrorProgress | None = Field(default=None, description="progressive jobs: the per-pixel error estimate "
+                                        "over the tiles rendered so far")
 
 
 class JobPublic(BaseModel):
@@ -67,6 +99,7 @@ class JobPublic(BaseModel):
     batch_id: str | None
     error: str | None
     progress: Progress
+    revision: int = Field(default=0, description="how often the job was continued (POST /v1/jobs/{id}/continue)")
     meta: dict[str, Any] = {}
     notice: str | None = Field(default=None, description="why a live job is not progressing (e.g. the disk is full)")
 
@@ -90,6 +123,8 @@ class JobPublic(BaseModel):
         if self.denoise:
             extra.update({"raw_png": f"{base}/image.png?raw=1", "raw_exr": f"{base}/image.exr?raw=1",
                           "raw_ppm": f"{base}/image.ppm?raw=1"})
+        if self.meta.get("passes"):
+            extra["continue"] = f"{base}/continue"
         return {
             "self": base,
             "cancel": f"{base}/cancel",

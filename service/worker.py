@@ -37,8 +37,8 @@ from renderer.stats import first_pass_samples, ray_count
 from renderer.tiles import Tile
 
 from . import results, stagelog, tileblob
-from .queue import Lease, QueueBackend, QueueUnavailable, open_queue
-from .rendering import (Aborted, RenderFn, asset_ids, batch_of, get_render_fn, job_options, make_resolver,
+from .queue import Lease, QueueBackend, QueueUnavailable, TileDone, open_queue
+from .rendering import (Aborted, RenderFn, asset_ids, batch_of, get_render_fn, job_options, make_resolver, passes_of,
                         render_options)
 from .settings import Settings
 
@@ -107,11 +107,14 @@ class Worker:
         self._scenes: OrderedDict[str, Scene] = OrderedDict()
         self._options: dict[str, dict] = {}  # job id -> render options (service.rendering.render_options)
         self._denoised: set[str] = set()  # the jobs among them that are denoised
+        self._passes: set[str] = set()  # ... and those rendered by passes (progressive jobs)
+        self._revisions: dict[str, int] = {}  # job id -> the scene revision held in _scenes
         self._job_tiles: dict[str, int] = {}  # job id -> its tile count (for the jobs in _scenes)
         self._started: set[str] = set()  # the jobs in _scenes this worker has leased a batch of
         self._held: dict[str, Lease] = {}  # lease id -> lease: every tile this worker holds (heartbeated)
         self._lost: set[str] = set()  # lease ids the queue no longer lets this worker hold
         self._render_batch = batch_of(self.render_fn)
+        self._render_passes = passes_of(self.render_fn)
         self._hb_wake = threading.Event()
         self._hb_thread = threading.Thread(target=self._heartbeat_loop, name="heartbeat", daemon=True)
         if settings.stage_log and not stagelog.enabled():
@@ -291,7 +294,10 @@ class Worker:
             t0 = time.perf_counter()
             options = self._options.get(leases[0].job_id, {})
             with stagelog.working_on(leases[0].job_id):
-                if len(leases) == 1:
+                if leases[0].job_id in self._passes:
+                    states = [self._state_of(x, scene.image.width) for x in leases]
+                    rendered = self._render_passes(scene, tiles, states, should_abort, self.resolver, **options)
+                elif len(leases) == 1:
                     rendered = [self.render_fn(scene, tiles[0], should_abort, self.resolver, **options)]
                 else:
                     rendered = self._render_batch(scene, tiles, should_abort, self.resolver, **options)
@@ -322,6 +328,26 @@ class Worker:
         for x in leases:
             self._drop(x)
 
+    @staticmethod
+    def _state_of(lease: Lease, width: int):
+        # the tile's progressive state from its previous pass (None: its first pass).  A state that is missing or
+        # unreadable starts the tile again from its first pass: deterministic samples reach the same image.
+        if lease.pass_no == 0:
+            return None
+        from renderer.progressive import tile_pixels, unpack_state
+
+        blob = lease.state
+        if blob is None:
+            log.warning("tile %s/%d: no state from its pass %d; rendering it from its first", lease.job_id,
+                        lease.index, lease.pass_no - 1)
+            return None
+        try:
+            return unpack_state(blob, tile_pixels(width, Tile(lease.index, lease.x0, lease.y0, lease.x1, lease.y1)))
+        except ValueError as exc:
+            log.warning("tile %s/%d: its stored state is unreadable (%s); rendering it from its first pass",
+                        lease.job_id, lease.index, exc)
+            return None
+
     def _failed(self, lease: Lease, exc: Exception) -> None:
         # record a render error on its tile (re-queued, or the job fails after max_attempts)
         log.warning("tile %s/%d failed: %s", lease.job_id, lease.index, exc)
@@ -337,16 +363,26 @@ class Worker:
         items, kept = [], []
         job_id = leases[0].job_id
         t_pack = time.monotonic()
-        for x, (result, max_samples) in zip(leases, rendered):
+        passes = job_id in self._passes
+        for x, got in zip(leases, rendered):
             if x.lease_id in self._lost:  # its result would be refused anyway
                 continue
             try:
-                blob = tileblob.pack(result, max_samples)
+                if passes:
+                    from renderer.progressive import pack_state
+
+                    max_samples = self._scenes[job_id].sampling.max_spp
+                    item = TileDone(x.lease_id, tileblob.pack(got.result, max_samples), ray_count(got.result.stats),
+                                    got.new_samples, None, pack_state(got.state), got.more)
+                else:
+                    result, max_samples = got
+                    item = TileDone(x.lease_id, tileblob.pack(result, max_samples), ray_count(result.stats),
+                                    int(result.samples.sum()))
             except Exception as exc:
                 self._failed(x, exc)
                 continue
-            items.append((x.lease_id, blob, ray_count(result.stats), int(result.samples.sum()),
-                          {"max_samples": int(max_samples), "render_seconds": round(seconds, 4)}))
+            item.data = {"max_samples": int(max_samples), "render_seconds": round(seconds, 4)}
+            items.append(item)
             kept.append(x)
         stagelog.record(job_id, "pack", t_pack, time.monotonic(), len(items))
         if not items:
@@ -395,6 +431,8 @@ class Worker:
 
     def _scene(self, lease: Lease) -> Scene:
         scene = self._scenes.get(lease.job_id)
+        if scene is not None and self._revisions.get(lease.job_id, 0) != lease.revision:
+            scene = None  # the job was continued with another scene (a tighter target): read it again
         if scene is None:
             scene_json = lease.scene_json  # read from the store only here, once per job
             if scene_json is None:  # the job was deleted since the lease: nothing to render for it
@@ -406,6 +444,9 @@ class Worker:
             self._options[lease.job_id] = render_options(job.meta if job else None)
             if job_options(job.meta if job else None)["denoise"]:
                 self._denoised.add(lease.job_id)
+            if job is not None and job.meta.get("passes"):
+                self._passes.add(lease.job_id)
+            self._revisions[lease.job_id] = lease.revision
             self._job_tiles[lease.job_id] = job.tiles_total if job else 1
             self._scenes[lease.job_id] = scene
             while len(self._scenes) > 32:
@@ -413,6 +454,8 @@ class Worker:
                 self._started.discard(old)
                 self._options.pop(old, None)
                 self._denoised.discard(old)
+                self._passes.discard(old)
+                self._revisions.pop(old, None)
                 self._job_tiles.pop(old, None)
         return scene
 

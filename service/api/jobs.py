@@ -25,8 +25,8 @@ from ..idempotency import idempotent
 from ..queue import QueueBackend, QueueFull, QueueUnavailable
 from ..assetstore import AssetStore
 from ..queue.base import STATUSES
-from ..rendering import asset_ids, check_options, job_options, make_resolver, validate_scene
-from ..schemas import JobCreate, JobList, JobPublic, json_body, links_to_job
+from ..rendering import asset_ids, check_limits, check_options, job_options, make_resolver, validate_scene
+from ..schemas import JobContinue, JobCreate, JobList, JobPublic, json_body, links_to_job
 from ..settings import Settings
 from ..tileorder import stratified
 
@@ -74,6 +74,14 @@ def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene", asse
     meta = {}
     if body.aovs or body.denoise:  # job options live in meta (service.rendering.job_options reads them)
         meta = {"aovs": True, **({"denoise": True} if body.denoise else {})}
+    if scene.sampling.mode == "progressive":  # rendered by passes over the whole frame (service/queue/base.py)
+        meta.update(passes=True, target_error=scene.sampling.target_error)
+    if body.time_limit is not None:
+        if scene.sampling.mode != "progressive":
+            where = prefix[:-len(".scene")] + ".time_limit" if prefix.endswith("].scene") else "time_limit"
+            raise SceneError([f"{where}: only progressive sampling can stop at a time limit; {prefix}.sampling.mode "
+                              f"is {scene.sampling.mode}"])
+        meta["time_limit"] = body.time_limit
     files = datacache.data_files(found, checking)
     if files:  # what the workers' decoded data: URIs are named, kept while the job lives (service/datacache.py)
         meta["data_files"] = files
@@ -155,6 +163,13 @@ async def _job(queue: QueueBackend, job_id: str):
     return job
 
 
+async def with_error(request: Request, queue: QueueBackend, job, out: dict) -> dict:
+    """Add a progressive job's error estimate so far to its public form `out` (progress.error)."""
+    if job.meta.get("passes") and job.tiles_total:
+        out["progress"]["error"] = await run_in_threadpool(request.app.state.films.error_stats, queue, job)
+    return out
+
+
 @router.get("/{job_id}", response_model=JobPublic, dependencies=[Depends(require_read_token)])
 async def get_job(job_id: str, request: Request, queue: QueueBackend = Depends(get_queue),
                   wait: float = Query(0, ge=0, le=60, description="long poll: hold the answer up to this many seconds "
@@ -172,7 +187,7 @@ async def get_job(job_id: str, request: Request, queue: QueueBackend = Depends(g
         with contextlib.suppress(asyncio.TimeoutError):
             await asyncio.wait_for(changed.wait(), max(deadline - time.monotonic(), 0.0))
         job = await _job(queue, job_id)
-    return _shown(job, await run_in_threadpool(queue.writable))
+    return await with_error(request, queue, job, _shown(job, await run_in_threadpool(queue.writable)))
 
 
 @router.get("/{job_id}/tiles", dependencies=[Depends(require_read_token)])
@@ -192,6 +207,62 @@ async def job_scene(job_id: str, queue: QueueBackend = Depends(get_queue)):
     if scene_json is None:
         raise HTTPException(404, f"no job {job_id!r}")
     return parse_scene(scene_json).model_dump(mode="json", by_alias=True, exclude_defaults=True)
+
+
+@router.post("/{job_id}/continue", status_code=202, response_model=JobPublic, dependencies=[Depends(require_token)],
+             openapi_extra=json_body(JobContinue),
+             responses={202: {"description": "the job, refining again"},
+                        409: {"description": "the job is not a done progressive job"},
+                        422: {"description": "a looser target, fewer samples, or nothing given"}})
+async def continue_job(job_id: str, request: Request, settings: Settings = Depends(get_settings),
+                       queue: QueueBackend = Depends(get_queue)):
+    """Refine a done progressive job from its stored state: a tighter `target_error`, a larger `max_spp` and/or a
+    new `time_limit`. The result is the image a new job with those settings renders, at the cost of the new
+    samples only."""
+    try:
+        body = await read_body(request, JobContinue, '{"target_error": 0.005}')
+    except BodyError as exc:
+        return problems_response(exc.problems, exc.status)
+    job = await _job(queue, job_id)
+    if not job.meta.get("passes"):
+        return problems_response([f"job {job_id}: only a progressive job can be continued (its scene's "
+                                  "sampling.mode is not progressive)"], 409, "not progressive")
+    if job.status != "done":
+        return problems_response([f"job {job_id} is {job.status}; continue it once it is done"], 409, "not done")
+    scene = parse_scene(await run_in_threadpool(queue.get_scene_json, job_id))
+    s = scene.sampling
+    problems = []
+    if body.target_error is None and body.max_spp is None and body.time_limit is None:
+        problems.append("body: give target_error, max_spp or time_limit")
+    if body.target_error is not None and body.target_error > s.target_error:
+        problems.append(f"target_error: {body.target_error} is looser than the job's {s.target_error}; continuing "
+                        "refines (give at most it)")
+    if body.max_spp is not None and body.max_spp < s.max_spp:
+        problems.append(f"max_spp: {body.max_spp} is below the job's {s.max_spp}; continuing refines (give at "
+                        "least it)")
+    if problems:
+        return problems_response(problems)
+    sampling = s.model_copy(update={k: v for k, v in (("target_error", body.target_error),
+                                                     ("max_spp", body.max_spp)) if v is not None})
+    scene = parse_scene(scene.model_copy(update={"sampling": sampling}).model_dump(mode="json", by_alias=True))
+    problems = check_limits(scene, settings)
+    if problems:
+        return problems_response(problems)
+    meta = {k: v for k, v in job.meta.items() if k != "time_limit"}
+    meta["target_error"] = scene.sampling.target_error
+    if body.time_limit is not None:
+        meta["time_limit"] = body.time_limit
+    try:
+        job = await run_in_threadpool(queue.continue_job, job_id, canonical_json(scene), meta, total_limits(settings))
+    except QueueFull as exc:
+        return limit_response(429, exc.limit, str(exc))
+    if job is None:  # it changed meanwhile, or (Redis) its tiles' states expired
+        return problems_response([f"job {job_id} cannot be continued now: it is no longer done, or its stored "
+                                  "state has expired"], 409, "cannot continue")
+    request.app.state.films.forget(job_id)
+    await run_in_threadpool(results.delete_files, settings.results_dir, job_id)  # the finished images are stale
+    request.app.state.bell.ring("workers")
+    return JSONResponse(job_public(job), status_code=202, headers={"Location": f"/v1/jobs/{job.id}"})
 
 
 @router.post("/{job_id}/cancel", response_model=JobPublic, dependencies=[Depends(require_token)])
@@ -307,7 +378,10 @@ async def follow(request_or_ws, queue: QueueBackend, hub: EventHub, settings: Se
                 job = await run_in_threadpool(queue.get_job, job_id)
                 if job is None:
                     return
-                yield "progress", {"status": job.status, **progress_of(job)}, None
+                progress = {"status": job.status, **progress_of(job)}
+                if job.meta.get("passes"):
+                    progress["error"] = await run_in_threadpool(request_or_ws.app.state.films.error_stats, queue, job)
+                yield "progress", progress, None
             continue
         try:
             await asyncio.wait_for(watcher.wait(), keepalive)

@@ -355,13 +355,13 @@ def test_passes_over_tiles_in_any_order_give_the_one_shot_image():
     todo = set(range(len(tiles)))
     while todo:
         batch = sorted(rng.choice(sorted(todo), size=min(len(todo), int(rng.integers(1, 4))), replace=False))
-        states = [None if stored[i] is None else unpack_state(stored[i], tile_pixels(cs, tiles[i])) for i in batch]
+        states = [None if stored[i] is None else unpack_state(stored[i], tile_pixels(cs.width, tiles[i])) for i in batch]
         new, _ = tile_pass(cs, [tiles[i] for i in batch], states)
         for i, st in zip(batch, new):
             stored[i] = pack_state(st)
             if states[batch.index(i)] is not None and not refining(st, 0.01, 16).any():
                 todo.discard(i)
-    final = [unpack_state(b, tile_pixels(cs, t)) for b, t in zip(stored, tiles)]
+    final = [unpack_state(b, tile_pixels(cs.width, t)) for b, t in zip(stored, tiles)]
     rgb, n, err = _assemble(cs, tiles, final, 0.01, 16)
     assert np.array_equal(rgb.reshape(-1, 3), whole[0].astype(np.float32)) and np.array_equal(n.ravel(), whole[1])
     assert np.array_equal(err.ravel(), whole[4])
@@ -390,8 +390,8 @@ def test_the_state_round_trips_through_its_stored_bytes():
     tile = Tile(0, 3, 2, 19, 10)
     (st,), _ = tile_pass(cs, [tile], [None], aovs=True)
     assert isinstance(st, PixelState) and all(isinstance(a, np.ndarray) for a in st)
-    again = unpack_state(pack_state(st), tile_pixels(cs, tile))
+    again = unpack_state(pack_state(st), tile_pixels(cs.width, tile))
     for name, a, b in zip(PixelState._fields, st, again):
         assert np.array_equal(a, b) and a.dtype == b.dtype, name
     with pytest.raises(ValueError, match="not a stored progressive state"):
-        unpack_state(b"junk", tile_pixels(cs, tile))
+        unpack_state(b"junk", tile_pixels(cs.width, tile))
