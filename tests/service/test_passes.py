@@ -1,0 +1,187 @@
+"""Progressive jobs by passes (service/queue/base.py, service/worker.py): the whole frame first, then refinement,
+a time limit, continuing a done job; always the one-shot render's bits."""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from renderer.assets import AssetResolver
+from renderer.render import render
+from renderer.scene import parse_scene
+from service import results
+from service.app import create_app
+from service.settings import Settings
+from service.worker import Worker
+from svc_helpers import tiny_scene
+
+
+def _progressive(target=0.02, max_spp=16, w=64, h=48) -> dict:
+    return tiny_scene(w, h, sampling={"mode": "progressive", "target_error": target, "max_spp": max_spp, "seed": 3})
+
+
+def _one_shot(scene: dict):
+    return render(parse_scene(scene), AssetResolver())
+
+
+def _service(tmp_path, backend="sqlite", **settings):
+    s = Settings(data_dir=tmp_path, queue_backend=backend, allowed_hosts="testserver", **settings)
+    app = create_app(s)
+    return s, app
+
+
+def _render_all(s, app, workers=1):
+    # render every leased batch with `workers` in-process workers taking turns
+    ws = [Worker(s, queue=app.state.queue) for _ in range(workers)]
+    while sum(w.step() for w in ws):
+        pass
+
+
+def _film(app, job_id):
+    q = app.state.queue
+    return results.assemble(q, q.get_job(job_id))[0]
+
+
+def _same(film, ref) -> bool:
+    return (np.array_equal(film.rgb, ref.rgb) and np.array_equal(film.samples, ref.samples)
+            and np.array_equal(film.error, ref.error))
+
+
+@pytest.mark.parametrize("backend, tile, batch, workers", [("memory", 16, 16384, 1), ("sqlite", 8, 512, 2),
+                                                           ("sqlite", 24, 4096, 1)])
+def test_passes_cover_the_frame_then_refine_and_end_with_the_one_shot_image(tmp_path, backend, tile, batch, workers):
+    scene = _progressive()
+    s, app = _service(tmp_path, backend, batch_samples=batch)
+    with TestClient(app) as c:
+        r = c.post("/v1/jobs", json={"scene": scene, "tile_size": tile})
+        assert r.status_code == 202 and r.json()["meta"]["passes"], r.text
+        jid = r.json()["id"]
+        _render_all(s, app, workers)
+        job = c.get(f"/v1/jobs/{jid}").json()
+        assert job["status"] == "done" and job["progress"]["passes"] >= 3
+        err = job["progress"]["error"]
+        assert 0 < err["mean"] <= err["p95"] and 0.5 < err["at_target"] <= 1
+        tiles = [e.data for e in app.state.queue.events(jid, 0, 10000) if e.kind == "tile"]
+        n = job["progress"]["tiles_total"]
+        assert [t["pass"] for t in tiles[:n]] == [0] * n  # pass 0 of every tile before any refinement
+        assert {t["pass"] for t in tiles} >= {0, 1, 2}
+        assert job["progress"]["samples"] == int(_film(app, jid).samples.sum())  # each sample counted once
+    assert _same(_film(app, jid), _one_shot(scene))
+
+
+def test_a_time_limit_ends_the_job_with_a_full_image_and_continue_reaches_the_tighter_render(tmp_path, monkeypatch):
+    scene = _progressive(target=0.01, max_spp=32)
+    s, app = _service(tmp_path)
+    with TestClient(app) as c:
+        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16, "time_limit": 1e-6}).json()["id"]
+        _render_all(s, app)
+        job = c.get(f"/v1/jobs/{jid}").json()
+        assert job["status"] == "done" and job["progress"]["tiles_done"] == job["progress"]["tiles_total"]
+        assert job["progress"]["passes"] <= 2  # it stopped at the end of the pass in progress
+        png = c.get(f"/v1/jobs/{jid}/image.png")
+        assert png.status_code == 200 and _film(app, jid).done.all()  # a full image
+        stopped = job["progress"]["error"]
+        # continue without a limit (and a tighter target): the image a new job with the tighter target renders
+        tighter = copy.deepcopy(scene)
+        tighter["sampling"]["target_error"] = 0.005
+        r = c.post(f"/v1/jobs/{jid}/continue", json={"target_error": 0.005})
+        assert r.status_code == 202 and r.json()["revision"] == 1 and r.json()["status"] == "running", r.text
+        assert not (app.state.settings.results_dir / jid / "image.png").exists()  # the stale image is gone
+        _render_all(s, app)
+        job = c.get(f"/v1/jobs/{jid}").json()
+        assert job["status"] == "done" and job["progress"]["error"]["mean"] < stopped["mean"]
+        continued = c.get(f"/v1/jobs/{jid}/image.exr").content
+        fresh = c.post("/v1/jobs", json={"scene": tighter, "tile_size": 16}).json()["id"]
+        _render_all(s, app)
+        assert hashlib.sha256(c.get(f"/v1/jobs/{fresh}/image.exr").content).hexdigest() == \
+            hashlib.sha256(continued).hexdigest()
+    assert _same(_film(app, jid), _one_shot(tighter))
+
+
+def test_continue_and_time_limit_refuse_what_they_cannot_do(tmp_path):
+    s, app = _service(tmp_path)
+    with TestClient(app) as c:
+        r = c.post("/v1/jobs", json={"scene": tiny_scene(16, 16), "time_limit": 5})
+        assert r.status_code == 422 and "time_limit: only progressive sampling" in r.text, r.text
+        for bad in (0, -1, "10", True, 1e9):
+            r = c.post("/v1/jobs", json={"scene": _progressive(), "time_limit": bad})
+            assert r.status_code == 422 and "time_limit" in r.text, (bad, r.text)
+        plain = c.post("/v1/jobs", json={"scene": tiny_scene(16, 16)}).json()["id"]
+        jid = c.post("/v1/jobs", json={"scene": _progressive()}).json()["id"]
+        r = c.post(f"/v1/jobs/{jid}/continue", json={"target_error": 0.01})
+        assert r.status_code == 409 and "once it is done" in r.text  # still queued
+        _render_all(s, app)
+        r = c.post(f"/v1/jobs/{plain}/continue", json={"target_error": 0.01})
+        assert r.status_code == 409 and "only a progressive job" in r.text
+        for body, field in (({"target_error": 0.05}, "target_error: 0.05 is looser"),
+                            ({"max_spp": 8}, "max_spp: 8 is below"), ({}, "give target_error, max_spp or time_limit"),
+                            ({"time_limit": 0}, "time_limit"), ({"max_spp": 100000}, "max_spp"),
+                            ({"target": 0.01}, "target")):
+            r = c.post(f"/v1/jobs/{jid}/continue", json=body)
+            assert r.status_code == 422 and field in r.text, (body, r.text)
+        assert c.post("/v1/jobs/nope/continue", json={"target_error": 0.01}).status_code == 404
+        assert c.get(f"/v1/jobs/{jid}").json()["links"]["continue"] == f"/v1/jobs/{jid}/continue"
+
+
+# ------------------------------------------------------------------ real processes: faults mid-pass
+
+
+def _assert_one_shot_exr(srv, job_id, ref):
+    from imgutil import decode_exr
+
+    with srv.client() as c:
+        exr = c.get(f"/v1/jobs/{job_id}/image.exr")
+        assert exr.status_code == 200, exr.text
+    px, names = decode_exr(exr.content)
+    assert sorted(names) == ["B", "G", "R", "error", "samples"]
+    ch = {n: px[..., i] for i, n in enumerate(names)}
+    assert np.array_equal(np.stack([ch["R"], ch["G"], ch["B"]], axis=-1), ref.rgb)
+    assert np.array_equal(ch["samples"].astype(np.int32), ref.samples) and np.array_equal(ch["error"], ref.error)
+
+
+def _wait_pass(srv, job_id, pass_no: int, timeout: float = 120):
+    # wait until a tile of the job has finished pass `pass_no` (its event is in the log)
+    import sqlite3
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        db = sqlite3.connect(srv.data_dir / "tessera.db")
+        try:
+            rows = db.execute("SELECT data FROM events WHERE job_id = ? AND kind = 'tile'", (job_id,)).fetchall()
+        finally:
+            db.close()
+        if any(f'"pass":{pass_no}' in r[0] for r in rows):
+            return
+        time.sleep(0.05)
+    raise TimeoutError(f"job {job_id} did not reach pass {pass_no}")
+
+
+def test_a_worker_killed_mid_pass_and_a_server_stopped_mid_pass_end_with_the_one_shot_image(server_factory, tmp_path):
+    import os
+    import signal
+
+    scene = _progressive(target=0.01, max_spp=16)
+    ref = _one_shot(scene)
+    env = {"TESSERA_TEST_TILE_DELAY": "0.2", "TESSERA_BATCH_SAMPLES": "256"}
+    srv = server_factory(workers=2, env=env)
+    with srv.client() as c:
+        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16}).json()["id"]
+    _wait_pass(srv, jid, 1)
+    os.kill(srv.worker_pids()[0], signal.SIGKILL)  # its batch of later passes is lost; their states are not
+    assert srv.wait_job(jid)["status"] == "done"
+    _assert_one_shot_exr(srv, jid, ref)
+
+    data = tmp_path / "stopped"
+    srv = server_factory(workers=1, env=env, data_dir=data)
+    with srv.client() as c:
+        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16}).json()["id"]
+    _wait_pass(srv, jid, 1)
+    srv.stop()  # SIGTERM: the worker gives its batch back uncounted
+    srv = server_factory(workers=1, env=env, data_dir=data)
+    assert srv.wait_job(jid)["status"] == "done"
+    _assert_one_shot_exr(srv, jid, ref)
