@@ -89,8 +89,10 @@ class TesseraClient:
 
     # ---------------------------------------------------------------- jobs
     def submit(self, scene: dict, name: str | None = None, priority: int = 0, tile_size: int | None = None,
-               aovs: bool = False, denoise: bool = False) -> dict:
+               aovs: bool = False, denoise: bool = False, time_limit: float | None = None) -> dict:
         body: dict[str, Any] = {"scene": scene, "priority": priority}
+        if time_limit is not None:
+            body["time_limit"] = time_limit
         if name is not None:
             body["name"] = name
         if tile_size is not None:
@@ -100,6 +102,13 @@ class TesseraClient:
         if denoise:
             body["denoise"] = True
         return self._check(self.http.post("/v1/jobs", json=body)).json()
+
+    def continue_job(self, job_id: str, target_error: float | None = None, max_spp: int | None = None,
+                     time_limit: float | None = None) -> dict:
+        """Refine a done progressive job further (POST /v1/jobs/{id}/continue); return the job, running again."""
+        body = {k: v for k, v in (("target_error", target_error), ("max_spp", max_spp), ("time_limit", time_limit))
+                if v is not None}
+        return self._check(self.http.post(f"/v1/jobs/{job_id}/continue", json=body)).json()
 
     def job(self, job_id: str, wait: float = 0.0) -> dict:
         """Return the job; with `wait` > 0, once it changes (or `wait` seconds pass; a finished job at once)."""
@@ -178,8 +187,10 @@ class TesseraClient:
     # ---------------------------------------------------------------- batches
     def batch(self, jobs: list[dict] | None = None, scene: dict | None = None, sweep: dict[str, list] | None = None,
               name: str | None = None, priority: int = 0, tile_size: int | None = None,
-              aovs: bool = False, denoise: bool = False) -> dict:
+              aovs: bool = False, denoise: bool = False, time_limit: float | None = None) -> dict:
         body: dict[str, Any] = {"priority": priority}
+        if time_limit is not None:
+            body["time_limit"] = time_limit
         if aovs:
             body["aovs"] = True
         if denoise:

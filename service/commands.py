@@ -40,8 +40,15 @@ def register(sub) -> None:
     p.add_argument("--log-level", default=None, help="debug, info, warning, error (TESSERA_LOG_LEVEL, default warning)")
     p.set_defaults(func=cmd_worker)
 
-    p = sub.add_parser("submit", help="submit scenes to a running service")
-    p.add_argument("scenes", nargs="+", metavar="SCENE.json")
+    p = sub.add_parser("submit", help="submit scenes to a running service, or refine a finished progressive job")
+    p.add_argument("scenes", nargs="*", metavar="SCENE.json")
+    p.add_argument("--continue", dest="continue_id", metavar="JOB", default=None,
+                   help="refine the finished progressive job JOB from its stored state (with --target-error, "
+                   "--max-spp and/or --time-limit) instead of submitting scenes")
+    p.add_argument("--target-error", type=float, default=None, help="with --continue: the tighter sampling.target_error")
+    p.add_argument("--max-spp", type=int, default=None, help="with --continue: the larger sampling.max_spp")
+    p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                   help="progressive sampling: end the job at the end of the pass in progress after this long")
     p.add_argument("--server", default=os.environ.get("TESSERA_SERVER", "http://127.0.0.1:8000"),
                    help="the service's URL (TESSERA_SERVER, default http://127.0.0.1:8000)")
     p.add_argument("--token", default=os.environ.get("TESSERA_API_TOKEN"),
@@ -284,10 +291,14 @@ def _parse_sweep(items: list[str]) -> dict[str, list]:
     return out
 
 
-def _bar(label: str, done: int, total: int, status: str, width: int = 30) -> None:
+def _bar(label: str, done: int, total: int, status: str, width: int = 30, progress: dict | None = None) -> None:
     frac = done / total if total else 1.0
     fill = int(frac * width)
-    sys.stderr.write(f"\r{label[:28]:28s} [{'#' * fill}{'.' * (width - fill)}] {done}/{total} {status:9s}")
+    extra = ""
+    if progress and progress.get("passes") is not None:  # a progressive job: its pass and what it has reached
+        err = progress.get("error") or {}
+        extra = f" pass {progress['passes']}" + (f", {err['at_target']:.0%} at target" if err else "")
+    sys.stderr.write(f"\r{label[:28]:28s} [{'#' * fill}{'.' * (width - fill)}] {done}/{total} {status:9s}{extra}   ")
     sys.stderr.flush()
 
 
@@ -310,8 +321,26 @@ def cmd_submit(args) -> int:
     failures: list[str] = []
     status = 0
     submitted: list[tuple[str, str, str]] = []  # (kind, id, label)
+    if (args.continue_id is None) == (not args.scenes):
+        print("tessera: give scene files to submit, or --continue JOB to refine a finished job (not both)",
+              file=sys.stderr)
+        return 2
+    if args.continue_id is None and (args.target_error is not None or args.max_spp is not None):
+        print("tessera: --target-error and --max-spp go with --continue JOB (a new job takes them from its scene's "
+              "sampling)", file=sys.stderr)
+        return 2
     try:
         with client:
+            if args.continue_id is not None:
+                try:
+                    j = client.continue_job(args.continue_id, args.target_error, args.max_spp, args.time_limit)
+                except TesseraUnreachable:
+                    raise
+                except TesseraError as exc:
+                    print(f"tessera: job {args.continue_id}: {exc}", file=sys.stderr)
+                    return 2 if exc.bad_input else 1
+                submitted.append(("job", j["id"], j["name"] or j["id"]))
+                print(f"job {j['id']}: refining (revision {j['revision']})")
             for path in args.scenes:
                 p = Path(path)
                 try:
@@ -319,12 +348,14 @@ def cmd_submit(args) -> int:
                     scene = client.upload_scene_files(scene, p.parent)
                     if sweep:
                         b = client.batch(scene=scene, sweep=sweep, name=args.name or p.stem, priority=args.priority,
-                                         tile_size=args.tile_size, aovs=args.aovs, denoise=args.denoise)
+                                         tile_size=args.tile_size, aovs=args.aovs, denoise=args.denoise,
+                                         time_limit=args.time_limit)
                         submitted.append(("batch", b["id"], p.stem))
                         print(f"{p}: batch {b['id']} ({len(b['jobs'])} jobs)")
                     else:
                         j = client.submit(scene, name=args.name or p.stem, priority=args.priority,
-                                          tile_size=args.tile_size, aovs=args.aovs, denoise=args.denoise)
+                                          tile_size=args.tile_size, aovs=args.aovs, denoise=args.denoise,
+                                          time_limit=args.time_limit)
                         submitted.append(("job", j["id"], p.stem))
                         print(f"{p}: job {j['id']}")
                 except CliError as exc:  # already names the file
@@ -341,8 +372,9 @@ def cmd_submit(args) -> int:
             if wait:
                 for kind, ident, label in submitted:
                     if kind == "job":
-                        job = client.wait(ident, progress=lambda j, l=label: _bar(l, j["progress"]["tiles_done"],
-                                                                                  j["progress"]["tiles_total"], j["status"]))
+                        job = client.wait(ident, progress=lambda j, l=label: _bar(
+                            l, j["progress"]["tiles_done"], j["progress"]["tiles_total"], j["status"],
+                            progress=j["progress"]))
                         jobs = [job]
                     else:
                         b = client.wait_batch(ident, progress=lambda b, l=label: _bar(

@@ -163,6 +163,8 @@ class BatchCreate(BaseModel):
                              "(as a job's `aovs`)")
     denoise: StrictBool = Field(default=False, description="with `scene` + `sweep`: every job is denoised when done "
                                 "(as a job's `denoise`)")
+    time_limit: TimeLimit | None = Field(default=None, description="with `scene` + `sweep`: every job's time_limit "
+                                         "(progressive sampling)")
 
     @field_validator("name")
     @classmethod

@@ -62,9 +62,9 @@ def expand(body: BatchCreate, settings: Settings) -> tuple[int, Iterator[tuple[J
     if body.jobs is not None:
         if body.scene is not None or body.sweep is not None:
             raise BodyError(["body: give either `jobs` or `scene` (+ `sweep`), not both"])
-        if body.aovs or body.denoise:
-            raise BodyError([f"{'aovs' if body.aovs else 'denoise'}: with `jobs`, set it on each job "
-                             "(jobs[i].aovs / jobs[i].denoise)"])
+        for opt in ("aovs", "denoise", "time_limit"):
+            if getattr(body, opt) not in (None, False):
+                raise BodyError([f"{opt}: with `jobs`, set it on each job (jobs[i].{opt})"])
         return len(body.jobs), ((j, {}) for j in body.jobs)
     if body.scene is None:
         raise BodyError(["body: give `jobs` (a list of jobs) or `scene` with an optional `sweep`"])
@@ -91,7 +91,7 @@ def expand(body: BatchCreate, settings: Settings) -> tuple[int, Iterator[tuple[J
             name = f"{name} {label}"[:128] if label else name
             name = re.sub(r"[^A-Za-z0-9 _.,=+\-]", "_", name)
             yield JobCreate(scene=scene, name=name, priority=body.priority, tile_size=body.tile_size,
-                            aovs=body.aovs, denoise=body.denoise), params
+                            aovs=body.aovs, denoise=body.denoise, time_limit=body.time_limit), params
 
     return n, jobs()
 

@@ -185,3 +185,44 @@ def test_a_worker_killed_mid_pass_and_a_server_stopped_mid_pass_end_with_the_one
     srv = server_factory(workers=1, env=env, data_dir=data)
     assert srv.wait_job(jid)["status"] == "done"
     _assert_one_shot_exr(srv, jid, ref)
+
+
+def test_the_cli_submits_with_a_time_limit_and_continues_a_job(server_factory, tmp_path):
+    import json
+    import re
+    import subprocess
+    import sys
+
+    from svc_helpers import ROOT
+
+    srv = server_factory(workers=1)
+    scene = _progressive(target=0.01, max_spp=32, w=48, h=32)
+    path = tmp_path / "prog.json"
+    path.write_text(json.dumps(scene))
+    base = [sys.executable, "-m", "service.cli", "submit", "--server", srv.url]
+
+    def run(*args):
+        return subprocess.run(base + list(args), env=srv.env, cwd=str(ROOT), capture_output=True, text=True,
+                              timeout=300)
+
+    r = run(str(path), "--time-limit", "0.000001", "--wait")
+    assert r.returncode == 0, r.stderr
+    jid = re.search(r"job ([0-9a-f]{16})", r.stdout).group(1)
+    assert "pass" in r.stderr  # the progress line names the pass
+    out = tmp_path / "out"
+    r = run("--continue", jid, "--target-error", "0.005", "--out", str(out))
+    assert r.returncode == 0 and f"job {jid}: refining (revision 1)" in r.stdout, r.stderr
+    tighter = copy.deepcopy(scene)
+    tighter["sampling"]["target_error"] = 0.005
+    from imgutil import decode_exr
+
+    px, names = decode_exr((out / "prog.exr").read_bytes())
+    ref = _one_shot(tighter)
+    assert np.array_equal(px[..., [names.index(c) for c in "RGB"]], ref.rgb)
+    # what cannot be done: one line each, exit 2
+    for args, said in (((str(path), "--continue", jid), "not both"), ((), "not both"),
+                       ((str(path), "--target-error", "0.01"), "go with --continue"),
+                       (("--continue", jid, "--target-error", "0.5"), "looser than the job's"),
+                       (("--continue", "0123456789abcdef", "--max-spp", "64"), "no job")):
+        r = run(*args)
+        assert r.returncode == 2 and said in r.stderr and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
