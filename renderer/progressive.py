@@ -9,10 +9,9 @@
    quadrant mode) gets three more samples at once.  With Sobol film samples the first
    four points of a pixel are a (0, 2, 2)-net, one per quadrant: the quadrant already
    holding the first sample is reused and three new rays fill the other three.
-3. **Dilation**: a pixel next to one that the first pass finds unconverged (its contrast is high, or
-   its one-sample estimate is above ``target_error``) takes two samples at least, as Cycles dilates
-   its unconverged mask: an estimate that came out low by chance beside noisy pixels does not stop its
-   pixel at one sample.
+3. **Dilation**: a pixel next to one whose one-sample estimate is above ``target_error`` takes two
+   samples at least, as Cycles dilates its unconverged mask: an estimate that came out low by chance
+   beside noisy pixels does not stop its pixel at one sample.
 4. **Error-driven refinement** (:func:`refine_round`, repeated): in each round every pixel whose
    estimated error is above ``target_error`` doubles its samples (points n .. 2n-1 of its sequence, so
    every power-of-two prefix stays stratified), until the estimate is met or ``max_spp``.
@@ -101,9 +100,9 @@ class PixelState(NamedTuple):
     n_half : (P,) int64 samples in `half` (0 while n is 1)
     one : (P,) float64 the one-sample error estimate from the first pass (the estimate while n is 1)
     err : (P,) float64 the current error estimate of the displayed pixel (module docstring)
-    near : (P,) float64 the largest one-sample estimate among the pixel's eight neighbours, +inf where one of
-        them failed the contrast test: while it is above the target the pixel takes two samples at least
-        (the dilation; kept so that a job continued to a tighter target dilates as a render at it does)
+    near : (P,) float64 the largest one-sample estimate among the pixel's eight neighbours: while it is above
+        the target the pixel takes two samples at least (the dilation; kept so that a job continued to a
+        tighter target dilates as a render at it does)
     albedo, normal : (P, 3) float64 sums of the samples' first-hit albedo and normal, or None (no AOVs)
     depth : (P,) float64 and obj : (P,) int64, the first sample's depth and object, or None
     """
@@ -323,10 +322,10 @@ def first_pass(cs: CompiledScene, pix: np.ndarray, should_abort=None, aovs: bool
     """Return (state, stats) after pass 0 of pixels `pix` ((P,) int64 row-major indices, ascending, distinct).
 
     Traces sample 0 of the pixels and of every pixel within two of them (a two-pixel apron: nothing is
-    read from outside), estimates the one-sample error and the contrast of the pixels and their
-    neighbours, gives the pixels whose neighbourhood's first samples differ beyond the contrast
-    threshold four samples, the neighbours of unconverged pixels two, every pixel ``min_spp``, and
-    estimates the error of each.  With `aovs` the state also sums the samples' albedo and normal.
+    read from outside), estimates the one-sample error of the pixels and their neighbours, gives the
+    pixels whose neighbourhood's first samples differ beyond the contrast threshold four samples, the
+    neighbours of pixels whose estimate is above the target two, every pixel ``min_spp``, and estimates
+    the error of each.  With `aovs` the state also sums the samples' albedo and normal.
     """
     from .adaptive import contrast_kernel
 
@@ -359,9 +358,9 @@ def first_pass(cs: CompiledScene, pix: np.ndarray, should_abort=None, aovs: bool
     own = slot[pix]
     one = one_r[at]
     hot = hot_r[at]
-    # dilation: a neighbour the first pass finds unconverged gives the pixel a second sample
+    # dilation: a neighbour whose one-sample estimate is above the target gives the pixel a second sample
     signal = np.zeros(cs.width * cs.height)
-    signal[ring] = np.where(hot_r, np.inf, one_r)
+    signal[ring] = one_r
     near = signal[_neighbours(cs, pix)].max(axis=1)
     st = PixelState(pix=pix, total=first[own].copy(), half=np.zeros((P, 3)), n=np.ones(P, np.int64),
                     n_half=np.zeros(P, np.int64), one=one, err=one.copy(), near=near)

@@ -291,8 +291,8 @@ def test_the_half_buffer_is_the_prefix_before_the_last_doubling():
 
 
 def test_the_first_pass_dilates_to_the_neighbours_of_unconverged_pixels():
-    # a pixel next to one that the first pass finds unconverged (high contrast, or its one-sample estimate above
-    # the target) takes two samples at least, even where its own estimate is met; rounds then go pixel by pixel
+    # a pixel next to one whose one-sample estimate is above the target takes two samples at least, even where its
+    # own estimate is met; rounds then go pixel by pixel
     cs = _cs(target_error=0.05, max_spp=16)
     xs, ys = _pixels(cs)
     pix = ys * cs.width + xs
@@ -301,15 +301,15 @@ def test_the_first_pass_dilates_to_the_neighbours_of_unconverged_pixels():
         update={"target_error": 1.0, "threshold": (10.0, 10.0, 10.0)})})}), pix)[0]
     assert (base.n == 1).all()  # nothing unconverged, nothing dilated
     grid = st.n.reshape(cs.height, cs.width)
-    # unconverged: the one-sample estimate above the target, or the contrast test's four samples
-    unconverged = (st.one > 0.05).reshape(cs.height, cs.width) | (grid == 4)
+    unconverged = (st.one > 0.05).reshape(cs.height, cs.width)
     near = np.zeros_like(unconverged)
     for dy in (-1, 0, 1):
         for dx in (-1, 0, 1):
             near |= np.roll(np.roll(unconverged, dy, 0), dx, 1)
     inside = np.zeros_like(near)
     inside[1:-1, 1:-1] = True  # (np.roll wraps at the border; the image clamps there)
-    assert (grid[near & inside] >= 2).all() and (grid[~near & inside] == 1).all() and (~near & inside).any()
+    assert (grid[near & inside] >= 2).all() and (~near & inside).any()
+    assert set(np.unique(grid[~near & inside])) <= {1, 4}  # far from it: one sample, or the contrast test's four
 
 
 def test_a_round_refines_each_pixel_on_its_own_estimate():
