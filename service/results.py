@@ -143,12 +143,23 @@ def ensure_final(queue: QueueBackend, job: JobRecord, results_dir: Path, kinds=N
     there yet, denoising a denoise job's image once; return their folder.
 
     The film comes from `films` (the API's, already holding the tiles that have landed) or is assembled from
-    the store.  Raises ResultsGone when the tiles needed are no longer stored."""
+    the store.  Raises ResultsGone when the tiles needed are no longer stored, or the job was deleted (its folder
+    removed) while the images were written."""
     d = job_dir(results_dir, job.id)
     kinds = final_kinds(job) if kinds is None else set(kinds)
     if all((d / k).is_file() for k in kinds):
         return d
     film, top = _final_film(queue, job, films)
+    try:
+        return _write_finals(d, job, film, top, kinds)
+    except FileNotFoundError:
+        if queue.get_job(job.id) is None:  # deleted meanwhile: its folder went with it
+            raise ResultsGone(f"job {job.id} was deleted while its final images were written") from None
+        raise
+
+
+def _write_finals(d: Path, job: JobRecord, film: Film, top: int, kinds: set[str]) -> Path:
+    # ensure_final's writing, under the job folder's lock
     d.mkdir(parents=True, exist_ok=True)
     with _locked(d):
         missing = sorted(k for k in kinds if not (d / k).is_file())

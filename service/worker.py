@@ -414,6 +414,8 @@ class Worker:
             if job is not None and job.status == "done":
                 with stagelog.stage(job.id, "final"):
                     results.ensure_final(self.queue, job, self.settings.results_dir, {"image.exr"})
+        except results.ResultsGone as exc:  # deleted meanwhile, or (a broker) its tiles expired: nothing to denoise
+            log.info("%s", exc)
         except Exception:
             log.exception("final images of job %s", job_id)
 
