@@ -48,7 +48,7 @@ def register(sub) -> None:
     p.add_argument("--target-error", type=float, default=None, help="with --continue: the tighter sampling.target_error")
     p.add_argument("--max-spp", type=int, default=None, help="with --continue: the larger sampling.max_spp")
     p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
-                   help="progressive sampling: end the job at the end of the pass in progress after this long")
+                   help="progressive sampling: start no more refinement after this long (the image is always full)")
     p.add_argument("--server", default=os.environ.get("TESSERA_SERVER", "http://127.0.0.1:8000"),
                    help="the service's URL (TESSERA_SERVER, default http://127.0.0.1:8000)")
     p.add_argument("--token", default=os.environ.get("TESSERA_API_TOKEN"),

@@ -39,8 +39,9 @@ class JobCreate(BaseModel):
                                 "guided by albedo and normals (implies aovs): image.png/.exr/.ppm serve the denoised "
                                 "image, ?raw=1 the raw render")
     time_limit: TimeLimit | None = Field(default=None, description="progressive sampling: seconds after which the job "
-                                         "ends at the end of the pass in progress, done with a full image (what it "
-                                         "reached is in progress.error)")
+                                         "starts no more refinement and ends once every tile has its first pass and "
+                                         "the passes in flight are done: a full image (what it reached is in "
+                                         "progress.error)")
 
     @field_validator("name")
     @classmethod
@@ -57,8 +58,8 @@ class JobContinue(BaseModel):
         default=None, description="the new sampling.target_error: at most the job's (continuing refines)")
     max_spp: Annotated[int, Strict(), Field(ge=1, le=LIMITS["max_spp"])] | None = Field(
         default=None, description="the new sampling.max_spp: at least the job's")
-    time_limit: TimeLimit | None = Field(default=None, description="seconds from now after which the job ends at "
-                                         "the end of the pass in progress (default: none)")
+    time_limit: TimeLimit | None = Field(default=None, description="seconds from now after which the job starts no "
+                                         "more refinement (as a new job's time_limit; default: none)")
 
 
 class ErrorProgress(BaseModel):

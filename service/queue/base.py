@@ -28,9 +28,12 @@ Semantics (all backends):
   re-queues the tile for the next pass, attempts reset; without ``more`` the tile is
   done.  Within a job, lower passes are leased first: the whole frame gets pass 0,
   then pass 1, and so on.  A job whose ``meta["time_limit"]`` (seconds) has run out
-  since it started (or was continued) stops at the end of the pass in progress: the
-  lowest pass any of its tiles still needs becomes ``stop_pass``; tiles queued beyond
-  it are done with what they have, and a completion at or beyond it ends its tile.
+  since it started (or was continued) starts no more refinement: ``stop_pass``
+  becomes 0, the tiles that still need their first pass get it (the image is always
+  full), tiles waiting for a later pass are done with what they have, and a pass in
+  flight ends its tile.  (Finishing the whole pass in progress instead would overshoot
+  the limit by up to that pass's length, and a later pass costs about as much as all
+  before it together: each doubles the samples of the pixels still refining.)
   ``continue_job`` re-queues every tile of a done job for its next pass (a new scene
   revision, e.g. a tighter target).
 * ``fail`` records an error; the tile is re-queued, or after ``max_attempts``
@@ -95,7 +98,7 @@ class JobRecord:
     meta: dict[str, Any] = field(default_factory=dict)
     revision: int = 0  # the scene's revision: 0 as submitted, +1 at each continue_job
     passes: int = 0  # passes started over the frame: 1 + the highest pass any tile has completed
-    stop_pass: int | None = None  # the pass the job ends at, once its time limit has run out
+    stop_pass: int | None = None  # 0 once its time limit has run out: no refinement pass starts after that
     limit_from: float | None = None  # when the time limit started counting (the start, or the last continue)
     # The scene is not part of the record: every status poll and job list reads records, and a scene with
     # large inline meshes is megabytes of JSON.  QueueBackend.get_scene_json reads it, as Lease.scene_json does.

@@ -237,9 +237,9 @@ class MemoryQueue(QueueBackend):
             job.passes = max(job.passes, done_pass + 1)
             limit = (job.meta or {}).get("time_limit")
             if limit and job.stop_pass is None and t - (job.limit_from or job.started_at or t) >= limit:
-                # the time is up: the job ends with the pass in progress, the lowest any of its tiles still needs;
-                # tiles waiting for a pass beyond it keep what they have
-                job.stop_pass = min([done_pass] + [y.pass_no for y in self._tiles[job.id] if y.state in ("queued", "leased")])
+                # the time is up: no refinement pass starts any more (base.py, "Passes"); tiles waiting for one keep
+                # what they have
+                job.stop_pass = 0
                 for y in self._tiles[job.id]:
                     if y.state == "queued" and y.pass_no > job.stop_pass:
                         y.state, y.pass_no = "done", y.pass_no - 1

@@ -492,14 +492,10 @@ local limit = cjson.decode(h[3] or '{}')['time_limit']
 local dropped = 0
 putx(job_id, idx, x)
 if limit and limit ~= cjson.null and not stop and t - tonumber(h[5] or h[2] or F(t)) >= tonumber(limit) then
-  -- the time is up: the job ends with the pass in progress, the lowest any of its tiles still needs; tiles
-  -- waiting for a pass beyond it keep what they have
-  stop = done_pass
+  -- the time is up: no refinement pass starts any more (base.py, "Passes"); tiles waiting for one keep what
+  -- they have
+  stop = 0
   local all = redis.call('HGETALL', P .. 'tiles:' .. job_id)
-  for i = 1, #all, 2 do
-    local y = cjson.decode(all[i + 1])
-    if (y.s == 'queued' or y.s == 'leased') and (y.p or 0) < stop then stop = y.p or 0 end
-  end
   redis.call('HSET', jk, 'stop_pass', stop)
   for i = 1, #all, 2 do
     local y = cjson.decode(all[i + 1])

@@ -606,11 +606,9 @@ class SQLiteQueue(QueueBackend):
         limit = json.loads(meta or "{}").get("time_limit")
         dropped = 0
         if limit and stop is None and t - (limit_from or started or t) >= limit:
-            # the time is up: the job ends with the pass in progress, the lowest any of its tiles still needs;
-            # tiles waiting for a pass beyond it keep what they have
-            (low,) = db.execute("SELECT MIN(pass) FROM tiles WHERE job_id = ? AND state IN ('queued', 'leased')",
-                                (job_id,)).fetchone()
-            stop = min(done_pass, low if low is not None else done_pass)
+            # the time is up: no refinement pass starts any more (base.py, "Passes"); tiles waiting for one keep
+            # what they have
+            stop = 0
             db.execute("UPDATE jobs SET stop_pass = ? WHERE id = ?", (stop, job_id))
             dropped = db.execute("UPDATE tiles SET state = 'done', pass = pass - 1 WHERE job_id = ? AND "
                                  "state = 'queued' AND pass > ?", (job_id, stop)).rowcount

@@ -504,20 +504,23 @@ def test_a_failed_later_pass_is_retried_at_that_pass(q):
     assert _pass(q, z, more=False).job_done
 
 
-def test_a_time_limit_ends_the_job_at_the_end_of_the_pass_in_progress(q, clock):
-    make(q, "a", 3, meta={"passes": True})
-    leases = [q.lease("w", 30) for _ in range(3)]
+def test_a_time_limit_starts_no_more_refinement_but_completes_the_first_pass(q, clock):
+    make(q, "a", 4, meta={"passes": True})
+    leases = [q.lease("w", 30) for _ in range(3)]  # tile 3 has not been leased for its first pass yet
     _pass(q, leases[0], more=True)  # tile 0 waits for its second pass
+    last = q.lease("w", 30)
+    assert (last.index, last.pass_no) == (3, 0)
     q.set_job_meta("a", "time_limit", 0.001)
     clock.advance(0.01)  # the time is up
-    assert _pass(q, leases[1], more=True).accepted  # the pass in progress is the first: tile 1 stops with it
+    assert _pass(q, leases[1], more=True).accepted  # no refinement any more: tile 1 ends with its first pass
     job = q.get_job("a")
     assert job.stop_pass == 0 and job.status == "running" and job.tiles_done == 2  # tile 0 keeps its first pass
     assert q.lease("w", 30) is None
-    assert _pass(q, leases[2], more=True).job_done  # the last tile of the pass ends the job
+    assert not _pass(q, leases[2], more=True).job_done  # tile 3's first pass is still in flight: the image is full
+    assert [t.state for t in q.tiles("a")] == ["done", "done", "done", "leased"]
+    assert _pass(q, last, more=True).job_done
     job = q.get_job("a")
-    assert job.status == "done" and job.tiles_done == 3
-    assert [t.passes for t in q.tiles("a")] == [1, 1, 1]
+    assert job.status == "done" and job.tiles_done == 4 and [t.passes for t in q.tiles("a")] == [1, 1, 1, 1]
     final = q.events("a", 0, 100)[-1]
     assert final.kind == "final" and final.data["status"] == "done"
 

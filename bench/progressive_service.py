@@ -1,0 +1,132 @@
+"""Progressive jobs by passes through the service: `python -m bench.progressive_service [--quick]`.
+
+On a warm `tessera serve --workers 2` (embedded SQLite), side by side in one run:
+
+* **whole frame**: a 512x512 progressive job of each of two seed scenes; the time from the POST's answer until
+  every tile's pass 0 is stored (the frame complete in the browser), and until the job is done;
+* **time limit**: translucency at its own size (640x480) with `"time_limit": 10`: POST -> done, and the error
+  it reached (`progress.error`);
+* **continue**: a job at target_error 0.02 continued to 0.005, against two new jobs at 0.02 and 0.005: the
+  continue's cost over the difference of the two (the same image to the bit: the suite checks it).
+
+Prints markdown tables (the suite `service` puts them in bench/RESULTS.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import hashlib
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from bench.service_paths import ROOT, Service, _med, _table
+
+
+def _scene(name: str, size: tuple[int, int] | None, target: float, max_spp: int, seed: int = 7) -> dict:
+    doc = json.loads((ROOT / "scenes" / f"{name}.json").read_text())
+    if size:
+        doc["image"] = {"width": size[0], "height": size[1]}
+    doc["sampling"] = {"mode": "progressive", "target_error": target, "max_spp": max_spp, "seed": seed}
+    return doc
+
+
+def _done(svc: Service, jid: str) -> dict:
+    while True:
+        job = svc.http.get(f"/v1/jobs/{jid}", params={"wait": 30}).json()
+        if job["status"] in ("done", "failed", "cancelled"):
+            return job
+
+
+def _post(svc: Service, doc: dict, **extra) -> tuple[str, float]:
+    t0 = time.time()
+    r = svc.http.post("/v1/jobs", json={"scene": svc.upload(doc), **extra})
+    r.raise_for_status()
+    return r.json()["id"], t0
+
+
+def whole_frame(svc: Service, scenes, size: int, repeat: int) -> list[list]:
+    """Rows: per scene, seconds from the POST's answer to every tile's pass 0 stored, and to done."""
+    rows = []
+    for name in scenes:
+        _done(svc, _post(svc, _scene(name, (64, 64), 0.02, 16, 1))[0])  # warm: kernels, textures
+        frame, done = [], []
+        for rep in range(repeat):
+            t0 = time.time()
+            r = svc.http.post("/v1/jobs", json={"scene": svc.upload(_scene(name, (size, size), 0.02, 16, 20 + rep))})
+            t_ret = time.time()
+            jid = r.json()["id"]
+            job = _done(svc, jid)
+            events = svc.http.get(f"/v1/jobs/{jid}/events").text
+            stamps = [json.loads(line[5:]) for line in events.splitlines() if line.startswith("data:")]
+            first = [e["time"] for e in stamps if e.get("kind") == "tile" and e.get("pass") == 0]
+            frame.append(max(first) - t_ret if len(first) == job["progress"]["tiles_total"] else float("nan"))
+            done.append(job["finished_at"] - t0)
+        rows.append([f"{name} {size}x{size}", _med(frame) * 1000, _med(done)])
+    return rows
+
+
+def time_limit(svc: Service, limit: float) -> list[list]:
+    """Rows: translucency at its own size with a time limit: POST -> done, passes, the error reached."""
+    doc = _scene("translucency", None, 0.005, 256)
+    jid, t0 = _post(svc, doc, time_limit=limit)
+    job = _done(svc, jid)
+    wall = time.time() - t0
+    err = job["progress"].get("error") or {}
+    png = svc.http.get(f"/v1/jobs/{jid}/image.png")
+    w, h = job["width"], job["height"]
+    return [[f"translucency {w}x{h}, time_limit {limit:g} s", wall, job["progress"]["passes"],
+             err.get("mean", float("nan")), err.get("p95", float("nan")), err.get("at_target", float("nan")),
+             "full" if png.status_code == 200 and job["progress"]["tiles_done"] == job["progress"]["tiles_total"]
+             else "INCOMPLETE"]]
+
+
+def continue_cost(svc: Service, name: str, size: int, loose: float, tight: float) -> list[list]:
+    """Rows: a job continued from `loose` to `tight` against new jobs at each (seconds POST -> done)."""
+    def run(target, seed=3):
+        jid, t0 = _post(svc, _scene(name, (size, size), target, 64, seed))
+        _done(svc, jid)
+        return jid, time.time() - t0
+
+    run(loose, 2)  # warm
+    a, t_loose = run(loose)
+    b, t_tight = run(tight)
+    t0 = time.time()
+    svc.http.post(f"/v1/jobs/{a}/continue", json={"target_error": tight}).raise_for_status()
+    _done(svc, a)
+    t_cont = time.time() - t0
+    same = (hashlib.sha256(svc.http.get(f"/v1/jobs/{a}/image.exr").content).digest()
+            == hashlib.sha256(svc.http.get(f"/v1/jobs/{b}/image.exr").content).digest())
+    diff = t_tight - t_loose
+    return [[f"{name} {size}x{size}: {loose} -> {tight}", t_loose, t_tight, t_cont, t_cont / diff if diff > 0 else
+             float("nan"), "yes" if same else "NO"]]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.progressive_service")
+    ap.add_argument("--quick", action="store_true", help="256x256, one repetition, a 4 s limit")
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args(argv)
+    size, repeat, limit = (256, 1, 4.0) if args.quick else (512, 3, 10.0)
+    svc = Service(args.workers)
+    try:
+        frame = whole_frame(svc, ("classic", "demo"), size, repeat)
+        limited = time_limit(svc, limit)
+        cont = continue_cost(svc, "demo", size, 0.02, 0.005)
+    finally:
+        svc.stop()
+    print(f"\n### Progressive jobs by passes ({args.workers} workers, SQLite, {os.cpu_count()} cores)\n")
+    print(_table(["job", "whole frame (every tile's pass 0) after the POST, ms", "POST -> done s"], frame))
+    print()
+    print(_table(["job", "POST -> done s", "passes", "error mean", "error p95", "at target", "image"], limited))
+    print()
+    print(_table(["continue", "new job at the loose target s", "new job at the tight target s", "continue s",
+                  "continue / difference", "same image"], cont))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
