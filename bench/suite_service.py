@@ -1,6 +1,7 @@
 """Suite `service`: a job through the service against the renderer's own time (bench/service_paths.py: the seed
 scenes at 512x512 in process, as a fresh CLI, POST -> done on SQLite and Redis, the first tile, where the job's
-time goes by stage, one worker against two, a sweep of small jobs), then bench/bench_service.py (latency of a
+time goes by stage, one worker against two, a sweep of small jobs), bench/progressive_service.py (progressive
+jobs by passes: the whole frame, a time limit, continue), then bench/bench_service.py (latency of a
 trivial job, time to first tile, jobs/min) and, without --quick, what batching tiles buys (`--batching`)."""
 
 from __future__ import annotations
@@ -8,7 +9,7 @@ from __future__ import annotations
 import contextlib
 import io
 
-from bench import bench_service, service_paths
+from bench import bench_service, progressive_service, service_paths
 
 
 def _run(mod, argv: list[str], name: str) -> str:
@@ -24,6 +25,8 @@ def _run(mod, argv: list[str], name: str) -> str:
 def run(args) -> str:
     paths = ["--workers", str(args.workers)] + (["--quick"] if args.quick else [])
     text = _run(service_paths, paths, "service_paths")
+    text += "\n\n" + _run(progressive_service, ["--workers", str(args.workers)] + (["--quick"] if args.quick else []),
+                          "progressive_service")
     text += "\n\n" + _run(bench_service, ["--workers", str(args.workers), "--repeat", "3" if args.quick else "10"],
                           "bench_service")
     if not args.quick:
