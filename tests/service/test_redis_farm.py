@@ -236,3 +236,24 @@ def test_unreachable_broker_is_a_clear_error(tmp_path, command):
     assert p.returncode == 2, (p.returncode, p.stderr[-2000:])
     assert "cannot reach the Redis broker at " + url in p.stderr, p.stderr[-2000:]
     assert "Traceback" not in p.stderr  # (and within the run's 60 s: it gives up, it does not hang)
+
+
+def test_a_progressive_job_by_passes_on_two_machines_is_the_one_shot_image_and_continues(farm):
+    # passes on the farm: tiles waiting for a later pass on the broker's ready set, their states in Redis
+    from test_passes import _assert_one_shot_exr
+
+    api = farm.start_api()
+    farm.start_worker("machine-b", {"TESSERA_TEST_TILE_DELAY": "0.05", "TESSERA_BATCH_SAMPLES": "512"})
+    farm.start_worker("machine-c", {"TESSERA_TEST_TILE_DELAY": "0.05", "TESSERA_BATCH_SAMPLES": "512"})
+    farm.wait_ready("machine-b", "machine-c")
+    scene = tiny_scene(48, 32, sampling={"mode": "progressive", "target_error": 0.02, "max_spp": 16, "seed": 3})
+    jid = submit(api, scene, tile_size=16)
+    job = api.wait_job(jid, timeout=120)
+    assert job["status"] == "done" and job["progress"]["passes"] >= 2, job
+    _assert_one_shot_exr(api, jid, reference(scene))
+    tighter = {**scene, "sampling": {**scene["sampling"], "target_error": 0.005}}
+    with api.client() as c:
+        r = c.post(f"/v1/jobs/{jid}/continue", json={"target_error": 0.005})
+        assert r.status_code == 202, r.text
+    assert api.wait_job(jid, timeout=120)["status"] == "done"
+    _assert_one_shot_exr(api, jid, reference(tighter))
