@@ -157,7 +157,15 @@ class Worker:
         return self.stop.is_set() or (bool(self._held) and all(i in self._lost for i in list(self._held)))
 
     # -------------------------------------------------------------- loop
+    def preload(self) -> None:
+        """Import the renderer's modules now (a few tenths of a second), not in the first job's critical path."""
+        if self.render_fn is not None and getattr(self.render_fn, "__name__", "") == "real_render":
+            import renderer.compile  # noqa: F401
+            import renderer.progressive  # noqa: F401
+            import renderer.render  # noqa: F401
+
     def run(self) -> None:
+        self.preload()
         self._hb_thread.start()
         idle = self.settings.poll_seconds
         log.info("worker %s started", self.worker_id)
