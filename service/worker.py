@@ -39,7 +39,7 @@ from renderer.tiles import Tile
 from . import results, stagelog, tileblob
 from .queue import Lease, QueueBackend, QueueUnavailable, TileDone, open_queue
 from .rendering import (Aborted, RenderFn, asset_ids, batch_of, get_render_fn, job_options, make_resolver, passes_of,
-                        render_options)
+                        real_render, render_options)
 from .settings import Settings
 
 log = logging.getLogger("tessera.worker")
@@ -159,7 +159,7 @@ class Worker:
     # -------------------------------------------------------------- loop
     def preload(self) -> None:
         """Import the renderer's modules now (a few tenths of a second), not in the first job's critical path."""
-        if self.render_fn is not None and getattr(self.render_fn, "__name__", "") == "real_render":
+        if self.render_fn is real_render:
             import renderer.compile  # noqa: F401
             import renderer.progressive  # noqa: F401
             import renderer.render  # noqa: F401
