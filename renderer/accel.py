@@ -12,11 +12,10 @@ A scene with at most ``SMALL_MESH`` triangles (a quad, a ground triangle, a cube
 skips Embree: a numba kernel tests every triangle in float64 (Moller-Trumbore,
 :func:`renderer.accel_kernels.intersect_triangles`), with the same barycentric
 margin and float64 distance as the Embree path.  Each embreex call costs a fixed
-~30-60 ns per ray (float32 copies of the rays, its own ray loop, the result
-arrays), as much as brute force over ~16 triangles of coherent camera and shadow
-rays.  Measured on this repository's 2-core machine, 512x384: a 12-triangle cube
-over a plane, closest-hit 63 ns per ray (Embree 127), shadow rays even; the
-1-triangle `classic` 1.51 -> 1.20 s CPU at 4 spp, `demo` (4 triangles) 0.81 -> 0.71.
+amount per ray (float32 copies of the rays, its own ray loop, the result arrays),
+as much as brute force over about 16 triangles of coherent camera and shadow
+rays, so below that the brute-force kernel is the faster path (the seed scenes
+`classic` and `demo` have one and four triangles).
 
 Every hit carries an absolute error bound `err` for its hit point; the single
 ray-offset policy (`spawn_origin`) moves a new ray's origin by that bound along

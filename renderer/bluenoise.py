@@ -33,8 +33,8 @@ SIZE = 128  # the mask's side in pixels; it repeats across the image
 SIGMA = 1.9  # the void-and-cluster filter's standard deviation, in pixels (Ulichney's 1.5-2)
 MASK_FILE = Path(__file__).with_name("data") / "bluenoise128.npy"
 # film_noise "auto" is blue where pixels may keep at most this many samples (uniform spp, progressive min_spp):
-# measured on the seed scenes at 512x384 (bench/RESULTS.md, ``bluenoise``), FLIP 10% lower at 1 spp and 2% lower
-# at 2 (geometric means), but 2% higher at 4
+# the settings where the mask lowers the seed scenes' FLIP; from 4 samples it raises it a little (the geometric
+# means per setting in bench/RESULTS.md, section bluenoise)
 BLUE_FILM_MAX_SPP = 2
 
 

@@ -18,7 +18,8 @@ from .jit import njit
 
 
 def _oiio():
-    # Return the OpenImageIO module, imported on first use (about 30 ms) rather than with this module.
+    # Return the OpenImageIO module, imported on first use rather than with this module, so a process that
+    # reads and writes no image file does not pay its import (a start-up layer in bench/RESULTS.md, section startup).
     import OpenImageIO
 
     return OpenImageIO
@@ -56,7 +57,7 @@ def srgb8_reference(rgb: np.ndarray) -> np.ndarray:
 # to_srgb8 by table: the code is a non-decreasing function of the float32 value, so it is fixed by the
 # 255 smallest float32 values at which it reaches 1..255 (found by bisection on the bit patterns of
 # srgb8_reference); a table over the top 16 bits of the float (sign, exponent and 7 mantissa bits; 16256
-# buckets up to 1.0, built in about 2 ms) gives the code at each bucket's start, and a comparison with
+# buckets up to 1.0, built once on first use) gives the code at each bucket's start, and a comparison with
 # the next threshold finishes it (no bucket holds two thresholds; per_bucket says how many to check).
 _BUCKET_SHIFT = 16
 _SRGB8_TABLES: tuple[np.ndarray, np.ndarray, int] | None = None  # built on first use (threads may race: same result)
@@ -112,7 +113,7 @@ def srgb8_kernel(x, bits, bucket, thresholds, per_bucket, out):
 def to_srgb8(rgb: np.ndarray) -> np.ndarray:
     """Return a uint8 sRGB image (h, w, c) for a linear float image (NaN and values below 0 give 0).
 
-    The same bytes as :func:`srgb8_reference` in one compiled pass, about 7x faster (no power per value).
+    The same bytes as :func:`srgb8_reference` in one compiled pass, with no power per value.
     """
     bucket, thresholds, per_bucket = _srgb8_tables()
     x = np.ascontiguousarray(rgb, dtype=np.float32)
@@ -180,7 +181,8 @@ def _write(path: str, pixels: np.ndarray, fmt, extra_channels: list[str] | None 
     spec = oiio.ImageSpec(w, h, c, fmt)
     spec.attribute("DateTime", "")  # no timestamp: the same image gives the same bytes
     if path.lower().endswith(".png"):
-        # zlib level 1: a 512x384 render encodes in 22 ms instead of 55 ms at the default 6, 10% larger
+        # zlib level 1: a render encodes in well under half the time of the default level 6, for a slightly
+        # larger file (bench/HISTORY.md, section kernels, "PNG writing")
         spec.attribute("png:compressionLevel", 1)
     if extra_channels:
         spec.channelnames = tuple(extra_channels)

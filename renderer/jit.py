@@ -6,10 +6,9 @@ numba's).  It returns a `Kernel`, which on its first call picks how to run:
 * **ahead of time** (the default): the kernels called from Python were compiled by
   `python -m renderer.aot build` (``scripts/setup.sh`` runs it) into extension modules
   under ``renderer/_aot/`` (one per process that built them), named by a key over every
-  renderer source file and the recorded signatures (`build_key`).  Loading them takes
-  about a millisecond and imports neither numba nor llvmlite, where numba's import,
-  target initialisation and cache loads cost a fresh process about 0.5 s before its
-  first ray.
+  renderer source file and the recorded signatures (`build_key`).  Loading them imports
+  neither numba nor llvmlite, whose import, target initialisation and cache loads would
+  otherwise be most of a fresh process's time before its first ray.
 * **just in time**: numba's dispatcher, as before (on-disk cache in ``NUMBA_CACHE_DIR``),
   when there is no module for the current key (a source file changed since the build,
   numba.pycc or a C compiler missing), when ``TESSERA_JIT=1``, or for a call whose
@@ -31,8 +30,9 @@ Reference counting: kernels are compiled without numba's reference-counted runti
 unless they allocate (``njit(nrt=True)``).  Every renderer kernel writes into arrays its
 caller allocated, and with NRT on, each call of a helper that takes arrays (inlined or
 not) pays an atomic incref and decref per array argument, which numba's pruning pass
-does not remove once the helper has branches: `accel_kernels.embree_hits` spent 45 ns
-of its 48 ns per hit on them (bench/RESULTS.md, ``kernels``).  numba's on-disk cache is
+does not remove once the helper has branches: in a loop over hits such as
+`accel_kernels.embree_hits` they were most of its time (bench/HISTORY.md, section kernels,
+"numba without reference counting").  numba's on-disk cache is
 keyed by source, not by this flag: clear ``NUMBA_CACHE_DIR`` if it holds entries compiled
 before the flag changed (they still give the same images, only slower).
 
@@ -63,8 +63,8 @@ AOT_DIR = PACKAGE_DIR / "_aot"
 MODULE_PREFIX = "tessera_kernels_"
 # The CPU the module is compiled for, by architecture, and the /proc/cpuinfo flags it needs.  On
 # x86-64 the v2 level (SSE4.2, 2009 and later): np.floor / np.ceil become one instruction instead
-# of a libm call, 7-9% off the volume scenes against the generic CPU; v3 (AVX2) and the host CPU
-# measured no better (bench/RESULTS.md, section "kernels").  Elsewhere the generic CPU.
+# of a libm call, and the volume march calls them at every sample; v3 (AVX2) and the host CPU gained
+# nothing more (bench/HISTORY.md, section kernels, "CPU level").  Elsewhere the generic CPU.
 TARGET_CPUS = {"x86_64": ("x86-64-v2", ("cx16", "lahf_lm", "popcnt", "sse4_1", "sse4_2", "ssse3"))}
 
 _KERNELS: list["Kernel"] = []

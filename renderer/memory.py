@@ -6,13 +6,12 @@ stage later.  glibc's malloc serves blocks above its mmap threshold (128 KB at s
 dynamically up to 32 MB) with a fresh ``mmap`` and unmaps them on free, and returns freed
 memory at the top of the heap to the kernel once it exceeds the trim threshold (twice the mmap
 threshold).  Either way the next wavefront's arrays land on pages the kernel must fault in and
-zero again: on ``scenes/classic.json`` at 512 px, 4 spp, one page fault per 4 KB written was a
-fifth of the render (0.82 -> 0.64 s with the settings below; bench/RESULTS.md, ``kernels``).
+zero again, and on a scene such as ``scenes/classic.json`` those faults were a large share of
+the render (bench/HISTORY.md, section kernels, "C heap kept between wavefronts").
 
 `keep_freed_memory` raises both thresholds to `HEAP_KEEP_BYTES`, so blocks up to that size come
 from the heap and up to that much freed memory stays mapped between wavefronts.  A worker's
-peak resident memory grows by the few tens of MB its largest wavefront frees (measured 90 ->
-105 MB on classic), and blocks larger than `HEAP_KEEP_BYTES` are still mapped and unmapped as
+peak resident memory grows by what its largest wavefront frees (a few tens of MB), and blocks larger than `HEAP_KEEP_BYTES` are still mapped and unmapped as
 before.  On a C library without ``mallopt`` (macOS, Windows) it does nothing.
 """
 

@@ -1,6 +1,6 @@
 """Whole-number powers by squaring, for the kernels' hot exponents.
 
-``pow`` is a libm call of about 20 ns.  Two exponents the kernels raise to at every light sample or march
+``pow`` is a libm call, slow beside a few multiplications.  Two exponents the kernels raise to at every light sample or march
 step are usually whole numbers: a Phong shininess (20, 50, 200) and the march's alpha law at a step that
 is a multiple of the seed's 0.01 (the 4x coarser shadow step gives 4).  `pow_whole` multiplies those out in
 log2(n) squarings; `whole_exponent` says once per hit or ray whether an exponent qualifies, and

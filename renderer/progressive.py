@@ -27,7 +27,7 @@ a bright one ignored, and an edge between two colours of equal luminance counts 
   itself a stratified net), scaled by ``sqrt(n_half / (n - n_half))`` and by ``HALF_SCALE``.  A
   stratified estimator's error falls faster than ``1 / sqrt(n)``, and the difference of two nested
   nets follows it; a sample variance, which treats the samples as independent, does not (it
-  overstated the error 6-12 times on the seed scenes).  ``HALF_SCALE`` is measured: the median ratio
+  overstated the error several times over on the seed scenes).  ``HALF_SCALE`` is measured: the median ratio
   of actual to estimated error over the seed scenes (``python -m bench calibration``).
 * With one sample it is the spread of the pixel's first sample about the midpoints of its four pairs
   of opposite neighbours (a second difference: a linear gradient across the neighbourhood is not
@@ -66,7 +66,8 @@ from .sampling import Dim, camera_keys, uniform_pair
 from .sobol import DimPair, film_2d_np, sample_2d_np
 
 # Calibration of the estimates (bench/suite_calibration.py measures the median ratio of actual to
-# estimated display error on the seed scenes; bench/RESULTS.md, section calibration).
+# estimated display error on the seed scenes; `python -m bench calibration` writes its section of
+# bench/RESULTS.md).
 HALF_SCALE = 0.7  # half-buffer difference -> expected display error
 ONE_SCALE = 0.62  # one-sample neighbourhood spread -> expected display error
 TEX_SCALE = 0.5  # one-sample texture spread -> expected display error

@@ -38,10 +38,11 @@ from .wavefront import miss_aovs
 __all__ = ["render_tile", "render_tiles", "render_pass", "PassResult", "render", "plan_batches", "apportion", "RenderAborted",
            "WAVEFRONT_SAMPLES"]
 
-# First-pass camera samples `render` puts in one wavefront (one batch of tiles).  Measured on
-# scenes/classic.json at 512x512 (CPU time, 1 spp / adaptive): 4k 0.75 / 3.60 s, 8k 0.71 / 3.40 s,
-# 16k 0.77 / 3.39 s, 32k 0.82 / 3.53 s, 64k 0.82 / 3.68 s; against 1.27 s for 1-spp tiles of 256 rays.
-# Past ~16k, cache misses on the wavefront's arrays cost more than the per-call overheads saved.
+# First-pass camera samples `render` puts in one wavefront (one batch of tiles).  A smaller wavefront
+# pays the per-call costs (numpy dispatch, Embree batch calls, kernel argument checks) more often, and
+# one tile per call costs far more; past ~16k, cache misses on the wavefront's arrays cost more than the
+# per-call costs saved.  Sizes from 8k to 64k measured within a few per cent of each other on
+# scenes/classic.json (bench/HISTORY.md, section kernels, "C heap kept between wavefronts").
 WAVEFRONT_SAMPLES = 1 << 14
 
 

@@ -3,17 +3,17 @@
 `one_blas_thread` is called first thing by the command-line entry points (``tessera``,
 ``python -m renderer.cli``), and `exit_now` ends them after a render.  A library user who imports
 the renderer keeps whatever their process has.  Both were measured on ``tessera render`` of an empty
-512x512 scene, fresh processes taking turns (bench/RESULTS.md, ``kernels``):
+scene, fresh processes taking turns (bench/HISTORY.md, section kernels):
 
 * **One BLAS thread.**  numpy's wheels link OpenBLAS, which starts one thread per core when numpy is
   imported and lets them spin for a while before they sleep.  The renderer has no use for them: its
   only BLAS calls are products of (n, 3) arrays with 3-vectors (camera set-up, thin-lens focus), which
-  are memory-bound, and its parallelism is processes (renderer/workers.py).  On 2 cores the spinning
-  thread took a core from the process that was starting: 1.09 s of CPU with it, 0.91 s without.
+  are memory-bound, and its parallelism is processes (renderer/workers.py).  On a small machine the
+  spinning threads take cores from the process that is starting.
   This must happen before numpy is first imported.
 * **A quick exit after a render.**  At exit the interpreter runs the cyclic garbage collector over
-  every object still alive (numpy's, pydantic's schemas, the scene models) and tears the modules down:
-  0.13-0.14 s of a 0.7-1.0 s command.  `exit_now` runs the exit handlers (the worker pool's shutdown,
+  every object still alive (numpy's, pydantic's schemas, the scene models) and tears the modules down,
+  a noticeable part of a short command.  `exit_now` runs the exit handlers (the worker pool's shutdown,
   multiprocessing's and logging's among them), flushes the standard streams and leaves with
   ``os._exit``.  The render commands close their outputs before; the entry points use it only
   after them (``render``, ``demo``), whose threads and files are known, and not under a profiler or a

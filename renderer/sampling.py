@@ -67,7 +67,8 @@ def uniform(key: np.ndarray, dim) -> np.ndarray:
 
 
 # Compiled forms of the definitions above for the camera samples of every wavefront, where numpy's
-# passes over the arrays cost 40-50 ns per sample (renderer/sampling_kernels.py; the same bits).
+# passes over the arrays, one per operation, cost several times the one compiled loop
+# (renderer/sampling_kernels.py; the same bits; bench/HISTORY.md, section kernels).
 
 
 def camera_keys(seed: int, pixel: np.ndarray, sample: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -97,7 +97,7 @@ cos_sin_small = njit(cache=True, inline="always")(cos_sin_poly)  # == sampling.c
 @njit(cache=True, inline="always")
 def cos_sin_2pi(u):
     # == sampling.cos_sin_2pi: returns (cos 2 pi u, sin 2 pi u) for u in [0, 1]; the octant of u (exact: 8u is
-    # exact) picks a symmetry of cos_sin_small, branch-free.  About 3x faster than math.cos and math.sin.
+    # exact) picks a symmetry of cos_sin_small, branch-free: no libm call (bench/HISTORY.md, section kernels).
     t = 8.0 * u
     k = int(t)
     odd = float(k & 1)

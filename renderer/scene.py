@@ -15,7 +15,8 @@ names the JSON path of the offending value, e.g.
 """
 
 # No `from __future__ import annotations` here: pydantic would compile every annotation string back into a
-# type when it builds the models (about 9 ms of each process's start-up).
+# type when it builds the models, which every process pays at start-up (bench/HISTORY.md, section kernels,
+# "process start-up pieces").
 import functools
 import hashlib
 import json
@@ -515,9 +516,10 @@ class Sampling(Model):
     film_noise: Literal["auto", "blue", "white"] = Field(
         default="auto", description="with sequence sobol, uniform and progressive modes: blue: each pixel's film and "
         "lens sequences are shifted so their first sample follows a blue-noise mask (renderer/bluenoise.py), so one "
-        "sample per pixel leaves a high-frequency error that looks finer: about 10% lower FLIP at 1 spp (25% with "
-        "depth of field), 2% at 2, 5-6% in progressive mode, but about 2% higher (up to 5%) at 4 spp and more; white: each "
-        "pixel's first sample independent of its neighbours'; auto: blue where "
+        "sample per pixel leaves a high-frequency error that looks finer (lower FLIP for the same RMSE, most with "
+        "depth of field); from 4 spp on, the pixel's own strata already spread its error and the mask no longer "
+        "lowers FLIP (bench/RESULTS.md, section bluenoise); white: each pixel's first sample independent of its "
+        "neighbours'; auto: blue where "
         "pixels may keep one or two samples (uniform spp, or progressive min_spp, at most 2), white otherwise")
 
     @field_validator("threshold", mode="before")
@@ -596,7 +598,8 @@ class Scene(Model):
 
         Computed once per Scene object (models are frozen, and nothing edits a scene's lists in place):
         it keys the compiled-scene cache at every render call and every service batch, and for a scene
-        with large inline meshes the canonical JSON takes about 5 us per triangle.
+        with large inline meshes the canonical JSON grows with the triangles until it costs more than the
+        batch's render.
         """
         key = id(self)
         digest = _CONTENT_HASHES.get(key)

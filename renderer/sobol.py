@@ -140,7 +140,7 @@ def sample_2d_bits(index, s_idx, s_x, s_y):
     # returns (u, v) as 0.32 fixed-point uint64: point `index` of the sequence with scramble seeds (s_idx, s_x, s_y)
     # The composition owen_scramble(sobol_pair(owen_scramble(index))) with the reversals that cancel
     # left out (reverse32 is an involution) and the second dimension's bit loop, whose branches
-    # mispredict on a scrambled index, replaced by byte tables: about 2.4x faster, the same bits
+    # mispredict on a scrambled index, replaced by byte tables: several times faster, the same bits
     # (tests/renderer/test_sobol.py compares the two).
     h = _lower_bit_hash(_reverse32_table(np.uint64(index) & _MASK32), s_idx)  # the first dimension, x0
     j = _reverse32_table(h)  # the scrambled index

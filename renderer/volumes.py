@@ -46,7 +46,7 @@ Secondary rays.  Rays below the first hit (reflections, refractions, lobe rays) 
 jittered lattice at SECONDARY_STEP times the volume's step; camera rays keep the volume's step
 exactly.  What a secondary ray sees of a medium is blurred by the lobe it was drawn from and
 weighted by the surface's reflectance; on ``object.json`` the factor 4 halves the density
-evaluations of camera and secondary rays and adds about 1% of the sampling noise (RMSE;
+evaluations of camera and secondary rays and adds a small fraction of the sampling noise (RMSE;
 bench/suite_volumes.py, bench/RESULTS.md section volumes).
 
 Counters: ``volume_steps`` counts the lattice samples along the marched chords

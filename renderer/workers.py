@@ -7,9 +7,9 @@ a new process writes to fresh pages for its first wavefronts.
 The worker processes outlive a render.  A process forked for one render and ended after it makes
 both sides pay page faults: the fork write-protects every page the two share, so each first
 write after it (the parent's wavefront arrays, every Python object whose reference count
-changes) takes a fault.  On scenes/classic.json at 512x512, 4 spp, the two processes of a
-two-worker render took 20,000 such faults and spent 10% more CPU than one process alone; two
-long-lived processes rendering side by side spend 1-2% more (bench/RESULTS.md, ``kernels``).
+changes) takes a fault: thousands per render, enough that a two-worker render spent clearly more
+CPU than one process alone, while two long-lived processes rendering side by side spend about
+what one does (bench/HISTORY.md, section kernels, "workers kept between renders").
 So the first render that needs workers starts them, later renders reuse them (a script rendering
 many scenes, `tessera demo`), and they end with this process, after IDLE_SECONDS without work, or
 at `shutdown`.  A process forked from this one (by this module or by anyone else) forgets them:

@@ -38,7 +38,8 @@ Aborted = RenderAborted
 def asset_ids(scene: Scene) -> list[str]:
     """Return the uploaded-asset ids a scene references (image textures and OBJ meshes), in scene order.
 
-    (Belongs next to the scene model in the renderer; see the report of issue 13, item 11.)"""
+    The API publishes, and a worker fetches, exactly these (service/assetstore.py), found by walking the
+    scene model rather than by searching its JSON; the walk would sit as well beside the model."""
     refs = [t.asset for t in scene.textures.values() if isinstance(t, ImageTexture) and t.asset]
     refs += [o.asset for o in scene.objects if isinstance(o, Mesh) and o.asset]
     return list(dict.fromkeys(refs))

@@ -200,9 +200,9 @@ def _linear_indices(u, n, wrap):
 # a w-wide box, variance w^2 / 12.  A pixel averages its samples' lookups over their jittered
 # positions, so what it sees is the convolution of the jitter with the lookup's blur, and the
 # convolution's width is set by the variances.  Equal variances give t = w / sqrt(3): the level is
-# log2(w / sqrt(3)) in texels.  log2(w) would blur 1.7x wider (three times the variance).
-# Measured as mean FLIP against 64-spp references of another sampling seed (512 px wide, uniform):
-# 15-19% lower on scenes/demo.json at 1-2 spp, 10-17% on object.json at 1-4 spp, 1-3% on dist1.json.
+# log2(w / sqrt(3)) in texels.  log2(w) would blur 1.7x wider (three times the variance), and gave a
+# visibly higher FLIP on the image-textured seed scenes at few samples (bench/HISTORY.md, section kernels,
+# "trilinear MIP level").
 TRILINEAR_TEXELS_PER_WIDTH = 1.0 / math.sqrt(3.0)
 
 

@@ -29,7 +29,7 @@ Performance note: the stage loop is written flat, with helpers that take only
 scalars.  Numba reference-counts every array that is passed to a function or
 bound to a new name inside a loop (even an ``inline="always"`` one), and those
 atomic increments cost more than the texture work itself (a version with the
-context in an inlined helper ran 6x slower).
+context in an inlined helper ran several times slower).
 """
 
 from __future__ import annotations

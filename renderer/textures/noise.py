@@ -57,8 +57,8 @@ def make_lattice(seed: int) -> np.ndarray:
     """Return the noise lattice for `seed`: a permutation of 0..255 repeated twice, (512,) uint8.
 
     uint8, not int32: the compiler then knows every lattice index is non-negative and drops
-    numba's negative-index wrap from the twelve lookups of a noise value; a 6-octave turbulence
-    costs 25% less (bench/RESULTS.md, section "kernels").
+    numba's negative-index wrap from the twelve lookups of a noise value (bench/HISTORY.md, section
+    kernels, "noise lattice").
     """
     rng = np.random.default_rng(int(seed))
     p = rng.permutation(256).astype(np.uint8)
@@ -74,7 +74,7 @@ def _fade(t):
 
 
 # The 16 gradients of improved noise (12 cube-edge midpoints, 4 repeated), as a table: a
-# branchless dot product is ~4x faster than Perlin's bit-twiddling (random branches mispredict).
+# branchless dot product beats Perlin's bit-twiddling, whose random branches mispredict.
 _GX = np.array([1, -1, 1, -1, 1, -1, 1, -1, 0, 0, 0, 0, 1, 0, -1, 0], dtype=np.float64)
 _GY = np.array([1, 1, -1, -1, 0, 0, 0, 0, 1, -1, 1, -1, 1, -1, 1, -1], dtype=np.float64)
 _GZ = np.array([0, 0, 0, 0, 1, 1, -1, -1, 1, 1, -1, -1, 0, 1, 0, -1], dtype=np.float64)
@@ -169,7 +169,7 @@ def _octaves_near(x, y, z, octaves, lam):
 @njit(cache=True)
 def turbulence3(x, y, z, perm, octaves, lam, omega):
     """sum_{i<octaves} |noise3(lam^i p)| * omega^i (POV-style lambda/omega)."""
-    # The range checks once per point, not per octave (the same values: 5% of a 6-octave call).
+    # The range checks once per point, not per octave (the same values, fewer branches per octave).
     near = _octaves_near(x, y, z, octaves, lam)
     total = 0.0
     f = 1.0
@@ -222,7 +222,7 @@ def turbulence3_aa(x, y, z, perm, octaves, lam, omega, fw):
 # (about 1e-13 relative; the corner terms are formed at q0 rather than at q(k)).  The table is
 # worth it only while a sample rarely leaves its cell: `line_octave_start` marks a row direct
 # (plain noise3 per sample) when the step crosses more than LINE_MAX_CROSSINGS cell faces per
-# sample on average.  bench/RESULTS.md (``kernels``) has the measurements.
+# sample on average.  bench/HISTORY.md (section kernels, "noise along a ray's line") has the measurements.
 
 LINE_COLUMNS = 26  # q0 (3), dq (3), cached cell (3), corner intercepts (8), corner slopes (8), use-table flag
 LINE_MAX_CROSSINGS = 0.25

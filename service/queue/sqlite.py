@@ -87,7 +87,8 @@ CREATE TABLE IF NOT EXISTS tiles (
     PRIMARY KEY (job_id, idx)
 );
 -- A job's scene, apart from its row: every tile completion updates the job row, and SQLite rewrites the
--- whole row (a 16 MB inline-mesh scene made each completion take 120 ms).  jobs.scene_json holds '' for
+-- whole row, so a large inline-mesh scene made every completion slow (bench/RESULTS.md, section broker, the
+-- 16 MB scene rows).  jobs.scene_json holds '' for
 -- the jobs stored here, and the scene itself for jobs a store made before this table existed.
 CREATE TABLE IF NOT EXISTS scenes (
     job_id TEXT PRIMARY KEY,
