@@ -32,7 +32,8 @@ class JobCreate(BaseModel):
     name: str | None = Field(default=None, description="a label; no path characters")
     priority: StrictInt = Field(default=0, ge=-1000, le=1000, description="higher runs first; FIFO within a priority")
     tile_size: StrictInt | None = Field(default=None, ge=8, le=1024, description="tile side in pixels (default: "
-                                        "server's)")
+                                        "the server's, a larger one for progressive sampling, which is rendered by "
+                                        "passes over the whole frame)")
     aovs: StrictBool = Field(default=False, description="also render each pixel's first-hit AOVs (albedo, normal N, "
                              "depth Z, object id): GET image.exr?aovs=1 has them as extra channels")
     denoise: StrictBool = Field(default=False, description="denoise the finished image once with Open Image Denoise, "

@@ -63,7 +63,11 @@ class Settings(BaseSettings):
     batch_tiles: int = Field(default=64, ge=1, le=256, description="most tiles in one batch (1: every tile is its "
                              "own render call); images are the same for any value, and a killed worker re-queues "
                              "its whole batch")
-    default_tile_size: int = Field(default=32, ge=8, le=1024)
+    default_tile_size: int = Field(default=32, ge=8, le=1024, description="tile side of a job that names none")
+    default_pass_tile_size: int = Field(default=64, ge=8, le=1024, description="tile side of a progressive job (one "
+                                        "rendered by passes) that names none: each of its tiles stores its state "
+                                        "after every pass, so larger tiles amortise that store and the two-pixel "
+                                        "apron of the first pass; the whole frame still shows after pass 0")
 
     # --- limits (part of the API: exceeding one is a 4xx that names it)
     max_queued_jobs: int = Field(default=1000, ge=1, description="queued+running jobs; beyond: 429")

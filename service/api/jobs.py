@@ -59,7 +59,8 @@ def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene", asse
         raise SceneError(problems)
     if assets is not None:
         assets.publish(asset_ids(scene))
-    tile_size = body.tile_size or settings.default_tile_size
+    passes = scene.sampling.mode == "progressive"  # rendered by passes over the whole frame (service/queue/base.py)
+    tile_size = body.tile_size or (settings.default_pass_tile_size if passes else settings.default_tile_size)
     tiles = TileGrid(scene.image.width, scene.image.height, tile_size)
     if len(tiles) > settings.max_job_tiles:
         side = tile_size
@@ -74,7 +75,7 @@ def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene", asse
     meta = {}
     if body.aovs or body.denoise:  # job options live in meta (service.rendering.job_options reads them)
         meta = {"aovs": True, **({"denoise": True} if body.denoise else {})}
-    if scene.sampling.mode == "progressive":  # rendered by passes over the whole frame (service/queue/base.py)
+    if passes:
         meta.update(passes=True, target_error=scene.sampling.target_error)
     if body.time_limit is not None:
         if scene.sampling.mode != "progressive":
