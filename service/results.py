@@ -24,6 +24,7 @@ import os
 import shutil
 import tempfile
 import threading
+import time
 import uuid
 from collections import OrderedDict
 from contextlib import contextmanager
@@ -50,6 +51,10 @@ class ResultsGone(LookupError):
 
 
 MEDIA = {"png": "image/png", "exr": "image/x-exr", "ppm": "image/x-portable-pixmap"}
+# A running job's progress.error is recomputed at most this often (seconds): a long poll wakes at every stored
+# batch, and the percentile over a large frame cost the API more CPU than the rest of the answer; a finished job's
+# is always exact.
+ERROR_STATS_EVERY = 0.25
 
 
 def final_kinds(job: JobRecord) -> set[str]:
@@ -267,7 +272,8 @@ class Films:
 
     def error_stats(self, queue: QueueBackend, job: JobRecord) -> dict[str, float] | None:
         """Return a progressive job's per-pixel error estimate over its rendered pixels: {mean, p95, at_target (the
-        fraction at or below meta target_error)}, or None before its first tile (cached until a tile changes)."""
+        fraction at or below meta target_error)}, or None before its first tile.  Cached until a tile changes, and
+        while the job runs, for up to ERROR_STATS_EVERY seconds."""
         entry = self._entry(job)
         with entry.lock:
             self._update(queue, job, entry)
@@ -275,13 +281,15 @@ class Films:
             if film.error is None or not film.done.any():
                 return None
             cached = entry.encoded.get("error-stats")
-            if cached is not None and cached[0] == entry.version:
+            t = time.monotonic()
+            if cached is not None and (cached[0] == entry.version or
+                                       (not job.terminal and t - cached[2] < ERROR_STATS_EVERY)):
                 return cached[1]
             err = film.error[film.done]
             target = float(job.meta.get("target_error", 0.0))
             stats = {"mean": round(float(err.mean()), 6), "p95": round(float(np.percentile(err, 95)), 6),
                      "at_target": round(float((err <= target).mean()), 4)}
-            entry.encoded["error-stats"] = (entry.version, stats)
+            entry.encoded["error-stats"] = (entry.version, stats, t)
             return stats
 
     def get(self, queue: QueueBackend, job: JobRecord, kind: str) -> tuple[bytes, int, bool]:
