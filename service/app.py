@@ -14,7 +14,7 @@ from fastapi.responses import FileResponse, JSONResponse
 
 from renderer import compilecache
 
-from . import datacache, idempotency, results, stagelog
+from . import datacache, etatrack, idempotency, results, stagelog
 from .api import assets, batches, health, jobs, meta
 from .deps import problems_from_errors, problems_response
 from .events import EventHub
@@ -173,6 +173,7 @@ def create_app(settings: Settings | None = None, queue: QueueBackend | None = No
     app.state.bell = queue.doorbell()  # rings the workers when there is new work
     app.state.assets = queue.asset_store(settings.assets_dir)
     app.state.films = results.Films(max_pixels=2 * settings.max_job_pixels)
+    app.state.etas = etatrack.Etas()
     app.state.supervisor = supervisor
     # read the whole store once: damage inside the file is reported by /healthz, not found job by job
     app.state.store_damage = queue.check()

@@ -135,11 +135,8 @@ def progress_of(job: JobRecord, t: float | None = None) -> dict[str, Any]:
     elapsed = None
     if job.started_at is not None:
         elapsed = (job.finished_at or t) - job.started_at
-    eta = None
-    if job.status in ("done",):
-        eta = 0.0
-    elif elapsed is not None and job.tiles_done > 0 and job.status == "running":
-        eta = elapsed / job.tiles_done * (job.tiles_total - job.tiles_done)
+    # a running job's estimate needs its measured batches: the API sets it (service/etatrack.py)
+    eta = 0.0 if job.status == "done" else None
     return {
         "tiles_done": job.tiles_done,
         "tiles_total": job.tiles_total,
@@ -147,7 +144,8 @@ def progress_of(job: JobRecord, t: float | None = None) -> dict[str, Any]:
         "rays": job.rays,
         "samples": job.samples,
         "elapsed": None if elapsed is None else round(elapsed, 4),
-        "eta": None if eta is None else round(eta, 4),
+        "eta": eta,
+        "eta_range": None if eta is None else [eta, eta],
         "passes": job.passes if job.meta.get("passes") else None,
     }
 

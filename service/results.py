@@ -292,6 +292,18 @@ class Films:
             entry.encoded["error-stats"] = (entry.version, stats, t)
             return stats
 
+    def eta_inputs(self, queue: QueueBackend, job: JobRecord) -> tuple[np.ndarray, np.ndarray, int, list]:
+        """What service/eta.py predicts a progressive job from: (samples, error estimate) of the pixels that had
+        their first pass, how many those are, and the tiles' (pixels, decay exponent) measured so far."""
+        entry = self._entry(job)
+        with entry.lock:
+            self._update(queue, job, entry)
+            film = entry.film
+            if film.error is None:
+                return np.zeros(0, np.int32), np.zeros(0, np.float32), 0, []
+            done = film.done
+            return film.samples[done], film.error[done], int(done.sum()), list(entry.decay.values())
+
     def get(self, queue: QueueBackend, job: JobRecord, kind: str) -> tuple[bytes, int, bool]:
         """Return (encoded image `kind` of the finished tiles, tiles in it, True if served from the cache)."""
         entry = self._entry(job)
@@ -321,11 +333,28 @@ class _PartialEntry:
         self.complete = False  # a done job's every tile is on the film: nothing more to read
         self.encoded: dict[str, tuple[int, bytes]] = {}
         self.lock = threading.Lock()
+        # per tile refined since the film last showed it: (pixels refined, median decay exponent of their error
+        # estimates), what service/eta.py predicts a progressive job's remaining samples from
+        self.decay: dict[int, tuple[int, float]] = {}
 
     def add(self, index: int, blob: bytes, passes: int) -> None:
         # put one stored tile (after `passes` passes) on the film, over what it showed before
         result, max_samples = tileblob.unpack(blob)
+        t = result.tile
+        if result.error is not None and self.film.error is not None and index in self.added:
+            self._decay(index, self.film.samples[t.y0:t.y1, t.x0:t.x1], self.film.error[t.y0:t.y1, t.x0:t.x1],
+                        result.samples, result.error)
         self.film.add(result)
         self.top = max(self.top, max_samples)
         self.added[index] = passes
         self.version += 1
+
+    def _decay(self, index: int, n0, e0, n1, e1) -> None:
+        # the pixels that took more samples since: how fast their estimate fell, log(e0 / e1) / log(n1 / n0).
+        # One-sample estimates are another estimator (a neighbourhood spread), so the pixels start at 2 samples
+        refined = (n1 > n0) & (n0 >= 2) & (e0 > 0)
+        if refined.sum() < 4:
+            return
+        ratio = np.log(e0[refined] / np.maximum(e1[refined], e0[refined] * 1e-3))
+        a = ratio / np.log(n1[refined] / n0[refined])
+        self.decay[index] = (int(refined.sum()), float(np.median(a)))

@@ -76,7 +76,15 @@ class Progress(BaseModel):
     rays: int
     samples: int
     elapsed: float | None = Field(description="seconds since the first tile was leased")
-    eta: float | None = Field(description="estimated seconds to completion")
+    eta: float | None = Field(description="estimated seconds until the job is done, from the measured cost of its "
+                              "finished work (tile jobs: seconds per pixel over the stratified tile order; "
+                              "progressive jobs: the samples each pixel still takes to reach target_error at the "
+                              "measured error decay, capped by max_spp and time_limit); 0 when done, null while "
+                              "nothing is measured yet or the job will not finish")
+    eta_range: list[float] | None = Field(default=None, min_length=2, max_length=2, description="[low, high] "
+                                          "seconds: where the remaining time lies with about 95% confidence if "
+                                          "the work left costs what the finished work measured (from the spread "
+                                          "of its batches' costs and of the tiles' error decay); null when eta is")
     passes: int | None = Field(default=None, description="progressive jobs: the passes begun over the frame (pass 0 "
                                "covers every tile cheaply, each later one refines the pixels above target)")
     error: ErrorProgress | None = Field(default=None, description="progressive jobs: the per-pixel error estimate "

@@ -389,7 +389,10 @@ class Worker:
             except Exception as exc:
                 self._failed(x, exc)
                 continue
-            item.data = {"max_samples": int(max_samples), "render_seconds": round(seconds, 4)}
+            # render_seconds is the batch's time over its tiles: the batch key lets the ETA (service/eta.py) measure
+            # whole batches, the unit that was timed
+            item.data = {"max_samples": int(max_samples), "render_seconds": round(seconds, 4),
+                         "batch": f"{self.worker_id}:{self.batches_rendered}"}
             items.append(item)
             kept.append(x)
         stagelog.record(job_id, "pack", t_pack, time.monotonic(), len(items))

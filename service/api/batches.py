@@ -5,6 +5,7 @@ from __future__ import annotations
 import copy
 import itertools
 import re
+import time
 import uuid
 from typing import Any, Iterator
 
@@ -16,6 +17,7 @@ from renderer.scene import SceneError
 
 from ..deps import (BodyError, get_queue, get_settings, job_public, limit_response, problems_response, read_body,
                     require_read_token, require_token)
+from .. import eta
 from ..idempotency import idempotent
 from ..queue import QueueBackend, QueueFull
 from ..schemas import BatchCreate, BatchPublic, JobCreate, json_body, links_to_job
@@ -96,7 +98,9 @@ def expand(body: BatchCreate, settings: Settings) -> tuple[int, Iterator[tuple[J
     return n, jobs()
 
 
-def aggregate(jobs) -> tuple[str, dict[str, int], dict[str, Any]]:
+def aggregate(jobs, etas=None, queue=None, films=None) -> tuple[str, dict[str, int], dict[str, Any]]:
+    """The batch's status, counts by status and progress; its ETA (service/eta.py ``batch_of_jobs``) from the
+    running jobs' estimates (`etas`, the API's service.etatrack.Etas) and the runs of the finished ones."""
     counts: dict[str, int] = {}
     for j in jobs:
         counts[j.status] = counts.get(j.status, 0) + 1
@@ -114,18 +118,18 @@ def aggregate(jobs) -> tuple[str, dict[str, int], dict[str, Any]]:
     total = sum(j.tiles_total for j in jobs)
     started = [j.started_at for j in jobs if j.started_at]
     finished = [j.finished_at for j in jobs if j.finished_at]
-    import time
-
     elapsed = None
     if started:
         end = max(finished) if status in ("done", "failed", "cancelled") and finished else time.time()
         elapsed = end - min(started)
-    eta = None
-    if elapsed is not None and done and status == "running":
-        eta = elapsed / done * (total - done)
+    est = eta.DONE if status == "done" else None
+    if status == "running" and etas is not None:
+        running = [etas.estimate(queue, j, films) for j in jobs if j.status == "running"]
+        durations = [j.finished_at - j.started_at for j in jobs if j.status == "done" and j.started_at]
+        est = eta.batch_of_jobs(running, durations, counts.get("queued", 0))
     progress = {"tiles_done": done, "tiles_total": total, "fraction": done / total if total else 1.0,
-                "rays": sum(j.rays for j in jobs), "samples": sum(j.samples for j in jobs),
-                "elapsed": elapsed, "eta": eta if status == "running" else (0.0 if status == "done" else None)}
+                "rays": sum(j.rays for j in jobs), "samples": sum(j.samples for j in jobs), "elapsed": elapsed,
+                **(est.public() if est is not None else {"eta": None, "eta_range": None})}
     return status, counts, progress
 
 
@@ -142,11 +146,11 @@ async def create_batch(request: Request, settings: Settings = Depends(get_settin
     """Submit a list of jobs, or a base scene plus a sweep; returns 202 with the batch. A retry with the same
     `Idempotency-Key` header (and body) returns the batch the first request made."""
     return await idempotent(request, "batch", lambda: _create_batch(request, settings, queue),
-                            lambda batch_id: _created(queue, batch_id))
+                            lambda batch_id: _created(request, queue, batch_id))
 
 
-async def _created(queue: QueueBackend, batch_id: str) -> JSONResponse:
-    out = await _batch(queue, batch_id)
+async def _created(request: Request, queue: QueueBackend, batch_id: str) -> JSONResponse:
+    out = await _batch(request, queue, batch_id)
     return JSONResponse(out, status_code=202, headers={"Location": f"/v1/batches/{batch_id}"})
 
 
@@ -190,25 +194,27 @@ async def _create_batch(request: Request, settings: Settings, queue: QueueBacken
         return limit_response(429, exc.limit, str(exc))
     request.app.state.bell.ring("workers")
     del prepared
-    return await _created(queue, batch_id)
+    return await _created(request, queue, batch_id)
 
 
-async def _batch(queue: QueueBackend, batch_id: str) -> dict:
+async def _batch(request: Request, queue: QueueBackend, batch_id: str) -> dict:
+    state = request.app.state
+
     def load():
         b = queue.get_batch(batch_id)
         if b is None:
             return None
-        return b, [j for j in (queue.get_job(i) for i in b["job_ids"]) if j is not None]
+        jobs = [j for j in (queue.get_job(i) for i in b["job_ids"]) if j is not None]
+        return b, jobs, aggregate(jobs, state.etas, queue, state.films)
 
     got = await run_in_threadpool(load)
     if got is None:
         raise HTTPException(404, f"no batch {batch_id!r}")
-    b, jobs = got
-    status, counts, progress = aggregate(jobs)
+    b, jobs, (status, counts, progress) = got
     return {"id": batch_id, "status": status, "created_at": b["created_at"], "counts": counts, "progress": progress,
             "meta": b["meta"], "jobs": [job_public(j) for j in jobs]}
 
 
 @router.get("/{batch_id}", response_model=BatchPublic, dependencies=[Depends(require_read_token)])
-async def get_batch(batch_id: str, queue: QueueBackend = Depends(get_queue)):
-    return await _batch(queue, batch_id)
+async def get_batch(batch_id: str, request: Request, queue: QueueBackend = Depends(get_queue)):
+    return await _batch(request, queue, batch_id)

@@ -76,7 +76,7 @@ def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene", asse
     if body.aovs or body.denoise:  # job options live in meta (service.rendering.job_options reads them)
         meta = {"aovs": True, **({"denoise": True} if body.denoise else {})}
     if passes:
-        meta.update(passes=True, target_error=scene.sampling.target_error)
+        meta.update(passes=True, target_error=scene.sampling.target_error, max_spp=scene.sampling.max_spp)
     if body.time_limit is not None:
         if scene.sampling.mode != "progressive":
             where = prefix[:-len(".scene")] + ".time_limit" if prefix.endswith("].scene") else "time_limit"
@@ -139,14 +139,18 @@ async def _submit_job(request: Request, settings: Settings, queue: QueueBackend)
 
 
 @router.get("", response_model=JobList, dependencies=[Depends(require_read_token)])
-async def list_jobs(status: str | None = Query(None, description="queued|running|done|failed|cancelled"),
+async def list_jobs(request: Request, status: str | None = Query(None, description="queued|running|done|failed|cancelled"),
                     batch_id: str | None = None, limit: int = Query(50, ge=1, le=500), offset: int = Query(0, ge=0, le=MAX_INT),
                     queue: QueueBackend = Depends(get_queue)):
     if status is not None and status not in STATUSES:
         return problems_response([f"status: must be one of {', '.join(STATUSES)}"])
     jobs, total = await run_in_threadpool(queue.list_jobs, status, batch_id, limit, offset)
     paused = await run_in_threadpool(queue.writable)
-    return {"items": [_shown(j, paused) for j in jobs], "total": total, "limit": limit, "offset": offset}
+    items = [_shown(j, paused) for j in jobs]
+    for j, out in zip(jobs, items):
+        if j.status == "running":
+            await run_in_threadpool(request.app.state.etas.progress, queue, j, out["progress"], request.app.state.films)
+    return {"items": items, "total": total, "limit": limit, "offset": offset}
 
 
 def _shown(job, paused: str | None) -> dict:
@@ -165,10 +169,20 @@ async def _job(queue: QueueBackend, job_id: str):
 
 
 async def with_error(request: Request, queue: QueueBackend, job, out: dict) -> dict:
-    """Add a progressive job's error estimate so far to its public form `out` (progress.error)."""
-    if job.meta.get("passes") and job.tiles_total:
-        out["progress"]["error"] = await run_in_threadpool(request.app.state.films.error_stats, queue, job)
+    """Add a progressive job's error estimate so far (progress.error) and the job's remaining-time estimate
+    (progress.eta, progress.eta_range) to its public form `out`."""
+    await run_in_threadpool(live_progress, request.app.state, queue, job, out["progress"])
     return out
+
+
+def live_progress(state, queue: QueueBackend, job, progress: dict) -> dict:
+    """Set what a job's stored record does not hold in `progress`: a progressive job's error estimate and the
+    remaining-time estimate (service/eta.py, from service/etatrack.py's measurements); blocking."""
+    if job.meta.get("passes") and job.tiles_total:
+        progress["error"] = state.films.error_stats(queue, job)
+    if job.status == "running":
+        state.etas.progress(queue, job, progress, state.films)
+    return progress
 
 
 @router.get("/{job_id}", response_model=JobPublic, dependencies=[Depends(require_read_token)])
@@ -251,6 +265,7 @@ async def continue_job(job_id: str, request: Request, settings: Settings = Depen
         return problems_response(problems)
     meta = {k: v for k, v in job.meta.items() if k != "time_limit"}
     meta["target_error"] = scene.sampling.target_error
+    meta["max_spp"] = scene.sampling.max_spp
     if body.time_limit is not None:
         meta["time_limit"] = body.time_limit
     try:
@@ -261,6 +276,7 @@ async def continue_job(job_id: str, request: Request, settings: Settings = Depen
         return problems_response([f"job {job_id} cannot be continued now: it is no longer done, or its stored "
                                   "state has expired"], 409, "cannot continue")
     request.app.state.films.forget(job_id)
+    request.app.state.etas.forget(job_id)
     await run_in_threadpool(results.delete_files, settings.results_dir, job_id)  # the finished images are stale
     request.app.state.bell.ring("workers")
     return JSONResponse(job_public(job), status_code=202, headers={"Location": f"/v1/jobs/{job.id}"})
@@ -380,8 +396,7 @@ async def follow(request_or_ws, queue: QueueBackend, hub: EventHub, settings: Se
                 if job is None:
                     return
                 progress = {"status": job.status, **progress_of(job)}
-                if job.meta.get("passes"):
-                    progress["error"] = await run_in_threadpool(request_or_ws.app.state.films.error_stats, queue, job)
+                await run_in_threadpool(live_progress, request_or_ws.app.state, queue, job, progress)
                 yield "progress", progress, None
             continue
         try:

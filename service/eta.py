@@ -1,0 +1,247 @@
+"""The one estimate of a job's remaining time, from what its finished work measured.
+
+Every view of a job (the API's ``progress.eta`` and ``progress.eta_range``, the batches endpoint, ``tessera
+submit --wait`` and the browser) shows this estimate; nothing else predicts.  The functions here are pure:
+they take the measurements (service/etatrack.py gathers them from a job's tile events and its film) and
+return an :class:`Estimate`.
+
+The measurements are the job's worker *batches* (the tiles a worker leased together and traced as one
+wavefront): when each was stored, the worker seconds it took, the pixels it gave their first pass and the
+camera samples it traced in later passes.  A batch is the unit of measurement because the worker times the
+batch, not its tiles.
+
+Tile jobs.  Tiles are rendered in a stratified order (service/tileorder.py), so the finished batches are a
+spread-out sample of the image and their seconds per pixel are a fair estimate for the pixels left: the
+remaining work is ``pixels left * cost per pixel`` (the ratio estimator over batches).  Its range is the
+ratio estimator's +-``Z`` standard errors, with the finite-population correction (it narrows to nothing as
+the last batches land).
+
+Progressive jobs (rendered by passes).  After its first pass a pixel doubles its samples while its error
+estimate is above ``target_error``, up to ``max_spp``.  A pixel's estimate falls as ``n ** -a``; the
+exponent ``a`` is measured on the job itself, from the pixels its later passes refined (each tile's median
+of ``log(e_before / e_after) / log(n_after / n_before)``, service/results.py records them), so the
+remaining samples of each pixel on the film are the doublings that bring its estimate to the target
+(capped by ``max_spp``), and the pixels still without their first pass are assumed to need what those with
+it need on average.  The remaining work is those samples times the measured seconds per refinement sample,
+plus the first passes left; the range combines the spread of the exponent over tiles and the spread of the
+costs over batches.  A ``time_limit`` caps it: once it has run out no refinement starts, and only the first
+passes still missing and the passes in flight are left.
+
+Work to wall time: the job's workers run its batches side by side, ``P`` of them on average; ``P`` is
+measured as the batches' worker seconds over the wall time from the first batch's start to the last one's
+end, and the job ends ``remaining work / P`` after its last stored batch (so work in flight since then is
+counted as done at the same rate).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+#: width of the reported range in standard errors (about 95% for a normal estimate)
+Z = 2.0
+#: the decay exponent assumed before a refinement pass has measured it, and its standard error: a stratified
+#: pixel's error estimate falls at least as 1 / sqrt(n) and rarely faster than 1 / n
+PRIOR_DECAY = 0.5
+PRIOR_DECAY_SE = 0.2
+#: decay exponents are kept within this range (a pixel whose estimate went to zero measures an infinite one)
+DECAY_BOUNDS = (0.05, 3.0)
+
+
+@dataclass(frozen=True)
+class Batch:
+    """One worker batch of a job, as its tile events report it."""
+
+    end: float  # when its results were stored (seconds, the store's clock)
+    seconds: float  # worker seconds the batch took
+    pixels: int  # pixels it gave their first pass
+    samples: int = 0  # camera samples it traced in later (refinement) passes
+    first_samples: int = 0  # camera samples of its first passes
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """Seconds until a job is done: the estimate and a range [low, high] that holds the actual time with
+    about 95% confidence when the job's work keeps its measured cost."""
+
+    eta: float
+    low: float
+    high: float
+
+    def public(self) -> dict:
+        """``{"eta": seconds, "eta_range": [low, high]}`` as the API shows it."""
+        return {"eta": round(self.eta, 3), "eta_range": [round(self.low, 3), round(self.high, 3)]}
+
+    def capped(self, limit: float) -> "Estimate":
+        return Estimate(min(self.eta, limit), min(self.low, limit), min(self.high, limit))
+
+
+DONE = Estimate(0.0, 0.0, 0.0)
+
+
+def ratio(xs: Sequence[float], ys: Sequence[float], population: float | None = None) -> tuple[float, float]:
+    """Return (sum(ys) / sum(xs), its standard error) for clusters (x_i, y_i) sampled from a population whose
+    xs total `population` (finite-population correction; None: infinite).  One cluster has no spread to
+    measure: its standard error is taken as the ratio itself."""
+    x = np.asarray(xs, float)
+    y = np.asarray(ys, float)
+    total = x.sum()
+    if len(x) == 0 or total <= 0:
+        return math.nan, math.nan
+    r = float(y.sum() / total)
+    n = len(x)
+    if n < 2:
+        return r, abs(r)
+    s2 = float(((y - r * x) ** 2).sum() / (n - 1))
+    fpc = 1.0 if population is None or population <= 0 else max(0.0, 1.0 - total / population)
+    se = math.sqrt(fpc * s2 / n) / (total / n)
+    return r, se
+
+
+def concurrency(batches: Sequence[Batch]) -> float:
+    """Batches run side by side on average: their worker seconds over the wall time they span (at least one
+    batch's worth: a lone batch is one worker)."""
+    if not batches:
+        return 1.0
+    work = sum(b.seconds for b in batches)
+    start = min(b.end - b.seconds for b in batches)
+    span = max(b.end for b in batches) - start
+    if span <= 0 or work <= 0:
+        return 1.0
+    return max(work / span, 1e-3)
+
+
+def _wall(batches: Sequence[Batch], now: float, work: float) -> float:
+    # seconds from `now` until `work` more worker seconds are done at the measured concurrency
+    last = max(b.end for b in batches)
+    return max(last + work / concurrency(batches) - now, 0.0)
+
+
+def _spread(mid: float, *parts: tuple[float, float]) -> tuple[float, float]:
+    # combine independent sources of uncertainty, each a (low, high) of `mid`, by their relative deviations
+    if mid <= 0:
+        return 0.0, max((hi for _, hi in parts), default=0.0)
+    down = math.sqrt(sum(max(0.0, 1 - lo / mid) ** 2 for lo, _ in parts))
+    up = math.sqrt(sum(max(0.0, hi / mid - 1) ** 2 for _, hi in parts))
+    return mid * max(0.0, 1 - down), mid * (1 + up)
+
+
+def tile_job(batches: Sequence[Batch], total_pixels: int, done_pixels: int, now: float) -> Estimate | None:
+    """The remaining time of a tile job that has stored `batches` (covering `done_pixels` of `total_pixels`),
+    at time `now`; None before its first batch."""
+    batches = [b for b in batches if b.pixels > 0]
+    if done_pixels >= total_pixels:
+        return DONE
+    if not batches:
+        return None
+    left = total_pixels - done_pixels
+    c, se = ratio([b.pixels for b in batches], [b.seconds for b in batches], total_pixels)
+    p = concurrency(batches)
+    last = max(b.end for b in batches)
+    at = lambda cost: max(last + left * max(cost, 0.0) / p - now, 0.0)  # noqa: E731
+    mid = at(c)
+    return Estimate(mid, min(at(c - Z * se), mid), max(at(c + Z * se), mid))
+
+
+def decay_exponent(observations: Sequence[tuple[float, float]]) -> tuple[float, float]:
+    """(the exponent `a` of a pixel's error estimate ~ n ** -a, its standard error) from per-tile
+    observations (weight: pixels observed, the tile's median exponent); the prior without any."""
+    obs = [(w, min(max(a, DECAY_BOUNDS[0]), DECAY_BOUNDS[1])) for w, a in observations if w > 0 and math.isfinite(a)]
+    if not obs:
+        return PRIOR_DECAY, PRIOR_DECAY_SE
+    w = np.array([o[0] for o in obs], float)
+    a = np.array([o[1] for o in obs], float)
+    mean = float((w * a).sum() / w.sum())
+    if len(obs) < 3:  # too few tiles to measure a spread: the prior's
+        return mean, PRIOR_DECAY_SE
+    n_eff = w.sum() ** 2 / (w ** 2).sum()
+    var = float((w * (a - mean) ** 2).sum() / w.sum()) * len(obs) / (len(obs) - 1)
+    return mean, math.sqrt(var / n_eff)
+
+
+def remaining_samples(n: np.ndarray, error: np.ndarray, target: float, max_spp: int, decay: float) -> float:
+    """Camera samples the pixels (samples so far `n`, error estimate `error`) still take: each doubles until its
+    estimate, falling as ``n ** -decay``, is at most `target`, or it has `max_spp`."""
+    n = np.asarray(n, float).ravel()
+    e = np.asarray(error, float).ravel()
+    want = (e > target) & (n < max_spp) & (n > 0)
+    if not want.any():
+        return 0.0
+    n, e = n[want], e[want]
+    doublings = np.ceil(np.log2(e / target) / max(decay, DECAY_BOUNDS[0]) - 1e-9)
+    doublings = np.clip(doublings, 1, 16)
+    final = np.minimum(n * np.exp2(doublings), max_spp)
+    return float((final - n).sum())
+
+
+def progressive_job(batches: Sequence[Batch], total_pixels: int, done_pixels: int, n: np.ndarray, error: np.ndarray,
+                    target: float, max_spp: int, decay_obs: Sequence[tuple[float, float]], now: float,
+                    limit_end: float | None = None) -> Estimate | None:
+    """The remaining time of a progressive job rendered by passes, at time `now`.
+
+    `batches` are its stored batches; `done_pixels` of `total_pixels` have had their first pass, and `n` and
+    `error` are those pixels' samples and error estimates now; `decay_obs` the per-tile decay exponents
+    measured so far (see :func:`decay_exponent`); `limit_end` when its time limit runs out (None: none).
+    None before the first batch of first passes."""
+    first = [b for b in batches if b.pixels > 0 and b.samples == 0]
+    refine = [b for b in batches if b.samples > 0 and b.pixels == 0]
+    if not first:
+        return None
+    left = max(total_pixels - done_pixels, 0)
+    c0, se0 = ratio([b.pixels for b in first], [b.seconds for b in first], total_pixels)
+    if refine:
+        cs, ses = ratio([b.samples for b in refine], [b.seconds for b in refine])
+    else:  # no refinement measured yet: a refinement sample costs what a first-pass sample did, give or take half
+        per_first = sum(b.first_samples for b in first) / max(sum(b.pixels for b in first), 1) or 1.0
+        cs, ses = c0 / per_first, 0.5 * c0 / per_first
+    a, se_a = decay_exponent(decay_obs)
+
+    def refinement(decay: float) -> float:
+        r = remaining_samples(n, error, target, max_spp, decay)
+        if done_pixels > 0 and left > 0:  # the pixels still without a first pass refine as the others do
+            r *= total_pixels / done_pixels
+        return r
+
+    r_mid = refinement(a)
+    r_lo, r_hi = refinement(a + Z * se_a), refinement(max(a - Z * se_a, DECAY_BOUNDS[0]))
+    work_first, work_refine = left * c0, r_mid * cs
+    work = work_first + work_refine
+    # each source's low/high of the total work, the others at their estimates
+    parts = [(work - left * Z * se0 if left else work, work + left * Z * se0),
+             (work_first + r_lo * cs, work_first + r_hi * cs),
+             (work_first + r_mid * max(cs - Z * ses, 0.0), work_first + r_mid * (cs + Z * ses))]
+    w_lo, w_hi = _spread(work, *parts)
+    est = Estimate(_wall(batches, now, work), _wall(batches, now, w_lo), _wall(batches, now, w_hi))
+    if limit_end is not None:
+        # no refinement starts after the limit: the first passes left, then the passes in flight end
+        in_flight = max(b.seconds for b in batches[-4:])
+        cap = max(limit_end - now, _wall(batches, now, work_first)) + in_flight
+        est = est.capped(cap)
+    return Estimate(est.eta, min(est.low, est.eta), max(est.high, est.eta))
+
+
+def batch_of_jobs(running: Sequence[Estimate | None], durations: Sequence[float], queued: int) -> Estimate | None:
+    """The remaining time of a batch of jobs that share the workers (a job's tiles are leased before the next
+    job's, so its jobs run one after another): the longest of the running jobs' estimates, plus for each
+    queued job the mean run of the jobs that finished (`durations`, seconds; the range: their spread of
+    +-``Z`` standard errors).  None while a running job has no estimate yet, or jobs are queued and none has
+    finished."""
+    if any(e is None for e in running) or (queued and not durations):
+        return None
+    eta = max((e.eta for e in running), default=0.0)
+    low = max((e.low for e in running), default=0.0)
+    high = max((e.high for e in running), default=0.0)
+    if queued:
+        d = np.asarray(durations, float)
+        mean = float(d.mean())
+        se = float(d.std(ddof=1)) / math.sqrt(len(d)) if len(d) > 1 else mean
+        # the queued jobs' total is queued * mean; its standard error adds the jobs' own spread
+        spread = float(d.std(ddof=1)) if len(d) > 1 else mean
+        total_se = math.sqrt((queued * se) ** 2 + queued * spread ** 2)
+        eta += queued * mean
+        low += max(queued * mean - Z * total_se, 0.0)
+        high += queued * mean + Z * total_se
+    return Estimate(eta, min(low, eta), max(high, eta))

@@ -1,0 +1,122 @@
+"""Gathers what service/eta.py estimates from: each job's worker batches, read incrementally from its tile events
+(an API process keeps one :class:`Etas`), and for a progressive job its film (service/results.py ``Films``).
+
+Reading a job's events once from the start and then only the new ones keeps a status poll cheap: one
+indexed read of the events since the last poll."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict
+from typing import Any
+
+from . import eta
+from .queue import JobRecord, QueueBackend
+
+
+class _Measures:
+    def __init__(self) -> None:
+        self.after = 0  # the last event seq read
+        self.revision = 0
+        # batch key -> [end, seconds per tile, tiles, first-pass pixels, refinement samples, first-pass samples]
+        self.batches: dict[Any, list] = {}
+        self.first_pixels = 0  # pixels that have had their first pass
+        self.lock = threading.Lock()
+
+    def add(self, ev) -> None:
+        d = ev.data
+        if ev.kind == "state" and d.get("revision", 0) != self.revision:  # continued: measure the new run only
+            self.revision = d.get("revision", 0)
+            self.batches.clear()
+            return
+        if ev.kind != "tile":
+            return
+        seconds = d.get("render_seconds")
+        if seconds is None:
+            return
+        pixels = (d["x1"] - d["x0"]) * (d["y1"] - d["y0"])
+        first = d.get("pass", 0) == 0
+        # a worker's batch is stored in one transaction; older workers sent no batch key: the time and cost
+        # it shares with its other tiles tell it
+        key = d.get("batch") or (round(ev.created_at, 3), seconds)
+        b = self.batches.setdefault(key, [ev.created_at, float(seconds), 0, 0, 0, 0])
+        b[0] = max(b[0], ev.created_at)
+        b[2] += 1
+        if first:
+            b[3] += pixels
+            b[5] += int(d.get("samples", 0))
+            self.first_pixels += pixels
+        else:
+            b[4] += int(d.get("samples", 0))
+
+    def batch_list(self) -> list[eta.Batch]:
+        return [eta.Batch(end, per_tile * tiles, px, smp, fs) for end, per_tile, tiles, px, smp, fs in
+                sorted(self.batches.values())]
+
+
+class Etas:
+    """Remaining-time estimates of recent jobs (at most `max_jobs` followed, the least recently asked dropped)."""
+
+    def __init__(self, max_jobs: int = 1024):
+        self.max_jobs = max_jobs
+        self._lock = threading.Lock()
+        self._jobs: OrderedDict[str, _Measures] = OrderedDict()
+
+    def _measures(self, job_id: str) -> _Measures:
+        with self._lock:
+            m = self._jobs.get(job_id)
+            if m is None:
+                m = self._jobs[job_id] = _Measures()
+            self._jobs.move_to_end(job_id)
+            while len(self._jobs) > self.max_jobs:
+                self._jobs.popitem(last=False)
+            return m
+
+    def forget(self, job_id: str) -> None:
+        with self._lock:
+            self._jobs.pop(job_id, None)
+
+    def estimate(self, queue: QueueBackend, job: JobRecord, films=None, now: float | None = None) -> eta.Estimate | None:
+        """The job's remaining-time estimate now (None: not yet measurable, or the job will not finish: failed,
+        cancelled).  `films` (the API's service.results.Films) gives a progressive job's pixels."""
+        if job.status == "done":
+            return eta.DONE
+        if job.status != "running":
+            return None
+        now = time.time() if now is None else now
+        m = self._measures(job.id)
+        with m.lock:
+            while True:
+                evs = queue.events(job.id, m.after, 1000)
+                for ev in evs:
+                    m.add(ev)
+                    m.after = ev.seq
+                if len(evs) < 1000:
+                    break
+            batches = m.batch_list()
+            first_pixels = m.first_pixels
+        total = job.width * job.height
+        if not job.meta.get("passes"):
+            return eta.tile_job(batches, total, min(first_pixels, total), now)
+        if films is None:
+            return None
+        n, err, done_pixels, decay = films.eta_inputs(queue, job)
+        limit = job.meta.get("time_limit")
+        limit_end = None
+        if limit:
+            limit_end = (job.limit_from or job.started_at or now) + float(limit)
+            if job.stop_pass == 0:
+                limit_end = min(limit_end, now)
+        sampling = job.meta
+        return eta.progressive_job(batches, total, done_pixels, n, err, float(sampling.get("target_error", 0.0)),
+                                   int(sampling.get("max_spp") or 1 << 16), decay, now, limit_end)
+
+    def progress(self, queue: QueueBackend, job: JobRecord, out: dict, films=None) -> dict:
+        """Set `out`'s eta and eta_range (a job's public progress) from the estimate; return `out`."""
+        est = self.estimate(queue, job, films)
+        if est is None:
+            out.update(eta=None, eta_range=None)
+        else:
+            out.update(est.public())
+        return out
