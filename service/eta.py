@@ -75,11 +75,19 @@ class Estimate:
         """``{"eta": seconds, "eta_range": [low, high]}`` as the API shows it."""
         return {"eta": round(self.eta, 3), "eta_range": [round(self.low, 3), round(self.high, 3)]}
 
-    def capped(self, limit: float) -> "Estimate":
-        return Estimate(min(self.eta, limit), min(self.low, limit), min(self.high, limit))
-
 
 DONE = Estimate(0.0, 0.0, 0.0)
+
+
+# two-sided 95% quantiles of Student's t by degrees of freedom: a spread measured on few batches is itself
+# uncertain, and the range must widen for it
+_T95 = (12.71, 4.30, 3.18, 2.78, 2.57, 2.45, 2.36, 2.31, 2.26, 2.23)
+
+
+def t95(df: int) -> float:
+    """The two-sided 95% quantile of Student's t with `df` degrees of freedom (at least 1)."""
+    df = max(int(df), 1)
+    return _T95[df - 1] if df <= len(_T95) else Z + 2.4 / df
 
 
 def ratio(xs: Sequence[float], ys: Sequence[float], population: float | None = None) -> tuple[float, float]:
@@ -143,7 +151,8 @@ def tile_job(batches: Sequence[Batch], total_pixels: int, done_pixels: int, now:
     last = max(b.end for b in batches)
     at = lambda cost: max(last + left * max(cost, 0.0) / p - now, 0.0)  # noqa: E731
     mid = at(c)
-    return Estimate(mid, min(at(c - Z * se), mid), max(at(c + Z * se), mid))
+    k = t95(len(batches) - 1)
+    return Estimate(mid, min(at(c - k * se), mid), max(at(c + k * se), mid))
 
 
 def decay_exponent(observations: Sequence[tuple[float, float]]) -> tuple[float, float]:
@@ -217,9 +226,10 @@ def progressive_job(batches: Sequence[Batch], total_pixels: int, done_pixels: in
     est = Estimate(_wall(batches, now, work), _wall(batches, now, w_lo), _wall(batches, now, w_hi))
     if limit_end is not None:
         # no refinement starts after the limit: the first passes left, then the passes in flight end
+        # (each somewhere in its run: half the longest recent batch on average, at most all of it)
         in_flight = max(b.seconds for b in batches[-4:])
-        cap = max(limit_end - now, _wall(batches, now, work_first)) + in_flight
-        est = est.capped(cap)
+        stop = max(limit_end - now, _wall(batches, now, work_first))
+        est = Estimate(min(est.eta, stop + in_flight / 2), min(est.low, stop), min(est.high, stop + in_flight))
     return Estimate(est.eta, min(est.low, est.eta), max(est.high, est.eta))
 
 

@@ -1,0 +1,147 @@
+"""service/eta.py on synthetic job histories whose remaining time is known."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service import eta
+from service.eta import Batch
+
+
+def sequential(costs, pixels, start=0.0):
+    """Batches run one after another by one worker: (end, seconds, pixels) each."""
+    out, t = [], start
+    for c, p in zip(costs, pixels):
+        t += c
+        out.append(Batch(end=t, seconds=c, pixels=p))
+    return out
+
+
+def test_constant_cost_per_pixel_predicts_the_rest_exactly():
+    batches = sequential([1.0, 1.0, 1.0], [1000, 1000, 1000])
+    est = eta.tile_job(batches, total_pixels=10_000, done_pixels=3000, now=3.0)
+    assert est.eta == pytest.approx(7.0)
+    assert est.low == pytest.approx(7.0) and est.high == pytest.approx(7.0)
+
+
+def test_two_workers_side_by_side_halve_the_wall_time():
+    # two workers, each a batch of 1000 px at 1 ms/px, both started at 0: 2 worker seconds in 1 wall second
+    batches = [Batch(1.0, 1.0, 1000), Batch(1.0, 1.0, 1000), Batch(2.0, 1.0, 1000), Batch(2.0, 1.0, 1000)]
+    est = eta.tile_job(batches, total_pixels=10_000, done_pixels=4000, now=2.0)
+    assert est.eta == pytest.approx(3.0)
+
+
+def test_time_since_the_last_batch_counts_as_work_in_flight():
+    batches = sequential([1.0, 1.0], [1000, 1000])
+    assert eta.tile_job(batches, 10_000, 2000, now=3.5).eta == pytest.approx(8.0 - 1.5)
+
+
+def test_nothing_measured_is_no_estimate_and_all_done_is_zero():
+    assert eta.tile_job([], 1000, 0, now=1.0) is None
+    assert eta.tile_job(sequential([1.0], [1000]), 1000, 1000, now=1.0) == eta.DONE
+
+
+def test_range_holds_the_truth_for_most_jobs_whose_tiles_differ():
+    # a job of 200 tiles whose costs differ 10x (a glass object over a sky), taken in a random (stratified-like)
+    # order; at 30% of the tiles, in batches of 5, the range must hold the actual remaining time in most trials
+    # and not be uselessly wide
+    rng = np.random.default_rng(7)
+    inside, widths = 0, []
+    trials = 300
+    for _ in range(trials):
+        cost = np.where(rng.random(200) < 0.3, 10.0, 1.0) * rng.lognormal(0, 0.3, 200) * 1e-3
+        order = rng.permutation(200)
+        px = 1024
+        done = 60
+        per_batch = [cost[order[i:i + 5]].sum() * px for i in range(0, done, 5)]
+        batches = sequential(per_batch, [5 * px] * len(per_batch))
+        now = batches[-1].end
+        truth = cost[order[done:]].sum() * px
+        est = eta.tile_job(batches, 200 * px, done * px, now)
+        inside += est.low <= truth <= est.high
+        widths.append((est.high - est.low) / truth)
+    assert inside / trials >= 0.85
+    assert np.median(widths) < 1.0
+
+
+def test_power_law_error_decay_gives_the_samples_to_target():
+    # every pixel at 4 samples with estimate 0.08, target 0.01, estimates falling as 1/sqrt(n): (0.08/0.01)^2 = 64x
+    # more samples -> 256 (six doublings), 252 more per pixel
+    n = np.full(1000, 4)
+    e = np.full(1000, 0.08)
+    assert eta.remaining_samples(n, e, 0.01, 1 << 16, 0.5) == pytest.approx(252 * 1000)
+    # a faster decay (1/n) needs three doublings: 32 - 4 = 28 more per pixel
+    assert eta.remaining_samples(n, e, 0.01, 1 << 16, 1.0) == pytest.approx(28 * 1000)
+    # max_spp caps it
+    assert eta.remaining_samples(n, e, 0.01, 64, 0.5) == pytest.approx(60 * 1000)
+    # pixels at target need nothing
+    assert eta.remaining_samples(n, np.full(1000, 0.01), 0.01, 1 << 16, 0.5) == 0
+
+
+def progressive_history(per_sample=1e-5, first_cost=1e-4):
+    # pass 0 over 10,000 pixels in two batches (1 sample each), then one refinement batch of 40,000 samples
+    b = [Batch(end=0.5, seconds=0.5, pixels=5000, first_samples=5000),
+         Batch(end=1.0, seconds=0.5, pixels=5000, first_samples=5000),
+         Batch(end=1.4, seconds=40_000 * per_sample, pixels=0, samples=40_000)]
+    return b
+
+
+def test_progressive_job_time_to_target_from_the_measured_decay_and_cost():
+    batches = progressive_history()
+    n = np.full(10_000, 4)
+    e = np.full(10_000, 0.08)
+    decay = [(500, 0.5)] * 20  # every tile measured 1/sqrt(n)
+    est = eta.progressive_job(batches, 10_000, 10_000, n, e, 0.01, 1 << 16, decay, now=1.4)
+    # 252 samples x 10,000 pixels at 10 us each, one worker
+    assert est.eta == pytest.approx(252 * 10_000 * 1e-5)
+    assert est.low <= est.eta <= est.high
+
+
+def test_progressive_range_widens_with_the_spread_of_the_decay():
+    batches = progressive_history()
+    n, e = np.full(10_000, 4), np.full(10_000, 0.08)
+    rng = np.random.default_rng(3)
+    tight = eta.progressive_job(batches, 10_000, 10_000, n, e, 0.01, 1 << 16, [(500, 0.5)] * 20, now=1.4)
+    loose = eta.progressive_job(batches, 10_000, 10_000, n, e, 0.01, 1 << 16,
+                                [(500, a) for a in rng.normal(0.5, 0.2, 20)], now=1.4)
+    assert loose.high - loose.low > tight.high - tight.low
+    assert loose.low < 25.2 < loose.high
+
+
+def test_progressive_pixels_without_their_first_pass_need_what_the_others_do():
+    batches = [Batch(end=0.5, seconds=0.5, pixels=5000, first_samples=5000),
+               Batch(end=0.9, seconds=0.4, pixels=0, samples=40_000)]
+    n, e = np.full(5000, 4), np.full(5000, 0.08)
+    est = eta.progressive_job(batches, 10_000, 5000, n, e, 0.01, 1 << 16, [(500, 0.5)] * 20, now=0.9)
+    # 5000 first passes at 0.1 ms + 252 x 10,000 refinement samples at 10 us
+    assert est.eta == pytest.approx(5000 * 1e-4 + 252 * 10_000 * 1e-5)
+
+
+def test_time_limit_caps_the_progressive_estimate():
+    batches = progressive_history()
+    n, e = np.full(10_000, 4), np.full(10_000, 0.08)
+    est = eta.progressive_job(batches, 10_000, 10_000, n, e, 0.01, 1 << 16, [(500, 0.5)] * 20, now=1.4,
+                              limit_end=1.4 + 3.0)
+    # no refinement starts after 3 s; the passes in flight (at most the longest recent batch, 0.5 s) then end
+    assert 3.0 <= est.eta <= 3.5 and est.low <= 3.0 and est.high <= 3.5 + 1e-9
+    # a limit that has run out: only the batches in flight are left
+    over = eta.progressive_job(batches, 10_000, 10_000, n, e, 0.01, 1 << 16, [(500, 0.5)] * 20, now=1.4,
+                               limit_end=1.0)
+    assert over.eta <= 0.5
+
+
+def test_decay_exponent_is_the_weighted_mean_with_its_standard_error():
+    a, se = eta.decay_exponent([(100, 0.4), (100, 0.6), (100, 0.5), (100, 0.5)])
+    assert a == pytest.approx(0.5)
+    assert 0 < se < 0.1
+    assert eta.decay_exponent([]) == (eta.PRIOR_DECAY, eta.PRIOR_DECAY_SE)
+
+
+def test_batch_of_jobs_adds_the_queued_jobs_mean_run():
+    running = [eta.Estimate(2.0, 1.5, 3.0)]
+    est = eta.batch_of_jobs(running, durations=[4.0, 6.0, 5.0], queued=2)
+    assert est.eta == pytest.approx(2.0 + 2 * 5.0)
+    assert est.low < est.eta < est.high
+    assert eta.batch_of_jobs([None], [4.0], 0) is None
+    assert eta.batch_of_jobs([], [], 3) is None
