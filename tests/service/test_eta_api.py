@@ -1,0 +1,90 @@
+"""The API's remaining-time estimate (progress.eta, progress.eta_range: service/eta.py) on running jobs rendered
+by in-process workers, so the test decides when each batch runs and reads the estimate at a known state."""
+
+from __future__ import annotations
+
+import time
+
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.settings import Settings
+from service.worker import Worker
+from svc_helpers import tiny_scene
+
+
+def _service(tmp_path, **settings):
+    s = Settings(data_dir=tmp_path, queue_backend="sqlite", allowed_hosts="testserver", **settings)
+    return s, create_app(s)
+
+
+def _run(worker, c, jid, until_tiles=None):
+    # step the worker until the job has `until_tiles` tiles stored (None: until nothing is left to lease)
+    while until_tiles is None or c.get(f"/v1/jobs/{jid}").json()["progress"]["tiles_done"] < until_tiles:
+        if not worker.step():
+            break
+
+
+def test_a_running_tile_job_reports_an_eta_whose_range_holds_the_remaining_time(tmp_path):
+    # one tile per batch: every tile is a measurement (a batch is what a worker times)
+    s, app = _service(tmp_path, batch_tiles=1)
+    scene = tiny_scene(320, 240, sampling={"mode": "uniform", "spp": 8, "seed": 1})
+    with TestClient(app) as c:
+        w = Worker(s, queue=app.state.queue)
+        warm = c.post("/v1/jobs", json={"scene": tiny_scene(32, 32)}).json()["id"]  # compiled kernels, warm caches
+        _run(w, c, warm)
+        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 32}).json()["id"]
+        job = c.get(f"/v1/jobs/{jid}").json()
+        assert job["progress"]["eta"] is None and job["progress"]["eta_range"] is None  # queued: nothing measured
+        total = job["progress"]["tiles_total"]
+        _run(w, c, jid, until_tiles=round(0.3 * total))
+        p = c.get(f"/v1/jobs/{jid}").json()["progress"]
+        t0 = time.monotonic()
+        assert p["eta"] is not None and p["eta"] > 0, p
+        low, high = p["eta_range"]
+        assert 0 <= low <= p["eta"] <= high
+        _run(w, c, jid, until_tiles=total)  # as before: a status read after each batch
+        actual = time.monotonic() - t0
+        done = c.get(f"/v1/jobs/{jid}").json()
+        assert done["status"] == "done" and done["progress"]["eta"] == 0 and done["progress"]["eta_range"] == [0, 0]
+    print(f"eta {p['eta']:.2f} [{low:.2f}, {high:.2f}] actual {actual:.2f}")
+    assert low <= actual <= high, f"remaining {actual:.2f} s outside the reported [{low:.2f}, {high:.2f}] s"
+
+
+def test_a_running_progressive_job_reports_an_eta_to_its_target(tmp_path):
+    s, app = _service(tmp_path, batch_tiles=4)
+    scene = tiny_scene(96, 64, sampling={"mode": "progressive", "target_error": 0.01, "max_spp": 64, "seed": 3})
+    with TestClient(app) as c:
+        w = Worker(s, queue=app.state.queue)
+        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16}).json()["id"]
+        total = c.get(f"/v1/jobs/{jid}").json()["progress"]["tiles_total"]
+        # the whole first pass and some refinement: tiles_done counts tiles whose refinement has ended
+        seen = None
+        while w.step():
+            p = c.get(f"/v1/jobs/{jid}").json()["progress"]
+            if p["passes"] and p["passes"] >= 2 and p["eta"] is not None:
+                seen = p
+                break
+        assert seen is not None, "no estimate while the job refined"
+        low, high = seen["eta_range"]
+        assert 0 <= low <= seen["eta"] <= high
+        _run(w, c, jid)
+        assert c.get(f"/v1/jobs/{jid}").json()["progress"]["tiles_done"] == total
+
+
+def test_a_batch_reports_the_eta_of_its_jobs(tmp_path):
+    s, app = _service(tmp_path, batch_tiles=1)
+    with TestClient(app) as c:
+        w = Worker(s, queue=app.state.queue)
+        b = c.post("/v1/batches", json={"scene": tiny_scene(64, 48), "sweep": {"camera.fov": [30, 40, 50]},
+                                        "tile_size": 16}).json()
+        assert b["progress"]["eta"] is None
+        first = b["jobs"][0]["id"]
+        _run(w, c, first, until_tiles=1)
+        while c.get(f"/v1/jobs/{first}").json()["status"] != "done":
+            w.step()
+        w.step()  # the second job running, the third queued
+        p = c.get(f"/v1/batches/{b['id']}").json()["progress"]
+        assert p["eta"] is not None and p["eta_range"][0] <= p["eta"] <= p["eta_range"][1]
+        _run(w, c, first)
+        assert c.get(f"/v1/batches/{b['id']}").json()["progress"]["eta"] == 0
