@@ -140,7 +140,8 @@ class TesseraClient:
             if deadline is not None:
                 wait = min(wait, max(deadline - time.monotonic(), 0.0))
             job = self.job(job_id, wait=wait)
-            key = (job["status"], job["progress"]["tiles_done"])
+            p = job["progress"]
+            key = (job["status"], p["tiles_done"], p.get("passes"), p.get("samples"))
             if progress is not None and key != last:
                 progress(job)
             last = key

@@ -298,6 +298,11 @@ def _bar(label: str, done: int, total: int, status: str, width: int = 30, progre
     if progress and progress.get("passes") is not None:  # a progressive job: its pass and what it has reached
         err = progress.get("error") or {}
         extra = f" pass {progress['passes']}" + (f", {err['at_target']:.0%} at target" if err else "")
+    if progress and status == "running":  # the server's estimate (service/eta.py), the one every view shows
+        from .eta import words
+
+        said = words(progress)
+        extra += f"  {said}" if said else ""
     sys.stderr.write(f"\r{label[:28]:28s} [{'#' * fill}{'.' * (width - fill)}] {done}/{total} {status:9s}{extra}   ")
     sys.stderr.flush()
 
@@ -378,7 +383,8 @@ def cmd_submit(args) -> int:
                         jobs = [job]
                     else:
                         b = client.wait_batch(ident, progress=lambda b, l=label: _bar(
-                            l, b["progress"]["tiles_done"], b["progress"]["tiles_total"], b["status"]))
+                            l, b["progress"]["tiles_done"], b["progress"]["tiles_total"], b["status"],
+                            progress=b["progress"]))
                         jobs = b["jobs"]
                     sys.stderr.write("\n")
                     for job in jobs:

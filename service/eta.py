@@ -43,6 +43,8 @@ import numpy as np
 
 #: width of the reported range in standard errors (about 95% for a normal estimate)
 Z = 2.0
+#: batches measured before there is an estimate: one has no spread, so no range
+MIN_BATCHES = 2
 #: the decay exponent assumed before a refinement pass has measured it, and its standard error: a stratified
 #: pixel's error estimate falls at least as 1 / sqrt(n) and rarely faster than 1 / n
 PRIOR_DECAY = 0.5
@@ -143,7 +145,7 @@ def tile_job(batches: Sequence[Batch], total_pixels: int, done_pixels: int, now:
     batches = [b for b in batches if b.pixels > 0]
     if done_pixels >= total_pixels:
         return DONE
-    if not batches:
+    if len(batches) < MIN_BATCHES:
         return None
     left = total_pixels - done_pixels
     c, se = ratio([b.pixels for b in batches], [b.seconds for b in batches], total_pixels)
@@ -197,12 +199,17 @@ def progressive_job(batches: Sequence[Batch], total_pixels: int, done_pixels: in
     None before the first batch of first passes."""
     first = [b for b in batches if b.pixels > 0 and b.samples == 0]
     refine = [b for b in batches if b.samples > 0 and b.pixels == 0]
-    if not first:
-        return None
     left = max(total_pixels - done_pixels, 0)
-    c0, se0 = ratio([b.pixels for b in first], [b.seconds for b in first], total_pixels)
+    if len(batches) < MIN_BATCHES or (left and not first) or not (first or refine):
+        return None
+    if first:
+        c0, se0 = ratio([b.pixels for b in first], [b.seconds for b in first], total_pixels)
+    else:  # a continued job: every pixel has its first pass
+        c0 = se0 = 0.0
     if refine:
         cs, ses = ratio([b.samples for b in refine], [b.seconds for b in refine])
+        if len(refine) < MIN_BATCHES:  # one batch has no spread to measure: give or take half
+            ses = 0.5 * cs
     else:  # no refinement measured yet: a refinement sample costs what a first-pass sample did, give or take half
         per_first = sum(b.first_samples for b in first) / max(sum(b.pixels for b in first), 1) or 1.0
         cs, ses = c0 / per_first, 0.5 * c0 / per_first
@@ -255,3 +262,28 @@ def batch_of_jobs(running: Sequence[Estimate | None], durations: Sequence[float]
         low += max(queued * mean - Z * total_se, 0.0)
         high += queued * mean + Z * total_se
     return Estimate(eta, min(low, eta), max(high, eta))
+
+
+def duration(seconds: float) -> str:
+    """A duration for people: "0.4 s", "12 s", "3 min 5 s", "2 h 10 min"."""
+    if seconds < 10:
+        return f"{seconds:.1f} s"
+    if seconds < 60:
+        return f"{seconds:.0f} s"
+    if seconds < 3600:
+        m, s = divmod(round(seconds), 60)
+        return f"{m} min {s} s" if s else f"{m} min"
+    h, m = divmod(round(seconds / 60), 60)
+    return f"{h} h {m} min" if m else f"{h} h"
+
+
+def words(progress: dict) -> str:
+    """A job's (or batch's) public progress as "ETA 12 s" or, when its range is wide, "ETA 8 s-20 s" (the words
+    web/js/eta.js shows); "" while there is no estimate."""
+    mid, rng = progress.get("eta"), progress.get("eta_range")
+    if mid is None:
+        return ""
+    lo, hi = rng if rng else (mid, mid)
+    if hi - lo <= max(0.25 * mid, 1.0):
+        return f"ETA {duration(mid)}"
+    return f"ETA {duration(lo)}-{duration(hi)}"

@@ -39,6 +39,7 @@ def test_time_since_the_last_batch_counts_as_work_in_flight():
 
 def test_nothing_measured_is_no_estimate_and_all_done_is_zero():
     assert eta.tile_job([], 1000, 0, now=1.0) is None
+    assert eta.tile_job(sequential([1.0], [100]), 1000, 100, now=1.0) is None  # one batch: no spread, no range
     assert eta.tile_job(sequential([1.0], [1000]), 1000, 1000, now=1.0) == eta.DONE
 
 

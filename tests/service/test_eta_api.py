@@ -38,14 +38,14 @@ def test_a_running_tile_job_reports_an_eta_whose_range_holds_the_remaining_time(
         assert job["progress"]["eta"] is None and job["progress"]["eta_range"] is None  # queued: nothing measured
         total = job["progress"]["tiles_total"]
         _run(w, c, jid, until_tiles=round(0.3 * total))
+        t0 = time.time()  # the store's clock, which finished_at is on
         p = c.get(f"/v1/jobs/{jid}").json()["progress"]
-        t0 = time.monotonic()
         assert p["eta"] is not None and p["eta"] > 0, p
         low, high = p["eta_range"]
         assert 0 <= low <= p["eta"] <= high
         _run(w, c, jid, until_tiles=total)  # as before: a status read after each batch
-        actual = time.monotonic() - t0
         done = c.get(f"/v1/jobs/{jid}").json()
+        actual = done["finished_at"] - t0  # until the last tile was stored (the final images are written after)
         assert done["status"] == "done" and done["progress"]["eta"] == 0 and done["progress"]["eta_range"] == [0, 0]
     print(f"eta {p['eta']:.2f} [{low:.2f}, {high:.2f}] actual {actual:.2f}")
     assert low <= actual <= high, f"remaining {actual:.2f} s outside the reported [{low:.2f}, {high:.2f}] s"
@@ -83,7 +83,8 @@ def test_a_batch_reports_the_eta_of_its_jobs(tmp_path):
         _run(w, c, first, until_tiles=1)
         while c.get(f"/v1/jobs/{first}").json()["status"] != "done":
             w.step()
-        w.step()  # the second job running, the third queued
+        w.step()
+        w.step()  # the second job running (two batches measured), the third queued
         p = c.get(f"/v1/batches/{b['id']}").json()["progress"]
         assert p["eta"] is not None and p["eta_range"][0] <= p["eta"] <= p["eta_range"][1]
         _run(w, c, first)

@@ -198,9 +198,13 @@ def test_eta_at_30_percent_is_within_2x_on_tiles_that_differ_10x(page_factory, e
     # nothing (not a wrong number) before a few tiles are in
     early = [s for s in samples if 0 < s[2] < 4]
     assert all(seconds(s[3]) is None for s in early), early[:3]
-    shown = pg.evaluate("""async () => { const { EtaEstimator } = await import('/js/eta.js');
-        const e = new EtaEstimator(100 * 100); const out = [];
-        for (let k = 0; k < 6; k++) { e.add(20 * 20, 1000 * (k + 1)); out.push(e.estimate(1.0 + k)); }
-        return out.map((x) => x === null ? null : [x.lo, x.mid, x.hi]); }""")
-    assert shown[:3] == [None, None, None] and all(x is not None and x[0] <= x[1] <= x[2] for x in shown[3:]), shown
+    # the page shows the server's estimate (progress.eta, eta_range), only counted down between updates
+    shown = pg.evaluate("""async () => { const { serverEta, countdown, etaText } = await import('/js/eta.js');
+        const e = serverEta({ eta: 10, eta_range: [6, 16] }, 1000);
+        const d = (s) => `${s} s`;
+        return [serverEta({ eta: null, eta_range: null }), countdown(e, 1000), countdown(e, 3000),
+                countdown(e, 60000), etaText(countdown(e, 1000), d), etaText(null, d)]; }""")
+    assert shown[0] is None
+    assert shown[1] == {"mid": 10, "lo": 6, "hi": 16} and shown[2] == {"mid": 8, "lo": 4, "hi": 14}
+    assert shown[3] == {"mid": 0, "lo": 0, "hi": 0} and shown[4] == "ETA 6 s–16 s" and "estimating" in shown[5]
     clean(p)

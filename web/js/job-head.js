@@ -3,7 +3,7 @@
 // failure/cancellation message.
 
 import { count, duration, el, jobTitle, TERMINAL } from "./format.js";
-import { etaText } from "./eta.js";
+import { countdown, etaText } from "./eta.js";
 import { progressBar } from "./progress.js";
 
 /**
@@ -47,13 +47,9 @@ export function headView(job, view) {
     return view.elapsed;
   }
 
-  /** The remaining-time estimate now: the last one made at a tile, counted down since. */
+  /** The remaining-time estimate now: the server's last one, counted down since (web/js/eta.js). */
   function eta() {
-    const e = view.eta;
-    if (!e) return null;
-    const since = (performance.now() - e.at) / 1000;
-    const f = (v) => Math.max(0, v - since);
-    return { mid: f(e.est.mid), lo: f(e.est.lo), hi: f(e.est.hi) };
+    return countdown(view.eta);
   }
 
   function update() {
@@ -81,7 +77,8 @@ export function headView(job, view) {
     if (st === "done") etaEl.textContent = `finished in ${duration(view.elapsed)}`;
     else if (TERMINAL.has(st)) etaEl.textContent = "";
     else etaEl.textContent = etaText(est, duration);
-    etaEl.title = est ? "estimated from the rays per pixel of the finished tiles" : "shown once a few tiles are done";
+    etaEl.title = est ? "the server's estimate from the measured cost of the finished work (the range: about 95% "
+    + "confidence)" : "shown once a few batches of tiles are done";
     const inflight = [...view.leased].filter((i) => !view.received.has(i)).length;
     flightText.textContent = !TERMINAL.has(st) && inflight ? `${inflight} in flight` : "";
     flightText.dataset.count = String(TERMINAL.has(st) ? 0 : inflight);

@@ -5,7 +5,7 @@
 
 import { api, ApiError } from "./api.js";
 import { el, jobTitle, TERMINAL } from "./format.js";
-import { EtaEstimator } from "./eta.js";
+import { serverEta } from "./eta.js";
 import { canvasViews } from "./job-canvases.js";
 import { detailsView } from "./job-details.js";
 import { headView } from "./job-head.js";
@@ -46,7 +46,7 @@ function initialView(job) {
   const W = job.width, H = job.height, N = W * H, p = job.progress;
   return {
     W, H, status: job.status, error: job.error, tilesDone: p.tiles_done, tilesTotal: p.tiles_total,
-    rays: p.rays, elapsed: p.elapsed, elapsedAt: performance.now(), eta: null, estimator: new EtaEstimator(N),
+    rays: p.rays, elapsed: p.elapsed, elapsedAt: performance.now(), eta: serverEta(p),
     maxSamples: null, samples: new Int32Array(N), capped: new Uint8Array(N), received: new Set(), duplicates: 0,
     tiles: [], leased: new Set(), sumSamples: 0, cappedCount: 0, pixelsSeen: 0, replaying: true,
   };
@@ -112,12 +112,8 @@ export async function mountJob(root, jobId) {
     view.tilesDone = Math.max(view.tilesDone, h.tiles_done ?? view.received.size);
     view.tilesTotal = h.tiles_total ?? view.tilesTotal;
     if (h.job_rays !== undefined) view.rays = h.job_rays;
-    // cost of a tile: the worker's seconds on it (rays where an older server sent no time)
-    view.estimator.add(h.width * h.height, h.render_seconds ?? h.rays ?? 0);
-    if (h.elapsed !== undefined && h.elapsed !== null) {
-      const est = view.estimator.estimate(h.elapsed);
-      view.eta = est ? { est, at: performance.now() } : null;
-      if (!view.replaying) { view.elapsed = h.elapsed; view.elapsedAt = performance.now(); }
+    if (h.elapsed !== undefined && h.elapsed !== null && !view.replaying) {
+      view.elapsed = h.elapsed; view.elapsedAt = performance.now();
     }
     if (view.status === "queued") view.status = "running";
   }
@@ -138,6 +134,7 @@ export async function mountJob(root, jobId) {
         if (!TERMINAL.has(view.status) && !TERMINAL.has(h.status)) view.status = h.status;
         view.tilesDone = h.tiles_done; view.tilesTotal = h.tiles_total; view.rays = h.rays;
         view.elapsed = h.elapsed; view.elapsedAt = performance.now();
+        view.eta = serverEta(h); // the server's estimate (service/eta.py), counted down until the next
         break;
       case "final":
         view.replaying = false;
