@@ -1,11 +1,12 @@
 """Tessera benchmarks: `python -m bench [SUITE ...] [--quick] [--no-write]` (also `tessera bench ...`).
 
 Suites: core, textures, distribution, povray, scaling, profile, volumes, sampling, calibration, allocation, denoise,
-bluenoise, startup, speed, service, broker (default: all but sampling (about 12 minutes of its own), calibration
+bluenoise, startup, speed, service, broker, eta (default: all but sampling (about 12 minutes of its own), calibration
 (progressive sampling's error estimate against the actual error, and the baseline's), allocation (an oracle
 bound on what sampling can save), denoise (what denoising does to FLIP), bluenoise (blue-noise film samples
 against independent ones), startup (the start-up by import layer), speed, which compares against a baseline git
-revision, and service/broker, which start a real server; `all` runs every suite).  Each suite prints markdown
+revision, service/broker, which start a real server, and eta (the remaining-time estimate at 30% of 30 jobs' runs, on
+two real servers); `all` runs every suite).  Each suite prints markdown
 tables, writes log-log plots into bench/out/ and replaces its own section of bench/RESULTS.md.
 """
 
@@ -18,7 +19,7 @@ import sys
 import time
 
 SUITES = ["core", "textures", "distribution", "povray", "scaling", "profile", "volumes", "sampling", "calibration",
-          "allocation", "denoise", "bluenoise", "startup", "speed", "service", "broker"]
+          "allocation", "denoise", "bluenoise", "startup", "speed", "service", "broker", "eta"]
 DEFAULT = ["core", "textures", "distribution", "povray", "scaling", "profile", "volumes"]
 
 
