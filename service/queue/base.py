@@ -109,7 +109,8 @@ class JobRecord:
 
     @property
     def progress(self) -> dict[str, Any]:
-        """The job's progress (tiles, rays, samples, elapsed, eta) as the API shows it (service.events.progress_of)."""
+        """The job's progress (tiles, rays, samples, elapsed; eta 0 when done) as the record alone gives it
+        (service.events.progress_of); the API adds a running job's estimate (service/etatrack.py)."""
         from ..events import progress_of
 
         return progress_of(self)
