@@ -73,6 +73,10 @@ class Estimate:
     low: float
     high: float
 
+    def shifted(self, seconds: float) -> "Estimate":
+        """The estimate `seconds` later with nothing new measured: each bound counted down, not below zero."""
+        return Estimate(max(self.eta - seconds, 0.0), max(self.low - seconds, 0.0), max(self.high - seconds, 0.0))
+
     def public(self) -> dict:
         """``{"eta": seconds, "eta_range": [low, high]}`` as the API shows it."""
         return {"eta": round(self.eta, 3), "eta_range": [round(self.low, 3), round(self.high, 3)]}

@@ -22,6 +22,10 @@ class _Measures:
         # batch key -> [end, seconds per tile, tiles, first-pass pixels, refinement samples, first-pass samples]
         self.batches: dict[Any, list] = {}
         self.first_pixels = 0  # pixels that have had their first pass
+        # the last estimate, (what it was made from, when, the estimate): while nothing new is measured the
+        # estimate only moves with the clock (service/eta.py's are linear in `now` down to zero), so it is
+        # shifted rather than made again (a progressive one reads the whole film)
+        self.last: tuple[Any, float, eta.Estimate | None] | None = None
         self.lock = threading.Lock()
 
     def add(self, ev) -> None:
@@ -94,13 +98,24 @@ class Etas:
                     m.after = ev.seq
                 if len(evs) < 1000:
                     break
-            batches = m.batch_list()
-            first_pixels = m.first_pixels
+            passes = bool(job.meta.get("passes"))
+            if passes and films is None:
+                return None
+            key = (len(m.batches), m.first_pixels, job.stop_pass, m.revision,
+                   films.film_version(queue, job) if passes else None)
+            if m.last is not None and m.last[0] == key:
+                _, then, est = m.last
+                return None if est is None else est.shifted(now - then)
+            est = self._estimate(queue, job, films, m.batch_list(), m.first_pixels, now)
+            m.last = (key, now, est)
+            return est
+
+    @staticmethod
+    def _estimate(queue: QueueBackend, job: JobRecord, films, batches: list, first_pixels: int,
+                  now: float) -> eta.Estimate | None:
         total = job.width * job.height
         if not job.meta.get("passes"):
             return eta.tile_job(batches, total, min(first_pixels, total), now)
-        if films is None:
-            return None
         n, err, done_pixels, decay = films.eta_inputs(queue, job)
         limit = job.meta.get("time_limit")
         limit_end = None

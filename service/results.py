@@ -292,6 +292,13 @@ class Films:
             entry.encoded["error-stats"] = (entry.version, stats, t)
             return stats
 
+    def film_version(self, queue: QueueBackend, job: JobRecord) -> int:
+        """How often `job`'s film has changed (after putting on it the tiles stored since it was last read)."""
+        entry = self._entry(job)
+        with entry.lock:
+            self._update(queue, job, entry)
+            return entry.version
+
     def eta_inputs(self, queue: QueueBackend, job: JobRecord) -> tuple[np.ndarray, np.ndarray, int, list]:
         """What service/eta.py predicts a progressive job from: (samples, error estimate) of the pixels that had
         their first pass, how many those are, and the tiles' (pixels, decay exponent) measured so far."""
