@@ -150,16 +150,24 @@ def progress_of(job: JobRecord, t: float | None = None) -> dict[str, Any]:
     }
 
 
-def tile_arrays(blob: bytes) -> tuple[dict[str, Any], bytes, bytes, bytes]:
-    """(geometry, RGBA8 sRGB bytes, int32 LE samples bytes, uint8 capped bytes) of a stored tile."""
+def tile_arrays(blob: bytes) -> tuple[dict[str, Any], list[tuple[str, bytes]]]:
+    """(geometry, [(section name, bytes)]) of a stored tile: RGBA8 sRGB, int32 LE samples, uint8 capped and, for a
+    tile that carries one (progressive sampling), its float32 LE per-pixel error estimate."""
     result, max_samples = tileblob.unpack(blob)
     t = result.tile
     rgb8 = to_srgb8(result.rgb)
     rgba = np.concatenate([rgb8, np.full(rgb8.shape[:2] + (1,), 255, np.uint8)], axis=2)
     geo = {"index": t.index, "x0": t.x0, "y0": t.y0, "x1": t.x1, "y1": t.y1, "width": t.width,
            "height": t.height, "max_samples": max_samples}
-    return (geo, np.ascontiguousarray(rgba).tobytes(), result.samples.astype("<i4").tobytes(),
-            result.capped.astype(np.uint8).tobytes())
+    sections = [("rgba8", np.ascontiguousarray(rgba).tobytes()), ("samples_i32", result.samples.astype("<i4").tobytes()),
+                ("capped_u8", result.capped.astype(np.uint8).tobytes())]
+    if result.error is not None:  # after the three older sections, so clients that know only those are unaffected
+        sections.append(("error_f32", np.ascontiguousarray(result.error, dtype="<f4").tobytes()))
+    return geo, sections
+
+
+# SSE carries each section as a base64 field of the event's JSON (STREAMS.md): section name -> field name
+SSE_FIELDS = {"rgba8": "rgba", "samples_i32": "samples_i32", "capped_u8": "capped_u8", "error_f32": "error_f32"}
 
 
 def event_header(ev: Event) -> dict[str, Any]:
@@ -171,11 +179,10 @@ def event_header(ev: Event) -> dict[str, Any]:
 def sse_event(ev: Event, blob: bytes | None) -> str:
     data = event_header(ev)
     if ev.kind == "tile" and blob is not None:
-        geo, rgba, samples, capped = tile_arrays(blob)
+        geo, sections = tile_arrays(blob)
         data.update(geo)
-        data["rgba"] = base64.b64encode(rgba).decode()
-        data["samples_i32"] = base64.b64encode(samples).decode()
-        data["capped_u8"] = base64.b64encode(capped).decode()
+        for name, payload in sections:
+            data[SSE_FIELDS[name]] = base64.b64encode(payload).decode()
     return f"id: {ev.seq}\nevent: {ev.kind}\ndata: {json.dumps(data, separators=(',', ':'))}\n\n"
 
 
@@ -192,10 +199,10 @@ def ws_frame(header: dict[str, Any], *payload: bytes) -> bytes:
 def ws_event(ev: Event, blob: bytes | None) -> bytes:
     header = event_header(ev)
     if ev.kind == "tile" and blob is not None:
-        geo, rgba, samples, capped = tile_arrays(blob)
+        geo, sections = tile_arrays(blob)
         header.update(geo)
-        header["sections"] = [["rgba8", len(rgba)], ["samples_i32", len(samples)], ["capped_u8", len(capped)]]
-        return ws_frame(header, rgba, samples, capped)
+        header["sections"] = [[name, len(payload)] for name, payload in sections]
+        return ws_frame(header, *(payload for _, payload in sections))
     header["sections"] = []
     return ws_frame(header)
 

@@ -226,3 +226,76 @@ def test_the_cli_submits_with_a_time_limit_and_continues_a_job(server_factory, t
                        (("--continue", "0123456789abcdef", "--max-spp", "64"), "no job")):
         r = run(*args)
         assert r.returncode == 2 and said in r.stderr and len(r.stderr.strip().splitlines()) == 1, (args, r.stderr)
+
+
+# ------------------------------------------------------------------ streams of a job by passes
+
+
+def _sse(c, url: str) -> list[dict]:
+    import json
+
+    r = c.get(url)
+    assert r.status_code == 200, r.text
+    out = []
+    for block in r.text.split("\n\n"):
+        lines = dict(line.split(": ", 1) for line in block.splitlines() if ": " in line and not line.startswith(":"))
+        if "data" in lines:
+            out.append(json.loads(lines["data"]))
+    return out
+
+
+def _ws(c, url: str) -> list[tuple[dict, dict]]:
+    from service.events import parse_ws_frame
+
+    frames = []
+    with c.websocket_connect(url) as ws:
+        while True:
+            h, sec = parse_ws_frame(ws.receive_bytes())
+            frames.append((h, sec))
+            if h["kind"] in ("final", "error"):
+                return frames
+
+
+def test_tile_events_carry_their_pass_and_error_estimate_and_a_continued_job_streams_on_after_its_final(tmp_path):
+    import base64
+
+    scene = _progressive(target=0.02, max_spp=16)
+    s, app = _service(tmp_path)
+    with TestClient(app) as c:
+        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16}).json()["id"]
+        plain = c.post("/v1/jobs", json={"scene": tiny_scene(32, 16), "tile_size": 16}).json()["id"]
+        _render_all(s, app)
+        film = _film(app, jid)
+        n = c.get(f"/v1/jobs/{jid}").json()["progress"]["tiles_total"]
+        sse = _sse(c, f"/v1/jobs/{jid}/events")
+        ws = _ws(c, f"/v1/jobs/{jid}/stream")
+        sse_tiles = [e for e in sse if e["kind"] == "tile"]
+        ws_tiles = [(h, sec) for h, sec in ws if h["kind"] == "tile"]
+        assert len(sse_tiles) == len(ws_tiles) > n  # one event per (tile, pass)
+        assert {e["index"] for e in sse_tiles if e["pass"] == 0} == set(range(n))
+        assert max(e["pass"] for e in sse_tiles) >= 2 and all(isinstance(e["more"], bool) for e in sse_tiles)
+        for e, (h, sec) in zip(sse_tiles, ws_tiles):
+            assert (e["seq"], e["pass"]) == (h["seq"], h["pass"])
+            assert [name for name, _ in h["sections"]] == ["rgba8", "samples_i32", "capped_u8", "error_f32"]
+            want = film.error[h["y0"]:h["y1"], h["x0"]:h["x1"]]
+            assert np.array_equal(np.frombuffer(sec["error_f32"], "<f4").reshape(want.shape), want)
+            assert base64.b64decode(e["error_f32"]) == sec["error_f32"]
+        # a tile without an error estimate has the three sections it always had
+        for h, _ in _ws(c, f"/v1/jobs/{plain}/stream"):
+            if h["kind"] == "tile":
+                assert [name for name, _ in h["sections"]] == ["rgba8", "samples_i32", "capped_u8"]
+        assert all("error_f32" not in e for e in _sse(c, f"/v1/jobs/{plain}/events"))
+
+        # continued: the log goes on after the first final; a stream resumed there follows the refinement
+        first_final = [e["seq"] for e in sse if e["kind"] == "final"]
+        assert len(first_final) == 1
+        last_pass = {e["index"]: e["pass"] for e in sse_tiles}
+        assert c.post(f"/v1/jobs/{jid}/continue", json={"target_error": 0.01}).status_code == 202
+        _render_all(s, app)
+        more = _sse(c, f"/v1/jobs/{jid}/events?after={first_final[0]}")
+        assert more[0]["kind"] == "state" and more[0]["revision"] == 1 and more[0]["status"] == "running"
+        assert [e["kind"] for e in more if e["seq"] is not None][-1] == "final"
+        assert all(e["pass"] > last_pass[e["index"]] for e in more if e["kind"] == "tile")
+        # from the start, a stream ends at the first final (a client reconnects from there)
+        assert [h["kind"] for h, _ in _ws(c, f"/v1/jobs/{jid}/stream") if h["seq"] is not None][-1] == "final"
+        assert _ws(c, f"/v1/jobs/{jid}/stream")[-1][0]["seq"] == first_final[0]
