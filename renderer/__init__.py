@@ -16,9 +16,12 @@ one module per concept:
 ``textures/``  image textures (MIP), procedural noise/turbulence/wood/marble, mappings, bump formulas
 ``volumes``    ray marching with OVER compositing
 ``adaptive``   uniform and adaptive pixel sampling (the supersampling-count image)
-``render``     ``render_tile(compiled, tile)`` for workers, ``render_tiles(compiled, tiles)`` for several tiles
-               as one wavefront, ``render(scene)`` for whole images (batches of tiles, forked workers)
+``tilerender`` ``render_tile(compiled, tile)`` for workers, ``render_tiles(compiled, tiles)`` for several tiles
+               as one wavefront, ``render_pass`` for one progressive pass over tiles
+``render``     ``render(scene)`` for whole images (batches of tiles, ``workers``' processes); re-exports the above
 ``film``, ``tiles``, ``imageio`` (OpenImageIO), ``meshes`` (OBJ), ``cli`` (``tessera render`` / ``demo``)
+``jit`` / ``aot`` / ``signatures``  the kernels' two ways to run (numba's JIT, compiled ahead of time) and the
+               signatures file the build compiles
 
 Typical use::
 

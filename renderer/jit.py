@@ -53,6 +53,8 @@ import sys
 from pathlib import Path
 from typing import Any, Callable
 
+from .signatures import named_class
+
 __all__ = ["njit", "Kernel", "build_key", "aot_module", "mode", "fallbacks", "SIGNATURES_FILE", "AOT_DIR"]
 
 log = logging.getLogger(__name__)
@@ -156,7 +158,7 @@ def aot_module():
     if record:  # write the signatures of every kernel called from Python when the process exits
         import atexit
 
-        from .aot import write_recorded
+        from .signatures import write_recorded
 
         atexit.register(write_recorded, Path(record), _KERNELS)
     if os.environ.get("TESSERA_JIT", "") not in ("", "0") or record:
@@ -211,15 +213,6 @@ def _signatures() -> dict[str, list[dict]]:
 
 
 # --- argument guards -------------------------------------------------------------------------
-
-def named_class(name: str) -> type:
-    """Return the class named "module:qualname" in the signatures file (a kernel table's NamedTuple)."""
-    module, qualname = name.split(":")
-    cls: Any = importlib.import_module(module)
-    for part in qualname.split("."):
-        cls = getattr(cls, part)
-    return cls
-
 
 def _guard_expr(spec: Any, var: str, env: dict[str, Any], counter: list[int]) -> str:
     # Return a Python expression true when `var` has the type `spec` (the signatures file's encoding).

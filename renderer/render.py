@@ -1,10 +1,10 @@
-"""Rendering tiles and whole images.
+"""Rendering whole images.
 
-`render_tile` renders one tile (what a service worker calls); `render_tiles`
-traces the pixels of several tiles as one wavefront and splits the result back
-into tiles; `render` renders a whole image as a few large wavefronts (batches of
-tiles of about `WAVEFRONT_SAMPLES` camera samples each), in this process or in
-several processes.
+`render` renders a whole image as a few large wavefronts (batches of tiles of about
+`WAVEFRONT_SAMPLES` camera samples each), in this process or in several processes.
+Each batch is `render_tiles` (renderer/tilerender.py, re-exported here with
+`render_tile` and `render_pass`): it traces the pixels of several tiles as one
+wavefront and splits the result back into tiles.
 
 With several workers, renderer/workers.py shares the batches out between this
 process and worker processes forked from it after it has compiled the scene (or,
@@ -19,21 +19,17 @@ from __future__ import annotations
 
 import time
 from collections import Counter
-from dataclasses import replace
-from typing import Callable, NamedTuple, Sequence
+from typing import Callable, Sequence
 
-import numpy as np
-
-from .adaptive import needs_tracing, sample_adaptive, sample_background, sample_uniform
+from .adaptive import needs_tracing
 from .assets import AssetResolver
 from .compile import CompiledScene, get_compiled
 from .errors import RenderAborted
 from .film import Film
-from .memory import keep_freed_memory
 from .scene import Scene
 from .stats import first_pass_samples
+from .tilerender import PassResult, apportion, render_pass, render_tile, render_tiles, warm_stages
 from .tiles import Tile, TileResult, split_tiles
-from .wavefront import miss_aovs
 
 __all__ = ["render_tile", "render_tiles", "render_pass", "PassResult", "render", "plan_batches", "apportion", "RenderAborted",
            "WAVEFRONT_SAMPLES"]
@@ -44,138 +40,6 @@ __all__ = ["render_tile", "render_tiles", "render_pass", "PassResult", "render",
 # per-call costs saved.  Sizes from 8k to 64k measured within a few per cent of each other on
 # scenes/classic.json (bench/HISTORY.md, section kernels, "C heap kept between wavefronts").
 WAVEFRONT_SAMPLES = 1 << 14
-
-
-def apportion(total: int, weights: Sequence[int]) -> list[int]:
-    """Return integer shares of `total` proportional to `weights` that sum exactly to `total`.
-
-    Largest remainder: each share is floor(total * w / W), and the units left over go to the
-    largest remainders (ties to the first).  All-zero weights share equally.
-    """
-    w = [int(x) for x in weights]
-    if not any(w):
-        w = [1] * len(w)
-    W = sum(w)
-    shares = [total * x // W for x in w]
-    left = total - sum(shares)
-    if left:
-        order = sorted(range(len(w)), key=lambda i: (-((total * w[i]) % W), i))
-        for i in order[:left]:
-            shares[i] += 1
-    return shares
-
-
-def render_tiles(compiled: CompiledScene, tiles: Sequence[Tile],
-                 should_abort: Callable[[], bool] | None = None, aovs: bool = False) -> list[TileResult]:
-    """Return the TileResults of `tiles`, their pixels traced together as one wavefront.
-
-    Parameters
-    ----------
-    compiled : the compiled scene
-    tiles : the tiles, in any order (the results come back in the same order)
-    should_abort : polled between wavefronts; returning True raises RenderAborted
-    aovs : also return first-hit AOVs per pixel (every sampling mode; see renderer.wavefront.AOV_CHANNELS)
-
-    Each result's ``rgb`` (h, w, 3) float32, ``samples`` (h, w) int32 and ``capped`` (h, w) bool
-    are bit-identical to rendering its tile alone.  The batch's statistics are apportioned over
-    the tiles by their camera samples (``camera`` and ``pixels`` are then exact per tile), so
-    their sums over the tiles equal the batch's counts exactly.
-    """
-    if not tiles:
-        return []
-    keep_freed_memory()  # the next wavefront reuses this one's pages (renderer/memory.py)
-    xs_parts, ys_parts = [], []
-    for tile in tiles:
-        ys, xs = np.mgrid[tile.y0:tile.y1, tile.x0:tile.x1]
-        xs_parts.append(xs.reshape(-1))
-        ys_parts.append(ys.reshape(-1))
-    xs = np.concatenate(xs_parts)
-    ys = np.concatenate(ys_parts)
-    builds_before = compiled.accel.embree_builds
-    error = aov = None
-    mode = compiled.scene.sampling.mode
-    if not needs_tracing(compiled):
-        rgb, samples, capped, stats = sample_background(compiled, xs, ys, should_abort)
-        if aovs:
-            aov = miss_aovs(compiled.scene.background, len(xs))
-    elif mode == "progressive":
-        from .progressive import sample_progressive
-
-        rgb, samples, capped, stats, error, aov = sample_progressive(compiled, xs, ys, should_abort, aovs)
-    elif mode == "uniform":
-        rgb, samples, capped, stats, aov = sample_uniform(compiled, xs, ys, should_abort, aovs=aovs)
-    else:
-        aov = {} if aovs else None
-        rgb, samples, capped, stats = sample_adaptive(compiled, xs, ys, should_abort, aov)
-    stats["embree_builds"] += compiled.accel.embree_builds - builds_before
-    stats.pop("pixels", None)
-    rgb = rgb.astype(np.float32)
-    bounds = np.cumsum([0] + [len(p) for p in xs_parts])
-    cams = [int(samples[a:b].sum()) for a, b in zip(bounds[:-1], bounds[1:])]
-    shares = {k: apportion(int(v), cams) for k, v in stats.items()}
-    results = []
-    for i, tile in enumerate(tiles):
-        a, b = bounds[i], bounds[i + 1]
-        h, w = tile.height, tile.width
-        tile_stats = {k: s[i] for k, s in shares.items()}
-        tile_stats["pixels"] = int(b - a)
-        results.append(TileResult(
-            tile=tile,
-            rgb=rgb[a:b].reshape(h, w, 3),
-            samples=samples[a:b].reshape(h, w),
-            capped=capped[a:b].reshape(h, w),
-            stats=tile_stats,
-            error=None if error is None else error[a:b].reshape(h, w),
-            aovs=None if aov is None else {k: v[a:b].reshape((h, w) + v.shape[1:]) for k, v in aov.items()},
-        ))
-    return results
-
-
-class PassResult(NamedTuple):
-    """One tile after one more pass of progressive sampling (`render_pass`)."""
-
-    result: TileResult  # what the tile shows now (stats: this pass's)
-    state: object  # its renderer.progressive.PixelState, for its next pass
-    more: bool  # whether some pixel still refines: the tile wants another pass
-    new_samples: int  # camera samples this pass added to the tile's pixels
-
-
-def render_pass(compiled: CompiledScene, tiles: Sequence[Tile], states: Sequence, should_abort=None,
-                aovs: bool = False) -> list[PassResult]:
-    """Return each tile's PassResult after one more pass: progressive sampling by passes
-    (renderer/progressive.py ``tile_pass``), for a scheduler that stores each tile's state between its passes.
-    `states` holds each tile's state from its previous pass, None for its first.
-
-    A tile's result after its last pass is bit-identical to the tile's one-shot render (`render_tiles`); each
-    result's stats are that pass's, apportioned over the batch's tiles by their new camera samples.
-    """
-    from .progressive import refining, tile_pass, tile_view
-
-    if not tiles:
-        return []
-    keep_freed_memory()
-    s = compiled.scene.sampling
-    before = [0 if st is None else int(st.n.sum()) for st in states]
-    builds_before = compiled.accel.embree_builds
-    new, stats = tile_pass(compiled, tiles, states, should_abort, aovs)
-    stats["embree_builds"] += compiled.accel.embree_builds - builds_before
-    stats.pop("pixels", None)
-    added = [int(st.n.sum()) - b for st, b in zip(new, before)]
-    shares = {k: apportion(int(v), added) for k, v in stats.items()}
-    out = []
-    for i, (tile, st) in enumerate(zip(tiles, new)):
-        view = tile_view(st, tile, s.target_error, int(s.max_spp))
-        tile_stats = {k: v[i] for k, v in shares.items()}
-        tile_stats["pixels"] = tile.width * tile.height
-        result = TileResult(tile=tile, rgb=view["rgb"], samples=view["samples"], capped=view["capped"],
-                            stats=tile_stats, error=view["error"], aovs=view["aovs"] if aovs else None)
-        out.append(PassResult(result, st, bool(refining(st, s.target_error, int(s.max_spp)).any()), added[i]))
-    return out
-
-
-def render_tile(compiled: CompiledScene, tile: Tile, should_abort: Callable[[], bool] | None = None) -> TileResult:
-    """Return the rendered pixels, sample counts and statistics of one tile."""
-    return render_tiles(compiled, [tile], should_abort)[0]
 
 
 def plan_batches(compiled: CompiledScene, tiles: Sequence[Tile], workers: int = 1,
@@ -195,34 +59,6 @@ def plan_batches(compiled: CompiledScene, tiles: Sequence[Tile], workers: int = 
         n = max(n, workers)
     n = min(n, len(tiles))
     return [list(tiles[b::n]) for b in range(n)]
-
-
-def warm_stages(compiled: CompiledScene) -> None:
-    """Load the numba kernels of the stages `compiled` uses (from the on-disk cache), without Embree.
-
-    Traces a few probe pixels through the scene with triangles switched off, so the analytic,
-    lighting, texture and volume kernels that those rays reach are loaded (a forked worker then
-    inherits them); the probe's results are discarded.
-    """
-    if not needs_tracing(compiled):
-        return
-    accel = compiled.accel.without_triangles()
-    o, d = np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]])
-    accel.intersect(o, d)  # the analytic kernels, if the scene has analytic primitives
-    accel.occluded(o, d, np.ones(1))
-    probe = replace(compiled, accel=accel)
-    gx = np.linspace(0, compiled.width - 1, 4).astype(np.int64)
-    gy = np.linspace(0, compiled.height - 1, 4).astype(np.int64)
-    xs, ys = np.repeat(gx, 4), np.tile(gy, 4)
-    mode = compiled.scene.sampling.mode
-    if mode == "progressive":
-        from .progressive import sample_progressive
-
-        sample_progressive(probe, xs, ys)
-    elif mode == "uniform":
-        sample_uniform(probe, xs, ys)
-    else:
-        sample_adaptive(probe, xs, ys)
 
 
 def render(

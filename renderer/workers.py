@@ -82,7 +82,7 @@ def _worker(tasks, counter, results) -> None:
     # then (_DONE, its pid, None).  Returns on None, end of file, or IDLE_SECONDS without a task.
     # A render's messages cannot mix with another's: a render waits for every worker it sent a
     # task to, and one that raises ends the pool.
-    from .render import render_tiles
+    from .tilerender import render_tiles
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the caller's to handle: it ends us
     forget_inherited_embree()  # (nothing to forget when started by a fork server)
@@ -200,7 +200,7 @@ def _new_pool(compiled: CompiledScene, fork: bool) -> _Pool:
 
     if fork:
         if mode() == "jit":
-            from .render import warm_stages
+            from .tilerender import warm_stages
 
             warm_stages(compiled)  # compiled kernels need no loading; JIT ones are loaded once, here
         return _Pool(mp.get_context("fork"), forked=True)
@@ -262,7 +262,7 @@ def _render(pool: _Pool, compiled: CompiledScene, scene: Scene, resolver: AssetR
             batches: Sequence[Sequence[Tile]], n_workers: int, caller_renders: bool, aovs: bool,
             add: Callable[[list[TileResult]], None]) -> None:
     # run_batches with `pool`'s first n_workers workers (and this process when `caller_renders`).
-    from .render import render_tiles
+    from .tilerender import render_tiles
 
     n = len(batches)
     base = str(resolver.base_dir) if resolver.base_dir is not None else None

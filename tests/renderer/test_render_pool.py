@@ -135,13 +135,13 @@ def test_analytic_scenes_do_not_import_embree():
 @pytest.mark.parametrize("sampling", [{"mode": "adaptive", "max_depth": 3}, {"mode": "uniform", "spp": 5}])
 def test_a_background_only_image_is_what_sampling_every_pixel_gives(sampling, monkeypatch):
     import renderer.adaptive as adaptive
-    import renderer.render as R
+    import renderer.tilerender as T
 
     sc = parse_scene(scene_doc(image={"width": 37, "height": 21}, objects=[], background=[0.1, 0.7, 0.3],
                                sampling=sampling))
     copied = render(sc, tile_size=8)
     sampler = (lambda *a, **k: adaptive.sample_uniform(*a, **k)[:4]) if sampling["mode"] == "uniform" else adaptive.sample_adaptive
-    monkeypatch.setattr(R, "sample_background", sampler)  # sample every pixel instead of copying one
+    monkeypatch.setattr(T, "sample_background", sampler)  # sample every pixel instead of copying one
     sampled = render(sc, tile_size=8)
     assert np.array_equal(copied.rgb, sampled.rgb) and np.array_equal(copied.samples, sampled.samples)
     assert copied.stats["camera"] == sampled.stats["camera"] == int(sampled.samples.sum())

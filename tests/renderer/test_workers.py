@@ -8,6 +8,7 @@ import pytest
 
 import renderer.accel as accel
 import renderer.render as R
+import renderer.tilerender as T
 import renderer.workers as W
 from renderer.render import render
 from renderer.scene import parse_scene
@@ -33,15 +34,16 @@ def alone():
 
 
 def patch_render_tiles(monkeypatch, before):
-    # Replace renderer.render.render_tiles (which the children inherit): `before(pid, parent_pid)`
-    # runs first in every call.
+    # Replace render_tiles (which the children inherit) where renderer/workers.py and renderer.render.render
+    # take it from: `before(pid, parent_pid)` runs first in every call.
     parent = os.getpid()
-    real = R.render_tiles
+    real = T.render_tiles
 
     def wrapped(compiled, tiles, *args, **kwargs):
         before(os.getpid(), parent)
         return real(compiled, tiles, *args, **kwargs)
 
+    monkeypatch.setattr(T, "render_tiles", wrapped)
     monkeypatch.setattr(R, "render_tiles", wrapped)
 
 
