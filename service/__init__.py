@@ -4,5 +4,6 @@
 ``queue/`` (the backend interface with memory, SQLite and Redis implementations), ``worker`` (lease ->
 render_tile -> complete, and the supervisor), ``events`` / ``STREAMS.md`` (SSE and WebSocket frames),
 ``results`` (partial and final images), ``client`` (typed httpx client), ``commands`` / ``cli`` (the
-``tessera`` command).
+``tessera`` command), ``rendering`` (admitting a job, and the render functions workers call), ``progress``
+(a job's progress), ``errors`` (the storage failures the API maps to 429 / 503 / 507).
 """

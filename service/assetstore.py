@@ -15,6 +15,8 @@ import uuid
 from pathlib import Path
 from typing import Iterable
 
+from .errors import disk_error
+
 HEX = set("0123456789abcdef")
 
 
@@ -56,8 +58,6 @@ class AssetStore:
             tmp.write_bytes(data)
             os.replace(tmp, target)
         except OSError as exc:
-            from .datacache import disk_error
-
             tmp.unlink(missing_ok=True)
             err = disk_error(exc, self.dir)  # a full disk is a 507, as for jobs
             if err is exc:

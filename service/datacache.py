@@ -10,7 +10,6 @@ and :func:`collect` removes the decoded files that no queued or running job list
 from __future__ import annotations
 
 import contextlib
-import errno
 import logging
 import os
 import shutil
@@ -19,7 +18,8 @@ import uuid
 from pathlib import Path
 from typing import Iterator
 
-from .queue import QueueBackend, QueueUnavailable
+from .errors import QueueUnavailable, disk_error
+from .queue import QueueBackend
 
 log = logging.getLogger("tessera.datacache")
 
@@ -31,14 +31,6 @@ GRACE_SECONDS = 60.0
 
 def cache_dir(data_dir: str | os.PathLike) -> Path:
     return Path(data_dir) / "cache"
-
-
-def disk_error(exc: OSError, where: Path) -> QueueUnavailable | OSError:
-    """Return the QueueUnavailable (full: a 507) for a write that failed for want of space, else `exc`."""
-    if exc.errno in (errno.ENOSPC, errno.EDQUOT):
-        return QueueUnavailable(f"the disk of {where} is full: new jobs and uploads are refused until space is "
-                                "freed; finished jobs stay readable", full=True)
-    return exc
 
 
 @contextlib.contextmanager

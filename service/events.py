@@ -14,7 +14,6 @@ import json
 import logging
 import struct
 import threading
-import time
 from collections import OrderedDict
 from typing import Any
 
@@ -23,7 +22,7 @@ import numpy as np
 from renderer.imageio import to_srgb8
 
 from . import stagelog, tileblob
-from .queue import Event, JobRecord, QueueBackend
+from .queue import Event, QueueBackend
 
 log = logging.getLogger("tessera.events")
 
@@ -128,26 +127,6 @@ class EventHub:
         if self.bell is not None:
             self.bell.interrupt()
             self.bell.close()
-
-
-def progress_of(job: JobRecord, t: float | None = None) -> dict[str, Any]:
-    t = t or time.time()
-    elapsed = None
-    if job.started_at is not None:
-        elapsed = (job.finished_at or t) - job.started_at
-    # a running job's estimate needs its measured batches: the API sets it (service/etatrack.py)
-    eta = 0.0 if job.status == "done" else None
-    return {
-        "tiles_done": job.tiles_done,
-        "tiles_total": job.tiles_total,
-        "fraction": (job.tiles_done / job.tiles_total) if job.tiles_total else 1.0,
-        "rays": job.rays,
-        "samples": job.samples,
-        "elapsed": None if elapsed is None else round(elapsed, 4),
-        "eta": eta,
-        "eta_range": None if eta is None else [eta, eta],
-        "passes": job.passes if job.meta.get("passes") else None,
-    }
 
 
 def tile_arrays(blob: bytes) -> tuple[dict[str, Any], list[tuple[str, bytes]]]:

@@ -1,4 +1,5 @@
-"""What the service needs from the renderer: submit-time checks and the per-tile render function.
+"""What the service needs from the renderer: submit-time checks (`prepare_job` turns a job body into what the
+queue stores), and the per-tile render function.
 
 A *render function* has the signature ``render_fn(scene, tile, should_abort, resolver, **options) ->
 (TileResult, max_samples_per_pixel)``, where the options (:func:`render_options`, from the job's
@@ -19,12 +20,15 @@ import numpy as np
 
 from renderer.assets import AssetError, AssetResolver
 from renderer.errors import RenderAborted
-from renderer.scene import ImageTexture, Mesh, Scene, SceneError, parse_scene
+from renderer.scene import ImageTexture, Mesh, Scene, SceneError, canonical_json, parse_scene
 from renderer.stats import max_samples_per_pixel
-from renderer.tiles import Tile, TileResult
+from renderer.tiles import Tile, TileResult, split_tiles
 
 from . import datacache, stagelog
 from .assetstore import AssetStore
+from .schemas import JobCreate
+from .settings import Settings
+from .tileorder import stratified
 
 RenderFn = Callable[[Scene, Tile, Callable[[], bool] | None, AssetResolver], tuple[TileResult, int]]
 
@@ -137,6 +141,71 @@ def validate_scene(data: Any, settings, resolver: AssetResolver, prefix: str = "
     if problems:
         raise SceneError(problems)
     return scene, assets
+
+
+# --------------------------------------------------------------------------- admitting a job
+# What POST /v1/jobs and POST /v1/batches both do to a job body before the queue stores it.
+
+
+class TileGrid:
+    """The tiles of an image as create_job takes them (dicts), made when iterated instead of held in memory.
+
+    A 4096x4096 job at 32-pixel tiles has 16,384 tiles; a 256-job sweep would hold four million dicts."""
+
+    def __init__(self, width: int, height: int, tile_size: int):
+        self.width, self.height, self.tile_size = width, height, tile_size
+
+    def __len__(self) -> int:
+        return -(-self.width // self.tile_size) * -(-self.height // self.tile_size)
+
+    def __iter__(self):  # in render order (service/tileorder.py)
+        return (t.to_dict() for t in stratified(split_tiles(self.width, self.height, self.tile_size)))
+
+
+def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene", assets: AssetStore | None = None) -> dict:
+    """Validate one job body and publish its assets to the workers (`assets`); return create_job kwargs or raise
+    SceneError with prefixed paths."""
+    with datacache.checking_dir(settings.data_dir) as checking:  # removed once checked: workers decode their own
+        scene, found = validate_scene(body.scene, settings, make_resolver(settings, assets, checking), prefix)
+    problems = check_options(body.denoise, prefix)
+    if problems:
+        raise SceneError(problems)
+    if assets is not None:
+        assets.publish(asset_ids(scene))
+    passes = scene.sampling.mode == "progressive"  # rendered by passes over the whole frame (service/queue/base.py)
+    tile_size = body.tile_size or (settings.default_pass_tile_size if passes else settings.default_tile_size)
+    tiles = TileGrid(scene.image.width, scene.image.height, tile_size)
+    if len(tiles) > settings.max_job_tiles:
+        side = tile_size
+        while len(TileGrid(scene.image.width, scene.image.height, side)) > settings.max_job_tiles:
+            side *= 2
+        where = prefix[:-len(".scene")] + ".tile_size" if prefix.endswith("].scene") else "tile_size"
+        raise SceneError([f"{where}: {tile_size} makes {len(tiles)} tiles of a {scene.image.width}x"
+                          f"{scene.image.height} image, more than the limit max_job_tiles={settings.max_job_tiles} "
+                          f"(use tile_size {side} or more)"])
+    job = dict(scene_json=canonical_json(scene), name=body.name, priority=body.priority,
+               width=scene.image.width, height=scene.image.height, tile_size=tile_size, tiles=tiles)
+    meta = {}
+    if body.aovs or body.denoise:  # job options live in meta (service.rendering.job_options reads them)
+        meta = {"aovs": True, **({"denoise": True} if body.denoise else {})}
+    if passes:
+        meta.update(passes=True, target_error=scene.sampling.target_error, max_spp=scene.sampling.max_spp)
+    if body.time_limit is not None:
+        if scene.sampling.mode != "progressive":
+            where = prefix[:-len(".scene")] + ".time_limit" if prefix.endswith("].scene") else "time_limit"
+            raise SceneError([f"{where}: only progressive sampling can stop at a time limit; {prefix}.sampling.mode "
+                              f"is {scene.sampling.mode}"])
+        meta["time_limit"] = body.time_limit
+    files = datacache.data_files(found, checking)
+    if files:  # what the workers' decoded data: URIs are named, kept while the job lives (service/datacache.py)
+        meta["data_files"] = files
+    if meta:
+        job["meta"] = meta
+    return job
+
+
+def total_limits(settings: Settings) -> dict[str, int]:
+    return {"max_queued_jobs": settings.max_queued_jobs, "max_queued_pixels": settings.max_queued_pixels}
 
 
 # --------------------------------------------------------------------------- render functions

@@ -17,27 +17,25 @@ ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("renderer", "service")
 
 
-def module_name(path: Path) -> str:
-    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+def module_name(path: Path, root: Path = ROOT) -> str:
+    parts = list(path.relative_to(root).with_suffix("").parts)
     if parts[-1] == "__init__":
         parts.pop()
     return ".".join(parts)
 
 
-def all_modules() -> dict[str, Path]:
+def all_modules(root: Path = ROOT, packages=(*PACKAGES, "bench")) -> dict[str, Path]:
     modules = {}
-    for package in (*PACKAGES, "bench"):
-        for path in sorted((ROOT / package).rglob("*.py")):
-            modules[module_name(path)] = path
+    for package in packages:
+        for path in sorted((root / package).rglob("*.py")):
+            modules[module_name(path, root)] = path
     return modules
 
 
 def imported_names(path: Path, name: str) -> set[str]:
     """Every absolute dotted name the module at `path` imports, wherever the statement is (module level,
     function, class, `if TYPE_CHECKING`); `from x import y` yields `x.y` (y may be a submodule or a name in
-    x, which the caller resolves), relative imports resolved against the module's package.  The parent
-    packages Python initialises on the way to a submodule are not counted: every submodule of a package
-    would otherwise be in a cycle with an `__init__` that imports it."""
+    x, which the caller resolves), relative imports resolved against the module's package."""
     is_package = path.name == "__init__.py"
     package = name.split(".") if is_package else name.split(".")[:-1]
     found: set[str] = set()
@@ -55,19 +53,24 @@ def imported_names(path: Path, name: str) -> set[str]:
     return found
 
 
-def import_graph() -> dict[str, set[str]]:
-    """Module -> the project's modules it imports (a name resolves to the longest module it names)."""
-    modules = all_modules()
+def import_graph(root: Path = ROOT, packages=(*PACKAGES, "bench")) -> dict[str, set[str]]:
+    """Module -> the project's modules it imports: the longest module a name names, and the packages Python
+    initialises on the way to it (importing `service.queue.base` runs `service/queue/__init__.py` first),
+    except the module's own packages, which are initialised before it is."""
+    modules = all_modules(root, packages)
     graph: dict[str, set[str]] = {}
     for name, path in modules.items():
+        own = {".".join(name.split(".")[:i]) for i in range(1, name.count(".") + 1)}
+        if path.name == "__init__.py":
+            own.add(name)
         targets = set()
         for imported in imported_names(path, name):
             parts = imported.split(".")
             while parts and ".".join(parts) not in modules:
                 parts.pop()
-            if parts:
-                target = ".".join(parts)
-                if target != name:
+            for i in range(1, len(parts) + 1):
+                target = ".".join(parts[:i])
+                if target not in own and target != name:
                     targets.add(target)
         graph[name] = targets
     return graph
@@ -112,17 +115,25 @@ def cycles_within(graph: dict[str, set[str]], package: str) -> list[list[str]]:
     return components
 
 
-def test_the_checker_sees_function_local_and_relative_imports(tmp_path):
-    """The checker itself: a cycle made of a function-local relative import is found."""
-    (tmp_path / "pkg").mkdir()
-    (tmp_path / "pkg" / "__init__.py").write_text("")
-    (tmp_path / "pkg" / "a.py").write_text("from . import b\n")
-    (tmp_path / "pkg" / "b.py").write_text("def f():\n    from .a import thing\n    return thing\n")
-    graph = {}
-    for path in (tmp_path / "pkg").glob("*.py"):
-        name = "pkg" if path.stem == "__init__" else f"pkg.{path.stem}"
-        graph[name] = {n for n in imported_names(path, name) if n in ("pkg.a", "pkg.b") and n != name}
-    assert cycles_within(graph, "pkg") == [["pkg.a", "pkg.b"]]
+def test_the_checker_sees_function_local_relative_and_package_imports(tmp_path):
+    """The checker itself: cycles made by a function-local relative import, and by a package `__init__` that
+    imports a module which imports the package's submodule, are found; a package importing its own
+    submodules is not a cycle."""
+    files = {
+        "pkg/__init__.py": "",
+        "pkg/a.py": "from . import b\n",
+        "pkg/b.py": "def f():\n    from .a import thing\n    return thing\n",
+        "pkg/sub/__init__.py": "from .leaf import x\n\ndef g():\n    from ..c import y\n",
+        "pkg/sub/leaf.py": "from pkg.sub import other\n",
+        "pkg/c.py": "import pkg.sub.leaf\n",
+    }
+    for name, text in files.items():
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_text(text)
+    graph = import_graph(tmp_path, ("pkg",))
+    assert graph["pkg.a"] == {"pkg.b"} and graph["pkg.b"] == {"pkg.a"}
+    assert graph["pkg.c"] == {"pkg.sub", "pkg.sub.leaf"}  # importing pkg.sub.leaf runs pkg/sub/__init__.py
+    assert cycles_within(graph, "pkg") == [["pkg.a", "pkg.b"], ["pkg.c", "pkg.sub"]]
 
 
 @pytest.mark.parametrize("package", PACKAGES)
@@ -147,4 +158,12 @@ def test_the_renderer_imports_neither_the_service_nor_the_benchmarks():
         for target in targets
         if target.split(".")[0] in ("service", "bench")
     )
+    assert not offending, "\n".join(offending)
+
+
+def test_no_router_imports_another_router():
+    # What two routers share (admitting a job, say) is business logic: it lives in a service module both import.
+    graph = import_graph()
+    routers = {m for m in graph if m.startswith("service.api.")}
+    offending = sorted(f"{m} imports {t}" for m in routers for t in graph[m] & routers)
     assert not offending, "\n".join(offending)

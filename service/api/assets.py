@@ -6,7 +6,6 @@ from fastapi import APIRouter, Depends, HTTPException, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
-from ..assetstore import AssetStore
 from ..deps import get_settings, limit_response, problems_response, require_read_token, require_token
 from ..schemas import AssetPublic, check_name
 from ..settings import Settings
@@ -37,11 +36,6 @@ def sniff(data: bytes) -> str | None:
             k for k in keys if k.startswith("#")}:
         return "obj"
     return None
-
-
-def store_bytes(settings: Settings, data: bytes) -> str:
-    """Store `data` in the content-addressed asset store (atomically, once); return its id 'sha256:<hex>'."""
-    return AssetStore(settings.assets_dir).put(data)
 
 
 @router.post("", status_code=201, response_model=AssetPublic, dependencies=[Depends(require_token)],

@@ -20,9 +20,9 @@ from ..deps import (BodyError, get_queue, get_settings, job_public, limit_respon
 from .. import eta
 from ..idempotency import idempotent
 from ..queue import QueueBackend, QueueFull
+from ..rendering import prepare_job, total_limits
 from ..schemas import BatchCreate, BatchPublic, JobCreate, json_body, links_to_job
 from ..settings import Settings
-from .jobs import prepare_job, total_limits
 
 router = APIRouter(prefix="/v1/batches", tags=["batches"])
 

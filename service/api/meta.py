@@ -19,9 +19,9 @@ from fastapi.responses import FileResponse
 
 from renderer.scene import scene_schema
 
+from ..assetstore import AssetStore
 from ..deps import get_settings
 from ..settings import Settings
-from .assets import store_bytes
 
 log = logging.getLogger("tessera.api")
 
@@ -75,7 +75,7 @@ def served_example(path: Path, settings: Settings) -> dict:
         return json.loads(json.dumps(hit[1]))
     for h, target in zip(holders, files):
         del h["file"]
-        h["asset"] = store_bytes(settings, target.read_bytes())
+        h["asset"] = AssetStore(settings.assets_dir).put(target.read_bytes())
     _cache[str(path)] = (key, scene)
     return json.loads(json.dumps(scene))
 

@@ -52,28 +52,11 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any, Callable, ClassVar
 
+from ..errors import QueueFull, QueueUnavailable  # part of this interface; defined apart so the asset store can raise them
+from ..progress import progress_of
+
 TERMINAL = ("done", "failed", "cancelled")
 STATUSES = ("queued", "running", "done", "failed", "cancelled")
-
-
-class QueueFull(Exception):
-    """The queue refuses a job because a total limit is reached; `limit` names it."""
-
-    def __init__(self, limit: str, message: str):
-        self.limit = limit
-        super().__init__(message)
-
-
-class QueueUnavailable(Exception):
-    """The store cannot serve the call now (database busy or corrupt, disk full, broker unreachable).
-
-    Every backend raises this, and only this, for failures of its storage (its own exception is the
-    ``__cause__``); the API answers 503 (507 when `full`), workers retry later.  `full` is True when the store
-    has no space left."""
-
-    def __init__(self, message: str, *, full: bool = False):
-        self.full = full
-        super().__init__(message)
 
 
 @dataclass
@@ -110,9 +93,7 @@ class JobRecord:
     @property
     def progress(self) -> dict[str, Any]:
         """The job's progress (tiles, rays, samples, elapsed; eta 0 when done) as the record alone gives it
-        (service.events.progress_of); the API adds a running job's estimate (service/etatrack.py)."""
-        from ..events import progress_of
-
+        (service.progress.progress_of); the API adds a running job's estimate (service/etatrack.py)."""
         return progress_of(self)
 
 
