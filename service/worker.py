@@ -116,6 +116,7 @@ class Worker:
         self._render_batch = batch_of(self.render_fn)
         self._render_passes = passes_of(self.render_fn)
         self._hb_wake = threading.Event()
+        self._hb_outage: str | None = None  # why the last heartbeat failed (None: it went through)
         self._hb_thread = threading.Thread(target=self._heartbeat_loop, name="heartbeat", daemon=True)
         if settings.stage_log and not stagelog.enabled():
             stagelog.configure(settings.stage_log)
@@ -126,7 +127,10 @@ class Worker:
     # -------------------------------------------------------------- heartbeat
     def _heartbeat_loop(self) -> None:
         while not self.stop.is_set():
-            self._hb_wake.wait(self.settings.heartbeat_seconds)
+            # after a failed beat, try again soon: the first call that reaches the store again ends the outage
+            # for this worker's leases (queue/base.py, "Outages"), and a lease has only part of itself left then
+            wait = self.settings.heartbeat_seconds if self._hb_outage is None else min(self.settings.heartbeat_seconds, 0.5)
+            self._hb_wake.wait(wait)
             self._hb_wake.clear()
             self.heartbeat_once()
 
@@ -137,12 +141,17 @@ class Worker:
             return
         try:
             alive = self.queue.heartbeat_many(ids, self.settings.lease_seconds)
-        except QueueUnavailable as exc:  # busy or full: try again next beat, the lease has slack
-            log.warning("heartbeat failed: %s", exc)
+        except QueueUnavailable as exc:  # busy, full or unreachable: try again soon, the lease has slack
+            if self._hb_outage is None:  # said once per outage, not at every retry
+                log.warning("heartbeat failed: %s (retrying)", exc)
+            self._hb_outage = str(exc)
             return
         except Exception:
             log.exception("heartbeat failed")
             return
+        if self._hb_outage is not None:
+            log.warning("heartbeats go through again")
+            self._hb_outage = None
         for lease_id, ok in zip(ids, alive):
             if not ok and lease_id in self._held:
                 self._lost.add(lease_id)
@@ -400,8 +409,8 @@ class Worker:
             return
         try:
             with stagelog.stage(job_id, "store", len(items)):
-                done = self.queue.complete_many(items)
-        except QueueUnavailable as exc:
+                done = self._complete_when_stored(items, kept)
+        except QueueUnavailable as exc:  # a stop during an outage
             log.error("%d tiles of job %s could not be stored: %s", len(kept), kept[0].job_id, exc)
             self._give_back(kept)
             return
@@ -414,6 +423,33 @@ class Worker:
         self.tiles_rendered += sum(1 for c in done if c.accepted)
         if any(c.job_done for c in done) and not self.queue.shared:  # shared broker: the API writes them
             self._denoise(job_id)
+
+    def _complete_when_stored(self, items: list[TileDone], kept: list[Lease]) -> list:
+        """Store a rendered batch (complete_many); while the store is unavailable (broker down, disk full) keep
+        the results and the leases (heartbeated) and try again, up to 5 s apart, until it is back: its leases
+        do not expire meanwhile (queue/base.py, "Outages"), so the tiles are stored once, with their attempts
+        unchanged, instead of being rendered again.  Leases lost meanwhile are dropped; a stop re-raises."""
+        wait, said = 0.25, False
+        while True:
+            try:
+                done = self.queue.complete_many(items)
+                if said:
+                    log.warning("%d tiles of job %s stored after the outage", len(items), kept[0].job_id)
+                return done
+            except QueueUnavailable as exc:
+                if self.stop.is_set():
+                    raise
+                if not said:
+                    log.error("%d tiles of job %s could not be stored: %s; keeping them until the store is back",
+                              len(items), kept[0].job_id, exc)
+                    said = True
+                self.stop.wait(wait)
+                wait = min(wait * 2, 5.0)
+                keep = [i for i, x in enumerate(kept) if x.lease_id not in self._lost]
+                items[:] = [items[i] for i in keep]
+                kept[:] = [kept[i] for i in keep]
+                if not items:
+                    return []
 
     def _denoise(self, job_id: str) -> None:
         # A done denoise job: denoise it now, the one costly final image, so that its first request does not

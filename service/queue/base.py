@@ -40,6 +40,16 @@ Semantics (all backends):
   attempts the job fails with the reason.
 * ``release`` gives a lease back without counting the attempt (clean shutdown);
   ``release_worker`` gives back every lease of a worker that died, counting it.
+* **Outages.**  Lease time runs only while the store is heard from.  ``lease``, ``lease_more`` and
+  ``heartbeat`` are the calls workers make all the time (an idle worker polls, a busy one heartbeats); when
+  one of them finds the previous such call longer ago than a third of its own ``lease_seconds``
+  (``SILENCE_SHARE``), every lease held is extended by the silence beyond that third, before anything
+  else.  A broker that nobody could reach for longer than a lease, or a disk so full that no call went
+  through, therefore expires no lease: its holder heartbeats again when the store is back, and the tile's
+  attempts count only failures of the tile itself (an exception in rendering, a worker that died holding
+  it, a lease that expired while other calls were heard).  The price: when no worker at all talks to the
+  store, the lease of a worker that died meanwhile expires that much later (a supervisor releases the
+  leases of the workers it sees die at once, ``release_worker``).
 * Terminal states are ``done``, ``failed``, ``cancelled``; the ``final`` event is
   the last event of a job.
 """
@@ -56,6 +66,10 @@ from ..errors import QueueFull, QueueUnavailable  # part of this interface; defi
 from ..progress import progress_of
 
 TERMINAL = ("done", "failed", "cancelled")
+# A silence of the workers' calls longer than lease_seconds / SILENCE_SHARE does not count against leases
+# (module docstring, "Outages"): workers heartbeat at least twice a lease (Settings), so in normal work the
+# calls are never that far apart, and a lease has at least half of itself left when an outage begins.
+SILENCE_SHARE = 3
 STATUSES = ("queued", "running", "done", "failed", "cancelled")
 
 

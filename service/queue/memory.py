@@ -12,7 +12,7 @@ import threading
 import uuid
 from typing import Any
 
-from .base import Completion, Event, JobRecord, Lease, QueueBackend, QueueFull, TileInfo, now, tile_event
+from .base import SILENCE_SHARE, Completion, Event, JobRecord, Lease, QueueBackend, QueueFull, TileInfo, now, tile_event
 
 
 class _Tile:
@@ -44,6 +44,7 @@ class MemoryQueue(QueueBackend):
         self._seq = itertools.count(1)
         self._gid = 0
         self._bells: dict[str, set] = {}  # role -> ThreadDoorbells waiting (service/doorbell.py)
+        self._heard: float | None = None  # the last lease, lease_more or heartbeat call (base.py, "Outages")
         self._bell_lock = threading.Lock()
 
     def doorbell(self, role: str | None = None):
@@ -74,6 +75,17 @@ class MemoryQueue(QueueBackend):
 
     def _poison(self, tile: _Tile, why: str, t: float) -> None:
         self._finish(tile.job_id, "failed", f"poison tile {tile.idx}: {why} ({tile.attempts} attempts)", t)
+
+    def _hear(self, t: float, lease_seconds: float) -> None:
+        # a worker's call at t: a silence before it longer than its share of the lease does not count against
+        # the leases held (base.py, "Outages")
+        if self._heard is not None:
+            lost = t - self._heard - lease_seconds / SILENCE_SHARE
+            if lost > 0:
+                for x in self._leases.values():
+                    if x.state == "leased":
+                        x.lease_expires += lost
+        self._heard = t if self._heard is None else max(self._heard, t)
 
     def _held(self, lease_id: str) -> _Tile | None:
         tile = self._leases.get(lease_id)
@@ -166,6 +178,7 @@ class MemoryQueue(QueueBackend):
     def lease(self, worker_id, lease_seconds):
         t = now()
         with self._lock:
+            self._hear(t, lease_seconds)
             for ts in list(self._tiles.values()):
                 for x in ts:
                     if x.state == "leased" and x.lease_expires < t and x.attempts >= self.max_attempts:
@@ -198,6 +211,7 @@ class MemoryQueue(QueueBackend):
         # poison), as the SQLite backend takes them: other jobs are never touched
         t = now()
         with self._lock:
+            self._hear(t, lease_seconds)
             job = self._jobs.get(job_id)
             if job is None or job.terminal or n <= 0:
                 return []
@@ -212,11 +226,13 @@ class MemoryQueue(QueueBackend):
             return out
 
     def heartbeat(self, lease_id, lease_seconds):
+        t = now()
         with self._lock:
+            self._hear(t, lease_seconds)
             x = self._held(lease_id)
             if x is None:
                 return False
-            x.lease_expires = now() + lease_seconds
+            x.lease_expires = t + lease_seconds
             return True
 
     def complete(self, lease_id, result, *, rays, samples, data=None, state=None, more=False):

@@ -20,8 +20,10 @@ with ``?prefix=NAME`` on the broker URL to share one Redis between farms):
 ``changes``             a global Stream ``<gid>-0 -> job id`` (capped) that the API's
                         follower reads to wake up open browser streams.
 ``lz``                  sorted set ``job|index`` -> lease expiry (0 = re-queued tile):
-                        the explicit lease records.  ``lid`` / ``lowner`` map lease id ->
-                        tile / worker.
+                        the explicit lease records (the authority on expiry: a silence
+                        moves these, not the tile record's ``exp``).  ``lid`` /
+                        ``lowner`` map lease id -> tile / worker.
+``heard``               when a worker's lease or heartbeat call last ran (base.py, "Outages").
 ``jobs``, ``st:<status>``, ``batchjobs:<id>``, ``live``, ``livepx``, ``batch:<id>``,
 ``donet`` (completion times for the tiles/s metric), ``finalize`` (done jobs whose
 final images the API has not written yet), ``asset:<sha256>`` (uploaded assets).
@@ -183,6 +185,21 @@ local function poison(job_id, idx, attempts, why, t)
   finish(job_id, 'failed', 'poison tile ' .. idx .. ': ' .. why .. ' (' .. I(attempts) .. ' attempts)', t)
 end
 
+-- a worker's lease, lease_more or heartbeat call at t: a silence before it longer than a third
+-- (base.SILENCE_SHARE) of its lease does not count against the leases held (base.py, "Outages")
+local function hear(t, lease_s)
+  local k = P .. 'heard'
+  local last = tonumber(redis.call('GET', k) or '')
+  if last then
+    local lost = t - last - lease_s / 3
+    if lost > 0 then
+      local live = redis.call('ZRANGEBYSCORE', P .. 'lz', '(0', '+inf', 'WITHSCORES')
+      for i = 1, #live, 2 do redis.call('ZADD', P .. 'lz', F(tonumber(live[i + 1]) + lost), live[i]) end
+    end
+  end
+  if not last or t > last then redis.call('SET', k, F(t)) end
+end
+
 -- the tile a lease id holds, if the lease is still held (may be expired but not yet taken)
 local function held(lid)
   local m = redis.call('HGET', P .. 'lid', lid)
@@ -334,6 +351,7 @@ _LEASE_MORE = _LIB + r"""
 local job_id, worker, lease_s = ARGV[4], ARGV[5], tonumber(ARGV[6])
 local n = #ARGV - 6
 local t = now()
+hear(t, lease_s)
 local jk = P .. 'job:' .. job_id
 local j = redis.call('HMGET', jk, 'status', 'priority', 'seq')
 if j[1] ~= 'queued' and j[1] ~= 'running' then return {} end
@@ -386,6 +404,7 @@ return out
 _LEASE = _LIB + r"""
 local worker, lease_s, lid = ARGV[4], tonumber(ARGV[5]), ARGV[6]
 local t = now()
+hear(t, lease_s)
 local lz = P .. 'lz'
 -- expired leases that used every attempt: poison their jobs (the SQLite backend does the same)
 local exp = redis.call('ZRANGEBYSCORE', lz, '-inf', '(' .. F(t))
@@ -450,9 +469,11 @@ return false
 """
 
 _HEARTBEAT = _LIB + r"""
+local t = now()
+hear(t, tonumber(ARGV[5]))
 local job_id, idx, x = held(ARGV[4])
 if not job_id then return 0 end
-x.exp = now() + tonumber(ARGV[5])
+x.exp = t + tonumber(ARGV[5])
 putx(job_id, idx, x)
 redis.call('ZADD', P .. 'lz', F(x.exp), job_id .. '|' .. idx)
 if x.eid then  -- a first pass: its stream entry's idle time restarts too

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from .base import (
+    SILENCE_SHARE,
     Completion,
     Event,
     JobRecord,
@@ -118,6 +119,11 @@ CREATE TABLE IF NOT EXISTS events (
 CREATE UNIQUE INDEX IF NOT EXISTS events_job ON events(job_id, seq);
 -- (the indexes on the tiles' later columns are made after MIGRATIONS have added them to an older store)
 CREATE INDEX IF NOT EXISTS events_time ON events(created_at) WHERE kind = 'tile';
+-- when a worker's lease, lease_more or heartbeat call last reached the store (base.py, "Outages")
+CREATE TABLE IF NOT EXISTS heard (
+    id INTEGER PRIMARY KEY CHECK (id = 0),
+    t REAL NOT NULL
+);
 CREATE TABLE IF NOT EXISTS batches (
     id TEXT PRIMARY KEY,
     created_at REAL NOT NULL,
@@ -377,6 +383,18 @@ class SQLiteQueue(QueueBackend):
                                           "tiles_total": row[1], "rays": row[2], "samples": row[3]}, t)
         return True
 
+    @staticmethod
+    def _hear(db: sqlite3.Connection, t: float, lease_seconds: float) -> None:
+        # a worker's call at t: a silence before it longer than its share of the lease (a full disk, every
+        # process stopped) does not count against the leases held (base.py, "Outages")
+        row = db.execute("SELECT t FROM heard WHERE id = 0").fetchone()
+        if row is not None:
+            lost = t - row[0] - lease_seconds / SILENCE_SHARE
+            if lost > 0:
+                db.execute("UPDATE tiles SET lease_expires = lease_expires + ? WHERE state = 'leased'", (lost,))
+        db.execute("INSERT INTO heard (id, t) VALUES (0, ?) ON CONFLICT (id) DO UPDATE SET t = MAX(t, excluded.t)",
+                   (t,))
+
     def _poison(self, db: sqlite3.Connection, job_id: str, idx: int, attempts: int, why: str, t: float) -> None:
         self._finish_job(db, job_id, "failed", f"poison tile {idx}: {why} ({attempts} attempts)", t)
 
@@ -503,6 +521,7 @@ class SQLiteQueue(QueueBackend):
         t = now()
         lease_id = uuid.uuid4().hex
         with self._tx(durable=False) as db:
+            self._hear(db, t, lease_seconds)
             for job_id, idx, attempts, error in db.execute(
                 "SELECT job_id, idx, attempts, error FROM tiles WHERE state = 'leased' AND lease_expires < ? "
                 "AND attempts >= ?",
@@ -542,6 +561,7 @@ class SQLiteQueue(QueueBackend):
         if n <= 0:
             return out
         with self._tx(durable=False) as db:
+            self._hear(db, t, lease_seconds)
             status = db.execute("SELECT status FROM jobs WHERE id = ?", (job_id,)).fetchone()
             if status is None or status[0] not in ("queued", "running"):
                 return out
@@ -564,16 +584,14 @@ class SQLiteQueue(QueueBackend):
         return out
 
     def heartbeat(self, lease_id: str, lease_seconds: float) -> bool:
-        with self._tx(durable=False) as db:
-            cur = db.execute("UPDATE tiles SET lease_expires = ? WHERE lease_id = ? AND state = 'leased'",
-                             (now() + lease_seconds, lease_id))
-            return cur.rowcount == 1
+        return self.heartbeat_many([lease_id], lease_seconds)[0]
 
     def heartbeat_many(self, lease_ids: list[str], lease_seconds: float) -> list[bool]:
-        t = now() + lease_seconds
         with self._tx(durable=False) as db:
+            t = now()
+            self._hear(db, t, lease_seconds)
             return [db.execute("UPDATE tiles SET lease_expires = ? WHERE lease_id = ? AND state = 'leased'",
-                               (t, i)).rowcount == 1 for i in lease_ids]
+                               (t + lease_seconds, i)).rowcount == 1 for i in lease_ids]
 
     def complete(self, lease_id: str, result: bytes, *, rays: int, samples: int, data: dict | None = None,
                  state: bytes | None = None, more: bool = False) -> Completion:

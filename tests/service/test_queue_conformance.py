@@ -261,16 +261,55 @@ def test_complete_many_stores_a_batch_like_complete(q):
     assert q.events("a")[-1].kind == "final" and q.complete_many([]) == []
 
 
+def _heard_from_others(q):
+    # another worker's call reaches the store, as an idle worker's poll does (its lease of 30 s makes a silence
+    # before it of 10 s its own share, base.py "Outages": the store was up, and lease time ran)
+    q.heartbeat("no-such-lease", 30)
+
+
 def test_expired_poison_tile_fails_job(q, clock):
     make(q, "a", 2)
     for attempt in range(3):
         l = q.lease("w", 0.01)  # nothing here needs it held: it may expire as soon as it likes
         assert l.index == 0 and l.attempts == attempt + 1
         clock.advance(0.03)
+        _heard_from_others(q)
     assert q.lease("w", 30) is None  # poisoned instead of leased a 4th time; tile 1 dropped with the job
     job = q.get_job("a")
     assert job.status == "failed" and "poison tile 0" in job.error and "3 attempts" in job.error
     assert q.events("a")[-1].kind == "final"
+
+
+def test_an_outage_longer_than_the_lease_costs_no_attempt(q, clock):
+    # no worker's call reached the store (the broker was down, the disk full) for longer than the lease, twice:
+    # the lease is still held each time the store is back, its holder keeps it, and the tile's attempts count
+    # only failures of the tile itself
+    make(q, "a", 1)
+    l1 = q.lease("w1", clock.lease)
+    for _ in range(2):
+        clock.advance(clock.lease * 1.5)  # silence: no lease, lease_more or heartbeat went through
+        assert q.lease("w2", clock.lease) is None  # the first call after it: the silence did not expire the lease
+        assert q.lease_more("w2", clock.lease, "a", 1) == []
+        assert q.heartbeat(l1.lease_id, clock.lease)
+    c = q.complete(l1.lease_id, b"ok", rays=1, samples=1)
+    assert c.accepted and c.job_done
+    assert [t.attempts for t in q.tiles("a")] == [1]
+    assert [e.data["attempts"] for e in q.events("a") if e.kind == "tile"] == [1]
+
+
+def test_a_silent_holders_lease_expires_while_other_workers_are_heard(q, clock):
+    # the holder is silent (it died on another machine) while an idle worker polls: the lease expires as ever,
+    # and the retake counts the attempt
+    make(q, "a", 1)
+    l1 = q.lease("w1", clock.lease)
+    l2 = None
+    for _ in range(18):  # polls a sixth of the lease apart, for up to three leases
+        clock.advance(clock.lease / 6)
+        l2 = q.lease("w2", clock.lease)
+        if l2 is not None:
+            break
+    assert l2 is not None and l2.index == l1.index and l2.attempts == 2
+    assert not q.heartbeat(l1.lease_id, clock.lease)
 
 
 def test_fail_retries_then_poisons(q):

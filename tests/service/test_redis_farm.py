@@ -225,6 +225,44 @@ def test_restart_redis_mid_job(farm):
     q.close()
 
 
+def test_a_broker_outage_longer_than_the_lease_costs_no_attempt(farm):
+    # Redis down twice for longer than the lease (3 s) while a worker holds a one-tile job's tile: when the broker
+    # is back the lease is still the holder's (another worker's lease call, made first, takes nothing), the tile
+    # is rendered and stored once with attempts 1, and the image is the renderer's
+    api = farm.start_api()
+    scene = tiny_scene(48, 32)
+    jid = submit(api, scene, tile_size=64)
+    slow = {"TESSERA_TEST_TILE_DELAY": "5"}  # holds the lease across the outages (or stores it after them)
+    farm.start_worker("machine-b", slow)
+    farm.start_worker("machine-c", slow)
+    farm.wait_ready("machine-b", "machine-c")
+    q = farm.queue()
+    deadline = time.monotonic() + 60
+    while not _held_by(q, jid):
+        assert time.monotonic() < deadline, "the tile was never leased"
+        time.sleep(0.02)
+    lease_seconds = float(FAST["TESSERA_LEASE_SECONDS"])
+    for _ in range(2):
+        farm.redis.kill()
+        time.sleep(lease_seconds * 1.5)  # the outage itself: no worker reaches the broker for longer than a lease
+        farm.redis.start()
+        sec, usec = q.r.time()
+        back = sec + usec / 1e6
+        assert q.lease("machine-d", lease_seconds) is None  # the first lease call after it: nothing expired
+        while True:  # the holder's heartbeat goes through again (its lease runs from then), or the tile is stored
+            exp = q.r.zscore(q._k("lz"), f"{jid}|0")
+            if exp is None or exp >= back + lease_seconds:
+                break
+            assert time.monotonic() < deadline + 60, "the holder never heartbeat again"
+            time.sleep(0.02)
+    job = api.wait_job(jid, timeout=90)
+    assert job["status"] == "done", job
+    assert [t.attempts for t in q.tiles(jid)] == [1]
+    assert [e.data["attempts"] for e in q.events(jid, 0, 100) if e.kind == "tile"] == [1]
+    assert_bit_identical(api, jid, reference(scene))
+    q.close()
+
+
 @pytest.mark.parametrize("command", ["serve", "worker"])
 def test_unreachable_broker_is_a_clear_error(tmp_path, command):
     url = f"redis://127.0.0.1:{free_port()}/0"  # nothing listens there
