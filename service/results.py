@@ -22,10 +22,12 @@ from __future__ import annotations
 import fcntl
 import os
 import shutil
+import struct
 import tempfile
 import threading
 import time
 import uuid
+import zlib
 from collections import OrderedDict
 from contextlib import contextmanager
 from pathlib import Path
@@ -33,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from renderer.film import Film, heatmap_gray, heatmap_palette
-from renderer.imageio import encode, read_exr_channels, write_exr
+from renderer.imageio import encode, read_exr_channels, to_srgb8, write_exr
 from renderer.wavefront import AOV_CHANNELS
 
 from . import tileblob
@@ -82,14 +84,64 @@ def exr_bytes(rgb: np.ndarray, channels: dict[str, np.ndarray]) -> bytes:
         return path.read_bytes()
 
 
+# Rows of an 8-bit image converted and compressed at a time (png_bytes, ppm_bytes): about this many pixels, so
+# encoding a 4096x4096 image takes a few MB besides its output, not the 50 MB of its 8-bit copy and the encoder's
+# own buffers (ten partial reads at once of such jobs took the API past 1.2 GB).
+BAND_PIXELS = 1 << 18
+# zlib level 1, as renderer.imageio writes PNGs: a 512x384 render in 22 ms instead of 55 ms, 10% larger
+PNG_LEVEL = 1
+
+
+def _bands(height: int, width: int):
+    step = max(1, BAND_PIXELS // max(width, 1))
+    for y0 in range(0, height, step):
+        yield y0, min(height, y0 + step)
+
+
+def _chunk(kind: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+
+def png_bytes(width: int, height: int, channels: int, band) -> bytes:
+    """Return an 8-bit PNG (`channels` 1: grey, 3: RGB) whose rows [y0, y1) are ``band(y0, y1)`` (uint8 (y1 - y0,
+    width, channels)), converted and compressed a band at a time.  Every row is stored with the "up" filter
+    (its difference from the row above), which compresses renders about as well as libpng's choice."""
+    z = zlib.compressobj(PNG_LEVEL)
+    out = [b"\x89PNG\r\n\x1a\n",
+           _chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2 if channels == 3 else 0, 0, 0, 0))]
+    above = np.zeros((1, width * channels), np.uint8)
+    for y0, y1 in _bands(height, width):
+        rows = np.ascontiguousarray(band(y0, y1), np.uint8).reshape(y1 - y0, width * channels)
+        filtered = np.empty((y1 - y0, 1 + width * channels), np.uint8)
+        filtered[:, 0] = 2  # "up"
+        np.subtract(rows, np.concatenate([above, rows[:-1]]), out=filtered[:, 1:])
+        above = rows[-1:].copy()
+        data = z.compress(filtered.tobytes())
+        if data:
+            out.append(_chunk(b"IDAT", data))
+    out.append(_chunk(b"IDAT", z.flush()))
+    out.append(_chunk(b"IEND", b""))
+    return b"".join(out)
+
+
+def ppm_bytes(width: int, height: int, band) -> bytes:
+    """Return a binary PPM (P6) whose rows [y0, y1) are ``band(y0, y1)`` (uint8 (y1 - y0, width, 3))."""
+    out = [b"P6\n%d %d\n255\n" % (width, height)]
+    for y0, y1 in _bands(height, width):
+        out.append(np.ascontiguousarray(band(y0, y1), np.uint8).tobytes())
+    return b"".join(out)
+
+
 def render_kind(film: Film, max_samples: int, kind: str, denoised: np.ndarray | None = None) -> bytes:
     """Return the encoded image `kind` of `film`; image.* show `denoised` (h, w, 3) instead of the raw render
-    when given (raw.* and the raw.R/G/B channels of image-aovs.exr keep the raw one)."""
+    when given (raw.* and the raw.R/G/B channels of image-aovs.exr keep the raw one).  8-bit images are encoded
+    a band of rows at a time (png_bytes): what one image takes besides the film is a few MB at any size."""
     beauty = film.rgb if denoised is None else denoised
-    if kind in ("image.png", "raw.png"):
-        return encode("png", beauty if kind == "image.png" else film.rgb)
-    if kind in ("image.ppm", "raw.ppm"):
-        return encode("ppm", beauty if kind == "image.ppm" else film.rgb)
+    w, h = film.width, film.height
+    if kind in ("image.png", "raw.png", "image.ppm", "raw.ppm"):
+        src = beauty if kind.startswith("image.") else film.rgb
+        band = lambda y0, y1: to_srgb8(src[y0:y1])  # noqa: E731
+        return png_bytes(w, h, 3, band) if kind.endswith(".png") else ppm_bytes(w, h, band)
     if kind in ("image.exr", "raw.exr"):
         plain = {k: v for k, v in film.exr_channels().items() if k not in AOV_NAMES}
         return exr_bytes(beauty if kind == "image.exr" else film.rgb, plain)
@@ -99,9 +151,9 @@ def render_kind(film: Film, max_samples: int, kind: str, denoised: np.ndarray | 
             channels.update({"raw.R": film.rgb[..., 0], "raw.G": film.rgb[..., 1], "raw.B": film.rgb[..., 2]})
         return exr_bytes(beauty, channels)
     if kind == "heatmap.png":
-        return encode("gray.png", heatmap_palette(film.samples, film.capped, max_samples))
+        return png_bytes(w, h, 3, lambda y0, y1: heatmap_palette(film.samples[y0:y1], film.capped[y0:y1], max_samples))
     if kind == "heatmap-gray.png":  # the classic supersampling image: rays * 255 / max rays, clamped
-        return encode("gray.png", heatmap_gray(film.samples, 255.0 / max(max_samples, 1)))
+        return png_bytes(w, h, 1, lambda y0, y1: heatmap_gray(film.samples[y0:y1], 255.0 / max(max_samples, 1)))
     if kind == "heatmap.exr":
         s = film.samples.astype(np.float32)
         return encode("exr", np.repeat(s[..., None], 3, axis=2))
@@ -231,6 +283,9 @@ class Films:
         self.max_pixels = max_pixels
         self._lock = threading.Lock()
         self._jobs: OrderedDict[str, _PartialEntry] = OrderedDict()
+        self.encodes = 0  # images encoded (not served from the cache): what concurrent reads of one state share
+        # EXR files are written whole (every channel as float in one buffer, several times the film): one at a time
+        self._exr = threading.Lock()
 
     def _entry(self, job: JobRecord) -> _PartialEntry:
         with self._lock:
@@ -321,7 +376,12 @@ class Films:
             if cached is not None and cached[0] == entry.version:
                 return cached[1], n, True
             top = entry.top or int(entry.film.samples.max(initial=1))
-            data = render_kind(entry.film, top, kind)
+            if kind.endswith(".exr"):
+                with self._exr:
+                    data = render_kind(entry.film, top, kind)
+            else:
+                data = render_kind(entry.film, top, kind)
+            self.encodes += 1
             entry.encoded[kind] = (entry.version, data)
             return data, n, False
 
@@ -355,6 +415,9 @@ class _PartialEntry:
         self.top = max(self.top, max_samples)
         self.added[index] = passes
         self.version += 1
+        # images encoded from the film as it was are dropped: one per kind of the current state is kept (the error
+        # statistics stay, reused for a while across states: Films.error_stats)
+        self.encoded = {k: v for k, v in self.encoded.items() if k == "error-stats"}
 
     def _decay(self, index: int, n0, e0, n1, e1) -> None:
         # the pixels that took more samples since: how fast their estimate fell, log(e0 / e1) / log(n1 / n0).
