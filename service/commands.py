@@ -262,10 +262,10 @@ def cmd_worker(args) -> int:
     queue = _open_queue_or_exit(settings)
     if queue is None:
         return 2
-    if args.workers <= 1:
+    if args.workers <= 1 and not settings.worker_max_rss:  # a worker with a memory budget needs a supervisor
         queue.close()
         return run_worker(settings)
-    sup = Supervisor(settings, args.workers, queue=queue)
+    sup = Supervisor(settings, max(args.workers, 1), queue=queue)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
     signal.signal(signal.SIGINT, lambda *a: stop.set())

@@ -1,7 +1,10 @@
 """Doorbells: how the API and the workers of one queue wake each other at once instead of at their next poll.
 
-Two audiences wait for news.  Idle *workers* wait for work: the API rings them when it stores a job (or a
+Three audiences wait for news.  Idle *workers* wait for work: the API rings them when it stores a job (or a
 worker gives tiles back).  The *api* waits for changes to stream: a worker rings it when it has stored tiles.
+The *leases* audience is every worker's heartbeat thread: the API rings it when it takes leases away (a job
+cancelled), and each worker heartbeats at once, learns which of its leases are gone and stops their render at
+the next wavefront instead of at its next heartbeat.
 A process that waits calls ``wait(timeout)``, which returns as soon as its audience is rung, or after
 `timeout` (every waiter still polls the queue then: a ring is a hint that saves the wait, never the only way
 news arrives, so a lost ring costs at most one poll interval).
@@ -31,7 +34,7 @@ from pathlib import Path
 
 log = logging.getLogger("tessera.doorbell")
 
-AUDIENCES = ("workers", "api")
+AUDIENCES = ("workers", "api", "leases")
 
 
 class Doorbell:
@@ -47,7 +50,7 @@ class Doorbell:
         self._woken = threading.Event()
 
     def ring(self, audience: str) -> None:
-        """Wake every process waiting as `audience` ("workers" or "api")."""
+        """Wake every process waiting as `audience` ("workers", "api" or "leases")."""
 
     def wait(self, timeout: float) -> bool:
         """Block until this waiter is rung (or interrupted) or `timeout` seconds pass; return whether it was."""

@@ -95,6 +95,10 @@ class Settings(BaseSettings):
                                       "pyramids and tables, volume bounds) the workers keep in <data>/compiled, "
                                       "shared between them and across jobs (renderer/compilecache.py); the API "
                                       "removes the least recently used beyond this")
+    worker_max_rss: int = Field(default=0, ge=0, description="bytes of resident memory (e.g. 2G, 1500M) past which "
+                                "a worker is recycled: after the batch it renders it exits, and its supervisor starts a "
+                                "fresh one at once, so what a costly job took (a large mesh or texture) goes back to "
+                                "the system; 0: never. `tessera worker` runs its worker under a supervisor when set")
     stage_log: Path | None = Field(default=None, description="append one JSON line per stage of every job's path "
                                    "(admission, lease, compile, trace, store, final images) to this file, from the "
                                    "API and every worker: what bench/bench_service.py reads (service/stagelog.py)")
@@ -111,6 +115,20 @@ class Settings(BaseSettings):
     def _queue_backend(cls, v):
         if v not in QUEUE_BACKENDS:
             raise ValueError(f"queue_backend {v!r}: must be one of {', '.join(QUEUE_BACKENDS)}")
+        return v
+
+    @field_validator("worker_max_rss", mode="before")
+    @classmethod
+    def _byte_size(cls, v):
+        # bytes, or a number with a K, M or G suffix (powers of 1024)
+        if isinstance(v, str):
+            text = v.strip().upper().removesuffix("B").removesuffix("I")
+            scale = {"K": 1 << 10, "M": 1 << 20, "G": 1 << 30}.get(text[-1:], 1)
+            num = text[:-1] if scale > 1 else text
+            try:
+                return int(float(num) * scale) if num.isascii() else v
+            except (ValueError, OverflowError):
+                raise ValueError(f"worker_max_rss {v!r}: expected bytes, e.g. 2147483648, 2G or 1500M") from None
         return v
 
     @field_validator("log_level", mode="before")

@@ -72,6 +72,29 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+# The exit code of a worker that ends itself because its resident memory grew past settings.worker_max_rss: its
+# supervisor starts a fresh one at once and does not count it as a failure.
+RECYCLE_EXIT = 75
+
+
+def resident_bytes() -> int:
+    """This process's resident memory now (0 where /proc is not available)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+def _trim_heap() -> None:
+    # give the C heap's free pages back to the system (glibc): a job's large arrays, once freed, otherwise stay
+    # resident in the heap for the next job to reuse
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
 # A batch holds at most this fraction of its job's tiles, so that every job is shared by at least two workers
 # (a small job finishes in half the time when two workers are idle) and reaches the browser in steps.
 SHARE_OF_JOB = 2
@@ -101,9 +124,11 @@ class Worker:
         self.assets = self.queue.asset_store(settings.assets_dir)
         self.resolver = make_resolver(settings, self.assets)
         self.bell = self.queue.doorbell("workers")  # rung by the API when there is new work (service/doorbell.py)
-        self.stop = _StopEvent(self.bell.interrupt)
+        self.lease_bell = self.queue.doorbell("leases")  # rung by the API when it takes leases away (a cancel)
+        self.stop = _StopEvent(self._interrupt)
         self.tiles_rendered = 0
         self.batches_rendered = 0
+        self.recycle = False  # set when the worker ended itself past settings.worker_max_rss (run_worker's exit code)
         self._scenes: OrderedDict[str, Scene] = OrderedDict()
         self._options: dict[str, dict] = {}  # job id -> render options (service.rendering.render_options)
         self._denoised: set[str] = set()  # the jobs among them that are denoised
@@ -115,7 +140,6 @@ class Worker:
         self._lost: set[str] = set()  # lease ids the queue no longer lets this worker hold
         self._render_batch = batch_of(self.render_fn)
         self._render_passes = passes_of(self.render_fn)
-        self._hb_wake = threading.Event()
         self._hb_outage: str | None = None  # why the last heartbeat failed (None: it went through)
         self._hb_thread = threading.Thread(target=self._heartbeat_loop, name="heartbeat", daemon=True)
         if settings.stage_log and not stagelog.enabled():
@@ -130,9 +154,11 @@ class Worker:
             # after a failed beat, try again soon: the first call that reaches the store again ends the outage
             # for this worker's leases (queue/base.py, "Outages"), and a lease has only part of itself left then
             wait = self.settings.heartbeat_seconds if self._hb_outage is None else min(self.settings.heartbeat_seconds, 0.5)
-            self._hb_wake.wait(wait)
-            self._hb_wake.clear()
-            self.heartbeat_once()
+            # a ring: the API took leases away (a cancel), so beat now; a lost lease stops its render at the next
+            # wavefront (should_abort), and the worker leases its next batch within about a wavefront's time
+            self.lease_bell.wait(wait)
+            if not self.stop.is_set():
+                self.heartbeat_once()
 
     def heartbeat_once(self) -> None:
         """Extend every held lease (one queue call for the batch); mark the ones the queue refuses as lost."""
@@ -155,6 +181,11 @@ class Worker:
         for lease_id, ok in zip(ids, alive):
             if not ok and lease_id in self._held:
                 self._lost.add(lease_id)
+
+    def _interrupt(self) -> None:
+        # a stop: end both waits at once (the loop's wait for work, the heartbeat thread's for its next beat)
+        self.bell.interrupt()
+        self.lease_bell.interrupt()
 
     def _aborter(self, leases: list[Lease]):
         # return should_abort for a render of `leases`: on a stop, or once every one of them is lost
@@ -179,6 +210,7 @@ class Worker:
         idle = self.settings.poll_seconds
         log.info("worker %s started", self.worker_id)
         outage: str | None = None
+        busy = False
         while not self.stop.is_set():
             t_lease = time.monotonic()
             try:
@@ -198,15 +230,37 @@ class Worker:
                 log.exception("lease failed")
                 lease = None
             if lease is None:
+                if busy:  # the work is done for now: what it freed goes back to the system
+                    _trim_heap()
+                    busy = False
                 if not self.bell.wait(idle):  # nothing rang: poll less often (expired leases, another API)
                     idle = min(idle * 1.5, self.settings.poll_seconds * 10)
                 continue
             idle = self.settings.poll_seconds
+            busy = True
             batch = self._fill_batch(lease)
             stagelog.record(lease.job_id, "lease", t_lease, time.monotonic(), len(batch))
             self.process_batch(batch)
+            if self.over_budget():
+                self.recycle = True
+                break
         self.bell.close()
+        self.lease_bell.close()
         log.info("worker %s stopped after %d tiles", self.worker_id, self.tiles_rendered)
+
+    def over_budget(self) -> bool:
+        """Whether this worker should end itself now (it holds no lease between batches) to be started afresh: its
+        resident memory, after the free heap is trimmed, is past settings.worker_max_rss (0: no budget)."""
+        budget = self.settings.worker_max_rss
+        if not budget or resident_bytes() <= budget:
+            return False
+        _trim_heap()
+        rss = resident_bytes()
+        if rss <= budget:
+            return False
+        log.warning("worker %s is recycled: its resident memory (%d MiB) is past worker_max_rss (%d MiB)",
+                    self.worker_id, rss >> 20, budget >> 20)
+        return True
 
     def step(self) -> int:
         """Lease one batch and render it (no heartbeat thread: for tests and tools); return its tile count (0:
@@ -534,6 +588,7 @@ class Supervisor:
         self.failures: list[int] = [0] * n
         self.next_start: list[float] = [0.0] * n
         self.restarts = 0
+        self.recycles = 0  # workers that ended themselves past settings.worker_max_rss (not failures)
         self.exits: list[tuple[float, int | None]] = []  # (monotonic time, exit code) of recent worker exits
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._monitor, name="supervisor", daemon=True)
@@ -609,6 +664,14 @@ class Supervisor:
                     if rc is None:
                         continue
                     wid = self.ids[slot]
+                    if rc == RECYCLE_EXIT:  # past its memory budget, between batches: a fresh one now, no failure
+                        log.info("worker %s recycled (worker_max_rss); starting a fresh one", wid)
+                        self.recycles += 1
+                        self.procs[slot] = None
+                        self.next_start[slot] = time.monotonic()
+                        if self.queue.release_worker(wid, "worker process recycled"):  # it holds none: a safeguard
+                            self.bell.ring("workers")
+                        continue
                     log.warning("worker %s exited with code %s; restarting", wid, rc)
                     self.exits = self.exits[-50:] + [(time.monotonic(), rc)]
                     if self.queue.release_worker(wid, f"worker process exited with code {rc}"):
@@ -684,7 +747,7 @@ def run_worker(settings: Settings, nonce: str | None = None, parent: int | None 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     worker.run()
-    return 0
+    return RECYCLE_EXIT if worker.recycle else 0
 
 
 def main(argv: list[str] | None = None) -> int:

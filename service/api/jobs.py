@@ -220,9 +220,13 @@ async def continue_job(job_id: str, request: Request, settings: Settings = Depen
 
 
 @router.post("/{job_id}/cancel", response_model=JobPublic, dependencies=[Depends(require_token)])
-async def cancel_job(job_id: str, queue: QueueBackend = Depends(get_queue)):
+async def cancel_job(job_id: str, request: Request, queue: QueueBackend = Depends(get_queue)):
     await _job(queue, job_id)
-    return job_public(await run_in_threadpool(queue.cancel_job, job_id))
+    job = await run_in_threadpool(queue.cancel_job, job_id)
+    # the workers rendering its tiles heartbeat now, learn that their leases are gone and stop at the next
+    # wavefront, instead of at their next heartbeat (service/doorbell.py, "leases")
+    request.app.state.bell.ring("leases")
+    return job_public(job)
 
 
 @router.delete("/{job_id}", status_code=204, dependencies=[Depends(require_token)])

@@ -566,6 +566,32 @@ def test_cancel_stops_a_batch_promptly(server_factory):
     assert _db_rows(srv.data_dir, "SELECT tiles_done FROM jobs WHERE id = ?", (jid,))[0][0] == 4
 
 
+def test_cancel_reaches_a_running_render_at_once_not_at_the_next_heartbeat(server_factory):
+    # heartbeats 20 s apart: a worker that learnt of the cancel only from its next heartbeat would render on for
+    # up to 20 s; the API's ring makes it heartbeat now, and it stops at the next wavefront and leases the job
+    # queued behind (the time from the cancel to that lease is bench/limits.py's figure, at the defaults)
+    from svc_helpers import wait_busy
+
+    scene = tiny_scene(128, 128, sampling={"mode": "uniform", "spp": 256, "seed": 2})  # one tile, 256 wavefronts
+    srv = server_factory(workers=1, env={"TESSERA_LEASE_SECONDS": "60", "TESSERA_HEARTBEAT_SECONDS": "20"})
+    (worker,) = srv.worker_pids()
+    with srv.client() as c:
+        big = c.post("/v1/jobs", json={"scene": scene, "tile_size": 128}).json()["id"]
+        deadline = time.monotonic() + 60
+        while not c.get(f"/v1/jobs/{big}/tiles", params={"state": "leased"}).json():
+            assert time.monotonic() < deadline, "the tile was never leased"
+            time.sleep(0.02)
+        wait_busy(worker, 1.0)  # inside the render
+        small = c.post("/v1/jobs", json={"scene": tiny_scene(8, 8), "tile_size": 8}).json()["id"]
+        assert c.get(f"/v1/jobs/{small}").json()["status"] == "queued"  # behind the big one
+        assert c.post(f"/v1/jobs/{big}/cancel").json()["status"] == "cancelled"
+        done = srv.wait_job(small, timeout=60)
+        cancelled = c.get(f"/v1/jobs/{big}").json()
+    assert done["status"] == "done"
+    waited = done["started_at"] - cancelled["finished_at"]  # the store's clock, both
+    assert 0 <= waited < 5, waited
+
+
 # ------------------------------------------------------------------ a store damaged in the middle of the file
 
 

@@ -1,0 +1,47 @@
+"""A worker whose resident memory grew past TESSERA_WORKER_MAX_RSS is recycled after its batch: it exits between
+batches and its supervisor starts a fresh one at once, without counting a failure or costing the tile an
+attempt."""
+
+from __future__ import annotations
+
+import time
+
+from service.queue.memory import MemoryQueue
+from service.rendering import fake_render
+from service.settings import Settings
+from service.worker import Worker, resident_bytes
+from svc_helpers import tiny_scene
+
+
+def test_the_budget_is_read_as_bytes_or_with_a_suffix_and_compared_with_the_resident_memory(tmp_path):
+    assert Settings(worker_max_rss="1500M").worker_max_rss == 1500 << 20
+    assert Settings(worker_max_rss="2G").worker_max_rss == 2 << 30
+    assert resident_bytes() > 1 << 20
+    roomy = Worker(Settings(data_dir=tmp_path, worker_max_rss=resident_bytes() * 64), queue=MemoryQueue(),
+                   render_fn=fake_render)
+    tight = Worker(Settings(data_dir=tmp_path, worker_max_rss="1M"), queue=MemoryQueue(), render_fn=fake_render)
+    off = Worker(Settings(data_dir=tmp_path), queue=MemoryQueue(), render_fn=fake_render)
+    assert not roomy.over_budget() and tight.over_budget() and not off.over_budget()
+
+
+def test_a_worker_past_its_memory_budget_is_recycled_after_each_batch(server_factory):
+    # a budget of 1 MiB: every worker is past it after its first batch (one tile here), so each tile is rendered by
+    # a fresh worker process
+    env = {"TESSERA_RENDERER": "fake", "TESSERA_WORKER_MAX_RSS": "1M", "TESSERA_BATCH_TILES": "1"}
+    srv = server_factory(workers=1, env=env)
+    first = set(srv.worker_pids())
+    with srv.client() as c:
+        jid = c.post("/v1/jobs", json={"scene": tiny_scene(48, 16), "tile_size": 16}).json()["id"]  # 3 tiles
+        job = srv.wait_job(jid)
+        tiles = c.get(f"/v1/jobs/{jid}/tiles").json()
+        deadline = time.monotonic() + 60
+        while srv.log.read_text().count("is recycled: its resident memory") < 3:
+            assert time.monotonic() < deadline, srv.log.read_text()[-3000:]
+            time.sleep(0.05)
+        srv.wait_workers(1)  # the supervisor started the next one at once
+        health = c.get("/healthz").json()
+    assert job["status"] == "done", job
+    assert [t["attempts"] for t in tiles] == [1, 1, 1], tiles  # between batches: no tile lost or retried
+    assert first.isdisjoint(srv.worker_pids())
+    assert health["status"] == "ok", health  # recycling is not "workers keep dying"
+    assert "exited with code" not in srv.log.read_text()
