@@ -141,6 +141,7 @@ class Worker:
         self._render_batch = batch_of(self.render_fn)
         self._render_passes = passes_of(self.render_fn)
         self._hb_outage: str | None = None  # why the last heartbeat failed (None: it went through)
+        self._releasing: dict[str, Lease] = {}  # leases to give back once the store takes calls again
         self._hb_thread = threading.Thread(target=self._heartbeat_loop, name="heartbeat", daemon=True)
         if settings.stage_log and not stagelog.enabled():
             stagelog.configure(settings.stage_log)
@@ -162,7 +163,8 @@ class Worker:
 
     def heartbeat_once(self) -> None:
         """Extend every held lease (one queue call for the batch); mark the ones the queue refuses as lost."""
-        ids = [i for i in list(self._held) if i not in self._lost]
+        releasing = list(self._releasing)
+        ids = [i for i in list(self._held) if i not in self._lost and i not in self._releasing] + releasing
         if not ids:
             return
         try:
@@ -179,8 +181,28 @@ class Worker:
             log.warning("heartbeats go through again")
             self._hb_outage = None
         for lease_id, ok in zip(ids, alive):
-            if not ok and lease_id in self._held:
+            if lease_id in self._releasing:
+                if not ok:
+                    self._releasing.pop(lease_id, None)
+            elif not ok and lease_id in self._held:
                 self._lost.add(lease_id)
+        self._release_pending()
+
+    def _release_pending(self) -> None:
+        # give back the leases a store outage kept this worker from releasing (held, i.e. heartbeated, until then:
+        # left to expire, each would cost its tile an attempt)
+        given = 0
+        for lease_id in list(self._releasing):
+            try:
+                self.queue.release(lease_id)
+            except QueueUnavailable:
+                break
+            except Exception:
+                log.exception("release failed")
+            self._releasing.pop(lease_id, None)
+            given += 1
+        if given:
+            self.bell.ring("workers")
 
     def _interrupt(self) -> None:
         # a stop: end both waits at once (the loop's wait for work, the heartbeat thread's for its next beat)
@@ -330,8 +352,10 @@ class Worker:
             try:
                 self.queue.release(x.lease_id)
             except QueueUnavailable as exc:
-                log.warning("could not give back %d tiles of job %s (their leases expire instead): %s",
-                            len(mine) - i, x.job_id, exc)
+                log.warning("could not give back %d tiles of job %s yet (they are given back when the store takes "
+                            "calls again): %s", len(mine) - i, x.job_id, exc)
+                for y in mine[i:]:
+                    self._releasing[y.lease_id] = y
                 break
             except Exception:
                 log.exception("release failed")

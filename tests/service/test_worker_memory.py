@@ -45,3 +45,47 @@ def test_a_worker_past_its_memory_budget_is_recycled_after_each_batch(server_fac
     assert first.isdisjoint(srv.worker_pids())
     assert health["status"] == "ok", health  # recycling is not "workers keep dying"
     assert "exited with code" not in srv.log.read_text()
+
+
+# ------------------------------------------------------------------ a store outage while a batch is rendered
+
+
+def test_a_batch_the_store_cannot_take_is_kept_and_stored_once_it_is_back(tmp_path):
+    # the store refuses the batch's results (a broker down, a full disk): the worker keeps them and its leases,
+    # and stores them when the store is back, so the tile is stored once with attempts 1 instead of being given
+    # back to render again
+    import json
+    import threading
+
+    from service.queue import QueueUnavailable
+
+    class Outage(MemoryQueue):
+        def __init__(self):
+            super().__init__()
+            self.down = threading.Event()
+            self.refused = 0
+
+        def complete_many(self, items):
+            if self.down.is_set():
+                self.refused += 1
+                raise QueueUnavailable("the job store is unavailable (test)")
+            return super().complete_many(items)
+
+    q = Outage()
+    q.create_job("a", scene_json=json.dumps(tiny_scene(16, 16)), name="a", priority=0, width=16, height=16,
+                 tile_size=8, tiles=[{"index": i, "x0": i % 2 * 8, "y0": i // 2 * 8, "x1": i % 2 * 8 + 8,
+                                      "y1": i // 2 * 8 + 8} for i in range(4)])
+    w = Worker(Settings(data_dir=tmp_path, renderer="fake"), queue=q, render_fn=fake_render)
+    q.down.set()
+    t = threading.Thread(target=w.step)
+    t.start()
+    deadline = time.monotonic() + 60
+    while q.refused < 2:  # refused, and tried again
+        assert time.monotonic() < deadline and t.is_alive()
+        time.sleep(0.01)
+    q.down.clear()
+    t.join(60)
+    stored = [x for x in q.tiles("a") if x.state == "done"]
+    assert stored and all(x.attempts == 1 for x in stored)
+    assert q.get_job("a").tiles_done == len(stored)
+    assert not [x for x in q.tiles("a") if x.state != "done" and x.attempts]  # none given back counted

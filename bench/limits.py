@@ -1,0 +1,205 @@
+"""What the service's limits cost, this checkout beside a baseline revision, each on real `tessera serve` processes:
+
+* the API's peak resident memory while ten clients read ``image.png?partial=1`` of ten queued 4096x4096 jobs at
+  once (VmHWM of the API process, which runs no worker), and its resident memory before;
+* the time from a cancel to the worker's next lease: one worker renders a one-tile job (128x128, 256 spp, one
+  wavefront per sample), a small job waits behind it, the big one is cancelled, and the figure is the small job's
+  ``started_at`` minus the big one's ``finished_at`` (the store's clock, both), at the default heartbeat (2 s).
+
+    .venv/bin/python -m bench.limits [--baseline REV] [--reps N] [--no-write]
+
+The baseline is checked out as in the speed suite (``bench/out/baseline-SHA``).  Writes the ``limits`` section
+of bench/RESULTS.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import httpx
+
+from bench import common as C
+
+DEFAULT_BASELINE = "0537c63"  # the revision before bounded partial reads and cancel rings
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _proc_kib(pid: int, field: str) -> int:
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith(field + ":"):
+            return int(line.split()[1])
+    return 0
+
+
+def _cpu(pid: int) -> float:
+    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+class Server:
+    def __init__(self, tree: Path, data: Path, workers: int, env: dict | None = None):
+        self.port = _free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        e = {k: v for k, v in os.environ.items() if not k.startswith("TESSERA_")}
+        e.update({"PYTHONPATH": str(tree), "NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1",
+                  "NUMBA_CACHE_DIR": str(tree / ".cache" / "numba"), **(env or {})})
+        self.log = open(data.parent / f"{data.name}.log", "ab")
+        self.proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(self.port),
+                                      "--workers", str(workers), "--data", str(data)], cwd=str(tree), env=e,
+                                     stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True)
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline:
+            try:
+                if httpx.get(self.url + "/healthz", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.1)
+        else:
+            raise RuntimeError("server did not come up")
+        self.workers = workers
+        while workers and len(self.worker_pids()) < workers:
+            time.sleep(0.05)
+
+    def worker_pids(self) -> list[int]:
+        out = []
+        for d in os.listdir("/proc"):
+            if d.isdigit():
+                try:
+                    stat = open(f"/proc/{d}/stat").read()
+                except OSError:
+                    continue
+                if int(stat.rsplit(")", 1)[1].split()[1]) == self.proc.pid:
+                    out.append(int(d))
+        return out
+
+    def stop(self) -> None:
+        self.proc.terminate()
+        try:
+            self.proc.wait(30)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.proc.pid, 9)
+            self.proc.wait()
+        self.log.close()
+
+
+def _scene(tree: Path, w: int, h: int, sampling: dict) -> dict:
+    scene = json.loads((tree / "scenes" / "classic.json").read_text())
+    scene["image"] = {"width": w, "height": h}
+    scene["sampling"] = sampling
+    return scene
+
+
+def partial_reads(tree: Path, tmp: Path, n: int = 10) -> dict:
+    srv = Server(tree, tmp / "partial", workers=0)
+    try:
+        with httpx.Client(base_url=srv.url, timeout=600) as c:
+            scene = _scene(tree, 4096, 4096, {"mode": "uniform", "spp": 1})
+            ids = [c.post("/v1/jobs", json={"scene": scene, "tile_size": 256}).json()["id"] for _ in range(n)]
+        before = _proc_kib(srv.proc.pid, "VmRSS")
+        start = threading.Barrier(n)
+        codes: list[int] = []
+
+        def read(jid: str) -> None:
+            with httpx.Client(base_url=srv.url, timeout=600) as c:
+                start.wait()
+                codes.append(c.get(f"/v1/jobs/{jid}/image.png?partial=1").status_code)
+
+        t0 = time.perf_counter()
+        threads = [threading.Thread(target=read, args=(j,)) for j in ids]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        seconds = time.perf_counter() - t0
+        return {"rss_before": before, "peak": _proc_kib(srv.proc.pid, "VmHWM"), "seconds": seconds,
+                "ok": codes.count(200)}
+    finally:
+        srv.stop()
+
+
+def cancel_to_lease(tree: Path, tmp: Path, reps: int) -> list[float]:
+    srv = Server(tree, tmp / "cancel", workers=1)
+    out = []
+    try:
+        (worker,) = srv.worker_pids()
+        big_scene = _scene(tree, 128, 128, {"mode": "uniform", "spp": 256, "seed": 2})
+        small_scene = _scene(tree, 8, 8, {"mode": "uniform", "spp": 1})
+        with httpx.Client(base_url=srv.url, timeout=120) as c:
+            for _ in range(reps):
+                big = c.post("/v1/jobs", json={"scene": big_scene, "tile_size": 128}).json()["id"]
+                while not c.get(f"/v1/jobs/{big}/tiles", params={"state": "leased"}).json():
+                    time.sleep(0.02)
+                cpu = _cpu(worker)
+                while _cpu(worker) - cpu < 1.0:  # inside the render
+                    time.sleep(0.02)
+                small = c.post("/v1/jobs", json={"scene": small_scene, "tile_size": 8}).json()["id"]
+                c.post(f"/v1/jobs/{big}/cancel")
+                while (job := c.get(f"/v1/jobs/{small}").json())["status"] not in ("done", "failed", "cancelled"):
+                    time.sleep(0.02)
+                out.append(job["started_at"] - c.get(f"/v1/jobs/{big}").json()["finished_at"])
+    finally:
+        srv.stop()
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.limits")
+    ap.add_argument("--baseline", default=DEFAULT_BASELINE, help=f"revision to compare with (default {DEFAULT_BASELINE})")
+    ap.add_argument("--reps", type=int, default=5, help="cancels per revision (default 5)")
+    ap.add_argument("--no-write", action="store_true", help="do not update bench/RESULTS.md")
+    args = ap.parse_args(argv)
+    from bench.suite_speed import baseline_tree
+
+    base, short = baseline_tree(args.baseline)
+    aot = C.ROOT / "renderer" / "_aot"
+    if aot.is_dir() and not (base / "renderer" / "_aot").exists():  # kernels keyed by the renderer's sources
+        import shutil
+
+        shutil.copytree(aot, base / "renderer" / "_aot")
+    trees = [(f"baseline {short}", base), ("this checkout", C.ROOT)]
+    rows = {}
+    for label, tree in trees:
+        with tempfile.TemporaryDirectory(prefix="tessera-limits-") as tmp:
+            C.log(f"  limits: {label}: ten partial reads")
+            reads = partial_reads(tree, Path(tmp))
+            C.log(f"  limits: {label}: {args.reps} cancels")
+            waits = cancel_to_lease(tree, Path(tmp), args.reps)
+        rows[label] = (reads, waits)
+        C.log(f"  limits: {label}: {reads} {waits}")
+    md = ["Ten concurrent `GET image.png?partial=1` of ten queued 4096x4096 jobs (tile 256), `tessera serve "
+          "--workers 0` (SQLite); the API process's resident memory before and its peak (VmHWM) after:", "",
+          "| tree | RSS before (MiB) | peak RSS (MiB) | peak - before (MiB) | wall (s) | 200s |", "|---|---|---|---|---|---|"]
+    for label, (r, _) in rows.items():
+        md.append(f"| {label} | {r['rss_before'] / 1024:.0f} | {r['peak'] / 1024:.0f} | "
+                  f"{(r['peak'] - r['rss_before']) / 1024:.0f} | {r['seconds']:.1f} | {r['ok']}/10 |")
+    md += ["", f"Time from a cancel to the worker's next lease (one worker, default heartbeat 2 s; a 128x128 "
+           f"256-spp one-tile job cancelled 1 s of CPU into its render, an 8x8 job queued behind; {args.reps} runs; "
+           "goal <= 1 s):", "", "| tree | median (s) | max (s) | all (s) |", "|---|---|---|---|"]
+    for label, (_, w) in rows.items():
+        md.append(f"| {label} | {statistics.median(w):.2f} | {max(w):.2f} | {', '.join(f'{x:.2f}' for x in w)} |")
+    body = "\n".join(md)
+    print(body)
+    if not args.no_write:
+        C.write_section("limits", body, "python -m bench.limits" + (f" --baseline {args.baseline}"
+                                                                    if args.baseline != DEFAULT_BASELINE else ""))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
