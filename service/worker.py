@@ -263,7 +263,7 @@ class Worker:
             batch = self._fill_batch(lease)
             stagelog.record(lease.job_id, "lease", t_lease, time.monotonic(), len(batch))
             self.process_batch(batch)
-            if self.over_budget():
+            if not self._releasing and self.over_budget():  # (leases still to give back keep it until they are)
                 self.recycle = True
                 break
         self.bell.close()
