@@ -119,11 +119,6 @@ CREATE TABLE IF NOT EXISTS events (
 CREATE UNIQUE INDEX IF NOT EXISTS events_job ON events(job_id, seq);
 -- (the indexes on the tiles' later columns are made after MIGRATIONS have added them to an older store)
 CREATE INDEX IF NOT EXISTS events_time ON events(created_at) WHERE kind = 'tile';
--- when a worker's lease, lease_more or heartbeat call last reached the store (base.py, "Outages")
-CREATE TABLE IF NOT EXISTS heard (
-    id INTEGER PRIMARY KEY CHECK (id = 0),
-    t REAL NOT NULL
-);
 CREATE TABLE IF NOT EXISTS batches (
     id TEXT PRIMARY KEY,
     created_at REAL NOT NULL,
@@ -131,6 +126,10 @@ CREATE TABLE IF NOT EXISTS batches (
     meta TEXT NOT NULL DEFAULT '{}'
 );
 """
+
+# when a worker's lease, lease_more or heartbeat call last reached the store (base.py, "Outages")
+HEARD_TABLE = "CREATE TABLE IF NOT EXISTS heard (id INTEGER PRIMARY KEY CHECK (id = 0), t REAL NOT NULL)"
+SCHEMA += HEARD_TABLE + ";\n"
 
 # Columns added since the first stores: an older store gets them (with their defaults) when it is opened.
 MIGRATIONS = (("jobs", "revision", "INTEGER NOT NULL DEFAULT 0"), ("jobs", "passes", "INTEGER NOT NULL DEFAULT 0"),
@@ -387,7 +386,13 @@ class SQLiteQueue(QueueBackend):
     def _hear(db: sqlite3.Connection, t: float, lease_seconds: float) -> None:
         # a worker's call at t: a silence before it longer than its share of the lease (a full disk, every
         # process stopped) does not count against the leases held (base.py, "Outages")
-        row = db.execute("SELECT t FROM heard WHERE id = 0").fetchone()
+        try:
+            row = db.execute("SELECT t FROM heard WHERE id = 0").fetchone()
+        except sqlite3.OperationalError as exc:  # a store opened read-only on a full disk, from before the table
+            if "no such table" not in str(exc):
+                raise
+            db.execute(HEARD_TABLE)
+            row = None
         if row is not None:
             lost = t - row[0] - lease_seconds / SILENCE_SHARE
             if lost > 0:
