@@ -1,12 +1,13 @@
 """Tessera benchmarks: `python -m bench [SUITE ...] [--quick] [--no-write]` (also `tessera bench ...`).
 
 Suites: core, textures, distribution, povray, scaling, profile, volumes, sampling, calibration, allocation, denoise,
-bluenoise, startup, speed, service, broker, eta (default: all but sampling (about 12 minutes of its own), calibration
+bluenoise, startup, speed, service, broker, eta, limits (default: all but sampling (about 12 minutes of its own), calibration
 (progressive sampling's error estimate against the actual error, and the baseline's), allocation (an oracle
 bound on what sampling can save), denoise (what denoising does to FLIP), bluenoise (blue-noise film samples
 against independent ones), startup (the start-up by import layer), speed, which compares against a baseline git
-revision, service/broker, which start a real server, and eta (the remaining-time estimate at 30% of 30 jobs' runs, on
-two real servers); `all` runs every suite).  Each suite prints markdown
+revision, service/broker, which start a real server, eta (the remaining-time estimate at 30% of 30 jobs' runs, on
+two real servers), and limits (the API's memory under partial reads, cancel to next lease, on real servers); `all`
+runs every suite).  Each suite prints markdown
 tables, writes log-log plots into bench/out/ and replaces its own section of bench/RESULTS.md.
 """
 
@@ -19,7 +20,8 @@ import sys
 import time
 
 SUITES = ["core", "textures", "distribution", "povray", "scaling", "profile", "volumes", "sampling", "calibration",
-          "allocation", "denoise", "bluenoise", "startup", "speed", "service", "broker", "eta"]
+          "allocation", "denoise", "bluenoise", "startup", "speed", "service", "broker", "eta",
+          "limits"]
 DEFAULT = ["core", "textures", "distribution", "povray", "scaling", "profile", "volumes"]
 
 
@@ -51,7 +53,7 @@ def main(argv: list[str] | None = None, prog: str = "python -m bench") -> int:
     t_all = time.perf_counter()
     for name in suites:
         cmd = "python -m bench " + name + (" --quick" if args.quick else "")
-        if name in ("speed", "sampling", "calibration") and args.baseline:
+        if name in ("speed", "sampling", "calibration", "limits") and args.baseline:
             cmd += f" --baseline {args.baseline}"
         print(f"\n# suite: {name}\n", flush=True)
         t0 = time.perf_counter()

@@ -6,10 +6,10 @@
   wavefront per sample), a small job waits behind it, the big one is cancelled, and the figure is the small job's
   ``started_at`` minus the big one's ``finished_at`` (the store's clock, both), at the default heartbeat (2 s).
 
-    .venv/bin/python -m bench.limits [--baseline REV] [--reps N] [--no-write]
+    .venv/bin/python -m bench limits [--baseline REV]     # the suite: writes its section of bench/RESULTS.md
+    .venv/bin/python -m bench.limits [--baseline REV] [--reps N]   # prints the tables only
 
-The baseline is checked out as in the speed suite (``bench/out/baseline-SHA``).  Writes the ``limits`` section
-of bench/RESULTS.md.
+The baseline is checked out as in the speed suite (``bench/out/baseline-SHA``).
 """
 
 from __future__ import annotations
@@ -158,28 +158,23 @@ def cancel_to_lease(tree: Path, tmp: Path, reps: int) -> list[float]:
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m bench.limits")
-    ap.add_argument("--baseline", default=DEFAULT_BASELINE, help=f"revision to compare with (default {DEFAULT_BASELINE})")
-    ap.add_argument("--reps", type=int, default=5, help="cancels per revision (default 5)")
-    ap.add_argument("--no-write", action="store_true", help="do not update bench/RESULTS.md")
-    args = ap.parse_args(argv)
+def measure(baseline: str = DEFAULT_BASELINE, reps: int = 5) -> str:
+    """Run both measurements on the baseline and on this checkout; return the markdown tables."""
     from bench.suite_speed import baseline_tree
 
-    base, short = baseline_tree(args.baseline)
+    base, short = baseline_tree(baseline)
     aot = C.ROOT / "renderer" / "_aot"
     if aot.is_dir() and not (base / "renderer" / "_aot").exists():  # kernels keyed by the renderer's sources
         import shutil
 
         shutil.copytree(aot, base / "renderer" / "_aot")
-    trees = [(f"baseline {short}", base), ("this checkout", C.ROOT)]
     rows = {}
-    for label, tree in trees:
+    for label, tree in [(f"baseline {short}", base), ("this checkout", C.ROOT)]:
         with tempfile.TemporaryDirectory(prefix="tessera-limits-") as tmp:
             C.log(f"  limits: {label}: ten partial reads")
             reads = partial_reads(tree, Path(tmp))
-            C.log(f"  limits: {label}: {args.reps} cancels")
-            waits = cancel_to_lease(tree, Path(tmp), args.reps)
+            C.log(f"  limits: {label}: {reps} cancels")
+            waits = cancel_to_lease(tree, Path(tmp), reps)
         rows[label] = (reads, waits)
         C.log(f"  limits: {label}: {reads} {waits}")
     md = ["Ten concurrent `GET image.png?partial=1` of ten queued 4096x4096 jobs (tile 256), `tessera serve "
@@ -189,15 +184,19 @@ def main(argv: list[str] | None = None) -> int:
         md.append(f"| {label} | {r['rss_before'] / 1024:.0f} | {r['peak'] / 1024:.0f} | "
                   f"{(r['peak'] - r['rss_before']) / 1024:.0f} | {r['seconds']:.1f} | {r['ok']}/10 |")
     md += ["", f"Time from a cancel to the worker's next lease (one worker, default heartbeat 2 s; a 128x128 "
-           f"256-spp one-tile job cancelled 1 s of CPU into its render, an 8x8 job queued behind; {args.reps} runs; "
+           f"256-spp one-tile job cancelled 1 s of CPU into its render, an 8x8 job queued behind; {reps} runs; "
            "goal <= 1 s):", "", "| tree | median (s) | max (s) | all (s) |", "|---|---|---|---|"]
     for label, (_, w) in rows.items():
         md.append(f"| {label} | {statistics.median(w):.2f} | {max(w):.2f} | {', '.join(f'{x:.2f}' for x in w)} |")
-    body = "\n".join(md)
-    print(body)
-    if not args.no_write:
-        C.write_section("limits", body, "python -m bench.limits" + (f" --baseline {args.baseline}"
-                                                                    if args.baseline != DEFAULT_BASELINE else ""))
+    return "\n".join(md)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.limits")
+    ap.add_argument("--baseline", default=DEFAULT_BASELINE, help=f"revision to compare with (default {DEFAULT_BASELINE})")
+    ap.add_argument("--reps", type=int, default=5, help="cancels per revision (default 5)")
+    args = ap.parse_args(argv)
+    print(measure(args.baseline, args.reps))
     return 0
 
 
