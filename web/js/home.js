@@ -25,6 +25,9 @@ export async function mountHome(root) {
   const nameIn = el("input", { id: "job-name", type: "text", placeholder: "optional", maxlength: "128", autocomplete: "off" });
   const prioIn = el("input", { id: "job-priority", type: "number", value: "0", min: "-1000", max: "1000", step: "1" });
   const tileIn = el("input", { id: "job-tile-size", type: "number", min: "8", max: "1024", step: "1", placeholder: "default" });
+  // a progressive scene renders by passes and can stop at a time limit (the job's time_limit, seconds)
+  const timeIn = el("input", { id: "job-time-limit", type: "number", min: "0", step: "any", placeholder: "none", disabled: true,
+    title: "Progressive scenes (sampling.mode \"progressive\"): no refinement pass starts after this many seconds; the image is always whole" });
   const aovsIn = el("input", { id: "job-aovs", type: "checkbox" });
   const denoiseIn = el("input", { id: "job-denoise", type: "checkbox" });
   denoiseIn.addEventListener("change", () => { if (denoiseIn.checked) aovsIn.checked = true; aovsIn.disabled = denoiseIn.checked; });
@@ -57,6 +60,7 @@ export async function mountHome(root) {
       el("label", { class: "field grow" }, el("span", { text: "Name" }), nameIn),
       el("label", { class: "field" }, el("span", { text: "Priority" }), prioIn),
       el("label", { class: "field" }, el("span", { text: "Tile size" }), tileIn),
+      el("label", { class: "field" }, el("span", { text: "Time limit (s)" }), timeIn),
       el("label", { class: "check", title: "Also render first-hit albedo, normal, depth and object id: the EXR + AOVs download" },
         aovsIn, el("span", { text: "AOVs" })),
       el("label", { class: "check", title: "Denoise the finished image with Open Image Denoise, guided by albedo and normals; the raw render stays available" },
@@ -104,7 +108,8 @@ export async function mountHome(root) {
     parts.push(`${(scene.objects || []).length} object${(scene.objects || []).length === 1 ? "" : "s"}`);
     parts.push(`${(scene.lights || []).length} light${(scene.lights || []).length === 1 ? "" : "s"}`);
     const s = scene.sampling || {};
-    parts.push(s.mode === "uniform" ? `uniform ${s.spp ?? 4} spp` : `adaptive, depth ${s.max_depth ?? 2}`);
+    parts.push(s.mode === "uniform" ? `uniform ${s.spp ?? 4} spp` : s.mode === "progressive"
+      ? `progressive to error ${s.target_error ?? "default"}, up to ${s.max_spp ?? 64} spp` : `adaptive, depth ${s.max_depth ?? 2}`);
     return parts.join(" · ");
   }
 
@@ -126,6 +131,7 @@ export async function mountHome(root) {
       return false;
     }
     state.parsed = parsed;
+    timeIn.disabled = parsed.value?.sampling?.mode !== "progressive";
     if (parsed.value === null || typeof parsed.value !== "object" || Array.isArray(parsed.value)) {
       state.problems = [{ path: "", message: "a scene is a JSON object { … }" }];
     } else if (state.schema) {
@@ -194,6 +200,7 @@ export async function mountHome(root) {
     const body = { scene: state.parsed.value, priority: Number(prioIn.value || 0) };
     if (nameIn.value.trim()) body.name = nameIn.value.trim();
     if (tileIn.value.trim()) body.tile_size = Number(tileIn.value);
+    if (!timeIn.disabled && timeIn.value.trim()) body.time_limit = Number(timeIn.value);
     if (denoiseIn.checked) body.denoise = true;
     else if (aovsIn.checked) body.aovs = true;
     setToken(tokenIn.value.trim());
@@ -305,6 +312,7 @@ export async function mountHome(root) {
       prioIn.value = String(job.priority);
       tileIn.value = String(job.tile_size);
       aovsIn.checked = Boolean(job.aovs); denoiseIn.checked = Boolean(job.denoise); aovsIn.disabled = denoiseIn.checked;
+      timeIn.value = job.meta?.time_limit ? String(job.meta.time_limit) : "";
       picker.value = "";
       submitNote.textContent = `Editing a copy of ${jobTitle(job)}.`;
     } catch (e) {

@@ -1,10 +1,12 @@
 // Job page, the two pictures: the render and the supersampling heatmap canvases, filled tile by
 // tile, the in-flight/waiting tile outlines over both, the heatmap colour mode and its legend, and
-// for a denoised job the denoised/raw toggle of the render once the job is done.
+// for a denoised job the denoised/raw toggle of the render once the job is done. A progressive job
+// by passes sends each tile once per pass: its pixels, ray counts and error estimate replace the
+// tile's (the frame refines in place), and the heatmap can show the error estimate instead of rays.
 
 import { apiBlob } from "./api.js";
 import { el, TERMINAL } from "./format.js";
-import { CAPPED_RGB, colourize, paletteOf } from "./heatmap.js";
+import { CAPPED_RGB, colourize, colourizeError, ERROR_SPAN, errorColourAt, paletteOf } from "./heatmap.js";
 
 const MODE_KEY = "tessera.heatmap";
 // One default everywhere (README "Heatmaps"): the palette, like heatmap.png and `tessera render --heatmap`.
@@ -45,6 +47,13 @@ export function canvasViews(view, job = {}) {
   const palBtn = el("button", { type: "button", id: "heatmap-palette", "aria-pressed": "false" }, "Palette");
   const grayBtn = el("button", { type: "button", id: "heatmap-gray", "aria-pressed": "false" }, "Grayscale");
   const seg = el("div", { class: "segmented", role: "group", "aria-label": "Heatmap colours" }, palBtn, grayBtn);
+  // a progressive job: rays per pixel or the per-pixel error estimate (shown once a tile carried one)
+  let quantity = "rays";
+  const raysBtn = el("button", { type: "button", id: "heatmap-rays", "aria-pressed": "true" }, "Rays");
+  const errBtn = el("button", { type: "button", id: "heatmap-error", "aria-pressed": "false",
+    title: "Each pixel's estimated error against the job's target_error" }, "Error");
+  const qSeg = el("div", { class: "segmented", id: "heatmap-quantity", role: "group", "aria-label": "Heatmap: rays or error", hidden: true },
+    raysBtn, errBtn);
   const legendBar = el("canvas", { class: "legend-bar", width: "256", height: "1", "aria-hidden": "true" });
   const legendTicks = el("div", { class: "legend-ticks" });
   const legendKeys = el("div", { class: "legend-keys" });
@@ -61,13 +70,15 @@ export function canvasViews(view, job = {}) {
   const renderSeg = el("div", { class: "segmented", id: "render-toggle", role: "group", "aria-label": "Render: denoised or raw" },
     denBtn, rawBtn);
   renderSeg.hidden = !job.denoise;
-  const renderHint = el("p", { class: "hint", id: "render-hint", text: "Tiles appear as workers finish them, spread over the image. Blue outline: being rendered now; dashed: waiting for a worker." });
+  const renderHint = el("p", { class: "hint", id: "render-hint", text: view.passes
+    ? "Pass 0 covers the whole frame with a few samples a pixel; each later pass refines, in place, the pixels still above the target error. Blue outline: being rendered now; dashed: waiting for its first pass."
+    : "Tiles appear as workers finish them, spread over the image. Blue outline: being rendered now; dashed: waiting for a worker." });
   const renderFigure = el("figure", { class: "panel view" },
     el("figcaption", {}, el("h2", { text: "Render" }), renderSeg, el("span", { class: "muted", text: `${W} × ${H}` })),
     wrapR, renderHint);
   render.dataset.shown = "raw";
   const heatFigure = el("figure", { class: "panel view" },
-    el("figcaption", {}, el("h2", { text: "Supersampling heatmap" }), seg),
+    el("figcaption", {}, el("h2", { text: "Supersampling heatmap" }), qSeg, seg),
     wrapH, legend, heatStats, pixelInfo);
 
   const rctx = render.getContext("2d");
@@ -81,7 +92,11 @@ export function canvasViews(view, job = {}) {
       s.set(view.samples.subarray(row, row + w), y * w);
       c.set(view.capped.subarray(row, row + w), y * w);
     }
-    colourize(s, c, view.maxSamples || 1, mode, img.data);
+    if (quantity === "error" && view.errorPx) {
+      const e = new Float32Array(w * h);
+      for (let y = 0; y < h; y++) e.set(view.errorPx.subarray((y0 + y) * W + x0, (y0 + y) * W + x0 + w), y * w);
+      colourizeError(e, s, view.target || 1, img.data);
+    } else colourize(s, c, view.maxSamples || 1, mode, img.data);
     hctx.putImageData(img, x0, y0);
   }
 
@@ -122,10 +137,12 @@ export function canvasViews(view, job = {}) {
         ctx.setLineDash([]);
         ctx.lineWidth = 2 * dpr;
         for (const t of view.tiles) {
-          if (!t || !view.leased.has(t.index) || view.received.has(t.index)) continue;
+          if (!t || !view.leased.has(t.index)) continue;
+          const refining = view.received.has(t.index); // a later pass of a drawn tile: outlined, not veiled
+          if (refining && !view.passes) continue;
           const x = t.x0 * sx + dpr, y = t.y0 * sy + dpr, w = (t.x1 - t.x0) * sx - 2 * dpr, h = (t.y1 - t.y0) * sy - 2 * dpr;
           ctx.fillStyle = "rgba(91, 157, 255, 0.16)";
-          ctx.fillRect(x, y, w, h);
+          if (!refining) ctx.fillRect(x, y, w, h);
           ctx.strokeStyle = "rgba(120, 175, 255, 0.95)";
           ctx.strokeRect(x, y, w, h);
         }
@@ -134,7 +151,21 @@ export function canvasViews(view, job = {}) {
   }
   new ResizeObserver(drawOverlays).observe(wrapR);
 
+  function drawErrorLegend() {
+    const ctx = legendBar.getContext("2d");
+    const img = ctx.createImageData(256, 1);
+    for (let i = 0; i < 256; i++) { errorColourAt(i / 255, img.data, i * 4); img.data[i * 4 + 3] = 255; }
+    ctx.putImageData(img, 0, 0);
+    const t = view.target || 0;
+    legendTitle.textContent = `Estimated error per pixel (log scale): blue at or below the target ${t}, yellow to red above it`;
+    const ticks = [];
+    for (let k = -ERROR_SPAN; k <= ERROR_SPAN; k += ERROR_SPAN) ticks.push([t * 2 ** k, (k + ERROR_SPAN) / (2 * ERROR_SPAN)]);
+    legendTicks.replaceChildren(...ticks.map(([v, f]) => el("span", { style: `left: ${(f * 100).toFixed(2)}%`, text: v.toPrecision(2) })));
+    legendKeys.replaceChildren(el("span", { class: "key" }, el("i", { style: "background: #000; outline: 1px solid #3a404c" }), "no samples"));
+  }
+
   function drawLegend() {
+    if (quantity === "error") { drawErrorLegend(); return; }
     const ms = view.maxSamples;
     const ctx = legendBar.getContext("2d");
     const img = ctx.createImageData(256, 1);
@@ -179,14 +210,30 @@ export function canvasViews(view, job = {}) {
   grayBtn.addEventListener("click", () => setMode("gray"));
   palBtn.addEventListener("click", () => setMode("palette"));
 
+  /** Show rays per pixel ("rays") or, for a progressive job, the error estimate ("error") on the heatmap. */
+  function setQuantity(q) {
+    quantity = q === "error" && view.errorPx ? "error" : "rays";
+    raysBtn.setAttribute("aria-pressed", String(quantity === "rays"));
+    errBtn.setAttribute("aria-pressed", String(quantity === "error"));
+    heat.dataset.quantity = quantity;
+    seg.hidden = quantity === "error"; // palette/grayscale colour the rays only
+    heat.setAttribute("aria-label", quantity === "error" ? "Per-pixel error estimate against the target"
+      : "Supersampling heatmap: camera rays per pixel");
+    drawLegend();
+    redrawHeat();
+  }
+  raysBtn.addEventListener("click", () => setQuantity("rays"));
+  errBtn.addEventListener("click", () => setQuantity("error"));
+
   function showPixel(ev, canvas) {
     const r = canvas.getBoundingClientRect();
     const x = Math.floor(((ev.clientX - r.left) / r.width) * W), y = Math.floor(((ev.clientY - r.top) / r.height) * H);
     if (x < 0 || y < 0 || x >= W || y >= H) return;
     const i = y * W + x;
     const s = view.samples[i];
+    const err = view.errorPx ? `, error ${view.errorPx[i].toPrecision(3)} (target ${view.target})` : "";
     pixelInfo.textContent = s === 0 ? `pixel (${x}, ${y}): not rendered yet`
-      : `pixel (${x}, ${y}): ${s} camera ray${s === 1 ? "" : "s"}${view.capped[i] ? ", capped at the depth limit" : ", converged"}`;
+      : `pixel (${x}, ${y}): ${s} camera ray${s === 1 ? "" : "s"}${view.capped[i] ? ", capped at the depth limit" : view.errorPx ? "" : ", converged"}${err}`;
   }
   for (const c of [heatOv, renderOv]) c.addEventListener("mousemove", (ev) => showPixel(ev, c));
 
@@ -196,17 +243,26 @@ export function canvasViews(view, job = {}) {
     heatStats.textContent = `${mean.toFixed(1)} rays/px on average · ${((view.cappedCount / view.pixelsSeen) * 100).toFixed(1)}% of pixels capped`;
   }
 
-  /** Draw one tile event's pixels (rgba8, samples_i32, capped_u8 sections) into both canvases. */
+  /**
+   * Draw one tile event's pixels (rgba8, samples_i32, capped_u8 and, if present, error_f32 sections) into both
+   * canvases, replacing what an earlier pass of the tile drew.
+   */
   function drawTile(head, sec) {
     const { x0, y0, width: w, height: h } = head;
+    const again = view.received.has(head.index);
     rctx.putImageData(new ImageData(new Uint8ClampedArray(sec.rgba8), w, h), x0, y0);
     const s = new Int32Array(sec.samples_i32), c = new Uint8Array(sec.capped_u8);
+    const e = sec.error_f32 ? new Float32Array(sec.error_f32) : null;
+    if (e && !view.errorPx) { view.errorPx = new Float32Array(W * H); qSeg.hidden = false; }
     for (let y = 0; y < h; y++) {
-      view.samples.set(s.subarray(y * w, (y + 1) * w), (y0 + y) * W + x0);
-      view.capped.set(c.subarray(y * w, (y + 1) * w), (y0 + y) * W + x0);
+      const row = (y0 + y) * W + x0;
+      if (again) for (let i = row; i < row + w; i++) { view.sumSamples -= view.samples[i]; view.cappedCount -= view.capped[i]; }
+      view.samples.set(s.subarray(y * w, (y + 1) * w), row);
+      view.capped.set(c.subarray(y * w, (y + 1) * w), row);
+      if (e) view.errorPx.set(e.subarray(y * w, (y + 1) * w), row);
     }
     for (let i = 0; i < s.length; i++) { view.sumSamples += s[i]; view.cappedCount += c[i]; }
-    view.pixelsSeen += s.length;
+    if (!again) view.pixelsSeen += s.length;
     const first = view.maxSamples === null;
     if (head.max_samples) view.maxSamples = head.max_samples;
     if (first) drawLegend();
@@ -249,5 +305,6 @@ export function canvasViews(view, job = {}) {
   }
 
   setMode(mode);
-  return { renderFigure, heatFigure, drawTile, drawOverlays, setMode, mode: () => mode, showDenoised, setRender };
+  return { renderFigure, heatFigure, drawTile, drawOverlays, setMode, mode: () => mode, showDenoised, setRender, setQuantity,
+    redrawHeat: () => { drawLegend(); redrawHeat(); } };
 }

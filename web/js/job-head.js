@@ -1,20 +1,24 @@
 // Job page, the head: title, status badge, connection state, actions (cancel, delete, re-run,
 // edit a copy), the progress bar, the statistics line (rays/s, elapsed, ETA, in flight) and the
-// failure/cancellation message.
+// failure/cancellation message. A progressive job by passes adds its pass, the error it achieved and the
+// Refine button (job-refine.js).
 
 import { count, duration, el, jobTitle, TERMINAL } from "./format.js";
 import { countdown, etaText } from "./eta.js";
+import { errorText } from "./passes.js";
 import { progressBar } from "./progress.js";
 
 /**
  * The head panel for `view` (job.js). Returns { el, update(), message(kind, text), connection(state, info),
- * buttons: { cancel, del, rerun, clone } }.
+ * buttons: { cancel, del, rerun, clone, refine } }.
  */
 export function headView(job, view) {
   const badge = el("span", { id: "state", class: "badge", role: "status" });
   const cancel = el("button", { type: "button", id: "cancel", class: "danger" }, "Cancel");
   const del = el("button", { type: "button", id: "delete", class: "ghost", hidden: true }, "Delete");
   const rerun = el("button", { type: "button", id: "rerun", class: "ghost", title: "Submit the same scene again as a new job" }, "Re-run");
+  const refine = el("button", { type: "button", id: "refine", class: "ghost", hidden: true, "aria-expanded": "false",
+    "aria-controls": "refine-form", title: "Refine this finished job further: a tighter target error, more samples or more time" }, "Refine…");
   const clone = el("a", { id: "clone", class: "button ghost", href: `/?from=${encodeURIComponent(job.id)}`,
     title: "Open this job's scene in the editor" }, "Edit a copy");
   const bar = progressBar({ id: "progress" });
@@ -24,16 +28,26 @@ export function headView(job, view) {
   const elapsedText = el("span", { id: "elapsed", class: "stat" });
   const etaEl = el("span", { id: "eta", class: "stat eta-range" });
   const flightText = el("span", { id: "in-flight", class: "stat muted" });
+  const passText = el("span", { id: "pass", class: "stat", hidden: !view.passes,
+    title: "Passes over the whole frame: pass 0 covers every tile, each later pass refines the pixels still above the target" });
+  const achievedText = el("span", { id: "achieved", class: "stat", hidden: !view.passes,
+    title: "The per-pixel error estimate over the frame (progress.error)" });
+  const spentText = el("span", { id: "spent", class: "stat muted" });
   const connText = el("span", { id: "connection", class: "conn" });
   const messageEl = el("div", { id: "job-message", class: "job-message", role: "alert", hidden: true });
+  // the server ended the stream with an error event: why, and a way to try again (the stream does not retry)
+  const streamText = el("span", { id: "stream-error-text" });
+  const retry = el("button", { type: "button", id: "stream-retry", class: "ghost" }, "Reconnect");
+  const streamEl = el("div", { id: "stream-error", class: "job-message error", role: "alert", hidden: true }, streamText, " ", retry);
 
   const root = el("section", { class: "panel job-head" },
     el("div", { class: "title-row" },
       el("h1", { id: "job-title", text: jobTitle(job) }), badge,
-      el("span", { class: "spacer" }), connText, cancel, del, rerun, clone),
+      el("span", { class: "spacer" }), connText, cancel, del, refine, rerun, clone),
     el("div", { class: "progress-row" }, bar.el),
-    el("div", { class: "stats" }, pctText, tilesText, raysText, elapsedText, etaEl, flightText),
-    messageEl);
+    el("div", { class: "stats" }, pctText, tilesText, passText, raysText, spentText, elapsedText, etaEl, flightText),
+    el("div", { class: "stats" }, achievedText),
+    messageEl, streamEl);
 
   function message(kind, text) {
     messageEl.hidden = !text;
@@ -79,23 +93,51 @@ export function headView(job, view) {
     else etaEl.textContent = etaText(est, duration);
     etaEl.title = est ? "the server's estimate from the measured cost of the finished work (the range: about 95% "
     + "confidence)" : "shown once a few batches of tiles are done";
-    const inflight = [...view.leased].filter((i) => !view.received.has(i)).length;
+    const inflight = view.passes ? view.leased.size : [...view.leased].filter((i) => !view.received.has(i)).length;
     flightText.textContent = !TERMINAL.has(st) && inflight ? `${inflight} in flight` : "";
     flightText.dataset.count = String(TERMINAL.has(st) ? 0 : inflight);
+    updatePasses();
+    const px = view.W * view.H;
+    spentText.textContent = view.samplesSpent ? `${count(view.samplesSpent)} samples (${(view.samplesSpent / px).toFixed(1)} a pixel)` : "";
+    spentText.dataset.samples = String(view.samplesSpent || 0);
+    spentText.dataset.rays = String(view.rays || 0);
     cancel.hidden = TERMINAL.has(st);
+    refine.hidden = !(view.passes && st === "done");
     del.hidden = !TERMINAL.has(st);
     if (st === "failed") message("error", `This job failed: ${view.error || "no reason recorded"}`);
     else if (st === "cancelled") message("warn", `This job was cancelled after ${done} of ${total} tiles.`);
+  }
+
+  // what the page shows of a job by passes, as words and (for scripts and the browser tests) as numbers
+  function updatePasses() {
+    if (!view.passes) return;
+    const t = view.tracker;
+    passText.textContent = t.pass < 0 ? "pass —" : t.covered < view.tilesTotal
+      ? `pass ${t.pass} · ${t.covered} / ${view.tilesTotal} tiles shown` : `pass ${t.pass}`;
+    Object.assign(passText.dataset, { pass: String(t.pass), covered: String(t.covered), total: String(view.tilesTotal),
+      refinements: String(t.refinements), revision: String(view.streamRevision) });
+    achievedText.textContent = errorText(view.errStats, view.target);
+    achievedText.hidden = !view.errStats;
+    const e = view.errStats;
+    Object.assign(achievedText.dataset, { mean: e ? String(e.mean) : "", p95: e ? String(e.p95) : "",
+      atTarget: e ? String(e.at_target) : "", target: String(view.target) });
+  }
+
+  /** Show (or with no text, hide) why the live stream ended. */
+  function streamError(text) {
+    streamEl.hidden = !text;
+    streamText.textContent = text ? `The live view stopped: ${text}. The job itself may still be rendering.` : "";
   }
 
   function connection(s, info = {}) {
     connText.dataset.state = s;
     connText.dataset.transport = info.transport || connText.dataset.transport || "";
     const via = info.transport === "sse" ? " (SSE)" : "";
-    connText.textContent = { connecting: "connecting…", live: `live${via}`, reconnecting: "reconnecting…", closed: "" }[s] ?? s;
+    connText.textContent = { connecting: "connecting…", live: `live${via}`, reconnecting: "reconnecting…", closed: "",
+      failed: "stream ended" }[s] ?? s;
     connText.title = s === "reconnecting" ? `connection lost; retry ${info.attempt}` : info.transport === "sse"
       ? "WebSockets are blocked on the way to the server: following the job over Server-Sent Events" : "";
   }
 
-  return { el: root, update, message, connection, buttons: { cancel, del, rerun, clone } };
+  return { el: root, update, message, connection, streamError, buttons: { cancel, del, rerun, clone, refine, retry } };
 }

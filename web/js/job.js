@@ -1,7 +1,9 @@
 // Job page: loads the job, keeps its state (`view`) and feeds it from the stream (replay first,
 // then live), the in-flight tile poll and the action buttons. What is shown lives in the views:
 // job-head.js (status, progress, ETA, actions), job-canvases.js (render + heatmap) and
-// job-details.js (downloads, details).
+// job-details.js (downloads, details). A progressive job renders by passes: its tiles come again with
+// each pass and replace what is drawn (passes.js); once done it can be refined (job-refine.js), and the
+// page then follows the rest of its event log.
 
 import { api, ApiError } from "./api.js";
 import { el, jobTitle, TERMINAL } from "./format.js";
@@ -9,6 +11,8 @@ import { serverEta } from "./eta.js";
 import { canvasViews } from "./job-canvases.js";
 import { detailsView } from "./job-details.js";
 import { headView } from "./job-head.js";
+import { refineView } from "./job-refine.js";
+import { PassTracker } from "./passes.js";
 import { JobStream } from "./stream.js";
 import { health, markReachable, markUnreachable } from "./ui.js";
 
@@ -49,6 +53,12 @@ function initialView(job) {
     rays: p.rays, elapsed: p.elapsed, elapsedAt: performance.now(), eta: serverEta(p),
     maxSamples: null, samples: new Int32Array(N), capped: new Uint8Array(N), received: new Set(), duplicates: 0,
     tiles: [], leased: new Set(), sumSamples: 0, cappedCount: 0, pixelsSeen: 0, replaying: true,
+    samplesSpent: p.samples,
+    // a job by passes: the pass shown of each tile, the per-pixel error estimate (the canvases allocate it when a
+    // tile carries one), its target and what it achieved (progress.error), the revision the page knows of (the
+    // job record's) and the one the stream has reached (state events of a continue carry it)
+    passes: Boolean(job.meta?.passes), tracker: new PassTracker(), errorPx: null, target: job.meta?.target_error ?? null,
+    errStats: p.error ?? null, revision: job.revision || 0, streamRevision: 0,
   };
 }
 
@@ -78,6 +88,7 @@ function wireActions(job, view, head, refresh) {
       if (job.name) body.name = job.name;
       if (job.aovs) body.aovs = true;
       if (job.denoise) body.denoise = true;
+      if (job.meta?.time_limit) body.time_limit = job.meta.time_limit;
       const j = await api("/v1/jobs", { method: "POST", body });
       location.assign(j.links?.viewer || `/jobs/${j.id}`);
     } catch (e) {
@@ -104,14 +115,16 @@ export async function mountJob(root, jobId) {
   const refresh = () => { head.update(); details.update(); pictures.drawOverlays(); };
 
   function onTile(h, sec) {
-    if (view.received.has(h.index)) { view.duplicates++; return; }
+    if (!view.tracker.take(h.index, h.pass ?? 0)) { view.duplicates++; return; }
     pictures.drawTile(h, sec);
     view.received.add(h.index);
     view.leased.delete(h.index);
     if (!view.tiles[h.index]) view.tiles[h.index] = { index: h.index, x0: h.x0, y0: h.y0, x1: h.x1, y1: h.y1 };
-    view.tilesDone = Math.max(view.tilesDone, h.tiles_done ?? view.received.size);
+    // a job by passes counts the tiles that finished refining (a continue starts that count again)
+    view.tilesDone = view.passes ? h.tiles_done ?? view.tilesDone : Math.max(view.tilesDone, h.tiles_done ?? view.received.size);
     view.tilesTotal = h.tiles_total ?? view.tilesTotal;
     if (h.job_rays !== undefined) view.rays = h.job_rays;
+    if (h.job_samples !== undefined) view.samplesSpent = h.job_samples;
     if (h.elapsed !== undefined && h.elapsed !== null && !view.replaying) {
       view.elapsed = h.elapsed; view.elapsedAt = performance.now();
     }
@@ -121,7 +134,13 @@ export async function mountJob(root, jobId) {
   function onEvent(h, sec) {
     switch (h.kind) {
       case "state":
-        if (!TERMINAL.has(view.status)) view.status = h.status;
+        if (h.revision !== undefined && h.revision > view.streamRevision) { // a continue: the job refines again
+          view.streamRevision = h.revision;
+          view.revision = Math.max(view.revision, h.revision);
+          view.status = h.status; view.tilesDone = 0; view.error = null;
+          head.message(null);
+          pollLeases();
+        } else if (!TERMINAL.has(view.status)) view.status = h.status;
         if (h.tiles_total) view.tilesTotal = h.tiles_total;
         break;
       case "tile":
@@ -133,16 +152,27 @@ export async function mountJob(root, jobId) {
         // the replay is still catching up must not say "done" with tiles still to come
         if (!TERMINAL.has(view.status) && !TERMINAL.has(h.status)) view.status = h.status;
         view.tilesDone = h.tiles_done; view.tilesTotal = h.tiles_total; view.rays = h.rays;
+        if (h.samples !== undefined) view.samplesSpent = h.samples;
         view.elapsed = h.elapsed; view.elapsedAt = performance.now();
         view.eta = serverEta(h); // the server's estimate (service/eta.py), counted down until the next
+        if (h.error !== undefined) view.errStats = h.error;
         break;
       case "final":
+        if (view.revision > view.streamRevision) { // the log goes on: the job was continued after this final
+          view.tilesDone = h.tiles_done;
+          stream.resume();
+          break;
+        }
         view.replaying = false;
         view.status = h.status; view.error = h.error;
         view.tilesDone = h.tiles_done; view.tilesTotal = h.tiles_total; view.rays = h.rays;
+        if (h.samples !== undefined) view.samplesSpent = h.samples;
         refreshTimes();
         stopLeasePoll();
         if (h.status === "done") pictures.showDenoised();
+        break;
+      case "error": // the server cannot go on with the stream (its store is damaged or failed)
+        head.streamError(h.detail || "the server ended the stream");
         break;
       default:
         return;
@@ -155,6 +185,11 @@ export async function mountJob(root, jobId) {
       const j = await api(`/v1/jobs/${encodeURIComponent(job.id)}`);
       view.elapsed = j.progress.elapsed; view.error = j.error ?? view.error;
       view.elapsedAt = performance.now();
+      if (j.progress.error !== undefined) view.errStats = j.progress.error;
+      view.samplesSpent = j.progress.samples ?? view.samplesSpent;
+      view.target = j.meta?.target_error ?? view.target;
+      // continued meanwhile (another client's Refine): follow it
+      if ((j.revision || 0) > view.streamRevision) { view.revision = j.revision; stream.resume(); }
       refresh();
     } catch { /* keep what we have */ }
   }
@@ -166,12 +201,27 @@ export async function mountJob(root, jobId) {
     if (TERMINAL.has(view.status)) return;
     try {
       const leased = await api(`/v1/jobs/${encodeURIComponent(job.id)}/tiles?state=leased`);
-      view.leased = new Set(leased.map((t) => t.index).filter((i) => !view.received.has(i)));
+      view.leased = new Set(leased.map((t) => t.index).filter((i) => view.passes || !view.received.has(i)));
       refresh();
     } catch (e) { /* the stream's reconnect logic reports outages */ }
     if (!TERMINAL.has(view.status)) leaseTimer = setTimeout(pollLeases, LEASE_POLL);
   }
   function stopLeasePoll() { clearTimeout(leaseTimer); view.leased.clear(); }
+
+  // Refine a done job by passes: POST .../continue; the stream then follows the new revision's events
+  const refine = refineView(job, view, head.buttons.refine, {
+    onContinued: (j) => {
+      view.revision = j.revision;
+      view.target = j.meta?.target_error ?? view.target;
+      view.status = j.status; view.tilesDone = j.progress.tiles_done; view.eta = serverEta(j.progress);
+      pictures.redrawHeat();
+      stream.resume();
+      pollLeases();
+      refresh();
+    },
+  });
+  head.el.append(refine.el);
+  head.buttons.retry.addEventListener("click", () => { head.streamError(null); stream.resume(); });
 
   try {
     view.tiles = (await api(`/v1/jobs/${encodeURIComponent(job.id)}/tiles`)).map((t) => ({ index: t.index, x0: t.x0, y0: t.y0, x1: t.x1, y1: t.y1 }));

@@ -2,6 +2,10 @@
 // dropped connection from the last sequence number seen, so no event is missed or repeated.
 // Where WebSockets never open (a proxy or firewall that blocks them), it falls back to the
 // Server-Sent Events stream of the same log, which is plain HTTP.
+//
+// A stream that the server ends with an `error` event (it cannot go on: a damaged or failed store) is not
+// retried: the page says why, and `resume()` tries again when the user asks. A `final` ends the stream too;
+// `resume()` follows a job that was continued after it (its refinement is logged after that final).
 
 const MAGIC = "TSF1";
 
@@ -33,7 +37,7 @@ export function parseSse(kind, text) {
   head.kind = head.kind || kind;
   if (head.seq === undefined) head.seq = null;
   const sections = {};
-  for (const [key, name] of [["rgba", "rgba8"], ["samples_i32", "samples_i32"], ["capped_u8", "capped_u8"]]) {
+  for (const [key, name] of [["rgba", "rgba8"], ["samples_i32", "samples_i32"], ["capped_u8", "capped_u8"], ["error_f32", "error_f32"]]) {
     if (typeof head[key] === "string") { sections[name] = b64(head[key]); delete head[key]; }
   }
   return { head, sections };
@@ -46,13 +50,15 @@ const SSE_KINDS = ["state", "tile", "progress", "final"];
 export class JobStream {
   /**
    * handlers: onEvent(head, sections), onConnection(state: "connecting"|"live"|"reconnecting"|"closed", info),
-   * onGone(message) for an unknown job.
+   * onGone(message) for an unknown job. The server's `error` event reaches onEvent (kind "error", `detail`) and
+   * stops the stream.
    */
   constructor(jobId, handlers) {
     this.jobId = jobId;
     this.h = handlers;
     this.lastSeq = 0;
     this.finished = false;
+    this.failed = null; // the server's error event: why the stream cannot go on
     this.stopped = false;
     this.attempt = 0;
     this.ws = null;
@@ -74,6 +80,18 @@ export class JobStream {
     return this;
   }
 
+  /** Follow the log again from the last event seen: after a `final` (a continued job) or the server's `error`. */
+  resume() {
+    if (this.stopped || (!this.finished && !this.failed && (this.ws || this.es))) return; // following it already
+    if (this.ws) { const ws = this.ws; this.ws = null; ws.close(1000); } // the socket of a final not yet closed
+    this.closeSse();
+    clearTimeout(this.timer);
+    this.finished = false;
+    this.failed = null;
+    this.attempt = 0;
+    this.connect();
+  }
+
   /** Hand one decoded event to the page, once: events already seen (by seq) are dropped. */
   deliver(head, sections) {
     if (head.seq !== null && head.seq !== undefined) {
@@ -81,12 +99,22 @@ export class JobStream {
       this.lastSeq = head.seq;
     }
     if (head.kind === "final") this.finished = true;
+    if (head.kind === "error") this.fail(head.detail || "the server ended the stream");
     this.h.onEvent(head, sections);
+  }
+
+  /** The server said the stream cannot go on: close it, and reconnect only when asked (resume). */
+  fail(detail) {
+    this.failed = detail;
+    clearTimeout(this.timer);
+    if (this.ws) { const ws = this.ws; this.ws = null; ws.close(1000); }
+    this.closeSse();
+    this.h.onConnection?.("failed", { transport: this.transport, detail });
   }
 
   connect() {
     clearTimeout(this.timer);
-    if (this.stopped || this.finished) return;
+    if (this.stopped || this.finished || this.failed) return;
     if (this.transport === "sse") { this.connectSse(); return; }
     this.h.onConnection?.(this.attempt ? "reconnecting" : "connecting", { attempt: this.attempt, transport: this.transport });
     let ws;
@@ -105,6 +133,7 @@ export class JobStream {
       if (ws !== this.ws) return;
       this.ws = null;
       if (ev.code === 4404) { this.finished = true; this.h.onGone?.(ev.reason || "no such job"); return; }
+      if (this.failed) return;
       if (this.finished || this.stopped) { this.h.onConnection?.("closed", {}); return; }
       if (!opened) { this.wsFailed(); return; }
       this.retry();
@@ -142,8 +171,15 @@ export class JobStream {
         if (this.finished) { this.closeSse(); this.h.onConnection?.("closed", {}); }
       });
     }
-    es.onerror = () => {
-      if (es !== this.es) return;
+    // "error" is both the server's event (a MessageEvent with data) and EventSource's own connection error
+    es.addEventListener("error", (m) => {
+      if (es !== this.es || !(m instanceof MessageEvent) || typeof m.data !== "string") return;
+      let ev;
+      try { ev = parseSse("error", m.data); } catch (e) { console.warn(e); return; }
+      this.deliver(ev.head, ev.sections);
+    });
+    es.onerror = (m) => {
+      if (es !== this.es || m instanceof MessageEvent) return;
       // EventSource reconnects by itself with Last-Event-ID; reopen ourselves only once it gave up,
       // or when the job is unknown (a 404 closes it: ask the page whether the job still exists).
       if (es.readyState === EventSource.CLOSED) {
