@@ -98,7 +98,8 @@ export function headView(job, view) {
     flightText.dataset.count = String(TERMINAL.has(st) ? 0 : inflight);
     updatePasses();
     const px = view.W * view.H;
-    spentText.textContent = view.samplesSpent ? `${count(view.samplesSpent)} samples (${(view.samplesSpent / px).toFixed(1)} a pixel)` : "";
+    spentText.textContent = view.samplesSpent
+      ? `${count(view.samplesSpent)} samples (${(view.samplesSpent / px).toFixed(1)} a pixel) · ${count(view.rays)} rays` : "";
     spentText.dataset.samples = String(view.samplesSpent || 0);
     spentText.dataset.rays = String(view.rays || 0);
     cancel.hidden = TERMINAL.has(st);
