@@ -149,7 +149,7 @@ def test_time_limit_on_submit_and_refine_a_finished_job(page, server, web_out):
     pg.wait_for_function("() => window.tessera && tessera.view.streamRevision === 1 && tessera.stream.finished", timeout=60_000)
     wait_status(pg, "done")
     assert np.abs(canvas(pg, "render", W, H)[..., :3] - final).max() <= 1
-    clean(page)
+    clean(page, "the server responded with a status of 422")  # the refused refinements above
 
 
 # ------------------------------------------------------------------ a stream the server ends with an error
@@ -173,7 +173,7 @@ def damage_results(db_path) -> int:
     return len(pages)
 
 
-def test_a_stream_the_server_ends_with_an_error_is_shown_and_not_retried(browser, tmp_path):
+def test_a_stream_the_server_ends_with_an_error_is_shown_and_not_retried(browser, tmp_path, web_out):
     data = tmp_path / "damaged"
     srv = ServerProc(data, workers=1)
     srv.start()
@@ -200,6 +200,7 @@ def test_a_stream_the_server_ends_with_an_error_is_shown_and_not_retried(browser
                 text = pg.inner_text("#stream-error")
                 assert "The live view stopped" in text and "store" in text, text
                 assert pg.get_attribute("#connection", "data-state") == "failed"
+                pg.screenshot(path=str(web_out / f"job_stream_error_{'sse' if blocked else 'ws'}.png"))
                 assert pg.get_attribute("#connection", "data-transport") == ("sse" if blocked else "websocket")
                 # the stream is closed and nothing is scheduled to reopen it: no retry loop
                 state = pg.evaluate("({ws: tessera.stream.ws, es: tessera.stream.es, failed: !!tessera.stream.failed,"

@@ -46,7 +46,7 @@ export function headView(job, view) {
       el("span", { class: "spacer" }), connText, cancel, del, refine, rerun, clone),
     el("div", { class: "progress-row" }, bar.el),
     el("div", { class: "stats" }, pctText, tilesText, passText, raysText, spentText, elapsedText, etaEl, flightText),
-    el("div", { class: "stats" }, achievedText),
+    el("div", { class: "stats", hidden: !view.passes }, achievedText),
     messageEl, streamEl);
 
   function message(kind, text) {
@@ -127,7 +127,8 @@ export function headView(job, view) {
   /** Show (or with no text, hide) why the live stream ended. */
   function streamError(text) {
     streamEl.hidden = !text;
-    streamText.textContent = text ? `The live view stopped: ${text}. The job itself may still be rendering.` : "";
+    const still = TERMINAL.has(view.status) ? "" : " The job itself may still be rendering.";
+    streamText.textContent = text ? `The live view stopped: ${text}.${still}` : "";
   }
 
   function connection(s, info = {}) {
