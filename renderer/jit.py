@@ -5,12 +5,12 @@ numba's).  It returns a `Kernel`, which on its first call picks how to run:
 
 * **ahead of time** (the default): the kernels called from Python were compiled by
   `python -m renderer.aot build` (``scripts/setup.sh`` runs it) into extension modules
-  under ``renderer/_aot/`` (one per process that built them), named by a key over every
-  renderer source file and the recorded signatures (`build_key`).  Loading them imports
+  under ``renderer/_aot/`` (one per process that built them), named by a key over the code
+  they are compiled from and the recorded signatures (`build_key`).  Loading them imports
   neither numba nor llvmlite, whose import, target initialisation and cache loads would
   otherwise be most of a fresh process's time before its first ray.
 * **just in time**: numba's dispatcher, as before (on-disk cache in ``NUMBA_CACHE_DIR``),
-  when there is no module for the current key (a source file changed since the build,
+  when there is no module for the current key (a kernel's code changed since the build,
   numba.pycc or a C compiler missing), when ``TESSERA_JIT=1``, or for a call whose
   arguments do not match a compiled signature.
 
@@ -43,7 +43,6 @@ scenes (and anything else run under ``TESSERA_KERNEL_RECORD``).
 
 from __future__ import annotations
 
-import hashlib
 import importlib.machinery
 import importlib.util
 import json
@@ -53,6 +52,8 @@ import sys
 from pathlib import Path
 from typing import Any, Callable
 
+from .buildkey import DIGESTS_FILE
+from .buildkey import build_key as source_key
 from .signatures import named_class
 
 __all__ = ["njit", "Kernel", "build_key", "aot_module", "mode", "fallbacks", "SIGNATURES_FILE", "AOT_DIR"]
@@ -83,22 +84,11 @@ def export_name(module: str, name: str, index: int) -> str:
 def build_key() -> str:
     """Return the key of the compiled module the current sources need (16 hex digits).
 
-    A SHA-256 over every ``.py`` file of the renderer package (path and bytes), the signatures
-    file, and the Python and numpy versions: any edit to a renderer source picks a new module.
+    A SHA-256 over the code (not the comments, docstrings or layout) of the modules the compiled kernels
+    are made of, the signatures file, and the Python, numpy, numba and llvmlite versions: see
+    renderer/buildkey.py.
     """
-    import numpy
-
-    h = hashlib.sha256()
-    h.update(f"{sys.version_info[:2]} numpy {numpy.__version__}\n".encode())
-    files = sorted(p for p in PACKAGE_DIR.rglob("*.py") if "_aot" not in p.parts)
-    files.append(SIGNATURES_FILE)
-    for path in files:
-        h.update(str(path.relative_to(PACKAGE_DIR)).encode() + b"\0")
-        try:
-            h.update(path.read_bytes())
-        except OSError:
-            h.update(b"missing")
-    return h.hexdigest()[:16]
+    return source_key(PACKAGE_DIR, SIGNATURES_FILE, AOT_DIR / DIGESTS_FILE)
 
 
 def part_name(key: str, part: int) -> str:

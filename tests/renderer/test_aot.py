@@ -1,6 +1,6 @@
 """Kernels compiled ahead of time (renderer/aot.py, renderer/jit.py): the same images as numba's JIT,
 no JIT in a render of any seed scene, argument guards that refuse what the compiled code cannot take,
-and a build key that follows every source file."""
+and a build key that follows the code the kernels are compiled from (not comments)."""
 
 import hashlib
 import json
@@ -43,7 +43,7 @@ def run_probes(**env) -> dict:
 
 def jit_cache_key() -> str:
     """A key over everything the JIT side's images depend on: the renderer's sources and signatures (with the
-    Python and numpy versions: jit.build_key), numba's and llvmlite's versions, this CPU and the probe script."""
+    Python, numpy, numba and llvmlite versions: jit.build_key), this CPU and the probe script."""
     from importlib.metadata import version
 
     try:
@@ -51,7 +51,13 @@ def jit_cache_key() -> str:
             cpu = [line for line in f.read(65536).splitlines() if line.startswith(("model name", "flags"))][:2]
     except OSError:
         cpu = [os.uname().machine]
-    parts = [jit.build_key(), version("numba"), version("llvmlite"), *cpu, PROBE_SCRIPT]
+    # every renderer source byte, not only what the compiled modules are made of: the JIT's images follow
+    # the Python around the kernels too (render.py, tilerender.py, ...)
+    sources = hashlib.sha256()
+    for path in sorted((ROOT / "renderer").rglob("*.py")):
+        if "_aot" not in path.parts:
+            sources.update(str(path.relative_to(ROOT)).encode() + b"\0" + path.read_bytes())
+    parts = [jit.build_key(), sources.hexdigest(), version("numba"), version("llvmlite"), *cpu, PROBE_SCRIPT]
     return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:16]
 
 
@@ -182,21 +188,75 @@ def test_the_signatures_file_covers_the_kernels_and_round_trips_through_numba_ty
             assert aot.encode(aot.decode(entry["ret"])) == entry["ret"]
 
 
-def test_build_key_follows_every_renderer_source(tmp_path, monkeypatch):
+def _copy_of_the_renderer(tmp_path) -> tuple[Path, Path]:
     pkg = tmp_path / "renderer"
     shutil.copytree(ROOT / "renderer", pkg, ignore=shutil.ignore_patterns("_aot", "__pycache__"))
-    monkeypatch.setattr(jit, "PACKAGE_DIR", pkg)
-    monkeypatch.setattr(jit, "SIGNATURES_FILE", pkg / "kernel_signatures.json")
-    key = jit.build_key()
-    assert key == jit.build_key()
-    for rel in ("sampling.py", "textures/noise.py", "kernel_signatures.json"):
-        path = pkg / rel
-        original = path.read_bytes()
-        path.write_bytes(original + b"\n")
-        assert jit.build_key() != key, rel
-        path.write_bytes(original)
-    assert jit.build_key() == key
-    assert len(key) == 16 and int(key, 16) >= 0  # 16 hex digits name the module file
+    return pkg, pkg / "kernel_signatures.json"
+
+
+def _edit(path: Path, change) -> bytes:
+    original = path.read_bytes()
+    path.write_bytes(change(original))
+    return original
+
+
+@pytest.mark.parametrize("cached", [False, True], ids=["parsed", "from-the-digests-file"])
+def test_build_key_follows_the_compiled_code_not_comments_or_the_python_around_it(tmp_path, cached):
+    # renderer/buildkey.py: a comment or docstring edit keeps the compiled modules (renders stay off the JIT);
+    # code the kernels are compiled from, their signatures, a module they import or the build changes the key
+    from renderer import buildkey
+
+    pkg, sigs = _copy_of_the_renderer(tmp_path)
+    digests = tmp_path / "digests.json" if cached else None
+
+    def key():
+        return buildkey.build_key(pkg, sigs, digests)
+
+    base = key()
+    assert key() == base and len(base) == 16 and int(base, 16) >= 0  # 16 hex digits name the module file
+    keeps = {
+        "sampling_kernels.py": lambda b: b"# a comment before everything\n" + b.replace(b"\n\n\n", b"\n\n\n# here\n\n", 1),
+        "textures/noise.py": lambda b: b.replace(b'"""', b'"""Reworded.  ', 1),  # the module docstring
+        "integrator.py": lambda b: b + b"\n\n# trailing remark\n",
+        "wavefront.py": lambda b: b.replace(b"import numpy as np\n", b"import numpy as np  # why\n", 1),  # at a line end
+        "cli.py": lambda b: b + b"\n\nEXTRA_OPTION = 1\n",  # code, but never compiled into a kernel
+        "render.py": lambda b: b + b"\n\ndef helper():\n    return 2\n",
+    }
+    for rel, change in keeps.items():
+        original = _edit(pkg / rel, change)
+        assert (pkg / rel).read_bytes() != original
+        assert key() == base, rel
+        (pkg / rel).write_bytes(original)
+    changes = {
+        "sampling_kernels.py": lambda b: b + b"\n\nEXTRA = 1\n",  # a kernel module
+        "textures/noise.py": lambda b: b.replace(b"return ", b"return 0 + ", 1),
+        "wavefront.py": lambda b: b.replace(b"MISS, SPHERE, PLANE, BOX, TRIANGLE = -1, 0, 1, 2, 3",
+                                            b"MISS, SPHERE, PLANE, BOX, TRIANGLE = -1, 0, 1, 3, 2"),  # constants a kernel reads
+        "jit.py": lambda b: b.replace(b'"x86-64-v2"', b'"x86-64-v3"', 1),  # the build's target CPU
+        "kernel_signatures.json": lambda b: b.replace(b'"float64"', b'"float32"', 1),
+    }
+    for rel, change in changes.items():
+        original = _edit(pkg / rel, change)
+        assert (pkg / rel).read_bytes() != original, rel
+        assert key() != base, rel
+        (pkg / rel).write_bytes(original)
+    assert key() == base
+    if cached:  # unchanged files are not parsed again: a process start reads their digests
+        def refuse(*args):
+            raise AssertionError("parsed an unchanged file")
+
+        import unittest.mock
+
+        with unittest.mock.patch.object(buildkey, "code_digest", refuse):
+            assert key() == base
+
+
+def test_the_remembered_digests_give_the_key_of_parsing_every_source():
+    # jit.build_key (which names the module build() writes and aot_module() loads) reads _aot/source_digests.json;
+    # whatever that file holds from earlier edits, the key is the one parsing this tree's sources gives
+    from renderer import buildkey
+
+    assert jit.build_key() == buildkey.build_key(jit.PACKAGE_DIR, jit.SIGNATURES_FILE)
 
 
 def test_a_cpu_without_the_modules_features_renders_on_the_jit(monkeypatch):
