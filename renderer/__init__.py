@@ -20,8 +20,9 @@ one module per concept:
                as one wavefront, ``render_pass`` for one progressive pass over tiles
 ``render``     ``render(scene)`` for whole images (batches of tiles, ``workers``' processes); re-exports the above
 ``film``, ``tiles``, ``imageio`` (OpenImageIO), ``meshes`` (OBJ), ``cli`` (``tessera render`` / ``demo``)
+``reference/`` numpy versions of compiled stages, the tests' oracles (the texture stage)
 ``jit`` / ``aot`` / ``signatures``  the kernels' two ways to run (numba's JIT, compiled ahead of time) and the
-               signatures file the build compiles
+               signatures file the build compiles (``buildkey``: which compiled modules the sources need)
 
 Typical use::
 

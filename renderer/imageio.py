@@ -205,12 +205,6 @@ def write_png(path: str | os.PathLike, rgb: np.ndarray) -> None:
     _write(str(path), to_srgb8(rgb), oiio.UINT8)
 
 
-def write_ppm(path: str | os.PathLike, rgb: np.ndarray) -> None:
-    """Write a linear float (h, w, 3) image as binary PPM (P6), 8-bit sRGB."""
-    oiio = _oiio()
-    _write(str(path), to_srgb8(rgb), oiio.UINT8)
-
-
 def write_gray8(path: str | os.PathLike, gray: np.ndarray) -> None:
     """Write a uint8 (h, w) or (h, w, 3) image unchanged (PNG or PPM by extension)."""
     oiio = _oiio()

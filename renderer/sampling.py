@@ -164,12 +164,6 @@ def sample_phong_lobe(axis: np.ndarray, exponent: np.ndarray, u1: np.ndarray, u2
     return (t * (sin_t * c)[:, None] + b * (sin_t * s)[:, None] + axis * cos_t[:, None])
 
 
-def phong_lobe_pdf(cos_theta: np.ndarray, exponent: np.ndarray) -> np.ndarray:
-    """Return the solid-angle density (n+1)/(2 pi) cos^n(theta) (0 below the lobe's equator)."""
-    c = np.clip(cos_theta, 0.0, 1.0)
-    return (exponent + 1.0) / (2.0 * np.pi) * np.power(c, exponent)
-
-
 def seed_lobe_jitter(
     axis: np.ndarray, scale: float, exponent: np.ndarray, u1: np.ndarray, u2: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -197,15 +191,6 @@ def seed_log_weight(cos_t: np.ndarray, exponent: np.ndarray) -> np.ndarray:
     """Return log(cos^n theta), the ``cone_jitter`` lobe weight in log space (exact for huge n, -inf at cos 0)."""
     with np.errstate(divide="ignore"):
         return np.asarray(exponent, np.float64) * np.log(np.maximum(cos_t, 0.0))
-
-
-def uniform_cone(axis: np.ndarray, cos_max: np.ndarray, u1: np.ndarray, u2: np.ndarray) -> np.ndarray:
-    """Return (n,3) directions uniform over the cone about `axis` with cos(half-angle) = cos_max."""
-    cos_t = 1.0 - u1 * (1.0 - cos_max)
-    sin_t = np.sqrt(np.maximum(0.0, 1.0 - cos_t * cos_t))
-    c, s = cos_sin_2pi(u2)
-    t, b = orthonormal_basis(axis)
-    return t * (sin_t * c)[:, None] + b * (sin_t * s)[:, None] + axis * cos_t[:, None]
 
 
 def concentric_disk(u1: np.ndarray, u2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

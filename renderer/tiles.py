@@ -29,10 +29,6 @@ class Tile:
         """Return the tile as a JSON-able dict."""
         return {"index": self.index, "x0": self.x0, "y0": self.y0, "x1": self.x1, "y1": self.y1}
 
-    @classmethod
-    def from_dict(cls, d: dict) -> "Tile":
-        return cls(int(d["index"]), int(d["x0"]), int(d["y0"]), int(d["x1"]), int(d["y1"]))
-
 
 def split_tiles(width: int, height: int, tile_size: int = 64) -> list[Tile]:
     """Return the tiles covering a width x height image, row-major from the top-left."""

@@ -214,10 +214,6 @@ class Worker:
         ids = [x.lease_id for x in leases]
         return lambda: self.stop.is_set() or all(i in self._lost for i in ids)
 
-    def should_abort(self) -> bool:
-        """Whether the render in progress should stop: a stop, or every held lease lost."""
-        return self.stop.is_set() or (bool(self._held) and all(i in self._lost for i in list(self._held)))
-
     # -------------------------------------------------------------- loop
     def preload(self) -> None:
         """Import the renderer's modules now (a few tenths of a second), not in the first job's critical path."""

@@ -82,8 +82,3 @@ def ramp(colors, t: np.ndarray) -> np.ndarray:
     c1 = np.asarray(colors[1], dtype=np.float64)
     t = np.clip(np.asarray(t, dtype=np.float64), 0.0, 1.0)
     return c0[None, :] + t[:, None] * (c1 - c0)[None, :]
-
-
-def finite_or(a: np.ndarray, fill: float = 0.0) -> np.ndarray:
-    """Return `a` with NaN/inf replaced by `fill`."""
-    return np.where(np.isfinite(a), a, fill)

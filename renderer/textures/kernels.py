@@ -11,7 +11,7 @@ channel 0).  :func:`texture_stage_kernel` then makes one pass over the hits.  It
 computes the same quantities as the numpy implementation it replaces, which
 stays as the tests' oracle:
 
-* the texture context (``renderer.surface.texture_context``): object-space
+* the texture context (``renderer.reference.texture_stage.texture_context``): object-space
   point, uv per mapping (:mod:`.mapping`, Mogenet triangle derivatives of
   :func:`.bump.triangle_derivatives`, plane axes, box faces), dP/du, dP/dv and the
   footprint's two tangent-plane axes in uv and object space (:func:`footprint_axes1`,

@@ -1,7 +1,7 @@
 """The compiled texture stage against its numpy oracle: every texture kind, mapping and bump path.
 
 ``renderer.surface.apply_textures`` runs one numba loop
-(:func:`renderer.textures.kernels.texture_stage_kernel`); ``apply_textures_numpy`` and the
+(:func:`renderer.textures.kernels.texture_stage_kernel`); ``renderer.reference.texture_stage`` and the
 ``CompiledTexture`` methods are the vectorised reference it must reproduce (to rounding).
 """
 
@@ -14,6 +14,7 @@ from renderer import imageio
 from renderer import surface as S
 from renderer.assets import AssetResolver
 from renderer.compile import MAPPING_CODES, compile_scene
+from renderer.reference import texture_stage as R
 from renderer.scene import parse_scene
 from renderer.textures import TextureContext
 from renderer.textures import kernels as K
@@ -180,7 +181,7 @@ def _run(fn, cs, sf, rays, idx):
 def test_kernel_stage_matches_the_numpy_stage(cs, seed):
     sf, rays, idx = random_hits(cs, 3000, seed)
     kv, kns, kst = _run(S.apply_textures, cs, sf, rays, idx)
-    nv, nns, nst = _run(S.apply_textures_numpy, cs, sf, rays, idx)
+    nv, nns, nst = _run(R.apply_textures_numpy, cs, sf, rays, idx)
     assert kst == nst and kst["bump_lookups"] > 0
     for k in range(5):
         assert np.isfinite(kv[k]).all()
@@ -205,7 +206,7 @@ def test_recorded_contexts_match_texture_context(cs):
                            np.zeros(3, np.int64), ctx, K.CTX_RECORD, np.zeros(0))
     need = (mt.tex[sf.mat] >= 0).any(axis=1) | (mt.bump_tex[sf.mat] >= 0)
     rows = np.nonzero(need)[0]
-    ref = S.texture_context(cs, sf, rays, idx, rows, spread)
+    ref = R.texture_context(cs, sf, rays, idx, rows, spread)
     c = ctx[rows]
     # finite, but for the MIP width of zero derivatives (a sphere's centre: the coarsest level)
     assert np.isfinite(np.delete(c, K.C_FP, axis=1)).all() and not np.isnan(c[:, K.C_FP]).any()
