@@ -38,7 +38,7 @@ new MutationObserver(() => {
 """
 
 
-def test_pass_0_shows_the_whole_frame_then_later_passes_refine_it_in_place(page, server, web_out):
+def test_pass_0_shows_the_whole_frame_then_later_passes_refine_it_in_place(page, page_factory, server, web_out):
     page.page.add_init_script(RECORD_PASSES)
     W, H = 64, 48
     # the page is following the job before any worker takes it, so it sees every pass land
@@ -78,6 +78,16 @@ def test_pass_0_shows_the_whole_frame_then_later_passes_refine_it_in_place(page,
     assert "target 0.02" in pg.inner_text("#legend")
     pg.screenshot(path=str(web_out / "job_passes_error.png"))
     clean(page)
+
+    # replayed over SSE (WebSockets blocked): the same frame, with the error estimate from the base64 field
+    sse = page_factory()
+    sse.page.add_init_script(BLOCK_WEBSOCKETS)
+    spg = sse.goto(f"/jobs/{job['id']}")
+    spg.wait_for_function("() => window.tessera && tessera.stream.finished && tessera.stream.transport === 'sse'", timeout=60_000)
+    assert np.abs(canvas(spg, "render", W, H)[..., :3] - final).max() <= 1
+    spg.click("#heatmap-error")
+    assert canvas(spg, "heatmap", W, H).tolist() == canvas(pg, "heatmap", W, H).tolist()
+    clean(sse)
 
 
 def test_time_limit_on_submit_and_refine_a_finished_job(page, server, web_out):
