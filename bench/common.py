@@ -26,8 +26,6 @@ SCENES = ROOT / "scenes"
 BENCH_SCENES = BENCH / "scenes"
 RESULTS = BENCH / "RESULTS.md"
 
-# Columns of the per-kind ray tables: renderer.stats.RAY_KINDS plus volume steps (work, not rays)
-RAY_KINDS = ["camera", "shadow", "reflection", "refraction", "glossy", "translucent", "volume_steps"]
 
 for _d in (OUT, CACHE):
     _d.mkdir(parents=True, exist_ok=True)
@@ -353,8 +351,12 @@ def table(headers: list[str], rows: list[list[Any]], align: str | None = None) -
 
 def rays_per_s(run: Run) -> str:
     """Compact 'kind M/s' summary of the ray rates of a run."""
+    # renderer.stats imported here, not at the top: bench/speed_worker.py loads this file under revisions
+    # that predate it
+    from renderer.stats import RAY_KINDS
+
     parts = []
-    for k in RAY_KINDS:
+    for k in (*RAY_KINDS, "volume_steps"):  # volume steps are work, not rays, but have a rate too
         n = run.stats.get(k, 0)
         if n:
             short = {"camera": "cam", "shadow": "shd", "reflection": "refl", "refraction": "refr",

@@ -23,6 +23,7 @@ def main() -> None:
     from renderer.compile import get_compiled
     from renderer.render import render, warm
     from renderer.scene import parse_scene
+    from renderer.stats import ray_count
 
     warm()
     # warm the lazy paths (numba cache loads, first-call imports) on a tiny copy, untimed
@@ -42,7 +43,7 @@ def main() -> None:
     print(json.dumps({"setup": setup, "render": dt, "rss_start_kb": rss0,
                       "rss_main_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
                       "rss_child_kb": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss,
-                      "rays": int(sum(film.stats.get(k, 0) for k in ("camera", "shadow", "reflection", "refraction"))),
+                      "rays": ray_count(film.stats),
                       "pixels": film.width * film.height}))
 
 

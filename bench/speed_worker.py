@@ -31,8 +31,9 @@ import traceback
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-# renderer.stats.RAY_KINDS, spelled out: this worker also runs against revisions that predate renderer.stats
-RAY_KINDS = ["camera", "shadow", "reflection", "refraction", "glossy", "translucent"]
+# What counted as a ray before renderer.stats existed: this worker also runs against such revisions (the
+# speed suite's default baseline is one); a revision with renderer.stats counts with its own ray_count.
+PRE_STATS_RAY_KINDS = ["camera", "shadow", "reflection", "refraction", "glossy", "translucent"]
 
 # Stage functions of the pre-profiling integrator (stage, module, attribute path, only-when-called-from),
 # named like the stages renderer/profiling.py records: volume transmittance of shadow rays counts as
@@ -64,8 +65,12 @@ def load_common():
 
 
 def ray_counts(stats: dict) -> tuple[int, int]:
-    """Return (camera rays, all traced rays) of a film's statistics."""
-    return int(stats.get("camera", 0)), int(sum(int(stats.get(k, 0)) for k in RAY_KINDS))
+    """Return (camera rays, all traced rays) of a film's statistics, rays as the revision under test counts them."""
+    try:
+        from renderer.stats import ray_count
+    except ImportError:
+        return int(stats.get("camera", 0)), int(sum(int(stats.get(k, 0)) for k in PRE_STATS_RAY_KINDS))
+    return int(stats.get("camera", 0)), ray_count(stats)
 
 
 def task_time(C, t: dict) -> dict:

@@ -22,6 +22,7 @@ import numpy as np  # noqa: E402
 
 from .assets import AssetError, AssetResolver
 from .imageio import ImageError
+from .stats import ray_count
 
 SCENES_DIR = Path(__file__).resolve().parent.parent / "scenes"
 
@@ -162,7 +163,7 @@ class Progress:
 
     def update(self, result, done: int, total: int) -> None:
         stats = result.stats
-        self.rays += sum(stats.get(k, 0) for k in ("camera", "shadow", "reflection", "refraction", "glossy", "translucent"))
+        self.rays += ray_count(stats)
         if not self.enabled:
             return
         el = time.perf_counter() - self.t0

@@ -27,7 +27,7 @@ from .compile import CompiledScene, get_compiled
 from .errors import RenderAborted
 from .film import Film
 from .scene import Scene
-from .stats import first_pass_samples
+from .stats import RAY_KINDS, first_pass_samples
 from .tilerender import PassResult, apportion, render_pass, render_tile, render_tiles, warm_stages
 from .tiles import Tile, TileResult, split_tiles
 
@@ -120,6 +120,6 @@ def warm(compiled: CompiledScene | None = None) -> None:
 
 def stats_summary(stats: Counter | dict) -> str:
     """Return a one-line summary of ray counts by kind."""
-    kinds = ["camera", "shadow", "reflection", "refraction", "glossy", "translucent", "volume_steps"]
+    kinds = [*RAY_KINDS, "volume_steps"]  # volume steps are work, not rays, but worth seeing
     parts = [f"{k} {stats.get(k, 0):,}" for k in kinds if stats.get(k, 0)]
     return ", ".join(parts)
