@@ -30,7 +30,7 @@ import httpx
 
 from bench import common as C
 
-DEFAULT_BASELINE = "0537c63"  # the revision before bounded partial reads and cancel rings
+DEFAULT_BASELINE = "3499138"  # the revision before bounded partial reads and cancel rings
 
 
 def _free_port() -> int:
@@ -110,7 +110,11 @@ def partial_reads(tree: Path, tmp: Path, n: int = 10) -> dict:
     try:
         with httpx.Client(base_url=srv.url, timeout=600) as c:
             scene = _scene(tree, 4096, 4096, {"mode": "uniform", "spp": 1})
-            ids = [c.post("/v1/jobs", json={"scene": scene, "tile_size": 256}).json()["id"] for _ in range(n)]
+            ids = [c.post("/v1/jobs", json={"scene": scene, "tile_size": 256}).json()["id"] for _ in range(n + 1)]
+            idle = _proc_kib(srv.proc.pid, "VmRSS")
+            # one read of another job first: the image code's own start-up (numba's sRGB kernel, OpenImageIO) is
+            # then paid, and what follows is what the reads take
+            assert c.get(f"/v1/jobs/{ids.pop()}/image.png?partial=1").status_code == 200
         before = _proc_kib(srv.proc.pid, "VmRSS")
         start = threading.Barrier(n)
         codes: list[int] = []
@@ -127,7 +131,7 @@ def partial_reads(tree: Path, tmp: Path, n: int = 10) -> dict:
         for t in threads:
             t.join()
         seconds = time.perf_counter() - t0
-        return {"rss_before": before, "peak": _proc_kib(srv.proc.pid, "VmHWM"), "seconds": seconds,
+        return {"idle": idle, "rss_before": before, "peak": _proc_kib(srv.proc.pid, "VmHWM"), "seconds": seconds,
                 "ok": codes.count(200)}
     finally:
         srv.stop()
@@ -141,6 +145,12 @@ def cancel_to_lease(tree: Path, tmp: Path, reps: int) -> list[float]:
         big_scene = _scene(tree, 128, 128, {"mode": "uniform", "spp": 256, "seed": 2})
         small_scene = _scene(tree, 8, 8, {"mode": "uniform", "spp": 1})
         with httpx.Client(base_url=srv.url, timeout=120) as c:
+            # a warm-up render of the scene at 1 spp: a tree whose kernels are not compiled ahead of time compiles
+            # them here, not inside the first measured render (a compile does not stop for a cancel)
+            warm = c.post("/v1/jobs", json={"scene": dict(big_scene, sampling={"mode": "uniform", "spp": 1}),
+                                            "tile_size": 128}).json()["id"]
+            while c.get(f"/v1/jobs/{warm}").json()["status"] not in ("done", "failed", "cancelled"):
+                time.sleep(0.05)
             for _ in range(reps):
                 big = c.post("/v1/jobs", json={"scene": big_scene, "tile_size": 128}).json()["id"]
                 while not c.get(f"/v1/jobs/{big}/tiles", params={"state": "leased"}).json():
@@ -178,14 +188,16 @@ def measure(baseline: str = DEFAULT_BASELINE, reps: int = 5) -> str:
         rows[label] = (reads, waits)
         C.log(f"  limits: {label}: {reads} {waits}")
     md = ["Ten concurrent `GET image.png?partial=1` of ten queued 4096x4096 jobs (tile 256), `tessera serve "
-          "--workers 0` (SQLite); the API process's resident memory before and its peak (VmHWM) after:", "",
-          "| tree | RSS before (MiB) | peak RSS (MiB) | peak - before (MiB) | wall (s) | 200s |", "|---|---|---|---|---|---|"]
+          "--workers 0` (SQLite): the API process's resident memory with the jobs stored, after one read of an "
+          "eleventh job (the image code loaded), and its peak (VmHWM) after the ten:", "",
+          "| tree | RSS idle (MiB) | RSS after one read (MiB) | peak RSS (MiB) | peak - after one read (MiB) | "
+          "wall (s) | 200s |", "|---|---|---|---|---|---|---|"]
     for label, (r, _) in rows.items():
-        md.append(f"| {label} | {r['rss_before'] / 1024:.0f} | {r['peak'] / 1024:.0f} | "
+        md.append(f"| {label} | {r['idle'] / 1024:.0f} | {r['rss_before'] / 1024:.0f} | {r['peak'] / 1024:.0f} | "
                   f"{(r['peak'] - r['rss_before']) / 1024:.0f} | {r['seconds']:.1f} | {r['ok']}/10 |")
     md += ["", f"Time from a cancel to the worker's next lease (one worker, default heartbeat 2 s; a 128x128 "
-           f"256-spp one-tile job cancelled 1 s of CPU into its render, an 8x8 job queued behind; {reps} runs; "
-           "goal <= 1 s):", "", "| tree | median (s) | max (s) | all (s) |", "|---|---|---|---|"]
+           f"256-spp one-tile job cancelled 1 s of CPU into its render, an 8x8 job queued behind; {reps} runs after a "
+           "warm-up render; goal <= 1 s):", "", "| tree | median (s) | max (s) | all (s) |", "|---|---|---|---|"]
     for label, (_, w) in rows.items():
         md.append(f"| {label} | {statistics.median(w):.2f} | {max(w):.2f} | {', '.join(f'{x:.2f}' for x in w)} |")
     return "\n".join(md)
