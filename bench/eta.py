@@ -89,7 +89,8 @@ def sizes(svc: Service, target: float, quick: bool) -> dict[tuple[str, str], int
     pilot = 96
     for name in SCENES:
         for mode in ("tile", "progressive"):
-            run = follow(svc, scene(name, pilot, mode, 1), poll=0.05)["job"]  # also warms kernels and textures
+            follow(svc, scene(name, 64, mode, 1), poll=0.05)  # warm: kernels, textures, the scene's compile
+            run = follow(svc, scene(name, pilot, mode, 2), poll=0.05)["job"]
             t = max(run["finished_at"] - run["started_at"], 1e-3)
             side = int(pilot * (target / t) ** 0.5)
             out[(name, mode)] = max(96, min(side, 480 if quick else 800))
