@@ -62,6 +62,8 @@ class Batch:
     pixels: int  # pixels it gave their first pass
     samples: int = 0  # camera samples it traced in later (refinement) passes
     first_samples: int = 0  # camera samples of its first passes
+    tiles: int = 1  # tiles (tile passes) in it
+    worker: str = ""  # the worker that rendered it
 
 
 @dataclass(frozen=True)
@@ -115,23 +117,69 @@ def ratio(xs: Sequence[float], ys: Sequence[float], population: float | None = N
     return r, se
 
 
+def overhead_per_tile(batches: Sequence[Batch]) -> float:
+    """Seconds a worker spends per tile outside the timed render (leasing, loading a pass's state, packing and
+    storing the result): over each worker's consecutive batches, (time between their stores - the later ones'
+    render seconds) / their tiles.  The mean, not a median: the occasional long gap (a checkpoint, a busy
+    machine, another job's batch) is part of what the rest of the job will take too."""
+    gaps = tiles = 0.0
+    for ws in _by_worker(batches).values():
+        for prev, b in zip(ws, ws[1:]):
+            gaps += max(b.end - prev.end - b.seconds, 0.0)
+            tiles += max(b.tiles, 1)
+    return gaps / tiles if tiles else 0.0
+
+
+def _by_worker(batches: Sequence[Batch]) -> dict[str, list[Batch]]:
+    out: dict[str, list[Batch]] = {}
+    for b in sorted(batches, key=lambda b: b.end):
+        out.setdefault(b.worker, []).append(b)
+    return out
+
+
+@dataclass(frozen=True)
+class Throughput:
+    """How fast a job's workers get through its work: each worker that has stored a batch of the job works on
+    it at the share of its time it measured (its batches' cost, render plus `overhead` per tile, over the wall
+    time from its first batch's start to its last one's end; 1 for a lone batch)."""
+
+    workers: dict[str, tuple[float, float, float]]  # worker -> (share of its time, last store, a batch's cost)
+    overhead: float  # seconds per tile outside the timed render
+
+    @classmethod
+    def of(cls, batches: Sequence[Batch]) -> "Throughput":
+        o = overhead_per_tile(batches)
+        workers = {}
+        for w, ws in _by_worker(batches).items():
+            costs = [b.seconds + o * b.tiles for b in ws]
+            span = ws[-1].end - (ws[0].end - costs[0])
+            share = min(sum(costs) / span, 1.0) if span > 0 else 1.0
+            workers[w] = (max(share, 1e-3), ws[-1].end, float(np.median(costs)))
+        return cls(workers, o)
+
+    def cost(self, b: Batch) -> float:
+        """The batch's whole cost to its worker: render seconds plus the overhead of its tiles."""
+        return b.seconds + self.overhead * b.tiles
+
+    @property
+    def rate(self) -> float:
+        """Work seconds done per wall second."""
+        return sum(share for share, _, _ in self.workers.values()) or 1.0
+
+    def wall(self, now: float, work: float) -> float:
+        """Seconds from `now` until `work` more seconds of work are done; what each worker has done since its
+        last store (at most one batch's cost: a batch is in flight) counts as done."""
+        credit = sum(share * min(max(now - last, 0.0), cost) for share, last, cost in self.workers.values())
+        return max((work - credit) / self.rate, 0.0)
+
+
 def concurrency(batches: Sequence[Batch]) -> float:
-    """Batches run side by side on average: their worker seconds over the wall time they span (at least one
-    batch's worth: a lone batch is one worker)."""
-    if not batches:
-        return 1.0
-    work = sum(b.seconds for b in batches)
-    start = min(b.end - b.seconds for b in batches)
-    span = max(b.end for b in batches) - start
-    if span <= 0 or work <= 0:
-        return 1.0
-    return max(work / span, 1e-3)
+    """Work seconds the job's workers do per wall second (Throughput.rate)."""
+    return Throughput.of(batches).rate if batches else 1.0
 
 
 def _wall(batches: Sequence[Batch], now: float, work: float) -> float:
-    # seconds from `now` until `work` more worker seconds are done at the measured concurrency
-    last = max(b.end for b in batches)
-    return max(last + work / concurrency(batches) - now, 0.0)
+    return Throughput.of(batches).wall(now, work)
 
 
 def _spread(mid: float, *parts: tuple[float, float]) -> tuple[float, float]:
@@ -143,22 +191,48 @@ def _spread(mid: float, *parts: tuple[float, float]) -> tuple[float, float]:
     return mid * max(0.0, 1 - down), mid * (1 + up)
 
 
-def tile_job(batches: Sequence[Batch], total_pixels: int, done_pixels: int, now: float) -> Estimate | None:
+def tile_job(batches: Sequence[Batch], total_pixels: int, done_pixels: int, now: float,
+             tiles_left: int | None = None) -> Estimate | None:
     """The remaining time of a tile job that has stored `batches` (covering `done_pixels` of `total_pixels`),
-    at time `now`; None before its first batch."""
+    at time `now`, with `tiles_left` tiles to go (each with the measured overhead per tile; None: as many per
+    pixel as so far); None before two batches."""
     batches = [b for b in batches if b.pixels > 0]
     if done_pixels >= total_pixels:
         return DONE
     if len(batches) < MIN_BATCHES:
         return None
     left = total_pixels - done_pixels
+    tp = Throughput.of(batches)
+    if tiles_left is None:
+        tiles_left = left * sum(b.tiles for b in batches) / max(sum(b.pixels for b in batches), 1)
+    # render seconds per pixel over the stratified sample, and each tile's overhead (edge tiles are smaller)
     c, se = ratio([b.pixels for b in batches], [b.seconds for b in batches], total_pixels)
-    p = concurrency(batches)
-    last = max(b.end for b in batches)
-    at = lambda cost: max(last + left * max(cost, 0.0) / p - now, 0.0)  # noqa: E731
+    fixed = tiles_left * tp.overhead
+    at = lambda cost: tp.wall(now, left * max(cost, 0.0) + fixed)  # noqa: E731
     mid = at(c)
     k = t95(len(batches) - 1)
-    return Estimate(mid, min(at(c - k * se), mid), max(at(c + k * se), mid))
+    d = drift(batches)
+    lo, hi = _spread(mid, (at(c - k * se), at(c + k * se)), (mid * (1 - d), mid * (1 + d)))
+    return Estimate(mid, min(lo, mid), max(hi, mid))
+
+
+def drift(batches: Sequence[Batch]) -> float:
+    """How much the job's pace (pixels per wall second) changed between the earlier and the later half of its
+    batches, relative to its mean: the machine's load, or the image's content, may move it as much again
+    before the end (0 with fewer than four batches)."""
+    if len(batches) < 4:
+        return 0.0
+    bs = sorted(batches, key=lambda b: b.end)
+    half = len(bs) // 2
+    rates = []
+    for part, before in ((bs[:half], None), (bs[half:], bs[half - 1])):
+        start = before.end if before is not None else min(b.end - b.seconds for b in part)
+        span = part[-1].end - start
+        if span <= 0:
+            return 0.0
+        rates.append(sum(b.pixels for b in part) / span)
+    mean = (rates[0] + rates[1]) / 2
+    return abs(rates[1] - rates[0]) / mean if mean > 0 else 0.0
 
 
 def decay_exponent(observations: Sequence[tuple[float, float]]) -> tuple[float, float]:
@@ -177,69 +251,120 @@ def decay_exponent(observations: Sequence[tuple[float, float]]) -> tuple[float, 
     return mean, math.sqrt(var / n_eff)
 
 
-def remaining_samples(n: np.ndarray, error: np.ndarray, target: float, max_spp: int, decay: float) -> float:
-    """Camera samples the pixels (samples so far `n`, error estimate `error`) still take: each doubles until its
-    estimate, falling as ``n ** -decay``, is at most `target`, or it has `max_spp`."""
-    n = np.asarray(n, float).ravel()
-    e = np.asarray(error, float).ravel()
+def doublings(n: np.ndarray, error: np.ndarray, target: float, max_spp: int, decay: float) -> np.ndarray:
+    """Per pixel, the doublings of its samples still to come: until its estimate, falling as ``n ** -decay``,
+    is at most `target`, or it has `max_spp` (0 for a pixel with no samples yet)."""
+    n = np.asarray(n, float)
+    e = np.asarray(error, float)
     want = (e > target) & (n < max_spp) & (n > 0)
-    if not want.any():
-        return 0.0
-    n, e = n[want], e[want]
-    doublings = np.ceil(np.log2(e / target) / max(decay, DECAY_BOUNDS[0]) - 1e-9)
-    doublings = np.clip(doublings, 1, 16)
-    final = np.minimum(n * np.exp2(doublings), max_spp)
-    return float((final - n).sum())
+    d = np.zeros(n.shape, np.int32)
+    if want.any():
+        nw, ew = n[want], e[want]
+        to_target = np.ceil(np.log2(ew / target) / max(decay, DECAY_BOUNDS[0]) - 1e-9)
+        to_cap = np.ceil(np.log2(max_spp / nw) - 1e-9)
+        d[want] = np.clip(np.minimum(to_target, to_cap), 1, 16)
+    return d
 
 
-def progressive_job(batches: Sequence[Batch], total_pixels: int, done_pixels: int, n: np.ndarray, error: np.ndarray,
+def remaining_samples(n: np.ndarray, error: np.ndarray, target: float, max_spp: int, decay: float) -> float:
+    """Camera samples the pixels (samples so far `n`, error estimate `error`) still take (see :func:`doublings`)."""
+    n = np.asarray(n, float)
+    d = doublings(n, error, target, max_spp, decay)
+    return float((np.minimum(n * np.exp2(d), max_spp) - n)[d > 0].sum())
+
+
+def tile_passes(d: np.ndarray, tile_size: int) -> int:
+    """Passes the tiles of an image of per-pixel doublings `d` (h, w) still take: a tile takes another pass while
+    any of its pixels does."""
+    h, w = d.shape
+    ty, tx = -(-h // tile_size), -(-w // tile_size)
+    padded = np.zeros((ty * tile_size, tx * tile_size), d.dtype)
+    padded[:h, :w] = d
+    return int(padded.reshape(ty, tile_size, tx, tile_size).max(axis=(1, 3)).sum())
+
+
+def _refine_costs(refine: Sequence[Batch]) -> tuple[float, float, float]:
+    """(render seconds per refinement sample, its standard error, render seconds per tile pass) of the refinement
+    batches: a pass also costs per tile whatever it samples (its state is read, shown and written whole), so
+    with three batches or more the render seconds are fitted as ``a * samples + b * tiles`` (b kept when both
+    come out positive)."""
+    smp = np.array([b.samples for b in refine], float)
+    tiles = np.array([b.tiles for b in refine], float)
+    sec = np.array([b.seconds for b in refine], float)
+    per_tile = 0.0
+    if len(refine) >= 3 and np.ptp(smp / np.maximum(tiles, 1)) > 0:
+        (a, b), *_ = np.linalg.lstsq(np.stack([smp, tiles], axis=1), sec, rcond=None)
+        if a > 0 and b > 0:
+            per_tile = float(b)
+    cs, ses = ratio(smp, sec - per_tile * tiles)
+    if len(refine) < MIN_BATCHES:  # one batch has no spread to measure: give or take half
+        ses = 0.5 * cs
+    return cs, ses, per_tile
+
+
+def progressive_job(batches: Sequence[Batch], total_pixels: int, done, n: np.ndarray, error: np.ndarray,
                     target: float, max_spp: int, decay_obs: Sequence[tuple[float, float]], now: float,
-                    limit_end: float | None = None) -> Estimate | None:
+                    limit_end: float | None = None, tile_size: int | None = None) -> Estimate | None:
     """The remaining time of a progressive job rendered by passes, at time `now`.
 
-    `batches` are its stored batches; `done_pixels` of `total_pixels` have had their first pass, and `n` and
-    `error` are those pixels' samples and error estimates now; `decay_obs` the per-tile decay exponents
-    measured so far (see :func:`decay_exponent`); `limit_end` when its time limit runs out (None: none).
-    None before the first batch of first passes."""
+    `batches` are its stored batches; `done` the mask (h, w) of the pixels that have had their first pass, or
+    their count; `n` and `error` the pixels' samples and error estimates now (the film's (h, w), or those of
+    the done pixels); `decay_obs` the per-tile decay exponents measured so far (see :func:`decay_exponent`);
+    `limit_end` when its time limit runs out (None: none); `tile_size` the job's tiles (with a mask: the passes
+    left per tile are counted, each with its fixed cost).  None before two batches."""
+    if isinstance(done, np.ndarray):
+        mask = done.astype(bool)
+        done_pixels = int(mask.sum())
+    else:
+        mask, done_pixels = None, int(done)
     first = [b for b in batches if b.pixels > 0 and b.samples == 0]
     refine = [b for b in batches if b.samples > 0 and b.pixels == 0]
     left = max(total_pixels - done_pixels, 0)
     if len(batches) < MIN_BATCHES or (left and not first) or not (first or refine):
         return None
+    tp = Throughput.of(batches)
     if first:
-        c0, se0 = ratio([b.pixels for b in first], [b.seconds for b in first], total_pixels)
+        c0, se0 = ratio([b.pixels for b in first], [tp.cost(b) for b in first], total_pixels)
     else:  # a continued job: every pixel has its first pass
         c0 = se0 = 0.0
     if refine:
-        cs, ses = ratio([b.samples for b in refine], [b.seconds for b in refine])
-        if len(refine) < MIN_BATCHES:  # one batch has no spread to measure: give or take half
-            ses = 0.5 * cs
-    else:  # no refinement measured yet: a refinement sample costs what a first-pass sample did, give or take half
+        cs, ses, per_pass = _refine_costs(refine)
+    else:  # no refinement measured yet: a refinement sample costs what a first-pass sample did, give or take most
         per_first = sum(b.first_samples for b in first) / max(sum(b.pixels for b in first), 1) or 1.0
-        cs, ses = c0 / per_first, 0.5 * c0 / per_first
+        render0 = sum(b.seconds for b in first) / max(sum(b.pixels for b in first), 1)
+        cs, ses, per_pass = render0 / per_first, 0.75 * render0 / per_first, 0.0
+    per_pass += tp.overhead
     a, se_a = decay_exponent(decay_obs)
+    scale = total_pixels / done_pixels if done_pixels > 0 and left > 0 else 1.0  # the rest refine as these do
 
-    def refinement(decay: float) -> float:
-        r = remaining_samples(n, error, target, max_spp, decay)
-        if done_pixels > 0 and left > 0:  # the pixels still without a first pass refine as the others do
-            r *= total_pixels / done_pixels
-        return r
+    def refinement(decay: float) -> tuple[float, float]:
+        # (samples, tile passes) still to come
+        if mask is None:
+            return remaining_samples(n, error, target, max_spp, decay) * scale, 0.0
+        nn = np.where(mask, n, 0)
+        d = doublings(nn, np.where(mask, error, 0.0), target, max_spp, decay)
+        smp = float((np.minimum(nn * np.exp2(d), max_spp) - nn)[d > 0].sum())
+        passes = tile_passes(d, tile_size) if tile_size else 0
+        return smp * scale, passes * scale
+
+    def work_of(r: tuple[float, float], c: float) -> float:
+        return left * c0 + r[0] * c + r[1] * per_pass
 
     r_mid = refinement(a)
     r_lo, r_hi = refinement(a + Z * se_a), refinement(max(a - Z * se_a, DECAY_BOUNDS[0]))
-    work_first, work_refine = left * c0, r_mid * cs
-    work = work_first + work_refine
+    work_first = left * c0
+    work = work_of(r_mid, cs)
     # each source's low/high of the total work, the others at their estimates
     parts = [(work - left * Z * se0 if left else work, work + left * Z * se0),
-             (work_first + r_lo * cs, work_first + r_hi * cs),
-             (work_first + r_mid * max(cs - Z * ses, 0.0), work_first + r_mid * (cs + Z * ses))]
+             (work_of(r_lo, cs), work_of(r_hi, cs)),
+             (work_of(r_mid, max(cs - Z * ses, 0.0)), work_of(r_mid, cs + Z * ses))]
     w_lo, w_hi = _spread(work, *parts)
-    est = Estimate(_wall(batches, now, work), _wall(batches, now, w_lo), _wall(batches, now, w_hi))
+    est = Estimate(tp.wall(now, work), tp.wall(now, w_lo), tp.wall(now, w_hi))
     if limit_end is not None:
         # no refinement starts after the limit: the first passes left, then the passes in flight end
         # (each somewhere in its run: half the longest recent batch on average, at most all of it)
-        in_flight = max(b.seconds for b in batches[-4:])
-        stop = max(limit_end - now, _wall(batches, now, work_first))
+        in_flight = max(tp.cost(b) for b in batches[-4:])
+        stop = max(limit_end - now, tp.wall(now, work_first))
         est = Estimate(min(est.eta, stop + in_flight / 2), min(est.low, stop), min(est.high, stop + in_flight))
     return Estimate(est.eta, min(est.low, est.eta), max(est.high, est.eta))
 

@@ -55,8 +55,11 @@ class _Measures:
             b[4] += int(d.get("samples", 0))
 
     def batch_list(self) -> list[eta.Batch]:
-        return [eta.Batch(end, per_tile * tiles, px, smp, fs) for end, per_tile, tiles, px, smp, fs in
-                sorted(self.batches.values())]
+        out = []
+        for key, (end, per_tile, tiles, px, smp, fs) in self.batches.items():
+            worker = key.rpartition(":")[0] if isinstance(key, str) else ""
+            out.append(eta.Batch(end, per_tile * tiles, px, smp, fs, tiles, worker))
+        return sorted(out, key=lambda b: b.end)
 
 
 class Etas:
@@ -115,8 +118,9 @@ class Etas:
                   now: float) -> eta.Estimate | None:
         total = job.width * job.height
         if not job.meta.get("passes"):
-            return eta.tile_job(batches, total, min(first_pixels, total), now)
-        n, err, done_pixels, decay = films.eta_inputs(queue, job)
+            return eta.tile_job(batches, total, min(first_pixels, total), now,
+                                tiles_left=max(job.tiles_total - job.tiles_done, 0))
+        n, err, done, decay = films.eta_inputs(queue, job)
         limit = job.meta.get("time_limit")
         limit_end = None
         if limit:
@@ -124,8 +128,9 @@ class Etas:
             if job.stop_pass == 0:
                 limit_end = min(limit_end, now)
         sampling = job.meta
-        return eta.progressive_job(batches, total, done_pixels, n, err, float(sampling.get("target_error", 0.0)),
-                                   int(sampling.get("max_spp") or 1 << 16), decay, now, limit_end)
+        return eta.progressive_job(batches, total, done, n, err, float(sampling.get("target_error", 0.0)),
+                                   int(sampling.get("max_spp") or 1 << 16), decay, now, limit_end,
+                                   tile_size=job.tile_size)
 
     def progress(self, queue: QueueBackend, job: JobRecord, out: dict, films=None) -> dict:
         """Set `out`'s eta and eta_range (a job's public progress) from the estimate; return `out`."""

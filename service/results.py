@@ -354,17 +354,16 @@ class Films:
             self._update(queue, job, entry)
             return entry.version
 
-    def eta_inputs(self, queue: QueueBackend, job: JobRecord) -> tuple[np.ndarray, np.ndarray, int, list]:
-        """What service/eta.py predicts a progressive job from: (samples, error estimate) of the pixels that had
-        their first pass, how many those are, and the tiles' (pixels, decay exponent) measured so far."""
+    def eta_inputs(self, queue: QueueBackend, job: JobRecord) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
+        """What service/eta.py predicts a progressive job from: the film's samples, error estimate and mask of
+        the pixels that had their first pass (copies, (h, w)), and the tiles' (pixels, decay exponent) measured
+        so far."""
         entry = self._entry(job)
         with entry.lock:
             self._update(queue, job, entry)
             film = entry.film
-            if film.error is None:
-                return np.zeros(0, np.int32), np.zeros(0, np.float32), 0, []
-            done = film.done
-            return film.samples[done], film.error[done], int(done.sum()), list(entry.decay.values())
+            err = film.error if film.error is not None else np.zeros_like(film.samples, np.float32)
+            return film.samples.copy(), err.copy(), film.done.copy(), list(entry.decay.values())
 
     def get(self, queue: QueueBackend, job: JobRecord, kind: str) -> tuple[bytes, int, bool]:
         """Return (encoded image `kind` of the finished tiles, tiles in it, True if served from the cache)."""

@@ -27,14 +27,25 @@ def test_constant_cost_per_pixel_predicts_the_rest_exactly():
 
 def test_two_workers_side_by_side_halve_the_wall_time():
     # two workers, each a batch of 1000 px at 1 ms/px, both started at 0: 2 worker seconds in 1 wall second
-    batches = [Batch(1.0, 1.0, 1000), Batch(1.0, 1.0, 1000), Batch(2.0, 1.0, 1000), Batch(2.0, 1.0, 1000)]
+    batches = [Batch(1.0, 1.0, 1000, worker="a"), Batch(1.0, 1.0, 1000, worker="b"),
+               Batch(2.0, 1.0, 1000, worker="a"), Batch(2.0, 1.0, 1000, worker="b")]
     est = eta.tile_job(batches, total_pixels=10_000, done_pixels=4000, now=2.0)
     assert est.eta == pytest.approx(3.0)
 
 
 def test_time_since_the_last_batch_counts_as_work_in_flight():
     batches = sequential([1.0, 1.0], [1000, 1000])
-    assert eta.tile_job(batches, 10_000, 2000, now=3.5).eta == pytest.approx(8.0 - 1.5)
+    assert eta.tile_job(batches, 10_000, 2000, now=2.5).eta == pytest.approx(8.0 - 0.5)
+    # ... up to one batch: a worker that has not stored for longer is not assumed further along than that
+    assert eta.tile_job(batches, 10_000, 2000, now=3.5).eta == pytest.approx(8.0 - 1.0)
+
+
+def test_time_between_a_workers_stores_beyond_the_render_is_overhead_per_tile():
+    # batches of 4 tiles, 1 s of render each, stored every 1.4 s: 0.1 s per tile outside the render
+    batches = [Batch(end=1.4 * (i + 1), seconds=1.0, pixels=4000, tiles=4) for i in range(3)]
+    assert eta.overhead_per_tile(batches) == pytest.approx(0.1)
+    # 7000 pixels left: 7 s of render and 7 tiles' overhead, at the worker's full rate
+    assert eta.tile_job(batches, 10_000, 3000, now=4.2).eta == pytest.approx(1.4 * 7000 / 4000)
 
 
 def test_nothing_measured_is_no_estimate_and_all_done_is_zero():
@@ -146,3 +157,33 @@ def test_batch_of_jobs_adds_the_queued_jobs_mean_run():
     assert est.low < est.eta < est.high
     assert eta.batch_of_jobs([None], [4.0], 0) is None
     assert eta.batch_of_jobs([], [], 3) is None
+
+
+def test_a_tile_takes_passes_while_any_of_its_pixels_refines():
+    # a 32x32 film of 16-pixel tiles: one pixel of one tile needs three doublings, one of another tile one
+    d = np.zeros((32, 32), np.int32)
+    d[3, 5] = 3
+    d[20, 30] = 1
+    assert eta.tile_passes(d, 16) == 4
+    n = np.full((32, 32), 4)
+    e = np.full((32, 32), 0.005)
+    e[3, 5] = 0.04  # (0.04 / 0.01) ** 2 = 16x the samples at 1/sqrt(n): four doublings
+    assert eta.doublings(n, e, 0.01, 1 << 16, 0.5)[3, 5] == 4
+    assert eta.doublings(n, e, 0.01, 16, 0.5)[3, 5] == 2  # max_spp 16 stops it after two
+
+
+def test_progressive_passes_left_cost_their_fixed_share():
+    # refinement batches whose render is 1 us per sample plus 2 ms per tile pass; one tile of four still needs
+    # four passes of one pixel: 4 + 8 + 16 + 32 = 60 samples and 4 tile passes
+    batches = [Batch(end=0.1, seconds=0.1, pixels=1024, first_samples=1024, tiles=4, worker="w")]
+    t = 0.1
+    for smp, tiles in ((2000, 4), (500, 4), (3000, 2)):
+        sec = smp * 1e-6 + tiles * 2e-3
+        t += sec
+        batches.append(Batch(end=t, seconds=sec, pixels=0, samples=smp, tiles=tiles, worker="w"))
+    n = np.full((32, 32), 4)
+    e = np.full((32, 32), 0.005)
+    e[3, 5] = 0.04
+    done = np.ones((32, 32), bool)
+    est = eta.progressive_job(batches, 1024, done, n, e, 0.01, 1 << 16, [(500, 0.5)] * 20, now=t, tile_size=16)
+    assert est.eta == pytest.approx(60 * 1e-6 + 4 * 2e-3)

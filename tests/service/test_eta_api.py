@@ -26,9 +26,11 @@ def _run(worker, c, jid, until_tiles=None):
 
 
 def test_a_running_tile_job_reports_an_eta_whose_range_holds_the_remaining_time(tmp_path):
-    # one tile per batch: every tile is a measurement (a batch is what a worker times)
-    s, app = _service(tmp_path, batch_tiles=1)
-    scene = tiny_scene(320, 240, sampling={"mode": "uniform", "spp": 8, "seed": 1})
+    # one tile per batch: every tile is a measurement (a batch is what a worker times); each tile also holds
+    # its worker 150 ms (outside the timed render: what the estimate counts as per-tile overhead), most of a
+    # tile's time, so that the other processes of a busy machine cannot move the remaining time beyond the range
+    s, app = _service(tmp_path, batch_tiles=1, test_tile_delay=0.15)
+    scene = tiny_scene(192, 128, sampling={"mode": "uniform", "spp": 2, "seed": 1})
     with TestClient(app) as c:
         w = Worker(s, queue=app.state.queue)
         warm = c.post("/v1/jobs", json={"scene": tiny_scene(32, 32)}).json()["id"]  # compiled kernels, warm caches
@@ -47,7 +49,6 @@ def test_a_running_tile_job_reports_an_eta_whose_range_holds_the_remaining_time(
         done = c.get(f"/v1/jobs/{jid}").json()
         actual = done["finished_at"] - t0  # until the last tile was stored (the final images are written after)
         assert done["status"] == "done" and done["progress"]["eta"] == 0 and done["progress"]["eta_range"] == [0, 0]
-    print(f"eta {p['eta']:.2f} [{low:.2f}, {high:.2f}] actual {actual:.2f}")
     assert low <= actual <= high, f"remaining {actual:.2f} s outside the reported [{low:.2f}, {high:.2f}] s"
 
 
