@@ -1,7 +1,8 @@
 """The remaining-time estimate (service/eta.py) against the truth: `python -m bench.eta [--quick]`.
 
 On a warm `tessera serve` with one worker and another with two (embedded SQLite, default settings), a mix
-of 30 jobs of the seed scenes: per server, every scene once with its own sampling (a tile job) and once
+of 30 jobs of the seed scenes (16-pixel tiles for tile jobs, 32 for progressive ones, so that a job of a few
+seconds has dozens of tiles): per server, every scene once with its own sampling (a tile job) and once
 progressive (target_error 0.02, max_spp 64), and three progressive jobs with a time_limit. Each scene is
 sized first by a small pilot job so that a job runs a few seconds with one worker. Every job is polled
 (GET /v1/jobs/{id}, about 10 times a second) and its estimate read at 30% of its run (the first poll at or
@@ -28,6 +29,8 @@ from bench.service_paths import ROOT, Service, _table
 
 SCENES = ("classic", "demo", "dist1", "translucency", "object", "volume")
 PROGRESSIVE = {"mode": "progressive", "target_error": 0.02, "max_spp": 64}
+# tiles small enough that a job of a few seconds has dozens of them (the estimate samples tiles)
+TILE_SIZE = {"tile": 16, "progressive": 32}
 OUT = ROOT / "bench" / "out"
 AT = 0.3
 
@@ -45,7 +48,8 @@ def scene(name: str, side: int, mode: str, seed: int) -> dict:
 
 def follow(svc: Service, doc: dict, poll: float = 0.1, **extra) -> dict:
     """Run one job, polling it; return its record when done and the polls [(time, eta, low, high)]."""
-    r = svc.http.post("/v1/jobs", json={"scene": svc.upload(doc), **extra})
+    mode = "progressive" if doc["sampling"].get("mode") == "progressive" else "tile"
+    r = svc.http.post("/v1/jobs", json={"scene": svc.upload(doc), "tile_size": TILE_SIZE[mode], **extra})
     r.raise_for_status()
     jid = r.json()["id"]
     polls = []
@@ -167,9 +171,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.eta", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="shorter jobs (about 2 s with one worker)")
-    ap.add_argument("--seconds", type=float, default=None, help="a job's run with one worker (default 4, quick 2)")
+    ap.add_argument("--seconds", type=float, default=None, help="a job's run with one worker (default 5, quick 2)")
     args = ap.parse_args(argv)
-    target = args.seconds or (2.0 if args.quick else 4.0)
+    target = args.seconds or (2.0 if args.quick else 5.0)
     rows = []
     t_all = time.monotonic()
     widths = None

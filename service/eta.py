@@ -191,11 +191,36 @@ def _spread(mid: float, *parts: tuple[float, float]) -> tuple[float, float]:
     return mid * max(0.0, 1 - down), mid * (1 + up)
 
 
+def spatial_share(done: Sequence[tuple[float, float, float, float]], todo: Sequence[tuple[float, float, float]],
+                  k: int = 4) -> float:
+    """The cost of the tiles `todo` (centre x, y, pixels) relative to `done`'s (centre x, y, pixels, cost): each
+    tile left costs per pixel the inverse-distance mean of its `k` nearest finished tiles', so the share
+    follows where the expensive part of the image is when the finished tiles do not sample it evenly (the
+    stratified order of a grid that is not a power of two visits its edges early).  The return value is
+    (predicted cost of `todo`) / (cost of `done`) * (pixels of `done`) / (pixels of `todo`): 1 when cost is
+    spread evenly."""
+    if not done or not todo:
+        return 1.0
+    d = np.asarray(done, float)
+    t = np.asarray(todo, float)
+    cpp = d[:, 3] / np.maximum(d[:, 2], 1)
+    dist = np.hypot(t[:, None, 0] - d[None, :, 0], t[:, None, 1] - d[None, :, 1])
+    k = min(k, len(d))
+    near = np.argsort(dist, axis=1)[:, :k]
+    w = 1.0 / (np.take_along_axis(dist, near, axis=1) + 1e-9)
+    pred = (cpp[near] * w).sum(axis=1) / w.sum(axis=1)
+    mean = d[:, 3].sum() / max(d[:, 2].sum(), 1)
+    if mean <= 0:
+        return 1.0
+    return float((pred * t[:, 2]).sum() / max(t[:, 2].sum(), 1) / mean)
+
+
 def tile_job(batches: Sequence[Batch], total_pixels: int, done_pixels: int, now: float,
-             tiles_left: int | None = None) -> Estimate | None:
+             tiles_left: int | None = None, layout: tuple[list, list] | None = None) -> Estimate | None:
     """The remaining time of a tile job that has stored `batches` (covering `done_pixels` of `total_pixels`),
     at time `now`, with `tiles_left` tiles to go (each with the measured overhead per tile; None: as many per
-    pixel as so far); None before two batches."""
+    pixel as so far); `layout` the finished tiles (centre x, y, pixels, cost) and those left (centre x, y,
+    pixels), to follow where the cost is (:func:`spatial_share`); None before two batches."""
     batches = [b for b in batches if b.pixels > 0]
     if done_pixels >= total_pixels:
         return DONE
@@ -205,9 +230,22 @@ def tile_job(batches: Sequence[Batch], total_pixels: int, done_pixels: int, now:
     tp = Throughput.of(batches)
     if tiles_left is None:
         tiles_left = left * sum(b.tiles for b in batches) / max(sum(b.pixels for b in batches), 1)
-    # render seconds per pixel over the stratified sample, and each tile's overhead (edge tiles are smaller)
-    c, se = ratio([b.pixels for b in batches], [b.seconds for b in batches], total_pixels)
-    fixed = tiles_left * tp.overhead
+    # a batch costs its worker something whatever its size (its wavefront's set-up) and then per pixel: with
+    # three batches of different sizes or more, render seconds = per_batch + c * pixels is fitted, and the
+    # batches still to come are taken at the median size of those so far; the per-pixel cost over the
+    # stratified sample is then the ratio estimator of what the fit leaves per pixel
+    px = np.array([b.pixels for b in batches], float)
+    sec = np.array([b.seconds for b in batches], float)
+    per_batch = 0.0
+    if len(batches) >= 3 and np.ptp(px) > 0.2 * px.mean():
+        (k0, k1), *_ = np.linalg.lstsq(np.stack([np.ones_like(px), px], axis=1), sec, rcond=None)
+        if k0 > 0 and k1 > 0:
+            per_batch = float(k0)
+    c, se = ratio(px, sec - per_batch, total_pixels)
+    if layout is not None:
+        share = spatial_share(*layout)
+        c, se = c * share, se * share
+    fixed = tiles_left * tp.overhead + per_batch * left / float(np.median(px))
     at = lambda cost: tp.wall(now, left * max(cost, 0.0) + fixed)  # noqa: E731
     mid = at(c)
     k = t95(len(batches) - 1)

@@ -22,6 +22,8 @@ class _Measures:
         # batch key -> [end, seconds per tile, tiles, first-pass pixels, refinement samples, first-pass samples]
         self.batches: dict[Any, list] = {}
         self.first_pixels = 0  # pixels that have had their first pass
+        # first-pass tiles: (x0, y0) -> [x1, y1, rays, batch key]; what the job's cost per pixel is, where
+        self.tiles: dict[tuple[int, int], list] = {}
         # the last estimate, (what it was made from, when, the estimate): while nothing new is measured the
         # estimate only moves with the clock (service/eta.py's are linear in `now` down to zero), so it is
         # shifted rather than made again (a progressive one reads the whole film)
@@ -33,6 +35,7 @@ class _Measures:
         if ev.kind == "state" and d.get("revision", 0) != self.revision:  # continued: measure the new run only
             self.revision = d.get("revision", 0)
             self.batches.clear()
+            self.tiles.clear()
             return
         if ev.kind != "tile":
             return
@@ -51,8 +54,29 @@ class _Measures:
             b[3] += pixels
             b[5] += int(d.get("samples", 0))
             self.first_pixels += pixels
+            self.tiles[(d["x0"], d["y0"])] = [d["x1"], d["y1"], int(d.get("rays", 0)), key]
         else:
             b[4] += int(d.get("samples", 0))
+
+    def layout(self, width: int, height: int, tile_size: int) -> tuple[list, list]:
+        """(finished tiles (centre x, y, pixels, cost), tiles left (centre x, y, pixels)) of a job of first passes:
+        a tile's cost is its batch's render seconds shared out by the tiles' rays (by pixels without rays)."""
+        rays: dict[Any, float] = {}
+        for x1, y1, r, key in self.tiles.values():
+            rays[key] = rays.get(key, 0) + r
+        done = []
+        for (x0, y0), (x1, y1, r, key) in self.tiles.items():
+            end, per_tile, n, px, _, _ = self.batches[key]
+            px_tile = (x1 - x0) * (y1 - y0)
+            share = r / rays[key] if rays[key] > 0 else px_tile / max(px, 1)
+            done.append(((x0 + x1) / 2, (y0 + y1) / 2, px_tile, per_tile * n * share))
+        todo = []
+        for y0 in range(0, height, tile_size):
+            for x0 in range(0, width, tile_size):
+                if (x0, y0) not in self.tiles:
+                    x1, y1 = min(x0 + tile_size, width), min(y0 + tile_size, height)
+                    todo.append(((x0 + x1) / 2, (y0 + y1) / 2, (x1 - x0) * (y1 - y0)))
+        return done, todo
 
     def batch_list(self) -> list[eta.Batch]:
         out = []
@@ -109,17 +133,18 @@ class Etas:
             if m.last is not None and m.last[0] == key:
                 _, then, est = m.last
                 return None if est is None else est.shifted(now - then)
-            est = self._estimate(queue, job, films, m.batch_list(), m.first_pixels, now)
+            layout = None if passes else m.layout(job.width, job.height, job.tile_size)
+            est = self._estimate(queue, job, films, m.batch_list(), m.first_pixels, now, layout)
             m.last = (key, now, est)
             return est
 
     @staticmethod
     def _estimate(queue: QueueBackend, job: JobRecord, films, batches: list, first_pixels: int,
-                  now: float) -> eta.Estimate | None:
+                  now: float, layout=None) -> eta.Estimate | None:
         total = job.width * job.height
         if not job.meta.get("passes"):
             return eta.tile_job(batches, total, min(first_pixels, total), now,
-                                tiles_left=max(job.tiles_total - job.tiles_done, 0))
+                                tiles_left=max(job.tiles_total - job.tiles_done, 0), layout=layout)
         n, err, done, decay = films.eta_inputs(queue, job)
         limit = job.meta.get("time_limit")
         limit_end = None
