@@ -239,7 +239,7 @@ def tile_job(batches: Sequence[Batch], total_pixels: int, done_pixels: int, now:
     per_batch = 0.0
     if len(batches) >= 3 and np.ptp(px) > 0.2 * px.mean():
         (k0, k1), *_ = np.linalg.lstsq(np.stack([np.ones_like(px), px], axis=1), sec, rcond=None)
-        if k0 > 0 and k1 > 0:
+        if 0 < k0 < sec.min() and k1 > 0:  # a batch's set-up is at most what the cheapest batch took
             per_batch = float(k0)
     c, se = ratio(px, sec - per_batch, total_pixels)
     if layout is not None:

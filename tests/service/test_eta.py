@@ -187,3 +187,17 @@ def test_progressive_passes_left_cost_their_fixed_share():
     done = np.ones((32, 32), bool)
     est = eta.progressive_job(batches, 1024, done, n, e, 0.01, 1 << 16, [(500, 0.5)] * 20, now=t, tile_size=16)
     assert est.eta == pytest.approx(60 * 1e-6 + 4 * 2e-3)
+
+
+def test_tiles_left_cost_what_their_finished_neighbours_cost():
+    # the finished tiles are the image's edges (cheap sky, 1 s per 1000 px) and one tile of the centre (glass,
+    # 10 s per 1000 px); the tiles left are all next to the centre one: they cost ~10x the finished mean less
+    # its edge share
+    done = [(x, y, 1000, 1.0) for x, y in ((0, 0), (4, 0), (0, 4), (4, 4))] + [(2, 2, 1000, 10.0)]
+    todo = [(2, 1, 1000), (1, 2, 1000), (3, 2, 1000), (2, 3, 1000)]
+    share = eta.spatial_share(done, todo)
+    mean = 14.0 / 5000
+    assert 5.0 * 1e-3 / mean < share * 1 < 10.0 * 1e-3 / mean
+    # cost spread evenly: no correction
+    even = [(x, y, 1000, 1.0) for x, y, _, _ in done]
+    assert eta.spatial_share(even, todo) == pytest.approx(1.0)
