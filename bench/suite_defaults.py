@@ -1,6 +1,6 @@
 """Suite `defaults`: which sampling settings reach FLIP 0.02 soonest on every seed scene.
 
-A small set of candidate defaults, each a fixed setting (not a ladder): progressive at three
+A small set of candidate defaults, each a fixed setting (not a ladder): progressive at four
 ``target_error`` values (``max_spp`` 64, ``min_spp`` 1, the scene's own contrast threshold),
 uniform 4 spp, and the scene's own adaptive quadrant settings (what the examples carried before);
 the cheaper ones also denoised (renderer/denoise.py on the render's albedo and normal AOVs, the
@@ -10,8 +10,11 @@ round to round), and each candidate keeps its fastest round, so a burst of load 
 machine does not fall on one candidate only.
 
 The winner is the candidate that reaches FLIP <= ``TARGET`` on every scene with the lowest
-geometric-mean time over the scenes.  Then ``tessera render`` (fresh CLI processes, 2 workers) renders
-the translucency example at its own size with the winner's settings, against a reference at that size.
+geometric-mean time over the scenes (the default of a new scene); per scene, the cheapest candidate
+reaching it (the example's own setting).  Then ``tessera render`` (fresh CLI processes, 2 workers)
+renders the translucency example at its own size with its cheapest setting, the winner's and uniform
+4 spp (a yardstick for the load: the quadrant scheme takes minutes there on a loaded machine and is
+left out), against a reference at that size.
 
 References are uniform renders with the reference seed (bench/common.reference, cached in bench/cache/
 under the scene, the renderer's source and the count): ``REF_SPP`` spp at ``WIDTH`` pixels wide.
@@ -49,6 +52,7 @@ def own_adaptive(s: C.SceneDoc) -> C.SceneDoc:
 
 # (label, transform, denoised)
 CANDIDATES: list[tuple[str, Callable[[C.SceneDoc], C.SceneDoc], bool]] = [
+    ("progressive e=0.005", progressive(0.005), False),
     ("progressive e=0.01", progressive(0.01), False),
     ("progressive e=0.02", progressive(0.02), False),
     ("progressive e=0.03", progressive(0.03), False),
@@ -122,9 +126,10 @@ def plot(results: dict, scenes: list[str], path: Path) -> Path:
     return path
 
 
-def cli_check(winner: str, quick: bool) -> str:
-    """`tessera render` of the translucency example at its own size with the winner's settings (and
-    uniform 4 spp beside it), fresh processes, CLI_WORKERS workers; FLIP against a reference at that size."""
+def cli_check(labels: list[str], quick: bool) -> str:
+    """`tessera render` of the translucency example at its own size with the settings `labels` (raw candidates'
+    labels), fresh processes, CLI_WORKERS workers, the settings alternating over two rounds; FLIP against a
+    reference at that size."""
     from bench import suite_povray as SP
 
     base = C.demo_scene(CLI_SCENE)
@@ -145,15 +150,17 @@ def cli_check(winner: str, quick: bool) -> str:
     old_path = os.environ.get("PYTHONPATH")  # the CLI processes import this checkout
     os.environ["PYTHONPATH"] = os.pathsep.join([str(C.ROOT)] + ([old_path] if old_path else []))
     try:
-        for label in dict.fromkeys([winner.replace(" + denoise", ""), "uniform 4 spp"]):
-            v = tfs[label](base)
-            jf = work / f"{CLI_SCENE}_{label.split()[0]}.json"
-            jf.write_text(json.dumps(v.doc))
-            png = jf.with_suffix(".png")
-            cmd = SP.tessera_cmd(jf, png, CLI_WORKERS)
-            C.log(f"  cli {CLI_SCENE}: {label}")
-            walls = [SP.wall(cmd, work) for _ in range(2)]
-            rows.append([label, min(walls), max(walls), C.flip_ldr(ref_s, SP.read_png(png)[..., :3])])
+        labels = list(dict.fromkeys(label.replace(" + denoise", "") for label in labels))
+        walls: dict[str, list[float]] = {label: [] for label in labels}
+        for rnd in range(2):
+            for label in labels if rnd == 0 else labels[::-1]:
+                jf = work / f"{CLI_SCENE}_{label.replace(' ', '_').replace('=', '')}.json"
+                jf.write_text(json.dumps(tfs[label](base).doc))
+                C.log(f"  cli {CLI_SCENE}: {label}")
+                walls[label].append(SP.wall(SP.tessera_cmd(jf, jf.with_suffix(".png"), CLI_WORKERS), work))
+        for label in labels:
+            png = work / f"{CLI_SCENE}_{label.replace(' ', '_').replace('=', '')}.png"
+            rows.append([label, min(walls[label]), max(walls[label]), C.flip_ldr(ref_s, SP.read_png(png)[..., :3])])
     finally:
         if old_path is None:
             os.environ.pop("PYTHONPATH", None)
@@ -161,7 +168,7 @@ def cli_check(winner: str, quick: bool) -> str:
             os.environ["PYTHONPATH"] = old_path
     return "\n".join([
         f"`tessera render scenes/{CLI_SCENE}.json` with the setting as its sampling block, {w}x{h} (its own size), "
-        f"`--workers {CLI_WORKERS}`, fresh processes, two runs each (wall, start-up included); FLIP against uniform "
+        f"`--workers {CLI_WORKERS}`, fresh processes, two rounds alternating the settings (wall, start-up included); FLIP against uniform "
         f"{spp} spp at that size ({meta['seconds']} s with {CLI_WORKERS} workers when rendered"
         f"{', cached' if meta['cached'] else ''}).", "",
         C.table(["setting", "best wall (s)", "other run (s)", "FLIP"], rows, "lrrr")])
@@ -211,13 +218,22 @@ def run(args) -> str:
                         geomean([r["flip"] for r in rs])])
     ok = [row for row in summary if row[1] == len(names)]
     winner = min(ok, key=lambda row: row[2])[0] if ok else min(summary, key=lambda row: (-row[1], row[2]))[0]
+    cheapest = {}  # per scene: the fastest candidate at FLIP <= TARGET
+    for n in names:
+        reach = [(results[n][label]["seconds"], label) for label, _, _ in cands if results[n][label]["flip"] <= TARGET]
+        cheapest[n] = min(reach)[1] if reach else None
+    per_scene = [[n, cheapest[n] or "–", results[n][cheapest[n]]["seconds"] if cheapest[n] else float("nan"),
+                  results[n][cheapest[n]]["flip"] if cheapest[n] else float("nan"), results[n][winner]["seconds"],
+                  results[n][winner]["flip"], results[n]["adaptive (own settings)"]["seconds"]
+                  if "adaptive (own settings)" in results[n] else float("nan")] for n in names]
     fig = plot(results, names, C.OUT / "defaults.png")
     figs = [C.publish_figure(fig, "defaults.png")] if not quick else []
     time_rows = [[label] + [results[n][label]["seconds"] for n in names] for label, _, _ in cands]
     flip_rows = [[label] + [results[n][label]["flip"] for n in names] for label, _, _ in cands]
     spp_rows = [[label] + [results[n][label]["spp"] for n in names] for label, _, den in cands if not den]
     try:
-        cli_md = cli_check(winner, quick)
+        cli_md = cli_check([c for c in (cheapest.get(CLI_SCENE), winner, "uniform 4 spp")
+                            if c and not c.startswith("adaptive")], quick)
     except Exception as exc:  # the in-process results must not be lost with it
         import traceback
 
@@ -238,6 +254,9 @@ def run(args) -> str:
                  "FLIP, geometric mean"], summary, "lrrrr"), "",
         f"Winner (every scene at FLIP ≤ {TARGET}, lowest geometric-mean time): **{winner}**." if ok else
         f"No candidate reached FLIP ≤ {TARGET} on every scene; the one reaching most, fastest: **{winner}**.", "",
+        f"### Per scene: the cheapest candidate at FLIP ≤ {TARGET}", "",
+        C.table(["scene", "cheapest candidate", "its time (s)", "its FLIP", "winner's time (s)", "winner's FLIP",
+                 "adaptive (own settings) time (s)"], per_scene, "llrrrrr"), "",
         "### Time (s)", "", C.table(["candidate"] + names, time_rows, "l" + "r" * len(names)), "",
         "### FLIP", "", C.table(["candidate"] + names, flip_rows, "l" + "r" * len(names)), "",
         "### Mean samples per pixel", "", C.table(["candidate"] + names, spp_rows, "l" + "r" * len(names)), "",
