@@ -45,6 +45,8 @@ import numpy as np
 Z = 2.0
 #: batches measured before there is an estimate: one has no spread, so no range
 MIN_BATCHES = 2
+#: share of a tile job's pixels measured before there is an estimate (below it the range is mostly noise)
+MIN_FRACTION = 0.05
 #: the decay exponent assumed before a refinement pass has measured it, and its standard error: a stratified
 #: pixel's error estimate falls at least as 1 / sqrt(n) and rarely faster than 1 / n
 PRIOR_DECAY = 0.5
@@ -224,7 +226,7 @@ def tile_job(batches: Sequence[Batch], total_pixels: int, done_pixels: int, now:
     batches = [b for b in batches if b.pixels > 0]
     if done_pixels >= total_pixels:
         return DONE
-    if len(batches) < MIN_BATCHES:
+    if len(batches) < MIN_BATCHES or done_pixels < MIN_FRACTION * total_pixels:
         return None
     left = total_pixels - done_pixels
     tp = Throughput.of(batches)
