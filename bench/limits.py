@@ -2,6 +2,8 @@
 
 * the API's peak resident memory while ten clients read ``image.png?partial=1`` of ten queued 4096x4096 jobs at
   once (VmHWM of the API process, which runs no worker), and its resident memory before;
+* a worker's resident memory before, during and after a job with the largest texture the limits allow, with and
+  without ``TESSERA_WORKER_MAX_RSS``;
 * the time from a cancel to the worker's next lease: one worker renders a one-tile job (128x128, 256 spp, one
   wavefront per sample), a small job waits behind it, the big one is cancelled, and the figure is the small job's
   ``started_at`` minus the big one's ``finished_at`` (the store's clock, both), at the default heartbeat (2 s).
@@ -168,6 +170,72 @@ def cancel_to_lease(tree: Path, tmp: Path, reps: int) -> list[float]:
     return out
 
 
+def _texture_png(path: Path) -> Path:
+    # the largest texture the default limits let through (max_scene_texels): 4096x4096, a checker that compresses
+    # to a few tens of KB
+    import numpy as np
+
+    from renderer.imageio import write_gray8
+
+    y, x = np.mgrid[0:4096, 0:4096]
+    img = (((x // 64 + y // 64) % 2) * 200 + 30).astype(np.uint8)
+    write_gray8(path, np.repeat(img[..., None], 3, axis=2))
+    return path
+
+
+def _rss_kib(pid: int) -> int:
+    try:
+        return _proc_kib(pid, "VmRSS")
+    except OSError:
+        return 0
+
+
+def _settled_rss(srv: "Server", timeout: float = 30.0) -> tuple[int, int]:
+    # (pid, RSS) of the server's one worker once its RSS has not changed by more than 1 MiB for a second
+    deadline, last, since = time.monotonic() + timeout, None, time.monotonic()
+    while True:
+        pids = srv.worker_pids()
+        now = (pids[0], _rss_kib(pids[0])) if len(pids) == 1 else None
+        if now is None or last is None or now[0] != last[0] or abs(now[1] - last[1]) > 1024:
+            last, since = now, time.monotonic()
+        elif time.monotonic() - since >= 1.0 or time.monotonic() > deadline:
+            return now
+        time.sleep(0.1)
+
+
+def texture_worker(tree: Path, tmp: Path, png: Path, budget: str | None) -> dict:
+    """One worker renders a 64x64 job with the 4096x4096 texture: its idle RSS before, the peak RSS of any worker
+    of the server while the job runs (sampled every 20 ms), and the RSS of the worker idle after it."""
+    env = {"TESSERA_WORKER_MAX_RSS": budget} if budget else {}
+    srv = Server(tree, tmp / f"texture-{budget or 'off'}", workers=1, env=env)
+    try:
+        worker, idle = _settled_rss(srv)  # its start-up (imports, preload) over
+        with httpx.Client(base_url=srv.url, timeout=300) as c:
+            aid = c.post("/v1/assets", content=png.read_bytes()).json()["id"]
+            scene = _scene(tree, 64, 64, {"mode": "uniform", "spp": 1})
+            scene["textures"] = {"checker": {"type": "image", "asset": aid}}
+            scene["materials"]["white"] = dict(scene["materials"]["white"], diffuse="checker")
+            peak, done = [0], threading.Event()
+
+            def sample():
+                while not done.is_set():
+                    for pid in srv.worker_pids():
+                        peak[0] = max(peak[0], _rss_kib(pid))
+                    time.sleep(0.02)
+
+            t = threading.Thread(target=sample)
+            t.start()
+            jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 64}).json()["id"]
+            while (job := c.get(f"/v1/jobs/{jid}").json())["status"] not in ("done", "failed", "cancelled"):
+                time.sleep(0.05)
+            done.set()
+            t.join()
+            now, after = _settled_rss(srv)  # idle again: its heap trimmed, or a fresh worker started
+        return {"idle": idle, "peak": peak[0], "after": after, "status": job["status"], "recycled": now != worker}
+    finally:
+        srv.stop()
+
+
 def measure(baseline: str = DEFAULT_BASELINE, reps: int = 5) -> str:
     """Run both measurements on the baseline and on this checkout; return the markdown tables."""
     from bench.suite_speed import baseline_tree
@@ -187,6 +255,15 @@ def measure(baseline: str = DEFAULT_BASELINE, reps: int = 5) -> str:
             waits = cancel_to_lease(tree, Path(tmp), reps)
         rows[label] = (reads, waits)
         C.log(f"  limits: {label}: {reads} {waits}")
+    textures = {}
+    with tempfile.TemporaryDirectory(prefix="tessera-limits-") as tmp:
+        png = _texture_png(Path(tmp) / "checker4096.png")
+        png_kib = png.stat().st_size // 1024
+        for label, tree, budget in [(f"baseline {short}", base, None), ("this checkout", C.ROOT, None),
+                                    ("this checkout", C.ROOT, "400M")]:
+            C.log(f"  limits: {label}: a 4096x4096 texture, worker_max_rss {budget or 'off'}")
+            textures[(label, budget)] = texture_worker(tree, Path(tmp), png, budget)
+            C.log(f"  limits: {textures[(label, budget)]}")
     md = ["Ten concurrent `GET image.png?partial=1` of ten queued 4096x4096 jobs (tile 256), `tessera serve "
           "--workers 0` (SQLite): the API process's resident memory with the jobs stored, after one read of an "
           "eleventh job (the image code loaded), and its peak (VmHWM) after the ten:", "",
@@ -200,6 +277,14 @@ def measure(baseline: str = DEFAULT_BASELINE, reps: int = 5) -> str:
            "warm-up render; goal <= 1 s):", "", "| tree | median (s) | max (s) | all (s) |", "|---|---|---|---|"]
     for label, (_, w) in rows.items():
         md.append(f"| {label} | {statistics.median(w):.2f} | {max(w):.2f} | {', '.join(f'{x:.2f}' for x in w)} |")
+    md += ["", f"A worker rendering a 64x64 job textured with a 4096x4096 image (a {png_kib} KB PNG, the largest "
+           "max_scene_texels allows), one worker, uniform 1 spp: its resident memory idle before, the peak of any "
+           "worker while the job ran, and the worker's idle after it (once its RSS holds still for a second: an idle "
+           "worker has trimmed its heap, a recycled one has been replaced):", "",
+           "| tree | worker_max_rss | idle before (MiB) | peak (MiB) | idle after (MiB) | recycled |", "|---|---|---|---|---|---|"]
+    for (label, budget), r in textures.items():
+        md.append(f"| {label} | {budget or 'off'} | {r['idle'] / 1024:.0f} | {r['peak'] / 1024:.0f} | "
+                  f"{r['after'] / 1024:.0f} | {'yes' if r['recycled'] else 'no'} |")
     return "\n".join(md)
 
 
