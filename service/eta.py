@@ -164,6 +164,11 @@ class Throughput:
         return b.seconds + self.overhead * b.tiles
 
     @property
+    def batch_cost(self) -> float:
+        """A typical batch's cost (the median over the workers of each one's median)."""
+        return float(np.median([cost for _, _, cost in self.workers.values()])) if self.workers else 0.0
+
+    @property
     def rate(self) -> float:
         """Work seconds done per wall second."""
         return sum(share for share, _, _ in self.workers.values()) or 1.0
@@ -251,9 +256,12 @@ def tile_job(batches: Sequence[Batch], total_pixels: int, done_pixels: int, now:
     at = lambda cost: tp.wall(now, left * max(cost, 0.0) + fixed)  # noqa: E731
     mid = at(c)
     k = t95(len(batches) - 1)
-    d = drift(batches)
+    # the pace changed by `d` between the halves of the batches: one draw of how much it may change again, so
+    # the range takes Z of it
+    d = Z * drift(batches)
     lo, hi = _spread(mid, (at(c - k * se), at(c + k * se)), (mid * (1 - d), mid * (1 + d)))
-    return Estimate(mid, min(lo, mid), max(hi, mid))
+    # while the job runs its batches in flight are still to finish: the range reaches at least one batch
+    return Estimate(mid, min(lo, mid), max(hi, mid, tp.batch_cost))
 
 
 def drift(batches: Sequence[Batch]) -> float:
@@ -351,7 +359,7 @@ def progressive_job(batches: Sequence[Batch], total_pixels: int, done, n: np.nda
     their count; `n` and `error` the pixels' samples and error estimates now (the film's (h, w), or those of
     the done pixels); `decay_obs` the per-tile decay exponents measured so far (see :func:`decay_exponent`);
     `limit_end` when its time limit runs out (None: none); `tile_size` the job's tiles (with a mask: the passes
-    left per tile are counted, each with its fixed cost).  None before two batches."""
+    left per tile are counted, each with its fixed cost).  None before two batches and a refinement batch."""
     if isinstance(done, np.ndarray):
         mask = done.astype(bool)
         done_pixels = int(mask.sum())
@@ -360,19 +368,16 @@ def progressive_job(batches: Sequence[Batch], total_pixels: int, done, n: np.nda
     first = [b for b in batches if b.pixels > 0 and b.samples == 0]
     refine = [b for b in batches if b.samples > 0 and b.pixels == 0]
     left = max(total_pixels - done_pixels, 0)
-    if len(batches) < MIN_BATCHES or (left and not first) or not (first or refine):
+    # before a refinement pass has been measured, neither its cost nor how the first pass's one-sample
+    # estimates turn into doublings is known (they are another estimator): no estimate rather than a guess
+    if len(batches) < MIN_BATCHES or (left and not first) or not refine:
         return None
     tp = Throughput.of(batches)
     if first:
         c0, se0 = ratio([b.pixels for b in first], [tp.cost(b) for b in first], total_pixels)
     else:  # a continued job: every pixel has its first pass
         c0 = se0 = 0.0
-    if refine:
-        cs, ses, per_pass = _refine_costs(refine)
-    else:  # no refinement measured yet: a refinement sample costs what a first-pass sample did, give or take most
-        per_first = sum(b.first_samples for b in first) / max(sum(b.pixels for b in first), 1) or 1.0
-        render0 = sum(b.seconds for b in first) / max(sum(b.pixels for b in first), 1)
-        cs, ses, per_pass = render0 / per_first, 0.75 * render0 / per_first, 0.0
+    cs, ses, per_pass = _refine_costs(refine)
     per_pass += tp.overhead
     a, se_a = decay_exponent(decay_obs)
     scale = total_pixels / done_pixels if done_pixels > 0 and left > 0 else 1.0  # the rest refine as these do
@@ -406,7 +411,7 @@ def progressive_job(batches: Sequence[Batch], total_pixels: int, done, n: np.nda
         in_flight = max(tp.cost(b) for b in batches[-4:])
         stop = max(limit_end - now, tp.wall(now, work_first))
         est = Estimate(min(est.eta, stop + in_flight / 2), min(est.low, stop), min(est.high, stop + in_flight))
-    return Estimate(est.eta, min(est.low, est.eta), max(est.high, est.eta))
+    return Estimate(est.eta, min(est.low, est.eta), max(est.high, est.eta, tp.batch_cost))
 
 
 def batch_of_jobs(running: Sequence[Estimate | None], durations: Sequence[float], queued: int) -> Estimate | None:

@@ -201,3 +201,15 @@ def test_tiles_left_cost_what_their_finished_neighbours_cost():
     # cost spread evenly: no correction
     even = [(x, y, 1000, 1.0) for x, y, _, _ in done]
     assert eta.spatial_share(even, todo) == pytest.approx(1.0)
+
+
+def test_no_progressive_estimate_before_a_refinement_pass_is_measured():
+    batches = progressive_history()[:2]  # first passes only
+    n, e = np.full(10_000, 1), np.full(10_000, 0.08)
+    assert eta.progressive_job(batches, 10_000, 10_000, n, e, 0.01, 1 << 16, [], now=1.0) is None
+
+
+def test_a_running_jobs_range_reaches_past_the_batches_in_flight():
+    batches = sequential([1.0, 1.0, 1.0], [1000, 1000, 1000])
+    est = eta.tile_job(batches, 3100, 3000, now=3.0)  # 0.1 s of work left, but a batch takes 1 s
+    assert est.eta == pytest.approx(0.1) and est.high >= 1.0
