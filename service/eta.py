@@ -359,25 +359,34 @@ def progressive_job(batches: Sequence[Batch], total_pixels: int, done, n: np.nda
     their count; `n` and `error` the pixels' samples and error estimates now (the film's (h, w), or those of
     the done pixels); `decay_obs` the per-tile decay exponents measured so far (see :func:`decay_exponent`);
     `limit_end` when its time limit runs out (None: none); `tile_size` the job's tiles (with a mask: the passes
-    left per tile are counted, each with its fixed cost).  None before two batches and a refinement batch."""
+    left per tile are counted, each with its fixed cost).  None before two batches."""
     if isinstance(done, np.ndarray):
         mask = done.astype(bool)
         done_pixels = int(mask.sum())
     else:
         mask, done_pixels = None, int(done)
     first = [b for b in batches if b.pixels > 0 and b.samples == 0]
-    refine = [b for b in batches if b.samples > 0 and b.pixels == 0]
     left = max(total_pixels - done_pixels, 0)
-    # before a refinement pass has been measured, neither its cost nor how the first pass's one-sample
-    # estimates turn into doublings is known (they are another estimator): no estimate rather than a guess
-    if len(batches) < MIN_BATCHES or (left and not first) or not refine:
+    if len(batches) < MIN_BATCHES or (left and not first) or not batches:
         return None
     tp = Throughput.of(batches)
     if first:
         c0, se0 = ratio([b.pixels for b in first], [tp.cost(b) for b in first], total_pixels)
+        render0 = sum(b.seconds for b in first) / max(sum(b.pixels for b in first), 1)
     else:  # a continued job: every pixel has its first pass
-        c0 = se0 = 0.0
-    cs, ses, per_pass = _refine_costs(refine)
+        c0 = se0 = render0 = 0.0
+    # refinement batches; one that also gave tiles their first pass (at the turn from pass 0 to pass 1) counts
+    # with its first passes' share of the render taken out at their measured cost
+    refine = [b if not b.pixels else Batch(b.end, max(b.seconds - render0 * b.pixels, 0.0), 0, b.samples, 0,
+                                           b.tiles, b.worker) for b in batches if b.samples > 0]
+    if refine:
+        cs, ses, per_pass = _refine_costs(refine)
+    else:
+        # no refinement measured yet: a refinement sample costs what a first-pass sample did, give or take most
+        # of it, and the first pass's one-sample estimates are another estimator than the later ones (the
+        # decay exponent's prior is wide for that)
+        per_first = sum(b.first_samples for b in first) / max(sum(b.pixels for b in first), 1) or 1.0
+        cs, ses, per_pass = render0 / per_first, 0.75 * render0 / per_first, 0.0
     per_pass += tp.overhead
     a, se_a = decay_exponent(decay_obs)
     scale = total_pixels / done_pixels if done_pixels > 0 and left > 0 else 1.0  # the rest refine as these do
