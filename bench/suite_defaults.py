@@ -46,8 +46,10 @@ def progressive(e: float) -> Callable[[C.SceneDoc], C.SceneDoc]:
 
 
 def own_adaptive(s: C.SceneDoc) -> C.SceneDoc:
-    # the scene's own quadrant settings (threshold, depth), as the examples carried them
-    return s.variant(sampling={"mode": "adaptive"})
+    # the scene's classic quadrant settings (threshold, depth), as the examples carried them and `tessera demo` keeps
+    from renderer.cli import demo_document
+
+    return C.SceneDoc(demo_document(s.name, s.doc), s.base_dir, s.name)
 
 
 # (label, transform, denoised)

@@ -42,6 +42,29 @@ DEMO_SCENES = {
     "volume": "volume ray tracing with fractal turbulence as the density",
 }
 
+# `tessera demo` draws the classic images and their supersampling images with the classic scheme (quadrant
+# sampling, two levels, each scene's classic contrast threshold), whatever sampling the example scenes themselves
+# ask for: they sample the way that reaches a given error soonest (bench/RESULTS.md, section defaults).
+DEMO_THRESHOLDS = {
+    "demo": [0.25, 0.2, 0.4],
+    "dist1": [0.2, 0.16, 0.3],
+    "translucency": [0.2, 0.16, 0.3],
+    "object": [0.25, 0.2, 0.4],
+    "volume": [0.25, 0.2, 0.4],
+}
+# the sampling keys of an example that the classic images keep (the rest belong to its own mode)
+_DEMO_KEEP = ("seed", "lobe_sampling", "lobe_scale", "sequence", "contrast", "jitter")
+
+
+def demo_document(name: str, doc: dict[str, Any]) -> dict[str, Any]:
+    """Return example `name`'s document with the sampling `tessera demo` renders it with: the quadrant scheme,
+    two levels, the classic threshold; the example's seed and lobe settings kept."""
+    doc = json.loads(json.dumps(doc))
+    sampling = doc.get("sampling") if isinstance(doc.get("sampling"), dict) else {}
+    doc["sampling"] = {**{k: v for k, v in sampling.items() if k in _DEMO_KEEP}, "mode": "adaptive", "max_depth": 2,
+                       **({"threshold": list(DEMO_THRESHOLDS[name])} if name in DEMO_THRESHOLDS else {})}
+    return doc
+
 
 class CliError(Exception):
     """A user-facing error: printed as one line, exit status 2."""
@@ -473,7 +496,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     for name in names:
         path = SCENES_DIR / f"{name}.json"
         try:
-            doc = load_scene_document(str(path))
+            doc = demo_document(name, load_scene_document(str(path)))
             if args.quick:
                 doc = quick_document(doc, args.width or 160)
             elif args.width:

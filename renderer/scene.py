@@ -476,14 +476,19 @@ class Sampling(Model):
     doubles its samples, up to `max_spp` (renderer/progressive.py).
     """
 
-    mode: Literal["adaptive", "uniform", "progressive"] = "adaptive"
+    mode: Literal["adaptive", "uniform", "progressive"] = Field(
+        default="progressive", description="progressive (the default): of the modes and settings measured, the one "
+        "that reaches a given display error on every seed scene soonest (bench/RESULTS.md, section defaults); "
+        "adaptive: the classic quadrant scheme (what `tessera demo` draws its images with); uniform: a fixed count")
     spp: Annotated[int, Strict(), Field(ge=1, le=LIMITS["max_spp"], description="uniform mode: samples per pixel")] = 4
     target_error: Annotated[float, Strict(), Field(
         gt=0, le=1, allow_inf_nan=False,
         description="progressive mode: stop refining a pixel once the expected error of its displayed (sRGB) "
         "colour, worst channel, is below this (0..1 display range; 0.004 is about one 8-bit level); a pixel next "
         "to one whose first sample is above it takes two samples at least. The estimate compares the pixel's "
-        "mean with the mean of its first half of samples, which respects their stratification")] = 0.01
+        "mean with the mean of its first half of samples, which respects their stratification. The default is the "
+        "loosest measured target at which every seed scene met the FLIP goal of bench/RESULTS.md, section defaults; "
+        "a simpler scene meets it at a looser target")] = 0.005
     max_spp: Annotated[int, Strict(), Field(ge=1, le=LIMITS["max_spp"], description="progressive mode: most samples per pixel")] = 64
     min_spp: Annotated[int, Strict(), Field(
         ge=1, le=LIMITS["max_spp"],

@@ -20,7 +20,7 @@ def test_cell_ids_are_unique_across_levels():
 
 
 def test_constant_image_takes_exactly_the_base_samples():
-    f = film(scene_doc(objects=[], background=[0.3, 0.4, 0.5], sampling={"max_depth": 3}))
+    f = film(scene_doc(objects=[], background=[0.3, 0.4, 0.5], sampling={"mode": "adaptive", "max_depth": 3}))
     assert (f.samples == 4).all()
     assert f.stats["camera"] == 4 * f.samples.size
     np.testing.assert_allclose(f.rgb, np.broadcast_to([0.3, 0.4, 0.5], f.rgb.shape), rtol=1e-6)
@@ -34,7 +34,7 @@ def _edge_scene(max_depth=2):
         materials={"lamp": {"diffuse": 0, "emissive": [1, 1, 1]}},
         lights=[],
         objects=[{"type": "box", "min": [-50, -50, -1], "max": [0.1, 50, 0], "material": "lamp"}],
-        sampling={"max_depth": max_depth, "seed": 3},
+        sampling={"mode": "adaptive", "max_depth": max_depth, "seed": 3},
     )
 
 

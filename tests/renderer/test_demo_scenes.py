@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from renderer import imageio
-from renderer.cli import DEMO_SCENES, SCENES_DIR
+from renderer.cli import DEMO_SCENES, SCENES_DIR, demo_document, load_scene_document
 from renderer.compile import compile_scene
 from renderer.assets import AssetResolver
 from renderer.scene import parse_scene
@@ -32,10 +32,25 @@ def test_demo_scenes_use_the_features_the_seed_names():
     assert "volumes" in feats["volume"]
 
 
+def test_examples_sample_progressively_and_the_demo_keeps_the_quadrant_scheme():
+    # the examples (the browser's) refine by passes; `tessera demo` draws the classic images and their
+    # supersampling images with the classic scheme, at each scene's classic threshold and the example's seed
+    for name in DEMO_SCENES:
+        doc = load_scene_document(str(SCENES_DIR / f"{name}.json"))
+        assert parse_scene(doc).sampling.mode == "progressive"
+        s = parse_scene(demo_document(name, doc)).sampling
+        assert (s.mode, s.max_depth, s.seed) == ("adaptive", 2, doc["sampling"]["seed"])
+        assert s.threshold == tuple(doc["sampling"]["threshold"])
+    assert parse_scene({}).sampling.mode == "progressive"  # a new scene's default
+
+
 def test_tessera_demo_quick_renders_all_six(tmp_path):
     r = subprocess.run([sys.executable, "-m", "service.cli", "demo", "--quick", "--width", "64", "--out", str(tmp_path),
                         "--workers", "1"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
+    # the quadrant scheme: at least four samples (one per quadrant) in every pixel
+    spp = {line.split()[0]: float(line.split(" spp")[0].split()[-1]) for line in r.stdout.splitlines() if " spp " in line}
+    assert set(spp) == set(DEMO_SCENES) and min(spp.values()) >= 4, r.stdout
     for name in list(DEMO_SCENES) + []:
         img = imageio.read_image(tmp_path / f"{name}.ppm")
         assert img.shape[1] == 64 and np.isfinite(img).all() and img.max() > 0.05

@@ -24,9 +24,11 @@ def free_port() -> int:
 
 
 def tiny_scene(width: int = 48, height: int = 32, **over) -> dict:
-    """The classic example at a tiny size (fast, but every code path of the renderer)."""
+    """The classic example at a tiny size (fast, but every code path of the renderer), sampled with the
+    quadrant scheme: a job of tiles, each rendered once (a progressive scene is a job of passes)."""
     scene = json.loads((ROOT / "scenes" / "classic.json").read_text())
     scene["image"] = {"width": width, "height": height}
+    scene["sampling"] = {"mode": "adaptive", "max_depth": 2, "seed": 7}
     scene.update(over)
     return scene
 

@@ -199,6 +199,8 @@ def test_submit_example_watch_tiles_heatmap_and_download(page, server, web_out, 
     scene = json.loads(pg.input_value("#scene-editor"))
     w, h = 128, 96  # 48 tiles of 16 (tiles are held 0.35 s): mid-render lasts seconds
     scene["image"] = {"width": w, "height": h}
+    # the quadrant scheme: a job of tiles, each once, and a heatmap with up to 4^(depth+1) rays a pixel
+    scene["sampling"] = {**scene.get("sampling", {}), "mode": "adaptive", "max_depth": 2}
     set_editor(pg, scene)
     pg.fill("#job-name", "browser test")
     pg.wait_for_selector("#validation[data-state=ok]")
