@@ -25,7 +25,10 @@ def test_render_writes_png_ppm_exr_and_heatmap(tmp_path):
     assert (tmp_path / "a.ppm").read_bytes().startswith(b"P6\n32 24\n255\n")
     ppm = imageio.read_image(tmp_path / "a.ppm")
     exr, names = imageio.read_exr_channels(tmp_path / "a.exr")
-    assert names[-1] == "samples" and (exr[..., 3] >= 4).all()
+    # progressive sampling (the default) stores each pixel's sample count and error estimate
+    assert names[:3] == ["R", "G", "B"] and sorted(names[3:]) == ["error", "samples"]
+    samples, error = exr[..., names.index("samples")], exr[..., names.index("error")]
+    assert (samples >= 1).all() and samples.max() > 1 and (error >= 0).all()
     # the PPM is the EXR's linear image in sRGB, top row first
     np.testing.assert_allclose(imageio.to_srgb8(exr[..., :3]), np.round(imageio.linear_to_srgb(ppm) * 255), atol=1)
 
@@ -154,7 +157,7 @@ def test_an_empty_scene_renders_its_background_without_loading_kernels(tmp_path)
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert r.stdout.split()[-3:] == ["0", "False", "False"]
-    assert "4.00 samples/pixel" in r.stdout
+    assert "1.00 samples/pixel" in r.stdout  # progressive (the default): nothing to refine
     img = imageio.read_image(tmp_path / "e.png")
     assert img.shape == (40, 64, 3)
     np.testing.assert_allclose(img.reshape(-1, 3), np.broadcast_to([0.5, 0.25, 0.0], (64 * 40, 3)), atol=0.01)

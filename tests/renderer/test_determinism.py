@@ -21,8 +21,9 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 
-DOC = scene_doc(
+DOC = scene_doc(  # the quadrant scheme: tiles render independently, each pixel's camera rays its own
     image={"width": 48, "height": 32},
+    sampling={"mode": "adaptive"},
     camera={"position": [0, 1, 5], "look_at": [0, 0.5, 0], "fov": 45, "aperture": 0.05, "focus_distance": 5},
     textures={"check": {"type": "checker", "frequency": 3}},
     materials={
@@ -142,7 +143,7 @@ def test_forked_workers_match_one(reference, tmp_path):
 
 
 def test_seed_changes_the_noise_but_not_the_mean(reference):
-    doc = dict(DOC, sampling={"seed": 99})
+    doc = dict(DOC, sampling={"mode": "adaptive", "seed": 99})
     f = render(parse_scene(doc))
     assert not np.array_equal(f.rgb, reference.rgb)
     assert abs(float(f.rgb.mean()) - float(reference.rgb.mean())) < 0.02 * float(reference.rgb.mean()) + 1e-3

@@ -17,8 +17,9 @@ from renderer.tiles import split_tiles
 from .helpers import scene_doc, subdivided_triangle
 
 ROOT = Path(__file__).resolve().parents[2]
-MESH = scene_doc(
+MESH = scene_doc(  # the quadrant scheme: camera rays are the pixels' samples (no first-pass apron)
     image={"width": 40, "height": 30},
+    sampling={"mode": "adaptive"},
     objects=[{"type": "mesh", **subdivided_triangle([-2, -1, 0], [2, -1, 0], [0, 2, 0], 5), "material": "white"}],
 )
 
@@ -114,7 +115,7 @@ def test_a_background_only_scene_imports_no_kernel():
     assert modules == "[]"
     bg = np.float32([0.2, 0.3, 0.4]).tolist()
     assert lo_hi == f"{bg} {bg}"
-    assert counts.split()[0] == counts.split()[1] == str(4 * 64 * 48)
+    assert counts.split()[0] == counts.split()[1] == str(64 * 48)  # progressive (the default): one sample a pixel
 
 
 def test_analytic_scenes_do_not_import_embree():

@@ -153,7 +153,8 @@ def same_bits(a, b):
 
 def test_tiles_stream_to_tev_and_add_up_to_the_written_images(tmp_path):
     # Two scenes in one call, 2 workers: an adaptive one and a progressive one (which has an error channel).
-    (tmp_path / "ball.json").write_text(json.dumps(scene_doc(image={"width": 72, "height": 40})))
+    (tmp_path / "ball.json").write_text(json.dumps(scene_doc(image={"width": 72, "height": 40},
+                                                             sampling={"mode": "adaptive"})))
     (tmp_path / "soft.json").write_text(json.dumps(scene_doc(image={"width": 40, "height": 30},
                                                              sampling={"mode": "progressive", "seed": 3})))
     tev = FakeTev()
@@ -188,7 +189,7 @@ def assert_shows(tev, name, exr_path, channels):
 
 @pytest.mark.skipif(not available(), reason="pyoidn is not installed")
 def test_with_denoise_the_viewer_ends_on_the_denoised_image(tmp_path):
-    (tmp_path / "ball.json").write_text(json.dumps(scene_doc()))
+    (tmp_path / "ball.json").write_text(json.dumps(scene_doc(sampling={"mode": "adaptive"})))  # no error channel
     tev = FakeTev()
     r = tessera("render", str(tmp_path / "ball.json"), "-o", str(tmp_path / "ball.exr"), "--denoise", "--workers", "1",
                 "--tev", str(tev.port))
