@@ -178,8 +178,10 @@ def test_crashing_scene_is_a_poison_tile(server_factory):
 
 
 def test_cancel_running_job_stops_tiles(server_factory):
-    # 48 tiles held 0.3 s each by 2 workers (batches of up to 6): the job cannot end before the cancel lands
-    srv = server_factory(workers=2, env={"TESSERA_TEST_TILE_DELAY": "0.3"})
+    # 48 tiles held 0.3 s each by 2 workers in batches of at most 4 (a batch's tiles land together when it
+    # ends): the first lands after 1.2 s, and at least four more rounds of batches, 3.6 s, are left when the
+    # cancel is sent, so the job cannot end before it lands
+    srv = server_factory(workers=2, env={"TESSERA_TEST_TILE_DELAY": "0.3", "TESSERA_BATCH_TILES": "4"})
     with srv.client() as c:
         jid = c.post("/v1/jobs", json={"scene": tiny_scene(64, 48), "tile_size": 8}).json()["id"]
         srv.wait_tiles(jid, 1)
