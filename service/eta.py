@@ -198,6 +198,34 @@ def _spread(mid: float, *parts: tuple[float, float]) -> tuple[float, float]:
     return mid * max(0.0, 1 - down), mid * (1 + up)
 
 
+SPATIAL_POINTS = 1024  # most tiles (or pooled cells) on either side of spatial_share's distance table
+
+
+def _pooled(d: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return (done, todo) pooled into the cells of a square grid of at most SPATIAL_POINTS cells over their
+    centres: each cell one row at its tiles' pixel-weighted centre, with their pixels (and costs) summed."""
+    both = np.concatenate([d[:, :2], t[:, :2]])
+    lo = both.min(axis=0)
+    side = max(float((both.max(axis=0) - lo).max()), 1.0)
+    n = int(np.sqrt(SPATIAL_POINTS))
+    size = side / n * (1 + 1e-9)
+
+    def pool(a: np.ndarray) -> np.ndarray:
+        cell = np.minimum(((a[:, :2] - lo) // size).astype(np.int64), n - 1)
+        ids, inv = np.unique(cell[:, 1] * n + cell[:, 0], return_inverse=True)
+        px = np.bincount(inv, weights=a[:, 2], minlength=len(ids))
+        out = np.empty((len(ids), a.shape[1]))
+        w = np.maximum(px, 1e-12)
+        out[:, 0] = np.bincount(inv, weights=a[:, 0] * a[:, 2], minlength=len(ids)) / w
+        out[:, 1] = np.bincount(inv, weights=a[:, 1] * a[:, 2], minlength=len(ids)) / w
+        out[:, 2] = px
+        for c in range(3, a.shape[1]):
+            out[:, c] = np.bincount(inv, weights=a[:, c], minlength=len(ids))
+        return out
+
+    return pool(d), pool(t)
+
+
 def spatial_share(done: Sequence[tuple[float, float, float, float]], todo: Sequence[tuple[float, float, float]],
                   k: int = 4) -> float:
     """The cost of the tiles `todo` (centre x, y, pixels) relative to `done`'s (centre x, y, pixels, cost): each
@@ -210,6 +238,10 @@ def spatial_share(done: Sequence[tuple[float, float, float, float]], todo: Seque
         return 1.0
     d = np.asarray(done, float)
     t = np.asarray(todo, float)
+    if len(d) > SPATIAL_POINTS or len(t) > SPATIAL_POINTS:
+        # a large job: the distance table would be (tiles left) x (tiles done), gigabytes for 65,536 tiles, so the
+        # tiles are first pooled into cells of a grid of at most SPATIAL_POINTS, each a tile at its pixels' centre
+        d, t = _pooled(d, t)
     cpp = d[:, 3] / np.maximum(d[:, 2], 1)
     dist = np.hypot(t[:, None, 0] - d[None, :, 0], t[:, None, 1] - d[None, :, 1])
     k = min(k, len(d))

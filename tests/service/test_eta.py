@@ -215,3 +215,29 @@ def test_a_running_jobs_range_reaches_past_the_batches_in_flight():
     batches = sequential([1.0, 1.0, 1.0], [1000, 1000, 1000])
     est = eta.tile_job(batches, 3100, 3000, now=3.0)  # 0.1 s of work left, but a batch takes 1 s
     assert est.eta == pytest.approx(0.1) and est.high >= 1.0
+
+
+def test_a_job_of_many_tiles_is_pooled_into_cells_and_keeps_its_share():
+    # 128 x 128 tiles half done (a 4096x4096 job at 32 px): an exact distance table would hold 8192 x 8192
+    # distances; pooled into cells the share still follows the cost: the left half costs 10x the right, and
+    # the tiles left are the left half's odd columns, so they cost ~10x the finished mean's share
+    done, todo = [], []
+    for y in range(128):
+        for x in range(128):
+            cost = 10.0 if x < 64 else 1.0
+            if x >= 64 or x % 2 == 0:
+                done.append((x * 32 + 16, y * 32 + 16, 1024, cost))
+            else:
+                todo.append((x * 32 + 16, y * 32 + 16, 1024))
+    import tracemalloc
+
+    tracemalloc.start()
+    share = eta.spatial_share(done, todo)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    mean = sum(c for *_, c in done) / (len(done) * 1024)
+    assert 8.0 * (1 / 1024) / mean < share < 10.5 * (1 / 1024) / mean
+    assert peak < 64 << 20, f"spatial_share took {peak / 2**20:.0f} MiB"
+    # the pooled share of an even cost is the even share
+    even = [(x, y, p, 1.0) for x, y, p, _ in done]
+    assert eta.spatial_share(even, todo) == pytest.approx(1.0)
