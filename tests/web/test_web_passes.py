@@ -95,7 +95,10 @@ def test_time_limit_on_submit_and_refine_a_finished_job(page, server, web_out):
     scene = progressive_scene(W, H, target=0.05, max_spp=16)
     pg = page.goto("/")
     pg.wait_for_selector("#validation[data-state=ok]")
+    # the first example is progressive (the field enabled); a scene of the quadrant scheme disables it (waited
+    # on: the validation state may still read ok from the example when the editor changes)
     set_editor(pg, small_scene())
+    pg.wait_for_function("() => document.getElementById('job-time-limit').disabled", timeout=30_000)
     pg.wait_for_selector("#validation[data-state=ok]")
     assert pg.is_disabled("#job-time-limit")  # not a progressive scene
     set_editor(pg, scene)
