@@ -14,6 +14,11 @@ from typing import Any
 from . import eta
 from .queue import JobRecord, QueueBackend
 
+# A running job's estimate is made again at most this often (seconds) while only more measurements arrive: a
+# progressive job's reads every pixel of its film, and every long poll and stream update asks for it (it was
+# the API's largest CPU cost during a progressive job); in between, the last estimate is counted down.
+ETA_EVERY = 1.0
+
 
 class _Measures:
     def __init__(self) -> None:
@@ -130,9 +135,12 @@ class Etas:
                 return None
             key = (len(m.batches), m.first_pixels, job.stop_pass, m.revision,
                    films.film_version(queue, job) if passes else None)
-            if m.last is not None and m.last[0] == key:
-                _, then, est = m.last
-                return None if est is None else est.shifted(now - then)
+            if m.last is not None:
+                last_key, then, est = m.last
+                # unchanged, or changed only by more measurements within ETA_EVERY: the last estimate counted
+                # down (a time limit reached, a continue or the first estimate are taken at once)
+                if last_key == key or (est is not None and last_key[2:4] == key[2:4] and now - then < ETA_EVERY):
+                    return None if est is None else est.shifted(now - then)
             layout = None if passes else m.layout(job.width, job.height, job.tile_size)
             est = self._estimate(queue, job, films, m.batch_list(), m.first_pixels, now, layout)
             m.last = (key, now, est)

@@ -56,7 +56,7 @@ MEDIA = {"png": "image/png", "exr": "image/x-exr", "ppm": "image/x-portable-pixm
 # A running job's progress.error is recomputed at most this often (seconds): a long poll wakes at every stored
 # batch, and the percentile over a large frame cost the API more CPU than the rest of the answer; a finished job's
 # is always exact.
-ERROR_STATS_EVERY = 0.25
+ERROR_STATS_EVERY = 0.5
 
 
 def final_kinds(job: JobRecord) -> set[str]:
