@@ -635,3 +635,19 @@ def equal_tables(runs: list[Run], base_family: str = "uniform", other_prefix: st
     return table(["setting", "time (s)", "spp", "FLIP", f"{base_family} FLIP at equal time",
                   f"FLIP ratio {base_family}/this", f"{base_family} time at equal FLIP (s)",
                   f"speed-up vs {base_family}"], rows)
+
+
+def run_main(mod, argv: list[str], name: str) -> str:
+    """Return the markdown a suite shows for a bench module's ``main(argv)``: its command line, then what it printed
+    (and its exit status when not 0)."""
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = mod.main(argv)
+    out = buf.getvalue().strip()
+    if rc:
+        out += f"\n\n({name} exited with status {rc})"
+    return f"`python -m bench.{name} {' '.join(argv)}`\n\n{out}"
+

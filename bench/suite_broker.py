@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import contextlib
 import importlib
-import io
-import inspect
+
+from bench.common import run_main
 
 
 def run(args) -> str:
@@ -16,8 +15,4 @@ def run(args) -> str:
         print(msg)
         return msg
     argv = ["--tiles", "300", "--jobs", "2"] if args.quick else []
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        rc = mod.main(argv) if inspect.signature(mod.main).parameters else mod.main()
-    out = buf.getvalue().strip()
-    return f"`python -m bench.bench_broker {' '.join(argv)}`\n\n{out}" + (f"\n\n(exit status {rc})" if rc else "")
+    return run_main(mod, argv, "bench_broker")

@@ -3,18 +3,9 @@ actually had left (bench/eta.py: seed scenes, tile and progressive jobs, one and
 
 from __future__ import annotations
 
-import contextlib
-import io
-
 from bench import eta
+from bench.common import run_main
 
 
 def run(args) -> str:
-    argv = ["--quick"] if args.quick else []
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        rc = eta.main(argv)
-    out = buf.getvalue().strip()
-    if rc:
-        out += f"\n\n(bench.eta exited with status {rc})"
-    return f"`python -m bench.eta {' '.join(argv)}`\n\n{out}"
+    return run_main(eta, ["--quick"] if args.quick else [], "eta")

@@ -6,20 +6,8 @@ trivial job, time to first tile, jobs/min) and, without --quick, what batching t
 
 from __future__ import annotations
 
-import contextlib
-import io
-
 from bench import bench_service, progressive_service, service_paths
-
-
-def _run(mod, argv: list[str], name: str) -> str:
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        rc = mod.main(argv)
-    out = buf.getvalue().strip()
-    if rc:
-        out += f"\n\n({name} exited with status {rc})"
-    return f"`python -m bench.{name} {' '.join(argv)}`\n\n{out}"
+from bench.common import run_main as _run
 
 
 def run(args) -> str:
