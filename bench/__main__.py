@@ -1,13 +1,13 @@
 """Tessera benchmarks: `python -m bench [SUITE ...] [--quick] [--no-write]` (also `tessera bench ...`).
 
 Suites: core, textures, distribution, povray, scaling, profile, volumes, sampling, calibration, allocation, denoise,
-bluenoise, defaults, startup, speed, service, broker, eta, limits (default: all but sampling (about 12 minutes of its own), calibration
+bluenoise, defaults, startup, speed, service, broker, blend, eta, limits (default: all but sampling (about 12 minutes of its own), calibration
 (progressive sampling's error estimate against the actual error, and the baseline's), allocation (an oracle
 bound on what sampling can save), denoise (what denoising does to FLIP), bluenoise (blue-noise film samples
 against independent ones), defaults (candidate default sampling settings: which reaches FLIP 0.02 soonest), startup
 (the start-up by import layer), speed, which compares against a baseline git
 revision, service/broker, which start a real server, eta (the remaining-time estimate at 30% of 30 jobs' runs, on
-two real servers), and limits (the API's memory under partial reads, cancel to next lease, on real servers); `all`
+two real servers), blend (the per-pixel blend of raw and denoised progressive renders), and limits (the API's memory under partial reads, cancel to next lease, on real servers); `all`
 runs every suite).  Each suite prints markdown
 tables, writes log-log plots into bench/out/ and replaces its own section of bench/RESULTS.md.
 """
@@ -21,7 +21,7 @@ import sys
 import time
 
 SUITES = ["core", "textures", "distribution", "povray", "scaling", "profile", "volumes", "sampling", "calibration",
-          "allocation", "denoise", "bluenoise", "defaults", "startup", "speed", "service", "broker", "eta",
+          "allocation", "denoise", "bluenoise", "defaults", "startup", "speed", "service", "broker", "blend", "eta",
           "limits"]
 DEFAULT = ["core", "textures", "distribution", "povray", "scaling", "profile", "volumes"]
 

@@ -442,9 +442,9 @@ def render_scene_file(args: argparse.Namespace, scene_path: str, plan: dict[str,
                   aovs=bool(args.aovs or args.denoise))
     denoised = None
     if args.denoise:
-        from .denoise import denoise
+        from .denoise import denoise_film
 
-        denoised = denoise(film.rgb, film.aovs["albedo"], film.aovs["N"])
+        denoised = denoise_film(film)
         if viewer is not None:  # the viewer shows what -o gets
             viewer.update_image(name, 0, 0, {c: denoised[..., i] for i, c in enumerate("RGB")})
     elapsed = time.perf_counter() - t0

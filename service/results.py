@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from renderer.denoise import denoise_film  # one denoising for the CLI and the service: guided, and blended by error
 from renderer.film import Film, heatmap_gray, heatmap_palette
 from renderer.imageio import encode, read_exr_channels, to_srgb8, write_exr
 from renderer.wavefront import AOV_CHANNELS
@@ -183,15 +184,6 @@ def _write(d: Path, kind: str, data: bytes) -> None:
     except BaseException:  # e.g. a full disk: leave no partial file behind
         tmp.unlink(missing_ok=True)
         raise
-
-
-def denoise_film(film: Film) -> np.ndarray:
-    """Return the denoised (h, w, 3) float32 image of the whole `film`, guided by its albedo and N when it has them."""
-    from renderer.denoise import denoise
-
-    if film.aovs and "albedo" in film.aovs and "N" in film.aovs:
-        return denoise(film.rgb, film.aovs["albedo"], film.aovs["N"])
-    return denoise(film.rgb)
 
 
 def ensure_final(queue: QueueBackend, job: JobRecord, results_dir: Path, kinds=None,

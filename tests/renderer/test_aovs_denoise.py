@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from renderer import imageio
-from renderer.denoise import available, denoise
+from renderer.denoise import FLOOR, available, blend, blend_weight, denoise, denoise_film
 from renderer.render import render
 from renderer.scene import parse_scene
 
@@ -86,6 +86,38 @@ def test_denoising_a_noisy_render_lowers_its_error_against_the_converged_image()
     assert dn.shape == ref.shape and dn.dtype == np.float32 and np.isfinite(dn).all()
     assert np.sqrt(np.mean((dn - ref) ** 2)) < 0.6 * raw_err
     assert np.array_equal(noisy.rgb, _film(2).rgb)  # the raw image is untouched
+
+
+def test_the_blend_leaves_a_converged_image_raw_and_takes_the_denoiser_where_noise_is_far_above_its_floor():
+    rng = np.random.default_rng(5)
+    raw = rng.random((6, 8, 3)).astype(np.float32)
+    den = rng.random((6, 8, 3)).astype(np.float32)
+    assert np.abs(blend(raw, den, np.zeros((6, 8))) - raw).max() <= 1e-6
+    assert np.abs(blend(raw, den, np.full((6, 8), 1e3 * FLOOR)) - den).max() <= 1e-5
+    err = np.linspace(0.0, 10 * FLOOR, 48).reshape(6, 8)
+    w = blend_weight(err)
+    assert (np.diff(w.reshape(-1)) > 0).all() and w[0, 0] == 0.0 and w.max() < 1.0
+    assert blend_weight(np.full((1, 1), FLOOR))[0, 0] == pytest.approx(0.5)  # at its floor, half each
+    mid = blend(raw, den, err)
+    lo, hi = np.minimum(raw, den), np.maximum(raw, den)
+    assert ((mid >= lo - 1e-6) & (mid <= hi + 1e-6)).all()
+
+
+@pytest.mark.skipif(not available(), reason="pyoidn is not installed")
+def test_a_progressive_film_is_denoised_only_where_its_estimate_says_it_is_noisy():
+    doc = scene_doc(**{**SOFT, "sampling": {"mode": "progressive", "target_error": 0.01, "max_spp": 16, "seed": 3}})
+    film = render(parse_scene(doc), aovs=True)
+    assert film.error is not None
+    plain = denoise(film.rgb, film.aovs["albedo"], film.aovs["N"])
+    out = denoise_film(film)
+    w = blend_weight(film.error)[..., None]
+    assert np.allclose(out, film.rgb + w * (plain - film.rgb), atol=1e-5)
+    converged = film.error <= 1e-9
+    if converged.any():
+        assert np.abs(out[converged] - film.rgb[converged]).max() <= 1e-6
+    # a film without an estimate (uniform sampling) is the denoiser's alone
+    uni = _film(2, aovs=True)
+    assert uni.error is None and np.array_equal(denoise_film(uni), denoise(uni.rgb, uni.aovs["albedo"], uni.aovs["N"]))
 
 
 @pytest.mark.skipif(not available(), reason="pyoidn is not installed")
