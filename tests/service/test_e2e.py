@@ -133,8 +133,12 @@ def test_sigkill_worker_mid_job(server_factory, reference_cache):
     job = srv.wait_job(jid)
     assert job["status"] == "done", job
     assert_bit_identical(srv, jid, reference_cache(scene))
+    # the other worker may finish the job before the supervisor has noticed the death: wait for the restart
+    deadline = time.monotonic() + 60
     with srv.client() as c:
-        assert "tessera_worker_restarts_total 1" in c.get("/metrics").text
+        while "tessera_worker_restarts_total 1" not in (text := c.get("/metrics").text):
+            assert time.monotonic() < deadline, text
+            time.sleep(0.05)
     assert victim not in srv.worker_pids()
 
 
