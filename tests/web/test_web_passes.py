@@ -101,6 +101,11 @@ def test_time_limit_on_submit_and_refine_a_finished_job(page, server, web_out):
     pg.wait_for_function("() => document.getElementById('job-time-limit').disabled", timeout=30_000)
     pg.wait_for_selector("#validation[data-state=ok]")
     assert pg.is_disabled("#job-time-limit")  # not a progressive scene
+    # a scene without a sampling block samples as the schema's default says (progressive): the field is offered
+    bare = {k: v for k, v in small_scene().items() if k != "sampling"}
+    set_editor(pg, bare)
+    pg.wait_for_function("() => !document.getElementById('job-time-limit').disabled", timeout=30_000)
+    assert "progressive" in pg.text_content("#validation")
     set_editor(pg, scene)
     pg.wait_for_function("() => !document.getElementById('job-time-limit').disabled")
     pg.fill("#job-name", "refine me")

@@ -102,12 +102,19 @@ export async function mountHome(root) {
     updateCaret();
   }
 
+  // the scene's sampling settings as the server will read them: its own, else the schema's defaults (a scene
+  // without a sampling block samples as the server's default says)
+  function samplingOf(scene) {
+    const defaults = state.schema?.properties?.sampling?.default || {};
+    return { ...defaults, ...(scene?.sampling || {}) };
+  }
+
   function summary(scene) {
     const img = scene.image || { width: 640, height: 480 };
     const parts = [`${img.width ?? 640} × ${img.height ?? 480} px`];
     parts.push(`${(scene.objects || []).length} object${(scene.objects || []).length === 1 ? "" : "s"}`);
     parts.push(`${(scene.lights || []).length} light${(scene.lights || []).length === 1 ? "" : "s"}`);
-    const s = scene.sampling || {};
+    const s = samplingOf(scene);
     parts.push(s.mode === "uniform" ? `uniform ${s.spp ?? 4} spp` : s.mode === "progressive"
       ? `progressive to error ${s.target_error ?? "default"}, up to ${s.max_spp ?? 64} spp` : `adaptive, depth ${s.max_depth ?? 2}`);
     return parts.join(" · ");
@@ -131,7 +138,7 @@ export async function mountHome(root) {
       return false;
     }
     state.parsed = parsed;
-    timeIn.disabled = parsed.value?.sampling?.mode !== "progressive";
+    timeIn.disabled = samplingOf(parsed.value).mode !== "progressive";
     if (parsed.value === null || typeof parsed.value !== "object" || Array.isArray(parsed.value)) {
       state.problems = [{ path: "", message: "a scene is a JSON object { … }" }];
     } else if (state.schema) {
