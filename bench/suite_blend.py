@@ -68,8 +68,7 @@ def run(args) -> str:
         ref_s = C.to_srgb(ref)
         for e in targets:
             C.log(f"  blend: {name} e={e}")
-            v = sd.variant(sampling={"mode": "progressive", "target_error": e, "max_spp": 64, "min_spp": 1})
-            film, _ = C.render_film(v, aovs=True)
+            film, _ = C.render_film(sd.progressive(e, 64), aovs=True)
             den = DN.denoise(film.rgb, film.aovs["albedo"], film.aovs["N"])
             row = [name, e, float(film.samples.mean()), C.flip_ldr(ref_s, C.to_srgb(film.rgb)),
                    C.flip_ldr(ref_s, C.to_srgb(den))]
