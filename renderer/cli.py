@@ -22,6 +22,7 @@ import numpy as np  # noqa: E402
 
 from .assets import AssetError, AssetResolver
 from .imageio import ImageError
+from .outputs import RAW_MARK, write_outputs
 from .stats import ray_count
 
 SCENES_DIR = Path(__file__).resolve().parent.parent / "scenes"
@@ -216,58 +217,6 @@ def check_output_paths(*paths: str | None) -> None:
             raise CliError(f"{path}: the folder {Path(path).parent} does not exist")
 
 
-def write_outputs(film, compiled_max: int, out: str | None, heatmap: str | None, exr: str | None,
-                  palette: str | None = None, heatmap_gain: float | None = None,
-                  heatmap_style: str = "palette", denoised: np.ndarray | None = None) -> list[str]:
-    """Write the requested files (format by extension) and return their paths.
-
-    `heatmap` is written in `heatmap_style`: "palette" (the default everywhere: the service's heatmap.png
-    and the web UI; log scale, capped pixels red) or "gray" (rays * gain, clamped to 255).
-    EXR files carry the film's extra channels (samples, the progressive error estimate, AOVs).  With a
-    `denoised` image, `out` gets it and the raw render goes beside it as ``<name>.raw<ext>``; an EXR gets
-    it as its RGB and the raw render as ``raw.R/G/B``.
-    """
-    from . import imageio
-    from .film import heatmap_gray, heatmap_palette
-
-    written = []
-    channels = film.exr_channels()
-    beauty = film.rgb
-    if denoised is not None:
-        beauty = denoised
-        channels.update({"raw.R": film.rgb[..., 0], "raw.G": film.rgb[..., 1], "raw.B": film.rgb[..., 2]})
-    if out:
-        ext = Path(out).suffix.lower()
-        if ext == ".exr":
-            imageio.write_exr(out, beauty, channels=channels)
-        else:
-            imageio.write_png(out, beauty)
-            if denoised is not None:
-                raw = str(Path(out).with_suffix(".raw" + Path(out).suffix))
-                imageio.write_png(raw, film.rgb)
-                written.append(raw)
-        written.append(out)
-    if exr:
-        imageio.write_exr(exr, beauty, channels=channels)
-        written.append(exr)
-    if heatmap:
-        gain = heatmap_gain if heatmap_gain is not None else 255.0 / max(compiled_max, 1)
-        if Path(heatmap).suffix.lower() == ".exr":
-            imageio.write_exr(heatmap, film.samples[..., None].repeat(3, axis=2), film.samples)
-        elif heatmap_style == "palette":
-            imageio.write_gray8(heatmap, heatmap_palette(film.samples, film.capped, compiled_max))
-        else:
-            gray = heatmap_gray(film.samples, gain)
-            if Path(heatmap).suffix.lower() == ".ppm":  # P6 like the other demo images, not a P5 graymap
-                gray = np.repeat(gray[..., None], 3, axis=2)
-            imageio.write_gray8(heatmap, gray)
-        written.append(heatmap)
-    if palette:
-        imageio.write_gray8(palette, heatmap_palette(film.samples, film.capped, compiled_max))
-        written.append(palette)
-    return written
-
-
 def check_counts(workers: int, tile_size: int | None = None) -> None:
     """Raise CliError for a worker count or tile size below 1."""
     if workers < 1:
@@ -442,9 +391,9 @@ def render_scene_file(args: argparse.Namespace, scene_path: str, plan: dict[str,
                   aovs=bool(args.aovs or args.denoise))
     denoised = None
     if args.denoise:
-        from .denoise import denoise_film
+        from .outputs import denoise
 
-        denoised = denoise_film(film)
+        denoised = denoise(film)
         if viewer is not None:  # the viewer shows what -o gets
             viewer.update_image(name, 0, 0, {c: denoised[..., i] for i, c in enumerate("RGB")})
     elapsed = time.perf_counter() - t0
@@ -549,7 +498,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "N.X/Y/Z, Z, id (any sampling mode)")
     p.add_argument("--denoise", action="store_true",
                    help="denoise the finished image with Open Image Denoise, guided by albedo and normals; "
-                   "the raw image is kept beside it (<name>.raw.png, or raw.R/G/B in an EXR)")
+                   f"the raw image is kept beside it (<name>{RAW_MARK}.png, or raw.R/G/B in an EXR)")
     p.add_argument("--width", type=int, help="render at this width (alone: the height follows the scene's aspect)")
     p.add_argument("--height", type=int, help="render at this height (alone: the width follows the scene's aspect)")
     p.add_argument("--spp", type=int, help="uniform sampling with this many samples per pixel")

@@ -402,9 +402,11 @@ def cmd_submit(args) -> int:
                             extra = ""
                             if job.get("aovs") or job.get("denoise"):  # the EXR with the AOV channels (and raw RGB)
                                 client.download(job["id"], "image.exr", out / f"{stem}.exr", aovs=True)
-                            if job.get("denoise"):
-                                client.download(job["id"], "image.png", out / f"{stem}.raw.png", raw=True)
-                                extra = ", .raw.png"
+                            if job.get("denoise"):  # named as `tessera render --denoise` names it
+                                from renderer.outputs import RAW_MARK, raw_path
+
+                                client.download(job["id"], "image.png", raw_path(out / f"{stem}.png"), raw=True)
+                                extra = f", {RAW_MARK}.png"
                             print(f"{job['id']}: wrote {out}/{stem}.png, .exr, .heatmap.png{extra}")
     except TesseraUnreachable as exc:
         print(f"tessera: {exc}", file=sys.stderr)

@@ -5,8 +5,9 @@ Final files live in ``<data>/jobs/<job id>/``: image.png, image.exr (RGB + exact
 heatmap-gray.png (the classic grayscale supersampling image, docs/origins.md), heatmap.exr (sample
 counts as float).  A job with AOVs adds image-aovs.exr (the image.exr channels plus albedo.R/G/B,
 N.X/Y/Z, Z and id, named as renderer.wavefront.AOV_CHANNELS); a denoised job's image.* files hold the
-denoised image and raw.png, raw.exr, raw.ppm the render as traced (its image-aovs.exr also carries
-the raw render as raw.R/G/B, as ``tessera render --denoise`` writes it).
+denoised image and image.raw.png, image.raw.exr, image.raw.ppm the render as traced (served as
+``image.<fmt>?raw=1``; its image-aovs.exr also carries the raw render as raw.R/G/B).  What each image
+holds and the raw files' names are renderer/outputs.py's, as ``tessera render`` writes them.
 
 Each file is written when it is first asked for (the API encodes only the image a request wants, from
 the job's film, which it keeps as tiles land: see `Films`), atomically (temp file + rename), under an
@@ -34,10 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
-from renderer.denoise import denoise_film  # one denoising for the CLI and the service: guided, and blended by error
-from renderer.film import Film, heatmap_gray, heatmap_palette
-from renderer.imageio import encode, read_exr_channels, to_srgb8, write_exr
-from renderer.wavefront import AOV_CHANNELS
+from renderer import outputs
+from renderer.film import Film
+from renderer.imageio import read_exr_channels, to_srgb8, write_exr
 
 from . import tileblob
 from .queue import JobRecord, QueueBackend
@@ -45,8 +45,9 @@ from .rendering import job_options
 
 KINDS = {"image.png", "image.exr", "image.ppm", "heatmap.png", "heatmap-gray.png", "heatmap.exr"}
 AOV_KINDS = {"image-aovs.exr"}
-RAW_KINDS = {"raw.png", "raw.exr", "raw.ppm"}
-AOV_NAMES = {c for chans in AOV_CHANNELS.values() for c in chans}
+RAW_KINDS = {outputs.raw_path(f"image.{fmt}") for fmt in ("png", "exr", "ppm")}
+# the raw files' names before they followed renderer.outputs.raw_path: a job folder written then still serves them
+LEGACY_RAW = {f"raw.{fmt}": outputs.raw_path(f"image.{fmt}") for fmt in ("png", "exr", "ppm")}
 
 
 class ResultsGone(LookupError):
@@ -133,31 +134,32 @@ def ppm_bytes(width: int, height: int, band) -> bytes:
     return b"".join(out)
 
 
+def raw_kind(fmt: str) -> str:
+    """Return the file name of a denoised job's raw render in format `fmt` (png, exr, ppm)."""
+    return outputs.raw_path(f"image.{fmt}")
+
+
 def render_kind(film: Film, max_samples: int, kind: str, denoised: np.ndarray | None = None) -> bytes:
     """Return the encoded image `kind` of `film`; image.* show `denoised` (h, w, 3) instead of the raw render
-    when given (raw.* and the raw.R/G/B channels of image-aovs.exr keep the raw one).  8-bit images are encoded
-    a band of rows at a time (png_bytes): what one image takes besides the film is a few MB at any size."""
-    beauty = film.rgb if denoised is None else denoised
+    when given (the raw files and the raw.R/G/B channels of image-aovs.exr keep the raw one).  8-bit images are
+    encoded a band of rows at a time (png_bytes): what one image takes besides the film is a few MB at any size."""
     w, h = film.width, film.height
-    if kind in ("image.png", "raw.png", "image.ppm", "raw.ppm"):
-        src = beauty if kind.startswith("image.") else film.rgb
-        band = lambda y0, y1: to_srgb8(src[y0:y1])  # noqa: E731
+    if kind in RAW_KINDS:
+        kind, denoised = outputs.raw_source(kind), None
+    image = outputs.beauty(film, denoised)
+    if kind in ("image.png", "image.ppm"):
+        band = lambda y0, y1: to_srgb8(image[y0:y1])  # noqa: E731
         return png_bytes(w, h, 3, band) if kind.endswith(".png") else ppm_bytes(w, h, band)
-    if kind in ("image.exr", "raw.exr"):
-        plain = {k: v for k, v in film.exr_channels().items() if k not in AOV_NAMES}
-        return exr_bytes(beauty if kind == "image.exr" else film.rgb, plain)
+    if kind == "image.exr":
+        return exr_bytes(image, outputs.exr_channels(film, aovs=False))
     if kind == "image-aovs.exr":
-        channels = film.exr_channels()
-        if denoised is not None:
-            channels.update({"raw.R": film.rgb[..., 0], "raw.G": film.rgb[..., 1], "raw.B": film.rgb[..., 2]})
-        return exr_bytes(beauty, channels)
+        return exr_bytes(image, outputs.exr_channels(film, denoised))
     if kind == "heatmap.png":
-        return png_bytes(w, h, 3, lambda y0, y1: heatmap_palette(film.samples[y0:y1], film.capped[y0:y1], max_samples))
-    if kind == "heatmap-gray.png":  # the classic supersampling image: rays * 255 / max rays, clamped
-        return png_bytes(w, h, 1, lambda y0, y1: heatmap_gray(film.samples[y0:y1], 255.0 / max(max_samples, 1)))
+        return png_bytes(w, h, 3, lambda y0, y1: outputs.heatmap_image(film, max_samples, "palette", rows=slice(y0, y1)))
+    if kind == "heatmap-gray.png":
+        return png_bytes(w, h, 1, lambda y0, y1: outputs.heatmap_image(film, max_samples, "gray", rows=slice(y0, y1)))
     if kind == "heatmap.exr":
-        s = film.samples.astype(np.float32)
-        return encode("exr", np.repeat(s[..., None], 3, axis=2))
+        return exr_bytes(*outputs.heatmap_exr(film))
     raise ValueError(f"unknown image {kind!r}")
 
 
@@ -196,6 +198,7 @@ def ensure_final(queue: QueueBackend, job: JobRecord, results_dir: Path, kinds=N
     removed) while the images were written."""
     d = job_dir(results_dir, job.id)
     kinds = final_kinds(job) if kinds is None else set(kinds)
+    _adopt_legacy_raw(d, kinds)
     if all((d / k).is_file() for k in kinds):
         return d
     film, top = _final_film(queue, job, films)
@@ -207,6 +210,21 @@ def ensure_final(queue: QueueBackend, job: JobRecord, results_dir: Path, kinds=N
         raise
 
 
+def _shows_denoised(kind: str) -> bool:
+    # whether the file `kind` of a denoised job holds the denoised image (the image files but the raw ones)
+    return kind.startswith("image") and kind not in RAW_KINDS
+
+
+def _adopt_legacy_raw(d: Path, kinds: set[str]) -> None:
+    # a raw file of `kinds` that a job folder holds under its former name is renamed to its current one
+    for old, new in LEGACY_RAW.items():
+        if new in kinds and (d / old).is_file() and not (d / new).is_file():
+            try:
+                os.replace(d / old, d / new)
+            except FileNotFoundError:  # another request renamed it first
+                pass
+
+
 def _write_finals(d: Path, job: JobRecord, film: Film, top: int, kinds: set[str]) -> Path:
     # ensure_final's writing, under the job folder's lock
     d.mkdir(parents=True, exist_ok=True)
@@ -215,10 +233,10 @@ def _write_finals(d: Path, job: JobRecord, film: Film, top: int, kinds: set[str]
         if not missing:  # another writer finished them while we waited
             return d
         denoised = None
-        if job_options(job.meta)["denoise"] and any(k.startswith("image") for k in missing):
+        if job_options(job.meta)["denoise"] and any(_shows_denoised(k) for k in missing):
             denoised = _denoised(d, film)
             if denoised is None:
-                denoised = denoise_film(film)
+                denoised = outputs.denoise(film)
                 _write(d, "image.exr", render_kind(film, top, "image.exr", denoised))
                 if "image.exr" in missing:
                     missing.remove("image.exr")
@@ -231,14 +249,15 @@ def final_bytes(queue: QueueBackend, job: JobRecord, results_dir: Path, kind: st
     """Return the final image `kind` of a done job without writing it (what is served when the disk has no room
     for the file): read from its file when it was written before, else encoded now."""
     d = job_dir(results_dir, job.id)
-    if (d / kind).is_file():
-        return (d / kind).read_bytes()
+    for name in (kind, *(old for old, new in LEGACY_RAW.items() if new == kind)):
+        if (d / name).is_file():
+            return (d / name).read_bytes()
     film, top = _final_film(queue, job, films)
     denoised = None
-    if job_options(job.meta)["denoise"] and kind.startswith("image"):
+    if job_options(job.meta)["denoise"] and _shows_denoised(kind):
         denoised = _denoised(d, film)
         if denoised is None:
-            denoised = denoise_film(film)
+            denoised = outputs.denoise(film)
     return render_kind(film, top, kind, denoised)
 
 

@@ -261,8 +261,8 @@ async def _image(job_id: str, kind: str, partial: bool, queue: QueueBackend, set
     if not partial:
         raise HTTPException(409, f"job {job_id} is {job.status}; the final image exists once it is done "
                                  "(use ?partial=1 for the current state)")
-    if kind.startswith("raw."):  # a live job's partial image is always the raw render
-        kind = "image." + kind.split(".", 1)[1]
+    if kind in results.RAW_KINDS:  # a live job's partial image is always the raw render
+        kind = f"image.{kind.rsplit('.', 1)[1]}"
     data, tiles, hit = await run_in_threadpool(films.get, queue, job, kind)
     return Response(data, media_type=media, headers={"Cache-Control": "no-store", "X-Tessera-Tiles-Done": str(tiles),
                                                       "X-Tessera-Cache": "hit" if hit else "miss"})
@@ -298,7 +298,7 @@ async def image(job_id: str, fmt: str, request: Request, partial: bool = False,
     elif raw:
         job = await _job(queue, job_id)
         if job_options(job.meta)["denoise"]:
-            kind = f"raw.{fmt}"
+            kind = results.raw_kind(fmt)
     return await _image(job_id, kind, partial, queue, settings, request.app.state.films, job)
 
 

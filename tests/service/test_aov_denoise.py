@@ -195,8 +195,8 @@ def test_a_restart_between_the_last_tile_and_the_denoise_still_gives_the_denoise
     assert not (folder / "image.png").exists()
 
     calls = []
-    denoise_film = results.denoise_film
-    monkeypatch.setattr(results, "denoise_film", lambda film: calls.append(1) or denoise_film(film))
+    denoise = results.outputs.denoise
+    monkeypatch.setattr(results.outputs, "denoise", lambda film: calls.append(1) or denoise(film))
     app2, _ = service()  # the restarted API
     with TestClient(app2) as c:
         got = {}
@@ -219,7 +219,7 @@ def test_a_restart_between_the_last_tile_and_the_denoise_still_gives_the_denoise
         assert np.array_equal(png(got["image.png?raw=1"].content), imageio.to_srgb8(raw).astype(np.int32))
         # files lost after the denoise (a crash half-way through writing them) come back from the stored
         # denoised image, without denoising again
-        for k in ("image.png", "raw.png", "image-aovs.exr"):
+        for k in ("image.png", "image.raw.png", "image-aovs.exr"):
             (folder / k).unlink()
         assert c.get(f"/v1/jobs/{jid}/image.png").content == got["image.png"].content
         assert c.get(f"/v1/jobs/{jid}/image.exr?aovs=1").content == got["image.exr?aovs=1"].content

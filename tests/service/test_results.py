@@ -59,3 +59,56 @@ def test_a_job_deleted_while_its_images_are_written_is_results_gone_not_a_traceb
     monkeypatch.setattr(results, "_locked", deleted_meanwhile)
     with pytest.raises(results.ResultsGone, match="deleted while its final images were written"):
         results.ensure_final(Deleted(), _job(), tmp_path, {"image.png"})
+
+
+def _film_and_denoised():
+    import numpy as np
+
+    from renderer.film import Film
+    from renderer.tiles import Tile, TileResult
+
+    rng = np.random.default_rng(2)
+    film = Film(8, 8)
+    film.add(TileResult(Tile(0, 0, 0, 8, 8), rng.random((8, 8, 3), dtype=np.float32),
+                        rng.integers(1, 17, (8, 8)).astype(np.int32), rng.random((8, 8)) < 0.2, {"camera": 64}))
+    return film, np.full((8, 8, 3), 0.25, np.float32)
+
+
+def test_the_service_serves_the_images_the_cli_writes(tmp_path):
+    # one outputs module: each final file of a denoised job holds what `tessera render` writes for that output
+    import numpy as np
+
+    from renderer import imageio, outputs
+
+    film, denoised = _film_and_denoised()
+    cli = tmp_path / "cli"
+    cli.mkdir()
+    outputs.write_outputs(film, 16, str(cli / "image.png"), str(cli / "heatmap.png"), str(cli / "image.exr"),
+                          denoised=denoised)
+    outputs.write_outputs(film, 16, None, str(cli / "heatmap-gray.png"), None, heatmap_style="gray")
+    outputs.write_outputs(film, 16, None, str(cli / "heatmap.exr"), None)
+    svc = tmp_path / "svc"
+    svc.mkdir()
+    assert results.raw_kind("png") == "image.raw.png" == outputs.raw_path("image.png")
+    for kind in ("image.png", "image.raw.png", "heatmap.png", "heatmap-gray.png", "image-aovs.exr",
+                 "image.raw.exr", "heatmap.exr"):
+        (svc / kind).write_bytes(results.render_kind(film, 16, kind, denoised))
+    for kind in ("image.png", "image.raw.png", "heatmap.png", "heatmap-gray.png"):
+        assert np.array_equal(imageio.read_image(svc / kind), imageio.read_image(cli / kind)), kind
+    cli_exr, cli_names = imageio.read_exr_channels(cli / "image.exr")
+    svc_exr, svc_names = imageio.read_exr_channels(svc / "image-aovs.exr")
+    assert cli_names == svc_names and "raw.R" in svc_names and np.array_equal(cli_exr, svc_exr)
+    raw_exr, raw_names = imageio.read_exr_channels(svc / "image.raw.exr")
+    assert "raw.R" not in raw_names and np.array_equal(raw_exr[..., :3], film.rgb)
+    assert np.array_equal(imageio.read_exr_channels(svc / "heatmap.exr")[0],
+                          imageio.read_exr_channels(cli / "heatmap.exr")[0])
+
+
+def test_a_job_folder_written_before_the_raw_files_were_renamed_still_serves_them(tmp_path):
+    # a denoised job finished by the previous version has raw.png: its tiles may be gone (_NoTiles), the file stays
+    folder = results.job_dir(tmp_path, "j1")
+    folder.mkdir()
+    (folder / "raw.png").write_bytes(b"the raw render")
+    assert results.final_bytes(_NoTiles(), _job(), tmp_path, "image.raw.png") == b"the raw render"
+    assert results.ensure_final(_NoTiles(), _job(), tmp_path, {"image.raw.png"}) == folder
+    assert (folder / "image.raw.png").read_bytes() == b"the raw render" and not (folder / "raw.png").exists()
