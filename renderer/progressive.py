@@ -44,10 +44,13 @@ samples a one-shot render at those settings takes, because each pixel doubles wh
 is above the target and a tighter target only adds doublings after the looser one's.  The pixel is the
 plain mean of its samples.
 
-The sampler is explicit per-pixel state (:class:`PixelState`, numpy arrays only) and two functions of
-it and the settings, :func:`first_pass` and :func:`refine_round`, that :func:`sample_progressive`
-loops over; :func:`tile_pass` runs one pass of several tiles for a scheduler that stores their states
-between passes (:func:`pack_state`, :func:`unpack_state`).
+The sampler is explicit per-pixel state (:class:`PixelState`, numpy arrays only) and functions of it
+and the settings, :func:`first_pass` and :func:`refine_round`, that :func:`sample_progressive` loops
+over; :func:`tile_pass` runs one pass of several tiles for a scheduler that stores their states
+between passes (:func:`pack_state`, :func:`unpack_state`).  There the first pass is split in two, so
+that the whole frame is seen at one sample a pixel before any pixel takes a second: pass 0 is
+:func:`first_samples` (steps 1's first sample and 2's test), pass 1 :func:`first_topup` (the samples
+steps 1-3 add), and each later pass one :func:`refine_round`.
 """
 
 from __future__ import annotations
@@ -106,6 +109,8 @@ class PixelState(NamedTuple):
         tighter target dilates as a render at it does)
     albedo, normal : (P, 3) float64 sums of the samples' first-hit albedo and normal, or None (no AOVs)
     depth : (P,) float64 and obj : (P,) int64, the first sample's depth and object, or None
+    hot : (P,) bool, where the contrast test fired, while the state awaits its top-up (after
+        :func:`first_samples`); None after it
     """
 
     pix: np.ndarray
@@ -120,6 +125,7 @@ class PixelState(NamedTuple):
     normal: np.ndarray | None = None
     depth: np.ndarray | None = None
     obj: np.ndarray | None = None
+    hot: np.ndarray | None = None
 
     def copy(self) -> "PixelState":
         """Return a deep copy (every array copied)."""
@@ -302,6 +308,17 @@ def _add_samples(cs: CompiledScene, st: PixelState, rows: np.ndarray, upto: np.n
         for c in range(3):
             st.albedo[:, c] += np.bincount(r, weights=part["albedo"][:, c], minlength=P)
             st.normal[:, c] += np.bincount(r, weights=part["N"][:, c], minlength=P)
+    _round_stored(st, rows)
+
+
+def _round_stored(st: PixelState, rows) -> None:
+    # Round the sums of rows `rows` to float32, in place: the stored state keeps them at 32 bits
+    # (pack_state), and a render by passes must continue from exactly what a one-shot render holds, so
+    # both round at the end of every pass.  (Each round's new samples are summed in float64 first; the
+    # rounding costs about 1e-7 of a sum, far below a display step.)
+    for a in (st.total, st.half, st.albedo, st.normal):
+        if a is not None:
+            a[rows] = a[rows].astype(np.float32)
 
 
 # --------------------------------------------------------------------------- the passes
@@ -319,14 +336,16 @@ def _ring(cs: CompiledScene, mask: np.ndarray) -> np.ndarray:
     return w.reshape(-1)
 
 
-def first_pass(cs: CompiledScene, pix: np.ndarray, should_abort=None, aovs: bool = False) -> tuple[PixelState, Counter]:
-    """Return (state, stats) after pass 0 of pixels `pix` ((P,) int64 row-major indices, ascending, distinct).
+def first_samples(cs: CompiledScene, pix: np.ndarray, should_abort=None,
+                  aovs: bool = False) -> tuple[PixelState, Counter]:
+    """Return (state, stats) after the first samples of pixels `pix` ((P,) int64 row-major indices, ascending,
+    distinct): pass 0 of a scheduler's passes, one sample a pixel.
 
     Traces sample 0 of the pixels and of every pixel within two of them (a two-pixel apron: nothing is
-    read from outside), estimates the one-sample error of the pixels and their neighbours, gives the
-    pixels whose neighbourhood's first samples differ beyond the contrast threshold four samples, the
-    neighbours of pixels whose estimate is above the target two, every pixel ``min_spp``, and estimates
-    the error of each.  With `aovs` the state also sums the samples' albedo and normal.
+    read from outside), estimates the one-sample error of the pixels and their neighbours, and marks in
+    ``hot`` the pixels whose neighbourhood's first samples differ beyond the contrast threshold.  The
+    state is awaiting its top-up (:func:`first_topup`).  With `aovs` it also sums the samples' albedo and
+    normal.
     """
     from .adaptive import contrast_kernel
 
@@ -352,28 +371,48 @@ def first_pass(cs: CompiledScene, pix: np.ndarray, should_abort=None, aovs: bool
     one_r = np.empty(len(ring))
     one_sample_errors(first, np.ascontiguousarray(first_aov["albedo"], np.float64),
                       np.ascontiguousarray(first_aov["detail"], np.float64), slots9, ONE_SCALE, TEX_SCALE, one_r)
+    one_r = one_r.astype(np.float32).astype(np.float64)  # stored at 32 bits (_round_stored says why)
     hot_r = np.empty(len(ring), bool)  # contrast against the whole 3x3 neighbourhood
     contrast_kernel(np.ascontiguousarray(first[slots9], np.float64), np.array(s.threshold, np.float64),
                     s.contrast == "sum", hot_r)
     at = np.searchsorted(ring, pix)
     own = slot[pix]
     one = one_r[at]
-    hot = hot_r[at]
     # dilation: a neighbour whose one-sample estimate is above the target gives the pixel a second sample
     signal = np.zeros(cs.width * cs.height)
     signal[ring] = one_r
     near = signal[_neighbours(cs, pix)].max(axis=1)
     st = PixelState(pix=pix, total=first[own].copy(), half=np.zeros((P, 3)), n=np.ones(P, np.int64),
-                    n_half=np.zeros(P, np.int64), one=one, err=one.copy(), near=near)
+                    n_half=np.zeros(P, np.int64), one=one, err=one.copy(), near=near, hot=hot_r[at])
     if aovs:
         st = st._replace(albedo=first_aov["albedo"][own].astype(np.float64), normal=first_aov["N"][own].astype(np.float64),
-                         depth=first_aov["Z"][own].astype(np.float64), obj=first_aov["id"][own].astype(np.int64))
-    cap = int(s.max_spp)
-    upto = np.full(P, int(s.min_spp), np.int64)
-    dilated = near > s.target_error
+                         depth=first_aov["Z"][own].astype(np.float32).astype(np.float64),
+                         obj=first_aov["id"][own].astype(np.int64))
+    _round_stored(st, slice(None))
+    return st, stats
+
+
+def first_upto(st: PixelState, min_spp: int, target: float, max_spp: int) -> np.ndarray:
+    """Return (P,) int64: the samples each pixel of a state awaiting its top-up holds after it: ``min_spp``,
+    two beside a neighbour whose one-sample estimate is above `target` (the dilation), four where the
+    contrast test fired (one sample per quadrant where the first samples show an edge or noise), at most
+    `max_spp`."""
+    upto = np.full(len(st.pix), int(min_spp), np.int64)
+    dilated = st.near > target
     upto[dilated] = np.maximum(upto[dilated], 2)
-    upto[hot] = np.maximum(upto[hot], 4)  # one sample per quadrant where the first pass shows an edge or noise
-    upto = np.minimum(upto, cap)
+    upto[st.hot] = np.maximum(upto[st.hot], 4)
+    return np.minimum(upto, int(max_spp))
+
+
+def first_topup(cs: CompiledScene, st: PixelState, target: float, max_spp: int,
+                should_abort=None) -> tuple[PixelState, Counter]:
+    """Return (state, stats) after the top-up of a state from :func:`first_samples` (not modified): every pixel
+    takes samples up to :func:`first_upto`, and those that took more than one get their half-buffer estimate.
+    The first refinement pass of a scheduler's passes; what the state needs of the target is read here, so a
+    job continued before its top-up dilates as a render at the new target does."""
+    stats: Counter = Counter()
+    upto = first_upto(st, cs.scene.sampling.min_spp, target, max_spp)
+    st = st.copy()._replace(hot=None)
     rows = np.flatnonzero(upto > 1)
     if len(rows):
         _add_samples(cs, st, rows, upto[rows], stats, should_abort)
@@ -381,9 +420,22 @@ def first_pass(cs: CompiledScene, pix: np.ndarray, should_abort=None, aovs: bool
     return st, stats
 
 
-def refining(st: PixelState, target: float, max_spp: int) -> np.ndarray:
+def first_pass(cs: CompiledScene, pix: np.ndarray, should_abort=None, aovs: bool = False) -> tuple[PixelState, Counter]:
+    """Return (state, stats) after the whole first pass of pixels `pix` ((P,) int64 row-major indices, ascending,
+    distinct): :func:`first_samples`, then :func:`first_topup` at the scene's target."""
+    s = cs.scene.sampling
+    st, stats = first_samples(cs, pix, should_abort, aovs)
+    st, more = first_topup(cs, st, s.target_error, int(s.max_spp), should_abort)
+    stats.update(more)
+    return st, stats
+
+
+def refining(st: PixelState, target: float, max_spp: int, min_spp: int) -> np.ndarray:
     """Return (P,) bool: the pixels that may still take samples and whose estimate is above `target`, or that
-    hold one sample beside a neighbour whose first pass was unconverged at `target` (the dilation)."""
+    hold one sample beside a neighbour whose first pass was unconverged at `target` (the dilation); for a
+    state awaiting its top-up, the pixels the top-up adds samples to."""
+    if st.hot is not None:
+        return first_upto(st, min_spp, target, max_spp) > st.n
     return ((st.err > target) | ((st.n < 2) & (st.near > target))) & (st.n < max_spp)
 
 
@@ -393,7 +445,9 @@ def refine_round(cs: CompiledScene, st: PixelState, target: float, max_spp: int,
     every pixel that is refining (:func:`refining`) doubles its samples, up to `max_spp`.  Each pixel's
     round depends on its own state alone (the module docstring says why): after a first pass at the same
     target it is the doubling the first pass's dilation already made."""
-    rows = np.flatnonzero(refining(st, target, max_spp))
+    if st.hot is not None:
+        raise ValueError("a state awaiting its top-up refines by first_topup")
+    rows = np.flatnonzero(refining(st, target, max_spp, cs.scene.sampling.min_spp))
     stats: Counter = Counter()
     if not len(rows):
         return st, stats
@@ -470,26 +524,32 @@ def tile_pixels(width: int, tile) -> np.ndarray:
 
 def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_abort=None,
               aovs: bool = False) -> tuple[list[PixelState], Counter]:
-    """Return (the tiles' states after one more pass each, the batch's stats): pass 0 (:func:`first_pass`)
-    for the tiles whose state is None, one :func:`refine_round` for the others, each group traced as one
-    wavefront.  Whatever the batch, a tile's state after its k-th pass is the same."""
+    """Return (the tiles' states after one more pass each, the batch's stats), each group traced as one
+    wavefront: pass 0 (:func:`first_samples`, one sample a pixel) for the tiles whose state is None, the
+    top-up (:func:`first_topup`) for those awaiting it, one :func:`refine_round` for the others.  Pass 0
+    is the whole frame at one sample a pixel, as soon as it can be; whatever the batch, a tile's state
+    after its k-th pass is the same."""
     s = cs.scene.sampling
+    target, cap = s.target_error, int(s.max_spp)
     out: list[PixelState | None] = [None] * len(tiles)
     stats: Counter = Counter()
     fresh = [i for i, st in enumerate(states) if st is None]
     if fresh:
         pix = [tile_pixels(cs.width, tiles[i]) for i in fresh]
         union = np.sort(np.concatenate(pix))
-        st, more = first_pass(cs, union, should_abort, aovs)
+        st, more = first_samples(cs, union, should_abort, aovs)
         stats.update(more)
         for i, p in zip(fresh, pix):
             out[i] = st.take(np.searchsorted(union, p))
-    later = [i for i, st in enumerate(states) if st is not None]
-    if later:
-        st, more = refine_round(cs, _concat([states[i] for i in later]), s.target_error, int(s.max_spp), should_abort)
+    awaiting = [i for i, st in enumerate(states) if st is not None and st.hot is not None]
+    later = [i for i, st in enumerate(states) if st is not None and st.hot is None]
+    for group, step in ((awaiting, first_topup), (later, refine_round)):
+        if not group:
+            continue
+        st, more = step(cs, _concat([states[i] for i in group]), target, cap, should_abort)
         stats.update(more)
         start = 0
-        for i in later:
+        for i in group:
             k = len(states[i].pix)
             out[i] = st.take(np.arange(start, start + k))
             start += k
@@ -507,15 +567,23 @@ def tile_view(st: PixelState, tile, target: float, max_spp: int) -> dict:
             "error": err.reshape(h, w), "aovs": aov}
 
 
-_STATE_MAGIC = b"TPS1"
-# the stored form of each field: sums and estimates stay float64 (a continued pass adds to them exactly as
-# the one-shot render does), sample counts fit 16 bits (LIMITS["max_spp"])
-_STATE_TYPES = {"total": "<f8", "half": "<f8", "n": "<u2", "n_half": "<u2", "one": "<f8", "err": "<f8",
-                "near": "<f8", "albedo": "<f8", "normal": "<f8", "depth": "<f8", "obj": "<i8"}
+_STATE_MAGIC = b"TPS2"
+# The stored form of each field.  Sums, estimates and depth are held at 32 bits (every pass rounds them:
+# _round_stored), so they are stored so without loss; sample counts fit 16 bits (LIMITS["max_spp"]).  `err`
+# is not stored: it is a function of the rest (estimate_rows), recomputed when the state is read.  `half` is
+# stored for the pixels whose half-buffer holds samples (n_half > 0) only: zero elsewhere, and most pixels
+# of a loose target hold one sample.
+_STATE_TYPES = {"total": "<f4", "half": "<f4", "n": "<u2", "n_half": "<u2", "one": "<f4", "near": "<f4",
+                "albedo": "<f4", "normal": "<f4", "depth": "<f4", "obj": "<i4", "hot": "u1"}
+# states stored by the previous format, read so that a job accepted before an upgrade can still be continued
+_STATE_MAGIC_V1 = b"TPS1"
+_STATE_TYPES_V1 = {"total": "<f8", "half": "<f8", "n": "<u2", "n_half": "<u2", "one": "<f8", "err": "<f8",
+                   "near": "<f8", "albedo": "<f8", "normal": "<f8", "depth": "<f8", "obj": "<i8"}
 
 
 def pack_state(st: PixelState) -> bytes:
-    """Return the stored bytes of a state (every field but `pix`, which the tile it belongs to gives)."""
+    """Return the stored bytes of a state (every field but `pix`, which the tile it belongs to gives, and
+    `err`, which the rest gives)."""
     import json
     import struct
 
@@ -524,6 +592,8 @@ def pack_state(st: PixelState) -> bytes:
         a = getattr(st, name)
         if a is None:
             continue
+        if name == "half":
+            a = a[st.n_half > 0]
         a = np.ascontiguousarray(a, dtype=dtype)
         fields.append([name, list(a.shape)])
         parts.append(a.tobytes())
@@ -536,18 +606,27 @@ def unpack_state(blob: bytes, pix: np.ndarray) -> PixelState:
     import json
     import struct
 
-    if bytes(blob[:4]) != _STATE_MAGIC:
+    magic = bytes(blob[:4])
+    if magic not in (_STATE_MAGIC, _STATE_MAGIC_V1):
         raise ValueError("not a stored progressive state")
+    types = _STATE_TYPES if magic == _STATE_MAGIC else _STATE_TYPES_V1
     (n,) = struct.unpack_from("<I", blob, 4)
     fields = json.loads(bytes(blob[8:8 + n]))
     off = 8 + n
     got = {}
     for name, shape in fields:
-        dtype = np.dtype(_STATE_TYPES[name])
+        dtype = np.dtype(types[name])
         count = int(np.prod(shape))
         a = np.frombuffer(blob, dtype, count, off).reshape(shape)
         off += count * dtype.itemsize
-        got[name] = a.astype(np.int64 if dtype.kind in "ui" else np.float64)
-    if len(pix) != len(got["n"]):
-        raise ValueError(f"a stored state of {len(got['n'])} pixels for {len(pix)}")
+        got[name] = a.astype(bool) if name == "hot" else a.astype(np.int64 if dtype.kind in "ui" else np.float64)
+    P = len(got["n"])
+    if len(pix) != P:
+        raise ValueError(f"a stored state of {P} pixels for {len(pix)}")
+    if magic == _STATE_MAGIC:
+        half = np.zeros((P, 3))
+        half[got["n_half"] > 0] = got["half"]
+        got["half"] = half
+        got["err"] = got["one"].copy()
+        estimate_rows(np.arange(P), got["n"], got["n_half"], got["total"], half, got["one"], HALF_SCALE, got["err"])
     return PixelState(pix=np.asarray(pix, np.int64), **got)

@@ -146,7 +146,7 @@ def render_pass(compiled: CompiledScene, tiles: Sequence[Tile], states: Sequence
         tile_stats["pixels"] = tile.width * tile.height
         result = TileResult(tile=tile, rgb=view["rgb"], samples=view["samples"], capped=view["capped"],
                             stats=tile_stats, error=view["error"], aovs=view["aovs"] if aovs else None)
-        out.append(PassResult(result, st, bool(refining(st, s.target_error, int(s.max_spp)).any()), added[i]))
+        out.append(PassResult(result, st, bool(refining(st, s.target_error, int(s.max_spp), int(s.min_spp)).any()), added[i]))
     return out
 
 

@@ -108,10 +108,11 @@ def test_min_spp_gives_every_pixel_that_many_samples_and_reuses_the_first_pass()
     xs, ys = _pixels(cs)
     rgb, n, _, stats, err, _ = sample_progressive(cs, xs, ys)
     assert n.min() == 4 and n.max() >= 16 and int(stats["camera"]) == n.sum()
-    # the first four samples of every pixel are those uniform 4 spp traces: a flat (sky) pixel equals it exactly
+    # the first four samples of every pixel are those uniform 4 spp traces: a pixel of four samples equals it, to
+    # the 32 bits a progressive pixel's sum is held at (renderer/progressive.py _round_stored)
     u = sample_uniform(compiled(scene_doc(**{**SOFT, "sampling": {"mode": "uniform", "spp": 4, "seed": 3}})), xs, ys)[0]
     four = n == 4
-    np.testing.assert_allclose(rgb[four], u[four], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(rgb[four], u[four], rtol=2 ** -23, atol=1e-12)
     with pytest.raises(SceneError, match="min_spp"):
         _cs(min_spp=8, max_spp=4)
 
@@ -359,7 +360,7 @@ def test_passes_over_tiles_in_any_order_give_the_one_shot_image():
         new, _ = tile_pass(cs, [tiles[i] for i in batch], states)
         for i, st in zip(batch, new):
             stored[i] = pack_state(st)
-            if states[batch.index(i)] is not None and not refining(st, 0.01, 16).any():
+            if states[batch.index(i)] is not None and not refining(st, 0.01, 16, 1).any():
                 todo.discard(i)
     final = [unpack_state(b, tile_pixels(cs.width, t)) for b, t in zip(stored, tiles)]
     rgb, n, err = _assemble(cs, tiles, final, 0.01, 16)
@@ -367,16 +368,34 @@ def test_passes_over_tiles_in_any_order_give_the_one_shot_image():
     assert np.array_equal(err.ravel(), whole[4])
 
 
+def test_pass_0_is_one_sample_a_pixel_and_pass_1_the_rest_of_the_first_pass():
+    # the service shows the whole frame after pass 0: it must be cheap (one sample a pixel, the contrast test
+    # marked, not acted on), and pass 1 must take exactly the samples the one-shot first pass takes
+    cs = _cs(target_error=0.01, max_spp=16)
+    tiles = _tiles(cs)
+    states, _ = tile_pass(cs, tiles, [None] * len(tiles))
+    assert all((st.n == 1).all() and st.hot is not None for st in states)
+    assert any(st.hot.any() for st in states) and all(refining(st, 0.01, 16, 1).any() for st in states)
+    with pytest.raises(ValueError, match="top-up"):
+        refine_round(cs, states[0], 0.01, 16)
+    states, _ = tile_pass(cs, tiles, states)
+    for t, st in zip(tiles, states):
+        one_shot, _ = first_pass(cs, tile_pixels(cs.width, t))
+        assert st.hot is None
+        for name, a, b in zip(PixelState._fields, st, one_shot):
+            assert (a is None and b is None) or np.array_equal(a, b), name
+
+
 def test_continuing_to_a_tighter_target_equals_the_one_shot_render_at_it():
     cs_loose, cs_tight = _cs(target_error=0.03, max_spp=8), _cs(target_error=0.01, max_spp=32)
     xs, ys = _pixels(cs_loose)
     tiles = _tiles(cs_loose)
     states, _ = tile_pass(cs_loose, tiles, [None] * len(tiles))
-    while any(refining(st, 0.03, 8).any() for st in states):
+    while any(refining(st, 0.03, 8, 1).any() for st in states):
         states, _ = tile_pass(cs_loose, tiles, states)
     loose = _assemble(cs_loose, tiles, states, 0.03, 8)
     assert np.array_equal(loose[1].ravel(), sample_progressive(cs_loose, xs, ys)[1])
-    while any(refining(st, 0.01, 32).any() for st in states):  # continued: only the new samples are traced
+    while any(refining(st, 0.01, 32, 1).any() for st in states):  # continued: only the new samples are traced
         states, _ = tile_pass(cs_tight, tiles, states)
     tight = _assemble(cs_tight, tiles, states, 0.01, 32)
     whole = sample_progressive(cs_tight, xs, ys)
@@ -386,12 +405,40 @@ def test_continuing_to_a_tighter_target_equals_the_one_shot_render_at_it():
 
 
 def test_the_state_round_trips_through_its_stored_bytes():
+    # after pass 0 (awaiting its top-up), the top-up and a round: what a worker reads back is what it stored
     cs = _cs(target_error=0.01, max_spp=8)
     tile = Tile(0, 3, 2, 19, 10)
-    (st,), _ = tile_pass(cs, [tile], [None], aovs=True)
-    assert isinstance(st, PixelState) and all(isinstance(a, np.ndarray) for a in st)
-    again = unpack_state(pack_state(st), tile_pixels(cs.width, tile))
-    for name, a, b in zip(PixelState._fields, st, again):
-        assert np.array_equal(a, b) and a.dtype == b.dtype, name
+    st = None
+    for _ in range(3):
+        (st,), _ = tile_pass(cs, [tile], [st], aovs=True)
+        assert isinstance(st, PixelState)
+        again = unpack_state(pack_state(st), tile_pixels(cs.width, tile))
+        for name, a, b in zip(PixelState._fields, st, again):
+            assert (a is None and b is None) or (np.array_equal(a, b) and a.dtype == b.dtype), name
+    assert st.hot is None and (st.n > 1).any()
     with pytest.raises(ValueError, match="not a stored progressive state"):
         unpack_state(b"junk", tile_pixels(cs.width, tile))
+
+
+def test_a_stored_state_is_compact_and_the_previous_format_still_reads():
+    # the store writes every tile's state after every pass: a pixel of one sample costs 24 bytes and one more
+    # for the contrast mark (the first format took 76), and a state stored before an upgrade still continues
+    import json
+    import struct
+
+    cs = _cs(target_error=0.2, max_spp=8)
+    tile = Tile(0, 0, 0, 40, 30)
+    (st0,), _ = tile_pass(cs, [tile], [None])
+    assert len(pack_state(st0)) <= 25 * 1200 + 256
+    (st,), _ = tile_pass(cs, [tile], [st0])
+    ones = int((st.n_half == 0).sum())
+    assert ones > 0 and len(pack_state(st)) <= 24 * 1200 + 24 * (1200 - ones) + 256
+    old = {"total": "<f8", "half": "<f8", "n": "<u2", "n_half": "<u2", "one": "<f8", "err": "<f8", "near": "<f8"}
+    head = json.dumps([[k, list(getattr(st, k).shape)] for k in old], separators=(",", ":")).encode()
+    v1 = b"".join([b"TPS1", struct.pack("<I", len(head)), head]
+                  + [np.ascontiguousarray(getattr(st, k), t).tobytes() for k, t in old.items()])
+    back = unpack_state(v1, tile_pixels(cs.width, tile))
+    for k in old:
+        assert np.array_equal(getattr(back, k), getattr(st, k)), k
+
+
