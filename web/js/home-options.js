@@ -1,0 +1,52 @@
+// Home page, the job's options beside its scene: name, priority, tile size, time limit (home-sampling.js),
+// AOVs and Denoise (denoising is guided by the AOVs, so Denoise checks and holds the AOVs box).
+
+import { el } from "./format.js";
+import { timeLimitField } from "./home-sampling.js";
+
+/**
+ * The options row. Returns { el, timeLimit, request(scene), copyOf(job) }: request() is the POST /v1/jobs body
+ * for `scene` with the options set; copyOf() fills the fields from a job (an edited copy of it).
+ */
+export function optionsView() {
+  const name = el("input", { id: "job-name", type: "text", placeholder: "optional", maxlength: "128", autocomplete: "off" });
+  const priority = el("input", { id: "job-priority", type: "number", value: "0", min: "-1000", max: "1000", step: "1" });
+  const tile = el("input", { id: "job-tile-size", type: "number", min: "8", max: "1024", step: "1", placeholder: "default" });
+  const timeLimit = timeLimitField();
+  const aovs = el("input", { id: "job-aovs", type: "checkbox" });
+  const denoise = el("input", { id: "job-denoise", type: "checkbox" });
+  const holdAovs = () => { aovs.disabled = denoise.checked; };
+  denoise.addEventListener("change", () => { if (denoise.checked) aovs.checked = true; holdAovs(); });
+
+  const field = (label, input, cls = "field") => el("label", { class: cls }, el("span", { text: label }), input);
+  const row = el("div", { class: "options" },
+    field("Name", name, "field grow"), field("Priority", priority), field("Tile size", tile),
+    field("Time limit (s)", timeLimit.input),
+    el("label", { class: "check", title: "Also render first-hit albedo, normal, depth and object id: the EXR + AOVs download" },
+      aovs, el("span", { text: "AOVs" })),
+    el("label", { class: "check", title: "Denoise the finished image with Open Image Denoise, guided by albedo and normals; the raw render stays available" },
+      denoise, el("span", { text: "Denoise" })));
+
+  function request(scene) {
+    const body = { scene, priority: Number(priority.value || 0) };
+    if (name.value.trim()) body.name = name.value.trim();
+    if (tile.value.trim()) body.tile_size = Number(tile.value);
+    const limit = timeLimit.value();
+    if (limit !== null) body.time_limit = limit;
+    if (denoise.checked) body.denoise = true;
+    else if (aovs.checked) body.aovs = true;
+    return body;
+  }
+
+  function copyOf(job) {
+    name.value = job.name ? `${job.name.slice(0, 123)} copy` : ""; // job names allow no brackets
+    priority.value = String(job.priority);
+    tile.value = String(job.tile_size);
+    aovs.checked = Boolean(job.aovs);
+    denoise.checked = Boolean(job.denoise);
+    holdAovs();
+    timeLimit.input.value = job.meta?.time_limit ? String(job.meta.time_limit) : "";
+  }
+
+  return { el: row, timeLimit, request, copyOf };
+}
