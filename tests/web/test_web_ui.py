@@ -358,6 +358,23 @@ def test_unknown_job_and_unreachable_server_are_said_in_words(page, server):
     clean(page, "the server responded with a status of 404", "net::ERR_FAILED")
 
 
+def test_a_job_that_never_reached_the_server_is_not_called_rejected(page, server):
+    """Render while the server is out of reach: the page says the job was not sent and keeps the scene to send
+    again; it does not say the server rejected it (it never saw it)."""
+    pg = page.goto("/")
+    pg.wait_for_selector("#validation[data-state=ok]")
+    scene = pg.input_value("#scene-editor")
+    pg.route("**/v1/jobs", lambda route: route.abort() if route.request.method == "POST" else route.continue_())
+    pg.click("#submit")
+    pg.wait_for_selector("#validation:not([data-state=ok])")
+    text = pg.inner_text("#validation")
+    assert pg.get_attribute("#validation", "data-state") == "unsent", text
+    assert "not sent" in text and "Cannot reach the Tessera server" in text and "rejected" not in text, text
+    assert pg.input_value("#scene-editor") == scene and pg.is_enabled("#submit")
+    assert pg.url.rstrip("/") == server.url
+    clean(page, "net::ERR_FAILED")
+
+
 # --------------------------------------------------------------------------- layout and keyboard
 
 

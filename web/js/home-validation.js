@@ -1,6 +1,7 @@
 // Home page, the validation panel under the editor: the scene checked as it is typed (JSON syntax, then the
 // server's JSON Schema: schema.js, whose unknown-key problems carry a "did you mean" hint), each problem a
-// link to its line, and the problems of a job the server refused (422), placed in the scene where they name it.
+// link to its line, and the problems of a job the server refused (422), placed in the scene where they name it
+// (or, when the server could not be reached, that the job was not sent).
 
 import { el } from "./format.js";
 import { JsonSyntaxError, lineCol, offsetOf, parseWithPositions, validate } from "./schema.js";
@@ -91,6 +92,11 @@ export function validationView(editor, state, onParsed = () => {}) {
   }
 
   function showServer(err) {
+    if (err.unreachable) { // the request never got an answer: nothing was judged, the scene may be fine
+      show("unsent", el("p", { class: "summary" }, el("strong", { text: "The job was not sent" }),
+        `: ${err.message} The scene is kept; press Render again once the server answers.`));
+      return;
+    }
     const detail = typeof err.data?.detail === "string" && err.data.detail ? err.data.detail : err.message;
     show("server", el("p", { class: "summary" }, el("strong", { text: "The server rejected the job" }), ` (${err.status}): ${detail}`),
       (err.problems.length ? err.problems : [err.message]).map((p) => serverItem(editor, state.parsed, p)));
