@@ -56,7 +56,9 @@ Semantics (all backends):
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import json
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
@@ -187,14 +189,91 @@ def as_done(item) -> TileDone:
     return item if isinstance(item, TileDone) else TileDone(*item)
 
 
+# ---------------------------------------------------------------- the job record and the events, as stored
+# One definition for every backend.  A job record is stored as JOB_FIELDS (SQLite columns, Redis hash fields) and
+# read back with `job_record`; the memory backend makes a new one with `new_job`.  The data of each event kind is
+# built by `queued_event`, `running_event`, `tile_event` and `final_event`; the Redis backend's Lua writes the same
+# JSON (the tile event from TILE_EVENT_FIELDS, service/queue/redis.py), and
+# tests/service/test_queue_conformance.py compares every key of the records and of every event kind across the
+# backends.
+
+# how each field of a JobRecord is read from its stored value (bytes from Redis, SQLite's own types, or None)
+_READ: dict[str, Callable[[Any], Any]] = {}
+
+
+def _text(v):
+    return None if v is None else v.decode() if isinstance(v, bytes) else str(v)
+
+
+def _number(kind, default=None):
+    def read(v):
+        if isinstance(v, bytes):
+            v = v.decode()
+        return default if v is None or v == "" else kind(v)
+    return read
+
+
+def _meta(v):
+    if isinstance(v, dict):
+        return dict(v)
+    return json.loads(v or "{}")
+
+
+_READ.update(id=_text, name=_text, status=_text, priority=_number(int), seq=_number(int),
+             created_at=_number(float), started_at=_number(float), finished_at=_number(float), width=_number(int),
+             height=_number(int), tile_size=_number(int), tiles_total=_number(int), tiles_done=_number(int, 0),
+             rays=_number(int, 0), samples=_number(int, 0), error=_text, batch_id=_text, meta=_meta,
+             revision=_number(int, 0), passes=_number(int, 0), stop_pass=_number(int), limit_from=_number(float))
+JOB_FIELDS = tuple(f.name for f in dataclasses.fields(JobRecord))
+assert set(_READ) == set(JOB_FIELDS), "every JobRecord field needs its reader in _READ"
+
+
+def job_record(values) -> JobRecord | None:
+    """Return the JobRecord of a job's stored values in JOB_FIELDS order (None if there is no such job: its id
+    is None)."""
+    if values is None or values[0] is None:
+        return None
+    return JobRecord(**{name: _READ[name](v) for name, v in zip(JOB_FIELDS, values, strict=True)})
+
+
+def new_job(job_id: str, *, name: str | None, priority: int, seq: int, created_at: float, width: int, height: int,
+            tile_size: int, tiles_total: int, batch_id: str | None, meta: dict | None) -> JobRecord:
+    """Return the record of a job just created (queued, nothing done)."""
+    return JobRecord(job_id, name, "queued", priority, seq, created_at, None, None, width, height, tile_size,
+                     tiles_total, 0, 0, 0, None, batch_id, dict(meta or {}))
+
+
+def queued_event(tiles_total: int) -> dict[str, Any]:
+    """Return the data of the ``state`` event a job starts with."""
+    return {"status": "queued", "tiles_total": tiles_total}
+
+
+def running_event(revision: int | None = None) -> dict[str, Any]:
+    """Return the data of the ``state`` event of a job that starts running: at its first lease (no `revision`), or
+    continued (`revision`: its new scene revision)."""
+    return {"status": "running"} if revision is None else {"status": "running", "revision": revision}
+
+
+def final_event(status: str, error: str | None, tiles_done: int, tiles_total: int, rays: int,
+                samples: int) -> dict[str, Any]:
+    """Return the data of a job's ``final`` event (its last)."""
+    return {"status": status, "error": error, "tiles_done": tiles_done, "tiles_total": tiles_total, "rays": rays,
+            "samples": samples}
+
+
+# The fields of a ``tile`` event in order (the Redis script formats them in this order), then the worker's
+# `data` (TileDone.data)
+TILE_EVENT_FIELDS = ("index", "x0", "y0", "x1", "y1", "attempts", "rays", "samples", "tiles_done", "tiles_total",
+                     "job_rays", "job_samples", "elapsed", "pass", "more")
+
+
 def tile_event(index: int, x0: int, y0: int, x1: int, y1: int, attempts: int, rays: int, samples: int, done: int,
                total: int, job_rays: int, job_samples: int, elapsed: float, pass_no: int, more: bool,
                data: dict | None) -> dict[str, Any]:
-    """Return the data of a ``tile`` event: the one definition every backend writes (Redis' Lua mirrors it, and
-    the conformance suite compares the keys)."""
-    ev = {"index": index, "x0": x0, "y0": y0, "x1": x1, "y1": y1, "attempts": attempts, "rays": rays,
-          "samples": samples, "tiles_done": done, "tiles_total": total, "job_rays": job_rays,
-          "job_samples": job_samples, "elapsed": round(elapsed, 4), "pass": pass_no, "more": bool(more)}
+    """Return the data of a ``tile`` event: TILE_EVENT_FIELDS (`elapsed`: seconds since the job started, to 0.1 ms),
+    then `data`."""
+    ev = dict(zip(TILE_EVENT_FIELDS, (index, x0, y0, x1, y1, attempts, rays, samples, done, total, job_rays,
+                                      job_samples, round(elapsed, 4), pass_no, bool(more)), strict=True))
     ev.update(data or {})
     return ev
 

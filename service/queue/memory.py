@@ -12,7 +12,8 @@ import threading
 import uuid
 from typing import Any
 
-from .base import SILENCE_SHARE, Completion, Event, JobRecord, Lease, QueueBackend, QueueFull, TileInfo, now, tile_event
+from .base import (SILENCE_SHARE, Completion, Event, JobRecord, Lease, QueueBackend, QueueFull, TileInfo, final_event,
+                   new_job, now, queued_event, running_event, tile_event)
 
 
 class _Tile:
@@ -69,8 +70,8 @@ class MemoryQueue(QueueBackend):
                     self._leases.pop(tile.lease_id, None)
                 tile.state = "cancelled"
                 tile.clear_lease()
-        self._event(job_id, "final", {"status": status, "error": error, "tiles_done": job.tiles_done,
-                                      "tiles_total": job.tiles_total, "rays": job.rays, "samples": job.samples}, t)
+        self._event(job_id, "final", final_event(status, error, job.tiles_done, job.tiles_total, job.rays,
+                                                 job.samples), t)
         return True
 
     def _poison(self, tile: _Tile, why: str, t: float) -> None:
@@ -108,13 +109,13 @@ class MemoryQueue(QueueBackend):
                     raise QueueFull("max_queued_pixels", f"the queue is full: {px} pixels queued or running, this job "
                                     f"adds {width * height} (limit max_queued_pixels={limits['max_queued_pixels']}); retry later")
             seq = next(self._seq)
-            job = JobRecord(job_id, name, "queued", priority, seq, t, None, None, width, height, tile_size,
-                            len(tiles), 0, 0, 0, None, batch_id, dict(meta or {}))
+            job = new_job(job_id, name=name, priority=priority, seq=seq, created_at=t, width=width, height=height,
+                          tile_size=tile_size, tiles_total=len(tiles), batch_id=batch_id, meta=meta)
             self._jobs[job_id] = job
             self._scenes[job_id] = scene_json
             self._tiles[job_id] = [_Tile(job_id, d, priority, seq) for d in tiles]
             self._events[job_id] = []
-            self._event(job_id, "state", {"status": "queued", "tiles_total": len(tiles)}, t)
+            self._event(job_id, "state", queued_event(len(tiles)), t)
             if not tiles:
                 self._finish(job_id, "done", None, t)
             return copy.deepcopy(job)
@@ -193,7 +194,7 @@ class MemoryQueue(QueueBackend):
             if job.status == "queued":
                 job.status, job.started_at = "running", t
                 job.limit_from = job.limit_from or t
-                self._event(job.id, "state", {"status": "running"}, t)
+                self._event(job.id, "state", running_event(), t)
             return lease
 
     def _take(self, x: _Tile, job: JobRecord, worker_id: str, lease_seconds: float, t: float) -> Lease:
@@ -222,7 +223,7 @@ class MemoryQueue(QueueBackend):
             if out and job.status == "queued":
                 job.status, job.started_at = "running", t
                 job.limit_from = job.limit_from or t
-                self._event(job.id, "state", {"status": "running"}, t)
+                self._event(job.id, "state", running_event(), t)
             return out
 
     def heartbeat(self, lease_id, lease_seconds):
@@ -293,7 +294,7 @@ class MemoryQueue(QueueBackend):
             for x in self._tiles[job_id]:
                 x.state, x.pass_no, x.attempts = "queued", x.pass_no + 1, 0
                 x.clear_lease()
-            self._event(job_id, "state", {"status": "running", "revision": job.revision}, t)
+            self._event(job_id, "state", running_event(job.revision), t)
             return copy.deepcopy(job)
 
     def tile_state(self, job_id, index):

@@ -67,8 +67,8 @@ from redis.backoff import ExponentialBackoff
 from redis.retry import Retry
 
 from ..assetstore import AssetStore, asset_hex
-from .base import (STATUSES, Completion, Event, JobRecord, Lease, QueueBackend, QueueFull, QueueUnavailable, TileDone,
-                   TileInfo, as_done)
+from .base import (JOB_FIELDS, STATUSES, TILE_EVENT_FIELDS, Completion, Event, JobRecord, Lease, QueueBackend,
+                   QueueFull, QueueUnavailable, TileDone, TileInfo, as_done, job_record)
 
 log = logging.getLogger("tessera.queue.redis")
 
@@ -546,8 +546,8 @@ end
 local done = redis.call('HINCRBY', jk, 'tiles_done', dropped)
 redis.call('ZADD', P .. 'donet', F(t), job_id .. '|' .. idx)
 redis.call('ZREMRANGEBYSCORE', P .. 'donet', '-inf', F(t - 3600))
-local data = string.format('{"index":%d,"x0":%d,"y0":%d,"x1":%d,"y1":%d,"attempts":%d,"rays":%d,"samples":%d,'
-  .. '"tiles_done":%d,"tiles_total":%d,"job_rays":%d,"job_samples":%d,"elapsed":%.4f,"pass":%d,"more":%s',
+-- base.tile_event's JSON: its TILE_EVENT_FIELDS in their order (the format is made from them, _tile_event_format)
+local data = string.format('__TILE_EVENT_FORMAT__',
   tonumber(idx), x.x0, x.y0, x.x1, x.y1, attempts, rays, samples, done, total, jr, js, t - started, done_pass,
   again and 'true' or 'false')
 if ARGV[8] ~= '' then data = data .. ',' .. ARGV[8] end
@@ -559,6 +559,17 @@ if done >= total then
 end
 return {1, finished}
 """
+
+
+
+def _tile_event_format() -> str:
+    # the Lua format of a tile event's JSON up to the worker's data: every field an integer but elapsed (seconds,
+    # to 0.1 ms as base.tile_event rounds it) and more (true / false)
+    spec = {"elapsed": "%.4f", "more": "%s"}
+    return "{" + ",".join(f'"{k}":{spec.get(k, "%d")}' for k in TILE_EVENT_FIELDS)
+
+
+_COMPLETE = _COMPLETE.replace("__TILE_EVENT_FORMAT__", _tile_event_format())
 
 _FAIL = _LIB + r"""
 local job_id, idx, x = held(ARGV[4])
@@ -681,28 +692,15 @@ return 1
 
 # --------------------------------------------------------------------------- the backend
 
-_JOB_FIELDS = ("id", "name", "status", "priority", "seq", "created_at", "started_at", "finished_at", "width",
-               "height", "tile_size", "tiles_total", "tiles_done", "rays", "samples", "error", "batch_id",
-               "meta", "revision", "passes", "stop_pass", "limit_from")
+_JOB_FIELDS = JOB_FIELDS  # a job hash's fields that make its JobRecord (service/queue/base.py)
 
 
 def _s(v: bytes | None) -> str | None:
     return None if v is None else v.decode()
 
 
-def _f(v: bytes | None) -> float | None:
-    return None if v is None else float(v)
-
-
 def _job(vals: list) -> JobRecord | None:
-    if vals[0] is None:
-        return None
-    (jid, name, status, prio, seq, created, started, finished, w, h, ts, total, done, rays, samples, err,
-     batch, meta, revision, passes, stop_pass, limit_from) = vals
-    return JobRecord(jid.decode(), _s(name), status.decode(), int(prio), int(seq), float(created), _f(started),
-                     _f(finished), int(w), int(h), int(ts), int(total), int(done), int(rays), int(samples), _s(err),
-                     _s(batch), json.loads(meta or b"{}"), int(revision or 0), int(passes or 0),
-                     None if stop_pass is None else int(stop_pass), _f(limit_from))
+    return job_record(vals)
 
 
 class BrokerAssetStore(AssetStore):

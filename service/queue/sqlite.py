@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from .base import (
+    JOB_FIELDS,
     SILENCE_SHARE,
     Completion,
     Event,
@@ -33,7 +34,11 @@ from .base import (
     TileDone,
     TileInfo,
     as_done,
+    final_event,
+    job_record,
     now,
+    queued_event,
+    running_event,
     tile_event,
 )
 
@@ -151,10 +156,7 @@ WAL_PAGES = 16384
 # from opening at start-up.
 RESERVE_BYTES = 1024 * 1024
 
-_JOB_COLS = (
-    "id, name, status, priority, seq, created_at, started_at, finished_at, width, height, tile_size, "
-    "tiles_total, tiles_done, rays, samples, error, batch_id, meta, revision, passes, stop_pass, limit_from"
-)
+_JOB_COLS = ", ".join(JOB_FIELDS)  # a job row's columns that make its JobRecord (service/queue/base.py)
 
 
 # A job's scene JSON: from the scenes table, or from the row of a job stored before that table existed
@@ -163,11 +165,7 @@ _SCENE_OF_JOB = ("SELECT COALESCE(s.scene_json, j.scene_json) FROM jobs j LEFT J
 
 
 def _job(row: sqlite3.Row | tuple | None) -> JobRecord | None:
-    if row is None:
-        return None
-    r = list(row)
-    r[17] = json.loads(r[17] or "{}")
-    return JobRecord(*r)
+    return None if row is None else job_record(tuple(row))
 
 
 class SQLiteQueue(QueueBackend):
@@ -378,8 +376,7 @@ class SQLiteQueue(QueueBackend):
             "WHERE job_id = ? AND state IN ('queued', 'leased')",
             (job_id,),
         )
-        self._event(db, job_id, "final", {"status": status, "error": error, "tiles_done": row[0],
-                                          "tiles_total": row[1], "rays": row[2], "samples": row[3]}, t)
+        self._event(db, job_id, "final", final_event(status, error, *row), t)
         return True
 
     @staticmethod
@@ -432,7 +429,7 @@ class SQLiteQueue(QueueBackend):
             "VALUES (?, ?, ?, ?, ?, ?, 'queued', ?, ?)",
             ((job_id, d["index"], d["x0"], d["y0"], d["x1"], d["y1"], priority, seq) for d in tiles),
         )
-        self._event(db, job_id, "state", {"status": "queued", "tiles_total": len(tiles)}, t)
+        self._event(db, job_id, "state", queued_event(len(tiles)), t)
         if not len(tiles):
             self._finish_job(db, job_id, "done", None, t)
 
@@ -552,7 +549,7 @@ class SQLiteQueue(QueueBackend):
         if job[1] == "queued":
             db.execute("UPDATE jobs SET status = 'running', started_at = ?, limit_from = COALESCE(limit_from, ?) "
                        "WHERE id = ?", (t, t, job_id))
-            self._event(db, job_id, "state", {"status": "running"}, t)
+            self._event(db, job_id, "state", running_event(), t)
         return job
 
     def _lease_of(self, lease_id: str, job_id: str, r, job) -> Lease:
@@ -667,7 +664,7 @@ class SQLiteQueue(QueueBackend):
                 (json.dumps(meta), t, job_id)).fetchone()
             db.execute("UPDATE tiles SET state = 'queued', pass = pass + 1, attempts = 0, lease_id = NULL, "
                        "lease_owner = NULL, lease_expires = NULL WHERE job_id = ?", (job_id,))
-            self._event(db, job_id, "state", {"status": "running", "revision": rev}, t)
+            self._event(db, job_id, "state", running_event(rev), t)
         return self.get_job(job_id)
 
     def tile_state(self, job_id: str, index: int) -> bytes | None:

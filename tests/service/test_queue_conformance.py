@@ -615,3 +615,93 @@ def test_a_store_made_before_passes_opens_with_them(tmp_path):
     assert (x.index, x.pass_no) == (0, 0) and q.complete(x.lease_id, b"r", rays=1, samples=1).accepted
     names = {r[1] for r in q._db().execute("PRAGMA index_list(tiles)")}
     assert "tiles_next" in names and "tiles_pick" not in names
+
+
+# ------------------------------------------------------------------ one record, one event of each kind
+
+def _trace(q) -> dict:
+    """Run one script of every job life (done, refined by passes and continued, failed by a worker's tile errors,
+    failed by the API, cancelled) on `q`; return every job record and every event, with the values that are times
+    replaced by their type (what the backends may differ in)."""
+    import dataclasses
+
+    make(q, "done", 2, name="done", batch_id="B", meta={"k": 1})
+    make(q, "passes", 1, name=None, meta={"passes": True})
+    make(q, "poison", 1, priority=-1)
+    make(q, "failed", 1, priority=-2)
+    make(q, "cancelled", 1, priority=-3)
+    records = {"queued": dataclasses.asdict(q.get_job("done"))}
+    a = q.lease("w", 30)
+    records["running"] = dataclasses.asdict(q.get_job("done"))
+    q.complete(a.lease_id, b"a", rays=7, samples=3, data={"render_seconds": 0.5, "batch": "w:1"})
+    b = q.lease("w", 30)
+    q.fail(b.lease_id, "ValueError: once")
+    b = q.lease("w", 30)
+    q.complete(b.lease_id, b"b", rays=5, samples=2)
+    p = q.lease("w", 30)
+    assert p.job_id == "passes"
+    _pass(q, p, more=True)
+    _pass(q, q.lease("w", 30), more=False)
+    records["continued"] = dataclasses.asdict(q.continue_job("passes", "{}", {"passes": True, "time_limit": 9}))
+    _pass(q, q.lease("w", 30), more=False)
+    for _ in range(3):
+        q.fail(q.lease("w", 30).lease_id, "RuntimeError: always")
+    q.fail_job("failed", "the API gave up")
+    q.cancel_job("cancelled")
+    for job_id in ("done", "passes", "poison", "failed", "cancelled"):
+        records[job_id] = dataclasses.asdict(q.get_job(job_id))
+    timed = {"created_at", "started_at", "finished_at", "limit_from", "elapsed"}
+
+    def untimed(d: dict) -> dict:
+        return {k: type(v).__name__ if k in timed else v for k, v in d.items()}
+
+    events = {j: [(e.seq, e.kind, untimed(e.data)) for e in q.events(j, 0, 100)]
+              for j in ("done", "passes", "poison", "failed", "cancelled")}
+    return {"records": {k: untimed(v) for k, v in records.items()}, "events": events}
+
+
+@pytest.fixture
+def all_backends(request, tmp_path):
+    from service.queue.redis import RedisQueue
+
+    server = request.getfixturevalue("redis_server")
+    qs = {"memory": MemoryQueue(max_attempts=3), "sqlite": SQLiteQueue(tmp_path / "q.db", max_attempts=3),
+          "redis": RedisQueue(server.url, max_attempts=3, prefix=f"t{uuid.uuid4().hex[:12]}")}
+    yield qs
+    for q in qs.values():
+        q.close()
+
+
+def test_every_backend_writes_the_same_job_records_and_events(all_backends):
+    from service.queue import base
+
+    traces = {name: _trace(q) for name, q in all_backends.items()}
+    memory = traces["memory"]
+    for name in ("sqlite", "redis"):  # every key, every value but the times (and the times' types)
+        assert traces[name]["records"] == memory["records"], name
+        assert traces[name]["events"] == memory["events"], name
+    # ... and they are base.py's definitions: the record's fields, and each event kind's keys
+    for record in memory["records"].values():
+        assert tuple(record) == base.JOB_FIELDS
+    kinds = set()
+    for events in memory["events"].values():
+        for _, kind, data in events:
+            if kind == "tile":
+                expect = set(base.TILE_EVENT_FIELDS) | ({"render_seconds", "batch"} if data["index"] == 0 and
+                                                        data["rays"] == 7 else set())
+            elif kind == "final":
+                expect = set(base.final_event("done", None, 0, 0, 0, 0))
+            elif data["status"] == "queued":
+                expect = set(base.queued_event(1))
+            else:
+                expect = set(base.running_event(*(() if "revision" not in data else (1,))))
+            assert set(data) == expect, (kind, data)
+            kinds.add((kind, data.get("status"), "revision" in data))
+    assert kinds == {("state", "queued", False), ("state", "running", False), ("state", "running", True),
+                     ("tile", None, False), ("final", "done", False), ("final", "failed", False),
+                     ("final", "cancelled", False)}
+    done = {e[1]: e[2] for e in memory["events"]["done"]}
+    assert done["final"] == {"status": "done", "error": None, "tiles_done": 2, "tiles_total": 2, "rays": 12,
+                             "samples": 5}
+    assert memory["records"]["done"]["meta"] == {"k": 1} and memory["records"]["done"]["batch_id"] == "B"
+    assert memory["records"]["continued"]["revision"] == 1 and memory["records"]["continued"]["limit_from"] == "float"
