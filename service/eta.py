@@ -53,6 +53,10 @@ PRIOR_DECAY = 0.5
 PRIOR_DECAY_SE = 0.2
 #: decay exponents are kept within this range (a pixel whose estimate went to zero measures an infinite one)
 DECAY_BOUNDS = (0.05, 3.0)
+#: most pixels a progressive job's refinement is simulated on: a larger film is read at a power-of-two stride
+#: (a stratified sample of its pixels; the estimate is re-taken every second or so while the job runs, and the
+#: API shares its cores with the workers)
+ETA_PIXELS = 1 << 16
 
 
 @dataclass(frozen=True)
@@ -353,6 +357,16 @@ def remaining_samples(n: np.ndarray, error: np.ndarray, target: float, max_spp: 
     return float((np.minimum(n * np.exp2(d), max_spp) - n)[d > 0].sum())
 
 
+def film_stride(shape: tuple[int, int], tile_size: int | None) -> int:
+    """Return the stride (a power of two) at which a film of `shape` (h, w) is read for its refinement: the
+    smallest that leaves at most ``ETA_PIXELS`` pixels, and that divides `tile_size` (so that the strided tiles
+    are the film's)."""
+    step = 1
+    while (shape[0] * shape[1]) / (step * step) > ETA_PIXELS and (not tile_size or tile_size % (2 * step) == 0):
+        step *= 2
+    return step
+
+
 def tile_passes(d: np.ndarray, tile_size: int) -> int:
     """Passes the tiles of an image of per-pixel doublings `d` (h, w) still take: a tile takes another pass while
     any of its pixels does."""
@@ -395,8 +409,13 @@ def progressive_job(batches: Sequence[Batch], total_pixels: int, done, n: np.nda
     if isinstance(done, np.ndarray):
         mask = done.astype(bool)
         done_pixels = int(mask.sum())
+        step = film_stride(mask.shape, tile_size)
+        if step > 1:
+            mask, n, error = mask[::step, ::step], n[::step, ::step], error[::step, ::step]
+            tile_size = tile_size // step if tile_size else tile_size
+        weight = done_pixels / max(int(mask.sum()), 1)  # done pixels each simulated one stands for
     else:
-        mask, done_pixels = None, int(done)
+        mask, done_pixels, weight = None, int(done), 1.0
     first = [b for b in batches if b.pixels > 0 and b.samples == 0]
     left = max(total_pixels - done_pixels, 0)
     if len(batches) < MIN_BATCHES or (left and not first) or not batches:
@@ -429,7 +448,7 @@ def progressive_job(batches: Sequence[Batch], total_pixels: int, done, n: np.nda
             return remaining_samples(n, error, target, max_spp, decay) * scale, 0.0
         nn = np.where(mask, n, 0)
         d = doublings(nn, np.where(mask, error, 0.0), target, max_spp, decay)
-        smp = float((np.minimum(nn * np.exp2(d), max_spp) - nn)[d > 0].sum())
+        smp = float((np.minimum(nn * np.exp2(d), max_spp) - nn)[d > 0].sum()) * weight
         passes = tile_passes(d, tile_size) if tile_size else 0
         return smp * scale, passes * scale
 

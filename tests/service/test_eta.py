@@ -241,3 +241,33 @@ def test_a_job_of_many_tiles_is_pooled_into_cells_and_keeps_its_share():
     # the pooled share of an even cost is the even share
     even = [(x, y, p, 1.0) for x, y, p, _ in done]
     assert eta.spatial_share(even, todo) == pytest.approx(1.0)
+
+
+def test_a_large_film_is_simulated_at_a_stride_and_predicts_what_the_whole_film_does():
+    # the API re-takes a running job's estimate about every second on the cores the workers use: a 1024x1024
+    # film is read at stride 4 (a stratified sample of 65,536 pixels, the tiles still whole) and must predict
+    # what simulating every pixel predicts
+    batches = [Batch(end=0.1, seconds=0.1, pixels=1 << 20, first_samples=1 << 20, tiles=256, worker="w")]
+    t = 0.1
+    for smp, tiles in ((200_000, 256), (50_000, 200), (300_000, 120)):
+        sec = smp * 1e-6 + tiles * 2e-3
+        t += sec
+        batches.append(Batch(end=t, seconds=sec, pixels=0, samples=smp, tiles=tiles, worker="w"))
+    rng = np.random.default_rng(11)
+    n = rng.choice([1, 2, 4, 8], size=(1024, 1024))
+    e = rng.lognormal(np.log(0.01), 1.0, size=(1024, 1024))
+    e[:, :300] *= 0.2  # a converged band: whole tiles take no more passes
+    done = np.ones((1024, 1024), bool)
+    done[768:, :] = False  # a quarter still without its first pass
+    assert eta.film_stride(done.shape, 64) == 4 and eta.film_stride((256, 256), 64) == 1
+    assert eta.film_stride((4096, 4096), 8) == 8  # a stride divides the tile size
+    args = (batches, 1 << 20, done, n, e, 0.01, 1 << 16, [(500, 0.5)] * 20)
+    strided = eta.progressive_job(*args, now=t, tile_size=64)
+    old = eta.ETA_PIXELS
+    try:
+        eta.ETA_PIXELS = 1 << 22
+        whole = eta.progressive_job(*args, now=t, tile_size=64)
+    finally:
+        eta.ETA_PIXELS = old
+    assert strided.eta == pytest.approx(whole.eta, rel=0.02)
+    assert strided.low == pytest.approx(whole.low, rel=0.05) and strided.high == pytest.approx(whole.high, rel=0.05)
