@@ -136,6 +136,8 @@ class Worker:
         self._revisions: dict[str, int] = {}  # job id -> the scene revision held in _scenes
         self._job_tiles: dict[str, int] = {}  # job id -> its tile count (for the jobs in _scenes)
         self._started: set[str] = set()  # the jobs in _scenes this worker has leased a batch of
+        # job id -> {pass: [tiles, camera samples]} this worker traced in refinement passes (progressive jobs)
+        self._pass_work: dict[str, dict[int, list[int]]] = {}
         self._held: dict[str, Lease] = {}  # lease id -> lease: every tile this worker holds (heartbeated)
         self._lost: set[str] = set()  # lease ids the queue no longer lets this worker hold
         self._render_batch = batch_of(self.render_fn)
@@ -318,10 +320,14 @@ class Worker:
             scene = self._scene(first)
         except Exception:  # a bad scene: process_batch records the error on this tile
             return batch
-        per_pixel = first_pass_samples(scene.sampling)
+        # the samples a pixel takes in the pass leased: a job by passes takes one in pass 0 (the rest of the first
+        # pass is pass 1's), and a refinement pass is batched by what it was measured to take below
+        per_pixel = 1 if first.job_id in self._passes else first_pass_samples(scene.sampling)
         target = self.batch_target(first, scene.image.width * scene.image.height * per_pixel)
         self._started.add(first.job_id)
         per_tile = (first.x1 - first.x0) * (first.y1 - first.y0) * per_pixel  # the job's tiles: one size (or less)
+        if first.pass_no > 0:  # a refinement pass samples a share of the tile: batch what it is measured to take
+            per_tile = self._refinement_work(first.job_id, first.pass_no) or per_tile
         cap = min(self.settings.batch_tiles, max(1, -(-self._tiles_of(first.job_id) // SHARE_OF_JOB)))
         want = min(cap - 1, -(-(target - per_tile) // max(per_tile, 1)))
         if want <= 0:
@@ -335,6 +341,17 @@ class Worker:
             batch.append(x)
             self._held[x.lease_id] = x
         return batch
+
+    def _refinement_work(self, job_id: str, pass_no: int) -> int | None:
+        """Return the camera samples a tile of `job_id` takes in refinement pass `pass_no`, as this worker measured
+        it in that pass, else in the latest refinement pass before it (a tile's passes refine fewer and fewer of
+        its pixels, so an earlier pass's figure errs towards smaller batches); None before any."""
+        seen = self._pass_work.get(job_id, {})
+        measured = [k for k in seen if 0 < k <= pass_no]
+        if not measured:
+            return None
+        tiles, samples = seen[max(measured)]
+        return max(1, -(-samples // max(tiles, 1)))
 
     def _drop(self, lease: Lease) -> None:
         # stop holding (heartbeating) one lease
@@ -465,6 +482,10 @@ class Worker:
                     max_samples = self._scenes[job_id].sampling.max_spp
                     item = TileDone(x.lease_id, tileblob.pack(got.result, max_samples), ray_count(got.result.stats),
                                     got.new_samples, None, pack_state(got.state), got.more)
+                    if x.pass_no > 0:
+                        work = self._pass_work.setdefault(job_id, {}).setdefault(x.pass_no, [0, 0])
+                        work[0] += 1
+                        work[1] += got.new_samples
                 else:
                     result, max_samples = got
                     item = TileDone(x.lease_id, tileblob.pack(result, max_samples), ray_count(result.stats),
@@ -580,6 +601,7 @@ class Worker:
                 self._passes.discard(old)
                 self._revisions.pop(old, None)
                 self._job_tiles.pop(old, None)
+                self._pass_work.pop(old, None)
         return scene
 
     @staticmethod

@@ -73,6 +73,29 @@ def test_passes_cover_the_frame_then_refine_and_end_with_the_one_shot_image(tmp_
     assert _same(_film(app, jid), _one_shot(scene))
 
 
+def test_refinement_passes_are_batched_by_the_samples_they_take(tmp_path):
+    # pass 0 samples every pixel once; later passes sample a share of each tile: a worker that has measured a
+    # refinement pass leases as many tiles as that work fills a batch with (up to half the job), so a late pass
+    # is a few stores and wavefronts, not one per few tiles; the image stays the one-shot render's
+    scene = _progressive(target=0.02, max_spp=16, w=128, h=128)
+    scene["sampling"]["min_spp"] = 2  # pass 0 is still one sample a pixel: batched as such
+    s, app = _service(tmp_path, "memory", batch_samples=1024)
+    with TestClient(app) as c:
+        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 8}).json()["id"]
+        w = Worker(s, queue=app.state.queue)
+        seen = []
+        inner = w.process_batch
+        w.process_batch = lambda leases: (seen.append(sorted({x.pass_no for x in leases}) + [len(leases)]), inner(leases))
+        while w.step():
+            pass
+        assert c.get(f"/v1/jobs/{jid}").json()["status"] == "done"
+    first = [b[-1] for b in seen if b[:-1] == [0]]
+    assert first[1:4] == [16, 16, 16]  # 1024 samples = 16 tiles of 64 pixels at one sample each
+    late = [b[-1] for b in seen if min(b[:-1]) >= 2]
+    assert late and max(late) > 16 and max(late) <= 128 // 2, seen
+    assert _same(_film(app, jid), _one_shot(scene))
+
+
 def test_a_time_limit_ends_the_job_with_a_full_image_and_continue_reaches_the_tighter_render(tmp_path, monkeypatch):
     scene = _progressive(target=0.01, max_spp=32)
     s, app = _service(tmp_path)
