@@ -131,8 +131,8 @@ class PixelState(NamedTuple):
         """Return a deep copy (every array copied)."""
         return PixelState(*(None if a is None else a.copy() for a in self))
 
-    def take(self, rows: np.ndarray) -> "PixelState":
-        """Return the state of rows `rows` (ascending, so `pix` stays sorted)."""
+    def take(self, rows) -> "PixelState":
+        """Return the state of rows `rows` (ascending indices, so `pix` stays sorted: a copy; or a slice: a view)."""
         return PixelState(*(None if a is None else a[rows] for a in self))
 
 
@@ -405,14 +405,15 @@ def first_upto(st: PixelState, min_spp: int, target: float, max_spp: int) -> np.
 
 
 def first_topup(cs: CompiledScene, st: PixelState, target: float, max_spp: int,
-                should_abort=None) -> tuple[PixelState, Counter]:
+                should_abort=None, own: bool = False) -> tuple[PixelState, Counter]:
     """Return (state, stats) after the top-up of a state from :func:`first_samples` (not modified): every pixel
     takes samples up to :func:`first_upto`, and those that took more than one get their half-buffer estimate.
     The first refinement pass of a scheduler's passes; what the state needs of the target is read here, so a
-    job continued before its top-up dilates as a render at the new target does."""
+    job continued before its top-up dilates as a render at the new target does.  With `own` the caller gives
+    up `st`: its arrays are updated in place instead of copied."""
     stats: Counter = Counter()
     upto = first_upto(st, cs.scene.sampling.min_spp, target, max_spp)
-    st = st.copy()._replace(hot=None)
+    st = (st if own else st.copy())._replace(hot=None)
     rows = np.flatnonzero(upto > 1)
     if len(rows):
         _add_samples(cs, st, rows, upto[rows], stats, should_abort)
@@ -440,18 +441,20 @@ def refining(st: PixelState, target: float, max_spp: int, min_spp: int) -> np.nd
 
 
 def refine_round(cs: CompiledScene, st: PixelState, target: float, max_spp: int,
-                 should_abort=None) -> tuple[PixelState, Counter]:
-    """Return (state, stats) after one refinement round of the pixels of `st` (which is not modified):
-    every pixel that is refining (:func:`refining`) doubles its samples, up to `max_spp`.  Each pixel's
-    round depends on its own state alone (the module docstring says why): after a first pass at the same
-    target it is the doubling the first pass's dilation already made."""
+                 should_abort=None, own: bool = False) -> tuple[PixelState, Counter]:
+    """Return (state, stats) after one refinement round of the pixels of `st` (which is not modified unless
+    `own`: the caller gives it up, and its arrays are updated in place instead of copied): every pixel that is
+    refining (:func:`refining`) doubles its samples, up to `max_spp`.  Each pixel's round depends on its own
+    state alone (the module docstring says why): after a first pass at the same target it is the doubling
+    the first pass's dilation already made."""
     if st.hot is not None:
         raise ValueError("a state awaiting its top-up refines by first_topup")
     rows = np.flatnonzero(refining(st, target, max_spp, cs.scene.sampling.min_spp))
     stats: Counter = Counter()
     if not len(rows):
         return st, stats
-    st = st.copy()
+    if not own:
+        st = st.copy()
     _add_samples(cs, st, rows, np.minimum(2 * st.n[rows], max_spp), stats, should_abort)
     estimate_rows(rows, st.n, st.n_half, st.total, st.half, st.one, HALF_SCALE, st.err)
     stats["progressive_rounds"] += 1
@@ -546,12 +549,14 @@ def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_
     for group, step in ((awaiting, first_topup), (later, refine_round)):
         if not group:
             continue
-        st, more = step(cs, _concat([states[i] for i in group]), target, cap, should_abort)
+        # one wavefront for the group: their states end to end (a copy, the step's own to update), each tile's
+        # new state a view of its rows
+        st, more = step(cs, _concat([states[i] for i in group]), target, cap, should_abort, own=True)
         stats.update(more)
         start = 0
         for i in group:
             k = len(states[i].pix)
-            out[i] = st.take(np.arange(start, start + k))
+            out[i] = st.take(slice(start, start + k))
             start += k
     return out, stats
 
