@@ -7,7 +7,8 @@ On a warm `tessera serve --workers 2` (embedded SQLite), side by side in one run
 * **time limit**: translucency at its own size (640x480) with `"time_limit": 10`: POST -> done, and the error
   it reached (`progress.error`);
 * **continue**: a job at target_error 0.02 continued to 0.005, against two new jobs at 0.02 and 0.005: the
-  continue's cost over the difference of the two (the same image to the bit: the suite checks it).
+  continue's cost over the difference of the two, in wall and in CPU seconds of the service's processes (the
+  same image to the bit: the suite checks it).
 
 Prints markdown tables (the suite `service` puts them in bench/RESULTS.md).
 """
@@ -84,25 +85,35 @@ def time_limit(svc: Service, limit: float) -> list[list]:
              else "INCOMPLETE"]]
 
 
-def continue_cost(svc: Service, name: str, size: int, loose: float, tight: float) -> list[list]:
-    """Rows: a job continued from `loose` to `tight` against new jobs at each (seconds POST -> done)."""
-    def run(target, seed=3):
-        jid, t0 = _post(svc, _scene(name, (size, size), target, 64, seed))
+def continue_cost(svc: Service, name: str, size: int, loose: float, tight: float, repeat: int) -> list[list]:
+    """Rows: a job continued from `loose` to `tight` against new jobs at each, `repeat` rounds alternating the
+    three (medians): seconds POST -> done, and the CPU seconds of the service's processes for each."""
+    def timed(post):
+        c0, t0 = svc.cpu_seconds(), time.time()
+        jid = post()
         _done(svc, jid)
-        return jid, time.time() - t0
+        return jid, time.time() - t0, svc.cpu_seconds() - c0
 
-    run(loose, 2)  # warm
-    a, t_loose = run(loose)
-    b, t_tight = run(tight)
-    t0 = time.time()
-    svc.http.post(f"/v1/jobs/{a}/continue", json={"target_error": tight}).raise_for_status()
-    _done(svc, a)
-    t_cont = time.time() - t0
-    same = (hashlib.sha256(svc.http.get(f"/v1/jobs/{a}/image.exr").content).digest()
-            == hashlib.sha256(svc.http.get(f"/v1/jobs/{b}/image.exr").content).digest())
-    diff = t_tight - t_loose
-    return [[f"{name} {size}x{size}: {loose} -> {tight}", t_loose, t_tight, t_cont, t_cont / diff if diff > 0 else
-             float("nan"), "yes" if same else "NO"]]
+    def new(target, seed):
+        return lambda: _post(svc, _scene(name, (size, size), target, 64, seed))[0]
+
+    timed(new(loose, 2))  # warm
+    runs, same = [], True
+    for rep in range(repeat):
+        a, wl, cl = timed(new(loose, 3 + rep))
+        b, wt, ct = timed(new(tight, 3 + rep))
+
+        def cont():
+            svc.http.post(f"/v1/jobs/{a}/continue", json={"target_error": tight}).raise_for_status()
+            return a
+
+        _, wc, cc = timed(cont)
+        runs.append((wl, wt, wc, cl, ct, cc))
+        same &= (hashlib.sha256(svc.http.get(f"/v1/jobs/{a}/image.exr").content).digest()
+                 == hashlib.sha256(svc.http.get(f"/v1/jobs/{b}/image.exr").content).digest())
+    wl, wt, wc, cl, ct, cc = (_med([r[i] for r in runs]) for i in range(6))
+    return [[f"{name} {size}x{size}: {loose} -> {tight}", wl, wt, wc, wc / (wt - wl) if wt > wl else float("nan"),
+             cl, ct, cc, cc / (ct - cl) if ct > cl else float("nan"), "yes" if same else "NO"]]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -115,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         frame = whole_frame(svc, ("classic", "demo"), size, repeat)
         limited = time_limit(svc, limit)
-        cont = continue_cost(svc, "demo", size, 0.02, 0.005)
+        cont = [row for name in ("demo", "classic") for row in continue_cost(svc, name, size, 0.02, 0.005, repeat)]
     finally:
         svc.stop()
     print(f"\n### Progressive jobs by passes ({args.workers} workers, SQLite, {os.cpu_count()} cores)\n")
@@ -124,7 +135,11 @@ def main(argv: list[str] | None = None) -> int:
     print(_table(["job", "POST -> done s", "passes", "error mean", "error p95", "at target", "image"], limited))
     print()
     print(_table(["continue", "new job at the loose target s", "new job at the tight target s", "continue s",
-                  "continue / difference", "same image"], cont))
+                  "continue / difference", "CPU: loose s", "CPU: tight s", "CPU: continue s", "CPU: continue / difference",
+                  "same image"], cont))
+    print("\nCPU: the seconds of every process of the service (server, API, workers), which other work on the machine"
+          " does not inflate as it does wall time; medians of the rounds, each round a new loose job, a new tight"
+          " job and the loose one continued")
     return 0
 
 

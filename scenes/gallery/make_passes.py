@@ -2,8 +2,9 @@
 
 `.venv/bin/python scenes/gallery/make_passes.py [--width 256] [--out PATH]`.  The scene is scenes/translucency.json in
 progressive mode; each frame is the whole image after one more pass over every tile, as the service's
-passes show it in the browser (pass 0 the cheap first pass everywhere, each later pass refining the pixels
-whose error estimate is still above target), and the last frame is the final image, the one-shot render's.
+passes show it in the browser (pass 0 one sample a pixel everywhere, pass 1 the rest of the first pass, each
+later pass refining the pixels whose error estimate is still above target), and the last frame is the final
+image, the one-shot render's.
 Under each frame, the rays-per-pixel heatmap of that pass.
 """
 
