@@ -529,9 +529,11 @@ def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_
               aovs: bool = False) -> tuple[list[PixelState], Counter]:
     """Return (the tiles' states after one more pass each, the batch's stats), each group traced as one
     wavefront: pass 0 (:func:`first_samples`, one sample a pixel) for the tiles whose state is None, the
-    top-up (:func:`first_topup`) for those awaiting it, one :func:`refine_round` for the others.  Pass 0
-    is the whole frame at one sample a pixel, as soon as it can be; whatever the batch, a tile's state
-    after its k-th pass is the same."""
+    top-up (:func:`first_topup`) for those awaiting it, and for the others :func:`refine_round` until the
+    pass has traced as many samples as they have pixels (a round at least).  Pass 0 is the whole frame at one
+    sample a pixel, as soon as it can be.  Whatever the batches, a tile's state after its first two passes,
+    and once no pixel refines, is the same: every pixel's rounds are its own, whichever pass runs them (how
+    many rounds a later pass takes depends on the batch it is in)."""
     s = cs.scene.sampling
     target, cap = s.target_error, int(s.max_spp)
     out: list[PixelState | None] = [None] * len(tiles)
@@ -553,6 +555,16 @@ def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_
         # new state a view of its rows
         st, more = step(cs, _concat([states[i] for i in group]), target, cap, should_abort, own=True)
         stats.update(more)
+        if step is refine_round:
+            # a refinement pass takes rounds until it has traced a sample a pixel's worth: the late rounds, which
+            # refine a few pixels each, share a pass (one store, one stream update) instead of costing one each
+            traced = more["camera"]
+            while 0 < traced < len(st.pix):
+                st, more = refine_round(cs, st, target, cap, should_abort, own=True)
+                stats.update(more)
+                if not more["camera"]:
+                    break
+                traced += more["camera"]
         start = 0
         for i in group:
             k = len(states[i].pix)
