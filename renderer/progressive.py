@@ -426,7 +426,7 @@ def first_pass(cs: CompiledScene, pix: np.ndarray, should_abort=None, aovs: bool
     distinct): :func:`first_samples`, then :func:`first_topup` at the scene's target."""
     s = cs.scene.sampling
     st, stats = first_samples(cs, pix, should_abort, aovs)
-    st, more = first_topup(cs, st, s.target_error, int(s.max_spp), should_abort)
+    st, more = first_topup(cs, st, s.target_error, int(s.max_spp), should_abort, own=True)
     stats.update(more)
     return st, stats
 
