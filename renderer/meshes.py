@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import re
+from array import array
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,11 +34,13 @@ def parse_obj(text: str, max_triangles: int = 5_000_000) -> TriangleData:
     The triangle count is checked before each face is split into corners (a face of k
     corners is k - 2 triangles), so a face that takes the mesh beyond `max_triangles`
     raises MeshError without its corners ever being built.
+
+    Coordinates are gathered in flat float arrays and faces are parsed in batches by numpy
+    (:func:`_parse_faces`), a few bytes per character of the face lines, not a Python tuple
+    per corner: a one-line fan of millions of corners costs tens of MB, not gigabytes.
     """
-    pos: list[list[float]] = []
-    tex: list[list[float]] = []
-    nor: list[list[float]] = []
-    corners: list[tuple[int, int, int]] = []
+    pos, tex, nor = array("d"), array("d"), array("d")
+    faces = _FaceBatches()
     ntris = 0
     for lineno, raw in enumerate(text.splitlines(), 1):
         line = raw.split("#", 1)[0].strip()
@@ -48,50 +51,81 @@ def parse_obj(text: str, max_triangles: int = 5_000_000) -> TriangleData:
         rest = head[1] if len(head) > 1 else ""
         try:
             if tag == "v":
-                pos.append([float(x) for x in rest.split(None, 3)[:3]])
-                if len(pos[-1]) != 3:
+                xyz = [float(x) for x in rest.split(None, 3)[:3]]
+                if len(xyz) != 3:
                     raise ValueError("a vertex needs x y z")
+                pos.extend(xyz)
             elif tag == "vt":
                 uv = [float(x) for x in rest.split(None, 2)[:2]]
-                tex.append(uv + [0.0] * (2 - len(uv)))
+                tex.extend(uv + [0.0] * (2 - len(uv)))
             elif tag == "vn":
-                nor.append([float(x) for x in rest.split(None, 3)[:3]])
+                n = [float(x) for x in rest.split(None, 3)[:3]]
+                if len(n) != 3:
+                    raise ValueError("a normal needs x y z")
+                nor.extend(n)
             elif tag == "f":
                 left = max_triangles - ntris  # a face of k corners is k - 2 triangles; k <= (len + 1) // 2
                 if (len(rest) + 1) // 2 - 2 > left and _count_fields(rest, left + 2) > left + 2:
                     raise MeshError(f"more than {max_triangles} triangles (the limit max_triangles={max_triangles})")
-                face = []
-                for ref in rest.split():
-                    fields = ref.split("/")
-                    vi = _index(fields[0], len(pos))
-                    ti = _index(fields[1], len(tex)) if len(fields) > 1 and fields[1] else -1
-                    ni = _index(fields[2], len(nor)) if len(fields) > 2 and fields[2] else -1
-                    face.append((vi, ti, ni))
-                if len(face) < 3:
+                k = _count_tokens(rest)
+                if k < 3:
+                    _corners(rest, len(pos) // 3, len(tex) // 2, len(nor) // 3)  # a bad index is reported first
                     raise ValueError("a face needs at least 3 vertices")
-                for k in range(1, len(face) - 1):
-                    corners.extend((face[0], face[k], face[k + 1]))
-                ntris += len(face) - 2
+                faces.add(lineno, rest, k, len(pos) // 3, len(tex) // 2, len(nor) // 3)
+                ntris += k - 2
         except (ValueError, IndexError) as exc:
+            faces.flush()  # an error in an earlier face line, not parsed yet, is the one to report
             raise MeshError(f"OBJ line {lineno}: {exc}") from None
-    if not corners:
+    faces.flush()
+    if not faces.corners:
         raise MeshError("OBJ file has no faces")
-    keys = np.array(corners, dtype=np.int64)
-    if not np.isfinite(np.array(pos, dtype=np.float64)).all():
+    positions = np.frombuffer(pos, np.float64).reshape(-1, 3)
+    del pos
+    if not np.isfinite(positions).all():
         raise MeshError("OBJ file has non-finite vertex coordinates")
-    uniq, inverse = np.unique(keys, axis=0, return_inverse=True)
+    vi, ti, ni, first = (np.concatenate(parts) for parts in zip(*faces.corners))
+    faces.corners.clear()
+    ntex, nnor = len(tex) // 2, len(nor) // 3
+    # one output vertex per distinct (position, uv, normal) corner, in the lexicographic order of those indices
+    span = (ntex + 1) * (nnor + 1)
+    if len(positions) * span < 2 ** 62:
+        uniq_key, inverse = np.unique((vi * (ntex + 1) + (ti + 1)) * (nnor + 1) + (ni + 1), return_inverse=True)
+        uniq = np.empty((len(uniq_key), 3), np.int64)
+        uniq[:, 0], r = np.divmod(uniq_key, span)
+        uniq[:, 1], uniq[:, 2] = np.divmod(r, nnor + 1)
+        uniq[:, 1:] -= 1
+        del uniq_key, r
+    else:
+        uniq, inverse = np.unique(np.stack([vi, ti, ni], axis=1), axis=0, return_inverse=True)
     inverse = inverse.reshape(-1)
-    positions = np.array(pos, np.float64)[uniq[:, 0]]
+    del vi, ti, ni
+    # fan triangles (corner 0, corner j, corner j + 1) of each face, from the corners' output vertices
+    start = np.flatnonzero(first)
+    end = np.append(start[1:], len(first))
+    count = end - start - 2
+    face_of = np.repeat(np.arange(len(start)), count)
+    j = np.arange(len(face_of)) - np.repeat(np.cumsum(count) - count, count) + 1 + start[face_of]
+    triangles = np.empty((len(face_of), 3), np.int64)
+    triangles[:, 0] = inverse[start[face_of]]
+    triangles[:, 1] = inverse[j]
+    triangles[:, 2] = inverse[j + 1]
+    del face_of, j, inverse, first
+    positions = positions[uniq[:, 0]]
     uvs = None
-    if tex and (uniq[:, 1] >= 0).all():
-        uvs = np.array(tex, np.float64)[uniq[:, 1]]
+    if ntex and (uniq[:, 1] >= 0).all():
+        uvs = np.frombuffer(tex, np.float64).reshape(-1, 2)[uniq[:, 1]]
     normals = None
-    if nor and (uniq[:, 2] >= 0).all():
-        normals = np.array(nor, np.float64)[uniq[:, 2]]
-    return TriangleData(positions, inverse.reshape(-1, 3), normals, uvs)
+    if nnor and (uniq[:, 2] >= 0).all():
+        normals = np.frombuffer(nor, np.float64).reshape(-1, 3)[uniq[:, 2]]
+    return TriangleData(positions, triangles, normals, uvs)
 
 
 _TOKEN = re.compile(r"\S+")  # one whitespace-separated field, as str.split() finds them
+_SPACE = re.compile(r"\s")
+# the bytes str.split() splits ASCII text on
+_WHITESPACE = np.zeros(256, bool)
+_WHITESPACE[[9, 10, 11, 12, 13, 28, 29, 30, 31, 32]] = True
+_CHUNK = 1 << 20
 
 
 def _count_fields(rest: str, stop: int) -> int:
@@ -102,6 +136,147 @@ def _count_fields(rest: str, stop: int) -> int:
         if n > stop:
             break
     return n
+
+
+def _count_tokens(rest: str) -> int:
+    """Return len(rest.split()) without building the list (a face line may hold millions of corners)."""
+    if len(rest) < 4096 or not rest.isascii():
+        return len(rest.split())
+    n, prev_space = 0, True
+    for at in range(0, len(rest), _CHUNK):  # 1 MiB at a time: temporaries of a few MB whatever the line
+        space = _WHITESPACE[np.frombuffer(rest[at:at + _CHUNK].encode("ascii"), np.uint8)]
+        n += int(np.count_nonzero(~space[0] & prev_space)) + int(np.count_nonzero(~space[1:] & space[:-1]))
+        prev_space = bool(space[-1])
+    return n
+
+
+class _FaceBatches:
+    """Face lines gathered and parsed a batch at a time; `corners` holds each batch's (vi, ti, ni, first) arrays:
+    0-based position, uv and normal index of every corner (-1: none), first = the corner starts its face."""
+
+    def __init__(self):
+        self.corners: list[tuple[np.ndarray, ...]] = []
+        self._pending: list[tuple[int, str, int, int, int, int, bool]] = []
+        self._chars = 0
+
+    def add(self, lineno: int, rest: str, k: int, npos: int, ntex: int, nnor: int) -> None:
+        if len(rest) <= _CHUNK:
+            self._add(lineno, rest, k, npos, ntex, nnor, True)
+            return
+        # a long line in pieces of about _CHUNK characters, cut at whitespace: each piece's temporaries stay small
+        at = 0
+        while at < len(rest):
+            space = _SPACE.search(rest, at + _CHUNK) if at + _CHUNK < len(rest) else None
+            cut = -1 if space is None else space.start()
+            piece = rest[at:] if cut < 0 else rest[at:cut]
+            self._add(lineno, piece, _count_tokens(piece), npos, ntex, nnor, at == 0)
+            at = len(rest) if cut < 0 else cut
+
+    def _add(self, *face) -> None:
+        self._pending.append(face)
+        self._chars += len(face[1]) + 1
+        if self._chars >= _CHUNK:
+            self.flush()
+
+    def flush(self) -> None:
+        if self._pending:
+            self.corners.append(_parse_faces(self._pending))
+            self._pending, self._chars = [], 0
+
+
+def _parse_faces(batch: list[tuple[int, str, int, int, int, int, bool]]) -> tuple[np.ndarray, ...]:
+    """Return (vi, ti, ni, first) of the corners of face lines (lineno, rest, corners, #v, #vt, #vn before it,
+    whether `rest` starts its face: a long line comes in pieces).
+
+    Plain ASCII faces of 'i', 'i/j', 'i//k' and 'i/j/k' corners are parsed by numpy over the lines' bytes;
+    anything else (a malformed corner, an index out of range, other characters) is read again by
+    `_parse_face_slow`, corner by corner, which raises the MeshError naming the line."""
+    text = "\n".join(rest for _, rest, *_ in batch)
+    fast = text.isascii() and _parse_faces_fast(text, batch)
+    if fast:
+        return fast
+    parts = [_parse_face_slow(*face) for face in batch]
+    return tuple(np.concatenate(p) for p in zip(*parts))
+
+
+def _parse_faces_fast(text: str, batch) -> tuple[np.ndarray, ...] | None:
+    b = np.frombuffer(text.encode("ascii"), np.uint8)
+    nl = b == 10
+    sep = _WHITESPACE[b]
+    slash = b == 47
+    digit = (b >= 48) & (b <= 57)
+    sign = (b == 45) | (b == 43)
+    if not (sep | slash | digit | sign).all():
+        return None
+    tok = ~sep
+    prev_tok = np.concatenate([[False], tok[:-1]])
+    tok_start = tok & ~prev_tok
+    if slash[tok_start].any():  # an empty position index
+        return None
+    ntok = int(np.count_nonzero(tok_start))
+    tok_id = np.cumsum(tok_start, dtype=np.int32) - 1
+    cs = np.cumsum(slash, dtype=np.int32)
+    starts = np.flatnonzero(tok_start)
+    field = cs - cs[starts][tok_id]  # slashes before this byte within its token: 0 position, 1 uv, 2 normal
+    if (field[tok] > 2).any():
+        return None
+    prev = np.concatenate([[47], b[:-1]])
+    field_start = tok & ~slash & (prev_tok & (prev == 47) | tok_start)
+    nxt_digit = np.concatenate([digit[1:], [False]])
+    if (sign & ~(field_start & nxt_digit)).any():  # a sign not leading a number
+        return None
+    # every run of digits is one number: its value by place, its sign from the byte before it
+    pos = np.flatnonzero(digit)
+    run_start = np.ones(len(pos), bool)
+    run_start[1:] = pos[1:] != pos[:-1] + 1
+    runs = np.flatnonzero(run_start)
+    length = np.diff(np.append(runs, len(pos)))
+    if len(length) and length.max() > 18:
+        return None
+    place = np.repeat(runs + length, length) - np.arange(len(pos)) - 1
+    values = np.add.reduceat((b[pos] - 48).astype(np.int64) * 10 ** place, runs) if len(runs) else np.zeros(0, np.int64)
+    head = pos[runs]
+    values[prev[head] == 45] *= -1
+    vals = np.zeros((ntok, 3), np.int64)
+    given = np.zeros((ntok, 3), bool)  # an empty uv or normal field ('1//3') gives none
+    vals[tok_id[head], field[head]] = values
+    given[tok_id[head], field[head]] = True
+    if not given[:, 0].all():
+        return None
+    line = np.cumsum(nl)[starts]
+    counts = np.array([face[3:6] for face in batch], np.int64)[line]
+    k = np.array([face[2] for face in batch], np.int64)
+    if k.sum() != ntok:
+        return None
+    out = np.where(vals > 0, vals - 1, counts + vals)
+    if ((out < 0) | (out >= counts))[given].any():  # (an index 0 lands here too: -1 or counts)
+        return None
+    out[~given] = -1
+    first = np.zeros(ntok, bool)
+    first[(np.cumsum(k) - k)[[face[6] for face in batch]]] = True
+    return out[:, 0].copy(), out[:, 1].copy(), out[:, 2].copy(), first
+
+
+def _parse_face_slow(lineno: int, rest: str, k: int, npos: int, ntex: int, nnor: int,
+                     starts_face: bool) -> tuple[np.ndarray, ...]:
+    try:
+        vi, ti, ni = _corners(rest, npos, ntex, nnor)
+    except (ValueError, IndexError) as exc:
+        raise MeshError(f"OBJ line {lineno}: {exc}") from None
+    first = np.zeros(len(vi), bool)
+    first[0] = starts_face
+    return (np.frombuffer(vi, np.int64), np.frombuffer(ti, np.int64), np.frombuffer(ni, np.int64), first)
+
+
+def _corners(rest: str, npos: int, ntex: int, nnor: int) -> tuple[array, array, array]:
+    # the 0-based position, uv and normal indices (-1: none) of a face's corners, one by one
+    vi, ti, ni = array("q"), array("q"), array("q")
+    for ref in rest.split():
+        fields = ref.split("/")
+        vi.append(_index(fields[0], npos))
+        ti.append(_index(fields[1], ntex) if len(fields) > 1 and fields[1] else -1)
+        ni.append(_index(fields[2], nnor) if len(fields) > 2 and fields[2] else -1)
+    return vi, ti, ni
 
 
 def _index(token: str, count: int) -> int:
