@@ -92,30 +92,27 @@ class Accelerator:
         self.has_triangles = len(self.triangles) > 0
         self._embree = None
         self.embree_builds = 0
+        # brute force in numba instead of Embree (a setting per accelerator, so tests can compare both paths)
+        self.small_mesh = 0 < len(self.triangles) <= SMALL_MESH
         if self.has_triangles:
             lo, hi = self.vertices.min(axis=0), self.vertices.max(axis=0)
             self.centre = (lo + hi) * 0.5
-            rel = np.abs(self.vertices - self.centre).max(axis=1)
-            self.tri_err = TRIANGLE_REL_ERR * rel[self.triangles].max(axis=1) + 1e-300
-            # Barycentric margin worth tri_err in world space (tri_err / smallest altitude).  For slivers thinner
-            # than 1/16 of their longest edge it is capped at 16 tri_err / longest, so clamping moves a hit by at
-            # most ~50 tri_err along its triangle (never off its plane); zero-area triangles get 1/3.
-            V = self.vertices[self.triangles]
-            area2 = np.linalg.norm(np.cross(V[:, 1] - V[:, 0], V[:, 2] - V[:, 0]), axis=1)
-            longest = np.linalg.norm(V - np.roll(V, 1, axis=1), axis=2).max(axis=1)
-            with np.errstate(over="ignore"):
-                margin = np.minimum(self.tri_err * longest / np.maximum(area2, 1e-300),
-                                    16.0 * self.tri_err / np.maximum(longest, 1e-300))
-            self.tri_margin = np.minimum(margin, 1.0 / 3.0)
-            # (nt, 9): corner 0, edge 0->1, edge 0->2 of each triangle, the small-mesh kernels' input
-            self.tri_corners = np.ascontiguousarray(np.concatenate([V[:, 0], V[:, 1] - V[:, 0], V[:, 2] - V[:, 0]], 1))
+            self.tri_err, self.tri_margin = _triangle_bounds(self.vertices, self.triangles, self.centre)
         else:
             self.centre = np.zeros(3)
             self.tri_err = np.zeros(0)
             self.tri_margin = np.zeros(0)
-            self.tri_corners = np.zeros((0, 9))
-        # brute force in numba instead of Embree (a setting per accelerator, so tests can compare both paths)
-        self.small_mesh = 0 < len(self.triangles) <= SMALL_MESH
+        self._tri_corners = None
+
+    @property
+    def tri_corners(self) -> np.ndarray:
+        """(nt, 9) float64: corner 0, edge 0->1, edge 0->2 of each triangle, the brute-force kernels' input; made on
+        first use (Embree's path never reads it: 72 bytes a triangle a large mesh does not hold)."""
+        if self._tri_corners is None:
+            V = self.vertices[self.triangles]
+            self._tri_corners = np.ascontiguousarray(np.concatenate([V[:, 0], V[:, 1] - V[:, 0], V[:, 2] - V[:, 0]],
+                                                                    1)).reshape(-1, 9)
+        return self._tri_corners
 
     @property
     def uses_embree(self) -> bool:
@@ -227,6 +224,29 @@ class Accelerator:
         v0, v1, v2 = self.vertices[idx[:, 0]], self.vertices[idx[:, 1]], self.vertices[idx[:, 2]]
         w = 1.0 - u - v
         return v0 * w[:, None] + v1 * u[:, None] + v2 * v[:, None]
+
+
+def _triangle_bounds(vertices: np.ndarray, triangles: np.ndarray, centre: np.ndarray,
+                     chunk: int = 1 << 18) -> tuple[np.ndarray, np.ndarray]:
+    """Return (tri_err, tri_margin), (nt,) float64 each: every triangle's hit-point error bound and barycentric
+    margin, computed a chunk of triangles at a time (the corners of all of them at once are 72 bytes a triangle)."""
+    nt = len(triangles)
+    err, margin = np.empty(nt), np.empty(nt)
+    rel = np.abs(vertices - centre).max(axis=1)
+    for at in range(0, nt, chunk):
+        t = triangles[at:at + chunk]
+        e = TRIANGLE_REL_ERR * rel[t].max(axis=1) + 1e-300
+        # Barycentric margin worth tri_err in world space (tri_err / smallest altitude).  For slivers thinner than
+        # 1/16 of their longest edge it is capped at 16 tri_err / longest, so clamping moves a hit by at most ~50
+        # tri_err along its triangle (never off its plane); zero-area triangles get 1/3.
+        V = vertices[t]
+        area2 = np.linalg.norm(np.cross(V[:, 1] - V[:, 0], V[:, 2] - V[:, 0]), axis=1)
+        longest = np.linalg.norm(V - np.roll(V, 1, axis=1), axis=2).max(axis=1)
+        with np.errstate(over="ignore"):
+            m = np.minimum(e * longest / np.maximum(area2, 1e-300), 16.0 * e / np.maximum(longest, 1e-300))
+        err[at:at + chunk] = e
+        margin[at:at + chunk] = np.minimum(m, 1.0 / 3.0)
+    return err, margin
 
 
 def spawn_origin(p: np.ndarray, ng: np.ndarray, err: np.ndarray, d_new: np.ndarray) -> np.ndarray:

@@ -272,6 +272,13 @@ def _load_mesh(obj: Mesh, path: str, resolver: AssetResolver) -> meshes.Triangle
     return data
 
 
+def _joined(parts: list[np.ndarray], empty: tuple[int, ...], dtype) -> np.ndarray:
+    # the meshes' arrays end to end (one mesh's own array, not a copy of it)
+    if not parts:
+        return np.zeros(empty, dtype)
+    return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+
 def compile_scene(scene: Scene, resolver: AssetResolver | None = None) -> CompiledScene:
     """Return the compiled form of a validated scene; raise AssetError naming the JSON path of bad data."""
     resolver = resolver or AssetResolver()
@@ -329,12 +336,16 @@ def compile_scene(scene: Scene, resolver: AssetResolver | None = None) -> Compil
             nv, nt = len(v), len(data.triangles)
             if n_tris + nt > LIMITS["max_triangles"]:
                 raise AssetError(f"{path}: the scene's meshes exceed the limit of {LIMITS['max_triangles']} triangles")
+            keep = meshes.visible_triangles(v, data.triangles)  # no zero-area or repeated triangles
+            tri = data.triangles if keep is None else data.triangles[keep]
+            del keep
+            nt = len(tri)
             if obj.smooth:
-                nrm = meshes.apply_normals(o2w, data.normals) if data.normals is not None else meshes.vertex_normals(v, data.triangles)
+                nrm = meshes.apply_normals(o2w, data.normals) if data.normals is not None else meshes.vertex_normals(v, tri)
             else:
                 nrm = np.zeros((nv, 3))
             verts.append(v)
-            tris.append(data.triangles + n_verts)
+            tris.append(tri + n_verts if n_verts else tri)
             tmat.append(np.full(nt, mat_index[obj.material], np.int64))
             tobj.append(np.full(nt, i, np.int64))
             vnorm.append(nrm)
@@ -354,8 +365,9 @@ def compile_scene(scene: Scene, resolver: AssetResolver | None = None) -> Compil
 
     pl_n_arr = np.array(pl_n, np.float64).reshape(-1, 3)
     plane_u, plane_v = _plane_axes(pl_n_arr) if len(pl_n_arr) else (np.zeros((0, 3)), np.zeros((0, 3)))
-    vertices = np.concatenate(verts) if verts else np.zeros((0, 3))
-    triangles = np.concatenate(tris) if tris else np.zeros((0, 3), np.int64)
+    vertices = _joined(verts, (0, 3), np.float64)
+    triangles = _joined(tris, (0, 3), np.int64)
+    del verts, tris
     accel = Accelerator(np.array(sph_c).reshape(-1, 3), np.array(sph_r, np.float64), np.array(pl_p).reshape(-1, 3),
                         pl_n_arr, np.array(bx_min).reshape(-1, 3), np.array(bx_max).reshape(-1, 3), vertices, triangles)
     lights = _lights(scene)
@@ -415,12 +427,12 @@ def compile_scene(scene: Scene, resolver: AssetResolver | None = None) -> Compil
         plane_v=plane_v,
         box_mat=np.array(bx_mat, np.int64),
         box_obj=np.array(bx_obj, np.int64),
-        tri_mat=np.concatenate(tmat) if tmat else np.zeros(0, np.int64),
-        tri_obj=np.concatenate(tobj) if tobj else np.zeros(0, np.int64),
-        vertex_normals=np.concatenate(vnorm) if vnorm else None,
-        vertex_uvs=np.concatenate(vuv) if vuv else None,
-        tri_has_uv=np.concatenate(thas_uv) if thas_uv else np.zeros(0, bool),
-        tri_smooth=np.concatenate(tsmooth) if tsmooth else np.zeros(0, bool),
+        tri_mat=_joined(tmat, (0,), np.int64),
+        tri_obj=_joined(tobj, (0,), np.int64),
+        vertex_normals=_joined(vnorm, (0, 3), np.float64) if vnorm else None,
+        vertex_uvs=_joined(vuv, (0, 2), np.float64) if vuv else None,
+        tri_has_uv=_joined(thas_uv, (0,), bool),
+        tri_smooth=_joined(tsmooth, (0,), bool),
         obj_mapping=np.array(obj_mapping, np.int64),
         obj_world_to_object=np.array(obj_w2o, np.float64).reshape(-1, 4, 4),
         textures=textures,

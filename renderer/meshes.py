@@ -89,7 +89,10 @@ def parse_obj(text: str, max_triangles: int = 5_000_000) -> TriangleData:
     # one output vertex per distinct (position, uv, normal) corner, in the lexicographic order of those indices
     span = (ntex + 1) * (nnor + 1)
     if len(positions) * span < 2 ** 62:
-        uniq_key, inverse = np.unique((vi * (ntex + 1) + (ti + 1)) * (nnor + 1) + (ni + 1), return_inverse=True)
+        corner_key = (vi * (ntex + 1) + (ti + 1)) * (nnor + 1) + (ni + 1)
+        del vi, ti, ni
+        uniq_key, inverse = np.unique(corner_key, return_inverse=True)
+        del corner_key
         uniq = np.empty((len(uniq_key), 3), np.int64)
         uniq[:, 0], r = np.divmod(uniq_key, span)
         uniq[:, 1], uniq[:, 2] = np.divmod(r, nnor + 1)
@@ -97,8 +100,8 @@ def parse_obj(text: str, max_triangles: int = 5_000_000) -> TriangleData:
         del uniq_key, r
     else:
         uniq, inverse = np.unique(np.stack([vi, ti, ni], axis=1), axis=0, return_inverse=True)
+        del vi, ti, ni
     inverse = inverse.reshape(-1)
-    del vi, ti, ni
     # fan triangles (corner 0, corner j, corner j + 1) of each face, from the corners' output vertices
     start = np.flatnonzero(first)
     end = np.append(start[1:], len(first))
@@ -125,7 +128,7 @@ _SPACE = re.compile(r"\s")
 # the bytes str.split() splits ASCII text on
 _WHITESPACE = np.zeros(256, bool)
 _WHITESPACE[[9, 10, 11, 12, 13, 28, 29, 30, 31, 32]] = True
-_CHUNK = 1 << 20
+_CHUNK = 1 << 16  # characters of face lines parsed at once: their temporaries are ~100 bytes a character
 
 
 def _count_fields(rest: str, stop: int) -> int:
@@ -143,7 +146,7 @@ def _count_tokens(rest: str) -> int:
     if len(rest) < 4096 or not rest.isascii():
         return len(rest.split())
     n, prev_space = 0, True
-    for at in range(0, len(rest), _CHUNK):  # 1 MiB at a time: temporaries of a few MB whatever the line
+    for at in range(0, len(rest), _CHUNK):  # a piece at a time: small temporaries whatever the line
         space = _WHITESPACE[np.frombuffer(rest[at:at + _CHUNK].encode("ascii"), np.uint8)]
         n += int(np.count_nonzero(~space[0] & prev_space)) + int(np.count_nonzero(~space[1:] & space[:-1]))
         prev_space = bool(space[-1])
@@ -237,24 +240,28 @@ def _parse_faces_fast(text: str, batch) -> tuple[np.ndarray, ...] | None:
     values = np.add.reduceat((b[pos] - 48).astype(np.int64) * 10 ** place, runs) if len(runs) else np.zeros(0, np.int64)
     head = pos[runs]
     values[prev[head] == 45] *= -1
-    vals = np.zeros((ntok, 3), np.int64)
-    given = np.zeros((ntok, 3), bool)  # an empty uv or normal field ('1//3') gives none
-    vals[tok_id[head], field[head]] = values
-    given[tok_id[head], field[head]] = True
-    if not given[:, 0].all():
-        return None
-    line = np.cumsum(nl)[starts]
-    counts = np.array([face[3:6] for face in batch], np.int64)[line]
+    line = np.cumsum(nl, dtype=np.int32)[starts]
     k = np.array([face[2] for face in batch], np.int64)
     if k.sum() != ntok:
         return None
-    out = np.where(vals > 0, vals - 1, counts + vals)
-    if ((out < 0) | (out >= counts))[given].any():  # (an index 0 lands here too: -1 or counts)
-        return None
-    out[~given] = -1
+    out = []
+    for f in range(3):  # position, uv, normal indices, one column at a time
+        at = field[head] == f
+        col = np.zeros(ntok, np.int64)  # 0: not given ('1//3' gives no uv; OBJ indices are never 0)
+        col[tok_id[head[at]]] = values[at]
+        given = np.zeros(ntok, bool)
+        given[tok_id[head[at]]] = True
+        if f == 0 and not given.all():
+            return None
+        count = np.array([face[3 + f] for face in batch], np.int64)[line]
+        col = np.where(col > 0, col - 1, count + col)
+        if ((col < 0) | (col >= count))[given].any():  # (an index 0 lands here too: -1 or count)
+            return None
+        col[~given] = -1
+        out.append(col)
     first = np.zeros(ntok, bool)
     first[(np.cumsum(k) - k)[[face[6] for face in batch]]] = True
-    return out[:, 0].copy(), out[:, 1].copy(), out[:, 2].copy(), first
+    return out[0], out[1], out[2], first
 
 
 def _parse_face_slow(lineno: int, rest: str, k: int, npos: int, ntex: int, nnor: int,
@@ -318,9 +325,13 @@ def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """Return (nv,3) area-weighted unit vertex normals (zero-area neighbourhoods get +y)."""
     v0, v1, v2 = vertices[triangles[:, 0]], vertices[triangles[:, 1]], vertices[triangles[:, 2]]
     fn = np.cross(v1 - v0, v2 - v0)
-    acc = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(acc, triangles[:, k], fn)
+    del v0, v1, v2
+    # one bincount over the corners in the order np.add.at would visit them (corner 0 of every triangle, then 1,
+    # then 2): the same sums, bit for bit, at a fraction of add.at's time on millions of triangles
+    corners = triangles.T.reshape(-1)
+    acc = np.empty_like(vertices)
+    for c in range(3):
+        acc[:, c] = np.bincount(corners, weights=np.tile(fn[:, c], 3), minlength=len(vertices))
     return _normalize(acc)
 
 
@@ -330,3 +341,39 @@ def _normalize(v: np.ndarray) -> np.ndarray:
     bad = n[:, 0] <= 1e-300
     out[bad] = (0.0, 1.0, 0.0)
     return out
+
+
+def visible_triangles(vertices: np.ndarray, triangles: np.ndarray, chunk: int = 1 << 20) -> np.ndarray | None:
+    """Return the indices of the triangles worth intersecting, in order, or None when that is all of them.
+
+    Dropped: triangles of zero area (two corners at one position, or three in a line: no ray can hit them)
+    and repeats of a triangle over the same three positions in the same winding (a ray sees the first
+    one only).  Neither changes an image, but a BVH cannot separate coincident primitives: a fan of one
+    polygon over a few vertices (a short OBJ line of millions of corners) is millions of copies of a
+    few triangles, each tested by every ray that reaches them."""
+    nt = len(triangles)
+    if nt == 0:
+        return None
+    # positions, not vertex indices: split vertices (uv seams) at one position are one corner here
+    _, pid = np.unique(vertices, axis=0, return_inverse=True)
+    pid = pid.reshape(-1).astype(np.int64)
+    n = int(pid.max()) + 1
+    area0 = np.zeros(nt, bool)
+    # each triangle as its positions from the lowest one on (its winding kept), one int64 where n**3 < 2**63
+    keys = np.empty(nt, np.int64) if n <= 2_000_000 else np.empty((nt, 3), np.int64)
+    for at in range(0, nt, chunk):  # in chunks: a few tens of MB of temporaries at most
+        t = triangles[at:at + chunk]
+        v0 = vertices[t[:, 0]]
+        area0[at:at + chunk] = ~np.cross(vertices[t[:, 1]] - v0, vertices[t[:, 2]] - v0).any(axis=1)
+        p = pid[t]
+        p = np.take_along_axis(p, (np.argmin(p, axis=1)[:, None] + np.arange(3)) % 3, axis=1)
+        keys[at:at + chunk] = (p[:, 0] * n + p[:, 1]) * n + p[:, 2] if keys.ndim == 1 else p
+    del pid
+    _, first = np.unique(keys, return_index=True, axis=None if keys.ndim == 1 else 0)
+    del keys
+    keep = np.zeros(nt, bool)
+    keep[first] = True
+    keep &= ~area0
+    if keep.all():
+        return None
+    return np.flatnonzero(keep)
