@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import fcntl
 import hashlib
+import mmap
 import os
 import threading
 import uuid
@@ -34,7 +35,7 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["get", "key", "configure", "collect", "clear", "stats", "CODE_VERSION", "PROCESS_BYTES"]
+__all__ = ["get", "key", "configure", "collect", "clear", "release_pages", "stats", "CODE_VERSION", "PROCESS_BYTES"]
 
 #: bytes of arrays kept in this process (beyond them, the least recently used go; files stay on disk)
 PROCESS_BYTES = 1 << 30
@@ -60,6 +61,8 @@ CODE_VERSION = _code_version()
 _lock = threading.Lock()
 _building: dict[str, threading.Lock] = {}
 _mem: OrderedDict[str, dict[str, np.ndarray]] = OrderedDict()
+_maps: dict[str, list[mmap.mmap]] = {}  # the file mappings behind the pieces of _mem read from disk
+_mapped: dict[int, list[mmap.mmap]] = {}  # id(arrays) -> their maps, from _load until _remember takes them
 _mem_bytes = 0
 _dir: Path | None = None
 _stats = {"hits": 0, "loads": 0, "builds": 0}
@@ -94,7 +97,27 @@ def clear() -> None:
     global _mem_bytes
     with _lock:
         _mem.clear()
+        _maps.clear()
         _mem_bytes = 0
+
+
+def release_pages() -> int:
+    """Drop this process's resident pages of the pieces mapped from disk; return how many bytes were mapped.
+
+    The pieces stay usable: a page read again is mapped again from the page cache (or the file), at the cost
+    of a page fault.  A worker calls this between jobs, so that a texture it rendered with no longer counts
+    in its resident memory (the kernel maps a recently written file in large folios, so a render that reads a
+    few texels of a pyramid holds all of it)."""
+    with _lock:
+        maps = [m for ms in _maps.values() for m in ms]
+    released = 0
+    for m in maps:
+        try:
+            m.madvise(mmap.MADV_DONTNEED)
+            released += len(m)
+        except (AttributeError, OSError, ValueError):  # no madvise here, or the map was closed
+            pass
+    return released
 
 
 def stats() -> dict[str, int]:
@@ -105,12 +128,15 @@ def stats() -> dict[str, int]:
 def _remember(k: str, arrays: dict[str, np.ndarray]) -> None:
     global _mem_bytes
     with _lock:
+        maps = _mapped.pop(id(arrays), [])
         if k in _mem:
             return
         _mem[k] = arrays
+        _maps[k] = maps
         _mem_bytes += sum(a.nbytes for a in arrays.values())
         while _mem_bytes > PROCESS_BYTES and len(_mem) > 1:
-            _, old = _mem.popitem(last=False)
+            gone, old = _mem.popitem(last=False)
+            _maps.pop(gone, None)
             _mem_bytes -= sum(a.nbytes for a in old.values())
 
 
@@ -119,19 +145,23 @@ def _files(k: str, names) -> dict[str, Path]:
 
 
 def _load(k: str) -> dict[str, np.ndarray] | None:
-    # the piece's arrays memory-mapped from disk, or None if it is not there (or unreadable)
+    # the piece's arrays memory-mapped from disk, or None if it is not there (or unreadable); the maps go to _maps
     if _dir is None:
         return None
     index = _dir / f"{k}.names"
     try:
         names = index.read_text().split()
-        out = {}
+        out, maps = {}, []
         for n, f in _files(k, names).items():
-            out[n] = np.asarray(np.load(f, mmap_mode="c", allow_pickle=False))  # a plain ndarray view of the map
+            mapped = np.load(f, mmap_mode="c", allow_pickle=False)
+            out[n] = np.asarray(mapped)  # a plain ndarray view of the map
+            if isinstance(getattr(mapped, "_mmap", None), mmap.mmap):  # (an empty array maps nothing)
+                maps.append(mapped._mmap)
             os.utime(f)  # recently used, for `collect`
-        return out
     except (OSError, ValueError):
         return None
+    _mapped[id(out)] = maps
+    return out
 
 
 def _store(k: str, arrays: dict[str, np.ndarray]) -> None:

@@ -88,7 +88,9 @@ def resident_bytes() -> int:
 
 def _trim_heap() -> None:
     # give the C heap's free pages back to the system (glibc): a job's large arrays, once freed, otherwise stay
-    # resident in the heap for the next job to reuse
+    # resident in the heap for the next job to reuse; and drop the pages of the compiled pieces mapped from disk
+    # (a texture's pyramid), which the next job that reads them maps again from the page cache
+    compilecache.release_pages()
     try:
         ctypes.CDLL("libc.so.6").malloc_trim(0)
     except (OSError, AttributeError):

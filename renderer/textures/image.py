@@ -88,19 +88,58 @@ def _box_halve_axis(a: np.ndarray, axis: int) -> np.ndarray:
     return np.moveaxis(out, 0, axis).astype(np.float32)
 
 
+# rows (or columns) of a level halved at a time: the float64 temporaries stay a few MB whatever the image
+_BAND = 256  # (even: the rows of a band pair up among themselves)
+
+
+def _halve_into(src: np.ndarray, dst: np.ndarray) -> None:
+    """Write the next MIP level of `src` (h, w, c) float32 into `dst`: the width halved (if > 1), then the height,
+    as `_box_halve_axis` halves a whole level, a band of rows (or, for an odd height, of columns) at a time."""
+    h, w = src.shape[:2]
+    if h == 1 or h % 2 == 0:  # rows pair up within each band (even h), or there is one row
+        for r in range(0, h, _BAND):
+            band = src[r:r + _BAND]
+            if w > 1:
+                band = _box_halve_axis(band, 1)
+            if h > 1:
+                band = _box_halve_axis(band, 0)
+                r //= 2
+            dst[r:r + band.shape[0]] = band
+        return
+    # an odd height averages across bands: the width first, into a buffer, then the height a band of columns at once
+    tmp = src
+    if w > 1:
+        tmp = np.empty((h, dst.shape[1], src.shape[2]), np.float32)
+        for r in range(0, h, _BAND):
+            tmp[r:r + _BAND] = _box_halve_axis(src[r:r + _BAND], 1)
+    for c in range(0, dst.shape[1], _BAND):
+        dst[:, c:c + _BAND] = _box_halve_axis(tmp[:, c:c + _BAND], 0)
+
+
+def _pyramid_arrays(h: int, w: int, channels: int, fill: Callable[[np.ndarray], None]) -> dict[str, np.ndarray]:
+    """Return the arrays of a pyramid (see MipPyramid.arrays_of) whose level 0, (h, w, channels), `fill` writes.
+
+    Every level is written in place into the one flat array the kernels read: level 0 by `fill` (so the caller
+    can drop its image as soon as it is copied), each next level from the one before, a band at a time."""
+    sizes = [(h, w)]
+    while h > 1 or w > 1:
+        w = w // 2 if w > 1 else w
+        h = h // 2 if h > 1 else h
+        sizes.append((h, w))
+    widths = np.array([s[1] for s in sizes], dtype=np.int64)
+    heights = np.array([s[0] for s in sizes], dtype=np.int64)
+    offsets = np.concatenate([[0], np.cumsum(widths * heights)[:-1]]).astype(np.int64)
+    data = np.empty((int((widths * heights).sum()), channels), np.float32)
+    levels = [data[o:o + hh * ww].reshape(hh, ww, channels) for o, (hh, ww) in zip(offsets.tolist(), sizes)]
+    fill(levels[0])
+    for src, dst in zip(levels, levels[1:]):
+        _halve_into(src, dst)
+    return {"data": data, "offsets": offsets, "widths": widths, "heights": heights}
+
+
 def build_pyramid(img: np.ndarray) -> list[np.ndarray]:
-    """Return the MIP levels of an (h, w, c) float image: level 0 is `img`, the last is 1x1."""
-    level = np.ascontiguousarray(img, dtype=np.float32)
-    if level.ndim == 2:
-        level = level[..., None]
-    levels = [level]
-    while level.shape[0] > 1 or level.shape[1] > 1:
-        if level.shape[1] > 1:
-            level = _box_halve_axis(level, 1)
-        if level.shape[0] > 1:
-            level = _box_halve_axis(level, 0)
-        levels.append(np.ascontiguousarray(level))
-    return levels
+    """Return the MIP levels of an (h, w, c) float image: level 0 is `img`, the last is 1x1 (views of one array)."""
+    return MipPyramid(img).levels
 
 
 class MipPyramid:
@@ -121,13 +160,14 @@ class MipPyramid:
         """Return the pyramid of an (h, w, c) image as arrays: data (texels, c) float32 every level, row-major,
         one after the other (the texels are held once: the levels are views of it); offsets, widths,
         heights (levels,) int64."""
-        levels = build_pyramid(img)
-        channels = levels[0].shape[2]
-        widths = np.array([lv.shape[1] for lv in levels], dtype=np.int64)
-        heights = np.array([lv.shape[0] for lv in levels], dtype=np.int64)
-        offsets = np.concatenate([[0], np.cumsum(widths * heights)[:-1]]).astype(np.int64)
-        data = np.ascontiguousarray(np.concatenate([lv.reshape(-1, channels) for lv in levels]))
-        return {"data": data, "offsets": offsets, "widths": widths, "heights": heights}
+        img = np.asarray(img, dtype=np.float32)
+        if img.ndim == 2:
+            img = img[..., None]
+
+        def fill(level0: np.ndarray) -> None:
+            level0[...] = img
+
+        return _pyramid_arrays(img.shape[0], img.shape[1], img.shape[2], fill)
 
     @property
     def levels(self) -> list[np.ndarray]:
@@ -409,28 +449,47 @@ def _as_fp(fp, n: int) -> np.ndarray:
     return np.ascontiguousarray(np.broadcast_to(np.asarray(fp, dtype=np.float64), (n,)))
 
 
-def _flipped(img: np.ndarray, name: str) -> np.ndarray:
-    # an (h, w, c) float32 copy of a decoded image with row 0 = bottom (v = 0), non-finite texels 0
+def _checked(img: np.ndarray, name: str) -> np.ndarray:
+    # the decoded image as (h, w, c) float32 (no copy when it is one), its shape checked
     img = np.asarray(img, dtype=np.float32)
     if img.ndim == 2:
         img = img[..., None]
     if img.ndim != 3 or img.shape[0] < 1 or img.shape[1] < 1 or not 1 <= img.shape[2] <= 4:
         raise ImageError(f"{name}: expected an (h, w, 1..4) image, got shape {img.shape}")
-    base = np.array(img[::-1], dtype=np.float32, order="C")
-    base[~np.isfinite(base)] = 0.0
+    return img
+
+
+def _zero_non_finite(img: np.ndarray) -> None:
+    # non-finite texels replaced by 0 in place, a band of rows at a time (no mask of the whole image)
+    for r in range(0, img.shape[0], _BAND):
+        band = img[r:r + _BAND]
+        bad = ~np.isfinite(band)
+        if bad.any():
+            band[bad] = 0.0
+
+
+def _flipped(img: np.ndarray, name: str) -> np.ndarray:
+    # an (h, w, c) float32 copy of a decoded image with row 0 = bottom (v = 0), non-finite texels 0
+    base = np.array(_checked(img, name)[::-1], dtype=np.float32, order="C")
+    _zero_non_finite(base)
     return base
 
 
-def _rgb_of(base: np.ndarray) -> np.ndarray:
-    # the (h, w, 3) RGB of a base image (grey replicated, alpha dropped)
-    return np.repeat(base[..., :1], 3, axis=2) if base.shape[2] < 3 else base[..., :3]
+def _rgb_into(src: np.ndarray, out: np.ndarray) -> None:
+    # the (h, w, 3) RGB of an image (grey replicated, alpha dropped) written into `out`
+    out[...] = src[..., :1] if src.shape[2] < 3 else src[..., :3]
 
 
-def _lum_of(base: np.ndarray) -> np.ndarray:
-    # the (h, w, 1) Rec.709 luminance of a base image (a grey image's grey)
-    if base.shape[2] < 3:
-        return base[..., :1]
-    return (base[..., :3].astype(np.float64) @ LUMA)[..., None].astype(np.float32)
+def _lum_into(src: np.ndarray, out: np.ndarray) -> None:
+    # the (h, w, 1) Rec.709 luminance of an image (a grey image's grey) written into `out`, a band of rows at a time
+    if src.shape[2] < 3:
+        out[...] = src[..., :1]
+        return
+    for r in range(0, src.shape[0], _BAND):
+        out[r:r + _BAND, :, 0] = (src[r:r + _BAND, :, :3].astype(np.float64) @ LUMA).astype(np.float32)
+
+
+_KINDS = {"rgb": (3, _rgb_into), "lum": (1, _lum_into)}
 
 
 class ImagePixels:
@@ -442,7 +501,9 @@ class ImagePixels:
 
     Made from a file (`decode` reads it, `content` is its sha256), the pyramids come from
     renderer.compilecache when another compile (or another process, with a cache folder) built
-    them before, and then the file is never decoded: ``base`` is read only to build one.
+    them before, and then the file is never decoded.  Otherwise the file is decoded for the one
+    pyramid asked for, copied into it (flipped) and dropped at once: while it is built the image
+    and the pyramid are held, never a flipped copy or a whole level in float64 besides.
     """
 
     def __init__(self, img: np.ndarray | None, name: str = "image", *, size: tuple[int, int] | None = None,
@@ -465,28 +526,48 @@ class ImagePixels:
             self._base = _flipped(self._decode(), self.name)
         return self._base
 
-    def _pyramid(self, kind: str, of: Callable[[np.ndarray], np.ndarray]) -> MipPyramid:
+    def _arrays(self, kind: str) -> dict[str, np.ndarray]:
+        # the pyramid's arrays, level 0 copied from the pixels held (row 0 = bottom) or from the file decoded now
+        # (row 0 = top, flipped as it is copied); a decoded image is referenced from `source` only, so it is freed
+        # as soon as level 0 holds it
+        channels, into = _KINDS[kind]
+        if self._base is not None:
+            source = [self._base]
+        else:
+            img = _checked(self._decode(), self.name)
+            if not img.flags.writeable:
+                img = img.copy()
+            _zero_non_finite(img)
+            source = [img[::-1]]
+            del img
+
+        def fill(level0: np.ndarray) -> None:
+            into(source.pop(), level0)
+
+        return _pyramid_arrays(self.height, self.width, channels, fill)
+
+    def _pyramid(self, kind: str) -> MipPyramid:
         if self._content is None:
-            return MipPyramid(of(self.base))
+            return MipPyramid(None, self._arrays(kind))
         from .. import compilecache
 
         k = compilecache.key("mip", kind, self._content)
-        pyr = MipPyramid(None, compilecache.get(k, lambda: MipPyramid.arrays_of(of(self.base))), key=k)
-        self._base = None  # the pixels can be decoded again should the other pyramid be needed: rarely held twice
+        pyr = MipPyramid(None, compilecache.get(k, lambda: self._arrays(kind)), key=k)
+        self._base = None  # the pixels are decoded again should the other pyramid be needed: rarely held twice
         return pyr
 
     @property
     def rgb_pyramid(self) -> MipPyramid:
         # the (h, w, 3) RGB pyramid (grey replicated, alpha dropped), built on first use
         if self._rgb is None:
-            self._rgb = self._pyramid("rgb", _rgb_of)
+            self._rgb = self._pyramid("rgb")
         return self._rgb
 
     @property
     def lum_pyramid(self) -> MipPyramid:
         # the (h, w, 1) luminance pyramid, built on first use
         if self._lum is None:
-            self._lum = self._pyramid("lum", _lum_of)
+            self._lum = self._pyramid("lum")
         return self._lum
 
 

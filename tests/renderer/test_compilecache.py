@@ -143,3 +143,31 @@ def test_a_fresh_process_with_the_folder_builds_nothing(tmp_path):
     decodes, builds, rgb = out.get(timeout=300)
     p.join(60)
     assert (decodes, builds) == (0, 0) and rgb == film.rgb.tobytes()
+
+
+def _rss_file_kib() -> int:
+    for line in open("/proc/self/status"):
+        if line.startswith("RssFile:"):
+            return int(line.split()[1])
+    raise OSError("no RssFile")
+
+
+def test_release_pages_drops_the_resident_pages_of_mapped_pieces_and_keeps_them_readable(tmp_path):
+    if not os.path.exists("/proc/self/status"):
+        import pytest
+
+        pytest.skip("needs /proc")
+    compilecache.clear()
+    compilecache.configure(tmp_path)
+    try:
+        want = np.random.default_rng(7).random((1 << 21, 4)).astype(np.float32)  # 32 MiB
+        got = compilecache.get(compilecache.key("test", "release"), lambda: {"texels": want})["texels"]
+        assert not got.flags.owndata  # a view of the file's map
+        assert np.array_equal(got, want)  # every page read: resident
+        before = _rss_file_kib()
+        assert compilecache.release_pages() >= want.nbytes
+        assert before - _rss_file_kib() >= 0.9 * want.nbytes / 1024
+        assert np.array_equal(got, want)  # read again from the page cache
+    finally:
+        compilecache.configure(None)
+        compilecache.clear()

@@ -375,3 +375,62 @@ def test_pyramid_holds_its_texels_once():
     for lv, w in zip(pyr.levels, want):
         assert np.shares_memory(lv, pyr.data) and np.array_equal(lv, w)
     assert pyr.data.shape[0] == sum(w.shape[0] * w.shape[1] for w in want)
+
+
+def _whole_level_pyramid(img):
+    # the reference: every level halved whole, the width then the height, as the pyramid's texels are defined
+    from renderer.textures.image import _box_halve_axis
+
+    level = np.ascontiguousarray(img, dtype=np.float32)
+    levels = [level]
+    while level.shape[0] > 1 or level.shape[1] > 1:
+        if level.shape[1] > 1:
+            level = _box_halve_axis(level, 1)
+        if level.shape[0] > 1:
+            level = _box_halve_axis(level, 0)
+        levels.append(level)
+    return levels
+
+
+@pytest.mark.parametrize("shape", [(9, 1, 3), (1, 9, 1), (12, 10, 3), (13, 17, 4), (30, 7, 1), (8, 21, 3)])
+def test_a_pyramid_built_in_bands_has_the_texels_of_whole_level_halving(monkeypatch, shape):
+    from renderer.textures import image
+
+    monkeypatch.setattr(image, "_BAND", 4)  # several bands per level, odd heights and widths across them
+    img = RNG.random(shape).astype(np.float32)
+    got = build_pyramid(img)
+    want = _whole_level_pyramid(img)
+    assert len(got) == len(want) and all(np.array_equal(g, w) for g, w in zip(got, want))
+
+
+def test_a_decoded_image_builds_its_pyramid_holding_little_more_than_image_and_pyramid(tmp_path):
+    import tracemalloc
+
+    from renderer import compilecache
+    from renderer.imageio import write_gray8
+    from renderer.textures.image import ImageDecodes
+
+    codes = RNG.integers(0, 256, (768, 1024, 3), dtype=np.uint8)
+    write_gray8(tmp_path / "t.png", codes)
+    pixels = ImageDecodes().get(tmp_path / "t.png", "textures.t")
+    compilecache.clear()
+    tracemalloc.start()
+    try:
+        pyr = pixels.rgb_pyramid
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    decoded = codes.size * 4  # float32
+    # the decoded image and the pyramid, level 0 copied from it flipped (a flipped copy, a concatenated copy of the
+    # levels and whole levels in float64 besides took 1.5 times the two)
+    assert peak < 1.15 * (decoded + pyr.data.nbytes), (peak, decoded, pyr.data.nbytes)
+    # and its texels are the image's: row 0 of level 0 is the image's bottom row, decoded from sRGB
+    level0 = pyr.levels[0]
+    assert np.array_equal(level0, read_image(tmp_path / "t.png")[::-1])
+    assert np.array_equal(pyr.data, MipPyramid_of(read_image(tmp_path / "t.png")[::-1]).data)
+
+
+def MipPyramid_of(img):
+    from renderer.textures.image import MipPyramid
+
+    return MipPyramid(np.ascontiguousarray(img))
