@@ -185,6 +185,9 @@ class CompiledScene:
     geometry_table: Any = None
     material_kernel_table: Any = None
     light_kernel_table: Any = None
+    # bytes of the geometry's arrays (the accelerator's and the per-primitive tables; textures are not counted:
+    # their pyramids live in renderer.compilecache)
+    array_bytes: int = 0
 
 
 def _color_or_texture(value: Any, tex_index: dict[str, int]) -> tuple[tuple[float, float, float], int]:
@@ -279,20 +282,92 @@ def _joined(parts: list[np.ndarray], empty: tuple[int, ...], dtype) -> np.ndarra
     return parts[0] if len(parts) == 1 else np.concatenate(parts)
 
 
+class _MeshPart(NamedTuple):
+    # one mesh object's share of the compiled tables (see _compile_mesh)
+    arrays: tuple  # vertices, triangles (indices into the scene's vertices), tri_mat, tri_obj, normals, uvs, has_uv, smooth
+    world_to_object: np.ndarray
+    vertices: int
+    triangles_read: int  # as the file or the scene gives them (the limit counts these)
+    has_uvs: bool
+
+
+def _compile_mesh(obj: Mesh, i: int, path: str, resolver: AssetResolver, material: int, n_verts: int,
+                  n_tris: int) -> _MeshPart:
+    # mesh object i (JSON path `path`) in world space, its triangles after the n_tris of the meshes before it
+    # (their n_verts vertices first), without the triangles no ray can see (meshes.visible_triangles)
+    data = _load_mesh(obj, path, resolver)
+    o2w = meshes.transform_matrix(obj.transform)
+    v = meshes.apply_points(o2w, data.vertices)
+    nv, read = len(v), len(data.triangles)
+    if n_tris + read > LIMITS["max_triangles"]:
+        raise AssetError(f"{path}: the scene's meshes exceed the limit of {LIMITS['max_triangles']} triangles")
+    keep = meshes.visible_triangles(v, data.triangles)  # no zero-area or repeated triangles
+    tri = data.triangles if keep is None else data.triangles[keep]
+    del keep
+    nt = len(tri)
+    if obj.smooth:
+        nrm = meshes.apply_normals(o2w, data.normals) if data.normals is not None else meshes.vertex_normals(v, tri)
+    else:
+        nrm = np.zeros((nv, 3))
+    arrays = (v, tri + n_verts if n_verts else tri, np.full(nt, material, np.int64), np.full(nt, i, np.int64), nrm,
+              data.uvs if data.uvs is not None else np.zeros((nv, 2)), np.full(nt, data.uvs is not None),
+              np.full(nt, bool(obj.smooth)))
+    return _MeshPart(arrays, np.linalg.inv(o2w), nv, read, data.uvs is not None)
+
+
+def _features(accel: Accelerator, materials: MaterialTable, lights: LightTable, scene: Scene, used_mats: set,
+              has_volumes: bool, smooth: bool) -> set[str]:
+    # the stages a scene needs: those its primitives, the materials they use, its lights and camera call for
+    features: set[str] = set()
+    used = np.array(sorted(used_mats), np.int64)
+    if len(accel.triangles):
+        features.add("triangles")
+    if accel.has_analytic:
+        features.add("analytic")
+    if len(used):
+        if (materials.reflect[used].max() > 0) or (materials.tex[used, 3] >= 0).any():
+            features.add("reflection")
+        if (materials.transmit[used].max() > 0) or (materials.tex[used, 4] >= 0).any():
+            features.add("refraction")
+        if (materials.glossy_exp[used] >= 0).any():
+            features.add("glossy")
+        if (materials.translucent_exp[used] >= 0).any():
+            features.add("translucent")
+        if (materials.tex[used] >= 0).any():
+            features.add("textures")
+        if (materials.bump_tex[used] >= 0).any():
+            features.add("bump")
+        if (materials.specular[used].max() > 0) or (materials.tex[used, 1] >= 0).any():
+            features.add("specular")
+    if has_volumes:
+        features.add("volumes")
+    if lights.count:
+        features.add("lights")
+    if len(lights.area_center):
+        features.add("area_lights")
+    if scene.camera.aperture > 0:
+        features.add("depth_of_field")
+    if len(accel.triangles) and smooth:
+        features.add("smooth_normals")
+    return features
+
+
+def _textures(scene: Scene, names: list[str], resolver: AssetResolver) -> list[Any]:
+    # the compiled textures, in the order of `names`
+    if not names:
+        return []
+    from .textures import ImageDecodes, compile_texture
+
+    decodes = ImageDecodes()  # this compile only: each image file decoded once, texels budgeted
+    return [compile_texture(scene.textures[n], resolver, f"textures.{n}", decodes) for n in names]
+
+
 def compile_scene(scene: Scene, resolver: AssetResolver | None = None) -> CompiledScene:
     """Return the compiled form of a validated scene; raise AssetError naming the JSON path of bad data."""
     resolver = resolver or AssetResolver()
-    features: set[str] = set()
-
     tex_names = sorted(scene.textures)
     tex_index = {n: i for i, n in enumerate(tex_names)}
-    textures: list[Any] = []
-    if tex_names:
-        from .textures import ImageDecodes, compile_texture
-
-        decodes = ImageDecodes()  # this compile only: each image file decoded once, texels budgeted
-        textures = [compile_texture(scene.textures[n], resolver, f"textures.{n}", decodes) for n in tex_names]
-        del decodes
+    textures = _textures(scene, tex_names, resolver)
     materials, mat_index = _materials(scene, tex_index)
 
     sph_c, sph_r, sph_mat, sph_obj = [], [], [], []
@@ -329,32 +404,13 @@ def compile_scene(scene: Scene, resolver: AssetResolver | None = None) -> Compil
             w2o[:3, 3] = -(np.array(obj.min) + np.array(obj.max)) / 2
             mapping = mapping or "planar"
         elif isinstance(obj, Mesh):
-            data = _load_mesh(obj, path, resolver)
-            o2w = meshes.transform_matrix(obj.transform)
-            w2o = np.linalg.inv(o2w)
-            v = meshes.apply_points(o2w, data.vertices)
-            nv, nt = len(v), len(data.triangles)
-            if n_tris + nt > LIMITS["max_triangles"]:
-                raise AssetError(f"{path}: the scene's meshes exceed the limit of {LIMITS['max_triangles']} triangles")
-            keep = meshes.visible_triangles(v, data.triangles)  # no zero-area or repeated triangles
-            tri = data.triangles if keep is None else data.triangles[keep]
-            del keep
-            nt = len(tri)
-            if obj.smooth:
-                nrm = meshes.apply_normals(o2w, data.normals) if data.normals is not None else meshes.vertex_normals(v, tri)
-            else:
-                nrm = np.zeros((nv, 3))
-            verts.append(v)
-            tris.append(tri + n_verts if n_verts else tri)
-            tmat.append(np.full(nt, mat_index[obj.material], np.int64))
-            tobj.append(np.full(nt, i, np.int64))
-            vnorm.append(nrm)
-            vuv.append(data.uvs if data.uvs is not None else np.zeros((nv, 2)))
-            thas_uv.append(np.full(nt, data.uvs is not None))
-            tsmooth.append(np.full(nt, bool(obj.smooth)))
-            n_verts += nv
-            n_tris += nt
-            mapping = mapping or ("uv" if data.uvs is not None else "planar")
+            m = _compile_mesh(obj, i, path, resolver, mat_index[obj.material], n_verts, n_tris)
+            for parts, part in zip((verts, tris, tmat, tobj, vnorm, vuv, thas_uv, tsmooth), m.arrays):
+                parts.append(part)
+            w2o = m.world_to_object
+            n_verts += m.vertices
+            n_tris += m.triangles_read
+            mapping = mapping or ("uv" if m.has_uvs else "planar")
         elif isinstance(obj, Volume):
             from .volumes import compile_volume
 
@@ -372,38 +428,9 @@ def compile_scene(scene: Scene, resolver: AssetResolver | None = None) -> Compil
                         pl_n_arr, np.array(bx_min).reshape(-1, 3), np.array(bx_max).reshape(-1, 3), vertices, triangles)
     lights = _lights(scene)
 
-    # ---- features: which stages this scene needs
-    used_mats = set(sph_mat) | set(pl_mat) | set(bx_mat) | {int(t[0]) for t in tmat if len(t)}  # one material per mesh
-    used = np.array(sorted(used_mats), np.int64)
-    if len(triangles):
-        features.add("triangles")
-    if accel.has_analytic:
-        features.add("analytic")
-    if len(used):
-        if (materials.reflect[used].max() > 0) or (materials.tex[used, 3] >= 0).any():
-            features.add("reflection")
-        if (materials.transmit[used].max() > 0) or (materials.tex[used, 4] >= 0).any():
-            features.add("refraction")
-        if (materials.glossy_exp[used] >= 0).any():
-            features.add("glossy")
-        if (materials.translucent_exp[used] >= 0).any():
-            features.add("translucent")
-        if (materials.tex[used] >= 0).any():
-            features.add("textures")
-        if (materials.bump_tex[used] >= 0).any():
-            features.add("bump")
-        if (materials.specular[used].max() > 0) or (materials.tex[used, 1] >= 0).any():
-            features.add("specular")
-    if volumes:
-        features.add("volumes")
-    if lights.count:
-        features.add("lights")
-    if len(lights.area_center):
-        features.add("area_lights")
-    if scene.camera.aperture > 0:
-        features.add("depth_of_field")
-    if len(triangles) and any(t.any() for t in tsmooth):
-        features.add("smooth_normals")
+    # one material per mesh; the stages this scene needs
+    used_mats = set(sph_mat) | set(pl_mat) | set(bx_mat) | {int(t[0]) for t in tmat if len(t)}
+    features = _features(accel, materials, lights, scene, used_mats, bool(volumes), any(t.any() for t in tsmooth))
 
     finite = [np.abs(np.array(a)).max() for a in (sph_c, pl_p, bx_min, bx_max) if len(a)]
     finite += [float(np.max(sph_r))] if sph_r else []
@@ -451,7 +478,17 @@ def compile_scene(scene: Scene, resolver: AssetResolver | None = None) -> Compil
         c(lights.area_center), c(lights.area_radius, np.float64), c(lights.area_color), c(lights.area_samples),
         np.array([g[0] for g in grids], np.int64).reshape(-1), np.array([g[1] for g in grids], np.int64).reshape(-1),
         c(lights.area_inv_sq))
+    cs.array_bytes = _array_bytes(cs)
     return cs
+
+
+def _array_bytes(cs: CompiledScene) -> int:
+    # the bytes of the distinct arrays of the accelerator, the geometry table and the per-primitive attributes
+    seen: dict[int, int] = {}
+    for a in [*vars(cs.accel).values(), *cs.geometry_table, *vars(cs).values()]:
+        if isinstance(a, np.ndarray):
+            seen[a.__array_interface__["data"][0]] = max(seen.get(a.__array_interface__["data"][0], 0), a.nbytes)
+    return sum(seen.values())
 
 
 def _geometry_table(cs: CompiledScene) -> GeometryTable:
@@ -478,6 +515,20 @@ def _material_kernel_table(mt: MaterialTable) -> MaterialKernelTable:
 
 _CACHE: "OrderedDict[str, CompiledScene]" = OrderedDict()
 _CACHE_SIZE = 4
+#: `release_large` keeps the cached compiled scenes whose arrays hold at most this many bytes (by default)
+IDLE_KEEP_BYTES = 32 << 20
+
+
+def release_large(keep_bytes: int | None = None) -> int:
+    """Drop the cached compiled scenes whose arrays hold more than `keep_bytes` (with them, their Embree scenes);
+    return how many were dropped.  For a process with nothing to render for a while: a mesh of a million
+    triangles otherwise stays resident (its tables and BVH) until other scenes push it out of the cache, and a
+    small scene's is kept for the next job that renders it."""
+    keep = IDLE_KEEP_BYTES if keep_bytes is None else keep_bytes
+    large = [k for k, cs in _CACHE.items() if cs.array_bytes > keep]
+    for k in large:
+        del _CACHE[k]
+    return len(large)
 
 
 def forget_inherited_embree() -> None:

@@ -97,6 +97,10 @@ def _trim_heap() -> None:
         pass
 
 
+# Seconds a worker waits idle before it drops its large compiled scenes (renderer.compile.release_large): longer
+# than the gap between two passes of a job, which would compile its scene again.
+IDLE_RELEASE_SECONDS = 2.0
+
 # A batch holds at most this fraction of its job's tiles, so that every job is shared by at least two workers
 # (a small job finishes in half the time when two workers are idle) and reaches the browser in steps.
 SHARE_OF_JOB = 2
@@ -233,6 +237,7 @@ class Worker:
         log.info("worker %s started", self.worker_id)
         outage: str | None = None
         busy = False
+        quiet_since: float | None = None  # when the worker last went idle, until its large compiled scenes are dropped
         while not self.stop.is_set():
             t_lease = time.monotonic()
             try:
@@ -255,6 +260,14 @@ class Worker:
                 if busy:  # the work is done for now: what it freed goes back to the system
                     _trim_heap()
                     busy = False
+                    quiet_since = time.monotonic()
+                elif quiet_since is not None and time.monotonic() - quiet_since >= IDLE_RELEASE_SECONDS:
+                    # idle for a while (not between two passes of a job): large compiled scenes go too
+                    from renderer.compile import release_large
+
+                    if release_large():
+                        _trim_heap()
+                    quiet_since = None
                 if not self.bell.wait(idle):  # nothing rang: poll less often (expired leases, another API)
                     idle = min(idle * 1.5, self.settings.poll_seconds * 10)
                 continue

@@ -238,3 +238,21 @@ def test_a_fan_of_a_few_vertices_compiles_to_its_distinct_triangles(tmp_path):
     per_triangle = [cs.accel.triangles, cs.accel.tri_err, cs.accel.tri_margin, cs.tri_mat, cs.tri_obj, cs.tri_has_uv,
                     cs.tri_smooth]
     assert sum(a.nbytes for a in per_triangle) == len(cs.accel.triangles) * (24 + 8 + 8 + 8 + 8 + 1 + 1)
+
+
+def test_release_large_drops_only_the_compiled_scenes_past_the_budget():
+    from renderer import compile as C
+    from renderer.scene import parse_scene
+
+    from .helpers import scene_doc, subdivided_triangle
+
+    C._CACHE.clear()
+    small = parse_scene(scene_doc())
+    big = parse_scene(scene_doc(objects=[{"type": "mesh", "material": "white",
+                                          **subdivided_triangle([-1, 0, -2], [1, 0, -2], [0, 1, -2], 40)}]))
+    cs_small, cs_big = C.get_compiled(small), C.get_compiled(big)
+    # 1,600 triangles: their indices, bounds and margins, materials and objects, and the 861 vertices' tables
+    assert cs_big.array_bytes >= 1600 * 56 + 861 * 24 > cs_small.array_bytes
+    assert C.release_large(keep_bytes=cs_big.array_bytes - 1) == 1
+    assert C.cached(C.cache_key(big)) is None and C.cached(C.cache_key(small)) is cs_small
+    C._CACHE.clear()

@@ -89,3 +89,36 @@ def test_a_batch_the_store_cannot_take_is_kept_and_stored_once_it_is_back(tmp_pa
     assert stored and all(x.attempts == 1 for x in stored)
     assert q.get_job("a").tiles_done == len(stored)
     assert not [x for x in q.tiles("a") if x.state != "done" and x.attempts]  # none given back counted
+
+
+def test_an_idle_worker_drops_its_large_compiled_scenes(tmp_path, monkeypatch):
+    # past IDLE_RELEASE_SECONDS without work, the compiled scenes whose arrays exceed IDLE_KEEP_BYTES leave the
+    # process's cache (a million-triangle mesh's tables and BVH would otherwise stay resident); 0 here: every one
+    import json
+    import threading
+
+    import renderer.compile as rc
+    from service import worker as worker_module
+    from service.rendering import real_render
+
+    monkeypatch.setattr(rc, "IDLE_KEEP_BYTES", 0)
+    monkeypatch.setattr(worker_module, "IDLE_RELEASE_SECONDS", 0.2)
+    rc._CACHE.clear()
+    q = MemoryQueue()
+    q.create_job("a", scene_json=json.dumps(tiny_scene(8, 8)), name="a", priority=0, width=8, height=8, tile_size=8,
+                 tiles=[{"index": 0, "x0": 0, "y0": 0, "x1": 8, "y1": 8}])
+    w = Worker(Settings(data_dir=tmp_path), queue=q, render_fn=real_render)
+    t = threading.Thread(target=w.run)
+    t.start()
+    try:
+        deadline = time.monotonic() + 120
+        while q.get_job("a").tiles_done < 1:
+            assert time.monotonic() < deadline and t.is_alive()
+            time.sleep(0.01)
+        while rc._CACHE:  # compiled for the job, then dropped once the worker has been idle a while
+            assert time.monotonic() < deadline and t.is_alive()
+            time.sleep(0.01)
+    finally:
+        w.stop.set()
+        w._interrupt()
+        t.join(30)
