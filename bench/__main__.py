@@ -7,7 +7,8 @@ bound on what sampling can save), denoise (what denoising does to FLIP), bluenoi
 against independent ones), defaults (candidate default sampling settings: which reaches FLIP 0.02 soonest), startup
 (the start-up by import layer), speed, which compares against a baseline git
 revision, service/broker, which start a real server, eta (the remaining-time estimate at 30% of 30 jobs' runs, on
-two real servers), blend (the per-pixel blend of raw and denoised progressive renders), and limits (the API's memory under partial reads, cancel to next lease, on real servers); `all`
+two real servers), blend (the per-pixel blend of raw and denoised progressive renders), limits (the API's memory under partial reads, cancel to next lease, on real servers) and faults (SIGKILLs,
+SIGTERMs, Redis outages, a full disk and a damaged store during jobs on real servers: about 15 minutes); `all`
 runs every suite).  Each suite prints markdown
 tables, writes log-log plots into bench/out/ and replaces its own section of bench/RESULTS.md.
 """
@@ -22,7 +23,7 @@ import time
 
 SUITES = ["core", "textures", "distribution", "povray", "scaling", "profile", "volumes", "sampling", "calibration",
           "allocation", "denoise", "bluenoise", "defaults", "startup", "speed", "service", "broker", "blend", "eta",
-          "limits"]
+          "limits", "faults"]
 DEFAULT = ["core", "textures", "distribution", "povray", "scaling", "profile", "volumes"]
 
 
