@@ -142,6 +142,19 @@ async def collect_data_files(queue, settings: Settings) -> None:
         await asyncio.sleep(datacache.COLLECT_SECONDS)
 
 
+PROBLEMS_SCHEMA = {
+    "title": "HTTPValidationError", "type": "object", "required": ["detail"],
+    "description": "`detail` says what was refused; `problems` are 'json.path: message' strings, `errors` the same "
+                   "as {path, message} objects",
+    "properties": {
+        "detail": {"type": "string"},
+        "problems": {"type": "array", "items": {"type": "string"}},
+        "errors": {"type": "array", "items": {"type": "object", "required": ["path", "message"], "properties": {
+            "path": {"type": "string"}, "message": {"type": "string"}}}},
+    },
+}
+
+
 def create_app(settings: Settings | None = None, queue: QueueBackend | None = None, supervisor=None) -> FastAPI:
     settings = settings or Settings()
     settings.ensure_dirs()
@@ -191,6 +204,19 @@ def create_app(settings: Settings | None = None, queue: QueueBackend | None = No
 
     for r in (jobs.router, batches.router, assets.router, meta.router, health.router):
         app.include_router(r)
+
+    base_openapi = app.openapi
+
+    def openapi() -> dict:
+        # FastAPI documents its own 422 body (a list of pydantic errors under `detail`); the API answers with
+        # problems_response's shape instead, so the document says that, or a client validating answers against
+        # it refuses every 422
+        if app.openapi_schema is None:
+            schema = base_openapi()
+            schema.setdefault("components", {}).setdefault("schemas", {})["HTTPValidationError"] = PROBLEMS_SCHEMA
+        return app.openapi_schema
+
+    app.openapi = openapi
 
     index = settings.web_dir / "index.html"
     if index.is_file():

@@ -233,3 +233,19 @@ def test_a_tiles_stream_frame_is_encoded_once_for_every_client(app_and_worker):
         assert logged >= 6 and misses == logged  # every event of the log encoded once
         second = c.get(f"/v1/jobs/{jid}/events").text
         assert second == first and hub.frames.misses == misses and hub.frames.hits >= misses
+
+
+def test_openapi_documents_the_422_body_the_api_sends(app_and_worker):
+    # a client that validates answers against /openapi.json (Schemathesis does) must accept the API's own 422s
+    app, _ = app_and_worker()
+    with TestClient(app) as c:
+        body = c.get("/v1/jobs?status=weird").json()
+        doc = c.get("/openapi.json").json()
+    ref = doc["paths"]["/v1/jobs"]["get"]["responses"]["422"]["content"]["application/json"]["schema"]["$ref"]
+    schema = doc["components"]["schemas"][ref.rsplit("/", 1)[1]]
+    kinds = {"string": str, "array": list, "object": dict}
+    assert set(schema.get("required", [])) <= set(body)
+    for key, value in body.items():
+        assert key in schema["properties"], key
+        assert isinstance(value, kinds[schema["properties"][key]["type"]]), (key, value, schema["properties"][key])
+    assert all(isinstance(p, str) for p in body["problems"]) and body["errors"][0]["path"] == "status"
