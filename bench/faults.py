@@ -281,7 +281,7 @@ def _finish(case: Case, srv: Server, jid: str, ref: dict[str, str], t0: float, e
     same = got == ref
     case.identical = "yes" if same else f"**no** ({', '.join(k for k in got if got[k] != ref.get(k))} differ)"
     spread = sorted(set(attempts))
-    case.outcome = (f"done; {len(attempts)} tiles, attempts {'/'.join(map(str, spread))}" + (f"; {extra}" if extra
+    case.outcome = (f"done; {len(attempts)} tile{'s' if len(attempts) != 1 else ''}, attempts {'/'.join(map(str, spread))}" + (f"; {extra}" if extra
                                                                                               else ""))
     case.ok = same
 
@@ -421,7 +421,8 @@ def case_disk_full(case: Case, tmp: Path, ref: dict) -> None:
                 "application/json") else resp.text
             if resp.status_code != 507 or "full" not in str(detail):
                 problems.append(f"{what}: {resp.status_code} {str(detail)[:120]}")
-        first = f"507 \"{str(r.json().get('detail'))[:70]}...\"" if r.status_code == 507 else f"{r.status_code}"
+        said = str(r.json().get("detail")).replace(str(mnt), "<data>")[:90] if r.status_code == 507 else ""
+        first = f"{r.status_code} and {a.status_code}" + (f' ("{said}...")' if said else "")
         full_since = time.monotonic()
         while time.monotonic() - full_since < 10:  # ten seconds of a full disk: the loops must not log each time
             time.sleep(0.5)
@@ -432,7 +433,7 @@ def case_disk_full(case: Case, tmp: Path, ref: dict) -> None:
         tracebacks = log.count("Traceback")
         lease_lines = log.count("cannot lease")
         filler.unlink()
-        _finish(case, srv, jid, ref, t0, f"{how}; submits: {first}; job {status_full} while full; /healthz "
+        _finish(case, srv, jid, ref, t0, f"{how}; POST /v1/jobs and /v1/assets: {first}; job {status_full} while full; /healthz "
                 f"{'degraded' if degraded else 'NOT degraded'}; {tracebacks} tracebacks and {lease_lines} "
                 f"'cannot lease' lines in 10 s full")
         if problems:
@@ -453,7 +454,7 @@ def _sse_ending(url: str, details: set) -> str:
             if s.status_code != 200:
                 s.read()
                 try:
-                    details.add(str(s.json().get("detail"))[:100])
+                    details.add(str(s.json().get("detail"))[:160])
                 except ValueError:
                     details.add(s.text[:100])
                 return f"a {s.status_code} answer"
@@ -501,7 +502,7 @@ def case_db_corruption(case: Case, tmp: Path, ref: dict) -> None:
                         f"{' reporting the damage' if reported else ' **without the damage**'}"
                         f"{', logged at start-up' if logged else ''}; streams ended: "
                         + ", ".join(f"{k} {v}" for k, v in counts.items())
-                        + (f" (said: {'; '.join(sorted(details)).replace(str(data), '<data>')[:200]})" if details else ""))
+                        + (f" (said: {'; '.join(sorted(details)).replace(str(data), '<data>')[:240]})" if details else ""))
         case.ok = reported and not any(e in ("cut", "hang") or e.startswith("a 5") and e != "a 503 answer"
                                          for e in endings)
     finally:
@@ -526,8 +527,9 @@ def jobs(quick: bool) -> dict[str, dict]:
         # 128x96, 12 tiles of 32x32: a few seconds of two workers' time
         "multi": {"scene": scene(128, 96, 1024 // k, 11), "tile_size": 32},
         # one tile that renders longer than three outages and the time between them take
-        "one-tile-long": {"scene": scene(128, 96, 3072 // k, 12), "tile_size": 128},
-        "multi-long": {"scene": scene(128, 96, 2048 // k, 13), "tile_size": 32},
+        # (1024 spp is the most a scene may ask: the longer jobs have more pixels)
+        "one-tile-long": {"scene": scene(256, 192, 1024 // k, 12), "tile_size": 256},
+        "multi-long": {"scene": scene(192, 144, 1024 // k, 13), "tile_size": 48},
     }
 
 
@@ -579,8 +581,8 @@ def measure(quick: bool = False, only: list[str] | None = None) -> tuple[str, in
     spp = {k: v["scene"]["sampling"]["spp"] for k, v in j.items()}
     text = (f"Each fault on a real `tessera serve --workers 2` (the renderer itself; default settings: 15 s leases, "
             f"2 s heartbeats, SQLite unless Redis is named), the job the classic scene at 128x96, uniform sampling: "
-            f"12 tiles of 32x32 at {spp['multi']} spp (the Redis 12-tile job {spp['multi-long']} spp), the one-tile "
-            f"job {spp['one-tile-long']} spp. \"Image identical\": image.png and image.exr have the sha256 of the same "
+            f"12 tiles of 32x32 at {spp['multi']} spp; the Redis jobs, which must outlast three outages, 192x144 in 12 "
+            f"tiles of 48x48 and 256x192 in one tile, at {spp['multi-long']} spp. \"Image identical\": image.png and image.exr have the sha256 of the same "
             f"job on an undisturbed SQLite service; seconds from the submit to `done` (for the corruption: the jobs, "
             f"the stop, the damage, the restart and every stream read). {os.cpu_count()} cores, load average "
             f"{os.getloadavg()[0]:.1f} at the end.\n\n" + _table(cases))
