@@ -43,7 +43,7 @@ def _blob() -> bytes:
     rng = np.random.default_rng(1)
     res = TileResult(t, rng.random((32, 32, 3), dtype=np.float32), np.full((32, 32), 4, np.int32),
                      np.zeros((32, 32), bool), {"camera": 4096, "shadow": 4096})
-    return tileblob.pack(res, 4)
+    return tileblob.pack(res)
 
 
 def overhead(queue, n: int, scene_mb: float = 0.0) -> dict[str, float]:
@@ -63,7 +63,7 @@ def overhead(queue, n: int, scene_mb: float = 0.0) -> dict[str, float]:
             break
         queue.heartbeat(lease.lease_id, 30)
         t2 = time.perf_counter()
-        queue.complete(lease.lease_id, blob, rays=8192, samples=4096, data={"max_samples": 4})
+        queue.complete(lease.lease_id, blob, rays=8192, samples=4096, data={"render_seconds": 0.0123, "batch": "bench:1"})
         t3 = time.perf_counter()
         lease_t.append(t1 - t0)
         hb_t.append(t2 - t1)

@@ -160,10 +160,10 @@ class Etas:
             limit_end = (job.limit_from or job.started_at or now) + float(limit)
             if job.stop_pass == 0:
                 limit_end = min(limit_end, now)
-        sampling = job.meta
-        return eta.progressive_job(batches, total, done, n, err, float(sampling.get("target_error", 0.0)),
-                                   int(sampling.get("max_spp") or 1 << 16), decay, now, limit_end,
-                                   tile_size=job.tile_size)
+        # (a job stored before jobs kept max_samples has it in its meta as max_spp)
+        max_samples = job.max_samples or int(job.meta.get("max_spp") or 1 << 16)
+        return eta.progressive_job(batches, total, done, n, err, float(job.meta.get("target_error", 0.0)),
+                                   max_samples, decay, now, limit_end, tile_size=job.tile_size)
 
     def progress(self, queue: QueueBackend, job: JobRecord, out: dict, films=None) -> dict:
         """Set `out`'s eta and eta_range (a job's public progress) from the estimate; return `out`."""

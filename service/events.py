@@ -132,12 +132,13 @@ class EventHub:
 def tile_arrays(blob: bytes) -> tuple[dict[str, Any], list[tuple[str, bytes]]]:
     """(geometry, [(section name, bytes)]) of a stored tile: RGBA8 sRGB, int32 LE samples, uint8 capped and, for a
     tile that carries one (progressive sampling), its float32 LE per-pixel error estimate."""
-    result, max_samples = tileblob.unpack(blob)
+    result = tileblob.unpack(blob)
     t = result.tile
     rgb8 = to_srgb8(result.rgb)
     rgba = np.concatenate([rgb8, np.full(rgb8.shape[:2] + (1,), 255, np.uint8)], axis=2)
+    # (the heatmap scale, max_samples, is the tile event's own: the job's, service/queue/base.py tile_event)
     geo = {"index": t.index, "x0": t.x0, "y0": t.y0, "x1": t.x1, "y1": t.y1, "width": t.width,
-           "height": t.height, "max_samples": max_samples}
+           "height": t.height}
     sections = [("rgba8", np.ascontiguousarray(rgba).tobytes()), ("samples_i32", result.samples.astype("<i4").tobytes()),
                 ("capped_u8", result.capped.astype(np.uint8).tobytes())]
     if result.error is not None:  # after the three older sections, so clients that know only those are unaffected

@@ -184,12 +184,13 @@ def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene", asse
                           f"{scene.image.height} image, more than the limit max_job_tiles={settings.max_job_tiles} "
                           f"(use tile_size {side} or more)"])
     job = dict(scene_json=canonical_json(scene), name=body.name, priority=body.priority,
-               width=scene.image.width, height=scene.image.height, tile_size=tile_size, tiles=tiles)
+               width=scene.image.width, height=scene.image.height, tile_size=tile_size, tiles=tiles,
+               max_samples=max_samples_per_pixel(scene.sampling))
     meta = {}
     if body.aovs or body.denoise:  # job options live in meta (service.rendering.job_options reads them)
         meta = {"aovs": True, **({"denoise": True} if body.denoise else {})}
     if passes:
-        meta.update(passes=True, target_error=scene.sampling.target_error, max_spp=scene.sampling.max_spp)
+        meta.update(passes=True, target_error=scene.sampling.target_error)
     if body.time_limit is not None:
         if scene.sampling.mode != "progressive":
             where = prefix[:-len(".scene")] + ".time_limit" if prefix.endswith("].scene") else "time_limit"

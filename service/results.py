@@ -67,15 +67,20 @@ def final_kinds(job: JobRecord) -> set[str]:
     return KINDS | (AOV_KINDS if opts["aovs"] else set()) | (RAW_KINDS if opts["denoise"] else set())
 
 
+def max_samples_of(job: JobRecord, film: Film, legacy: int = 0) -> int:
+    """Return the heatmap scale of `job`: its max_samples; for a job stored before jobs kept it, the scale its
+    tiles carry (`legacy`, tileblob.legacy_max_samples), else the most samples a pixel of `film` took."""
+    return job.max_samples or legacy or int(film.samples.max(initial=1))
+
+
 def assemble(queue: QueueBackend, job: JobRecord) -> tuple[Film, int]:
     """Return (film of the finished tiles, heatmap scale)."""
     film = Film(job.width, job.height)
-    top = 0
+    legacy = 0
     for _, blob in queue.tile_results(job.id):
-        result, max_samples = tileblob.unpack(blob)
-        film.add(result)
-        top = max(top, max_samples)
-    return film, top or int(film.samples.max(initial=1))
+        film.add(tileblob.unpack(blob))
+        legacy = max(legacy, tileblob.legacy_max_samples(blob))
+    return film, max_samples_of(job, film, legacy)
 
 
 def exr_bytes(rgb: np.ndarray, channels: dict[str, np.ndarray]) -> bytes:
@@ -201,9 +206,9 @@ def ensure_final(queue: QueueBackend, job: JobRecord, results_dir: Path, kinds=N
     _adopt_legacy_raw(d, kinds)
     if all((d / k).is_file() for k in kinds):
         return d
-    film, top = _final_film(queue, job, films)
+    film, max_samples = _final_film(queue, job, films)
     try:
-        return _write_finals(d, job, film, top, kinds)
+        return _write_finals(d, job, film, max_samples, kinds)
     except FileNotFoundError:
         if queue.get_job(job.id) is None:  # deleted meanwhile: its folder went with it
             raise ResultsGone(f"job {job.id} was deleted while its final images were written") from None
@@ -225,7 +230,7 @@ def _adopt_legacy_raw(d: Path, kinds: set[str]) -> None:
                 pass
 
 
-def _write_finals(d: Path, job: JobRecord, film: Film, top: int, kinds: set[str]) -> Path:
+def _write_finals(d: Path, job: JobRecord, film: Film, max_samples: int, kinds: set[str]) -> Path:
     # ensure_final's writing, under the job folder's lock
     d.mkdir(parents=True, exist_ok=True)
     with _locked(d):
@@ -237,11 +242,11 @@ def _write_finals(d: Path, job: JobRecord, film: Film, top: int, kinds: set[str]
             denoised = _denoised(d, film)
             if denoised is None:
                 denoised = outputs.denoise(film)
-                _write(d, "image.exr", render_kind(film, top, "image.exr", denoised))
+                _write(d, "image.exr", render_kind(film, max_samples, "image.exr", denoised))
                 if "image.exr" in missing:
                     missing.remove("image.exr")
         for kind in missing:
-            _write(d, kind, render_kind(film, top, kind, denoised))
+            _write(d, kind, render_kind(film, max_samples, kind, denoised))
     return d
 
 
@@ -252,21 +257,21 @@ def final_bytes(queue: QueueBackend, job: JobRecord, results_dir: Path, kind: st
     for name in (kind, *(old for old, new in LEGACY_RAW.items() if new == kind)):
         if (d / name).is_file():
             return (d / name).read_bytes()
-    film, top = _final_film(queue, job, films)
+    film, max_samples = _final_film(queue, job, films)
     denoised = None
     if job_options(job.meta)["denoise"] and _shows_denoised(kind):
         denoised = _denoised(d, film)
         if denoised is None:
             denoised = outputs.denoise(film)
-    return render_kind(film, top, kind, denoised)
+    return render_kind(film, max_samples, kind, denoised)
 
 
 def _final_film(queue: QueueBackend, job: JobRecord, films: "Films | None") -> tuple[Film, int]:
     # the complete film of a done job, or ResultsGone
-    film, top = films.film(queue, job) if films is not None else assemble(queue, job)
+    film, max_samples = films.film(queue, job) if films is not None else assemble(queue, job)
     if not film.done.all():
         raise ResultsGone(f"the tile results of job {job.id} are no longer stored; its images cannot be rebuilt")
-    return film, top
+    return film, max_samples
 
 
 def _denoised(d: Path, film: Film) -> np.ndarray | None:
@@ -334,7 +339,7 @@ class Films:
         entry = self._entry(job)
         with entry.lock:
             self._update(queue, job, entry)
-            return entry.film, entry.top or int(entry.film.samples.max(initial=1))
+            return entry.film, max_samples_of(job, entry.film, entry.legacy)
 
     def error_stats(self, queue: QueueBackend, job: JobRecord) -> dict[str, float] | None:
         """Return a progressive job's per-pixel error estimate over its rendered pixels: {mean, p95, at_target (the
@@ -385,12 +390,12 @@ class Films:
             cached = entry.encoded.get(kind)
             if cached is not None and cached[0] == entry.version:
                 return cached[1], n, True
-            top = entry.top or int(entry.film.samples.max(initial=1))
+            max_samples = max_samples_of(job, entry.film, entry.legacy)
             if kind.endswith(".exr"):
                 with self._exr:
-                    data = render_kind(entry.film, top, kind)
+                    data = render_kind(entry.film, max_samples, kind)
             else:
-                data = render_kind(entry.film, top, kind)
+                data = render_kind(entry.film, max_samples, kind)
             self.encodes += 1
             entry.encoded[kind] = (entry.version, data)
             return data, n, False
@@ -404,7 +409,7 @@ class _PartialEntry:
     def __init__(self, width: int, height: int):
         self.film = Film(width, height)
         self.pixels = width * height
-        self.top = 0
+        self.legacy = 0  # the heatmap scale tiles stored by an older version carry (max_samples_of)
         self.added: dict[int, int] = {}  # tile index -> the passes it had when put on the film
         self.version = 0  # how often the film changed (what the encodings are cached by)
         self.complete = False  # a done job's every tile is on the film: nothing more to read
@@ -416,13 +421,13 @@ class _PartialEntry:
 
     def add(self, index: int, blob: bytes, passes: int) -> None:
         # put one stored tile (after `passes` passes) on the film, over what it showed before
-        result, max_samples = tileblob.unpack(blob)
+        result = tileblob.unpack(blob)
         t = result.tile
         if result.error is not None and self.film.error is not None and index in self.added:
             self._decay(index, self.film.samples[t.y0:t.y1, t.x0:t.x1], self.film.error[t.y0:t.y1, t.x0:t.x1],
                         result.samples, result.error)
         self.film.add(result)
-        self.top = max(self.top, max_samples)
+        self.legacy = max(self.legacy, tileblob.legacy_max_samples(blob))
         self.added[index] = passes
         self.version += 1
         # images encoded from the film as it was are dropped: one per kind of the current state is kept (the error

@@ -4,7 +4,7 @@ Version 1 (magic ``TTR1``; written when a tile has nothing beyond the basics, so
 same bytes as before version 2 existed)::
 
     0   4  magic b"TTR1"
-    4  28  7 x uint32: index, x0, y0, x1, y1, max_samples (heatmap scale), stats_json_len
+    4  28  7 x uint32: index, x0, y0, x1, y1, 0, stats_json_len
     32  S  stats JSON (utf-8)
     ..     rgb     float32 (h, w, 3) linear radiance, row-major, top row first
     ..     samples int32   (h, w) camera rays per pixel
@@ -17,7 +17,9 @@ JSON starts at byte 36) and, after ``capped``, the optional sections the flags a
     flags & 2  albedo  float32 (h, w, 3), N float32 (h, w, 3), Z float32 (h, w), id int32 (h, w):
                the first-hit AOVs (renderer.wavefront.AOV_CHANNELS)
 
-Both versions are read by :func:`unpack`.
+Both versions are read by :func:`unpack`.  The sixth header word is 0: the heatmap scale is the job's
+(``JobRecord.max_samples``), stored once with it; blobs written before that carry it there
+(:func:`legacy_max_samples`, what a job stored then is drawn with).
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ HAS_ERROR, HAS_AOVS = 1, 2
 AOV_LAYOUT = (("albedo", "<f4", 3), ("N", "<f4", 3), ("Z", "<f4", 0), ("id", "<i4", 0))
 
 
-def pack(result: TileResult, max_samples: int = 0) -> bytes:
+def pack(result: TileResult) -> bytes:
     """Return the stored bytes of one tile result (version 1 unless it carries an error estimate or AOVs)."""
     t = result.tile
     stats = json.dumps({k: int(v) for k, v in (result.stats or {}).items()}, separators=(",", ":")).encode()
@@ -64,23 +66,28 @@ def pack(result: TileResult, max_samples: int = 0) -> bytes:
             extra.append(a.tobytes())
         flags |= HAS_AOVS
     if flags:
-        head = _HEAD2.pack(MAGIC2, t.index, t.x0, t.y0, t.x1, t.y1, int(max_samples), len(stats), flags)
+        head = _HEAD2.pack(MAGIC2, t.index, t.x0, t.y0, t.x1, t.y1, 0, len(stats), flags)
     else:
-        head = _HEAD.pack(MAGIC, t.index, t.x0, t.y0, t.x1, t.y1, int(max_samples), len(stats))
+        head = _HEAD.pack(MAGIC, t.index, t.x0, t.y0, t.x1, t.y1, 0, len(stats))
     return b"".join((head, stats, rgb.tobytes(), samples.tobytes(), capped.tobytes(), *extra))
 
 
-def unpack(blob: bytes) -> tuple[TileResult, int]:
-    """Return (TileResult, max_samples) for a packed tile of either version.
+def legacy_max_samples(blob: bytes) -> int:
+    """Return the heatmap scale a blob written before jobs kept it carries (0 in the blobs written now)."""
+    return _HEAD.unpack_from(blob, 0)[6] if bytes(blob[:4]) in (MAGIC, MAGIC2) else 0
+
+
+def unpack(blob: bytes) -> TileResult:
+    """Return the TileResult of a packed tile of either version.
 
     The result's ``error`` is (h, w) float32 or None; its ``aovs`` None or a dict of ``albedo``, ``N``
     (h, w, 3) float32, ``Z`` (h, w) float32 and ``id`` (h, w) int32."""
     magic = bytes(blob[:4])
     if magic == MAGIC:
-        _, index, x0, y0, x1, y1, max_samples, slen = _HEAD.unpack_from(blob, 0)
+        _, index, x0, y0, x1, y1, _, slen = _HEAD.unpack_from(blob, 0)
         flags, off = 0, _HEAD.size
     elif magic == MAGIC2:
-        _, index, x0, y0, x1, y1, max_samples, slen, flags = _HEAD2.unpack_from(blob, 0)
+        _, index, x0, y0, x1, y1, _, slen, flags = _HEAD2.unpack_from(blob, 0)
         off = _HEAD2.size
     else:
         raise ValueError("not a tile result blob")
@@ -105,4 +112,4 @@ def unpack(blob: bytes) -> tuple[TileResult, int]:
             a = np.frombuffer(blob, dtype, n, off)
             aovs[name] = a.reshape((h, w, c) if c else (h, w)).astype(np.dtype(dtype).newbyteorder("="))
             off += n * 4
-    return TileResult(tile, rgb, samples, capped, stats, error=error, aovs=aovs), max_samples
+    return TileResult(tile, rgb, samples, capped, stats, error=error, aovs=aovs)

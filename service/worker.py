@@ -494,23 +494,22 @@ class Worker:
                 if passes:
                     from renderer.progressive import pack_state
 
-                    max_samples = self._scenes[job_id].sampling.max_spp
-                    item = TileDone(x.lease_id, tileblob.pack(got.result, max_samples), ray_count(got.result.stats),
+                    item = TileDone(x.lease_id, tileblob.pack(got.result), ray_count(got.result.stats),
                                     got.new_samples, None, pack_state(got.state), got.more)
                     if x.pass_no > 0:
                         work = self._pass_work.setdefault(job_id, {}).setdefault(x.pass_no, [0, 0])
                         work[0] += 1
                         work[1] += got.new_samples
                 else:
-                    result, max_samples = got
-                    item = TileDone(x.lease_id, tileblob.pack(result, max_samples), ray_count(result.stats),
+                    result, _ = got  # (the heatmap scale is the job's: JobRecord.max_samples)
+                    item = TileDone(x.lease_id, tileblob.pack(result), ray_count(result.stats),
                                     int(result.samples.sum()))
             except Exception as exc:
                 self._failed(x, exc)
                 continue
             # render_seconds is the batch's time over its tiles: the batch key lets the ETA (service/eta.py) measure
             # whole batches, the unit that was timed
-            item.data = {"max_samples": int(max_samples), "render_seconds": round(seconds, 4),
+            item.data = {"render_seconds": round(seconds, 4),
                          "batch": f"{self.worker_id}:{self.batches_rendered}"}
             items.append(item)
             kept.append(x)

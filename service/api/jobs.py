@@ -15,6 +15,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
 
 from renderer.scene import SceneError, canonical_json, parse_scene
+from renderer.stats import max_samples_per_pixel
 
 from .. import results, stagelog
 from ..deps import (MAX_INT, BodyError, get_queue, get_settings, job_public, limit_response, problems_response,
@@ -202,11 +203,11 @@ async def continue_job(job_id: str, request: Request, settings: Settings = Depen
         return problems_response(problems)
     meta = {k: v for k, v in job.meta.items() if k != "time_limit"}
     meta["target_error"] = scene.sampling.target_error
-    meta["max_spp"] = scene.sampling.max_spp
     if body.time_limit is not None:
         meta["time_limit"] = body.time_limit
     try:
-        job = await run_in_threadpool(queue.continue_job, job_id, canonical_json(scene), meta, total_limits(settings))
+        job = await run_in_threadpool(queue.continue_job, job_id, canonical_json(scene), meta, total_limits(settings),
+                                      max_samples_per_pixel(scene.sampling))
     except QueueFull as exc:
         return limit_response(429, exc.limit, str(exc))
     if job is None:  # it changed meanwhile, or (Redis) its tiles' states expired

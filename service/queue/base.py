@@ -99,6 +99,9 @@ class JobRecord:
     passes: int = 0  # passes started over the frame: 1 + the highest pass any tile has completed
     stop_pass: int | None = None  # 0 once its time limit has run out: no refinement pass starts after that
     limit_from: float | None = None  # when the time limit started counting (the start, or the last continue)
+    # the most camera samples a pixel of the job can take (renderer.stats.max_samples_per_pixel of its scene's
+    # sampling; the heatmap's scale): set at create_job and continue_job, 0 for a job stored without it
+    max_samples: int = 0
     # The scene is not part of the record: every status poll and job list reads records, and a scene with
     # large inline meshes is megabytes of JSON.  QueueBackend.get_scene_json reads it, as Lease.scene_json does.
 
@@ -223,7 +226,8 @@ _READ.update(id=_text, name=_text, status=_text, priority=_number(int), seq=_num
              created_at=_number(float), started_at=_number(float), finished_at=_number(float), width=_number(int),
              height=_number(int), tile_size=_number(int), tiles_total=_number(int), tiles_done=_number(int, 0),
              rays=_number(int, 0), samples=_number(int, 0), error=_text, batch_id=_text, meta=_meta,
-             revision=_number(int, 0), passes=_number(int, 0), stop_pass=_number(int), limit_from=_number(float))
+             revision=_number(int, 0), passes=_number(int, 0), stop_pass=_number(int), limit_from=_number(float),
+             max_samples=_number(int, 0))
 JOB_FIELDS = tuple(f.name for f in dataclasses.fields(JobRecord))
 assert set(_READ) == set(JOB_FIELDS), "every JobRecord field needs its reader in _READ"
 
@@ -237,10 +241,11 @@ def job_record(values) -> JobRecord | None:
 
 
 def new_job(job_id: str, *, name: str | None, priority: int, seq: int, created_at: float, width: int, height: int,
-            tile_size: int, tiles_total: int, batch_id: str | None, meta: dict | None) -> JobRecord:
+            tile_size: int, tiles_total: int, batch_id: str | None, meta: dict | None,
+            max_samples: int = 0) -> JobRecord:
     """Return the record of a job just created (queued, nothing done)."""
     return JobRecord(job_id, name, "queued", priority, seq, created_at, None, None, width, height, tile_size,
-                     tiles_total, 0, 0, 0, None, batch_id, dict(meta or {}))
+                     tiles_total, 0, 0, 0, None, batch_id, dict(meta or {}), max_samples=int(max_samples))
 
 
 def queued_event(tiles_total: int) -> dict[str, Any]:
@@ -262,18 +267,20 @@ def final_event(status: str, error: str | None, tiles_done: int, tiles_total: in
 
 
 # The fields of a ``tile`` event in order (the Redis script formats them in this order), then the worker's
-# `data` (TileDone.data)
+# `data` (TileDone.data).  max_samples is the job's (JobRecord.max_samples), what a stream client scales the
+# tile's heatmap by.
 TILE_EVENT_FIELDS = ("index", "x0", "y0", "x1", "y1", "attempts", "rays", "samples", "tiles_done", "tiles_total",
-                     "job_rays", "job_samples", "elapsed", "pass", "more")
+                     "job_rays", "job_samples", "elapsed", "pass", "more", "max_samples")
 
 
 def tile_event(index: int, x0: int, y0: int, x1: int, y1: int, attempts: int, rays: int, samples: int, done: int,
                total: int, job_rays: int, job_samples: int, elapsed: float, pass_no: int, more: bool,
-               data: dict | None) -> dict[str, Any]:
+               max_samples: int, data: dict | None) -> dict[str, Any]:
     """Return the data of a ``tile`` event: TILE_EVENT_FIELDS (`elapsed`: seconds since the job started, to 0.1 ms),
     then `data`."""
     ev = dict(zip(TILE_EVENT_FIELDS, (index, x0, y0, x1, y1, attempts, rays, samples, done, total, job_rays,
-                                      job_samples, round(elapsed, 4), pass_no, bool(more)), strict=True))
+                                      job_samples, round(elapsed, 4), pass_no, bool(more), int(max_samples)),
+                  strict=True))
     ev.update(data or {})
     return ev
 
@@ -382,8 +389,10 @@ class QueueBackend(ABC):
         batch_id: str | None = None,
         meta: dict | None = None,
         limits: dict[str, int] | None = None,
+        max_samples: int = 0,
     ) -> JobRecord:
-        """Store a queued job; raise QueueFull if `limits` (max_queued_jobs, max_queued_pixels) would be exceeded."""
+        """Store a queued job (`max_samples`: JobRecord.max_samples); raise QueueFull if `limits` (max_queued_jobs,
+        max_queued_pixels) would be exceeded."""
 
     @abstractmethod
     def get_job(self, job_id: str) -> JobRecord | None: ...
@@ -460,10 +469,11 @@ class QueueBackend(ABC):
                  state: bytes | None = None, more: bool = False) -> Completion: ...
 
     @abstractmethod
-    def continue_job(self, job_id: str, scene_json: str, meta: dict, limits: dict[str, int] | None = None) -> JobRecord | None:
-        """Refine a done job further: store its new scene (revision + 1) and `meta`, and re-queue every tile for its
-        next pass from its stored state; return the record, or None when the job is not a done job of passes.
-        Raises QueueFull as create_job does."""
+    def continue_job(self, job_id: str, scene_json: str, meta: dict, limits: dict[str, int] | None = None,
+                     max_samples: int | None = None) -> JobRecord | None:
+        """Refine a done job further: store its new scene (revision + 1), `meta` and (given) its new `max_samples`,
+        and re-queue every tile for its next pass from its stored state; return the record, or None when the job
+        is not a done job of passes.  Raises QueueFull as create_job does."""
 
     @abstractmethod
     def tile_state(self, job_id: str, index: int) -> bytes | None:

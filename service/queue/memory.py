@@ -96,7 +96,7 @@ class MemoryQueue(QueueBackend):
 
     # ------------------------------------------------------------ jobs
     def create_job(self, job_id, *, scene_json, name, priority, width, height, tile_size, tiles,
-                   batch_id=None, meta=None, limits=None) -> JobRecord:
+                   batch_id=None, meta=None, limits=None, max_samples=0) -> JobRecord:
         t = now()
         with self._lock:
             if limits:
@@ -110,7 +110,8 @@ class MemoryQueue(QueueBackend):
                                     f"adds {width * height} (limit max_queued_pixels={limits['max_queued_pixels']}); retry later")
             seq = next(self._seq)
             job = new_job(job_id, name=name, priority=priority, seq=seq, created_at=t, width=width, height=height,
-                          tile_size=tile_size, tiles_total=len(tiles), batch_id=batch_id, meta=meta)
+                          tile_size=tile_size, tiles_total=len(tiles), batch_id=batch_id, meta=meta,
+                          max_samples=max_samples)
             self._jobs[job_id] = job
             self._scenes[job_id] = scene_json
             self._tiles[job_id] = [_Tile(job_id, d, priority, seq) for d in tiles]
@@ -269,13 +270,14 @@ class MemoryQueue(QueueBackend):
                 job.tiles_done += 1
             self._event(job.id, "tile", tile_event(x.idx, x.x0, x.y0, x.x1, x.y1, attempts, rays, samples,
                                                    job.tiles_done, job.tiles_total, job.rays, job.samples,
-                                                   t - (job.started_at or t), done_pass, again, data), t)
+                                                   t - (job.started_at or t), done_pass, again, job.max_samples,
+                                                   data), t)
             finished = job.tiles_done >= job.tiles_total
             if finished:
                 self._finish(job.id, "done", None, t)
             return Completion(True, finished)
 
-    def continue_job(self, job_id, scene_json, meta, limits=None):
+    def continue_job(self, job_id, scene_json, meta, limits=None, max_samples=None):
         t = now()
         with self._lock:
             job = self._jobs.get(job_id)
@@ -288,6 +290,8 @@ class MemoryQueue(QueueBackend):
                                     f"(limit max_queued_jobs={limits['max_queued_jobs']}); retry later")
             self._scenes[job_id] = scene_json
             job.meta = dict(meta)
+            if max_samples is not None:
+                job.max_samples = int(max_samples)
             job.revision += 1
             job.status, job.finished_at, job.error = "running", None, None
             job.tiles_done, job.stop_pass, job.limit_from = 0, None, t

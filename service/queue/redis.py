@@ -309,10 +309,10 @@ if max_jobs > 0 and n + 1 > max_jobs then return {'max_queued_jobs', n} end
 if max_px > 0 and px + w * h > max_px then return {'max_queued_pixels', px} end
 local t = now()
 local seq = redis.call('INCR', P .. 'seq')
-local ntiles = (#ARGV - 14) / 5
+local ntiles = (#ARGV - 15) / 5
 redis.call('HSET', jk, 'id', job_id, 'status', 'queued', 'priority', prio, 'seq', seq, 'created_at', F(t),
   'width', w, 'height', h, 'tile_size', ts, 'tiles_total', ntiles, 'tiles_done', 0, 'rays', 0, 'samples', 0,
-  'scene_json', ARGV[5], 'meta', ARGV[12], 'next_event', 0, 'queued', ntiles)
+  'scene_json', ARGV[5], 'meta', ARGV[12], 'next_event', 0, 'queued', ntiles, 'max_samples', ARGV[15])
 if ARGV[6] ~= '' then redis.call('HSET', jk, 'name', string.sub(ARGV[6], 2)) end
 if ARGV[11] ~= '' then
   redis.call('HSET', jk, 'batch_id', ARGV[11])
@@ -330,7 +330,7 @@ if ntiles > 0 then
   end
   local tk = P .. 'tiles:' .. job_id
   for k = 0, ntiles - 1 do
-    local b = 15 + k * 5
+    local b = 16 + k * 5
     local idx = ARGV[b]
     local eid = redis.call('XADD', qk, '*', 'j', job_id, 'i', idx)
     redis.call('HSET', tk, idx, cjson.encode({s = 'queued', a = 0, x0 = tonumber(ARGV[b + 1]),
@@ -504,7 +504,8 @@ if x.eid then  -- the first pass: its stream entry is done with
 end
 local jr = redis.call('HINCRBY', jk, 'rays', rays)
 local js = redis.call('HINCRBY', jk, 'samples', samples)
-local h = redis.call('HMGET', jk, 'tiles_total', 'started_at', 'meta', 'stop_pass', 'limit_from', 'passes')
+local h = redis.call('HMGET', jk, 'tiles_total', 'started_at', 'meta', 'stop_pass', 'limit_from', 'passes',
+  'max_samples')
 if tonumber(h[6] or '0') < done_pass + 1 then redis.call('HSET', jk, 'passes', done_pass + 1) end
 local total = tonumber(h[1])
 local started = tonumber(h[2] or F(t))
@@ -549,7 +550,7 @@ redis.call('ZREMRANGEBYSCORE', P .. 'donet', '-inf', F(t - 3600))
 -- base.tile_event's JSON: its TILE_EVENT_FIELDS in their order (the format is made from them, _tile_event_format)
 local data = string.format('__TILE_EVENT_FORMAT__',
   tonumber(idx), x.x0, x.y0, x.x1, x.y1, attempts, rays, samples, done, total, jr, js, t - started, done_pass,
-  again and 'true' or 'false')
+  again and 'true' or 'false', tonumber(h[7] or '0'))
 if ARGV[8] ~= '' then data = data .. ',' .. ARGV[8] end
 event(job_id, 'tile', data .. '}', t)
 local finished = 0
@@ -623,7 +624,8 @@ if finish(ARGV[4], st, err, now()) then return 1 end
 return 0
 """
 
-# Re-queue every tile of a done job of passes for its next pass: ARGV job id, scene JSON, meta JSON, max live jobs.
+# Re-queue every tile of a done job of passes for its next pass: ARGV job id, scene JSON, meta JSON, max live jobs,
+# the new max_samples ('' keeps it).
 _CONTINUE = _LIB + r"""
 local job_id = ARGV[4]
 local jk = P .. 'job:' .. job_id
@@ -644,6 +646,7 @@ redis.call('SREM', P .. 'finalize', job_id)
 local rev = redis.call('HINCRBY', jk, 'revision', 1)
 redis.call('HSET', jk, 'status', 'running', 'scene_json', ARGV[5], 'meta', ARGV[6], 'tiles_done', 0,
   'limit_from', F(t), 'queued', tonumber(h[6]))
+if ARGV[8] ~= '' then redis.call('HSET', jk, 'max_samples', ARGV[8]) end
 redis.call('HDEL', jk, 'finished_at', 'stop_pass', 'error')
 redis.call('ZREM', P .. 'st:done', job_id)
 redis.call('ZADD', P .. 'st:running', h[3], job_id)
@@ -815,10 +818,10 @@ class RedisQueue(QueueBackend):
 
     # ------------------------------------------------------------ jobs
     def create_job(self, job_id, *, scene_json, name, priority, width, height, tile_size, tiles,
-                   batch_id=None, meta=None, limits=None) -> JobRecord:
+                   batch_id=None, meta=None, limits=None, max_samples=0) -> JobRecord:
         limits = limits or {}
         res = self._create(args=self._create_args(job_id, scene_json, name, priority, width, height, tile_size, tiles,
-                                                  batch_id, meta, limits))
+                                                  batch_id, meta, limits, max_samples))
         kind = res[0].decode()
         if kind == "max_queued_jobs":
             raise QueueFull("max_queued_jobs", f"the queue is full: {res[1]} jobs queued or running "
@@ -829,13 +832,13 @@ class RedisQueue(QueueBackend):
         return self.get_job(job_id)
 
     def _create_args(self, job_id, scene_json, name, priority, width, height, tile_size, tiles, batch_id, meta,
-                     limits) -> list:
+                     limits, max_samples=0) -> list:
         flat: list = []
         for d in tiles:
             flat += [d["index"], d["x0"], d["y0"], d["x1"], d["y1"]]
         return self._args(job_id, scene_json, "" if name is None else "=" + name, int(priority), width, height,
                           tile_size, batch_id or "", json.dumps(meta or {}), limits.get("max_queued_jobs", 0),
-                          limits.get("max_queued_pixels", 0), *flat)
+                          limits.get("max_queued_pixels", 0), int(max_samples), *flat)
 
     def create_batch_jobs(self, batch_id, jobs, meta=None, limits=None) -> list[str]:
         """All jobs and the batch in one MULTI/EXEC, after checking the limits under WATCH (retried if another
@@ -861,7 +864,8 @@ class RedisQueue(QueueBackend):
                     for job_id, k in jobs:
                         self._create(args=self._create_args(job_id, k["scene_json"], k["name"], k["priority"],
                                                             k["width"], k["height"], k["tile_size"], k["tiles"],
-                                                            batch_id, k.get("meta"), {}), client=pipe)
+                                                            batch_id, k.get("meta"), {}, k.get("max_samples", 0)),
+                                     client=pipe)
                     pipe.hset(self._k("batch", batch_id), mapping={
                         "created_at": repr(time.time()), "job_ids": json.dumps(ids), "meta": json.dumps(meta or {})})
                     pipe.execute()
@@ -1001,9 +1005,10 @@ class RedisQueue(QueueBackend):
             self._complete(args=self._complete_args(it), client=pipe)
         return [Completion(bool(ok), bool(finished)) for ok, finished in pipe.execute()]
 
-    def continue_job(self, job_id, scene_json, meta, limits=None):
+    def continue_job(self, job_id, scene_json, meta, limits=None, max_samples=None):
         limits = limits or {}
-        res = self._continue(args=self._args(job_id, scene_json, json.dumps(meta), int(limits.get("max_queued_jobs", 0))))
+        res = self._continue(args=self._args(job_id, scene_json, json.dumps(meta), int(limits.get("max_queued_jobs", 0)),
+                                             "" if max_samples is None else int(max_samples)))
         kind = res[0].decode()
         if kind == "max_queued_jobs":
             raise QueueFull("max_queued_jobs", f"the queue is full: {res[1]} jobs queued or running "

@@ -71,7 +71,8 @@ CREATE TABLE IF NOT EXISTS jobs (
     revision INTEGER NOT NULL DEFAULT 0,
     passes INTEGER NOT NULL DEFAULT 0,
     stop_pass INTEGER,
-    limit_from REAL
+    limit_from REAL,
+    max_samples INTEGER NOT NULL DEFAULT 0
 );
 CREATE INDEX IF NOT EXISTS jobs_status ON jobs(status, seq);
 CREATE INDEX IF NOT EXISTS jobs_batch ON jobs(batch_id);
@@ -139,7 +140,7 @@ SCHEMA += HEARD_TABLE + ";\n"
 # Columns added since the first stores: an older store gets them (with their defaults) when it is opened.
 MIGRATIONS = (("jobs", "revision", "INTEGER NOT NULL DEFAULT 0"), ("jobs", "passes", "INTEGER NOT NULL DEFAULT 0"),
               ("jobs", "stop_pass", "INTEGER"), ("jobs", "limit_from", "REAL"),
-              ("tiles", "pass", "INTEGER NOT NULL DEFAULT 0"))
+              ("tiles", "pass", "INTEGER NOT NULL DEFAULT 0"), ("jobs", "max_samples", "INTEGER NOT NULL DEFAULT 0"))
 INDEXES = """
 DROP INDEX IF EXISTS tiles_pick;
 CREATE INDEX IF NOT EXISTS tiles_next ON tiles(priority DESC, job_seq, pass, idx) WHERE state IN ('queued', 'leased');
@@ -166,6 +167,22 @@ _SCENE_OF_JOB = ("SELECT COALESCE(s.scene_json, j.scene_json) FROM jobs j LEFT J
 
 def _job(row: sqlite3.Row | tuple | None) -> JobRecord | None:
     return None if row is None else job_record(tuple(row))
+
+
+def _fill_max_samples(db: sqlite3.Connection) -> None:
+    # the jobs of a store made before jobs kept max_samples get it from their scene's sampling, as create_job's
+    # callers compute it; a scene this version cannot read keeps 0 (its images take the scale its tiles carry)
+    from renderer.scene import Sampling
+    from renderer.stats import max_samples_per_pixel
+
+    rows = db.execute("SELECT j.id, json_extract(COALESCE(s.scene_json, j.scene_json), '$.sampling') FROM jobs j "
+                      "LEFT JOIN scenes s ON s.job_id = j.id").fetchall()
+    for job_id, sampling in rows:
+        try:
+            n = max_samples_per_pixel(Sampling.model_validate(json.loads(sampling or "{}")))
+        except (ValueError, TypeError):
+            continue
+        db.execute("UPDATE jobs SET max_samples = ? WHERE id = ?", (n, job_id))
 
 
 class SQLiteQueue(QueueBackend):
@@ -205,6 +222,8 @@ class SQLiteQueue(QueueBackend):
             for table, column, decl in MIGRATIONS:
                 if column not in {r[1] for r in db.execute(f"PRAGMA table_info({table})")}:
                     db.execute(f"ALTER TABLE {table} ADD COLUMN {column} {decl}")
+                    if (table, column) == ("jobs", "max_samples"):
+                        _fill_max_samples(db)
             db.executescript(INDEXES)
         except sqlite3.OperationalError:
             if not exists:
@@ -417,11 +436,13 @@ class SQLiteQueue(QueueBackend):
                             f"adds {pixels} (limit max_queued_pixels={limits['max_queued_pixels']}); retry later")
 
     def _insert_job(self, db: sqlite3.Connection, t: float, job_id, *, scene_json, name, priority, width, height,
-                    tile_size, tiles, batch_id=None, meta=None) -> None:
+                    tile_size, tiles, batch_id=None, meta=None, max_samples=0) -> None:
         (seq,) = db.execute(
             "INSERT INTO jobs (id, name, status, priority, created_at, width, height, tile_size, tiles_total, "
-            "batch_id, scene_json, meta) VALUES (?, ?, 'queued', ?, ?, ?, ?, ?, ?, ?, '', ?) RETURNING seq",
-            (job_id, name, priority, t, width, height, tile_size, len(tiles), batch_id, json.dumps(meta or {})),
+            "batch_id, scene_json, meta, max_samples) VALUES (?, ?, 'queued', ?, ?, ?, ?, ?, ?, ?, '', ?, ?) "
+            "RETURNING seq",
+            (job_id, name, priority, t, width, height, tile_size, len(tiles), batch_id, json.dumps(meta or {}),
+             int(max_samples)),
         ).fetchone()
         db.execute("INSERT INTO scenes (job_id, scene_json) VALUES (?, ?)", (job_id, scene_json))
         db.executemany(
@@ -434,12 +455,13 @@ class SQLiteQueue(QueueBackend):
             self._finish_job(db, job_id, "done", None, t)
 
     def create_job(self, job_id, *, scene_json, name, priority, width, height, tile_size, tiles,
-                   batch_id=None, meta=None, limits=None) -> JobRecord:
+                   batch_id=None, meta=None, limits=None, max_samples=0) -> JobRecord:
         t = now()
         with self._tx() as db:
             self._check_limits(db, limits, 1, width * height, "job")
             self._insert_job(db, t, job_id, scene_json=scene_json, name=name, priority=priority, width=width,
-                             height=height, tile_size=tile_size, tiles=tiles, batch_id=batch_id, meta=meta)
+                             height=height, tile_size=tile_size, tiles=tiles, batch_id=batch_id, meta=meta,
+                             max_samples=max_samples)
         return self.get_job(job_id)
 
     def create_batch_jobs(self, batch_id, jobs, meta=None, limits=None) -> list[str]:
@@ -619,9 +641,9 @@ class SQLiteQueue(QueueBackend):
         db.execute("INSERT OR REPLACE INTO results (job_id, idx, data) VALUES (?, ?, ?)", (job_id, idx, it.result))
         if it.state is not None:
             db.execute("INSERT OR REPLACE INTO states (job_id, idx, data) VALUES (?, ?, ?)", (job_id, idx, it.state))
-        jr, js, started, meta, stop, limit_from = db.execute(
+        jr, js, started, meta, stop, limit_from, max_samples = db.execute(
             "UPDATE jobs SET rays = rays + ?, samples = samples + ?, passes = MAX(passes, ?) WHERE id = ? "
-            "RETURNING rays, samples, started_at, meta, stop_pass, limit_from",
+            "RETURNING rays, samples, started_at, meta, stop_pass, limit_from, max_samples",
             (it.rays, it.samples, done_pass + 1, job_id),
         ).fetchone()
         limit = json.loads(meta or "{}").get("time_limit")
@@ -644,13 +666,13 @@ class SQLiteQueue(QueueBackend):
             (dropped + (not again), job_id)).fetchone()
         self._event(db, job_id, "tile", tile_event(idx, row[2], row[3], row[4], row[5], row[6], it.rays, it.samples,
                                                    done, total, jr, js, t - (started or t), done_pass, again,
-                                                   it.data), t)
+                                                   max_samples, it.data), t)
         finished = done >= total
         if finished:
             self._finish_job(db, job_id, "done", None, t)
         return Completion(True, finished)
 
-    def continue_job(self, job_id, scene_json, meta, limits=None):
+    def continue_job(self, job_id, scene_json, meta, limits=None, max_samples=None):
         t = now()
         with self._tx() as db:
             row = db.execute("SELECT status, meta, width, height FROM jobs WHERE id = ?", (job_id,)).fetchone()
@@ -660,8 +682,9 @@ class SQLiteQueue(QueueBackend):
             db.execute("INSERT OR REPLACE INTO scenes (job_id, scene_json) VALUES (?, ?)", (job_id, scene_json))
             (rev,) = db.execute(
                 "UPDATE jobs SET status = 'running', finished_at = NULL, error = NULL, meta = ?, revision = revision + 1, "
-                "tiles_done = 0, stop_pass = NULL, limit_from = ?, scene_json = '' WHERE id = ? RETURNING revision",
-                (json.dumps(meta), t, job_id)).fetchone()
+                "tiles_done = 0, stop_pass = NULL, limit_from = ?, scene_json = '', max_samples = COALESCE(?, max_samples) "
+                "WHERE id = ? RETURNING revision",
+                (json.dumps(meta), t, max_samples, job_id)).fetchone()
             db.execute("UPDATE tiles SET state = 'queued', pass = pass + 1, attempts = 0, lease_id = NULL, "
                        "lease_owner = NULL, lease_expires = NULL WHERE job_id = ?", (job_id,))
             self._event(db, job_id, "state", running_event(rev), t)

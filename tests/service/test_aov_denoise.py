@@ -5,6 +5,7 @@ and the denoise.  In-process (TestClient + a Worker thread on the real renderer)
 from __future__ import annotations
 
 import io
+import struct
 import threading
 import time
 
@@ -233,16 +234,20 @@ def test_tile_blobs_carry_error_and_aovs_and_plain_ones_keep_the_first_format():
     samples = np.full((4, 8), 5, np.int32)
     capped = rng.random((4, 8)) < 0.5
     plain = TileResult(tile, rgb, samples, capped, {"camera": 160})
-    blob = tileblob.pack(plain, 9)
+    blob = tileblob.pack(plain)
     assert blob[:4] == b"TTR1" and len(blob) == 32 + len(b'{"camera":160}') + 4 * 8 * 17  # the layout of old blobs
-    back, top = tileblob.unpack(blob)
-    assert top == 9 and back.error is None and back.aovs is None and np.array_equal(back.rgb, rgb)
+    back = tileblob.unpack(blob)
+    assert back.error is None and back.aovs is None and np.array_equal(back.rgb, rgb)
+    # the heatmap scale is the job's now (0 in the blob); a blob of an older version carries its own, still read
+    assert tileblob.legacy_max_samples(blob) == 0
+    old = blob[:24] + struct.pack("<I", 9) + blob[28:]
+    assert tileblob.legacy_max_samples(old) == 9 and np.array_equal(tileblob.unpack(old).samples, samples)
     aovs = {"albedo": rng.random((4, 8, 3)), "N": rng.random((4, 8, 3)), "Z": rng.random((4, 8)) + 1,
             "id": rng.integers(-1, 3, (4, 8))}
     error = rng.random((4, 8), dtype=np.float32)
     full = TileResult(tile, rgb, samples, capped, {"camera": 160}, error=error, aovs=aovs)
-    back, top = tileblob.unpack(tileblob.pack(full, 9))
-    assert tileblob.pack(full, 9)[:4] == b"TTR2" and top == 9
+    back = tileblob.unpack(tileblob.pack(full))
+    assert tileblob.pack(full)[:4] == b"TTR2" and tileblob.legacy_max_samples(tileblob.pack(full)) == 0
     assert np.array_equal(back.rgb, rgb) and np.array_equal(back.capped, capped) and np.array_equal(back.error, error)
     assert back.aovs["id"].dtype == np.int32 and np.array_equal(back.aovs["id"], aovs["id"])
     np.testing.assert_allclose(back.aovs["N"], aovs["N"], rtol=1e-7)

@@ -35,7 +35,7 @@ def _render_job(tmp_path, backend: str, scene: dict, tile_size: int, job: dict |
         film, top = results.assemble(q, job)
         events = [e for e in q.events(jid, 0, 10000) if e.kind == "tile"]
         assert sorted(e.data["index"] for e in events) == list(range(job.tiles_total))  # each tile once
-        tiles = {i: tileblob.unpack(b)[0] for i, b in q.tile_results(jid)}
+        tiles = {i: tileblob.unpack(b) for i, b in q.tile_results(jid)}
     return film, top, w, tiles
 
 

@@ -308,6 +308,6 @@ def test_job_rays_are_the_renderers_ray_count(server_factory):
     db = sqlite3.connect(srv.data_dir / "tessera.db")
     blobs = [bytes(b) for (b,) in db.execute("SELECT data FROM results WHERE job_id = ?", (jid,))]
     db.close()
-    stats = [tileblob.unpack(b)[0].stats for b in blobs]
+    stats = [tileblob.unpack(b).stats for b in blobs]
     assert any(set(s) - set(RAY_KINDS) for s in stats)  # the tiles do carry counters that are not rays
     assert job["progress"]["rays"] == sum(ray_count(s) for s in stats) > 0

@@ -31,7 +31,7 @@ def _store_tile(q: MemoryQueue, rng) -> None:
     h, w = tile.height, tile.width
     result = TileResult(tile, rng.random((h, w, 3), dtype=np.float32), rng.integers(1, 17, (h, w)).astype(np.int32),
                         rng.random((h, w)) < 0.1, {"camera": h * w})
-    assert q.complete(lease.lease_id, tileblob.pack(result, 16), rays=h * w, samples=h * w).accepted
+    assert q.complete(lease.lease_id, tileblob.pack(result), rays=h * w, samples=h * w).accepted
 
 
 def _decoded(data: bytes, suffix: str) -> np.ndarray:

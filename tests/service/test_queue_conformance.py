@@ -399,24 +399,26 @@ def test_limits(q):
 
 def test_events_follow_and_changed_jobs(q):
     g0 = q.last_gid()
-    make(q, "a", 1)
+    make(q, "a", 1, max_samples=4)
     make(q, "b", 1)
     jobs, g1 = q.changed_jobs(g0)
     assert jobs == ["a", "b"] and g1 > g0 and q.last_gid() == g1
     assert q.changed_jobs(g1) == ([], g1)
     l = q.lease("w", 30)
-    q.complete(l.lease_id, b"x", rays=1, samples=1, data={"max_samples": 4})
+    q.complete(l.lease_id, b"x", rays=1, samples=1, data={"render_seconds": 0.5})
     jobs, g2 = q.changed_jobs(g1)
     assert jobs == ["a"]
     tile_ev = [e for e in q.events("a") if e.kind == "tile"][0]
-    assert tile_ev.data["max_samples"] == 4 and tile_ev.data["index"] == 0
+    # the heatmap scale is the job's, stored once with it, and every tile event carries it
+    assert tile_ev.data["max_samples"] == 4 and tile_ev.data["render_seconds"] == 0.5 and tile_ev.data["index"] == 0
+    assert q.get_job("a").max_samples == 4 and q.get_job("b").max_samples == 0
     assert q.tiles_done_since(time.time() - 60) == 1 and q.tiles_done_since(time.time() + 1) == 0
 
 
 def test_meta_and_batches(q):
     make(q, "a", 1, batch_id="B", meta={"k": 1})
-    q.set_job_meta("a", "max_samples", 16)
-    assert q.get_job("a").meta == {"k": 1, "max_samples": 16}
+    q.set_job_meta("a", "time_limit", 16)
+    assert q.get_job("a").meta == {"k": 1, "time_limit": 16}
     q.create_batch("B", ["a"], {"sweep": {"camera.fov": [30]}})
     b = q.get_batch("B")
     assert b["job_ids"] == ["a"] and b["meta"]["sweep"] == {"camera.fov": [30]}
@@ -505,7 +507,7 @@ def test_passes_cover_the_whole_frame_in_order_and_carry_each_tiles_state(q):
         (0, 0, True), (1, 0, False), (0, 1, True), (2, 0, True), (0, 2, False), (2, 1, False)]
     from service.queue.base import tile_event
 
-    keys = set(tile_event(0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1, 1, 0.0, 0, False, None))
+    keys = set(tile_event(0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1, 1, 0.0, 0, False, 0, None))
     assert all(set(d) == keys for d in tiles)  # every backend writes the one tile event
 
 
@@ -625,8 +627,8 @@ def _trace(q) -> dict:
     replaced by their type (what the backends may differ in)."""
     import dataclasses
 
-    make(q, "done", 2, name="done", batch_id="B", meta={"k": 1})
-    make(q, "passes", 1, name=None, meta={"passes": True})
+    make(q, "done", 2, name="done", batch_id="B", meta={"k": 1}, max_samples=64)
+    make(q, "passes", 1, name=None, meta={"passes": True}, max_samples=16)
     make(q, "poison", 1, priority=-1)
     make(q, "failed", 1, priority=-2)
     make(q, "cancelled", 1, priority=-3)
@@ -642,7 +644,8 @@ def _trace(q) -> dict:
     assert p.job_id == "passes"
     _pass(q, p, more=True)
     _pass(q, q.lease("w", 30), more=False)
-    records["continued"] = dataclasses.asdict(q.continue_job("passes", "{}", {"passes": True, "time_limit": 9}))
+    records["continued"] = dataclasses.asdict(q.continue_job("passes", "{}", {"passes": True, "time_limit": 9},
+                                                             max_samples=32))
     _pass(q, q.lease("w", 30), more=False)
     for _ in range(3):
         q.fail(q.lease("w", 30).lease_id, "RuntimeError: always")
@@ -705,3 +708,49 @@ def test_every_backend_writes_the_same_job_records_and_events(all_backends):
                              "samples": 5}
     assert memory["records"]["done"]["meta"] == {"k": 1} and memory["records"]["done"]["batch_id"] == "B"
     assert memory["records"]["continued"]["revision"] == 1 and memory["records"]["continued"]["limit_from"] == "float"
+    assert memory["records"]["done"]["max_samples"] == 64 and memory["records"]["continued"]["max_samples"] == 32
+    scales = [(d["pass"], d["max_samples"]) for _, kind, d in memory["events"]["passes"] if kind == "tile"]
+    assert scales == [(0, 16), (1, 16), (2, 32)]  # a continue with a larger max_spp rescales the later tiles
+
+
+def test_a_store_made_before_jobs_kept_max_samples_gives_each_job_its_scenes(tmp_path):
+    # a store of the previous version: no max_samples column, the scale in the tile blobs.  Opening it keeps every
+    # job (the queued one is still leased and rendered) and gives each the max_samples of its scene's sampling
+    import json
+    import sqlite3
+
+    from renderer.scene import canonical_json, parse_scene
+
+    def scene(sampling):
+        return canonical_json(parse_scene({"objects": [], "sampling": sampling}))
+
+    path = tmp_path / "old.db"
+    q = SQLiteQueue(path)
+    scenes = {"uniform": scene({"mode": "uniform", "spp": 9}), "adaptive": scene({"mode": "adaptive", "max_depth": 2}),
+              "progressive": scene({"mode": "progressive", "max_spp": 128}), "odd": '{"sampling": {"mode": "x"}}'}
+    for job_id, scene_json in scenes.items():
+        q.create_job(job_id, scene_json=scene_json, name=None, priority=0, width=8, height=8, tile_size=8,
+                     tiles=_tiles(1), max_samples=0)
+    x = q.lease("w", 30)
+    assert q.complete(x.lease_id, b"r", rays=1, samples=1).accepted
+    q.close()
+    db = sqlite3.connect(path)
+    db.execute("ALTER TABLE jobs DROP COLUMN max_samples")
+    # the oldest stores kept the scene in the job's row
+    db.execute("UPDATE jobs SET scene_json = (SELECT scene_json FROM scenes WHERE job_id = 'adaptive') "
+               "WHERE id = 'adaptive'")
+    db.execute("DELETE FROM scenes WHERE job_id = 'adaptive'")
+    db.commit()
+    db.close()
+    q = SQLiteQueue(path)
+    assert {j: q.get_job(j).max_samples for j in scenes} == {"uniform": 9, "adaptive": 64, "progressive": 128,
+                                                             "odd": 0}
+    assert q.get_job("uniform").status == "done" and q.tile_results("uniform") == [(0, b"r")]
+    leased = []
+    while (x := q.lease("w", 30)) is not None:
+        leased.append(x.job_id)
+        assert q.complete(x.lease_id, b"r", rays=1, samples=1).accepted
+    assert sorted(leased) == ["adaptive", "odd", "progressive"]
+    tile = [e for e in q.events("progressive") if e.kind == "tile"][0]
+    assert tile.data["max_samples"] == 128 and json.loads(q.get_scene_json("progressive"))["sampling"]["max_spp"] == 128
+    q.close()

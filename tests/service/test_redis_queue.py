@@ -73,7 +73,7 @@ def test_stream_bookkeeping(q):
 def test_event_log_is_a_stream_with_seq_ids(q):
     make(q, "a", 1)
     l = q.lease("w", 30)
-    q.complete(l.lease_id, b"x", rays=3, samples=2, data={"max_samples": 4})
+    q.complete(l.lease_id, b"x", rays=3, samples=2, data={"render_seconds": 0.5})
     ids = [eid for eid, _ in q.r.xrange(q._k("ev", "a"))]
     assert ids == [b"1-0", b"2-0", b"3-0", b"4-0"]
     assert [e.kind for e in q.events("a", 2)] == ["tile", "final"]

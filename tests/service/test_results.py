@@ -39,7 +39,7 @@ def test_a_job_deleted_while_its_images_are_written_is_results_gone_not_a_traceb
 
     tile = Tile(0, 0, 0, 8, 8)
     blob = tileblob.pack(TileResult(tile, np.zeros((8, 8, 3), np.float32), np.ones((8, 8), np.int32),
-                                    np.zeros((8, 8), bool), {}), 1)
+                                    np.zeros((8, 8), bool), {}))
 
     class Deleted:
         def tile_results(self, job_id):
