@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from renderer import imageio
-from renderer.denoise import FLOOR, available, blend, blend_weight, denoise, denoise_film
+from renderer.denoise import FLOOR, available, blend, blend_weight, denoise, denoise_film, prefilter
 from renderer.render import render
 from renderer.scene import parse_scene
 
@@ -179,3 +179,60 @@ def test_the_albedo_feature_of_glass_blends_what_it_transmits_and_reflects():
     want_lo = 0.8 * 0.8 * green + 0.2 * red
     got = a["albedo"][7, 7]
     assert np.all(got >= want_lo - 1e-9) and np.all(got <= want_lo + 0.2 * 0.8 * 1.0 + 1e-9), got
+
+
+def _noisy_guides(seed=4):
+    # two flat albedo regions and two normal directions, split along a vertical edge, with seeded noise on both
+    rng = np.random.default_rng(seed)
+    albedo = np.zeros((48, 64, 3), np.float32)
+    albedo[:, :32], albedo[:, 32:] = [0.8, 0.1, 0.1], [0.2, 0.6, 0.3]
+    normal = np.zeros_like(albedo)
+    normal[:, :32], normal[:, 32:] = [0, 0, 1], [0, 1, 0]
+    return (albedo, normal, np.clip(albedo + rng.normal(0, 0.1, albedo.shape), 0, 1).astype(np.float32),
+            np.clip(normal + rng.normal(0, 0.2, normal.shape), -1, 1).astype(np.float32))
+
+
+@pytest.mark.skipif(not available(), reason="pyoidn is not installed")
+def test_prefiltered_guides_are_closer_to_the_clean_ones_than_the_noisy_guides_and_keep_their_edge():
+    albedo, normal, noisy_a, noisy_n = _noisy_guides()
+    clean_a, clean_n = prefilter(noisy_a, noisy_n)
+    assert clean_a.shape == albedo.shape and clean_a.dtype == np.float32 and clean_n.dtype == np.float32
+    assert np.abs(clean_a - albedo).mean() < 0.4 * np.abs(noisy_a - albedo).mean()
+    assert np.abs(clean_n - normal).mean() < 0.4 * np.abs(noisy_n - normal).mean()
+    assert clean_a.min() >= 0 and clean_a.max() <= 1 and np.abs(clean_n).max() <= 1
+    # smoother within a region, not blurred across the edge: the columns beside it keep their own colours
+    assert np.abs(np.diff(clean_a[:, 4:28], axis=1)).mean() < 0.3 * np.abs(np.diff(noisy_a[:, 4:28], axis=1)).mean()
+    np.testing.assert_allclose(clean_a[:, 30].mean(axis=0), [0.8, 0.1, 0.1], atol=0.05)
+    np.testing.assert_allclose(clean_a[:, 33].mean(axis=0), [0.2, 0.6, 0.3], atol=0.05)
+    assert prefilter(noisy_a)[1] is None  # an albedo alone is prefiltered alone
+    # the noisy inputs are not modified
+    assert np.array_equal(noisy_a, _noisy_guides()[2]) and np.array_equal(noisy_n, _noisy_guides()[3])
+
+
+@pytest.mark.skipif(not available(), reason="pyoidn is not installed")
+def test_prefiltered_denoising_is_deterministic_and_differs_from_denoising_with_the_noisy_guides():
+    noisy = _film(2, aovs=True)
+    a, n = noisy.aovs["albedo"], noisy.aovs["N"]
+    first = denoise(noisy.rgb, a, n, prefiltered=True)
+    assert np.array_equal(first, denoise(noisy.rgb, a, n, prefiltered=True))
+    assert all(np.array_equal(x, y) for x, y in zip(prefilter(a, n), prefilter(a, n)))
+    assert np.abs(first - denoise(noisy.rgb, a, n, prefiltered=False)).max() > 1e-4
+    ref = _film(256, seed=7).rgb  # and it still denoises
+    assert np.sqrt(np.mean((first - ref) ** 2)) < 0.6 * np.sqrt(np.mean((noisy.rgb - ref) ** 2))
+
+
+@pytest.mark.skipif(not available(), reason="pyoidn is not installed")
+def test_prefiltered_denoising_leaves_a_converged_progressive_image_raw_through_the_blend(monkeypatch):
+    import renderer.denoise as DN
+
+    doc = scene_doc(**{**SOFT, "sampling": {"mode": "progressive", "target_error": 0.01, "max_spp": 16, "seed": 3}})
+    film = render(parse_scene(doc), aovs=True)
+    out = denoise_film(film, prefiltered=True)
+    pre = denoise(film.rgb, film.aovs["albedo"], film.aovs["N"], prefiltered=True)
+    assert np.allclose(out, blend(film.rgb, pre, film.error), atol=1e-6)
+    # PREFILTER decides for denoise_film (the CLI's and the service's path) when it is not told
+    for flag in (True, False):
+        monkeypatch.setattr(DN, "PREFILTER", flag)
+        assert np.array_equal(denoise_film(film), denoise_film(film, prefiltered=flag))
+    film.error = np.zeros_like(film.error)  # every pixel converged: the image stays raw
+    assert np.abs(denoise_film(film, prefiltered=True) - film.rgb).max() <= 1e-6
