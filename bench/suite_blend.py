@@ -35,7 +35,7 @@ def plot(rows: list[dict], path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(11, 3.4))
+    fig, ax = plt.subplots(figsize=(11, 4.2))
     x = np.arange(len(rows))
     width = 0.8 / len(GUIDES)
     for k, (label, _) in enumerate(GUIDES):
@@ -44,8 +44,10 @@ def plot(rows: list[dict], path):
     ax.axhline(1.0, color="k", lw=0.8)
     ax.axhline(1.01, color="k", lw=0.6, ls=":")
     ax.axhline(0.8, color="k", lw=0.6, ls="--")
-    ax.set_xticks(x, [f"{r['scene']}\n{r['image']}" for r in rows], fontsize=5)
+    short = [r["image"].replace("uniform ", "u").replace("progressive ", "p") for r in rows]
+    ax.set_xticks(x, [f"{r['scene']} {s}" for r, s in zip(rows, short)], fontsize=6, rotation=90)
     ax.set_ylabel("final FLIP / raw FLIP", fontsize=8)
+    ax.set_title("u<spp>: uniform (the denoiser alone); p<target_error>: progressive (the blend at FLOOR)", fontsize=8)
     ax.legend(fontsize=7, ncol=len(GUIDES), frameon=False)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -19,7 +19,10 @@ Prefiltering (:func:`prefilter`): Open Image Denoise's recommendation for final 
 albedo and normal images first, each by an RT filter of its own (the albedo as that filter's albedo input
 and its output, the normal likewise), and then to denoise the colour with ``cleanAux`` set, so that the
 colour filter trusts the guides' detail instead of treating their noise as signal.  :func:`denoise` does so
-when ``PREFILTER`` is set (or when asked); whether it is set is measured (``python -m bench blend``).
+when ``PREFILTER`` is set or when asked.  It is not set: measured side by side (``python -m bench blend``, the
+same renders denoised both ways), prefiltering lowers the final image's relMSE on the seed scenes but raises
+its FLIP, the measure the blend's floor and the project's targets are in; through the blend the two differ
+little, and clean guides do not move the floor.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ import threading
 import numpy as np
 
 FLOOR = 0.048  # the denoiser's own error, in the units of the per-pixel estimate (display sRGB): see above
-PREFILTER = False  # whether final frames' guides are prefiltered for cleanAux (module docstring)
+PREFILTER = False  # whether final frames' guides are prefiltered for cleanAux: measured, off (module docstring)
 
 
 class DenoiseUnavailable(RuntimeError):
