@@ -542,14 +542,24 @@ def replay(acc, batches, repeats: int = 2) -> dict[str, float]:
                     kind = np.full(n, -1, np.int8)
                     prim = np.full(n, -1, np.int64)
                     face = np.full(n, -1, np.int8)
+                    records = hasattr(acc, "analytic")  # the kernels take records (a baseline tree may not)
+                    if records:
+                        prims, rec = acc.analytic, A.Hit(tt, kind, prim, np.zeros(n), np.zeros(n), face)
                     t0 = time.perf_counter()
-                    A.intersect_analytic(it["o"], it["d"], tt, acc.sph_c, acc.sph_r, acc.pl_p, acc.pl_n,
-                                         acc.box_min, acc.box_max, tt, kind, prim, face)
+                    if records:
+                        A.intersect_analytic(it["o"], it["d"], prims, rec)
+                    else:
+                        A.intersect_analytic(it["o"], it["d"], tt, acc.sph_c, acc.sph_r, acc.pl_p, acc.pl_n,
+                                             acc.box_min, acc.box_max, tt, kind, prim, face)
                 else:
                     out = np.zeros(n, bool)
+                    prims = getattr(acc, "analytic", None)
                     t0 = time.perf_counter()
-                    A.occluded_analytic(it["o"], it["d"], tt, acc.sph_c, acc.sph_r, acc.pl_p, acc.pl_n,
-                                        acc.box_min, acc.box_max, out)
+                    if prims is not None:
+                        A.occluded_analytic(it["o"], it["d"], tt, prims, out)
+                    else:
+                        A.occluded_analytic(it["o"], it["d"], tt, acc.sph_c, acc.sph_r, acc.pl_p, acc.pl_n,
+                                            acc.box_min, acc.box_max, out)
                 ta += time.perf_counter() - t0
         best["embree"] = min(best["embree"], te)
         best["analytic"] = min(best["analytic"], ta)

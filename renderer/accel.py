@@ -29,6 +29,7 @@ kernels stay importable from here (``from renderer.accel import sphere_interval`
 from __future__ import annotations
 
 import copy
+from typing import NamedTuple
 
 import numpy as np
 
@@ -66,6 +67,27 @@ def __getattr__(name: str):
 
 
 # --------------------------------------------------------------------------- the accelerator
+
+
+class AnalyticTable(NamedTuple):
+    """The analytic primitives as the intersection kernels take them (float64): sph_c (ns, 3), sph_r (ns,),
+    pl_p, pl_n (np, 3) point and unit normal, box_min, box_max (nb, 3)."""
+
+    sph_c: np.ndarray
+    sph_r: np.ndarray
+    pl_p: np.ndarray
+    pl_n: np.ndarray
+    box_min: np.ndarray
+    box_max: np.ndarray
+
+
+class MeshTable(NamedTuple):
+    """The triangles as `accel_kernels.embree_hits` takes them: vertices (nv, 3) float64, triangles (nt, 3)
+    int64, margin (nt,) float64 (the barycentric margin of each triangle)."""
+
+    vertices: np.ndarray
+    triangles: np.ndarray
+    margin: np.ndarray
 
 
 class Accelerator:
@@ -115,6 +137,11 @@ class Accelerator:
         return self._tri_corners
 
     @property
+    def analytic(self) -> AnalyticTable:
+        """The analytic primitives as the kernels take them."""
+        return AnalyticTable(self.sph_c, self.sph_r, self.pl_p, self.pl_n, self.box_min, self.box_max)
+
+    @property
     def uses_embree(self) -> bool:
         """Whether triangle queries go to Embree (a mesh too big for the brute-force kernels)."""
         return self.has_triangles and not self.small_mesh
@@ -160,8 +187,9 @@ class Accelerator:
         face = np.full(n, -1, np.int8)
         u = np.zeros(n)
         v = np.zeros(n)
+        hit = Hit(t, kind, prim, u, v, face)
         if n == 0:
-            return Hit(t, kind, prim, u, v, face)
+            return hit
         if self.small_mesh:  # (implies triangles)
             from .accel_kernels import intersect_triangles
 
@@ -174,16 +202,13 @@ class Accelerator:
             d = np.ascontiguousarray(d, np.float64)
             res = self.embree().run(*self._embree_rays(o, d, t), output=1)
             embree_hits(np.ascontiguousarray(res["primID"], np.int32), np.ascontiguousarray(res["u"], np.float32),
-                        np.ascontiguousarray(res["v"], np.float32), o, d, self.triangles, self.vertices,
-                        self.tri_margin, t, kind, prim, u, v)
+                        np.ascontiguousarray(res["v"], np.float32), o, d,
+                        MeshTable(self.vertices, self.triangles, self.tri_margin), hit)
         if self.has_analytic:
             from .accel_kernels import intersect_analytic
 
-            intersect_analytic(
-                np.ascontiguousarray(o), np.ascontiguousarray(d), t, self.sph_c, self.sph_r,
-                self.pl_p, self.pl_n, self.box_min, self.box_max, t, kind, prim, face,
-            )
-        return Hit(t, kind, prim, u, v, face)
+            intersect_analytic(np.ascontiguousarray(o), np.ascontiguousarray(d), self.analytic, hit)
+        return hit
 
     def occluded(self, o: np.ndarray, d: np.ndarray, tmax: np.ndarray) -> np.ndarray:
         """Return (n,) bool: does anything lie on the ray with 0 < t < tmax?"""
@@ -202,10 +227,8 @@ class Accelerator:
         if self.has_analytic:
             from .accel_kernels import occluded_analytic
 
-            occluded_analytic(
-                np.ascontiguousarray(o), np.ascontiguousarray(d), np.ascontiguousarray(tmax, np.float64),
-                self.sph_c, self.sph_r, self.pl_p, self.pl_n, self.box_min, self.box_max, out,
-            )
+            occluded_analytic(np.ascontiguousarray(o), np.ascontiguousarray(d), np.ascontiguousarray(tmax, np.float64),
+                              self.analytic, out)
         return out
 
     def _embree_rays(self, o: np.ndarray, d: np.ndarray, tmax: np.ndarray):

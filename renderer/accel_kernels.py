@@ -91,13 +91,15 @@ def _box_t(ox, oy, oz, dx, dy, dz, bmin, bmax, k, tmax):
 
 
 @njit(cache=True)
-def intersect_analytic(o, d, tmax, sph_c, sph_r, pl_p, pl_n, box_min, box_max, t_out, kind_out, prim_out, face_out):
-    """Closest analytic hit per ray, written into the *_out arrays (only where closer than tmax)."""
+def intersect_analytic(o, d, prims, hit):
+    """Write the closest analytic hit of each ray into the record `hit` (t, kind, prim, face) where it is
+    closer than hit.t; `prims` is the accelerator's accel.AnalyticTable."""
+    sph_c, sph_r, pl_p, pl_n, box_min, box_max = prims
     n = o.shape[0]
     for i in range(n):
         ox, oy, oz = o[i, 0], o[i, 1], o[i, 2]
         dx, dy, dz = d[i, 0], d[i, 1], d[i, 2]
-        best = tmax[i]
+        best = hit.t[i]
         kind = -1
         prim = -1
         face = -1
@@ -121,15 +123,16 @@ def intersect_analytic(o, d, tmax, sph_c, sph_r, pl_p, pl_n, box_min, box_max, t
                 prim = b
                 face = f
         if kind >= 0:
-            t_out[i] = best
-            kind_out[i] = kind
-            prim_out[i] = prim
-            face_out[i] = face
+            hit.t[i] = best
+            hit.kind[i] = kind
+            hit.prim[i] = prim
+            hit.face[i] = face
 
 
 @njit(cache=True)
-def occluded_analytic(o, d, tmax, sph_c, sph_r, pl_p, pl_n, box_min, box_max, out):
-    """out[i] |= any analytic hit with 0 < t < tmax[i]."""
+def occluded_analytic(o, d, tmax, prims, out):
+    """out[i] |= any analytic hit with 0 < t < tmax[i] (`prims`: an accel.AnalyticTable)."""
+    sph_c, sph_r, pl_p, pl_n, box_min, box_max = prims
     n = o.shape[0]
     for i in range(n):
         if out[i]:
@@ -321,12 +324,14 @@ def embree_rays(o, d, tmax, centre, o32, d32, t32):
 
 
 @njit(cache=True)
-def embree_hits(prim_id, hit_u, hit_v, o, d, triangles, vertices, margin, t_out, kind_out, prim_out, u_out, v_out):
-    """Write Embree's closest hits (prim_id (n,) int32, -1 for a miss; float32 barycentrics) where closer than t_out.
+def embree_hits(prim_id, hit_u, hit_v, o, d, mesh, hit):
+    """Write Embree's closest hits (prim_id (n,) int32, -1 for a miss; float32 barycentrics) into the record
+    `hit` (t, kind, prim, u, v) where closer than hit.t.
 
-    As `intersect_triangles`: barycentrics pulled inside the triangle by its `margin`, and the hit distance
-    recomputed in float64 from the float64 triangle (vertices (V, 3), triangles (m, 3)) along the ray.
+    As `intersect_triangles`: barycentrics pulled inside the triangle by its margin, and the hit distance
+    recomputed in float64 from the float64 triangle along the ray (`mesh`: the accelerator's accel.MeshTable).
     """
+    vertices, triangles, margin = mesh
     for i in range(prim_id.shape[0]):
         k = prim_id[i]
         if k < 0:
@@ -338,4 +343,4 @@ def embree_hits(prim_id, hit_u, hit_v, o, d, triangles, vertices, margin, t_out,
         for j in range(3):
             pj = vertices[a, j] * w + vertices[b, j] * bu + vertices[c, j] * bv
             tt += (pj - o[i, j]) * d[i, j]
-        _record_triangle_hit(i, tt, k, bu, bv, t_out, kind_out, prim_out, u_out, v_out)
+        _record_triangle_hit(i, tt, k, bu, bv, hit.t, hit.kind, hit.prim, hit.u, hit.v)

@@ -2,11 +2,18 @@
 
 A leaf module (numpy only): every stage (``accel``, ``integrator``, ``surface``,
 ``volumes``) reads and returns these types, none imports another stage for them.
+
+The records the kernels read are NamedTuples (`Rays`, `Hit`, `Surface`, `Shading`): numba
+takes one as a single argument (a tuple of arrays, unboxed field by field, in the JIT and in
+the compiled module alike), so a kernel's signature names records, not their arrays.
+`RayQueue` stays a mutable dataclass (the integrator replaces its fields as a path goes
+on); `RayQueue.record` is its kernel view.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -54,6 +61,10 @@ class RayQueue:
     def __len__(self) -> int:
         return len(self.out)
 
+    def record(self) -> "Rays":
+        """Return the queue's arrays as the kernels take them (the optional feature shares left out)."""
+        return Rays(self.o, self.d, self.w, self.out, self.key, self.depth, self.dist)
+
     @staticmethod
     def empty(n: int = 0) -> "RayQueue":
         """Return a queue with room for n rays (contents uninitialised)."""
@@ -77,8 +88,19 @@ class RayQueue:
         return RayQueue(*(np.concatenate([getattr(p, f) for p in parts]) for f in RayQueue.FIELDS), *extra)
 
 
-@dataclass
-class Hit:
+class Rays(NamedTuple):
+    """The arrays of a RayQueue (see there) as one kernel argument."""
+
+    o: np.ndarray
+    d: np.ndarray
+    w: np.ndarray
+    out: np.ndarray
+    key: np.ndarray
+    depth: np.ndarray
+    dist: np.ndarray
+
+
+class Hit(NamedTuple):
     """Closest hits of n rays.
 
     t : (n,) float64 distance (T_INF where missed)
@@ -96,8 +118,7 @@ class Hit:
     face: np.ndarray
 
 
-@dataclass
-class Surface:
+class Surface(NamedTuple):
     """Hits of m rays.
 
     p : (m, 3) float64 point on the surface
@@ -122,8 +143,7 @@ class Surface:
     v: np.ndarray
 
 
-@dataclass
-class Shading:
+class Shading(NamedTuple):
     """Material values at m hits, (m, 3) float64 each: diffuse, specular, emissive, reflect, transmit."""
 
     kd: np.ndarray

@@ -298,16 +298,20 @@ def test_kernels_run_without_reference_counting_unless_they_allocate():
     from renderer import spawn
 
     assert AK.embree_hits.options["_nrt"] is False and spawn.spawn_kernel.options["_nrt"] is True
+    from renderer.accel import MeshTable
+    from renderer.wavefront import Hit
+
     n = 4
+    hit = Hit(np.full(n, 1e300), np.zeros(n, np.int8), np.zeros(n, np.int64), np.zeros(n), np.zeros(n),
+              np.zeros(n, np.int8))
+    mesh = MeshTable(np.array([[0.0, 0, 2], [1, 0, 2], [0, 1, 2]]), np.array([[0, 1, 2]]), np.zeros(1))
     args = (np.array([0, -1, 0, -1], np.int32), np.full(n, 0.2, np.float32), np.full(n, 0.3, np.float32),
-            np.zeros((n, 3)), np.tile([0.0, 0.0, 1.0], (n, 1)), np.array([[0, 1, 2]]),
-            np.array([[0.0, 0, 2], [1, 0, 2], [0, 1, 2]]), np.zeros(1), np.full(n, 1e300), np.zeros(n, np.int8),
-            np.zeros(n, np.int64), np.zeros(n), np.zeros(n))
+            np.zeros((n, 3)), np.tile([0.0, 0.0, 1.0], (n, 1)), mesh, hit)
     import numba
 
     # a fresh compile (numba cannot show the code of a cached one), with the kernel's own options
     dispatcher = numba.njit(**{**AK.embree_hits.options, "cache": False})(AK.embree_hits.dispatcher.py_func)
     dispatcher(*args)
-    assert list(args[9]) == [3, 0, 3, 0] and np.allclose(args[8][[0, 2]], 2.0)
+    assert list(hit.kind) == [3, 0, 3, 0] and np.allclose(hit.t[[0, 2]], 2.0)
     llvm = "".join(dispatcher.inspect_llvm().values())
     assert "NRT_incref" not in llvm and "NRT_decref" not in llvm

@@ -171,7 +171,7 @@ def random_hits(cs, n, seed):
 def _run(fn, cs, sf, rays, idx):
     mt = cs.materials
     vals = [mt.diffuse[sf.mat], mt.specular[sf.mat], mt.emissive[sf.mat], mt.reflect[sf.mat], mt.transmit[sf.mat]]
-    s = Surface(*(getattr(sf, f).copy() for f in sf.__dataclass_fields__))
+    s = Surface(*(a.copy() for a in sf))
     stats = Counter()
     fn(cs, s, rays, idx, vals, stats)
     return vals, s.ns, stats
@@ -374,7 +374,7 @@ def test_batches_give_bit_identical_results(cs):
     whole, ns_whole, _ = _run(S.apply_textures, cs, sf, rays, idx)
     parts = []
     for sl in (slice(0, 1), slice(1, 377), slice(377, None)):
-        sub = Surface(*(getattr(sf, f)[sl] for f in sf.__dataclass_fields__))
+        sub = Surface(*(a[sl] for a in sf))
         parts.append(_run(S.apply_textures, cs, sub, rays, idx[sl]))
     for k in range(5):
         assert np.array_equal(whole[k], np.concatenate([p[0][k] for p in parts]))
@@ -389,10 +389,10 @@ def test_values_are_edited_in_place_even_when_not_contiguous(cs):
     vals = [b[:, ::2] for b in big]  # strided views
     for v, a in zip(vals, (mt.diffuse, mt.specular, mt.emissive, mt.reflect, mt.transmit)):
         v[...] = a[sf.mat]
-    s = Surface(*(getattr(sf, f).copy() for f in sf.__dataclass_fields__))
+    s = Surface(*(a.copy() for a in sf))
     ns_big = np.zeros((200, 6))
     ns_big[:, ::2] = s.ns
-    s.ns = ns_big[:, ::2]
+    s = s._replace(ns=ns_big[:, ::2])
     S.apply_textures(cs, s, rays, idx, vals, Counter())
     for k in range(5):
         assert np.array_equal(big[k][:, ::2], want[k])
