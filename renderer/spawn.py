@@ -28,6 +28,7 @@ this was ported from is the test oracle in ``tests/renderer/oracle_integrator.py
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -80,48 +81,56 @@ def _max3(a, j):
 
 
 @njit(cache=True, inline="always")
-def _emit(k, px, py, pz, ngx, ngy, ngz, err, dx, dy, dz, w0, w1, w2, out_i, key, depth, dist,
-          o_o, o_d, o_w, o_out, o_key, o_depth, o_dist):
-    # write child ray k with the offset origin
+def _emit(kids, k, origin, dx, dy, dz, w3, out_i, key, depth, dist):
+    # write child ray k (into the arrays `kids`: o, d, w, out, key, depth, dist) with the offset origin
+    # (origin: the hit point, its geometric normal and error bound)
+    (px, py, pz), (ngx, ngy, ngz), err = origin
+    o_o, o_d, o_w, o_out, o_key, o_depth, o_dist = kids
     side = err if dx * ngx + dy * ngy + dz * ngz >= 0.0 else -err
     o_o[k, 0] = px + ngx * side
     o_o[k, 1] = py + ngy * side
     o_o[k, 2] = pz + ngz * side
     o_d[k, 0], o_d[k, 1], o_d[k, 2] = dx, dy, dz
-    o_w[k, 0], o_w[k, 1], o_w[k, 2] = w0, w1, w2
+    o_w[k, 0], o_w[k, 1], o_w[k, 2] = w3
     o_out[k] = out_i
     o_key[k] = key
     o_depth[k] = depth
     o_dist[k] = dist
 
 
-@njit(cache=True, nogil=True, nrt=True)
-def spawn_kernel(d, w, out, key, depth, dist, t, idx, p, ng, ns, front, err, mat, kr, kt, mt,
-                 max_depth, min_weight, refraction_on, reflection_on, importance, lobe_scale, pkey, sidx, lds):
-    """Return the child rays (o, d, w, out, key, depth, dist), each child's hit row and kind (src (c,) int64 into
-    `idx`, kind (c,) int8: the SPAWN_KINDS index, 0/1 an ideal reflection / refraction, 2/3 a lobe ray) and the
-    children's counts by SPAWN_KINDS.
+class SpawnParams(NamedTuple):
+    """The scene's settings `spawn_kernel` reads: max_depth (bounces), min_weight (the pruning threshold),
+    refraction_on, reflection_on (the scene's features), importance (lobe sampling "importance", else the
+    cone-jitter scheme), lobe_scale (that scheme's disk scale)."""
 
-    With `lds`, the lobe rays of first hits take points of the pixel's scrambled Sobol sequence
-    (pixel key pkey[out], index sidx[out] * count + j); otherwise stratified hashes of the ray key.
-    """
-    m = idx.shape[0]
-    n_t = np.zeros(m, np.int64)
-    n_r = np.zeros(m, np.int64)
-    tir = np.zeros(m, np.bool_)
-    # pass 1: how many children each hit has
+    max_depth: int
+    min_weight: float
+    refraction_on: bool
+    reflection_on: bool
+    importance: bool
+    lobe_scale: float
+
+
+@njit(cache=True, nogil=True)
+def _count_children(rays, idx, sf, sh, mt, params, n_t, n_r, tir):
+    # Pass 1 of spawn_kernel: how many refracted (n_t) and reflected (n_r) children each hit has, and whether
+    # it reflects totally (tir); return (their total, the most lobe rays of one hit).
+    d, w, depth = rays.d, rays.w, rays.depth
+    kr, kt = sh.kr, sh.kt
+    min_weight, refraction_on, reflection_on = params.min_weight, params.refraction_on, params.reflection_on
     total = 0
-    for j in range(m):
+    most = 0
+    for j in range(idx.shape[0]):
         i = idx[j]
-        if depth[i] >= max_depth:
+        if depth[i] >= params.max_depth:
             continue
-        mj = mat[j]
+        mj = sf.mat[j]
         first = depth[i] == 0
         kr_max = _max3(kr, j)
         wkr = max(w[i, 0] * kr[j, 0], w[i, 1] * kr[j, 1], w[i, 2] * kr[j, 2])
         if refraction_on and _max3(kt, j) > 0.0 and max(w[i, 0] * kt[j, 0], w[i, 1] * kt[j, 1], w[i, 2] * kt[j, 2]) >= min_weight:
-            cos_i = -(d[i, 0] * ns[j, 0] + d[i, 1] * ns[j, 1] + d[i, 2] * ns[j, 2])
-            eta = 1.0 / mt.ior[mj] if front[j] else mt.ior[mj]
+            cos_i = -(d[i, 0] * sf.ns[j, 0] + d[i, 1] * sf.ns[j, 1] + d[i, 2] * sf.ns[j, 2])
+            eta = 1.0 / mt.ior[mj] if sf.front[j] else mt.ior[mj]
             if 1.0 - eta * eta * (1.0 - cos_i * cos_i) < 0.0:
                 tir[j] = True  # the transmitted share reflects
                 kr_max = max(kr[j, 0] + kt[j, 0], kr[j, 1] + kt[j, 1], kr[j, 2] + kt[j, 2])
@@ -132,30 +141,83 @@ def spawn_kernel(d, w, out, key, depth, dist, t, idx, p, ng, ns, front, err, mat
         if (reflection_on or refraction_on) and kr_max > 0.0 and wkr >= min_weight:
             n_r[j] = mt.glossy_samples[mj] if (mt.glossy_exp[mj] >= 0.0 and first) else 1
         total += n_t[j] + n_r[j]
+        most = max(most, n_t[j], n_r[j])
+    return total, most
 
-    o_o = np.empty((total, 3))
-    o_d = np.empty((total, 3))
-    o_w = np.empty((total, 3))
-    o_out = np.empty(total, np.int64)
-    o_key = np.empty(total, np.uint64)
-    o_depth = np.empty(total, np.int64)
-    o_dist = np.empty(total)
-    o_src = np.empty(total, np.int64)
-    o_kind = np.empty(total, np.int8)
-    counts = np.zeros(4, np.int64)
-    logw = np.empty(64)
-    # pass 2: the children, hit by hit, refraction first
+
+@njit(cache=True, inline="always")
+def _lobe_rays(kids, tags, logw, k, node, axis, origin, parent, sampler):
+    # Write the c lobe rays of one hit's node from row k on: node = (c, gx, expo, transmit, lobe kind, the
+    # child's random dimension), axis = the ideal direction, origin as _emit's, parent = (weight, out, key,
+    # depth, dist) the children inherit, sampler = (importance, lobe_scale, use_lds, the Sobol seeds q_i, q_x,
+    # q_y, the pixel's sample index); tags = (src, kind, counts), j: the hit's row.
+    c, gx, expo, transmit, lobe_kind, child_dim, j = node
+    ax, ay, az = axis
+    ngx, ngy, ngz = origin[1]
+    w3, out_i, key_i, cdepth, cdist = parent
+    importance, lobe_scale, use_lds, q_i, q_x, q_y, s_i = sampler
+    o_src, o_kind = tags
+    o_w = kids[2]
+    gy = c // gx if c > 1 else 1
+    best = -np.inf
+    for jj in range(c):
+        if use_lds:
+            u1, u2 = sample_2d_seeded(s_i * c + jj, q_i, q_x, q_y)
+        else:
+            u1 = uniform(key_i, _LOBE_U + 16 * jj)
+            u2 = uniform(key_i, _LOBE_V + 16 * jj)
+        if c > 1 and not use_lds:  # ray jj takes stratum jj of an exact gx x gy grid
+            u1 = ((jj % gx) + u1) / gx
+            u2 = ((jj // gx) + u2) / gy
+        if importance:
+            lx, ly, lz = phong_lobe(ax, ay, az, expo, u1, u2)
+            lw = 0.0
+        else:
+            lx, ly, lz, lw = seed_lobe(ax, ay, az, lobe_scale, expo, u1, u2)
+        side = lx * ngx + ly * ngy + lz * ngz
+        if (side > 0.0) if transmit else (side < 0.0):  # mirror about the tangent plane
+            lx -= 2.0 * side * ngx
+            ly -= 2.0 * side * ngy
+            lz -= 2.0 * side * ngz
+        logw[jj] = lw
+        best = max(best, lw)
+        _emit(kids, k + jj, origin, lx, ly, lz, w3, out_i, combine(key_i, child_dim + 16 * (jj + 1)), cdepth, cdist)
+        o_src[k + jj] = j
+        o_kind[k + jj] = lobe_kind
+    if importance:
+        for jj in range(c):
+            for ch in range(3):
+                o_w[k + jj, ch] /= c
+    else:  # normalise the node's weights to sum to one, relative to its best ray
+        tot = 0.0
+        for jj in range(c):
+            logw[jj] = math.exp(logw[jj] - best) if best > -np.inf else 1.0
+            tot += logw[jj]
+        for jj in range(c):
+            s = logw[jj] / tot
+            for ch in range(3):
+                o_w[k + jj, ch] *= s
+
+
+@njit(cache=True, nogil=True)
+def _write_children(rays, t, idx, sf, sh, mt, params, lds, plan, kids, tags, logw):
+    # Pass 2 of spawn_kernel: the children of each hit, refraction first, as `plan` (n_t, n_r, tir) counted
+    # them, into `kids` (o, d, w, out, key, depth, dist); tags = (src, kind, counts).
+    d, w, out, key, depth, dist = rays.d, rays.w, rays.out, rays.key, rays.depth, rays.dist
+    kr, kt, mat = sh.kr, sh.kt, sf.mat
+    n_t, n_r, tir = plan
+    o_src, o_kind, counts = tags
+    pkey, sidx, lds_on = lds
     k = 0
-    for j in range(m):
+    for j in range(idx.shape[0]):
         if n_t[j] == 0 and n_r[j] == 0:
             continue
         i = idx[j]
         mj = mat[j]
         dx, dy, dz = d[i, 0], d[i, 1], d[i, 2]
-        nsx, nsy, nsz = ns[j, 0], ns[j, 1], ns[j, 2]
-        ngx, ngy, ngz = ng[j, 0], ng[j, 1], ng[j, 2]
-        px, py, pz = p[j, 0], p[j, 1], p[j, 2]
-        e = err[j]
+        nsx, nsy, nsz = sf.ns[j, 0], sf.ns[j, 1], sf.ns[j, 2]
+        ngx, ngy, ngz = sf.ng[j, 0], sf.ng[j, 1], sf.ng[j, 2]
+        origin = ((sf.p[j, 0], sf.p[j, 1], sf.p[j, 2]), (ngx, ngy, ngz), sf.err[j])
         cos_i = -(dx * nsx + dy * nsy + dz * nsz)
         cdepth = depth[i] + 1
         cdist = dist[i] + t[i]
@@ -164,7 +226,7 @@ def spawn_kernel(d, w, out, key, depth, dist, t, idx, p, ng, ns, front, err, mat
                 c = n_t[j]
                 if c == 0:
                     continue
-                eta = 1.0 / mt.ior[mj] if front[j] else mt.ior[mj]
+                eta = 1.0 / mt.ior[mj] if sf.front[j] else mt.ior[mj]
                 ax, ay, az = _refract(dx, dy, dz, nsx, nsy, nsz, ngx, ngy, ngz, eta, cos_i,
                                       1.0 - eta * eta * (1.0 - cos_i * cos_i))
                 w0, w1, w2 = w[i, 0] * kt[j, 0], w[i, 1] * kt[j, 1], w[i, 2] * kt[j, 2]
@@ -191,62 +253,49 @@ def spawn_kernel(d, w, out, key, depth, dist, t, idx, p, ng, ns, front, err, mat
                 sharp_kind, lobe_kind = 0, 2
                 pair = np.int64(_PAIR_REFLECT)
             if expo < 0.0:  # no lobe: the ideal ray
-                _emit(k, px, py, pz, ngx, ngy, ngz, e, ax, ay, az, w0, w1, w2, out[i], combine(key[i], child_dim),
-                      cdepth, cdist, o_o, o_d, o_w, o_out, o_key, o_depth, o_dist)
+                _emit(kids, k, origin, ax, ay, az, (w0, w1, w2), out[i], combine(key[i], child_dim), cdepth, cdist)
                 o_src[k] = j
                 o_kind[k] = sharp_kind
                 k += 1
                 counts[sharp_kind] += 1
                 continue
-            if c > logw.shape[0]:
-                logw = np.empty(c)
-            gy = c // gx if c > 1 else 1
-            best = -np.inf
-            use_lds = lds and cdepth == 1
+            use_lds = lds_on and cdepth == 1
             q_i = q_x = q_y = np.uint64(0)
+            s_i = np.int64(0)
             if use_lds:
                 q_i, q_x, q_y = seeds(pkey[out[i]], pair)
-            for jj in range(c):
-                if use_lds:
-                    u1, u2 = sample_2d_seeded(sidx[out[i]] * c + jj, q_i, q_x, q_y)
-                else:
-                    u1 = uniform(key[i], _LOBE_U + 16 * jj)
-                    u2 = uniform(key[i], _LOBE_V + 16 * jj)
-                if c > 1 and not use_lds:  # ray jj takes stratum jj of an exact gx x gy grid
-                    u1 = ((jj % gx) + u1) / gx
-                    u2 = ((jj // gx) + u2) / gy
-                if importance:
-                    lx, ly, lz = phong_lobe(ax, ay, az, expo, u1, u2)
-                    lw = 0.0
-                else:
-                    lx, ly, lz, lw = seed_lobe(ax, ay, az, lobe_scale, expo, u1, u2)
-                side = lx * ngx + ly * ngy + lz * ngz
-                if (side > 0.0) if transmit else (side < 0.0):  # mirror about the tangent plane
-                    lx -= 2.0 * side * ngx
-                    ly -= 2.0 * side * ngy
-                    lz -= 2.0 * side * ngz
-                logw[jj] = lw
-                best = max(best, lw)
-                _emit(k + jj, px, py, pz, ngx, ngy, ngz, e, lx, ly, lz, w0, w1, w2, out[i],
-                      combine(key[i], child_dim + 16 * (jj + 1)), cdepth, cdist,
-                      o_o, o_d, o_w, o_out, o_key, o_depth, o_dist)
-                o_src[k + jj] = j
-                o_kind[k + jj] = lobe_kind
-            if importance:
-                for jj in range(c):
-                    for ch in range(3):
-                        o_w[k + jj, ch] /= c
-            else:  # normalise the node's weights to sum to one, relative to its best ray
-                tot = 0.0
-                for jj in range(c):
-                    logw[jj] = math.exp(logw[jj] - best) if best > -np.inf else 1.0
-                    tot += logw[jj]
-                for jj in range(c):
-                    s = logw[jj] / tot
-                    for ch in range(3):
-                        o_w[k + jj, ch] *= s
+                s_i = sidx[out[i]]
+            _lobe_rays(kids, (o_src, o_kind), logw, k, (c, gx, expo, transmit, lobe_kind, child_dim, j), (ax, ay, az),
+                       origin, ((w0, w1, w2), out[i], key[i], cdepth, cdist),
+                       (params.importance, params.lobe_scale, use_lds, q_i, q_x, q_y, s_i))
             k += c
             counts[lobe_kind] += c
+
+
+@njit(cache=True, nogil=True, nrt=True)
+def spawn_kernel(rays, t, idx, sf, sh, mt, params, lds):
+    """Return the child rays (o, d, w, out, key, depth, dist), each child's hit row and kind (src (c,) int64 into
+    `idx`, kind (c,) int8: the SPAWN_KINDS index, 0/1 an ideal reflection / refraction, 2/3 a lobe ray) and the
+    children's counts by SPAWN_KINDS.
+
+    `rays`: the wavefront's Rays record; t (n,) its hit distances; `idx` (m,) the rows that hit, whose Surface
+    and Shading records are `sf`, `sh`; `mt`: the compile.MaterialKernelTable; `params`: SpawnParams.
+    With `lds` = (pkey, sidx, on) on, the lobe rays of first hits take points of the pixel's scrambled Sobol
+    sequence (pixel key pkey[out], index sidx[out] * count + j); otherwise stratified hashes of the ray key.
+    """
+    m = idx.shape[0]
+    n_t = np.zeros(m, np.int64)
+    n_r = np.zeros(m, np.int64)
+    tir = np.zeros(m, np.bool_)
+    total, most = _count_children(rays, idx, sf, sh, mt, params, n_t, n_r, tir)
+    kids = (np.empty((total, 3)), np.empty((total, 3)), np.empty((total, 3)), np.empty(total, np.int64),
+            np.empty(total, np.uint64), np.empty(total, np.int64), np.empty(total))
+    o_src = np.empty(total, np.int64)
+    o_kind = np.empty(total, np.int8)
+    counts = np.zeros(4, np.int64)
+    _write_children(rays, t, idx, sf, sh, mt, params, lds, (n_t, n_r, tir), kids, (o_src, o_kind, counts),
+                    np.empty(max(most, 64)))
+    o_o, o_d, o_w, o_out, o_key, o_depth, o_dist = kids
     return o_o, o_d, o_w, o_out, o_key, o_depth, o_dist, o_src, o_kind, counts
 
 
@@ -272,10 +321,10 @@ def spawn_secondary(cs, rays: RayQueue, idx: np.ndarray, sf, sh, t: np.ndarray, 
         return (empty, np.zeros(0, np.int64), np.zeros(0, np.int8)) if sources else empty
     scene = cs.scene
     s = scene.sampling
-    *arrays, src, kind, counts = spawn_kernel(
-        rays.d, rays.w, rays.out, rays.key, rays.depth, rays.dist, t, idx, sf.p, sf.ng, sf.ns, sf.front, sf.err,
-        sf.mat, sh.kr, sh.kt, cs.material_kernel_table, scene.max_depth, scene.min_weight, f.refraction,
-        f.reflection, s.lobe_sampling == "importance", float(s.lobe_scale), *(lds or _NO_LDS))
+    params = SpawnParams(int(scene.max_depth), float(scene.min_weight), bool(f.refraction), bool(f.reflection),
+                         s.lobe_sampling == "importance", float(s.lobe_scale))
+    *arrays, src, kind, counts = spawn_kernel(rays.record(), t, idx, sf, sh, cs.material_kernel_table, params,
+                                              lds or _NO_LDS)
     for name, c in zip(SPAWN_KINDS, counts):
         if c:
             stats[name] += int(c)
