@@ -131,10 +131,8 @@ def direct_lighting(cs: CompiledScene, sf: Surface, sh: Shading, rays: RayQueue,
     ldir = np.empty((cap, 3))
     tmax = np.empty(cap)
     contrib = np.empty((cap, 3))
-    k = L.light_samples(
-        sf.p, sf.ns, sf.ng, sf.err, rays.d, rays.w, idx, sh.kd, sh.ks, sf.mat, cs.materials.shininess,
-        rays.key, rays.depth, rays.out, *lds, max(cs.scene.min_weight, 1e-300), cs.features.specular,
-        cs.light_kernel_table, rows, origin, ldir, tmax, contrib)
+    k = L.light_samples(rays.record(), idx, sf, sh, cs.material_kernel_table, lds, max(cs.scene.min_weight, 1e-300),
+                        cs.features.specular, cs.light_kernel_table, L.ShadowCandidates(rows, origin, ldir, tmax, contrib))
     prof.add("lighting", t0, m)
     if k == 0:
         return
