@@ -29,6 +29,7 @@ max - min against threshold[0], like POV-Ray's adaptive anti-aliasing).
 from __future__ import annotations
 
 from collections import Counter
+from typing import NamedTuple
 
 import numpy as np
 
@@ -138,16 +139,29 @@ def accumulate_groups(acc, pix, values, take, weight, scratch):
             acc[r, c] += scratch[r, c]
 
 
+class SampleGroups(NamedTuple):
+    """Sample groups of one level, g of them: pix (g,) int64 their pixels; ix, iy (g,) int64 the cell (at the
+    group's level) of its first sample; vals (g, 4, 3) float64 the radiance of its four samples and pos
+    (g, 4, 2) float64 their pixel-relative positions."""
+
+    pix: np.ndarray
+    ix: np.ndarray
+    iy: np.ndarray
+    vals: np.ndarray
+    pos: np.ndarray
+
+
 @njit(cache=True, nogil=True)
-def split_groups(split, g_pix, g_ix0, g_iy0, values, pos, res, c_pix, c_ix, c_iy, new_vals, new_pos, grp, slot):
+def split_groups(split, groups, res, children, grp, slot):
     """Make each cell of every split group a group one level down; returns nothing.
 
-    split (m,) bool; g_pix, g_ix0, g_iy0 (m,) int64 the groups' pixels and level cell origins; values
-    (m, 4, 3), pos (m, 4, 2) their samples and pixel-relative positions; res = 2**(new level).  Fills,
-    for the 4s child groups of the s split groups in order: c_pix, c_ix, c_iy (4s,) their pixel and
-    cell, and new_vals (4s, 4, 3), new_pos (4s, 4, 2) with the parent cell's sample in the sub-cell it
-    falls in; and grp, slot (3 * 4s,) the (child group, sub-cell) of every sample still to trace.
+    split (m,) bool: which of the m SampleGroups `groups` split; res = 2**(new level).  Fills the SampleGroups
+    `children`, the 4s child groups of the s split groups in order: pix, ix, iy (4s,) their pixel and cell,
+    and vals (4s, 4, 3), pos (4s, 4, 2) with the parent cell's sample in the sub-cell it falls in; and grp,
+    slot (3 * 4s,) the (child group, sub-cell) of every sample still to trace.
     """
+    g_pix, g_ix0, g_iy0, values, pos = groups
+    c_pix, c_ix, c_iy, new_vals, new_pos = children
     r = 0
     k = 0
     for g in range(split.shape[0]):
@@ -376,8 +390,8 @@ def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_ab
         new_pos = np.empty((m, 4, 2))
         grp = np.empty(3 * m, np.int64)
         slot = np.empty(3 * m, np.int64)
-        split_groups(split, g_pix, g_ix0, g_iy0, vals, np.ascontiguousarray(g_pos, np.float64), float(res),
-                     c_pix, c_ix, c_iy, new_vals, new_pos, grp, slot)
+        split_groups(split, SampleGroups(g_pix, g_ix0, g_iy0, vals, np.ascontiguousarray(g_pos, np.float64)),
+                     float(res), SampleGroups(c_pix, c_ix, c_iy, new_vals, new_pos), grp, slot)
         # the three other sub-cells of each new group get fresh samples
         nix = 2 * c_ix[grp] + _SLOT_X[slot]
         niy = 2 * c_iy[grp] + _SLOT_Y[slot]

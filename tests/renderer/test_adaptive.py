@@ -3,8 +3,8 @@
 import numpy as np
 
 from renderer import imageio
-from renderer.adaptive import (_SLOT_X, _SLOT_Y, _group_sum, accumulate, accumulate_groups, cell_id, contrast_exceeds,
-                               contrast_kernel, split_groups)
+from renderer.adaptive import (_SLOT_X, _SLOT_Y, SampleGroups, _group_sum, accumulate, accumulate_groups, cell_id,
+                               contrast_exceeds, contrast_kernel, split_groups)
 from renderer.film import heatmap_gray
 
 from .helpers import film, scene_doc
@@ -138,7 +138,7 @@ def test_splitting_keeps_each_sample_in_its_sub_cell_and_asks_three_new_ones():
     out = [np.empty(4 * s, np.int64) for _ in range(3)] + [np.full((4 * s, 4, 3), np.nan),
                                                            np.full((4 * s, 4, 2), np.nan)]
     grp, slot = np.empty(12 * s, np.int64), np.empty(12 * s, np.int64)
-    split_groups(split, g_pix, g_ix0, g_iy0, values, pos, float(res), *out, grp, slot)
+    split_groups(split, SampleGroups(g_pix, g_ix0, g_iy0, values, pos), float(res), SampleGroups(*out), grp, slot)
     c_pix, c_ix, c_iy, new_vals, new_pos = out
     sp = np.flatnonzero(split)
     assert np.array_equal(c_pix, np.repeat(g_pix[sp], 4))
