@@ -48,7 +48,7 @@ from __future__ import annotations
 import hashlib
 import math
 import os
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -142,6 +142,16 @@ def build_pyramid(img: np.ndarray) -> list[np.ndarray]:
     return MipPyramid(img).levels
 
 
+class PackedPyramid(NamedTuple):
+    """A MipPyramid's arrays as one kernel argument: data (texels, c) float32, offsets, widths, heights (levels,)
+    int64."""
+
+    data: np.ndarray
+    offsets: np.ndarray
+    widths: np.ndarray
+    heights: np.ndarray
+
+
 class MipPyramid:
     """MIP levels packed into one flat (texels, c) float32 array for the numba kernels.
 
@@ -168,6 +178,11 @@ class MipPyramid:
             level0[...] = img
 
         return _pyramid_arrays(img.shape[0], img.shape[1], img.shape[2], fill)
+
+    @property
+    def packed(self) -> "PackedPyramid":
+        """The pyramid's arrays as the lookup kernels take them."""
+        return PackedPyramid(self.data, self.offsets, self.widths, self.heights)
 
     @property
     def levels(self) -> list[np.ndarray]:
@@ -259,13 +274,26 @@ def _level_of(fp, maxdim, nlevels):
     return min(lv, float(nlevels - 1))
 
 
+class Placement(NamedTuple):
+    """How a lookup reads a texture: filt, wrap its FILTERS and WRAPS codes, and (su, sv), (ou, ov) the scale
+    and offset of its uv: the lookup at uv reads the pyramid at uv * (su, sv) + (ou, ov)."""
+
+    filt: int
+    wrap: int
+    su: float
+    sv: float
+    ou: float
+    ov: float
+
+
 @njit(cache=True)
-def lookup_kernel(data, offs, ws, hs, uv, fp, filt, wrap, su, sv, ou, ov, fscale, out):
+def lookup_kernel(pyr, uv, fp, place, fscale, out):
     """out[k, :] = filtered lookup at uv[k] * (su, sv) + (ou, ov) with footprint fp[k] * fscale.
 
-    One loop, no calls that take arrays (numba reference-counts array arguments of
-    non-inlined calls, which costs more than the lookup itself).
+    `pyr`: a MipPyramid's arrays (MipPyramid.packed), `place`: a Placement.
     """
+    data, offs, ws, hs = pyr
+    filt, wrap, su, sv, ou, ov = place
     nc = data.shape[1]
     nl = ws.shape[0]
     maxdim = max(ws[0], hs[0])
@@ -359,13 +387,16 @@ def aniso_setup(a1u, a1v, a2u, a2v, maxdim):
 
 
 @njit(cache=True)
-def lookup_aniso_kernel(data, offs, ws, hs, uv, duv, filt, wrap, su, sv, ou, ov, out):
+def lookup_aniso_kernel(pyr, uv, duv, place, out):
     """out[k, :] = anisotropic lookup at uv[k] * (su, sv) + (ou, ov) over footprint axes duv[k] (2, 2).
 
     duv[k, i] = (du, dv) of full-width footprint axis i in input uv units (scaled by (su, sv) here).
     Trilinear: :func:`aniso_setup`'s probes along the major axis, each a trilinear lookup at the level
-    of the minor axis, averaged; nearest and bilinear read level 0 at uv, as :func:`lookup_kernel`.
+    of the minor axis, averaged; nearest and bilinear read level 0 at uv, as :func:`lookup_kernel`
+    (`pyr`, `place` as there).
     """
+    data, offs, ws, hs = pyr
+    filt, wrap, su, sv, ou, ov = place
     nc = data.shape[1]
     nl = ws.shape[0]
     maxdim = max(ws[0], hs[0])
@@ -599,6 +630,10 @@ class ImageTextureData:
         return self.pixels.rgb_pyramid
 
     @property
+    def _placement(self) -> Placement:  # the lookup kernels' reading of the texture
+        return Placement(self._filt, self._wrap, *self.scale, *self.offset)
+
+    @property
     def _rgb(self) -> MipPyramid | None:  # the RGB pyramid if built yet, else None
         return self.pixels._rgb
 
@@ -613,9 +648,7 @@ class ImageTextureData:
     def _run(self, pyr: MipPyramid, uv, fp) -> np.ndarray:
         uv = _as_uv(uv)
         out = np.empty((uv.shape[0], pyr.channels))
-        lookup_kernel(pyr.data, pyr.offsets, pyr.widths, pyr.heights, uv, _as_fp(fp, uv.shape[0]),
-                      self._filt, self._wrap, self.scale[0], self.scale[1], self.offset[0], self.offset[1],
-                      self._fscale, out)
+        lookup_kernel(pyr.packed, uv, _as_fp(fp, uv.shape[0]), self._placement, self._fscale, out)
         return out
 
     # raw uv lookups (used by tests and benchmarks)
@@ -631,8 +664,7 @@ class ImageTextureData:
         uv = _as_uv(uv)
         d = np.ascontiguousarray(np.broadcast_to(np.asarray(duv, dtype=np.float64), (uv.shape[0], 2, 2)))
         out = np.empty((uv.shape[0], pyr.channels))
-        lookup_aniso_kernel(pyr.data, pyr.offsets, pyr.widths, pyr.heights, uv, d, self._filt, self._wrap,
-                            self.scale[0], self.scale[1], self.offset[0], self.offset[1], out)
+        lookup_aniso_kernel(pyr.packed, uv, d, self._placement, out)
         return out
 
     def lookup_aniso(self, uv, duv) -> np.ndarray:
@@ -672,8 +704,7 @@ class ImageTextureData:
         pts[:n, 0], pts[n:2 * n, 0], pts[2 * n:, 0] = up + du, up - du, np.concatenate([up, up])
         pts[:2 * n, 1], pts[2 * n:3 * n, 1], pts[3 * n:, 1] = np.concatenate([vp, vp]), vp + dv, vp - dv
         val = np.empty((4 * n, 1))
-        lookup_kernel(pyr.data, pyr.offsets, pyr.widths, pyr.heights, pts, np.tile(fp, 4),
-                      self._filt, self._wrap, 1.0, 1.0, 0.0, 0.0, 1.0, val)
+        lookup_kernel(pyr.packed, pts, np.tile(fp, 4), Placement(self._filt, self._wrap, 1.0, 1.0, 0.0, 0.0), 1.0, val)
         val = val[:, 0]
         hu = (val[:n] - val[n:2 * n]) / (2.0 * du) * su
         hv = (val[2 * n:3 * n] - val[3 * n:]) / (2.0 * dv) * sv
