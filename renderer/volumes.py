@@ -65,7 +65,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -128,6 +128,53 @@ class CompiledVolume:
     def empty_fraction(self) -> float:
         """Return the fraction of majorant-grid cells proven empty (0 for texture densities)."""
         return float((self.grid <= 0.0).mean()) if self.grid is not None else 0.0
+
+
+class VolumeDensity(NamedTuple):
+    """A volume's density as the kernels take it: kind (_CONST, _NOISE, _TURB), const, the noise lattice perm,
+    its transform A (3, 3), b (3,) and frequency, octaves, lam, omega (turbulence), then scale and offset
+    (density_scale * (f - offset)), falloff, sphere (the falloff's shape) and half (3,) the shape's half-extent."""
+
+    kind: int
+    const: float
+    perm: np.ndarray
+    A: np.ndarray
+    b: np.ndarray
+    freq: float
+    octaves: int
+    lam: float
+    omega: float
+    scale: float
+    offset: float
+    falloff: int
+    sphere: bool
+    half: np.ndarray
+
+
+class MajorantGrid(NamedTuple):
+    """A volume's majorant grid (CompiledVolume.grid, grid_lo, cell) as march_kernel takes it."""
+
+    grid: np.ndarray
+    lo: np.ndarray
+    cell: np.ndarray
+
+
+class MarchSettings(NamedTuple):
+    """How march_kernel marches: step0 the step, even (divide each chord in equal steps: shadow rays),
+    absorb (3,) the absorption, alpha_stop, max_steps (per ray, float), skip (jump over empty grid cells)."""
+
+    step0: float
+    even: bool
+    absorb: np.ndarray
+    alpha_stop: float
+    max_steps: float
+    skip: bool
+
+
+def density_record(vol: CompiledVolume) -> VolumeDensity:
+    """Return the density of `vol` (not a texture density) as the kernels take it."""
+    return VolumeDensity(vol.kind, vol.const, vol.perm, vol.A, vol.b, vol.frequency, vol.octaves, vol.lam, vol.omega,
+                         vol.density_scale, vol.density_offset, vol.falloff, vol.shape == "sphere", vol.half)
 
 
 def compile_volume(obj, index: int, scene, textures: list, tex_index: dict) -> CompiledVolume:
@@ -282,9 +329,9 @@ def noise_box_bound(x0, x1, y0, y1, z0, z1, perm, nmax):
 
 
 @njit(cache=True, nrt=True)
-def _grid_kernel(kind, const, perm, A, b, freq, octaves, lam, omega, dscale, offset, falloff, sphere, half,
-                 glo, cell, nmax, out):
-    # fills out (nx, ny, nz) with upper bounds of dscale * f' over each (padded) cell
+def _grid_kernel(dens, glo, cell, nmax, out):
+    # fills out (nx, ny, nz) with upper bounds of dscale * f' over each (padded) cell of the VolumeDensity `dens`
+    kind, const, perm, A, b, freq, octaves, lam, omega, dscale, offset, falloff, sphere, half = dens
     nx, ny, nz = out.shape
     pad = 1e-7 * max(cell[0], cell[1], cell[2]) + 1e-12 * (abs(half[0]) + abs(half[1]) + abs(half[2]))
     q = np.empty(3)  # a cell's centre and half-extent in noise space
@@ -357,7 +404,7 @@ def build_grid(vol: CompiledVolume) -> None:
 
     def build() -> dict[str, np.ndarray]:
         grid = np.zeros(dims, np.float64)
-        _grid_kernel(*args, grid)
+        _grid_kernel(VolumeDensity(*args[:14]), vol.grid_lo, vol.cell, NOISE_BOUND, grid)
         return {"grid": grid}
 
     # the grid depends only on the volume's density and shape: kept between compiles (renderer/compilecache.py)
@@ -411,25 +458,106 @@ def _falloff(x, y, z, sphere, half):
     return max(0.0, 1.0 - r2)
 
 
+@njit(cache=True, inline="always")
+def _line_setup(dens, lines, o, d, i, base, step, m, origin):
+    # Start the noise lines of ray i (renderer/textures/noise.py, "noise along a line"): the noise's octave-0
+    # point at sample k is p0 + k * dp.  Return whether the ray takes them (False: the pointwise path, for
+    # constant densities and for lines reaching too far from the origin, NaN included).
+    if not (dens.kind == 1 or dens.kind == 2):
+        return False
+    A, freq, lam = dens.A, dens.freq, dens.lam
+    p0x, p0y, p0z = _noise_point(A, dens.b, freq, o[i, 0] + base * d[i, 0] - origin[0],
+                                 o[i, 1] + base * d[i, 1] - origin[1], o[i, 2] + base * d[i, 2] - origin[2])
+    dpx = (A[0, 0] * d[i, 0] + A[0, 1] * d[i, 1] + A[0, 2] * d[i, 2]) * freq * step
+    dpy = (A[1, 0] * d[i, 0] + A[1, 1] * d[i, 1] + A[1, 2] * d[i, 2]) * freq * step
+    dpz = (A[2, 0] * d[i, 0] + A[2, 1] * d[i, 1] + A[2, 2] * d[i, 2]) * freq * step
+    n_oct = dens.octaves if dens.kind == 2 else 1
+    fmax = 1.0
+    for _ in range(n_oct - 1):
+        fmax *= lam
+    reach = max(abs(p0x), abs(p0y), abs(p0z), abs(p0x + m * dpx), abs(p0y + m * dpy),
+                abs(p0z + m * dpz)) * fmax
+    line = reach < NEAR_LIMIT
+    if line:
+        f_oct = 1.0
+        for j in range(n_oct):
+            line_octave_start(lines, j, p0x * f_oct, p0y * f_oct, p0z * f_oct, dpx * f_oct,
+                              dpy * f_oct, dpz * f_oct)
+            f_oct *= lam
+    return line
+
+
+@njit(cache=True, inline="always")
+def _grid_step(grid, x, y, z, t, dx, dy, dz, ray, k, t_check):
+    # Look at the majorant-grid cell of the sample at t (point x, y, z; direction dx, dy, dz; ray = (base, step,
+    # m)).  Return (jump, k, t_check): jump to sample k when the cell is empty, else evaluate this sample and
+    # look at the grid again at or past t_check.
+    base, step, m = ray
+    glo, cell = grid.lo, grid.cell
+    nx, ny, nz = grid.grid.shape
+    gx = (x - glo[0]) / cell[0]
+    gy = (y - glo[1]) / cell[1]
+    gz = (z - glo[2]) / cell[2]
+    if not (math.isfinite(gx) and math.isfinite(gy) and math.isfinite(gz)):
+        return False, k, t_check
+    ix = int(min(max(np.floor(gx), 0.0), nx - 1.0))
+    iy = int(min(max(np.floor(gy), 0.0), ny - 1.0))
+    iz = int(min(max(np.floor(gz), 0.0), nz - 1.0))
+    # where the ray leaves this cell
+    texit = math.inf
+    if dx != 0.0:
+        bx = glo[0] + (ix + (1 if dx > 0.0 else 0)) * cell[0]
+        texit = min(texit, t + (bx - x) / dx)
+    if dy != 0.0:
+        by = glo[1] + (iy + (1 if dy > 0.0 else 0)) * cell[1]
+        texit = min(texit, t + (by - y) / dy)
+    if dz != 0.0:
+        bz = glo[2] + (iz + (1 if dz > 0.0 else 0)) * cell[2]
+        texit = min(texit, t + (bz - z) / dz)
+    if grid.grid[ix, iy, iz] > 0.0:
+        # the cell may hold density: look at the grid again once past its exit (a sample that rounding puts
+        # in the next cell before then is evaluated, and if that cell is empty its density is <= 0: the same
+        # alpha either way)
+        return False, k, texit
+    # jump to the first sample at or past where the ray leaves this empty cell
+    knext = np.ceil((texit - base) / step - 1e-6)  # -1e-6: never past a sample of the next cell
+    if not knext > k:  # also NaN; the ray stays in this cell forever: nothing left to add
+        knext = k + 1.0 if math.isfinite(texit) else m
+    return True, knext, t_check
+
+
+@njit(cache=True, inline="always")
+def _sample_density(dens, lines, line, k, x, y, z):
+    # Return density_scale * f' at sample k (point x, y, z relative to the origin) of a ray whose noise lines
+    # are set up (`line`) or not.
+    kind = dens.kind
+    if line:
+        f = _line_density(kind, lines, k, dens.perm, dens.octaves, dens.omega) - dens.offset
+    else:
+        f = _density(kind, x, y, z, dens.const, dens.perm, dens.A, dens.b, dens.freq, dens.octaves, dens.lam,
+                     dens.omega) - dens.offset
+    if dens.falloff:
+        f *= _falloff(x, y, z, dens.sphere, dens.half)
+    return f * dens.scale
+
+
 @njit(cache=True)
-def march_kernel(o, d, seg, jitter, origin, step0, even, kind, const, perm, A, b, freq, octaves, lam, omega,
-                 dscale, offset, falloff, sphere, half, absorb, alpha_stop, max_steps, grid, glo, cell, skip,
-                 lines, alpha_out, counts):
+def march_kernel(o, d, seg, jitter, origin, dens, march, grid, lines, alpha_out, counts):
     """March every ray through its segment seg[i] = (t0, t1); write accumulated alpha (n,3).
 
-    The samples are t0 + (jitter[i] + k) * step for k = 0, 1, ... while below t1 (``even``: the chord in
-    ceil(chord / step0) equal steps, k < that count).  With ``skip``, samples in majorant-grid cells of
-    bound 0 are jumped over without evaluating the density.  Noise densities are evaluated along the
-    ray's line, one row of ``lines`` (max(octaves, 1), LINE_COLUMNS) float64 scratch per octave
-    (renderer/textures/noise.py, "noise along a line").  Adds (lattice samples, density
-    evaluations) to counts (2,) int64; returns nothing.
+    `dens`: the VolumeDensity, `march`: MarchSettings, `grid`: the MajorantGrid, `origin` (3,) the volume's
+    object-space origin.  The samples are t0 + (jitter[i] + k) * step for k = 0, 1, ... while below t1
+    (``even``: the chord in ceil(chord / step0) equal steps, k < that count).  With ``skip``, samples in
+    majorant-grid cells of bound 0 are jumped over without evaluating the density.  Noise densities are
+    evaluated along the ray's line, one row of ``lines`` (max(octaves, 1), LINE_COLUMNS) float64 scratch per
+    octave (renderer/textures/noise.py, "noise along a line").  Adds (lattice samples, density evaluations) to
+    counts (2,) int64; returns nothing.
     """
-    n = o.shape[0]
-    nx, ny, nz = grid.shape
+    step0, even, absorb, alpha_stop, max_steps, skip = march
     steps = 0
     evals = 0
     grey = absorb[0] == absorb[1] and absorb[1] == absorb[2]  # one power per sample, not three
-    for i in range(n):
+    for i in range(o.shape[0]):
         t0 = seg[i, 0]
         t1 = seg[i, 1]
         a0 = 0.0
@@ -446,27 +574,7 @@ def march_kernel(o, d, seg, jitter, origin, step0, even, kind, const, perm, A, b
             expo = step / 0.01
             n_expo = whole_exponent(expo)  # a step that is a multiple of the seed's: no pow (renderer/powers.py)
             base = t0 + jitter[i] * step
-            # the noise's octave-0 point at sample k: p0 + k * dp (a line through noise space)
-            line = False
-            if kind == 1 or kind == 2:
-                p0x, p0y, p0z = _noise_point(A, b, freq, o[i, 0] + base * d[i, 0] - origin[0],
-                                             o[i, 1] + base * d[i, 1] - origin[1], o[i, 2] + base * d[i, 2] - origin[2])
-                dpx = (A[0, 0] * d[i, 0] + A[0, 1] * d[i, 1] + A[0, 2] * d[i, 2]) * freq * step
-                dpy = (A[1, 0] * d[i, 0] + A[1, 1] * d[i, 1] + A[1, 2] * d[i, 2]) * freq * step
-                dpz = (A[2, 0] * d[i, 0] + A[2, 1] * d[i, 1] + A[2, 2] * d[i, 2]) * freq * step
-                n_oct = octaves if kind == 2 else 1
-                fmax = 1.0
-                for _ in range(n_oct - 1):
-                    fmax *= lam
-                reach = max(abs(p0x), abs(p0y), abs(p0z), abs(p0x + m * dpx), abs(p0y + m * dpy),
-                            abs(p0z + m * dpz)) * fmax
-                line = reach < NEAR_LIMIT  # also False for NaN: such rays take the pointwise path
-                if line:
-                    f_oct = 1.0
-                    for j in range(n_oct):
-                        line_octave_start(lines, j, p0x * f_oct, p0y * f_oct, p0z * f_oct, dpx * f_oct,
-                                          dpy * f_oct, dpz * f_oct)
-                        f_oct *= lam
+            line = _line_setup(dens, lines, o, d, i, base, step, m, origin)
             k = 0.0
             t_check = -math.inf  # the march looks at the majorant grid again at or past this t
             while k < m:
@@ -477,43 +585,11 @@ def march_kernel(o, d, seg, jitter, origin, step0, even, kind, const, perm, A, b
                 y = o[i, 1] + t * d[i, 1] - origin[1]
                 z = o[i, 2] + t * d[i, 2] - origin[2]
                 if skip and not t < t_check:
-                    gx = (x - glo[0]) / cell[0]
-                    gy = (y - glo[1]) / cell[1]
-                    gz = (z - glo[2]) / cell[2]
-                    if math.isfinite(gx) and math.isfinite(gy) and math.isfinite(gz):
-                        ix = int(min(max(np.floor(gx), 0.0), nx - 1.0))
-                        iy = int(min(max(np.floor(gy), 0.0), ny - 1.0))
-                        iz = int(min(max(np.floor(gz), 0.0), nz - 1.0))
-                        # where the ray leaves this cell
-                        texit = math.inf
-                        if d[i, 0] != 0.0:
-                            bx = glo[0] + (ix + (1 if d[i, 0] > 0.0 else 0)) * cell[0]
-                            texit = min(texit, t + (bx - x) / d[i, 0])
-                        if d[i, 1] != 0.0:
-                            by = glo[1] + (iy + (1 if d[i, 1] > 0.0 else 0)) * cell[1]
-                            texit = min(texit, t + (by - y) / d[i, 1])
-                        if d[i, 2] != 0.0:
-                            bz = glo[2] + (iz + (1 if d[i, 2] > 0.0 else 0)) * cell[2]
-                            texit = min(texit, t + (bz - z) / d[i, 2])
-                        if grid[ix, iy, iz] > 0.0:
-                            # the cell may hold density: look at the grid again once past its exit (a
-                            # sample that rounding puts in the next cell before then is evaluated, and if
-                            # that cell is empty its density is <= 0: the same alpha either way)
-                            t_check = texit
-                        else:
-                            # jump to the first sample at or past where the ray leaves this empty cell
-                            knext = np.ceil((texit - base) / step - 1e-6)  # -1e-6: never past a sample of the next cell
-                            if not knext > k:  # also NaN; the ray stays in this cell forever: nothing left to add
-                                knext = k + 1.0 if math.isfinite(texit) else m
-                            k = knext
-                            continue
-                if line:
-                    f = _line_density(kind, lines, k, perm, octaves, omega) - offset
-                else:
-                    f = _density(kind, x, y, z, const, perm, A, b, freq, octaves, lam, omega) - offset
-                if falloff:
-                    f *= _falloff(x, y, z, sphere, half)
-                f *= dscale
+                    jump, k, t_check = _grid_step(grid, x, y, z, t, d[i, 0], d[i, 1], d[i, 2], (base, step, m), k,
+                                                  t_check)
+                    if jump:
+                        continue
+                f = _sample_density(dens, lines, line, k, x, y, z)
                 evals += 1
                 k += 1.0
                 if f > 0.0:
@@ -650,12 +726,10 @@ def march(vol: CompiledVolume, o: np.ndarray, d: np.ndarray, seg: np.ndarray, ji
     else:
         alpha = np.zeros((n, 3))
         counts = np.zeros(2, np.int64)
-        march_kernel(
-            np.ascontiguousarray(o), np.ascontiguousarray(d), np.ascontiguousarray(seg),
-            np.ascontiguousarray(jitter, np.float64), vol.origin, step0, shadow, vol.kind, vol.const, vol.perm,
-            vol.A, vol.b, vol.frequency, vol.octaves, vol.lam, vol.omega, vol.density_scale, vol.density_offset,
-            vol.falloff, vol.shape == "sphere", vol.half, vol.absorption, ALPHA_STOP, float(MAX_STEPS),
-            vol.grid, vol.grid_lo, vol.cell, SKIP_EMPTY, line_table(vol), alpha, counts)
+        march_kernel(np.ascontiguousarray(o), np.ascontiguousarray(d), np.ascontiguousarray(seg),
+                     np.ascontiguousarray(jitter, np.float64), vol.origin, density_record(vol),
+                     MarchSettings(step0, shadow, vol.absorption, ALPHA_STOP, float(MAX_STEPS), SKIP_EMPTY),
+                     MajorantGrid(vol.grid, vol.grid_lo, vol.cell), line_table(vol), alpha, counts)
     stats["volume_steps"] += int(counts[0])
     stats["volume_density_evals"] += int(counts[1])
     if shadow:

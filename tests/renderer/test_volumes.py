@@ -154,10 +154,9 @@ def _kernel(vol, o, d, seg, jitter, step0, even, skip):
     alpha = np.zeros((len(o), 3))
     counts = np.zeros(2, np.int64)
     V.march_kernel(np.ascontiguousarray(o), np.ascontiguousarray(d), np.ascontiguousarray(seg), jitter,
-                   vol.origin, step0, even, vol.kind, vol.const, vol.perm, vol.A, vol.b, vol.frequency,
-                   vol.octaves, vol.lam, vol.omega, vol.density_scale, vol.density_offset, vol.falloff,
-                   vol.shape == "sphere", vol.half, vol.absorption, V.ALPHA_STOP, float(V.MAX_STEPS),
-                   vol.grid, vol.grid_lo, vol.cell, skip, V.line_table(vol), alpha, counts)
+                   vol.origin, V.density_record(vol),
+                   V.MarchSettings(step0, even, vol.absorption, V.ALPHA_STOP, float(V.MAX_STEPS), skip),
+                   V.MajorantGrid(vol.grid, vol.grid_lo, vol.cell), V.line_table(vol), alpha, counts)
     return alpha, counts
 
 
