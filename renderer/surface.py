@@ -57,6 +57,7 @@ from collections import Counter
 import numpy as np
 
 from .compile import CompiledScene
+from .wavefront import Rays, Shading, Surface
 
 
 def samples_per_pixel(sampling, sidx: np.ndarray) -> np.ndarray:
@@ -168,9 +169,8 @@ def apply_textures(cs: CompiledScene, sf, rays, idx: np.ndarray, vals: list[np.n
         hit_spread = np.full(m, float(cs.camera.pixel_spread))
     else:
         hit_spread = np.ascontiguousarray(np.asarray(spread, np.float64)[rays.out[idx]])
-    texture_stage_kernel(_c3(sf.p), _c3(sf.ng), ns, sf.mat, sf.obj, sf.kind, sf.prim, sf.u, sf.v,
-                         rays.o, rays.d, rays.dist, idx, geo, mats, table.arrays(),
-                         hit_spread, *outs, counts, np.zeros((0, N_CTX)), CTX_COMPUTE,
+    texture_stage_kernel(sf._replace(p=_c3(sf.p), ng=_c3(sf.ng), ns=ns), rays.record(), idx, geo, mats,
+                         table.arrays(), hit_spread, Shading(*outs), counts, np.zeros((0, N_CTX)), CTX_COMPUTE,
                          np.zeros(0) if detail is None else detail)
     for v, o in zip(vals, outs):
         if o is not v:
@@ -193,6 +193,8 @@ def warm_kernels() -> None:
     f, i = np.zeros((1, 3)), np.zeros(1, np.int64)
     geo = (i, np.zeros((1, 4, 4)), f, f, f, f, np.zeros((1, 3), np.int64), f, np.zeros((1, 2)), np.zeros(1, np.bool_))
     mats = (np.full((1, 5), -1, np.int64), np.full(1, -1, np.int64), np.zeros(1))
-    texture_stage_kernel(f, f, f.copy(), i, i, np.zeros(1, np.int8), i, np.zeros(1), np.zeros(1), f, f, np.zeros(1),
-                         i, geo, mats, table.arrays(), np.ones(1), *(f.copy() for _ in range(5)), np.zeros(3, np.int64),
-                         np.zeros((0, N_CTX)), CTX_COMPUTE, np.zeros(0))
+    sf = Surface(f, f, f.copy(), np.ones(1, np.bool_), np.zeros(1), i, i, np.zeros(1, np.int8), i, np.zeros(1),
+                 np.zeros(1))
+    rays = Rays(f, f, f, i, np.zeros(1, np.uint64), i, np.zeros(1))
+    texture_stage_kernel(sf, rays, i, geo, mats, table.arrays(), np.ones(1), Shading(*(f.copy() for _ in range(5))),
+                         np.zeros(3, np.int64), np.zeros((0, N_CTX)), CTX_COMPUTE, np.zeros(0))

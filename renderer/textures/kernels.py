@@ -25,11 +25,10 @@ stays as the tests' oracle:
 The results agree with the numpy path to rounding (numpy's and LLVM's
 transcendental functions may differ in the last bit).
 
-Performance note: the stage loop is written flat, with helpers that take only
-scalars.  Numba reference-counts every array that is passed to a function or
-bound to a new name inside a loop (even an ``inline="always"`` one), and those
-atomic increments cost more than the texture work itself (a version with the
-context in an inlined helper ran several times slower).
+The stage loop is a sequence of named inline steps (the context, the bump set-up, the lookups, the
+bumped normal) that pass the records and tables on: the kernels compile without numba's
+reference-counted runtime (renderer/jit.py, "Reference counting"), so handing an array to a helper
+costs nothing once inlined.
 """
 
 from __future__ import annotations
@@ -275,11 +274,12 @@ def cylindrical1(x, y, z):
 
 
 @njit(cache=True)
-def triangle_derivatives1(p0x, p0y, p0z, p1x, p1y, p1z, p2x, p2y, p2z, u0, v0, u1, v1, u2, v2):
-    """Mogenet's (dpdu xyz, dpdv xyz) of one triangle; see :func:`renderer.textures.bump.triangle_derivatives`."""
-    p0x, p0y, p0z, p1x, p1y, p1z = _fin(p0x), _fin(p0y), _fin(p0z), _fin(p1x), _fin(p1y), _fin(p1z)
-    p2x, p2y, p2z = _fin(p2x), _fin(p2y), _fin(p2z)
-    u0, v0, u1, v1, u2, v2 = _fin(u0), _fin(v0), _fin(u1), _fin(v1), _fin(u2), _fin(v2)
+def triangle_derivatives1(p0, p1, p2, uv0, uv1, uv2):
+    """Mogenet's (dpdu xyz, dpdv xyz) of one triangle, corners p0, p1, p2 (x, y, z) with uvs uv0, uv1, uv2 (u, v);
+    see :func:`renderer.textures.bump.triangle_derivatives`."""
+    p0x, p0y, p0z, p1x, p1y, p1z = _fin(p0[0]), _fin(p0[1]), _fin(p0[2]), _fin(p1[0]), _fin(p1[1]), _fin(p1[2])
+    p2x, p2y, p2z = _fin(p2[0]), _fin(p2[1]), _fin(p2[2])
+    u0, v0, u1, v1, u2, v2 = _fin(uv0[0]), _fin(uv0[1]), _fin(uv1[0]), _fin(uv1[1]), _fin(uv2[0]), _fin(uv2[1])
     e1x, e1y, e1z = p1x - p0x, p1y - p0y, p1z - p0z
     e2x, e2y, e2z = p2x - p0x, p2y - p0y, p2z - p0z
     du1, dv1 = u1 - u0, v1 - v0
@@ -404,12 +404,16 @@ def uv_axes1(a1x, a1y, a1z, a2x, a2y, a2z, ux, uy, uz, vx, vy, vz):
 
 
 @njit(cache=True)
-def solid_value1(floats, perms, ti, code, octaves, px, py, pz, x1x, x1y, x1z, x2x, x2y, x2z):
-    """Value in [0, 1] of solid texture ti (kind `code`) at object point p, footprint axes x1, x2 (object space).
+def solid_value1(floats, perms, ti, code, octaves, p, x1, x2):
+    """Value in [0, 1] of solid texture ti (kind `code`) at object point p, footprint axes x1, x2 (object space;
+    each an (x, y, z) tuple).
 
     As ``_Solid.value_axes`` of :mod:`.procedural`: q = A p + b and the axes t_i = A x_i in texture space;
     the checker is box-filtered per texture axis, the others over the width sqrt(|t1| |t2|).
     """
+    px, py, pz = p
+    x1x, x1y, x1z = x1
+    x2x, x2y, x2z = x2
     a0, a1, a2 = floats[ti, F_A + 0], floats[ti, F_A + 1], floats[ti, F_A + 2]
     a3, a4, a5 = floats[ti, F_A + 3], floats[ti, F_A + 4], floats[ti, F_A + 5]
     a6, a7, a8 = floats[ti, F_A + 6], floats[ti, F_A + 7], floats[ti, F_A + 8]
@@ -509,22 +513,390 @@ def bound1(sx, sy, sz, gx, gy, gz, wx, wy, wz, cos_min):
 # --------------------------------------------------------------------------- the stage
 
 
+@njit(cache=True, inline="always")
+def _given_context(ctx, r):
+    # The context of hit r as a caller gave it (CTX_GIVEN): see _hit_context for the layout.
+    return (ctx[r, 0], ctx[r, 1], ctx[r, 2], ctx[r, 3], ctx[r, 4], ctx[r, 5], ctx[r, 6], ctx[r, 7],
+            ctx[r, 8], ctx[r, 9], ctx[r, 10], ctx[r, C_DUV], ctx[r, C_DUV + 1], ctx[r, C_DUV + 2],
+            ctx[r, C_DUV + 3], ctx[r, C_DP], ctx[r, C_DP + 1], ctx[r, C_DP + 2], ctx[r, C_DP + 3],
+            ctx[r, C_DP + 4], ctx[r, C_DP + 5], ctx[r, C_PFW])
+
+
+@njit(cache=True, inline="always")
+def _box_uv(sf, r, q, box_min, box_max):
+    # Return (u, v, dP/du xyz, dP/dv xyz) of hit r on box q, planar: each face is the unit square across its extent.
+    ng, p = sf.ng, sf.p
+    ux = uy = uz = vx = vy = vz = 0.0
+    a0, a1, a2 = abs(ng[r, 0]), abs(ng[r, 1]), abs(ng[r, 2])
+    axis = 0  # the first largest |ng| component (numpy.argmax)
+    if a1 > a0:
+        axis = 2 if a2 > a1 else 1
+    elif a2 > a0:
+        axis = 2
+    au = (axis + 1) % 3
+    av = (axis + 2) % 3
+    size_u = box_max[q, au] - box_min[q, au]
+    size_v = box_max[q, av] - box_min[q, av]
+    u = (p[r, au] - box_min[q, au]) / size_u
+    v = (p[r, av] - box_min[q, av]) / size_v
+    if au == 0:
+        ux = size_u
+    elif au == 1:
+        uy = size_u
+    else:
+        uz = size_u
+    if av == 0:
+        vx = size_v
+    elif av == 1:
+        vy = size_v
+    else:
+        vz = size_v
+    return u, v, ux, uy, uz, vx, vy, vz
+
+
+@njit(cache=True, inline="always")
+def _mapping(geo, sf, r, mp, px, py, pz):
+    # Return (u, v, dP/du xyz, dP/dv xyz, world_derivs) of hit r under mapping code mp at the object-space point
+    # p; world_derivs: dP/du, dP/dv are in world space (mesh uvs), else in object space.
+    obj_map, w2o, plane_u, plane_v, box_min, box_max, tris, verts, vuvs, has_uv = geo
+    kr_ = sf.kind[r]
+    q = sf.prim[r]
+    u = 0.0
+    v = 0.0
+    ux = uy = uz = vx = vy = vz = 0.0
+    planar_xy = False
+    world_derivs = False
+    if mp == M_UV:
+        if kr_ == TRIANGLE:
+            if has_uv[q]:
+                world_derivs = True
+                i0, i1, i2 = tris[q, 0], tris[q, 1], tris[q, 2]
+                b1, b2 = sf.u[r], sf.v[r]
+                b0 = 1.0 - b1 - b2
+                u = vuvs[i0, 0] * b0 + vuvs[i1, 0] * b1 + vuvs[i2, 0] * b2
+                v = vuvs[i0, 1] * b0 + vuvs[i1, 1] * b1 + vuvs[i2, 1] * b2
+                ux, uy, uz, vx, vy, vz = triangle_derivatives1(
+                    (verts[i0, 0], verts[i0, 1], verts[i0, 2]), (verts[i1, 0], verts[i1, 1], verts[i1, 2]),
+                    (verts[i2, 0], verts[i2, 1], verts[i2, 2]), (vuvs[i0, 0], vuvs[i0, 1]), (vuvs[i1, 0], vuvs[i1, 1]),
+                    (vuvs[i2, 0], vuvs[i2, 1]))
+            else:  # a uv mapping on a mesh without uvs falls back to planar object (x, y)
+                planar_xy = True
+    elif mp == M_SPHERICAL:
+        u, v, ux, uy, uz, vx, vy, vz = spherical1(px, py, pz)
+    elif mp == M_CYLINDRICAL:
+        u, v, ux, uy, uz, vx, vy, vz = cylindrical1(px, py, pz)
+    elif mp == M_PLANAR:
+        if kr_ == PLANE:
+            ux, uy, uz = plane_u[q, 0], plane_u[q, 1], plane_u[q, 2]
+            vx, vy, vz = plane_v[q, 0], plane_v[q, 1], plane_v[q, 2]
+            u = px * ux + py * uy + pz * uz
+            v = px * vx + py * vy + pz * vz
+        elif kr_ == BOX:
+            u, v, ux, uy, uz, vx, vy, vz = _box_uv(sf, r, q, box_min, box_max)
+        elif kr_ == TRIANGLE or kr_ == SPHERE:
+            planar_xy = True
+    if planar_xy:
+        u, v = _fin(px), _fin(py)
+        ux, vy = 1.0, 1.0
+    return u, v, ux, uy, uz, vx, vy, vz, world_derivs
+
+
+@njit(cache=True, inline="always")
+def _hit_context(sf, r, rays, j, geo, spread_r):
+    # The texture context of hit r (ray j): (object-space point xyz, u, v, dP/du xyz, dP/dv xyz, the footprint's
+    # two axes in uv du1, dv1, du2, dv2 and in object space x1 xyz, x2 xyz, the isotropic object-space width).
+    w2o = geo[1]
+    o = sf.obj[r]
+    wx, wy, wz = sf.p[r, 0], sf.p[r, 1], sf.p[r, 2]
+    px = w2o[o, 0, 0] * wx + w2o[o, 0, 1] * wy + w2o[o, 0, 2] * wz + w2o[o, 0, 3]
+    py = w2o[o, 1, 0] * wx + w2o[o, 1, 1] * wy + w2o[o, 1, 2] * wz + w2o[o, 1, 3]
+    pz = w2o[o, 2, 0] * wx + w2o[o, 2, 1] * wy + w2o[o, 2, 2] * wz + w2o[o, 2, 3]
+    u, v, ux, uy, uz, vx, vy, vz, world_derivs = _mapping(geo, sf, r, geo[0][o], px, py, pz)
+    # footprint: the ray cone's width at the path length, as two axes on the tangent plane
+    ro, rd, ng = rays.o, rays.d, sf.ng
+    ex, ey, ez = wx - ro[j, 0], wy - ro[j, 1], wz - ro[j, 2]
+    dist = rays.dist[j] + math.sqrt(ex * ex + ey * ey + ez * ez)
+    pfw = spread_r * dist
+    g1x, g1y, g1z, g2x, g2y, g2z = footprint_axes1(rd[j, 0], rd[j, 1], rd[j, 2], ng[r, 0], ng[r, 1], ng[r, 2], pfw)
+    x1x = w2o[o, 0, 0] * g1x + w2o[o, 0, 1] * g1y + w2o[o, 0, 2] * g1z
+    x1y = w2o[o, 1, 0] * g1x + w2o[o, 1, 1] * g1y + w2o[o, 1, 2] * g1z
+    x1z = w2o[o, 2, 0] * g1x + w2o[o, 2, 1] * g1y + w2o[o, 2, 2] * g1z
+    x2x = w2o[o, 0, 0] * g2x + w2o[o, 0, 1] * g2y + w2o[o, 0, 2] * g2z
+    x2y = w2o[o, 1, 0] * g2x + w2o[o, 1, 1] * g2y + w2o[o, 1, 2] * g2z
+    x2z = w2o[o, 2, 0] * g2x + w2o[o, 2, 1] * g2y + w2o[o, 2, 2] * g2z
+    if world_derivs:
+        du1, dv1, du2, dv2 = uv_axes1(g1x, g1y, g1z, g2x, g2y, g2z, ux, uy, uz, vx, vy, vz)
+    else:
+        du1, dv1, du2, dv2 = uv_axes1(x1x, x1y, x1z, x2x, x2y, x2z, ux, uy, uz, vx, vy, vz)
+    return (px, py, pz, u, v, ux, uy, uz, vx, vy, vz, du1, dv1, du2, dv2, x1x, x1y, x1z, x2x, x2y, x2z, pfw)
+
+
+@njit(cache=True, inline="always")
+def _record_context(ctx, r, c):
+    # Write the context c of hit r into row r of ctx (CTX_RECORD), with the isotropic summary of its footprint.
+    px, py, pz, u, v, ux, uy, uz, vx, vy, vz, du1, dv1, du2, dv2, x1x, x1y, x1z, x2x, x2y, x2z, pfw = c
+    fp = aniso_setup(du1, dv1, du2, dv2, 0.0)[0]  # the isotropic summary, for the tests
+    ctx[r, 0], ctx[r, 1], ctx[r, 2] = px, py, pz
+    ctx[r, 3], ctx[r, 4] = u, v
+    ctx[r, 5], ctx[r, 6], ctx[r, 7] = ux, uy, uz
+    ctx[r, 8], ctx[r, 9], ctx[r, 10] = vx, vy, vz
+    ctx[r, C_FP], ctx[r, C_PFW] = fp, pfw
+    ctx[r, C_DUV], ctx[r, C_DUV + 1], ctx[r, C_DUV + 2], ctx[r, C_DUV + 3] = du1, dv1, du2, dv2
+    ctx[r, C_DP], ctx[r, C_DP + 1], ctx[r, C_DP + 2] = x1x, x1y, x1z
+    ctx[r, C_DP + 3], ctx[r, C_DP + 4], ctx[r, C_DP + 5] = x2x, x2y, x2z
+
+
+@njit(cache=True, inline="always")
+def _bump_setup(ints, floats, tb, c):
+    # Where the four height samples of bump texture tb go at the context c (see each texture's
+    # height_derivatives): (kind code, image centre u0, v0, width f (and fv, checkers), steps du, dv, MIP level,
+    # solid textures' finite dP/du xyz, dP/dv xyz).
+    u, v, ux, uy, uz, vx, vy, vz, du1, dv1, du2, dv2 = c[3], c[4], c[5], c[6], c[7], c[8], c[9], c[10], c[11], c[12], \
+        c[13], c[14]
+    b_u0 = b_v0 = b_f = b_fv = b_du = b_dv = b_lvl = 0.0
+    bux = buy = buz = bvx = bvy = bvz = 0.0
+    bcode = ints[tb, I_KIND]
+    if bcode == K_IMAGE:  # central differences one texel of the selected level either side
+        b_u0 = u * floats[tb, F_SU] + floats[tb, F_OU] if math.isfinite(u) else 0.0
+        b_v0 = v * floats[tb, F_SV] + floats[tb, F_OV] if math.isfinite(v) else 0.0
+        b_f = aniso_setup(du1 * floats[tb, F_SU], dv1 * floats[tb, F_SV], du2 * floats[tb, F_SU],
+                          dv2 * floats[tb, F_SV], max(ints[tb, I_WIDTH], ints[tb, I_HEIGHT]))[0]
+        step = 1.0
+        if ints[tb, I_FILTER] == 2:  # the four samples share this MIP level
+            b_lvl = _level_of(b_f, max(ints[tb, I_WIDTH], ints[tb, I_HEIGHT]), ints[tb, I_LUMN])
+            step = 2.0 ** b_lvl
+        b_du = step / ints[tb, I_WIDTH]
+        b_dv = step / ints[tb, I_HEIGHT]
+    elif bcode == K_UV_CHECKER:  # the checker box-filtered over max(footprint, 4% of a square) per axis
+        b_f = max(_fin(math.sqrt(du1 * du1 + du2 * du2)), 0.04 / floats[tb, F_FREQ])
+        b_fv = max(_fin(math.sqrt(dv1 * dv1 + dv2 * dv2)), 0.04 / floats[tb, F_FREQ])
+        b_du = 0.5 * b_f
+        b_dv = 0.5 * b_fv
+    else:  # solid: 1% of the finest feature along dP/du and dP/dv
+        bux, buy, buz, bvx, bvy, bvz = _fin(ux), _fin(uy), _fin(uz), _fin(vx), _fin(vy), _fin(vz)
+        lu = math.sqrt(bux * bux + buy * buy + buz * buz)
+        lv = math.sqrt(bvx * bvx + bvy * bvy + bvz * bvz)
+        step = floats[tb, F_STEP]
+        b_du = step / lu if lu > 0 else 0.0
+        b_dv = step / lv if lv > 0 else 0.0
+    return bcode, b_u0, b_v0, b_f, b_fv, b_du, b_dv, b_lvl, bux, buy, buz, bvx, bvy, bvz
+
+
+@njit(cache=True, inline="always")
+def _no_bump():
+    # the bump set-up of a material without a bump map (never read)
+    return np.int64(-1), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+
+
+@njit(cache=True, inline="always")
+def _image_texels(tab, ti, uc, vc, lvl, probes, bump):
+    # Return the colour of image texture ti filtered at (uc, vc), MIP level lvl (trilinear), averaged over the
+    # probes = (count, major axis mu, mv): as image.lookup_aniso_kernel (colours) and image.lookup_kernel (bump).
+    ints, texels, lev_off, lev_w, lev_h = tab[0], tab[3], tab[4], tab[5], tab[6]
+    filt = ints[ti, I_FILTER]
+    wrap = ints[ti, I_WRAP]
+    nl_probe, mu, mv = probes
+    lev0, nl = (ints[ti, I_LUM0], ints[ti, I_LUMN]) if bump else (ints[ti, I_RGB0], ints[ti, I_RGBN])
+    c0 = c1 = c2 = 0.0
+    l0 = 0
+    t = 0.0
+    nsteps = 1
+    if filt == 2:
+        l0 = int(np.floor(lvl))
+        t = lvl - l0
+        if l0 >= nl - 1:
+            l0 = nl - 1
+        elif t > 0.0:
+            nsteps = 2
+    inv_n = 1.0 / nl_probe
+    for pr in range(nl_probe):
+        po = (pr + 0.5) * inv_n - 0.5
+        uu = _reduce(uc + po * mu, wrap)
+        vv = _reduce(vc + po * mv, wrap)
+        for st in range(nsteps):
+            lev = lev0 + l0 + st
+            wt = (1.0 if nsteps == 1 else (1.0 - t if st == 0 else t)) * inv_n
+            w = lev_w[lev]
+            h = lev_h[lev]
+            off = lev_off[lev]
+            if filt == 0:
+                base = off + _nearest_index(vv, h, wrap) * w + _nearest_index(uu, w, wrap)
+                c0 += wt * texels[base, 0]
+                c1 += wt * texels[base, 1]
+                c2 += wt * texels[base, 2]
+            else:
+                i0, i1, tx = _linear_indices(uu, w, wrap)
+                j0, j1, ty = _linear_indices(vv, h, wrap)
+                r0 = off + j0 * w
+                r1 = off + j1 * w
+                w00 = (1.0 - tx) * (1.0 - ty) * wt
+                w10 = tx * (1.0 - ty) * wt
+                w01 = (1.0 - tx) * ty * wt
+                w11 = tx * ty * wt
+                c0 += (w00 * texels[r0 + i0, 0] + w10 * texels[r0 + i1, 0]
+                       + w01 * texels[r1 + i0, 0] + w11 * texels[r1 + i1, 0])
+                c1 += (w00 * texels[r0 + i0, 1] + w10 * texels[r0 + i1, 1]
+                       + w01 * texels[r1 + i0, 1] + w11 * texels[r1 + i1, 1])
+                c2 += (w00 * texels[r0 + i0, 2] + w10 * texels[r0 + i1, 2]
+                       + w01 * texels[r1 + i0, 2] + w11 * texels[r1 + i1, 2])
+    return c0, c1, c2
+
+
+@njit(cache=True, inline="always")
+def _image_value(tab, ti, bump, s, c, bs):
+    # Return the colour of image texture ti at the context c, or (bump) its height sample s of the bump set-up bs.
+    ints, floats = tab[0], tab[1]
+    if bump:
+        b_u0, b_v0, b_du, b_dv = bs[1], bs[2], bs[5], bs[6]
+        uc, vc = b_u0, b_v0
+        if s == 0:
+            uc = b_u0 + b_du
+        elif s == 1:
+            uc = b_u0 - b_du
+        elif s == 2:
+            vc = b_v0 + b_dv
+        else:
+            vc = b_v0 - b_dv
+        return _image_texels(tab, ti, uc, vc, bs[7], (1, 0.0, 0.0), True)
+    u, v, du1, dv1, du2, dv2 = c[3], c[4], c[11], c[12], c[13], c[14]
+    su_, sv_ = floats[ti, F_SU], floats[ti, F_SV]
+    uc = u * su_ + floats[ti, F_OU]
+    vc = v * sv_ + floats[ti, F_OV]
+    lvl = 0.0
+    nl_probe = 1
+    mu = mv = 0.0
+    if ints[ti, I_FILTER] == 2:
+        md = max(ints[ti, I_WIDTH], ints[ti, I_HEIGHT])
+        f, nl_probe, mu, mv = aniso_setup(du1 * su_, dv1 * sv_, du2 * su_, dv2 * sv_, md)
+        lvl = _level_of(f, md, ints[ti, I_RGBN])
+    return _image_texels(tab, ti, uc, vc, lvl, (nl_probe, mu, mv), False)
+
+
+@njit(cache=True, inline="always")
+def _checker_value(floats, ti, bump, s, c, bs):
+    # Return the value of uv checker ti at the context c, or (bump) its height sample s of the bump set-up bs.
+    u, v = c[3], c[4]
+    fq = floats[ti, F_FREQ]
+    if bump:
+        b_f, b_fv, b_du, b_dv = bs[3], bs[4], bs[5], bs[6]
+        uu, vv = u, v
+        if s == 0:
+            uu = u + b_du
+        elif s == 1:
+            uu = u - b_du
+        elif s == 2:
+            vv = v + b_dv
+        else:
+            vv = v - b_dv
+        return checker2(uu * fq, vv * fq, b_f * fq, b_fv * fq)
+    du1, dv1, du2, dv2 = c[11], c[12], c[13], c[14]
+    return min(max(checker2(u * fq, v * fq, math.sqrt(du1 * du1 + du2 * du2) * fq,
+                            math.sqrt(dv1 * dv1 + dv2 * dv2) * fq), 0.0), 1.0)
+
+
+@njit(cache=True, inline="always")
+def _solid_value(tab, ti, code, bump, s, c, bs):
+    # Return the value of solid texture ti (kind `code`) at the context c, or (bump) its height sample s of the
+    # bump set-up bs (0 where the step along dP/du or dP/dv is 0).
+    ints, floats, perms = tab[0], tab[1], tab[2]
+    octaves = ints[ti, I_OCTAVES]
+    px, py, pz = c[0], c[1], c[2]
+    x1, x2 = (c[15], c[16], c[17]), (c[18], c[19], c[20])
+    if not bump:
+        return solid_value1(floats, perms, ti, code, octaves, (px, py, pz), x1, x2)
+    b_du, b_dv, bux, buy, buz, bvx, bvy, bvz = bs[5], bs[6], bs[8], bs[9], bs[10], bs[11], bs[12], bs[13]
+    val = 0.0
+    if s == 0 and b_du > 0:
+        val = solid_value1(floats, perms, ti, code, octaves, (px + b_du * bux, py + b_du * buy, pz + b_du * buz), x1, x2)
+    elif s == 1 and b_du > 0:
+        val = solid_value1(floats, perms, ti, code, octaves, (px - b_du * bux, py - b_du * buy, pz - b_du * buz), x1, x2)
+    elif s == 2 and b_dv > 0:
+        val = solid_value1(floats, perms, ti, code, octaves, (px + b_dv * bvx, py + b_dv * bvy, pz + b_dv * bvz), x1, x2)
+    elif s == 3 and b_dv > 0:
+        val = solid_value1(floats, perms, ti, code, octaves, (px - b_dv * bvx, py - b_dv * bvy, pz - b_dv * bvz), x1, x2)
+    return val
+
+
+@njit(cache=True, inline="always")
+def _field(sh, r, e):
+    # Return colour field e (kd, ks, ke, kr, kt) of hit r.
+    a = sh[0] if e == 0 else (sh[1] if e == 1 else (sh[2] if e == 2 else (sh[3] if e == 3 else sh[4])))
+    return a[r, 0], a[r, 1], a[r, 2]
+
+
+@njit(cache=True, inline="always")
+def _set_field(sh, r, e, c0, c1, c2):
+    # Set colour field e (kd, ks, ke, kr, kt) of hit r.
+    kd, ks, ke, kr, kt = sh
+    if e == 0:
+        kd[r, 0], kd[r, 1], kd[r, 2] = c0, c1, c2
+    elif e == 1:
+        ks[r, 0], ks[r, 1], ks[r, 2] = c0, c1, c2
+    elif e == 2:
+        ke[r, 0], ke[r, 1], ke[r, 2] = c0, c1, c2
+    elif e == 3:
+        kr[r, 0], kr[r, 1], kr[r, 2] = c0, c1, c2
+    else:
+        kt[r, 0], kt[r, 1], kt[r, 2] = c0, c1, c2
+
+
+@njit(cache=True, inline="always")
+def _lookup(tab, ti, bump, s, c, bs):
+    # Return (kind code, value, colour) of texture ti at the context c, or (bump) of height sample s; a
+    # procedural colour is the ramp colors[0] + value (colors[1] - colors[0]).
+    ints, floats = tab[0], tab[1]
+    code = ints[ti, I_KIND]
+    c0 = c1 = c2 = 0.0
+    if code == K_IMAGE:
+        c0, c1, c2 = _image_value(tab, ti, bump, s, c, bs)
+        val = c0
+    elif code == K_UV_CHECKER:
+        val = _checker_value(floats, ti, bump, s, c, bs)
+    else:
+        val = _solid_value(tab, ti, code, bump, s, c, bs)
+    if code != K_IMAGE and not bump:
+        c0 = floats[ti, F_C0] + val * (floats[ti, F_C1] - floats[ti, F_C0])
+        c1 = floats[ti, F_C0 + 1] + val * (floats[ti, F_C1 + 1] - floats[ti, F_C0 + 1])
+        c2 = floats[ti, F_C0 + 2] + val * (floats[ti, F_C1 + 2] - floats[ti, F_C0 + 2])
+    return code, val, c0, c1, c2
+
+
+@njit(cache=True, inline="always")
+def _bump_normal(sf, r, rd, j, c, bs, h, floats, tb, bscale):
+    # Bump the shading normal of hit r (ray j) by the height samples h = (h0, h1, h2, h3) of bump texture tb
+    # (set-up bs, context c): Blinn's normal, bounded so the mirror direction stays above the surface.
+    ns, ng = sf.ns, sf.ng
+    h0, h1, h2, h3 = h
+    bcode, b_du, b_dv = bs[0], bs[5], bs[6]
+    if bcode == K_IMAGE:
+        hu = (h0 - h1) / (2.0 * b_du) * floats[tb, F_SU]
+        hv = (h2 - h3) / (2.0 * b_dv) * floats[tb, F_SV]
+    elif bcode == K_UV_CHECKER:
+        hu = (h0 - h1) / (2 * b_du)
+        hv = (h2 - h3) / (2 * b_dv)
+    else:
+        hu = (h0 - h1) / (2.0 * b_du) if b_du > 0 else 0.0
+        hv = (h2 - h3) / (2.0 * b_dv) if b_dv > 0 else 0.0
+    bx, by, bz = blinn1(ns[r, 0], ns[r, 1], ns[r, 2], c[5], c[6], c[7], c[8], c[9], c[10], hu, hv, bscale)
+    ns[r, 0], ns[r, 1], ns[r, 2] = bound1(bx, by, bz, ng[r, 0], ng[r, 1], ng[r, 2], -rd[j, 0], -rd[j, 1], -rd[j, 2],
+                                          0.01)
+
+
 @njit(cache=True)
-def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist, idx, geo, mats, tab,
-                         spread, kd, ks, ke, kr, kt, counts, ctx, ctx_mode, spread_out):
-    """Texture and bump every hit whose material needs it, in one pass; edits kd..kt and `ns` in place.
+def texture_stage_kernel(sf, rays, idx, geo, mats, tab, spread, sh, counts, ctx, ctx_mode, spread_out):
+    """Texture and bump every hit whose material needs it, in one pass; edits `sh` and ``sf.ns`` in place.
 
     Parameters
     ----------
-    p, ng, ns : (m, 3) float64 hit points, geometric and shading normals (``ns`` is bumped in place)
-    mat, obj, kind, prim : (m,) material, object, primitive kind and index; bu, bv : (m,) float64 barycentrics
-    ro, rd : (n, 3) float64 ray origins and directions; rdist : (n,) path lengths; idx : (m,) ray of each hit
+    sf : the m hits' Surface record: p, ng, ns (m, 3) float64 C-contiguous (``ns`` is bumped in place), mat,
+        obj, kind, prim (m,), u, v (m,) float64 barycentrics
+    rays : the Rays record (o, d (n, 3) and dist (n,) are read); idx : (m,) int64 ray of each hit
     geo : (obj_mapping (o,), world_to_object (o, 4, 4), plane_u, plane_v (planes, 3), box_min, box_max
         (boxes, 3), triangles (t, 3) int64, vertices (v, 3), vertex_uvs (v, 2), tri_has_uv (t,) bool)
     mats : (tex (materials, 5) int64, bump_tex (materials,) int64, bump_scale (materials,) float64)
     tab : :meth:`TextureTable.arrays`
     spread : (m,) float64 width per unit distance of each hit's ray cone (renderer.surface.sample_spread)
-    kd, ks, ke, kr, kt : (m, 3) float64 material colours; textured fields are overwritten
+    sh : the Shading record (kd, ks, ke, kr, kt (m, 3) float64 C-contiguous): textured fields are overwritten
     counts : (3,) int64, incremented by [textured hits, texture lookups, bump lookups]
     ctx : (m, N_CTX) float64 texture contexts (columns ``C_*``), or (0, N_CTX) with CTX_COMPUTE
     ctx_mode : CTX_COMPUTE (compute the contexts), CTX_RECORD (compute and write them to `ctx`) or
@@ -533,12 +905,11 @@ def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist,
         each hit's footprint, sqrt(E[Y^2] - E[Y]^2) / E[Y] (:func:`checker_spread`; 0 where the diffuse
         colour is not a checker): what one filtered lookup hides of the detail under it
     """
-    obj_map, w2o, plane_u, plane_v, box_min, box_max, tris, verts, vuvs, has_uv = geo
     mtex, mbump, mbscale = mats
-    ints, floats, perms, texels, lev_off, lev_w, lev_h = tab
+    ints, floats = tab[0], tab[1]
     nf = mtex.shape[1]
-    for r in range(p.shape[0]):
-        mi = mat[r]
+    for r in range(sf.p.shape[0]):
+        mi = sf.mat[r]
         tb = mbump[mi]
         need = tb >= 0
         for k in range(nf):
@@ -548,144 +919,15 @@ def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist,
             continue
         counts[0] += 1
         j = idx[r]
-
-        # ---- the texture context: object-space point, uv, dP/du, dP/dv, footprints
+        # the texture context: object-space point, uv, dP/du, dP/dv, footprints
         if ctx_mode == CTX_GIVEN:
-            px, py, pz = ctx[r, 0], ctx[r, 1], ctx[r, 2]
-            u, v = ctx[r, 3], ctx[r, 4]
-            ux, uy, uz = ctx[r, 5], ctx[r, 6], ctx[r, 7]
-            vx, vy, vz = ctx[r, 8], ctx[r, 9], ctx[r, 10]
-            fp, pfw = ctx[r, C_FP], ctx[r, C_PFW]
-            du1, dv1, du2, dv2 = ctx[r, C_DUV], ctx[r, C_DUV + 1], ctx[r, C_DUV + 2], ctx[r, C_DUV + 3]
-            x1x, x1y, x1z = ctx[r, C_DP], ctx[r, C_DP + 1], ctx[r, C_DP + 2]
-            x2x, x2y, x2z = ctx[r, C_DP + 3], ctx[r, C_DP + 4], ctx[r, C_DP + 5]
+            c = _given_context(ctx, r)
         else:
-            o = obj[r]
-            kr_ = kind[r]
-            q = prim[r]
-            wx, wy, wz = p[r, 0], p[r, 1], p[r, 2]
-            px = w2o[o, 0, 0] * wx + w2o[o, 0, 1] * wy + w2o[o, 0, 2] * wz + w2o[o, 0, 3]
-            py = w2o[o, 1, 0] * wx + w2o[o, 1, 1] * wy + w2o[o, 1, 2] * wz + w2o[o, 1, 3]
-            pz = w2o[o, 2, 0] * wx + w2o[o, 2, 1] * wy + w2o[o, 2, 2] * wz + w2o[o, 2, 3]
-            mp = obj_map[o]
-            u = 0.0
-            v = 0.0
-            ux = uy = uz = vx = vy = vz = 0.0
-            planar_xy = False
-            world_derivs = False  # dP/du, dP/dv in world space (mesh uvs), else in object space
-            if mp == M_UV:
-                if kr_ == TRIANGLE:
-                    if has_uv[q]:
-                        world_derivs = True
-                        i0, i1, i2 = tris[q, 0], tris[q, 1], tris[q, 2]
-                        b1, b2 = bu[r], bv[r]
-                        b0 = 1.0 - b1 - b2
-                        u = vuvs[i0, 0] * b0 + vuvs[i1, 0] * b1 + vuvs[i2, 0] * b2
-                        v = vuvs[i0, 1] * b0 + vuvs[i1, 1] * b1 + vuvs[i2, 1] * b2
-                        ux, uy, uz, vx, vy, vz = triangle_derivatives1(
-                            verts[i0, 0], verts[i0, 1], verts[i0, 2], verts[i1, 0], verts[i1, 1], verts[i1, 2],
-                            verts[i2, 0], verts[i2, 1], verts[i2, 2], vuvs[i0, 0], vuvs[i0, 1], vuvs[i1, 0],
-                            vuvs[i1, 1], vuvs[i2, 0], vuvs[i2, 1])
-                    else:  # a uv mapping on a mesh without uvs falls back to planar object (x, y)
-                        planar_xy = True
-            elif mp == M_SPHERICAL:
-                u, v, ux, uy, uz, vx, vy, vz = spherical1(px, py, pz)
-            elif mp == M_CYLINDRICAL:
-                u, v, ux, uy, uz, vx, vy, vz = cylindrical1(px, py, pz)
-            elif mp == M_PLANAR:
-                if kr_ == PLANE:
-                    ux, uy, uz = plane_u[q, 0], plane_u[q, 1], plane_u[q, 2]
-                    vx, vy, vz = plane_v[q, 0], plane_v[q, 1], plane_v[q, 2]
-                    u = px * ux + py * uy + pz * uz
-                    v = px * vx + py * vy + pz * vz
-                elif kr_ == BOX:  # each face is the unit square across its extent
-                    a0, a1, a2 = abs(ng[r, 0]), abs(ng[r, 1]), abs(ng[r, 2])
-                    axis = 0  # the first largest |ng| component (numpy.argmax)
-                    if a1 > a0:
-                        axis = 2 if a2 > a1 else 1
-                    elif a2 > a0:
-                        axis = 2
-                    au = (axis + 1) % 3
-                    av = (axis + 2) % 3
-                    size_u = box_max[q, au] - box_min[q, au]
-                    size_v = box_max[q, av] - box_min[q, av]
-                    u = (p[r, au] - box_min[q, au]) / size_u
-                    v = (p[r, av] - box_min[q, av]) / size_v
-                    if au == 0:
-                        ux = size_u
-                    elif au == 1:
-                        uy = size_u
-                    else:
-                        uz = size_u
-                    if av == 0:
-                        vx = size_v
-                    elif av == 1:
-                        vy = size_v
-                    else:
-                        vz = size_v
-                elif kr_ == TRIANGLE or kr_ == SPHERE:
-                    planar_xy = True
-            if planar_xy:
-                u, v = _fin(px), _fin(py)
-                ux, vy = 1.0, 1.0
-            # footprint: the ray cone's width at the path length, as two axes on the tangent plane
-            ex, ey, ez = wx - ro[j, 0], wy - ro[j, 1], wz - ro[j, 2]
-            dist = rdist[j] + math.sqrt(ex * ex + ey * ey + ez * ez)
-            pfw = spread[r] * dist
-            g1x, g1y, g1z, g2x, g2y, g2z = footprint_axes1(rd[j, 0], rd[j, 1], rd[j, 2], ng[r, 0], ng[r, 1], ng[r, 2],
-                                                           pfw)
-            x1x = w2o[o, 0, 0] * g1x + w2o[o, 0, 1] * g1y + w2o[o, 0, 2] * g1z
-            x1y = w2o[o, 1, 0] * g1x + w2o[o, 1, 1] * g1y + w2o[o, 1, 2] * g1z
-            x1z = w2o[o, 2, 0] * g1x + w2o[o, 2, 1] * g1y + w2o[o, 2, 2] * g1z
-            x2x = w2o[o, 0, 0] * g2x + w2o[o, 0, 1] * g2y + w2o[o, 0, 2] * g2z
-            x2y = w2o[o, 1, 0] * g2x + w2o[o, 1, 1] * g2y + w2o[o, 1, 2] * g2z
-            x2z = w2o[o, 2, 0] * g2x + w2o[o, 2, 1] * g2y + w2o[o, 2, 2] * g2z
-            if world_derivs:
-                du1, dv1, du2, dv2 = uv_axes1(g1x, g1y, g1z, g2x, g2y, g2z, ux, uy, uz, vx, vy, vz)
-            else:
-                du1, dv1, du2, dv2 = uv_axes1(x1x, x1y, x1z, x2x, x2y, x2z, ux, uy, uz, vx, vy, vz)
+            c = _hit_context(sf, r, rays, j, geo, spread[r])
             if ctx_mode == CTX_RECORD:
-                fp = aniso_setup(du1, dv1, du2, dv2, 0.0)[0]  # the isotropic summary, for the tests
-                ctx[r, 0], ctx[r, 1], ctx[r, 2] = px, py, pz
-                ctx[r, 3], ctx[r, 4] = u, v
-                ctx[r, 5], ctx[r, 6], ctx[r, 7] = ux, uy, uz
-                ctx[r, 8], ctx[r, 9], ctx[r, 10] = vx, vy, vz
-                ctx[r, C_FP], ctx[r, C_PFW] = fp, pfw
-                ctx[r, C_DUV], ctx[r, C_DUV + 1], ctx[r, C_DUV + 2], ctx[r, C_DUV + 3] = du1, dv1, du2, dv2
-                ctx[r, C_DP], ctx[r, C_DP + 1], ctx[r, C_DP + 2] = x1x, x1y, x1z
-                ctx[r, C_DP + 3], ctx[r, C_DP + 4], ctx[r, C_DP + 5] = x2x, x2y, x2z
-
-        # ---- bump set-up: where the four height samples go (see each texture's height_derivatives)
-        bcode = -1
-        b_u0 = b_v0 = b_f = b_fv = b_du = b_dv = b_lvl = 0.0
-        bux = buy = buz = bvx = bvy = bvz = 0.0
-        if tb >= 0:
-            bcode = ints[tb, I_KIND]
-            if bcode == K_IMAGE:  # central differences one texel of the selected level either side
-                b_u0 = u * floats[tb, F_SU] + floats[tb, F_OU] if math.isfinite(u) else 0.0
-                b_v0 = v * floats[tb, F_SV] + floats[tb, F_OV] if math.isfinite(v) else 0.0
-                b_f = aniso_setup(du1 * floats[tb, F_SU], dv1 * floats[tb, F_SV], du2 * floats[tb, F_SU],
-                                  dv2 * floats[tb, F_SV], max(ints[tb, I_WIDTH], ints[tb, I_HEIGHT]))[0]
-                step = 1.0
-                if ints[tb, I_FILTER] == 2:  # the four samples share this MIP level
-                    b_lvl = _level_of(b_f, max(ints[tb, I_WIDTH], ints[tb, I_HEIGHT]), ints[tb, I_LUMN])
-                    step = 2.0 ** b_lvl
-                b_du = step / ints[tb, I_WIDTH]
-                b_dv = step / ints[tb, I_HEIGHT]
-            elif bcode == K_UV_CHECKER:  # the checker box-filtered over max(footprint, 4% of a square) per axis
-                b_f = max(_fin(math.sqrt(du1 * du1 + du2 * du2)), 0.04 / floats[tb, F_FREQ])
-                b_fv = max(_fin(math.sqrt(dv1 * dv1 + dv2 * dv2)), 0.04 / floats[tb, F_FREQ])
-                b_du = 0.5 * b_f
-                b_dv = 0.5 * b_fv
-            else:  # solid: 1% of the finest feature along dP/du and dP/dv
-                bux, buy, buz, bvx, bvy, bvz = _fin(ux), _fin(uy), _fin(uz), _fin(vx), _fin(vy), _fin(vz)
-                lu = math.sqrt(bux * bux + buy * buy + buz * buz)
-                lv = math.sqrt(bvx * bvx + bvy * bvy + bvz * bvz)
-                step = floats[tb, F_STEP]
-                b_du = step / lu if lu > 0 else 0.0
-                b_dv = step / lv if lv > 0 else 0.0
-
-        # ---- lookups: the colour fields, then the four height samples of the bump map
+                _record_context(ctx, r, c)
+        bs = _bump_setup(ints, floats, tb, c) if tb >= 0 else _no_bump()
+        # lookups: the colour fields, then the four height samples of the bump map
         h0 = h1 = h2 = h3 = 0.0
         ne = nf + 4 if tb >= 0 else nf
         for e in range(ne):
@@ -703,129 +945,11 @@ def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist,
                         dup = k2
                         break
                 if dup >= 0:  # the same texture as an earlier field: copy its colour
-                    if dup == 0:
-                        c0, c1, c2 = kd[r, 0], kd[r, 1], kd[r, 2]
-                    elif dup == 1:
-                        c0, c1, c2 = ks[r, 0], ks[r, 1], ks[r, 2]
-                    elif dup == 2:
-                        c0, c1, c2 = ke[r, 0], ke[r, 1], ke[r, 2]
-                    else:
-                        c0, c1, c2 = kr[r, 0], kr[r, 1], kr[r, 2]
-                    if e == 1:
-                        ks[r, 0], ks[r, 1], ks[r, 2] = c0, c1, c2
-                    elif e == 2:
-                        ke[r, 0], ke[r, 1], ke[r, 2] = c0, c1, c2
-                    elif e == 3:
-                        kr[r, 0], kr[r, 1], kr[r, 2] = c0, c1, c2
-                    else:
-                        kt[r, 0], kt[r, 1], kt[r, 2] = c0, c1, c2
+                    c0, c1, c2 = _field(sh, r, dup)
+                    _set_field(sh, r, e, c0, c1, c2)
                     continue
                 counts[1] += 1
-            code = ints[ti, I_KIND]
-            c0 = c1 = c2 = 0.0
-            if code == K_IMAGE:  # as image.lookup_aniso_kernel (colours) and image.lookup_kernel (bump)
-                filt = ints[ti, I_FILTER]
-                wrap = ints[ti, I_WRAP]
-                nl_probe = 1
-                mu = mv = 0.0
-                if bump:
-                    lev0, nl = ints[ti, I_LUM0], ints[ti, I_LUMN]
-                    uc, vc = b_u0, b_v0
-                    if s == 0:
-                        uc = b_u0 + b_du
-                    elif s == 1:
-                        uc = b_u0 - b_du
-                    elif s == 2:
-                        vc = b_v0 + b_dv
-                    else:
-                        vc = b_v0 - b_dv
-                    lvl = b_lvl
-                else:
-                    lev0, nl = ints[ti, I_RGB0], ints[ti, I_RGBN]
-                    su_, sv_ = floats[ti, F_SU], floats[ti, F_SV]
-                    uc = u * su_ + floats[ti, F_OU]
-                    vc = v * sv_ + floats[ti, F_OV]
-                    lvl = 0.0
-                    if filt == 2:
-                        md = max(ints[ti, I_WIDTH], ints[ti, I_HEIGHT])
-                        f, nl_probe, mu, mv = aniso_setup(du1 * su_, dv1 * sv_, du2 * su_, dv2 * sv_, md)
-                        lvl = _level_of(f, md, nl)
-                l0 = 0
-                t = 0.0
-                nsteps = 1
-                if filt == 2:
-                    l0 = int(np.floor(lvl))
-                    t = lvl - l0
-                    if l0 >= nl - 1:
-                        l0 = nl - 1
-                    elif t > 0.0:
-                        nsteps = 2
-                inv_n = 1.0 / nl_probe
-                for pr in range(nl_probe):
-                    po = (pr + 0.5) * inv_n - 0.5
-                    uu = _reduce(uc + po * mu, wrap)
-                    vv = _reduce(vc + po * mv, wrap)
-                    for st in range(nsteps):
-                        lev = lev0 + l0 + st
-                        wt = (1.0 if nsteps == 1 else (1.0 - t if st == 0 else t)) * inv_n
-                        w = lev_w[lev]
-                        h = lev_h[lev]
-                        off = lev_off[lev]
-                        if filt == 0:
-                            base = off + _nearest_index(vv, h, wrap) * w + _nearest_index(uu, w, wrap)
-                            c0 += wt * texels[base, 0]
-                            c1 += wt * texels[base, 1]
-                            c2 += wt * texels[base, 2]
-                        else:
-                            i0, i1, tx = _linear_indices(uu, w, wrap)
-                            j0, j1, ty = _linear_indices(vv, h, wrap)
-                            r0 = off + j0 * w
-                            r1 = off + j1 * w
-                            w00 = (1.0 - tx) * (1.0 - ty) * wt
-                            w10 = tx * (1.0 - ty) * wt
-                            w01 = (1.0 - tx) * ty * wt
-                            w11 = tx * ty * wt
-                            c0 += (w00 * texels[r0 + i0, 0] + w10 * texels[r0 + i1, 0]
-                                   + w01 * texels[r1 + i0, 0] + w11 * texels[r1 + i1, 0])
-                            c1 += (w00 * texels[r0 + i0, 1] + w10 * texels[r0 + i1, 1]
-                                   + w01 * texels[r1 + i0, 1] + w11 * texels[r1 + i1, 1])
-                            c2 += (w00 * texels[r0 + i0, 2] + w10 * texels[r0 + i1, 2]
-                                   + w01 * texels[r1 + i0, 2] + w11 * texels[r1 + i1, 2])
-                val = c0
-            elif code == K_UV_CHECKER:
-                fq = floats[ti, F_FREQ]
-                if bump:
-                    uu, vv = u, v
-                    if s == 0:
-                        uu = u + b_du
-                    elif s == 1:
-                        uu = u - b_du
-                    elif s == 2:
-                        vv = v + b_dv
-                    else:
-                        vv = v - b_dv
-                    val = checker2(uu * fq, vv * fq, b_f * fq, b_fv * fq)
-                else:
-                    val = min(max(checker2(u * fq, v * fq, math.sqrt(du1 * du1 + du2 * du2) * fq,
-                                           math.sqrt(dv1 * dv1 + dv2 * dv2) * fq), 0.0), 1.0)
-            else:
-                octaves = ints[ti, I_OCTAVES]
-                if bump:
-                    val = 0.0
-                    if s == 0 and b_du > 0:
-                        val = solid_value1(floats, perms, ti, code, octaves, px + b_du * bux, py + b_du * buy,
-                                           pz + b_du * buz, x1x, x1y, x1z, x2x, x2y, x2z)
-                    elif s == 1 and b_du > 0:
-                        val = solid_value1(floats, perms, ti, code, octaves, px - b_du * bux, py - b_du * buy,
-                                           pz - b_du * buz, x1x, x1y, x1z, x2x, x2y, x2z)
-                    elif s == 2 and b_dv > 0:
-                        val = solid_value1(floats, perms, ti, code, octaves, px + b_dv * bvx, py + b_dv * bvy,
-                                           pz + b_dv * bvz, x1x, x1y, x1z, x2x, x2y, x2z)
-                    elif s == 3 and b_dv > 0:
-                        val = solid_value1(floats, perms, ti, code, octaves, px - b_dv * bvx, py - b_dv * bvy,
-                                           pz - b_dv * bvz, x1x, x1y, x1z, x2x, x2y, x2z)
-                else:
-                    val = solid_value1(floats, perms, ti, code, octaves, px, py, pz, x1x, x1y, x1z, x2x, x2y, x2z)
+            code, val, c0, c1, c2 = _lookup(tab, ti, bump, s, c, bs)
             if bump:
                 if s == 0:
                     h0 = val
@@ -836,39 +960,13 @@ def texture_stage_kernel(p, ng, ns, mat, obj, kind, prim, bu, bv, ro, rd, rdist,
                 else:
                     h3 = val
                 continue
-            if code != K_IMAGE:  # the ramp colors[0] + value (colors[1] - colors[0])
-                c0 = floats[ti, F_C0] + val * (floats[ti, F_C1] - floats[ti, F_C0])
-                c1 = floats[ti, F_C0 + 1] + val * (floats[ti, F_C1 + 1] - floats[ti, F_C0 + 1])
-                c2 = floats[ti, F_C0 + 2] + val * (floats[ti, F_C1 + 2] - floats[ti, F_C0 + 2])
             if e == 0 and spread_out.shape[0] > 0 and (code == K_UV_CHECKER or code == K_OBJECT_CHECKER):
                 spread_out[r] = checker_spread(val, floats[ti, F_C0], floats[ti, F_C0 + 1], floats[ti, F_C0 + 2],
                                                floats[ti, F_C1], floats[ti, F_C1 + 1], floats[ti, F_C1 + 2])
-            if e == 0:
-                kd[r, 0], kd[r, 1], kd[r, 2] = c0, c1, c2
-            elif e == 1:
-                ks[r, 0], ks[r, 1], ks[r, 2] = c0, c1, c2
-            elif e == 2:
-                ke[r, 0], ke[r, 1], ke[r, 2] = c0, c1, c2
-            elif e == 3:
-                kr[r, 0], kr[r, 1], kr[r, 2] = c0, c1, c2
-            else:
-                kt[r, 0], kt[r, 1], kt[r, 2] = c0, c1, c2
-
-        # ---- Blinn's bumped normal, bounded so the mirror direction stays above the surface
+            _set_field(sh, r, e, c0, c1, c2)
         if tb >= 0:
             counts[2] += 1
-            if bcode == K_IMAGE:
-                hu = (h0 - h1) / (2.0 * b_du) * floats[tb, F_SU]
-                hv = (h2 - h3) / (2.0 * b_dv) * floats[tb, F_SV]
-            elif bcode == K_UV_CHECKER:
-                hu = (h0 - h1) / (2 * b_du)
-                hv = (h2 - h3) / (2 * b_dv)
-            else:
-                hu = (h0 - h1) / (2.0 * b_du) if b_du > 0 else 0.0
-                hv = (h2 - h3) / (2.0 * b_dv) if b_dv > 0 else 0.0
-            bx, by, bz = blinn1(ns[r, 0], ns[r, 1], ns[r, 2], ux, uy, uz, vx, vy, vz, hu, hv, mbscale[mi])
-            ns[r, 0], ns[r, 1], ns[r, 2] = bound1(bx, by, bz, ng[r, 0], ng[r, 1], ng[r, 2],
-                                                  -rd[j, 0], -rd[j, 1], -rd[j, 2], 0.01)
+            _bump_normal(sf, r, rays.d, j, c, bs, (h0, h1, h2, h3), floats, tb, mbscale[mi])
 
 
 # --------------------------------------------------------------------------- array loops (tests)
@@ -891,8 +989,9 @@ def mapping_kernel(code, p, uv, dpdu, dpdv):
 def triangle_derivatives_kernel(p0, p1, p2, uv0, uv1, uv2, dpdu, dpdv):
     """Mogenet derivatives of n triangles (p (n, 3), uv (n, 2)) into dpdu, dpdv (n, 3)."""
     for r in range(p0.shape[0]):
-        c = triangle_derivatives1(p0[r, 0], p0[r, 1], p0[r, 2], p1[r, 0], p1[r, 1], p1[r, 2], p2[r, 0], p2[r, 1],
-                                  p2[r, 2], uv0[r, 0], uv0[r, 1], uv1[r, 0], uv1[r, 1], uv2[r, 0], uv2[r, 1])
+        c = triangle_derivatives1((p0[r, 0], p0[r, 1], p0[r, 2]), (p1[r, 0], p1[r, 1], p1[r, 2]),
+                                  (p2[r, 0], p2[r, 1], p2[r, 2]), (uv0[r, 0], uv0[r, 1]), (uv1[r, 0], uv1[r, 1]),
+                                  (uv2[r, 0], uv2[r, 1]))
         dpdu[r, 0], dpdu[r, 1], dpdu[r, 2] = c[0], c[1], c[2]
         dpdv[r, 0], dpdv[r, 1], dpdv[r, 2] = c[3], c[4], c[5]
 

@@ -21,7 +21,7 @@ from renderer.textures import kernels as K
 from renderer.textures.bump import blinn_normal, bound_shading_normal, triangle_derivatives
 from renderer.textures.image import ImageTextureData
 from renderer.textures.mapping import cylindrical, spherical
-from renderer.wavefront import BOX, PLANE, SPHERE, TRIANGLE, RayQueue, Surface
+from renderer.wavefront import BOX, PLANE, SPHERE, TRIANGLE, RayQueue, Rays, Shading, Surface
 
 TOL = 1e-9
 QUAD = {"vertices": [[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], "triangles": [[0, 1, 2], [0, 2, 3]]}
@@ -201,9 +201,8 @@ def test_recorded_contexts_match_texture_context(cs):
     mt = cs.materials
     vals = [np.ascontiguousarray(a[sf.mat]) for a in (mt.diffuse, mt.specular, mt.emissive, mt.reflect, mt.transmit)]
     spread = np.random.default_rng(3).uniform(0.2, 1.0, len(rays)) * cs.camera.pixel_spread  # per camera sample
-    K.texture_stage_kernel(sf.p, sf.ng, sf.ns.copy(), sf.mat, sf.obj, sf.kind, sf.prim, sf.u, sf.v, rays.o, rays.d,
-                           rays.dist, idx, geo, mats, table.arrays(), spread[rays.out[idx]], *vals,
-                           np.zeros(3, np.int64), ctx, K.CTX_RECORD, np.zeros(0))
+    K.texture_stage_kernel(sf._replace(ns=sf.ns.copy()), rays.record(), idx, geo, mats, table.arrays(),
+                           spread[rays.out[idx]], Shading(*vals), np.zeros(3, np.int64), ctx, K.CTX_RECORD, np.zeros(0))
     need = (mt.tex[sf.mat] >= 0).any(axis=1) | (mt.bump_tex[sf.mat] >= 0)
     rows = np.nonzero(need)[0]
     ref = R.texture_context(cs, sf, rays, idx, rows, spread)
@@ -245,9 +244,11 @@ def _given(cs, ti, ctx: TextureContext, ns, ng, wo, scale):
     vals = [np.zeros((n, 3)) for _ in range(5)]
     out_ns = ns.copy()
     z = np.zeros(n, np.int64)
-    K.texture_stage_kernel(np.zeros((n, 3)), ng, out_ns, z, z, z.astype(np.int8), z, np.zeros(n), np.zeros(n),
-                           np.zeros((n, 3)), -wo, np.zeros(n), np.arange(n), geo, mats, table.arrays(), np.ones(n),
-                           *vals, np.zeros(3, np.int64), np.ascontiguousarray(c), K.CTX_GIVEN, np.zeros(0))
+    sf = Surface(np.zeros((n, 3)), ng, out_ns, np.ones(n, bool), np.zeros(n), z, z, z.astype(np.int8), z, np.zeros(n),
+                 np.zeros(n))
+    rays = Rays(np.zeros((n, 3)), -wo, np.zeros((n, 3)), z, np.zeros(n, np.uint64), z, np.zeros(n))
+    K.texture_stage_kernel(sf, rays, np.arange(n), geo, mats, table.arrays(), np.ones(n), Shading(*vals),
+                           np.zeros(3, np.int64), np.ascontiguousarray(c), K.CTX_GIVEN, np.zeros(0))
     return vals[0], out_ns
 
 
