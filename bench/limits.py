@@ -6,7 +6,13 @@
   without ``TESSERA_WORKER_MAX_RSS``;
 * the time from a cancel to the worker's next lease: one worker renders a one-tile job (128x128, 256 spp, one
   wavefront per sample), a small job waits behind it, the big one is cancelled, and the figure is the small job's
-  ``started_at`` minus the big one's ``finished_at`` (the store's clock, both), at the default heartbeat (2 s).
+  ``started_at`` minus the big one's ``finished_at`` (the store's clock, both), at the default heartbeat (2 s);
+* a worker's resident memory and time per tile on a 64x64 job with the largest OBJ the limits let through as a
+  10 MB upload: one face line of 4,999,987 corners over 9 vertices (4,999,985 fan triangles, just under
+  max_triangles), beside the compiled data's size; and this checkout on a 30 MB fan of 1M distinct slivers.
+
+Each tree's kernels are compiled ahead of time first (``python -m renderer.aot build`` in it, when its build key
+has no module yet): a worker on numba's JIT holds LLVM and compiles for seconds, which the figures are not about.
 
     .venv/bin/python -m bench limits [--baseline REV]     # the suite: writes its section of bench/RESULTS.md
     .venv/bin/python -m bench.limits [--baseline REV] [--reps N]   # prints the tables only
@@ -190,27 +196,48 @@ def _rss_kib(pid: int) -> int:
         return 0
 
 
-def _settled_rss(srv: "Server", timeout: float = 30.0) -> tuple[int, int]:
-    # (pid, RSS) of the server's one worker once its RSS has not changed by more than 1 MiB for a second
+def _settled_rss(srv: "Server", timeout: float = 30.0, still: float = 3.0) -> tuple[int, int]:
+    # (pid, RSS) of the server's one worker once its RSS has not changed by more than 1 MiB for `still` seconds
+    # (longer than the 2 s after which an idle worker drops its large compiled scenes: service/worker.py)
     deadline, last, since = time.monotonic() + timeout, None, time.monotonic()
     while True:
         pids = srv.worker_pids()
         now = (pids[0], _rss_kib(pids[0])) if len(pids) == 1 else None
         if now is None or last is None or now[0] != last[0] or abs(now[1] - last[1]) > 1024:
             last, since = now, time.monotonic()
-        elif time.monotonic() - since >= 1.0 or time.monotonic() > deadline:
+        elif time.monotonic() - since >= still or time.monotonic() > deadline:
             return now
         time.sleep(0.1)
 
 
+def _warm_up(c: httpx.Client, tree: Path, tmp: Path) -> None:
+    # an 8x8 job of the classic scene textured with an 8x8 image: what any first render loads (the image library,
+    # the texture kernels, the renderer's modules) is then resident in the idle figure before as after
+    import numpy as np
+
+    from renderer.imageio import write_gray8
+
+    png = tmp / "warm8.png"
+    write_gray8(png, np.full((8, 8, 3), 128, np.uint8))
+    aid = c.post("/v1/assets", content=png.read_bytes()).json()["id"]
+    scene = _scene(tree, 8, 8, {"mode": "uniform", "spp": 1})
+    scene["textures"] = {"warm": {"type": "image", "asset": aid}}
+    scene["materials"]["white"] = dict(scene["materials"]["white"], diffuse="warm")
+    jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 8}).json()["id"]
+    while c.get(f"/v1/jobs/{jid}").json()["status"] not in ("done", "failed", "cancelled"):
+        time.sleep(0.05)
+
+
 def texture_worker(tree: Path, tmp: Path, png: Path, budget: str | None) -> dict:
-    """One worker renders a 64x64 job with the 4096x4096 texture: its idle RSS before, the peak RSS of any worker
-    of the server while the job runs (sampled every 20 ms), and the RSS of the worker idle after it."""
+    """One worker renders a 64x64 job with the 4096x4096 texture: its idle RSS before (after an 8x8 warm-up job),
+    the peak RSS of any worker of the server while the job runs (sampled every 20 ms), and the RSS of the worker
+    idle after it."""
     env = {"TESSERA_WORKER_MAX_RSS": budget} if budget else {}
     srv = Server(tree, tmp / f"texture-{budget or 'off'}", workers=1, env=env)
     try:
-        worker, idle = _settled_rss(srv)  # its start-up (imports, preload) over
         with httpx.Client(base_url=srv.url, timeout=300) as c:
+            _warm_up(c, tree, tmp)
+            worker, idle = _settled_rss(srv)
             aid = c.post("/v1/assets", content=png.read_bytes()).json()["id"]
             scene = _scene(tree, 64, 64, {"mode": "uniform", "spp": 1})
             scene["textures"] = {"checker": {"type": "image", "asset": aid}}
@@ -236,6 +263,138 @@ def texture_worker(tree: Path, tmp: Path, png: Path, budget: str | None) -> dict
         srv.stop()
 
 
+def _fan_obj(path: Path) -> Path:
+    # the issue's fan: 9 vertices on a unit circle, one face line cycling through them, 10 MB
+    import math
+
+    ring = "".join(f"v {math.cos(2 * math.pi * k / 9):.6f} {math.sin(2 * math.pi * k / 9):.6f} 0\n" for k in range(9))
+    path.write_text(ring + "f " + " ".join(str(1 + k % 9) for k in range(4_999_987)) + "\n")
+    return path
+
+
+def _sliver_obj(path: Path, n: int = 1_000_000) -> Path:
+    # a disc of n distinct sliver triangles around one centre vertex (about 30 MB)
+    import numpy as np
+
+    a = 2 * np.pi * np.arange(n) / n
+    with open(path, "w") as f:
+        f.write("v 0 0 0\n")
+        f.write("".join(f"v {x:.6f} {y:.6f} 0\n" for x, y in zip(np.cos(a).tolist(), np.sin(a).tolist())))
+        f.write("f 1 " + " ".join(str(k + 2) for k in range(n)) + " 2\n")
+    return path
+
+
+_COMPILED_BYTES = r"""
+import json, sys
+import numpy as np
+from renderer.assets import AssetResolver
+from renderer.compile import compile_scene
+from renderer.scene import parse_scene
+cs = compile_scene(parse_scene(json.load(open(sys.argv[1]))), AssetResolver(base_dir=sys.argv[2]))
+seen, total = set(), 0
+def walk(o, depth):
+    global total
+    if isinstance(o, np.ndarray):
+        ident = (o.__array_interface__["data"][0], o.nbytes)
+        if ident not in seen:
+            seen.add(ident)
+            total += o.nbytes
+    elif depth < 5 and isinstance(o, (list, tuple)):
+        for x in o:
+            walk(x, depth + 1)
+    elif depth < 5 and isinstance(o, dict):
+        for x in o.values():
+            walk(x, depth + 1)
+    elif depth < 5 and hasattr(o, "__dict__") and type(o).__module__.startswith("renderer"):
+        walk(vars(o), depth + 1)
+walk(cs, 0)
+print(total)
+"""
+
+
+def compiled_bytes(tree: Path, scene: dict, folder: Path) -> int:
+    """Bytes of the numpy arrays of `scene` compiled by `tree` (its mesh file in `folder`; Embree's own BVH not
+    counted), in a process of its own."""
+    doc = folder / "compiled-scene.json"
+    doc.write_text(json.dumps(scene))
+    e = {k: v for k, v in os.environ.items() if not k.startswith("TESSERA_")}
+    e.update({"PYTHONPATH": str(tree), "NUMBA_CACHE_DIR": str(tree / ".cache" / "numba")})
+    out = subprocess.run([sys.executable, "-c", _COMPILED_BYTES, str(doc), str(folder)], cwd=str(tree), env=e,
+                         capture_output=True, text=True, check=True)
+    return int(out.stdout.split()[-1])
+
+
+def _mesh_scene(tree: Path, mesh: dict) -> dict:
+    scene = _scene(tree, 64, 64, {"mode": "uniform", "spp": 1})
+    scene["objects"].append({"type": "mesh", "material": "white", "transform": {"translate": [0, 1, -1]}, **mesh})
+    return scene
+
+
+def mesh_worker(tree: Path, tmp: Path, obj: Path, cap: float) -> dict:
+    """One worker renders a 64x64 job (four 32x32 tiles, uniform 1 spp) of the classic scene with the OBJ `obj` (an
+    uploaded asset): its idle RSS before, the peak RSS of any worker of the server while the job runs, the seconds
+    to its first tile and per tile, and the worker's RSS idle after it.  A job not done after `cap` seconds is
+    cancelled (then the times say how far it got)."""
+    srv = Server(tree, tmp / f"mesh-{obj.stem}", workers=1)
+    try:
+        with httpx.Client(base_url=srv.url, timeout=300) as c:
+            _warm_up(c, tree, tmp)
+            worker, idle = _settled_rss(srv)
+            aid = c.post("/v1/assets", content=obj.read_bytes()).json()["id"]
+            peak, done = [0], threading.Event()
+
+            def sample():
+                while not done.is_set():
+                    for pid in srv.worker_pids():
+                        peak[0] = max(peak[0], _rss_kib(pid))
+                    time.sleep(0.02)
+
+            t = threading.Thread(target=sample)
+            t.start()
+            t0 = time.monotonic()
+            r = c.post("/v1/jobs", json={"scene": _mesh_scene(tree, {"asset": aid}), "tile_size": 32})
+            assert r.status_code == 202, r.text
+            jid = r.json()["id"]
+            first = None
+            while (job := c.get(f"/v1/jobs/{jid}").json())["status"] not in ("done", "failed", "cancelled"):
+                if first is None and job["progress"]["tiles_done"]:
+                    first = time.monotonic() - t0
+                if time.monotonic() - t0 > cap:
+                    c.post(f"/v1/jobs/{jid}/cancel")
+                time.sleep(0.05)
+            wall = time.monotonic() - t0
+            if first is None and job["progress"]["tiles_done"]:  # all its tiles landed between two polls
+                first = wall
+            done.set()
+            t.join()
+            now, after = _settled_rss(srv, timeout=60)
+        tiles = job["progress"]["tiles_done"]
+        return {"idle": idle, "peak": peak[0], "after": after, "status": job["status"], "tiles": tiles,
+                "tiles_total": job["progress"]["tiles_total"], "first": first, "wall": wall,
+                "per_tile": wall / tiles if tiles else None, "recycled": now != worker}
+    finally:
+        srv.stop()
+
+
+def ensure_kernels(tree: Path) -> str:
+    """Compile `tree`'s kernels ahead of time unless its build key has a module; return 'AOT' or 'JIT'."""
+    e = {k: v for k, v in os.environ.items() if not k.startswith("TESSERA_")}
+    e.update({"PYTHONPATH": str(tree), "NUMBA_CACHE_DIR": str(tree / ".cache" / "numba")})
+    probe = ("import glob, sys; from renderer import jit; from renderer.aot import AOT_DIR, MODULE_PREFIX; "
+             "k = jit.build_key(); print('AOT' if glob.glob(str(AOT_DIR / f'{MODULE_PREFIX}{k}*')) else 'JIT')")
+    try:
+        if subprocess.run([sys.executable, "-c", probe], cwd=str(tree), env=e, capture_output=True, text=True,
+                          check=True).stdout.strip() == "AOT":
+            return "AOT"
+        C.log(f"  limits: python -m renderer.aot build in {tree}")
+        subprocess.run([sys.executable, "-m", "renderer.aot", "build"], cwd=str(tree), env=e, check=True,
+                       capture_output=True, timeout=1800)
+        return "AOT"
+    except (subprocess.SubprocessError, OSError) as exc:
+        C.log(f"  limits: {tree}: kernels stay on the JIT ({exc})")
+        return "JIT"
+
+
 def measure(baseline: str = DEFAULT_BASELINE, reps: int = 5) -> str:
     """Run both measurements on the baseline and on this checkout; return the markdown tables."""
     from bench.suite_speed import baseline_tree
@@ -246,6 +405,7 @@ def measure(baseline: str = DEFAULT_BASELINE, reps: int = 5) -> str:
         import shutil
 
         shutil.copytree(aot, base / "renderer" / "_aot")
+    kernels = {tree: ensure_kernels(tree) for tree in (base, C.ROOT)}
     rows = {}
     for label, tree in [(f"baseline {short}", base), ("this checkout", C.ROOT)]:
         with tempfile.TemporaryDirectory(prefix="tessera-limits-") as tmp:
@@ -264,7 +424,19 @@ def measure(baseline: str = DEFAULT_BASELINE, reps: int = 5) -> str:
             C.log(f"  limits: {label}: a 4096x4096 texture, worker_max_rss {budget or 'off'}")
             textures[(label, budget)] = texture_worker(tree, Path(tmp), png, budget)
             C.log(f"  limits: {textures[(label, budget)]}")
-    md = ["Ten concurrent `GET image.png?partial=1` of ten queued 4096x4096 jobs (tile 256), `tessera serve "
+    meshes = {}
+    with tempfile.TemporaryDirectory(prefix="tessera-limits-") as tmp:
+        fan, sliver = _fan_obj(Path(tmp) / "fan.obj"), _sliver_obj(Path(tmp) / "sliver.obj")
+        for label, tree, obj, cap in [(f"baseline {short}", base, fan, 300.0), ("this checkout", C.ROOT, fan, 300.0),
+                                      ("this checkout", C.ROOT, sliver, 300.0)]:
+            C.log(f"  limits: {label}: {obj.name} ({obj.stat().st_size / 1e6:.0f} MB)")
+            r = mesh_worker(tree, Path(tmp), obj, cap)
+            r["compiled"] = compiled_bytes(tree, _mesh_scene(tree, {"file": obj.name}), Path(tmp))
+            r["mb"] = obj.stat().st_size / 1e6
+            meshes[(label, obj.stem)] = r
+            C.log(f"  limits: {r}")
+    md = [f"Kernels: baseline {kernels[base]}, this checkout {kernels[C.ROOT]}.", "",
+          "Ten concurrent `GET image.png?partial=1` of ten queued 4096x4096 jobs (tile 256), `tessera serve "
           "--workers 0` (SQLite): the API process's resident memory with the jobs stored, after one read of an "
           "eleventh job (the image code loaded), and its peak (VmHWM) after the ten:", "",
           "| tree | RSS idle (MiB) | RSS after one read (MiB) | peak RSS (MiB) | peak - after one read (MiB) | "
@@ -278,13 +450,28 @@ def measure(baseline: str = DEFAULT_BASELINE, reps: int = 5) -> str:
     for label, (_, w) in rows.items():
         md.append(f"| {label} | {statistics.median(w):.2f} | {max(w):.2f} | {', '.join(f'{x:.2f}' for x in w)} |")
     md += ["", f"A worker rendering a 64x64 job textured with a 4096x4096 image (a {png_kib} KB PNG, the largest "
-           "max_scene_texels allows), one worker, uniform 1 spp: its resident memory idle before, the peak of any "
-           "worker while the job ran, and the worker's idle after it (once its RSS holds still for a second: an idle "
-           "worker has trimmed its heap, a recycled one has been replaced):", "",
+           "max_scene_texels allows), one worker, uniform 1 spp: its resident memory idle before (after an 8x8 "
+           "warm-up job with a small texture), the peak of any worker while the job ran, and the worker's idle after "
+           "it (once its RSS holds still for 3 s: an idle worker has trimmed its heap, a recycled one has been "
+           "replaced):", "",
            "| tree | worker_max_rss | idle before (MiB) | peak (MiB) | idle after (MiB) | recycled |", "|---|---|---|---|---|---|"]
     for (label, budget), r in textures.items():
         md.append(f"| {label} | {budget or 'off'} | {r['idle'] / 1024:.0f} | {r['peak'] / 1024:.0f} | "
                   f"{r['after'] / 1024:.0f} | {'yes' if r['recycled'] else 'no'} |")
+    md += ["", "A worker rendering a 64x64 job (four 32x32 tiles, uniform 1 spp) of the classic scene with an uploaded "
+           "OBJ, one worker, idle figures as above: `fan` is one face line of 4,999,987 corners over 9 vertices (4,999,985 triangles, just "
+           "under max_triangles), `sliver` a disc of 1,000,000 distinct sliver triangles around one vertex. Compiled: "
+           "the numpy arrays of the compiled scene (Embree's BVH not counted). A job not done after 300 s is "
+           "cancelled; peak / compiled only where the compiled data is over 1 MiB:", "",
+           "| tree | mesh | file (MB) | compiled (MiB) | idle before (MiB) | peak (MiB) | peak / compiled | first tile (s) "
+           "| per tile (s) | tiles | idle after (MiB) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for (label, name), r in meshes.items():
+        first = f"{r['first']:.1f}" if r["first"] is not None else f"> {r['wall']:.0f}"
+        per = f"{r['per_tile']:.2f}" if r["per_tile"] is not None else "-"
+        ratio = f"{r['peak'] * 1024 / r['compiled']:.1f}" if r["compiled"] > 2**20 else "-"
+        md.append(f"| {label} | {name} | {r['mb']:.0f} | {r['compiled'] / 2**20:.2f} | {r['idle'] / 1024:.0f} | "
+                  f"{r['peak'] / 1024:.0f} | {ratio} | {first} | {per} | "
+                  f"{r['tiles']}/{r['tiles_total']} {r['status']} | {r['after'] / 1024:.0f} |")
     return "\n".join(md)
 
 
