@@ -528,24 +528,55 @@ def jobs(quick: bool) -> dict[str, dict]:
         "multi": {"scene": scene(128, 96, 1024 // k, 11), "tile_size": 32},
         # one tile that renders longer than three outages and the time between them take
         # (1024 spp is the most a scene may ask: the longer jobs have more pixels)
-        "one-tile-long": {"scene": scene(256, 192, 1024 // k, 12), "tile_size": 256},
-        "multi-long": {"scene": scene(192, 144, 1024 // k, 13), "tile_size": 48},
+        "one-tile-long": {"scene": scene(384, 288, 1024 // k, 12), "tile_size": 384},
+        "multi-long": {"scene": scene(256, 192, 1024 // k, 13), "tile_size": 64},
     }
 
 
+LONG = ("one-tile-long", "multi-long")
+MIN_LONG_SECONDS = 100.0  # three 20 s outages and the time between them, with room: the Redis jobs must outlast them
+
+
+def _grown(job: dict, factor: float) -> dict:
+    """`job` with `factor` times the pixels (4:3, its tile count kept)."""
+    doc = json.loads(json.dumps(job))
+    im, tiles_x = doc["scene"]["image"], max(1, doc["scene"]["image"]["width"] // doc["tile_size"])
+    unit = 8 * tiles_x  # the width stays a whole number of tiles of a multiple of 8 pixels
+    w = max(unit, int(-(-im["width"] * factor ** 0.5 // unit)) * unit)
+    doc["scene"]["image"] = {"width": w, "height": w * 3 // 4}
+    doc["tile_size"] = w // tiles_x
+    return doc
+
+
 def references(tmp: Path, wanted: dict[str, dict]) -> dict[str, dict[str, str]]:
+    """The digests of every job in `wanted` on an undisturbed service.  A Redis job whose render took less than
+    MIN_LONG_SECONDS on its own (a fast or quiet machine) is grown in `wanted` and rendered again."""
     srv = Server(tmp / "reference").start()
     try:
-        ids = {k: srv.submit(j) for k, j in wanted.items()}
-        out = {}
-        for k, jid in ids.items():
-            job = srv.wait(jid)
-            if job["status"] != "done":
-                raise RuntimeError(f"undisturbed job {k} {job['status']}: {job.get('error')}")
-            out[k] = srv.digests(jid)
-            if set(_attempts(srv, jid)) != {1}:
-                raise RuntimeError(f"undisturbed job {k}: attempts {_attempts(srv, jid)}")
-        return out
+        out: dict[str, dict[str, str]] = {}
+        # the one-tile job beside the short one (it holds one worker either way), the 12-tile long job alone
+        groups = [[k for k in wanted if k != "multi-long"], [k for k in wanted if k == "multi-long"]]
+        for _ in range(4):
+            grow = []
+            for group in filter(None, groups):
+                ids = {k: srv.submit(wanted[k]) for k in group}
+                for k, jid in ids.items():
+                    job = srv.wait(jid, timeout=3600)
+                    if job["status"] != "done":
+                        raise RuntimeError(f"undisturbed job {k} {job['status']}: {job.get('error')}")
+                    if set(_attempts(srv, jid)) != {1}:
+                        raise RuntimeError(f"undisturbed job {k}: attempts {_attempts(srv, jid)}")
+                    out[k] = srv.digests(jid)
+                    took = job["finished_at"] - job["started_at"]
+                    if k in LONG and took < MIN_LONG_SECONDS:
+                        wanted[k] = _grown(wanted[k], 1.3 * MIN_LONG_SECONDS / max(took, 1.0))
+                        grow.append(k)
+                        print(f"(reference {k} took {took:.0f} s: grown to {wanted[k]['scene']['image']})",
+                              file=sys.stderr, flush=True)
+            if not grow:
+                return out
+            groups = [[k] for k in grow]
+        raise RuntimeError("the Redis jobs could not be made long enough")
     finally:
         srv.stop()
 
@@ -562,10 +593,12 @@ def measure(quick: bool = False, only: list[str] | None = None) -> tuple[str, in
     names = only or list(CASES)
     tmp = Path(tempfile.mkdtemp(prefix="tessera-bench-faults-"))
     all_jobs = jobs(quick)
-    cases = [Case(n, CASES[n][0], all_jobs.get(CASES[n][1])) for n in names]
     try:
         t0 = time.monotonic()
-        refs = references(tmp, {CASES[n][1]: all_jobs[CASES[n][1]] for n in names if CASES[n][1]})
+        wanted = {CASES[n][1]: all_jobs[CASES[n][1]] for n in names if CASES[n][1]}
+        refs = references(tmp, wanted)
+        all_jobs.update(wanted)
+        cases = [Case(n, CASES[n][0], all_jobs.get(CASES[n][1])) for n in names]
         print(f"(references: {time.monotonic() - t0:.0f} s)", file=sys.stderr, flush=True)
         for c in cases:
             print(f"(case {c.name} ...)", file=sys.stderr, flush=True)
@@ -577,12 +610,15 @@ def measure(quick: bool = False, only: list[str] | None = None) -> tuple[str, in
             print(f"  {c.name}: {c.outcome} | {c.identical} | {c.seconds:.0f} s", file=sys.stderr, flush=True)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    j = all_jobs
-    spp = {k: v["scene"]["sampling"]["spp"] for k, v in j.items()}
+    spp = {k: v["scene"]["sampling"]["spp"] for k, v in all_jobs.items()}
+    size = {k: "{width}x{height}".format(**v["scene"]["image"]) for k, v in all_jobs.items()}
+    tile = {k: v["tile_size"] for k, v in all_jobs.items()}
     text = (f"Each fault on a real `tessera serve --workers 2` (the renderer itself; default settings: 15 s leases, "
             f"2 s heartbeats, SQLite unless Redis is named), the job the classic scene at 128x96, uniform sampling: "
-            f"12 tiles of 32x32 at {spp['multi']} spp; the Redis jobs, which must outlast three outages, 192x144 in 12 "
-            f"tiles of 48x48 and 256x192 in one tile, at {spp['multi-long']} spp. \"Image identical\": image.png and image.exr have the sha256 of the same "
+            f"12 tiles of 32x32 at {spp['multi']} spp; the Redis jobs, which must outlast three outages (grown when "
+            f"their undisturbed render took less than {MIN_LONG_SECONDS:.0f} s), {size['multi-long']} in 12 tiles of "
+            f"{tile['multi-long']}x{tile['multi-long']} and {size['one-tile-long']} in one tile, at "
+            f"{spp['multi-long']} spp. \"Image identical\": image.png and image.exr have the sha256 of the same "
             f"job on an undisturbed SQLite service; seconds from the submit to `done` (for the corruption: the jobs, "
             f"the stop, the damage, the restart and every stream read). {os.cpu_count()} cores, load average "
             f"{os.getloadavg()[0]:.1f} at the end.\n\n" + _table(cases))
