@@ -440,6 +440,14 @@ def refining(st: PixelState, target: float, max_spp: int, min_spp: int) -> np.nd
     return ((st.err > target) | ((st.n < 2) & (st.near > target))) & (st.n < max_spp)
 
 
+def next_samples(st: PixelState, target: float, max_spp: int, min_spp: int) -> int:
+    """Return the camera samples the next pass of a state traces first: its top-up's, or its next round's."""
+    rows = refining(st, target, max_spp, min_spp)
+    if st.hot is not None:
+        return int((first_upto(st, min_spp, target, max_spp) - st.n)[rows].sum())
+    return int((np.minimum(2 * st.n[rows], max_spp) - st.n[rows]).sum())
+
+
 def refine_round(cs: CompiledScene, st: PixelState, target: float, max_spp: int,
                  should_abort=None, own: bool = False) -> tuple[PixelState, Counter]:
     """Return (state, stats) after one refinement round of the pixels of `st` (which is not modified unless
@@ -529,8 +537,8 @@ def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_
               aovs: bool = False) -> tuple[list[PixelState], Counter]:
     """Return (the tiles' states after one more pass each, the batch's stats), each group traced as one
     wavefront: pass 0 (:func:`first_samples`, one sample a pixel) for the tiles whose state is None, the
-    top-up (:func:`first_topup`) for those awaiting it, and for the others :func:`refine_round` until the
-    pass has traced as many samples as they have pixels (a round at least).  Pass 0 is the whole frame at one
+    top-up (:func:`first_topup`) for those awaiting it, and for the others :func:`refine_round`, one round and
+    as many more as fit in as many samples as they have pixels.  Pass 0 is the whole frame at one
     sample a pixel, as soon as it can be.  Whatever the batches, a tile's state after its first two passes,
     and once no pixel refines, is the same: every pixel's rounds are its own, whichever pass runs them (how
     many rounds a later pass takes depends on the batch it is in)."""
@@ -556,14 +564,13 @@ def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_
         st, more = step(cs, _concat([states[i] for i in group]), target, cap, should_abort, own=True)
         stats.update(more)
         if step is refine_round:
-            # a refinement pass takes rounds until it has traced a sample a pixel's worth: the late rounds, which
-            # refine a few pixels each, share a pass (one store, one stream update) instead of costing one each
+            # a refinement pass takes more rounds while they fit in a sample a pixel's worth: the late rounds, which
+            # refine a few pixels each, share a pass (one store, one stream update) instead of costing one each,
+            # and no pass grows past that (a pass is what a time limit, a cancel and the ETA wait on)
             traced = more["camera"]
-            while 0 < traced < len(st.pix):
+            while traced and 0 < next_samples(st, target, cap, s.min_spp) <= len(st.pix) - traced:
                 st, more = refine_round(cs, st, target, cap, should_abort, own=True)
                 stats.update(more)
-                if not more["camera"]:
-                    break
                 traced += more["camera"]
         start = 0
         for i in group:

@@ -115,6 +115,7 @@ class PassResult(NamedTuple):
     state: object  # its renderer.progressive.PixelState, for its next pass
     more: bool  # whether some pixel still refines: the tile wants another pass
     new_samples: int  # camera samples this pass added to the tile's pixels
+    next_samples: int = 0  # camera samples the next pass traces first (its top-up, or its next round)
 
 
 def render_pass(compiled: CompiledScene, tiles: Sequence[Tile], states: Sequence, should_abort=None,
@@ -126,7 +127,7 @@ def render_pass(compiled: CompiledScene, tiles: Sequence[Tile], states: Sequence
     A tile's result after its last pass is bit-identical to the tile's one-shot render (`render_tiles`); each
     result's stats are that pass's, apportioned over the batch's tiles by their new camera samples.
     """
-    from .progressive import refining, tile_pass, tile_view
+    from .progressive import next_samples, refining, tile_pass, tile_view
 
     if not tiles:
         return []
@@ -146,7 +147,9 @@ def render_pass(compiled: CompiledScene, tiles: Sequence[Tile], states: Sequence
         tile_stats["pixels"] = tile.width * tile.height
         result = TileResult(tile=tile, rgb=view["rgb"], samples=view["samples"], capped=view["capped"],
                             stats=tile_stats, error=view["error"], aovs=view["aovs"] if aovs else None)
-        out.append(PassResult(result, st, bool(refining(st, s.target_error, int(s.max_spp), int(s.min_spp)).any()), added[i]))
+        more = bool(refining(st, s.target_error, int(s.max_spp), int(s.min_spp)).any())
+        upcoming = next_samples(st, s.target_error, int(s.max_spp), int(s.min_spp)) if more else 0
+        out.append(PassResult(result, st, more, added[i], upcoming))
     return out
 
 

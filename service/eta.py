@@ -57,6 +57,11 @@ DECAY_BOUNDS = (0.05, 3.0)
 #: (a stratified sample of its pixels; the estimate is re-taken every second or so while the job runs, and the
 #: API shares its cores with the workers)
 ETA_PIXELS = 1 << 16
+#: a job by passes: the samples a tile takes after its top-up (pass 1), per sample of the top-up, until it has met
+#: its target, and the low and high ends of its range: what the seed scenes took (0.2 to 1.2 at target_error 0.02).
+#: A tile awaiting its top-up holds one sample a pixel, whose one-sample estimate predicts its refinement poorly,
+#: so the top-up's exact samples (its tile event's `next_samples`) stand in for it
+AFTER_TOPUP = (0.5, 0.15, 1.2)
 
 
 @dataclass(frozen=True)
@@ -398,22 +403,35 @@ def _refine_costs(refine: Sequence[Batch]) -> tuple[float, float, float]:
 
 def progressive_job(batches: Sequence[Batch], total_pixels: int, done, n: np.ndarray, error: np.ndarray,
                     target: float, max_spp: int, decay_obs: Sequence[tuple[float, float]], now: float,
-                    limit_end: float | None = None, tile_size: int | None = None) -> Estimate | None:
+                    limit_end: float | None = None, tile_size: int | None = None,
+                    topup: Sequence[tuple[int, int, int, int, int]] | None = None) -> Estimate | None:
     """The remaining time of a progressive job rendered by passes, at time `now`.
 
     `batches` are its stored batches; `done` the mask (h, w) of the pixels that have had their first pass, or
     their count; `n` and `error` the pixels' samples and error estimates now (the film's (h, w), or those of
     the done pixels); `decay_obs` the per-tile decay exponents measured so far (see :func:`decay_exponent`);
     `limit_end` when its time limit runs out (None: none); `tile_size` the job's tiles (with a mask: the passes
-    left per tile are counted, each with its fixed cost).  None before two batches."""
+    left per tile are counted, each with its fixed cost); `topup` the tiles awaiting their top-up, (x0, y0, x1, y1,
+    the samples it takes) each: their pixels are predicted from those samples (``AFTER_TOPUP``), not from their
+    one-sample estimates.  None before two batches."""
+    topup_samples = 0.0
     if isinstance(done, np.ndarray):
         mask = done.astype(bool)
         done_pixels = int(mask.sum())
+        if topup:
+            modelled = mask.copy()
+            for x0, y0, x1, y1, smp in topup:
+                modelled[y0:y1, x0:x1] = False
+                topup_samples += smp
         step = film_stride(mask.shape, tile_size)
+        if topup:
+            modelled = modelled[::step, ::step]
         if step > 1:
             mask, n, error = mask[::step, ::step], n[::step, ::step], error[::step, ::step]
             tile_size = tile_size // step if tile_size else tile_size
         weight = done_pixels / max(int(mask.sum()), 1)  # done pixels each simulated one stands for
+        if topup:
+            mask = modelled
     else:
         mask, done_pixels, weight = None, int(done), 1.0
     first = [b for b in batches if b.pixels > 0 and b.samples == 0]
@@ -442,14 +460,16 @@ def progressive_job(batches: Sequence[Batch], total_pixels: int, done, n: np.nda
     a, se_a = decay_exponent(decay_obs)
     scale = total_pixels / done_pixels if done_pixels > 0 and left > 0 else 1.0  # the rest refine as these do
 
-    def refinement(decay: float) -> tuple[float, float]:
+    def refinement(decay: float, after_topup: float = AFTER_TOPUP[0]) -> tuple[float, float]:
         # (samples, tile passes) still to come
         if mask is None:
             return remaining_samples(n, error, target, max_spp, decay) * scale, 0.0
         nn = np.where(mask, n, 0)
         d = doublings(nn, np.where(mask, error, 0.0), target, max_spp, decay)
         smp = float((np.minimum(nn * np.exp2(d), max_spp) - nn)[d > 0].sum()) * weight
+        smp += topup_samples * (1.0 + after_topup)
         passes = tile_passes(d, tile_size) if tile_size else 0
+        passes += 2 * len(topup or ())  # the top-up and (about) one pass after it
         return smp * scale, passes * scale
 
     def work_of(r: tuple[float, float], c: float) -> float:
@@ -462,6 +482,7 @@ def progressive_job(batches: Sequence[Batch], total_pixels: int, done, n: np.nda
     # each source's low/high of the total work, the others at their estimates
     parts = [(work - left * Z * se0 if left else work, work + left * Z * se0),
              (work_of(r_lo, cs), work_of(r_hi, cs)),
+             (work_of(refinement(a, AFTER_TOPUP[1]), cs), work_of(refinement(a, AFTER_TOPUP[2]), cs)),
              (work_of(r_mid, max(cs - Z * ses, 0.0)), work_of(r_mid, cs + Z * ses))]
     w_lo, w_hi = _spread(work, *parts)
     est = Estimate(tp.wall(now, work), tp.wall(now, w_lo), tp.wall(now, w_hi))

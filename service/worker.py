@@ -511,6 +511,8 @@ class Worker:
             # whole batches, the unit that was timed
             item.data = {"render_seconds": round(seconds, 4),
                          "batch": f"{self.worker_id}:{self.batches_rendered}"}
+            if passes and got.more:  # what its next pass will take, which the ETA cannot tell from the film
+                item.data["next_samples"] = int(got.next_samples)
             items.append(item)
             kept.append(x)
         stagelog.record(job_id, "pack", t_pack, time.monotonic(), len(items))

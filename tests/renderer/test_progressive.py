@@ -442,3 +442,22 @@ def test_a_stored_state_is_compact_and_the_previous_format_still_reads():
         assert np.array_equal(getattr(back, k), getattr(st, k)), k
 
 
+
+
+def test_next_samples_is_what_the_next_pass_traces_first():
+    # the service's ETA reads it from the tile events: the top-up's samples exactly after pass 0, and the next
+    # round's after it (a pass may take more rounds: at least those)
+    from renderer.progressive import next_samples
+
+    cs = _cs(target_error=0.01, max_spp=16)
+    tiles = _tiles(cs)
+    states = [None] * len(tiles)
+    for k in range(4):
+        new, _ = tile_pass(cs, tiles, states)
+        if k:
+            for st, old in zip(new, states):
+                added = int(st.n.sum() - old.n.sum())
+                want = next_samples(old, 0.01, 16, 1)
+                assert added == want if k == 1 else added >= want
+        states = new
+    assert any(next_samples(st, 0.01, 16, 1) for st in states) or not any(refining(st, 0.01, 16, 1).any() for st in states)

@@ -271,3 +271,21 @@ def test_a_large_film_is_simulated_at_a_stride_and_predicts_what_the_whole_film_
         eta.ETA_PIXELS = old
     assert strided.eta == pytest.approx(whole.eta, rel=0.02)
     assert strided.low == pytest.approx(whole.low, rel=0.05) and strided.high == pytest.approx(whole.high, rel=0.05)
+
+
+def test_tiles_awaiting_their_top_up_are_predicted_from_its_exact_samples():
+    # after pass 0 a tile holds one sample a pixel, whose neighbourhood estimate says little of how many samples
+    # it will take; its tile event says exactly what its top-up (pass 1) takes, and AFTER_TOPUP what follows it
+    batches = progressive_history()
+    n = np.ones((100, 100), int)
+    e = np.full((100, 100), 0.5)  # one-sample estimates far above the target: the doubling model would say 64 spp
+    e[:, 50:] = 0.001
+    n[:, 50:] = 4  # the right half has had its top-up and is converged
+    done = np.ones((100, 100), bool)
+    topup = [(0, y0, 50, y0 + 10, 7_000) for y0 in range(0, 100, 10)]  # the left half: 10 tiles, 70,000 samples
+    est = eta.progressive_job(batches, 10_000, done, n, e, 0.01, 64, [(500, 0.5)] * 20, now=1.4, topup=topup)
+    mid, lo, hi = eta.AFTER_TOPUP
+    assert est.eta == pytest.approx(70_000 * (1 + mid) * 1e-5)
+    assert est.low <= 70_000 * (1 + lo) * 1e-5 * 1.001 and est.high >= 70_000 * (1 + hi) * 1e-5 * 0.999
+    without = eta.progressive_job(batches, 10_000, done, n, e, 0.01, 64, [(500, 0.5)] * 20, now=1.4)
+    assert without.eta > 2 * est.eta  # what the one-sample estimates alone predict: 63 samples a pixel

@@ -68,6 +68,8 @@ def test_passes_cover_the_frame_then_refine_and_end_with_the_one_shot_image(tmp_
         tiles = [e.data for e in app.state.queue.events(jid, 0, 10000) if e.kind == "tile"]
         n = job["progress"]["tiles_total"]
         assert [t["pass"] for t in tiles[:n]] == [0] * n  # pass 0 of every tile before any refinement
+        # a tile that wants its top-up says what it takes (the ETA predicts from it); one done says nothing
+        assert all((t.get("next_samples", 0) > 0) == t["more"] for t in tiles[:n]) and any(t["more"] for t in tiles[:n])
         assert {t["pass"] for t in tiles} >= {0, 1, 2}
         assert job["progress"]["samples"] == int(_film(app, jid).samples.sum())  # each sample counted once
     assert _same(_film(app, jid), _one_shot(scene))
