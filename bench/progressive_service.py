@@ -72,6 +72,7 @@ def whole_frame(svc: Service, scenes, size: int, repeat: int) -> list[list]:
 
 def time_limit(svc: Service, limit: float) -> list[list]:
     """Rows: translucency at its own size with a time limit: POST -> done, passes, the error reached."""
+    _done(svc, _post(svc, _scene("translucency", (64, 48), 0.02, 16, 1))[0])  # warm: a warm service is what it measures
     doc = _scene("translucency", None, 0.005, 256)
     jid, t0 = _post(svc, doc, time_limit=limit)
     job = _done(svc, jid)
@@ -79,7 +80,7 @@ def time_limit(svc: Service, limit: float) -> list[list]:
     err = job["progress"].get("error") or {}
     png = svc.http.get(f"/v1/jobs/{jid}/image.png")
     w, h = job["width"], job["height"]
-    return [[f"translucency {w}x{h}, time_limit {limit:g} s", wall, job["progress"]["passes"],
+    return [[f"translucency {w}x{h}, time_limit {limit:g} s", f"{wall:.2f}", job["progress"]["passes"],
              err.get("mean", float("nan")), err.get("p95", float("nan")), err.get("at_target", float("nan")),
              "full" if png.status_code == 200 and job["progress"]["tiles_done"] == job["progress"]["tiles_total"]
              else "INCOMPLETE"]]

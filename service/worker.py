@@ -142,7 +142,8 @@ class Worker:
         self._revisions: dict[str, int] = {}  # job id -> the scene revision held in _scenes
         self._job_tiles: dict[str, int] = {}  # job id -> its tile count (for the jobs in _scenes)
         self._started: set[str] = set()  # the jobs in _scenes this worker has leased a batch of
-        # job id -> {pass: [tiles, camera samples]} this worker traced in refinement passes (progressive jobs)
+        # job id -> {pass: [tiles, camera samples]}: what the tiles this worker gave pass - 1 of a progressive job
+        # take in pass `pass` (each state says what its next pass traces: renderer.progressive.next_samples)
         self._pass_work: dict[str, dict[int, list[int]]] = {}
         self._held: dict[str, Lease] = {}  # lease id -> lease: every tile this worker holds (heartbeated)
         self._lost: set[str] = set()  # lease ids the queue no longer lets this worker hold
@@ -358,14 +359,15 @@ class Worker:
         return batch
 
     def _refinement_work(self, job_id: str, pass_no: int) -> int | None:
-        """Return the camera samples a tile of `job_id` takes in refinement pass `pass_no`, as this worker measured
-        it in that pass, else in the latest refinement pass before it (a tile's passes refine fewer and fewer of
-        its pixels, so an earlier pass's figure errs towards smaller batches); None before any."""
+        """Return the camera samples a tile of `job_id` takes in refinement pass `pass_no`: the mean of what the
+        tiles this worker gave the pass before said their next pass takes, else of the latest pass before it that
+        it knows of; None before any.  (A round doubles the samples of the pixels still refining, so a later
+        pass can take more than an earlier one: what a pass measured is no guide to the next.)"""
         seen = self._pass_work.get(job_id, {})
-        measured = [k for k in seen if 0 < k <= pass_no]
-        if not measured:
+        known = [k for k in seen if 0 < k <= pass_no]
+        if not known:
             return None
-        tiles, samples = seen[max(measured)]
+        tiles, samples = seen[max(known)]
         return max(1, -(-samples // max(tiles, 1)))
 
     def _drop(self, lease: Lease) -> None:
@@ -496,10 +498,10 @@ class Worker:
 
                     item = TileDone(x.lease_id, tileblob.pack(got.result), ray_count(got.result.stats),
                                     got.new_samples, None, pack_state(got.state), got.more)
-                    if x.pass_no > 0:
-                        work = self._pass_work.setdefault(job_id, {}).setdefault(x.pass_no, [0, 0])
+                    if got.more:
+                        work = self._pass_work.setdefault(job_id, {}).setdefault(x.pass_no + 1, [0, 0])
                         work[0] += 1
-                        work[1] += got.new_samples
+                        work[1] += got.next_samples
                 else:
                     result, _ = got  # (the heatmap scale is the job's: JobRecord.max_samples)
                     item = TileDone(x.lease_id, tileblob.pack(result), ray_count(result.stats),
