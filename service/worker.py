@@ -337,12 +337,12 @@ class Worker:
         except Exception:  # a bad scene: process_batch records the error on this tile
             return batch
         # the samples a pixel takes in the pass leased: a job by passes takes one in pass 0 (the rest of the first
-        # pass is pass 1's), and a refinement pass is batched by what it was measured to take below
+        # pass is pass 1's), and a refinement pass by what its tiles' previous pass said it takes (below)
         per_pixel = 1 if first.job_id in self._passes else first_pass_samples(scene.sampling)
         target = self.batch_target(first, scene.image.width * scene.image.height * per_pixel)
         self._started.add(first.job_id)
         per_tile = (first.x1 - first.x0) * (first.y1 - first.y0) * per_pixel  # the job's tiles: one size (or less)
-        if first.pass_no > 0:  # a refinement pass samples a share of the tile: batch what it is measured to take
+        if first.pass_no > 0:  # a refinement pass samples a share of the tile: batch what it is said to take
             per_tile = self._refinement_work(first.job_id, first.pass_no) or per_tile
         cap = min(self.settings.batch_tiles, max(1, -(-self._tiles_of(first.job_id) // SHARE_OF_JOB)))
         want = min(cap - 1, -(-(target - per_tile) // max(per_tile, 1)))
