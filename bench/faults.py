@@ -40,6 +40,8 @@ from pathlib import Path
 
 import httpx
 
+from bench import procs
+
 ROOT = Path(__file__).resolve().parents[1]
 OUTAGE_SECONDS = 20.0  # longer than the default 15 s lease
 TERMINAL = ("done", "failed", "cancelled")
@@ -49,14 +51,6 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _cpu(pid: int) -> float:
-    try:
-        fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
-    except OSError:
-        return 0.0
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def scene(width: int, height: int, spp: int, seed: int) -> dict:
@@ -111,16 +105,7 @@ class Server:
         return self.log.read_text(errors="replace") if self.log.exists() else ""
 
     def worker_pids(self) -> list[int]:
-        out = []
-        for d in os.listdir("/proc"):
-            if d.isdigit():
-                try:
-                    stat = open(f"/proc/{d}/stat").read()
-                except OSError:
-                    continue
-                if self.proc is not None and int(stat.rsplit(")", 1)[1].split()[1]) == self.proc.pid:
-                    out.append(int(d))
-        return out
+        return [] if self.proc is None else procs.children(self.proc.pid)
 
     def sigterm(self, timeout: float = 60) -> int | None:
         """A graceful stop: SIGTERM to the server; its exit status (None if it had to be killed)."""
@@ -194,11 +179,11 @@ class Server:
                 and bool(self.tiles(jid, "leased") or job["status"] in TERMINAL)
 
         self.wait_until(ready, f"a leased tile of {jid}", timeout)
-        start = {p: _cpu(p) for p in self.worker_pids()}
+        start = {p: procs.cpu_seconds(p) for p in self.worker_pids()}
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             for p, c in start.items():
-                if _cpu(p) - c >= cpu:
+                if procs.cpu_seconds(p) - c >= cpu:
                     return p
             time.sleep(0.02)
         raise TimeoutError("no worker got busy")

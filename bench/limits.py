@@ -37,6 +37,7 @@ from pathlib import Path
 import httpx
 
 from bench import common as C
+from bench import procs
 
 DEFAULT_BASELINE = "3499138"  # the revision before bounded partial reads and cancel rings
 
@@ -55,8 +56,11 @@ def _proc_kib(pid: int, field: str) -> int:
 
 
 def _cpu(pid: int) -> float:
-    fields = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    # the worker's CPU seconds; a worker gone is an error here (the case measures that one process)
+    fields = procs.stat_fields(pid)
+    if fields is None:
+        raise RuntimeError(f"worker {pid} is gone")
+    return procs.cpu_of(fields)
 
 
 class Server:
@@ -85,16 +89,7 @@ class Server:
             time.sleep(0.05)
 
     def worker_pids(self) -> list[int]:
-        out = []
-        for d in os.listdir("/proc"):
-            if d.isdigit():
-                try:
-                    stat = open(f"/proc/{d}/stat").read()
-                except OSError:
-                    continue
-                if int(stat.rsplit(")", 1)[1].split()[1]) == self.proc.pid:
-                    out.append(int(d))
-        return out
+        return procs.children(self.proc.pid)
 
     def stop(self) -> None:
         self.proc.terminate()
@@ -196,6 +191,14 @@ def _rss_kib(pid: int) -> int:
         return 0
 
 
+def _sample_peak(srv: "Server", peak: list[int], done: threading.Event) -> None:
+    # until `done`, keep peak[0] at the largest RSS (KiB) any of the server's workers has had
+    while not done.is_set():
+        for pid in srv.worker_pids():
+            peak[0] = max(peak[0], _rss_kib(pid))
+        time.sleep(0.02)
+
+
 def _settled_rss(srv: "Server", timeout: float = 30.0, still: float = 3.0) -> tuple[int, int]:
     # (pid, RSS) of the server's one worker once its RSS has not changed by more than 1 MiB for `still` seconds
     # (longer than the 2 s after which an idle worker drops its large compiled scenes: service/worker.py)
@@ -243,14 +246,7 @@ def texture_worker(tree: Path, tmp: Path, png: Path, budget: str | None) -> dict
             scene["textures"] = {"checker": {"type": "image", "asset": aid}}
             scene["materials"]["white"] = dict(scene["materials"]["white"], diffuse="checker")
             peak, done = [0], threading.Event()
-
-            def sample():
-                while not done.is_set():
-                    for pid in srv.worker_pids():
-                        peak[0] = max(peak[0], _rss_kib(pid))
-                    time.sleep(0.02)
-
-            t = threading.Thread(target=sample)
+            t = threading.Thread(target=_sample_peak, args=(srv, peak, done))
             t.start()
             jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 64}).json()["id"]
             while (job := c.get(f"/v1/jobs/{jid}").json())["status"] not in ("done", "failed", "cancelled"):
@@ -342,14 +338,7 @@ def mesh_worker(tree: Path, tmp: Path, obj: Path, cap: float) -> dict:
             worker, idle = _settled_rss(srv)
             aid = c.post("/v1/assets", content=obj.read_bytes()).json()["id"]
             peak, done = [0], threading.Event()
-
-            def sample():
-                while not done.is_set():
-                    for pid in srv.worker_pids():
-                        peak[0] = max(peak[0], _rss_kib(pid))
-                    time.sleep(0.02)
-
-            t = threading.Thread(target=sample)
+            t = threading.Thread(target=_sample_peak, args=(srv, peak, done))
             t.start()
             t0 = time.monotonic()
             r = c.post("/v1/jobs", json={"scene": _mesh_scene(tree, {"asset": aid}), "tile_size": 32})

@@ -115,19 +115,9 @@ class Service:
     def cpu_seconds(self) -> float:
         """Return the CPU seconds (user + system) the service's processes (the server, its API and workers: one
         session) have used so far; on a machine shared with other work it measures what wall time cannot."""
-        tick = os.sysconf("SC_CLK_TCK")
-        total = 0
-        for pid in os.listdir("/proc"):
-            if not pid.isdigit():
-                continue
-            try:
-                stat = Path(f"/proc/{pid}/stat").read_text()
-            except OSError:
-                continue
-            fields = stat[stat.rindex(")") + 2:].split()
-            if int(fields[3]) == self.proc.pid:  # the session id: start_new_session made the server its leader
-                total += int(fields[11]) + int(fields[12])
-        return total / tick
+        from bench.procs import session_cpu_seconds
+
+        return session_cpu_seconds(self.proc.pid)  # start_new_session made the server its session's leader
 
     def stages(self, job_id: str) -> list[dict]:
         from service import stagelog
