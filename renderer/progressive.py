@@ -441,10 +441,11 @@ def refining(st: PixelState, target: float, max_spp: int, min_spp: int) -> np.nd
 
 
 def next_samples(st: PixelState, target: float, max_spp: int, min_spp: int) -> int:
-    """Return the camera samples the next pass of a state traces first: its top-up's, or its next round's."""
-    rows = refining(st, target, max_spp, min_spp)
+    """Return the camera samples the next pass of a state traces first: its top-up's, or its next round's (0: no
+    pixel refines, the tile is done)."""
     if st.hot is not None:
-        return int((first_upto(st, min_spp, target, max_spp) - st.n)[rows].sum())
+        return int(np.maximum(first_upto(st, min_spp, target, max_spp) - st.n, 0).sum())
+    rows = refining(st, target, max_spp, min_spp)
     return int((np.minimum(2 * st.n[rows], max_spp) - st.n[rows]).sum())
 
 

@@ -127,7 +127,7 @@ def render_pass(compiled: CompiledScene, tiles: Sequence[Tile], states: Sequence
     A tile's result after its last pass is bit-identical to the tile's one-shot render (`render_tiles`); each
     result's stats are that pass's, apportioned over the batch's tiles by their new camera samples.
     """
-    from .progressive import next_samples, refining, tile_pass, tile_view
+    from .progressive import next_samples, tile_pass, tile_view
 
     if not tiles:
         return []
@@ -147,9 +147,8 @@ def render_pass(compiled: CompiledScene, tiles: Sequence[Tile], states: Sequence
         tile_stats["pixels"] = tile.width * tile.height
         result = TileResult(tile=tile, rgb=view["rgb"], samples=view["samples"], capped=view["capped"],
                             stats=tile_stats, error=view["error"], aovs=view["aovs"] if aovs else None)
-        more = bool(refining(st, s.target_error, int(s.max_spp), int(s.min_spp)).any())
-        upcoming = next_samples(st, s.target_error, int(s.max_spp), int(s.min_spp)) if more else 0
-        out.append(PassResult(result, st, more, added[i], upcoming))
+        upcoming = next_samples(st, s.target_error, int(s.max_spp), int(s.min_spp))  # none: no pixel refines
+        out.append(PassResult(result, st, upcoming > 0, added[i], upcoming))
     return out
 
 
