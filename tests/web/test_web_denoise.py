@@ -62,6 +62,9 @@ def test_editor_denoise_box_submits_a_denoised_job(page, server):
     pg.wait_for_selector("#validation[data-state=ok]")
     pg.check("#job-denoise")
     assert pg.is_checked("#job-aovs") and pg.is_disabled("#job-aovs")  # denoising needs the AOVs
+    pg.uncheck("#job-denoise")  # changing one's mind gives the AOVs box back as it was: unticked
+    assert not pg.is_checked("#job-aovs") and pg.is_enabled("#job-aovs")
+    pg.check("#job-denoise")
     pg.click("#submit")
     pg.wait_for_function("() => location.pathname.startsWith('/jobs/')")
     job_id = pg.url.rstrip("/").rsplit("/", 1)[1]

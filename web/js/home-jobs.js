@@ -104,12 +104,15 @@ export function jobList() {
       markReachable();
       show(data);
     } catch (e) {
-      if (!(e instanceof ApiError)) throw e;
-      markUnreachable(e);
+      // an answer this page cannot show (not an ApiError) is reported too, and the list keeps polling:
+      // the next answer may be fine, and a list that silently stops updating looks like a stuck server
+      if (e instanceof ApiError) markUnreachable(e);
+      else console.error(e);
       note.textContent = `Could not load the jobs: ${e.message}`;
       note.className = "list-note error-text";
+    } finally {
+      timer = setTimeout(refresh, LIST_INTERVAL);
     }
-    timer = setTimeout(refresh, LIST_INTERVAL);
   }
 
   return { el: panel, refresh };

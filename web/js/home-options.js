@@ -1,5 +1,6 @@
 // Home page, the job's options beside its scene: name, priority, tile size, time limit (home-sampling.js),
-// AOVs and Denoise (denoising is guided by the AOVs, so Denoise checks and holds the AOVs box).
+// AOVs and Denoise (denoising is guided by the AOVs, so Denoise checks and holds the AOVs box; unticking
+// Denoise gives the AOVs box back as the person left it).
 
 import { el } from "./format.js";
 import { timeLimitField } from "./home-sampling.js";
@@ -15,8 +16,10 @@ export function optionsView() {
   const timeLimit = timeLimitField();
   const aovs = el("input", { id: "job-aovs", type: "checkbox" });
   const denoise = el("input", { id: "job-denoise", type: "checkbox" });
+  let aovsChosen = false; // the AOVs box as the person set it, whatever Denoise did to it since
+  aovs.addEventListener("change", () => { aovsChosen = aovs.checked; });
   const holdAovs = () => { aovs.disabled = denoise.checked; };
-  denoise.addEventListener("change", () => { if (denoise.checked) aovs.checked = true; holdAovs(); });
+  denoise.addEventListener("change", () => { aovs.checked = denoise.checked || aovsChosen; holdAovs(); });
 
   const field = (label, input, cls = "field") => el("label", { class: cls }, el("span", { text: label }), input);
   const row = el("div", { class: "options" },
@@ -42,7 +45,7 @@ export function optionsView() {
     name.value = job.name ? `${job.name.slice(0, 123)} copy` : ""; // job names allow no brackets
     priority.value = String(job.priority);
     tile.value = String(job.tile_size);
-    aovs.checked = Boolean(job.aovs);
+    aovs.checked = aovsChosen = Boolean(job.aovs);
     denoise.checked = Boolean(job.denoise);
     holdAovs();
     timeLimit.input.value = job.meta?.time_limit ? String(job.meta.time_limit) : "";
