@@ -56,6 +56,18 @@ def test_every_example_renders_from_the_browser(page, server, web_out):
     clean(page)
 
 
+def test_picking_the_same_example_again_after_editing_restores_it(page, server):
+    pg = page.goto("/")
+    pg.wait_for_selector("#validation[data-state=ok]")
+    pg.select_option("#example", "classic")
+    example = editor_scene(pg)
+    set_editor(pg, {**example, "image": {"width": 40, "height": 30}})
+    assert pg.input_value("#example") == ""  # the edited scene is no example
+    pg.select_option("#example", "classic")
+    assert editor_scene(pg) == example
+    clean(page)
+
+
 def test_upload_a_texture_and_an_obj_from_the_editor_and_render(page, server, web_out, tmp_path):
     tex = tmp_path / "red stripes.png"
     a = np.zeros((16, 16, 3), np.uint8)

@@ -38,7 +38,9 @@ function editorForm(state) {
   const submit = submitView(form, { state, validation, options, token });
   form.append(submit.el);
 
-  editor.textarea.addEventListener("input", () => { submit.note(""); validation.soon(); });
+  // an edited scene is no longer the example picked: the picker shows none, so picking that example again
+  // (to start over) is a change the picker reports
+  editor.textarea.addEventListener("input", () => { picker.clear(); submit.note(""); validation.soon(); });
   editor.formatBtn.addEventListener("click", () => validation.run());
   return { form, editor, options, picker, validation, submit };
 }
