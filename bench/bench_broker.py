@@ -49,10 +49,12 @@ def _blob() -> bytes:
 def overhead(queue, n: int, scene_mb: float = 0.0) -> dict[str, float]:
     # median seconds of lease, heartbeat and complete over n one-tile leases of a job whose scene JSON is
     # `scene_mb` MB (0: "{}"; a scene with large inline meshes is megabytes)
+    from service.queue import NewJob
+
     tiles = [{"index": i, "x0": 0, "y0": 0, "x1": 32, "y1": 32} for i in range(n)]
     scene = '{"pad": "' + "x" * int(scene_mb * 1e6) + '"}' if scene_mb else "{}"
-    queue.create_job(f"bench-overhead-{scene_mb:g}", scene_json=scene, name=None, priority=0, width=32,
-                     height=32 * n, tile_size=32, tiles=tiles)
+    queue.create_job(f"bench-overhead-{scene_mb:g}", NewJob(scene_json=scene, name=None, priority=0, width=32,
+                                                                   height=32 * n, tile_size=32, tiles=tiles))
     blob = _blob()
     lease_t, hb_t, done_t = [], [], []
     while True:

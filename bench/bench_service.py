@@ -184,6 +184,7 @@ def measure_batching_inprocess(scenes=("classic", "demo"), size: int = 512, tile
     from renderer.assets import AssetResolver
     from renderer.compile import get_compiled
     from renderer.scene import parse_scene
+    from service.queue import NewJob
     from service.queue.sqlite import SQLiteQueue
     from service.rendering import make_resolver
     from service.settings import Settings
@@ -218,8 +219,8 @@ def measure_batching_inprocess(scenes=("classic", "demo"), size: int = 512, tile
             w.render_fn, w._render_batch = timed(w.render_fn), timed(w._render_batch)
             tiles = [{"index": i, "x0": x, "y0": y, "x1": min(x + tile, size), "y1": min(y + tile, size)}
                      for i, (y, x) in enumerate((y, x) for y in range(0, size, tile) for x in range(0, size, tile))]
-            q.create_job("j", scene_json=json.dumps(sc), name=name, priority=0, width=size, height=size,
-                         tile_size=tile, tiles=tiles)
+            q.create_job("j", NewJob(scene_json=json.dumps(sc), name=name, priority=0, width=size, height=size,
+                                tile_size=tile, tiles=tiles))
             t0 = time.process_time()
             w.step()
             first = time.process_time() - t0

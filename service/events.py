@@ -136,7 +136,7 @@ def tile_arrays(blob: bytes) -> tuple[dict[str, Any], list[tuple[str, bytes]]]:
     t = result.tile
     rgb8 = to_srgb8(result.rgb)
     rgba = np.concatenate([rgb8, np.full(rgb8.shape[:2] + (1,), 255, np.uint8)], axis=2)
-    # (the heatmap scale, max_samples, is the tile event's own: the job's, service/queue/base.py tile_event)
+    # (the heatmap scale, max_samples, is the tile event's own: the job's, service/queue/base.py TileEvent)
     geo = {"index": t.index, "x0": t.x0, "y0": t.y0, "x1": t.x1, "y1": t.y1, "width": t.width,
            "height": t.height}
     sections = [("rgba8", np.ascontiguousarray(rgba).tobytes()), ("samples_i32", result.samples.astype("<i4").tobytes()),

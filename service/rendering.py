@@ -26,6 +26,7 @@ from renderer.tiles import Tile, TileResult, split_tiles
 
 from . import datacache, stagelog
 from .assetstore import AssetStore
+from .queue.base import NewJob
 from .schemas import JobCreate
 from .settings import Settings
 from .tileorder import stratified
@@ -162,9 +163,9 @@ class TileGrid:
         return (t.to_dict() for t in stratified(split_tiles(self.width, self.height, self.tile_size)))
 
 
-def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene", assets: AssetStore | None = None) -> dict:
-    """Validate one job body and publish its assets to the workers (`assets`); return create_job kwargs or raise
-    SceneError with prefixed paths."""
+def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene", assets: AssetStore | None = None) -> NewJob:
+    """Validate one job body and publish its assets to the workers (`assets`); return the NewJob create_job stores,
+    or raise SceneError with prefixed paths."""
     with datacache.checking_dir(settings.data_dir) as checking:  # removed once checked: workers decode their own
         scene, found = validate_scene(body.scene, settings, make_resolver(settings, assets, checking), prefix)
     problems = check_options(body.denoise, prefix)
@@ -183,9 +184,6 @@ def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene", asse
         raise SceneError([f"{where}: {tile_size} makes {len(tiles)} tiles of a {scene.image.width}x"
                           f"{scene.image.height} image, more than the limit max_job_tiles={settings.max_job_tiles} "
                           f"(use tile_size {side} or more)"])
-    job = dict(scene_json=canonical_json(scene), name=body.name, priority=body.priority,
-               width=scene.image.width, height=scene.image.height, tile_size=tile_size, tiles=tiles,
-               max_samples=max_samples_per_pixel(scene.sampling))
     meta = {}
     if body.aovs or body.denoise:  # job options live in meta (service.rendering.job_options reads them)
         meta = {"aovs": True, **({"denoise": True} if body.denoise else {})}
@@ -200,9 +198,9 @@ def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene", asse
     files = datacache.data_files(found, checking)
     if files:  # what the workers' decoded data: URIs are named, kept while the job lives (service/datacache.py)
         meta["data_files"] = files
-    if meta:
-        job["meta"] = meta
-    return job
+    return NewJob(scene_json=canonical_json(scene), name=body.name, priority=body.priority, width=scene.image.width,
+                  height=scene.image.height, tile_size=tile_size, tiles=tiles, meta=meta or None,
+                  max_samples=max_samples_per_pixel(scene.sampling))
 
 
 def total_limits(settings: Settings) -> dict[str, int]:

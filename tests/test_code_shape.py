@@ -1,10 +1,10 @@
-"""Functions a maintainer can read whole: none in renderer/ takes more than MAX_PARAMS parameters or runs over
-MAX_LINES lines, and no compiled kernel signature has more than MAX_PARAMS arguments (the kernels take the
-wavefront's records and the scene's tables as NamedTuples, see renderer/wavefront.py and docs/kernels.md).
+"""Functions a maintainer can read whole: none in renderer/ or service/ takes more than MAX_PARAMS parameters or
+runs over MAX_LINES lines, and no compiled kernel signature has more than MAX_PARAMS arguments (the kernels take the
+wavefront's records and the scene's tables as NamedTuples, see renderer/wavefront.py and docs/kernels.md; a queue
+backend takes a new job as a NewJob and builds a tile event as a TileEvent, service/queue/base.py).
 
 LONG_FUNCTIONS lists what is still over a limit; it only shrinks: an entry that has come within the limits fails
-the test until it is removed, so a function split once stays split.  service/ is not checked yet (its queue
-backends' create_job / _insert_job / tile_event take one argument per job or event field).
+the test until it is removed, so a function split once stays split.
 """
 
 from __future__ import annotations
@@ -16,10 +16,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 MAX_PARAMS = 12
 MAX_LINES = 120
-TREES = ("renderer",)
+TREES = ("renderer", "service")
 SKIP_DIRS = {"__pycache__", "_aot"}
 
-# "path:function" -> why it is still over a limit (renderer/ holds no generated code)
+# "path:function" -> why it is still over a limit (neither tree holds generated code)
 LONG_FUNCTIONS: dict[str, str] = {}
 
 
@@ -42,13 +42,16 @@ def over_limits(source: str, label: str) -> dict[str, tuple[int, int]]:
     return found
 
 
+def tree_files() -> list[Path]:
+    """Every Python file the limits apply to (generated and cache directories left out)."""
+    return [path for top in TREES for path in sorted((ROOT / top).rglob("*.py"))
+            if not SKIP_DIRS & set(path.relative_to(ROOT).parts)]
+
+
 def tree_offenders() -> dict[str, tuple[int, int]]:
     found = {}
-    for top in TREES:
-        for path in sorted((ROOT / top).rglob("*.py")):
-            if SKIP_DIRS & set(path.relative_to(ROOT).parts):
-                continue
-            found.update(over_limits(path.read_text(encoding="utf-8"), path.relative_to(ROOT).as_posix()))
+    for path in tree_files():
+        found.update(over_limits(path.read_text(encoding="utf-8"), path.relative_to(ROOT).as_posix()))
     return found
 
 
@@ -69,6 +72,13 @@ def test_no_compiled_kernel_signature_has_more_than_12_arguments():
     table = json.loads((ROOT / "renderer" / "kernel_signatures.json").read_text())["kernels"]
     wide = sorted({name for name, entries in table.items() for e in entries if len(e["args"]) > MAX_PARAMS})
     assert table and not wide, f"kernels compiled with more than {MAX_PARAMS} arguments: {wide}"
+
+
+def test_both_trees_are_checked():
+    # a tree renamed or emptied would otherwise pass vacuously
+    files = {path.relative_to(ROOT).parts[0] for path in tree_files()}
+    assert files == set(TREES)
+    assert ROOT / "service" / "queue" / "base.py" in tree_files()
 
 
 def test_the_check_catches_what_it_is_for():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import itertools
 import re
 import time
@@ -169,14 +170,14 @@ async def _create_batch(request: Request, settings: Settings, queue: QueueBacken
             for i, (job, params) in enumerate(specs):
                 prefix = f"jobs[{i}].scene" if body.jobs is not None else "scene"
                 try:
-                    kwargs = prepare_job(job, settings, prefix, request.app.state.assets)
+                    new = prepare_job(job, settings, prefix, request.app.state.assets)
                 except SceneError as exc:
                     label = "" if body.jobs is not None else f" (sweep {params})"
                     problems.extend(p + label for p in exc.problems)
                     continue
                 if params:  # beside the job's options (aovs, denoise), which also live in meta
-                    kwargs["meta"] = {**kwargs.get("meta", {}), "sweep": params}
-                prepared.append((uuid.uuid4().hex[:16], kwargs))
+                    new = dataclasses.replace(new, meta={**(new.meta or {}), "sweep": params})
+                prepared.append((uuid.uuid4().hex[:16], new))
             if problems:
                 raise SceneError(problems)
             return prepared

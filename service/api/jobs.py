@@ -59,20 +59,20 @@ async def _submit_job(request: Request, settings: Settings, queue: QueueBackend)
     try:
         body = await read_body(request, JobCreate, '{"scene": {...}, ...}')
         t1 = time.monotonic()
-        kwargs = await run_in_threadpool(prepare_job, body, settings, "scene", request.app.state.assets)
+        new = await run_in_threadpool(prepare_job, body, settings, "scene", request.app.state.assets)
     except BodyError as exc:
         return problems_response(exc.problems, exc.status)
     except SceneError as exc:
         return problems_response(exc.problems, 422, "invalid scene")
     t2 = time.monotonic()
     try:
-        job = await run_in_threadpool(lambda: queue.create_job(job_id, limits=total_limits(settings), **kwargs))
+        job = await run_in_threadpool(queue.create_job, job_id, new, total_limits(settings))
     except QueueFull as exc:
         return limit_response(429, exc.limit, str(exc))
     request.app.state.bell.ring("workers")
     stagelog.record(job_id, "admit.body", t0, t1)
     stagelog.record(job_id, "admit.validate", t1, t2)
-    stagelog.record(job_id, "admit.store", t2, time.monotonic(), len(kwargs["tiles"]))
+    stagelog.record(job_id, "admit.store", t2, time.monotonic(), len(new.tiles))
     return JSONResponse(job_public(job), status_code=202, headers={"Location": f"/v1/jobs/{job.id}"})
 
 

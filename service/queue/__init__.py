@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-from .base import (TERMINAL, Completion, Event, JobRecord, Lease, QueueBackend, QueueFull, QueueUnavailable, TileDone,
-                   TileInfo)
+from .base import (TERMINAL, Completion, Event, JobRecord, Lease, NewJob, QueueBackend, QueueFull, QueueUnavailable,
+                   TileDone, TileInfo)
 
-__all__ = ["TERMINAL", "Completion", "Event", "JobRecord", "Lease", "QueueBackend", "QueueFull", "QueueUnavailable",
-           "TileDone", "TileInfo", "open_queue"]
+__all__ = ["TERMINAL", "Completion", "Event", "JobRecord", "Lease", "NewJob", "QueueBackend", "QueueFull",
+           "QueueUnavailable", "TileDone", "TileInfo", "open_queue"]
 
 
 def open_queue(settings) -> QueueBackend:

@@ -5,8 +5,8 @@ log.  Every backend must pass ``tests/service/test_queue_conformance.py``.
 
 Semantics (all backends):
 
-* ``create_job`` stores a job in state ``queued`` with one queued tile per entry
-  of ``tiles`` and appends a ``state`` event (seq 1).
+* ``create_job`` stores a job (a ``NewJob``) in state ``queued`` with one queued
+  tile per entry of its ``tiles`` and appends a ``state`` event (seq 1).
 * ``lease`` hands out the next tile: highest job priority first, FIFO (job
   submission order) within a priority, then tile index.  A tile is leasable when
   it is ``queued``, or ``leased`` with an expired lease.  Leasing increments the
@@ -62,7 +62,7 @@ import json
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any, Callable, ClassVar
+from typing import Any, Callable, ClassVar, Collection, NamedTuple
 
 from ..errors import QueueFull, QueueUnavailable  # part of this interface; defined apart so the asset store can raise them
 from ..progress import progress_of
@@ -73,6 +73,30 @@ TERMINAL = ("done", "failed", "cancelled")
 # calls are never that far apart, and a lease has at least half of itself left when an outage begins.
 SILENCE_SHARE = 3
 STATUSES = ("queued", "running", "done", "failed", "cancelled")
+
+
+@dataclass(frozen=True)
+class NewJob:
+    """What a job is when it is submitted, as ``create_job`` stores it (service.rendering.prepare_job makes it from
+    a job body): its scene, name, priority, image and tiling, options and the heatmap's scale.  The job id and the
+    queue limits it is admitted under are not part of it: a batch pairs ids with its jobs, and the limits are the
+    server's."""
+
+    scene_json: str
+    name: str | None
+    priority: int
+    width: int
+    height: int
+    tile_size: int
+    tiles: Collection[dict]  # {"index", "x0", "y0", "x1", "y1"} per tile, in render order (a list or a TileGrid)
+    batch_id: str | None = None
+    meta: dict | None = None  # job options (service.rendering.job_options), passes, time_limit, data_files, sweep
+    max_samples: int = 0  # JobRecord.max_samples
+
+    @property
+    def pixels(self) -> int:
+        """The pixels the job adds to the queue (what max_queued_pixels counts)."""
+        return self.width * self.height
 
 
 @dataclass
@@ -187,6 +211,11 @@ class TileDone:
     more: bool = False
 
 
+def in_batch(batch_id: str, jobs: list[tuple[str, NewJob]]) -> list[tuple[str, NewJob]]:
+    """Return the (job id, NewJob) pairs of a batch with each job's batch_id set to `batch_id`."""
+    return [(job_id, dataclasses.replace(job, batch_id=batch_id)) for job_id, job in jobs]
+
+
 def as_done(item) -> TileDone:
     """Return `item` as a TileDone (it may be one, or a tuple of its fields)."""
     return item if isinstance(item, TileDone) else TileDone(*item)
@@ -195,8 +224,8 @@ def as_done(item) -> TileDone:
 # ---------------------------------------------------------------- the job record and the events, as stored
 # One definition for every backend.  A job record is stored as JOB_FIELDS (SQLite columns, Redis hash fields) and
 # read back with `job_record`; the memory backend makes a new one with `new_job`.  The data of each event kind is
-# built by `queued_event`, `running_event`, `tile_event` and `final_event`; the Redis backend's Lua writes the same
-# JSON (the tile event from TILE_EVENT_FIELDS, service/queue/redis.py), and
+# built by `queued_event`, `running_event`, `TileEvent.data` and `final_event`; the Redis backend's Lua writes the
+# same JSON (the tile event from TILE_EVENT_FIELDS, service/queue/redis.py), and
 # tests/service/test_queue_conformance.py compares every key of the records and of every event kind across the
 # backends.
 
@@ -240,12 +269,11 @@ def job_record(values) -> JobRecord | None:
     return JobRecord(**{name: _READ[name](v) for name, v in zip(JOB_FIELDS, values, strict=True)})
 
 
-def new_job(job_id: str, *, name: str | None, priority: int, seq: int, created_at: float, width: int, height: int,
-            tile_size: int, tiles_total: int, batch_id: str | None, meta: dict | None,
-            max_samples: int = 0) -> JobRecord:
-    """Return the record of a job just created (queued, nothing done)."""
-    return JobRecord(job_id, name, "queued", priority, seq, created_at, None, None, width, height, tile_size,
-                     tiles_total, 0, 0, 0, None, batch_id, dict(meta or {}), max_samples=int(max_samples))
+def new_job(job_id: str, job: NewJob, seq: int, created_at: float) -> JobRecord:
+    """Return the record of `job` just created as `job_id` (queued, nothing done)."""
+    return JobRecord(job_id, job.name, "queued", job.priority, seq, created_at, None, None, job.width, job.height,
+                     job.tile_size, len(job.tiles), 0, 0, 0, None, job.batch_id, dict(job.meta or {}),
+                     max_samples=int(job.max_samples))
 
 
 def queued_event(tiles_total: int) -> dict[str, Any]:
@@ -266,23 +294,37 @@ def final_event(status: str, error: str | None, tiles_done: int, tiles_total: in
             "samples": samples}
 
 
-# The fields of a ``tile`` event in order (the Redis script formats them in this order), then the worker's
-# `data` (TileDone.data).  max_samples is the job's (JobRecord.max_samples), what a stream client scales the
-# tile's heatmap by.
-TILE_EVENT_FIELDS = ("index", "x0", "y0", "x1", "y1", "attempts", "rays", "samples", "tiles_done", "tiles_total",
-                     "job_rays", "job_samples", "elapsed", "pass", "more", "max_samples")
+class TileEvent(NamedTuple):
+    """A ``tile`` event: a (tile, pass) completed.  Its fields in order are the event's keys (TILE_EVENT_FIELDS: the
+    Redis script formats them in this order), then come the worker's extra fields (TileDone.data)."""
+
+    index: int  # the tile: its index, rectangle and the attempts its pass took
+    x0: int
+    y0: int
+    x1: int
+    y1: int
+    attempts: int
+    rays: int  # the pass's work
+    samples: int
+    tiles_done: int  # the job after it: tiles done of total, its rays and samples, seconds since it started
+    tiles_total: int
+    job_rays: int
+    job_samples: int
+    elapsed: float
+    pass_no: int  # the pass completed (key "pass"), and whether the tile is queued for another
+    more: bool
+    max_samples: int  # the job's (JobRecord.max_samples): what a stream client scales the tile's heatmap by
+
+    def data(self, extra: dict | None = None) -> dict[str, Any]:
+        """Return the event's data: TILE_EVENT_FIELDS (`elapsed` to 0.1 ms), then `extra`."""
+        ev = dict(zip(TILE_EVENT_FIELDS, self._replace(elapsed=round(self.elapsed, 4), more=bool(self.more),
+                                                       max_samples=int(self.max_samples)), strict=True))
+        ev.update(extra or {})
+        return ev
 
 
-def tile_event(index: int, x0: int, y0: int, x1: int, y1: int, attempts: int, rays: int, samples: int, done: int,
-               total: int, job_rays: int, job_samples: int, elapsed: float, pass_no: int, more: bool,
-               max_samples: int, data: dict | None) -> dict[str, Any]:
-    """Return the data of a ``tile`` event: TILE_EVENT_FIELDS (`elapsed`: seconds since the job started, to 0.1 ms),
-    then `data`."""
-    ev = dict(zip(TILE_EVENT_FIELDS, (index, x0, y0, x1, y1, attempts, rays, samples, done, total, job_rays,
-                                      job_samples, round(elapsed, 4), pass_no, bool(more), int(max_samples)),
-                  strict=True))
-    ev.update(data or {})
-    return ev
+# the keys of a tile event's data in order: TileEvent's fields ("pass" is a Python keyword, the field pass_no)
+TILE_EVENT_FIELDS = tuple("pass" if f == "pass_no" else f for f in TileEvent._fields)
 
 
 @dataclass
@@ -375,24 +417,9 @@ class QueueBackend(ABC):
 
     # ---------------------------------------------------------------- jobs
     @abstractmethod
-    def create_job(
-        self,
-        job_id: str,
-        *,
-        scene_json: str,
-        name: str | None,
-        priority: int,
-        width: int,
-        height: int,
-        tile_size: int,
-        tiles: list[dict],
-        batch_id: str | None = None,
-        meta: dict | None = None,
-        limits: dict[str, int] | None = None,
-        max_samples: int = 0,
-    ) -> JobRecord:
-        """Store a queued job (`max_samples`: JobRecord.max_samples); raise QueueFull if `limits` (max_queued_jobs,
-        max_queued_pixels) would be exceeded."""
+    def create_job(self, job_id: str, job: NewJob, limits: dict[str, int] | None = None) -> JobRecord:
+        """Store `job` as the queued job `job_id`; raise QueueFull if `limits` (max_queued_jobs, max_queued_pixels)
+        would be exceeded."""
 
     @abstractmethod
     def get_job(self, job_id: str) -> JobRecord | None: ...
@@ -519,10 +546,10 @@ class QueueBackend(ABC):
     @abstractmethod
     def create_batch(self, batch_id: str, job_ids: list[str], meta: dict | None = None) -> None: ...
 
-    def create_batch_jobs(self, batch_id: str, jobs: list[tuple[str, dict]], meta: dict | None = None,
+    def create_batch_jobs(self, batch_id: str, jobs: list[tuple[str, NewJob]], meta: dict | None = None,
                           limits: dict[str, int] | None = None) -> list[str]:
-        """Store every job of a batch (`jobs`: (job id, create_job kwargs without batch_id/limits)) and the batch,
-        all or nothing; raise QueueFull (storing none) if the batch as a whole exceeds `limits`.  Returns the ids.
+        """Store every job of a batch (`jobs`: (job id, NewJob); each is stored with `batch_id`) and the batch, all or
+        nothing; raise QueueFull (storing none) if the batch as a whole exceeds `limits`.  Returns the ids.
 
         This default creates the jobs one by one and removes them again on QueueFull (a reader may briefly see
         part of the batch); backends with transactions override it to store the batch in one."""
@@ -533,8 +560,8 @@ class QueueBackend(ABC):
                             f"{len(jobs)} (limit max_queued_jobs={limits['max_queued_jobs']}); retry later")
         ids: list[str] = []
         try:
-            for job_id, kwargs in jobs:
-                self.create_job(job_id, batch_id=batch_id, limits=limits, **kwargs)
+            for job_id, job in in_batch(batch_id, jobs):
+                self.create_job(job_id, job, limits)
                 ids.append(job_id)
         except BaseException:
             for jid in ids:

@@ -12,8 +12,8 @@ import threading
 import uuid
 from typing import Any
 
-from .base import (SILENCE_SHARE, Completion, Event, JobRecord, Lease, QueueBackend, QueueFull, TileInfo, final_event,
-                   new_job, now, queued_event, running_event, tile_event)
+from .base import (SILENCE_SHARE, Completion, Event, JobRecord, Lease, NewJob, QueueBackend, QueueFull, TileEvent,
+                   TileInfo, final_event, new_job, now, queued_event, running_event)
 
 
 class _Tile:
@@ -95,8 +95,7 @@ class MemoryQueue(QueueBackend):
         return tile
 
     # ------------------------------------------------------------ jobs
-    def create_job(self, job_id, *, scene_json, name, priority, width, height, tile_size, tiles,
-                   batch_id=None, meta=None, limits=None, max_samples=0) -> JobRecord:
+    def create_job(self, job_id: str, job: NewJob, limits=None) -> JobRecord:
         t = now()
         with self._lock:
             if limits:
@@ -105,21 +104,19 @@ class MemoryQueue(QueueBackend):
                 if "max_queued_jobs" in limits and len(live) + 1 > limits["max_queued_jobs"]:
                     raise QueueFull("max_queued_jobs", f"the queue is full: {len(live)} jobs queued or running "
                                     f"(limit max_queued_jobs={limits['max_queued_jobs']}); retry later")
-                if "max_queued_pixels" in limits and px + width * height > limits["max_queued_pixels"]:
+                if "max_queued_pixels" in limits and px + job.pixels > limits["max_queued_pixels"]:
                     raise QueueFull("max_queued_pixels", f"the queue is full: {px} pixels queued or running, this job "
-                                    f"adds {width * height} (limit max_queued_pixels={limits['max_queued_pixels']}); retry later")
+                                    f"adds {job.pixels} (limit max_queued_pixels={limits['max_queued_pixels']}); retry later")
             seq = next(self._seq)
-            job = new_job(job_id, name=name, priority=priority, seq=seq, created_at=t, width=width, height=height,
-                          tile_size=tile_size, tiles_total=len(tiles), batch_id=batch_id, meta=meta,
-                          max_samples=max_samples)
-            self._jobs[job_id] = job
-            self._scenes[job_id] = scene_json
-            self._tiles[job_id] = [_Tile(job_id, d, priority, seq) for d in tiles]
+            record = new_job(job_id, job, seq, t)
+            self._jobs[job_id] = record
+            self._scenes[job_id] = job.scene_json
+            self._tiles[job_id] = [_Tile(job_id, d, job.priority, seq) for d in job.tiles]
             self._events[job_id] = []
-            self._event(job_id, "state", queued_event(len(tiles)), t)
-            if not tiles:
+            self._event(job_id, "state", queued_event(record.tiles_total), t)
+            if not record.tiles_total:
                 self._finish(job_id, "done", None, t)
-            return copy.deepcopy(job)
+            return copy.deepcopy(record)
 
     def get_job(self, job_id):
         with self._lock:
@@ -268,10 +265,11 @@ class MemoryQueue(QueueBackend):
             else:
                 x.state = "done"
                 job.tiles_done += 1
-            self._event(job.id, "tile", tile_event(x.idx, x.x0, x.y0, x.x1, x.y1, attempts, rays, samples,
-                                                   job.tiles_done, job.tiles_total, job.rays, job.samples,
-                                                   t - (job.started_at or t), done_pass, again, job.max_samples,
-                                                   data), t)
+            ev = TileEvent(index=x.idx, x0=x.x0, y0=x.y0, x1=x.x1, y1=x.y1, attempts=attempts, rays=rays,
+                           samples=samples, tiles_done=job.tiles_done, tiles_total=job.tiles_total, job_rays=job.rays,
+                           job_samples=job.samples, elapsed=t - (job.started_at or t), pass_no=done_pass, more=again,
+                           max_samples=job.max_samples)
+            self._event(job.id, "tile", ev.data(data), t)
             finished = job.tiles_done >= job.tiles_total
             if finished:
                 self._finish(job.id, "done", None, t)

@@ -67,8 +67,8 @@ from redis.backoff import ExponentialBackoff
 from redis.retry import Retry
 
 from ..assetstore import AssetStore, asset_hex
-from .base import (JOB_FIELDS, STATUSES, TILE_EVENT_FIELDS, Completion, Event, JobRecord, Lease, QueueBackend,
-                   QueueFull, QueueUnavailable, TileDone, TileInfo, as_done, job_record)
+from .base import (JOB_FIELDS, STATUSES, TILE_EVENT_FIELDS, Completion, Event, JobRecord, Lease, NewJob, QueueBackend,
+                   QueueFull, QueueUnavailable, TileDone, TileInfo, as_done, in_batch, job_record)
 
 log = logging.getLogger("tessera.queue.redis")
 
@@ -547,7 +547,7 @@ end
 local done = redis.call('HINCRBY', jk, 'tiles_done', dropped)
 redis.call('ZADD', P .. 'donet', F(t), job_id .. '|' .. idx)
 redis.call('ZREMRANGEBYSCORE', P .. 'donet', '-inf', F(t - 3600))
--- base.tile_event's JSON: its TILE_EVENT_FIELDS in their order (the format is made from them, _tile_event_format)
+-- base.TileEvent.data's JSON: its TILE_EVENT_FIELDS in their order (the format is made from them, _tile_event_format)
 local data = string.format('__TILE_EVENT_FORMAT__',
   tonumber(idx), x.x0, x.y0, x.x1, x.y1, attempts, rays, samples, done, total, jr, js, t - started, done_pass,
   again and 'true' or 'false', tonumber(h[7] or '0'))
@@ -565,7 +565,7 @@ return {1, finished}
 
 def _tile_event_format() -> str:
     # the Lua format of a tile event's JSON up to the worker's data: every field an integer but elapsed (seconds,
-    # to 0.1 ms as base.tile_event rounds it) and more (true / false)
+    # to 0.1 ms as base.TileEvent.data rounds it) and more (true / false)
     spec = {"elapsed": "%.4f", "more": "%s"}
     return "{" + ",".join(f'"{k}":{spec.get(k, "%d")}' for k in TILE_EVENT_FIELDS)
 
@@ -817,35 +817,34 @@ class RedisQueue(QueueBackend):
         return BrokerAssetStore(assets_dir, self)
 
     # ------------------------------------------------------------ jobs
-    def create_job(self, job_id, *, scene_json, name, priority, width, height, tile_size, tiles,
-                   batch_id=None, meta=None, limits=None, max_samples=0) -> JobRecord:
+    def create_job(self, job_id: str, job: NewJob, limits=None) -> JobRecord:
         limits = limits or {}
-        res = self._create(args=self._create_args(job_id, scene_json, name, priority, width, height, tile_size, tiles,
-                                                  batch_id, meta, limits, max_samples))
+        res = self._create(args=self._create_args(job_id, job, limits))
         kind = res[0].decode()
         if kind == "max_queued_jobs":
             raise QueueFull("max_queued_jobs", f"the queue is full: {res[1]} jobs queued or running "
                             f"(limit max_queued_jobs={limits['max_queued_jobs']}); retry later")
         if kind == "max_queued_pixels":
             raise QueueFull("max_queued_pixels", f"the queue is full: {res[1]} pixels queued or running, this job "
-                            f"adds {width * height} (limit max_queued_pixels={limits['max_queued_pixels']}); retry later")
+                            f"adds {job.pixels} (limit max_queued_pixels={limits['max_queued_pixels']}); retry later")
         return self.get_job(job_id)
 
-    def _create_args(self, job_id, scene_json, name, priority, width, height, tile_size, tiles, batch_id, meta,
-                     limits, max_samples=0) -> list:
+    def _create_args(self, job_id: str, job: NewJob, limits: dict[str, int]) -> list:
+        # the _CREATE script's ARGV after the common ones, in its order (the job's fields, the limits, the tiles)
         flat: list = []
-        for d in tiles:
+        for d in job.tiles:
             flat += [d["index"], d["x0"], d["y0"], d["x1"], d["y1"]]
-        return self._args(job_id, scene_json, "" if name is None else "=" + name, int(priority), width, height,
-                          tile_size, batch_id or "", json.dumps(meta or {}), limits.get("max_queued_jobs", 0),
-                          limits.get("max_queued_pixels", 0), int(max_samples), *flat)
+        return self._args(job_id, job.scene_json, "" if job.name is None else "=" + job.name, int(job.priority),
+                          job.width, job.height, job.tile_size, job.batch_id or "", json.dumps(job.meta or {}),
+                          limits.get("max_queued_jobs", 0), limits.get("max_queued_pixels", 0), int(job.max_samples),
+                          *flat)
 
     def create_batch_jobs(self, batch_id, jobs, meta=None, limits=None) -> list[str]:
         """All jobs and the batch in one MULTI/EXEC, after checking the limits under WATCH (retried if another
         client changed the live jobs meanwhile): all or nothing, and no one sees part of the batch."""
         limits = limits or {}
         ids = [job_id for job_id, _ in jobs]
-        pixels = sum(k["width"] * k["height"] for _, k in jobs)
+        pixels = sum(job.pixels for _, job in jobs)
         live_key, px_key = self._k("live"), self._k("livepx")
         with self.r.pipeline(transaction=True) as pipe:
             for _ in range(50):
@@ -861,11 +860,8 @@ class RedisQueue(QueueBackend):
                                         f"batch adds {pixels} (limit max_queued_pixels={limits['max_queued_pixels']});"
                                         " retry later")
                     pipe.multi()
-                    for job_id, k in jobs:
-                        self._create(args=self._create_args(job_id, k["scene_json"], k["name"], k["priority"],
-                                                            k["width"], k["height"], k["tile_size"], k["tiles"],
-                                                            batch_id, k.get("meta"), {}, k.get("max_samples", 0)),
-                                     client=pipe)
+                    for job_id, job in in_batch(batch_id, jobs):
+                        self._create(args=self._create_args(job_id, job, {}), client=pipe)
                     pipe.hset(self._k("batch", batch_id), mapping={
                         "created_at": repr(time.time()), "job_ids": json.dumps(ids), "meta": json.dumps(meta or {})})
                     pipe.execute()

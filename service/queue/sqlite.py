@@ -28,18 +28,20 @@ from .base import (
     Event,
     JobRecord,
     Lease,
+    NewJob,
     QueueBackend,
     QueueFull,
     QueueUnavailable,
     TileDone,
+    TileEvent,
     TileInfo,
     as_done,
     final_event,
+    in_batch,
     job_record,
     now,
     queued_event,
     running_event,
-    tile_event,
 )
 
 
@@ -435,41 +437,38 @@ class SQLiteQueue(QueueBackend):
             raise QueueFull("max_queued_pixels", f"the queue is full: {px} pixels queued or running, this {what} "
                             f"adds {pixels} (limit max_queued_pixels={limits['max_queued_pixels']}); retry later")
 
-    def _insert_job(self, db: sqlite3.Connection, t: float, job_id, *, scene_json, name, priority, width, height,
-                    tile_size, tiles, batch_id=None, meta=None, max_samples=0) -> None:
+    def _insert_job(self, db: sqlite3.Connection, t: float, job_id: str, job: NewJob) -> None:
+        total = len(job.tiles)
         (seq,) = db.execute(
             "INSERT INTO jobs (id, name, status, priority, created_at, width, height, tile_size, tiles_total, "
             "batch_id, scene_json, meta, max_samples) VALUES (?, ?, 'queued', ?, ?, ?, ?, ?, ?, ?, '', ?, ?) "
             "RETURNING seq",
-            (job_id, name, priority, t, width, height, tile_size, len(tiles), batch_id, json.dumps(meta or {}),
-             int(max_samples)),
+            (job_id, job.name, job.priority, t, job.width, job.height, job.tile_size, total, job.batch_id,
+             json.dumps(job.meta or {}), int(job.max_samples)),
         ).fetchone()
-        db.execute("INSERT INTO scenes (job_id, scene_json) VALUES (?, ?)", (job_id, scene_json))
+        db.execute("INSERT INTO scenes (job_id, scene_json) VALUES (?, ?)", (job_id, job.scene_json))
         db.executemany(
             "INSERT INTO tiles (job_id, idx, x0, y0, x1, y1, state, priority, job_seq) "
             "VALUES (?, ?, ?, ?, ?, ?, 'queued', ?, ?)",
-            ((job_id, d["index"], d["x0"], d["y0"], d["x1"], d["y1"], priority, seq) for d in tiles),
+            ((job_id, d["index"], d["x0"], d["y0"], d["x1"], d["y1"], job.priority, seq) for d in job.tiles),
         )
-        self._event(db, job_id, "state", queued_event(len(tiles)), t)
-        if not len(tiles):
+        self._event(db, job_id, "state", queued_event(total), t)
+        if not total:
             self._finish_job(db, job_id, "done", None, t)
 
-    def create_job(self, job_id, *, scene_json, name, priority, width, height, tile_size, tiles,
-                   batch_id=None, meta=None, limits=None, max_samples=0) -> JobRecord:
+    def create_job(self, job_id: str, job: NewJob, limits=None) -> JobRecord:
         t = now()
         with self._tx() as db:
-            self._check_limits(db, limits, 1, width * height, "job")
-            self._insert_job(db, t, job_id, scene_json=scene_json, name=name, priority=priority, width=width,
-                             height=height, tile_size=tile_size, tiles=tiles, batch_id=batch_id, meta=meta,
-                             max_samples=max_samples)
+            self._check_limits(db, limits, 1, job.pixels, "job")
+            self._insert_job(db, t, job_id, job)
         return self.get_job(job_id)
 
     def create_batch_jobs(self, batch_id, jobs, meta=None, limits=None) -> list[str]:
         t = now()
         with self._tx() as db:  # one transaction: every job and the batch, or nothing
-            self._check_limits(db, limits, len(jobs), sum(k["width"] * k["height"] for _, k in jobs), "batch")
-            for job_id, kwargs in jobs:
-                self._insert_job(db, t, job_id, batch_id=batch_id, **kwargs)
+            self._check_limits(db, limits, len(jobs), sum(job.pixels for _, job in jobs), "batch")
+            for job_id, job in in_batch(batch_id, jobs):
+                self._insert_job(db, t, job_id, job)
             ids = [job_id for job_id, _ in jobs]
             db.execute("INSERT INTO batches (id, created_at, job_ids, meta) VALUES (?, ?, ?, ?)",
                        (batch_id, t, json.dumps(ids), json.dumps(meta or {})))
@@ -664,9 +663,10 @@ class SQLiteQueue(QueueBackend):
         done, total = db.execute(
             "UPDATE jobs SET tiles_done = tiles_done + ? WHERE id = ? RETURNING tiles_done, tiles_total",
             (dropped + (not again), job_id)).fetchone()
-        self._event(db, job_id, "tile", tile_event(idx, row[2], row[3], row[4], row[5], row[6], it.rays, it.samples,
-                                                   done, total, jr, js, t - (started or t), done_pass, again,
-                                                   max_samples, it.data), t)
+        ev = TileEvent(index=idx, x0=row[2], y0=row[3], x1=row[4], y1=row[5], attempts=row[6], rays=it.rays,
+                       samples=it.samples, tiles_done=done, tiles_total=total, job_rays=jr, job_samples=js,
+                       elapsed=t - (started or t), pass_no=done_pass, more=again, max_samples=max_samples)
+        self._event(db, job_id, "tile", ev.data(it.data), t)
         finished = done >= total
         if finished:
             self._finish_job(db, job_id, "done", None, t)

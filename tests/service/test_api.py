@@ -165,7 +165,7 @@ def test_store_failures_are_the_queues_own_exception(tmp_path):
     # callers never catch sqlite3 / redis errors: a locked database is QueueUnavailable, and the API says 503
     import sqlite3
 
-    from service.queue import QueueUnavailable
+    from service.queue import NewJob, QueueUnavailable
     from service.queue.sqlite import SQLiteQueue
 
     q = SQLiteQueue(tmp_path / "q.db", busy_timeout_ms=100)
@@ -173,8 +173,8 @@ def test_store_failures_are_the_queues_own_exception(tmp_path):
     other.execute("BEGIN EXCLUSIVE")
     try:
         with pytest.raises(QueueUnavailable) as info:
-            q.create_job("a", scene_json="{}", name=None, priority=0, width=8, height=8, tile_size=8,
-                         tiles=[{"index": 0, "x0": 0, "y0": 0, "x1": 8, "y1": 8}])
+            q.create_job("a", NewJob(scene_json="{}", name=None, priority=0, width=8, height=8, tile_size=8,
+                                tiles=[{"index": 0, "x0": 0, "y0": 0, "x1": 8, "y1": 8}]))
         assert "busy" in str(info.value) and isinstance(info.value.__cause__, sqlite3.OperationalError)
         s = Settings(data_dir=tmp_path / "d", renderer="fake", allowed_hosts="testserver")
         app = create_app(s, queue=q)
@@ -184,8 +184,8 @@ def test_store_failures_are_the_queues_own_exception(tmp_path):
     finally:
         other.execute("ROLLBACK")
         other.close()
-    assert q.create_job("a", scene_json="{}", name=None, priority=0, width=8, height=8, tile_size=8,
-                        tiles=[]).status == "done"
+    assert q.create_job("a", NewJob(scene_json="{}", name=None, priority=0, width=8, height=8, tile_size=8,
+                               tiles=[])).status == "done"
 
 
 def test_tiles_per_job_are_limited(app_and_worker):

@@ -8,6 +8,7 @@ import threading
 import pytest
 
 from service.doorbell import Doorbell, LocalDoorbell, RedisDoorbell
+from service.queue import NewJob
 from service.queue.memory import MemoryQueue
 from svc_helpers import tiny_scene
 
@@ -124,8 +125,8 @@ def test_jobs_commit_durably_and_the_tile_path_without_fsync(tmp_path, sync, mod
     from service.queue.sqlite import SQLiteQueue
 
     q = SQLiteQueue(tmp_path / "tessera.db")
-    q.create_job("j", scene_json="{}", name=None, priority=0, width=8, height=8, tile_size=8,
-                 tiles=[{"index": 0, "x0": 0, "y0": 0, "x1": 8, "y1": 8}])
+    q.create_job("j", NewJob(scene_json="{}", name=None, priority=0, width=8, height=8, tile_size=8,
+                        tiles=[{"index": 0, "x0": 0, "y0": 0, "x1": 8, "y1": 8}]))
     if not sync:
         assert q.lease("w", 30) is not None
     assert q._db().execute("PRAGMA synchronous").fetchone()[0] == mode

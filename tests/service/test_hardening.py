@@ -394,19 +394,19 @@ def test_sweep_is_expanded_one_job_at_a_time(server_factory):
 def test_store_opens_read_only_on_a_full_disk(small_disk):
     # a cleanly closed store has no -wal/-shm files; SQLite must create them to open it, which a full disk
     # refused ("disk I/O error", reported as a damaged store): the reserve next to the store makes room
-    from service.queue import QueueUnavailable
+    from service.queue import NewJob, QueueUnavailable
     from service.queue.sqlite import SQLiteQueue
 
     path = small_disk / "data" / "tessera.db"
     q = SQLiteQueue(path)
-    q.create_job("a", scene_json="{}", name=None, priority=0, width=8, height=8, tile_size=8, tiles=[])
+    q.create_job("a", NewJob(scene_json="{}", name=None, priority=0, width=8, height=8, tile_size=8, tiles=[]))
     q.close()
     assert sorted(p.name for p in path.parent.iterdir()) == ["tessera.db", "tessera.db.reserve"]
     _fill(small_disk / "filler")
     q = SQLiteQueue(path)
     assert q.get_job("a").status == "done" and "disk is full" in q.writable()
     with pytest.raises(QueueUnavailable) as info:
-        q.create_job("b", scene_json="{}", name=None, priority=0, width=8, height=8, tile_size=8, tiles=[])
+        q.create_job("b", NewJob(scene_json="{}", name=None, priority=0, width=8, height=8, tile_size=8, tiles=[]))
     assert info.value.full
     q.close()
     (small_disk / "filler").unlink()

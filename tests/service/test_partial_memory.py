@@ -13,6 +13,7 @@ from renderer.film import Film, heatmap_gray, heatmap_palette
 from renderer.imageio import to_srgb8
 from renderer.tiles import Tile, TileResult
 from service import results, tileblob
+from service.queue import NewJob
 from service.queue.memory import MemoryQueue
 
 SIZE, TILE = 4096, 512
@@ -22,7 +23,8 @@ def _big_job(q: MemoryQueue, jid: str) -> None:
     n = SIZE // TILE
     tiles = [{"index": i, "x0": (i % n) * TILE, "y0": (i // n) * TILE, "x1": (i % n + 1) * TILE,
               "y1": (i // n + 1) * TILE} for i in range(n * n)]
-    q.create_job(jid, scene_json="{}", name=None, priority=0, width=SIZE, height=SIZE, tile_size=TILE, tiles=tiles)
+    q.create_job(jid, NewJob(scene_json="{}", name=None, priority=0, width=SIZE, height=SIZE, tile_size=TILE,
+                             tiles=tiles))
 
 
 def _store_tile(q: MemoryQueue, rng) -> None:

@@ -9,7 +9,7 @@ import uuid
 
 import pytest
 
-from service.queue import QueueFull
+from service.queue import NewJob, QueueFull
 from service.queue.memory import MemoryQueue
 from service.queue.sqlite import SQLiteQueue
 
@@ -72,9 +72,9 @@ def q(clock, request, tmp_path):
     backend.close()
 
 
-def make(q, job_id, n=2, priority=0, **kw):
-    return q.create_job(job_id, scene_json="{}", name=kw.pop("name", job_id), priority=priority, width=8 * n,
-                        height=8, tile_size=8, tiles=_tiles(n), **kw)
+def make(q, job_id, n=2, priority=0, limits=None, **kw):
+    return q.create_job(job_id, NewJob(scene_json="{}", name=kw.pop("name", job_id), priority=priority, width=8 * n,
+                                       height=8, tile_size=8, tiles=_tiles(n), **kw), limits)
 
 
 def test_create_and_get(q):
@@ -173,8 +173,8 @@ def test_heartbeat_many_extends_a_batch_and_reports_each_lease(q, clock):
 def test_the_scene_is_read_apart_from_the_job_record(q):
     # status polls and job lists read records; the scene (megabytes with inline meshes) only when asked for
     big = '{"objects": [' + ", ".join(['{"type": "sphere"}'] * 2000) + "]}"
-    q.create_job("s", scene_json=big, name="s", priority=0, width=8, height=8, tile_size=8,
-                 tiles=[{"index": 0, "x0": 0, "y0": 0, "x1": 8, "y1": 8}])
+    q.create_job("s", NewJob(scene_json=big, name="s", priority=0, width=8, height=8, tile_size=8,
+                        tiles=[{"index": 0, "x0": 0, "y0": 0, "x1": 8, "y1": 8}]))
     assert not hasattr(q.get_job("s"), "scene_json")
     assert q.get_scene_json("s") == big and q.get_scene_json("no-such-job") is None
     reads = []
@@ -193,8 +193,8 @@ def test_sqlite_keeps_scenes_off_the_job_row_and_reads_a_store_made_before(tmp_p
     q = SQLiteQueue(tmp_path / "q.db")
     big = '{"pad": "' + "x" * 4_000_000 + '"}'
     for job_id in ("new", "old"):
-        q.create_job(job_id, scene_json=big, name=job_id, priority=0, width=16, height=8, tile_size=8,
-                     tiles=_tiles(2))
+        q.create_job(job_id, NewJob(scene_json=big, name=job_id, priority=0, width=16, height=8, tile_size=8,
+                            tiles=_tiles(2)))
     db = sqlite3.connect(tmp_path / "q.db")
     assert db.execute("SELECT length(scene_json) FROM jobs WHERE id = 'new'").fetchone() == (0,)
     # a job as a store made before the scenes table holds it: the scene in its row
@@ -392,8 +392,8 @@ def test_limits(q):
     make(q, "c", 1, limits=lim)
     q.cancel_job("b")
     with pytest.raises(QueueFull) as e:
-        q.create_job("big", scene_json="{}", name=None, priority=0, width=200, height=200, tile_size=8,
-                     tiles=_tiles(1), limits=lim)
+        q.create_job("big", NewJob(scene_json="{}", name=None, priority=0, width=200, height=200, tile_size=8,
+                            tiles=_tiles(1)), limits=lim)
     assert e.value.limit == "max_queued_pixels" and "max_queued_pixels" in str(e.value)
 
 
@@ -449,17 +449,18 @@ def test_concurrent_workers_each_tile_once(q):
 
 
 def test_zero_tile_job_is_done(q):
-    q.create_job("z", scene_json="{}", name=None, priority=0, width=0, height=0, tile_size=8, tiles=[])
+    q.create_job("z", NewJob(scene_json="{}", name=None, priority=0, width=0, height=0, tile_size=8, tiles=[]))
     assert q.get_job("z").status == "done"
 
 
-def _kw(n=2):
-    return dict(scene_json="{}", name=None, priority=0, width=8 * n, height=8, tile_size=8, tiles=_tiles(n))
+def _kw(n=2, meta=None):
+    return NewJob(scene_json="{}", name=None, priority=0, width=8 * n, height=8, tile_size=8, tiles=_tiles(n),
+                  meta=meta)
 
 
 def test_batch_is_created_whole_or_not_at_all(q):
     make(q, "before", 1)
-    ids = q.create_batch_jobs("b1", [("j1", _kw()), ("j2", dict(_kw(3), meta={"sweep": {"x": 1}}))], {"k": 1},
+    ids = q.create_batch_jobs("b1", [("j1", _kw()), ("j2", _kw(3, meta={"sweep": {"x": 1}}))], {"k": 1},
                               limits={"max_queued_jobs": 3})
     assert ids == ["j1", "j2"]
     b = q.get_batch("b1")
@@ -505,9 +506,9 @@ def test_passes_cover_the_whole_frame_in_order_and_carry_each_tiles_state(q):
     tiles = [e.data for e in q.events("a", 0, 100) if e.kind == "tile"]
     assert [(d["index"], d["pass"], d["more"]) for d in tiles] == [
         (0, 0, True), (1, 0, False), (0, 1, True), (2, 0, True), (0, 2, False), (2, 1, False)]
-    from service.queue.base import tile_event
+    from service.queue.base import TILE_EVENT_FIELDS
 
-    keys = set(tile_event(0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 1, 1, 0.0, 0, False, 0, None))
+    keys = set(TILE_EVENT_FIELDS)
     assert all(set(d) == keys for d in tiles)  # every backend writes the one tile event
 
 
@@ -729,8 +730,8 @@ def test_a_store_made_before_jobs_kept_max_samples_gives_each_job_its_scenes(tmp
     scenes = {"uniform": scene({"mode": "uniform", "spp": 9}), "adaptive": scene({"mode": "adaptive", "max_depth": 2}),
               "progressive": scene({"mode": "progressive", "max_spp": 128}), "odd": '{"sampling": {"mode": "x"}}'}
     for job_id, scene_json in scenes.items():
-        q.create_job(job_id, scene_json=scene_json, name=None, priority=0, width=8, height=8, tile_size=8,
-                     tiles=_tiles(1), max_samples=0)
+        q.create_job(job_id, NewJob(scene_json=scene_json, name=None, priority=0, width=8, height=8, tile_size=8,
+                            tiles=_tiles(1), max_samples=0))
     x = q.lease("w", 30)
     assert q.complete(x.lease_id, b"r", rays=1, samples=1).accepted
     q.close()

@@ -8,6 +8,7 @@ import uuid
 
 import pytest
 
+from service.queue import NewJob
 from service.queue.redis import BrokerUnavailable, RedisQueue
 from service.settings import Settings
 
@@ -24,8 +25,8 @@ def q(redis_server, tmp_path):
 
 
 def make(q, job_id, n=2, priority=0, scene_json="{}"):
-    return q.create_job(job_id, scene_json=scene_json, name=job_id, priority=priority, width=8 * n, height=8,
-                        tile_size=8, tiles=_tiles(n))
+    return q.create_job(job_id, NewJob(scene_json=scene_json, name=job_id, priority=priority, width=8 * n, height=8,
+                               tile_size=8, tiles=_tiles(n)))
 
 
 def test_requeued_tiles_keep_their_place(q):

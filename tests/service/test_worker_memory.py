@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import time
 
+from service.queue import NewJob
 from service.queue.memory import MemoryQueue
 from service.rendering import fake_render
 from service.settings import Settings
@@ -72,9 +73,9 @@ def test_a_batch_the_store_cannot_take_is_kept_and_stored_once_it_is_back(tmp_pa
             return super().complete_many(items)
 
     q = Outage()
-    q.create_job("a", scene_json=json.dumps(tiny_scene(16, 16)), name="a", priority=0, width=16, height=16,
-                 tile_size=8, tiles=[{"index": i, "x0": i % 2 * 8, "y0": i // 2 * 8, "x1": i % 2 * 8 + 8,
-                                      "y1": i // 2 * 8 + 8} for i in range(4)])
+    q.create_job("a", NewJob(scene_json=json.dumps(tiny_scene(16, 16)), name="a", priority=0, width=16, height=16,
+                        tile_size=8, tiles=[{"index": i, "x0": i % 2 * 8, "y0": i // 2 * 8, "x1": i % 2 * 8 + 8,
+                                             "y1": i // 2 * 8 + 8} for i in range(4)]))
     w = Worker(Settings(data_dir=tmp_path, renderer="fake"), queue=q, render_fn=fake_render)
     q.down.set()
     t = threading.Thread(target=w.step)
@@ -105,8 +106,8 @@ def test_an_idle_worker_drops_its_large_compiled_scenes(tmp_path, monkeypatch):
     monkeypatch.setattr(worker_module, "IDLE_RELEASE_SECONDS", 0.2)
     rc._CACHE.clear()
     q = MemoryQueue()
-    q.create_job("a", scene_json=json.dumps(tiny_scene(8, 8)), name="a", priority=0, width=8, height=8, tile_size=8,
-                 tiles=[{"index": 0, "x0": 0, "y0": 0, "x1": 8, "y1": 8}])
+    q.create_job("a", NewJob(scene_json=json.dumps(tiny_scene(8, 8)), name="a", priority=0, width=8, height=8,
+                             tile_size=8, tiles=[{"index": 0, "x0": 0, "y0": 0, "x1": 8, "y1": 8}]))
     w = Worker(Settings(data_dir=tmp_path), queue=q, render_fn=real_render)
     t = threading.Thread(target=w.run)
     t.start()
