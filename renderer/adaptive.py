@@ -239,17 +239,42 @@ def _film_uniform(cs: CompiledScene, px, py, sample, spp: int, keys: tuple) -> t
 SAMPLE_WAVEFRONT = 1 << 14
 
 
+def half_samples(sampling) -> tuple[int, bool]:
+    """Return (how many, interleaved) of a uniform pixel's `spp` samples its half-buffer holds (0: no estimate).
+
+    With Sobol film samples (``sequence`` sobol, jittered) it is the longest power-of-two prefix short of all
+    of them (samples 0 .. h-1): a prefix of a pixel's Sobol sequence, itself a stratified net, as progressive
+    sampling's half-buffer is the samples before its last doubling (renderer/progressive.py), so the estimate
+    and its calibration (``HALF_SCALE``) are the same.  The even-indexed samples of a Sobol sequence are not
+    a net (they share the first point's half of the pixel), which is why it is not those.  On the jittered
+    grid (``sequence`` random, or no jitter) a prefix is the top of the pixel, so there it is the
+    even-indexed strata (interleaved), which cover the pixel.
+    """
+    spp = int(sampling.spp)
+    if spp < 2:
+        return 0, False
+    if sampling.sequence == "sobol" and sampling.jitter:
+        return 1 << ((spp - 1).bit_length() - 1), False
+    return (spp + 1) // 2, True
+
+
 def sample_uniform(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abort=None, aovs: bool = False):
-    """Return (rgb (P,3), samples (P,), capped (P,), stats, aov) for pixels (xs, ys) with `spp` samples each.
+    """Return (rgb (P,3), samples (P,), capped (P,), stats, aov, half) for pixels (xs, ys) with `spp` samples each.
 
     `aov` is None, or with `aovs` a dict of per-pixel first-hit AOVs: ``albedo`` and ``N`` (P, 3) averaged
-    over the pixel's samples, ``Z`` and ``id`` (P,) of its first sample.
+    over the pixel's samples, ``Z`` and ``id`` (P,) of its first sample.  `half` is None, or with `aovs` and
+    at least two samples a pixel (P, 3) float64, the sums of each pixel's half-buffer (:func:`half_samples`),
+    from which renderer.progressive.half_buffer_errors makes the per-pixel error estimate that the denoiser's
+    blend needs (renderer.denoise.denoise_film).  It is kept only when AOVs are asked for (a denoised render
+    asks for them), so a plain uniform render sums nothing more.
     """
     spp = cs.scene.sampling.spp
     stats: Counter = Counter()
     P = len(xs)
     acc = np.zeros((P, 3))
     aov = None
+    n_half, interleaved = half_samples(cs.scene.sampling) if aovs else (0, False)
+    half = np.zeros((P, 3)) if n_half else None
     if aovs:
         aov = {"albedo": np.zeros((P, 3)), "N": np.zeros((P, 3)), "Z": np.full(P, np.inf), "id": np.full(P, -1, np.int64)}
     # Chunk the samples so a wavefront stays around SAMPLE_WAVEFRONT rays.
@@ -273,6 +298,8 @@ def sample_uniform(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abo
         L = L.reshape(P, len(ids), 3)
         for j in range(len(ids)):  # one sample at a time: the same sum whatever the batching of samples
             acc += L[:, j]
+            if half is not None and ((ids[j] % 2 == 0) if interleaved else (ids[j] < n_half)):
+                half += L[:, j]
             if aovs:
                 aov["albedo"] += part["albedo"].reshape(P, len(ids), 3)[:, j]
                 aov["N"] += part["N"].reshape(P, len(ids), 3)[:, j]
@@ -282,7 +309,7 @@ def sample_uniform(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abo
     if aovs:
         aov["albedo"] /= spp
         aov["N"] /= spp
-    return acc / spp, np.full(P, spp, np.int32), np.zeros(P, bool), stats, aov
+    return acc / spp, np.full(P, spp, np.int32), np.zeros(P, bool), stats, aov, half
 
 
 def sample_background(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abort=None):
@@ -293,7 +320,7 @@ def sample_background(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_
     """
     mode = cs.scene.sampling.mode
     if mode == "uniform":
-        rgb, samples, capped, stats, _ = sample_uniform(cs, xs[:1], ys[:1], should_abort)
+        rgb, samples, capped, stats, _, _ = sample_uniform(cs, xs[:1], ys[:1], should_abort)
     elif mode == "progressive":  # one sample: no neighbour differs, and its error estimate is zero
         stats = Counter()
         rgb, samples, capped = _background(cs, 1, stats), np.ones(1, np.int32), np.zeros(1, bool)

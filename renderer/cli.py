@@ -344,8 +344,16 @@ def check_tev(value: str | None) -> tuple[str, int] | None:
         raise CliError(f"--tev {value}: {exc}{hint}") from None
 
 
+def has_error(sampling, aovs: bool) -> bool:
+    """Return whether a render's tiles carry the per-pixel error estimate: progressive ones always, uniform ones of two
+    samples a pixel or more when AOVs are asked for (renderer.adaptive.sample_uniform says why only then)."""
+    from .adaptive import half_samples
+
+    return sampling.mode == "progressive" or (sampling.mode == "uniform" and aovs and half_samples(sampling)[0] > 0)
+
+
 def tev_planes(result) -> dict[str, np.ndarray]:
-    """Return a TileResult's channels as the viewer gets them: R, G, B, samples and (progressive) error, (h, w) each."""
+    """Return a TileResult's channels as the viewer gets them: R, G, B, samples and the error estimate (when the tiles carry it), (h, w) each."""
     planes = {"R": result.rgb[..., 0], "G": result.rgb[..., 1], "B": result.rgb[..., 2], "samples": result.samples}
     if result.error is not None:
         planes["error"] = result.error
@@ -379,7 +387,8 @@ def render_scene_file(args: argparse.Namespace, scene_path: str, plan: dict[str,
                         enabled=None if not args.progress else True, label=label)
     name = Path(scene_path).stem
     if viewer is not None:
-        channels = ["R", "G", "B", "samples"] + (["error"] if scene.sampling.mode == "progressive" else [])
+        channels = ["R", "G", "B", "samples"] + (["error"] if has_error(scene.sampling, args.aovs or args.denoise)
+                                                  else [])
         viewer.create_image(name, compiled.width, compiled.height, channels)
 
     def on_tile(result, done: int, total: int) -> None:
@@ -492,7 +501,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--heatmap-gain", type=float, help="gray style: grey levels per sample (default: 255 / max samples)")
     p.add_argument("--palette", help="also write the palette heatmap PNG here")
     p.add_argument("--exr", help="also write linear EXR (a .exr path) with a 'samples' channel (and 'error' in "
-                   "progressive mode)")
+                   "progressive mode, and in uniform mode at 2 spp or more with --aovs or --denoise)")
     p.add_argument("--aovs", action="store_true",
                    help="add first-hit AOVs to the EXR output (--exr or -o .exr, which it needs): albedo.R/G/B, "
                    "N.X/Y/Z, Z, id (any sampling mode)")
@@ -506,7 +515,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--tile-size", type=int, default=64)
     p.add_argument("--tev", nargs="?", const="", metavar="HOST:PORT",
                    help="stream the image to a running tev viewer tile by tile as it renders (linear RGB, 'samples', "
-                   "'error' in progressive mode; one image per scene, named by the file's stem): HOST:PORT, PORT, or "
+                   "'error' where the EXR has it; one image per scene, named by the file's stem): HOST:PORT, PORT, or "
                    "a bare --tev after the scene files for tev's 127.0.0.1:14158.  A viewer that cannot be reached is "
                    "a warning: the render goes on")
     p.add_argument("--progress", action="store_true", help="show the progress bar even when not on a terminal")

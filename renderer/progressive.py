@@ -239,6 +239,18 @@ def estimate_rows(rows, n, n_half, total, half, one, scale, err):
         err[p] = scale * worst * math.sqrt(a / (b - a))
 
 
+def half_buffer_errors(total: np.ndarray, half: np.ndarray, n: np.ndarray, n_half: int) -> np.ndarray:
+    """Return (P,) float32: the half-buffer estimate (:func:`estimate_rows`, at ``HALF_SCALE``) of pixels that
+    hold n (P,) samples summing to `total` (P, 3), `n_half` of them summing to `half` (P, 3): what a uniform
+    film's ``error`` is (renderer.adaptive.half_samples says which samples its half-buffer holds)."""
+    P = len(n)
+    err = np.zeros(P)
+    estimate_rows(np.arange(P), np.asarray(n, np.int64), np.full(P, int(n_half), np.int64),
+                  np.ascontiguousarray(total, np.float64), np.ascontiguousarray(half, np.float64), np.zeros(P),
+                  HALF_SCALE, err)
+    return err.astype(np.float32)
+
+
 # --------------------------------------------------------------------------- tracing
 
 

@@ -14,7 +14,7 @@ from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 
-from .adaptive import needs_tracing, sample_adaptive, sample_background, sample_uniform
+from .adaptive import half_samples, needs_tracing, sample_adaptive, sample_background, sample_uniform
 from .compile import CompiledScene
 from .memory import keep_freed_memory
 from .tiles import Tile, TileResult
@@ -80,7 +80,11 @@ def render_tiles(compiled: CompiledScene, tiles: Sequence[Tile],
 
         rgb, samples, capped, stats, error, aov = sample_progressive(compiled, xs, ys, should_abort, aovs)
     elif mode == "uniform":
-        rgb, samples, capped, stats, aov = sample_uniform(compiled, xs, ys, should_abort, aovs=aovs)
+        rgb, samples, capped, stats, aov, half = sample_uniform(compiled, xs, ys, should_abort, aovs=aovs)
+        if half is not None:  # AOVs asked for: the error estimate too, for the denoiser's blend
+            from .progressive import half_buffer_errors
+
+            error = half_buffer_errors(rgb * samples[:, None], half, samples, half_samples(compiled.scene.sampling)[0])
     else:
         aov = {} if aovs else None
         rgb, samples, capped, stats = sample_adaptive(compiled, xs, ys, should_abort, aov)

@@ -1,7 +1,8 @@
 """Images of a job: partial images assembled from stored tiles, final images assembled once and kept.
 
 Final files live in ``<data>/jobs/<job id>/``: image.png, image.exr (RGB + exact
-'samples' channel, and 'error' for progressive sampling), image.ppm, heatmap.png (false colour),
+'samples' channel, and 'error' where the tiles carry it: progressive sampling, and uniform
+sampling at 2 spp or more in a job with AOVs or denoising), image.ppm, heatmap.png (false colour),
 heatmap-gray.png (the classic grayscale supersampling image, docs/origins.md), heatmap.exr (sample
 counts as float).  A job with AOVs adds image-aovs.exr (the image.exr channels plus albedo.R/G/B,
 N.X/Y/Z, Z and id, named as renderer.wavefront.AOV_CHANNELS); a denoised job's image.* files hold the

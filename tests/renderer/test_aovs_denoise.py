@@ -115,9 +115,10 @@ def test_a_progressive_film_is_denoised_only_where_its_estimate_says_it_is_noisy
     converged = film.error <= 1e-9
     if converged.any():
         assert np.abs(out[converged] - film.rgb[converged]).max() <= 1e-6
-    # a film without an estimate (uniform sampling) is the denoiser's alone
+    # a uniform film at 2 spp or more carries the same estimate, so it is blended the same way
     uni = _film(2, aovs=True)
-    assert uni.error is None and np.array_equal(denoise_film(uni), denoise(uni.rgb, uni.aovs["albedo"], uni.aovs["N"]))
+    plain = denoise(uni.rgb, uni.aovs["albedo"], uni.aovs["N"])
+    assert uni.error is not None and np.allclose(denoise_film(uni), blend(uni.rgb, plain, uni.error), atol=1e-6)
 
 
 @pytest.mark.skipif(not available(), reason="pyoidn is not installed")
@@ -236,3 +237,64 @@ def test_prefiltered_denoising_leaves_a_converged_progressive_image_raw_through_
         assert np.array_equal(denoise_film(film), denoise_film(film, prefiltered=flag))
     film.error = np.zeros_like(film.error)  # every pixel converged: the image stays raw
     assert np.abs(denoise_film(film, prefiltered=True) - film.rgb).max() <= 1e-6
+
+
+def _progressive_film(spp, seed=1, **kw):
+    # every pixel takes exactly `spp` samples: min_spp = max_spp, so the estimate is the half-buffer one throughout
+    sampling = {"mode": "progressive", "min_spp": spp, "max_spp": spp, "seed": seed}
+    return render(parse_scene(scene_doc(**{**SOFT, "sampling": sampling})), **kw)
+
+
+@pytest.mark.parametrize("spp", [2, 4, 8])
+def test_a_uniform_film_with_aovs_estimates_its_error_as_progressive_sampling_does(spp):
+    uni = _film(spp, seed=3, aovs=True)
+    prog = _progressive_film(spp, seed=3, aovs=True)
+    assert (prog.samples == spp).all() and uni.error is not None and uni.error.shape == (48, 64)
+    # the same samples, and the same estimate of them: the half-buffer of the pixel's first samples, at HALF_SCALE
+    # (the stored progressive sums are rounded to 32 bits, hence the tolerance)
+    np.testing.assert_allclose(uni.rgb, prog.rgb, atol=1e-6)
+    np.testing.assert_allclose(uni.error, prog.error, atol=1e-6)
+    noisy = uni.error > 1e-3
+    assert 0.2 < noisy.mean() < 1.0  # the soft shadow and the lit floor are noisy, the black sky is not
+
+
+def test_the_uniform_error_estimate_is_calibrated_against_a_converged_render():
+    from renderer.progressive import display_srgb
+
+    ref = display_srgb(_film(256, seed=7).rgb.astype(np.float64))
+    for spp in (4, 16):
+        film = _film(spp, seed=3, aovs=True)
+        actual = np.abs(display_srgb(film.rgb.astype(np.float64)) - ref).max(axis=2)
+        counted = film.error >= 1e-3
+        ratio = np.median(actual[counted] / film.error[counted])
+        assert 0.5 < ratio < 2.0, (spp, ratio)  # bench `calibration` holds the seed scenes to [0.67, 1.5]
+
+
+def test_a_plain_uniform_render_keeps_no_estimate_and_the_same_image():
+    plain, with_aovs = _film(4, seed=3), _film(4, seed=3, aovs=True)
+    assert plain.error is None and plain.aovs is None and with_aovs.error is not None
+    assert np.array_equal(plain.rgb, with_aovs.rgb)
+    assert _film(1, aovs=True).error is None  # one sample a pixel: no half-buffer to compare with
+
+
+def test_the_uniform_error_estimate_is_deterministic_and_independent_of_tiling_and_workers():
+    a = _film(4, seed=3, aovs=True, tile_size=64)
+    for kw in ({"tile_size": 64}, {"tile_size": 16}, {"tile_size": 16, "workers": 2}):
+        b = _film(4, seed=3, aovs=True, **kw)
+        assert np.array_equal(a.error, b.error) and np.array_equal(a.rgb, b.rgb), kw
+
+
+@pytest.mark.skipif(not available(), reason="pyoidn is not installed")
+def test_denoising_leaves_a_converged_uniform_pixel_raw_and_denoises_the_noisy_ones():
+    film = _film(4, seed=3, aovs=True)
+    out = denoise_film(film)
+    assert np.array_equal(out, denoise_film(film))  # deterministic
+    converged = film.error == 0.0  # every sample of the pixel agreed (the sky)
+    assert converged.sum() > 100
+    assert np.abs(out[converged] - film.rgb[converged]).max() <= 1e-6
+    plain = denoise(film.rgb, film.aovs["albedo"], film.aovs["N"])
+    assert np.abs(plain[converged] - film.rgb[converged]).max() > 1e-2  # the denoiser alone moves them (edge bleed)
+    noisy = film.error > 2 * FLOOR
+    assert noisy.any()
+    moved = np.abs(out[noisy] - film.rgb[noisy]).max(axis=1)
+    assert np.median(moved / np.maximum(np.abs(plain[noisy] - film.rgb[noisy]).max(axis=1), 1e-9)) > 0.75

@@ -16,7 +16,7 @@ from PIL import Image
 
 from renderer import imageio
 from renderer.assets import AssetResolver
-from renderer.denoise import available
+from renderer.denoise import available, denoise_film
 from renderer.render import render
 from renderer.scene import parse_scene
 from renderer.tiles import Tile, TileResult
@@ -102,7 +102,8 @@ def test_aovs_are_extra_exr_channels_named_as_openexr_users_expect(service, tmp_
             px, names = exr(r.content, tmp_path)
             assert px.shape == (H, W, len(names)) and names[:3] == ["R", "G", "B"], names
             # (OpenEXR stores channels by name, so they come back in its order, not the order written)
-            assert set(names) == {"R", "G", "B", "samples", *AOV_NAMES, *(["error"] if mode == "progressive" else [])}
+            # the error estimate: progressive always, uniform (2 spp here) when AOVs are asked for, adaptive never
+            assert set(names) == {"R", "G", "B", "samples", *AOV_NAMES, *(["error"] if mode != "adaptive" else [])}
             ch = {n: px[..., i] for i, n in enumerate(names)}
             albedo = np.stack([ch["albedo.R"], ch["albedo.G"], ch["albedo.B"]], -1)
             normal = np.stack([ch["N.X"], ch["N.Y"], ch["N.Z"]], -1)
@@ -140,14 +141,17 @@ def test_denoised_job_serves_the_denoised_image_and_keeps_the_raw_one(service, t
         assert job["denoise"] is True and job["aovs"] is True and job["links"]["raw_png"].endswith("image.png?raw=1")
         den_px, names = exr(c.get(f"/v1/jobs/{jid}/image.exr").content, tmp_path)
         raw_px, raw_names = exr(c.get(f"/v1/jobs/{jid}/image.exr?raw=1").content, tmp_path)
-        assert set(names) == set(raw_names) == {"R", "G", "B", "samples"}
-        film = reference(soft())
+        # a uniform render of 2 spp with AOVs carries its error estimate, by which the denoised image is blended
+        assert set(names) == set(raw_names) == {"R", "G", "B", "samples", "error"}
+        film = reference(soft(), aovs=True)
         np.testing.assert_array_equal(raw_px[..., :3], film.rgb)  # the raw render is the renderer's, untouched
         den, raw = den_px[..., :3], raw_px[..., :3]
         truth = reference(soft(spp=256, seed=7)).rgb
         rmse = lambda a: float(np.sqrt(np.mean((a - truth) ** 2)))  # noqa: E731
         assert np.abs(den - raw).max() > 0.02
-        assert rmse(den) < 0.8 * rmse(raw), (rmse(den), rmse(raw))
+        # what the renderer's denoise makes of the film (blended by its error estimate), and closer to the truth
+        np.testing.assert_allclose(den, denoise_film(film), atol=1e-5)
+        assert rmse(den) < 0.95 * rmse(raw), (rmse(den), rmse(raw))
         # PNG / PPM follow: denoised by default, raw with ?raw=1
         assert np.abs(png(c.get(f"/v1/jobs/{jid}/image.png").content) - imageio.to_srgb8(den)).max() == 0
         assert np.abs(png(c.get(f"/v1/jobs/{jid}/image.png?raw=1").content) - imageio.to_srgb8(raw)).max() == 0
