@@ -1,16 +1,18 @@
 """Suite `blend`: what denoising does to the seed scenes' renders, with and without the per-pixel blend and with
 and without prefiltered guides.
 
-renderer/denoise.py blends the raw and the denoised image per pixel by the film's error estimate
-(``w = e^2 / (e^2 + FLOOR^2)``), so that a pixel already below the denoiser's own error floor stays
+renderer/denoise.py blends the raw and the denoised image per pixel by the film's error estimate against the
+denoiser's floor (``w = e^2 / (e^2 + f^2)``, f = renderer.denoise.guide_floor: FLOOR on flat guides, raised by
+EDGE times the guides' local contrast), so that a pixel already below the denoiser's own error floor stays
 raw, and can prefilter the albedo and normal guides (each denoised by an RT filter of its own) and denoise
 the colour with ``cleanAux`` (renderer.denoise.prefilter).  For each seed scene at ``WIDTH`` pixels wide:
 uniform renders at ``SPPS`` and progressive renders at ``TARGETS`` (``max_spp`` 64), one render each with
 AOVs, compared with a uniform ``REF_SPP``-spp reference (bench/common.reference, cached in bench/cache/).
 Each render is denoised twice, with the guides as rendered and prefiltered; the final image is what
-renderer.denoise.denoise_film makes of it (blended at FLOOR where the film has an error estimate, the
-denoiser's alone where it has none), and progressive films are also blended at ``FLOORS`` (FLOOR among
-them) to see whether clean guides move the floor.  All variants reuse one render, so the comparison is of
+renderer.denoise.denoise_film makes of it (blended by the film's estimate, renderer.denoise.film_error: the
+half-buffer one of progressive films and of uniform films of 2 spp or more, the neighbourhood one at 1 spp),
+and every film is also blended at other floors (FLOOR / 2, 2 FLOOR, and FLOOR without the edge term) to see
+where the bound holds and whether clean guides move the floor.  All variants reuse one render, so the comparison is of
 images, not of times.
 """
 
@@ -47,7 +49,7 @@ def plot(rows: list[dict], path):
     short = [r["image"].replace("uniform ", "u").replace("progressive ", "p") for r in rows]
     ax.set_xticks(x, [f"{r['scene']} {s}" for r, s in zip(rows, short)], fontsize=6, rotation=90)
     ax.set_ylabel("final FLIP / raw FLIP", fontsize=8)
-    ax.set_title("u<spp>: uniform (the denoiser alone); p<target_error>: progressive (the blend at FLOOR)", fontsize=8)
+    ax.set_title("u<spp>: uniform, p<target_error>: progressive; final image (the blend at FLOOR, EDGE)", fontsize=8)
     ax.legend(fontsize=7, ncol=len(GUIDES), frameon=False)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -56,18 +58,21 @@ def plot(rows: list[dict], path):
     return path
 
 
-def measure(film, ref: np.ndarray, floors: list[float]) -> dict:
+def measure(film, ref: np.ndarray, floors: list[tuple[float, float]]) -> dict:
     """Return the metrics (FLIP, relMSE) of one film's raw image and, per guide variant, of its plain denoised
-    image, the final image (denoise_film's) and, with an error estimate, its blends at `floors`."""
+    image, the final image (denoise_film's) and, with an error estimate, its blends at `floors` ((floor, edge)
+    pairs of renderer.denoise.guide_floor)."""
     from renderer import denoise as DN
 
     out = {"raw": C.metrics(ref, film.rgb), "den": {}, "out": {}, "blend": {}}
+    error = DN.film_error(film)
     for label, pre in GUIDES:
         den = DN.denoise(film.rgb, film.aovs["albedo"], film.aovs["N"], prefiltered=pre)
         out["den"][label] = C.metrics(ref, den)
         out["out"][label] = C.metrics(ref, DN.denoise_film(film, prefiltered=pre))
-        if film.error is not None:
-            out["blend"][label] = [C.metrics(ref, DN.blend(film.rgb, den, film.error, f))["flip"] for f in floors]
+        if error is not None:
+            out["blend"][label] = [C.metrics(ref, DN.blend(film.rgb, den, error, DN.guide_floor(
+                film.aovs["albedo"], film.aovs["N"], f, e)))["flip"] for f, e in floors]
     return out
 
 
@@ -81,7 +86,7 @@ def run(args) -> str:
     quick = args.quick
     width, ref_spp, spps, targets = ((QUICK_WIDTH, QUICK_REF_SPP, QUICK_SPPS, QUICK_TARGETS) if quick
                                      else (WIDTH, REF_SPP, SPPS, TARGETS))
-    floors = sorted({DN.FLOOR / 4, DN.FLOOR / 2, DN.FLOOR, 2 * DN.FLOOR})
+    floors = [(DN.FLOOR / 2, DN.EDGE), (DN.FLOOR, DN.EDGE), (2 * DN.FLOOR, DN.EDGE), (DN.FLOOR, 0.0)]
     C.warm()
     rows = []
     for name in SEEDS:
@@ -96,7 +101,7 @@ def run(args) -> str:
             C.log(f"  blend: {name} {image}")
             film, _ = C.render_film(doc, aovs=True)
             rows.append({"scene": name, "image": image, "spp": float(film.samples.mean()),
-                         "progressive": film.error is not None, **measure(film, ref, floors)})
+                         "progressive": image.startswith("progressive"), **measure(film, ref, floors)})
     names = [g for g, _ in GUIDES]
     a, b = names
 
@@ -109,32 +114,37 @@ def run(args) -> str:
     body = [[r["scene"], r["image"], r["spp"], r["raw"]["flip"]] + [r["out"][g]["flip"] for g in names]
             + [ratio(r, "out", g) for g in names] + [r["raw"]["relmse"]] + [r["out"][g]["relmse"] for g in names]
             for r in rows]
-    # the floor sweep on progressive films, FLIP relative to raw, for each guide variant
+    # the floor sweep on every film with an estimate, FLIP relative to raw, for each guide variant
     prog = [r for r in rows if r["progressive"]]
+    swept = [r for r in rows if r["blend"]]
     sweep_heads = ["scene", "image", "FLIP raw"]
     for g in names:
-        sweep_heads += [f"denoised ({g}) / raw"] + [f"blend {f:g}" + (" (FLOOR)" if f == DN.FLOOR else "")
-                                                  + f" ({g}) / raw" for f in floors]
+        sweep_heads += [f"denoised ({g}) / raw"] + [
+            f"floor {f:g} edge {e:g}" + (" (FLOOR, EDGE)" if (f, e) == (DN.FLOOR, DN.EDGE) else "") + f" ({g}) / raw"
+            for f, e in floors]
     sweep = [[r["scene"], r["image"], r["raw"]["flip"]]
              + [x for g in names for x in [ratio(r, "den", g)] + [v / r["raw"]["flip"] for v in r["blend"][g]]]
-             for r in prog]
+             for r in swept]
 
     def worst(sel, g):
-        return max((ratio(r, "out", g) for r in sel), default=float("nan"))
+        return f"**{max(ratio(r, 'out', g) for r in sel):.3f}x**" if sel else "(none rendered)"
 
-    uni = [r for r in rows if not r["progressive"]]
-    trans = [r for r in uni if r["scene"] == "translucency" and r["spp"] <= 4]
+    uni = [r for r in rows if not r["progressive"] and r["spp"] >= 2]
+    one = [r for r in rows if not r["progressive"] and r["spp"] < 2]
+    trans = [r for r in rows if not r["progressive"] and r["scene"] == "translucency" and r["spp"] <= 4]
     pf_flip = np.array([r["out"][b]["flip"] / r["out"][a]["flip"] for r in rows])
     pf_rel = np.array([r["out"][b]["relmse"] / r["out"][a]["relmse"] for r in rows])
     prog_ok = {g: [f for i, f in enumerate(floors)
-                   if prog and max(r["blend"][g][i] / r["raw"]["flip"] for r in prog) <= 1.01] for g in names}
+                   if swept and max(r["blend"][g][i] / r["raw"]["flip"] for r in swept) <= 1.01] for g in names}
     fig = plot(rows, C.OUT / "blend.png")
     figs = [C.publish_figure(fig, "blend.png")] if not quick else []
     md = [
         f"Renders at {width} px wide, uniform at {', '.join(map(str, spps))} spp and progressive (`max_spp` 64) at "
         f"`target_error` {', '.join(f'{e:g}' for e in targets)}; FLIP and relMSE against uniform {ref_spp}-spp "
-        "references. `final` is renderer.denoise.denoise_film's image: blended per pixel at FLOOR = "
-        f"{DN.FLOOR:g} on a progressive film, the denoiser's alone on a uniform one (no error estimate); "
+        "references. `final` is renderer.denoise.denoise_film's image: blended per pixel by the film's error "
+        f"estimate against the denoiser's floor (FLOOR = {DN.FLOOR:g} on flat guides, EDGE = {DN.EDGE:g} times the "
+        "guides' local contrast added), the estimate the half-buffer one (progressive, uniform 2-16 spp) or the "
+        "neighbourhood one (uniform 1 spp); "
         "`guides as rendered` denoises the colour with the noisy albedo and normal, `prefiltered` denoises each "
         "guide first (its own RT filter) and the colour with `cleanAux` (renderer.denoise.prefilter). "
         f"renderer.denoise.PREFILTER = {DN.PREFILTER}.", "",
@@ -143,16 +153,19 @@ def run(args) -> str:
         f"(geometric mean {np.exp(np.log(pf_flip).mean()):.3f}x, range {pf_flip.min():.3f}-{pf_flip.max():.3f}x), "
         f"relMSE lower on {int((pf_rel < 1).sum())} of {len(rows)} (geometric mean "
         f"{np.exp(np.log(pf_rel).mean()):.3f}x).", "",
-        "Final FLIP / raw FLIP at most: progressive (blend) " + ", ".join(f"{g} **{worst(prog, g):.3f}x**"
-                                                                         for g in names)
-        + "; uniform (no blend) " + ", ".join(f"{g} **{worst(uni, g):.3f}x**" for g in names) + ".", "",
+        "Final FLIP / raw FLIP at most (the issue's bound: 1.01): progressive "
+        + ", ".join(f"{g} {worst(prog, g)}" for g in names)
+        + "; uniform 2-16 spp " + ", ".join(f"{g} {worst(uni, g)}" for g in names)
+        + "; uniform 1 spp " + ", ".join(f"{g} {worst(one, g)}" for g in names)
+        + ". The denoiser alone, as rendered, at most " + f"{max(ratio(r, 'den', a) for r in rows):.3f}x.", "",
         "Translucency at 1-4 spp uniform, final FLIP / raw (the issue's target: <= 0.8): "
         + "; ".join(f"{r['image']}: " + ", ".join(f"{g} {ratio(r, 'out', g):.3f}x" for g in names) for r in trans)
         + ".", "",
-        "Progressive films, the blend's floor swept (FLIP / raw):", "",
+        "Every film with an estimate, the blend's floor swept (FLIP / raw):", "",
         C.table(sweep_heads, sweep, "ll" + "r" * (len(sweep_heads) - 2)), "",
-        "Floors at which no progressive film's blend is above 1.01x its raw FLIP: "
-        + "; ".join(f"{g}: " + (", ".join(f"{f:g}" for f in prog_ok[g]) or "none") for g in names) + ".", "",
+        "(floor, edge) at which no film's blend is above 1.01x its raw FLIP: "
+        + "; ".join(f"{g}: " + (", ".join(f"({f:g}, {e:g})" for f, e in prog_ok[g]) or "none") for g in names)
+        + ".", "",
         f"![blend](out/{fig.name})",
     ]
     if figs:

@@ -353,7 +353,8 @@ def has_error(sampling, aovs: bool) -> bool:
 
 
 def tev_planes(result) -> dict[str, np.ndarray]:
-    """Return a TileResult's channels as the viewer gets them: R, G, B, samples and the error estimate (when the tiles carry it), (h, w) each."""
+    """Return a TileResult's channels as the viewer gets them: R, G, B, samples and the error estimate (when the
+    tiles carry it), (h, w) each."""
     planes = {"R": result.rgb[..., 0], "G": result.rgb[..., 1], "B": result.rgb[..., 2], "samples": result.samples}
     if result.error is not None:
         planes["error"] = result.error

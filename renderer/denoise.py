@@ -8,12 +8,21 @@ image is never modified: callers keep it beside the denoised one.
 
 Open Image Denoise has an error floor of its own (it blurs texture and edges a little even in a
 converged image), so denoising an image whose noise is already below that floor makes it worse.
-Where the film carries a per-pixel error estimate (progressive sampling), :func:`denoise_film` therefore
-blends per pixel: ``raw + w (denoised - raw)`` with ``w = e^2 / (e^2 + FLOOR^2)``, ``e`` the pixel's
-estimated display error.  A converged pixel (e = 0) stays raw; a noisy one takes the denoiser's.  FLOOR
-is measured (``python -m bench blend``, its section of bench/RESULTS.md): a floor at which no seed scene's
-progressive render came out of the blend with a FLIP more than 1% above its raw image's (smaller floors
-denoise more and passed that bound on some scenes).
+:func:`denoise_film` therefore blends per pixel: ``raw + w (denoised - raw)`` with ``w = e^2 / (e^2 + f^2)``,
+``e`` the pixel's estimated display error and ``f`` the denoiser's floor there.  A converged pixel (e = 0)
+stays raw; a noisy one takes the denoiser's.  The estimate (:func:`film_error`) is the film's own where it
+has one: progressive films, and uniform films of 2 spp or more rendered with AOVs (a denoised render is),
+both the half-buffer estimate (renderer/progressive.py).  A uniform film of one sample a pixel has no
+within-pixel variance; there it is the one-sample estimate progressive sampling's first pass makes, from
+the pixel's spread about its neighbours (renderer.progressive.image_one_sample_errors).  The floor
+(:func:`guide_floor`) is FLOOR where the albedo and normal guides are flat, and higher where they change
+within a pixel's neighbours (``EDGE`` times their local contrast): the denoiser's own error is the blur of
+what is sharp, which is where the guides have edges, so a noisy pixel on an edge keeps more of its raw
+value than one on a flat surface.  FLOOR and EDGE are measured (``python -m bench blend``, its section of
+bench/RESULTS.md): values at which no seed scene's uniform (1-16 spp) or progressive render came out of the
+blend with a FLIP more than 1% above its raw image's.  Smaller floors denoise more and passed that bound on
+some scenes (most of all classic at 1-2 spp, whose fine checker the denoiser blurs); the edge term lowered
+the worst case and kept the translucency scene's gain.
 
 Prefiltering (:func:`prefilter`): Open Image Denoise's recommendation for final frames is to denoise the
 albedo and normal images first, each by an RT filter of its own (the albedo as that filter's albedo input
@@ -32,7 +41,8 @@ import threading
 
 import numpy as np
 
-FLOOR = 0.048  # the denoiser's own error, in the units of the per-pixel estimate (display sRGB): see above
+FLOOR = 0.056  # the denoiser's own error on flat guides, in the per-pixel estimate's units (display sRGB): above
+EDGE = 1.0  # how much the guides' local contrast raises the floor (guide_floor): measured, see above
 PREFILTER = False  # whether final frames' guides are prefiltered for cleanAux: measured, off (module docstring)
 
 
@@ -141,28 +151,70 @@ def denoise(rgb: np.ndarray, albedo: np.ndarray | None = None, normal: np.ndarra
     return pyoidn.denoise(color, alb, nrm, hdr=True, quality="high")
 
 
-def blend_weight(error: np.ndarray, floor: float = FLOOR) -> np.ndarray:
-    """Return (h, w) float64 in [0, 1): how much of the denoised pixel to take, from its estimated error (h, w)."""
+def guide_floor(albedo: np.ndarray, normal: np.ndarray, floor: float = FLOOR, edge: float = EDGE) -> np.ndarray:
+    """Return (h, w) float64: the denoiser's floor at each pixel, ``sqrt(floor^2 + edge^2 (g_a^2 + g_n^2 / 4))``.
+
+    g_a is the largest difference, worst channel, between the pixel's displayed (sRGB) albedo feature and its eight
+    neighbours', g_n the largest length of the difference of their normal features (albedo (h, w, 3) in [0, 1],
+    normal (h, w, 3)).  Where the guides are flat the floor is `floor`; across an albedo or a geometric edge, where
+    the denoiser blurs what is sharp, it is higher (module docstring).
+    """
+    from .progressive import display_srgb
+
+    a = display_srgb(np.nan_to_num(np.asarray(albedo, np.float64), nan=0.0))
+    n = np.nan_to_num(np.asarray(normal, np.float64), nan=0.0)
+    h, w = a.shape[:2]
+    pa = np.pad(a, ((1, 1), (1, 1), (0, 0)), mode="edge")
+    pn = np.pad(n, ((1, 1), (1, 1), (0, 0)), mode="edge")
+    ga = np.zeros((h, w))
+    gn = np.zeros((h, w))
+    for dy in range(3):
+        for dx in range(3):
+            ga = np.maximum(ga, np.abs(pa[dy:dy + h, dx:dx + w] - a).max(axis=2))
+            gn = np.maximum(gn, np.linalg.norm(pn[dy:dy + h, dx:dx + w] - n, axis=2))
+    return np.sqrt(floor * floor + edge * edge * (ga * ga + 0.25 * gn * gn))
+
+
+def blend_weight(error: np.ndarray, floor=FLOOR) -> np.ndarray:
+    """Return (h, w) float64 in [0, 1): how much of the denoised pixel to take, from its estimated error (h, w) and
+    the denoiser's floor (a number, or (h, w) per pixel: :func:`guide_floor`)."""
     e2 = np.square(np.nan_to_num(np.asarray(error, np.float64), nan=0.0, posinf=1.0))
-    return e2 / (e2 + floor * floor)
+    return e2 / (e2 + np.square(np.asarray(floor, np.float64)))
 
 
-def blend(raw: np.ndarray, denoised: np.ndarray, error: np.ndarray, floor: float = FLOOR) -> np.ndarray:
+def blend(raw: np.ndarray, denoised: np.ndarray, error: np.ndarray, floor=FLOOR) -> np.ndarray:
     """Return (h, w, 3) float32: `raw` moved towards `denoised` (both (h, w, 3) linear) by :func:`blend_weight`."""
     raw = np.asarray(raw, np.float64)
     w = blend_weight(error, floor)[..., None]
     return (raw + w * (np.asarray(denoised, np.float64) - raw)).astype(np.float32)
 
 
+def film_error(film) -> np.ndarray | None:
+    """Return (h, w) the film's per-pixel error estimate for the blend: its own (progressive, or uniform at 2 spp or
+    more with AOVs), else, for a film of one sample a pixel with an albedo feature, the one-sample estimate from
+    each pixel's neighbours (renderer.progressive.image_one_sample_errors); None for the rest (adaptive films)."""
+    if film.error is not None:
+        return film.error
+    aovs = film.aovs or {}
+    if "albedo" in aovs and film.samples.size and (film.samples == 1).all():
+        from .progressive import image_one_sample_errors
+
+        return image_one_sample_errors(film.rgb, aovs["albedo"])
+    return None
+
+
 def denoise_film(film, prefiltered: bool | None = None) -> np.ndarray:
     """Return the denoised (h, w, 3) float32 image of a whole renderer.film.Film: guided by its albedo and N when
     it has them (prefiltered as :func:`denoise` says), and blended with the raw image by its per-pixel error
-    estimate when it has one (module docstring)."""
+    estimate (:func:`film_error`) against the denoiser's floor (:func:`guide_floor`) when it has one (module
+    docstring)."""
     aovs = film.aovs or {}
-    if "albedo" in aovs and "N" in aovs:
+    guided = "albedo" in aovs and "N" in aovs
+    if guided:
         out = denoise(film.rgb, aovs["albedo"], aovs["N"], prefiltered=prefiltered)
     else:
         out = denoise(film.rgb)
-    if film.error is not None:
-        out = blend(film.rgb, out, film.error)
+    error = film_error(film)
+    if error is not None:
+        out = blend(film.rgb, out, error, guide_floor(aovs["albedo"], aovs["N"]) if guided else FLOOR)
     return out

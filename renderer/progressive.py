@@ -251,6 +251,24 @@ def half_buffer_errors(total: np.ndarray, half: np.ndarray, n: np.ndarray, n_hal
     return err.astype(np.float32)
 
 
+def image_one_sample_errors(rgb: np.ndarray, albedo: np.ndarray) -> np.ndarray:
+    """Return (h, w) float64: the one-sample estimate (:func:`one_sample_errors`, at ``ONE_SCALE``) of every pixel of
+    a whole image of one sample a pixel, `rgb` (h, w, 3) linear, from its pixels and their albedo feature (h, w, 3),
+    neighbours clamped at the border as in the first pass.  Without the footprint's texture detail, which the image
+    does not keep (that term is zero)."""
+    h, w = rgb.shape[:2]
+    ys, xs = np.mgrid[0:h, 0:w]
+    xs, ys = xs.reshape(-1), ys.reshape(-1)
+    nx = np.clip(xs[:, None] + _NEIGHBOURS[None, :, 0], 0, w - 1)
+    ny = np.clip(ys[:, None] + _NEIGHBOURS[None, :, 1], 0, h - 1)
+    slots = np.ascontiguousarray(np.concatenate([(ys * w + xs)[:, None], ny * w + nx], axis=1), np.int64)
+    out = np.empty(h * w)
+    one_sample_errors(np.ascontiguousarray(rgb.reshape(-1, 3), np.float64),
+                      np.ascontiguousarray(albedo.reshape(-1, 3), np.float64), np.zeros(h * w), slots, ONE_SCALE,
+                      TEX_SCALE, out)
+    return out.reshape(h, w)
+
+
 # --------------------------------------------------------------------------- tracing
 
 

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from renderer import imageio
-from renderer.denoise import FLOOR, available, blend, blend_weight, denoise, denoise_film, prefilter
+from renderer.denoise import (EDGE, FLOOR, available, blend, blend_weight, denoise, denoise_film, guide_floor,
+                              prefilter)
 from renderer.render import render
 from renderer.scene import parse_scene
 
@@ -110,7 +111,7 @@ def test_a_progressive_film_is_denoised_only_where_its_estimate_says_it_is_noisy
     assert film.error is not None
     plain = denoise(film.rgb, film.aovs["albedo"], film.aovs["N"])
     out = denoise_film(film)
-    w = blend_weight(film.error)[..., None]
+    w = blend_weight(film.error, guide_floor(film.aovs["albedo"], film.aovs["N"]))[..., None]
     assert np.allclose(out, film.rgb + w * (plain - film.rgb), atol=1e-5)
     converged = film.error <= 1e-9
     if converged.any():
@@ -118,7 +119,8 @@ def test_a_progressive_film_is_denoised_only_where_its_estimate_says_it_is_noisy
     # a uniform film at 2 spp or more carries the same estimate, so it is blended the same way
     uni = _film(2, aovs=True)
     plain = denoise(uni.rgb, uni.aovs["albedo"], uni.aovs["N"])
-    assert uni.error is not None and np.allclose(denoise_film(uni), blend(uni.rgb, plain, uni.error), atol=1e-6)
+    floor = guide_floor(uni.aovs["albedo"], uni.aovs["N"])
+    assert uni.error is not None and np.allclose(denoise_film(uni), blend(uni.rgb, plain, uni.error, floor), atol=1e-6)
 
 
 @pytest.mark.skipif(not available(), reason="pyoidn is not installed")
@@ -230,7 +232,8 @@ def test_prefiltered_denoising_leaves_a_converged_progressive_image_raw_through_
     film = render(parse_scene(doc), aovs=True)
     out = denoise_film(film, prefiltered=True)
     pre = denoise(film.rgb, film.aovs["albedo"], film.aovs["N"], prefiltered=True)
-    assert np.allclose(out, blend(film.rgb, pre, film.error), atol=1e-6)
+    assert np.allclose(out, blend(film.rgb, pre, film.error, guide_floor(film.aovs["albedo"], film.aovs["N"])),
+                       atol=1e-6)
     # PREFILTER decides for denoise_film (the CLI's and the service's path) when it is not told
     for flag in (True, False):
         monkeypatch.setattr(DN, "PREFILTER", flag)
@@ -298,3 +301,46 @@ def test_denoising_leaves_a_converged_uniform_pixel_raw_and_denoises_the_noisy_o
     assert noisy.any()
     moved = np.abs(out[noisy] - film.rgb[noisy]).max(axis=1)
     assert np.median(moved / np.maximum(np.abs(plain[noisy] - film.rgb[noisy]).max(axis=1), 1e-9)) > 0.75
+
+
+def test_the_denoisers_floor_is_floor_on_flat_guides_and_higher_across_an_edge():
+    albedo = np.full((6, 8, 3), 0.5)
+    albedo[:, 4:] = [0.9, 0.2, 0.1]  # an albedo edge between columns 3 and 4
+    normal = np.zeros((6, 8, 3))
+    normal[..., 2] = 1.0
+    normal[:3, :, :] = [0.0, 1.0, 0.0]  # a crease between rows 2 and 3
+    f = guide_floor(albedo, normal)
+    flat = np.ones((6, 8), bool)
+    flat[:, 3:5] = False
+    flat[2:4, :] = False
+    np.testing.assert_allclose(f[flat], FLOOR)
+    assert (f[:, 3:5] > 2 * FLOOR).all() and (f[2:4, :] > FLOOR * 1.5).all()
+    assert guide_floor(albedo, normal, edge=0.0).max() == pytest.approx(FLOOR)  # the edge term alone raises it
+    assert EDGE > 0 and np.array_equal(f, guide_floor(albedo, normal))
+    # through the blend: the same estimated error takes less of the denoiser on the edge than on a flat surface
+    w = blend_weight(np.full((6, 8), FLOOR), f)
+    assert w[0, 0] == pytest.approx(0.5) and w[0, 3] < 0.25
+
+
+@pytest.mark.skipif(not available(), reason="pyoidn is not installed")
+def test_a_one_sample_film_is_blended_by_its_neighbourhood_estimate():
+    from renderer.progressive import image_one_sample_errors
+
+    film = _film(1, seed=3, aovs=True)
+    assert film.error is None
+    err = image_one_sample_errors(film.rgb, film.aovs["albedo"])
+    assert err.shape == (48, 64) and (err >= 0).all() and (err[film.aovs["id"] == -1] == 0).all()  # the black sky
+    assert (err > FLOOR).mean() > 0.05  # one sample of a soft shadow is noisy
+    plain = denoise(film.rgb, film.aovs["albedo"], film.aovs["N"])
+    out = denoise_film(film)
+    assert np.allclose(out, blend(film.rgb, plain, err, guide_floor(film.aovs["albedo"], film.aovs["N"])), atol=1e-6)
+    assert np.array_equal(out, denoise_film(film))
+    # it is an estimate of the error: larger where the one-sample image is further from a converged one
+    ref = _film(256, seed=7).rgb
+    from renderer.progressive import display_srgb
+
+    actual = np.abs(display_srgb(film.rgb.astype(np.float64)) - display_srgb(ref.astype(np.float64))).max(axis=2)
+    hit = film.aovs["id"] >= 0
+    hi = hit & (err > np.quantile(err[hit], 0.75))
+    lo = hit & (err < np.quantile(err[hit], 0.25))
+    assert actual[hi].mean() > 2 * actual[lo].mean()
