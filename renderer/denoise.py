@@ -12,7 +12,8 @@ converged image), so denoising an image whose noise is already below that floor 
 ``e`` the pixel's estimated display error and ``f`` the denoiser's floor there.  A converged pixel (e = 0)
 stays raw; a noisy one takes the denoiser's.  The estimate (:func:`film_error`) is the film's own where it
 has one: progressive films, and uniform films of 2 spp or more rendered with AOVs (a denoised render is),
-both the half-buffer estimate (renderer/progressive.py).  A uniform film of one sample a pixel has no
+both the half-buffer estimate (renderer/progressive.py), steadied over each pixel's neighbours
+(:func:`steadied`: at a few samples one pixel's estimate is itself noisy).  A uniform film of one sample a pixel has no
 within-pixel variance; there it is the one-sample estimate progressive sampling's first pass makes, from
 the pixel's spread about its neighbours (renderer.progressive.image_one_sample_errors).  The floor
 (:func:`guide_floor`) is FLOOR where the albedo and normal guides are flat, and higher where they change
@@ -22,7 +23,7 @@ value than one on a flat surface.  FLOOR and EDGE are measured (``python -m benc
 bench/RESULTS.md): values at which no seed scene's uniform (1-16 spp) or progressive render came out of the
 blend with a FLIP more than 1% above its raw image's.  Smaller floors denoise more and passed that bound on
 some scenes (most of all classic at 1-2 spp, whose fine checker the denoiser blurs); the edge term lowered
-the worst case and kept the translucency scene's gain.
+the worst case and kept the translucency scene's gain, and steadying the estimate raised that gain at 2-4 spp.
 
 Prefiltering (:func:`prefilter`): Open Image Denoise's recommendation for final frames is to denoise the
 albedo and normal images first, each by an RT filter of its own (the albedo as that filter's albedo input
@@ -189,12 +190,31 @@ def blend(raw: np.ndarray, denoised: np.ndarray, error: np.ndarray, floor=FLOOR)
     return (raw + w * (np.asarray(denoised, np.float64) - raw)).astype(np.float32)
 
 
+def steadied(error: np.ndarray) -> np.ndarray:
+    """Return (h, w) float64: the root of the mean of the squared estimates `error` (h, w) over each pixel's 3x3
+    neighbourhood (clamped at the border), and 0 where the pixel's own estimate is 0.
+
+    A half-buffer estimate is one difference of two means, so at a few samples it is itself noisy: a noisy pixel
+    whose estimate came out low by chance would keep its raw noise beside denoised neighbours.  The neighbourhood's
+    mean is a steadier measure of the noise there; a pixel whose samples all agreed (estimate 0) stays raw.
+    """
+    e = np.nan_to_num(np.asarray(error, np.float64), nan=0.0, posinf=1.0)
+    h, w = e.shape
+    p = np.pad(e * e, 1, mode="edge")
+    acc = np.zeros((h, w))
+    for dy in range(3):
+        for dx in range(3):
+            acc += p[dy:dy + h, dx:dx + w]
+    return np.where(e > 0.0, np.sqrt(acc / 9.0), 0.0)
+
+
 def film_error(film) -> np.ndarray | None:
     """Return (h, w) the film's per-pixel error estimate for the blend: its own (progressive, or uniform at 2 spp or
-    more with AOVs), else, for a film of one sample a pixel with an albedo feature, the one-sample estimate from
-    each pixel's neighbours (renderer.progressive.image_one_sample_errors); None for the rest (adaptive films)."""
+    more with AOVs) :func:`steadied`, else, for a film of one sample a pixel with an albedo feature, the one-sample
+    estimate from each pixel's neighbours (renderer.progressive.image_one_sample_errors, already a neighbourhood's
+    measure); None for the rest (adaptive films)."""
     if film.error is not None:
-        return film.error
+        return steadied(film.error)
     aovs = film.aovs or {}
     if "albedo" in aovs and film.samples.size and (film.samples == 1).all():
         from .progressive import image_one_sample_errors

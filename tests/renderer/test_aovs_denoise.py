@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from renderer import imageio
-from renderer.denoise import (EDGE, FLOOR, available, blend, blend_weight, denoise, denoise_film, guide_floor,
-                              prefilter)
+from renderer.denoise import (EDGE, FLOOR, available, blend, blend_weight, denoise, denoise_film, film_error,
+                              guide_floor, prefilter, steadied)
 from renderer.render import render
 from renderer.scene import parse_scene
 
@@ -111,7 +111,7 @@ def test_a_progressive_film_is_denoised_only_where_its_estimate_says_it_is_noisy
     assert film.error is not None
     plain = denoise(film.rgb, film.aovs["albedo"], film.aovs["N"])
     out = denoise_film(film)
-    w = blend_weight(film.error, guide_floor(film.aovs["albedo"], film.aovs["N"]))[..., None]
+    w = blend_weight(film_error(film), guide_floor(film.aovs["albedo"], film.aovs["N"]))[..., None]
     assert np.allclose(out, film.rgb + w * (plain - film.rgb), atol=1e-5)
     converged = film.error <= 1e-9
     if converged.any():
@@ -120,7 +120,8 @@ def test_a_progressive_film_is_denoised_only_where_its_estimate_says_it_is_noisy
     uni = _film(2, aovs=True)
     plain = denoise(uni.rgb, uni.aovs["albedo"], uni.aovs["N"])
     floor = guide_floor(uni.aovs["albedo"], uni.aovs["N"])
-    assert uni.error is not None and np.allclose(denoise_film(uni), blend(uni.rgb, plain, uni.error, floor), atol=1e-6)
+    assert uni.error is not None and np.allclose(denoise_film(uni), blend(uni.rgb, plain, film_error(uni), floor),
+                                                 atol=1e-6)
 
 
 @pytest.mark.skipif(not available(), reason="pyoidn is not installed")
@@ -232,7 +233,7 @@ def test_prefiltered_denoising_leaves_a_converged_progressive_image_raw_through_
     film = render(parse_scene(doc), aovs=True)
     out = denoise_film(film, prefiltered=True)
     pre = denoise(film.rgb, film.aovs["albedo"], film.aovs["N"], prefiltered=True)
-    assert np.allclose(out, blend(film.rgb, pre, film.error, guide_floor(film.aovs["albedo"], film.aovs["N"])),
+    assert np.allclose(out, blend(film.rgb, pre, film_error(film), guide_floor(film.aovs["albedo"], film.aovs["N"])),
                        atol=1e-6)
     # PREFILTER decides for denoise_film (the CLI's and the service's path) when it is not told
     for flag in (True, False):
@@ -297,10 +298,11 @@ def test_denoising_leaves_a_converged_uniform_pixel_raw_and_denoises_the_noisy_o
     assert np.abs(out[converged] - film.rgb[converged]).max() <= 1e-6
     plain = denoise(film.rgb, film.aovs["albedo"], film.aovs["N"])
     assert np.abs(plain[converged] - film.rgb[converged]).max() > 1e-2  # the denoiser alone moves them (edge bleed)
-    noisy = film.error > 2 * FLOOR
-    assert noisy.any()
+    # where the (steadied) estimate is well above the denoiser's floor there, the pixel is mostly the denoiser's
+    noisy = film_error(film) > 2 * guide_floor(film.aovs["albedo"], film.aovs["N"])
+    assert noisy.sum() >= 3
     moved = np.abs(out[noisy] - film.rgb[noisy]).max(axis=1)
-    assert np.median(moved / np.maximum(np.abs(plain[noisy] - film.rgb[noisy]).max(axis=1), 1e-9)) > 0.75
+    assert np.min(moved / np.maximum(np.abs(plain[noisy] - film.rgb[noisy]).max(axis=1), 1e-9)) > 0.75
 
 
 def test_the_denoisers_floor_is_floor_on_flat_guides_and_higher_across_an_edge():
@@ -344,3 +346,14 @@ def test_a_one_sample_film_is_blended_by_its_neighbourhood_estimate():
     hi = hit & (err > np.quantile(err[hit], 0.75))
     lo = hit & (err < np.quantile(err[hit], 0.25))
     assert actual[hi].mean() > 2 * actual[lo].mean()
+
+
+def test_the_steadied_estimate_is_its_neighbourhoods_and_leaves_a_converged_pixel_at_zero():
+    e = np.full((5, 6), 0.01)
+    e[2, 2] = 0.1  # one pixel whose estimate is high: its neighbours' rise, their noise is likely alike
+    e[0, 5] = 0.0  # a pixel whose samples all agreed
+    s = steadied(e)
+    assert s[0, 5] == 0.0 and s[4, 0] == pytest.approx(0.01)  # converged stays 0; far from the high one, unchanged
+    assert s[1, 1] == pytest.approx(np.sqrt((8 * 0.01 ** 2 + 0.1 ** 2) / 9))
+    assert s[2, 2] < 0.1 and (s[1:4, 1:4] > 0.03).all()
+    assert (steadied(np.zeros((3, 4))) == 0).all()
