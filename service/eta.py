@@ -23,14 +23,16 @@ of ``log(e_before / e_after) / log(n_after / n_before)``, service/results.py rec
 remaining samples of each pixel on the film are the doublings that bring its estimate to the target
 (capped by ``max_spp``), and the pixels still without their first pass are assumed to need what those with
 it need on average.  The remaining work is those samples times the measured seconds per refinement sample,
-plus the first passes left; the range combines the spread of the exponent over tiles and the spread of the
-costs over batches.  A ``time_limit`` caps it: once it has run out no refinement starts, and only the first
+plus the first passes left; the range combines the spread of the exponent over tiles, the spread of the
+costs over batches and the change of pace between the halves of the batches.  A ``time_limit`` caps it: once it has run out no refinement starts, and only the first
 passes still missing and the passes in flight are left.
 
 Work to wall time: the job's workers run its batches side by side, ``P`` of them on average; ``P`` is
 measured as the batches' worker seconds over the wall time from the first batch's start to the last one's
 end, and the job ends ``remaining work / P`` after its last stored batch (so work in flight since then is
-counted as done at the same rate).
+counted as done at the same rate).  While it runs, each worker's batch in flight is still to end: the
+estimate is never below what is left of it (:attr:`Estimate.pending`, which the countdown between estimates
+keeps too), so it does not count down to zero while work is leased and not stored.
 """
 
 from __future__ import annotations
@@ -62,6 +64,20 @@ ETA_PIXELS = 1 << 16
 #: A tile awaiting its top-up holds one sample a pixel, whose one-sample estimate predicts its refinement poorly,
 #: so the top-up's exact samples (its tile event's `next_samples`) stand in for it
 AFTER_TOPUP = (0.5, 0.15, 1.2)
+#: a job by passes before any refinement batch is measured: a refinement sample costs this share of a first-pass
+#: sample's render, and the low and high ends of its range: what the seed scenes' jobs in the service measured
+#: (bench/eta.py; the refinement's render seconds per sample over pass 0's per pixel).  A pass-0 sample pays for
+#: its pixel's whole state (set up, estimated, stored) while a refinement pass traces several samples a pixel for
+#: the same state; taken as equal, the estimates at a third of a run came out well above the time left.
+REFINE_SAMPLE = (0.75, 0.35, 1.5)
+#: a batch that also gave tiles their first pass (at the turn from pass 0 to pass 1) measures the refinement by
+#: taking its first passes out at their measured cost; when they are more than this share of it, what is left is
+#: mostly the noise of that subtraction (it measured refinement samples at no cost, and the estimate fell to zero
+#: with most of the job to go), so the batch is not a refinement measurement
+MIXED_FIRST_SHARE = 0.5
+#: a batch in flight longer than its worker's batches take still has this share of one to go: the estimate holds
+#: above zero while work is leased and not stored, rather than counting down to nothing
+OVERDUE_SHARE = 0.25
 
 
 @dataclass(frozen=True)
@@ -80,15 +96,21 @@ class Batch:
 @dataclass(frozen=True)
 class Estimate:
     """Seconds until a job is done: the estimate and a range [low, high] that holds the actual time with
-    about 95% confidence when the job's work keeps its measured cost."""
+    about 95% confidence when the job's work keeps its measured cost.  `pending`: the batches in flight when it
+    was made, (seconds until each is predicted to end, the least it has left while it runs) each: the job is not
+    done before they are (see :func:`floor_of`)."""
 
     eta: float
     low: float
     high: float
+    pending: tuple[tuple[float, float], ...] = ()
 
     def shifted(self, seconds: float) -> "Estimate":
-        """The estimate `seconds` later with nothing new measured: each bound counted down, not below zero."""
-        return Estimate(max(self.eta - seconds, 0.0), max(self.low - seconds, 0.0), max(self.high - seconds, 0.0))
+        """The estimate `seconds` later with nothing new measured: each bound counted down, not below zero, and the
+        estimate not below what the batches in flight still take."""
+        pending = tuple((end - seconds, least) for end, least in self.pending)
+        eta = max(self.eta - seconds, floor_of(pending))
+        return Estimate(eta, min(max(self.low - seconds, 0.0), eta), max(self.high - seconds, eta), pending)
 
     def public(self) -> dict:
         """``{"eta": seconds, "eta_range": [low, high]}`` as the API shows it."""
@@ -96,6 +118,17 @@ class Estimate:
 
 
 DONE = Estimate(0.0, 0.0, 0.0)
+
+
+def floor_of(pending: Sequence[tuple[float, float]]) -> float:
+    """The least time a running job has left for its batches in flight, (seconds until each is predicted to end,
+    the least it has left while it runs) each: the last of them to end, each at least its least."""
+    return max((max(end, least) for end, least in pending), default=0.0)
+
+
+def _floored(est: Estimate, pending: tuple[tuple[float, float], ...]) -> Estimate:
+    eta = max(est.eta, floor_of(pending))
+    return Estimate(eta, min(est.low, eta), max(est.high, eta), pending)
 
 
 # two-sided 95% quantiles of Student's t by degrees of freedom: a spread measured on few batches is itself
@@ -165,7 +198,9 @@ class Throughput:
             costs = [b.seconds + o * b.tiles for b in ws]
             span = ws[-1].end - (ws[0].end - costs[0])
             share = min(sum(costs) / span, 1.0) if span > 0 else 1.0
-            workers[w] = (max(share, 1e-3), ws[-1].end, float(np.median(costs)))
+            # a batch's cost: the median of the worker's last three (a job by passes sizes its batches by the pass:
+            # its first batch is a small one, and a later pass's may cost several of pass 0's)
+            workers[w] = (max(share, 1e-3), ws[-1].end, float(np.median(costs[-3:])))
         return cls(workers, o)
 
     def cost(self, b: Batch) -> float:
@@ -187,6 +222,17 @@ class Throughput:
         last store (at most one batch's cost: a batch is in flight) counts as done."""
         credit = sum(share * min(max(now - last, 0.0), cost) for share, last, cost in self.workers.values())
         return max((work - credit) / self.rate, 0.0)
+
+    def pending(self, now: float, work: float) -> tuple[tuple[float, float], ...]:
+        """The batches in flight at `now` of a job with `work` seconds of work left, (seconds until it is predicted
+        to end, the least it has left while it runs) each: every worker that has stored a batch of the job has
+        leased its next one at its last store, which costs a batch's cost (no more than the work left) and has
+        run since; one that has run longer than that is overdue and has at least OVERDUE_SHARE of it to go."""
+        out = []
+        for _, last, cost in self.workers.values():
+            c = min(cost, work) if work > 0 else cost  # (nothing left by the estimate, yet the job runs: a batch)
+            out.append((c - max(now - last, 0.0), OVERDUE_SHARE * c))
+        return tuple(out)
 
 
 def concurrency(batches: Sequence[Batch]) -> float:
@@ -301,14 +347,16 @@ def tile_job(batches: Sequence[Batch], total_pixels: int, done_pixels: int, now:
     # the range takes Z of it
     d = Z * drift(batches)
     lo, hi = _spread(mid, (at(c - k * se), at(c + k * se)), (mid * (1 - d), mid * (1 + d)))
-    # while the job runs its batches in flight are still to finish: the range reaches at least one batch
-    return Estimate(mid, min(lo, mid), max(hi, mid, tp.batch_cost))
+    # while the job runs its batches in flight are still to finish: the range reaches at least one batch, and the
+    # estimate does not fall below what they still take
+    est = Estimate(mid, min(lo, mid), max(hi, mid, tp.batch_cost))
+    return _floored(est, tp.pending(now, left * max(c, 0.0) + fixed))
 
 
-def drift(batches: Sequence[Batch]) -> float:
-    """How much the job's pace (pixels per wall second) changed between the earlier and the later half of its
-    batches, relative to its mean: the machine's load, or the image's content, may move it as much again
-    before the end (0 with fewer than four batches)."""
+def drift(batches: Sequence[Batch], amount=lambda b: b.pixels) -> float:
+    """How much the job's pace (pixels per wall second, or another `amount` of each batch's work) changed between
+    the earlier and the later half of its batches, relative to its mean: the machine's load, or the image's
+    content, may move it as much again before the end (0 with fewer than four batches)."""
     if len(batches) < 4:
         return 0.0
     bs = sorted(batches, key=lambda b: b.end)
@@ -319,7 +367,7 @@ def drift(batches: Sequence[Batch]) -> float:
         span = part[-1].end - start
         if span <= 0:
             return 0.0
-        rates.append(sum(b.pixels for b in part) / span)
+        rates.append(sum(amount(b) for b in part) / span)
     mean = (rates[0] + rates[1]) / 2
     return abs(rates[1] - rates[0]) / mean if mean > 0 else 0.0
 
@@ -396,6 +444,9 @@ def _refine_costs(refine: Sequence[Batch]) -> tuple[float, float, float]:
         if a > 0 and b > 0:
             per_tile = float(b)
     cs, ses = ratio(smp, sec - per_tile * tiles)
+    if per_tile and not cs > 0:  # the fitted per-tile cost took all of it: per sample only
+        per_tile = 0.0
+        cs, ses = ratio(smp, sec)
     if len(refine) < MIN_BATCHES:  # one batch has no spread to measure: give or take half
         ses = 0.5 * cs
     return cs, ses, per_tile
@@ -445,17 +496,20 @@ def progressive_job(batches: Sequence[Batch], total_pixels: int, done, n: np.nda
     else:  # a continued job: every pixel has its first pass
         c0 = se0 = render0 = 0.0
     # refinement batches; one that also gave tiles their first pass (at the turn from pass 0 to pass 1) counts
-    # with its first passes' share of the render taken out at their measured cost
-    refine = [b if not b.pixels else Batch(b.end, max(b.seconds - render0 * b.pixels, 0.0), 0, b.samples, 0,
-                                           b.tiles, b.worker) for b in batches if b.samples > 0]
+    # with its first passes' share of the render taken out at their measured cost, unless that is most of it
+    # (MIXED_FIRST_SHARE)
+    refine = [b if not b.pixels else Batch(b.end, b.seconds - render0 * b.pixels, 0, b.samples, 0, b.tiles, b.worker)
+              for b in batches if b.samples > 0 and render0 * b.pixels <= MIXED_FIRST_SHARE * b.seconds]
+    cs = ses = per_pass = 0.0
     if refine:
         cs, ses, per_pass = _refine_costs(refine)
-    else:
-        # no refinement measured yet: a refinement sample costs what a first-pass sample did, give or take most
-        # of it, and the first pass's one-sample estimates are another estimator than the later ones (the
-        # decay exponent's prior is wide for that)
-        per_first = sum(b.first_samples for b in first) / max(sum(b.pixels for b in first), 1) or 1.0
-        cs, ses, per_pass = render0 / per_first, 0.75 * render0 / per_first, 0.0
+    prior = not cs > 0
+    per_first = sum(b.first_samples for b in first) / max(sum(b.pixels for b in first), 1) or 1.0
+    if prior:
+        # no refinement measured yet: a refinement sample costs REFINE_SAMPLE of a first-pass sample, and the first
+        # pass's one-sample estimates are another estimator than the later ones (the decay exponent's prior is
+        # wide for that)
+        cs, ses, per_pass = REFINE_SAMPLE[0] * render0 / per_first, 0.0, 0.0
     per_pass += tp.overhead
     a, se_a = decay_exponent(decay_obs)
     scale = total_pixels / done_pixels if done_pixels > 0 and left > 0 else 1.0  # the rest refine as these do
@@ -480,10 +534,18 @@ def progressive_job(batches: Sequence[Batch], total_pixels: int, done, n: np.nda
     work_first = left * c0
     work = work_of(r_mid, cs)
     # each source's low/high of the total work, the others at their estimates
+    if prior:
+        cost_lo, cost_hi = (REFINE_SAMPLE[i] * render0 / per_first for i in (1, 2))
+    else:
+        cost_lo, cost_hi = max(cs - Z * ses, 0.0), cs + Z * ses
     parts = [(work - left * Z * se0 if left else work, work + left * Z * se0),
              (work_of(r_lo, cs), work_of(r_hi, cs)),
              (work_of(refinement(a, AFTER_TOPUP[1]), cs), work_of(refinement(a, AFTER_TOPUP[2]), cs)),
-             (work_of(r_mid, max(cs - Z * ses, 0.0)), work_of(r_mid, cs + Z * ses))]
+             (work_of(r_mid, cost_lo), work_of(r_mid, cost_hi))]
+    # the pace changed by `d` between the halves of the first-pass batches (or of the refinement ones, whichever
+    # changed more: the machine's load, or the image's content): it may change as much again before the end
+    d = Z * max(drift(first), drift(refine, lambda b: b.samples) if len(refine) >= 4 else 0.0)
+    parts.append((work * (1 - d), work * (1 + d)))
     w_lo, w_hi = _spread(work, *parts)
     est = Estimate(tp.wall(now, work), tp.wall(now, w_lo), tp.wall(now, w_hi))
     if limit_end is not None:
@@ -492,7 +554,9 @@ def progressive_job(batches: Sequence[Batch], total_pixels: int, done, n: np.nda
         in_flight = max(tp.cost(b) for b in batches[-4:])
         stop = max(limit_end - now, tp.wall(now, work_first))
         est = Estimate(min(est.eta, stop + in_flight / 2), min(est.low, stop), min(est.high, stop + in_flight))
-    return Estimate(est.eta, min(est.low, est.eta), max(est.high, est.eta, tp.batch_cost))
+        work = min(work, tp.rate * (stop + in_flight))
+    est = Estimate(est.eta, min(est.low, est.eta), max(est.high, est.eta, tp.batch_cost))
+    return _floored(est, tp.pending(now, work))
 
 
 def batch_of_jobs(running: Sequence[Estimate | None], durations: Sequence[float], queued: int) -> Estimate | None:

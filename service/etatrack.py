@@ -18,6 +18,12 @@ from .queue import JobRecord, QueueBackend
 # progressive job's reads every pixel of its film, and every long poll and stream update asks for it (it was
 # the API's largest CPU cost during a progressive job); in between, the last estimate is counted down.
 ETA_EVERY = 1.0
+# ... except while the measurements are few: once the job's stored batches have grown by this factor since the
+# last estimate, it is made again at once.  The first estimate comes from a job's first two or three batches
+# (a worker's first batch of a job is a small one), and counted down for ETA_EVERY it was all a job of a few
+# seconds showed for its first third (often down to zero with most of the job to go; bench/RESULTS.md, `eta`);
+# growth by a factor re-estimates a few times more early on, and no more often than ETA_EVERY later.
+ETA_GROWTH = 1.25
 
 
 class _Measures:
@@ -145,9 +151,10 @@ class Etas:
                    films.film_version(queue, job) if passes else None)
             if m.last is not None:
                 last_key, then, est = m.last
-                # unchanged, or changed only by more measurements within ETA_EVERY: the last estimate counted
+                # unchanged, or changed only by a few more measurements within ETA_EVERY: the last estimate counted
                 # down (a time limit reached, a continue or the first estimate are taken at once)
-                if last_key == key or (est is not None and last_key[2:4] == key[2:4] and now - then < ETA_EVERY):
+                if last_key == key or (est is not None and last_key[2:4] == key[2:4] and now - then < ETA_EVERY
+                                       and key[0] < ETA_GROWTH * last_key[0]):
                     return None if est is None else est.shifted(now - then)
             layout = None if passes else m.layout(job.width, job.height, job.tile_size)
             topup = [(x0, y0, x1, y1, s) for (x0, y0), (x1, y1, s) in m.topup.items()] if passes else None

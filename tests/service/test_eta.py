@@ -203,12 +203,14 @@ def test_tiles_left_cost_what_their_finished_neighbours_cost():
     assert eta.spatial_share(even, todo) == pytest.approx(1.0)
 
 
-def test_before_a_refinement_pass_a_refinement_sample_costs_what_a_first_pass_sample_did():
+def test_before_a_refinement_pass_a_refinement_sample_costs_a_share_of_a_first_pass_sample():
     batches = progressive_history()[:2]  # first passes only: 0.1 ms per pixel of one sample
     n, e = np.full(10_000, 1), np.full(10_000, 0.02)  # half the error at 1/sqrt(n): 4 samples, 3 more each
     est = eta.progressive_job(batches, 10_000, 10_000, n, e, 0.01, 1 << 16, [], now=1.0)
-    assert est.eta == pytest.approx(3 * 10_000 * 1e-4)
-    assert est.low < 0.5 * est.eta and est.high > 1.5 * est.eta  # the cost is a guess until measured
+    mid, lo, hi = eta.REFINE_SAMPLE
+    assert est.eta == pytest.approx(3 * 10_000 * 1e-4 * mid)
+    # the cost is a guess until measured: the range holds the share's ends
+    assert est.low <= 3 * 10_000 * 1e-4 * lo and est.high >= 3 * 10_000 * 1e-4 * hi
 
 
 def test_a_running_jobs_range_reaches_past_the_batches_in_flight():
