@@ -29,10 +29,11 @@ Prefiltering (:func:`prefilter`): Open Image Denoise's recommendation for final 
 albedo and normal images first, each by an RT filter of its own (the albedo as that filter's albedo input
 and its output, the normal likewise), and then to denoise the colour with ``cleanAux`` set, so that the
 colour filter trusts the guides' detail instead of treating their noise as signal.  :func:`denoise` does so
-when ``PREFILTER`` is set or when asked.  It is not set: measured side by side (``python -m bench blend``, the
-same renders denoised both ways), prefiltering lowers the final image's relMSE on the seed scenes but raises
-its FLIP, the measure the blend's floor and the project's targets are in; through the blend the two differ
-little, and clean guides do not move the floor.
+when ``PREFILTER`` is set or when asked.  It is not set: through the blend, prefiltered guides give a
+slightly lower FLIP on most seed-scene images (``python -m bench blend``, the same renders denoised both
+ways), but the two extra filters cost several times the colour filter itself on every final frame
+(bench/HISTORY.md, "Prefiltering the guides"), a price out of proportion to that gain on renders that take
+about as long as the denoiser.
 """
 
 from __future__ import annotations
