@@ -1,4 +1,4 @@
-"""The remaining-time estimate (service/eta.py) against the truth: `python -m bench.eta [--quick]`.
+"""The remaining-time estimate (renderer/eta.py) against the truth: `python -m bench.eta [--quick]`.
 
 On a warm `tessera serve` with one worker and another with two (embedded SQLite, default settings), a mix
 of 30 jobs of the seed scenes (16-pixel tiles for tile jobs, 32 for progressive ones, so that a job of a few

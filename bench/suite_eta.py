@@ -1,4 +1,4 @@
-"""Suite `eta`: the remaining-time estimate (service/eta.py) at 30% of the run of 30 jobs against the time they
+"""Suite `eta`: the remaining-time estimate (renderer/eta.py) at 30% of the run of 30 jobs against the time they
 actually had left (bench/eta.py: seed scenes, tile and progressive jobs, one and two workers)."""
 
 from __future__ import annotations

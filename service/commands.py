@@ -298,8 +298,8 @@ def _bar(label: str, done: int, total: int, status: str, width: int = 30, progre
     if progress and progress.get("passes") is not None:  # a progressive job: its pass and what it has reached
         err = progress.get("error") or {}
         extra = f" pass {progress['passes']}" + (f", {err['at_target']:.0%} at target" if err else "")
-    if progress and status == "running":  # the server's estimate (service/eta.py), the one every view shows
-        from .eta import words
+    if progress and status == "running":  # the server's estimate (renderer/eta.py), the one every view shows
+        from renderer.eta import words
 
         said = words(progress)
         extra += f"  {said}" if said else ""

@@ -1,4 +1,4 @@
-"""Gathers what service/eta.py estimates from: each job's worker batches, read incrementally from its tile events
+"""Gathers what renderer/eta.py estimates from: each job's worker batches, read incrementally from its tile events
 (an API process keeps one :class:`Etas`), and for a progressive job its film (service/results.py ``Films``).
 
 Reading a job's events once from the start and then only the new ones keeps a status poll cheap: one
@@ -11,7 +11,7 @@ import time
 from collections import OrderedDict
 from typing import Any
 
-from . import eta
+from renderer import eta
 from .queue import JobRecord, QueueBackend
 
 # A running job's estimate is made again at most this often (seconds) while only more measurements arrive: a
@@ -39,7 +39,7 @@ class _Measures:
         # the samples it will take, which their tile events tell exactly)
         self.topup: dict[tuple[int, int], tuple[int, int, int]] = {}
         # the last estimate, (what it was made from, when, the estimate): while nothing new is measured the
-        # estimate only moves with the clock (service/eta.py's are linear in `now` down to zero), so it is
+        # estimate only moves with the clock (renderer/eta.py's are linear in `now` down to zero), so it is
         # shifted rather than made again (a progressive one reads the whole film)
         self.last: tuple[Any, float, eta.Estimate | None] | None = None
         self.lock = threading.Lock()

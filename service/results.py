@@ -372,7 +372,7 @@ class Films:
             return entry.version
 
     def eta_inputs(self, queue: QueueBackend, job: JobRecord) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
-        """What service/eta.py predicts a progressive job from: the film's samples, error estimate and mask of
+        """What renderer/eta.py predicts a progressive job from: the film's samples, error estimate and mask of
         the pixels that had their first pass (copies, (h, w)), and the tiles' (pixels, decay exponent) measured
         so far."""
         entry = self._entry(job)
@@ -417,7 +417,7 @@ class _PartialEntry:
         self.encoded: dict[str, tuple[int, bytes]] = {}
         self.lock = threading.Lock()
         # per tile refined since the film last showed it: (pixels refined, median decay exponent of their error
-        # estimates), what service/eta.py predicts a progressive job's remaining samples from
+        # estimates), what renderer/eta.py predicts a progressive job's remaining samples from
         self.decay: dict[int, tuple[int, float]] = {}
 
     def add(self, index: int, blob: bytes, passes: int) -> None:

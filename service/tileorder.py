@@ -6,7 +6,7 @@ glass, the first 30% of the tiles cost a tenth of the rest and every estimate of
 time made from them is ten times too low. Here tiles are numbered by the bit-reversed Morton code
 of their grid position instead: the first 4 tiles fall in the four quadrants, the first 16 in the
 sixteen sub-quadrants, and so on, so the finished tiles are at every moment a spread-out sample
-of the whole image (service/eta.py estimates the remaining time from them), and the live view shows
+of the whole image (renderer/eta.py estimates the remaining time from them), and the live view shows
 the whole picture early. Images do not depend on the order (pixels are seeded by position).
 """
 

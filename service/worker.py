@@ -509,7 +509,7 @@ class Worker:
             except Exception as exc:
                 self._failed(x, exc)
                 continue
-            # render_seconds is the batch's time over its tiles: the batch key lets the ETA (service/eta.py) measure
+            # render_seconds is the batch's time over its tiles: the batch key lets the ETA (renderer/eta.py) measure
             # whole batches, the unit that was timed
             item.data = {"render_seconds": round(seconds, 4),
                          "batch": f"{self.worker_id}:{self.batches_rendered}"}

@@ -18,7 +18,7 @@ from renderer.scene import SceneError
 
 from ..deps import (BodyError, get_queue, get_settings, job_public, limit_response, problems_response, read_body,
                     require_read_token, require_token)
-from .. import eta
+from renderer import eta
 from ..idempotency import idempotent
 from ..queue import QueueBackend, QueueFull
 from ..rendering import prepare_job, total_limits
@@ -100,7 +100,7 @@ def expand(body: BatchCreate, settings: Settings) -> tuple[int, Iterator[tuple[J
 
 
 def aggregate(jobs, etas=None, queue=None, films=None) -> tuple[str, dict[str, int], dict[str, Any]]:
-    """The batch's status, counts by status and progress; its ETA (service/eta.py ``batch_of_jobs``) from the
+    """The batch's status, counts by status and progress; its ETA (renderer/eta.py ``batch_of_jobs``) from the
     running jobs' estimates (`etas`, the API's service.etatrack.Etas) and the runs of the finished ones."""
     counts: dict[str, int] = {}
     for j in jobs:

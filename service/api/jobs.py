@@ -115,7 +115,7 @@ async def with_error(request: Request, queue: QueueBackend, job, out: dict) -> d
 
 def live_progress(state, queue: QueueBackend, job, progress: dict) -> dict:
     """Set what a job's stored record does not hold in `progress`: a progressive job's error estimate and the
-    remaining-time estimate (service/eta.py, from service/etatrack.py's measurements); blocking."""
+    remaining-time estimate (renderer/eta.py, from service/etatrack.py's measurements); blocking."""
     if job.meta.get("passes") and job.tiles_total:
         progress["error"] = state.films.error_stats(queue, job)
     if job.status == "running":

@@ -1,12 +1,12 @@
-"""service/eta.py on synthetic job histories whose remaining time is known."""
+"""renderer/eta.py on synthetic job histories whose remaining time is known."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from service import eta
-from service.eta import Batch
+from renderer import eta
+from renderer.eta import Batch
 
 
 def sequential(costs, pixels, start=0.0):

@@ -1,4 +1,4 @@
-"""The API's remaining-time estimate (progress.eta, progress.eta_range: service/eta.py) on running jobs rendered
+"""The API's remaining-time estimate (progress.eta, progress.eta_range: renderer/eta.py) on running jobs rendered
 by in-process workers, so the test decides when each batch runs and reads the estimate at a known state."""
 
 from __future__ import annotations

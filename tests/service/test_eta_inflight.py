@@ -1,4 +1,4 @@
-"""service/eta.py and service/etatrack.py on synthetic event streams: work leased and not yet stored, a batch at
+"""renderer/eta.py and service/etatrack.py on synthetic event streams: work leased and not yet stored, a batch at
 the turn from pass 0 to pass 1, a change of pace, and how often a running job's estimate is made again."""
 
 from __future__ import annotations
@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service import eta, etatrack
-from service.eta import Batch
+from renderer import eta
+from service import etatrack
+from renderer.eta import Batch
 from service.queue.base import Event, JobRecord
 
 

@@ -1,5 +1,5 @@
 // The job's remaining time as the server estimates it: progress.eta and progress.eta_range, which every GET of
-// the job and every progress update of its stream carry (service/eta.py, the one estimator the API, the CLI
+// the job and every progress update of its stream carry (renderer/eta.py, the one estimator the API, the CLI
 // and this page share). Nothing is estimated here. The only client-side step: between two updates (the
 // server sends one after each stored batch of tiles) the shown estimate counts down with the clock, never
 // below zero, and the next update replaces it.

@@ -154,7 +154,7 @@ export async function mountJob(root, jobId) {
         view.tilesDone = h.tiles_done; view.tilesTotal = h.tiles_total; view.rays = h.rays;
         if (h.samples !== undefined) view.samplesSpent = h.samples;
         view.elapsed = h.elapsed; view.elapsedAt = performance.now();
-        view.eta = serverEta(h); // the server's estimate (service/eta.py), counted down until the next
+        view.eta = serverEta(h); // the server's estimate (renderer/eta.py), counted down until the next
         if (h.error !== undefined) view.errStats = h.error;
         break;
       case "final":

@@ -3,7 +3,8 @@
 Every view of a job (the API's ``progress.eta`` and ``progress.eta_range``, the batches endpoint, ``tessera
 submit --wait`` and the browser) shows this estimate; nothing else predicts.  The functions here are pure:
 they take the measurements (service/etatrack.py gathers them from a job's tile events and its film) and
-return an :class:`Estimate`.
+return an :class:`Estimate`.  It lives in the renderer, which imports neither the service nor its queue,
+so that the renderer's own command line can take its estimate from it too.
 
 The measurements are the job's worker *batches* (the tiles a worker leased together and traced as one
 wavefront): when each was stored, the worker seconds it took, the pixels it gave their first pass and the
