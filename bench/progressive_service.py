@@ -8,7 +8,9 @@ On a warm `tessera serve --workers 2` (embedded SQLite), side by side in one run
   it reached (`progress.error`);
 * **continue**: a job at target_error 0.02 continued to 0.005, against two new jobs at 0.02 and 0.005: the
   continue's cost over the difference of the two, in wall and in CPU seconds of the service's processes (the
-  same image to the bit: the suite checks it).
+  same image to the bit: the suite checks it).  At 512x512 the difference is a fraction of a second, against
+  which what a continue costs beyond its samples (a pass for every tile it refines, each leased, read and
+  stored) weighs most; translucency at its own size (640x480) shows the ratio where the difference is seconds.
 
 Prints markdown tables (the suite `service` puts them in bench/RESULTS.md).
 """
@@ -86,9 +88,10 @@ def time_limit(svc: Service, limit: float) -> list[list]:
              else "INCOMPLETE"]]
 
 
-def continue_cost(svc: Service, name: str, size: int, loose: float, tight: float, repeat: int) -> list[list]:
-    """Rows: a job continued from `loose` to `tight` against new jobs at each, `repeat` rounds alternating the
-    three (medians): seconds POST -> done, and the CPU seconds of the service's processes for each."""
+def continue_cost(svc: Service, name: str, size: tuple[int, int], loose: float, tight: float, repeat: int) -> list[list]:
+    """Rows: a job of `size` (width, height) continued from `loose` to `tight` against new jobs at each, `repeat`
+    rounds alternating the three (medians): seconds POST -> done, and the CPU seconds of the service's processes
+    for each."""
     def timed(post):
         c0, t0 = svc.cpu_seconds(), time.time()
         jid = post()
@@ -96,7 +99,7 @@ def continue_cost(svc: Service, name: str, size: int, loose: float, tight: float
         return jid, time.time() - t0, svc.cpu_seconds() - c0
 
     def new(target, seed):
-        return lambda: _post(svc, _scene(name, (size, size), target, 64, seed))[0]
+        return lambda: _post(svc, _scene(name, size, target, 64, seed))[0]
 
     timed(new(loose, 2))  # warm
     runs, same = [], True
@@ -113,7 +116,7 @@ def continue_cost(svc: Service, name: str, size: int, loose: float, tight: float
         same &= (hashlib.sha256(svc.http.get(f"/v1/jobs/{a}/image.exr").content).digest()
                  == hashlib.sha256(svc.http.get(f"/v1/jobs/{b}/image.exr").content).digest())
     wl, wt, wc, cl, ct, cc = (_med([r[i] for r in runs]) for i in range(6))
-    return [[f"{name} {size}x{size}: {loose} -> {tight}", wl, wt, wc, wc / (wt - wl) if wt > wl else float("nan"),
+    return [[f"{name} {size[0]}x{size[1]}: {loose} -> {tight}", wl, wt, wc, wc / (wt - wl) if wt > wl else float("nan"),
              cl, ct, cc, cc / (ct - cl) if ct > cl else float("nan"), "yes" if same else "NO"]]
 
 
@@ -127,7 +130,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         frame = whole_frame(svc, ("classic", "demo"), size, repeat)
         limited = time_limit(svc, limit)
-        cont = [row for name in ("demo", "classic") for row in continue_cost(svc, name, size, 0.02, 0.005, repeat)]
+        jobs = [("demo", (size, size)), ("classic", (size, size))] + ([] if args.quick else [("translucency", (640, 480))])
+        cont = [row for name, wh in jobs for row in continue_cost(svc, name, wh, 0.02, 0.005, repeat)]
     finally:
         svc.stop()
     print(f"\n### Progressive jobs by passes ({args.workers} workers, SQLite, {os.cpu_count()} cores)\n")

@@ -479,6 +479,19 @@ def next_samples(st: PixelState, target: float, max_spp: int, min_spp: int) -> i
     return int((np.minimum(2 * st.n[rows], max_spp) - st.n[rows]).sum())
 
 
+def settled_at(st: PixelState, target: float, max_spp: int) -> float:
+    """Return the loosest target_error below which continuing a state that no longer refines at `target` (the same
+    `max_spp`) would change it, 0.0 if none would: the largest of the estimates of the pixels that may still take
+    samples (and, for those holding one sample, of the neighbour estimate that dilates them: :func:`refining`), and
+    of the pixels at `max_spp` not yet capped at `target` (a tighter target shows them capped: :func:`shown`).  At a
+    target at or above it nothing refines and nothing shows otherwise, so a continued job can leave the tile as it
+    is and still end with the render at the new target.  The same holds for a state awaiting a top-up that adds
+    nothing (no pixel is hot or below ``min_spp`` then, and its one-sample pixels refine by the same estimates)."""
+    open_ = st.n < max_spp
+    parts = (st.err[open_], st.near[open_ & (st.n < 2)], st.err[~open_ & (st.err <= target)])
+    return float(max((p.max() for p in parts if len(p)), default=0.0))
+
+
 def refine_round(cs: CompiledScene, st: PixelState, target: float, max_spp: int,
                  should_abort=None, own: bool = False) -> tuple[PixelState, Counter]:
     """Return (state, stats) after one refinement round of the pixels of `st` (which is not modified unless

@@ -9,6 +9,7 @@ worker processes (renderer/workers.py), which is why this module imports neither
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from typing import Callable, NamedTuple, Sequence
 
@@ -120,6 +121,9 @@ class PassResult(NamedTuple):
     more: bool  # whether some pixel still refines: the tile wants another pass
     new_samples: int  # camera samples this pass added to the tile's pixels
     next_samples: int = 0  # camera samples the next pass traces first (its top-up, or its next round)
+    # for a tile that does not want another pass: the loosest target below which a continue would change it
+    # (renderer/progressive.py settled_at); inf: a continue passes it again
+    settled: float = math.inf
 
 
 def render_pass(compiled: CompiledScene, tiles: Sequence[Tile], states: Sequence, should_abort=None,
@@ -131,7 +135,7 @@ def render_pass(compiled: CompiledScene, tiles: Sequence[Tile], states: Sequence
     A tile's result after its last pass is bit-identical to the tile's one-shot render (`render_tiles`); each
     result's stats are that pass's, apportioned over the batch's tiles by their new camera samples.
     """
-    from .progressive import next_samples, tile_pass, tile_view
+    from .progressive import next_samples, settled_at, tile_pass, tile_view
 
     if not tiles:
         return []
@@ -152,7 +156,8 @@ def render_pass(compiled: CompiledScene, tiles: Sequence[Tile], states: Sequence
         result = TileResult(tile=tile, rgb=view["rgb"], samples=view["samples"], capped=view["capped"],
                             stats=tile_stats, error=view["error"], aovs=view["aovs"] if aovs else None)
         upcoming = next_samples(st, s.target_error, int(s.max_spp), int(s.min_spp))  # none: no pixel refines
-        out.append(PassResult(result, st, upcoming > 0, added[i], upcoming))
+        settled = math.inf if upcoming else settled_at(st, s.target_error, int(s.max_spp))
+        out.append(PassResult(result, st, upcoming > 0, added[i], upcoming, settled))
     return out
 
 

@@ -405,6 +405,22 @@ class Films:
         with self._lock:
             self._jobs.pop(job_id, None)
 
+    def reopen(self, job_id: str, passes: dict[int, int]) -> None:
+        """Keep a done job's film for its continue: the tiles it shows stay, and from now on a tile is read again
+        only once it has more than `passes[index]` passes stored (what its tile said before the continue), so a
+        continue re-reads the tiles it refines and no other.  What was encoded from it is dropped: the job's
+        target (the error statistics' at_target) and heatmap scale may have changed, and so do the measured
+        decays (the ETA measures the continued passes afresh)."""
+        with self._lock:
+            entry = self._jobs.get(job_id)
+        if entry is None:
+            return
+        with entry.lock:
+            entry.added = {i: n for i, n in passes.items() if i in entry.added}
+            entry.complete = False
+            entry.encoded = {}
+            entry.decay = {}
+
 
 class _PartialEntry:
     def __init__(self, width: int, height: int):

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import ctypes
 import logging
+import math
 import os
 import signal
 import socket
@@ -496,8 +497,10 @@ class Worker:
                 if passes:
                     from renderer.progressive import pack_state
 
+                    # a tile done says the target it is settled at: a continue to it or looser leaves it done
+                    settled = None if got.more or not math.isfinite(got.settled) else got.settled
                     item = TileDone(x.lease_id, tileblob.pack(got.result), ray_count(got.result.stats),
-                                    got.new_samples, None, pack_state(got.state), got.more)
+                                    got.new_samples, None, pack_state(got.state), got.more, settled)
                     if got.more:
                         work = self._pass_work.setdefault(job_id, {}).setdefault(x.pass_no + 1, [0, 0])
                         work[0] += 1

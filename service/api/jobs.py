@@ -205,15 +205,20 @@ async def continue_job(job_id: str, request: Request, settings: Settings = Depen
     meta["target_error"] = scene.sampling.target_error
     if body.time_limit is not None:
         meta["time_limit"] = body.time_limit
+    # the passes each tile has stored, read while the job is done (none can change before continue_job re-queues
+    # them): the film the API holds keeps every tile and re-reads only those a continued pass stores again
+    passes = {t.index: t.passes for t in await run_in_threadpool(queue.tiles, job_id)}
     try:
+        # with max_spp as it was, the tiles settled at the new target stay done (queue/base.py, "Passes")
+        settled_at = scene.sampling.target_error if scene.sampling.max_spp == s.max_spp else None
         job = await run_in_threadpool(queue.continue_job, job_id, canonical_json(scene), meta, total_limits(settings),
-                                      max_samples_per_pixel(scene.sampling))
+                                      max_samples_per_pixel(scene.sampling), settled_at)
     except QueueFull as exc:
         return limit_response(429, exc.limit, str(exc))
     if job is None:  # it changed meanwhile, or (Redis) its tiles' states expired
         return problems_response([f"job {job_id} cannot be continued now: it is no longer done, or its stored "
                                   "state has expired"], 409, "cannot continue")
-    request.app.state.films.forget(job_id)
+    request.app.state.films.reopen(job_id, passes)
     request.app.state.etas.forget(job_id)
     await run_in_threadpool(results.delete_files, settings.results_dir, job_id)  # the finished images are stale
     request.app.state.bell.ring("workers")

@@ -35,7 +35,13 @@ Semantics (all backends):
   the limit by up to that pass's length, and a later pass costs about as much as all
   before it together: each doubles the samples of the pixels still refining.)
   ``continue_job`` re-queues every tile of a done job for its next pass (a new scene
-  revision, e.g. a tighter target).
+  revision, e.g. a tighter target), but for the tiles settled at the new target: a
+  completion without ``more`` may say ``settled``, the loosest target below which the
+  tile's next pass would change it (renderer/progressive.py ``settled_at``), and a
+  continue to a target at or above it (``max_spp`` unchanged) leaves the tile done, its
+  result and state as they are, instead of leasing a pass that traces nothing (a backend
+  may re-queue it all the same: the image is the same).  A continue that leaves every
+  tile done ends the job at once.
 * ``fail`` records an error; the tile is re-queued, or after ``max_attempts``
   attempts the job fails with the reason.
 * ``release`` gives a lease back without counting the attempt (clean shutdown);
@@ -209,6 +215,7 @@ class TileDone:
     data: dict | None = None
     state: bytes | None = None
     more: bool = False
+    settled: float | None = None  # without `more`: the loosest target a continue would change it at (None: any)
 
 
 def in_batch(batch_id: str, jobs: list[tuple[str, NewJob]]) -> list[tuple[str, NewJob]]:
@@ -482,7 +489,7 @@ class QueueBackend(ABC):
         out = []
         for it in map(as_done, items):
             out.append(self.complete(it.lease_id, it.result, rays=it.rays, samples=it.samples, data=it.data,
-                                     state=it.state, more=it.more))
+                                     state=it.state, more=it.more, settled=it.settled))
         return out
 
     def heartbeat_many(self, lease_ids: list[str], lease_seconds: float) -> list[bool]:
@@ -493,14 +500,15 @@ class QueueBackend(ABC):
 
     @abstractmethod
     def complete(self, lease_id: str, result: bytes, *, rays: int, samples: int, data: dict | None = None,
-                 state: bytes | None = None, more: bool = False) -> Completion: ...
+                 state: bytes | None = None, more: bool = False, settled: float | None = None) -> Completion: ...
 
     @abstractmethod
     def continue_job(self, job_id: str, scene_json: str, meta: dict, limits: dict[str, int] | None = None,
-                     max_samples: int | None = None) -> JobRecord | None:
+                     max_samples: int | None = None, target: float | None = None) -> JobRecord | None:
         """Refine a done job further: store its new scene (revision + 1), `meta` and (given) its new `max_samples`,
-        and re-queue every tile for its next pass from its stored state; return the record, or None when the job
-        is not a done job of passes.  Raises QueueFull as create_job does."""
+        and re-queue every tile for its next pass from its stored state, but (given `target`, the new target_error
+        of a continue whose max_spp stays) those settled at it ("Passes" above); return the record, or None when
+        the job is not a done job of passes.  Raises QueueFull as create_job does."""
 
     @abstractmethod
     def tile_state(self, job_id: str, index: int) -> bytes | None:

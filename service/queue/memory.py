@@ -18,7 +18,7 @@ from .base import (SILENCE_SHARE, Completion, Event, JobRecord, Lease, NewJob, Q
 
 class _Tile:
     __slots__ = ("job_id", "idx", "x0", "y0", "x1", "y1", "state", "priority", "job_seq", "lease_id",
-                 "lease_owner", "lease_expires", "attempts", "error", "result", "pass_no", "tile_state")
+                 "lease_owner", "lease_expires", "attempts", "error", "result", "pass_no", "tile_state", "settled")
 
     def __init__(self, job_id, d, priority, job_seq):
         self.job_id, self.idx = job_id, d["index"]
@@ -27,6 +27,7 @@ class _Tile:
         self.lease_id = self.lease_owner = self.lease_expires = None
         self.attempts, self.error, self.result = 0, None, None
         self.pass_no, self.tile_state = 0, None  # the pass it is queued (leased) for; the state its last stored
+        self.settled = None  # what its last pass said it is settled at (base.py, "Passes")
 
     def clear_lease(self):
         self.lease_id = self.lease_owner = self.lease_expires = None
@@ -234,7 +235,7 @@ class MemoryQueue(QueueBackend):
             x.lease_expires = t + lease_seconds
             return True
 
-    def complete(self, lease_id, result, *, rays, samples, data=None, state=None, more=False):
+    def complete(self, lease_id, result, *, rays, samples, data=None, state=None, more=False, settled=None):
         t = now()
         with self._lock:
             x = self._held(lease_id)
@@ -246,6 +247,7 @@ class MemoryQueue(QueueBackend):
             x.result, x.error = bytes(result), None
             if state is not None:
                 x.tile_state = bytes(state)
+            x.settled = None if more else settled
             x.clear_lease()
             job.rays += rays
             job.samples += samples
@@ -275,7 +277,7 @@ class MemoryQueue(QueueBackend):
                 self._finish(job.id, "done", None, t)
             return Completion(True, finished)
 
-    def continue_job(self, job_id, scene_json, meta, limits=None, max_samples=None):
+    def continue_job(self, job_id, scene_json, meta, limits=None, max_samples=None, target=None):
         t = now()
         with self._lock:
             job = self._jobs.get(job_id)
@@ -294,9 +296,14 @@ class MemoryQueue(QueueBackend):
             job.status, job.finished_at, job.error = "running", None, None
             job.tiles_done, job.stop_pass, job.limit_from = 0, None, t
             for x in self._tiles[job_id]:
+                if target is not None and x.settled is not None and x.settled <= target:
+                    job.tiles_done += 1  # settled at the new target: its pass would trace nothing
+                    continue
                 x.state, x.pass_no, x.attempts = "queued", x.pass_no + 1, 0
                 x.clear_lease()
             self._event(job_id, "state", running_event(job.revision), t)
+            if job.tiles_done >= job.tiles_total:
+                self._finish(job_id, "done", None, t)
             return copy.deepcopy(job)
 
     def tile_state(self, job_id, index):

@@ -990,7 +990,8 @@ class RedisQueue(QueueBackend):
                           b"" if it.state is None else bytes(it.state))
 
     def complete(self, lease_id: str, result: bytes, *, rays: int, samples: int, data: dict | None = None,
-                 state: bytes | None = None, more: bool = False) -> Completion:
+                 state: bytes | None = None, more: bool = False, settled: float | None = None) -> Completion:
+        # (`settled` is not kept: a continue re-queues every tile on Redis, base.py "Passes")
         ok, finished = self._complete(args=self._complete_args(TileDone(lease_id, result, rays, samples, data, state,
                                                                         more)))
         return Completion(bool(ok), bool(finished))
@@ -1001,7 +1002,8 @@ class RedisQueue(QueueBackend):
             self._complete(args=self._complete_args(it), client=pipe)
         return [Completion(bool(ok), bool(finished)) for ok, finished in pipe.execute()]
 
-    def continue_job(self, job_id, scene_json, meta, limits=None, max_samples=None):
+    def continue_job(self, job_id, scene_json, meta, limits=None, max_samples=None, target=None):
+        # every tile is re-queued, settled or not (`target` unused): the image is the same (base.py, "Passes")
         limits = limits or {}
         res = self._continue(args=self._args(job_id, scene_json, json.dumps(meta), int(limits.get("max_queued_jobs", 0)),
                                              "" if max_samples is None else int(max_samples)))

@@ -142,7 +142,8 @@ SCHEMA += HEARD_TABLE + ";\n"
 # Columns added since the first stores: an older store gets them (with their defaults) when it is opened.
 MIGRATIONS = (("jobs", "revision", "INTEGER NOT NULL DEFAULT 0"), ("jobs", "passes", "INTEGER NOT NULL DEFAULT 0"),
               ("jobs", "stop_pass", "INTEGER"), ("jobs", "limit_from", "REAL"),
-              ("tiles", "pass", "INTEGER NOT NULL DEFAULT 0"), ("jobs", "max_samples", "INTEGER NOT NULL DEFAULT 0"))
+              ("tiles", "pass", "INTEGER NOT NULL DEFAULT 0"), ("jobs", "max_samples", "INTEGER NOT NULL DEFAULT 0"),
+              ("tiles", "settled", "REAL"))
 INDEXES = """
 DROP INDEX IF EXISTS tiles_pick;
 CREATE INDEX IF NOT EXISTS tiles_next ON tiles(priority DESC, job_seq, pass, idx) WHERE state IN ('queued', 'leased');
@@ -617,9 +618,9 @@ class SQLiteQueue(QueueBackend):
                                (t + lease_seconds, i)).rowcount == 1 for i in lease_ids]
 
     def complete(self, lease_id: str, result: bytes, *, rays: int, samples: int, data: dict | None = None,
-                 state: bytes | None = None, more: bool = False) -> Completion:
+                 state: bytes | None = None, more: bool = False, settled: float | None = None) -> Completion:
         with self._tx(durable=False) as db:
-            return self._complete_in(db, TileDone(lease_id, result, rays, samples, data, state, more), now())
+            return self._complete_in(db, TileDone(lease_id, result, rays, samples, data, state, more, settled), now())
 
     def complete_many(self, items: list) -> list[Completion]:
         t = now()
@@ -658,8 +659,9 @@ class SQLiteQueue(QueueBackend):
         if again:  # its next pass: a new lease from the queue, with fresh attempts
             db.execute("UPDATE tiles SET state = 'queued', pass = pass + 1, attempts = 0 WHERE job_id = ? AND idx = ?",
                        (job_id, idx))
-        else:
-            db.execute("UPDATE tiles SET state = 'done' WHERE job_id = ? AND idx = ?", (job_id, idx))
+        else:  # (settled: what a continue leaves it done at; a tile a time limit ends wanted more, and says None)
+            db.execute("UPDATE tiles SET state = 'done', settled = ? WHERE job_id = ? AND idx = ?",
+                       (None if it.more else it.settled, job_id, idx))
         done, total = db.execute(
             "UPDATE jobs SET tiles_done = tiles_done + ? WHERE id = ? RETURNING tiles_done, tiles_total",
             (dropped + (not again), job_id)).fetchone()
@@ -672,7 +674,7 @@ class SQLiteQueue(QueueBackend):
             self._finish_job(db, job_id, "done", None, t)
         return Completion(True, finished)
 
-    def continue_job(self, job_id, scene_json, meta, limits=None, max_samples=None):
+    def continue_job(self, job_id, scene_json, meta, limits=None, max_samples=None, target=None):
         t = now()
         with self._tx() as db:
             row = db.execute("SELECT status, meta, width, height FROM jobs WHERE id = ?", (job_id,)).fetchone()
@@ -685,9 +687,14 @@ class SQLiteQueue(QueueBackend):
                 "tiles_done = 0, stop_pass = NULL, limit_from = ?, scene_json = '', max_samples = COALESCE(?, max_samples) "
                 "WHERE id = ? RETURNING revision",
                 (json.dumps(meta), t, max_samples, job_id)).fetchone()
-            db.execute("UPDATE tiles SET state = 'queued', pass = pass + 1, attempts = 0, lease_id = NULL, "
-                       "lease_owner = NULL, lease_expires = NULL WHERE job_id = ?", (job_id,))
+            settled = "" if target is None else " AND (settled IS NULL OR settled > ?)"  # the others stay done
+            queued = db.execute("UPDATE tiles SET state = 'queued', pass = pass + 1, attempts = 0, lease_id = NULL, "
+                                "lease_owner = NULL, lease_expires = NULL WHERE job_id = ?" + settled,
+                                (job_id,) if target is None else (job_id, float(target))).rowcount
+            db.execute("UPDATE jobs SET tiles_done = tiles_total - ? WHERE id = ?", (queued, job_id))
             self._event(db, job_id, "state", running_event(rev), t)
+            if not queued:  # every tile settled at the new target: done as it is
+                self._finish_job(db, job_id, "done", None, t)
         return self.get_job(job_id)
 
     def tile_state(self, job_id: str, index: int) -> bytes | None:

@@ -6,7 +6,8 @@ import pytest
 from renderer.adaptive import sample_uniform
 from renderer.progressive import (HALF_SCALE, ONE_SCALE, TEX_SCALE, PixelState, accumulate, display_luminance, display_srgb,
                                   estimate_rows, first_pass, max_rounds, one_sample_errors, pack_state, refine_round,
-                                  refining, sample_progressive, tile_pass, tile_pixels, tile_view, unpack_state)
+                                  next_samples, refining, sample_progressive, tile_pass, tile_pixels, tile_view,
+                                  unpack_state)
 from renderer.tiles import Tile
 from renderer.scene import SceneError, parse_scene
 
@@ -402,6 +403,38 @@ def test_continuing_to_a_tighter_target_equals_the_one_shot_render_at_it():
     assert np.array_equal(tight[0].reshape(-1, 3), whole[0].astype(np.float32))
     assert np.array_equal(tight[1].ravel(), whole[1]) and np.array_equal(tight[2].ravel(), whole[4])
     assert (tight[1] >= loose[1]).all() and (tight[1] > loose[1]).any()
+
+
+def test_a_state_settled_at_a_target_is_left_as_it_is_there_and_changed_just_below():
+    # what a continued job leaves done (service/queue/base.py, "Passes"): at settled_at's target or looser nothing
+    # is traced and the tile shows the same (capped pixels too); just below it the tile changes
+    from renderer.progressive import settled_at
+
+    loose, cap = 0.03, 8
+    cs = _cs(target_error=loose, max_spp=cap)
+    tiles = _tiles(cs)
+    states, _ = tile_pass(cs, tiles, [None] * len(tiles))  # pass 0: a tile done here awaits a top-up of nothing
+    for _ in range(12):
+        if not any(next_samples(st, loose, cap, 1) for st in states):
+            break
+        states, _ = tile_pass(cs, tiles, states)
+    levels = [settled_at(st, loose, cap) for st in states]
+    assert all(0 <= v <= loose for v in levels) and len({round(v, 6) for v in levels}) > 1
+    changed_below = 0
+    for tile, st, v in zip(tiles, states, levels):
+        view = tile_view(st, tile, loose, cap)
+        for t in (v, v * 0.999):
+            if t <= 0:
+                continue
+            (new,), _ = tile_pass(_cs(target_error=t, max_spp=cap), [tile], [st])
+            after = tile_view(new, tile, t, cap)
+            same = int(new.n.sum()) == int(st.n.sum()) and np.array_equal(after["capped"], view["capped"])
+            if t == v:
+                assert same and np.array_equal(after["rgb"], view["rgb"]), (tile, v)
+            else:
+                assert not same, (tile, v)
+                changed_below += 1
+    assert changed_below
 
 
 def test_the_state_round_trips_through_its_stored_bytes():
