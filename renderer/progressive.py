@@ -29,6 +29,20 @@ a bright one ignored, and an edge between two colours of equal luminance counts 
   nets follows it; a sample variance, which treats the samples as independent, does not (it
   overstated the error several times over on the seed scenes).  ``HALF_SCALE`` is measured: the median ratio
   of actual to estimated error over the seed scenes (``python -m bench calibration``).
+  A half-buffer estimate that follows another (the pixel had two samples or more before its latest
+  doubling) is at least the previous one times ``(n_prev / n) ** AGREE_RATE``: two consecutive rounds must
+  agree before a pixel stops.  The difference of two nets is one number per channel, so at a few samples
+  it comes out far below the error now and then by chance (the two halves of a glossy or translucent
+  lobe's samples agreeing by luck), and a pixel that stops on such a draw keeps an error several times its
+  estimate: on the translucency scene the pixels that stopped at 4 and 8 samples did, at two and three
+  times the ratio that the same estimate has at a fixed sample count.  A stratified estimator's error
+  falls as ``n ** -0.75`` across an edge and up to ``n ** -1.5`` on a smooth integrand, so an estimate
+  that falls faster than that since the last round is taken for a lucky draw, and one that falls as the
+  error does is not held up; ``AGREE_RATE`` is measured between those (``python -m bench calibration``:
+  faster, and the translucent pixels stop early again; slower, and the smooth pixels of `demo` refine
+  past their target).  The first half-buffer estimate has no previous one to agree with: the one-sample
+  estimate measures the neighbourhood's contrast, which the pixel's own samples resolve, and would hold
+  up converged edges.
 * With one sample it is the spread of the pixel's first sample about the midpoints of its four pairs
   of opposite neighbours (a second difference: a linear gradient across the neighbourhood is not
   error), scaled by ``ONE_SCALE``.
@@ -73,6 +87,7 @@ from .sobol import DimPair, film_2d_np, sample_2d_np
 # bench/RESULTS.md).
 HALF_SCALE = 0.7  # half-buffer difference -> expected display error
 ONE_SCALE = 0.62  # one-sample neighbourhood spread -> expected display error
+AGREE_RATE = 1.1  # a refined pixel's estimate falls at most as (n_prev / n) ** AGREE_RATE from one round to the next
 TEX_SCALE = 0.5  # one-sample texture spread -> expected display error
 WAVEFRONT = 1 << 18  # most camera samples traced in one call of the integrator
 LUMA = np.array([0.2126, 0.7152, 0.0722])
@@ -103,7 +118,8 @@ class PixelState(NamedTuple):
     n : (P,) int64 samples taken: points 0 .. n-1 of the pixel's sequences
     n_half : (P,) int64 samples in `half` (0 while n is 1)
     one : (P,) float64 the one-sample error estimate from the first pass (the estimate while n is 1)
-    err : (P,) float64 the current error estimate of the displayed pixel (module docstring)
+    err : (P,) float64 the current error estimate of the displayed pixel (module docstring), at 32 bits; it is
+        floored by the previous round's, so it is state of its own
     near : (P,) float64 the largest one-sample estimate among the pixel's eight neighbours: while it is above
         the target the pixel takes two samples at least (the dilation; kept so that a job continued to a
         tighter target dilates as a render at it does)
@@ -220,10 +236,14 @@ def accumulate(r, idx, L, h, total, half, scratch):
 
 @njit(cache=True, nogil=True)
 def estimate_rows(rows, n, n_half, total, half, one, scale, err):
-    """err[p] = the display error estimate of pixel p for p in `rows` (see the module docstring).
+    """err[p] = the display error estimate of pixel p for p in `rows` (see the module docstring), rounded to
+    float32 (the stored state holds it so: pack_state).
 
     n, n_half : (P,) int64; total, half : (P, 3) float64 sums of all and of the first n_half samples;
-    one : (P,) the one-sample estimates (used while n < 2); scale : HALF_SCALE.
+    one : (P,) the one-sample estimates (used while n < 2); scale : HALF_SCALE.  err : (P,) on entry the
+    pixel's previous estimate, made at n_half samples (0 where there is none to agree with: a uniform film, the
+    first pass's top-up), which floors the new one at ``err * (n_half / n) ** AGREE_RATE`` where n_half >= 2 (a
+    previous half-buffer estimate; the one-sample estimate does not floor it).
     """
     for i in range(rows.shape[0]):
         p = rows[i]
@@ -236,7 +256,10 @@ def estimate_rows(rows, n, n_half, total, half, one, scale, err):
         for c in range(3):
             d = abs(_display(total[p, c] / b) - _display(half[p, c] / a))
             worst = max(worst, d)
-        err[p] = scale * worst * math.sqrt(a / (b - a))
+        e = scale * worst * math.sqrt(a / (b - a))
+        if a >= 2:
+            e = max(e, err[p] * (a / b) ** AGREE_RATE)
+        err[p] = np.float64(np.float32(e))
 
 
 def half_buffer_errors(total: np.ndarray, half: np.ndarray, n: np.ndarray, n_half: int) -> np.ndarray:
@@ -447,6 +470,7 @@ def first_topup(cs: CompiledScene, st: PixelState, target: float, max_spp: int,
     rows = np.flatnonzero(upto > 1)
     if len(rows):
         _add_samples(cs, st, rows, upto[rows], stats, should_abort)
+        st.err[rows] = 0.0  # no previous estimate to agree with (the module docstring says why)
         estimate_rows(rows, st.n, st.n_half, st.total, st.half, st.one, HALF_SCALE, st.err)
     return st, stats
 
@@ -637,11 +661,12 @@ def tile_view(st: PixelState, tile, target: float, max_spp: int) -> dict:
 
 _STATE_MAGIC = b"TPS2"
 # The stored form of each field.  Sums, estimates and depth are held at 32 bits (every pass rounds them:
-# _round_stored), so they are stored so without loss; sample counts fit 16 bits (LIMITS["max_spp"]).  `err`
-# is not stored: it is a function of the rest (estimate_rows), recomputed when the state is read.  `half` is
-# stored for the pixels whose half-buffer holds samples (n_half > 0) only: zero elsewhere, and most pixels
-# of a loose target hold one sample.
-_STATE_TYPES = {"total": "<f4", "half": "<f4", "n": "<u2", "n_half": "<u2", "one": "<f4", "near": "<f4",
+# _round_stored), so they are stored so without loss; sample counts fit 16 bits (LIMITS["max_spp"]).  `half`
+# and `err` are stored for the pixels whose half-buffer holds samples (n_half > 0) only: most pixels of a loose
+# target hold one sample, and there `half` is zero and `err` the one-sample estimate.  (`err` depends on the
+# pixel's previous rounds, not only on the sums; a state stored before it was kept has it recomputed from the
+# sums, with no previous estimate to agree with.)
+_STATE_TYPES = {"total": "<f4", "half": "<f4", "n": "<u2", "n_half": "<u2", "one": "<f4", "err": "<f4", "near": "<f4",
                 "albedo": "<f4", "normal": "<f4", "depth": "<f4", "obj": "<i4", "hot": "u1"}
 # states stored by the previous format, read so that a job accepted before an upgrade can still be continued
 _STATE_MAGIC_V1 = b"TPS1"
@@ -650,8 +675,7 @@ _STATE_TYPES_V1 = {"total": "<f8", "half": "<f8", "n": "<u2", "n_half": "<u2", "
 
 
 def pack_state(st: PixelState) -> bytes:
-    """Return the stored bytes of a state (every field but `pix`, which the tile it belongs to gives, and
-    `err`, which the rest gives)."""
+    """Return the stored bytes of a state (every field but `pix`, which the tile it belongs to gives)."""
     import json
     import struct
 
@@ -660,7 +684,7 @@ def pack_state(st: PixelState) -> bytes:
         a = getattr(st, name)
         if a is None:
             continue
-        if name == "half":
+        if name in ("half", "err"):
             a = a[st.n_half > 0]
         a = np.ascontiguousarray(a, dtype=dtype)
         fields.append([name, list(a.shape)])
@@ -695,6 +719,12 @@ def unpack_state(blob: bytes, pix: np.ndarray) -> PixelState:
         half = np.zeros((P, 3))
         half[got["n_half"] > 0] = got["half"]
         got["half"] = half
-        got["err"] = got["one"].copy()
-        estimate_rows(np.arange(P), got["n"], got["n_half"], got["total"], half, got["one"], HALF_SCALE, got["err"])
+        err = got["one"].copy()
+        if "err" in got:
+            err[got["n_half"] > 0] = got["err"]
+        else:  # stored before `err` was: recomputed, with no previous estimate
+            refined = np.flatnonzero(got["n_half"] > 0)
+            err[refined] = 0.0
+            estimate_rows(refined, got["n"], got["n_half"], got["total"], half, got["one"], HALF_SCALE, err)
+        got["err"] = err
     return PixelState(pix=np.asarray(pix, np.int64), **got)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from renderer.adaptive import sample_uniform
-from renderer.progressive import (HALF_SCALE, ONE_SCALE, TEX_SCALE, PixelState, accumulate, display_luminance, display_srgb,
+from renderer.progressive import (AGREE_RATE, HALF_SCALE, ONE_SCALE, TEX_SCALE, PixelState, accumulate, display_luminance, display_srgb,
                                   estimate_rows, first_pass, max_rounds, one_sample_errors, pack_state, refine_round,
                                   next_samples, refining, sample_progressive, tile_pass, tile_pixels, tile_view,
                                   unpack_state)
@@ -185,7 +185,7 @@ def _disc_estimates(n, pixels=4096, seed=5):
     true_value = 0.05 + np.pi * r * r * (a + b * (cx - 0.5) + c * (cy - 0.5))  # a linear function: its centre value
     vals = np.repeat(f[..., None], 3, axis=2)  # a grey integrand
     total, half = vals.sum(axis=1), vals[:, :n // 2].sum(axis=1)
-    err = np.empty(pixels)
+    err = np.zeros(pixels)  # no previous estimate: the half-buffer alone
     estimate_rows(np.arange(pixels), np.full(pixels, n), np.full(pixels, n // 2), total, half, np.zeros(pixels),
                   HALF_SCALE, err)
     stderr = np.sqrt(display_srgb(f).var(axis=1, ddof=1) / n)  # what a variance-based estimate would say
@@ -218,8 +218,61 @@ def test_the_estimate_kernel_updates_only_its_rows_and_uses_the_one_sample_estim
     with np.errstate(divide="ignore", invalid="ignore"):
         d = np.abs(display_srgb(total / n[:, None]) - display_srgb(half / n_half[:, None])).max(axis=1)
         want = np.where(n >= 2, HALF_SCALE * d * np.sqrt(n_half / (n - n_half)), one)
-    np.testing.assert_allclose(err[rows], want[rows], rtol=1e-12)
+    np.testing.assert_allclose(err[rows], want[rows], rtol=1e-7)  # rounded to float32, as it is stored
     assert (np.delete(err, rows) == -1.0).all()
+
+
+def test_a_half_buffer_estimate_after_another_is_floored_by_it_and_the_first_is_not():
+    rng = np.random.default_rng(17)
+    P = 200
+    n_half = rng.choice([1, 2, 4, 8, 16], P)
+    n = 2 * n_half
+    total = rng.random((P, 3)) * n[:, None]
+    half = total * (n_half / n)[:, None] * (1 + rng.normal(0, 1e-3, (P, 1)))  # halves that nearly agree
+    prior = rng.uniform(0.0, 0.2, P)
+    alone, err = np.zeros(P), prior.copy()
+    estimate_rows(np.arange(P), n, n_half, total, half, np.zeros(P), HALF_SCALE, alone)
+    estimate_rows(np.arange(P), n, n_half, total, half, np.zeros(P), HALF_SCALE, err)
+    floor = prior * (n_half / n) ** AGREE_RATE
+    want = np.where(n_half >= 2, np.maximum(alone, floor), alone)
+    np.testing.assert_allclose(err, want, rtol=1e-7)
+    assert (err[n_half >= 2] > alone[n_half >= 2]).mean() > 0.9  # the near agreement alone would have stopped them
+    assert np.array_equal(err, err.astype(np.float32))
+
+
+def _stopped(target, floored, pixels=4000, seed=11, max_spp=64):
+    # (median actual / estimated display error, mean samples) of pixels refined by doubling until their estimate
+    # meets `target`, from 4 samples (a first half-buffer estimate, nothing to agree with), as rounds refine them.
+    # The samples are independent (a glossy lobe's: no stratification to speed them up) and skewed, so the
+    # halves agree by chance now and then; without the previous estimate every round starts afresh.
+    rng = np.random.default_rng(seed)
+    mu = rng.uniform(0.05, 0.4, pixels)
+    L = np.repeat((rng.gamma(1.5, 1.0, (pixels, max_spp)) * (mu / 1.5)[:, None])[..., None], 3, axis=2)
+    cum = np.cumsum(L, axis=1)
+    n, n_half, err = np.full(pixels, 4), np.full(pixels, 2), np.zeros(pixels)
+    rows = np.arange(pixels)
+    while len(rows):
+        if not floored:
+            err[rows] = 0.0
+        estimate_rows(rows, n, n_half, cum[np.arange(pixels), n - 1], cum[np.arange(pixels), n_half - 1],
+                      np.zeros(pixels), HALF_SCALE, err)
+        rows = np.flatnonzero((err > target) & (n < max_spp))
+        n_half[rows] = n[rows]
+        n[rows] *= 2
+    actual = np.abs(display_srgb(cum[np.arange(pixels), n - 1, 0] / n) - display_srgb(mu))
+    return float(np.median(actual / err)), float(n.mean())
+
+
+@pytest.mark.parametrize("target", [0.04, 0.02, 0.01])
+def test_a_pixel_does_not_stop_on_halves_that_agree_by_chance(target):
+    # at a fixed sample count the estimate of these samples has a median ratio near 1.45 (HALF_SCALE is set for
+    # stratified ones); a pixel that stops on it must not keep an error several times that
+    fixed = _stopped(1e9, True)[0]  # 4 samples each, no stopping decision
+    floored, spp = _stopped(target, True)
+    alone, spp_alone = _stopped(target, False)
+    assert alone > 1.8 * fixed  # the test can tell: stopping on one difference keeps the lucky pixels
+    assert floored < 1.3 * fixed, (floored, fixed)
+    assert spp > spp_alone
 
 
 def test_the_one_sample_estimate_ignores_a_gradient_and_sees_noise():
@@ -473,6 +526,23 @@ def test_a_stored_state_is_compact_and_the_previous_format_still_reads():
     back = unpack_state(v1, tile_pixels(cs.width, tile))
     for k in old:
         assert np.array_equal(getattr(back, k), getattr(st, k)), k
+    # a state stored before the estimate was kept (no `err` field): it reads, the estimate recomputed from the
+    # sums with no previous one to agree with, and continues
+    head_len = struct.unpack_from("<I", pack_state(st), 4)[0]
+    fields = json.loads(pack_state(st)[8:8 + head_len])
+    kept = [(k, shape) for k, shape in fields if k != "err"]
+    from renderer.progressive import _STATE_TYPES
+    parts = [np.ascontiguousarray(getattr(st, k)[st.n_half > 0] if k == "half" else getattr(st, k),
+                                  _STATE_TYPES[k]).tobytes() for k, _ in kept]
+    head = json.dumps(kept, separators=(",", ":")).encode()
+    back = unpack_state(b"".join([b"TPS2", struct.pack("<I", len(head)), head, *parts]), tile_pixels(cs.width, tile))
+    alone = st.one.copy()
+    refined = np.flatnonzero(st.n_half > 0)
+    alone[refined] = 0.0
+    estimate_rows(refined, st.n, st.n_half, st.total, st.half, st.one, HALF_SCALE, alone)
+    assert np.array_equal(back.err, alone) and np.array_equal(back.total, st.total)
+    (more,), _ = tile_pass(cs, [tile], [back])
+    assert (more.n >= st.n).all()
 
 
 
