@@ -11,7 +11,7 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Sequence
 
 if __name__ == "__main__":  # before numpy: `python -m renderer.cli` is a process of its own
     from renderer.runtime import one_blas_thread
@@ -20,10 +20,14 @@ if __name__ == "__main__":  # before numpy: `python -m renderer.cli` is a proces
 
 import numpy as np  # noqa: E402
 
+from . import eta
 from .assets import AssetError, AssetResolver
 from .imageio import ImageError
 from .outputs import RAW_MARK, write_outputs
 from .stats import ray_count
+
+if TYPE_CHECKING:
+    from .tiles import Tile, TileResult
 
 SCENES_DIR = Path(__file__).resolve().parent.parent / "scenes"
 
@@ -176,14 +180,74 @@ def blame_flags(problems: list[str], given: dict[str, Any]) -> list[str]:
 
 
 class Progress:
-    """A one-line progress bar on stderr: tiles done, rays/s, ETA (silent when not a TTY unless forced)."""
+    """A one-line progress bar on stderr: tiles done, rays/s and, once there is one, the estimate of the time left
+    (silent when not a TTY unless forced).
 
-    def __init__(self, total: int, enabled: bool | None = None, label: str = ""):
-        self.total = total
+    The estimate is renderer/eta.py's, the one the API and the browser show: `batch` is given what each batch of
+    the render measured (``render(on_batch=...)``), and the words are ``renderer.eta.words``'.  Before the estimator
+    has measured enough (two batches, a twentieth of the pixels) the line shows no ETA rather than a guess.
+
+    A render's tile, progressive or not, is rendered to its final quality within its batch, so the tile-job
+    estimator fits: seconds per pixel measured over the finished batches, times the pixels left.  Each batch holds
+    every n-th tile (renderer.render.plan_batches), so its cost averages over the image; where the cost per pixel
+    varies much from place to place (a progressive render refining a glass sphere far more than the sky) and the
+    finished batches have not sampled the image evenly (the stride follows the rows), the tiles left are costed by
+    their finished neighbours (each tile's share of its batch's seconds by its rays: ``layout`` of
+    renderer.eta.tile_job, as the API does), and a spread between batches widens the range rather than moving the
+    estimate.
+    """
+
+    #: the estimate is made again at most this often (seconds) once it has settled: its cost grows with the
+    #: tiles measured, and a large image has thousands; in between it is counted down with the clock
+    ESTIMATE_EVERY = 0.5
+    #: ... or at once when the batches measured have grown by this factor since (early on, each batch counts)
+    ESTIMATE_GROWTH = 1.25
+
+    def __init__(self, tiles: Sequence[Tile], enabled: bool | None = None, label: str = ""):
+        self.total = len(tiles)
+        self.pixels = sum(t.width * t.height for t in tiles)
         self.t0 = time.perf_counter()
         self.rays = 0
         self.label = label
         self.enabled = sys.stderr.isatty() if enabled is None else enabled
+        self.batches: list[eta.Batch] = []
+        self.done_pixels = 0
+        self.done_tiles = 0
+        # the tiles left (centre x, y, pixels) by (x0, y0), and the finished ones (centre x, y, pixels, seconds)
+        self.todo = {(t.x0, t.y0): ((t.x0 + t.x1) / 2, (t.y0 + t.y1) / 2, t.width * t.height) for t in tiles}
+        self.finished: list[tuple[float, float, float, float]] = []
+        # the last estimate: (when it was made on time.monotonic()'s clock, batches it was made from, it)
+        self.estimate: tuple[float, int, eta.Estimate] | None = None
+        self.width = 0  # of the line last written (a shorter one is padded over it)
+
+    def batch(self, record: eta.Batch, results: Sequence[TileResult] = ()) -> None:
+        """Take one finished batch's measurements: a renderer.eta.Batch and its tiles, as ``render(on_batch=...)``
+        reports them."""
+        self.batches.append(record)
+        self.done_pixels += record.pixels
+        self.done_tiles += record.tiles
+        rays = [ray_count(r.stats) for r in results]
+        for r, n in zip(results, rays):
+            cx, cy, px = self.todo.pop((r.tile.x0, r.tile.y0), (0.0, 0.0, 0))
+            share = n / sum(rays) if sum(rays) > 0 else px / max(record.pixels, 1)
+            self.finished.append((cx, cy, px, record.seconds * share))
+        now = time.monotonic()
+        last = self.estimate
+        if (last is not None and self.done_pixels < self.pixels and now - last[0] < self.ESTIMATE_EVERY
+                and len(self.batches) < self.ESTIMATE_GROWTH * last[1]):
+            return
+        layout = (self.finished, list(self.todo.values())) if results else None
+        est = eta.tile_job(self.batches, self.pixels, self.done_pixels, now, tiles_left=self.total - self.done_tiles,
+                           layout=layout)
+        self.estimate = (now, len(self.batches), est) if est is not None else None
+
+    def words(self) -> str:
+        """The estimate as renderer.eta.words puts it ("ETA 12 s", "ETA 8 s-20 s"); "" while there is none, and
+        once every pixel is measured (the last batch's tiles are still being counted: "ETA 0.0 s" says nothing)."""
+        if self.estimate is None or self.done_pixels >= self.pixels:
+            return ""
+        made, _, est = self.estimate
+        return eta.words(est.shifted(time.monotonic() - made).public())
 
     def update(self, result, done: int, total: int) -> None:
         stats = result.stats
@@ -192,11 +256,14 @@ class Progress:
             return
         el = time.perf_counter() - self.t0
         rate = self.rays / el if el > 0 else 0.0
-        eta = el / done * (total - done) if done else 0.0
         width = 28
         fill = int(width * done / total)
         bar = "#" * fill + "-" * (width - fill)
-        sys.stderr.write(f"\r{self.label}[{bar}] {done}/{total} tiles  {rate / 1e6:5.2f} Mrays/s  ETA {eta:5.1f}s ")
+        # the last line says how long it took: with nothing left, an estimate would only say zero
+        tail = f"done in {eta.duration(el)}" if done == total else self.words()
+        line = f"{self.label}[{bar}] {done}/{total} tiles  {rate / 1e6:5.2f} Mrays/s  {tail}"
+        sys.stderr.write(f"\r{line.ljust(self.width)} ")
+        self.width = len(line)
         sys.stderr.flush()
         if done == total:
             sys.stderr.write("\n")
@@ -384,7 +451,7 @@ def render_scene_file(args: argparse.Namespace, scene_path: str, plan: dict[str,
     resolver = AssetResolver(base_dir=Path(scene_path).resolve().parent)
     compiled = get_compiled(scene, resolver)
     label = f"{Path(scene_path).stem:13s} " if batch else ""
-    progress = Progress(len(split_tiles(compiled.width, compiled.height, args.tile_size)),
+    progress = Progress(split_tiles(compiled.width, compiled.height, args.tile_size),
                         enabled=None if not args.progress else True, label=label)
     name = Path(scene_path).stem
     if viewer is not None:
@@ -398,7 +465,7 @@ def render_scene_file(args: argparse.Namespace, scene_path: str, plan: dict[str,
             viewer.update_image(name, result.tile.x0, result.tile.y0, tev_planes(result))
     t0 = time.perf_counter()
     film = render(scene, resolver, tile_size=args.tile_size, workers=args.workers, progress=on_tile,
-                  aovs=bool(args.aovs or args.denoise))
+                  aovs=bool(args.aovs or args.denoise), on_batch=progress.batch)
     denoised = None
     if args.denoise:
         from .outputs import denoise
@@ -465,9 +532,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
             compiled = get_compiled(scene, resolver)
             from .tiles import split_tiles
 
-            progress = Progress(len(split_tiles(compiled.width, compiled.height, 64)), label=f"{name:13s}")
+            progress = Progress(split_tiles(compiled.width, compiled.height, 64), label=f"{name:13s}")
             t0 = time.perf_counter()
-            film = render(scene, resolver, tile_size=64, workers=args.workers, progress=progress.update)
+            film = render(scene, resolver, tile_size=64, workers=args.workers, progress=progress.update,
+                          on_batch=progress.batch)
             elapsed = time.perf_counter() - t0
             files = write_outputs(film, compiled.max_samples_per_pixel, str(out / f"{name}.ppm"),
                                   str(out / f"{name}ss.ppm"), None, str(out / f"{name}ss-palette.png"),

@@ -17,14 +17,18 @@ each pixel's samples are summed in a fixed order.
 
 from __future__ import annotations
 
+import os
 import time
 from collections import Counter
 from typing import Callable, Sequence
+
+import numpy as np
 
 from .adaptive import needs_tracing
 from .assets import AssetResolver
 from .compile import CompiledScene, get_compiled
 from .errors import RenderAborted
+from .eta import Batch
 from .film import Film
 from .scene import Scene
 from .stats import RAY_KINDS, first_pass_samples
@@ -69,11 +73,17 @@ def render(
     progress: Callable[[TileResult, int, int], None] | None = None,
     batch_samples: int = WAVEFRONT_SAMPLES,
     aovs: bool = False,
+    on_batch: Callable[[Batch, list[TileResult]], None] | None = None,
 ) -> Film:
     """Return the Film of the whole scene, rendered in batches of tiles by `workers` processes.
 
     `progress(result, tiles_done, tiles_total)` is called after every tile (in bursts: a batch's
-    tiles finish together).  `batch_samples` is the size of one wavefront in camera samples.
+    tiles finish together).  `on_batch(batch, results)` is called once per batch, before `progress` for
+    its tiles, with what renderer/eta.py estimates a render's remaining time from: a
+    :class:`renderer.eta.Batch` (the seconds its render took in the process that rendered it, when it
+    ended on ``time.monotonic()``'s clock, its pixels and camera samples, that process's pid) and the
+    batch's tiles.
+    `batch_samples` is the size of one wavefront in camera samples.
     `aovs` also fills ``film.aovs`` with first-hit AOVs (any sampling mode).  With several workers,
     this process renders too, and the worker processes it starts are kept for later renders
     (renderer/workers.py: they end with the process, after two idle minutes, or at
@@ -87,8 +97,12 @@ def render(
     t0 = time.perf_counter()
     done = 0
 
-    def add(results: list[TileResult]) -> None:
+    first = first_pass_samples(scene.sampling)
+
+    def add(results: list[TileResult], seconds: float, end: float, worker: str) -> None:
         nonlocal done
+        if on_batch:
+            on_batch(batch_record(results, seconds, end, worker, first), results)
         for result in results:
             film.add(result)
             done += 1
@@ -97,14 +111,27 @@ def render(
 
     # A scene with nothing to trace is its background: no work worth a process.
     if workers <= 1 or len(batches) == 1 or not needs_tracing(compiled):
+        here = str(os.getpid())
         for batch in batches:
-            add(render_tiles(compiled, batch, aovs=aovs))
+            t1 = time.perf_counter()
+            results = render_tiles(compiled, batch, aovs=aovs)
+            add(results, time.perf_counter() - t1, time.monotonic(), here)
     else:
         from .workers import run_batches
 
         run_batches(compiled, scene, resolver, batches, min(workers, len(batches)), aovs, add)
     film.stats["wall_ms"] = int((time.perf_counter() - t0) * 1000)
     return film
+
+
+def batch_record(results: Sequence[TileResult], seconds: float, end: float, worker: str, first: int) -> Batch:
+    """The renderer.eta.Batch of one rendered batch: its tiles' pixels, their first-pass samples (up to `first`
+    a pixel) and the samples past them (a progressive tile's refinement, rendered in the same batch)."""
+    pixels = sum(r.tile.width * r.tile.height for r in results)
+    samples = sum(int(r.samples.sum()) for r in results)
+    first_samples = sum(int(np.minimum(r.samples, first).sum()) for r in results)
+    return Batch(end=end, seconds=seconds, pixels=pixels, samples=samples - first_samples,
+                 first_samples=first_samples, tiles=len(results), worker=worker)
 
 
 def warm(compiled: CompiledScene | None = None) -> None:

@@ -45,6 +45,7 @@ import pickle
 import queue
 import signal
 import threading
+import time
 from typing import Any, Callable, Sequence
 
 from .assets import AssetResolver
@@ -78,8 +79,10 @@ def _picklable(exc: BaseException) -> BaseException:
 
 def _worker(tasks, counter, results) -> None:
     # A worker process: for each task (compile-cache key, scene JSON, base dir, batches, aovs) from
-    # the `tasks` pipe, render claimed batches, putting (index, results, exception) on `results`,
-    # then (_DONE, its pid, None).  Returns on None, end of file, or IDLE_SECONDS without a task.
+    # the `tasks` pipe, render claimed batches, putting (index, (results, seconds, end, worker),
+    # exception) on `results` (what `run_batches` hands to `add`: timed here, where the batch ran, so
+    # the seconds are the batch's own and not its wait in the queue), then (_DONE, its pid, None).
+    # Returns on None, end of file, or IDLE_SECONDS without a task.
     # A render's messages cannot mix with another's: a render waits for every worker it sent a
     # task to, and one that raises ends the pool.
     from .tilerender import render_tiles
@@ -99,7 +102,9 @@ def _worker(tasks, counter, results) -> None:
         try:
             compiled = cached(key) or get_compiled(parse_scene(scene_json), AssetResolver(base_dir=base_dir))
             while (i := _claim(counter)) < len(batches):
-                results.put((i, render_tiles(compiled, batches[i], aovs=aovs), None))
+                t0 = time.perf_counter()
+                res = render_tiles(compiled, batches[i], aovs=aovs)
+                results.put((i, (res, time.perf_counter() - t0, time.monotonic(), str(os.getpid())), None))
         except BaseException as exc:  # noqa: BLE001 - every failure is reported to the caller
             results.put((-1, None, _picklable(exc)))
         results.put((_DONE, os.getpid(), None))
@@ -225,8 +230,11 @@ def _shared_pool(compiled: CompiledScene, n: int) -> _Pool:
 
 def run_batches(compiled: CompiledScene, scene: Scene, resolver: AssetResolver,
                 batches: Sequence[Sequence[Tile]], workers: int, aovs: bool,
-                add: Callable[[list[TileResult]], None]) -> None:
-    """Render `batches` with `workers` processes in all, calling `add(results)` in this process per batch.
+                add: Callable[[list[TileResult], float, float, str], None]) -> None:
+    """Render `batches` with `workers` processes in all, calling `add(results, seconds, end, worker)` in this
+    process per batch: the seconds its render took (wall time, in the process that rendered it), when it
+    ended (``time.monotonic()``, one clock for every process of the machine) and which process rendered it
+    (its pid).
 
     Batches finish in any order.  Raises the first exception a worker raised.  Renders running at
     the same time in several threads each get workers: the shared pool goes to one of them, the
@@ -260,7 +268,7 @@ def run_batches(compiled: CompiledScene, scene: Scene, resolver: AssetResolver,
 
 def _render(pool: _Pool, compiled: CompiledScene, scene: Scene, resolver: AssetResolver,
             batches: Sequence[Sequence[Tile]], n_workers: int, caller_renders: bool, aovs: bool,
-            add: Callable[[list[TileResult]], None]) -> None:
+            add: Callable[[list[TileResult], float, float, str], None]) -> None:
     # run_batches with `pool`'s first n_workers workers (and this process when `caller_renders`).
     from .tilerender import render_tiles
 
@@ -290,13 +298,18 @@ def _render(pool: _Pool, compiled: CompiledScene, scene: Scene, resolver: AssetR
             finished.add(res)
         else:
             pending.discard(i)
-            add(res)
+            add(*res)
         return True
 
-    while caller_renders and (i := _claim(pool.counter)) < n:
+    def here(i: int) -> None:
+        # render batch i in this process
+        t0 = time.perf_counter()
         res = render_tiles(compiled, batches[i], aovs=aovs)
         pending.discard(i)
-        add(res)
+        add(res, time.perf_counter() - t0, time.monotonic(), str(os.getpid()))
+
+    while caller_renders and (i := _claim(pool.counter)) < n:
+        here(i)
         while drain(None):  # what the workers have finished meanwhile
             pass
     while not all(p.pid in finished for p in busy):
@@ -307,4 +320,4 @@ def _render(pool: _Pool, compiled: CompiledScene, scene: Scene, resolver: AssetR
                 pass
             break
     for i in sorted(pending):  # claimed by a worker that died (or by none): render them here
-        add(render_tiles(compiled, batches[i], aovs=aovs))
+        here(i)

@@ -241,3 +241,47 @@ def test_bench_and_submit_help_name_the_command_and_the_server_variable():
     assert r.returncode == 0 and r.stdout.startswith("usage: tessera bench"), r.stdout[:200]
     r = run("submit", "--help")
     assert "TESSERA_SERVER" in r.stdout and "TESSERA_API_TOKEN" in r.stdout, r.stdout
+
+
+def _progress_segments(stderr: str) -> list[str]:
+    # the states of the one-line progress bar, as a terminal overwrote them ("\r" before each)
+    return [s.strip() for s in stderr.replace("\n", "\r").split("\r") if "tiles" in s]
+
+
+def test_the_progress_line_shows_the_estimators_words_once_it_has_an_estimate(tmp_path, monkeypatch, capsys):
+    # the bar's ETA is renderer/eta.py's estimate in its words, and only once it has one
+    from renderer import eta
+    from renderer.cli import main
+
+    made, shown = [], []
+    real_tile_job, real_words = eta.tile_job, eta.words
+    monkeypatch.setattr(eta, "tile_job", lambda *a, **k: made.append(real_tile_job(*a, **k)) or made[-1])
+    monkeypatch.setattr(eta, "words", lambda progress: shown.append(real_words(progress)) or shown[-1])
+    # a uniform 4 spp image of 192x144 is several wavefronts (renderer.render.WAVEFRONT_SAMPLES) of 16x16 tiles
+    doc = scene_doc(image={"width": 192, "height": 144}, sampling={"mode": "uniform", "spp": 4, "seed": 1})
+    (tmp_path / "s.json").write_text(json.dumps(doc))
+    assert main(["render", str(tmp_path / "s.json"), "-o", str(tmp_path / "s.png"), "--progress", "--workers", "1",
+                 "--tile-size", "16", "--quiet"]) == 0
+    segments = _progress_segments(capsys.readouterr().err)
+    assert segments[-1].startswith("[" + "#" * 28 + "] 108/108 tiles") and "done in" in segments[-1]
+    assert made and made[0] is None  # one batch measured: no estimate yet
+    assert "ETA" not in segments[0]  # ... and none shown
+    estimates = [e for e in made if e is not None and e is not eta.DONE]
+    assert estimates, "the render was long enough for an estimate"
+    etas = {s[s.index("ETA"):] for s in segments if "ETA" in s}
+    assert etas and etas <= set(shown)  # every ETA shown is the estimator's words
+
+
+def test_the_progress_line_shows_the_range_when_it_is_wide(tmp_path, monkeypatch, capsys):
+    from renderer import eta
+    from renderer.cli import main
+
+    doc = scene_doc(image={"width": 192, "height": 144}, sampling={"mode": "uniform", "spp": 4, "seed": 1})
+    (tmp_path / "s.json").write_text(json.dumps(doc))
+    for estimate, words in ((eta.Estimate(125.0, 80.5, 200.5), "ETA 1 min 20 s-3 min 20 s"),
+                            (eta.Estimate(125.0, 120.5, 130.5), "ETA 2 min 5 s")):
+        monkeypatch.setattr(eta, "tile_job", lambda *a, e=estimate, **k: e)
+        assert main(["render", str(tmp_path / "s.json"), "-o", str(tmp_path / "s.png"), "--progress",
+                     "--workers", "1", "--tile-size", "16", "--quiet"]) == 0
+        segments = _progress_segments(capsys.readouterr().err)
+        assert segments[0].endswith(words) and "done in" in segments[-1]

@@ -183,3 +183,39 @@ def test_a_forked_process_neither_uses_nor_ends_its_parents_workers(forking, alo
     assert worker.is_alive()  # the child's shutdown ended only its own workers
     f = render(parse_scene(DOC), tile_size=8, workers=2, batch_samples=200)
     assert np.array_equal(f.rgb, alone.rgb) and W._POOL.workers[0][0].pid == worker.pid
+
+
+@pytest.mark.parametrize("workers", [1, 2, 3])
+def test_each_batch_reports_what_the_estimator_measures(forking, alone, tmp_path, workers):
+    # render(on_batch=...) gets one renderer.eta.Batch per batch: its own pixels and samples, timed where it ran,
+    # named by the process that rendered it
+    claims = Claims(tmp_path / "pids")
+    patch_render_tiles(forking, claims)
+    claims.expect(workers - 1)  # every worker process takes a batch (the parent waits for them)
+    records, given = [], []
+    start = time.monotonic()
+    f = render(parse_scene(DOC), tile_size=8, workers=workers, batch_samples=200,
+               on_batch=lambda b, results: records.append(b) or given.append(results))
+    end = time.monotonic()
+    assert np.array_equal(f.rgb, alone.rgb)
+    cs = R.get_compiled(parse_scene(DOC), R.AssetResolver())
+    tiles = R.split_tiles(48, 36, 8)
+    assert len(records) == len(R.plan_batches(cs, tiles, workers, 200))  # one per batch
+    assert sum(b.pixels for b in records) == 48 * 36 and sum(b.tiles for b in records) == len(tiles)
+    assert [b.tiles for b in records] == [len(rs) for rs in given]  # each with its own tiles
+    assert [b.pixels for b in records] == [sum(r.tile.width * r.tile.height for r in rs) for rs in given]
+    assert sorted(r.tile.index for rs in given for r in rs) == list(range(len(tiles)))
+    assert all(b.seconds > 0 and start <= b.end <= end for b in records)
+    assert sum(b.first_samples for b in records) == 48 * 36 * 2 and all(b.samples == 0 for b in records)  # uniform
+    ids = {b.worker for b in records}
+    assert str(os.getpid()) in ids and ids - {str(os.getpid())} == {str(p) for p in claims.worker_pids()}
+    assert len(ids) == workers
+
+
+def test_a_progressive_batch_counts_its_refinement_samples(alone):
+    doc = dict(DOC, sampling={"mode": "progressive", "min_spp": 2, "max_spp": 16, "target_error": 0.01, "seed": 3})
+    records = []
+    f = render(parse_scene(doc), tile_size=8, batch_samples=400, on_batch=lambda b, results: records.append(b))
+    assert sum(b.first_samples for b in records) == 48 * 36 * 2
+    assert sum(b.first_samples + b.samples for b in records) == int(f.samples.sum())
+    assert sum(b.samples for b in records) > 0  # some pixels were refined
