@@ -2,8 +2,11 @@
 
 On a warm `tessera serve` with one worker and another with two (embedded SQLite, default settings), a mix
 of 30 jobs of the seed scenes (16-pixel tiles for tile jobs, 32 for progressive ones, so that a job of a few
-seconds has dozens of tiles): per server, every scene once with its own sampling (a tile job) and once
-progressive (target_error 0.02, max_spp 64), and three progressive jobs with a time_limit. Each scene is
+seconds has dozens of tiles): per server, every scene once as a tile job and once progressive (target_error 0.02,
+max_spp 64), and three progressive jobs with a time_limit. A tile job samples the way a user who submits one
+would: every seed scene's own sampling is progressive (it would run by passes), so its tile job takes the
+classic quadrant scheme `tessera demo` draws the examples with (`adaptive`, two levels, the scene's classic
+threshold: renderer/cli.py `demo_document`), each tile straight to its final quality. Each scene is
 sized first by a small pilot job so that a job runs a few seconds with one worker. Every job is polled
 (GET /v1/jobs/{id}, about 10 times a second) and its estimate read at 30% of its run (the first poll at or
 after started_at + 0.3 * (finished_at - started_at)) is compared with the time it actually had left
@@ -26,6 +29,7 @@ import time
 from pathlib import Path
 
 from bench.service_paths import ROOT, Service, _table
+from renderer.cli import demo_document
 
 SCENES = ("classic", "demo", "dist1", "translucency", "object", "volume")
 PROGRESSIVE = {"mode": "progressive", "target_error": 0.02, "max_spp": 64}
@@ -41,14 +45,15 @@ def scene(name: str, side: int, mode: str, seed: int) -> dict:
     doc["image"] = {"width": side, "height": max(8, round(side * h / w))}
     if mode == "progressive":
         doc["sampling"] = dict(PROGRESSIVE, seed=seed)
-    else:
-        doc["sampling"] = dict(doc.get("sampling", {}), seed=seed)
+    else:  # not the scene's own (progressive) sampling: that would be a job by passes, not a tile job
+        doc = demo_document(name, doc)
+        doc["sampling"]["seed"] = seed
     return doc
 
 
 def follow(svc: Service, doc: dict, poll: float = 0.1, **extra) -> dict:
     """Run one job, polling it; return its record when done and the polls [(time, eta, low, high)]."""
-    mode = "progressive" if doc["sampling"].get("mode") == "progressive" else "tile"
+    mode = "progressive" if doc["sampling"].get("mode", "progressive") == "progressive" else "tile"
     r = svc.http.post("/v1/jobs", json={"scene": svc.upload(doc), "tile_size": TILE_SIZE[mode], **extra})
     r.raise_for_status()
     jid = r.json()["id"]
