@@ -39,9 +39,9 @@ Semantics (all backends):
   completion without ``more`` may say ``settled``, the loosest target below which the
   tile's next pass would change it (renderer/progressive.py ``settled_at``), and a
   continue to a target at or above it (``max_spp`` unchanged) leaves the tile done, its
-  result and state as they are, instead of leasing a pass that traces nothing (a backend
-  may re-queue it all the same: the image is the same).  A continue that leaves every
-  tile done ends the job at once.
+  result and state as they are, instead of leasing a pass that traces nothing.  Only the
+  tile's last completion counts: one with ``more`` (or without ``settled``) clears it.
+  A continue that leaves every tile done ends the job at once.
 * ``fail`` records an error; the tile is re-queued, or after ``max_attempts``
   attempts the job fails with the reason.
 * ``release`` gives a lease back without counting the attempt (clean shutdown);

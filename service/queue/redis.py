@@ -13,7 +13,8 @@ with ``?prefix=NAME`` on the broker URL to share one Redis between farms):
                         worker).  A finished or cancelled tile is XACKed and XDELed.
 ``prios``               sorted set of the priority levels that have a stream.
 ``job:<id>``            hash: the job record (+ ``next_event``, ``queued`` tiles).
-``tiles:<id>``          hash index -> JSON tile record (state, attempts, lease, entry id).
+``tiles:<id>``          hash index -> JSON tile record (state, attempts, lease, entry id, pass,
+                        the target it is settled at: base.py, "Passes").
 ``res:<id>``            hash index -> packed tile result (``service.tileblob``).
 ``ev:<id>``             the job's event log as a Stream whose entry ids are
                         ``<seq>-0``, so a stream can replay and resume from any seq.
@@ -490,6 +491,11 @@ local t = now()
 local rays, samples = tonumber(ARGV[6]), tonumber(ARGV[7])
 local more, state = ARGV[9] == '1', ARGV[10]
 local jk = P .. 'job:' .. job_id
+-- what a continue leaves the tile done at (base.py, "Passes"): only a pass that wants no more says it.  Kept as
+-- the client's decimal string, not a Lua number: cjson writes numbers to 14 digits, and the continue compares
+-- the exact double with its target as the other backends do
+x.st = nil
+if not more and ARGV[11] ~= '' then x.st = ARGV[11] end
 redis.call('HSET', P .. 'res:' .. job_id, idx, ARGV[5])
 if state ~= '' then redis.call('HSET', P .. 'st:' .. job_id, idx, state) end
 drop_lease(job_id, idx, x)
@@ -624,8 +630,8 @@ if finish(ARGV[4], st, err, now()) then return 1 end
 return 0
 """
 
-# Re-queue every tile of a done job of passes for its next pass: ARGV job id, scene JSON, meta JSON, max live jobs,
-# the new max_samples ('' keeps it).
+# Re-queue the tiles of a done job of passes for their next pass: ARGV job id, scene JSON, meta JSON, max live jobs,
+# the new max_samples ('' keeps it), the target the tiles settled at it stay done at ('' re-queues every tile).
 _CONTINUE = _LIB + r"""
 local job_id = ARGV[4]
 local jk = P .. 'job:' .. job_id
@@ -645,23 +651,32 @@ redis.call('PERSIST', P .. 'st:' .. job_id)
 redis.call('SREM', P .. 'finalize', job_id)
 local rev = redis.call('HINCRBY', jk, 'revision', 1)
 redis.call('HSET', jk, 'status', 'running', 'scene_json', ARGV[5], 'meta', ARGV[6], 'tiles_done', 0,
-  'limit_from', F(t), 'queued', tonumber(h[6]))
+  'limit_from', F(t), 'queued', 0)
 if ARGV[8] ~= '' then redis.call('HSET', jk, 'max_samples', ARGV[8]) end
 redis.call('HDEL', jk, 'finished_at', 'stop_pass', 'error')
 redis.call('ZREM', P .. 'st:done', job_id)
 redis.call('ZADD', P .. 'st:running', h[3], job_id)
 redis.call('SADD', P .. 'live', job_id)
 redis.call('INCRBY', P .. 'livepx', tonumber(h[4]) * tonumber(h[5]))
+local target = tonumber(ARGV[9])
 local all = redis.call('HGETALL', tk)
+local kept, queued = 0, 0
 for i = 1, #all, 2 do
   local x = cjson.decode(all[i + 1])
-  x.s = 'queued'
-  x.p = (x.p or 0) + 1
-  x.a = 0
-  redis.call('HSET', tk, all[i], cjson.encode(x))
-  ready(job_id, all[i], x)
+  if target and x.st and tonumber(x.st) <= target then
+    kept = kept + 1  -- settled at the new target: its pass would trace nothing, so it stays done as it is
+  else
+    x.s = 'queued'
+    x.p = (x.p or 0) + 1
+    x.a = 0
+    redis.call('HSET', tk, all[i], cjson.encode(x))
+    ready(job_id, all[i], x)
+    queued = queued + 1
+  end
 end
+redis.call('HSET', jk, 'tiles_done', kept, 'queued', queued)
 event(job_id, 'state', string.format('{"status":"running","revision":%d}', rev), t)
+if queued == 0 then finish(job_id, 'done', nil, t) end  -- every tile settled at the new target: done as it is
 return {'ok'}
 """
 
@@ -704,6 +719,12 @@ def _s(v: bytes | None) -> str | None:
 
 def _job(vals: list) -> JobRecord | None:
     return job_record(vals)
+
+
+def _exact(v: float | None) -> str:
+    # a float as a Lua script's argument: the shortest decimal that reads back as the same double (Lua's tonumber
+    # reads it exactly); '' for None
+    return "" if v is None else repr(float(v))
 
 
 class BrokerAssetStore(AssetStore):
@@ -987,13 +1008,12 @@ class RedisQueue(QueueBackend):
     def _complete_args(self, it: TileDone) -> list:
         extra = json.dumps(it.data, separators=(",", ":"))[1:-1] if it.data else ""
         return self._args(it.lease_id, bytes(it.result), int(it.rays), int(it.samples), extra, "1" if it.more else "0",
-                          b"" if it.state is None else bytes(it.state))
+                          b"" if it.state is None else bytes(it.state), _exact(it.settled))
 
     def complete(self, lease_id: str, result: bytes, *, rays: int, samples: int, data: dict | None = None,
                  state: bytes | None = None, more: bool = False, settled: float | None = None) -> Completion:
-        # (`settled` is not kept: a continue re-queues every tile on Redis, base.py "Passes")
         ok, finished = self._complete(args=self._complete_args(TileDone(lease_id, result, rays, samples, data, state,
-                                                                        more)))
+                                                                        more, settled)))
         return Completion(bool(ok), bool(finished))
 
     def complete_many(self, items: list) -> list[Completion]:
@@ -1003,10 +1023,9 @@ class RedisQueue(QueueBackend):
         return [Completion(bool(ok), bool(finished)) for ok, finished in pipe.execute()]
 
     def continue_job(self, job_id, scene_json, meta, limits=None, max_samples=None, target=None):
-        # every tile is re-queued, settled or not (`target` unused): the image is the same (base.py, "Passes")
         limits = limits or {}
         res = self._continue(args=self._args(job_id, scene_json, json.dumps(meta), int(limits.get("max_queued_jobs", 0)),
-                                             "" if max_samples is None else int(max_samples)))
+                                             "" if max_samples is None else int(max_samples), _exact(target)))
         kind = res[0].decode()
         if kind == "max_queued_jobs":
             raise QueueFull("max_queued_jobs", f"the queue is full: {res[1]} jobs queued or running "

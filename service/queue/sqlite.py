@@ -656,9 +656,9 @@ class SQLiteQueue(QueueBackend):
             dropped = db.execute("UPDATE tiles SET state = 'done', pass = pass - 1 WHERE job_id = ? AND "
                                  "state = 'queued' AND pass > ?", (job_id, stop)).rowcount
         again = bool(it.more) and (stop is None or done_pass < stop)
-        if again:  # its next pass: a new lease from the queue, with fresh attempts
-            db.execute("UPDATE tiles SET state = 'queued', pass = pass + 1, attempts = 0 WHERE job_id = ? AND idx = ?",
-                       (job_id, idx))
+        if again:  # its next pass: a new lease from the queue, with fresh attempts (and no longer settled)
+            db.execute("UPDATE tiles SET state = 'queued', pass = pass + 1, attempts = 0, settled = NULL "
+                       "WHERE job_id = ? AND idx = ?", (job_id, idx))
         else:  # (settled: what a continue leaves it done at; a tile a time limit ends wanted more, and says None)
             db.execute("UPDATE tiles SET state = 'done', settled = ? WHERE job_id = ? AND idx = ?",
                        (None if it.more else it.settled, job_id, idx))

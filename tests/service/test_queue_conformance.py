@@ -586,6 +586,58 @@ def test_continuing_a_done_job_queues_every_tile_for_its_next_pass(q):
                      ("final", "done")]
 
 
+def _settle(q, lease, settled, more=False):
+    # complete one (tile, pass) as a worker does: `settled` says the target the tile is settled at
+    tag = f"{lease.job_id}:{lease.index}:{lease.pass_no}".encode()
+    return q.complete(lease.lease_id, b"r" + tag, rays=1, samples=1, state=b"s" + tag, more=more, settled=settled)
+
+
+def test_a_continue_leaves_the_tiles_settled_at_its_target_done(q):
+    make(q, "a", 4, meta={"passes": True})
+    # 0.1 + 0.2 is the double just above 0.3: the comparison with the target is exact on every backend
+    settled = {0: 0.02, 1: 0.1 + 0.2, 2: None, 3: 0.3}
+    for x in [q.lease("w", 30) for _ in range(4)]:
+        _settle(q, x, settled[x.index])
+    job = q.continue_job("a", '{"tighter": 1}', {"passes": True}, target=0.3)
+    assert job.status == "running" and job.revision == 1 and job.tiles_done == 2
+    leases = [q.lease("w", 30), q.lease("w", 30)]
+    assert [(x.index, x.pass_no, x.revision, x.state) for x in leases] == [(1, 1, 1, b"sa:1:0"), (2, 1, 1, b"sa:2:0")]
+    assert q.lease("w", 30) is None  # tiles 0 and 3 stay done: no pass of theirs is leased
+    assert [(t.state, t.passes) for t in q.tiles("a")] == [("done", 1), ("leased", 1), ("leased", 1), ("done", 1)]
+    assert q.tile_result("a", 0) == b"ra:0:0" and q.tile_state("a", 3) == b"sa:3:0"  # untouched
+    assert not _settle(q, leases[0], 0.01).job_done and _settle(q, leases[1], 0.01).job_done
+    assert q.get_job("a").tiles_done == 4 and [t.passes for t in q.tiles("a")] == [1, 2, 2, 1]
+    # the same target again: every tile is settled at it, so the job is done with what it has, at once
+    seq = q.events("a", 0, 1000)[-1].seq
+    job = q.continue_job("a", '{"tighter": 1}', {"passes": True}, target=0.3)
+    assert job.status == "done" and job.revision == 2 and job.tiles_done == 4 and job.finished_at is not None
+    assert [(e.kind, e.data.get("status")) for e in q.events("a", seq, 100)] == [("state", "running"),
+                                                                                 ("final", "done")]
+    assert q.lease("w", 30) is None and q.tile_results("a")[0] == (0, b"ra:0:0")
+    # no target (a larger max_spp): every tile is passed again
+    job = q.continue_job("a", "{}", {"passes": True}, max_samples=64)
+    assert job.status == "running" and job.tiles_done == 0
+    assert sorted((x.index, x.pass_no) for x in [q.lease("w", 30) for _ in range(4)]) == [(0, 1), (1, 2), (2, 2),
+                                                                                          (3, 1)]
+
+
+def test_only_a_tiles_last_completion_says_it_is_settled(q, clock):
+    # a tile that wanted more after saying it was settled, and that a time limit then ended, is no longer settled
+    # at what it said before: a continue passes it again
+    make(q, "a", 2, meta={"passes": True})
+    for x in [q.lease("w", 30), q.lease("w", 30)]:
+        _settle(q, x, 0.5)
+    q.continue_job("a", "{}", {"passes": True}, target=0.1)
+    first, second = q.lease("w", 30), q.lease("w", 30)
+    assert _settle(q, first, None, more=True).accepted  # tile 0 waits for its next pass
+    q.set_job_meta("a", "time_limit", 0.001)
+    clock.advance(0.01)  # the time is up: tile 0 ends with the pass it has
+    assert _settle(q, second, None, more=True).job_done
+    job = q.continue_job("a", "{}", {"passes": True}, target=0.5)
+    assert job.status == "running" and job.tiles_done == 0
+    assert sorted(x.index for x in [q.lease("w", 30), q.lease("w", 30)]) == [0, 1]
+
+
 def test_cancelling_a_job_of_passes_drops_its_waiting_passes(q):
     make(q, "a", 2, meta={"passes": True})
     for x in [q.lease("w", 30), q.lease("w", 30)]:
