@@ -127,69 +127,6 @@ def test_a_time_limit_ends_the_job_with_a_full_image_and_continue_reaches_the_ti
     assert _same(_film(app, jid), _one_shot(tighter))
 
 
-@pytest.mark.parametrize("backend", ["memory", "sqlite"])
-def test_a_continue_leases_only_the_tiles_it_changes_and_ends_with_the_tighter_render(tmp_path, backend):
-    # a tile that no pixel of refines at the new target, and that shows no pixel capped anew, is settled at it: the
-    # continue leaves it done (no pass that traces nothing, no result rewritten) and the image is still the render
-    # at the tighter target; a continue that changes no tile is done at once
-    from renderer.progressive import settled_at, tile_pixels, unpack_state
-
-    scene = _progressive(target=0.02, max_spp=16, w=96, h=64)
-    tighter = copy.deepcopy(scene)
-    tighter["sampling"]["target_error"] = 0.01
-    s, app = _service(tmp_path, backend)
-    q = app.state.queue
-    with TestClient(app) as c:
-        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16}).json()["id"]
-        _render_all(s, app)
-        tiles = q.tiles(jid)
-        settled = {t.index: settled_at(unpack_state(q.tile_state(jid, t.index), tile_pixels(96, t)), 0.02, 16)
-                   for t in tiles}
-        before = {t.index: q.tile_result(jid, t.index) for t in tiles}
-        stay = {i for i, v in settled.items() if v <= 0.01}
-        assert 0 < len(stay) < len(tiles), settled  # the scene has both kinds of tile
-        r = c.post(f"/v1/jobs/{jid}/continue", json={"target_error": 0.01})
-        assert r.status_code == 202 and r.json()["progress"]["tiles_done"] == len(stay), r.text
-        leased = []
-        w = Worker(s, queue=q)
-        inner = w.process_batch
-        w.process_batch = lambda leases: (leased.extend(x.index for x in leases), inner(leases))
-        while w.step():
-            pass
-        job = c.get(f"/v1/jobs/{jid}").json()
-        assert job["status"] == "done" and job["progress"]["tiles_done"] == len(tiles)
-        assert stay.isdisjoint(leased) and set(leased) == set(settled) - stay
-        assert all(q.tile_result(jid, i) == before[i] for i in stay)
-        continued = c.get(f"/v1/jobs/{jid}/image.exr").content
-        fresh = c.post("/v1/jobs", json={"scene": tighter, "tile_size": 16}).json()["id"]
-        _render_all(s, app)
-        assert hashlib.sha256(c.get(f"/v1/jobs/{fresh}/image.exr").content).digest() == \
-            hashlib.sha256(continued).digest()
-        # the same target again: every tile is settled at it, so the job is done with what it has, at once
-        seq = q.events(jid, 0, 100000)[-1].seq
-        r = c.post(f"/v1/jobs/{jid}/continue", json={"target_error": 0.01})
-        assert r.status_code == 202 and r.json()["status"] == "done", r.text
-        assert [e.kind for e in q.events(jid, seq, 100)] == ["state", "final"]
-        assert c.get(f"/v1/jobs/{jid}/image.exr").content == continued
-    assert _same(_film(app, jid), _one_shot(tighter))
-
-
-def test_a_continue_to_more_samples_passes_every_tile_again(tmp_path):
-    # a larger max_spp may refine any pixel that had reached the old one: no tile is left as it is
-    scene = _progressive(target=0.01, max_spp=4, w=64, h=48)
-    more = copy.deepcopy(scene)
-    more["sampling"]["max_spp"] = 16
-    s, app = _service(tmp_path)
-    with TestClient(app) as c:
-        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16}).json()["id"]
-        _render_all(s, app)
-        r = c.post(f"/v1/jobs/{jid}/continue", json={"max_spp": 16})
-        assert r.status_code == 202 and r.json()["progress"]["tiles_done"] == 0, r.text
-        _render_all(s, app)
-        assert c.get(f"/v1/jobs/{jid}").json()["status"] == "done"
-    assert _same(_film(app, jid), _one_shot(more))
-
-
 def test_continue_and_time_limit_refuse_what_they_cannot_do(tmp_path):
     s, app = _service(tmp_path)
     with TestClient(app) as c:

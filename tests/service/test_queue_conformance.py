@@ -807,3 +807,131 @@ def test_a_store_made_before_jobs_kept_max_samples_gives_each_job_its_scenes(tmp
     tile = [e for e in q.events("progressive") if e.kind == "tile"][0]
     assert tile.data["max_samples"] == 128 and json.loads(q.get_scene_json("progressive"))["sampling"]["max_spp"] == 128
     q.close()
+
+
+# ------------------------------------------------------------------ the service on each backend: continue
+
+
+def _app(q, clock, request, tmp_path):
+    # the API and an in-process worker on the backend `q` (their settings name it; the app takes the one given)
+    from service.app import create_app
+    from service.settings import Settings
+
+    backend = {"broker": request.getfixturevalue("redis_server").url} if clock.backend == "redis" else \
+        {"queue_backend": clock.backend}
+    s = Settings(data_dir=tmp_path / "data", allowed_hosts="testserver", **backend)
+    return s, create_app(s, queue=q)
+
+
+def _progressive_scene(target, max_spp, w, h) -> dict:
+    from svc_helpers import tiny_scene
+
+    return tiny_scene(w, h, sampling={"mode": "progressive", "target_error": target, "max_spp": max_spp, "seed": 3})
+
+
+def _render_all(s, q, leased=None) -> None:
+    # render every tile the queue leases with one in-process worker; `leased` collects the indices it leased
+    from service.worker import Worker
+
+    w = Worker(s, queue=q)
+    if leased is not None:
+        inner = w.process_batch
+        w.process_batch = lambda leases: (leased.extend(x.index for x in leases), inner(leases))
+    while w.step():
+        pass
+
+
+def _finals_written(q, job_id) -> None:
+    # a shared backend's API writes a done job's final images in the background (service/app.py write_finals): a
+    # continue waits until they are, or the stale images of the job before it could land after the continue
+    # deleted them
+    deadline = time.monotonic() + 60
+    while job_id in q.pending_finals():
+        assert time.monotonic() < deadline, "the API did not write the final images"
+        time.sleep(0.01)
+
+
+def _exact_film(q, job_id, scene):
+    # the job's film is the one-shot render of `scene`, bit for bit
+    import numpy as np
+
+    from renderer.assets import AssetResolver
+    from renderer.render import render
+    from renderer.scene import parse_scene
+    from service import results
+
+    film, ref = results.assemble(q, q.get_job(job_id))[0], render(parse_scene(scene), AssetResolver())
+    return all(np.array_equal(getattr(film, k), getattr(ref, k)) for k in ("rgb", "samples", "error"))
+
+
+def test_a_continue_leases_only_the_tiles_it_changes_and_ends_with_the_tighter_render(q, clock, request, tmp_path):
+    # a tile that no pixel of refines at the new target, and that shows no pixel capped anew, is settled at it: the
+    # continue leaves it done (no pass that traces nothing, no result rewritten) and the image is still the render
+    # at the tighter target; a continue that changes no tile is done at once
+    import copy
+    import hashlib
+
+    from fastapi.testclient import TestClient
+
+    from renderer.progressive import settled_at, tile_pixels, unpack_state
+
+    scene = _progressive_scene(0.02, 16, 96, 64)
+    tighter = copy.deepcopy(scene)
+    tighter["sampling"]["target_error"] = 0.01
+    s, app = _app(q, clock, request, tmp_path)
+    with TestClient(app) as c:
+        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16}).json()["id"]
+        _render_all(s, q)
+        tiles = q.tiles(jid)
+        settled = {t.index: settled_at(unpack_state(q.tile_state(jid, t.index), tile_pixels(96, t)), 0.02, 16)
+                   for t in tiles}
+        before = {t.index: q.tile_result(jid, t.index) for t in tiles}
+        stay = {i for i, v in settled.items() if v <= 0.01}
+        assert 0 < len(stay) < len(tiles), settled  # the scene has both kinds of tile
+        _finals_written(q, jid)
+        r = c.post(f"/v1/jobs/{jid}/continue", json={"target_error": 0.01})
+        assert r.status_code == 202 and r.json()["progress"]["tiles_done"] == len(stay), r.text
+        leased = []
+        _render_all(s, q, leased)
+        job = c.get(f"/v1/jobs/{jid}").json()
+        assert job["status"] == "done" and job["progress"]["tiles_done"] == len(tiles)
+        assert stay.isdisjoint(leased) and set(leased) == set(settled) - stay  # every tile that changes, no other
+        assert all(q.tile_result(jid, i) == before[i] for i in stay)
+        continued = c.get(f"/v1/jobs/{jid}/image.exr").content
+        fresh = c.post("/v1/jobs", json={"scene": tighter, "tile_size": 16}).json()["id"]
+        _render_all(s, q)
+        assert hashlib.sha256(c.get(f"/v1/jobs/{fresh}/image.exr").content).hexdigest() == \
+            hashlib.sha256(continued).hexdigest()
+        # the same target again: every tile is settled at it, so the job is done with what it has, at once
+        _finals_written(q, jid)
+        seq = q.events(jid, 0, 100000)[-1].seq
+        r = c.post(f"/v1/jobs/{jid}/continue", json={"target_error": 0.01})
+        assert r.status_code == 202 and r.json()["status"] == "done", r.text
+        assert [e.kind for e in q.events(jid, seq, 100)] == ["state", "final"]
+        assert q.lease("w", 30) is None
+        assert hashlib.sha256(c.get(f"/v1/jobs/{jid}/image.exr").content).hexdigest() == \
+            hashlib.sha256(continued).hexdigest()
+    assert _exact_film(q, jid, tighter)
+
+
+def test_a_continue_to_more_samples_passes_every_tile_again(q, clock, request, tmp_path):
+    # a larger max_spp may refine any pixel that had reached the old one: no tile is left as it is
+    import copy
+
+    from fastapi.testclient import TestClient
+
+    scene = _progressive_scene(0.01, 4, 64, 48)
+    more = copy.deepcopy(scene)
+    more["sampling"]["max_spp"] = 16
+    s, app = _app(q, clock, request, tmp_path)
+    with TestClient(app) as c:
+        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16}).json()["id"]
+        _render_all(s, q)
+        _finals_written(q, jid)
+        r = c.post(f"/v1/jobs/{jid}/continue", json={"max_spp": 16})
+        assert r.status_code == 202 and r.json()["progress"]["tiles_done"] == 0, r.text
+        leased = []
+        _render_all(s, q, leased)
+        assert c.get(f"/v1/jobs/{jid}").json()["status"] == "done"
+        assert sorted(set(leased)) == [t.index for t in q.tiles(jid)]
+    assert _exact_film(q, jid, more)
