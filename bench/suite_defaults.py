@@ -55,6 +55,7 @@ def own_adaptive(s: C.SceneDoc) -> C.SceneDoc:
 # (label, transform, denoised)
 CANDIDATES: list[tuple[str, Callable[[C.SceneDoc], C.SceneDoc], bool]] = [
     ("progressive e=0.005", progressive(0.005), False),
+    ("progressive e=0.007", progressive(0.007), False),
     ("progressive e=0.01", progressive(0.01), False),
     ("progressive e=0.02", progressive(0.02), False),
     ("progressive e=0.03", progressive(0.03), False),
