@@ -488,7 +488,7 @@ class Sampling(Model):
         "to one whose first sample is above it takes two samples at least. The estimate compares the pixel's "
         "mean with the mean of its first half of samples, which respects their stratification. The default is the "
         "loosest measured target at which every seed scene met the FLIP goal of bench/RESULTS.md, section defaults; "
-        "a simpler scene meets it at a looser target")] = 0.005
+        "a simpler scene meets it at a looser target")] = 0.007
     max_spp: Annotated[int, Strict(), Field(ge=1, le=LIMITS["max_spp"], description="progressive mode: most samples per pixel")] = 64
     min_spp: Annotated[int, Strict(), Field(
         ge=1, le=LIMITS["max_spp"],

@@ -17,7 +17,7 @@ function plural(n, word) {
   return `${n} ${word}${n === 1 ? "" : "s"}`;
 }
 
-/** "640 × 480 px · 3 objects · 1 light · progressive to error 0.005, up to 64 spp" for a valid scene. */
+/** "640 × 480 px · 3 objects · 1 light · progressive to error 0.007, up to 64 spp" for a valid scene. */
 export function summary(schema, scene) {
   const img = scene.image || { width: 640, height: 480 };
   const s = samplingOf(schema, scene);
