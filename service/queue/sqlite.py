@@ -619,60 +619,92 @@ class SQLiteQueue(QueueBackend):
 
     def complete(self, lease_id: str, result: bytes, *, rays: int, samples: int, data: dict | None = None,
                  state: bytes | None = None, more: bool = False, settled: float | None = None) -> Completion:
-        with self._tx(durable=False) as db:
-            return self._complete_in(db, TileDone(lease_id, result, rays, samples, data, state, more, settled), now())
+        return self.complete_many([TileDone(lease_id, result, rays, samples, data, state, more, settled)])[0]
 
     def complete_many(self, items: list) -> list[Completion]:
         t = now()
-        with self._tx(durable=False) as db:
-            return [self._complete_in(db, it, t) for it in map(as_done, items)]
+        with self._tx(durable=False) as db:  # a batch is stored whole or not at all
+            return self._complete_batch(db, [as_done(it) for it in items], t)
 
-    def _complete_in(self, db: sqlite3.Connection, it: TileDone, t: float) -> Completion:
-        # complete one (tile, pass) inside the transaction `db`; return its Completion
-        row = db.execute(
+    def _complete_batch(self, db: sqlite3.Connection, items: list[TileDone], t: float) -> list[Completion]:
+        # Complete a worker's batch of (tile, pass)es inside the transaction `db`, as completing them one after
+        # another would, in a fixed number of statements: a tile completion's own statements (its lease, its job's
+        # row read and updated twice, its result, state and event) were most of a tile pass's cost beyond its
+        # samples (bench/RESULTS.md, section service, "Where the job's time goes").  Its tiles are read in one
+        # query, its job rows once, and written back once per job; the rows of each table in one executemany.
+        if not items:
+            return []
+        marks = ", ".join("?" * len(items))
+        held = {r[0]: r[1:] for r in db.execute(
+            "SELECT lease_id, job_id, idx, x0, y0, x1, y1, attempts, pass FROM tiles WHERE state = 'leased' AND "
+            f"lease_id IN ({marks})", [it.lease_id for it in items])}
+        jobs: dict[str, dict] = {}
+        out: list[Completion] = []
+        tile_rows, results, states, events = [], [], [], []
+        for it in items:
+            row = held.pop(it.lease_id, None)  # (a lease named twice is completed once)
+            job_id = row[0] if row else None
+            j = jobs.get(job_id) if row else None
+            if row is not None and j is None:
+                j = jobs[job_id] = self._batch_job(db, job_id, t)
+            if row is None or j["finished"]:  # (a job finished by an earlier tile of the batch cancelled the rest)
+                out.append(Completion(False))
+                continue
+            _, idx, x0, y0, x1, y1, attempts, done_pass = row
+            j["rays"] += it.rays
+            j["samples"] += it.samples
+            j["passes"] = max(j["passes"], done_pass + 1)
+            stop = j["stop"]
+            again = bool(it.more) and (stop is None or done_pass < stop)
+            # its next pass: a new lease from the queue, with fresh attempts and no longer settled; or done
+            # (settled: what a continue leaves it done at; a tile a time limit ends wanted more, and says None)
+            tile_rows.append((it.rays, it.samples, "queued" if again else "done", int(again), int(again),
+                              None if it.more else it.settled, job_id, idx))
+            results.append((job_id, idx, it.result))
+            if it.state is not None:
+                states.append((job_id, idx, it.state))
+            j["done"] += not again
+            j["seq"] += 1
+            ev = TileEvent(index=idx, x0=x0, y0=y0, x1=x1, y1=y1, attempts=attempts, rays=it.rays,
+                           samples=it.samples, tiles_done=j["done"], tiles_total=j["total"], job_rays=j["rays"],
+                           job_samples=j["samples"], elapsed=t - (j["started"] or t), pass_no=done_pass, more=again,
+                           max_samples=j["max_samples"])
+            events.append((job_id, j["seq"], "tile", json.dumps(ev.data(it.data), separators=(",", ":")), t))
+            finished = j["done"] >= j["total"]
+            j["finished"] = finished
+            out.append(Completion(True, finished))
+        # attempts: a tile queued for its next pass starts it with fresh ones
+        db.executemany(
             "UPDATE tiles SET lease_id = NULL, lease_owner = NULL, lease_expires = NULL, rays = rays + ?, "
-            "samples = samples + ?, error = NULL WHERE lease_id = ? AND state = 'leased' "
-            "RETURNING job_id, idx, x0, y0, x1, y1, attempts, pass",
-            (it.rays, it.samples, it.lease_id),
-        ).fetchone()
-        if row is None:
-            return Completion(False)
-        job_id, idx, done_pass = row[0], row[1], row[7]
-        db.execute("INSERT OR REPLACE INTO results (job_id, idx, data) VALUES (?, ?, ?)", (job_id, idx, it.result))
-        if it.state is not None:
-            db.execute("INSERT OR REPLACE INTO states (job_id, idx, data) VALUES (?, ?, ?)", (job_id, idx, it.state))
-        jr, js, started, meta, stop, limit_from, max_samples = db.execute(
-            "UPDATE jobs SET rays = rays + ?, samples = samples + ?, passes = MAX(passes, ?) WHERE id = ? "
-            "RETURNING rays, samples, started_at, meta, stop_pass, limit_from, max_samples",
-            (it.rays, it.samples, done_pass + 1, job_id),
-        ).fetchone()
+            "samples = samples + ?, error = NULL, state = ?, pass = pass + ?, "
+            "attempts = CASE WHEN ? THEN 0 ELSE attempts END, settled = ? "
+            "WHERE job_id = ? AND idx = ?", tile_rows)
+        db.executemany("INSERT OR REPLACE INTO results (job_id, idx, data) VALUES (?, ?, ?)", results)
+        db.executemany("INSERT OR REPLACE INTO states (job_id, idx, data) VALUES (?, ?, ?)", states)
+        db.executemany("UPDATE jobs SET rays = ?, samples = ?, passes = ?, tiles_done = ?, next_event = ? WHERE id = ?",
+                       [(j["rays"], j["samples"], j["passes"], j["done"], j["seq"], job_id) for job_id, j in jobs.items()])
+        db.executemany("INSERT INTO events (job_id, seq, kind, data, created_at) VALUES (?, ?, ?, ?, ?)", events)
+        for job_id, j in jobs.items():
+            if j["finished"]:
+                self._finish_job(db, job_id, "done", None, t)
+        return out
+
+    @staticmethod
+    def _batch_job(db: sqlite3.Connection, job_id: str, t: float) -> dict:
+        # what a batch's completion reads of a tile's job, once per job and batch; a time limit that is up ends its
+        # refinement here (base.py, "Passes": no refinement pass starts any more, tiles waiting for one keep what
+        # they have), before any of the batch's tiles is queued for another pass
+        rays, samples, passes, done, total, seq, started, meta, stop, limit_from, max_samples = db.execute(
+            "SELECT rays, samples, passes, tiles_done, tiles_total, next_event, started_at, meta, stop_pass, "
+            "limit_from, max_samples FROM jobs WHERE id = ?", (job_id,)).fetchone()
         limit = json.loads(meta or "{}").get("time_limit")
-        dropped = 0
         if limit and stop is None and t - (limit_from or started or t) >= limit:
-            # the time is up: no refinement pass starts any more (base.py, "Passes"); tiles waiting for one keep
-            # what they have
             stop = 0
             db.execute("UPDATE jobs SET stop_pass = ? WHERE id = ?", (stop, job_id))
-            dropped = db.execute("UPDATE tiles SET state = 'done', pass = pass - 1 WHERE job_id = ? AND "
-                                 "state = 'queued' AND pass > ?", (job_id, stop)).rowcount
-        again = bool(it.more) and (stop is None or done_pass < stop)
-        if again:  # its next pass: a new lease from the queue, with fresh attempts (and no longer settled)
-            db.execute("UPDATE tiles SET state = 'queued', pass = pass + 1, attempts = 0, settled = NULL "
-                       "WHERE job_id = ? AND idx = ?", (job_id, idx))
-        else:  # (settled: what a continue leaves it done at; a tile a time limit ends wanted more, and says None)
-            db.execute("UPDATE tiles SET state = 'done', settled = ? WHERE job_id = ? AND idx = ?",
-                       (None if it.more else it.settled, job_id, idx))
-        done, total = db.execute(
-            "UPDATE jobs SET tiles_done = tiles_done + ? WHERE id = ? RETURNING tiles_done, tiles_total",
-            (dropped + (not again), job_id)).fetchone()
-        ev = TileEvent(index=idx, x0=row[2], y0=row[3], x1=row[4], y1=row[5], attempts=row[6], rays=it.rays,
-                       samples=it.samples, tiles_done=done, tiles_total=total, job_rays=jr, job_samples=js,
-                       elapsed=t - (started or t), pass_no=done_pass, more=again, max_samples=max_samples)
-        self._event(db, job_id, "tile", ev.data(it.data), t)
-        finished = done >= total
-        if finished:
-            self._finish_job(db, job_id, "done", None, t)
-        return Completion(True, finished)
+            done += db.execute("UPDATE tiles SET state = 'done', pass = pass - 1 WHERE job_id = ? AND "
+                               "state = 'queued' AND pass > ?", (job_id, stop)).rowcount
+        return {"rays": rays, "samples": samples, "passes": passes, "done": done, "total": total, "seq": seq,
+                "started": started, "stop": stop, "max_samples": max_samples, "finished": False}
 
     def continue_job(self, job_id, scene_json, meta, limits=None, max_samples=None, target=None):
         t = now()
