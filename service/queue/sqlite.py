@@ -153,9 +153,15 @@ CREATE UNIQUE INDEX IF NOT EXISTS tiles_lease ON tiles(lease_id) WHERE lease_id 
 # Below this much free space on the data directory's disk the store counts as full: new jobs are refused
 # before a write fails half-way (a finished tile needs a few hundred KiB at most).
 MIN_FREE_BYTES = 1024 * 1024
-# Write-ahead-log pages (4 KiB each) after which a committing connection checkpoints the log itself; normally
-# the API's housekeeping checkpoints it long before.
-WAL_PAGES = 16384
+# The size of the log after which a committing connection checkpoints it itself; normally the API's housekeeping
+# checkpoints it long before.
+WAL_BYTES = 64 * 1024 * 1024
+# The page size of a new store (an existing one keeps its own).  Every tile pass stores its result and state,
+# a few hundred KiB of blobs that SQLite writes as chains of overflow pages, one write and one page header per page:
+# 16 KiB pages store them in a quarter of the pages, for a much shorter store of each batch, while a transaction
+# that changes a few small rows (a lease, a heartbeat) writes a few larger pages and costs only a little more
+# (bench/RESULTS.md, section service, "Where the job's time goes").
+PAGE_SIZE = 16384
 # Ballast kept next to the store (tessera.db.reserve), deleted to make room when a full disk keeps the store
 # from opening at start-up.
 RESERVE_BYTES = 1024 * 1024
@@ -319,14 +325,16 @@ class SQLiteQueue(QueueBackend):
         db = getattr(self._local, "db", None)
         if db is None or getattr(self._local, "pid", None) != os.getpid():
             db = sqlite3.connect(self.path, timeout=self.busy_timeout_ms / 1000, isolation_level=None)
+            db.execute(f"PRAGMA page_size = {PAGE_SIZE}")  # before anything creates the file; else ignored
             db.execute(f"PRAGMA busy_timeout = {int(self.busy_timeout_ms)}")
             db.execute("PRAGMA journal_mode = WAL")
             db.execute("PRAGMA synchronous = FULL")
             db.execute("PRAGMA foreign_keys = OFF")
             # The API checkpoints the log in the background (`housekeeping`); a worker's commit checkpoints only
-            # past WAL_PAGES (no API running), instead of every 1,000 pages (4 MiB, a few dozen tiles), which
-            # stalled the commit that crossed it by a checkpoint's copy and fsync.
-            db.execute(f"PRAGMA wal_autocheckpoint = {WAL_PAGES}")
+            # past WAL_BYTES (no API running), instead of every 1,000 pages (4 MiB of 4 KiB pages, a few dozen
+            # tiles), which stalled the commit that crossed it by a checkpoint's copy and fsync.
+            (page,) = db.execute("PRAGMA page_size").fetchone()
+            db.execute(f"PRAGMA wal_autocheckpoint = {WAL_BYTES // page}")
             self._local.db = db
             self._local.sync = "FULL"
             self._local.pid = os.getpid()
