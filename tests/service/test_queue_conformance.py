@@ -512,6 +512,47 @@ def test_passes_cover_the_whole_frame_in_order_and_carry_each_tiles_state(q):
     assert all(set(d) == keys for d in tiles)  # every backend writes the one tile event
 
 
+def _batch_of_passes(q, job_id, rounds, one_by_one: bool):
+    # run `rounds` batches of every leasable (tile, pass) of `job_id`, each stored in one complete_many call or tile by
+    # tile with complete; round r's tile i asks for another pass while i + r < 3, and a tile done says it is
+    # settled at 0.01 * (i + 1).  A batch names its first lease twice.  Returns what the store holds of the job.
+    from service.queue.base import TileDone
+
+    for r in range(rounds):
+        ls = q.lease_more("w", 30, job_id, 10)  # (lease would take the other job's tiles as well)
+        items = [TileDone(x.lease_id, f"r{x.index}:{x.pass_no}".encode(), 10 + x.index, 1 + x.pass_no,
+                          {"render_seconds": 0.25}, f"s{x.index}:{x.pass_no}".encode(), x.index + r < 3,
+                          0.01 * (x.index + 1)) for x in ls]
+        items.insert(2, items[0])
+        if one_by_one:
+            got = [q.complete(it.lease_id, it.result, rays=it.rays, samples=it.samples, data=it.data, state=it.state,
+                              more=it.more, settled=it.settled) for it in items]
+        else:
+            got = q.complete_many(items)
+        assert [c.accepted for c in got] == [True, True, False] + [True] * (len(items) - 3)
+    job = q.get_job(job_id)
+    record = (job.status, job.tiles_done, job.tiles_total, job.rays, job.samples, job.passes, job.stop_pass)
+    tiles = [(t.index, t.state, t.attempts, t.passes) for t in q.tiles(job_id)]
+    blobs = (q.tile_results(job_id), [q.tile_state(job_id, i) for i in range(4)])
+    events = [(e.seq, e.kind, {k: v for k, v in e.data.items() if k != "elapsed"}) for e in q.events(job_id, 0, 100)]
+    return record, tiles, blobs, events
+
+
+def test_a_batch_stored_in_one_call_leaves_what_storing_its_tiles_one_by_one_does(q, clock):
+    # the worker stores each batch with complete_many: in one transaction, and the same rows, counts and events as
+    # completing its (tile, pass)es one after another, in order (what a tile's event says of the job after it)
+    for job_id in ("a", "b"):
+        make(q, job_id, 4, meta={"passes": True})
+    assert _batch_of_passes(q, "a", 2, one_by_one=False) == _batch_of_passes(q, "b", 2, one_by_one=True)
+    for job_id in ("a", "b"):  # the time is up for both: the next batch ends their refinement
+        q.set_job_meta(job_id, "time_limit", 0.001)
+    clock.advance(0.01)
+    one_call, by_tile = _batch_of_passes(q, "a", 1, one_by_one=False), _batch_of_passes(q, "b", 1, one_by_one=True)
+    assert one_call == by_tile
+    record, tiles, _, events = one_call
+    assert record[:3] == ("done", 4, 4) and record[6] == 0 and events[-1][1] == "final"
+
+
 def test_a_jobs_later_passes_come_before_a_later_jobs_first(q):
     make(q, "a", 2, meta={"passes": True})
     make(q, "b", 2, meta={"passes": True})
