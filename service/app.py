@@ -123,6 +123,8 @@ async def write_finals(queue, settings: Settings, interval: float = 0.5) -> None
                 if job is not None and job.status == "done":
                     try:
                         await asyncio.to_thread(results.ensure_final, queue, job, settings.results_dir)
+                    except results.ResultsStale as exc:  # continued meanwhile: its images come when it is done again
+                        log.info("%s", exc)
                     except results.ResultsGone as exc:  # expired before this API wrote them: nothing to retry
                         log.warning("%s", exc)
                 await asyncio.to_thread(queue.finalized, job_id)

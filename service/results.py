@@ -55,6 +55,11 @@ class ResultsGone(LookupError):
     """A done job's tile results are no longer stored (expired from the broker), so its images cannot be built."""
 
 
+class ResultsStale(ResultsGone):
+    """The job was continued (or deleted) while its final images were being written from the film read before:
+    those images are no longer the job's, so none was written."""
+
+
 MEDIA = {"png": "image/png", "exr": "image/x-exr", "ppm": "image/x-portable-pixmap"}
 # A running job's progress.error is recomputed at most this often (seconds): a long poll wakes at every stored
 # batch, and the percentile over a large frame cost the API more CPU than the rest of the answer; a finished job's
@@ -209,11 +214,19 @@ def ensure_final(queue: QueueBackend, job: JobRecord, results_dir: Path, kinds=N
         return d
     film, max_samples = _final_film(queue, job, films)
     try:
-        return _write_finals(d, job, film, max_samples, kinds)
+        return _write_finals(d, job, film, max_samples, kinds, lambda: _unchanged(queue, job))
     except FileNotFoundError:
         if queue.get_job(job.id) is None:  # deleted meanwhile: its folder went with it
             raise ResultsGone(f"job {job.id} was deleted while its final images were written") from None
+        if not _unchanged(queue, job):  # continued meanwhile: delete_files took the folder
+            raise ResultsStale(f"job {job.id} was continued while its final images were written") from None
         raise
+
+
+def _unchanged(queue: QueueBackend, job: JobRecord) -> bool:
+    # whether `job` is still done at the revision its film was read at (a continue makes the images stale)
+    now = queue.get_job(job.id)
+    return now is not None and now.status == "done" and now.revision == job.revision
 
 
 def _shows_denoised(kind: str) -> bool:
@@ -231,13 +244,17 @@ def _adopt_legacy_raw(d: Path, kinds: set[str]) -> None:
                 pass
 
 
-def _write_finals(d: Path, job: JobRecord, film: Film, max_samples: int, kinds: set[str]) -> Path:
-    # ensure_final's writing, under the job folder's lock
+def _write_finals(d: Path, job: JobRecord, film: Film, max_samples: int, kinds: set[str], unchanged) -> Path:
+    # ensure_final's writing, under the job folder's lock.  A continue moves the job on (a new revision) before it
+    # deletes the folder under the same lock (delete_files), so `unchanged()` asked under the lock tells a film read
+    # before the continue: its images, written now, would outlive the delete and be served as the continued job's
     d.mkdir(parents=True, exist_ok=True)
     with _locked(d):
         missing = sorted(k for k in kinds if not (d / k).is_file())
         if not missing:  # another writer finished them while we waited
             return d
+        if not unchanged():
+            raise ResultsStale(f"job {job.id} was continued or deleted while its final images were written")
         denoised = None
         if job_options(job.meta)["denoise"] and any(_shows_denoised(k) for k in missing):
             denoised = _denoised(d, film)
@@ -283,7 +300,14 @@ def _denoised(d: Path, film: Film) -> np.ndarray | None:
 
 
 def delete_files(results_dir: Path, job_id: str) -> None:
-    shutil.rmtree(job_dir(results_dir, job_id), ignore_errors=True)
+    """Remove a job's folder of final images, under its lock: a writer holding it finishes first (and a continued
+    job's writer that has not taken it yet finds the job changed, _write_finals)."""
+    d = job_dir(results_dir, job_id)
+    try:
+        with _locked(d):
+            shutil.rmtree(d, ignore_errors=True)
+    except FileNotFoundError:  # no folder (no image written yet, or removed by another request)
+        pass
 
 
 class Films:

@@ -252,9 +252,13 @@ async def _image(job_id: str, kind: str, partial: bool, queue: QueueBackend, set
     job = job or await _job(queue, job_id)
     media = results.MEDIA[kind.rsplit(".", 1)[1]]
     if job.status == "done":
-        cache = {"Cache-Control": "max-age=31536000, immutable"}
+        # a progressive job's images change at the same address when it is continued: a cache revalidates them
+        # (the file's ETag), where any other done job's never change
+        cache = {"Cache-Control": "no-cache" if job.meta.get("passes") else "max-age=31536000, immutable"}
         try:  # only the file asked for: the others are written when they are asked for
             folder = await run_in_threadpool(results.ensure_final, queue, job, settings.results_dir, {kind}, films)
+        except results.ResultsStale as exc:
+            raise HTTPException(409, f"{exc}; it is refining again (its image is final once it is done)") from None
         except results.ResultsGone as exc:
             raise HTTPException(410, str(exc)) from None
         except OSError as exc:
@@ -276,7 +280,8 @@ async def _image(job_id: str, kind: str, partial: bool, queue: QueueBackend, set
 
 @router.get("/{job_id}/image.{fmt}", response_class=Response, dependencies=[Depends(require_media_token)],
             responses={200: {"content": {"image/png": {}, "image/x-exr": {}, "image/x-portable-pixmap": {}}},
-                       409: {"description": "not done (without ?partial=1), or ?aovs=1 on a job without AOVs"},
+                       409: {"description": "not done (without ?partial=1), ?aovs=1 on a job without AOVs, or continued "
+                                   "while its image was written"},
                        422: {"description": "?aovs=1 on png/ppm, or with ?raw=1"}})
 async def image(job_id: str, fmt: str, request: Request, partial: bool = False,
                 aovs: bool = Query(False, description="exr only: add the first-hit AOV channels albedo.R/G/B, "

@@ -976,3 +976,43 @@ def test_a_continue_to_more_samples_passes_every_tile_again(q, clock, request, t
         assert c.get(f"/v1/jobs/{jid}").json()["status"] == "done"
         assert sorted(set(leased)) == [t.index for t in q.tiles(jid)]
     assert _exact_film(q, jid, more)
+
+
+def test_final_images_of_a_job_read_before_a_continue_are_not_written_and_done_images_revalidate(q, clock, request,
+                                                                                                  tmp_path):
+    # a writer of the final images (the API's background writer, a worker denoising, a GET) that read the job done
+    # before a continue must not put the old images back after the continue deleted them: they would be served as
+    # the continued job's.  And a continuable job's done image is revalidated by caches, not kept as immutable
+    import copy
+    import hashlib
+
+    from fastapi.testclient import TestClient
+
+    from service import results
+
+    scene = _progressive_scene(0.02, 16, 64, 48)
+    tighter = copy.deepcopy(scene)
+    tighter["sampling"]["target_error"] = 0.005
+    s, app = _app(q, clock, request, tmp_path)
+    with TestClient(app) as c:
+        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16}).json()["id"]
+        _render_all(s, q)
+        _finals_written(q, jid)
+        loose = c.get(f"/v1/jobs/{jid}/image.exr")
+        assert loose.headers["cache-control"] == "no-cache"
+        read_before = q.get_job(jid)
+        assert c.post(f"/v1/jobs/{jid}/continue", json={"target_error": 0.005}).status_code == 202
+        with pytest.raises(results.ResultsStale):
+            results.ensure_final(q, read_before, s.results_dir)
+        assert not (results.job_dir(s.results_dir, jid) / "image.exr").exists()
+        _render_all(s, q)
+        continued = c.get(f"/v1/jobs/{jid}/image.exr").content
+        assert continued != loose.content
+        fresh = c.post("/v1/jobs", json={"scene": tighter, "tile_size": 16}).json()["id"]
+        _render_all(s, q)
+        assert hashlib.sha256(c.get(f"/v1/jobs/{fresh}/image.exr").content).hexdigest() == \
+            hashlib.sha256(continued).hexdigest()
+        uniform = c.post("/v1/jobs", json={"scene": {**scene, "sampling": {"mode": "uniform", "spp": 1}},
+                                           "tile_size": 16}).json()["id"]
+        _render_all(s, q)
+        assert c.get(f"/v1/jobs/{uniform}/image.png").headers["cache-control"] == "max-age=31536000, immutable"
