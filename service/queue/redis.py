@@ -42,10 +42,11 @@ Atomicity.  Each state change is one Lua script (Redis runs it atomically and
 writes it to the AOF as one transaction), with Redis' own clock (``TIME``) for
 lease expiry, so workers on machines with skewed clocks agree.
 
-Time to live.  Tile records and results of a finished job expire after
-``redis_ttl`` seconds (default one day): for a done job once the API has written
-its final images into its data directory (where it serves them from), for failed
-and cancelled jobs from when they end.  Job records, batches and event logs are
+Time to live.  Tile records, results and progressive tile states of a finished job
+expire after ``redis_ttl`` seconds (default one day): for a done job once the API has
+written its final images into its data directory (where it serves them from), for
+failed and cancelled jobs from when they end.  A done progressive job can be continued
+until then (a continue makes them persistent again while it runs).  Job records, batches and event logs are
 kept (they are small) until the job is deleted.
 
 Assets.  ``create_job`` copies every uploaded asset the scene references from the
@@ -701,8 +702,10 @@ _FINALIZED = _LIB + r"""
 local job_id = ARGV[4]
 redis.call('SREM', P .. 'finalize', job_id)
 if TTL > 0 then
+  -- the tile states expire with the tile records: a continue needs both, so neither outlives the other
   redis.call('EXPIRE', P .. 'tiles:' .. job_id, TTL)
   redis.call('EXPIRE', P .. 'res:' .. job_id, TTL)
+  redis.call('EXPIRE', P .. 'st:' .. job_id, TTL)
 end
 return 1
 """

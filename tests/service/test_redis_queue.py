@@ -83,6 +83,18 @@ def test_event_log_is_a_stream_with_seq_ids(q):
     assert q.pending_finals() == [] and 0 < q.r.ttl(q._k("res", "a")) <= 100 and q.r.ttl(q._k("ev", "a")) == -1
 
 
+def test_a_done_progressive_jobs_tile_states_expire_with_its_tiles(q):
+    # the states a continue refines from are as large as the tiles' results: kept past the tile records (which a
+    # continue needs too) they would only fill the broker
+    q.create_job("p", NewJob(scene_json="{}", name="p", priority=0, width=8, height=8, tile_size=8, tiles=_tiles(1),
+                             meta={"passes": True}))
+    x = q.lease("w", 30)
+    q.complete(x.lease_id, b"r", rays=1, samples=1, state=b"state")
+    assert q.get_job("p").status == "done" and q.r.ttl(q._k("st", "p")) == -1  # kept until the images are written
+    q.finalized("p")
+    assert 0 < q.r.ttl(q._k("st", "p")) <= 100 and 0 < q.r.ttl(q._k("tiles", "p")) <= 100
+
+
 def test_assets_travel_through_the_broker(q, tmp_path, redis_server):
     data = b"\x89PNG\r\n\x1a\n fake texture bytes"
     api_side = q.asset_store(tmp_path / "assets")
