@@ -167,6 +167,11 @@ def test_time_limit_on_submit_and_refine_a_finished_job(page, server, web_out):
     pg.wait_for_function("() => window.tessera && tessera.view.streamRevision === 1 && tessera.stream.finished", timeout=60_000)
     wait_status(pg, "done")
     assert np.abs(canvas(pg, "render", W, H)[..., :3] - final).max() <= 1
+    # the job list shows the refined image too: its thumbnail's address names the revision, so the image the
+    # browser cached before the continue is not the one shown
+    pg.goto(server.url + "/")
+    pg.wait_for_function(f"() => {{ const i = document.querySelector(\"li[data-id='{job_id}'] img\"); "
+                         "return i && i.src.endsWith('/image.png?rev=1') && i.naturalWidth > 0; }")
     clean(page, "the server responded with a status of 422")  # the refused refinements above
 
 

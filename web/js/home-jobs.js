@@ -11,7 +11,9 @@ const LIST_INTERVAL = 1000;
 const THUMB_INTERVAL = 2000;
 
 function thumbSrc(job) {
-  if (job.status === "done") return job.links.image_png;
+  // a continued job's final image changes at the same address: its revision in the URL makes it a new image to
+  // the browser's image cache (which may not revalidate within a page)
+  if (job.status === "done") return job.revision ? `${job.links.image_png}?rev=${job.revision}` : job.links.image_png;
   if (job.progress.tiles_done > 0) return `${job.links.image_png}?partial=1&n=${job.progress.tiles_done}`;
   return null;
 }
