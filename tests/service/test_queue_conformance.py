@@ -882,6 +882,20 @@ def _render_all(s, q, leased=None) -> None:
         pass
 
 
+def _rendered(c, s, q, scene) -> str:
+    # a new job of `scene` (16-pixel tiles) posted through the API client `c` and rendered to the end; its id
+    jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16}).json()["id"]
+    _render_all(s, q)
+    return jid
+
+
+def _exr_digest(c, job_id) -> str:
+    # the SHA-256 of the job's image.exr as the API serves it
+    import hashlib
+
+    return hashlib.sha256(c.get(f"/v1/jobs/{job_id}/image.exr").content).hexdigest()
+
+
 def _finals_written(q, job_id) -> None:
     # a shared backend's API writes a done job's final images in the background (service/app.py write_finals): a
     # continue waits until they are, or the stale images of the job before it could land after the continue
@@ -921,8 +935,7 @@ def test_a_continue_leases_only_the_tiles_it_changes_and_ends_with_the_tighter_r
     tighter["sampling"]["target_error"] = 0.01
     s, app = _app(q, clock, request, tmp_path)
     with TestClient(app) as c:
-        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16}).json()["id"]
-        _render_all(s, q)
+        jid = _rendered(c, s, q, scene)
         tiles = q.tiles(jid)
         settled = {t.index: settled_at(unpack_state(q.tile_state(jid, t.index), tile_pixels(96, t)), 0.02, 16)
                    for t in tiles}
@@ -939,10 +952,7 @@ def test_a_continue_leases_only_the_tiles_it_changes_and_ends_with_the_tighter_r
         assert stay.isdisjoint(leased) and set(leased) == set(settled) - stay  # every tile that changes, no other
         assert all(q.tile_result(jid, i) == before[i] for i in stay)
         continued = c.get(f"/v1/jobs/{jid}/image.exr").content
-        fresh = c.post("/v1/jobs", json={"scene": tighter, "tile_size": 16}).json()["id"]
-        _render_all(s, q)
-        assert hashlib.sha256(c.get(f"/v1/jobs/{fresh}/image.exr").content).hexdigest() == \
-            hashlib.sha256(continued).hexdigest()
+        assert _exr_digest(c, _rendered(c, s, q, tighter)) == hashlib.sha256(continued).hexdigest()
         # the same target again: every tile is settled at it, so the job is done with what it has, at once
         _finals_written(q, jid)
         seq = q.events(jid, 0, 100000)[-1].seq
@@ -950,8 +960,7 @@ def test_a_continue_leases_only_the_tiles_it_changes_and_ends_with_the_tighter_r
         assert r.status_code == 202 and r.json()["status"] == "done", r.text
         assert [e.kind for e in q.events(jid, seq, 100)] == ["state", "final"]
         assert q.lease("w", 30) is None
-        assert hashlib.sha256(c.get(f"/v1/jobs/{jid}/image.exr").content).hexdigest() == \
-            hashlib.sha256(continued).hexdigest()
+        assert _exr_digest(c, jid) == hashlib.sha256(continued).hexdigest()
     assert _exact_film(q, jid, tighter)
 
 
@@ -966,8 +975,7 @@ def test_a_continue_to_more_samples_passes_every_tile_again(q, clock, request, t
     more["sampling"]["max_spp"] = 16
     s, app = _app(q, clock, request, tmp_path)
     with TestClient(app) as c:
-        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16}).json()["id"]
-        _render_all(s, q)
+        jid = _rendered(c, s, q, scene)
         _finals_written(q, jid)
         r = c.post(f"/v1/jobs/{jid}/continue", json={"max_spp": 16})
         assert r.status_code == 202 and r.json()["progress"]["tiles_done"] == 0, r.text
@@ -995,8 +1003,7 @@ def test_final_images_of_a_job_read_before_a_continue_are_not_written_and_done_i
     tighter["sampling"]["target_error"] = 0.005
     s, app = _app(q, clock, request, tmp_path)
     with TestClient(app) as c:
-        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16}).json()["id"]
-        _render_all(s, q)
+        jid = _rendered(c, s, q, scene)
         _finals_written(q, jid)
         loose = c.get(f"/v1/jobs/{jid}/image.exr")
         assert loose.headers["cache-control"] == "no-cache"
@@ -1008,10 +1015,7 @@ def test_final_images_of_a_job_read_before_a_continue_are_not_written_and_done_i
         _render_all(s, q)
         continued = c.get(f"/v1/jobs/{jid}/image.exr").content
         assert continued != loose.content
-        fresh = c.post("/v1/jobs", json={"scene": tighter, "tile_size": 16}).json()["id"]
-        _render_all(s, q)
-        assert hashlib.sha256(c.get(f"/v1/jobs/{fresh}/image.exr").content).hexdigest() == \
-            hashlib.sha256(continued).hexdigest()
+        assert _exr_digest(c, _rendered(c, s, q, tighter)) == hashlib.sha256(continued).hexdigest()
         uniform = c.post("/v1/jobs", json={"scene": {**scene, "sampling": {"mode": "uniform", "spp": 1}},
                                            "tile_size": 16}).json()["id"]
         _render_all(s, q)
