@@ -82,20 +82,27 @@ def _max3(a, j):
 
 @njit(cache=True, inline="always")
 def _emit(kids, k, origin, dx, dy, dz, w3, out_i, key, depth, dist):
-    # write child ray k (into the arrays `kids`: o, d, w, out, key, depth, dist) with the offset origin
-    # (origin: the hit point, its geometric normal and error bound)
+    # write child ray k (into the arrays `kids`: o, d, w flat, three numbers a ray, then out, key, depth, dist)
+    # with the offset origin (origin: the hit point, its geometric normal and error bound).  The arrays are
+    # _write_children's parameters, so the compiler no longer knows that they share one length and that o, d
+    # and w have rows of 3: indexing (k, c) loaded each array's row length and wrapped a negative k for each
+    # array.  Flat arrays and an unsigned index (numba wraps only signed indices) make each store an add.
     (px, py, pz), (ngx, ngy, ngz), err = origin
     o_o, o_d, o_w, o_out, o_key, o_depth, o_dist = kids
+    u = np.uint64(k)
+    r0 = u * np.uint64(3)
+    r1 = r0 + np.uint64(1)
+    r2 = r0 + np.uint64(2)
     side = err if dx * ngx + dy * ngy + dz * ngz >= 0.0 else -err
-    o_o[k, 0] = px + ngx * side
-    o_o[k, 1] = py + ngy * side
-    o_o[k, 2] = pz + ngz * side
-    o_d[k, 0], o_d[k, 1], o_d[k, 2] = dx, dy, dz
-    o_w[k, 0], o_w[k, 1], o_w[k, 2] = w3
-    o_out[k] = out_i
-    o_key[k] = key
-    o_depth[k] = depth
-    o_dist[k] = dist
+    o_o[r0] = px + ngx * side
+    o_o[r1] = py + ngy * side
+    o_o[r2] = pz + ngz * side
+    o_d[r0], o_d[r1], o_d[r2] = dx, dy, dz
+    o_w[r0], o_w[r1], o_w[r2] = w3
+    o_out[u] = out_i
+    o_key[u] = key
+    o_depth[u] = depth
+    o_dist[u] = dist
 
 
 class SpawnParams(NamedTuple):
@@ -187,7 +194,7 @@ def _lobe_rays(kids, tags, logw, k, node, axis, origin, parent, sampler):
     if importance:
         for jj in range(c):
             for ch in range(3):
-                o_w[k + jj, ch] /= c
+                o_w[3 * (k + jj) + ch] /= c
     else:  # normalise the node's weights to sum to one, relative to its best ray
         tot = 0.0
         for jj in range(c):
@@ -196,7 +203,7 @@ def _lobe_rays(kids, tags, logw, k, node, axis, origin, parent, sampler):
         for jj in range(c):
             s = logw[jj] / tot
             for ch in range(3):
-                o_w[k + jj, ch] *= s
+                o_w[3 * (k + jj) + ch] *= s
 
 
 @njit(cache=True, nogil=True)
@@ -288,14 +295,15 @@ def spawn_kernel(rays, t, idx, sf, sh, mt, params, lds):
     n_r = np.zeros(m, np.int64)
     tir = np.zeros(m, np.bool_)
     total, most = _count_children(rays, idx, sf, sh, mt, params, n_t, n_r, tir)
-    kids = (np.empty((total, 3)), np.empty((total, 3)), np.empty((total, 3)), np.empty(total, np.int64),
+    o_o, o_d, o_w = np.empty((total, 3)), np.empty((total, 3)), np.empty((total, 3))
+    kids = (o_o.reshape(3 * total), o_d.reshape(3 * total), o_w.reshape(3 * total), np.empty(total, np.int64),
             np.empty(total, np.uint64), np.empty(total, np.int64), np.empty(total))
     o_src = np.empty(total, np.int64)
     o_kind = np.empty(total, np.int8)
     counts = np.zeros(4, np.int64)
     _write_children(rays, t, idx, sf, sh, mt, params, lds, (n_t, n_r, tir), kids, (o_src, o_kind, counts),
                     np.empty(max(most, 64)))
-    o_o, o_d, o_w, o_out, o_key, o_depth, o_dist = kids
+    o_out, o_key, o_depth, o_dist = kids[3:]
     return o_o, o_d, o_w, o_out, o_key, o_depth, o_dist, o_src, o_kind, counts
 
 
