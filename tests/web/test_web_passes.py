@@ -180,8 +180,9 @@ def test_time_limit_on_submit_and_refine_a_finished_job(page, server, web_out):
 
 def damage_results(db_path) -> int:
     """Break the chain of every overflow page of the stored tile results (the first 4 bytes of an overflow page are
-    the next page's number): the jobs and their event log stay readable, a tile's pixels do not. Returns the pages
-    damaged."""
+    the next page's number): the jobs and their event log stay readable, a tile's pixels do not. Returns the links
+    broken: the pages that had a next page (a blob's last overflow page has none, and SQLite never reads past it,
+    so breaking it damages nothing: the blobs must span two overflow pages or more at the store's page size)."""
     db = sqlite3.connect(db_path)
     try:
         db.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchall()
@@ -189,11 +190,14 @@ def damage_results(db_path) -> int:
         pages = [r[0] for r in db.execute("SELECT pageno FROM dbstat WHERE name = 'results' AND pagetype = 'overflow'")]
     finally:
         db.close()
+    broken = 0
     with open(db_path, "r+b") as f:
         for p in pages:
             f.seek((p - 1) * size)
+            broken += f.read(4) != b"\0\0\0\0"
+            f.seek((p - 1) * size)
             f.write(b"\xff\xff\xff\xff")
-    return len(pages)
+    return broken
 
 
 def test_a_stream_the_server_ends_with_an_error_is_shown_and_not_retried(browser, tmp_path, web_out):
@@ -201,7 +205,7 @@ def test_a_stream_the_server_ends_with_an_error_is_shown_and_not_retried(browser
     srv = ServerProc(data, workers=1)
     srv.start()
     try:
-        job = submit_api(srv, small_scene(32, 32), name="damaged", tile_size=32)
+        job = submit_api(srv, small_scene(96, 96), name="damaged", tile_size=96)  # a result of several pages
         assert srv.wait_job(job["id"], timeout=120)["status"] == "done"
     finally:
         srv.stop()
