@@ -6,6 +6,7 @@ import asyncio
 import contextlib
 import errno
 import logging
+import os
 import time
 import uuid
 from typing import Literal
@@ -248,7 +249,8 @@ async def delete_job(job_id: str, request: Request, queue: QueueBackend = Depend
 
 
 async def _image(job_id: str, kind: str, partial: bool, queue: QueueBackend, settings: Settings,
-                 films: results.Films, job=None):
+                 films: results.Films, job=None, if_none_match: str | None = None):
+    # `if_none_match`: the request's If-None-Match; a done image whose ETag it names is answered 304, unsent
     job = job or await _job(queue, job_id)
     media = results.MEDIA[kind.rsplit(".", 1)[1]]
     if job.status == "done":
@@ -267,7 +269,12 @@ async def _image(job_id: str, kind: str, partial: bool, queue: QueueBackend, set
             # no room for the file: a done job stays readable, encoded for this request alone
             data = await run_in_threadpool(results.final_bytes, queue, job, settings.results_dir, kind, films)
             return Response(data, media_type=media, headers=cache)
-        return FileResponse(folder / kind, media_type=media, headers=cache)
+        path = folder / kind
+        file = FileResponse(path, media_type=media, headers=cache, stat_result=os.stat(path))
+        if if_none_match and file.headers["etag"] in {t.strip() for t in if_none_match.split(",")}:
+            # what a cache revalidating a continuable job's image (no-cache) holds is still the image: not sent again
+            return Response(status_code=304, headers={"ETag": file.headers["etag"], **cache})
+        return file
     if not partial:
         raise HTTPException(409, f"job {job_id} is {job.status}; the final image exists once it is done "
                                  "(use ?partial=1 for the current state)")
@@ -310,7 +317,8 @@ async def image(job_id: str, fmt: str, request: Request, partial: bool = False,
         job = await _job(queue, job_id)
         if job_options(job.meta)["denoise"]:
             kind = results.raw_kind(fmt)
-    return await _image(job_id, kind, partial, queue, settings, request.app.state.films, job)
+    return await _image(job_id, kind, partial, queue, settings, request.app.state.films, job,
+                        request.headers.get("if-none-match"))
 
 
 @router.get("/{job_id}/heatmap.{fmt}", response_class=Response, dependencies=[Depends(require_media_token)],
@@ -322,7 +330,8 @@ async def heatmap(job_id: str, fmt: str, request: Request, partial: bool = False
     if fmt not in ("png", "exr"):
         raise HTTPException(404, "heatmap formats: png, exr")
     kind = "heatmap-gray.png" if fmt == "png" and style == "gray" else f"heatmap.{fmt}"
-    return await _image(job_id, kind, partial, queue, settings, request.app.state.films)
+    return await _image(job_id, kind, partial, queue, settings, request.app.state.films,
+                        if_none_match=request.headers.get("if-none-match"))
 
 
 # ------------------------------------------------------------------ streams

@@ -1007,14 +1007,18 @@ def test_final_images_of_a_job_read_before_a_continue_are_not_written_and_done_i
         _finals_written(q, jid)
         loose = c.get(f"/v1/jobs/{jid}/image.exr")
         assert loose.headers["cache-control"] == "no-cache"
+        again = c.get(f"/v1/jobs/{jid}/image.exr", headers={"If-None-Match": loose.headers["etag"]})
+        assert again.status_code == 304 and again.content == b""  # revalidated: still the image, not sent again
         read_before = q.get_job(jid)
         assert c.post(f"/v1/jobs/{jid}/continue", json={"target_error": 0.005}).status_code == 202
         with pytest.raises(results.ResultsStale):
             results.ensure_final(q, read_before, s.results_dir)
         assert not (results.job_dir(s.results_dir, jid) / "image.exr").exists()
         _render_all(s, q)
+        revalidated = c.get(f"/v1/jobs/{jid}/image.exr", headers={"If-None-Match": loose.headers["etag"]})
+        assert revalidated.status_code == 200  # the continued image is a new one to a cache
         continued = c.get(f"/v1/jobs/{jid}/image.exr").content
-        assert continued != loose.content
+        assert continued != loose.content and revalidated.content == continued
         assert _exr_digest(c, _rendered(c, s, q, tighter)) == hashlib.sha256(continued).hexdigest()
         uniform = c.post("/v1/jobs", json={"scene": {**scene, "sampling": {"mode": "uniform", "spp": 1}},
                                            "tile_size": 16}).json()["id"]
