@@ -17,7 +17,6 @@ each pixel's samples are summed in a fixed order.
 
 from __future__ import annotations
 
-import os
 import time
 from collections import Counter
 from typing import Callable, Sequence
@@ -32,7 +31,7 @@ from .eta import Batch
 from .film import Film
 from .scene import Scene
 from .stats import RAY_KINDS, first_pass_samples
-from .tilerender import PassResult, apportion, render_pass, render_tile, render_tiles, warm_stages
+from .tilerender import PassResult, apportion, render_pass, render_tile, render_tiles, render_timed, warm_stages
 from .tiles import Tile, TileResult, split_tiles
 
 __all__ = ["render_tile", "render_tiles", "render_pass", "PassResult", "render", "plan_batches", "apportion", "RenderAborted",
@@ -111,11 +110,8 @@ def render(
 
     # A scene with nothing to trace is its background: no work worth a process.
     if workers <= 1 or len(batches) == 1 or not needs_tracing(compiled):
-        here = str(os.getpid())
         for batch in batches:
-            t1 = time.perf_counter()
-            results = render_tiles(compiled, batch, aovs=aovs)
-            add(results, time.perf_counter() - t1, time.monotonic(), here)
+            add(*render_timed(compiled, batch, aovs))
     else:
         from .workers import run_batches
 

@@ -10,6 +10,8 @@ worker processes (renderer/workers.py), which is why this module imports neither
 from __future__ import annotations
 
 import math
+import os
+import time
 from dataclasses import replace
 from typing import Callable, NamedTuple, Sequence
 
@@ -111,6 +113,16 @@ def render_tiles(compiled: CompiledScene, tiles: Sequence[Tile],
             aovs=None if aov is None else {k: v[a:b].reshape((h, w) + v.shape[1:]) for k, v in aov.items()},
         ))
     return results
+
+
+def render_timed(compiled: CompiledScene, tiles: Sequence[Tile],
+                 aovs: bool = False) -> tuple[list[TileResult], float, float, str]:
+    """Return (`render_tiles`' results, the seconds the render took, when it ended on ``time.monotonic()``'s clock
+    (one clock for every process of the machine), this process's pid): a batch as renderer/eta.py measures it,
+    timed in the process that rendered it, so a wait in a queue afterwards is not counted."""
+    t0 = time.perf_counter()
+    results = render_tiles(compiled, tiles, aovs=aovs)
+    return results, time.perf_counter() - t0, time.monotonic(), str(os.getpid())
 
 
 class PassResult(NamedTuple):

@@ -45,7 +45,6 @@ import pickle
 import queue
 import signal
 import threading
-import time
 from typing import Any, Callable, Sequence
 
 from .assets import AssetResolver
@@ -85,7 +84,7 @@ def _worker(tasks, counter, results) -> None:
     # Returns on None, end of file, or IDLE_SECONDS without a task.
     # A render's messages cannot mix with another's: a render waits for every worker it sent a
     # task to, and one that raises ends the pool.
-    from .tilerender import render_tiles
+    from .tilerender import render_timed
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the caller's to handle: it ends us
     forget_inherited_embree()  # (nothing to forget when started by a fork server)
@@ -102,9 +101,7 @@ def _worker(tasks, counter, results) -> None:
         try:
             compiled = cached(key) or get_compiled(parse_scene(scene_json), AssetResolver(base_dir=base_dir))
             while (i := _claim(counter)) < len(batches):
-                t0 = time.perf_counter()
-                res = render_tiles(compiled, batches[i], aovs=aovs)
-                results.put((i, (res, time.perf_counter() - t0, time.monotonic(), str(os.getpid())), None))
+                results.put((i, render_timed(compiled, batches[i], aovs), None))
         except BaseException as exc:  # noqa: BLE001 - every failure is reported to the caller
             results.put((-1, None, _picklable(exc)))
         results.put((_DONE, os.getpid(), None))
@@ -270,7 +267,7 @@ def _render(pool: _Pool, compiled: CompiledScene, scene: Scene, resolver: AssetR
             batches: Sequence[Sequence[Tile]], n_workers: int, caller_renders: bool, aovs: bool,
             add: Callable[[list[TileResult], float, float, str], None]) -> None:
     # run_batches with `pool`'s first n_workers workers (and this process when `caller_renders`).
-    from .tilerender import render_tiles
+    from .tilerender import render_timed
 
     n = len(batches)
     base = str(resolver.base_dir) if resolver.base_dir is not None else None
@@ -303,10 +300,9 @@ def _render(pool: _Pool, compiled: CompiledScene, scene: Scene, resolver: AssetR
 
     def here(i: int) -> None:
         # render batch i in this process
-        t0 = time.perf_counter()
-        res = render_tiles(compiled, batches[i], aovs=aovs)
+        res = render_timed(compiled, batches[i], aovs)
         pending.discard(i)
-        add(res, time.perf_counter() - t0, time.monotonic(), str(os.getpid()))
+        add(*res)
 
     while caller_renders and (i := _claim(pool.counter)) < n:
         here(i)
