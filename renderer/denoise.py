@@ -165,16 +165,20 @@ def guide_floor(albedo: np.ndarray, normal: np.ndarray, floor: float = FLOOR, ed
 
     a = display_srgb(np.nan_to_num(np.asarray(albedo, np.float64), nan=0.0))
     n = np.nan_to_num(np.asarray(normal, np.float64), nan=0.0)
-    h, w = a.shape[:2]
-    pa = np.pad(a, ((1, 1), (1, 1), (0, 0)), mode="edge")
-    pn = np.pad(n, ((1, 1), (1, 1), (0, 0)), mode="edge")
-    ga = np.zeros((h, w))
-    gn = np.zeros((h, w))
-    for dy in range(3):
-        for dx in range(3):
-            ga = np.maximum(ga, np.abs(pa[dy:dy + h, dx:dx + w] - a).max(axis=2))
-            gn = np.maximum(gn, np.linalg.norm(pn[dy:dy + h, dx:dx + w] - n, axis=2))
+    ga = np.zeros(a.shape[:2])
+    gn = np.zeros(a.shape[:2])
+    for na, nn in zip(_neighbourhood(a), _neighbourhood(n)):
+        ga = np.maximum(ga, np.abs(na - a).max(axis=2))
+        gn = np.maximum(gn, np.linalg.norm(nn - n, axis=2))
     return np.sqrt(floor * floor + edge * edge * (ga * ga + 0.25 * gn * gn))
+
+
+def _neighbourhood(a: np.ndarray):
+    # the nine views of `a` (h, w, ...) shifted by -1, 0, 1 pixels in y and in x, clamped at the border: each
+    # pixel's 3x3 neighbourhood, in rows
+    h, w = a.shape[:2]
+    p = np.pad(a, ((1, 1), (1, 1)) + ((0, 0),) * (a.ndim - 2), mode="edge")
+    return (p[dy:dy + h, dx:dx + w] for dy in range(3) for dx in range(3))
 
 
 def blend_weight(error: np.ndarray, floor=FLOOR) -> np.ndarray:
@@ -200,12 +204,9 @@ def steadied(error: np.ndarray) -> np.ndarray:
     mean is a steadier measure of the noise there; a pixel whose samples all agreed (estimate 0) stays raw.
     """
     e = np.nan_to_num(np.asarray(error, np.float64), nan=0.0, posinf=1.0)
-    h, w = e.shape
-    p = np.pad(e * e, 1, mode="edge")
-    acc = np.zeros((h, w))
-    for dy in range(3):
-        for dx in range(3):
-            acc += p[dy:dy + h, dx:dx + w]
+    acc = np.zeros(e.shape)
+    for shifted in _neighbourhood(e * e):
+        acc += shifted
     return np.where(e > 0.0, np.sqrt(acc / 9.0), 0.0)
 
 
