@@ -90,6 +90,13 @@ ONE_SCALE = 0.62  # one-sample neighbourhood spread -> expected display error
 AGREE_RATE = 1.1  # a refined pixel's estimate falls at most as (n_prev / n) ** AGREE_RATE from one round to the next
 TEX_SCALE = 0.5  # one-sample texture spread -> expected display error
 WAVEFRONT = 1 << 18  # most camera samples traced in one call of the integrator
+# A refinement pass (tile_pass) takes more rounds while they fit in this many samples a pixel of its tiles.  Every
+# pass of a tile costs the scheduler a fixed amount (its state read and stored, its result stored and streamed),
+# so fewer, fuller passes cost less; a job continued to a tighter target starts each tile with a round that holds
+# what the tighter job's top-up and first round would have, which left no room at one sample a pixel and took a
+# second pass for most tiles.  Measured (bench/HISTORY.md, "Fuller refinement passes"): at two, a continue stores
+# about half the tile passes; more saves nothing further.
+PASS_SAMPLES = 2
 LUMA = np.array([0.2126, 0.7152, 0.0722])
 # a pixel's eight neighbours, in the order of the (P, 9) slot tables after the pixel itself; opposite
 # neighbours are slots (1, 8), (2, 7), (3, 6), (4, 5)
@@ -602,14 +609,15 @@ def tile_pixels(width: int, tile) -> np.ndarray:
 
 
 def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_abort=None,
-              aovs: bool = False) -> tuple[list[PixelState], Counter]:
+              aovs: bool = False, more_rounds=None) -> tuple[list[PixelState], Counter]:
     """Return (the tiles' states after one more pass each, the batch's stats), each group traced as one
     wavefront: pass 0 (:func:`first_samples`, one sample a pixel) for the tiles whose state is None, the
     top-up (:func:`first_topup`) for those awaiting it, and for the others :func:`refine_round`, one round and
-    as many more as fit in as many samples as they have pixels.  Pass 0 is the whole frame at one
-    sample a pixel, as soon as it can be.  Whatever the batches, a tile's state after its first two passes,
-    and once no pixel refines, is the same: every pixel's rounds are its own, whichever pass runs them (how
-    many rounds a later pass takes depends on the batch it is in)."""
+    as many more as fit in ``PASS_SAMPLES`` samples a pixel of their tiles, while `more_rounds` (a callable, or
+    None: always) says so: a scheduler whose job has run out of time ends the pass after the round in flight.
+    Pass 0 is the whole frame at one sample a pixel, as soon as it can be.  Whatever the batches, a tile's state
+    after its first two passes, and once no pixel refines, is the same: every pixel's rounds are its own,
+    whichever pass runs them (how many rounds a later pass takes depends on the batch it is in)."""
     s = cs.scene.sampling
     target, cap = s.target_error, int(s.max_spp)
     out: list[PixelState | None] = [None] * len(tiles)
@@ -632,11 +640,13 @@ def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_
         st, more = step(cs, _concat([states[i] for i in group]), target, cap, should_abort, own=True)
         stats.update(more)
         if step is refine_round:
-            # a refinement pass takes more rounds while they fit in a sample a pixel's worth: the late rounds, which
-            # refine a few pixels each, share a pass (one store, one stream update) instead of costing one each,
-            # and no pass grows past that (a pass is what a time limit, a cancel and the ETA wait on)
+            # a refinement pass takes more rounds while they fit in PASS_SAMPLES samples a pixel: the late rounds,
+            # which refine a few pixels each, share a pass (one store, one stream update) instead of costing one
+            # each, and no pass grows past that (a pass is what a cancel and the ETA wait on)
             traced = more["camera"]
-            while traced and 0 < next_samples(st, target, cap, s.min_spp) <= len(st.pix) - traced:
+            budget = PASS_SAMPLES * len(st.pix)
+            while (traced and 0 < next_samples(st, target, cap, s.min_spp) <= budget - traced
+                   and (more_rounds is None or more_rounds())):
                 st, more = refine_round(cs, st, target, cap, should_abort, own=True)
                 stats.update(more)
                 traced += more["camera"]

@@ -275,9 +275,10 @@ def real_render_batch(scene: Scene, tiles: list[Tile], should_abort, resolver: A
 
 
 def real_render_passes(scene: Scene, tiles: list[Tile], states: list, should_abort, resolver: AssetResolver,
-                       aovs: bool = False) -> list:
+                       aovs: bool = False, more_rounds=None) -> list:
     """Render one more pass of each tile of a progressive job (renderer.render.render_pass) as one wavefront;
-    `states` are the tiles' renderer.progressive.PixelState from their previous pass (None for the first)."""
+    `states` are the tiles' renderer.progressive.PixelState from their previous pass (None for the first);
+    `more_rounds` (None: always) says whether the pass may fold in another round (no once the job's time is up)."""
     from renderer.compile import get_compiled
     from renderer.render import render_pass
 
@@ -285,14 +286,14 @@ def real_render_passes(scene: Scene, tiles: list[Tile], states: list, should_abo
     with stagelog.stage(job, "compile"):
         compiled = get_compiled(scene, resolver)
     with stagelog.stage(job, "trace", len(tiles)):
-        out = render_pass(compiled, tiles, states, should_abort, aovs=aovs)
+        out = render_pass(compiled, tiles, states, should_abort, aovs=aovs, more_rounds=more_rounds)
     if should_abort is not None and should_abort():
         raise Aborted()
     return out
 
 
 def fake_render_passes(scene: Scene, tiles: list[Tile], states: list, should_abort, resolver: AssetResolver,
-                       aovs: bool = False) -> list:
+                       aovs: bool = False, more_rounds=None) -> list:
     """TEST ONLY: passes of the fake pattern (fake_render), each tile converging after three: its state counts them."""
     from renderer.progressive import PixelState
     from renderer.render import PassResult

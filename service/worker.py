@@ -39,6 +39,7 @@ from renderer.tiles import Tile
 
 from . import results, stagelog, tileblob
 from .queue import Lease, QueueBackend, QueueUnavailable, TileDone, open_queue
+from .queue.base import now
 from .rendering import (Aborted, RenderFn, asset_ids, batch_of, get_render_fn, job_options, make_resolver, passes_of,
                         real_render, render_options)
 from .settings import Settings
@@ -142,6 +143,9 @@ class Worker:
         self._passes: set[str] = set()  # ... and those rendered by passes (progressive jobs)
         self._revisions: dict[str, int] = {}  # job id -> the scene revision held in _scenes
         self._job_tiles: dict[str, int] = {}  # job id -> its tile count (for the jobs in _scenes)
+        # job id -> when its time limit runs out (queue clock, now()), for the jobs in _scenes that have one: a pass in
+        # flight then ends after its round instead of folding more rounds in (renderer.progressive.tile_pass)
+        self._deadlines: dict[str, float] = {}
         self._started: set[str] = set()  # the jobs in _scenes this worker has leased a batch of
         # job id -> {pass: [tiles, camera samples]}: what the tiles this worker gave pass - 1 of a progressive job
         # take in pass `pass` (each state says what its next pass traces: renderer.progressive.next_samples)
@@ -422,7 +426,10 @@ class Worker:
             with stagelog.working_on(leases[0].job_id):
                 if leases[0].job_id in self._passes:
                     states = [self._state_of(x, scene.image.width) for x in leases]
-                    rendered = self._render_passes(scene, tiles, states, should_abort, self.resolver, **options)
+                    deadline = self._deadlines.get(leases[0].job_id)
+                    more_rounds = None if deadline is None else (lambda: now() < deadline)
+                    rendered = self._render_passes(scene, tiles, states, should_abort, self.resolver,
+                                                   more_rounds=more_rounds, **options)
                 elif len(leases) == 1:
                     rendered = [self.render_fn(scene, tiles[0], should_abort, self.resolver, **options)]
                 else:
@@ -613,6 +620,11 @@ class Worker:
                 self._passes.add(lease.job_id)
             self._revisions[lease.job_id] = lease.revision
             self._job_tiles[lease.job_id] = job.tiles_total if job else 1
+            limit = (job.meta or {}).get("time_limit") if job is not None else None
+            if limit:  # counted as the queue counts it (its _batch_job): from the start, or from the last continue
+                self._deadlines[lease.job_id] = (job.limit_from or job.started_at or now()) + float(limit)
+            else:
+                self._deadlines.pop(lease.job_id, None)
             self._scenes[lease.job_id] = scene
             while len(self._scenes) > 32:
                 old = self._scenes.popitem(last=False)[0]
@@ -622,6 +634,7 @@ class Worker:
                 self._passes.discard(old)
                 self._revisions.pop(old, None)
                 self._job_tiles.pop(old, None)
+                self._deadlines.pop(old, None)
                 self._pass_work.pop(old, None)
         return scene
 

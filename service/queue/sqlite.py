@@ -687,8 +687,11 @@ class SQLiteQueue(QueueBackend):
             "samples = samples + ?, error = NULL, state = ?, pass = pass + ?, "
             "attempts = CASE WHEN ? THEN 0 ELSE attempts END, settled = ? "
             "WHERE job_id = ? AND idx = ?", tile_rows)
-        db.executemany("INSERT OR REPLACE INTO results (job_id, idx, data) VALUES (?, ?, ?)", results)
-        db.executemany("INSERT OR REPLACE INTO states (job_id, idx, data) VALUES (?, ?, ?)", states)
+        # an upsert, not INSERT OR REPLACE: a tile's next pass rewrites its row where it is, where a replace deletes
+        # the row (freeing its overflow pages, its index entry) and inserts it anew, about a fifth more per tile pass
+        for table, rows in (("results", results), ("states", states)):
+            db.executemany(f"INSERT INTO {table} (job_id, idx, data) VALUES (?, ?, ?) "
+                           "ON CONFLICT (job_id, idx) DO UPDATE SET data = excluded.data", rows)
         db.executemany("UPDATE jobs SET rays = ?, samples = ?, passes = ?, tiles_done = ?, next_event = ? WHERE id = ?",
                        [(j["rays"], j["samples"], j["passes"], j["done"], j["seq"], job_id) for job_id, j in jobs.items()])
         db.executemany("INSERT INTO events (job_id, seq, kind, data, created_at) VALUES (?, ?, ?, ?, ?)", events)

@@ -564,3 +564,32 @@ def test_next_samples_is_what_the_next_pass_traces_first():
                 assert added == want if k == 1 else added >= want
         states = new
     assert any(next_samples(st, 0.01, 16, 1) for st in states) or not any(refining(st, 0.01, 16, 1).any() for st in states)
+
+
+def test_a_pass_told_to_take_no_more_rounds_ends_after_its_first_and_the_passes_still_reach_the_one_shot_image():
+    # a job whose time is up ends each refinement pass in flight after one round (more_rounds says no); told
+    # nothing, a pass folds in the late rounds, which refine a few pixels each; either way the rounds are the
+    # pixels' own, so the passes end with the one-shot image
+    cs = _cs(target_error=0.01, max_spp=16)
+    xs, ys = _pixels(cs)
+    whole = sample_progressive(cs, xs, ys)
+    tiles = _tiles(cs)
+
+    def passes(more_rounds):
+        states = [None] * len(tiles)
+        rounds = []
+        while states[0] is None or any(refining(st, 0.01, 16, 1).any() for st in states):
+            started = states[0] is not None and states[0].hot is None  # this pass refines by rounds
+            states, stats = tile_pass(cs, tiles, states, more_rounds=more_rounds)
+            if started:
+                rounds.append(stats["progressive_rounds"])
+        return states, rounds
+
+    asked = []
+    one_each, short = passes(lambda: asked.append(1) is not None and False)
+    folded, long = passes(None)
+    assert asked and set(short) == {1} and max(long) > 1 and len(long) < len(short)
+    for states in (one_each, folded):
+        rgb, n, err = _assemble(cs, tiles, states, 0.01, 16)
+        assert np.array_equal(rgb.reshape(-1, 3), whole[0].astype(np.float32)) and np.array_equal(n.ravel(), whole[1])
+        assert np.array_equal(err.ravel(), whole[4])

@@ -127,6 +127,30 @@ def test_a_time_limit_ends_the_job_with_a_full_image_and_continue_reaches_the_ti
     assert _same(_film(app, jid), _one_shot(tighter))
 
 
+def test_once_a_jobs_time_is_up_its_passes_in_flight_take_no_more_rounds(tmp_path, monkeypatch):
+    # a worker stops folding rounds into a pass once the job's time limit has run out, so the pass in flight ends
+    # after its round instead of running on: here the worker's clock is past the limit while the queue's is not
+    # (the queue would stop the refinement), so the job refines to its target by more, shorter passes and still
+    # ends with the one-shot image
+    import service.worker as worker_mod
+
+    scene = _progressive(target=0.01, max_spp=16, w=48, h=32)
+    passes = {}
+    for limit in (None, 3600.0):
+        s, app = _service(tmp_path / str(limit))
+        if limit:
+            monkeypatch.setattr(worker_mod, "now", lambda: 1e12)
+        with TestClient(app) as c:
+            extra = {"time_limit": limit} if limit else {}
+            jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 48, **extra}).json()["id"]
+            _render_all(s, app)
+            job = c.get(f"/v1/jobs/{jid}").json()
+            assert job["status"] == "done"
+            passes[limit] = job["progress"]["passes"]
+            assert _same(_film(app, jid), _one_shot(scene))
+    assert passes[3600.0] > passes[None]
+
+
 def test_continue_and_time_limit_refuse_what_they_cannot_do(tmp_path):
     s, app = _service(tmp_path)
     with TestClient(app) as c:
