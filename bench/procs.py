@@ -49,3 +49,30 @@ def children(parent: int) -> list[int]:
 def session_cpu_seconds(session: int) -> float:
     """Return the CPU seconds the processes of session `session` have used (those still running)."""
     return sum(cpu_of(fields) for _, fields in _all() if int(fields[3]) == session)
+
+
+def session_thread_ns(session: int) -> dict[tuple[int, int], int]:
+    """Return {(pid, tid): nanoseconds on a CPU} for every thread of the processes of session `session` (the first
+    field of /proc/PID/task/TID/schedstat: the scheduler's own count, where /proc/PID/stat has 10 ms ticks)."""
+    out = {}
+    for pid, fields in _all():
+        if int(fields[3]) != session:
+            continue
+        try:
+            tids = os.listdir(f"/proc/{pid}/task")
+        except OSError:
+            continue
+        for tid in tids:
+            try:
+                with open(f"/proc/{pid}/task/{tid}/schedstat") as f:
+                    out[(pid, int(tid))] = int(f.read().split()[0])
+            except (OSError, ValueError, IndexError):
+                pass
+    return out
+
+
+def cpu_ns_between(before: dict[tuple[int, int], int], after: dict[tuple[int, int], int]) -> int:
+    """Return the CPU nanoseconds the threads of two `session_thread_ns` readings used between them: each thread
+    seen in both by its growth, a thread new since `before` by all it used.  A thread that ended in between is not
+    counted (its time before `before` must not be subtracted either: a thread pool drops its idle threads)."""
+    return sum(ns - before.get(key, 0) for key, ns in after.items())

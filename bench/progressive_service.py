@@ -10,7 +10,7 @@ On a warm `tessera serve --workers 2` (embedded SQLite), side by side in one run
   continue's cost over the difference of the two, in wall and in CPU seconds of the service's processes (the
   same image to the bit: the suite checks it).  At 512x512 the difference is a fraction of a second, against
   which what a continue costs beyond its samples (a pass for every tile it refines, each leased, read and
-  stored) weighs most; translucency at its own size (640x480) shows the ratio where the difference is seconds.
+  stored) weighs most; at 1024x1024 and on translucency at its own size (640x480) the samples weigh more.
 
 Prints markdown tables (the suite `service` puts them in bench/RESULTS.md).
 """
@@ -90,13 +90,14 @@ def time_limit(svc: Service, limit: float) -> list[list]:
 
 def continue_cost(svc: Service, name: str, size: tuple[int, int], loose: float, tight: float, repeat: int) -> list[list]:
     """Rows: a job of `size` (width, height) continued from `loose` to `tight` against new jobs at each, `repeat`
-    rounds alternating the three (medians): seconds POST -> done, and the CPU seconds of the service's processes
-    for each."""
+    rounds alternating the three: the medians of the seconds POST -> done and of the CPU seconds of the service's
+    processes for each, the continue over the difference of the medians, and the CPU the continue spends beyond
+    that difference (its fixed cost: a pass of every tile it refines, the job leased and finished again)."""
     def timed(post):
-        c0, t0 = svc.cpu_seconds(), time.time()
+        c0, t0 = svc.cpu_reading(), time.time()
         jid = post()
         _done(svc, jid)
-        return jid, time.time() - t0, svc.cpu_seconds() - c0
+        return jid, time.time() - t0, svc.cpu_since(c0)
 
     def new(target, seed):
         return lambda: _post(svc, _scene(name, size, target, 64, seed))[0]
@@ -117,7 +118,7 @@ def continue_cost(svc: Service, name: str, size: tuple[int, int], loose: float, 
                  == hashlib.sha256(svc.http.get(f"/v1/jobs/{b}/image.exr").content).digest())
     wl, wt, wc, cl, ct, cc = (_med([r[i] for r in runs]) for i in range(6))
     return [[f"{name} {size[0]}x{size[1]}: {loose} -> {tight}", wl, wt, wc, wc / (wt - wl) if wt > wl else float("nan"),
-             cl, ct, cc, cc / (ct - cl) if ct > cl else float("nan"), "yes" if same else "NO"]]
+             cl, ct, cc, cc / (ct - cl) if ct > cl else float("nan"), (cc - (ct - cl)) * 1000, "yes" if same else "NO"]]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -126,12 +127,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args(argv)
     size, repeat, limit = (256, 1, 4.0) if args.quick else (512, 3, 10.0)
+    rounds = 1 if args.quick else 5  # the difference of two one-shot jobs is a fraction of a second: more rounds
     svc = Service(args.workers)
     try:
         frame = whole_frame(svc, ("classic", "demo"), size, repeat)
         limited = time_limit(svc, limit)
-        jobs = [("demo", (size, size)), ("classic", (size, size))] + ([] if args.quick else [("translucency", (640, 480))])
-        cont = [row for name, wh in jobs for row in continue_cost(svc, name, wh, 0.02, 0.005, repeat)]
+        jobs = [("demo", (size, size)), ("classic", (size, size))]
+        if not args.quick:  # four times the pixels, and translucency at its own size: where samples outweigh passes
+            jobs += [("demo", (2 * size, 2 * size)), ("classic", (2 * size, 2 * size)), ("translucency", (640, 480))]
+        cont = [row for name, wh in jobs for row in continue_cost(svc, name, wh, 0.02, 0.005, rounds)]
     finally:
         svc.stop()
     print(f"\n### Progressive jobs by passes ({args.workers} workers, SQLite, {os.cpu_count()} cores)\n")
@@ -141,10 +145,12 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(_table(["continue", "new job at the loose target s", "new job at the tight target s", "continue s",
                   "continue / difference", "CPU: loose s", "CPU: tight s", "CPU: continue s", "CPU: continue / difference",
-                  "same image"], cont))
-    print("\nCPU: the seconds of every process of the service (server, API, workers), which other work on the machine"
-          " does not inflate as it does wall time; medians of the rounds, each round a new loose job, a new tight"
-          " job and the loose one continued")
+                  "CPU: continue - difference ms", "same image"], cont))
+    print("\nCPU: the seconds of every thread of the service's processes (server, API, workers), counted by the"
+          " scheduler to the nanosecond, which other work on the machine inflates less than wall time; medians of"
+          f" {rounds} rounds, each a new loose job, a new tight job and the loose one continued, and the ratios of"
+          " those medians. continue - difference: what a continue costs beyond its samples, a pass of every tile it"
+          " refines and the job leased and finished again")
     return 0
 
 

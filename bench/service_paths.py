@@ -119,6 +119,19 @@ class Service:
 
         return session_cpu_seconds(self.proc.pid)  # start_new_session made the server its session's leader
 
+    def cpu_reading(self) -> dict:
+        """Return a reading of the service's threads' CPU time for `cpu_since` (nanoseconds, bench/procs.py)."""
+        from bench.procs import session_thread_ns
+
+        return session_thread_ns(self.proc.pid)
+
+    def cpu_since(self, reading: dict) -> float:
+        """Return the CPU seconds the service's processes used since `reading` (`cpu_reading`), to the nanosecond:
+        for a job of a few hundred milliseconds the 10 ms ticks of `cpu_seconds`, one per process, are noise."""
+        from bench.procs import cpu_ns_between, session_thread_ns
+
+        return cpu_ns_between(reading, session_thread_ns(self.proc.pid)) / 1e9
+
     def stages(self, job_id: str) -> list[dict]:
         from service import stagelog
 
