@@ -346,6 +346,12 @@ class Films:
         # entry.lock)
         if entry.complete:
             return
+        # what the job's record says of its stored tiles: a record read since the last update that says the same has
+        # had no tile stored in between (every stored tile adds to its samples), so the tiles need not be read again
+        # (a poll reads the film three times: its error statistics, its version and the ETA's inputs)
+        seen = (job.revision, job.status, job.tiles_done, job.samples, job.rays, job.passes)
+        if entry.seen == seen:
+            return
         if job.status == "done" and not entry.added:  # every tile at once: one read instead of one per tile
             for index, blob in queue.tile_results(job.id):
                 entry.add(index, blob, 1 << 30)
@@ -357,6 +363,7 @@ class Films:
                 if blob is not None:
                     entry.add(t.index, blob, t.passes)
         entry.complete = job.status == "done" and len(entry.added) >= job.tiles_total
+        entry.seen = seen
 
     def film(self, queue: QueueBackend, job: JobRecord) -> tuple[Film, int]:
         """Return (the film of `job`'s finished tiles, heatmap scale), as `assemble` does; the film is this
@@ -442,6 +449,7 @@ class Films:
         with entry.lock:
             entry.added = {i: n for i, n in passes.items() if i in entry.added}
             entry.complete = False
+            entry.seen = None
             entry.encoded = {}
             entry.decay = {}
 
@@ -454,6 +462,7 @@ class _PartialEntry:
         self.added: dict[int, int] = {}  # tile index -> the passes it had when put on the film
         self.version = 0  # how often the film changed (what the encodings are cached by)
         self.complete = False  # a done job's every tile is on the film: nothing more to read
+        self.seen: tuple | None = None  # the job record's tile counts at the last update (Films._update)
         self.encoded: dict[str, tuple[int, bytes]] = {}
         self.lock = threading.Lock()
         # per tile refined since the film last showed it: (pixels refined, median decay exponent of their error

@@ -112,3 +112,36 @@ def test_a_job_folder_written_before_the_raw_files_were_renamed_still_serves_the
     assert results.final_bytes(_NoTiles(), _job(), tmp_path, "image.raw.png") == b"the raw render"
     assert results.ensure_final(_NoTiles(), _job(), tmp_path, {"image.raw.png"}) == folder
     assert (folder / "image.raw.png").read_bytes() == b"the raw render" and not (folder / "raw.png").exists()
+
+
+def test_the_film_reads_the_tiles_again_only_when_the_job_record_says_a_tile_was_stored():
+    # a poll reads a job's film three times (error statistics, version, the ETA's inputs); the tiles are read once
+    # per stored change, and a tile stored after the record was read still reaches the film with the next record
+    import numpy as np
+
+    from renderer.tiles import Tile, TileResult
+    from service import tileblob
+    from service.queue import NewJob
+    from service.queue.memory import MemoryQueue
+
+    q, films = MemoryQueue(), results.Films(max_pixels=1 << 20)
+    tiles = [{"index": i, "x0": 8 * i, "y0": 0, "x1": 8 * i + 8, "y1": 8} for i in range(3)]
+    q.create_job("j", NewJob(scene_json="{}", name=None, priority=0, width=24, height=8, tile_size=8, tiles=tiles))
+    reads = []
+    real = q.tiles
+    q.tiles = lambda job_id: reads.append(job_id) or real(job_id)
+
+    def store():
+        lease = q.lease("w", 30)
+        t = Tile(lease.index, lease.x0, lease.y0, lease.x1, lease.y1)
+        r = TileResult(t, np.full((8, 8, 3), 0.5, np.float32), np.ones((8, 8), np.int32), np.zeros((8, 8), bool), {})
+        assert q.complete(lease.lease_id, tileblob.pack(r), rays=64, samples=64).accepted
+
+    store()
+    job = q.get_job("j")
+    for _ in range(3):
+        films.film(q, job)
+    assert len(reads) == 1 and int(films.film(q, job)[0].done.sum()) == 64
+    store()  # stored after `job` was read: the stale record shows the film as it was, without reading again
+    assert int(films.film(q, job)[0].done.sum()) == 64 and len(reads) == 1
+    assert int(films.film(q, q.get_job("j"))[0].done.sum()) == 128 and len(reads) == 2
