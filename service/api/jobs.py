@@ -32,6 +32,12 @@ from ..settings import Settings
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 log = logging.getLogger("tessera.api")
+# A long poll answers a change that leaves its job running no sooner than this after it began (a job's end at
+# once).  Every answer computes the job's live progress (the ETA, the error statistics) and goes through the HTTP
+# stack, a few milliseconds of the API's CPU on the cores the workers render on; a job stores a batch every few
+# tens of milliseconds, so answering each one made a client that polls for its result slow its own job down
+# (bench/HISTORY.md, "Long polls that answer every batch").  Five answers a second still show progress live.
+ANSWER_EVERY = 0.2
 
 
 @router.post("", status_code=202, response_model=JobPublic, dependencies=[Depends(require_token)],
@@ -128,18 +134,27 @@ def live_progress(state, queue: QueueBackend, job, progress: dict) -> dict:
 async def get_job(job_id: str, request: Request, queue: QueueBackend = Depends(get_queue),
                   wait: float = Query(0, ge=0, le=60, description="long poll: hold the answer up to this many seconds "
                                       "until the job changes (a tile done, a new state); a finished job answers at "
-                                      "once. Poll with ?wait=10 to learn of every change when it happens")):
+                                      "once, a change that leaves it running no sooner than 0.2 s after the poll "
+                                      "began (the state then). Poll with ?wait=10 to follow a job as it runs")):
     """The job and its progress."""
     job = first = await _job(queue, job_id)
-    deadline = time.monotonic() + wait
-    while not job.terminal and job == first and time.monotonic() < deadline:
+    start = time.monotonic()
+    deadline = start + wait
+    earliest = start + min(ANSWER_EVERY, wait)  # a running job's change is answered from here on
+    while not job.terminal:
+        now = time.monotonic()
+        if now >= deadline or (job != first and now >= earliest):
+            break
         changed = request.app.state.hub.watch(job_id)  # watch first, then read: no change falls in between
         job = await _job(queue, job_id)
-        if job.terminal or job != first:
+        now = time.monotonic()
+        if job.terminal or (job != first and now >= earliest):
             break
-        # the hub may wake us for an event older than our first read: then the record is unchanged, wait on
+        # changed too soon: wait for `earliest` (or the job's end); unchanged: for a change.  (The hub may wake us
+        # for an event older than our first read: then the record is unchanged, and we wait on.)
+        until = earliest if job != first else deadline
         with contextlib.suppress(asyncio.TimeoutError):
-            await asyncio.wait_for(changed.wait(), max(deadline - time.monotonic(), 0.0))
+            await asyncio.wait_for(changed.wait(), max(until - now, 0.0))
         job = await _job(queue, job_id)
     return await with_error(request, queue, job, _shown(job, await run_in_threadpool(queue.writable)))
 

@@ -133,3 +133,46 @@ def test_jobs_commit_durably_and_the_tile_path_without_fsync(tmp_path, sync, mod
     q.housekeeping()  # the API's background checkpoint: every committed page copied into the database
     busy, log, done = q._db().execute("PRAGMA wal_checkpoint(PASSIVE)").fetchone()
     assert busy == 0 and log == done
+
+
+def test_a_long_poll_answers_a_running_jobs_change_after_answer_every_and_its_end_at_once(tmp_path, monkeypatch):
+    # a client that long-polls for its result is told of progress a few times a second, not at every batch (each
+    # answer costs the API CPU the workers render with), and of the job's end as soon as it comes
+    import threading
+    import time
+
+    from fastapi.testclient import TestClient
+
+    from service.api import jobs as jobs_api
+    from service.app import create_app
+    from service.settings import Settings
+    from service.worker import Worker
+
+    monkeypatch.setattr(jobs_api, "ANSWER_EVERY", 2.0)
+    s = Settings(data_dir=tmp_path, allowed_hosts="testserver", renderer="fake", batch_tiles=1)
+    app = create_app(s)
+    with TestClient(app) as c:
+        jid = c.post("/v1/jobs", json={"scene": tiny_scene(24, 8), "tile_size": 8}).json()["id"]
+        w = Worker(s, queue=app.state.queue)
+        assert w.step() == 1  # one of three tiles: the job runs
+
+        def poll_while(step):
+            got = {}
+
+            def poll():
+                t0 = time.monotonic()
+                got["job"] = c.get(f"/v1/jobs/{jid}", params={"wait": 20}).json()
+                got["seconds"] = time.monotonic() - t0
+
+            t = threading.Thread(target=poll)
+            t.start()
+            while jid not in app.state.hub._watch:  # the poll has read the job and waits for a change
+                pass
+            step()
+            t.join()
+            return got["job"], got["seconds"]
+
+        job, seconds = poll_while(lambda: w.step())  # a second tile: still running
+        assert job["status"] == "running" and job["progress"]["tiles_done"] == 2 and seconds >= 2.0
+        job, seconds = poll_while(lambda: w.step())  # the last one: done
+        assert job["status"] == "done" and seconds < 2.0
