@@ -188,6 +188,8 @@ class CompiledScene:
     # bytes of the geometry's arrays (the accelerator's and the per-primitive tables; textures are not counted:
     # their pyramids live in renderer.compilecache)
     array_bytes: int = 0
+    # per object: (n_objects,) bool, True where a hit on its inside can see no light (dark_inside)
+    dark_inside: np.ndarray | None = None
 
 
 def _color_or_texture(value: Any, tex_index: dict[str, int]) -> tuple[tuple[float, float, float], int]:
@@ -246,6 +248,34 @@ def _lights(scene: Scene) -> LightTable:
         area_samples=np.array([l.samples for l in areas], np.int64),
         area_inv_sq=np.array([l.falloff == "inverse_square" for l in areas], bool),
     )
+
+
+def dark_inside(scene: Scene) -> np.ndarray:
+    """Return (n_objects,) bool: True for each sphere and box whose inside no light of the scene is in.
+
+    Shadow rays stop at every surface, so a light sample seen from a hit on the inside of a closed surface
+    (the ray came from within it: ``front`` is False) is occluded by that surface unless the light is inside
+    too: such hits need no light samples.  A light counts as inside unless it is clear of the object by a
+    margin (a point light on the surface, an area light touching it, count as inside); directional lights are
+    never inside.  Planes, meshes (not known to be closed) and volumes are never dark.
+    """
+    dark = np.zeros(len(scene.objects), bool)
+    lights = [(np.array(l.position, float), 0.0) if l.type == "point" else (np.array(l.shape.center, float),
+              float(l.shape.radius)) for l in scene.lights if l.type != "directional"]
+    for i, obj in enumerate(scene.objects):
+        if isinstance(obj, Sphere):
+            c, r = np.array(obj.center, float), float(obj.radius)
+            clear = [np.linalg.norm(p - c) - r - lr for p, lr in lights]
+            size = r
+        elif isinstance(obj, Box):
+            lo, hi = np.array(obj.min, float), np.array(obj.max, float)
+            clear = [np.linalg.norm(np.maximum(np.maximum(lo - p, p - hi), 0.0)) - lr for p, lr in lights]
+            size = float(np.abs(np.concatenate([lo, hi])).max())
+        else:
+            continue
+        margin = 1e-6 * max(size, max((float(np.abs(p).max()) + lr for p, lr in lights), default=0.0), 1.0)
+        dark[i] = all(d > margin for d in clear)
+    return dark
 
 
 def _plane_axes(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -468,6 +498,7 @@ def compile_scene(scene: Scene, resolver: AssetResolver | None = None) -> Compil
         features=Features.of(features),
         max_samples_per_pixel=max_samples_per_pixel(scene.sampling),
         scene_scale=float(scale),
+        dark_inside=dark_inside(scene),
     )
     cs.geometry_table = _geometry_table(cs)
     cs.material_kernel_table = _material_kernel_table(materials)

@@ -125,6 +125,12 @@ def direct_lighting(cs: CompiledScene, sf: Surface, sh: Shading, rays: RayQueue,
     t0 = prof.clock()
     lt = cs.lights
     m = len(idx)
+    if cs.dark_inside is not None and cs.dark_inside.any():
+        # hits inside a closed object that no light is in: every shadow ray would stop at its surface, so they
+        # take no light samples (the kernel skips a hit with no diffuse or specular weight)
+        dark = ~sf.front & cs.dark_inside[sf.obj]
+        if dark.any():
+            sh = sh._replace(kd=np.where(dark[:, None], 0.0, sh.kd), ks=np.where(dark[:, None], 0.0, sh.ks))
     cap = L.capacity(lt, m)
     rows = np.empty(cap, np.int64)
     origin = np.empty((cap, 3))
@@ -189,7 +195,7 @@ def radiance(cs: CompiledScene, o: np.ndarray, d: np.ndarray, key: np.ndarray, s
     f = cs.features
     rays = RayQueue(np.ascontiguousarray(o, np.float64), np.ascontiguousarray(d, np.float64), np.ones((n, 3)),
                     np.arange(n, dtype=np.int64), key, np.zeros(n, np.int64), np.zeros(n),
-                    np.ones((n, 3)) if feats else None, np.ones(n) if feats else None)
+                    fa=np.ones((n, 3)) if feats else None, fn=np.ones(n) if feats else None)
     background = np.array(cs.scene.background, np.float64)
     ambient = np.array(cs.scene.ambient, np.float64)
     first_wavefront = stats["wavefronts"] + 1

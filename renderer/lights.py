@@ -40,6 +40,7 @@ from .sobol import sample_2d_seeded, seeds
 
 T_INF = 1e300
 _LIGHT_PAIR = DimPair.LIGHT
+_PAIR_DEPTH = DimPair.DEPTH
 _LIGHT_DIM = Dim.LIGHT_U
 
 
@@ -79,12 +80,12 @@ def _point_light(lt, j, px, py, pz):
 def _area_sample(lt, a, s, cone, frame, sampler):
     # Return (direction, distance to the surface, colour per sample) of sample s of area light a seen from
     # outside: cone = (centre - point, its distance dc, radius r, cos of the cone's half angle), frame = the
-    # cone's basis (t, b, axis), sampler = (first_lds, sample index base, Sobol seeds q_i, q_x, q_y, ray key,
+    # cone's basis (t, b, axis), sampler = (lds_here, sample index base, Sobol seeds q_i, q_x, q_y, ray key,
     # random dimension, samples here, 1 / samples here).
     cx, cy, cz, dc, r, cos_max = cone
     tx, ty, tz, bx, by, bz, ax, ay, az = frame
-    first_lds, si, q_i, q_x, q_y, kk, dim, n_here, inv_n = sampler
-    if first_lds:
+    lds_here, si, q_i, q_x, q_y, kk, dim, n_here, inv_n = sampler
+    if lds_here:
         su, sv = sample_2d_seeded(si * n_here + s, q_i, q_x, q_y)
     elif n_here == lt.area_samples[a]:  # stratify the hit's samples over a grid
         gx = lt.area_gx[a]
@@ -159,13 +160,14 @@ def light_samples(rays, idx, sf, sh, mt, lds, min_weight, use_spec, lt, cand):
 
     Hit i (row i of the Surface and Shading records `sf`, `sh`) is ray idx[i] of the Rays record `rays`; its
     contribution is weighted by the ray's throughput w, and a hit whose max(w * (kd + ks)) is under
-    `min_weight` casts no shadow rays.  With `lds` = (pkey, sidx, on) on, the area-light samples of first hits
-    are points of the pixel's scrambled Sobol sequence (renderer/sobol.py): pixel key pkey[out], index
-    sidx[out] * samples + s, so all samples of a pixel are stratified together; otherwise, and below the first
-    hit, they come from the ray key's hash.  `mt`, `lt`: the scene's compile.MaterialKernelTable and
+    `min_weight` casts no shadow rays.  With `lds` = (pkey, sidx, on) on, the area-light samples of a hit with
+    an index in its pixel's sequences (a first hit: sidx[out]; below it: the ray's li >= 0, renderer/spawn.py)
+    are points of the pixel's scrambled Sobol sequence for the light and the hit's depth (renderer/sobol.py):
+    pixel key pkey[out], index * samples + s, so all samples of a pixel at that depth are stratified together;
+    otherwise they come from the ray key's hash.  `mt`, `lt`: the scene's compile.MaterialKernelTable and
     compile.LightKernelTable.
     """
-    d, w, key, depth, out = rays.d, rays.w, rays.key, rays.depth, rays.out
+    d, w, key, depth, out, li = rays.d, rays.w, rays.key, rays.depth, rays.out, rays.li
     kd, ks = sh.kd, sh.ks
     pkey, sidx, lds_on = lds
     n_point, n_dir, n_area = lt.point_pos.shape[0], lt.dir_dir.shape[0], lt.area_center.shape[0]
@@ -181,11 +183,12 @@ def light_samples(rays, idx, sf, sh, mt, lds, min_weight, use_spec, lt, cand):
         hit_shade = (kd, ks, (w0_, w1_, w2_), (-d[ri, 0], -d[ri, 1], -d[ri, 2]))
         dep = depth[ri]
         kk = key[ri]
-        first_lds = lds_on and dep == 0
-        pk, si = np.uint64(0), np.int64(0)
-        if first_lds:
+        pk, si = np.uint64(0), np.int64(-1)
+        if lds_on:
+            si = sidx[out[ri]] if dep == 0 else li[ri]
+        lds_here = si >= 0  # the hit has an index in its pixel's sequences
+        if lds_here:
             pk = pkey[out[ri]]
-            si = sidx[out[ri]]
         px, py, pz = sf.p[i, 0], sf.p[i, 1], sf.p[i, 2]
         geom = ((px, py, pz), (sf.ns[i, 0], sf.ns[i, 1], sf.ns[i, 2]), (sf.ng[i, 0], sf.ng[i, 1], sf.ng[i, 2]),
                 sf.err[i])
@@ -199,16 +202,16 @@ def light_samples(rays, idx, sf, sh, mt, lds, min_weight, use_spec, lt, cand):
                      lt.dir_color[jj, 0], lt.dir_color[jj, 1], lt.dir_color[jj, 2])
             k = _add_candidate(cand, k, i, geom, light, hit_shade, spec)
         for a in range(n_area):
-            k = _area_light(lt, a, cand, k, i, geom, hit_shade, spec, (first_lds, pk, si, kk, dep))
+            k = _area_light(lt, a, cand, k, i, geom, hit_shade, spec, (lds_here, pk, si, kk, dep))
     return k
 
 
 @njit(cache=True, inline="always")
 def _area_light(lt, a, cand, k, i, geom, hit_shade, spec, ray):
-    # Add the samples of area light a at hit i to the candidates from row k on (ray = (first_lds, the pixel's
+    # Add the samples of area light a at hit i to the candidates from row k on (ray = (lds_here, the pixel's
     # Sobol key and sample index, the ray key, its depth)); return the next free row.  A point inside the
     # sphere sees it as a point light at its centre.
-    first_lds, pk, si, kk, dep = ray
+    lds_here, pk, si, kk, dep = ray
     px, py, pz = geom[0]
     cx, cy, cz = lt.area_center[a, 0] - px, lt.area_center[a, 1] - py, lt.area_center[a, 2] - pz
     dc = math.sqrt(cx * cx + cy * cy + cz * cz)
@@ -232,9 +235,9 @@ def _area_light(lt, a, cand, k, i, geom, hit_shade, spec, ray):
     cos_max = math.sqrt(max(0.0, 1.0 - (r / dc) ** 2))
     tx, ty, tz, bx, by, bz = _basis(ax, ay, az)
     q_i = q_x = q_y = np.uint64(0)
-    if first_lds:
-        q_i, q_x, q_y = seeds(pk, _LIGHT_PAIR + a)
-    sampler = (first_lds, si, q_i, q_x, q_y, kk, _LIGHT_DIM + 16 * (a + 1), n_here, 1.0 / n_here)
+    if lds_here:  # one sequence per light and depth (the first hit's is the base pair)
+        q_i, q_x, q_y = seeds(pk, _LIGHT_PAIR + a + _PAIR_DEPTH * dep)
+    sampler = (lds_here, si, q_i, q_x, q_y, kk, _LIGHT_DIM + 16 * (a + 1), n_here, 1.0 / n_here)
     for s in range(n_here):
         lx, ly, lz, dist, c0, c1, c2 = _area_sample(lt, a, s, (cx, cy, cz, dc, r, cos_max),
                                                     (tx, ty, tz, bx, by, bz, ax, ay, az), sampler)

@@ -209,7 +209,7 @@ class Lobe(Model):
     """A Phong cos^n lobe around the ideal reflected / refracted direction."""
 
     exponent: Annotated[float, Strict(), Field(ge=0, le=1e7, allow_inf_nan=False)] = 128.0
-    samples: Annotated[int, Strict(), Field(ge=1, le=LIMITS["max_lobe_samples"], description="lobe rays at the first hit")] = 4
+    samples: Annotated[int, Strict(), Field(ge=1, le=LIMITS["max_lobe_samples"], description="lobe rays at the first hit (a translucent lobe: also where a ray that entered there leaves)")] = 4
 
 
 class Bump(Model):

@@ -59,6 +59,7 @@ class DimPair:
     LIGHT = 2  # + light index (area lights)
     LOBE_REFLECT = 64
     LOBE_REFRACT = 65
+    DEPTH = 256  # the light and lobe pairs of a hit at depth d >= 1 are its base pairs + DEPTH * d
 
 
 # --------------------------------------------------------------------------- scalar (numba) versions

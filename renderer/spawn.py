@@ -11,12 +11,24 @@ Per hit (shading normal ``ns`` and geometric normal ``ng`` facing the incoming r
   (about ``ng`` if that would go below the surface).
 * A material with a lobe (``glossy`` for reflection, ``translucent`` for transmission)
   replaces the ideal ray by lobe rays about it: ``samples`` of them at the first hit,
-  stratified over an exact grid, one below it.  ``importance`` lobes sample cos^n
+  stratified over an exact grid, one below it, except that a translucent lobe fans out again
+  where a ray that entered at the first hit leaves (a hit from inside at depth 1: the glass's
+  second interface, whose blur carries as much of the pixel's noise as the first's; each ray
+  weighs 1 / samples, so the estimate's mean is the one ray's).  ``importance`` lobes sample cos^n
   exactly (weight 1 / count); ``cone_jitter`` lobes (the classic scheme, see
   docs/origins.md; ``seed`` is its deprecated alias) jitter over the disk of radius
   1 / scale and weigh each ray by cos^n normalised over the node's rays (in log space,
   so huge n keeps the ray nearest the ideal direction).  Lobe rays that fall on the wrong side
   of the surface are mirrored about its tangent plane.
+
+Low-discrepancy lobe samples (``lds`` on): a hit's lobe directions are points of its pixel's
+scrambled Sobol sequences, one 2-D sequence per (branch, depth), at the hit's index in them: a
+first hit's camera sample index, below it the ray's ``li``.  A hit passes an index on to the
+children of one branch, the heavier of refraction and reflection (its largest weight; refraction on
+a tie): lobe ray jj of a node of c gets ``index * c + jj``, an ideal ray the index itself; the other
+branch's children get -1 and draw from the ray-key hash, so no two rays of a pixel at one depth
+share an index.  The pixel's lobe rays below its first hit are so stratified over all of its
+samples (a prefix of a (0, 2)-sequence) where they were independent draws.
 
 Origins follow the one offset policy (:func:`renderer.accel.spawn_origin`): the hit
 point moved by its error bound along ``ng``, to the side the new ray leaves on.
@@ -43,7 +55,7 @@ from .wavefront import RayQueue
 SPAWN_KINDS = ("reflection", "refraction", "glossy", "translucent")
 # Decision ids (renderer.sampling.Dim) as module constants, which numba freezes into the kernel.
 _LOBE_U, _LOBE_V, _CHILD_REFLECT, _CHILD_REFRACT = Dim.LOBE_U, Dim.LOBE_V, Dim.CHILD_REFLECT, Dim.CHILD_REFRACT
-_PAIR_REFLECT, _PAIR_REFRACT = DimPair.LOBE_REFLECT, DimPair.LOBE_REFRACT
+_PAIR_REFLECT, _PAIR_REFRACT, _PAIR_DEPTH = DimPair.LOBE_REFLECT, DimPair.LOBE_REFRACT, DimPair.DEPTH
 
 
 @njit(cache=True, inline="always")
@@ -81,14 +93,14 @@ def _max3(a, j):
 
 
 @njit(cache=True, inline="always")
-def _emit(kids, k, origin, dx, dy, dz, w3, out_i, key, depth, dist):
-    # write child ray k (into the arrays `kids`: o, d, w flat, three numbers a ray, then out, key, depth, dist)
+def _emit(kids, k, origin, dx, dy, dz, w3, out_i, key, depth, dist, li):
+    # write child ray k (into the arrays `kids`: o, d, w flat, three numbers a ray, then out, key, depth, dist, li)
     # with the offset origin (origin: the hit point, its geometric normal and error bound).  The arrays are
     # _write_children's parameters, so the compiler no longer knows that they share one length and that o, d
     # and w have rows of 3: indexing (k, c) loaded each array's row length and wrapped a negative k for each
     # array.  Flat arrays and an unsigned index (numba wraps only signed indices) make each store an add.
     (px, py, pz), (ngx, ngy, ngz), err = origin
-    o_o, o_d, o_w, o_out, o_key, o_depth, o_dist = kids
+    o_o, o_d, o_w, o_out, o_key, o_depth, o_dist, o_li = kids
     u = np.uint64(k)
     r0 = u * np.uint64(3)
     r1 = r0 + np.uint64(1)
@@ -103,6 +115,7 @@ def _emit(kids, k, origin, dx, dy, dz, w3, out_i, key, depth, dist):
     o_key[u] = key
     o_depth[u] = depth
     o_dist[u] = dist
+    o_li[u] = li
 
 
 class SpawnParams(NamedTuple):
@@ -144,7 +157,10 @@ def _count_children(rays, idx, sf, sh, mt, params, n_t, n_r, tir):
                 wkr = max(w[i, 0] * (kr[j, 0] + kt[j, 0]), w[i, 1] * (kr[j, 1] + kt[j, 1]),
                           w[i, 2] * (kr[j, 2] + kt[j, 2]))
             else:
-                n_t[j] = mt.translucent_samples[mj] if (mt.translucent_exp[mj] >= 0.0 and first) else 1
+                # a translucent lobe fans out at the first hit and where a ray that entered there leaves (a hit
+                # from inside at depth 1): the second interface's blur is as large a share of the pixel's noise
+                leaving = depth[i] == 1 and not sf.front[j]
+                n_t[j] = mt.translucent_samples[mj] if (mt.translucent_exp[mj] >= 0.0 and (first or leaving)) else 1
         if (reflection_on or refraction_on) and kr_max > 0.0 and wkr >= min_weight:
             n_r[j] = mt.glossy_samples[mj] if (mt.glossy_exp[mj] >= 0.0 and first) else 1
         total += n_t[j] + n_r[j]
@@ -157,12 +173,12 @@ def _lobe_rays(kids, tags, logw, k, node, axis, origin, parent, sampler):
     # Write the c lobe rays of one hit's node from row k on: node = (c, gx, expo, transmit, lobe kind, the
     # child's random dimension), axis = the ideal direction, origin as _emit's, parent = (weight, out, key,
     # depth, dist) the children inherit, sampler = (importance, lobe_scale, use_lds, the Sobol seeds q_i, q_x,
-    # q_y, the pixel's sample index); tags = (src, kind, counts), j: the hit's row.
+    # q_y, the hit's index in them, whether the children take indices); tags = (src, kind, counts), j: the hit's row.
     c, gx, expo, transmit, lobe_kind, child_dim, j = node
     ax, ay, az = axis
     ngx, ngy, ngz = origin[1]
     w3, out_i, key_i, cdepth, cdist = parent
-    importance, lobe_scale, use_lds, q_i, q_x, q_y, s_i = sampler
+    importance, lobe_scale, use_lds, q_i, q_x, q_y, s_i, pass_on = sampler
     o_src, o_kind = tags
     o_w = kids[2]
     gy = c // gx if c > 1 else 1
@@ -188,7 +204,8 @@ def _lobe_rays(kids, tags, logw, k, node, axis, origin, parent, sampler):
             lz -= 2.0 * side * ngz
         logw[jj] = lw
         best = max(best, lw)
-        _emit(kids, k + jj, origin, lx, ly, lz, w3, out_i, combine(key_i, child_dim + 16 * (jj + 1)), cdepth, cdist)
+        _emit(kids, k + jj, origin, lx, ly, lz, w3, out_i, combine(key_i, child_dim + 16 * (jj + 1)), cdepth, cdist,
+              s_i * c + jj if pass_on else np.int64(-1))
         o_src[k + jj] = j
         o_kind[k + jj] = lobe_kind
     if importance:
@@ -209,8 +226,8 @@ def _lobe_rays(kids, tags, logw, k, node, axis, origin, parent, sampler):
 @njit(cache=True, nogil=True)
 def _write_children(rays, t, idx, sf, sh, mt, params, lds, plan, kids, tags, logw):
     # Pass 2 of spawn_kernel: the children of each hit, refraction first, as `plan` (n_t, n_r, tir) counted
-    # them, into `kids` (o, d, w, out, key, depth, dist); tags = (src, kind, counts).
-    d, w, out, key, depth, dist = rays.d, rays.w, rays.out, rays.key, rays.depth, rays.dist
+    # them, into `kids` (o, d, w, out, key, depth, dist, li); tags = (src, kind, counts).
+    d, w, out, key, depth, dist, li = rays.d, rays.w, rays.out, rays.key, rays.depth, rays.dist, rays.li
     kr, kt, mat = sh.kr, sh.kt, sf.mat
     n_t, n_r, tir = plan
     o_src, o_kind, counts = tags
@@ -228,6 +245,11 @@ def _write_children(rays, t, idx, sf, sh, mt, params, lds, plan, kids, tags, log
         cos_i = -(dx * nsx + dy * nsy + dz * nsz)
         cdepth = depth[i] + 1
         cdist = dist[i] + t[i]
+        # the hit's index in its pixel's sequences (-1: none), and the branch its children pass it on in
+        s_i = np.int64(-1)
+        if lds_on:
+            s_i = sidx[out[i]] if depth[i] == 0 else li[i]
+        keep = 0 if n_t[j] > 0 and (n_r[j] == 0 or _max3(kt, j) >= _max3(kr, j)) else 1
         for branch in range(2):
             if branch == 0:
                 c = n_t[j]
@@ -259,36 +281,38 @@ def _write_children(rays, t, idx, sf, sh, mt, params, lds, plan, kids, tags, log
                 transmit = False
                 sharp_kind, lobe_kind = 0, 2
                 pair = np.int64(_PAIR_REFLECT)
+            pass_on = s_i >= 0 and branch == keep
             if expo < 0.0:  # no lobe: the ideal ray
-                _emit(kids, k, origin, ax, ay, az, (w0, w1, w2), out[i], combine(key[i], child_dim), cdepth, cdist)
+                _emit(kids, k, origin, ax, ay, az, (w0, w1, w2), out[i], combine(key[i], child_dim), cdepth, cdist,
+                      s_i if pass_on else np.int64(-1))
                 o_src[k] = j
                 o_kind[k] = sharp_kind
                 k += 1
                 counts[sharp_kind] += 1
                 continue
-            use_lds = lds_on and cdepth == 1
+            use_lds = s_i >= 0
             q_i = q_x = q_y = np.uint64(0)
-            s_i = np.int64(0)
-            if use_lds:
-                q_i, q_x, q_y = seeds(pkey[out[i]], pair)
-                s_i = sidx[out[i]]
+            if use_lds:  # one sequence per branch and depth (the first hit's pairs are the base pairs)
+                q_i, q_x, q_y = seeds(pkey[out[i]], pair + _PAIR_DEPTH * depth[i])
             _lobe_rays(kids, (o_src, o_kind), logw, k, (c, gx, expo, transmit, lobe_kind, child_dim, j), (ax, ay, az),
                        origin, ((w0, w1, w2), out[i], key[i], cdepth, cdist),
-                       (params.importance, params.lobe_scale, use_lds, q_i, q_x, q_y, s_i))
+                       (params.importance, params.lobe_scale, use_lds, q_i, q_x, q_y, max(s_i, np.int64(0)), pass_on))
             k += c
             counts[lobe_kind] += c
 
 
 @njit(cache=True, nogil=True, nrt=True)
 def spawn_kernel(rays, t, idx, sf, sh, mt, params, lds):
-    """Return the child rays (o, d, w, out, key, depth, dist), each child's hit row and kind (src (c,) int64 into
+    """Return the child rays (o, d, w, out, key, depth, dist, li), each child's hit row and kind (src (c,) int64 into
     `idx`, kind (c,) int8: the SPAWN_KINDS index, 0/1 an ideal reflection / refraction, 2/3 a lobe ray) and the
     children's counts by SPAWN_KINDS.
 
     `rays`: the wavefront's Rays record; t (n,) its hit distances; `idx` (m,) the rows that hit, whose Surface
     and Shading records are `sf`, `sh`; `mt`: the compile.MaterialKernelTable; `params`: SpawnParams.
-    With `lds` = (pkey, sidx, on) on, the lobe rays of first hits take points of the pixel's scrambled Sobol
-    sequence (pixel key pkey[out], index sidx[out] * count + j); otherwise stratified hashes of the ray key.
+    With `lds` = (pkey, sidx, on) on, the lobe rays of a hit with an index in its pixel's sequences (a first
+    hit: sidx[out]; below: the ray's li >= 0) take points of the pixel's scrambled Sobol sequence for the branch
+    and depth (pixel key pkey[out], index * count + j), and the heavier branch's children inherit indices (see
+    the module docstring); otherwise stratified hashes of the ray key.
     """
     m = idx.shape[0]
     n_t = np.zeros(m, np.int64)
@@ -297,14 +321,14 @@ def spawn_kernel(rays, t, idx, sf, sh, mt, params, lds):
     total, most = _count_children(rays, idx, sf, sh, mt, params, n_t, n_r, tir)
     o_o, o_d, o_w = np.empty((total, 3)), np.empty((total, 3)), np.empty((total, 3))
     kids = (o_o.reshape(3 * total), o_d.reshape(3 * total), o_w.reshape(3 * total), np.empty(total, np.int64),
-            np.empty(total, np.uint64), np.empty(total, np.int64), np.empty(total))
+            np.empty(total, np.uint64), np.empty(total, np.int64), np.empty(total), np.empty(total, np.int64))
     o_src = np.empty(total, np.int64)
     o_kind = np.empty(total, np.int8)
     counts = np.zeros(4, np.int64)
     _write_children(rays, t, idx, sf, sh, mt, params, lds, (n_t, n_r, tir), kids, (o_src, o_kind, counts),
                     np.empty(max(most, 64)))
-    o_out, o_key, o_depth, o_dist = kids[3:]
-    return o_o, o_d, o_w, o_out, o_key, o_depth, o_dist, o_src, o_kind, counts
+    o_out, o_key, o_depth, o_dist, o_li = kids[3:]
+    return o_o, o_d, o_w, o_out, o_key, o_depth, o_dist, o_li, o_src, o_kind, counts
 
 
 _NO_LDS = (np.zeros(0, np.uint64), np.zeros(0, np.int64), False)

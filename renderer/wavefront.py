@@ -40,6 +40,9 @@ class RayQueue:
     key : (n,) uint64 RNG key
     depth : (n,) int64 bounces so far
     dist : (n,) float64 path length so far (texture footprints)
+    li : (n,) int64 the ray's index in its pixel's low-discrepancy sequences below the first hit (its hit's
+        light and lobe samples are points li of the pixel's Sobol sequences for that depth), or -1: none, its
+        hit draws from the ray key's hash (a first hit takes its camera sample's index instead; None: all -1)
     fa, fn : None, or while AOVs are recorded (n, 3) and (n,) float64: the share of its camera sample's albedo
         and normal features the ray still carries (the reflect / transmit weights of the ideal mirror and glass
         bounces that led to it; 0 off such paths), see renderer.integrator.radiance
@@ -52,24 +55,29 @@ class RayQueue:
     key: np.ndarray
     depth: np.ndarray
     dist: np.ndarray
+    li: np.ndarray | None = None
     fa: np.ndarray | None = None
     fn: np.ndarray | None = None
 
-    FIELDS = ("o", "d", "w", "out", "key", "depth", "dist")
+    FIELDS = ("o", "d", "w", "out", "key", "depth", "dist", "li")
     OPTIONAL = ("fa", "fn")
+
+    def __post_init__(self) -> None:
+        if self.li is None:
+            self.li = np.full(len(self.out), -1, np.int64)
 
     def __len__(self) -> int:
         return len(self.out)
 
     def record(self) -> "Rays":
         """Return the queue's arrays as the kernels take them (the optional feature shares left out)."""
-        return Rays(self.o, self.d, self.w, self.out, self.key, self.depth, self.dist)
+        return Rays(self.o, self.d, self.w, self.out, self.key, self.depth, self.dist, self.li)
 
     @staticmethod
     def empty(n: int = 0) -> "RayQueue":
         """Return a queue with room for n rays (contents uninitialised)."""
         return RayQueue(np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3)), np.empty(n, np.int64),
-                        np.empty(n, np.uint64), np.empty(n, np.int64), np.empty(n))
+                        np.empty(n, np.uint64), np.empty(n, np.int64), np.empty(n), np.empty(n, np.int64))
 
     def take(self, idx) -> "RayQueue":
         """Return the rays at `idx` (an index array, a boolean mask or a slice)."""
@@ -88,8 +96,12 @@ class RayQueue:
         return RayQueue(*(np.concatenate([getattr(p, f) for p in parts]) for f in RayQueue.FIELDS), *extra)
 
 
+_NO_LI = np.full(0, -1, np.int64)
+
+
 class Rays(NamedTuple):
-    """The arrays of a RayQueue (see there) as one kernel argument."""
+    """The arrays of a RayQueue (see there) as one kernel argument (`li` may be left out by a caller whose
+    kernel does not read it: the texture stage)."""
 
     o: np.ndarray
     d: np.ndarray
@@ -98,6 +110,7 @@ class Rays(NamedTuple):
     key: np.ndarray
     depth: np.ndarray
     dist: np.ndarray
+    li: np.ndarray = _NO_LI
 
 
 class Hit(NamedTuple):

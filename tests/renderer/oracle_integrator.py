@@ -216,7 +216,8 @@ def spawn_secondary(cs: CompiledScene, rays: RayQueue, idx: np.ndarray, sf: Surf
 
 
 def _spawn(cs, rays, ridx, sf, go, ideal, weight, exponent, samples, child_dim, kind, lobe_kind, transmit, t, stats):
-    """Return child rays: one ideal ray where there is no lobe, else lobe rays (several at the first hit)."""
+    """Return child rays: one ideal ray where there is no lobe, else lobe rays (several at the first hit, and
+    for a translucent lobe where a ray that entered there leaves)."""
     parts = []
     depth = rays.depth[ridx]
     key = rays.key[ridx]
@@ -231,7 +232,9 @@ def _spawn(cs, rays, ridx, sf, go, ideal, weight, exponent, samples, child_dim, 
         stats[kind] += len(sharp)
     lob = np.nonzero(has_lobe)[0]
     if len(lob):
-        count = np.where(depth[lob] == 0, samples[lob], 1).astype(np.int64)
+        # several at the first hit, and for a translucent lobe where a ray that entered there leaves
+        fan = (depth[lob] == 0) | ((depth[lob] == 1) & ~sf.front[go[lob]] if transmit else False)
+        count = np.where(fan, samples[lob], 1).astype(np.int64)
         dirs_all, w_all, rows_all, j_all = [], [], [], []
         for j in range(int(count.max())):
             sel = np.nonzero(count > j)[0]
