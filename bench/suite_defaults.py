@@ -12,9 +12,15 @@ machine does not fall on one candidate only.
 The winner is the candidate that reaches FLIP <= ``TARGET`` on every scene with the lowest
 geometric-mean time over the scenes (the default of a new scene); per scene, the cheapest candidate
 reaching it (the example's own setting).  Then ``tessera render`` (fresh CLI processes, 2 workers)
-renders the translucency example at its own size with its cheapest setting, the winner's and uniform
-4 spp (a yardstick for the load: the quadrant scheme takes minutes there on a loaded machine and is
-left out), against a reference at that size.
+renders the translucency example at its own size with a ladder of settings (its own, uniform at
+``CLI_UNIFORM`` spp, progressive at ``CLI_TARGETS``; the quadrant scheme takes minutes there on a
+loaded machine and is left out), against a ``CLI_REF_SPP``-spp reference at that size, in this
+checkout and, with ``--baseline REV``, in that revision's tree (a `git worktree`, as the speed suite
+makes it) side by side: rounds alternate the trees and the settings, each setting keeps its best wall
+time and that run's CPU seconds (the CLI process and its workers: RUSAGE_CHILDREN), and the time to
+FLIP 0.02 is the soonest setting at or under it.  Each tree renders its own scenes/translucency.json,
+so a change of the example's settings is part of its figure; the reference is this checkout's (every
+estimator converges to the same image, tests/renderer).
 
 References are uniform renders with the reference seed (bench/common.reference, cached in bench/cache/
 under the scene, the renderer's source and the count): ``REF_SPP`` spp at ``WIDTH`` pixels wide.
@@ -38,7 +44,10 @@ TARGET = 0.02
 WIDTH, REF_SPP = 256, 64  # no 512-wide 128-spp references were cached: smaller images, 64-spp references
 QUICK_WIDTH, QUICK_REF_SPP = 128, 32
 ROUNDS = 2
-CLI_SCENE, CLI_REF_SPP, CLI_WORKERS = "translucency", 64, 2
+CLI_SCENE, CLI_REF_SPP, CLI_WORKERS = "translucency", 256, 2
+CLI_UNIFORM = (2, 3, 4, 6, 8, 12)
+CLI_TARGETS = (0.02, 0.014, 0.01, 0.007)
+CLI_ROUNDS = 2
 
 
 def progressive(e: float) -> Callable[[C.SceneDoc], C.SceneDoc]:
@@ -129,52 +138,123 @@ def plot(results: dict, scenes: list[str], path: Path) -> Path:
     return path
 
 
-def cli_check(labels: list[str], quick: bool) -> str:
-    """`tessera render` of the translucency example at its own size with the settings `labels` (raw candidates'
-    labels), fresh processes, CLI_WORKERS workers, the settings alternating over two rounds; FLIP against a
-    reference at that size."""
+def cli_settings(doc: dict, quick: bool) -> list[tuple[str, dict]]:
+    """The CLI ladder for one tree's example document: (label, sampling block), its own setting first, duplicates
+    of it left out."""
+    own = dict(doc.get("sampling", {}))
+    rows = [("own settings", own)]
+    uniform = CLI_UNIFORM[:3] if quick else CLI_UNIFORM
+    targets = CLI_TARGETS[:2] if quick else CLI_TARGETS
+    rows += [(f"uniform {n} spp", {**own, "mode": "uniform", "spp": n}) for n in uniform]
+    rows += [(f"progressive e={e}", {**own, "mode": "progressive", "target_error": e, "max_spp": 64, "min_spp": 1})
+             for e in targets]
+    seen, out = set(), []
+    for label, smp in rows:
+        k = json.dumps(smp, sort_keys=True)
+        if k not in seen:
+            seen.add(k)
+            out.append((label, smp))
+    return out
+
+
+def cli_run(tree: Path, scene: Path, png: Path, cwd: Path) -> tuple[float, float]:
+    """Return (wall s, CPU s of the CLI process and its workers) of one fresh `tessera render` of `scene` in `tree`."""
+    import resource
+    import subprocess
+    import sys
+
+    env = dict(os.environ, PYTHONPATH=str(tree), OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "renderer.cli", "render", str(scene), "-o", str(png), "--workers", str(CLI_WORKERS),
+           "-q"]
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    r = subprocess.run(cmd, cwd=str(cwd), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    wall = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    if r.returncode != 0:
+        raise RuntimeError(f"tessera render {scene.name} in {tree} failed: {r.stderr[-500:]}")
+    return wall, (r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime)
+
+
+def cli_check(quick: bool, baseline: str | None) -> str:
+    """`tessera render` of the translucency example at its own size over the ladder of `cli_settings`, in this
+    checkout and (given `baseline`, a git revision) in the baseline's tree, fresh processes, CLI_WORKERS workers;
+    FLIP against this checkout's CLI_REF_SPP-spp reference at that size; the soonest setting at FLIP <= TARGET."""
     from bench import suite_povray as SP
+    from bench import suite_speed as SS
 
     base = C.demo_scene(CLI_SCENE)
     if base is None:
         return f"`scenes/{CLI_SCENE}.json` is missing: the CLI check is skipped."
+    trees = [("current " + SS.current_label(), C.ROOT)]
+    if baseline:
+        btree, bsha = SS.baseline_tree(baseline)
+        SS.build_kernels(SS.Rev("base", btree, f"baseline {bsha}"))
+        trees.insert(0, (f"baseline {bsha}", btree))
+    docs = {}
+    for label, tree in trees:
+        sd = C.SceneDoc.load(tree / "scenes" / f"{CLI_SCENE}.json")
+        docs[label] = sd.scaled(160).doc if quick else sd.doc
     if quick:
         base = base.scaled(160)
     w, h = base.doc["image"]["width"], base.doc["image"]["height"]
     spp = QUICK_REF_SPP if quick else CLI_REF_SPP
     ref, meta = C.reference(C.reference_doc(base), spp, workers=CLI_WORKERS)
     ref_s = C.to_srgb(ref)
+    # the CLI's PNGs hold 8-bit codes: against the reference's own 8-bit codes (as the CLI would write it), so the
+    # figure is the rendering's error, not the rounding's (the float reference is kept as a column)
+    from renderer.imageio import to_srgb8
+
+    ref_8 = to_srgb8(ref).astype(np.float64) / 255.0
     work = C.OUT / "defaults_cli"
     work.mkdir(parents=True, exist_ok=True)
     if (C.SCENES / "assets").is_dir():  # the scene's `file` references resolve against its own folder
         shutil.copytree(C.SCENES / "assets", work / "assets", dirs_exist_ok=True)
-    tfs = {label: tf for label, tf, den in CANDIDATES if not den}
-    rows = []
-    old_path = os.environ.get("PYTHONPATH")  # the CLI processes import this checkout
-    os.environ["PYTHONPATH"] = os.pathsep.join([str(C.ROOT)] + ([old_path] if old_path else []))
-    try:
-        labels = list(dict.fromkeys(label.replace(" + denoise", "") for label in labels))
-        walls: dict[str, list[float]] = {label: [] for label in labels}
-        for rnd in range(2):
-            for label in labels if rnd == 0 else labels[::-1]:
-                jf = work / f"{CLI_SCENE}_{label.replace(' ', '_').replace('=', '')}.json"
-                jf.write_text(json.dumps(tfs[label](base).doc))
-                C.log(f"  cli {CLI_SCENE}: {label}")
-                walls[label].append(SP.wall(SP.tessera_cmd(jf, jf.with_suffix(".png"), CLI_WORKERS), work))
-        for label in labels:
-            png = work / f"{CLI_SCENE}_{label.replace(' ', '_').replace('=', '')}.png"
-            rows.append([label, min(walls[label]), max(walls[label]), C.flip_ldr(ref_s, SP.read_png(png)[..., :3])])
-    finally:
-        if old_path is None:
-            os.environ.pop("PYTHONPATH", None)
-        else:
-            os.environ["PYTHONPATH"] = old_path
-    return "\n".join([
-        f"`tessera render scenes/{CLI_SCENE}.json` with the setting as its sampling block, {w}x{h} (its own size), "
-        f"`--workers {CLI_WORKERS}`, fresh processes, two rounds alternating the settings (wall, start-up included); FLIP against uniform "
+    jobs = []  # (tree label, tree, setting label, scene file)
+    for i, (tl, tree) in enumerate(trees):
+        for label, smp in cli_settings(docs[tl], quick):
+            jf = work / f"{CLI_SCENE}_{i}_{label.replace(' ', '_').replace('=', '')}.json"
+            jf.write_text(json.dumps({**docs[tl], "sampling": smp}))
+            jobs.append((tl, tree, label, jf))
+    best: dict[tuple[str, str], tuple[float, float]] = {}
+    loads = []
+    for rnd in range(1 if quick else CLI_ROUNDS):
+        for tl, tree, label, jf in (jobs if rnd % 2 == 0 else jobs[::-1]):
+            C.log(f"  cli {CLI_SCENE} round {rnd}: {tl}: {label}")
+            loads.append(os.getloadavg()[0])
+            wall, cpu = cli_run(tree, jf, jf.with_suffix(".png"), work)
+            prev = best.get((tl, label))
+            if prev is None or wall < prev[0]:
+                best[(tl, label)] = (wall, cpu)
+    loads.append(os.getloadavg()[0])
+    rows, soonest = [], {}
+    for tl, tree, label, jf in jobs:
+        wall, cpu = best[(tl, label)]
+        png = SP.read_png(jf.with_suffix(".png"))[..., :3]
+        flip = C.flip_ldr(ref_8, png)
+        rows.append([tl, label, wall, cpu, flip, C.flip_ldr(ref_s, png)])
+        if flip <= TARGET and (tl not in soonest or wall < soonest[tl][1]):
+            soonest[tl] = (label, wall, cpu, flip)
+    summary = [[tl, *(soonest[tl] if tl in soonest else ("–", float("nan"), float("nan"), float("nan")))]
+               for tl, _ in trees]
+    md = [
+        f"`tessera render scenes/{CLI_SCENE}.json` (each tree's own file) with the setting as its sampling block, "
+        f"{w}x{h} (its own size), `--workers {CLI_WORKERS}`, fresh processes, {1 if quick else CLI_ROUNDS} rounds "
+        "alternating the trees and settings, each setting's best wall time (start-up included) and that run's CPU "
+        "seconds (the CLI process and its workers); FLIP of the PNG against this checkout's uniform "
         f"{spp} spp at that size ({meta['seconds']} s with {CLI_WORKERS} workers when rendered"
-        f"{', cached' if meta['cached'] else ''}).", "",
-        C.table(["setting", "best wall (s)", "other run (s)", "FLIP"], rows, "lrrr")])
+        f"{', cached' if meta['cached'] else ''}) in 8-bit sRGB as the CLI writes it (the float reference's "
+        f"FLIP beside it: its own 8-bit rounding is {C.flip_ldr(ref_s, ref_8):.4f} of that). 1-minute load "
+        f"average during the runs: {min(loads):.1f}-{max(loads):.1f}.", "",
+        f"Soonest at FLIP ≤ {TARGET}:", "",
+        C.table(["tree", "setting", "wall (s)", "CPU (s)", "FLIP"], summary, "llrrr"), ""]
+    if len(trees) == 2 and all(tl in soonest for tl, _ in trees):
+        (b, _), (c, _) = trees
+        md += [f"Time to FLIP {TARGET}, {b} / {c}: **{soonest[b][1] / soonest[c][1]:.2f}x** wall, "
+               f"**{soonest[b][2] / soonest[c][2]:.2f}x** CPU.", ""]
+    md += ["Every setting:", "", C.table(["tree", "setting", "best wall (s)", "its CPU (s)", "FLIP",
+                                           "FLIP vs the float reference"], rows, "llrrrr")]
+    return "\n".join(md)
 
 
 def run(args) -> str:
@@ -235,8 +315,7 @@ def run(args) -> str:
     flip_rows = [[label] + [results[n][label]["flip"] for n in names] for label, _, _ in cands]
     spp_rows = [[label] + [results[n][label]["spp"] for n in names] for label, _, den in cands if not den]
     try:
-        cli_md = cli_check([c for c in (cheapest.get(CLI_SCENE), winner, "uniform 4 spp")
-                            if c and not c.startswith("adaptive")], quick)
+        cli_md = cli_check(quick, getattr(args, "baseline", None))
     except Exception as exc:  # the in-process results must not be lost with it
         import traceback
 
