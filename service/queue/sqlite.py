@@ -412,7 +412,12 @@ class SQLiteQueue(QueueBackend):
     @staticmethod
     def _hear(db: sqlite3.Connection, t: float, lease_seconds: float) -> None:
         # a worker's call at t: a silence before it longer than its share of the lease (a full disk, every
-        # process stopped) does not count against the leases held (base.py, "Outages")
+        # process stopped) does not count against the leases held (base.py, "Outages").
+        #
+        # The call is written down only while some tile is leased: with none there is nothing a silence could
+        # expire, and the lease that ends it writes the time itself (_started).  So the idle workers' polls of an
+        # idle service write nothing, where each used to commit a page to the log (every few hundred
+        # milliseconds, day and night, each copied again into the database by the API's checkpoint).
         try:
             row = db.execute("SELECT t FROM heard WHERE id = 0").fetchone()
         except sqlite3.OperationalError as exc:  # a store opened read-only on a full disk, from before the table
@@ -424,6 +429,13 @@ class SQLiteQueue(QueueBackend):
             lost = t - row[0] - lease_seconds / SILENCE_SHARE
             if lost > 0:
                 db.execute("UPDATE tiles SET lease_expires = lease_expires + ? WHERE state = 'leased'", (lost,))
+            if db.execute("SELECT 1 FROM tiles WHERE state = 'leased' LIMIT 1").fetchone() is None:
+                return
+        SQLiteQueue._heard(db, t)
+
+    @staticmethod
+    def _heard(db: sqlite3.Connection, t: float) -> None:
+        # write down a worker's call at t (the latest of the calls written wins)
         db.execute("INSERT INTO heard (id, t) VALUES (0, ?) ON CONFLICT (id) DO UPDATE SET t = MAX(t, excluded.t)",
                    (t,))
 
@@ -576,6 +588,7 @@ class SQLiteQueue(QueueBackend):
     def _started(self, db: sqlite3.Connection, job_id: str, t: float) -> tuple:
         # the (name, status, revision) of a job one of whose tiles was just leased: a queued job starts running
         job = db.execute("SELECT name, status, revision FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        self._heard(db, t)  # a tile is leased from now: a silence from here on counts against it (_hear)
         if job[1] == "queued":
             db.execute("UPDATE jobs SET status = 'running', started_at = ?, limit_from = COALESCE(limit_from, ?) "
                        "WHERE id = ?", (t, t, job_id))

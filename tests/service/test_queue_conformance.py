@@ -1024,3 +1024,22 @@ def test_final_images_of_a_job_read_before_a_continue_are_not_written_and_done_i
                                            "tile_size": 16}).json()["id"]
         _render_all(s, q)
         assert c.get(f"/v1/jobs/{uniform}/image.png").headers["cache-control"] == "max-age=31536000, immutable"
+
+
+def test_idle_workers_polling_an_idle_sqlite_store_write_nothing(tmp_path):
+    # a service left running with nothing to do: its workers poll for leases day and night, and none of those polls
+    # may commit a change (each used to write a page to the log, which a checkpoint then copied again)
+    import sqlite3
+
+    q = SQLiteQueue(tmp_path / "q.db", max_attempts=3)
+    make(q, "a", 1)
+    l = q.lease("w", 30)
+    assert q.complete(l.lease_id, b"r", rays=1, samples=1).job_done
+    watcher = sqlite3.connect(tmp_path / "q.db")
+    version = watcher.execute("PRAGMA data_version").fetchone()[0]
+    for _ in range(20):
+        assert q.lease("w", 30) is None and q.lease_more("w", 30, "a", 2) == []
+    assert watcher.execute("PRAGMA data_version").fetchone()[0] == version
+    make(q, "b", 1)  # work again: the store changes, and a lease taken now is heard from as before
+    assert watcher.execute("PRAGMA data_version").fetchone()[0] != version
+    assert q.lease("w", 30) is not None
