@@ -117,6 +117,12 @@ class EventHub:
                             ev.set()
                 else:
                     gid = await asyncio.to_thread(self.queue.last_gid)
+                    # nobody watched, so the log was skipped to its end; but a poll or stream that began watching
+                    # while that ran may wait for an event the skip has just passed over (its job done meanwhile),
+                    # and would wait for its timeout: wake those, to read their job again (unchanged, they wait on)
+                    for ev in self._watch.values():
+                        ev.set()
+                    self._watch.clear()
             except asyncio.CancelledError:
                 raise
             except Exception:

@@ -176,3 +176,44 @@ def test_a_long_poll_answers_a_running_jobs_change_after_answer_every_and_its_en
         assert job["status"] == "running" and job["progress"]["tiles_done"] == 2 and seconds >= 2.0
         job, seconds = poll_while(lambda: w.step())  # the last one: done
         assert job["status"] == "done" and seconds < 2.0
+
+
+def test_a_watch_begun_while_the_hub_skips_the_log_is_woken_not_left_to_time_out():
+    # with nobody watching, the API's event follower skips the change log to its end; a long poll that begins
+    # watching during that skip, for a job that changes during it, must still be woken (else it waits out its
+    # ?wait=, as a sweep's poll of a job done at that moment once did for 30 s)
+    import asyncio
+
+    from service.events import EventHub
+    from service.queue import NewJob
+    from service.queue.memory import MemoryQueue
+
+    q = MemoryQueue()
+    q.create_job("a", NewJob(scene_json="{}", name=None, priority=0, width=8, height=8, tile_size=8,
+                             tiles=[{"index": 0, "x0": 0, "y0": 0, "x1": 8, "y1": 8}]))
+    inside, leave = threading.Event(), threading.Event()
+    real, calls = q.last_gid, []
+
+    def last_gid():
+        calls.append(1)
+        if len(calls) == 2:  # the follower's first skip (its first call is at start-up)
+            inside.set()
+            leave.wait(10)
+        return real()
+
+    q.last_gid = last_gid
+
+    async def scenario():
+        hub = EventHub(q, interval=0.05)
+        follower = asyncio.create_task(hub.run())
+        try:
+            await asyncio.to_thread(inside.wait, 10)
+            woken = hub.watch("a")  # a poll begins watching job a, which is queued...
+            assert q.lease("w", 30) is not None  # ...and starts running: an event the skip then passes over
+            leave.set()
+            await asyncio.wait_for(woken.wait(), 5)  # no other event comes: only the follower can wake it
+        finally:
+            follower.cancel()
+            hub.close()
+
+    asyncio.run(scenario())
