@@ -15,6 +15,10 @@ after started_at + 0.3 * (finished_at - started_at)) is compared with the time i
 * the median of |predicted - actual| / actual (goal <= 25%),
 * the share of jobs whose actual remaining time lies inside the reported eta_range (goal >= 80%).
 
+The progressive jobs are read at 10% and 60% of their run too (`AT_MORE`), translucency's apart: its refinement
+after the top-up is most of its job, and at 10-30% only its first pass is measured.  `--json PATH` keeps every
+job's reads, to put several runs (or two trees' runs) side by side.
+
 Prints markdown tables (the suite `eta` puts them in bench/RESULTS.md) and plots predicted against actual
 into bench/out/eta.png.
 """
@@ -23,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import time
@@ -37,6 +42,8 @@ PROGRESSIVE = {"mode": "progressive", "target_error": 0.02, "max_spp": 64}
 TILE_SIZE = {"tile": 16, "progressive": 32}
 OUT = ROOT / "bench" / "out"
 AT = 0.3
+# the progressive jobs' reads besides AT: early (pass 0 under way) and late (the refinement measured)
+AT_MORE = (0.1, 0.6)
 
 
 def scene(name: str, side: int, mode: str, seed: int) -> dict:
@@ -74,11 +81,11 @@ def follow(svc: Service, doc: dict, poll: float = 0.1, **extra) -> dict:
     return {"job": job, "polls": polls}
 
 
-def judge(run: dict) -> dict:
-    """The estimate at 30% of the job's run against what it actually had left."""
+def judge(run: dict, point: float = AT) -> dict:
+    """The estimate at `point` (a share) of the job's run against what it actually had left."""
     job = run["job"]
     start, end = job["started_at"], job["finished_at"]
-    t30 = start + AT * (end - start)
+    t30 = start + point * (end - start)
     at = next((p for p in run["polls"] if p[0] >= t30), None)
     out = {"run": end - start, "at": None, "eta": None, "low": None, "high": None, "actual": None,
            "error": None, "inside": False}
@@ -172,15 +179,50 @@ def summary(rows: list[dict]) -> str:
                    "no estimate at 30%"], out)
 
 
+def by_point(rows: list[dict]) -> str:
+    """The progressive jobs' median error and share inside the range at each read (AT_MORE and AT), translucency's
+    apart from the other scenes', and translucency's predicted / actual at each."""
+    points = sorted((AT,) + AT_MORE)
+    prog = [r for r in rows if r["mode"].startswith("progressive")]
+    out = []
+    for label, rs in (("translucency", [r for r in prog if r["scene"] == "translucency"]),
+                      ("other scenes", [r for r in prog if r["scene"] != "translucency"]), ("all", prog)):
+        if not rs:
+            continue
+        cells = [label, len(rs)]
+        for p in points:
+            js = [r["reads"][str(p)] for r in rs]
+            errs = [j["error"] if j["error"] is not None else 1.0 for j in js]
+            cells += [f"{100 * statistics.median(errs):.0f}%", f"{100 * sum(j['inside'] for j in js) / len(js):.0f}%"]
+        out.append(cells)
+    head = ["progressive jobs", "n"]
+    for p in points:
+        head += [f"error at {100 * p:.0f}%", f"inside at {100 * p:.0f}%"]
+    ratios = []
+    for r in prog:
+        if r["scene"] == "translucency":
+            cells = [r["mode"], r["workers"]]
+            for p in points:
+                j = r["reads"][str(p)]
+                cells.append("—" if j["eta"] is None or not j["actual"] else
+                             f"{j['eta'] / j['actual']:.2f} [{j['low'] / j['actual']:.2f}, {j['high'] / j['actual']:.2f}]")
+            ratios.append(cells)
+    detail = _table(["translucency", "workers"] + [f"predicted / actual at {100 * p:.0f}% [range]" for p in points],
+                    ratios)
+    return _table(head, out) + "\n\n" + detail
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.eta", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="shorter jobs (about 2 s with one worker)")
     ap.add_argument("--seconds", type=float, default=None, help="a job's run with one worker (default 5, quick 2)")
+    ap.add_argument("--json", type=Path, default=None, help="write every job's reads here")
     args = ap.parse_args(argv)
     target = args.seconds or (2.0 if args.quick else 5.0)
     rows = []
     t_all = time.monotonic()
+    load0 = os.getloadavg()[0]
     widths = None
     for workers in (1, 2):
         svc = Service(workers)
@@ -196,7 +238,9 @@ def main(argv: list[str] | None = None) -> int:
                 j = judge(run)
                 j.update(scene=spec["scene"], mode=spec["mode"], workers=workers,
                          size=f"{doc['image']['width']}x{doc['image']['height']}",
-                         tiles=run["job"]["progress"]["tiles_total"])
+                         tiles=run["job"]["progress"]["tiles_total"], id=run["job"]["id"],
+                         started_at=run["job"]["started_at"], finished_at=run["job"]["finished_at"],
+                         reads={str(p): judge(run, p) for p in sorted((AT,) + AT_MORE)})
                 rows.append(j)
                 print(f"  {workers}w {spec['scene']:12s} {spec['mode']:18s} run {j['run']:.2f} s  eta {_f(j['eta'])} "
                       f"[{_f(j['low'])}, {_f(j['high'])}]  actual {_f(j['actual'])}", file=sys.stderr)
@@ -215,8 +259,13 @@ def main(argv: list[str] | None = None) -> int:
                       "—" if r["error"] is None else f"{100 * r['error']:.0f}%", "yes" if r["inside"] else "no"]
                      for r in rows])
     print(f"Estimates read at {AT:.0%} of each job's run (goals: median error <= 25%, >= 80% inside the range); "
-          f"{len(rows)} jobs, {time.monotonic() - t_all:.0f} s in all.\n")
+          f"{len(rows)} jobs, {time.monotonic() - t_all:.0f} s in all; load average (1 min) {load0:.1f} at the start, "
+          f"{os.getloadavg()[0]:.1f} at the end.\n")
     print(summary(rows))
+    print(f"\nThe progressive jobs read at {', '.join(f'{100 * p:.0f}%' for p in sorted((AT,) + AT_MORE))} of their run:\n")
+    print(by_point(rows))
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
     print(f"\n![predicted against actual remaining time](out/{Path(fig).name})\n")
     print(detail)
     return 0

@@ -18,15 +18,20 @@ ratio estimator's +-``Z`` standard errors, with the finite-population correction
 the last batches land).
 
 Progressive jobs (rendered by passes).  After its first pass a pixel doubles its samples while its error
-estimate is above ``target_error``, up to ``max_spp``.  A pixel's estimate falls as ``n ** -a``; the
-exponent ``a`` is measured on the job itself, from the pixels its later passes refined (each tile's median
-of ``log(e_before / e_after) / log(n_after / n_before)``, service/results.py records them), so the
-remaining samples of each pixel on the film are the doublings that bring its estimate to the target
-(capped by ``max_spp``), and the pixels still without their first pass are assumed to need what those with
-it need on average.  The remaining work is those samples times the measured seconds per refinement sample,
-plus the first passes left; the range combines the spread of the exponent over tiles, the spread of the
-costs over batches and the change of pace between the halves of the batches.  A ``time_limit`` caps it: once it has run out no refinement starts, and only the first
-passes still missing and the passes in flight are left.
+estimate is above ``target_error``, up to ``max_spp``.  A pixel's error falls as ``n ** -a``, so the remaining
+samples of each pixel on the film are the doublings that bring its estimate to the target (capped by
+``max_spp``); ``a`` is ``PRIOR_DECAY`` unless the pixels the job's later passes refined measure a slower one
+(each tile's median of ``log(e_before / e_after) / log(n_after / n_before)``, service/results.py records them;
+:func:`refinement_decay` says why a faster one is not taken).  A tile awaiting its top-up (pass 1) holds one
+sample a pixel, whose one-sample estimate says little of its refinement: it takes its top-up's exact samples
+and after them, per top-up sample, what the job's tiles that have had theirs took and are predicted to take
+(:func:`after_topup`; ``AFTER_TOPUP``'s wide prior before ``MIN_TOPPED`` of them).  The pixels still without
+their first pass are assumed to need what those with it need on average.  The remaining work is those
+samples times the measured seconds per refinement sample, plus the first passes left; the range combines the
+spread of the exponent, of the samples after the top-up (the prior's ends, or the spread over the tiles that
+measured them), of the costs over batches and the change of pace between the halves of the batches.  A
+``time_limit`` caps it: once it has run out no refinement starts, and only the first passes still missing and
+the passes in flight are left.
 
 Work to wall time: the job's workers run its batches side by side, ``P`` of them on average; ``P`` is
 measured as the batches' worker seconds over the wall time from the first batch's start to the last one's
@@ -50,21 +55,30 @@ Z = 2.0
 MIN_BATCHES = 2
 #: share of a tile job's pixels measured before there is an estimate (below it the range is mostly noise)
 MIN_FRACTION = 0.05
-#: the decay exponent assumed before a refinement pass has measured it, and its standard error: a stratified
-#: pixel's error estimate falls at least as 1 / sqrt(n) and rarely faster than 1 / n
-PRIOR_DECAY = 0.5
-PRIOR_DECAY_SE = 0.2
+#: the decay exponent the doublings still to come are predicted at (unless the job measures a slower one:
+#: refinement_decay), and its standard error: a stratified estimator's error falls as n ** -0.75 across an edge and
+#: up to n ** -1.5 on a smooth integrand, a translucent lobe's nearly as 1 / sqrt(n), and the pixels left to refine
+#: are the slow ones.  Replayed offline on the seed scenes (every round's film kept, target_error 0.01-0.04), the
+#: samples predicted after the top-up and after the round that follows it at 0.8 were 0.68-1.29 of those taken
+#: (at 0.5: 1.27-2.49; at target_error 0.02 after that round, at the exponent measured then, 0.74-0.95)
+PRIOR_DECAY = 0.8
+PRIOR_DECAY_SE = 0.1
 #: decay exponents are kept within this range (a pixel whose estimate went to zero measures an infinite one)
 DECAY_BOUNDS = (0.05, 3.0)
 #: most pixels a progressive job's refinement is simulated on: a larger film is read at a power-of-two stride
 #: (a stratified sample of its pixels; the estimate is re-taken every second or so while the job runs, and the
 #: API shares its cores with the workers)
 ETA_PIXELS = 1 << 16
-#: a job by passes: the samples a tile takes after its top-up (pass 1), per sample of the top-up, until it has met
-#: its target, and the low and high ends of its range: what the seed scenes took (0.2 to 1.2 at target_error 0.02).
-#: A tile awaiting its top-up holds one sample a pixel, whose one-sample estimate predicts its refinement poorly,
-#: so the top-up's exact samples (its tile event's `next_samples`) stand in for it
-AFTER_TOPUP = (0.5, 0.15, 1.2)
+#: a job by passes before MIN_TOPPED of its tiles have had their top-up (pass 1): the samples a tile takes after its
+#: top-up, per sample of the top-up, until it has met its target, and the low and high ends of its range: what the
+#: seed scenes take (0.19 volume to 1.65 translucency at target_error 0.02, replayed offline).  A tile awaiting its
+#: top-up holds one sample a pixel, whose one-sample estimate predicts its refinement poorly (a neighbourhood's
+#: contrast: its share above the target, or its excess, did not order the seed scenes by what they took), so the
+#: top-up's exact samples (its tile event's `next_samples`) stand in for it, and once tiles have had their top-up
+#: their half-buffer estimates measure the job's own ratio (after_topup)
+AFTER_TOPUP = (0.5, 0.15, 1.8)
+#: tiles that have had their top-up before their ratio of samples after it stands in for AFTER_TOPUP
+MIN_TOPPED = 3
 #: a job by passes before any refinement batch is measured: a refinement sample costs this share of a first-pass
 #: sample's render, and the low and high ends of its range: what the seed scenes' jobs in the service measured
 #: (bench/eta.py; the refinement's render seconds per sample over pass 0's per pixel).  A pass-0 sample pays for
@@ -389,6 +403,33 @@ def decay_exponent(observations: Sequence[tuple[float, float]]) -> tuple[float, 
     return mean, math.sqrt(var / n_eff)
 
 
+def refinement_decay(observations: Sequence[tuple[float, float]]) -> tuple[float, float]:
+    """(the exponent the doublings still to come are predicted at, its standard error) from the per-tile exponents
+    measured so far (:func:`decay_exponent`): the measured one where it is slower than ``PRIOR_DECAY``, else the
+    prior's.
+
+    A refined pixel's estimate falls at most as ``n ** -AGREE_RATE`` (renderer/progressive.py: the floor that holds
+    up a lucky draw), so the pixels that keep refining measure that rate, not their error's, and an exponent that
+    fast predicts too few doublings (the estimates above the target are the ones drawn high, and their later draws
+    are new ones)."""
+    a, se = decay_exponent(observations)
+    if a >= PRIOR_DECAY or not any(w > 0 for w, _ in observations):
+        return PRIOR_DECAY, PRIOR_DECAY_SE
+    return a, se
+
+
+def after_topup(tiles: Sequence[tuple[float, float]]) -> tuple[float, float, int]:
+    """(samples a tile takes after its top-up per sample of the top-up, its standard error, the tiles it is measured
+    on) from tiles that have had their top-up, (the samples of their top-up, the samples they took beyond their
+    first since and are predicted still to take) each: the ratio estimator over them.  ``AFTER_TOPUP`` (standard
+    error nan) with fewer than ``MIN_TOPPED``."""
+    rows = [(s, max(beyond - s, 0.0)) for s, beyond in tiles if s > 0]
+    if len(rows) < MIN_TOPPED:
+        return AFTER_TOPUP[0], math.nan, 0
+    r, se = ratio([s for s, _ in rows], [x for _, x in rows])
+    return r, se, len(rows)
+
+
 def doublings(n: np.ndarray, error: np.ndarray, target: float, max_spp: int, decay: float) -> np.ndarray:
     """Per pixel, the doublings of its samples still to come: until its estimate, falling as ``n ** -decay``,
     is at most `target`, or it has `max_spp` (0 for a pixel with no samples yet)."""
@@ -453,37 +494,46 @@ def _refine_costs(refine: Sequence[Batch]) -> tuple[float, float, float]:
     return cs, ses, per_tile
 
 
+def _tile_slices(tiles, step: int):
+    # each tile's rows and columns on a film read at `step` (which divides the tile size: whole tiles)
+    return [(slice(y0 // step, -(-y1 // step)), slice(x0 // step, -(-x1 // step))) for x0, y0, x1, y1, _ in tiles]
+
+
 def progressive_job(batches: Sequence[Batch], total_pixels: int, done, n: np.ndarray, error: np.ndarray,
                     target: float, max_spp: int, decay_obs: Sequence[tuple[float, float]], now: float,
                     limit_end: float | None = None, tile_size: int | None = None,
-                    topup: Sequence[tuple[int, int, int, int, int]] | None = None) -> Estimate | None:
+                    topup: Sequence[tuple[int, int, int, int, int]] | None = None,
+                    topped: Sequence[tuple[int, int, int, int, int]] | None = None) -> Estimate | None:
     """The remaining time of a progressive job rendered by passes, at time `now`.
 
     `batches` are its stored batches; `done` the mask (h, w) of the pixels that have had their first pass, or
     their count; `n` and `error` the pixels' samples and error estimates now (the film's (h, w), or those of
-    the done pixels); `decay_obs` the per-tile decay exponents measured so far (see :func:`decay_exponent`);
+    the done pixels); `decay_obs` the per-tile decay exponents measured so far (see :func:`refinement_decay`);
     `limit_end` when its time limit runs out (None: none); `tile_size` the job's tiles (with a mask: the passes
     left per tile are counted, each with its fixed cost); `topup` the tiles awaiting their top-up, (x0, y0, x1, y1,
-    the samples it takes) each: their pixels are predicted from those samples (``AFTER_TOPUP``), not from their
-    one-sample estimates.  None before two batches."""
+    the samples it takes) each: their pixels are predicted from those samples, not from their one-sample
+    estimates; `topped` the tiles that have had their top-up, (x0, y0, x1, y1, the samples it took) each: the
+    samples they took after it and are predicted still to take, per sample of their top-ups, is what a tile
+    awaiting its top-up is predicted to take after it (:func:`after_topup`; ``AFTER_TOPUP`` until ``MIN_TOPPED``
+    of them are on the film).  None before two batches."""
     topup_samples = 0.0
+    topped_at = None
     if isinstance(done, np.ndarray):
         mask = done.astype(bool)
         done_pixels = int(mask.sum())
-        if topup:
-            modelled = mask.copy()
-            for x0, y0, x1, y1, smp in topup:
-                modelled[y0:y1, x0:x1] = False
-                topup_samples += smp
         step = film_stride(mask.shape, tile_size)
-        if topup:
-            modelled = modelled[::step, ::step]
         if step > 1:
             mask, n, error = mask[::step, ::step], n[::step, ::step], error[::step, ::step]
             tile_size = tile_size // step if tile_size else tile_size
         weight = done_pixels / max(int(mask.sum()), 1)  # done pixels each simulated one stands for
         if topup:
-            mask = modelled
+            awaiting = np.zeros(mask.shape, bool)
+            for (ys, xs), t in zip(_tile_slices(topup, step), topup):
+                awaiting[ys, xs] = True
+                topup_samples += t[4]
+            mask = mask & ~awaiting
+        if topup and topped:
+            topped_at = [(ys, xs, float(t[4])) for (ys, xs), t in zip(_tile_slices(topped, step), topped)]
     else:
         mask, done_pixels, weight = None, int(done), 1.0
     first = [b for b in batches if b.pixels > 0 and b.samples == 0]
@@ -507,22 +557,37 @@ def progressive_job(batches: Sequence[Batch], total_pixels: int, done, n: np.nda
     prior = not cs > 0
     per_first = sum(b.first_samples for b in first) / max(sum(b.pixels for b in first), 1) or 1.0
     if prior:
-        # no refinement measured yet: a refinement sample costs REFINE_SAMPLE of a first-pass sample, and the first
-        # pass's one-sample estimates are another estimator than the later ones (the decay exponent's prior is
-        # wide for that)
+        # no refinement measured yet: a refinement sample costs REFINE_SAMPLE of a first-pass sample
         cs, ses, per_pass = REFINE_SAMPLE[0] * render0 / per_first, 0.0, 0.0
     per_pass += tp.overhead
-    a, se_a = decay_exponent(decay_obs)
+    a, se_a = refinement_decay(decay_obs)
     scale = total_pixels / done_pixels if done_pixels > 0 and left > 0 else 1.0  # the rest refine as these do
 
-    def refinement(decay: float, after_topup: float = AFTER_TOPUP[0]) -> tuple[float, float]:
+    cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+
+    def to_come(decay: float) -> tuple[np.ndarray, np.ndarray]:
+        # per simulated pixel on the film, the doublings still to come and their samples
+        if decay not in cache:
+            nn = np.where(mask, n, 0)
+            d = doublings(nn, np.where(mask, error, 0.0), target, max_spp, decay)
+            cache[decay] = d, np.where(d > 0, np.minimum(nn * np.exp2(d), max_spp) - nn, 0.0)
+        return cache[decay]
+
+    def after(decay: float) -> tuple[float, float, int]:
+        # (samples after the top-up per top-up sample, its standard error, tiles it was measured on)
+        if mask is None or not topped_at:
+            return AFTER_TOPUP[0], math.nan, 0
+        smp = to_come(decay)[1]
+        return after_topup([(s, float((n[ys, xs] - 1).sum() + smp[ys, xs].sum()) * weight) for ys, xs, s in topped_at])
+
+    def refinement(decay: float, after_top: float | None = None) -> tuple[float, float]:
         # (samples, tile passes) still to come
         if mask is None:
             return remaining_samples(n, error, target, max_spp, decay) * scale, 0.0
-        nn = np.where(mask, n, 0)
-        d = doublings(nn, np.where(mask, error, 0.0), target, max_spp, decay)
-        smp = float((np.minimum(nn * np.exp2(d), max_spp) - nn)[d > 0].sum()) * weight
-        smp += topup_samples * (1.0 + after_topup)
+        d, smp_px = to_come(decay)
+        smp = float(smp_px.sum()) * weight
+        if topup_samples:
+            smp += topup_samples * (1.0 + (after(decay)[0] if after_top is None else after_top))
         passes = tile_passes(d, tile_size) if tile_size else 0
         passes += 2 * len(topup or ())  # the top-up and (about) one pass after it
         return smp * scale, passes * scale
@@ -539,10 +604,22 @@ def progressive_job(batches: Sequence[Batch], total_pixels: int, done, n: np.nda
         cost_lo, cost_hi = (REFINE_SAMPLE[i] * render0 / per_first for i in (1, 2))
     else:
         cost_lo, cost_hi = max(cs - Z * ses, 0.0), cs + Z * ses
-    parts = [(work - left * Z * se0 if left else work, work + left * Z * se0),
-             (work_of(r_lo, cs), work_of(r_hi, cs)),
-             (work_of(refinement(a, AFTER_TOPUP[1]), cs), work_of(refinement(a, AFTER_TOPUP[2]), cs)),
-             (work_of(r_mid, cost_lo), work_of(r_mid, cost_hi))]
+    # the samples after the top-up: the prior's ends until the job has measured them, then the measurement's spread
+    # over its tiles (the decay's share of their uncertainty is the decay's part above)
+    r_after, se_after, k_after = after(a)
+    if k_after:
+        after_lo, after_hi = max(r_after - t95(k_after - 1) * se_after, 0.0), r_after + t95(k_after - 1) * se_after
+    else:
+        after_lo, after_hi = AFTER_TOPUP[1], AFTER_TOPUP[2]
+    parts = [(work - left * Z * se0 if left else work, work + left * Z * se0), (work_of(r_lo, cs), work_of(r_hi, cs))]
+    if prior and topup_samples and not k_after:
+        # nothing of the refinement measured yet: what a refinement sample costs and how many follow the top-up are
+        # one guess about the same unmeasured passes (a long refinement and a dear one came together on the seed
+        # scenes' translucency), so the range takes both ends at once rather than as independent errors
+        parts.append((work_of(refinement(a, after_lo), cost_lo), work_of(refinement(a, after_hi), cost_hi)))
+    else:
+        parts += [(work_of(refinement(a, after_lo), cs), work_of(refinement(a, after_hi), cs)),
+                  (work_of(r_mid, cost_lo), work_of(r_mid, cost_hi))]
     # the pace changed by `d` between the halves of the first-pass batches (or of the refinement ones, whichever
     # changed more: the machine's load, or the image's content): it may change as much again before the end
     d = Z * max(drift(first), drift(refine, lambda b: b.samples) if len(refine) >= 4 else 0.0)

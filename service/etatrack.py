@@ -38,6 +38,9 @@ class _Measures:
         # the tiles of a job by passes awaiting their second pass (the first pass's top-up): (x0, y0) -> (x1, y1,
         # the samples it will take, which their tile events tell exactly)
         self.topup: dict[tuple[int, int], tuple[int, int, int]] = {}
+        # ... and those that have had it, with the samples it took: what the job's tiles take after their top-up is
+        # measured on these
+        self.topped: dict[tuple[int, int], tuple[int, int, int]] = {}
         # the last estimate, (what it was made from, when, the estimate): while nothing new is measured the
         # estimate only moves with the clock (renderer/eta.py's are linear in `now` down to zero), so it is
         # shifted rather than made again (a progressive one reads the whole film)
@@ -51,6 +54,7 @@ class _Measures:
             self.batches.clear()
             self.tiles.clear()
             self.topup.clear()
+            self.topped.clear()
             return
         if ev.kind != "tile":
             return
@@ -62,7 +66,9 @@ class _Measures:
         if first and d.get("more") and "next_samples" in d:
             self.topup[(d["x0"], d["y0"])] = (d["x1"], d["y1"], int(d["next_samples"]))
         else:
-            self.topup.pop((d["x0"], d["y0"]), None)
+            had = self.topup.pop((d["x0"], d["y0"]), None)
+            if had is not None:
+                self.topped[(d["x0"], d["y0"])] = had
         # a worker's batch is stored in one transaction; older workers sent no batch key: the time and cost
         # it shares with its other tiles tell it
         key = d.get("batch") or (round(ev.created_at, 3), seconds)
@@ -158,13 +164,14 @@ class Etas:
                     return None if est is None else est.shifted(now - then)
             layout = None if passes else m.layout(job.width, job.height, job.tile_size)
             topup = [(x0, y0, x1, y1, s) for (x0, y0), (x1, y1, s) in m.topup.items()] if passes else None
-            est = self._estimate(queue, job, films, m.batch_list(), m.first_pixels, now, layout, topup)
+            topped = [(x0, y0, x1, y1, s) for (x0, y0), (x1, y1, s) in m.topped.items()] if passes else None
+            est = self._estimate(queue, job, films, m.batch_list(), m.first_pixels, now, layout, topup, topped)
             m.last = (key, now, est)
             return est
 
     @staticmethod
     def _estimate(queue: QueueBackend, job: JobRecord, films, batches: list, first_pixels: int,
-                  now: float, layout=None, topup=None) -> eta.Estimate | None:
+                  now: float, layout=None, topup=None, topped=None) -> eta.Estimate | None:
         total = job.width * job.height
         if not job.meta.get("passes"):
             return eta.tile_job(batches, total, min(first_pixels, total), now,
@@ -179,7 +186,8 @@ class Etas:
         # (a job stored before jobs kept max_samples has it in its meta as max_spp)
         max_samples = job.max_samples or int(job.meta.get("max_spp") or 1 << 16)
         return eta.progressive_job(batches, total, done, n, err, float(job.meta.get("target_error", 0.0)),
-                                   max_samples, decay, now, limit_end, tile_size=job.tile_size, topup=topup)
+                                   max_samples, decay, now, limit_end, tile_size=job.tile_size, topup=topup,
+                                   topped=topped)
 
     def progress(self, queue: QueueBackend, job: JobRecord, out: dict, films=None) -> dict:
         """Set `out`'s eta and eta_range (a job's public progress) from the estimate; return `out`."""

@@ -291,3 +291,88 @@ def test_tiles_awaiting_their_top_up_are_predicted_from_its_exact_samples():
     assert est.low <= 70_000 * (1 + lo) * 1e-5 * 1.001 and est.high >= 70_000 * (1 + hi) * 1e-5 * 0.999
     without = eta.progressive_job(batches, 10_000, done, n, e, 0.01, 64, [(500, 0.5)] * 20, now=1.4)
     assert without.eta > 2 * est.eta  # what the one-sample estimates alone predict: 63 samples a pixel
+
+
+def translucent_history():
+    # a 128x64 job of 32-pixel tiles by passes, one worker: pass 0 of all 8 tiles (0.4 s a batch of 4), then the top-up
+    # of the top row's 4 tiles in two batches (1->4 samples a pixel, 10 us a sample)
+    return [Batch(end=0.4, seconds=0.4, pixels=4096, first_samples=4096, tiles=4, worker="w"),
+            Batch(end=0.8, seconds=0.4, pixels=4096, first_samples=4096, tiles=4, worker="w"),
+            Batch(end=0.8 + 0.06144, seconds=0.06144, pixels=0, samples=6144, tiles=2, worker="w"),
+            Batch(end=0.8 + 2 * 0.06144, seconds=0.06144, pixels=0, samples=6144, tiles=2, worker="w")]
+
+
+def translucent_film():
+    # the top row has had its top-up (4 samples a pixel) and every pixel's estimate is 1.5 times the target; the bottom
+    # row awaits its top-up (one sample a pixel, 3 samples a pixel to come)
+    n = np.ones((64, 128), int)
+    e = np.full((64, 128), 0.5)
+    n[:32] = 4
+    e[:32] = 0.015
+    topup = [(x0, 32, x0 + 32, 64, 3072) for x0 in range(0, 128, 32)]
+    topped = [(x0, 0, x0 + 32, 32, 3072) for x0 in range(0, 128, 32)]
+    return n, e, np.ones((64, 128), bool), topup, topped
+
+
+def test_tiles_awaiting_their_top_up_take_after_it_what_the_jobs_topped_up_tiles_take():
+    # a translucent scene: its tiles take after their top-up 4/3 of the top-up's samples (each pixel one doubling from
+    # 4 samples), where AFTER_TOPUP's prior says a half.  The bottom row refines as the top row does: 4 x 3072 top-up
+    # samples, then 4 x 4096, and the top row's 4 x 4096
+    batches = translucent_history()
+    n, e, done, topup, topped = translucent_film()
+    t = batches[-1].end
+    est = eta.progressive_job(batches, 8192, done, n, e, 0.01, 64, [], now=t, tile_size=32, topup=topup,
+                              topped=topped)
+    truth = (4 * 3072 + 4 * 4096 + 4 * 4096) * 1e-5
+    assert est.eta == pytest.approx(truth)
+    assert est.low <= truth <= est.high
+    # without the tiles that have had their top-up the prior stands in, a guess whose range holds it
+    guess = eta.progressive_job(batches, 8192, done, n, e, 0.01, 64, [], now=t, tile_size=32, topup=topup)
+    assert guess.eta < 0.8 * truth and guess.low <= truth <= guess.high
+
+
+def test_too_few_topped_up_tiles_leave_the_prior_and_their_spread_widens_the_range():
+    batches = translucent_history()
+    n, e, done, topup, topped = translucent_film()
+    t = batches[-1].end
+    one = eta.progressive_job(batches, 8192, done, n, e, 0.01, 64, [], now=t, tile_size=32, topup=topup,
+                              topped=topped[:eta.MIN_TOPPED - 1])
+    prior = eta.progressive_job(batches, 8192, done, n, e, 0.01, 64, [], now=t, tile_size=32, topup=topup)
+    assert one.eta == pytest.approx(prior.eta)
+    # the topped-up tiles differ: one refines three times as long, another not at all
+    e2 = e.copy()
+    e2[:32, 32:64] = 0.03
+    e2[:32, 64:96] = 0.005
+    even = eta.progressive_job(batches, 8192, done, n, e, 0.01, 64, [], now=t, tile_size=32, topup=topup,
+                               topped=topped)
+    uneven = eta.progressive_job(batches, 8192, done, n, e2, 0.01, 64, [], now=t, tile_size=32, topup=topup,
+                                 topped=topped)
+    assert (uneven.high - uneven.low) / uneven.eta > (even.high - even.low) / even.eta
+
+
+def test_an_exponent_measured_at_the_floors_pace_does_not_cut_the_doublings_left():
+    # refined pixels measure their estimates falling as n ** -1.1: the pace at which renderer/progressive.py's floor
+    # lets a refined pixel's estimate fall, not its error's.  The doublings left are taken at PRIOR_DECAY (0.8):
+    # four times the target at 4 samples is three doublings (28 samples more), not two (12 more)
+    batches = progressive_history()
+    n, e = np.full(10_000, 4), np.full(10_000, 0.04)
+    fast = eta.progressive_job(batches, 10_000, 10_000, n, e, 0.01, 1 << 16, [(500, 1.1)] * 20, now=1.4)
+    assert fast.eta == pytest.approx(28 * 10_000 * 1e-5)
+    # a slower exponent measured is the one taken: at n ** -0.5 four doublings, 60 samples more
+    slow = eta.progressive_job(batches, 10_000, 10_000, n, e, 0.01, 1 << 16, [(500, 0.5)] * 20, now=1.4)
+    assert slow.eta == pytest.approx(60 * 10_000 * 1e-5)
+
+
+def test_before_any_refinement_is_measured_the_range_holds_both_priors_at_their_ends():
+    # pass 0 done and every tile awaiting its top-up: neither what a refinement sample costs nor how many follow the
+    # top-up is measured; a scene at the dear end of both (the seed scenes' translucency) is inside the range
+    batches = translucent_history()[:2]
+    n, e, done = np.ones((64, 128), int), np.full((64, 128), 0.5), np.ones((64, 128), bool)
+    topup = [(x0, y0, x0 + 32, y0 + 32, 3072) for y0 in (0, 32) for x0 in range(0, 128, 32)]
+    est = eta.progressive_job(batches, 8192, done, n, e, 0.01, 64, [], now=0.8, tile_size=32, topup=topup)
+    per_sample = 0.4 / 4096  # a first-pass sample's render
+    mid = 8 * 3072 * (1 + eta.AFTER_TOPUP[0]) * eta.REFINE_SAMPLE[0] * per_sample
+    dear = 8 * 3072 * (1 + eta.AFTER_TOPUP[2]) * eta.REFINE_SAMPLE[2] * per_sample
+    cheap = 8 * 3072 * (1 + eta.AFTER_TOPUP[1]) * eta.REFINE_SAMPLE[1] * per_sample
+    assert est.eta == pytest.approx(mid)
+    assert est.high >= dear * (1 - 1e-9) and est.low <= cheap * (1 + 1e-9)

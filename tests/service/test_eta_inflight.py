@@ -144,3 +144,49 @@ def test_a_running_jobs_estimate_is_made_again_once_its_measurements_have_grown(
     t += 0.16
     q.add_batch("w:8", t, 0.16, tiles[32:36])
     assert etas.estimate(q, _job(36), now=t).eta == pytest.approx(again.shifted(0.16).eta)
+
+
+class _Films:
+    """The film of a job by passes as the API's service.results.Films gives the estimator: samples, estimates, the
+    pixels that have had their first pass, and no decay measured."""
+
+    def __init__(self, n, e, done):
+        self.n, self.e, self.done = n, e, done
+
+    def film_version(self, queue, job):
+        return 1
+
+    def eta_inputs(self, queue, job):
+        return self.n, self.e, self.done, []
+
+
+def test_the_api_measures_what_follows_the_top_up_on_the_tiles_that_have_had_theirs():
+    # a 128x64 job of 32-pixel tiles by passes: pass 0 of its 8 tiles (each tile's event says its top-up takes 3072
+    # samples), then the top-ups of the top row's 4; their estimates say each takes 4096 samples more after it
+    q = _Events()
+    top = [(x0, 0) for x0 in range(0, 128, 32)]
+    bottom = [(x0, 32) for x0 in range(0, 128, 32)]
+    t = 0.0
+    for k, tiles in enumerate((top, bottom)):
+        t += 0.4
+        for x0, y0 in tiles:
+            q.evs.append(Event("j", len(q.evs) + 1, "tile",
+                               {"x0": x0, "y0": y0, "x1": x0 + 32, "y1": y0 + 32, "pass": 0, "samples": 1024,
+                                "render_seconds": 0.1, "batch": f"w:{k}", "more": True, "next_samples": 3072}, t))
+    for k, tiles in enumerate((top[:2], top[2:])):
+        t += 0.06144
+        for x0, y0 in tiles:
+            q.evs.append(Event("j", len(q.evs) + 1, "tile",
+                               {"x0": x0, "y0": y0, "x1": x0 + 32, "y1": y0 + 32, "pass": 1, "samples": 3072,
+                                "render_seconds": 0.03072, "batch": f"w:{2 + k}", "more": True}, t))
+    n = np.ones((64, 128), int)
+    e = np.full((64, 128), 0.5)
+    n[:32], e[:32] = 4, 0.015  # the top row after its top-up: one doubling from 4 samples each
+    job = JobRecord(id="j", name=None, status="running", priority=0, seq=1, created_at=0.0, started_at=0.0,
+                    finished_at=None, width=128, height=64, tile_size=32, tiles_total=8, tiles_done=0, rays=0,
+                    samples=0, error=None, batch_id=None, meta={"passes": True, "target_error": 0.01, "max_spp": 64},
+                    max_samples=64)
+    est = etatrack.Etas().estimate(q, job, _Films(n, e, np.ones((64, 128), bool)), now=t)
+    # the bottom row's top-ups and what follows them, as the top row's: 4 x (3072 + 4096), and the top row's 4 x 4096,
+    # at the top-ups' 10 us a sample
+    assert est.eta == pytest.approx((4 * 3072 + 8 * 4096) * 1e-5, rel=1e-6)
