@@ -499,6 +499,15 @@ def _tile_slices(tiles, step: int):
     return [(slice(y0 // step, -(-y1 // step)), slice(x0 // step, -(-x1 // step))) for x0, y0, x1, y1, _ in tiles]
 
 
+def _tile_sums(a: np.ndarray, tile_size: int, ys: np.ndarray, xs: np.ndarray) -> np.ndarray:
+    # the sums of `a` (h, w) over the tiles whose first rows and columns are `ys` and `xs`
+    h, w = a.shape
+    ty, tx = -(-h // tile_size), -(-w // tile_size)
+    padded = np.zeros((ty * tile_size, tx * tile_size), float)
+    padded[:h, :w] = a
+    return padded.reshape(ty, tile_size, tx, tile_size).sum(axis=(1, 3))[ys // tile_size, xs // tile_size]
+
+
 def progressive_job(batches: Sequence[Batch], total_pixels: int, done, n: np.ndarray, error: np.ndarray,
                     target: float, max_spp: int, decay_obs: Sequence[tuple[float, float]], now: float,
                     limit_end: float | None = None, tile_size: int | None = None,
@@ -532,8 +541,9 @@ def progressive_job(batches: Sequence[Batch], total_pixels: int, done, n: np.nda
                 awaiting[ys, xs] = True
                 topup_samples += t[4]
             mask = mask & ~awaiting
-        if topup and topped:
-            topped_at = [(ys, xs, float(t[4])) for (ys, xs), t in zip(_tile_slices(topped, step), topped)]
+        if topup and topped and tile_size:
+            topped_at = (np.array([t[1] // step for t in topped]), np.array([t[0] // step for t in topped]),
+                         np.array([t[4] for t in topped], float))
     else:
         mask, done_pixels, weight = None, int(done), 1.0
     first = [b for b in batches if b.pixels > 0 and b.samples == 0]
@@ -575,10 +585,11 @@ def progressive_job(batches: Sequence[Batch], total_pixels: int, done, n: np.nda
 
     def after(decay: float) -> tuple[float, float, int]:
         # (samples after the top-up per top-up sample, its standard error, tiles it was measured on)
-        if mask is None or not topped_at:
+        if mask is None or topped_at is None:
             return AFTER_TOPUP[0], math.nan, 0
-        smp = to_come(decay)[1]
-        return after_topup([(s, float((n[ys, xs] - 1).sum() + smp[ys, xs].sum()) * weight) for ys, xs, s in topped_at])
+        ys, xs, s = topped_at
+        beyond = _tile_sums(np.where(mask, n - 1, 0) + to_come(decay)[1], tile_size, ys, xs) * weight
+        return after_topup(list(zip(s, beyond)))
 
     def refinement(decay: float, after_top: float | None = None) -> tuple[float, float]:
         # (samples, tile passes) still to come
