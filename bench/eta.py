@@ -204,8 +204,9 @@ def by_point(rows: list[dict]) -> str:
             cells = [r["mode"], r["workers"]]
             for p in points:
                 j = r["reads"][str(p)]
-                cells.append("—" if j["eta"] is None or not j["actual"] else
-                             f"{j['eta'] / j['actual']:.2f} [{j['low'] / j['actual']:.2f}, {j['high'] / j['actual']:.2f}]")
+                a = j["actual"]
+                cells.append("—" if j["eta"] is None or not a else
+                             f"{j['eta'] / a:.2f} [{j['low'] / a:.2f}, {j['high'] / a:.2f}]")
             ratios.append(cells)
     detail = _table(["translucency", "workers"] + [f"predicted / actual at {100 * p:.0f}% [range]" for p in points],
                     ratios)
@@ -262,7 +263,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{len(rows)} jobs, {time.monotonic() - t_all:.0f} s in all; load average (1 min) {load0:.1f} at the start, "
           f"{os.getloadavg()[0]:.1f} at the end.\n")
     print(summary(rows))
-    print(f"\nThe progressive jobs read at {', '.join(f'{100 * p:.0f}%' for p in sorted((AT,) + AT_MORE))} of their run:\n")
+    reads = ", ".join(f"{100 * p:.0f}%" for p in sorted((AT,) + AT_MORE))
+    print(f"\nThe progressive jobs read at {reads} of their run:\n")
     print(by_point(rows))
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))

@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
@@ -508,44 +508,68 @@ def _tile_sums(a: np.ndarray, tile_size: int, ys: np.ndarray, xs: np.ndarray) ->
     return padded.reshape(ty, tile_size, tx, tile_size).sum(axis=(1, 3))[ys // tile_size, xs // tile_size]
 
 
+class TopUps(NamedTuple):
+    """The tiles of a job by passes around their top-up (pass 1), (x0, y0, x1, y1, samples) each: `awaiting` it, with
+    the samples it takes (their tile events' ``next_samples``), and that `had` it, with the samples it took."""
+
+    awaiting: Sequence[tuple[int, int, int, int, int]] = ()
+    had: Sequence[tuple[int, int, int, int, int]] = ()
+
+
+class _FilmView(NamedTuple):
+    mask: np.ndarray | None  # (h, w) of the film as simulated: pixels modelled by their own estimates
+    n: np.ndarray
+    error: np.ndarray
+    weight: float  # done pixels each simulated one stands for
+    done_pixels: int
+    tile_size: int | None  # on the film as simulated
+    topup_samples: float  # the samples the tiles awaiting their top-up take in it
+    awaiting: int  # those tiles
+    had: tuple[np.ndarray, np.ndarray, np.ndarray] | None  # the tiles that had it: first rows, columns, its samples
+
+
+def _film_view(done, n: np.ndarray, error: np.ndarray, tile_size: int | None, topups: TopUps | None) -> _FilmView:
+    # the film read at its stride (film_stride), the tiles awaiting their top-up out of its mask
+    if not isinstance(done, np.ndarray):
+        return _FilmView(None, n, error, 1.0, int(done), tile_size, 0.0, 0, None)
+    mask = done.astype(bool)
+    done_pixels = int(mask.sum())
+    step = film_stride(mask.shape, tile_size)
+    if step > 1:
+        mask, n, error = mask[::step, ::step], n[::step, ::step], error[::step, ::step]
+        tile_size = tile_size // step if tile_size else tile_size
+    weight = done_pixels / max(int(mask.sum()), 1)
+    awaiting = list(topups.awaiting) if topups else []
+    had = list(topups.had) if topups else []
+    if awaiting:
+        out = np.zeros(mask.shape, bool)
+        for (ys, xs), t in zip(_tile_slices(awaiting, step), awaiting):
+            out[ys, xs] = True
+        mask = mask & ~out
+    at = None
+    if awaiting and had and tile_size:
+        at = (np.array([t[1] // step for t in had]), np.array([t[0] // step for t in had]),
+              np.array([t[4] for t in had], float))
+    return _FilmView(mask, n, error, weight, done_pixels, tile_size, float(sum(t[4] for t in awaiting)),
+                     len(awaiting), at)
+
+
 def progressive_job(batches: Sequence[Batch], total_pixels: int, done, n: np.ndarray, error: np.ndarray,
                     target: float, max_spp: int, decay_obs: Sequence[tuple[float, float]], now: float,
                     limit_end: float | None = None, tile_size: int | None = None,
-                    topup: Sequence[tuple[int, int, int, int, int]] | None = None,
-                    topped: Sequence[tuple[int, int, int, int, int]] | None = None) -> Estimate | None:
+                    topups: TopUps | None = None) -> Estimate | None:
     """The remaining time of a progressive job rendered by passes, at time `now`.
 
     `batches` are its stored batches; `done` the mask (h, w) of the pixels that have had their first pass, or
     their count; `n` and `error` the pixels' samples and error estimates now (the film's (h, w), or those of
     the done pixels); `decay_obs` the per-tile decay exponents measured so far (see :func:`refinement_decay`);
     `limit_end` when its time limit runs out (None: none); `tile_size` the job's tiles (with a mask: the passes
-    left per tile are counted, each with its fixed cost); `topup` the tiles awaiting their top-up, (x0, y0, x1, y1,
-    the samples it takes) each: their pixels are predicted from those samples, not from their one-sample
-    estimates; `topped` the tiles that have had their top-up, (x0, y0, x1, y1, the samples it took) each: the
-    samples they took after it and are predicted still to take, per sample of their top-ups, is what a tile
-    awaiting its top-up is predicted to take after it (:func:`after_topup`; ``AFTER_TOPUP`` until ``MIN_TOPPED``
-    of them are on the film).  None before two batches."""
-    topup_samples = 0.0
-    topped_at = None
-    if isinstance(done, np.ndarray):
-        mask = done.astype(bool)
-        done_pixels = int(mask.sum())
-        step = film_stride(mask.shape, tile_size)
-        if step > 1:
-            mask, n, error = mask[::step, ::step], n[::step, ::step], error[::step, ::step]
-            tile_size = tile_size // step if tile_size else tile_size
-        weight = done_pixels / max(int(mask.sum()), 1)  # done pixels each simulated one stands for
-        if topup:
-            awaiting = np.zeros(mask.shape, bool)
-            for (ys, xs), t in zip(_tile_slices(topup, step), topup):
-                awaiting[ys, xs] = True
-                topup_samples += t[4]
-            mask = mask & ~awaiting
-        if topup and topped and tile_size:
-            topped_at = (np.array([t[1] // step for t in topped]), np.array([t[0] // step for t in topped]),
-                         np.array([t[4] for t in topped], float))
-    else:
-        mask, done_pixels, weight = None, int(done), 1.0
+    left per tile are counted, each with its fixed cost); `topups` the tiles around their top-up: a tile awaiting
+    it is predicted from the samples it takes, not from its one-sample estimates, and after it to take per top-up
+    sample what the tiles that had theirs took and are predicted still to take (:func:`after_topup`;
+    ``AFTER_TOPUP`` until ``MIN_TOPPED`` of them are on the film).  None before two batches."""
+    view = _film_view(done, n, error, tile_size, topups)
+    mask, n, error, weight, done_pixels, tile_size, topup_samples = view[:7]
     first = [b for b in batches if b.pixels > 0 and b.samples == 0]
     left = max(total_pixels - done_pixels, 0)
     if len(batches) < MIN_BATCHES or (left and not first) or not batches:
@@ -585,9 +609,9 @@ def progressive_job(batches: Sequence[Batch], total_pixels: int, done, n: np.nda
 
     def after(decay: float) -> tuple[float, float, int]:
         # (samples after the top-up per top-up sample, its standard error, tiles it was measured on)
-        if mask is None or topped_at is None:
+        if mask is None or view.had is None:
             return AFTER_TOPUP[0], math.nan, 0
-        ys, xs, s = topped_at
+        ys, xs, s = view.had
         beyond = _tile_sums(np.where(mask, n - 1, 0) + to_come(decay)[1], tile_size, ys, xs) * weight
         return after_topup(list(zip(s, beyond)))
 
@@ -600,7 +624,7 @@ def progressive_job(batches: Sequence[Batch], total_pixels: int, done, n: np.nda
         if topup_samples:
             smp += topup_samples * (1.0 + (after(decay)[0] if after_top is None else after_top))
         passes = tile_passes(d, tile_size) if tile_size else 0
-        passes += 2 * len(topup or ())  # the top-up and (about) one pass after it
+        passes += 2 * view.awaiting  # the top-up and (about) one pass after it
         return smp * scale, passes * scale
 
     def work_of(r: tuple[float, float], c: float) -> float:

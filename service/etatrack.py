@@ -163,15 +163,15 @@ class Etas:
                                        and key[0] < ETA_GROWTH * last_key[0]):
                     return None if est is None else est.shifted(now - then)
             layout = None if passes else m.layout(job.width, job.height, job.tile_size)
-            topup = [(x0, y0, x1, y1, s) for (x0, y0), (x1, y1, s) in m.topup.items()] if passes else None
-            topped = [(x0, y0, x1, y1, s) for (x0, y0), (x1, y1, s) in m.topped.items()] if passes else None
-            est = self._estimate(queue, job, films, m.batch_list(), m.first_pixels, now, layout, topup, topped)
+            topups = eta.TopUps([(x0, y0, x1, y1, s) for (x0, y0), (x1, y1, s) in m.topup.items()],
+                                [(x0, y0, x1, y1, s) for (x0, y0), (x1, y1, s) in m.topped.items()]) if passes else None
+            est = self._estimate(queue, job, films, m.batch_list(), m.first_pixels, now, layout, topups)
             m.last = (key, now, est)
             return est
 
     @staticmethod
     def _estimate(queue: QueueBackend, job: JobRecord, films, batches: list, first_pixels: int,
-                  now: float, layout=None, topup=None, topped=None) -> eta.Estimate | None:
+                  now: float, layout=None, topups=None) -> eta.Estimate | None:
         total = job.width * job.height
         if not job.meta.get("passes"):
             return eta.tile_job(batches, total, min(first_pixels, total), now,
@@ -186,8 +186,7 @@ class Etas:
         # (a job stored before jobs kept max_samples has it in its meta as max_spp)
         max_samples = job.max_samples or int(job.meta.get("max_spp") or 1 << 16)
         return eta.progressive_job(batches, total, done, n, err, float(job.meta.get("target_error", 0.0)),
-                                   max_samples, decay, now, limit_end, tile_size=job.tile_size, topup=topup,
-                                   topped=topped)
+                                   max_samples, decay, now, limit_end, tile_size=job.tile_size, topups=topups)
 
     def progress(self, queue: QueueBackend, job: JobRecord, out: dict, films=None) -> dict:
         """Set `out`'s eta and eta_range (a job's public progress) from the estimate; return `out`."""

@@ -285,7 +285,8 @@ def test_tiles_awaiting_their_top_up_are_predicted_from_its_exact_samples():
     n[:, 50:] = 4  # the right half has had its top-up and is converged
     done = np.ones((100, 100), bool)
     topup = [(0, y0, 50, y0 + 10, 7_000) for y0 in range(0, 100, 10)]  # the left half: 10 tiles, 70,000 samples
-    est = eta.progressive_job(batches, 10_000, done, n, e, 0.01, 64, [(500, 0.5)] * 20, now=1.4, topup=topup)
+    est = eta.progressive_job(batches, 10_000, done, n, e, 0.01, 64, [(500, 0.5)] * 20, now=1.4,
+                              topups=eta.TopUps(topup))
     mid, lo, hi = eta.AFTER_TOPUP
     assert est.eta == pytest.approx(70_000 * (1 + mid) * 1e-5)
     assert est.low <= 70_000 * (1 + lo) * 1e-5 * 1.001 and est.high >= 70_000 * (1 + hi) * 1e-5 * 0.999
@@ -321,13 +322,14 @@ def test_tiles_awaiting_their_top_up_take_after_it_what_the_jobs_topped_up_tiles
     batches = translucent_history()
     n, e, done, topup, topped = translucent_film()
     t = batches[-1].end
-    est = eta.progressive_job(batches, 8192, done, n, e, 0.01, 64, [], now=t, tile_size=32, topup=topup,
-                              topped=topped)
+    est = eta.progressive_job(batches, 8192, done, n, e, 0.01, 64, [], now=t, tile_size=32,
+                              topups=eta.TopUps(topup, topped))
     truth = (4 * 3072 + 4 * 4096 + 4 * 4096) * 1e-5
     assert est.eta == pytest.approx(truth)
     assert est.low <= truth <= est.high
     # without the tiles that have had their top-up the prior stands in, a guess whose range holds it
-    guess = eta.progressive_job(batches, 8192, done, n, e, 0.01, 64, [], now=t, tile_size=32, topup=topup)
+    guess = eta.progressive_job(batches, 8192, done, n, e, 0.01, 64, [], now=t, tile_size=32,
+                                topups=eta.TopUps(topup))
     assert guess.eta < 0.8 * truth and guess.low <= truth <= guess.high
 
 
@@ -335,18 +337,19 @@ def test_too_few_topped_up_tiles_leave_the_prior_and_their_spread_widens_the_ran
     batches = translucent_history()
     n, e, done, topup, topped = translucent_film()
     t = batches[-1].end
-    one = eta.progressive_job(batches, 8192, done, n, e, 0.01, 64, [], now=t, tile_size=32, topup=topup,
-                              topped=topped[:eta.MIN_TOPPED - 1])
-    prior = eta.progressive_job(batches, 8192, done, n, e, 0.01, 64, [], now=t, tile_size=32, topup=topup)
+    one = eta.progressive_job(batches, 8192, done, n, e, 0.01, 64, [], now=t, tile_size=32,
+                              topups=eta.TopUps(topup, topped[:eta.MIN_TOPPED - 1]))
+    prior = eta.progressive_job(batches, 8192, done, n, e, 0.01, 64, [], now=t, tile_size=32,
+                                topups=eta.TopUps(topup))
     assert one.eta == pytest.approx(prior.eta)
     # the topped-up tiles differ: one refines three times as long, another not at all
     e2 = e.copy()
     e2[:32, 32:64] = 0.03
     e2[:32, 64:96] = 0.005
-    even = eta.progressive_job(batches, 8192, done, n, e, 0.01, 64, [], now=t, tile_size=32, topup=topup,
-                               topped=topped)
-    uneven = eta.progressive_job(batches, 8192, done, n, e2, 0.01, 64, [], now=t, tile_size=32, topup=topup,
-                                 topped=topped)
+    even = eta.progressive_job(batches, 8192, done, n, e, 0.01, 64, [], now=t, tile_size=32,
+                               topups=eta.TopUps(topup, topped))
+    uneven = eta.progressive_job(batches, 8192, done, n, e2, 0.01, 64, [], now=t, tile_size=32,
+                                 topups=eta.TopUps(topup, topped))
     assert (uneven.high - uneven.low) / uneven.eta > (even.high - even.low) / even.eta
 
 
@@ -369,7 +372,8 @@ def test_before_any_refinement_is_measured_the_range_holds_both_priors_at_their_
     batches = translucent_history()[:2]
     n, e, done = np.ones((64, 128), int), np.full((64, 128), 0.5), np.ones((64, 128), bool)
     topup = [(x0, y0, x0 + 32, y0 + 32, 3072) for y0 in (0, 32) for x0 in range(0, 128, 32)]
-    est = eta.progressive_job(batches, 8192, done, n, e, 0.01, 64, [], now=0.8, tile_size=32, topup=topup)
+    est = eta.progressive_job(batches, 8192, done, n, e, 0.01, 64, [], now=0.8, tile_size=32,
+                              topups=eta.TopUps(topup))
     per_sample = 0.4 / 4096  # a first-pass sample's render
     mid = 8 * 3072 * (1 + eta.AFTER_TOPUP[0]) * eta.REFINE_SAMPLE[0] * per_sample
     dear = 8 * 3072 * (1 + eta.AFTER_TOPUP[2]) * eta.REFINE_SAMPLE[2] * per_sample
