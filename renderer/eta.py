@@ -71,7 +71,7 @@ DECAY_BOUNDS = (0.05, 3.0)
 ETA_PIXELS = 1 << 16
 #: a job by passes before MIN_TOPPED of its tiles have had their top-up (pass 1): the samples a tile takes after its
 #: top-up, per sample of the top-up, until it has met its target, and the low and high ends of its range: what the
-#: seed scenes take (0.19 volume to 1.65 translucency at target_error 0.02, replayed offline).  A tile awaiting its
+#: seed scenes take (0.19 volume to 1.2-1.65 translucency at target_error 0.02, replayed offline).  A tile awaiting its
 #: top-up holds one sample a pixel, whose one-sample estimate predicts its refinement poorly (a neighbourhood's
 #: contrast: its share above the target, or its excess, did not order the seed scenes by what they took), so the
 #: top-up's exact samples (its tile event's `next_samples`) stand in for it, and once tiles have had their top-up
