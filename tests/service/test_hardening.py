@@ -596,10 +596,15 @@ def test_cancel_reaches_a_running_render_at_once_not_at_the_next_heartbeat(serve
 
 
 def _sse_ending(url: str) -> str:
-    """The kind of a stream's last event ('final', 'error'), or 'cut' when the connection broke mid-stream."""
+    """The kind of a stream's last event ('final', 'error'), 'error' too for a stream refused with the store's
+    error before its first event, or 'cut' when the connection broke mid-stream."""
     last = None
     try:
         with httpx.stream("GET", url, timeout=30) as s:
+            if s.status_code == 503:  # the job's own row sits in a damaged page: refused, naming the store
+                s.read()
+                assert "job store" in s.json()["detail"], s.text
+                return "error"
             assert s.status_code == 200, s.read()
             for line in s.iter_lines():
                 if line.startswith("event:"):
