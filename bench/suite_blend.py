@@ -6,11 +6,13 @@ denoiser's floor (``w = e^2 / (e^2 + f^2)``, f = renderer.denoise.guide_floor: F
 EDGE times the guides' local contrast), so that a pixel already below the denoiser's own error floor stays
 raw, and can prefilter the albedo and normal guides (each denoised by an RT filter of its own) and denoise
 the colour with ``cleanAux`` (renderer.denoise.prefilter).  For each seed scene at ``WIDTH`` pixels wide:
-uniform renders at ``SPPS`` and progressive renders at ``TARGETS`` (``max_spp`` 64), one render each with
-AOVs, compared with a uniform ``REF_SPP``-spp reference (bench/common.reference, cached in bench/cache/).
+uniform renders at ``SPPS``, progressive renders at ``TARGETS`` (``max_spp`` 64) and adaptive renders (the quadrant
+scheme) at the scene's classic settings (``tessera demo``'s: renderer.cli.demo_document) and at ``max_depth`` 0 (four
+samples a pixel, no refinement), one render each with AOVs, compared with a uniform ``REF_SPP``-spp reference (bench/common.reference, cached in bench/cache/).
 Each render is denoised twice, with the guides as rendered and prefiltered; the final image is what
 renderer.denoise.denoise_film makes of it (blended by the film's estimate, renderer.denoise.film_error: the
-half-buffer one of progressive films and of uniform films of 2 spp or more, the neighbourhood one at 1 spp),
+half-buffer one of progressive films and of uniform films of 2 spp or more, the diagonal half-buffer of adaptive
+films (renderer.progressive.quadrant_errors), the neighbourhood one at 1 spp),
 and every film is also blended at other floors (FLOOR / 2, 2 FLOOR, and FLOOR without the edge term) to see
 where the bound holds and whether clean guides move the floor.  All variants reuse one render, so the comparison is of
 images, not of times.
@@ -21,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from bench import common as C
+from bench.suite_calibration import classic_adaptive
 
 SEEDS = ["classic", "demo", "dist1", "translucency", "object", "volume"]
 WIDTH, REF_SPP = 256, 64
@@ -46,10 +49,12 @@ def plot(rows: list[dict], path):
     ax.axhline(1.0, color="k", lw=0.8)
     ax.axhline(1.01, color="k", lw=0.6, ls=":")
     ax.axhline(0.8, color="k", lw=0.6, ls="--")
-    short = [r["image"].replace("uniform ", "u").replace("progressive ", "p") for r in rows]
+    short = [r["image"].replace("uniform ", "u").replace("progressive ", "p").replace("adaptive classic", "a")
+             .replace("adaptive depth 0", "a0") for r in rows]
     ax.set_xticks(x, [f"{r['scene']} {s}" for r, s in zip(rows, short)], fontsize=6, rotation=90)
     ax.set_ylabel("final FLIP / raw FLIP", fontsize=8)
-    ax.set_title("u<spp>: uniform, p<target_error>: progressive; final image (the blend at FLOOR, EDGE)", fontsize=8)
+    ax.set_title("u<spp>: uniform, p<target_error>: progressive, a / a0: adaptive at its classic settings / max_depth 0; "
+                 "final image (the blend at FLOOR, EDGE)", fontsize=8)
     ax.legend(fontsize=7, ncol=len(GUIDES), frameon=False)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -95,13 +100,16 @@ def run(args) -> str:
             continue
         sd = base.scaled(width)
         ref, _ = C.reference(C.reference_doc(sd), ref_spp, workers=args.workers)
+        classic = classic_adaptive(sd)
         images = [(f"uniform {n}", sd.uniform(n)) for n in spps] + [(f"progressive {e:g}", sd.progressive(e, 64))
                                                                    for e in targets]
+        images += [("adaptive classic", classic), ("adaptive depth 0", classic.variant(sampling={"max_depth": 0}))]
         for image, doc in images:
             C.log(f"  blend: {name} {image}")
             film, _ = C.render_film(doc, aovs=True)
             rows.append({"scene": name, "image": image, "spp": float(film.samples.mean()),
-                         "progressive": image.startswith("progressive"), **measure(film, ref, floors)})
+                         "progressive": image.startswith("progressive"), "adaptive": image.startswith("adaptive"),
+                         **measure(film, ref, floors)})
     names = [g for g, _ in GUIDES]
     a, b = names
 
@@ -129,9 +137,11 @@ def run(args) -> str:
     def worst(sel, g):
         return f"**{max(ratio(r, 'out', g) for r in sel):.3f}x**" if sel else "(none rendered)"
 
-    uni = [r for r in rows if not r["progressive"] and r["spp"] >= 2]
-    one = [r for r in rows if not r["progressive"] and r["spp"] < 2]
-    trans = [r for r in rows if not r["progressive"] and r["scene"] == "translucency" and r["spp"] <= 4]
+    ada = [r for r in rows if r["adaptive"]]
+    uni = [r for r in rows if not r["progressive"] and not r["adaptive"] and r["spp"] >= 2]
+    one = [r for r in rows if not r["progressive"] and not r["adaptive"] and r["spp"] < 2]
+    trans = [r for r in rows if not r["progressive"] and not r["adaptive"] and r["scene"] == "translucency"
+             and r["spp"] <= 4]
     pf_flip = np.array([r["out"][b]["flip"] / r["out"][a]["flip"] for r in rows])
     pf_rel = np.array([r["out"][b]["relmse"] / r["out"][a]["relmse"] for r in rows])
     prog_ok = {g: [f for i, f in enumerate(floors)
@@ -143,8 +153,9 @@ def run(args) -> str:
         f"`target_error` {', '.join(f'{e:g}' for e in targets)}; FLIP and relMSE against uniform {ref_spp}-spp "
         "references. `final` is renderer.denoise.denoise_film's image: blended per pixel by the film's error "
         f"estimate against the denoiser's floor (FLOOR = {DN.FLOOR:g} on flat guides, EDGE = {DN.EDGE:g} times the "
-        "guides' local contrast added), the estimate the half-buffer one (progressive, uniform 2-16 spp) or the "
-        "neighbourhood one (uniform 1 spp); "
+        "guides' local contrast added), the estimate the half-buffer one (progressive, uniform 2-16 spp), the "
+        "diagonal half-buffer of the quadrant scheme's leaf groups (adaptive: the scene's classic settings, as "
+        "`tessera demo` renders it, and `max_depth` 0) or the neighbourhood one (uniform 1 spp); "
         "`guides as rendered` denoises the colour with the noisy albedo and normal, `prefiltered` denoises each "
         "guide first (its own RT filter) and the colour with `cleanAux` (renderer.denoise.prefilter). "
         f"renderer.denoise.PREFILTER = {DN.PREFILTER}.", "",
@@ -157,7 +168,10 @@ def run(args) -> str:
         + ", ".join(f"{g} {worst(prog, g)}" for g in names)
         + "; uniform 2-16 spp " + ", ".join(f"{g} {worst(uni, g)}" for g in names)
         + "; uniform 1 spp " + ", ".join(f"{g} {worst(one, g)}" for g in names)
+        + "; adaptive " + ", ".join(f"{g} {worst(ada, g)}" for g in names)
         + ". The denoiser alone, as rendered, at most " + f"{max(ratio(r, 'den', a) for r in rows):.3f}x.", "",
+        "Adaptive, final FLIP / raw: " + "; ".join(
+            f"{r['scene']} {r['image'].removeprefix('adaptive ')} {ratio(r, 'out', a):.3f}x" for r in ada) + ".", "",
         "Translucency at 1-4 spp uniform, final FLIP / raw (the issue's target: <= 0.8): "
         + "; ".join(f"{r['image']}: " + ", ".join(f"{g} {ratio(r, 'out', g):.3f}x" for g in names) for r in trans)
         + ".", "",

@@ -10,9 +10,19 @@ every scene and target), over the pixels whose estimate is at least ``FLOOR``: b
 all those pixels, for the one-sample pixels alone (the neighbourhood estimate) and for the refined ones
 (the half-buffer estimate), beside the same for the baseline revision's estimator (a `git worktree` of
 ``--baseline``, rendered in its own process), with each render's mean samples and FLIP.
+
+The same is measured for adaptive films (the quadrant scheme, renderer/adaptive.py) at each seed scene's classic
+settings (what ``tessera demo`` renders: renderer.cli.demo_document) and with no refinement (``max_depth`` 0, four
+samples a pixel): their estimate (renderer.progressive.quadrant_errors, kept when AOVs are asked for) is the diagonal
+half-buffer of each leaf group, at ``QUAD_SCALE``.  Its cost is the CPU seconds (``time.process_time``) of the
+sampler over the whole image with and without the half-buffer's sums, alternated, best of ``TIME_REPEATS``:
+without them it is the code main ran (renderer/tilerender.py's adaptive branch), so the difference is what the
+estimate adds to a render.
 """
 
 from __future__ import annotations
+
+import time
 
 import numpy as np
 
@@ -23,6 +33,7 @@ TARGETS = (0.04, 0.02, 0.01)
 FLOOR = 0.001  # estimates below this (a quarter of an 8-bit level) are not counted
 MAX_SPP = 64
 DEFAULT_BASELINE = "7dbde75"  # main before the half-buffer estimate (a sample variance with a neighbourhood prior)
+TIME_REPEATS = 3
 
 
 def ratios(rgb: np.ndarray, err: np.ndarray, samples: np.ndarray, ref: np.ndarray) -> dict:
@@ -59,6 +70,90 @@ def baseline_films(args, docs: list[tuple[str, C.SceneDoc]]) -> tuple[str, dict]
     return sha, out
 
 
+def classic_adaptive(sd: C.SceneDoc) -> C.SceneDoc:
+    """Return the scene with the sampling ``tessera demo`` renders it with (the quadrant scheme, two levels, the
+    scene's classic threshold)."""
+    from renderer.cli import demo_document
+
+    return C.SceneDoc(demo_document(sd.name, sd.doc), sd.base_dir, sd.name)
+
+
+def estimate_cost(sd: C.SceneDoc) -> tuple[float, float]:
+    """Return (CPU seconds of the adaptive sampler over every pixel of `sd` with first-hit AOVs and without the
+    estimate's sums, the same with them and the estimate made of them): best of TIME_REPEATS, alternated."""
+    from renderer.adaptive import sample_adaptive
+    from renderer.progressive import quadrant_errors
+    from renderer.compile import get_compiled
+
+    from renderer.render import plan_batches
+    from renderer.tiles import split_tiles
+
+    cs = get_compiled(sd.parsed(), sd.resolver())
+    batches = []  # the pixels of each of the batches a render traces as one wavefront
+    for batch in plan_batches(cs, split_tiles(cs.width, cs.height)):
+        grids = [np.mgrid[t.y0:t.y1, t.x0:t.x1] for t in batch]
+        batches.append((np.concatenate([g[1].reshape(-1) for g in grids]).astype(np.int64),
+                        np.concatenate([g[0].reshape(-1) for g in grids]).astype(np.int64)))
+    best = [float("inf"), float("inf")]
+    for _ in range(TIME_REPEATS):
+        for k in (0, 1):
+            t0 = time.process_time()
+            for xs, ys in batches:
+                half = np.zeros((len(xs), 3)) if k else None
+                rgb, *_ = sample_adaptive(cs, xs, ys, aov={}, half=half)
+                if k:
+                    quadrant_errors(rgb, half)
+            best[k] = min(best[k], time.process_time() - t0)
+    return best[0], best[1]
+
+
+def adaptive_rows(names: list[str], width: int, ref_spp: int, workers: int) -> list[list]:
+    """Return the adaptive table's rows: per scene, its classic settings and ``max_depth`` 0, each film's ratios
+    (:func:`ratios`), mean samples and FLIP, and at the classic settings the estimate's CPU cost."""
+    rows = []
+    for name in names:
+        sd = C.demo_scene(name)
+        if sd is None:
+            continue
+        sd = sd.scaled(width)
+        ref, _ = C.reference(C.reference_doc(sd), ref_spp, workers=workers)
+        classic = classic_adaptive(sd)
+        s = classic.doc["sampling"]
+        for label, v in (("classic", classic), ("max_depth 0", classic.variant(sampling={"max_depth": 0}))):
+            C.log(f"  calibration: {name} adaptive {label}")
+            C.render_film(v.scaled(32), aovs=True)
+            film, secs = C.render_film(v, aovs=True)
+            r = ratios(film.rgb, film.error, film.samples, ref)
+            cost = estimate_cost(v) if label == "classic" else (float("nan"), float("nan"))
+            thr = s.get("threshold", "default")
+            rows.append([name, f"{label} ({thr}, depth {v.doc['sampling']['max_depth']})", r["all"], r["counted"],
+                         r["median_err"], r["median_actual"], float(film.samples.mean()),
+                         C.flip_ldr(C.to_srgb(ref), C.to_srgb(film.rgb)), cost[0], cost[1],
+                         100.0 * (cost[1] / cost[0] - 1.0)])
+    return rows
+
+
+def adaptive_section(rows: list[list]) -> list[str]:
+    from renderer.progressive import QUAD_SCALE
+
+    classic = [r for r in rows if r[1].startswith("classic")]
+    ok = sum(0.67 <= r[2] <= 1.5 for r in classic)
+    lo, hi = min(r[2] for r in classic), max(r[2] for r in classic)
+    over = [r[10] for r in classic if np.isfinite(r[10])]
+    return [
+        "### Adaptive films: actual / estimated per-pixel error", "",
+        "The quadrant scheme (renderer/adaptive.py) at each scene's classic settings (`tessera demo`'s: threshold, "
+        "`max_depth` 2) and at `max_depth` 0 (four samples a pixel), rendered with AOVs, which is when the film keeps "
+        "its estimate (renderer.progressive.quadrant_errors: each leaf group's mean against its diagonal pair's, "
+        f"`QUAD_SCALE` = {QUAD_SCALE:g}); the same ratio, floor and references as above. CPU: the sampler over the "
+        "whole image (`time.process_time`, best of "
+        f"{TIME_REPEATS}, alternated) without the estimate's sums (main's code) and with them and the estimate.", "",
+        C.table(["scene", "settings (threshold, depth)", "ratio", "counted", "median estimate", "median actual",
+                 "spp", "FLIP", "CPU without (s)", "CPU with (s)", "overhead (%)"], rows), "",
+        f"Classic settings within [0.67, 1.5]: **{ok} of {len(classic)}** scenes; ratios {C.fmt(lo)} to {C.fmt(hi)}; "
+        f"the estimate's CPU overhead {C.fmt(min(over), 2)}% to {C.fmt(max(over), 2)}%." if over else ""]
+
+
 def run(args) -> str:
     width = 160 if args.quick else 512
     ref_spp = 64 if args.quick else 256
@@ -78,6 +173,7 @@ def run(args) -> str:
             film, secs = C.render_film(v)
             cur[name, t] = (film, secs, ref)
             docs.append((f"{name}-{t}", v))
+    arows = adaptive_rows(names, width, ref_spp, args.workers)
     base_label, base = baseline_films(args, docs)
     worst = [float("inf"), 0.0]
     for (name, t), (film, secs, ref) in cur.items():
@@ -105,5 +201,5 @@ def run(args) -> str:
                    "spp", "FLIP", "time (s)", "baseline ratio", "baseline median estimate", "baseline median actual",
                    "baseline spp", "baseline FLIP"], rows), "",
           f"Within [0.67, 1.5]: **{ok} of {len(rows)}** (scene, target) pairs; ratios {C.fmt(worst[0])} to "
-          f"{C.fmt(worst[1])}."]
+          f"{C.fmt(worst[1])}.", ""] + adaptive_section(arows)
     return "\n".join(md)

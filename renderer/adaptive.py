@@ -21,6 +21,10 @@ The integrator (and with it numba) is imported on the first wavefront that has
 something to intersect: a scene without objects or volumes sees only its
 background, and never enters a stage.
 
+With AOVs asked for (a denoised render), each pixel also gets an error estimate of its displayed colour, in
+progressive sampling's units: its value against a diagonal half-buffer of its own samples
+(renderer.progressive.quadrant_errors), for the denoiser's blend (renderer/denoise.py).  It adds sums, never samples.
+
 Contrast measures: ``mitchell`` (per channel (max - min) / (max + min) against
 the per-channel threshold, Mitchell 1987) and ``sum`` (the sum over channels of
 max - min against threshold[0], like POV-Ray's adaptive anti-aliasing).
@@ -333,12 +337,17 @@ def sample_background(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_
     return np.repeat(rgb, P, axis=0), np.repeat(samples, P), np.repeat(capped, P), stats
 
 
-def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abort=None, aov: dict | None = None):
+def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_abort=None, aov: dict | None = None,
+                    half: np.ndarray | None = None):
     """Return (rgb (P,3), samples (P,), capped (P,), stats) for pixels (xs, ys), adaptively supersampled.
 
     A dict `aov` is filled with per-pixel first-hit AOVs from the four level-1 samples (the quadrants every
     pixel traces): ``albedo`` and ``N`` (P, 3) their mean, ``Z`` and ``id`` (P,) those of the first quadrant.
     Refinement samples do not enter them: the AOVs guide a denoiser, and the quadrants already cover the pixel.
+    An array `half` ((P, 3) float64 zeros) is filled with each pixel's diagonal half-buffer, from which
+    renderer.progressive.quadrant_errors makes its error estimate: the same area-weighted sum as the pixel's, but with each leaf
+    group's mean taken from the two samples on its diagonal (cells (0, 0) and (1, 1)) alone.  It only adds sums:
+    the pixel's samples and value are the same with it or without.
     """
     s = cs.scene.sampling
     thr = np.array(s.threshold, np.float64)
@@ -400,8 +409,14 @@ def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_ab
         keep = ~split
         if compiled:
             accumulate_groups(acc, g_pix, vals, keep, 0.25 ** level, scratch)
+            if half is not None:  # the diagonal pair of each leaf group (slots 0 and 3), at twice a cell's weight
+                diag = vals.copy()
+                diag[:, 1:3] = 0.0
+                accumulate_groups(half, g_pix, diag, keep, 2.0 * 0.25 ** level, scratch)
         elif keep.any():
             accumulate(acc, g_pix[keep], _group_sum(vals[keep]) * (0.25 ** level))
+            if half is not None:
+                accumulate(half, g_pix[keep], (vals[keep, 0] + vals[keep, 3]) * (2.0 * 0.25 ** level))
         if not split.any():  # every group is a leaf
             break
         # every cell of a split group becomes a group one level down
@@ -435,3 +450,4 @@ def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_ab
         level = nl
     stats["splits"] += int((count.sum() - 4 * P) // 3)
     return acc, count.astype(np.int32), capped, stats
+

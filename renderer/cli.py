@@ -413,10 +413,13 @@ def check_tev(value: str | None) -> tuple[str, int] | None:
 
 def has_error(sampling, aovs: bool) -> bool:
     """Return whether a render's tiles carry the per-pixel error estimate: progressive ones always, uniform ones of two
-    samples a pixel or more when AOVs are asked for (renderer.adaptive.sample_uniform says why only then)."""
+    samples a pixel or more and adaptive ones when AOVs are asked for (renderer.adaptive.sample_uniform says why
+    only then)."""
     from .adaptive import half_samples
 
-    return sampling.mode == "progressive" or (sampling.mode == "uniform" and aovs and half_samples(sampling)[0] > 0)
+    if sampling.mode == "uniform":
+        return aovs and half_samples(sampling)[0] > 0
+    return sampling.mode == "progressive" or aovs
 
 
 def tev_planes(result) -> dict[str, np.ndarray]:
@@ -570,7 +573,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--heatmap-gain", type=float, help="gray style: grey levels per sample (default: 255 / max samples)")
     p.add_argument("--palette", help="also write the palette heatmap PNG here")
     p.add_argument("--exr", help="also write linear EXR (a .exr path) with a 'samples' channel (and 'error' in "
-                   "progressive mode, and in uniform mode at 2 spp or more with --aovs or --denoise)")
+                   "progressive mode, and in uniform mode at 2 spp or more and adaptive mode with --aovs or --denoise)")
     p.add_argument("--aovs", action="store_true",
                    help="add first-hit AOVs to the EXR output (--exr or -o .exr, which it needs): albedo.R/G/B, "
                    "N.X/Y/Z, Z, id (any sampling mode)")

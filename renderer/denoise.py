@@ -12,7 +12,9 @@ converged image), so denoising an image whose noise is already below that floor 
 ``e`` the pixel's estimated display error and ``f`` the denoiser's floor there.  A converged pixel (e = 0)
 stays raw; a noisy one takes the denoiser's.  The estimate (:func:`film_error`) is the film's own where it
 has one: progressive films, and uniform films of 2 spp or more rendered with AOVs (a denoised render is),
-both the half-buffer estimate (renderer/progressive.py), steadied over each pixel's neighbours
+both the half-buffer estimate (renderer/progressive.py), and adaptive films rendered with AOVs, whose estimate is
+the quadrant scheme's diagonal half-buffer (renderer.progressive.quadrant_errors: each leaf group's mean against that
+of its diagonal pair), in the same units; every one steadied over each pixel's neighbours
 (:func:`steadied`: at a few samples one pixel's estimate is itself noisy).  A uniform film of one sample a pixel has no
 within-pixel variance; there it is the one-sample estimate progressive sampling's first pass makes, from
 the pixel's spread about its neighbours (renderer.progressive.image_one_sample_errors).  The floor
@@ -20,8 +22,8 @@ the pixel's spread about its neighbours (renderer.progressive.image_one_sample_e
 within a pixel's neighbours (``EDGE`` times their local contrast): the denoiser's own error is the blur of
 what is sharp, which is where the guides have edges, so a noisy pixel on an edge keeps more of its raw
 value than one on a flat surface.  FLOOR and EDGE are measured (``python -m bench blend``, its section of
-bench/RESULTS.md): values at which no seed scene's uniform (1-16 spp) or progressive render came out of the
-blend with a FLIP more than 1% above its raw image's.  Smaller floors denoise more and passed that bound on
+bench/RESULTS.md): values at which no seed scene's uniform (1-16 spp), progressive or adaptive render came out
+of the blend with a FLIP more than 1% above its raw image's.  Smaller floors denoise more and passed that bound on
 some scenes (most of all classic at 1-2 spp, whose fine checker the denoiser blurs); the edge term lowered
 the worst case and kept the translucency scene's gain, and steadying the estimate raised that gain at 2-4 spp.
 
@@ -211,10 +213,10 @@ def steadied(error: np.ndarray) -> np.ndarray:
 
 
 def film_error(film) -> np.ndarray | None:
-    """Return (h, w) the film's per-pixel error estimate for the blend: its own (progressive, or uniform at 2 spp or
-    more with AOVs) :func:`steadied`, else, for a film of one sample a pixel with an albedo feature, the one-sample
-    estimate from each pixel's neighbours (renderer.progressive.image_one_sample_errors, already a neighbourhood's
-    measure); None for the rest (adaptive films)."""
+    """Return (h, w) the film's per-pixel error estimate for the blend: its own (progressive; uniform at 2 spp or
+    more, and adaptive, with AOVs) :func:`steadied`, else, for a film of one sample a pixel with an albedo feature,
+    the one-sample estimate from each pixel's neighbours (renderer.progressive.image_one_sample_errors, already a
+    neighbourhood's measure); None for the rest (films rendered without AOVs, which have no guides either)."""
     if film.error is not None:
         return steadied(film.error)
     aovs = film.aovs or {}

@@ -20,7 +20,8 @@ class Film:
     capped : (h, w) bool pixels whose refinement hit the depth cap
     done : (h, w) bool pixels covered by a finished tile
     stats : Counter of ray counts by kind, summed over tiles
-    error : (h, w) float32 per-pixel error estimate (progressive sampling), or None
+    error : (h, w) float32 per-pixel error estimate (progressive sampling; uniform at 2 spp or more and adaptive
+        sampling rendered with AOVs), or None
     aovs : dict of first-hit AOVs (albedo, N (h, w, 3); Z, id (h, w)) when the tiles carry them, or None
     """
 

@@ -89,6 +89,7 @@ HALF_SCALE = 0.7  # half-buffer difference -> expected display error
 ONE_SCALE = 0.62  # one-sample neighbourhood spread -> expected display error
 AGREE_RATE = 1.1  # a refined pixel's estimate falls at most as (n_prev / n) ** AGREE_RATE from one round to the next
 TEX_SCALE = 0.5  # one-sample texture spread -> expected display error
+QUAD_SCALE = 1.0  # an adaptive pixel's diagonal half-buffer difference -> expected display error (quadrant_errors)
 WAVEFRONT = 1 << 18  # most camera samples traced in one call of the integrator
 # A refinement pass (tile_pass) takes more rounds while they fit in this many samples a pixel of its tiles.  Every
 # pass of a tile costs the scheduler a fixed amount (its state read and stored, its result stored and streamed),
@@ -279,6 +280,30 @@ def half_buffer_errors(total: np.ndarray, half: np.ndarray, n: np.ndarray, n_hal
                   np.ascontiguousarray(total, np.float64), np.ascontiguousarray(half, np.float64), np.zeros(P),
                   HALF_SCALE, err)
     return err.astype(np.float32)
+
+
+def quadrant_errors(rgb: np.ndarray, half: np.ndarray, scale: float | None = None) -> np.ndarray:
+    """Return (P,) float32: the error estimate of an adaptive film's displayed pixels (the quadrant scheme,
+    renderer/adaptive.py), in the units and meaning of this module's: ``scale * max_c |sRGB(rgb) - sRGB(half)|``
+    (scale None: ``QUAD_SCALE``).
+
+    rgb : (P, 3) the pixels' values, each the area-weighted mean of its leaf cells' samples; half : (P, 3) their
+    diagonal half-buffers (renderer.adaptive.sample_adaptive): the same sums with each leaf group's mean taken from
+    the samples of its two diagonal cells, (0, 0) and (1, 1), alone.
+
+    A leaf group's four samples are one in each cell of a 2x2 stratification of its cell, so its mean is a
+    stratified estimator, and the mean of its diagonal pair, one sample in each of two opposite cells, a stratified
+    estimator of the same with half the samples, as the half-buffer above is a net of half the pixel's samples.
+    Their difference ``(v1 + v2 - v0 - v3) / 4`` has, for independent noise of variance s^2 a sample, the variance
+    s^2 / 4 of the group's mean itself (the half-buffer's ``sqrt(n_half / (n - n_half))`` is 1); it cancels a
+    linear gradient across the group, and it is 0 where a group's samples agree, so a pixel whose samples all agree
+    stays raw through the denoiser's blend.  A sample variance of the group would count a gradient as error and take
+    stratified samples for independent ones.  ``QUAD_SCALE`` is measured as ``HALF_SCALE`` is (``python -m bench
+    calibration``, at the seed scenes' classic adaptive settings).
+    """
+    s = QUAD_SCALE if scale is None else float(scale)
+    d = np.abs(display_srgb(np.asarray(rgb, np.float64)) - display_srgb(np.asarray(half, np.float64))).max(axis=1)
+    return (s * d).astype(np.float32)
 
 
 def image_one_sample_errors(rgb: np.ndarray, albedo: np.ndarray) -> np.ndarray:

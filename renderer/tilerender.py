@@ -90,7 +90,12 @@ def render_tiles(compiled: CompiledScene, tiles: Sequence[Tile],
             error = half_buffer_errors(rgb * samples[:, None], half, samples, half_samples(compiled.scene.sampling)[0])
     else:
         aov = {} if aovs else None
-        rgb, samples, capped, stats = sample_adaptive(compiled, xs, ys, should_abort, aov)
+        half = np.zeros((len(xs), 3)) if aovs else None  # AOVs asked for: the error estimate too, as for uniform
+        rgb, samples, capped, stats = sample_adaptive(compiled, xs, ys, should_abort, aov, half)
+        if half is not None:
+            from .progressive import quadrant_errors
+
+            error = quadrant_errors(rgb, half)
     stats["embree_builds"] += compiled.accel.embree_builds - builds_before
     stats.pop("pixels", None)
     rgb = rgb.astype(np.float32)

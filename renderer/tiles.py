@@ -58,8 +58,9 @@ class TileResult:
         Ray counts by kind (camera, shadow, reflection, refraction, glossy, translucent,
         volume_steps, ...) and stage entries (e.g. ``stage_texture``).
     error : (h, w) float32 or None
-        Progressive sampling's per-pixel error estimate: the expected error of the displayed colour, worst
-        channel (renderer/progressive.py).
+        The per-pixel error estimate: the expected error of the displayed colour, worst channel
+        (renderer/progressive.py).  Progressive tiles always carry it; uniform tiles of 2 spp or more and adaptive
+        tiles when rendered with AOVs (their half-buffer estimates, for the denoiser's blend).
     aovs : dict[str, ndarray] or None
         First-hit AOVs when asked for: ``albedo``, ``N`` (h, w, 3); ``Z``, ``id`` (h, w).
     """

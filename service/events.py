@@ -137,7 +137,8 @@ class EventHub:
 
 def tile_arrays(blob: bytes) -> tuple[dict[str, Any], list[tuple[str, bytes]]]:
     """(geometry, [(section name, bytes)]) of a stored tile: RGBA8 sRGB, int32 LE samples, uint8 capped and, for a
-    tile that carries one (progressive sampling), its float32 LE per-pixel error estimate."""
+    tile that carries one (progressive sampling; uniform and adaptive tiles rendered with AOVs), its float32 LE
+    per-pixel error estimate."""
     result = tileblob.unpack(blob)
     t = result.tile
     rgb8 = to_srgb8(result.rgb)

@@ -375,8 +375,11 @@ class Films:
 
     def error_stats(self, queue: QueueBackend, job: JobRecord) -> dict[str, float] | None:
         """Return a progressive job's per-pixel error estimate over its rendered pixels: {mean, p95, at_target (the
-        fraction at or below meta target_error)}, or None before its first tile.  Cached until a tile changes, and
-        while the job runs, for up to ERROR_STATS_EVERY seconds."""
+        fraction at or below meta target_error)}, or None before its first tile, and for a job not by passes (a
+        uniform or adaptive job's tiles carry an estimate when rendered with AOVs, but it has no target to be at).
+        Cached until a tile changes, and while the job runs, for up to ERROR_STATS_EVERY seconds."""
+        if not job.meta.get("passes"):
+            return None
         entry = self._entry(job)
         with entry.lock:
             self._update(queue, job, entry)

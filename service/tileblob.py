@@ -13,7 +13,8 @@ same bytes as before version 2 existed)::
 Version 2 (magic ``TTR2``) adds a uint32 ``flags`` word after the seven header words (so the stats
 JSON starts at byte 36) and, after ``capped``, the optional sections the flags announce, in this order::
 
-    flags & 1  error   float32 (h, w) progressive sampling's per-pixel error estimate
+    flags & 1  error   float32 (h, w) the per-pixel error estimate (progressive tiles; uniform and adaptive
+                       tiles rendered with AOVs)
     flags & 2  albedo  float32 (h, w, 3), N float32 (h, w, 3), Z float32 (h, w), id int32 (h, w):
                the first-hit AOVs (renderer.wavefront.AOV_CHANNELS)
 

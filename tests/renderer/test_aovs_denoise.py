@@ -12,7 +12,7 @@ from renderer.denoise import (EDGE, FLOOR, available, blend, blend_weight, denoi
 from renderer.render import render
 from renderer.scene import parse_scene
 
-from .helpers import scene_doc
+from .helpers import compiled, scene_doc
 
 SOFT = {  # a soft shadow and a red sphere on a grey floor: noisy at a few samples, smooth when converged
     "image": {"width": 64, "height": 48},
@@ -357,3 +357,146 @@ def test_the_steadied_estimate_is_its_neighbourhoods_and_leaves_a_converged_pixe
     assert s[1, 1] == pytest.approx(np.sqrt((8 * 0.01 ** 2 + 0.1 ** 2) / 9))
     assert s[2, 2] < 0.1 and (s[1:4, 1:4] > 0.03).all()
     assert (steadied(np.zeros((3, 4))) == 0).all()
+
+
+# --------------------------------------------------------------------------- adaptive films
+
+def _adaptive_film(depth=2, seed=3, threshold=(0.1, 0.1, 0.1), **kw):
+    sampling = {"mode": "adaptive", "max_depth": depth, "threshold": list(threshold), "seed": seed}
+    return render(parse_scene(scene_doc(**{**SOFT, "sampling": sampling})), **kw)
+
+
+@pytest.mark.parametrize("depth", [0, 2])
+def test_the_adaptive_error_estimate_is_calibrated_against_a_converged_render(depth):
+    from renderer.progressive import display_srgb
+
+    ref = display_srgb(_film(256, seed=7).rgb.astype(np.float64))
+    film = _adaptive_film(depth, aovs=True)
+    assert film.error is not None and film.error.shape == (48, 64) and film.error.dtype == np.float32
+    actual = np.abs(display_srgb(film.rgb.astype(np.float64)) - ref).max(axis=2)
+    counted = film.error >= 1e-3
+    assert counted.mean() > 0.2  # the soft shadow and the lit floor
+    ratio = np.median(actual[counted] / film.error[counted])
+    assert 0.5 < ratio < 2.0, ratio  # bench `calibration` holds the seed scenes to [0.67, 1.5]
+    # and it tells noisy pixels from quiet ones: the pixels whose estimate (steadied, as the blend takes it) is in
+    # the top quarter have errors well above those in the bottom quarter
+    e = steadied(film.error)
+    top, low = counted & (e >= np.percentile(e[counted], 75)), counted & (e <= np.percentile(e[counted], 25))
+    assert np.median(actual[top]) > 1.6 * np.median(actual[low])
+    # where the samples of a pixel all agree (the black sky: a mean of 0 is all its samples 0) the estimate is 0
+    black = (film.rgb == 0).all(axis=2)
+    assert black.sum() > 100 and (film.error[black] == 0).all()
+
+
+def test_the_adaptive_estimate_changes_neither_pixels_nor_samples_and_is_independent_of_tiling():
+    plain = _adaptive_film()
+    assert plain.error is None  # kept only when AOVs are asked for, as a uniform film's
+    a = _adaptive_film(aovs=True, tile_size=64)
+    assert np.array_equal(a.rgb, plain.rgb) and np.array_equal(a.samples, plain.samples)
+    assert np.array_equal(a.capped, plain.capped) and a.samples.max() > 4  # refined somewhere
+    for kw in ({"tile_size": 64}, {"tile_size": 16}, {"tile_size": 7, "workers": 2}):
+        b = _adaptive_film(aovs=True, **kw)
+        assert np.array_equal(a.error, b.error) and np.array_equal(a.rgb, b.rgb), kw
+
+
+def test_the_adaptive_estimate_is_the_diagonal_half_buffer_of_each_leaf_group():
+    from collections import Counter
+
+    from renderer.adaptive import _SLOT_X, _SLOT_Y, _jitter, _keys, _trace, cell_id, sample_adaptive
+    from renderer.progressive import QUAD_SCALE, display_srgb, quadrant_errors
+
+    # one level (max_depth 0): each pixel is one group of its four quadrant samples, in slot order
+    # (0, 0) (1, 0) (0, 1) (1, 1); the half-buffer is the mean of the diagonal pair (slots 0 and 3)
+    doc = scene_doc(**{**SOFT, "image": {"width": 16, "height": 12},
+                       "sampling": {"mode": "adaptive", "max_depth": 0, "seed": 3}})
+    cs = compiled(doc)
+    ys, xs = np.mgrid[0:12, 0:16]
+    xs, ys = xs.reshape(-1).astype(np.int64), ys.reshape(-1).astype(np.int64)
+    half = np.zeros((len(xs), 3))
+    rgb, n, _, _ = sample_adaptive(cs, xs, ys, aov={}, half=half)
+    assert (n == 4).all()
+    pix = np.repeat(np.arange(len(xs)), 4)
+    ix, iy = np.tile(_SLOT_X, len(xs)), np.tile(_SLOT_Y, len(xs))
+    sid = cell_id(1, ix, iy)
+    keys = _keys(cs, xs[pix], ys[pix], sid)
+    jx, jy = _jitter(cs, keys)
+    v = _trace(cs, xs[pix], ys[pix], np.stack([(ix + jx) / 2, (iy + jy) / 2], 1), sid, Counter(), None, keys)
+    v = v.reshape(-1, 4, 3)
+    np.testing.assert_allclose(rgb, v.mean(axis=1), rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(half, (v[:, 0] + v[:, 3]) / 2, rtol=1e-12, atol=1e-15)
+    want = QUAD_SCALE * np.abs(display_srgb(rgb) - display_srgb(half)).max(axis=1)
+    np.testing.assert_allclose(quadrant_errors(rgb, half), want, rtol=1e-6)
+
+
+def test_the_blend_leaves_a_converged_adaptive_image_as_it_is():
+    # a plane square to the camera under a directional light: every sample of every pixel sees the same radiance
+    doc = scene_doc(image={"width": 32, "height": 24}, camera={"position": [0, 0, 5], "look_at": [0, 0, 0], "fov": 30},
+                    ambient=[0.1, 0.1, 0.1], materials={"m": {"diffuse": [0.6, 0.5, 0.3]}},
+                    lights=[{"type": "directional", "direction": [0, 0, -1], "color": [1, 1, 1]}],
+                    objects=[{"type": "plane", "point": [0, 0, 0], "normal": [0, 0, 1], "material": "m"}],
+                    sampling={"mode": "adaptive", "max_depth": 2, "seed": 1})
+    film = render(parse_scene(doc), aovs=True)
+    assert film.error is not None and (film.error == 0).all() and (film.samples == 4).all()
+    if available():
+        assert np.abs(denoise_film(film) - film.rgb).max() <= 1e-6
+
+
+@pytest.mark.skipif(not available(), reason="pyoidn is not installed")
+def test_denoising_leaves_a_converged_adaptive_pixel_raw_and_denoises_the_noisy_ones():
+    film = _adaptive_film(0, aovs=True)
+    out = denoise_film(film)
+    assert np.array_equal(out, denoise_film(film))  # deterministic
+    converged = film.error == 0.0  # every sample of the pixel agreed (the sky)
+    assert converged.sum() > 100
+    assert np.abs(out[converged] - film.rgb[converged]).max() <= 1e-6
+    plain = denoise(film.rgb, film.aovs["albedo"], film.aovs["N"])
+    # where the (steadied) estimate is well above the denoiser's floor there, the pixel is mostly the denoiser's
+    noisy = film_error(film) > 2 * guide_floor(film.aovs["albedo"], film.aovs["N"])
+    assert noisy.sum() >= 3
+    moved = np.abs(out[noisy] - film.rgb[noisy]).max(axis=1)
+    assert np.min(moved / np.maximum(np.abs(plain[noisy] - film.rgb[noisy]).max(axis=1), 1e-9)) > 0.75
+
+
+def _seed_crop(name: str, box: tuple[int, int, int, int], sampling: dict | None = None, aovs: bool = True):
+    # the film of rectangle `box` (x0, y0, x1, y1) of seed scene `name` at its full size, as a film of its own;
+    # sampling None: the classic adaptive settings `tessera demo` renders it with
+    import json
+    from pathlib import Path
+
+    from renderer.assets import AssetResolver
+    from renderer.cli import demo_document
+    from renderer.compile import get_compiled
+    from renderer.film import Film
+    from renderer.render import render_tiles
+    from renderer.tiles import Tile
+
+    scenes = Path(__file__).resolve().parents[2] / "scenes"
+    doc = json.loads((scenes / f"{name}.json").read_text())
+    doc = demo_document(name, doc) if sampling is None else {**doc, "sampling": {**doc["sampling"], **sampling}}
+    cs = get_compiled(parse_scene(doc), AssetResolver(base_dir=scenes))
+    x0, y0, x1, y1 = box
+    result = render_tiles(cs, [Tile(0, x0, y0, x1, y1)], aovs=aovs)[0]
+    result.tile = Tile(0, 0, 0, x1 - x0, y1 - y0)
+    film = Film(x1 - x0, y1 - y0)
+    film.add(result)
+    return film
+
+
+@pytest.mark.skipif(not available(), reason="pyoidn is not installed")
+@pytest.mark.parametrize("name, box, depth", [("dist1", (200, 150, 296, 222), None), ("translucency", (232, 176, 296, 224), 0)])
+def test_a_denoised_adaptive_render_of_a_seed_scene_is_no_worse_than_raw(name, box, depth):
+    flip = pytest.importorskip("flip_evaluator")
+    from renderer.progressive import display_srgb
+
+    def flip_of(img, ref):
+        srgb = [np.ascontiguousarray(display_srgb(np.asarray(x, np.float64)), np.float32) for x in (ref, img)]
+        return flip.evaluate(*srgb, "LDR", applyMagma=False)[1]
+
+    ref = _seed_crop(name, box, {"mode": "uniform", "spp": 128, "seed": 1_000_003}, aovs=False).rgb
+    film = _seed_crop(name, box, None if depth is None else {"mode": "adaptive", "max_depth": depth})
+    raw, out = flip_of(film.rgb, ref), flip_of(denoise_film(film), ref)
+    assert out <= 1.01 * raw, (out, raw)
+    if depth is None:  # dist1's wood at its classic settings: the denoiser alone blurs it, the blend does not
+        assert flip_of(denoise(film.rgb, film.aovs["albedo"], film.aovs["N"]), ref) > 1.2 * raw
+    else:  # translucency at four samples a pixel: noisy, and the blend lowers its FLIP
+        assert out < 0.95 * raw, (out, raw)

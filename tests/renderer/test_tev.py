@@ -189,14 +189,15 @@ def assert_shows(tev, name, exr_path, channels):
 
 @pytest.mark.skipif(not available(), reason="pyoidn is not installed")
 def test_with_denoise_the_viewer_ends_on_the_denoised_image(tmp_path):
-    (tmp_path / "ball.json").write_text(json.dumps(scene_doc(sampling={"mode": "adaptive"})))  # no error channel
+    # (a denoised adaptive render carries its error estimate, the one the blend weighs its pixels by)
+    (tmp_path / "ball.json").write_text(json.dumps(scene_doc(sampling={"mode": "adaptive"})))
     tev = FakeTev()
     r = tessera("render", str(tmp_path / "ball.json"), "-o", str(tmp_path / "ball.exr"), "--denoise", "--workers", "1",
                 "--tev", str(tev.port))
     assert r.returncode == 0, r.stderr
     tev.wait(lambda t: t.closed == 1, "the connection end")
     assert tev.errors == []
-    assert_shows(tev, "ball", tmp_path / "ball.exr", ["R", "G", "B", "samples"])  # the EXR's RGB is the denoised
+    assert_shows(tev, "ball", tmp_path / "ball.exr", ["R", "G", "B", "samples", "error"])  # the EXR's RGB: denoised
     exr, names = imageio.read_exr_channels(tmp_path / "ball.exr")
     assert not same_bits(exr[..., names.index("raw.R")], exr[..., names.index("R")])
 

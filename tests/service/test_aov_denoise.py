@@ -16,7 +16,7 @@ from PIL import Image
 
 from renderer import imageio
 from renderer.assets import AssetResolver
-from renderer.denoise import available, denoise_film
+from renderer.denoise import available, denoise, denoise_film
 from renderer.render import render
 from renderer.scene import parse_scene
 from renderer.tiles import Tile, TileResult
@@ -102,8 +102,8 @@ def test_aovs_are_extra_exr_channels_named_as_openexr_users_expect(service, tmp_
             px, names = exr(r.content, tmp_path)
             assert px.shape == (H, W, len(names)) and names[:3] == ["R", "G", "B"], names
             # (OpenEXR stores channels by name, so they come back in its order, not the order written)
-            # the error estimate: progressive always, uniform (2 spp here) when AOVs are asked for, adaptive never
-            assert set(names) == {"R", "G", "B", "samples", *AOV_NAMES, *(["error"] if mode != "adaptive" else [])}
+            # the error estimate: progressive always, uniform (2 spp here) and adaptive when AOVs are asked for
+            assert set(names) == {"R", "G", "B", "samples", "error", *AOV_NAMES}
             ch = {n: px[..., i] for i, n in enumerate(names)}
             albedo = np.stack([ch["albedo.R"], ch["albedo.G"], ch["albedo.B"]], -1)
             normal = np.stack([ch["N.X"], ch["N.Y"], ch["N.Z"]], -1)
@@ -165,6 +165,27 @@ def test_denoised_job_serves_the_denoised_image_and_keeps_the_raw_one(service, t
         assert r.status_code == 422 and "raw.R" in r.text
         # the heatmap is the same as without denoising
         assert c.get(f"/v1/jobs/{jid}/heatmap.png").status_code == 200
+
+
+@needs_oidn
+def test_a_denoised_adaptive_job_is_blended_by_its_estimate_and_has_no_target_to_report(service, tmp_path):
+    scene = {**SOFT, "sampling": {"mode": "adaptive", "max_depth": 1, "seed": 1}}
+    app, worker = service()
+    with TestClient(app) as c:
+        (jid,) = run_jobs(c, worker, [{"scene": scene, "denoise": True}])
+        film = reference(scene, aovs=True)
+        assert film.error is not None and (film.error > 0).any() and (film.error == 0).any()
+        den_px, names = exr(c.get(f"/v1/jobs/{jid}/image.exr").content, tmp_path)
+        raw_px, _ = exr(c.get(f"/v1/jobs/{jid}/image.exr?raw=1").content, tmp_path)
+        assert "error" in names
+        np.testing.assert_array_equal(raw_px[..., :3], film.rgb)  # the raw render is the renderer's, untouched
+        np.testing.assert_array_equal(raw_px[..., names.index("error")], film.error)
+        # the service's denoised image is the renderer's blend of this film (the denoiser alone differs from it)
+        np.testing.assert_allclose(den_px[..., :3], denoise_film(film), atol=1e-5)
+        plain = denoise(film.rgb, film.aovs["albedo"], film.aovs["N"])
+        assert np.abs(plain - denoise_film(film)).max() > 0.01
+        # an estimate without a target: no progress.error (at_target would mean nothing)
+        assert c.get(f"/v1/jobs/{jid}").json()["progress"].get("error") is None
 
 
 def test_bad_options_are_refused_naming_the_field(service, monkeypatch):

@@ -34,6 +34,11 @@ def test_done_denoised_job_shows_the_denoised_image_with_a_raw_toggle(page, serv
     assert np.abs(canvas(pg, "render", W, H)[..., :3] - denoised).max() <= 1
     assert pg.get_attribute("#render-denoised", "aria-pressed") == "true"
     assert "Denoised" in pg.inner_text("#render-hint")
+    # its tiles carry an error estimate (for the blend), but a job with no target_error offers no error view
+    with server.client() as c:
+        events = c.get(f"/v1/jobs/{job['id']}/events").text
+    assert '"error_f32"' in events
+    assert pg.query_selector("#heatmap-quantity").is_hidden() and pg.evaluate("tessera.view.errorPx") is None
     pg.screenshot(path=str(web_out / "job_denoised.png"))
     pg.click("#render-raw")
     assert pg.get_attribute("#render", "data-shown") == "raw"

@@ -204,7 +204,10 @@ export function canvasViews(view, job = {}) {
     const again = view.received.has(head.index);
     rctx.putImageData(new ImageData(new Uint8ClampedArray(sec.rgba8), w, h), x0, y0);
     const s = new Int32Array(sec.samples_i32), c = new Uint8Array(sec.capped_u8);
-    const e = sec.error_f32 ? new Float32Array(sec.error_f32) : null;
+    // the error view measures each pixel against the job's target_error, so only a job by passes (progressive) has
+    // one: a uniform or adaptive job's tiles may carry an estimate too (rendered with AOVs, for the denoiser's blend),
+    // but it has no target to draw it against
+    const e = sec.error_f32 && view.passes ? new Float32Array(sec.error_f32) : null;
     if (e && !view.errorPx) { view.errorPx = new Float32Array(W * H); qSeg.hidden = false; }
     for (let y = 0; y < h; y++) {
       const row = (y0 + y) * W + x0;
