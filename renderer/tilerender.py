@@ -78,6 +78,9 @@ def render_tiles(compiled: CompiledScene, tiles: Sequence[Tile],
         rgb, samples, capped, stats = sample_background(compiled, xs, ys, should_abort)
         if aovs:
             aov = miss_aovs(compiled.scene.background, len(xs))
+            s = compiled.scene.sampling
+            if mode == "adaptive" or (mode == "uniform" and half_samples(s)[0]):
+                error = np.zeros(len(xs), np.float32)  # every sample sees the background: they all agree
     elif mode == "progressive":
         from .progressive import sample_progressive
 

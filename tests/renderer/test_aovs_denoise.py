@@ -437,8 +437,12 @@ def test_the_blend_leaves_a_converged_adaptive_image_as_it_is():
                     sampling={"mode": "adaptive", "max_depth": 2, "seed": 1})
     film = render(parse_scene(doc), aovs=True)
     assert film.error is not None and (film.error == 0).all() and (film.samples == 4).all()
+    # a scene with nothing to trace is its background (never traced): its estimate is 0 too
+    empty = render(parse_scene({**doc, "objects": [], "background": [0.2, 0.3, 0.4]}), aovs=True)
+    assert empty.error is not None and (empty.error == 0).all()
     if available():
-        assert np.abs(denoise_film(film) - film.rgb).max() <= 1e-6
+        for f in (film, empty):
+            assert np.abs(denoise_film(f) - f.rgb).max() <= 1e-6
 
 
 @pytest.mark.skipif(not available(), reason="pyoidn is not installed")
