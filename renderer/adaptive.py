@@ -345,9 +345,9 @@ def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_ab
     pixel traces): ``albedo`` and ``N`` (P, 3) their mean, ``Z`` and ``id`` (P,) those of the first quadrant.
     Refinement samples do not enter them: the AOVs guide a denoiser, and the quadrants already cover the pixel.
     An array `half` ((P, 3) float64 zeros) is filled with each pixel's diagonal half-buffer, from which
-    renderer.progressive.quadrant_errors makes its error estimate: the same area-weighted sum as the pixel's, but with each leaf
-    group's mean taken from the two samples on its diagonal (cells (0, 0) and (1, 1)) alone.  It only adds sums:
-    the pixel's samples and value are the same with it or without.
+    renderer.progressive.quadrant_errors makes its error estimate: the same area-weighted sum as the pixel's, but
+    with each leaf group's mean taken from the two samples on its diagonal (cells (0, 0) and (1, 1)) alone.  It
+    only adds sums: the pixel's samples and value are the same with it or without.
     """
     s = cs.scene.sampling
     thr = np.array(s.threshold, np.float64)
@@ -450,4 +450,3 @@ def sample_adaptive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should_ab
         level = nl
     stats["splits"] += int((count.sum() - 4 * P) // 3)
     return acc, count.astype(np.int32), capped, stats
-
