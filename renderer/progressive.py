@@ -89,7 +89,7 @@ HALF_SCALE = 0.7  # half-buffer difference -> expected display error
 ONE_SCALE = 0.62  # one-sample neighbourhood spread -> expected display error
 AGREE_RATE = 1.1  # a refined pixel's estimate falls at most as (n_prev / n) ** AGREE_RATE from one round to the next
 TEX_SCALE = 0.5  # one-sample texture spread -> expected display error
-QUAD_SCALE = 0.83  # an adaptive pixel's diagonal half-buffer difference -> expected display error (quadrant_errors)
+QUAD_SCALE = 0.7  # an adaptive pixel's diagonal half-buffer difference -> expected display error (quadrant_errors)
 WAVEFRONT = 1 << 18  # most camera samples traced in one call of the integrator
 # A refinement pass (tile_pass) takes more rounds while they fit in this many samples a pixel of its tiles.  Every
 # pass of a tile costs the scheduler a fixed amount (its state read and stored, its result stored and streamed),
