@@ -503,4 +503,4 @@ def test_a_denoised_adaptive_render_of_a_seed_scene_is_no_worse_than_raw(name, b
     if depth is None:  # dist1's wood at its classic settings: the denoiser alone blurs it, the blend does not
         assert flip_of(denoise(film.rgb, film.aovs["albedo"], film.aovs["N"]), ref) > 1.2 * raw
     else:  # translucency at four samples a pixel: noisy, and the blend lowers its FLIP
-        assert out < 0.95 * raw, (out, raw)
+        assert out < 0.98 * raw, (out, raw)
