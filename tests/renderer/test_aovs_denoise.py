@@ -289,8 +289,10 @@ def test_the_uniform_error_estimate_is_deterministic_and_independent_of_tiling_a
 
 
 @pytest.mark.skipif(not available(), reason="pyoidn is not installed")
-def test_denoising_leaves_a_converged_uniform_pixel_raw_and_denoises_the_noisy_ones():
-    film = _film(4, seed=3, aovs=True)
+@pytest.mark.parametrize("make", [lambda: _film(4, seed=3, aovs=True), lambda: _adaptive_film(0, aovs=True)],
+                         ids=["uniform", "adaptive"])
+def test_denoising_leaves_a_converged_pixel_raw_and_denoises_the_noisy_ones(make):
+    film = make()
     out = denoise_film(film)
     assert np.array_equal(out, denoise_film(film))  # deterministic
     converged = film.error == 0.0  # every sample of the pixel agreed (the sky)
@@ -443,22 +445,6 @@ def test_the_blend_leaves_a_converged_adaptive_image_as_it_is():
     if available():
         for f in (film, empty):
             assert np.abs(denoise_film(f) - f.rgb).max() <= 1e-6
-
-
-@pytest.mark.skipif(not available(), reason="pyoidn is not installed")
-def test_denoising_leaves_a_converged_adaptive_pixel_raw_and_denoises_the_noisy_ones():
-    film = _adaptive_film(0, aovs=True)
-    out = denoise_film(film)
-    assert np.array_equal(out, denoise_film(film))  # deterministic
-    converged = film.error == 0.0  # every sample of the pixel agreed (the sky)
-    assert converged.sum() > 100
-    assert np.abs(out[converged] - film.rgb[converged]).max() <= 1e-6
-    plain = denoise(film.rgb, film.aovs["albedo"], film.aovs["N"])
-    # where the (steadied) estimate is well above the denoiser's floor there, the pixel is mostly the denoiser's
-    noisy = film_error(film) > 2 * guide_floor(film.aovs["albedo"], film.aovs["N"])
-    assert noisy.sum() >= 3
-    moved = np.abs(out[noisy] - film.rgb[noisy]).max(axis=1)
-    assert np.min(moved / np.maximum(np.abs(plain[noisy] - film.rgb[noisy]).max(axis=1), 1e-9)) > 0.75
 
 
 def _seed_crop(name: str, box: tuple[int, int, int, int], sampling: dict | None = None, aovs: bool = True):
