@@ -177,12 +177,9 @@ class Etas:
             return eta.tile_job(batches, total, min(first_pixels, total), now,
                                 tiles_left=max(job.tiles_total - job.tiles_done, 0), layout=layout)
         n, err, done, decay = films.eta_inputs(queue, job)
-        limit = job.meta.get("time_limit")
-        limit_end = None
-        if limit:
-            limit_end = (job.limit_from or job.started_at or now) + float(limit)
-            if job.stop_pass == 0:
-                limit_end = min(limit_end, now)
+        limit_end = job.limit_end(now)
+        if limit_end is not None and job.stop_pass == 0:
+            limit_end = min(limit_end, now)
         # (a job stored before jobs kept max_samples has it in its meta as max_spp)
         max_samples = job.max_samples or int(job.meta.get("max_spp") or 1 << 16)
         return eta.progressive_job(batches, total, done, n, err, float(job.meta.get("target_error", 0.0)),

@@ -620,9 +620,9 @@ class Worker:
                 self._passes.add(lease.job_id)
             self._revisions[lease.job_id] = lease.revision
             self._job_tiles[lease.job_id] = job.tiles_total if job else 1
-            limit = (job.meta or {}).get("time_limit") if job is not None else None
-            if limit:  # counted as the queue counts it (its _batch_job): from the start, or from the last continue
-                self._deadlines[lease.job_id] = (job.limit_from or job.started_at or now()) + float(limit)
+            end = job.limit_end(now()) if job is not None else None  # as the queue counts it (its _batch_job)
+            if end is not None:
+                self._deadlines[lease.job_id] = end
             else:
                 self._deadlines.pop(lease.job_id, None)
             self._scenes[lease.job_id] = scene

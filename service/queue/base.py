@@ -139,6 +139,12 @@ class JobRecord:
     def terminal(self) -> bool:
         return self.status in TERMINAL
 
+    def limit_end(self, t: float) -> float | None:
+        """When the job's time limit runs out on the queue's clock (now()): its meta's time_limit counted from its
+        start, or from its last continue (from `t`, now, before it has started); None for a job without one."""
+        limit = (self.meta or {}).get("time_limit")
+        return None if not limit else (self.limit_from or self.started_at or t) + float(limit)
+
     @property
     def progress(self) -> dict[str, Any]:
         """The job's progress (tiles, rays, samples, elapsed; eta 0 when done) as the record alone gives it
