@@ -46,11 +46,6 @@ def children(parent: int) -> list[int]:
     return [pid for pid, fields in _all() if int(fields[1]) == parent]
 
 
-def session_cpu_seconds(session: int) -> float:
-    """Return the CPU seconds the processes of session `session` have used (those still running)."""
-    return sum(cpu_of(fields) for _, fields in _all() if int(fields[3]) == session)
-
-
 def session_thread_ns(session: int) -> dict[tuple[int, int], int]:
     """Return {(pid, tid): nanoseconds on a CPU} for every thread of the processes of session `session` (the first
     field of /proc/PID/task/TID/schedstat: the scheduler's own count, where /proc/PID/stat has 10 ms ticks)."""

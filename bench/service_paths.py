@@ -112,22 +112,17 @@ class Service:
         return {"id": jid, "post": t_ret - t0, "done": t_done - t0, "image": t_img - t0,
                 "first": (min(stores) - t_ret) if stores else float("nan")}
 
-    def cpu_seconds(self) -> float:
-        """Return the CPU seconds (user + system) the service's processes (the server, its API and workers: one
-        session) have used so far; on a machine shared with other work it measures what wall time cannot."""
-        from bench.procs import session_cpu_seconds
-
-        return session_cpu_seconds(self.proc.pid)  # start_new_session made the server its session's leader
-
     def cpu_reading(self) -> dict:
-        """Return a reading of the service's threads' CPU time for `cpu_since` (nanoseconds, bench/procs.py)."""
+        """Return a reading of the CPU time of the service's threads (the server, its API and workers: one session)
+        for `cpu_since` (nanoseconds, bench/procs.py); on a machine shared with other work it measures what wall
+        time cannot."""
         from bench.procs import session_thread_ns
 
-        return session_thread_ns(self.proc.pid)
+        return session_thread_ns(self.proc.pid)  # start_new_session made the server its session's leader
 
     def cpu_since(self, reading: dict) -> float:
         """Return the CPU seconds the service's processes used since `reading` (`cpu_reading`), to the nanosecond:
-        for a job of a few hundred milliseconds the 10 ms ticks of `cpu_seconds`, one per process, are noise."""
+        for a job of a few hundred milliseconds the 10 ms ticks of /proc/PID/stat, one per process, are noise."""
         from bench.procs import cpu_ns_between, session_thread_ns
 
         return cpu_ns_between(reading, session_thread_ns(self.proc.pid)) / 1e9
