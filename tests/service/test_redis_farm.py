@@ -268,9 +268,10 @@ def test_unreachable_broker_is_a_clear_error(tmp_path, command):
     url = f"redis://127.0.0.1:{free_port()}/0"  # nothing listens there
     env = {k: v for k, v in os.environ.items() if not k.startswith("TESSERA_")}
     env.update({"PYTHONPATH": str(ROOT), "TESSERA_BROKER_WAIT": "1"})
-    p = subprocess.run([sys.executable, "-m", "service.cli", command, "--broker", url, "--data", str(tmp_path),
-                        "--workers", "0" if command == "serve" else "1"], env=env, cwd=str(ROOT),
-                       capture_output=True, text=True, timeout=60)
+    # `serve` on a free port of its own: a service the developer runs on the default one must not fail the test
+    args = ["--workers", "0", "--port", str(free_port())] if command == "serve" else ["--workers", "1"]
+    p = subprocess.run([sys.executable, "-m", "service.cli", command, "--broker", url, "--data", str(tmp_path), *args],
+                       env=env, cwd=str(ROOT), capture_output=True, text=True, timeout=60)
     assert p.returncode == 2, (p.returncode, p.stderr[-2000:])
     assert "cannot reach the Redis broker at " + url in p.stderr, p.stderr[-2000:]
     assert "Traceback" not in p.stderr  # (and within the run's 60 s: it gives up, it does not hang)
