@@ -619,22 +619,45 @@ def shown(st: PixelState, rows: np.ndarray, target: float, max_spp: int):
 # --------------------------------------------------------------------------- passes over tiles
 
 
-def _concat(states: list[PixelState]) -> PixelState:
-    # one state of every pixel of `states`, in their order (a round's pixels need not be sorted)
+def _concat(states: list[PixelState], join: bool = False) -> PixelState:
+    # one state of every pixel of `states`, in their order (a round's pixels need not be sorted).  With `join` the
+    # caller gives the states up: a field whose arrays are consecutive slices of one array (unpack_states decodes a
+    # batch so) is that array's slice, not a copy
     fields = []
     for values in zip(*states):
-        fields.append(None if values[0] is None else np.concatenate(values))
+        if values[0] is None:
+            fields.append(None)
+            continue
+        joined = _adjacent(values) if join else None
+        fields.append(np.concatenate(values) if joined is None else joined)
     return PixelState(*fields)
+
+
+def _adjacent(values) -> np.ndarray | None:
+    # the slice of one C-contiguous array that `values` are consecutive row slices of, in order (None if they are not)
+    if len(values) == 1:
+        return values[0]
+    base = values[0].base
+    if base is None or not base.flags.c_contiguous or base.shape[1:] != values[0].shape[1:]:
+        return None
+    end = start = values[0].ctypes.data
+    for v in values:
+        if v.base is not base or not v.flags.c_contiguous or v.ctypes.data != end:
+            return None
+        end += v.nbytes
+    row = base.strides[0]
+    first = (start - base.ctypes.data) // row
+    return base[first:first + (end - start) // row]
 
 
 def tile_pixels(width: int, tile) -> np.ndarray:
     """Return (h * w,) int64: the row-major pixel indices of `tile` in an image `width` pixels wide, ascending."""
-    ys, xs = np.mgrid[tile.y0:tile.y1, tile.x0:tile.x1]
-    return (ys * width + xs).reshape(-1).astype(np.int64)
+    return np.add.outer(np.arange(tile.y0, tile.y1, dtype=np.int64) * width,
+                        np.arange(tile.x0, tile.x1, dtype=np.int64)).reshape(-1)
 
 
 def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_abort=None,
-              aovs: bool = False, more_rounds=None) -> tuple[list[PixelState], Counter]:
+              aovs: bool = False, more_rounds=None, own: bool = False) -> tuple[list[PixelState], Counter]:
     """Return (the tiles' states after one more pass each, the batch's stats), each group traced as one
     wavefront: pass 0 (:func:`first_samples`, one sample a pixel) for the tiles whose state is None, the
     top-up (:func:`first_topup`) for those awaiting it, and for the others :func:`refine_round`, one round and
@@ -642,7 +665,9 @@ def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_
     None: always) says so: a scheduler whose job has run out of time ends the pass after the round in flight.
     Pass 0 is the whole frame at one sample a pixel, as soon as it can be.  Whatever the batches, a tile's state
     after its first two passes, and once no pixel refines, is the same: every pixel's rounds are its own,
-    whichever pass runs them (how many rounds a later pass takes depends on the batch it is in)."""
+    whichever pass runs them (how many rounds a later pass takes depends on the batch it is in).  With `own` the
+    caller gives `states` up: their arrays may be updated in place, and a group of states decoded together
+    (:func:`unpack_states`) is traced without being copied end to end first."""
     s = cs.scene.sampling
     target, cap = s.target_error, int(s.max_spp)
     out: list[PixelState | None] = [None] * len(tiles)
@@ -662,7 +687,7 @@ def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_
             continue
         # one wavefront for the group: their states end to end (a copy, the step's own to update), each tile's
         # new state a view of its rows
-        st, more = step(cs, _concat([states[i] for i in group]), target, cap, should_abort, own=True)
+        st, more = step(cs, _concat([states[i] for i in group], join=own), target, cap, should_abort, own=True)
         stats.update(more)
         if step is refine_round:
             # a refinement pass takes more rounds while they fit in PASS_SAMPLES samples a pixel: the late rounds,
@@ -730,6 +755,12 @@ def pack_state(st: PixelState) -> bytes:
 
 def unpack_state(blob: bytes, pix: np.ndarray) -> PixelState:
     """Return the state `pack_state` stored, for pixels `pix` (its tile's, :func:`tile_pixels`)."""
+    return unpack_states([blob], [pix])[0]
+
+
+def _parse_state(blob: bytes, P: int) -> tuple[bool, list[tuple[str, np.dtype, tuple, int]]]:
+    # (whether it is the current format, [(field, stored dtype, shape, offset)]) of a stored state of P pixels;
+    # ValueError if it is not one
     import json
     import struct
 
@@ -737,29 +768,77 @@ def unpack_state(blob: bytes, pix: np.ndarray) -> PixelState:
     if magic not in (_STATE_MAGIC, _STATE_MAGIC_V1):
         raise ValueError("not a stored progressive state")
     types = _STATE_TYPES if magic == _STATE_MAGIC else _STATE_TYPES_V1
-    (n,) = struct.unpack_from("<I", blob, 4)
-    fields = json.loads(bytes(blob[8:8 + n]))
-    off = 8 + n
-    got = {}
-    for name, shape in fields:
-        dtype = np.dtype(types[name])
-        count = int(np.prod(shape))
-        a = np.frombuffer(blob, dtype, count, off).reshape(shape)
-        off += count * dtype.itemsize
-        got[name] = a.astype(bool) if name == "hot" else a.astype(np.int64 if dtype.kind in "ui" else np.float64)
-    P = len(got["n"])
-    if len(pix) != P:
-        raise ValueError(f"a stored state of {P} pixels for {len(pix)}")
-    if magic == _STATE_MAGIC:
-        half = np.zeros((P, 3))
-        half[got["n_half"] > 0] = got["half"]
-        got["half"] = half
-        err = got["one"].copy()
-        if "err" in got:
-            err[got["n_half"] > 0] = got["err"]
-        else:  # stored before `err` was: recomputed, with no previous estimate
-            refined = np.flatnonzero(got["n_half"] > 0)
-            err[refined] = 0.0
-            estimate_rows(refined, got["n"], got["n_half"], got["total"], half, got["one"], HALF_SCALE, err)
-        got["err"] = err
-    return PixelState(pix=np.asarray(pix, np.int64), **got)
+    try:
+        (n,) = struct.unpack_from("<I", blob, 4)
+        off, layout = 8 + n, []
+        for name, shape in json.loads(bytes(blob[8:8 + n])):
+            dtype, shape = np.dtype(types[name]), tuple(shape)
+            layout.append((name, dtype, shape, off))
+            off += math.prod(shape) * dtype.itemsize
+    except (struct.error, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"a stored state with an unreadable header ({exc})") from None
+    if off > len(blob):
+        raise ValueError(f"a stored state cut short ({len(blob)} of {off} bytes)")
+    sizes = {name: shape[0] for name, _, shape, _ in layout}
+    if sizes.get("n") != P:
+        raise ValueError(f"a stored state of {sizes.get('n')} pixels for {P}")
+    return magic == _STATE_MAGIC, layout
+
+
+def unpack_states(blobs: list[bytes], pixs: list[np.ndarray]) -> list[PixelState]:
+    """Return the states `pack_state` stored of several tiles (pixels `pixs[i]` each), as :func:`unpack_state` would.
+
+    The tiles that store the same fields are decoded into one array per field, each tile's state a slice of it,
+    in their order: consecutive slices, which :func:`tile_pass` with ``own`` traces without copying them end to end
+    (a batch's states would otherwise be converted once here and copied again there).  ValueError names the first
+    blob that is not a stored state."""
+    parsed = []
+    for i, (blob, pix) in enumerate(zip(blobs, pixs)):
+        try:
+            parsed.append(_parse_state(blob, len(pix)))
+        except ValueError as exc:
+            raise ValueError(f"state {i}: {exc}") from None
+    groups: dict[tuple, list[int]] = {}
+    for i, (current, layout) in enumerate(parsed):
+        groups.setdefault((current, tuple(name for name, *_ in layout)), []).append(i)
+    out: list[PixelState | None] = [None] * len(blobs)
+    for (current, names), members in groups.items():
+        sizes = [len(pixs[i]) for i in members]
+        bounds = np.concatenate([[0], np.cumsum(sizes)])
+        total = int(bounds[-1])
+        fields: dict[str, np.ndarray] = {}
+        for name, dtype, shape, _ in parsed[members[0]][1]:
+            kind = bool if name == "hot" else (np.int64 if dtype.kind in "ui" else np.float64)
+            init = np.zeros if name == "half" else np.empty
+            fields[name] = init((total,) + shape[1:], kind)
+        refined = {}
+        for k, i in enumerate(members):
+            a, b = int(bounds[k]), int(bounds[k + 1])
+            blob = blobs[i]
+            # `half` and `err` last: in the current format they hold the rows of the pixels whose half-buffer holds
+            # samples (n_half > 0), and `err` the one-sample estimate elsewhere
+            for name, dtype, shape, off in sorted(parsed[i][1], key=lambda f: current and f[0] in ("half", "err")):
+                src = np.frombuffer(blob, dtype, math.prod(shape), off).reshape(shape)
+                if current and name in ("half", "err"):
+                    rows = refined.get(k)
+                    if rows is None:
+                        rows = refined[k] = a + np.flatnonzero(fields["n_half"][a:b] > 0)
+                    if name == "half":
+                        fields["half"][rows] = src
+                    else:
+                        fields["err"][a:b] = fields["one"][a:b]
+                        fields["err"][rows] = src
+                else:
+                    fields[name][a:b] = src
+        if current and "err" not in fields:  # stored before `err` was: recomputed, with no previous estimate
+            err = fields["one"].copy()
+            rows = np.flatnonzero(fields["n_half"] > 0)
+            err[rows] = 0.0
+            estimate_rows(rows, fields["n"], fields["n_half"], fields["total"], fields["half"], fields["one"],
+                          HALF_SCALE, err)
+            fields["err"] = err
+        pix = np.concatenate([np.asarray(pixs[i], np.int64) for i in members])
+        for k, i in enumerate(members):
+            a, b = int(bounds[k]), int(bounds[k + 1])
+            out[i] = PixelState(pix=pix[a:b], **{name: v[a:b] for name, v in fields.items()})
+    return out

@@ -147,11 +147,13 @@ class PassResult(NamedTuple):
 
 
 def render_pass(compiled: CompiledScene, tiles: Sequence[Tile], states: Sequence, should_abort=None,
-                aovs: bool = False, more_rounds: Callable[[], bool] | None = None) -> list[PassResult]:
+                aovs: bool = False, more_rounds: Callable[[], bool] | None = None,
+                own: bool = False) -> list[PassResult]:
     """Return each tile's PassResult after one more pass: progressive sampling by passes
     (renderer/progressive.py ``tile_pass``), for a scheduler that stores each tile's state between its passes.
     `states` holds each tile's state from its previous pass, None for its first.  `more_rounds` (None: always)
-    says whether a refinement pass may take another round after its first (a job whose time is up: no).
+    says whether a refinement pass may take another round after its first (a job whose time is up: no).  With
+    `own` the caller gives `states` up (tile_pass: updated in place, a batch decoded together not copied).
 
     A tile's result after its last pass is bit-identical to the tile's one-shot render (`render_tiles`); each
     result's stats are that pass's, apportioned over the batch's tiles by their new camera samples.
@@ -164,7 +166,7 @@ def render_pass(compiled: CompiledScene, tiles: Sequence[Tile], states: Sequence
     s = compiled.scene.sampling
     before = [0 if st is None else int(st.n.sum()) for st in states]
     builds_before = compiled.accel.embree_builds
-    new, stats = tile_pass(compiled, tiles, states, should_abort, aovs, more_rounds)
+    new, stats = tile_pass(compiled, tiles, states, should_abort, aovs, more_rounds, own=own)
     stats["embree_builds"] += compiled.accel.embree_builds - builds_before
     stats.pop("pixels", None)
     added = [int(st.n.sum()) - b for st, b in zip(new, before)]

@@ -277,8 +277,9 @@ def real_render_batch(scene: Scene, tiles: list[Tile], should_abort, resolver: A
 def real_render_passes(scene: Scene, tiles: list[Tile], states: list, should_abort, resolver: AssetResolver,
                        aovs: bool = False, more_rounds=None) -> list:
     """Render one more pass of each tile of a progressive job (renderer.render.render_pass) as one wavefront;
-    `states` are the tiles' renderer.progressive.PixelState from their previous pass (None for the first);
-    `more_rounds` (None: always) says whether the pass may fold in another round (no once the job's time is up)."""
+    `states` are the tiles' renderer.progressive.PixelState from their previous pass (None for the first), which the
+    caller gives up (render_pass's `own`: the worker decodes them for this pass alone); `more_rounds` (None: always)
+    says whether the pass may fold in another round (no once the job's time is up)."""
     from renderer.compile import get_compiled
     from renderer.render import render_pass
 
@@ -286,7 +287,7 @@ def real_render_passes(scene: Scene, tiles: list[Tile], states: list, should_abo
     with stagelog.stage(job, "compile"):
         compiled = get_compiled(scene, resolver)
     with stagelog.stage(job, "trace", len(tiles)):
-        out = render_pass(compiled, tiles, states, should_abort, aovs=aovs, more_rounds=more_rounds)
+        out = render_pass(compiled, tiles, states, should_abort, aovs=aovs, more_rounds=more_rounds, own=True)
     if should_abort is not None and should_abort():
         raise Aborted()
     return out

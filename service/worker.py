@@ -99,6 +99,10 @@ def _trim_heap() -> None:
         pass
 
 
+# Seconds a worker waits idle before it trims its heap (_trim_heap): longer than the gap between two passes of a
+# job, which would otherwise fault the freed pages and the texture pyramids' pages in again for every pass.
+TRIM_AFTER_SECONDS = 0.25
+
 # Seconds a worker waits idle before it drops its large compiled scenes (renderer.compile.release_large): longer
 # than the gap between two passes of a job, which would compile its scene again.
 IDLE_RELEASE_SECONDS = 2.0
@@ -244,6 +248,7 @@ class Worker:
         outage: str | None = None
         busy = False
         quiet_since: float | None = None  # when the worker last went idle, until its large compiled scenes are dropped
+        trimmed = True  # whether the heap was trimmed since the worker last worked
         while not self.stop.is_set():
             t_lease = time.monotonic()
             try:
@@ -263,10 +268,13 @@ class Worker:
                 log.exception("lease failed")
                 lease = None
             if lease is None:
-                if busy:  # the work is done for now: what it freed goes back to the system
-                    _trim_heap()
-                    busy = False
+                if busy:
+                    busy, trimmed = False, False
                     quiet_since = time.monotonic()
+                elif not trimmed and time.monotonic() - quiet_since >= TRIM_AFTER_SECONDS:
+                    # the work is done for now (not a gap between two passes of a job): what it freed goes back
+                    _trim_heap()
+                    trimmed = True
                 elif quiet_since is not None and time.monotonic() - quiet_since >= IDLE_RELEASE_SECONDS:
                     # idle for a while (not between two passes of a job): large compiled scenes go too
                     from renderer.compile import release_large
@@ -425,7 +433,7 @@ class Worker:
             options = self._options.get(leases[0].job_id, {})
             with stagelog.working_on(leases[0].job_id):
                 if leases[0].job_id in self._passes:
-                    states = [self._state_of(x, scene.image.width) for x in leases]
+                    states = self._states_of(leases, scene.image.width)
                     deadline = self._deadlines.get(leases[0].job_id)
                     more_rounds = None if deadline is None else (lambda: now() < deadline)
                     rendered = self._render_passes(scene, tiles, states, should_abort, self.resolver,
@@ -462,24 +470,35 @@ class Worker:
             self._drop(x)
 
     @staticmethod
-    def _state_of(lease: Lease, width: int):
-        # the tile's progressive state from its previous pass (None: its first pass).  A state that is missing or
-        # unreadable starts the tile again from its first pass: deterministic samples reach the same image.
-        if lease.pass_no == 0:
-            return None
-        from renderer.progressive import tile_pixels, unpack_state
+    def _states_of(leases: list[Lease], width: int) -> list:
+        # the tiles' progressive states from their previous passes (None: a first pass), each read from the store
+        # once and decoded together (unpack_states: one array per field for the batch, which the pass traces without
+        # copying it end to end).  A state that is missing or unreadable starts its tile again from its first pass:
+        # deterministic samples reach the same image.
+        from renderer.progressive import tile_pixels, unpack_states
 
-        blob = lease.state
-        if blob is None:
-            log.warning("tile %s/%d: no state from its pass %d; rendering it from its first", lease.job_id,
-                        lease.index, lease.pass_no - 1)
-            return None
+        blobs = [x.state if x.pass_no > 0 else None for x in leases]
+        pixs = [tile_pixels(width, Tile(x.index, x.x0, x.y0, x.x1, x.y1)) for x in leases]
+        for x, blob in zip(leases, blobs):
+            if x.pass_no > 0 and blob is None:
+                log.warning("tile %s/%d: no state from its pass %d; rendering it from its first", x.job_id, x.index,
+                            x.pass_no - 1)
+        stored = [i for i, blob in enumerate(blobs) if blob is not None]
+        states = [None] * len(leases)
         try:
-            return unpack_state(blob, tile_pixels(width, Tile(lease.index, lease.x0, lease.y0, lease.x1, lease.y1)))
-        except ValueError as exc:
-            log.warning("tile %s/%d: its stored state is unreadable (%s); rendering it from its first pass",
-                        lease.job_id, lease.index, exc)
-            return None
+            decoded = unpack_states([blobs[i] for i in stored], [pixs[i] for i in stored])
+        except ValueError:  # one of them unreadable: each on its own, so that one alone starts again
+            decoded = []
+            for i in stored:
+                try:
+                    decoded.extend(unpack_states([blobs[i]], [pixs[i]]))
+                except ValueError as exc:
+                    log.warning("tile %s/%d: its stored state is unreadable (%s); rendering it from its first pass",
+                                leases[i].job_id, leases[i].index, exc)
+                    decoded.append(None)
+        for i, st in zip(stored, decoded):
+            states[i] = st
+        return states
 
     def _failed(self, lease: Lease, exc: Exception) -> None:
         # record a render error on its tile (re-queued, or the job fails after max_attempts)

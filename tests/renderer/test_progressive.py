@@ -7,7 +7,7 @@ from renderer.adaptive import sample_uniform
 from renderer.progressive import (AGREE_RATE, HALF_SCALE, ONE_SCALE, TEX_SCALE, PixelState, accumulate, display_luminance, display_srgb,
                                   estimate_rows, first_pass, max_rounds, one_sample_errors, pack_state, refine_round,
                                   next_samples, refining, sample_progressive, tile_pass, tile_pixels, tile_view,
-                                  unpack_state)
+                                  unpack_state, unpack_states)
 from renderer.tiles import Tile
 from renderer.scene import SceneError, parse_scene
 
@@ -398,9 +398,11 @@ def _assemble(cs, tiles, states, target, max_spp):
     return rgb, n, err
 
 
-def test_passes_over_tiles_in_any_order_give_the_one_shot_image():
+@pytest.mark.parametrize("together", [False, True], ids=["decoded-one-by-one", "decoded-together-and-given-up"])
+def test_passes_over_tiles_in_any_order_give_the_one_shot_image(together):
     # what the service does: pass 0 of every tile, then rounds of whichever tiles are leased, in batches of
-    # any composition, each tile's state stored (as bytes) between its passes
+    # any composition, each tile's state stored (as bytes) between its passes; the worker decodes a batch's states
+    # together and gives them up to the pass (traced in place, not copied end to end first)
     cs = _cs(target_error=0.01, max_spp=16)
     xs, ys = _pixels(cs)
     whole = sample_progressive(cs, xs, ys)
@@ -410,11 +412,17 @@ def test_passes_over_tiles_in_any_order_give_the_one_shot_image():
     todo = set(range(len(tiles)))
     while todo:
         batch = sorted(rng.choice(sorted(todo), size=min(len(todo), int(rng.integers(1, 4))), replace=False))
-        states = [None if stored[i] is None else unpack_state(stored[i], tile_pixels(cs.width, tiles[i])) for i in batch]
-        new, _ = tile_pass(cs, [tiles[i] for i in batch], states)
-        for i, st in zip(batch, new):
+        if together:
+            have = [i for i in batch if stored[i] is not None]
+            got = dict(zip(have, unpack_states([stored[i] for i in have], [tile_pixels(cs.width, tiles[i]) for i in have])))
+            states = [got.get(i) for i in batch]
+        else:
+            states = [None if stored[i] is None else unpack_state(stored[i], tile_pixels(cs.width, tiles[i])) for i in batch]
+        began = [st is not None for st in states]
+        new, _ = tile_pass(cs, [tiles[i] for i in batch], states, own=together)
+        for i, st, b in zip(batch, new, began):
             stored[i] = pack_state(st)
-            if states[batch.index(i)] is not None and not refining(st, 0.01, 16, 1).any():
+            if b and not refining(st, 0.01, 16, 1).any():
                 todo.discard(i)
     final = [unpack_state(b, tile_pixels(cs.width, t)) for b, t in zip(stored, tiles)]
     rgb, n, err = _assemble(cs, tiles, final, 0.01, 16)
@@ -504,6 +512,22 @@ def test_the_state_round_trips_through_its_stored_bytes():
     assert st.hot is None and (st.n > 1).any()
     with pytest.raises(ValueError, match="not a stored progressive state"):
         unpack_state(b"junk", tile_pixels(cs.width, tile))
+
+
+def test_states_decoded_together_are_each_what_it_stored_and_a_bad_one_is_named():
+    # a worker's batch: tiles awaiting their top-up (pass 0 stored) beside tiles past it, decoded in one call
+    cs = _cs(target_error=0.01, max_spp=8)
+    tiles = _tiles(cs)[:4]
+    states, _ = tile_pass(cs, tiles, [None] * 4)
+    states[2:], _ = tile_pass(cs, tiles[2:], states[2:])
+    blobs, pixs = [pack_state(st) for st in states], [tile_pixels(cs.width, t) for t in tiles]
+    for st, back in zip(states, unpack_states(blobs, pixs)):
+        for name, a, b in zip(PixelState._fields, st, back):
+            assert (a is None and b is None) or (np.array_equal(a, b) and a.dtype == b.dtype), name
+    with pytest.raises(ValueError, match="state 1: not a stored progressive state"):
+        unpack_states([blobs[0], b"junk"], pixs[:2])
+    with pytest.raises(ValueError, match="state 0: a stored state of"):
+        unpack_states([blobs[0]], [pixs[1][:-1]])
 
 
 def test_a_stored_state_is_compact_and_the_previous_format_still_reads():
