@@ -95,9 +95,11 @@ WAVEFRONT = 1 << 18  # most camera samples traced in one call of the integrator
 # pass of a tile costs the scheduler a fixed amount (its state read and stored, its result stored and streamed),
 # so fewer, fuller passes cost less; a job continued to a tighter target starts each tile with a round that holds
 # what the tighter job's top-up and first round would have, which left no room at one sample a pixel and took a
-# second pass for most tiles.  Measured (bench/HISTORY.md, "Fuller refinement passes"): at two, a continue stores
-# about half the tile passes; more saves nothing further.
-PASS_SAMPLES = 2
+# second pass for most tiles.  Measured (bench/HISTORY.md, "Fuller refinement passes" and "Cheaper tile passes"):
+# at two a continue stores about half the tile passes it stored at one; at four, on demo, the continue stores one
+# pass a tile (112 -> 64 at 512x512) and the tight one-shot job fewer too (208 -> 176).  A pass does not run past
+# a job's time limit by more for it: the worker's `more_rounds` ends it after the round in flight.
+PASS_SAMPLES = 4
 LUMA = np.array([0.2126, 0.7152, 0.0722])
 # a pixel's eight neighbours, in the order of the (P, 9) slot tables after the pixel itself; opposite
 # neighbours are slots (1, 8), (2, 7), (3, 6), (4, 5)

@@ -22,6 +22,7 @@ produce the same bytes.
 from __future__ import annotations
 
 import fcntl
+import math
 import os
 import shutil
 import struct
@@ -393,8 +394,8 @@ class Films:
                 return cached[1]
             err = film.error[film.done]
             target = float(job.meta.get("target_error", 0.0))
-            stats = {"mean": round(float(err.mean()), 6), "p95": round(float(np.percentile(err, 95)), 6),
-                     "at_target": round(float((err <= target).mean()), 4)}
+            stats = {"mean": round(float(err.mean()), 6), "p95": round(_percentile(err, 95), 6),
+                     "at_target": round(float(np.count_nonzero(err <= target) / len(err)), 4)}
             entry.encoded["error-stats"] = (entry.version, stats, t)
             return stats
 
@@ -457,6 +458,24 @@ class Films:
             entry.decay = {}
 
 
+def _median(a: np.ndarray) -> float:
+    # np.median of a 1-d array, by one partition (np.median's checks cost more than the work on a tile's pixels)
+    k = len(a) // 2
+    if len(a) % 2:
+        return float(np.partition(a, k)[k])
+    part = np.partition(a, (k - 1, k))
+    return float((part[k - 1] + part[k]) / 2)
+
+
+def _percentile(a: np.ndarray, q: float) -> float:
+    # np.percentile(a, q) (linear interpolation) of a non-empty 1-d array, by one partition instead of a sort
+    at = (len(a) - 1) * q / 100.0
+    lo = int(math.floor(at))
+    hi = min(lo + 1, len(a) - 1)
+    part = np.partition(a, (lo, hi))
+    return float(part[lo] + (part[hi] - part[lo]) * (at - lo))
+
+
 class _PartialEntry:
     def __init__(self, width: int, height: int):
         self.film = Film(width, height)
@@ -490,9 +509,9 @@ class _PartialEntry:
     def _decay(self, index: int, n0, e0, n1, e1) -> None:
         # the pixels that took more samples since: how fast their estimate fell, log(e0 / e1) / log(n1 / n0).
         # One-sample estimates are another estimator (a neighbourhood spread), so the pixels start at 2 samples
-        refined = (n1 > n0) & (n0 >= 2) & (e0 > 0)
-        if refined.sum() < 4:
+        refined = np.flatnonzero((n1 > n0) & (n0 >= 2) & (e0 > 0))
+        if len(refined) < 4:
             return
-        ratio = np.log(e0[refined] / np.maximum(e1[refined], e0[refined] * 1e-3))
-        a = ratio / np.log(n1[refined] / n0[refined])
-        self.decay[index] = (int(refined.sum()), float(np.median(a)))
+        e0, n0 = e0.ravel()[refined], n0.ravel()[refined]
+        a = np.log(e0 / np.maximum(e1.ravel()[refined], e0 * 1e-3)) / np.log(n1.ravel()[refined] / n0)
+        self.decay[index] = (len(refined), _median(a))

@@ -145,3 +145,14 @@ def test_the_film_reads_the_tiles_again_only_when_the_job_record_says_a_tile_was
     store()  # stored after `job` was read: the stale record shows the film as it was, without reading again
     assert int(films.film(q, job)[0].done.sum()) == 64 and len(reads) == 1
     assert int(films.film(q, q.get_job("j"))[0].done.sum()) == 128 and len(reads) == 2
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 7, 64, 4096, 512 * 512])
+def test_the_error_statistics_are_numpys_median_and_95th_percentile(n):
+    # progress.error's p95 and the ETA's per-tile decay are read by one partition instead of numpy's sorts: the same
+    # numbers (the 95th percentile interpolated between ranks as np.percentile does), whatever the count
+    import numpy as np
+
+    a = np.random.default_rng(n).random(n).astype(np.float32) ** 3
+    assert results._median(a) == pytest.approx(float(np.median(a)), rel=1e-6, abs=1e-12)
+    assert results._percentile(a, 95) == pytest.approx(float(np.percentile(a, 95)), rel=1e-6, abs=1e-12)
