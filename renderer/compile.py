@@ -9,8 +9,9 @@ Compiling is done once per process per scene content hash (`get_compiled`).
 from __future__ import annotations
 
 import hashlib
+import json
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -584,14 +585,39 @@ def cached(key: str) -> CompiledScene | None:
     return hit
 
 
+def _unsampled_key(scene: Scene, resolver: AssetResolver | None) -> str:
+    # the content the compiled arrays depend on: the scene's but its sampling, and its assets' folder
+    doc = scene.model_dump(mode="json", by_alias=True)
+    doc.pop("sampling", None)
+    key = hashlib.sha256(json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+    return f"{key}:{resolver.base_dir}" if resolver is not None and resolver.base_dir is not None else key
+
+
+# cache key -> _unsampled_key of the compiled scenes in _CACHE
+_UNSAMPLED: dict[str, str] = {}
+
+
 def get_compiled(scene: Scene, resolver: AssetResolver | None = None) -> CompiledScene:
-    """Return the compiled scene, compiling at most once per process per scene content (LRU of 4)."""
+    """Return the compiled scene, compiling at most once per process per scene content (LRU of 4).
+
+    A scene that differs from a cached one in its sampling alone (a job continued to a tighter target, the same
+    scene rendered at another spp) shares the cached one's arrays, textures and accelerator: nothing compiled
+    depends on the sampling but the per-pixel sample cap."""
     key = cache_key(scene, resolver)
     hit = cached(key)
     if hit is not None:
         return hit
-    compiled = compile_scene(scene, resolver)
+    unsampled = _unsampled_key(scene, resolver)
+    twin = next((_CACHE[k] for k, u in reversed(list(_UNSAMPLED.items())) if u == unsampled and k in _CACHE), None)
+    if twin is not None:
+        compiled = replace(twin, scene=scene, hash=scene.content_hash(),
+                           max_samples_per_pixel=max_samples_per_pixel(scene.sampling))
+    else:
+        compiled = compile_scene(scene, resolver)
     _CACHE[key] = compiled
+    _UNSAMPLED[key] = unsampled
     while len(_CACHE) > _CACHE_SIZE:
         _CACHE.popitem(last=False)
+    for k in [k for k in _UNSAMPLED if k not in _CACHE]:
+        del _UNSAMPLED[k]
     return compiled

@@ -171,3 +171,32 @@ def test_release_pages_drops_the_resident_pages_of_mapped_pieces_and_keeps_them_
     finally:
         compilecache.configure(None)
         compilecache.clear()
+
+
+def test_a_scene_that_differs_in_its_sampling_alone_shares_the_compiled_one_and_renders_as_if_compiled_afresh(
+        monkeypatch):
+    # a job continued to a tighter target (or a larger max_spp) asks for the scene with that sampling: its worker
+    # reuses what it compiled for the job, and the render is the one a fresh compile gives
+    from renderer import compile as compile_mod
+
+    res = AssetResolver(base_dir=ROOT / "scenes")
+    doc = _textured_volume_scene()
+    doc["sampling"] = {"mode": "progressive", "target_error": 0.05, "max_spp": 8, "seed": 3}
+    tight = dict(doc, sampling=dict(doc["sampling"], target_error=0.01, max_spp=16))
+    compile_mod._CACHE.clear()
+    loose_cs = compile_mod.get_compiled(parse_scene(doc), res)
+    compiles = []
+    real = compile_mod.compile_scene
+    monkeypatch.setattr(compile_mod, "compile_scene", lambda *a, **k: compiles.append(1) or real(*a, **k))
+    shared = compile_mod.get_compiled(parse_scene(tight), res)
+    assert not compiles and shared.accel is loose_cs.accel and shared.textures is loose_cs.textures
+    assert shared.scene.sampling.target_error == 0.01 and shared.max_samples_per_pixel == 16
+    assert loose_cs.scene.sampling.target_error == 0.05 and loose_cs.max_samples_per_pixel == 8
+    # another camera is another compile
+    moved = dict(tight, camera=dict(tight["camera"], fov=tight["camera"].get("fov", 40) + 5))
+    compile_mod.get_compiled(parse_scene(moved), res)
+    assert len(compiles) == 1
+    got = render(parse_scene(tight), res)
+    compile_mod._CACHE.clear()
+    fresh = render(parse_scene(tight), res)
+    assert np.array_equal(got.rgb, fresh.rgb) and np.array_equal(got.samples, fresh.samples)
