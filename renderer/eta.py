@@ -597,33 +597,37 @@ def progressive_job(batches: Sequence[Batch], total_pixels: int, done, n: np.nda
     a, se_a = refinement_decay(decay_obs)
     scale = total_pixels / done_pixels if done_pixels > 0 and left > 0 else 1.0  # the rest refine as these do
 
-    cache: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+    # what follows from a decay exponent, per exponent: the estimate asks for three exponents, some more than once
+    cache: dict[float, tuple[np.ndarray, np.ndarray, float, float]] = {}
+    afters: dict[float, tuple[float, float, int]] = {}
 
-    def to_come(decay: float) -> tuple[np.ndarray, np.ndarray]:
-        # per simulated pixel on the film, the doublings still to come and their samples
+    def to_come(decay: float) -> tuple[np.ndarray, np.ndarray, float, float]:
+        # per simulated pixel on the film, the doublings still to come and their samples; their sums: the samples
+        # (times the pixels' weight) and the tile passes
         if decay not in cache:
             nn = np.where(mask, n, 0)
             d = doublings(nn, np.where(mask, error, 0.0), target, max_spp, decay)
-            cache[decay] = d, np.where(d > 0, np.minimum(nn * np.exp2(d), max_spp) - nn, 0.0)
+            smp_px = np.where(d > 0, np.minimum(nn * np.exp2(d), max_spp) - nn, 0.0)
+            cache[decay] = d, smp_px, float(smp_px.sum()) * weight, tile_passes(d, tile_size) if tile_size else 0
         return cache[decay]
 
     def after(decay: float) -> tuple[float, float, int]:
         # (samples after the top-up per top-up sample, its standard error, tiles it was measured on)
         if mask is None or view.had is None:
             return AFTER_TOPUP[0], math.nan, 0
-        ys, xs, s = view.had
-        beyond = _tile_sums(np.where(mask, n - 1, 0) + to_come(decay)[1], tile_size, ys, xs) * weight
-        return after_topup(list(zip(s, beyond)))
+        if decay not in afters:
+            ys, xs, s = view.had
+            beyond = _tile_sums(np.where(mask, n - 1, 0) + to_come(decay)[1], tile_size, ys, xs) * weight
+            afters[decay] = after_topup(list(zip(s, beyond)))
+        return afters[decay]
 
     def refinement(decay: float, after_top: float | None = None) -> tuple[float, float]:
         # (samples, tile passes) still to come
         if mask is None:
             return remaining_samples(n, error, target, max_spp, decay) * scale, 0.0
-        d, smp_px = to_come(decay)
-        smp = float(smp_px.sum()) * weight
+        _, _, smp, passes = to_come(decay)
         if topup_samples:
             smp += topup_samples * (1.0 + (after(decay)[0] if after_top is None else after_top))
-        passes = tile_passes(d, tile_size) if tile_size else 0
         passes += 2 * view.awaiting  # the top-up and (about) one pass after it
         return smp * scale, passes * scale
 
