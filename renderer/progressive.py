@@ -384,18 +384,24 @@ def _add_samples(cs: CompiledScene, st: PixelState, rows: np.ndarray, upto: np.n
     aovs = st.albedo is not None
     part = {} if aovs else None
     L = _trace(cs, st.pix[r], idx, stats, should_abort, part)
-    P = len(st.pix)
-    h = np.zeros(P, np.int64)
-    h[rows] = np.maximum(upto // 2, n_old)
-    st.half[rows] = st.total[rows]
-    accumulate(r, idx, np.ascontiguousarray(L, np.float64), h, st.total, st.half, np.zeros((P, 6)))
+    # the sums of the rows refined, as rows 0 .. k-1 of arrays of their own: a late round refines a few pixels of a
+    # batch of tens of thousands, whose whole arrays it would otherwise allocate, clear and scatter into
+    k = len(rows)
+    local = np.repeat(np.arange(k), count)
+    h = np.maximum(upto // 2, n_old)
+    total = st.total[rows]
+    half = total.copy()
+    accumulate(local, idx, np.ascontiguousarray(L, np.float64), h, total, half, np.zeros((k, 6)))
+    st.total[rows] = total.astype(np.float32)  # rounded as every round rounds them (_round_stored)
+    st.half[rows] = half.astype(np.float32)
     st.n[rows] = upto
-    st.n_half[rows] = h[rows]
+    st.n_half[rows] = h
     if aovs:
+        P = len(st.pix)
         for c in range(3):
             st.albedo[:, c] += np.bincount(r, weights=part["albedo"][:, c], minlength=P)
             st.normal[:, c] += np.bincount(r, weights=part["N"][:, c], minlength=P)
-    _round_stored(st, rows)
+        _round_stored(st, rows)
 
 
 def _round_stored(st: PixelState, rows) -> None:
