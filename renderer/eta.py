@@ -430,26 +430,39 @@ def after_topup(tiles: Sequence[tuple[float, float]]) -> tuple[float, float, int
     return r, se, len(rows)
 
 
+class _Doublings:
+    """The doublings still to come of pixels with samples `n` and error estimates `error` (any shape), for any decay
+    exponent (:meth:`at`): what does not depend on the exponent is computed once (an estimate asks for three)."""
+
+    def __init__(self, n: np.ndarray, error: np.ndarray, target: float, max_spp: int):
+        n = np.asarray(n, float)
+        e = np.asarray(error, float)
+        self.shape, self.max_spp = n.shape, max_spp
+        # the pixels that refine, and per pixel the log2 of its distance to the target and the doublings to the cap
+        self.want = np.flatnonzero((e > target) & (n < max_spp) & (n > 0))
+        self.n = n.reshape(-1)[self.want]
+        self.log_to_target = np.log2(e.reshape(-1)[self.want] / target)
+        self.to_cap = np.ceil(np.log2(max_spp / self.n) - 1e-9)
+
+    def at(self, decay: float) -> tuple[np.ndarray, np.ndarray]:
+        """Return (the doublings per pixel (int32, the pixels' shape), the samples they add at the pixels that
+        refine (float64, in the order of their flat indices ``want``))."""
+        to_target = np.ceil(self.log_to_target / max(decay, DECAY_BOUNDS[0]) - 1e-9)
+        dw = np.clip(np.minimum(to_target, self.to_cap), 1, 16)
+        d = np.zeros(self.shape, np.int32)
+        d.reshape(-1)[self.want] = dw
+        return d, np.minimum(self.n * np.exp2(dw), self.max_spp) - self.n
+
+
 def doublings(n: np.ndarray, error: np.ndarray, target: float, max_spp: int, decay: float) -> np.ndarray:
     """Per pixel, the doublings of its samples still to come: until its estimate, falling as ``n ** -decay``,
     is at most `target`, or it has `max_spp` (0 for a pixel with no samples yet)."""
-    n = np.asarray(n, float)
-    e = np.asarray(error, float)
-    want = (e > target) & (n < max_spp) & (n > 0)
-    d = np.zeros(n.shape, np.int32)
-    if want.any():
-        nw, ew = n[want], e[want]
-        to_target = np.ceil(np.log2(ew / target) / max(decay, DECAY_BOUNDS[0]) - 1e-9)
-        to_cap = np.ceil(np.log2(max_spp / nw) - 1e-9)
-        d[want] = np.clip(np.minimum(to_target, to_cap), 1, 16)
-    return d
+    return _Doublings(n, error, target, max_spp).at(decay)[0]
 
 
 def remaining_samples(n: np.ndarray, error: np.ndarray, target: float, max_spp: int, decay: float) -> float:
     """Camera samples the pixels (samples so far `n`, error estimate `error`) still take (see :func:`doublings`)."""
-    n = np.asarray(n, float)
-    d = doublings(n, error, target, max_spp, decay)
-    return float((np.minimum(n * np.exp2(d), max_spp) - n)[d > 0].sum())
+    return float(_Doublings(n, error, target, max_spp).at(decay)[1].sum())
 
 
 def film_stride(shape: tuple[int, int], tile_size: int | None) -> int:
@@ -601,14 +614,16 @@ def progressive_job(batches: Sequence[Batch], total_pixels: int, done, n: np.nda
     cache: dict[float, tuple[np.ndarray, np.ndarray, float, float]] = {}
     afters: dict[float, tuple[float, float, int]] = {}
 
+    film = _Doublings(np.where(mask, n, 0), np.where(mask, error, 0.0), target, max_spp) if mask is not None else None
+
     def to_come(decay: float) -> tuple[np.ndarray, np.ndarray, float, float]:
         # per simulated pixel on the film, the doublings still to come and their samples; their sums: the samples
         # (times the pixels' weight) and the tile passes
         if decay not in cache:
-            nn = np.where(mask, n, 0)
-            d = doublings(nn, np.where(mask, error, 0.0), target, max_spp, decay)
-            smp_px = np.where(d > 0, np.minimum(nn * np.exp2(d), max_spp) - nn, 0.0)
-            cache[decay] = d, smp_px, float(smp_px.sum()) * weight, tile_passes(d, tile_size) if tile_size else 0
+            d, added = film.at(decay)
+            smp_px = np.zeros(d.shape)
+            smp_px.reshape(-1)[film.want] = added
+            cache[decay] = d, smp_px, float(added.sum()) * weight, tile_passes(d, tile_size) if tile_size else 0
         return cache[decay]
 
     def after(decay: float) -> tuple[float, float, int]:
