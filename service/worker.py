@@ -113,6 +113,10 @@ SHARE_OF_JOB = 2
 # A worker's first batch of a large job (more first-pass work than one batch) is this fraction of a batch:
 # its first tiles reach the browser in a fraction of a batch's time, before the job's full-size batches.
 FIRST_BATCH_FRACTION = 16
+# A refinement pass's batch gathers this many times the samples of a first-pass one.  Its rounds run over the whole
+# batch, each with the integrator's fixed cost per wavefront whatever it traces, and a late round traces a few
+# pixels: in small batches most of a refinement pass's time is that fixed cost, paid once per batch and round.
+REFINE_BATCH_FACTOR = 4
 
 
 class Worker:
@@ -357,6 +361,7 @@ class Worker:
         per_tile = (first.x1 - first.x0) * (first.y1 - first.y0) * per_pixel  # the job's tiles: one size (or less)
         if first.pass_no > 0:  # a refinement pass samples a share of the tile: batch what it is said to take
             per_tile = self._refinement_work(first.job_id, first.pass_no) or per_tile
+            target *= REFINE_BATCH_FACTOR
         cap = min(self.settings.batch_tiles, max(1, -(-self._tiles_of(first.job_id) // SHARE_OF_JOB)))
         want = min(cap - 1, -(-(target - per_tile) // max(per_tile, 1)))
         if want <= 0:
