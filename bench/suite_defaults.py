@@ -13,7 +13,8 @@ The winner is the candidate that reaches FLIP <= ``TARGET`` on every scene with 
 geometric-mean time over the scenes (the default of a new scene); per scene, the cheapest candidate
 reaching it (the example's own setting).  Then ``tessera render`` (fresh CLI processes, 2 workers)
 renders the translucency example at its own size with a ladder of settings (its own, uniform at
-``CLI_UNIFORM`` spp, progressive at ``CLI_TARGETS``; the quadrant scheme takes minutes there on a
+``CLI_UNIFORM`` spp, progressive at ``CLI_TARGETS``, and its own and uniform at ``CLI_DENOISED`` spp with
+``--denoise``, the image the denoiser's blend makes; the quadrant scheme takes minutes there on a
 loaded machine and is left out), against a ``CLI_REF_SPP``-spp reference at that size, in this
 checkout and, with ``--baseline REV``, in that revision's tree (a `git worktree`, as the speed suite
 makes it) side by side: rounds alternate the trees and the settings, each setting keeps its best wall
@@ -47,6 +48,7 @@ ROUNDS = 2
 CLI_SCENE, CLI_REF_SPP, CLI_WORKERS = "translucency", 256, 2
 CLI_UNIFORM = (2, 3, 4, 6, 8, 12)
 CLI_TARGETS = (0.02, 0.014, 0.01, 0.007)
+CLI_DENOISED = (2, 3)  # uniform spp also rendered with --denoise, beside the example's own setting
 CLI_ROUNDS = 2
 
 
@@ -138,34 +140,36 @@ def plot(results: dict, scenes: list[str], path: Path) -> Path:
     return path
 
 
-def cli_settings(doc: dict, quick: bool) -> list[tuple[str, dict]]:
-    """The CLI ladder for one tree's example document: (label, sampling block), its own setting first, duplicates
-    of it left out."""
+def cli_settings(doc: dict, quick: bool) -> list[tuple[str, dict, bool]]:
+    """The CLI ladder for one tree's example document: (label, sampling block, whether --denoise is given), its own
+    setting first, duplicates of it left out; its own setting and uniform at ``CLI_DENOISED`` spp also denoised."""
     own = dict(doc.get("sampling", {}))
-    rows = [("own settings", own)]
+    rows = [("own settings", own, False), ("own settings + denoise", own, True)]
     uniform = CLI_UNIFORM[:3] if quick else CLI_UNIFORM
     targets = CLI_TARGETS[:2] if quick else CLI_TARGETS
-    rows += [(f"uniform {n} spp", {**own, "mode": "uniform", "spp": n}) for n in uniform]
-    rows += [(f"progressive e={e}", {**own, "mode": "progressive", "target_error": e, "max_spp": 64, "min_spp": 1})
-             for e in targets]
+    rows += [(f"uniform {n} spp", {**own, "mode": "uniform", "spp": n}, False) for n in uniform]
+    rows += [(f"uniform {n} spp + denoise", {**own, "mode": "uniform", "spp": n}, True) for n in CLI_DENOISED]
+    rows += [(f"progressive e={e}", {**own, "mode": "progressive", "target_error": e, "max_spp": 64, "min_spp": 1},
+              False) for e in targets]
     seen, out = set(), []
-    for label, smp in rows:
-        k = json.dumps(smp, sort_keys=True)
+    for label, smp, den in rows:
+        k = json.dumps([smp, den], sort_keys=True)
         if k not in seen:
             seen.add(k)
-            out.append((label, smp))
+            out.append((label, smp, den))
     return out
 
 
-def cli_run(tree: Path, scene: Path, png: Path, cwd: Path) -> tuple[float, float]:
-    """Return (wall s, CPU s of the CLI process and its workers) of one fresh `tessera render` of `scene` in `tree`."""
+def cli_run(tree: Path, scene: Path, png: Path, cwd: Path, denoise: bool = False) -> tuple[float, float]:
+    """Return (wall s, CPU s of the CLI process and its workers) of one fresh `tessera render` of `scene` in `tree`
+    (with `denoise`, ``--denoise``: the PNG is the denoised image)."""
     import resource
     import subprocess
     import sys
 
     env = dict(os.environ, PYTHONPATH=str(tree), OMP_NUM_THREADS="1")
     cmd = [sys.executable, "-m", "renderer.cli", "render", str(scene), "-o", str(png), "--workers", str(CLI_WORKERS),
-           "-q"]
+           "-q"] + (["--denoise"] if denoise else [])
     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     r = subprocess.run(cmd, cwd=str(cwd), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -212,23 +216,23 @@ def cli_check(quick: bool, baseline: str | None) -> str:
         shutil.copytree(C.SCENES / "assets", work / "assets", dirs_exist_ok=True)
     jobs = []  # (tree label, tree, setting label, scene file)
     for i, (tl, tree) in enumerate(trees):
-        for label, smp in cli_settings(docs[tl], quick):
-            jf = work / f"{CLI_SCENE}_{i}_{label.replace(' ', '_').replace('=', '')}.json"
+        for label, smp, den in cli_settings(docs[tl], quick):
+            jf = work / f"{CLI_SCENE}_{i}_{label.replace(' ', '_').replace('=', '').replace('+', 'and')}.json"
             jf.write_text(json.dumps({**docs[tl], "sampling": smp}))
-            jobs.append((tl, tree, label, jf))
+            jobs.append((tl, tree, label, jf, den))
     best: dict[tuple[str, str], tuple[float, float]] = {}
     loads = []
     for rnd in range(1 if quick else CLI_ROUNDS):
-        for tl, tree, label, jf in (jobs if rnd % 2 == 0 else jobs[::-1]):
+        for tl, tree, label, jf, den in (jobs if rnd % 2 == 0 else jobs[::-1]):
             C.log(f"  cli {CLI_SCENE} round {rnd}: {tl}: {label}")
             loads.append(os.getloadavg()[0])
-            wall, cpu = cli_run(tree, jf, jf.with_suffix(".png"), work)
+            wall, cpu = cli_run(tree, jf, jf.with_suffix(".png"), work, den)
             prev = best.get((tl, label))
             if prev is None or wall < prev[0]:
                 best[(tl, label)] = (wall, cpu)
     loads.append(os.getloadavg()[0])
     rows, soonest = [], {}
-    for tl, tree, label, jf in jobs:
+    for tl, tree, label, jf, _ in jobs:
         wall, cpu = best[(tl, label)]
         png = SP.read_png(jf.with_suffix(".png"))[..., :3]
         flip = C.flip_ldr(ref_8, png)
@@ -238,7 +242,8 @@ def cli_check(quick: bool, baseline: str | None) -> str:
     summary = [[tl, *(soonest[tl] if tl in soonest else ("–", float("nan"), float("nan"), float("nan")))]
                for tl, _ in trees]
     md = [
-        f"`tessera render scenes/{CLI_SCENE}.json` (each tree's own file) with the setting as its sampling block, "
+        f"`tessera render scenes/{CLI_SCENE}.json` (each tree's own file) with the setting as its sampling block "
+        "(`+ denoise`: with `--denoise`, the PNG the denoised image), "
         f"{w}x{h} (its own size), `--workers {CLI_WORKERS}`, fresh processes, {1 if quick else CLI_ROUNDS} rounds "
         "alternating the trees and settings, each setting's best wall time (start-up included) and that run's CPU "
         "seconds (the CLI process and its workers); FLIP of the PNG against this checkout's uniform "

@@ -18,14 +18,22 @@ of its diagonal pair), in the same units; every one steadied over each pixel's n
 (:func:`steadied`: at a few samples one pixel's estimate is itself noisy).  A uniform film of one sample a pixel has no
 within-pixel variance; there it is the one-sample estimate progressive sampling's first pass makes, from
 the pixel's spread about its neighbours (renderer.progressive.image_one_sample_errors).  The floor
-(:func:`guide_floor`) is FLOOR where the albedo and normal guides are flat, and higher where they change
-within a pixel's neighbours (``EDGE`` times their local contrast): the denoiser's own error is the blur of
-what is sharp, which is where the guides have edges, so a noisy pixel on an edge keeps more of its raw
-value than one on a flat surface.  FLOOR and EDGE are measured (``python -m bench blend``, its section of
-bench/RESULTS.md): values at which no seed scene's uniform (1-16 spp), progressive or adaptive render came out
-of the blend with a FLIP more than 1% above its raw image's.  Smaller floors denoise more and passed that bound on
-some scenes (most of all classic at 1-2 spp, whose fine checker the denoiser blurs); the edge term lowered
-the worst case and kept the translucency scene's gain, and steadying the estimate raised that gain at 2-4 spp.
+(:func:`denoiser_floor`) is FLOOR where the albedo and normal guides and the denoised image are all flat, and higher
+where they change within a pixel's neighbours (``EDGE`` times the guides' local contrast, :func:`guide_floor`, and
+``IMAGE`` times the denoised image's, steadied over the neighbours): the denoiser's own error is the blur of what
+is sharp, which is where the guides have edges and where the image has detail the guides do not show (a shadow's
+edge, a reflection, what a glass shows), so a noisy pixel there keeps more of its raw value than one on a flat
+surface.  The denoised image is the measure of that detail because it holds little of the noise that would hide
+it in the raw image.  A single floor for all flat guides had to be high (0.056) to spare the detail the guides do
+not show, and kept most of the noise on surfaces whose image is smooth, such as frosted glass and glossy lobes;
+with the image term the flat floor can be low.  FLOOR, EDGE and IMAGE are measured (``python -m bench blend``, its
+section of bench/RESULTS.md, which blends every film at the previous floor beside the current one): values at which
+no seed scene's uniform (1-16 spp), progressive or adaptive render came out of the blend with a FLIP more than 1%
+above its raw image's.  Smaller floors and image terms denoise more and come nearer that bound (most of all on
+classic at 1-4 spp and progressive, whose fine checker the denoiser blurs); steadying the estimate raised the
+translucency scene's gain at 2-4 spp.  How much a blend can gain is bounded by the denoiser's image: on the
+translucency scene at 1-4 spp, taking the denoiser's pixels only on the frosted sphere and pane at the best single
+weight comes no lower than 0.87-0.92x the raw FLIP (bench/HISTORY.md, "The image term in the denoiser's floor").
 
 Prefiltering (:func:`prefilter`): Open Image Denoise's recommendation for final frames is to denoise the
 albedo and normal images first, each by an RT filter of its own (the albedo as that filter's albedo input
@@ -45,8 +53,9 @@ import threading
 
 import numpy as np
 
-FLOOR = 0.056  # the denoiser's own error on flat guides, in the per-pixel estimate's units (display sRGB): above
+FLOOR = 0.007  # the denoiser's own error where guides and image are flat, in the per-pixel estimate's units (display sRGB): above
 EDGE = 1.0  # how much the guides' local contrast raises the floor (guide_floor): measured, see above
+IMAGE = 1.0  # how much the denoised image's own local contrast raises the floor (denoiser_floor): measured, see above
 PREFILTER = False  # whether final frames' guides are prefiltered for cleanAux: measured, off (module docstring)
 
 
@@ -156,7 +165,7 @@ def denoise(rgb: np.ndarray, albedo: np.ndarray | None = None, normal: np.ndarra
 
 
 def guide_floor(albedo: np.ndarray, normal: np.ndarray, floor: float = FLOOR, edge: float = EDGE) -> np.ndarray:
-    """Return (h, w) float64: the denoiser's floor at each pixel, ``sqrt(floor^2 + edge^2 (g_a^2 + g_n^2 / 4))``.
+    """Return (h, w) float64: the guides' part of the denoiser's floor, ``sqrt(floor^2 + edge^2 (g_a^2 + g_n^2 / 4))``.
 
     g_a is the largest difference, worst channel, between the pixel's displayed (sRGB) albedo feature and its eight
     neighbours', g_n the largest length of the difference of their normal features (albedo (h, w, 3) in [0, 1],
@@ -165,14 +174,40 @@ def guide_floor(albedo: np.ndarray, normal: np.ndarray, floor: float = FLOOR, ed
     """
     from .progressive import display_srgb
 
-    a = display_srgb(np.nan_to_num(np.asarray(albedo, np.float64), nan=0.0))
-    n = np.nan_to_num(np.asarray(normal, np.float64), nan=0.0)
-    ga = np.zeros(a.shape[:2])
-    gn = np.zeros(a.shape[:2])
-    for na, nn in zip(_neighbourhood(a), _neighbourhood(n)):
-        ga = np.maximum(ga, np.abs(na - a).max(axis=2))
-        gn = np.maximum(gn, np.linalg.norm(nn - n, axis=2))
+    ga = local_contrast(display_srgb(np.nan_to_num(np.asarray(albedo, np.float64), nan=0.0)))
+    gn = local_contrast(np.nan_to_num(np.asarray(normal, np.float64), nan=0.0), norm=True)
     return np.sqrt(floor * floor + edge * edge * (ga * ga + 0.25 * gn * gn))
+
+
+def local_contrast(a: np.ndarray, norm: bool = False) -> np.ndarray:
+    """Return (h, w) float64: the largest difference between each pixel of `a` (h, w, c) and its eight neighbours
+    (clamped at the border), worst channel, or with `norm` the largest length of the difference vector."""
+    out = np.zeros(a.shape[:2])
+    for nb in _neighbourhood(a):
+        d = np.linalg.norm(nb - a, axis=2) if norm else np.abs(nb - a).max(axis=2)
+        out = np.maximum(out, d)
+    return out
+
+
+def denoiser_floor(albedo: np.ndarray | None, normal: np.ndarray | None, denoised: np.ndarray, floor: float = FLOOR,
+                   edge: float = EDGE, image: float = IMAGE) -> np.ndarray:
+    """Return (h, w) float64: the denoiser's floor at each pixel, ``sqrt(g^2 + image^2 c^2)``.
+
+    g is :func:`guide_floor` of the albedo and normal guides (`floor` where there are none), c the local contrast
+    (:func:`local_contrast`, worst channel) of the displayed (sRGB) `denoised` image (h, w, 3) linear: the denoiser
+    blurs what is sharp in the image as well as in the guides (a shadow's edge, a reflection), and its own output
+    shows that detail with little of the noise that would hide it in the raw image.  Where both are flat, the floor
+    is `floor` (module docstring).
+    """
+    from .progressive import display_srgb
+
+    g2 = np.square(guide_floor(albedo, normal, floor, edge)) if albedo is not None and normal is not None else \
+        floor * floor
+    c2 = np.square(local_contrast(display_srgb(np.nan_to_num(np.asarray(denoised, np.float64), nan=0.0))))
+    acc = np.zeros(c2.shape)
+    for nb in _neighbourhood(c2):  # its mean over the 3x3 neighbourhood: the floor rises a pixel either side of an
+        acc += nb                  # edge the denoiser may have moved, and one pixel's contrast is noisy
+    return np.sqrt(g2 + image * image * acc / 9.0)
 
 
 def _neighbourhood(a: np.ndarray):
@@ -185,7 +220,7 @@ def _neighbourhood(a: np.ndarray):
 
 def blend_weight(error: np.ndarray, floor=FLOOR) -> np.ndarray:
     """Return (h, w) float64 in [0, 1): how much of the denoised pixel to take, from its estimated error (h, w) and
-    the denoiser's floor (a number, or (h, w) per pixel: :func:`guide_floor`)."""
+    the denoiser's floor (a number, or (h, w) per pixel: :func:`denoiser_floor`)."""
     e2 = np.square(np.nan_to_num(np.asarray(error, np.float64), nan=0.0, posinf=1.0))
     return e2 / (e2 + np.square(np.asarray(floor, np.float64)))
 
@@ -230,8 +265,8 @@ def film_error(film) -> np.ndarray | None:
 def denoise_film(film, prefiltered: bool | None = None) -> np.ndarray:
     """Return the denoised (h, w, 3) float32 image of a whole renderer.film.Film: guided by its albedo and N when
     it has them (prefiltered as :func:`denoise` says), and blended with the raw image by its per-pixel error
-    estimate (:func:`film_error`) against the denoiser's floor (:func:`guide_floor`) when it has one (module
-    docstring)."""
+    estimate (:func:`film_error`) against the denoiser's floor (:func:`denoiser_floor`, of its guides when it has
+    them and of the denoised image) when it has one (module docstring)."""
     aovs = film.aovs or {}
     guided = "albedo" in aovs and "N" in aovs
     if guided:
@@ -240,5 +275,6 @@ def denoise_film(film, prefiltered: bool | None = None) -> np.ndarray:
         out = denoise(film.rgb)
     error = film_error(film)
     if error is not None:
-        out = blend(film.rgb, out, error, guide_floor(aovs["albedo"], aovs["N"]) if guided else FLOOR)
+        floor = denoiser_floor(aovs["albedo"], aovs["N"], out) if guided else denoiser_floor(None, None, out)
+        out = blend(film.rgb, out, error, floor)
     return out

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from renderer import imageio
-from renderer.denoise import (EDGE, FLOOR, available, blend, blend_weight, denoise, denoise_film, film_error,
-                              guide_floor, prefilter, steadied)
+from renderer.denoise import (EDGE, FLOOR, IMAGE, available, blend, blend_weight, denoise, denoise_film,
+                              denoiser_floor, film_error, guide_floor, prefilter, steadied)
 from renderer.render import render
 from renderer.scene import parse_scene
 
@@ -111,7 +111,7 @@ def test_a_progressive_film_is_denoised_only_where_its_estimate_says_it_is_noisy
     assert film.error is not None
     plain = denoise(film.rgb, film.aovs["albedo"], film.aovs["N"])
     out = denoise_film(film)
-    w = blend_weight(film_error(film), guide_floor(film.aovs["albedo"], film.aovs["N"]))[..., None]
+    w = blend_weight(film_error(film), denoiser_floor(film.aovs["albedo"], film.aovs["N"], plain))[..., None]
     assert np.allclose(out, film.rgb + w * (plain - film.rgb), atol=1e-5)
     converged = film.error <= 1e-9
     if converged.any():
@@ -119,7 +119,7 @@ def test_a_progressive_film_is_denoised_only_where_its_estimate_says_it_is_noisy
     # a uniform film at 2 spp or more carries the same estimate, so it is blended the same way
     uni = _film(2, aovs=True)
     plain = denoise(uni.rgb, uni.aovs["albedo"], uni.aovs["N"])
-    floor = guide_floor(uni.aovs["albedo"], uni.aovs["N"])
+    floor = denoiser_floor(uni.aovs["albedo"], uni.aovs["N"], plain)
     assert uni.error is not None and np.allclose(denoise_film(uni), blend(uni.rgb, plain, film_error(uni), floor),
                                                  atol=1e-6)
 
@@ -233,8 +233,8 @@ def test_prefiltered_denoising_leaves_a_converged_progressive_image_raw_through_
     film = render(parse_scene(doc), aovs=True)
     out = denoise_film(film, prefiltered=True)
     pre = denoise(film.rgb, film.aovs["albedo"], film.aovs["N"], prefiltered=True)
-    assert np.allclose(out, blend(film.rgb, pre, film_error(film), guide_floor(film.aovs["albedo"], film.aovs["N"])),
-                       atol=1e-6)
+    assert np.allclose(out, blend(film.rgb, pre, film_error(film),
+                                  denoiser_floor(film.aovs["albedo"], film.aovs["N"], pre)), atol=1e-6)
     # PREFILTER decides for denoise_film (the CLI's and the service's path) when it is not told
     for flag in (True, False):
         monkeypatch.setattr(DN, "PREFILTER", flag)
@@ -301,10 +301,10 @@ def test_denoising_leaves_a_converged_pixel_raw_and_denoises_the_noisy_ones(make
     plain = denoise(film.rgb, film.aovs["albedo"], film.aovs["N"])
     assert np.abs(plain[converged] - film.rgb[converged]).max() > 1e-2  # the denoiser alone moves them (edge bleed)
     # where the (steadied) estimate is well above the denoiser's floor there, the pixel is mostly the denoiser's
-    noisy = film_error(film) > 2 * guide_floor(film.aovs["albedo"], film.aovs["N"])
+    noisy = film_error(film) > 1.5 * denoiser_floor(film.aovs["albedo"], film.aovs["N"], plain)  # weight > 0.69
     assert noisy.sum() >= 3
     moved = np.abs(out[noisy] - film.rgb[noisy]).max(axis=1)
-    assert np.min(moved / np.maximum(np.abs(plain[noisy] - film.rgb[noisy]).max(axis=1), 1e-9)) > 0.75
+    assert np.min(moved / np.maximum(np.abs(plain[noisy] - film.rgb[noisy]).max(axis=1), 1e-9)) > 0.65
 
 
 def test_the_denoisers_floor_is_floor_on_flat_guides_and_higher_across_an_edge():
@@ -326,6 +326,37 @@ def test_the_denoisers_floor_is_floor_on_flat_guides_and_higher_across_an_edge()
     assert w[0, 0] == pytest.approx(0.5) and w[0, 3] < 0.25
 
 
+def test_the_denoisers_floor_rises_with_detail_in_the_denoised_image_that_the_guides_do_not_show():
+    albedo = np.full((8, 10, 3), 0.5)
+    normal = np.zeros((8, 10, 3))
+    normal[..., 2] = 1.0
+    image = np.full((8, 10, 3), 0.2)
+    # flat guides and a flat image: the floor is FLOOR, as the guides' alone
+    f = denoiser_floor(albedo, normal, image)
+    np.testing.assert_allclose(f, FLOOR)
+    np.testing.assert_allclose(f, guide_floor(albedo, normal))
+    image[:, 5:] = 0.6  # a shadow's edge between columns 4 and 5 that the guides do not show
+    f = denoiser_floor(albedo, normal, image)
+    assert IMAGE > 0 and (f[:, 4:6] > 5 * FLOOR).all()  # at the edge
+    assert (f[:, 3] > FLOOR).all() and (f[:, 3] < f[:, 4]).all()  # steadied: a pixel beside it rises less
+    np.testing.assert_allclose(f[:, :3], FLOOR)  # two pixels away it is flat again
+    np.testing.assert_allclose(f[:, 7:], FLOOR)
+    np.testing.assert_allclose(denoiser_floor(albedo, normal, image, image=0.0), FLOOR)  # the image term alone
+    # without guides (a film rendered without AOVs) the image term still applies, on FLOOR
+    np.testing.assert_allclose(denoiser_floor(None, None, image), f)
+    # through the blend: the same estimated error takes less of the denoiser at the image's edge
+    w = blend_weight(np.full((8, 10), FLOOR), f)
+    assert w[0, 0] == pytest.approx(0.5) and w[0, 4] < 0.05
+
+
+@pytest.mark.skipif(not available(), reason="pyoidn is not installed")
+def test_denoising_a_converged_film_leaves_it_unchanged_at_the_low_flat_floor():
+    # every pixel's estimate 0: whatever the floor, the blend keeps the raw image (to 1e-6), uniform and progressive
+    for film in (_film(4, seed=3, aovs=True), _progressive_film(4, aovs=True)):
+        film.error = np.zeros_like(film.error)
+        assert np.abs(denoise_film(film) - film.rgb).max() <= 1e-6
+
+
 @pytest.mark.skipif(not available(), reason="pyoidn is not installed")
 def test_a_one_sample_film_is_blended_by_its_neighbourhood_estimate():
     from renderer.progressive import image_one_sample_errors
@@ -337,7 +368,8 @@ def test_a_one_sample_film_is_blended_by_its_neighbourhood_estimate():
     assert (err > FLOOR).mean() > 0.05  # one sample of a soft shadow is noisy
     plain = denoise(film.rgb, film.aovs["albedo"], film.aovs["N"])
     out = denoise_film(film)
-    assert np.allclose(out, blend(film.rgb, plain, err, guide_floor(film.aovs["albedo"], film.aovs["N"])), atol=1e-6)
+    assert np.allclose(out, blend(film.rgb, plain, err, denoiser_floor(film.aovs["albedo"], film.aovs["N"], plain)),
+                       atol=1e-6)
     assert np.array_equal(out, denoise_film(film))
     # it is an estimate of the error: larger where the one-sample image is further from a converged one
     ref = _film(256, seed=7).rgb
@@ -488,5 +520,6 @@ def test_a_denoised_adaptive_render_of_a_seed_scene_is_no_worse_than_raw(name, b
     assert out <= 1.01 * raw, (out, raw)
     if depth is None:  # dist1's wood at its classic settings: the denoiser alone blurs it, the blend does not
         assert flip_of(denoise(film.rgb, film.aovs["albedo"], film.aovs["N"]), ref) > 1.2 * raw
-    else:  # translucency at four samples a pixel: noisy, and the blend lowers its FLIP
-        assert out < 0.98 * raw, (out, raw)
+    else:  # translucency at four samples a pixel: the frosted pane is noisy and its image smooth, so the blend
+        # takes most of the denoiser's there (0.95x raw at the flat floor the image term replaced; 0.76x with it)
+        assert out < 0.85 * raw, (out, raw)
