@@ -182,11 +182,24 @@ def guide_floor(albedo: np.ndarray, normal: np.ndarray, floor: float = FLOOR, ed
 def local_contrast(a: np.ndarray, norm: bool = False) -> np.ndarray:
     """Return (h, w) float64: the largest difference between each pixel of `a` (h, w, c) and its eight neighbours
     (clamped at the border), worst channel, or with `norm` the largest length of the difference vector."""
+    a = np.asarray(a, np.float64)
+    if not norm:  # per channel the largest difference is to the neighbourhood's max or min: separable 3x3 filters
+        hi, lo = _extreme3(a, np.maximum), _extreme3(a, np.minimum)
+        return np.maximum(hi - a, a - lo).max(axis=2)
     out = np.zeros(a.shape[:2])
     for nb in _neighbourhood(a):
-        d = np.linalg.norm(nb - a, axis=2) if norm else np.abs(nb - a).max(axis=2)
-        out = np.maximum(out, d)
-    return out
+        d = nb - a
+        out = np.maximum(out, np.einsum("ijk,ijk->ij", d, d))
+    return np.sqrt(out)
+
+
+def _extreme3(a: np.ndarray, op) -> np.ndarray:
+    # the 3x3 neighbourhood's maximum (op np.maximum) or minimum (np.minimum) of `a` (h, w, ...), clamped at the
+    # border: one pass along x, one along y
+    p = np.pad(a, ((0, 0), (1, 1)) + ((0, 0),) * (a.ndim - 2), mode="edge")
+    row = op(op(p[:, :-2], p[:, 1:-1]), p[:, 2:])
+    p = np.pad(row, ((1, 1), (0, 0)) + ((0, 0),) * (a.ndim - 2), mode="edge")
+    return op(op(p[:-2], p[1:-1]), p[2:])
 
 
 def denoiser_floor(albedo: np.ndarray | None, normal: np.ndarray | None, denoised: np.ndarray, floor: float = FLOOR,
