@@ -453,6 +453,14 @@ class _Doublings:
         d.reshape(-1)[self.want] = dw
         return d, np.minimum(self.n * np.exp2(dw), self.max_spp) - self.n
 
+    def film(self, decay: float, weight: float, tile_size: int | None) -> tuple[np.ndarray, np.ndarray, float, int]:
+        """Return, for pixels that are a film read at a stride (each standing for `weight` pixels): (the doublings
+        per pixel, the samples they add per pixel, the samples they add in all, the tile passes they take)."""
+        d, added = self.at(decay)
+        per_pixel = np.zeros(self.shape)
+        per_pixel.reshape(-1)[self.want] = added
+        return d, per_pixel, float(added.sum()) * weight, tile_passes(d, tile_size) if tile_size else 0
+
 
 def doublings(n: np.ndarray, error: np.ndarray, target: float, max_spp: int, decay: float) -> np.ndarray:
     """Per pixel, the doublings of its samples still to come: until its estimate, falling as ``n ** -decay``,
@@ -617,13 +625,9 @@ def progressive_job(batches: Sequence[Batch], total_pixels: int, done, n: np.nda
     film = _Doublings(np.where(mask, n, 0), np.where(mask, error, 0.0), target, max_spp) if mask is not None else None
 
     def to_come(decay: float) -> tuple[np.ndarray, np.ndarray, float, float]:
-        # per simulated pixel on the film, the doublings still to come and their samples; their sums: the samples
-        # (times the pixels' weight) and the tile passes
+        # the doublings still to come on the simulated film, their samples per pixel and in all, their tile passes
         if decay not in cache:
-            d, added = film.at(decay)
-            smp_px = np.zeros(d.shape)
-            smp_px.reshape(-1)[film.want] = added
-            cache[decay] = d, smp_px, float(added.sum()) * weight, tile_passes(d, tile_size) if tile_size else 0
+            cache[decay] = film.film(decay, weight, tile_size)
         return cache[decay]
 
     def after(decay: float) -> tuple[float, float, int]:
