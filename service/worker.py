@@ -115,7 +115,10 @@ SHARE_OF_JOB = 2
 FIRST_BATCH_FRACTION = 16
 # A refinement pass's batch gathers this many times the samples of a first-pass one.  Its rounds run over the whole
 # batch, each with the integrator's fixed cost per wavefront whatever it traces, and a late round traces a few
-# pixels: in small batches most of a refinement pass's time is that fixed cost, paid once per batch and round.
+# pixels: in small batches most of a refinement pass's time is that fixed cost, paid once per batch and round.  A
+# job with a time limit keeps first-pass-sized batches: the pass in flight when its time is up still runs its first
+# round over its whole batch, and on an expensive scene a batch four times the size would overrun the limit by
+# seconds.
 REFINE_BATCH_FACTOR = 4
 
 
@@ -361,7 +364,8 @@ class Worker:
         per_tile = (first.x1 - first.x0) * (first.y1 - first.y0) * per_pixel  # the job's tiles: one size (or less)
         if first.pass_no > 0:  # a refinement pass samples a share of the tile: batch what it is said to take
             per_tile = self._refinement_work(first.job_id, first.pass_no) or per_tile
-            target *= REFINE_BATCH_FACTOR
+            if first.job_id not in self._deadlines:  # (a time limit's pass in flight ends soon after it)
+                target *= REFINE_BATCH_FACTOR
         cap = min(self.settings.batch_tiles, max(1, -(-self._tiles_of(first.job_id) // SHARE_OF_JOB)))
         want = min(cap - 1, -(-(target - per_tile) // max(per_tile, 1)))
         if want <= 0:

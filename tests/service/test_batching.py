@@ -110,3 +110,29 @@ def test_a_small_job_is_shared_by_two_workers_and_a_large_one_starts_with_a_smal
     # batches of 4096 samples = 64 tiles of 8x8 pixels, and never more than half the job's tiles
     sizes = _batch_sizes(tmp_path / "large", 128, 128, 8, batch_samples=4096)
     assert sizes[0] == 4 and sizes[1:] == [64, 64, 64, 60], sizes
+
+
+def test_refinement_passes_batch_more_tiles_unless_the_job_has_a_time_limit(tmp_path):
+    # a refinement round runs over its whole batch: a worker gathers more tiles into a refinement pass than into a
+    # first pass, except for a job with a time limit, whose pass in flight at the limit must end soon after it; the
+    # image is the same either way
+    def run(name, **job):
+        s = Settings(data_dir=tmp_path / name, queue_backend="memory", allowed_hosts="testserver", batch_samples=512)
+        app = create_app(s)
+        scene = tiny_scene(64, 64, sampling={"mode": "progressive", "target_error": 0.004, "max_spp": 32, "seed": 3})
+        with TestClient(app) as c:
+            r = c.post("/v1/jobs", json={"scene": scene, "tile_size": 8, **job})
+            assert r.status_code == 202, r.text
+            jid = r.json()["id"]
+            w = Worker(s, queue=app.state.queue)
+            sizes, real = [], w.process_batch
+            w.process_batch = lambda leases: sizes.append((leases[0].pass_no, len(leases))) or real(leases)
+            while w.step():
+                pass
+            assert app.state.queue.get_job(jid).status == "done"
+            png = c.get(f"/v1/jobs/{jid}/image.png").content
+        return max(n for p, n in sizes if p >= 2), png
+
+    plain, png = run("plain")
+    limited, png_limited = run("limited", time_limit=3600)
+    assert plain > limited and png == png_limited
