@@ -274,14 +274,20 @@ def _add_features(cs: CompiledScene, aov: dict, rays: RayQueue, hits: np.ndarray
     translucent = (mt.translucent_exp[sf.mat] >= 0.0)[:, None]
     local = sh.kd + sh.kr * glossy + sh.kt * translucent  # a lobe's weight stays with the hit's own albedo
     ideal = sh.kr * ~glossy + sh.kt * ~translucent  # ideal mirror / glass weights pass on to the children
-    lm = local.mean(axis=1)
-    total = lm + ideal.mean(axis=1)
+    lm = _mean3(local)
+    total = lm + _mean3(ideal)
     safe = np.where(total > 0.0, total, 1.0)
     own = np.where(total > 0.0, lm / safe, 1.0)  # a hit with nothing to pass on keeps the whole normal share
     out = rays.out[hits]
     scatter_add(aov["albedo"], out, np.ascontiguousarray(rays.fa[hits] * local))
     scatter_add(aov["N"], out, np.ascontiguousarray((rays.fn[hits] * own)[:, None] * sf.ns))
     return np.where(total > 0.0, 1.0 / safe, 0.0)
+
+
+def _mean3(x: np.ndarray) -> np.ndarray:
+    # the mean of each row of x (m, 3): the same sums in the same order as x.mean(axis=1), without numpy's reduction
+    # machinery, which costs ten times as much over three columns (the feature path calls it on every wavefront)
+    return (x[:, 0] + x[:, 1] + x[:, 2]) / 3.0
 
 
 def _child_features(rays: RayQueue, hits: np.ndarray, children: RayQueue, src: np.ndarray, kind: np.ndarray,
@@ -297,7 +303,7 @@ def _child_features(rays: RayQueue, hits: np.ndarray, children: RayQueue, src: n
     coef = np.where(pw > 0.0, children.w / np.where(pw > 0.0, pw, 1.0), 0.0)
     ideal = kind <= 1
     children.fa = np.where(ideal[:, None], rays.fa[par] * coef, 0.0)
-    children.fn = np.where(ideal, rays.fn[par] * coef.mean(axis=1) * share[src], 0.0)
+    children.fn = np.where(ideal, rays.fn[par] * _mean3(coef) * share[src], 0.0)
 
 
 # Live rays one camera sample may have in a wavefront.  Trees of ordinary scenes stay far below it
