@@ -24,7 +24,7 @@ with ``?prefix=NAME`` on the broker URL to share one Redis between farms):
                         the explicit lease records (the authority on expiry: a silence
                         moves these, not the tile record's ``exp``).  ``lid`` /
                         ``lowner`` map lease id -> tile / worker.
-``heard``               when a worker's lease or heartbeat call last ran (base.py, "Outages").
+``heard``               when a worker's lease or heartbeat call last ran while a tile was leased (base.py, "Outages").
 ``jobs``, ``st:<status>``, ``batchjobs:<id>``, ``live``, ``livepx``, ``batch:<id>``,
 ``donet`` (completion times for the tiles/s metric), ``finalize`` (done jobs whose
 final images the API has not written yet), ``asset:<sha256>`` (uploaded assets).
@@ -187,11 +187,20 @@ local function poison(job_id, idx, attempts, why, t)
   finish(job_id, 'failed', 'poison tile ' .. idx .. ': ' .. why .. ' (' .. I(attempts) .. ' attempts)', t)
 end
 
--- a worker's lease, lease_more or heartbeat call at t: a silence before it longer than a third
--- (base.SILENCE_SHARE) of its lease does not count against the leases held (base.py, "Outages")
-local function hear(t, lease_s)
+-- the latest worker call written down: t, unless a later one is (calls of several workers race)
+local function heard(t)
   local k = P .. 'heard'
   local last = tonumber(redis.call('GET', k) or '')
+  if not last or t > last then redis.call('SET', k, F(t)) end
+end
+
+-- a worker's lease, lease_more or heartbeat call at t: a silence before it longer than a third
+-- (base.SILENCE_SHARE) of its lease does not count against the leases held (base.py, "Outages").  The call is
+-- written down only while some tile is leased: with none there is nothing a silence could expire, and the lease
+-- that ends it writes the time itself (take).  So the idle workers' polls of an idle service write nothing (with
+-- persistence on, each would reach the disk), as in the SQLite store.
+local function hear(t, lease_s)
+  local last = tonumber(redis.call('GET', P .. 'heard') or '')
   if last then
     local lost = t - last - lease_s / 3
     if lost > 0 then
@@ -199,7 +208,7 @@ local function hear(t, lease_s)
       for i = 1, #live, 2 do redis.call('ZADD', P .. 'lz', F(tonumber(live[i + 1]) + lost), live[i]) end
     end
   end
-  if not last or t > last then redis.call('SET', k, F(t)) end
+  if redis.call('ZCOUNT', P .. 'lz', '(0', '+inf') > 0 then heard(t) end  -- (score 0: re-queued, not leased)
 end
 
 -- the tile a lease id holds, if the lease is still held (may be expired but not yet taken)
@@ -229,6 +238,7 @@ local function take(job_id, idx, x, lid, worker, lease_s, t)
   redis.call('ZADD', P .. 'lz', F(x.exp), job_id .. '|' .. idx)
   redis.call('HSET', P .. 'lid', lid, job_id .. '|' .. idx)
   redis.call('HSET', P .. 'lowner', lid, worker)
+  heard(t)  -- a tile is leased from now: a silence from here on counts against it (hear)
   local j = redis.call('HMGET', jk, 'status', 'name', 'revision')
   if j[1] == 'queued' then
     redis.call('HSET', jk, 'status', 'running', 'started_at', F(t))

@@ -1026,6 +1026,27 @@ def test_final_images_of_a_job_read_before_a_continue_are_not_written_and_done_i
         assert c.get(f"/v1/jobs/{uniform}/image.png").headers["cache-control"] == "max-age=31536000, immutable"
 
 
+def test_idle_workers_polling_an_idle_redis_store_write_nothing(redis_server):
+    # as the SQLite store: with persistence on, each idle poll's write would reach the disk
+    from service.queue.redis import RedisQueue
+
+    q = RedisQueue(redis_server.url, max_attempts=3, prefix=f"t{uuid.uuid4().hex[:12]}")
+    try:
+        make(q, "a", 1)
+        l = q.lease("w", 30)
+        assert q.complete(l.lease_id, b"r", rays=1, samples=1).job_done
+        assert q.lease("w", 30) is None  # (the first poll drops the priority band the job emptied)
+        before = {k: q.r.dump(k) for k in q.r.scan_iter(match=q.prefix + "*")}
+        for _ in range(20):
+            assert q.lease("w", 30) is None and q.lease_more("w", 30, "a", 2) == []
+        assert {k: q.r.dump(k) for k in q.r.scan_iter(match=q.prefix + "*")} == before
+        heard = float(q.r.get(q._k("heard")))
+        make(q, "b", 1)  # work again: a lease taken now is heard from as before
+        assert q.lease("w", 30) is not None and float(q.r.get(q._k("heard"))) > heard
+    finally:
+        q.close()
+
+
 def test_idle_workers_polling_an_idle_sqlite_store_write_nothing(tmp_path):
     # a service left running with nothing to do: its workers poll for leases day and night, and none of those polls
     # may commit a change (each used to write a page to the log, which a checkpoint then copied again)
