@@ -487,7 +487,8 @@ class Worker:
         from renderer.progressive import tile_pixels, unpack_states
 
         blobs = [x.state if x.pass_no > 0 else None for x in leases]
-        pixs = [tile_pixels(width, Tile(x.index, x.x0, x.y0, x.x1, x.y1)) for x in leases]
+        pixs = [None if blob is None else tile_pixels(width, Tile(x.index, x.x0, x.y0, x.x1, x.y1))
+                for x, blob in zip(leases, blobs)]
         for x, blob in zip(leases, blobs):
             if x.pass_no > 0 and blob is None:
                 log.warning("tile %s/%d: no state from its pass %d; rendering it from its first", x.job_id, x.index,

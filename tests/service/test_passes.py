@@ -348,3 +348,24 @@ def test_tile_events_carry_their_pass_and_error_estimate_and_a_continued_job_str
         # from the start, a stream ends at the first final (a client reconnects from there)
         assert [h["kind"] for h, _ in _ws(c, f"/v1/jobs/{jid}/stream") if h["seq"] is not None][-1] == "final"
         assert _ws(c, f"/v1/jobs/{jid}/stream")[-1][0]["seq"] == first_final[0]
+
+
+@pytest.mark.parametrize("damage", [b"junk", None], ids=["unreadable", "missing"])
+def test_a_batch_with_a_damaged_stored_state_renders_that_tile_again_and_ends_with_the_one_shot_image(tmp_path,
+                                                                                                       damage):
+    # a worker decodes a batch's stored states together; one that cannot be read (or is gone) starts its own tile
+    # again from its first pass, and the batch's other tiles go on from theirs: the image is the one-shot render's
+    scene = _progressive()
+    s, app = _service(tmp_path, "memory", batch_samples=16384)
+    with TestClient(app) as c:
+        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16}).json()["id"]
+        q = app.state.queue
+        w = Worker(s, queue=q)
+        while any(x.tile_state is None for x in q._tiles[jid]):  # every tile's pass 0 stored, no refinement yet
+            assert w.step()
+        waiting = [x for x in q._tiles[jid] if x.state == "queued"]
+        assert len(waiting) > 1  # a batch of several awaits its next pass
+        waiting[0].tile_state = damage
+        _render_all(s, app)
+        assert q.get_job(jid).status == "done"
+        assert _same(_film(app, jid), _one_shot(scene))
