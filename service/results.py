@@ -459,12 +459,8 @@ class Films:
 
 
 def _median(a: np.ndarray) -> float:
-    # np.median of a 1-d array, by one partition (np.median's checks cost more than the work on a tile's pixels)
-    k = len(a) // 2
-    if len(a) % 2:
-        return float(np.partition(a, k)[k])
-    part = np.partition(a, (k - 1, k))
-    return float((part[k - 1] + part[k]) / 2)
+    # np.median of a 1-d array (np.median's checks cost more than the work on a tile's pixels)
+    return _percentile(a, 50)
 
 
 def _percentile(a: np.ndarray, q: float) -> float:
