@@ -63,8 +63,11 @@ _DEMO_KEEP = ("seed", "lobe_sampling", "lobe_scale", "sequence", "contrast", "ji
 
 def demo_document(name: str, doc: dict[str, Any]) -> dict[str, Any]:
     """Return example `name`'s document with the sampling `tessera demo` renders it with: the quadrant scheme,
-    two levels, the classic threshold; the example's seed and lobe settings kept."""
+    two levels, the classic threshold; the example's seed and lobe settings kept, and never denoised (the classic
+    images are the render as traced, whatever the example's image.denoise)."""
     doc = json.loads(json.dumps(doc))
+    if isinstance(doc.get("image"), dict):
+        doc["image"].pop("denoise", None)
     sampling = doc.get("sampling") if isinstance(doc.get("sampling"), dict) else {}
     doc["sampling"] = {**{k: v for k, v in sampling.items() if k in _DEMO_KEEP}, "mode": "adaptive", "max_depth": 2,
                        **({"threshold": list(DEMO_THRESHOLDS[name])} if name in DEMO_THRESHOLDS else {})}
@@ -431,6 +434,20 @@ def tev_planes(result) -> dict[str, np.ndarray]:
     return planes
 
 
+def scene_denoise(flag: bool | None, scene) -> bool:
+    """Return whether a render of `scene` is denoised: --denoise / --no-denoise (`flag`) when given, else the scene's
+    ``image.denoise``; raise CliError naming that field when the scene asks and Open Image Denoise is missing."""
+    if flag is not None:
+        return flag
+    if scene.image.denoise:
+        from .denoise import available
+
+        if not available():
+            raise CliError("image.denoise: Open Image Denoise is not installed (pip install pyoidn); render with "
+                           "--no-denoise")
+    return scene.image.denoise
+
+
 def render_scene_file(args: argparse.Namespace, scene_path: str, plan: dict[str, str | None], batch: bool,
                       viewer=None) -> None:
     """Render one scene file with the options in `args` to the paths in `plan`; print what was written.
@@ -451,6 +468,7 @@ def render_scene_file(args: argparse.Namespace, scene_path: str, plan: dict[str,
         if flagged:
             raise FlagError("; ".join(flagged)) from None
         raise
+    denoise = scene_denoise(args.denoise, scene)
     resolver = AssetResolver(base_dir=Path(scene_path).resolve().parent)
     compiled = get_compiled(scene, resolver)
     label = f"{Path(scene_path).stem:13s} " if batch else ""
@@ -458,7 +476,7 @@ def render_scene_file(args: argparse.Namespace, scene_path: str, plan: dict[str,
                         enabled=None if not args.progress else True, label=label)
     name = Path(scene_path).stem
     if viewer is not None:
-        channels = ["R", "G", "B", "samples"] + (["error"] if has_error(scene.sampling, args.aovs or args.denoise)
+        channels = ["R", "G", "B", "samples"] + (["error"] if has_error(scene.sampling, args.aovs or denoise)
                                                   else [])
         viewer.create_image(name, compiled.width, compiled.height, channels)
 
@@ -468,9 +486,9 @@ def render_scene_file(args: argparse.Namespace, scene_path: str, plan: dict[str,
             viewer.update_image(name, result.tile.x0, result.tile.y0, tev_planes(result))
     t0 = time.perf_counter()
     film = render(scene, resolver, tile_size=args.tile_size, workers=args.workers, progress=on_tile,
-                  aovs=bool(args.aovs or args.denoise), on_batch=progress.batch)
+                  aovs=bool(args.aovs or denoise), on_batch=progress.batch)
     denoised = None
-    if args.denoise:
+    if denoise:
         from .outputs import denoise
 
         denoised = denoise(film)
@@ -577,9 +595,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--aovs", action="store_true",
                    help="add first-hit AOVs to the EXR output (--exr or -o .exr, which it needs): albedo.R/G/B, "
                    "N.X/Y/Z, Z, id (any sampling mode)")
-    p.add_argument("--denoise", action="store_true",
+    p.add_argument("--denoise", action=argparse.BooleanOptionalAction, default=None,
                    help="denoise the finished image with Open Image Denoise, guided by albedo and normals; "
-                   f"the raw image is kept beside it (<name>{RAW_MARK}.png, or raw.R/G/B in an EXR)")
+                   f"the raw image is kept beside it (<name>{RAW_MARK}.png, or raw.R/G/B in an EXR). Default: the "
+                   "scene's image.denoise; --no-denoise renders raw whatever the scene asks")
     p.add_argument("--width", type=int, help="render at this width (alone: the height follows the scene's aspect)")
     p.add_argument("--height", type=int, help="render at this height (alone: the width follows the scene's aspect)")
     p.add_argument("--spp", type=int, help="uniform sampling with this many samples per pixel")

@@ -586,9 +586,11 @@ def cached(key: str) -> CompiledScene | None:
 
 
 def _unsampled_key(scene: Scene, resolver: AssetResolver | None) -> str:
-    # the content the compiled arrays depend on: the scene's but its sampling, and its assets' folder
+    # the content the compiled arrays depend on: the scene's but its sampling and whether its finished image is
+    # denoised (image.denoise: the same tiles either way), and its assets' folder
     doc = scene.model_dump(mode="json", by_alias=True)
     doc.pop("sampling", None)
+    doc["image"].pop("denoise", None)
     key = hashlib.sha256(json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
     return f"{key}:{resolver.base_dir}" if resolver is not None and resolver.base_dir is not None else key
 
@@ -601,8 +603,8 @@ def get_compiled(scene: Scene, resolver: AssetResolver | None = None) -> Compile
     """Return the compiled scene, compiling at most once per process per scene content (LRU of 4).
 
     A scene that differs from a cached one in its sampling alone (a job continued to a tighter target, the same
-    scene rendered at another spp) shares the cached one's arrays, textures and accelerator: nothing compiled
-    depends on the sampling but the per-pixel sample cap."""
+    scene rendered at another spp) or in ``image.denoise`` shares the cached one's arrays, textures and
+    accelerator: nothing compiled depends on the sampling but the per-pixel sample cap, nor on denoising at all."""
     key = cache_key(scene, resolver)
     hit = cached(key)
     if hit is not None:

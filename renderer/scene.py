@@ -428,6 +428,11 @@ Light = Annotated[Union[PointLight, DirectionalLight, AreaLight], Field(discrimi
 class ImageSpec(Model):
     width: Annotated[int, Strict(), Field(ge=1, le=LIMITS["max_image_side"])] = 640
     height: Annotated[int, Strict(), Field(ge=1, le=LIMITS["max_image_side"])] = 480
+    denoise: StrictBool = Field(default=False, description="denoise the finished image once with Open Image Denoise, "
+                                "guided by albedo and normals and blended with the raw image by its per-pixel error "
+                                "estimate (renderer/denoise.py); the raw render is kept beside it. `tessera render` "
+                                "and the service honour it; their own denoise option (--denoise / --no-denoise, a "
+                                "job's `denoise`), when given, overrides it")
 
     @model_validator(mode="after")
     def _pixels(self) -> "ImageSpec":

@@ -89,7 +89,7 @@ class TesseraClient:
 
     # ---------------------------------------------------------------- jobs
     def submit(self, scene: dict, name: str | None = None, priority: int = 0, tile_size: int | None = None,
-               aovs: bool = False, denoise: bool = False, time_limit: float | None = None) -> dict:
+               aovs: bool = False, denoise: bool | None = None, time_limit: float | None = None) -> dict:
         body: dict[str, Any] = {"scene": scene, "priority": priority}
         if time_limit is not None:
             body["time_limit"] = time_limit
@@ -99,8 +99,8 @@ class TesseraClient:
             body["tile_size"] = tile_size
         if aovs:
             body["aovs"] = True
-        if denoise:
-            body["denoise"] = True
+        if denoise is not None:  # else the scene's image.denoise decides
+            body["denoise"] = denoise
         return self._check(self.http.post("/v1/jobs", json=body)).json()
 
     def continue_job(self, job_id: str, target_error: float | None = None, max_spp: int | None = None,
@@ -188,14 +188,14 @@ class TesseraClient:
     # ---------------------------------------------------------------- batches
     def batch(self, jobs: list[dict] | None = None, scene: dict | None = None, sweep: dict[str, list] | None = None,
               name: str | None = None, priority: int = 0, tile_size: int | None = None,
-              aovs: bool = False, denoise: bool = False, time_limit: float | None = None) -> dict:
+              aovs: bool = False, denoise: bool | None = None, time_limit: float | None = None) -> dict:
         body: dict[str, Any] = {"priority": priority}
         if time_limit is not None:
             body["time_limit"] = time_limit
         if aovs:
             body["aovs"] = True
-        if denoise:
-            body["denoise"] = True
+        if denoise is not None:  # else the scene's image.denoise decides
+            body["denoise"] = denoise
         if jobs is not None:
             body["jobs"] = jobs
         if scene is not None:

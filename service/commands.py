@@ -62,8 +62,10 @@ def register(sub) -> None:
     p.add_argument("--tile-size", type=int, default=None)
     p.add_argument("--aovs", action="store_true", help="render first-hit AOVs (the downloaded .exr gets albedo.R/G/B, "
                    "N.X/Y/Z, Z, id)")
-    p.add_argument("--denoise", action="store_true", help="denoise each finished image with Open Image Denoise "
-                   "(the downloaded .png/.exr are denoised; the raw render is kept as NAME.raw.png)")
+    p.add_argument("--denoise", action=argparse.BooleanOptionalAction, default=None,
+                   help="denoise each finished image with Open Image Denoise (the downloaded .png/.exr are denoised; "
+                   "the raw render is kept as NAME.raw.png). Default: each scene's image.denoise; --no-denoise "
+                   "renders raw whatever the scene asks")
     p.set_defaults(func=cmd_submit)
 
 

@@ -168,7 +168,8 @@ def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene", asse
     or raise SceneError with prefixed paths."""
     with datacache.checking_dir(settings.data_dir) as checking:  # removed once checked: workers decode their own
         scene, found = validate_scene(body.scene, settings, make_resolver(settings, assets, checking), prefix)
-    problems = check_options(body.denoise, prefix)
+    denoise = scene.image.denoise if body.denoise is None else body.denoise  # the job's option overrides the scene's
+    problems = check_options(denoise, prefix, "denoise" if body.denoise is not None else f"{prefix}.image.denoise")
     if problems:
         raise SceneError(problems)
     if assets is not None:
@@ -185,8 +186,8 @@ def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene", asse
                           f"{scene.image.height} image, more than the limit max_job_tiles={settings.max_job_tiles} "
                           f"(use tile_size {side} or more)"])
     meta = {}
-    if body.aovs or body.denoise:  # job options live in meta (service.rendering.job_options reads them)
-        meta = {"aovs": True, **({"denoise": True} if body.denoise else {})}
+    if body.aovs or denoise:  # job options live in meta (service.rendering.job_options reads them)
+        meta = {"aovs": True, **({"denoise": True} if denoise else {})}
     if passes:
         meta.update(passes=True, target_error=scene.sampling.target_error)
     if body.time_limit is not None:
@@ -230,16 +231,18 @@ def denoise_available() -> bool:
     return available()
 
 
-def check_options(denoise: bool, prefix: str = "scene") -> list[str]:
+def check_options(denoise: bool, prefix: str = "scene", field: str = "denoise") -> list[str]:
     """Return the problems of a job's output options ('path: message' strings): `denoise` needs Open Image Denoise
     in this process.  (`aovs` needs nothing: every sampling mode records AOVs, renderer.render.render_tiles.)
 
-    `prefix` is the scene's JSON path (``scene`` or ``jobs[i].scene``); the options sit beside it."""
-    where = prefix[:-len("scene")]
+    `prefix` is the scene's JSON path (``scene`` or ``jobs[i].scene``); the job's options sit beside it.  `field` is
+    what asked for denoising: the job's ``denoise`` option, or the scene's own (``<prefix>.image.denoise``, a path
+    already complete)."""
+    where = prefix[:-len("scene")] if field == "denoise" else ""
     problems = []
     if denoise and not denoise_available():
-        problems.append(f"{where}denoise: Open Image Denoise is not installed on this server (pip install pyoidn); "
-                        "submit without denoise")
+        problems.append(f"{where}{field}: Open Image Denoise is not installed on this server (pip install pyoidn); "
+                        "submit with denoise false")
     return problems
 
 

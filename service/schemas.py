@@ -36,9 +36,10 @@ class JobCreate(BaseModel):
                                         "passes over the whole frame)")
     aovs: StrictBool = Field(default=False, description="also render each pixel's first-hit AOVs (albedo, normal N, "
                              "depth Z, object id): GET image.exr?aovs=1 has them as extra channels")
-    denoise: StrictBool = Field(default=False, description="denoise the finished image once with Open Image Denoise, "
-                                "guided by albedo and normals (implies aovs): image.png/.exr/.ppm serve the denoised "
-                                "image, ?raw=1 the raw render")
+    denoise: StrictBool | None = Field(default=None, description="denoise the finished image once with Open Image "
+                                       "Denoise, guided by albedo and normals (implies aovs): image.png/.exr/.ppm "
+                                       "serve the denoised image, ?raw=1 the raw render. Default: the scene's "
+                                       "image.denoise; given, true or false, it overrides the scene's")
     time_limit: TimeLimit | None = Field(default=None, description="progressive sampling: seconds after which the job "
                                          "starts no more refinement and ends once every tile has its first pass and "
                                          "the passes in flight are done: a full image (what it reached is in "
@@ -171,8 +172,8 @@ class BatchCreate(BaseModel):
     tile_size: StrictInt | None = Field(default=None, ge=8, le=1024)
     aovs: StrictBool = Field(default=False, description="with `scene` + `sweep`: every job renders first-hit AOVs "
                              "(as a job's `aovs`)")
-    denoise: StrictBool = Field(default=False, description="with `scene` + `sweep`: every job is denoised when done "
-                                "(as a job's `denoise`)")
+    denoise: StrictBool | None = Field(default=None, description="with `scene` + `sweep`: every job's `denoise` "
+                                       "(default: the scene's image.denoise)")
     time_limit: TimeLimit | None = Field(default=None, description="with `scene` + `sweep`: every job's time_limit "
                                          "(progressive sampling)")
 

@@ -140,6 +140,73 @@ def test_cli_denoise_keeps_the_raw_image_beside_the_denoised_one(tmp_path):
     assert {"raw.R", "raw.G", "raw.B", "albedo.R", "N.Z"} <= set(names)
 
 
+def test_a_scenes_image_denoise_is_a_strict_boolean_off_by_default():
+    from renderer.scene import SceneError
+
+    assert parse_scene(scene_doc()).image.denoise is False
+    assert parse_scene(scene_doc(image={"width": 8, "height": 8, "denoise": True})).image.denoise is True
+    for bad in ("true", 1, None):
+        with pytest.raises(SceneError) as err:
+            parse_scene(scene_doc(image={"width": 8, "height": 8, "denoise": bad}))
+        assert [p.split(":")[0] for p in err.value.problems] == ["image.denoise"], err.value.problems
+
+
+def test_a_denoised_and_a_raw_scene_share_their_compiled_arrays_but_not_their_cache_entry():
+    from renderer.compile import cache_key, get_compiled
+
+    raw = parse_scene(scene_doc(image={"width": 9, "height": 7}))
+    den = parse_scene(scene_doc(image={"width": 9, "height": 7, "denoise": True}))
+    a, b = get_compiled(raw), get_compiled(den)
+    assert cache_key(raw) != cache_key(den) and b.scene.image.denoise and not a.scene.image.denoise
+    assert b.accel is a.accel and b.materials is a.materials
+
+
+def _cli_render(tmp_path, doc, *flags):
+    import json
+
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(doc))
+    for f in tmp_path.glob("d*.png"):
+        f.unlink()
+    return subprocess.run([sys.executable, "-m", "renderer.cli", "render", str(path), "-o", str(tmp_path / "d.png"),
+                           "-q", "--workers", "1", *flags], capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.skipif(not available(), reason="pyoidn is not installed")
+def test_cli_denoises_a_scene_that_asks_and_the_flag_overrides_it(tmp_path):
+    asks = scene_doc(**{**SOFT, "image": {**SOFT["image"], "denoise": True},
+                        "sampling": {"mode": "uniform", "spp": 2}})
+    r = _cli_render(tmp_path, asks)
+    assert r.returncode == 0, r.stderr
+    raw, den = imageio.read_image(tmp_path / "d.raw.png"), imageio.read_image(tmp_path / "d.png")
+    assert np.abs(raw - den).max() > 0.02  # denoised, the raw render beside it, as with --denoise
+    plain = _cli_render(tmp_path, scene_doc(**{**SOFT, "sampling": {"mode": "uniform", "spp": 2}}))
+    assert plain.returncode == 0, plain.stderr
+    assert np.array_equal(imageio.read_image(tmp_path / "d.png"), raw)  # the same render, not denoised
+    r = _cli_render(tmp_path, asks, "--no-denoise")
+    assert r.returncode == 0, r.stderr
+    assert not (tmp_path / "d.raw.png").exists() and np.array_equal(imageio.read_image(tmp_path / "d.png"), raw)
+
+
+def test_a_scene_asking_for_denoising_without_open_image_denoise_is_an_error_naming_the_field(monkeypatch):
+    from renderer import cli, denoise as dn
+
+    monkeypatch.setattr(dn, "available", lambda: False)
+    asks = parse_scene(scene_doc(image={"width": 8, "height": 8, "denoise": True}))
+    with pytest.raises(cli.CliError, match=r"^image\.denoise: .*pyoidn.*--no-denoise"):
+        cli.scene_denoise(None, asks)
+    assert cli.scene_denoise(False, asks) is False  # --no-denoise: rendered raw, nothing to miss
+    assert cli.scene_denoise(None, parse_scene(scene_doc())) is False
+
+
+def test_the_demo_renders_the_classic_images_raw_whatever_the_example_asks():
+    from renderer.cli import demo_document
+
+    doc = demo_document("translucency", scene_doc(image={"width": 8, "height": 8, "denoise": True}))
+    scene = parse_scene(doc)
+    assert scene.image.denoise is False and scene.sampling.mode == "adaptive" and scene.sampling.max_depth == 2
+
+
 def _mirror_film(mirror: dict, **kw):
     # the camera looks at a plane that is all it sees; behind the camera a red wall, which the plane shows
     doc = scene_doc(image={"width": 16, "height": 12}, camera={"position": [0, 0, 5], "look_at": [0, 0, 0], "fov": 30},

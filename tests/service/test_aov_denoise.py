@@ -188,6 +188,27 @@ def test_a_denoised_adaptive_job_is_blended_by_its_estimate_and_has_no_target_to
         assert c.get(f"/v1/jobs/{jid}").json()["progress"].get("error") is None
 
 
+@needs_oidn
+def test_a_scene_asking_for_denoising_is_denoised_unless_the_job_says_otherwise(service, tmp_path):
+    asks = {**SOFT, "image": {**SOFT["image"], "denoise": True}}
+    app, worker = service()
+    with TestClient(app) as c:
+        den_id, raw_id, plain_id = run_jobs(c, worker, [{"scene": asks}, {"scene": asks, "denoise": False},
+                                                         {"scene": soft(), "denoise": True}])
+        job = c.get(f"/v1/jobs/{den_id}").json()
+        assert job["denoise"] is True and job["aovs"] is True and job["links"]["raw_png"].endswith("image.png?raw=1")
+        assert c.get(f"/v1/jobs/{raw_id}").json()["denoise"] is False
+        film = reference(soft(), aovs=True)
+        den = exr(c.get(f"/v1/jobs/{den_id}/image.exr").content, tmp_path)[0][..., :3]
+        np.testing.assert_allclose(den, denoise_film(film), atol=1e-5)  # denoised as a job's `denoise` is
+        np.testing.assert_array_equal(exr(c.get(f"/v1/jobs/{den_id}/image.exr?raw=1").content, tmp_path)[0][..., :3],
+                                      film.rgb)
+        # the same image as the job option asks for on a scene that does not; the overriding job is the raw render
+        assert c.get(f"/v1/jobs/{den_id}/image.png").content == c.get(f"/v1/jobs/{plain_id}/image.png").content
+        assert np.array_equal(png(c.get(f"/v1/jobs/{raw_id}/image.png").content), imageio.to_srgb8(film.rgb))
+        assert c.get(f"/v1/jobs/{raw_id}/scene").json()["image"]["denoise"] is True  # the scene as submitted
+
+
 def test_bad_options_are_refused_naming_the_field(service, monkeypatch):
     app, _ = service()
     with TestClient(app) as c:
@@ -201,6 +222,17 @@ def test_bad_options_are_refused_naming_the_field(service, monkeypatch):
         assert r.status_code == 422 and r.json()["errors"][0]["path"] == "denoise" and "pyoidn" in r.text
         r = c.post("/v1/batches", json={"jobs": [{"scene": soft(), "denoise": True}]})
         assert r.status_code == 422 and "jobs[0].denoise" in r.text
+        # a scene that asks is refused the same way, naming its field; a job that says no is rendered raw
+        asks = {**SOFT, "image": {**SOFT["image"], "denoise": True}}
+        r = c.post("/v1/jobs", json={"scene": asks})
+        assert r.status_code == 422 and r.json()["errors"][0]["path"] == "scene.image.denoise" and "pyoidn" in r.text
+        r = c.post("/v1/batches", json={"jobs": [{"scene": soft()}, {"scene": asks}]})
+        assert r.status_code == 422 and r.json()["errors"][0]["path"] == "jobs[1].scene.image.denoise"
+        r = c.post("/v1/batches", json={"scene": asks, "sweep": {"camera.fov": [40, 45]}})
+        assert r.status_code == 422 and "scene.image.denoise" in r.text
+        r = c.post("/v1/jobs", json={"scene": {**SOFT, "image": {**SOFT["image"], "denoise": "yes"}}})
+        assert r.status_code == 422 and r.json()["errors"][0]["path"] == "scene.image.denoise"
+        assert c.get("/v1/jobs").json()["total"] == 0
         r = c.post("/v1/jobs", json={"scene": soft(), "aovs": True})  # AOVs need no OIDN
         assert r.status_code == 202 and c.get("/v1/jobs").json()["total"] == 1
         # a live job: ?partial=1 works with aovs=1 (the AOVs of the tiles so far) and raw=1 (partials are raw)
@@ -209,6 +241,8 @@ def test_bad_options_are_refused_naming_the_field(service, monkeypatch):
         r = c.get(f"/v1/jobs/{jid}/image.exr?aovs=1&partial=1")
         assert r.status_code == 200 and r.headers["x-tessera-tiles-done"] == "0"
         assert c.get(f"/v1/jobs/{jid}/image.png?raw=1&partial=1").status_code == 200
+        r = c.post("/v1/jobs", json={"scene": asks, "denoise": False})  # the job's option overrides the scene's
+        assert r.status_code == 202 and r.json()["denoise"] is False and r.json()["aovs"] is False
 
 
 @needs_oidn
