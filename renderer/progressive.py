@@ -198,24 +198,145 @@ def one_sample_errors(first, albedo, detail, slots, scale, tex_scale, out):
         for c in range(3):
             y[i, c] = _display(first[i, c])
             lit[i, c] = first[i, c] / max(albedo[i, c], 0.02)
+    ss = np.empty(3)
     for p in range(slots.shape[0]):
         q = slots[p, 0]
-        worst = 0.0
-        tex = 0.0
         for c in range(3):
             y0 = y[q, c]
-            ss = 0.0
+            s = 0.0
+            for k in range(1, 5):
+                d = y0 - 0.5 * (y[slots[p, k], c] + y[slots[p, 9 - k], c])
+                s += d * d
+            ss[c] = s
+        # the worst channel of min(s, s_a): a channel whose s is no larger than the worst so far cannot raise it
+        # (min(s, s_a) / 6 <= s / 6), so its s_a, four sRGB encodings, is not computed; taking the channels by
+        # descending s skips the most, and the result is the same to the bit
+        worst = 0.0
+        for _ in range(3):
+            c = 0
+            for cc in range(1, 3):
+                if ss[cc] > ss[c]:
+                    c = cc
+            if not (ss[c] / 6.0 > worst):
+                break
+            y0 = y[q, c]
             sa = 0.0
             for k in range(1, 5):
-                a = slots[p, k]
-                b = slots[p, 9 - k]
-                d = y0 - 0.5 * (y[a, c] + y[b, c])
-                ss += d * d
-                d = y0 - _display(albedo[q, c] * 0.5 * (lit[a, c] + lit[b, c]))
+                d = y0 - _display(albedo[q, c] * 0.5 * (lit[slots[p, k], c] + lit[slots[p, 9 - k], c]))
                 sa += d * d
-            worst = max(worst, min(ss, sa) / 6.0)
-            tex = max(tex, _display(first[q, c] * (1.0 + detail[q])) - y0)
+            worst = max(worst, min(ss[c], sa) / 6.0)
+            ss[c] = -1.0
+        tex = 0.0
+        if detail[q] != 0.0:  # with no detail the term is display(L) - display(L), exactly 0
+            for c in range(3):
+                tex = max(tex, _display(first[q, c] * (1.0 + detail[q])) - y[q, c])
         out[p] = max(scale * math.sqrt(worst), tex_scale * tex)
+
+
+@njit(cache=True, nogil=True)
+def contrast_rows(first, slots, threshold, use_sum, hot):
+    """Fill hot (P,) bool: the contrast test of renderer.adaptive.contrast_kernel over the values first[slots[p]]
+    ((9, 3): a pixel's first sample and its neighbours'), read in place instead of gathered into (P, 9, 3) first.
+
+    first : (m, 3) float64; slots : (P, 9) int64 rows of `first`; threshold : (3,) float64.
+    """
+    for g in range(slots.shape[0]):
+        total = 0.0
+        h = False
+        for c in range(3):
+            vmax = first[slots[g, 0], c]
+            vmin = vmax
+            for j in range(1, slots.shape[1]):
+                v = first[slots[g, j], c]
+                vmax = max(vmax, v)
+                vmin = min(vmin, v)
+            if use_sum:
+                total += vmax - vmin
+            else:
+                denom = vmax + vmin
+                cc = (vmax - vmin) / denom if denom > 1e-12 else 0.0
+                if cc > threshold[c]:
+                    h = True
+        hot[g] = total > threshold[0] if use_sum else h
+
+
+@njit(cache=True, nogil=True, nrt=True)
+def first_pass_layout(pix, width, height):
+    """Return the pixels a first pass over `pix` traces and how its neighbourhood tests read them.
+
+    pix : (P,) int64 row-major pixel indices of a `width` x `height` image, ascending, distinct.  Returns
+
+    - ids : (m,) int64 the pixels within two of a pixel of `pix` (every pixel of the 5x5 square about it, inside
+      the image), ascending: the pixels traced;
+    - ring : (R,) int64 those within one (the 3x3 square), ascending: the pixels whose estimate and contrast are
+      computed;
+    - slots : (R, 9) int64 rows of `ids` holding each ring pixel and its eight neighbours in ``_NEIGHBOURS``
+      order, clamped at the image border (a pixel stands in for its missing neighbours);
+    - at : (P,) int64 the row of `ring` of each pixel of `pix`; own : (P,) int64 its row of `ids`;
+    - near : (P, 8) int64 rows of `ring` of each pixel's eight neighbours, clamped as `slots`.
+
+    Work and memory in proportion to the pixels (and one byte an image pixel), where masks of the whole image
+    grown twice cost a batch of a few tiles the whole image's size.
+    """
+    mark = np.zeros(width * height, np.uint8)  # bit 1: traced; bit 2: in the ring
+    lo, hi = height, -1
+    for i in range(pix.shape[0]):
+        x, y = pix[i] % width, pix[i] // width
+        lo, hi = min(lo, y), max(hi, y)
+        for dy in range(-2, 3):
+            yy = y + dy
+            if yy < 0 or yy >= height:
+                continue
+            for dx in range(-2, 3):
+                xx = x + dx
+                if xx < 0 or xx >= width:
+                    continue
+                bit = 3 if -1 <= dx <= 1 and -1 <= dy <= 1 else 1
+                mark[yy * width + xx] |= bit
+    first_q, last_q = max(lo - 2, 0) * width, min(hi + 3, height) * width
+    m = 0
+    r = 0
+    for q in range(first_q, last_q):
+        m += mark[q] & 1
+        r += mark[q] >> 1
+    ids = np.empty(m, np.int64)
+    ring = np.empty(r, np.int64)
+    slot = np.empty(width * height, np.int64)  # read only where written
+    ring_slot = np.empty(width * height, np.int64)
+    m = 0
+    r = 0
+    for q in range(first_q, last_q):
+        if mark[q] & 1:
+            slot[q] = m
+            ids[m] = q
+            m += 1
+            if mark[q] & 2:
+                ring_slot[q] = r
+                ring[r] = q
+                r += 1
+    slots = np.empty((r, 9), np.int64)
+    for j in range(r):
+        q = ring[j]
+        x, y = q % width, q // width
+        slots[j, 0] = slot[q]
+        for k in range(8):
+            xx = min(max(x + _NEIGHBOURS[k, 0], 0), width - 1)
+            yy = min(max(y + _NEIGHBOURS[k, 1], 0), height - 1)
+            slots[j, 1 + k] = slot[yy * width + xx]
+    P = pix.shape[0]
+    at = np.empty(P, np.int64)
+    own = np.empty(P, np.int64)
+    near = np.empty((P, 8), np.int64)
+    for i in range(P):
+        q = pix[i]
+        x, y = q % width, q // width
+        at[i] = ring_slot[q]
+        own[i] = slot[q]
+        for k in range(8):
+            xx = min(max(x + _NEIGHBOURS[k, 0], 0), width - 1)
+            yy = min(max(y + _NEIGHBOURS[k, 1], 0), height - 1)
+            near[i, k] = ring_slot[yy * width + xx]
+    return ids, ring, slots, at, own, near
 
 
 @njit(cache=True, nogil=True)
@@ -359,15 +480,6 @@ def _trace(cs: CompiledScene, ids: np.ndarray, index: np.ndarray, stats: Counter
     return out
 
 
-def _neighbours(cs: CompiledScene, pix: np.ndarray) -> np.ndarray:
-    """Return (P, 8) pixel indices of each pixel's neighbours, in ``_NEIGHBOURS`` order (clamped at the image
-    border, where a pixel stands in for its missing neighbours)."""
-    xs, ys = pix % cs.width, pix // cs.width
-    nx = np.clip(xs[:, None] + _NEIGHBOURS[None, :, 0], 0, cs.width - 1)
-    ny = np.clip(ys[:, None] + _NEIGHBOURS[None, :, 1], 0, cs.height - 1)
-    return ny.astype(np.int64) * cs.width + nx
-
-
 def _add_samples(cs: CompiledScene, st: PixelState, rows: np.ndarray, upto: np.ndarray, stats: Counter,
                  should_abort) -> None:
     """Trace samples n[rows] .. upto-1 of pixels `rows` and add them to the state's sums, in place.
@@ -417,18 +529,6 @@ def _round_stored(st: PixelState, rows) -> None:
 # --------------------------------------------------------------------------- the passes
 
 
-def _ring(cs: CompiledScene, mask: np.ndarray) -> np.ndarray:
-    """Return the (width * height,) bool image mask grown by one pixel in all eight directions."""
-    m = mask.reshape(cs.height, cs.width)
-    g = m.copy()
-    g[1:] |= m[:-1]
-    g[:-1] |= m[1:]
-    w = g.copy()
-    w[:, 1:] |= g[:, :-1]
-    w[:, :-1] |= g[:, 1:]
-    return w.reshape(-1)
-
-
 def first_samples(cs: CompiledScene, pix: np.ndarray, should_abort=None,
                   aovs: bool = False) -> tuple[PixelState, Counter]:
     """Return (state, stats) after the first samples of pixels `pix` ((P,) int64 row-major indices, ascending,
@@ -440,41 +540,25 @@ def first_samples(cs: CompiledScene, pix: np.ndarray, should_abort=None,
     state is awaiting its top-up (:func:`first_topup`).  With `aovs` it also sums the samples' albedo and
     normal.
     """
-    from .adaptive import contrast_kernel
-
     s = cs.scene.sampling
     stats: Counter = Counter()
     pix = np.asarray(pix, np.int64)
     P = len(pix)
     # the pixels, the ring of neighbours whose contrast and estimate decide the dilation, and the ring
-    # beyond whose first samples those need: the distinct pixels in index order, from masks of the image
-    # (cheaper than np.unique), and where each sits among them
-    inner = np.zeros(cs.width * cs.height, bool)
-    inner[pix] = True
-    near = _ring(cs, inner)
-    traced = _ring(cs, near)
-    ids = np.flatnonzero(traced)
-    slot = np.empty(len(traced), np.int64)
-    slot[ids] = np.arange(len(ids))
+    # beyond whose first samples those need (first_pass_layout)
+    ids, ring, slots9, at, own, near_rows = first_pass_layout(pix, cs.width, cs.height)
     first_aov: dict = {}  # the albedo and texture detail enter the one-sample estimate
     first = np.ascontiguousarray(_trace(cs, ids, np.zeros(len(ids), np.int64), stats, should_abort, first_aov),
                                  np.float64)
-    ring = np.flatnonzero(near)  # the pixels and their neighbours, ascending
-    slots9 = np.ascontiguousarray(np.concatenate([slot[ring][:, None], slot[_neighbours(cs, ring)]], axis=1))
     one_r = np.empty(len(ring))
     one_sample_errors(first, np.ascontiguousarray(first_aov["albedo"], np.float64),
                       np.ascontiguousarray(first_aov["detail"], np.float64), slots9, ONE_SCALE, TEX_SCALE, one_r)
     one_r = one_r.astype(np.float32).astype(np.float64)  # stored at 32 bits (_round_stored says why)
     hot_r = np.empty(len(ring), bool)  # contrast against the whole 3x3 neighbourhood
-    contrast_kernel(np.ascontiguousarray(first[slots9], np.float64), np.array(s.threshold, np.float64),
-                    s.contrast == "sum", hot_r)
-    at = np.searchsorted(ring, pix)
-    own = slot[pix]
+    contrast_rows(first, slots9, np.array(s.threshold, np.float64), s.contrast == "sum", hot_r)
     one = one_r[at]
     # dilation: a neighbour whose one-sample estimate is above the target gives the pixel a second sample
-    signal = np.zeros(cs.width * cs.height)
-    signal[ring] = one_r
-    near = signal[_neighbours(cs, pix)].max(axis=1)
+    near = one_r[near_rows].max(axis=1)
     st = PixelState(pix=pix, total=first[own].copy(), half=np.zeros((P, 3)), n=np.ones(P, np.int64),
                     n_half=np.zeros(P, np.int64), one=one, err=one.copy(), near=near, hot=hot_r[at])
     if aovs:

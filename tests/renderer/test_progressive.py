@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from renderer.adaptive import sample_uniform
+from renderer.adaptive import contrast_kernel, sample_uniform
 from renderer.progressive import (AGREE_RATE, HALF_SCALE, ONE_SCALE, TEX_SCALE, PixelState, accumulate, display_luminance, display_srgb,
-                                  estimate_rows, first_pass, max_rounds, one_sample_errors, pack_state, refine_round,
+                                  contrast_rows, estimate_rows, first_pass, first_pass_layout, max_rounds, one_sample_errors, pack_state, refine_round,
                                   next_samples, refining, sample_progressive, tile_pass, tile_pixels, tile_view,
                                   unpack_state, unpack_states)
 from renderer.tiles import Tile
@@ -295,6 +295,76 @@ def test_the_one_sample_estimate_ignores_a_gradient_and_sees_noise():
     one_sample_errors(first, np.full((18, 3), 0.5), detail, slots, ONE_SCALE, TEX_SCALE, out)
     want = TEX_SCALE * (display_srgb(first[0, 0] * 1.5) - display_srgb(first[0, 0]))
     assert want > 0.01 and abs(out[0] - want) < 1e-12
+
+
+def _layout_by_masks(pix, w, h):
+    # the first pass's layout from image masks grown twice: what first_pass_layout must return
+    grow = lambda m: np.pad(m, 1)[:-2, :-2] | np.pad(m, 1)[:-2, 1:-1] | np.pad(m, 1)[:-2, 2:] | np.pad(m, 1)[1:-1, :-2] \
+        | m | np.pad(m, 1)[1:-1, 2:] | np.pad(m, 1)[2:, :-2] | np.pad(m, 1)[2:, 1:-1] | np.pad(m, 1)[2:, 2:]
+    inner = np.zeros((h, w), bool)
+    inner.flat[pix] = True
+    near = grow(inner)
+    ids, ring = np.flatnonzero(grow(near)), np.flatnonzero(near)
+
+    def neighbours(q):
+        nx = np.clip(q[:, None] % w + np.array([-1, 0, 1, -1, 1, -1, 0, 1]), 0, w - 1)
+        ny = np.clip(q[:, None] // w + np.array([-1, -1, -1, 0, 0, 1, 1, 1]), 0, h - 1)
+        return ny * w + nx
+
+    slots = np.searchsorted(ids, np.concatenate([ring[:, None], neighbours(ring)], axis=1))
+    return ids, ring, slots, np.searchsorted(ring, pix), np.searchsorted(ids, pix), np.searchsorted(ring, neighbours(pix))
+
+
+@pytest.mark.parametrize("w,h", [(1, 1), (1, 7), (9, 1), (2, 2), (23, 17), (64, 40)])
+def test_the_first_pass_layout_is_the_image_masks_grown_twice(w, h):
+    rng = np.random.default_rng(w * 100 + h)
+    for share in (0.05, 0.5, 1.0):
+        pix = np.flatnonzero(rng.random(w * h) < share).astype(np.int64)
+        if not len(pix):
+            pix = np.array([w * h - 1], np.int64)
+        got = first_pass_layout(pix, w, h)
+        for name, a, b in zip(("ids", "ring", "slots", "at", "own", "near"), got, _layout_by_masks(pix, w, h)):
+            assert np.array_equal(a, b), (name, w, h, share)
+
+
+@pytest.mark.parametrize("use_sum", [False, True])
+def test_contrast_rows_reads_in_place_what_the_contrast_kernel_reads_gathered(use_sum):
+    rng = np.random.default_rng(5)
+    first = rng.random((50, 3)) ** 3
+    first[:10] = 0.25  # flat rows: no contrast
+    slots = rng.integers(0, 50, (200, 9))
+    slots[:20] = rng.integers(0, 10, (20, 9))
+    thr = np.array([0.4, 0.3, 0.6]) if not use_sum else np.array([0.5, 0.5, 0.5])
+    want, got = np.empty(200, bool), np.empty(200, bool)
+    contrast_kernel(np.ascontiguousarray(first[slots]), thr, use_sum, want)
+    contrast_rows(first, slots, thr, use_sum, got)
+    assert np.array_equal(got, want) and 0 < got.sum() < 200
+
+
+def _one_sample_reference(first, albedo, detail, slots, scale, tex_scale):
+    # the one-sample estimate's formula over every channel (one_sample_errors skips what cannot change it)
+    y, lit = display_srgb(first), first / np.maximum(albedo, 0.02)
+    out = np.empty(len(slots))
+    for p, row in enumerate(slots):
+        q, a, b = row[0], row[1:5], row[8:4:-1]
+        ss = ((y[q] - 0.5 * (y[a] + y[b])) ** 2).sum(axis=0)
+        sa = ((y[q] - display_srgb(albedo[q] * 0.5 * (lit[a] + lit[b]))) ** 2).sum(axis=0)
+        tex = max(0.0, (display_srgb(first[q] * (1.0 + detail[q])) - y[q]).max())
+        out[p] = max(scale * np.sqrt((np.minimum(ss, sa) / 6.0).max()), tex_scale * tex)
+    return out
+
+
+def test_the_one_sample_estimate_is_its_formula_in_every_channel():
+    rng = np.random.default_rng(11)
+    m = 60
+    first = rng.random((m, 3)) ** 2 * 1.2
+    albedo = np.where(rng.random((m, 1)) < 0.5, first, rng.random((m, 3)))  # some rows explained by their albedo
+    detail = np.where(rng.random(m) < 0.3, rng.random(m), 0.0)
+    slots = rng.integers(0, m, (300, 9))
+    out = np.empty(300)
+    one_sample_errors(first, albedo, detail, slots, ONE_SCALE, TEX_SCALE, out)
+    np.testing.assert_allclose(out, _one_sample_reference(first, albedo, detail, slots, ONE_SCALE, TEX_SCALE),
+                               rtol=1e-12, atol=1e-15)
 
 
 def display_inv(y):
