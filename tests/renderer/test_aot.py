@@ -8,6 +8,7 @@ import os
 import shutil
 import subprocess
 import sys
+import tempfile
 from collections import namedtuple
 from pathlib import Path
 
@@ -34,11 +35,33 @@ print(json.dumps({"mode": jit.mode(), "fallbacks": jit.fallbacks, "numba": "numb
 """
 
 
+def _probe_process(**env) -> subprocess.Popen:
+    # output to files, not pipes: a run in the background (start_jit_probes) must not stall on a full pipe
+    out, err = tempfile.TemporaryFile("w+"), tempfile.TemporaryFile("w+")
+    proc = subprocess.Popen([sys.executable, "-c", PROBE_SCRIPT], cwd=ROOT, stdout=out, stderr=err, text=True,
+                            env={**os.environ, **env})
+    proc.outputs = (out, err)
+    return proc
+
+
+def _probe_result(proc: subprocess.Popen) -> dict:
+    try:
+        proc.wait(timeout=900)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        raise
+    out, err = proc.outputs
+    out.seek(0)
+    err.seek(0)
+    stdout, stderr = out.read(), err.read()
+    out.close()
+    err.close()
+    assert proc.returncode == 0, stderr[-3000:]
+    return json.loads(stdout.strip().splitlines()[-1])
+
+
 def run_probes(**env) -> dict:
-    out = subprocess.run([sys.executable, "-c", PROBE_SCRIPT], cwd=ROOT, capture_output=True, text=True,
-                         env={**os.environ, **env}, timeout=900)
-    assert out.returncode == 0, out.stderr[-3000:]
-    return json.loads(out.stdout.strip().splitlines()[-1])
+    return _probe_result(_probe_process(**env))
 
 
 def jit_cache_key() -> str:
@@ -61,19 +84,54 @@ def jit_cache_key() -> str:
     return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:16]
 
 
-def jit_probes() -> dict:
-    """`run_probes` under numba's JIT, remembered under `jit_cache_key` in TESSERA_TEST_CACHE (default
-    ~/.cache/tessera-tests; "0": never).  The JIT run is a minute of numba compiling every kernel afresh
-    in a new checkout (four on a loaded machine) and gives the same images until one of the key's inputs
-    changes, while the compiled module, the side under test, is rendered every run."""
+def _jit_cache_path() -> Path | None:
     where = os.environ.get("TESSERA_TEST_CACHE", str(Path.home() / ".cache" / "tessera-tests"))
-    path = Path(where) / f"jit-probes-{jit_cache_key()}.json" if where != "0" else None
+    return Path(where) / f"jit-probes-{jit_cache_key()}.json" if where != "0" else None
+
+
+def _cached_jit_probes(path: Path | None) -> dict | None:
     if path is not None and path.exists():
         try:
             return json.loads(path.read_text())
         except ValueError:
             pass  # a torn write: run it again
-    jitted = run_probes(TESSERA_JIT="1")
+    return None
+
+
+# The JIT run started early (tests/conftest.py: start_jit_probes), while the rest of the suite runs
+_EARLY: dict[str, subprocess.Popen] = {}
+
+
+def start_jit_probes() -> None:
+    """Start the JIT side's probe run now, in the background, unless its images are remembered: it is a minute
+    or more of numba compiling on one core, which the rest of the suite (mostly waiting on servers) leaves
+    idle.  `jit_probes` takes its result."""
+    if jit.aot_module() is None:
+        return  # the test is skipped (or fails) before it needs them
+    if "jit" not in _EARLY and _cached_jit_probes(_jit_cache_path()) is None:
+        _EARLY["jit"] = _probe_process(TESSERA_JIT="1")
+
+
+def stop_jit_probes(proc: subprocess.Popen | None = None) -> None:
+    """Stop a background probe run nobody took (the session ended before its test ran)."""
+    proc = proc or _EARLY.pop("jit", None)
+    if proc is not None and proc.poll() is None:
+        proc.kill()
+        proc.wait()
+
+
+def jit_probes() -> dict:
+    """`run_probes` under numba's JIT, remembered under `jit_cache_key` in TESSERA_TEST_CACHE (default
+    ~/.cache/tessera-tests; "0": never).  The JIT run is a minute of numba compiling every kernel afresh
+    in a new checkout (four on a loaded machine) and gives the same images until one of the key's inputs
+    changes, while the compiled module, the side under test, is rendered every run."""
+    path = _jit_cache_path()
+    early = _EARLY.pop("jit", None)
+    cached = _cached_jit_probes(path)
+    if cached is not None:
+        stop_jit_probes(early)  # remembered meanwhile (another run of the suite)
+        return cached
+    jitted = _probe_result(early) if early is not None else run_probes(TESSERA_JIT="1")
     assert jitted["mode"] == "jit" and jitted["numba"] is True
     if path is not None:
         try:
