@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import subprocess
+import tempfile
 import time
 
 import httpx
@@ -146,30 +147,60 @@ def test_public_reads_setting(server_factory):
 # ------------------------------------------------------------------ items 18-20: settings and the store at start-up
 
 
-def _serve(data_dir, env: dict, timeout: float = 60) -> subprocess.CompletedProcess:
-    e = dict(os.environ, PYTHONPATH=str(ROOT), **env)
-    return subprocess.run([PY, "-m", "service.cli", "serve", "--port", str(free_port()), "--workers", "0",
-                           "--data", str(data_dir)], env=e, cwd=str(ROOT), capture_output=True, text=True,
-                          timeout=timeout)
+def _start_serve(args: list[str], env: dict | None = None) -> subprocess.Popen:
+    # output to files, not pipes: several of these run at once (_finished), and none may stall on a full pipe
+    e = dict(os.environ, PYTHONPATH=str(ROOT), **(env or {}))
+    out, err = tempfile.TemporaryFile("w+"), tempfile.TemporaryFile("w+")
+    proc = subprocess.Popen([PY, "-m", "service.cli", "serve", *args], env=e, cwd=str(ROOT), stdout=out,
+                            stderr=err, text=True)
+    proc.outputs = (out, err)
+    return proc
+
+
+def _finished(procs: list[subprocess.Popen], timeout: float = 60) -> list[subprocess.CompletedProcess]:
+    """Wait for start-ups begun with _start_serve: each that is refused is a second or so of Python starting,
+    so several are started at once, on whichever core is free, instead of one after the other."""
+    done = []
+    deadline = time.monotonic() + timeout
+    for proc in procs:
+        try:
+            proc.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            for p in procs:
+                p.kill()
+            raise
+        out, err = proc.outputs
+        out.seek(0)
+        err.seek(0)
+        done.append(subprocess.CompletedProcess(proc.args, proc.returncode, out.read(), err.read()))
+        out.close()
+        err.close()
+    return done
+
+
+def _start_bad_serve(data_dir, env: dict) -> subprocess.Popen:
+    return _start_serve(["--port", str(free_port()), "--workers", "0", "--data", str(data_dir)], env)
 
 
 def test_lowercase_log_level_works_and_bad_settings_stop_start_up(server_factory, tmp_path):
+    refused = {"TESSERA_LOG_LEVEL": ({"TESSERA_LOG_LEVEL": "loud"},),
+               "heartbeat_seconds": ({"TESSERA_HEARTBEAT_SECONDS": "15"},),
+               "lease_seconds": ({"TESSERA_LEASE_SECONDS": "4", "TESSERA_HEARTBEAT_SECONDS": "3"},),
+               "TESSERA_BATCH_TILES": ({"TESSERA_BATCH_TILES": "0"}, {"TESSERA_BATCH_TILES": "1000"}),
+               "TESSERA_BATCH_SAMPLES": ({"TESSERA_BATCH_SAMPLES": "0"},)}
+    runs = [(name, env) for name, envs in refused.items() for env in envs]
+    # the refused start-ups run while the server below serves (each in a data folder of its own)
+    procs = [_start_bad_serve(tmp_path / f"bad{i}", env) for i, (_, env) in enumerate(runs)]
     srv = server_factory(workers=1, env={"TESSERA_RENDERER": "fake", "TESSERA_LOG_LEVEL": "info"})
     with srv.client() as c:
         jid = c.post("/v1/jobs", json={"scene": tiny_scene(16, 16)}).json()["id"]
     assert srv.wait_job(jid, timeout=60)["status"] == "done"  # workers crash-looped on "Unknown level: 'info'"
     assert "Unknown level" not in srv.log.read_text()
-    for env, name in (({"TESSERA_LOG_LEVEL": "loud"}, "TESSERA_LOG_LEVEL"),
-                      ({"TESSERA_HEARTBEAT_SECONDS": "15"}, "heartbeat_seconds"),
-                      ({"TESSERA_LEASE_SECONDS": "4", "TESSERA_HEARTBEAT_SECONDS": "3"}, "lease_seconds"),
-                      ({"TESSERA_BATCH_TILES": "0"}, "TESSERA_BATCH_TILES"),
-                      ({"TESSERA_BATCH_TILES": "1000"}, "TESSERA_BATCH_TILES"),
-                      ({"TESSERA_BATCH_SAMPLES": "0"}, "TESSERA_BATCH_SAMPLES")):
-        out = _serve(tmp_path / "bad", env)
+    for (name, env), out in zip(runs, _finished(procs)):
         assert out.returncode == 2, out
         assert name in out.stderr and "Traceback" not in out.stderr, out.stderr
-    out = _serve(tmp_path / "bad", {"TESSERA_BATCH_TILES": "1000"})
-    assert "less than or equal to 256" in out.stderr, out.stderr  # the limit, named
+        if env == {"TESSERA_BATCH_TILES": "1000"}:
+            assert "less than or equal to 256" in out.stderr, out.stderr  # the limit, named
 
 
 def test_store_busy_timeout_is_shorter_than_the_lease(tmp_path):
@@ -201,11 +232,14 @@ def test_healthz_reports_workers_that_keep_dying(server_factory):
 
 
 def test_empty_or_corrupt_store_refuses_to_start(tmp_path):
-    for content, words in ((b"", "empty (0 bytes)"), (b"this is not a database" * 100, "not a usable")):
+    cases = ((b"", "empty (0 bytes)"), (b"this is not a database" * 100, "not a usable"))
+    for content, _ in cases:
         d = tmp_path / f"d{len(content)}"
         d.mkdir()
         (d / "tessera.db").write_bytes(content)
-        out = _serve(d, {})
+    outs = _finished([_start_bad_serve(tmp_path / f"d{len(content)}", {}) for content, _ in cases])
+    for (content, words), out in zip(cases, outs):
+        d = tmp_path / f"d{len(content)}"
         assert out.returncode == 2, out
         assert words in out.stderr and "Traceback" not in out.stderr, out.stderr
         assert "backup" in out.stderr
@@ -243,7 +277,10 @@ def _fill(path):
 
 def test_disk_full_refuses_work_keeps_results_and_recovers(small_disk, server_factory):
     data = small_disk / "data"
-    env = {"TESSERA_RENDERER": "fake", "TESSERA_TEST_TILE_DELAY": "0.3"}
+    # the running job's first batch is one tile and its next ones four (a first batch of half the job, 32
+    # tiles, held 0.3 s each, was waited out before the disk was filled): its tiles stay slow, so it is still
+    # running when the disk fills and until the server stops
+    env = {"TESSERA_RENDERER": "fake", "TESSERA_TEST_TILE_DELAY": "0.3", "TESSERA_BATCH_SAMPLES": "1024"}
     srv = server_factory(workers=1, env=env, data_dir=data)
     with srv.client() as c:
         done = c.post("/v1/jobs", json={"scene": tiny_scene(16, 16), "tile_size": 16}).json()["id"]
@@ -260,8 +297,8 @@ def test_disk_full_refuses_work_keeps_results_and_recovers(small_disk, server_fa
         h = c.get("/healthz").json()
         assert h["status"] == "degraded" and "disk is full" in " ".join(h["problems"])
     srv.stop()
-    # restart on the full disk: serves reads (degraded), does not crash
-    srv2 = server_factory(workers=1, env=env, data_dir=data)
+    # restart on the full disk: serves reads (degraded), does not crash; the rest of the job needs no slow tiles
+    srv2 = server_factory(workers=1, env={**env, "TESSERA_TEST_TILE_DELAY": "0"}, data_dir=data)
     with srv2.client() as c:
         assert c.get("/healthz").json()["status"] == "degraded"
         assert c.get(f"/v1/jobs/{done}/image.png").status_code == 200
@@ -305,10 +342,11 @@ def test_image_exr_is_byte_reproducible(server_factory):
     digests = []
     with srv.client() as c:
         for _ in range(2):
+            if digests:
+                time.sleep(1.1)  # OpenImageIO's DateTime has one-second resolution: the second a second later
             jid = c.post("/v1/jobs", json={"scene": tiny_scene(16, 16)}).json()["id"]
             assert srv.wait_job(jid)["status"] == "done"
             digests.append(hashlib.sha256(c.get(f"/v1/jobs/{jid}/image.exr").content).hexdigest())
-            time.sleep(1.1)  # OpenImageIO's DateTime has one-second resolution
     assert digests[0] == digests[1]
 
 
@@ -735,12 +773,6 @@ def test_a_stream_resumed_at_its_final_event_ends(server_factory):
 # ------------------------------------------------------------------ start-up: one line and exit 2, or a service that works
 
 
-def _serve_args(args: list[str], env: dict | None = None, timeout: float = 60) -> subprocess.CompletedProcess:
-    e = dict(os.environ, PYTHONPATH=str(ROOT), **(env or {}))
-    return subprocess.run([PY, "-m", "service.cli", "serve", *args], env=e, cwd=str(ROOT), capture_output=True,
-                          text=True, timeout=timeout)
-
-
 def _refused(out: subprocess.CompletedProcess, *words: str) -> None:
     lines = out.stderr.strip().splitlines()
     assert out.returncode == 2, (out.returncode, out.stderr[-2000:])
@@ -753,23 +785,28 @@ def _refused(out: subprocess.CompletedProcess, *words: str) -> None:
 def test_bad_start_up_settings_are_one_line_and_exit_2(tmp_path):
     import socket
 
-    data = ["--data", str(tmp_path / "d"), "--workers", "0"]
-    _refused(_serve_args(["--port", "99999", *data]), "port", "65535")
-    _refused(_serve_args(data, {"TESSERA_PORT": "70000"}), "TESSERA_PORT")
+    def data(i):  # each run's own folder: they run at once
+        return ["--data", str(tmp_path / f"d{i}"), "--workers", "0"]
+
+    (tmp_path / "a-file").write_text("not a folder")
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         port = busy.getsockname()[1]
-        _refused(_serve_args(["--port", str(port), *data]), f"127.0.0.1:{port}", "in use")
-    _refused(_serve_args(["--port", str(free_port()), *data], {"TESSERA_QUEUE_BACKEND": "bogus"}),
-             "TESSERA_QUEUE_BACKEND", "sqlite")
-    _refused(_serve_args(["--port", str(free_port()), *data], {"TESSERA_QUEUE_BACKEND": "memory"}),
-             "memory", "sqlite")
-    (tmp_path / "a-file").write_text("not a folder")
-    _refused(_serve_args(["--port", str(free_port()), "--workers", "0", "--data", str(tmp_path / "a-file")]),
-             "data", str(tmp_path / "a-file"))
-    _refused(_serve_args(["--port", str(free_port()), "--workers", "0", "--data", "/proc/tessera-data"]),
-             "data", "/proc/tessera-data")
+        # (arguments, environment, words the one line names), all started at once (_finished)
+        cases = [(["--port", "99999", *data(0)], None, ("port", "65535")),
+                 (data(1), {"TESSERA_PORT": "70000"}, ("TESSERA_PORT",)),
+                 (["--port", str(port), *data(2)], None, (f"127.0.0.1:{port}", "in use")),
+                 (["--port", str(free_port()), *data(3)], {"TESSERA_QUEUE_BACKEND": "bogus"},
+                  ("TESSERA_QUEUE_BACKEND", "sqlite")),
+                 (["--port", str(free_port()), *data(4)], {"TESSERA_QUEUE_BACKEND": "memory"}, ("memory", "sqlite")),
+                 (["--port", str(free_port()), "--workers", "0", "--data", str(tmp_path / "a-file")], None,
+                  ("data", str(tmp_path / "a-file"))),
+                 (["--port", str(free_port()), "--workers", "0", "--data", "/proc/tessera-data"], None,
+                  ("data", "/proc/tessera-data"))]
+        outs = _finished([_start_serve(args, env) for args, env, _ in cases])
+    for (_, _, words), out in zip(cases, outs):
+        _refused(out, *words)
 
 
 def test_settings_hidden_by_flags_do_not_kill_the_workers(server_factory):
@@ -855,7 +892,9 @@ def test_data_uris_are_checked_first_and_collected(server_factory, tmp_path):
 
 def test_disk_full_is_507_for_assets_and_data_uris(small_disk, server_factory):
     data = small_disk / "data"
-    env = {"TESSERA_RENDERER": "fake", "TESSERA_TEST_TILE_DELAY": "0.5"}
+    # a first batch of one tile, then batches of four, held 0.5 s a tile: the job's first tile is soon stored, and
+    # its next batch is leased when the power is cut (a first batch of half the job took 16 s)
+    env = {"TESSERA_RENDERER": "fake", "TESSERA_TEST_TILE_DELAY": "0.5", "TESSERA_BATCH_SAMPLES": "1024"}
     srv = server_factory(workers=1, env=env, data_dir=data)
     uri = _data_uri_png(64, seed=3)
     with srv.client() as c:
