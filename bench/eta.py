@@ -61,7 +61,9 @@ def scene(name: str, side: int, mode: str, seed: int) -> dict:
 def follow(svc: Service, doc: dict, poll: float = 0.1, **extra) -> dict:
     """Run one job, polling it; return its record when done and the polls [(time, eta, low, high)]."""
     mode = "progressive" if doc["sampling"].get("mode", "progressive") == "progressive" else "tile"
-    r = svc.http.post("/v1/jobs", json={"scene": svc.upload(doc), "tile_size": TILE_SIZE[mode], **extra})
+    # raw: what is estimated is the render (an example may ask to be denoised, which follows its done)
+    r = svc.http.post("/v1/jobs", json={"scene": svc.upload(doc), "tile_size": TILE_SIZE[mode], "denoise": False,
+                                        **extra})
     r.raise_for_status()
     jid = r.json()["id"]
     polls = []

@@ -46,7 +46,8 @@ def _done(svc: Service, jid: str) -> dict:
 
 def _post(svc: Service, doc: dict, **extra) -> tuple[str, float]:
     t0 = time.time()
-    r = svc.http.post("/v1/jobs", json={"scene": svc.upload(doc), **extra})
+    # raw: what is measured is the render (an example may ask to be denoised, which follows its done)
+    r = svc.http.post("/v1/jobs", json={"scene": svc.upload(doc), "denoise": False, **extra})
     r.raise_for_status()
     return r.json()["id"], t0
 
@@ -59,7 +60,8 @@ def whole_frame(svc: Service, scenes, size: int, repeat: int) -> list[list]:
         frame, done = [], []
         for rep in range(repeat):
             t0 = time.time()
-            r = svc.http.post("/v1/jobs", json={"scene": svc.upload(_scene(name, (size, size), 0.02, 16, 20 + rep))})
+            r = svc.http.post("/v1/jobs", json={"scene": svc.upload(_scene(name, (size, size), 0.02, 16, 20 + rep)),
+                                                "denoise": False})
             t_ret = time.time()
             jid = r.json()["id"]
             job = _done(svc, jid)

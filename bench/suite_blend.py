@@ -86,6 +86,59 @@ def measure(film, ref: np.ndarray, floors: list[tuple[float, float, float]]) -> 
     return out
 
 
+def scene_rows(name: str, width: int, ref_spp: int, spps, targets, floors, workers: int,
+               adaptive: bool = True) -> list[dict]:
+    """One row per image of seed scene `name` (none if it is missing): uniform at `spps`, progressive at `targets`
+    and (with `adaptive`) the two adaptive films, each measured by `measure`."""
+    base = C.demo_scene(name)
+    if base is None:
+        return []
+    sd = base.scaled(width)
+    ref, _ = C.reference(C.reference_doc(sd), ref_spp, workers=workers)
+    images = [(f"uniform {n}", sd.uniform(n)) for n in spps] + [(f"progressive {e:g}", sd.progressive(e, 64))
+                                                               for e in targets]
+    if adaptive:
+        classic = classic_adaptive(sd)
+        images += [("adaptive classic", classic), ("adaptive depth 0", classic.variant(sampling={"max_depth": 0}))]
+    rows = []
+    for image, doc in images:
+        C.log(f"  blend: {name} {image}")
+        film, _ = C.render_film(doc, aovs=True)
+        rows.append({"scene": name, "image": image, "spp": float(film.samples.mean()),
+                     "progressive": image.startswith("progressive"), "adaptive": image.startswith("adaptive"),
+                     **measure(film, ref, floors)})
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    """`python -m bench.suite_blend [SCENE ...] [--spp N ...]`: the final / raw FLIP of the chosen seed scenes'
+    uniform renders (default 1 2 4 spp, the full run's width and references), printed and not written to
+    bench/RESULTS.md: a minute or two a scene where the whole suite takes over ten."""
+    import argparse
+
+    from renderer import denoise as DN
+
+    ap = argparse.ArgumentParser(prog="python -m bench.suite_blend", description=main.__doc__)
+    ap.add_argument("scenes", nargs="*", default=["translucency"], help="seed scenes (default: translucency)")
+    ap.add_argument("--spp", type=int, nargs="+", default=[1, 2, 4], help="uniform samples per pixel")
+    ap.add_argument("--workers", type=int, default=2, help="processes for the references")
+    args = ap.parse_args(argv)
+    if not DN.available():
+        print("Open Image Denoise (`pyoidn`) is not installed.")
+        return 1
+    C.warm()
+    cur = (DN.FLOOR, DN.EDGE, DN.IMAGE)
+    rows = []
+    for name in args.scenes:
+        rows += scene_rows(name, WIDTH, REF_SPP, args.spp, (), [cur], args.workers, adaptive=False)
+    names = [g for g, _ in GUIDES]
+    print(C.table(["scene", "image", "FLIP raw"] + [f"denoised ({g}) / raw" for g in names]
+                  + [f"final ({g}) / raw" for g in names],
+                  [[r["scene"], r["image"], r["raw"]["flip"]] + [r["den"][g]["flip"] / r["raw"]["flip"] for g in names]
+                   + [r["out"][g]["flip"] / r["raw"]["flip"] for g in names] for r in rows], "llrrrrr"))
+    return 0
+
+
 def run(args) -> str:
     from renderer import denoise as DN
 
@@ -102,21 +155,7 @@ def run(args) -> str:
     C.warm()
     rows = []
     for name in SEEDS:
-        base = C.demo_scene(name)
-        if base is None:
-            continue
-        sd = base.scaled(width)
-        ref, _ = C.reference(C.reference_doc(sd), ref_spp, workers=args.workers)
-        classic = classic_adaptive(sd)
-        images = [(f"uniform {n}", sd.uniform(n)) for n in spps] + [(f"progressive {e:g}", sd.progressive(e, 64))
-                                                                   for e in targets]
-        images += [("adaptive classic", classic), ("adaptive depth 0", classic.variant(sampling={"max_depth": 0}))]
-        for image, doc in images:
-            C.log(f"  blend: {name} {image}")
-            film, _ = C.render_film(doc, aovs=True)
-            rows.append({"scene": name, "image": image, "spp": float(film.samples.mean()),
-                         "progressive": image.startswith("progressive"), "adaptive": image.startswith("adaptive"),
-                         **measure(film, ref, floors)})
+        rows += scene_rows(name, width, ref_spp, spps, targets, floors, args.workers)
     names = [g for g, _ in GUIDES]
     a, b = names
 
@@ -201,3 +240,7 @@ def run(args) -> str:
     if figs:
         md += ["", "Committed copy: " + ", ".join(f"[{f.name}](figures/{f.name})" for f in figs)]
     return "\n".join(md)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

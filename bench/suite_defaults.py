@@ -218,7 +218,10 @@ def cli_check(quick: bool, baseline: str | None) -> str:
     for i, (tl, tree) in enumerate(trees):
         for label, smp, den in cli_settings(docs[tl], quick):
             jf = work / f"{CLI_SCENE}_{i}_{label.replace(' ', '_').replace('=', '').replace('+', 'and')}.json"
-            jf.write_text(json.dumps({**docs[tl], "sampling": smp}))
+            # the example's own image.denoise left out, so that `+ denoise` (the flag) alone says which runs are
+            # denoised, and a baseline tree whose scene model has no such key reads the file
+            image = {k: v for k, v in docs[tl].get("image", {}).items() if k != "denoise"}
+            jf.write_text(json.dumps({**docs[tl], "image": image, "sampling": smp}))
             jobs.append((tl, tree, label, jf, den))
     best: dict[tuple[str, str], tuple[float, float]] = {}
     loads = []

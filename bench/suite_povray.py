@@ -70,7 +70,9 @@ def rung_wall(cmd, cwd) -> float:
 
 
 def tessera_cmd(scene: Path, out: Path, workers: int, spp: int | None = None) -> list[str]:
-    cmd = [sys.executable, "-m", "service.cli", "render", str(scene), "-o", str(out), "--workers", str(workers), "-q"]
+    # --no-denoise: the render as traced against POV-Ray's, whatever the example's image.denoise
+    cmd = [sys.executable, "-m", "service.cli", "render", str(scene), "-o", str(out), "--workers", str(workers), "-q",
+           "--no-denoise"]
     if spp is not None:
         cmd += ["--spp", str(spp)]
     return cmd

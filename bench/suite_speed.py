@@ -170,7 +170,11 @@ def task(kind: str, sd: C.SceneDoc, label: str, **kw) -> dict:
 
 
 def seed_doc(name: str) -> C.SceneDoc:
-    return C.SceneDoc.load(C.SCENES / f"{name}.json")
+    # without the example's image.denoise: the speed of the render is measured, and a baseline's scene model may
+    # not know the key
+    sd = C.SceneDoc.load(C.SCENES / f"{name}.json")
+    sd.doc.get("image", {}).pop("denoise", None)
+    return sd
 
 
 # --------------------------------------------------------------------------- the run
@@ -193,6 +197,20 @@ def measure_scenes(revs: list[Rev], plan: Plan) -> dict:
     return res
 
 
+def cli_scene_file(name: str, work: Path) -> Path:
+    """Return the scene file a fresh CLI renders for seed scene `name`: the example's, or (when it asks to be
+    denoised) a copy in `work` without image.denoise (seed_doc), which has no file references to resolve."""
+    path = C.SCENES / f"{name}.json"
+    if "denoise" not in json.loads(path.read_text()).get("image", {}):
+        return path
+    doc = seed_doc(name).doc
+    if '"file"' in json.dumps(doc):
+        raise ValueError(f"{name}: a copy of a scene with file references would not resolve them")
+    copy = work / f"{name}.json"
+    copy.write_text(json.dumps(doc))
+    return copy
+
+
 def measure_cli(revs: list[Rev], plan: Plan) -> dict:
     """Fresh CLI wall time per (scene, spp, revision), and the empty-scene start-up per workers."""
     res: dict = {}
@@ -205,7 +223,7 @@ def measure_cli(revs: list[Rev], plan: Plan) -> dict:
             for _ in range(plan.cli_repeats):
                 for rev in order(revs, i):
                     C.log(f"  speed: {name} {spp} spp fresh CLI ({rev.label})")
-                    t = cli_wall(rev, C.SCENES / f"{name}.json",
+                    t = cli_wall(rev, cli_scene_file(name, work),
                                  ["--width", str(w), "--height", str(h), "--spp", str(spp), "--workers", "1"], work)
                     key = (name, spp, rev.key)
                     res[key] = min(res.get(key, float("inf")), t) if np.isfinite(t) else res.get(key, t)

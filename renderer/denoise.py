@@ -44,6 +44,10 @@ slightly lower FLIP on most seed-scene images (``python -m bench blend``, the sa
 ways), but the two extra filters cost several times the colour filter itself on every final frame
 (bench/HISTORY.md, "Prefiltering the guides"), a price out of proportion to that gain on renders that take
 about as long as the denoiser.
+
+Quality (``QUALITY``): Open Image Denoise's "fast" filter takes about half the time of "high" on a 640x480 frame,
+and through the blend no seed-scene image came out worse than 1.005x raw with it either, but it gave up most of
+the blend's gain on dist1 and object (bench/HISTORY.md, "The translucency example denoised"): "high" it is.
 """
 
 from __future__ import annotations
@@ -57,6 +61,7 @@ FLOOR = 0.007  # the denoiser's own error where guides and image are flat, in th
 EDGE = 1.0  # how much the guides' local contrast raises the floor (guide_floor): measured, see above
 IMAGE = 1.0  # how much the denoised image's own local contrast raises the floor (denoiser_floor): measured, see above
 PREFILTER = False  # whether final frames' guides are prefiltered for cleanAux: measured, off (module docstring)
+QUALITY = "high"  # Open Image Denoise's filter quality for the colour: "high", "balanced" or "fast" (module docstring)
 
 
 class DenoiseUnavailable(RuntimeError):
@@ -159,9 +164,9 @@ def denoise(rgb: np.ndarray, albedo: np.ndarray | None = None, normal: np.ndarra
         prefiltered = PREFILTER
     if prefiltered and albedo is not None:
         alb, nrm = prefilter(albedo, normal)
-        return pyoidn.denoise(color, alb, nrm, hdr=True, clean_aux=True, quality="high")
+        return pyoidn.denoise(color, alb, nrm, hdr=True, clean_aux=True, quality=QUALITY)
     alb, nrm = _guides(albedo, normal)
-    return pyoidn.denoise(color, alb, nrm, hdr=True, quality="high")
+    return pyoidn.denoise(color, alb, nrm, hdr=True, quality=QUALITY)
 
 
 def guide_floor(albedo: np.ndarray, normal: np.ndarray, floor: float = FLOOR, edge: float = EDGE) -> np.ndarray:

@@ -33,13 +33,19 @@ def test_demo_scenes_use_the_features_the_seed_names():
 
 
 def test_examples_sample_progressively_and_the_demo_keeps_the_quadrant_scheme():
-    # the examples (the browser's) refine by passes; `tessera demo` draws the classic images and their
-    # supersampling images with the classic scheme, at each scene's classic threshold and the example's seed
+    # the examples (the browser's) refine by passes, but translucency, which is denoised from a few uniform samples
+    # (what reaches its FLIP target soonest, bench/HISTORY.md); `tessera demo` draws the classic images and their
+    # supersampling images with the classic scheme, raw, at each scene's classic threshold and the example's seed
     for name in DEMO_SCENES:
         doc = load_scene_document(str(SCENES_DIR / f"{name}.json"))
-        assert parse_scene(doc).sampling.mode == "progressive"
-        s = parse_scene(demo_document(name, doc)).sampling
-        assert (s.mode, s.max_depth, s.seed) == ("adaptive", 2, doc["sampling"]["seed"])
+        own = parse_scene(doc)
+        if name == "translucency":
+            assert (own.sampling.mode, own.sampling.spp, own.image.denoise) == ("uniform", 2, True)
+        else:
+            assert own.sampling.mode == "progressive" and not own.image.denoise
+        demo = parse_scene(demo_document(name, doc))
+        s = demo.sampling
+        assert (s.mode, s.max_depth, s.seed) == ("adaptive", 2, doc["sampling"]["seed"]) and not demo.image.denoise
         assert s.threshold == tuple(doc["sampling"]["threshold"])
     assert parse_scene({}).sampling.mode == "progressive"  # a new scene's default
 
