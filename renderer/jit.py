@@ -216,15 +216,28 @@ def _guard_expr(spec: Any, var: str, env: dict[str, Any], counter: list[int]) ->
         return f"type({var}) is _np.{spec}"
     kind = spec[0]
     if kind == "array":
+        # A kernel over a scene's tables checks dozens of arrays a call, and a wavefront makes a dozen calls: the
+        # checks are written to cost little.  The dtype is compared by identity first (numpy's dtypes of the
+        # builtin types are singletons; `.str` builds a string each time), and `flags`, a new object at every
+        # access, is read once: `carray` is aligned, writeable and C-contiguous in one test.
         _, dtype, ndim, layout, readonly = spec
-        parts = [f"type({var}) is _np.ndarray", f"{var}.dtype.str == {dtype!r}", f"{var}.ndim == {ndim}",
-                 f"{var}.flags.aligned"]
-        if layout == "C":
-            parts.append(f"{var}.flags.c_contiguous")
-        elif layout == "F":
-            parts.append(f"{var}.flags.f_contiguous")
-        if not readonly:
-            parts.append(f"{var}.flags.writeable")
+        counter[0] += 1
+        d = f"_d{counter[0]}"
+        env[d] = _np_dtype(dtype)
+        parts = [f"type({var}) is _np.ndarray", f"({var}.dtype is {d} or {var}.dtype.str == {dtype!r})",
+                 f"{var}.ndim == {ndim}"]
+        if layout == "C" and not readonly:
+            parts.append(f"{var}.flags.carray")
+        else:
+            f = f"_f{counter[0]}"
+            flags = [f"({f} := {var}.flags).aligned"]
+            if layout == "C":
+                flags.append(f"{f}.c_contiguous")
+            elif layout == "F":
+                flags.append(f"{f}.f_contiguous")
+            if not readonly:
+                flags.append(f"{f}.writeable")
+            parts.extend(flags)
         return "(" + " and ".join(parts) + ")"
     if kind in ("tuple", "namedtuple"):
         fields = spec[1] if kind == "tuple" else spec[2]
@@ -238,6 +251,13 @@ def _guard_expr(spec: Any, var: str, env: dict[str, Any], counter: list[int]) ->
         inner = [_guard_expr(f, f"{t}[{i}]", env, counter) for i, f in enumerate(fields)]
         return f"({head} and (lambda {t}: {' and '.join(inner) or 'True'})({var}))"
     raise ValueError(f"unknown type in the signatures file: {spec!r}")
+
+
+def _np_dtype(spec: str):
+    # the numpy dtype of a signatures-file dtype string ("<f8")
+    import numpy as np
+
+    return np.dtype(spec)
 
 
 def make_guard(args: list[Any]) -> Callable[[tuple], bool]:

@@ -211,6 +211,9 @@ def test_guard_accepts_exact_arguments(guard):
     (0, np.zeros((3, 4))[:, ::2]),               # not C-contiguous
     (0, np.zeros((2, 3)).T.copy(order="F")),     # Fortran order
     (1, np.arange(3, dtype=np.int32)),
+    (0, np.zeros((2, 3), ">f8")),                # the dtype's byte order (equal kind and size, another dtype)
+    (0, np.frombuffer(bytearray(49), np.float64, 6, 1).reshape(2, 3)),  # not aligned
+    (1, np.zeros(3, ">i8")),
     (2, 5.0), (2, True), (2, np.int32(5)),       # int64 scalar
     (3, 1), (3, np.float32(0.5)),                # float64 scalar
     (4, 1),                                      # bool
