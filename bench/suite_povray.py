@@ -216,7 +216,7 @@ def run(args) -> str | None:
           f"**POV-Ray {p_start:.2f} s** (1x1). Every rung of either ladder is timed the same way: best of 2 "
           f"when its first run took under {SECOND_RUN_UNDER:.0f} s, else the one run.",
           "", "Ratio **Tessera time / POV-Ray time at equal FLIP** (log-log interpolation on each "
-          "renderer's Pareto front; target ≤ 0.5):", "",
+          "renderer's Pareto front; the geometric mean's target is ≤ 0.4 of POV-Ray's wall time):", "",
           "The start-up-subtracted ratio is left blank where either renderer's time at that FLIP is less than "
           "1.5x its own start-up (the difference is then within the timing noise).", "",
           C.table(["scene", "FLIP", "Tessera wall (s)", "POV wall (s)", "ratio (wall)", "Tessera − start-up (s)",
