@@ -208,14 +208,17 @@ def test_the_demo_renders_the_classic_images_raw_whatever_the_example_asks():
 
 
 def _mirror_film(mirror: dict, **kw):
+    return render(parse_scene(_mirror_doc(mirror, **kw)), aovs=True)
+
+
+def _mirror_doc(mirror: dict, **kw):
     # the camera looks at a plane that is all it sees; behind the camera a red wall, which the plane shows
-    doc = scene_doc(image={"width": 16, "height": 12}, camera={"position": [0, 0, 5], "look_at": [0, 0, 0], "fov": 30},
-                    materials={"mirror": mirror, "red": {"diffuse": [0.8, 0.1, 0.1]}},
-                    lights=[{"type": "point", "position": [0, 0, 8]}],
-                    objects=[{"type": "plane", "point": [0, 0, 0], "normal": [0, 0, 1], "material": "mirror"},
-                             {"type": "plane", "point": [0, 0, 10], "normal": [0, 0, -1], "material": "red"}],
-                    sampling={"mode": "uniform", "spp": 2, "seed": 1}, **kw)
-    return render(parse_scene(doc), aovs=True)
+    return scene_doc(image={"width": 16, "height": 12}, camera={"position": [0, 0, 5], "look_at": [0, 0, 0], "fov": 30},
+                     materials={"mirror": mirror, "red": {"diffuse": [0.8, 0.1, 0.1]}},
+                     lights=[{"type": "point", "position": [0, 0, 8]}],
+                     objects=[{"type": "plane", "point": [0, 0, 0], "normal": [0, 0, 1], "material": "mirror"},
+                              {"type": "plane", "point": [0, 0, 10], "normal": [0, 0, -1], "material": "red"}],
+                     **{"sampling": {"mode": "uniform", "spp": 2, "seed": 1}, **kw})
 
 
 def test_the_albedo_feature_of_a_mirror_is_the_albedo_of_what_it_shows():
@@ -231,6 +234,18 @@ def test_the_albedo_feature_of_a_mirror_is_the_albedo_of_what_it_shows():
     a = _mirror_film({"diffuse": 0.2, "reflect": 0.5, "glossy": {"exponent": 50, "samples": 2}}).aovs
     np.testing.assert_allclose(a["albedo"], 0.7, atol=1e-12)
     np.testing.assert_allclose(a["N"], np.broadcast_to([0, 0, 1], a["N"].shape), atol=1e-12)
+
+
+def test_a_translucent_lobe_keeps_its_own_albedo_and_normal_so_no_lobe_noise_reaches_the_guides():
+    # the plane transmits through a lobe towards what is behind it (the background) and reflects the red wall
+    # ideally: the lobe's weight stays with the hit's albedo, the ideal reflection passes on, whatever the samples
+    mat = {"diffuse": 0.1, "transmit": 0.6, "reflect": 0.2, "ior": 1.3, "translucent": {"exponent": 50, "samples": 3}}
+    for seed in (1, 2):
+        a = _mirror_film(mat, background=[0.2, 0.4, 0.6], sampling={"mode": "uniform", "spp": 2, "seed": seed}).aovs
+        np.testing.assert_allclose(a["albedo"], np.broadcast_to(0.7 + 0.2 * np.array([0.8, 0.1, 0.1]),
+                                                                a["albedo"].shape), atol=1e-12)
+        own = 0.7 / (0.7 + 0.2)  # the plane's normal share: its own albedo's part of the tree's
+        np.testing.assert_allclose(a["N"], np.broadcast_to([0, 0, own - (1 - own)], a["N"].shape), atol=1e-12)
 
 
 def test_the_albedo_feature_of_glass_blends_what_it_transmits_and_reflects():
