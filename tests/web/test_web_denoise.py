@@ -91,3 +91,31 @@ def test_editor_denoise_box_submits_a_denoised_job(page, server):
     assert pg.get_attribute("#dl-exr-aovs", "href").endswith("/image.exr?aovs=1")
     assert pg.query_selector("#render-toggle").is_hidden()
     clean(page)
+
+
+def test_the_denoise_box_follows_a_scene_that_asks_to_be_denoised(page, server):
+    # a scene's image.denoise ticks the box (the translucency example's), a scene without it unticks it, and the
+    # box unticked on a scene that asks submits "denoise": false: the raw render
+    asking = {**NOISY, "image": {**NOISY["image"], "denoise": True}}
+    checked = "() => document.querySelector('#job-denoise').checked"
+    pg = page.goto("/")
+    pg.wait_for_selector("#validation[data-state=ok]")
+    set_editor(pg, NOISY)
+    pg.wait_for_selector("#validation[data-state=ok]")
+    assert not pg.is_checked("#job-denoise")
+    set_editor(pg, asking)
+    pg.wait_for_function(checked)
+    assert pg.is_checked("#job-aovs") and pg.is_disabled("#job-aovs")
+    set_editor(pg, NOISY)
+    pg.wait_for_function(f"() => !({checked})()")
+    assert not pg.is_checked("#job-aovs")
+    set_editor(pg, asking)
+    pg.wait_for_function(checked)
+    pg.uncheck("#job-denoise")
+    pg.click("#submit")
+    pg.wait_for_function("() => location.pathname.startsWith('/jobs/')")
+    job = httpx.get(f"{server.url}/v1/jobs/{pg.url.rstrip('/').rsplit('/', 1)[1]}").json()
+    assert job["denoise"] is False
+    wait_status(pg, "done")
+    assert pg.query_selector("#render-toggle").is_hidden()
+    clean(page)

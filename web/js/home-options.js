@@ -1,13 +1,16 @@
 // Home page, the job's options beside its scene: name, priority, tile size, time limit (home-sampling.js),
 // AOVs and Denoise (denoising is guided by the AOVs, so Denoise checks and holds the AOVs box; unticking
-// Denoise gives the AOVs box back as the person left it).
+// Denoise gives the AOVs box back as the person left it). A scene may ask to be denoised itself
+// (`image.denoise`): the box follows the scene whenever that setting changes, and a box unticked on such a
+// scene submits `"denoise": false`, the raw render.
 
 import { el } from "./format.js";
 import { timeLimitField } from "./home-sampling.js";
 
 /**
- * The options row. Returns { el, timeLimit, request(scene), copyOf(job) }: request() is the POST /v1/jobs body
- * for `scene` with the options set; copyOf() fills the fields from a job (an edited copy of it).
+ * The options row. Returns { el, timeLimit, request(scene), copyOf(job), sceneChanged(scene) }: request() is the
+ * POST /v1/jobs body for `scene` with the options set; copyOf() fills the fields from a job (an edited copy of
+ * it); sceneChanged() is told of each scene the editor parses (the Denoise box follows its `image.denoise`).
  */
 export function optionsView() {
   const name = el("input", { id: "job-name", type: "text", placeholder: "optional", maxlength: "128", autocomplete: "off" });
@@ -19,7 +22,11 @@ export function optionsView() {
   let aovsChosen = false; // the AOVs box as the person set it, whatever Denoise did to it since
   aovs.addEventListener("change", () => { aovsChosen = aovs.checked; });
   const holdAovs = () => { aovs.disabled = denoise.checked; };
-  denoise.addEventListener("change", () => { aovs.checked = denoise.checked || aovsChosen; holdAovs(); });
+  const setDenoise = (on) => { denoise.checked = on; aovs.checked = on || aovsChosen; holdAovs(); };
+  denoise.addEventListener("change", () => setDenoise(denoise.checked));
+  // the last parsed scene's image.denoise: null before the first (whose asking ticks the box), undefined after a
+  // job's options were copied (the next scene's setting is taken as it stands: the job's own choice stays)
+  let sceneAsks = null;
 
   const field = (label, input, cls = "field") => el("label", { class: cls }, el("span", { text: label }), input);
   const row = el("div", { class: "options" },
@@ -37,8 +44,20 @@ export function optionsView() {
     const limit = timeLimit.value();
     if (limit !== null) body.time_limit = limit;
     if (denoise.checked) body.denoise = true;
-    else if (aovs.checked) body.aovs = true;
+    else {
+      if (scene?.image?.denoise === true) body.denoise = false; // the scene asks, the person said no
+      if (aovs.checked) body.aovs = true;
+    }
     return body;
+  }
+
+  function sceneChanged(scene) {
+    const asks = scene?.image?.denoise === true;
+    if (asks !== sceneAsks) {
+      // a new setting in the scene moves the box; edits that leave it as it was leave the person's choice
+      if (sceneAsks !== undefined && (sceneAsks !== null || asks)) setDenoise(asks);
+      sceneAsks = asks;
+    }
   }
 
   function copyOf(job) {
@@ -48,8 +67,9 @@ export function optionsView() {
     aovs.checked = aovsChosen = Boolean(job.aovs);
     denoise.checked = Boolean(job.denoise);
     holdAovs();
+    sceneAsks = undefined; // the job's own choice stands until the copy's scene changes its setting
     timeLimit.input.value = job.meta?.time_limit ? String(job.meta.time_limit) : "";
   }
 
-  return { el: row, timeLimit, request, copyOf };
+  return { el: row, timeLimit, request, copyOf, sceneChanged };
 }

@@ -24,7 +24,10 @@ function editorForm(state) {
   const editor = editorView();
   const options = optionsView();
   const token = tokenBox();
-  const validation = validationView(editor, state, (scene) => options.timeLimit.update(state.schema, scene));
+  const validation = validationView(editor, state, (scene) => {
+    options.timeLimit.update(state.schema, scene);
+    options.sceneChanged(scene);
+  });
   const picker = examplesPicker((ex) => { editor.setScene(ex.scene); validation.run(); });
   const assets = assetsView(editor, token, (path) => {
     validation.run();
