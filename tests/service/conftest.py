@@ -25,8 +25,11 @@ def server_factory(tmp_path):
         return s.start() if start else s
 
     yield make
+    # what a test left running is killed, not stopped: a graceful stop is half a second a server that no test
+    # asserts on here (the tests of SIGTERM call stop() and check what it did)
     for s in servers:
-        s.stop()
+        if s.proc is not None:
+            s.kill_all()
 
 
 @pytest.fixture(scope="session")

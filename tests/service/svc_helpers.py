@@ -81,7 +81,7 @@ class ServerProc:
                     break
             except httpx.HTTPError:
                 pass
-            time.sleep(0.1)
+            time.sleep(0.02)  # (a refused connection costs nothing: ask often, to start the test when it listens)
         else:
             raise RuntimeError("server did not come up")
         if self.workers:

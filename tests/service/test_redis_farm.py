@@ -69,16 +69,14 @@ class Farm:
         return RedisQueue(self.url)
 
     def stop(self) -> None:
+        # killed, not stopped: the end of a test, where nothing is asserted on a graceful stop (half a second each)
         for p in self.workers:
             if p.poll() is None:
-                p.terminate()
-        for p in self.workers:
-            try:
-                p.wait(15)
-            except subprocess.TimeoutExpired:
                 p.kill()
-        if self.api is not None:
-            self.api.stop()
+        for p in self.workers:
+            p.wait(15)
+        if self.api is not None and self.api.proc is not None:
+            self.api.kill_all()
 
 
 @pytest.fixture
