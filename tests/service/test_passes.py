@@ -231,7 +231,8 @@ def test_a_worker_killed_mid_pass_and_a_server_stopped_mid_pass_end_with_the_one
         jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16}).json()["id"]
     _wait_pass(srv, jid, 1)
     srv.stop()  # SIGTERM: the worker gives its batch back uncounted
-    srv = server_factory(workers=1, env=env, data_dir=data)
+    # the restarted server needs no slow tiles (they were there to stop it mid-pass)
+    srv = server_factory(workers=1, env={**env, "TESSERA_TEST_TILE_DELAY": "0"}, data_dir=data)
     assert srv.wait_job(jid)["status"] == "done"
     _assert_one_shot_exr(srv, jid, ref)
 
