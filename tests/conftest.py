@@ -26,9 +26,12 @@ def _fresh_compile_cache():
 
 
 # Tests that spend a long time computing what their assertion compares against, on one core, in a process of
-# their own: each runs last, and its module's start_<name>() starts that process when collection ends, so it
-# runs beside the rest of the suite (which mostly waits on servers and workers) instead of after it.
+# their own: each runs last, and its module's start_<name>() starts that process when the service tests begin
+# (they mostly wait on servers and workers; the renderer's tests before them keep both cores busy), so it runs
+# beside them instead of after everything.  Without service tests selected, the test computes it itself.
 BACKGROUND = {"test_compiled_kernels_render_every_probe_as_the_jit_does_without_numba": "jit_probes"}
+BACKGROUND_BESIDE = "tests/service/"
+_pending: list = []
 _started: list = []
 
 
@@ -38,12 +41,16 @@ def pytest_collection_modifyitems(config, items):
     if not late:
         return
     items[:] = [item for item in items if item.name not in BACKGROUND] + late
-    if config.option.collectonly:
-        return
-    for item in late:
-        name = BACKGROUND[item.name]
-        getattr(item.module, f"start_{name}")()
-        _started.append((item.module, name))
+    if not config.option.collectonly:
+        _pending.extend((item.module, BACKGROUND[item.name]) for item in late)
+
+
+def pytest_runtest_setup(item):
+    if _pending and item.nodeid.startswith(BACKGROUND_BESIDE):
+        for module, name in _pending:
+            getattr(module, f"start_{name}")()
+            _started.append((module, name))
+        _pending.clear()
 
 
 def pytest_sessionfinish(session):

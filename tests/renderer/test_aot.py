@@ -98,7 +98,7 @@ def _cached_jit_probes(path: Path | None) -> dict | None:
     return None
 
 
-# The JIT run started early (tests/conftest.py: start_jit_probes), while the rest of the suite runs
+# The JIT run started early (tests/conftest.py: start_jit_probes), while other tests run
 _EARLY: dict[str, subprocess.Popen] = {}
 
 
