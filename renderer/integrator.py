@@ -270,24 +270,54 @@ def _add_features(cs: CompiledScene, aov: dict, rays: RayQueue, hits: np.ndarray
     child passes on of its parent's normal share, `_child_features`).
     """
     mt = cs.materials
-    glossy = (mt.glossy_exp[sf.mat] >= 0.0)[:, None]
-    translucent = (mt.translucent_exp[sf.mat] >= 0.0)[:, None]
-    local = sh.kd + sh.kr * glossy + sh.kt * translucent  # a lobe's weight stays with the hit's own albedo
-    ideal = sh.kr * ~glossy + sh.kt * ~translucent  # ideal mirror / glass weights pass on to the children
-    lm = _mean3(local)
-    total = lm + _mean3(ideal)
-    safe = np.where(total > 0.0, total, 1.0)
-    own = np.where(total > 0.0, lm / safe, 1.0)  # a hit with nothing to pass on keeps the whole normal share
-    out = rays.out[hits]
-    scatter_add(aov["albedo"], out, np.ascontiguousarray(rays.fa[hits] * local))
-    scatter_add(aov["N"], out, np.ascontiguousarray((rays.fn[hits] * own)[:, None] * sf.ns))
-    return np.where(total > 0.0, 1.0 / safe, 0.0)
+    share = np.empty(len(hits))
+    add_features(np.ascontiguousarray(mt.glossy_exp, np.float64), np.ascontiguousarray(mt.translucent_exp, np.float64),
+                 np.ascontiguousarray(sf.mat, np.int64), Shading(*(np.ascontiguousarray(a, np.float64) for a in sh)),
+                 rays.out, hits, rays.fa, rays.fn, np.ascontiguousarray(sf.ns, np.float64), aov["albedo"], aov["N"],
+                 share)
+    return share
 
 
-def _mean3(x: np.ndarray) -> np.ndarray:
-    # the mean of each row of x (m, 3): the same sums in the same order as x.mean(axis=1), without numpy's reduction
-    # machinery, which costs ten times as much over three columns (the feature path calls it on every wavefront)
-    return (x[:, 0] + x[:, 1] + x[:, 2]) / 3.0
+@njit(cache=True, nogil=True)
+def add_features(glossy_exp, translucent_exp, mat, sh, out, hits, fa, fn, ns, albedo, normal, share):
+    """Add hits' albedo and normal features to their camera samples' sums; fill share (m,) (see `_add_features`).
+
+    glossy_exp, translucent_exp : (materials,) float64, >= 0 where the material has that lobe; mat : (m,) int64 and
+    sh : Shading the hits' materials and coefficients after textures (kd, kr, kt read); out : (n,) int64 and fa (n, 3),
+    fn (n,) float64 the rays' camera samples and feature shares; hits : (m,) int64 rows of the rays; ns : (m, 3)
+    the shading normals; albedo, normal : (samples, 3) float64 the sums, added to in hit order.
+
+    A lobe's weight stays with the hit's own albedo (``local = kd + kr [glossy] + kt [translucent]``); ideal mirror
+    and glass weights pass on to the children (``ideal``); a hit keeps the share ``mean(local) / mean(local +
+    ideal)`` of its ray's normal share (all of it when it has nothing to pass on), and passes on ``1 / mean(local +
+    ideal)`` per unit of an ideal child's weight.  One loop over the hits where the numpy form took a dozen passes
+    over the wavefront; the same operations in the same order, so the same bits.
+    """
+    kd, kr, kt = sh.kd, sh.kr, sh.kt
+    for j in range(hits.shape[0]):
+        m = mat[j]
+        g = 1.0 if glossy_exp[m] >= 0.0 else 0.0
+        t = 1.0 if translucent_exp[m] >= 0.0 else 0.0
+        l0 = kd[j, 0] + kr[j, 0] * g + kt[j, 0] * t
+        l1 = kd[j, 1] + kr[j, 1] * g + kt[j, 1] * t
+        l2 = kd[j, 2] + kr[j, 2] * g + kt[j, 2] * t
+        i0 = kr[j, 0] * (1.0 - g) + kt[j, 0] * (1.0 - t)
+        i1 = kr[j, 1] * (1.0 - g) + kt[j, 1] * (1.0 - t)
+        i2 = kr[j, 2] * (1.0 - g) + kt[j, 2] * (1.0 - t)
+        lm = (l0 + l1 + l2) / 3.0
+        total = lm + (i0 + i1 + i2) / 3.0
+        safe = total if total > 0.0 else 1.0
+        own = lm / safe if total > 0.0 else 1.0
+        h = hits[j]
+        r = out[h]
+        albedo[r, 0] += fa[h, 0] * l0
+        albedo[r, 1] += fa[h, 1] * l1
+        albedo[r, 2] += fa[h, 2] * l2
+        wn = fn[h] * own
+        normal[r, 0] += wn * ns[j, 0]
+        normal[r, 1] += wn * ns[j, 1]
+        normal[r, 2] += wn * ns[j, 2]
+        share[j] = 1.0 / safe if total > 0.0 else 0.0
 
 
 def _child_features(rays: RayQueue, hits: np.ndarray, children: RayQueue, src: np.ndarray, kind: np.ndarray,
@@ -298,12 +328,32 @@ def _child_features(rays: RayQueue, hits: np.ndarray, children: RayQueue, src: n
     if not len(children):
         children.fa, children.fn = np.zeros((0, 3)), np.zeros(0)
         return
-    par = hits[src]
-    pw = rays.w[par]
-    coef = np.where(pw > 0.0, children.w / np.where(pw > 0.0, pw, 1.0), 0.0)
-    ideal = kind <= 1
-    children.fa = np.where(ideal[:, None], rays.fa[par] * coef, 0.0)
-    children.fn = np.where(ideal, rays.fn[par] * _mean3(coef) * share[src], 0.0)
+    children.fa, children.fn = np.empty((len(children), 3)), np.empty(len(children))
+    child_features(hits, np.ascontiguousarray(src, np.int64), np.ascontiguousarray(kind, np.int8), rays.w,
+                   np.ascontiguousarray(children.w, np.float64), rays.fa, rays.fn, share, children.fa, children.fn)
+
+
+@njit(cache=True, nogil=True)
+def child_features(hits, src, kind, w, child_w, fa, fn, share, child_fa, child_fn):
+    """Fill child_fa (k, 3) and child_fn (k,) float64, the feature shares of children whose parents are rays
+    hits[src] (see `_child_features`): an ideal child (kind <= 1) carries fa * coef and fn * mean(coef) * share,
+    coef its throughput child_w over its parent's w (0 where the parent's is 0); a lobe child none.
+    """
+    for k in range(src.shape[0]):
+        p = hits[src[k]]
+        c0 = child_w[k, 0] / w[p, 0] if w[p, 0] > 0.0 else 0.0
+        c1 = child_w[k, 1] / w[p, 1] if w[p, 1] > 0.0 else 0.0
+        c2 = child_w[k, 2] / w[p, 2] if w[p, 2] > 0.0 else 0.0
+        if kind[k] <= 1:
+            child_fa[k, 0] = fa[p, 0] * c0
+            child_fa[k, 1] = fa[p, 1] * c1
+            child_fa[k, 2] = fa[p, 2] * c2
+            child_fn[k] = fn[p] * ((c0 + c1 + c2) / 3.0) * share[src[k]]
+        else:
+            child_fa[k, 0] = 0.0
+            child_fa[k, 1] = 0.0
+            child_fa[k, 2] = 0.0
+            child_fn[k] = 0.0
 
 
 # Live rays one camera sample may have in a wavefront.  Trees of ordinary scenes stay far below it
