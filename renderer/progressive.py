@@ -264,7 +264,7 @@ def contrast_rows(first, slots, threshold, use_sum, hot):
 def first_pass_layout(pix, width, height):
     """Return the pixels a first pass over `pix` traces and how its neighbourhood tests read them.
 
-    pix : (P,) int64 row-major pixel indices of a `width` x `height` image, ascending, distinct.  Returns
+    pix : (P,) int64 row-major pixel indices of a `width` x `height` image, distinct, in any order.  Returns
 
     - ids : (m,) int64 the pixels within two of a pixel of `pix` (every pixel of the 5x5 square about it, inside
       the image), ascending: the pixels traced;
@@ -272,7 +272,7 @@ def first_pass_layout(pix, width, height):
       computed;
     - slots : (R, 9) int64 rows of `ids` holding each ring pixel and its eight neighbours in ``_NEIGHBOURS``
       order, clamped at the image border (a pixel stands in for its missing neighbours);
-    - at : (P,) int64 the row of `ring` of each pixel of `pix`; own : (P,) int64 its row of `ids`;
+    - at : (P,) int64 the row of `ring` of each pixel of `pix` (in its order); own : (P,) int64 its row of `ids`;
     - near : (P, 8) int64 rows of `ring` of each pixel's eight neighbours, clamped as `slots`.
 
     Work and memory in proportion to the pixels (and one byte an image pixel), where masks of the whole image
@@ -531,8 +531,9 @@ def _round_stored(st: PixelState, rows) -> None:
 
 def first_samples(cs: CompiledScene, pix: np.ndarray, should_abort=None,
                   aovs: bool = False) -> tuple[PixelState, Counter]:
-    """Return (state, stats) after the first samples of pixels `pix` ((P,) int64 row-major indices, ascending,
-    distinct): pass 0 of a scheduler's passes, one sample a pixel.
+    """Return (state, stats) after the first samples of pixels `pix` ((P,) int64 row-major indices, distinct; the
+    state's rows in their order, so ascending ones give a state as PixelState describes it): pass 0 of a
+    scheduler's passes, one sample a pixel.
 
     Traces sample 0 of the pixels and of every pixel within two of them (a two-pixel apron: nothing is
     read from outside), estimates the one-sample error of the pixels and their neighbours, and marks in
@@ -766,12 +767,14 @@ def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_
     stats: Counter = Counter()
     fresh = [i for i, st in enumerate(states) if st is None]
     if fresh:
+        # the tiles' pixels end to end, each tile's ascending: its state is then a slice of the batch's (a view)
         pix = [tile_pixels(cs.width, tiles[i]) for i in fresh]
-        union = np.sort(np.concatenate(pix))
-        st, more = first_samples(cs, union, should_abort, aovs)
+        st, more = first_samples(cs, np.concatenate(pix), should_abort, aovs)
         stats.update(more)
+        start = 0
         for i, p in zip(fresh, pix):
-            out[i] = st.take(np.searchsorted(union, p))
+            out[i] = st.take(slice(start, start + len(p)))
+            start += len(p)
     awaiting = [i for i, st in enumerate(states) if st is not None and st.hot is not None]
     later = [i for i, st in enumerate(states) if st is not None and st.hot is None]
     for group, step in ((awaiting, first_topup), (later, refine_round)):
