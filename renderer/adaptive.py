@@ -101,6 +101,17 @@ _SLOT_X = np.array([0, 1, 0, 1], np.int64)  # a group's four cells, in slot orde
 _SLOT_Y = np.array([0, 0, 1, 1], np.int64)
 
 
+@njit(cache=True, inline="always")
+def channel_contrast(vmax, vmin, threshold_c, use_sum, total, hot):
+    """Return (total, hot) after one channel whose values span [vmin, vmax]: the sum measure adds the range to
+    `total`; the mitchell one makes `hot` true where (vmax - vmin) / (vmax + vmin) exceeds `threshold_c`."""
+    if use_sum:
+        return total + (vmax - vmin), hot  # numpy's sum over the 3 channels: left to right from 0
+    denom = vmax + vmin
+    cc = (vmax - vmin) / denom if denom > 1e-12 else 0.0
+    return total, hot or cc > threshold_c
+
+
 @njit(cache=True, nogil=True)
 def contrast_kernel(values, threshold, use_sum, hot):
     """Fill hot (m,) bool: contrast_exceeds(values (m, k, 3), threshold (3,), "sum" if use_sum else "mitchell")."""
@@ -115,13 +126,7 @@ def contrast_kernel(values, threshold, use_sum, hot):
                 v = values[g, j, c]
                 vmax = max(vmax, v)
                 vmin = min(vmin, v)
-            if use_sum:
-                total += vmax - vmin  # numpy's sum over the 3 channels: left to right from 0
-            else:
-                denom = vmax + vmin
-                cc = (vmax - vmin) / denom if denom > 1e-12 else 0.0
-                if cc > threshold[c]:
-                    h = True
+            total, h = channel_contrast(vmax, vmin, threshold[c], use_sum, total, h)
         hot[g] = total > threshold[0] if use_sum else h
 
 

@@ -75,6 +75,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .adaptive import channel_contrast
 from .bluenoise import uses_mask
 from .compile import CompiledScene
 from .errors import RenderAborted
@@ -250,13 +251,7 @@ def contrast_rows(first, slots, threshold, use_sum, hot):
                 v = first[slots[g, j], c]
                 vmax = max(vmax, v)
                 vmin = min(vmin, v)
-            if use_sum:
-                total += vmax - vmin
-            else:
-                denom = vmax + vmin
-                cc = (vmax - vmin) / denom if denom > 1e-12 else 0.0
-                if cc > threshold[c]:
-                    h = True
+            total, h = channel_contrast(vmax, vmin, threshold[c], use_sum, total, h)
         hot[g] = total > threshold[0] if use_sum else h
 
 
