@@ -255,6 +255,14 @@ def contrast_rows(first, slots, threshold, use_sum, hot):
         hot[g] = total > threshold[0] if use_sum else h
 
 
+@njit(cache=True, inline="always")
+def _neighbour(q, k, width, height):
+    # the pixel index of pixel q's neighbour k (``_NEIGHBOURS`` order), clamped at the image border
+    x = min(max(q % width + _NEIGHBOURS[k, 0], 0), width - 1)
+    y = min(max(q // width + _NEIGHBOURS[k, 1], 0), height - 1)
+    return y * width + x
+
+
 @njit(cache=True, nogil=True, nrt=True)
 def first_pass_layout(pix, width, height):
     """Return the pixels a first pass over `pix` traces and how its neighbourhood tests read them.
@@ -312,25 +320,19 @@ def first_pass_layout(pix, width, height):
     slots = np.empty((r, 9), np.int64)
     for j in range(r):
         q = ring[j]
-        x, y = q % width, q // width
         slots[j, 0] = slot[q]
         for k in range(8):
-            xx = min(max(x + _NEIGHBOURS[k, 0], 0), width - 1)
-            yy = min(max(y + _NEIGHBOURS[k, 1], 0), height - 1)
-            slots[j, 1 + k] = slot[yy * width + xx]
+            slots[j, 1 + k] = slot[_neighbour(q, k, width, height)]
     P = pix.shape[0]
     at = np.empty(P, np.int64)
     own = np.empty(P, np.int64)
     near = np.empty((P, 8), np.int64)
     for i in range(P):
         q = pix[i]
-        x, y = q % width, q // width
         at[i] = ring_slot[q]
         own[i] = slot[q]
         for k in range(8):
-            xx = min(max(x + _NEIGHBOURS[k, 0], 0), width - 1)
-            yy = min(max(y + _NEIGHBOURS[k, 1], 0), height - 1)
-            near[i, k] = ring_slot[yy * width + xx]
+            near[i, k] = ring_slot[_neighbour(q, k, width, height)]
     return ids, ring, slots, at, own, near
 
 
