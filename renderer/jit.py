@@ -223,7 +223,7 @@ def _guard_expr(spec: Any, var: str, env: dict[str, Any], counter: list[int]) ->
         _, dtype, ndim, layout, readonly = spec
         counter[0] += 1
         d = f"_d{counter[0]}"
-        env[d] = _np_dtype(dtype)
+        env[d] = env["_np"].dtype(dtype)
         parts = [f"type({var}) is _np.ndarray", f"({var}.dtype is {d} or {var}.dtype.str == {dtype!r})",
                  f"{var}.ndim == {ndim}"]
         if layout == "C" and not readonly:
@@ -251,13 +251,6 @@ def _guard_expr(spec: Any, var: str, env: dict[str, Any], counter: list[int]) ->
         inner = [_guard_expr(f, f"{t}[{i}]", env, counter) for i, f in enumerate(fields)]
         return f"({head} and (lambda {t}: {' and '.join(inner) or 'True'})({var}))"
     raise ValueError(f"unknown type in the signatures file: {spec!r}")
-
-
-def _np_dtype(spec: str):
-    # the numpy dtype of a signatures-file dtype string ("<f8")
-    import numpy as np
-
-    return np.dtype(spec)
 
 
 def make_guard(args: list[Any]) -> Callable[[tuple], bool]:
