@@ -169,7 +169,8 @@ def prepare_job(body: JobCreate, settings: Settings, prefix: str = "scene", asse
     with datacache.checking_dir(settings.data_dir) as checking:  # removed once checked: workers decode their own
         scene, found = validate_scene(body.scene, settings, make_resolver(settings, assets, checking), prefix)
     denoise = scene.image.denoise if body.denoise is None else body.denoise  # the job's option overrides the scene's
-    problems = check_options(denoise, prefix, "denoise" if body.denoise is not None else f"{prefix}.image.denoise")
+    asked = f"{prefix[:-len('scene')]}denoise" if body.denoise is not None else f"{prefix}.image.denoise"
+    problems = check_options(denoise, asked)
     if problems:
         raise SceneError(problems)
     if assets is not None:
@@ -231,17 +232,15 @@ def denoise_available() -> bool:
     return available()
 
 
-def check_options(denoise: bool, prefix: str = "scene", field: str = "denoise") -> list[str]:
+def check_options(denoise: bool, field: str = "denoise") -> list[str]:
     """Return the problems of a job's output options ('path: message' strings): `denoise` needs Open Image Denoise
     in this process.  (`aovs` needs nothing: every sampling mode records AOVs, renderer.render.render_tiles.)
 
-    `prefix` is the scene's JSON path (``scene`` or ``jobs[i].scene``); the job's options sit beside it.  `field` is
-    what asked for denoising: the job's ``denoise`` option, or the scene's own (``<prefix>.image.denoise``, a path
-    already complete)."""
-    where = prefix[:-len("scene")] if field == "denoise" else ""
+    `field` is the JSON path of what asked for denoising: the job's ``denoise`` option (``denoise``, or
+    ``jobs[i].denoise`` in a batch) or the scene's own (``scene.image.denoise``)."""
     problems = []
     if denoise and not denoise_available():
-        problems.append(f"{where}{field}: Open Image Denoise is not installed on this server (pip install pyoidn); "
+        problems.append(f"{field}: Open Image Denoise is not installed on this server (pip install pyoidn); "
                         "submit with denoise false")
     return problems
 
