@@ -166,6 +166,24 @@ PAGE_SIZE = 16384
 # from opening at start-up.
 RESERVE_BYTES = 1024 * 1024
 
+# How long a thread waits for the other writers of its process (_tx) before it answers "busy": far longer than
+# SQLite's busy timeout, since the wait is a queue of short transactions that is served in turn.
+WRITER_WAIT_S = 30.0
+_writer_locks: dict[tuple[int, str], threading.Lock] = {}
+_writer_locks_guard = threading.Lock()
+
+
+def _writer_lock(real_path: str) -> threading.Lock:
+    # one lock per store file and process (keyed by pid: a forked child must not inherit a lock held by a
+    # thread that does not exist in it)
+    key = (os.getpid(), real_path)
+    with _writer_locks_guard:
+        lock = _writer_locks.get(key)
+        if lock is None:
+            lock = _writer_locks[key] = threading.Lock()
+        return lock
+
+
 _JOB_COLS = ", ".join(JOB_FIELDS)  # a job row's columns that make its JobRecord (service/queue/base.py)
 
 
@@ -204,6 +222,7 @@ class SQLiteQueue(QueueBackend):
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.max_attempts = max_attempts
         self.busy_timeout_ms = busy_timeout_ms
+        self._real_path = str(self.path.resolve())  # what names the store's writer lock (_writer_lock)
         self._local = threading.local()
         self._full_until = 0.0
         self._check_file()
@@ -283,7 +302,7 @@ class SQLiteQueue(QueueBackend):
             return QueueUnavailable(f"the job store's disk is full ({self.path.parent}): new jobs are refused and "
                                     "running jobs pause until space is freed; finished jobs stay readable", full=True)
         if "locked" in msg or "busy" in msg:
-            return QueueUnavailable(f"the job store is busy ({msg}); retry later")
+            return QueueUnavailable(f"the job store is busy ({msg})")
         return QueueUnavailable(f"the job store {self.path} failed ({msg})")
 
     def check(self) -> str | None:
@@ -360,20 +379,32 @@ class SQLiteQueue(QueueBackend):
         if self._local.sync != sync:
             db.execute(f"PRAGMA synchronous = {sync}")
             self._local.sync = sync
-        db.execute("BEGIN IMMEDIATE")
+        # The threads of one process take turns on a lock of their own before they ask SQLite for its write
+        # lock.  SQLite's busy handler polls with growing sleeps and no order among the waiters, so under a
+        # burst (16 clients posting at once) one thread could lose every poll for the whole busy timeout and
+        # answer 503 while the others kept committing; a blocked lock hands over in turn.  The busy timeout
+        # then only covers waiting for other processes (the workers).
+        writer = _writer_lock(self._real_path)
+        if not writer.acquire(timeout=WRITER_WAIT_S):
+            raise QueueUnavailable(f"the job store is busy: this process's writers queued longer than "
+                                   f"{WRITER_WAIT_S:g} s for it")
         try:
-            yield db
-        except BaseException:
-            if db.in_transaction:  # SQLite may already have rolled back (disk full, I/O error)
-                db.execute("ROLLBACK")
-            raise
-        else:
+            db.execute("BEGIN IMMEDIATE")
             try:
-                db.execute("COMMIT")
-            except sqlite3.DatabaseError:
-                if db.in_transaction:
+                yield db
+            except BaseException:
+                if db.in_transaction:  # SQLite may already have rolled back (disk full, I/O error)
                     db.execute("ROLLBACK")
                 raise
+            else:
+                try:
+                    db.execute("COMMIT")
+                except sqlite3.DatabaseError:
+                    if db.in_transaction:
+                        db.execute("ROLLBACK")
+                    raise
+        finally:
+            writer.release()
 
     def close(self) -> None:
         db = getattr(self._local, "db", None)

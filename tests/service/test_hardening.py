@@ -214,6 +214,31 @@ def test_store_busy_timeout_is_shorter_than_the_lease(tmp_path):
         q.close()
 
 
+def test_a_burst_of_writers_in_one_process_waits_its_turn_instead_of_failing_busy(tmp_path):
+    # 16 threads storing jobs at once in one process (the API under a burst of POSTs).  SQLite's busy handler
+    # serves its waiters in no order, so one thread could wait out the whole busy timeout while the others kept
+    # committing and answer 503 "database is locked"; a busy timeout far below the burst's length shows it.
+    from concurrent.futures import ThreadPoolExecutor
+
+    from service.queue.base import NewJob, QueueUnavailable
+    from service.queue.sqlite import SQLiteQueue
+
+    q = SQLiteQueue(tmp_path / "q.db", busy_timeout_ms=20)
+    tiles = [{"index": i, "x0": 0, "y0": 0, "x1": 8, "y1": 8} for i in range(64)]
+
+    def store(i):
+        try:
+            q.create_job(f"j{i}", NewJob(scene_json="{}" * 500, name=None, priority=i % 4, width=64, height=64,
+                                         tile_size=8, tiles=tiles))
+        except QueueUnavailable as exc:
+            return str(exc)
+
+    with ThreadPoolExecutor(16) as pool:
+        failed = [e for e in pool.map(store, range(400)) if e]
+    assert failed == []
+    assert q.list_jobs(limit=1)[1] == 400
+
+
 def test_healthz_reports_workers_that_keep_dying(server_factory):
     srv = server_factory(workers=1, env={"TESSERA_RENDERER": "fake", "TESSERA_TEST_CRASH_ON_SCENE_NAME": "boom",
                                          "TESSERA_MAX_ATTEMPTS": "1000"})
