@@ -20,8 +20,8 @@ The bound is optimistic on every count: real samples cost more in the noisy pixe
 and soft-shadowed pixels trace deeper trees), an estimate from a few samples misplaces samples,
 counts need not be whole or powers of two here, and uniform Sobol sampling converges faster than
 ``1 / n`` in MSE where the integrand is smooth, which it does not credit.  So where the oracle
-cannot reach a third of uniform 16's time, no allocation rule can; only a better estimator per
-sample or denoising can.  ``a = 2`` is the equal-error rule (every pixel's σ / √n below one
+cannot reach half of uniform 16's time (the `sampling` suite's target (a)), no allocation rule
+can; only a better estimator per sample or denoising can.  ``a = 2`` is the equal-error rule (every pixel's σ / √n below one
 target), the renderer's ``target_error`` rule: the table gives its oracle ratio too.
 """
 
@@ -34,6 +34,7 @@ from bench import common as C
 SCENES = ["classic", "demo", "dist1", "translucency", "object", "volume"]
 N_SIGMA = 32  # samples per pixel the noise map is estimated from
 UNIFORM_SPP = 16  # the allocation must match this uniform rate's expected error
+TARGET_A = 1 / 2  # the sampling suite's target (a): uniform 16's FLIP in at most this share of its time
 EXPONENTS = np.round(np.linspace(0.0, 2.0, 41), 2)  # the allocation exponents a the oracle chooses from
 
 
@@ -103,7 +104,7 @@ def plot(path, names: list[str], bars: dict[str, list[float]]) -> None:
     w = 0.8 / len(bars)
     for k, (label, ys) in enumerate(bars.items()):
         ax.bar(x + (k - (len(bars) - 1) / 2) * w, ys, w, label=label)
-    ax.axhline(1 / 3, color="k", ls="--", lw=1, label="target 1/3")
+    ax.axhline(TARGET_A, color="k", ls="--", lw=1, label="target (a): 1/2")
     ax.axhline(1.0, color="grey", lw=0.8)
     ax.set_xticks(x, names, fontsize=8)
     ax.set_ylabel(f"samples for uniform {UNIFORM_SPP}'s error\n÷ uniform's (oracle)", fontsize=8)
@@ -140,7 +141,7 @@ def run(args) -> str:
     plot(path, names, bars)
     if not args.quick:  # the committed figure is the full run's
         C.publish_figure(path, "allocation.png")
-    reach = [r[0] for r in rows if r[3] <= 1 / 3]
+    reach = [r[0] for r in rows if r[3] <= TARGET_A]
     md = [f"### Oracle allocation bound ({width}x{height}, σ from {N_SIGMA} spp, uniform {UNIFORM_SPP} spp's error)", "",
           "Mean samples per pixel the best allocation `n ∝ σ^a` needs to match uniform "
           f"{UNIFORM_SPP} spp's expected error, divided by {UNIFORM_SPP}: an oracle that knows each pixel's noise "
@@ -149,10 +150,10 @@ def run(args) -> str:
           "The equal-error rule (`a = 2`) is the renderer's `target_error` rule.", "",
           C.table(["scene", "pixels with σ < 1/255", "median σ", "MSE: oracle", "its a", "MSE: equal-error rule",
                    "q=0.7: oracle", "its a", "q=0.7: equal-error rule"], rows), "",
-          f"The oracle reaches a third of uniform {UNIFORM_SPP}'s samples in MSE on "
+          f"The oracle reaches half of uniform {UNIFORM_SPP}'s samples in MSE on "
           f"{', '.join(reach) if reach else 'no scene'}; under the FLIP-like weighting on "
-          f"{', '.join(r[0] for r in rows if r[6] <= 1 / 3) or 'no scene'}. Where it does not, no rule that only "
-          "moves samples between pixels can meet the `sampling` suite's target (a) (a third of uniform 16's time to "
+          f"{', '.join(r[0] for r in rows if r[6] <= TARGET_A) or 'no scene'}. Where it does not, no rule that only "
+          "moves samples between pixels can meet the `sampling` suite's target (a) (half of uniform 16's time to "
           "its FLIP); and the equal-error rule spends more samples than uniform under the FLIP-like weighting "
           f"wherever its column exceeds 1 ({sum(r[8] > 1 for r in rows)} of {len(rows)} scenes).", "",
           "![allocation bound](out/allocation.png)"]
