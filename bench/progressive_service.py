@@ -93,8 +93,10 @@ def time_limit(svc: Service, limit: float) -> list[list]:
 def continue_cost(svc: Service, name: str, size: tuple[int, int], loose: float, tight: float, repeat: int) -> list[list]:
     """Rows: a job of `size` (width, height) continued from `loose` to `tight` against new jobs at each, `repeat`
     rounds alternating the three: the medians of the seconds POST -> done and of the CPU seconds of the service's
-    processes for each, the continue over the difference of the medians, and the CPU the continue spends beyond
-    that difference (its fixed cost: a pass of every tile it refines, the job leased and finished again)."""
+    processes for each, the continue over the difference of the medians, the same ratio's spread over the rounds
+    (each round's continue over its own difference: the difference of two one-shot jobs is a fraction of a second
+    at 512x512, whose noise a single round's ratio carries whole), and the CPU the continue spends beyond that
+    difference (its fixed cost: a pass of every tile it refines, the job leased and finished again)."""
     def timed(post):
         c0, t0 = svc.cpu_reading(), time.time()
         jid = post()
@@ -119,8 +121,11 @@ def continue_cost(svc: Service, name: str, size: tuple[int, int], loose: float, 
         same &= (hashlib.sha256(svc.http.get(f"/v1/jobs/{a}/image.exr").content).digest()
                  == hashlib.sha256(svc.http.get(f"/v1/jobs/{b}/image.exr").content).digest())
     wl, wt, wc, cl, ct, cc = (_med([r[i] for r in runs]) for i in range(6))
+    per_round = sorted(r[5] / (r[4] - r[3]) for r in runs if r[4] > r[3])
+    spread = f"{per_round[0]:.2f}-{per_round[-1]:.2f}" if per_round else "-"
     return [[f"{name} {size[0]}x{size[1]}: {loose} -> {tight}", wl, wt, wc, wc / (wt - wl) if wt > wl else float("nan"),
-             cl, ct, cc, cc / (ct - cl) if ct > cl else float("nan"), (cc - (ct - cl)) * 1000, "yes" if same else "NO"]]
+             cl, ct, cc, cc / (ct - cl) if ct > cl else float("nan"), spread, (cc - (ct - cl)) * 1000,
+             "yes" if same else "NO"]]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -129,7 +134,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     args = ap.parse_args(argv)
     size, repeat, limit = (256, 1, 4.0) if args.quick else (512, 3, 10.0)
-    rounds = 1 if args.quick else 5  # the difference of two one-shot jobs is a fraction of a second: more rounds
+    # the difference of two one-shot jobs is a fraction of a second at 512x512 and 1024x1024: nine rounds; the
+    # translucency row's difference is tens of seconds (its noise a small share) and a round takes a minute: three
+    rounds, slow_rounds = (1, 1) if args.quick else (9, 3)
     svc = Service(args.workers)
     try:
         frame = whole_frame(svc, ("classic", "demo"), size, repeat)
@@ -137,7 +144,8 @@ def main(argv: list[str] | None = None) -> int:
         jobs = [("demo", (size, size)), ("classic", (size, size))]
         if not args.quick:  # four times the pixels, and translucency at its own size: where samples outweigh passes
             jobs += [("demo", (2 * size, 2 * size)), ("classic", (2 * size, 2 * size)), ("translucency", (640, 480))]
-        cont = [row for name, wh in jobs for row in continue_cost(svc, name, wh, 0.02, 0.005, rounds)]
+        cont = [row for name, wh in jobs
+                for row in continue_cost(svc, name, wh, 0.02, 0.005, slow_rounds if name == "translucency" else rounds)]
     finally:
         svc.stop()
     print(f"\n### Progressive jobs by passes ({args.workers} workers, SQLite, {os.cpu_count()} cores)\n")
@@ -147,12 +155,13 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(_table(["continue", "new job at the loose target s", "new job at the tight target s", "continue s",
                   "continue / difference", "CPU: loose s", "CPU: tight s", "CPU: continue s", "CPU: continue / difference",
-                  "CPU: continue - difference ms", "same image"], cont))
+                  "CPU: per round, lowest-highest", "CPU: continue - difference ms", "same image"], cont))
     print("\nCPU: the seconds of every thread of the service's processes (server, API, workers), counted by the"
           " scheduler to the nanosecond, which other work on the machine inflates less than wall time; medians of"
-          f" {rounds} rounds, each a new loose job, a new tight job and the loose one continued, and the ratios of"
-          " those medians. continue - difference: what a continue costs beyond its samples, a pass of every tile it"
-          " refines and the job leased and finished again")
+          f" {rounds} rounds ({slow_rounds} for translucency), each a new loose job, a new tight job and the loose one"
+          " continued, and the ratios of those medians; per round: the lowest and highest of the rounds' own ratios."
+          " continue - difference: what a continue costs beyond its samples, a pass of every tile it refines and the"
+          " job leased and finished again")
     return 0
 
 
