@@ -169,18 +169,19 @@ RESERVE_BYTES = 1024 * 1024
 # How long a thread waits for the other writers of its process (_tx) before it answers "busy": far longer than
 # SQLite's busy timeout, since the wait is a queue of short transactions that is served in turn.
 WRITER_WAIT_S = 30.0
-_writer_locks: dict[tuple[int, str], threading.Lock] = {}
+_writer_locks: dict[tuple[int, str], threading.RLock] = {}
 _writer_locks_guard = threading.Lock()
 
 
-def _writer_lock(real_path: str) -> threading.Lock:
+def _writer_lock(real_path: str) -> threading.RLock:
     # one lock per store file and process (keyed by pid: a forked child must not inherit a lock held by a
-    # thread that does not exist in it)
+    # thread that does not exist in it); re-entrant, so that a transaction begun inside another fails in SQLite
+    # ("cannot start a transaction within a transaction") as it did before the lock, instead of waiting on itself
     key = (os.getpid(), real_path)
     with _writer_locks_guard:
         lock = _writer_locks.get(key)
         if lock is None:
-            lock = _writer_locks[key] = threading.Lock()
+            lock = _writer_locks[key] = threading.RLock()
         return lock
 
 
