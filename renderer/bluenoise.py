@@ -116,9 +116,13 @@ def uses_mask(sampling) -> bool:
     return fewest <= BLUE_FILM_MAX_SPP
 
 
+@lru_cache(maxsize=256)
 def seed_offset(seed: int, pair: int = 0) -> tuple[int, int]:
     """Return the (x, y) offset into the mask of decision pair `pair` (renderer.sobol.DimPair) in renders with
-    sampling seed `seed` (a hash of both: seeds and pairs read different parts of the mask)."""
+    sampling seed `seed` (a hash of both: seeds and pairs read different parts of the mask).
+
+    Cached: every wavefront's film samples ask for it, and its hash of two scalars through numpy (its overflow
+    guards) cost a small wavefront more than the film kernel itself."""
     h = int(combine(seed_key(seed), pair))
     return h % SIZE, (h >> 32) % SIZE
 

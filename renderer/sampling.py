@@ -10,6 +10,8 @@ ray tree is reproducible whatever the tile order, tile size or process count.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 _M1 = np.uint64(0xBF58476D1CE4E5B9)
@@ -46,8 +48,9 @@ def combine(key: np.ndarray, value) -> np.ndarray:
         return mix64(np.asarray(key, dtype=np.uint64) ^ mix64(v * _GOLDEN + _GOLDEN))
 
 
+@lru_cache(maxsize=256)
 def seed_key(seed: int) -> np.uint64:
-    """Return the uint64 key a scene seed's pixel keys are hashed from."""
+    """Return the uint64 key a scene seed's pixel keys are hashed from (cached: every wavefront asks for it)."""
     return mix64(np.uint64(seed & 0xFFFFFFFFFFFFFFFF) ^ np.uint64(0x5EED5EED5EED5EED))
 
 
