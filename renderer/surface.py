@@ -78,10 +78,10 @@ def samples_per_pixel(sampling, sidx: np.ndarray) -> np.ndarray:
         for k in range(2, 2 + sampling.max_depth):
             level += i >= (4 ** k - 1) // 3
         return np.ldexp(1.0, 2 * level)  # 4.0 ** level exactly, without a pow per sample
-    n = np.ones(i.shape, np.int64)
-    while (n <= i).any():  # the smallest power of two n > i
-        n = np.where(n <= i, 2 * n, n)
-    return np.minimum(np.maximum(n, sampling.min_spp), sampling.max_spp).astype(np.float64)
+    # the smallest power of two n > i: frexp writes i as m * 2**e with 0.5 <= m < 1 (e = 0 for i = 0), so n = 2**e,
+    # exact in float64 for any index (one pass, where doubling n until it passes i took one per power of two)
+    n = np.ldexp(1.0, np.frexp(i.astype(np.float64))[1])
+    return np.minimum(np.maximum(n, float(sampling.min_spp)), float(sampling.max_spp))
 
 
 def sample_spread(cs: CompiledScene, sidx: np.ndarray | None, n: int) -> np.ndarray:

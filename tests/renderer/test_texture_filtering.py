@@ -125,6 +125,9 @@ def test_progressive_samples_filter_with_their_prefix_density():
     assert n[0] == 1 and n[1] == 2 and (n[2:4] == 4).all() and (n[4:8] == 8).all() and (n[32:] == 32).all()
     n = samples_per_pixel(Sampling(mode="progressive", min_spp=4, max_spp=32), idx)  # every pixel takes 4
     assert (n[:4] == 4).all() and (n[4:8] == 8).all() and (n[32:] == 32).all()
+    big = np.arange(2000)  # every index up to past the largest max_spp: the smallest power of two above, clamped
+    n = samples_per_pixel(Sampling(mode="progressive", min_spp=2, max_spp=1024), big)
+    assert n.dtype == np.float64 and n.tolist() == [float(min(1024, max(2, 1 << i.bit_length()))) for i in range(2000)]
     from renderer.adaptive import cell_id
 
     s = Sampling(mode="adaptive", max_depth=2)
