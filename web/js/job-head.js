@@ -9,10 +9,11 @@ import { errorText } from "./passes.js";
 import { progressBar } from "./progress.js";
 
 /**
- * The head panel for `view` (job.js). Returns { el, update(), message(kind, text), connection(state, info),
- * buttons: { cancel, del, rerun, clone, refine } }.
+ * The head's elements for `job`: returns { root, badge, cancel, del, rerun, refine, clone, retry, bar, pctText,
+ * tilesText, raysText, elapsedText, etaEl, flightText, passText, achievedText, spentText, connText, messageEl,
+ * streamText, streamEl }.
  */
-export function headView(job, view) {
+function headParts(job, view) {
   const badge = el("span", { id: "state", class: "badge", role: "status" });
   const cancel = el("button", { type: "button", id: "cancel", class: "danger" }, "Cancel");
   const del = el("button", { type: "button", id: "delete", class: "ghost", hidden: true }, "Delete");
@@ -48,80 +49,114 @@ export function headView(job, view) {
     el("div", { class: "stats" }, pctText, tilesText, passText, raysText, spentText, elapsedText, etaEl, flightText),
     el("div", { class: "stats", hidden: !view.passes }, achievedText),
     messageEl, streamEl);
+  return { root, badge, cancel, del, rerun, refine, clone, retry, bar, pctText, tilesText, raysText, elapsedText, etaEl,
+    flightText, passText, achievedText, spentText, connText, messageEl, streamText, streamEl };
+}
 
+/** The seconds the job has run (counted on from the server's last figure while it runs); null if not known. */
+function currentElapsed(view) {
+  if (view.elapsed === null || view.elapsed === undefined) return null;
+  if (view.status === "running") return view.elapsed + (performance.now() - view.elapsedAt) / 1000;
+  return view.elapsed;
+}
+
+/** Show the remaining-time estimate in `etaEl`: the server's last one, counted down since (web/js/eta.js). */
+function updateEta(etaEl, view) {
+  const st = view.status;
+  const est = TERMINAL.has(st) ? null : countdown(view.eta);
+  etaEl.dataset.mid = est ? est.mid.toFixed(3) : "";
+  etaEl.dataset.lo = est ? est.lo.toFixed(3) : "";
+  etaEl.dataset.hi = est ? est.hi.toFixed(3) : "";
+  if (st === "done") etaEl.textContent = `finished in ${duration(view.elapsed)}`;
+  else if (TERMINAL.has(st)) etaEl.textContent = "";
+  else etaEl.textContent = etaText(est, duration);
+  etaEl.title = est ? "the server's estimate from the measured cost of the finished work (the range: about 95% "
+  + "confidence)" : "shown once a few batches of tiles are done";
+}
+
+/** Show the progress bar and the statistics (percent, tiles, rays/s, elapsed, ETA, in flight, passes, spent). */
+function updateStats(p, view) {
+  const st = view.status;
+  const total = view.tilesTotal || 0, done = view.tilesDone || 0;
+  const pct = total ? Math.floor((done / total) * 100) : 0;
+  p.bar.set(done, total, st);
+  p.pctText.textContent = `${pct}%`;
+  p.tilesText.textContent = `${done} / ${total} tiles`;
+  // the same counts as numbers, for scripts that wait on a state of the page (the browser tests)
+  p.tilesText.dataset.done = String(done);
+  p.tilesText.dataset.total = String(total);
+  const el_ = currentElapsed(view);
+  p.raysText.textContent = view.rays && el_ ? `${count(view.rays / el_)} rays/s` : "— rays/s";
+  p.raysText.title = `${view.rays.toLocaleString()} rays so far`;
+  p.elapsedText.textContent = st === "done" ? "" : el_ !== null ? `elapsed ${duration(el_)}` : st === "queued" ? "waiting for a worker" : "";
+  updateEta(p.etaEl, view);
+  const inflight = view.passes ? view.leased.size : [...view.leased].filter((i) => !view.received.has(i)).length;
+  p.flightText.textContent = !TERMINAL.has(st) && inflight ? `${inflight} in flight` : "";
+  p.flightText.dataset.count = String(TERMINAL.has(st) ? 0 : inflight);
+  updatePasses(p, view);
+  const px = view.W * view.H;
+  p.spentText.textContent = view.samplesSpent
+    ? `${count(view.samplesSpent)} samples (${(view.samplesSpent / px).toFixed(1)} a pixel) · ${count(view.rays)} rays` : "";
+  p.spentText.dataset.samples = String(view.samplesSpent || 0);
+  p.spentText.dataset.rays = String(view.rays || 0);
+}
+
+// what the page shows of a job by passes, as words and (for scripts and the browser tests) as numbers
+function updatePasses(p, view) {
+  if (!view.passes) return;
+  const t = view.tracker;
+  p.passText.textContent = t.pass < 0 ? "pass —" : t.covered < view.tilesTotal
+    ? `pass ${t.pass} · ${t.covered} / ${view.tilesTotal} tiles shown` : `pass ${t.pass}`;
+  Object.assign(p.passText.dataset, { pass: String(t.pass), covered: String(t.covered), total: String(view.tilesTotal),
+    refinements: String(t.refinements), revision: String(view.streamRevision) });
+  p.achievedText.textContent = errorText(view.errStats, view.target);
+  p.achievedText.hidden = !view.errStats;
+  const e = view.errStats;
+  Object.assign(p.achievedText.dataset, { mean: e ? String(e.mean) : "", p95: e ? String(e.p95) : "",
+    atTarget: e ? String(e.at_target) : "", target: String(view.target) });
+}
+
+/** Show the stream's connection state `s` ("connecting", "live", ...) in `connText`, and how it is carried. */
+function showConnection(connText, s, info = {}) {
+  connText.dataset.state = s;
+  connText.dataset.transport = info.transport || connText.dataset.transport || "";
+  const via = info.transport === "sse" ? " (SSE)" : "";
+  connText.textContent = { connecting: "connecting…", live: `live${via}`, reconnecting: "reconnecting…", closed: "",
+    failed: "stream ended" }[s] ?? s;
+  connText.title = s === "reconnecting" ? `connection lost; retry ${info.attempt}` : info.transport === "sse"
+    ? "WebSockets are blocked on the way to the server: following the job over Server-Sent Events" : "";
+}
+
+/**
+ * The head panel for `view` (job.js). Returns { el, update(), message(kind, text), connection(state, info),
+ * streamError(text), buttons: { cancel, del, rerun, clone, refine, retry } }.
+ */
+export function headView(job, view) {
+  const p = headParts(job, view);
+  const { badge, cancel, del, refine, messageEl, streamEl, streamText } = p;
+
+  /** Show a message of `kind` ("error", "warn") under the head; no text hides it. */
   function message(kind, text) {
     messageEl.hidden = !text;
     messageEl.className = `job-message ${kind}`;
     messageEl.textContent = text || "";
   }
 
-  function currentElapsed() {
-    if (view.elapsed === null || view.elapsed === undefined) return null;
-    if (view.status === "running") return view.elapsed + (performance.now() - view.elapsedAt) / 1000;
-    return view.elapsed;
-  }
-
-  /** The remaining-time estimate now: the server's last one, counted down since (web/js/eta.js). */
-  function eta() {
-    return countdown(view.eta);
-  }
-
+  /** Show everything the head says of `view` as it is now. */
   function update() {
     const st = view.status;
     badge.className = `badge status-${st}`;
     badge.textContent = st;
     badge.dataset.status = st;
     document.body.dataset.jobStatus = st;
-    const total = view.tilesTotal || 0, done = view.tilesDone || 0;
-    const pct = total ? Math.floor((done / total) * 100) : 0;
-    bar.set(done, total, st);
-    pctText.textContent = `${pct}%`;
-    tilesText.textContent = `${done} / ${total} tiles`;
-    // the same counts as numbers, for scripts that wait on a state of the page (the browser tests)
-    tilesText.dataset.done = String(done);
-    tilesText.dataset.total = String(total);
-    const el_ = currentElapsed();
-    raysText.textContent = view.rays && el_ ? `${count(view.rays / el_)} rays/s` : "— rays/s";
-    raysText.title = `${view.rays.toLocaleString()} rays so far`;
-    elapsedText.textContent = st === "done" ? "" : el_ !== null ? `elapsed ${duration(el_)}` : st === "queued" ? "waiting for a worker" : "";
-    const est = TERMINAL.has(st) ? null : eta();
-    etaEl.dataset.mid = est ? est.mid.toFixed(3) : "";
-    etaEl.dataset.lo = est ? est.lo.toFixed(3) : "";
-    etaEl.dataset.hi = est ? est.hi.toFixed(3) : "";
-    if (st === "done") etaEl.textContent = `finished in ${duration(view.elapsed)}`;
-    else if (TERMINAL.has(st)) etaEl.textContent = "";
-    else etaEl.textContent = etaText(est, duration);
-    etaEl.title = est ? "the server's estimate from the measured cost of the finished work (the range: about 95% "
-    + "confidence)" : "shown once a few batches of tiles are done";
-    const inflight = view.passes ? view.leased.size : [...view.leased].filter((i) => !view.received.has(i)).length;
-    flightText.textContent = !TERMINAL.has(st) && inflight ? `${inflight} in flight` : "";
-    flightText.dataset.count = String(TERMINAL.has(st) ? 0 : inflight);
-    updatePasses();
-    const px = view.W * view.H;
-    spentText.textContent = view.samplesSpent
-      ? `${count(view.samplesSpent)} samples (${(view.samplesSpent / px).toFixed(1)} a pixel) · ${count(view.rays)} rays` : "";
-    spentText.dataset.samples = String(view.samplesSpent || 0);
-    spentText.dataset.rays = String(view.rays || 0);
+    updateStats(p, view);
     cancel.hidden = TERMINAL.has(st);
     refine.hidden = !(view.passes && st === "done");
     del.hidden = !TERMINAL.has(st);
     if (st === "failed") message("error", `This job failed: ${view.error || "no reason recorded"}`);
-    else if (st === "cancelled") message("warn", `This job was cancelled after ${done} of ${total} tiles.`);
-  }
-
-  // what the page shows of a job by passes, as words and (for scripts and the browser tests) as numbers
-  function updatePasses() {
-    if (!view.passes) return;
-    const t = view.tracker;
-    passText.textContent = t.pass < 0 ? "pass —" : t.covered < view.tilesTotal
-      ? `pass ${t.pass} · ${t.covered} / ${view.tilesTotal} tiles shown` : `pass ${t.pass}`;
-    Object.assign(passText.dataset, { pass: String(t.pass), covered: String(t.covered), total: String(view.tilesTotal),
-      refinements: String(t.refinements), revision: String(view.streamRevision) });
-    achievedText.textContent = errorText(view.errStats, view.target);
-    achievedText.hidden = !view.errStats;
-    const e = view.errStats;
-    Object.assign(achievedText.dataset, { mean: e ? String(e.mean) : "", p95: e ? String(e.p95) : "",
-      atTarget: e ? String(e.at_target) : "", target: String(view.target) });
+    else if (st === "cancelled") {
+      message("warn", `This job was cancelled after ${view.tilesDone || 0} of ${view.tilesTotal || 0} tiles.`);
+    }
   }
 
   /** Show (or with no text, hide) why the live stream ended. */
@@ -131,15 +166,6 @@ export function headView(job, view) {
     streamText.textContent = text ? `The live view stopped: ${text}.${still}` : "";
   }
 
-  function connection(s, info = {}) {
-    connText.dataset.state = s;
-    connText.dataset.transport = info.transport || connText.dataset.transport || "";
-    const via = info.transport === "sse" ? " (SSE)" : "";
-    connText.textContent = { connecting: "connecting…", live: `live${via}`, reconnecting: "reconnecting…", closed: "",
-      failed: "stream ended" }[s] ?? s;
-    connText.title = s === "reconnecting" ? `connection lost; retry ${info.attempt}` : info.transport === "sse"
-      ? "WebSockets are blocked on the way to the server: following the job over Server-Sent Events" : "";
-  }
-
-  return { el: root, update, message, connection, streamError, buttons: { cancel, del, rerun, clone, refine, retry } };
+  return { el: p.root, update, message, connection: (s, info) => showConnection(p.connText, s, info), streamError,
+    buttons: { cancel, del, rerun: p.rerun, clone: p.clone, refine, retry: p.retry } };
 }

@@ -99,11 +99,8 @@ function wireActions(job, view, head, refresh) {
   });
 }
 
-export async function mountJob(root, jobId) {
-  const job = await loadJob(root, jobId);
-  if (!job) return;
-  document.title = `${jobTitle(job)} · Tessera`;
-  const view = initialView(job);
+/** The page's views for `job` put in `root`: returns { head, pictures, details, refresh() (redraw what changes) }. */
+function mountViews(root, job, view) {
   const head = headView(job, view);
   const pictures = canvasViews(view, job);
   const details = detailsView(job, view);
@@ -113,124 +110,162 @@ export async function mountJob(root, jobId) {
     el("div", { class: "views" }, pictures.renderFigure, pictures.heatFigure),
     el("div", { class: "lower" }, details.downloadsPanel, details.detailsPanel)));
   const refresh = () => { head.update(); details.update(); pictures.drawOverlays(); };
+  return { head, pictures, details, refresh };
+}
 
-  function onTile(h, sec) {
-    if (!view.tracker.take(h.index, h.pass ?? 0)) { view.duplicates++; return; }
-    pictures.drawTile(h, sec);
-    view.received.add(h.index);
-    view.leased.delete(h.index);
-    if (!view.tiles[h.index]) view.tiles[h.index] = { index: h.index, x0: h.x0, y0: h.y0, x1: h.x1, y1: h.y1 };
-    // a job by passes counts the tiles that finished refining (a continue starts that count again)
-    view.tilesDone = view.passes ? h.tiles_done ?? view.tilesDone : Math.max(view.tilesDone, h.tiles_done ?? view.received.size);
-    view.tilesTotal = h.tiles_total ?? view.tilesTotal;
-    if (h.job_rays !== undefined) view.rays = h.job_rays;
-    if (h.job_samples !== undefined) view.samplesSpent = h.job_samples;
-    if (h.elapsed !== undefined && h.elapsed !== null && !view.replaying) {
-      view.elapsed = h.elapsed; view.elapsedAt = performance.now();
-    }
-    if (view.status === "queued") view.status = "running";
-  }
+/** The tile grid of `job` ({ index, x0, y0, x1, y1 } each); empty if it cannot be loaded. */
+async function tileGrid(job) {
+  try {
+    return (await api(`/v1/jobs/${encodeURIComponent(job.id)}/tiles`)).map((t) => ({ index: t.index, x0: t.x0, y0: t.y0, x1: t.x1, y1: t.y1 }));
+  } catch { return []; }
+}
 
-  function onEvent(h, sec) {
-    switch (h.kind) {
-      case "state":
-        if (h.revision !== undefined && h.revision > view.streamRevision) { // a continue: the job refines again
-          view.streamRevision = h.revision;
-          view.revision = Math.max(view.revision, h.revision);
-          view.status = h.status; view.tilesDone = 0; view.error = null;
-          head.message(null);
-          pollLeases();
-        } else if (!TERMINAL.has(view.status)) view.status = h.status;
-        if (h.tiles_total) view.tilesTotal = h.tiles_total;
-        break;
-      case "tile":
-        onTile(h, sec);
-        break;
-      case "progress":
-        view.replaying = false;
-        // a terminal status comes with the final event, after the last tile: a progress snapshot taken while
-        // the replay is still catching up must not say "done" with tiles still to come
-        if (!TERMINAL.has(view.status) && !TERMINAL.has(h.status)) view.status = h.status;
-        view.tilesDone = h.tiles_done; view.tilesTotal = h.tiles_total; view.rays = h.rays;
-        if (h.samples !== undefined) view.samplesSpent = h.samples;
-        view.elapsed = h.elapsed; view.elapsedAt = performance.now();
-        view.eta = serverEta(h); // the server's estimate (renderer/eta.py), counted down until the next
-        if (h.error !== undefined) view.errStats = h.error;
-        break;
-      case "final":
-        if (view.revision > view.streamRevision) { // the log goes on: the job was continued after this final
-          view.tilesDone = h.tiles_done;
-          stream.resume();
-          break;
-        }
-        view.replaying = false;
-        view.status = h.status; view.error = h.error;
-        view.tilesDone = h.tiles_done; view.tilesTotal = h.tiles_total; view.rays = h.rays;
-        if (h.samples !== undefined) view.samplesSpent = h.samples;
-        refreshTimes();
-        stopLeasePoll();
-        if (h.status === "done") pictures.showDenoised();
-        break;
-      case "error": // the server cannot go on with the stream (its store is damaged or failed)
-        head.streamError(h.detail || "the server ended the stream");
-        break;
-      default:
-        return;
-    }
-    refresh();
-  }
-
-  async function refreshTimes() {
-    try {
-      const j = await api(`/v1/jobs/${encodeURIComponent(job.id)}`);
-      view.elapsed = j.progress.elapsed; view.error = j.error ?? view.error;
-      view.elapsedAt = performance.now();
-      if (j.progress.error !== undefined) view.errStats = j.progress.error;
-      view.samplesSpent = j.progress.samples ?? view.samplesSpent;
-      view.target = j.meta?.target_error ?? view.target;
-      // continued meanwhile (another client's Refine): follow it
-      if ((j.revision || 0) > view.streamRevision) { view.revision = j.revision; stream.resume(); }
-      refresh();
-    } catch { /* keep what we have */ }
-  }
-
-  // in-flight tiles: the stream carries finished tiles only
-  let leaseTimer = null;
-  async function pollLeases() {
-    clearTimeout(leaseTimer);
+/**
+ * The tiles in flight, polled into view.leased while the job runs (the stream carries finished tiles only):
+ * returns { poll() (now, then every LEASE_POLL ms), stop() (and forget the tiles in flight), cancel() }.
+ */
+function leasePoller(job, view, refresh) {
+  let timer = null;
+  async function poll() {
+    clearTimeout(timer);
     if (TERMINAL.has(view.status)) return;
     try {
       const leased = await api(`/v1/jobs/${encodeURIComponent(job.id)}/tiles?state=leased`);
       view.leased = new Set(leased.map((t) => t.index).filter((i) => view.passes || !view.received.has(i)));
       refresh();
     } catch (e) { /* the stream's reconnect logic reports outages */ }
-    if (!TERMINAL.has(view.status)) leaseTimer = setTimeout(pollLeases, LEASE_POLL);
+    if (!TERMINAL.has(view.status)) timer = setTimeout(poll, LEASE_POLL);
   }
-  function stopLeasePoll() { clearTimeout(leaseTimer); view.leased.clear(); }
+  return { poll, stop: () => { clearTimeout(timer); view.leased.clear(); }, cancel: () => clearTimeout(timer) };
+}
 
+/** Take a tile event into `view` and draw it; a pass of the tile already shown only counts as a duplicate. */
+function applyTile(view, pictures, h, sec) {
+  if (!view.tracker.take(h.index, h.pass ?? 0)) { view.duplicates++; return; }
+  pictures.drawTile(h, sec);
+  view.received.add(h.index);
+  view.leased.delete(h.index);
+  if (!view.tiles[h.index]) view.tiles[h.index] = { index: h.index, x0: h.x0, y0: h.y0, x1: h.x1, y1: h.y1 };
+  // a job by passes counts the tiles that finished refining (a continue starts that count again)
+  view.tilesDone = view.passes ? h.tiles_done ?? view.tilesDone : Math.max(view.tilesDone, h.tiles_done ?? view.received.size);
+  view.tilesTotal = h.tiles_total ?? view.tilesTotal;
+  if (h.job_rays !== undefined) view.rays = h.job_rays;
+  if (h.job_samples !== undefined) view.samplesSpent = h.job_samples;
+  if (h.elapsed !== undefined && h.elapsed !== null && !view.replaying) {
+    view.elapsed = h.elapsed; view.elapsedAt = performance.now();
+  }
+  if (view.status === "queued") view.status = "running";
+}
+
+/** Take a state event into the page's view; the first of a continue's revision starts the job over. */
+function applyState(page, h) {
+  const { view } = page;
+  if (h.revision !== undefined && h.revision > view.streamRevision) { // a continue: the job refines again
+    view.streamRevision = h.revision;
+    view.revision = Math.max(view.revision, h.revision);
+    view.status = h.status; view.tilesDone = 0; view.error = null;
+    page.head.message(null);
+    page.leases.poll();
+  } else if (!TERMINAL.has(view.status)) view.status = h.status;
+  if (h.tiles_total) view.tilesTotal = h.tiles_total;
+}
+
+/** Take a progress event into `view`: counts, rays, samples, elapsed time and the server's estimate. */
+function applyProgress(view, h) {
+  view.replaying = false;
+  // a terminal status comes with the final event, after the last tile: a progress snapshot taken while
+  // the replay is still catching up must not say "done" with tiles still to come
+  if (!TERMINAL.has(view.status) && !TERMINAL.has(h.status)) view.status = h.status;
+  view.tilesDone = h.tiles_done; view.tilesTotal = h.tiles_total; view.rays = h.rays;
+  if (h.samples !== undefined) view.samplesSpent = h.samples;
+  view.elapsed = h.elapsed; view.elapsedAt = performance.now();
+  view.eta = serverEta(h); // the server's estimate (renderer/eta.py), counted down until the next
+  if (h.error !== undefined) view.errStats = h.error;
+}
+
+/** Take a final event: the job's end, or (continued since) the end of a revision, the stream followed on. */
+function applyFinal(page, h) {
+  const { view } = page;
+  if (view.revision > view.streamRevision) { // the log goes on: the job was continued after this final
+    view.tilesDone = h.tiles_done;
+    page.stream.resume();
+    return;
+  }
+  view.replaying = false;
+  view.status = h.status; view.error = h.error;
+  view.tilesDone = h.tiles_done; view.tilesTotal = h.tiles_total; view.rays = h.rays;
+  if (h.samples !== undefined) view.samplesSpent = h.samples;
+  refreshTimes(page);
+  page.leases.stop();
+  if (h.status === "done") page.pictures.showDenoised();
+}
+
+/** Returns the stream's onEvent for `page`: each known event taken into the view, then the views refreshed. */
+function eventHandler(page) {
+  return function onEvent(h, sec) {
+    switch (h.kind) {
+      case "state":
+        applyState(page, h);
+        break;
+      case "tile":
+        applyTile(page.view, page.pictures, h, sec);
+        break;
+      case "progress":
+        applyProgress(page.view, h);
+        break;
+      case "final":
+        applyFinal(page, h);
+        break;
+      case "error": // the server cannot go on with the stream (its store is damaged or failed)
+        page.head.streamError(h.detail || "the server ended the stream");
+        break;
+      default:
+        return;
+    }
+    page.refresh();
+  };
+}
+
+/** Reload the finished job's record for its final times, error and samples; a continue seen meanwhile is followed. */
+async function refreshTimes(page) {
+  const { job, view } = page;
+  try {
+    const j = await api(`/v1/jobs/${encodeURIComponent(job.id)}`);
+    view.elapsed = j.progress.elapsed; view.error = j.error ?? view.error;
+    view.elapsedAt = performance.now();
+    if (j.progress.error !== undefined) view.errStats = j.progress.error;
+    view.samplesSpent = j.progress.samples ?? view.samplesSpent;
+    view.target = j.meta?.target_error ?? view.target;
+    // continued meanwhile (another client's Refine): follow it
+    if ((j.revision || 0) > view.streamRevision) { view.revision = j.revision; page.stream.resume(); }
+    page.refresh();
+  } catch { /* keep what we have */ }
+}
+
+/** The Refine form (a done job by passes) and the head's Reconnect button, wired to follow the job's log on. */
+function wireRefine(page) {
+  const { job, view, head } = page;
   // Refine a done job by passes: POST .../continue; the stream then follows the new revision's events
   const refine = refineView(job, view, head.buttons.refine, {
     onContinued: (j) => {
       view.revision = j.revision;
       view.target = j.meta?.target_error ?? view.target;
       view.status = j.status; view.tilesDone = j.progress.tiles_done; view.eta = serverEta(j.progress);
-      pictures.redrawHeat();
-      stream.resume();
-      pollLeases();
-      refresh();
+      page.pictures.redrawHeat();
+      page.stream.resume();
+      page.leases.poll();
+      page.refresh();
     },
   });
   head.el.append(refine.el);
-  head.buttons.retry.addEventListener("click", () => { head.streamError(null); stream.resume(); });
+  head.buttons.retry.addEventListener("click", () => { head.streamError(null); page.stream.resume(); });
+}
 
-  try {
-    view.tiles = (await api(`/v1/jobs/${encodeURIComponent(job.id)}/tiles`)).map((t) => ({ index: t.index, x0: t.x0, y0: t.y0, x1: t.x1, y1: t.y1 }));
-  } catch { view.tiles = []; }
-  pictures.setMode(pictures.mode());
-  refresh();
-
+/** Returns the job's event stream for `page`, started (replay from seq 0, then live). */
+function openStream(root, page) {
+  const { job, head } = page;
   const stream = new JobStream(job.id, {
-    onEvent,
+    onEvent: eventHandler(page),
     onGone: (reason) => notFound(root, job.id, `The job is gone (${reason}).`),
     onSseClosed: async () => {
       try { await api(`/v1/jobs/${encodeURIComponent(job.id)}`); } catch (e) {
@@ -242,11 +277,30 @@ export async function mountJob(root, jobId) {
       if (s === "reconnecting" && info.attempt >= 2) health();
       if (s === "live") markReachable();
     },
-  }).start();
-  if (!TERMINAL.has(view.status)) pollLeases();
-  const tick = setInterval(() => { if (view.status === "running") head.update(); }, 250);
+  });
+  return stream.start();
+}
 
-  wireActions(job, view, head, refresh);
-  window.addEventListener("pagehide", () => { stream.stop(); clearInterval(tick); clearTimeout(leaseTimer); });
-  window.tessera = { stream, view, job, setMode: pictures.setMode, setRender: pictures.setRender };
+/** Show job `jobId` in `root` and keep it live until the page goes. */
+export async function mountJob(root, jobId) {
+  const job = await loadJob(root, jobId);
+  if (!job) return;
+  document.title = `${jobTitle(job)} · Tessera`;
+  const view = initialView(job);
+  // what the event handlers share; the stream is set once it is opened (no event comes before)
+  const page = { job, view, ...mountViews(root, job, view), stream: null };
+  page.leases = leasePoller(job, view, page.refresh);
+  wireRefine(page);
+
+  view.tiles = await tileGrid(job);
+  page.pictures.setMode(page.pictures.mode());
+  page.refresh();
+
+  const stream = page.stream = openStream(root, page);
+  if (!TERMINAL.has(view.status)) page.leases.poll();
+  const tick = setInterval(() => { if (view.status === "running") page.head.update(); }, 250);
+
+  wireActions(job, view, page.head, page.refresh);
+  window.addEventListener("pagehide", () => { stream.stop(); clearInterval(tick); page.leases.cancel(); });
+  window.tessera = { stream, view, job, setMode: page.pictures.setMode, setRender: page.pictures.setRender };
 }
