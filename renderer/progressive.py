@@ -648,15 +648,30 @@ def refine_round(cs: CompiledScene, st: PixelState, target: float, max_spp: int,
     if st.hot is not None:
         raise ValueError("a state awaiting its top-up refines by first_topup")
     rows = np.flatnonzero(refining(st, target, max_spp, cs.scene.sampling.min_spp))
+    if len(rows) and not own:
+        st = st.copy()
+    return st, _refine_rows(cs, st, rows, max_spp, should_abort)
+
+
+def _refine_rows(cs: CompiledScene, st: PixelState, rows: np.ndarray, max_spp: int, should_abort) -> Counter:
+    # one round over the refining rows `rows` (ascending) of `st`, in place: their samples doubled, up to max_spp,
+    # and their estimates updated; return the round's stats (none when no row refines)
     stats: Counter = Counter()
     if not len(rows):
-        return st, stats
-    if not own:
-        st = st.copy()
+        return stats
     _add_samples(cs, st, rows, np.minimum(2 * st.n[rows], max_spp), stats, should_abort)
     estimate_rows(rows, st.n, st.n_half, st.total, st.half, st.one, HALF_SCALE, st.err)
     stats["progressive_rounds"] += 1
-    return st, stats
+    return stats
+
+
+def _still_refining(st: PixelState, rows: np.ndarray, target: float, max_spp: int) -> np.ndarray:
+    # the rows of `rows` (ascending, the last round's) that refine in the next round, in order.  A round changes
+    # only the rows it refines, so a pixel that did not refine in it does not in the next: :func:`refining` over
+    # these rows is :func:`refining` over the whole state, at the cost of the rows a late round still has
+    n = st.n[rows]
+    keep = ((st.err[rows] > target) | ((n < 2) & (st.near[rows] > target))) & (n < max_spp)
+    return rows[keep]
 
 
 def max_rounds(min_spp: int, max_spp: int) -> int:
@@ -682,11 +697,12 @@ def sample_progressive(cs: CompiledScene, xs: np.ndarray, ys: np.ndarray, should
     pix = ys * cs.width + xs
     order = np.argsort(pix, kind="stable")
     st, stats = first_pass(cs, pix[order], should_abort, aovs)
-    while True:
-        st, more = refine_round(cs, st, s.target_error, int(s.max_spp), should_abort)
-        if not more:
-            break
-        stats.update(more)
+    # rounds until no pixel refines, in place (the state is this call's own), each reading the rows the last one
+    # refined (_still_refining): the same rounds as refine_round's
+    rows = np.flatnonzero(refining(st, s.target_error, int(s.max_spp), s.min_spp))
+    while len(rows):
+        stats.update(_refine_rows(cs, st, rows, int(s.max_spp), should_abort))
+        rows = _still_refining(st, rows, s.target_error, int(s.max_spp))
     rows = np.empty(len(pix), np.int64)
     rows[order] = np.arange(len(pix))
     rgb, n, capped, err, aov = shown(st, rows, s.target_error, int(s.max_spp))
@@ -779,25 +795,40 @@ def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_
             continue
         # one wavefront for the group: their states end to end (a copy, the step's own to update), each tile's
         # new state a view of its rows
-        st, more = step(cs, _concat([states[i] for i in group], join=own), target, cap, should_abort, own=True)
-        stats.update(more)
+        joined = _concat([states[i] for i in group], join=own)
         if step is refine_round:
-            # a refinement pass takes more rounds while they fit in PASS_SAMPLES samples a pixel: the late rounds,
-            # which refine a few pixels each, share a pass (one store, one stream update) instead of costing one
-            # each, and no pass grows past that (a pass is what a cancel and the ETA wait on)
-            traced = more["camera"]
-            budget = PASS_SAMPLES * len(st.pix)
-            while (traced and 0 < next_samples(st, target, cap, s.min_spp) <= budget - traced
-                   and (more_rounds is None or more_rounds())):
-                st, more = refine_round(cs, st, target, cap, should_abort, own=True)
-                stats.update(more)
-                traced += more["camera"]
+            st, more = _refinement_pass(cs, joined, target, cap, should_abort, more_rounds)
+        else:
+            st, more = step(cs, joined, target, cap, should_abort, own=True)
+        stats.update(more)
         start = 0
         for i in group:
             k = len(states[i].pix)
             out[i] = st.take(slice(start, start + k))
             start += k
     return out, stats
+
+
+def _refinement_pass(cs: CompiledScene, st: PixelState, target: float, cap: int, should_abort,
+                     more_rounds) -> tuple[PixelState, Counter]:
+    # (state, stats) after a refinement pass of `st` (the group's own, refined in place): one round, and more while
+    # they fit in PASS_SAMPLES samples a pixel: the late rounds, which refine a few pixels each, share a pass (one
+    # store, one stream update) instead of costing one each, and no pass grows past that (a pass is what a cancel
+    # and the ETA wait on).  Each round after the first reads the rows the one before refined (_still_refining),
+    # not the whole group: a late round of a large batch refines a few of its pixels
+    rows = np.flatnonzero(refining(st, target, cap, cs.scene.sampling.min_spp))
+    stats = _refine_rows(cs, st, rows, cap, should_abort)
+    traced = stats["camera"]
+    budget = PASS_SAMPLES * len(st.pix)
+    while traced and (more_rounds is None or more_rounds()):
+        rows = _still_refining(st, rows, target, cap)
+        upcoming = int((np.minimum(2 * st.n[rows], cap) - st.n[rows]).sum())
+        if not 0 < upcoming <= budget - traced:
+            break
+        more = _refine_rows(cs, st, rows, cap, should_abort)
+        stats.update(more)
+        traced += more["camera"]
+    return st, stats
 
 
 def tile_view(st: PixelState, tile, target: float, max_spp: int) -> dict:
