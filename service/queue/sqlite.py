@@ -383,8 +383,8 @@ class SQLiteQueue(QueueBackend):
         # The threads of one process take turns on a lock of their own before they ask SQLite for its write
         # lock.  SQLite's busy handler polls with growing sleeps and no order among the waiters, so under a
         # burst (16 clients posting at once) one thread could lose every poll for the whole busy timeout and
-        # answer 503 while the others kept committing; a blocked lock hands over in turn.  The busy timeout
-        # then only covers waiting for other processes (the workers).
+        # answer 503 while the others kept committing; threads blocked on a lock are woken as it is released,
+        # with no poll to lose.  The busy timeout then only covers waiting for other processes (the workers).
         writer = _writer_lock(self._real_path)
         if not writer.acquire(timeout=WRITER_WAIT_S):
             raise QueueUnavailable(f"the job store is busy: this process's writers queued longer than "
