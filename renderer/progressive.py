@@ -613,7 +613,13 @@ def refining(st: PixelState, target: float, max_spp: int, min_spp: int) -> np.nd
     state awaiting its top-up, the pixels the top-up adds samples to."""
     if st.hot is not None:
         return first_upto(st, min_spp, target, max_spp) > st.n
-    return ((st.err > target) | ((st.n < 2) & (st.near > target))) & (st.n < max_spp)
+    return _refines(st.err, st.n, st.near, target, max_spp)
+
+
+def _refines(err: np.ndarray, n: np.ndarray, near: np.ndarray, target: float, max_spp: int) -> np.ndarray:
+    # refining's test of a state past its top-up, over any rows of its fields: the estimate above the target, or one
+    # sample beside a neighbour whose first pass was (the dilation), and room left below max_spp
+    return ((err > target) | ((n < 2) & (near > target))) & (n < max_spp)
 
 
 def next_samples(st: PixelState, target: float, max_spp: int, min_spp: int) -> int:
@@ -669,9 +675,7 @@ def _still_refining(st: PixelState, rows: np.ndarray, target: float, max_spp: in
     # the rows of `rows` (ascending, the last round's) that refine in the next round, in order.  A round changes
     # only the rows it refines, so a pixel that did not refine in it does not in the next: :func:`refining` over
     # these rows is :func:`refining` over the whole state, at the cost of the rows a late round still has
-    n = st.n[rows]
-    keep = ((st.err[rows] > target) | ((n < 2) & (st.near[rows] > target))) & (n < max_spp)
-    return rows[keep]
+    return rows[_refines(st.err[rows], st.n[rows], st.near[rows], target, max_spp)]
 
 
 def max_rounds(min_spp: int, max_spp: int) -> int:
