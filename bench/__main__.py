@@ -39,7 +39,8 @@ def main(argv: list[str] | None = None, prog: str = "python -m bench") -> int:
     ap.add_argument("--baseline", metavar="REV", default=None,
                     help="git revision the `speed`, `sampling` and `calibration` suites compare the checkout against "
                     "(defaults: a510b84 for speed, 7dbde75 for the other two); `defaults` renders the translucency "
-                    "example from the command line in it too (none by default)")
+                    "example from the command line in it too, and `service` serves its progressive jobs beside this "
+                    "checkout's (none by default)")
     args = ap.parse_args(argv)
     suites = args.suites or DEFAULT
     if "all" in suites:
@@ -56,7 +57,7 @@ def main(argv: list[str] | None = None, prog: str = "python -m bench") -> int:
     t_all = time.perf_counter()
     for name in suites:
         cmd = "python -m bench " + name + (" --quick" if args.quick else "")
-        if name in ("speed", "sampling", "calibration", "limits", "defaults") and args.baseline:
+        if name in ("speed", "sampling", "calibration", "limits", "defaults", "service") and args.baseline:
             cmd += f" --baseline {args.baseline}"
         print(f"\n# suite: {name}\n", flush=True)
         t0 = time.perf_counter()

@@ -59,17 +59,22 @@ def scene_doc(name: str, size: int, seed: int) -> dict:
 class Service:
     """A real ``tessera serve`` on a free port with its own data directory and stage log (SQLite or a broker)."""
 
-    def __init__(self, workers: int, broker: str | None = None):
+    def __init__(self, workers: int, broker: str | None = None, tree: Path | None = None):
+        """Start it with `workers` workers, on SQLite or the Redis `broker`, from the checkout `tree` (default this
+        one: a baseline revision's worktree serves the same scenes with its own code)."""
+        tree = ROOT if tree is None else Path(tree)
         self.workers = workers
         self.data = Path(tempfile.mkdtemp(prefix="tessera-bench-svc-"))
         self.stage_log = self.data / "stages.jsonl"
         port = _port()
         self.url = f"http://127.0.0.1:{port}"
         env = {k: v for k, v in os.environ.items() if not k.startswith("TESSERA_")}
-        env.update(PYTHONPATH=str(ROOT), TESSERA_STAGE_LOG=str(self.stage_log))
+        env.update(PYTHONPATH=str(tree), TESSERA_STAGE_LOG=str(self.stage_log))
+        if tree != ROOT:  # another tree's JIT cache beside its own sources, not mixed with this checkout's
+            env["NUMBA_CACHE_DIR"] = str(tree / ".cache" / "numba")
         cmd = [sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--workers", str(workers),
                "--data", str(self.data)] + (["--broker", broker] if broker else [])
-        self.proc = subprocess.Popen(cmd, env=env, cwd=str(ROOT), stderr=subprocess.DEVNULL, start_new_session=True)
+        self.proc = subprocess.Popen(cmd, env=env, cwd=str(tree), stderr=subprocess.DEVNULL, start_new_session=True)
         deadline = time.monotonic() + 120
         while True:
             try:

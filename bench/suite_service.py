@@ -13,8 +13,10 @@ from bench.common import run_main as _run
 def run(args) -> str:
     paths = ["--workers", str(args.workers)] + (["--quick"] if args.quick else [])
     text = _run(service_paths, paths, "service_paths")
-    text += "\n\n" + _run(progressive_service, ["--workers", str(args.workers)] + (["--quick"] if args.quick else []),
-                          "progressive_service")
+    progressive = ["--workers", str(args.workers)] + (["--quick"] if args.quick else [])
+    if getattr(args, "baseline", None):  # the progressive jobs side by side with the revision given
+        progressive += ["--baseline", args.baseline]
+    text += "\n\n" + _run(progressive_service, progressive, "progressive_service")
     text += "\n\n" + _run(bench_service, ["--workers", str(args.workers), "--repeat", "3" if args.quick else "10"],
                           "bench_service")
     if not args.quick:
