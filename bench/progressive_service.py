@@ -14,7 +14,7 @@ On a warm `tessera serve --workers 2` (embedded SQLite), side by side in one run
 
 With ``--baseline REV`` it also serves revision REV from a worktree (bench/out/baseline-SHA, its kernels compiled
 ahead of time) and the two services take turns within every round, so a change is read as ratios measured side by
-side in one run; this machine's speed moves by up to 2x within minutes, which rounds minutes apart do not cancel.
+side in one run: this machine's speed moves within minutes, which rounds minutes apart do not cancel.
 
 Prints markdown tables (the suite `service` puts them in bench/RESULTS.md).
 """
