@@ -794,16 +794,14 @@ def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_
             start += len(p)
     awaiting = [i for i, st in enumerate(states) if st is not None and st.hot is not None]
     later = [i for i, st in enumerate(states) if st is not None and st.hot is None]
-    for group, step in ((awaiting, first_topup), (later, refine_round)):
+    steps = ((awaiting, lambda joined: first_topup(cs, joined, target, cap, should_abort, own=True)),
+             (later, lambda joined: _refinement_pass(cs, joined, target, cap, should_abort, more_rounds)))
+    for group, step in steps:
         if not group:
             continue
         # one wavefront for the group: their states end to end (a copy, the step's own to update), each tile's
         # new state a view of its rows
-        joined = _concat([states[i] for i in group], join=own)
-        if step is refine_round:
-            st, more = _refinement_pass(cs, joined, target, cap, should_abort, more_rounds)
-        else:
-            st, more = step(cs, joined, target, cap, should_abort, own=True)
+        st, more = step(_concat([states[i] for i in group], join=own))
         stats.update(more)
         start = 0
         for i in group:
