@@ -15,7 +15,15 @@ with ``?prefix=NAME`` on the broker URL to share one Redis between farms):
 ``job:<id>``            hash: the job record (+ ``next_event``, ``queued`` tiles).
 ``tiles:<id>``          hash index -> JSON tile record (state, attempts, lease, entry id, pass,
                         the target it is settled at: base.py, "Passes").
-``res:<id>``            hash index -> packed tile result (``service.tileblob``).
+``result:<id>:<index>`` a tile's packed result (``service.tileblob``), one string key a tile.
+``state:<id>:<index>``  a progressive tile's state after its latest pass (``renderer.progressive.pack_state``).
+``stage:<lease id>:r``  a completion's result (``:s`` its state) on its way in: ``complete_many`` SETs it and
+                        the completion script RENAMEs it into place, or drops it if the lease is lost.  A
+                        blob never passes through Lua: a script's string costs Redis about a microsecond per
+                        kilobyte (its argument, or a GET inside it), a SET or a RENAME next to nothing, and a
+                        progressive pass completes hundreds of kilobytes a tile.  (``res:<id>`` and
+                        ``st:<id>``, hashes index -> blob, are where an earlier version kept them: read and
+                        expired still, so the jobs it accepted finish and continue.)
 ``ev:<id>``             the job's event log as a Stream whose entry ids are
                         ``<seq>-0``, so a stream can replay and resume from any seq.
 ``changes``             a global Stream ``<gid>-0 -> job id`` (capped) that the API's
@@ -76,6 +84,10 @@ log = logging.getLogger("tessera.queue.redis")
 
 GROUP = "tessera"
 ASSET_TTL = 30 * 86400
+# Seconds a completion's staged blobs live if its script never runs (a worker dead between the two: complete_many)
+STAGE_TTL = 3600
+# Tile results read in one MGET (tile_results): a large job's are read in several, none of them a giant reply
+RESULTS_PER_READ = 256
 
 
 class BrokerUnavailable(RuntimeError):
@@ -139,6 +151,19 @@ local function drop_lease(job_id, idx, x)
   redis.call('ZREM', P .. 'lz', job_id .. '|' .. idx)
 end
 
+-- fn(result key, state key) for every tile of a job with n tiles, and once for the hashes an earlier version kept
+-- them in (the layout in the module docstring)
+local function each_tile_data(job_id, n, fn)
+  for i = 0, n - 1 do fn(P .. 'result:' .. job_id .. ':' .. i, P .. 'state:' .. job_id .. ':' .. i) end
+  fn(P .. 'res:' .. job_id, P .. 'st:' .. job_id)
+end
+local function expire_tile_data(job_id, n, ttl)
+  each_tile_data(job_id, n, function(r, s)
+    redis.call('EXPIRE', r, ttl)
+    redis.call('EXPIRE', s, ttl)
+  end)
+end
+
 local function finish(job_id, status, err, t)
   local jk = P .. 'job:' .. job_id
   local st = redis.call('HGET', jk, 'status')
@@ -177,8 +202,7 @@ local function finish(job_id, status, err, t)
     redis.call('SADD', P .. 'finalize', job_id)
   elseif TTL > 0 then
     redis.call('EXPIRE', P .. 'tiles:' .. job_id, TTL)
-    redis.call('EXPIRE', P .. 'res:' .. job_id, TTL)
-    redis.call('EXPIRE', P .. 'st:' .. job_id, TTL)
+    expire_tile_data(job_id, tonumber(h[3]), TTL)
   end
   return true
 end
@@ -496,19 +520,35 @@ return 1
 """
 
 _COMPLETE = _LIB + r"""
+-- ARGV[5] / ARGV[10]: '1' where the completion staged its result / its state (complete_many)
+local stage = P .. 'stage:' .. ARGV[4]
 local job_id, idx, x = held(ARGV[4])
-if not job_id then return {0, 0} end
+if not job_id then
+  redis.call('DEL', stage .. ':r', stage .. ':s')  -- the lease is lost: what it staged is refused
+  return {0, 0}
+end
+local staged = ARGV[10] == '1'
+if redis.call('EXISTS', stage .. ':r') == 0 or (staged and redis.call('EXISTS', stage .. ':s') == 0) then
+  return redis.error_reply('the completion of ' .. job_id .. '/' .. idx .. ' found nothing staged')
+end
 local t = now()
 local rays, samples = tonumber(ARGV[6]), tonumber(ARGV[7])
-local more, state = ARGV[9] == '1', ARGV[10]
+local more = ARGV[9] == '1'
 local jk = P .. 'job:' .. job_id
 -- what a continue leaves the tile done at (base.py, "Passes"): only a pass that wants no more says it.  Kept as
 -- the client's decimal string, not a Lua number: cjson writes numbers to 14 digits, and the continue compares
 -- the exact double with its target as the other backends do
 x.st = nil
 if not more and ARGV[11] ~= '' then x.st = ARGV[11] end
-redis.call('HSET', P .. 'res:' .. job_id, idx, ARGV[5])
-if state ~= '' then redis.call('HSET', P .. 'st:' .. job_id, idx, state) end
+-- into place (the staged keys' safety TTL moves with them: PERSIST)
+local rk = P .. 'result:' .. job_id .. ':' .. idx
+redis.call('RENAME', stage .. ':r', rk)
+redis.call('PERSIST', rk)
+if staged then
+  local sk = P .. 'state:' .. job_id .. ':' .. idx
+  redis.call('RENAME', stage .. ':s', sk)
+  redis.call('PERSIST', sk)
+end
 drop_lease(job_id, idx, x)
 x.e = nil
 x.r = 1
@@ -649,16 +689,23 @@ local jk = P .. 'job:' .. job_id
 local h = redis.call('HMGET', jk, 'status', 'meta', 'seq', 'width', 'height', 'tiles_total')
 if h[1] ~= 'done' or not cjson.decode(h[2] or '{}')['passes'] then return {'not'} end
 local tk = P .. 'tiles:' .. job_id
-if redis.call('HLEN', tk) < tonumber(h[6]) or redis.call('HLEN', P .. 'st:' .. job_id) < tonumber(h[6]) then
-  return {'gone'}
+local n = tonumber(h[6])
+if redis.call('HLEN', tk) < n then return {'gone'} end
+local old = P .. 'st:' .. job_id  -- (an earlier version's states: module docstring)
+for i = 0, n - 1 do
+  if redis.call('EXISTS', P .. 'state:' .. job_id .. ':' .. i) == 0 and redis.call('HEXISTS', old, i) == 0 then
+    return {'gone'}
+  end
 end
 local max_jobs = tonumber(ARGV[7])
 local n = redis.call('SCARD', P .. 'live')
 if max_jobs > 0 and n + 1 > max_jobs then return {'max_queued_jobs', n} end
 local t = now()
 redis.call('PERSIST', tk)
-redis.call('PERSIST', P .. 'res:' .. job_id)
-redis.call('PERSIST', P .. 'st:' .. job_id)
+each_tile_data(job_id, n, function(r, s)
+  redis.call('PERSIST', r)
+  redis.call('PERSIST', s)
+end)
 redis.call('SREM', P .. 'finalize', job_id)
 local rev = redis.call('HINCRBY', jk, 'revision', 1)
 redis.call('HSET', jk, 'status', 'running', 'scene_json', ARGV[5], 'meta', ARGV[6], 'tiles_done', 0,
@@ -700,7 +747,8 @@ for i = 0, tonumber(h[3]) - 1 do redis.call('ZREM', P .. 'donet', job_id .. '|' 
 local jh = redis.call('HMGET', jk, 'priority', 'seq')
 local base = tonumber(jh[2]) * 16777216
 redis.call('ZREMRANGEBYSCORE', P .. 'ready:' .. jh[1], base, base + 16777215)
-redis.call('DEL', jk, P .. 'tiles:' .. job_id, P .. 'res:' .. job_id, P .. 'st:' .. job_id, P .. 'ev:' .. job_id)
+each_tile_data(job_id, tonumber(h[3]), function(r, s) redis.call('DEL', r, s) end)
+redis.call('DEL', jk, P .. 'tiles:' .. job_id, P .. 'ev:' .. job_id)
 redis.call('ZREM', P .. 'jobs', job_id)
 redis.call('ZREM', P .. 'st:' .. h[1], job_id)
 redis.call('SREM', P .. 'finalize', job_id)
@@ -714,8 +762,7 @@ redis.call('SREM', P .. 'finalize', job_id)
 if TTL > 0 then
   -- the tile states expire with the tile records: a continue needs both, so neither outlives the other
   redis.call('EXPIRE', P .. 'tiles:' .. job_id, TTL)
-  redis.call('EXPIRE', P .. 'res:' .. job_id, TTL)
-  redis.call('EXPIRE', P .. 'st:' .. job_id, TTL)
+  expire_tile_data(job_id, tonumber(redis.call('HGET', P .. 'job:' .. job_id, 'tiles_total') or '0'), TTL)
 end
 return 1
 """
@@ -1020,20 +1067,28 @@ class RedisQueue(QueueBackend):
 
     def _complete_args(self, it: TileDone) -> list:
         extra = json.dumps(it.data, separators=(",", ":"))[1:-1] if it.data else ""
-        return self._args(it.lease_id, bytes(it.result), int(it.rays), int(it.samples), extra, "1" if it.more else "0",
-                          b"" if it.state is None else bytes(it.state), _exact(it.settled))
+        return self._args(it.lease_id, "1", int(it.rays), int(it.samples), extra, "1" if it.more else "0",
+                          "" if it.state is None else "1", _exact(it.settled))
 
     def complete(self, lease_id: str, result: bytes, *, rays: int, samples: int, data: dict | None = None,
                  state: bytes | None = None, more: bool = False, settled: float | None = None) -> Completion:
-        ok, finished = self._complete(args=self._complete_args(TileDone(lease_id, result, rays, samples, data, state,
-                                                                        more, settled)))
-        return Completion(bool(ok), bool(finished))
+        return self.complete_many([TileDone(lease_id, result, rays, samples, data, state, more, settled)])[0]
 
     def complete_many(self, items: list) -> list[Completion]:
-        pipe = self.r.pipeline(transaction=False)  # one round trip (and one AOF fsync) for the batch
+        # Each tile's result and state are SET under its lease's stage keys, then its completion script moves them
+        # into place (RENAME) if the lease still holds: their bytes never pass through Lua (module docstring, the
+        # layout).  One round trip (and one AOF fsync) for the batch.
+        pipe = self.r.pipeline(transaction=False)
+        scripts = []  # the place of each completion script's reply among the pipeline's
         for it in map(as_done, items):
+            stage = self._k("stage", it.lease_id)
+            pipe.set(stage + ":r", it.result, ex=STAGE_TTL)
+            if it.state is not None:
+                pipe.set(stage + ":s", it.state, ex=STAGE_TTL)
             self._complete(args=self._complete_args(it), client=pipe)
-        return [Completion(bool(ok), bool(finished)) for ok, finished in pipe.execute()]
+            scripts.append(len(pipe) - 1)
+        replies = pipe.execute()
+        return [Completion(bool(replies[i][0]), bool(replies[i][1])) for i in scripts]
 
     def continue_job(self, job_id, scene_json, meta, limits=None, max_samples=None, target=None):
         limits = limits or {}
@@ -1048,7 +1103,8 @@ class RedisQueue(QueueBackend):
         return self.get_job(job_id)
 
     def tile_state(self, job_id: str, index: int) -> bytes | None:
-        return self.r.hget(self._k("st", job_id), index)
+        blob = self.r.get(self._k("state", job_id, str(int(index))))
+        return self.r.hget(self._k("st", job_id), index) if blob is None else blob  # (or as an earlier version kept it)
 
     def fail(self, lease_id: str, error: str) -> None:
         self._fail(args=self._args(lease_id, error))
@@ -1071,10 +1127,17 @@ class RedisQueue(QueueBackend):
         return sorted(out, key=lambda t: t.index)
 
     def tile_results(self, job_id: str) -> list[tuple[int, bytes]]:
-        return sorted((int(i), bytes(d)) for i, d in self.r.hgetall(self._k("res", job_id)).items())
+        n = int(self.r.hget(self._k("job", job_id), "tiles_total") or 0)
+        # (with the results an earlier version kept in one hash: module docstring)
+        out = {int(i): bytes(d) for i, d in self.r.hgetall(self._k("res", job_id)).items()}
+        for start in range(0, n, RESULTS_PER_READ):
+            keys = [self._k("result", job_id, str(i)) for i in range(start, min(n, start + RESULTS_PER_READ))]
+            out.update((start + k, bytes(d)) for k, d in enumerate(self.r.mget(keys)) if d is not None)
+        return sorted(out.items())
 
     def tile_result(self, job_id: str, index: int) -> bytes | None:
-        return self.r.hget(self._k("res", job_id), index)
+        blob = self.r.get(self._k("result", job_id, str(int(index))))
+        return self.r.hget(self._k("res", job_id), index) if blob is None else blob
 
     # ------------------------------------------------------------ events
     def events(self, job_id: str, after_seq: int = 0, limit: int = 100) -> list[Event]:

@@ -134,7 +134,7 @@ def test_two_workers_on_two_machines_bit_identical(farm):
     while q.pending_finals() and time.monotonic() < deadline:
         time.sleep(0.1)
     assert (api.data_dir / "jobs" / jid / "image.exr").is_file()  # the API keeps the final images
-    assert 0 < q.r.ttl(q._k("res", jid)) <= 86400  # intermediate tile data expires
+    assert 0 < q.r.ttl(q._k("result", jid, "0")) <= 86400  # intermediate tile data expires
     assert q.r.ttl(q._k("job", jid)) == -1
     q.close()
 

@@ -80,7 +80,7 @@ def test_event_log_is_a_stream_with_seq_ids(q):
     assert [e.kind for e in q.events("a", 2)] == ["tile", "final"]
     assert q.pending_finals() == ["a"]
     q.finalized("a")
-    assert q.pending_finals() == [] and 0 < q.r.ttl(q._k("res", "a")) <= 100 and q.r.ttl(q._k("ev", "a")) == -1
+    assert q.pending_finals() == [] and 0 < q.r.ttl(q._k("result", "a", "0")) <= 100 and q.r.ttl(q._k("ev", "a")) == -1
 
 
 def test_a_done_progressive_jobs_tile_states_expire_with_its_tiles(q):
@@ -90,9 +90,51 @@ def test_a_done_progressive_jobs_tile_states_expire_with_its_tiles(q):
                              meta={"passes": True}))
     x = q.lease("w", 30)
     q.complete(x.lease_id, b"r", rays=1, samples=1, state=b"state")
-    assert q.get_job("p").status == "done" and q.r.ttl(q._k("st", "p")) == -1  # kept until the images are written
+    assert q.get_job("p").status == "done" and q.r.ttl(q._k("state", "p", "0")) == -1  # kept until the images are written
     q.finalized("p")
-    assert 0 < q.r.ttl(q._k("st", "p")) <= 100 and 0 < q.r.ttl(q._k("tiles", "p")) <= 100
+    assert 0 < q.r.ttl(q._k("state", "p", "0")) <= 100 and 0 < q.r.ttl(q._k("tiles", "p")) <= 100
+
+
+def test_a_lost_leases_completion_leaves_nothing_staged_and_the_tile_as_its_new_holder_stored_it(q):
+    # a completion SETs its blobs under its lease's stage keys for the script to move into place: a refused one
+    # must not leave them behind, nor touch the tile
+    q.create_job("p", NewJob(scene_json="{}", name="p", priority=0, width=8, height=8, tile_size=8, tiles=_tiles(1),
+                             meta={"passes": True}))
+    stale = q.lease("w1", 0.05)
+    deadline = time.monotonic() + 10
+    while (fresh := q.lease("w2", 30)) is None:  # the first lease expires (Redis' clock): w2 takes the tile
+        assert time.monotonic() < deadline
+    assert fresh.index == stale.index
+    assert q.complete(fresh.lease_id, b"new", rays=1, samples=1, state=b"new state", more=True).accepted
+    assert not q.complete(stale.lease_id, b"old", rays=1, samples=1, state=b"old state").accepted
+    assert q.tile_result("p", 0) == b"new" and q.tile_state("p", 0) == b"new state"
+    assert not list(q.r.scan_iter(q._k("stage", "*")))
+
+
+def test_a_job_whose_tiles_an_earlier_version_stored_in_hashes_reads_continues_and_expires(q):
+    # an earlier version kept a job's tile results and states in one hash each (res:<id>, st:<id>): a job it
+    # accepted reads back, continues and expires after an upgrade as one stored in the current layout does
+    q.create_job("p", NewJob(scene_json="{}", name="p", priority=0, width=16, height=8, tile_size=8, tiles=_tiles(2),
+                             meta={"passes": True}))
+    first = q.lease("w", 30)
+    q.complete(first.lease_id, b"r0", rays=1, samples=1, state=b"s0")
+    for kind, old in (("result", "res"), ("state", "st")):  # tile 0 as the earlier version stored it
+        key = q._k(kind, "p", "0")
+        q.r.hset(q._k(old, "p"), 0, q.r.get(key))
+        q.r.delete(key)
+    second = q.lease("w", 30)
+    assert q.complete(second.lease_id, b"r1", rays=1, samples=1, state=b"s1").job_done
+    assert q.tile_results("p") == [(0, b"r0"), (1, b"r1")]
+    assert (q.tile_result("p", 0), q.tile_state("p", 0), q.tile_state("p", 1)) == (b"r0", b"s0", b"s1")
+    assert q.continue_job("p", "{}", {"passes": True}) is not None  # every tile's state found, in either layout
+    for x in (q.lease("w", 30), q.lease("w", 30)):
+        q.complete(x.lease_id, b"r%d again" % x.index, rays=1, samples=1, state=b"s")
+    assert q.tile_results("p") == [(0, b"r0 again"), (1, b"r1 again")]  # the pass stored since wins
+    q.finalized("p")
+    for key in (q._k("res", "p"), q._k("st", "p"), q._k("result", "p", "1"), q._k("state", "p", "0")):
+        assert 0 < q.r.ttl(key) <= 100, key
+    q.r.delete(q._k("state", "p", "1"))
+    assert q.continue_job("p", "{}", {"passes": True}) is None  # a tile's state expired: it cannot continue
 
 
 def test_assets_travel_through_the_broker(q, tmp_path, redis_server):
