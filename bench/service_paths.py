@@ -10,6 +10,10 @@ in one run, each repetition with a new sampling seed so that every path compiles
   The server logs every stage of the job's path (``TESSERA_STAGE_LOG``, service/stagelog.py): the
   first tile's store time, and the breakdown table (what the API and the workers spent per stage).
 
+With ``--baseline REV`` the services of revision REV (its worktree, bench/out/baseline-SHA, as
+bench/progressive_service.py serves it; on Redis under a key prefix of its own) take turns with this checkout's
+within every repetition, each tree a row: the in-process and CLI columns are this checkout's renderer in both.
+
 Then the same service with one worker against two (POST -> done), and a sweep of 100 small jobs
 (160x120, uniform 1 spp) through ``POST /v1/batches`` (every image fetched) against one
 ``tessera render`` of the same 100 scene files.
@@ -176,9 +180,32 @@ def breakdown(rows: list[dict], t_post: float) -> dict[str, float]:
     return total
 
 
-def measure_paths(scenes=SEEDS, size: int = 512, workers: int = 2, repeat: int = 3,
-                  redis_url: str | None = None) -> tuple[list[list], list[list]]:
-    """Return (the paths table's rows, the breakdown table's rows) for `scenes` (see the module docstring)."""
+def _services(workers: int, redis_url: str | None, baseline: tuple[Path, str] | None) -> dict:
+    # {tree label: {backend: Service}}: this checkout's ("") and, with `baseline` (its worktree, its label), the
+    # revision's, whose Redis service keeps its keys under a prefix of its own on the same server
+    from bench.suite_speed import current_label
+
+    trees = [(current_label() if baseline else "", None, "")]
+    trees += [(f"baseline {baseline[1]}", baseline[0], "baseline")] if baseline else []
+    out: dict[str, dict[str, Service]] = {}
+    try:
+        for label, tree, prefix in trees:
+            out[label] = {"sqlite": Service(workers, tree=tree)}
+            if redis_url:
+                url = f"{redis_url}?prefix={prefix}" if prefix else redis_url
+                out[label]["redis"] = Service(workers, broker=url, tree=tree)
+    except BaseException:
+        for svcs in out.values():
+            for svc in svcs.values():
+                svc.stop()
+        raise
+    return out
+
+
+def measure_paths(scenes=SEEDS, size: int = 512, workers: int = 2, repeat: int = 3, redis_url: str | None = None,
+                  baseline: tuple[Path, str] | None = None) -> tuple[list[list], list[list]]:
+    """Return (the paths table's rows, the breakdown table's rows) for `scenes` (see the module docstring), a row
+    per scene and tree: this checkout's and, with `baseline` (worktree, label), the revision's beside it."""
     from renderer.assets import AssetResolver
     from renderer.render import render
     from renderer.scene import parse_scene
@@ -186,46 +213,52 @@ def measure_paths(scenes=SEEDS, size: int = 512, workers: int = 2, repeat: int =
     work = Path(tempfile.mkdtemp(prefix="tessera-bench-paths-"))
     shutil.copytree(ROOT / "scenes" / "assets", work / "assets")
     resolver = AssetResolver(base_dir=work)
-    services = {"sqlite": Service(workers)}
-    if redis_url:
-        services["redis"] = Service(workers, broker=redis_url)
+    trees = _services(workers, redis_url, baseline)
+    labels = list(trees)[::-1]  # the baseline's rows first, as bench/progressive_service.py prints them
     paths_rows, stage_rows = [], []
     try:
         for name in scenes:
-            res: dict[str, list] = defaultdict(list)
-            breakdowns = []
+            res: dict[tuple[str, str], list] = defaultdict(list)
+            breakdowns: dict[str, list] = defaultdict(list)
             warm = scene_doc(name, 64, 1)
             render(parse_scene(warm), resolver, workers=workers)
-            for svc in services.values():
-                svc.run(svc.upload(warm))
+            for svcs in trees.values():
+                for svc in svcs.values():
+                    svc.run(svc.upload(warm))
             for rep in range(repeat):
                 doc = scene_doc(name, size, 100 + rep)
                 t0 = time.monotonic()
                 render(parse_scene(doc), resolver, workers=workers)
-                res["inproc"].append(time.monotonic() - t0)
+                res[("", "inproc")].append(time.monotonic() - t0)
                 f = work / f"{name}.json"
                 f.write_text(json.dumps(doc))
-                res["cli"].append(_cli([f], str(work / f"{name}.png"), workers, work))
-                for key, svc in services.items():
-                    t_post = time.monotonic()
-                    got = svc.run(svc.upload(doc))
-                    for k in ("done", "image", "first"):
-                        res[f"{key}.{k}"].append(got[k])
-                    if key == "sqlite":
-                        breakdowns.append(breakdown(svc.stages(got["id"]), t_post))
-            inproc = _med(res["inproc"])
-            row = [name, inproc, _med(res["cli"])]
-            for key in services:
-                done = _med(res[f"{key}.done"])
-                row += [done, done / inproc, _med(res[f"{key}.first"]) * 1000, _med(res[f"{key}.image"])]
-            paths_rows.append(row)
-            med = {k: _med([b.get(k, 0.0) for b in breakdowns]) for k in breakdowns[0]} if breakdowns else {}
-            stage_rows.append([name] + [med.get(k, float("nan")) for k in
-                                        ("admit.body", "admit.validate", "admit.store", "first lease", *WORKER_STAGES,
-                                         "batches", "last store")])
+                res[("", "cli")].append(_cli([f], str(work / f"{name}.png"), workers, work))
+                # the trees take turns, in a new order each repetition (a slow minute weighs on both)
+                for label in (labels if rep % 2 == 0 else labels[::-1]):
+                    for key, svc in trees[label].items():
+                        t_post = time.monotonic()
+                        got = svc.run(svc.upload(doc))
+                        for k in ("done", "image", "first"):
+                            res[(label, f"{key}.{k}")].append(got[k])
+                        if key == "sqlite":
+                            breakdowns[label].append(breakdown(svc.stages(got["id"]), t_post))
+            inproc = _med(res[("", "inproc")])
+            for label in labels:
+                row = [f"{name} ({label})" if label else name, inproc, _med(res[("", "cli")])]
+                for key in trees[label]:
+                    done = _med(res[(label, f"{key}.done")])
+                    row += [done, done / inproc, _med(res[(label, f"{key}.first")]) * 1000,
+                            _med(res[(label, f"{key}.image")])]
+                paths_rows.append(row)
+                got = breakdowns[label]
+                med = {k: _med([b.get(k, 0.0) for b in got]) for k in got[0]} if got else {}
+                stage_rows.append([row[0]] + [med.get(k, float("nan")) for k in
+                                              ("admit.body", "admit.validate", "admit.store", "first lease",
+                                               *WORKER_STAGES, "batches", "last store")])
     finally:
-        for svc in services.values():
-            svc.stop()
+        for svcs in trees.values():
+            for svc in svcs.values():
+                svc.stop()
         shutil.rmtree(work, ignore_errors=True)
     return paths_rows, stage_rows
 
@@ -298,7 +331,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--no-redis", action="store_true", help="skip the Redis service")
+    ap.add_argument("--baseline", metavar="REV", default=None,
+                    help="also serve git revision REV from a worktree (bench/out/baseline-SHA), its services taking "
+                         "turns with this checkout's in every repetition: each tree a row")
     args = ap.parse_args(argv)
+    baseline = None
+    if args.baseline:
+        from bench.limits import ensure_kernels
+        from bench.suite_speed import baseline_tree
+
+        tree, short = baseline_tree(args.baseline)
+        ensure_kernels(tree)
+        baseline = (tree, short)
     scenes, size, repeat, sweep = (SEEDS, 512, args.repeat, 100) if not args.quick else (("classic", "demo"), 256, 1, 20)
     server = None
     redis_url = None
@@ -309,7 +353,7 @@ def main(argv: list[str] | None = None) -> int:
         server = RedisProc(Path(tempfile.mkdtemp(prefix="tessera-bench-redis-")), appendfsync="everysec").start()
         redis_url = server.url
     try:
-        paths, stages = measure_paths(scenes, size, args.workers, repeat, redis_url)
+        paths, stages = measure_paths(scenes, size, args.workers, repeat, redis_url, baseline)
     finally:
         if server is not None:
             server.stop()
@@ -323,7 +367,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.workers} workers, medians of {repeat}, {os.cpu_count()} cores)\n")
     print(_table(head, paths))
     print("\nfirst tile: from the POST's answer to the first tile stored (stage log); POST->image: until "
-          "image.png is read")
+          "image.png is read" + ("; in-process and CLI: this checkout's renderer, in the baseline's rows too"
+                                 if baseline else ""))
     print(f"\n### Where the job's time goes (SQLite service, ms, summed over the job's batches and workers)\n")
     print(_table(["scene", "admit body", "admit validate", "admit store", "first lease", *WORKER_STAGES, "batches",
                   "last store"], stages))

@@ -12,10 +12,11 @@ from bench.common import run_main as _run
 
 def run(args) -> str:
     paths = ["--workers", str(args.workers)] + (["--quick"] if args.quick else [])
-    text = _run(service_paths, paths, "service_paths")
-    progressive = ["--workers", str(args.workers)] + (["--quick"] if args.quick else [])
-    if getattr(args, "baseline", None):  # the progressive jobs side by side with the revision given
+    progressive = list(paths)
+    if getattr(args, "baseline", None):  # the jobs side by side with the revision given
+        paths += ["--baseline", args.baseline]
         progressive += ["--baseline", args.baseline]
+    text = _run(service_paths, paths, "service_paths")
     text += "\n\n" + _run(progressive_service, progressive, "progressive_service")
     text += "\n\n" + _run(bench_service, ["--workers", str(args.workers), "--repeat", "3" if args.quick else "10"],
                           "bench_service")
