@@ -410,12 +410,15 @@ table.sort(mine, function(a, b) return a.k < b.k end)
 -- its tiles waiting for a later pass
 local waiting = redis.call('ZRANGEBYSCORE', rk, base, base + 16777215, 'WITHSCORES', 'LIMIT', 0, n)
 local a, w = 1, 1
+-- the stream's next new tile (and its place in the order): taking an expired or a waiting tile leaves the stream's
+-- undelivered entries as they are, so it is looked up again only after this loop takes it
+local fj, fi, fx = frontier(qk)
+local fk = fj == job_id and order(fj, fi, fx) or nil
 while #out < n do
   local kind, k = nil, nil
   if mine[a] then kind, k = 'lz', mine[a].k end
   if waiting[w] and (not k or tonumber(waiting[w + 1]) < k) then kind, k = 'ready', tonumber(waiting[w + 1]) end
-  local fj, fi, fx = frontier(qk)
-  if fj == job_id and (not k or order(fj, fi, fx) < k) then kind = 'new' end
+  if fk and (not k or fk < k) then kind = 'new' end
   if kind == 'lz' then
     local e = mine[a]
     a = a + 1
@@ -430,6 +433,8 @@ while #out < n do
   elseif kind == 'new' then
     redis.call('XREADGROUP', 'GROUP', G, worker, 'COUNT', 1, 'STREAMS', qk, '>')
     table.insert(out, take(fj, fi, fx, lid(), worker, lease_s, t))
+    fj, fi, fx = frontier(qk)
+    fk = fj == job_id and order(fj, fi, fx) or nil
   else
     break
   end
