@@ -39,8 +39,11 @@ def main(argv: list[str] | None = None, prog: str = "python -m bench") -> int:
     ap.add_argument("--baseline", metavar="REV", default=None,
                     help="git revision the `speed`, `sampling` and `calibration` suites compare the checkout against "
                     "(defaults: a510b84 for speed, 7dbde75 for the other two); `defaults` renders the translucency "
-                    "example from the command line in it too, and `service` serves its progressive jobs beside this "
-                    "checkout's (none by default)")
+                    "example from the command line in it too, and `service` serves its jobs beside this checkout's "
+                    "(none by default)")
+    ap.add_argument("--repeat", type=int, default=None, metavar="N",
+                    help="repetitions of the `service` suite's seed-scene jobs (default 3; a change read side by "
+                    "side with --baseline needs more at this machine's noise)")
     args = ap.parse_args(argv)
     suites = args.suites or DEFAULT
     if "all" in suites:
@@ -59,6 +62,8 @@ def main(argv: list[str] | None = None, prog: str = "python -m bench") -> int:
         cmd = "python -m bench " + name + (" --quick" if args.quick else "")
         if name in ("speed", "sampling", "calibration", "limits", "defaults", "service") and args.baseline:
             cmd += f" --baseline {args.baseline}"
+        if name == "service" and args.repeat:
+            cmd += f" --repeat {args.repeat}"
         print(f"\n# suite: {name}\n", flush=True)
         t0 = time.perf_counter()
         mod = importlib.import_module(f"bench.suite_{name}")

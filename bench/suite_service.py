@@ -13,6 +13,8 @@ from bench.common import run_main as _run
 def run(args) -> str:
     paths = ["--workers", str(args.workers)] + (["--quick"] if args.quick else [])
     progressive = list(paths)
+    if getattr(args, "repeat", None):  # the seed-scene jobs' repetitions (bench/service_paths.py)
+        paths += ["--repeat", str(args.repeat)]
     if getattr(args, "baseline", None):  # the jobs side by side with the revision given
         paths += ["--baseline", args.baseline]
         progressive += ["--baseline", args.baseline]
