@@ -694,10 +694,10 @@ local jk = P .. 'job:' .. job_id
 local h = redis.call('HMGET', jk, 'status', 'meta', 'seq', 'width', 'height', 'tiles_total')
 if h[1] ~= 'done' or not cjson.decode(h[2] or '{}')['passes'] then return {'not'} end
 local tk = P .. 'tiles:' .. job_id
-local n = tonumber(h[6])
-if redis.call('HLEN', tk) < n then return {'gone'} end
+local ntiles = tonumber(h[6])
+if redis.call('HLEN', tk) < ntiles then return {'gone'} end
 local old = P .. 'st:' .. job_id  -- (an earlier version's states: module docstring)
-for i = 0, n - 1 do
+for i = 0, ntiles - 1 do
   if redis.call('EXISTS', P .. 'state:' .. job_id .. ':' .. i) == 0 and redis.call('HEXISTS', old, i) == 0 then
     return {'gone'}
   end
@@ -707,7 +707,7 @@ local n = redis.call('SCARD', P .. 'live')
 if max_jobs > 0 and n + 1 > max_jobs then return {'max_queued_jobs', n} end
 local t = now()
 redis.call('PERSIST', tk)
-each_tile_data(job_id, n, function(r, s)
+each_tile_data(job_id, ntiles, function(r, s)
   redis.call('PERSIST', r)
   redis.call('PERSIST', s)
 end)

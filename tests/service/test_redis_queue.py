@@ -126,7 +126,11 @@ def test_a_job_whose_tiles_an_earlier_version_stored_in_hashes_reads_continues_a
     assert q.complete(second.lease_id, b"r1", rays=1, samples=1, state=b"s1").job_done
     assert q.tile_results("p") == [(0, b"r0"), (1, b"r1")]
     assert (q.tile_result("p", 0), q.tile_state("p", 0), q.tile_state("p", 1)) == (b"r0", b"s0", b"s1")
+    q.finalized("p")  # its images written: the tile data expires, unless the job is continued
+    kept = (q._k("res", "p"), q._k("st", "p"), q._k("result", "p", "1"), q._k("state", "p", "1"))
+    assert all(0 < q.r.ttl(key) <= 100 for key in kept)
     assert q.continue_job("p", "{}", {"passes": True}) is not None  # every tile's state found, in either layout
+    assert [q.r.ttl(key) for key in kept] == [-1] * 4  # running again: none of it expires
     for x in (q.lease("w", 30), q.lease("w", 30)):
         q.complete(x.lease_id, b"r%d again" % x.index, rays=1, samples=1, state=b"s")
     assert q.tile_results("p") == [(0, b"r0 again"), (1, b"r1 again")]  # the pass stored since wins
