@@ -19,9 +19,10 @@ with ``?prefix=NAME`` on the broker URL to share one Redis between farms):
 ``state:<id>:<index>``  a progressive tile's state after its latest pass (``renderer.progressive.pack_state``).
 ``stage:<lease id>:r``  a completion's result (``:s`` its state) on its way in: ``complete_many`` SETs it and
                         the completion script RENAMEs it into place, or drops it if the lease is lost.  A
-                        blob never passes through Lua: a script's string costs Redis about a microsecond per
-                        kilobyte (its argument, or a GET inside it), a SET or a RENAME next to nothing, and a
-                        progressive pass completes hundreds of kilobytes a tile.  (``res:<id>`` and
+                        blob never passes through Lua: a script's string (its argument, or a GET inside it)
+                        costs Redis time in proportion to its length, where a SET or a RENAME of it costs next
+                        to nothing, and a progressive pass completes hundreds of kilobytes a tile
+                        (bench/HISTORY.md, "Redis: a tile's bytes out of Lua").  (``res:<id>`` and
                         ``st:<id>``, hashes index -> blob, are where an earlier version kept them: read and
                         expired still, so the jobs it accepted finish and continue.)
 ``ev:<id>``             the job's event log as a Stream whose entry ids are
