@@ -144,10 +144,15 @@ MIGRATIONS = (("jobs", "revision", "INTEGER NOT NULL DEFAULT 0"), ("jobs", "pass
               ("jobs", "stop_pass", "INTEGER"), ("jobs", "limit_from", "REAL"),
               ("tiles", "pass", "INTEGER NOT NULL DEFAULT 0"), ("jobs", "max_samples", "INTEGER NOT NULL DEFAULT 0"),
               ("tiles", "settled", "REAL"))
+# tiles_leased: the leased tiles alone, which every lease (expired leases to poison), heartbeat (the silence test),
+# worker release and the supervisor's look at who holds leases (each second) read.  Without it each read the whole
+# tiles table, every tile of every job the store has kept: a store of many finished jobs made each lease a scan of
+# all of them (bench/HISTORY.md, "A long-lived store's leases").
 INDEXES = """
 DROP INDEX IF EXISTS tiles_pick;
 CREATE INDEX IF NOT EXISTS tiles_next ON tiles(priority DESC, job_seq, pass, idx) WHERE state IN ('queued', 'leased');
 CREATE UNIQUE INDEX IF NOT EXISTS tiles_lease ON tiles(lease_id) WHERE lease_id IS NOT NULL;
+CREATE INDEX IF NOT EXISTS tiles_leased ON tiles(lease_owner, lease_expires) WHERE state = 'leased';
 """
 
 # Below this much free space on the data directory's disk the store counts as full: new jobs are refused

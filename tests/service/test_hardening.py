@@ -1044,3 +1044,41 @@ def test_unknown_keys_get_a_suggestion_and_a_bare_scene_a_hint(server_factory):
         assert r.status_code == 422 and len(r.json()["problems"]) == 1, r.text
         assert '{"scene": ' in _problems(r), r.text
         assert c.post("/v1/jobs", json={"scene": again}).status_code == 202
+
+
+def test_leases_and_their_bookkeeping_do_not_read_a_long_lived_stores_finished_tiles(tmp_path):
+    # A store that has served thousands of jobs keeps their tiles; a lease, a heartbeat and the supervisor's
+    # look at who holds leases (each second) must not read them all: counted in SQLite's own VM steps
+    # (a progress handler), which do not depend on the machine's speed, on an empty store and on one with
+    # 4,000 finished jobs of 64 tiles.
+    import sqlite3
+
+    from service.queue.base import NewJob
+    from service.queue.sqlite import SQLiteQueue
+
+    tiles = [{"index": i, "x0": 0, "y0": 0, "x1": 8, "y1": 8} for i in range(64)]
+
+    def steps(history: int) -> list[int]:
+        path = tmp_path / f"q{history}.db"
+        q = SQLiteQueue(path)
+        q.create_job("live", NewJob("{}", None, 0, 64, 64, 8, tiles))
+        with sqlite3.connect(path) as db:  # the finished jobs' tiles, as many jobs would leave them
+            db.executemany("INSERT INTO tiles (job_id, idx, x0, y0, x1, y1, state, priority, job_seq) "
+                           "VALUES (?, ?, 0, 0, 8, 8, 'done', 0, ?)",
+                           [(f"old{j}", i, -j) for j in range(history) for i in range(64)])
+        count = [0]
+
+        def tick():
+            count[0] += 1
+            return 0
+
+        q._db().set_progress_handler(tick, 100)
+        out = []
+        for call in (lambda: q.lease("w", 30), lambda: q.lease_owners(), lambda: q.queued_tiles()):
+            count[0] = 0
+            call()
+            out.append(count[0])
+        return out
+
+    empty, long_lived = steps(0), steps(4000)
+    assert all(b <= 2 * a + 20 for a, b in zip(empty, long_lived)), (empty, long_lived)
