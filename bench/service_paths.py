@@ -195,11 +195,16 @@ def _services(workers: int, redis_url: str | None, baseline: tuple[Path, str] | 
                 url = f"{redis_url}?prefix={prefix}" if prefix else redis_url
                 out[label]["redis"] = Service(workers, broker=url, tree=tree)
     except BaseException:
-        for svcs in out.values():
-            for svc in svcs.values():
-                svc.stop()
+        _stop_all(out)
         raise
     return out
+
+
+def _stop_all(trees: dict) -> None:
+    # stop every service of _services' {tree label: {backend: Service}}
+    for svcs in trees.values():
+        for svc in svcs.values():
+            svc.stop()
 
 
 def measure_paths(scenes=SEEDS, size: int = 512, workers: int = 2, repeat: int = 3, redis_url: str | None = None,
@@ -256,9 +261,7 @@ def measure_paths(scenes=SEEDS, size: int = 512, workers: int = 2, repeat: int =
                                               ("admit.body", "admit.validate", "admit.store", "first lease",
                                                *WORKER_STAGES, "batches", "last store")])
     finally:
-        for svcs in trees.values():
-            for svc in svcs.values():
-                svc.stop()
+        _stop_all(trees)
         shutil.rmtree(work, ignore_errors=True)
     return paths_rows, stage_rows
 

@@ -627,8 +627,17 @@ def next_samples(st: PixelState, target: float, max_spp: int, min_spp: int) -> i
     pixel refines, the tile is done)."""
     if st.hot is not None:
         return int(np.maximum(first_upto(st, min_spp, target, max_spp) - st.n, 0).sum())
-    rows = refining(st, target, max_spp, min_spp)
-    return int((np.minimum(2 * st.n[rows], max_spp) - st.n[rows]).sum())
+    return _round_samples(st, refining(st, target, max_spp, min_spp), max_spp)
+
+
+def _round_upto(st: PixelState, rows, max_spp: int) -> np.ndarray:
+    # the sample count rows `rows` of `st` reach in a round: each doubles, up to max_spp
+    return np.minimum(2 * st.n[rows], max_spp)
+
+
+def _round_samples(st: PixelState, rows, max_spp: int) -> int:
+    # the camera samples a round of rows `rows` (indices or a mask) of `st` traces
+    return int((_round_upto(st, rows, max_spp) - st.n[rows]).sum())
 
 
 def settled_at(st: PixelState, target: float, max_spp: int) -> float:
@@ -665,7 +674,7 @@ def _refine_rows(cs: CompiledScene, st: PixelState, rows: np.ndarray, max_spp: i
     stats: Counter = Counter()
     if not len(rows):
         return stats
-    _add_samples(cs, st, rows, np.minimum(2 * st.n[rows], max_spp), stats, should_abort)
+    _add_samples(cs, st, rows, _round_upto(st, rows, max_spp), stats, should_abort)
     estimate_rows(rows, st.n, st.n_half, st.total, st.half, st.one, HALF_SCALE, st.err)
     stats["progressive_rounds"] += 1
     return stats
@@ -824,7 +833,7 @@ def _refinement_pass(cs: CompiledScene, st: PixelState, target: float, cap: int,
     budget = PASS_SAMPLES * len(st.pix)
     while traced and (more_rounds is None or more_rounds()):
         rows = _still_refining(st, rows, target, cap)
-        upcoming = int((np.minimum(2 * st.n[rows], cap) - st.n[rows]).sum())
+        upcoming = _round_samples(st, rows, cap)
         if not 0 < upcoming <= budget - traced:
             break
         more = _refine_rows(cs, st, rows, cap, should_abort)

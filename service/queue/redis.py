@@ -1108,9 +1108,13 @@ class RedisQueue(QueueBackend):
             return None
         return self.get_job(job_id)
 
+    def _tile_blob(self, kind: str, earlier: str, job_id: str, index: int) -> bytes | None:
+        # a tile's blob of `kind` (result, state), or where an earlier version kept it (hash `earlier`: the layout)
+        blob = self.r.get(self._k(kind, job_id, str(int(index))))
+        return self.r.hget(self._k(earlier, job_id), index) if blob is None else blob
+
     def tile_state(self, job_id: str, index: int) -> bytes | None:
-        blob = self.r.get(self._k("state", job_id, str(int(index))))
-        return self.r.hget(self._k("st", job_id), index) if blob is None else blob  # (or as an earlier version kept it)
+        return self._tile_blob("state", "st", job_id, index)
 
     def fail(self, lease_id: str, error: str) -> None:
         self._fail(args=self._args(lease_id, error))
@@ -1142,8 +1146,7 @@ class RedisQueue(QueueBackend):
         return sorted(out.items())
 
     def tile_result(self, job_id: str, index: int) -> bytes | None:
-        blob = self.r.get(self._k("result", job_id, str(int(index))))
-        return self.r.hget(self._k("res", job_id), index) if blob is None else blob
+        return self._tile_blob("result", "res", job_id, index)
 
     # ------------------------------------------------------------ events
     def events(self, job_id: str, after_seq: int = 0, limit: int = 100) -> list[Event]:
