@@ -70,8 +70,9 @@ steps 1-3 add), and each later pass one :func:`refine_round`.
 from __future__ import annotations
 
 import math
+import time
 from collections import Counter
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import numpy as np
 
@@ -82,6 +83,7 @@ from .errors import RenderAborted
 from .jit import njit
 from .sampling import Dim, camera_keys, uniform_pair
 from .sobol import DimPair, film_2d_np, sample_2d_np
+from .stats import apportion
 
 # Calibration of the estimates (bench/suite_calibration.py measures the median ratio of actual to
 # estimated display error on the seed scenes; `python -m bench calibration` writes its section of
@@ -775,8 +777,97 @@ def tile_pixels(width: int, tile) -> np.ndarray:
                         np.arange(tile.x0, tile.x1, dtype=np.int64)).reshape(-1)
 
 
+class HandOff(NamedTuple):
+    """How a scheduler takes tiles away from a refinement pass in flight (:func:`tile_pass`) for an idle peer to go on
+    with: work stealing.  A round of a pass that may split is traced in chunks of whole tiles (``SPLIT_SECONDS``
+    or so), and after each chunk but the pass's first `wanted()` says whether to split; if so, the tiles
+    not yet traced in the round (or, between rounds, every tile still refining) are split in two of about equal
+    work, and ``give(indices, states, stats)`` receives the second part: their indices into the pass's `tiles`,
+    their states as the pass leaves them (views, read during the call only), each one's share of the pass's stats
+    so far (a Counter).  The pass goes on with the rest.  Each pixel's rounds are its own whichever pass runs them,
+    so a given tile's later passes reach the same image."""
+
+    wanted: Callable[[], bool]
+    give: Callable[[list[int], list[PixelState], list[Counter]], None]
+
+
+# A round that may be split (HandOff) is traced in chunks of about SPLIT_SECONDS each (sized by the samples a second
+# the chunks before traced, the first SPLIT_CHUNK samples): a split waits at most for a chunk, where without chunks it
+# waits for the whole round, and a batch's first round can hold most of its work.  A sample's cost varies by two
+# orders of magnitude between scenes (a glass sphere's paths against a diffuse floor's), so a count of samples alone
+# is no bound on the wait; each chunk costs the integrator's fixed cost of a wavefront.
+SPLIT_SECONDS = 0.04
+SPLIT_CHUNK = 8192
+
+
+class _Split:
+    # tile_pass's side of a HandOff for one group of tiles traced as one state (their rows end to end, tile j's rows
+    # bounds[j]:bounds[j + 1]): how many of them the pass still holds (a prefix), the samples each held before the
+    # pass, and the stats given away with the others
+
+    def __init__(self, hand_off: HandOff, positions: list[int], bounds: np.ndarray, st: PixelState):
+        self.hand_off = hand_off
+        self.positions = positions  # the group's tiles' indices in tile_pass's `tiles`
+        self.bounds = bounds
+        self.held = len(positions)
+        self.n_before = np.add.reduceat(st.n, bounds[:-1])
+        self.given: Counter = Counter()
+        self.chunk = SPLIT_CHUNK  # the samples of the next chunk
+
+    def round(self, cs: CompiledScene, st: PixelState, rows: np.ndarray, cap: int, should_abort, stats: Counter,
+              first: bool) -> np.ndarray:
+        # trace one round over `rows` in chunks of whole tiles, splitting between them when the scheduler wants (not
+        # before the pass's first chunk); add its stats to `stats` (one round however many chunks); return the rows
+        # it traced
+        done = 0
+        while done < len(rows):
+            if not (first and done == 0):
+                rows = self.split(st, rows, done, stats, cap)
+            upto = _round_upto(st, rows[done:], cap) - st.n[rows[done:]]
+            end = done + int(np.searchsorted(np.cumsum(upto), self.chunk)) + 1
+            if end < len(rows):  # the chunk ends with the last tile it reaches
+                end = int(np.searchsorted(rows, self.bounds[np.searchsorted(self.bounds, rows[end - 1], "right")]))
+            t0 = time.perf_counter()
+            more = _refine_rows(cs, st, rows[done:end], cap, should_abort)
+            seconds = time.perf_counter() - t0
+            if seconds > 0:
+                self.chunk = int(min(max(more["camera"] * SPLIT_SECONDS / seconds, SPLIT_CHUNK // 2), WAVEFRONT))
+            more.pop("progressive_rounds", None)  # (counted once below, so the stats given away only grow)
+            stats.update(more)
+            done = end
+        if len(rows):
+            stats["progressive_rounds"] += 1
+        return rows
+
+    def split(self, st: PixelState, rows: np.ndarray, done: int, stats: Counter, cap: int) -> np.ndarray:
+        # give away about half of the work left in this round (rows[done:], the rows of whole tiles not yet traced in
+        # it) if the scheduler wants it; return the round's rows kept
+        if self.held < 2 or not self.hand_off.wanted():
+            return rows
+        left = rows[done:]
+        tile = np.searchsorted(self.bounds, left, side="right") - 1
+        work = np.bincount(tile, weights=_round_upto(st, left, cap) - st.n[left], minlength=self.held)
+        cum = np.cumsum(work)
+        half = cum[-1] / 2
+        keep = int(np.searchsorted(cum, half)) + 1  # the shortest prefix holding half the work, or ...
+        if keep > 1 and half - cum[keep - 2] < cum[keep - 1] - half:
+            keep -= 1  # ... one tile less, whichever is nearer half
+        keep = min(max(keep, 1), self.held - 1)
+        added = np.add.reduceat(st.n, self.bounds[:-1])[:self.held] - self.n_before[:self.held]
+        shares = {k: apportion(v - self.given[k], added) for k, v in stats.items()}
+        out = [Counter({k: v[j] for k, v in shares.items()}) for j in range(keep, self.held)]
+        for c in out:
+            self.given.update(c)
+        given = range(keep, self.held)
+        self.hand_off.give([self.positions[j] for j in given],
+                           [st.take(slice(self.bounds[j], self.bounds[j + 1])) for j in given], out)
+        self.held = keep
+        return rows[rows < self.bounds[keep]]
+
+
 def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_abort=None,
-              aovs: bool = False, more_rounds=None, own: bool = False) -> tuple[list[PixelState], Counter]:
+              aovs: bool = False, more_rounds=None, own: bool = False,
+              hand_off: HandOff | None = None) -> tuple[list[PixelState], Counter]:
     """Return (the tiles' states after one more pass each, the batch's stats), each group traced as one
     wavefront: pass 0 (:func:`first_samples`, one sample a pixel) for the tiles whose state is None, the
     top-up (:func:`first_topup`) for those awaiting it, and for the others :func:`refine_round`, one round and
@@ -786,7 +877,9 @@ def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_
     after its first two passes, and once no pixel refines, is the same: every pixel's rounds are its own,
     whichever pass runs them (how many rounds a later pass takes depends on the batch it is in).  With `own` the
     caller gives `states` up: their arrays may be updated in place, and a group of states decoded together
-    (:func:`unpack_states`) is traced without being copied end to end first."""
+    (:func:`unpack_states`) is traced without being copied end to end first.  With `hand_off` (a
+    :class:`HandOff`) the scheduler may take some of the refining tiles away after any round; their states in the
+    list returned are as they were given away."""
     s = cs.scene.sampling
     target, cap = s.target_error, int(s.max_spp)
     out: list[PixelState | None] = [None] * len(tiles)
@@ -803,8 +896,15 @@ def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_
             start += len(p)
     awaiting = [i for i, st in enumerate(states) if st is not None and st.hot is not None]
     later = [i for i, st in enumerate(states) if st is not None and st.hot is None]
+    def refine(joined):
+        split = None
+        if hand_off is not None and len(later) > 1:
+            bounds = np.cumsum([0] + [len(states[i].pix) for i in later])
+            split = _Split(hand_off, later, bounds, joined)
+        return _refinement_pass(cs, joined, target, cap, should_abort, more_rounds, split)
+
     steps = ((awaiting, lambda joined: first_topup(cs, joined, target, cap, should_abort, own=True)),
-             (later, lambda joined: _refinement_pass(cs, joined, target, cap, should_abort, more_rounds)))
+             (later, refine))
     for group, step in steps:
         if not group:
             continue
@@ -821,24 +921,29 @@ def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_
 
 
 def _refinement_pass(cs: CompiledScene, st: PixelState, target: float, cap: int, should_abort,
-                     more_rounds) -> tuple[PixelState, Counter]:
+                     more_rounds, split: _Split | None = None) -> tuple[PixelState, Counter]:
     # (state, stats) after a refinement pass of `st` (the group's own, refined in place): one round, and more while
     # they fit in PASS_SAMPLES samples a pixel: the late rounds, which refine a few pixels each, share a pass (one
     # store, one stream update) instead of costing one each, and no pass grows past that (a pass is what a cancel
     # and the ETA wait on).  Each round after the first reads the rows the one before refined (_still_refining),
-    # not the whole group: a late round of a large batch refines a few of its pixels
+    # not the whole group: a late round of a large batch refines a few of its pixels.  With `split`, tiles may be
+    # given away within and between rounds (HandOff): the rounds go on over the rows of the tiles kept
     rows = np.flatnonzero(refining(st, target, cap, cs.scene.sampling.min_spp))
-    stats = _refine_rows(cs, st, rows, cap, should_abort)
-    traced = stats["camera"]
+    stats: Counter = Counter()
     budget = PASS_SAMPLES * len(st.pix)
-    while traced and (more_rounds is None or more_rounds()):
+    traced = 0
+    while True:
+        if split is None:
+            stats.update(_refine_rows(cs, st, rows, cap, should_abort))
+        else:
+            rows = split.round(cs, st, rows, cap, should_abort, stats, first=not traced)
+        if stats["camera"] == traced or (more_rounds is not None and not more_rounds()):
+            break
+        traced = stats["camera"]
         rows = _still_refining(st, rows, target, cap)
         upcoming = _round_samples(st, rows, cap)
         if not 0 < upcoming <= budget - traced:
             break
-        more = _refine_rows(cs, st, rows, cap, should_abort)
-        stats.update(more)
-        traced += more["camera"]
     return st, stats
 
 

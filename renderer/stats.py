@@ -11,7 +11,7 @@ bench all count rays with :func:`ray_count`.
 
 from __future__ import annotations
 
-from typing import Mapping
+from typing import Mapping, Sequence
 
 RAY_KINDS = ("camera", "shadow", "reflection", "refraction", "glossy", "translucent")
 
@@ -38,3 +38,22 @@ def first_pass_samples(sampling) -> int:
     if sampling.mode == "progressive":
         return int(sampling.min_spp)
     return 4
+
+
+def apportion(total: int, weights: Sequence[int]) -> list[int]:
+    """Return integer shares of `total` proportional to `weights` that sum exactly to `total`.
+
+    Largest remainder: each share is floor(total * w / W), and the units left over go to the
+    largest remainders (ties to the first).  All-zero weights share equally.
+    """
+    w = [int(x) for x in weights]
+    if not any(w):
+        w = [1] * len(w)
+    W = sum(w)
+    shares = [total * x // W for x in w]
+    left = total - sum(shares)
+    if left:
+        order = sorted(range(len(w)), key=lambda i: (-((total * w[i]) % W), i))
+        for i in order[:left]:
+            shares[i] += 1
+    return shares

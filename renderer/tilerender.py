@@ -20,29 +20,11 @@ import numpy as np
 from .adaptive import half_samples, needs_tracing, sample_adaptive, sample_background, sample_uniform
 from .compile import CompiledScene
 from .memory import keep_freed_memory
+from .stats import apportion
 from .tiles import Tile, TileResult
 from .wavefront import miss_aovs
 
 __all__ = ["render_tile", "render_tiles", "render_pass", "PassResult", "apportion", "warm_stages"]
-
-
-def apportion(total: int, weights: Sequence[int]) -> list[int]:
-    """Return integer shares of `total` proportional to `weights` that sum exactly to `total`.
-
-    Largest remainder: each share is floor(total * w / W), and the units left over go to the
-    largest remainders (ties to the first).  All-zero weights share equally.
-    """
-    w = [int(x) for x in weights]
-    if not any(w):
-        w = [1] * len(w)
-    W = sum(w)
-    shares = [total * x // W for x in w]
-    left = total - sum(shares)
-    if left:
-        order = sorted(range(len(w)), key=lambda i: (-((total * w[i]) % W), i))
-        for i in order[:left]:
-            shares[i] += 1
-    return shares
 
 
 def render_tiles(compiled: CompiledScene, tiles: Sequence[Tile],
@@ -148,40 +130,67 @@ class PassResult(NamedTuple):
 
 def render_pass(compiled: CompiledScene, tiles: Sequence[Tile], states: Sequence, should_abort=None,
                 aovs: bool = False, more_rounds: Callable[[], bool] | None = None,
-                own: bool = False) -> list[PassResult]:
+                own: bool = False, hand_off: Callable[[], bool] | None = None,
+                give: Callable[[list[int], list[PassResult]], None] | None = None) -> list[PassResult | None]:
     """Return each tile's PassResult after one more pass: progressive sampling by passes
     (renderer/progressive.py ``tile_pass``), for a scheduler that stores each tile's state between its passes.
     `states` holds each tile's state from its previous pass, None for its first.  `more_rounds` (None: always)
     says whether a refinement pass may take another round after its first (a job whose time is up: no).  With
     `own` the caller gives `states` up (tile_pass: updated in place, a batch decoded together not copied).
 
+    With `hand_off` and `give`, the scheduler may take tiles away from a refinement pass in flight (an idle peer
+    renders their next pass): after a round, when ``hand_off()`` says so, about half of the tiles still refining
+    are given to ``give(indices, results)`` (their indices in `tiles`, their PassResults as the pass leaves them;
+    a state there is read during the call only), and their places in the list returned are None.
+
     A tile's result after its last pass is bit-identical to the tile's one-shot render (`render_tiles`); each
     result's stats are that pass's, apportioned over the batch's tiles by their new camera samples.
     """
-    from .progressive import next_samples, settled_at, tile_pass, tile_view
+    from collections import Counter
+
+    from .progressive import HandOff, tile_pass
 
     if not tiles:
         return []
     keep_freed_memory()
-    s = compiled.scene.sampling
     before = [0 if st is None else int(st.n.sum()) for st in states]
     builds_before = compiled.accel.embree_builds
-    new, stats = tile_pass(compiled, tiles, states, should_abort, aovs, more_rounds, own=own)
+    gone: set[int] = set()  # the tiles given away
+    given: Counter = Counter()  # ... and their stats
+    split = None
+    if hand_off is not None and give is not None:
+        def give_states(idx, sts, shares):
+            gone.update(idx)
+            for c in shares:
+                given.update(c)
+            give(idx, [_pass_result(compiled, tiles[i], st, dict(c), int(st.n.sum()) - before[i], aovs)
+                       for i, st, c in zip(idx, sts, shares)])
+
+        split = HandOff(hand_off, give_states)
+    new, stats = tile_pass(compiled, tiles, states, should_abort, aovs, more_rounds, own=own, hand_off=split)
     stats["embree_builds"] += compiled.accel.embree_builds - builds_before
     stats.pop("pixels", None)
-    added = [int(st.n.sum()) - b for st, b in zip(new, before)]
-    shares = {k: apportion(int(v), added) for k, v in stats.items()}
-    out = []
-    for i, (tile, st) in enumerate(zip(tiles, new)):
-        view = tile_view(st, tile, s.target_error, int(s.max_spp))
-        tile_stats = {k: v[i] for k, v in shares.items()}
-        tile_stats["pixels"] = tile.width * tile.height
-        result = TileResult(tile=tile, rgb=view["rgb"], samples=view["samples"], capped=view["capped"],
-                            stats=tile_stats, error=view["error"], aovs=view["aovs"] if aovs else None)
-        upcoming = next_samples(st, s.target_error, int(s.max_spp), int(s.min_spp))  # none: no pixel refines
-        settled = math.inf if upcoming else settled_at(st, s.target_error, int(s.max_spp))
-        out.append(PassResult(result, st, upcoming > 0, added[i], upcoming, settled))
+    kept = [i for i in range(len(tiles)) if i not in gone]
+    added = [int(new[i].n.sum()) - before[i] for i in kept]
+    shares = {k: apportion(int(v) - given[k], added) for k, v in stats.items()}
+    out: list[PassResult | None] = [None] * len(tiles)
+    for j, i in enumerate(kept):
+        out[i] = _pass_result(compiled, tiles[i], new[i], {k: v[j] for k, v in shares.items()}, added[j], aovs)
     return out
+
+
+def _pass_result(compiled: CompiledScene, tile: Tile, st, tile_stats: dict, added: int, aovs: bool) -> PassResult:
+    # a tile's PassResult from its state after a pass: what it shows, its share of the pass's stats, what it wants next
+    from .progressive import next_samples, settled_at, tile_view
+
+    s = compiled.scene.sampling
+    view = tile_view(st, tile, s.target_error, int(s.max_spp))
+    tile_stats["pixels"] = tile.width * tile.height
+    result = TileResult(tile=tile, rgb=view["rgb"], samples=view["samples"], capped=view["capped"],
+                        stats=tile_stats, error=view["error"], aovs=view["aovs"] if aovs else None)
+    upcoming = next_samples(st, s.target_error, int(s.max_spp), int(s.min_spp))  # none: no pixel refines
+    settled = math.inf if upcoming else settled_at(st, s.target_error, int(s.max_spp))
+    return PassResult(result, st, upcoming > 0, added, upcoming, settled)
 
 
 def render_tile(compiled: CompiledScene, tile: Tile, should_abort: Callable[[], bool] | None = None) -> TileResult:

@@ -4,7 +4,9 @@ Three audiences wait for news.  Idle *workers* wait for work: the API rings them
 worker gives tiles back).  The *api* waits for changes to stream: a worker rings it when it has stored tiles.
 The *leases* audience is every worker's heartbeat thread: the API rings it when it takes leases away (a job
 cancelled), and each worker heartbeats at once, learns which of its leases are gone and stops their render at
-the next wavefront instead of at its next heartbeat.
+the next wavefront instead of at its next heartbeat.  The *idle* audience is every worker again: a worker that
+finds nothing to lease rings it, and a worker in the middle of a long refinement pass gives part of its tiles
+away for the idle one to go on with (service/worker.py, renderer.progressive.HandOff).
 A process that waits calls ``wait(timeout)``, which returns as soon as its audience is rung, or after
 `timeout` (every waiter still polls the queue then: a ring is a hint that saves the wait, never the only way
 news arrives, so a lost ring costs at most one poll interval).
@@ -34,7 +36,7 @@ from pathlib import Path
 
 log = logging.getLogger("tessera.doorbell")
 
-AUDIENCES = ("workers", "api", "leases")
+AUDIENCES = ("workers", "api", "leases", "idle")
 
 
 class Doorbell:
@@ -50,7 +52,7 @@ class Doorbell:
         self._woken = threading.Event()
 
     def ring(self, audience: str) -> None:
-        """Wake every process waiting as `audience` ("workers", "api" or "leases")."""
+        """Wake every process waiting as `audience` ("workers", "api", "leases" or "idle")."""
 
     def wait(self, timeout: float) -> bool:
         """Block until this waiter is rung (or interrupted) or `timeout` seconds pass; return whether it was."""

@@ -277,11 +277,12 @@ def real_render_batch(scene: Scene, tiles: list[Tile], should_abort, resolver: A
 
 
 def real_render_passes(scene: Scene, tiles: list[Tile], states: list, should_abort, resolver: AssetResolver,
-                       aovs: bool = False, more_rounds=None) -> list:
+                       aovs: bool = False, more_rounds=None, hand_off=None, give=None) -> list:
     """Render one more pass of each tile of a progressive job (renderer.render.render_pass) as one wavefront;
     `states` are the tiles' renderer.progressive.PixelState from their previous pass (None for the first), which the
     caller gives up (render_pass's `own`: the worker decodes them for this pass alone); `more_rounds` (None: always)
-    says whether the pass may fold in another round (no once the job's time is up)."""
+    says whether the pass may fold in another round (no once the job's time is up); `hand_off` and `give` let the
+    caller take tiles away from the pass in flight for an idle peer (render_pass: their places are None)."""
     from renderer.compile import get_compiled
     from renderer.render import render_pass
 
@@ -289,15 +290,17 @@ def real_render_passes(scene: Scene, tiles: list[Tile], states: list, should_abo
     with stagelog.stage(job, "compile"):
         compiled = get_compiled(scene, resolver)
     with stagelog.stage(job, "trace", len(tiles)):
-        out = render_pass(compiled, tiles, states, should_abort, aovs=aovs, more_rounds=more_rounds, own=True)
+        out = render_pass(compiled, tiles, states, should_abort, aovs=aovs, more_rounds=more_rounds, own=True,
+                          hand_off=hand_off, give=give)
     if should_abort is not None and should_abort():
         raise Aborted()
     return out
 
 
 def fake_render_passes(scene: Scene, tiles: list[Tile], states: list, should_abort, resolver: AssetResolver,
-                       aovs: bool = False, more_rounds=None) -> list:
-    """TEST ONLY: passes of the fake pattern (fake_render), each tile converging after three: its state counts them."""
+                       aovs: bool = False, more_rounds=None, hand_off=None, give=None) -> list:
+    """TEST ONLY: passes of the fake pattern (fake_render), each tile converging after three: its state counts them
+    (a pass of it has no rounds, so no tile is ever given away)."""
     from renderer.progressive import PixelState
     from renderer.render import PassResult
 

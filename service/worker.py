@@ -144,6 +144,9 @@ class Worker:
         self.resolver = make_resolver(settings, self.assets)
         self.bell = self.queue.doorbell("workers")  # rung by the API when there is new work (service/doorbell.py)
         self.lease_bell = self.queue.doorbell("leases")  # rung by the API when it takes leases away (a cancel)
+        # rung by a worker that found nothing to lease: a refinement pass in flight gives part of its tiles away for
+        # it (renderer.progressive.HandOff), so a job's last long pass is not one worker's while the other waits
+        self.idle_bell = self.queue.doorbell("idle")
         self.stop = _StopEvent(self._interrupt)
         self.tiles_rendered = 0
         self.batches_rendered = 0
@@ -163,6 +166,7 @@ class Worker:
         self._pass_work: dict[str, dict[int, list[int]]] = {}
         self._held: dict[str, Lease] = {}  # lease id -> lease: every tile this worker holds (heartbeated)
         self._lost: set[str] = set()  # lease ids the queue no longer lets this worker hold
+        self._handed: set[str] = set()  # lease ids of the batch in flight whose tiles were given away (stored)
         self._render_batch = batch_of(self.render_fn)
         self._render_passes = passes_of(self.render_fn)
         self._hb_outage: str | None = None  # why the last heartbeat failed (None: it went through)
@@ -237,7 +241,7 @@ class Worker:
     def _aborter(self, leases: list[Lease]):
         # return should_abort for a render of `leases`: on a stop, or once every one of them is lost
         ids = [x.lease_id for x in leases]
-        return lambda: self.stop.is_set() or all(i in self._lost for i in ids)
+        return lambda: self.stop.is_set() or all(i in self._lost or i in self._handed for i in ids)
 
     # -------------------------------------------------------------- loop
     def preload(self) -> None:
@@ -256,6 +260,7 @@ class Worker:
         busy = False
         quiet_since: float | None = None  # when the worker last went idle, until its large compiled scenes are dropped
         trimmed = True  # whether the heap was trimmed since the worker last worked
+        rung = False  # whether the last wait for work ended with a ring
         while not self.stop.is_set():
             t_lease = time.monotonic()
             try:
@@ -275,6 +280,8 @@ class Worker:
                 log.exception("lease failed")
                 lease = None
             if lease is None:
+                if busy or rung:  # idle now, or woken for work another worker took: busy peers may share theirs
+                    self.bell.ring("idle")
                 if busy:
                     busy, trimmed = False, False
                     quiet_since = time.monotonic()
@@ -289,11 +296,12 @@ class Worker:
                     if release_large():
                         _trim_heap()
                     quiet_since = None
-                if not self.bell.wait(idle):  # nothing rang: poll less often (expired leases, another API)
+                rung = self.bell.wait(idle)
+                if not rung:  # nothing rang: poll less often (expired leases, another API)
                     idle = min(idle * 1.5, self.settings.poll_seconds * 10)
                 continue
             idle = self.settings.poll_seconds
-            busy = True
+            busy, rung = True, False
             batch = self._fill_batch(lease)
             stagelog.record(lease.job_id, "lease", t_lease, time.monotonic(), len(batch))
             self.process_batch(batch)
@@ -302,6 +310,7 @@ class Worker:
                 break
         self.bell.close()
         self.lease_bell.close()
+        self.idle_bell.close()
         log.info("worker %s stopped after %d tiles", self.worker_id, self.tiles_rendered)
 
     def over_budget(self) -> bool:
@@ -348,7 +357,9 @@ class Worker:
         scene that kills its worker costs attempts only to its own job's tiles.
         """
         self._lost = set()
+        self._handed = set()
         self._held = {first.lease_id: first}
+        self.idle_bell.wait(0)  # forget the idle rings heard before this batch: only a peer idle during it counts
         batch = [first]
         if self.settings.batch_tiles <= 1:
             return batch
@@ -399,7 +410,7 @@ class Worker:
     def _give_back(self, leases: list[Lease]) -> None:
         # release the leases still ours (uncounted: a stop), and stop holding all of them; a store that cannot
         # take the first is not asked for the rest (one log line, not one a tile, on a full disk: they expire)
-        mine = [x for x in leases if x.lease_id not in self._lost]
+        mine = [x for x in leases if x.lease_id not in self._lost and x.lease_id not in self._handed]
         for i, x in enumerate(mine):
             try:
                 self.queue.release(x.lease_id)
@@ -445,8 +456,12 @@ class Worker:
                     states = self._states_of(leases, scene.image.width)
                     deadline = self._deadlines.get(leases[0].job_id)
                     more_rounds = None if deadline is None else (lambda: now() < deadline)
+                    def give(idx: list[int], results: list) -> None:
+                        self._hand_off([leases[i] for i in idx], results, t0, len(leases))
+
                     rendered = self._render_passes(scene, tiles, states, should_abort, self.resolver,
-                                                   more_rounds=more_rounds, **options)
+                                                   more_rounds=more_rounds, hand_off=self._peer_idle, give=give,
+                                                   **options)
                 elif len(leases) == 1:
                     rendered = [self.render_fn(scene, tiles[0], should_abort, self.resolver, **options)]
                 else:
@@ -463,6 +478,7 @@ class Worker:
             self._give_back(leases)
             return
         except Exception as exc:
+            leases = [x for x in leases if x.lease_id not in self._handed]  # (tiles given away are stored)
             if len(leases) > 1:  # find the tile that fails: one at a time, the others still held meanwhile
                 log.info("batch of %d tiles failed (%s); rendering them one by one", len(leases), exc)
                 for i, x in enumerate(leases):
@@ -474,8 +490,22 @@ class Worker:
             self._failed(leases[0], exc)
             return
         self.batches_rendered += 1
-        self._store(leases, rendered, seconds)
+        kept = [(x, got) for x, got in zip(leases, rendered) if got is not None]  # (None: given away, stored)
+        self._store([x for x, _ in kept], [got for _, got in kept], seconds)
         for x in leases:
+            self._drop(x)
+
+    def _peer_idle(self) -> bool:
+        # whether a worker found nothing to lease since this batch began (an idle ring): the pass in flight then gives
+        # part of its tiles away (renderer.progressive.HandOff); each ring is heard once
+        return self.idle_bell.wait(0)
+
+    def _hand_off(self, leases: list[Lease], results: list, t0: float, batch_size: int) -> None:
+        # store the tiles a pass in flight gives away (their next pass is queued for the idle peer), then stop
+        # holding them; render_seconds is the batch's time so far over its tiles
+        self._store(leases, results, (time.perf_counter() - t0) / batch_size)
+        for x in leases:
+            self._handed.add(x.lease_id)
             self._drop(x)
 
     @staticmethod
@@ -572,6 +602,10 @@ class Worker:
                 self._safe(self.queue.fail, x.lease_id, f"{type(exc).__name__}: {exc}"[:2000])
             return
         self.bell.ring("api")  # streams show the tiles now, not at the API's next poll
+        if any(item.more and c.accepted for item, c in zip(items, done)):
+            # the tiles' next pass is queued: an idle peer takes its share now, not at its next poll (which backs
+            # off to 10x poll_seconds while it finds nothing), so the job's last passes are not one worker's alone
+            self.bell.ring("workers")
         self.tiles_rendered += sum(1 for c in done if c.accepted)
         if any(c.job_done for c in done) and not self.queue.shared:  # shared broker: the API writes them
             self._denoise(job_id)

@@ -418,8 +418,8 @@ class QueueBackend(ABC):
         checkpoint its write-ahead log); a no-op by default."""
 
     def doorbell(self, role: str | None = None):
-        """Return a Doorbell (service/doorbell.py) on this queue: `role` "workers", "api" or "leases" to wait as that
-        audience, None to ring only.  This default never rings (waiters poll); backends override it."""
+        """Return a Doorbell (service/doorbell.py) on this queue: `role` "workers", "api", "leases" or "idle" to wait
+        as that audience, None to ring only.  This default never rings (waiters poll); backends override it."""
         from ..doorbell import Doorbell
 
         return Doorbell(role)

@@ -687,3 +687,53 @@ def test_a_pass_told_to_take_no_more_rounds_ends_after_its_first_and_the_passes_
         rgb, n, err = _assemble(cs, tiles, states, 0.01, 16)
         assert np.array_equal(rgb.reshape(-1, 3), whole[0].astype(np.float32)) and np.array_equal(n.ravel(), whole[1])
         assert np.array_equal(err.ravel(), whole[4])
+
+
+@pytest.mark.parametrize("chunk", [1 << 40, 16], ids=["between-rounds", "within-rounds"])
+def test_tiles_given_away_from_a_pass_in_flight_reach_the_one_shot_image_with_every_sample_counted_once(chunk,
+                                                                                                     monkeypatch):
+    # work stealing (renderer.progressive.HandOff): a scheduler whose peer is idle takes about half of a refinement
+    # pass's tiles away after a chunk of a round and queues them for the peer; asked at every chunk, a pass keeps
+    # splitting until it holds one tile.  The given tiles' next passes go on from the states they were given with,
+    # so the frame ends as the one-shot render, and the results given and kept count each traced sample once.  With
+    # chunks of a few samples a round splits before it has traced some tiles at all (their first round is to come)
+    import renderer.progressive as progressive
+    from renderer.tilerender import render_pass
+
+    monkeypatch.setattr(progressive, "SPLIT_CHUNK", chunk)  # the first chunk, and half of it the least of any
+    monkeypatch.setattr(progressive, "SPLIT_SECONDS", 0.0)
+
+    cs = _cs(target_error=0.01, max_spp=16)
+    xs, ys = _pixels(cs)
+    whole = sample_progressive(cs, xs, ys)
+    tiles = _tiles(cs)
+    stored = [None] * len(tiles)
+    queue = list(range(len(tiles)))
+    splits, passes = [], 0
+    while queue:
+        batch, queue = queue, []
+        states = [None if stored[i] is None else unpack_state(stored[i], tile_pixels(cs.width, tiles[i])) for i in batch]
+        done = {}
+
+        def give(idx, results, batch=batch, first=states[0] is not None and states[0].hot is None):
+            splits.append((len(results), len(batch), first and min(r.new_samples for r in results) == 0))
+            for j, got in zip(idx, results):
+                done[j] = got
+
+        kept = render_pass(cs, [tiles[i] for i in batch], states, hand_off=lambda: True, give=give)
+        passes += 1
+        assert all((got is None) == (j in done) for j, got in enumerate(kept))
+        results = [done.get(j, got) for j, got in enumerate(kept)]
+        assert sum(r.result.stats["camera"] for r in results) == sum(r.new_samples for r in results)
+        for i, got in zip(batch, results):
+            stored[i] = pack_state(got.state)
+            if got.more:
+                queue.append(i)
+    # every split leaves the pass at least one tile and gives at least one, and at its first most of the batch splits
+    assert splits and all(0 < given < of for given, of, _ in splits)
+    assert max(given for given, _, _ in splits) >= len(tiles) // 4
+    assert any(untraced for _, _, untraced in splits) == (chunk < 1 << 20)
+    final = [unpack_state(b, tile_pixels(cs.width, t)) for b, t in zip(stored, tiles)]
+    rgb, n, err = _assemble(cs, tiles, final, 0.01, 16)
+    assert np.array_equal(rgb.reshape(-1, 3), whole[0].astype(np.float32)) and np.array_equal(n.ravel(), whole[1])
+    assert np.array_equal(err.ravel(), whole[4])

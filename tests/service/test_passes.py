@@ -151,6 +151,51 @@ def test_once_a_jobs_time_is_up_its_passes_in_flight_take_no_more_rounds(tmp_pat
     assert passes[3600.0] > passes[None]
 
 
+@pytest.mark.parametrize("backend", ["memory", "sqlite"])
+def test_a_pass_in_flight_gives_tiles_to_an_idle_peer_and_the_job_ends_with_the_one_shot_image(tmp_path, backend):
+    # a worker whose peer is idle (here: at every round) stores part of its refinement pass's tiles after a round,
+    # their next pass queued for the peer, and goes on with the rest; the stored tiles count each sample once and
+    # the job ends with the one-shot render's bits
+    scene = _progressive(target=0.01, max_spp=32, w=96, h=64)
+    s, app = _service(tmp_path, backend)
+    with TestClient(app) as c:
+        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16}).json()["id"]
+        busy, peer = Worker(s, queue=app.state.queue), Worker(s, queue=app.state.queue)
+        busy._peer_idle = lambda: True
+        given, inner = [], busy._hand_off
+        busy._hand_off = lambda leases, *a: (given.append(len(leases)), inner(leases, *a))
+        while busy.step() + peer.step():
+            pass
+        job = c.get(f"/v1/jobs/{jid}").json()
+        assert job["status"] == "done" and given and min(given) >= 1, given
+        assert job["progress"]["samples"] == int(_film(app, jid).samples.sum())
+        tiles = [e.data for e in app.state.queue.events(jid, 0, 100000) if e.kind == "tile"]
+        assert job["progress"]["rays"] == sum(t["rays"] for t in tiles) > 0
+    assert _same(_film(app, jid), _one_shot(scene))
+
+
+def test_a_worker_that_runs_out_of_work_rings_its_busy_peers(tmp_path):
+    # the hand-off above waits for this ring: a worker that has just finished a batch and finds nothing to lease
+    # says so to the other workers (the "idle" doorbell)
+    import threading
+
+    s, app = _service(tmp_path, "memory")
+    q = app.state.queue
+    heard = q.doorbell("idle")
+    with TestClient(app) as c:
+        jid = c.post("/v1/jobs", json={"scene": _progressive(), "tile_size": 16}).json()["id"]
+        w = Worker(s, queue=q)
+        t = threading.Thread(target=w.run, daemon=True)
+        t.start()
+        try:
+            assert heard.wait(60)
+            assert c.get(f"/v1/jobs/{jid}").json()["status"] == "done"
+        finally:
+            w.stop.set()
+            t.join(30)
+    heard.close()
+
+
 def test_continue_and_time_limit_refuse_what_they_cannot_do(tmp_path):
     s, app = _service(tmp_path)
     with TestClient(app) as c:
