@@ -782,13 +782,14 @@ class HandOff(NamedTuple):
     with: work stealing.  A round of a pass that may split is traced in chunks of whole tiles (``SPLIT_SECONDS``
     or so), and after each chunk but the pass's first `wanted()` says whether to split; if so, the tiles
     not yet traced in the round (or, between rounds, every tile still refining) are split in two of about equal
-    work, and ``give(indices, states, stats)`` receives the second part: their indices into the pass's `tiles`,
-    their states as the pass leaves them (views, read during the call only), each one's share of the pass's stats
-    so far (a Counter).  The pass goes on with the rest.  Each pixel's rounds are its own whichever pass runs them,
+    work, and ``give(indices, states, stats, share)`` receives the second part: their indices into the pass's
+    `tiles`, their states as the pass leaves them (views, read during the call only), each one's share of the
+    pass's stats so far (a Counter), and their share of the samples the pass has traced so far for the tiles it
+    held until now (what a scheduler that times the pass attributes to them).  The pass goes on with the rest.  Each pixel's rounds are its own whichever pass runs them,
     so a given tile's later passes reach the same image."""
 
     wanted: Callable[[], bool]
-    give: Callable[[list[int], list[PixelState], list[Counter]], None]
+    give: Callable[[list[int], list[PixelState], list[Counter], float], None]
 
 
 # A round that may be split (HandOff) is traced in chunks of about SPLIT_SECONDS each (sized by the samples a second
@@ -859,8 +860,9 @@ class _Split:
         for c in out:
             self.given.update(c)
         given = range(keep, self.held)
+        share = float(added[keep:].sum() / added.sum()) if added.sum() else 0.0
         self.hand_off.give([self.positions[j] for j in given],
-                           [st.take(slice(self.bounds[j], self.bounds[j + 1])) for j in given], out)
+                           [st.take(slice(self.bounds[j], self.bounds[j + 1])) for j in given], out, share)
         self.held = keep
         return rows[rows < self.bounds[keep]]
 

@@ -131,7 +131,7 @@ class PassResult(NamedTuple):
 def render_pass(compiled: CompiledScene, tiles: Sequence[Tile], states: Sequence, should_abort=None,
                 aovs: bool = False, more_rounds: Callable[[], bool] | None = None,
                 own: bool = False, hand_off: Callable[[], bool] | None = None,
-                give: Callable[[list[int], list[PassResult]], None] | None = None) -> list[PassResult | None]:
+                give: Callable[[list[int], list[PassResult], float], None] | None = None) -> list[PassResult | None]:
     """Return each tile's PassResult after one more pass: progressive sampling by passes
     (renderer/progressive.py ``tile_pass``), for a scheduler that stores each tile's state between its passes.
     `states` holds each tile's state from its previous pass, None for its first.  `more_rounds` (None: always)
@@ -140,8 +140,9 @@ def render_pass(compiled: CompiledScene, tiles: Sequence[Tile], states: Sequence
 
     With `hand_off` and `give`, the scheduler may take tiles away from a refinement pass in flight (an idle peer
     renders their next pass): after a round, when ``hand_off()`` says so, about half of the tiles still refining
-    are given to ``give(indices, results)`` (their indices in `tiles`, their PassResults as the pass leaves them;
-    a state there is read during the call only), and their places in the list returned are None.
+    are given to ``give(indices, results, share)`` (their indices in `tiles`, their PassResults as the pass leaves
+    them, a state there read during the call only; their share of the samples traced so far for the tiles held until
+    then, by which a scheduler times them), and their places in the list returned are None.
 
     A tile's result after its last pass is bit-identical to the tile's one-shot render (`render_tiles`); each
     result's stats are that pass's, apportioned over the batch's tiles by their new camera samples.
@@ -159,12 +160,12 @@ def render_pass(compiled: CompiledScene, tiles: Sequence[Tile], states: Sequence
     given: Counter = Counter()  # ... and their stats
     split = None
     if hand_off is not None and give is not None:
-        def give_states(idx, sts, shares):
+        def give_states(idx, sts, shares, share):
             gone.update(idx)
             for c in shares:
                 given.update(c)
             give(idx, [_pass_result(compiled, tiles[i], st, dict(c), int(st.n.sum()) - before[i], aovs)
-                       for i, st, c in zip(idx, sts, shares)])
+                       for i, st, c in zip(idx, sts, shares)], share)
 
         split = HandOff(hand_off, give_states)
     new, stats = tile_pass(compiled, tiles, states, should_abort, aovs, more_rounds, own=own, hand_off=split)

@@ -442,6 +442,7 @@ class Worker:
         for x in leases:
             self._held.setdefault(x.lease_id, x)
         should_abort = self._aborter(leases)
+        given = [0.0, 0]  # render seconds that went with tiles given away (_hand_off) so far, and the parts stored
         try:
             crash = self.settings.test_crash_on_scene_name
             if crash and leases[0].job_name == crash:
@@ -453,20 +454,14 @@ class Worker:
             options = self._options.get(leases[0].job_id, {})
             with stagelog.working_on(leases[0].job_id):
                 if leases[0].job_id in self._passes:
-                    states = self._states_of(leases, scene.image.width)
-                    deadline = self._deadlines.get(leases[0].job_id)
-                    more_rounds = None if deadline is None else (lambda: now() < deadline)
-                    def give(idx: list[int], results: list) -> None:
-                        self._hand_off([leases[i] for i in idx], results, t0, len(leases))
-
-                    rendered = self._render_passes(scene, tiles, states, should_abort, self.resolver,
-                                                   more_rounds=more_rounds, hand_off=self._peer_idle, give=give,
-                                                   **options)
+                    rendered = self._pass_batch(scene, leases, tiles, should_abort, options, t0, given)
                 elif len(leases) == 1:
                     rendered = [self.render_fn(scene, tiles[0], should_abort, self.resolver, **options)]
                 else:
                     rendered = self._render_batch(scene, tiles, should_abort, self.resolver, **options)
-            seconds = (time.perf_counter() - t0) / len(leases)  # a stop from here on still stores the batch
+            # the batch's time over the tiles it stores, less what went with tiles given away; a stop from here on
+            # still stores the batch
+            seconds = (time.perf_counter() - t0 - given[0]) / max(sum(1 for got in rendered if got is not None), 1)
         except Aborted:
             if self.stop.is_set():
                 self._give_back(leases)
@@ -491,19 +486,38 @@ class Worker:
             return
         self.batches_rendered += 1
         kept = [(x, got) for x, got in zip(leases, rendered) if got is not None]  # (None: given away, stored)
-        self._store([x for x, _ in kept], [got for _, got in kept], seconds)
+        self._store([x for x, _ in kept], [got for _, got in kept], seconds, f"{self.worker_id}:{self.batches_rendered}")
         for x in leases:
             self._drop(x)
+
+    def _pass_batch(self, scene: Scene, leases: list[Lease], tiles: list[Tile], should_abort, options: dict,
+                    t0: float, given: list) -> list:
+        # one more pass of each tile of a progressive job's batch (their states read from the store), the tiles
+        # given away meanwhile stored by _hand_off (their places None)
+        states = self._states_of(leases, scene.image.width)
+        deadline = self._deadlines.get(leases[0].job_id)
+        more_rounds = None if deadline is None else (lambda: now() < deadline)
+
+        def give(idx: list[int], results: list, share: float) -> None:
+            self._hand_off([leases[i] for i in idx], results, share, t0, given)
+
+        return self._render_passes(scene, tiles, states, should_abort, self.resolver, more_rounds=more_rounds,
+                                   hand_off=self._peer_idle, give=give, **options)
 
     def _peer_idle(self) -> bool:
         # whether a worker found nothing to lease since this batch began (an idle ring): the pass in flight then gives
         # part of its tiles away (renderer.progressive.HandOff); each ring is heard once
         return self.idle_bell.wait(0)
 
-    def _hand_off(self, leases: list[Lease], results: list, t0: float, batch_size: int) -> None:
+    def _hand_off(self, leases: list[Lease], results: list, share: float, t0: float, given: list) -> None:
         # store the tiles a pass in flight gives away (their next pass is queued for the idle peer), then stop
-        # holding them; render_seconds is the batch's time so far over its tiles
-        self._store(leases, results, (time.perf_counter() - t0) / batch_size)
+        # holding them.  They are a batch of their own to the ETA (renderer/eta.py measures batches): their render
+        # seconds are their share of the samples traced for the tiles held until now, of the time not given before
+        seconds = (time.perf_counter() - t0 - given[0]) * share
+        given[0] += seconds
+        given[1] += 1
+        key = f"{self.worker_id}:{self.batches_rendered + 1}.{given[1]}"  # (the batch in flight's number, a part)
+        self._store(leases, results, seconds / max(len(leases), 1), key)
         for x in leases:
             self._handed.add(x.lease_id)
             self._drop(x)
@@ -549,7 +563,7 @@ class Worker:
         self._safe(self.queue.fail, lease.lease_id, msg[:2000])
         self._drop(lease)
 
-    def _store(self, leases: list[Lease], rendered: list, seconds: float) -> None:
+    def _store(self, leases: list[Lease], rendered: list, seconds: float, batch: str) -> None:
         """Store the results of a rendered batch in one queue call (each tile a `tile` event) and, when the job
         is done, its final images.  Lost leases are skipped; a store failure gives the tiles back uncounted."""
         items, kept = [], []
@@ -580,8 +594,7 @@ class Worker:
                 continue
             # render_seconds is the batch's time over its tiles: the batch key lets the ETA (renderer/eta.py) measure
             # whole batches, the unit that was timed
-            item.data = {"render_seconds": round(seconds, 4),
-                         "batch": f"{self.worker_id}:{self.batches_rendered}"}
+            item.data = {"render_seconds": round(seconds, 4), "batch": batch}
             if passes and got.more:  # what its next pass will take, which the ETA cannot tell from the film
                 item.data["next_samples"] = int(got.next_samples)
             items.append(item)

@@ -715,7 +715,8 @@ def test_tiles_given_away_from_a_pass_in_flight_reach_the_one_shot_image_with_ev
         states = [None if stored[i] is None else unpack_state(stored[i], tile_pixels(cs.width, tiles[i])) for i in batch]
         done = {}
 
-        def give(idx, results, batch=batch, first=states[0] is not None and states[0].hot is None):
+        def give(idx, results, share, batch=batch, first=states[0] is not None and states[0].hot is None):
+            assert 0 <= share <= 1
             splits.append((len(results), len(batch), first and min(r.new_samples for r in results) == 0))
             for j, got in zip(idx, results):
                 done[j] = got

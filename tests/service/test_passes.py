@@ -164,6 +164,8 @@ def test_a_pass_in_flight_gives_tiles_to_an_idle_peer_and_the_job_ends_with_the_
         busy._peer_idle = lambda: True
         given, inner = [], busy._hand_off
         busy._hand_off = lambda leases, *a: (given.append(len(leases)), inner(leases, *a))
+        stores, complete = [], app.state.queue.complete_many
+        app.state.queue.complete_many = lambda items: (stores.append(len(items)), complete(items))[1]
         while busy.step() + peer.step():
             pass
         job = c.get(f"/v1/jobs/{jid}").json()
@@ -171,6 +173,8 @@ def test_a_pass_in_flight_gives_tiles_to_an_idle_peer_and_the_job_ends_with_the_
         assert job["progress"]["samples"] == int(_film(app, jid).samples.sum())
         tiles = [e.data for e in app.state.queue.events(jid, 0, 100000) if e.kind == "tile"]
         assert job["progress"]["rays"] == sum(t["rays"] for t in tiles) > 0
+        # each store is a batch of its own to the ETA (it measures batches by their key): a part given away too
+        assert len({t["batch"] for t in tiles}) == len(stores) and all(t["render_seconds"] >= 0 for t in tiles)
     assert _same(_film(app, jid), _one_shot(scene))
 
 
