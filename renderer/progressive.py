@@ -582,21 +582,36 @@ def first_upto(st: PixelState, min_spp: int, target: float, max_spp: int) -> np.
 
 
 def first_topup(cs: CompiledScene, st: PixelState, target: float, max_spp: int,
-                should_abort=None, own: bool = False) -> tuple[PixelState, Counter]:
+                should_abort=None, own: bool = False, split: "_Split | None" = None) -> tuple[PixelState, Counter]:
     """Return (state, stats) after the top-up of a state from :func:`first_samples` (not modified): every pixel
     takes samples up to :func:`first_upto`, and those that took more than one get their half-buffer estimate.
     The first refinement pass of a scheduler's passes; what the state needs of the target is read here, so a
     job continued before its top-up dilates as a render at the new target does.  With `own` the caller gives
-    up `st`: its arrays are updated in place instead of copied."""
+    up `st`: its arrays are updated in place instead of copied.  With `split` (tile_pass's, a HandOff's) the
+    top-up is traced in chunks of whole tiles, and the tiles it has not reached may be given away, awaiting theirs."""
     stats: Counter = Counter()
     upto = first_upto(st, cs.scene.sampling.min_spp, target, max_spp)
+    hot = st.hot
     st = (st if own else st.copy())._replace(hot=None)
     rows = np.flatnonzero(upto > 1)
+    if split is not None:
+        split.hot = hot if own else hot.copy()  # (a tile given before its top-up awaits it still)
+        split.round(cs, st, rows, lambda r: upto[r], lambda r: _topup_rows(cs, st, r, upto[r], should_abort), stats,
+                    first=True)
+    else:
+        stats.update(_topup_rows(cs, st, rows, upto[rows], should_abort))
+    return st, stats
+
+
+def _topup_rows(cs: CompiledScene, st: PixelState, rows: np.ndarray, upto: np.ndarray, should_abort) -> Counter:
+    # the top-up of rows `rows` (ascending) of `st`, in place: samples up to `upto` (one per row), and their first
+    # estimates; return its stats
+    stats: Counter = Counter()
     if len(rows):
-        _add_samples(cs, st, rows, upto[rows], stats, should_abort)
+        _add_samples(cs, st, rows, upto, stats, should_abort)
         st.err[rows] = 0.0  # no previous estimate to agree with (the module docstring says why)
         estimate_rows(rows, st.n, st.n_half, st.total, st.half, st.one, HALF_SCALE, st.err)
-    return st, stats
+    return stats
 
 
 def first_pass(cs: CompiledScene, pix: np.ndarray, should_abort=None, aovs: bool = False) -> tuple[PixelState, Counter]:
@@ -778,11 +793,11 @@ def tile_pixels(width: int, tile) -> np.ndarray:
 
 
 class HandOff(NamedTuple):
-    """How a scheduler takes tiles away from a refinement pass in flight (:func:`tile_pass`) for an idle peer to go on
-    with: work stealing.  A round of a pass that may split is traced in chunks of whole tiles (``SPLIT_SECONDS``
-    or so), and after each chunk but the pass's first `wanted()` says whether to split; if so, the tiles
-    not yet traced in the round (or, between rounds, every tile still refining) are split in two of about equal
-    work, and ``give(indices, states, stats, share)`` receives the second part: their indices into the pass's
+    """How a scheduler takes tiles away from a pass in flight (:func:`tile_pass`: a top-up or a refinement pass of
+    several tiles) for an idle peer to go on with: work stealing.  A top-up or a round of a pass that may split is
+    traced in chunks of whole tiles (``SPLIT_SECONDS`` or so), and after each chunk but the pass's first `wanted()`
+    says whether to split; if so, the tiles not yet traced in the round (or, between rounds, every tile still
+    refining; a tile given before its top-up awaits it still) are split in two of about equal work, and ``give(indices, states, stats, share)`` receives the second part: their indices into the pass's
     `tiles`, their states as the pass leaves them (views, read during the call only), each one's share of the
     pass's stats so far (a Counter), and their share of the samples the pass has traced so far for the tiles it
     held until now (what a scheduler that times the pass attributes to them).  The pass goes on with the rest.  Each pixel's rounds are its own whichever pass runs them,
@@ -797,8 +812,11 @@ class HandOff(NamedTuple):
 # waits for the whole round, and a batch's first round can hold most of its work.  A sample's cost varies by two
 # orders of magnitude between scenes (a glass sphere's paths against a diffuse floor's), so a count of samples alone
 # is no bound on the wait; each chunk costs the integrator's fixed cost of a wavefront.
-SPLIT_SECONDS = 0.04
+SPLIT_SECONDS = 0.02
 SPLIT_CHUNK = 8192
+# A part of a pass worth less than this much tracing (at the rate the chunks before traced) is not given away: its
+# store and the peer's lease, state read and store cost about as much as it.
+SPLIT_LEAST_SECONDS = 0.005
 
 
 class _Split:
@@ -814,46 +832,53 @@ class _Split:
         self.n_before = np.add.reduceat(st.n, bounds[:-1])
         self.given: Counter = Counter()
         self.chunk = SPLIT_CHUNK  # the samples of the next chunk
+        self.rate = 0.0  # the samples a second the last chunk traced (0: none timed yet)
+        self.hot: np.ndarray | None = None  # for a top-up: the group's `hot`, which a tile given before its own keeps
 
-    def round(self, cs: CompiledScene, st: PixelState, rows: np.ndarray, cap: int, should_abort, stats: Counter,
+    def round(self, cs: CompiledScene, st: PixelState, rows: np.ndarray, want, trace, stats: Counter,
               first: bool) -> np.ndarray:
-        # trace one round over `rows` in chunks of whole tiles, splitting between them when the scheduler wants (not
-        # before the pass's first chunk); add its stats to `stats` (one round however many chunks); return the rows
-        # it traced
-        done = 0
+        # trace one round over `rows` (ascending) in chunks of whole tiles, splitting between them when the scheduler
+        # wants (not before the pass's first chunk): `want(rows)` is the sample count each row reaches in it,
+        # `trace(rows)` traces them and returns the stats; add those to `stats` (one round however many chunks);
+        # return the rows it traced
+        done, rounds = 0, 0
         while done < len(rows):
             if not (first and done == 0):
-                rows = self.split(st, rows, done, stats, cap)
-            upto = _round_upto(st, rows[done:], cap) - st.n[rows[done:]]
+                rows = self.split(st, rows, done, want, stats)
+            upto = want(rows[done:]) - st.n[rows[done:]]
             end = done + int(np.searchsorted(np.cumsum(upto), self.chunk)) + 1
             if end < len(rows):  # the chunk ends with the last tile it reaches
                 end = int(np.searchsorted(rows, self.bounds[np.searchsorted(self.bounds, rows[end - 1], "right")]))
             t0 = time.perf_counter()
-            more = _refine_rows(cs, st, rows[done:end], cap, should_abort)
+            more = trace(rows[done:end])
             seconds = time.perf_counter() - t0
             if seconds > 0:
-                self.chunk = int(min(max(more["camera"] * SPLIT_SECONDS / seconds, SPLIT_CHUNK // 2), WAVEFRONT))
-            more.pop("progressive_rounds", None)  # (counted once below, so the stats given away only grow)
+                self.rate = more["camera"] / seconds
+                self.chunk = int(min(max(self.rate * SPLIT_SECONDS, SPLIT_CHUNK // 2), WAVEFRONT))
+            rounds = max(rounds, more.pop("progressive_rounds", 0))  # (once below: the stats given away only grow)
             stats.update(more)
             done = end
-        if len(rows):
+        if rounds:
             stats["progressive_rounds"] += 1
         return rows
 
-    def split(self, st: PixelState, rows: np.ndarray, done: int, stats: Counter, cap: int) -> np.ndarray:
+    def split(self, st: PixelState, rows: np.ndarray, done: int, want, stats: Counter) -> np.ndarray:
         # give away about half of the work left in this round (rows[done:], the rows of whole tiles not yet traced in
-        # it) if the scheduler wants it; return the round's rows kept
-        if self.held < 2 or not self.hand_off.wanted():
+        # it) if the scheduler wants it; return the round's rows kept.  A part worth less than SPLIT_LEAST_SECONDS is
+        # not given, and the scheduler's wish waits for a chunk that leaves more
+        if self.held < 2:
             return rows
         left = rows[done:]
         tile = np.searchsorted(self.bounds, left, side="right") - 1
-        work = np.bincount(tile, weights=_round_upto(st, left, cap) - st.n[left], minlength=self.held)
+        work = np.bincount(tile, weights=want(left) - st.n[left], minlength=self.held)
         cum = np.cumsum(work)
         half = cum[-1] / 2
         keep = int(np.searchsorted(cum, half)) + 1  # the shortest prefix holding half the work, or ...
         if keep > 1 and half - cum[keep - 2] < cum[keep - 1] - half:
             keep -= 1  # ... one tile less, whichever is nearer half
         keep = min(max(keep, 1), self.held - 1)
+        if cum[-1] - cum[keep - 1] < self.rate * SPLIT_LEAST_SECONDS or not self.hand_off.wanted():
+            return rows
         added = np.add.reduceat(st.n, self.bounds[:-1])[:self.held] - self.n_before[:self.held]
         shares = {k: apportion(v - self.given[k], added) for k, v in stats.items()}
         out = [Counter({k: v[j] for k, v in shares.items()}) for j in range(keep, self.held)]
@@ -861,8 +886,10 @@ class _Split:
             self.given.update(c)
         given = range(keep, self.held)
         share = float(added[keep:].sum() / added.sum()) if added.sum() else 0.0
-        self.hand_off.give([self.positions[j] for j in given],
-                           [st.take(slice(self.bounds[j], self.bounds[j + 1])) for j in given], out, share)
+        parts = [st.take(slice(self.bounds[j], self.bounds[j + 1])) for j in given]
+        if self.hot is not None:  # a top-up's tiles not reached yet: awaiting theirs
+            parts = [p._replace(hot=self.hot[self.bounds[j]:self.bounds[j + 1]]) for p, j in zip(parts, given)]
+        self.hand_off.give([self.positions[j] for j in given], parts, out, share)
         self.held = keep
         return rows[rows < self.bounds[keep]]
 
@@ -898,15 +925,16 @@ def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_
             start += len(p)
     awaiting = [i for i, st in enumerate(states) if st is not None and st.hot is not None]
     later = [i for i, st in enumerate(states) if st is not None and st.hot is None]
-    def refine(joined):
-        split = None
-        if hand_off is not None and len(later) > 1:
-            bounds = np.cumsum([0] + [len(states[i].pix) for i in later])
-            split = _Split(hand_off, later, bounds, joined)
-        return _refinement_pass(cs, joined, target, cap, should_abort, more_rounds, split)
+    def split_of(group, joined):
+        # the group's side of `hand_off` (None: no hand-off, or one tile)
+        if hand_off is None or len(group) < 2:
+            return None
+        return _Split(hand_off, group, np.cumsum([0] + [len(states[i].pix) for i in group]), joined)
 
-    steps = ((awaiting, lambda joined: first_topup(cs, joined, target, cap, should_abort, own=True)),
-             (later, refine))
+    steps = ((awaiting, lambda joined: first_topup(cs, joined, target, cap, should_abort, own=True,
+                                                   split=split_of(awaiting, joined))),
+             (later, lambda joined: _refinement_pass(cs, joined, target, cap, should_abort, more_rounds,
+                                                     split_of(later, joined))))
     for group, step in steps:
         if not group:
             continue
@@ -938,7 +966,8 @@ def _refinement_pass(cs: CompiledScene, st: PixelState, target: float, cap: int,
         if split is None:
             stats.update(_refine_rows(cs, st, rows, cap, should_abort))
         else:
-            rows = split.round(cs, st, rows, cap, should_abort, stats, first=not traced)
+            rows = split.round(cs, st, rows, lambda r: _round_upto(st, r, cap),
+                               lambda r: _refine_rows(cs, st, r, cap, should_abort), stats, first=not traced)
         if stats["camera"] == traced or (more_rounds is not None and not more_rounds()):
             break
         traced = stats["camera"]

@@ -702,6 +702,7 @@ def test_tiles_given_away_from_a_pass_in_flight_reach_the_one_shot_image_with_ev
 
     monkeypatch.setattr(progressive, "SPLIT_CHUNK", chunk)  # the first chunk, and half of it the least of any
     monkeypatch.setattr(progressive, "SPLIT_SECONDS", 0.0)
+    monkeypatch.setattr(progressive, "SPLIT_LEAST_SECONDS", 0.0)  # any part is worth giving
 
     cs = _cs(target_error=0.01, max_spp=16)
     xs, ys = _pixels(cs)
@@ -709,14 +710,18 @@ def test_tiles_given_away_from_a_pass_in_flight_reach_the_one_shot_image_with_ev
     tiles = _tiles(cs)
     stored = [None] * len(tiles)
     queue = list(range(len(tiles)))
-    splits, passes = [], 0
+    splits, topups, passes = [], [], 0
     while queue:
         batch, queue = queue, []
         states = [None if stored[i] is None else unpack_state(stored[i], tile_pixels(cs.width, tiles[i])) for i in batch]
         done = {}
 
-        def give(idx, results, share, batch=batch, first=states[0] is not None and states[0].hot is None):
+        def give(idx, results, share, batch=batch, first=states[0] is not None and states[0].hot is None,
+                 topup=states[0] is not None and states[0].hot is not None):
             assert 0 <= share <= 1
+            if topup:  # given before their top-up: they await it still
+                assert all(r.state.hot is not None and r.new_samples == 0 for r in results)
+                topups.append(len(results))
             splits.append((len(results), len(batch), first and min(r.new_samples for r in results) == 0))
             for j, got in zip(idx, results):
                 done[j] = got
@@ -733,7 +738,7 @@ def test_tiles_given_away_from_a_pass_in_flight_reach_the_one_shot_image_with_ev
     # every split leaves the pass at least one tile and gives at least one, and at its first most of the batch splits
     assert splits and all(0 < given < of for given, of, _ in splits)
     assert max(given for given, _, _ in splits) >= len(tiles) // 4
-    assert any(untraced for _, _, untraced in splits) == (chunk < 1 << 20)
+    assert any(untraced for _, _, untraced in splits) == (chunk < 1 << 20) == bool(topups)
     final = [unpack_state(b, tile_pixels(cs.width, t)) for b, t in zip(stored, tiles)]
     rgb, n, err = _assemble(cs, tiles, final, 0.01, 16)
     assert np.array_equal(rgb.reshape(-1, 3), whole[0].astype(np.float32)) and np.array_equal(n.ravel(), whole[1])

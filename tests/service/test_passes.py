@@ -152,10 +152,14 @@ def test_once_a_jobs_time_is_up_its_passes_in_flight_take_no_more_rounds(tmp_pat
 
 
 @pytest.mark.parametrize("backend", ["memory", "sqlite"])
-def test_a_pass_in_flight_gives_tiles_to_an_idle_peer_and_the_job_ends_with_the_one_shot_image(tmp_path, backend):
+def test_a_pass_in_flight_gives_tiles_to_an_idle_peer_and_the_job_ends_with_the_one_shot_image(tmp_path, backend,
+                                                                                              monkeypatch):
     # a worker whose peer is idle (here: at every round) stores part of its refinement pass's tiles after a round,
     # their next pass queued for the peer, and goes on with the rest; the stored tiles count each sample once and
     # the job ends with the one-shot render's bits
+    import renderer.progressive as progressive
+
+    monkeypatch.setattr(progressive, "SPLIT_LEAST_SECONDS", 0.0)  # a tiny scene's parts are worth giving here
     scene = _progressive(target=0.01, max_spp=32, w=96, h=64)
     s, app = _service(tmp_path, backend)
     with TestClient(app) as c:
