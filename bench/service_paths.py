@@ -168,7 +168,9 @@ def _med(xs) -> float:
 
 def breakdown(rows: list[dict], t_post: float) -> dict[str, float]:
     """Return a job's stage totals in ms from its stage-log rows: admission, each worker stage summed over the
-    job's batches, and the critical path's marks (first lease, last store)."""
+    job's batches, the critical path's marks (first lease, last store), and the workers' idle time (`idle`:
+    summed over the workers that worked on the job, the time between its first lease and its last store that each
+    spent in none of its stages, i.e. waiting while another worker held the job's work)."""
     total: dict[str, float] = defaultdict(float)
     for r in rows:
         total[r["stage"]] += (r["t1"] - r["t0"]) * 1000
@@ -177,7 +179,24 @@ def breakdown(rows: list[dict], t_post: float) -> dict[str, float]:
     total["batches"] = sum(1 for r in rows if r["stage"] == "trace")
     total["first lease"] = (min(leases) - t_post) * 1000 if leases else float("nan")
     total["last store"] = (max(stores) - t_post) * 1000 if stores else float("nan")
+    total["idle"] = _idle(rows, min(leases), max(stores)) * 1000 if leases and stores else float("nan")
     return total
+
+
+def _idle(rows: list[dict], t0: float, t1: float) -> float:
+    # seconds of [t0, t1] each worker process that has a stage row spent outside all of them (a stage may hold
+    # another: a pass that gives tiles away stores them while it traces), summed over the workers
+    idle = 0.0
+    for pid in {r["pid"] for r in rows if r["stage"] in WORKER_STAGES}:
+        spans = sorted((max(r["t0"], t0), min(r["t1"], t1)) for r in rows
+                       if r["pid"] == pid and r["stage"] in WORKER_STAGES)
+        covered, end = 0.0, t0
+        for a, b in spans:
+            if b > end:
+                covered += b - max(a, end)
+                end = b
+        idle += (t1 - t0) - covered
+    return idle
 
 
 def _services(workers: int, redis_url: str | None, baseline: tuple[Path, str] | None) -> dict:
@@ -259,7 +278,7 @@ def measure_paths(scenes=SEEDS, size: int = 512, workers: int = 2, repeat: int =
                 med = {k: _med([b.get(k, 0.0) for b in got]) for k in got[0]} if got else {}
                 stage_rows.append([row[0]] + [med.get(k, float("nan")) for k in
                                               ("admit.body", "admit.validate", "admit.store", "first lease",
-                                               *WORKER_STAGES, "batches", "last store")])
+                                               *WORKER_STAGES, "batches", "last store", "idle")])
     finally:
         _stop_all(trees)
         shutil.rmtree(work, ignore_errors=True)
@@ -374,8 +393,9 @@ def main(argv: list[str] | None = None) -> int:
                                  if baseline else ""))
     print(f"\n### Where the job's time goes (SQLite service, ms, summed over the job's batches and workers)\n")
     print(_table(["scene", "admit body", "admit validate", "admit store", "first lease", *WORKER_STAGES, "batches",
-                  "last store"], stages))
-    print("\nfirst lease / last store: from the POST to the first lease / the last tile stored (the critical path)")
+                  "last store", "workers idle"], stages))
+    print("\nfirst lease / last store: from the POST to the first lease / the last tile stored (the critical path); "
+          "workers idle: between those two, the time the workers spent in none of the job's stages, summed over them")
     print(f"\n### One worker against two (SQLite service, POST -> done s)\n")
     print(_table(["scene", "1 worker", "2 workers", "speed-up"], workers))
     print(f"\n### A sweep of small jobs: seconds per scene\n")

@@ -37,3 +37,18 @@ def test_a_busy_thread_of_this_session_shows_in_the_reading():
     finally:
         stop.set()
         t.join()
+
+
+def test_the_stage_breakdown_counts_a_workers_idle_time_once_whatever_its_stages_hold():
+    # bench/service_paths.py: from the job's first lease to its last store, the time each worker spent in none of
+    # its stages, summed; a pass that gives tiles away stores them inside its trace, which must not count twice
+    from bench.service_paths import breakdown
+
+    def row(pid, stage, t0, t1):
+        return {"job": "j", "pid": pid, "stage": stage, "t0": t0, "t1": t1}
+
+    rows = [row(1, "lease", 0.0, 0.1), row(1, "trace", 0.1, 0.9), row(1, "store", 0.9, 1.0),
+            row(2, "lease", 0.0, 0.1), row(2, "trace", 0.1, 0.4), row(2, "store", 0.3, 0.35), row(2, "store", 0.4, 0.5),
+            row(9, "admit.store", 0.0, 1.0)]  # the API's rows are no worker's
+    got = breakdown(rows, 0.0)
+    assert abs(got["idle"] - 500.0) < 1e-6 and got["last store"] == 1000.0 and got["batches"] == 2
