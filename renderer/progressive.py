@@ -797,11 +797,12 @@ class HandOff(NamedTuple):
     several tiles) for an idle peer to go on with: work stealing.  A top-up or a round of a pass that may split is
     traced in chunks of whole tiles (``SPLIT_SECONDS`` or so), and after each chunk but the pass's first `wanted()`
     says whether to split; if so, the tiles not yet traced in the round (or, between rounds, every tile still
-    refining; a tile given before its top-up awaits it still) are split in two of about equal work, and ``give(indices, states, stats, share)`` receives the second part: their indices into the pass's
-    `tiles`, their states as the pass leaves them (views, read during the call only), each one's share of the
-    pass's stats so far (a Counter), and their share of the samples the pass has traced so far for the tiles it
-    held until now (what a scheduler that times the pass attributes to them).  The pass goes on with the rest.  Each pixel's rounds are its own whichever pass runs them,
-    so a given tile's later passes reach the same image."""
+    refining; a tile given before its top-up awaits it still) are split in two of about equal work, and
+    ``give(indices, states, stats, share)`` receives the second part: their indices into the pass's `tiles`, their
+    states as the pass leaves them (views, read during the call only), each one's share of the pass's stats so far
+    (a Counter), and their share of the samples the pass has traced so far for the tiles it held until now (what a
+    scheduler that times the pass attributes to them).  The pass goes on with the rest.  Each pixel's rounds are its
+    own whichever pass runs them, so a given tile's later passes reach the same image."""
 
     wanted: Callable[[], bool]
     give: Callable[[list[int], list[PixelState], list[Counter], float], None]
@@ -907,8 +908,8 @@ def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_
     whichever pass runs them (how many rounds a later pass takes depends on the batch it is in).  With `own` the
     caller gives `states` up: their arrays may be updated in place, and a group of states decoded together
     (:func:`unpack_states`) is traced without being copied end to end first.  With `hand_off` (a
-    :class:`HandOff`) the scheduler may take some of the refining tiles away after any round; their states in the
-    list returned are as they were given away."""
+    :class:`HandOff`) the scheduler may take tiles of a top-up or of a refinement pass away between chunks of their
+    work; their states in the list returned are as they were given away."""
     s = cs.scene.sampling
     target, cap = s.target_error, int(s.max_spp)
     out: list[PixelState | None] = [None] * len(tiles)

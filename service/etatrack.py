@@ -63,7 +63,8 @@ class _Measures:
             return
         pixels = (d["x1"] - d["x0"]) * (d["y1"] - d["y0"])
         first = d.get("pass", 0) == 0
-        if first and d.get("more") and "next_samples" in d:
+        # a tile awaiting its top-up: after its pass 0, or a later pass given away before it (service/worker.py)
+        if (first or d.get("topup")) and d.get("more") and "next_samples" in d:
             self.topup[(d["x0"], d["y0"])] = (d["x1"], d["y1"], int(d["next_samples"]))
         else:
             had = self.topup.pop((d["x0"], d["y0"]), None)

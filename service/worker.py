@@ -131,7 +131,9 @@ class Worker:
     tiles, and traces them as one wavefront (the image is the same as tile by tile).  Every lease of the
     batch is heartbeated while it renders; the batch's tiles are stored in one queue call when it is done.  A lease lost meanwhile (its job cancelled, or expired and
     taken by another worker) only drops that tile's result; the render stops when every lease of the
-    batch is lost, or on a stop (SIGTERM), which gives the batch's tiles back uncounted.
+    batch is lost, or on a stop (SIGTERM), which gives the batch's tiles back uncounted.  A worker that finds
+    nothing to lease rings the others (the ``idle`` doorbell), and one tracing a pass of a progressive job's
+    tiles then stores about half of the work it has left for it to lease (work stealing: `_hand_off`).
     """
 
     def __init__(self, settings: Settings, queue: QueueBackend | None = None, render_fn: RenderFn | None = None,
@@ -144,8 +146,8 @@ class Worker:
         self.resolver = make_resolver(settings, self.assets)
         self.bell = self.queue.doorbell("workers")  # rung by the API when there is new work (service/doorbell.py)
         self.lease_bell = self.queue.doorbell("leases")  # rung by the API when it takes leases away (a cancel)
-        # rung by a worker that found nothing to lease: a refinement pass in flight gives part of its tiles away for
-        # it (renderer.progressive.HandOff), so a job's last long pass is not one worker's while the other waits
+        # rung by a worker that found nothing to lease: a top-up or refinement pass in flight gives part of its tiles
+        # away for it (renderer.progressive.HandOff), so a job's last long pass is not one worker's while another waits
         self.idle_bell = self.queue.doorbell("idle")
         self.stop = _StopEvent(self._interrupt)
         self.tiles_rendered = 0
@@ -486,7 +488,8 @@ class Worker:
             return
         self.batches_rendered += 1
         kept = [(x, got) for x, got in zip(leases, rendered) if got is not None]  # (None: given away, stored)
-        self._store([x for x, _ in kept], [got for _, got in kept], seconds, f"{self.worker_id}:{self.batches_rendered}")
+        self._store([x for x, _ in kept], [got for _, got in kept], seconds,
+                    f"{self.worker_id}:{self.batches_rendered}")
         for x in leases:
             self._drop(x)
 
@@ -597,6 +600,8 @@ class Worker:
             item.data = {"render_seconds": round(seconds, 4), "batch": batch}
             if passes and got.more:  # what its next pass will take, which the ETA cannot tell from the film
                 item.data["next_samples"] = int(got.next_samples)
+                if x.pass_no > 0 and got.state.hot is not None:  # given away before its top-up: that is next
+                    item.data["topup"] = True
             items.append(item)
             kept.append(x)
         stagelog.record(job_id, "pack", t_pack, time.monotonic(), len(items))

@@ -93,3 +93,28 @@ def test_a_batch_reports_the_eta_of_its_jobs(tmp_path):
         assert p["eta"] is not None and p["eta_range"][0] <= p["eta"] <= p["eta_range"][1]
         _run(w, c, first)
         assert c.get(f"/v1/batches/{b['id']}").json()["progress"]["eta"] == 0
+
+
+def test_a_tile_given_away_before_its_top_up_still_awaits_it_in_the_eta():
+    # a worker that gives tiles of a top-up away (service/worker.py, work stealing) stores them as pass 1 with their
+    # top-up still to come: the ETA keeps counting that top-up (its exact samples) and does not take the tile's
+    # film for one that has had it, where the samples after the top-up are measured
+    from types import SimpleNamespace
+
+    from service.etatrack import _Measures
+
+    def tile(x0, pass_no, more, next_samples=None, topup=False):
+        d = {"x0": x0, "y0": 0, "x1": x0 + 16, "y1": 16, "pass": pass_no, "more": more, "render_seconds": 0.01,
+             "batch": f"w:{x0}:{pass_no}", "samples": 256, "rays": 512}
+        if next_samples is not None:
+            d["next_samples"] = next_samples
+        if topup:
+            d["topup"] = True
+        return SimpleNamespace(kind="tile", data=d, created_at=1.0)
+
+    m = _Measures()
+    for x0 in (0, 16):
+        m.add(tile(x0, 0, True, 700))
+    m.add(tile(0, 1, True, 300))  # topped up: its refinement is next
+    m.add(tile(16, 1, True, 650, topup=True))  # given away before its top-up
+    assert m.topup == {(16, 0): (32, 16, 650)} and m.topped == {(0, 0): (16, 16, 700)}

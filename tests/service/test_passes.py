@@ -159,7 +159,9 @@ def test_a_pass_in_flight_gives_tiles_to_an_idle_peer_and_the_job_ends_with_the_
     # the job ends with the one-shot render's bits
     import renderer.progressive as progressive
 
-    monkeypatch.setattr(progressive, "SPLIT_LEAST_SECONDS", 0.0)  # a tiny scene's parts are worth giving here
+    monkeypatch.setattr(progressive, "SPLIT_LEAST_SECONDS", 0.0)  # a tiny scene's parts are worth giving here,
+    monkeypatch.setattr(progressive, "SPLIT_CHUNK", 256)  # and its top-ups and rounds take several chunks
+    monkeypatch.setattr(progressive, "SPLIT_SECONDS", 0.0)
     scene = _progressive(target=0.01, max_spp=32, w=96, h=64)
     s, app = _service(tmp_path, backend)
     with TestClient(app) as c:
@@ -177,8 +179,10 @@ def test_a_pass_in_flight_gives_tiles_to_an_idle_peer_and_the_job_ends_with_the_
         assert job["progress"]["samples"] == int(_film(app, jid).samples.sum())
         tiles = [e.data for e in app.state.queue.events(jid, 0, 100000) if e.kind == "tile"]
         assert job["progress"]["rays"] == sum(t["rays"] for t in tiles) > 0
-        # each store is a batch of its own to the ETA (it measures batches by their key): a part given away too
+        # each store is a batch of its own to the ETA (it measures batches by their key): a part given away too; a
+        # tile given away before its top-up says so (the ETA counts that top-up as still to come)
         assert len({t["batch"] for t in tiles}) == len(stores) and all(t["render_seconds"] >= 0 for t in tiles)
+        assert any(t.get("topup") for t in tiles) and all(t["pass"] > 0 and t["more"] for t in tiles if t.get("topup"))
     assert _same(_film(app, jid), _one_shot(scene))
 
 
