@@ -186,6 +186,41 @@ def test_a_pass_in_flight_gives_tiles_to_an_idle_peer_and_the_job_ends_with_the_
     assert _same(_film(app, jid), _one_shot(scene))
 
 
+def test_a_worker_stopped_after_giving_tiles_away_gives_back_the_rest_uncounted_and_the_image_is_the_one_shot(
+        tmp_path, monkeypatch):
+    # SIGTERM in the middle of a pass that has given tiles away: those are stored, the rest go back to the queue with
+    # their attempts as they were (no failure counted), and another worker ends the job with the one-shot bits
+    import renderer.progressive as progressive
+
+    monkeypatch.setattr(progressive, "SPLIT_LEAST_SECONDS", 0.0)
+    monkeypatch.setattr(progressive, "SPLIT_CHUNK", 256)
+    monkeypatch.setattr(progressive, "SPLIT_SECONDS", 0.0)
+    scene = _progressive(target=0.01, max_spp=32, w=96, h=64)
+    s, app = _service(tmp_path)
+    q = app.state.queue
+    with TestClient(app) as c:
+        jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16}).json()["id"]
+        busy, peer = Worker(s, queue=q), Worker(s, queue=q)
+        while busy.step() and not any(t.passes > 1 for t in q.tiles(jid)):  # into its refinement passes
+            pass
+        busy._peer_idle = lambda: True
+        inner, stopped = busy._hand_off, []
+
+        def hand_off_then_stop(leases, *a):
+            inner(leases, *a)
+            stopped.append(len(leases))
+            busy.stop.set()  # the SIGTERM handler's flag: the pass ends at its next wavefront
+
+        busy._hand_off = hand_off_then_stop
+        busy.step()
+        assert stopped and all(t.state != "leased" for t in q.tiles(jid))
+        assert all(t.attempts <= 1 for t in q.tiles(jid))
+        while peer.step():
+            pass
+        assert c.get(f"/v1/jobs/{jid}").json()["status"] == "done"
+    assert _same(_film(app, jid), _one_shot(scene))
+
+
 def test_a_worker_that_runs_out_of_work_rings_its_busy_peers(tmp_path):
     # the hand-off above waits for this ring: a worker that has just finished a batch and finds nothing to lease
     # says so to the other workers (the "idle" doorbell)
