@@ -64,7 +64,7 @@ over; :func:`tile_pass` runs one pass of several tiles for a scheduler that stor
 between passes (:func:`pack_state`, :func:`unpack_state`).  There the first pass is split in two, so
 that the whole frame is seen at one sample a pixel before any pixel takes a second: pass 0 is
 :func:`first_samples` (steps 1's first sample and 2's test), pass 1 :func:`first_topup` (the samples
-steps 1-3 add), and each later pass one :func:`refine_round`.
+steps 1-3 add) and the rounds that fit after it, and each later pass :func:`refine_round`'s rounds.
 """
 
 from __future__ import annotations
@@ -900,12 +900,13 @@ def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_
               hand_off: HandOff | None = None) -> tuple[list[PixelState], Counter]:
     """Return (the tiles' states after one more pass each, the batch's stats), each group traced as one
     wavefront: pass 0 (:func:`first_samples`, one sample a pixel) for the tiles whose state is None, the
-    top-up (:func:`first_topup`) for those awaiting it, and for the others :func:`refine_round`, one round and
-    as many more as fit in ``PASS_SAMPLES`` samples a pixel of their tiles, while `more_rounds` (a callable, or
-    None: always) says so: a scheduler whose job has run out of time ends the pass after the round in flight.
-    Pass 0 is the whole frame at one sample a pixel, as soon as it can be.  Whatever the batches, a tile's state
-    after its first two passes, and once no pixel refines, is the same: every pixel's rounds are its own,
-    whichever pass runs them (how many rounds a later pass takes depends on the batch it is in).  With `own` the
+    top-up (:func:`first_topup`) for those awaiting it, then as many rounds as fit after it, and for the others
+    :func:`refine_round`, one round and as many more as fit, in ``PASS_SAMPLES`` samples a pixel of their tiles,
+    while `more_rounds` (a callable, or None: always) says so: a scheduler whose job has run out of time ends the
+    pass after the round in flight (after a top-up, before any round).  Pass 0 is the whole frame at one sample a
+    pixel, as soon as it can be.  Whatever the batches, a tile's state after its first pass, and once no pixel
+    refines, is the same: every pixel's rounds are its own, whichever pass runs them (how many rounds a pass takes
+    depends on the batch it is in).  With `own` the
     caller gives `states` up: their arrays may be updated in place, and a group of states decoded together
     (:func:`unpack_states`) is traced without being copied end to end first.  With `hand_off` (a
     :class:`HandOff`) the scheduler may take tiles of a top-up or of a refinement pass away between chunks of their
@@ -932,8 +933,8 @@ def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_
             return None
         return _Split(hand_off, group, np.cumsum([0] + [len(states[i].pix) for i in group]), joined)
 
-    steps = ((awaiting, lambda joined: first_topup(cs, joined, target, cap, should_abort, own=True,
-                                                   split=split_of(awaiting, joined))),
+    steps = ((awaiting, lambda joined: _topup_pass(cs, joined, target, cap, should_abort, more_rounds,
+                                                   split_of(awaiting, joined))),
              (later, lambda joined: _refinement_pass(cs, joined, target, cap, should_abort, more_rounds,
                                                      split_of(later, joined))))
     for group, step in steps:
@@ -952,31 +953,52 @@ def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_
 
 
 def _refinement_pass(cs: CompiledScene, st: PixelState, target: float, cap: int, should_abort,
-                     more_rounds, split: _Split | None = None) -> tuple[PixelState, Counter]:
+                     more_rounds, split: _Split | None = None, stats: Counter | None = None) -> tuple[PixelState, Counter]:
     # (state, stats) after a refinement pass of `st` (the group's own, refined in place): one round, and more while
     # they fit in PASS_SAMPLES samples a pixel: the late rounds, which refine a few pixels each, share a pass (one
     # store, one stream update) instead of costing one each, and no pass grows past that (a pass is what a cancel
     # and the ETA wait on).  Each round after the first reads the rows the one before refined (_still_refining),
     # not the whole group: a late round of a large batch refines a few of its pixels.  With `split`, tiles may be
-    # given away within and between rounds (HandOff): the rounds go on over the rows of the tiles kept
+    # given away within and between rounds (HandOff): the rounds go on over the rows of the tiles kept.  With
+    # `stats`, the rounds follow what the pass traced first (its top-up, those stats): the first one too must fit in
+    # the pass, and may be stopped by `more_rounds`
     rows = np.flatnonzero(refining(st, target, cap, cs.scene.sampling.min_spp))
-    stats: Counter = Counter()
+    if split is not None:
+        rows = rows[rows < split.bounds[split.held]]  # (tiles given away are the scheduler's now)
+    after = stats is not None
+    stats = Counter() if stats is None else stats
     budget = PASS_SAMPLES * len(st.pix)
-    traced = 0
+    if after and ((more_rounds is not None and not more_rounds())
+                  or not 0 < _round_samples(st, rows, cap) <= budget - stats["camera"]):
+        return st, stats
+    first = not after
     while True:
+        traced = stats["camera"]
         if split is None:
             stats.update(_refine_rows(cs, st, rows, cap, should_abort))
         else:
             rows = split.round(cs, st, rows, lambda r: _round_upto(st, r, cap),
-                               lambda r: _refine_rows(cs, st, r, cap, should_abort), stats, first=not traced)
+                               lambda r: _refine_rows(cs, st, r, cap, should_abort), stats, first=first)
+        first = False
         if stats["camera"] == traced or (more_rounds is not None and not more_rounds()):
             break
-        traced = stats["camera"]
         rows = _still_refining(st, rows, target, cap)
         upcoming = _round_samples(st, rows, cap)
-        if not 0 < upcoming <= budget - traced:
+        if not 0 < upcoming <= budget - stats["camera"]:
             break
     return st, stats
+
+
+def _topup_pass(cs: CompiledScene, st: PixelState, target: float, cap: int, should_abort, more_rounds,
+                split: _Split | None) -> tuple[PixelState, Counter]:
+    # (state, stats) after the pass of a group awaiting its top-up (the group's own): the top-up, then the refinement
+    # rounds that fit in the pass after it.  Those are the rounds the tile's next pass would run first; run here they
+    # save most refining tiles a pass (its lease, its state read and stored, its result stored and streamed): on the
+    # seed scenes at max_spp 16 nearly every tile with a top-up refined once more, in a pass of its own
+    st, stats = first_topup(cs, st, target, cap, should_abort, own=True, split=split)
+    if split is not None:
+        split.hot = None  # (a tile given from here on has had its top-up)
+    return _refinement_pass(cs, st, target, cap, should_abort, more_rounds, split, stats)
 
 
 def tile_view(st: PixelState, tile, target: float, max_spp: int) -> dict:

@@ -500,9 +500,12 @@ def test_passes_over_tiles_in_any_order_give_the_one_shot_image(together):
     assert np.array_equal(err.ravel(), whole[4])
 
 
-def test_pass_0_is_one_sample_a_pixel_and_pass_1_the_rest_of_the_first_pass():
+def test_pass_0_is_one_sample_a_pixel_and_pass_1_the_rest_of_the_first_pass_then_the_rounds_that_fit():
     # the service shows the whole frame after pass 0: it must be cheap (one sample a pixel, the contrast test
-    # marked, not acted on), and pass 1 must take exactly the samples the one-shot first pass takes
+    # marked, not acted on); pass 1 takes exactly the samples the one-shot first pass takes, then the refinement
+    # rounds that fit in the pass (a time limit's `more_rounds` stops it after the top-up), each the pixel's own
+    from renderer.progressive import PASS_SAMPLES
+
     cs = _cs(target_error=0.01, max_spp=16)
     tiles = _tiles(cs)
     states, _ = tile_pass(cs, tiles, [None] * len(tiles))
@@ -510,12 +513,19 @@ def test_pass_0_is_one_sample_a_pixel_and_pass_1_the_rest_of_the_first_pass():
     assert any(st.hot.any() for st in states) and all(refining(st, 0.01, 16, 1).any() for st in states)
     with pytest.raises(ValueError, match="top-up"):
         refine_round(cs, states[0], 0.01, 16)
-    states, _ = tile_pass(cs, tiles, states)
-    for t, st in zip(tiles, states):
+    topped, _ = tile_pass(cs, tiles, [st.copy() for st in states], more_rounds=lambda: False)
+    further, stats = tile_pass(cs, tiles, states)
+    assert stats["progressive_rounds"] >= 1 and any((more.n > st.n).any() for st, more in zip(topped, further))
+    for t, st, more in zip(tiles, topped, further):
         one_shot, _ = first_pass(cs, tile_pixels(cs.width, t))
-        assert st.hot is None
+        assert st.hot is None and more.hot is None
         for name, a, b in zip(PixelState._fields, st, one_shot):
             assert (a is None and b is None) or np.array_equal(a, b), name
+        # the rounds after it: only pixels that refine take samples
+        grew = more.n > st.n
+        assert (more.n >= st.n).all() and not (grew & ~refining(st, 0.01, 16, 1)).any()
+    # ... and the pass (a batch of all the tiles here) keeps to its budget
+    assert sum(int((more.n - 1).sum()) for more in further) <= PASS_SAMPLES * sum(len(st.n) for st in further)
 
 
 def test_continuing_to_a_tighter_target_equals_the_one_shot_render_at_it():
@@ -655,7 +665,11 @@ def test_next_samples_is_what_the_next_pass_traces_first():
             for st, old in zip(new, states):
                 added = int(st.n.sum() - old.n.sum())
                 want = next_samples(old, 0.01, 16, 1)
-                assert added == want if k == 1 else added >= want
+                assert added >= want
+        if k == 1:  # the top-up alone (no rounds after it) takes exactly what pass 0 said
+            topped, _ = tile_pass(cs, tiles, [st.copy() for st in states], more_rounds=lambda: False)
+            assert [int(st.n.sum() - old.n.sum()) for st, old in zip(topped, states)] == \
+                [next_samples(old, 0.01, 16, 1) for old in states]
         states = new
     assert any(next_samples(st, 0.01, 16, 1) for st in states) or not any(refining(st, 0.01, 16, 1).any() for st in states)
 
@@ -673,16 +687,19 @@ def test_a_pass_told_to_take_no_more_rounds_ends_after_its_first_and_the_passes_
         states = [None] * len(tiles)
         rounds = []
         while states[0] is None or any(refining(st, 0.01, 16, 1).any() for st in states):
-            started = states[0] is not None and states[0].hot is None  # this pass refines by rounds
+            started = states[0] is not None  # this pass refines by rounds (pass 1: after the top-up)
+            topup = started and states[0].hot is not None
             states, stats = tile_pass(cs, tiles, states, more_rounds=more_rounds)
             if started:
-                rounds.append(stats["progressive_rounds"])
+                rounds.append((topup, stats["progressive_rounds"]))
         return states, rounds
 
     asked = []
     one_each, short = passes(lambda: asked.append(1) is not None and False)
     folded, long = passes(None)
-    assert asked and set(short) == {1} and max(long) > 1 and len(long) < len(short)
+    # told no: no round after the top-up, one in each later pass; told nothing: pass 1 folds rounds in after its top-up
+    assert asked and {r for topup, r in short} == {0, 1} and all((r == 0) == topup for topup, r in short)
+    assert max(r for _, r in long) > 1 and len(long) < len(short)
     for states in (one_each, folded):
         rgb, n, err = _assemble(cs, tiles, states, 0.01, 16)
         assert np.array_equal(rgb.reshape(-1, 3), whole[0].astype(np.float32)) and np.array_equal(n.ravel(), whole[1])
@@ -719,9 +736,9 @@ def test_tiles_given_away_from_a_pass_in_flight_reach_the_one_shot_image_with_ev
         def give(idx, results, share, batch=batch, first=states[0] is not None and states[0].hot is None,
                  topup=states[0] is not None and states[0].hot is not None):
             assert 0 <= share <= 1
-            if topup:  # given before their top-up: they await it still
-                assert all(r.state.hot is not None and r.new_samples == 0 for r in results)
-                topups.append(len(results))
+            if topup:  # given before their top-up, they await it still; or after it, in its pass's rounds
+                assert all(r.state.hot is None or r.new_samples == 0 for r in results)
+                topups.extend(r for r in results if r.state.hot is not None)
             splits.append((len(results), len(batch), first and min(r.new_samples for r in results) == 0))
             for j, got in zip(idx, results):
                 done[j] = got

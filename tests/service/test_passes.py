@@ -54,7 +54,7 @@ def _same(film, ref) -> bool:
 @pytest.mark.parametrize("backend, tile, batch, workers", [("memory", 16, 16384, 1), ("sqlite", 8, 512, 2),
                                                            ("sqlite", 24, 4096, 1)])
 def test_passes_cover_the_frame_then_refine_and_end_with_the_one_shot_image(tmp_path, backend, tile, batch, workers):
-    scene = _progressive()
+    scene = _progressive(target=0.004, max_spp=64)  # (refinement past what pass 1 folds in after its top-up)
     s, app = _service(tmp_path, backend, batch_samples=batch)
     with TestClient(app) as c:
         r = c.post("/v1/jobs", json={"scene": scene, "tile_size": tile})
@@ -79,7 +79,7 @@ def test_refinement_passes_are_batched_by_the_samples_they_take(tmp_path):
     # pass 0 samples every pixel once; later passes sample a share of each tile: a worker that has measured a
     # refinement pass leases as many tiles as that work fills a batch with (up to half the job), so a late pass
     # is a few stores and wavefronts, not one per few tiles; the image stays the one-shot render's
-    scene = _progressive(target=0.02, max_spp=16, w=128, h=128)
+    scene = _progressive(target=0.001, max_spp=256, w=128, h=128)  # (refining past pass 1's rounds)
     scene["sampling"]["min_spp"] = 2  # pass 0 is still one sample a pixel: batched as such
     s, app = _service(tmp_path, "memory", batch_samples=1024)
     with TestClient(app) as c:
@@ -401,7 +401,7 @@ def _ws(c, url: str) -> list[tuple[dict, dict]]:
 def test_tile_events_carry_their_pass_and_error_estimate_and_a_continued_job_streams_on_after_its_final(tmp_path):
     import base64
 
-    scene = _progressive(target=0.02, max_spp=16)
+    scene = _progressive(target=0.004, max_spp=64)
     s, app = _service(tmp_path)
     with TestClient(app) as c:
         jid = c.post("/v1/jobs", json={"scene": scene, "tile_size": 16}).json()["id"]
@@ -432,7 +432,7 @@ def test_tile_events_carry_their_pass_and_error_estimate_and_a_continued_job_str
         first_final = [e["seq"] for e in sse if e["kind"] == "final"]
         assert len(first_final) == 1
         last_pass = {e["index"]: e["pass"] for e in sse_tiles}
-        assert c.post(f"/v1/jobs/{jid}/continue", json={"target_error": 0.01}).status_code == 202
+        assert c.post(f"/v1/jobs/{jid}/continue", json={"target_error": 0.002}).status_code == 202
         _render_all(s, app)
         more = _sse(c, f"/v1/jobs/{jid}/events?after={first_final[0]}")
         assert more[0]["kind"] == "state" and more[0]["revision"] == 1 and more[0]["status"] == "running"
