@@ -952,8 +952,8 @@ def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_
     return out, stats
 
 
-def _refinement_pass(cs: CompiledScene, st: PixelState, target: float, cap: int, should_abort,
-                     more_rounds, split: _Split | None = None, stats: Counter | None = None) -> tuple[PixelState, Counter]:
+def _refinement_pass(cs: CompiledScene, st: PixelState, target: float, cap: int, should_abort, more_rounds,
+                     split: _Split | None = None, stats: Counter | None = None) -> tuple[PixelState, Counter]:
     # (state, stats) after a refinement pass of `st` (the group's own, refined in place): one round, and more while
     # they fit in PASS_SAMPLES samples a pixel: the late rounds, which refine a few pixels each, share a pass (one
     # store, one stream update) instead of costing one each, and no pass grows past that (a pass is what a cancel
