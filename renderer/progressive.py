@@ -595,7 +595,7 @@ def first_topup(cs: CompiledScene, st: PixelState, target: float, max_spp: int,
     st = (st if own else st.copy())._replace(hot=None)
     rows = np.flatnonzero(upto > 1)
     if split is not None:
-        split.hot = hot if own else hot.copy()  # (a tile given before its top-up awaits it still)
+        split.hot = hot  # (a tile given before its top-up awaits it still; the top-up never writes `hot`)
         split.round(cs, st, rows, lambda r: upto[r], lambda r: _topup_rows(cs, st, r, upto[r], should_abort), stats,
                     first=True)
     else:
@@ -927,6 +927,7 @@ def tile_pass(cs: CompiledScene, tiles, states: list[PixelState | None], should_
             start += len(p)
     awaiting = [i for i, st in enumerate(states) if st is not None and st.hot is not None]
     later = [i for i, st in enumerate(states) if st is not None and st.hot is None]
+
     def split_of(group, joined):
         # the group's side of `hand_off` (None: no hand-off, or one tile)
         if hand_off is None or len(group) < 2:

@@ -138,9 +138,9 @@ def render_pass(compiled: CompiledScene, tiles: Sequence[Tile], states: Sequence
     says whether a refinement pass may take another round after its first (a job whose time is up: no).  With
     `own` the caller gives `states` up (tile_pass: updated in place, a batch decoded together not copied).
 
-    With `hand_off` and `give`, the scheduler may take tiles away from a refinement pass in flight (an idle peer
-    renders their next pass): after a round, when ``hand_off()`` says so, about half of the tiles still refining
-    are given to ``give(indices, results, share)`` (their indices in `tiles`, their PassResults as the pass leaves
+    With `hand_off` and `give`, the scheduler may take tiles away from a top-up or refinement pass in flight (an
+    idle peer renders their next pass): between chunks of its work, when ``hand_off()`` says so, about half of the
+    work left is given to ``give(indices, results, share)`` (their indices in `tiles`, their PassResults as the pass leaves
     them, a state there read during the call only; their share of the samples traced so far for the tiles held until
     then, by which a scheduler times them), and their places in the list returned are None.
 
