@@ -74,8 +74,10 @@ def check_stats(film, scene, cs=None) -> None:
     * stage gating: a secondary kind (reflection/glossy, refraction/translucent),
       shadow rays and volume counters are zero unless the scene has that feature;
     * branching: a depth-0 hit spawns at most b0 = G + T children (G/T: the largest glossy /
-      translucent sample counts, 1 without lobes), deeper hits at most 2 (1 without refraction),
-      so S <= C * b0 * (2^D - 1)  (S <= C * b0 * D without refraction), and S == 0 when D == 0;
+      translucent sample counts, 1 without lobes); a depth-1 hit at most b1 = max(2, T + 1) (a translucent
+      lobe fans out again where a ray that entered at the first hit leaves: renderer/spawn.py), deeper hits
+      at most 2 (1 without refraction); so S <= C * b0 * (1 + b1 * (2^(D-1) - 1))  (S <= C * b0 * D without
+      refraction), and S == 0 when D == 0;
     * shadow rays <= (C + S) * light slots (1 per point/directional light, `samples` per area light);
       volume shadow rays <= shadow rays;
     * radiance calls <= wavefronts <= (D + 1) * radiance calls, and with volumes every wavefront
@@ -116,7 +118,7 @@ def check_stats(film, scene, cs=None) -> None:
     if D == 0:
         assert S == 0
     elif "refraction" in feats:
-        assert S <= C * (G + T) * (2 ** D - 1), (S, C, G, T, D)
+        assert S <= C * (G + T) * (1 + max(2, T + 1) * (2 ** (D - 1) - 1)), (S, C, G, T, D)
     else:
         assert S <= C * G * D, (S, C, G, D)
     lt = cs.lights
